@@ -1,0 +1,126 @@
+"""Validation of user input: shapes, dtypes, devices and finiteness.
+
+Every public tctorch function validates its tensors here, never with ``assert`` (stripped by
+``python -O``). The checks read only metadata, except :func:`check_finite`, which reads the data
+once and is meant for inputs that are not in a per-pixel hot path or that must be finite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import Iterable, Sequence
+
+import torch
+
+from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError
+
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def check_tensor(x: object, name: str) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` is a tensor; return it."""
+    if not isinstance(x, torch.Tensor):
+        raise DTypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def check_shape(
+    x: torch.Tensor,
+    spec: Sequence[str | int],
+    name: str,
+    dims: dict[str, int] | None = None,
+) -> dict[str, int]:
+    """Check ``x.shape`` against a symbolic spec and return the bound sizes.
+
+    ``spec`` holds ints (that exact size) and names (any size, but one name must have one size
+    across all tensors that share ``dims``). ``"*"`` matches any size without binding it.
+
+    >>> d = check_shape(torch.zeros(2, 3, 4, 5), ["B", 3, "H", "W"], "image")
+    >>> d
+    {'B': 2, 'H': 4, 'W': 5}
+    >>> check_shape(torch.zeros(2, 1, 4, 5), ["B", 1, "H", "W"], "depth", d)["H"]
+    4
+    """
+    check_tensor(x, name)
+    dims = {} if dims is None else dims
+    want = "(" + ", ".join(str(s) for s in spec) + ")"
+    if x.dim() != len(spec):
+        raise ShapeError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
+    for axis, (s, n) in enumerate(zip(spec, x.shape)):
+        if s == "*":
+            continue
+        if isinstance(s, int):
+            if n != s:
+                raise ShapeError(f"{name}: expected size {s} at dim {axis} of {want}, got {tuple(x.shape)}")
+        elif s in dims:
+            if dims[s] != n:
+                raise ShapeError(
+                    f"{name}: dim {axis} ('{s}') must be {dims[s]} to match the other inputs, "
+                    f"got {tuple(x.shape)}"
+                )
+        else:
+            dims[s] = n
+    return dims
+
+
+def check_float(x: torch.Tensor, name: str, allow_half: bool = True) -> torch.Tensor:
+    """Raise :class:`DTypeError` unless ``x`` has a floating dtype."""
+    check_tensor(x, name)
+    ok = FLOAT_DTYPES if allow_half else (torch.float32, torch.float64)
+    if x.dtype not in ok:
+        raise DTypeError(f"{name}: expected a floating tensor ({', '.join(map(str, ok))}), got {x.dtype}")
+    return x
+
+
+def check_dtype(x: torch.Tensor, dtypes: Iterable[torch.dtype], name: str) -> torch.Tensor:
+    """Raise :class:`DTypeError` unless ``x.dtype`` is one of ``dtypes``."""
+    check_tensor(x, name)
+    dtypes = tuple(dtypes)
+    if x.dtype not in dtypes:
+        raise DTypeError(f"{name}: expected dtype in {[str(d) for d in dtypes]}, got {x.dtype}")
+    return x
+
+
+def check_same_device(*named: tuple[str, torch.Tensor | None]) -> torch.device | None:
+    """Raise :class:`DeviceError` unless all given (name, tensor) pairs share a device."""
+    device, first = None, None
+    for name, t in named:
+        if t is None:
+            continue
+        if device is None:
+            device, first = t.device, name
+        elif t.device != device:
+            raise DeviceError(f"{name} is on {t.device} but {first} is on {device}")
+    return device
+
+
+def check_finite(x: torch.Tensor, name: str, where: torch.Tensor | None = None) -> torch.Tensor:
+    """Raise :class:`NonFiniteError` if ``x`` (restricted to the bool mask ``where``) has NaN/Inf."""
+    vals = x if where is None else x[where.expand_as(x)]
+    if vals.numel() and not bool(torch.isfinite(vals).all()):
+        bad = int((~torch.isfinite(vals)).sum())
+        raise NonFiniteError(f"{name}: expected finite values, found {bad} NaN/Inf entries")
+    return x
+
+
+def check_range(value: float, name: str, lo: float | None = None, hi: float | None = None,
+                lo_open: bool = False, hi_open: bool = False) -> float:
+    """Raise :class:`SettingsError` unless ``lo <= value <= hi`` (bounds optional, open if asked)."""
+    v = float(value)
+    if v != v:
+        raise SettingsError(f"{name}: expected a number, got NaN")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise SettingsError(f"{name}: expected {'>' if lo_open else '>='} {lo}, got {value}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise SettingsError(f"{name}: expected {'<' if hi_open else '<='} {hi}, got {value}")
+    return v
+
+
+def settings_from(cls, overrides: dict | None = None, **kwargs):
+    """Build settings dataclass ``cls`` from a dict and keywords, rejecting unknown fields."""
+    values = dict(overrides or {}, **kwargs)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise SettingsError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(known)}")
+    return cls(**values)
