@@ -40,6 +40,10 @@ class GBuffer:
     * ``motion``: ``(B, 2, H, W)`` float; backward motion, pixels: the point seen at pixel centre
       ``p`` now was at ``p + motion`` in the previous frame (jitter excluded); ``0``.
     * ``motion_forward``: ``(B, 2, H, W)`` float; forward motion, pixels, to the next frame; ``0``.
+    * ``prev_depth``: ``(B, 1, H, W)`` float; view-space z of this pixel's surface point at the
+      previous frame's time, in the previous frame's camera, world units: what the previous depth
+      buffer should hold at ``p + motion`` if the point was visible (the disocclusion test compares
+      the two); ``+inf``.
     """
 
     hit: torch.Tensor
@@ -55,11 +59,12 @@ class GBuffer:
     object_coordinates: torch.Tensor | None = None
     motion: torch.Tensor | None = None
     motion_forward: torch.Tensor | None = None
+    prev_depth: torch.Tensor | None = None
 
     CHANNELS = {
         "hit": 1, "depth": 1, "distance": 1, "position": 3, "normal": 3, "geometric_normal": 3,
         "albedo": 3, "object_id": 1, "primitive_id": 1, "barycentric": 2,
-        "object_coordinates": 3, "motion": 2, "motion_forward": 2,
+        "object_coordinates": 3, "motion": 2, "motion_forward": 2, "prev_depth": 1,
     }
     INT_LAYERS = ("object_id", "primitive_id")
 
