@@ -1,0 +1,574 @@
+"""Reverse reprojection: previous-frame coordinates, history fetch and cache validity.
+
+API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
+
+* ``ReprojectSettings`` — dataclass: filter (``"nearest"`` / ``"bilinear"``), the five switchable
+  cache-miss tests (``outside``, ``depth``, ``normal``, ``object_id``, ``background``) and their
+  tolerances. Build with ``ReprojectSettings(...)`` or ``settings_from(ReprojectSettings, d)``.
+* ``previous_coordinates(motion) -> (B, 2, H, W)`` — pi_{t-1}(p) = pixel centre + backward motion.
+* ``reprojection_taps(current, previous, settings=None, camera=None, prev_camera=None)
+  -> ReprojectionTaps`` — where to read the history and with which (validated, renormalised)
+  weights; ``.valid`` is the hit mask. Compute once per frame, fetch many buffers with it.
+* ``fetch(history, taps, out=None) -> (B, C, H, W)`` — the history read through the taps;
+  0 at misses (never NaN, whatever the history holds there). Differentiable w.r.t. ``history``.
+* ``reproject(history, current, previous, settings=None, camera=None, prev_camera=None,
+  out=None) -> Reprojection(values, valid, taps)`` — the two steps in one call.
+* ``motion_from_depth(depth, camera, prev_camera) -> (motion, prev_depth)`` — backward motion and
+  previous-view depth of a static scene seen by two cameras (float64 relative transform).
+* ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
+
+What "current" and "previous" are: :class:`tctorch.GBuffer` s of this frame and of the frame
+whose shading the history holds. Layers read (``None`` disables nothing silently: a test whose
+layers are missing raises :class:`SettingsError` — switch it off instead):
+
+=============  ==================================  ======================================
+test           current frame                       previous frame
+=============  ==================================  ======================================
+(always)       ``motion``                          —
+outside        —                                   —
+depth          ``prev_depth``                      ``depth``
+normal         ``normal``                          ``normal``
+object_id      ``object_id``                       ``object_id``
+background     ``hit``                             ``hit`` (or ``depth`` finite)
+=============  ==================================  ======================================
+
+A static frame (|motion| <= ``STATIC_MOTION_TOLERANCE`` everywhere and, if both cameras are given, equal intrinsics
+and poses) is detected: the taps are then the identity, no gather is made and :func:`fetch`
+returns the history itself (or copies it into ``out``); the miss tests still run, per pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .camera import Camera, pixel_grid, transform_points
+from .checks import check_float, check_range, check_same_device, check_shape, check_tensor
+from .errors import DTypeError, SettingsError, ShapeError
+from .gbuffer import GBuffer
+
+# ------------------------------------------------------------------------------------ constants
+DEPTH_RELATIVE_TOLERANCE = 0.01  # |z_cached - z_expected| allowed per unit of depth (1 %, scale-free)
+DEPTH_SLOPE_FACTOR = 1.5  # extra allowance in units of the local depth change per pixel (grazing
+#                           angles: a tap up to 1 px away sits on a surface that moved by ~slope)
+NORMAL_COS_MIN = 0.5  # minimum n . n_prev of a valid tap (Q2RTX's A-SVGF uses 0.5)
+MIN_BILINEAR_WEIGHT = 0.01  # a pixel hits only if its valid taps keep this much weight (Falcor SVGF)
+MAX_OCCLUDER_WEIGHT = 0.1  # a pixel misses if taps whose cached depth lies in FRONT of it carry
+#                            more bilinear weight than this (a sub-pixel disocclusion near the
+#                            previous silhouette); taps behind it only drop out of the fetch
+STATIC_MOTION_TOLERANCE = 1e-3  # px: a frame whose |motion| never exceeds this is static (the
+#                                 rounding of a float32 renderer's motion is ~1e-4 px at 2k)
+FILTERS = ("nearest", "bilinear")
+
+
+@dataclass(frozen=True)
+class ReprojectSettings:
+    """How the history is fetched and which cache-miss tests run (each switchable)."""
+
+    filter: str = "bilinear"  # "nearest" (1 tap) or "bilinear" (4 taps, each validated, renormalised)
+    outside: bool = True  # miss where pi(p) falls outside the previous image (else clamp to edge)
+    depth: bool = True  # miss where the cached depth differs from the reprojected depth
+    normal: bool = True  # miss where the cached normal turned by more than acos(normal_cos)
+    object_id: bool = True  # miss where the cached object id differs
+    background: bool = True  # miss at background pixels now, and at background taps
+    depth_tolerance: float = DEPTH_RELATIVE_TOLERANCE  # relative depth tolerance (fraction of depth)
+    depth_slope: float = DEPTH_SLOPE_FACTOR  # slope allowance, multiples of the per-pixel depth change
+    normal_cos: float = NORMAL_COS_MIN  # minimum cosine between current and cached normal
+    min_weight: float = MIN_BILINEAR_WEIGHT  # minimum total bilinear weight of the valid taps
+    occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of taps in front (depth test)
+
+    def __post_init__(self):
+        if self.filter not in FILTERS:
+            raise SettingsError(f"filter: expected one of {FILTERS}, got {self.filter!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("bool", bool) and not isinstance(v, bool):
+                raise SettingsError(f"{f.name}: expected a bool, got {v!r}")
+        check_range(self.depth_tolerance, "depth_tolerance", 0.0)
+        check_range(self.depth_slope, "depth_slope", 0.0)
+        check_range(self.normal_cos, "normal_cos", -1.0, 1.0)
+        check_range(self.min_weight, "min_weight", 0.0, 1.0, lo_open=True)
+        check_range(self.occluder_weight, "occluder_weight", 0.0, 1.0)
+
+
+DEFAULT_SETTINGS = ReprojectSettings()
+
+
+@dataclass(frozen=True)
+class ReprojectionTaps:
+    """Where and how to read a history buffer for every current pixel.
+
+    Fields:
+        index: ``(B, K, H, W)`` int64 flat index ``y * W + x`` into the previous image (per batch
+            element), K = 1 (nearest) or 4 (bilinear: (x0, y0), (x0+1, y0), (x0, y0+1),
+            (x0+1, y0+1)); invalid taps point at a valid tap of the same pixel (or the pixel
+            itself at a miss); ``None`` for the identity.
+        weight: ``(B, K, H, W)`` float (the geometry dtype), the renormalised weights of the valid
+            taps, summing to 1 at a hit and 0 at a miss; ``None`` for the identity.
+        valid: ``(B, 1, H, W)`` bool, True where the cache hits.
+        coords: ``(B, 2, H, W)`` float, pixels (x, y), pi_{t-1}(p) in the previous image (the
+            pixel centre at the identity; 0 where the motion was not finite).
+        identity: True when the frame was detected static (no fetch needed).
+        source_size: ``(H', W')`` of the previous image the taps read.
+    """
+
+    index: torch.Tensor | None
+    weight: torch.Tensor | None
+    valid: torch.Tensor
+    coords: torch.Tensor
+    identity: bool
+    source_size: tuple[int, int]
+
+
+class Reprojection(NamedTuple):
+    """Result of :func:`reproject`: ``values`` (B, C, H, W), 0 at misses; ``valid`` (B, 1, H, W) bool."""
+
+    values: torch.Tensor
+    valid: torch.Tensor
+    taps: ReprojectionTaps
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _geometry_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Pixel coordinates need >= float32: bfloat16 cannot even hold 1919.5 exactly."""
+    return torch.promote_types(dtype, torch.float32)
+
+
+def previous_coordinates(motion: torch.Tensor) -> torch.Tensor:
+    """pi_{t-1}(p): pixel centre + backward motion.
+
+    Args:
+        motion: ``(B, 2, H, W)`` float, pixels, backward motion (x, y).
+    Returns:
+        ``(B, 2, H, W)`` pixels (x, y) in the previous image, dtype of ``motion`` promoted to at
+        least float32. Non-finite motion gives non-finite coordinates.
+
+    >>> previous_coordinates(torch.zeros(1, 2, 2, 3))[0, :, 1, 2].tolist()
+    [2.5, 1.5]
+    """
+    check_float(motion, "motion")
+    d = check_shape(motion, ["B", 2, "H", "W"], "motion")
+    dt = _geometry_dtype(motion.dtype)
+    g = pixel_grid(d["H"], d["W"], dt, motion.device).permute(2, 0, 1)
+    return motion.to(dt) + g
+
+
+def _cameras_equal(a: Camera | None, b: Camera | None) -> bool:
+    if a is None or b is None:
+        return True
+    if (a.width, a.height, a.orthographic) != (b.width, b.height, b.orthographic) or len(a) != len(b):
+        return False
+    return bool(torch.equal(a.intrinsics, b.intrinsics) and torch.equal(a.view_from_world, b.view_from_world))
+
+
+def _depth_slope(z: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` local depth change per pixel, ``|dz/dx| + |dz/dy|``, one-sided minimum.
+
+    The smaller of the forward and backward differences follows the surface the pixel is on,
+    not the depth jump at a silhouette (which must stay a miss). Non-finite -> 0.
+    """
+    inf = torch.tensor(float("inf"), dtype=z.dtype, device=z.device)
+
+    def axis(dim: int) -> torch.Tensor:
+        n = z.shape[dim]
+        if n < 2:
+            return torch.zeros_like(z)
+        d = (z.narrow(dim, 1, n - 1) - z.narrow(dim, 0, n - 1)).abs()
+        d = torch.where(torch.isfinite(d), d, inf)
+        pad_shape = list(z.shape)
+        pad_shape[dim] = 1
+        pad = inf.expand(pad_shape)
+        fwd = torch.cat((d, pad), dim)
+        bwd = torch.cat((pad, d), dim)
+        m = torch.minimum(fwd, bwd)
+        return torch.where(torch.isfinite(m), m, torch.zeros((), dtype=z.dtype, device=z.device))
+
+    return axis(3) + axis(2)
+
+
+def _required(layer: torch.Tensor | None, what: str, test: str) -> torch.Tensor:
+    if layer is None:
+        raise SettingsError(f"the {test!r} test needs {what}; provide it or pass "
+                            f"ReprojectSettings({test}=False)")
+    return layer
+
+
+def _check_inputs(current: GBuffer, previous: GBuffer, s: ReprojectSettings):
+    if not isinstance(current, GBuffer) or not isinstance(previous, GBuffer):
+        raise DTypeError(f"current and previous: expected GBuffer, got {type(current).__name__} "
+                         f"and {type(previous).__name__}")
+    motion = current.motion
+    if motion is None:
+        raise SettingsError("current.motion is required for reprojection")
+    b, h, w = current.shape
+    pb, ph, pw = previous.shape
+    if pb != b:
+        raise ShapeError(f"previous: expected batch {b} like current, got {pb}")
+    named = [("current." + k, v) for k, v in current.items()] + [("previous." + k, v) for k, v in previous.items()]
+    check_same_device(*named)
+    if s.depth:
+        _required(current.prev_depth, "current.prev_depth", "depth")
+        _required(previous.depth, "previous.depth", "depth")
+    if s.normal:
+        _required(current.normal, "current.normal", "normal")
+        _required(previous.normal, "previous.normal", "normal")
+    if s.object_id:
+        _required(current.object_id, "current.object_id", "object_id")
+        _required(previous.object_id, "previous.object_id", "object_id")
+    return b, h, w, ph, pw
+
+
+def _flat(x: torch.Tensor) -> torch.Tensor:
+    b, c = x.shape[:2]
+    return x.reshape(b, c, -1)
+
+
+def _gather(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``src`` (B, C, N) at ``index`` (B, 1, M) -> (B, C, M)."""
+    return torch.gather(src, 2, index.expand(src.shape[0], src.shape[1], index.shape[2]))
+
+
+# ---------------------------------------------------------------------------------- the taps
+def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSettings | None = None,
+                      camera: Camera | None = None, prev_camera: Camera | None = None) -> ReprojectionTaps:
+    """Validated history taps of every current pixel (see the module table for the layers read).
+
+    Args:
+        current: this frame's G-buffer, ``(B, ., H, W)``; ``motion`` required.
+        previous: the previous frame's G-buffer, ``(B, ., H', W')`` (the history's size).
+        settings: :class:`ReprojectSettings` (default: all tests on, bilinear).
+        camera, prev_camera: optional; when both are given, a frame counts as static only if
+            they are also equal (intrinsics and pose; jitter is ignored).
+    Returns:
+        :class:`ReprojectionTaps`; ``valid`` is False at every miss (outside, disocclusion,
+        normal or id change, background, non-finite motion).
+
+    >>> gb = GBuffer(hit=torch.ones(2, 1, 4, 5, dtype=torch.bool), motion=torch.zeros(2, 2, 4, 5))
+    >>> reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False)).valid.shape
+    torch.Size([2, 1, 4, 5])
+    """
+    s = DEFAULT_SETTINGS if settings is None else settings
+    if not isinstance(s, ReprojectSettings):
+        raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
+    b, h, w, ph, pw = _check_inputs(current, previous, s)
+    motion = current.motion
+    gdt = _geometry_dtype(motion.dtype)
+    dev = motion.device
+    static = (ph, pw) == (h, w) and _cameras_equal(camera, prev_camera) and motion.numel() > 0 \
+        and bool(motion.abs().amax() <= STATIC_MOTION_TOLERANCE)
+    if b * h * w == 0:
+        static = True
+    if static:
+        return _identity_taps(current, previous, s, gdt)
+
+    coords = previous_coordinates(motion)
+    qx, qy = coords[:, 0:1], coords[:, 1:2]
+    finite = torch.isfinite(qx) & torch.isfinite(qy)
+    qx = torch.where(finite, qx, 0.0)
+    qy = torch.where(finite, qy, 0.0)
+    valid = finite
+    if s.outside:
+        valid = valid & (qx >= 0) & (qx <= pw) & (qy >= 0) & (qy <= ph)
+
+    if s.filter == "nearest":
+        xs = [qx.floor()]
+        ys = [qy.floor()]
+        ws = [torch.ones_like(qx)]
+        combos = [(0, 0)]
+    else:
+        fx0 = (qx - 0.5).floor()
+        fy0 = (qy - 0.5).floor()
+        tx = qx - 0.5 - fx0
+        ty = qy - 0.5 - fy0
+        xs = [fx0, fx0 + 1]
+        ys = [fy0, fy0 + 1]
+        ws = None
+        wx = [1 - tx, tx]
+        wy = [1 - ty, ty]
+        combos = [(0, 0), (1, 0), (0, 1), (1, 1)]
+
+    # current-pixel quantities for the tests
+    cur_hit = current.hit if s.background else None
+    if s.depth:
+        z_exp = current.prev_depth.to(gdt)
+        slope_scale = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
+        allow = z_exp.abs() * s.depth_tolerance
+        prev_z = _flat(previous.depth.to(gdt))
+        if slope_scale > 0:
+            # the larger slope of the two surfaces compared: ours (from prev_depth on this grid)
+            # and the tap's (from the previous depth buffer), so a crease is not an occluder
+            cur_slope = (slope_scale * _depth_slope(z_exp)).reshape(b, 1, -1)
+            prev_slope = _flat(slope_scale * _depth_slope(previous.depth.to(gdt)))
+        allow = allow.reshape(b, 1, -1)
+    if s.normal:
+        n_cur = current.normal.to(gdt)
+        prev_n = _flat(previous.normal.to(gdt))
+    if s.object_id:
+        id_cur = current.object_id
+        prev_id = _flat(previous.object_id)
+    if s.background:
+        prev_hit = _flat(previous.hit)
+        if cur_hit is not None:
+            valid = valid & cur_hit
+
+    idx_list, w_list, ok_list, occ_list = [], [], [], []
+    for cx, cy in combos:
+        x, y = xs[cx], ys[cy]
+        inb = (x >= 0) & (x <= pw - 1) & (y >= 0) & (y <= ph - 1)
+        xi = x.clamp(0, pw - 1).long()
+        yi = y.clamp(0, ph - 1).long()
+        idx = (yi * pw + xi).reshape(b, 1, -1)
+        ok = inb.reshape(b, 1, -1) if s.outside else torch.ones_like(inb).reshape(b, 1, -1)
+        if s.depth:
+            zt = _gather(prev_z, idx)
+            ze = z_exp.reshape(b, 1, -1)
+            dz = zt - ze
+            allow_k = allow
+            if slope_scale > 0:
+                allow_k = allow + torch.maximum(cur_slope, _gather(prev_slope, idx))
+            zok = (dz.abs() <= allow_k) | (zt == ze)
+            ok = ok & zok
+            occ_list.append((~zok & (dz < 0)).reshape(b, 1, h, w))
+        if s.normal:
+            nt = _gather(prev_n, idx)
+            ok = ok & ((nt * n_cur.reshape(b, 3, -1)).sum(1, keepdim=True) >= s.normal_cos)
+        if s.object_id:
+            ok = ok & (_gather(prev_id, idx) == id_cur.reshape(b, 1, -1))
+        if s.background:
+            ok = ok & _gather(prev_hit, idx)
+        idx_list.append(idx)
+        ok_list.append(ok.reshape(b, 1, h, w))
+        if ws is None:
+            w_list.append(wx[cx] * wy[cy])
+        else:
+            w_list.append(ws[0])
+
+    index = torch.cat(idx_list, 1).reshape(b, len(combos), h, w)
+    ok = torch.cat(ok_list, 1)
+    weight = torch.cat(w_list, 1)
+    if occ_list:
+        occ_w = torch.where(torch.cat(occ_list, 1), weight, 0.0).sum(1, keepdim=True)
+        valid = valid & (occ_w <= s.occluder_weight)
+    weight = torch.where(ok, weight, 0.0)
+    total = weight.sum(1, keepdim=True)
+    thresh = s.min_weight if s.filter == "bilinear" else 0.5
+    valid = valid & (total >= thresh)
+    weight = torch.where(valid, weight / torch.where(valid, total, 1.0), 0.0)
+    # Invalid taps read the strongest valid tap (weight 0), so nothing invalid is ever read.
+    if len(combos) > 1:
+        best = weight.argmax(1, keepdim=True)
+        best_idx = torch.gather(index, 1, best)
+        index = torch.where(weight > 0, index, best_idx)
+    coords = torch.cat((qx, qy), 1)
+    return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
+
+
+def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
+    """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
+    b, h, w = current.shape
+    dev = current.hit.device
+    valid = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
+    if s.background:
+        valid = valid & current.hit & previous.hit
+    if s.depth:
+        ze = current.prev_depth
+        zt = previous.depth
+        allow = ze.abs() * s.depth_tolerance
+        valid = valid & (((zt - ze).abs() <= allow) | (zt == ze))
+    if s.normal:
+        valid = valid & ((current.normal * previous.normal).sum(1, keepdim=True) >= s.normal_cos)
+    if s.object_id:
+        valid = valid & (current.object_id == previous.object_id)
+    coords = pixel_grid(h, w, gdt, dev).permute(2, 0, 1).expand(b, 2, h, w)
+    return ReprojectionTaps(None, None, valid, coords, True, (h, w))
+
+
+# ---------------------------------------------------------------------------------- the fetch
+def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | None = None) -> torch.Tensor:
+    """The history read through ``taps``.
+
+    Args:
+        history: ``(B, C, H', W')`` float, any units: the previous frame's cached values (the
+            size of ``previous`` when the taps were made). NaN/Inf in pixels that are not read
+            never reach the result.
+        taps: from :func:`reprojection_taps`.
+        out: optional ``(B, C, H, W)`` tensor of the history's dtype to write into.
+    Returns:
+        ``(B, C, H, W)``, dtype of ``history``: the (renormalised bilinear or nearest) cached
+        value at hits, 0 at misses. At the identity taps: ``history`` itself (or ``out`` holding
+        a copy), with misses set to 0 only when ``out`` is given or some pixel misses.
+        Differentiable w.r.t. ``history``.
+
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 2, dtype=torch.bool), motion=torch.full((1, 2, 2, 2), 0.5))
+    >>> t = reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False))
+    >>> fetch(torch.arange(4.0).reshape(1, 1, 2, 2), t)[0, 0].tolist()
+    [[1.5, 2.0], [2.5, 3.0]]
+    """
+    check_float(history, "history")
+    if not isinstance(taps, ReprojectionTaps):
+        raise DTypeError(f"taps: expected ReprojectionTaps, got {type(taps).__name__}")
+    b, _, h, w = taps.valid.shape
+    d = check_shape(history, [b, "C", "H", "W"], "history")
+    check_same_device(("history", history), ("taps.valid", taps.valid))
+    c = d["C"]
+    if out is not None:
+        check_shape(out, [b, c, h, w], "out")
+        if out.dtype != history.dtype:
+            raise DTypeError(f"out: expected dtype {history.dtype} like history, got {out.dtype}")
+    zero = torch.zeros((), dtype=history.dtype, device=history.device)
+    if (d["H"], d["W"]) != tuple(taps.source_size):
+        raise ShapeError(f"history: expected (H, W) = {tuple(taps.source_size)} (the previous "
+                         f"G-buffer's size), got {(d['H'], d['W'])}")
+    if taps.identity:
+        if out is None:
+            if bool(taps.valid.all()):
+                return history
+            return torch.where(taps.valid, history, zero)
+        out.copy_(history)
+        if not bool(taps.valid.all()):
+            out.masked_fill_(~taps.valid.expand_as(out), 0)
+        return out
+    src = _flat(history)
+    k = taps.index.shape[1]
+    wts = taps.weight.to(history.dtype)
+    res = None
+    for i in range(k):
+        g = _gather(src, taps.index[:, i:i + 1].reshape(b, 1, -1)).reshape(b, c, h, w)
+        term = g * wts[:, i:i + 1]
+        res = term if res is None else res + term
+    res = torch.where(taps.valid, res, zero)
+    if out is not None:
+        return out.copy_(res)
+    return res
+
+
+def reproject(history: torch.Tensor, current: GBuffer, previous: GBuffer,
+              settings: ReprojectSettings | None = None, camera: Camera | None = None,
+              prev_camera: Camera | None = None, out: torch.Tensor | None = None) -> Reprojection:
+    """Reverse-reproject ``history`` into the current frame: :func:`reprojection_taps` + :func:`fetch`.
+
+    Args:
+        history: ``(B, C, H', W')`` float, the previous frame's cached values.
+        current, previous: G-buffers of this and of the history's frame (module table).
+        settings, camera, prev_camera: as :func:`reprojection_taps`.
+        out: optional output buffer, ``(B, C, H, W)``.
+    Returns:
+        ``Reprojection(values (B, C, H, W) with 0 at misses, valid (B, 1, H, W) bool, taps)``.
+
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 4, 4))
+    >>> s = ReprojectSettings(depth=False, normal=False, object_id=False)
+    >>> reproject(torch.rand(1, 3, 4, 4), gb, gb, s).values.shape
+    torch.Size([1, 3, 4, 4])
+    """
+    check_tensor(history, "history")
+    taps = reprojection_taps(current, previous, settings, camera, prev_camera)
+    return Reprojection(fetch(history, taps, out), taps.valid, taps)
+
+
+# ------------------------------------------------------------------------ camera-only motion
+def motion_from_depth(depth: torch.Tensor, camera: Camera, prev_camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Backward motion and previous-view depth of a static scene seen by two cameras.
+
+    The point seen at pixel centre ``p`` (its ray passes through ``p + camera.jitter``) is
+    back-projected with ``depth``, moved into ``prev_camera``'s view space by the float64
+    relative transform ``prev_camera.view_from_view(camera)`` and projected (no jitter), so
+    ``motion = q_prev - (p + jitter)`` is jitter-free: zero for equal poses. Use it for stereo or
+    depth of field with the other view as "previous".
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, view-space z of ``camera``, world units; ``+inf`` (or any
+            non-finite / non-positive value) at background.
+        camera, prev_camera: ``B`` (or 1, broadcast) cameras of size ``W x H``.
+    Returns:
+        ``motion`` ``(B, 2, H, W)`` pixels (0 at background) and ``prev_depth`` ``(B, 1, H, W)``
+        view z in ``prev_camera``, world units (``+inf`` at background, and where the point is
+        at or behind ``prev_camera``'s eye, where its motion is 0 too); dtype of ``depth``
+        (computed in at least float32).
+
+    >>> cam = Camera.from_fov(60.0, 4, 3)
+    >>> m, z = motion_from_depth(torch.ones(1, 1, 3, 4), cam, cam)
+    >>> m.abs().max().item(), z.shape
+    (0.0, torch.Size([1, 1, 3, 4]))
+    """
+    check_float(depth, "depth")
+    d = check_shape(depth, ["B", 1, "H", "W"], "depth")
+    for name, c in (("camera", camera), ("prev_camera", prev_camera)):
+        if not isinstance(c, Camera):
+            raise DTypeError(f"{name}: expected a tctorch.Camera, got {type(c).__name__}")
+        if (c.height, c.width) != (d["H"], d["W"]):
+            raise ShapeError(f"{name}: expected image size {(d['H'], d['W'])} like depth, got {(c.height, c.width)}")
+        if len(c) not in (1, d["B"]):
+            raise ShapeError(f"{name}: expected 1 or {d['B']} cameras, got {len(c)}")
+    b, h, w = d["B"], d["H"], d["W"]
+    dev = depth.device
+    camera, prev_camera = camera.to(dev), prev_camera.to(dev)
+    if len(camera) != b:
+        camera = Camera.stack([camera] * b) if b > 0 else camera
+    if len(prev_camera) != b:
+        prev_camera = Camera.stack([prev_camera] * b) if b > 0 else prev_camera
+    if camera.orthographic != prev_camera.orthographic:
+        raise SettingsError("motion_from_depth: camera and prev_camera must share the projection kind")
+    gdt = _geometry_dtype(depth.dtype)
+    if b * h * w == 0:
+        return depth.new_zeros(b, 2, h, w), depth.new_full((b, 1, h, w), float("inf"))
+    z = depth[:, 0].to(gdt)
+    fg = torch.isfinite(z) & (z > 0)
+    z = torch.where(fg, z, 1.0)
+    g = pixel_grid(h, w, gdt, dev)[None] + camera.jitter.to(gdt)[:, None, None, :]
+    uv = camera.pixel_to_view(g, torch.ones_like(z))[..., :2]  # x/z, y/z (ortho: x, y)
+    # The motion is formed as a difference (project(X + dX) - project(X)) from the small
+    # relative transform D = M - I, so its rounding error scales with the motion, not with the
+    # pixel coordinates or the scene's distance from the origin: equal cameras give exactly 0.
+    m = prev_camera.view_from_view(camera)
+    eye = torch.eye(4, dtype=m.dtype, device=dev)
+    dm = (m - eye).to(gdt)
+    kp, kc = prev_camera.intrinsics.to(gdt), camera.intrinsics.to(gdt)
+    dk = kp - kc
+
+    def bview(t):
+        return t.view(b, 1, 1)
+
+    if camera.orthographic:
+        x_view = torch.stack((uv[..., 0], uv[..., 1], z), -1)
+    else:
+        x_view = torch.stack((uv[..., 0] * z, uv[..., 1] * z, z), -1)
+    dx = (x_view.reshape(b, -1, 3) @ dm[:, :3, :3].transpose(1, 2) + dm[:, None, :3, 3]).reshape(b, h, w, 3)
+    zp = z + dx[..., 2]
+    if prev_camera.orthographic:
+        du, dv = dx[..., 0], dx[..., 1]
+        ok = fg
+    else:
+        du = (dx[..., 0] - uv[..., 0] * dx[..., 2]) / zp
+        dv = (dx[..., 1] - uv[..., 1] * dx[..., 2]) / zp
+        ok = fg & (zp > 0)
+    mx = bview(kp[:, 0, 0]) * du + bview(kp[:, 0, 1]) * dv \
+        + bview(dk[:, 0, 0]) * uv[..., 0] + bview(dk[:, 0, 1]) * uv[..., 1] + bview(dk[:, 0, 2])
+    my = bview(kp[:, 1, 1]) * dv + bview(dk[:, 1, 1]) * uv[..., 1] + bview(dk[:, 1, 2])
+    motion = torch.where(ok[:, None], torch.stack((mx, my), 1), 0.0)
+    prev_depth = torch.where(ok, zp, float("inf"))[:, None]
+    return motion.to(depth.dtype).contiguous(), prev_depth.to(depth.dtype)
+
+
+# ---------------------------------------------------------------------------------- module
+class Reprojector(nn.Module):
+    """``nn.Module`` holding :class:`ReprojectSettings`; ``forward(...) == reproject(..., settings)``."""
+
+    def __init__(self, settings: ReprojectSettings | None = None, **kwargs):
+        super().__init__()
+        if settings is not None and kwargs:
+            raise SettingsError("Reprojector: pass either settings or keyword fields, not both")
+        if settings is None:
+            from .checks import settings_from
+            settings = settings_from(ReprojectSettings, kwargs)
+        self.settings = settings
+
+    def forward(self, history: torch.Tensor, current: GBuffer, previous: GBuffer,
+                camera: Camera | None = None, prev_camera: Camera | None = None,
+                out: torch.Tensor | None = None) -> Reprojection:
+        return reproject(history, current, previous, self.settings, camera, prev_camera, out)
+
+    def extra_repr(self) -> str:
+        return repr(self.settings)
