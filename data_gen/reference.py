@@ -47,6 +47,7 @@ MAX_RAYS_PER_CHUNK = 1 << 19  # rays in flight per trace call: ~30 MB of ray dat
 #                               per-call overhead (~us) is negligible
 LIGHT_TMAX_RELATIVE = 1e-4  # shadow rays stop this fraction short of the light sample, so geometry
 #                             at the light itself (an emitter quad, a ceiling) never blocks it
+TINY_DISTANCE = 1e-300  # float64 guard for a point exactly at a light sample: its direction is 0, so it is unlit
 GOLDEN_FRACTION = (math.sqrt(5.0) - 1.0) / 2.0  # 1/phi: the Fibonacci lattice's second coordinate step
 NORMAL_MODES = ("geometric", "shading")
 
@@ -72,30 +73,18 @@ def jittered_strata(n: int, generator: torch.Generator, dtype=torch.float64) -> 
     return (cells + torch.rand(n * n, 2, generator=generator, dtype=dtype)) / n
 
 
-def concentric_disk(u: torch.Tensor) -> torch.Tensor:
-    """Shirley-Chiu concentric map of ``(..., 2)`` points in [0, 1)^2 onto the unit disk ``(..., 2)``.
-
-    Area preserving and continuous, so a stratified square pattern stays stratified on the disk.
-    """
-    a = 2.0 * u[..., 0] - 1.0
-    b = 2.0 * u[..., 1] - 1.0
-    first = a.abs() > b.abs()
-    r = torch.where(first, a, b)
-    safe_a = torch.where(a == 0, torch.ones_like(a), a)
-    safe_b = torch.where(b == 0, torch.ones_like(b), b)
-    phi = torch.where(first, (math.pi / 4.0) * (b / safe_a), (math.pi / 2.0) - (math.pi / 4.0) * (a / safe_b))
-    return torch.stack((r * torch.cos(phi), r * torch.sin(phi)), dim=-1)
-
-
 def cosine_hemisphere(u: torch.Tensor) -> torch.Tensor:
-    """Cosine-weighted directions ``(..., 3)`` about +z from ``(..., 2)`` points in [0, 1)^2 (Malley).
+    """Cosine-weighted unit directions ``(..., 3)`` about +z from ``(..., 2)`` points in [0, 1)^2.
 
-    The pdf is ``cos(theta) / pi``; a uniform pattern in the square gives a cosine-weighted one
-    on the hemisphere.
+    Malley's method with the area-preserving polar map: ``r = sqrt(u0)``, ``phi = 2 pi u1`` on
+    the unit disk, lifted to ``z = sqrt(1 - u0)``; the pdf is ``cos(theta) / pi``, and a
+    stratified square pattern stays stratified (a Fibonacci lattice becomes the "spherical
+    Fibonacci" cosine pattern).
     """
-    d = concentric_disk(u)
-    z = (1.0 - (d * d).sum(-1)).clamp_min(0.0).sqrt()
-    return torch.cat((d, z[..., None]), dim=-1)
+    r = u[..., 0].sqrt()
+    phi = (2.0 * math.pi) * u[..., 1]
+    z = (1.0 - u[..., 0]).clamp_min(0.0).sqrt()
+    return torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), dim=-1)
 
 
 def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -168,10 +157,19 @@ def _surface(gbuffer: GBuffer, need_shading: bool = False):
     return flat, batch, points, g, s
 
 
-def _chunks(n_points: int, per_point: int, max_rays: int):
+def _chunks(batch: torch.Tensor, frames: int, per_point: int, max_rays: int):
+    """``(frame, start, stop)`` ranges of hit points, at most ``max_rays // per_point`` long.
+
+    ``batch`` is sorted (hit pixels come in flat index order), so each frame's points are one
+    contiguous range and every chunk is a slice, never a gather.
+    """
     step = max(1, max_rays // max(per_point, 1))
-    for a in range(0, n_points, step):
-        yield a, min(n_points, a + step)
+    ends = torch.bincount(batch, minlength=frames).cumsum(0).tolist()
+    lo = 0
+    for f, hi in enumerate(ends):
+        for a in range(lo, hi, step):
+            yield f, a, min(hi, a + step)
+        lo = hi
 
 
 def _scatter(flat: torch.Tensor, values: torch.Tensor, shape) -> torch.Tensor:
@@ -225,22 +223,18 @@ def ambient_occlusion(renderer: Renderer, gbuffer: GBuffer, time, rays: int = DE
     pattern = fibonacci_lattice(rays)
     axis = shade if shading else geo
     blocked = torch.zeros(len(flat), dtype=torch.int64)
-    for f in range(b):
-        rows = (batch == f).nonzero().squeeze(1)
-        for a, z in _chunks(len(rows), rays, max_rays):
-            r = rows[a:z]
-            u = torch.frac(pattern[None] + shifts[r, None])  # (P, R, 2)
-            local = cosine_hemisphere(u).to(torch.float32)
-            n = axis[r]
-            t1, t2 = orthonormal_basis(n)
-            d = local[..., :1] * t1[:, None] + local[..., 1:2] * t2[:, None] + local[..., 2:] * n[:, None]
-            d = d / torch.linalg.norm(d, dim=-1, keepdim=True)
-            o = origins[r, None].expand(-1, rays, -1)
-            occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], max_distance)
-            occ = occ.reshape(len(r), rays)
-            if shading:
-                occ = occ | ((d * geo[r, None]).sum(-1) <= 0)
-            blocked[r] = occ.sum(1)
+    for f, a, z in _chunks(batch, b, rays, max_rays):
+        u = torch.frac(pattern[None] + shifts[a:z, None])  # (P, R, 2)
+        local = cosine_hemisphere(u.to(torch.float32))
+        n = axis[a:z]
+        t1, t2 = orthonormal_basis(n)
+        d = local[..., :1] * t1[:, None] + local[..., 1:2] * t2[:, None] + local[..., 2:] * n[:, None]
+        o = origins[a:z, None].expand(-1, rays, -1)
+        occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], max_distance)
+        occ = occ.reshape(z - a, rays)
+        if shading:
+            occ = occ | ((d * geo[a:z, None]).sum(-1) <= 0)
+        blocked[a:z] = occ.sum(1)
     return _scatter(flat, blocked.to(torch.float64) / rays, (b, h, w))
 
 
@@ -251,7 +245,7 @@ def _direction_to_light(light, points: torch.Tensor):
         return d.to(torch.float32), torch.full((len(points),), math.inf, dtype=torch.float64)
     v = torch.as_tensor(light.position, dtype=torch.float64) - points
     dist = torch.linalg.norm(v, dim=-1)
-    return (v / dist.clamp_min(1e-300)[:, None]).to(torch.float32), dist
+    return (v / dist.clamp_min(TINY_DISTANCE)[:, None]).to(torch.float32), dist
 
 
 def hard_shadow(renderer: Renderer, gbuffer: GBuffer, light, time, cone: bool = True,
@@ -284,18 +278,16 @@ def hard_shadow(renderer: Renderer, gbuffer: GBuffer, light, time, cone: bool = 
     times = _frame_times(time, b)
     origins = offset_ray_origin(points, geo.to(torch.float64), renderer.scale)
     lit = torch.zeros(len(flat), dtype=torch.bool)
-    for f in range(b):
-        rows = (batch == f).nonzero().squeeze(1)
-        for a, z in _chunks(len(rows), 1, max_rays):
-            r = rows[a:z]
-            d, dist = _direction_to_light(light, origins[r])
-            front = (d * geo[r]).sum(-1) > 0
-            if cone and isinstance(light, SpotLight):
-                axis = torch.as_tensor(light.direction, dtype=torch.float32)
-                front &= (-d @ axis) >= math.cos(math.radians(light.cone_angle))
-            tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
-            occ = renderer.occluded(origins[r], d, times[f], tmax)
-            lit[r] = front & ~occ
+    for f, a, z in _chunks(batch, b, 1, max_rays):
+        o, g = origins[a:z], geo[a:z]
+        d, dist = _direction_to_light(light, o)
+        front = (d * g).sum(-1) > 0
+        if cone and isinstance(light, SpotLight):
+            axis = torch.as_tensor(light.direction, dtype=torch.float32)
+            front &= (-d @ axis) >= math.cos(math.radians(light.cone_angle))
+        tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
+        occ = renderer.occluded(o, d, times[f], tmax)
+        lit[a:z] = front & ~occ
     return _scatter(flat, lit, (b, h, w))
 
 
@@ -337,20 +329,17 @@ def area_shadow(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, tim
     eu = torch.as_tensor(rect_light.edge_u, dtype=torch.float64)
     ev = torch.as_tensor(rect_light.edge_v, dtype=torch.float64)
     visible = torch.zeros(len(flat), dtype=torch.int64)
-    for f in range(b):
-        rows = (batch == f).nonzero().squeeze(1)
-        for a, z in _chunks(len(rows), samples, max_rays):
-            r = rows[a:z]
-            uv = torch.frac(pattern[None] + shifts[r, None])  # (P, S, 2)
-            target = corner + uv[..., :1] * eu + uv[..., 1:] * ev
-            v = target - origins[r, None]
-            dist = torch.linalg.norm(v, dim=-1)
-            d = (v / dist.clamp_min(1e-300)[..., None]).to(torch.float32)
-            front = (d * geo[r, None]).sum(-1) > 0
-            o = origins[r, None].expand(-1, samples, -1)
-            tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
-            occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], tmax.reshape(-1))
-            visible[r] = (front & ~occ.reshape(len(r), samples)).sum(1)
+    for f, a, z in _chunks(batch, b, samples, max_rays):
+        uv = torch.frac(pattern[None] + shifts[a:z, None])  # (P, S, 2)
+        target = corner + uv[..., :1] * eu + uv[..., 1:] * ev
+        v = target - origins[a:z, None]
+        dist = torch.linalg.vector_norm(v, dim=-1)
+        d = (v / dist.clamp_min(TINY_DISTANCE)[..., None]).to(torch.float32)
+        front = (d * geo[a:z, None]).sum(-1) > 0
+        o = origins[a:z, None].expand(-1, samples, -1)
+        tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
+        occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], tmax.reshape(-1))
+        visible[a:z] = (front & ~occ.reshape(z - a, samples)).sum(1)
     return _scatter(flat, visible.to(torch.float64) / samples, (b, h, w))
 
 
@@ -361,6 +350,6 @@ def lights_of(scene, kind) -> list:
 
 __all__ = [
     "ambient_occlusion", "hard_shadow", "area_shadow", "fibonacci_lattice", "jittered_strata",
-    "concentric_disk", "cosine_hemisphere", "orthonormal_basis", "pixel_shifts", "lights_of",
+    "cosine_hemisphere", "orthonormal_basis", "pixel_shifts", "lights_of",
     "DEFAULT_AO_RAYS", "DEFAULT_AREA_SAMPLES", "MAX_RAYS_PER_CHUNK", "LIGHT_TMAX_RELATIVE",
 ]

@@ -20,7 +20,7 @@ from tctorch.errors import SettingsError, ShapeError
 
 from data_gen.raycast import Renderer
 from data_gen.reference import (
-    ambient_occlusion, area_shadow, concentric_disk, cosine_hemisphere, fibonacci_lattice,
+    ambient_occlusion, area_shadow, cosine_hemisphere, fibonacci_lattice,
     hard_shadow, orthonormal_basis,
 )
 from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
@@ -98,8 +98,6 @@ def test_sampling_helpers():
     assert u.shape == (64, 2) and float(u.min()) >= 0 and float(u.max()) < 1
     # one point per row of a 64-row grid
     assert sorted((u[:, 0] * 64).floor().long().tolist()) == list(range(64))
-    disk = concentric_disk(torch.rand(1000, 2, dtype=torch.float64))
-    assert float((disk * disk).sum(-1).max()) <= 1 + 1e-12
     d = cosine_hemisphere(fibonacci_lattice(4096))
     torch.testing.assert_close(torch.linalg.norm(d, dim=-1), torch.ones(4096, dtype=torch.float64))
     # E[cos theta] under the cosine pdf is 2/3
