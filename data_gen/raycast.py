@@ -49,8 +49,9 @@ BOUNDING_SPHERE_MARGIN = 1e-4  # relative radius inflation: float32 rays grazing
 RAY_OFFSET_RELATIVE = 1e-5  # ~80 float32 ulps of max(|p|, scale): covers the rounding of a stored
 #                             hit point and Embree's own float32 intersection error
 PREV_DEPTH_MIN = 1e-9  # view z (world units) at or below which a point is behind a camera: its projection is undefined
-MIN_CHUNK_RAYS = 4096  # smallest ray chunk handed to a worker (per-call overhead of run() is ~us)
-CHUNKS_PER_THREAD = 4  # more chunks than threads so uneven chunks (sky vs dense mesh) balance out
+CHUNK_RAYS = 32768  # rays per work item: its per-ray float32 temporaries (128 KB each) stay in cache,
+#                     and ~64 items per 1080p frame balance the threads (sky vs dense mesh)
+TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
 
 
@@ -150,12 +151,68 @@ class _Slot:
     tri_offset: int  # first global triangle of this slot
 
 
+@dataclass
+class _Moving:
+    """A moving slot at one time: float32 matrices (formed in float64) and its bounding sphere."""
+
+    slot: int
+    a: np.ndarray  # (3, 3) render_from_upload linear part
+    b: np.ndarray  # (3,) render_from_upload translation
+    rot: np.ndarray  # (3, 3) its rotation (normals)
+    ainv: np.ndarray  # (3, 3) upload_from_render linear part
+    binv: np.ndarray  # (3,)
+    centre: np.ndarray  # (3,) float32 render-space sphere centre
+    radius: float  # world radius
+
+
+@dataclass
+class _Rays:
+    """Render-space rays of an image or a ray set, produced chunk by chunk.
+
+    ``get(sl)`` returns ``(o, d, dp)``: origins and directions ``(n, 3)`` float32 row-major (what
+    Embree takes) and the directions again planar ``(3, n)`` (what the per-pixel math reads:
+    numpy is several times slower on strided or inner-dimension-3 broadcasts).
+    """
+
+    n: int
+    eye: np.ndarray | None = None  # (3,) float32 shared origin (perspective camera) or None
+    d0h: np.ndarray | None = None  # (N, 4) float32 cached unjittered view directions, homogeneous 1
+    xform: np.ndarray | None = None  # (4, 3) float32: d = d0h @ xform (rotation rows + jitter shift)
+    o: np.ndarray | None = None  # (N, 3) float32 origins (general rays)
+    d: np.ndarray | None = None  # (N, 3) float32 directions (general rays)
+
+    def get(self, sl: slice):
+        if self.d0h is None:
+            d = self.d[sl]
+            return self.o[sl], d, np.ascontiguousarray(d.T)
+        h = self.d0h[sl]
+        d = h @ self.xform
+        dp = self.xform.T @ h.T
+        o = _ones(len(h)) @ self.eye[None]
+        return o, d, dp
+
+
+_ONES = np.ones((0, 1), np.float32)
+
+
+def _ones(n: int) -> np.ndarray:
+    """``(n, 1)`` float32 ones (cached): ``ones @ row`` broadcasts a row via BLAS, ~10x a numpy broadcast copy."""
+    global _ONES
+    if len(_ONES) < n:
+        _ONES = np.ones((n, 1), np.float32)
+    return _ONES[:n]
+
+
+def _f32(x) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float64), dtype=np.float32)
+
+
 class Renderer:
     """Ray casts a :class:`~data_gen.scene.Scene` with Embree; see the module doc for the design.
 
     Args:
         scene: the scene (its meshes are uploaded once, here).
-        threads: worker threads for tracing (Embree releases the GIL); 1 traces inline.
+        threads: worker threads (Embree and numpy release the GIL); 1 works inline.
         robust: Embree's robust mode (watertight edges, ~20% slower).
         origin: render-space origin, ``(3,)`` world units; default the centre of the scene's
             bounds at t = 0 (keeps float32 precision for scenes far from the world origin).
@@ -164,12 +221,13 @@ class Renderer:
         scene_builds: number of Embree scenes built so far (it does not grow with rendering).
         origin: ``(3,)`` float64.
         scale: world-space radius of the scene's bounds at t = 0 (for ray offsets).
+        triangles: total triangle count.
     """
 
     def __init__(self, scene: Scene, threads: int = 2, robust: bool = False, origin=None):
         if not isinstance(scene, Scene):
             raise SettingsError(f"Renderer: expected a Scene, got {type(scene).__name__}")
-        if not isinstance(threads, int) or threads < 1:
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
             raise SettingsError(f"Renderer.threads: expected an int >= 1, got {threads!r}")
         self.scene = scene
         self.threads = threads
@@ -177,6 +235,7 @@ class Renderer:
         self.scene_builds = 0
         b = scene.bounds(0.0)
         self.origin = 0.5 * (b[0] + b[1]) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+        self._origin32 = _f32(self.origin)
         self.scale = max(float(0.5 * np.linalg.norm(b[1] - b[0])), 1e-12)
         self._pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
         if self._pool is not None:
@@ -187,8 +246,7 @@ class Renderer:
     # ------------------------------------------------------------------------------- building
     def _new_scene(self, vertices: np.ndarray, faces: np.ndarray):
         s = rtcore_scene.EmbreeScene(robust=self.robust)
-        TriangleMesh(s, np.ascontiguousarray(vertices, dtype=np.float32),
-                     np.ascontiguousarray(faces, dtype=np.int32))
+        TriangleMesh(s, _f32(vertices), np.ascontiguousarray(faces, dtype=np.int32))
         self.scene_builds += 1
         return s
 
@@ -196,46 +254,51 @@ class Renderer:
         objs = self.scene.objects
         verts, faces, vnorm, fnorm, tri_obj, tri_local = [], [], [], [], [], []
         slots: list[_Slot] = []
-        vbase = tbase = 0
+        counts = {"v": 0, "t": 0}
 
         def add(v_local, f, i):
-            nonlocal vbase, tbase
             verts.append(v_local)
-            faces.append(f.astype(np.int64) + vbase)
+            faces.append(f.astype(np.int64) + counts["v"])
             vnorm.append(_vertex_normals(v_local, f))
             fnorm.append(_face_normals(v_local, f))
             tri_obj.append(np.full(len(f), i, np.int32))
             tri_local.append(np.arange(len(f), dtype=np.int32))
-            vbase += len(v_local)
-            tbase += len(f)
+            counts["v"] += len(v_local)
+            counts["t"] += len(f)
 
         static = self.scene.static_objects
         if static:
-            start = tbase
+            vl, fl, base = [], [], 0
             for i in static:
-                add(np.asarray(objs[i].mesh.vertices, np.float64) - self.origin, np.asarray(objs[i].mesh.faces), i)
-            v_all = np.concatenate(verts[-len(static):])
-            f_all = np.concatenate(faces[-len(static):]) - (vbase - len(v_all))
-            slots.append(_Slot(self._new_scene(v_all, f_all), -1, self.origin.copy(), math.inf, start))
+                v = np.asarray(objs[i].mesh.vertices, np.float64) - self.origin
+                f = np.asarray(objs[i].mesh.faces, np.int64)
+                vl.append(v)
+                fl.append(f + base)
+                base += len(v)
+                add(v, f, i)
+            slots.append(_Slot(self._new_scene(np.concatenate(vl), np.concatenate(fl)), -1,
+                               self.origin.copy(), math.inf, 0))
         for i in self.scene.moving_objects:
             v = np.asarray(objs[i].mesh.vertices, np.float64)
-            lo, hi = v.min(0), v.max(0)
-            c = 0.5 * (lo + hi)
+            c = 0.5 * (v.min(0) + v.max(0))
             vl = v - c
             r = float(np.sqrt((vl * vl).sum(1).max()))
-            f = np.asarray(objs[i].mesh.faces)
-            slots.append(_Slot(self._new_scene(vl, f), i, c, r, tbase))
+            f = np.asarray(objs[i].mesh.faces, np.int64)
+            slots.append(_Slot(self._new_scene(vl, f), i, c, r, counts["t"]))
             add(vl, f, i)
         self._slots = slots
         self._static_slot = 0 if static else -1
-        self._vertices = torch.from_numpy(np.concatenate(verts).astype(np.float32))
-        self._faces = torch.from_numpy(np.concatenate(faces))
-        self._vnormals = torch.from_numpy(np.concatenate(vnorm).astype(np.float32))
-        self._fnormals = torch.from_numpy(np.concatenate(fnorm).astype(np.float32))
-        self._tri_object = torch.from_numpy(np.concatenate(tri_obj))
-        self._tri_local = torch.from_numpy(np.concatenate(tri_local))
-        self._slot_tri_offset = torch.tensor([s.tri_offset for s in slots], dtype=torch.int64)
-        self._albedo = torch.tensor([o.albedo for o in objs], dtype=torch.float32)
+        # planar (component-major) tables: gathers and arithmetic run on contiguous rows
+        self._V = _f32(np.concatenate(verts).T)
+        self._N = _f32(np.concatenate(vnorm).T)
+        self._FN = _f32(np.concatenate(fnorm).T)
+        self._F = np.ascontiguousarray(np.concatenate(faces).T)
+        self._tri_object = np.concatenate(tri_obj)
+        self._tri_local = np.concatenate(tri_local)
+        # slot -> first global triangle, indexed by slot + 1 (index 0: misses, slot -1)
+        self._slot_off1 = np.array([0] + [s.tri_offset for s in slots], dtype=np.int64)
+        self._albedo = _f32(np.array([o.albedo for o in objs]).T)
+        self.triangles = int(self._F.shape[1])
 
     # ----------------------------------------------------------------------------- transforms
     def render_from_upload(self, slot: int, t: float) -> np.ndarray:
@@ -246,153 +309,185 @@ class Renderer:
         w = self.scene.world_from_object(s.object_index, t)
         return _translation(-self.origin) @ w @ _translation(s.centre)
 
+    def _moving_at(self, t: float) -> list[_Moving]:
+        out = []
+        for k, s in enumerate(self._slots):
+            if s.object_index < 0:
+                continue
+            m = self.render_from_upload(k, t)
+            inv = np.linalg.inv(m)
+            scale = abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)
+            out.append(_Moving(k, _f32(m[:3, :3]), _f32(m[:3, 3]), _f32(_rotation_of(m)), _f32(inv[:3, :3]),
+                               _f32(inv[:3, 3]), _f32(m[:3, 3]), s.radius * scale))
+        return out
+
     def to_render(self, points_world: torch.Tensor) -> torch.Tensor:
         """World points ``(..., 3)`` to render space (``- origin``), computed in float64, float32 out."""
         return (points_world.to(torch.float64) - torch.from_numpy(self.origin)).to(torch.float32)
 
-    # ------------------------------------------------------------------------------ tracing
-    def _chunks(self, n: int) -> list[slice]:
-        if self._pool is None or n <= MIN_CHUNK_RAYS:
-            return [slice(0, n)]
-        k = min(self.threads * CHUNKS_PER_THREAD, max(1, n // MIN_CHUNK_RAYS))
-        edges = np.linspace(0, n, k + 1).astype(np.int64)
-        return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-
+    # --------------------------------------------------------------------------------- workers
     def _map(self, fn, n: int):
-        chunks = self._chunks(n)
-        if self._pool is None or len(chunks) == 1:
+        """Run ``fn(slice)`` over chunks of ``range(n)`` on the pool (inline for one chunk)."""
+        edges = list(range(0, n, CHUNK_RAYS)) + [n]
+        chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+        if self._pool is None or len(chunks) <= 1:
             for c in chunks:
                 fn(c)
             return
         for f in [self._pool.submit(fn, c) for c in chunks]:
             f.result()
 
-    def _sphere_candidates(self, o: np.ndarray, d: np.ndarray, tcur: np.ndarray, centre: np.ndarray,
-                           radius: float) -> np.ndarray:
-        """Indices of rays whose segment [0, tcur) meets the sphere (render space, float32 math)."""
-        r = np.float32(radius * (1.0 + BOUNDING_SPHERE_MARGIN))
-        oc = centre.astype(np.float32) - o
-        dd = np.einsum("ij,ij->i", d, d)
-        b = np.einsum("ij,ij->i", oc, d)
-        c = np.einsum("ij,ij->i", oc, oc) - r * r
+    @staticmethod
+    def _sphere_candidates(o, d, tcur, mv: _Moving, eye=None, dd=None) -> np.ndarray:
+        """Indices of rays whose segment [0, tcur) meets ``mv``'s bounding sphere (render space).
+
+        ``eye``: the shared origin of all rays (camera rays), which makes the test a few BLAS
+        passes; ``dd``: the precomputed ``|d|^2`` per ray.
+        """
+        r = np.float32(mv.radius * (1.0 + BOUNDING_SPHERE_MARGIN))
+        if dd is None:
+            dd = np.einsum("ij,ij->i", d, d)
+        if eye is not None:
+            oc = mv.centre - eye
+            b = d @ oc
+            c = np.float32(oc @ oc) - r * r
+        else:
+            b = d @ mv.centre - np.einsum("ij,ij->i", o, d)
+            c = (np.float32(mv.centre @ mv.centre) - r * r) - np.float32(2.0) * (o @ mv.centre) + np.einsum("ij,ij->i", o, o)
         disc = b * b - dd * c
-        ok = disc >= 0
         sq = np.sqrt(np.maximum(disc, 0))
+        ok = disc >= 0
         ok &= (b + sq) >= 0  # far root ahead of the origin
         ok &= (b - sq) < tcur * dd  # near root before the current nearest hit
         return np.flatnonzero(ok)
 
-    def _trace_np(self, o: np.ndarray, d: np.ndarray, time: float, tmax: np.ndarray | None):
-        """Nearest hit in render space. o, d: (N, 3) float32 C-contiguous; d need not be unit.
+    def _trace_chunk(self, o, d, t, moving: list[_Moving], eye=None, dd=None):
+        """Nearest hit of a chunk. o, d: (n, 3) float32 render space (d need not be unit); t: (n,)
+        float32 tmax in, hit parameter out (unchanged on a miss), updated in place.
 
-        Returns numpy arrays: t (N,) float32 in units of |d| (EMBREE_NO_HIT_T on miss), slot
-        (N,) int32 (-1 miss), prim (N,) int32 local to the slot, u, v (N,) float32.
+        Returns ``(prim, u, v, slot, moving_rows)``: (n,) int32 local triangle (-1 miss), float32
+        barycentrics, int32 slot (-1 miss), and ``[(mv, rows)]`` for the moving slots hit.
         """
         n = len(o)
-        t = np.full(n, EMBREE_NO_HIT_T, np.float32) if tmax is None else np.array(tmax, np.float32).copy()
-        slot = np.full(n, -1, np.int32)
-        prim = np.full(n, -1, np.int32)
-        u = np.zeros(n, np.float32)
-        v = np.zeros(n, np.float32)
-        moving = [(k, s, self.render_from_upload(k, time)) for k, s in enumerate(self._slots) if s.object_index >= 0]
+        if self._static_slot >= 0:
+            r = self._slots[self._static_slot].scene.run(o, d, dists=t, output=1)
+            prim, u, v = r["primID"], r["u"], r["v"]
+            slot = (prim >= 0).view(np.int8).astype(np.int32)
+            slot -= 1  # hit -> 0 (the static slot), miss -> -1
+        else:
+            prim = np.full(n, -1, np.int32)
+            u = np.zeros(n, np.float32)
+            v = np.zeros(n, np.float32)
+            slot = np.full(n, -1, np.int32)
+        hits = []
+        for mv in moving:
+            idx = self._sphere_candidates(o, d, t, mv, eye, dd)
+            if len(idx) == 0:
+                continue
+            ou = o[idx] @ mv.ainv.T
+            ou += mv.binv
+            du = d[idx] @ mv.ainv.T
+            tk = t[idx]
+            r = self._slots[mv.slot].scene.run(ou, du, dists=tk, output=1)
+            hi = np.flatnonzero(r["primID"] >= 0)
+            if len(hi) == 0:
+                continue
+            rows = idx[hi]
+            t[rows] = tk[hi]
+            slot[rows] = mv.slot
+            prim[rows] = r["primID"][hi]
+            u[rows] = r["u"][hi]
+            v[rows] = r["v"][hi]
+            hits.append((mv, rows))
+        # a later (nearer) moving hit can steal rows from an earlier one
+        hits = [(mv, rows[slot[rows] == mv.slot]) for mv, rows in hits]
+        return prim, u, v, slot, [(mv, rows) for mv, rows in hits if len(rows)]
 
-        def work(c: slice):
-            oc, dc, tc = o[c], d[c], t[c]
-            if self._static_slot >= 0:
-                r = self._slots[self._static_slot].scene.run(oc, dc, dists=tc, output=1)
-                h = r["geomID"] >= 0
-                slot[c][h] = self._static_slot
-                prim[c][h] = r["primID"][h]
-                u[c][h] = r["u"][h]
-                v[c][h] = r["v"][h]
-            for k, s, m in moving:
-                idx = self._sphere_candidates(oc, dc, tc, m[:3, 3], s.radius * (abs(np.linalg.det(m[:3, :3])) ** (1 / 3)))
-                if len(idx) == 0:
-                    continue
-                inv = np.linalg.inv(m)
-                a = inv[:3, :3].astype(np.float32)
-                ou = np.ascontiguousarray(oc[idx] @ a.T + inv[:3, 3].astype(np.float32))
-                du = np.ascontiguousarray(dc[idx] @ a.T)
-                tk = tc[idx]
-                r = s.scene.run(ou, du, dists=tk, output=1)
-                h = r["geomID"] >= 0
-                hi = idx[h]
-                tc[hi] = tk[h]
-                slot[c][hi] = k
-                prim[c][hi] = r["primID"][h]
-                u[c][hi] = r["u"][h]
-                v[c][hi] = r["v"][h]
+    def _trace_np(self, rays: _Rays, time: float, tmax: np.ndarray | None = None):
+        """Nearest hits of ``rays`` (full arrays t, slot, prim, u, v; t = EMBREE_NO_HIT_T on miss)."""
+        n = rays.n
+        t = np.full(n, EMBREE_NO_HIT_T, np.float32) if tmax is None else np.array(tmax, np.float32)
+        slot = np.empty(n, np.int32)
+        prim = np.empty(n, np.int32)
+        u = np.empty(n, np.float32)
+        v = np.empty(n, np.float32)
+        moving = self._moving_at(time)
+
+        def work(c):
+            o, d, _ = rays.get(c)
+            prim[c], u[c], v[c], slot[c], _ = self._trace_chunk(o, d, t[c], moving, rays.eye)
 
         self._map(work, n)
         return t, slot, prim, u, v
 
-    def _prep_rays(self, origins, directions, name="origins"):
-        check_float(origins, name)
-        check_float(directions, "directions")
-        d = check_shape(origins, ["N", 3], name)
-        check_shape(directions, ["N", 3], "directions", d)
-        o = np.ascontiguousarray(self.to_render(origins.detach().cpu()).numpy())
-        dr = np.ascontiguousarray(directions.detach().cpu().to(torch.float32).numpy())
-        return o, dr
+    def _tri(self, prim: np.ndarray, hits) -> np.ndarray:
+        """Global triangle index (intp; 0 for misses, which callers mask) from a chunk's hits."""
+        tri = prim.astype(np.intp)
+        for mv, rows in hits:
+            tri[rows] += self._slots[mv.slot].tri_offset
+        np.maximum(tri, 0, out=tri)
+        return tri
 
-    def _prep_tmax(self, tmax, n):
+    # ------------------------------------------------------------------------- low-level API
+    def _prep_rays(self, origins, directions) -> _Rays:
+        check_float(origins, "origins")
+        check_float(directions, "directions")
+        dims = check_shape(origins, ["N", 3], "origins")
+        check_shape(directions, ["N", 3], "directions", dims)
+        o = np.ascontiguousarray(self.to_render(origins.detach().cpu()).numpy())
+        d = np.ascontiguousarray(directions.detach().cpu().to(torch.float32).numpy())
+        if not (np.isfinite(o).all() and np.isfinite(d).all()):
+            raise SettingsError("trace/occluded: origins and directions must be finite")
+        return _Rays(len(o), o=o, d=d)
+
+    @staticmethod
+    def _prep_tmax(tmax, n) -> np.ndarray | None:
         if tmax is None:
             return None
-        tm = torch.as_tensor(tmax, dtype=torch.float32).detach().cpu()
+        tm = torch.as_tensor(tmax).detach().cpu().to(torch.float32)
         if tm.dim() == 0:
             tm = tm.expand(n)
         if tm.shape != (n,):
             raise ShapeError(f"tmax: expected a scalar or ({n},), got {tuple(tm.shape)}")
         if bool(torch.isnan(tm).any()) or bool((tm < 0).any()):
             raise SettingsError("tmax: expected values >= 0 (inf allowed), got NaN or negative entries")
-        return tm.clamp_max(EMBREE_NO_HIT_T).numpy()
-
-    def _moving_rows(self, slot: torch.Tensor):
-        """``[(k, rows)]`` for every moving slot ``k`` hit by some ray (rows: int64 indices)."""
-        out = []
-        for k, s in enumerate(self._slots):
-            if s.object_index >= 0:
-                rows = (slot == k).nonzero().squeeze(1)
-                if len(rows):
-                    out.append((k, rows))
-        return out
-
-    def _matrix(self, k: int, time: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Float32 ``(A, b, R)``: render_from_upload = [A | b] of slot ``k`` and its rotation R."""
-        m = self.render_from_upload(k, time)
-        f = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-        return f(m[:3, :3]), f(m[:3, 3]), f(_rotation_of(m))
+        return np.ascontiguousarray(tm.clamp_max(EMBREE_NO_HIT_T).numpy())
 
     def trace(self, origins: torch.Tensor, directions: torch.Tensor, time: float, tmax=None) -> Hits:
         """Nearest hits of ``N`` world-space rays at scene time ``time``.
 
         Args:
             origins: ``(N, 3)`` float32/float64, world units (float64 keeps precision far from
-                the origin; no tnear: offset the origins with :func:`offset_ray_origin`).
+                the origin; there is no tnear: offset the origins with :func:`offset_ray_origin`).
             directions: ``(N, 3)`` float, world space, unit length (so ``t`` is a distance).
             time: scene time in seconds (places the moving objects).
-            tmax: None, a scalar or ``(N,)``: ignore hits farther than this.
+            tmax: None, a scalar or ``(N,)``: hits at or beyond it are ignored.
         Returns:
             :class:`Hits` (CPU tensors).
         """
-        o, d = self._prep_rays(origins, directions)
-        n = len(o)
-        t, slot, prim, u, v = self._trace_np(o, d, float(time), self._prep_tmax(tmax, n))
-        t, slot, prim = torch.from_numpy(t), torch.from_numpy(slot).long(), torch.from_numpy(prim)
+        rays = self._prep_rays(origins, directions)
+        n = rays.n
+        t, slot, prim, u, v = self._trace_np(rays, float(time), self._prep_tmax(tmax, n))
         hit = slot >= 0
-        tri = torch.where(hit, self._slot_tri_offset[slot.clamp_min(0)] + prim.long(), 0)
-        obj = torch.where(hit, self._tri_object[tri], -1)
-        lp = torch.where(hit, self._tri_local[tri], -1)
-        gn = self._fnormals[tri]
-        for k, rows in self._moving_rows(slot):
-            gn[rows] = gn[rows] @ self._matrix(k, float(time))[2].T
-        gn = gn * hit[:, None]
-        tt = torch.where(hit, t, torch.inf)
-        dt = origins.dtype if origins.dtype in (torch.float32, torch.float64) else torch.float32
-        pos = origins.detach().cpu().to(dt) + torch.where(hit, t, 0).to(dt)[:, None] * directions.detach().cpu().to(dt)
-        pos = pos * hit[:, None]
-        bary = torch.stack((torch.from_numpy(u), torch.from_numpy(v)), 1) * hit[:, None]
-        return Hits(tt, obj.to(torch.int32), lp.to(torch.int32), bary, gn, pos)
+        miss = ~hit
+        hits = [(mv, np.flatnonzero(slot == mv.slot)) for mv in self._moving_at(float(time))]
+        hits = [(mv, rows) for mv, rows in hits if len(rows)]
+        tri = self._tri(prim, hits)
+        obj = self._tri_object.take(tri)
+        lp = self._tri_local.take(tri)
+        gn = self._FN.take(tri, axis=1)
+        for mv, rows in hits:
+            gn[:, rows] = mv.rot @ gn[:, rows]
+        pos = rays.o + t[:, None] * rays.d
+        pos[miss] = 0
+        gn[:, miss] = 0
+        obj[miss] = -1
+        lp[miss] = -1
+        t = np.where(hit, t, np.float32(np.inf))
+        dt = origins.dtype if origins.dtype == torch.float64 else torch.float32
+        position = (torch.from_numpy(pos).to(dt) + torch.from_numpy(self.origin).to(dt)) * torch.from_numpy(hit)[:, None]
+        return Hits(torch.from_numpy(t), torch.from_numpy(obj), torch.from_numpy(lp),
+                    torch.from_numpy(np.stack((u, v), 1)), torch.from_numpy(np.ascontiguousarray(gn.T)), position)
 
     def occluded(self, origins: torch.Tensor, directions: torch.Tensor, time: float, tmax) -> torch.Tensor:
         """Shadow rays: ``(N,)`` bool, True where any geometry lies on the ray within ``(0, tmax)``.
@@ -400,35 +495,376 @@ class Renderer:
         Args as :meth:`trace`; ``tmax`` is a scalar or ``(N,)`` world distance (e.g. to the light;
         ``inf`` for directional lights). Offset the origins off their surface first.
         """
-        o, d = self._prep_rays(origins, directions)
-        n = len(o)
+        rays = self._prep_rays(origins, directions)
+        n = rays.n
         tm = self._prep_tmax(tmax, n)
         if tm is None:
             tm = np.full(n, EMBREE_NO_HIT_T, np.float32)
         occ = np.zeros(n, bool)
-        moving = [(s, self.render_from_upload(k, float(time))) for k, s in enumerate(self._slots) if s.object_index >= 0]
+        moving = self._moving_at(float(time))
 
         def work(c: slice):
-            oc, dc, tc = o[c], d[c], tm[c]
-            oo = occ[c]
+            o, d, tc, oo = rays.o[c], rays.d[c], tm[c], occ[c]
+            if len(o) == 0:
+                return
             if self._static_slot >= 0:
-                r = self._slots[self._static_slot].scene.run(oc, dc, dists=tc.copy(), query="OCCLUDED", output=0)
+                r = self._slots[self._static_slot].scene.run(o, d, dists=tc.copy(), query="OCCLUDED", output=0)
                 oo |= np.asarray(r) == 0
-            for s, m in moving:
+            for mv in moving:
                 free = np.flatnonzero(~oo)
                 if len(free) == 0:
                     break
-                sub = self._sphere_candidates(oc[free], dc[free], tc[free], m[:3, 3],
-                                              s.radius * (abs(np.linalg.det(m[:3, :3])) ** (1 / 3)))
+                sub = self._sphere_candidates(o[free], d[free], tc[free], mv)
                 if len(sub) == 0:
                     continue
                 idx = free[sub]
-                inv = np.linalg.inv(m)
-                a = inv[:3, :3].astype(np.float32)
-                ou = np.ascontiguousarray(oc[idx] @ a.T + inv[:3, 3].astype(np.float32))
-                du = np.ascontiguousarray(dc[idx] @ a.T)
-                r = s.scene.run(ou, du, dists=tc[idx].copy(), query="OCCLUDED", output=0)
+                ou = o[idx] @ mv.ainv.T
+                ou += mv.binv
+                du = d[idx] @ mv.ainv.T
+                r = self._slots[mv.slot].scene.run(ou, du, dists=tc[idx], query="OCCLUDED", output=0)
                 oo[idx] |= np.asarray(r) == 0
 
         self._map(work, n)
         return torch.from_numpy(occ)
+
+    # --------------------------------------------------------------------------- camera rays
+    def _camera_rays(self, cam: Camera) -> _Rays:
+        """Render-space rays of a batch-1 camera over its ``H*W`` pixels (row-major).
+
+        Perspective: one shared origin and directions with view-space ``z = 1`` (not unit), so a
+        hit's ray parameter is its depth. The unjittered view directions
+        (:meth:`Camera.ray_directions_view`) are cached per intrinsics and image size; the jitter
+        is a constant view-space shift (the pinhole map is affine in the pixel position), and the
+        rotation to world space is applied per chunk. Orthographic: :meth:`Camera.rays_world`
+        (unit directions along view z from the image plane, so the parameter is again the depth).
+        """
+        n = cam.width * cam.height
+        if cam.orthographic:
+            o, d = cam.rays_world(jittered=True, origin_offset=self.origin)
+            return _Rays(n, o=np.ascontiguousarray(o.reshape(-1, 3).numpy()),
+                         d=np.ascontiguousarray(d.reshape(-1, 3).numpy()))
+        key = (cam.width, cam.height, tuple(cam.intrinsics[0].flatten().tolist()))
+        d0h = self._dirs_cache.get(key)
+        if d0h is None:
+            d0 = cam.ray_directions_view(jittered=False, dtype=torch.float32).reshape(-1, 3).numpy()
+            d0h = np.ones((n, 4), np.float32)
+            d0h[:, :3] = d0
+            self._dirs_cache.clear()  # one image size at a time: a 1080p entry is 33 MB
+            self._dirs_cache[key] = d0h
+        zero = torch.zeros(1, 1, 2, dtype=torch.float64)
+        ones = torch.ones(1, 1, dtype=torch.float64)
+        shift = (cam.pixel_to_view(zero + cam.jitter[:, None, :], ones) - cam.pixel_to_view(zero, ones))[0, 0]
+        w = cam.world_from_view[0].numpy()
+        xform = np.vstack([w[:3, :3].T, (w[:3, :3] @ shift.numpy())[None]])
+        return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0h=d0h, xform=_f32(xform))
+
+    def _pixel_from_render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Float32 ``(M, c)`` (formed in float64) with ``h = M p + c`` for render-space ``p``.
+
+        Perspective: ``h = K (view_from_render p)``, pixel ``= h[:2] / h[2]``, view z ``= h[2]``.
+        Orthographic: pixel ``= h[:2]``, view z ``= h[2]``. Unjittered (the intrinsics only), the
+        same map as :meth:`Camera.world_to_pixel`.
+        """
+        m = cam.view_from_world[0].numpy() @ _translation(self.origin)
+        k = cam.intrinsics[0].numpy()
+        if cam.orthographic:
+            a = np.vstack([k[:2, :2] @ m[:2, :3], m[2:3, :3]])
+            c = np.concatenate([k[:2, :2] @ m[:2, 3] + k[:2, 2], m[2:3, 3]])
+        else:
+            a, c = k @ m[:3, :3], k @ m[:3, 3]
+        return _f32(a), _f32(c)
+
+    # -------------------------------------------------------------------------------- G-buffer
+    def render(self, camera: Camera, time: float, prev: tuple[Camera, float] | None = None,
+               next: tuple[Camera, float] | None = None, dtype: torch.dtype = torch.float32) -> GBuffer:
+        """Ray cast a G-buffer with analytic motion vectors.
+
+        Args:
+            camera: batch ``B`` (frames rendered one after another and concatenated).
+            time: scene time of this frame, seconds.
+            prev: ``(camera, time)`` of the previous frame (camera batch ``B`` or 1), or None.
+            next: ``(camera, time)`` of the next frame, or None.
+            dtype: float32 or float64 for the float layers (float64 keeps absolute positions
+                exact far from the origin; the geometry is float32 in render space either way).
+
+        Returns:
+            :class:`tctorch.GBuffer` with every layer, ``(B, C, H, W)``, CPU. Per hit pixel:
+
+            * ``depth``: view z of the hit point; ``distance``: eye-to-point distance
+              (orthographic: distance from the image plane, = depth).
+            * ``position``: world space, absolute (the render origin is added back: no offset).
+            * ``normal`` (interpolated vertex normal) and ``geometric_normal`` (face normal): unit,
+              world space, flipped together by the sign that makes the face normal face the
+              camera, so ``normal`` is on the camera's side of the surface (at silhouettes it can
+              still point slightly away from the camera).
+            * ``albedo``: the object's; ``object_id`` / ``primitive_id``: index into
+              ``scene.objects`` / triangle of its mesh; ``barycentric``: Embree's (u, v).
+            * ``object_coordinates``: the hit point in its object's rest frame (static: world).
+            * ``motion = pi_prev(X(t_prev)) - pi(X(t))``: X is the surface point (the object point
+              carried by ``world_from_object``), pi / pi_prev the UNJITTERED projections of this
+              and the previous camera; ``pi(X(t))`` equals the pixel centre plus this camera's
+              jitter up to float32 rounding. So ``p + motion`` is where the point was in the
+              previous frame's jitter-free image, minus this frame's jitter; motion is exactly 0
+              for static geometry seen twice by the same camera.
+            * ``motion_forward``: the same toward ``next``; ``prev_depth``: view z of
+              ``X(t_prev)`` in the previous camera.
+            * A point at or behind the previous (next) camera's eye: motion 0 there and
+              ``prev_depth = +inf`` (no valid history).
+            * ``prev`` None: motion 0 and ``prev_depth = depth`` (as if the previous frame were this
+              one); ``next`` None: ``motion_forward`` 0.
+
+            Background pixels: hit False, depth / distance / prev_depth ``+inf``, ids -1, the rest 0.
+
+        A camera inside geometry just sees the inside (back faces) of the surface around it:
+        nothing is culled, and the normals are flipped toward the camera as everywhere else.
+        """
+        if not isinstance(camera, Camera):
+            raise SettingsError(f"render: camera must be a tctorch.Camera, got {type(camera).__name__}")
+        if dtype not in (torch.float32, torch.float64):
+            raise SettingsError(f"render: dtype must be torch.float32 or torch.float64, got {dtype}")
+        for name, other in (("prev", prev), ("next", next)):
+            if other is not None:
+                if not (isinstance(other, tuple) and len(other) == 2 and isinstance(other[0], Camera)):
+                    raise SettingsError(f"render: {name} must be (Camera, time) or None")
+                if (other[0].width, other[0].height) != (camera.width, camera.height) or \
+                        len(other[0]) not in (1, len(camera)):
+                    raise ShapeError(f"render: {name} camera must match the camera's image size and batch")
+        out = []
+        for b in range(len(camera)):
+            pb = None if prev is None else (prev[0][b if len(prev[0]) > 1 else 0], float(prev[1]))
+            nb = None if next is None else (next[0][b if len(next[0]) > 1 else 0], float(next[1]))
+            out.append(self._render_one(camera[b], float(time), pb, nb, dtype))
+        return out[0] if len(out) == 1 else GBuffer.cat(out)
+
+    def _render_one(self, cam: Camera, time: float, prev, nxt, dtype) -> GBuffer:
+        h, w = cam.height, cam.width
+        n = h * w
+        npd = np.float64 if dtype == torch.float64 else np.float32
+        rays = self._camera_rays(cam)
+        moving = self._moving_at(time)
+        pm, pc = self._pixel_from_render(cam)
+        ortho = cam.orthographic
+        others = []
+        for other in (prev, nxt):
+            if other is None:
+                others.append(None)
+                continue
+            m2, c2 = self._pixel_from_render(other[0])
+            same = other[0].orthographic == ortho and np.array_equal(m2, pm) and np.array_equal(c2, pc)
+            rel = {}
+            for mv, mv2 in zip(moving, self._moving_at(other[1])):
+                r64 = self.render_from_upload(mv2.slot, other[1]) @ np.linalg.inv(self.render_from_upload(mv.slot, time))
+                rel[mv.slot] = (_f32(r64[:3, :3]), _f32(r64[:3, 3]))
+            others.append((m2, c2, other[0].orthographic, same, rel))
+        eye = rays.eye
+        origin = self.origin.astype(npd)[:, None]
+        L = {name: np.empty((c, n), dtype=(np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd))
+             for name, c in GBuffer.CHANNELS.items()}
+
+        def work(sl: slice):
+            with np.errstate(all="ignore"):  # misses compute on triangle 0 and are overwritten below
+                shade(sl)
+
+        def shade(sl: slice):
+            o, d, dp = rays.get(sl)
+            m = len(o)
+            dd = dp[0] * dp[0]
+            dd += dp[1] * dp[1]
+            dd += dp[2] * dp[2]
+            t = np.full(m, EMBREE_NO_HIT_T, np.float32)
+            prim, u, v, slot, hits = self._trace_chunk(o, d, t, moving, eye, dd)
+            hit = prim >= 0
+            miss = np.flatnonzero(~hit)
+            tri = self._tri(prim, hits)
+            # surface point: o + t d (render space); object frame for moving rows
+            e = dp * t
+            p = e + (eye[:, None] if eye is not None else np.ascontiguousarray(o.T))
+            pos = L["position"][:, sl]
+            np.add(p, origin, out=pos)
+            oc = L["object_coordinates"][:, sl]
+            oc[:] = pos
+            for mv, r in hits:
+                oc[:, r] = (mv.ainv @ p[:, r] + mv.binv[:, None]).astype(npd) + self._slots[mv.slot].centre[:, None]
+            # normals: interpolated vertex normal and face normal, flipped to face the camera
+            f0, f1, f2 = self._F[0].take(tri), self._F[1].take(tri), self._F[2].take(tri)
+            ns = np.empty((3, m), np.float32)
+            tmp = np.empty(m, np.float32)
+            w0 = np.float32(1.0) - u
+            w0 -= v
+            for c in range(3):
+                x = self._N[c]
+                np.multiply(x.take(f0), w0, out=ns[c])
+                np.take(x, f1, out=tmp)
+                tmp *= u
+                ns[c] += tmp
+                np.take(x, f2, out=tmp)
+                tmp *= v
+                ns[c] += tmp
+            ng = self._FN.take(tri, axis=1)
+            for mv, r in hits:
+                ns[:, r] = mv.rot @ ns[:, r]
+                ng[:, r] = mv.rot @ ng[:, r]
+            dn = ng[0] * dp[0]
+            dn += ng[1] * dp[1]
+            dn += ng[2] * dp[2]
+            sign = np.where(dn > 0, np.float32(-1.0), np.float32(1.0))
+            np.multiply(ng, sign, out=L["geometric_normal"][:, sl])
+            nrm = ns[0] * ns[0]
+            nrm += ns[1] * ns[1]
+            nrm += ns[2] * ns[2]
+            np.sqrt(nrm, out=nrm)
+            bad = np.flatnonzero(nrm <= TINY_NORMAL)
+            nrm[bad] = 1.0
+            np.divide(sign, nrm, out=nrm)
+            nl = L["normal"][:, sl]
+            np.multiply(ns, nrm, out=nl)
+            if len(bad):
+                nl[:, bad] = ng[:, bad] * sign[bad]
+            # projection, depth, distance
+            hq = pm @ p
+            hq += pc[:, None]
+            z = hq[2]
+            if ortho:
+                qx, qy = hq[0], hq[1]
+            else:
+                qx = hq[0] / z
+                qy = hq[1] / z
+            L["depth"][0, sl] = z
+            if ortho:
+                L["distance"][0, sl] = z
+            else:
+                np.sqrt(dd, out=dd)
+                np.multiply(dd, t, out=L["distance"][0, sl])
+            # motion toward prev / next
+            for k, name in enumerate(("motion", "motion_forward")):
+                mo = L[name][:, sl]
+                spec = others[k]
+                if spec is None or (spec[3] and not hits):
+                    mo[:] = 0  # no other frame, or static points seen by an unchanged camera
+                    if name == "motion":
+                        L["prev_depth"][0, sl] = z
+                    continue
+                m2, c2, ortho2, _, rel = spec
+                p2 = p
+                if hits:
+                    p2 = p.copy()
+                    for mv, r in hits:
+                        a, b = rel[mv.slot]
+                        p2[:, r] = a @ p[:, r] + b[:, None]
+                h2 = m2 @ p2
+                h2 += c2[:, None]
+                z2 = h2[2]
+                if ortho2:
+                    np.subtract(h2[0], qx, out=mo[0])
+                    np.subtract(h2[1], qy, out=mo[1])
+                else:
+                    h2[0] /= z2
+                    h2[1] /= z2
+                    np.subtract(h2[0], qx, out=mo[0])
+                    np.subtract(h2[1], qy, out=mo[1])
+                    behind = np.flatnonzero(~(z2 > PREV_DEPTH_MIN))
+                    if len(behind):
+                        mo[:, behind] = 0
+                        z2[behind] = np.inf
+                if name == "motion":
+                    L["prev_depth"][0, sl] = z2
+            # ids, albedo, barycentrics
+            obj = self._tri_object.take(tri)
+            L["object_id"][0, sl] = obj
+            L["primitive_id"][0, sl] = self._tri_local.take(tri)
+            L["albedo"][:, sl] = self._albedo.take(obj, axis=1)
+            L["barycentric"][0, sl] = u
+            L["barycentric"][1, sl] = v
+            L["hit"][0, sl] = hit
+            if len(miss):
+                cols = miss + sl.start
+                for name in ("depth", "distance", "prev_depth"):
+                    L[name][:, cols] = np.inf
+                for name in ("position", "normal", "geometric_normal", "albedo", "barycentric",
+                             "object_coordinates", "motion", "motion_forward"):
+                    L[name][:, cols] = 0
+                for name in ("object_id", "primitive_id"):
+                    L[name][:, cols] = -1
+
+        self._map(work, n)
+        return GBuffer(**{k: torch.from_numpy(a).reshape(1, a.shape[0], h, w) for k, a in L.items()})
+
+    # --------------------------------------------------------------------------- light view
+    def light_camera(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None) -> Camera:
+        """The camera a light's depth map is rendered with (see :meth:`light_depth_map`)."""
+        hgt, wid = size
+        b = self.scene.bounds(time)
+        centre = 0.5 * (b[0] + b[1])
+        radius = max(0.5 * float(np.linalg.norm(b[1] - b[0])), 1e-12)
+        if isinstance(light, DirectionalLight):
+            fwd = light.direction
+            eye = centre - fwd * (2.0 * radius)
+            pose = look_at(eye, centre, _up_for(fwd))
+            return Camera.orthographic_from_extent(2.0 * radius * max(1.0, hgt / wid), wid, hgt, pose)
+        if isinstance(light, SpotLight):
+            eye, fwd = light.position, light.direction
+            fov = 2.0 * light.cone_angle
+        elif isinstance(light, RectLight):
+            eye, fwd, fov = light.centre, light.normal, LIGHT_MAP_MAX_FOV
+        elif isinstance(light, PointLight):
+            eye = light.position
+            to_c = centre - eye
+            dist = float(np.linalg.norm(to_c))
+            fwd = to_c / dist if dist > 0 else np.array([0.0, -1.0, 0.0])
+            fov = min(math.degrees(2.0 * math.asin(radius / dist)), LIGHT_MAP_MAX_FOV) if dist > radius \
+                else LIGHT_MAP_MAX_FOV
+        else:
+            raise SettingsError(f"light_depth_map: unknown light type {type(light).__name__}")
+        fov = fov if fov_y is None else float(fov_y)
+        pose = look_at(eye, eye + fwd, _up_for(fwd))
+        return Camera.from_fov(fov, wid, hgt, pose)
+
+    def light_depth_map(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None):
+        """Depth map seen from a light, for shadow mapping.
+
+        Point light: perspective, looking at the centre of the scene bounds, with the field of
+        view that just holds the bounding sphere (capped at ``LIGHT_MAP_MAX_FOV``: a point light
+        inside the bounds sees only that cone). Spot light: perspective along its axis, field of
+        view twice the cone angle. Rectangular light: perspective from its centre along its
+        normal, ``LIGHT_MAP_MAX_FOV``. Directional light: orthographic along the light
+        direction, framing the bounding sphere. ``fov_y`` (degrees) overrides the perspective
+        field of view.
+
+        Returns:
+            ``(depth, camera)``: depth ``(1, 1, H, W)`` float32 view z of the nearest surface
+            (``+inf`` where no geometry), and the ``tctorch.Camera`` (batch 1, unjittered).
+        """
+        if len(size) != 2 or min(int(size[0]), int(size[1])) <= 0:
+            raise SettingsError(f"light_depth_map: size must be (H, W) > 0, got {size}")
+        cam = self.light_camera(light, time, (int(size[0]), int(size[1])), fov_y)
+        t, slot, *_ = self._trace_np(self._camera_rays(cam), float(time))
+        depth = np.where(slot >= 0, t, np.float32(np.inf))
+        return torch.from_numpy(depth).reshape(1, 1, cam.height, cam.width), cam
+
+
+def _up_for(fwd: np.ndarray) -> tuple[float, float, float]:
+    """A world up vector not parallel to ``fwd`` (y-up unless looking along y)."""
+    return (0.0, 1.0, 0.0) if abs(float(fwd[1])) < 0.99 else (0.0, 0.0, 1.0)
+
+
+def render_sequence(scene: Scene, frames: int, width: int, height: int, jitter: bool = False, start: int = 0,
+                    renderer: Renderer | None = None, threads: int = 2, dtype: torch.dtype = torch.float32):
+    """Render frames ``start .. start + frames - 1``: yields ``(frame_index, Camera, GBuffer)``.
+
+    Each frame is rendered with ``prev`` / ``next`` at frames ``k - 1`` / ``k + 1`` (also outside
+    the range, so frame ``start`` has real backward motion). ``jitter`` uses
+    ``tctorch.camera.halton_jitter(k)`` for frame ``k`` (stored in the returned camera). One
+    :class:`Renderer` is built (or ``renderer`` reused) for the whole sequence.
+    """
+    if not isinstance(frames, int) or frames < 0:
+        raise SettingsError(f"render_sequence: frames must be an int >= 0, got {frames!r}")
+    r = renderer if renderer is not None else Renderer(scene, threads=threads)
+
+    def cam(k):
+        return scene.camera(k, width, height, halton_jitter(k) if jitter else (0.0, 0.0))
+
+    for k in range(start, start + frames):
+        c = cam(k)
+        gb = r.render(c, scene.time(k), prev=(cam(k - 1), scene.time(k - 1)),
+                      next=(cam(k + 1), scene.time(k + 1)), dtype=dtype)
+        yield k, c, gb

@@ -1,0 +1,72 @@
+"""Shared benchmark helpers: timing with warm-up and repeats, machine facts, result files.
+
+Every benchmark writes ``benchmarks/results/<name>.json`` (and a PNG beside it); timings are
+medians over repeats, and ratios are only quoted between numbers measured in the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def time_fn(fn: Callable[[], object], warmup: int = 1, repeats: int = 5) -> dict:
+    """Run ``fn`` ``warmup`` times untimed, then ``repeats`` times timed.
+
+    Returns ``dict(median_s=..., min_s=..., all_s=[...])`` (seconds, wall clock).
+
+    >>> r = time_fn(lambda: sum(range(100)), warmup=0, repeats=3)
+    >>> sorted(r)
+    ['all_s', 'median_s', 'min_s']
+    """
+    if repeats < 1:
+        raise ValueError(f"time_fn: repeats must be >= 1, got {repeats}")
+    for _ in range(max(0, warmup)):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "all_s": times}
+
+
+def machine_info() -> dict:
+    """Facts that make timings comparable: torch threads and version, CPU count, load, platform."""
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return {
+        "torch_threads": torch.get_num_threads(),
+        "torch_version": torch.__version__,
+        "cpu_count": os.cpu_count(),
+        "load_average": load,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+    }
+
+
+def write_result(name: str, result: dict) -> Path:
+    """Write ``result`` (plus ``machine_info()`` under ``"machine"``) to ``results/<name>.json``."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    payload = dict(result)
+    payload.setdefault("machine", machine_info())
+    path.write_text(json.dumps(payload, indent=2, default=float))
+    return path
+
+
+def figure_path(name: str) -> Path:
+    """``results/<name>.png`` (the directory is created)."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    return RESULTS / f"{name}.png"

@@ -1,0 +1,202 @@
+"""Built-in procedural scenes, by name: ``get_scene(name, **kw)``.
+
+World space is y-up; the ground (where there is one) is the plane y = 0. Every scene except
+``static`` has a moving camera and at least one moving object. Motions are smooth functions of
+time defined for every real ``t`` (so frames before 0 and after the end exist).
+
+* ``orbit`` (default): sphere, box, torus, capsule and a thin pole of different sizes over a
+  ground plane, most of them moving; the camera orbits; a directional sun and a rectangular
+  area light.
+* ``cornell``: a Cornell box (open at +z, toward the camera) with a tall static block and a
+  short moving block, a rectangular area light under the ceiling; the camera sways.
+* ``sculpture``: one displaced icosphere of 1.3 M triangles (``subdivisions=8``) with deep
+  creases and pits, for ambient occlusion; a ground plane and a small orbiting occluder; a slow
+  camera orbit. ``subdivisions`` makes it smaller for tests (5 -> 20 k triangles, still creased).
+* ``static``: the ``orbit`` objects frozen at t = 0 and a fixed camera.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import math
+
+import numpy as np
+import trimesh
+
+from tctorch.errors import SettingsError
+
+from .scene import (CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject,
+                    rigid_transform)
+
+SCULPTURE_SUBDIVISIONS = 8  # icosphere level: 20 * 4^8 = 1,310,720 triangles
+
+
+def _quad(corner, edge_u, edge_v) -> trimesh.Trimesh:
+    """A one-quad mesh (2 triangles) whose normal is ``edge_u x edge_v``."""
+    c, a, b = (np.asarray(x, dtype=np.float64) for x in (corner, edge_u, edge_v))
+    v = np.stack([c, c + a, c + a + b, c + b])
+    return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
+
+
+def _ground(size: float = 24.0) -> trimesh.Trimesh:
+    """A thin slab whose top face is y = 0 (a closed box, so it also works seen edge-on)."""
+    m = trimesh.creation.box((size, 0.2, size))
+    m.apply_translation((0.0, -0.1, 0.0))
+    return m
+
+
+@functools.lru_cache(maxsize=4)
+def sculpture_mesh(subdivisions: int = SCULPTURE_SUBDIVISIONS) -> trimesh.Trimesh:
+    """A creased, pitted blob: an icosphere displaced radially. Cached; do not modify the result.
+
+    ``r(p) = 1 + 0.22 lobes - 0.30 creases - 0.22 pits`` for the unit direction ``p``:
+    ``lobes`` a product of low-frequency sines (overall shape), ``creases`` a narrow Gaussian
+    around the zero set of a gyroid-like sum of warped sines (deep grooves a few triangles
+    wide at level 8), ``pits`` the cubed positive part of a high-frequency cosine product
+    (cavities). Radius range about [0.45, 1.25], about the point (0, -min y, 0): the mesh rests
+    on y = 0. Vectorised, ~1 s at level 8.
+    """
+    if not isinstance(subdivisions, int) or not 1 <= subdivisions <= 9:
+        raise SettingsError(f"sculpture subdivisions: expected an int in [1, 9], got {subdivisions!r}")
+    base = trimesh.creation.icosphere(subdivisions=subdivisions)
+    p = np.asarray(base.vertices, dtype=np.float64)
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    lobes = np.sin(3 * x + 1.0) * np.sin(3 * y + 2.0) * np.sin(3 * z + 0.5)
+    g = np.sin(7 * x + 2 * np.sin(5 * y)) + np.sin(7 * y + 2 * np.sin(5 * z)) + np.sin(7 * z + 2 * np.sin(5 * x))
+    creases = np.exp(-((g / 0.35) ** 2))
+    pits = np.maximum(0.0, np.cos(11 * x) * np.cos(11 * y) * np.cos(11 * z)) ** 3
+    r = 1.0 + 0.22 * lobes - 0.30 * creases - 0.22 * pits
+    v = p * r[:, None]
+    v[:, 1] -= v[:, 1].min()  # rest on the ground plane y = 0
+    return trimesh.Trimesh(v, np.asarray(base.faces), process=False)
+
+
+def _orbit_objects(frozen: bool) -> list[SceneObject]:
+    w = 0.5  # rad/s of the sphere's circle
+
+    def sphere_motion(t):
+        return rigid_transform((3.0 * math.cos(w * t), 1.0 + 0.4 * abs(math.sin(2.0 * t)), 3.0 * math.sin(w * t)))
+
+    def box_motion(t):
+        return rigid_transform((-2.5, 0.6, 1.0), axis=(0, 1, 0), angle=0.8 * t)
+
+    def torus_motion(t):
+        return rigid_transform((0.5 * math.sin(0.7 * t), 1.4, -3.0), axis=(1, 0.3, 0), angle=1.1 * t)
+
+    def pole_motion(t):
+        return rigid_transform((1.5, 1.0, 2.5 + 0.8 * math.sin(1.3 * t)), axis=(0, 0, 1), angle=0.3 * math.sin(t))
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    box = trimesh.creation.box((1.2, 1.2, 1.2))
+    torus = trimesh.creation.torus(0.8, 0.25, major_sections=48, minor_sections=24)
+    capsule = trimesh.creation.capsule(height=1.6, radius=0.35, count=[24, 24])
+    capsule.apply_transform(rigid_transform((3.0, 1.15, -1.5), axis=(1, 0, 0), angle=math.pi / 2))
+    pole = trimesh.creation.cylinder(radius=0.03, height=2.0, sections=16)
+    objs = [
+        SceneObject("ground", _ground(), (0.6, 0.6, 0.6)),
+        SceneObject("sphere", sphere, (0.8, 0.2, 0.2), sphere_motion),
+        SceneObject("box", box, (0.2, 0.6, 0.8), box_motion),
+        SceneObject("torus", torus, (0.9, 0.7, 0.2), torus_motion),
+        SceneObject("capsule", capsule, (0.3, 0.8, 0.3)),
+        SceneObject("pole", pole, (0.9, 0.9, 0.9), pole_motion),
+    ]
+    if frozen:
+        out = []
+        for o in objs:
+            m = o.mesh.copy()
+            if o.motion is not None:
+                m.apply_transform(o.world_from_object(0.0))
+            out.append(SceneObject(o.name, m, o.albedo))
+        objs = out
+    return objs
+
+
+def orbit(radius: float = 9.0, speed: float = 0.25) -> Scene:
+    """Several objects over a ground plane; the camera orbits at ``radius`` with ``speed`` rad/s."""
+    path = CameraPath(eye=lambda t: np.array([radius * math.cos(speed * t + 0.6), 3.5, radius * math.sin(speed * t + 0.6)]),
+                      target=(0.0, 0.8, 0.0), fov_y=45.0)
+    lights = [DirectionalLight((-0.4, -1.0, -0.3), 3.0),
+              RectLight((-1.0, 6.0, -1.0), (2.0, 0.0, 0.0), (0.0, 0.0, 2.0), 5.0)]
+    return Scene(_orbit_objects(False), path, lights, name="orbit")
+
+
+def static() -> Scene:
+    """The ``orbit`` objects at t = 0, a fixed camera: nothing moves."""
+    path = CameraPath(eye=(7.5, 3.5, 5.0), target=(0.0, 0.8, 0.0), fov_y=45.0)
+    lights = [DirectionalLight((-0.4, -1.0, -0.3), 3.0),
+              RectLight((-1.0, 6.0, -1.0), (2.0, 0.0, 0.0), (0.0, 0.0, 2.0), 5.0)]
+    return Scene(_orbit_objects(True), path, lights, name="static")
+
+
+def cornell() -> Scene:
+    """A Cornell box 2 units wide, open toward +z, a moving short block, an area light."""
+    white, red, green = (0.73, 0.73, 0.73), (0.63, 0.065, 0.05), (0.14, 0.45, 0.09)
+    walls = [
+        ("floor", _quad((-1, 0, 1), (2, 0, 0), (0, 0, -2)), white),
+        ("ceiling", _quad((-1, 2, -1), (2, 0, 0), (0, 0, 2)), white),
+        ("back", _quad((-1, 0, -1), (2, 0, 0), (0, 2, 0)), white),
+        ("left", _quad((-1, 0, 1), (0, 0, -2), (0, 2, 0)), red),
+        ("right", _quad((1, 0, -1), (0, 0, 2), (0, 2, 0)), green),
+    ]
+    objs = [SceneObject(n, m, a) for n, m, a in walls]
+    tall = trimesh.creation.box((0.6, 1.2, 0.6))
+    tall.apply_transform(rigid_transform((-0.35, 0.6, -0.3), axis=(0, 1, 0), angle=0.3))
+    objs.append(SceneObject("tall_block", tall, white))
+
+    def short_motion(t):
+        return rigid_transform((0.35 + 0.15 * math.sin(0.8 * t), 0.3, 0.3), axis=(0, 1, 0), angle=-0.3 + 0.5 * t)
+
+    objs.append(SceneObject("short_block", trimesh.creation.box((0.6, 0.6, 0.6)), white, short_motion))
+    path = CameraPath(eye=lambda t: np.array([0.3 * math.sin(0.5 * t), 1.0 + 0.1 * math.sin(0.3 * t), 3.6]),
+                      target=(0.0, 1.0, 0.0), fov_y=40.0)
+    lights = [RectLight((-0.25, 1.99, -0.25), (0.5, 0.0, 0.0), (0.0, 0.0, 0.5), 15.0)]
+    return Scene(objs, path, lights, name="cornell")
+
+
+def sculpture(subdivisions: int = SCULPTURE_SUBDIVISIONS, speed: float = 0.1) -> Scene:
+    """The creased sculpture on a ground plane, a small orbiting occluder, a slow camera orbit."""
+    mesh = sculpture_mesh(subdivisions)
+    lift = 0.5 * float(mesh.bounds[1, 1])
+
+    def occluder_motion(t):
+        a = 0.6 * t
+        return rigid_transform((1.7 * math.cos(a), 0.7 + 0.2 * math.sin(1.7 * t), 1.7 * math.sin(a)))
+
+    objs = [
+        SceneObject("ground", _ground(12.0), (0.7, 0.7, 0.7)),
+        SceneObject("sculpture", mesh, (0.8, 0.75, 0.7)),
+        SceneObject("occluder", trimesh.creation.icosphere(subdivisions=3, radius=0.2), (0.3, 0.3, 0.8),
+                    occluder_motion),
+    ]
+    path = CameraPath(eye=lambda t: np.array([3.6 * math.cos(speed * t), 2.0, 3.6 * math.sin(speed * t)]),
+                      target=(0.0, lift, 0.0), fov_y=40.0)
+    lights = [DirectionalLight((-0.5, -1.0, -0.2), 3.0), PointLight((2.0, 4.0, 2.0), 20.0)]
+    return Scene(objs, path, lights, name="sculpture")
+
+
+_BUILDERS = {"orbit": orbit, "cornell": cornell, "sculpture": sculpture, "static": static}
+SCENE_NAMES = tuple(_BUILDERS)
+DEFAULT_SCENE = "orbit"
+
+
+def get_scene(name: str = DEFAULT_SCENE, **kw) -> Scene:
+    """The built-in scene ``name`` (one of :data:`SCENE_NAMES`), with builder keywords ``kw``.
+
+    >>> get_scene("cornell").name
+    'cornell'
+    """
+    try:
+        build = _BUILDERS[name]
+    except (KeyError, TypeError):
+        raise SettingsError(f"unknown scene {name!r}; known: {', '.join(SCENE_NAMES)}") from None
+    params = inspect.signature(build).parameters
+    unknown = sorted(set(kw) - set(params))
+    if unknown:
+        raise SettingsError(f"scene {name!r}: unknown option(s) {unknown}; known: {sorted(params) or 'none'}")
+    return build(**kw)
+
+
+__all__ = ["get_scene", "SCENE_NAMES", "DEFAULT_SCENE", "sculpture_mesh", "orbit", "cornell", "sculpture",
+           "static", "SCULPTURE_SUBDIVISIONS"]
