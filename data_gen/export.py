@@ -162,7 +162,7 @@ def _layers_doc(frames: int, height: int, width: int) -> str:
 
 def write_sequence(path, scene_name: str, frames: int, width: int, height: int, seed: int = 0,
                    jitter: bool = True, progress: bool = True, start: int | None = None,
-                   threads: int = 2, **scene_kw) -> SequenceInfo:
+                   threads: int = 2, renderer: Renderer | None = None, **scene_kw) -> SequenceInfo:
     """Render ``frames`` frames of a built-in scene and write them to one sequence file.
 
     Args:
@@ -177,7 +177,9 @@ def write_sequence(path, scene_name: str, frames: int, width: int, height: int, 
         progress: show a tqdm progress bar (one step per frame) on stderr.
         start: index of the first frame (frame ``k`` is at time ``k / fps``); default
             ``seed * frames``, so seeds 0, 1, 2, ... give consecutive, non-overlapping clips.
-        threads: ray-casting threads.
+        threads: ray-casting threads (ignored with ``renderer``).
+        renderer: a :class:`~data_gen.raycast.Renderer` of this very scene to reuse (skips the
+            scene build); its scene must be ``get_scene(scene_name, **scene_kw)``.
         **scene_kw: keywords of the scene builder (e.g. ``subdivisions`` for ``sculpture``).
     Returns:
         :class:`SequenceInfo`.
@@ -196,8 +198,13 @@ def write_sequence(path, scene_name: str, frames: int, width: int, height: int, 
     if not os.path.isdir(folder):
         raise SettingsError(f"write_sequence: folder {folder!r} does not exist")
 
-    scene = get_scene(scene_name, **scene_kw)
-    renderer = Renderer(scene, threads=threads)
+    if renderer is None:
+        scene = get_scene(scene_name, **scene_kw)
+        renderer = Renderer(scene, threads=threads)
+    else:
+        if not isinstance(renderer, Renderer):
+            raise SettingsError(f"renderer: expected a data_gen.raycast.Renderer, got {type(renderer).__name__}")
+        scene = renderer.scene
     times = [scene.time(k) for k in range(start, start + frames)]
     out = _allocate(frames, height, width)
     render_seconds: list[float] = []

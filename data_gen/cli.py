@@ -1,0 +1,227 @@
+"""The command line, ``tcgen`` (console script ``data_gen.cli:main``).
+
+Subcommands:
+
+* ``tcgen render --scene orbit --frames 16 --size 320x240 --out DIR [--seed S] [--no-jitter]``
+  renders a sequence file ``DIR/<scene>_seed<S>.safetensors`` (see :mod:`data_gen.export`) with
+  a progress bar and prints a summary.
+* ``tcgen demo --out DIR [--scene orbit] [--frames 8] [--size 320x240]``: the main job. Renders
+  the default animated scene to a sequence file, reads it back, and writes
+  ``DIR/contact_sheet.png`` and ``DIR/report.md`` (:mod:`data_gen.report`: G-buffer layers,
+  motion, ray-traced AO and shadows, timings).
+* ``tcgen info FILE``: the keys, shapes and metadata of a sequence file.
+
+Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
+an argparse message; library errors about settings (``tctorch.errors.TctorchError``) also exit
+with 2 and a one-line message. ``main(argv)`` returns the exit code, so tests call it directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+from tctorch.errors import TctorchError
+
+DEFAULT_SIZE = (320, 240)
+DEFAULT_RENDER_FRAMES = 16
+DEFAULT_DEMO_FRAMES = 8
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` -> ``(W, H)``, both positive ints; raises ``argparse.ArgumentTypeError``.
+
+    >>> parse_size("320x240")
+    (320, 240)
+    """
+    parts = text.lower().split("x")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        w, h = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 320x240, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"width and height must be positive, got {text!r}")
+    return w, h
+
+
+def positive_int(text: str) -> int:
+    """An int >= 1 for argparse."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def perfect_square(text: str) -> int:
+    """A positive perfect square (n x n light strata) for argparse."""
+    v = positive_int(text)
+    if math.isqrt(v) ** 2 != v:
+        raise argparse.ArgumentTypeError(f"expected a perfect square (16, 64, 256, ...), got {v}")
+    return v
+
+
+def scene_arg(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` for a scene builder keyword; VALUE is parsed as JSON if it can be."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (e.g. subdivisions=5), got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .scenes import DEFAULT_SCENE, SCENE_NAMES
+
+    p = argparse.ArgumentParser(
+        prog="tcgen",
+        description="tctorch data generator: ray-cast G-buffers and motion vectors of animated scenes "
+                    "with Embree and write them as safetensors sequence files.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+
+    def common(sp, frames):
+        sp.add_argument("--scene", default=DEFAULT_SCENE, choices=SCENE_NAMES,
+                        help=f"built-in scene (default {DEFAULT_SCENE})")
+        sp.add_argument("--frames", type=positive_int, default=frames, help=f"frames to render (default {frames})")
+        sp.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="WxH",
+                        help="image size in pixels (default %dx%d)" % DEFAULT_SIZE)
+        sp.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+        sp.add_argument("--seed", type=non_negative_int, default=0,
+                        help="clip of the animation: frames start at seed * frames (default 0)")
+        sp.add_argument("--no-jitter", action="store_true", help="no sub-pixel jitter")
+        sp.add_argument("--threads", type=positive_int, default=2, help="ray-casting threads (default 2)")
+        sp.add_argument("--scene-arg", type=scene_arg, action="append", default=[], metavar="KEY=VALUE",
+                        help="scene builder keyword, e.g. subdivisions=5 for sculpture (repeatable)")
+        sp.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    r = sub.add_parser("render", help="render a sequence file", description="Render a sequence file "
+                       "DIR/<scene>_seed<S>.safetensors and print a summary.")
+    common(r, DEFAULT_RENDER_FRAMES)
+    d = sub.add_parser("demo", help="the main job: sequence file, contact sheet and report",
+                       description="Render a sequence, then write DIR/contact_sheet.png and DIR/report.md "
+                                   "with the G-buffer layers, motion and ray-traced AO and shadows.")
+    common(d, DEFAULT_DEMO_FRAMES)
+    from .report import DEFAULT_AO_DISTANCE, DEFAULT_AO_RAYS, DEFAULT_AREA_SAMPLES
+    d.add_argument("--ao-rays", type=positive_int, default=DEFAULT_AO_RAYS,
+                   help=f"ground-truth AO rays per pixel (default {DEFAULT_AO_RAYS})")
+    d.add_argument("--ao-distance", type=positive_float, default=DEFAULT_AO_DISTANCE,
+                   help=f"AO max distance, world units (default {DEFAULT_AO_DISTANCE:g})")
+    d.add_argument("--area-samples", type=perfect_square, default=DEFAULT_AREA_SAMPLES,
+                   help=f"area-light samples per pixel, a perfect square (default {DEFAULT_AREA_SAMPLES})")
+    i = sub.add_parser("info", help="print the keys and metadata of a sequence file")
+    i.add_argument("file", help="a .safetensors sequence file")
+    return p
+
+
+def _summary(info, tensors) -> str:
+    import torch
+    hit = tensors["hit"]
+    mag = torch.linalg.vector_norm(tensors["motion"], dim=1, keepdim=True)[hit]
+    rs = sorted(info.render_seconds)
+    return "\n".join([
+        f"wrote {info.path}",
+        f"  {info.frames} frames of {info.width}x{info.height}, {info.bytes / 1e6:.2f} MB",
+        f"  render: median {rs[len(rs) // 2] * 1e3:.0f} ms/frame, total {info.total_seconds:.2f} s",
+        f"  hit fraction {float(hit.float().mean()):.3f}, mean |motion| "
+        f"{float(mag.mean()) if mag.numel() else 0.0:.3f} px",
+    ])
+
+
+def _write(args):
+    from .export import read_sequence, sequence_file_name, write_sequence
+    from .raycast import Renderer
+    from .scenes import get_scene
+    w, h = args.size
+    kw = dict(args.scene_arg)
+    renderer = Renderer(get_scene(args.scene, **kw), threads=args.threads)  # bad options fail before any output
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, sequence_file_name(args.scene, args.seed))
+    info = write_sequence(path, args.scene, args.frames, w, h, seed=args.seed, jitter=not args.no_jitter,
+                          progress=not args.quiet, renderer=renderer, **kw)
+    tensors, metadata = read_sequence(path)
+    return renderer, info, tensors, metadata
+
+
+def cmd_render(args) -> int:
+    _, info, tensors, _ = _write(args)
+    print(_summary(info, tensors))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .report import ReportContext, build_report
+    t0 = time.perf_counter()
+    renderer, info, tensors, metadata = _write(args)
+    print(_summary(info, tensors))
+    ctx = ReportContext(out_dir=args.out, scene_name=args.scene, renderer=renderer, info=info, tensors=tensors,
+                        metadata=metadata, frame=args.frames // 2, ao_rays=args.ao_rays,
+                        area_samples=args.area_samples, ao_distance=args.ao_distance)
+    report, failed = build_report(ctx)
+    print(f"wrote {os.path.join(args.out, 'contact_sheet.png')}")
+    print(f"wrote {report}")
+    print(f"demo finished in {time.perf_counter() - t0:.1f} s")
+    if failed:
+        print(f"tcgen: error: report sections failed: {', '.join(failed)} (see {report})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .export import read_sequence
+    tensors, meta = read_sequence(args.file)
+    print(f"{args.file}: {os.path.getsize(args.file) / 1e6:.2f} MB")
+    for k in sorted(tensors):
+        t = tensors[k]
+        print(f"  {k:20s} {str(tuple(t.shape)):22s} {str(t.dtype).replace('torch.', '')}")
+    for k in sorted(meta):
+        if k not in ("layers", "conventions"):
+            print(f"  {k}: {meta[k]}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code (argparse exits with 2 on bad input)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info}[args.command](args)
+    except TctorchError as e:
+        print(f"tcgen {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
