@@ -24,12 +24,14 @@ from typing import Sequence
 
 import torch
 
-from .checks import check_float, check_shape, check_tensor
+from .checks import check_float, check_same_device, check_shape
 from .errors import SettingsError, ShapeError
 
 DEFAULT_NEAR = 1e-2  # near plane for clip-space depth only; ray casting itself has no near plane
 DEFAULT_FAR = 1e4  # far plane for clip-space depth only
 LOOK_AT_PARALLEL_EPS = 1e-9  # |forward x up| below this means up is parallel to the view direction
+RIGID_RTOL = 1e-9  # R^T R within this of s^2 I (relative) counts as a scaled rotation in rigid_inverse
+RIGID_ATOL = 1e-12  # absolute slack of that test, times max(s^2, 1)
 
 # View-space axis flips between OpenCV (x right, y down, z forward) and other conventions.
 _CV_FROM = {
@@ -42,6 +44,29 @@ _CV_FROM = {
 
 def _f64(x, device=None) -> torch.Tensor:
     return torch.as_tensor(x, dtype=torch.float64, device=device)
+
+
+def _size(v, name: str) -> int:
+    """A positive image size: ints and integer-like objects (numpy ints), not floats or bools."""
+    if isinstance(v, bool) or not hasattr(v, "__index__"):
+        raise SettingsError(f"Camera.{name}: expected a positive int, got {v!r}")
+    return int(v.__index__())
+
+
+def _batched(x, tail: tuple[int, ...], name: str, device=None) -> torch.Tensor:
+    """``x`` as float64 ``(B, *tail)``; a single ``tail``-shaped item gets a batch dim of 1."""
+    t = _f64(x, device)
+    if t.dim() == len(tail):
+        t = t[None]
+    check_shape(t, ["B", *tail], name)
+    return t
+
+
+def _expand_batch(t: torch.Tensor, b: int, name: str) -> torch.Tensor:
+    """Broadcast a batch of 1 to ``b`` (copied); any other batch size must already be ``b``."""
+    if t.shape[0] not in (1, b):
+        raise ShapeError(f"{name}: expected a batch of 1 or {b}, got {tuple(t.shape)}")
+    return t.expand(b, *t.shape[1:]).clone()
 
 
 def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
@@ -74,6 +99,10 @@ def ndc_to_pixel(ndc: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 def halton(index: int, base: int) -> float:
     """The ``index``-th element (1-based works best) of the van der Corput sequence in ``base``."""
+    if int(base) < 2:
+        raise SettingsError(f"halton: expected base >= 2, got {base}")
+    if int(index) < 0:
+        raise SettingsError(f"halton: expected index >= 0, got {index}")
     f, r, i = 1.0, 0.0, int(index)
     while i > 0:
         f /= base
@@ -124,13 +153,18 @@ def rigid_inverse(m: torch.Tensor) -> torch.Tensor:
     """Inverse of ``(..., 4, 4)`` rigid (rotation, possibly uniformly scaled, + translation) matrices.
 
     Exact for orthonormal rotations; falls back to a general inverse when the linear part is not
-    a scaled rotation, so it is always correct, and exact where it matters.
+    a scaled rotation or the last row is not ``(0, 0, 0, 1)``, so it is always correct, and exact
+    where it matters.
     """
+    if m.numel() == 0:
+        return m.clone()
     r = m[..., :3, :3]
     rtr = r.transpose(-1, -2) @ r
     s2 = rtr.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True)[..., None]
     eye = torch.eye(3, dtype=m.dtype, device=m.device)
-    if not torch.allclose(rtr, s2 * eye, rtol=1e-9, atol=1e-12 * float(s2.abs().max().clamp_min(1))):
+    affine = bool((m[..., 3, :3] == 0).all()) and bool((m[..., 3, 3] == 1).all())
+    atol = RIGID_ATOL * float(s2.abs().max().clamp_min(1))
+    if not affine or not torch.allclose(rtr, s2 * eye, rtol=RIGID_RTOL, atol=atol):
         return torch.linalg.inv(m)
     rinv = r.transpose(-1, -2) / s2
     out = torch.zeros_like(m)
@@ -192,6 +226,8 @@ class Camera:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise SettingsError(f"Camera.{name}: expected a positive int, got {v!r}")
+        check_same_device(("intrinsics", self.intrinsics), ("view_from_world", self.view_from_world),
+                          ("jitter", self.jitter))
         d = check_shape(self.intrinsics, ["B", 3, 3], "intrinsics")
         check_shape(self.view_from_world, ["B", 4, 4], "view_from_world", d)
         check_shape(self.jitter, ["B", 2], "jitter", d)
@@ -218,21 +254,17 @@ class Camera:
     def from_matrices(intrinsics, view_from_world, width: int, height: int, jitter=None,
                       **kw) -> "Camera":
         """A camera from a ``(3, 3)``/``(B, 3, 3)`` K and a ``(4, 4)``/``(B, 4, 4)`` pose (default identity)."""
-        k = _f64(intrinsics)
-        if k.dim() == 2:
-            k = k[None]
+        k = _batched(intrinsics, (3, 3), "intrinsics")
         if view_from_world is None:
             view_from_world = torch.eye(4, dtype=torch.float64, device=k.device)
-        v = _f64(view_from_world, k.device)
-        if v.dim() == 2:
-            v = v[None]
+        v = _batched(view_from_world, (4, 4), "view_from_world", k.device)
         b = max(k.shape[0], v.shape[0])
-        k, v = k.expand(b, 3, 3).clone(), v.expand(b, 4, 4).clone()
+        k, v = _expand_batch(k, b, "intrinsics"), _expand_batch(v, b, "view_from_world")
         if jitter is None:
             j = torch.zeros(b, 2, dtype=torch.float64, device=k.device)
         else:
-            j = _f64(jitter, k.device).reshape(-1, 2).expand(b, 2).clone()
-        return Camera(k, v, int(width), int(height), j, **kw)
+            j = _expand_batch(_batched(jitter, (2,), "jitter", k.device), b, "jitter")
+        return Camera(k, v, _size(width, "width"), _size(height, "height"), j, **kw)
 
     @staticmethod
     def orthographic_from_extent(extent_y: float, width: int, height: int, view_from_world=None,
@@ -246,11 +278,15 @@ class Camera:
 
     @staticmethod
     def stack(cameras: Sequence["Camera"]) -> "Camera":
-        """Concatenate cameras of one image size and projection kind along the batch."""
+        """Concatenate cameras of one image size, projection kind and depth range along the batch."""
+        if len(cameras) == 0:
+            raise ShapeError("Camera.stack: expected at least one camera, got none")
         c0 = cameras[0]
+        key = lambda c: (c.width, c.height, c.orthographic, c.near, c.far)  # noqa: E731
         for c in cameras[1:]:
-            if (c.width, c.height, c.orthographic) != (c0.width, c0.height, c0.orthographic):
-                raise ShapeError("Camera.stack: cameras differ in size or projection kind")
+            if key(c) != key(c0):
+                raise ShapeError(f"Camera.stack: cameras differ in (width, height, orthographic, near, far): "
+                                 f"{key(c0)} vs {key(c)}")
         return replace(
             c0,
             intrinsics=torch.cat([c.intrinsics for c in cameras]),
@@ -268,12 +304,14 @@ class Camera:
         return self.intrinsics.shape[0]
 
     def with_pose(self, view_from_world) -> "Camera":
-        v = _f64(view_from_world, self.device)
-        return replace(self, view_from_world=(v[None] if v.dim() == 2 else v).expand_as(self.view_from_world).clone())
+        """The same cameras with a new ``(4, 4)`` or ``(B, 4, 4)`` ``view_from_world``."""
+        v = _batched(view_from_world, (4, 4), "view_from_world", self.device)
+        return replace(self, view_from_world=_expand_batch(v, len(self), "view_from_world"))
 
     def with_jitter(self, jitter) -> "Camera":
-        j = _f64(jitter, self.device).reshape(-1, 2).expand(len(self), 2).clone()
-        return replace(self, jitter=j)
+        """The same cameras with a new ``(2,)`` or ``(B, 2)`` jitter in pixels."""
+        j = _batched(jitter, (2,), "jitter", self.device)
+        return replace(self, jitter=_expand_batch(j, len(self), "jitter"))
 
     def to(self, device) -> "Camera":
         return replace(self, intrinsics=self.intrinsics.to(device),
@@ -298,7 +336,9 @@ class Camera:
         """``(B, 4, 4)`` float64 projection to clip space; NDC = clip.xyz / clip.w as the module doc says.
 
         Perspective: ``w = z``; orthographic: ``w = 1``. With ``jittered`` the sub-pixel jitter
-        is included (the matrix a rasteriser would use to render this frame).
+        is included: it is the matrix a rasteriser would use to render this frame, so the image
+        moves by ``-jitter`` and the point on the jittered ray of pixel centre ``p`` (whose
+        unjittered image is ``p + jitter``) lands on ``p``.
         """
         k = self.intrinsics
         b = k.shape[0]
@@ -308,8 +348,8 @@ class Camera:
         m[:, 0, 0] = sx * k[:, 0, 0]
         m[:, 0, 1] = sx * k[:, 0, 1]
         m[:, 1, 1] = sy * k[:, 1, 1]
-        cx = sx * (k[:, 0, 2] + (self.jitter[:, 0] if jittered else 0.0)) - 1.0
-        cy = sy * (k[:, 1, 2] + (self.jitter[:, 1] if jittered else 0.0)) - 1.0
+        cx = sx * (k[:, 0, 2] - (self.jitter[:, 0] if jittered else 0.0)) - 1.0
+        cy = sy * (k[:, 1, 2] - (self.jitter[:, 1] if jittered else 0.0)) - 1.0
         if self.orthographic:
             m[:, 0, 3], m[:, 1, 3] = cx, cy
             m[:, 2, 2], m[:, 2, 3] = 1.0 / (f - n), -n / (f - n)
@@ -436,13 +476,15 @@ def view_from_world_from(matrix: torch.Tensor, convention: str) -> torch.Tensor:
     :func:`from_pytorch3d_rt` for PyTorch3D's ``R, T``). Blender's ``camera.matrix_world`` is the
     inverse of what this takes: invert it first.
     """
-    m = _f64(check_tensor(torch.as_tensor(matrix), "matrix"))
+    m = _f64(matrix)
+    check_shape(m, ["*"] * (m.dim() - 2) + [4, 4], "matrix")
     return _flip(convention, m) @ m
 
 
 def view_from_world_to(view_from_world: torch.Tensor, convention: str) -> torch.Tensor:
     """The inverse of :func:`view_from_world_from`: OpenCV pose to ``convention``'s matrix."""
     m = _f64(view_from_world)
+    check_shape(m, ["*"] * (m.dim() - 2) + [4, 4], "view_from_world")
     return _flip(convention, m) @ m  # each flip is its own inverse
 
 
@@ -452,6 +494,8 @@ def from_pytorch3d_rt(r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     PyTorch3D maps ``X_view = X_world @ R + T`` in its x-left, y-up, z-forward view space.
     """
     r, t = _f64(r), _f64(t)
+    check_shape(r, ["*"] * (r.dim() - 2) + [3, 3], "R")
+    check_shape(t, list(r.shape[:-2]) + [3], "T")
     m = torch.zeros(r.shape[:-2] + (4, 4), dtype=torch.float64, device=r.device)
     m[..., :3, :3] = r.transpose(-1, -2)
     m[..., :3, 3] = t
@@ -474,6 +518,8 @@ def opengl_clip_from_view(camera: Camera) -> torch.Tensor:
     k = camera.intrinsics
     w, h, n, f = camera.width, camera.height, camera.near, camera.far
     m = torch.zeros(len(camera), 4, 4, dtype=torch.float64, device=camera.device)
+    # GL y = -OpenCV y, so the skew term k[0, 1] (pixels per unit of view y) changes sign
+    m[:, 0, 1] = -2 * k[:, 0, 1] / w
     if camera.orthographic:
         m[:, 0, 0] = 2 * k[:, 0, 0] / w
         m[:, 0, 3] = 2 * k[:, 0, 2] / w - 1
