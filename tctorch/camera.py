@@ -24,7 +24,7 @@ from typing import Sequence
 
 import torch
 
-from .checks import check_float, check_same_device, check_shape
+from .checks import check_float, check_range, check_same_device, check_shape
 from .errors import SettingsError, ShapeError
 
 DEFAULT_NEAR = 1e-2  # near plane for clip-space depth only; ray casting itself has no near plane
@@ -123,6 +123,27 @@ def halton_jitter(frame: int, phases: int = 8) -> tuple[float, float]:
         raise SettingsError(f"phases: expected >= 1, got {phases}")
     k = frame % phases + 1
     return (halton(k, 2) - 0.5, halton(k, 3) - 0.5)
+
+
+def thin_lens_offsets(n: int, aperture_radius: float) -> torch.Tensor:
+    """``(n, 2)`` float64 points on a lens disc of ``aperture_radius`` world units (view x, y).
+
+    A Vogel (golden-angle) spiral: point ``k`` at radius ``R sqrt((k + 0.5) / n)`` and angle
+    ``k * 137.5 deg``, evenly spread over the disc for every ``n`` (no stratification grid to
+    round to). Radius 0 gives ``n`` copies of the lens centre. Use with
+    :meth:`Camera.with_lens_offset`.
+
+    >>> thin_lens_offsets(9, 0.1).shape
+    torch.Size([9, 2])
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise SettingsError(f"n: expected an int >= 1 aperture samples, got {n!r}")
+    if not float(aperture_radius) >= 0.0 or math.isinf(float(aperture_radius)):
+        raise SettingsError(f"aperture_radius: expected a finite number >= 0, got {aperture_radius}")
+    k = torch.arange(n, dtype=torch.float64)
+    r = float(aperture_radius) * torch.sqrt((k + 0.5) / n)
+    a = k * (math.pi * (3.0 - math.sqrt(5.0)))  # the golden angle
+    return torch.stack((r * torch.cos(a), r * torch.sin(a)), dim=-1)
 
 
 def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> torch.Tensor:
@@ -312,6 +333,38 @@ class Camera:
         """The same cameras with a new ``(2,)`` or ``(B, 2)`` jitter in pixels."""
         j = _batched(jitter, (2,), "jitter", self.device)
         return replace(self, jitter=_expand_batch(j, len(self), "jitter"))
+
+    def with_lens_offset(self, offset, focus_distance: float) -> "Camera":
+        """The pinhole camera of one thin-lens aperture sample: moved on the lens, image sheared.
+
+        The eye moves by ``offset`` along this camera's view x, y (world units); the principal
+        point shifts so that points at depth ``focus_distance`` keep their pixel, as in the
+        accumulation-buffer depth of field (Haeberli & Akeley 1990). ``focus_distance = inf``
+        shears nothing: a parallel translation (a stereo eye).
+
+        Args:
+            offset: ``(2,)`` or ``(B', 2)`` float, world units, view x (right) and y (down);
+                ``B'`` and this batch broadcast (one of them 1, or equal).
+            focus_distance: view-space depth in focus, world units, ``> 0`` (``inf`` allowed).
+        Returns:
+            a perspective :class:`Camera` with the broadcast batch size, same jitter.
+        """
+        if self.orthographic:
+            raise SettingsError("with_lens_offset: an orthographic camera has no lens (no depth of field)")
+        f = check_range(focus_distance, "focus_distance", lo=0.0, lo_open=True)
+        o = _f64(offset, self.device).reshape(-1, 2)
+        b = max(len(self), o.shape[0])
+        if {len(self), o.shape[0]} - {1, b}:
+            raise ShapeError(f"with_lens_offset: offset rows {o.shape[0]} do not broadcast with {len(self)} cameras")
+        o = o.expand(b, 2)
+        k = self.intrinsics.expand(b, 3, 3).clone()
+        shear = 0.0 if math.isinf(f) else 1.0 / f
+        k[:, 0, 2] += (k[:, 0, 0] * o[:, 0] + k[:, 0, 1] * o[:, 1]) * shear
+        k[:, 1, 2] += k[:, 1, 1] * o[:, 1] * shear
+        v = self.view_from_world.expand(b, 4, 4).clone()
+        v[:, 0, 3] -= o[:, 0]
+        v[:, 1, 3] -= o[:, 1]
+        return replace(self, intrinsics=k, view_from_world=v, jitter=self.jitter.expand(b, 2).clone())
 
     def to(self, device) -> "Camera":
         return replace(self, intrinsics=self.intrinsics.to(device),
