@@ -11,7 +11,7 @@ from typing import Iterator
 
 import torch
 
-from .checks import check_dtype, check_shape
+from .checks import check_dtype, check_float, check_same_device, check_shape
 from .errors import ShapeError
 
 BACKGROUND_ID = -1  # object_id / primitive_id of background pixels
@@ -75,8 +75,9 @@ class GBuffer:
             check_shape(t, ["B", self.CHANNELS[name], "H", "W"], name, dims)
             if name in self.INT_LAYERS:
                 check_dtype(t, [torch.int32, torch.int64], name)
-            elif name != "hit" and not t.is_floating_point():
-                raise ShapeError(f"{name}: expected a floating tensor, got {t.dtype}")
+            elif name != "hit":
+                check_float(t, name)
+        check_same_device(*self.items())
 
     def items(self) -> Iterator[tuple[str, torch.Tensor]]:
         """``(name, tensor)`` of every layer that is present."""
@@ -114,5 +115,13 @@ class GBuffer:
     @staticmethod
     def cat(buffers: list["GBuffer"]) -> "GBuffer":
         """Concatenate along the batch; layers must be present in all or none."""
+        if len(buffers) == 0:
+            raise ShapeError("GBuffer.cat: expected at least one GBuffer, got none")
         names = [k for k, _ in buffers[0].items()]
+        for i, b in enumerate(buffers[1:], 1):
+            other = [k for k, _ in b.items()]
+            if other != names:
+                raise ShapeError(f"GBuffer.cat: buffer {i} has layers {other}, expected the layers of buffer 0: {names}")
+            if b.shape[1:] != buffers[0].shape[1:]:
+                raise ShapeError(f"GBuffer.cat: buffer {i} is (H, W) = {b.shape[1:]}, expected {buffers[0].shape[1:]}")
         return GBuffer(**{k: torch.cat([getattr(b, k) for b in buffers]) for k in names})
