@@ -288,17 +288,19 @@ class Renderer:
             add(vl, f, i)
         self._slots = slots
         self._static_slot = 0 if static else -1
-        # planar (component-major) tables: gathers and arithmetic run on contiguous rows
-        self._V = _f32(np.concatenate(verts).T)
-        self._N = _f32(np.concatenate(vnorm).T)
+        # planar (component-major) per-triangle tables: gathers and arithmetic run on contiguous rows
+        vn = np.concatenate(vnorm)
+        f_all = np.concatenate(faces)
+        n0 = vn[f_all[:, 0]]
+        # per-triangle (9, T) planar [n0, n1 - n0, n2 - n0]: the shading normal with no vertex indirection
+        self._NT = _f32(np.concatenate([n0, vn[f_all[:, 1]] - n0, vn[f_all[:, 2]] - n0], axis=1).T)
         self._FN = _f32(np.concatenate(fnorm).T)
-        self._F = np.ascontiguousarray(np.concatenate(faces).T)
         self._tri_object = np.concatenate(tri_obj)
         self._tri_local = np.concatenate(tri_local)
         # slot -> first global triangle, indexed by slot + 1 (index 0: misses, slot -1)
         self._slot_off1 = np.array([0] + [s.tri_offset for s in slots], dtype=np.int64)
         self._albedo = _f32(np.array([o.albedo for o in objs]).T)
-        self.triangles = int(self._F.shape[1])
+        self.triangles = int(len(self._tri_object))
 
     # ----------------------------------------------------------------------------- transforms
     def render_from_upload(self, slot: int, t: float) -> np.ndarray:
@@ -665,6 +667,19 @@ class Renderer:
             with np.errstate(all="ignore"):  # misses compute on triangle 0 and are overwritten below
                 shade(sl)
 
+        background = {name: (np.inf if name in ("depth", "distance", "prev_depth") else
+                             -1 if name in GBuffer.INT_LAYERS else False if name == "hit" else 0)
+                      for name in L}
+
+        def fill(sl: slice, where):
+            """Background values into the chunk's miss pixels (all of them if ``where`` is None)."""
+            for name, a in L.items():
+                for c in range(a.shape[0]):
+                    if where is None:
+                        a[c, sl] = background[name]
+                    else:
+                        np.copyto(a[c, sl], background[name], where=where)
+
         def shade(sl: slice):
             o, d, dp = rays.get(sl)
             m = len(o)
@@ -675,6 +690,9 @@ class Renderer:
             prim, u, v, slot, hits = self._trace_chunk(o, d, t, moving, eye, dd)
             hit = prim >= 0
             miss = np.flatnonzero(~hit)
+            if len(miss) == m:
+                fill(sl, None)
+                return
             tri = self._tri(prim, hits)
             # surface point: o + t d (render space); object frame for moving rows
             e = dp * t
@@ -686,18 +704,14 @@ class Renderer:
             for mv, r in hits:
                 oc[:, r] = (mv.ainv @ p[:, r] + mv.binv[:, None]).astype(npd) + self._slots[mv.slot].centre[:, None]
             # normals: interpolated vertex normal and face normal, flipped to face the camera
-            f0, f1, f2 = self._F[0].take(tri), self._F[1].take(tri), self._F[2].take(tri)
             ns = np.empty((3, m), np.float32)
             tmp = np.empty(m, np.float32)
-            w0 = np.float32(1.0) - u
-            w0 -= v
-            for c in range(3):
-                x = self._N[c]
-                np.multiply(x.take(f0), w0, out=ns[c])
-                np.take(x, f1, out=tmp)
+            for c in range(3):  # n0 + u (n1 - n0) + v (n2 - n0), per triangle
+                np.take(self._NT[c], tri, out=ns[c])
+                np.take(self._NT[3 + c], tri, out=tmp)
                 tmp *= u
                 ns[c] += tmp
-                np.take(x, f2, out=tmp)
+                np.take(self._NT[6 + c], tri, out=tmp)
                 tmp *= v
                 ns[c] += tmp
             ng = self._FN.take(tri, axis=1)
@@ -772,19 +786,13 @@ class Renderer:
             obj = self._tri_object.take(tri)
             L["object_id"][0, sl] = obj
             L["primitive_id"][0, sl] = self._tri_local.take(tri)
-            L["albedo"][:, sl] = self._albedo.take(obj, axis=1)
+            for c in range(3):
+                np.take(self._albedo[c], obj, out=L["albedo"][c, sl])
             L["barycentric"][0, sl] = u
             L["barycentric"][1, sl] = v
             L["hit"][0, sl] = hit
             if len(miss):
-                cols = miss + sl.start
-                for name in ("depth", "distance", "prev_depth"):
-                    L[name][:, cols] = np.inf
-                for name in ("position", "normal", "geometric_normal", "albedo", "barycentric",
-                             "object_coordinates", "motion", "motion_forward"):
-                    L[name][:, cols] = 0
-                for name in ("object_id", "primitive_id"):
-                    L[name][:, cols] = -1
+                fill(sl, ~hit)
 
         self._map(work, n)
         return GBuffer(**{k: torch.from_numpy(a).reshape(1, a.shape[0], h, w) for k, a in L.items()})

@@ -50,11 +50,11 @@ def _ground(size: float = 24.0) -> trimesh.Trimesh:
 def sculpture_mesh(subdivisions: int = SCULPTURE_SUBDIVISIONS) -> trimesh.Trimesh:
     """A creased, pitted blob: an icosphere displaced radially. Cached; do not modify the result.
 
-    ``r(p) = 1 + 0.22 lobes - 0.30 creases - 0.22 pits`` for the unit direction ``p``:
+    ``r(p) = 1 + 0.22 lobes - 0.38 creases - 0.28 pits`` for the unit direction ``p``:
     ``lobes`` a product of low-frequency sines (overall shape), ``creases`` a narrow Gaussian
     around the zero set of a gyroid-like sum of warped sines (deep grooves a few triangles
     wide at level 8), ``pits`` the cubed positive part of a high-frequency cosine product
-    (cavities). Radius range about [0.45, 1.25], about the point (0, -min y, 0): the mesh rests
+    (cavities). Radius range about [0.35, 1.25], about the point (0, -min y, 0): the mesh rests
     on y = 0. Vectorised, ~1 s at level 8.
     """
     if not isinstance(subdivisions, int) or not 1 <= subdivisions <= 9:
@@ -67,7 +67,7 @@ def sculpture_mesh(subdivisions: int = SCULPTURE_SUBDIVISIONS) -> trimesh.Trimes
     g = np.sin(7 * x + 2 * np.sin(5 * y)) + np.sin(7 * y + 2 * np.sin(5 * z)) + np.sin(7 * z + 2 * np.sin(5 * x))
     creases = np.exp(-((g / 0.35) ** 2))
     pits = np.maximum(0.0, np.cos(11 * x) * np.cos(11 * y) * np.cos(11 * z)) ** 3
-    r = 1.0 + 0.22 * lobes - 0.30 * creases - 0.22 * pits
+    r = 1.0 + 0.22 * lobes - 0.38 * creases - 0.28 * pits
     v = p * r[:, None]
     v[:, 1] -= v[:, 1].min()  # rest on the ground plane y = 0
     return trimesh.Trimesh(v, np.asarray(base.faces), process=False)
