@@ -36,7 +36,7 @@ import torch
 
 from tctorch import GBuffer
 from tctorch.checks import check_range
-from tctorch.errors import SettingsError, ShapeError
+from tctorch.errors import NonFiniteError, SettingsError, ShapeError
 
 from .raycast import Renderer, offset_ray_origin
 from .scene import DirectionalLight, PointLight, RectLight, SpotLight
@@ -153,7 +153,7 @@ def _surface(gbuffer: GBuffer, need_shading: bool = False):
     s = gather(gbuffer.normal, torch.float32) if need_shading else None
     for name, v in (("position", points), ("normal", g)):
         if v.numel() and not bool(torch.isfinite(v).all()):
-            raise ShapeError(f"gbuffer: the {name} layer has NaN/Inf at hit pixels")
+            raise NonFiniteError(f"gbuffer: the {name} layer has NaN/Inf at hit pixels")
     return flat, batch, points, g, s
 
 

@@ -50,8 +50,8 @@ from .reference import ambient_occlusion, area_shadow, hard_shadow
 from .scene import DirectionalLight, PointLight, RectLight, SpotLight
 
 SECTION_MODULES: list[str] = []  # modules imported by build_report so that their sections register
-DEFAULT_AO_RAYS = 64  # demo ground truth: per-pixel RMS error <= 0.06, ~4x less in practice
-DEFAULT_AREA_SAMPLES = 64  # 8 x 8 light strata
+DEFAULT_AO_RAYS = 256  # demo ground truth: per-pixel RMS error <= 0.03, several times less in practice
+DEFAULT_AREA_SAMPLES = 256  # 16 x 16 light strata: RMS error <= 0.03
 DEFAULT_AO_DISTANCE = 1.0  # world units: the built-in scenes' objects are ~1 unit across
 MOTION_SCALE_PERCENTILE = 99.0  # flow colours saturate at this percentile of |motion| (robust to outliers)
 SHEET_FRAMES = 3  # frames shown in the contact sheet (first, middle, last)

@@ -16,7 +16,7 @@ import trimesh
 from scipy import integrate
 
 from tctorch import GBuffer
-from tctorch.errors import SettingsError, ShapeError
+from tctorch.errors import NonFiniteError, SettingsError, ShapeError
 
 from data_gen.raycast import Renderer
 from data_gen.reference import (
@@ -347,6 +347,26 @@ def test_background_and_batch_with_rendered_gbuffer():
     assert float(sh[~gb.hit].abs().max()) == 0.0 and 0 < float(sh[gb.hit].mean()) < 1
 
 
+def test_batch_dtype_and_noncontiguous_layers(sphere_over_plane):
+    light = PointLight((0.5, LIGHT_Y, 0.2))
+    frames = [points_gbuffer(_plane_grid(2.0 + f, 9), (0, 1, 0)) for f in range(3)]
+    batch = GBuffer.cat(frames)
+    single = torch.cat([hard_shadow(sphere_over_plane, g, light, 0.0) for g in frames])
+    assert torch.equal(hard_shadow(sphere_over_plane, batch, light, [0.0, 0.0, 0.0]), single)
+    assert torch.equal(hard_shadow(sphere_over_plane, batch.to(dtype=torch.float64), light, 0.0), single)
+    # layers as non-contiguous views (channels-last storage) give the same bits
+    nc = GBuffer(hit=batch.hit, position=batch.position.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2),
+                 normal=batch.normal[:, :, :, :].transpose(2, 3).contiguous().transpose(2, 3),
+                 geometric_normal=batch.geometric_normal.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2))
+    assert not nc.position.is_contiguous()
+    assert torch.equal(hard_shadow(sphere_over_plane, nc, light, 0.0), single)
+    ao = ambient_occlusion(sphere_over_plane, batch, 0.0, rays=8, max_distance=2.0)
+    assert torch.equal(ambient_occlusion(sphere_over_plane, nc, 0.0, rays=8, max_distance=2.0), ao)
+    rect = RectLight((-1, LIGHT_Y, -1), (2, 0, 0), (0, 0, 2))
+    a = area_shadow(sphere_over_plane, batch, rect, 0.0, samples=4)
+    assert a.shape == (3, 1, 1, 81) and torch.equal(area_shadow(sphere_over_plane, nc, rect, 0.0, samples=4), a)
+
+
 def test_bad_input(corner):
     gb = points_gbuffer([(1.0, 0.0, 0.0)], (0, 1, 0))
     with pytest.raises(SettingsError):
@@ -360,7 +380,7 @@ def test_bad_input(corner):
     with pytest.raises(ShapeError):
         ambient_occlusion(corner, GBuffer(hit=gb.hit), 0.0)
     nan = GBuffer(hit=gb.hit, position=torch.full_like(gb.position, math.nan), normal=gb.normal)
-    with pytest.raises(ShapeError):
+    with pytest.raises(NonFiniteError):
         ambient_occlusion(corner, nan, 0.0)
     light = RectLight((0, 3, 0), (1, 0, 0), (0, 0, 1))
     with pytest.raises(SettingsError):
