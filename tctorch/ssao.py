@@ -1,0 +1,521 @@
+"""Screen-space ambient occlusion (SSAO) and temporal SSAO (TSSAO).
+
+AO convention (the same as ``data_gen.reference.ambient_occlusion``): a value in ``[0, 1]``,
+``1`` = fully occluded, ``0`` = open; background pixels hold ``0``.
+
+SSAO (Mittring 2007, "Finding next gen: CryEngine 2") treats the depth buffer as the scene: a
+point sample near the surface point ``P`` counts as occluded when it lies farther from the eye
+than the depth-buffer surface at its projection, and a range check drops occluders that sit far
+in front of the sample. Two kernels:
+
+* ``"hemisphere"`` (normal-oriented): directions cosine-weighted about the normal, so the
+  fraction of occluded samples estimates the cosine-weighted AO that the ray-traced reference
+  computes. With sample distances drawn with CDF ``F`` on ``[0, R]`` the expectation is (for a
+  depth buffer that is a height field, i.e. a sample is behind the surface exactly when the ray
+  from ``P`` toward it crossed a surface first) ``(1/pi) int cos(theta) (1 - F(d(w))) dw``,
+  ``d(w)`` the hit distance of the ray ``P + t w``. ``radial="shell"`` (every sample at
+  distance ``R``, ``F`` a step at ``R``) is the reference's binary "hit within max_distance":
+  use ``radius = max_distance``. ``"uniform"`` gives the linear falloff ``1 - d/R``,
+  ``"volume"`` the cubic ``1 - (d/R)^3``.
+* ``"sphere"`` (Crytek): samples all around ``P`` in antipodal pairs; the occluded fraction
+  ``f`` is remapped to ``max(0, 2 f - 1)`` so that an open plane (exactly one sample of each
+  pair behind it) gives exactly 0. Its expectation is the *uniformly* (not cosine) weighted AO
+  over the upper hemisphere with the same falloff ``1 - F(d)`` (``"volume"`` is Crytek's
+  original uniform-in-the-ball kernel); it therefore differs from the reference by the weighting
+  and wastes half its samples below the surface.
+
+The depth-buffer surface at a sample's projection is the *tangent plane* of the nearest pixel
+(its view-space point and normal), intersected with the sample's eye ray: exact for planar
+surfaces whatever the perspective, so an open plane gives AO 0 with no depth bias; a small bias
+(a fraction of the radius) remains for curved surfaces. Sample sets are rotated per pixel about
+the normal in a 4x4 interleaved tile (16 rotations), and are Halton points whose index advances
+with ``frame`` so that every frame draws new samples (TSSAO accumulates them).
+
+AO from a depth buffer is piecewise constant in the depth (a sample flips between occluded and
+not): its derivative is zero almost everywhere, so nothing here is differentiable and no
+gradient flows (outputs are computed under ``torch.no_grad``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+from torch import nn
+
+from .camera import Camera, halton, pixel_grid
+from .checks import check_float, check_range, check_same_device, check_shape, settings_from
+from .errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+
+# ------------------------------------------------------------------------------------ constants
+VARIANTS = ("hemisphere", "sphere")
+RADIAL = ("shell", "uniform", "volume")
+BAYER_4X4 = ((0, 8, 2, 10), (12, 4, 14, 6), (3, 11, 1, 9), (15, 7, 13, 5))  # interleaved ranks
+GRAZING_COS = 1e-6  # orthographic: |n_z| below this means the tangent plane is edge-on (no hit)
+NORMAL_EPS = 1e-12  # squared length below which an estimated normal is degenerate
+DEPTH_EPS = 1e-5  # relative depth gap below which a sample is on the surface (float32 products)
+DEFAULT_BIAS = 0.01  # samples must be 1 % of the radius behind the surface (curvature, rounding)
+
+
+def _check_choice(value, name, choices):
+    if value not in choices:
+        raise SettingsError(f"{name}: expected one of {choices}, got {value!r}")
+
+
+def _check_int(value, name, lo):
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise SettingsError(f"{name}: expected an int >= {lo}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SSAOSettings:
+    """Screen-space AO settings (Crytek: 8 to 32 samples, radius in world units)."""
+
+    samples: int = 16  # point samples per pixel (depth-buffer lookups); even for "sphere"
+    radius: float = 1.0  # sampling radius R, world units (the reference's max_distance)
+    variant: str = "hemisphere"  # "hemisphere" (cosine about the normal) or "sphere" (Crytek)
+    radial: str = "shell"  # sample distances: "shell" (all at R), "uniform" on [0, R], "volume"
+    bias: float = DEFAULT_BIAS  # a sample must be this fraction of R behind the surface
+    range_check: float = 2.0  # occluders more than range_check * R above P's tangent plane are ignored
+    tile: int = 4  # side of the interleaved rotation tile (tile^2 rotations); 1: no rotation
+
+    def __post_init__(self):
+        _check_int(self.samples, "samples", 1)
+        check_range(self.radius, "radius", 0.0, lo_open=True)
+        if math.isinf(float(self.radius)):
+            raise SettingsError(f"radius: expected a finite number, got {self.radius}")
+        _check_choice(self.variant, "variant", VARIANTS)
+        _check_choice(self.radial, "radial", RADIAL)
+        if self.variant == "sphere" and self.samples % 2:
+            raise SettingsError(f"samples: the sphere kernel uses antipodal pairs, expected an even "
+                                f"number, got {self.samples}")
+        check_range(self.bias, "bias", 0.0, 1.0)
+        check_range(self.range_check, "range_check", 0.0, lo_open=True)
+        _check_int(self.tile, "tile", 1)
+
+
+# --------------------------------------------------------------------------------- sample sets
+def sample_kernel(samples: int, variant: str = "hemisphere", radial: str = "shell",
+                  frame: int = 0, dtype=torch.float32, device=None) -> torch.Tensor:
+    """The unit sample offsets of one frame in the tangent frame ``(t1, t2, n)``, ``(K, 3)``.
+
+    Hemisphere: Halton(2, 3, 5) points with index ``frame * K + k + 1``; ``u1`` gives a
+    cosine-weighted polar angle (``sin^2 theta = u1``), ``u2`` the azimuth, ``u3`` the distance
+    (1 for ``"shell"``, ``u3`` for ``"uniform"``, ``u3^(1/3)`` for ``"volume"``). Sphere: ``K/2``
+    uniform directions (``z = 1 - 2 u1``) and their antipodes. Every frame gets new points; the
+    union over frames stays a low-discrepancy set. Distances are in units of the radius.
+
+    >>> sample_kernel(8).shape
+    torch.Size([8, 3])
+    """
+    _check_int(samples, "samples", 1)
+    _check_choice(variant, "variant", VARIANTS)
+    _check_choice(radial, "radial", RADIAL)
+    _check_int(frame, "frame", 0)
+    n = samples // 2 if variant == "sphere" else samples
+    if variant == "sphere" and samples % 2:
+        raise SettingsError(f"samples: the sphere kernel needs an even number, got {samples}")
+    first = frame * n + 1
+    u = torch.tensor([[halton(first + k, b) for b in (2, 3, 5)] for k in range(n)], dtype=torch.float64)
+    phi = 2.0 * math.pi * u[:, 1]
+    if variant == "hemisphere":
+        sin_t = torch.sqrt(u[:, 0])
+        cos_t = torch.sqrt(1.0 - u[:, 0])
+    else:
+        cos_t = 1.0 - 2.0 * u[:, 0]
+        sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(0.0))
+    t = {"shell": torch.ones_like(u[:, 2]), "uniform": u[:, 2], "volume": u[:, 2] ** (1.0 / 3.0)}[radial]
+    k = torch.stack((sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t), dim=-1) * t[:, None]
+    if variant == "sphere":
+        k = torch.cat((k, -k))
+    return k.to(dtype=dtype, device=device)
+
+
+def rotation_angles(height: int, width: int, tile: int = 4, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Per-pixel kernel rotation about the normal, ``(H, W)`` radians in ``[0, 2 pi)``.
+
+    ``tile = 4``: the 4x4 Bayer ranks, so that neighbouring pixels get far-apart rotations and a
+    4x4 box over the result sees all 16; other sizes use ranks ``(i * tile + j) * golden`` mod 1.
+    ``tile = 1``: no rotation (all 0).
+
+    >>> a = rotation_angles(8, 8)
+    >>> a.shape, len(torch.unique(a))
+    (torch.Size([8, 8]), 16)
+    """
+    _check_int(tile, "tile", 1)
+    if tile == 4:
+        r = (torch.tensor(BAYER_4X4, dtype=torch.float64) + 0.5) / 16.0
+    elif tile == 1:
+        r = torch.zeros(1, 1, dtype=torch.float64)
+    else:
+        idx = torch.arange(tile * tile, dtype=torch.float64).reshape(tile, tile)
+        r = torch.remainder(idx * (math.sqrt(5.0) - 1.0) / 2.0, 1.0)
+    r = r.repeat((height + tile - 1) // tile, (width + tile - 1) // tile)[:height, :width]
+    return (2.0 * math.pi * r).to(dtype=dtype, device=device)
+
+
+# ------------------------------------------------------------------------------ view geometry
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Half precision cannot hold pixel coordinates or depth products: compute in >= float32."""
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _check_camera(camera, d: dict) -> Camera:
+    if not isinstance(camera, Camera):
+        raise DTypeError(f"camera: expected a tctorch.Camera, got {type(camera).__name__}")
+    if (camera.height, camera.width) != (d["H"], d["W"]):
+        raise ShapeError(f"camera: expected image size {(d['H'], d['W'])} like depth, got "
+                         f"{(camera.height, camera.width)}")
+    if len(camera) not in (1, d["B"]):
+        raise ShapeError(f"camera: expected 1 or {d['B']} cameras, got {len(camera)}")
+    if len(camera) != d["B"] and d["B"] > 0:
+        camera = Camera.stack([camera] * d["B"])
+    return camera
+
+
+def _check_depth(depth: torch.Tensor, name: str = "depth") -> dict:
+    check_float(depth, name)
+    d = check_shape(depth, ["B", 1, "H", "W"], name)
+    if depth.numel():
+        if bool(torch.isnan(depth).any()):
+            raise NonFiniteError(f"{name}: expected view-space z > 0 or +inf at background, found NaN")
+        if bool(((depth <= 0) | (depth == -math.inf)).any()):
+            raise NonFiniteError(f"{name}: expected view-space z > 0 or +inf at background, found "
+                                 f"values <= 0")
+    return d
+
+
+def view_positions(depth: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """View-space points of every pixel and the hit mask.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, view-space z, world units; ``+inf`` at background.
+        camera: the ``B`` (or 1) cameras that rendered ``depth``; the ray of pixel centre ``p``
+            passes through ``p + jitter``.
+    Returns:
+        ``points`` ``(B, H, W, 3)`` view space, world units, ``0`` at background, in at least
+        float32; ``hit`` ``(B, H, W)`` bool.
+
+    >>> p, hit = view_positions(torch.ones(1, 1, 2, 3), Camera.from_fov(60.0, 3, 2))
+    >>> p.shape, bool(hit.all())
+    (torch.Size([1, 2, 3, 3]), True)
+    """
+    d = _check_depth(depth)
+    camera = _check_camera(camera, d).to(depth.device)
+    cdt = _compute_dtype(depth.dtype)
+    z = depth[:, 0].to(cdt)
+    hit = torch.isfinite(z)
+    z = torch.where(hit, z, 0.0)
+    g = pixel_grid(d["H"], d["W"], cdt, depth.device)[None] + camera.jitter.to(cdt)[:, None, None, :]
+    p = camera.pixel_to_view(g, z)
+    return torch.where(hit[..., None], p, 0.0), hit
+
+
+def view_normals(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None) -> torch.Tensor:
+    """Unit view-space normals facing the eye, ``(B, H, W, 3)`` (``0`` at background).
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, view-space z, world units, ``+inf`` at background.
+        camera: the cameras of ``depth``.
+        normal: ``(B, 3, H, W)`` float, world-space unit normals (a ``GBuffer.normal``), or
+            ``None`` to estimate them from the depth buffer: the cross product of the horizontal
+            and vertical point differences, each taken toward the neighbour whose depth is
+            closer (so that a depth edge does not tilt the normal).
+    Returns:
+        ``(B, H, W, 3)`` in at least float32, flipped to face the eye where needed.
+    """
+    points, hit = view_positions(depth, camera)
+    b, h, w, _ = points.shape
+    camera = _check_camera(camera, {"B": b, "H": h, "W": w}).to(depth.device)
+    if normal is not None:
+        check_float(normal, "normal")
+        check_shape(normal, [b, 3, h, w], "normal")
+        check_same_device(("depth", depth), ("normal", normal))
+        rot = camera.view_from_world[:, :3, :3].to(points.dtype)
+        n = torch.einsum("bij,bjhw->bhwi", rot, torch.nan_to_num(normal.to(points.dtype)))
+    else:
+        z = torch.where(hit, points[..., 2], math.inf)
+        bad = torch.zeros_like(hit)
+
+        def one_sided(dim: int) -> torch.Tensor:
+            # the difference toward the neighbour along ``dim`` (1: rows, 2: columns) whose depth
+            # is closer; image borders and background neighbours count as infinitely far
+            nxt = torch.cat((points.narrow(dim, 1, points.shape[dim] - 1), points.narrow(dim, -1, 1)), dim)
+            prv = torch.cat((points.narrow(dim, 0, 1), points.narrow(dim, 0, points.shape[dim] - 1)), dim)
+            inf = torch.full_like(z.narrow(dim, 0, 1), math.inf)
+            dzf = (torch.cat((z.narrow(dim, 1, z.shape[dim] - 1), inf), dim) - z).abs()
+            dzb = (z - torch.cat((inf, z.narrow(dim, 0, z.shape[dim] - 1)), dim)).abs()
+            dzf, dzb = torch.nan_to_num(dzf, nan=math.inf), torch.nan_to_num(dzb, nan=math.inf)
+            bad.logical_or_(~torch.isfinite(torch.minimum(dzf, dzb)))
+            return torch.where((dzb < dzf)[..., None], points - prv, nxt - points)
+
+        n = torch.linalg.cross(one_sided(1), one_sided(2))
+        n = torch.where(bad[..., None], 0.0, n)
+    # face the eye: n . (eye - P) > 0; perspective eye at the origin, orthographic view along +z
+    toward = -points if not camera.orthographic else torch.tensor([0.0, 0.0, -1.0], dtype=n.dtype,
+                                                                   device=n.device).expand_as(n)
+    n = torch.where(((n * toward).sum(-1, keepdim=True) < 0), -n, n)
+    ln = (n * n).sum(-1, keepdim=True)
+    ok = hit[..., None] & (ln > NORMAL_EPS)
+    fallback = torch.nn.functional.normalize(toward, dim=-1)
+    n = torch.where(ok, n * torch.rsqrt(ln.clamp_min(NORMAL_EPS)), fallback)
+    return torch.where(hit[..., None], n, 0.0)
+
+
+# ------------------------------------------------------------------------------ the sampler
+def _pixel_from_view(camera: Camera, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(A, t)``, ``(B, 3, 3)`` and ``(B, 3)``: ``h = A x + t`` maps view points to ``(u h_z, v h_z, h_z)``.
+
+    ``(u, v)`` are *padded pixel-index* coordinates: jitter removed and shifted by one pixel, so
+    that pixel ``(i, j)`` covers ``[j + 1, j + 2) x [i + 1, i + 2)`` of an image with a one-pixel
+    border; ``h_z`` is the view depth. Perspective: ``A`` is the intrinsic matrix shifted by
+    ``1 - jitter``, ``t = 0``; orthographic: ``h = (K_2x2 x + c + 1 - jitter, z)``. The same
+    mapping as :meth:`Camera.view_to_pixel` minus the jitter plus one, kept linear so that it
+    folds into the per-pixel sample basis (tests check the two agree).
+    """
+    k = camera.intrinsics.clone()
+    k[:, :2, 2] += 1.0 - camera.jitter
+    b = k.shape[0]
+    t = torch.zeros(b, 3, dtype=k.dtype, device=k.device)
+    if camera.orthographic:
+        t[:, :2] = k[:, :2, 2]
+        k[:, :2, 2] = 0.0
+        k[:, 2, 2] = 1.0
+    return k.to(dtype), t.to(dtype)
+
+
+@dataclass(frozen=True)
+class SSAOFrame:
+    """One frame's depth buffer prepared for sampling (built by :func:`prepare_frame`).
+
+    "Homogeneous pixel space" is ``h = A x + t`` of :func:`_pixel_from_view`. Per-hit-pixel
+    tensors have ``N`` = the most hit pixels of any batch element; entries past a frame's own
+    count are padding (``valid`` False). Channel-first layouts keep each channel contiguous.
+
+    Fields:
+        camera: the ``B`` cameras, on the depth's device.
+        height, width: image size.
+        a, t: ``(B, 3, 3)``, ``(B, 3)`` the view -> homogeneous pixel map.
+        planes: ``(4, B * (H + 2) * (W + 2))`` per pixel ``(m, d)`` of its tangent plane
+            ``m . h = d`` in homogeneous pixel space (``m = A^-T n``, ``d = n . P + m . t``), on
+            the image padded by a one-pixel border; 0 at background and in the border (where
+            every sample outside the image lands).
+        index: ``(B, N)`` int64, flat ``i * W + j`` of each hit pixel (0 in padding).
+        valid: ``(B, N)`` bool, False in padding.
+        points: ``(3, B, N)`` view-space points ``P`` of the hit pixels, world units.
+        basis: ``(3, 3, B, N)`` the view-space rotated tangent frame: ``basis[r]`` is ``t1, t2, n``.
+        hpoints: ``(3, B, N)`` ``h(P)``; hbasis: ``(3, 3, B, N)`` ``A basis[r]``.
+        offset: ``(B, N)`` int32 start of each pixel's frame in ``planes`` (``b (H+2) (W+2)``).
+        hit: ``(B, H, W)`` bool.
+    """
+
+    camera: Camera
+    height: int
+    width: int
+    a: torch.Tensor
+    t: torch.Tensor
+    planes: torch.Tensor
+    index: torch.Tensor
+    valid: torch.Tensor
+    points: torch.Tensor
+    basis: torch.Tensor
+    hpoints: torch.Tensor
+    hbasis: torch.Tensor
+    offset: torch.Tensor
+    hit: torch.Tensor
+
+
+def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
+                  tile: int = 4) -> SSAOFrame:
+    """Tangent planes, hit-pixel list and rotated sample frames of one depth buffer.
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, view-space z, world units, ``+inf`` at background.
+        camera: its ``B`` (or 1) cameras.
+        normal: ``(B, 3, H, W)`` world-space unit normals, or ``None`` (estimated from depth).
+        tile: rotation tile side (:func:`rotation_angles`).
+    Returns:
+        an :class:`SSAOFrame` (compute dtype: at least float32).
+    """
+    d = _check_depth(depth)
+    camera = _check_camera(camera, d).to(depth.device)
+    b, h, w = d["B"], d["H"], d["W"]
+    dev = depth.device
+    pts, hit = view_positions(depth, camera)
+    nrm = view_normals(depth, camera, normal)
+    cdt = pts.dtype
+    a, t = _pixel_from_view(camera, cdt)
+    m = torch.linalg.solve(a.transpose(1, 2), nrm.reshape(b, -1, 3).transpose(1, 2))  # (B, 3, HW)
+    dd = (nrm * pts).sum(-1).reshape(b, 1, -1) + (m * t[:, :, None]).sum(1, keepdim=True)
+    planes = (torch.cat((m, dd), 1) * hit.reshape(b, 1, -1)).reshape(b, 4, h, w)
+    planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).permute(1, 0, 2, 3).reshape(4, -1).contiguous()
+    hit_flat = hit.reshape(b, h * w)
+    counts = hit_flat.sum(1)
+    n_max = int(counts.max()) if b else 0
+    if b == 1:
+        index = torch.nonzero(hit_flat[0])[:, 0][None]
+    else:
+        index = torch.argsort((~hit_flat).to(torch.uint8), dim=1, stable=True)[:, :n_max]
+    valid = torch.arange(n_max, device=dev)[None] < counts[:, None]
+    index = torch.where(valid, index, 0)
+    bidx = torch.arange(b, device=dev)[:, None]
+    p = pts.reshape(b, h * w, 3)[bidx, index]
+    nn_ = nrm.reshape(b, h * w, 3)[bidx, index]
+    # branchless orthonormal basis about n (Duff et al. 2017), rotated by the pixel's tile angle
+    sign = torch.where(nn_[..., 2] >= 0, 1.0, -1.0).to(cdt)
+    aa = -1.0 / (sign + nn_[..., 2])
+    bb = nn_[..., 0] * nn_[..., 1] * aa
+    t1 = torch.stack((1.0 + sign * nn_[..., 0] ** 2 * aa, sign * bb, -sign * nn_[..., 0]), -1)
+    t2 = torch.stack((bb, sign + nn_[..., 1] ** 2 * aa, -nn_[..., 1]), -1)
+    ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
+    ca, sa = torch.cos(ang)[..., None], torch.sin(ang)[..., None]
+    basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nn_), dim=-2)  # (B, N, 3, 3)
+    hp = p @ a.transpose(1, 2) + t[:, None, :]
+    hb = basis @ a.transpose(1, 2)[:, None]
+    offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
+    return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.permute(2, 0, 1).contiguous(),
+                     basis.permute(2, 3, 0, 1).contiguous(), hp.permute(2, 0, 1).contiguous(),
+                     hb.permute(2, 3, 0, 1).contiguous(), offset, hit)
+
+
+def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth of the depth-buffer surface along the eye rays of points given in homogeneous pixels.
+
+    The surface at a point's projection is the tangent plane of the pixel it falls in,
+    intersected with the point's eye ray: exact for planar surfaces.
+
+    Args:
+        frame: the prepared depth buffer (:func:`prepare_frame`).
+        h: ``(3, B, M)`` the points' homogeneous pixel coordinates in ``frame`` (``h = A x + t``).
+    Returns:
+        ``z_surface`` ``(B, M)`` world units, finite, meaningful only where ``found`` ``(B, M)``
+        bool is True: False where the point projects outside the image or onto background, lies
+        at or behind the eye, or the plane is edge-on or back-facing along the ray.
+    """
+    hh, ww = frame.height, frame.width
+    ortho = frame.camera.orthographic
+    hz = h[2]
+    if ortho:
+        u, v = h[0], h[1]
+    else:
+        inv = 1.0 / hz.clamp(min=torch.finfo(hz.dtype).tiny)  # finite: no NaN reaches the index
+        u, v = h[0] * inv, h[1] * inv
+    # clamped into the padded image: a point outside lands in the empty border
+    flat = v.clamp(0.0, hh + 1.5).to(torch.int32) * (ww + 2) + u.clamp(0.0, ww + 1.5).to(torch.int32)
+    if frame.offset.shape[0] > 1:
+        flat += frame.offset[:, :1]
+    flat = flat.reshape(-1)
+    m0, m1, m2, dq = (frame.planes[c].index_select(0, flat).view_as(hz) for c in range(4))
+    mh = m0 * h[0] + m1 * h[1] + m2 * hz
+    if ortho:  # the eye ray is (u, v) fixed, h_z free: m . h = d  =>  z = h_z + (d - m . h) / m_z
+        found = m2 < -GRAZING_COS
+        zsurf = hz + (dq - mh) / torch.clamp(m2, max=-GRAZING_COS)
+    else:  # the eye ray is lambda * h: m . h = d  =>  z = h_z d / (m . h); d < 0 for eye-facing planes
+        found = (hz > 0) & (dq < 0) & (mh < 0)
+        zsurf = hz * dq / torch.clamp(mh, max=-torch.finfo(mh.dtype).tiny)
+    return zsurf, found
+
+
+def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> torch.Tensor:
+    """Number of occluded samples per hit pixel, ``(B, N)`` float (0 in padding).
+
+    A sample ``s = P + R * (k_x t1 + k_y t2 + k_z n)`` is occluded when it lies more than
+    ``bias * R`` behind the depth-buffer surface on its eye ray and that surface point is less
+    than ``range_check * R`` above ``P``'s tangent plane (the range check).
+
+    Args:
+        frame: the prepared depth buffer.
+        kernel: ``(K, 3)`` unit offsets in the tangent frame (:func:`sample_kernel`).
+        settings: radius, bias, range check.
+    """
+    r = float(settings.radius)
+    bias, reach = settings.bias * r, settings.range_check * r
+    hp, hb = frame.hpoints, frame.hbasis
+    nrm = frame.basis[2]
+    c = (nrm * frame.points).sum(0)  # P's tangent plane n . x = c, (B, N)
+    count = torch.zeros_like(c)
+    ortho = frame.camera.orthographic
+    for kx, ky, kz in (kernel.to(torch.float64) * r).tolist():
+        h = torch.add(hp, hb[0], alpha=kx).add_(hb[1], alpha=ky).add_(hb[2], alpha=kz)
+        zsurf, found = surface_depth(frame, h)
+        zs = h[2]
+        # height of the occluder Q (the surface point on s's eye ray) above P's tangent plane
+        if ortho:
+            hq = (zsurf - zs) * nrm[2] + kz
+        else:
+            hq = zsurf / zs * (c + kz) - c
+        count += found & (zs - zsurf > bias + DEPTH_EPS * zs) & (hq < reach)
+    return count * frame.valid
+
+
+def _to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:
+    """Scatter ``(B, N)`` per-hit-pixel values into a ``(B, 1, H, W)`` image, 0 at background."""
+    b, h, w = frame.hit.shape
+    out = values.new_zeros(b, h * w)
+    out.scatter_(1, frame.index, torch.where(frame.valid, values, 0.0))
+    return out.reshape(b, 1, h, w).to(dtype)
+
+
+def _ao_from_count(count: torch.Tensor, samples: int, variant: str) -> torch.Tensor:
+    f = count / samples
+    return (2.0 * f - 1.0).clamp_(0.0, 1.0) if variant == "sphere" else f
+
+
+def ssao(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
+         settings: SSAOSettings | None = None, frame: int = 0, **overrides) -> torch.Tensor:
+    """Screen-space ambient occlusion of a depth buffer (see the module docstring).
+
+    Args:
+        depth: ``(B, 1, H, W)`` float, view-space z, world units; ``+inf`` at background. NaN,
+            ``-inf`` and values ``<= 0`` raise :class:`NonFiniteError`.
+        camera: the ``B`` (or 1) cameras that rendered ``depth`` (perspective or orthographic).
+        normal: ``(B, 3, H, W)`` world-space unit normals facing the camera (``GBuffer.normal``
+            or ``geometric_normal``), or ``None`` to estimate them from the depth buffer.
+        settings: :class:`SSAOSettings`; ``overrides`` replace single fields.
+        frame: frame number: selects the frame's Halton points (``0`` for a single image).
+    Returns:
+        ``(B, 1, H, W)`` AO in ``[0, 1]``, 1 = occluded, dtype of ``depth``; ``0`` at background.
+        Not differentiable (piecewise constant in the depth).
+
+    >>> cam = Camera.from_fov(60.0, 8, 6)
+    >>> ssao(torch.full((2, 1, 6, 8), 5.0), cam, samples=8).shape
+    torch.Size([2, 1, 6, 8])
+    """
+    s = _settings(settings, overrides)
+    _check_int(frame, "frame", 0)
+    d = _check_depth(depth)
+    _check_camera(camera, d)
+    if d["B"] == 0:
+        return depth.new_zeros(depth.shape)
+    with torch.no_grad():
+        fr = prepare_frame(depth, camera, normal, s.tile)
+        kernel = sample_kernel(s.samples, s.variant, s.radial, frame, torch.float64)
+        count = occluded(fr, kernel, s)
+        return _to_image(fr, _ao_from_count(count, s.samples, s.variant), depth.dtype)
+
+
+def _settings(settings, overrides) -> SSAOSettings:
+    if settings is None:
+        return settings_from(SSAOSettings, overrides)
+    if not isinstance(settings, SSAOSettings):
+        raise SettingsError(f"settings: expected SSAOSettings, got {type(settings).__name__}")
+    if overrides:
+        return settings_from(SSAOSettings, {f.name: getattr(settings, f.name) for f in fields(settings)},
+                             **overrides)
+    return settings
+
+
+class SSAO(nn.Module):
+    """:func:`ssao` as a module holding an :class:`SSAOSettings` (no parameters)."""
+
+    def __init__(self, settings: SSAOSettings | None = None, **overrides):
+        super().__init__()
+        self.settings = _settings(settings, overrides)
+
+    def forward(self, depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
+                frame: int = 0) -> torch.Tensor:
+        return ssao(depth, camera, normal, self.settings, frame)
+
+    def extra_repr(self) -> str:
+        return repr(self.settings)
