@@ -1,0 +1,351 @@
+"""data_gen.dataset: generation (local, killed + resumed, Dask) and the files it writes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors import safe_open
+
+from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettings,
+                              StreamingSafetensorsWriter, compose_shading, derive_seed,
+                              generate_dataset, lowres_jitter, plan, sequence_layout)
+from data_gen.raycast import Renderer, render_sequence
+from data_gen.scenes import get_scene
+from tctorch.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch.checks import settings_from
+from tctorch.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
+from tctorch.errors import SettingsError
+from tctorch.gbuffer import GBuffer
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# tiny but complete: 2 scenes x 2 sequences, a cut, decimated copies; few reference samples
+SMALL = dict(scenes=("orbit", "cornell"), sequences=2, frames=5, width=32, height=24, cut_at=(3,),
+             lowres=2, reference_samples=4)
+# the kill test needs a run that lasts a few seconds, one file at a time
+KILL = dict(scenes=("orbit",), sequences=4, frames=4, width=32, height=24, reference_samples=16)
+
+
+def _checksums(root) -> dict[str, str]:
+    with open(os.path.join(root, MANIFEST_NAME)) as f:
+        return {e["file"]: e["sha256"] for e in json.load(f)["sequences"]}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("small"))
+    summary = generate_dataset(root, DatasetSettings(**SMALL), workers=1, threads=2, progress=False)
+    return root, summary
+
+
+# ------------------------------------------------------------------------------------- writer
+def test_streaming_writer_round_trip(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    layout = {"a": (torch.float32, (3, 2, 4, 5)), "m": (torch.float64, (3, 4, 4)),
+              "h": (torch.bool, (3, 1, 4, 5)), "x": (torch.float16, (3, 2, 4, 5)),
+              "i": (torch.int32, (3, 1, 4, 5)), "c": (torch.bool, (3,))}
+    data = {k: (torch.rand(s, generator=g) > 0.5 if d == torch.bool else
+                (torch.randint(-5, 5, s, generator=g) if d == torch.int32 else torch.randn(s, generator=g)).to(d))
+            for k, (d, s) in layout.items()}
+    path = str(tmp_path / "x.safetensors")
+    w = StreamingSafetensorsWriter(path, layout, {"k": "v"})
+    for t in (2, 0, 1):  # any frame order
+        for k in ("a", "m", "h", "x", "i"):
+            w.write(k, t, data[k][t])
+    w.write_all("c", data["c"])
+    assert not os.path.exists(path)  # only the temporary exists before commit
+    digest, size = w.commit()
+    assert os.path.getsize(path) == size and not os.path.exists(w.tmp)
+    with safe_open(path, framework="pt") as f:
+        assert f.metadata() == {"k": "v"}
+        for k in layout:
+            assert torch.equal(f.get_tensor(k), data[k]), k
+    # incomplete file: commit refuses and removes the temporary
+    w = StreamingSafetensorsWriter(str(tmp_path / "y.safetensors"), layout)
+    w.write("a", 0, data["a"][0])
+    with pytest.raises(RuntimeError, match="never written"):
+        w.commit()
+    assert not os.path.exists(w.tmp) and not os.path.exists(tmp_path / "y.safetensors")
+    w = StreamingSafetensorsWriter(str(tmp_path / "z.safetensors"), layout)
+    with pytest.raises(ValueError, match="frame shape"):
+        w.write("a", 0, data["a"])
+    with pytest.raises(TypeError, match="expected torch.float32"):
+        w.write("a", 0, data["a"][0].double())
+    w.abort()
+
+
+# ------------------------------------------------------------------------------------ content
+def test_files_match_layout_and_metadata(small):
+    root, summary = small
+    settings = DatasetSettings(**SMALL)
+    layout = sequence_layout(settings)
+    assert summary["generated"] == 4 and summary["files"] == 4
+    manifest = verify_dataset(root, checksum=True)
+    for entry in manifest["sequences"]:
+        with safe_open(os.path.join(root, entry["file"]), framework="pt") as f:
+            assert set(f.keys()) == set(layout)
+            for k, spec in layout.items():
+                t = f.get_tensor(k)
+                assert t.dtype == spec["dtype"] and tuple(t.shape) == spec["shape"], k
+                assert t.shape[0] == settings.frames
+                if t.is_floating_point():
+                    assert not torch.isnan(t).any(), k
+            meta = f.metadata()
+        assert meta["format"] == FORMAT and meta["scene"] == entry["scene"]
+        assert int(meta["seed"]) == entry["seed"] == derive_seed("tcgen-sequence", entry["scene"], entry["index"], 0)
+        assert settings_from(DatasetSettings, json.loads(meta["settings"])) == settings
+        for k in ("conventions", "code_version", "shading_model", "lights", "layers"):
+            assert meta[k]
+        assert "BACKWARD" in meta["conventions"]
+        assert set(json.loads(meta["layers"])) == set(layout)
+        assert entry["cuts"] == [3]
+
+
+def test_layers_are_what_they_claim(small):
+    """G-buffer = a fresh render; noisy/reference = the shading model; stable = ReprojectionCache."""
+    root, _ = small
+    settings = DatasetSettings(**SMALL)
+    spec = plan(settings, root)[2]  # cornell, sequence 0
+    with safe_open(os.path.join(root, spec.file), framework="pt") as f:
+        x = {k: f.get_tensor(k) for k in f.keys()}
+        ambient = float(f.metadata()["ambient"])
+    scene_frames = spec.scene_frames()
+    assert scene_frames[3] - scene_frames[2] == 1 + settings.cut_jump
+    assert x["scene_frame"].tolist() == scene_frames
+    assert x["cut"].tolist() == [True, False, False, True, False]
+    scene = get_scene(spec.scene)
+    renderer = Renderer(scene, threads=1)
+    ((k, cam, gb),) = list(render_sequence(scene, 1, settings.width, settings.height, jitter=True,
+                                           start=scene_frames[3], renderer=renderer))
+    for key in ("depth", "normal", "position", "albedo", "object_id", "object_coordinates", "hit",
+                "motion", "motion_forward", "prev_depth"):
+        assert torch.equal(x[key][3], getattr(gb, key)[0]), key
+    assert torch.equal(x["view_from_world"][3], cam.view_from_world[0])
+    assert torch.equal(x["clip_from_world_jittered"][3], cam.clip_from_world(True)[0])
+    assert torch.allclose(x["world_from_view"][3] @ x["view_from_world"][3], torch.eye(4, dtype=torch.float64))
+    prev = scene.camera(k - 1, settings.width, settings.height)
+    assert torch.equal(x["prev_view_from_world"][3], prev.view_from_world[0])
+    assert x["time"][3].item() == scene.time(k)
+    # shading model, exactly
+    for which in ("noisy", "reference"):
+        want = compose_shading(x["albedo"], x[f"direct_{which}"], x[f"ao_{which}"], ambient, x["hit"])
+        assert torch.equal(x[which], want), which
+    hit = x["hit"]
+    assert (x["noisy"][~hit.expand_as(x["noisy"])] == 0).all()
+    assert ((x["ao_noisy"] == 0) | (x["ao_noisy"] == 1)).all()  # one ray: 0 or 1
+    # stable: the cache run over the stored noisy frames and G-buffers, reset at the cut
+    cache = ReprojectionCache(3, settings.height, settings.width,
+                              accumulate=AccumulateSettings(alpha=settings.alpha))
+    for t in range(settings.frames):
+        if x["cut"][t]:
+            cache.reset()
+        g = GBuffer(**{key: x[key][t:t + 1] for key in ("hit", "depth", "normal", "object_id", "motion",
+                                                         "prev_depth", "position")})
+        from tctorch import Camera
+        c = Camera(x["intrinsics"][t:t + 1], x["view_from_world"][t:t + 1], settings.width,
+                   settings.height, x["jitter"][t:t + 1])
+        stable = cache.update(x["noisy"][t:t + 1], g, c)
+        assert torch.equal(stable[0], x["stable"][t]), t
+        assert torch.equal(cache.length[0], x["history_length"][t]), t
+    assert (x["history_length"][3] == 1).all()  # reset at the cut: every pixel starts over
+    assert x["history_length"][2].max() == 3
+    # decimated copies
+    f = settings.lowres
+    for key in LOWRES_KEYS:
+        want = x[key][:, :, f // 2::f, f // 2::f]
+        if key in ("motion", "motion_forward"):
+            want = want / f
+        assert torch.equal(x[f"lowres{f}_{key}"], want), key
+    assert torch.equal(x[f"lowres{f}_jitter"], lowres_jitter(x["jitter"], f))
+    assert torch.allclose(x[f"lowres{f}_intrinsics"][:, 0, 0] * f, x["intrinsics"][:, 0, 0])
+
+
+def test_noisy_is_unbiased_and_stable_converges(tmp_path):
+    """Static scene, no jitter: mean over frames of noisy -> reference; stable beats noisy."""
+    s = DatasetSettings(scenes=("static",), sequences=1, frames=24, width=16, height=12,
+                        jitter=False, reference_samples=64)
+    generate_dataset(str(tmp_path), s, workers=1, threads=2, progress=False)
+    ds = SequenceDataset(tmp_path, window=24, layers=["noisy", "reference", "stable", "hit"])
+    x = ds[0]
+    hit = x["hit"][0].expand(3, -1, -1)
+    ref = x["reference"][-1][hit]
+    assert not torch.equal(x["noisy"][0], x["noisy"][1])  # fresh seeds every frame
+    mean = x["noisy"].mean(0)[hit]
+    sd = x["noisy"].std(0)[hit]
+    # per pixel error of a 24-sample mean ~ sd / sqrt(24); the image-average error is far smaller
+    z = (mean - ref).mean() / (sd.mean() / math.sqrt(24 * hit.sum().item() / 3))
+    assert abs(float(z)) < 5.0
+    rmse_noisy = ((x["noisy"][-1][hit] - ref) ** 2).mean().sqrt()
+    rmse_stable = ((x["stable"][-1][hit] - ref) ** 2).mean().sqrt()
+    assert rmse_stable < 0.5 * rmse_noisy
+
+
+# ----------------------------------------------------------------------------- determinism
+def test_idempotent_and_deterministic(small, tmp_path):
+    root, _ = small
+    stat = {f: os.stat(os.path.join(root, f)).st_mtime_ns for f in _checksums(root)}
+    again = generate_dataset(root, DatasetSettings(**SMALL), workers=1, progress=False)
+    assert again["generated"] == 0 and again["skipped"] == 4
+    assert {f: os.stat(os.path.join(root, f)).st_mtime_ns for f in stat} == stat
+    # a pool of 2 with 1 thread each writes the same bytes as 1 process with 2 threads
+    other = str(tmp_path / "pool")
+    generate_dataset(other, DatasetSettings(**SMALL), workers=2, threads=1, progress=False)
+    assert _checksums(other) == _checksums(root)
+    with open(os.path.join(other, MANIFEST_NAME), "rb") as a, open(os.path.join(root, MANIFEST_NAME), "rb") as b:
+        assert a.read() == b.read()
+    # another seed gives other files
+    diff = str(tmp_path / "seed1")
+    generate_dataset(diff, DatasetSettings(**{**SMALL, "scenes": ("cornell",), "sequences": 1, "seed": 1}),
+                     workers=1, progress=False)
+    assert set(_checksums(diff).values()).isdisjoint(_checksums(root).values())
+
+
+def test_corrupt_file_is_reported_then_regenerated(small, tmp_path):
+    root, _ = small
+    work = str(tmp_path / "copy")
+    os.makedirs(work)
+    for name in os.listdir(root):
+        if not name.startswith("."):
+            with open(os.path.join(root, name), "rb") as a, open(os.path.join(work, name), "wb") as b:
+                b.write(a.read())
+    victim = os.path.join(work, "orbit_0001.safetensors")
+    raw = bytearray(open(victim, "rb").read())
+    raw[-7] ^= 0x55
+    open(victim, "wb").write(bytes(raw))
+    with pytest.raises(DatasetError, match="orbit_0001.safetensors: corrupt: sha256"):
+        SequenceDataset(work, window=2, verify=True)
+    open(victim, "wb").write(bytes(raw[: len(raw) // 2]))
+    with pytest.raises(DatasetError, match="orbit_0001.safetensors: truncated"):
+        SequenceDataset(work, window=2)
+    s = generate_dataset(work, DatasetSettings(**SMALL), workers=1, progress=False)
+    assert s["generated"] == 1 and s["skipped"] == 3
+    assert _checksums(work) == _checksums(root)
+    verify_dataset(work)
+
+
+def test_killed_run_resumes_to_identical_files(tmp_path):
+    settings = DatasetSettings(**KILL)
+    ref_dir, kill_dir = str(tmp_path / "ref"), str(tmp_path / "killed")
+    generate_dataset(ref_dir, settings, workers=1, progress=False)
+    cmd = [sys.executable, "-m", "data_gen.dataset", "--scenes", "orbit", "--sequences", "4",
+           "--frames", "4", "--size", "32x24", "--reference-samples", "16", "--workers", "1",
+           "--out", kill_dir, "--quiet"]
+    log = open(tmp_path / "stderr.txt", "w+")
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            done = [n for n in (os.listdir(kill_dir) if os.path.isdir(kill_dir) else [])
+                    if n.endswith(".safetensors")]
+            if done or proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        if proc.poll() is not None:
+            log.seek(0)
+            err = "\n".join(x for x in log.read().splitlines() if not x.startswith("Extension modules"))
+            pytest.fail(f"the generator exited ({proc.returncode}) before it could be killed: {err[:3000]}")
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    before = set(os.listdir(kill_dir))
+    finished = [n for n in before if n.endswith(".safetensors")]
+    assert 1 <= len(finished) < 4
+    summary = generate_dataset(kill_dir, settings, workers=1, progress=False)
+    assert summary["generated"] + summary["skipped"] == 4 and summary["generated"] >= 1
+    assert _checksums(kill_dir) == _checksums(ref_dir)
+    verify_dataset(kill_dir)
+    assert not [n for n in os.listdir(kill_dir) if ".tmp-" in n]
+
+
+# ------------------------------------------------------------------------------------- reading
+def test_dataloader_two_workers_every_window_once(small):
+    root, _ = small
+    ds = SequenceDataset(root, window=2, layers=["noisy", "stable", "cut", "jitter", "lowres2_noisy"])
+    # per sequence: segments [0, 3) and [3, 5) -> 2 + 1 windows of 2
+    assert len(ds) == 4 * 3
+    seen = []
+    loader = torch.utils.data.DataLoader(ds, batch_size=3, shuffle=True, num_workers=2,
+                                         generator=torch.Generator().manual_seed(1))
+    for batch in loader:
+        assert batch["noisy"].shape[1:] == (2, 3, 24, 32)
+        assert batch["lowres2_noisy"].shape[1:] == (2, 3, 12, 16)
+        assert batch["jitter"].shape[1:] == (2, 2)
+        assert not batch["cut"][:, 1:].any()
+        seen += list(zip(batch["sequence"].tolist(), batch["start"].tolist()))
+    assert sorted(seen) == sorted((w.sequence, w.start) for w in ds.windows)
+    assert len(set(seen)) == len(seen)
+
+
+def test_compress_halves_shading_layers(small, tmp_path):
+    root, plain = small
+    comp = str(tmp_path / "f16")
+    s = generate_dataset(comp, DatasetSettings(**{**SMALL, "compress": True}), workers=1, progress=False)
+    assert s["bytes_per_frame"] < 0.8 * plain["bytes_per_frame"]
+    a = SequenceDataset(root, window=5, layers=list(FLOAT16_LAYERS) + ["depth"], stride=5)
+    b = SequenceDataset(comp, window=5, layers=list(FLOAT16_LAYERS) + ["depth"], stride=5)
+    raw = SequenceDataset(comp, window=2, layers=["noisy", "depth"], dtype=None)
+    assert raw[0]["noisy"].dtype == torch.float16 and raw[0]["depth"].dtype == torch.float32
+    for i in range(len(a)):
+        x, y = a[i], b[i]
+        assert torch.equal(x["depth"], y["depth"])
+        for k in FLOAT16_LAYERS:
+            assert y[k].dtype == torch.float32
+            torch.testing.assert_close(y[k], x[k].half().float(), rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------------------------- dask
+def suicidal_sequence(spec):
+    """Runs on a Dask worker: the first attempt at sequence 0 SIGKILLs its own worker process."""
+    from data_gen.dataset import generate_sequence
+    marker = os.path.join(spec.out, "killed-once.marker")
+    if spec.index == 0 and not os.path.exists(marker):
+        with open(marker, "w") as f:
+            f.write(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return generate_sequence(spec)
+
+
+def test_dask_local_cluster_same_files_and_survives_worker_loss(small, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    root, _ = small
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, silence_logs=50) as cluster, \
+            distributed.Client(cluster) as client:
+        out = str(tmp_path / "dask")
+        s = generate_dataset(out, DatasetSettings(**SMALL), scheduler=client, threads=1, progress=False)
+        assert s["generated"] == 4
+        assert _checksums(out) == _checksums(root)
+        out2 = str(tmp_path / "dask-kill")
+        s2 = generate_dataset(out2, DatasetSettings(**SMALL), scheduler=client, threads=1, retries=1,
+                              progress=False, task=suicidal_sequence)
+        assert os.path.exists(os.path.join(out2, "killed-once.marker"))
+        assert s2["generated"] == 4
+        assert _checksums(out2) == _checksums(root)
+        verify_dataset(out2)
+
+
+# ------------------------------------------------------------------------------------ settings
+def test_bad_settings():
+    for kw in (dict(cut_at=(0,)), dict(cut_at=(5,), frames=5), dict(lowres=1), dict(lowres=3, width=32),
+               dict(reference_samples=10), dict(scenes=()), dict(scenes=("orbit", "orbit")),
+               dict(frames=0), dict(alpha=0.0), dict(ao_distance=0.0), dict(compress=1), dict(seed=-1)):
+        with pytest.raises(SettingsError):
+            DatasetSettings(**kw)
+    with pytest.raises(SettingsError, match="unknown field"):
+        settings_from(DatasetSettings, {"frame": 3})
+    with pytest.raises(SettingsError):
+        generate_dataset("/tmp/never", DatasetSettings(), workers=0)
+
+
+def test_cli_bad_scene_exits_2(tmp_path, capsys):
+    from data_gen.dataset import main
+    assert main(["--scenes", "nope", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown scene" in capsys.readouterr().err
