@@ -5,8 +5,7 @@ AO convention (the same as ``data_gen.reference.ambient_occlusion``): a value in
 
 SSAO (Mittring 2007, "Finding next gen: CryEngine 2") treats the depth buffer as the scene: a
 point sample near the surface point ``P`` counts as occluded when it lies farther from the eye
-than the depth-buffer surface at its projection, and a range check drops occluders that sit far
-in front of the sample. Two kernels:
+than the depth-buffer surface at its projection. Two kernels:
 
 * ``"hemisphere"`` (normal-oriented): directions cosine-weighted about the normal, so the
   fraction of occluded samples estimates the cosine-weighted AO that the ray-traced reference
@@ -23,6 +22,19 @@ in front of the sample. Two kernels:
   over the upper hemisphere with the same falloff ``1 - F(d)`` (``"volume"`` is Crytek's
   original uniform-in-the-ball kernel); it therefore differs from the reference by the weighting
   and wastes half its samples below the surface.
+
+A depth buffer is not a height field: a sample beyond a ridge or a small object that its ray
+passed through is in front of every surface, and counts as open. ``steps`` therefore tests
+``steps`` points evenly spaced on the segment from ``P`` to each sample (a short ray march, 4
+by default) and counts the sample occluded if any of them is behind the surface; ``steps = 1``
+is Crytek's single point. Cost is ``samples * steps`` depth lookups per pixel.
+
+Range check: an occluder that blocks a ray of length ``<= R`` from ``P`` lies at most ``R`` above
+``P``'s tangent plane, so a depth-buffer surface point (on the sample's eye ray) higher than
+``range_check * R`` above it is a foreground object in front of the sample, not an occluder, and
+is ignored (``range_check = 1``). On the ray-traced ``sculpture`` (160x90, radius 0.5) this
+bound, 4 steps and geometric normals gave the smallest error against the reference (RMSE 0.031
+at 128 directions, 0.013 of it the reference's own noise; 0.14 with one step).
 
 The depth-buffer surface at a sample's projection is the *tangent plane* of the nearest pixel
 (its view-space point and normal), intersected with the sample's eye ray: exact for planar
@@ -72,12 +84,13 @@ def _check_int(value, name, lo):
 class SSAOSettings:
     """Screen-space AO settings (Crytek: 8 to 32 samples, radius in world units)."""
 
-    samples: int = 16  # point samples per pixel (depth-buffer lookups); even for "sphere"
+    samples: int = 16  # samples (directions) per pixel, each marched in `steps` lookups; even for "sphere"
     radius: float = 1.0  # sampling radius R, world units (the reference's max_distance)
     variant: str = "hemisphere"  # "hemisphere" (cosine about the normal) or "sphere" (Crytek)
     radial: str = "shell"  # sample distances: "shell" (all at R), "uniform" on [0, R], "volume"
+    steps: int = 4  # depth lookups per sample, evenly spaced from P to it; occluded if any is behind
     bias: float = DEFAULT_BIAS  # a sample must be this fraction of R behind the surface
-    range_check: float = 2.0  # occluders more than range_check * R above P's tangent plane are ignored
+    range_check: float = 1.0  # occluders more than range_check * R above P's tangent plane are ignored
     tile: int = 4  # side of the interleaved rotation tile (tile^2 rotations); 1: no rotation
 
     def __post_init__(self):
@@ -90,6 +103,7 @@ class SSAOSettings:
         if self.variant == "sphere" and self.samples % 2:
             raise SettingsError(f"samples: the sphere kernel uses antipodal pairs, expected an even "
                                 f"number, got {self.samples}")
+        _check_int(self.steps, "steps", 1)
         check_range(self.bias, "bias", 0.0, 1.0)
         check_range(self.range_check, "range_check", 0.0, lo_open=True)
         _check_int(self.tile, "tile", 1)
@@ -436,16 +450,22 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
     c = (nrm * frame.points).sum(0)  # P's tangent plane n . x = c, (B, N)
     count = torch.zeros_like(c)
     ortho = frame.camera.orthographic
-    for kx, ky, kz in (kernel.to(torch.float64) * r).tolist():
-        h = torch.add(hp, hb[0], alpha=kx).add_(hb[1], alpha=ky).add_(hb[2], alpha=kz)
-        zsurf, found = surface_depth(frame, h)
-        zs = h[2]
-        # height of the occluder Q (the surface point on s's eye ray) above P's tangent plane
-        if ortho:
-            hq = (zsurf - zs) * nrm[2] + kz
-        else:
-            hq = zsurf / zs * (c + kz) - c
-        count += found & (zs - zsurf > bias + DEPTH_EPS * zs) & (hq < reach)
+    steps = settings.steps
+    for k in (kernel.to(torch.float64) * r).tolist():
+        occ = None
+        for m in range(1, steps + 1):
+            kx, ky, kz = (x * m / steps for x in k)
+            h = torch.add(hp, hb[0], alpha=kx).add_(hb[1], alpha=ky).add_(hb[2], alpha=kz)
+            zsurf, found = surface_depth(frame, h)
+            zs = h[2]
+            # height of the occluder Q (the surface point on s's eye ray) above P's tangent plane
+            if ortho:
+                hq = (zsurf - zs) * nrm[2] + kz
+            else:
+                hq = zsurf / zs * (c + kz) - c
+            step = found & (zs - zsurf > bias + DEPTH_EPS * zs) & (hq < reach)
+            occ = step if occ is None else occ.logical_or_(step)
+        count += occ
     return count * frame.valid
 
 

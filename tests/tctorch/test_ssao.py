@@ -78,7 +78,7 @@ def _corner_pixels(gb, radius, column=None):
 
 # ------------------------------------------------------------------------------- slow reference
 def slow_ssao(depth, normal, cam: Camera, pixels, settings: SSAOSettings, frame=0):
-    """Plain loops over pixels and samples: the Crytek test with the nearest pixel's tangent plane."""
+    """Plain loops over pixels, samples and steps: the Crytek test with the nearest pixel's tangent plane."""
     s = settings
     b, _, h, w = depth.shape
     kern = sample_kernel(s.samples, s.variant, s.radial, frame, torch.float64)
@@ -108,34 +108,36 @@ def slow_ssao(depth, normal, cam: Camera, pixels, settings: SSAOSettings, frame=
         t2 = torch.stack((b_, sign + n[1] ** 2 * a_, -n[1]))
         ca, sa = math.cos(float(ang[i, j])), math.sin(float(ang[i, j]))
         e1, e2 = ca * t1 + sa * t2, ca * t2 - sa * t1
-        count = 0
-        for k in kern:
-            smp = p + s.radius * (k[0] * e1 + k[1] * e2 + k[2] * n)
+        def behind(smp):
             uv, zs = cam.view_to_pixel(smp.reshape(1, 1, 3))
             u, v = float(uv[0, 0, 0] - jit[0]), float(uv[0, 0, 1] - jit[1])
             if not (0 <= u < w and 0 <= v < h) or (not cam.orthographic and float(zs) <= 0):
-                continue
+                return False
             qi, qj = int(math.floor(v)), int(math.floor(u))
             if not math.isfinite(float(z[qi, qj])):
-                continue
+                return False
             q = point(qi, qj)
             nq = nrm(qi, qj, q)
             if cam.orthographic:  # ray (s_x, s_y, 0) + t e_z
                 if float(nq[2]) >= 0:
-                    continue
+                    return False
                 zsurf = float(smp[2] + (nq @ q - nq @ smp) / nq[2])
                 occ_pt = torch.stack((smp[0], smp[1], torch.tensor(zsurf, dtype=torch.float64)))
             else:  # ray t * s
                 den = float(nq @ smp)
                 if den >= 0 or float(nq @ q) >= 0:
-                    continue
+                    return False
                 lam = float(nq @ q) / den
                 zsurf = lam * float(smp[2])
                 occ_pt = lam * smp
             height = float(n @ (occ_pt - p))
             gap = float(smp[2]) - zsurf
-            if gap > s.bias * s.radius + DEPTH_EPS * float(smp[2]) and height < s.range_check * s.radius:
-                count += 1
+            return gap > s.bias * s.radius + DEPTH_EPS * float(smp[2]) and height < s.range_check * s.radius
+
+        count = 0
+        for k in kern:
+            off = s.radius * (k[0] * e1 + k[1] * e2 + k[2] * n)
+            count += any(behind(p + off * m / s.steps) for m in range(1, s.steps + 1))
         f = count / s.samples
         out[(i, j)] = max(0.0, 2 * f - 1) if s.variant == "sphere" else f
     return out
@@ -197,6 +199,28 @@ def test_corner_matches_analytic_sphere():
         assert abs(float(ao[i, j]) - corner_ao(c, "sphere")) < CORNER_TOL_256, (i, c)
 
 
+def test_floating_sphere_needs_marching():
+    """A small sphere above the floor: cosine-weighted AO is the form factor (rho / D)^2 cos(theta).
+
+    One point sample per direction at the radius (``steps=1``) misses a thin occluder that the
+    sample passed through (the far point is not behind anything); marching four steps finds it.
+    """
+    rho, hgt, dz = 0.3, 0.45, 0.45
+    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Sphere((0.0, 1.0 - hgt, 10.0 + dz), rho, 1)])
+    cam = camera_at((0.0, -1.5, 6.0), (0.0, 1.0, 10.0), width=96, height=72)
+    gb = sc.render(cam, 0.0)
+    pos = gb.position[0].double()
+    d2 = torch.where(gb.object_id[0, 0] == 0, pos[0] ** 2 + (pos[2] - 10.0) ** 2, math.inf)
+    i, j = divmod(int(d2.argmin()), 96)
+    v = torch.tensor([0.0, 1.0 - hgt, 10.0 + dz], dtype=torch.float64) - pos[:, i, j]
+    exact = float((rho / v.norm()) ** 2 * (-v[1] / v.norm()))
+    assert float((v.norm() ** 2 - rho ** 2).sqrt()) < 1.0  # every hit is within the radius
+    ao4 = float(ssao(gb.depth, cam, gb.normal, samples=512, steps=4, radius=1.0)[0, 0, i, j])
+    ao1 = float(ssao(gb.depth, cam, gb.normal, samples=512, steps=1, radius=1.0)[0, 0, i, j])
+    assert abs(ao4 - exact) < CORNER_TOL_256
+    assert ao1 < 0.5 * exact
+
+
 def test_corner_orthographic():
     sc, cam, gb = corner_view(orthographic=True)
     ao = ssao(gb.depth, cam, gb.normal, samples=256, radius=1.0)[0, 0]
@@ -206,8 +230,9 @@ def test_corner_orthographic():
         assert abs(float(ao[i, j]) - corner_ao(c)) < CORNER_TOL_256, (i, c)
 
 
-@pytest.mark.parametrize("variant,orthographic", [("hemisphere", False), ("sphere", False), ("hemisphere", True)])
-def test_fast_path_equals_slow_loop(variant, orthographic):
+@pytest.mark.parametrize("variant,orthographic,steps", [("hemisphere", False, 3), ("sphere", False, 1),
+                                                        ("hemisphere", True, 2)])
+def test_fast_path_equals_slow_loop(variant, orthographic, steps):
     sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
                         Sphere((0.4, 0.3, 10.8), 0.7, 2)])
     if orthographic:
@@ -215,7 +240,7 @@ def test_fast_path_equals_slow_loop(variant, orthographic):
     else:
         cam = camera_at((0.0, -1.5, 8.0), (0.0, 0.5, 11.5), width=24, height=18, jitter=(0.2, -0.3))
     gb = sc.render(cam, 0.0, dtype=torch.float64)
-    s = SSAOSettings(samples=12, radius=0.8, variant=variant, radial="uniform")
+    s = SSAOSettings(samples=12, radius=0.8, variant=variant, radial="uniform", steps=steps)
     fast = ssao(gb.depth, cam, gb.normal, s, frame=3)[0, 0]
     pix = [(i, j) for i in range(0, 18, 3) for j in range(1, 24, 4) if bool(gb.hit[0, 0, i, j])]
     slow = slow_ssao(gb.depth, gb.normal, cam, pix, s, frame=3)
