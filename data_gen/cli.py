@@ -10,6 +10,8 @@ Subcommands:
   ``DIR/contact_sheet.png`` and ``DIR/report.md`` (:mod:`data_gen.report`: G-buffer layers,
   motion, ray-traced AO and shadows, timings).
 * ``tcgen info FILE``: the keys, shapes and metadata of a sequence file.
+* ``tcgen dataset --scenes orbit,cornell --sequences N --frames T --size WxH --out DIR`` (options
+  in :mod:`data_gen.dataset`): a resumable dataset of noisy / reference / stable frames.
 
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.errors.TctorchError``) also exit
@@ -140,6 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"area-light samples per pixel, a perfect square (default {DEFAULT_AREA_SAMPLES})")
     i = sub.add_parser("info", help="print the keys and metadata of a sequence file")
     i.add_argument("file", help="a .safetensors sequence file")
+    from .dataset import add_dataset_arguments  # tcgen dataset: owned by data_gen/dataset.py
+    add_dataset_arguments(sub.add_parser(
+        "dataset", help="generate a dataset of temporally stable frames (resumable, local or Dask)",
+        description="Generate DIR/manifest.json and one sequence file per (scene, sequence): G-buffers, "
+                    "noisy, reference and temporally stable shading (README, Datasets)."))
     return p
 
 
@@ -217,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
+        if args.command == "dataset":
+            from .dataset import cmd_dataset
+            return cmd_dataset(args)
         return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info}[args.command](args)
     except TctorchError as e:
         print(f"tcgen {args.command}: error: {e}", file=sys.stderr)

@@ -234,7 +234,7 @@ def test_killed_run_resumes_to_identical_files(tmp_path):
     settings = DatasetSettings(**KILL)
     ref_dir, kill_dir = str(tmp_path / "ref"), str(tmp_path / "killed")
     generate_dataset(ref_dir, settings, workers=1, progress=False)
-    cmd = [sys.executable, "-m", "data_gen.dataset", "--scenes", "orbit", "--sequences", "4",
+    cmd = [sys.executable, "-m", "data_gen.cli", "dataset", "--scenes", "orbit", "--sequences", "4",
            "--frames", "4", "--size", "32x24", "--reference-samples", "16", "--workers", "1",
            "--out", kill_dir, "--quiet"]
     log = open(tmp_path / "stderr.txt", "w+")
