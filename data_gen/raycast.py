@@ -51,6 +51,7 @@ RAY_OFFSET_RELATIVE = 1e-5  # ~80 float32 ulps of max(|p|, scale): covers the ro
 PREV_DEPTH_MIN = 1e-9  # view z (world units) at or below which a point is behind a camera: its projection is undefined
 CHUNK_RAYS = 32768  # rays per work item: its per-ray float32 temporaries (128 KB each) stay in cache,
 #                     and ~64 items per 1080p frame balance the threads (sky vs dense mesh)
+CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get split (flat) normals, as auto-smooth does
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
 
@@ -83,22 +84,53 @@ def offset_ray_origin(points: torch.Tensor, normals: torch.Tensor, scale: float 
     return points + (RAY_OFFSET_RELATIVE * mag) * normals.to(points.dtype)
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(V, 3)`` float64 (vectorised; zero-area fans give 0)."""
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    vn = np.zeros_like(vertices)
+def _normals(vertices: np.ndarray, faces: np.ndarray, crease_degrees: float = CREASE_ANGLE):
+    """Unit face normals ``(3, T)`` and per-corner shading normals ``(3, 3, T)`` (corner, xyz, face), float64.
+
+    Planar (component-major) and vectorised. Face normals follow the counter-clockwise winding
+    (trimesh's orientation). Corner normals are area-weighted vertex normals where every face
+    around the vertex is within ``crease_degrees / 2`` of the vertex normal (a smooth surface:
+    any two faces there are within ``crease_degrees`` of each other). Around any other vertex (a
+    box corner, a cylinder rim) each corner averages only the faces within ``crease_degrees`` of
+    its own face, so flat faces stay flat and the smooth side of a sharp edge stays smooth.
+    """
+    vt = np.ascontiguousarray(np.asarray(vertices, np.float64).T)
+    fk = [np.ascontiguousarray(faces[:, k], dtype=np.intp) for k in range(3)]
+    p0 = vt.take(fk[0], axis=1)
+    e1 = vt.take(fk[1], axis=1) - p0
+    e2 = vt.take(fk[2], axis=1) - p0
+    fr = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
+    fl = np.sqrt((fr * fr).sum(0))
+    fn = np.divide(fr, fl, out=np.zeros_like(fr), where=fl > 0)
+    nv = vt.shape[1]
+    vn = np.zeros((3, nv))
     for k in range(3):
         for c in range(3):
-            vn[:, c] += np.bincount(faces[:, k], weights=fn[:, c], minlength=len(vertices))
-    n = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, n, out=np.zeros_like(vn), where=n > 0)
-
-
-def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit face normals ``(T, 3)`` float64, counter-clockwise winding (trimesh's orientation)."""
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    n = np.linalg.norm(fn, axis=1, keepdims=True)
-    return np.divide(fn, n, out=np.zeros_like(fn), where=n > 0)
+            vn[c] += np.bincount(fk[k], weights=fr[c], minlength=nv)
+    vl = np.sqrt((vn * vn).sum(0))
+    vn = np.divide(vn, vl, out=np.zeros_like(vn), where=vl > 0)
+    cn = np.stack([vn.take(fk[k], axis=1) for k in range(3)])  # (corner, xyz, T)
+    dots = (cn * fn[None]).sum(1)  # (corner, T): vertex normal . face normal
+    flat = np.ascontiguousarray(faces, dtype=np.intp).ravel()  # corner id f * 3 + k
+    order = np.argsort(flat, kind="stable")  # corner ids grouped by vertex
+    start = np.searchsorted(flat[order], np.arange(nv + 1))
+    spread = np.minimum.reduceat(dots.T.ravel()[order], np.minimum(start[:-1], len(order) - 1))
+    sharp = spread < math.cos(math.radians(crease_degrees / 2.0))
+    crease = np.flatnonzero(sharp[flat])  # corners at sharp vertices
+    if len(crease):
+        cos_c = math.cos(math.radians(crease_degrees))
+        v = flat[crease]
+        cnt = start[v + 1] - start[v]
+        owner = np.repeat(np.arange(len(crease)), cnt)
+        pos = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(start[v], cnt)
+        g = order[pos] // 3  # the faces around each such corner's vertex
+        f = crease[owner] // 3
+        keep = (fn[:, g] * fn[:, f]).sum(0) >= cos_c
+        acc = np.stack([np.bincount(owner, weights=fr[c, g] * keep, minlength=len(crease)) for c in range(3)])
+        al = np.sqrt((acc * acc).sum(0))
+        acc = np.where(al > 0, acc / np.where(al > 0, al, 1.0), fn[:, crease // 3])
+        cn[crease % 3, :, crease // 3] = acc.T
+    return fn, cn
 
 
 def _translation(v) -> np.ndarray:
@@ -252,18 +284,16 @@ class Renderer:
 
     def _build(self):
         objs = self.scene.objects
-        verts, faces, vnorm, fnorm, tri_obj, tri_local = [], [], [], [], [], []
+        cnorm, fnorm, tri_obj, tri_local = [], [], [], []
         slots: list[_Slot] = []
-        counts = {"v": 0, "t": 0}
+        counts = {"t": 0}
 
         def add(v_local, f, i):
-            verts.append(v_local)
-            faces.append(f.astype(np.int64) + counts["v"])
-            vnorm.append(_vertex_normals(v_local, f))
-            fnorm.append(_face_normals(v_local, f))
+            fn, cn = _normals(v_local, f)
+            cnorm.append(cn)
+            fnorm.append(fn)
             tri_obj.append(np.full(len(f), i, np.int32))
             tri_local.append(np.arange(len(f), dtype=np.int32))
-            counts["v"] += len(v_local)
             counts["t"] += len(f)
 
         static = self.scene.static_objects
@@ -289,16 +319,12 @@ class Renderer:
         self._slots = slots
         self._static_slot = 0 if static else -1
         # planar (component-major) per-triangle tables: gathers and arithmetic run on contiguous rows
-        vn = np.concatenate(vnorm)
-        f_all = np.concatenate(faces)
-        n0 = vn[f_all[:, 0]]
+        cn = np.concatenate(cnorm, axis=2)
         # per-triangle (9, T) planar [n0, n1 - n0, n2 - n0]: the shading normal with no vertex indirection
-        self._NT = _f32(np.concatenate([n0, vn[f_all[:, 1]] - n0, vn[f_all[:, 2]] - n0], axis=1).T)
-        self._FN = _f32(np.concatenate(fnorm).T)
+        self._NT = _f32(np.concatenate([cn[0], cn[1] - cn[0], cn[2] - cn[0]]))
+        self._FN = _f32(np.concatenate(fnorm, axis=1))
         self._tri_object = np.concatenate(tri_obj)
         self._tri_local = np.concatenate(tri_local)
-        # slot -> first global triangle, indexed by slot + 1 (index 0: misses, slot -1)
-        self._slot_off1 = np.array([0] + [s.tri_offset for s in slots], dtype=np.int64)
         self._albedo = _f32(np.array([o.albedo for o in objs]).T)
         self.triangles = int(len(self._tri_object))
 
@@ -787,7 +813,7 @@ class Renderer:
             L["object_id"][0, sl] = obj
             L["primitive_id"][0, sl] = self._tri_local.take(tri)
             for c in range(3):
-                np.take(self._albedo[c], obj, out=L["albedo"][c, sl])
+                L["albedo"][c, sl] = self._albedo[c].take(obj)
             L["barycentric"][0, sl] = u
             L["barycentric"][1, sl] = v
             L["hit"][0, sl] = hit
