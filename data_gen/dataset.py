@@ -265,13 +265,59 @@ def derive_seed(*parts) -> int:
     return int.from_bytes(h[:8], "little") & ((1 << SEED_BITS) - 1)
 
 
+CODE_VERSION_EXCLUDE = (os.path.join("data_gen", "cli.py"),)  # argument parsing only: never changes a file's bytes
+
+
+def _local_imports(path: str, package: str, roots: dict[str, str]) -> set[str]:
+    """Files of the ``roots`` packages that the module at ``path`` imports (statically, via ast)."""
+    import ast
+    with open(path, "rb") as f:
+        tree = ast.parse(f.read(), path)
+    names = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            names.append(base)
+            names += [f"{base}.{a.name}" for a in node.names]
+    out = set()
+    for name in names:
+        top, _, rest = name.partition(".")
+        if top not in roots:
+            continue
+        stem = os.path.join(roots[top], *rest.split(".")) if rest else roots[top]
+        for cand in (stem + ".py", os.path.join(stem, "__init__.py")):
+            if os.path.isfile(cand):
+                out.add(cand)
+    return out
+
+
+def source_files() -> list[str]:
+    """This module's file and every tctorch / data_gen file it imports, transitively, sorted."""
+    roots = {"tctorch": os.path.dirname(tctorch.__file__), "data_gen": os.path.dirname(__file__)}
+    seen, todo = set(), [os.path.abspath(__file__)]
+    while todo:
+        path = todo.pop()
+        if path in seen or path.endswith(CODE_VERSION_EXCLUDE):
+            continue
+        seen.add(path)
+        top = "tctorch" if path.startswith(roots["tctorch"] + os.sep) else "data_gen"
+        rel = os.path.relpath(path, roots[top])[:-3].replace(os.sep, ".")
+        package = top if rel.endswith("__init__") or "." not in rel else top + "." + rel.rsplit(".", 1)[0]
+        todo += sorted(_local_imports(path, package, roots) - seen)
+    return sorted(seen)
+
+
 def _source_hash() -> str:
+    """sha256 (12 hex) of :func:`source_files` (their package-relative names and bytes)."""
     h = hashlib.sha256()
-    for pkg in (os.path.dirname(tctorch.__file__), os.path.dirname(__file__)):
-        for p in sorted(glob.glob(os.path.join(pkg, "*.py"))):
-            h.update(os.path.basename(p).encode())
-            with open(p, "rb") as f:
-                h.update(f.read())
+    for path in source_files():
+        h.update(f"{os.path.basename(os.path.dirname(path))}/{os.path.basename(path)}".encode())
+        with open(path, "rb") as f:
+            h.update(f.read())
     return h.hexdigest()[:12]
 
 
@@ -279,10 +325,12 @@ _CODE_VERSION = f"tctorch {tctorch.__version__}+src.{_source_hash()}"  # taken w
 
 
 def code_version() -> str:
-    """``"tctorch <version>+src.<12 hex of the sha256 of the tctorch and data_gen sources>"``.
+    """``"tctorch <version>+src.<12 hex>"``: sha256 of the sources that make the files.
 
-    Hashed once, when this module is imported (i.e. of the code this process runs); names the
-    code in every file without timestamps or git. A worker whose code differs from the
+    The hash covers this module and every tctorch / data_gen module it imports, transitively
+    (found statically in the sources), so an edit elsewhere in the packages does not invalidate
+    a dataset. Taken once, when this module is imported (the code this process runs); it names
+    the code in every file without timestamps or git. A worker whose code differs from the
     planner's refuses to write (:func:`generate_sequence`).
     """
     return _CODE_VERSION
@@ -762,6 +810,49 @@ def _metadata(spec: SequenceSpec, scene, layout) -> dict[str, str]:
     }
 
 
+def shade_frame(renderer: Renderer, gbuffer, time: float, seed: int, frame: int, samples: int,
+                ao_distance: float, ambient: float) -> dict[str, torch.Tensor]:
+    """The dataset's shading of one rendered frame (batch 1): noisy and reference, with components.
+
+    Args:
+        renderer: the scene's :class:`~data_gen.raycast.Renderer`.
+        gbuffer: the frame's :class:`tctorch.GBuffer` (``B = 1``) from that renderer.
+        time: its scene time, seconds.
+        seed, frame: the sequence seed and the frame index in the sequence; the random numbers
+            of the frame come from :func:`derive_seed` ``(seed, purpose, frame[, light])``.
+        samples: ``reference_samples`` (a perfect square): area-light samples and AO rays of the
+            reference, each.
+        ao_distance: AO ray length, world units.
+        ambient: ambient radiance.
+    Returns:
+        ``{"noisy", "reference", "direct_noisy", "direct_reference"}`` ``(1, 3, H, W)`` and
+        ``{"ao_noisy", "ao_reference"}`` ``(1, 1, H, W)``, float32, 0 at background
+        (:data:`SHADING_MODEL`).
+    """
+    _, h, w = gbuffer.shape
+    direct_noisy = torch.zeros(1, 3, h, w)
+    direct_ref = torch.zeros(1, 3, h, w)
+    for li, light in enumerate(renderer.scene.lights):
+        e = light_irradiance(light, gbuffer.position, gbuffer.normal, gbuffer.hit)
+        if isinstance(light, RectLight):
+            v1 = area_shadow(renderer, gbuffer, light, time, samples=1,
+                             seed=derive_seed(seed, "shadow", frame, li))
+            vn = area_shadow(renderer, gbuffer, light, time, samples=samples,
+                             seed=derive_seed(seed, "shadow-reference", frame, li))
+        else:
+            v1 = vn = hard_shadow(renderer, gbuffer, light, time)
+        direct_noisy += e * v1
+        direct_ref += e * vn
+    ao1 = ambient_occlusion(renderer, gbuffer, time, rays=1, max_distance=ao_distance,
+                            seed=derive_seed(seed, "ao", frame))
+    aon = ambient_occlusion(renderer, gbuffer, time, rays=samples, max_distance=ao_distance,
+                            seed=derive_seed(seed, "ao-reference", frame))
+    return {"noisy": compose_shading(gbuffer.albedo, direct_noisy, ao1, ambient, gbuffer.hit),
+            "reference": compose_shading(gbuffer.albedo, direct_ref, aon, ambient, gbuffer.hit),
+            "direct_noisy": direct_noisy, "direct_reference": direct_ref,
+            "ao_noisy": ao1, "ao_reference": aon}
+
+
 def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] | None = None) -> dict:
     """Render, shade, accumulate and write one sequence file; return its manifest entry.
 
@@ -800,10 +891,10 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
     """The frame loop of :func:`generate_sequence`: render, shade, accumulate, write."""
     s = spec.settings
     h, w, f_low = s.height, s.width, s.lowres
-    ao_distance = s.ao_distance * renderer.scale
     cache = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=s.alpha))
     scene_frames = spec.scene_frames()
     n_ref = s.reference_samples
+    ao_distance = s.ao_distance * renderer.scale
 
     def put(key, t, x):
         writer.write(key, t, x.to(layout[key]["dtype"]))
@@ -813,29 +904,10 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
         frames = render_sequence(scene, b - a, w, h, jitter=s.jitter, start=scene_frames[a], renderer=renderer)
         for t, (k, cam, gb) in zip(range(a, b), frames):
             time_k = scene.time(k)
-            direct_noisy = torch.zeros(1, 3, h, w)
-            direct_ref = torch.zeros(1, 3, h, w)
-            for li, light in enumerate(scene.lights):
-                e = light_irradiance(light, gb.position, gb.normal, gb.hit)
-                if isinstance(light, RectLight):
-                    v1 = area_shadow(renderer, gb, light, time_k, samples=1,
-                                     seed=derive_seed(spec.seed, "shadow", t, li))
-                    vn = area_shadow(renderer, gb, light, time_k, samples=n_ref,
-                                     seed=derive_seed(spec.seed, "shadow-reference", t, li))
-                else:
-                    v1 = vn = hard_shadow(renderer, gb, light, time_k)
-                direct_noisy += e * v1
-                direct_ref += e * vn
-            ao1 = ambient_occlusion(renderer, gb, time_k, rays=1, max_distance=ao_distance,
-                                    seed=derive_seed(spec.seed, "ao", t))
-            aon = ambient_occlusion(renderer, gb, time_k, rays=n_ref, max_distance=ao_distance,
-                                    seed=derive_seed(spec.seed, "ao-reference", t))
-            noisy = compose_shading(gb.albedo, direct_noisy, ao1, s.ambient, gb.hit)
-            reference = compose_shading(gb.albedo, direct_ref, aon, s.ambient, gb.hit)
+            shaded = shade_frame(renderer, gb, time_k, spec.seed, t, n_ref, ao_distance, s.ambient)
+            noisy = shaded["noisy"]
             stable = cache.update(noisy, gb, cam)
-            layers = {"noisy": noisy, "reference": reference, "stable": stable,
-                      "history_length": cache.length, "direct_noisy": direct_noisy,
-                      "direct_reference": direct_ref, "ao_noisy": ao1, "ao_reference": aon}
+            layers = {**shaded, "stable": stable, "history_length": cache.length}
             for key, x in layers.items():
                 put(key, t, x[0])
             for key in IMAGE_KEYS:

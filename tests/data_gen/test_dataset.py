@@ -155,7 +155,8 @@ def test_layers_are_what_they_claim(small):
         assert torch.equal(stable[0], x["stable"][t]), t
         assert torch.equal(cache.length[0], x["history_length"][t]), t
     assert (x["history_length"][3] == 1).all()  # reset at the cut: every pixel starts over
-    assert x["history_length"][2].max() == 3
+    # at most the frames since the segment began (the length is reprojected bilinearly: fractional)
+    assert 2.9 < x["history_length"][2].max() <= 3 + 1e-5
     # decimated copies
     f = settings.lowres
     for key in LOWRES_KEYS:
@@ -349,3 +350,13 @@ def test_cli_bad_scene_exits_2(tmp_path, capsys):
     from data_gen.dataset import main
     assert main(["--scenes", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "unknown scene" in capsys.readouterr().err
+
+
+def test_code_version_covers_the_import_closure():
+    from data_gen.dataset import code_version, source_files
+    names = {os.path.relpath(p, REPO) for p in source_files()}
+    for must in ("data_gen/dataset.py", "data_gen/raycast.py", "data_gen/reference.py", "data_gen/scenes.py",
+                 "tctorch/accumulate.py", "tctorch/reproject.py", "tctorch/camera.py", "tctorch/data.py"):
+        assert must in names, must
+    assert "data_gen/cli.py" not in names and "tctorch/metrics.py" not in names
+    assert code_version().startswith("tctorch ") and "+src." in code_version()
