@@ -51,14 +51,17 @@ gradient flows (outputs are computed under ``torch.no_grad``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 from torch import nn
 
+from .accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from .camera import Camera, halton, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, settings_from
 from .errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from .gbuffer import GBuffer
+from .reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 VARIANTS = ("hemisphere", "sphere")
@@ -322,6 +325,8 @@ class SSAOFrame:
         hpoints: ``(3, B, N)`` ``h(P)``; hbasis: ``(3, 3, B, N)`` ``A basis[r]``.
         offset: ``(B, N)`` int32 start of each pixel's frame in ``planes`` (``b (H+2) (W+2)``).
         hit: ``(B, H, W)`` bool.
+        image_points, image_normals: ``(3, B * H * W)`` view-space point and unit normal of every
+            pixel (0 at background); image_depth: ``(B * H * W,)`` view z (0 at background).
     """
 
     camera: Camera
@@ -338,6 +343,9 @@ class SSAOFrame:
     hbasis: torch.Tensor
     offset: torch.Tensor
     hit: torch.Tensor
+    image_points: torch.Tensor
+    image_normals: torch.Tensor
+    image_depth: torch.Tensor
 
 
 def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
@@ -390,7 +398,9 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
     return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.permute(2, 0, 1).contiguous(),
                      basis.permute(2, 3, 0, 1).contiguous(), hp.permute(2, 0, 1).contiguous(),
-                     hb.permute(2, 3, 0, 1).contiguous(), offset, hit)
+                     hb.permute(2, 3, 0, 1).contiguous(), offset, hit,
+                     pts.reshape(-1, 3).T.contiguous(), nrm.reshape(-1, 3).T.contiguous(),
+                     pts[..., 2].reshape(-1).contiguous())
 
 
 def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -515,14 +525,14 @@ def ssao(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None
         return _to_image(fr, _ao_from_count(count, s.samples, s.variant), depth.dtype)
 
 
-def _settings(settings, overrides) -> SSAOSettings:
+def _settings(settings, overrides, cls=SSAOSettings):
+    """``settings`` (or the defaults) of dataclass ``cls`` with single fields replaced by ``overrides``."""
     if settings is None:
-        return settings_from(SSAOSettings, overrides)
-    if not isinstance(settings, SSAOSettings):
-        raise SettingsError(f"settings: expected SSAOSettings, got {type(settings).__name__}")
+        return settings_from(cls, overrides)
+    if not isinstance(settings, cls):
+        raise SettingsError(f"settings: expected {cls.__name__}, got {type(settings).__name__}")
     if overrides:
-        return settings_from(SSAOSettings, {f.name: getattr(settings, f.name) for f in fields(settings)},
-                             **overrides)
+        return settings_from(cls, {f.name: getattr(settings, f.name) for f in fields(settings)}, **overrides)
     return settings
 
 
@@ -539,3 +549,365 @@ class SSAO(nn.Module):
 
     def extra_repr(self) -> str:
         return repr(self.settings)
+
+
+# ==================================================================================== TSSAO
+DEFAULT_TSSAO_SAMPLES = 8  # new samples per pixel and frame (Mattausch et al. use 8-16, unverified)
+DEFAULT_MAX_SAMPLES = 500  # n_max: the accumulated sample count is capped here (the paper's order
+#                            of magnitude, unverified); the history then weighs k / n_max per frame
+DEFAULT_INVALIDATION_SAMPLES = 4  # sample points per pixel compared between frames (a few)
+DEFAULT_INVALIDATION_THRESHOLD = 0.15  # relative distance change where n starts to drop; 0 at 2x
+INVALIDATION_POOL = 2  # px: a pixel keeps the lowest confidence of its 5x5 neighbourhood, which
+#                         covers the 4x4 rotation tile (16 direction sets instead of one)
+INVALIDATION_FLOOR = 0.1  # distances below this fraction of R count as this (near P, noise)
+DEFAULT_FILTER_SAMPLES = 128  # pixels holding fewer accumulated samples are filtered
+DEFAULT_FILTER_RADIUS = 4.0  # pixels: the kernel radius for a pixel with no history (n = k)
+FILTER_TAPS = 2  # the filter reads a (2 * 2 + 1)^2 grid scaled to the pixel's radius
+FILTER_PLANE_TOLERANCE = 0.1  # neighbours farther than this fraction of R off P's tangent plane are
+#                               another surface (a depth edge) and get no weight
+FILTER_NORMAL_COS = 0.8  # neighbours whose normal turned by more than ~37 degrees get no weight
+NORMALS = ("geometric", "shading", "depth")
+
+
+@dataclass(frozen=True)
+class TSSAOSettings:
+    """Temporal SSAO (Mattausch, Scherzer, Wimmer 2010); the sampler's fields as in SSAOSettings."""
+
+    samples: int = DEFAULT_TSSAO_SAMPLES  # new sample directions per pixel per frame (k)
+    radius: float = 1.0  # sampling radius R, world units (the reference's max_distance)
+    variant: str = "hemisphere"  # "hemisphere" (cosine about the normal) or "sphere" (Crytek)
+    radial: str = "shell"  # sample distances: "shell" (all at R), "uniform" on [0, R], "volume"
+    steps: int = 4  # depth lookups per sample (a short march from P), as in SSAOSettings
+    bias: float = DEFAULT_BIAS  # a sample must be this fraction of R behind the surface
+    range_check: float = 1.0  # occluders more than range_check * R above P's tangent plane are ignored
+    tile: int = 4  # side of the interleaved rotation tile (tile^2 rotations)
+    normal: str = "geometric"  # G-buffer normals used: "geometric", "shading", or "depth" (estimated)
+    max_samples: int = DEFAULT_MAX_SAMPLES  # n_max, the cap of the accumulated sample count n
+    invalidation: bool = True  # compare sample distances with the previous frame (moving objects)
+    invalidation_samples: int = DEFAULT_INVALIDATION_SAMPLES  # sample points per pixel compared
+    invalidation_threshold: float = DEFAULT_INVALIDATION_THRESHOLD  # relative change where n drops
+    filter: bool = True  # adaptive convergence-aware filter of the undersampled pixels
+    filter_samples: int = DEFAULT_FILTER_SAMPLES  # pixels with n below this are filtered
+    filter_radius: float = DEFAULT_FILTER_RADIUS  # kernel radius (px) at n = k; shrinks to 0 at filter_samples
+    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # cache-miss tests (the core's)
+
+    def __post_init__(self):
+        self.ssao_settings()  # validates the sampler's fields
+        _check_choice(self.normal, "normal", NORMALS)
+        _check_int(self.max_samples, "max_samples", self.samples)
+        _check_int(self.invalidation_samples, "invalidation_samples", 1)
+        _check_int(self.filter_samples, "filter_samples", 1)
+        for name in ("invalidation", "filter"):
+            if not isinstance(getattr(self, name), bool):
+                raise SettingsError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+        check_range(self.invalidation_threshold, "invalidation_threshold", 0.0, lo_open=True)
+        check_range(self.filter_radius, "filter_radius", 0.0)
+        if not isinstance(self.reproject, ReprojectSettings):
+            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+
+    def ssao_settings(self) -> SSAOSettings:
+        """The per-frame sampler's :class:`SSAOSettings`."""
+        return SSAOSettings(samples=self.samples, radius=self.radius, variant=self.variant, radial=self.radial,
+                            steps=self.steps, bias=self.bias, range_check=self.range_check, tile=self.tile)
+
+    def accumulate_settings(self) -> AccumulateSettings:
+        """The core's running mean: ``a = max(k / n_max, 1 / frames)``, history capped at ``n_max / k`` frames.
+
+        So ``AO <- (n AO_old + k C) / (n + k)`` with ``n = k * frames`` until ``n`` reaches
+        ``n_max``, then a fixed weight ``k / n_max`` for the new samples.
+        """
+        return AccumulateSettings(alpha=self.samples / self.max_samples, use_length=True,
+                                  max_length=self.max_samples / self.samples, moments=False)
+
+
+def _gather_pixels(frame: SSAOFrame, image: torch.Tensor) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(C, B, N)`` values at the frame's hit pixels."""
+    b, c = image.shape[:2]
+    flat = image.reshape(b, c, -1)
+    return torch.gather(flat, 2, frame.index[:, None].expand(b, c, -1)).permute(1, 0, 2)
+
+
+def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: torch.Tensor,
+                       h: torch.Tensor, reach: float, cap: float) -> torch.Tensor:
+    """``|Q - P|`` capped at ``cap``: ``Q`` the depth-buffer surface on the eye ray of ``s``.
+
+    ``p``, ``nrm``, ``s``: ``(3, B, N)`` view space of ``frame``; ``h``: ``s`` in homogeneous pixels.
+    Where nothing is found, or ``Q`` is more than ``reach`` above ``P``'s tangent plane (a
+    foreground object, as in the range check), the distance is ``cap``.
+    """
+    zsurf, found = surface_depth(frame, h)
+    if frame.camera.orthographic:
+        q = torch.stack((s[0], s[1], zsurf))
+    else:
+        q = s * (zsurf / h[2].clamp(min=torch.finfo(zsurf.dtype).tiny))
+    d = q - p
+    ok = found & ((nrm * d).sum(0) < reach)
+    return torch.where(ok, torch.linalg.vector_norm(d, dim=0).clamp(max=cap), cap)
+
+
+def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
+                            prev_depth: torch.Tensor, kernel: torch.Tensor,
+                            settings: TSSAOSettings) -> torch.Tensor:
+    """How much of each pixel's history survives the motion of its neighbourhood, ``(B, N)`` in [0, 1].
+
+    For the first ``invalidation_samples`` offsets ``o_i`` of this frame's kernel, the sample
+    point ``s_i = P + o_i`` and its previous-frame counterpart ``s'_i = P' + R o_i`` (``P'`` the
+    pixel's point one frame earlier, from ``motion`` and ``prev_depth``; ``R`` the relative
+    camera rotation) are looked up in their frame's depth buffer, giving the surface points
+    ``Q_i`` and ``Q'_i`` on their eye rays. A rigidly moving neighbourhood keeps
+    ``|Q_i - P| = |Q'_i - P'|``; an occluder that approached or left changes it. With the
+    relative change ``delta = max_i |d_i - d'_i| / max(d_i, d'_i)`` (distances capped at
+    ``range_check * R``, floored at ``INVALIDATION_FLOOR * R``) the confidence is
+    ``clamp(2 - delta / threshold, 0, 1)``: 1 below the threshold, 0 at twice it.
+    (Mattausch et al. reproject the sample points with their own motion; looking them up in the
+    previous depth buffer instead also sees an occluder that has left.)
+
+    Args:
+        frame, prev_frame: this and the previous frame's prepared depth buffers.
+        motion: ``(B, 2, H, W)`` backward motion of this frame, pixels (jitter-free).
+        prev_depth: ``(B, 1, H, W)`` view z of each pixel's point in the previous camera.
+        kernel: ``(K, 3)`` this frame's unit sample offsets; settings: the TSSAO settings.
+    Returns:
+        ``(B, N)`` confidence per hit pixel (1 in padding and where the point has no previous
+        position, e.g. behind the previous eye: the core's depth test handles those).
+    """
+    r = float(settings.radius)
+    reach, cap, floor = settings.range_check * r, settings.range_check * r, INVALIDATION_FLOOR * r
+    cam, pcam = frame.camera, prev_frame.camera
+    cdt = frame.points.dtype
+    m = _gather_pixels(frame, motion.to(cdt))
+    zp = _gather_pixels(frame, prev_depth.to(cdt))[0]
+    has_prev = torch.isfinite(zp) & (zp > 0)
+    zp = torch.where(has_prev, zp, 1.0)
+    b = frame.valid.shape[0]
+    cols = torch.remainder(frame.index, frame.width).to(cdt) + 0.5
+    rows = torch.div(frame.index, frame.width, rounding_mode="floor").to(cdt) + 0.5
+    q = torch.stack((cols, rows), -1) + cam.jitter.to(cdt)[:, None] + m.permute(1, 2, 0)
+    pp = pcam.pixel_to_view(q, zp).permute(2, 0, 1)  # (3, B, N) previous view space
+    rot = pcam.view_from_view(cam)[:, :3, :3].to(cdt)  # (B, 3, 3) current view -> previous view
+    a, t = _pixel_from_view(pcam, cdt)
+
+    def rotate(mat, x):  # (B, 3, 3) @ (3, B, N)
+        return torch.einsum("bij,jbn->ibn", mat, x)
+
+    basis_prev = torch.stack([rotate(rot, frame.basis[i]) for i in range(3)])
+    hp_prev = rotate(a, pp) + t.T[:, :, None]
+    hb_prev = torch.stack([rotate(a, basis_prev[i]) for i in range(3)])
+    delta = torch.zeros_like(zp)
+    for kx, ky, kz in (kernel[:settings.invalidation_samples].to(torch.float64) * r).tolist():
+        s = frame.points + kx * frame.basis[0] + ky * frame.basis[1] + kz * frame.basis[2]
+        h = frame.hpoints + kx * frame.hbasis[0] + ky * frame.hbasis[1] + kz * frame.hbasis[2]
+        d = _occluder_distance(frame, frame.points, frame.basis[2], s, h, reach, cap)
+        s1 = pp + kx * basis_prev[0] + ky * basis_prev[1] + kz * basis_prev[2]
+        h1 = hp_prev + kx * hb_prev[0] + ky * hb_prev[1] + kz * hb_prev[2]
+        d1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap)
+        delta = torch.maximum(delta, (d - d1).abs() / torch.maximum(torch.maximum(d, d1), torch.full_like(d, floor)))
+    conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
+    return torch.where(has_prev & frame.valid, conf, 1.0)
+
+
+def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,
+                       settings: TSSAOSettings) -> torch.Tensor:
+    """Adaptive convergence-aware filter: smooth the undersampled pixels only.
+
+    A hit pixel ``p`` with ``n_p < filter_samples`` accumulated samples is replaced by the
+    weighted mean of a ``5 x 5`` grid of neighbours spaced ``r_p / 2`` apart (nearest pixels),
+    ``r_p = filter_radius * (1 - n_p / filter_samples) / (1 - k / filter_samples)`` (the full
+    radius for a pixel with one frame of samples, 0 at ``filter_samples``: converged pixels are
+    left alone and the transition is continuous). A neighbour ``q`` weighs
+    ``n_q * exp(-2 |q - p|^2 / r_p^2)`` (its sample count: converged neighbours count more),
+    and 0 if it is background, more than ``FILTER_PLANE_TOLERANCE * R`` off ``p``'s tangent plane
+    (a depth edge) or its normal differs by more than ``acos(FILTER_NORMAL_COS)`` (a crease).
+
+    Args:
+        frame: the prepared depth buffer (geometry of the neighbours).
+        ao: ``(B, 1, H, W)`` accumulated AO; samples: ``(B, 1, H, W)`` accumulated counts ``n``.
+        settings: the TSSAO settings.
+    Returns:
+        ``(B, 1, H, W)`` filtered AO (unchanged where ``n >= filter_samples``; 0 at background).
+    """
+    b, _, h, w = ao.shape
+    cdt = frame.points.dtype
+    n_hit = _gather_pixels(frame, samples.to(cdt))[0]
+    lim, k = float(settings.filter_samples), float(settings.samples)
+    todo = frame.valid & (n_hit < lim)
+    out = ao.clone()
+    if settings.filter_radius == 0 or not bool(todo.any()):
+        return out
+    bi, ji = todo.nonzero(as_tuple=True)
+    pix = frame.index[bi, ji]
+    n_p = n_hit[bi, ji]
+    # the noise falls as 1/sqrt(n), so the pooled area as 1/n: radius ~ sqrt(k/n), 0 at the limit
+    floor = math.sqrt(k / lim)
+    rad = settings.filter_radius * ((torch.sqrt(k / n_p.clamp(min=k)) - floor) / max(1.0 - floor, 1e-6)).clamp(0.0, 1.0)
+    step = rad / FILTER_TAPS
+    nrm_p = frame.basis[2][:, bi, ji]
+    p = frame.points[:, bi, ji]
+    c_p = (nrm_p * p).sum(0)
+    # per-pixel view points and normals of every pixel, for the neighbours
+    z_img, nrm_img, pts_img = frame.image_depth, frame.image_normals, frame.image_points
+    flat_ao = ao.reshape(b, h * w).to(cdt)
+    flat_n = samples.reshape(b, h * w).to(cdt)
+    row0 = torch.div(pix, w, rounding_mode="floor")
+    col0 = torch.remainder(pix, w)
+    acc = torch.zeros_like(n_p)
+    wsum = torch.zeros_like(n_p)
+    lin_b = bi * (h * w)
+    for dy in range(-FILTER_TAPS, FILTER_TAPS + 1):
+        for dx in range(-FILTER_TAPS, FILTER_TAPS + 1):
+            rr = (row0 + torch.round(dy * step).to(row0.dtype)).clamp(0, h - 1)
+            cc = (col0 + torch.round(dx * step).to(col0.dtype)).clamp(0, w - 1)
+            qi = lin_b + rr * w + cc
+            dist2 = ((rr - row0) ** 2 + (cc - col0) ** 2).to(cdt)
+            g = torch.exp(-2.0 * dist2 / (rad * rad).clamp(min=1e-12))
+            q = pts_img[:, qi]
+            off_plane = ((nrm_p * q).sum(0) - c_p).abs()
+            ok = (z_img[qi] > 0) & (off_plane < FILTER_PLANE_TOLERANCE * settings.radius) \
+                & ((nrm_p * nrm_img[:, qi]).sum(0) > FILTER_NORMAL_COS)
+            wq = torch.where(ok, g * flat_n.reshape(-1)[qi], 0.0)
+            acc += wq * flat_ao.reshape(-1)[qi]
+            wsum += wq
+    res = torch.where(wsum > 0, acc / wsum.clamp(min=torch.finfo(cdt).tiny), flat_ao[bi, pix])
+    out.reshape(b, h * w)[bi, pix] = res.to(out.dtype)
+    return out
+
+
+class TemporalSSAO:
+    """Temporal SSAO: per-pixel accumulated AO and sample count, reprojected frame to frame.
+
+    Each :meth:`update` draws ``samples`` new sample directions per pixel from a set that
+    changes every frame (the Halton index advances), reads the previous frame's accumulated AO
+    and sample count through the reprojection core (:func:`tctorch.reproject.reprojection_taps`:
+    its miss tests, depth included, invalidate disocclusions), lowers the count where the
+    neighbourhood moved (:func:`invalidation_confidence`, skipped when nothing but the camera
+    moves), blends with the core's running mean (:func:`tctorch.accumulate.accumulate`:
+    ``AO <- (n AO_old + k C) / (n + k)``, ``n <= n_max``) and filters the undersampled pixels
+    (:func:`convergence_filter`). The filter only shapes the output; the history stays unfiltered.
+
+    State (``None`` before the first frame): ``ao`` and ``samples`` ``(B, 1, H, W)`` (the
+    accumulated, unfiltered AO and count ``n``), ``confidence`` (the last invalidation's,
+    ``(B, 1, H, W)``, 1 where it did not run), ``frame`` (frames since :meth:`reset`).
+
+    >>> from tctorch import GBuffer
+    >>> cam = Camera.from_fov(60.0, 8, 6)
+    >>> z = torch.full((1, 1, 6, 8), 4.0)
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 6, 8, dtype=torch.bool), depth=z, motion=torch.zeros(1, 2, 6, 8),
+    ...              prev_depth=z)
+    >>> t = TemporalSSAO(normal="depth", reproject=ReprojectSettings(normal=False, object_id=False))
+    >>> t.update(gb, cam).shape, t.update(gb, cam, static=True).shape, float(t.samples.max())
+    (torch.Size([1, 1, 6, 8]), torch.Size([1, 1, 6, 8]), 16.0)
+    """
+
+    def __init__(self, settings: TSSAOSettings | None = None, **overrides):
+        self.settings = settings = _settings(settings, overrides, TSSAOSettings)
+        self._ssao = settings.ssao_settings()
+        self._acc = settings.accumulate_settings()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history: the next frame starts from its own samples everywhere."""
+        self._state: Accumulation | None = None
+        self._prev_gbuffer: GBuffer | None = None
+        self._prev_frame: SSAOFrame | None = None
+        self._prev_camera: Camera | None = None
+        self.confidence: torch.Tensor | None = None
+        self.frame = 0
+
+    @property
+    def ao(self) -> torch.Tensor | None:
+        """``(B, 1, H, W)`` accumulated AO before the filter (``None`` before the first frame)."""
+        if self._state is None:
+            return None
+        return self._remap(self._state.mean)
+
+    @property
+    def samples(self) -> torch.Tensor | None:
+        """``(B, 1, H, W)`` accumulated sample count ``n`` per pixel (``k`` after a miss)."""
+        return None if self._state is None else self._state.length * self.settings.samples
+
+    def _remap(self, fraction: torch.Tensor) -> torch.Tensor:
+        return (2.0 * fraction - 1.0).clamp(0.0, 1.0) if self.settings.variant == "sphere" else fraction
+
+    def _normal(self, gb: GBuffer):
+        n = self.settings.normal
+        if n == "depth":
+            return None
+        t = gb.geometric_normal if n == "geometric" and gb.geometric_normal is not None else gb.normal
+        if t is None:
+            raise SettingsError(f"TemporalSSAO: normal={n!r} needs the G-buffer's normals (or use 'depth')")
+        return t
+
+    def update(self, gbuffer: GBuffer, camera: Camera, static: bool | None = None) -> torch.Tensor:
+        """Accumulate one frame and return its AO.
+
+        Args:
+            gbuffer: this frame's :class:`GBuffer`: ``depth`` (and ``hit``) always; ``motion``
+                and ``prev_depth`` from the second frame on (computed from the cameras, i.e.
+                camera-only motion, when ``motion`` is absent); ``normal`` /
+                ``geometric_normal`` and ``object_id`` as ``settings.normal`` and the
+                reprojection tests need. The previous call's G-buffer is the "previous" frame.
+            camera: this frame's ``B`` (or 1) cameras.
+            static: True if nothing but the camera moves (skips the invalidation pass), False
+                if something may move; ``None`` decides per frame: static when ``motion``
+                equals the camera-only motion (:func:`tctorch.reproject.motion_from_depth`)
+                within ``STATIC_MOTION_TOLERANCE`` at every hit pixel.
+        Returns:
+            ``(B, 1, H, W)`` AO in [0, 1], 1 = occluded, dtype of ``depth``; 0 at background.
+        """
+        if not isinstance(gbuffer, GBuffer):
+            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
+        if gbuffer.depth is None:
+            raise SettingsError("TemporalSSAO: the G-buffer needs its depth layer")
+        if static is not None and not isinstance(static, bool):
+            raise SettingsError(f"static: expected None or a bool, got {static!r}")
+        depth = gbuffer.depth
+        d = _check_depth(depth)
+        camera = _check_camera(camera, d)
+        if self._state is not None and tuple(self._state.mean.shape) != tuple(depth.shape):
+            raise ShapeError(f"TemporalSSAO: frame shape {tuple(depth.shape)} differs from the history's "
+                             f"{tuple(self._state.mean.shape)}; call reset() first")
+        if d["B"] == 0:
+            return depth.new_zeros(depth.shape)
+        s, k = self.settings, self.settings.samples
+        with torch.no_grad():
+            fr = prepare_frame(depth, camera, self._normal(gbuffer), s.tile)
+            kernel = sample_kernel(k, s.variant, s.radial, self.frame, torch.float64)
+            hist, valid, conf = None, None, None
+            if self._state is not None:
+                cur = gbuffer
+                cam_motion = None
+                if cur.motion is None or cur.prev_depth is None:
+                    m, pz = motion_from_depth(depth, camera, self._prev_camera)
+                    cur = replace(cur, motion=cur.motion if cur.motion is not None else m,
+                                  prev_depth=cur.prev_depth if cur.prev_depth is not None else pz)
+                    cam_motion = m
+                taps = reprojection_taps(cur, self._prev_gbuffer, s.reproject, camera, self._prev_camera)
+                hist, valid = reproject_accumulation(self._state, taps), taps.valid
+                if s.invalidation and not self._is_static(static, cur, camera, cam_motion):
+                    c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s)
+                    conf = _to_image(fr, c - 1.0, c.dtype) + 1.0
+                    # neighbours sample other directions (the rotation tile): the change any of
+                    # them saw holds for the neighbourhood
+                    r = INVALIDATION_POOL
+                    conf = -torch.nn.functional.max_pool2d(-conf, 2 * r + 1, 1, r)
+                    hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
+                gbuffer = cur
+            frac = _to_image(fr, occluded(fr, kernel, self._ssao) / k, fr.points.dtype)
+            self._state = accumulate(frac, hist, valid, self._acc)
+            ao = self._remap(self._state.mean)
+            if s.filter:
+                ao = convergence_filter(fr, ao, self._state.length * k, s)
+            ao = torch.where(fr.hit[:, None], ao, 0.0)
+        self.confidence = conf
+        self._prev_gbuffer, self._prev_frame, self._prev_camera = gbuffer, fr, camera
+        self.frame += 1
+        return ao.to(depth.dtype)
+
+    def _is_static(self, static, gb: GBuffer, camera: Camera, cam_motion) -> bool:
+        if static is not None:
+            return static
+        if cam_motion is None:
+            cam_motion, _ = motion_from_depth(gb.depth, camera, self._prev_camera)
+        hit = torch.isfinite(gb.depth) & (gb.depth > 0)
+        diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
+        return not bool((diff > STATIC_MOTION_TOLERANCE)[hit].any())
