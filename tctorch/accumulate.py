@@ -42,7 +42,10 @@ from .camera import Camera
 from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, settings_from
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
-from .reproject import (ReprojectSettings, Reprojection, ReprojectionTaps, fetch, reprojection_taps)
+from . import _reproject_native as _native
+from .reproject import (STATIC_MOTION_TOLERANCE, ReprojectSettings, Reprojection, ReprojectionTaps,
+                        _cameras_equal, _geometry_dtype, _max_abs, _native_args, _native_ok, fetch,
+                        reprojection_taps)
 
 # ------------------------------------------------------------------------------------ constants
 DEFAULT_ALPHA = 0.1  # weight of the current sample (N_alpha = 19); Yang et al. 2009 use 0.1-0.2
@@ -543,7 +546,9 @@ class ReprojectionCache:
         self._prev_camera: Camera | None = None
         self._pending_camera: Camera | None = None
         self._pending_taps: ReprojectionTaps | None = None
-        self._prev_buffers: dict[str, torch.Tensor] = {}
+        self._prev_sets: list[dict[str, torch.Tensor]] = [{}, {}]  # ping-pong "previous" layers
+        self._prev_set = 0
+        self._prev_slope: torch.Tensor | None = None
         self._pending: GBuffer | None = None
         self._has_history = False
 
@@ -597,6 +602,7 @@ class ReprojectionCache:
         self._alpha.fill_(1.0)
         self._valid.zero_()
         self._prev = None
+        self._prev_slope = None
         self._prev_camera = None
         self._pending = None
         self._has_history = False
@@ -681,9 +687,64 @@ class ReprojectionCache:
         wsq.addcmul_(a, a)
 
     def update(self, sample: torch.Tensor, gbuffer: GBuffer, camera: Camera | None = None) -> torch.Tensor:
-        """:meth:`reproject` + :meth:`accumulate` for one frame; returns the new mean (view)."""
+        """:meth:`reproject` + :meth:`accumulate` for one frame; returns the new mean (view).
+
+        On the CPU with float32/float64 buffers (and no blur/signal bound) this runs the fused
+        compiled kernel: taps, the packed history fetch and the EMA in one pass over the pixels,
+        with the same results as the two-step path.
+        """
+        fuse = self._can_fuse(sample, gbuffer, camera)
+        if fuse:
+            return self._fused_update(sample, gbuffer, camera, identity=fuse == "identity")
         self.reproject(gbuffer, camera)
         return self.accumulate(sample)
+
+    def _can_fuse(self, sample, gbuffer, camera):
+        """False, "identity" (a static frame: no gather at all) or "general"."""
+        s = self.settings
+        if not self._has_history or s.blur_tolerance is not None or s.signal_tolerance is not None:
+            return False
+        if self.dtype not in (torch.float32, torch.float64) or not isinstance(gbuffer, GBuffer):
+            return False
+        motion = gbuffer.motion
+        if motion is None or not isinstance(sample, torch.Tensor) or tuple(sample.shape) != self.shape:
+            return False
+        if _geometry_dtype(motion.dtype) != self.dtype or not sample.is_floating_point():
+            return False
+        if not _native_ok(sample, motion, self._state, *(t for _, t in gbuffer.items())):
+            return False
+        if gbuffer.shape != (self.shape[0], self.shape[2], self.shape[3]) or motion.numel() == 0:
+            return False
+        if self._prev is None or self._prev.shape != gbuffer.shape:
+            return False
+        static = _cameras_equal(camera, self._prev_camera) and _max_abs(motion) <= STATIC_MOTION_TOLERANCE
+        return "identity" if static else "general"
+
+    def _fused_update(self, sample, gbuffer, camera, identity: bool) -> torch.Tensor:
+        need = self._needed_layers(gbuffer)
+        s, rs = self.settings, self.reproject_settings
+        nxt = 1 - self._prev_set
+        bufs = self._layer_buffers(nxt, gbuffer, need)
+        store = {k: bufs[k] for k in need}
+        store["cur_hit"] = gbuffer.hit.contiguous().view(torch.uint8)
+        store["hit"] = bufs["hit"].view(torch.uint8)
+        if "depth" in need:
+            store["cur_depth"] = gbuffer.depth.to(self.dtype).contiguous()
+            if "slope" in bufs:
+                store["slope"] = bufs["slope"]
+        args, keep = _native_args(gbuffer, self._prev, rs, self.dtype, prev_slope=self._prev_slope,
+                                  identity=identity, store=store)
+        smp = sample.to(self.dtype).contiguous()
+        _native.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
+                           s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
+        del keep, store
+        self._state, self._fetched = self._fetched, self._state
+        self._prev_set = nxt
+        self._prev = GBuffer(**{k: bufs[k] for k in need})
+        self._prev_slope = bufs.get("slope")
+        self._prev_camera = camera
+        self._pending = None
+        return self.mean
 
     def _needed_layers(self, gb: GBuffer) -> list[str]:
         """The layers stored as "previous" (those the enabled miss tests read); raise if absent."""
@@ -696,17 +757,34 @@ class ReprojectionCache:
                                     f"{k} test of its ReprojectSettings needs (or switch it off)")
         return need
 
+    def _layer_buffers(self, which: int, gb: GBuffer, need: list[str]) -> dict[str, torch.Tensor]:
+        """Preallocated buffers of set ``which`` for the stored layers: floats in the geometry dtype
+        (at least float32), ids int32, hits bool, plus the depth-slope map of the compiled kernel."""
+        bufs = self._prev_sets[which]
+        gdt = _geometry_dtype(self.dtype)
+        for k in need + (["slope"] if "depth" in need else []):
+            t = gb.depth if k == "slope" else getattr(gb, k)
+            dt = torch.bool if k == "hit" else torch.int32 if k == "object_id" else gdt
+            buf = bufs.get(k)
+            if buf is None or buf.shape != t.shape or buf.dtype != dt or buf.device != t.device:
+                bufs[k] = torch.empty(t.shape, dtype=dt, device=t.device)
+        return bufs
+
     def _store_previous(self, gb: GBuffer) -> None:
-        layers = {}
-        for k in self._needed_layers(gb):
-            t = getattr(gb, k)
-            buf = self._prev_buffers.get(k)
-            if buf is None or buf.shape != t.shape or buf.dtype != t.dtype or buf.device != t.device:
-                buf = torch.empty_like(t, memory_format=torch.contiguous_format)
-                self._prev_buffers[k] = buf
-            buf.copy_(t)
-            layers[k] = buf
-        self._prev = GBuffer(**layers)
+        need = self._needed_layers(gb)
+        nxt = 1 - self._prev_set
+        bufs = self._layer_buffers(nxt, gb, need)
+        for k in need:
+            bufs[k].copy_(getattr(gb, k))
+        self._prev_set = nxt
+        self._prev = GBuffer(**{k: bufs[k] for k in need})
+        # the previous depth's slope map for the compiled kernel, made once per frame
+        self._prev_slope = None
+        rs = self.reproject_settings
+        slope = rs.depth_slope * (1.0 if rs.filter == "bilinear" else 0.5)
+        z = bufs.get("depth") if "depth" in need else None
+        if z is not None and slope > 0 and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
+            self._prev_slope = _native.slope_map(z, slope, bufs["slope"])
 
 
 # ---------------------------------------------------------------------------------- module

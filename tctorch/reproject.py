@@ -16,6 +16,9 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
 * ``motion_from_depth(depth, camera, prev_camera) -> (motion, prev_depth)`` — backward motion and
   previous-view depth of a static scene seen by two cameras (float64 relative transform).
 * ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
+* ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
+  kernels (one pass for the taps, one for the fetch; same results as the torch code, used for
+  contiguous-able float32/float64 CPU tensors without gradients; see ``_reproject_native``).
 
 What "current" and "previous" are: :class:`tctorch.GBuffer` s of this frame and of the frame
 whose shading the history holds. Layers read (``None`` disables nothing silently: a test whose
@@ -45,6 +48,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from . import _reproject_native as _native
 from .camera import Camera, pixel_grid, transform_points
 from .checks import check_float, check_range, check_same_device, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
@@ -95,6 +99,28 @@ class ReprojectSettings:
 
 
 DEFAULT_SETTINGS = ReprojectSettings()
+_NATIVE = {"enabled": True}
+
+
+def native_available() -> bool:
+    """True when the compiled CPU kernels are in use (they compile on the first call, ~1 s)."""
+    return _NATIVE["enabled"] and _native.available()
+
+
+def set_native(enabled: bool) -> bool:
+    """Switch the compiled CPU kernels on or off (e.g. to compare with the torch path); returns the old flag."""
+    old = _NATIVE["enabled"]
+    _NATIVE["enabled"] = bool(enabled)
+    return old
+
+
+def _native_ok(*tensors) -> bool:
+    if not _NATIVE["enabled"]:
+        return False
+    for t in tensors:
+        if t is not None and (t.device.type != "cpu" or (t.requires_grad and torch.is_grad_enabled())):
+            return False
+    return _native.available()
 
 
 @dataclass(frozen=True)
@@ -154,6 +180,12 @@ def previous_coordinates(motion: torch.Tensor) -> torch.Tensor:
     dt = _geometry_dtype(motion.dtype)
     g = pixel_grid(d["H"], d["W"], dt, motion.device).permute(2, 0, 1)
     return motion.to(dt) + g
+
+
+def _max_abs(x: torch.Tensor) -> float:
+    """``max |x|`` in one pass without a temporary (NaN -> NaN)."""
+    lo, hi = torch.aminmax(x.detach())
+    return max(-float(lo), float(hi))
 
 
 def _cameras_equal(a: Camera | None, b: Camera | None) -> bool:
@@ -258,12 +290,14 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     gdt = _geometry_dtype(motion.dtype)
     dev = motion.device
     static = (ph, pw) == (h, w) and _cameras_equal(camera, prev_camera) and motion.numel() > 0 \
-        and bool(motion.abs().amax() <= STATIC_MOTION_TOLERANCE)
+        and _max_abs(motion) <= STATIC_MOTION_TOLERANCE
     if b * h * w == 0:
         static = True
     if static:
         return _identity_taps(current, previous, s, gdt)
 
+    if _native_ok(motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
+        return _native_taps(current, previous, s, gdt)
     coords = previous_coordinates(motion)
     qx, qy = coords[:, 0:1], coords[:, 1:2]
     finite = torch.isfinite(qx) & torch.isfinite(qy)
@@ -366,6 +400,59 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
 
 
+def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt, prev_slope=None,
+                 identity: bool = False, store=None):
+    """The compiled kernel's argument block and the (converted) tensors it points into."""
+    def f(t):
+        return None if t is None else t.to(gdt).contiguous()
+
+    def i32(t):
+        return None if t is None else t.to(torch.int32).contiguous()
+
+    def u8(t):
+        return None if t is None else t.contiguous().view(torch.uint8)
+
+    _, ph, pw = previous.shape
+    k = 1 if (s.filter == "nearest" or identity) else 4
+    slope = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
+    keep = dict(motion=f(current.motion), ze=f(current.prev_depth) if s.depth else None,
+                ncur=f(current.normal) if s.normal else None,
+                idcur=i32(current.object_id) if s.object_id else None,
+                hcur=u8(current.hit) if s.background else None,
+                pz=f(previous.depth) if s.depth else None,
+                pn=f(previous.normal) if s.normal else None,
+                pid=i32(previous.object_id) if s.object_id else None,
+                phit=u8(previous.hit) if s.background else None)
+    if s.depth and slope > 0 and not identity:
+        if prev_slope is None:
+            prev_slope = _native.slope_map(keep["pz"], slope, torch.empty_like(keep["pz"]))
+        keep["pslope"] = prev_slope
+    else:
+        keep["pslope"] = None
+    thresh = s.min_weight if s.filter == "bilinear" else 0.5
+    args = _native.make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
+                             keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
+                             slope, s.normal_cos, thresh, s.occluder_weight, k, (ph, pw), identity, store)
+    return args, keep
+
+
+def _native_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
+    """:func:`reprojection_taps` by the compiled kernel (same operations, one pass)."""
+    b, h, w = current.shape
+    _, ph, pw = previous.shape
+    k = 1 if s.filter == "nearest" else 4
+    dev = current.motion.device
+
+    index = torch.empty(b, k, h, w, dtype=torch.int64, device=dev)
+    weight = torch.empty(b, k, h, w, dtype=gdt, device=dev)
+    valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
+    coords = torch.empty(b, 2, h, w, dtype=gdt, device=dev)
+    args, keep = _native_args(current, previous, s, gdt)
+    _native.taps(args, gdt, (index, weight, valid.view(torch.uint8), coords))
+    del keep
+    return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
+
+
 def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
     """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
     b, h, w = current.shape
@@ -431,6 +518,15 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
         if not bool(taps.valid.all()):
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
+    if history.dtype in (torch.float32, torch.float64) and _native_ok(history, taps.valid):
+        res = out if (out is not None and out.is_contiguous()) else \
+            torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
+        _native.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
+                      taps.valid.contiguous().view(torch.uint8), res)
+        if out is not None and res is not out:
+            out.copy_(res)
+            return out
+        return res
     src = _flat(history)
     k = taps.index.shape[1]
     wts = taps.weight.to(history.dtype)

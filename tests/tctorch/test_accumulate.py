@@ -16,7 +16,7 @@ from tctorch.accumulate import (AccumulateSettings, Accumulation, Accumulator, R
                                 history_alpha, reproject_accumulation, shade_misses,
                                 signal_residual, simulate_blur_variance)
 from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.reproject import ReprojectSettings, reprojection_taps
+from tctorch.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
 
 G = torch.Generator().manual_seed(1234)
 
@@ -391,3 +391,38 @@ def test_module_equals_function():
     for x, y in zip(a, b):
         assert torch.equal(x, y)
     assert Accumulator(alpha=0.15, signal_tolerance=0.3).settings == st
+
+
+@pytest.mark.parametrize("moments", [True, False])
+@pytest.mark.parametrize("filt", ["bilinear", "nearest"])
+def test_cache_fused_kernel_equals_torch_path(moments, filt):
+    """The compiled fused frame step (general and static frames) matches the torch two-step path."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    gbs = gbs + [gbs[-1].__class__(**{**gbs[-1].layers(), "motion": torch.zeros_like(gbs[-1].motion),
+                                      "prev_depth": gbs[-1].depth})]  # a static frame at the end
+    cams = cams + [cams[-1]]
+    g = torch.Generator().manual_seed(9)
+    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
+    st = AccumulateSettings(alpha=0.15, moments=moments)
+    rs = ReprojectSettings(filter=filt)
+    out = {}
+    for native in (True, False):
+        old = set_native(native)
+        try:
+            cache = ReprojectionCache(3, 24, 32, reproject=rs, accumulate=st)
+            res = []
+            for k, (gb, smp) in enumerate(zip(gbs, samples)):
+                m = cache.update(smp, gb, cams[k]).clone()
+                res.append((m, cache.valid.clone(), cache.length.clone(), cache.weight_sq.clone(),
+                            cache.alpha.clone(), None if not moments else cache.second_moment.clone()))
+            out[native] = res
+        finally:
+            set_native(old)
+    for a, b in zip(out[True], out[False]):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a, b):
+            if x is not None and x.dtype != torch.bool:
+                assert_close(x, y)
+    assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere

@@ -12,10 +12,20 @@ from conftest import assert_close
 from tctorch import GBuffer
 from tctorch.camera import look_at, Camera
 from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.reproject import (ReprojectSettings, Reprojector, fetch, motion_from_depth,
-                               previous_coordinates, reproject, reprojection_taps)
+from tctorch.reproject import (ReprojectSettings, Reprojector, fetch, motion_from_depth, native_available,
+                               previous_coordinates, reproject, reprojection_taps, set_native)
 
 NO_TESTS = dict(depth=False, normal=False, object_id=False, background=False)
+
+
+@pytest.fixture(params=["native", "torch"])
+def path(request):
+    """Run a test with the compiled CPU kernels and with the torch implementation."""
+    if request.param == "native" and not native_available():
+        pytest.skip("native kernels unavailable (no C compiler)")
+    old = set_native(request.param == "native")
+    yield request.param
+    set_native(old)
 
 
 def _scaled_scene(scale: float, offset=(0.0, 0.0, 0.0), moving=True) -> AnalyticScene:
@@ -120,7 +130,7 @@ def _reference_fetch(history, current: GBuffer, previous: GBuffer, s: ReprojectS
 
 
 @pytest.mark.parametrize("filt", ["bilinear", "nearest"])
-def test_fast_path_matches_reference_loop(filt):
+def test_fast_path_matches_reference_loop(filt, path):
     _, _, _, g0, g1 = _pair(w=20, h=14, dtype=torch.float64)
     hist = torch.rand(1, 3, 14, 20, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     s = ReprojectSettings(filter=filt)
@@ -131,7 +141,7 @@ def test_fast_path_matches_reference_loop(filt):
     assert_close(got.values, ref)
 
 
-def test_reference_loop_random_motion_all_tests_off_but_outside():
+def test_reference_loop_random_motion_all_tests_off_but_outside(path):
     g = torch.Generator().manual_seed(3)
     b, h, w = 2, 6, 7
     motion = (torch.rand(b, 2, h, w, generator=g, dtype=torch.float64) - 0.5) * 6
@@ -145,7 +155,7 @@ def test_reference_loop_random_motion_all_tests_off_but_outside():
         assert_close(got.values, ref)
 
 
-def test_bilinear_matches_grid_sample_where_all_taps_valid():
+def test_bilinear_matches_grid_sample_where_all_taps_valid(path):
     g = torch.Generator().manual_seed(0)
     h, w = 9, 11
     motion = (torch.rand(1, 2, h, w, generator=g, dtype=torch.float64) - 0.5) * 3
@@ -249,7 +259,7 @@ def test_motion_from_depth_orthographic():
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1.0, 1e5])
-def test_disocclusion_against_visibility_ground_truth(scale):
+def test_disocclusion_against_visibility_ground_truth(scale, path):
     """The miss mask catches the disoccluded pixels of the analytic scene at every scale."""
     sc, c0, c1, g0, g1 = _pair(scale=scale)
     x, _, _, oid, hit = sc.world_points(c1, 1.0)
@@ -261,7 +271,7 @@ def test_disocclusion_against_visibility_ground_truth(scale):
     assert (miss & seen).sum() < 0.01 * seen.sum()
 
 
-def test_each_test_switches_off():
+def test_each_test_switches_off(path):
     sc, c0, c1, g0, g1 = _pair(w=48, h=32)
     full = reprojection_taps(g1, g0).valid
     for name in ("depth", "normal", "object_id", "background", "outside"):
@@ -277,7 +287,7 @@ def test_each_test_switches_off():
         assert (~one).sum() > 0, name
 
 
-def test_outside_miss_and_clamp():
+def test_outside_miss_and_clamp(path):
     h, w = 5, 6
     motion = torch.zeros(1, 2, h, w)
     motion[:, 0] = 10.0  # everything comes from beyond the right edge
@@ -290,7 +300,7 @@ def test_outside_miss_and_clamp():
     assert_close(r2.values, hist[..., -1:].expand_as(hist))  # clamped to the last column
 
 
-def test_normal_test():
+def test_normal_test(path):
     h, w = 4, 4
     n = torch.zeros(1, 3, h, w)
     n[:, 2] = 1.0
@@ -302,7 +312,7 @@ def test_normal_test():
     assert not v[..., :2, :].any() and v[..., 2:, :].all()
 
 
-def test_background_never_nan_and_misses():
+def test_background_never_nan_and_misses(path):
     sc, c0, c1, g0, g1 = _pair(w=48, h=32)
     sky = AnalyticScene([Sphere((0.0, 0.0, 8.0), 1.0, 0)])
     g0 = sky.render(c0, 0.0)
@@ -315,7 +325,7 @@ def test_background_never_nan_and_misses():
     assert not (r.valid & ~g1.hit).any()
 
 
-def test_nan_history_does_not_leak_into_misses_or_neighbours():
+def test_nan_history_does_not_leak_into_misses_or_neighbours(path):
     _, _, _, g0, g1 = _pair(w=32, h=24)
     hist = torch.rand(1, 3, 24, 32)
     t = reprojection_taps(g1, g0)
@@ -354,7 +364,7 @@ def test_depth_tolerance_grazing_plane_hits():
 
 # ------------------------------------------------------------------------------- batch, dtypes, layout
 @pytest.mark.parametrize("b", [1, 2, 3])
-def test_batched_equals_per_element(b):
+def test_batched_equals_per_element(b, path):
     _, _, _, g0, g1 = _pair(w=24, h=16)
     g = torch.Generator().manual_seed(b)
     m = [g1.motion * (1 + 0.5 * k) for k in range(b)]
@@ -369,7 +379,7 @@ def test_batched_equals_per_element(b):
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
-def test_dtypes(dtype):
+def test_dtypes(dtype, path):
     _, _, _, g0, g1 = _pair(w=24, h=16)
     g0d, g1d = g0.to(dtype=dtype), g1.to(dtype=dtype)
     hist = torch.rand(1, 3, 16, 24).to(dtype)
@@ -383,7 +393,7 @@ def test_dtypes(dtype):
     assert (r.values.double() - ref.values)[both].abs().max() < atol
 
 
-def test_non_contiguous_inputs():
+def test_non_contiguous_inputs(path):
     _, _, _, g0, g1 = _pair(w=24, h=16)
     nc = {k: (v.transpose(2, 3).contiguous().transpose(2, 3)) for k, v in g1.layers().items()}
     g1n = GBuffer(**nc)
@@ -395,7 +405,7 @@ def test_non_contiguous_inputs():
     assert_close(r.values, r2.values)
 
 
-def test_empty_batch_and_zero_size():
+def test_empty_batch_and_zero_size(path):
     for b, h, w in [(0, 4, 5), (1, 0, 5), (2, 3, 0)]:
         gb = GBuffer(hit=torch.ones(b, 1, h, w, dtype=torch.bool), motion=torch.zeros(b, 2, h, w),
                      depth=torch.ones(b, 1, h, w), prev_depth=torch.ones(b, 1, h, w),
@@ -460,7 +470,7 @@ def test_bad_input():
                           Camera.from_fov(50, 12, 8))
 
 
-def test_nan_motion_is_a_miss():
+def test_nan_motion_is_a_miss(path):
     _, _, _, g0, g1 = _pair(w=12, h=8)
     m = g1.motion.clone()
     m[0, 0, 2, 3] = float("nan")
@@ -480,3 +490,26 @@ def test_module_equals_function():
     assert Reprojector(filter="nearest", depth_tolerance=0.02).settings == s
     with pytest.raises(SettingsError):
         Reprojector(bogus=1)
+
+
+def test_native_equals_torch_on_random_scenes():
+    """The compiled kernels and the torch code agree: same mask, values to rounding."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    g = torch.Generator().manual_seed(11)
+    for trial in range(3):
+        _, _, _, g0, g1 = _pair(w=40, h=30, dtype=torch.float32 if trial else torch.float64)
+        noise = (torch.rand(g1.motion.shape, generator=g) - 0.5).to(g1.motion.dtype) * trial
+        cur = GBuffer(**{**g1.layers(), "motion": g1.motion + noise})
+        hist = torch.rand(1, 4, 30, 40, generator=g).to(g1.motion.dtype)
+        for s in (ReprojectSettings(), ReprojectSettings(filter="nearest"), ReprojectSettings(outside=False),
+                  ReprojectSettings(depth_slope=0.0, occluder_weight=1.0)):
+            old = set_native(True)
+            a = reproject(hist, cur, g0, s)
+            set_native(False)
+            b = reproject(hist, cur, g0, s)
+            set_native(old)
+            assert torch.equal(a.valid, b.valid)
+            assert torch.equal(a.taps.index, b.taps.index)
+            assert_close(a.taps.weight, b.taps.weight)
+            assert_close(a.values, b.values)

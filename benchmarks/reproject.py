@@ -1,0 +1,188 @@
+"""One frame of reproject + validate + accumulate at 1920x1080, beside the bandwidth limit and kornia.
+
+Run:  .venv/bin/python -m benchmarks.reproject [--quick] [--threads N]
+
+The frame: an analytic scene (floor, wall, two spheres, one moving) seen by a moving camera,
+its G-buffer (depth, normal, object id, hit, backward motion, prev_depth) made by the analytic
+ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medians:
+
+* ``copy``: ``dst.copy_(src)`` of as many bytes as the reprojection pass reads + writes
+  (``bytes_pass``: sample RGB, current motion/prev_depth/normal/id/hit, previous depth/normal/
+  id/hit, history mean RGB + length + weight_sq, new history, valid mask); ``copy_half`` copies
+  half of that, so that its memory traffic (read + write) equals the pass's.
+* ``cache_update``: ``ReprojectionCache.update`` (bilinear, all five miss tests, RGB history,
+  no moments) — the compiled fused kernel when available, preallocated, in place.
+* ``cache_update_moments``: the same with the second moment (8 history channels).
+* ``cache_update_torch``: the same through the pure-torch path (``set_native(False)``).
+* ``reproject_fn``: the functional ``reproject`` (taps + fetch, allocating its outputs).
+* ``static_update``: a frame with zero motion and equal cameras (identity, no fetch).
+* ``grid_sample``: bilinear ``grid_sample`` of the RGB history alone (no validation).
+* ``kornia_warp``: ``kornia.geometry.depth.warp_frame_depth`` of the RGB history (no mask).
+
+Results: benchmarks/results/reproject.json and reproject.png. Targets: cache_update <= 2.5x
+copy; >= 3x faster than kornia. The machine is shared with other jobs: absolute times are
+noisy, ratios within one round less so (we report the median of the per-round ratios too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from benchmarks.common import figure_path, machine_info, write_result
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"))
+
+from analytic import camera_at, default_scene  # noqa: E402  (test helper: the analytic ray caster)
+
+from tctorch import GBuffer  # noqa: E402
+from tctorch.accumulate import AccumulateSettings, ReprojectionCache  # noqa: E402
+from tctorch.camera import pixel_to_ndc  # noqa: E402
+from tctorch.reproject import (native_available, previous_coordinates, reproject,  # noqa: E402
+                               set_native)
+
+
+def make_frames(w: int, h: int):
+    sc = default_scene()
+    c0 = camera_at((0.0, -1.0, 0.0), (0.0, 0.0, 8.0), w, h)
+    c1 = camera_at((0.08, -1.02, 0.05), (0.07, 0.0, 8.0), w, h)
+    g0 = sc.render(c0, 0.0, prev=(c0, -1.0))
+    g1 = sc.render(c1, 1.0, prev=(c0, 0.0))
+    # a renderer hands over contiguous planar layers
+    g0, g1 = (GBuffer(**{k: v.contiguous() for k, v in g.layers().items()}) for g in (g0, g1))
+    return c0, c1, g0, g1
+
+
+def nbytes(*ts) -> int:
+    return sum(t.numel() * t.element_size() for t in ts)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="960x540, fewer rounds (< 60 s)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave as is)")
+    ap.add_argument("--rounds", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    w, h = (960, 540) if args.quick else (1920, 1080)
+    rounds = args.rounds or (5 if args.quick else 9)
+    t0 = time.time()
+    c0, c1, g0, g1 = make_frames(w, h)
+    g = torch.Generator().manual_seed(0)
+    sample0 = torch.rand(1, 3, h, w, generator=g)
+    sample = torch.rand(1, 3, h, w, generator=g)
+    native = native_available()
+
+    def cache(moments):
+        c = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(moments=moments))
+        c.update(sample0, g0, c0)
+        return c
+
+    caches = {"cache_update": cache(False), "cache_update_moments": cache(True)}
+    torch_cache = cache(False)
+    static_cache = cache(False)
+    g_static = GBuffer(**{**g0.layers(), "motion": torch.zeros_like(g0.motion), "prev_depth": g0.depth})
+
+    # bytes the pass must move (float32 RGB history + length + weight_sq)
+    state = caches["cache_update"]._state
+    read = nbytes(sample, g1.motion, g1.prev_depth, g1.normal, g1.object_id, g1.hit,
+                  g0.depth, g0.normal, g0.object_id, g0.hit, state)
+    written = nbytes(state, caches["cache_update"].valid)
+    bytes_pass = read + written
+    src = torch.rand(bytes_pass // 4)
+    dst = torch.empty_like(src)
+    src_half, dst_half = src[: bytes_pass // 8], dst[: bytes_pass // 8]
+
+    # kornia and grid_sample on the same frame
+    import kornia
+    hist_rgb = sample0.clone()
+    k = c1.intrinsics.float()
+    prev_from_cur = c0.view_from_view(c1).float()
+    depth_kornia = torch.where(g1.hit, g1.depth, torch.zeros_like(g1.depth))
+    grid = pixel_to_ndc(previous_coordinates(g1.motion).permute(0, 2, 3, 1), h, w)
+    gs_out = torch.empty(1, 3, h, w)
+
+    def run_torch_cache():
+        old = set_native(False)
+        try:
+            torch_cache.update(sample, g1, c1)
+        finally:
+            set_native(old)
+
+    methods = {
+        "copy": lambda: dst.copy_(src),
+        "copy_half": lambda: dst_half.copy_(src_half),
+        "cache_update": lambda: caches["cache_update"].update(sample, g1, c1),
+        "cache_update_moments": lambda: caches["cache_update_moments"].update(sample, g1, c1),
+        "reproject_fn": lambda: reproject(hist_rgb, g1, g0, camera=c1, prev_camera=c0),
+        "static_update": lambda: static_cache.update(sample, g_static, c0),
+        "grid_sample": lambda: gs_out.copy_(torch.nn.functional.grid_sample(hist_rgb, grid, align_corners=False)),
+        "kornia_warp": lambda: kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k),
+    }
+    slow = {"cache_update_torch": run_torch_cache}
+    if not args.quick:
+        methods.update(slow)
+    for fn in methods.values():  # warm-up (compiles the native kernels, faults the pages in)
+        fn()
+    times = {name: [] for name in methods}
+    for _ in range(rounds):
+        for name, fn in methods.items():
+            if name in slow and len(times[name]) >= 3:
+                continue
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    med = {name: statistics.median(v) for name, v in times.items()}
+    per_round = lambda a, b: statistics.median(x / y for x, y in zip(times[a], times[b]))  # noqa: E731
+    ratios = {
+        "cache_update_over_copy": med["cache_update"] / med["copy"],
+        "cache_update_over_copy_per_round": per_round("cache_update", "copy"),
+        "cache_update_over_copy_half": med["cache_update"] / med["copy_half"],
+        "cache_update_moments_over_copy": med["cache_update_moments"] / med["copy"],
+        "kornia_over_cache_update": med["kornia_warp"] / med["cache_update"],
+        "kornia_over_cache_update_per_round": per_round("kornia_warp", "cache_update"),
+        "grid_sample_over_cache_update": med["grid_sample"] / med["cache_update"],
+        "static_over_copy": med["static_update"] / med["copy"],
+        "reproject_fn_over_copy": med["reproject_fn"] / med["copy"],
+    }
+    if "cache_update_torch" in med:
+        ratios["torch_path_over_cache_update"] = med["cache_update_torch"] / med["cache_update"]
+    valid_fraction = float(caches["cache_update"].valid.float().mean())
+    result = {
+        "size": [w, h], "rounds": rounds, "native_kernels": native, "bytes_pass": bytes_pass,
+        "bytes_read": read, "bytes_written": written,
+        "median_ms": {k: v * 1e3 for k, v in med.items()}, "all_ms": {k: [x * 1e3 for x in v] for k, v in times.items()},
+        "ratios": ratios, "targets": {"cache_update_over_copy_max": 2.5, "kornia_over_cache_update_min": 3.0},
+        "valid_fraction": valid_fraction, "wall_s": time.time() - t0, "machine": machine_info(),
+        "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else ""),
+    }
+    name = "reproject_quick" if args.quick else "reproject"
+    path = write_result(name, result)
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(med)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.barh(names, [med[n] * 1e3 for n in names], color=["0.6" if n.startswith("copy") else "C0" for n in names])
+    ax.set_xscale("log")
+    ax.set_xlabel(f"ms per frame, {w}x{h}, {torch.get_num_threads()} threads (median of {rounds})")
+    ax.set_title(f"reproject + validate + accumulate: {ratios['cache_update_over_copy']:.2f}x copy, "
+                 f"{ratios['kornia_over_cache_update']:.1f}x faster than kornia")
+    fig.tight_layout()
+    fig.savefig(figure_path(name), dpi=100)
+    print(f"wrote {path}")
+    for k_, v in med.items():
+        print(f"  {k_:24s} {v * 1e3:9.2f} ms")
+    for k_, v in ratios.items():
+        print(f"  {k_:36s} {v:7.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,465 @@
+"""Optional native CPU kernels for :mod:`tctorch.reproject` (taps + fetch in one pass each).
+
+The torch implementation in :mod:`tctorch.reproject` is the reference: portable, any device,
+differentiable. These kernels compute exactly the same thing (same operation order, no FMA
+contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
+float64 tensors without gradients, in one OpenMP pass over the pixels instead of ~100 tensor
+passes. They are a C source compiled once with the system C compiler (``cc``/``gcc``) into a
+per-user cache directory and loaded with ``ctypes``; when no compiler is found, compilation
+fails, or ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
+
+Nothing here is public API; :func:`tctorch.reproject.native_available` reports the state.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+_BODY = r"""
+/* Mirrors tctorch/reproject.py and ReprojectionCache operation by operation (see there for the
+   meaning of every test). Compiled with -ffp-contract=off so that no multiply-add is fused and
+   the results agree with the torch code. The pixels of a row are processed in chunks of CH,
+   stage by stage, in short branch-free loops that the compiler vectorizes (gathers included). */
+
+typedef struct {
+    int64_t B, H, W, PH, PW, K;
+    const T_ *motion, *ze, *ncur; const int32_t* idcur; const uint8_t* hcur;
+    const T_ *pz, *pslope, *pn; const int32_t* pid; const uint8_t* phit;
+    int outside; T_ tol, slope_scale, cosmin, thresh, occmax;
+    int identity;              /* static frame: the tap is the pixel itself, no slope term */
+    /* optional copies of this frame's layers for the next frame (cache_step only) */
+    const T_* cur_depth; const uint8_t* cur_hit;
+    T_ *st_depth, *st_normal, *st_slope; int32_t* st_id; uint8_t* st_hit;
+} Args_SUF;
+
+typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } Chunk_SUF;
+
+/* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1 */
+static void slope_row_SUF(const T_* restrict z, int64_t H, int64_t W, int64_t i, int64_t j0, int n,
+                          T_ scale, T_* restrict out) {
+    const T_ inf = (T_)INFINITY;
+    const T_* r = z + i * W;
+    const T_* up = i > 0 ? r - W : r;
+    const T_* dn = i + 1 < H ? r + W : r;
+    const int hu = i > 0, hd = i + 1 < H, wx = W >= 2, wy = H >= 2;
+    for (int t = 0; t < n; ++t) {
+        int64_t j = j0 + t;
+        int64_t jr = j + 1 < W ? j + 1 : j, jl = j > 0 ? j - 1 : j;
+        T_ c = r[j];
+        T_ f = FABS_(r[jr] - c), b = FABS_(c - r[jl]);
+        f = ((j + 1 < W) & (f - f == 0)) ? f : inf;
+        b = ((j > 0) & (b - b == 0)) ? b : inf;
+        T_ m = f < b ? f : b;
+        T_ ax = (wx & (m - m == 0)) ? m : 0;
+        T_ fy = FABS_(dn[j] - c), by = FABS_(c - up[j]);
+        fy = (hd & (fy - fy == 0)) ? fy : inf;
+        by = (hu & (by - by == 0)) ? by : inf;
+        T_ my = fy < by ? fy : by;
+        T_ ay = (wy & (my - my == 0)) ? my : 0;
+        out[t] = scale * (ax + ay);
+    }
+}
+
+void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, double scale_d, T_* out, int nthreads) {
+    const T_ scale = (T_)scale_d;
+    #pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t bi = 0; bi < B * H; ++bi) {
+        int64_t b = bi / H, i = bi % H;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            int n = (int)(W - j0 < CH ? W - j0 : CH);
+            slope_row_SUF(z + b * H * W, H, W, i, j0, n, scale, out + b * H * W + i * W + j0);
+        }
+    }
+}
+
+/* the taps of pixels (b, i, j0 .. j0+n-1): q (remapped), w (renormalised), v, qx, qy */
+static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int n,
+                           Chunk_SUF* restrict c) {
+    const int64_t H = a->H, W = a->W, PH = a->PH, PW = a->PW, HW = H * W, PHW = PH * PW;
+    const int K = (int)a->K;
+    const T_ half = (T_)0.5, one = (T_)1;
+    const int64_t p0 = i * W + j0;
+    const int32_t ip0 = (int32_t)p0;
+    if (a->identity) {  /* tctorch.reproject._identity_taps */
+        for (int t = 0; t < n; ++t) { c->v[t] = 1; c->q[0][t] = ip0 + t; c->w[0][t] = one;
+            c->qx[t] = (T_)(int32_t)(j0 + t) + half; c->qy[t] = (T_)(int32_t)i + half; }
+        if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; const uint8_t* ph = a->phit + b * PHW + p0;
+            for (int t = 0; t < n; ++t) c->v[t] &= (h[t] != 0) & (ph[t] != 0); }
+        if (a->ze) { const T_* ze = a->ze + b * HW + p0; const T_* pz = a->pz + b * PHW + p0;
+            for (int t = 0; t < n; ++t) { T_ e = ze[t], zt = pz[t];
+                c->v[t] &= (FABS_(zt - e) <= FABS_(e) * a->tol) | (zt == e); } }
+        if (a->pn) { const T_* nb = a->pn + b * 3 * PHW + p0; const T_* cb = a->ncur + b * 3 * HW + p0;
+            for (int t = 0; t < n; ++t) { T_ dot = nb[t] * cb[t] + nb[PHW + t] * cb[HW + t];
+                dot = dot + nb[2 * PHW + t] * cb[2 * HW + t]; c->v[t] &= dot >= a->cosmin; } }
+        if (a->pid) { const int32_t* pi = a->pid + b * PHW + p0; const int32_t* ci = a->idcur + b * HW + p0;
+            for (int t = 0; t < n; ++t) c->v[t] &= pi[t] == ci[t]; }
+        for (int t = 0; t < n; ++t) c->w[0][t] = c->v[t] ? one : 0;
+        for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) { c->q[k][t] = ip0 + t; c->w[k][t] = 0; }
+        return;
+    }
+    const T_* mx = a->motion + b * 2 * HW + p0;
+    const T_* my = mx + HW;
+    T_ fx[CH], fy[CH], tx[CH], ty[CH];
+    const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH;
+    const int outside = a->outside;
+    for (int t = 0; t < n; ++t) {
+        T_ qx = mx[t] + ((T_)(int32_t)(j0 + t) + half), qy = my[t] + yi;
+        int fin = (qx - qx == 0) & (qy - qy == 0);
+        qx = fin ? qx : 0; qy = fin ? qy : 0;
+        int inside = (qx >= 0) & (qx <= PWf) & (qy >= 0) & (qy <= PHf);
+        c->v[t] = fin & (outside ? inside : 1);
+        c->qx[t] = qx; c->qy[t] = qy;
+    }
+    if (K == 1) {
+        for (int t = 0; t < n; ++t) { fx[t] = FLOOR_(c->qx[t]); fy[t] = FLOOR_(c->qy[t]); tx[t] = 0; ty[t] = 0; }
+    } else {
+        for (int t = 0; t < n; ++t) {
+            T_ x0 = FLOOR_(c->qx[t] - half), y0 = FLOOR_(c->qy[t] - half);
+            fx[t] = x0; fy[t] = y0; tx[t] = c->qx[t] - half - x0; ty[t] = c->qy[t] - half - y0; }
+    }
+    if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; for (int t = 0; t < n; ++t) c->v[t] &= h[t] != 0; }
+    T_ ze[CH], allow[CH], cs[CH];
+    const int slope_on = a->ze && a->slope_scale > 0;
+    if (a->ze) {
+        const T_* z = a->ze + b * HW;
+        for (int t = 0; t < n; ++t) { ze[t] = z[p0 + t]; allow[t] = FABS_(ze[t]) * a->tol; }
+        if (slope_on) slope_row_SUF(z, H, W, i, j0, n, a->slope_scale, cs);
+    }
+    T_ total[CH], occ[CH];
+    for (int t = 0; t < n; ++t) { total[t] = 0; occ[t] = 0; }
+    const T_ PWm = (T_)(PW - 1), PHm = (T_)(PH - 1);
+    for (int k = 0; k < K; ++k) {
+        const T_ cx = (T_)(k & 1), cy = (T_)(k >> 1);
+        const int kx = k & 1, ky = k >> 1;
+        int32_t* restrict q = c->q[k];
+        T_* restrict w = c->w[k];
+        int32_t ok[CH];
+        for (int t = 0; t < n; ++t) {
+            T_ x = fx[t] + cx, y = fy[t] + cy;
+            int inb = (x >= 0) & (x <= PWm) & (y >= 0) & (y <= PHm);
+            T_ xc = x < 0 ? 0 : (x > PWm ? PWm : x);
+            T_ yc = y < 0 ? 0 : (y > PHm ? PHm : y);
+            q[t] = (int32_t)yc * (int32_t)PW + (int32_t)xc;
+            T_ wxk = kx ? tx[t] : one - tx[t], wyk = ky ? ty[t] : one - ty[t];
+            w[t] = K == 1 ? one : wxk * wyk;
+            ok[t] = outside ? inb : 1;
+        }
+        if (a->ze) {
+            const T_* pz = a->pz + b * PHW;
+            if (slope_on) {
+                const T_* ps = a->pslope + b * PHW;
+                for (int t = 0; t < n; ++t) {
+                    T_ zt = pz[q[t]], dz = zt - ze[t], pst = ps[q[t]];
+                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst);
+                    int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; }
+            } else {
+                for (int t = 0; t < n; ++t) {
+                    T_ zt = pz[q[t]], dz = zt - ze[t];
+                    int zok = (FABS_(dz) <= allow[t]) | (zt == ze[t]);
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; }
+            }
+        }
+        if (a->pn) {
+            const T_* n0 = a->pn + b * 3 * PHW; const T_* n1 = n0 + PHW; const T_* n2 = n1 + PHW;
+            const T_* c0 = a->ncur + b * 3 * HW + p0; const T_* c1 = c0 + HW; const T_* c2 = c1 + HW;
+            for (int t = 0; t < n; ++t) { int32_t qq = q[t];
+                T_ dot = n0[qq] * c0[t] + n1[qq] * c1[t]; dot = dot + n2[qq] * c2[t];
+                ok[t] &= dot >= a->cosmin; }
+        }
+        if (a->pid) { const int32_t* pi = a->pid + b * PHW; const int32_t* ci = a->idcur + b * HW + p0;
+            for (int t = 0; t < n; ++t) ok[t] &= pi[q[t]] == ci[t]; }
+        if (a->phit) { const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
+        for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
+    }
+    for (int t = 0; t < n; ++t) {
+        int v = c->v[t];
+        if (a->ze) v &= occ[t] <= a->occmax;
+        c->v[t] = v & (total[t] >= a->thresh);
+    }
+    for (int k = 0; k < K; ++k) { T_* restrict w = c->w[k];
+        for (int t = 0; t < n; ++t) w[t] = c->v[t] ? w[t] / total[t] : 0; }
+    if (K > 1) {
+        T_ bw[CH]; int32_t bq[CH];
+        for (int t = 0; t < n; ++t) { bw[t] = c->w[0][t]; bq[t] = c->q[0][t]; }
+        for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) {  /* first maximum, as torch.argmax */
+            int gt = c->w[k][t] > bw[t]; bw[t] = gt ? c->w[k][t] : bw[t]; bq[t] = gt ? c->q[k][t] : bq[t]; }
+        for (int k = 0; k < K; ++k) for (int t = 0; t < n; ++t) c->q[k][t] = c->w[k][t] > 0 ? c->q[k][t] : bq[t];
+    }
+}
+
+void taps_SUF(const Args_SUF* a_in, int64_t* restrict index, T_* restrict weight,
+              uint8_t* restrict valid_out, T_* restrict coords, int nthreads) {
+    const Args_SUF la = *a_in; const Args_SUF* a = &la;
+    const int64_t H = a->H, W = a->W, K = a->K, HW = H * W;
+    #pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t bi = 0; bi < a->B * H; ++bi) {
+        int64_t b = bi / H, i = bi % H;
+        Chunk_SUF c;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            int n = (int)(W - j0 < CH ? W - j0 : CH);
+            chunk_taps_SUF(a, b, i, j0, n, &c);
+            int64_t p0 = i * W + j0;
+            for (int k = 0; k < K; ++k) { int64_t* ix = index + (b * K + k) * HW + p0; T_* wt = weight + (b * K + k) * HW + p0;
+                for (int t = 0; t < n; ++t) { ix[t] = c.q[k][t]; wt[t] = c.w[k][t]; } }
+            for (int t = 0; t < n; ++t) { valid_out[b * HW + p0 + t] = (uint8_t)c.v[t];
+                coords[b * 2 * HW + p0 + t] = c.qx[t]; coords[(b * 2 + 1) * HW + p0 + t] = c.qy[t]; }
+        }
+    }
+}
+
+void fetch_SUF(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K,
+               const T_* hist, const int64_t* index, const T_* weight, const uint8_t* valid, T_* out,
+               int nthreads) {
+    const int64_t HW = H * W, PHW = PH * PW;
+    #pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t bi = 0; bi < B * H; ++bi) {
+        int64_t b = bi / H, i = bi % H;
+        const int64_t* ix = index + b * K * HW + i * W;
+        const T_* wt = weight + b * K * HW + i * W;
+        const uint8_t* v = valid + b * HW + i * W;
+        for (int64_t c = 0; c < C; ++c) {
+            const T_* h = hist + (b * C + c) * PHW;
+            T_* o = out + (b * C + c) * HW + i * W;
+            for (int64_t j = 0; j < W; ++j) o[j] = h[ix[j]] * wt[j];
+            for (int64_t k = 1; k < K; ++k)
+                for (int64_t j = 0; j < W; ++j) o[j] = o[j] + h[ix[k * HW + j]] * wt[k * HW + j];
+            for (int64_t j = 0; j < W; ++j) o[j] = v[j] ? o[j] : 0;
+        }
+    }
+}
+
+/* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
+   state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
+void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* state, const T_* sample,
+                    double alpha_d, int use_length, double max_len_d, T_* restrict out,
+                    uint8_t* restrict valid_out, T_* restrict alpha_out, int nthreads) {
+    const Args_SUF la = *a_in; const Args_SUF* a = &la;
+    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+    const int K = (int)a->K;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d, one = (T_)1, half = (T_)0.5;
+    #pragma omp parallel for num_threads(nthreads) schedule(static)
+    for (int64_t bi = 0; bi < a->B * H; ++bi) {
+        int64_t b = bi / H, i = bi % H;
+        const T_* st = state + b * S * PHW;
+        Chunk_SUF c;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const int64_t p0 = i * W + j0;
+            T_* o = out + b * S * HW + p0;
+            chunk_taps_SUF(a, b, i, j0, n, &c);
+            T_ fv[CH], len[CH], wsq[CH], al[CH];
+            /* length and weight_sq */
+            const T_* hl = st + (S - 2) * PHW; const T_* hw = st + (S - 1) * PHW;
+            for (int t = 0; t < n; ++t) { len[t] = hl[c.q[0][t]] * c.w[0][t]; wsq[t] = hw[c.q[0][t]] * c.w[0][t]; }
+            for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) {
+                len[t] = len[t] + hl[c.q[k][t]] * c.w[k][t]; wsq[t] = wsq[t] + hw[c.q[k][t]] * c.w[k][t]; }
+            for (int t = 0; t < n; ++t) {
+                int v = c.v[t];
+                T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
+                T_ r = one / L; r = r < alpha ? alpha : r;
+                T_ A = use_length ? r : alpha; A = v ? A : one;
+                T_ om = one - A;
+                o[(S - 2) * HW + t] = L;
+                o[(S - 1) * HW + t] = (om * om) * (v ? wsq[t] : 0) + A * A;
+                al[t] = A; alpha_out[b * HW + p0 + t] = A; valid_out[b * HW + p0 + t] = (uint8_t)v;
+            }
+            for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
+                const int64_t cs = ch < C ? ch : ch - C;
+                const T_* pm = st + ch * PHW;
+                const T_* sm = sample + (b * C + cs) * HW + p0;
+                for (int t = 0; t < n; ++t) fv[t] = pm[c.q[0][t]] * c.w[0][t];
+                for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) fv[t] = fv[t] + pm[c.q[k][t]] * c.w[k][t];
+                T_* oc = o + ch * HW;
+                for (int t = 0; t < n; ++t) {
+                    T_ s = ch < C ? sm[t] : sm[t] * sm[t];
+                    T_ h = c.v[t] ? fv[t] : 0, A = al[t];
+                    /* torch.lerp's formula */
+                    oc[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+                }
+            }
+            /* this frame's layers, stored for the next frame's tests */
+            const int64_t bp = b * HW + p0;
+            if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
+            if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
+            if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, H, W, i, j0, n, a->slope_scale, a->st_slope + bp);
+            if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
+            if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
+                const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
+                for (int t = 0; t < n; ++t) dst[t] = src[t]; }
+        }
+    }
+}
+"""
+
+_HEAD = """
+#include <stdint.h>
+#include <math.h>
+#define CH 64  /* pixels per chunk: the stage arrays stay in L1 */
+"""
+
+
+def _instantiate(ctype: str, suffix: str, floor: str, fabs: str) -> str:
+    return (_BODY.replace("T_", ctype).replace("_SUF", "_" + suffix).replace("FLOOR_", floor)
+            .replace("FABS_", fabs))
+
+
+_SRC = _HEAD + _instantiate("float", "f32", "floorf", "fabsf") + _instantiate("double", "f64", "floor", "fabs")
+
+_FLAGS = ["-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
+_lock = threading.Lock()
+_lib = None
+_state = {"tried": False, "error": None}
+
+
+def _sig(h, name, argtypes):
+    f = getattr(h, name)
+    f.argtypes = argtypes
+    f.restype = None
+
+
+def _args_struct(ctype):
+    vp = ctypes.c_void_p
+
+    class Args(ctypes.Structure):
+        _fields_ = [("B", ctypes.c_int64), ("H", ctypes.c_int64), ("W", ctypes.c_int64),
+                    ("PH", ctypes.c_int64), ("PW", ctypes.c_int64), ("K", ctypes.c_int64),
+                    ("motion", vp), ("ze", vp), ("ncur", vp), ("idcur", vp), ("hcur", vp),
+                    ("pz", vp), ("pslope", vp), ("pn", vp), ("pid", vp), ("phit", vp),
+                    ("outside", ctypes.c_int), ("tol", ctype), ("slope_scale", ctype),
+                    ("cosmin", ctype), ("thresh", ctype), ("occmax", ctype), ("identity", ctypes.c_int),
+                    ("cur_depth", vp), ("cur_hit", vp), ("st_depth", vp), ("st_normal", vp),
+                    ("st_slope", vp), ("st_id", vp), ("st_hit", vp)]
+
+    return Args
+
+
+_ArgsF32 = _args_struct(ctypes.c_float)
+_ArgsF64 = _args_struct(ctypes.c_double)
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("TCTORCH_CACHE") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tctorch"
+
+
+def _compile() -> ctypes.CDLL:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise RuntimeError("no C compiler (cc/gcc) on PATH")
+    key = hashlib.sha256((_SRC + " ".join(_FLAGS) + cc + sys.platform + os.uname().machine).encode()).hexdigest()[:16]
+    d = _cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        d = Path(tempfile.gettempdir()) / f"tctorch-{os.getuid()}"
+        d.mkdir(parents=True, exist_ok=True)
+    lib = d / f"reproject_{key}.so"
+    if not lib.exists():
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            src = Path(tmp) / "reproject.c"
+            src.write_text(_SRC)
+            tmp_lib = Path(tmp) / lib.name
+            r = subprocess.run([cc, *_FLAGS, "-o", str(tmp_lib), str(src), "-lm"], capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"compiling the native reprojection kernels failed: {r.stderr[-2000:]}")
+            os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a half-written file
+    h = ctypes.CDLL(str(lib))
+    i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
+    for suf, args in (("f32", _ArgsF32), ("f64", _ArgsF64)):
+        ap = ctypes.POINTER(args)
+        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, dbl, vp, i32])
+        _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i32])
+        _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i32])
+        _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i32])
+    return h
+
+
+def available() -> bool:
+    """True when the kernels are compiled and loaded (compiles on the first call)."""
+    global _lib
+    if os.environ.get("TCTORCH_NATIVE", "1") == "0":
+        return False
+    if _state["tried"]:
+        return _lib is not None
+    with _lock:
+        if not _state["tried"]:
+            try:
+                _lib = _compile()
+            except Exception as e:  # any failure leaves the torch path in charge
+                _state["error"] = f"{type(e).__name__}: {e}"
+                _lib = None
+            _state["tried"] = True
+    return _lib is not None
+
+
+def error() -> str | None:
+    """Why the kernels are unavailable (None when they are, or were not tried)."""
+    return _state["error"]
+
+
+def _ptr(t: torch.Tensor | None):
+    return None if t is None else ctypes.c_void_p(t.data_ptr())
+
+
+def _suffix(dtype: torch.dtype) -> str:
+    return "f32" if dtype == torch.float32 else "f64"
+
+
+def slope_map(z: torch.Tensor, scale: float, out: torch.Tensor) -> torch.Tensor:
+    """``out = scale * depth slope`` of ``z`` (B, 1, H, W), as ``tctorch.reproject._depth_slope``."""
+    b, _, h, w = z.shape
+    getattr(_lib, "slope_map_" + _suffix(z.dtype))(b, h, w, _ptr(z), float(scale), _ptr(out), torch.get_num_threads())
+    return out
+
+
+def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside: bool, tol: float,
+              slope: float, cosmin: float, thresh: float, occ: float, k: int, prev_size, identity: bool = False,
+              store=None):
+    """The kernel's argument block. Every tensor contiguous, on the CPU, of the kernel dtype
+    (ids int32, hits viewed as uint8), ``None`` for a disabled test; the caller keeps them alive."""
+    b, _, h, w = motion.shape
+    cls = _ArgsF32 if motion.dtype == torch.float32 else _ArgsF64
+    a = cls(b, h, w, prev_size[0], prev_size[1], k, _ptr(motion), _ptr(ze), _ptr(ncur), _ptr(idcur),
+            _ptr(hcur), _ptr(pz), _ptr(pslope), _ptr(pn), _ptr(pid), _ptr(phit), int(outside), tol,
+            slope, cosmin, thresh, occ, int(identity))
+    if store:  # {"cur_depth", "cur_hit", "depth", "normal", "slope", "object_id", "hit"} -> tensors
+        for field, key in (("cur_depth", "cur_depth"), ("cur_hit", "cur_hit"), ("st_depth", "depth"),
+                           ("st_normal", "normal"), ("st_slope", "slope"), ("st_id", "object_id"), ("st_hit", "hit")):
+            setattr(a, field, _ptr(store.get(key)))
+    return a
+
+
+def taps(args, dtype, out):
+    """Fill ``out = (index, weight, valid as uint8, coords)``."""
+    index, weight, valid, coords = out
+    getattr(_lib, "taps_" + _suffix(dtype))(ctypes.byref(args), _ptr(index), _ptr(weight), _ptr(valid),
+                                           _ptr(coords), torch.get_num_threads())
+
+
+def fetch(hist: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, valid: torch.Tensor, out: torch.Tensor):
+    """``out`` (B, C, H, W) = the history (B, C, H', W') read through the taps (all contiguous)."""
+    b, c, ph, pw = hist.shape
+    k = index.shape[1]
+    h, w = valid.shape[-2:]
+    getattr(_lib, "fetch_" + _suffix(hist.dtype))(b, c, h, w, ph, pw, k, _ptr(hist), _ptr(index), _ptr(weight),
+                                                 _ptr(valid), _ptr(out), torch.get_num_threads())
+
+
+def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, use_length: bool,
+               max_length: float, out, valid, alpha_out):
+    """One fused ReprojectionCache frame (taps + packed fetch + EMA); see the C source."""
+    getattr(_lib, "cache_step_" + _suffix(state.dtype))(
+        ctypes.byref(args), channels, int(moments), _ptr(state), _ptr(sample), float(alpha), int(use_length),
+        float(max_length), _ptr(out), _ptr(valid), _ptr(alpha_out), torch.get_num_threads())
