@@ -47,6 +47,7 @@ from tctorch.accumulate import AccumulateSettings, ReprojectionCache
 from tctorch.checks import check_range, settings_from
 from tctorch.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_sha256, segments
 from tctorch.errors import SettingsError
+from tctorch.shading import lambert
 
 from .export import CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS
 from .raycast import Renderer, render_sequence
@@ -616,43 +617,43 @@ def format_summary(summary: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------ shading
-IRRADIANCE_MIN_DISTANCE = 1e-6  # world units: a shading point closer to a light centre gets no 1/r^2 blow-up
+IRRADIANCE_MIN_DISTANCE = 1e-6  # world units: floor of |light - x| when normalising the direction to a light
 FLOAT16_LAYERS = ("noisy", "reference", "stable", "direct_noisy", "direct_reference", "ao_noisy",
                   "ao_reference", "history_length", "albedo", "normal")  # stored as float16 with compress
 
 
 def light_irradiance(light, position: torch.Tensor, normal: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
-    """Unshadowed irradiance of one light at every hit pixel: ``(B, 3, H, W)`` float32, W/m^2-like.
+    """Unshadowed irradiance of one light at every hit pixel: ``(B, 3, H, W)`` float32.
+
+    Built on :func:`tctorch.shading.lambert` (with albedo 1 and intensity 1 it is the cosine
+    factor, divided by ``r^2`` for a point light), times the light's RGB intensity:
 
     * :class:`DirectionalLight`: ``E = I max(0, n . -d)``.
     * :class:`PointLight` / :class:`SpotLight`: ``E = I max(0, n . w) / r^2`` (``w`` the unit
       direction to the light, ``r`` its distance; a spot light is 0 outside its cone).
     * :class:`RectLight`: the light as a point at its centre with the area's intensity,
-      ``E = L A max(0, n_L . -w) max(0, n . w) / r^2`` (both sides if ``two_sided``), the
-      standard "unshadowed lighting x visible fraction" split of real-time soft shadows.
+      ``E = L A max(0, n_L . -w) max(0, n . w) / r^2`` (``|n_L . w|`` if ``two_sided``), the
+      "unshadowed lighting x visible fraction" split of real-time soft shadows.
 
     ``position`` ``(B, 3, H, W)`` world, ``normal`` ``(B, 3, H, W)`` unit shading normal,
     ``hit`` ``(B, 1, H, W)`` bool; background pixels get 0.
     """
-    p = position.to(torch.float64)
-    n = normal.to(torch.float64)
+    ones = torch.ones_like(normal)
     if isinstance(light, DirectionalLight):
-        w = -torch.as_tensor(light.direction, dtype=torch.float64).view(1, 3, 1, 1)
-        e = (n * w).sum(1, keepdim=True).clamp_min(0.0)
+        e = lambert(normal, ones, light_dir=tuple(-light.direction), hit=hit)
     else:
         centre = light.centre if isinstance(light, RectLight) else light.position
-        v = torch.as_tensor(centre, dtype=torch.float64).view(1, 3, 1, 1) - p
-        r2 = (v * v).sum(1, keepdim=True).clamp_min(IRRADIANCE_MIN_DISTANCE ** 2)
-        w = v / r2.sqrt()
-        e = (n * w).sum(1, keepdim=True).clamp_min(0.0) / r2
-        if isinstance(light, RectLight):
-            cl = -(w * torch.as_tensor(light.normal, dtype=torch.float64).view(1, 3, 1, 1)).sum(1, keepdim=True)
-            e = e * light.area * (cl.abs() if light.two_sided else cl.clamp_min(0.0))
-        elif isinstance(light, SpotLight):
-            axis = torch.as_tensor(light.direction, dtype=torch.float64).view(1, 3, 1, 1)
-            inside = (-(w * axis).sum(1, keepdim=True)) >= math.cos(math.radians(light.cone_angle))
-            e = e * inside
-    rgb = torch.as_tensor(light.intensity, dtype=torch.float64).view(1, 3, 1, 1)
+        e = lambert(normal, ones, light_position=tuple(centre), position=position, hit=hit)
+        if isinstance(light, (RectLight, SpotLight)):
+            v = torch.as_tensor(centre, dtype=position.dtype).view(1, 3, 1, 1) - position
+            w = v / torch.linalg.vector_norm(v, dim=1, keepdim=True).clamp_min(IRRADIANCE_MIN_DISTANCE)
+            if isinstance(light, RectLight):
+                cl = -(w * torch.as_tensor(light.normal, dtype=w.dtype).view(1, 3, 1, 1)).sum(1, keepdim=True)
+                e = e * (light.area * (cl.abs() if light.two_sided else cl.clamp_min(0.0)))
+            else:
+                axis = torch.as_tensor(light.direction, dtype=w.dtype).view(1, 3, 1, 1)
+                e = e * ((-(w * axis).sum(1, keepdim=True)) >= math.cos(math.radians(light.cone_angle)))
+    rgb = torch.as_tensor(light.intensity, dtype=e.dtype).view(1, 3, 1, 1)
     return torch.where(hit, e * rgb, 0.0).to(torch.float32)
 
 

@@ -360,3 +360,41 @@ def test_code_version_covers_the_import_closure():
         assert must in names, must
     assert "data_gen/cli.py" not in names and "tctorch/metrics.py" not in names
     assert code_version().startswith("tctorch ") and "+src." in code_version()
+
+
+def test_light_irradiance_matches_per_pixel_loop():
+    from data_gen.dataset import light_irradiance
+    from data_gen.scene import DirectionalLight, PointLight, RectLight, SpotLight
+    g = torch.Generator().manual_seed(3)
+    p = torch.randn(1, 3, 5, 6, generator=g)
+    n = torch.nn.functional.normalize(torch.randn(1, 3, 5, 6, generator=g), dim=1)
+    hit = torch.rand(1, 1, 5, 6, generator=g) > 0.2
+    lights = [DirectionalLight((-0.4, -1.0, -0.3), 3.0), PointLight((1.0, 2.0, 3.0), (1.0, 2.0, 3.0)),
+              SpotLight((0.0, 3.0, 0.0), (0.0, -1.0, 0.0), 40.0, 2.0),
+              RectLight((-1.0, 6.0, -1.0), (2.0, 0.0, 0.0), (0.0, 0.0, 2.0), 5.0),
+              RectLight((-1.0, 0.5, -1.0), (2.0, 0.0, 0.0), (0.0, 0.0, 2.0), 1.0, two_sided=True)]
+    for light in lights:
+        e = light_irradiance(light, p, n, hit)
+        want = torch.zeros_like(e)
+        for i in range(5):
+            for j in range(6):
+                if not hit[0, 0, i, j]:
+                    continue
+                x, nn = p[0, :, i, j].double(), n[0, :, i, j].double()
+                rgb = torch.as_tensor(light.intensity, dtype=torch.float64)
+                if isinstance(light, DirectionalLight):
+                    v = max(0.0, float(nn @ -torch.as_tensor(light.direction))) * rgb
+                else:
+                    c = torch.as_tensor(light.centre if isinstance(light, RectLight) else light.position)
+                    r = (c - x).norm()
+                    w = (c - x) / r
+                    v = max(0.0, float(nn @ w)) / r ** 2 * rgb
+                    if isinstance(light, RectLight):
+                        cl = float(-(w @ torch.as_tensor(light.normal)))
+                        v = v * light.area * (abs(cl) if light.two_sided else max(0.0, cl))
+                    elif isinstance(light, SpotLight):
+                        cos = float(-(w @ torch.as_tensor(light.direction)))
+                        v = v * (cos >= math.cos(math.radians(light.cone_angle)))
+                want[0, :, i, j] = v.float()
+        torch.testing.assert_close(e, want, atol=1e-6, rtol=1e-5)
+        assert (e[~hit.expand_as(e)] == 0).all() and (e >= 0).all()
