@@ -22,22 +22,27 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def time_fn(fn: Callable[[], object], warmup: int = 1, repeats: int = 5) -> dict:
     """Run ``fn`` ``warmup`` times untimed, then ``repeats`` times timed.
 
-    Returns ``dict(median_s=..., min_s=..., all_s=[...])`` (seconds, wall clock).
+    Returns ``dict(median_s=..., min_s=..., all_s=[...], cpu_median_s=..., all_cpu_s=[...])``:
+    wall-clock seconds, and the process CPU seconds (all threads) of each call, which is the
+    fairer measure of work on a machine shared with other jobs.
 
     >>> r = time_fn(lambda: sum(range(100)), warmup=0, repeats=3)
     >>> sorted(r)
-    ['all_s', 'median_s', 'min_s']
+    ['all_cpu_s', 'all_s', 'cpu_median_s', 'median_s', 'min_s']
     """
     if repeats < 1:
         raise ValueError(f"time_fn: repeats must be >= 1, got {repeats}")
     for _ in range(max(0, warmup)):
         fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "all_s": times}
+        cpu.append(time.process_time() - c0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "all_s": times,
+            "cpu_median_s": statistics.median(cpu), "all_cpu_s": cpu}
 
 
 def machine_info() -> dict:

@@ -14,10 +14,15 @@ How the geometry is held (built once per :class:`Renderer`, never re-uploaded pe
 Precision ("render space"): every vertex is uploaded relative to a fixed ``Renderer.origin``
 (float64, the centre of the scene's bounds at t = 0), and each moving object relative to the
 centre of its own rest bounds. Rays are moved into render space in float64 before the float32
-cast, and per-pixel geometry is computed in float32 in render space with matrices formed in
-float64 (so their translations are small). A scene 1e5 units from the origin thus keeps its
-float32 precision; only the absolute world positions that the caller asks for (``position``
-layers) carry the float32 rounding of their magnitude, unless rendered with ``dtype=float64``.
+cast; per-pixel geometry is computed in float32 relative to the ray origin (the eye) with
+matrices formed in float64 (so their translations are small). A scene 1e5 units from the origin
+thus keeps its float32 precision; only the absolute world positions that the caller asks for
+(``position`` layers) carry the float32 rounding of their magnitude, unless rendered with
+``dtype=float64``.
+
+Speed: rays are cut into chunks of ``CHUNK_RAYS`` handled by ``threads`` workers; each worker
+traces its chunk and computes its G-buffer columns in planar (component-major) numpy, so both
+cores work on Embree traversal and on the per-pixel math, with the GIL released in both.
 
 Embree facts relied on (embreex 4.4): ``run`` takes float32 C-contiguous ``(N, 3)`` arrays,
 releases the GIL, updates ``dists`` in place, reports misses with ``geomID = -1``; ``OCCLUDED``
@@ -39,7 +44,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from tctorch import Camera, GBuffer
 from tctorch.camera import halton_jitter, look_at
-from tctorch.checks import check_dtype, check_float, check_shape
+from tctorch.checks import check_float, check_shape
 from tctorch.errors import SettingsError, ShapeError
 
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
@@ -49,8 +54,9 @@ BOUNDING_SPHERE_MARGIN = 1e-4  # relative radius inflation: float32 rays grazing
 RAY_OFFSET_RELATIVE = 1e-5  # ~80 float32 ulps of max(|p|, scale): covers the rounding of a stored
 #                             hit point and Embree's own float32 intersection error
 PREV_DEPTH_MIN = 1e-9  # view z (world units) at or below which a point is behind a camera: its projection is undefined
-CHUNK_RAYS = 32768  # rays per work item: its per-ray float32 temporaries (128 KB each) stay in cache,
-#                     and ~64 items per 1080p frame balance the threads (sky vs dense mesh)
+CHUNK_RAYS = 32768  # most rays per work item: its per-ray float32 temporaries (128 KB each) stay in cache
+MIN_CHUNK_RAYS = 2048  # fewest rays per work item (a few us of Python per item must stay negligible)
+CHUNKS_PER_THREAD = 4  # at least this many items per thread when rays allow: uneven items (sky vs dense mesh) balance
 CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get split (flat) normals, as auto-smooth does
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
@@ -220,8 +226,9 @@ class _Rays:
         h = self.d0h[sl]
         d = h @ self.xform
         dp = self.xform.T @ h.T
-        o = _ones(len(h)) @ self.eye[None]
-        return o, d, dp
+        if self.o is None or len(self.o) < len(h):
+            self.o = _ones(max(len(h), CHUNK_RAYS)) @ self.eye[None]  # one shared origin block (read-only)
+        return self.o[:len(h)], d, dp
 
 
 _ONES = np.ones((0, 1), np.float32)
@@ -356,7 +363,8 @@ class Renderer:
     # --------------------------------------------------------------------------------- workers
     def _map(self, fn, n: int):
         """Run ``fn(slice)`` over chunks of ``range(n)`` on the pool (inline for one chunk)."""
-        edges = list(range(0, n, CHUNK_RAYS)) + [n]
+        size = min(CHUNK_RAYS, max(MIN_CHUNK_RAYS, -(-n // (self.threads * CHUNKS_PER_THREAD))))
+        edges = list(range(0, n, size)) + [n]
         chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         if self._pool is None or len(chunks) <= 1:
             for c in chunks:
@@ -389,27 +397,31 @@ class Renderer:
         ok &= (b - sq) < tcur * dd  # near root before the current nearest hit
         return np.flatnonzero(ok)
 
-    def _trace_chunk(self, o, d, t, moving: list[_Moving], eye=None, dd=None):
+    def _trace_chunk(self, o, d, t, moving: list[_Moving], eye=None, dd=None, candidates=None):
         """Nearest hit of a chunk. o, d: (n, 3) float32 render space (d need not be unit); t: (n,)
         float32 tmax in, hit parameter out (unchanged on a miss), updated in place.
+        ``candidates``: optional ``{slot: row indices}`` that replaces the bounding-sphere test
+        (a conservative screen rectangle for camera rays).
 
-        Returns ``(prim, u, v, slot, moving_rows)``: (n,) int32 local triangle (-1 miss), float32
-        barycentrics, int32 slot (-1 miss), and ``[(mv, rows)]`` for the moving slots hit.
+        Returns ``(prim, u, v, hits)``: (n,) int32 triangle local to its slot (-1 miss), float32
+        barycentrics, and ``[(mv, rows)]`` for the moving slots that own the nearest hit of rows;
+        all other hits belong to the static slot.
         """
         n = len(o)
         if self._static_slot >= 0:
             r = self._slots[self._static_slot].scene.run(o, d, dists=t, output=1)
             prim, u, v = r["primID"], r["u"], r["v"]
-            slot = (prim >= 0).view(np.int8).astype(np.int32)
-            slot -= 1  # hit -> 0 (the static slot), miss -> -1
         else:
             prim = np.full(n, -1, np.int32)
             u = np.zeros(n, np.float32)
             v = np.zeros(n, np.float32)
-            slot = np.full(n, -1, np.int32)
         hits = []
+        owner = None  # per-row moving owner, only once two moving objects hit this chunk
         for mv in moving:
-            idx = self._sphere_candidates(o, d, t, mv, eye, dd)
+            if candidates is not None and mv.slot in candidates:
+                idx = candidates[mv.slot]
+            else:
+                idx = self._sphere_candidates(o, d, t, mv, eye, dd)
             if len(idx) == 0:
                 continue
             ou = o[idx] @ mv.ainv.T
@@ -422,14 +434,58 @@ class Renderer:
                 continue
             rows = idx[hi]
             t[rows] = tk[hi]
-            slot[rows] = mv.slot
             prim[rows] = r["primID"][hi]
             u[rows] = r["u"][hi]
             v[rows] = r["v"][hi]
+            if hits and owner is None:
+                owner = np.full(n, -1, np.int32)
+                for mv0, rows0 in hits:
+                    owner[rows0] = mv0.slot
+            if owner is not None:
+                owner[rows] = mv.slot
             hits.append((mv, rows))
-        # a later (nearer) moving hit can steal rows from an earlier one
-        hits = [(mv, rows[slot[rows] == mv.slot]) for mv, rows in hits]
-        return prim, u, v, slot, [(mv, rows) for mv, rows in hits if len(rows)]
+        if owner is not None:  # a later (nearer) moving hit steals rows from an earlier one
+            hits = [(mv, rows[owner[rows] == mv.slot]) for mv, rows in hits]
+            hits = [(mv, rows) for mv, rows in hits if len(rows)]
+        return prim, u, v, hits
+
+    def _screen_candidates(self, cam: Camera, moving: list[_Moving]) -> dict:
+        """``{slot: (x0, x1, y0, y1)}``: pixel rectangles holding every camera ray that can meet a
+        moving object's bounding sphere (from its bounding cube's projected corners, one pixel of
+        margin for jitter and rounding). Slots whose cube is not wholly in front of a perspective
+        camera are left out (the per-ray sphere test handles them)."""
+        if cam.orthographic:
+            return {}
+        pm, pc = self._pixel_from_render(cam)
+        out = {}
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        for mv in moving:
+            pts = mv.centre.astype(np.float64) + corners * (mv.radius * (1.0 + BOUNDING_SPHERE_MARGIN))
+            hq = pts @ pm.astype(np.float64).T + pc
+            if not (hq[:, 2] > PREV_DEPTH_MIN).all():
+                continue
+            x, y = hq[:, 0] / hq[:, 2], hq[:, 1] / hq[:, 2]
+            jx, jy = (float(j) for j in cam.jitter[0])
+            x0 = max(int(math.floor(x.min() - 0.5 - jx)) - 1, 0)
+            x1 = min(int(math.ceil(x.max() - 0.5 - jx)) + 1, cam.width - 1)
+            y0 = max(int(math.floor(y.min() - 0.5 - jy)) - 1, 0)
+            y1 = min(int(math.ceil(y.max() - 0.5 - jy)) + 1, cam.height - 1)
+            out[mv.slot] = (x0, x1, y0, y1)
+        return out
+
+    @staticmethod
+    def _rect_rows(rect, width: int, sl: slice) -> np.ndarray:
+        """Row indices (within chunk ``sl`` of a row-major image) of the pixels in ``rect``."""
+        x0, x1, y0, y1 = rect
+        if x1 < x0 or y1 < y0:
+            return np.zeros(0, np.intp)
+        ya = max(y0, sl.start // width)
+        yb = min(y1, (sl.stop - 1) // width)
+        if yb < ya:
+            return np.zeros(0, np.intp)
+        flat = (np.arange(ya, yb + 1)[:, None] * width + np.arange(x0, x1 + 1)[None]).ravel()
+        flat = flat[(flat >= sl.start) & (flat < sl.stop)]
+        return flat - sl.start
 
     def _trace_np(self, rays: _Rays, time: float, tmax: np.ndarray | None = None):
         """Nearest hits of ``rays`` (full arrays t, slot, prim, u, v; t = EMBREE_NO_HIT_T on miss)."""
@@ -443,7 +499,13 @@ class Renderer:
 
         def work(c):
             o, d, _ = rays.get(c)
-            prim[c], u[c], v[c], slot[c], _ = self._trace_chunk(o, d, t[c], moving, rays.eye)
+            prim[c], u[c], v[c], hits = self._trace_chunk(o, d, t[c], moving, rays.eye)
+            sc = slot[c]
+            np.subtract(prim[c] >= 0, 1, out=sc, casting="unsafe")  # hit -> 0, miss -> -1
+            if self._static_slot < 0:
+                sc[:] = -1
+            for mv, rows in hits:
+                sc[rows] = mv.slot
 
         self._map(work, n)
         return t, slot, prim, u, v
@@ -685,6 +747,7 @@ class Renderer:
                 rel[mv.slot] = (_f32(r64[:3, :3]), _f32(r64[:3, 3]))
             others.append((m2, c2, other[0].orthographic, same, rel))
         eye = rays.eye
+        rects = self._screen_candidates(cam, moving)
         origin = self.origin.astype(npd)[:, None]
         L = {name: np.empty((c, n), dtype=(np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd))
              for name, c in GBuffer.CHANNELS.items()}
@@ -697,14 +760,17 @@ class Renderer:
                              -1 if name in GBuffer.INT_LAYERS else False if name == "hit" else 0)
                       for name in L}
 
-        def fill(sl: slice, where):
-            """Background values into the chunk's miss pixels (all of them if ``where`` is None)."""
+        def fill(sl: slice, miss: np.ndarray | None, mask: np.ndarray | None = None):
+            """Background values into the chunk's miss pixels (all of them if ``miss`` is None)."""
+            few = miss is not None and 8 * len(miss) < sl.stop - sl.start
             for name, a in L.items():
                 for c in range(a.shape[0]):
-                    if where is None:
+                    if miss is None:
                         a[c, sl] = background[name]
+                    elif few:
+                        a[c, sl][miss] = background[name]
                     else:
-                        np.copyto(a[c, sl], background[name], where=where)
+                        np.copyto(a[c, sl], background[name], where=mask)
 
         def shade(sl: slice):
             o, d, dp = rays.get(sl)
@@ -713,23 +779,26 @@ class Renderer:
             dd += dp[1] * dp[1]
             dd += dp[2] * dp[2]
             t = np.full(m, EMBREE_NO_HIT_T, np.float32)
-            prim, u, v, slot, hits = self._trace_chunk(o, d, t, moving, eye, dd)
+            cand = {k: self._rect_rows(rc, w, sl) for k, rc in rects.items()}
+            prim, u, v, hits = self._trace_chunk(o, d, t, moving, eye, dd, cand)
             hit = prim >= 0
             miss = np.flatnonzero(~hit)
             if len(miss) == m:
                 fill(sl, None)
                 return
             tri = self._tri(prim, hits)
-            # surface point: o + t d (render space); object frame for moving rows
-            e = dp * t
-            p = e + (eye[:, None] if eye is not None else np.ascontiguousarray(o.T))
+            # surface point relative to the ray origin: e = t d (render space, camera-relative)
+            e = dp
+            e *= t
+            base = eye[:, None] if eye is not None else np.ascontiguousarray(o.T)  # ray origins, render space
             pos = L["position"][:, sl]
-            np.add(p, origin, out=pos)
+            np.add(e, base + self._origin32[:, None] if npd == np.float32 else base.astype(npd) + origin, out=pos)
             oc = L["object_coordinates"][:, sl]
             oc[:] = pos
             for mv, r in hits:
-                oc[:, r] = (mv.ainv @ p[:, r] + mv.binv[:, None]).astype(npd) + self._slots[mv.slot].centre[:, None]
-            # normals: interpolated vertex normal and face normal, flipped to face the camera
+                p_r = e[:, r] + (base if eye is not None else base[:, r])
+                oc[:, r] = (mv.ainv @ p_r + mv.binv[:, None]).astype(npd) + self._slots[mv.slot].centre[:, None]
+            # normals: interpolated corner normals and the face normal, flipped to face the camera
             ns = np.empty((3, m), np.float32)
             tmp = np.empty(m, np.float32)
             for c in range(3):  # n0 + u (n1 - n0) + v (n2 - n0), per triangle
@@ -744,9 +813,9 @@ class Renderer:
             for mv, r in hits:
                 ns[:, r] = mv.rot @ ns[:, r]
                 ng[:, r] = mv.rot @ ng[:, r]
-            dn = ng[0] * dp[0]
-            dn += ng[1] * dp[1]
-            dn += ng[2] * dp[2]
+            dn = ng[0] * e[0]  # the sign of n . d (t > 0)
+            dn += ng[1] * e[1]
+            dn += ng[2] * e[2]
             sign = np.where(dn > 0, np.float32(-1.0), np.float32(1.0))
             np.multiply(ng, sign, out=L["geometric_normal"][:, sl])
             nrm = ns[0] * ns[0]
@@ -760,9 +829,9 @@ class Renderer:
             np.multiply(ns, nrm, out=nl)
             if len(bad):
                 nl[:, bad] = ng[:, bad] * sign[bad]
-            # projection, depth, distance
-            hq = pm @ p
-            hq += pc[:, None]
+            # projection (unjittered) of base + e, depth, distance
+            hq = pm @ e
+            hq += pm @ base + pc[:, None]
             z = hq[2]
             if ortho:
                 qx, qy = hq[0], hq[1]
@@ -785,14 +854,12 @@ class Renderer:
                         L["prev_depth"][0, sl] = z
                     continue
                 m2, c2, ortho2, _, rel = spec
-                p2 = p
-                if hits:
-                    p2 = p.copy()
-                    for mv, r in hits:
-                        a, b = rel[mv.slot]
-                        p2[:, r] = a @ p[:, r] + b[:, None]
-                h2 = m2 @ p2
-                h2 += c2[:, None]
+                h2 = m2 @ e
+                h2 += m2 @ base + c2[:, None]
+                for mv, r in hits:  # moving points: p2 = a p + b with p = base + e
+                    a, b = rel[mv.slot]
+                    p_r = e[:, r] + (base if eye is not None else base[:, r])
+                    h2[:, r] = m2 @ (a @ p_r + b[:, None]) + c2[:, None]
                 z2 = h2[2]
                 if ortho2:
                     np.subtract(h2[0], qx, out=mo[0])
@@ -818,7 +885,7 @@ class Renderer:
             L["barycentric"][1, sl] = v
             L["hit"][0, sl] = hit
             if len(miss):
-                fill(sl, ~hit)
+                fill(sl, miss, ~hit)
 
         self._map(work, n)
         return GBuffer(**{k: torch.from_numpy(a).reshape(1, a.shape[0], h, w) for k, a in L.items()})

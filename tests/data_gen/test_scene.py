@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from data_gen.scene import (CameraPath, DirectionalLight, Keyframes, PointLight, RectLight, Scene, SceneObject,
