@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(VENV)/bin/tcgen demo --out out/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --durations=20
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
