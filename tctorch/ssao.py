@@ -270,13 +270,7 @@ def view_normals(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | Non
         n = torch.linalg.cross(one_sided(1), one_sided(2))
         n = torch.where(bad[..., None], 0.0, n)
     # face the eye: n . (eye - P) > 0; perspective eye at the origin, orthographic view along +z
-    toward = -points if not camera.orthographic else torch.tensor([0.0, 0.0, -1.0], dtype=n.dtype,
-                                                                   device=n.device).expand_as(n)
-    n = torch.where(((n * toward).sum(-1, keepdim=True) < 0), -n, n)
-    ln = (n * n).sum(-1, keepdim=True)
-    ok = hit[..., None] & (ln > NORMAL_EPS)
-    fallback = torch.nn.functional.normalize(toward, dim=-1)
-    n = torch.where(ok, n * torch.rsqrt(ln.clamp_min(NORMAL_EPS)), fallback)
+    n = _face_eye(n.permute(3, 0, 1, 2), points.permute(3, 0, 1, 2), camera.orthographic).permute(1, 2, 3, 0)
     return torch.where(hit[..., None], n, 0.0)
 
 
@@ -325,8 +319,7 @@ class SSAOFrame:
         hpoints: ``(3, B, N)`` ``h(P)``; hbasis: ``(3, 3, B, N)`` ``A basis[r]``.
         offset: ``(B, N)`` int32 start of each pixel's frame in ``planes`` (``b (H+2) (W+2)``).
         hit: ``(B, H, W)`` bool.
-        image_points, image_normals: ``(3, B * H * W)`` view-space point and unit normal of every
-            pixel (0 at background); image_depth: ``(B * H * W,)`` view z (0 at background).
+        image_depth: ``(B * H * W,)`` view z of every pixel (0 at background).
     """
 
     camera: Camera
@@ -343,8 +336,6 @@ class SSAOFrame:
     hbasis: torch.Tensor
     offset: torch.Tensor
     hit: torch.Tensor
-    image_points: torch.Tensor
-    image_normals: torch.Tensor
     image_depth: torch.Tensor
 
 
@@ -364,43 +355,90 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     camera = _check_camera(camera, d).to(depth.device)
     b, h, w = d["B"], d["H"], d["W"]
     dev = depth.device
-    pts, hit = view_positions(depth, camera)
-    nrm = view_normals(depth, camera, normal)
-    cdt = pts.dtype
-    a, t = _pixel_from_view(camera, cdt)
-    m = torch.linalg.solve(a.transpose(1, 2), nrm.reshape(b, -1, 3).transpose(1, 2))  # (B, 3, HW)
-    dd = (nrm * pts).sum(-1).reshape(b, 1, -1) + (m * t[:, :, None]).sum(1, keepdim=True)
-    planes = (torch.cat((m, dd), 1) * hit.reshape(b, 1, -1)).reshape(b, 4, h, w)
-    planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).permute(1, 0, 2, 3).reshape(4, -1).contiguous()
-    hit_flat = hit.reshape(b, h * w)
-    counts = hit_flat.sum(1)
-    n_max = int(counts.max()) if b else 0
-    if b == 1:
-        index = torch.nonzero(hit_flat[0])[:, 0][None]
-    else:
-        index = torch.argsort((~hit_flat).to(torch.uint8), dim=1, stable=True)[:, :n_max]
-    valid = torch.arange(n_max, device=dev)[None] < counts[:, None]
-    index = torch.where(valid, index, 0)
+    cdt = _compute_dtype(depth.dtype)
+    z_img = depth[:, 0].to(cdt)
+    hit = torch.isfinite(z_img)
+    index, valid = _compact(hit.reshape(b, h * w))
+    n_max = index.shape[1]
     bidx = torch.arange(b, device=dev)[:, None]
-    p = pts.reshape(b, h * w, 3)[bidx, index]
-    nn_ = nrm.reshape(b, h * w, 3)[bidx, index]
+    # everything below is per hit pixel, channel first: (3, B, N)
+    z = torch.where(valid, torch.gather(z_img.reshape(b, -1), 1, index), 1.0)
+    row = torch.div(index, w, rounding_mode="floor")
+    col = index - row * w
+    xy = torch.stack((col.to(cdt) + 0.5, row.to(cdt) + 0.5), -1) + camera.jitter.to(cdt)[:, None, :]
+    p = camera.pixel_to_view(xy, z).permute(2, 0, 1)
+    if normal is None:
+        nrm = view_normals(depth, camera).reshape(b, h * w, 3)[bidx, index].permute(2, 0, 1)
+    else:
+        check_float(normal, "normal")
+        check_shape(normal, [b, 3, h, w], "normal")
+        check_same_device(("depth", depth), ("normal", normal))
+        nw = torch.gather(normal.reshape(b, 3, -1).to(cdt), 2, index[:, None].expand(b, 3, -1))
+        rot = camera.view_from_world[:, :3, :3].to(cdt)
+        nrm = _face_eye(torch.bmm(rot, torch.nan_to_num(nw)).permute(1, 0, 2), p, camera.orthographic)
+    a, t = _pixel_from_view(camera, cdt)
+    nb = nrm.permute(1, 0, 2)  # (B, 3, N)
+    m = torch.linalg.solve(a.transpose(1, 2), nb)  # (B, 3, N): m = A^-T n
+    dd = (nrm * p).sum(0) + (m * t[:, :, None]).sum(1)
+    vals = torch.cat((m.permute(1, 0, 2), dd[None]), 0)  # (4, B, N)
+    planes = torch.zeros(4, b * (h + 2) * (w + 2), dtype=cdt, device=dev)
+    dest = bidx * ((h + 2) * (w + 2)) + (row + 1) * (w + 2) + (col + 1)
+    planes[:, dest[valid]] = vals[:, valid]
     # branchless orthonormal basis about n (Duff et al. 2017), rotated by the pixel's tile angle
-    sign = torch.where(nn_[..., 2] >= 0, 1.0, -1.0).to(cdt)
-    aa = -1.0 / (sign + nn_[..., 2])
-    bb = nn_[..., 0] * nn_[..., 1] * aa
-    t1 = torch.stack((1.0 + sign * nn_[..., 0] ** 2 * aa, sign * bb, -sign * nn_[..., 0]), -1)
-    t2 = torch.stack((bb, sign + nn_[..., 1] ** 2 * aa, -nn_[..., 1]), -1)
+    nx, ny, nz = nrm[0], nrm[1], nrm[2]
+    sign = torch.where(nz >= 0, 1.0, -1.0).to(cdt)
+    aa = -1.0 / (sign + nz)
+    bb = nx * ny * aa
+    t1 = torch.stack((1.0 + sign * nx * nx * aa, sign * bb, -sign * nx))
+    t2 = torch.stack((bb, sign + ny * ny * aa, -ny))
     ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
-    ca, sa = torch.cos(ang)[..., None], torch.sin(ang)[..., None]
-    basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nn_), dim=-2)  # (B, N, 3, 3)
-    hp = p @ a.transpose(1, 2) + t[:, None, :]
-    hb = basis @ a.transpose(1, 2)[:, None]
+    ca, sa = torch.cos(ang), torch.sin(ang)
+    basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nrm))  # (3 rows, 3, B, N)
+
+    def to_pixels(x, shift):  # A x (+ t): (3, B, N) -> (3, B, N)
+        y = torch.bmm(a, x.permute(1, 0, 2)).permute(1, 0, 2)
+        return y + t.T[:, :, None] if shift else y
+
+    hp = to_pixels(p, True).contiguous()
+    hb = torch.stack([to_pixels(basis[i], False) for i in range(3)]).contiguous()
     offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
-    return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.permute(2, 0, 1).contiguous(),
-                     basis.permute(2, 3, 0, 1).contiguous(), hp.permute(2, 0, 1).contiguous(),
-                     hb.permute(2, 3, 0, 1).contiguous(), offset, hit,
-                     pts.reshape(-1, 3).T.contiguous(), nrm.reshape(-1, 3).T.contiguous(),
-                     pts[..., 2].reshape(-1).contiguous())
+    image_depth = torch.where(hit, z_img, 0.0).reshape(-1)
+    return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.contiguous(), basis.contiguous(), hp, hb,
+                     offset, hit, image_depth)
+
+
+def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions of the True entries of each row of ``mask`` ``(B, L)``: ``(B, M)`` int64 and a validity mask.
+
+    ``M`` is the largest count of any row; rows with fewer are padded with index 0 (``valid``
+    False). Row order is kept.
+    """
+    b = mask.shape[0]
+    counts = mask.sum(1)
+    m = int(counts.max()) if b else 0
+    if b == 1:
+        index = torch.nonzero(mask[0])[:, 0][None]
+    else:
+        index = torch.argsort((~mask).to(torch.uint8), dim=1, stable=True)[:, :m]
+    valid = torch.arange(m, device=mask.device)[None] < counts[:, None]
+    return torch.where(valid, index, 0), valid
+
+
+def _face_eye(n: torch.Tensor, p: torch.Tensor, orthographic: bool) -> torch.Tensor:
+    """Unit normals ``(3, ...)`` flipped to face the eye from points ``p`` ``(3, ...)`` (view space).
+
+    Degenerate normals (zero length) become the direction toward the eye.
+    """
+    if orthographic:
+        toward = torch.zeros_like(p)
+        toward[2] = -1.0
+    else:
+        toward = -p
+    n = torch.where((n * toward).sum(0) < 0, -n, n)
+    ln = (n * n).sum(0)
+    ok = ln > NORMAL_EPS
+    fallback = toward * torch.rsqrt((toward * toward).sum(0).clamp(min=NORMAL_EPS))
+    return torch.where(ok, n * torch.rsqrt(ln.clamp(min=NORMAL_EPS)), fallback)
 
 
 def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -557,15 +595,18 @@ DEFAULT_MAX_SAMPLES = 500  # n_max: the accumulated sample count is capped here 
 #                            of magnitude, unverified); the history then weighs k / n_max per frame
 DEFAULT_INVALIDATION_SAMPLES = 4  # sample points per pixel compared between frames (a few)
 DEFAULT_INVALIDATION_THRESHOLD = 0.15  # relative distance change where n starts to drop; 0 at 2x
+INVALIDATION_STRIDE = 2  # the pass runs on every 2nd row and column (1/4 of the pixels); the pool
+#                           below spreads each result over its neighbours
 INVALIDATION_POOL = 2  # px: a pixel keeps the lowest confidence of its 5x5 neighbourhood, which
 #                         covers the 4x4 rotation tile (16 direction sets instead of one)
+REGION_BLOCK = 8  # px: the moving-object mask is dilated on 8x8 blocks (cheap, conservative)
 INVALIDATION_FLOOR = 0.1  # distances below this fraction of R count as this (near P, noise)
 DEFAULT_FILTER_SAMPLES = 128  # pixels holding fewer accumulated samples are filtered
 DEFAULT_FILTER_RADIUS = 4.0  # pixels: the kernel radius for a pixel with no history (n = k)
-FILTER_TAPS = 2  # the filter reads a (2 * 2 + 1)^2 grid scaled to the pixel's radius
-FILTER_PLANE_TOLERANCE = 0.1  # neighbours farther than this fraction of R off P's tangent plane are
-#                               another surface (a depth edge) and get no weight
-FILTER_NORMAL_COS = 0.8  # neighbours whose normal turned by more than ~37 degrees get no weight
+FILTER_TAPS = 2  # the filter's passes read 2 * 2 + 1 pixels each (a 5 x 5 neighbourhood)
+FILTER_MIN_RADIUS = 0.5  # px: pixels with a smaller radius are converged and left alone
+FILTER_PLANE_TOLERANCE = 0.1  # neighbours whose depth is farther than this fraction of R from P's
+#                               tangent plane are another surface (edge, crease) and get no weight
 NORMALS = ("geometric", "shading", "depth")
 
 
@@ -620,11 +661,16 @@ class TSSAOSettings:
                                   max_length=self.max_samples / self.samples, moments=False)
 
 
-def _gather_pixels(frame: SSAOFrame, image: torch.Tensor) -> torch.Tensor:
-    """``(B, C, H, W)`` -> ``(C, B, N)`` values at the frame's hit pixels."""
+def _gather_pixels(index: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(C, B, M)`` values at the flat pixel indices ``index`` ``(B, M)``."""
     b, c = image.shape[:2]
     flat = image.reshape(b, c, -1)
-    return torch.gather(flat, 2, frame.index[:, None].expand(b, c, -1)).permute(1, 0, 2)
+    return torch.gather(flat, 2, index[:, None].expand(b, c, -1)).permute(1, 0, 2)
+
+
+def _select(x: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
+    """Per-hit-pixel ``(..., B, N)`` -> ``(..., B, M)`` at the positions ``sel`` ``(B, M)``."""
+    return torch.gather(x, -1, sel.expand(x.shape[:-1] + sel.shape[-1:]))
 
 
 def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: torch.Tensor,
@@ -642,12 +688,12 @@ def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: 
         q = s * (zsurf / h[2].clamp(min=torch.finfo(zsurf.dtype).tiny))
     d = q - p
     ok = found & ((nrm * d).sum(0) < reach)
-    return torch.where(ok, torch.linalg.vector_norm(d, dim=0).clamp(max=cap), cap)
+    return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap)
 
 
 def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
-                            prev_depth: torch.Tensor, kernel: torch.Tensor,
-                            settings: TSSAOSettings) -> torch.Tensor:
+                            prev_depth: torch.Tensor, kernel: torch.Tensor, settings: TSSAOSettings,
+                            where: torch.Tensor | None = None) -> torch.Tensor:
     """How much of each pixel's history survives the motion of its neighbourhood, ``(B, N)`` in [0, 1].
 
     For the first ``invalidation_samples`` offsets ``o_i`` of this frame's kernel, the sample
@@ -667,109 +713,157 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
         motion: ``(B, 2, H, W)`` backward motion of this frame, pixels (jitter-free).
         prev_depth: ``(B, 1, H, W)`` view z of each pixel's point in the previous camera.
         kernel: ``(K, 3)`` this frame's unit sample offsets; settings: the TSSAO settings.
+        where: optional ``(B, N)`` bool: test only these hit pixels (e.g. near moving objects).
     Returns:
-        ``(B, N)`` confidence per hit pixel (1 in padding and where the point has no previous
-        position, e.g. behind the previous eye: the core's depth test handles those).
+        ``(B, N)`` confidence per hit pixel: 1 in padding, outside ``where`` and where the point
+        has no previous position (behind the previous eye: the core's depth test handles those).
     """
     r = float(settings.radius)
     reach, cap, floor = settings.range_check * r, settings.range_check * r, INVALIDATION_FLOOR * r
     cam, pcam = frame.camera, prev_frame.camera
     cdt = frame.points.dtype
-    m = _gather_pixels(frame, motion.to(cdt))
-    zp = _gather_pixels(frame, prev_depth.to(cdt))[0]
+    todo = frame.valid if where is None else (where & frame.valid)
+    sel, sel_valid = _compact(todo)
+    out = torch.ones(frame.valid.shape, dtype=cdt, device=frame.points.device)
+    if sel.shape[1] == 0:
+        return out
+    index = torch.gather(frame.index, 1, sel)
+    points, basis = _select(frame.points, sel), _select(frame.basis, sel)
+    hpoints, hbasis = _select(frame.hpoints, sel), _select(frame.hbasis, sel)
+    m = _gather_pixels(index, motion.to(cdt))
+    zp = _gather_pixels(index, prev_depth.to(cdt))[0]
     has_prev = torch.isfinite(zp) & (zp > 0)
     zp = torch.where(has_prev, zp, 1.0)
-    b = frame.valid.shape[0]
-    cols = torch.remainder(frame.index, frame.width).to(cdt) + 0.5
-    rows = torch.div(frame.index, frame.width, rounding_mode="floor").to(cdt) + 0.5
+    cols = torch.remainder(index, frame.width).to(cdt) + 0.5
+    rows = torch.div(index, frame.width, rounding_mode="floor").to(cdt) + 0.5
     q = torch.stack((cols, rows), -1) + cam.jitter.to(cdt)[:, None] + m.permute(1, 2, 0)
-    pp = pcam.pixel_to_view(q, zp).permute(2, 0, 1)  # (3, B, N) previous view space
+    pp = pcam.pixel_to_view(q, zp).permute(2, 0, 1)  # (3, B, M) previous view space
     rot = pcam.view_from_view(cam)[:, :3, :3].to(cdt)  # (B, 3, 3) current view -> previous view
     a, t = _pixel_from_view(pcam, cdt)
 
-    def rotate(mat, x):  # (B, 3, 3) @ (3, B, N)
-        return torch.einsum("bij,jbn->ibn", mat, x)
+    def rotate(mat, x):  # (B, 3, 3) @ (3, B, M)
+        return torch.bmm(mat, x.permute(1, 0, 2)).permute(1, 0, 2)
 
-    basis_prev = torch.stack([rotate(rot, frame.basis[i]) for i in range(3)])
+    basis_prev = torch.stack([rotate(rot, basis[i]) for i in range(3)])
     hp_prev = rotate(a, pp) + t.T[:, :, None]
     hb_prev = torch.stack([rotate(a, basis_prev[i]) for i in range(3)])
+
+    def point(x, bas, kx, ky, kz):
+        return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
+
     delta = torch.zeros_like(zp)
     for kx, ky, kz in (kernel[:settings.invalidation_samples].to(torch.float64) * r).tolist():
-        s = frame.points + kx * frame.basis[0] + ky * frame.basis[1] + kz * frame.basis[2]
-        h = frame.hpoints + kx * frame.hbasis[0] + ky * frame.hbasis[1] + kz * frame.hbasis[2]
-        d = _occluder_distance(frame, frame.points, frame.basis[2], s, h, reach, cap)
-        s1 = pp + kx * basis_prev[0] + ky * basis_prev[1] + kz * basis_prev[2]
-        h1 = hp_prev + kx * hb_prev[0] + ky * hb_prev[1] + kz * hb_prev[2]
+        s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
+        d = _occluder_distance(frame, points, basis[2], s, h, reach, cap)
+        s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
         d1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap)
-        delta = torch.maximum(delta, (d - d1).abs() / torch.maximum(torch.maximum(d, d1), torch.full_like(d, floor)))
+        delta = torch.maximum(delta, (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor))
     conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
-    return torch.where(has_prev & frame.valid, conf, 1.0)
+    conf = torch.where(has_prev & sel_valid, conf, 1.0)
+    return out.scatter_reduce_(1, sel, conf, reduce="amin")
+
+
+def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, camera: Camera,
+                        settings: TSSAOSettings) -> torch.Tensor:
+    """Pixels whose AO a moving object can change: ``(B, 1, H, W)`` bool.
+
+    A point ``P`` within ``R`` of an object sees it through samples at most ``R`` away, so in
+    the image it lies within ``R f / (z_min - 2 R)`` pixels of the object (``z_min`` the
+    object's nearest depth) now, and ``|motion|`` more for where it was; plus the invalidation's
+    neighbourhood. The object pixels (``moving``) are dilated by that, in 8x8 blocks.
+
+    Args:
+        moving: ``(B, 1, H, W)`` bool, pixels whose motion is not the camera's alone.
+        motion: ``(B, 2, H, W)`` backward motion, pixels; depth: ``(B, 1, H, W)``.
+        camera: the cameras (focal length in pixels); settings: ``radius``.
+    """
+    b, _, h, w = moving.shape
+    if not bool(moving.any()):
+        return moving.clone()
+    r = float(settings.radius)
+    z_min = float(depth[moving].min())
+    f = float(camera.intrinsics[:, :2, :2].abs().amax())
+    if camera.orthographic:
+        reach = r * f
+    elif z_min - 2.0 * r > INVALIDATION_FLOOR * r:
+        reach = r * f / (z_min - 2.0 * r)
+    else:  # the object is about as close as the radius: anything may change
+        return torch.ones_like(moving)
+    reach += float(motion.abs().amax(1, keepdim=True)[moving].max()) + INVALIDATION_POOL + 1.0
+    blk = REGION_BLOCK
+    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
+    rb = int(math.ceil(reach / blk))
+    coarse = torch.nn.functional.max_pool2d(coarse, 2 * rb + 1, 1, rb)
+    full = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w]
+    return full > 0
 
 
 def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,
                        settings: TSSAOSettings) -> torch.Tensor:
     """Adaptive convergence-aware filter: smooth the undersampled pixels only.
 
-    A hit pixel ``p`` with ``n_p < filter_samples`` accumulated samples is replaced by the
-    weighted mean of a ``5 x 5`` grid of neighbours spaced ``r_p / 2`` apart (nearest pixels),
-    ``r_p = filter_radius * (1 - n_p / filter_samples) / (1 - k / filter_samples)`` (the full
-    radius for a pixel with one frame of samples, 0 at ``filter_samples``: converged pixels are
-    left alone and the transition is continuous). A neighbour ``q`` weighs
-    ``n_q * exp(-2 |q - p|^2 / r_p^2)`` (its sample count: converged neighbours count more),
-    and 0 if it is background, more than ``FILTER_PLANE_TOLERANCE * R`` off ``p``'s tangent plane
-    (a depth edge) or its normal differs by more than ``acos(FILTER_NORMAL_COS)`` (a crease).
+    A hit pixel ``p`` holding ``n_p < filter_samples`` accumulated samples gets a Gaussian of
+    standard deviation ``sigma_p = r_p / 2``, ``r_p = filter_radius * (sqrt(k / n_p) -
+    sqrt(k / f)) / (1 - sqrt(k / f))`` (``f`` = ``filter_samples``; the noise falls as
+    ``1 / sqrt(n)``, so the area to pool as ``1 / n``: the full radius with one frame of
+    samples, 0 at ``f``), over a ``5 x 5`` neighbourhood, applied as a horizontal then a
+    vertical 5-tap pass (separable, as SSAO blurs usually are). A neighbour ``q`` weighs
+    ``n_q * exp(-d^2 / (2 sigma_p^2))`` (its sample count, so converged neighbours count more;
+    the second pass weighs by the first pass's pooled counts) and 0 if its depth is more than
+    ``FILTER_PLANE_TOLERANCE * R`` from ``p``'s tangent plane along its eye ray (a depth edge,
+    a crease, background: the filter does not blur across them). Pixels with
+    ``r_p < FILTER_MIN_RADIUS`` (converged) keep their value exactly. The passes run densely
+    over the image (shifted views, no gathers).
 
     Args:
-        frame: the prepared depth buffer (geometry of the neighbours).
+        frame: the prepared depth buffer (tangent planes and depths of the pixels).
         ao: ``(B, 1, H, W)`` accumulated AO; samples: ``(B, 1, H, W)`` accumulated counts ``n``.
-        settings: the TSSAO settings.
+        settings: the TSSAO settings (``samples`` = ``k``, ``filter_*``, ``radius``).
     Returns:
-        ``(B, 1, H, W)`` filtered AO (unchanged where ``n >= filter_samples``; 0 at background).
+        ``(B, 1, H, W)`` filtered AO, dtype of ``ao``.
     """
     b, _, h, w = ao.shape
     cdt = frame.points.dtype
-    n_hit = _gather_pixels(frame, samples.to(cdt))[0]
     lim, k = float(settings.filter_samples), float(settings.samples)
-    todo = frame.valid & (n_hit < lim)
-    out = ao.clone()
-    if settings.filter_radius == 0 or not bool(todo.any()):
-        return out
-    bi, ji = todo.nonzero(as_tuple=True)
-    pix = frame.index[bi, ji]
-    n_p = n_hit[bi, ji]
-    # the noise falls as 1/sqrt(n), so the pooled area as 1/n: radius ~ sqrt(k/n), 0 at the limit
+    if settings.filter_radius < FILTER_MIN_RADIUS or lim <= k:
+        return ao.clone()
+    n = samples[:, 0].to(cdt)
     floor = math.sqrt(k / lim)
-    rad = settings.filter_radius * ((torch.sqrt(k / n_p.clamp(min=k)) - floor) / max(1.0 - floor, 1e-6)).clamp(0.0, 1.0)
-    step = rad / FILTER_TAPS
-    nrm_p = frame.basis[2][:, bi, ji]
-    p = frame.points[:, bi, ji]
-    c_p = (nrm_p * p).sum(0)
-    # per-pixel view points and normals of every pixel, for the neighbours
-    z_img, nrm_img, pts_img = frame.image_depth, frame.image_normals, frame.image_points
-    flat_ao = ao.reshape(b, h * w).to(cdt)
-    flat_n = samples.reshape(b, h * w).to(cdt)
-    row0 = torch.div(pix, w, rounding_mode="floor")
-    col0 = torch.remainder(pix, w)
-    acc = torch.zeros_like(n_p)
-    wsum = torch.zeros_like(n_p)
-    lin_b = bi * (h * w)
-    for dy in range(-FILTER_TAPS, FILTER_TAPS + 1):
-        for dx in range(-FILTER_TAPS, FILTER_TAPS + 1):
-            rr = (row0 + torch.round(dy * step).to(row0.dtype)).clamp(0, h - 1)
-            cc = (col0 + torch.round(dx * step).to(col0.dtype)).clamp(0, w - 1)
-            qi = lin_b + rr * w + cc
-            dist2 = ((rr - row0) ** 2 + (cc - col0) ** 2).to(cdt)
-            g = torch.exp(-2.0 * dist2 / (rad * rad).clamp(min=1e-12))
-            q = pts_img[:, qi]
-            off_plane = ((nrm_p * q).sum(0) - c_p).abs()
-            ok = (z_img[qi] > 0) & (off_plane < FILTER_PLANE_TOLERANCE * settings.radius) \
-                & ((nrm_p * nrm_img[:, qi]).sum(0) > FILTER_NORMAL_COS)
-            wq = torch.where(ok, g * flat_n.reshape(-1)[qi], 0.0)
-            acc += wq * flat_ao.reshape(-1)[qi]
-            wsum += wq
-    res = torch.where(wsum > 0, acc / wsum.clamp(min=torch.finfo(cdt).tiny), flat_ao[bi, pix])
-    out.reshape(b, h * w)[bi, pix] = res.to(out.dtype)
-    return out
+    rad = settings.filter_radius * ((torch.sqrt(k / n.clamp(min=k)) - floor) / (1.0 - floor)).clamp(0.0, 1.0)
+    todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
+    if not bool(todo.any()):
+        return ao.clone()
+    inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
+    pl = frame.planes.reshape(4, b, h + 2, w + 2)[:, :, 1:-1, 1:-1]  # (4, B, H, W): m, d per pixel
+    z = frame.image_depth.reshape(b, h, w)
+    tol = FILTER_PLANE_TOLERANCE * float(settings.radius)
+    ortho = frame.camera.orthographic
+    if not ortho:
+        v, u = torch.meshgrid(torch.arange(h, dtype=cdt, device=z.device) + 1.5,
+                              torch.arange(w, dtype=cdt, device=z.device) + 1.5, indexing="ij")
+        d0 = pl[0] * u + pl[1] * v + pl[2]  # m . (u_p, v_p, 1) in padded pixel coordinates
+    r = FILTER_TAPS
+    value, weight = ao[:, 0].to(cdt), n
+    for axis in (2, 1):  # columns, then rows
+        slope = pl[0] if axis == 2 else pl[1]  # change of m . (u, v, 1) per pixel along the axis
+        if ortho:
+            slope = slope / pl[2]
+        pad = (r, r, 0, 0) if axis == 2 else (0, 0, r, r)
+        zp = torch.nn.functional.pad(z, pad)
+        vp = torch.nn.functional.pad(value * weight, pad)
+        wp = torch.nn.functional.pad(weight, pad)
+        acc = torch.zeros_like(value)
+        wsum = torch.zeros_like(value)
+        size = w if axis == 2 else h
+        for o in range(-r, r + 1):
+            zq, vq, wq = (x.narrow(axis, r + o, size) for x in (zp, vp, wp))
+            z_exp = z - o * slope if ortho else pl[3] / (d0 + o * slope)  # p's plane on q's ray
+            g = torch.exp(inv * float(-o * o)) * ((zq - z_exp).abs() < tol)
+            acc += g * vq
+            wsum += g * wq
+        value = torch.where(wsum > 0, acc / wsum.clamp(min=torch.finfo(cdt).tiny), value)
+        weight = wsum
+    return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
 
 
 class TemporalSSAO:
@@ -883,8 +977,15 @@ class TemporalSSAO:
                     cam_motion = m
                 taps = reprojection_taps(cur, self._prev_gbuffer, s.reproject, camera, self._prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
-                if s.invalidation and not self._is_static(static, cur, camera, cam_motion):
-                    c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s)
+                moving = self._moving(static, cur, camera, cam_motion) if s.invalidation else None
+                if moving is not None:
+                    region = invalidation_region(moving, cur.motion, depth, camera, s)
+                    region = _gather_pixels(fr.index, region)[0]
+                    # every other row and column: the 5x5 pooling below spreads the result
+                    row = torch.div(fr.index, fr.width, rounding_mode="floor")
+                    region &= (row % INVALIDATION_STRIDE == 0) & ((fr.index - row * fr.width) % INVALIDATION_STRIDE == 0)
+                    c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s,
+                                                where=region)
                     conf = _to_image(fr, c - 1.0, c.dtype) + 1.0
                     # neighbours sample other directions (the rotation tile): the change any of
                     # them saw holds for the neighbourhood
@@ -903,11 +1004,15 @@ class TemporalSSAO:
         self.frame += 1
         return ao.to(depth.dtype)
 
-    def _is_static(self, static, gb: GBuffer, camera: Camera, cam_motion) -> bool:
-        if static is not None:
-            return static
+    def _moving(self, static, gb: GBuffer, camera: Camera, cam_motion) -> torch.Tensor | None:
+        """``(B, 1, H, W)`` bool pixels of moving objects, or ``None`` when nothing but the camera moves."""
+        hit = torch.isfinite(gb.depth) & (gb.depth > 0)
+        if static is True:
+            return None
+        if static is False:
+            return hit
         if cam_motion is None:
             cam_motion, _ = motion_from_depth(gb.depth, camera, self._prev_camera)
-        hit = torch.isfinite(gb.depth) & (gb.depth > 0)
         diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
-        return not bool((diff > STATIC_MOTION_TOLERANCE)[hit].any())
+        moving = (diff > STATIC_MOTION_TOLERANCE) & hit
+        return moving if bool(moving.any()) else None

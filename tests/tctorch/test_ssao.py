@@ -451,9 +451,12 @@ def test_tssao_static_view_converges_below_ssao32():
     ssao32 = _rmse(ssao(gb.depth, cam, gb.normal, samples=32, radius=1.0), exact)
     t = TemporalSSAO(samples=4, radius=1.0, normal="shading")
     errs = [_rmse(t.update(gb, cam), exact) for _ in range(24)]
-    assert errs[-1] < errs[0] and errs[-1] < 0.6 * errs[0]
-    assert sum(errs[-4:]) / 4 < sum(errs[4:8]) / 4
-    assert errs[-1] < ssao32
+    raw = TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False)
+    errs_raw = [_rmse(raw.update(gb, cam), exact) for _ in range(24)]
+    # the accumulated estimate converges; the filter hides most of the start-up noise
+    assert errs_raw[-1] < 0.6 * errs_raw[0] and sum(errs_raw[-4:]) < sum(errs_raw[4:8])
+    assert errs[0] < 0.6 * errs_raw[0] and errs[-1] < errs[0]
+    assert errs[-1] < ssao32 and errs_raw[-1] < ssao32
     assert float(t.samples.max()) == 4 * 24 and t.confidence is None  # static: no invalidation pass
     # without the filter the accumulated value is the running mean of the frames' samples
     u = TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False)
