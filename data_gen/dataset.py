@@ -349,7 +349,8 @@ class SequenceSpec:
         start_frame: the scene-clock frame of the sequence's frame 0.
         out: absolute output directory (shared by all workers).
         file: file name inside ``out``.
-        threads: renderer and torch threads in the worker (does not change the bytes).
+        threads: renderer threads in the worker (torch runs with ``GENERATOR_TORCH_THREADS``);
+            they do not change the bytes.
         code_version: :func:`code_version` of the process that planned the run.
     """
 
@@ -529,8 +530,8 @@ def generate_dataset(out: str, settings: DatasetSettings, workers: int = 1, sche
         workers: local worker processes (1: in this process); ignored with ``scheduler``.
         scheduler: a Dask scheduler address (``"tcp://host:8786"``) or a
             ``distributed.Client``: one task per sequence via ``client.map``.
-        threads: renderer and torch threads per worker; default ``cpu_count // workers``
-            (at least 1).
+        threads: renderer (ray-casting) threads per worker; default ``cpu_count // workers``
+            (at least 1). torch runs single-threaded in a worker (``GENERATOR_TORCH_THREADS``).
         retries: re-runs of a failed sequence (Dask ``retries=``; a broken local pool is
             restarted this many times). A Dask worker that dies mid-task is rescheduled by the
             scheduler (up to ``distributed.scheduler.allowed-failures``).
@@ -670,6 +671,9 @@ def compose_shading(albedo: torch.Tensor, direct: torch.Tensor, ao: torch.Tensor
 
 
 # ------------------------------------------------------------------------------- file layout
+GENERATOR_TORCH_THREADS = 1  # torch intra-op threads while generating: the renderer's threads do the
+#                              parallel work (ray casting); 2 OpenMP threads made the shading 5-10x
+#                              slower in CPU time on a loaded 2-core machine (spin-waiting)
 FORMAT = "tctorch-dataset-sequence"  # metadata "format" of a dataset sequence file
 FORMAT_VERSION = 1  # layout version written here
 LOWRES_KEYS = ("noisy", "depth", "normal", "albedo", "hit", "object_id", "motion", "motion_forward",
@@ -866,7 +870,7 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
         raise RuntimeError(f"{spec.file}: this worker runs code {code_version()!r} but the run was planned "
                            f"with {spec.code_version!r}; install the same tctorch/data_gen everywhere")
     threads_before = torch.get_num_threads()
-    torch.set_num_threads(spec.threads)
+    torch.set_num_threads(GENERATOR_TORCH_THREADS)
     try:
         scene = get_scene(spec.scene)
         renderer = Renderer(scene, threads=spec.threads)
@@ -975,7 +979,7 @@ def add_dataset_arguments(p) -> None:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler address (tcp://host:8786): run the sequences on that cluster")
     p.add_argument("--threads", type=positive_int, default=None,
-                   help="renderer/torch threads per worker (default cpu_count // workers)")
+                   help="ray-casting threads per worker (default cpu_count // workers)")
     p.add_argument("--retries", type=non_negative_int, default=2,
                    help="retries of a failed sequence (default 2)")
     p.add_argument("--compress", action="store_true",
