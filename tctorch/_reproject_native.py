@@ -44,40 +44,46 @@ typedef struct {
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } Chunk_SUF;
 
-/* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1 */
-static void slope_row_SUF(const T_* restrict z, int64_t H, int64_t W, int64_t i, int64_t j0, int n,
-                          T_ scale, T_* restrict out) {
+/* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1; a
+   neighbour counts if finite and of the same id (ids may be NULL); an extremum has no slope */
+static inline T_ axis_slope_SUF(T_ c, T_ f, T_ b, int use_f, int use_b) {
     const T_ inf = (T_)INFINITY;
+    T_ df = f - c, db = c - b;
+    use_f = use_f & (df - df == 0); use_b = use_b & (db - db == 0);
+    T_ af = use_f ? FABS_(df) : inf, ab = use_b ? FABS_(db) : inf;
+    T_ m = af < ab ? af : ab;
+    int ext = use_f & use_b & (((df > 0) & (db < 0)) | ((df < 0) & (db > 0)));
+    return (ext | !(m - m == 0)) ? 0 : m;
+}
+
+static void slope_row_SUF(const T_* restrict z, const int32_t* restrict ids, int64_t H, int64_t W, int64_t i,
+                          int64_t j0, int n, T_ scale, T_* restrict out) {
     const T_* r = z + i * W;
-    const T_* up = i > 0 ? r - W : r;
-    const T_* dn = i + 1 < H ? r + W : r;
-    const int hu = i > 0, hd = i + 1 < H, wx = W >= 2, wy = H >= 2;
+    const int64_t ju = i > 0 ? -W : 0, jd = i + 1 < H ? W : 0;
+    const int hu = i > 0, hd = i + 1 < H;
+    const int32_t* ri = ids ? ids + i * W : 0;
     for (int t = 0; t < n; ++t) {
         int64_t j = j0 + t;
         int64_t jr = j + 1 < W ? j + 1 : j, jl = j > 0 ? j - 1 : j;
+        int ur = j + 1 < W, ul = j > 0, uu = hu, ud = hd;
+        if (ri) { int32_t ci = ri[j]; ur &= ri[jr] == ci; ul &= ri[jl] == ci; uu &= ri[j + ju] == ci; ud &= ri[j + jd] == ci; }
         T_ c = r[j];
-        T_ f = FABS_(r[jr] - c), b = FABS_(c - r[jl]);
-        f = ((j + 1 < W) & (f - f == 0)) ? f : inf;
-        b = ((j > 0) & (b - b == 0)) ? b : inf;
-        T_ m = f < b ? f : b;
-        T_ ax = (wx & (m - m == 0)) ? m : 0;
-        T_ fy = FABS_(dn[j] - c), by = FABS_(c - up[j]);
-        fy = (hd & (fy - fy == 0)) ? fy : inf;
-        by = (hu & (by - by == 0)) ? by : inf;
-        T_ my = fy < by ? fy : by;
-        T_ ay = (wy & (my - my == 0)) ? my : 0;
+        T_ ax = axis_slope_SUF(c, r[jr], r[jl], ur, ul);
+        T_ ay = axis_slope_SUF(c, r[j + jd], r[j + ju], ud, uu);
         out[t] = scale * (ax + ay);
     }
 }
 
-void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, double scale_d, T_* out, int nthreads) {
+void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* ids, double scale_d, T_* out,
+                   int nthreads) {
     const T_ scale = (T_)scale_d;
     #pragma omp parallel for num_threads(nthreads) schedule(static)
     for (int64_t bi = 0; bi < B * H; ++bi) {
         int64_t b = bi / H, i = bi % H;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             int n = (int)(W - j0 < CH ? W - j0 : CH);
-            slope_row_SUF(z + b * H * W, H, W, i, j0, n, scale, out + b * H * W + i * W + j0);
+            slope_row_SUF(z + b * H * W, ids ? ids + b * H * W : 0, H, W, i, j0, n, scale,
+                          out + b * H * W + i * W + j0);
         }
     }
 }
@@ -133,7 +139,7 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
     if (a->ze) {
         const T_* z = a->ze + b * HW;
         for (int t = 0; t < n; ++t) { ze[t] = z[p0 + t]; allow[t] = FABS_(ze[t]) * a->tol; }
-        if (slope_on) slope_row_SUF(z, H, W, i, j0, n, a->slope_scale, cs);
+        if (slope_on) slope_row_SUF(z, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale, cs);
     }
     T_ total[CH], occ[CH];
     for (int t = 0; t < n; ++t) { total[t] = 0; occ[t] = 0; }
@@ -293,7 +299,8 @@ void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* stat
             const int64_t bp = b * HW + p0;
             if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
             if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
-            if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, H, W, i, j0, n, a->slope_scale, a->st_slope + bp);
+            if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n,
+                                          a->slope_scale, a->st_slope + bp);
             if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
             if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
                 const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
@@ -379,7 +386,7 @@ def _compile() -> ctypes.CDLL:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     for suf, args in (("f32", _ArgsF32), ("f64", _ArgsF64)):
         ap = ctypes.POINTER(args)
-        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, dbl, vp, i32])
+        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, vp, dbl, vp, i32])
         _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i32])
         _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i32])
         _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i32])
@@ -417,10 +424,11 @@ def _suffix(dtype: torch.dtype) -> str:
     return "f32" if dtype == torch.float32 else "f64"
 
 
-def slope_map(z: torch.Tensor, scale: float, out: torch.Tensor) -> torch.Tensor:
-    """``out = scale * depth slope`` of ``z`` (B, 1, H, W), as ``tctorch.reproject._depth_slope``."""
+def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor) -> torch.Tensor:
+    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.reproject._depth_slope``."""
     b, _, h, w = z.shape
-    getattr(_lib, "slope_map_" + _suffix(z.dtype))(b, h, w, _ptr(z), float(scale), _ptr(out), torch.get_num_threads())
+    getattr(_lib, "slope_map_" + _suffix(z.dtype))(b, h, w, _ptr(z), _ptr(ids), float(scale), _ptr(out),
+                                                   torch.get_num_threads())
     return out
 
 

@@ -784,7 +784,8 @@ class ReprojectionCache:
         slope = rs.depth_slope * (1.0 if rs.filter == "bilinear" else 0.5)
         z = bufs.get("depth") if "depth" in need else None
         if z is not None and slope > 0 and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
-            self._prev_slope = _native.slope_map(z, slope, bufs["slope"])
+            ids = bufs.get("object_id") if "object_id" in need else None
+            self._prev_slope = _native.slope_map(z, ids, slope, bufs["slope"])
 
 
 # ---------------------------------------------------------------------------------- module

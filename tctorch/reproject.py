@@ -60,7 +60,7 @@ DEPTH_SLOPE_FACTOR = 1.5  # extra allowance in units of the local depth change p
 #                           angles: a tap up to 1 px away sits on a surface that moved by ~slope)
 NORMAL_COS_MIN = 0.5  # minimum n . n_prev of a valid tap (Q2RTX's A-SVGF uses 0.5)
 MIN_BILINEAR_WEIGHT = 0.01  # a pixel hits only if its valid taps keep this much weight (Falcor SVGF)
-MAX_OCCLUDER_WEIGHT = 0.1  # a pixel misses if taps whose cached depth lies in FRONT of it carry
+MAX_OCCLUDER_WEIGHT = 0.15  # a pixel misses if taps whose cached depth lies in FRONT of it carry
 #                            more bilinear weight than this (a sub-pixel disocclusion near the
 #                            previous silhouette); taps behind it only drop out of the fetch
 STATIC_MOTION_TOLERANCE = 1e-3  # px: a frame whose |motion| never exceeds this is static (the
@@ -80,6 +80,7 @@ class ReprojectSettings:
     background: bool = True  # miss at background pixels now, and at background taps
     depth_tolerance: float = DEPTH_RELATIVE_TOLERANCE  # relative depth tolerance (fraction of depth)
     depth_slope: float = DEPTH_SLOPE_FACTOR  # slope allowance, multiples of the per-pixel depth change
+    #   (one-sided, same-object neighbours when the object_id test is on; none at an extremum)
     normal_cos: float = NORMAL_COS_MIN  # minimum cosine between current and cached normal
     min_weight: float = MIN_BILINEAR_WEIGHT  # minimum total bilinear weight of the valid taps
     occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of taps in front (depth test)
@@ -196,27 +197,36 @@ def _cameras_equal(a: Camera | None, b: Camera | None) -> bool:
     return bool(torch.equal(a.intrinsics, b.intrinsics) and torch.equal(a.view_from_world, b.view_from_world))
 
 
-def _depth_slope(z: torch.Tensor) -> torch.Tensor:
+def _depth_slope(z: torch.Tensor, ids: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, 1, H, W)`` local depth change per pixel, ``|dz/dx| + |dz/dy|``, one-sided minimum.
 
-    The smaller of the forward and backward differences follows the surface the pixel is on,
-    not the depth jump at a silhouette (which must stay a miss). Non-finite -> 0.
+    Per axis, the smaller of the forward and backward differences follows the surface the pixel
+    is on, not the depth jump at a silhouette (which must stay a miss). A neighbour counts only
+    if its depth is finite and (when ``ids`` ``(B, 1, H, W)`` are given) it shows the same
+    object; a pixel that is a depth extremum along the axis (both differences counted, opposite
+    signs: a thin pole, a ridge) has no slope there. Non-finite -> 0.
     """
+    zero = torch.zeros((), dtype=z.dtype, device=z.device)
     inf = torch.tensor(float("inf"), dtype=z.dtype, device=z.device)
 
     def axis(dim: int) -> torch.Tensor:
         n = z.shape[dim]
         if n < 2:
             return torch.zeros_like(z)
-        d = (z.narrow(dim, 1, n - 1) - z.narrow(dim, 0, n - 1)).abs()
-        d = torch.where(torch.isfinite(d), d, inf)
+        d = z.narrow(dim, 1, n - 1) - z.narrow(dim, 0, n - 1)  # z[k+1] - z[k]
+        ok = torch.isfinite(d)
+        if ids is not None:
+            ok = ok & (ids.narrow(dim, 1, n - 1) == ids.narrow(dim, 0, n - 1))
+        d = torch.where(ok, d, zero)
         pad_shape = list(z.shape)
         pad_shape[dim] = 1
-        pad = inf.expand(pad_shape)
-        fwd = torch.cat((d, pad), dim)
-        bwd = torch.cat((pad, d), dim)
-        m = torch.minimum(fwd, bwd)
-        return torch.where(torch.isfinite(m), m, torch.zeros((), dtype=z.dtype, device=z.device))
+        dpad = zero.expand(pad_shape)
+        opad = torch.zeros(pad_shape, dtype=torch.bool, device=z.device)
+        fwd, bwd = torch.cat((d, dpad), dim), torch.cat((dpad, d), dim)
+        fok, bok = torch.cat((ok, opad), dim), torch.cat((opad, ok), dim)
+        m = torch.minimum(torch.where(fok, fwd.abs(), inf), torch.where(bok, bwd.abs(), inf))
+        ext = fok & bok & (((fwd > 0) & (bwd < 0)) | ((fwd < 0) & (bwd > 0)))
+        return torch.where(ext | ~torch.isfinite(m), zero, m)
 
     return axis(3) + axis(2)
 
@@ -334,8 +344,9 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         if slope_scale > 0:
             # the larger slope of the two surfaces compared: ours (from prev_depth on this grid)
             # and the tap's (from the previous depth buffer), so a crease is not an occluder
-            cur_slope = (slope_scale * _depth_slope(z_exp)).reshape(b, 1, -1)
-            prev_slope = _flat(slope_scale * _depth_slope(previous.depth.to(gdt)))
+            cur_slope = (slope_scale * _depth_slope(z_exp, current.object_id if s.object_id else None)).reshape(b, 1, -1)
+            prev_slope = _flat(slope_scale * _depth_slope(previous.depth.to(gdt),
+                                                          previous.object_id if s.object_id else None))
         allow = allow.reshape(b, 1, -1)
     if s.normal:
         n_cur = current.normal.to(gdt)
@@ -425,7 +436,7 @@ def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt,
                 phit=u8(previous.hit) if s.background else None)
     if s.depth and slope > 0 and not identity:
         if prev_slope is None:
-            prev_slope = _native.slope_map(keep["pz"], slope, torch.empty_like(keep["pz"]))
+            prev_slope = _native.slope_map(keep["pz"], keep["pid"], slope, torch.empty_like(keep["pz"]))
         keep["pslope"] = prev_slope
     else:
         keep["pslope"] = None

@@ -65,18 +65,26 @@ def _reference_fetch(history, current: GBuffer, previous: GBuffer, s: ReprojectS
     valid = torch.zeros(b, 1, h, w, dtype=torch.bool)
     z_exp_all = current.prev_depth.double() if s.depth else None
 
-    def slope(z, bi, i, j):
-        def axis(di, dj, n, k):
-            best = math.inf
+    def slope(z, ids, bi, i, j):
+        """One-sided minimum |dz| per axis over same-id finite neighbours; 0 at an extremum."""
+        total = 0.0
+        c = float(z[bi, 0, i, j])
+        for di, dj in ((0, 1), (1, 0)):
+            diffs = []
             for sgn in (1, -1):
-                kk = k + sgn
-                if 0 <= kk < n:
-                    a = float(z[bi, 0, i + (sgn if di else 0), j + (sgn if dj else 0)])
-                    d = abs(a - float(z[bi, 0, i, j]))
-                    if math.isfinite(d):
-                        best = min(best, d)
-            return 0.0 if math.isinf(best) else best
-        return axis(0, 1, z.shape[3], j) + axis(1, 0, z.shape[2], i)
+                ii, jj = i + sgn * di, j + sgn * dj
+                if not (0 <= ii < z.shape[2] and 0 <= jj < z.shape[3]):
+                    diffs.append(None)
+                    continue
+                d = (float(z[bi, 0, ii, jj]) - c) * sgn  # forward: z[+1] - z; backward: z - z[-1]
+                same = ids is None or int(ids[bi, 0, ii, jj]) == int(ids[bi, 0, i, j])
+                diffs.append(d if (math.isfinite(d) and same) else None)
+            f, bk = diffs
+            if f is not None and bk is not None and f * bk < 0:
+                continue  # an extremum: no slope along this axis
+            cand = [abs(x) for x in diffs if x is not None]
+            total += min(cand) if cand else 0.0
+        return total
 
     for bi in range(b):
         for i in range(h):
@@ -106,8 +114,10 @@ def _reference_fetch(history, current: GBuffer, previous: GBuffer, s: ReprojectS
                         zt = float(previous.depth[bi, 0, yc, xc])
                         ze = float(z_exp_all[bi, 0, i, j])
                         f = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
+                        cid = current.object_id if s.object_id else None
+                        pid = previous.object_id if s.object_id else None
                         allow = abs(ze) * s.depth_tolerance + f * max(
-                            slope(z_exp_all, bi, i, j), slope(previous.depth.double(), bi, yc, xc))
+                            slope(z_exp_all, cid, bi, i, j), slope(previous.depth.double(), pid, bi, yc, xc))
                         zok = zt == ze or abs(zt - ze) <= allow
                         if not zok and zt < ze:
                             occ += wt
@@ -274,9 +284,11 @@ def test_disocclusion_against_visibility_ground_truth(scale, path):
 def test_each_test_switches_off(path):
     sc, c0, c1, g0, g1 = _pair(w=48, h=32)
     full = reprojection_taps(g1, g0).valid
-    for name in ("depth", "normal", "object_id", "background", "outside"):
+    # switching a test off never adds misses (object_id is left out: with it, the depth slope
+    # also ignores neighbours of other objects, which can shrink the depth allowance)
+    for name in ("depth", "normal", "background", "outside"):
         off = reprojection_taps(g1, g0, ReprojectSettings(**{name: False})).valid
-        assert (off | ~full).all()  # switching a test off never adds misses
+        assert (off | ~full).all(), name
     # each test catches something on its own
     base = ReprojectSettings(depth=False, normal=False, object_id=False, background=False, outside=False)
     none = reprojection_taps(g1, g0, base).valid
