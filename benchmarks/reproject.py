@@ -21,7 +21,8 @@ ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medi
 
 Results: benchmarks/results/reproject.json and reproject.png. Targets: cache_update <= 2.5x
 copy; >= 3x faster than kornia. The machine is shared with other jobs: absolute times are
-noisy, ratios within one round less so (we report the median of the per-round ratios too).
+noisy, ratios within one round less so (we report the median of the per-round ratios, and the
+ratio of the minima, the least disturbed runs, too).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = (960, 540) if args.quick else (1920, 1080)
-    rounds = args.rounds or (5 if args.quick else 9)
+    rounds = args.rounds or (9 if args.quick else 15)
     t0 = time.time()
     c0, c1, g0, g1 = make_frames(w, h)
     g = torch.Generator().manual_seed(0)
@@ -139,6 +140,7 @@ def main(argv=None):
             fn()
             times[name].append(time.perf_counter() - t)
     med = {name: statistics.median(v) for name, v in times.items()}
+    best = {name: min(v) for name, v in times.items()}
     per_round = lambda a, b: statistics.median(x / y for x, y in zip(times[a], times[b]))  # noqa: E731
     ratios = {
         "cache_update_over_copy": med["cache_update"] / med["copy"],
@@ -151,13 +153,16 @@ def main(argv=None):
         "static_over_copy": med["static_update"] / med["copy"],
         "reproject_fn_over_copy": med["reproject_fn"] / med["copy"],
     }
+    ratios["cache_update_over_copy_min"] = best["cache_update"] / best["copy"]
+    ratios["kornia_over_cache_update_min"] = best["kornia_warp"] / best["cache_update"]
     if "cache_update_torch" in med:
         ratios["torch_path_over_cache_update"] = med["cache_update_torch"] / med["cache_update"]
     valid_fraction = float(caches["cache_update"].valid.float().mean())
     result = {
         "size": [w, h], "rounds": rounds, "native_kernels": native, "bytes_pass": bytes_pass,
         "bytes_read": read, "bytes_written": written,
-        "median_ms": {k: v * 1e3 for k, v in med.items()}, "all_ms": {k: [x * 1e3 for x in v] for k, v in times.items()},
+        "median_ms": {k: v * 1e3 for k, v in med.items()}, "min_ms": {k: v * 1e3 for k, v in best.items()},
+        "all_ms": {k: [x * 1e3 for x in v] for k, v in times.items()},
         "ratios": ratios, "targets": {"cache_update_over_copy_max": 2.5, "kornia_over_cache_update_min": 3.0},
         "valid_fraction": valid_fraction, "wall_s": time.time() - t0, "machine": machine_info(),
         "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else ""),
@@ -179,7 +184,7 @@ def main(argv=None):
     fig.savefig(figure_path(name), dpi=100)
     print(f"wrote {path}")
     for k_, v in med.items():
-        print(f"  {k_:24s} {v * 1e3:9.2f} ms")
+        print(f"  {k_:24s} {v * 1e3:9.2f} ms (min {best[k_] * 1e3:8.2f})")
     for k_, v in ratios.items():
         print(f"  {k_:36s} {v:7.2f}")
 

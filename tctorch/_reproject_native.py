@@ -3,9 +3,9 @@
 The torch implementation in :mod:`tctorch.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
 contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
-float64 tensors without gradients, in one OpenMP pass over the pixels instead of ~100 tensor
-passes. They are a C source compiled once with the system C compiler (``cc``/``gcc``) into a
-per-user cache directory and loaded with ``ctypes``; when no compiler is found, compilation
+float64 tensors without gradients, in one pass over the pixels (in bands, one per torch
+thread) instead of ~100 tensor passes. They are a C source compiled once with the system C
+compiler (``cc``/``gcc``) into a per-user cache directory and loaded with ``ctypes``; when no compiler is found, compilation
 fails, or ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
 
 Nothing here is public API; :func:`tctorch.reproject.native_available` reports the state.
@@ -75,10 +75,9 @@ static void slope_row_SUF(const T_* restrict z, const int32_t* restrict ids, int
 }
 
 void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* ids, double scale_d, T_* out,
-                   int nthreads) {
+                   int64_t r0, int64_t r1) {
     const T_ scale = (T_)scale_d;
-    #pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int64_t bi = 0; bi < B * H; ++bi) {
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             int n = (int)(W - j0 < CH ? W - j0 : CH);
@@ -205,11 +204,10 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
 }
 
 void taps_SUF(const Args_SUF* a_in, int64_t* restrict index, T_* restrict weight,
-              uint8_t* restrict valid_out, T_* restrict coords, int nthreads) {
+              uint8_t* restrict valid_out, T_* restrict coords, int64_t r0, int64_t r1) {
     const Args_SUF la = *a_in; const Args_SUF* a = &la;
     const int64_t H = a->H, W = a->W, K = a->K, HW = H * W;
-    #pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int64_t bi = 0; bi < a->B * H; ++bi) {
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         Chunk_SUF c;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
@@ -226,10 +224,9 @@ void taps_SUF(const Args_SUF* a_in, int64_t* restrict index, T_* restrict weight
 
 void fetch_SUF(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K,
                const T_* hist, const int64_t* index, const T_* weight, const uint8_t* valid, T_* out,
-               int nthreads) {
+               int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PHW = PH * PW;
-    #pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int64_t bi = 0; bi < B * H; ++bi) {
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         const int64_t* ix = index + b * K * HW + i * W;
         const T_* wt = weight + b * K * HW + i * W;
@@ -249,14 +246,13 @@ void fetch_SUF(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t P
    state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
 void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* state, const T_* sample,
                     double alpha_d, int use_length, double max_len_d, T_* restrict out,
-                    uint8_t* restrict valid_out, T_* restrict alpha_out, int nthreads) {
+                    uint8_t* restrict valid_out, T_* restrict alpha_out, int64_t r0, int64_t r1) {
     const Args_SUF la = *a_in; const Args_SUF* a = &la;
     const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
     const int K = (int)a->K;
     const int64_t S = C * (moments ? 2 : 1) + 2;
     const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d, one = (T_)1, half = (T_)0.5;
-    #pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int64_t bi = 0; bi < a->B * H; ++bi) {
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         const T_* st = state + b * S * PHW;
         Chunk_SUF c;
@@ -324,7 +320,7 @@ def _instantiate(ctype: str, suffix: str, floor: str, fabs: str) -> str:
 
 _SRC = _HEAD + _instantiate("float", "f32", "floorf", "fabsf") + _instantiate("double", "f64", "floor", "fabs")
 
-_FLAGS = ["-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
+_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
 _lock = threading.Lock()
 _lib = None
 _state = {"tried": False, "error": None}
@@ -386,10 +382,10 @@ def _compile() -> ctypes.CDLL:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     for suf, args in (("f32", _ArgsF32), ("f64", _ArgsF64)):
         ap = ctypes.POINTER(args)
-        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, vp, dbl, vp, i32])
-        _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i32])
-        _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i32])
-        _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i32])
+        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, vp, dbl, vp, i64, i64])
+        _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i64, i64])
+        _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i64, i64])
+        _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64])
     return h
 
 
@@ -420,15 +416,50 @@ def _ptr(t: torch.Tensor | None):
     return None if t is None else ctypes.c_void_p(t.data_ptr())
 
 
+INDEX_MAX = 2 ** 31 - 1  # the kernels index an image plane with int32
+
+
+def size_ok(*sizes: int) -> bool:
+    """True when every image plane (H * W pixels) can be indexed by the kernels."""
+    return all(int(s) <= INDEX_MAX for s in sizes)
+
+
 def _suffix(dtype: torch.dtype) -> str:
     return "f32" if dtype == torch.float32 else "f64"
+
+
+_pool = None
+_pool_size = 0
+ROWS_PER_TASK_MIN = 64  # rows below which a frame is not worth splitting across threads
+
+
+def _run(fn, rows: int, *args) -> None:
+    """Call ``fn(*args, r0, r1)`` over the ``rows`` image rows, split across torch's thread count.
+
+    The bands run on Python threads (ctypes drops the GIL), not OpenMP: no second OpenMP runtime
+    beside torch's, and no spinning worker threads left behind between frames.
+    """
+    global _pool, _pool_size
+    n = max(1, min(torch.get_num_threads(), rows // ROWS_PER_TASK_MIN))
+    if n == 1:
+        fn(*args, 0, rows)
+        return
+    with _lock:
+        if _pool is None or _pool_size < n - 1:
+            from concurrent.futures import ThreadPoolExecutor
+            _pool, _pool_size = ThreadPoolExecutor(max_workers=n - 1, thread_name_prefix="tctorch-reproject"), n - 1
+        pool = _pool
+    bounds = [rows * k // n for k in range(n + 1)]
+    futures = [pool.submit(fn, *args, bounds[k], bounds[k + 1]) for k in range(1, n)]
+    fn(*args, bounds[0], bounds[1])  # the calling thread takes the first band
+    for f in futures:
+        f.result()
 
 
 def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor) -> torch.Tensor:
     """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.reproject._depth_slope``."""
     b, _, h, w = z.shape
-    getattr(_lib, "slope_map_" + _suffix(z.dtype))(b, h, w, _ptr(z), _ptr(ids), float(scale), _ptr(out),
-                                                   torch.get_num_threads())
+    _run(getattr(_lib, "slope_map_" + _suffix(z.dtype)), b * h, b, h, w, _ptr(z), _ptr(ids), float(scale), _ptr(out))
     return out
 
 
@@ -452,8 +483,8 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
 def taps(args, dtype, out):
     """Fill ``out = (index, weight, valid as uint8, coords)``."""
     index, weight, valid, coords = out
-    getattr(_lib, "taps_" + _suffix(dtype))(ctypes.byref(args), _ptr(index), _ptr(weight), _ptr(valid),
-                                           _ptr(coords), torch.get_num_threads())
+    _run(getattr(_lib, "taps_" + _suffix(dtype)), args.B * args.H, ctypes.byref(args), _ptr(index), _ptr(weight),
+         _ptr(valid), _ptr(coords))
 
 
 def fetch(hist: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, valid: torch.Tensor, out: torch.Tensor):
@@ -461,13 +492,13 @@ def fetch(hist: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, valid: 
     b, c, ph, pw = hist.shape
     k = index.shape[1]
     h, w = valid.shape[-2:]
-    getattr(_lib, "fetch_" + _suffix(hist.dtype))(b, c, h, w, ph, pw, k, _ptr(hist), _ptr(index), _ptr(weight),
-                                                 _ptr(valid), _ptr(out), torch.get_num_threads())
+    _run(getattr(_lib, "fetch_" + _suffix(hist.dtype)), b * h, b, c, h, w, ph, pw, k, _ptr(hist), _ptr(index),
+         _ptr(weight), _ptr(valid), _ptr(out))
 
 
 def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, use_length: bool,
                max_length: float, out, valid, alpha_out):
     """One fused ReprojectionCache frame (taps + packed fetch + EMA); see the C source."""
-    getattr(_lib, "cache_step_" + _suffix(state.dtype))(
-        ctypes.byref(args), channels, int(moments), _ptr(state), _ptr(sample), float(alpha), int(use_length),
-        float(max_length), _ptr(out), _ptr(valid), _ptr(alpha_out), torch.get_num_threads())
+    _run(getattr(_lib, "cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
+         int(moments), _ptr(state), _ptr(sample), float(alpha), int(use_length), float(max_length), _ptr(out),
+         _ptr(valid), _ptr(alpha_out))

@@ -715,6 +715,8 @@ class ReprojectionCache:
             return False
         if gbuffer.shape != (self.shape[0], self.shape[2], self.shape[3]) or motion.numel() == 0:
             return False
+        if not _native.size_ok(self.shape[2] * self.shape[3]):
+            return False
         if self._prev is None or self._prev.shape != gbuffer.shape:
             return False
         static = _cameras_equal(camera, self._prev_camera) and _max_abs(motion) <= STATIC_MOTION_TOLERANCE

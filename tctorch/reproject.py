@@ -306,7 +306,8 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     if static:
         return _identity_taps(current, previous, s, gdt)
 
-    if _native_ok(motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
+    if _native.size_ok(h * w, ph * pw) and _native_ok(motion, *(t for _, t in current.items()),
+                                                     *(t for _, t in previous.items())):
         return _native_taps(current, previous, s, gdt)
     coords = previous_coordinates(motion)
     qx, qy = coords[:, 0:1], coords[:, 1:2]
@@ -529,7 +530,8 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
         if not bool(taps.valid.all()):
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
-    if history.dtype in (torch.float32, torch.float64) and _native_ok(history, taps.valid):
+    if history.dtype in (torch.float32, torch.float64) and _native.size_ok(h * w, d["H"] * d["W"]) \
+            and _native_ok(history, taps.valid):
         res = out if (out is not None and out.is_contiguous()) else \
             torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
         _native.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
