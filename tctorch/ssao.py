@@ -407,6 +407,11 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
                      offset, hit, image_depth)
 
 
+def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool -> ``(B * (H + 2) * (W + 2),)`` bool with an empty one-pixel border."""
+    return torch.nn.functional.pad(mask[:, 0].to(torch.uint8), (1, 1, 1, 1)).reshape(-1).bool()
+
+
 def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Positions of the True entries of each row of ``mask`` ``(B, L)``: ``(B, M)`` int64 and a validity mask.
 
@@ -441,7 +446,7 @@ def _face_eye(n: torch.Tensor, p: torch.Tensor, orthographic: bool) -> torch.Ten
     return torch.where(ok, n * torch.rsqrt(ln.clamp(min=NORMAL_EPS)), fallback)
 
 
-def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def surface_depth(frame: SSAOFrame, h: torch.Tensor, flags: torch.Tensor | None = None):
     """Depth of the depth-buffer surface along the eye rays of points given in homogeneous pixels.
 
     The surface at a point's projection is the tangent plane of the pixel it falls in,
@@ -453,7 +458,9 @@ def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torc
     Returns:
         ``z_surface`` ``(B, M)`` world units, finite, meaningful only where ``found`` ``(B, M)``
         bool is True: False where the point projects outside the image or onto background, lies
-        at or behind the eye, or the plane is edge-on or back-facing along the ray.
+        at or behind the eye, or the plane is edge-on or back-facing along the ray. With
+        ``flags`` (a ``(B * (H + 2) * (W + 2),)`` bool image padded like ``planes``), also
+        ``flags`` read at the same pixel, ``(B, M)``.
     """
     hh, ww = frame.height, frame.width
     ortho = frame.camera.orthographic
@@ -469,6 +476,7 @@ def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torc
         flat += frame.offset[:, :1]
     flat = flat.reshape(-1)
     m0, m1, m2, dq = (frame.planes[c].index_select(0, flat).view_as(hz) for c in range(4))
+    extra = None if flags is None else flags.index_select(0, flat).view_as(hz)
     mh = m0 * h[0] + m1 * h[1] + m2 * hz
     if ortho:  # the eye ray is (u, v) fixed, h_z free: m . h = d  =>  z = h_z + (d - m . h) / m_z
         found = m2 < -GRAZING_COS
@@ -476,7 +484,7 @@ def surface_depth(frame: SSAOFrame, h: torch.Tensor) -> tuple[torch.Tensor, torc
     else:  # the eye ray is lambda * h: m . h = d  =>  z = h_z d / (m . h); d < 0 for eye-facing planes
         found = (hz > 0) & (dq < 0) & (mh < 0)
         zsurf = hz * dq / torch.clamp(mh, max=-torch.finfo(mh.dtype).tiny)
-    return zsurf, found
+    return (zsurf, found) if flags is None else (zsurf, found, extra)
 
 
 def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> torch.Tensor:
@@ -674,26 +682,32 @@ def _select(x: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
 
 
 def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: torch.Tensor,
-                       h: torch.Tensor, reach: float, cap: float) -> torch.Tensor:
+                       h: torch.Tensor, reach: float, cap: float, moving: torch.Tensor | None):
     """``|Q - P|`` capped at ``cap``: ``Q`` the depth-buffer surface on the eye ray of ``s``.
 
     ``p``, ``nrm``, ``s``: ``(3, B, N)`` view space of ``frame``; ``h``: ``s`` in homogeneous pixels.
     Where nothing is found, or ``Q`` is more than ``reach`` above ``P``'s tangent plane (a
-    foreground object, as in the range check), the distance is ``cap``.
+    foreground object, as in the range check), the distance is ``cap``. Also returns whether
+    ``Q`` lies on a moving object (``moving``: padded flat bool mask; ``None``: all True).
     """
-    zsurf, found = surface_depth(frame, h)
+    if moving is None:
+        zsurf, found = surface_depth(frame, h)
+        on_moving = None
+    else:
+        zsurf, found, on_moving = surface_depth(frame, h, moving)
     if frame.camera.orthographic:
         q = torch.stack((s[0], s[1], zsurf))
     else:
         q = s * (zsurf / h[2].clamp(min=torch.finfo(zsurf.dtype).tiny))
     d = q - p
     ok = found & ((nrm * d).sum(0) < reach)
-    return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap)
+    return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap), on_moving
 
 
 def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
                             prev_depth: torch.Tensor, kernel: torch.Tensor, settings: TSSAOSettings,
-                            where: torch.Tensor | None = None) -> torch.Tensor:
+                            where: torch.Tensor | None = None,
+                            moving: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)) -> torch.Tensor:
     """How much of each pixel's history survives the motion of its neighbourhood, ``(B, N)`` in [0, 1].
 
     For the first ``invalidation_samples`` offsets ``o_i`` of this frame's kernel, the sample
@@ -706,7 +720,10 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     ``range_check * R``, floored at ``INVALIDATION_FLOOR * R``) the confidence is
     ``clamp(2 - delta / threshold, 0, 1)``: 1 below the threshold, 0 at twice it.
     (Mattausch et al. reproject the sample points with their own motion; looking them up in the
-    previous depth buffer instead also sees an occluder that has left.)
+    previous depth buffer instead also sees an occluder that has left.) With ``moving`` masks,
+    a change counts only where ``Q_i`` or ``Q'_i`` lies on a moving object: the camera's own
+    motion also moves ``Q`` along grazing eye rays (creases, silhouettes), and that is no reason
+    to drop a static neighbourhood's history.
 
     Args:
         frame, prev_frame: this and the previous frame's prepared depth buffers.
@@ -714,6 +731,8 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
         prev_depth: ``(B, 1, H, W)`` view z of each pixel's point in the previous camera.
         kernel: ``(K, 3)`` this frame's unit sample offsets; settings: the TSSAO settings.
         where: optional ``(B, N)`` bool: test only these hit pixels (e.g. near moving objects).
+        moving: ``(current, previous)`` padded flat bool masks of moving-object pixels (as
+            :func:`surface_depth`'s ``flags``), or ``None`` for "unknown: any pixel may move".
     Returns:
         ``(B, N)`` confidence per hit pixel: 1 in padding, outside ``where`` and where the point
         has no previous position (behind the previous eye: the core's depth test handles those).
@@ -754,10 +773,14 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     delta = torch.zeros_like(zp)
     for kx, ky, kz in (kernel[:settings.invalidation_samples].to(torch.float64) * r).tolist():
         s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
-        d = _occluder_distance(frame, points, basis[2], s, h, reach, cap)
+        d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
         s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
-        d1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap)
-        delta = torch.maximum(delta, (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor))
+        d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
+        change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
+        if mv is not None or mv1 is not None:
+            caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
+            change = change * caused
+        delta = torch.maximum(delta, change)
     conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
     conf = torch.where(has_prev & sel_valid, conf, 1.0)
     return out.scatter_reduce_(1, sel, conf, reduce="amin")
@@ -904,6 +927,7 @@ class TemporalSSAO:
         self._prev_gbuffer: GBuffer | None = None
         self._prev_frame: SSAOFrame | None = None
         self._prev_camera: Camera | None = None
+        self._prev_moving: torch.Tensor | None = None  # padded flat moving-object mask (None: unknown)
         self.confidence: torch.Tensor | None = None
         self.frame = 0
 
@@ -966,7 +990,7 @@ class TemporalSSAO:
         with torch.no_grad():
             fr = prepare_frame(depth, camera, self._normal(gbuffer), s.tile)
             kernel = sample_kernel(k, s.variant, s.radial, self.frame, torch.float64)
-            hist, valid, conf = None, None, None
+            hist, valid, conf, moving_flat = None, None, None, None
             if self._state is not None:
                 cur = gbuffer
                 cam_motion = None
@@ -978,14 +1002,15 @@ class TemporalSSAO:
                 taps = reprojection_taps(cur, self._prev_gbuffer, s.reproject, camera, self._prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
                 moving = self._moving(static, cur, camera, cam_motion) if s.invalidation else None
-                if moving is not None:
+                moving_flat = None if moving is None else _padded_flat(moving)
+                if moving is not None and bool(moving.any()):
                     region = invalidation_region(moving, cur.motion, depth, camera, s)
                     region = _gather_pixels(fr.index, region)[0]
                     # every other row and column: the 5x5 pooling below spreads the result
                     row = torch.div(fr.index, fr.width, rounding_mode="floor")
                     region &= (row % INVALIDATION_STRIDE == 0) & ((fr.index - row * fr.width) % INVALIDATION_STRIDE == 0)
                     c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s,
-                                                where=region)
+                                                where=region, moving=(moving_flat, self._prev_moving))
                     conf = _to_image(fr, c - 1.0, c.dtype) + 1.0
                     # neighbours sample other directions (the rotation tile): the change any of
                     # them saw holds for the neighbourhood
@@ -1001,18 +1026,16 @@ class TemporalSSAO:
             ao = torch.where(fr.hit[:, None], ao, 0.0)
         self.confidence = conf
         self._prev_gbuffer, self._prev_frame, self._prev_camera = gbuffer, fr, camera
+        self._prev_moving = moving_flat
         self.frame += 1
         return ao.to(depth.dtype)
 
-    def _moving(self, static, gb: GBuffer, camera: Camera, cam_motion) -> torch.Tensor | None:
-        """``(B, 1, H, W)`` bool pixels of moving objects, or ``None`` when nothing but the camera moves."""
+    def _moving(self, static, gb: GBuffer, camera: Camera, cam_motion) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""
         hit = torch.isfinite(gb.depth) & (gb.depth > 0)
-        if static is True:
-            return None
-        if static is False:
-            return hit
+        if static is not None:
+            return hit & (not static)
         if cam_motion is None:
             cam_motion, _ = motion_from_depth(gb.depth, camera, self._prev_camera)
         diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
-        moving = (diff > STATIC_MOTION_TOLERANCE) & hit
-        return moving if bool(moving.any()) else None
+        return (diff > STATIC_MOTION_TOLERANCE) & hit

@@ -1,0 +1,292 @@
+"""SSAO and temporal SSAO against ray-traced AO on the ``sculpture`` scene.
+
+    .venv/bin/python -m benchmarks.ssao            # 640x360, 60 frames (first run renders ~15 min)
+    .venv/bin/python -m benchmarks.ssao --quick    # 160x90, a small sculpture, 12 frames (< 60 s)
+
+Writes ``benchmarks/results/ssao[_quick].json`` and ``.png``. G-buffers and references are
+rendered once and cached under ``benchmarks/results/cache/`` (gitignored), so reruns only time
+the screen-space methods.
+
+What is compared, per frame of the dynamic sequence (moving camera, moving occluder):
+
+* SSAO (``tctorch.ssao.ssao``) at 8 / 16 / 32 samples (each marched in 4 depth lookups), and
+  Crytek's single point per sample (``steps=1``) at 32 samples;
+* TSSAO (``TemporalSSAO``) at 4 / 8 new samples per frame, with and without the filter;
+* the ray-traced reference (``data_gen.reference.ambient_occlusion``, cosine-weighted rays,
+  ``max_distance`` = the SSAO radius): two independent estimates with ``rays / 2`` rays each,
+  whose mean is the ground truth; their difference gives the reference's own noise, which is
+  subtracted in quadrature from the RMSEs (``rmse_corrected``).
+
+Time is measured per call as process CPU time on one torch thread (the box is shared: wall
+time is dominated by other processes; both are recorded), median over the frames after the
+first. The static view (frame 0 held still) shows TSSAO's convergence against SSAO-32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from benchmarks.common import RESULTS, figure_path, machine_info, write_result
+from tctorch import Camera, GBuffer
+from tctorch.ssao import TemporalSSAO, TSSAOSettings, ssao
+
+CACHE = RESULTS / "cache"
+LAYERS = ("hit", "depth", "normal", "geometric_normal", "object_id", "motion", "prev_depth", "position")
+
+
+# ------------------------------------------------------------------------------------ data
+def _config(args) -> dict:
+    return dict(scene="sculpture", width=args.width, height=args.height, subdivisions=args.subdivisions,
+                frames=args.frames, rays=args.rays, radius=args.radius)
+
+
+def _cache_dir(cfg: dict) -> Path:
+    name = "ssao_{scene}_{width}x{height}_s{subdivisions}_r{rays}_R{radius}".format(**cfg)
+    return CACHE / name
+
+
+def _save(path: Path, cam: Camera, gb: GBuffer, extra: dict) -> None:
+    d = {k: getattr(gb, k) for k in LAYERS}
+    d.update(intrinsics=cam.intrinsics, view_from_world=cam.view_from_world, jitter=cam.jitter, **extra)
+    tmp = path.with_suffix(".tmp")
+    torch.save(d, tmp)
+    tmp.replace(path)
+
+
+def _load(path: Path):
+    d = torch.load(path, weights_only=True)
+    h, w = d["depth"].shape[-2:]
+    cam = Camera(d["intrinsics"], d["view_from_world"], int(w), int(h), d["jitter"])
+    gb = GBuffer(**{k: d[k] for k in LAYERS})
+    return cam, gb, d
+
+
+def render_data(cfg: dict, log) -> tuple[list, tuple, dict]:
+    """Dynamic frames ``[(camera, gbuffer, ref_a, ref_b)]``, the static view, reference timings."""
+    from data_gen.raycast import Renderer
+    from data_gen.reference import ambient_occlusion
+    from data_gen.scenes import get_scene
+
+    folder = _cache_dir(cfg)
+    folder.mkdir(parents=True, exist_ok=True)
+    scene = renderer = None
+    half = cfg["rays"] // 2
+    out, ref_times = [], []
+
+    def cam_at(k):
+        return scene.camera(k, cfg["width"], cfg["height"])
+
+    for k in range(cfg["frames"] + 1):  # the last one is the static view of frame 0
+        static = k == cfg["frames"]
+        path = folder / ("static.pt" if static else f"frame_{k:04d}.pt")
+        if not path.exists():
+            if scene is None:
+                scene = get_scene("sculpture", subdivisions=cfg["subdivisions"])
+                renderer = Renderer(scene, threads=2)
+            f = 0 if static else k
+            cam = cam_at(f)
+            prev = (cam, scene.time(f)) if static else (cam_at(f - 1), scene.time(f - 1))
+            gb = renderer.render(cam, scene.time(f), prev=prev)
+            extra = {}
+            if not static:
+                w0, c0 = time.perf_counter(), time.process_time()
+                extra["ref_a"] = ambient_occlusion(renderer, gb, scene.time(f), rays=half,
+                                                   max_distance=cfg["radius"], seed=2 * f)
+                extra["ref_b"] = ambient_occlusion(renderer, gb, scene.time(f), rays=half,
+                                                   max_distance=cfg["radius"], seed=2 * f + 1)
+                extra["ref_wall_s"] = torch.tensor(time.perf_counter() - w0)
+                extra["ref_cpu_s"] = torch.tensor(time.process_time() - c0)
+            _save(path, cam, gb, extra)
+            log(f"rendered {path.name}")
+        cam, gb, d = _load(path)
+        if static:
+            static_view = (cam, gb, out[0][2], out[0][3])
+        else:
+            out.append((cam, gb, d["ref_a"], d["ref_b"]))
+            ref_times.append((float(d["ref_wall_s"]), float(d["ref_cpu_s"])))
+    return out, static_view, {"wall_s": statistics.median(t[0] for t in ref_times),
+                              "cpu_s_main_thread": statistics.median(t[1] for t in ref_times)}
+
+
+# ------------------------------------------------------------------------------------ metrics
+def rmse(ao: torch.Tensor, ref: torch.Tensor, hit: torch.Tensor) -> float:
+    return float(((ao.double() - ref.double())[hit] ** 2).mean().sqrt())
+
+
+def ref_noise(a: torch.Tensor, b: torch.Tensor, hit: torch.Tensor) -> float:
+    """RMS noise of the mean of two independent estimates: ``sqrt(E[(a - b)^2] / 4)``."""
+    return float((((a.double() - b.double())[hit] ** 2).mean() / 4.0).sqrt())
+
+
+def timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.process_time() - c0, time.perf_counter() - w0
+
+
+# ------------------------------------------------------------------------------------ methods
+def ssao_methods(radius: float) -> dict:
+    m = {f"SSAO-{k}": dict(samples=k) for k in (8, 16, 32)}
+    m["SSAO-32 1 step"] = dict(samples=32, steps=1)
+    return {name: (lambda cam, gb, kw=kw: ssao(gb.depth, cam, gb.geometric_normal, samples=kw["samples"],
+                                              steps=kw.get("steps", 4), radius=radius)) for name, kw in m.items()}
+
+
+def tssao_settings(radius: float) -> dict:
+    return {f"TSSAO-{k}{'' if f else ' no filter'}": TSSAOSettings(samples=k, radius=radius, filter=f)
+            for k in (4, 8) for f in (True, False)}
+
+
+def run(args) -> dict:
+    torch.set_num_threads(args.threads)
+    cfg = _config(args)
+    log = (lambda *a: None) if args.silent else print
+    frames, static_view, ref_time = render_data(cfg, log)
+    r = args.radius
+    s_methods, t_settings = ssao_methods(r), tssao_settings(r)
+    names = list(s_methods) + list(t_settings)
+    per = {n: dict(rmse=[], cpu_s=[], wall_s=[]) for n in names}
+    noise = []
+    trackers = {n: TemporalSSAO(s) for n, s in t_settings.items()}
+    last = {}
+    for i, (cam, gb, ra, rb) in enumerate(frames):
+        ref = 0.5 * (ra + rb)
+        hit = gb.hit
+        noise.append(ref_noise(ra, rb, hit))
+        for n, fn in s_methods.items():
+            ao, c, w = timed(lambda: fn(cam, gb))
+            per[n]["rmse"].append(rmse(ao, ref, hit)), per[n]["cpu_s"].append(c), per[n]["wall_s"].append(w)
+            last[n] = ao
+        for n, t in trackers.items():
+            ao, c, w = timed(lambda: t.update(gb, cam))
+            per[n]["rmse"].append(rmse(ao, ref, hit)), per[n]["cpu_s"].append(c), per[n]["wall_s"].append(w)
+            last[n] = ao
+        log(f"frame {i}: " + " ".join(f"{n}={per[n]['rmse'][-1]:.4f}" for n in ("SSAO-32", "TSSAO-8")))
+    sigma2 = statistics.mean(x * x for x in noise)
+    methods = {}
+    for n in names:
+        p = per[n]
+        mean_rmse = statistics.mean(p["rmse"])
+        methods[n] = dict(
+            rmse_per_frame=p["rmse"], rmse_mean=mean_rmse,
+            rmse_corrected=math.sqrt(max(statistics.mean(x * x for x in p["rmse"]) - sigma2, 0.0)),
+            cpu_s_median=statistics.median(p["cpu_s"][1:] or p["cpu_s"]),
+            wall_s_median=statistics.median(p["wall_s"][1:] or p["wall_s"]),
+        )
+    base = methods["SSAO-32"]["cpu_s_median"]
+    for n in names:
+        methods[n]["cpu_vs_ssao32"] = methods[n]["cpu_s_median"] / base
+
+    # static view: frame 0 held still
+    cam, gb, ra, rb = static_view
+    ref, hit = 0.5 * (ra + rb), gb.hit
+    static = {n: rmse(fn(cam, gb), ref, hit) for n, fn in s_methods.items()}
+    curves = {}
+    for k in (4, 8):
+        t = TemporalSSAO(t_settings[f"TSSAO-{k}"])
+        curves[f"TSSAO-{k}"] = [rmse(t.update(gb, cam), ref, hit) for _ in range(args.static_frames)]
+    static_noise = ref_noise(ra, rb, hit)
+
+    def corrected(x):
+        return math.sqrt(max(x * x - static_noise ** 2, 0.0))
+
+    t8 = methods["TSSAO-8"]
+    targets = {
+        "tssao8_cpu_le_half_ssao32": t8["cpu_vs_ssao32"] <= 0.5,
+        "tssao4_cpu_le_half_ssao32": methods["TSSAO-4"]["cpu_vs_ssao32"] <= 0.5,
+        "tssao8_rmse_below_ssao32_dynamic": t8["rmse_mean"] < methods["SSAO-32"]["rmse_mean"],
+        "tssao4_rmse_below_ssao32_dynamic": methods["TSSAO-4"]["rmse_mean"] < methods["SSAO-32"]["rmse_mean"],
+        "static_tssao8_final_over_ssao32": curves["TSSAO-8"][-1] / static["SSAO-32"],
+        "static_tssao8_final_over_ssao32_noise_corrected": corrected(curves["TSSAO-8"][-1]) / corrected(static["SSAO-32"]),
+        "static_within_one_third_of_ssao32": curves["TSSAO-8"][-1] <= static["SSAO-32"] / 3.0,
+    }
+    result = dict(
+        config=cfg, quick=args.quick, threads=torch.get_num_threads(),
+        timing="process CPU time per call, one torch thread, median over frames 1..F-1 (the box is shared; "
+               "wall time is recorded too but is dominated by other processes)",
+        reference=dict(rays=cfg["rays"], estimates=2, rays_each=cfg["rays"] // 2, max_distance=r,
+                       noise_rms_per_frame=noise, noise_rms=math.sqrt(sigma2),
+                       seconds_per_frame_wall=ref_time["wall_s"],
+                       embree_threads=2, note="rendered once and cached; wall time of both estimates"),
+        methods=methods, static=dict(frames=args.static_frames, ssao=static, tssao=curves,
+                                     reference_noise_rms=static_noise),
+        targets=targets, machine=machine_info(),
+    )
+    name = "ssao_quick" if args.quick else "ssao"
+    write_result(name, result)
+    plot(result, frames[-1], last, figure_path(name))
+    return result
+
+
+def plot(result: dict, last_frame, last: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = result["methods"]
+    fig, ax = plt.subplots(2, 3, figsize=(17, 9))
+    a = ax[0, 0]
+    for n, v in m.items():
+        a.plot(v["rmse_per_frame"], label=n, ls="-" if n.startswith("TSSAO") else "--")
+    a.set_xlabel("frame"), a.set_ylabel("RMSE vs ray-traced AO"), a.set_title("dynamic sequence")
+    a.legend(fontsize=7)
+    a = ax[0, 1]
+    st = result["static"]
+    for n, v in st["tssao"].items():
+        a.plot(range(1, len(v) + 1), v, label=n)
+    for n in ("SSAO-8", "SSAO-32"):
+        a.axhline(st["ssao"][n], ls="--", color="gray" if n == "SSAO-8" else "k", label=n)
+    a.axhline(st["ssao"]["SSAO-32"] / 3, ls=":", color="k", label="SSAO-32 / 3")
+    a.set_xlabel("frames accumulated"), a.set_ylabel("RMSE"), a.set_title("static view")
+    a.legend(fontsize=7)
+    a = ax[0, 2]
+    for n, v in m.items():
+        a.scatter(v["cpu_s_median"] * 1e3, v["rmse_mean"], marker="o" if n.startswith("TSSAO") else "s")
+        a.annotate(n, (v["cpu_s_median"] * 1e3, v["rmse_mean"]), fontsize=7)
+    a.set_xlabel("CPU ms / frame (1 thread)"), a.set_ylabel("mean RMSE"), a.set_title(
+        f"cost vs error (reference: {result['reference']['seconds_per_frame_wall']:.1f} s/frame wall)")
+    cam, gb, ra, rb = last_frame
+    for a, (title, img) in zip(ax[1], (("ray traced", 0.5 * (ra + rb)), ("SSAO-32", last["SSAO-32"]),
+                                       ("TSSAO-8", last["TSSAO-8"]))):
+        a.imshow(img[0, 0].float(), cmap="gray_r", vmin=0, vmax=1)
+        a.set_title(f"{title} (last frame)"), a.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="160x90, subdivisions 6, 12 frames, 64 rays")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--static-frames", type=int, default=40)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=360)
+    p.add_argument("--subdivisions", type=int, default=8, help="sculpture icosphere level (8: 1.3 M triangles)")
+    p.add_argument("--rays", type=int, default=128, help="reference rays per pixel (two estimates of half)")
+    p.add_argument("--radius", type=float, default=0.5, help="AO radius = reference max_distance, world units")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for the timed methods")
+    p.add_argument("--silent", action="store_true")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.width, args.height, args.subdivisions = 160, 90, 6
+        args.frames, args.static_frames, args.rays = 12, 16, 64
+    res = run(args)
+    if not args.silent:
+        for n, v in res["methods"].items():
+            print(f"{n:16s} rmse {v['rmse_mean']:.4f} (corr {v['rmse_corrected']:.4f})  cpu {v['cpu_s_median'] * 1e3:7.1f} ms"
+                  f"  x{v['cpu_vs_ssao32']:.2f} of SSAO-32")
+        print("static:", {k: round(v, 4) for k, v in res["static"]["ssao"].items()},
+              {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
+        print("targets:", res["targets"])
+    return res
+
+
+if __name__ == "__main__":
+    main()
