@@ -37,6 +37,7 @@ from tctorch import Camera, GBuffer
 from tctorch.ssao import TemporalSSAO, TSSAOSettings, ssao
 
 CACHE = RESULTS / "cache"
+CONVERGED_SAMPLES = 512  # SSAO samples standing for the converged screen-space estimate (static view)
 LAYERS = ("hit", "depth", "normal", "geometric_normal", "object_id", "motion", "prev_depth", "position")
 
 
@@ -186,11 +187,18 @@ def run(args) -> dict:
     # static view: frame 0 held still
     cam, gb, ra, rb = static_view
     ref, hit = 0.5 * (ra + rb), gb.hit
-    static = {n: rmse(fn(cam, gb), ref, hit) for n, fn in s_methods.items()}
-    curves = {}
+    static_ao = {n: fn(cam, gb) for n, fn in s_methods.items()}
+    static = {n: rmse(a, ref, hit) for n, a in static_ao.items()}
+    # the converged screen-space estimate: what SSAO and TSSAO both tend to (their shared bias)
+    converged = ssao(gb.depth, cam, gb.geometric_normal, samples=CONVERGED_SAMPLES, radius=r)
+    static["SSAO-%d" % CONVERGED_SAMPLES] = rmse(converged, ref, hit)
+    to_converged = {n: rmse(a, converged, hit) for n, a in static_ao.items()}
+    curves, curves_to_converged = {}, {}
     for k in (4, 8):
         t = TemporalSSAO(t_settings[f"TSSAO-{k}"])
-        curves[f"TSSAO-{k}"] = [rmse(t.update(gb, cam), ref, hit) for _ in range(args.static_frames)]
+        outs = [t.update(gb, cam) for _ in range(args.static_frames)]
+        curves[f"TSSAO-{k}"] = [rmse(a, ref, hit) for a in outs]
+        curves_to_converged[f"TSSAO-{k}"] = [rmse(a, converged, hit) for a in outs]
     static_noise = ref_noise(ra, rb, hit)
 
     def corrected(x):
@@ -203,8 +211,11 @@ def run(args) -> dict:
         "tssao8_rmse_below_ssao32_dynamic": t8["rmse_mean"] < methods["SSAO-32"]["rmse_mean"],
         "tssao4_rmse_below_ssao32_dynamic": methods["TSSAO-4"]["rmse_mean"] < methods["SSAO-32"]["rmse_mean"],
         "static_tssao8_final_over_ssao32": curves["TSSAO-8"][-1] / static["SSAO-32"],
-        "static_tssao8_final_over_ssao32_noise_corrected": corrected(curves["TSSAO-8"][-1]) / corrected(static["SSAO-32"]),
+        "static_tssao8_final_over_ssao32_noise_corrected":
+            corrected(curves["TSSAO-8"][-1]) / corrected(static["SSAO-32"]),
         "static_within_one_third_of_ssao32": curves["TSSAO-8"][-1] <= static["SSAO-32"] / 3.0,
+        # the same against the converged screen-space AO: the noise part alone
+        "static_tssao8_noise_over_ssao32_noise": curves_to_converged["TSSAO-8"][-1] / to_converged["SSAO-32"],
     }
     result = dict(
         config=cfg, quick=args.quick, threads=torch.get_num_threads(),
@@ -215,7 +226,9 @@ def run(args) -> dict:
                        seconds_per_frame_wall=ref_time["wall_s"],
                        embree_threads=2, note="rendered once and cached; wall time of both estimates"),
         methods=methods, static=dict(frames=args.static_frames, ssao=static, tssao=curves,
-                                     reference_noise_rms=static_noise),
+                                     reference_noise_rms=static_noise,
+                                     converged=f"SSAO-{CONVERGED_SAMPLES}", ssao_to_converged=to_converged,
+                                     tssao_to_converged=curves_to_converged),
         targets=targets, machine=machine_info(),
     )
     name = "ssao_quick" if args.quick else "ssao"
@@ -243,6 +256,10 @@ def plot(result: dict, last_frame, last: dict, path: Path) -> None:
     for n in ("SSAO-8", "SSAO-32"):
         a.axhline(st["ssao"][n], ls="--", color="gray" if n == "SSAO-8" else "k", label=n)
     a.axhline(st["ssao"]["SSAO-32"] / 3, ls=":", color="k", label="SSAO-32 / 3")
+    a.axhline(st["ssao"][st["converged"]], ls="-.", color="g", label=f"{st['converged']} (converged)")
+    for n, v in st["tssao_to_converged"].items():
+        a.plot(range(1, len(v) + 1), v, ls=":", label=f"{n} vs {st['converged']}")
+    a.axhline(st["ssao_to_converged"]["SSAO-32"], ls=":", color="gray", label=f"SSAO-32 vs {st['converged']}")
     a.set_xlabel("frames accumulated"), a.set_ylabel("RMSE"), a.set_title("static view")
     a.legend(fontsize=7)
     a = ax[0, 2]
@@ -280,8 +297,8 @@ def main(argv=None) -> dict:
     res = run(args)
     if not args.silent:
         for n, v in res["methods"].items():
-            print(f"{n:16s} rmse {v['rmse_mean']:.4f} (corr {v['rmse_corrected']:.4f})  cpu {v['cpu_s_median'] * 1e3:7.1f} ms"
-                  f"  x{v['cpu_vs_ssao32']:.2f} of SSAO-32")
+            print(f"{n:18s} rmse {v['rmse_mean']:.4f} (corr {v['rmse_corrected']:.4f})  "
+                  f"cpu {v['cpu_s_median'] * 1e3:7.1f} ms  x{v['cpu_vs_ssao32']:.2f} of SSAO-32")
         print("static:", {k: round(v, 4) for k, v in res["static"]["ssao"].items()},
               {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
         print("targets:", res["targets"])

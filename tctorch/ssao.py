@@ -38,8 +38,8 @@ at 128 directions, 0.013 of it the reference's own noise; 0.14 with one step).
 
 The depth-buffer surface at a sample's projection is the *tangent plane* of the nearest pixel
 (its view-space point and normal), intersected with the sample's eye ray: exact for planar
-surfaces whatever the perspective, so an open plane gives AO 0 with no depth bias; a small bias
-(a fraction of the radius) remains for curved surfaces. Sample sets are rotated per pixel about
+surfaces whatever the perspective, so an open plane gives AO 0 with no depth bias (``bias``, a
+fraction of the radius, defaults to 0; raise it for noisy depth buffers). Sample sets are rotated per pixel about
 the normal in a 4x4 interleaved tile (16 rotations), and are Halton points whose index advances
 with ``frame`` so that every frame draws new samples (TSSAO accumulates them).
 
@@ -70,7 +70,8 @@ BAYER_4X4 = ((0, 8, 2, 10), (12, 4, 14, 6), (3, 11, 1, 9), (15, 7, 13, 5))  # in
 GRAZING_COS = 1e-6  # orthographic: |n_z| below this means the tangent plane is edge-on (no hit)
 NORMAL_EPS = 1e-12  # squared length below which an estimated normal is degenerate
 DEPTH_EPS = 1e-5  # relative depth gap below which a sample is on the surface (float32 products)
-DEFAULT_BIAS = 0.01  # samples must be 1 % of the radius behind the surface (curvature, rounding)
+DEFAULT_BIAS = 0.0  # extra depth margin (fraction of R); the tangent planes need none: on the
+#                     sculpture 0.01 raised the RMSE vs ray tracing from 0.029 to 0.031
 
 
 def _check_choice(value, name, choices):
@@ -902,8 +903,9 @@ class TemporalSSAO:
     (:func:`convergence_filter`). The filter only shapes the output; the history stays unfiltered.
 
     State (``None`` before the first frame): ``ao`` and ``samples`` ``(B, 1, H, W)`` (the
-    accumulated, unfiltered AO and count ``n``), ``confidence`` (the last invalidation's,
-    ``(B, 1, H, W)``, 1 where it did not run), ``frame`` (frames since :meth:`reset`).
+    accumulated, unfiltered AO and count ``n``), ``confidence`` (``(B, 1, H, W)``, the last
+    frame's invalidation factor on ``n``, 1 outside the tested region; ``None`` when the pass was
+    skipped), ``frame`` (frames since :meth:`reset`).
 
     >>> from tctorch import GBuffer
     >>> cam = Camera.from_fov(60.0, 8, 6)
@@ -1008,7 +1010,8 @@ class TemporalSSAO:
                     region = _gather_pixels(fr.index, region)[0]
                     # every other row and column: the 5x5 pooling below spreads the result
                     row = torch.div(fr.index, fr.width, rounding_mode="floor")
-                    region &= (row % INVALIDATION_STRIDE == 0) & ((fr.index - row * fr.width) % INVALIDATION_STRIDE == 0)
+                    col = fr.index - row * fr.width
+                    region &= (row % INVALIDATION_STRIDE == 0) & (col % INVALIDATION_STRIDE == 0)
                     c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s,
                                                 where=region, moving=(moving_flat, self._prev_moving))
                     conf = _to_image(fr, c - 1.0, c.dtype) + 1.0
