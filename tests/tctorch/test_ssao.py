@@ -593,3 +593,24 @@ def test_tssao_bad_input():
         with pytest.raises(SettingsError):
             TemporalSSAO(**kw)
     assert TemporalSSAO(TSSAOSettings(samples=6), radius=2.0).settings.samples == 6
+
+
+def test_tssao_batch_equals_single_views_and_float64():
+    sc = corner_scene()
+    cams = [camera_at((0.0, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
+            camera_at((0.3, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
+    moved = [camera_at((0.05, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
+             camera_at((0.35, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
+    singles = [TemporalSSAO(samples=4, radius=1.0, normal="shading") for _ in cams]
+    both = TemporalSSAO(samples=4, radius=1.0, normal="shading")
+    both64 = TemporalSSAO(samples=4, radius=1.0, normal="shading")
+    for step in range(3):
+        now = cams if step < 2 else moved
+        before = cams
+        gbs = [sc.render(c, 0.0, prev=(p, 0.0)) for c, p in zip(now, before)]
+        outs = [t.update(g, c) for t, g, c in zip(singles, gbs, now)]
+        gb = GBuffer.cat(gbs)
+        out = both.update(gb, Camera.stack(now))
+        out64 = both64.update(gb.to(dtype=torch.float64), Camera.stack(now))
+        assert_close(out, torch.cat(outs), scale=10.0)
+        assert out64.dtype == torch.float64 and float((out64 - out.double()).abs().mean()) < 0.01
