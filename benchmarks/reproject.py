@@ -15,6 +15,8 @@ ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medi
 * ``cache_update_moments``: the same with the second moment (8 history channels).
 * ``cache_update_torch``: the same through the pure-torch path (``set_native(False)``).
 * ``reproject_fn``: the functional ``reproject`` (taps + fetch, allocating its outputs).
+* ``fetch_rgb``: ``fetch`` of the RGB history through precomputed taps (the 4-tap gather with
+  per-tap validation already folded into the weights) into a preallocated output.
 * ``static_update``: a frame with zero motion and equal cameras (identity, no fetch).
 * ``grid_sample``: bilinear ``grid_sample`` of the RGB history alone (no validation).
 * ``kornia_warp``: ``kornia.geometry.depth.warp_frame_depth`` of the RGB history (no mask).
@@ -44,8 +46,8 @@ from analytic import camera_at, default_scene  # noqa: E402  (test helper: the a
 from tctorch import GBuffer  # noqa: E402
 from tctorch.accumulate import AccumulateSettings, ReprojectionCache  # noqa: E402
 from tctorch.camera import pixel_to_ndc  # noqa: E402
-from tctorch.reproject import (native_available, previous_coordinates, reproject,  # noqa: E402
-                               set_native)
+from tctorch.reproject import (fetch, native_available, previous_coordinates, reproject,  # noqa: E402
+                               reprojection_taps, set_native)
 
 
 def make_frames(w: int, h: int):
@@ -108,6 +110,7 @@ def main(argv=None):
     depth_kornia = torch.where(g1.hit, g1.depth, torch.zeros_like(g1.depth))
     grid = pixel_to_ndc(previous_coordinates(g1.motion).permute(0, 2, 3, 1), h, w)
     gs_out = torch.empty(1, 3, h, w)
+    taps_rgb = reprojection_taps(g1, g0, camera=c1, prev_camera=c0)
 
     def run_torch_cache():
         old = set_native(False)
@@ -122,6 +125,7 @@ def main(argv=None):
         "cache_update": lambda: caches["cache_update"].update(sample, g1, c1),
         "cache_update_moments": lambda: caches["cache_update_moments"].update(sample, g1, c1),
         "reproject_fn": lambda: reproject(hist_rgb, g1, g0, camera=c1, prev_camera=c0),
+        "fetch_rgb": lambda: fetch(hist_rgb, taps_rgb, out=gs_out),
         "static_update": lambda: static_cache.update(sample, g_static, c0),
         "grid_sample": lambda: gs_out.copy_(torch.nn.functional.grid_sample(hist_rgb, grid, align_corners=False)),
         "kornia_warp": lambda: kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k),
@@ -150,6 +154,7 @@ def main(argv=None):
         "kornia_over_cache_update": med["kornia_warp"] / med["cache_update"],
         "kornia_over_cache_update_per_round": per_round("kornia_warp", "cache_update"),
         "grid_sample_over_cache_update": med["grid_sample"] / med["cache_update"],
+        "grid_sample_over_fetch_rgb": med["grid_sample"] / med["fetch_rgb"],
         "static_over_copy": med["static_update"] / med["copy"],
         "reproject_fn_over_copy": med["reproject_fn"] / med["copy"],
     }

@@ -31,9 +31,10 @@ inputs):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Callable, NamedTuple, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -247,53 +248,66 @@ def alpha_blur_bound(motion: torch.Tensor, tolerance: float, base_variance: floa
     return w / (w + (tau - sg))
 
 
-def simulate_blur_variance(velocity: Sequence[float], alpha: float, filter: str = "bilinear",
-                           size: int = 0, dtype=torch.float64) -> float:
+def simulate_blur_variance(velocity: Sequence[float], alpha: float, dtype=torch.float64) -> float:
     """Blur variance (px^2, mean of x and y) of repeated resampling under an EMA, by simulation.
 
-    An impulse is resampled ``k`` times by :func:`tctorch.reproject.fetch` at the constant
+    An impulse is resampled ``k`` times by :func:`tctorch.reproject.fetch` (bilinear) at the constant
     backward motion ``-velocity`` (the signal moves by ``velocity`` per frame), and the EMA weight
-    ``a (1 - a)^k`` of each resampled copy is accumulated; the result is the weighted second
-    moment of the copies about their true positions ``k * velocity``. This is the tabulation
-    Yang et al. 2009 use, run on this library's own reconstruction filter.
+    ``a (1 - a)^k`` of each resampled copy is accumulated (the weights are cut at
+    ``BLUR_SIM_WEIGHT_CUTOFF``; the tail weight goes to the last copy); the result is the weighted
+    second moment of the copies about their true positions ``k * velocity``. This is the
+    tabulation Yang et al. 2009 use, run on this library's own reconstruction filter. Only the
+    fractional part of the velocity blurs: the impulse is kept near the centre by taking whole
+    pixels out of the step (exact), so the image only needs to hold its spread.
 
     Args:
         velocity: ``(v_x, v_y)`` pixels/frame.
         alpha: EMA weight in (0, 1].
-        filter: ``"bilinear"`` or ``"nearest"`` (the reprojection filter).
-        size: image side (0: picked so that no copy reaches the border).
+        dtype: of the simulated image.
+
+    >>> round(simulate_blur_variance((0.5, 0.0), 0.5), 4)
+    0.125
     """
     a = check_range(alpha, "alpha", 0.0, 1.0, lo_open=True)
-    vx, vy = (float(c) for c in velocity)
-    frames = 1 if a == 1.0 else int(min(BLUR_SIM_MAX_FRAMES, math.ceil(math.log(BLUR_SIM_WEIGHT_CUTOFF / a) / math.log1p(-a)) + 1))
-    reach = frames * max(abs(vx), abs(vy)) + 4 * math.sqrt(frames) + 8
-    n = size or int(2 * math.ceil(reach) + 3)
+    vx, vy = (float(c) - math.floor(float(c)) for c in velocity)
+    frames = 1 if a == 1.0 else int(min(BLUR_SIM_MAX_FRAMES,
+                                        math.ceil(math.log(BLUR_SIM_WEIGHT_CUTOFF / a) / math.log1p(-a)) + 1))
+    n = int(2 * math.ceil(8 * math.sqrt(frames * 0.25) + 6) + 3)
     c0 = n // 2
     img = torch.zeros(1, 1, n, n, dtype=dtype)
     img[0, 0, c0, c0] = 1.0
-    motion = torch.empty(1, 2, n, n, dtype=dtype)
-    motion[:, 0], motion[:, 1] = -vx, -vy
-    gb = GBuffer(hit=torch.ones(1, 1, n, n, dtype=torch.bool), motion=motion)
-    taps = reprojection_taps(gb, gb, ReprojectSettings(filter=filter, depth=False, normal=False,
-                                                       object_id=False, background=False, outside=True))
-    ys = torch.arange(n, dtype=dtype)[:, None] + 0.5
-    xs = torch.arange(n, dtype=dtype)[None, :] + 0.5
+    rs = ReprojectSettings(filter="bilinear", depth=False, normal=False, object_id=False, background=False,
+                           outside=True)
+
+    def taps_for(sx: float, sy: float):  # the content moves by (sx, sy) px
+        motion = torch.empty(1, 2, n, n, dtype=dtype)
+        motion[:, 0], motion[:, 1] = -sx, -sy
+        gb = GBuffer(hit=torch.ones(1, 1, n, n, dtype=torch.bool), motion=motion)
+        return reprojection_taps(gb, gb, rs)
+
+    # a step that would carry the impulse a pixel off centre moves it by v - 1 instead: the
+    # same fractional resampling, with the integer pixel taken back exactly
+    steps = {(rx, ry): taps_for(vx - rx, vy - ry) for rx in (0, 1) for ry in (0, 1)}
+    pos = np.arange(n, dtype=np.float64) + 0.5
+    ox = oy = 0.0  # the impulse's true offset from the centre pixel (after the integer rolls)
     total, wsum = 0.0, 0.0
     for k in range(frames):
-        wk = a * (1 - a) ** k
-        if k == frames - 1:
-            wk = (1 - a) ** k  # the tail weight, so the weights sum to 1
-        cx, cy = c0 + 0.5 + k * vx, c0 + 0.5 + k * vy
-        mass = img[0, 0]
-        var = ((mass * (xs - cx) ** 2).sum() + (mass * (ys - cy) ** 2).sum()) / (2 * mass.sum())
-        total += wk * float(var)
+        wk = a * (1 - a) ** k if k < frames - 1 else (1 - a) ** k  # the tail weight, so they sum to 1
+        cx, cy = c0 + 0.5 + ox, c0 + 0.5 + oy
+        # marginals (the moments are separable), in numpy: a small single-threaded reduction
+        m = img[0, 0].detach().cpu().double().numpy()
+        mx, my = m.sum(0), m.sum(1)
+        var = (float(mx @ (pos - cx) ** 2) + float(my @ (pos - cy) ** 2)) / (2 * float(mx.sum()))
+        total += wk * var
         wsum += wk
         if k + 1 < frames:
-            img = fetch(img, taps)
+            rx, ry = int(ox + vx >= 1.0), int(oy + vy >= 1.0)
+            img = fetch(img, steps[rx, ry])
+            ox, oy = ox + vx - rx, oy + vy - ry
     return total / wsum
 
 
-def blur_variance_table(velocities: Sequence[float], alphas: Sequence[float], filter: str = "bilinear") -> dict:
+def blur_variance_table(velocities: Sequence[float], alphas: Sequence[float]) -> dict:
     """Simulated vs closed-form blur variance over a grid of fractional velocities ``(v, 0)`` and ``(v, v)`` and alphas.
 
     Returns ``{"velocity": [...], "alpha": [...], "simulated_x": [[...]], "formula_x": [[...]],
@@ -301,7 +315,7 @@ def blur_variance_table(velocities: Sequence[float], alphas: Sequence[float], fi
     """
     out = {"velocity": list(map(float, velocities)), "alpha": list(map(float, alphas))}
     for tag, vel in (("x", lambda v: (v, 0.0)), ("xy", lambda v: (v, v))):
-        out["simulated_" + tag] = [[simulate_blur_variance(vel(v), a, filter) for a in alphas] for v in velocities]
+        out["simulated_" + tag] = [[simulate_blur_variance(vel(v), a) for a in alphas] for v in velocities]
         out["formula_" + tag] = [[blur_variance(vel(v), a) for a in alphas] for v in velocities]
     return out
 
@@ -445,7 +459,6 @@ def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accum
     parts = _pack(state) + [state.alpha.to(state.mean.dtype)]
     sizes = [p.shape[1] for p in parts]
     got = torch.split(fetch(torch.cat(parts, 1), taps), sizes, 1)
-    c = state.mean.shape[1]
     if state.second_moment is not None:
         return Accumulation(got[0], got[1], got[2], got[3], got[4])
     return Accumulation(got[0], None, got[1], got[2], got[3])

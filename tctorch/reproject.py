@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from . import _reproject_native as _native
-from .camera import Camera, pixel_grid, transform_points
+from .camera import Camera, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
@@ -298,7 +298,6 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     b, h, w, ph, pw = _check_inputs(current, previous, s)
     motion = current.motion
     gdt = _geometry_dtype(motion.dtype)
-    dev = motion.device
     static = (ph, pw) == (h, w) and _cameras_equal(camera, prev_camera) and motion.numel() > 0 \
         and _max_abs(motion) <= STATIC_MOTION_TOLERANCE
     if b * h * w == 0:

@@ -482,6 +482,16 @@ def test_bad_input():
                           Camera.from_fov(50, 12, 8))
 
 
+def test_device_mismatch_is_an_error():
+    _, _, _, g0, g1 = _pair(w=12, h=8)
+    from tctorch.errors import DeviceError
+    with pytest.raises(DeviceError):
+        fetch(torch.rand(1, 3, 8, 12, device="meta"), reprojection_taps(g1, g0))
+    meta_prev = GBuffer(**{k: v.to("meta") for k, v in g0.layers().items()})
+    with pytest.raises(DeviceError):
+        reprojection_taps(g1, meta_prev)
+
+
 def test_nan_motion_is_a_miss(path):
     _, _, _, g0, g1 = _pair(w=12, h=8)
     m = g1.motion.clone()
