@@ -213,6 +213,7 @@ class DatasetSettings:
     jitter: bool = True  # Halton(2,3) sub-pixel jitter, 8 phases; False: rays through pixel centres
     start_spread: int = DEFAULT_START_SPREAD  # sequence starts at a seeded scene frame in [0, start_spread)
     cut_at: tuple[int, ...] = ()  # frames (0 < f < frames) where every sequence's camera cuts
+    cut_probability: float = 0.0  # chance that a sequence gets one more cut, at a seeded frame in [1, T)
     cut_jump: int = DEFAULT_CUT_JUMP  # scene-clock frames skipped at each cut
     reference_samples: int = 256  # light samples and AO rays per pixel (each) of the reference
     ao_distance: float = 0.5  # AO ray length as a fraction of the scene's bounding radius
@@ -241,6 +242,9 @@ class DatasetSettings:
         if any(not 0 < c < self.frames for c in cuts):
             raise SettingsError(f"cut_at: expected frames in (0, {self.frames}), got {self.cut_at!r}")
         object.__setattr__(self, "cut_at", cuts)
+        check_range(self.cut_probability, "cut_probability", lo=0.0, hi=1.0)
+        if self.cut_probability > 0 and self.frames < 2:
+            raise SettingsError("cut_probability > 0 needs frames >= 2 (a cut splits a sequence)")
         if self.lowres == 1 or (self.lowres and (self.width % self.lowres or self.height % self.lowres)):
             raise SettingsError(f"lowres: expected 0 or a factor >= 2 dividing {self.width}x{self.height}, "
                                 f"got {self.lowres}")
@@ -266,6 +270,7 @@ def derive_seed(*parts) -> int:
     return int.from_bytes(h[:8], "little") & ((1 << SEED_BITS) - 1)
 
 
+CODE_VERSION_ENV = "TCGEN_CODE_VERSION"  # environment override of code_version()
 CODE_VERSION_EXCLUDE = (os.path.join("data_gen", "cli.py"),)  # argument parsing only: never changes a file's bytes
 
 
@@ -332,9 +337,10 @@ def code_version() -> str:
     (found statically in the sources), so an edit elsewhere in the packages does not invalidate
     a dataset. Taken once, when this module is imported (the code this process runs); it names
     the code in every file without timestamps or git. A worker whose code differs from the
-    planner's refuses to write (:func:`generate_sequence`).
+    planner's refuses to write (:func:`generate_sequence`). The environment variable
+    ``TCGEN_CODE_VERSION``, if set, replaces it (e.g. a release tag for a whole cluster).
     """
-    return _CODE_VERSION
+    return os.environ.get(CODE_VERSION_ENV) or _CODE_VERSION
 
 
 @dataclass(frozen=True)
@@ -347,6 +353,8 @@ class SequenceSpec:
         index: sequence index within its scene.
         seed: the sequence's seed (:func:`derive_seed` of scene, index, base seed).
         start_frame: the scene-clock frame of the sequence's frame 0.
+        cuts: the frames (0 < f < T) where this sequence's camera cuts: ``cut_at`` plus the
+            seeded one of ``cut_probability``.
         out: absolute output directory (shared by all workers).
         file: file name inside ``out``.
         threads: renderer threads in the worker (torch runs with ``GENERATOR_TORCH_THREADS``);
@@ -359,6 +367,7 @@ class SequenceSpec:
     index: int
     seed: int
     start_frame: int
+    cuts: tuple[int, ...]
     out: str
     file: str
     threads: int = 1
@@ -373,7 +382,7 @@ class SequenceSpec:
         s = self.settings
         out, jump = [], 0
         for f in range(s.frames):
-            if f in s.cut_at:
+            if f in self.cuts:
                 jump += s.cut_jump
             out.append(self.start_frame + f + jump)
         return out
@@ -381,7 +390,7 @@ class SequenceSpec:
     def identity(self) -> dict:
         """What determines the file's bytes (threads excluded); hashed into ``settings_hash``."""
         return {"settings": self.settings.to_json(), "scene": self.scene, "index": self.index,
-                "seed": self.seed, "start_frame": self.start_frame, "file": self.file,
+                "seed": self.seed, "start_frame": self.start_frame, "cuts": list(self.cuts), "file": self.file,
                 "code_version": self.code_version}
 
     @property
@@ -398,7 +407,10 @@ def plan(settings: DatasetSettings, out: str, threads: int = 1) -> list[Sequence
         for i in range(settings.sequences):
             seed = derive_seed("tcgen-sequence", scene, i, settings.seed)
             start = derive_seed("start", seed) % settings.start_spread
-            specs.append(SequenceSpec(settings, scene, i, seed, start, out,
+            cuts = set(settings.cut_at)
+            if derive_seed("cut", seed) < settings.cut_probability * (1 << SEED_BITS):
+                cuts.add(1 + derive_seed("cut-frame", seed) % (settings.frames - 1))
+            specs.append(SequenceSpec(settings, scene, i, seed, start, tuple(sorted(cuts)), out,
                                       f"{scene}_{i:04d}.safetensors", threads, version))
     return specs
 
@@ -796,7 +808,7 @@ def _metadata(spec: SequenceSpec, scene, layout) -> dict[str, str]:
         "format": FORMAT, "format_version": str(FORMAT_VERSION),
         "scene": spec.scene, "sequence_index": str(spec.index), "seed": str(spec.seed),
         "base_seed": str(s.seed), "start_frame": str(spec.start_frame),
-        "scene_frames": json.dumps(spec.scene_frames()), "cuts": json.dumps(list(s.cut_at)),
+        "scene_frames": json.dumps(spec.scene_frames()), "cuts": json.dumps(list(spec.cuts)),
         "frames": str(s.frames), "width": str(s.width), "height": str(s.height),
         "size": f"{s.width}x{s.height}", "fps": repr(float(scene.fps)),
         "jitter": "true" if s.jitter else "false",
@@ -887,7 +899,7 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
         torch.set_num_threads(threads_before)
     return {"file": spec.file, "scene": spec.scene, "index": spec.index, "seed": spec.seed,
             "start_frame": spec.start_frame, "frames": s.frames, "width": s.width, "height": s.height,
-            "cuts": list(s.cut_at), "bytes": size, "sha256": digest, "settings_hash": spec.settings_hash,
+            "cuts": list(spec.cuts), "bytes": size, "sha256": digest, "settings_hash": spec.settings_hash,
             "keys": {k: {"dtype": ST_DTYPE_NAMES[v["dtype"]], "shape": list(v["shape"])}
                      for k, v in sorted(layout.items())}}
 
@@ -904,7 +916,7 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
     def put(key, t, x):
         writer.write(key, t, x.to(layout[key]["dtype"]))
 
-    for a, b in segments(s.frames, s.cut_at):
+    for a, b in segments(s.frames, spec.cuts):
         cache.reset()
         frames = render_sequence(scene, b - a, w, h, jitter=s.jitter, start=scene_frames[a], renderer=renderer)
         for t, (k, cam, gb) in zip(range(a, b), frames):
@@ -988,6 +1000,8 @@ def add_dataset_arguments(p) -> None:
                    help="also store F-times decimated noisy and G-buffer layers (0: none)")
     p.add_argument("--cut-at", type=_int_list, default=d.cut_at, metavar="F1,F2",
                    help="frames where every sequence's camera cuts (default none)")
+    p.add_argument("--cut-probability", type=float, default=d.cut_probability, metavar="P",
+                   help="chance that a sequence gets one more cut at a seeded random frame (default 0)")
     p.add_argument("--cut-jump", type=positive_int, default=d.cut_jump,
                    help=f"scene frames skipped at a cut (default {d.cut_jump})")
     p.add_argument("--reference-samples", type=positive_int, default=d.reference_samples, metavar="N",
@@ -1006,7 +1020,8 @@ def cmd_dataset(args) -> int:
     w, h = args.size
     settings = DatasetSettings(
         scenes=args.scenes, sequences=args.sequences, frames=args.frames, width=w, height=h,
-        seed=args.seed, jitter=not args.no_jitter, cut_at=args.cut_at, cut_jump=args.cut_jump,
+        seed=args.seed, jitter=not args.no_jitter, cut_at=args.cut_at,
+        cut_probability=args.cut_probability, cut_jump=args.cut_jump,
         reference_samples=args.reference_samples, ao_distance=args.ao_distance, ambient=args.ambient,
         alpha=args.alpha, lowres=args.lowres, compress=args.compress)
     for name in settings.scenes:

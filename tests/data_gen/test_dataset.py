@@ -25,6 +25,9 @@ from tctorch.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_da
 from tctorch.errors import SettingsError
 from tctorch.gbuffer import GBuffer
 
+# Other work may edit the sources while these tests run; the workers they start import the code
+# later than this process, so the source hash could differ. Name the code for all of them.
+os.environ["TCGEN_CODE_VERSION"] = "tests/data_gen/test_dataset.py"
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # tiny but complete: 2 scenes x 2 sequences, a cut, decimated copies; few reference samples
 SMALL = dict(scenes=("orbit", "cornell"), sequences=2, frames=5, width=32, height=24, cut_at=(3,),
@@ -320,9 +323,12 @@ def test_dask_local_cluster_same_files_and_survives_worker_loss(small, tmp_path)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None, silence_logs=50) as cluster, \
             distributed.Client(cluster) as client:
-        out = str(tmp_path / "dask")
-        s = generate_dataset(out, DatasetSettings(**SMALL), scheduler=client, threads=1, progress=False)
-        assert s["generated"] == 4
+        out = str(tmp_path / "dask")  # through the command line and the scheduler's address
+        from data_gen.cli import main
+        assert main(["dataset", "--scenes", "orbit,cornell", "--sequences", "2", "--frames", "5",
+                     "--size", "32x24", "--cut-at", "3", "--lowres", "2", "--reference-samples", "4",
+                     "--scheduler", cluster.scheduler_address, "--threads", "1", "--quiet",
+                     "--out", out]) == 0
         assert _checksums(out) == _checksums(root)
         out2 = str(tmp_path / "dask-kill")
         s2 = generate_dataset(out2, DatasetSettings(**SMALL), scheduler=client, threads=1, retries=1,
@@ -359,7 +365,9 @@ def test_code_version_covers_the_import_closure():
                  "tctorch/accumulate.py", "tctorch/reproject.py", "tctorch/camera.py", "tctorch/data.py"):
         assert must in names, must
     assert "data_gen/cli.py" not in names and "tctorch/metrics.py" not in names
-    assert code_version().startswith("tctorch ") and "+src." in code_version()
+    from data_gen import dataset
+    assert dataset._CODE_VERSION.startswith("tctorch ") and "+src." in dataset._CODE_VERSION
+    assert code_version() == os.environ["TCGEN_CODE_VERSION"]
 
 
 def test_light_irradiance_matches_per_pixel_loop():
@@ -398,3 +406,22 @@ def test_light_irradiance_matches_per_pixel_loop():
                 want[0, :, i, j] = v.float()
         torch.testing.assert_close(e, want, atol=1e-6, rtol=1e-5)
         assert (e[~hit.expand_as(e)] == 0).all() and (e >= 0).all()
+
+
+def test_seeded_random_cuts(tmp_path):
+    always = DatasetSettings(scenes=("orbit", "cornell"), sequences=5, frames=6, cut_probability=1.0)
+    specs = plan(always, str(tmp_path))
+    assert all(len(sp.cuts) == 1 and 1 <= sp.cuts[0] < 6 for sp in specs)
+    assert len({sp.cuts for sp in specs}) > 1  # not the same frame everywhere
+    assert [sp.cuts for sp in plan(always, str(tmp_path))] == [sp.cuts for sp in specs]
+    never = DatasetSettings(scenes=("orbit",), sequences=5, frames=6, cut_at=(2,))
+    assert all(sp.cuts == (2,) for sp in plan(never, str(tmp_path)))
+    s = DatasetSettings(scenes=("cornell",), sequences=1, frames=4, width=16, height=12,
+                        reference_samples=1, cut_probability=1.0)
+    generate_dataset(str(tmp_path / "d"), s, workers=1, progress=False)
+    (cut,) = plan(s, str(tmp_path / "d"))[0].cuts
+    ds = SequenceDataset(tmp_path / "d", window=1, layers=["cut", "scene_frame"])
+    assert [bool(x["cut"][0]) for x in ds] == [t in (0, cut) for t in range(4)]
+    assert ds.entries[0]["cuts"] == [cut]
+    frames = [int(x["scene_frame"][0]) for x in ds]
+    assert frames[cut] - frames[cut - 1] == 1 + s.cut_jump
