@@ -1,0 +1,388 @@
+"""Amortized supersampling (Yang, Nehab, Sander, Sitthi-amorn, Lawrence, Hoppe, SIGGRAPH Asia 2009).
+
+One jittered sample per pixel per frame; the jitter cycles over the four quadrants of the pixel
+(``SUBPIXEL_OFFSETS``, the 2x2 grid), and four sub-pixel buffers at screen resolution — a 2x2
+higher-resolution cache — each hold the samples of one quadrant. Each frame only the buffer of
+this frame's jitter is updated, so every buffer is updated once every four frames. With
+``quadrant_jitter > 0`` the sample also moves inside its quadrant (a Halton sequence), so each
+buffer entry becomes a running estimate of its quadrant's mean, filed at the quadrant centre; with
+0 the samples sit on the 2x2 grid and a static scene converges to 2x2 supersampling.
+
+1. Reprojection, chained. Every buffer keeps its samples where they were taken (in the frame of
+   its last update, up to four frames ago). Per frame one set of reverse-reprojection taps
+   (:func:`tctorch.reproject.reprojection_taps`, the jitter difference of the two frames added to
+   the motion so the taps are exact for jittered G-buffers) carries, for every buffer, the
+   displacement from the current sample's image position to that frame and a flag that every
+   step since hit the cache (:func:`tctorch.reproject.fetch`, normalised over the reachable
+   taps). The signal itself is resampled only once, when it is read. The default
+   :class:`ReprojectSettings` switch the occluder test off (half-pixel jitter shifts put taps
+   across every silhouette each frame); the outside test is applied with ``EDGE_SLACK``.
+2. Reconstruction. For a target sub-pixel position ``x`` of the current pixel, each buffer's
+   sample nearest to ``x + displacement`` is read and weighted with a tent of radius one
+   sub-pixel spacing (half a pixel) — the four buffers interleave on the fine grid, so this is a
+   bilinear reconstruction on the 2x2 grid: a quarter of the blur variance of resampling at
+   screen resolution.
+3. Update. The current buffer gets ``lerp(R, sample, alpha)`` with ``R`` reconstructed at the
+   current sample's position from all four buffers (taps from other objects dropped), by
+   :func:`tctorch.accumulate.accumulate`: history length for the start-up running mean,
+   ``alpha`` raised by the blur bound (on the fine grid) and the signal-residual bound.
+4. Output. The mean of the four sub-pixel values of each pixel: the updated buffer's, and the
+   three others reconstructed at their positions (the current sample where nothing hits).
+
+Background pixels next to geometry take the reprojection layers of their nearest-depth 3x3
+neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses), so silhouettes
+against the background keep their sub-pixel samples. Background far from geometry (and
+disocclusions) shows the current sample.
+
+API summary (images ``(B, C, H, W)``; the renderer is the caller's):
+
+* ``SUBPIXEL_OFFSETS``, ``SCHEDULE``, ``subpixel_jitter(frame, quadrant_jitter) -> (jx, jy)`` pixels;
+* ``SupersampleSettings`` — alpha, in-quadrant jitter, blur and signal tolerances, history cap,
+  reprojection settings, dilation;
+* ``dilate_background(gbuffer) -> GBuffer``;
+* ``AmortizedSupersampler(channels, height, width, batch, settings, dtype, device)``:
+  ``next_jitter()``, ``update(sample, gbuffer) -> (B, C, H, W)``, ``reset()``, ``frame``,
+  ``buffers`` (the four sub-pixel buffers), ``last_valid``.
+
+    ss = AmortizedSupersampler(3, H, W)
+    for t in range(T):
+        gb = render(camera(t).with_jitter(ss.next_jitter()), t, prev=...)   # motion, prev_depth
+        image = ss.update(shade(gb), gb)
+
+Not differentiable across frames: the buffers are written in place (gradients reach the current
+sample's contribution within one call only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from .accumulate import Accumulation, AccumulateSettings, accumulate
+from .camera import halton_jitter, pixel_grid
+from .checks import check_float, check_range, check_same_device, check_shape, settings_from
+from .errors import DTypeError, SettingsError, ShapeError
+from .gbuffer import BACKGROUND_ID, GBuffer
+from .reproject import ReprojectSettings, fetch, reprojection_taps
+
+# ------------------------------------------------------------------------------------ constants
+SUBPIXEL_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))  # pixels: the 2x2 grid
+SCHEDULE = (0, 3, 1, 2)  # buffer updated at frame t is SCHEDULE[t % 4]: diagonal partners follow each other
+FINE_SPACING = 0.5  # pixels between neighbouring sub-pixel samples (the tent radius)
+MIN_TENT_WEIGHT = 0.01  # a reconstruction hits only if its valid taps keep this much tent weight
+CHAIN_MIN_WEIGHT = 0.5  # a buffer stays reachable if its reachable taps hold this much of the bilinear weight
+REPROJECTION_LAYERS = ("hit", "depth", "motion", "prev_depth", "normal", "object_id")  # what the chain reads
+UNWRITTEN = -2.0  # id code of a sub-pixel buffer entry that holds no sample yet (ids are >= -1)
+EDGE_SLACK = 1e-3  # px: the jitter shift puts taps exactly on the image edge; rounding must not make them "outside"
+HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in practice
+
+
+def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, float]:
+    """Jitter (pixels, x and y) of ``frame``: its quadrant's centre plus an offset inside the quadrant.
+
+    The quadrant is ``SUBPIXEL_OFFSETS[SCHEDULE[frame % 4]]``; the offset is the Halton(2, 3)
+    point of that quadrant's update count ``frame // 4`` (:func:`tctorch.camera.halton_jitter`,
+    never repeating), scaled by ``quadrant_jitter`` (0: the quadrant centre, the 2x2 grid; 1: the
+    whole quadrant, half a pixel wide).
+
+    >>> [subpixel_jitter(t) for t in range(2)]
+    [(-0.25, -0.25), (0.25, 0.25)]
+    """
+    q = check_range(quadrant_jitter, "quadrant_jitter", 0.0, 1.0)
+    cx, cy = SUBPIXEL_OFFSETS[SCHEDULE[int(frame) % 4]]
+    if q == 0.0:
+        return cx, cy
+    dx, dy = halton_jitter(int(frame) // 4, phases=HALTON_PHASES)
+    return cx + q * FINE_SPACING * dx, cy + q * FINE_SPACING * dy
+
+
+def _default_reproject() -> ReprojectSettings:
+    # The occluder test (a pixel misses if taps in front of it carry weight) is off: every frame's
+    # jitter change shifts the taps by half a pixel, so at each silhouette and on steep floors the
+    # taps straddle two depths and the test would refuse history there every frame. The per-tap
+    # depth test still drops the taps on other surfaces, and the object-id test of the update
+    # keeps other objects' samples out of a buffer.
+    return ReprojectSettings(occluder_weight=1.0)
+
+
+@dataclass(frozen=True)
+class SupersampleSettings:
+    """Amortized supersampling knobs (Yang et al. 2009; values chosen by benchmarks/supersample.py)."""
+
+    alpha: float = 0.05  # minimum weight of a new sample per update of its buffer (one update per 4 frames)
+    quadrant_jitter: float = 1.0  # in-quadrant jitter (0: quadrant centres, the 2x2 grid; 1: the whole quadrant)
+    max_length: float = 64.0  # cap of the per-buffer history length (start-up running mean 1/n above alpha)
+    blur_tolerance: float | None = 0.05  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off)
+    signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
+    signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
+    dilate: bool = True  # background pixels next to geometry reproject with their nearest-depth neighbour
+    reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
+
+    def __post_init__(self):
+        check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
+        check_range(self.quadrant_jitter, "quadrant_jitter", 0.0, 1.0)
+        check_range(self.max_length, "max_length", 1.0)
+        if self.blur_tolerance is not None:
+            check_range(self.blur_tolerance, "blur_tolerance", 0.0, lo_open=True)
+        if self.signal_tolerance is not None:
+            check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
+        if isinstance(self.signal_radius, bool) or not isinstance(self.signal_radius, int) or self.signal_radius < 0:
+            raise SettingsError(f"signal_radius: expected an int >= 0, got {self.signal_radius!r}")
+        if not isinstance(self.dilate, bool):
+            raise SettingsError(f"dilate: expected a bool, got {self.dilate!r}")
+        if not isinstance(self.reproject, ReprojectSettings):
+            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+
+    def accumulate_settings(self) -> AccumulateSettings:
+        """The EMA settings of one buffer update, the blur tolerance in fine-grid units (px / 0.5)^2."""
+        scale = 1.0 / (FINE_SPACING * FINE_SPACING)
+        return AccumulateSettings(
+            alpha=self.alpha, use_length=True, max_length=self.max_length, moments=False,
+            blur_tolerance=None if self.blur_tolerance is None else self.blur_tolerance * scale,
+            signal_tolerance=self.signal_tolerance, signal_radius=self.signal_radius)
+
+
+# --------------------------------------------------------------------------------- dilation
+def dilate_background(gbuffer: GBuffer) -> GBuffer:
+    """Background pixels with geometry in their 3x3 neighbourhood take its nearest-depth pixel's layers.
+
+    Every present layer (``hit`` becomes True) is copied from the neighbour of smallest ``depth``;
+    pixels that hit, and background pixels with no hit in their 3x3 neighbourhood, are unchanged.
+    So a background pixel at a silhouette reprojects with the motion of the object beside it.
+
+    Args:
+        gbuffer: with ``hit`` and ``depth`` (``+inf`` at background), any other layers.
+    Returns:
+        a :class:`GBuffer` of the same layers, shapes and dtypes.
+
+    >>> hit = torch.zeros(1, 1, 1, 3, dtype=torch.bool); hit[..., 0] = True
+    >>> d = torch.where(hit, 2.0, float("inf"))
+    >>> dilate_background(GBuffer(hit=hit, depth=d)).hit[0, 0, 0].tolist()
+    [True, True, False]
+    """
+    if not isinstance(gbuffer, GBuffer):
+        raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
+    if gbuffer.depth is None:
+        raise SettingsError("dilate_background: the depth layer is required")
+    b, h, w = gbuffer.shape
+    if b * h * w == 0:
+        return gbuffer
+    depth = torch.where(gbuffer.hit, gbuffer.depth, float("inf"))
+    pad = torch.nn.functional.pad(depth, (1, 1, 1, 1), value=float("inf"))
+    shifts = [(dy, dx) for dy in range(3) for dx in range(3)]
+    stack = torch.cat([pad[:, :, dy:dy + h, dx:dx + w] for dy, dx in shifts], 1)  # (B, 9, H, W)
+    zmin, arg = stack.min(1, keepdim=True)
+    take = ~gbuffer.hit & torch.isfinite(zmin)
+    if not bool(take.any()):
+        return gbuffer
+    out = {}
+    for name, t in gbuffer.items():
+        if name == "hit":
+            out[name] = gbuffer.hit | take
+            continue
+        c = t.shape[1]
+        tp = torch.nn.functional.pad(t, (1, 1, 1, 1))
+        nb = torch.stack([tp[:, :, dy:dy + h, dx:dx + w] for dy, dx in shifts], 1)  # (B, 9, C, H, W)
+        picked = torch.gather(nb, 1, arg[:, :, None].expand(b, 1, c, h, w))[:, 0]
+        out[name] = torch.where(take, picked, t)
+    return GBuffer(**out)
+
+
+# ---------------------------------------------------------------------------------- the cache
+class AmortizedSupersampler:
+    """Four sub-pixel buffers and their chained reprojection state; one :meth:`update` per frame.
+
+    Args:
+        channels, height, width, batch: the shaded signal's shape ``(batch, channels, height, width)``.
+        settings: :class:`SupersampleSettings` (or keywords of it).
+        dtype, device: of the buffers (the samples are cast to ``dtype``).
+
+    Per frame: render with :meth:`next_jitter`, shade one sample per pixel, call :meth:`update`.
+    The G-buffer needs ``hit``, ``depth``, ``motion`` (backward, pixels, jitter-free, as
+    :class:`tctorch.GBuffer` documents), ``prev_depth``, and the layers of the enabled miss tests
+    (``normal``, ``object_id``); ``object_id`` also keeps other objects' samples out of a buffer.
+    """
+
+    def __init__(self, channels: int, height: int, width: int, batch: int = 1,
+                 settings: SupersampleSettings | None = None, dtype=torch.float32, device=None, **kwargs):
+        for name, v in (("channels", channels), ("height", height), ("width", width), ("batch", batch)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise SettingsError(f"{name}: expected an int >= 1, got {v!r}")
+        if settings is not None and kwargs:
+            raise SettingsError("AmortizedSupersampler: pass settings or keywords, not both")
+        if settings is None:
+            settings = settings_from(SupersampleSettings, kwargs)
+        if not isinstance(settings, SupersampleSettings):
+            raise SettingsError(f"settings: expected SupersampleSettings, got {type(settings).__name__}")
+        if dtype not in (torch.float32, torch.float64):
+            raise DTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+        self.settings = settings
+        self._acc_settings = settings.accumulate_settings()
+        self.shape = (batch, channels, height, width)
+        self.dtype = dtype
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        b, c, h, w = self.shape
+        z = dict(dtype=dtype, device=self.device)
+        # per buffer k: C values, 1 history length, 1 id code (object id, -1 background, UNWRITTEN)
+        self._buf = torch.zeros(b, 4, c + 2, h, w, **z)
+        # per buffer k: displacement (2) from the current sample position to buffer k's frame, pixels
+        self._disp = torch.zeros(b, 4, 2, h, w, **z)
+        self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=self.device)
+        centres = pixel_grid(h, w, dtype, self.device).permute(2, 0, 1)  # (2, H, W) pixel centres
+        self._centres = centres[None]
+        self._offsets = torch.tensor(SUBPIXEL_OFFSETS, **z)  # (4, 2)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget every sample: the next frame starts the cycle again (frame 0, all buffers empty)."""
+        self._buf.zero_()
+        self._buf[:, :, -1] = UNWRITTEN
+        self._disp.zero_()
+        self._reach.zero_()
+        self._prev: GBuffer | None = None
+        self._prev_jitter: torch.Tensor | None = None
+        self.frame = 0
+        self.last_valid: torch.Tensor | None = None
+
+    def next_jitter(self) -> tuple[float, float]:
+        """The jitter (pixels) to render the next frame with: :func:`subpixel_jitter` of :attr:`frame`."""
+        return subpixel_jitter(self.frame, self.settings.quadrant_jitter)
+
+    @property
+    def buffers(self) -> torch.Tensor:
+        """``(B, 4, C, H, W)`` the sub-pixel buffers (a view), each in the frame of its last update."""
+        return self._buf[:, :, :-2]
+
+    # ------------------------------------------------------------------ pieces
+    def _ids(self, gb: GBuffer) -> torch.Tensor:
+        """``(B, 1, H, W)`` id code of this frame's samples: the object id, -1 at background."""
+        bg = torch.full((), float(BACKGROUND_ID), dtype=self.dtype, device=self.device)
+        if gb.object_id is not None:
+            return torch.where(gb.hit, gb.object_id.to(self.dtype), bg)
+        return torch.where(gb.hit, torch.zeros((), dtype=self.dtype, device=self.device), bg)
+
+    def _chain(self, g: GBuffer, jitter: torch.Tensor) -> torch.Tensor:
+        """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
+
+        The displacement ``pos_in_buffer_frame(x) - x`` of an image position ``x`` is smooth
+        (locally a translation), so it is carried at each pixel's sample: the motion of this
+        frame's sample (taken at the pixel centre + ``jitter``) plus the previous field read where
+        that point was. The previous G-buffer's samples sit at their pixel centres +
+        ``prev_jitter``, so the taps move by the motion plus the jitter difference.
+        """
+        b, _, h, w = self.shape
+        motion = g.motion.to(self.dtype)
+        shift = (jitter - self._prev_jitter).view(1, 2, 1, 1)
+        rs = self.settings.reproject
+        taps = reprojection_taps(replace(g, motion=motion + shift), self._prev, replace(rs, outside=False))
+        valid = taps.valid
+        if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
+            _, ph, pw = self._prev.shape
+            q = taps.coords
+            lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
+            valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
+        # normalised convolution: the displacement is read from the reachable taps only
+        reach = self._reach.to(self.dtype)
+        packed = torch.cat(((self._disp * reach).reshape(b, 8, h, w), reach.reshape(b, 4, h, w)), 1)
+        got = fetch(packed, taps)
+        wsum = got[:, 8:].reshape(b, 4, 1, h, w)
+        ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
+        disp = got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0)
+        self._disp.copy_(torch.where(ok, disp + motion[:, None], 0.0))
+        self._reach.copy_(ok)
+        return valid
+
+    def _reconstruct(self, targets: list[int], same_id: torch.Tensor | None):
+        """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from the four buffers.
+
+        For each target position ``x`` of every pixel and each buffer ``k``: the entry of buffer
+        ``k`` nearest to ``x + displacement_k`` (where ``x`` was in that buffer's frame), weighted
+        by the tent ``(1 - |u_x| / 0.5) (1 - |u_y| / 0.5)`` of its offset ``u``; entries outside
+        the image, unwritten, unreachable or (with ``same_id``) of another object get weight 0.
+
+        Returns ``(values (B, T, C, H, W), length (B, T, 1, H, W), valid (B, T, 1, H, W) bool)``;
+        values and length are 0 where nothing valid contributes.
+        """
+        b, c, h, w = self.shape
+        t = len(targets)
+        off = self._offsets.view(1, 1, 4, 2, 1, 1)
+        base = self._centres[:, None, None] + self._offsets[targets].view(1, t, 1, 2, 1, 1)
+        z = base + self._disp[:, None] - off  # (B, T, 4, 2, H, W) in buffer k's pixel-centre grid
+        cell = torch.floor(z)
+        u = z - cell - 0.5  # offset from that entry, in [-0.5, 0.5) px
+        tent = (1.0 - u.abs() / FINE_SPACING).prod(3, keepdim=True)
+        lim = torch.tensor([w - 1, h - 1], dtype=self.dtype, device=self.device).view(1, 1, 1, 2, 1, 1)
+        inside = ((cell >= 0) & (cell <= lim)).all(3, keepdim=True)
+        ci = torch.minimum(cell.clamp_min(0), lim).to(torch.int64)
+        k_base = (torch.arange(4, device=self.device) * (h * w)).view(1, 1, 4, 1, 1)
+        idx = (k_base + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)  # into (B, C+2, 4 H W)
+        src = self._buf.transpose(1, 2).reshape(b, c + 2, -1)
+        got = torch.gather(src, 2, idx.expand(b, c + 2, idx.shape[2])).reshape(b, c + 2, t, 4, 1, h, w)
+        got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, C+2, H, W)
+        code = got[:, :, :, -1:]
+        ok = self._reach[:, None] & inside & (code != UNWRITTEN)
+        if same_id is not None:
+            ok = ok & (code == same_id[:, None, None])
+        wk = torch.where(ok, tent, 0.0)
+        wsum = wk.sum(2)
+        num = (got[:, :, :, :-1] * wk).sum(2)
+        valid = wsum >= MIN_TENT_WEIGHT
+        out = torch.where(valid, num / torch.where(valid, wsum, 1.0), 0.0)
+        return out[:, :, :c], out[:, :, c:], valid
+
+    # ------------------------------------------------------------------ the frame step
+    def update(self, sample: torch.Tensor, gbuffer: GBuffer) -> torch.Tensor:
+        """Add this frame's samples (rendered with :meth:`next_jitter`); return the supersampled image.
+
+        Args:
+            sample: ``(B, C, H, W)`` float, one shaded sample per pixel at the pixel centre plus
+                :meth:`next_jitter` (any units; background pixels hold the background shading).
+            gbuffer: this frame's G-buffer (``(B, ., H, W)``; layers as the class doc says),
+                rendered with the same jitter and with ``prev`` = the previous frame.
+        Returns:
+            ``(B, C, H, W)`` in the buffers' dtype: the mean of the four sub-pixel values (a new
+            tensor). :attr:`last_valid` holds the ``(B, 1, H, W)`` hits of the current buffer's
+            reconstruction.
+        """
+        check_float(sample, "sample")
+        check_shape(sample, list(self.shape), "sample")
+        if not isinstance(gbuffer, GBuffer):
+            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
+        b, c, h, w = self.shape
+        if gbuffer.shape != (b, h, w):
+            raise ShapeError(f"gbuffer: expected (B, H, W) = {(b, h, w)} like the sample, got {gbuffer.shape}")
+        for name in ("depth", "motion"):
+            if getattr(gbuffer, name) is None:
+                raise SettingsError(f"gbuffer: the {name!r} layer is required")
+        check_same_device(("sample", sample), ("gbuffer.hit", gbuffer.hit), ("buffers", self._buf))
+        sample = sample.to(self.dtype)
+        k = SCHEDULE[self.frame % 4]
+        jitter = torch.tensor(self.next_jitter(), dtype=self.dtype, device=self.device)
+        g = GBuffer(**{n: t for n, t in gbuffer.items() if n in REPROJECTION_LAYERS})
+        if self.settings.dilate:
+            g = dilate_background(g)
+        if self._prev is not None:
+            self._chain(g, jitter)
+        ids = self._ids(gbuffer)
+        hist, length, valid = (x[:, 0] for x in self._reconstruct([k], ids))
+        blur_motion = None
+        if self._acc_settings.blur_tolerance is not None:
+            blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
+        ones = torch.ones(b, 1, h, w, dtype=self.dtype, device=self.device)
+        state = Accumulation(hist, None, length, ones, ones)
+        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion)
+        # the current buffer now holds this frame's samples, where they were taken
+        self._buf[:, k, :c] = acc.mean
+        self._buf[:, k, c:c + 1] = acc.length
+        self._buf[:, k, c + 1:] = ids
+        self._disp[:, k].zero_()
+        self._reach[:, k] = True
+        others = [j for j in range(4) if j != k]
+        rj, _, vj = self._reconstruct(others, None)
+        total = torch.where(vj, rj, acc.mean[:, None]).sum(1) + acc.mean
+        self._prev, self._prev_jitter = g, jitter
+        self.frame += 1
+        self.last_valid = valid
+        return total * 0.25

@@ -1,0 +1,278 @@
+"""Tests of tctorch.supersample: jitter schedule, dilation, static convergence, motion, batches, bad input."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from analytic import AnalyticScene, Plane, camera_at, default_scene
+from conftest import assert_close
+from tctorch import Camera, GBuffer, look_at
+from tctorch.errors import DTypeError, SettingsError, ShapeError
+from tctorch.metrics import rmse
+from tctorch.shading import checker
+from tctorch.supersample import (
+    FINE_SPACING, SCHEDULE, SUBPIXEL_OFFSETS, AmortizedSupersampler, SupersampleSettings, dilate_background,
+    subpixel_jitter,
+)
+
+W, H = 32, 24
+FREQ = 3.0  # checker cells per unit: 2-5 px cells in these views
+
+
+def shade(gb):
+    return checker(gb.position.double(), FREQ, hit=gb.hit)
+
+
+def grid(n):
+    return [((a + 0.5) / n - 0.5, (b + 0.5) / n - 0.5) for b in range(n) for a in range(n)]
+
+
+def supersampled(scene, cam, time, n):
+    """n x n regular supersampling: the mean of n^2 renders at the strata centres."""
+    return sum(shade(scene.render(cam.with_jitter(o), time)) for o in grid(n)) / (n * n)
+
+
+def run(ss, scene, cam_at, frames, time_at=lambda t: 0.0, dtype=torch.float64):
+    """Render ``frames`` frames with the supersampler's jitter; return the outputs."""
+    outs = []
+    for t in range(frames):
+        c = cam_at(t).with_jitter(ss.next_jitter())
+        gb = scene.render(c, time_at(t), prev=(cam_at(t - 1), time_at(t - 1)), dtype=dtype)
+        outs.append(ss.update(shade(gb), gb))
+    return outs
+
+
+# ----------------------------------------------------------------------------- jitter schedule
+def test_subpixel_jitter_schedule():
+    js = [subpixel_jitter(t) for t in range(8)]
+    assert js[:4] == [SUBPIXEL_OFFSETS[k] for k in SCHEDULE] and js[4:] == js[:4]
+    assert sorted(SCHEDULE) == [0, 1, 2, 3]
+    assert sorted(SUBPIXEL_OFFSETS) == sorted((x, y) for x in (-0.25, 0.25) for y in (-0.25, 0.25))
+    # in-quadrant jitter stays in the quadrant and does not repeat
+    for q in (0.5, 1.0):
+        pts = [subpixel_jitter(t, q) for t in range(64)]
+        for t, (x, y) in enumerate(pts):
+            cx, cy = SUBPIXEL_OFFSETS[SCHEDULE[t % 4]]
+            assert abs(x - cx) <= q * FINE_SPACING / 2 and abs(y - cy) <= q * FINE_SPACING / 2
+            assert -0.5 <= x < 0.5 and -0.5 <= y < 0.5
+        assert len(set(pts)) == 64
+    with pytest.raises(SettingsError, match="quadrant_jitter"):
+        subpixel_jitter(0, 1.5)
+
+
+# ---------------------------------------------------------------------------------- dilation
+def test_dilate_background():
+    hit = torch.zeros(1, 1, 4, 5, dtype=torch.bool)
+    hit[0, 0, 1, 1] = hit[0, 0, 1, 2] = True
+    depth = torch.full((1, 1, 4, 5), float("inf"))
+    depth[0, 0, 1, 1], depth[0, 0, 1, 2] = 2.0, 3.0
+    motion = torch.zeros(1, 2, 4, 5)
+    motion[0, 0, 1, 1], motion[0, 0, 1, 2] = 1.5, -2.0
+    oid = torch.where(hit, torch.tensor(7, dtype=torch.int32), torch.tensor(-1, dtype=torch.int32))
+    gb = GBuffer(hit=hit, depth=depth, motion=motion, object_id=oid)
+    d = dilate_background(gb)
+    # hits unchanged; neighbours take the nearest-depth neighbour (depth 2 beats 3)
+    assert torch.equal(d.depth[hit], gb.depth[hit]) and torch.equal(d.motion[:, :, 1, 1], motion[:, :, 1, 1])
+    assert float(d.depth[0, 0, 0, 0]) == 2.0 and float(d.motion[0, 0, 0, 0]) == 1.5
+    assert float(d.depth[0, 0, 0, 3]) == 3.0 and float(d.motion[0, 0, 0, 3]) == -2.0
+    assert float(d.depth[0, 0, 2, 2]) == 2.0  # both neighbours: the nearer one
+    assert int(d.object_id[0, 0, 2, 0]) == 7 and bool(d.hit[0, 0, 2, 0])
+    # pixels with no hit in their 3x3 neighbourhood stay background
+    assert not bool(d.hit[0, 0, 3, 4]) and math.isinf(float(d.depth[0, 0, 3, 4])) and int(d.object_id[0, 0, 3, 4]) == -1
+    assert int(d.hit.sum()) == 12  # the 3x4 block around the two hits
+    for k, v in d.items():
+        assert v.dtype == gb.layers()[k].dtype and v.shape == gb.layers()[k].shape
+    # nothing to dilate: the same object back
+    full = GBuffer(hit=torch.ones(1, 1, 2, 2, dtype=torch.bool), depth=torch.ones(1, 1, 2, 2))
+    assert dilate_background(full) is full
+    with pytest.raises(SettingsError, match="depth"):
+        dilate_background(GBuffer(hit=hit))
+    with pytest.raises(DTypeError, match="GBuffer"):
+        dilate_background(hit)
+
+
+# ------------------------------------------------------------------------------ convergence
+def static_view():
+    scene = default_scene(moving=False)
+    cam = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W, H)
+    return scene, cam
+
+
+def test_static_scene_converges_to_2x2_supersampling():
+    scene, cam = static_view()
+    want = supersampled(scene, cam, 0.0, 2)
+    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dtype=torch.float64)
+    outs = run(ss, scene, lambda t: cam, 10)
+    assert not torch.allclose(outs[2], want)  # three of four buffers are not enough
+    for out in outs[3:]:  # after one full cycle, every frame is the 2x2 supersampled image
+        assert_close(out, want, scale=1e3)
+    assert bool(ss.last_valid.all())
+    assert ss.frame == 10
+    # the four buffers hold the four renders at the sub-pixel offsets
+    for k, o in enumerate(SUBPIXEL_OFFSETS):
+        assert_close(ss.buffers[:, k], shade(scene.render(cam.with_jitter(o), 0.0)), scale=1e3)
+
+
+def test_static_scene_with_quadrant_jitter_converges_past_4x4():
+    scene, cam = static_view()
+    gt = supersampled(scene, cam, 0.0, 8)
+    e2 = float(rmse(supersampled(scene, cam, 0.0, 2), gt))
+    e4 = float(rmse(supersampled(scene, cam, 0.0, 4), gt))
+    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)  # defaults: in-quadrant Halton jitter
+    outs = run(ss, scene, lambda t: cam, 48)
+    errs = [float(rmse(o, gt)) for o in outs]
+    assert errs[-1] < e4 < e2  # 48 frames = 12 samples per quadrant, 48 per pixel
+    assert errs[-1] < 0.8 * errs[7]  # still converging after two cycles
+
+
+def test_moving_scene_beats_one_sample():
+    scene = default_scene(moving=True)
+
+    def cam_at(t):
+        return camera_at((0.04 * t, -0.5, 0.03 * t), (0.0, 0.5, 6.0), W, H)
+
+    def time_at(t):
+        return 0.1 * t
+
+    frames = 16
+    ss = AmortizedSupersampler(3, H, W)
+    outs = run(ss, scene, cam_at, frames, time_at, dtype=torch.float32)
+    e_ss, e_1 = [], []
+    for t in range(8, frames):
+        gt = supersampled(scene, cam_at(t), time_at(t), 4)
+        e_ss.append(float(rmse(outs[t].double(), gt)))
+        e_1.append(float(rmse(shade(scene.render(cam_at(t), time_at(t))), gt)))
+    assert sum(e_ss) < 0.75 * sum(e_1)
+    for o in outs:
+        assert o.dtype == torch.float32 and torch.isfinite(o).all()
+
+
+def test_pan_reprojects_exactly():
+    """An orthographic pan by half a pixel per frame keeps every sample on the 2x2 grid: exact."""
+    scene = AnalyticScene([Plane((0.0, 0.0, 5.0), (0.0, 0.0, -1.0), 0)])
+    ext = 4.0  # H / ext = 6 px per world unit
+
+    def cam_at(t, j=(0.0, 0.0)):
+        x = 0.5 * t / (H / ext)
+        return Camera.orthographic_from_extent(ext, W, H, look_at((x, 0.0, 0.0), (x, 0.0, 5.0), up=(0.0, -1.0, 0.0)),
+                                               jitter=j)
+
+    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dtype=torch.float64)
+    outs = run(ss, scene, cam_at, 12)
+    want = supersampled(scene, cam_at(11), 0.0, 2)
+    inner = (slice(None), slice(None), slice(None), slice(0, W - 4))  # new content enters on the right
+    assert_close(outs[-1][inner], want[inner], scale=1e3)
+
+
+# ----------------------------------------------------------------------- batches, dtypes, reset
+def test_batch_equals_separate_runs():
+    scene = default_scene(moving=True)
+    cams = [lambda t: camera_at((0.04 * t, -0.5, 0.0), (0.0, 0.5, 6.0), W, H),
+            lambda t: camera_at((-0.5, -0.6 - 0.02 * t, 0.05 * t), (0.3, 0.5, 6.0), W, H)]
+
+    def both(t):
+        return Camera.stack([cams[0](t), cams[1](t)])
+
+    ss = AmortizedSupersampler(3, H, W, batch=2, dtype=torch.float64)
+    batched = run(ss, scene, both, 6, lambda t: 0.1 * t)
+    for b in range(2):
+        single = run(AmortizedSupersampler(3, H, W, dtype=torch.float64), scene, cams[b], 6, lambda t: 0.1 * t)
+        for t in range(6):
+            assert_close(batched[t][b:b + 1], single[t])
+
+
+def test_reset_restarts_the_cycle():
+    scene, cam = static_view()
+    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)
+    first = run(ss, scene, lambda t: cam, 3)
+    run(ss, scene, lambda t: cam, 5)
+    ss.reset()
+    assert ss.frame == 0 and ss.next_jitter() == subpixel_jitter(0, ss.settings.quadrant_jitter)
+    again = run(ss, scene, lambda t: cam, 3)
+    for a, b in zip(first, again):
+        assert torch.equal(a, b)
+    # the first frame after a reset is the sample itself
+    ss.reset()
+    c = cam.with_jitter(ss.next_jitter())
+    gb = scene.render(c, 0.0, prev=(cam, 0.0))
+    assert_close(ss.update(shade(gb), gb), shade(gb))
+
+
+def test_channels_and_float32_buffers():
+    scene, cam = static_view()
+    ss = AmortizedSupersampler(1, H, W)
+    for t in range(5):
+        c = cam.with_jitter(ss.next_jitter())
+        gb = scene.render(c, 0.0, prev=(cam, 0.0))
+        out = ss.update(shade(gb)[:, :1].double(), gb)  # samples are cast to the buffers' dtype
+    assert out.shape == (1, 1, H, W) and out.dtype == torch.float32
+    assert ss.buffers.shape == (1, 4, 1, H, W)
+
+
+def test_no_object_id_layer_and_no_dilation():
+    scene, cam = static_view()
+    want = supersampled(scene, cam, 0.0, 2)
+    s = SupersampleSettings(quadrant_jitter=0.0, dilate=False)
+    ss = AmortizedSupersampler(3, H, W, settings=replace(s, reproject=replace(s.reproject, object_id=False)),
+                               dtype=torch.float64)
+    for t in range(6):
+        c = cam.with_jitter(ss.next_jitter())
+        gb = scene.render(c, 0.0, prev=(cam, 0.0))
+        out = ss.update(shade(gb), replace(gb, object_id=None))
+    # without ids a crease (floor meets wall) can miss on a few pixels: they show the current sample
+    same = ((out - want).abs().amax(1) < 1e-9).float().mean()
+    assert float(same) > 0.99
+
+
+# ----------------------------------------------------------------------------------- bad input
+def test_settings_validation():
+    for kw, match in ((dict(alpha=0.0), "alpha"), (dict(alpha=1.5), "alpha"), (dict(max_length=0.5), "max_length"),
+                      (dict(blur_tolerance=0.0), "blur_tolerance"), (dict(signal_tolerance=-1.0), "signal_tolerance"),
+                      (dict(signal_radius=-1), "signal_radius"), (dict(dilate=1), "dilate"),
+                      (dict(quadrant_jitter=2.0), "quadrant_jitter"), (dict(reproject=None), "reproject")):
+        with pytest.raises(SettingsError, match=match):
+            SupersampleSettings(**kw)
+    acc = SupersampleSettings(blur_tolerance=0.05).accumulate_settings()
+    assert acc.blur_tolerance == pytest.approx(0.05 / FINE_SPACING ** 2) and acc.moments is False
+    assert SupersampleSettings(blur_tolerance=None).accumulate_settings().blur_tolerance is None
+    with pytest.raises(SettingsError, match="unknown field"):
+        AmortizedSupersampler(3, H, W, alhpa=0.1)
+    with pytest.raises(SettingsError, match="not both"):
+        AmortizedSupersampler(3, H, W, settings=SupersampleSettings(), alpha=0.1)
+    for bad in (dict(channels=0), dict(height=-1), dict(width=2.5), dict(batch=True)):
+        args = dict(channels=3, height=H, width=W)
+        args.update(bad)
+        with pytest.raises(SettingsError, match=list(bad)[0]):
+            AmortizedSupersampler(**args)
+    with pytest.raises(DTypeError, match="dtype"):
+        AmortizedSupersampler(3, H, W, dtype=torch.float16)
+
+
+def test_update_bad_input():
+    scene, cam = static_view()
+    gb = scene.render(cam.with_jitter(subpixel_jitter(0)), 0.0, prev=(cam, 0.0))
+    s = shade(gb).float()
+    ss = AmortizedSupersampler(3, H, W)
+    with pytest.raises(ShapeError, match="sample"):
+        ss.update(s[:, :2], gb)
+    with pytest.raises(ShapeError, match="sample"):
+        ss.update(s[..., :-1], gb)
+    with pytest.raises(DTypeError, match="sample"):
+        ss.update(s.int(), gb)
+    with pytest.raises(DTypeError, match="GBuffer"):
+        ss.update(s, gb.layers())
+    with pytest.raises(ShapeError, match=r"gbuffer: expected \(B, H, W\)"):
+        ss.update(s, GBuffer.cat([gb, gb]))
+    with pytest.raises(SettingsError, match="'motion' layer"):
+        ss.update(s, replace(gb, motion=None))
+    with pytest.raises(SettingsError, match="'depth' layer"):
+        ss.update(s, replace(gb, depth=None))
+    assert ss.frame == 0  # rejected calls change nothing
+    ss.update(s, gb)
+    # a miss test whose layers are missing is reported by the reprojection
+    with pytest.raises(SettingsError, match="prev_depth"):
+        ss.update(s, replace(gb, prev_depth=None))
