@@ -45,6 +45,40 @@ def time_fn(fn: Callable[[], object], warmup: int = 1, repeats: int = 5) -> dict
             "cpu_median_s": statistics.median(cpu), "all_cpu_s": cpu}
 
 
+def time_interleaved(fns: dict, rounds: int = 5, warmup: int = 1) -> dict:
+    """Time several callables round by round (each round runs every one once, in order), so
+    that changing machine load hits all of them alike; ``fns`` maps names to callables.
+
+    Returns ``{name: dict(median_s, all_s, cpu_median_s, all_cpu_s)}`` like :func:`time_fn`.
+    Ratios between two names are best taken per round (:func:`median_ratio`).
+
+    >>> r = time_interleaved({"a": lambda: None, "b": lambda: None}, rounds=2, warmup=0)
+    >>> sorted(r["a"])
+    ['all_cpu_s', 'all_s', 'cpu_median_s', 'median_s']
+    """
+    if rounds < 1:
+        raise ValueError(f"time_interleaved: rounds must be >= 1, got {rounds}")
+    for _ in range(max(0, warmup)):
+        for f in fns.values():
+            f()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            f()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: {"median_s": statistics.median(wall[k]), "all_s": wall[k],
+                "cpu_median_s": statistics.median(cpu[k]), "all_cpu_s": cpu[k]} for k in fns}
+
+
+def median_ratio(times: dict, num: str, den: str, key: str = "all_cpu_s") -> float:
+    """Median over rounds of ``times[num] / times[den]`` (from :func:`time_interleaved`)."""
+    return statistics.median(a / b for a, b in zip(times[num][key], times[den][key]) if b > 0)
+
+
 def machine_info() -> dict:
     """Facts that make timings comparable: torch threads and version, CPU count, load, platform."""
     try:
