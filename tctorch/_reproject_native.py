@@ -357,11 +357,21 @@ def _cache_dir() -> Path:
     return Path(base) / "tctorch"
 
 
+def _cpu_id() -> str:
+    """The CPU model and feature flags (what -march=native compiles for), '' where unknown."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return "\n".join(sorted({ln for ln in f.read().splitlines() if ln.startswith(("model name", "flags"))}))
+    except OSError:
+        return ""
+
+
 def _compile() -> ctypes.CDLL:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise RuntimeError("no C compiler (cc/gcc) on PATH")
-    key = hashlib.sha256((_SRC + " ".join(_FLAGS) + cc + sys.platform + os.uname().machine).encode()).hexdigest()[:16]
+    key = hashlib.sha256((_SRC + " ".join(_FLAGS) + cc + sys.platform + os.uname().machine + _cpu_id()).encode()
+                         ).hexdigest()[:16]  # -march=native: the CPU is part of the key
     d = _cache_dir()
     try:
         d.mkdir(parents=True, exist_ok=True)

@@ -200,6 +200,9 @@ def blur_weight(motion: torch.Tensor) -> torch.Tensor:
 
     ``motion`` ``(B, 2, H, W)`` float pixels -> ``(B, 1, H, W)`` px^2, in [0, 0.25]; non-finite
     motion gives 0.
+
+    >>> blur_weight(torch.tensor([0.5, 1.25]).view(1, 2, 1, 1)).item()
+    0.21875
     """
     v = motion - motion.floor()
     v = torch.where(torch.isfinite(v), v, 0.0)
@@ -337,6 +340,9 @@ def signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Te
     The residual is averaged over channels with its sign, then box-averaged over the valid
     pixels of a ``(2 radius + 1)^2`` window (so zero-mean noise and aliasing cancel), then its
     magnitude is taken. ``(B, 1, H, W)`` in sample units, 0 at misses.
+
+    >>> signal_residual(torch.ones(1, 3, 4, 4), torch.zeros(1, 3, 4, 4)).shape
+    torch.Size([1, 1, 4, 4])
     """
     check_float(sample, "sample")
     d = check_shape(sample, ["B", "C", "H", "W"], "sample")
@@ -453,6 +459,12 @@ def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accum
 
     Returns an :class:`Accumulation` in the current frame; 0 at misses (``accumulate`` resets
     them); ``alpha`` is carried unchanged in shape (the reprojected previous alpha).
+
+    >>> from tctorch.reproject import ReprojectSettings, reprojection_taps
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 3, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 3))
+    >>> taps = reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False))
+    >>> reproject_accumulation(accumulate(torch.rand(1, 3, 2, 3), None, None), taps).mean.shape
+    torch.Size([1, 3, 2, 3])
     """
     if not isinstance(state, Accumulation):
         raise DTypeError(f"state: expected an Accumulation, got {type(state).__name__}")
@@ -533,6 +545,11 @@ class ReprojectionCache:
         reproject: :class:`ReprojectSettings` (which G-buffer layers are stored follows it).
         accumulate: :class:`AccumulateSettings`.
         dtype, device: of the buffers.
+
+    >>> cache = ReprojectionCache(3, 2, 4, reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 4))
+    >>> cache.update(torch.ones(1, 3, 2, 4), gb).shape, cache.update(torch.zeros(1, 3, 2, 4), gb)[0, 0, 0, 0].item()
+    (torch.Size([1, 3, 2, 4]), 0.5)
     """
 
     def __init__(self, channels: int, height: int, width: int, batch: int = 1,

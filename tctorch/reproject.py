@@ -17,8 +17,9 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
   previous-view depth of a static scene seen by two cameras (float64 relative transform).
 * ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
 * ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
-  kernels (one pass for the taps, one for the fetch; same results as the torch code, used for
-  contiguous-able float32/float64 CPU tensors without gradients; see ``_reproject_native``).
+  kernels (one pass for the taps, one for the fetch, one fused frame step for
+  ``accumulate.ReprojectionCache``; same results as the torch code, used for float32/float64
+  CPU tensors without gradients; see ``_reproject_native``). The torch code is the reference.
 
 What "current" and "previous" are: :class:`tctorch.GBuffer` s of this frame and of the frame
 whose shading the history holds. Layers read (``None`` disables nothing silently: a test whose
@@ -35,9 +36,21 @@ object_id      ``object_id``                       ``object_id``
 background     ``hit``                             ``hit`` (or ``depth`` finite)
 =============  ==================================  ======================================
 
-A static frame (|motion| <= ``STATIC_MOTION_TOLERANCE`` everywhere and, if both cameras are given, equal intrinsics
-and poses) is detected: the taps are then the identity, no gather is made and :func:`fetch`
-returns the history itself (or copies it into ``out``); the miss tests still run, per pixel.
+How a pixel is tested (bilinear; nearest is the same with its one tap): the four taps around
+pi_{t-1}(p) are validated one by one (in the image; cached depth within
+``depth_tolerance * z + depth_slope * slope``, the slope being the larger one-sided per-pixel depth
+change of the two surfaces compared; normal within ``acos(normal_cos)``; same object id; not
+background), the valid ones keep their bilinear weights, renormalised. The pixel hits when the
+valid taps keep at least ``min_weight`` and the taps whose cached depth lies *in front of* the
+reprojected point (an occluder) carry at most ``occluder_weight``: a point just behind the
+previous frame's silhouette is a disocclusion even when a valid tap lies beside it, while taps
+*behind* the point (a silhouette of the point's own object) only drop out of the fetch. The tolerances
+are relative to depth, so the tests hold the same from 1e-3 to 1e5 world units.
+
+A static frame (|motion| <= ``STATIC_MOTION_TOLERANCE`` everywhere and, if both cameras are
+given, equal intrinsics and poses) is detected: the taps are then the identity, no gather is made
+and :func:`fetch` returns the history itself (or copies it into ``out``); the miss tests still
+run, per pixel, without the slope term.
 """
 
 from __future__ import annotations
