@@ -6,14 +6,18 @@ Run ``.venv/bin/python -m benchmarks.dataset [--quick]``; writes ``benchmarks/re
 What is measured (all in one run, so ratios compare like with like):
 
 * generation frames/s of ``tcgen dataset`` (:func:`data_gen.dataset.generate_dataset`) at 640x360
-  (320x180 with ``--quick``): one process with 1 renderer/torch thread, one process with 2
-  threads (the renderer's default), a local pool of 2 worker processes with 1 thread each, and a
+  (320x180 with ``--quick``): one process with 1 ray-casting thread, one process with 2
+  ray-casting threads (the renderer's default; torch runs single-threaded in a generator), a local pool of 2 worker processes with 1 thread each, and a
   Dask ``LocalCluster`` of 2 worker processes (``threads_per_worker=1``) with 1 renderer thread
   each. Each worker runs with ``threads=1`` so that 2 workers use the 2 cores exactly once. The
   pool's time includes starting its processes (spawn + import, ``import_seconds`` below); the
   Dask workers are started and have imported the code before timing (a cluster is long-lived).
   ``reference_samples`` is reduced (16; 4 quick) to keep the run short: it sets the cost per
-  frame, not the scaling.
+  frame, not the scaling. Besides wall-clock frames/s, each mode records the CPU seconds per
+  frame of all its processes: on a machine shared with other jobs the wall-clock speedup says how
+  much CPU the scheduler granted, while ``cpu_efficiency_vs_1_process`` (CPU per frame of one
+  process / CPU per frame of the mode; 1 = no parallel overhead) says what 2 idle cores would give
+  (``2 x efficiency``).
 * bytes per frame of a dataset: plain (float32), ``--compress`` (float16 shading, albedo and
   normal), with ``--lowres 2``, and for comparison what zlib (level 1) would make of a plain file
   (not offered: a zlib container cannot be sliced lazily).
@@ -56,12 +60,31 @@ def _tmp() -> str:
     return tempfile.mkdtemp(prefix="tcbench-dataset-")
 
 
-def _generate(settings: DatasetSettings, **kw) -> dict:
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its finished (joined) children, user + system."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _worker_cpu(client) -> float:
+    """Summed CPU seconds (user + system) of the Dask workers' processes so far."""
+    def cpu():
+        import psutil
+        c = psutil.Process().cpu_times()
+        return c.user + c.system
+    return sum(client.run(cpu).values())
+
+
+def _generate(settings: DatasetSettings, client=None, **kw) -> dict:
     out = _tmp()
     try:
+        c0 = _cpu_seconds() + (_worker_cpu(client) if client is not None else 0.0)
         t0 = time.perf_counter()
+        if client is not None:
+            kw["scheduler"] = client
         s = generate_dataset(out, settings, progress=False, **kw)
         s["wall_seconds"] = time.perf_counter() - t0
+        s["cpu_seconds"] = _cpu_seconds() + (_worker_cpu(client) if client is not None else 0.0) - c0
         return s
     finally:
         shutil.rmtree(out, ignore_errors=True)
@@ -84,11 +107,13 @@ def bench_generation(size, sequences, frames, samples) -> dict:
 
     def record(name, s, **extra):
         out["modes"][name] = {"seconds": s["wall_seconds"], "frames": s["frames_generated"],
-                              "frames_per_second": total / s["wall_seconds"], **extra}
-        print(f"  {name:28s} {total / s['wall_seconds']:.3f} frames/s ({s['wall_seconds']:.1f} s)", flush=True)
+                              "frames_per_second": total / s["wall_seconds"],
+                              "cpu_seconds_per_frame": s["cpu_seconds"] / total, **extra}
+        print(f"  {name:28s} {total / s['wall_seconds']:.3f} frames/s ({s['wall_seconds']:.1f} s), "
+              f"{s['cpu_seconds'] / total:.2f} CPU s/frame, load {os.getloadavg()[0]:.1f}", flush=True)
 
     record("1 process, 1 thread", _generate(settings, workers=1, threads=1), workers=1, threads=1)
-    record("1 process, 2 threads", _generate(settings, workers=1, threads=2), workers=1, threads=2)
+    record("1 process, 2 ray threads", _generate(settings, workers=1, threads=2), workers=1, threads=2)
     record("pool of 2, 1 thread each", _generate(settings, workers=2, threads=1), workers=2, threads=1)
     from distributed import Client, LocalCluster
     t0 = time.perf_counter()
@@ -96,10 +121,13 @@ def bench_generation(size, sequences, frames, samples) -> dict:
                       silence_logs=50) as cluster, Client(cluster) as client:
         client.run(lambda: __import__("data_gen.dataset"))
         out["dask_cluster_start_seconds"] = time.perf_counter() - t0
-        record("Dask LocalCluster of 2", _generate(settings, scheduler=client, threads=1), workers=2, threads=1)
-    base = out["modes"]["1 process, 1 thread"]["frames_per_second"]
+        record("Dask LocalCluster of 2", _generate(settings, client=client, threads=1), workers=2, threads=1)
+    base = out["modes"]["1 process, 1 thread"]
     for m in out["modes"].values():
-        m["speedup_vs_1_process_1_thread"] = m["frames_per_second"] / base
+        m["speedup_vs_1_process_1_thread"] = m["frames_per_second"] / base["frames_per_second"]
+        # work per frame relative to one process: 1 = no parallel overhead, so on idle cores
+        # `workers` processes would run `workers * efficiency` times as fast
+        m["cpu_efficiency_vs_1_process"] = base["cpu_seconds_per_frame"] / m["cpu_seconds_per_frame"]
     return out
 
 
@@ -220,8 +248,10 @@ def plot(result: dict, path) -> None:
     a = ax[0, 0]
     bars = a.bar(range(len(names)), fps, color=["#777", "#999", "#3a7", "#37a"])
     for b, n in zip(bars, names):
-        a.text(b.get_x() + b.get_width() / 2, b.get_height(), f"{g['modes'][n]['speedup_vs_1_process_1_thread']:.2f}x",
-               ha="center", va="bottom")
+        m = g["modes"][n]
+        a.text(b.get_x() + b.get_width() / 2, b.get_height(),
+               f"{m['speedup_vs_1_process_1_thread']:.2f}x wall\nCPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
+               ha="center", va="bottom", fontsize=8)
     a.set_xticks(range(len(names)), [n.replace(", ", ",\n") for n in names], fontsize=8)
     a.set_ylabel("frames / s")
     a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples")
@@ -267,7 +297,7 @@ def main(argv=None) -> int:
     result["import_seconds"] = import_seconds()
     print(f"import data_gen.dataset in a fresh process: {result['import_seconds']:.1f} s", flush=True)
     print("generation", flush=True)
-    result["generation"] = bench_generation((320, 180) if q else (640, 360), 2 if q else 4, 3 if q else 4,
+    result["generation"] = bench_generation((320, 180) if q else (640, 360), 2 if q else 4, 2 if q else 4,
                                             4 if q else 16)
     print("bytes", flush=True)
     result["bytes"] = bench_bytes((320, 180) if q else (640, 360))
@@ -275,10 +305,10 @@ def main(argv=None) -> int:
         print(f"  {k:18s} {result['bytes'][k]['bytes_per_frame'] / 1e6:.2f} MB/frame "
               f"({result['bytes'][k]['bytes_per_pixel']:.1f} B/px)", flush=True)
     print("read", flush=True)
-    result["read"] = bench_read((320, 180) if q else (640, 360), 2, 6 if q else 8, 2 if q else 3)
+    result["read"] = bench_read((320, 180) if q else (640, 360), 2, 5 if q else 8, 1 if q else 3)
     print("reference noise", flush=True)
-    result["reference_noise"] = bench_reference_noise((48, 36) if q else (160, 120),
-                                                      [16, 64] if q else [16, 64, 256, 1024])
+    result["reference_noise"] = bench_reference_noise((32, 24) if q else (128, 96),
+                                                      [16, 64] if q else [16, 64, 256])
     if not q:
         print("memory", flush=True)
         result["memory"] = bench_memory((640, 360), [2, 8])
