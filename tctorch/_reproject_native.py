@@ -443,6 +443,17 @@ _pool_size = 0
 ROWS_PER_TASK_MIN = 64  # rows below which a frame is not worth splitting across threads
 
 
+def _forget_pool_after_fork() -> None:
+    # a forked child (DataLoader workers) inherits the pool object but not its threads
+    global _pool, _pool_size, _lock
+    _pool, _pool_size = None, 0
+    _lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
 def _run(fn, rows: int, *args) -> None:
     """Call ``fn(*args, r0, r1)`` over the ``rows`` image rows, split across torch's thread count.
 
