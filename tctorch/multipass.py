@@ -227,10 +227,6 @@ def _cache_fn(shader, s: MultipassSettings):
     return shader.view_independent if s.mode == "split" else shader
 
 
-def _dtype_of(gb: GBuffer) -> torch.dtype:
-    return gb.depth.dtype
-
-
 def shade_view(shader: Shader, gbuffer: GBuffer, camera: Camera,
                settings: MultipassSettings | None = None) -> torch.Tensor:
     """Brute force: shade every foreground pixel of one view (``shader`` itself, in either mode).
@@ -424,11 +420,7 @@ def brute_force(shader: Shader, samples: Sequence[GBuffer], cameras: Sequence[Ca
     """
     s = _check_settings(settings)
     _check_shader(shader, replace(s, mode="full"))
-    if isinstance(samples, Sequence) and len(samples) and isinstance(samples[0], GBuffer):
-        like, dt = samples[0].shape, _dtype_of(samples[0])
-    else:
-        like, dt = None, None
-    _check_samples(samples, cameras, like, dt, "sample")
+    _check_samples(samples, cameras, None, None, "sample")  # every sample like the first
     acc, reshaded, shaded = None, [], 0
     fs = replace(s, mode="full")
     for k, (gb, cam) in enumerate(zip(samples, cameras)):

@@ -507,3 +507,21 @@ def test_bad_input():
         reuse_view(sh, gr, cr, gl, cl, torch.zeros(1, 3, 5, 5))
     with pytest.raises(DTypeError):
         stereo(sh, gl, gr, cl, "camera")
+
+
+def test_empty_batch_and_non_finite_motion():
+    """B = 0 gives empty images (hit rate 1: nothing to miss); NaN/Inf motion is a miss, reshaded."""
+    sh = SplitShader()
+    _, cl, cr, gl, gr = _eyes()
+    r = stereo(sh, gl[0:0], gr[0:0], cl, cr)
+    assert r.right.shape == (0, 3, H, W) and r.hit_rate == 1.0
+    m = motion_blur(sh, gl[0:0], cl, [gr[0:0]], [cr])
+    assert m.image.shape == (0, 3, H, W)
+    motion = gr.motion.clone()
+    motion[0, 0, 5, 5] = float("nan")
+    motion[0, 1, 6, 7] = float("inf")
+    bad = replace(gr, motion=motion)
+    rb = stereo(sh, gl, bad, cl, cr)
+    assert torch.isfinite(rb.right).all()
+    assert not rb.valid[0, 0, 5, 5] and not rb.valid[0, 0, 6, 7]
+    assert_close(rb.right[0, :, 5, 5], shade_view(sh, gr, cr)[0, :, 5, 5])
