@@ -188,7 +188,6 @@ def plot(result: dict, images: dict, path) -> None:
         ax.annotate(f"{n} ({r['shader_calls_per_pixel']}/px)", (r["seconds_per_frame"] * 1e3, r["rmse"]), fontsize=7)
     ax.set_xlabel("ms per frame (render + shade + filter)")
     ax.set_ylabel(f"RMSE vs {result['config']['gt_samples']} spp")
-    ax.set_xscale("log")
     ax.set_title("time vs error")
     ax = fig.add_subplot(2, 3, 2)
     for n in names:
