@@ -174,9 +174,10 @@ def run(args) -> dict:
     for n in names:
         p = per[n]
         mean_rmse = statistics.mean(p["rmse"])
+        mean_sq = statistics.mean(x * x for x in p["rmse"])
         methods[n] = dict(
-            rmse_per_frame=p["rmse"], rmse_mean=mean_rmse,
-            rmse_corrected=math.sqrt(max(statistics.mean(x * x for x in p["rmse"]) - sigma2, 0.0)),
+            rmse_per_frame=p["rmse"], rmse_mean=mean_rmse, rmse_rms=math.sqrt(mean_sq),
+            rmse_corrected=math.sqrt(max(mean_sq - sigma2, 0.0)),  # rms with the reference noise removed
             cpu_s_median=statistics.median(p["cpu_s"][1:] or p["cpu_s"]),
             wall_s_median=statistics.median(p["wall_s"][1:] or p["wall_s"]),
         )
@@ -297,7 +298,8 @@ def main(argv=None) -> dict:
     res = run(args)
     if not args.silent:
         for n, v in res["methods"].items():
-            print(f"{n:18s} rmse {v['rmse_mean']:.4f} (corr {v['rmse_corrected']:.4f})  "
+            print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
+                  f"{v['rmse_corrected']:.4f})  "
                   f"cpu {v['cpu_s_median'] * 1e3:7.1f} ms  x{v['cpu_vs_ssao32']:.2f} of SSAO-32")
         print("static:", {k: round(v, 4) for k, v in res["static"]["ssao"].items()},
               {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
