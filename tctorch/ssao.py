@@ -1,5 +1,16 @@
 """Screen-space ambient occlusion (SSAO) and temporal SSAO (TSSAO).
 
+API summary (images ``(B, C, H, W)``; dtype/device follow the depth buffer):
+
+* ``ssao(depth, camera, normal=None, settings=None, frame=0, **fields) -> (B, 1, H, W)`` and
+  ``SSAO(nn.Module)`` (holds an ``SSAOSettings``): one frame's AO from its depth buffer.
+* ``TemporalSSAO(settings=None, **fields)`` with ``update(gbuffer, camera, static=None)``,
+  ``reset()``, ``ao``, ``samples``, ``confidence``; settings ``TSSAOSettings``: Mattausch et al.
+  2010 on the reprojection core (``tctorch.reproject`` / ``tctorch.accumulate``).
+* Building blocks: ``sample_kernel``, ``rotation_angles``, ``view_positions``, ``view_normals``,
+  ``prepare_frame`` -> ``SSAOFrame``, ``surface_depth``, ``occluded``,
+  ``invalidation_confidence``, ``invalidation_region``, ``convergence_filter``.
+
 AO convention (the same as ``data_gen.reference.ambient_occlusion``): a value in ``[0, 1]``,
 ``1`` = fully occluded, ``0`` = open; background pixels hold ``0``.
 
