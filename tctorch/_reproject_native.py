@@ -223,7 +223,8 @@ void taps_SUF(const Args_SUF* a_in, int64_t* restrict index, T_* restrict weight
 }
 
 void fetch_SUF(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K,
-               const T_* hist, const int64_t* index, const T_* weight, const uint8_t* valid, T_* out,
+               const T_* restrict hist, const int64_t* restrict index, const T_* restrict weight,
+               const uint8_t* restrict valid, T_* restrict out,
                int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PHW = PH * PW;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
