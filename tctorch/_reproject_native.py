@@ -115,24 +115,28 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
     const T_* mx = a->motion + b * 2 * HW + p0;
     const T_* my = mx + HW;
     T_ fx[CH], fy[CH], tx[CH], ty[CH];
-    const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH;
+    const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH, xj0 = (T_)(int32_t)j0;
     const int outside = a->outside;
+    int32_t* restrict cv = c->v;
+    T_* restrict cqx = c->qx;
+    T_* restrict cqy = c->qy;
     for (int t = 0; t < n; ++t) {
-        T_ qx = mx[t] + ((T_)(int32_t)(j0 + t) + half), qy = my[t] + yi;
+        /* (T)(j0 + t) == (T)j0 + (T)t exactly for the int32 sizes the kernels accept */
+        T_ qx = mx[t] + ((xj0 + (T_)t) + half), qy = my[t] + yi;
         int fin = (qx - qx == 0) & (qy - qy == 0);
         qx = fin ? qx : 0; qy = fin ? qy : 0;
         int inside = (qx >= 0) & (qx <= PWf) & (qy >= 0) & (qy <= PHf);
-        c->v[t] = fin & (outside ? inside : 1);
-        c->qx[t] = qx; c->qy[t] = qy;
+        cv[t] = fin & (outside ? inside : 1);
+        cqx[t] = qx; cqy[t] = qy;
     }
     if (K == 1) {
-        for (int t = 0; t < n; ++t) { fx[t] = FLOOR_(c->qx[t]); fy[t] = FLOOR_(c->qy[t]); tx[t] = 0; ty[t] = 0; }
+        for (int t = 0; t < n; ++t) { fx[t] = FLOOR_(cqx[t]); fy[t] = FLOOR_(cqy[t]); tx[t] = 0; ty[t] = 0; }
     } else {
         for (int t = 0; t < n; ++t) {
-            T_ x0 = FLOOR_(c->qx[t] - half), y0 = FLOOR_(c->qy[t] - half);
-            fx[t] = x0; fy[t] = y0; tx[t] = c->qx[t] - half - x0; ty[t] = c->qy[t] - half - y0; }
+            T_ x0 = FLOOR_(cqx[t] - half), y0 = FLOOR_(cqy[t] - half);
+            fx[t] = x0; fy[t] = y0; tx[t] = cqx[t] - half - x0; ty[t] = cqy[t] - half - y0; }
     }
-    if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; for (int t = 0; t < n; ++t) c->v[t] &= h[t] != 0; }
+    if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; for (int t = 0; t < n; ++t) cv[t] &= h[t] != 0; }
     T_ ze[CH], allow[CH], cs[CH];
     const int slope_on = a->ze && a->slope_scale > 0;
     if (a->ze) {
@@ -187,19 +191,23 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
         if (a->phit) { const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
         for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
     }
+    const int use_occ = a->ze != 0;
     for (int t = 0; t < n; ++t) {
-        int v = c->v[t];
-        if (a->ze) v &= occ[t] <= a->occmax;
-        c->v[t] = v & (total[t] >= a->thresh);
+        int v = cv[t];
+        v &= use_occ ? (occ[t] <= a->occmax) : 1;
+        cv[t] = v & (total[t] >= a->thresh);
     }
     for (int k = 0; k < K; ++k) { T_* restrict w = c->w[k];
-        for (int t = 0; t < n; ++t) w[t] = c->v[t] ? w[t] / total[t] : 0; }
+        for (int t = 0; t < n; ++t) w[t] = cv[t] ? w[t] / total[t] : 0; }
     if (K > 1) {
         T_ bw[CH]; int32_t bq[CH];
         for (int t = 0; t < n; ++t) { bw[t] = c->w[0][t]; bq[t] = c->q[0][t]; }
-        for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) {  /* first maximum, as torch.argmax */
-            int gt = c->w[k][t] > bw[t]; bw[t] = gt ? c->w[k][t] : bw[t]; bq[t] = gt ? c->q[k][t] : bq[t]; }
-        for (int k = 0; k < K; ++k) for (int t = 0; t < n; ++t) c->q[k][t] = c->w[k][t] > 0 ? c->q[k][t] : bq[t];
+        for (int k = 1; k < K; ++k) {  /* first maximum, as torch.argmax */
+            const T_* restrict wk = c->w[k]; const int32_t* restrict qk = c->q[k];
+            for (int t = 0; t < n; ++t) { int gt = wk[t] > bw[t]; bw[t] = gt ? wk[t] : bw[t]; bq[t] = gt ? qk[t] : bq[t]; } }
+        for (int k = 0; k < K; ++k) {
+            const T_* restrict wk = c->w[k]; int32_t* restrict qk = c->q[k];
+            for (int t = 0; t < n; ++t) qk[t] = wk[t] > 0 ? qk[t] : bq[t]; }
     }
 }
 
@@ -321,7 +329,10 @@ def _instantiate(ctype: str, suffix: str, floor: str, fabs: str) -> str:
 
 _SRC = _HEAD + _instantiate("float", "f32", "floorf", "fabsf") + _instantiate("double", "f64", "floor", "fabs")
 
-_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
+# -ffp-contract=off: no fused multiply-add (the torch reference's rounding); -fno-trapping-math:
+# no FP traps are enabled, so selects on float compares may be vectorized (results unchanged)
+_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fno-trapping-math",
+          "-std=c11"]
 _lock = threading.Lock()
 _lib = None
 _state = {"tried": False, "error": None}
