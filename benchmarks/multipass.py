@@ -93,12 +93,16 @@ def bench_stereo(renderer, scene, shader, w, h, rounds, baselines=STEREO_BASELIN
         tm = time_interleaved(fns, rounds)
         row = {"baseline": baseline, "brute_force_s": tm["brute_force"]["cpu_median_s"],
                "reprojection_only_s": tm["free_shader"]["cpu_median_s"], "copy_gbuffer_s": tm["copy_gbuffer"]["cpu_median_s"]}
+        imgs = {}
         for m in ("full", "split"):
             r = reuse_view(shader, gr, right, gl, left, caches[m], settings[m])
+            imgs[m] = r.image
             fg = int(gr.hit.sum())
             row[m] = {"right_eye_s": tm[m]["cpu_median_s"], "cost_ratio": median_ratio(tm, m, "brute_force"),
                       "psnr_db": db(psnr(r.image, brute, mask=gr.hit, data_range=1.0)),
                       "hit_rate": float(r.valid.sum()) / fg, "reshaded_pixels": int(r.reshaded.sum())}
+        # what full mode gets wrong on its own: the left eye's highlights (full vs split differ only there)
+        row["view_dependent_error_psnr_db"] = db(psnr(imgs["full"], imgs["split"], mask=gr.hit, data_range=1.0))
         rows.append(row)
         print(f"stereo b={baseline:<5} brute {row['brute_force_s'] * 1e3:6.1f} ms | "
               + " | ".join(f"{m} {row[m]['cost_ratio']:.3f}x {row[m]['psnr_db']:.1f} dB hit {row[m]['hit_rate']:.3f}"
@@ -183,6 +187,7 @@ def plot(result: dict, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     configs = list(result["shaders"])
     fig, axes = plt.subplots(len(configs), 3, figsize=(16, 4.6 * len(configs)), squeeze=False)
@@ -214,6 +219,8 @@ def plot(result: dict, path) -> None:
             gx = [(r["split"]["shading_s"] + r["gbuffer_s"] + r["source_gbuffer_s"]) * 1e3 for r in rows]
             ax.plot(gx, [r["split"]["psnr_db"] for r in rows], "C1:", lw=1, label="cached (split) + G-buffers")
             ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_xlabel("time per frame (ms, log): shading (solid), + G-buffers (dotted)")
             ax.set_ylabel(f"PSNR vs {REFERENCE_SAMPLES}-sample brute force (dB)")
             ax.set_title(f"[{cfg} shader] " + effect.replace("_", " ") + " (labels: samples)")
