@@ -272,30 +272,42 @@ void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* stat
             chunk_taps_SUF(a, b, i, j0, n, &c);
             T_ fv[CH], len[CH], wsq[CH], al[CH];
             /* length and weight_sq */
-            const T_* hl = st + (S - 2) * PHW; const T_* hw = st + (S - 1) * PHW;
-            for (int t = 0; t < n; ++t) { len[t] = hl[c.q[0][t]] * c.w[0][t]; wsq[t] = hw[c.q[0][t]] * c.w[0][t]; }
-            for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) {
-                len[t] = len[t] + hl[c.q[k][t]] * c.w[k][t]; wsq[t] = wsq[t] + hw[c.q[k][t]] * c.w[k][t]; }
+            const T_* restrict hl = st + (S - 2) * PHW;
+            const T_* restrict hw = st + (S - 1) * PHW;
+            const int32_t* restrict cv = c.v;
+            for (int k = 0; k < K; ++k) {
+                const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+                if (k == 0) for (int t = 0; t < n; ++t) { len[t] = hl[qk[t]] * wk[t]; wsq[t] = hw[qk[t]] * wk[t]; }
+                else for (int t = 0; t < n; ++t) { len[t] = len[t] + hl[qk[t]] * wk[t]; wsq[t] = wsq[t] + hw[qk[t]] * wk[t]; }
+            }
+            T_* restrict ol = o + (S - 2) * HW;
+            T_* restrict ow = o + (S - 1) * HW;
+            T_* restrict ao = alpha_out + b * HW + p0;
+            uint8_t* restrict vo = valid_out + b * HW + p0;
             for (int t = 0; t < n; ++t) {
-                int v = c.v[t];
+                int v = cv[t];
                 T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
                 T_ r = one / L; r = r < alpha ? alpha : r;
                 T_ A = use_length ? r : alpha; A = v ? A : one;
                 T_ om = one - A;
-                o[(S - 2) * HW + t] = L;
-                o[(S - 1) * HW + t] = (om * om) * (v ? wsq[t] : 0) + A * A;
-                al[t] = A; alpha_out[b * HW + p0 + t] = A; valid_out[b * HW + p0 + t] = (uint8_t)v;
+                ol[t] = L;
+                ow[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
+                al[t] = A; ao[t] = A; vo[t] = (uint8_t)v;
             }
             for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
                 const int64_t cs = ch < C ? ch : ch - C;
-                const T_* pm = st + ch * PHW;
-                const T_* sm = sample + (b * C + cs) * HW + p0;
-                for (int t = 0; t < n; ++t) fv[t] = pm[c.q[0][t]] * c.w[0][t];
-                for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) fv[t] = fv[t] + pm[c.q[k][t]] * c.w[k][t];
-                T_* oc = o + ch * HW;
+                const int sq = ch >= C;
+                const T_* restrict pm = st + ch * PHW;
+                const T_* restrict sm = sample + (b * C + cs) * HW + p0;
+                for (int k = 0; k < K; ++k) {
+                    const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = pm[qk[t]] * wk[t];
+                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + pm[qk[t]] * wk[t];
+                }
+                T_* restrict oc = o + ch * HW;
                 for (int t = 0; t < n; ++t) {
-                    T_ s = ch < C ? sm[t] : sm[t] * sm[t];
-                    T_ h = c.v[t] ? fv[t] : 0, A = al[t];
+                    T_ s = sq ? sm[t] * sm[t] : sm[t];
+                    T_ h = cv[t] ? fv[t] : 0, A = al[t];
                     /* torch.lerp's formula */
                     oc[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
                 }
