@@ -22,7 +22,7 @@ Timings: process CPU seconds (the work done, the fairer measure on a machine sha
 jobs; one torch thread by default), warm-up, then rounds that run brute force and the cached
 method back to back (:func:`benchmarks.common.time_interleaved`); medians, and the median of
 per-round ratios. Absolute times are still noisy; compare ratios.
-Results: benchmarks/results/multipass.json and multipass.png.
+Results: benchmarks/results/multipass.json and multipass.png (``--quick``: multipass_quick.*).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ SHADERS = {  # the same 12-octave cost; "band-limited" keeps its finest octave n
     "band-limited": {"lacunarity": 1.5, "frequency": 0.25},  # finest octave 0.25 * 1.5^11 = 22 cells/unit
 }
 REFERENCE_SAMPLES = 64  # brute-force samples of the reference image
+REFERENCE_CHUNKS = 4  # the reference is shaded 16 views at a time (peak memory of one shader call)
 STEREO_BASELINES = (0.05, 0.1, 0.25, 0.5)  # world units
 MB_SAMPLES = (3, 6, 14)  # the seed's counts (60 fps: 3 vs 6, 30 fps: 6 vs 14)
 DOF_SAMPLES = (4, 9, 20)  # the seed's counts (45 fps: 4 vs 9, 20 fps: 9 vs 20)
@@ -129,9 +130,14 @@ def bench_blend(effect, renderer, scene, shader, w, h, counts, rounds):
     prev = (mid_cam, TIME)
     (mid,), t_source_gbuffer = render_timed(renderer, [mid_cam], [TIME], prev)
     rc, rt = views(REFERENCE_SAMPLES)
-    ref_views, _ = render_timed(renderer, rc, rt, prev)
-    reference = brute_force(shader, ref_views, rc).image
-    del ref_views
+    # in REFERENCE_CHUNKS equal chunks (memory: one shader call per chunk), averaged with equal weights
+    parts = []
+    for c in range(REFERENCE_CHUNKS):
+        sl = slice(c * REFERENCE_SAMPLES // REFERENCE_CHUNKS, (c + 1) * REFERENCE_SAMPLES // REFERENCE_CHUNKS)
+        ref_views, _ = render_timed(renderer, rc[sl], rt[sl], prev)
+        parts.append(brute_force(shader, ref_views, rc[sl]).image)
+    reference = torch.stack(parts).mean(0)
+    del ref_views, parts
     rows = []
     for n in counts:
         cams, ts = views(n)
@@ -273,8 +279,9 @@ def main(argv=None) -> dict:
                       f"with G-buffers {c['holds_with_gbuffers']}")
         result["shaders"][cfg] = res
     result["machine_after"] = machine_info()
-    write_result("multipass", result)
-    plot(result, figure_path("multipass"))
+    name = "multipass_quick" if a.quick else "multipass"  # a quick run never overwrites the full results
+    write_result(name, result)
+    plot(result, figure_path(name))
     return result
 
 

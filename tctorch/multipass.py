@@ -5,6 +5,8 @@ nearby viewpoints (two eyes, times across a shutter, points on a lens), shade ON
 (the *source*), and build the others by fetching the source's shading through reverse
 reprojection, reshading only the cache misses (disocclusions, pixels that left the source image).
 The saving grows with the shader's cost; the renderer still makes a G-buffer per sub-view.
+The misses of all sub-views of one call are shaded in a single shader call (brute force, too,
+shades all its views in one call), so a shader's fixed per-call cost is paid once.
 
 API summary (images ``(B, C, H, W)``; every view of one call has the same ``B, H, W``):
 
@@ -195,20 +197,25 @@ def _layer_names(shader, gb: GBuffer, s: MultipassSettings) -> list[str]:
     return names + [EYE_LAYER]
 
 
-def _rows_source(gb: GBuffer, cam: Camera, names: Sequence[str]) -> dict:
-    """The layers ``shade_misses`` gathers from, plus the eye position ``(B, 3, H, W)`` (expanded)."""
-    b, h, w = gb.shape
+def _cat(xs: list) -> torch.Tensor:
+    return xs[0] if len(xs) == 1 else torch.cat(xs)
+
+
+def _rows_source(views: Sequence[GBuffer], cams: Sequence[Camera], names: Sequence[str]) -> dict:
+    """The layers ``shade_misses`` gathers from, the views stacked along the batch (``(N B, C, H, W)``;
+    one view: its own layers, no copy), plus each view's eye position (expanded, never copied)."""
     src = {}
     for n in names:
         if n == EYE_LAYER:
             continue
-        t = getattr(gb, n, None) if n in GBuffer.CHANNELS else None
-        if t is None:
+        ts = [getattr(gb, n, None) if n in GBuffer.CHANNELS else None for gb in views]
+        if any(t is None for t in ts):
             raise SettingsError(f"the shader needs the {n!r} layer, which the G-buffer does not hold")
-        src[n] = t
-    dt = gb.depth.dtype
-    eye = cam.to(gb.hit.device).position.to(dt)
-    src[EYE_LAYER] = eye.expand(b, 3)[:, :, None, None].expand(b, 3, h, w)
+        src[n] = _cat(ts)
+    b, h, w = views[0].shape
+    dt, dev = views[0].depth.dtype, views[0].hit.device
+    eyes = _cat([cam.to(dev).position.to(dt).expand(b, 3) for cam in cams])
+    src[EYE_LAYER] = eyes[:, :, None, None].expand(-1, 3, h, w)
     return src
 
 
@@ -249,7 +256,7 @@ def shade_view(shader: Shader, gbuffer: GBuffer, camera: Camera,
     (b, h, w), _ = _check_view(gbuffer, camera, "gbuffer", None, None)
     names = _layer_names(shader, gbuffer, s)
     out = _background_filled(b, s, h, w, gbuffer.depth)
-    _shade_into(shader, gbuffer.hit, _rows_source(gbuffer, camera, names), names, out)
+    _shade_into(shader, gbuffer.hit, _rows_source([gbuffer], [camera], names), names, out)
     return out
 
 
@@ -263,25 +270,31 @@ def _with_motion(target: GBuffer, target_camera: Camera, source_camera: Camera) 
     return replace(target, motion=motion, prev_depth=prev_depth)
 
 
-def _reuse(shader, target, target_camera, source, source_camera, cache, s: MultipassSettings):
-    """:func:`reuse_view` without the checks; returns (ViewResult, pixels shaded)."""
-    b, h, w = target.shape
-    target = _with_motion(target, target_camera, source_camera)
-    taps = reprojection_taps(target, source, s.reproject, target_camera, source_camera)
-    out = torch.empty((b, s.channels, h, w), dtype=cache.dtype, device=cache.device)
-    fetch(cache, taps, out=out)
-    hit = target.hit
-    if s.background != 0.0:
-        out.masked_fill_(~hit.expand_as(out), float(s.background))
-    names = _layer_names(shader, target, s)
-    rows = _rows_source(target, target_camera, names)
-    reshade = hit & ~taps.valid
-    shaded = _shade_into(_cache_fn(shader, s), reshade, rows, names, out)
+def _reuse(shader, targets, target_cameras, source, source_camera, cache, s: MultipassSettings):
+    """Build ``N`` views from the cache: fetch each, then shade every view's misses in ONE shader
+    call (and, in split mode, every view's view-dependent part in one more), so the shader's
+    per-call cost is paid once, not ``N`` times. Returns ``(images (N B, C, H, W), valid list,
+    reshaded list, pixels shaded)``; no checks."""
+    b, h, w = source.shape
+    out = torch.empty((len(targets) * b, s.channels, h, w), dtype=cache.dtype, device=cache.device)
+    valid, reshade = [], []
+    for k, (target, cam) in enumerate(zip(targets, target_cameras)):
+        target = _with_motion(target, cam, source_camera)
+        taps = reprojection_taps(target, source, s.reproject, cam, source_camera)
+        o = out[k * b:(k + 1) * b]
+        fetch(cache, taps, out=o)
+        if s.background != 0.0:
+            o.masked_fill_(~target.hit.expand_as(o), float(s.background))
+        valid.append(taps.valid)
+        reshade.append(target.hit & ~taps.valid)
+    names = _layer_names(shader, targets[0], s)
+    rows = _rows_source(targets, target_cameras, names)
+    shaded = _shade_into(_cache_fn(shader, s), _cat(reshade), rows, names, out)
     if s.mode == "split":
         vd = torch.zeros_like(out)
-        _shade_into(shader.view_dependent, hit, rows, names, vd)
+        _shade_into(shader.view_dependent, _cat([t.hit for t in targets]), rows, names, vd)
         out = out + vd
-    return ViewResult(out, taps.valid, reshade), shaded
+    return out, valid, reshade, shaded
 
 
 def reuse_view(shader: Shader, target: GBuffer, target_camera: Camera, source: GBuffer,
@@ -309,7 +322,8 @@ def reuse_view(shader: Shader, target: GBuffer, target_camera: Camera, source: G
     _check_view(target, target_camera, "target", like, dt)
     check_tensor(cache, "cache")
     check_shape(cache, [like[0], s.channels, like[1], like[2]], "cache")
-    return _reuse(shader, target, target_camera, source, source_camera, cache, s)[0]
+    img, valid, reshade, _ = _reuse(shader, [target], [target_camera], source, source_camera, cache, s)
+    return ViewResult(img, valid[0], reshade[0])
 
 
 # ---------------------------------------------------------------------------------- the effects
@@ -336,7 +350,8 @@ def stereo(shader: Shader, left: GBuffer, right: GBuffer, left_camera: Camera, r
     like, dt = _check_view(left, left_camera, "left", None, None)
     _check_view(right, right_camera, "right", like, dt)
     cache = shade_view(_cache_fn(shader, s), left, left_camera, replace(s, mode="full"))
-    r, _ = _reuse(shader, right, right_camera, left, left_camera, cache, s)
+    r = ViewResult(*_reuse(shader, [right], [right_camera], left, left_camera, cache, s)[:3])
+    r = ViewResult(r.image, r.valid[0], r.reshaded[0])
     if s.mode == "split":
         left_img = cache + shade_view(shader.view_dependent, left, left_camera, replace(s, mode="full", background=0.0))
     else:
@@ -346,11 +361,14 @@ def stereo(shader: Shader, left: GBuffer, right: GBuffer, left_camera: Camera, r
     return StereoResult(left_img, r.image, r.valid, r.reshaded, hit_rate)
 
 
-def _running_mean(acc: torch.Tensor | None, image: torch.Tensor, k: int) -> torch.Tensor:
-    """Mean of ``k + 1`` images as ``acc += (image - acc) / (k + 1)``: equal images stay exact."""
-    if acc is None:
-        return image.clone()
-    return acc.lerp_(image, 1.0 / (k + 1))
+def _mean_of_views(images: torch.Tensor, n: int) -> torch.Tensor:
+    """Mean of the ``n`` views stacked in ``images`` ``(n B, C, H, W)``, as a running mean
+    ``acc += (image - acc) / (k + 1)``, so that ``n`` equal images give that image exactly."""
+    views = images.reshape((n, images.shape[0] // n) + images.shape[1:])
+    acc = views[0].clone()
+    for k in range(1, n):
+        acc.lerp_(views[k], 1.0 / (k + 1))
+    return acc
 
 
 def _blend(shader, source, source_camera, samples, cameras, settings, what: str) -> MultipassResult:
@@ -359,18 +377,12 @@ def _blend(shader, source, source_camera, samples, cameras, settings, what: str)
     like, dt = _check_view(source, source_camera, "source", None, None)
     _check_samples(samples, cameras, like, dt, what)
     cache = shade_view(_cache_fn(shader, s), source, source_camera, replace(s, mode="full"))
-    shaded = int(source.hit.sum())
-    acc, valid, reshaded = None, [], []
-    hits = fg = 0
-    for k, (gb, cam) in enumerate(zip(samples, cameras)):
-        r, n = _reuse(shader, gb, cam, source, source_camera, cache, s)
-        shaded += n
-        acc = _running_mean(acc, r.image, k)
-        valid.append(r.valid)
-        reshaded.append(r.reshaded)
-        hits += int(r.valid.sum())
-        fg += int(gb.hit.sum())
-    return MultipassResult(acc, torch.stack(valid), torch.stack(reshaded), hits / fg if fg else 1.0, shaded)
+    images, valid, reshaded, shaded = _reuse(shader, samples, cameras, source, source_camera, cache, s)
+    valid, reshaded = torch.stack(valid), torch.stack(reshaded)
+    fg = sum(int(gb.hit.sum()) for gb in samples)
+    hit_rate = int(valid.sum()) / fg if fg else 1.0
+    return MultipassResult(_mean_of_views(images, len(samples)), valid, reshaded, hit_rate,
+                           int(source.hit.sum()) + shaded)
 
 
 def motion_blur(shader: Shader, middle: GBuffer, middle_camera: Camera, samples: Sequence[GBuffer],
@@ -421,14 +433,13 @@ def brute_force(shader: Shader, samples: Sequence[GBuffer], cameras: Sequence[Ca
     s = _check_settings(settings)
     _check_shader(shader, replace(s, mode="full"))
     _check_samples(samples, cameras, None, None, "sample")  # every sample like the first
-    acc, reshaded, shaded = None, [], 0
-    fs = replace(s, mode="full")
-    for k, (gb, cam) in enumerate(zip(samples, cameras)):
-        acc = _running_mean(acc, shade_view(shader, gb, cam, fs), k)
-        reshaded.append(gb.hit)
-        shaded += int(gb.hit.sum())
-    r = torch.stack(reshaded)
-    return MultipassResult(acc, torch.zeros_like(r), r, 0.0, shaded)
+    b, h, w = samples[0].shape
+    hit = _cat([gb.hit for gb in samples])
+    names = _layer_names(shader, samples[0], s)
+    images = _background_filled(len(samples) * b, s, h, w, samples[0].depth)
+    shaded = _shade_into(shader, hit, _rows_source(samples, cameras, names), names, images)  # one call
+    r = hit.reshape((len(samples), b) + hit.shape[1:])
+    return MultipassResult(_mean_of_views(images, len(samples)), torch.zeros_like(r), r, 0.0, shaded)
 
 
 # ---------------------------------------------------------------------------------- sample placement

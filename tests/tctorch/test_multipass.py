@@ -357,6 +357,25 @@ def _check_blend(cached, bf, samples, source_cam, run):
     assert (cached.image - bf.image).abs().mean() < 2e-3
 
 
+def test_one_shader_call_for_all_sub_views():
+    """The misses of all N sub-views are shaded in one call (the shader's per-call cost once)."""
+    sc = _scene(moving=True)
+    cam = camera_at((0, -1, 0), (0, 0, 8), W, H)
+    mid = sc.render(cam, 1.0, prev=(cam, 1.0))
+    times = shutter_times(5, 1.0, 1.0)
+    samples = [sc.render(cam, t, prev=(cam, 1.0)) for t in times]
+    sh = SplitShader()
+    r = motion_blur(sh.view_independent, mid, cam, samples, [cam] * 5)
+    assert [n for _, n in sh.calls] == [int(mid.hit.sum()), int(r.reshaded.sum())]
+    sh.calls.clear()
+    r = motion_blur(sh, mid, cam, samples, [cam] * 5, MultipassSettings(mode="split"))
+    assert [k for k, _ in sh.calls] == ["vi", "vi", "vd"]
+    assert sh.calls[2][1] == sum(int(g.hit.sum()) for g in samples)
+    sh.calls.clear()
+    brute_force(sh.view_independent, samples, [cam] * 5)
+    assert [n for _, n in sh.calls] == [sum(int(g.hit.sum()) for g in samples)]
+
+
 def test_motion_blur_cached_vs_brute_force():
     sc = _scene(moving=True)
     cam = camera_at((0, -1, 0), (0, 0, 8), W, H)
@@ -515,8 +534,9 @@ def test_empty_batch_and_non_finite_motion():
     _, cl, cr, gl, gr = _eyes()
     r = stereo(sh, gl[0:0], gr[0:0], cl, cr)
     assert r.right.shape == (0, 3, H, W) and r.hit_rate == 1.0
-    m = motion_blur(sh, gl[0:0], cl, [gr[0:0]], [cr])
-    assert m.image.shape == (0, 3, H, W)
+    m = motion_blur(sh, gl[0:0], cl, [gr[0:0]] * 3, [cr] * 3)
+    assert m.image.shape == (0, 3, H, W) and m.valid.shape == (3, 0, 1, H, W)
+    assert brute_force(sh, [gr[0:0]] * 2, [cr] * 2).image.shape == (0, 3, H, W)
     motion = gr.motion.clone()
     motion[0, 0, 5, 5] = float("nan")
     motion[0, 1, 6, 7] = float("inf")
