@@ -350,15 +350,14 @@ def stereo(shader: Shader, left: GBuffer, right: GBuffer, left_camera: Camera, r
     like, dt = _check_view(left, left_camera, "left", None, None)
     _check_view(right, right_camera, "right", like, dt)
     cache = shade_view(_cache_fn(shader, s), left, left_camera, replace(s, mode="full"))
-    r = ViewResult(*_reuse(shader, [right], [right_camera], left, left_camera, cache, s)[:3])
-    r = ViewResult(r.image, r.valid[0], r.reshaded[0])
+    img, valid, reshade, _ = _reuse(shader, [right], [right_camera], left, left_camera, cache, s)
     if s.mode == "split":
         left_img = cache + shade_view(shader.view_dependent, left, left_camera, replace(s, mode="full", background=0.0))
     else:
         left_img = cache
     fg = int(right.hit.sum())
-    hit_rate = float(r.valid.sum()) / fg if fg else 1.0
-    return StereoResult(left_img, r.image, r.valid, r.reshaded, hit_rate)
+    hit_rate = float(valid[0].sum()) / fg if fg else 1.0
+    return StereoResult(left_img, img, valid[0], reshade[0], hit_rate)
 
 
 def _mean_of_views(images: torch.Tensor, n: int) -> torch.Tensor:
