@@ -172,7 +172,7 @@ def main(argv=None):
         "valid_fraction": valid_fraction, "wall_s": time.time() - t0, "machine": machine_info(),
         "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else ""),
     }
-    name = "reproject_quick" if args.quick else "reproject"
+    name = ("reproject_quick" if args.quick else "reproject") + (f"_t{args.threads}" if args.threads else "")
     path = write_result(name, result)
 
     import matplotlib

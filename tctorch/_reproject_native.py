@@ -112,8 +112,8 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
         for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) { c->q[k][t] = ip0 + t; c->w[k][t] = 0; }
         return;
     }
-    const T_* mx = a->motion + b * 2 * HW + p0;
-    const T_* my = mx + HW;
+    const T_* restrict mx = a->motion + b * 2 * HW + p0;
+    const T_* restrict my = mx + HW;
     T_ fx[CH], fy[CH], tx[CH], ty[CH];
     const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH, xj0 = (T_)(int32_t)j0;
     const int outside = a->outside;
