@@ -94,8 +94,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t0 = time.time()
     if args.quick:
-        velocities, talphas = [0.1, 0.25, 0.5], [0.05, 0.2, 0.5]
-        alphas = [0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
+        velocities, talphas = [0.1, 0.25, 0.5], [0.1, 0.5]
+        alphas = [0.05, 0.1, 0.2, 0.5, 1.0]
     else:
         velocities, talphas = [0.0, 0.1, 0.2, 0.25, 0.3, 0.4, 0.5, 0.75], [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
         alphas = [0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0]
