@@ -25,6 +25,7 @@ section documents every key and its shape; :data:`SHADING_MODEL` states the shad
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import glob
 import hashlib
@@ -37,22 +38,22 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field, fields
-from typing import Callable, Iterable, Iterator
+from dataclasses import dataclass, fields
+from typing import Callable
 
 import torch
 
 import tctorch
 from tctorch.accumulate import AccumulateSettings, ReprojectionCache
-from tctorch.checks import check_range, settings_from
+from tctorch.checks import check_range
 from tctorch.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_sha256, segments
 from tctorch.errors import SettingsError
 from tctorch.shading import lambert
 
-from .export import CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS
+from .export import CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS, TEMP_INFIX, _fsync_dir
 from .raycast import Renderer, render_sequence
 from .reference import ambient_occlusion, area_shadow, hard_shadow
-from .scene import DirectionalLight, PointLight, RectLight, SpotLight
+from .scene import DirectionalLight, RectLight, SpotLight
 from .scenes import get_scene
 
 ST_DTYPE_NAMES = {
@@ -61,21 +62,7 @@ ST_DTYPE_NAMES = {
     torch.uint8: "U8", torch.bool: "BOOL",
 }
 HEADER_ALIGN = 8  # safetensors pads its JSON header with spaces to a multiple of 8 bytes
-TEMP_MARKER = ".tmp-"  # infix of temporary file names: "<final name>.tmp-<pid>"
-
-
-def _fsync_dir(path: str) -> None:
-    """Make a rename inside ``path`` durable (no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+TEMP_MARKER = TEMP_INFIX  # infix of temporary file names: "<final name>.tmp-<pid>" (as data_gen.export)
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
@@ -216,7 +203,7 @@ class DatasetSettings:
     cut_probability: float = 0.0  # chance that a sequence gets one more cut, at a seeded frame in [1, T)
     cut_jump: int = DEFAULT_CUT_JUMP  # scene-clock frames skipped at each cut
     reference_samples: int = 256  # light samples and AO rays per pixel (each) of the reference
-    ao_distance: float = 0.5  # AO ray length as a fraction of the scene's bounding radius
+    ao_distance: float = 0.25  # AO ray length as a fraction of the scene's bounding radius
     ambient: float = 0.3  # ambient (sky) radiance: ambient term = albedo * ambient * AO visibility
     alpha: float = 0.1  # EMA weight of the ReprojectionCache that makes the stable frame
     lowres: int = 0  # f >= 2: also store f-times decimated noisy and G-buffer layers; 0: none
@@ -686,6 +673,34 @@ def compose_shading(albedo: torch.Tensor, direct: torch.Tensor, ao: torch.Tensor
 GENERATOR_TORCH_THREADS = 1  # torch intra-op threads while generating: the renderer's threads do the
 #                              parallel work (ray casting); 2 OpenMP threads made the shading 5-10x
 #                              slower in CPU time on a loaded 2-core machine (spin-waiting)
+MALLOC_MMAP_THRESHOLD_BYTES = 32 << 20  # glibc's largest dynamic mmap threshold on 64-bit: its steady state
+MALLOC_TRIM_THRESHOLD_BYTES = 64 << 20  # glibc keeps trim = 2 x mmap threshold when it adjusts them itself
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameter numbers (glibc malloc.h)
+_MALLOC_FIXED = False
+
+
+def restore_malloc_thresholds() -> bool:
+    """Undo ``MALLOC_TRIM_THRESHOLD_`` in this process (glibc only); True if it did.
+
+    Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``. Setting it disables
+    glibc's dynamic mmap threshold, so every array above 128 KiB (ray chunks, per-pixel layers)
+    became a fresh ``mmap``: 10x the page faults and ~35% more CPU per frame here. This sets the
+    values glibc's own adjustment converges to (``MALLOC_MMAP_THRESHOLD_BYTES``,
+    ``MALLOC_TRIM_THRESHOLD_BYTES``) once per process; the file bytes do not depend on it.
+    """
+    global _MALLOC_FIXED
+    if _MALLOC_FIXED or "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD_BYTES) == 1
+        ok = libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD_BYTES) == 1 and ok
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_FIXED = ok
+    return ok
+
+
 FORMAT = "tctorch-dataset-sequence"  # metadata "format" of a dataset sequence file
 FORMAT_VERSION = 1  # layout version written here
 LOWRES_KEYS = ("noisy", "depth", "normal", "albedo", "hit", "object_id", "motion", "motion_forward",
@@ -881,6 +896,7 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
     if spec.code_version and spec.code_version != code_version():
         raise RuntimeError(f"{spec.file}: this worker runs code {code_version()!r} but the run was planned "
                            f"with {spec.code_version!r}; install the same tctorch/data_gen everywhere")
+    restore_malloc_thresholds()
     threads_before = torch.get_num_threads()
     torch.set_num_threads(GENERATOR_TORCH_THREADS)
     try:

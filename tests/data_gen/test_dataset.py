@@ -425,3 +425,35 @@ def test_seeded_random_cuts(tmp_path):
     assert ds.entries[0]["cuts"] == [cut]
     frames = [int(x["scene_frame"][0]) for x in ds]
     assert frames[cut] - frames[cut - 1] == 1 + s.cut_jump
+
+
+def test_readme_documents_every_key():
+    text = open(os.path.join(REPO, "README.md"), encoding="utf-8").read()
+    assert "## Datasets" in text
+    section = text.split("## Datasets", 1)[1].split("\n## ", 1)[0]
+    rows = {line.split("|")[1].strip().strip("`"): line for line in section.splitlines()
+            if line.startswith("| `")}
+    for key, spec in sequence_layout(DatasetSettings(frames=3, lowres=2)).items():
+        if key.startswith("lowres2_") and f"lowres{{F}}_{key[8:]}" not in rows:
+            assert f"`{key[8:]}`" in rows["lowres{F}_<key>"], key  # listed in the generic row
+        else:
+            row = key.replace("lowres2_", "lowres{F}_")
+            assert row in rows, key
+            dims = spec["shape"][1:]
+            if len(dims) == 3:
+                shape = f"(T, {dims[0]}, H, W)"
+            elif not dims:
+                shape = "(T,)"
+            else:
+                shape = "(T, " + ", ".join(str(d) for d in dims) + ")"
+            assert f"`{shape}`" in rows[row], (key, shape)
+
+
+def test_restore_malloc_thresholds_only_under_the_dask_setting(monkeypatch):
+    from data_gen import dataset
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    assert dataset.restore_malloc_thresholds() is False  # nothing to undo: malloc left alone
+    code = "from data_gen import dataset as d; print(d.restore_malloc_thresholds(), d.restore_malloc_thresholds())"
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"},
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out == (["True", "False"] if sys.platform.startswith("linux") else ["False", "False"])
