@@ -529,8 +529,8 @@ def generate_dataset(out: str, settings: DatasetSettings, workers: int = 1, sche
         workers: local worker processes (1: in this process); ignored with ``scheduler``.
         scheduler: a Dask scheduler address (``"tcp://host:8786"``) or a
             ``distributed.Client``: one task per sequence via ``client.map``.
-        threads: renderer (ray-casting) threads per worker; default ``cpu_count // workers``
-            (at least 1). torch runs single-threaded in a worker (``GENERATOR_TORCH_THREADS``).
+        threads: renderer (ray-casting) threads per task; default ``cpu_count // workers`` (at
+            least 1) locally, 1 on a Dask cluster (one task per Dask worker thread). torch runs single-threaded in a worker (``GENERATOR_TORCH_THREADS``).
         retries: re-runs of a failed sequence (Dask ``retries=``; a broken local pool is
             restarted this many times). A Dask worker that dies mid-task is rescheduled by the
             scheduler (up to ``distributed.scheduler.allowed-failures``).
@@ -549,7 +549,7 @@ def generate_dataset(out: str, settings: DatasetSettings, workers: int = 1, sche
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise SettingsError(f"retries: expected an int >= 0, got {retries!r}")
     if threads is None:
-        threads = max(1, (os.cpu_count() or 1) // (1 if scheduler is not None else workers))
+        threads = 1 if scheduler is not None else max(1, (os.cpu_count() or 1) // workers)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise SettingsError(f"threads: expected an int >= 1, got {threads!r}")
     task = task or generate_sequence
@@ -1007,7 +1007,7 @@ def add_dataset_arguments(p) -> None:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler address (tcp://host:8786): run the sequences on that cluster")
     p.add_argument("--threads", type=positive_int, default=None,
-                   help="ray-casting threads per worker (default cpu_count // workers)")
+                   help="ray-casting threads per task (default cpu_count // workers; 1 with --scheduler)")
     p.add_argument("--retries", type=non_negative_int, default=2,
                    help="retries of a failed sequence (default 2)")
     p.add_argument("--compress", action="store_true",

@@ -37,12 +37,6 @@ MANIFEST_FORMAT = "tctorch-dataset"  # the manifest's "format" field
 MANIFEST_VERSION = 1  # the manifest layout version this reader understands
 HASH_CHUNK_BYTES = 1 << 20  # read size when hashing a file: large enough to be I/O bound
 
-_ST_DTYPES = {
-    "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
-    "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8,
-    "U8": torch.uint8, "BOOL": torch.bool,
-}
-
 
 class DatasetError(TctorchError, ValueError):
     """A dataset directory, manifest or sequence file is missing, truncated or corrupt."""
