@@ -21,10 +21,16 @@ thus keeps its float32 precision; only the absolute world positions that the cal
 ``dtype=float64``.
 
 Speed: rays are cut into chunks of ``CHUNK_RAYS`` handled by ``threads`` workers; each worker
-traces its chunk and computes its G-buffer columns in planar (component-major) numpy, so both
-cores work on Embree traversal and on the per-pixel math, with the GIL released in both.
+traces its chunk and computes its G-buffer columns right away, so both cores work on Embree
+traversal and on the per-pixel math, with the GIL released in both. Camera rays go to Embree as
+strided views (the eye broadcast, the planar directions transposed): no per-frame ray arrays.
+Per triangle one 64-byte record (corner normals, face normal, ids) is read per hit. The
+per-pixel math runs in the compiled kernel of :mod:`data_gen._raycast_native` (one pass per
+chunk, vectorized, streaming stores; several times faster) when it is available, else in planar
+numpy (:meth:`Renderer._shade_np`), which is its reference: both perform the same float32
+operations in the same order (no BLAS, no fused multiply-add) and give the same bits.
 
-Embree facts relied on (embreex 4.4): ``run`` takes float32 C-contiguous ``(N, 3)`` arrays,
+Embree facts relied on (embreex 4.4): ``run`` takes float32 ``(N, 3)`` arrays of any strides,
 releases the GIL, updates ``dists`` in place, reports misses with ``geomID = -1``; ``OCCLUDED``
 with ``output=0`` returns 0 where occluded and -1 where not. There is no tnear (origins are
 offset instead, :func:`offset_ray_origin`), no instancing and no ray masks.
@@ -47,6 +53,7 @@ from tctorch.camera import halton_jitter, look_at
 from tctorch.checks import check_float, check_shape
 from tctorch.errors import SettingsError, ShapeError
 
+from . import _raycast_native
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
 
 EMBREE_NO_HIT_T = 1e37  # Embree's initial tfar: finite "no hit yet", a valid traversal bound
@@ -56,6 +63,7 @@ RAY_OFFSET_RELATIVE = 1e-5  # ~80 float32 ulps of max(|p|, scale): covers the ro
 PREV_DEPTH_MIN = 1e-9  # view z (world units) at or below which a point is behind a camera: its projection is undefined
 CHUNK_RAYS = 32768  # most rays per work item: its per-ray float32 temporaries (128 KB each) stay in cache
 MIN_CHUNK_RAYS = 2048  # fewest rays per work item (a few us of Python per item must stay negligible)
+CHUNK_ALIGN = 64  # rays: chunk starts are multiples of the native kernel's block (aligned streaming stores)
 CHUNKS_PER_THREAD = 4  # at least this many items per thread when rays allow: uneven items (sky vs dense mesh) balance
 CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get split (flat) normals, as auto-smooth does
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
@@ -201,15 +209,17 @@ class _Moving:
     binv: np.ndarray  # (3,)
     centre: np.ndarray  # (3,) float32 render-space sphere centre
     radius: float  # world radius
+    m64: np.ndarray  # (4, 4) float64 render_from_upload (the source of the rest)
 
 
 @dataclass
 class _Rays:
     """Render-space rays of an image or a ray set, produced chunk by chunk.
 
-    ``get(sl)`` returns ``(o, d, dp)``: origins and directions ``(n, 3)`` float32 row-major (what
-    Embree takes) and the directions again planar ``(3, n)`` (what the per-pixel math reads:
-    numpy is several times slower on strided or inner-dimension-3 broadcasts).
+    ``get(sl)`` returns ``(o, d, dp)``: origins and directions ``(n, 3)`` float32 (what Embree
+    takes; for camera rays a stride-0 broadcast of the eye and a transposed view of ``dp``) and
+    the directions planar ``(3, n)`` (what the per-pixel math reads: numpy is several times slower
+    on strided or inner-dimension-3 broadcasts).
     """
 
     n: int
@@ -224,26 +234,87 @@ class _Rays:
             d = self.d[sl]
             return self.o[sl], d, np.ascontiguousarray(d.T)
         h = self.d0h[sl]
-        d = h @ self.xform
         dp = self.xform.T @ h.T
-        if self.o is None or len(self.o) < len(h):
-            self.o = _ones(max(len(h), CHUNK_RAYS)) @ self.eye[None]  # one shared origin block (read-only)
-        return self.o[:len(h)], d, dp
-
-
-_ONES = np.ones((0, 1), np.float32)
-
-
-def _ones(n: int) -> np.ndarray:
-    """``(n, 1)`` float32 ones (cached): ``ones @ row`` broadcasts a row via BLAS, ~10x a numpy broadcast copy."""
-    global _ONES
-    if len(_ONES) < n:
-        _ONES = np.ones((n, 1), np.float32)
-    return _ONES[:n]
+        # Embree reads strided arrays: the planar directions seen as (n, 3), the eye broadcast
+        return np.broadcast_to(self.eye, (len(h), 3)), dp.T, dp
 
 
 def _f32(x) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(x, dtype=np.float64), dtype=np.float32)
+
+
+def _lin3(mat: np.ndarray, x: np.ndarray, add=None) -> np.ndarray:
+    """``mat @ x (+ add)`` for planar ``x`` ``(3, ...)`` float32 and a float32 ``(r, 3)`` matrix,
+    summed in a fixed order, ``((m0 x0 + m1 x1) + m2 x2) + add``, unfused: the native kernel
+    repeats it bit for bit (BLAS does not say how it sums or whether it fuses)."""
+    out = np.empty((mat.shape[0],) + x.shape[1:], np.float32)
+    tmp = np.empty(x.shape[1:], np.float32)
+    for r in range(mat.shape[0]):
+        np.multiply(x[0], mat[r, 0], out=out[r])
+        np.multiply(x[1], mat[r, 1], out=tmp)
+        out[r] += tmp
+        np.multiply(x[2], mat[r, 2], out=tmp)
+        out[r] += tmp
+        if add is not None:
+            out[r] += add[r]
+    return out
+
+
+_BACKGROUND = {name: (np.inf if name in ("depth", "distance", "prev_depth") else
+                      -1 if name in GBuffer.INT_LAYERS else False if name == "hit" else 0)
+               for name in GBuffer.CHANNELS}
+
+
+def _fill(L: dict, sl: slice, miss: np.ndarray | None, mask: np.ndarray | None = None) -> None:
+    """Background values into the miss pixels of columns ``sl`` of the layers ``L`` (all of
+    them if ``miss`` is None; ``mask``: the same pixels as a boolean mask)."""
+    few = miss is not None and 8 * len(miss) < sl.stop - sl.start
+    for name, a in L.items():
+        bg = _BACKGROUND[name]
+        for c in range(a.shape[0]):
+            if miss is None:
+                a[c, sl] = bg
+            elif few:
+                a[c, sl][miss] = bg
+            else:
+                np.copyto(a[c, sl], bg, where=mask)
+
+
+REC_FLOATS = 16  # floats per triangle record: 64 bytes, one cache line
+REC_ALIGN = 64  # bytes: records start on cache-line boundaries
+NATIVE_MAX_TRIANGLES = (2 ** 31 - 1) // REC_FLOATS  # the kernel addresses records with int32 float offsets
+
+
+def _aligned(buf: np.ndarray, shape, dtype) -> np.ndarray:
+    """A C-contiguous ``(shape, dtype)`` view of the uint8 ``buf`` starting on a REC_ALIGN-byte
+    boundary (the native kernel's streaming stores need aligned planes)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    skip = -buf.ctypes.data % REC_ALIGN
+    return buf[skip:skip + nbytes].view(dtype).reshape(shape)
+
+
+def _aligned_empty(shape, dtype) -> np.ndarray:
+    """``np.empty(shape, dtype)`` (C-contiguous) starting on a REC_ALIGN-byte boundary."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize + REC_ALIGN
+    return _aligned(np.empty(nbytes, np.uint8), shape, dtype)
+
+
+def _record_table(cn: np.ndarray, fn: np.ndarray, obj: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """Per-triangle records ``(T, 16)`` float32, 64-byte aligned, from corner normals ``(3, 3, T)``
+    (corner, xyz, triangle) and face normals ``(3, T)`` (float64): columns 0-2 ``n0``, 3-5
+    ``n1 - n0``, 6-8 ``n2 - n0`` (differences formed in float64, so the shading normal is
+    ``n0 + u (n1 - n0) + v (n2 - n0)`` with no vertex indirection), 9-11 the face normal, 12 / 13
+    the object index / local triangle index (int32 bits), 14-15 zero."""
+    t = cn.shape[2]
+    buf = np.zeros(t * REC_FLOATS + REC_ALIGN // 4, np.float32)
+    skip = (-buf.ctypes.data % REC_ALIGN) // 4
+    rec = buf[skip:skip + t * REC_FLOATS].reshape(t, REC_FLOATS)
+    rec[:, 0:9] = _f32(np.concatenate([cn[0], cn[1] - cn[0], cn[2] - cn[0]])).T
+    rec[:, 9:12] = _f32(fn).T
+    ints = rec.view(np.int32)
+    ints[:, 12] = obj
+    ints[:, 13] = local
+    return rec
 
 
 class Renderer:
@@ -253,23 +324,32 @@ class Renderer:
         scene: the scene (its meshes are uploaded once, here).
         threads: worker threads (Embree and numpy release the GIL); 1 works inline.
         robust: Embree's robust mode (watertight edges, ~20% slower).
+        native: compute the G-buffer layers with the compiled kernel (``data_gen._raycast_native``:
+            same bits as the numpy path, several times faster); None (default): when it compiles
+            and ``TCTORCH_NATIVE`` is not ``0``; False: numpy; True: the kernel or SettingsError.
         origin: render-space origin, ``(3,)`` world units; default the centre of the scene's
             bounds at t = 0 (keeps float32 precision for scenes far from the world origin).
 
     Attributes:
         scene_builds: number of Embree scenes built so far (it does not grow with rendering).
+        native: the ``native`` argument (None / True / False); may be changed between renders.
         origin: ``(3,)`` float64.
         scale: world-space radius of the scene's bounds at t = 0 (for ray offsets).
         triangles: total triangle count.
     """
 
-    def __init__(self, scene: Scene, threads: int = 2, robust: bool = False, origin=None):
+    def __init__(self, scene: Scene, threads: int = 2, robust: bool = False, origin=None, native: bool | None = None):
         if not isinstance(scene, Scene):
             raise SettingsError(f"Renderer: expected a Scene, got {type(scene).__name__}")
         if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
             raise SettingsError(f"Renderer.threads: expected an int >= 1, got {threads!r}")
+        if native not in (None, True, False):
+            raise SettingsError(f"Renderer.native: expected None, True or False, got {native!r}")
+        if native and not _raycast_native.available():
+            raise SettingsError(f"Renderer(native=True): the native kernel is unavailable: {_raycast_native.LIBRARY.error()}")
         self.scene = scene
         self.threads = threads
+        self.native = native
         self.robust = bool(robust)
         self.scene_builds = 0
         b = scene.bounds(0.0)
@@ -281,6 +361,9 @@ class Renderer:
             weakref.finalize(self, self._pool.shutdown, wait=False)
         self._dirs_cache: dict = {}
         self._build()
+        if native and self.triangles > NATIVE_MAX_TRIANGLES:
+            raise SettingsError(f"Renderer(native=True): {self.triangles} triangles exceed the kernel's "
+                                f"{NATIVE_MAX_TRIANGLES}")
 
     # ------------------------------------------------------------------------------- building
     def _new_scene(self, vertices: np.ndarray, faces: np.ndarray):
@@ -325,15 +408,16 @@ class Renderer:
             add(vl, f, i)
         self._slots = slots
         self._static_slot = 0 if static else -1
-        # planar (component-major) per-triangle tables: gathers and arithmetic run on contiguous rows
+        # one 64-byte record per triangle (see _record_table): a hit reads one cache line
         cn = np.concatenate(cnorm, axis=2)
-        # per-triangle (9, T) planar [n0, n1 - n0, n2 - n0]: the shading normal with no vertex indirection
-        self._NT = _f32(np.concatenate([cn[0], cn[1] - cn[0], cn[2] - cn[0]]))
-        self._FN = _f32(np.concatenate(fnorm, axis=1))
-        self._tri_object = np.concatenate(tri_obj)
-        self._tri_local = np.concatenate(tri_local)
-        self._albedo = _f32(np.array([o.albedo for o in objs]).T)
-        self.triangles = int(len(self._tri_object))
+        self._rec = _record_table(cn, np.concatenate(fnorm, axis=1), np.concatenate(tri_obj), np.concatenate(tri_local))
+        self._albedo = _f32(np.array([o.albedo for o in objs]))  # (objects, 3)
+        self._tri_offsets = np.array([s.tri_offset for s in slots], np.int64)
+        self.triangles = int(len(self._rec))
+
+    def _native_on(self) -> bool:
+        """Whether ``render`` uses the compiled G-buffer kernel."""
+        return self.native is not False and self.triangles <= NATIVE_MAX_TRIANGLES and _raycast_native.available()
 
     # ----------------------------------------------------------------------------- transforms
     def render_from_upload(self, slot: int, t: float) -> np.ndarray:
@@ -353,7 +437,7 @@ class Renderer:
             inv = np.linalg.inv(m)
             scale = abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)
             out.append(_Moving(k, _f32(m[:3, :3]), _f32(m[:3, 3]), _f32(_rotation_of(m)), _f32(inv[:3, :3]),
-                               _f32(inv[:3, 3]), _f32(m[:3, 3]), s.radius * scale))
+                               _f32(inv[:3, 3]), _f32(m[:3, 3]), s.radius * scale, m))
         return out
 
     def to_render(self, points_world: torch.Tensor) -> torch.Tensor:
@@ -364,6 +448,7 @@ class Renderer:
     def _map(self, fn, n: int):
         """Run ``fn(slice)`` over chunks of ``range(n)`` on the pool (inline for one chunk)."""
         size = min(CHUNK_RAYS, max(MIN_CHUNK_RAYS, -(-n // (self.threads * CHUNKS_PER_THREAD))))
+        size = -(-size // CHUNK_ALIGN) * CHUNK_ALIGN
         edges = list(range(0, n, size)) + [n]
         chunks = [slice(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         if self._pool is None or len(chunks) <= 1:
@@ -449,14 +534,15 @@ class Renderer:
             hits = [(mv, rows) for mv, rows in hits if len(rows)]
         return prim, u, v, hits
 
-    def _screen_candidates(self, cam: Camera, moving: list[_Moving]) -> dict:
+    def _screen_candidates(self, cam: Camera, moving: list[_Moving], pm=None, pc=None) -> dict:
         """``{slot: (x0, x1, y0, y1)}``: pixel rectangles holding every camera ray that can meet a
         moving object's bounding sphere (from its bounding cube's projected corners, one pixel of
         margin for jitter and rounding). Slots whose cube is not wholly in front of a perspective
         camera are left out (the per-ray sphere test handles them)."""
         if cam.orthographic:
             return {}
-        pm, pc = self._pixel_from_render(cam)
+        if pm is None:
+            pm, pc = self._pixel_from_render(cam)
         out = {}
         corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
         for mv in moving:
@@ -563,9 +649,10 @@ class Renderer:
         hits = [(mv, np.flatnonzero(slot == mv.slot)) for mv in self._moving_at(float(time))]
         hits = [(mv, rows) for mv, rows in hits if len(rows)]
         tri = self._tri(prim, hits)
-        obj = self._tri_object.take(tri)
-        lp = self._tri_local.take(tri)
-        gn = self._FN.take(tri, axis=1)
+        rec = self._rec.take(tri, axis=0)
+        obj = np.ascontiguousarray(rec[:, 12]).view(np.int32)
+        lp = np.ascontiguousarray(rec[:, 13]).view(np.int32)
+        gn = rec[:, 9:12].T
         for mv, rows in hits:
             gn[:, rows] = mv.rot @ gn[:, rows]
         pos = rays.o + t[:, None] * rays.d
@@ -666,7 +753,8 @@ class Renderer:
 
     # -------------------------------------------------------------------------------- G-buffer
     def render(self, camera: Camera, time: float, prev: tuple[Camera, float] | None = None,
-               next: tuple[Camera, float] | None = None, dtype: torch.dtype = torch.float32) -> GBuffer:
+               next: tuple[Camera, float] | None = None, dtype: torch.dtype = torch.float32,
+               layers=None) -> GBuffer:
         """Ray cast a G-buffer with analytic motion vectors.
 
         Args:
@@ -676,9 +764,11 @@ class Renderer:
             next: ``(camera, time)`` of the next frame, or None.
             dtype: float32 or float64 for the float layers (float64 keeps absolute positions
                 exact far from the origin; the geometry is float32 in render space either way).
+            layers: None (every layer) or names of ``GBuffer`` layers to render; ``hit`` is
+                always rendered, the others are None in the result (and cost nothing).
 
         Returns:
-            :class:`tctorch.GBuffer` with every layer, ``(B, C, H, W)``, CPU. Per hit pixel:
+            :class:`tctorch.GBuffer` with every requested layer, ``(B, C, H, W)``, CPU. Per hit pixel:
 
             * ``depth``: view z of the hit point; ``distance``: eye-to-point distance
               (orthographic: distance from the image plane, = depth).
@@ -712,6 +802,15 @@ class Renderer:
             raise SettingsError(f"render: camera must be a tctorch.Camera, got {type(camera).__name__}")
         if dtype not in (torch.float32, torch.float64):
             raise SettingsError(f"render: dtype must be torch.float32 or torch.float64, got {dtype}")
+        if layers is None:
+            want = frozenset(GBuffer.CHANNELS)
+        else:
+            if isinstance(layers, str) or not all(isinstance(x, str) for x in layers):
+                raise SettingsError(f"render: layers must be None or a sequence of layer names, got {layers!r}")
+            unknown = sorted(set(layers) - set(GBuffer.CHANNELS))
+            if unknown:
+                raise SettingsError(f"render: unknown layers {unknown}; known: {list(GBuffer.CHANNELS)}")
+            want = frozenset(layers) | {"hit"}
         for name, other in (("prev", prev), ("next", next)):
             if other is not None:
                 if not (isinstance(other, tuple) and len(other) == 2 and isinstance(other[0], Camera)):
@@ -723,172 +822,196 @@ class Renderer:
         for b in range(len(camera)):
             pb = None if prev is None else (prev[0][b if len(prev[0]) > 1 else 0], float(prev[1]))
             nb = None if next is None else (next[0][b if len(next[0]) > 1 else 0], float(next[1]))
-            out.append(self._render_one(camera[b], float(time), pb, nb, dtype))
+            out.append(self._render_one(camera[b], float(time), pb, nb, dtype, want))
         return out[0] if len(out) == 1 else GBuffer.cat(out)
 
-    def _render_one(self, cam: Camera, time: float, prev, nxt, dtype) -> GBuffer:
+    def _render_one(self, cam: Camera, time: float, prev, nxt, dtype, want: frozenset) -> GBuffer:
         h, w = cam.height, cam.width
         n = h * w
         npd = np.float64 if dtype == torch.float64 else np.float32
         rays = self._camera_rays(cam)
         moving = self._moving_at(time)
+        kof = {mv.slot: k for k, mv in enumerate(moving)}
         pm, pc = self._pixel_from_render(cam)
         ortho = cam.orthographic
         others = []
-        for other in (prev, nxt):
-            if other is None:
+        for other, name in ((prev, "motion"), (nxt, "motion_forward")):
+            if other is None or not (name in want or (name == "motion" and "prev_depth" in want)):
                 others.append(None)
                 continue
             m2, c2 = self._pixel_from_render(other[0])
             same = other[0].orthographic == ortho and np.array_equal(m2, pm) and np.array_equal(c2, pc)
             rel = {}
             for mv, mv2 in zip(moving, self._moving_at(other[1])):
-                r64 = self.render_from_upload(mv2.slot, other[1]) @ np.linalg.inv(self.render_from_upload(mv.slot, time))
+                r64 = mv2.m64 @ np.linalg.inv(mv.m64)
                 rel[mv.slot] = (_f32(r64[:3, :3]), _f32(r64[:3, 3]))
             others.append((m2, c2, other[0].orthographic, same, rel))
         eye = rays.eye
-        rects = self._screen_candidates(cam, moving)
-        origin = self.origin.astype(npd)[:, None]
-        L = {name: np.empty((c, n), dtype=(np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd))
-             for name, c in GBuffer.CHANNELS.items()}
+        rects = self._screen_candidates(cam, moving, pm, pc)
+        sphere_test = any(mv.slot not in rects for mv in moving)  # a ray test needs |d|^2
+        L = {name: _aligned_empty((c, n), np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd)
+             for name, c in GBuffer.CHANNELS.items() if name in want}
+        native = self._native_on()
+        frame = None
+        if native:
+            frame = _raycast_native.frame_args(
+                n, pm, pc, ortho, others, self._origin32, self.origin, moving, self._slots, self._rec, self._albedo,
+                self._tri_offsets, L, npd, PREV_DEPTH_MIN, TINY_NORMAL)
 
         def work(sl: slice):
             with np.errstate(all="ignore"):  # misses compute on triangle 0 and are overwritten below
                 shade(sl)
 
-        background = {name: (np.inf if name in ("depth", "distance", "prev_depth") else
-                             -1 if name in GBuffer.INT_LAYERS else False if name == "hit" else 0)
-                      for name in L}
-
-        def fill(sl: slice, miss: np.ndarray | None, mask: np.ndarray | None = None):
-            """Background values into the chunk's miss pixels (all of them if ``miss`` is None)."""
-            few = miss is not None and 8 * len(miss) < sl.stop - sl.start
-            for name, a in L.items():
-                for c in range(a.shape[0]):
-                    if miss is None:
-                        a[c, sl] = background[name]
-                    elif few:
-                        a[c, sl][miss] = background[name]
-                    else:
-                        np.copyto(a[c, sl], background[name], where=mask)
-
         def shade(sl: slice):
             o, d, dp = rays.get(sl)
             m = len(o)
-            dd = dp[0] * dp[0]
-            dd += dp[1] * dp[1]
-            dd += dp[2] * dp[2]
+            dd = None
+            if sphere_test or not native:
+                dd = dp[0] * dp[0]
+                dd += dp[1] * dp[1]
+                dd += dp[2] * dp[2]
             t = np.full(m, EMBREE_NO_HIT_T, np.float32)
             cand = {k: self._rect_rows(rc, w, sl) for k, rc in rects.items()}
             prim, u, v, hits = self._trace_chunk(o, d, t, moving, eye, dd, cand)
-            hit = prim >= 0
-            miss = np.flatnonzero(~hit)
-            if len(miss) == m:
-                fill(sl, None)
+            skip = [spec is None or (spec[3] and not hits) for spec in others]
+            if native:
+                owner = None
+                if hits:
+                    owner = np.full(m, -1, np.int32)
+                    for mv, r in hits:
+                        owner[r] = kof[mv.slot]
+                base = eye if eye is not None else np.ascontiguousarray(o.T)
+                _raycast_native.chunk(frame, sl, dp, base, eye is None, t, prim, u, v, owner, skip)
                 return
-            tri = self._tri(prim, hits)
-            # surface point relative to the ray origin: e = t d (render space, camera-relative)
-            e = dp
-            e *= t
-            base = eye[:, None] if eye is not None else np.ascontiguousarray(o.T)  # ray origins, render space
-            pos = L["position"][:, sl]
-            np.add(e, base + self._origin32[:, None] if npd == np.float32 else base.astype(npd) + origin, out=pos)
+            self._shade_np(L, sl, eye, o, dp, dd, t, prim, u, v, hits, pm, pc, ortho, others, skip, npd)
+
+        self._map(work, n)
+        return GBuffer(**{k: torch.from_numpy(a).reshape(1, a.shape[0], h, w) for k, a in L.items()})
+
+    def _shade_np(self, L, sl, eye, o, dp, dd, t, prim, u, v, hits, pm, pc, ortho, others, skip, npd):
+        """The G-buffer columns ``sl`` of a traced chunk, in planar numpy (the reference for the
+        native kernel, which repeats every float32 operation below in the same order)."""
+        m = len(t)
+        hit = prim >= 0
+        if "hit" in L:
+            L["hit"][0, sl] = hit
+        miss = np.flatnonzero(~hit)
+        if len(miss) == m:
+            _fill(L, sl, None)
+            return
+        tri = self._tri(prim, hits)
+        rec = self._rec.take(tri, axis=0)  # (m, 16): one cache line per ray
+        # surface point relative to the ray origin: e = t d (render space, camera-relative)
+        e = dp
+        e *= t
+        base = eye[:, None] if eye is not None else np.ascontiguousarray(o.T)  # ray origins, render space
+        with_pos = "position" in L or "object_coordinates" in L
+        if with_pos:
+            pos = L["position"][:, sl] if "position" in L else np.empty((3, m), npd)
+            np.add(e, base + self._origin32[:, None] if npd == np.float32 else base.astype(npd) + self.origin[:, None],
+                   out=pos)
+        if "object_coordinates" in L:
             oc = L["object_coordinates"][:, sl]
             oc[:] = pos
             for mv, r in hits:
                 p_r = e[:, r] + (base if eye is not None else base[:, r])
-                oc[:, r] = (mv.ainv @ p_r + mv.binv[:, None]).astype(npd) + self._slots[mv.slot].centre[:, None]
+                oc[:, r] = _lin3(mv.ainv, p_r, mv.binv).astype(npd) + self._slots[mv.slot].centre[:, None]
+        if "normal" in L or "geometric_normal" in L:
             # normals: interpolated corner normals and the face normal, flipped to face the camera
             ns = np.empty((3, m), np.float32)
             tmp = np.empty(m, np.float32)
-            for c in range(3):  # n0 + u (n1 - n0) + v (n2 - n0), per triangle
-                np.take(self._NT[c], tri, out=ns[c])
-                np.take(self._NT[3 + c], tri, out=tmp)
-                tmp *= u
+            for c in range(3):  # (n0 + u (n1 - n0)) + v (n2 - n0), per triangle
+                np.multiply(rec[:, 3 + c], u, out=ns[c])
+                np.add(rec[:, c], ns[c], out=ns[c])
+                np.multiply(rec[:, 6 + c], v, out=tmp)
                 ns[c] += tmp
-                np.take(self._NT[6 + c], tri, out=tmp)
-                tmp *= v
-                ns[c] += tmp
-            ng = self._FN.take(tri, axis=1)
+            ng = np.ascontiguousarray(rec[:, 9:12].T)
             for mv, r in hits:
-                ns[:, r] = mv.rot @ ns[:, r]
-                ng[:, r] = mv.rot @ ng[:, r]
+                ns[:, r] = _lin3(mv.rot, ns[:, r])
+                ng[:, r] = _lin3(mv.rot, ng[:, r])
             dn = ng[0] * e[0]  # the sign of n . d (t > 0)
             dn += ng[1] * e[1]
             dn += ng[2] * e[2]
             sign = np.where(dn > 0, np.float32(-1.0), np.float32(1.0))
-            np.multiply(ng, sign, out=L["geometric_normal"][:, sl])
-            nrm = ns[0] * ns[0]
-            nrm += ns[1] * ns[1]
-            nrm += ns[2] * ns[2]
-            np.sqrt(nrm, out=nrm)
-            bad = np.flatnonzero(nrm <= TINY_NORMAL)
-            nrm[bad] = 1.0
-            np.divide(sign, nrm, out=nrm)
-            nl = L["normal"][:, sl]
-            np.multiply(ns, nrm, out=nl)
-            if len(bad):
-                nl[:, bad] = ng[:, bad] * sign[bad]
-            # projection (unjittered) of base + e, depth, distance
-            hq = pm @ e
-            hq += pm @ base + pc[:, None]
+            if "geometric_normal" in L:
+                np.multiply(ng, sign, out=L["geometric_normal"][:, sl])
+            if "normal" in L:
+                nrm = ns[0] * ns[0]
+                nrm += ns[1] * ns[1]
+                nrm += ns[2] * ns[2]
+                np.sqrt(nrm, out=nrm)
+                bad = np.flatnonzero(nrm <= np.float32(TINY_NORMAL))
+                nrm[bad] = 1.0
+                np.divide(sign, nrm, out=nrm)
+                nl = L["normal"][:, sl]
+                np.multiply(ns, nrm, out=nl)
+                if len(bad):
+                    nl[:, bad] = ng[:, bad] * sign[bad]
+        need_q = any(k in L for k in ("depth", "motion", "motion_forward", "prev_depth")) or \
+            ("distance" in L and ortho)
+        if need_q:
+            # projection (unjittered) of base + e, depth
+            hq = _lin3(pm, e, _lin3(pm, base, pc))
             z = hq[2]
             if ortho:
                 qx, qy = hq[0], hq[1]
             else:
                 qx = hq[0] / z
                 qy = hq[1] / z
-            L["depth"][0, sl] = z
+            if "depth" in L:
+                L["depth"][0, sl] = z
+        if "distance" in L:
             if ortho:
                 L["distance"][0, sl] = z
             else:
                 np.sqrt(dd, out=dd)
                 np.multiply(dd, t, out=L["distance"][0, sl])
-            # motion toward prev / next
-            for k, name in enumerate(("motion", "motion_forward")):
-                mo = L[name][:, sl]
-                spec = others[k]
-                if spec is None or (spec[3] and not hits):
-                    mo[:] = 0  # no other frame, or static points seen by an unchanged camera
-                    if name == "motion":
-                        L["prev_depth"][0, sl] = z
-                    continue
-                m2, c2, ortho2, _, rel = spec
-                h2 = m2 @ e
-                h2 += m2 @ base + c2[:, None]
-                for mv, r in hits:  # moving points: p2 = a p + b with p = base + e
-                    a, b = rel[mv.slot]
-                    p_r = e[:, r] + (base if eye is not None else base[:, r])
-                    h2[:, r] = m2 @ (a @ p_r + b[:, None]) + c2[:, None]
-                z2 = h2[2]
-                if ortho2:
-                    np.subtract(h2[0], qx, out=mo[0])
-                    np.subtract(h2[1], qy, out=mo[1])
-                else:
-                    h2[0] /= z2
-                    h2[1] /= z2
-                    np.subtract(h2[0], qx, out=mo[0])
-                    np.subtract(h2[1], qy, out=mo[1])
-                    behind = np.flatnonzero(~(z2 > PREV_DEPTH_MIN))
-                    if len(behind):
-                        mo[:, behind] = 0
-                        z2[behind] = np.inf
-                if name == "motion":
-                    L["prev_depth"][0, sl] = z2
-            # ids, albedo, barycentrics
-            obj = self._tri_object.take(tri)
-            L["object_id"][0, sl] = obj
-            L["primitive_id"][0, sl] = self._tri_local.take(tri)
-            for c in range(3):
-                L["albedo"][c, sl] = self._albedo[c].take(obj)
+        # motion toward prev / next
+        for k, name in enumerate(("motion", "motion_forward")):
+            pd = L.get("prev_depth") if name == "motion" else None
+            if name not in L and pd is None:
+                continue
+            mo = L[name][:, sl] if name in L else np.empty((2, m), npd)
+            if skip[k]:
+                mo[:] = 0  # no other frame, or static points seen by an unchanged camera
+                if pd is not None:
+                    pd[0, sl] = z
+                continue
+            m2, c2, ortho2, _, rel = others[k]
+            h2 = _lin3(m2, e, _lin3(m2, base, c2))
+            for mv, r in hits:  # moving points: p2 = a p + b with p = base + e
+                a, b = rel[mv.slot]
+                p_r = e[:, r] + (base if eye is not None else base[:, r])
+                h2[:, r] = _lin3(m2, _lin3(a, p_r, b), c2)
+            z2 = h2[2]
+            if ortho2:
+                np.subtract(h2[0], qx, out=mo[0])
+                np.subtract(h2[1], qy, out=mo[1])
+            else:
+                h2[0] /= z2
+                h2[1] /= z2
+                np.subtract(h2[0], qx, out=mo[0])
+                np.subtract(h2[1], qy, out=mo[1])
+                behind = np.flatnonzero(~(z2 > np.float32(PREV_DEPTH_MIN)))
+                if len(behind):
+                    mo[:, behind] = 0
+                    z2[behind] = np.inf
+            if pd is not None:
+                pd[0, sl] = z2
+        # ids, albedo, barycentrics
+        if "object_id" in L or "albedo" in L:
+            obj = np.ascontiguousarray(rec[:, 12]).view(np.int32)
+            if "object_id" in L:
+                L["object_id"][0, sl] = obj
+            if "albedo" in L:
+                L["albedo"][:, sl] = self._albedo.take(obj, axis=0).T
+        if "primitive_id" in L:
+            L["primitive_id"][0, sl] = rec[:, 13].view(np.int32)
+        if "barycentric" in L:
             L["barycentric"][0, sl] = u
             L["barycentric"][1, sl] = v
-            L["hit"][0, sl] = hit
-            if len(miss):
-                fill(sl, miss, ~hit)
-
-        self._map(work, n)
-        return GBuffer(**{k: torch.from_numpy(a).reshape(1, a.shape[0], h, w) for k, a in L.items()})
+        if len(miss):
+            _fill(L, sl, miss, ~hit)
 
     # --------------------------------------------------------------------------- light view
     def light_camera(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None) -> Camera:

@@ -14,7 +14,7 @@ from data_gen.raycast import RAY_OFFSET_RELATIVE, Hits, Renderer, offset_ray_ori
 from data_gen.scene import CameraPath, DirectionalLight, PointLight, Scene, SceneObject, SpotLight, rigid_transform
 from data_gen.scenes import get_scene
 from tctorch import Camera, GBuffer
-from tctorch.camera import halton_jitter
+from tctorch.camera import halton_jitter, look_at
 from tctorch.errors import ShapeError
 
 W, H = 48, 32  # small images keep the file fast
@@ -536,3 +536,97 @@ def test_directional_depth_map_of_ground_is_height():
     hit = torch.isfinite(depth)
     assert hit.float().mean() > 0.3
     np.testing.assert_allclose(depth[hit].numpy(), eye_height, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------ native kernel, layers
+def _native_or_skip():
+    from data_gen import _raycast_native
+    if not _raycast_native.available():
+        pytest.skip(f"native G-buffer kernel unavailable: {_raycast_native.LIBRARY.error()}")
+
+
+def _assert_same_gbuffers(a: GBuffer, b: GBuffer):
+    assert [k for k, _ in a.items()] == [k for k, _ in b.items()]
+    for name, t in a.items():
+        u = getattr(b, name)
+        assert t.dtype == u.dtype, name
+        assert torch.equal(t, u) or (t.is_floating_point() and torch.equal(t.nan_to_num(), u.nan_to_num())), name
+
+
+def _both(scene, **kw):
+    return Renderer(scene, native=False, **kw), Renderer(scene, native=True, **kw)
+
+
+def test_native_equals_numpy_bit_for_bit():
+    _native_or_skip()
+    orbit = get_scene("orbit")  # several moving objects (rows of one chunk owned by different objects)
+    far = _sphere_plane_scene(offset=(1e5, 0.0, -1e5))
+    for scene, frames, kw in ((orbit, (3, 9), {}), (far, (1, 2), {"threads": 1})):
+        rn, rc = _both(scene, **kw)
+        for f in frames:
+            for dtype, jit in ((torch.float32, (0.0, 0.0)), (torch.float64, (0.31, -0.27))):
+                cam = scene.camera(f, 80, 56, jit)
+                args = dict(prev=(scene.camera(f - 1, 80, 56), scene.time(f - 1)),
+                            next=(scene.camera(f + 1, 80, 56), scene.time(f + 1)), dtype=dtype)
+                _assert_same_gbuffers(rn.render(cam, scene.time(f), **args), rc.render(cam, scene.time(f), **args))
+        # orthographic view, and a previous perspective camera with points behind its eye
+        oc = rn.light_camera(DirectionalLight((0.3, -1.0, 0.2)), scene.time(2), (40, 48))
+        eye = rn.origin + (0.0, 0.5, 0.0)
+        behind = Camera.from_fov(60.0, 48, 40, look_at(eye, eye + (0.0, 0.0, 5.0), (0.0, 1.0, 0.0)))
+        for prev in ((oc, scene.time(1)), (behind, scene.time(1)), None):
+            a = rn.render(oc, scene.time(2), prev=prev)
+            _assert_same_gbuffers(a, rc.render(oc, scene.time(2), prev=prev))
+            if prev is not None and prev[0] is behind:
+                assert (a.hit & torch.isinf(a.prev_depth)).any()  # some points have no history
+
+
+def test_native_equals_numpy_degenerate_shading_normals(moving_scene):
+    _native_or_skip()
+    scene, _ = moving_scene
+    rn, rc = _both(scene)
+    for r in (rn, rc):
+        local = r._rec.view(np.int32)[:, 13]  # the triangle record's local triangle index
+        r._rec[local % 3 == 0, 0:9] = 0.0  # every third triangle: zero corner normals (the face-normal fallback)
+    cam = scene.camera(2, W, H)
+    a, b = rn.render(cam, scene.time(2)), rc.render(cam, scene.time(2))
+    _assert_same_gbuffers(a, b)
+    flat = (a.primitive_id[0, 0] % 3 == 0) & a.hit[0, 0]
+    assert flat.any() and (a.object_id[0, 0][flat] == 2).any()  # the moving sphere too
+    assert torch.equal(a.normal[0][:, flat], a.geometric_normal[0][:, flat])
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_layers_subset_equals_full_render(moving_scene, native):
+    if native:
+        _native_or_skip()
+    scene, _ = moving_scene
+    r = Renderer(scene, native=native)
+    cam = scene.camera(2, W, H, (0.2, 0.1))
+    args = dict(prev=(scene.camera(1, W, H), scene.time(1)), next=(scene.camera(3, W, H), scene.time(3)))
+    full = r.render(cam, scene.time(2), **args)
+    for layers in (["depth"], ["prev_depth"], ["motion_forward", "albedo"], ["normal"], ["geometric_normal"],
+                   ["object_coordinates"], ["position", "primitive_id", "barycentric"], ["distance"], []):
+        gb = r.render(cam, scene.time(2), layers=layers, **args)
+        assert sorted(k for k, _ in gb.items()) == sorted(set(layers) | {"hit"})
+        for name, t in gb.items():
+            assert torch.equal(t, getattr(full, name)), (layers, name)
+    oc = r.light_camera(DirectionalLight((0.0, -1.0, 0.3)), 0.0, (24, 20))  # orthographic distance = depth
+    gb = r.render(oc, 0.0, layers=("distance",))
+    assert gb.depth is None and torch.equal(gb.distance, r.render(oc, 0.0).distance)
+
+
+def test_layers_and_native_bad_input(moving_scene, monkeypatch):
+    scene, r = moving_scene
+    cam = scene.camera(0, W, H)
+    with pytest.raises(ValueError):
+        r.render(cam, 0.0, layers=["depth", "colour"])
+    with pytest.raises(ValueError):
+        r.render(cam, 0.0, layers="depth")  # a string is not a list of names
+    with pytest.raises(ValueError):
+        Renderer(scene, native="yes")
+    monkeypatch.setenv("TCTORCH_NATIVE", "0")
+    with pytest.raises(ValueError):
+        Renderer(scene, native=True)
+    r0 = Renderer(scene)  # falls back to numpy
+    assert not r0._native_on()
+    _assert_same_gbuffers(r0.render(cam, 0.0), Renderer(scene, native=False).render(cam, 0.0))
