@@ -39,6 +39,8 @@ offset instead, :func:`offset_ray_origin`), no instancing and no ray masks.
 from __future__ import annotations
 
 import math
+import sys
+import threading
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -283,6 +285,8 @@ def _fill(L: dict, sl: slice, miss: np.ndarray | None, mask: np.ndarray | None =
 REC_FLOATS = 16  # floats per triangle record: 64 bytes, one cache line
 REC_ALIGN = 64  # bytes: records start on cache-line boundaries
 NATIVE_MAX_TRIANGLES = (2 ** 31 - 1) // REC_FLOATS  # the kernel addresses records with int32 float offsets
+POOL_FRAMES = 2  # output arrays of this many past renders are kept for reuse (a caller may hold one frame of history)
+POOL_FREE_REFS = 2  # sys.getrefcount of a pooled buffer nobody else holds: the pool's entry + the call's argument
 
 
 def _aligned(buf: np.ndarray, shape, dtype) -> np.ndarray:
@@ -293,10 +297,36 @@ def _aligned(buf: np.ndarray, shape, dtype) -> np.ndarray:
     return buf[skip:skip + nbytes].view(dtype).reshape(shape)
 
 
-def _aligned_empty(shape, dtype) -> np.ndarray:
-    """``np.empty(shape, dtype)`` (C-contiguous) starting on a REC_ALIGN-byte boundary."""
-    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize + REC_ALIGN
-    return _aligned(np.empty(nbytes, np.uint8), shape, dtype)
+class _ArrayPool:
+    """The output arrays of the last ``frames`` renders, handed out again once nothing refers to
+    them any more: a frame then writes into memory that is already mapped, instead of new pages
+    the kernel must fault in and zero (~15% of a 1080p render). A buffer is free when only the
+    pool holds it: every tensor made from it (``torch.from_numpy``), their views, storages and
+    ``.numpy()`` arrays keep a reference to it."""
+
+    def __init__(self, frames: int):
+        self.frames = frames
+        self._entries: list[list] = []  # [uint8 buffer, frame it was last handed out in]
+        self._frame = 0
+        self._lock = threading.Lock()
+
+    def next_frame(self) -> None:
+        with self._lock:
+            self._frame += 1
+            self._entries = [e for e in self._entries if e[1] > self._frame - self.frames - 1]
+
+    def empty(self, shape, dtype) -> np.ndarray:
+        """An uninitialised aligned array (see :func:`_aligned`)."""
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize + REC_ALIGN
+        with self._lock:
+            for e in self._entries:
+                # references: the entry, the argument and nothing else -> no tensor uses it
+                if len(e[0]) == nbytes and sys.getrefcount(e[0]) == POOL_FREE_REFS:
+                    e[1] = self._frame
+                    return _aligned(e[0], shape, dtype)
+            buf = np.empty(nbytes, np.uint8)
+            self._entries.append([buf, self._frame])
+            return _aligned(buf, shape, dtype)
 
 
 def _record_table(cn: np.ndarray, fn: np.ndarray, obj: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -360,6 +390,7 @@ class Renderer:
         if self._pool is not None:
             weakref.finalize(self, self._pool.shutdown, wait=False)
         self._dirs_cache: dict = {}
+        self._arrays = _ArrayPool(POOL_FRAMES)
         self._build()
         if native and self.triangles > NATIVE_MAX_TRIANGLES:
             raise SettingsError(f"Renderer(native=True): {self.triangles} triangles exceed the kernel's "
@@ -849,7 +880,8 @@ class Renderer:
         eye = rays.eye
         rects = self._screen_candidates(cam, moving, pm, pc)
         sphere_test = any(mv.slot not in rects for mv in moving)  # a ray test needs |d|^2
-        L = {name: _aligned_empty((c, n), np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd)
+        self._arrays.next_frame()
+        L = {name: self._arrays.empty((c, n), np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd)
              for name, c in GBuffer.CHANNELS.items() if name in want}
         native = self._native_on()
         frame = None

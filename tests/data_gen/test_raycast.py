@@ -630,3 +630,27 @@ def test_layers_and_native_bad_input(moving_scene, monkeypatch):
     r0 = Renderer(scene)  # falls back to numpy
     assert not r0._native_on()
     _assert_same_gbuffers(r0.render(cam, 0.0), Renderer(scene, native=False).render(cam, 0.0))
+
+
+def test_output_arrays_are_reused_only_when_free(moving_scene):
+    scene, _ = moving_scene
+    r = Renderer(scene)
+    cam = scene.camera(1, W, H)
+    gb = r.render(cam, scene.time(1))
+    ptr = gb.depth.data_ptr()
+    del gb
+    gb = r.render(cam, scene.time(1))
+    assert gb.depth.data_ptr() == ptr  # the dropped frame's memory is written again
+    keep = {name: t.clone() for name, t in gb.items()}
+    view = gb.normal[0, 1]  # a view alone keeps its frame's memory busy
+    ref_view = view.clone()
+    held = gb
+    del gb
+    for f in (2, 3, 4):
+        r.render(scene.camera(f, W, H), scene.time(f))
+    for name, t in held.items():
+        assert torch.equal(t, keep[name]), name
+    del held
+    for f in (2, 3, 4):
+        r.render(scene.camera(f, W, H), scene.time(f))
+    assert torch.equal(view, ref_view)
