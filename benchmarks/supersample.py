@@ -20,11 +20,22 @@ Per frame, every method renders and shades its own samples:
 Measured per method: RMSE / PSNR / SSIM against the ground truth per frame (reported: the mean
 over frames after the first ``WARMUP_FRAMES``, and over all frames), flicker beyond the
 reference's own change (tctorch.metrics.temporal_flicker with ``reference``), shader calls per
-pixel (the shading cost), and seconds per frame (median over frames) of render + shade +
+pixel (the shading cost), and CPU seconds per frame (time.process_time, median over frames) of render + shade +
 filter, and of the filter alone. The machine is shared with other jobs: absolute times are
 noisy; compare methods within one run.
 
-Results: benchmarks/results/supersample.json and supersample.png.
+Fairness (measured, recorded under ``scene_stats`` and ``rmse_by_cell_px``): at 160x120 the
+checker cell is 3.4 px at the median pixel (5%: 0.44 px, 95%: 6.9 px) and the motion is 0.69
+px/frame at the median (95%: 1.18), i.e. moderate motion and detail mostly resolvable by the 2x2
+cache (only ~4% of pixels have cells below its 0.5 px Nyquist limit, holding ~17% of the
+amortized method's squared error). So the default row is kept as it was. Its hard edges are the
+worst case for a blur-bounded cache, so ``--shader fbm`` (smooth value-noise detail, the kind of
+procedural shader Yang et al. evaluate) is the second row: results/supersample_fbm.json/.png.
+Ground truth and methods use one filter: 64 spp box over the pixel; ss4x4 is a 16-sample box,
+amortized outputs the mean of its four quadrant estimates (a box over the pixel as well).
+``static_view``: frame 0 held still, where history should converge to the mean of its own samples.
+
+Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
 
 from __future__ import annotations
@@ -42,7 +53,7 @@ from tctorch import Camera
 from tctorch.accumulate import AccumulateSettings, ReprojectionCache
 from tctorch.camera import halton_jitter
 from tctorch.metrics import psnr, rmse, ssim, temporal_flicker
-from tctorch.shading import checker
+from tctorch.shading import checker, fbm
 from tctorch.supersample import AmortizedSupersampler, SupersampleSettings
 
 CHECKER_FREQUENCY = 3.0  # cells per world unit on object coordinates: 2-6 px cells at 160x120 in 'orbit'
@@ -58,7 +69,38 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_no_history": dict(alpha=1.0, blur_tolerance=None, signal_tolerance=None),
     "amortized_no_bounds": dict(blur_tolerance=None, signal_tolerance=None),
     "amortized_2x2_grid": dict(quadrant_jitter=0.0),
+    "amortized_dilation": dict(dilate=True),  # the previous default
 }
+CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 grid's Nyquist limit (period < 1 px)
+CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
+STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation")  # the static-view check
+
+
+def cell_size_px(gb) -> torch.Tensor:
+    """``(H, W)`` checker cell size in pixels at each pixel centre (background: +inf).
+
+    The cell is ``1 / CHECKER_FREQUENCY`` object units; the pixel footprint is the larger
+    object-coordinate step to the right / downward neighbour (the last row/column repeat theirs).
+    """
+    oc = gb.object_coordinates
+    dx = torch.nn.functional.pad((oc[..., :, 1:] - oc[..., :, :-1]).norm(dim=1, keepdim=True), (0, 1, 0, 0), mode="replicate")
+    dy = torch.nn.functional.pad((oc[..., 1:, :] - oc[..., :-1, :]).norm(dim=1, keepdim=True), (0, 0, 0, 1), mode="replicate")
+    step = torch.maximum(dx, dy)[0, 0]
+    cell = 1.0 / (CHECKER_FREQUENCY * step.clamp_min(1e-12))  # 1e-12: a zero step is an infinitely large cell
+    return torch.where(gb.hit[0, 0], cell, float("inf"))
+
+
+def binned_rmse(seq: torch.Tensor, ref: torch.Tensor, bins: torch.Tensor) -> dict:
+    """RMSE and share of the squared error per cell-size bin (``bins``: (T, H, W) bin index)."""
+    e2 = ((seq - ref) ** 2).mean(1)
+    out = {}
+    tot = float(e2.sum())
+    for i, name in enumerate(CELL_BIN_NAMES):
+        m = bins == i
+        n = int(m.sum())
+        out[name] = dict(pixel_share=n / bins.numel(), rmse=float(e2[m].mean().sqrt()) if n else None,
+                         error_share=float(e2[m].sum()) / tot if tot > 0 else 0.0)
+    return out
 
 
 def scaled_camera(cam: Camera, factor: int) -> Camera:
@@ -68,8 +110,21 @@ def scaled_camera(cam: Camera, factor: int) -> Camera:
     return Camera.from_matrices(k, cam.view_from_world, cam.width * factor, cam.height * factor)
 
 
+SHADER = "checker"  # set by --shader: "checker" (hard edges) or "fbm" (smooth detail, see FBM_OCTAVES)
+FBM_OCTAVES = 3  # the fbm shader's finest lattice is 3 * 2^2 = 12 cells/unit: ~0.8 px at the median footprint (0.1 unit/px), resolvable by the 2x2 cache
+
+
 def shade(gb):
-    """The checker on object coordinates, 0 at background: ``(B, 3, H, W)``."""
+    """The shader on object coordinates, 0 at background: ``(B, 3, H, W)``.
+
+    ``checker`` (default): tctorch.shading.checker at ``CHECKER_FREQUENCY`` (hard edges, the
+    worst case for a blur-bounded cache). ``fbm``: value-noise fbm of ``FBM_OCTAVES`` octaves at the
+    same base frequency, times the checker's two-tone contrast (detail the 2x2 cache can represent,
+    closer to the procedural shaders Yang et al. evaluate).
+    """
+    if SHADER == "fbm":
+        v = fbm(gb.object_coordinates, octaves=FBM_OCTAVES, frequency=CHECKER_FREQUENCY)
+        return torch.where(gb.hit, v.expand(-1, 3, -1, -1), 0.0)
     return checker(gb.object_coordinates, CHECKER_FREQUENCY, hit=gb.hit)
 
 
@@ -89,10 +144,21 @@ def run(args) -> dict:
     def render(k, jitter=(0.0, 0.0)):
         return renderer.render(cam(k, jitter), scene.time(k), prev=(cam(k - 1), scene.time(k - 1)))
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     gts = [box_down(shade(renderer.render(scaled_camera(cam(k), GT_FACTOR), scene.time(k))), GT_FACTOR)
            for k in range(frames)]
-    gt_seconds = time.perf_counter() - t0
+    gt_seconds = time.process_time() - t0
+    edges = torch.tensor(CELL_BINS)
+    cells = torch.stack([cell_size_px(renderer.render(cam(k), scene.time(k))) for k in range(frames)])
+    bins = torch.bucketize(cells, edges, right=True)
+    motion_px = [renderer.render(cam(k), scene.time(k), prev=(cam(k - 1), scene.time(k - 1))) for k in (0, frames // 2)]
+    motion_px = torch.cat([g.motion.norm(dim=1)[g.hit[:, 0]] for g in motion_px]).double()
+    scene_stats = dict(
+        cell_px_quantiles={f"q{int(q * 100)}": float(v) for q, v in zip(
+            (0.05, 0.25, 0.5, 0.75, 0.95), torch.quantile(cells[torch.isfinite(cells)].double(),
+                                                      torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95], dtype=torch.float64)))},
+        motion_px_per_frame_quantiles={f"q{int(q * 100)}": float(v) for q, v in zip(
+            (0.05, 0.5, 0.95), torch.quantile(motion_px, torch.tensor([0.05, 0.5, 0.95], dtype=torch.float64)))})
 
     def ss4(k):
         return box_down(shade(renderer.render(scaled_camera(cam(k), SS_FACTOR), scene.time(k))), SS_FACTOR)
@@ -105,9 +171,9 @@ def run(args) -> dict:
     def taa_step(cache, k):
         gb = render(k, halton_jitter(k))
         s = shade(gb)
-        f0 = time.perf_counter()
+        f0 = time.process_time()
         out = cache.update(s, gb).clone()
-        return out, time.perf_counter() - f0
+        return out, time.process_time() - f0
 
     methods["jittered_reprojection"] = dict(
         calls=1, make=lambda: ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)),
@@ -116,11 +182,13 @@ def run(args) -> dict:
     def amortized_step(ss, k):
         gb = render(k, ss.next_jitter())
         s = shade(gb)
-        f0 = time.perf_counter()
+        f0 = time.process_time()
         out = ss.update(s, gb)
-        return out, time.perf_counter() - f0
+        return out, time.process_time() - f0
 
-    variants = dict(list(AMORTIZED_VARIANTS.items())[:2]) if args.quick else AMORTIZED_VARIANTS
+    variants = AMORTIZED_VARIANTS
+    if args.quick:
+        variants = {n: AMORTIZED_VARIANTS[n] for n in ("amortized", "amortized_tau_b_0.01", "amortized_dilation")}
     for name, kw in variants.items():
         methods[name] = dict(calls=1, settings=kw,
                              make=(lambda kw=kw: AmortizedSupersampler(3, h, w, settings=SupersampleSettings(**kw))),
@@ -132,9 +200,9 @@ def run(args) -> dict:
         state = m["make"]()
         outs, secs, filt = [], [], []
         for k in range(frames):
-            t1 = time.perf_counter()
+            t1 = time.process_time()
             out, f = m["step"](state, k)
-            secs.append(time.perf_counter() - t1)
+            secs.append(time.process_time() - t1)
             filt.append(f)
             outs.append(out)
         seq = torch.cat(outs)
@@ -149,6 +217,7 @@ def run(args) -> dict:
             "rmse": float(e[late].mean()), "rmse_all_frames": float(e.mean()),
             "psnr_db": float(p[late].mean()), "ssim": float(sm[late].mean()),
             "flicker_beyond_reference": float(temporal_flicker(seq[late], reference=ref[late])),
+            "rmse_by_cell_px": binned_rmse(seq[late], ref[late], bins[late]),
             "rmse_per_frame": e.tolist(),
             "seconds_per_frame": statistics.median(secs),
             "filter_seconds_per_frame": statistics.median(filt),
@@ -159,6 +228,7 @@ def run(args) -> dict:
               f"{results[name]['seconds_per_frame'] * 1e3:7.1f} ms/frame (filter {results[name]['filter_seconds_per_frame'] * 1e3:.1f})",
               flush=True)
     images["ground_truth"] = gts[-1][0]
+    static = static_view(renderer, scene, w, h, frames, methods)
     a, s4 = results["amortized"], results["ss4x4"]
     summary = {
         "amortized_over_ss4x4_rmse": a["rmse"] / s4["rmse"],
@@ -170,8 +240,38 @@ def run(args) -> dict:
     }
     return dict(config=dict(width=w, height=h, frames=frames, scene="orbit", checker_frequency=CHECKER_FREQUENCY,
                             warmup_frames=WARMUP_FRAMES, gt_samples=GT_FACTOR ** 2, gt_seconds=gt_seconds,
-                            quick=args.quick),
-                methods=results, summary=summary, machine=machine_info()), images
+                            quick=args.quick, cell_bins_px=CELL_BINS),
+                scene_stats=scene_stats, methods=results, summary=summary, static_view=static,
+                machine=machine_info()), images
+
+
+def static_view(renderer, scene, w, h, frames, methods) -> dict:
+    """Frame 0 of ``orbit`` held still (camera and objects) for ``frames`` frames: does history converge?
+
+    Per method: RMSE vs the 64 spp ground truth at the last frame; ``raw_mean`` is the plain mean
+    of the same jittered one-sample renders the amortized method shades (its ideal on a static view).
+    """
+    from tctorch.supersample import subpixel_jitter
+
+    cam0 = scene.camera(0, w, h, (0.0, 0.0))
+    t0 = scene.time(0)
+    gt = box_down(shade(renderer.render(scaled_camera(cam0, GT_FACTOR), t0)), GT_FACTOR)
+    out = {"no_aa": float(rmse(shade(renderer.render(cam0, t0)), gt)),
+           "ss4x4": float(rmse(box_down(shade(renderer.render(scaled_camera(cam0, SS_FACTOR), t0)), SS_FACTOR), gt))}
+    raw = 0.0
+    for name in STATIC_METHODS[2:]:
+        ss = methods[name]["make"]()
+        for k in range(frames):
+            jit = ss.next_jitter()
+            gb = renderer.render(scene.camera(0, w, h, jit), t0, prev=(cam0, t0))
+            s = shade(gb)
+            img = ss.update(s, gb)
+            if name == "amortized":
+                raw = raw + s
+        out[name] = float(rmse(img, gt))
+    out["raw_mean_of_amortized_samples"] = float(rmse(raw / frames, gt))
+    print("static view:", {k: round(v, 4) for k, v in out.items()}, flush=True)
+    return out
 
 
 def plot(result: dict, images: dict, path) -> None:
@@ -219,6 +319,8 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--width", type=int, default=None)
     ap.add_argument("--height", type=int, default=None)
+    ap.add_argument("--shader", choices=("checker", "fbm"), default="checker",
+                    help="checker: the default row (hard edges); fbm: smooth multi-scale detail (second row)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on a shared 2-core box two threads wait on each other)")
     args = ap.parse_args(argv)
@@ -227,8 +329,11 @@ def main(argv=None):
     args.width = args.width or d[0]
     args.height = args.height or d[1]
     args.frames = args.frames or d[2]
+    global SHADER
+    SHADER = args.shader
     result, images = run(args)
-    name = "supersample_quick" if args.quick else "supersample"
+    result["config"]["shader"] = args.shader
+    name = ("supersample_quick" if args.quick else "supersample") + ("" if args.shader == "checker" else "_" + args.shader)
     write_result(name, result)
     plot(result, images, figure_path(name))
     print(result["summary"])

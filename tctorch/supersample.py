@@ -29,10 +29,11 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
 4. Output. The mean of the four sub-pixel values of each pixel: the updated buffer's, and the
    three others reconstructed at their positions (the current sample where nothing hits).
 
-Background pixels next to geometry take the reprojection layers of their nearest-depth 3x3
-neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses), so silhouettes
-against the background keep their sub-pixel samples. Background far from geometry (and
-disocclusions) shows the current sample.
+With ``dilate=True`` background pixels next to geometry take the reprojection layers of their
+nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
+It is off by default: on benchmarks/supersample.py (``orbit``, 160x120) it raised the RMSE vs 64
+spp, 0.036 -> 0.044 on a held-still view after 60 frames and 0.079 -> 0.082 in motion.
+Background (and disocclusions) shows the current sample.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
@@ -116,7 +117,7 @@ class SupersampleSettings:
     blur_tolerance: float | None = 0.05  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off)
     signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
-    dilate: bool = True  # background pixels next to geometry reproject with their nearest-depth neighbour
+    dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour (off: raised RMSE on benchmarks/supersample.py, static and moving)
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
 
     def __post_init__(self):

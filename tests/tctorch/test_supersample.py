@@ -102,10 +102,11 @@ def static_view():
     return scene, cam
 
 
-def test_static_scene_converges_to_2x2_supersampling():
+@pytest.mark.parametrize("dilate", [False, True])  # default off; the dilated path must converge too
+def test_static_scene_converges_to_2x2_supersampling(dilate):
     scene, cam = static_view()
     want = supersampled(scene, cam, 0.0, 2)
-    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dtype=torch.float64)
+    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dilate=dilate, dtype=torch.float64)
     outs = run(ss, scene, lambda t: cam, 10)
     assert not torch.allclose(outs[2], want)  # three of four buffers are not enough
     for out in outs[3:]:  # after one full cycle, every frame is the 2x2 supersampled image
