@@ -362,6 +362,22 @@ void gbuffer_rays_SUF(const Args* restrict a) {  /* the ray-by-ray path alone (t
 }
 """
 
+_DIRS = r"""
+/* Camera ray directions of pixels start .. start+m-1: out (3, m) = rot d0 + shift, d0 (3, N)
+   planar, summed in the order of data_gen.raycast._lin3. */
+void camera_directions(const float* restrict d0, int64_t N, int64_t start, int64_t m, const float* restrict rot,
+                       const float* restrict shift, float* restrict out) {
+    const float* x = d0 + start;
+    const float* y = d0 + N + start;
+    const float* z = d0 + 2 * N + start;
+    for (int c = 0; c < 3; ++c) {
+        const float r0 = rot[3 * c], r1 = rot[3 * c + 1], r2 = rot[3 * c + 2], s = shift[c];
+        float* o = out + c * m;
+        for (int64_t i = 0; i < m; ++i) o[i] = ((x[i] * r0 + y[i] * r1) + z[i] * r2) + s;
+    }
+}
+"""
+
 _HEAD = r"""
 #include <stdint.h>
 #include <math.h>
@@ -418,7 +434,8 @@ _SRC = (_HEAD
         + "#define POS_(e, b, c) ((e) + ((b) + og32_##c))\n"  # float32 positions: as numpy, eye + origin first
         + _BODY.replace("OUT_", "float").replace("_SUF", "_f32")
         + "#undef POS_\n#define POS_(e, b, c) ((double)(e) + ((double)(b) + og64_##c))\n"
-        + _BODY.replace("OUT_", "double").replace("_SUF", "_f64"))
+        + _BODY.replace("OUT_", "double").replace("_SUF", "_f64")
+        + _DIRS)
 
 _vp, _f, _i32, _i64 = ctypes.c_void_p, ctypes.c_float, ctypes.c_int32, ctypes.c_int64
 
@@ -436,6 +453,7 @@ class Args(ctypes.Structure):
 
 
 def _declare(h):
+    declare(h, "camera_directions", [_vp, _i64, _i64, _i64, _vp, _vp, _vp])
     for suf in ("f32", "f64"):
         declare(h, "gbuffer_" + suf, [ctypes.POINTER(Args)])
         declare(h, "gbuffer_rays_" + suf, [ctypes.POINTER(Args)])
@@ -514,3 +532,12 @@ def chunk(frame, sl: slice, dp, base, planar: bool, t, prim, u, v, owner, skip, 
         else:
             setattr(a, field, ptr + s0 * size)
     getattr(LIBRARY.lib, entry + suf)(ctypes.byref(a))
+
+
+def camera_directions(d0: np.ndarray, sl: slice, rot: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """``(3, m)`` float32 ``rot @ d0[:, sl] + shift`` (``d0`` (3, N) planar float32), as ``_lin3``."""
+    m = sl.stop - sl.start
+    out = np.empty((3, m), np.float32)
+    LIBRARY.lib.camera_directions(d0.ctypes.data, d0.shape[1], sl.start, m, rot.ctypes.data, shift.ctypes.data,
+                                  out.ctypes.data)
+    return out

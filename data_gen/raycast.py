@@ -226,19 +226,23 @@ class _Rays:
 
     n: int
     eye: np.ndarray | None = None  # (3,) float32 shared origin (perspective camera) or None
-    d0h: np.ndarray | None = None  # (N, 4) float32 cached unjittered view directions, homogeneous 1
-    xform: np.ndarray | None = None  # (4, 3) float32: d = d0h @ xform (rotation rows + jitter shift)
+    d0: np.ndarray | None = None  # (3, N) float32 cached unjittered view directions, planar
+    rot: np.ndarray | None = None  # (3, 3) float32 world_from_view rotation
+    shift: np.ndarray | None = None  # (3,) float32 the jitter's view-space shift, rotated: d = rot d0 + shift
     o: np.ndarray | None = None  # (N, 3) float32 origins (general rays)
     d: np.ndarray | None = None  # (N, 3) float32 directions (general rays)
+    native: bool = False  # camera directions by the compiled kernel (same bits as _lin3)
 
     def get(self, sl: slice):
-        if self.d0h is None:
+        if self.d0 is None:
             d = self.d[sl]
             return self.o[sl], d, np.ascontiguousarray(d.T)
-        h = self.d0h[sl]
-        dp = self.xform.T @ h.T
+        if self.native:
+            dp = _raycast_native.camera_directions(self.d0, sl, self.rot, self.shift)
+        else:
+            dp = _lin3(self.rot, self.d0[:, sl], self.shift)
         # Embree reads strided arrays: the planar directions seen as (n, 3), the eye broadcast
-        return np.broadcast_to(self.eye, (len(h), 3)), dp.T, dp
+        return np.broadcast_to(self.eye, (dp.shape[1], 3)), dp.T, dp
 
 
 def _f32(x) -> np.ndarray:
@@ -736,15 +740,16 @@ class Renderer:
         return torch.from_numpy(occ)
 
     # --------------------------------------------------------------------------- camera rays
-    def _camera_rays(self, cam: Camera) -> _Rays:
+    def _camera_rays(self, cam: Camera, native: bool | None = None) -> _Rays:
         """Render-space rays of a batch-1 camera over its ``H*W`` pixels (row-major).
 
         Perspective: one shared origin and directions with view-space ``z = 1`` (not unit), so a
         hit's ray parameter is its depth. The unjittered view directions
         (:meth:`Camera.ray_directions_view`) are cached per intrinsics and image size; the jitter
         is a constant view-space shift (the pinhole map is affine in the pixel position), and the
-        rotation to world space is applied per chunk. Orthographic: :meth:`Camera.rays_world`
-        (unit directions along view z from the image plane, so the parameter is again the depth).
+        rotation to world space is applied per chunk (``native``: by the compiled kernel; default
+        :meth:`_native_on`). Orthographic: :meth:`Camera.rays_world` (unit directions along view z
+        from the image plane, so the parameter is again the depth).
         """
         n = cam.width * cam.height
         if cam.orthographic:
@@ -752,19 +757,17 @@ class Renderer:
             return _Rays(n, o=np.ascontiguousarray(o.reshape(-1, 3).numpy()),
                          d=np.ascontiguousarray(d.reshape(-1, 3).numpy()))
         key = (cam.width, cam.height, tuple(cam.intrinsics[0].flatten().tolist()))
-        d0h = self._dirs_cache.get(key)
-        if d0h is None:
-            d0 = cam.ray_directions_view(jittered=False, dtype=torch.float32).reshape(-1, 3).numpy()
-            d0h = np.ones((n, 4), np.float32)
-            d0h[:, :3] = d0
-            self._dirs_cache.clear()  # one image size at a time: a 1080p entry is 33 MB
-            self._dirs_cache[key] = d0h
+        d0 = self._dirs_cache.get(key)
+        if d0 is None:
+            d0 = np.ascontiguousarray(cam.ray_directions_view(jittered=False, dtype=torch.float32).reshape(-1, 3).numpy().T)
+            self._dirs_cache.clear()  # one image size at a time: a 1080p entry is 25 MB
+            self._dirs_cache[key] = d0
         zero = torch.zeros(1, 1, 2, dtype=torch.float64)
         ones = torch.ones(1, 1, dtype=torch.float64)
         shift = (cam.pixel_to_view(zero + cam.jitter[:, None, :], ones) - cam.pixel_to_view(zero, ones))[0, 0]
         w = cam.world_from_view[0].numpy()
-        xform = np.vstack([w[:3, :3].T, (w[:3, :3] @ shift.numpy())[None]])
-        return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0h=d0h, xform=_f32(xform))
+        return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0=d0, rot=_f32(w[:3, :3]), shift=_f32(w[:3, :3] @ shift.numpy()),
+                     native=self._native_on() if native is None else native)
 
     def _pixel_from_render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
         """Float32 ``(M, c)`` (formed in float64) with ``h = M p + c`` for render-space ``p``.
@@ -860,7 +863,8 @@ class Renderer:
         h, w = cam.height, cam.width
         n = h * w
         npd = np.float64 if dtype == torch.float64 else np.float32
-        rays = self._camera_rays(cam)
+        native = self._native_on()
+        rays = self._camera_rays(cam, native)
         moving = self._moving_at(time)
         kof = {mv.slot: k for k, mv in enumerate(moving)}
         pm, pc = self._pixel_from_render(cam)
@@ -883,7 +887,6 @@ class Renderer:
         self._arrays.next_frame()
         L = {name: self._arrays.empty((c, n), np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd)
              for name, c in GBuffer.CHANNELS.items() if name in want}
-        native = self._native_on()
         frame = None
         if native:
             frame = _raycast_native.frame_args(
