@@ -17,7 +17,9 @@ What is measured (all in one run, so ratios compare like with like):
   frame of all its processes: on a machine shared with other jobs the wall-clock speedup says how
   much CPU the scheduler granted, while ``cpu_efficiency_vs_1_process`` (CPU per frame of one
   process / CPU per frame of the mode; 1 = no parallel overhead) says what 2 idle cores would give
-  (``2 x efficiency``).
+  (``2 x efficiency``). ``machine_scaling`` runs a CPU-only loop in 1 and in 2 processes before
+  and after the modes: the speedup 2 processes could get at that time (2 on an idle 2-core
+  machine); ``speedup_vs_machine_scaling`` is the generation's speedup as a fraction of it.
 * bytes per frame of a dataset: plain (float32), ``--compress`` (float16 shading, albedo and
   normal), with ``--lowres 2``, and for comparison what zlib (level 1) would make of a plain file
   (not offered: a zlib container cannot be sliced lazily).
@@ -97,13 +99,41 @@ def import_seconds() -> float:
     return time.perf_counter() - t0
 
 
+BURN_ITERATIONS = 5_000_000  # pure-Python loop of ~0.3-0.5 s: the machine's own 2-process scaling
+
+
+def _burn(n: int) -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i * i
+    return time.perf_counter() - t0
+
+
+def machine_scaling() -> dict:
+    """Throughput of 2 processes over 1 on a CPU-only loop, now: what 2 workers can get at best.
+
+    On an idle 2-core machine it is ~2; other jobs on the machine lower it.
+    """
+    import multiprocessing
+    one = _burn(BURN_ITERATIONS)
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(_burn, [1000, 1000])  # start-up outside the timing
+        t0 = time.perf_counter()
+        pool.map(_burn, [BURN_ITERATIONS] * 2)
+        wall = time.perf_counter() - t0
+    return {"one_process_s": one, "two_processes_wall_s": wall, "speedup": 2 * one / wall,
+            "load_average": os.getloadavg()[0]}
+
+
 def bench_generation(size, sequences, frames, samples) -> dict:
     w, h = size
     settings = DatasetSettings(scenes=("orbit",), sequences=sequences, frames=frames, width=w, height=h,
                                reference_samples=samples)
     total = sequences * frames
     out = {"size": f"{w}x{h}", "sequences": sequences, "frames_per_sequence": frames,
-           "reference_samples": samples, "modes": {}}
+           "reference_samples": samples, "modes": {}, "machine_scaling_before": machine_scaling()}
+    print(f"  machine: 2 processes give {out['machine_scaling_before']['speedup']:.2f}x on a CPU loop", flush=True)
 
     def record(name, s, **extra):
         out["modes"][name] = {"seconds": s["wall_seconds"], "frames": s["frames_generated"],
@@ -122,12 +152,18 @@ def bench_generation(size, sequences, frames, samples) -> dict:
         client.run(lambda: __import__("data_gen.dataset"))
         out["dask_cluster_start_seconds"] = time.perf_counter() - t0
         record("Dask LocalCluster of 2", _generate(settings, client=client, threads=1), workers=2, threads=1)
+    out["machine_scaling_after"] = machine_scaling()
+    print(f"  machine: 2 processes give {out['machine_scaling_after']['speedup']:.2f}x on a CPU loop", flush=True)
+    ideal = 0.5 * (out["machine_scaling_before"]["speedup"] + out["machine_scaling_after"]["speedup"])
+    out["machine_scaling_speedup"] = ideal
     base = out["modes"]["1 process, 1 thread"]
     for m in out["modes"].values():
         m["speedup_vs_1_process_1_thread"] = m["frames_per_second"] / base["frames_per_second"]
         # work per frame relative to one process: 1 = no parallel overhead, so on idle cores
         # `workers` processes would run `workers * efficiency` times as fast
         m["cpu_efficiency_vs_1_process"] = base["cpu_seconds_per_frame"] / m["cpu_seconds_per_frame"]
+        # wall speedup as a fraction of what the machine gave 2 processes on a CPU loop
+        m["speedup_vs_machine_scaling"] = m["speedup_vs_1_process_1_thread"] / ideal
     return out
 
 
@@ -254,7 +290,8 @@ def plot(result: dict, path) -> None:
                ha="center", va="bottom", fontsize=8)
     a.set_xticks(range(len(names)), [n.replace(", ", ",\n") for n in names], fontsize=8)
     a.set_ylabel("frames / s")
-    a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples")
+    a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples "
+                f"(machine: 2 procs = {g['machine_scaling_speedup']:.2f}x)", fontsize=10)
     b = result["bytes"]
     keys = ["plain", "compress", "lowres2", "lowres2+compress", "zlib1_of_plain"]
     a = ax[0, 1]

@@ -187,6 +187,9 @@ DEFAULT_START_SPREAD = 240  # frames (10 s at 24 fps): range of the seeded start
 DEFAULT_CUT_JUMP = 97  # scene-clock frames skipped at a cut: prime, so the camera lands elsewhere on a periodic path
 
 
+DATASET_ONLY_FIELDS = ("scenes", "sequences")  # settings of the whole dataset, not of one sequence
+
+
 @dataclass(frozen=True)
 class DatasetSettings:
     """What a dataset holds (all of it goes into every file's metadata and the manifest)."""
@@ -245,6 +248,13 @@ class DatasetSettings:
     def to_json(self) -> dict:
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
                 for f in fields(self)}
+
+    def sequence_json(self) -> dict:
+        """:meth:`to_json` without ``scenes`` and ``sequences``: what one sequence's bytes depend on.
+
+        So a dataset grown with more sequences or scenes keeps its finished files.
+        """
+        return {k: v for k, v in self.to_json().items() if k not in DATASET_ONLY_FIELDS}
 
 
 def derive_seed(*parts) -> int:
@@ -376,7 +386,7 @@ class SequenceSpec:
 
     def identity(self) -> dict:
         """What determines the file's bytes (threads excluded); hashed into ``settings_hash``."""
-        return {"settings": self.settings.to_json(), "scene": self.scene, "index": self.index,
+        return {"settings": self.settings.sequence_json(), "scene": self.scene, "index": self.index,
                 "seed": self.seed, "start_frame": self.start_frame, "cuts": list(self.cuts), "file": self.file,
                 "code_version": self.code_version}
 
@@ -828,7 +838,7 @@ def _metadata(spec: SequenceSpec, scene, layout) -> dict[str, str]:
         "size": f"{s.width}x{s.height}", "fps": repr(float(scene.fps)),
         "jitter": "true" if s.jitter else "false",
         "code_version": spec.code_version, "tctorch_version": tctorch.__version__,
-        "settings": json.dumps(s.to_json(), sort_keys=True, separators=(",", ":")),
+        "settings": json.dumps(s.sequence_json(), sort_keys=True, separators=(",", ":")),
         "settings_hash": spec.settings_hash,
         "conventions": CONVENTIONS + "; cut[t] True: frame t does not continue frame t-1 (motion and "
                        "prev_depth still refer to the camera of scene frame - 1, not to frame t-1 of the file)",

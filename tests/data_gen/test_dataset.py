@@ -103,7 +103,10 @@ def test_files_match_layout_and_metadata(small):
             meta = f.metadata()
         assert meta["format"] == FORMAT and meta["scene"] == entry["scene"]
         assert int(meta["seed"]) == entry["seed"] == derive_seed("tcgen-sequence", entry["scene"], entry["index"], 0)
-        assert settings_from(DatasetSettings, json.loads(meta["settings"])) == settings
+        per_sequence = json.loads(meta["settings"])
+        assert "scenes" not in per_sequence and "sequences" not in per_sequence
+        assert settings_from(DatasetSettings, {**per_sequence, "scenes": settings.scenes,
+                                               "sequences": settings.sequences}) == settings
         for k in ("conventions", "code_version", "shading_model", "lights", "layers"):
             assert meta[k]
         assert "BACKWARD" in meta["conventions"]
@@ -204,6 +207,13 @@ def test_idempotent_and_deterministic(small, tmp_path):
     assert _checksums(other) == _checksums(root)
     with open(os.path.join(other, MANIFEST_NAME), "rb") as a, open(os.path.join(root, MANIFEST_NAME), "rb") as b:
         assert a.read() == b.read()
+    # growing the dataset keeps the finished files
+    grown = str(tmp_path / "grown")
+    generate_dataset(grown, DatasetSettings(**{**SMALL, "scenes": ("orbit",), "sequences": 1}), workers=1,
+                     progress=False)
+    g = generate_dataset(grown, DatasetSettings(**SMALL), workers=1, progress=False)
+    assert g["skipped"] == 1 and g["generated"] == 3
+    assert _checksums(grown) == _checksums(root)
     # another seed gives other files
     diff = str(tmp_path / "seed1")
     generate_dataset(diff, DatasetSettings(**{**SMALL, "scenes": ("cornell",), "sequences": 1, "seed": 1}),
