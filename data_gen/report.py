@@ -49,7 +49,7 @@ from .raycast import Renderer, render_sequence
 from .reference import ambient_occlusion, area_shadow, hard_shadow
 from .scene import DirectionalLight, PointLight, RectLight, SpotLight
 
-SECTION_MODULES: list[str] = []  # modules imported by build_report so that their sections register
+SECTION_MODULES: list[str] = ["data_gen.report_sections"]  # modules imported by build_report so that their sections register
 DEFAULT_AO_RAYS = 256  # demo ground truth: per-pixel RMS error <= 0.03, several times less in practice
 DEFAULT_AREA_SAMPLES = 256  # 16 x 16 light strata: RMS error <= 0.03
 DEFAULT_AO_DISTANCE = 1.0  # world units: the built-in scenes' objects are ~1 unit across

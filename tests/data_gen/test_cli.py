@@ -40,7 +40,7 @@ def test_demo_writes_sheet_report_and_sequence(tmp_path, capsys):
     out = tmp_path / "demo"
     rc = main(["demo", "--out", str(out), *TINY, "--ao-rays", "4", "--area-samples", "4"])
     assert rc == 0
-    assert sorted(os.listdir(out)) == ["contact_sheet.png", "orbit_seed0.safetensors", "report.md"]
+    assert {"contact_sheet.png", "orbit_seed0.safetensors", "report.md"} <= set(os.listdir(out))  # + sections' images
     sheet = np.asarray(Image.open(out / "contact_sheet.png"))
     assert sheet.ndim == 3 and sheet.shape[0] > 100 and sheet.shape[1] > 300
     assert sheet[..., :3].std() > 10  # not a blank image
