@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import weakref
 from pathlib import Path
 from typing import Callable
 
@@ -107,6 +108,7 @@ class NativeLibrary:
         self._lib: ctypes.CDLL | None = None
         self._tried = False
         self._error: str | None = None
+        _LIBRARIES.add(self)
 
     def available(self) -> bool:
         """True when the library is compiled and loaded (compiles on the first call)."""
@@ -138,6 +140,19 @@ class NativeLibrary:
         if not self.available():
             raise RuntimeError(f"native {self.name} kernels unavailable: {self.error()}")
         return self._lib
+
+
+_LIBRARIES: "weakref.WeakSet[NativeLibrary]" = weakref.WeakSet()
+
+
+def _after_fork_in_child() -> None:
+    # a forked child (DataLoader workers) may inherit a lock held by a compiling thread
+    for lib in list(_LIBRARIES):
+        lib._lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def declare(h: ctypes.CDLL, name: str, argtypes, restype=None) -> None:

@@ -5,7 +5,8 @@ differentiable. These kernels compute exactly the same thing (same operation ord
 contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
 float64 tensors without gradients, in one pass over the pixels (in bands, one per torch
 thread) instead of ~100 tensor passes. They are a C source compiled once with the system C
-compiler (``cc``/``gcc``) into a per-user cache directory and loaded with ``ctypes``; when no compiler is found, compilation
+compiler (``cc``/``gcc``) into a per-user cache directory and loaded with ``ctypes`` by the shared loader
+:mod:`tctorch._native`; when no compiler is found, compilation
 fails, or ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
 
 Nothing here is public API; :func:`tctorch.reproject.native_available` reports the state.
@@ -14,16 +15,12 @@ Nothing here is public API; :func:`tctorch.reproject.native_available` reports t
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 import threading
-from pathlib import Path
 
 import torch
+
+from ._native import NativeLibrary
 
 _BODY = r"""
 /* Mirrors tctorch/reproject.py and ReprojectionCache operation by operation (see there for the
@@ -345,9 +342,8 @@ _SRC = _HEAD + _instantiate("float", "f32", "floorf", "fabsf") + _instantiate("d
 # no FP traps are enabled, so selects on float compares may be vectorized (results unchanged)
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fno-trapping-math",
           "-std=c11"]
-_lock = threading.Lock()
-_lib = None
-_state = {"tried": False, "error": None}
+_lock = threading.Lock()  # guards the band thread pool
+_lib = None  # the loaded library once available() said so
 
 
 def _sig(h, name, argtypes):
@@ -376,43 +372,7 @@ _ArgsF32 = _args_struct(ctypes.c_float)
 _ArgsF64 = _args_struct(ctypes.c_double)
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("TCTORCH_CACHE") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "tctorch"
-
-
-def _cpu_id() -> str:
-    """The CPU model and feature flags (what -march=native compiles for), '' where unknown."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "\n".join(sorted({ln for ln in f.read().splitlines() if ln.startswith(("model name", "flags"))}))
-    except OSError:
-        return ""
-
-
-def _compile() -> ctypes.CDLL:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise RuntimeError("no C compiler (cc/gcc) on PATH")
-    key = hashlib.sha256((_SRC + " ".join(_FLAGS) + cc + sys.platform + os.uname().machine + _cpu_id()).encode()
-                         ).hexdigest()[:16]  # -march=native: the CPU is part of the key
-    d = _cache_dir()
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        d = Path(tempfile.gettempdir()) / f"tctorch-{os.getuid()}"
-        d.mkdir(parents=True, exist_ok=True)
-    lib = d / f"reproject_{key}.so"
-    if not lib.exists():
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            src = Path(tmp) / "reproject.c"
-            src.write_text(_SRC)
-            tmp_lib = Path(tmp) / lib.name
-            r = subprocess.run([cc, *_FLAGS, "-o", str(tmp_lib), str(src), "-lm"], capture_output=True, text=True)
-            if r.returncode != 0:
-                raise RuntimeError(f"compiling the native reprojection kernels failed: {r.stderr[-2000:]}")
-            os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a half-written file
-    h = ctypes.CDLL(str(lib))
+def _declare(h: ctypes.CDLL) -> None:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     for suf, args in (("f32", _ArgsF32), ("f64", _ArgsF64)):
         ap = ctypes.POINTER(args)
@@ -420,30 +380,23 @@ def _compile() -> ctypes.CDLL:
         _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i64, i64])
         _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i64, i64])
         _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64])
-    return h
+
+
+# compiled, cached and loaded by the shared loader (tctorch._native)
+_LIBRARY = NativeLibrary("reproject", _SRC, _declare, flags=_FLAGS)
 
 
 def available() -> bool:
     """True when the kernels are compiled and loaded (compiles on the first call)."""
     global _lib
-    if os.environ.get("TCTORCH_NATIVE", "1") == "0":
-        return False
-    if _state["tried"]:
-        return _lib is not None
-    with _lock:
-        if not _state["tried"]:
-            try:
-                _lib = _compile()
-            except Exception as e:  # any failure leaves the torch path in charge
-                _state["error"] = f"{type(e).__name__}: {e}"
-                _lib = None
-            _state["tried"] = True
-    return _lib is not None
+    ok = _LIBRARY.available()
+    _lib = _LIBRARY.lib if ok else None
+    return ok
 
 
 def error() -> str | None:
     """Why the kernels are unavailable (None when they are, or were not tried)."""
-    return _state["error"]
+    return _LIBRARY.error()
 
 
 def _ptr(t: torch.Tensor | None):
