@@ -523,25 +523,26 @@ class Renderer:
         ``candidates``: optional ``{slot: row indices}`` that replaces the bounding-sphere test
         (a conservative screen rectangle for camera rays).
 
+        The result is that of tracing the static scene, then each moving object in ``moving``
+        order with the nearest ``t`` so far as its ``tfar``. Moving objects with candidates that
+        come before any without are traced first, so that their hits (usually in front of the
+        scene) cut the static traversal short; a static hit then takes a row only where strictly
+        nearer (an exact tie stays with the moving object, as if traced after; Embree's own
+        ``t <= tfar`` test is rounding-dependent at such ties).
+
         Returns ``(prim, u, v, hits)``: (n,) int32 triangle local to its slot (-1 miss), float32
         barycentrics, and ``[(mv, rows)]`` for the moving slots that own the nearest hit of rows;
         all other hits belong to the static slot.
         """
         n = len(o)
-        if self._static_slot >= 0:
-            r = self._slots[self._static_slot].scene.run(o, d, dists=t, output=1)
-            prim, u, v = r["primID"], r["u"], r["v"]
-        else:
-            prim = np.full(n, -1, np.int32)
-            u = np.zeros(n, np.float32)
-            v = np.zeros(n, np.float32)
-        hits = []
-        owner = None  # per-row moving owner, only once two moving objects hit this chunk
-        for mv in moving:
-            if candidates is not None and mv.slot in candidates:
-                idx = candidates[mv.slot]
-            else:
-                idx = self._sphere_candidates(o, d, t, mv, eye, dd)
+        early = 0  # moving[:early]: traced before the static scene
+        while candidates is not None and early < len(moving) and moving[early].slot in candidates:
+            early += 1
+        hits = []  # (mv, rows, prim, u, v) in tracing order; a later hit of a row overrides an earlier one
+        for k, mv in enumerate(moving):
+            if k == early:  # the static scene, between the early and the late moving objects
+                hits = self._static_pass(o, d, t, hits)
+            idx = candidates[mv.slot] if k < early else self._sphere_candidates(o, d, t, mv, eye, dd)
             if len(idx) == 0:
                 continue
             ou = o[idx] @ mv.ainv.T
@@ -550,24 +551,50 @@ class Renderer:
             tk = t[idx]
             r = self._slots[mv.slot].scene.run(ou, du, dists=tk, output=1)
             hi = np.flatnonzero(r["primID"] >= 0)
-            if len(hi) == 0:
+            if len(hi):
+                t[idx[hi]] = tk[hi]
+                hits.append((mv, idx[hi], r["primID"][hi], r["u"][hi], r["v"][hi]))
+        if early == len(moving):
+            hits = self._static_pass(o, d, t, hits)
+        prim, u, v = hits[0][2:] if hits and hits[0][0] is None else (np.full(n, -1, np.int32), np.zeros(n, np.float32),
+                                                                      np.zeros(n, np.float32))
+        out = []
+        owner = None  # per-row moving owner, only once two moving objects hit this chunk
+        for mv, rows, pr, uu, vv in hits:
+            if mv is None:
                 continue
-            rows = idx[hi]
-            t[rows] = tk[hi]
-            prim[rows] = r["primID"][hi]
-            u[rows] = r["u"][hi]
-            v[rows] = r["v"][hi]
-            if hits and owner is None:
+            prim[rows] = pr
+            u[rows] = uu
+            v[rows] = vv
+            if out and owner is None:
                 owner = np.full(n, -1, np.int32)
-                for mv0, rows0 in hits:
+                for mv0, rows0 in out:
                     owner[rows0] = mv0.slot
             if owner is not None:
                 owner[rows] = mv.slot
-            hits.append((mv, rows))
+            out.append((mv, rows))
         if owner is not None:  # a later (nearer) moving hit steals rows from an earlier one
-            hits = [(mv, rows[owner[rows] == mv.slot]) for mv, rows in hits]
-            hits = [(mv, rows) for mv, rows in hits if len(rows)]
-        return prim, u, v, hits
+            out = [(mv, rows[owner[rows] == mv.slot]) for mv, rows in out]
+            out = [(mv, rows) for mv, rows in out if len(rows)]
+        return prim, u, v, out
+
+    def _static_pass(self, o, d, t, hits: list) -> list:
+        """Trace the static scene (tfar = ``t``, updated) after the moving ``hits`` so far; returns
+        ``[(None, None, prim, u, v)] + hits`` with the rows the static scene hit strictly nearer taken
+        out of the moving hits (at an exact tie the moving hit stays, as if traced after)."""
+        if self._static_slot < 0:
+            return hits
+        tm = {id(h): t[h[1]].copy() for h in hits}  # the moving hits' t before the static pass
+        r = self._slots[self._static_slot].scene.run(o, d, dists=t, output=1)
+        sp = r["primID"]
+        kept = []
+        for h in hits:
+            mv, rows, pr, uu, vv = h
+            keep = ~((sp[rows] >= 0) & (t[rows] < tm[id(h)]))  # not stolen by a strictly nearer static hit
+            if not keep.all():
+                rows, pr, uu, vv = rows[keep], pr[keep], uu[keep], vv[keep]
+            kept.append((mv, rows, pr, uu, vv))
+        return [(None, None, sp, r["u"], r["v"])] + kept
 
     def _screen_candidates(self, cam: Camera, moving: list[_Moving], pm=None, pc=None) -> dict:
         """``{slot: (x0, x1, y0, y1)}``: pixel rectangles holding every camera ray that can meet a

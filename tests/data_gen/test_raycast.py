@@ -654,3 +654,20 @@ def test_output_arrays_are_reused_only_when_free(moving_scene):
     for f in (2, 3, 4):
         r.render(scene.camera(f, W, H), scene.time(f))
     assert torch.equal(view, ref_view)
+
+
+def test_exact_ties_go_to_the_moving_object():
+    # the same box twice, static and "moving" (identity motion), uploaded exactly (origin 0, box
+    # centred at 0): every camera ray meets both at the same float32 t. The moving object, traced
+    # before the static scene for camera rays, keeps every tie (the static scene must be strictly
+    # nearer to take a pixel), as if traced after it with tfar = the static t.
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    scene = Scene([SceneObject("static", box), SceneObject("moving", box.copy(), motion=lambda t: np.eye(4))],
+                  CameraPath(eye=(1.3, 0.9, 2.2), target=(0.0, 0.0, 0.0), fov_y=50.0))
+    r = Renderer(scene, origin=(0.0, 0.0, 0.0))
+    gb = r.render(scene.camera(0, W, H), 0.0)
+    assert gb.hit.float().mean() > 0.1
+    assert (gb.object_id[gb.hit] == 1).all()
+    o, d = scene.camera(0, W, H).rays_world()
+    h = r.trace(o.reshape(-1, 3), d.reshape(-1, 3), 0.0)  # static scene first: Embree's tie test decides
+    assert torch.equal(h.hit, gb.hit.flatten()) and set(h.object_id[h.hit].tolist()) <= {0, 1}
