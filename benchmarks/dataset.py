@@ -56,6 +56,7 @@ from tctorch.data import SequenceDataset
 
 READ_LAYERS = ["noisy", "albedo", "normal", "depth", "motion", "stable", "reference"]  # a denoiser's inputs + target
 ZLIB_LEVEL = 1  # fastest zlib level: the cheapest container compression one could offer
+GENERATION_REPEATS = 3  # full run: the generation modes are repeated; medians of same-run ratios
 
 
 def _tmp() -> str:
@@ -164,6 +165,25 @@ def bench_generation(size, sequences, frames, samples) -> dict:
         m["cpu_efficiency_vs_1_process"] = base["cpu_seconds_per_frame"] / m["cpu_seconds_per_frame"]
         # wall speedup as a fraction of what the machine gave 2 processes on a CPU loop
         m["speedup_vs_machine_scaling"] = m["speedup_vs_1_process_1_thread"] / ideal
+    return out
+
+
+def summarize_generation(runs: list[dict]) -> dict:
+    """Per mode, the median over repeated runs of frames/s and of the same-run ratios."""
+    import statistics
+    out = {k: runs[0][k] for k in ("size", "sequences", "frames_per_sequence", "reference_samples")}
+    out["repeats"] = len(runs)
+    out["runs"] = runs
+    out["machine_scaling_speedup"] = statistics.median(r["machine_scaling_speedup"] for r in runs)
+    out["modes"] = {}
+    for mode in runs[0]["modes"]:
+        rows = [r["modes"][mode] for r in runs]
+        out["modes"][mode] = {
+            k: statistics.median(x[k] for x in rows)
+            for k in ("frames_per_second", "cpu_seconds_per_frame", "speedup_vs_1_process_1_thread",
+                      "cpu_efficiency_vs_1_process", "speedup_vs_machine_scaling")}
+        out["modes"][mode]["speedup_range"] = [min(x["speedup_vs_1_process_1_thread"] for x in rows),
+                                               max(x["speedup_vs_1_process_1_thread"] for x in rows)]
     return out
 
 
@@ -285,12 +305,13 @@ def plot(result: dict, path) -> None:
     bars = a.bar(range(len(names)), fps, color=["#777", "#999", "#3a7", "#37a"])
     for b, n in zip(bars, names):
         m = g["modes"][n]
+        lo, hi = m["speedup_range"]
         a.text(b.get_x() + b.get_width() / 2, b.get_height(),
-               f"{m['speedup_vs_1_process_1_thread']:.2f}x wall\nCPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
+               f"{m['speedup_vs_1_process_1_thread']:.2f}x ({lo:.2f}-{hi:.2f})\nCPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
                ha="center", va="bottom", fontsize=8)
     a.set_xticks(range(len(names)), [n.replace(", ", ",\n") for n in names], fontsize=8)
     a.set_ylabel("frames / s")
-    a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples "
+    a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples, median of {g['repeats']} "
                 f"(machine: 2 procs = {g['machine_scaling_speedup']:.2f}x)", fontsize=10)
     b = result["bytes"]
     keys = ["plain", "compress", "lowres2", "lowres2+compress", "zlib1_of_plain"]
@@ -334,8 +355,9 @@ def main(argv=None) -> int:
     result["import_seconds"] = import_seconds()
     print(f"import data_gen.dataset in a fresh process: {result['import_seconds']:.1f} s", flush=True)
     print("generation", flush=True)
-    result["generation"] = bench_generation((320, 180) if q else (640, 360), 2 if q else 4, 2 if q else 4,
-                                            4 if q else 16)
+    runs = [bench_generation((320, 180) if q else (640, 360), 2 if q else 4, 2 if q else 4, 4 if q else 16)
+            for _ in range(1 if q else GENERATION_REPEATS)]
+    result["generation"] = summarize_generation(runs)
     print("bytes", flush=True)
     result["bytes"] = bench_bytes((320, 180) if q else (640, 360))
     for k in ("plain", "compress", "lowres2", "lowres2+compress", "zlib1_of_plain"):
