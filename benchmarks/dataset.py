@@ -309,6 +309,7 @@ def plot(result: dict, path) -> None:
         a.text(b.get_x() + b.get_width() / 2, b.get_height(),
                f"{m['speedup_vs_1_process_1_thread']:.2f}x ({lo:.2f}-{hi:.2f})\nCPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
                ha="center", va="bottom", fontsize=8)
+    a.set_ylim(0, 1.25 * max(fps))
     a.set_xticks(range(len(names)), [n.replace(", ", ",\n") for n in names], fontsize=8)
     a.set_ylabel("frames / s")
     a.set_title(f"generation {g['size']}, {g['reference_samples']} ref. samples, median of {g['repeats']} "
@@ -324,7 +325,8 @@ def plot(result: dict, path) -> None:
     a = ax[1, 0]
     labels = ["num_workers=0", "num_workers=2"]
     a.bar(range(2), [r[k]["MB_per_s"] for k in labels], color="#57a")
-    a.axhline(r["plain_read_MB_per_s"], color="k", ls="--", label="plain read() of the files")
+    a.axhline(r["plain_read_MB_per_s"], color="k", ls="--", label="plain read() of the files into new bytes")
+    a.set_ylim(0, 1.15 * max(r[k]["MB_per_s"] for k in ("num_workers=0", "num_workers=2")))
     for i, k in enumerate(labels):
         a.text(i, r[k]["MB_per_s"], f"{r[k]['windows_per_s']:.0f} win/s", ha="center", va="bottom")
     a.set_xticks(range(2), labels)
