@@ -36,7 +36,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-import torch
 
 from benchmarks.common import figure_path, machine_info, median_ratio, time_interleaved, write_result
 from data_gen.raycast import Renderer

@@ -251,8 +251,6 @@ def static_view(renderer, scene, w, h, frames, methods) -> dict:
     Per method: RMSE vs the 64 spp ground truth at the last frame; ``raw_mean`` is the plain mean
     of the same jittered one-sample renders the amortized method shades (its ideal on a static view).
     """
-    from tctorch.supersample import subpixel_jitter
-
     cam0 = scene.camera(0, w, h, (0.0, 0.0))
     t0 = scene.time(0)
     gt = box_down(shade(renderer.render(scaled_camera(cam0, GT_FACTOR), t0)), GT_FACTOR)

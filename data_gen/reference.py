@@ -29,7 +29,6 @@ stays bounded (about 100 bytes per ray in flight) whatever the image size and ra
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
 import numpy as np
 import torch

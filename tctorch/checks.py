@@ -124,3 +124,21 @@ def settings_from(cls, overrides: dict | None = None, **kwargs):
     if unknown:
         raise SettingsError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(known)}")
     return cls(**values)
+
+
+def resolve_settings(cls, settings=None, overrides: dict | None = None, exclusive: str | None = None):
+    """``settings`` (an instance of dataclass ``cls``, or its defaults) with ``overrides`` applied.
+
+    Unknown override fields are rejected. With ``exclusive`` (the caller's name), giving both a
+    settings object and overrides is an error instead of a field-by-field replacement.
+    """
+    overrides = overrides or {}
+    if exclusive is not None and settings is not None and overrides:
+        raise SettingsError(f"{exclusive}: pass settings or keywords, not both")
+    if settings is None:
+        return settings_from(cls, overrides)
+    if not isinstance(settings, cls):
+        raise SettingsError(f"settings: expected {cls.__name__}, got {type(settings).__name__}")
+    if overrides:
+        return settings_from(cls, {f.name: getattr(settings, f.name) for f in fields(settings)}, **overrides)
+    return settings

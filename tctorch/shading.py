@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera
-from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, settings_from
+from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
 from .errors import SettingsError, ShapeError
 from .gbuffer import GBuffer
 
@@ -415,13 +415,7 @@ class ExpensiveShader:
     """
 
     def __init__(self, settings: ExpensiveShaderSettings | None = None, **kwargs):
-        if settings is not None and kwargs:
-            raise SettingsError("ExpensiveShader: pass settings or keywords, not both")
-        if settings is None:
-            settings = settings_from(ExpensiveShaderSettings, kwargs)
-        if not isinstance(settings, ExpensiveShaderSettings):
-            raise SettingsError(f"settings: expected ExpensiveShaderSettings, got {type(settings).__name__}")
-        self.settings = settings
+        self.settings = resolve_settings(ExpensiveShaderSettings, settings, kwargs, exclusive="ExpensiveShader")
 
     @property
     def layers(self) -> tuple[str, ...]:

@@ -65,14 +65,14 @@ gradient flows (outputs are computed under ``torch.no_grad``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
 
 from .accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from .camera import Camera, halton, pixel_grid
-from .checks import check_float, check_range, check_same_device, check_shape, settings_from
+from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
 from .errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 from .reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
@@ -588,13 +588,7 @@ def ssao(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None
 
 def _settings(settings, overrides, cls=SSAOSettings):
     """``settings`` (or the defaults) of dataclass ``cls`` with single fields replaced by ``overrides``."""
-    if settings is None:
-        return settings_from(cls, overrides)
-    if not isinstance(settings, cls):
-        raise SettingsError(f"settings: expected {cls.__name__}, got {type(settings).__name__}")
-    if overrides:
-        return settings_from(cls, {f.name: getattr(settings, f.name) for f in fields(settings)}, **overrides)
-    return settings
+    return resolve_settings(cls, settings, overrides)
 
 
 class SSAO(nn.Module):

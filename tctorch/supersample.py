@@ -62,7 +62,7 @@ import torch
 
 from .accumulate import Accumulation, AccumulateSettings, accumulate
 from .camera import halton_jitter, pixel_grid
-from .checks import check_float, check_range, check_same_device, check_shape, settings_from
+from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import BACKGROUND_ID, GBuffer
 from .reproject import ReprojectSettings, fetch, reprojection_taps
@@ -210,12 +210,7 @@ class AmortizedSupersampler:
         for name, v in (("channels", channels), ("height", height), ("width", width), ("batch", batch)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise SettingsError(f"{name}: expected an int >= 1, got {v!r}")
-        if settings is not None and kwargs:
-            raise SettingsError("AmortizedSupersampler: pass settings or keywords, not both")
-        if settings is None:
-            settings = settings_from(SupersampleSettings, kwargs)
-        if not isinstance(settings, SupersampleSettings):
-            raise SettingsError(f"settings: expected SupersampleSettings, got {type(settings).__name__}")
+        settings = resolve_settings(SupersampleSettings, settings, kwargs, exclusive="AmortizedSupersampler")
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
         self.settings = settings

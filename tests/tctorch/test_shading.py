@@ -12,7 +12,7 @@ from tctorch import Camera, GBuffer, look_at
 from tctorch.accumulate import shade_misses
 from tctorch.errors import DTypeError, SettingsError, ShapeError
 from tctorch.shading import (
-    HASH_MASK, ExpensiveShader, ExpensiveShaderSettings, blinn_phong_specular, checker, fbm, lambert,
+    ExpensiveShader, ExpensiveShaderSettings, blinn_phong_specular, checker, fbm, lambert,
     normalize, value_noise, view_directions,
 )
 from tctorch import shading as S
