@@ -149,7 +149,8 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
         const int kx = k & 1, ky = k >> 1;
         int32_t* restrict q = c->q[k];
         T_* restrict w = c->w[k];
-        int32_t ok[CH];
+        int32_t ok[CH], front[CH];  /* front: passes the depth test, yet in front by more than the
+                                       tolerance + the tap's own slope (an occluder if another object) */
         for (int t = 0; t < n; ++t) {
             T_ x = fx[t] + cx, y = fy[t] + cy;
             int inb = (x >= 0) & (x <= PWm) & (y >= 0) & (y <= PHm);
@@ -166,14 +167,14 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
                 const T_* ps = a->pslope + b * PHW;
                 for (int t = 0; t < n; ++t) {
                     T_ zt = pz[q[t]], dz = zt - ze[t], pst = ps[q[t]];
-                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst);
+                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
-                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; }
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
             } else {
                 for (int t = 0; t < n; ++t) {
                     T_ zt = pz[q[t]], dz = zt - ze[t];
                     int zok = (FABS_(dz) <= allow[t]) | (zt == ze[t]);
-                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; }
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -allow[t]); }
             }
         }
         if (a->pn) {
@@ -184,7 +185,9 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
                 ok[t] &= dot >= a->cosmin; }
         }
         if (a->pid) { const int32_t* pi = a->pid + b * PHW; const int32_t* ci = a->idcur + b * HW + p0;
-            for (int t = 0; t < n; ++t) ok[t] &= pi[q[t]] == ci[t]; }
+            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[q[t]] == ci[t]; ok[t] &= same;
+                occ[t] += ((!same) & front[t]) ? w[t] : 0; }  /* another object's tap in front */
+            else for (int t = 0; t < n; ++t) ok[t] &= pi[q[t]] == ci[t]; }
         if (a->phit) { const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
         for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
     }

@@ -44,8 +44,14 @@ background), the valid ones keep their bilinear weights, renormalised. The pixel
 valid taps keep at least ``min_weight`` and the taps whose cached depth lies *in front of* the
 reprojected point (an occluder) carry at most ``occluder_weight``: a point just behind the
 previous frame's silhouette is a disocclusion even when a valid tap lies beside it, while taps
-*behind* the point (a silhouette of the point's own object) only drop out of the fetch. The tolerances
-are relative to depth, so the tests hold the same from 1e-3 to 1e5 world units.
+*behind* the point (a silhouette of the point's own object) only drop out of the fetch. An
+occluder is a tap in front by more than the depth test's allowance or, when the object_id test
+is on, a tap of *another* object in front by more than ``depth_tolerance * z`` plus that tap's
+own slope term: the point's depth is known exactly, so over the sub-pixel distance only the other
+surface's slope can close such a gap (it bounds the gap at a contact crease, which must not
+count); the two-surface allowance would let another object's edge less than a pixel in front of
+the point hide it.
+The tolerances are relative to depth, so the tests hold the same from 1e-3 to 1e5 world units.
 
 A static frame (|motion| <= ``STATIC_MOTION_TOLERANCE`` everywhere and, if both cameras are
 given, equal intrinsics and poses) is detected: the taps are then the identity, no gather is made
@@ -75,7 +81,8 @@ NORMAL_COS_MIN = 0.5  # minimum n . n_prev of a valid tap (Q2RTX's A-SVGF uses 0
 MIN_BILINEAR_WEIGHT = 0.01  # a pixel hits only if its valid taps keep this much weight (Falcor SVGF)
 MAX_OCCLUDER_WEIGHT = 0.15  # a pixel misses if taps whose cached depth lies in FRONT of it carry
 #                            more bilinear weight than this (a sub-pixel disocclusion near the
-#                            previous silhouette); taps behind it only drop out of the fetch
+#                            previous silhouette; another object's taps count with the tolerance
+#                            plus their own slope only); taps behind it only drop out of the fetch
 STATIC_MOTION_TOLERANCE = 1e-3  # px: a frame whose |motion| never exceeds this is static (the
 #                                 rounding of a float32 renderer's motion is ~1e-4 px at 2k)
 FILTERS = ("nearest", "bilinear")
@@ -96,7 +103,7 @@ class ReprojectSettings:
     #   (one-sided, same-object neighbours when the object_id test is on; none at an extremum)
     normal_cos: float = NORMAL_COS_MIN  # minimum cosine between current and cached normal
     min_weight: float = MIN_BILINEAR_WEIGHT  # minimum total bilinear weight of the valid taps
-    occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of taps in front (depth test)
+    occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of the taps in front (occluders: module notes)
 
     def __post_init__(self):
         if self.filter not in FILTERS:
@@ -385,16 +392,24 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
             ze = z_exp.reshape(b, 1, -1)
             dz = zt - ze
             allow_k = allow
+            allow_o = allow  # another object's tap: its own slope only (see the module notes)
             if slope_scale > 0:
-                allow_k = allow + torch.maximum(cur_slope, _gather(prev_slope, idx))
+                tap_slope = _gather(prev_slope, idx)
+                allow_k = allow + torch.maximum(cur_slope, tap_slope)
+                allow_o = allow + tap_slope
             zok = (dz.abs() <= allow_k) | (zt == ze)
             ok = ok & zok
-            occ_list.append((~zok & (dz < 0)).reshape(b, 1, h, w))
+            occ = ~zok & (dz < 0)
         if s.normal:
             nt = _gather(prev_n, idx)
             ok = ok & ((nt * n_cur.reshape(b, 3, -1)).sum(1, keepdim=True) >= s.normal_cos)
         if s.object_id:
-            ok = ok & (_gather(prev_id, idx) == id_cur.reshape(b, 1, -1))
+            same_id = _gather(prev_id, idx) == id_cur.reshape(b, 1, -1)
+            ok = ok & same_id
+            if s.depth:
+                occ = occ | (~same_id & (dz < -allow_o))
+        if s.depth:
+            occ_list.append(occ.reshape(b, 1, h, w))
         if s.background:
             ok = ok & _gather(prev_hit, idx)
         idx_list.append(idx)

@@ -19,11 +19,13 @@ VISIBLE_REL_TOL = 1e-3  # float32 Embree hit distance vs the stored float32 poin
 CAUGHT_MIN = 0.99  # the reprojection issue's tolerance: >= 99 % of disoccluded pixels are misses
 FALSE_MISS_MAX = 0.01  # ... and < 1 % of visible pixels are flagged
 # Moving objects under a long shutter (and lens samples) meet more sub-pixel silhouettes than a
-# stereo pair: a point hidden by less than a pixel behind another object's edge can still hit
-# when that object's taps pass reproject's slope-widened depth test (it then drops out by id
-# instead of counting as an occluder). Measured 96.4-99.6 % caught, 0.3-1.6 % false at 96x64.
-CAUGHT_MIN_MOVING = 0.96
-FALSE_MISS_MAX_MOVING = 0.02
+# stereo pair. Since another object's taps in front count as occluders (beyond the tolerance plus
+# their own slope term), the misses left are points within ~0.1 px of the occluding edge (this
+# truth has no boundary class, unlike test_disocclusion's) and points behind their own object's
+# rim within its slope allowance. Measured at 96x64: motion blur 98.4 / 97.6 % caught, 1.05 /
+# 1.05 % false; depth of field 98.7-99.7 % caught, 0.3-0.8 % false (before: 97.0-99.6 %).
+CAUGHT_MIN_MOVING = 0.97
+FALSE_MISS_MAX_MOVING = 0.011
 LAYERS = ("position", "normal", "albedo", "object_id")
 
 

@@ -116,10 +116,14 @@ def _reference_fetch(history, current: GBuffer, previous: GBuffer, s: ReprojectS
                         f = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
                         cid = current.object_id if s.object_id else None
                         pid = previous.object_id if s.object_id else None
-                        allow = abs(ze) * s.depth_tolerance + f * max(
-                            slope(z_exp_all, cid, bi, i, j), slope(previous.depth.double(), pid, bi, yc, xc))
+                        tap_slope = f * slope(previous.depth.double(), pid, bi, yc, xc)
+                        allow = abs(ze) * s.depth_tolerance + max(f * slope(z_exp_all, cid, bi, i, j), tap_slope)
                         zok = zt == ze or abs(zt - ze) <= allow
-                        if not zok and zt < ze:
+                        # an occluder: in front beyond the allowance, or another object's tap in
+                        # front beyond the relative tolerance plus that tap's own slope term
+                        other = s.object_id and int(previous.object_id[bi, 0, yc, xc]) != int(
+                            current.object_id[bi, 0, i, j])
+                        if (not zok and zt < ze) or (other and ze - zt > abs(ze) * s.depth_tolerance + tap_slope):
                             occ += wt
                         ok = ok and zok
                     if s.normal:
@@ -372,6 +376,45 @@ def test_depth_tolerance_grazing_plane_hits():
     assert v[ok].float().mean() > 0.99
     strict = reprojection_taps(g1, g0, ReprojectSettings(depth_slope=0.0, depth_tolerance=1e-4)).valid
     assert strict[ok].float().mean() < v[ok].float().mean()
+
+
+def _edge_row(b_slope: float):
+    """One row, motion +1.25 px: pixel 2 reads tap 3 (weight 0.75, object 0: a steep surface at its
+    expected depth) and tap 4 (weight 0.25, object 1, 0.5 in front of the point: beyond the 1 %
+    tolerance, within the slope-widened allowance of the steep object 0). Object 1 rises toward
+    the eye by ``b_slope`` per pixel away from object 0."""
+    w = 8
+    ze = 10.0 + 0.5 * (torch.arange(w, dtype=torch.float64) + 1.25)  # object 0's depth at pi(p)
+    zp = 10.0 + 0.5 * torch.arange(w, dtype=torch.float64)
+    zp[4:] = float(ze[2]) - 0.5 - b_slope * torch.arange(w - 4, dtype=torch.float64)
+    ids = torch.zeros(1, 1, 1, w, dtype=torch.int32)
+    pid = ids.clone()
+    pid[..., 4:] = 1
+    hit = torch.ones(1, 1, 1, w, dtype=torch.bool)
+    motion = torch.zeros(1, 2, 1, w, dtype=torch.float64)
+    motion[:, 0] = 1.25
+    cur = GBuffer(hit=hit, motion=motion, prev_depth=ze.view(1, 1, 1, w), object_id=ids)
+    prev = GBuffer(hit=hit, depth=zp.view(1, 1, 1, w), object_id=pid)
+    return cur, prev
+
+
+def test_another_objects_edge_in_front_is_an_occluder(path):
+    """Another object's tap in front by more than the tolerance plus ITS OWN slope term occludes,
+    however steep the point's own surface (whose slope widens the depth test)."""
+    s = ReprojectSettings(normal=False)
+    cur, prev = _edge_row(0.0)  # object 1 flat: a silhouette 0.5 in front of the point
+    v = reprojection_taps(cur, prev, s).valid
+    assert not v[0, 0, 0, 2]
+    assert v[0, 0, 0, 1]  # all its taps on object 0
+    # without the id test the same tap passes the slope-widened depth test: a hit
+    assert reprojection_taps(cur, prev, ReprojectSettings(normal=False, object_id=False)).valid[0, 0, 0, 2]
+    # object 1 rising toward the eye by 0.5 per pixel: its own slope spans the gap (a contact
+    # crease, not an edge in front), so the point stays a hit
+    cur, prev = _edge_row(0.5)
+    assert reprojection_taps(cur, prev, s).valid[0, 0, 0, 2]
+    # the occluder weight decides: 0.25 of the weight in front is tolerated when allowed
+    cur, prev = _edge_row(0.0)
+    assert reprojection_taps(cur, prev, ReprojectSettings(normal=False, occluder_weight=0.3)).valid[0, 0, 0, 2]
 
 
 # ------------------------------------------------------------------------------- batch, dtypes, layout
