@@ -23,9 +23,18 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    bilinear reconstruction on the 2x2 grid: a quarter of the blur variance of resampling at
    screen resolution.
 3. Update. The current buffer gets ``lerp(R, sample, alpha)`` with ``R`` reconstructed at the
-   current sample's position from all four buffers (taps from other objects dropped), by
-   :func:`tctorch.accumulate.accumulate`: history length for the start-up running mean,
-   ``alpha`` raised by the blur bound (on the fine grid) and the signal-residual bound.
+   current sample's position from all four buffers, by :func:`tctorch.accumulate.accumulate`
+   (with second moments): history length for the start-up running mean, ``alpha`` raised by
+   the blur bound (on the fine grid) and by the signal-residual bound, whose tolerance grows
+   by ``signal_sigma`` standard deviations of the entry's own samples (a quadrant crossed by an
+   edge sees the edge contrast between its samples: aliasing, not a change).
+   Silhouettes: a quadrant there holds several objects, so ``R`` may use the entries of any
+   object among the current pixel's 3x3 samples that moves like it (within
+   ``MIX_MOTION_TOLERANCE``); others' entries are left out as a disocclusion would be.
+   Background pixels keep history too (``background_history``), reprojected with the
+   G-buffer's motion there, and a chain broken where three surfaces meet is refilled from a
+   neighbour of the same object (``_repair``). Held still, every pixel is then the plain mean
+   of its samples (tests/tctorch/test_supersample.py).
 4. Output. The mean of the four sub-pixel values of each pixel: the updated buffer's, and the
    three others reconstructed at their positions (the current sample where nothing hits).
 
@@ -33,7 +42,7 @@ With ``dilate=True`` background pixels next to geometry take the reprojection la
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
 It is off by default: on benchmarks/supersample.py (``orbit``, 160x120) it raised the RMSE vs 64
 spp, 0.036 -> 0.044 on a held-still view after 60 frames and 0.079 -> 0.082 in motion.
-Background (and disocclusions) shows the current sample.
+Disocclusions show the current sample.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
@@ -60,7 +69,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from .accumulate import Accumulation, AccumulateSettings, accumulate
+from .accumulate import Accumulation, AccumulateSettings, accumulate, signal_residual
 from .camera import halton_jitter, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
 from .errors import DTypeError, SettingsError, ShapeError
@@ -75,8 +84,13 @@ MIN_TENT_WEIGHT = 0.01  # a reconstruction hits only if its valid taps keep this
 CHAIN_MIN_WEIGHT = 0.5  # a buffer stays reachable if its reachable taps hold this much of the bilinear weight
 REPROJECTION_LAYERS = ("hit", "depth", "motion", "prev_depth", "normal", "object_id")  # what the chain reads
 UNWRITTEN = -2.0  # id code of a sub-pixel buffer entry that holds no sample yet (ids are >= -1)
+MIN_SIGNAL_SAMPLES = 4.0  # samples an entry needs before the residual test trusts its spread
+NO_ID = -3.0  # id code of the pixels beyond the image edge in a neighbourhood (matches no entry)
 EDGE_SLACK = 1e-3  # px: the jitter shift puts taps exactly on the image edge; rounding must not make them "outside"
 HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in practice
+SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples: edge aliasing is not a change
+MIX_MOTION_TOLERANCE = 0.1  # px/frame: neighbours moving alike within this may share a quadrant's entries
+NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples (silhouettes mix objects)
 
 
 def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, float]:
@@ -117,6 +131,8 @@ class SupersampleSettings:
     blur_tolerance: float | None = 0.05  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off)
     signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
+    background_history: bool = True  # background pixels keep history too (they reproject with the G-buffer's motion there)
+    signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of each entry's own samples
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour (off: raised RMSE on benchmarks/supersample.py, static and moving)
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
 
@@ -130,6 +146,9 @@ class SupersampleSettings:
             check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
         if isinstance(self.signal_radius, bool) or not isinstance(self.signal_radius, int) or self.signal_radius < 0:
             raise SettingsError(f"signal_radius: expected an int >= 0, got {self.signal_radius!r}")
+        if not isinstance(self.background_history, bool):
+            raise SettingsError(f"background_history: expected a bool, got {self.background_history!r}")
+        check_range(self.signal_sigma, "signal_sigma", 0.0)
         if not isinstance(self.dilate, bool):
             raise SettingsError(f"dilate: expected a bool, got {self.dilate!r}")
         if not isinstance(self.reproject, ReprojectSettings):
@@ -139,9 +158,9 @@ class SupersampleSettings:
         """The EMA settings of one buffer update, the blur tolerance in fine-grid units (px / 0.5)^2."""
         scale = 1.0 / (FINE_SPACING * FINE_SPACING)
         return AccumulateSettings(
-            alpha=self.alpha, use_length=True, max_length=self.max_length, moments=False,
+            alpha=self.alpha, use_length=True, max_length=self.max_length, moments=True,
             blur_tolerance=None if self.blur_tolerance is None else self.blur_tolerance * scale,
-            signal_tolerance=self.signal_tolerance, signal_radius=self.signal_radius)
+            signal_tolerance=None, signal_radius=self.signal_radius)  # the signal bound: AmortizedSupersampler._signal_alpha
 
 
 # --------------------------------------------------------------------------------- dilation
@@ -220,8 +239,9 @@ class AmortizedSupersampler:
         self.device = torch.device("cpu") if device is None else torch.device(device)
         b, c, h, w = self.shape
         z = dict(dtype=dtype, device=self.device)
-        # per buffer k: C values, 1 history length, 1 id code (object id, -1 background, UNWRITTEN)
-        self._buf = torch.zeros(b, 4, c + 2, h, w, **z)
+        # per buffer k: C values, C second moments, 1 history length, 1 id code (object id, -1
+        # background, UNWRITTEN); the moments give each entry's sample variance (the residual test)
+        self._buf = torch.zeros(b, 4, 2 * c + 2, h, w, **z)
         # per buffer k: displacement (2) from the current sample position to buffer k's frame, pixels
         self._disp = torch.zeros(b, 4, 2, h, w, **z)
         self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=self.device)
@@ -238,6 +258,7 @@ class AmortizedSupersampler:
         self._disp.zero_()
         self._reach.zero_()
         self._prev: GBuffer | None = None
+        self._prev_ids: torch.Tensor | None = None
         self._prev_jitter: torch.Tensor | None = None
         self.frame = 0
         self.last_valid: torch.Tensor | None = None
@@ -249,7 +270,7 @@ class AmortizedSupersampler:
     @property
     def buffers(self) -> torch.Tensor:
         """``(B, 4, C, H, W)`` the sub-pixel buffers (a view), each in the frame of its last update."""
-        return self._buf[:, :, :-2]
+        return self._buf[:, :, :self.shape[1]]
 
     # ------------------------------------------------------------------ pieces
     def _ids(self, gb: GBuffer) -> torch.Tensor:
@@ -259,7 +280,49 @@ class AmortizedSupersampler:
             return torch.where(gb.hit, gb.object_id.to(self.dtype), bg)
         return torch.where(gb.hit, torch.zeros((), dtype=self.dtype, device=self.device), bg)
 
-    def _chain(self, g: GBuffer, jitter: torch.Tensor) -> torch.Tensor:
+    def _neighbour_ids(self, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """``(B, 9, H, W)`` id codes an update of each pixel may blend: its 3x3 neighbourhood's.
+
+        A neighbour counts only if its motion differs from the pixel's by at most
+        ``MIX_MOTION_TOLERANCE``: another object's entries are carried by this pixel's chain, so
+        they stay in place only while the two move alike. Others (and pixels beyond the image
+        edge) are ``NO_ID``; the pixel's own code is always there.
+        """
+        b, _, h, w = ids.shape
+        r = NEIGHBOURHOOD // 2
+        pid = torch.nn.functional.pad(ids, (r, r, r, r), value=NO_ID)
+        pm = torch.nn.functional.pad(motion, (r, r, r, r), value=float("inf"))
+        out = []
+        for dy in range(NEIGHBOURHOOD):
+            for dx in range(NEIGHBOURHOOD):
+                close = (pm[:, :, dy:dy + h, dx:dx + w] - motion).abs().amax(1, keepdim=True) <= MIX_MOTION_TOLERANCE
+                out.append(torch.where(close, pid[:, :, dy:dy + h, dx:dx + w], NO_ID))
+        return torch.cat(out, 1)
+
+    def _signal_alpha(self, sample: torch.Tensor, hist: Accumulation, valid: torch.Tensor) -> torch.Tensor | float:
+        """Minimum alpha of the update: ``settings.alpha``, raised where the signal changed.
+
+        The change is the box-smoothed residual (:func:`tctorch.accumulate.signal_residual`); it
+        must exceed ``signal_tolerance`` plus ``signal_sigma`` standard deviations of the entry's
+        own samples (from its second moment; channel mean). A quadrant crossed by
+        an edge sees the edge contrast between its samples, which is aliasing, not a change; a
+        quadrant inside a texture cell or a flat region has no spread and keeps the plain
+        ``tau_eps`` test. ``(B, 1, H, W)``, or the float ``settings.alpha`` with no signal bound.
+        """
+        st = self.settings
+        if st.signal_tolerance is None:
+            return st.alpha
+        eps = signal_residual(sample, hist.mean, valid, st.signal_radius)
+        tol = torch.full_like(eps, st.signal_tolerance)
+        if st.signal_sigma > 0.0:
+            sd = (hist.second_moment - hist.mean * hist.mean).clamp_min(0.0).sqrt().mean(1, keepdim=True)
+            tol = tol + st.signal_sigma * torch.where(valid, sd, 0.0)
+            # a spread measured from a few samples is no estimate: an entry must hold
+            # MIN_SIGNAL_SAMPLES before its residual may count as a change
+            eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
+        return torch.maximum((1.0 - tol / torch.maximum(eps, tol)).clamp(0.0, 1.0), torch.full_like(eps, st.alpha))
+
+    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
 
         The displacement ``pos_in_buffer_frame(x) - x`` of an image position ``x`` is smooth
@@ -274,32 +337,74 @@ class AmortizedSupersampler:
         rs = self.settings.reproject
         taps = reprojection_taps(replace(g, motion=motion + shift), self._prev, replace(rs, outside=False))
         valid = taps.valid
+        taps_bg = None
+        if self.settings.background_history and not bool(g.hit.all()):
+            # background pixels chain over background taps with the G-buffer's motion there: the
+            # id codes (-1 at background) are the only test, the depth of both is +inf
+            bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
+                                      background=False, occluder_weight=1.0)
+            cur = GBuffer(hit=g.hit, motion=motion + shift, object_id=ids.to(torch.int32))
+            prev = GBuffer(hit=self._prev.hit, motion=self._prev.motion, object_id=self._prev_ids.to(torch.int32))
+            taps_bg = reprojection_taps(cur, prev, bg_rs)
+            valid = torch.where(g.hit, valid, taps_bg.valid)
         if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
+            # the taps are in the previous frame's jittered pixel grid; its image spans the
+            # unjittered [0, W] x [0, H], i.e. this grid shifted by the previous jitter
             _, ph, pw = self._prev.shape
-            q = taps.coords
+            q = taps.coords + self._prev_jitter.view(1, 2, 1, 1)
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
         # normalised convolution: the displacement is read from the reachable taps only
         reach = self._reach.to(self.dtype)
         packed = torch.cat(((self._disp * reach).reshape(b, 8, h, w), reach.reshape(b, 4, h, w)), 1)
         got = fetch(packed, taps)
+        if taps_bg is not None:
+            got = torch.where(g.hit, got, fetch(packed, taps_bg))
         wsum = got[:, 8:].reshape(b, 4, 1, h, w)
         ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
-        disp = got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0)
-        self._disp.copy_(torch.where(ok, disp + motion[:, None], 0.0))
+        disp = torch.where(ok, got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None], 0.0)
+        if not bool(ok.all()):
+            disp, ok = self._repair(disp, ok, ids, motion)
+        self._disp.copy_(disp)
         self._reach.copy_(ok)
         return valid
 
-    def _reconstruct(self, targets: list[int], same_id: torch.Tensor | None):
+    def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor):
+        """Fill broken chains from a 3x3 neighbour of the same object that moves alike.
+
+        Where three surfaces meet, the jitter change can leave a sample with no tap of its own
+        object in the previous frame although its surface was in view; the displacement field is
+        smooth over an object, so the first neighbour (4-neighbours first) with the same id code,
+        a motion within ``MIX_MOTION_TOLERANCE`` and a chain of its own lends its displacement.
+        A real disocclusion gains nothing: the entries it then reads belong to the occluder,
+        whose id code (or motion) the update does not accept. ``disp`` ``(B, 4, 2, H, W)`` and
+        ``ok`` ``(B, 4, 1, H, W)`` are returned repaired (new tensors).
+        """
+        b, _, h, w = self.shape
+        pid = torch.nn.functional.pad(ids, (1, 1, 1, 1), value=NO_ID)
+        pm = torch.nn.functional.pad(motion, (1, 1, 1, 1), value=float("inf"))
+        pd = torch.nn.functional.pad(disp.reshape(b, 8, h, w), (1, 1, 1, 1)).reshape(b, 4, 2, h + 2, w + 2)
+        po = torch.nn.functional.pad(ok.reshape(b, 4, h, w), (1, 1, 1, 1)).reshape(b, 4, 1, h + 2, w + 2)
+        for dy, dx in ((0, 1), (1, 0), (1, 2), (2, 1), (0, 0), (0, 2), (2, 0), (2, 2)):
+            ys, xs = slice(dy, dy + h), slice(dx, dx + w)
+            alike = (pid[:, :, ys, xs] == ids) & \
+                ((pm[:, :, ys, xs] - motion).abs().amax(1, keepdim=True) <= MIX_MOTION_TOLERANCE)
+            take = ~ok & po[:, :, :, ys, xs] & alike[:, None]
+            disp = torch.where(take, pd[:, :, :, ys, xs], disp)
+            ok = ok | take
+        return disp, ok
+
+    def _reconstruct(self, targets: list[int], allowed: torch.Tensor | None):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from the four buffers.
 
         For each target position ``x`` of every pixel and each buffer ``k``: the entry of buffer
         ``k`` nearest to ``x + displacement_k`` (where ``x`` was in that buffer's frame), weighted
         by the tent ``(1 - |u_x| / 0.5) (1 - |u_y| / 0.5)`` of its offset ``u``; entries outside
-        the image, unwritten, unreachable or (with ``same_id``) of another object get weight 0.
+        the image, unwritten, unreachable or (with ``allowed``, ``(B, M, H, W)`` id codes) of an
+        object none of the ``allowed`` codes names get weight 0.
 
-        Returns ``(values (B, T, C, H, W), length (B, T, 1, H, W), valid (B, T, 1, H, W) bool)``;
-        values and length are 0 where nothing valid contributes.
+        Returns ``(values (B, T, C, H, W), second moments (B, T, C, H, W), length (B, T, 1, H, W),
+        valid (B, T, 1, H, W) bool)``; all 0 where nothing valid contributes.
         """
         b, c, h, w = self.shape
         t = len(targets)
@@ -314,19 +419,20 @@ class AmortizedSupersampler:
         ci = torch.minimum(cell.clamp_min(0), lim).to(torch.int64)
         k_base = (torch.arange(4, device=self.device) * (h * w)).view(1, 1, 4, 1, 1)
         idx = (k_base + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)  # into (B, C+2, 4 H W)
-        src = self._buf.transpose(1, 2).reshape(b, c + 2, -1)
-        got = torch.gather(src, 2, idx.expand(b, c + 2, idx.shape[2])).reshape(b, c + 2, t, 4, 1, h, w)
+        nc = self._buf.shape[2]
+        src = self._buf.transpose(1, 2).reshape(b, nc, -1)
+        got = torch.gather(src, 2, idx.expand(b, nc, idx.shape[2])).reshape(b, nc, t, 4, 1, h, w)
         got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, C+2, H, W)
         code = got[:, :, :, -1:]
         ok = self._reach[:, None] & inside & (code != UNWRITTEN)
-        if same_id is not None:
-            ok = ok & (code == same_id[:, None, None])
+        if allowed is not None:
+            ok = ok & (code == allowed[:, None, None]).any(3, keepdim=True)
         wk = torch.where(ok, tent, 0.0)
         wsum = wk.sum(2)
         num = (got[:, :, :, :-1] * wk).sum(2)
         valid = wsum >= MIN_TENT_WEIGHT
         out = torch.where(valid, num / torch.where(valid, wsum, 1.0), 0.0)
-        return out[:, :, :c], out[:, :, c:], valid
+        return out[:, :, :c], out[:, :, c:2 * c], out[:, :, 2 * c:], valid
 
     # ------------------------------------------------------------------ the frame step
     def update(self, sample: torch.Tensor, gbuffer: GBuffer) -> torch.Tensor:
@@ -359,26 +465,30 @@ class AmortizedSupersampler:
         g = GBuffer(**{n: t for n, t in gbuffer.items() if n in REPROJECTION_LAYERS})
         if self.settings.dilate:
             g = dilate_background(g)
+        ids = self._ids(g)
         if self._prev is not None:
-            self._chain(g, jitter)
-        ids = self._ids(gbuffer)
-        hist, length, valid = (x[:, 0] for x in self._reconstruct([k], ids))
+            self._chain(g, ids, jitter)
+        # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
+        # samples may be blended (other objects' are left out, as a disocclusion would be)
+        hist, hist_m2, length, valid = (x[:, 0] for x in self._reconstruct([k], self._neighbour_ids(ids, g.motion.to(self.dtype))))
         blur_motion = None
         if self._acc_settings.blur_tolerance is not None:
             blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
         ones = torch.ones(b, 1, h, w, dtype=self.dtype, device=self.device)
-        state = Accumulation(hist, None, length, ones, ones)
-        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion)
+        state = Accumulation(hist, hist_m2, length, ones, ones)
+        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion,
+                         alpha=self._signal_alpha(sample, state, valid))
         # the current buffer now holds this frame's samples, where they were taken
         self._buf[:, k, :c] = acc.mean
-        self._buf[:, k, c:c + 1] = acc.length
-        self._buf[:, k, c + 1:] = ids
+        self._buf[:, k, c:2 * c] = acc.second_moment
+        self._buf[:, k, 2 * c:2 * c + 1] = acc.length
+        self._buf[:, k, 2 * c + 1:] = ids
         self._disp[:, k].zero_()
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
-        rj, _, vj = self._reconstruct(others, None)
+        rj, _, _, vj = self._reconstruct(others, None)
         total = torch.where(vj, rj, acc.mean[:, None]).sum(1) + acc.mean
-        self._prev, self._prev_jitter = g, jitter
+        self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
         self.frame += 1
         self.last_valid = valid
         return total * 0.25

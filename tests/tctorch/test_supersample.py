@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from analytic import AnalyticScene, Plane, camera_at, default_scene
+from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
 from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
 from tctorch.errors import DTypeError, SettingsError, ShapeError
@@ -130,6 +130,63 @@ def test_static_scene_with_quadrant_jitter_converges_past_4x4():
     assert errs[-1] < 0.8 * errs[7]  # still converging after two cycles
 
 
+def spheres_view():
+    """Two overlapping spheres against the background: silhouettes between objects and background."""
+    scene = AnalyticScene([Sphere((-0.4, 0.0, 6.0), 1.0, 0), Sphere((0.7, 0.3, 5.0), 0.7, 1)])
+    return scene, camera_at((0.0, 0.0, 0.0), (0.0, 0.0, 6.0), W, H)
+
+
+def test_static_silhouettes_converge_to_the_mean_of_their_samples():
+    """Held still, every pixel (silhouettes and background included) is the plain mean of its samples."""
+    scene, cam = spheres_view()
+    frames = 32
+    ss = AmortizedSupersampler(3, H, W, signal_tolerance=None, dtype=torch.float64)
+    raw = 0.0
+    for _ in range(frames):
+        gb = scene.render(cam.with_jitter(ss.next_jitter()), 0.0, prev=(cam, 0.0), dtype=torch.float64)
+        x = shade(gb)
+        out = ss.update(x, gb)
+        raw = raw + x
+    raw = raw / frames
+    assert not bool(gb.hit.all()) and bool(gb.hit.any())
+    exact = ((out - raw).abs() <= 1e-9).all(1)
+    assert float(exact.double().mean()) >= 0.99  # a rim sample whose taps all lie off its sphere restarts
+    gt = supersampled(scene, cam, 0.0, 8)
+    assert float(rmse(out, gt)) <= 1.05 * float(rmse(raw, gt))
+    # with the signal bound on (defaults), edge aliasing is mostly not taken for a change
+    # (measured 1.14x the plain mean's error: some rim entries still restart)
+    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)
+    outs = run(ss, scene, lambda t: cam, frames)
+    assert float(rmse(outs[-1], gt)) <= 1.25 * float(rmse(raw, gt))
+
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_signal_change_is_followed(textured):
+    """The shading halves after 32 still frames: the residual bound drops the stale history.
+
+    Flat-shaded objects follow at once; on the checker only entries whose samples agree (inside
+    a cell) may call the residual a change: at an edge the quadrant's own sample spread (the
+    edge contrast) hides it, so the gain there is smaller (measured: 0.050 vs 0.058).
+    """
+    scene, cam = spheres_view()
+
+    def sh(gb):
+        return shade(gb) if textured else torch.where(gb.hit, 0.8, 0.0).double().expand(-1, 3, -1, -1)
+
+    results = {}
+    for name, kw in (("bound", {}), ("no_bound", dict(signal_tolerance=None))):
+        ss = AmortizedSupersampler(3, H, W, dtype=torch.float64, **kw)
+        for t in range(40):
+            gb = scene.render(cam.with_jitter(ss.next_jitter()), 0.0, prev=(cam, 0.0), dtype=torch.float64)
+            out = ss.update(sh(gb) * (1.0 if t < 32 else 0.5), gb)
+        want = 0.5 * sum(sh(scene.render(cam.with_jitter(o), 0.0)) for o in grid(8)) / 64
+        results[name] = float(rmse(out, want))
+    if textured:
+        assert results["bound"] < 0.9 * results["no_bound"]
+    else:
+        assert results["bound"] < 0.5 * results["no_bound"]
+
+
 def test_moving_scene_beats_one_sample():
     scene = default_scene(moving=True)
 
@@ -238,7 +295,7 @@ def test_settings_validation():
         with pytest.raises(SettingsError, match=match):
             SupersampleSettings(**kw)
     acc = SupersampleSettings(blur_tolerance=0.05).accumulate_settings()
-    assert acc.blur_tolerance == pytest.approx(0.05 / FINE_SPACING ** 2) and acc.moments is False
+    assert acc.blur_tolerance == pytest.approx(0.05 / FINE_SPACING ** 2) and acc.moments is True
     assert SupersampleSettings(blur_tolerance=None).accumulate_settings().blur_tolerance is None
     with pytest.raises(SettingsError, match="unknown field"):
         AmortizedSupersampler(3, H, W, alhpa=0.1)
