@@ -35,6 +35,17 @@ Ground truth and methods use one filter: 64 spp box over the pixel; ss4x4 is a 1
 amortized outputs the mean of its four quadrant estimates (a box over the pixel as well).
 ``static_view``: frame 0 held still, where history should converge to the mean of its own samples.
 
+Findings (checker, 2026-12-14): held still, amortized reaches 0.019 after 60 frames (4x4: 0.023;
+plain mean of its own samples: 0.0146; without the signal bound it is that mean exactly). In
+motion it stays at 0.078, 3.3x the 4x4 error: ``amortized_no_bounds`` (0.134) shows the cause,
+the blur of resampling the history every update; the blur bound keeps alpha high, so it acts
+like 2x2 supersampling of the last frames (``amortized_no_history`` 0.090). A prototype that
+keeps the last N raw frames and resamples each sample once (chained displacements, a per-pixel
+Jacobian correction of the sample offsets, other objects' samples through neighbour chains,
+nearest-sample quadrature on a 4x4 grid) reached 0.060 at N = 16 and ~3 s per frame: better but
+nowhere near 0.024; random sample offsets after motion converge like random, not stratified,
+sampling, and chained displacements drift ~0.01 px/frame without the Jacobian term.
+
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
 
@@ -69,7 +80,7 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_no_history": dict(alpha=1.0, blur_tolerance=None, signal_tolerance=None),
     "amortized_no_bounds": dict(blur_tolerance=None, signal_tolerance=None),
     "amortized_2x2_grid": dict(quadrant_jitter=0.0),
-    "amortized_dilation": dict(dilate=True),  # the previous default
+    "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
 }
 CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 grid's Nyquist limit (period < 1 px)
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")

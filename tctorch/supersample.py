@@ -40,8 +40,8 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
 
 With ``dilate=True`` background pixels next to geometry take the reprojection layers of their
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
-It is off by default: on benchmarks/supersample.py (``orbit``, 160x120) it raised the RMSE vs 64
-spp, 0.036 -> 0.044 on a held-still view after 60 frames and 0.079 -> 0.082 in motion.
+It is off by default: on benchmarks/supersample.py (``orbit``, 160x120, RMSE vs 64 spp) it
+changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0777 -> 0.0774).
 Disocclusions show the current sample.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
@@ -133,7 +133,7 @@ class SupersampleSettings:
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
     background_history: bool = True  # background pixels keep history too (they reproject with the G-buffer's motion there)
     signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of each entry's own samples
-    dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour (off: raised RMSE on benchmarks/supersample.py, static and moving)
+    dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour (off: no measurable gain on benchmarks/supersample.py)
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
 
     def __post_init__(self):
