@@ -1,7 +1,7 @@
 """tctorch: temporal coherence for PyTorch — reverse reprojection caching and its applications."""
 
 from .camera import Camera, halton_jitter, look_at, pixel_grid, pixel_to_ndc, ndc_to_pixel
-from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, TctorchError
+from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, StaleInputError, TctorchError
 from .gbuffer import GBuffer
 
 __version__ = "0.1.0"
@@ -9,4 +9,5 @@ __version__ = "0.1.0"
 __all__ = [
     "Camera", "GBuffer", "halton_jitter", "look_at", "pixel_grid", "pixel_to_ndc", "ndc_to_pixel",
     "TctorchError", "ShapeError", "DTypeError", "DeviceError", "NonFiniteError", "SettingsError",
+    "StaleInputError",
 ]

@@ -34,52 +34,95 @@ typedef struct {
     const T_ *pz, *pslope, *pn; const int32_t* pid; const uint8_t* phit;
     int outside; T_ tol, slope_scale, cosmin, thresh, occmax;
     int identity;              /* static frame: the tap is the pixel itself, no slope term */
+    int slope_hit;             /* pslope's sign bit is set where the previous frame missed (phit unread) */
     /* optional copies of this frame's layers for the next frame (cache_step only) */
     const T_* cur_depth; const uint8_t* cur_hit;
     T_ *st_depth, *st_normal, *st_slope; int32_t* st_id; uint8_t* st_hit;
+    int st_slope_hit;          /* st_slope carries !cur_hit in its sign bit (as slope_hit reads it) */
 } Args_SUF;
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } Chunk_SUF;
 
 /* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1; a
    neighbour counts if finite and of the same id (ids may be NULL); an extremum has no slope */
-static inline T_ axis_slope_SUF(T_ c, T_ f, T_ b, int use_f, int use_b) {
+static inline T_ axis_slope_SUF(T_ c, T_ f, T_ b, T_ pen_f, T_ pen_b) {
+    /* pen_f / pen_b: 0 where the neighbour may count, inf where not (float masks: vectorizable).
+       af, ab = |difference| where it counts and is finite, else inf; m = inf iff neither counts */
     const T_ inf = (T_)INFINITY;
     T_ df = f - c, db = c - b;
-    use_f = use_f & (df - df == 0); use_b = use_b & (db - db == 0);
-    T_ af = use_f ? FABS_(df) : inf, ab = use_b ? FABS_(db) : inf;
-    T_ m = af < ab ? af : ab;
-    int ext = use_f & use_b & (((df > 0) & (db < 0)) | ((df < 0) & (db > 0)));
-    return (ext | !(m - m == 0)) ? 0 : m;
+    T_ af = FABS_(df), ab = FABS_(db);
+    af = af <= MAXV_ ? af : inf; af = af > pen_f ? af : pen_f;
+    ab = ab <= MAXV_ ? ab : inf; ab = ab > pen_b ? ab : pen_b;
+    T_ m = af < ab ? af : ab, mx = af < ab ? ab : af;
+    int opp = ((df > 0) & (db < 0)) | ((df < 0) & (db > 0));  /* an extremum when both count */
+    T_ r = m == inf ? 0 : m;
+    return (opp & (mx < inf)) ? 0 : r;
 }
 
+/* one pixel of a row (the general form: also the image's first and last columns) */
+static inline T_ slope_px_SUF(const T_* restrict r, const int32_t* restrict ri, int64_t W, int64_t j, int64_t ju,
+                              int64_t jd, int hu, int hd, T_ scale) {
+    const T_ inf = (T_)INFINITY;
+    int64_t jr = j + 1 < W ? j + 1 : j, jl = j > 0 ? j - 1 : j;
+    int ur = j + 1 < W, ul = j > 0, uu = hu, ud = hd;
+    if (ri) { int32_t ci = ri[j]; ur &= ri[jr] == ci; ul &= ri[jl] == ci; uu &= ri[j + ju] == ci; ud &= ri[j + jd] == ci; }
+    T_ c = r[j];
+    T_ ax = axis_slope_SUF(c, r[jr], r[jl], ur ? 0 : inf, ul ? 0 : inf);
+    T_ ay = axis_slope_SUF(c, r[j + jd], r[j + ju], ud ? 0 : inf, uu ? 0 : inf);
+    return scale * (ax + ay);
+}
+
+/* out[t] = the slope of pixel (i, j0 + t), t < n; with hit (this chunk's hits, may be NULL) the
+   sign bit of out carries !hit (the slope itself is >= +0, so |out| is the slope, bit for bit).
+   The interior columns (both horizontal neighbours exist) are one branch-free loop of
+   contiguous loads; the first and last columns take the general form. */
 static void slope_row_SUF(const T_* restrict z, const int32_t* restrict ids, int64_t H, int64_t W, int64_t i,
-                          int64_t j0, int n, T_ scale, T_* restrict out) {
+                          int64_t j0, int n, T_ scale, const uint8_t* restrict hit, T_* restrict out) {
+    const T_ inf = (T_)INFINITY;
     const T_* r = z + i * W;
     const int64_t ju = i > 0 ? -W : 0, jd = i + 1 < H ? W : 0;
     const int hu = i > 0, hd = i + 1 < H;
+    const T_ pu = hu ? 0 : inf, pd = hd ? 0 : inf;
     const int32_t* ri = ids ? ids + i * W : 0;
-    for (int t = 0; t < n; ++t) {
-        int64_t j = j0 + t;
-        int64_t jr = j + 1 < W ? j + 1 : j, jl = j > 0 ? j - 1 : j;
-        int ur = j + 1 < W, ul = j > 0, uu = hu, ud = hd;
-        if (ri) { int32_t ci = ri[j]; ur &= ri[jr] == ci; ul &= ri[jl] == ci; uu &= ri[j + ju] == ci; ud &= ri[j + jd] == ci; }
-        T_ c = r[j];
-        T_ ax = axis_slope_SUF(c, r[jr], r[jl], ur, ul);
-        T_ ay = axis_slope_SUF(c, r[j + jd], r[j + ju], ud, uu);
-        out[t] = scale * (ax + ay);
+    int t0 = 0, t1 = n;
+    if (n > 0 && j0 == 0) { out[0] = slope_px_SUF(r, ri, W, 0, ju, jd, hu, hd, scale); t0 = 1; }
+    if (t1 > t0 && j0 + n == W) { out[n - 1] = slope_px_SUF(r, ri, W, W - 1, ju, jd, hu, hd, scale); t1 = n - 1; }
+    const T_* restrict rc = r + j0;
+    const T_* restrict rup = rc + ju;
+    const T_* restrict rdn = rc + jd;
+    if (ri) {
+        const int32_t* restrict ic = ri + j0;
+        const int32_t* restrict iup = ic + ju;
+        const int32_t* restrict idn = ic + jd;
+        for (int t = t0; t < t1; ++t) {
+            int32_t ci = ic[t];
+            T_ pr = ic[t + 1] == ci ? 0 : inf, pl = ic[t - 1] == ci ? 0 : inf;
+            T_ puu = iup[t] == ci ? pu : inf, pdd = idn[t] == ci ? pd : inf;
+            T_ c = rc[t];
+            T_ ax = axis_slope_SUF(c, rc[t + 1], rc[t - 1], pr, pl);
+            T_ ay = axis_slope_SUF(c, rdn[t], rup[t], pdd, puu);
+            out[t] = scale * (ax + ay);
+        }
+    } else {
+        for (int t = t0; t < t1; ++t) {
+            T_ c = rc[t];
+            T_ ax = axis_slope_SUF(c, rc[t + 1], rc[t - 1], 0, 0);
+            T_ ay = axis_slope_SUF(c, rdn[t], rup[t], pd, pu);
+            out[t] = scale * (ax + ay);
+        }
     }
+    if (hit) for (int t = 0; t < n; ++t) out[t] = COPYSIGN_(out[t], hit[t] ? (T_)1 : (T_)-1);
 }
 
-void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* ids, double scale_d, T_* out,
-                   int64_t r0, int64_t r1) {
+void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* ids, const uint8_t* hit,
+                   double scale_d, T_* out, int64_t r0, int64_t r1) {
     const T_ scale = (T_)scale_d;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             int n = (int)(W - j0 < CH ? W - j0 : CH);
             slope_row_SUF(z + b * H * W, ids ? ids + b * H * W : 0, H, W, i, j0, n, scale,
-                          out + b * H * W + i * W + j0);
+                          hit ? hit + b * H * W + i * W + j0 : 0, out + b * H * W + i * W + j0);
         }
     }
 }
@@ -136,10 +179,11 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
     if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; for (int t = 0; t < n; ++t) cv[t] &= h[t] != 0; }
     T_ ze[CH], allow[CH], cs[CH];
     const int slope_on = a->ze && a->slope_scale > 0;
+    const int no_phit = !a->phit;  /* background test off: a slope_hit sign is not a test */
     if (a->ze) {
         const T_* z = a->ze + b * HW;
         for (int t = 0; t < n; ++t) { ze[t] = z[p0 + t]; allow[t] = FABS_(ze[t]) * a->tol; }
-        if (slope_on) slope_row_SUF(z, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale, cs);
+        if (slope_on) slope_row_SUF(z, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale, 0, cs);
     }
     T_ total[CH], occ[CH];
     for (int t = 0; t < n; ++t) { total[t] = 0; occ[t] = 0; }
@@ -165,7 +209,13 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
             const T_* pz = a->pz + b * PHW;
             if (slope_on) {
                 const T_* ps = a->pslope + b * PHW;
-                for (int t = 0; t < n; ++t) {
+                if (a->slope_hit) for (int t = 0; t < n; ++t) {  /* the tap's hit is the slope's sign */
+                    T_ zt = pz[q[t]], dz = zt - ze[t], praw = ps[q[t]], pst = FABS_(praw);
+                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
+                    int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
+                    ok[t] &= zok & (no_phit | (COPYSIGN_(one, praw) > 0));
+                    occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
+                else for (int t = 0; t < n; ++t) {
                     T_ zt = pz[q[t]], dz = zt - ze[t], pst = ps[q[t]];
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
@@ -188,7 +238,8 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
             if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[q[t]] == ci[t]; ok[t] &= same;
                 occ[t] += ((!same) & front[t]) ? w[t] : 0; }  /* another object's tap in front */
             else for (int t = 0; t < n; ++t) ok[t] &= pi[q[t]] == ci[t]; }
-        if (a->phit) { const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
+        if (a->phit && !(slope_on && a->slope_hit)) {  /* else read with the slope */
+            const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
         for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
     }
     const int use_occ = a->ze != 0;
@@ -317,7 +368,7 @@ void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* stat
             if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
             if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
             if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n,
-                                          a->slope_scale, a->st_slope + bp);
+                                          a->slope_scale, a->st_slope_hit ? a->cur_hit + bp : 0, a->st_slope + bp);
             if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
             if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
                 const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
@@ -330,16 +381,18 @@ void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* stat
 _HEAD = """
 #include <stdint.h>
 #include <math.h>
+#include <float.h>
 #define CH 64  /* pixels per chunk: the stage arrays stay in L1 */
 """
 
 
-def _instantiate(ctype: str, suffix: str, floor: str, fabs: str) -> str:
+def _instantiate(ctype: str, suffix: str, floor: str, fabs: str, copysign: str, maxv: str) -> str:
     return (_BODY.replace("T_", ctype).replace("_SUF", "_" + suffix).replace("FLOOR_", floor)
-            .replace("FABS_", fabs))
+            .replace("FABS_", fabs).replace("COPYSIGN_", copysign).replace("MAXV_", maxv))
 
 
-_SRC = _HEAD + _instantiate("float", "f32", "floorf", "fabsf") + _instantiate("double", "f64", "floor", "fabs")
+_SRC = (_HEAD + _instantiate("float", "f32", "floorf", "fabsf", "copysignf", "FLT_MAX")
+        + _instantiate("double", "f64", "floor", "fabs", "copysign", "DBL_MAX"))
 
 # -ffp-contract=off: no fused multiply-add (the torch reference's rounding); -fno-trapping-math:
 # no FP traps are enabled, so selects on float compares may be vectorized (results unchanged)
@@ -365,8 +418,9 @@ def _args_struct(ctype):
                     ("pz", vp), ("pslope", vp), ("pn", vp), ("pid", vp), ("phit", vp),
                     ("outside", ctypes.c_int), ("tol", ctype), ("slope_scale", ctype),
                     ("cosmin", ctype), ("thresh", ctype), ("occmax", ctype), ("identity", ctypes.c_int),
+                    ("slope_hit", ctypes.c_int),
                     ("cur_depth", vp), ("cur_hit", vp), ("st_depth", vp), ("st_normal", vp),
-                    ("st_slope", vp), ("st_id", vp), ("st_hit", vp)]
+                    ("st_slope", vp), ("st_id", vp), ("st_hit", vp), ("st_slope_hit", ctypes.c_int)]
 
     return Args
 
@@ -379,7 +433,7 @@ def _declare(h: ctypes.CDLL) -> None:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     for suf, args in (("f32", _ArgsF32), ("f64", _ArgsF64)):
         ap = ctypes.POINTER(args)
-        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, vp, dbl, vp, i64, i64])
+        _sig(h, "slope_map_" + suf, [i64] * 3 + [vp, vp, vp, dbl, vp, i64, i64])
         _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i64, i64])
         _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i64, i64])
         _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64])
@@ -457,27 +511,37 @@ def _run(fn, rows: int, *args) -> None:
         f.result()
 
 
-def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor) -> torch.Tensor:
-    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.reproject._depth_slope``."""
+def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor,
+              hit: torch.Tensor | None = None) -> torch.Tensor:
+    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.reproject._depth_slope``.
+
+    With ``hit`` ((B, 1, H, W) bool), the sign bit of ``out`` is set where ``hit`` is False (the
+    slope is >= +0, so ``|out|`` is still the slope bit for bit): the form ``make_args(...,
+    slope_hit=True)`` reads, which then needs no separate hit gather."""
     b, _, h, w = z.shape
-    _run(getattr(_lib, "slope_map_" + _suffix(z.dtype)), b * h, b, h, w, _ptr(z), _ptr(ids), float(scale), _ptr(out))
+    hp = None if hit is None else _ptr(hit.contiguous().view(torch.uint8))
+    _run(getattr(_lib, "slope_map_" + _suffix(z.dtype)), b * h, b, h, w, _ptr(z), _ptr(ids), hp, float(scale),
+         _ptr(out))
     return out
 
 
 def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside: bool, tol: float,
               slope: float, cosmin: float, thresh: float, occ: float, k: int, prev_size, identity: bool = False,
-              store=None):
+              store=None, slope_hit: bool = False, store_slope_hit: bool = False):
     """The kernel's argument block. Every tensor contiguous, on the CPU, of the kernel dtype
-    (ids int32, hits viewed as uint8), ``None`` for a disabled test; the caller keeps them alive."""
+    (ids int32, hits viewed as uint8), ``None`` for a disabled test; the caller keeps them alive.
+    ``slope_hit``: ``pslope`` carries the previous hits in its sign (:func:`slope_map` with
+    ``hit``); ``store_slope_hit``: the stored slope map of this frame is made that way."""
     b, _, h, w = motion.shape
     cls = _ArgsF32 if motion.dtype == torch.float32 else _ArgsF64
     a = cls(b, h, w, prev_size[0], prev_size[1], k, _ptr(motion), _ptr(ze), _ptr(ncur), _ptr(idcur),
             _ptr(hcur), _ptr(pz), _ptr(pslope), _ptr(pn), _ptr(pid), _ptr(phit), int(outside), tol,
-            slope, cosmin, thresh, occ, int(identity))
+            slope, cosmin, thresh, occ, int(identity), int(slope_hit))
     if store:  # {"cur_depth", "cur_hit", "depth", "normal", "slope", "object_id", "hit"} -> tensors
         for field, key in (("cur_depth", "cur_depth"), ("cur_hit", "cur_hit"), ("st_depth", "depth"),
                            ("st_normal", "normal"), ("st_slope", "slope"), ("st_id", "object_id"), ("st_hit", "hit")):
             setattr(a, field, _ptr(store.get(key)))
+        a.st_slope_hit = int(store_slope_hit)
     return a
 
 

@@ -41,7 +41,7 @@ from torch import nn
 
 from .camera import Camera
 from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, settings_from
-from .errors import DTypeError, SettingsError, ShapeError
+from .errors import DTypeError, SettingsError, ShapeError, StaleInputError
 from .gbuffer import GBuffer
 from . import _reproject_native as _native
 from .reproject import (STATIC_MOTION_TOLERANCE, ReprojectSettings, Reprojection, ReprojectionTaps,
@@ -540,11 +540,25 @@ class ReprojectionCache:
     or ``cache.update(sample, gbuffer)``. The returned tensors are views of internal buffers,
     valid until the next call. After :meth:`reset` (and at construction) every pixel misses.
 
+    The previous frame's layers are kept *by reference* (no copy per frame): ``hit`` (bool),
+    ``depth`` and ``normal`` (in the geometry dtype, the buffers' dtype promoted to at least
+    float32) and ``object_id`` (int32), those the enabled miss tests read, are held as the very
+    tensors of the G-buffer passed to :meth:`update` (or :meth:`accumulate`) when they are
+    contiguous and of those dtypes (else as converted copies). So the caller must not modify
+    those tensors in place until the next frame's :meth:`update` / :meth:`reproject` has run:
+    render each frame into new tensors (or ones no longer held). An in-place change made by a
+    torch operation is detected (the tensor's version counter) and raises
+    :class:`~tctorch.errors.StaleInputError` at the next call; writes that bypass torch (numpy
+    views, native code writing through ``data_ptr``) cannot be seen. A renderer that writes every
+    frame into the same tensors passes ``copy_previous=True``.
+
     Args:
         channels, height, width, batch: the signal's shape ``(batch, channels, height, width)``.
         reproject: :class:`ReprojectSettings` (which G-buffer layers are stored follows it).
         accumulate: :class:`AccumulateSettings`.
         dtype, device: of the buffers.
+        copy_previous: copy the previous frame's layers into the cache's own buffers each frame
+            instead of keeping references (same results, one more pass over those layers).
 
     >>> cache = ReprojectionCache(3, 2, 4, reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
     >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 4))
@@ -554,12 +568,15 @@ class ReprojectionCache:
 
     def __init__(self, channels: int, height: int, width: int, batch: int = 1,
                  reproject: ReprojectSettings | None = None, accumulate: AccumulateSettings | None = None,
-                 dtype=torch.float32, device=None):
+                 dtype=torch.float32, device=None, copy_previous: bool = False):
         for name, v in (("channels", channels), ("height", height), ("width", width), ("batch", batch)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise SettingsError(f"{name}: expected an int >= 0, got {v!r}")
         if dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
             raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
+        if not isinstance(copy_previous, bool):
+            raise SettingsError(f"copy_previous: expected a bool, got {copy_previous!r}")
+        self.copy_previous = copy_previous
         self.reproject_settings = reproject or ReprojectSettings()
         self.settings = accumulate or AccumulateSettings()
         self.shape = (batch, channels, height, width)
@@ -579,6 +596,8 @@ class ReprojectionCache:
         self._prev_sets: list[dict[str, torch.Tensor]] = [{}, {}]  # ping-pong "previous" layers
         self._prev_set = 0
         self._prev_slope: torch.Tensor | None = None
+        self._prev_slope_hit = False  # _prev_slope's sign bit carries the previous hits
+        self._lent: list[tuple[str, torch.Tensor, int]] = []  # caller's tensors held: (layer, tensor, version)
         self._pending: GBuffer | None = None
         self._has_history = False
 
@@ -633,6 +652,8 @@ class ReprojectionCache:
         self._valid.zero_()
         self._prev = None
         self._prev_slope = None
+        self._prev_slope_hit = False
+        self._lent = []
         self._prev_camera = None
         self._pending = None
         self._has_history = False
@@ -651,6 +672,7 @@ class ReprojectionCache:
         """
         self._check_gbuffer(gbuffer)
         self._needed_layers(gbuffer)
+        self._check_lent()
         if not self._has_history:
             self._valid.zero_()
             self._fetched.zero_()
@@ -723,6 +745,7 @@ class ReprojectionCache:
         compiled kernel: taps, the packed history fetch and the EMA in one pass over the pixels,
         with the same results as the two-step path.
         """
+        self._check_lent()
         fuse = self._can_fuse(sample, gbuffer, camera)
         if fuse:
             return self._fused_update(sample, gbuffer, camera, identity=fuse == "identity")
@@ -756,24 +779,30 @@ class ReprojectionCache:
         need = self._needed_layers(gbuffer)
         s, rs = self.settings, self.reproject_settings
         nxt = 1 - self._prev_set
-        bufs = self._layer_buffers(nxt, gbuffer, need)
-        store = {k: bufs[k] for k in need}
+        lent, copied = self._split_layers(gbuffer, need)
+        with_slope = "depth" in need and rs.depth_slope > 0
+        bufs = self._layer_buffers(nxt, gbuffer, copied + (["slope"] if with_slope else []))
+        # the kernel writes the copied layers and this frame's slope map for the next frame
+        store = {k: bufs[k] for k in copied}
         store["cur_hit"] = gbuffer.hit.contiguous().view(torch.uint8)
-        store["hit"] = bufs["hit"].view(torch.uint8)
+        if "hit" in store:
+            store["hit"] = store["hit"].view(torch.uint8)
         if "depth" in need:
             store["cur_depth"] = gbuffer.depth.to(self.dtype).contiguous()
-            if "slope" in bufs:
+            if with_slope:
                 store["slope"] = bufs["slope"]
         args, keep = _native_args(gbuffer, self._prev, rs, self.dtype, prev_slope=self._prev_slope,
-                                  identity=identity, store=store)
+                                  identity=identity, store=store, prev_slope_hit=self._prev_slope_hit,
+                                  store_slope_hit=rs.background)
         smp = sample.to(self.dtype).contiguous()
         _native.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
         del keep, store
         self._state, self._fetched = self._fetched, self._state
         self._prev_set = nxt
-        self._prev = GBuffer(**{k: bufs[k] for k in need})
-        self._prev_slope = bufs.get("slope")
+        self._keep_previous(lent, {k: bufs[k] for k in copied})
+        self._prev_slope = bufs["slope"] if with_slope else None
+        self._prev_slope_hit = with_slope and rs.background
         self._prev_camera = camera
         self._pending = None
         return self.mean
@@ -789,14 +818,42 @@ class ReprojectionCache:
                                     f"{k} test of its ReprojectSettings needs (or switch it off)")
         return need
 
-    def _layer_buffers(self, which: int, gb: GBuffer, need: list[str]) -> dict[str, torch.Tensor]:
-        """Preallocated buffers of set ``which`` for the stored layers: floats in the geometry dtype
-        (at least float32), ids int32, hits bool, plus the depth-slope map of the compiled kernel."""
+    def _layer_dtype(self, k: str) -> torch.dtype:
+        """The dtype a stored layer is kept in: floats in the geometry dtype, ids int32, hits bool."""
+        return torch.bool if k == "hit" else torch.int32 if k == "object_id" else _geometry_dtype(self.dtype)
+
+    def _split_layers(self, gb: GBuffer, need: list[str]) -> tuple[dict[str, torch.Tensor], list[str]]:
+        """The layers to keep by reference (already contiguous and of the stored dtype, and
+        ``copy_previous`` off) and the names of those to copy (converted)."""
+        lent, copied = {}, []
+        for k in need:
+            t = getattr(gb, k)
+            if not self.copy_previous and t.dtype == self._layer_dtype(k) and t.is_contiguous():
+                lent[k] = t
+            else:
+                copied.append(k)
+        return lent, copied
+
+    def _keep_previous(self, lent: dict[str, torch.Tensor], copies: dict[str, torch.Tensor]) -> None:
+        self._prev = GBuffer(**lent, **copies)
+        self._lent = [(k, t, t._version) for k, t in lent.items()]
+
+    def _check_lent(self) -> None:
+        """Raise if a torch in-place operation changed a previous-frame layer the cache holds."""
+        for k, t, version in self._lent:
+            if t._version != version:
+                raise StaleInputError(
+                    f"ReprojectionCache: the previous frame's G-buffer layer {k!r} was modified in place "
+                    f"after it was passed in (the cache keeps a reference to it, not a copy); render each "
+                    f"frame into new tensors, or build the cache with copy_previous=True")
+
+    def _layer_buffers(self, which: int, gb: GBuffer, names: list[str]) -> dict[str, torch.Tensor]:
+        """Preallocated buffers of set ``which`` for the layers ``names`` (dtypes as
+        :meth:`_layer_dtype`; ``"slope"``: the depth-slope map of the compiled kernel)."""
         bufs = self._prev_sets[which]
-        gdt = _geometry_dtype(self.dtype)
-        for k in need + (["slope"] if "depth" in need else []):
+        for k in names:
             t = gb.depth if k == "slope" else getattr(gb, k)
-            dt = torch.bool if k == "hit" else torch.int32 if k == "object_id" else gdt
+            dt = self._layer_dtype("depth" if k == "slope" else k)
             buf = bufs.get(k)
             if buf is None or buf.shape != t.shape or buf.dtype != dt or buf.device != t.device:
                 bufs[k] = torch.empty(t.shape, dtype=dt, device=t.device)
@@ -805,19 +862,24 @@ class ReprojectionCache:
     def _store_previous(self, gb: GBuffer) -> None:
         need = self._needed_layers(gb)
         nxt = 1 - self._prev_set
-        bufs = self._layer_buffers(nxt, gb, need)
-        for k in need:
-            bufs[k].copy_(getattr(gb, k))
-        self._prev_set = nxt
-        self._prev = GBuffer(**{k: bufs[k] for k in need})
-        # the previous depth's slope map for the compiled kernel, made once per frame
-        self._prev_slope = None
+        lent, copied = self._split_layers(gb, need)
         rs = self.reproject_settings
         slope = rs.depth_slope * (1.0 if rs.filter == "bilinear" else 0.5)
-        z = bufs.get("depth") if "depth" in need else None
-        if z is not None and slope > 0 and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
-            ids = bufs.get("object_id") if "object_id" in need else None
-            self._prev_slope = _native.slope_map(z, ids, slope, bufs["slope"])
+        with_slope = "depth" in need and slope > 0
+        bufs = self._layer_buffers(nxt, gb, copied + (["slope"] if with_slope else []))
+        for k in copied:
+            bufs[k].copy_(getattr(gb, k))
+        self._prev_set = nxt
+        self._keep_previous(lent, {k: bufs[k] for k in copied})
+        # the previous depth's slope map for the compiled kernel, made once per frame (its sign
+        # bit carries the previous hits when the background test reads them)
+        self._prev_slope, self._prev_slope_hit = None, False
+        z = self._prev.depth if with_slope else None
+        if z is not None and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
+            ids = self._prev.object_id if "object_id" in need else None
+            hit = self._prev.hit if rs.background else None
+            self._prev_slope = _native.slope_map(z, ids, slope, bufs["slope"], hit=hit)
+            self._prev_slope_hit = hit is not None
 
 
 # ---------------------------------------------------------------------------------- module

@@ -29,3 +29,8 @@ class NonFiniteError(TctorchError, ValueError):
 
 class SettingsError(TctorchError, ValueError):
     """A settings dataclass got an unknown field or an out-of-range value."""
+
+
+class StaleInputError(TctorchError, RuntimeError):
+    """A tensor an object holds by reference between calls (e.g. the previous frame's G-buffer
+    layers of ``ReprojectionCache``) was modified in place before it was read again."""

@@ -440,8 +440,12 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
 
 
 def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt, prev_slope=None,
-                 identity: bool = False, store=None):
-    """The compiled kernel's argument block and the (converted) tensors it points into."""
+                 identity: bool = False, store=None, prev_slope_hit: bool = False, store_slope_hit: bool = False):
+    """The compiled kernel's argument block and the (converted) tensors it points into.
+
+    ``prev_slope``: the previous depth's slope map (scaled), made here when None; with
+    ``prev_slope_hit`` its sign bit carries the previous hits (``_native.slope_map(..., hit=)``).
+    ``store``/``store_slope_hit``: what the fused cache step writes for the next frame."""
     def f(t):
         return None if t is None else t.to(gdt).contiguous()
 
@@ -462,16 +466,20 @@ def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt,
                 pn=f(previous.normal) if s.normal else None,
                 pid=i32(previous.object_id) if s.object_id else None,
                 phit=u8(previous.hit) if s.background else None)
+    slope_hit = False
     if s.depth and slope > 0 and not identity:
         if prev_slope is None:
             prev_slope = _native.slope_map(keep["pz"], keep["pid"], slope, torch.empty_like(keep["pz"]))
+        else:
+            slope_hit = bool(prev_slope_hit)
         keep["pslope"] = prev_slope
     else:
         keep["pslope"] = None
     thresh = s.min_weight if s.filter == "bilinear" else 0.5
     args = _native.make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
                              keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
-                             slope, s.normal_cos, thresh, s.occluder_weight, k, (ph, pw), identity, store)
+                             slope, s.normal_cos, thresh, s.occluder_weight, k, (ph, pw), identity, store,
+                             slope_hit=slope_hit, store_slope_hit=store_slope_hit)
     return args, keep
 
 

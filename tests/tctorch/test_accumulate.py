@@ -15,7 +15,7 @@ from tctorch.accumulate import (AccumulateSettings, Accumulation, Accumulator, R
                                 blur_variance_table, blur_weight, ema, equivalent_samples,
                                 history_alpha, reproject_accumulation, shade_misses,
                                 signal_residual, simulate_blur_variance)
-from tctorch.errors import DTypeError, SettingsError, ShapeError
+from tctorch.errors import DTypeError, SettingsError, ShapeError, StaleInputError
 from tctorch.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
 
 G = torch.Generator().manual_seed(1234)
@@ -426,3 +426,93 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt):
             if x is not None and x.dtype != torch.bool:
                 assert_close(x, y)
     assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
+
+
+@pytest.mark.parametrize("rs", [ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
+                                ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
+                                ReprojectSettings(filter="nearest", background=False)])
+def test_cache_fused_kernel_equals_torch_path_per_test(rs):
+    """The fused step with single tests switched off (the previous hits then travel apart from the
+    slope map, or there is no slope map) matches the torch path, float32 and float64."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    g = torch.Generator().manual_seed(19)
+    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
+    for dtype in (torch.float32, torch.float64):
+        res = {}
+        for native in (True, False):
+            old = set_native(native)
+            try:
+                cache = ReprojectionCache(3, 24, 32, reproject=rs, dtype=dtype,
+                                          accumulate=AccumulateSettings(alpha=0.15, moments=False))
+                res[native] = [(cache.update(smp.to(dtype), gb.to(dtype=dtype), cams[k]).clone(), cache.valid.clone())
+                               for k, (gb, smp) in enumerate(zip(gbs, samples))]
+            finally:
+                set_native(old)
+        for (ma, va), (mb, vb) in zip(res[True], res[False]):
+            assert torch.equal(va, vb)
+            assert_close(ma, mb)
+
+
+def _renders_into_same_tensors(gbs):
+    """Frames as a renderer that reuses its output tensors would hand them over (one GBuffer,
+    written in place every frame; the first frame has no motion: the buffer keeps stale motion,
+    which a frame without history never reads)."""
+    buf = GBuffer(**{k: v.clone() for k, v in gbs[-1].layers().items()})
+    for gb in gbs:
+        for k, v in gb.layers().items():
+            getattr(buf, k).copy_(v)
+        yield buf
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_cache_references_previous_layers_copy_previous_equals(native):
+    """By default the previous frame's layers are kept by reference: changing one in place raises
+    StaleInputError at the next call (fused and two-step paths); copy_previous=True copies them,
+    so a renderer may reuse its tensors, with the very same results."""
+    if native and not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    g = torch.Generator().manual_seed(21)
+    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
+    old = set_native(native)
+    try:
+        ref = ReprojectionCache(3, 24, 32)
+        cpy = ReprojectionCache(3, 24, 32, copy_previous=True)
+        for k, (gb, reused, smp) in enumerate(zip(gbs, _renders_into_same_tensors(gbs), samples)):
+            a = ref.update(smp, gb, cams[k])
+            b = cpy.update(smp, reused, cams[k])
+            assert torch.equal(a, b) and torch.equal(ref.valid, cpy.valid) and torch.equal(ref.alpha, cpy.alpha)
+            assert torch.equal(ref.weight_sq, cpy.weight_sq) and torch.equal(ref.second_moment, cpy.second_moment)
+        assert 0.5 < float(ref.valid.float().mean()) < 1.0
+        # an in-place change of a held layer is detected, by update and by reproject
+        for layer in ("depth", "hit", "normal", "object_id"):
+            for step in ("update", "reproject"):
+                cache = ReprojectionCache(3, 24, 32)
+                gb0 = GBuffer(**{k: v.clone(memory_format=torch.contiguous_format) for k, v in gbs[0].layers().items()})
+                cache.update(samples[0], gb0, cams[0])
+                t = getattr(gb0, layer)
+                t.copy_(t.flip(-1))
+                with pytest.raises(StaleInputError, match=layer):
+                    if step == "update":
+                        cache.update(samples[1], gbs[1], cams[1])
+                    else:
+                        cache.reproject(gbs[1], cams[1])
+                cache.reset()  # forgets the previous frame: no error any more
+                cache.update(samples[1], gbs[1], cams[1])
+        # a layer not held by reference (int64 ids are stored as an int32 copy, the renderer's
+        # channels-last normals as a contiguous copy) may change freely
+        gb64 = GBuffer(**{**gbs[0].layers(), "object_id": gbs[0].object_id.long(), "normal": gbs[0].normal.clone()})
+        c64 = ReprojectionCache(3, 24, 32)
+        c64.update(samples[0], gb64, cams[0])
+        assert not gbs[0].normal.is_contiguous()
+        gb64.object_id.fill_(7)
+        gb64.normal.fill_(0.0)
+        ref = ReprojectionCache(3, 24, 32)
+        ref.update(samples[0], gbs[0], cams[0])
+        assert torch.equal(c64.update(samples[1], gbs[1], cams[1]), ref.update(samples[1], gbs[1], cams[1]))
+    finally:
+        set_native(old)
+    with pytest.raises(SettingsError):
+        ReprojectionCache(3, 24, 32, copy_previous=1)

@@ -578,3 +578,28 @@ def test_native_equals_torch_on_random_scenes():
             assert torch.equal(a.taps.index, b.taps.index)
             assert_close(a.taps.weight, b.taps.weight)
             assert_close(a.values, b.values)
+
+
+def test_native_slope_map_equals_torch_and_carries_hits():
+    """The compiled depth-slope map equals ``_depth_slope`` bit for bit (interior and border
+    columns, chunk edges, non-finite depths, with and without ids); with ``hit`` its sign bit is
+    set exactly at the misses and its magnitude is unchanged."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    from tctorch import _reproject_native as nat
+    from tctorch.reproject import _depth_slope
+    g = torch.Generator().manual_seed(5)
+    for (b, h, w) in ((1, 1, 1), (1, 2, 2), (2, 3, 1), (1, 5, 130), (2, 7, 64), (1, 1, 65)):
+        for dtype in (torch.float32, torch.float64):
+            z = (torch.rand(b, 1, h, w, generator=g, dtype=torch.float64) * 4 + 1).to(dtype)
+            z[torch.rand(z.shape, generator=g) < 0.1] = float("inf")
+            z[torch.rand(z.shape, generator=g) < 0.05] = float("nan")
+            z[torch.rand(z.shape, generator=g) < 0.1] = 2.0  # ties: equal neighbours
+            ids = torch.randint(0, 3, (b, 1, h, w), generator=g, dtype=torch.int32)
+            hit = torch.rand(z.shape, generator=g) < 0.7
+            for i in (None, ids):
+                ref = 1.5 * _depth_slope(z, i)
+                out = nat.slope_map(z, i, 1.5, torch.empty_like(z))
+                assert torch.equal(out, ref)
+                packed = nat.slope_map(z, i, 1.5, torch.empty_like(z), hit=hit)
+                assert torch.equal(packed.abs(), ref) and torch.equal(packed.signbit(), ~hit)
