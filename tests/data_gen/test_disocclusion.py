@@ -5,9 +5,10 @@ Ground truth per pixel of frame k: carry its surface point back to frame k-1 (th
 previous camera's eye toward it (``Renderer.trace``): *visible* if the first hit is the same
 object at the point's distance and the point projects inside the previous image, else
 *disoccluded*. A disoccluded point whose own surface is seen by a ray displaced by only
-``BOUNDARY_PX`` in the previous image is a *boundary* case: the occluder's edge passes within a
-tenth of a pixel of it, finer than any pixel-sampled depth buffer can resolve (and reusing the
-history there reads the right surface). Boundary cases are counted and reported, not scored.
+``embree_truth.BOUNDARY_PX`` in the previous image is a *boundary* case: the occluder's edge
+passes within a tenth of a pixel of it, finer than any pixel-sampled depth buffer can resolve
+(and reusing the history there reads the right surface). Boundary cases are counted and
+reported, not scored (the rule lives in ``embree_truth``, shared with test_multipass_scenes).
 
 Wanted: the miss mask catches >= 99 % of the disoccluded pixels and flags < 1 % of the visible.
 """
@@ -16,16 +17,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+from embree_truth import near_own_surface, surface_points
 
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.camera import transform_vectors
 from tctorch.reproject import ReprojectSettings, reprojection_taps
 
 W, H, FRAMES = 96, 64, 5
 DIST_REL_TOL = 1e-3  # relative agreement of traced and expected distance: Embree is float32
-BOUNDARY_PX = 0.1  # a hidden point within this many pixels of its visible surface is a boundary case
-BOUNDARY_DIST_REL = 0.02  # the displaced ray's hit is "the same surface" within 2 % of the distance
 CATCH_MIN = 0.99
 FLAG_MAX = 0.01
 
@@ -41,12 +40,7 @@ def visibility_truth(scene, r: Renderer, cam_prev, t_prev: float, gb):
     """``(visible, disoccluded, boundary)`` ``(H, W)`` bool masks of ``gb``'s hit pixels."""
     hit = gb.hit[0, 0]
     oid = gb.object_id[0, 0].long()
-    oc = gb.object_coordinates[0].permute(1, 2, 0).double()
-    xp = torch.zeros(H, W, 3, dtype=torch.float64)
-    for i in range(len(scene.objects)):
-        m = torch.as_tensor(scene.world_from_object(i, t_prev))
-        sel = hit & (oid == i)
-        xp[sel] = oc[sel] @ m[:3, :3].T + m[:3, 3]
+    xp = surface_points(scene, gb, t_prev)
     eye = cam_prev.position[0]
     hits, dist = _trace_towards(r, eye, xp[hit], t_prev)
     ok = (hits.object_id.long() == oid[hit]) & ((hits.t.double() - dist).abs() <= DIST_REL_TOL * dist)
@@ -59,18 +53,7 @@ def visibility_truth(scene, r: Renderer, cam_prev, t_prev: float, gb):
     dis = hit & ~vis
     bnd = torch.zeros(H, W, dtype=torch.bool)
     cand = dis & inside
-    if cand.any():
-        qq, dd, oo = q[cand], (xp[cand] - eye).norm(dim=-1), oid[cand]
-        for dx, dy in ((BOUNDARY_PX, 0.0), (-BOUNDARY_PX, 0.0), (0.0, BOUNDARY_PX), (0.0, -BOUNDARY_PX)):
-            p = qq + torch.tensor([dx, dy], dtype=torch.float64)
-            dv = cam_prev.pixel_to_view(p[None], torch.ones(1, len(p), dtype=torch.float64))
-            dw = transform_vectors(cam_prev.world_from_view, dv)[0]
-            dw = dw / dw.norm(dim=-1, keepdim=True)
-            hh = r.trace(eye.expand(len(p), 3).contiguous(), dw.contiguous(), t_prev)
-            same = (hh.object_id.long() == oo) & ((hh.t.double() - dd).abs() <= BOUNDARY_DIST_REL * dd)
-            b = torch.zeros(H, W, dtype=torch.bool)
-            b[cand] = same
-            bnd |= b
+    bnd[cand] = near_own_surface(r, cam_prev, t_prev, xp[cand], oid[cand])
     return vis, dis & ~bnd, bnd
 
 

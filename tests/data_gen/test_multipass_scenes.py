@@ -9,6 +9,8 @@ import torch
 
 pytest.importorskip("embreex")
 
+from embree_truth import near_own_surface, surface_points  # noqa: E402
+
 from data_gen.raycast import Renderer  # noqa: E402
 from data_gen.scenes import get_scene  # noqa: E402
 from tctorch.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras,  # noqa: E402
@@ -18,14 +20,20 @@ W, H = 96, 64
 VISIBLE_REL_TOL = 1e-3  # float32 Embree hit distance vs the stored float32 point: same surface point
 CAUGHT_MIN = 0.99  # the reprojection issue's tolerance: >= 99 % of disoccluded pixels are misses
 FALSE_MISS_MAX = 0.01  # ... and < 1 % of visible pixels are flagged
-# Moving objects under a long shutter (and lens samples) meet more sub-pixel silhouettes than a
-# stereo pair. Since another object's taps in front count as occluders (beyond the tolerance plus
-# their own slope term), the misses left are points within ~0.1 px of the occluding edge (this
-# truth has no boundary class, unlike test_disocclusion's) and points behind their own object's
-# rim within its slope allowance. Measured at 96x64: motion blur 98.4 / 97.6 % caught, 1.05 /
-# 1.05 % false; depth of field 98.7-99.7 % caught, 0.3-0.8 % false (before: 97.0-99.6 %).
-CAUGHT_MIN_MOVING = 0.97
-FALSE_MISS_MAX_MOVING = 0.011
+# Boundary points (hidden, but their own surface is seen within embree_truth.BOUNDARY_PX, the
+# rule of test_disocclusion) are counted, not scored. Measured at 96x64, without -> with the
+# boundary class (boundary share of the hidden points in brackets):
+#   motion blur (2 sub-views): caught 363/369 98.4 % -> 360/361 99.7 % [8, 2.2 %],
+#     321/329 97.6 % -> 310/311 99.7 % [18, 5.5 %]; false 38/3620, 39/3704 = 1.05 % either way;
+#   depth of field (4 lens samples, 192x128): caught 98.7 / 99.6 / 99.0 / 99.6 % -> 100 % all
+#     [1.5-9.2 %]; false 0.28-0.78 %;
+#   stereo: caught 100 % either way [4.2 / 11.3 %], false 0.87 / 0.43 %.
+# So every case meets CAUGHT_MIN, and all but motion blur meet FALSE_MISS_MAX. Motion blur's false
+# misses are visible points next to a silhouette of the middle view (all 77 within 1 px of
+# another surface, 21 within 0.1 px): the conservative depth test's pixel footprint on sub-pixel
+# edges of moving objects; the boundary class, like test_disocclusion's, reclassifies only hidden
+# points, so it leaves them: its false-miss floor is what is measured.
+FALSE_MISS_MAX_MOTION_BLUR = 0.011
 LAYERS = ("position", "normal", "albedo", "object_id")
 
 
@@ -51,40 +59,48 @@ def orbit_scene():
     return sc, Renderer(sc, threads=2)
 
 
-def visible_from(renderer, scene, gb, camera, time, source_time=None):
-    """Ground truth ``(H, W)`` bool: each hit pixel's surface point, moved to ``source_time`` with
-    its object's rigid motion (from ``object_coordinates``), is the first hit from ``camera``'s eye
-    at that time (same object, same distance) and lies inside ``camera``'s image."""
+def visibility_truth(renderer, scene, gb, camera, time, source_time=None):
+    """Ground truth ``(visible, disoccluded, boundary)``, ``(H, W)`` bool masks of ``gb``'s hit
+    pixels. *visible*: the pixel's surface point, moved to ``source_time`` with its object's rigid
+    motion (``embree_truth.surface_points``), is the first hit from ``camera``'s eye at that time
+    (same object, same distance) and lies inside ``camera``'s image. *boundary*: hidden, inside the
+    image, and its own surface is seen within ``BOUNDARY_PX`` (``embree_truth.near_own_surface``,
+    the rule of test_disocclusion); *disoccluded*: the other hidden points."""
     t_src = time if source_time is None else source_time
-    hit = gb.hit[0, 0].reshape(-1)
-    oid = gb.object_id[0, 0].reshape(-1).long()
-    oc = gb.object_coordinates[0].permute(1, 2, 0).reshape(-1, 3).double()
-    x = torch.zeros_like(oc)
-    for k in range(len(scene.objects)):
-        rows = hit & (oid == k)
-        m = torch.from_numpy(scene.world_from_object(k, t_src))
-        x[rows] = oc[rows] @ m[:3, :3].T + m[:3, 3]
-    eye = camera.position[0].expand_as(x)
-    d = x - eye
+    hit = gb.hit[0, 0]
+    oid = gb.object_id[0, 0].long()
+    x = surface_points(scene, gb, t_src)
+    eye = camera.position[0]
+    d = x[hit] - eye
     dist = d.norm(dim=1).clamp_min(1e-12)
-    hits = renderer.trace(eye, d / dist[:, None], t_src)
+    hits = renderer.trace(eye.expand_as(d).contiguous(), (d / dist[:, None]).contiguous(), t_src)
     # visible: the first hit is the point itself (same object, same distance), or lies beyond it
     # (a float32 ray grazing the point's own silhouette slips past it: nothing is in front)
-    same = ((hits.object_id.long() == oid) & ((hits.t.double() - dist).abs() <= VISIBLE_REL_TOL * dist)) \
+    same = torch.zeros_like(hit)
+    same[hit] = ((hits.object_id.long() == oid[hit]) & ((hits.t.double() - dist).abs() <= VISIBLE_REL_TOL * dist)) \
         | (hits.t.double() > dist * (1.0 + VISIBLE_REL_TOL))
     q, z = camera.world_to_pixel(x[None])
     q, z = q[0], z[0]
-    inside = (z > 0) & (q[:, 0] >= 0) & (q[:, 0] < camera.width) & (q[:, 1] >= 0) & (q[:, 1] < camera.height)
-    return (same & inside & hit).reshape(gb.hit.shape[2:])
+    inside = (z > 0) & (q[..., 0] >= 0) & (q[..., 0] < camera.width) & (q[..., 1] >= 0) & (q[..., 1] < camera.height)
+    vis = same & inside & hit
+    cand = hit & ~vis & inside
+    bnd = torch.zeros_like(hit)
+    bnd[cand] = near_own_surface(renderer, camera, t_src, x[cand], oid[cand])
+    return vis, hit & ~vis & ~bnd, bnd
 
 
-def check_misses(valid, gb, seen, min_disoccluded=20, caught=CAUGHT_MIN, false=FALSE_MISS_MAX):
-    hit = gb.hit[0, 0]
-    miss = hit & ~valid[0, 0]
-    dis = hit & ~seen
-    assert int(dis.sum()) >= min_disoccluded
-    assert int((miss & dis).sum()) >= caught * int(dis.sum())
-    assert int((miss & seen).sum()) < false * int(seen.sum())
+def check_misses(valid, truth, min_disoccluded=20, caught=CAUGHT_MIN, false=FALSE_MISS_MAX):
+    """Score the misses (``~valid``) against ``truth`` = ``visibility_truth(...)``; boundary points
+    are counted and reported, not scored. Returns the counts."""
+    vis, dis, bnd = truth
+    miss = ~valid[0, 0]
+    n = {"dis": int(dis.sum()), "caught": int((miss & dis).sum()), "vis": int(vis.sum()),
+         "false": int((miss & vis).sum()), "boundary": int(bnd.sum()), "boundary_caught": int((miss & bnd).sum())}
+    print(n)
+    assert n["dis"] >= min_disoccluded, n
+    assert n["caught"] >= caught * n["dis"], n
+    assert n["false"] < false * n["vis"], n
+    return n
 
 
 @pytest.mark.parametrize("baseline", [0.15, 0.4])
@@ -95,7 +111,7 @@ def test_stereo_misses_are_the_disocclusion(static_scene, baseline):
     gl = r.render(left, 0.0, prev=(left, 0.0))
     gr = r.render(right, 0.0, prev=(left, 0.0))
     res = stereo(lambert, gl, gr, left, right, S)
-    check_misses(res.valid, gr, visible_from(r, sc, gr, left, 0.0))
+    check_misses(res.valid, visibility_truth(r, sc, gr, left, 0.0))
     # the camera-only motion from depth gives the same hits as the renderer's analytic motion
     res2 = stereo(lambert, gl, gr.__class__(**{k: v for k, v in gr.items() if k not in ("motion", "prev_depth")}),
                   left, right, S)
@@ -115,11 +131,11 @@ def test_motion_blur_misses_follow_each_object(orbit_scene):
         cam = sc.camera_path.camera(ti, W, H)
         g = r.render(cam, ti, prev=(mid_cam, t))
         res = reuse_view(lambert, g, cam, mid, mid_cam, cache, S)
-        seen = visible_from(r, sc, g, mid_cam, ti, source_time=t)
         if ti == t:
             assert bool(res.valid[0, 0][g.hit[0, 0]].all())
         else:
-            check_misses(res.valid, g, seen, caught=CAUGHT_MIN_MOVING, false=FALSE_MISS_MAX_MOVING)
+            check_misses(res.valid, visibility_truth(r, sc, g, mid_cam, ti, source_time=t),
+                         false=FALSE_MISS_MAX_MOTION_BLUR)
 
 
 def test_depth_of_field_misses(static_scene):
@@ -132,8 +148,7 @@ def test_depth_of_field_misses(static_scene):
     for c in cams:
         g = r.render(c, 0.0, prev=(cam, 0.0))
         res = reuse_view(lambert, g, c, centre, cam, cache, S)
-        check_misses(res.valid, g, visible_from(r, sc, g, cam, 0.0), min_disoccluded=15,
-                     caught=CAUGHT_MIN_MOVING, false=FALSE_MISS_MAX_MOVING)
+        check_misses(res.valid, visibility_truth(r, sc, g, cam, 0.0), min_disoccluded=15)
 
 
 def test_zero_cases_are_the_single_view(orbit_scene):
