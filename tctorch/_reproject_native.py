@@ -127,8 +127,79 @@ void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* 
     }
 }
 
+/* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
+   read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
+   within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
+   The same elements are read either way (a group whose taps spread wider is gathered). */
+#define WG 16  /* pixels per window group */
+#define WN 32  /* elements per window */
+typedef struct { int32_t base[CH / WG]; int32_t fit[CH / WG]; } Win_SUF;
+
+static inline void win_prepare_SUF(const int32_t* restrict q, int n, int64_t np, Win_SUF* restrict w) {
+#if FASTWIN_
+    for (int g = 0; g * WG + WG <= n; ++g) {
+        __m512i qv = _mm512_loadu_si512((const void*)(q + g * WG));
+        int64_t b0 = _mm512_reduce_min_epi32(qv);
+        b0 = b0 > np - WN ? np - WN : b0;  /* the window stays inside the plane */
+        __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32((int32_t)b0));
+        w->base[g] = (int32_t)b0;
+        w->fit[g] = (np >= WN) & (_mm512_cmpge_epu32_mask(rel, _mm512_set1_epi32(WN)) == 0);
+    }
+#else
+    (void)q; (void)n; (void)np; (void)w;
+#endif
+}
+
+/* out[t] = p[q[t]] */
+static inline void take_SUF(const T_* restrict p, const int32_t* restrict q, const Win_SUF* restrict w, int n,
+                            T_* restrict out) {
+    int t = 0;
+#if FASTWIN_
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m512i qv = _mm512_loadu_si512((const void*)(q + t));
+        __m512 v;
+        if (w->fit[g]) {
+            const T_* pb = p + w->base[g];
+            __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
+            v = _mm512_permutex2var_ps(_mm512_loadu_ps(pb), rel, _mm512_loadu_ps(pb + WG));
+        } else {
+            v = _mm512_i32gather_ps(qv, p, 4);
+        }
+        _mm512_storeu_ps(out + t, v);
+    }
+#else
+    (void)w;
+#endif
+    for (; t < n; ++t) out[t] = p[q[t]];
+}
+
+static inline void take_i32_SUF(const int32_t* restrict p, const int32_t* restrict q, const Win_SUF* restrict w,
+                                int n, int32_t* restrict out) {
+    int t = 0;
+#if FASTWIN_
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m512i qv = _mm512_loadu_si512((const void*)(q + t));
+        __m512i v;
+        if (w->fit[g]) {
+            const int32_t* pb = p + w->base[g];
+            __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
+            v = _mm512_permutex2var_epi32(_mm512_loadu_si512((const void*)pb), rel,
+                                          _mm512_loadu_si512((const void*)(pb + WG)));
+        } else {
+            v = _mm512_i32gather_epi32(qv, p, 4);
+        }
+        _mm512_storeu_si512((void*)(out + t), v);
+    }
+#else
+    (void)w;
+#endif
+    for (; t < n; ++t) out[t] = p[q[t]];
+}
+
 /* the taps of pixels (b, i, j0 .. j0+n-1): q (remapped), w (renormalised), v, qx, qy */
-static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int n,
+static inline __attribute__((always_inline)) void chunk_taps_body_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int n,
                            Chunk_SUF* restrict c) {
     const int64_t H = a->H, W = a->W, PH = a->PH, PW = a->PW, HW = H * W, PHW = PH * PW;
     const int K = (int)a->K;
@@ -156,18 +227,18 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
     const T_* restrict my = mx + HW;
     T_ fx[CH], fy[CH], tx[CH], ty[CH];
     const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH, xj0 = (T_)(int32_t)j0;
-    const int outside = a->outside;
+    const int anywhere = !a->outside;
     int32_t* restrict cv = c->v;
     T_* restrict cqx = c->qx;
     T_* restrict cqy = c->qy;
     for (int t = 0; t < n; ++t) {
         /* (T)(j0 + t) == (T)j0 + (T)t exactly for the int32 sizes the kernels accept */
         T_ qx = mx[t] + ((xj0 + (T_)t) + half), qy = my[t] + yi;
-        int fin = (qx - qx == 0) & (qy - qy == 0);
-        qx = fin ? qx : 0; qy = fin ? qy : 0;
-        int inside = (qx >= 0) & (qx <= PWf) & (qy >= 0) & (qy <= PHf);
-        cv[t] = fin & (outside ? inside : 1);
-        cqx[t] = qx; cqy[t] = qy;
+        int fin = (qx - qx) + (qy - qy) == 0;  /* both finite (else a NaN term) */
+        int inside = (qx >= 0) & (qx <= PWf) & (qy >= 0) & (qy <= PHf);  /* (of the raw point: the
+                                                       result is only used where it is finite) */
+        cv[t] = fin & (inside | anywhere);
+        cqx[t] = fin ? qx : 0; cqy[t] = fin ? qy : 0;
     }
     if (K == 1) {
         for (int t = 0; t < n; ++t) { fx[t] = FLOOR_(cqx[t]); fy[t] = FLOOR_(cqy[t]); tx[t] = 0; ty[t] = 0; }
@@ -203,51 +274,55 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
             q[t] = (int32_t)yc * (int32_t)PW + (int32_t)xc;
             T_ wxk = kx ? tx[t] : one - tx[t], wyk = ky ? ty[t] : one - ty[t];
             w[t] = K == 1 ? one : wxk * wyk;
-            ok[t] = outside ? inb : 1;
+            ok[t] = inb | anywhere;
         }
+        Win_SUF win;
+        win_prepare_SUF(q, n, PHW, &win);
         if (a->ze) {
-            const T_* pz = a->pz + b * PHW;
+            T_ pz[CH], ps[CH];  /* the taps' cached depth and slope */
+            take_SUF(a->pz + b * PHW, q, &win, n, pz);
             if (slope_on) {
-                const T_* ps = a->pslope + b * PHW;
+                take_SUF(a->pslope + b * PHW, q, &win, n, ps);
                 if (a->slope_hit) for (int t = 0; t < n; ++t) {  /* the tap's hit is the slope's sign */
-                    T_ zt = pz[q[t]], dz = zt - ze[t], praw = ps[q[t]], pst = FABS_(praw);
+                    T_ zt = pz[t], dz = zt - ze[t], praw = ps[t], pst = FABS_(praw);
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
                     ok[t] &= zok & (no_phit | (COPYSIGN_(one, praw) > 0));
                     occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
                 else for (int t = 0; t < n; ++t) {
-                    T_ zt = pz[q[t]], dz = zt - ze[t], pst = ps[q[t]];
+                    T_ zt = pz[t], dz = zt - ze[t], pst = ps[t];
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
                     ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
             } else {
                 for (int t = 0; t < n; ++t) {
-                    T_ zt = pz[q[t]], dz = zt - ze[t];
+                    T_ zt = pz[t], dz = zt - ze[t];
                     int zok = (FABS_(dz) <= allow[t]) | (zt == ze[t]);
                     ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -allow[t]); }
             }
         }
         if (a->pn) {
-            const T_* n0 = a->pn + b * 3 * PHW; const T_* n1 = n0 + PHW; const T_* n2 = n1 + PHW;
+            const T_* pn = a->pn + b * 3 * PHW;
+            T_ n0[CH], n1[CH], n2[CH];
+            take_SUF(pn, q, &win, n, n0); take_SUF(pn + PHW, q, &win, n, n1); take_SUF(pn + 2 * PHW, q, &win, n, n2);
             const T_* c0 = a->ncur + b * 3 * HW + p0; const T_* c1 = c0 + HW; const T_* c2 = c1 + HW;
-            for (int t = 0; t < n; ++t) { int32_t qq = q[t];
-                T_ dot = n0[qq] * c0[t] + n1[qq] * c1[t]; dot = dot + n2[qq] * c2[t];
-                ok[t] &= dot >= a->cosmin; }
+            const T_ cosmin = a->cosmin;
+            for (int t = 0; t < n; ++t) {
+                T_ dot = n0[t] * c0[t] + n1[t] * c1[t]; dot = dot + n2[t] * c2[t];
+                ok[t] &= dot >= cosmin; }
         }
-        if (a->pid) { const int32_t* pi = a->pid + b * PHW; const int32_t* ci = a->idcur + b * HW + p0;
-            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[q[t]] == ci[t]; ok[t] &= same;
+        if (a->pid) { int32_t pi[CH]; const int32_t* ci = a->idcur + b * HW + p0;
+            take_i32_SUF(a->pid + b * PHW, q, &win, n, pi);
+            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[t] == ci[t]; ok[t] &= same;
                 occ[t] += ((!same) & front[t]) ? w[t] : 0; }  /* another object's tap in front */
-            else for (int t = 0; t < n; ++t) ok[t] &= pi[q[t]] == ci[t]; }
+            else for (int t = 0; t < n; ++t) ok[t] &= pi[t] == ci[t]; }
         if (a->phit && !(slope_on && a->slope_hit)) {  /* else read with the slope */
             const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
         for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
     }
-    const int use_occ = a->ze != 0;
-    for (int t = 0; t < n; ++t) {
-        int v = cv[t];
-        v &= use_occ ? (occ[t] <= a->occmax) : 1;
-        cv[t] = v & (total[t] >= a->thresh);
-    }
+    const int no_occ = a->ze == 0;
+    const T_ occmax = a->occmax, thresh = a->thresh;
+    for (int t = 0; t < n; ++t) cv[t] = cv[t] & ((occ[t] <= occmax) | no_occ) & (total[t] >= thresh);
     for (int k = 0; k < K; ++k) { T_* restrict w = c->w[k];
         for (int t = 0; t < n; ++t) w[t] = cv[t] ? w[t] / total[t] : 0; }
     if (K > 1) {
@@ -260,6 +335,22 @@ static void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int
             const T_* restrict wk = c->w[k]; int32_t* restrict qk = c->q[k];
             for (int t = 0; t < n; ++t) qk[t] = wk[t] > 0 ? qk[t] : bq[t]; }
     }
+}
+
+/* chunk_taps_body for a full chunk (n = CH: constant trip counts) and for a row's last one */
+static __attribute__((noinline)) void chunk_taps_full_SUF(const Args_SUF* restrict a, int64_t b, int64_t i,
+                                                          int64_t j0, Chunk_SUF* restrict c) {
+    chunk_taps_body_SUF(a, b, i, j0, CH, c);
+}
+
+static __attribute__((noinline)) void chunk_taps_part_SUF(const Args_SUF* restrict a, int64_t b, int64_t i,
+                                                          int64_t j0, int n, Chunk_SUF* restrict c) {
+    chunk_taps_body_SUF(a, b, i, j0, n, c);
+}
+
+static inline void chunk_taps_SUF(const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int n,
+                                  Chunk_SUF* restrict c) {
+    if (n == CH) chunk_taps_full_SUF(a, b, i, j0, c); else chunk_taps_part_SUF(a, b, i, j0, n, c);
 }
 
 void taps_SUF(const Args_SUF* a_in, int64_t* restrict index, T_* restrict weight,
@@ -302,77 +393,114 @@ void fetch_SUF(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t P
     }
 }
 
+/* one chunk of a cache_step row (n = CH for all but a row's last chunk: inlined twice, so that
+   the full chunks run with a constant trip count) */
+static inline __attribute__((always_inline)) void cache_chunk_body_SUF(
+        const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+    const int K = (int)a->K;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const T_ one = (T_)1, half = (T_)0.5;
+    Chunk_SUF c;
+    const int64_t p0 = i * W + j0;
+    T_* o = out + b * S * HW + p0;
+    chunk_taps_SUF(a, b, i, j0, n, &c);
+    T_ fv[CH], len[CH], wsq[CH], al[CH];
+    /* length and weight_sq */
+    const T_* restrict hl = st + (S - 2) * PHW;
+    const T_* restrict hw = st + (S - 1) * PHW;
+    const int32_t* restrict cv = c.v;
+    Win_SUF win[4];
+    T_ g0[CH], g1[CH];
+    for (int k = 0; k < K; ++k) {
+        const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+        win_prepare_SUF(qk, n, PHW, &win[k]);
+        take_SUF(hl, qk, &win[k], n, g0); take_SUF(hw, qk, &win[k], n, g1);
+        if (k == 0) for (int t = 0; t < n; ++t) { len[t] = g0[t] * wk[t]; wsq[t] = g1[t] * wk[t]; }
+        else for (int t = 0; t < n; ++t) { len[t] = len[t] + g0[t] * wk[t]; wsq[t] = wsq[t] + g1[t] * wk[t]; }
+    }
+    T_* restrict ol = o + (S - 2) * HW;
+    T_* restrict ow = o + (S - 1) * HW;
+    T_* restrict ao = alpha_out + b * HW + p0;
+    uint8_t* restrict vo = valid_out + b * HW + p0;
+    for (int t = 0; t < n; ++t) {
+        int v = cv[t];
+        T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
+        T_ r = one / L; r = r < alpha ? alpha : r;
+        T_ A = use_length ? r : alpha; A = v ? A : one;
+        T_ om = one - A;
+        ol[t] = L;
+        ow[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
+        al[t] = A; ao[t] = A; vo[t] = (uint8_t)v;
+    }
+    for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
+        const int64_t cs = ch < C ? ch : ch - C;
+        const int sq = ch >= C;
+        const T_* restrict pm = st + ch * PHW;
+        const T_* restrict sm = sample + (b * C + cs) * HW + p0;
+        for (int k = 0; k < K; ++k) {
+            const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+            take_SUF(pm, qk, &win[k], n, g0);
+            if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g0[t] * wk[t];
+            else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g0[t] * wk[t];
+        }
+        T_* restrict oc = o + ch * HW;
+        for (int t = 0; t < n; ++t) {
+            T_ s = sq ? sm[t] * sm[t] : sm[t];
+            T_ h = cv[t] ? fv[t] : 0, A = al[t];
+            /* torch.lerp's formula */
+            oc[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+        }
+    }
+    /* this frame's layers, stored for the next frame's tests */
+    const int64_t bp = b * HW + p0;
+    if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
+    if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
+    if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n,
+                                  a->slope_scale, a->st_slope_hit ? a->cur_hit + bp : 0, a->st_slope + bp);
+    if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
+    if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
+        const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
+        for (int t = 0; t < n; ++t) dst[t] = src[t]; }
+}
+
+static __attribute__((noinline)) void cache_chunk_full_SUF(
+        const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    cache_chunk_body_SUF(a, b, i, j0, CH, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
+                         alpha_out);
+}
+
+static __attribute__((noinline)) void cache_chunk_part_SUF(
+        const Args_SUF* restrict a, int64_t b, int64_t i, int64_t j0, int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    cache_chunk_body_SUF(a, b, i, j0, n, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
+                         alpha_out);
+}
+
 /* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
    state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
 void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* state, const T_* sample,
                     double alpha_d, int use_length, double max_len_d, T_* restrict out,
                     uint8_t* restrict valid_out, T_* restrict alpha_out, int64_t r0, int64_t r1) {
     const Args_SUF la = *a_in; const Args_SUF* a = &la;
-    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
-    const int K = (int)a->K;
+    const int64_t H = a->H, W = a->W, PHW = a->PH * a->PW;
     const int64_t S = C * (moments ? 2 : 1) + 2;
-    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d, one = (T_)1, half = (T_)0.5;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         const T_* st = state + b * S * PHW;
-        Chunk_SUF c;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
-            int n = (int)(W - j0 < CH ? W - j0 : CH);
-            const int64_t p0 = i * W + j0;
-            T_* o = out + b * S * HW + p0;
-            chunk_taps_SUF(a, b, i, j0, n, &c);
-            T_ fv[CH], len[CH], wsq[CH], al[CH];
-            /* length and weight_sq */
-            const T_* restrict hl = st + (S - 2) * PHW;
-            const T_* restrict hw = st + (S - 1) * PHW;
-            const int32_t* restrict cv = c.v;
-            for (int k = 0; k < K; ++k) {
-                const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
-                if (k == 0) for (int t = 0; t < n; ++t) { len[t] = hl[qk[t]] * wk[t]; wsq[t] = hw[qk[t]] * wk[t]; }
-                else for (int t = 0; t < n; ++t) { len[t] = len[t] + hl[qk[t]] * wk[t]; wsq[t] = wsq[t] + hw[qk[t]] * wk[t]; }
-            }
-            T_* restrict ol = o + (S - 2) * HW;
-            T_* restrict ow = o + (S - 1) * HW;
-            T_* restrict ao = alpha_out + b * HW + p0;
-            uint8_t* restrict vo = valid_out + b * HW + p0;
-            for (int t = 0; t < n; ++t) {
-                int v = cv[t];
-                T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
-                T_ r = one / L; r = r < alpha ? alpha : r;
-                T_ A = use_length ? r : alpha; A = v ? A : one;
-                T_ om = one - A;
-                ol[t] = L;
-                ow[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
-                al[t] = A; ao[t] = A; vo[t] = (uint8_t)v;
-            }
-            for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
-                const int64_t cs = ch < C ? ch : ch - C;
-                const int sq = ch >= C;
-                const T_* restrict pm = st + ch * PHW;
-                const T_* restrict sm = sample + (b * C + cs) * HW + p0;
-                for (int k = 0; k < K; ++k) {
-                    const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
-                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = pm[qk[t]] * wk[t];
-                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + pm[qk[t]] * wk[t];
-                }
-                T_* restrict oc = o + ch * HW;
-                for (int t = 0; t < n; ++t) {
-                    T_ s = sq ? sm[t] * sm[t] : sm[t];
-                    T_ h = cv[t] ? fv[t] : 0, A = al[t];
-                    /* torch.lerp's formula */
-                    oc[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
-                }
-            }
-            /* this frame's layers, stored for the next frame's tests */
-            const int64_t bp = b * HW + p0;
-            if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
-            if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
-            if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n,
-                                          a->slope_scale, a->st_slope_hit ? a->cur_hit + bp : 0, a->st_slope + bp);
-            if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
-            if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
-                const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
-                for (int t = 0; t < n; ++t) dst[t] = src[t]; }
+            if (W - j0 >= CH)
+                cache_chunk_full_SUF(a, b, i, j0, C, moments, st, sample, alpha, use_length, max_len, out,
+                                     valid_out, alpha_out);
+            else
+                cache_chunk_part_SUF(a, b, i, j0, (int)(W - j0), C, moments, st, sample, alpha, use_length,
+                                     max_len, out, valid_out, alpha_out);
         }
     }
 }
@@ -382,22 +510,32 @@ _HEAD = """
 #include <stdint.h>
 #include <math.h>
 #include <float.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#define HAVE_WIN 1  /* window reads of the taps (see take_*) */
+#else
+#define HAVE_WIN 0
+#endif
 #define CH 64  /* pixels per chunk: the stage arrays stay in L1 */
 """
 
 
 def _instantiate(ctype: str, suffix: str, floor: str, fabs: str, copysign: str, maxv: str) -> str:
     return (_BODY.replace("T_", ctype).replace("_SUF", "_" + suffix).replace("FLOOR_", floor)
-            .replace("FABS_", fabs).replace("COPYSIGN_", copysign).replace("MAXV_", maxv))
+            .replace("FABS_", fabs).replace("COPYSIGN_", copysign).replace("MAXV_", maxv)
+            .replace("FASTWIN_", "HAVE_WIN" if ctype == "float" else "0"))
 
 
 _SRC = (_HEAD + _instantiate("float", "f32", "floorf", "fabsf", "copysignf", "FLT_MAX")
         + _instantiate("double", "f64", "floor", "fabs", "copysign", "DBL_MAX"))
 
 # -ffp-contract=off: no fused multiply-add (the torch reference's rounding); -fno-trapping-math:
-# no FP traps are enabled, so selects on float compares may be vectorized (results unchanged)
-_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-fno-trapping-math",
-          "-std=c11"]
+# no FP traps are enabled, so selects on float compares may be vectorized (results unchanged);
+# -mprefer-vector-width=512: gcc picks 256-bit vectors on AVX-512 CPUs by default, and the full
+# width ran the 1080p cache step ~10% faster here (no effect on other CPUs; results unchanged:
+# every operation is per pixel)
+_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared", "-ffp-contract=off",
+          "-fno-fast-math", "-fno-trapping-math", "-std=c11"]
 _lock = threading.Lock()  # guards the band thread pool
 _lib = None  # the loaded library once available() said so
 
