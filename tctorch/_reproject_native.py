@@ -127,6 +127,20 @@ void slope_map_SUF(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* 
     }
 }
 
+/* dst[0 .. n-1] = src: a chunk of an output plane. A full chunk on a 64-byte boundary is written
+   with streaming stores (float32, AVX-512): the frame's outputs are far larger than the caches
+   and are read again only at the next frame, so they skip the read-for-ownership of a plain store.
+   cache_step ends with a store fence, before its results are used. */
+static inline void put_SUF(T_* restrict dst, const T_* restrict src, int n) {
+#if FASTWIN_
+    if (n == CH && ((uintptr_t)dst & 63) == 0) {
+        for (int t = 0; t < CH; t += 16) _mm512_stream_ps(dst + t, _mm512_loadu_ps(src + t));
+        return;
+    }
+#endif
+    for (int t = 0; t < n; ++t) dst[t] = src[t];
+}
+
 /* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
    read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
    within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
@@ -431,10 +445,11 @@ static inline __attribute__((always_inline)) void cache_chunk_body_SUF(
         T_ r = one / L; r = r < alpha ? alpha : r;
         T_ A = use_length ? r : alpha; A = v ? A : one;
         T_ om = one - A;
-        ol[t] = L;
-        ow[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
-        al[t] = A; ao[t] = A; vo[t] = (uint8_t)v;
+        len[t] = L;
+        wsq[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
+        al[t] = A; vo[t] = (uint8_t)v;
     }
+    put_SUF(ol, len, n); put_SUF(ow, wsq, n); put_SUF(ao, al, n);
     for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
         const int64_t cs = ch < C ? ch : ch - C;
         const int sq = ch >= C;
@@ -451,15 +466,19 @@ static inline __attribute__((always_inline)) void cache_chunk_body_SUF(
             T_ s = sq ? sm[t] * sm[t] : sm[t];
             T_ h = cv[t] ? fv[t] : 0, A = al[t];
             /* torch.lerp's formula */
-            oc[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+            fv[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
         }
+        put_SUF(oc, fv, n);
     }
     /* this frame's layers, stored for the next frame's tests */
     const int64_t bp = b * HW + p0;
     if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
     if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
-    if (a->st_slope) slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n,
-                                  a->slope_scale, a->st_slope_hit ? a->cur_hit + bp : 0, a->st_slope + bp);
+    if (a->st_slope) {
+        slope_row_SUF(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale,
+                      a->st_slope_hit ? a->cur_hit + bp : 0, fv);
+        put_SUF(a->st_slope + bp, fv, n);
+    }
     if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
     if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
         const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
@@ -503,6 +522,9 @@ void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* stat
                                      max_len, out, valid_out, alpha_out);
         }
     }
+#if FASTWIN_
+    _mm_sfence();  /* the streaming stores (put_SUF) are done before anyone reads the outputs */
+#endif
 }
 """
 

@@ -428,23 +428,27 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt):
     assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
 
 
-@pytest.mark.parametrize("rs", [ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
+@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
                                 ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
                                 ReprojectSettings(filter="nearest", background=False)])
 def test_cache_fused_kernel_equals_torch_path_per_test(rs):
-    """The fused step with single tests switched off (the previous hits then travel apart from the
-    slope map, or there is no slope map) matches the torch path, float32 and float64."""
+    """The fused step, with all tests and with single tests switched off (the previous hits then
+    travel apart from the slope map, or there is no slope map), matches the torch path, float32
+    and float64, over image widths that exercise the kernel's chunking."""
     if not native_available():
         pytest.skip("native kernels unavailable")
-    cams, gbs = _frames(4)
-    g = torch.Generator().manual_seed(19)
-    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
-    for dtype in (torch.float32, torch.float64):
+    # widths: below one kernel chunk (64 px); two full chunks on 64-byte row boundaries; full
+    # chunks, a 22-px tail and unaligned rows
+    for (w, h), dtype in (((32, 24), torch.float32), ((32, 24), torch.float64), ((128, 24), torch.float32),
+                          ((150, 20), torch.float32), ((150, 20), torch.float64)):
+        cams, gbs = _frames(4, w, h)
+        g = torch.Generator().manual_seed(19)
+        samples = [torch.rand(1, 3, h, w, generator=g) for _ in gbs]
         res = {}
         for native in (True, False):
             old = set_native(native)
             try:
-                cache = ReprojectionCache(3, 24, 32, reproject=rs, dtype=dtype,
+                cache = ReprojectionCache(3, h, w, reproject=rs, dtype=dtype,
                                           accumulate=AccumulateSettings(alpha=0.15, moments=False))
                 res[native] = [(cache.update(smp.to(dtype), gb.to(dtype=dtype), cams[k]).clone(), cache.valid.clone())
                                for k, (gb, smp) in enumerate(zip(gbs, samples))]
@@ -453,6 +457,8 @@ def test_cache_fused_kernel_equals_torch_path_per_test(rs):
         for (ma, va), (mb, vb) in zip(res[True], res[False]):
             assert torch.equal(va, vb)
             assert_close(ma, mb)
+        hit_rate = float(torch.stack([v for _, v in res[True][1:]]).float().mean())
+        assert 0.3 < hit_rate < 1.0  # hits and misses both tested
 
 
 def _renders_into_same_tensors(gbs):
