@@ -501,6 +501,19 @@ static __attribute__((noinline)) void cache_chunk_part_SUF(
                          alpha_out);
 }
 
+/* 1 when every |x[k]| <= tol (NaN fails), k < n; scans in blocks and stops at the first block
+   with a value beyond: a moving frame costs one block, only a static one the whole array */
+int all_within_SUF(const T_* restrict x, int64_t n, double tol_d) {
+    const T_ tol = (T_)tol_d;
+    for (int64_t k0 = 0; k0 < n; k0 += 1024) {
+        const int64_t m = n - k0 < 1024 ? n - k0 : 1024;
+        int bad = 0;
+        for (int64_t k = 0; k < m; ++k) bad |= !(FABS_(x[k0 + k]) <= tol);
+        if (bad) return 0;
+    }
+    return 1;
+}
+
 /* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
    state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
 void cache_step_SUF(const Args_SUF* a_in, int64_t C, int moments, const T_* state, const T_* sample,
@@ -597,6 +610,8 @@ def _declare(h: ctypes.CDLL) -> None:
         _sig(h, "taps_" + suf, [ap, vp, vp, vp, vp, i64, i64])
         _sig(h, "fetch_" + suf, [i64] * 7 + [vp] * 5 + [i64, i64])
         _sig(h, "cache_step_" + suf, [ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64])
+        getattr(h, "all_within_" + suf).argtypes = [vp, i64, dbl]
+        getattr(h, "all_within_" + suf).restype = ctypes.c_int
 
 
 # compiled, cached and loaded by the shared loader (tctorch._native)
@@ -669,6 +684,15 @@ def _run(fn, rows: int, *args) -> None:
     fn(*args, bounds[0], bounds[1])  # the calling thread takes the first band
     for f in futures:
         f.result()
+
+
+def all_within(x: torch.Tensor, tol: float) -> bool:
+    """``bool(|x| <= tol everywhere)`` (NaN: False; ``tol`` compared exactly, as a float64) for a
+    contiguous CPU float32/float64 ``x``, stopping at the first block of values beyond ``tol``."""
+    t = torch.tensor(tol, dtype=x.dtype)
+    if float(t) > tol:  # the largest value of x's dtype <= tol: the same decision as in float64
+        t = torch.nextafter(t, torch.zeros((), dtype=x.dtype))
+    return bool(getattr(_lib, "all_within_" + _suffix(x.dtype))(_ptr(x), x.numel(), float(t)))
 
 
 def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor,

@@ -44,8 +44,8 @@ from .checks import check_dtype, check_float, check_range, check_same_device, ch
 from .errors import DTypeError, SettingsError, ShapeError, StaleInputError
 from .gbuffer import GBuffer
 from . import _reproject_native as _native
-from .reproject import (STATIC_MOTION_TOLERANCE, ReprojectSettings, Reprojection, ReprojectionTaps,
-                        _cameras_equal, _geometry_dtype, _max_abs, _native_args, _native_ok, fetch,
+from .reproject import (ReprojectSettings, Reprojection, ReprojectionTaps,
+                        _cameras_equal, _geometry_dtype, _motion_static, _native_args, _native_ok, fetch,
                         reprojection_taps)
 
 # ------------------------------------------------------------------------------------ constants
@@ -772,7 +772,7 @@ class ReprojectionCache:
             return False
         if self._prev is None or self._prev.shape != gbuffer.shape:
             return False
-        static = _cameras_equal(camera, self._prev_camera) and _max_abs(motion) <= STATIC_MOTION_TOLERANCE
+        static = _cameras_equal(camera, self._prev_camera) and _motion_static(motion)
         return "identity" if static else "general"
 
     def _fused_update(self, sample, gbuffer, camera, identity: bool) -> torch.Tensor:

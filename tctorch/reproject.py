@@ -209,6 +209,14 @@ def _max_abs(x: torch.Tensor) -> float:
     return max(-float(lo), float(hi))
 
 
+def _motion_static(motion: torch.Tensor) -> bool:
+    """``max |motion| <= STATIC_MOTION_TOLERANCE`` (NaN: False). The compiled scan stops at the
+    first moving block, so a moving frame costs next to nothing; the torch path reads it all."""
+    if motion.dtype in (torch.float32, torch.float64) and motion.is_contiguous() and _native_ok(motion.detach()):
+        return _native.all_within(motion.detach(), STATIC_MOTION_TOLERANCE)
+    return _max_abs(motion) <= STATIC_MOTION_TOLERANCE
+
+
 def _cameras_equal(a: Camera | None, b: Camera | None) -> bool:
     if a is None or b is None:
         return True
@@ -319,7 +327,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     motion = current.motion
     gdt = _geometry_dtype(motion.dtype)
     static = (ph, pw) == (h, w) and _cameras_equal(camera, prev_camera) and motion.numel() > 0 \
-        and _max_abs(motion) <= STATIC_MOTION_TOLERANCE
+        and _motion_static(motion)
     if b * h * w == 0:
         static = True
     if static:
