@@ -15,6 +15,7 @@ Nothing here is public API; :func:`tctorch.reproject.native_available` reports t
 from __future__ import annotations
 
 import ctypes
+import itertools
 import os
 import threading
 
@@ -650,6 +651,9 @@ def _suffix(dtype: torch.dtype) -> str:
 _pool = None
 _pool_size = 0
 ROWS_PER_TASK_MIN = 64  # rows below which a frame is not worth splitting across threads
+BANDS_PER_THREAD = 8  # a split frame is cut into this many bands per thread, handed out as the
+#                       threads come free: a thread slowed by another process does less of it
+BAND_ROWS_MIN = 32  # but no band is thinner than this (each call has a fixed cost of ~10 us)
 
 
 def _forget_pool_after_fork() -> None:
@@ -667,7 +671,9 @@ def _run(fn, rows: int, *args) -> None:
     """Call ``fn(*args, r0, r1)`` over the ``rows`` image rows, split across torch's thread count.
 
     The bands run on Python threads (ctypes drops the GIL), not OpenMP: no second OpenMP runtime
-    beside torch's, and no spinning worker threads left behind between frames.
+    beside torch's, and no spinning worker threads left behind between frames. Each thread takes
+    the next band when it is done with one (the bands are disjoint; results do not depend on
+    which thread computed which band).
     """
     global _pool, _pool_size
     n = max(1, min(torch.get_num_threads(), rows // ROWS_PER_TASK_MIN))
@@ -679,9 +685,16 @@ def _run(fn, rows: int, *args) -> None:
             from concurrent.futures import ThreadPoolExecutor
             _pool, _pool_size = ThreadPoolExecutor(max_workers=n - 1, thread_name_prefix="tctorch-reproject"), n - 1
         pool = _pool
-    bounds = [rows * k // n for k in range(n + 1)]
-    futures = [pool.submit(fn, *args, bounds[k], bounds[k + 1]) for k in range(1, n)]
-    fn(*args, bounds[0], bounds[1])  # the calling thread takes the first band
+    bands = max(n, min(n * BANDS_PER_THREAD, rows // BAND_ROWS_MIN))
+    bounds = [rows * k // bands for k in range(bands + 1)]
+    next_band = itertools.count().__next__  # atomic under the GIL
+
+    def work():
+        while (k := next_band()) < bands:
+            fn(*args, bounds[k], bounds[k + 1])
+
+    futures = [pool.submit(work) for _ in range(n - 1)]
+    work()  # the calling thread works too
     for f in futures:
         f.result()
 

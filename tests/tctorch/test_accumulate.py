@@ -522,3 +522,34 @@ def test_cache_references_previous_layers_copy_previous_equals(native):
         set_native(old)
     with pytest.raises(SettingsError):
         ReprojectionCache(3, 24, 32, copy_previous=1)
+
+
+def test_cache_fused_kernel_threads_bands():
+    """A frame tall enough to be cut into bands (run by two threads, handed out as they come free)
+    gives the same bits as one thread, and matches the torch path."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    w, h = 40, 300
+    cams, gbs = _frames(3, w, h)
+    g = torch.Generator().manual_seed(23)
+    samples = [torch.rand(1, 3, h, w, generator=g) for _ in gbs]
+    threads = torch.get_num_threads()
+    res = {}
+    try:
+        for key, (native, n) in {"one": (True, 1), "two": (True, 2), "torch": (False, 1)}.items():
+            torch.set_num_threads(n)
+            old = set_native(native)
+            try:
+                cache = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=0.2))
+                res[key] = [(cache.update(smp, gb, cams[k]).clone(), cache.valid.clone(), cache.weight_sq.clone())
+                            for k, (gb, smp) in enumerate(zip(gbs, samples))]
+            finally:
+                set_native(old)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b, c in zip(res["one"], res["two"], res["torch"]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+        assert torch.equal(a[1], c[1])
+        assert_close(a[0], c[0])
+        assert_close(a[2], c[2])
+    assert 0.3 < float(res["two"][-1][1].float().mean()) < 1.0
