@@ -142,12 +142,24 @@ static inline void put_SUF(T_* restrict dst, const T_* restrict src, int n) {
     for (int t = 0; t < n; ++t) dst[t] = src[t];
 }
 
+/* prefetch the CH elements (of elem bytes) at base + off; base may be NULL (a layer not read) */
+static inline void pf_chunk_SUF(const void* base, int64_t off, int elem) {
+    if (!base) return;
+    const char* p = (const char*)base + off * elem;
+    for (int l = 0; l < CH * elem; l += 64) __builtin_prefetch(p + l, 0, 3);
+}
+
 /* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
    read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
    within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
    The same elements are read either way (a group whose taps spread wider is gathered). */
 #define WG 16  /* pixels per window group */
 #define WN 32  /* elements per window */
+/* Prefetch distances (elements): a frame streams ~25 planes at once, more than the hardware
+   prefetchers follow; the previous planes are read about where this chunk's taps read now plus
+   two chunks, the current ones one chunk ahead */
+#define PF_PREV (2 * CH)
+#define PF_CUR CH
 typedef struct { int32_t base[CH / WG]; int32_t fit[CH / WG]; } Win_SUF;
 
 static inline void win_prepare_SUF(const int32_t* restrict q, int n, int64_t np, Win_SUF* restrict w) {
@@ -178,6 +190,7 @@ static inline void take_SUF(const T_* restrict p, const int32_t* restrict q, con
             const T_* pb = p + w->base[g];
             __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
             v = _mm512_permutex2var_ps(_mm512_loadu_ps(pb), rel, _mm512_loadu_ps(pb + WG));
+            __builtin_prefetch(pb + PF_PREV, 0, 3); __builtin_prefetch(pb + PF_PREV + WG, 0, 3);
         } else {
             v = _mm512_i32gather_ps(qv, p, 4);
         }
@@ -199,6 +212,7 @@ static inline void take_i32_SUF(const int32_t* restrict p, const int32_t* restri
         __m512i v;
         if (w->fit[g]) {
             const int32_t* pb = p + w->base[g];
+            __builtin_prefetch(pb + PF_PREV, 0, 3); __builtin_prefetch(pb + PF_PREV + WG, 0, 3);
             __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
             v = _mm512_permutex2var_epi32(_mm512_loadu_si512((const void*)pb), rel,
                                           _mm512_loadu_si512((const void*)(pb + WG)));
@@ -421,6 +435,14 @@ static inline __attribute__((always_inline)) void cache_chunk_body_SUF(
     Chunk_SUF c;
     const int64_t p0 = i * W + j0;
     T_* o = out + b * S * HW + p0;
+    {   /* the next chunk's current-frame inputs */
+        const int64_t q = b * HW + p0 + PF_CUR, e = (int64_t)sizeof(T_);
+        pf_chunk_SUF(a->motion, q + b * HW, e); pf_chunk_SUF(a->motion, q + (b + 1) * HW, e);
+        pf_chunk_SUF(a->ze, q, e); pf_chunk_SUF(a->idcur, q, 4); pf_chunk_SUF(a->hcur, q, 1); pf_chunk_SUF(a->cur_hit, q, 1);
+        if (a->ncur) for (int cc = 0; cc < 3; ++cc) pf_chunk_SUF(a->ncur, q + (2 * b + cc) * HW, e);
+        for (int64_t cc = 0; cc < C; ++cc) pf_chunk_SUF(sample, q + (b * (C - 1) + cc) * HW, e);
+        pf_chunk_SUF(a->cur_depth, q + W, e);  /* the slope map's row below */
+    }
     chunk_taps_SUF(a, b, i, j0, n, &c);
     T_ fv[CH], len[CH], wsq[CH], al[CH];
     /* length and weight_sq */
