@@ -3,8 +3,11 @@
 The torch implementation in :mod:`tctorch.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
 contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
-float64 tensors without gradients, in one pass over the pixels (in bands, one per torch
-thread) instead of ~100 tensor passes. They are a C source compiled once with the system C
+float64 tensors without gradients, in one pass over the pixels (in row bands, handed out to
+torch's thread count as the threads come free) instead of ~100 tensor passes. On AVX-512 CPUs
+the float32 kernels read the previous frame's planes through small windows (two loads and a
+permute per 16 taps instead of a gather) and write full output chunks with streaming stores;
+elsewhere plain C loops read and write the same elements. They are a C source compiled once with the system C
 compiler (``cc``/``gcc``) into a per-user cache directory and loaded with ``ctypes`` by the shared loader
 :mod:`tctorch._native`; when no compiler is found, compilation
 fails, or ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
@@ -27,7 +30,8 @@ _BODY = r"""
 /* Mirrors tctorch/reproject.py and ReprojectionCache operation by operation (see there for the
    meaning of every test). Compiled with -ffp-contract=off so that no multiply-add is fused and
    the results agree with the torch code. The pixels of a row are processed in chunks of CH,
-   stage by stage, in short branch-free loops that the compiler vectorizes (gathers included). */
+   stage by stage, in short branch-free loops that the compiler vectorizes (gathers included);
+   full chunks are compiled with a constant trip count (chunk_taps_full, cache_chunk_full). */
 
 typedef struct {
     int64_t B, H, W, PH, PW, K;
@@ -35,8 +39,10 @@ typedef struct {
     const T_ *pz, *pslope, *pn; const int32_t* pid; const uint8_t* phit;
     int outside; T_ tol, slope_scale, cosmin, thresh, occmax;
     int identity;              /* static frame: the tap is the pixel itself, no slope term */
-    int slope_hit;             /* pslope's sign bit is set where the previous frame missed (phit unread) */
-    /* optional copies of this frame's layers for the next frame (cache_step only) */
+    int slope_hit;             /* pslope's sign bit is set where the previous frame missed (the
+                                  general path then reads the taps' hits from it, not from phit) */
+    /* this frame's layers for the next frame (cache_step only; NULL: not written): copies of the
+       layers the cache does not hold by reference, and the slope map of cur_depth */
     const T_* cur_depth; const uint8_t* cur_hit;
     T_ *st_depth, *st_normal, *st_slope; int32_t* st_id; uint8_t* st_hit;
     int st_slope_hit;          /* st_slope carries !cur_hit in its sign bit (as slope_hit reads it) */
