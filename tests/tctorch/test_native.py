@@ -69,3 +69,11 @@ def test_opt_out(cache, monkeypatch):
     assert not _native.enabled() and not lib.available()
     assert "TCTORCH_NATIVE" in lib.error()
     assert not list((cache / "tctorch").glob("t_off_*.so"))  # nothing was compiled
+
+
+def test_shipped_kernels_build_where_a_compiler_exists():
+    """A compile error in a shipped kernel must fail here, not turn the native tests into skips."""
+    if not _native.enabled() or _native.compiler() is None:
+        pytest.skip("no C compiler or TCTORCH_NATIVE=0: the torch/numpy paths are used")
+    from tctorch import _reproject_native
+    assert _reproject_native._LIBRARY.available(), _reproject_native._LIBRARY.error
