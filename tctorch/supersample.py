@@ -33,8 +33,8 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    ``MIX_MOTION_TOLERANCE``); others' entries are left out as a disocclusion would be.
    Background pixels keep history too (``background_history``), reprojected with the
    G-buffer's motion there, and a chain broken where three surfaces meet is refilled from a
-   neighbour of the same object (``_repair``). Held still, every pixel is then the plain mean
-   of its samples (tests/tctorch/test_supersample.py).
+   neighbour of the same object (``_repair``). Held still, with the signal bound off, >= 99 % of
+   the pixels are then exactly the plain mean of their samples (tests/tctorch/test_supersample.py).
 4. Output. The mean of the four sub-pixel values of each pixel: the updated buffer's, and the
    three others reconstructed at their positions (the current sample where nothing hits).
 
@@ -42,7 +42,7 @@ With ``dilate=True`` background pixels next to geometry take the reprojection la
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
 It is off by default: on benchmarks/supersample.py (``orbit``, 160x120, RMSE vs 64 spp) it
 changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0777 -> 0.0774).
-Disocclusions show the current sample.
+Disocclusions show the current sample (or the entries of the objects around them).
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
@@ -65,6 +65,7 @@ sample's contribution within one call only).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -116,8 +117,8 @@ def _default_reproject() -> ReprojectSettings:
     # The occluder test (a pixel misses if taps in front of it carry weight) is off: every frame's
     # jitter change shifts the taps by half a pixel, so at each silhouette and on steep floors the
     # taps straddle two depths and the test would refuse history there every frame. The per-tap
-    # depth test still drops the taps on other surfaces, and the object-id test of the update
-    # keeps other objects' samples out of a buffer.
+    # depth test still drops the taps on other surfaces, and the id codes of the entries keep
+    # objects that are not among a pixel's 3x3 current samples (or move otherwise) out of it.
     return ReprojectSettings(occluder_weight=1.0)
 
 
@@ -144,11 +145,15 @@ class SupersampleSettings:
             check_range(self.blur_tolerance, "blur_tolerance", 0.0, lo_open=True)
         if self.signal_tolerance is not None:
             check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
+            if isinstance(self.signal_tolerance, bool) or not math.isfinite(self.signal_tolerance):
+                raise SettingsError(f"signal_tolerance: expected a finite number > 0 or None, got {self.signal_tolerance!r}")
         if isinstance(self.signal_radius, bool) or not isinstance(self.signal_radius, int) or self.signal_radius < 0:
             raise SettingsError(f"signal_radius: expected an int >= 0, got {self.signal_radius!r}")
         if not isinstance(self.background_history, bool):
             raise SettingsError(f"background_history: expected a bool, got {self.background_history!r}")
         check_range(self.signal_sigma, "signal_sigma", 0.0)
+        if isinstance(self.signal_sigma, bool) or not math.isfinite(self.signal_sigma):
+            raise SettingsError(f"signal_sigma: expected a finite number >= 0, got {self.signal_sigma!r}")
         if not isinstance(self.dilate, bool):
             raise SettingsError(f"dilate: expected a bool, got {self.dilate!r}")
         if not isinstance(self.reproject, ReprojectSettings):
@@ -221,7 +226,7 @@ class AmortizedSupersampler:
     Per frame: render with :meth:`next_jitter`, shade one sample per pixel, call :meth:`update`.
     The G-buffer needs ``hit``, ``depth``, ``motion`` (backward, pixels, jitter-free, as
     :class:`tctorch.GBuffer` documents), ``prev_depth``, and the layers of the enabled miss tests
-    (``normal``, ``object_id``); ``object_id`` also keeps other objects' samples out of a buffer.
+    (``normal``, ``object_id``); ``object_id`` also decides which objects' entries a pixel may use.
     """
 
     def __init__(self, channels: int, height: int, width: int, batch: int = 1,
@@ -317,9 +322,9 @@ class AmortizedSupersampler:
         if st.signal_sigma > 0.0:
             sd = (hist.second_moment - hist.mean * hist.mean).clamp_min(0.0).sqrt().mean(1, keepdim=True)
             tol = tol + st.signal_sigma * torch.where(valid, sd, 0.0)
-            # a spread measured from a few samples is no estimate: an entry must hold
-            # MIN_SIGNAL_SAMPLES before its residual may count as a change
-            eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
+        # a spread measured from a few samples is no estimate: an entry must hold
+        # MIN_SIGNAL_SAMPLES before its residual may count as a change
+        eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
         return torch.maximum((1.0 - tol / torch.maximum(eps, tol)).clamp(0.0, 1.0), torch.full_like(eps, st.alpha))
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
@@ -377,7 +382,7 @@ class AmortizedSupersampler:
         smooth over an object, so the first neighbour (4-neighbours first) with the same id code,
         a motion within ``MIX_MOTION_TOLERANCE`` and a chain of its own lends its displacement.
         A real disocclusion gains nothing: the entries it then reads belong to the occluder,
-        whose id code (or motion) the update does not accept. ``disp`` ``(B, 4, 2, H, W)`` and
+        whose id code (or motion) neither the update nor the output accepts. ``disp`` ``(B, 4, 2, H, W)`` and
         ``ok`` ``(B, 4, 1, H, W)`` are returned repaired (new tensors).
         """
         b, _, h, w = self.shape
@@ -418,11 +423,11 @@ class AmortizedSupersampler:
         inside = ((cell >= 0) & (cell <= lim)).all(3, keepdim=True)
         ci = torch.minimum(cell.clamp_min(0), lim).to(torch.int64)
         k_base = (torch.arange(4, device=self.device) * (h * w)).view(1, 1, 4, 1, 1)
-        idx = (k_base + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)  # into (B, C+2, 4 H W)
+        idx = (k_base + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)  # into (B, 2C+2, 4 H W)
         nc = self._buf.shape[2]
         src = self._buf.transpose(1, 2).reshape(b, nc, -1)
         got = torch.gather(src, 2, idx.expand(b, nc, idx.shape[2])).reshape(b, nc, t, 4, 1, h, w)
-        got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, C+2, H, W)
+        got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, 2C+2, H, W)
         code = got[:, :, :, -1:]
         ok = self._reach[:, None] & inside & (code != UNWRITTEN)
         if allowed is not None:
@@ -470,7 +475,8 @@ class AmortizedSupersampler:
             self._chain(g, ids, jitter)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
-        hist, hist_m2, length, valid = (x[:, 0] for x in self._reconstruct([k], self._neighbour_ids(ids, g.motion.to(self.dtype))))
+        allowed = self._neighbour_ids(ids, g.motion.to(self.dtype))
+        hist, hist_m2, length, valid = (x[:, 0] for x in self._reconstruct([k], allowed))
         blur_motion = None
         if self._acc_settings.blur_tolerance is not None:
             blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
@@ -486,7 +492,7 @@ class AmortizedSupersampler:
         self._disp[:, k].zero_()
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
-        rj, _, _, vj = self._reconstruct(others, None)
+        rj, _, _, vj = self._reconstruct(others, allowed)  # the same ids: no trail of an object that moved on
         total = torch.where(vj, rj, acc.mean[:, None]).sum(1) + acc.mean
         self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
         self.frame += 1

@@ -187,6 +187,27 @@ def test_signal_change_is_followed(textured):
         assert results["bound"] < 0.5 * results["no_bound"]
 
 
+def test_no_trail_behind_a_moving_object():
+    """A flat square moving 1 px/frame over the background leaves no trail: the pixels it left
+    read neither its entries (another object, another motion) in the update nor in the output."""
+    h, w, size = 16, 32, 6
+    ss = AmortizedSupersampler(1, h, w, signal_tolerance=None, dtype=torch.float64)
+    for t in range(14):
+        x0 = 2 + t
+        sq = torch.zeros(1, 1, h, w, dtype=torch.bool)
+        sq[..., 5:5 + size, x0:x0 + size] = True
+        depth = torch.where(sq, 2.0, float("inf")).double()
+        motion = torch.zeros(1, 2, h, w, dtype=torch.float64)
+        motion[:, 0] = torch.where(sq[:, 0], -1.0, 0.0)  # backward: it was 1 px to the left
+        gb = GBuffer(hit=sq, depth=depth, prev_depth=depth, motion=motion,
+                     normal=torch.where(sq, torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1), 0.0),
+                     object_id=torch.where(sq, 0, -1).int())
+        out = ss.update(sq.double(), gb)
+    behind = out[..., 5:5 + size, :x0]
+    assert float(behind.abs().max()) <= 1e-12
+    assert_close(out[..., 6:4 + size, x0 + 1:x0 + size - 1], torch.ones(1, 1, size - 2, size - 2, dtype=torch.float64))
+
+
 def test_moving_scene_beats_one_sample():
     scene = default_scene(moving=True)
 
@@ -290,7 +311,9 @@ def test_no_object_id_layer_and_no_dilation():
 def test_settings_validation():
     for kw, match in ((dict(alpha=0.0), "alpha"), (dict(alpha=1.5), "alpha"), (dict(max_length=0.5), "max_length"),
                       (dict(blur_tolerance=0.0), "blur_tolerance"), (dict(signal_tolerance=-1.0), "signal_tolerance"),
-                      (dict(signal_radius=-1), "signal_radius"), (dict(dilate=1), "dilate"),
+                      (dict(signal_radius=-1), "signal_radius"),
+                      (dict(signal_sigma=float("inf")), "signal_sigma"), (dict(signal_sigma=True), "signal_sigma"),
+                      (dict(signal_tolerance=float("inf")), "signal_tolerance"), (dict(dilate=1), "dilate"),
                       (dict(quadrant_jitter=2.0), "quadrant_jitter"), (dict(reproject=None), "reproject")):
         with pytest.raises(SettingsError, match=match):
             SupersampleSettings(**kw)
