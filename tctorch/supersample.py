@@ -264,6 +264,7 @@ class AmortizedSupersampler:
         self._reach.zero_()
         self._prev: GBuffer | None = None
         self._prev_ids: torch.Tensor | None = None
+        self._intact: torch.Tensor | None = None
         self._prev_jitter: torch.Tensor | None = None
         self.frame = 0
         self.last_valid: torch.Tensor | None = None
@@ -368,6 +369,7 @@ class AmortizedSupersampler:
         wsum = got[:, 8:].reshape(b, 4, 1, h, w)
         ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
         disp = torch.where(ok, got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None], 0.0)
+        self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
         if not bool(ok.all()):
             disp, ok = self._repair(disp, ok, ids, motion)
         self._disp.copy_(disp)
@@ -399,14 +401,15 @@ class AmortizedSupersampler:
             ok = ok | take
         return disp, ok
 
-    def _reconstruct(self, targets: list[int], allowed: torch.Tensor | None):
+    def _reconstruct(self, targets: list[int], allowed: torch.Tensor | None, free: torch.Tensor | None = None):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from the four buffers.
 
         For each target position ``x`` of every pixel and each buffer ``k``: the entry of buffer
         ``k`` nearest to ``x + displacement_k`` (where ``x`` was in that buffer's frame), weighted
         by the tent ``(1 - |u_x| / 0.5) (1 - |u_y| / 0.5)`` of its offset ``u``; entries outside
         the image, unwritten, unreachable or (with ``allowed``, ``(B, M, H, W)`` id codes) of an
-        object none of the ``allowed`` codes names get weight 0.
+        object none of the ``allowed`` codes names get weight 0, except for the buffers and pixels
+        where ``free`` (``(B, 4, 1, H, W)`` bool) is True.
 
         Returns ``(values (B, T, C, H, W), second moments (B, T, C, H, W), length (B, T, 1, H, W),
         valid (B, T, 1, H, W) bool)``; all 0 where nothing valid contributes.
@@ -431,7 +434,8 @@ class AmortizedSupersampler:
         code = got[:, :, :, -1:]
         ok = self._reach[:, None] & inside & (code != UNWRITTEN)
         if allowed is not None:
-            ok = ok & (code == allowed[:, None, None]).any(3, keepdim=True)
+            match = (code == allowed[:, None, None]).any(3, keepdim=True)
+            ok = ok & (match if free is None else (match | free[:, None]))
         wk = torch.where(ok, tent, 0.0)
         wsum = wk.sum(2)
         num = (got[:, :, :, :-1] * wk).sum(2)
@@ -492,7 +496,10 @@ class AmortizedSupersampler:
         self._disp[:, k].zero_()
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
-        rj, _, _, vj = self._reconstruct(others, allowed)  # the same ids: no trail of an object that moved on
+        # the output reads any object's entries only through chains that followed the pixel's own
+        # surface (a silhouette's quadrant mixes objects); repaired chains and background pixels
+        # keep the update's ids: no trail of an object that moved on
+        rj, _, _, vj = self._reconstruct(others, allowed, self._intact)
         total = torch.where(vj, rj, acc.mean[:, None]).sum(1) + acc.mean
         self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
         self.frame += 1
