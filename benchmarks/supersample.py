@@ -37,9 +37,10 @@ amortized outputs the mean of its four quadrant estimates (a box over the pixel 
 
 Findings (checker, 2026-12-14): held still, amortized reaches 0.019 after 60 frames (4x4: 0.023;
 plain mean of its own samples: 0.0146; without the signal bound it is that mean exactly). In
-motion it stays at 0.078, 3.3x the 4x4 error: ``amortized_no_bounds`` (0.134) shows the cause,
+motion it stays at 0.079, 3.3x the 4x4 error: ``amortized_no_bounds`` (0.135) shows the cause,
 the blur of resampling the history every update; the blur bound keeps alpha high, so it acts
-like 2x2 supersampling of the last frames (``amortized_no_history`` 0.090). A prototype that
+like 2x2 supersampling of the last frames (``amortized_no_history`` 0.091); and the tent
+reconstruction misplaces content once the buffers' grids shift (benchmarks/supersample_pan.py). A prototype that
 keeps the last N raw frames and resamples each sample once (chained displacements, a per-pixel
 Jacobian correction of the sample offsets, other objects' samples through neighbour chains,
 nearest-sample quadrature on a 4x4 grid) reached 0.060 at N = 16 and ~3 s per frame: better but

@@ -41,7 +41,7 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
 With ``dilate=True`` background pixels next to geometry take the reprojection layers of their
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
 It is off by default: on benchmarks/supersample.py (``orbit``, 160x120, RMSE vs 64 spp) it
-changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0777 -> 0.0774).
+changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0786 -> 0.0778).
 Disocclusions show the current sample (or the entries of the objects around them).
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
