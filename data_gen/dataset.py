@@ -12,7 +12,8 @@ section documents every key and its shape; :data:`SHADING_MODEL` states the shad
 * Deterministic: a sequence's random numbers come from seeds derived from (scene, sequence index,
   base seed) and the frame (:func:`derive_seed`); the file bytes do not depend on the worker
   count, thread count, scheduler or completion order; no timestamps are written.
-* Streaming: :class:`StreamingSafetensorsWriter` writes each frame at its offset as soon as it
+* Streaming: :class:`data_gen.export.StreamingSafetensorsWriter` (the one safetensors writer,
+  also behind :func:`data_gen.export.save_atomic`) writes each frame at its offset as soon as it
   is made, so a worker holds one frame of layers (plus the renderer and the cache's history),
   never the whole sequence or dataset.
 * Crash-safe and resumable: files and the manifest go to ``<name>.tmp-<pid>`` and are renamed
@@ -33,7 +34,6 @@ import json
 import math
 import multiprocessing
 import os
-import struct
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -50,136 +50,12 @@ from tctorch.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_
 from tctorch.errors import SettingsError
 from tctorch.shading import lambert
 
-from .export import CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS, TEMP_INFIX, _fsync_dir
+from .export import (CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS, ST_DTYPE_NAMES, TEMP_INFIX,
+                     StreamingSafetensorsWriter, atomic_write_bytes)
 from .raycast import Renderer, render_sequence
 from .reference import ambient_occlusion, area_shadow, hard_shadow
 from .scene import DirectionalLight, RectLight, SpotLight
 from .scenes import get_scene
-
-ST_DTYPE_NAMES = {
-    torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
-    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8",
-    torch.uint8: "U8", torch.bool: "BOOL",
-}
-HEADER_ALIGN = 8  # safetensors pads its JSON header with spaces to a multiple of 8 bytes
-TEMP_MARKER = TEMP_INFIX  # infix of temporary file names: "<final name>.tmp-<pid>" (as data_gen.export)
-
-
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and rename (all or nothing)."""
-    tmp = f"{path}{TEMP_MARKER}{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(os.path.dirname(os.path.abspath(path)))
-
-
-class StreamingSafetensorsWriter:
-    """Write a safetensors file frame by frame, holding one frame in memory, never the file.
-
-    The layout (every key's dtype and shape) is fixed up front, so the header and every
-    tensor's byte range are known before any data: the writer writes the header, then each
-    ``write(key, t, frame)`` puts frame ``t`` of ``key`` (stacked over dim 0) at its offset. The
-    data goes to ``<path>.tmp-<pid>``; :meth:`commit` checks every byte was written, fsyncs
-    and renames it to ``path`` and returns ``(sha256, bytes)``. A crash leaves only the
-    temporary file, which the dataset generator deletes on its next run.
-
-    The file is a standard safetensors file (``safe_open`` reads it). Keys are laid out by
-    decreasing item size, then name, so every tensor is aligned to its item size; the header
-    JSON has sorted keys and no whitespace, so equal inputs give byte-identical files.
-
-    Args:
-        path: final file name.
-        layout: ``{key: (dtype, shape)}``; ``shape[0]`` is the frame count of a stacked key.
-        metadata: ``{str: str}`` stored in the header's ``__metadata__``.
-    """
-
-    def __init__(self, path: str, layout: dict[str, tuple[torch.dtype, tuple[int, ...]]],
-                 metadata: dict[str, str] | None = None):
-        self.path = os.fspath(path)
-        self.tmp = f"{self.path}{TEMP_MARKER}{os.getpid()}"
-        order = sorted(layout, key=lambda k: (-torch.empty((), dtype=layout[k][0]).element_size(), k))
-        header: dict[str, object] = {}
-        if metadata:
-            for k, v in metadata.items():
-                if not isinstance(k, str) or not isinstance(v, str):
-                    raise TypeError(f"metadata: keys and values must be str, got {k!r}: {type(v).__name__}")
-            header["__metadata__"] = dict(sorted(metadata.items()))
-        self.layout: dict[str, tuple[torch.dtype, tuple[int, ...], int, int]] = {}
-        offset = 0
-        for k in order:
-            dtype, shape = layout[k]
-            shape = tuple(int(s) for s in shape)
-            n = torch.empty((), dtype=dtype).element_size()
-            for s in shape:
-                n *= s
-            header[k] = {"dtype": ST_DTYPE_NAMES[dtype], "shape": list(shape),
-                         "data_offsets": [offset, offset + n]}
-            self.layout[k] = (dtype, shape, offset, n)
-            offset += n
-        raw = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
-        raw += b" " * (-len(raw) % HEADER_ALIGN)
-        self.data_start = 8 + len(raw)
-        self.size = self.data_start + offset
-        self._written = {k: set() for k in self.layout}
-        self._f = open(self.tmp, "wb")
-        self._f.write(struct.pack("<Q", len(raw)))
-        self._f.write(raw)
-        self._f.truncate(self.size)
-
-    def _put(self, key: str, start: int, tensor: torch.Tensor) -> None:
-        dtype, shape, offset, _ = self.layout[key]
-        if tensor.dtype != dtype:
-            raise TypeError(f"{key}: expected {dtype}, got {tensor.dtype}")
-        data = tensor.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
-        self._f.seek(self.data_start + offset + start)
-        self._f.write(data)
-
-    def write(self, key: str, t: int, frame: torch.Tensor) -> None:
-        """Write frame ``t`` (``shape[1:]``, the key's dtype) of the stacked key ``key``."""
-        if key not in self.layout:
-            raise KeyError(f"{key!r} is not in the file layout {sorted(self.layout)}")
-        dtype, shape, _, n = self.layout[key]
-        if not 0 <= t < shape[0]:
-            raise IndexError(f"{key}: frame {t} out of range [0, {shape[0]})")
-        if tuple(frame.shape) != shape[1:]:
-            raise ValueError(f"{key}: expected frame shape {shape[1:]}, got {tuple(frame.shape)}")
-        self._put(key, t * (n // shape[0]), frame)
-        self._written[key].add(t)
-
-    def write_all(self, key: str, tensor: torch.Tensor) -> None:
-        """Write a whole key at once (``shape``, the key's dtype)."""
-        dtype, shape, _, _ = self.layout[key]
-        if tuple(tensor.shape) != shape:
-            raise ValueError(f"{key}: expected shape {shape}, got {tuple(tensor.shape)}")
-        self._put(key, 0, tensor)
-        self._written[key].update(range(shape[0]) if shape else [0])
-
-    def commit(self) -> tuple[str, int]:
-        """Check completeness, fsync, rename to the final name; return ``(sha256, bytes)``."""
-        for k, (_, shape, _, _) in self.layout.items():
-            want = set(range(shape[0])) if shape else {0}
-            if self._written[k] != want:
-                missing = sorted(want - self._written[k])
-                self.abort()
-                raise RuntimeError(f"{self.path}: key {k!r} frames {missing[:8]} were never written")
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
-        digest = file_sha256(self.tmp)
-        os.replace(self.tmp, self.path)
-        _fsync_dir(os.path.dirname(os.path.abspath(self.path)))
-        return digest, self.size
-
-    def abort(self) -> None:
-        """Close and delete the temporary file."""
-        if not self._f.closed:
-            self._f.close()
-        if os.path.exists(self.tmp):
-            os.remove(self.tmp)
-
 
 # ------------------------------------------------------------------------------------- settings
 SEED_BITS = 63  # sequence seeds are non-negative int64 (numpy and torch generators take them)
@@ -450,7 +326,7 @@ def is_complete(spec: SequenceSpec, entry: dict | None) -> bool:
 def remove_temporaries(out: str) -> int:
     """Delete the temporary files a killed generator left in ``out``; return how many."""
     n = 0
-    for p in glob.glob(os.path.join(glob.escape(out), f"*{TEMP_MARKER}*")):
+    for p in glob.glob(os.path.join(glob.escape(out), f"*{TEMP_INFIX}*")):
         try:
             os.remove(p)
             n += 1
@@ -899,7 +775,7 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
     """Render, shade, accumulate and write one sequence file; return its manifest entry.
 
     Memory: one frame of G-buffer and shading layers, the cache's history, and the renderer;
-    frames go to the file as they are made (:class:`StreamingSafetensorsWriter`).
+    frames go to the file as they are made (:class:`~data_gen.export.StreamingSafetensorsWriter`).
     ``frame_callback(t)`` is called after each written frame (progress bars).
     """
     s = spec.settings

@@ -45,22 +45,25 @@ background), ``created_by``.
 Writing is crash-safe: the data goes to ``<path>.tmp-<pid>`` in the same folder and is renamed
 onto ``path`` (``os.replace``) only when complete, so ``path`` is either absent, the previous
 file, or the new complete file. Memory: the ``(T, ...)`` output arrays are allocated once and
-filled frame by frame (one frame of G-buffer layers alive at a time); safetensors serialises
-them with one more transient copy when the file is written.
+filled frame by frame (one frame of G-buffer layers alive at a time), then written key by key
+straight from their memory, with no further copy. The file is written by
+:class:`StreamingSafetensorsWriter` (through :func:`save_atomic`), the one safetensors writer,
+which the dataset generator (:mod:`data_gen.dataset`) streams frames through.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import time as _time
 from dataclasses import dataclass, field
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
 
 import tctorch
+from tctorch.data import file_sha256
 from tctorch.errors import SettingsError, TctorchError
 
 from .raycast import Renderer, render_sequence
@@ -272,22 +275,177 @@ def _fsync_dir(folder: str) -> None:
         os.close(fd)
 
 
-def save_atomic(tensors: dict[str, torch.Tensor], path, metadata: dict[str, str]) -> None:
-    """``safetensors.torch.save_file`` through ``<path>.tmp-<pid>`` + fsync + ``os.replace``.
+def temp_name(path: str) -> str:
+    """The temporary file a writer of ``path`` fills first: ``<path>.tmp-<pid>`` (same folder)."""
+    return f"{path}{TEMP_INFIX}{os.getpid()}"
+
+
+def _publish(tmp: str, path: str) -> None:
+    """Rename the complete, fsynced ``tmp`` onto ``path`` and make the rename durable."""
+    os.replace(tmp, path)
+    _fsync_dir(os.path.dirname(os.path.abspath(path)))
+
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`temp_name`, fsync and rename (all or nothing).
 
     On any exception the temporary file is removed and ``path`` is left as it was.
     """
     path = os.fspath(path)
-    tmp = f"{path}{TEMP_INFIX}{os.getpid()}"
+    tmp = temp_name(path)
     try:
-        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
-        with open(tmp, "rb+") as f:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(os.path.dirname(os.path.abspath(path)))
+        _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
+        raise
+
+
+ST_DTYPE_NAMES = {
+    torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8",
+    torch.uint8: "U8", torch.bool: "BOOL",
+}
+HEADER_ALIGN = 8  # safetensors pads its JSON header with spaces to a multiple of 8 bytes
+
+
+class StreamingSafetensorsWriter:
+    """Write a safetensors file atomically, key by key or frame by frame, never holding the file.
+
+    The one safetensors writer of ``data_gen``: :func:`save_atomic` (whole tensors, sequence
+    files) and the dataset generator (frame by frame, :mod:`data_gen.dataset`) both use it.
+
+    The layout (every key's dtype and shape) is fixed up front, so the header and every
+    tensor's byte range are known before any data: the writer writes the header, then each
+    ``write(key, t, frame)`` puts frame ``t`` of ``key`` (stacked over dim 0) at its offset and
+    ``write_all(key, tensor)`` a whole key. Bytes go straight from the tensor's memory to the
+    file (a copy only for a non-contiguous or non-CPU tensor), so memory is one frame or key. The
+    data goes to ``<path>.tmp-<pid>``; :meth:`commit` checks every byte was written, fsyncs
+    and renames it to ``path`` and returns ``(sha256, bytes)``. A crash leaves only the
+    temporary file (the dataset generator deletes it on its next run); :meth:`abort` removes it.
+
+    The file is a standard safetensors file (``safe_open`` reads it). Keys are laid out by
+    decreasing item size, then name, so every tensor is aligned to its item size; the header
+    JSON has sorted keys and no whitespace, so equal inputs give byte-identical files (whatever
+    the order of ``layout``, ``metadata`` or the writes).
+
+    Args:
+        path: final file name.
+        layout: ``{key: (dtype, shape)}``; ``shape[0]`` is the frame count of a stacked key.
+        metadata: ``{str: str}`` stored in the header's ``__metadata__``.
+    """
+
+    def __init__(self, path: str, layout: dict[str, tuple[torch.dtype, tuple[int, ...]]],
+                 metadata: dict[str, str] | None = None):
+        self.path = os.fspath(path)
+        self.tmp = temp_name(self.path)
+        for k, (dtype, _) in layout.items():
+            if dtype not in ST_DTYPE_NAMES:
+                raise TypeError(f"{k}: dtype {dtype} cannot be written (supported: {list(ST_DTYPE_NAMES)})")
+        order = sorted(layout, key=lambda k: (-torch.empty((), dtype=layout[k][0]).element_size(), k))
+        header: dict[str, object] = {}
+        if metadata:
+            for k, v in metadata.items():
+                if not isinstance(k, str) or not isinstance(v, str):
+                    raise TypeError(f"metadata: keys and values must be str, got {k!r}: {type(v).__name__}")
+            header["__metadata__"] = dict(sorted(metadata.items()))
+        self.layout: dict[str, tuple[torch.dtype, tuple[int, ...], int, int]] = {}
+        offset = 0
+        for k in order:
+            dtype, shape = layout[k]
+            shape = tuple(int(s) for s in shape)
+            n = torch.empty((), dtype=dtype).element_size()
+            for s in shape:
+                n *= s
+            header[k] = {"dtype": ST_DTYPE_NAMES[dtype], "shape": list(shape),
+                         "data_offsets": [offset, offset + n]}
+            self.layout[k] = (dtype, shape, offset, n)
+            offset += n
+        raw = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
+        raw += b" " * (-len(raw) % HEADER_ALIGN)
+        self.data_start = 8 + len(raw)
+        self.size = self.data_start + offset
+        self._written = {k: set() for k in self.layout}
+        self._f = open(self.tmp, "wb")
+        self._f.write(struct.pack("<Q", len(raw)))
+        self._f.write(raw)
+        self._f.truncate(self.size)
+
+    def _put(self, key: str, start: int, tensor: torch.Tensor) -> None:
+        dtype, shape, offset, _ = self.layout[key]
+        if tensor.dtype != dtype:
+            raise TypeError(f"{key}: expected {dtype}, got {tensor.dtype}")
+        data = tensor.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy()
+        self._f.seek(self.data_start + offset + start)
+        self._f.write(memoryview(data))
+
+    def write(self, key: str, t: int, frame: torch.Tensor) -> None:
+        """Write frame ``t`` (``shape[1:]``, the key's dtype) of the stacked key ``key``."""
+        if key not in self.layout:
+            raise KeyError(f"{key!r} is not in the file layout {sorted(self.layout)}")
+        dtype, shape, _, n = self.layout[key]
+        if not 0 <= t < shape[0]:
+            raise IndexError(f"{key}: frame {t} out of range [0, {shape[0]})")
+        if tuple(frame.shape) != shape[1:]:
+            raise ValueError(f"{key}: expected frame shape {shape[1:]}, got {tuple(frame.shape)}")
+        self._put(key, t * (n // shape[0]), frame)
+        self._written[key].add(t)
+
+    def write_all(self, key: str, tensor: torch.Tensor) -> None:
+        """Write a whole key at once (``shape``, the key's dtype)."""
+        if key not in self.layout:
+            raise KeyError(f"{key!r} is not in the file layout {sorted(self.layout)}")
+        dtype, shape, _, _ = self.layout[key]
+        if tuple(tensor.shape) != shape:
+            raise ValueError(f"{key}: expected shape {shape}, got {tuple(tensor.shape)}")
+        self._put(key, 0, tensor)
+        self._written[key].update(range(shape[0]) if shape else [0])
+
+    def commit(self, checksum: bool = True) -> tuple[str | None, int]:
+        """Check completeness, fsync, rename to the final name; return ``(sha256, bytes)``.
+
+        ``checksum=False`` skips reading the file back for its sha256 (returned as ``None``).
+        """
+        for k, (_, shape, _, _) in self.layout.items():
+            want = set(range(shape[0])) if shape else {0}
+            if self._written[k] != want:
+                missing = sorted(want - self._written[k])
+                self.abort()
+                raise RuntimeError(f"{self.path}: key {k!r} frames {missing[:8]} were never written")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        digest = file_sha256(self.tmp) if checksum else None
+        _publish(self.tmp, self.path)
+        return digest, self.size
+
+    def abort(self) -> None:
+        """Close and delete the temporary file."""
+        if not self._f.closed:
+            self._f.close()
+        if os.path.exists(self.tmp):
+            os.remove(self.tmp)
+
+
+def save_atomic(tensors: dict[str, torch.Tensor], path, metadata: dict[str, str]) -> None:
+    """Write ``tensors`` (any shapes, :data:`ST_DTYPE_NAMES` dtypes) as one safetensors file, atomically.
+
+    :class:`StreamingSafetensorsWriter` with every key written whole: ``<path>.tmp-<pid>``,
+    fsync, ``os.replace``. The bytes equal those of the same tensors and metadata written frame
+    by frame. On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    writer = StreamingSafetensorsWriter(path, {k: (v.dtype, tuple(v.shape)) for k, v in tensors.items()},
+                                        metadata)
+    try:
+        for k, v in tensors.items():
+            writer.write_all(k, v)
+        writer.commit(checksum=False)
+    except BaseException:
+        writer.abort()
         raise
 
 
@@ -349,6 +507,7 @@ def gbuffer_of(tensors: dict[str, torch.Tensor], frame: int | slice | None = Non
     return tctorch.GBuffer(**{k: tensors[k][sel] for k in IMAGE_KEYS})
 
 
-__all__ = ["write_sequence", "read_sequence", "save_atomic", "gbuffer_of", "sequence_file_name",
+__all__ = ["write_sequence", "read_sequence", "save_atomic", "StreamingSafetensorsWriter",
+           "atomic_write_bytes", "temp_name", "gbuffer_of", "sequence_file_name",
            "SequenceInfo", "SequenceFileError", "KEYS", "IMAGE_KEYS", "CAMERA_KEYS",
            "FORMAT", "FORMAT_VERSION", "CONVENTIONS"]

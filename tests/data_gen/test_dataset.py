@@ -14,9 +14,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettings,
-                              StreamingSafetensorsWriter, compose_shading, derive_seed,
-                              generate_dataset, lowres_jitter, plan, sequence_layout)
+from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettings, compose_shading,
+                              derive_seed, generate_dataset, lowres_jitter, plan, sequence_layout)
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
 from tctorch.accumulate import AccumulateSettings, ReprojectionCache
@@ -46,42 +45,6 @@ def small(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("small"))
     summary = generate_dataset(root, DatasetSettings(**SMALL), workers=1, threads=2, progress=False)
     return root, summary
-
-
-# ------------------------------------------------------------------------------------- writer
-def test_streaming_writer_round_trip(tmp_path):
-    g = torch.Generator().manual_seed(0)
-    layout = {"a": (torch.float32, (3, 2, 4, 5)), "m": (torch.float64, (3, 4, 4)),
-              "h": (torch.bool, (3, 1, 4, 5)), "x": (torch.float16, (3, 2, 4, 5)),
-              "i": (torch.int32, (3, 1, 4, 5)), "c": (torch.bool, (3,))}
-    data = {k: (torch.rand(s, generator=g) > 0.5 if d == torch.bool else
-                (torch.randint(-5, 5, s, generator=g) if d == torch.int32 else torch.randn(s, generator=g)).to(d))
-            for k, (d, s) in layout.items()}
-    path = str(tmp_path / "x.safetensors")
-    w = StreamingSafetensorsWriter(path, layout, {"k": "v"})
-    for t in (2, 0, 1):  # any frame order
-        for k in ("a", "m", "h", "x", "i"):
-            w.write(k, t, data[k][t])
-    w.write_all("c", data["c"])
-    assert not os.path.exists(path)  # only the temporary exists before commit
-    digest, size = w.commit()
-    assert os.path.getsize(path) == size and not os.path.exists(w.tmp)
-    with safe_open(path, framework="pt") as f:
-        assert f.metadata() == {"k": "v"}
-        for k in layout:
-            assert torch.equal(f.get_tensor(k), data[k]), k
-    # incomplete file: commit refuses and removes the temporary
-    w = StreamingSafetensorsWriter(str(tmp_path / "y.safetensors"), layout)
-    w.write("a", 0, data["a"][0])
-    with pytest.raises(RuntimeError, match="never written"):
-        w.commit()
-    assert not os.path.exists(w.tmp) and not os.path.exists(tmp_path / "y.safetensors")
-    w = StreamingSafetensorsWriter(str(tmp_path / "z.safetensors"), layout)
-    with pytest.raises(ValueError, match="frame shape"):
-        w.write("a", 0, data["a"])
-    with pytest.raises(TypeError, match="expected torch.float32"):
-        w.write("a", 0, data["a"][0].double())
-    w.abort()
 
 
 # ------------------------------------------------------------------------------------ content

@@ -7,14 +7,17 @@ import os
 
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors import safe_open
+from safetensors.torch import load, save_file
 
 from tctorch import GBuffer, halton_jitter
+from tctorch.data import file_sha256
 from tctorch.errors import SettingsError
 
 import data_gen.export as export
-from data_gen.export import (CAMERA_KEYS, IMAGE_KEYS, KEYS, SequenceFileError, gbuffer_of, read_sequence,
-                             sequence_file_name, write_sequence)
+from data_gen.export import (CAMERA_KEYS, IMAGE_KEYS, KEYS, SequenceFileError, StreamingSafetensorsWriter,
+                             atomic_write_bytes, gbuffer_of, read_sequence, save_atomic, sequence_file_name,
+                             write_sequence)
 from data_gen.raycast import render_sequence
 from data_gen.scenes import get_scene
 
@@ -126,16 +129,121 @@ def test_crash_leaves_no_partial_file(tmp_path, monkeypatch):
 
 def test_failure_while_saving_removes_temp_file(tmp_path, monkeypatch):
     p = tmp_path / "s.safetensors"
+    real_write_all = StreamingSafetensorsWriter.write_all
+    calls = []
 
-    def half_then_fail(tensors, filename, metadata=None):
-        with open(filename, "wb") as f:
-            f.write(b"partial")
-        raise OSError("disk full")
+    def one_key_then_fail(self, key, tensor):
+        if calls:
+            raise OSError("disk full")
+        calls.append(key)
+        real_write_all(self, key, tensor)
 
-    monkeypatch.setattr(export, "save_file", half_then_fail)
+    monkeypatch.setattr(StreamingSafetensorsWriter, "write_all", one_key_then_fail)
     with pytest.raises(OSError, match="disk full"):
         write_sequence(p, "static", 1, 16, 12, progress=False)
-    assert os.listdir(tmp_path) == []
+    assert calls and os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------------------- the writer
+# every dtype the sequence and dataset files use, stacked keys of 3 frames and one unstacked key
+MIXED_LAYOUT = {"a": (torch.float32, (3, 2, 4, 5)), "m": (torch.float64, (3, 4, 4)),
+                "h": (torch.bool, (3, 1, 4, 5)), "x": (torch.float16, (3, 2, 4, 5)),
+                "i": (torch.int32, (3, 1, 4, 5)), "c": (torch.bool, (3,)), "s": (torch.float64, ())}
+
+
+def _mixed_data(seed=0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {k: (torch.rand(s, generator=g) > 0.5 if d == torch.bool else
+                (torch.randint(-5, 5, s, generator=g) if d == torch.int32 else torch.randn(s, generator=g)).to(d))
+            for k, (d, s) in MIXED_LAYOUT.items()}
+
+
+def test_streaming_writer_round_trip(tmp_path):
+    layout, data = MIXED_LAYOUT, _mixed_data()
+    path = str(tmp_path / "x.safetensors")
+    w = StreamingSafetensorsWriter(path, layout, {"k": "v"})
+    for t in (2, 0, 1):  # any frame order
+        for k in ("a", "m", "h", "x", "i"):
+            w.write(k, t, data[k][t])
+    w.write_all("c", data["c"])
+    w.write_all("s", data["s"])
+    assert not os.path.exists(path)  # only the temporary exists before commit
+    digest, size = w.commit()
+    assert os.path.getsize(path) == size and not os.path.exists(w.tmp)
+    with safe_open(path, framework="pt") as f:
+        assert f.metadata() == {"k": "v"}
+        for k in layout:
+            assert torch.equal(f.get_tensor(k), data[k]), k
+    # incomplete file: commit refuses and removes the temporary
+    w = StreamingSafetensorsWriter(str(tmp_path / "y.safetensors"), layout)
+    w.write("a", 0, data["a"][0])
+    with pytest.raises(RuntimeError, match="never written"):
+        w.commit()
+    assert not os.path.exists(w.tmp) and not os.path.exists(tmp_path / "y.safetensors")
+    w = StreamingSafetensorsWriter(str(tmp_path / "z.safetensors"), layout)
+    with pytest.raises(ValueError, match="frame shape"):
+        w.write("a", 0, data["a"])
+    with pytest.raises(TypeError, match="expected torch.float32"):
+        w.write("a", 0, data["a"][0].double())
+    w.abort()
+
+
+def test_save_atomic_and_streaming_writer_write_the_same_bytes(tmp_path):
+    """The two public entry points are one writer: equal tensors + metadata give equal files."""
+    data = _mixed_data(1)
+    meta = {"format": "test", "b": "2", "a": "1"}
+    whole = tmp_path / "whole.safetensors"
+    save_atomic(data, whole, meta)
+    # frame by frame, keys and metadata in another order, a non-contiguous source
+    streamed = tmp_path / "streamed.safetensors"
+    w = StreamingSafetensorsWriter(str(streamed), {k: MIXED_LAYOUT[k] for k in reversed(MIXED_LAYOUT)},
+                                   dict(reversed(list(meta.items()))))
+    for t in (1, 2, 0):
+        for k in ("x", "i", "h", "m"):
+            w.write(k, t, data[k][t])
+        w.write("a", t, data["a"][t].transpose(-1, -2).contiguous().transpose(-1, -2))
+    w.write_all("c", data["c"])
+    w.write_all("s", data["s"])
+    digest, size = w.commit()
+    raw = whole.read_bytes()
+    assert raw == streamed.read_bytes() and size == len(raw)
+    assert digest == file_sha256(whole)
+    # and it is what safetensors itself reads: the same tensors and metadata
+    back = load(raw)
+    assert set(back) == set(data) and all(torch.equal(back[k], data[k]) for k in data)
+    with safe_open(str(whole), framework="pt") as f:
+        assert f.metadata() == meta
+    assert sorted(os.listdir(tmp_path)) == ["streamed.safetensors", "whole.safetensors"]  # no temporaries
+
+
+def test_sequence_file_is_save_atomic_of_its_content(written, tmp_path):
+    """write_sequence writes through save_atomic: its file re-saved from what it holds is identical."""
+    path, _ = written
+    tensors, meta = read_sequence(path)
+    again = tmp_path / "again.safetensors"
+    save_atomic(tensors, again, meta)
+    assert again.read_bytes() == open(path, "rb").read()
+
+
+def test_save_atomic_keeps_the_old_file_on_failure(tmp_path):
+    p = tmp_path / "f.safetensors"
+    save_atomic({"x": torch.arange(4.0)}, p, {"v": "1"})
+    before = p.read_bytes()
+    with pytest.raises(TypeError, match="str"):
+        save_atomic({"x": torch.zeros(2)}, p, {"v": 2})
+    with pytest.raises(TypeError, match="cannot be written"):
+        save_atomic({"x": torch.zeros(2, dtype=torch.complex64)}, p, {"v": "2"})
+    assert p.read_bytes() == before and os.listdir(tmp_path) == [p.name]
+
+
+def test_atomic_write_bytes(tmp_path):
+    p = tmp_path / "m.json"
+    atomic_write_bytes(str(p), b"one")
+    atomic_write_bytes(str(p), b"two")
+    assert p.read_bytes() == b"two" and os.listdir(tmp_path) == [p.name]
+    with pytest.raises(TypeError):
+        atomic_write_bytes(str(p), "not bytes")
+    assert p.read_bytes() == b"two" and os.listdir(tmp_path) == [p.name]
 
 
 def test_truncated_and_corrupt_files(written, tmp_path):
