@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from tctorch import GBuffer
+from tctorch.camera import orthonormal_basis
 from tctorch.checks import check_range
 from tctorch.errors import NonFiniteError, SettingsError, ShapeError
 
@@ -84,20 +85,6 @@ def cosine_hemisphere(u: torch.Tensor) -> torch.Tensor:
     phi = (2.0 * math.pi) * u[..., 1]
     z = (1.0 - u[..., 0]).clamp_min(0.0).sqrt()
     return torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), dim=-1)
-
-
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit tangents ``(..., 3)`` completing unit normals ``(..., 3)`` to a right-handed frame.
-
-    Duff et al. 2017 ("Building an orthonormal basis, revisited"): branch-free, no singularity.
-    """
-    x, y, z = n.unbind(-1)
-    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    t = torch.stack((1.0 + sign * x * x * a, sign * b, -sign * x), dim=-1)
-    s = torch.stack((b, sign + y * y * a, -y), dim=-1)
-    return t, s
 
 
 def pixel_shifts(seed: int, count: int) -> torch.Tensor:

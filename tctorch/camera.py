@@ -1,5 +1,8 @@
 """Cameras: intrinsics, pose, projection matrices, pixel <-> NDC <-> view helpers, jitter.
 
+Also the small geometry helpers on ``(..., 3)`` vectors that cameras and techniques share:
+:func:`transform_points`, :func:`transform_vectors`, :func:`orthonormal_basis` (tangent frames).
+
 Conventions (DESIGN.md):
 
 * View space is OpenCV's: x right, y down, z forward; depth is view-space z (positive, linear).
@@ -218,6 +221,39 @@ def transform_vectors(a_from_b: torch.Tensor, vectors: torch.Tensor) -> torch.Te
     b = m.shape[0]
     return (vectors.reshape(b, -1, 3) @ m[:, :3, :3].transpose(1, 2)).reshape(vectors.shape)
 
+
+
+def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two unit tangents ``(t1, t2)`` completing unit vectors ``n`` to right-handed frames.
+
+    Duff et al. 2017, "Building an orthonormal basis, revisited" (JCGT 6(1)): branch-free (the
+    sign of ``n_z`` picks one of two charts), no singularity, exact at ``n = (0, 0, +-1)``; the
+    frame is smooth in ``n`` except where ``n_z`` changes sign (the charts' seam, where it jumps).
+    ``(t1, t2, n)`` are the columns of a rotation whose third axis is ``n``: ``t1 x t2 = n``, so
+    a local direction ``(x, y, z)`` about +z maps to ``x t1 + y t2 + z n`` (hemisphere sampling).
+
+    Args:
+        n: ``(..., 3)`` float (any batch shape, float16 to float64, any device): unit vectors in
+            any space (normals, world or view), unitless. Not normalised here: a non-unit ``n``
+            gives a non-orthonormal frame; the zero vector (a background normal) gives the finite
+            ``t1 = (1, 0, 0), t2 = (0, 1, 0)``.
+    Returns:
+        ``(t1, t2)``, each ``(..., 3)`` in ``n``'s dtype, device and space.
+
+    >>> t1, t2 = orthonormal_basis(torch.tensor([[0.0, 0.0, -1.0]]))
+    >>> t1.shape, torch.linalg.cross(t1, t2).tolist()
+    (torch.Size([1, 3]), [[0.0, 0.0, -1.0]])
+    """
+    check_float(n, "n")
+    if n.dim() < 1 or n.shape[-1] != 3:
+        raise ShapeError(f"n: expected shape (..., 3), got {tuple(n.shape)}")
+    x, y, z = n.unbind(-1)
+    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    t1 = torch.stack((1.0 + sign * x * x * a, sign * b, -sign * x), dim=-1)
+    t2 = torch.stack((b, sign + y * y * a, -y), dim=-1)
+    return t1, t2
 
 @dataclass(frozen=True)
 class Camera:

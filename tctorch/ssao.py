@@ -71,7 +71,7 @@ import torch
 from torch import nn
 
 from .accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
-from .camera import Camera, halton, pixel_grid
+from .camera import Camera, halton, orthonormal_basis, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
 from .errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from .gbuffer import GBuffer
@@ -399,13 +399,8 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     planes = torch.zeros(4, b * (h + 2) * (w + 2), dtype=cdt, device=dev)
     dest = bidx * ((h + 2) * (w + 2)) + (row + 1) * (w + 2) + (col + 1)
     planes[:, dest[valid]] = vals[:, valid]
-    # branchless orthonormal basis about n (Duff et al. 2017), rotated by the pixel's tile angle
-    nx, ny, nz = nrm[0], nrm[1], nrm[2]
-    sign = torch.where(nz >= 0, 1.0, -1.0).to(cdt)
-    aa = -1.0 / (sign + nz)
-    bb = nx * ny * aa
-    t1 = torch.stack((1.0 + sign * nx * nx * aa, sign * bb, -sign * nx))
-    t2 = torch.stack((bb, sign + ny * ny * aa, -ny))
+    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle
+    t1, t2 = (t.movedim(-1, 0) for t in orthonormal_basis(nrm.movedim(0, -1)))
     ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
     ca, sa = torch.cos(ang), torch.sin(ang)
     basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nrm))  # (3 rows, 3, B, N)

@@ -15,6 +15,7 @@ import torch
 import trimesh
 from scipy import integrate
 
+import tctorch.camera
 from tctorch import GBuffer
 from tctorch.errors import NonFiniteError, SettingsError, ShapeError
 
@@ -102,12 +103,8 @@ def test_sampling_helpers():
     torch.testing.assert_close(torch.linalg.norm(d, dim=-1), torch.ones(4096, dtype=torch.float64))
     # E[cos theta] under the cosine pdf is 2/3
     assert abs(float(d[:, 2].mean()) - 2.0 / 3.0) < 1e-3
-    n = torch.nn.functional.normalize(torch.randn(500, 3, dtype=torch.float64), dim=-1)
-    n[0] = torch.tensor([0.0, 0.0, -1.0])
-    t, s = orthonormal_basis(n)
-    for a, b in ((t, s), (t, n), (s, n)):
-        assert float((a * b).sum(-1).abs().max()) < 1e-12
-    torch.testing.assert_close(torch.linalg.cross(t, s), n)
+    # the tangent frame is tctorch's (its properties: tests/tctorch/test_camera.py), not a copy
+    assert orthonormal_basis is tctorch.camera.orthonormal_basis
 
 
 # ------------------------------------------------------------------------------------ AO values

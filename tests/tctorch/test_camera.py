@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from conftest import assert_close
 from tctorch import camera as C
 from tctorch.camera import (
-    Camera, halton, halton_jitter, look_at, ndc_to_pixel, opengl_clip_from_view, pixel_grid,
-    pixel_to_ndc, rigid_inverse, transform_points, transform_vectors, view_from_world_from,
+    Camera, halton, halton_jitter, look_at, ndc_to_pixel, opengl_clip_from_view, orthonormal_basis,
+    pixel_grid, pixel_to_ndc, rigid_inverse, transform_points, transform_vectors, view_from_world_from,
     view_from_world_to, from_pytorch3d_rt, to_pytorch3d_rt,
 )
 from tctorch.errors import DTypeError, SettingsError, ShapeError, TctorchError
@@ -472,6 +472,85 @@ def test_transform_points_and_vectors_batched():
     # non-contiguous input
     pt = torch.randn(3, 3, 6, dtype=torch.float64).transpose(1, 2)
     assert_close(transform_points(cam.view_from_world, pt), transform_points(cam.view_from_world, pt.contiguous()))
+
+
+def _unit_normals(shape, dtype, seed=0):
+    """Random unit vectors ``(*shape, 3)`` with the poles, the equator and near-poles in front."""
+    g = torch.Generator().manual_seed(seed)
+    n = torch.randn(max(int(torch.tensor(shape).prod()), 8), 3, dtype=torch.float64, generator=g)
+    n[:6] = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0],
+                          [1e-7, -2e-7, -1.0], [-3e-7, 1e-7, 1.0]], dtype=torch.float64)
+    n = n / n.norm(dim=-1, keepdim=True)
+    return n[: int(torch.tensor(shape).prod())].reshape(*shape, 3).to(dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape", [(1,), (7,), (2, 5), (3, 2, 4)])
+def test_orthonormal_basis_properties(dtype, shape):
+    n = _unit_normals(shape, dtype)
+    t1, t2 = orthonormal_basis(n)
+    assert t1.shape == t2.shape == n.shape and t1.dtype == t2.dtype == dtype
+    frame = torch.stack((t1, t2, n), dim=-1)  # columns t1, t2, n: local -> n's space
+    eye = torch.eye(3, dtype=dtype).expand(*shape, 3, 3)
+    assert_close(frame.transpose(-1, -2) @ frame, eye, scale=10)  # orthonormal
+    assert_close(torch.linalg.det(frame), torch.ones(shape, dtype=dtype), scale=10)  # right-handed
+    assert_close(torch.linalg.cross(t1, t2), n, scale=10)
+    assert_close(torch.linalg.cross(t2, n), t1, scale=10)
+    assert_close(frame @ torch.tensor([0.0, 0.0, 1.0], dtype=dtype), n)  # n is the third axis
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_orthonormal_basis_at_the_poles(dtype):
+    n = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], dtype=dtype)
+    t1, t2 = orthonormal_basis(n)
+    assert torch.equal(t1.abs(), torch.tensor([[1.0, 0.0, 0.0]] * 2, dtype=dtype))
+    assert torch.equal(t2, torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]], dtype=dtype))
+    assert torch.equal(torch.linalg.cross(t1, t2) + 0.0, n)  # exact, both hemispheres' charts
+    # the background normal 0 gives a finite frame, never NaN
+    z1, z2 = orthonormal_basis(torch.zeros(4, 3, dtype=dtype))
+    assert torch.equal(z1, torch.tensor([[1.0, 0.0, 0.0]] * 4, dtype=dtype))
+    assert torch.equal(z2, torch.tensor([[0.0, 1.0, 0.0]] * 4, dtype=dtype))
+
+
+def test_orthonormal_basis_batches_dtypes_and_layouts():
+    n = _unit_normals((6, 5), torch.float64, seed=1)
+    t1, t2 = orthonormal_basis(n)
+    # per row == batched; non-contiguous input (channel-first storage, as ssao holds normals)
+    for i in range(6):
+        r1, r2 = orthonormal_basis(n[i])
+        assert torch.equal(r1, t1[i]) and torch.equal(r2, t2[i])
+    c1, c2 = orthonormal_basis(n.permute(2, 0, 1).contiguous().permute(1, 2, 0))
+    assert torch.equal(c1, t1) and torch.equal(c2, t2)
+    # a single vector, an empty set, float32 vs float64, float16 smoke
+    v1, _ = orthonormal_basis(n[0, 0])
+    assert v1.shape == (3,) and torch.equal(v1, t1[0, 0])
+    e1, e2 = orthonormal_basis(torch.zeros(0, 3))
+    assert e1.shape == e2.shape == (0, 3)
+    f1, f2 = orthonormal_basis(n.float())
+    assert_close(f1, t1.float(), scale=10)
+    assert_close(f2, t2.float(), scale=10)
+    h1, _ = orthonormal_basis(n.half())
+    assert h1.dtype == torch.float16
+    assert_close(h1, t1.half(), scale=10)
+
+
+def test_orthonormal_basis_gradcheck():
+    # random directions: off the charts' seam at n_z = 0, where the frame jumps (no gradient)
+    n = _unit_normals((12,), torch.float64, seed=2)[6:]
+    assert float(n[:, 2].abs().min()) > 1e-3
+    n.requires_grad_()
+    assert torch.autograd.gradcheck(lambda v: torch.cat(orthonormal_basis(v), -1), (n,))
+
+
+def test_orthonormal_basis_bad_input():
+    with pytest.raises(ShapeError, match=r"\(\.\.\., 3\)"):
+        orthonormal_basis(torch.zeros(4, 2))
+    with pytest.raises(ShapeError):
+        orthonormal_basis(torch.tensor(1.0))
+    with pytest.raises(DTypeError, match="floating"):
+        orthonormal_basis(torch.zeros(4, 3, dtype=torch.int64))
+    with pytest.raises(DTypeError):
+        orthonormal_basis([0.0, 0.0, 1.0])
 
 
 # ------------------------------------------------------------------------------------ bad input
