@@ -92,6 +92,7 @@ HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in pract
 SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples: edge aliasing is not a change
 MIX_MOTION_TOLERANCE = 0.1  # px/frame: neighbours moving alike within this may share a quadrant's entries
 NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples (silhouettes mix objects)
+BAND_PIXELS = 1 << 16  # (target, buffer, pixel) triples per band of the reconstruction: its temporaries stay in cache
 
 
 def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, float]:
@@ -244,9 +245,15 @@ class AmortizedSupersampler:
         self.device = torch.device("cpu") if device is None else torch.device(device)
         b, c, h, w = self.shape
         z = dict(dtype=dtype, device=self.device)
-        # per buffer k: C values, C second moments, 1 history length, 1 id code (object id, -1
-        # background, UNWRITTEN); the moments give each entry's sample variance (the residual test)
-        self._buf = torch.zeros(b, 4, 2 * c + 2, h, w, **z)
+        # field-major: per field (C values, C second moments, 1 history length, 1 id code: object
+        # id, -1 background, UNWRITTEN) a (B, 4, H + 2, W + 2) plane of the four buffers, so that
+        # one flat index reads any field of any entry; the one-entry border stays UNWRITTEN, so a
+        # read beyond the image edge needs no test of its own. The moments give each entry's sample
+        # variance (the residual test)
+        self._planes = torch.zeros(2 * c + 2, b, 4, h + 2, w + 2, **z)
+        self._buf = self._planes[..., 1:-1, 1:-1]  # (2C+2, B, 4, H, W) view: the entries
+        # int32 indices where the planes allow (half the index traffic of int64)
+        self._index_dtype = torch.int32 if self._planes[0].numel() < 2 ** 31 else torch.int64
         # per buffer k: displacement (2) from the current sample position to buffer k's frame, pixels
         self._disp = torch.zeros(b, 4, 2, h, w, **z)
         self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=self.device)
@@ -258,8 +265,8 @@ class AmortizedSupersampler:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget every sample: the next frame starts the cycle again (frame 0, all buffers empty)."""
-        self._buf.zero_()
-        self._buf[:, :, -1] = UNWRITTEN
+        self._planes.zero_()
+        self._planes[-1] = UNWRITTEN
         self._disp.zero_()
         self._reach.zero_()
         self._prev: GBuffer | None = None
@@ -276,7 +283,7 @@ class AmortizedSupersampler:
     @property
     def buffers(self) -> torch.Tensor:
         """``(B, 4, C, H, W)`` the sub-pixel buffers (a view), each in the frame of its last update."""
-        return self._buf[:, :, :self.shape[1]]
+        return self._buf[:self.shape[1]].permute(1, 2, 0, 3, 4)
 
     # ------------------------------------------------------------------ pieces
     def _ids(self, gb: GBuffer) -> torch.Tensor:
@@ -401,47 +408,84 @@ class AmortizedSupersampler:
             ok = ok | take
         return disp, ok
 
-    def _reconstruct(self, targets: list[int], allowed: torch.Tensor | None, free: torch.Tensor | None = None):
-        """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from the four buffers.
+    def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
+                     allowed: torch.Tensor, free: torch.Tensor | None = None):
+        """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
 
         For each target position ``x`` of every pixel and each buffer ``k``: the entry of buffer
         ``k`` nearest to ``x + displacement_k`` (where ``x`` was in that buffer's frame), weighted
         by the tent ``(1 - |u_x| / 0.5) (1 - |u_y| / 0.5)`` of its offset ``u``; entries outside
-        the image, unwritten, unreachable or (with ``allowed``, ``(B, M, H, W)`` id codes) of an
-        object none of the ``allowed`` codes names get weight 0, except for the buffers and pixels
-        where ``free`` (``(B, 4, 1, H, W)`` bool) is True.
+        the image, unwritten, unreachable or of an object none of the ``allowed`` codes
+        (``(B, M, H, W)``) names get weight 0, except for the buffers and pixels where ``free``
+        (``(B, 4, 1, H, W)`` bool) is True. Only the first ``channels`` entry fields (values, then
+        second moments, then length) are read.
 
-        Returns ``(values (B, T, C, H, W), second moments (B, T, C, H, W), length (B, T, 1, H, W),
-        valid (B, T, 1, H, W) bool)``; all 0 where nothing valid contributes.
+        Returns ``(fields (channels, B, T, H, W), valid (B, T, H, W) bool)``; 0 where nothing
+        valid contributes.
+
+        The work runs in bands of rows whose temporaries stay in cache, and the masks are 0/1
+        floats: comparisons into bool and ``torch.where`` run several times slower on the CPU,
+        and a weight times 1.0 or 0.0 is exactly the weight or 0.
         """
         b, c, h, w = self.shape
-        t = len(targets)
-        off = self._offsets.view(1, 1, 4, 2, 1, 1)
-        base = self._centres[:, None, None] + self._offsets[targets].view(1, t, 1, 2, 1, 1)
-        z = base + self._disp[:, None] - off  # (B, T, 4, 2, H, W) in buffer k's pixel-centre grid
-        cell = torch.floor(z)
-        u = z - cell - 0.5  # offset from that entry, in [-0.5, 0.5) px
-        tent = (1.0 - u.abs() / FINE_SPACING).prod(3, keepdim=True)
-        lim = torch.tensor([w - 1, h - 1], dtype=self.dtype, device=self.device).view(1, 1, 1, 2, 1, 1)
-        inside = ((cell >= 0) & (cell <= lim)).all(3, keepdim=True)
-        ci = torch.minimum(cell.clamp_min(0), lim).to(torch.int64)
-        k_base = (torch.arange(4, device=self.device) * (h * w)).view(1, 1, 4, 1, 1)
-        idx = (k_base + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)  # into (B, 2C+2, 4 H W)
-        nc = self._buf.shape[2]
-        src = self._buf.transpose(1, 2).reshape(b, nc, -1)
-        got = torch.gather(src, 2, idx.expand(b, nc, idx.shape[2])).reshape(b, nc, t, 4, 1, h, w)
-        got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, 2C+2, H, W)
-        code = got[:, :, :, -1:]
-        ok = self._reach[:, None] & inside & (code != UNWRITTEN)
-        if allowed is not None:
-            match = (code == allowed[:, None, None]).any(3, keepdim=True)
-            ok = ok & (match if free is None else (match | free[:, None]))
-        wk = torch.where(ok, tent, 0.0)
-        wsum = wk.sum(2)
-        num = (got[:, :, :, :-1] * wk).sum(2)
-        valid = wsum >= MIN_TENT_WEIGHT
-        out = torch.where(valid, num / torch.where(valid, wsum, 1.0), 0.0)
-        return out[:, :, :c], out[:, :, c:2 * c], out[:, :, 2 * c:], valid
+        t, nk = len(targets), len(buffers)
+        dev, dt, it = self.device, self.dtype, self._index_dtype
+        pw = w + 2
+        # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
+        plane = (torch.arange(b, device=dev).view(b, 1) * 4 + torch.tensor(buffers, device=dev)) * ((h + 2) * pw)
+        plane = (plane + pw + 1).to(it).view(b, 1, nk, 1, 1)
+        sel = slice(None) if nk == 4 else buffers
+        off = self._offsets[buffers].view(1, 1, nk, 2, 1, 1)
+        base = self._centres[:, None, None] + self._offsets[targets].view(1, t, 1, 2, 1, 1)  # (1, T, 1, 2, H, W)
+        disp = self._disp[:, None, sel]
+        reach = self._reach[:, None, sel, 0].to(dt)  # (B, 1, K, H, W)
+        free = None if free is None else free[:, None, sel, 0].to(dt)
+        src = self._planes[:channels].view(channels, -1)
+        codes = self._planes[-1].view(-1)
+        out = torch.empty(channels, b, t, h, w, dtype=dt, device=dev)
+        valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
+        rows = max(1, min(h, BAND_PIXELS // (w * t * nk)))
+        # workspaces of one band (the last band uses their beginnings)
+        size = b * t * nk * rows * w
+        flats = [torch.empty(n * size, dtype=d, device=dev)
+                 for n, d in ((2, dt), (2, dt), (2, it), (1, it), (1, dt), (1, dt), (1, dt), (1, dt), (channels, dt))]
+        zero = torch.zeros((), dtype=dt, device=dev)
+        for r0 in range(0, h, rows):
+            n = min(rows, h - r0)
+            ys = slice(r0, r0 + n)
+            pair = (b, t, nk, n, w)
+            shapes = [(b, t, nk, 2, n, w)] * 3 + [pair] * 5 + [(channels,) + pair]
+            z, cell, ci, idx, wk, code, ok, tmp, got = (f[:math.prod(sh)].view(sh) for f, sh in zip(flats, shapes))
+            torch.add(base[..., ys, :], disp[..., ys, :], out=z)
+            z -= off  # (B, T, K, 2, R, W) in buffer k's pixel-centre grid
+            torch.floor(z, out=cell)
+            u = z.sub_(cell).sub_(0.5)  # offset from that entry, in [-0.5, 0.5) px
+            u.abs_().div_(FINE_SPACING).neg_().add_(1.0)  # 1 - |u| / 0.5
+            torch.mul(u[:, :, :, 0], u[:, :, :, 1], out=wk)
+            # an entry beyond the image edge is read from the planes' border (UNWRITTEN): clamp to it
+            cell[:, :, :, 0].clamp_(-1.0, float(w))
+            cell[:, :, :, 1].clamp_(-1.0, float(h))
+            ci.copy_(cell)
+            torch.mul(ci[:, :, :, 1], pw, out=idx)
+            idx += ci[:, :, :, 0]
+            idx += plane
+            flat = idx.view(-1)  # (B T K R W) into the planes
+            torch.index_select(codes, 0, flat, out=code.view(-1))
+            # ok: the code is allowed (UNWRITTEN never is), or the entry is free and written
+            torch.eq(code, allowed[:, None, None, 0, ys], out=ok)
+            for m in range(1, allowed.shape[1]):
+                ok = torch.maximum(ok, torch.eq(code, allowed[:, None, None, m, ys], out=tmp), out=ok)
+            if free is not None:
+                torch.ne(code, UNWRITTEN, out=tmp).mul_(free[..., ys, :])
+                torch.maximum(ok, tmp, out=ok)
+            ok *= reach[..., ys, :]
+            wk *= ok
+            wsum = wk.sum(2)
+            torch.index_select(src, 1, flat, out=got.view(channels, -1))
+            num = got.mul_(wk).sum(3)
+            v = torch.ge(wsum, MIN_TENT_WEIGHT, out=valid[:, :, ys])
+            torch.where(v, num.div_(torch.where(v, wsum, 1.0)), zero, out=out[:, :, :, ys])
+        return out, valid
 
     # ------------------------------------------------------------------ the frame step
     def update(self, sample: torch.Tensor, gbuffer: GBuffer) -> torch.Tensor:
@@ -480,7 +524,9 @@ class AmortizedSupersampler:
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._neighbour_ids(ids, g.motion.to(self.dtype))
-        hist, hist_m2, length, valid = (x[:, 0] for x in self._reconstruct([k], allowed))
+        fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed)
+        fields, valid = fields[:, :, 0].transpose(0, 1), valid[:, :1]  # (B, 2C+1, H, W), (B, 1, H, W)
+        hist, hist_m2, length = fields[:, :c], fields[:, c:2 * c], fields[:, 2 * c:]
         blur_motion = None
         if self._acc_settings.blur_tolerance is not None:
             blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
@@ -489,18 +535,22 @@ class AmortizedSupersampler:
         acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion,
                          alpha=self._signal_alpha(sample, state, valid))
         # the current buffer now holds this frame's samples, where they were taken
-        self._buf[:, k, :c] = acc.mean
-        self._buf[:, k, c:2 * c] = acc.second_moment
-        self._buf[:, k, 2 * c:2 * c + 1] = acc.length
-        self._buf[:, k, 2 * c + 1:] = ids
+        entry = self._buf[:, :, k].transpose(0, 1)  # (B, 2C+2, H, W) view
+        entry[:, :c] = acc.mean
+        entry[:, c:2 * c] = acc.second_moment
+        entry[:, 2 * c:2 * c + 1] = acc.length
+        entry[:, 2 * c + 1:] = ids
         self._disp[:, k].zero_()
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
         # the output reads any object's entries only through chains that followed the pixel's own
         # surface (a silhouette's quadrant mixes objects); repaired chains and background pixels
         # keep the update's ids: no trail of an object that moved on
-        rj, _, _, vj = self._reconstruct(others, allowed, self._intact)
-        total = torch.where(vj, rj, acc.mean[:, None]).sum(1) + acc.mean
+        # the updated buffer's entries sit exactly one fine spacing from the other targets, where
+        # the tent is 0: it adds nothing to them and is not read
+        rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
+        rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W)
+        total = torch.where(vj[:, :, None], rj, acc.mean[:, None]).sum(1) + acc.mean
         self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
         self.frame += 1
         self.last_valid = valid
