@@ -169,6 +169,22 @@ class SupersampleSettings:
             signal_tolerance=None, signal_radius=self.signal_radius)  # the signal bound: AmortizedSupersampler._signal_alpha
 
 
+def _distinct_codes(codes: torch.Tensor) -> torch.Tensor:
+    """``(B, D, H, W)``: the distinct values of ``codes`` ``(B, M, H, W)`` at each pixel other than
+    ``NO_ID``, padded with ``NO_ID``; D is the largest count over the image (at least 1).
+
+    The same set as ``codes``, for :meth:`AmortizedSupersampler._reconstruct` to test against:
+    a pixel's 3x3 neighbourhood nearly always names one or two objects, not nine.
+    """
+    rest, out = codes, []
+    while True:
+        top = rest.amax(1, keepdim=True)
+        if out and not bool((top != NO_ID).any()):
+            return torch.cat(out, 1)
+        out.append(top)
+        rest = torch.where(rest == top, NO_ID, rest)
+
+
 # --------------------------------------------------------------------------------- dilation
 def dilate_background(gbuffer: GBuffer) -> GBuffer:
     """Background pixels with geometry in their 3x3 neighbourhood take its nearest-depth pixel's layers.
@@ -299,7 +315,8 @@ class AmortizedSupersampler:
         A neighbour counts only if its motion differs from the pixel's by at most
         ``MIX_MOTION_TOLERANCE``: another object's entries are carried by this pixel's chain, so
         they stay in place only while the two move alike. Others (and pixels beyond the image
-        edge) are ``NO_ID``; the pixel's own code is always there.
+        edge) are ``NO_ID``; the pixel's own code is always there. Channel ``3 dy + dx`` is the
+        neighbour at offset ``(dy - 1, dx - 1)`` (rows, columns).
         """
         b, _, h, w = ids.shape
         r = NEIGHBOURHOOD // 2
@@ -335,7 +352,7 @@ class AmortizedSupersampler:
         eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
         return torch.maximum((1.0 - tol / torch.maximum(eps, tol)).clamp(0.0, 1.0), torch.full_like(eps, st.alpha))
 
-    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
+    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
 
         The displacement ``pos_in_buffer_frame(x) - x`` of an image position ``x`` is smooth
@@ -343,6 +360,7 @@ class AmortizedSupersampler:
         frame's sample (taken at the pixel centre + ``jitter``) plus the previous field read where
         that point was. The previous G-buffer's samples sit at their pixel centres +
         ``prev_jitter``, so the taps move by the motion plus the jitter difference.
+        ``neighbours``: :meth:`_neighbour_ids` of this frame (for :meth:`_repair`).
         """
         b, _, h, w = self.shape
         motion = g.motion.to(self.dtype)
@@ -378,35 +396,46 @@ class AmortizedSupersampler:
         disp = torch.where(ok, got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None], 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
         if not bool(ok.all()):
-            disp, ok = self._repair(disp, ok, ids, motion)
+            self._repair(disp, ok, ids, neighbours)
         self._disp.copy_(disp)
         self._reach.copy_(ok)
         return valid
 
-    def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor):
+    def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, neighbours: torch.Tensor) -> None:
         """Fill broken chains from a 3x3 neighbour of the same object that moves alike.
 
         Where three surfaces meet, the jitter change can leave a sample with no tap of its own
         object in the previous frame although its surface was in view; the displacement field is
         smooth over an object, so the first neighbour (4-neighbours first) with the same id code,
-        a motion within ``MIX_MOTION_TOLERANCE`` and a chain of its own lends its displacement.
-        A real disocclusion gains nothing: the entries it then reads belong to the occluder,
-        whose id code (or motion) neither the update nor the output accepts. ``disp`` ``(B, 4, 2, H, W)`` and
-        ``ok`` ``(B, 4, 1, H, W)`` are returned repaired (new tensors).
+        a motion within ``MIX_MOTION_TOLERANCE`` (both read from ``neighbours``, the
+        :meth:`_neighbour_ids` codes, which name exactly such neighbours) and a chain of its own
+        lends its displacement. A real disocclusion gains nothing: the entries it then reads
+        belong to the occluder, whose id code (or motion) neither the update nor the output
+        accepts. ``disp`` ``(B, 4, 2, H, W)`` and ``ok`` ``(B, 4, 1, H, W)`` are repaired in place.
+
+        Broken chains are few (about 1 % of the pixels on benchmarks/supersample.py), so only
+        they are visited, and only in the buffers where some chain is intact (none is before a
+        buffer's first update).
         """
         b, _, h, w = self.shape
-        pid = torch.nn.functional.pad(ids, (1, 1, 1, 1), value=NO_ID)
-        pm = torch.nn.functional.pad(motion, (1, 1, 1, 1), value=float("inf"))
-        pd = torch.nn.functional.pad(disp.reshape(b, 8, h, w), (1, 1, 1, 1)).reshape(b, 4, 2, h + 2, w + 2)
-        po = torch.nn.functional.pad(ok.reshape(b, 4, h, w), (1, 1, 1, 1)).reshape(b, 4, 1, h + 2, w + 2)
+        hw = h * w
+        flat_ok = ok.view(-1)
+        lenders = ok.view(b * 4, hw).any(1)  # (B 4,): planes with some intact chain
+        broken = (~ok & lenders.view(b, 4, 1, 1, 1)).view(-1).nonzero().squeeze(1)  # flat (B, 4, H, W) indices
+        own_px = (broken // (4 * hw)) * hw + broken % hw  # the pixel, flat in (B, H, W)
+        own = ids.reshape(-1)[own_px]
+        lender = torch.full_like(broken, -1)
         for dy, dx in ((0, 1), (1, 0), (1, 2), (2, 1), (0, 0), (0, 2), (2, 0), (2, 2)):
-            ys, xs = slice(dy, dy + h), slice(dx, dx + w)
-            alike = (pid[:, :, ys, xs] == ids) & \
-                ((pm[:, :, ys, xs] - motion).abs().amax(1, keepdim=True) <= MIX_MOTION_TOLERANCE)
-            take = ~ok & po[:, :, :, ys, xs] & alike[:, None]
-            disp = torch.where(take, pd[:, :, :, ys, xs], disp)
-            ok = ok | take
-        return disp, ok
+            # the neighbour's entry of the same buffer, clamped: beyond the image edge (where the
+            # flat index may wrap) neighbours holds NO_ID, which is never alike
+            nbr = (broken + ((dy - 1) * w + dx - 1)).clamp(0, flat_ok.numel() - 1)
+            alike = neighbours[:, 3 * dy + dx].reshape(-1)[own_px] == own
+            lender = torch.where(alike & flat_ok[nbr] & (lender < 0), nbr, lender)
+        found = lender >= 0
+        to, frm = broken[found], lender[found]
+        d = disp.view(b * 4, 2, hw)
+        d[to // hw, :, to % hw] = d[frm // hw, :, frm % hw]
+        flat_ok[to] = True
 
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None):
@@ -519,11 +548,12 @@ class AmortizedSupersampler:
         if self.settings.dilate:
             g = dilate_background(g)
         ids = self._ids(g)
-        if self._prev is not None:
-            self._chain(g, ids, jitter)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
-        allowed = self._neighbour_ids(ids, g.motion.to(self.dtype))
+        neighbours = self._neighbour_ids(ids, g.motion.to(self.dtype))
+        if self._prev is not None:
+            self._chain(g, ids, jitter, neighbours)
+        allowed = _distinct_codes(neighbours)
         fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed)
         fields, valid = fields[:, :, 0].transpose(0, 1), valid[:, :1]  # (B, 2C+1, H, W), (B, 1, H, W)
         hist, hist_m2, length = fields[:, :c], fields[:, c:2 * c], fields[:, 2 * c:]
