@@ -75,7 +75,7 @@ from .camera import halton_jitter, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import BACKGROUND_ID, GBuffer
-from .reproject import ReprojectSettings, fetch, reprojection_taps
+from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 SUBPIXEL_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))  # pixels: the 2x2 grid
@@ -167,6 +167,12 @@ class SupersampleSettings:
             alpha=self.alpha, use_length=True, max_length=self.max_length, moments=True,
             blur_tolerance=None if self.blur_tolerance is None else self.blur_tolerance * scale,
             signal_tolerance=None, signal_radius=self.signal_radius)  # the signal bound: AmortizedSupersampler._signal_alpha
+
+
+def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -> ReprojectionTaps:
+    """The (non-identity) taps ``a`` where ``pick`` ``(B, 1, H, W)`` is True, else ``b``; coordinates of ``a``."""
+    return ReprojectionTaps(torch.where(pick, a.index, b.index), torch.where(pick, a.weight, b.weight),
+                            torch.where(pick, a.valid, b.valid), a.coords, False, a.source_size)
 
 
 def _distinct_codes(codes: torch.Tensor) -> torch.Tensor:
@@ -364,20 +370,23 @@ class AmortizedSupersampler:
         """
         b, _, h, w = self.shape
         motion = g.motion.to(self.dtype)
-        shift = (jitter - self._prev_jitter).view(1, 2, 1, 1)
+        shifted = motion + (jitter - self._prev_jitter).view(1, 2, 1, 1)
         rs = self.settings.reproject
-        taps = reprojection_taps(replace(g, motion=motion + shift), self._prev, replace(rs, outside=False))
-        valid = taps.valid
+        taps = reprojection_taps(replace(g, motion=shifted), self._prev, replace(rs, outside=False))
         taps_bg = None
         if self.settings.background_history and not bool(g.hit.all()):
             # background pixels chain over background taps with the G-buffer's motion there: the
             # id codes (-1 at background) are the only test, the depth of both is +inf
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
                                       background=False, occluder_weight=1.0)
-            cur = GBuffer(hit=g.hit, motion=motion + shift, object_id=ids.to(torch.int32))
+            cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
             prev = GBuffer(hit=self._prev.hit, motion=self._prev.motion, object_id=self._prev_ids.to(torch.int32))
             taps_bg = reprojection_taps(cur, prev, bg_rs)
-            valid = torch.where(g.hit, valid, taps_bg.valid)
+            if not (taps.identity or taps_bg.identity):
+                # one set of taps, each pixel's own: one fetch instead of two (the same values)
+                taps = _select_taps(g.hit, taps, taps_bg)
+                taps_bg = None
+        valid = taps.valid if taps_bg is None else torch.where(g.hit, taps.valid, taps_bg.valid)
         if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
             # the taps are in the previous frame's jittered pixel grid; its image spans the
             # unjittered [0, W] x [0, H], i.e. this grid shifted by the previous jitter
@@ -386,19 +395,21 @@ class AmortizedSupersampler:
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
         # normalised convolution: the displacement is read from the reachable taps only
-        reach = self._reach.to(self.dtype)
-        packed = torch.cat(((self._disp * reach).reshape(b, 8, h, w), reach.reshape(b, 4, h, w)), 1)
+        packed = torch.empty(b, 12, h, w, dtype=self.dtype, device=self.device)
+        torch.mul(self._disp, self._reach, out=packed[:, :8].view(b, 4, 2, h, w))
+        packed[:, 8:].copy_(self._reach.view(b, 4, h, w))
         got = fetch(packed, taps)
         if taps_bg is not None:
             got = torch.where(g.hit, got, fetch(packed, taps_bg))
-        wsum = got[:, 8:].reshape(b, 4, 1, h, w)
-        ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
-        disp = torch.where(ok, got[:, :8].reshape(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None], 0.0)
+        wsum = got[:, 8:].view(b, 4, 1, h, w)
+        ok = torch.ge(wsum, CHAIN_MIN_WEIGHT, out=self._reach)
+        ok &= valid[:, None]
+        disp = torch.div(got[:, :8].view(b, 4, 2, h, w), torch.where(ok, wsum, 1.0), out=self._disp)
+        disp += motion[:, None]
+        disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
         if not bool(ok.all()):
             self._repair(disp, ok, ids, neighbours)
-        self._disp.copy_(disp)
-        self._reach.copy_(ok)
         return valid
 
     def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, neighbours: torch.Tensor) -> None:
