@@ -1,0 +1,286 @@
+"""Speed of AmortizedSupersampler.update: the working tree against a git revision, in one run.
+
+Run:  .venv/bin/python -m benchmarks.supersample_speed [--quick] [--rev REV] [--threads N] [--no-rss]
+
+The frames: data_gen's ``orbit`` scene rendered with the supersampler's jitter schedule
+(data_gen.raycast.Renderer, ``prev`` = the previous frame), shaded with benchmarks/supersample.py's
+``fbm`` shader; the G-buffers and samples of every size are rendered once, and only ``update``
+is timed over them. The old version is ``tctorch/supersample.py`` of ``--rev`` (default: the
+last commit before the speed-up), loaded beside the current one from ``git show`` (it runs on
+the working tree's other tctorch modules). Per size, rounds alternate old/new (the order flips
+every round) over the whole sequence; the figure is the median over all rounds of the per-frame
+wall times of frames 1.. (frame 0 has no history to chain). Also recorded per size: the largest
+``|old - new|`` of the outputs (the speed-up must not change results), a per-piece breakdown of
+the new version (its methods wrapped with timers), and the peak resident memory that ``update``
+adds (``--no-rss`` skips it: each version runs a few frames in a fresh process, and the peak RSS
+beyond the RSS after one warm-up frame is reported). At 160x120 the run also times what the
+filter is weighed against in benchmarks/supersample.py: 1-spp render + shade, and 4x4
+supersampling's render + shade.
+
+The machine is shared with other jobs (a 2-core VM): absolute times drift by tens of percent
+between minutes, so only the old/new ratios of one run mean much.
+
+Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+import torch
+
+from benchmarks import supersample as bench
+from benchmarks.common import figure_path, machine_info, write_result
+from data_gen.raycast import Renderer
+from data_gen.scenes import get_scene
+from tctorch import supersample as current
+from tctorch.gbuffer import GBuffer
+
+REPO = Path(__file__).resolve().parents[1]
+BASELINE_REV = "85860702c0e757e1cc157bedaed6039d61c6fb44"  # the last commit before the speed-up of update()
+FULL = ((160, 120, 24, 5), (640, 480, 12, 3), (1920, 1080, 6, 2))  # width, height, frames, rounds
+QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
+RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
+SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
+PIECES = ("_neighbour_ids", "_chain", "_reconstruct", "_signal_alpha")  # methods timed in the breakdown
+FUNCTIONS = ("accumulate", "_distinct_codes")  # module functions timed in the breakdown
+
+
+def load_revision(rev: str) -> types.ModuleType:
+    """``tctorch/supersample.py`` of git revision ``rev`` as a module inside the tctorch package."""
+    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:tctorch/supersample.py"],
+                         capture_output=True, text=True, check=True).stdout
+    name = f"tctorch._supersample_{rev[:12]}"
+    mod = types.ModuleType(name)
+    mod.__package__ = "tctorch"
+    mod.__file__ = f"<git {rev}:tctorch/supersample.py>"
+    sys.modules[name] = mod
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def render_frames(w: int, h: int, n: int) -> list:
+    """``n`` frames of ``orbit`` at ``w`` x ``h``: ``(G-buffer of the layers update reads, fbm sample)``."""
+    scene = get_scene("orbit")
+    renderer = Renderer(scene)
+    q = current.SupersampleSettings().quadrant_jitter
+    frames = []
+    for k in range(n):
+        cam = scene.camera(k, w, h, current.subpixel_jitter(k, q))
+        gb = renderer.render(cam, scene.time(k), prev=(scene.camera(k - 1, w, h), scene.time(k - 1)))
+        layers = {name: t for name, t in gb.items() if name in current.REPROJECTION_LAYERS}
+        frames.append((GBuffer(**layers), bench.shade(gb)))
+    return frames
+
+
+def run_sequence(ss, frames) -> tuple[list[float], list[torch.Tensor]]:
+    """Reset ``ss``, update it over ``frames``; per-frame wall seconds (frames 1..) and outputs."""
+    ss.reset()
+    times, outs = [], []
+    for i, (g, s) in enumerate(frames):
+        t0 = time.perf_counter()
+        outs.append(ss.update(s, g))
+        if i > 0:
+            times.append(time.perf_counter() - t0)
+    return times, outs
+
+
+def breakdown(module, frames) -> dict:
+    """Median ms per frame of the pieces of ``update`` (new version), wrapped with timers."""
+    b, c, h, w = frames[0][1].shape
+    ss = module.AmortizedSupersampler(c, h, w)
+    spent: dict[str, float] = {}
+
+    def timed(name, f):
+        def g(*args, **kwargs):
+            t0 = time.perf_counter()
+            r = f(*args, **kwargs)
+            spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+            return r
+        return g
+
+    for name in PIECES:
+        if hasattr(ss, name):
+            setattr(ss, name, timed(name, getattr(ss, name)))
+    saved = {name: getattr(module, name) for name in FUNCTIONS if hasattr(module, name)}
+    per_frame = []
+    try:
+        for name, f in saved.items():
+            setattr(module, name, timed(name, f))
+        ss.reset()
+        for i, (g, s) in enumerate(frames):
+            spent.clear()
+            t0 = time.perf_counter()
+            ss.update(s, g)
+            total = time.perf_counter() - t0
+            if i > 0:
+                per_frame.append(dict(spent, total=total))
+    finally:
+        for name, f in saved.items():
+            setattr(module, name, f)
+    names = sorted({k for d in per_frame for k in d})
+    return {k: 1e3 * statistics.median(d.get(k, 0.0) for d in per_frame) for k in names}
+
+
+def _rss_child(path: str, rev: str | None, frames: int, threads: int, queue) -> None:
+    """In a fresh process: peak RSS (MiB) that ``update`` adds over ``frames`` frames."""
+    torch.set_num_threads(threads)
+    data = torch.load(path)
+    module = current if rev is None else load_revision(rev)
+    seq = [(GBuffer(**g), s) for g, s in data[:frames]]
+    b, c, h, w = seq[0][1].shape
+    ss = module.AmortizedSupersampler(c, h, w)
+    ss.update(*seq[0][::-1])  # loads what the first call loads (compiled kernels, thread pools)
+    ss.reset()
+    with open("/proc/self/statm") as f:
+        before = int(f.read().split()[1]) * resource.getpagesize() / 2 ** 20
+    for g, s in seq:
+        ss.update(s, g)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    queue.put(peak - before)
+
+
+def peak_rss(frames, rev: str | None, threads: int) -> float | None:
+    """Peak RSS (MiB) ``update`` adds, measured in a fresh process (None where /proc is missing)."""
+    if not Path("/proc/self/statm").exists():
+        return None
+    with tempfile.TemporaryDirectory() as d:
+        path = str(Path(d) / "frames.pt")
+        torch.save([(dict(g.items()), s) for g, s in frames[:RSS_FRAMES]], path)
+        ctx = multiprocessing.get_context("spawn")
+        q = ctx.Queue()
+        p = ctx.Process(target=_rss_child, args=(path, rev, RSS_FRAMES, threads, q))
+        p.start()
+        try:
+            return q.get(timeout=600)
+        except Exception:  # the child failed: no figure
+            return None
+        finally:
+            p.join()
+
+
+def shading_cost(threads: int) -> dict:
+    """Seconds per frame (median) at 160x120 of 1-spp render + shade and of 4x4 supersampling's."""
+    scene = get_scene("orbit")
+    renderer = Renderer(scene)
+    w, h = 160, 120
+    one, ss4 = [], []
+    for k in range(SS_FRAMES):
+        t0 = time.perf_counter()
+        cam = scene.camera(k, w, h, current.subpixel_jitter(k, 1.0))
+        bench.shade(renderer.render(cam, scene.time(k), prev=(scene.camera(k - 1, w, h), scene.time(k - 1))))
+        one.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        big = bench.scaled_camera(scene.camera(k, w, h), bench.SS_FACTOR)
+        bench.box_down(bench.shade(renderer.render(big, scene.time(k))), bench.SS_FACTOR)
+        ss4.append(time.perf_counter() - t0)
+    return dict(render_shade_1spp_s=statistics.median(one), render_shade_ss4x4_s=statistics.median(ss4))
+
+
+def run(args) -> dict:
+    old = load_revision(args.rev)
+    sizes = QUICK if args.quick else FULL
+    out = []
+    for w, h, n, rounds in sizes:
+        t0 = time.perf_counter()
+        frames = render_frames(w, h, n)
+        render_s = time.perf_counter() - t0
+        b, c, _, _ = frames[0][1].shape
+        versions = {"old": old, "new": current}
+        ss = {k: m.AmortizedSupersampler(c, h, w) for k, m in versions.items()}
+        times = {k: [] for k in versions}
+        max_diff = 0.0
+        for r in range(rounds):
+            outs = {}
+            for k in (list(versions) if r % 2 == 0 else list(versions)[::-1]):
+                t, outs[k] = run_sequence(ss[k], frames)
+                times[k] += t
+            max_diff = max(max_diff, max(float((a - b).abs().max()) for a, b in zip(outs["old"], outs["new"])))
+        del ss
+        row = dict(width=w, height=h, frames=n, rounds=rounds, render_seconds=render_s,
+                   old_ms=1e3 * statistics.median(times["old"]), new_ms=1e3 * statistics.median(times["new"]),
+                   old_all_ms=[1e3 * x for x in times["old"]], new_all_ms=[1e3 * x for x in times["new"]],
+                   max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames))
+        row["speedup"] = row["old_ms"] / row["new_ms"]
+        if args.rss and (w, h) == sizes[-1][:2]:
+            row["old_peak_rss_added_mib"] = peak_rss(frames, args.rev, args.threads)
+            row["new_peak_rss_added_mib"] = peak_rss(frames, None, args.threads)
+        print(f"{w}x{h}: old {row['old_ms']:.1f} ms  new {row['new_ms']:.1f} ms  x{row['speedup']:.2f}  "
+              f"max |old - new| {max_diff:.3g}  " +
+              (f"peak RSS added old {row.get('old_peak_rss_added_mib', 0):.0f} MiB new "
+               f"{row.get('new_peak_rss_added_mib', 0):.0f} MiB" if "old_peak_rss_added_mib" in row else ""),
+              flush=True)
+        out.append(row)
+    result = dict(rev=args.rev, sizes=out, machine=machine_info(),
+                  config=dict(quick=args.quick, shader="fbm", scene="orbit", threads=torch.get_num_threads()))
+    small = next((r for r in out if (r["width"], r["height"]) == (160, 120)), None)
+    if small is not None:
+        cost = shading_cost(args.threads)
+        cost["amortized_total_s"] = cost["render_shade_1spp_s"] + small["new_ms"] / 1e3
+        cost["amortized_total_over_ss4x4"] = cost["amortized_total_s"] / cost["render_shade_ss4x4_s"]
+        result["shading_160x120"] = cost
+        print({k: round(v, 4) for k, v in cost.items()}, flush=True)
+    return result
+
+
+def plot(result: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["sizes"]
+    labels = [f"{r['width']}x{r['height']}" for r in rows]
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
+    xs = range(len(rows))
+    a0.bar([x - 0.2 for x in xs], [r["old_ms"] for r in rows], 0.4, label=f"old ({result['rev'][:8]})")
+    a0.bar([x + 0.2 for x in xs], [r["new_ms"] for r in rows], 0.4, label="new")
+    for x, r in zip(xs, rows):
+        a0.annotate(f"x{r['speedup']:.1f}", (x + 0.2, r["new_ms"]), ha="center", va="bottom", fontsize=8)
+    a0.set_yscale("log")
+    a0.set_xticks(list(xs), labels)
+    a0.set_ylabel("ms per update (median)")
+    a0.set_title("AmortizedSupersampler.update, orbit + fbm")
+    a0.legend()
+    pieces = sorted({k for r in rows for k in r["new_breakdown_ms"] if k != "total"})
+    bottom = [0.0] * len(rows)
+    for p in pieces:
+        share = [r["new_breakdown_ms"].get(p, 0.0) / r["new_breakdown_ms"]["total"] for r in rows]
+        a1.bar(list(xs), share, 0.6, bottom=bottom, label=p.lstrip("_"))  # matplotlib hides "_" labels
+        bottom = [b + s for b, s in zip(bottom, share)]
+    a1.bar(list(xs), [1.0 - b for b in bottom], 0.6, bottom=bottom, label="rest", color="lightgrey")
+    a1.set_xticks(list(xs), labels)
+    a1.set_ylabel("share of the new update's time")
+    a1.set_title("where the new version spends it")
+    a1.legend(fontsize=7)
+    fig.suptitle(f"threads {result['machine']['torch_threads']} (shared 2-core machine: compare within one run)")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="160x120 and 320x240, few frames (< 60 s)")
+    ap.add_argument("--rev", default=BASELINE_REV, help="git revision of the old tctorch/supersample.py")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1, as benchmarks/supersample.py: on a shared 2-core box two threads wait on each other)")
+    ap.add_argument("--no-rss", dest="rss", action="store_false", help="skip the peak-memory processes")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    bench.SHADER = "fbm"
+    result = run(args)
+    name = "supersample_speed_quick" if args.quick else "supersample_speed"
+    write_result(name, result)
+    plot(result, figure_path(name))
+
+
+if __name__ == "__main__":
+    main()
