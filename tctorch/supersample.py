@@ -282,6 +282,7 @@ class AmortizedSupersampler:
         centres = pixel_grid(h, w, dtype, self.device).permute(2, 0, 1)  # (2, H, W) pixel centres
         self._centres = centres[None]
         self._offsets = torch.tensor(SUBPIXEL_OFFSETS, **z)  # (4, 2)
+        self._work: dict[str, torch.Tensor] = {}  # see _scratch
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -448,6 +449,13 @@ class AmortizedSupersampler:
         d[to // hw, :, to % hw] = d[frm // hw, :, frm % hw]
         flat_ok[to] = True
 
+    def _scratch(self, key: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        """A per-instance work tensor, reused every frame (a large allocation faults its pages in each time)."""
+        t = self._work.get(key)
+        if t is None or t.shape != torch.Size(shape) or t.dtype != dtype:
+            t = self._work[key] = torch.empty(shape, dtype=dtype, device=self.device)
+        return t
+
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
@@ -460,8 +468,9 @@ class AmortizedSupersampler:
         (``(B, 4, 1, H, W)`` bool) is True. Only the first ``channels`` entry fields (values, then
         second moments, then length) are read.
 
-        Returns ``(fields (channels, B, T, H, W), valid (B, T, H, W) bool)``; 0 where nothing
-        valid contributes.
+        Returns ``(fields (channels, B, T, H, W), valid (B, T, H, W) bool)``, 0 where nothing
+        valid contributes; ``fields`` is a work tensor of this instance, overwritten by the next
+        call with the same ``targets``.
 
         The work runs in bands of rows whose temporaries stay in cache, and the masks are 0/1
         floats: comparisons into bool and ``torch.where`` run several times slower on the CPU,
@@ -470,33 +479,36 @@ class AmortizedSupersampler:
         b, c, h, w = self.shape
         t, nk = len(targets), len(buffers)
         dev, dt, it = self.device, self.dtype, self._index_dtype
+        key = f"{targets}"
         pw = w + 2
         # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
         plane = (torch.arange(b, device=dev).view(b, 1) * 4 + torch.tensor(buffers, device=dev)) * ((h + 2) * pw)
         plane = (plane + pw + 1).to(it).view(b, 1, nk, 1, 1)
         sel = slice(None) if nk == 4 else buffers
         off = self._offsets[buffers].view(1, 1, nk, 2, 1, 1)
-        base = self._centres[:, None, None] + self._offsets[targets].view(1, t, 1, 2, 1, 1)  # (1, T, 1, 2, H, W)
-        disp = self._disp[:, None, sel]
-        reach = self._reach[:, None, sel, 0].to(dt)  # (B, 1, K, H, W)
-        free = None if free is None else free[:, None, sel, 0].to(dt)
+        tgt = self._offsets[targets].view(1, t, 1, 2, 1, 1)
+        reach = self._scratch(key + "reach", (b, 1, nk, h, w), dt)
+        reach.copy_(self._reach[:, None, sel, 0])
+        if free is not None:
+            free = self._scratch(key + "free", (b, 1, nk, h, w), dt).copy_(free[:, None, sel, 0])
         src = self._planes[:channels].view(channels, -1)
         codes = self._planes[-1].view(-1)
-        out = torch.empty(channels, b, t, h, w, dtype=dt, device=dev)
+        out = self._scratch(key + "out", (channels, b, t, h, w), dt)
         valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
         rows = max(1, min(h, BAND_PIXELS // (w * t * nk)))
-        # workspaces of one band (the last band uses their beginnings)
+        # the work tensors of one band (the last band uses their beginnings)
         size = b * t * nk * rows * w
-        flats = [torch.empty(n * size, dtype=d, device=dev)
-                 for n, d in ((2, dt), (2, dt), (2, it), (1, it), (1, dt), (1, dt), (1, dt), (1, dt), (channels, dt))]
-        zero = torch.zeros((), dtype=dt, device=dev)
+        flats = [self._scratch(f"{key}band{i}", (n,), d) for i, (n, d) in enumerate(
+            ((2 * size, dt), (2 * size, dt), (2 * size, it), (size, it), (size, dt), (size, dt), (size, dt), (size, dt),
+             (channels * size, dt), (size // nk, dt)))]
         for r0 in range(0, h, rows):
             n = min(rows, h - r0)
             ys = slice(r0, r0 + n)
             pair = (b, t, nk, n, w)
-            shapes = [(b, t, nk, 2, n, w)] * 3 + [pair] * 5 + [(channels,) + pair]
-            z, cell, ci, idx, wk, code, ok, tmp, got = (f[:math.prod(sh)].view(sh) for f, sh in zip(flats, shapes))
-            torch.add(base[..., ys, :], disp[..., ys, :], out=z)
+            shapes = [(b, t, nk, 2, n, w)] * 3 + [pair] * 5 + [(channels,) + pair, (b, t, n, w)]
+            z, cell, ci, idx, wk, code, ok, tmp, got, hit = (f[:math.prod(sh)].view(sh) for f, sh in zip(flats, shapes))
+            disp = self._disp[:, :, :, ys] if nk == 4 else self._disp[:, buffers, :, ys]
+            torch.add(self._centres[..., ys, :] + tgt, disp[:, None], out=z)
             z -= off  # (B, T, K, 2, R, W) in buffer k's pixel-centre grid
             torch.floor(z, out=cell)
             u = z.sub_(cell).sub_(0.5)  # offset from that entry, in [-0.5, 0.5) px
@@ -514,7 +526,7 @@ class AmortizedSupersampler:
             # ok: the code is allowed (UNWRITTEN never is), or the entry is free and written
             torch.eq(code, allowed[:, None, None, 0, ys], out=ok)
             for m in range(1, allowed.shape[1]):
-                ok = torch.maximum(ok, torch.eq(code, allowed[:, None, None, m, ys], out=tmp), out=ok)
+                torch.maximum(ok, torch.eq(code, allowed[:, None, None, m, ys], out=tmp), out=ok)
             if free is not None:
                 torch.ne(code, UNWRITTEN, out=tmp).mul_(free[..., ys, :])
                 torch.maximum(ok, tmp, out=ok)
@@ -523,8 +535,10 @@ class AmortizedSupersampler:
             wsum = wk.sum(2)
             torch.index_select(src, 1, flat, out=got.view(channels, -1))
             num = got.mul_(wk).sum(3)
-            v = torch.ge(wsum, MIN_TENT_WEIGHT, out=valid[:, :, ys])
-            torch.where(v, num.div_(torch.where(v, wsum, 1.0)), zero, out=out[:, :, :, ys])
+            torch.ge(wsum, MIN_TENT_WEIGHT, out=valid[:, :, ys])
+            torch.ge(wsum, MIN_TENT_WEIGHT, out=hit)
+            # num / wsum where valid, else 0 (the clamp changes no valid wsum)
+            torch.mul(num.div_(wsum.clamp_min_(MIN_TENT_WEIGHT)), hit, out=out[:, :, :, ys])
         return out, valid
 
     # ------------------------------------------------------------------ the frame step
