@@ -175,20 +175,20 @@ def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -
                             torch.where(pick, a.valid, b.valid), a.coords, False, a.source_size)
 
 
-def _distinct_codes(codes: torch.Tensor) -> torch.Tensor:
-    """``(B, D, H, W)``: the distinct values of ``codes`` ``(B, M, H, W)`` at each pixel other than
-    ``NO_ID``, padded with ``NO_ID``; D is the largest count over the image (at least 1).
+def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int, work: torch.Tensor | None = None) -> torch.Tensor:
+    """Bool: motions ``a`` and ``b`` (pixels, components along ``dim``, kept as size 1) differ by at most
+    ``MIX_MOTION_TOLERANCE`` in each component (False where either is not finite). ``work``: an
+    optional tensor of the broadcast shape for the difference."""
+    d = torch.sub(a, b) if work is None else torch.sub(a, b, out=work)
+    return d.abs_().amax(dim, keepdim=True) <= MIX_MOTION_TOLERANCE
 
-    The same set as ``codes``, for :meth:`AmortizedSupersampler._reconstruct` to test against:
-    a pixel's 3x3 neighbourhood nearly always names one or two objects, not nine.
-    """
-    rest, out = codes, []
-    while True:
-        top = rest.amax(1, keepdim=True)
-        if out and not bool((top != NO_ID).any()):
-            return torch.cat(out, 1)
-        out.append(top)
-        rest = torch.where(rest == top, NO_ID, rest)
+
+def _motion_at(motion: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
+    """``(..., 2)`` the motion ``(B, 2, H, W)`` at flat ``(B, H, W)`` pixel indices ``px``."""
+    b, _, h, w = motion.shape
+    at = px // (h * w) * (2 * h * w) + px % (h * w)
+    flat = motion.reshape(-1)
+    return torch.stack((flat[at], flat[at + h * w]), -1)
 
 
 # --------------------------------------------------------------------------------- dilation
@@ -316,25 +316,54 @@ class AmortizedSupersampler:
             return torch.where(gb.hit, gb.object_id.to(self.dtype), bg)
         return torch.where(gb.hit, torch.zeros((), dtype=self.dtype, device=self.device), bg)
 
-    def _neighbour_ids(self, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
-        """``(B, 9, H, W)`` id codes an update of each pixel may blend: its 3x3 neighbourhood's.
+    def _allowed_codes(self, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """``(B, D, H, W)`` id codes an update of each pixel may blend: the distinct codes of its 3x3 neighbourhood.
 
         A neighbour counts only if its motion differs from the pixel's by at most
-        ``MIX_MOTION_TOLERANCE``: another object's entries are carried by this pixel's chain, so
-        they stay in place only while the two move alike. Others (and pixels beyond the image
-        edge) are ``NO_ID``; the pixel's own code is always there. Channel ``3 dy + dx`` is the
-        neighbour at offset ``(dy - 1, dx - 1)`` (rows, columns).
+        ``MIX_MOTION_TOLERANCE`` (:func:`_moves_alike`): another object's entries are carried by
+        this pixel's chain, so they stay in place only while the two move alike. Channel 0 is
+        the pixel's own code (``NO_ID`` where its motion is not finite: then nothing moves alike),
+        the others the other codes, ``NO_ID`` padding; D >= 1 is the largest count in the image.
+        A neighbourhood nearly always names one object (at a few silhouette pixels two), so the
+        others are found at those pixels only.
         """
         b, _, h, w = ids.shape
         r = NEIGHBOURHOOD // 2
         pid = torch.nn.functional.pad(ids, (r, r, r, r), value=NO_ID)
         pm = torch.nn.functional.pad(motion, (r, r, r, r), value=float("inf"))
-        out = []
-        for dy in range(NEIGHBOURHOOD):
-            for dx in range(NEIGHBOURHOOD):
-                close = (pm[:, :, dy:dy + h, dx:dx + w] - motion).abs().amax(1, keepdim=True) <= MIX_MOTION_TOLERANCE
-                out.append(torch.where(close, pid[:, :, dy:dy + h, dx:dx + w], NO_ID))
-        return torch.cat(out, 1)
+        work = torch.empty_like(motion)
+        own = torch.where(_moves_alike(motion, motion, 1, work), ids, NO_ID)
+        mixed = torch.zeros_like(ids, dtype=torch.bool)
+        offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
+        for dy, dx in offsets:
+            ys, xs = slice(r + dy, r + dy + h), slice(r + dx, r + dx + w)
+            mixed |= (pid[:, :, ys, xs] != ids) & _moves_alike(pm[:, :, ys, xs], motion, 1, work)
+        px = mixed.view(-1).nonzero().squeeze(1)  # flat (B, H, W)
+        if px.numel() == 0:
+            return own
+        q, inside = self._neighbours_of(px, offsets)
+        flat = ids.view(-1)
+        other = inside & (flat[q] != flat[px]) & _moves_alike(_motion_at(motion, q), _motion_at(motion, px), -1)[..., 0]
+        # distinct values per pixel: sorted, repeats dropped (NO_ID is below every code), sorted again
+        codes = torch.where(other, flat[q], NO_ID).sort(0, descending=True).values  # (8, N)
+        codes[1:] = torch.where(codes[1:] == codes[:-1], NO_ID, codes[1:])
+        codes = codes.sort(0, descending=True).values
+        d = int((codes != NO_ID).sum(0).max())
+        out = torch.full((b, 1 + d, h, w), NO_ID, dtype=ids.dtype, device=ids.device)
+        out[:, :1] = own
+        out.view(b, 1 + d, h * w)[px // (h * w), 1:, px % (h * w)] = codes[:d].T
+        return out
+
+    def _neighbours_of(self, px: torch.Tensor, offsets) -> tuple[torch.Tensor, torch.Tensor]:
+        """Neighbours at ``offsets`` ((dy, dx) pairs, M of them) of the pixels ``px`` (N flat
+        (B, H, W) indices): ``(M, N)`` flat indices, clamped into the image, and whether each
+        neighbour is inside it."""
+        _, _, h, w = self.shape
+        d = torch.tensor(offsets, device=px.device).T[:, :, None]  # (2, M, 1)
+        y, x = px // w % h, px % w
+        ny, nx = y + d[0], x + d[1]
+        inside = (ny >= 0) & (ny < h) & (nx >= 0) & (nx < w)
+        return px + (ny.clamp(0, h - 1) - y) * w + (nx.clamp(0, w - 1) - x), inside
 
     def _signal_alpha(self, sample: torch.Tensor, hist: Accumulation, valid: torch.Tensor) -> torch.Tensor | float:
         """Minimum alpha of the update: ``settings.alpha``, raised where the signal changed.
@@ -359,7 +388,7 @@ class AmortizedSupersampler:
         eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
         return torch.maximum((1.0 - tol / torch.maximum(eps, tol)).clamp(0.0, 1.0), torch.full_like(eps, st.alpha))
 
-    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
 
         The displacement ``pos_in_buffer_frame(x) - x`` of an image position ``x`` is smooth
@@ -367,7 +396,6 @@ class AmortizedSupersampler:
         frame's sample (taken at the pixel centre + ``jitter``) plus the previous field read where
         that point was. The previous G-buffer's samples sit at their pixel centres +
         ``prev_jitter``, so the taps move by the motion plus the jitter difference.
-        ``neighbours``: :meth:`_neighbour_ids` of this frame (for :meth:`_repair`).
         """
         b, _, h, w = self.shape
         motion = g.motion.to(self.dtype)
@@ -410,17 +438,16 @@ class AmortizedSupersampler:
         disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
         if not bool(ok.all()):
-            self._repair(disp, ok, ids, neighbours)
+            self._repair(disp, ok, ids, motion)
         return valid
 
-    def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, neighbours: torch.Tensor) -> None:
+    def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> None:
         """Fill broken chains from a 3x3 neighbour of the same object that moves alike.
 
         Where three surfaces meet, the jitter change can leave a sample with no tap of its own
         object in the previous frame although its surface was in view; the displacement field is
         smooth over an object, so the first neighbour (4-neighbours first) with the same id code,
-        a motion within ``MIX_MOTION_TOLERANCE`` (both read from ``neighbours``, the
-        :meth:`_neighbour_ids` codes, which name exactly such neighbours) and a chain of its own
+        a motion within ``MIX_MOTION_TOLERANCE`` (:func:`_moves_alike`) and a chain of its own
         lends its displacement. A real disocclusion gains nothing: the entries it then reads
         belong to the occluder, whose id code (or motion) neither the update nor the output
         accepts. ``disp`` ``(B, 4, 2, H, W)`` and ``ok`` ``(B, 4, 1, H, W)`` are repaired in place.
@@ -431,23 +458,20 @@ class AmortizedSupersampler:
         """
         b, _, h, w = self.shape
         hw = h * w
-        flat_ok = ok.view(-1)
-        lenders = ok.view(b * 4, hw).any(1)  # (B 4,): planes with some intact chain
-        broken = (~ok & lenders.view(b, 4, 1, 1, 1)).view(-1).nonzero().squeeze(1)  # flat (B, 4, H, W) indices
-        own_px = (broken // (4 * hw)) * hw + broken % hw  # the pixel, flat in (B, H, W)
-        own = ids.reshape(-1)[own_px]
-        lender = torch.full_like(broken, -1)
-        for dy, dx in ((0, 1), (1, 0), (1, 2), (2, 1), (0, 0), (0, 2), (2, 0), (2, 2)):
-            # the neighbour's entry of the same buffer, clamped: beyond the image edge (where the
-            # flat index may wrap) neighbours holds NO_ID, which is never alike
-            nbr = (broken + ((dy - 1) * w + dx - 1)).clamp(0, flat_ok.numel() - 1)
-            alike = neighbours[:, 3 * dy + dx].reshape(-1)[own_px] == own
-            lender = torch.where(alike & flat_ok[nbr] & (lender < 0), nbr, lender)
-        found = lender >= 0
-        to, frm = broken[found], lender[found]
+        lenders = ok.view(b * 4, hw).any(1).view(b, 4, 1, 1, 1)  # buffers with some intact chain
+        broken = (~ok & lenders).view(-1).nonzero().squeeze(1)  # flat (B, 4, H, W) indices
+        px = broken // (4 * hw) * hw + broken % hw  # the pixel, flat (B, H, W)
+        q, inside = self._neighbours_of(px, ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)))
+        entry = broken[None] + (q - px)  # the neighbours' entries of the same buffer
+        flat = ids.view(-1)
+        alike = inside & ok.view(-1)[entry] & (flat[q] == flat[px]) & \
+            _moves_alike(_motion_at(motion, q), _motion_at(motion, px), -1)[..., 0]
+        found = alike.any(0)
+        first = alike.T.to(torch.uint8).argmax(1)  # the first lender in the order above
+        to, frm = broken[found], entry.gather(0, first[None])[0][found]
         d = disp.view(b * 4, 2, hw)
         d[to // hw, :, to % hw] = d[frm // hw, :, frm % hw]
-        flat_ok[to] = True
+        ok.view(-1)[to] = True
 
     def _scratch(self, key: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
         """A per-instance work tensor, reused every frame (a large allocation faults its pages in each time)."""
@@ -573,12 +597,11 @@ class AmortizedSupersampler:
         if self.settings.dilate:
             g = dilate_background(g)
         ids = self._ids(g)
+        if self._prev is not None:
+            self._chain(g, ids, jitter)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
-        neighbours = self._neighbour_ids(ids, g.motion.to(self.dtype))
-        if self._prev is not None:
-            self._chain(g, ids, jitter, neighbours)
-        allowed = _distinct_codes(neighbours)
+        allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
         fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed)
         fields, valid = fields[:, :, 0].transpose(0, 1), valid[:, :1]  # (B, 2C+1, H, W), (B, 1, H, W)
         hist, hist_m2, length = fields[:, :c], fields[:, c:2 * c], fields[:, 2 * c:]
