@@ -170,9 +170,11 @@ class SupersampleSettings:
 
 
 def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -> ReprojectionTaps:
-    """The (non-identity) taps ``a`` where ``pick`` ``(B, 1, H, W)`` is True, else ``b``; coordinates of ``a``."""
-    return ReprojectionTaps(torch.where(pick, a.index, b.index), torch.where(pick, a.weight, b.weight),
-                            torch.where(pick, a.valid, b.valid), a.coords, False, a.source_size)
+    """The (non-identity) taps ``a`` where ``pick`` ``(B, 1, H, W)`` is True, else ``b``; coordinates of
+    ``a``. Written into ``a``'s tensors (``a`` is consumed)."""
+    for x, y in ((a.index, b.index), (a.weight, b.weight), (a.valid, b.valid)):
+        torch.where(pick, x, y, out=x)
+    return a
 
 
 def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int, work: torch.Tensor | None = None) -> torch.Tensor:
@@ -379,14 +381,17 @@ class AmortizedSupersampler:
         if st.signal_tolerance is None:
             return st.alpha
         eps = signal_residual(sample, hist.mean, valid, st.signal_radius)
-        tol = torch.full_like(eps, st.signal_tolerance)
         if st.signal_sigma > 0.0:
-            sd = (hist.second_moment - hist.mean * hist.mean).clamp_min(0.0).sqrt().mean(1, keepdim=True)
-            tol = tol + st.signal_sigma * torch.where(valid, sd, 0.0)
+            var = hist.mean * hist.mean
+            sd = torch.sub(hist.second_moment, var, out=var).clamp_min_(0.0).sqrt_().mean(1, keepdim=True)
+            tol = sd.masked_fill_(~valid, 0.0).mul_(st.signal_sigma).add_(st.signal_tolerance)
+        else:
+            tol = torch.full_like(eps, st.signal_tolerance)
         # a spread measured from a few samples is no estimate: an entry must hold
         # MIN_SIGNAL_SAMPLES before its residual may count as a change
-        eps = torch.where(hist.length >= MIN_SIGNAL_SAMPLES, eps, 0.0)
-        return torch.maximum((1.0 - tol / torch.maximum(eps, tol)).clamp(0.0, 1.0), torch.full_like(eps, st.alpha))
+        eps.masked_fill_(~(hist.length >= MIN_SIGNAL_SAMPLES), 0.0)
+        a = torch.div(tol, torch.maximum(eps, tol, out=eps), out=eps)
+        return a.neg_().add_(1.0).clamp_(0.0, 1.0).clamp_min_(st.alpha)  # 1 - tol / max(eps, tol), at least alpha
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
@@ -424,10 +429,10 @@ class AmortizedSupersampler:
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
         # normalised convolution: the displacement is read from the reachable taps only
-        packed = torch.empty(b, 12, h, w, dtype=self.dtype, device=self.device)
+        packed = self._scratch("packed", (b, 12, h, w), self.dtype)
         torch.mul(self._disp, self._reach, out=packed[:, :8].view(b, 4, 2, h, w))
         packed[:, 8:].copy_(self._reach.view(b, 4, h, w))
-        got = fetch(packed, taps)
+        got = fetch(packed, taps, out=self._scratch("fetched", (b, 12, h, w), self.dtype))
         if taps_bg is not None:
             got = torch.where(g.hit, got, fetch(packed, taps_bg))
         wsum = got[:, 8:].view(b, 4, 1, h, w)
@@ -627,9 +632,10 @@ class AmortizedSupersampler:
         # the updated buffer's entries sit exactly one fine spacing from the other targets, where
         # the tent is 0: it adds nothing to them and is not read
         rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
-        rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W)
-        total = torch.where(vj[:, :, None], rj, acc.mean[:, None]).sum(1) + acc.mean
+        rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
+        total = torch.where(vj[:, :, None], rj, acc.mean[:, None], out=rj).sum(1)
+        total += acc.mean
         self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
         self.frame += 1
         self.last_valid = valid
-        return total * 0.25
+        return total.mul_(0.25)
