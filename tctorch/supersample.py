@@ -327,27 +327,28 @@ class AmortizedSupersampler:
         the pixel's own code (``NO_ID`` where its motion is not finite: then nothing moves alike),
         the others the other codes, ``NO_ID`` padding; D >= 1 is the largest count in the image.
         A neighbourhood nearly always names one object (at a few silhouette pixels two), so the
-        others are found at those pixels only.
+        others are looked for at the pixels with another id in their neighbourhood only.
         """
         b, _, h, w = ids.shape
         r = NEIGHBOURHOOD // 2
-        pid = torch.nn.functional.pad(ids, (r, r, r, r), value=NO_ID)
-        pm = torch.nn.functional.pad(motion, (r, r, r, r), value=float("inf"))
-        work = torch.empty_like(motion)
-        own = torch.where(_moves_alike(motion, motion, 1, work), ids, NO_ID)
-        mixed = torch.zeros_like(ids, dtype=torch.bool)
+        # a pixel moves like itself unless its motion is not finite (a finite sum: all are)
+        finite = math.isfinite(float(motion.sum()))
+        own = ids if finite else torch.where(_moves_alike(motion, motion, 1), ids, NO_ID)
+        # candidates: pixels with another id in the neighbourhood (0/1 float masks: comparisons
+        # into bool run several times slower on the CPU)
+        pid = torch.nn.functional.pad(ids, (r, r, r, r), mode="replicate")  # beyond the edge: an id already compared
         offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
+        diff, tmp = torch.zeros_like(ids), torch.empty_like(ids)
         for dy, dx in offsets:
-            ys, xs = slice(r + dy, r + dy + h), slice(r + dx, r + dx + w)
-            mixed |= (pid[:, :, ys, xs] != ids) & _moves_alike(pm[:, :, ys, xs], motion, 1, work)
-        px = mixed.view(-1).nonzero().squeeze(1)  # flat (B, H, W)
-        if px.numel() == 0:
-            return own
-        q, inside = self._neighbours_of(px, offsets)
+            torch.maximum(diff, torch.ne(pid[:, :, r + dy:r + dy + h, r + dx:r + dx + w], ids, out=tmp), out=diff)
+        px = diff.view(-1).nonzero()[:, 0]
+        q, inside = self._neighbours_of(px, offsets)  # (8, N)
         flat = ids.view(-1)
         other = inside & (flat[q] != flat[px]) & _moves_alike(_motion_at(motion, q), _motion_at(motion, px), -1)[..., 0]
+        if not bool(other.any()):
+            return own
         # distinct values per pixel: sorted, repeats dropped (NO_ID is below every code), sorted again
-        codes = torch.where(other, flat[q], NO_ID).sort(0, descending=True).values  # (8, N)
+        codes = torch.where(other, flat[q], NO_ID).sort(0, descending=True).values
         codes[1:] = torch.where(codes[1:] == codes[:-1], NO_ID, codes[1:])
         codes = codes.sort(0, descending=True).values
         d = int((codes != NO_ID).sum(0).max())
