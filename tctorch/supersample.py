@@ -177,12 +177,10 @@ def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -
     return a
 
 
-def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int, work: torch.Tensor | None = None) -> torch.Tensor:
+def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     """Bool: motions ``a`` and ``b`` (pixels, components along ``dim``, kept as size 1) differ by at most
-    ``MIX_MOTION_TOLERANCE`` in each component (False where either is not finite). ``work``: an
-    optional tensor of the broadcast shape for the difference."""
-    d = torch.sub(a, b) if work is None else torch.sub(a, b, out=work)
-    return d.abs_().amax(dim, keepdim=True) <= MIX_MOTION_TOLERANCE
+    ``MIX_MOTION_TOLERANCE`` in each component (False where either is not finite)."""
+    return (a - b).abs_().amax(dim, keepdim=True) <= MIX_MOTION_TOLERANCE
 
 
 def _motion_at(motion: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
@@ -500,7 +498,7 @@ class AmortizedSupersampler:
 
         Returns ``(fields (channels, B, T, H, W), valid (B, T, H, W) bool)``, 0 where nothing
         valid contributes; ``fields`` is a work tensor of this instance, overwritten by the next
-        call with the same ``targets``.
+        call with the same T, K and ``channels``.
 
         The work runs in bands of rows whose temporaries stay in cache, and the masks are 0/1
         floats: comparisons into bool and ``torch.where`` run several times slower on the CPU,
@@ -509,26 +507,21 @@ class AmortizedSupersampler:
         b, c, h, w = self.shape
         t, nk = len(targets), len(buffers)
         dev, dt, it = self.device, self.dtype, self._index_dtype
-        key = f"{targets}"
+        key = f"reconstruct {t} {nk} {channels}"
         pw = w + 2
         # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
         plane = (torch.arange(b, device=dev).view(b, 1) * 4 + torch.tensor(buffers, device=dev)) * ((h + 2) * pw)
         plane = (plane + pw + 1).to(it).view(b, 1, nk, 1, 1)
-        sel = slice(None) if nk == 4 else buffers
         off = self._offsets[buffers].view(1, 1, nk, 2, 1, 1)
         tgt = self._offsets[targets].view(1, t, 1, 2, 1, 1)
-        reach = self._scratch(key + "reach", (b, 1, nk, h, w), dt)
-        reach.copy_(self._reach[:, None, sel, 0])
-        if free is not None:
-            free = self._scratch(key + "free", (b, 1, nk, h, w), dt).copy_(free[:, None, sel, 0])
         src = self._planes[:channels].view(channels, -1)
         codes = self._planes[-1].view(-1)
-        out = self._scratch(key + "out", (channels, b, t, h, w), dt)
+        out = self._scratch(key, (channels, b, t, h, w), dt)
         valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
         rows = max(1, min(h, BAND_PIXELS // (w * t * nk)))
         # the work tensors of one band (the last band uses their beginnings)
         size = b * t * nk * rows * w
-        flats = [self._scratch(f"{key}band{i}", (n,), d) for i, (n, d) in enumerate(
+        flats = [self._scratch(f"{key} band {i}", (n,), d) for i, (n, d) in enumerate(
             ((2 * size, dt), (2 * size, dt), (2 * size, it), (size, it), (size, dt), (size, dt), (size, dt), (size, dt),
              (channels * size, dt), (size // nk, dt)))]
         for r0 in range(0, h, rows):
@@ -537,8 +530,12 @@ class AmortizedSupersampler:
             pair = (b, t, nk, n, w)
             shapes = [(b, t, nk, 2, n, w)] * 3 + [pair] * 5 + [(channels,) + pair, (b, t, n, w)]
             z, cell, ci, idx, wk, code, ok, tmp, got, hit = (f[:math.prod(sh)].view(sh) for f, sh in zip(flats, shapes))
-            disp = self._disp[:, :, :, ys] if nk == 4 else self._disp[:, buffers, :, ys]
-            torch.add(self._centres[..., ys, :] + tgt, disp[:, None], out=z)
+
+            def band(x):  # rows ys of the K buffers of a (B, 4, ., H, W) state tensor
+                x = x[..., ys, :]
+                return x if nk == 4 else x[:, buffers]
+
+            torch.add(self._centres[..., ys, :] + tgt, band(self._disp)[:, None], out=z)
             z -= off  # (B, T, K, 2, R, W) in buffer k's pixel-centre grid
             torch.floor(z, out=cell)
             u = z.sub_(cell).sub_(0.5)  # offset from that entry, in [-0.5, 0.5) px
@@ -558,9 +555,9 @@ class AmortizedSupersampler:
             for m in range(1, allowed.shape[1]):
                 torch.maximum(ok, torch.eq(code, allowed[:, None, None, m, ys], out=tmp), out=ok)
             if free is not None:
-                torch.ne(code, UNWRITTEN, out=tmp).mul_(free[..., ys, :])
+                torch.ne(code, UNWRITTEN, out=tmp).mul_(band(free)[:, None, :, 0])
                 torch.maximum(ok, tmp, out=ok)
-            ok *= reach[..., ys, :]
+            ok.mul_(band(self._reach)[:, None, :, 0])
             wk *= ok
             wsum = wk.sum(2)
             torch.index_select(src, 1, flat, out=got.view(channels, -1))
