@@ -92,7 +92,7 @@ HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in pract
 SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples: edge aliasing is not a change
 MIX_MOTION_TOLERANCE = 0.1  # px/frame: neighbours moving alike within this may share a quadrant's entries
 NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples (silhouettes mix objects)
-BAND_PIXELS = 1 << 16  # (target, buffer, pixel) triples per band of the reconstruction: its temporaries stay in cache
+BAND_PIXELS = 1 << 17  # (target, buffer, pixel) triples per band of the reconstruction: few ops per pixel, temporaries in cache (2^15..2^18 measured alike)
 
 
 def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, float]:
@@ -519,23 +519,21 @@ class AmortizedSupersampler:
         out = self._scratch(key, (channels, b, t, h, w), dt)
         valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
         rows = max(1, min(h, BAND_PIXELS // (w * t * nk)))
-        # the work tensors of one band (the last band uses their beginnings)
-        size = b * t * nk * rows * w
-        flats = [self._scratch(f"{key} band {i}", (n,), d) for i, (n, d) in enumerate(
-            ((2 * size, dt), (2 * size, dt), (2 * size, it), (size, it), (size, dt), (size, dt), (size, dt), (size, dt),
-             (channels * size, dt), (size // nk, dt)))]
+        rows = -(-h // -(-h // rows))  # as many bands, of equal height (the last may overlap by a few rows)
+        two, pair = (b, t, nk, 2, rows, w), (b, t, nk, rows, w)  # the work tensors of one band
+        z, cell = (self._scratch(f"{key} {name}", two, dt) for name in ("z", "cell"))
+        ci, idx = self._scratch(f"{key} ci", two, it), self._scratch(f"{key} idx", pair, it)
+        wk, code, ok, tmp = (self._scratch(f"{key} {name}", pair, dt) for name in ("wk", "code", "ok", "tmp"))
+        got = self._scratch(f"{key} got", (channels,) + pair, dt)
+        hit = self._scratch(f"{key} hit", (b, t, rows, w), dt)
+
+        def band(x, ys):  # rows ys of the K buffers of a (B, 4, ., H, W) state tensor
+            return x[..., ys, :] if nk == 4 else x[..., ys, :][:, buffers]
+
         for r0 in range(0, h, rows):
-            n = min(rows, h - r0)
-            ys = slice(r0, r0 + n)
-            pair = (b, t, nk, n, w)
-            shapes = [(b, t, nk, 2, n, w)] * 3 + [pair] * 5 + [(channels,) + pair, (b, t, n, w)]
-            z, cell, ci, idx, wk, code, ok, tmp, got, hit = (f[:math.prod(sh)].view(sh) for f, sh in zip(flats, shapes))
-
-            def band(x):  # rows ys of the K buffers of a (B, 4, ., H, W) state tensor
-                x = x[..., ys, :]
-                return x if nk == 4 else x[:, buffers]
-
-            torch.add(self._centres[..., ys, :] + tgt, band(self._disp)[:, None], out=z)
+            r0 = min(r0, h - rows)  # the last band ends at the last row (rows done twice come out the same)
+            ys = slice(r0, r0 + rows)
+            torch.add(self._centres[..., ys, :] + tgt, band(self._disp, ys)[:, None], out=z)
             z -= off  # (B, T, K, 2, R, W) in buffer k's pixel-centre grid
             torch.floor(z, out=cell)
             u = z.sub_(cell).sub_(0.5)  # offset from that entry, in [-0.5, 0.5) px
@@ -555,9 +553,9 @@ class AmortizedSupersampler:
             for m in range(1, allowed.shape[1]):
                 torch.maximum(ok, torch.eq(code, allowed[:, None, None, m, ys], out=tmp), out=ok)
             if free is not None:
-                torch.ne(code, UNWRITTEN, out=tmp).mul_(band(free)[:, None, :, 0])
+                torch.ne(code, UNWRITTEN, out=tmp).mul_(band(free, ys)[:, None, :, 0])
                 torch.maximum(ok, tmp, out=ok)
-            ok.mul_(band(self._reach)[:, None, :, 0])
+            ok.mul_(band(self._reach, ys)[:, None, :, 0])
             wk *= ok
             wsum = wk.sum(2)
             torch.index_select(src, 1, flat, out=got.view(channels, -1))
