@@ -1,4 +1,4 @@
-"""Tests of tctorch.supersample: jitter schedule, dilation, static convergence, motion, batches, bad input."""
+"""Tests of tctorch.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, bad input."""
 
 from __future__ import annotations
 
@@ -14,9 +14,10 @@ from tctorch import Camera, GBuffer, look_at
 from tctorch.errors import DTypeError, SettingsError, ShapeError
 from tctorch.metrics import rmse
 from tctorch.shading import checker
+from tctorch import supersample
 from tctorch.supersample import (
-    FINE_SPACING, SCHEDULE, SUBPIXEL_OFFSETS, AmortizedSupersampler, SupersampleSettings, dilate_background,
-    subpixel_jitter,
+    FINE_SPACING, MIN_TENT_WEIGHT, MIX_MOTION_TOLERANCE, NO_ID, SCHEDULE, SUBPIXEL_OFFSETS, UNWRITTEN,
+    AmortizedSupersampler, SupersampleSettings, dilate_background, subpixel_jitter,
 )
 
 W, H = 32, 24
@@ -305,6 +306,127 @@ def test_no_object_id_layer_and_no_dilation():
     # without ids a crease (floor meets wall) can miss on a few pixels: they show the current sample
     same = ((out - want).abs().amax(1) < 1e-9).float().mean()
     assert float(same) > 0.99
+
+
+# ------------------------------------------------------------ fast paths vs plain references
+def random_state(ss, seed=0):
+    """Fill ``ss``'s buffers, displacements and reach with random values (codes -2..2, a quarter
+    of the displacements on the quarter-pixel grid: tents and cells exactly on their edges)."""
+    g = torch.Generator().manual_seed(seed)
+    b, c, h, w = ss.shape
+    ss._buf.copy_(torch.randn(ss._buf.shape, generator=g, dtype=ss.dtype))
+    ss._buf[-1] = torch.randint(-2, 3, ss._buf[-1].shape, generator=g).to(ss.dtype)
+    d = torch.rand(ss._disp.shape, generator=g, dtype=ss.dtype) * 6 - 3
+    d[..., ::2, ::2] = torch.round(d[..., ::2, ::2] * 4) / 4
+    ss._disp.copy_(d)
+    ss._reach.copy_(torch.rand(ss._reach.shape, generator=g) < 0.8)
+    return g
+
+
+def reference_reconstruct(ss, targets, allowed, free=None):
+    """Tent reconstruction as first written: all four buffers and fields, one gather, bool masks."""
+    b, c, h, w = ss.shape
+    t = len(targets)
+    buf = ss._buf.permute(1, 2, 0, 3, 4)  # (B, 4, 2C+2, H, W)
+    off = ss._offsets.view(1, 1, 4, 2, 1, 1)
+    base = ss._centres[:, None, None] + ss._offsets[targets].view(1, t, 1, 2, 1, 1)
+    z = base + ss._disp[:, None] - off
+    cell = torch.floor(z)
+    u = z - cell - 0.5
+    tent = (1.0 - u.abs() / FINE_SPACING).prod(3, keepdim=True)
+    lim = torch.tensor([w - 1, h - 1], dtype=ss.dtype).view(1, 1, 1, 2, 1, 1)
+    inside = ((cell >= 0) & (cell <= lim)).all(3, keepdim=True)
+    ci = torch.minimum(cell.clamp_min(0), lim).to(torch.int64)
+    idx = ((torch.arange(4) * (h * w)).view(1, 1, 4, 1, 1) + ci[:, :, :, 1] * w + ci[:, :, :, 0]).reshape(b, 1, -1)
+    nc = buf.shape[2]
+    src = buf.transpose(1, 2).reshape(b, nc, -1)
+    got = torch.gather(src, 2, idx.expand(b, nc, idx.shape[2])).reshape(b, nc, t, 4, 1, h, w)
+    got = got.permute(0, 2, 3, 1, 4, 5, 6)[:, :, :, :, 0]  # (B, T, 4, 2C+2, H, W)
+    code = got[:, :, :, -1:]
+    match = (code == allowed[:, None, None]).any(3, keepdim=True)
+    ok = ss._reach[:, None] & inside & (code != UNWRITTEN) & (match if free is None else match | free[:, None])
+    wk = torch.where(ok, tent, 0.0)
+    wsum = wk.sum(2)
+    valid = wsum >= MIN_TENT_WEIGHT
+    out = torch.where(valid, (got[:, :, :, :-1] * wk).sum(2) / torch.where(valid, wsum, 1.0), 0.0)
+    return out, valid[:, :, 0]  # (B, T, 2C+1, H, W), (B, T, H, W)
+
+
+@pytest.mark.parametrize("band", [None, 250])
+def test_reconstruct_matches_reference(monkeypatch, band):
+    if band is not None:  # many bands, the last overlapping the one before
+        monkeypatch.setattr(supersample, "BAND_PIXELS", band)
+    ss = AmortizedSupersampler(2, 13, 11, batch=2, dtype=torch.float64)
+    g = random_state(ss)
+    b, c, h, w = ss.shape
+    allowed = torch.randint(-1, 3, (b, 2, h, w), generator=g).double()
+    allowed[:, 1][torch.rand(b, h, w, generator=g) < 0.7] = NO_ID
+    free = torch.rand(b, 4, 1, h, w, generator=g) < 0.5
+    for k in range(4):
+        fields, valid = ss._reconstruct([k], [0, 1, 2, 3], 2 * c + 1, allowed)
+        want, want_valid = reference_reconstruct(ss, [k], allowed)
+        assert torch.equal(valid, want_valid)
+        assert_close(fields.permute(1, 2, 0, 3, 4), want)
+        # the output reads only the other three buffers: the updated one (displacement 0,
+        # reachable, written) sits on the tent zeros of their positions
+        ss._disp[:, k] = 0.0
+        ss._reach[:, k] = True
+        ss._buf[-1, :, k] = torch.randint(-1, 3, (b, h, w), generator=g).double()
+        others = [j for j in range(4) if j != k]
+        values, valid = ss._reconstruct(others, others, c, allowed, free)
+        want, want_valid = reference_reconstruct(ss, others, allowed, free)
+        assert torch.equal(valid, want_valid)
+        assert_close(values.permute(1, 2, 0, 3, 4), want[:, :, :c])
+
+
+def test_allowed_codes_are_the_neighbourhood_set():
+    b, h, w = 2, 9, 12
+    ss = AmortizedSupersampler(1, h, w, batch=b, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    ids = torch.randint(-1, 4, (b, 1, h, w), generator=g).double()
+    motion = torch.randint(0, 3, (b, 2, h, w), generator=g).double() * 0.08  # steps of 0.08: alike or not
+    motion[0, 0, 4, 5], motion[1, 1, 0, 0] = float("nan"), float("inf")
+    got = ss._allowed_codes(ids, motion)
+    most = 0
+    for i in range(b):
+        for y in range(h):
+            for x in range(w):
+                want = {float(ids[i, 0, y + dy, x + dx])
+                        for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                        if 0 <= y + dy < h and 0 <= x + dx < w and
+                        float((motion[i, :, y + dy, x + dx] - motion[i, :, y, x]).abs().max()) <= MIX_MOTION_TOLERANCE}
+                have = {float(v) for v in got[i, :, y, x] if float(v) != NO_ID}
+                assert have == want, (i, y, x)
+                assert float(got[i, 0, y, x]) == (float(ids[i, 0, y, x]) if want else NO_ID)
+                most = max(most, len(want))
+    assert got.shape == (b, most, h, w) and most >= 3  # a few pixels see three objects
+
+
+def test_repair_matches_reference():
+    b, h, w = 2, 10, 9
+    ss = AmortizedSupersampler(1, h, w, batch=b, dtype=torch.float64)
+    g = random_state(ss, seed=2)
+    ids = torch.randint(0, 3, (b, 1, h, w), generator=g).double()
+    motion = torch.randint(0, 3, (b, 2, h, w), generator=g).double() * 0.08
+    ok = torch.rand(b, 4, 1, h, w, generator=g) < 0.6
+    ok[:, 3] = False  # a buffer with no intact chain lends nothing
+    disp = ss._disp.clone()
+    want_disp, want_ok = disp.clone(), ok.clone()
+    for (dy, dx) in ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)):  # first lender wins
+        for i in range(b):
+            for y in range(h):
+                for x in range(w):
+                    ny, nx = y + dy, x + dx
+                    if not (0 <= ny < h and 0 <= nx < w) or float(ids[i, 0, ny, nx]) != float(ids[i, 0, y, x]):
+                        continue
+                    if float((motion[i, :, ny, nx] - motion[i, :, y, x]).abs().max()) > MIX_MOTION_TOLERANCE:
+                        continue
+                    for k in range(4):
+                        if not want_ok[i, k, 0, y, x] and ok[i, k, 0, ny, nx]:
+                            want_disp[i, k, :, y, x] = disp[i, k, :, ny, nx]
+                            want_ok[i, k, 0, y, x] = True
+    ss._repair(disp, ok, ids, motion)
+    assert torch.equal(ok, want_ok) and torch.equal(disp, want_disp)
 
 
 # ----------------------------------------------------------------------------------- bad input
