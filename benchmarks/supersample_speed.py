@@ -13,7 +13,7 @@ wall times of frames 1.. (frame 0 has no history to chain). Also recorded per si
 ``|old - new|`` of the outputs (the speed-up must not change results), a per-piece breakdown of
 the new version (its methods wrapped with timers), and the peak resident memory that ``update``
 adds (``--no-rss`` skips it: each version runs a few frames in a fresh process, and the peak RSS
-beyond the RSS after one warm-up frame is reported). At 160x120 the run also times what the
+beyond the RSS after one warm-up frame is reported; Linux only). At 160x120 the run also times what the
 filter is weighed against in benchmarks/supersample.py: 1-spp render + shade, and 4x4
 supersampling's render + shade.
 
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
-import resource
+import queue
 import statistics
 import subprocess
 import sys
@@ -131,8 +131,19 @@ def breakdown(module, frames) -> dict:
     return {k: 1e3 * statistics.median(d.get(k, 0.0) for d in per_frame) for k in names}
 
 
+def _status_mib(field: str) -> float:
+    """A memory field of /proc/self/status (VmRSS, VmHWM), MiB."""
+    with open("/proc/self/status") as f:
+        line = next(ln for ln in f if ln.startswith(field + ":"))
+    return int(line.split()[1]) / 1024
+
+
 def _rss_child(path: str, rev: str | None, frames: int, threads: int, queue) -> None:
-    """In a fresh process: peak RSS (MiB) that ``update`` adds over ``frames`` frames."""
+    """In a fresh process: peak RSS (MiB) that ``update`` adds over ``frames`` frames.
+
+    The peak is the kernel's high-water mark of this process's memory (VmHWM), reset after a
+    warm-up frame (``clear_refs``): getrusage's ru_maxrss would still hold the parent's peak
+    from before the exec."""
     torch.set_num_threads(threads)
     data = torch.load(path)
     module = current if rev is None else load_revision(rev)
@@ -141,17 +152,17 @@ def _rss_child(path: str, rev: str | None, frames: int, threads: int, queue) -> 
     ss = module.AmortizedSupersampler(c, h, w)
     ss.update(*seq[0][::-1])  # loads what the first call loads (compiled kernels, thread pools)
     ss.reset()
-    with open("/proc/self/statm") as f:
-        before = int(f.read().split()[1]) * resource.getpagesize() / 2 ** 20
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # VmHWM := VmRSS
+    before = _status_mib("VmRSS")
     for g, s in seq:
         ss.update(s, g)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    queue.put(peak - before)
+    queue.put(_status_mib("VmHWM") - before)
 
 
 def peak_rss(frames, rev: str | None, threads: int) -> float | None:
-    """Peak RSS (MiB) ``update`` adds, measured in a fresh process (None where /proc is missing)."""
-    if not Path("/proc/self/statm").exists():
+    """Peak RSS (MiB) ``update`` adds, measured in a fresh process (None without Linux's /proc)."""
+    if not Path("/proc/self/clear_refs").exists():
         return None
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "frames.pt")
@@ -161,9 +172,12 @@ def peak_rss(frames, rev: str | None, threads: int) -> float | None:
         p = ctx.Process(target=_rss_child, args=(path, rev, RSS_FRAMES, threads, q))
         p.start()
         try:
-            return q.get(timeout=600)
-        except Exception:  # the child failed: no figure
-            return None
+            while True:
+                try:
+                    return q.get(timeout=1)
+                except queue.Empty:
+                    if not p.is_alive():  # the child failed: no figure
+                        return None
         finally:
             p.join()
 

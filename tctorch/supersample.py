@@ -624,9 +624,8 @@ class AmortizedSupersampler:
         others = [j for j in range(4) if j != k]
         # the output reads any object's entries only through chains that followed the pixel's own
         # surface (a silhouette's quadrant mixes objects); repaired chains and background pixels
-        # keep the update's ids: no trail of an object that moved on
-        # the updated buffer's entries sit exactly one fine spacing from the other targets, where
-        # the tent is 0: it adds nothing to them and is not read
+        # keep the update's ids: no trail of an object that moved on. The updated buffer is not
+        # read: its entries sit exactly one fine spacing from the other targets, where the tent is 0
         rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
         rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
         total = torch.where(vj[:, :, None], rj, acc.mean[:, None], out=rj).sum(1)
