@@ -9,7 +9,8 @@ is timed over them. The old version is ``tctorch/supersample.py`` of ``--rev`` (
 last commit before the speed-up), loaded beside the current one from ``git show`` (it runs on
 the working tree's other tctorch modules). Per size, rounds alternate old/new (the order flips
 every round) over the whole sequence; the figure is the median over all rounds of the per-frame
-wall times of frames 1.. (frame 0 has no history to chain). Also recorded per size: the largest
+wall times of frames 1.. (frame 0 has no history to chain), and the speed-up is also given per
+round (median old / median new of that round). Also recorded per size: the largest
 ``|old - new|`` of the outputs (the speed-up must not change results), a per-piece breakdown of
 the new version (its methods wrapped with timers), and the peak resident memory that ``update``
 adds (``--no-rss`` skips it: each version runs a few frames in a fresh process, and the peak RSS
@@ -47,7 +48,7 @@ from tctorch.gbuffer import GBuffer
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINE_REV = "85860702c0e757e1cc157bedaed6039d61c6fb44"  # the last commit before the speed-up of update()
-FULL = ((160, 120, 24, 5), (640, 480, 12, 3), (1920, 1080, 6, 2))  # width, height, frames, rounds
+FULL = ((160, 120, 24, 15), (640, 480, 12, 4), (1920, 1080, 6, 2))  # width, height, frames, rounds
 QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
 RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
 SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
@@ -212,12 +213,15 @@ def run(args) -> dict:
         versions = {"old": old, "new": current}
         ss = {k: m.AmortizedSupersampler(c, h, w) for k, m in versions.items()}
         times = {k: [] for k in versions}
+        ratios = []  # per round: median old / median new
         max_diff = 0.0
         for r in range(rounds):
-            outs = {}
+            outs, medians = {}, {}
             for k in (list(versions) if r % 2 == 0 else list(versions)[::-1]):
                 t, outs[k] = run_sequence(ss[k], frames)
                 times[k] += t
+                medians[k] = statistics.median(t)
+            ratios.append(medians["old"] / medians["new"])
             max_diff = max(max_diff, max(float((a - b).abs().max()) for a, b in zip(outs["old"], outs["new"])))
         del ss
         row = dict(width=w, height=h, frames=n, rounds=rounds, render_seconds=render_s,
@@ -225,10 +229,13 @@ def run(args) -> dict:
                    old_all_ms=[1e3 * x for x in times["old"]], new_all_ms=[1e3 * x for x in times["new"]],
                    max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames))
         row["speedup"] = row["old_ms"] / row["new_ms"]
+        row["speedup_per_round"] = ratios
+        row["speedup_median_of_rounds"] = statistics.median(ratios)
         if args.rss and (w, h) == sizes[-1][:2]:
             row["old_peak_rss_added_mib"] = peak_rss(frames, args.rev, args.threads)
             row["new_peak_rss_added_mib"] = peak_rss(frames, None, args.threads)
-        print(f"{w}x{h}: old {row['old_ms']:.1f} ms  new {row['new_ms']:.1f} ms  x{row['speedup']:.2f}  "
+        print(f"{w}x{h}: old {row['old_ms']:.1f} ms  new {row['new_ms']:.1f} ms  x{row['speedup']:.2f} "
+              f"(rounds x{min(ratios):.2f}..x{max(ratios):.2f})  "
               f"max |old - new| {max_diff:.3g}  " +
               (f"peak RSS added old {row.get('old_peak_rss_added_mib', 0):.0f} MiB new "
                f"{row.get('new_peak_rss_added_mib', 0):.0f} MiB" if "old_peak_rss_added_mib" in row else ""),
