@@ -46,6 +46,10 @@ Jacobian correction of the sample offsets, other objects' samples through neighb
 nearest-sample quadrature on a 4x4 grid) reached 0.060 at N = 16 and ~3 s per frame: better but
 nowhere near 0.024; random sample offsets after motion converge like random, not stratified,
 sampling, and chained displacements drift ~0.01 px/frame without the Jacobian term.
+The ceiling (benchmarks/supersample_oracle.py): a perfect cache — every past sample registered
+exactly, exact visibility, nearest-sample quadrature — reaches 0.037 (checker) / 0.0085 (fbm) in
+motion, still above 4x4's 0.024 / 0.0032: below 4x4 in motion is out of reach at one sample per
+pixel on this sequence; we are at about the oracle with 4-5 frames of memory.
 
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
