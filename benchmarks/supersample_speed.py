@@ -21,6 +21,14 @@ supersampling's render + shade.
 The machine is shared with other jobs (a 2-core VM): absolute times drift by tens of percent
 between minutes, so only the old/new ratios of one run mean much.
 
+Findings (2026-12-14, 1 thread, old = 8586070): 160x120 38.0 -> 14.2 ms (x2.7), 640x480 807 ->
+185 ms (x4.4), 1920x1080 13.3 -> 1.63 s (x8.2); outputs identical (max |old - new| 0 at every
+size); peak RSS added at 1080p 3552 -> 458 MiB. At 160x120 amortized render + shade + filter is
+0.126 of 4x4 supersampling's render + shade. Of the new update, the two reconstructions take
+~45 % (they are elementwise torch passes over (target, buffer, pixel) triples, ~25 ns per
+triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.reproject),
+the signal bound and tctorch.accumulate.accumulate ~15 %.
+
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
 

@@ -44,6 +44,13 @@ It is off by default: on benchmarks/supersample.py (``orbit``, 160x120, RMSE vs 
 changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0786 -> 0.0778).
 Disocclusions show the current sample (or the entries of the objects around them).
 
+Cost (benchmarks/supersample_speed.py, one thread, ``orbit``): ~14 ms per update at 160x120,
+~0.19 s at 640x480, ~1.6 s at 1920x1080, about half of it the two reconstructions. They run in
+row bands over work tensors kept by the instance (with the chain's, ~40 floats per pixel at C = 3),
+read only the fields they need (the output only the values of the other three buffers) and
+test each pixel's distinct allowed ids (nearly always one); broken chains and mixed
+neighbourhoods are few and handled at those pixels only.
+
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
 * ``SUBPIXEL_OFFSETS``, ``SCHEDULE``, ``subpixel_jitter(frame, quadrant_jitter) -> (jx, jy)`` pixels;
