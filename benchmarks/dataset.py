@@ -23,7 +23,7 @@ What is measured (all in one run, so ratios compare like with like):
 * bytes per frame of a dataset: plain (float32), ``--compress`` (float16 shading, albedo and
   normal), with ``--lowres 2``, and for comparison what zlib (level 1) would make of a plain file
   (not offered: a zlib container cannot be sliced lazily).
-* read throughput of :class:`tctorch.data.SequenceDataset` (window 4, a denoiser's layers) in a
+* read throughput of :class:`tctorch.utils.data.SequenceDataset` (window 4, a denoiser's layers) in a
   ``DataLoader`` with 0 and 2 workers: windows/s and MB/s of returned tensors (page cache warm),
   beside the plain ``read()`` bandwidth of the same files.
 * the residual noise of the reference: two references of one frame with independent seeds,
@@ -52,7 +52,7 @@ from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.dataset import DatasetSettings, generate_dataset, shade_frame
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.data import SequenceDataset
+from tctorch.utils.data import SequenceDataset
 
 READ_LAYERS = ["noisy", "albedo", "normal", "depth", "motion", "stable", "reference"]  # a denoiser's inputs + target
 ZLIB_LEVEL = 1  # fastest zlib level: the cheapest container compression one could offer

@@ -3,7 +3,7 @@
 Run:  .venv/bin/python -m benchmarks.multipass [--quick] [--width W --height H] [--octaves N]
 
 Scene ``orbit`` (moving objects, orbiting camera), Embree G-buffers, the expensive shader of
-:mod:`tctorch.shading` (fbm with ``--octaves`` octaves x (ambient + Lambert) + Blinn-Phong).
+:mod:`tctorch.utils.shading` (fbm with ``--octaves`` octaves x (ambient + Lambert) + Blinn-Phong).
 Shading is timed apart from the G-buffers the renderer makes for every sub-view (both methods
 need them; the cached one needs the source view's too).
 
@@ -36,16 +36,16 @@ import torch
 from benchmarks.common import figure_path, machine_info, median_ratio, time_interleaved, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch.metrics import psnr
-from tctorch.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras, motion_blur,
+from tctorch.utils.metrics import psnr
+from tctorch.techniques.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras, motion_blur,
                                reuse_view, shade_view, shutter_times, stereo_camera)
-from tctorch.shading import ExpensiveShader
+from tctorch.utils.shading import ExpensiveShader
 
 TIME = 2.0  # scene time of the frame, seconds
 SHUTTER = 0.8  # seconds: up to ~25 px of camera + object motion at 320x180
 APERTURE_RADIUS = 0.4  # world units (the scene is ~10 units across): circles of confusion up to ~15 px
 SHADERS = {  # the same 12-octave cost; "band-limited" keeps its finest octave near the pixel scale
-    "default": {},  # tctorch.shading defaults: octaves up to 2 * 2^11 cells/unit, far past Nyquist
+    "default": {},  # tctorch.utils.shading defaults: octaves up to 2 * 2^11 cells/unit, far past Nyquist
     "band-limited": {"lacunarity": 1.5, "frequency": 0.25},  # finest octave 0.25 * 1.5^11 = 22 cells/unit
 }
 REFERENCE_SAMPLES = 64  # brute-force samples of the reference image

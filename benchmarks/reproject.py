@@ -44,9 +44,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"
 from analytic import camera_at, default_scene  # noqa: E402  (test helper: the analytic ray caster)
 
 from tctorch import GBuffer  # noqa: E402
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache  # noqa: E402
-from tctorch.camera import pixel_to_ndc  # noqa: E402
-from tctorch.reproject import (fetch, native_available, previous_coordinates, reproject,  # noqa: E402
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache  # noqa: E402
+from tctorch.core.camera import pixel_to_ndc  # noqa: E402
+from tctorch.core.reproject import (fetch, native_available, previous_coordinates, reproject,  # noqa: E402
                                reprojection_taps, set_native)
 
 

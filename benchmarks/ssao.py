@@ -9,7 +9,7 @@ the screen-space methods.
 
 What is compared, per frame of the dynamic sequence (moving camera, moving occluder):
 
-* SSAO (``tctorch.ssao.ssao``) at 8 / 16 / 32 samples (each marched in 4 depth lookups), and
+* SSAO (``tctorch.techniques.ssao.ssao``) at 8 / 16 / 32 samples (each marched in 4 depth lookups), and
   Crytek's single point per sample (``steps=1``) at 32 samples;
 * TSSAO (``TemporalSSAO``) at 4 / 8 new samples per frame, with and without the filter;
 * the ray-traced reference (``data_gen.reference.ambient_occlusion``, cosine-weighted rays,
@@ -34,7 +34,7 @@ import torch
 
 from benchmarks.common import RESULTS, figure_path, machine_info, write_result
 from tctorch import Camera, GBuffer
-from tctorch.ssao import TemporalSSAO, TSSAOSettings, ssao
+from tctorch.techniques.ssao import TemporalSSAO, TSSAOSettings, ssao
 
 CACHE = RESULTS / "cache"
 CONVERGED_SAMPLES = 512  # SSAO samples standing for the converged screen-space estimate (static view)

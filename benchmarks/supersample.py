@@ -4,22 +4,22 @@ Run:  .venv/bin/python -m benchmarks.supersample [--quick] [--frames N] [--width
 
 The sequence: data_gen's ``orbit`` scene (orbiting camera, moving objects), G-buffers ray cast
 with Embree (data_gen.raycast.Renderer), shaded with the procedural 3D checker of
-tctorch.shading on object coordinates (hard edges: aliases badly at one sample per pixel).
+tctorch.utils.shading on object coordinates (hard edges: aliases badly at one sample per pixel).
 Per frame, every method renders and shades its own samples:
 
 * ``no_aa``: one sample at each pixel centre.
 * ``jittered_reprojection``: one Halton(2,3)-jittered sample per pixel blended into a
-  tctorch.accumulate.ReprojectionCache (alpha 0.1, bilinear history; the "plain jittered
+  tctorch.core.accumulate.ReprojectionCache (alpha 0.1, bilinear history; the "plain jittered
   reprojection" baseline, which blurs).
 * ``ss4x4``: 16 samples per pixel at the centres of a 4x4 grid of strata (one render at 4x the
   resolution, box-averaged).
-* ``amortized[...]``: tctorch.supersample.AmortizedSupersampler, one sample per pixel, for a few
+* ``amortized[...]``: tctorch.techniques.supersample.AmortizedSupersampler, one sample per pixel, for a few
   settings (the defaults first).
 * ground truth: 64 samples per pixel (8x8 strata centres, one render at 8x the resolution).
 
 Measured per method: RMSE / PSNR / SSIM against the ground truth per frame (reported: the mean
 over frames after the first ``WARMUP_FRAMES``, and over all frames), flicker beyond the
-reference's own change (tctorch.metrics.temporal_flicker with ``reference``), shader calls per
+reference's own change (tctorch.utils.metrics.temporal_flicker with ``reference``), shader calls per
 pixel (the shading cost), and CPU seconds per frame (time.process_time, median over frames) of render + shade +
 filter, and of the filter alone. The machine is shared with other jobs: absolute times are
 noisy; compare methods within one run.
@@ -66,11 +66,11 @@ from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
 from tctorch import Camera
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache
-from tctorch.camera import halton_jitter
-from tctorch.metrics import psnr, rmse, ssim, temporal_flicker
-from tctorch.shading import checker, fbm
-from tctorch.supersample import AmortizedSupersampler, SupersampleSettings
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch.core.camera import halton_jitter
+from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
+from tctorch.utils.shading import checker, fbm
+from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
 
 CHECKER_FREQUENCY = 3.0  # cells per world unit on object coordinates: 2-6 px cells at 160x120 in 'orbit'
 WARMUP_FRAMES = 8  # frames before the histories have settled (two full 4-frame jitter cycles)
@@ -133,7 +133,7 @@ FBM_OCTAVES = 3  # the fbm shader's finest lattice is 3 * 2^2 = 12 cells/unit: ~
 def shade(gb):
     """The shader on object coordinates, 0 at background: ``(B, 3, H, W)``.
 
-    ``checker`` (default): tctorch.shading.checker at ``CHECKER_FREQUENCY`` (hard edges, the
+    ``checker`` (default): tctorch.utils.shading.checker at ``CHECKER_FREQUENCY`` (hard edges, the
     worst case for a blur-bounded cache). ``fbm``: value-noise fbm of ``FBM_OCTAVES`` octaves at the
     same base frequency, times the checker's two-tone contrast (detail the 2x2 cache can represent,
     closer to the procedural shaders Yang et al. evaluate).

@@ -5,7 +5,7 @@ Run:  .venv/bin/python -m benchmarks.supersample_oracle [--quick] [--shader chec
 Question: is "amortized supersampling below the 4x4 stratified error, in motion" reachable by any
 method that shades one jittered sample per pixel per frame? The oracle here is the best such a
 cache could know: it keeps **every** sample of the last N frames (the same jitter sequence as
-tctorch.supersample.AmortizedSupersampler, in-quadrant jitter 1), registers each one **exactly**
+tctorch.techniques.supersample.AmortizedSupersampler, in-quadrant jitter 1), registers each one **exactly**
 in the current frame (its object-space hit point moved by that object's rigid transform and
 projected by the current camera; background samples by their ray direction), keeps it only where
 it is **exactly visible** (the current 8x-resolution render shows the same object at that point,
@@ -59,8 +59,8 @@ import benchmarks.supersample as bs
 from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch.camera import transform_points, transform_vectors
-from tctorch.supersample import AmortizedSupersampler, subpixel_jitter
+from tctorch.core.camera import transform_points, transform_vectors
+from tctorch.techniques.supersample import AmortizedSupersampler, subpixel_jitter
 
 VISIBLE_DEPTH_TOLERANCE = 0.02  # relative view depth: a registered sample is visible if the 8x render is this close (same object)
 MEMORIES = (1, 4, 8, 16, 32)  # frames of samples the oracle keeps (plus "all")

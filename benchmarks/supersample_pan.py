@@ -6,7 +6,7 @@ An orthographic camera pans across a plane at a constant ``v`` pixels per frame;
 shaded with its world x coordinate in pixel units (a linear ramp), so every correct box filter
 returns the value at the pixel centre, blur changes nothing, and any error is a misplacement:
 ``bias`` is the mean of (output - centre value) in pixels, ``rmse`` its spread, over the pixels
-away from the image edges (new content enters on the right). tctorch.supersample's defaults,
+away from the image edges (new content enters on the right). tctorch.techniques.supersample's defaults,
 and, on the 2x2 jitter grid, ``alpha`` 1 (no history: each buffer holds its last sample,
 reprojected up to three frames) and 0.1 with the bounds off, are run for several ``v``.
 
@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"
 from analytic import AnalyticScene, Plane  # noqa: E402  (test helper: the analytic ray caster)
 
 from tctorch import Camera, look_at  # noqa: E402
-from tctorch.supersample import AmortizedSupersampler, SupersampleSettings  # noqa: E402
+from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings  # noqa: E402
 
 EXTENT = 4.0  # world units spanned by the image height
 EDGE = 8  # px left out at every image edge (16 on the right, where new content enters)

@@ -26,8 +26,8 @@ Findings (2026-12-14, 1 thread, old = 8586070): 160x120 38.0 -> 14.2 ms (x2.7), 
 size); peak RSS added at 1080p 3552 -> 458 MiB. At 160x120 amortized render + shade + filter is
 0.126 of 4x4 supersampling's render + shade. Of the new update, the two reconstructions take
 ~45 % (they are elementwise torch passes over (target, buffer, pixel) triples, ~25 ns per
-triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.reproject),
-the signal bound and tctorch.accumulate.accumulate ~15 %.
+triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.core.reproject),
+the signal bound and tctorch.core.accumulate.accumulate ~15 %.
 
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
@@ -51,8 +51,8 @@ from benchmarks import supersample as bench
 from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch import supersample as current
-from tctorch.gbuffer import GBuffer
+from tctorch.techniques import supersample as current
+from tctorch.core.gbuffer import GBuffer
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINE_REV = "85860702c0e757e1cc157bedaed6039d61c6fb44"  # the last commit before the speed-up of update()
@@ -70,7 +70,7 @@ def load_revision(rev: str) -> types.ModuleType:
                          capture_output=True, text=True, check=True).stdout
     name = f"tctorch._supersample_{rev[:12]}"
     mod = types.ModuleType(name)
-    mod.__package__ = "tctorch"
+    mod.__package__ = "tctorch.core"  # the old module imports its siblings, now in tctorch.core
     mod.__file__ = f"<git {rev}:tctorch/supersample.py>"
     sys.modules[name] = mod
     exec(compile(src, mod.__file__, "exec"), mod.__dict__)

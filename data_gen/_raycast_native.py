@@ -5,7 +5,7 @@ in one pass: per ray one read of its triangle's 64-byte record, the normals, pro
 motion in registers, one write per output plane. It repeats the float32 operations of
 :meth:`data_gen.raycast.Renderer._shade_np` (the reference) one by one in the same order, and is
 compiled without fused multiply-adds, so both give the same bits. Built and loaded by
-:class:`tctorch._native.NativeLibrary` (system C compiler, ctypes, which releases the GIL: the
+:class:`tctorch.core.native.NativeLibrary` (system C compiler, ctypes, which releases the GIL: the
 renderer's worker threads run it in parallel); when it is unavailable the renderer uses numpy.
 
 Nothing here is public API.
@@ -17,7 +17,7 @@ import ctypes
 
 import numpy as np
 
-from tctorch._native import DEFAULT_FLAGS, NativeLibrary, declare
+from tctorch.core.native import DEFAULT_FLAGS, NativeLibrary, declare
 
 MOV_FLOATS = 45  # per moving object: rot 9, ainv 9, binv 3, prev (a 9, b 3), next (a 9, b 3)
 

@@ -14,7 +14,7 @@ Subcommands:
   in :mod:`data_gen.dataset`): a resumable dataset of noisy / reference / stable frames.
 
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
-an argparse message; library errors about settings (``tctorch.errors.TctorchError``) also exit
+an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
 with 2 and a one-line message. ``main(argv)`` returns the exit code, so tests call it directly.
 """
 
@@ -27,7 +27,7 @@ import os
 import sys
 import time
 
-from tctorch.errors import TctorchError
+from tctorch.core.errors import TctorchError
 
 DEFAULT_SIZE = (320, 240)
 DEFAULT_RENDER_FRAMES = 16

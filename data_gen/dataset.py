@@ -1,10 +1,10 @@
 """Datasets of temporally stable frames: deterministic, resumable, crash-safe generation.
 
 ``tcgen dataset`` (:func:`generate_dataset`) writes a directory of sequence files plus
-``manifest.json``, read back by :class:`tctorch.data.SequenceDataset`. Per frame a file holds the
+``manifest.json``, read back by :class:`tctorch.utils.data.SequenceDataset`. Per frame a file holds the
 G-buffer, motion and camera keys of :mod:`data_gen.export`'s sequence file, and on top of them
 1-sample noisy shading, its converged reference, the temporally stable frame that
-:class:`tctorch.accumulate.ReprojectionCache` makes from the noisy samples, the shading's
+:class:`tctorch.core.accumulate.ReprojectionCache` makes from the noisy samples, the shading's
 components, camera-cut flags, every camera matrix, optional decimated low-resolution copies and
 string metadata (conventions, scene, seed, code version, settings). The README's "Datasets"
 section documents every key and its shape; :data:`SHADING_MODEL` states the shading.
@@ -44,11 +44,11 @@ from typing import Callable
 import torch
 
 import tctorch
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache
-from tctorch.checks import check_range
-from tctorch.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_sha256, segments
-from tctorch.errors import SettingsError
-from tctorch.shading import lambert
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch.core.checks import check_range
+from tctorch.utils.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_sha256, segments
+from tctorch.core.errors import SettingsError
+from tctorch.utils.shading import lambert
 
 from .export import (CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS, ST_DTYPE_NAMES, TEMP_INFIX,
                      StreamingSafetensorsWriter, atomic_write_bytes)
@@ -511,7 +511,7 @@ FLOAT16_LAYERS = ("noisy", "reference", "stable", "direct_noisy", "direct_refere
 def light_irradiance(light, position: torch.Tensor, normal: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
     """Unshadowed irradiance of one light at every hit pixel: ``(B, 3, H, W)`` float32.
 
-    Built on :func:`tctorch.shading.lambert` (with albedo 1 and intensity 1 it is the cosine
+    Built on :func:`tctorch.utils.shading.lambert` (with albedo 1 and intensity 1 it is the cosine
     factor, divided by ``r^2`` for a point light), times the light's RGB intensity:
 
     * :class:`DirectionalLight`: ``E = I max(0, n . -d)``.
@@ -627,7 +627,7 @@ SHADING_MODEL = (
     "area lights. ao = data_gen.reference.ambient_occlusion (cosine-weighted, geometric normal, "
     "max_distance = ao_distance * scene bounding radius). noisy: area_shadow with 1 sample and 1 AO "
     "ray per pixel (fresh seeds every frame); reference: reference_samples of each (stratified); "
-    "E[noisy] = reference. stable: tctorch.accumulate.ReprojectionCache(alpha) over noisy with the "
+    "E[noisy] = reference. stable: tctorch.core.accumulate.ReprojectionCache(alpha) over noisy with the "
     "frame's G-buffer and camera, reset at every cut."
 )
 
@@ -938,7 +938,7 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m data_gen.dataset ...``: the same as ``tcgen dataset ...``."""
     import argparse
 
-    from tctorch.errors import TctorchError
+    from tctorch.core.errors import TctorchError
     p = argparse.ArgumentParser(prog="tcgen dataset", description=__doc__.split("\n")[0])
     add_dataset_arguments(p)
     args = p.parse_args(argv)

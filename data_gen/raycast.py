@@ -51,9 +51,9 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from tctorch import Camera, GBuffer
-from tctorch.camera import halton_jitter, look_at
-from tctorch.checks import check_float, check_shape
-from tctorch.errors import SettingsError, ShapeError
+from tctorch.core.camera import halton_jitter, look_at
+from tctorch.core.checks import check_float, check_shape
+from tctorch.core.errors import SettingsError, ShapeError
 
 from . import _raycast_native
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
@@ -1139,7 +1139,7 @@ def render_sequence(scene: Scene, frames: int, width: int, height: int, jitter: 
 
     Each frame is rendered with ``prev`` / ``next`` at frames ``k - 1`` / ``k + 1`` (also outside
     the range, so frame ``start`` has real backward motion). ``jitter`` uses
-    ``tctorch.camera.halton_jitter(k)`` for frame ``k`` (stored in the returned camera). One
+    ``tctorch.core.camera.halton_jitter(k)`` for frame ``k`` (stored in the returned camera). One
     :class:`Renderer` is built (or ``renderer`` reused) for the whole sequence.
     """
     if not isinstance(frames, int) or frames < 0:

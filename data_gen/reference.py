@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from tctorch import GBuffer
-from tctorch.camera import orthonormal_basis
-from tctorch.checks import check_range
-from tctorch.errors import NonFiniteError, SettingsError, ShapeError
+from tctorch.core.camera import orthonormal_basis
+from tctorch.core.checks import check_range
+from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
 
 from .raycast import Renderer, offset_ray_origin
 from .scene import DirectionalLight, PointLight, RectLight, SpotLight

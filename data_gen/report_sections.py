@@ -13,11 +13,11 @@ import time
 import numpy as np
 import torch
 
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
-from tctorch.metrics import psnr, rmse
-from tctorch.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
-from tctorch.shading import ExpensiveShader, lambert
-from tctorch.ssao import TemporalSSAO, ssao
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
+from tctorch.utils.metrics import psnr, rmse
+from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
+from tctorch.utils.shading import ExpensiveShader, lambert
+from tctorch.techniques.ssao import TemporalSSAO, ssao
 
 from .report import ReportContext, SectionOutput, grey_rgb, register_section
 
@@ -64,7 +64,7 @@ def _fmt(x: float, spec: str = ".4f") -> str:
 def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     gen = torch.Generator().manual_seed(NOISE_SEED)
     cache = ReprojectionCache(3, ctx.height, ctx.width, accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
-    lines = ["`tctorch.accumulate.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
+    lines = ["`tctorch.core.accumulate.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
              f"directional light, + Gaussian noise sigma {NOISE_SIGMA:g}) accumulated with the exact motion "
              f"vectors, alpha {CACHE_ALPHA:g} (N_alpha = {equivalent_samples(CACHE_ALPHA):.0f} equivalent samples). "
              "RMSE over hit pixels against the noise-free shading.", "",
@@ -144,7 +144,7 @@ def stereo_section(ctx: ReportContext) -> SectionOutput:
     s = time.perf_counter()
     brute = shade_view(shader, gr, right)
     t_right = time.perf_counter() - s
-    lines = [f"`tctorch.multipass.stereo` on frame {ctx.start + ctx.frame}: right eye {STEREO_BASELINE:g} world units "
+    lines = [f"`tctorch.techniques.multipass.stereo` on frame {ctx.start + ctx.frame}: right eye {STEREO_BASELINE:g} world units "
              f"along view x, built from the left eye's shading ({STEREO_OCTAVES}-octave fbm x Lambert + "
              "Blinn-Phong); PSNR over the right eye's hit pixels against shading it from scratch; cost = "
              "stereo pair / two brute-force eyes.", "",

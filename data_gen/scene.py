@@ -22,7 +22,7 @@ import torch
 import trimesh
 
 from tctorch import Camera, look_at
-from tctorch.errors import SettingsError
+from tctorch.core.errors import SettingsError
 
 RIGID_TOLERANCE = 1e-6  # relative deviation of R^T R from s^2 I accepted as a rigid (+uniform scale) transform
 DEFAULT_FPS = 24.0  # film rate; frame k is at t = k / fps
@@ -326,7 +326,7 @@ class CameraPath:
         return look_at(self.eye_at(t), self.target_at(t), self.up)
 
     def camera(self, t: float, width: int, height: int, jitter=(0.0, 0.0)) -> Camera:
-        """The pinhole camera (batch 1) at time ``t``; ``jitter`` in pixels (see tctorch.camera)."""
+        """The pinhole camera (batch 1) at time ``t``; ``jitter`` in pixels (see tctorch.core.camera)."""
         return Camera.from_fov(self.fov_at(t), width, height, self.view_from_world(t), jitter=jitter)
 
 

@@ -24,7 +24,7 @@ import math
 import numpy as np
 import trimesh
 
-from tctorch.errors import SettingsError
+from tctorch.core.errors import SettingsError
 
 from .scene import (CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject,
                     rigid_transform)

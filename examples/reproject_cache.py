@@ -1,7 +1,7 @@
 """Amortized sampling with the reprojection cache, in five steps.
 
 A noisy 1-sample-per-pixel shading of the animated `orbit` scene is accumulated over frames by
-`tctorch.accumulate.ReprojectionCache`: each frame, the history is reprojected with the
+`tctorch.core.accumulate.ReprojectionCache`: each frame, the history is reprojected with the
 renderer's exact motion vectors, disoccluded pixels restart, and the rest are blended with an
 exponential moving average. The error against the noise-free shading drops by about
 sqrt(N_alpha) where the history holds, and stays at the 1-sample level where it does not.
@@ -17,9 +17,9 @@ import torch
 
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
-from tctorch.metrics import rmse
-from tctorch.shading import lambert
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
+from tctorch.utils.metrics import rmse
+from tctorch.utils.shading import lambert
 
 NOISE_SIGMA = 0.25  # standard deviation of the per-pixel noise added to the clean shading
 SUN = (0.4, 1.0, 0.3)  # world direction toward a directional light

@@ -19,7 +19,7 @@ from PIL import Image
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.reference import ambient_occlusion
 from data_gen.scenes import get_scene
-from tctorch.ssao import TemporalSSAO, TSSAOSettings, ssao
+from tctorch.techniques.ssao import TemporalSSAO, TSSAOSettings, ssao
 
 
 def save_png(path: Path, image: torch.Tensor) -> None:

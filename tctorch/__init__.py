@@ -1,8 +1,8 @@
 """tctorch: temporal coherence for PyTorch — reverse reprojection caching and its applications."""
 
-from .camera import Camera, halton_jitter, look_at, pixel_grid, pixel_to_ndc, ndc_to_pixel
-from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, StaleInputError, TctorchError
-from .gbuffer import GBuffer
+from .core.camera import Camera, halton_jitter, look_at, pixel_grid, pixel_to_ndc, ndc_to_pixel
+from .core.errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, StaleInputError, TctorchError
+from .core.gbuffer import GBuffer
 
 __version__ = "0.1.0"
 

@@ -3,7 +3,7 @@
 import runpy
 from pathlib import Path
 
-from tctorch.accumulate import equivalent_samples
+from tctorch.core.accumulate import equivalent_samples
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "reproject_cache.py"
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from tctorch.camera import transform_vectors
+from tctorch.core.camera import transform_vectors
 
 BOUNDARY_PX = 0.1  # a hidden point within this many pixels of its visible surface is a boundary case
 BOUNDARY_DIST_REL = 0.02  # the displaced ray's hit is "the same surface" within 2 % of the distance

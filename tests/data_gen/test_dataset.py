@@ -18,11 +18,11 @@ from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettin
                               derive_seed, generate_dataset, lowres_jitter, plan, sequence_layout)
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.accumulate import AccumulateSettings, ReprojectionCache
-from tctorch.checks import settings_from
-from tctorch.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
-from tctorch.errors import SettingsError
-from tctorch.gbuffer import GBuffer
+from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch.core.checks import settings_from
+from tctorch.utils.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
+from tctorch.core.errors import SettingsError
+from tctorch.core.gbuffer import GBuffer
 
 # Other work may edit the sources while these tests run; the workers they start import the code
 # later than this process, so the source hash could differ. Name the code for all of them.
@@ -335,9 +335,9 @@ def test_code_version_covers_the_import_closure():
     from data_gen.dataset import code_version, source_files
     names = {os.path.relpath(p, REPO) for p in source_files()}
     for must in ("data_gen/dataset.py", "data_gen/raycast.py", "data_gen/reference.py", "data_gen/scenes.py",
-                 "tctorch/accumulate.py", "tctorch/reproject.py", "tctorch/camera.py", "tctorch/data.py"):
+                 "tctorch/core/accumulate.py", "tctorch/core/reproject.py", "tctorch/core/camera.py", "tctorch/utils/data.py"):
         assert must in names, must
-    assert "data_gen/cli.py" not in names and "tctorch/metrics.py" not in names
+    assert "data_gen/cli.py" not in names and "tctorch/utils/metrics.py" not in names
     from data_gen import dataset
     assert dataset._CODE_VERSION.startswith("tctorch ") and "+src." in dataset._CODE_VERSION
     assert code_version() == os.environ["TCGEN_CODE_VERSION"]

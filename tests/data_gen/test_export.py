@@ -11,8 +11,8 @@ from safetensors import safe_open
 from safetensors.torch import load, save_file
 
 from tctorch import GBuffer, halton_jitter
-from tctorch.data import file_sha256
-from tctorch.errors import SettingsError
+from tctorch.utils.data import file_sha256
+from tctorch.core.errors import SettingsError
 
 import data_gen.export as export
 from data_gen.export import (CAMERA_KEYS, IMAGE_KEYS, KEYS, SequenceFileError, StreamingSafetensorsWriter,

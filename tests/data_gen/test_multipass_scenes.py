@@ -1,4 +1,4 @@
-"""tctorch.multipass on Embree-rendered scenes: cache misses against ray-traced disocclusion, the
+"""tctorch.techniques.multipass on Embree-rendered scenes: cache misses against ray-traced disocclusion, the
 zero-baseline / zero-shutter / zero-aperture identities, and per-object motion through the shutter."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from embree_truth import near_own_surface, surface_points  # noqa: E402
 
 from data_gen.raycast import Renderer  # noqa: E402
 from data_gen.scenes import get_scene  # noqa: E402
-from tctorch.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras,  # noqa: E402
+from tctorch.techniques.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras,  # noqa: E402
                                motion_blur, reuse_view, shade_view, shutter_times, stereo, stereo_camera)
 
 W, H = 96, 64

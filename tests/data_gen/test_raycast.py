@@ -14,8 +14,8 @@ from data_gen.raycast import RAY_OFFSET_RELATIVE, Hits, Renderer, offset_ray_ori
 from data_gen.scene import CameraPath, DirectionalLight, PointLight, Scene, SceneObject, SpotLight, rigid_transform
 from data_gen.scenes import get_scene
 from tctorch import Camera, GBuffer
-from tctorch.camera import halton_jitter, look_at
-from tctorch.errors import ShapeError
+from tctorch.core.camera import halton_jitter, look_at
+from tctorch.core.errors import ShapeError
 
 W, H = 48, 32  # small images keep the file fast
 T_REL = 1e-4  # relative ray-distance agreement with trimesh's float64 intersector (float32 Embree hits)

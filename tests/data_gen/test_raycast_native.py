@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from tctorch import _native
+from tctorch.core import native as _native
 
 
 def test_raycast_kernel_builds_where_a_compiler_exists():

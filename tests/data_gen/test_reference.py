@@ -15,9 +15,9 @@ import torch
 import trimesh
 from scipy import integrate
 
-import tctorch.camera
+import tctorch.core.camera
 from tctorch import GBuffer
-from tctorch.errors import NonFiniteError, SettingsError, ShapeError
+from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
 
 from data_gen.raycast import Renderer
 from data_gen.reference import (
@@ -104,7 +104,7 @@ def test_sampling_helpers():
     # E[cos theta] under the cosine pdf is 2/3
     assert abs(float(d[:, 2].mean()) - 2.0 / 3.0) < 1e-3
     # the tangent frame is tctorch's (its properties: tests/tctorch/test_camera.py), not a copy
-    assert orthonormal_basis is tctorch.camera.orthonormal_basis
+    assert orthonormal_basis is tctorch.core.camera.orthonormal_basis
 
 
 # ------------------------------------------------------------------------------------ AO values

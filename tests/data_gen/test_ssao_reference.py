@@ -1,4 +1,4 @@
-"""tctorch.ssao against the Embree ray-traced AO of data_gen.reference, on the sculpture scene."""
+"""tctorch.techniques.ssao against the Embree ray-traced AO of data_gen.reference, on the sculpture scene."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.reference import ambient_occlusion
 from data_gen.scenes import get_scene
-from tctorch.ssao import TemporalSSAO, ssao
+from tctorch.techniques.ssao import TemporalSSAO, ssao
 
 RADIUS = 0.5  # AO radius = the reference's max_distance (the sculpture is ~2 units wide)
 RAYS = 64  # reference rays: per-pixel noise ~0.013 (stratified), well below the errors compared

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from tctorch import Camera, GBuffer
-from tctorch.camera import pixel_grid, transform_points
+from tctorch.core.camera import pixel_grid, transform_points
 
 RAY_EPS = 1e-9  # relative: ignore hits closer than this fraction of the scene scale (self-hits)
 VISIBLE_REL_TOL = 1e-6  # relative distance agreement for "the same surface point is visible"
@@ -171,7 +171,7 @@ def default_scene(offset=(0.0, 0.0, 0.0), moving=True) -> AnalyticScene:
 
 def camera_at(eye, target, width=48, height=32, fov=60.0, offset=(0.0, 0.0, 0.0), jitter=None) -> Camera:
     """A y-down-world camera (``up = -y``) at ``eye`` looking at ``target``, both shifted by ``offset``."""
-    from tctorch.camera import look_at
+    from tctorch.core.camera import look_at
     o = _v(offset)
     v = look_at(_v(eye) + o, _v(target) + o, up=(0.0, -1.0, 0.0))
     return Camera.from_fov(fov, width, height, v, jitter=jitter)

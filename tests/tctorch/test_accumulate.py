@@ -1,4 +1,4 @@
-"""Tests of tctorch.accumulate: EMA, history length, moments, alpha bounds, the cache."""
+"""Tests of tctorch.core.accumulate: EMA, history length, moments, alpha bounds, the cache."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import torch
 from analytic import camera_at, default_scene
 from conftest import assert_close
 from tctorch import GBuffer
-from tctorch.accumulate import (AccumulateSettings, Accumulation, Accumulator, ReprojectionCache,
+from tctorch.core.accumulate import (AccumulateSettings, Accumulation, Accumulator, ReprojectionCache,
                                 accumulate, alpha_blur_bound, alpha_signal_bound, blur_variance,
                                 blur_variance_table, blur_weight, ema, equivalent_samples,
                                 history_alpha, reproject_accumulation, shade_misses,
                                 signal_residual, simulate_blur_variance)
-from tctorch.errors import DTypeError, SettingsError, ShapeError, StaleInputError
-from tctorch.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError, StaleInputError
+from tctorch.core.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
 
 G = torch.Generator().manual_seed(1234)
 

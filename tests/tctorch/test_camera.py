@@ -1,4 +1,4 @@
-"""Tests of tctorch.camera: builders, look_at, projections, rays, jitter, converters, precision."""
+"""Tests of tctorch.core.camera: builders, look_at, projections, rays, jitter, converters, precision."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import assert_close
-from tctorch import camera as C
-from tctorch.camera import (
+from tctorch.core import camera as C
+from tctorch.core.camera import (
     Camera, halton, halton_jitter, look_at, ndc_to_pixel, opengl_clip_from_view, orthonormal_basis,
     pixel_grid, pixel_to_ndc, rigid_inverse, transform_points, transform_vectors, view_from_world_from,
     view_from_world_to, from_pytorch3d_rt, to_pytorch3d_rt,
 )
-from tctorch.errors import DTypeError, SettingsError, ShapeError, TctorchError
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError, TctorchError
 
 W, H = 40, 30
 DTYPES = [torch.float32, torch.float64]

@@ -1,4 +1,4 @@
-"""Tests of tctorch.checks and tctorch.errors."""
+"""Tests of tctorch.core.checks and tctorch.core.errors."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ from dataclasses import dataclass
 import pytest
 import torch
 
-from tctorch.checks import (
+from tctorch.core.checks import (
     FLOAT_DTYPES, check_dtype, check_finite, check_float, check_range, check_same_device,
     check_shape, check_tensor, settings_from,
 )
-from tctorch.errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, TctorchError
+from tctorch.core.errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, TctorchError
 
 
 def test_error_hierarchy():

@@ -1,4 +1,4 @@
-"""tctorch.data: SequenceDataset over a hand-made dataset (safetensors + manifest, no data_gen)."""
+"""tctorch.utils.data: SequenceDataset over a hand-made dataset (safetensors + manifest, no data_gen)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from tctorch.data import (MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, DatasetError,
+from tctorch.utils.data import (MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, DatasetError,
                           SequenceDataset, load_manifest, segments, verify_dataset, window_starts)
-from tctorch.errors import SettingsError
+from tctorch.core.errors import SettingsError
 
 H, W = 6, 8
 

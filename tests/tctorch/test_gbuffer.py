@@ -1,4 +1,4 @@
-"""Tests of tctorch.gbuffer.GBuffer: validation, indexing, device/dtype moves, concatenation."""
+"""Tests of tctorch.core.gbuffer.GBuffer: validation, indexing, device/dtype moves, concatenation."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from conftest import assert_close
-from tctorch.errors import DeviceError, DTypeError, ShapeError
-from tctorch.gbuffer import BACKGROUND_ID, GBuffer
+from tctorch.core.errors import DeviceError, DTypeError, ShapeError
+from tctorch.core.gbuffer import BACKGROUND_ID, GBuffer
 
 B, H, W = 3, 6, 5
 

@@ -1,4 +1,4 @@
-"""Tests of tctorch.metrics against numpy/scipy references, masks, gradients and bad input."""
+"""Tests of tctorch.utils.metrics against numpy/scipy references, masks, gradients and bad input."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import torch
 from scipy.ndimage import correlate1d
 
 from conftest import assert_close
-from tctorch.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from tctorch.gbuffer import GBuffer
-from tctorch.metrics import mse, psnr, rmse, ssim, temporal_flicker, warped_flicker
-from tctorch.reproject import ReprojectSettings, reproject
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from tctorch.core.gbuffer import GBuffer
+from tctorch.utils.metrics import mse, psnr, rmse, ssim, temporal_flicker, warped_flicker
+from tctorch.core.reproject import ReprojectSettings, reproject
 
 DTYPES = [torch.float32, torch.float64]
 

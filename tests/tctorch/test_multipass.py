@@ -1,5 +1,5 @@
-"""Tests of tctorch.multipass (stereo, motion blur, depth of field via the reprojection cache) and
-of the thin-lens helpers in tctorch.camera, on the exact analytic ray caster of tests/tctorch."""
+"""Tests of tctorch.techniques.multipass (stereo, motion blur, depth of field via the reprojection cache) and
+of the thin-lens helpers in tctorch.core.camera, on the exact analytic ray caster of tests/tctorch."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ import torch
 from analytic import camera_at, default_scene
 from conftest import assert_close
 from tctorch import Camera, GBuffer
-from tctorch.camera import thin_lens_offsets
-from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.multipass import (EYE_LAYER, MultipassSettings, brute_force, depth_of_field, error_image,
+from tctorch.core.camera import thin_lens_offsets
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.techniques.multipass import (EYE_LAYER, MultipassSettings, brute_force, depth_of_field, error_image,
                                hit_mask_image, lens_cameras, motion_blur, reuse_view, shade_view,
                                shutter_times, stereo, stereo_camera)
-from tctorch.reproject import ReprojectSettings
+from tctorch.core.reproject import ReprojectSettings
 
 W, H = 48, 32
 LIGHT = (-0.3, -1.0, -0.5)  # toward the light, y-down world of the analytic scene

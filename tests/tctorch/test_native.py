@@ -1,4 +1,4 @@
-"""The shared native-kernel loader (tctorch._native): compile, cache, load, failure and opt-out."""
+"""The shared native-kernel loader (tctorch.core.native): compile, cache, load, failure and opt-out."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tctorch import _native
+from tctorch.core import native as _native
 
 SRC = "int add_i(int a, int b) { return a + b; }\nvoid scale_f(float* x, long n, float s) { for (long i = 0; i < n; ++i) x[i] *= s; }\n"
 
@@ -75,5 +75,5 @@ def test_shipped_kernels_build_where_a_compiler_exists():
     """A compile error in a shipped kernel must fail here, not turn the native tests into skips."""
     if not _native.enabled() or _native.compiler() is None:
         pytest.skip("no C compiler or TCTORCH_NATIVE=0: the torch/numpy paths are used")
-    from tctorch import _reproject_native
+    from tctorch.core import kernels as _reproject_native
     assert _reproject_native._LIBRARY.available(), _reproject_native._LIBRARY.error

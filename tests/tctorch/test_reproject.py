@@ -1,4 +1,4 @@
-"""Tests of tctorch.reproject: taps, fetch, miss tests, motion_from_depth."""
+"""Tests of tctorch.core.reproject: taps, fetch, miss tests, motion_from_depth."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import torch
 from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
 from conftest import assert_close
 from tctorch import GBuffer
-from tctorch.camera import look_at, Camera
-from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.reproject import (ReprojectSettings, Reprojector, fetch, motion_from_depth, native_available,
+from tctorch.core.camera import look_at, Camera
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.reproject import (ReprojectSettings, Reprojector, fetch, motion_from_depth, native_available,
                                previous_coordinates, reproject, reprojection_taps, set_native)
 
 NO_TESTS = dict(depth=False, normal=False, object_id=False, background=False)
@@ -177,7 +177,7 @@ def test_bilinear_matches_grid_sample_where_all_taps_valid(path):
     hist = torch.rand(1, 3, h, w, generator=g, dtype=torch.float64)
     s = ReprojectSettings(**NO_TESTS)
     got = reproject(hist, gb, gb, s)
-    from tctorch.camera import pixel_to_ndc
+    from tctorch.core.camera import pixel_to_ndc
     q = previous_coordinates(motion).permute(0, 2, 3, 1)
     ref = torch.nn.functional.grid_sample(hist, pixel_to_ndc(q, h, w), align_corners=False, padding_mode="zeros")
     inner = (q[..., 0] > 0.5) & (q[..., 0] < w - 0.5) & (q[..., 1] > 0.5) & (q[..., 1] < h - 0.5)
@@ -527,7 +527,7 @@ def test_bad_input():
 
 def test_device_mismatch_is_an_error():
     _, _, _, g0, g1 = _pair(w=12, h=8)
-    from tctorch.errors import DeviceError
+    from tctorch.core.errors import DeviceError
     with pytest.raises(DeviceError):
         fetch(torch.rand(1, 3, 8, 12, device="meta"), reprojection_taps(g1, g0))
     meta_prev = GBuffer(**{k: v.to("meta") for k, v in g0.layers().items()})
@@ -586,8 +586,8 @@ def test_native_slope_map_equals_torch_and_carries_hits():
     set exactly at the misses and its magnitude is unchanged."""
     if not native_available():
         pytest.skip("native kernels unavailable")
-    from tctorch import _reproject_native as nat
-    from tctorch.reproject import _depth_slope
+    from tctorch.core import kernels as nat
+    from tctorch.core.reproject import _depth_slope
     g = torch.Generator().manual_seed(5)
     for (b, h, w) in ((1, 1, 1), (1, 2, 2), (2, 3, 1), (1, 5, 130), (2, 7, 64), (1, 1, 65)):
         for dtype in (torch.float32, torch.float64):
@@ -608,7 +608,7 @@ def test_native_slope_map_equals_torch_and_carries_hits():
 def test_static_motion_scan_equals_max_abs():
     """The compiled static-frame scan (stops at the first moving block) decides as
     ``max |motion| <= STATIC_MOTION_TOLERANCE`` does, wherever the moving or NaN value lies."""
-    from tctorch.reproject import STATIC_MOTION_TOLERANCE, _max_abs, _motion_static
+    from tctorch.core.reproject import STATIC_MOTION_TOLERANCE, _max_abs, _motion_static
     tol = STATIC_MOTION_TOLERANCE
     for dtype in (torch.float32, torch.float64):
         for pos in (0, 1023, 1024, 5000, 2 * 60 * 50 - 1):

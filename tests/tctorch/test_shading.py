@@ -1,4 +1,4 @@
-"""Tests of tctorch.shading: references, properties, background handling, gradients, bad input."""
+"""Tests of tctorch.utils.shading: references, properties, background handling, gradients, bad input."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import torch
 
 from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
-from tctorch.accumulate import shade_misses
-from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.shading import (
+from tctorch.core.accumulate import shade_misses
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.utils.shading import (
     ExpensiveShader, ExpensiveShaderSettings, blinn_phong_specular, checker, fbm, lambert,
     normalize, value_noise, view_directions,
 )
-from tctorch import shading as S
+from tctorch.utils import shading as S
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -1,4 +1,4 @@
-"""Tests of tctorch.ssao: SSAO against analytic AO and a slow per-pixel loop; TSSAO."""
+"""Tests of tctorch.techniques.ssao: SSAO against analytic AO and a slow per-pixel loop; TSSAO."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from scipy.integrate import quad
 from analytic import AnalyticScene, Plane, Sphere, camera_at
 from conftest import assert_close
 from tctorch import Camera, GBuffer
-from tctorch.camera import look_at
-from tctorch.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from tctorch.ssao import (DEPTH_EPS, SSAO, SSAOSettings, TemporalSSAO, TSSAOSettings, _pixel_from_view,
+from tctorch.core.camera import look_at
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, TemporalSSAO, TSSAOSettings, _pixel_from_view,
                           convergence_filter, prepare_frame, rotation_angles, sample_kernel, ssao,
                           view_normals, view_positions)
 
@@ -311,7 +311,7 @@ def test_view_positions_match_gbuffer():
     sc, cam, gb = corner_view()
     p, hit = view_positions(gb.depth, cam)
     assert torch.equal(hit, gb.hit[:, 0])
-    from tctorch.camera import transform_points
+    from tctorch.core.camera import transform_points
     pv = transform_points(cam.view_from_world, gb.position.permute(0, 2, 3, 1).double())
     assert_close(p[hit], pv[hit].float(), scale=100.0)
     sc = AnalyticScene([Sphere((0.0, 0.0, 5.0), 1.0, 0)])

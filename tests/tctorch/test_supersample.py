@@ -1,4 +1,4 @@
-"""Tests of tctorch.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, bad input."""
+"""Tests of tctorch.techniques.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, bad input."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import torch
 from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
 from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
-from tctorch.errors import DTypeError, SettingsError, ShapeError
-from tctorch.metrics import rmse
-from tctorch.shading import checker
-from tctorch import supersample
-from tctorch.supersample import (
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.utils.metrics import rmse
+from tctorch.utils.shading import checker
+from tctorch.techniques import supersample
+from tctorch.techniques.supersample import (
     FINE_SPACING, MIN_TENT_WEIGHT, MIX_MOTION_TOLERANCE, NO_ID, SCHEDULE, SUBPIXEL_OFFSETS, UNWRITTEN,
     AmortizedSupersampler, SupersampleSettings, dilate_background, subpixel_jitter,
 )

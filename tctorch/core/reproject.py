@@ -67,7 +67,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from . import _reproject_native as _native
+from . import kernels
 from .camera import Camera, pixel_grid
 from .checks import check_float, check_range, check_same_device, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
@@ -125,7 +125,7 @@ _NATIVE = {"enabled": True}
 
 def native_available() -> bool:
     """True when the compiled CPU kernels are in use (they compile on the first call, ~1 s)."""
-    return _NATIVE["enabled"] and _native.available()
+    return _NATIVE["enabled"] and kernels.available()
 
 
 def set_native(enabled: bool) -> bool:
@@ -141,7 +141,7 @@ def _native_ok(*tensors) -> bool:
     for t in tensors:
         if t is not None and (t.device.type != "cpu" or (t.requires_grad and torch.is_grad_enabled())):
             return False
-    return _native.available()
+    return kernels.available()
 
 
 @dataclass(frozen=True)
@@ -213,7 +213,7 @@ def _motion_static(motion: torch.Tensor) -> bool:
     """``max |motion| <= STATIC_MOTION_TOLERANCE`` (NaN: False). The compiled scan stops at the
     first moving block, so a moving frame costs next to nothing; the torch path reads it all."""
     if motion.dtype in (torch.float32, torch.float64) and motion.is_contiguous() and _native_ok(motion.detach()):
-        return _native.all_within(motion.detach(), STATIC_MOTION_TOLERANCE)
+        return kernels.all_within(motion.detach(), STATIC_MOTION_TOLERANCE)
     return _max_abs(motion) <= STATIC_MOTION_TOLERANCE
 
 
@@ -333,7 +333,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     if static:
         return _identity_taps(current, previous, s, gdt)
 
-    if _native.size_ok(h * w, ph * pw) and _native_ok(motion, *(t for _, t in current.items()),
+    if kernels.size_ok(h * w, ph * pw) and _native_ok(motion, *(t for _, t in current.items()),
                                                      *(t for _, t in previous.items())):
         return _native_taps(current, previous, s, gdt)
     coords = previous_coordinates(motion)
@@ -452,7 +452,7 @@ def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt,
     """The compiled kernel's argument block and the (converted) tensors it points into.
 
     ``prev_slope``: the previous depth's slope map (scaled), made here when None; with
-    ``prev_slope_hit`` its sign bit carries the previous hits (``_native.slope_map(..., hit=)``).
+    ``prev_slope_hit`` its sign bit carries the previous hits (``kernels.slope_map(..., hit=)``).
     ``store``/``store_slope_hit``: what the fused cache step writes for the next frame."""
     def f(t):
         return None if t is None else t.to(gdt).contiguous()
@@ -477,14 +477,14 @@ def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt,
     slope_hit = False
     if s.depth and slope > 0 and not identity:
         if prev_slope is None:
-            prev_slope = _native.slope_map(keep["pz"], keep["pid"], slope, torch.empty_like(keep["pz"]))
+            prev_slope = kernels.slope_map(keep["pz"], keep["pid"], slope, torch.empty_like(keep["pz"]))
         else:
             slope_hit = bool(prev_slope_hit)
         keep["pslope"] = prev_slope
     else:
         keep["pslope"] = None
     thresh = s.min_weight if s.filter == "bilinear" else 0.5
-    args = _native.make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
+    args = kernels.make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
                              keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
                              slope, s.normal_cos, thresh, s.occluder_weight, k, (ph, pw), identity, store,
                              slope_hit=slope_hit, store_slope_hit=store_slope_hit)
@@ -503,7 +503,7 @@ def _native_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt)
     valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
     coords = torch.empty(b, 2, h, w, dtype=gdt, device=dev)
     args, keep = _native_args(current, previous, s, gdt)
-    _native.taps(args, gdt, (index, weight, valid.view(torch.uint8), coords))
+    kernels.taps(args, gdt, (index, weight, valid.view(torch.uint8), coords))
     del keep
     return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
 
@@ -573,11 +573,11 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
         if not bool(taps.valid.all()):
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
-    if history.dtype in (torch.float32, torch.float64) and _native.size_ok(h * w, d["H"] * d["W"]) \
+    if history.dtype in (torch.float32, torch.float64) and kernels.size_ok(h * w, d["H"] * d["W"]) \
             and _native_ok(history, taps.valid):
         res = out if (out is not None and out.is_contiguous()) else \
             torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
-        _native.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
+        kernels.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
                       taps.valid.contiguous().view(torch.uint8), res)
         if out is not None and res is not out:
             out.copy_(res)

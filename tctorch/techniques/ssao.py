@@ -6,7 +6,7 @@ API summary (images ``(B, C, H, W)``; dtype/device follow the depth buffer):
   ``SSAO(nn.Module)`` (holds an ``SSAOSettings``): one frame's AO from its depth buffer.
 * ``TemporalSSAO(settings=None, **fields)`` with ``update(gbuffer, camera, static=None)``,
   ``reset()``, ``ao``, ``samples``, ``confidence``; settings ``TSSAOSettings``: Mattausch et al.
-  2010 on the reprojection core (``tctorch.reproject`` / ``tctorch.accumulate``).
+  2010 on the reprojection core (``tctorch.core.reproject`` / ``tctorch.core.accumulate``).
 * Building blocks: ``sample_kernel``, ``rotation_angles``, ``view_positions``, ``view_normals``,
   ``prepare_frame`` -> ``SSAOFrame``, ``surface_depth``, ``occluded``,
   ``invalidation_confidence``, ``invalidation_region``, ``convergence_filter``.
@@ -70,12 +70,12 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import nn
 
-from .accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
-from .camera import Camera, halton, orthonormal_basis, pixel_grid
-from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
-from .errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from .gbuffer import GBuffer
-from .reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
+from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
+from ..core.camera import Camera, halton, orthonormal_basis, pixel_grid
+from ..core.checks import check_float, check_range, check_same_device, check_shape, resolve_settings
+from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from ..core.gbuffer import GBuffer
+from ..core.reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 VARIANTS = ("hemisphere", "sphere")
@@ -898,10 +898,10 @@ class TemporalSSAO:
 
     Each :meth:`update` draws ``samples`` new sample directions per pixel from a set that
     changes every frame (the Halton index advances), reads the previous frame's accumulated AO
-    and sample count through the reprojection core (:func:`tctorch.reproject.reprojection_taps`:
+    and sample count through the reprojection core (:func:`tctorch.core.reproject.reprojection_taps`:
     its miss tests, depth included, invalidate disocclusions), lowers the count where the
     neighbourhood moved (:func:`invalidation_confidence`, skipped when nothing but the camera
-    moves), blends with the core's running mean (:func:`tctorch.accumulate.accumulate`:
+    moves), blends with the core's running mean (:func:`tctorch.core.accumulate.accumulate`:
     ``AO <- (n AO_old + k C) / (n + k)``, ``n <= n_max``) and filters the undersampled pixels
     (:func:`convergence_filter`). The filter only shapes the output; the history stays unfiltered.
 
@@ -972,7 +972,7 @@ class TemporalSSAO:
             camera: this frame's ``B`` (or 1) cameras.
             static: True if nothing but the camera moves (skips the invalidation pass), False
                 if something may move; ``None`` decides per frame: static when ``motion``
-                equals the camera-only motion (:func:`tctorch.reproject.motion_from_depth`)
+                equals the camera-only motion (:func:`tctorch.core.reproject.motion_from_depth`)
                 within ``STATIC_MOTION_TOLERANCE`` at every hit pixel.
         Returns:
             ``(B, 1, H, W)`` AO in [0, 1], 1 = occluded, dtype of ``depth``; 0 at background.

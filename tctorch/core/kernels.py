@@ -1,6 +1,6 @@
-"""Optional native CPU kernels for :mod:`tctorch.reproject` (taps + fetch in one pass each).
+"""Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each).
 
-The torch implementation in :mod:`tctorch.reproject` is the reference: portable, any device,
+The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
 contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
 float64 tensors without gradients, in one pass over the pixels (in row bands, handed out to
@@ -9,10 +9,10 @@ the float32 kernels read the previous frame's planes through small windows (two 
 permute per 16 taps instead of a gather) and write full output chunks with streaming stores;
 elsewhere plain C loops read and write the same elements. They are a C source compiled once with the system C
 compiler (``cc``/``gcc``) into a per-user cache directory and loaded with ``ctypes`` by the shared loader
-:mod:`tctorch._native`; when no compiler is found, compilation
+:mod:`tctorch.core.native`; when no compiler is found, compilation
 fails, or ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
 
-Nothing here is public API; :func:`tctorch.reproject.native_available` reports the state.
+Nothing here is public API; :func:`tctorch.core.reproject.native_available` reports the state.
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ import threading
 
 import torch
 
-from ._native import NativeLibrary
+from .native import NativeLibrary
 
 _BODY = r"""
-/* Mirrors tctorch/reproject.py and ReprojectionCache operation by operation (see there for the
+/* Mirrors tctorch/core/reproject.py and ReprojectionCache operation by operation (see there for the
    meaning of every test). Compiled with -ffp-contract=off so that no multiply-add is fused and
    the results agree with the torch code. The pixels of a row are processed in chunks of CH,
    stage by stage, in short branch-free loops that the compiler vectorizes (gathers included);
@@ -241,7 +241,7 @@ static inline __attribute__((always_inline)) void chunk_taps_body_SUF(const Args
     const T_ half = (T_)0.5, one = (T_)1;
     const int64_t p0 = i * W + j0;
     const int32_t ip0 = (int32_t)p0;
-    if (a->identity) {  /* tctorch.reproject._identity_taps */
+    if (a->identity) {  /* tctorch.core.reproject._identity_taps */
         for (int t = 0; t < n; ++t) { c->v[t] = 1; c->q[0][t] = ip0 + t; c->w[0][t] = one;
             c->qx[t] = (T_)(int32_t)(j0 + t) + half; c->qy[t] = (T_)(int32_t)i + half; }
         if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; const uint8_t* ph = a->phit + b * PHW + p0;
@@ -643,7 +643,7 @@ def _declare(h: ctypes.CDLL) -> None:
         getattr(h, "all_within_" + suf).restype = ctypes.c_int
 
 
-# compiled, cached and loaded by the shared loader (tctorch._native)
+# compiled, cached and loaded by the shared loader (tctorch.core.native)
 _LIBRARY = NativeLibrary("reproject", _SRC, _declare, flags=_FLAGS)
 
 
@@ -738,7 +738,7 @@ def all_within(x: torch.Tensor, tol: float) -> bool:
 
 def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor,
               hit: torch.Tensor | None = None) -> torch.Tensor:
-    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.reproject._depth_slope``.
+    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.core.reproject._depth_slope``.
 
     With ``hit`` ((B, 1, H, W) bool), the sign bit of ``out`` is set where ``hit`` is False (the
     slope is >= +0, so ``|out|`` is still the slope bit for bit): the form ``make_args(...,

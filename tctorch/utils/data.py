@@ -30,7 +30,7 @@ from typing import Iterable, Sequence
 import torch
 from safetensors import safe_open
 
-from .errors import SettingsError, TctorchError
+from ..core.errors import SettingsError, TctorchError
 
 MANIFEST_NAME = "manifest.json"  # the manifest's file name inside a dataset directory
 MANIFEST_FORMAT = "tctorch-dataset"  # the manifest's "format" field

@@ -15,7 +15,7 @@ inputs):
   — one step of the functional core (``history`` already reprojected, e.g. by
   ``reproject_accumulation``; ``None`` on the first frame).
 * ``reproject_accumulation(state, taps) -> Accumulation`` — every history field through one
-  :class:`tctorch.reproject.ReprojectionTaps` (one packed fetch).
+  :class:`tctorch.core.reproject.ReprojectionTaps` (one packed fetch).
 * Alpha bounds: ``blur_weight(motion)``, ``blur_variance(v, alpha, base_variance)`` (Yang et al.
   2009), ``simulate_blur_variance(velocity, alpha, ...)`` and ``blur_variance_table(...)`` (the
   numerical tabulation), ``alpha_blur_bound(motion, tolerance, base_variance)``,
@@ -43,7 +43,7 @@ from .camera import Camera
 from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, settings_from
 from .errors import DTypeError, SettingsError, ShapeError, StaleInputError
 from .gbuffer import GBuffer
-from . import _reproject_native as _native
+from . import kernels
 from .reproject import (ReprojectSettings, Reprojection, ReprojectionTaps,
                         _cameras_equal, _geometry_dtype, _motion_static, _native_args, _native_ok, fetch,
                         reprojection_taps)
@@ -254,7 +254,7 @@ def alpha_blur_bound(motion: torch.Tensor, tolerance: float, base_variance: floa
 def simulate_blur_variance(velocity: Sequence[float], alpha: float, dtype=torch.float64) -> float:
     """Blur variance (px^2, mean of x and y) of repeated resampling under an EMA, by simulation.
 
-    An impulse is resampled ``k`` times by :func:`tctorch.reproject.fetch` (bilinear) at the constant
+    An impulse is resampled ``k`` times by :func:`tctorch.core.reproject.fetch` (bilinear) at the constant
     backward motion ``-velocity`` (the signal moves by ``velocity`` per frame), and the EMA weight
     ``a (1 - a)^k`` of each resampled copy is accumulated (the weights are cut at
     ``BLUR_SIM_WEIGHT_CUTOFF``; the tail weight goes to the last copy); the result is the weighted
@@ -460,7 +460,7 @@ def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accum
     Returns an :class:`Accumulation` in the current frame; 0 at misses (``accumulate`` resets
     them); ``alpha`` is carried unchanged in shape (the reprojected previous alpha).
 
-    >>> from tctorch.reproject import ReprojectSettings, reprojection_taps
+    >>> from tctorch.core.reproject import ReprojectSettings, reprojection_taps
     >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 3, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 3))
     >>> taps = reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False))
     >>> reproject_accumulation(accumulate(torch.rand(1, 3, 2, 3), None, None), taps).mean.shape
@@ -548,7 +548,7 @@ class ReprojectionCache:
     those tensors in place until the next frame's :meth:`update` / :meth:`reproject` has run:
     render each frame into new tensors (or ones no longer held). An in-place change made by a
     torch operation is detected (the tensor's version counter) and raises
-    :class:`~tctorch.errors.StaleInputError` at the next call; writes that bypass torch (numpy
+    :class:`~tctorch.core.errors.StaleInputError` at the next call; writes that bypass torch (numpy
     views, native code writing through ``data_ptr``) cannot be seen. A renderer that writes every
     frame into the same tensors passes ``copy_previous=True``.
 
@@ -768,7 +768,7 @@ class ReprojectionCache:
             return False
         if gbuffer.shape != (self.shape[0], self.shape[2], self.shape[3]) or motion.numel() == 0:
             return False
-        if not _native.size_ok(self.shape[2] * self.shape[3]):
+        if not kernels.size_ok(self.shape[2] * self.shape[3]):
             return False
         if self._prev is None or self._prev.shape != gbuffer.shape:
             return False
@@ -795,7 +795,7 @@ class ReprojectionCache:
                                   identity=identity, store=store, prev_slope_hit=self._prev_slope_hit,
                                   store_slope_hit=rs.background)
         smp = sample.to(self.dtype).contiguous()
-        _native.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
+        kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
         del keep, store
         self._state, self._fetched = self._fetched, self._state
@@ -878,7 +878,7 @@ class ReprojectionCache:
         if z is not None and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
             ids = self._prev.object_id if "object_id" in need else None
             hit = self._prev.hit if rs.background else None
-            self._prev_slope = _native.slope_map(z, ids, slope, bufs["slope"], hit=hit)
+            self._prev_slope = kernels.slope_map(z, ids, slope, bufs["slope"], hit=hit)
             self._prev_slope_hit = hit is not None
 
 

@@ -25,7 +25,7 @@ API summary (images ``(B, C, H, W)``; every view of one call has the same ``B, H
   aperture_radius, focus_distance)``, ``stereo_camera(camera, baseline)``.
 * Pictures: ``error_image(image, reference, gain)`` and ``hit_mask_image(result_valid, hit)``.
 
-Shaders (the contract of :func:`tctorch.accumulate.shade_misses`): ``shader(rows, pixels)`` with
+Shaders (the contract of :func:`tctorch.core.accumulate.shade_misses`): ``shader(rows, pixels)`` with
 ``rows`` a dict of ``(N, C_l)`` G-buffer rows of the pixels to shade and ``pixels`` ``(N, 3)``
 int64 ``(b, i, j)``; it returns ``(N, C)``. Besides the G-buffer layers, ``rows["eye"]`` is the
 ``(N, 3)`` world-space eye position of the view the row belongs to, so a view-dependent term
@@ -36,7 +36,7 @@ signature, ``view_independent`` and ``view_dependent``, whose sum is the full sh
 How the sub-views must be rendered: each sample's G-buffer has ``motion`` / ``prev_depth``
 pointing into the SOURCE view (render it with ``prev = (source camera, source time)``), so that
 moving objects reproject with their own motion. A G-buffer without ``motion`` gets the
-camera-only motion of :func:`tctorch.reproject.motion_from_depth` (static scenes: stereo, depth
+camera-only motion of :func:`tctorch.core.reproject.motion_from_depth` (static scenes: stereo, depth
 of field). tctorch never renders: a driver (``benchmarks/multipass.py``, ``examples/stereo.py``)
 calls the renderer.
 """
@@ -49,12 +49,12 @@ from typing import Callable, NamedTuple, Sequence
 
 import torch
 
-from .accumulate import shade_misses
-from .camera import Camera, thin_lens_offsets
-from .checks import check_dtype, check_range, check_shape, check_tensor
-from .errors import DTypeError, SettingsError, ShapeError
-from .gbuffer import GBuffer
-from .reproject import ReprojectSettings, fetch, motion_from_depth, reprojection_taps
+from ..core.accumulate import shade_misses
+from ..core.camera import Camera, thin_lens_offsets
+from ..core.checks import check_dtype, check_range, check_shape, check_tensor
+from ..core.errors import DTypeError, SettingsError, ShapeError
+from ..core.gbuffer import GBuffer
+from ..core.reproject import ReprojectSettings, fetch, motion_from_depth, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 EYE_LAYER = "eye"  # row name of the view's world-space eye position handed to shaders
@@ -463,7 +463,7 @@ def shutter_times(n: int, time: float, shutter: float) -> list[float]:
 def lens_cameras(camera: Camera, n: int, aperture_radius: float, focus_distance: float) -> list[Camera]:
     """``n`` thin-lens sample cameras around ``camera`` (the lens centre), in focus at ``focus_distance``.
 
-    Uses :func:`tctorch.camera.thin_lens_offsets` (a golden-angle spiral over the aperture
+    Uses :func:`tctorch.core.camera.thin_lens_offsets` (a golden-angle spiral over the aperture
     disc) and :meth:`tctorch.Camera.with_lens_offset`; ``aperture_radius`` in world units;
     radius 0 gives ``n`` copies of ``camera``.
     """

@@ -10,10 +10,10 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
 
 1. Reprojection, chained. Every buffer keeps its samples where they were taken (in the frame of
    its last update, up to four frames ago). Per frame one set of reverse-reprojection taps
-   (:func:`tctorch.reproject.reprojection_taps`, the jitter difference of the two frames added to
+   (:func:`tctorch.core.reproject.reprojection_taps`, the jitter difference of the two frames added to
    the motion so the taps are exact for jittered G-buffers) carries, for every buffer, the
    displacement from the current sample's image position to that frame and a flag that every
-   step since hit the cache (:func:`tctorch.reproject.fetch`, normalised over the reachable
+   step since hit the cache (:func:`tctorch.core.reproject.fetch`, normalised over the reachable
    taps). The signal itself is resampled only once, when it is read. The default
    :class:`ReprojectSettings` switch the occluder test off (half-pixel jitter shifts put taps
    across every silhouette each frame); the outside test is applied with ``EDGE_SLACK``.
@@ -23,7 +23,7 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    bilinear reconstruction on the 2x2 grid: a quarter of the blur variance of resampling at
    screen resolution.
 3. Update. The current buffer gets ``lerp(R, sample, alpha)`` with ``R`` reconstructed at the
-   current sample's position from all four buffers, by :func:`tctorch.accumulate.accumulate`
+   current sample's position from all four buffers, by :func:`tctorch.core.accumulate.accumulate`
    (with second moments): history length for the start-up running mean, ``alpha`` raised by
    the blur bound (on the fine grid) and by the signal-residual bound, whose tolerance grows
    by ``signal_sigma`` standard deviations of the entry's own samples (a quadrant crossed by an
@@ -77,12 +77,12 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from .accumulate import Accumulation, AccumulateSettings, accumulate, signal_residual
-from .camera import halton_jitter, pixel_grid
-from .checks import check_float, check_range, check_same_device, check_shape, resolve_settings
-from .errors import DTypeError, SettingsError, ShapeError
-from .gbuffer import BACKGROUND_ID, GBuffer
-from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+from ..core.accumulate import Accumulation, AccumulateSettings, accumulate, signal_residual
+from ..core.camera import halton_jitter, pixel_grid
+from ..core.checks import check_float, check_range, check_same_device, check_shape, resolve_settings
+from ..core.errors import DTypeError, SettingsError, ShapeError
+from ..core.gbuffer import BACKGROUND_ID, GBuffer
+from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 SUBPIXEL_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))  # pixels: the 2x2 grid
@@ -106,7 +106,7 @@ def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, fl
     """Jitter (pixels, x and y) of ``frame``: its quadrant's centre plus an offset inside the quadrant.
 
     The quadrant is ``SUBPIXEL_OFFSETS[SCHEDULE[frame % 4]]``; the offset is the Halton(2, 3)
-    point of that quadrant's update count ``frame // 4`` (:func:`tctorch.camera.halton_jitter`,
+    point of that quadrant's update count ``frame // 4`` (:func:`tctorch.core.camera.halton_jitter`,
     never repeating), scaled by ``quadrant_jitter`` (0: the quadrant centre, the 2x2 grid; 1: the
     whole quadrant, half a pixel wide).
 
@@ -376,7 +376,7 @@ class AmortizedSupersampler:
     def _signal_alpha(self, sample: torch.Tensor, hist: Accumulation, valid: torch.Tensor) -> torch.Tensor | float:
         """Minimum alpha of the update: ``settings.alpha``, raised where the signal changed.
 
-        The change is the box-smoothed residual (:func:`tctorch.accumulate.signal_residual`); it
+        The change is the box-smoothed residual (:func:`tctorch.core.accumulate.signal_residual`); it
         must exceed ``signal_tolerance`` plus ``signal_sigma`` standard deviations of the entry's
         own samples (from its second moment; channel mean). A quadrant crossed by
         an edge sees the edge contrast between its samples, which is aliasing, not a change; a

@@ -2,7 +2,7 @@
 
 Every function works channel-first along dim 1 and broadcasts the other dims, so the same code
 shades images (G-buffer layers ``(B, C, H, W)``) and pixel rows (``(N, C)``, the contract of
-:func:`tctorch.accumulate.shade_misses` and :mod:`tctorch.multipass`). Per-batch parameters
+:func:`tctorch.core.accumulate.shade_misses` and :mod:`tctorch.techniques.multipass`). Per-batch parameters
 (a light direction, an eye position) are given as ``(3,)``, ``(B, 3)`` or ``(B, 3, 1, 1)`` /
 ``(N, 3)`` and broadcast against the layers. dtype and device follow the layers.
 
@@ -37,10 +37,10 @@ from dataclasses import dataclass
 
 import torch
 
-from .camera import Camera
-from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
-from .errors import SettingsError, ShapeError
-from .gbuffer import GBuffer
+from ..core.camera import Camera
+from ..core.checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
+from ..core.errors import SettingsError, ShapeError
+from ..core.gbuffer import GBuffer
 
 # ------------------------------------------------------------------------------------ constants
 CHECKER_PHASE = 0.5  # cells: shifts the lattice so planes at integer coordinates (a ground at y = 0)
@@ -403,7 +403,7 @@ class ExpensiveShader:
 
     Two ways to call it:
 
-    * rows (the :func:`tctorch.accumulate.shade_misses` / :mod:`tctorch.multipass` contract):
+    * rows (the :func:`tctorch.core.accumulate.shade_misses` / :mod:`tctorch.techniques.multipass` contract):
       ``shader(rows, pixels) -> (N, 3)`` with ``rows`` a dict of ``(N, C)`` layers holding
       ``normal``, ``albedo``, the texture coordinates (``settings.coordinates``) and, for the
       view-dependent part, ``position`` and ``eye`` (``(N, 3)`` world eye positions);

@@ -12,7 +12,7 @@ API summary (images ``(B, C, H, W)`` float, any units unless a data range is ask
   does not have, ``|(f_t - f_{t-1}) - (g_t - g_{t-1})|``)
 * ``warped_flicker(frames, warped_previous, valid=None, reduction="mean")`` — mean
   ``|f_t - warp(f_{t-1})|``: the previous frame moved to the current one first (precomputed warped
-  frames, or a function that warps, e.g. built on :func:`tctorch.reproject.reproject`)
+  frames, or a function that warps, e.g. built on :func:`tctorch.core.reproject.reproject`)
 
 ``reduction="mean"`` gives one 0-dim tensor pooled over the whole batch (every valid pixel and
 channel weighs the same; PSNR is that of the pooled MSE); ``"none"`` gives one value per image
@@ -38,8 +38,8 @@ from typing import Callable
 import kornia
 import torch
 
-from .checks import check_dtype, check_finite, check_float, check_range, check_same_device, check_shape
-from .errors import DTypeError, SettingsError, ShapeError
+from ..core.checks import check_dtype, check_finite, check_float, check_range, check_same_device, check_shape
+from ..core.errors import DTypeError, SettingsError, ShapeError
 
 SSIM_SIGMA = 1.5  # Gaussian window sigma of kornia.metrics.ssim (fixed there; Wang et al. 2004)
 SSIM_EPS = 0.0  # kornia's denominator guard; c1, c2 > 0 already keep it positive, and eps biases flat images
@@ -237,7 +237,7 @@ def warped_flicker(frames: torch.Tensor, warped_previous: torch.Tensor | Warp,
             resampled at frame ``t``'s pixels; or a function ``warp(t, previous)`` called for
             ``t = 1 .. T-1`` with ``previous = frames[t-1:t]`` ``(1, C, H, W)`` that returns
             ``(warped (1, C, H, W), valid (1, 1, H, W) bool or None)`` — e.g. the ``values``
-            and ``valid`` of ``tctorch.reproject.reproject(previous, gb[t], gb[t - 1])``.
+            and ``valid`` of ``tctorch.core.reproject.reproject(previous, gb[t], gb[t - 1])``.
             The gradient flows to ``frames`` if the function is differentiable.
         valid: with precomputed frames, optional ``(T-1, 1, H, W)`` bool, True where the warp
             found the pixel in the previous frame (cache hits); ignored pixels may hold anything.
