@@ -142,3 +142,21 @@ def resolve_settings(cls, settings=None, overrides: dict | None = None, exclusiv
     if overrides:
         return settings_from(cls, {f.name: getattr(settings, f.name) for f in fields(settings)}, **overrides)
     return settings
+
+
+def check_bool(value: object, name: str) -> bool:
+    """Raise :class:`SettingsError` unless ``value`` is a ``bool`` (not merely truthy)."""
+    if not isinstance(value, bool):
+        raise SettingsError(f"{name}: expected a bool, got {value!r}")
+    return value
+
+
+def check_int(value: object, name: str, lo: int | None = None, hi: int | None = None) -> int:
+    """Raise :class:`SettingsError` unless ``value`` is an ``int`` (``bool`` excluded) in ``[lo, hi]``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SettingsError(f"{name}: expected an int, got {value!r}")
+    if lo is not None and value < lo:
+        raise SettingsError(f"{name}: expected an int >= {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise SettingsError(f"{name}: expected an int <= {hi}, got {value!r}")
+    return value

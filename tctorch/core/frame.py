@@ -1,0 +1,258 @@
+"""The frame protocol: what every temporal technique receives per frame, and the bookkeeping they share.
+
+Every stateful technique (the reprojection cache, the amortized supersampler, temporal SSAO, and the
+techniques to come) is driven the same way::
+
+    stream = FrameStream()                        # links successive frames
+    cache = ReprojectionCache(alpha=0.1)          # settings dataclass + keyword overrides
+    tssao = TemporalSSAO(samples=8)
+    for gbuffer, camera, sample in frames:
+        frame = stream.next(gbuffer, camera)      # cut=True at a camera cut
+        mean = cache.update(frame, sample)        # one signature: update(frame, *inputs)
+        ao = tssao.update(frame)                  # the same frame: the same taps, computed once
+
+* :class:`Frame` — one frame's inputs: the :class:`~tctorch.core.gbuffer.GBuffer`, the
+  :class:`~tctorch.core.camera.Camera` (optional), the frame before it (``previous``, ``None`` at
+  the first frame and at a cut), and a per-frame memo. :meth:`Frame.taps` gives the reprojection
+  taps of the pair (current, previous) for a :class:`~tctorch.core.reproject.ReprojectSettings`,
+  computed once per distinct settings and shared by every technique that processes the frame;
+  :meth:`Frame.memo` keeps any other per-frame derived data (a slope map, a prepared SSAO frame) so
+  that the next frame finds it on its ``previous``.
+* :class:`FrameStream` — makes the frames: :meth:`FrameStream.next` links a new frame to the last
+  one (only the last two stay referenced), copies the G-buffer when the renderer reuses its
+  tensors (``copy=True``), and records the tensors' versions so that an in-place change of a frame
+  that is still needed as "previous" raises :class:`~tctorch.core.errors.StaleInputError`.
+* :class:`TemporalTechnique` — the base of every stateful technique: ``settings_class`` (a frozen
+  settings dataclass; ``Technique(settings=None, **overrides)`` validated once, by
+  :func:`~tctorch.core.checks.resolve_settings`), :meth:`~TemporalTechnique.reset`, and
+  :meth:`~TemporalTechnique.update` ``(frame, *inputs)``, which decides once whether the technique's
+  history belongs to ``frame.previous`` (else the history is dropped: a cut, a skipped frame, a
+  frame of another stream) and calls the subclass's ``_step(frame, previous, *inputs)``.
+
+A technique holds its history *for one frame*: the frame it last processed. Processing a frame whose
+``previous`` is another frame (or ``None``) starts the technique afresh, as :meth:`reset` does, so a
+cut needs no call on every technique: ``stream.next(gb, cam, cut=True)`` is enough.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, Callable, ClassVar
+
+import torch
+
+from .camera import Camera
+from .checks import check_bool, resolve_settings
+from .errors import DTypeError, StaleInputError
+from .gbuffer import GBuffer
+from .reproject import ReprojectionTaps, ReprojectSettings, reprojection_taps
+
+__all__ = ["Frame", "FrameStream", "TemporalTechnique"]
+
+DEFAULT_REPROJECT = ReprojectSettings()  # the taps' settings when a technique names none
+
+
+class Frame:
+    """One frame's inputs, linked to the frame before it, with per-frame derived data computed once.
+
+    Args:
+        gbuffer: this frame's :class:`GBuffer`, layers ``(B, C, H, W)`` (``motion`` backward, pixels,
+            towards ``previous``; what each technique reads is in its own docstring).
+        camera: this frame's ``B`` (or 1) cameras, or ``None`` (techniques that need one say so).
+        previous: the frame whose shading the techniques' histories hold, or ``None`` (first frame,
+            cut). Made by :meth:`FrameStream.next`; a hand-built chain works the same.
+        index: position of the frame in its stream (0, 1, ...; informative).
+        scene_static: ``True`` if nothing but the camera moved since ``previous`` (techniques may
+            skip work that only moving objects need), ``False`` if something may have moved,
+            ``None`` to let each technique decide from the motion.
+
+    The frame does not copy its tensors: do not modify them in place while the frame may still be
+    used, as the current frame or as the next frame's ``previous`` (:class:`FrameStream` detects
+    torch in-place changes).
+    """
+
+    __slots__ = ("gbuffer", "camera", "previous", "index", "scene_static", "_memo", "_versions")
+
+    def __init__(self, gbuffer: GBuffer, camera: Camera | None = None, previous: "Frame | None" = None,
+                 index: int = 0, scene_static: bool | None = None):
+        if not isinstance(gbuffer, GBuffer):
+            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
+        if camera is not None and not isinstance(camera, Camera):
+            raise DTypeError(f"camera: expected a tctorch.Camera or None, got {type(camera).__name__}")
+        if previous is not None and not isinstance(previous, Frame):
+            raise DTypeError(f"previous: expected a Frame or None, got {type(previous).__name__}")
+        if scene_static is not None:
+            check_bool(scene_static, "scene_static")
+        self.gbuffer = gbuffer
+        self.camera = camera
+        self.previous = previous
+        self.index = int(index)
+        self.scene_static = scene_static
+        self._memo: dict[Any, Any] = {}
+        self._versions = [(name, t, t._version) for name, t in gbuffer.items()]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(B, H, W)`` of the G-buffer."""
+        return self.gbuffer.shape
+
+    def check_unchanged(self) -> None:
+        """Raise :class:`StaleInputError` if a torch in-place operation changed one of the frame's layers."""
+        for name, t, version in self._versions:
+            if t._version != version:
+                raise StaleInputError(
+                    f"frame {self.index}: the G-buffer layer {name!r} was modified in place after the frame was "
+                    f"made (frames keep references, not copies); render each frame into new tensors, or use "
+                    f"FrameStream(copy=True)")
+
+    def memo(self, key: Any, make: Callable[[], Any]) -> Any:
+        """The value stored under ``key`` for this frame, made by ``make()`` on the first request.
+
+        ``key`` must be hashable and say everything the value depends on besides the frame (e.g.
+        ``("slope", scale)``). Values live as long as the frame.
+        """
+        try:
+            return self._memo[key]
+        except KeyError:
+            value = self._memo[key] = make()
+            return value
+
+    def remember(self, key: Any, value: Any) -> None:
+        """Store ``value`` under ``key`` (a by-product a technique computed anyway, for later readers)."""
+        self._memo[key] = value
+
+    def known(self, key: Any) -> bool:
+        """True if :meth:`memo` has a value for ``key`` (nothing is made)."""
+        return key in self._memo
+
+    def taps(self, settings: ReprojectSettings | None = None) -> ReprojectionTaps | None:
+        """The reprojection taps of this frame into ``previous`` (``None`` without a previous frame).
+
+        Computed by :func:`~tctorch.core.reproject.reprojection_taps` with this frame's and the previous
+        frame's G-buffers and cameras, once per distinct ``settings`` (a frozen dataclass: equal
+        settings share one set of taps).
+        """
+        s = DEFAULT_REPROJECT if settings is None else settings
+        if not isinstance(s, ReprojectSettings):
+            raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
+        prev = self.previous
+        if prev is None:
+            return None
+        return self.memo(("taps", s), lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera,
+                                                                prev.camera))
+
+    def next(self, gbuffer: GBuffer, camera: Camera | None = None, scene_static: bool | None = None) -> "Frame":
+        """The frame after this one (its ``previous`` is this frame, whose own ``previous`` is dropped)."""
+        self.check_unchanged()
+        self.previous = None  # only the last two frames stay referenced
+        return Frame(gbuffer, camera, self, self.index + 1, scene_static)
+
+    def __repr__(self) -> str:
+        b, h, w = self.shape
+        return (f"Frame(index={self.index}, B={b}, H={h}, W={w}, camera={self.camera is not None}, "
+                f"previous={None if self.previous is None else self.previous.index})")
+
+
+class FrameStream:
+    """Makes successive :class:`Frame` s, each linked to the one before.
+
+    Args:
+        copy: copy every G-buffer layer on entry (for a renderer that writes each frame into the same
+            tensors); without it the frames hold the caller's tensors, and an in-place change of the
+            previous frame's layers raises :class:`StaleInputError` at the next :meth:`next`.
+    """
+
+    def __init__(self, copy: bool = False):
+        self.copy = check_bool(copy, "copy")
+        self.last: Frame | None = None
+
+    def next(self, gbuffer: GBuffer, camera: Camera | None = None, cut: bool = False,
+             scene_static: bool | None = None) -> Frame:
+        """This frame, linked to the last one unless ``cut`` (or there is none)."""
+        check_bool(cut, "cut")
+        if not isinstance(gbuffer, GBuffer):
+            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
+        if self.copy:
+            gbuffer = GBuffer(**{k: t.clone() for k, t in gbuffer.items()})
+        last = self.last
+        if last is None or cut:
+            index = 0 if last is None else last.index + 1
+            if last is not None:
+                last.previous = None
+            frame = Frame(gbuffer, camera, None, index, scene_static)
+        else:
+            frame = last.next(gbuffer, camera, scene_static)
+        self.last = frame
+        return frame
+
+    def reset(self) -> None:
+        """Forget the last frame: the next one starts a new sequence."""
+        self.last = None
+
+
+class TemporalTechnique(ABC):
+    """Base of every stateful temporal technique (module notes).
+
+    A subclass sets ``settings_class`` (a frozen dataclass validated in its ``__post_init__``) and
+    implements:
+
+    * ``_step(frame, previous, *inputs)`` — one frame. ``previous`` is ``frame.previous`` when the
+      technique's history belongs to it, else ``None`` (start afresh: the history was already dropped
+      by ``_reset_history``). Returns the technique's output for the frame.
+    * ``_reset_history()`` — forget the history (buffers may be kept for reuse).
+
+    ``settings`` (an instance of ``settings_class``) or keyword overrides of its fields, not both.
+    """
+
+    settings_class: ClassVar[type]
+
+    def __init__(self, settings=None, **overrides):
+        self.settings = resolve_settings(self.settings_class, settings, overrides, exclusive=type(self).__name__)
+        self._history: Frame | None = None
+        self.frames = 0
+
+    @property
+    def history_frame(self) -> Frame | None:
+        """The frame whose results the history holds (the last one processed; ``None`` after :meth:`reset`)."""
+        return self._history
+
+    def reset(self) -> None:
+        """Forget the history: the next frame starts afresh."""
+        self._history = None
+        self.frames = 0
+        self._reset_history()
+
+    @abstractmethod
+    def _reset_history(self) -> None:
+        """Forget the history (the subclass's buffers may stay allocated for reuse)."""
+
+    @abstractmethod
+    def _step(self, frame: Frame, previous: Frame | None, *inputs):
+        """One frame (class notes); returns the technique's output for it."""
+
+    def update(self, frame: Frame, *inputs):
+        """Process ``frame`` (with the technique's per-frame ``inputs``, e.g. a shaded sample).
+
+        The history is used only if it belongs to ``frame.previous``; otherwise the technique
+        starts afresh (as after :meth:`reset`).
+        """
+        if not isinstance(frame, Frame):
+            raise DTypeError(f"{type(self).__name__}.update: expected a tctorch Frame first (FrameStream.next("
+                             f"gbuffer, camera)), got {type(frame).__name__}")
+        frame.check_unchanged()
+        previous = frame.previous
+        if previous is None or previous is not self._history:
+            if self._history is not None or self.frames:
+                self._reset_history()
+                self.frames = 0
+            previous = None
+        else:
+            previous.check_unchanged()
+        out = self._step(frame, previous, *inputs)
+        self._history = frame
+        self.frames += 1
+        return out
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.settings!r})"
+
