@@ -1,7 +1,9 @@
 """Shared benchmark helpers: timing with warm-up and repeats, machine facts, result files.
 
 Every benchmark writes ``benchmarks/results/<name>.json`` (and a PNG beside it); timings are
-medians over repeats, and ratios are only quoted between numbers measured in the same run.
+medians over repeats, and ratios are only quoted between numbers measured in the same run. A
+benchmark that cannot run here (a missing tool or git revision) calls :func:`skip`, which
+``benchmarks.run_all`` reports as skipped with its reason.
 """
 
 from __future__ import annotations
@@ -12,11 +14,22 @@ import platform
 import statistics
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NoReturn
 
 import torch
 
 RESULTS = Path(__file__).resolve().parent / "results"
+SKIPPED = "SKIPPED:"  # first word of the one line a benchmark prints when it cannot run here
+
+
+def skip(reason: str) -> NoReturn:
+    """Print ``SKIPPED: <reason>`` (one line, on stdout) and exit with status 0, writing no result.
+
+    For a benchmark that cannot run in this checkout or on this machine by no fault of the code
+    (e.g. the git revision it compares against is absent); ``benchmarks.run_all`` shows the reason.
+    """
+    print(f"{SKIPPED} {' '.join(reason.split())}", flush=True)
+    raise SystemExit(0)
 
 
 def time_fn(fn: Callable[[], object], warmup: int = 1, repeats: int = 5) -> dict:

@@ -5,9 +5,13 @@ Run:  .venv/bin/python -m benchmarks.supersample_speed [--quick] [--rev REV] [--
 The frames: data_gen's ``orbit`` scene rendered with the supersampler's jitter schedule
 (data_gen.raycast.Renderer, ``prev`` = the previous frame), shaded with benchmarks/supersample.py's
 ``fbm`` shader; the G-buffers and samples of every size are rendered once, and only ``update``
-is timed over them. The old version is ``tctorch/supersample.py`` of ``--rev`` (default: the
-last commit before the speed-up), loaded beside the current one from ``git show`` (it runs on
-the working tree's other tctorch modules). Per size, rounds alternate old/new (the order flips
+is timed over them. The old version is the supersampler module of ``--rev`` (default: the
+last commit before the speed-up), loaded beside the current one from ``git show``: it runs on
+the working tree's other tctorch modules (``tctorch/techniques/supersample.py`` at a revision that
+has it, else ``tctorch/supersample.py``, whose relative imports of its siblings resolve in
+``tctorch.core``, where they live now). Without git, or in a clone that lacks the revision (a
+shallow clone, a source archive), the benchmark prints one ``SKIPPED:`` line and exits with
+status 0 (:func:`benchmarks.common.skip`). Per size, rounds alternate old/new (the order flips
 every round) over the whole sequence; the figure is the median over all rounds of the per-frame
 wall times of frames 1.. (frame 0 has no history to chain), and the speed-up is also given per
 round (median old / median new of that round). Also recorded per size: the largest
@@ -37,6 +41,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import queue
+import shutil
 import statistics
 import subprocess
 import sys
@@ -48,7 +53,7 @@ from pathlib import Path
 import torch
 
 from benchmarks import supersample as bench
-from benchmarks.common import figure_path, machine_info, write_result
+from benchmarks.common import figure_path, machine_info, skip, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
 from tctorch.techniques import supersample as current
@@ -64,14 +69,46 @@ PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha")  # method
 FUNCTIONS = ("accumulate",)  # module functions timed in the breakdown
 
 
+# Where the supersampler lived at a revision, and the package its relative imports resolve in
+# today: the current layout first, then the flat one of the revisions before tctorch/core.
+REVISION_PATHS = (("tctorch/techniques/supersample.py", "tctorch.techniques"),
+                  ("tctorch/supersample.py", "tctorch.core"))
+
+
+class RevisionUnavailable(Exception):
+    """The old version cannot be read here: no git, no repository, or no such revision or file."""
+
+
+def _git(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True)
+
+
+def revision_source(rev: str) -> tuple[str, str, str]:
+    """``(path, package, source)`` of the supersampler module at git revision ``rev``.
+
+    Raises :class:`RevisionUnavailable` with a one-line reason when it cannot be read here.
+    """
+    if shutil.which("git") is None:
+        raise RevisionUnavailable("git is not installed")
+    if _git("rev-parse", "--git-dir").returncode != 0:
+        raise RevisionUnavailable(f"{REPO} is not a git checkout")
+    commit = _git("rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}")
+    if commit.returncode != 0:
+        raise RevisionUnavailable(f"revision {rev} is not in this clone (a shallow clone? `git fetch --unshallow`)")
+    for path, package in REVISION_PATHS:
+        shown = _git("show", f"{commit.stdout.strip()}:{path}")
+        if shown.returncode == 0:
+            return path, package, shown.stdout
+    raise RevisionUnavailable(f"revision {rev} has none of {', '.join(p for p, _ in REVISION_PATHS)}")
+
+
 def load_revision(rev: str) -> types.ModuleType:
-    """``tctorch/supersample.py`` of git revision ``rev`` as a module inside the tctorch package."""
-    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:tctorch/supersample.py"],
-                         capture_output=True, text=True, check=True).stdout
+    """The supersampler module of git revision ``rev``, as a module inside the tctorch package."""
+    path, package, src = revision_source(rev)
     name = f"tctorch._supersample_{rev[:12]}"
     mod = types.ModuleType(name)
-    mod.__package__ = "tctorch.core"  # the old module imports its siblings, now in tctorch.core
-    mod.__file__ = f"<git {rev}:tctorch/supersample.py>"
+    mod.__package__ = package
+    mod.__file__ = f"<git {rev}:{path}>"
     sys.modules[name] = mod
     exec(compile(src, mod.__file__, "exec"), mod.__dict__)
     return mod
@@ -298,11 +335,16 @@ def plot(result: dict, path) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="160x120 and 320x240, few frames (< 60 s)")
-    ap.add_argument("--rev", default=BASELINE_REV, help="git revision of the old tctorch/supersample.py")
+    ap.add_argument("--rev", default=BASELINE_REV,
+                    help="git revision of the old supersampler (default: the last commit before the speed-up)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1, as benchmarks/supersample.py: on a shared 2-core box two threads wait on each other)")
     ap.add_argument("--no-rss", dest="rss", action="store_false", help="skip the peak-memory processes")
     args = ap.parse_args(argv)
+    try:
+        revision_source(args.rev)
+    except RevisionUnavailable as e:
+        skip(f"benchmarks.supersample_speed compares against git revision {args.rev[:12]}: {e}")
     torch.set_num_threads(args.threads)
     bench.SHADER = "fbm"
     result = run(args)
