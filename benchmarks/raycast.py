@@ -17,7 +17,7 @@ motion) the same camera rays are traced, in the same run, by:
 Reported: median seconds per frame (wall clock and process CPU time), Mrays/s, and the ratios
 render / raw two-thread trace (target <= 1.3) and trimesh / render (target >= 2), each the
 median over rounds of the per-round ratio (every round runs every method once, so load drifts
-hit all alike). Run ``python -m benchmarks.raycast`` (``--quick``: 640x360 only).
+hit all alike). Run ``python -m benchmarks.raycast`` (``--quick``: 640x360 only, written as ``raycast_quick.*``).
 
 Reading the numbers on a shared machine: with ``sched_autogroup`` on (recorded), the kernel
 shares the CPU between sessions, not threads, so while two or more other sessions are busy this
@@ -210,9 +210,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     sizes = [(640, 360)] if args.quick else [(640, 360), (1920, 1080)]
     result = run(sizes, args.repeats)
-    path = write_result("raycast", result)
-    plot(result, figure_path("raycast"))
-    print(f"wrote {path} and {figure_path('raycast')}")
+    name = "raycast_quick" if args.quick else "raycast"  # a quick run never overwrites the full results
+    path = write_result(name, result)
+    plot(result, figure_path(name))
+    print(f"wrote {path} and {figure_path(name)}")
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@ shows the stratified patterns' actual rate (-0.5 for independent samples).
     .venv/bin/python -m benchmarks.reference            # full: 1.3 M-triangle sculpture, 160x120
     .venv/bin/python -m benchmarks.reference --quick    # < 60 s: smaller mesh and image
 
-Writes ``benchmarks/results/reference.json`` and ``reference.png``. Timings on a shared machine
-are noisy; compare the counts with each other, within one run.
+Writes ``benchmarks/results/reference.json`` and ``reference.png`` (``reference_quick.*`` with
+``--quick``). Timings on a shared machine are noisy; compare the counts with each other, within
+one run.
 """
 
 from __future__ import annotations
@@ -81,7 +82,8 @@ def main(argv=None):
                   triangles=sum(len(o.mesh.faces) for o in sculpt.objects), build_seconds=build_s),
                   ao_max_distance=AO_DISTANCE, ambient_occlusion=ao, area_shadow=area,
                   note="timings on a shared 2-core machine are noisy; errors are deterministic (seeded)")
-    path = write_result("reference", result)
+    name = "reference_quick" if args.quick else "reference"  # a quick run never overwrites the full results
+    path = write_result(name, result)
 
     import matplotlib
     matplotlib.use("Agg")
@@ -98,8 +100,8 @@ def main(argv=None):
     fig.suptitle(f"ray-traced references, {torch.get_num_threads()} torch threads, 2 ray-casting threads, "
                  f"load average {os.getloadavg()[0]:.1f} (timings noisy when > 2)")
     fig.tight_layout()
-    fig.savefig(figure_path("reference"), dpi=110)
-    print(f"wrote {path} and {figure_path('reference')}")
+    fig.savefig(figure_path(name), dpi=110)
+    print(f"wrote {path} and {figure_path(name)}")
 
 
 if __name__ == "__main__":

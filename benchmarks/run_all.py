@@ -115,9 +115,11 @@ def table(rows: list[Outcome]) -> str:
     head = ("benchmark", "status", "seconds", "result files")
     cells = [(r.name, r.status, f"{r.seconds:.1f}", ", ".join(r.results) or "-") for r in rows]
     widths = [max(len(c[i]) for c in [head, *cells]) for i in range(3)]
-    fmt = "{:<%d}  {:<%d}  {:>%d}  {}" % tuple(widths)
-    lines = [fmt.format(*head), fmt.format(*("-" * w for w in widths), "-" * len(head[3]))]
-    lines += [fmt.format(*c) for c in cells]
+    def line(a, b, c, d):
+        return f"{a:<{widths[0]}}  {b:<{widths[1]}}  {c:>{widths[2]}}  {d}"
+
+    lines = [line(*head), line(*("-" * w for w in widths), "-" * len(head[3]))]
+    lines += [line(*c) for c in cells]
     return "\n".join(lines)
 
 

@@ -56,8 +56,8 @@ from benchmarks import supersample as bench
 from benchmarks.common import figure_path, machine_info, skip, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch.techniques import supersample as current
 from tctorch.core.gbuffer import GBuffer
+from tctorch.techniques import supersample as current
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINE_REV = "85860702c0e757e1cc157bedaed6039d61c6fb44"  # the last commit before the speed-up of update()
@@ -338,7 +338,8 @@ def main(argv=None):
     ap.add_argument("--rev", default=BASELINE_REV,
                     help="git revision of the old supersampler (default: the last commit before the speed-up)")
     ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (default 1, as benchmarks/supersample.py: on a shared 2-core box two threads wait on each other)")
+                    help="torch threads (default 1, as benchmarks/supersample.py: two threads on two busy cores "
+                         "wait on each other)")
     ap.add_argument("--no-rss", dest="rss", action="store_false", help="skip the peak-memory processes")
     args = ap.parse_args(argv)
     try:

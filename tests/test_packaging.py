@@ -23,14 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 # data_gen's dependencies (the `data` extra) that no tctorch module may load
 DATA_ONLY = ("embreex", "trimesh", "dask", "distributed", "matplotlib")
 
-IMPORT_EVERY_MODULE = """
+IMPORT_EVERY_MODULE = f"""
 import importlib, json, pkgutil, sys
 import tctorch
 names = [m.name for m in pkgutil.walk_packages(tctorch.__path__, "tctorch.")]
 for name in names:
     importlib.import_module(name)
-print(json.dumps({"modules": names, "loaded": sorted(m for m in %r if m in sys.modules)}))
-""" % (DATA_ONLY,)
+print(json.dumps({{"modules": names, "loaded": sorted(m for m in {DATA_ONLY!r} if m in sys.modules)}}))
+"""
 
 
 def _pyproject() -> dict:
