@@ -26,7 +26,7 @@ key                    shape               dtype    meaning (space, units)      
 =====================  ==================  =======  ===================================  ==========
 
 ``hit`` is stored as safetensors ``BOOL`` (one byte per pixel), the dtype of
-:attr:`tctorch.GBuffer.hit`, so a reader needs no conversion. Conventions (DESIGN.md, repeated in
+:attr:`tctorch.GBuffer.hit`, so a reader needs no conversion. Conventions (docs/ARCHITECTURE.md, repeated in
 the file's metadata under ``conventions``): pixel ``(i, j)`` has its centre at
 ``(j + 0.5, i + 0.5)``; view space is OpenCV's (x right, y down, z forward); depth is view z;
 ``motion`` is BACKWARD: the point seen at pixel centre ``p`` in frame ``t`` was at

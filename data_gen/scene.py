@@ -1,6 +1,6 @@
 """Scenes: meshes with rigid animation, lights, a camera path, and the frame clock.
 
-Conventions (DESIGN.md): world space is y-up (trimesh's and :func:`tctorch.look_at`'s default);
+Conventions (docs/ARCHITECTURE.md): world space is y-up (trimesh's and :func:`tctorch.look_at`'s default);
 matrices are ``a_from_b``, ``(4, 4)`` float64, acting on column vectors. Time ``t`` is in
 seconds; frame ``k`` is at ``t = k / fps``. Every motion callable must accept any real ``t``,
 including times just outside the rendered range (a sequence renders frame 0 with the motion to

@@ -3,7 +3,7 @@
 Also the small geometry helpers on ``(..., 3)`` vectors that cameras and techniques share:
 :func:`transform_points`, :func:`transform_vectors`, :func:`orthonormal_basis` (tangent frames).
 
-Conventions (DESIGN.md):
+Conventions (docs/ARCHITECTURE.md):
 
 * View space is OpenCV's: x right, y down, z forward; depth is view-space z (positive, linear).
 * Pixel ``(row i, column j)`` has its centre at ``x = j + 0.5, y = i + 0.5``.
