@@ -35,7 +35,7 @@ from benchmarks.common import RESULTS, SKIPPED
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 LOGS = RESULTS / "logs"
-DEFAULT_TIMEOUT_S = 1200  # per benchmark; the slowest quick mode renders its inputs first
+DEFAULT_TIMEOUT_S = 600  # per benchmark: a quick mode takes about a minute, several on a loaded machine
 
 
 @dataclass
