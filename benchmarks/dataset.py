@@ -49,9 +49,10 @@ import zlib
 import torch
 
 from benchmarks.common import figure_path, machine_info, write_result
-from data_gen.dataset import DatasetSettings, generate_dataset, shade_frame
+from data_gen.dataset import DatasetSettings, generate_dataset
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
+from data_gen.shading_model import shade_frame
 from tctorch.utils.data import SequenceDataset
 
 READ_LAYERS = ["noisy", "albedo", "normal", "depth", "motion", "stable", "reference"]  # a denoiser's inputs + target

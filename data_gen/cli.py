@@ -10,8 +10,9 @@ Subcommands:
   ``DIR/contact_sheet.png`` and ``DIR/report.md`` (:mod:`data_gen.report`: G-buffer layers,
   motion, ray-traced AO and shadows, timings).
 * ``tcgen info FILE``: the keys, shapes and metadata of a sequence file.
-* ``tcgen dataset --scenes orbit,cornell --sequences N --frames T --size WxH --out DIR`` (options
-  in :mod:`data_gen.dataset`): a resumable dataset of noisy / reference / stable frames.
+* ``tcgen dataset --scenes orbit,cornell --sequences N --frames T --size WxH --out DIR`` (options:
+  :func:`add_dataset_arguments`; generation: :mod:`data_gen.dataset`): a resumable dataset of
+  noisy / reference / stable frames.
 
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
@@ -102,6 +103,62 @@ def scene_arg(text: str) -> tuple[str, object]:
         return key, value
 
 
+def int_list(text: str) -> tuple[int, ...]:
+    """``"3,8"`` -> ``(3, 8)`` (frame numbers) for argparse; empty items are skipped."""
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated frame numbers, got {text!r}") from None
+
+
+def name_list(text: str) -> tuple[str, ...]:
+    """``"orbit, cornell"`` -> ``("orbit", "cornell")`` for argparse; empty items are skipped."""
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def add_dataset_arguments(p) -> None:
+    """Add the ``tcgen dataset`` options to an ``argparse`` parser ``p`` (defaults: :class:`DatasetSettings`)."""
+    from .dataset import DatasetSettings
+    d = DatasetSettings()
+    p.add_argument("--scenes", type=name_list, default=d.scenes, metavar="A,B",
+                   help=f"comma-separated built-in scenes (default {','.join(d.scenes)})")
+    p.add_argument("--sequences", type=positive_int, default=d.sequences, metavar="N",
+                   help=f"sequences per scene (default {d.sequences})")
+    p.add_argument("--frames", type=positive_int, default=d.frames, metavar="T",
+                   help=f"frames per sequence (default {d.frames})")
+    p.add_argument("--size", type=parse_size, default=(d.width, d.height), metavar="WxH",
+                   help=f"image size in pixels (default {d.width}x{d.height})")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory (created)")
+    p.add_argument("--seed", type=non_negative_int, default=d.seed, help="base seed (default 0)")
+    p.add_argument("--workers", type=positive_int, default=2,
+                   help="local worker processes; 1 runs in this process (default 2)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler address (tcp://host:8786): run the sequences on that cluster")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="ray-casting threads per task (default cpu_count // workers; 1 with --scheduler)")
+    p.add_argument("--retries", type=non_negative_int, default=2,
+                   help="retries of a failed sequence (default 2)")
+    p.add_argument("--compress", action="store_true",
+                   help="store shading, albedo and normal layers as float16")
+    p.add_argument("--lowres", type=non_negative_int, default=d.lowres, metavar="F",
+                   help="also store F-times decimated noisy and G-buffer layers (0: none)")
+    p.add_argument("--cut-at", type=int_list, default=d.cut_at, metavar="F1,F2",
+                   help="frames where every sequence's camera cuts (default none)")
+    p.add_argument("--cut-probability", type=float, default=d.cut_probability, metavar="P",
+                   help="chance that a sequence gets one more cut at a seeded random frame (default 0)")
+    p.add_argument("--cut-jump", type=positive_int, default=d.cut_jump,
+                   help=f"scene frames skipped at a cut (default {d.cut_jump})")
+    p.add_argument("--reference-samples", type=positive_int, default=d.reference_samples, metavar="N",
+                   help=f"light samples and AO rays of the reference, a perfect square (default {d.reference_samples})")
+    p.add_argument("--ao-distance", type=positive_float, default=d.ao_distance,
+                   help=f"AO ray length, fraction of the scene radius (default {d.ao_distance:g})")
+    p.add_argument("--ambient", type=float, default=d.ambient, help=f"ambient radiance (default {d.ambient:g})")
+    p.add_argument("--alpha", type=positive_float, default=d.alpha,
+                   help=f"EMA weight of the stable frame (default {d.alpha:g})")
+    p.add_argument("--no-jitter", action="store_true", help="no sub-pixel jitter")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .scenes import DEFAULT_SCENE, SCENE_NAMES
 
@@ -142,7 +199,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"area-light samples per pixel, a perfect square (default {DEFAULT_AREA_SAMPLES})")
     i = sub.add_parser("info", help="print the keys and metadata of a sequence file")
     i.add_argument("file", help="a .safetensors sequence file")
-    from .dataset import add_dataset_arguments  # tcgen dataset: owned by data_gen/dataset.py
     add_dataset_arguments(sub.add_parser(
         "dataset", help="generate a dataset of temporally stable frames (resumable, local or Dask)",
         description="Generate DIR/manifest.json and one sequence file per (scene, sequence): G-buffers, "
@@ -216,6 +272,25 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_dataset(args) -> int:
+    """Run ``tcgen dataset`` from parsed arguments; prints the summary; returns 0."""
+    from .dataset import DatasetSettings, format_summary, generate_dataset
+    from .scenes import get_scene
+    w, h = args.size
+    settings = DatasetSettings(
+        scenes=args.scenes, sequences=args.sequences, frames=args.frames, width=w, height=h,
+        seed=args.seed, jitter=not args.no_jitter, cut_at=args.cut_at,
+        cut_probability=args.cut_probability, cut_jump=args.cut_jump,
+        reference_samples=args.reference_samples, ao_distance=args.ao_distance, ambient=args.ambient,
+        alpha=args.alpha, lowres=args.lowres, compress=args.compress)
+    for name in settings.scenes:
+        get_scene(name)  # an unknown scene fails before any work
+    summary = generate_dataset(args.out, settings, workers=args.workers, scheduler=args.scheduler,
+                               threads=args.threads, retries=args.retries, progress=not args.quiet)
+    print(format_summary(summary))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code (argparse exits with 2 on bad input)."""
     parser = build_parser()
@@ -224,10 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        if args.command == "dataset":
-            from .dataset import cmd_dataset
-            return cmd_dataset(args)
-        return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info}[args.command](args)
+        return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info, "dataset": cmd_dataset}[args.command](args)
     except TctorchError as e:
         print(f"tcgen {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -1,4 +1,5 @@
-"""data_gen.dataset: generation (local, killed + resumed, Dask) and the files it writes."""
+"""data_gen.dataset and the modules it stands on: generation (local, killed + resumed, Dask), the files it
+writes, the code version."""
 
 from __future__ import annotations
 
@@ -14,8 +15,10 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettings, compose_shading,
-                              derive_seed, generate_dataset, lowres_jitter, plan, sequence_layout)
+from data_gen.dataset import DatasetSettings, generate_dataset, plan
+from data_gen.dataset_file import FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, lowres_jitter, sequence_layout
+from data_gen.seeding import derive_seed
+from data_gen.shading_model import compose_shading
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
 from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
@@ -326,25 +329,71 @@ def test_bad_settings():
 
 
 def test_cli_bad_scene_exits_2(tmp_path, capsys):
-    from data_gen.dataset import main
-    assert main(["--scenes", "nope", "--out", str(tmp_path / "x")]) == 2
+    from data_gen.cli import main
+    assert main(["dataset", "--scenes", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "unknown scene" in capsys.readouterr().err
 
 
 def test_code_version_covers_the_import_closure():
-    from data_gen.dataset import code_version, source_files
-    names = {os.path.relpath(p, REPO) for p in source_files()}
-    for must in ("data_gen/dataset.py", "data_gen/raycast.py", "data_gen/reference.py", "data_gen/scenes.py",
-                 "tctorch/core/accumulate.py", "tctorch/core/reproject.py", "tctorch/core/camera.py", "tctorch/utils/data.py"):
+    from data_gen import code_version as cv
+    names = {os.path.relpath(p, REPO) for p in cv.source_files()}
+    for must in ("data_gen/__init__.py", "data_gen/dataset.py", "data_gen/seeding.py", "data_gen/code_version.py",
+                 "data_gen/manifest.py", "data_gen/scheduling.py", "data_gen/shading_model.py",
+                 "data_gen/dataset_file.py", "data_gen/malloc_tuning.py", "data_gen/export.py",
+                 "data_gen/raycast.py", "data_gen/reference.py", "data_gen/scenes.py", "data_gen/scene.py",
+                 "tctorch/__init__.py", "tctorch/core/__init__.py", "tctorch/utils/__init__.py",
+                 "tctorch/core/accumulate.py", "tctorch/core/reproject.py", "tctorch/core/camera.py",
+                 "tctorch/utils/data.py", "tctorch/utils/shading.py"):
         assert must in names, must
-    assert "data_gen/cli.py" not in names and "tctorch/utils/metrics.py" not in names
-    from data_gen import dataset
-    assert dataset._CODE_VERSION.startswith("tctorch ") and "+src." in dataset._CODE_VERSION
-    assert code_version() == os.environ["TCGEN_CODE_VERSION"]
+    for never in ("data_gen/cli.py", "data_gen/report.py", "data_gen/report_sections.py", "tctorch/utils/metrics.py",
+                  "tctorch/techniques/__init__.py"):
+        assert never not in names, never
+    # every tctorch / data_gen source a fresh interpreter runs for `import data_gen.dataset` is hashed
+    code = ("import sys, data_gen.dataset; "
+            "print('\\n'.join(m.__file__ for m in list(sys.modules.values()) if getattr(m, '__file__', None)))")
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                            check=True).stdout.splitlines()
+    local = {os.path.relpath(p, REPO) for p in loaded if p.endswith(".py")}
+    local = {p for p in local if p.split(os.sep)[0] in ("tctorch", "data_gen")}
+    assert local and local <= names, sorted(local - names)
+    assert cv._CODE_VERSION.startswith("tctorch ") and "+src." in cv._CODE_VERSION
+    assert cv.code_version() == os.environ["TCGEN_CODE_VERSION"]
+
+
+def test_import_closure_resolves_nested_packages(tmp_path):
+    """Relative imports in sub-packages and their __init__ files, enclosing packages, lazy imports."""
+    from data_gen.code_version import import_closure
+    files = {
+        "pkg/__init__.py": "from .core import api\n",
+        "pkg/core/__init__.py": "from .init_only import thing\n",  # relative import in a sub-package __init__
+        "pkg/core/init_only.py": "thing = 1\n",
+        "pkg/core/base.py": "import os\n",
+        "pkg/core/api.py": "from . import base\n",
+        "pkg/core/unused.py": "",
+        "pkg/techniques/__init__.py": "",
+        "pkg/techniques/tech.py": "from ..core.api import base\nfrom ..utils import helpers\n",
+        "pkg/utils/__init__.py": "",
+        "pkg/utils/helpers.py": "import pkg.core.base as b\nfrom math import pi\n",
+        "pkg/utils/other.py": "",
+        "app/__init__.py": "",
+        "app/main.py": "import numpy\nfrom pkg.techniques.tech import base\nfrom . import local\n",
+        "app/local.py": "def f():\n    from .lazy import x\n    return x\n",
+        "app/lazy.py": "x = 2\n",
+        "app/never.py": "",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    roots = {"pkg": str(tmp_path / "pkg"), "app": str(tmp_path / "app")}
+    got = {os.path.relpath(p, tmp_path) for p in import_closure(str(tmp_path / "app" / "main.py"), roots)}
+    assert got == {"app/__init__.py", "app/main.py", "app/local.py", "app/lazy.py", "pkg/__init__.py",
+                   "pkg/core/__init__.py", "pkg/core/init_only.py", "pkg/core/api.py", "pkg/core/base.py",
+                   "pkg/techniques/__init__.py", "pkg/techniques/tech.py", "pkg/utils/__init__.py",
+                   "pkg/utils/helpers.py"}
 
 
 def test_light_irradiance_matches_per_pixel_loop():
-    from data_gen.dataset import light_irradiance
+    from data_gen.shading_model import light_irradiance
     from data_gen.scene import DirectionalLight, PointLight, RectLight, SpotLight
     g = torch.Generator().manual_seed(3)
     p = torch.randn(1, 3, 5, 6, generator=g)
@@ -423,10 +472,11 @@ def test_readme_documents_every_key():
 
 
 def test_restore_malloc_thresholds_only_under_the_dask_setting(monkeypatch):
-    from data_gen import dataset
+    from data_gen import malloc_tuning
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
-    assert dataset.restore_malloc_thresholds() is False  # nothing to undo: malloc left alone
-    code = "from data_gen import dataset as d; print(d.restore_malloc_thresholds(), d.restore_malloc_thresholds())"
+    assert malloc_tuning.restore_malloc_thresholds() is False  # nothing to undo: malloc left alone
+    code = ("from data_gen import malloc_tuning as d; "
+            "print(d.restore_malloc_thresholds(), d.restore_malloc_thresholds())")
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"},
                          capture_output=True, text=True, check=True).stdout.split()
     assert out == (["True", "False"] if sys.platform.startswith("linux") else ["False", "False"])
