@@ -190,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render a sequence, then write DIR/contact_sheet.png and DIR/report.md "
                                    "with the G-buffer layers, motion and ray-traced AO and shadows.")
     common(d, DEFAULT_DEMO_FRAMES)
-    from .report import DEFAULT_AO_DISTANCE, DEFAULT_AO_RAYS, DEFAULT_AREA_SAMPLES
+    from .report_context import DEFAULT_AO_DISTANCE, DEFAULT_AO_RAYS, DEFAULT_AREA_SAMPLES
     d.add_argument("--ao-rays", type=positive_int, default=DEFAULT_AO_RAYS,
                    help=f"ground-truth AO rays per pixel (default {DEFAULT_AO_RAYS})")
     d.add_argument("--ao-distance", type=positive_float, default=DEFAULT_AO_DISTANCE,

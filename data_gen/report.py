@@ -20,8 +20,14 @@ Adding a section (later issues add their techniques this way):
            return SectionOutput(f"Mean abs error vs ray-traced AO: {err:.4f}",
                                 images={"ssao.png": to_rgb(est)})  # (H, W, 3) uint8/float in [0, 1]
 
-2. Append the module's name to :data:`SECTION_MODULES`; :func:`build_report` imports each one
-   before it runs the registry, so the decorator has registered the section.
+2. Have the module imported before :func:`build_report` runs, so that the decorator has
+   registered the section: a data_gen module by an import at the top of this module (as
+   :mod:`data_gen.report_sections`, the technique sections, is), any other module by appending
+   its name to :data:`SECTION_MODULES`, which :func:`build_report` imports first.
+
+The registry itself (:class:`SectionOutput`, :func:`register_section`, :data:`SECTIONS`) lives
+in :mod:`data_gen.report_registry` and the context in :mod:`data_gen.report_context`, so a
+section module imports neither this module nor the report it joins.
 
 A section may also return a plain markdown string. ``order`` sorts the sections (built-ins use
 10, 20, 30); a section that raises is reported in ``report.md`` with its error and makes
@@ -36,232 +42,20 @@ import math
 import os
 import time
 import traceback
-from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
 
-from tctorch import Camera, GBuffer
+from . import report_sections  # noqa: F401  (importing it registers the technique sections)
+from .report_context import ReportContext
+from .report_images import albedo_rgb, depth_rgb, flow_rgb, flow_wheel, grey_rgb, ids_rgb, motion_scale, normal_rgb
+from .report_registry import SECTIONS, ReportSection, SectionOutput, register_section
 
-from .export import SequenceInfo
-from .raycast import Renderer, render_sequence
-from .reference import ambient_occlusion, area_shadow, hard_shadow
-from .scene import DirectionalLight, PointLight, RectLight, SpotLight
-
-SECTION_MODULES: list[str] = ["data_gen.report_sections"]  # modules imported by build_report so that their sections register
-DEFAULT_AO_RAYS = 256  # demo ground truth: per-pixel RMS error <= 0.03, several times less in practice
-DEFAULT_AREA_SAMPLES = 256  # 16 x 16 light strata: RMS error <= 0.03
-DEFAULT_AO_DISTANCE = 1.0  # world units: the built-in scenes' objects are ~1 unit across
-MOTION_SCALE_PERCENTILE = 99.0  # flow colours saturate at this percentile of |motion| (robust to outliers)
+SECTION_MODULES: list[str] = []  # modules of more sections (a user's), imported by build_report before it runs
 SHEET_FRAMES = 3  # frames shown in the contact sheet (first, middle, last)
-BACKGROUND_RGB = (0.0, 0.0, 0.0)  # contact-sheet colour of background pixels
 
 
-# ------------------------------------------------------------------------------------ registry
-@dataclass
-class SectionOutput:
-    """What a section returns: markdown and images (file name -> ``(H, W, 3)`` array in [0, 1] or uint8)."""
-
-    markdown: str
-    images: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class ReportSection:
-    """A registered section: ``fn(ctx) -> SectionOutput | str`` under ``## title``."""
-
-    title: str
-    fn: Callable
-    order: float = 100.0
-
-
-SECTIONS: list[ReportSection] = []
-
-
-def register_section(title: str, order: float = 100.0):
-    """Decorator: add ``fn(ctx)`` to the report under ``title`` (replacing a section of that title)."""
-    def deco(fn):
-        SECTIONS[:] = [s for s in SECTIONS if s.title != title]
-        SECTIONS.append(ReportSection(title, fn, float(order)))
-        return fn
-    return deco
-
-
-# ------------------------------------------------------------------------------------- context
-@dataclass
-class ReportContext:
-    """Everything a section may use.
-
-    Fields:
-        out_dir: the report folder (images go here).
-        scene_name: the built-in scene's name.
-        renderer: the :class:`~data_gen.raycast.Renderer` of the scene (``renderer.scene``).
-        info: the :class:`~data_gen.export.SequenceInfo` of the written sequence file.
-        tensors, metadata: the sequence file as :func:`~data_gen.export.read_sequence` loaded it.
-        frame: index ``t`` (into the sequence) of the frame the ground truth is computed for.
-        ao_rays, area_samples, ao_distance: ground-truth settings.
-        cache: shared results between sections (name -> anything).
-        timings: seconds of named steps, reported by the "Ground truth" section.
-    """
-
-    out_dir: str
-    scene_name: str
-    renderer: Renderer
-    info: SequenceInfo
-    tensors: dict[str, torch.Tensor]
-    metadata: dict[str, str]
-    frame: int = 0
-    ao_rays: int = DEFAULT_AO_RAYS
-    area_samples: int = DEFAULT_AREA_SAMPLES
-    ao_distance: float = DEFAULT_AO_DISTANCE
-    cache: dict = field(default_factory=dict)
-    timings: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def scene(self):
-        return self.renderer.scene
-
-    @property
-    def frames(self) -> int:
-        return int(self.metadata["frames"])
-
-    @property
-    def start(self) -> int:
-        return int(self.metadata["start"])
-
-    @property
-    def width(self) -> int:
-        return int(self.metadata["width"])
-
-    @property
-    def height(self) -> int:
-        return int(self.metadata["height"])
-
-    def time(self, t: int | None = None) -> float:
-        """Scene time (seconds) of sequence frame ``t`` (default :attr:`frame`)."""
-        return float(self.tensors["time"][self.frame if t is None else t])
-
-    def camera(self, t: int | None = None) -> Camera:
-        """The camera of sequence frame ``t`` (batch 1, with its jitter), from the file's matrices."""
-        t = self.frame if t is None else t
-        return Camera.from_matrices(self.tensors["intrinsics"][t], self.tensors["view_from_world"][t],
-                                    self.width, self.height, jitter=self.tensors["jitter"][t])
-
-    def gbuffer(self, t: int | None = None) -> GBuffer:
-        """The full G-buffer (every layer, incl. geometric normals) of sequence frame ``t``, cached."""
-        t = self.frame if t is None else t
-        key = ("gbuffer", t)
-        if key not in self.cache:
-            jitter = self.metadata.get("jitter") == "true"
-            (_, _, gb), = render_sequence(self.scene, 1, self.width, self.height, jitter=jitter,
-                                          start=self.start + t, renderer=self.renderer)
-            self.cache[key] = gb
-        return self.cache[key]
-
-    def ground_truth(self) -> dict[str, torch.Tensor | None]:
-        """Ray-traced references of :attr:`frame`, computed once: ``ao``, ``area_shadow``, ``hard_shadow``.
-
-        Each ``(1, 1, H, W)`` float32 (see :mod:`data_gen.reference`), or None where the scene has
-        no light of that kind (area: the first :class:`RectLight`; hard: the first directional,
-        spot or point light).
-        """
-        if "ground_truth" not in self.cache:
-            gb, t = self.gbuffer(), self.time()
-            out: dict[str, torch.Tensor | None] = {}
-            s = time.perf_counter()
-            out["ao"] = ambient_occlusion(self.renderer, gb, t, rays=self.ao_rays, max_distance=self.ao_distance)
-            self.timings["ambient occlusion"] = time.perf_counter() - s
-            rect = [li for li in self.scene.lights if isinstance(li, RectLight)]
-            out["area_shadow"] = None
-            if rect:
-                s = time.perf_counter()
-                out["area_shadow"] = area_shadow(self.renderer, gb, rect[0], t, samples=self.area_samples)
-                self.timings["area-light shadow"] = time.perf_counter() - s
-            hard = [li for li in self.scene.lights if isinstance(li, (DirectionalLight, SpotLight, PointLight))]
-            out["hard_shadow"] = None
-            if hard:
-                s = time.perf_counter()
-                out["hard_shadow"] = hard_shadow(self.renderer, gb, hard[0], t)
-                self.timings[f"hard shadow ({type(hard[0]).__name__})"] = time.perf_counter() - s
-            self.cache["ground_truth"] = out
-        return self.cache["ground_truth"]
-
-
-# ------------------------------------------------------------------------------ visualisation
-def _masked(rgb: np.ndarray, hit: np.ndarray) -> np.ndarray:
-    out = np.empty_like(rgb)
-    out[...] = np.asarray(BACKGROUND_RGB, dtype=rgb.dtype)
-    out[hit] = rgb[hit]
-    return out
-
-
-def depth_rgb(depth: torch.Tensor, hit: torch.Tensor, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """``(1, H, W)`` depth -> ``(H, W, 3)`` grey in [0, 1]: near white, far dark, background black."""
-    d, m = depth[0].numpy(), hit[0].numpy()
-    if not m.any():
-        return np.zeros(d.shape + (3,))
-    lo = float(d[m].min()) if lo is None else lo
-    hi = float(d[m].max()) if hi is None else hi
-    v = 1.0 - 0.85 * np.clip((d - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    return _masked(np.repeat(v[..., None], 3, -1), m)
-
-
-def normal_rgb(normal: torch.Tensor, hit: torch.Tensor) -> np.ndarray:
-    """``(3, H, W)`` unit normals -> ``(H, W, 3)`` colours ``n / 2 + 1/2``, background black."""
-    return _masked(np.clip(normal.permute(1, 2, 0).numpy() * 0.5 + 0.5, 0, 1), hit[0].numpy())
-
-
-def albedo_rgb(albedo: torch.Tensor, hit: torch.Tensor) -> np.ndarray:
-    """``(3, H, W)`` linear albedo -> ``(H, W, 3)`` display colours (gamma 2.2)."""
-    return _masked(np.clip(albedo.permute(1, 2, 0).numpy(), 0, 1) ** (1 / 2.2), hit[0].numpy())
-
-
-def ids_rgb(ids: torch.Tensor) -> np.ndarray:
-    """``(1, H, W)`` int ids -> ``(H, W, 3)`` colours from the tab20 palette, -1 black."""
-    from matplotlib import colormaps
-    pal = np.asarray(colormaps["tab20"].colors)
-    i = ids[0].numpy().astype(np.int64)
-    out = pal[np.mod(i, len(pal))]
-    out[i < 0] = BACKGROUND_RGB
-    return out
-
-
-def flow_rgb(motion: torch.Tensor, hit: torch.Tensor, scale: float) -> np.ndarray:
-    """``(2, H, W)`` motion (pixels) -> ``(H, W, 3)``: hue = direction, saturation = |motion| / scale.
-
-    Zero motion is white, ``|motion| >= scale`` fully saturated; background black. The hue of a
-    direction is that of the colour key (:func:`flow_wheel`): +x red, +y (down in the image)
-    chartreuse, -x cyan, -y violet.
-    """
-    from matplotlib.colors import hsv_to_rgb
-    m = motion.permute(1, 2, 0).numpy().astype(np.float64)
-    ang = (np.arctan2(m[..., 1], m[..., 0]) / (2 * math.pi)) % 1.0
-    mag = np.clip(np.hypot(m[..., 0], m[..., 1]) / max(scale, 1e-12), 0.0, 1.0)
-    rgb = hsv_to_rgb(np.stack([ang, mag, np.ones_like(ang)], -1))
-    return _masked(rgb, hit[0].numpy())
-
-
-def flow_wheel(size: int = 64) -> np.ndarray:
-    """The colour key of :func:`flow_rgb`: ``(size, size, 3)``, motion = offset from the centre."""
-    c = (np.arange(size) + 0.5 - size / 2) / (size / 2)
-    x, y = np.meshgrid(c, c)
-    inside = torch.from_numpy((x * x + y * y <= 1.0)[None])
-    return flow_rgb(torch.from_numpy(np.stack([x, y])), inside, 1.0)
-
-
-def grey_rgb(x: torch.Tensor, hit: torch.Tensor) -> np.ndarray:
-    """``(1, H, W)`` values in [0, 1] -> ``(H, W, 3)`` grey, background black."""
-    v = np.clip(x[0].numpy(), 0, 1)
-    return _masked(np.repeat(v[..., None], 3, -1), hit[0].numpy())
-
-
-def motion_scale(motion: torch.Tensor, hit: torch.Tensor) -> float:
-    """A robust colour scale: the ``MOTION_SCALE_PERCENTILE`` of ``|motion|`` over hit pixels."""
-    mag = torch.linalg.vector_norm(motion, dim=1, keepdim=True)[hit]
-    return float(np.percentile(mag.numpy(), MOTION_SCALE_PERCENTILE)) if mag.numel() else 1.0
-
-
+# ------------------------------------------------------------------------------ contact sheet
 def sheet_frames(frames: int) -> list[int]:
     """Indices of the frames a contact sheet shows: first, middle, last (distinct)."""
     return sorted({0, frames // 2, frames - 1})[:SHEET_FRAMES]

@@ -2,7 +2,8 @@
 
 Each section runs a tctorch technique on the demo's own frames (``ReportContext.gbuffer(t)`` and
 ``ReportContext.camera(t)``) and reports figures measured in this run; images are saved next to
-``report.md`` (see :mod:`data_gen.report`). Registered by name in ``SECTION_MODULES``.
+``report.md`` (see :mod:`data_gen.report`). :mod:`data_gen.report` imports this module, which
+registers the sections (:mod:`data_gen.report_registry`); this module does not import the report.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mas
 from tctorch.utils.shading import ExpensiveShader, lambert
 from tctorch.techniques.ssao import TemporalSSAO, ssao
 
-from .report import ReportContext, SectionOutput, grey_rgb, register_section
+from .report_context import ReportContext
+from .report_images import grey_rgb
+from .report_registry import SectionOutput, register_section
 
 NOISE_SIGMA = 0.25  # std of the Gaussian noise of the 1-sample shading (as examples/reproject_cache.py)
 NOISE_SEED = 0  # generator seed of that noise: the section is reproducible

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import re
+import subprocess
+import sys
 
 import numpy as np
 from PIL import Image
@@ -27,11 +29,35 @@ def _table_rows(text: str) -> list[list[str]]:
     return [[c.strip() for c in r] for r in rows[1:]]  # without the header
 
 
-def test_sections_registered_by_module_name():
-    assert "data_gen.report_sections" in report.SECTION_MODULES
-    titles = [s.title for s in report.SECTIONS]
-    for t in TITLES:
+def test_sections_registered_by_importing_the_report():
+    """A fresh interpreter: importing data_gen.report alone registers the built-in and technique sections."""
+    code = "import data_gen.report as r; print('|'.join(s.title for s in r.SECTIONS))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    titles = out.strip().split("|")
+    for t in ("## Sequence", "## Contact sheet", "## Ground truth") + TITLES:
         assert t[3:] in titles
+    assert [s.title for s in report.SECTIONS if s.title in titles] == titles
+
+
+def test_user_module_registers_a_section(tmp_path, monkeypatch):
+    """The extension point: a module of the user's registers with @register_section, named in SECTION_MODULES."""
+    (tmp_path / "my_report_sections.py").write_text(
+        "from data_gen.report import SectionOutput, register_section\n\n\n"
+        "@register_section('My technique', order=70)\n"
+        "def my_section(ctx):\n"
+        "    return SectionOutput(f'my figure at frame {ctx.frame}: {ctx.gbuffer().hit.float().mean():.3f}')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(report, "SECTION_MODULES", ["my_report_sections"])
+    before = list(report.SECTIONS)
+    try:
+        out = tmp_path / "demo"
+        assert main(["demo", "--out", str(out), *TINY]) == 0
+        md = (out / "report.md").read_text()
+        assert "## My technique" in md and "my figure at frame 1: " in md
+        assert md.index(TITLES[-1]) < md.index("## My technique")  # order 70: after the stereo section
+    finally:
+        report.SECTIONS[:] = before
+        sys.modules.pop("my_report_sections", None)
 
 
 def test_demo_technique_sections(tmp_path, monkeypatch):
