@@ -129,7 +129,9 @@ def sequence_metadata(spec, scene, layout: dict[str, dict]) -> dict[str, str]:
     """The string metadata of the file of ``spec`` (a :class:`data_gen.dataset.SequenceSpec`).
 
     ``scene`` is its :class:`~data_gen.scene.Scene`, ``layout`` its :func:`sequence_layout`.
-    Every value is part of the file's bytes; none depends on the time or the machine.
+    Every value is part of the file's bytes; none depends on the time or the machine. The module
+    paths in ``seeds`` and ``created_by`` are the public names they were written with (both
+    still import from :mod:`data_gen.dataset`), kept so that files stay byte-identical.
     """
     s = spec.settings
     return {
