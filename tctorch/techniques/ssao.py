@@ -1,15 +1,13 @@
-"""Screen-space ambient occlusion (SSAO) and temporal SSAO (TSSAO).
+"""Screen-space ambient occlusion (SSAO) of one frame's depth buffer.
 
 API summary (images ``(B, C, H, W)``; dtype/device follow the depth buffer):
 
 * ``ssao(depth, camera, normal=None, settings=None, frame=0, **fields) -> (B, 1, H, W)`` and
   ``SSAO(nn.Module)`` (holds an ``SSAOSettings``): one frame's AO from its depth buffer.
-* ``TemporalSSAO(settings=None, **fields)`` with ``update(gbuffer, camera, static=None)``,
-  ``reset()``, ``ao``, ``samples``, ``confidence``; settings ``TSSAOSettings``: Mattausch et al.
-  2010 on the reprojection core (``tctorch.core.reproject`` / ``tctorch.core.accumulate``).
-* Building blocks: ``sample_kernel``, ``rotation_angles``, ``view_positions``, ``view_normals``,
-  ``prepare_frame`` -> ``SSAOFrame``, ``surface_depth``, ``occluded``,
-  ``invalidation_confidence``, ``invalidation_region``, ``convergence_filter``.
+* Building blocks (also used by temporal SSAO, :mod:`tctorch.techniques.tssao`): ``sample_kernel``,
+  ``rotation_angles``, ``view_positions``, ``view_normals``, ``prepare_frame`` -> ``SSAOFrame``,
+  ``surface_depth``, ``occluded``, ``to_image``, ``compact_rows``, ``pixel_from_view``,
+  ``check_depth``, ``check_camera``.
 
 AO convention (the same as ``data_gen.reference.ambient_occlusion``): a value in ``[0, 1]``,
 ``1`` = fully occluded, ``0`` = open; background pixels hold ``0``.
@@ -65,17 +63,20 @@ gradient flows (outputs are computed under ``torch.no_grad``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from ..core.camera import Camera, halton, orthonormal_basis, pixel_grid
-from ..core.checks import check_float, check_range, check_same_device, check_shape, resolve_settings
+from ..core.checks import check_float, check_int, check_range, check_same_device, check_shape, resolve_settings
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from ..core.gbuffer import GBuffer
-from ..core.reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
+
+__all__ = [
+    "SSAO", "SSAOFrame", "SSAOSettings", "VARIANTS", "RADIAL", "DEFAULT_BIAS", "check_camera", "check_depth",
+    "compact_rows", "occluded", "pixel_from_view", "prepare_frame", "rotation_angles", "sample_kernel", "ssao",
+    "surface_depth", "to_image", "view_normals", "view_positions",
+]
 
 # ------------------------------------------------------------------------------------ constants
 VARIANTS = ("hemisphere", "sphere")
@@ -93,11 +94,6 @@ def _check_choice(value, name, choices):
         raise SettingsError(f"{name}: expected one of {choices}, got {value!r}")
 
 
-def _check_int(value, name, lo):
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-        raise SettingsError(f"{name}: expected an int >= {lo}, got {value!r}")
-
-
 @dataclass(frozen=True)
 class SSAOSettings:
     """Screen-space AO settings (Crytek: 8 to 32 samples, radius in world units)."""
@@ -112,7 +108,7 @@ class SSAOSettings:
     tile: int = 4  # side of the interleaved rotation tile (tile^2 rotations); 1: no rotation
 
     def __post_init__(self):
-        _check_int(self.samples, "samples", 1)
+        check_int(self.samples, "samples", 1)
         check_range(self.radius, "radius", 0.0, lo_open=True)
         if math.isinf(float(self.radius)):
             raise SettingsError(f"radius: expected a finite number, got {self.radius}")
@@ -121,10 +117,10 @@ class SSAOSettings:
         if self.variant == "sphere" and self.samples % 2:
             raise SettingsError(f"samples: the sphere kernel uses antipodal pairs, expected an even "
                                 f"number, got {self.samples}")
-        _check_int(self.steps, "steps", 1)
+        check_int(self.steps, "steps", 1)
         check_range(self.bias, "bias", 0.0, 1.0)
         check_range(self.range_check, "range_check", 0.0, lo_open=True)
-        _check_int(self.tile, "tile", 1)
+        check_int(self.tile, "tile", 1)
 
 
 # --------------------------------------------------------------------------------- sample sets
@@ -141,10 +137,10 @@ def sample_kernel(samples: int, variant: str = "hemisphere", radial: str = "shel
     >>> sample_kernel(8).shape
     torch.Size([8, 3])
     """
-    _check_int(samples, "samples", 1)
+    check_int(samples, "samples", 1)
     _check_choice(variant, "variant", VARIANTS)
     _check_choice(radial, "radial", RADIAL)
-    _check_int(frame, "frame", 0)
+    check_int(frame, "frame", 0)
     n = samples // 2 if variant == "sphere" else samples
     if variant == "sphere" and samples % 2:
         raise SettingsError(f"samples: the sphere kernel needs an even number, got {samples}")
@@ -175,7 +171,7 @@ def rotation_angles(height: int, width: int, tile: int = 4, dtype=torch.float32,
     >>> a.shape, len(torch.unique(a))
     (torch.Size([8, 8]), 16)
     """
-    _check_int(tile, "tile", 1)
+    check_int(tile, "tile", 1)
     if tile == 4:
         r = (torch.tensor(BAYER_4X4, dtype=torch.float64) + 0.5) / 16.0
     elif tile == 1:
@@ -193,7 +189,7 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
-def _check_camera(camera, d: dict) -> Camera:
+def check_camera(camera, d: dict) -> Camera:
     if not isinstance(camera, Camera):
         raise DTypeError(f"camera: expected a tctorch.Camera, got {type(camera).__name__}")
     if (camera.height, camera.width) != (d["H"], d["W"]):
@@ -206,7 +202,7 @@ def _check_camera(camera, d: dict) -> Camera:
     return camera
 
 
-def _check_depth(depth: torch.Tensor, name: str = "depth") -> dict:
+def check_depth(depth: torch.Tensor, name: str = "depth") -> dict:
     check_float(depth, name)
     d = check_shape(depth, ["B", 1, "H", "W"], name)
     if depth.numel():
@@ -233,8 +229,8 @@ def view_positions(depth: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, t
     >>> p.shape, bool(hit.all())
     (torch.Size([1, 2, 3, 3]), True)
     """
-    d = _check_depth(depth)
-    camera = _check_camera(camera, d).to(depth.device)
+    d = check_depth(depth)
+    camera = check_camera(camera, d).to(depth.device)
     cdt = _compute_dtype(depth.dtype)
     z = depth[:, 0].to(cdt)
     hit = torch.isfinite(z)
@@ -259,7 +255,7 @@ def view_normals(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | Non
     """
     points, hit = view_positions(depth, camera)
     b, h, w, _ = points.shape
-    camera = _check_camera(camera, {"B": b, "H": h, "W": w}).to(depth.device)
+    camera = check_camera(camera, {"B": b, "H": h, "W": w}).to(depth.device)
     if normal is not None:
         check_float(normal, "normal")
         check_shape(normal, [b, 3, h, w], "normal")
@@ -290,7 +286,7 @@ def view_normals(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | Non
 
 
 # ------------------------------------------------------------------------------ the sampler
-def _pixel_from_view(camera: Camera, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def pixel_from_view(camera: Camera, dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """``(A, t)``, ``(B, 3, 3)`` and ``(B, 3)``: ``h = A x + t`` maps view points to ``(u h_z, v h_z, h_z)``.
 
     ``(u, v)`` are *padded pixel-index* coordinates: jitter removed and shifted by one pixel, so
@@ -315,7 +311,7 @@ def _pixel_from_view(camera: Camera, dtype) -> tuple[torch.Tensor, torch.Tensor]
 class SSAOFrame:
     """One frame's depth buffer prepared for sampling (built by :func:`prepare_frame`).
 
-    "Homogeneous pixel space" is ``h = A x + t`` of :func:`_pixel_from_view`. Per-hit-pixel
+    "Homogeneous pixel space" is ``h = A x + t`` of :func:`pixel_from_view`. Per-hit-pixel
     tensors have ``N`` = the most hit pixels of any batch element; entries past a frame's own
     count are padding (``valid`` False). Channel-first layouts keep each channel contiguous.
 
@@ -366,14 +362,14 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     Returns:
         an :class:`SSAOFrame` (compute dtype: at least float32).
     """
-    d = _check_depth(depth)
-    camera = _check_camera(camera, d).to(depth.device)
+    d = check_depth(depth)
+    camera = check_camera(camera, d).to(depth.device)
     b, h, w = d["B"], d["H"], d["W"]
     dev = depth.device
     cdt = _compute_dtype(depth.dtype)
     z_img = depth[:, 0].to(cdt)
     hit = torch.isfinite(z_img)
-    index, valid = _compact(hit.reshape(b, h * w))
+    index, valid = compact_rows(hit.reshape(b, h * w))
     n_max = index.shape[1]
     bidx = torch.arange(b, device=dev)[:, None]
     # everything below is per hit pixel, channel first: (3, B, N)
@@ -391,7 +387,7 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
         nw = torch.gather(normal.reshape(b, 3, -1).to(cdt), 2, index[:, None].expand(b, 3, -1))
         rot = camera.view_from_world[:, :3, :3].to(cdt)
         nrm = _face_eye(torch.bmm(rot, torch.nan_to_num(nw)).permute(1, 0, 2), p, camera.orthographic)
-    a, t = _pixel_from_view(camera, cdt)
+    a, t = pixel_from_view(camera, cdt)
     nb = nrm.permute(1, 0, 2)  # (B, 3, N)
     m = torch.linalg.solve(a.transpose(1, 2), nb)  # (B, 3, N): m = A^-T n
     dd = (nrm * p).sum(0) + (m * t[:, :, None]).sum(1)
@@ -417,12 +413,7 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
                      offset, hit, image_depth)
 
 
-def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
-    """``(B, 1, H, W)`` bool -> ``(B * (H + 2) * (W + 2),)`` bool with an empty one-pixel border."""
-    return torch.nn.functional.pad(mask[:, 0].to(torch.uint8), (1, 1, 1, 1)).reshape(-1).bool()
-
-
-def _compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def compact_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Positions of the True entries of each row of ``mask`` ``(B, L)``: ``(B, M)`` int64 and a validity mask.
 
     ``M`` is the largest count of any row; rows with fewer are padded with index 0 (``valid``
@@ -535,7 +526,7 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
     return count * frame.valid
 
 
-def _to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:
+def to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:
     """Scatter ``(B, N)`` per-hit-pixel values into a ``(B, 1, H, W)`` image, 0 at background."""
     b, h, w = frame.hit.shape
     out = values.new_zeros(b, h * w)
@@ -568,22 +559,17 @@ def ssao(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None
     >>> ssao(torch.full((2, 1, 6, 8), 5.0), cam, samples=8).shape
     torch.Size([2, 1, 6, 8])
     """
-    s = _settings(settings, overrides)
-    _check_int(frame, "frame", 0)
-    d = _check_depth(depth)
-    _check_camera(camera, d)
+    s = resolve_settings(SSAOSettings, settings, overrides)
+    check_int(frame, "frame", 0)
+    d = check_depth(depth)
+    check_camera(camera, d)
     if d["B"] == 0:
         return depth.new_zeros(depth.shape)
     with torch.no_grad():
         fr = prepare_frame(depth, camera, normal, s.tile)
         kernel = sample_kernel(s.samples, s.variant, s.radial, frame, torch.float64)
         count = occluded(fr, kernel, s)
-        return _to_image(fr, _ao_from_count(count, s.samples, s.variant), depth.dtype)
-
-
-def _settings(settings, overrides, cls=SSAOSettings):
-    """``settings`` (or the defaults) of dataclass ``cls`` with single fields replaced by ``overrides``."""
-    return resolve_settings(cls, settings, overrides)
+        return to_image(fr, _ao_from_count(count, s.samples, s.variant), depth.dtype)
 
 
 class SSAO(nn.Module):
@@ -591,7 +577,7 @@ class SSAO(nn.Module):
 
     def __init__(self, settings: SSAOSettings | None = None, **overrides):
         super().__init__()
-        self.settings = _settings(settings, overrides)
+        self.settings = resolve_settings(SSAOSettings, settings, overrides)
 
     def forward(self, depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
                 frame: int = 0) -> torch.Tensor:
@@ -599,449 +585,3 @@ class SSAO(nn.Module):
 
     def extra_repr(self) -> str:
         return repr(self.settings)
-
-
-# ==================================================================================== TSSAO
-DEFAULT_TSSAO_SAMPLES = 8  # new samples per pixel and frame (Mattausch et al. use 8-16, unverified)
-DEFAULT_MAX_SAMPLES = 500  # n_max: the accumulated sample count is capped here (the paper's order
-#                            of magnitude, unverified); the history then weighs k / n_max per frame
-DEFAULT_INVALIDATION_SAMPLES = 4  # sample points per pixel compared between frames (a few)
-DEFAULT_INVALIDATION_THRESHOLD = 0.15  # relative distance change where n starts to drop; 0 at 2x
-INVALIDATION_STRIDE = 2  # the pass runs on every 2nd row and column (1/4 of the pixels); the pool
-#                           below spreads each result over its neighbours
-INVALIDATION_POOL = 2  # px: a pixel keeps the lowest confidence of its 5x5 neighbourhood, which
-#                         covers the 4x4 rotation tile (16 direction sets instead of one)
-REGION_BLOCK = 8  # px: the moving-object mask is dilated on 8x8 blocks (cheap, conservative)
-INVALIDATION_FLOOR = 0.1  # distances below this fraction of R count as this (near P, noise)
-DEFAULT_FILTER_SAMPLES = 128  # pixels holding fewer accumulated samples are filtered
-DEFAULT_FILTER_RADIUS = 4.0  # pixels: the kernel radius for a pixel with no history (n = k)
-FILTER_TAPS = 2  # the filter's passes read 2 * 2 + 1 pixels each (a 5 x 5 neighbourhood)
-FILTER_MIN_RADIUS = 0.5  # px: pixels with a smaller radius are converged and left alone
-FILTER_PLANE_TOLERANCE = 0.1  # neighbours whose depth is farther than this fraction of R from P's
-#                               tangent plane are another surface (edge, crease) and get no weight
-NORMALS = ("geometric", "shading", "depth")
-
-
-@dataclass(frozen=True)
-class TSSAOSettings:
-    """Temporal SSAO (Mattausch, Scherzer, Wimmer 2010); the sampler's fields as in SSAOSettings."""
-
-    samples: int = DEFAULT_TSSAO_SAMPLES  # new sample directions per pixel per frame (k)
-    radius: float = 1.0  # sampling radius R, world units (the reference's max_distance)
-    variant: str = "hemisphere"  # "hemisphere" (cosine about the normal) or "sphere" (Crytek)
-    radial: str = "shell"  # sample distances: "shell" (all at R), "uniform" on [0, R], "volume"
-    steps: int = 4  # depth lookups per sample (a short march from P), as in SSAOSettings
-    bias: float = DEFAULT_BIAS  # a sample must be this fraction of R behind the surface
-    range_check: float = 1.0  # occluders more than range_check * R above P's tangent plane are ignored
-    tile: int = 4  # side of the interleaved rotation tile (tile^2 rotations)
-    normal: str = "geometric"  # G-buffer normals used: "geometric", "shading", or "depth" (estimated)
-    max_samples: int = DEFAULT_MAX_SAMPLES  # n_max, the cap of the accumulated sample count n
-    invalidation: bool = True  # compare sample distances with the previous frame (moving objects)
-    invalidation_samples: int = DEFAULT_INVALIDATION_SAMPLES  # sample points per pixel compared
-    invalidation_threshold: float = DEFAULT_INVALIDATION_THRESHOLD  # relative change where n drops
-    filter: bool = True  # adaptive convergence-aware filter of the undersampled pixels
-    filter_samples: int = DEFAULT_FILTER_SAMPLES  # pixels with n below this are filtered
-    filter_radius: float = DEFAULT_FILTER_RADIUS  # kernel radius (px) at n = k; shrinks to 0 at filter_samples
-    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # cache-miss tests (the core's)
-
-    def __post_init__(self):
-        self.ssao_settings()  # validates the sampler's fields
-        _check_choice(self.normal, "normal", NORMALS)
-        _check_int(self.max_samples, "max_samples", self.samples)
-        _check_int(self.invalidation_samples, "invalidation_samples", 1)
-        _check_int(self.filter_samples, "filter_samples", 1)
-        for name in ("invalidation", "filter"):
-            if not isinstance(getattr(self, name), bool):
-                raise SettingsError(f"{name}: expected a bool, got {getattr(self, name)!r}")
-        check_range(self.invalidation_threshold, "invalidation_threshold", 0.0, lo_open=True)
-        check_range(self.filter_radius, "filter_radius", 0.0)
-        if not isinstance(self.reproject, ReprojectSettings):
-            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
-
-    def ssao_settings(self) -> SSAOSettings:
-        """The per-frame sampler's :class:`SSAOSettings`."""
-        return SSAOSettings(samples=self.samples, radius=self.radius, variant=self.variant, radial=self.radial,
-                            steps=self.steps, bias=self.bias, range_check=self.range_check, tile=self.tile)
-
-    def accumulate_settings(self) -> AccumulateSettings:
-        """The core's running mean: ``a = max(k / n_max, 1 / frames)``, history capped at ``n_max / k`` frames.
-
-        So ``AO <- (n AO_old + k C) / (n + k)`` with ``n = k * frames`` until ``n`` reaches
-        ``n_max``, then a fixed weight ``k / n_max`` for the new samples.
-        """
-        return AccumulateSettings(alpha=self.samples / self.max_samples, use_length=True,
-                                  max_length=self.max_samples / self.samples, moments=False)
-
-
-def _gather_pixels(index: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """``(B, C, H, W)`` -> ``(C, B, M)`` values at the flat pixel indices ``index`` ``(B, M)``."""
-    b, c = image.shape[:2]
-    flat = image.reshape(b, c, -1)
-    return torch.gather(flat, 2, index[:, None].expand(b, c, -1)).permute(1, 0, 2)
-
-
-def _select(x: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
-    """Per-hit-pixel ``(..., B, N)`` -> ``(..., B, M)`` at the positions ``sel`` ``(B, M)``."""
-    return torch.gather(x, -1, sel.expand(x.shape[:-1] + sel.shape[-1:]))
-
-
-def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: torch.Tensor,
-                       h: torch.Tensor, reach: float, cap: float, moving: torch.Tensor | None):
-    """``|Q - P|`` capped at ``cap``: ``Q`` the depth-buffer surface on the eye ray of ``s``.
-
-    ``p``, ``nrm``, ``s``: ``(3, B, N)`` view space of ``frame``; ``h``: ``s`` in homogeneous pixels.
-    Where nothing is found, or ``Q`` is more than ``reach`` above ``P``'s tangent plane (a
-    foreground object, as in the range check), the distance is ``cap``. Also returns whether
-    ``Q`` lies on a moving object (``moving``: padded flat bool mask; ``None``: all True).
-    """
-    if moving is None:
-        zsurf, found = surface_depth(frame, h)
-        on_moving = None
-    else:
-        zsurf, found, on_moving = surface_depth(frame, h, moving)
-    if frame.camera.orthographic:
-        q = torch.stack((s[0], s[1], zsurf))
-    else:
-        q = s * (zsurf / h[2].clamp(min=torch.finfo(zsurf.dtype).tiny))
-    d = q - p
-    ok = found & ((nrm * d).sum(0) < reach)
-    return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap), on_moving
-
-
-def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
-                            prev_depth: torch.Tensor, kernel: torch.Tensor, settings: TSSAOSettings,
-                            where: torch.Tensor | None = None,
-                            moving: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)) -> torch.Tensor:
-    """How much of each pixel's history survives the motion of its neighbourhood, ``(B, N)`` in [0, 1].
-
-    For the first ``invalidation_samples`` offsets ``o_i`` of this frame's kernel, the sample
-    point ``s_i = P + o_i`` and its previous-frame counterpart ``s'_i = P' + R o_i`` (``P'`` the
-    pixel's point one frame earlier, from ``motion`` and ``prev_depth``; ``R`` the relative
-    camera rotation) are looked up in their frame's depth buffer, giving the surface points
-    ``Q_i`` and ``Q'_i`` on their eye rays. A rigidly moving neighbourhood keeps
-    ``|Q_i - P| = |Q'_i - P'|``; an occluder that approached or left changes it. With the
-    relative change ``delta = max_i |d_i - d'_i| / max(d_i, d'_i)`` (distances capped at
-    ``range_check * R``, floored at ``INVALIDATION_FLOOR * R``) the confidence is
-    ``clamp(2 - delta / threshold, 0, 1)``: 1 below the threshold, 0 at twice it.
-    (Mattausch et al. reproject the sample points with their own motion; looking them up in the
-    previous depth buffer instead also sees an occluder that has left.) With ``moving`` masks,
-    a change counts only where ``Q_i`` or ``Q'_i`` lies on a moving object: the camera's own
-    motion also moves ``Q`` along grazing eye rays (creases, silhouettes), and that is no reason
-    to drop a static neighbourhood's history.
-
-    Args:
-        frame, prev_frame: this and the previous frame's prepared depth buffers.
-        motion: ``(B, 2, H, W)`` backward motion of this frame, pixels (jitter-free).
-        prev_depth: ``(B, 1, H, W)`` view z of each pixel's point in the previous camera.
-        kernel: ``(K, 3)`` this frame's unit sample offsets; settings: the TSSAO settings.
-        where: optional ``(B, N)`` bool: test only these hit pixels (e.g. near moving objects).
-        moving: ``(current, previous)`` padded flat bool masks of moving-object pixels (as
-            :func:`surface_depth`'s ``flags``), or ``None`` for "unknown: any pixel may move".
-    Returns:
-        ``(B, N)`` confidence per hit pixel: 1 in padding, outside ``where`` and where the point
-        has no previous position (behind the previous eye: the core's depth test handles those).
-    """
-    r = float(settings.radius)
-    reach, cap, floor = settings.range_check * r, settings.range_check * r, INVALIDATION_FLOOR * r
-    cam, pcam = frame.camera, prev_frame.camera
-    cdt = frame.points.dtype
-    todo = frame.valid if where is None else (where & frame.valid)
-    sel, sel_valid = _compact(todo)
-    out = torch.ones(frame.valid.shape, dtype=cdt, device=frame.points.device)
-    if sel.shape[1] == 0:
-        return out
-    index = torch.gather(frame.index, 1, sel)
-    points, basis = _select(frame.points, sel), _select(frame.basis, sel)
-    hpoints, hbasis = _select(frame.hpoints, sel), _select(frame.hbasis, sel)
-    m = _gather_pixels(index, motion.to(cdt))
-    zp = _gather_pixels(index, prev_depth.to(cdt))[0]
-    has_prev = torch.isfinite(zp) & (zp > 0)
-    zp = torch.where(has_prev, zp, 1.0)
-    cols = torch.remainder(index, frame.width).to(cdt) + 0.5
-    rows = torch.div(index, frame.width, rounding_mode="floor").to(cdt) + 0.5
-    q = torch.stack((cols, rows), -1) + cam.jitter.to(cdt)[:, None] + m.permute(1, 2, 0)
-    pp = pcam.pixel_to_view(q, zp).permute(2, 0, 1)  # (3, B, M) previous view space
-    rot = pcam.view_from_view(cam)[:, :3, :3].to(cdt)  # (B, 3, 3) current view -> previous view
-    a, t = _pixel_from_view(pcam, cdt)
-
-    def rotate(mat, x):  # (B, 3, 3) @ (3, B, M)
-        return torch.bmm(mat, x.permute(1, 0, 2)).permute(1, 0, 2)
-
-    basis_prev = torch.stack([rotate(rot, basis[i]) for i in range(3)])
-    hp_prev = rotate(a, pp) + t.T[:, :, None]
-    hb_prev = torch.stack([rotate(a, basis_prev[i]) for i in range(3)])
-
-    def point(x, bas, kx, ky, kz):
-        return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
-
-    delta = torch.zeros_like(zp)
-    for kx, ky, kz in (kernel[:settings.invalidation_samples].to(torch.float64) * r).tolist():
-        s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
-        d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
-        s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
-        d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
-        change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
-        if mv is not None or mv1 is not None:
-            caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
-            change = change * caused
-        delta = torch.maximum(delta, change)
-    conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
-    conf = torch.where(has_prev & sel_valid, conf, 1.0)
-    return out.scatter_reduce_(1, sel, conf, reduce="amin")
-
-
-def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, camera: Camera,
-                        settings: TSSAOSettings) -> torch.Tensor:
-    """Pixels whose AO a moving object can change: ``(B, 1, H, W)`` bool.
-
-    A point ``P`` within ``R`` of an object sees it through samples at most ``R`` away, so in
-    the image it lies within ``R f / (z_min - 2 R)`` pixels of the object (``z_min`` the
-    object's nearest depth) now, and ``|motion|`` more for where it was; plus the invalidation's
-    neighbourhood. The object pixels (``moving``) are dilated by that, in 8x8 blocks.
-
-    Args:
-        moving: ``(B, 1, H, W)`` bool, pixels whose motion is not the camera's alone.
-        motion: ``(B, 2, H, W)`` backward motion, pixels; depth: ``(B, 1, H, W)``.
-        camera: the cameras (focal length in pixels); settings: ``radius``.
-    """
-    b, _, h, w = moving.shape
-    if not bool(moving.any()):
-        return moving.clone()
-    r = float(settings.radius)
-    z_min = float(depth[moving].min())
-    f = float(camera.intrinsics[:, :2, :2].abs().amax())
-    if camera.orthographic:
-        reach = r * f
-    elif z_min - 2.0 * r > INVALIDATION_FLOOR * r:
-        reach = r * f / (z_min - 2.0 * r)
-    else:  # the object is about as close as the radius: anything may change
-        return torch.ones_like(moving)
-    reach += float(motion.abs().amax(1, keepdim=True)[moving].max()) + INVALIDATION_POOL + 1.0
-    blk = REGION_BLOCK
-    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
-    rb = int(math.ceil(reach / blk))
-    coarse = torch.nn.functional.max_pool2d(coarse, 2 * rb + 1, 1, rb)
-    full = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w]
-    return full > 0
-
-
-def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,
-                       settings: TSSAOSettings) -> torch.Tensor:
-    """Adaptive convergence-aware filter: smooth the undersampled pixels only.
-
-    A hit pixel ``p`` holding ``n_p < filter_samples`` accumulated samples gets a Gaussian of
-    standard deviation ``sigma_p = r_p / 2``, ``r_p = filter_radius * (sqrt(k / n_p) -
-    sqrt(k / f)) / (1 - sqrt(k / f))`` (``f`` = ``filter_samples``; the noise falls as
-    ``1 / sqrt(n)``, so the area to pool as ``1 / n``: the full radius with one frame of
-    samples, 0 at ``f``), over a ``5 x 5`` neighbourhood, applied as a horizontal then a
-    vertical 5-tap pass (separable, as SSAO blurs usually are). A neighbour ``q`` weighs
-    ``n_q * exp(-d^2 / (2 sigma_p^2))`` (its sample count, so converged neighbours count more;
-    the second pass weighs by the first pass's pooled counts) and 0 if its depth is more than
-    ``FILTER_PLANE_TOLERANCE * R`` from ``p``'s tangent plane along its eye ray (a depth edge,
-    a crease, background: the filter does not blur across them). Pixels with
-    ``r_p < FILTER_MIN_RADIUS`` (converged) keep their value exactly. The passes run densely
-    over the image (shifted views, no gathers).
-
-    Args:
-        frame: the prepared depth buffer (tangent planes and depths of the pixels).
-        ao: ``(B, 1, H, W)`` accumulated AO; samples: ``(B, 1, H, W)`` accumulated counts ``n``.
-        settings: the TSSAO settings (``samples`` = ``k``, ``filter_*``, ``radius``).
-    Returns:
-        ``(B, 1, H, W)`` filtered AO, dtype of ``ao``.
-    """
-    b, _, h, w = ao.shape
-    cdt = frame.points.dtype
-    lim, k = float(settings.filter_samples), float(settings.samples)
-    if settings.filter_radius < FILTER_MIN_RADIUS or lim <= k:
-        return ao.clone()
-    n = samples[:, 0].to(cdt)
-    floor = math.sqrt(k / lim)
-    rad = settings.filter_radius * ((torch.sqrt(k / n.clamp(min=k)) - floor) / (1.0 - floor)).clamp(0.0, 1.0)
-    todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
-    if not bool(todo.any()):
-        return ao.clone()
-    inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
-    pl = frame.planes.reshape(4, b, h + 2, w + 2)[:, :, 1:-1, 1:-1]  # (4, B, H, W): m, d per pixel
-    z = frame.image_depth.reshape(b, h, w)
-    tol = FILTER_PLANE_TOLERANCE * float(settings.radius)
-    ortho = frame.camera.orthographic
-    if not ortho:
-        v, u = torch.meshgrid(torch.arange(h, dtype=cdt, device=z.device) + 1.5,
-                              torch.arange(w, dtype=cdt, device=z.device) + 1.5, indexing="ij")
-        d0 = pl[0] * u + pl[1] * v + pl[2]  # m . (u_p, v_p, 1) in padded pixel coordinates
-    r = FILTER_TAPS
-    value, weight = ao[:, 0].to(cdt), n
-    for axis in (2, 1):  # columns, then rows
-        slope = pl[0] if axis == 2 else pl[1]  # change of m . (u, v, 1) per pixel along the axis
-        if ortho:
-            slope = slope / pl[2]
-        pad = (r, r, 0, 0) if axis == 2 else (0, 0, r, r)
-        zp = torch.nn.functional.pad(z, pad)
-        vp = torch.nn.functional.pad(value * weight, pad)
-        wp = torch.nn.functional.pad(weight, pad)
-        acc = torch.zeros_like(value)
-        wsum = torch.zeros_like(value)
-        size = w if axis == 2 else h
-        for o in range(-r, r + 1):
-            zq, vq, wq = (x.narrow(axis, r + o, size) for x in (zp, vp, wp))
-            z_exp = z - o * slope if ortho else pl[3] / (d0 + o * slope)  # p's plane on q's ray
-            g = torch.exp(inv * float(-o * o)) * ((zq - z_exp).abs() < tol)
-            acc += g * vq
-            wsum += g * wq
-        value = torch.where(wsum > 0, acc / wsum.clamp(min=torch.finfo(cdt).tiny), value)
-        weight = wsum
-    return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
-
-
-class TemporalSSAO:
-    """Temporal SSAO: per-pixel accumulated AO and sample count, reprojected frame to frame.
-
-    Each :meth:`update` draws ``samples`` new sample directions per pixel from a set that
-    changes every frame (the Halton index advances), reads the previous frame's accumulated AO
-    and sample count through the reprojection core (:func:`tctorch.core.reproject.reprojection_taps`:
-    its miss tests, depth included, invalidate disocclusions), lowers the count where the
-    neighbourhood moved (:func:`invalidation_confidence`, skipped when nothing but the camera
-    moves), blends with the core's running mean (:func:`tctorch.core.accumulate.accumulate`:
-    ``AO <- (n AO_old + k C) / (n + k)``, ``n <= n_max``) and filters the undersampled pixels
-    (:func:`convergence_filter`). The filter only shapes the output; the history stays unfiltered.
-
-    State (``None`` before the first frame): ``ao`` and ``samples`` ``(B, 1, H, W)`` (the
-    accumulated, unfiltered AO and count ``n``), ``confidence`` (``(B, 1, H, W)``, the last
-    frame's invalidation factor on ``n``, 1 outside the tested region; ``None`` when the pass was
-    skipped), ``frame`` (frames since :meth:`reset`).
-
-    >>> from tctorch import GBuffer
-    >>> cam = Camera.from_fov(60.0, 8, 6)
-    >>> z = torch.full((1, 1, 6, 8), 4.0)
-    >>> gb = GBuffer(hit=torch.ones(1, 1, 6, 8, dtype=torch.bool), depth=z, motion=torch.zeros(1, 2, 6, 8),
-    ...              prev_depth=z)
-    >>> t = TemporalSSAO(normal="depth", reproject=ReprojectSettings(normal=False, object_id=False))
-    >>> t.update(gb, cam).shape, t.update(gb, cam, static=True).shape, float(t.samples.max())
-    (torch.Size([1, 1, 6, 8]), torch.Size([1, 1, 6, 8]), 16.0)
-    """
-
-    def __init__(self, settings: TSSAOSettings | None = None, **overrides):
-        self.settings = settings = _settings(settings, overrides, TSSAOSettings)
-        self._ssao = settings.ssao_settings()
-        self._acc = settings.accumulate_settings()
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the history: the next frame starts from its own samples everywhere."""
-        self._state: Accumulation | None = None
-        self._prev_gbuffer: GBuffer | None = None
-        self._prev_frame: SSAOFrame | None = None
-        self._prev_camera: Camera | None = None
-        self._prev_moving: torch.Tensor | None = None  # padded flat moving-object mask (None: unknown)
-        self.confidence: torch.Tensor | None = None
-        self.frame = 0
-
-    @property
-    def ao(self) -> torch.Tensor | None:
-        """``(B, 1, H, W)`` accumulated AO before the filter (``None`` before the first frame)."""
-        if self._state is None:
-            return None
-        return self._remap(self._state.mean)
-
-    @property
-    def samples(self) -> torch.Tensor | None:
-        """``(B, 1, H, W)`` accumulated sample count ``n`` per pixel (``k`` after a miss)."""
-        return None if self._state is None else self._state.length * self.settings.samples
-
-    def _remap(self, fraction: torch.Tensor) -> torch.Tensor:
-        return (2.0 * fraction - 1.0).clamp(0.0, 1.0) if self.settings.variant == "sphere" else fraction
-
-    def _normal(self, gb: GBuffer):
-        n = self.settings.normal
-        if n == "depth":
-            return None
-        t = gb.geometric_normal if n == "geometric" and gb.geometric_normal is not None else gb.normal
-        if t is None:
-            raise SettingsError(f"TemporalSSAO: normal={n!r} needs the G-buffer's normals (or use 'depth')")
-        return t
-
-    def update(self, gbuffer: GBuffer, camera: Camera, static: bool | None = None) -> torch.Tensor:
-        """Accumulate one frame and return its AO.
-
-        Args:
-            gbuffer: this frame's :class:`GBuffer`: ``depth`` (and ``hit``) always; ``motion``
-                and ``prev_depth`` from the second frame on (computed from the cameras, i.e.
-                camera-only motion, when ``motion`` is absent); ``normal`` /
-                ``geometric_normal`` and ``object_id`` as ``settings.normal`` and the
-                reprojection tests need. The previous call's G-buffer is the "previous" frame.
-            camera: this frame's ``B`` (or 1) cameras.
-            static: True if nothing but the camera moves (skips the invalidation pass), False
-                if something may move; ``None`` decides per frame: static when ``motion``
-                equals the camera-only motion (:func:`tctorch.core.reproject.motion_from_depth`)
-                within ``STATIC_MOTION_TOLERANCE`` at every hit pixel.
-        Returns:
-            ``(B, 1, H, W)`` AO in [0, 1], 1 = occluded, dtype of ``depth``; 0 at background.
-        """
-        if not isinstance(gbuffer, GBuffer):
-            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
-        if gbuffer.depth is None:
-            raise SettingsError("TemporalSSAO: the G-buffer needs its depth layer")
-        if static is not None and not isinstance(static, bool):
-            raise SettingsError(f"static: expected None or a bool, got {static!r}")
-        depth = gbuffer.depth
-        d = _check_depth(depth)
-        camera = _check_camera(camera, d)
-        if self._state is not None and tuple(self._state.mean.shape) != tuple(depth.shape):
-            raise ShapeError(f"TemporalSSAO: frame shape {tuple(depth.shape)} differs from the history's "
-                             f"{tuple(self._state.mean.shape)}; call reset() first")
-        if d["B"] == 0:
-            return depth.new_zeros(depth.shape)
-        s, k = self.settings, self.settings.samples
-        with torch.no_grad():
-            fr = prepare_frame(depth, camera, self._normal(gbuffer), s.tile)
-            kernel = sample_kernel(k, s.variant, s.radial, self.frame, torch.float64)
-            hist, valid, conf, moving_flat = None, None, None, None
-            if self._state is not None:
-                cur = gbuffer
-                cam_motion = None
-                if cur.motion is None or cur.prev_depth is None:
-                    m, pz = motion_from_depth(depth, camera, self._prev_camera)
-                    cur = replace(cur, motion=cur.motion if cur.motion is not None else m,
-                                  prev_depth=cur.prev_depth if cur.prev_depth is not None else pz)
-                    cam_motion = m
-                taps = reprojection_taps(cur, self._prev_gbuffer, s.reproject, camera, self._prev_camera)
-                hist, valid = reproject_accumulation(self._state, taps), taps.valid
-                moving = self._moving(static, cur, camera, cam_motion) if s.invalidation else None
-                moving_flat = None if moving is None else _padded_flat(moving)
-                if moving is not None and bool(moving.any()):
-                    region = invalidation_region(moving, cur.motion, depth, camera, s)
-                    region = _gather_pixels(fr.index, region)[0]
-                    # every other row and column: the 5x5 pooling below spreads the result
-                    row = torch.div(fr.index, fr.width, rounding_mode="floor")
-                    col = fr.index - row * fr.width
-                    region &= (row % INVALIDATION_STRIDE == 0) & (col % INVALIDATION_STRIDE == 0)
-                    c = invalidation_confidence(fr, self._prev_frame, cur.motion, cur.prev_depth, kernel, s,
-                                                where=region, moving=(moving_flat, self._prev_moving))
-                    conf = _to_image(fr, c - 1.0, c.dtype) + 1.0
-                    # neighbours sample other directions (the rotation tile): the change any of
-                    # them saw holds for the neighbourhood
-                    r = INVALIDATION_POOL
-                    conf = -torch.nn.functional.max_pool2d(-conf, 2 * r + 1, 1, r)
-                    hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
-                gbuffer = cur
-            frac = _to_image(fr, occluded(fr, kernel, self._ssao) / k, fr.points.dtype)
-            self._state = accumulate(frac, hist, valid, self._acc)
-            ao = self._remap(self._state.mean)
-            if s.filter:
-                ao = convergence_filter(fr, ao, self._state.length * k, s)
-            ao = torch.where(fr.hit[:, None], ao, 0.0)
-        self.confidence = conf
-        self._prev_gbuffer, self._prev_frame, self._prev_camera = gbuffer, fr, camera
-        self._prev_moving = moving_flat
-        self.frame += 1
-        return ao.to(depth.dtype)
-
-    def _moving(self, static, gb: GBuffer, camera: Camera, cam_motion) -> torch.Tensor:
-        """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""
-        hit = torch.isfinite(gb.depth) & (gb.depth > 0)
-        if static is not None:
-            return hit & (not static)
-        if cam_motion is None:
-            cam_motion, _ = motion_from_depth(gb.depth, camera, self._prev_camera)
-        diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
-        return (diff > STATIC_MOTION_TOLERANCE) & hit

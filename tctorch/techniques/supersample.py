@@ -57,14 +57,22 @@ API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 * ``SupersampleSettings`` — alpha, in-quadrant jitter, blur and signal tolerances, history cap,
   reprojection settings, dilation;
 * ``dilate_background(gbuffer) -> GBuffer``;
-* ``AmortizedSupersampler(channels, height, width, batch, settings, dtype, device)``:
-  ``next_jitter()``, ``update(sample, gbuffer) -> (B, C, H, W)``, ``reset()``, ``frame``,
-  ``buffers`` (the four sub-pixel buffers), ``last_valid``.
+* ``AmortizedSupersampler(settings=None, *, dtype, device, **fields)`` (a
+  :class:`~tctorch.core.frame.TemporalTechnique`): ``next_jitter()``,
+  ``update(frame, sample) -> (B, C, H, W)``, ``reset()``, ``frames``, ``buffers`` (the four
+  sub-pixel buffers), ``last_valid``.
 
-    ss = AmortizedSupersampler(3, H, W)
+    stream, ss = FrameStream(), AmortizedSupersampler()
     for t in range(T):
-        gb = render(camera(t).with_jitter(ss.next_jitter()), t, prev=...)   # motion, prev_depth
-        image = ss.update(shade(gb), gb)
+        cam = camera(t).with_jitter(ss.next_jitter())
+        gb = render(cam, t, prev=...)                       # motion, prev_depth
+        image = ss.update(stream.next(gb, cam), shade(gb))
+
+The jitter schedule is the supersampler's own: :meth:`~AmortizedSupersampler.next_jitter` is
+asked before the frame is rendered, so it advances with every update and restarts only at
+:meth:`~AmortizedSupersampler.reset`; a cut (or a skipped frame) empties the buffers and the
+schedule goes on. The processed G-buffer and id codes of a frame are kept on the frame
+(:meth:`~tctorch.core.frame.Frame.memo`), where the next frame's update finds them.
 
 Not differentiable across frames: the buffers are written in place (gradients reach the current
 sample's contribution within one call only).
@@ -79,10 +87,14 @@ import torch
 
 from ..core.accumulate import Accumulation, AccumulateSettings, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
-from ..core.checks import check_float, check_range, check_same_device, check_shape, resolve_settings
-from ..core.errors import DTypeError, SettingsError, ShapeError
+from ..core.checks import check_bool, check_float, check_int, check_range, check_same_device
+from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
+from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+
+__all__ = ["AmortizedSupersampler", "SCHEDULE", "SUBPIXEL_OFFSETS", "SupersampleSettings", "dilate_background",
+           "subpixel_jitter"]
 
 # ------------------------------------------------------------------------------------ constants
 SUBPIXEL_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))  # pixels: the 2x2 grid
@@ -155,15 +167,12 @@ class SupersampleSettings:
             check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
             if isinstance(self.signal_tolerance, bool) or not math.isfinite(self.signal_tolerance):
                 raise SettingsError(f"signal_tolerance: expected a finite number > 0 or None, got {self.signal_tolerance!r}")
-        if isinstance(self.signal_radius, bool) or not isinstance(self.signal_radius, int) or self.signal_radius < 0:
-            raise SettingsError(f"signal_radius: expected an int >= 0, got {self.signal_radius!r}")
-        if not isinstance(self.background_history, bool):
-            raise SettingsError(f"background_history: expected a bool, got {self.background_history!r}")
+        check_int(self.signal_radius, "signal_radius", 0)
+        check_bool(self.background_history, "background_history")
         check_range(self.signal_sigma, "signal_sigma", 0.0)
         if isinstance(self.signal_sigma, bool) or not math.isfinite(self.signal_sigma):
             raise SettingsError(f"signal_sigma: expected a finite number >= 0, got {self.signal_sigma!r}")
-        if not isinstance(self.dilate, bool):
-            raise SettingsError(f"dilate: expected a bool, got {self.dilate!r}")
+        check_bool(self.dilate, "dilate")
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -245,13 +254,18 @@ def dilate_background(gbuffer: GBuffer) -> GBuffer:
 
 
 # ---------------------------------------------------------------------------------- the cache
-class AmortizedSupersampler:
+LAYERS_KEY = "supersample reprojection layers"  # Frame.memo: (LAYERS_KEY, dilate) -> the chain's G-buffer
+IDS_KEY = "supersample id codes"  # Frame.memo: (IDS_KEY, dilate, dtype) -> (B, 1, H, W) id codes of the samples
+
+
+class AmortizedSupersampler(TemporalTechnique):
     """Four sub-pixel buffers and their chained reprojection state; one :meth:`update` per frame.
 
     Args:
-        channels, height, width, batch: the shaded signal's shape ``(batch, channels, height, width)``.
-        settings: :class:`SupersampleSettings` (or keywords of it).
-        dtype, device: of the buffers (the samples are cast to ``dtype``).
+        settings: :class:`SupersampleSettings` (or keywords of it, not both).
+        dtype, device: of the buffers (the samples are cast to ``dtype``; ``device=None``: the
+            first sample's). The buffers are allocated at the first :meth:`update`, from the
+            sample's shape ``(B, C, H, W)``; later frames must have that shape until :meth:`reset`.
 
     Per frame: render with :meth:`next_jitter`, shade one sample per pixel, call :meth:`update`.
     The G-buffer needs ``hit``, ``depth``, ``motion`` (backward, pixels, jitter-free, as
@@ -259,21 +273,28 @@ class AmortizedSupersampler:
     (``normal``, ``object_id``); ``object_id`` also decides which objects' entries a pixel may use.
     """
 
-    def __init__(self, channels: int, height: int, width: int, batch: int = 1,
-                 settings: SupersampleSettings | None = None, dtype=torch.float32, device=None, **kwargs):
-        for name, v in (("channels", channels), ("height", height), ("width", width), ("batch", batch)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise SettingsError(f"{name}: expected an int >= 1, got {v!r}")
-        settings = resolve_settings(SupersampleSettings, settings, kwargs, exclusive="AmortizedSupersampler")
+    settings_class = SupersampleSettings
+
+    def __init__(self, settings: SupersampleSettings | None = None, *, dtype=torch.float32, device=None,
+                 **overrides):
+        super().__init__(settings, **overrides)
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
-        self.settings = settings
-        self._acc_settings = settings.accumulate_settings()
-        self.shape = (batch, channels, height, width)
+        self._acc_settings = self.settings.accumulate_settings()
         self.dtype = dtype
-        self.device = torch.device("cpu") if device is None else torch.device(device)
-        b, c, h, w = self.shape
-        z = dict(dtype=dtype, device=self.device)
+        self.device = None if device is None else torch.device(device)
+        self.shape: tuple[int, int, int, int] | None = None  # (B, C, H, W), set by the first update
+        self._planes: torch.Tensor | None = None
+        self._jitter_index = 0  # position in the jitter schedule: the next frame's jitter
+        self._shape_free = True  # the next update may set a new shape (after construction and reset())
+        self._reset_history()
+
+    def _allocate(self, shape: tuple[int, int, int, int], device: torch.device) -> None:
+        """The buffers and work tensors of samples of ``shape`` ``(B, C, H, W)``, emptied."""
+        self.shape = shape
+        self.device = device
+        b, c, h, w = shape
+        z = dict(dtype=self.dtype, device=device)
         # field-major: per field (C values, C second moments, 1 history length, 1 id code: object
         # id, -1 background, UNWRITTEN) a (B, 4, H + 2, W + 2) plane of the four buffers, so that
         # one flat index reads any field of any entry; the one-entry border stays UNWRITTEN, so a
@@ -285,35 +306,57 @@ class AmortizedSupersampler:
         self._index_dtype = torch.int32 if self._planes[0].numel() < 2 ** 31 else torch.int64
         # per buffer k: displacement (2) from the current sample position to buffer k's frame, pixels
         self._disp = torch.zeros(b, 4, 2, h, w, **z)
-        self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=self.device)
-        centres = pixel_grid(h, w, dtype, self.device).permute(2, 0, 1)  # (2, H, W) pixel centres
+        self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=device)
+        centres = pixel_grid(h, w, self.dtype, device).permute(2, 0, 1)  # (2, H, W) pixel centres
         self._centres = centres[None]
         self._offsets = torch.tensor(SUBPIXEL_OFFSETS, **z)  # (4, 2)
         self._work: dict[str, torch.Tensor] = {}  # see _scratch
-        self.reset()
+        self._reset_history()
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Forget every sample: the next frame starts the cycle again (frame 0, all buffers empty)."""
-        self._planes.zero_()
-        self._planes[-1] = UNWRITTEN
-        self._disp.zero_()
-        self._reach.zero_()
-        self._prev: GBuffer | None = None
-        self._prev_ids: torch.Tensor | None = None
+        """Forget every sample: the next frame starts the cycle again (jitter 0, all buffers empty)
+        and may have another shape."""
+        super().reset()
+        self._jitter_index = 0
+        self._shape_free = True
+
+    def _reset_history(self) -> None:
+        """Empty the buffers (kept allocated); the jitter schedule goes on."""
+        if self._planes is not None:
+            self._planes.zero_()
+            self._planes[-1] = UNWRITTEN
+            self._disp.zero_()
+            self._reach.zero_()
         self._intact: torch.Tensor | None = None
         self._prev_jitter: torch.Tensor | None = None
-        self.frame = 0
         self.last_valid: torch.Tensor | None = None
 
     def next_jitter(self) -> tuple[float, float]:
-        """The jitter (pixels) to render the next frame with: :func:`subpixel_jitter` of :attr:`frame`."""
-        return subpixel_jitter(self.frame, self.settings.quadrant_jitter)
+        """The jitter (pixels) to render the next frame with: :func:`subpixel_jitter` of the schedule position.
+
+        The position advances with every :meth:`update` and restarts at :meth:`reset` (not at a cut:
+        the frame after a cut was rendered with this jitter already)."""
+        return subpixel_jitter(self._jitter_index, self.settings.quadrant_jitter)
 
     @property
-    def buffers(self) -> torch.Tensor:
-        """``(B, 4, C, H, W)`` the sub-pixel buffers (a view), each in the frame of its last update."""
+    def buffers(self) -> torch.Tensor | None:
+        """``(B, 4, C, H, W)`` the sub-pixel buffers (a view), each in the frame of its last update
+        (``None`` before the first update)."""
+        if self._planes is None:
+            return None
         return self._buf[:self.shape[1]].permute(1, 2, 0, 3, 4)
+
+    def _frame_layers(self, frame: Frame) -> tuple[GBuffer, torch.Tensor]:
+        """The frame's G-buffer as the chain reads it (dilated if asked) and its samples' id codes (memoised)."""
+        dilate = self.settings.dilate
+
+        def layers():
+            g = GBuffer(**{n: t for n, t in frame.gbuffer.items() if n in REPROJECTION_LAYERS})
+            return dilate_background(g) if dilate else g
+
+        g = frame.memo((LAYERS_KEY, dilate), layers)
+        return g, frame.memo((IDS_KEY, dilate, self.dtype), lambda: self._ids(g))
 
     # ------------------------------------------------------------------ pieces
     def _ids(self, gb: GBuffer) -> torch.Tensor:
@@ -399,20 +442,22 @@ class AmortizedSupersampler:
         a = torch.div(tol, torch.maximum(eps, tol, out=eps), out=eps)
         return a.neg_().add_(1.0).clamp_(0.0, 1.0).clamp_min_(st.alpha)  # 1 - tol / max(eps, tol), at least alpha
 
-    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
+    def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
 
         The displacement ``pos_in_buffer_frame(x) - x`` of an image position ``x`` is smooth
         (locally a translation), so it is carried at each pixel's sample: the motion of this
         frame's sample (taken at the pixel centre + ``jitter``) plus the previous field read where
         that point was. The previous G-buffer's samples sit at their pixel centres +
-        ``prev_jitter``, so the taps move by the motion plus the jitter difference.
+        ``prev_jitter``, so the taps move by the motion plus the jitter difference. ``previous``:
+        the frame of the last update.
         """
         b, _, h, w = self.shape
+        prev, prev_ids = self._frame_layers(previous)
         motion = g.motion.to(self.dtype)
         shifted = motion + (jitter - self._prev_jitter).view(1, 2, 1, 1)
         rs = self.settings.reproject
-        taps = reprojection_taps(replace(g, motion=shifted), self._prev, replace(rs, outside=False))
+        taps = reprojection_taps(replace(g, motion=shifted), prev, replace(rs, outside=False))
         taps_bg = None
         if self.settings.background_history and not bool(g.hit.all()):
             # background pixels chain over background taps with the G-buffer's motion there: the
@@ -420,8 +465,8 @@ class AmortizedSupersampler:
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
                                       background=False, occluder_weight=1.0)
             cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
-            prev = GBuffer(hit=self._prev.hit, motion=self._prev.motion, object_id=self._prev_ids.to(torch.int32))
-            taps_bg = reprojection_taps(cur, prev, bg_rs)
+            prev_bg = GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32))
+            taps_bg = reprojection_taps(cur, prev_bg, bg_rs)
             if not (taps.identity or taps_bg.identity):
                 # one set of taps, each pixel's own: one fetch instead of two (the same values)
                 taps = _select_taps(g.hit, taps, taps_bg)
@@ -430,7 +475,7 @@ class AmortizedSupersampler:
         if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
             # the taps are in the previous frame's jittered pixel grid; its image spans the
             # unjittered [0, W] x [0, H], i.e. this grid shifted by the previous jitter
-            _, ph, pw = self._prev.shape
+            _, ph, pw = prev.shape
             q = taps.coords + self._prev_jitter.view(1, 2, 1, 1)
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
@@ -574,39 +619,56 @@ class AmortizedSupersampler:
         return out, valid
 
     # ------------------------------------------------------------------ the frame step
-    def update(self, sample: torch.Tensor, gbuffer: GBuffer) -> torch.Tensor:
+    def update(self, frame: Frame, sample: torch.Tensor) -> torch.Tensor:
         """Add this frame's samples (rendered with :meth:`next_jitter`); return the supersampled image.
 
         Args:
+            frame: this frame (:meth:`tctorch.core.frame.FrameStream.next`); its G-buffer
+                (``(B, ., H, W)``, layers as the class doc says) rendered with the same jitter and
+                with ``prev`` = the previous frame. A frame whose ``previous`` is not the last
+                frame updated (a cut, a skipped frame) starts with empty buffers.
             sample: ``(B, C, H, W)`` float, one shaded sample per pixel at the pixel centre plus
                 :meth:`next_jitter` (any units; background pixels hold the background shading).
-            gbuffer: this frame's G-buffer (``(B, ., H, W)``; layers as the class doc says),
-                rendered with the same jitter and with ``prev`` = the previous frame.
         Returns:
             ``(B, C, H, W)`` in the buffers' dtype: the mean of the four sub-pixel values (a new
             tensor). :attr:`last_valid` holds the ``(B, 1, H, W)`` hits of the current buffer's
-            reconstruction.
+            reconstruction. Invalid input raises before anything changes.
         """
+        if isinstance(frame, Frame):  # anything else: the base class says what a frame is
+            self._check_inputs(frame, sample)
+        return super().update(frame, sample)
+
+    def _check_inputs(self, frame: Frame, sample: torch.Tensor) -> None:
         check_float(sample, "sample")
-        check_shape(sample, list(self.shape), "sample")
-        if not isinstance(gbuffer, GBuffer):
-            raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
-        b, c, h, w = self.shape
+        if sample.dim() != 4 or min(sample.shape) < 1:
+            raise ShapeError(f"sample: expected (B, C, H, W) with every size >= 1, got {tuple(sample.shape)}")
+        shape = tuple(sample.shape)
+        if not self._shape_free and shape != self.shape:
+            raise ShapeError(f"sample: expected shape {self.shape} like the earlier frames, got {shape}; "
+                             f"call reset() first to change it")
+        gbuffer = frame.gbuffer
+        b, c, h, w = shape
         if gbuffer.shape != (b, h, w):
             raise ShapeError(f"gbuffer: expected (B, H, W) = {(b, h, w)} like the sample, got {gbuffer.shape}")
         for name in ("depth", "motion"):
             if getattr(gbuffer, name) is None:
                 raise SettingsError(f"gbuffer: the {name!r} layer is required")
-        check_same_device(("sample", sample), ("gbuffer.hit", gbuffer.hit), ("buffers", self._buf))
+        check_same_device(("sample", sample), ("gbuffer.hit", gbuffer.hit))
+        if self.device is not None and sample.device != self.device:
+            raise DeviceError(f"sample is on {sample.device} but the buffers are on {self.device}")
+
+    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+        shape = tuple(sample.shape)
+        if self._planes is None or shape != self.shape:  # a new shape only after reset (_check_inputs)
+            self._allocate(shape, sample.device if self.device is None else self.device)
+        self._shape_free = False
+        b, c, h, w = shape
         sample = sample.to(self.dtype)
-        k = SCHEDULE[self.frame % 4]
+        k = SCHEDULE[self._jitter_index % 4]
         jitter = torch.tensor(self.next_jitter(), dtype=self.dtype, device=self.device)
-        g = GBuffer(**{n: t for n, t in gbuffer.items() if n in REPROJECTION_LAYERS})
-        if self.settings.dilate:
-            g = dilate_background(g)
-        ids = self._ids(g)
-        if self._prev is not None:
-            self._chain(g, ids, jitter)
+        g, ids = self._frame_layers(frame)
+        if previous is not None:
+            self._chain(g, ids, jitter, previous)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
@@ -637,7 +699,7 @@ class AmortizedSupersampler:
         rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
         total = torch.where(vj[:, :, None], rj, acc.mean[:, None], out=rj).sum(1)
         total += acc.mean
-        self._prev, self._prev_jitter, self._prev_ids = g, jitter, ids
-        self.frame += 1
+        self._prev_jitter = jitter
+        self._jitter_index += 1
         self.last_valid = valid
         return total.mul_(0.25)
