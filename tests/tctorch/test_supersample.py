@@ -1,4 +1,4 @@
-"""Tests of tctorch.techniques.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, bad input."""
+"""Tests of tctorch.techniques.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, the frame protocol (cuts, skipped frames, shapes), bad input."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
 from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.frame import Frame, FrameStream
 from tctorch.utils.metrics import rmse
 from tctorch.utils.shading import checker
 from tctorch.techniques import supersample
@@ -37,14 +38,22 @@ def supersampled(scene, cam, time, n):
     return sum(shade(scene.render(cam.with_jitter(o), time)) for o in grid(n)) / (n * n)
 
 
-def run(ss, scene, cam_at, frames, time_at=lambda t: 0.0, dtype=torch.float64):
-    """Render ``frames`` frames with the supersampler's jitter; return the outputs."""
+def run(ss, scene, cam_at, frames, time_at=lambda t: 0.0, dtype=torch.float64, stream=None):
+    """Render ``frames`` frames with the supersampler's jitter; return the outputs (a new stream
+    unless ``stream`` is given)."""
+    stream = FrameStream() if stream is None else stream
     outs = []
     for t in range(frames):
         c = cam_at(t).with_jitter(ss.next_jitter())
         gb = scene.render(c, time_at(t), prev=(cam_at(t - 1), time_at(t - 1)), dtype=dtype)
-        outs.append(ss.update(shade(gb), gb))
+        outs.append(ss.update(stream.next(gb, c), shade(gb)))
     return outs
+
+
+def allocated(ss, shape):
+    """``ss`` with its buffers allocated for samples of ``shape`` (B, C, H, W), as a first update does."""
+    ss._allocate(shape, torch.device("cpu"))
+    return ss
 
 
 # ----------------------------------------------------------------------------- jitter schedule
@@ -107,13 +116,13 @@ def static_view():
 def test_static_scene_converges_to_2x2_supersampling(dilate):
     scene, cam = static_view()
     want = supersampled(scene, cam, 0.0, 2)
-    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dilate=dilate, dtype=torch.float64)
+    ss = AmortizedSupersampler(quadrant_jitter=0.0, dilate=dilate, dtype=torch.float64)
     outs = run(ss, scene, lambda t: cam, 10)
     assert not torch.allclose(outs[2], want)  # three of four buffers are not enough
     for out in outs[3:]:  # after one full cycle, every frame is the 2x2 supersampled image
         assert_close(out, want, scale=1e3)
     assert bool(ss.last_valid.all())
-    assert ss.frame == 10
+    assert ss.frames == 10
     # the four buffers hold the four renders at the sub-pixel offsets
     for k, o in enumerate(SUBPIXEL_OFFSETS):
         assert_close(ss.buffers[:, k], shade(scene.render(cam.with_jitter(o), 0.0)), scale=1e3)
@@ -124,7 +133,7 @@ def test_static_scene_with_quadrant_jitter_converges_past_4x4():
     gt = supersampled(scene, cam, 0.0, 8)
     e2 = float(rmse(supersampled(scene, cam, 0.0, 2), gt))
     e4 = float(rmse(supersampled(scene, cam, 0.0, 4), gt))
-    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)  # defaults: in-quadrant Halton jitter
+    ss = AmortizedSupersampler(dtype=torch.float64)  # defaults: in-quadrant Halton jitter
     outs = run(ss, scene, lambda t: cam, 48)
     errs = [float(rmse(o, gt)) for o in outs]
     assert errs[-1] < e4 < e2  # 48 frames = 12 samples per quadrant, 48 per pixel
@@ -141,12 +150,12 @@ def test_static_silhouettes_converge_to_the_mean_of_their_samples():
     """Held still, every pixel (silhouettes and background included) is the plain mean of its samples."""
     scene, cam = spheres_view()
     frames = 32
-    ss = AmortizedSupersampler(3, H, W, signal_tolerance=None, dtype=torch.float64)
+    ss, stream = AmortizedSupersampler(signal_tolerance=None, dtype=torch.float64), FrameStream()
     raw = 0.0
     for _ in range(frames):
         gb = scene.render(cam.with_jitter(ss.next_jitter()), 0.0, prev=(cam, 0.0), dtype=torch.float64)
         x = shade(gb)
-        out = ss.update(x, gb)
+        out = ss.update(stream.next(gb), x)
         raw = raw + x
     raw = raw / frames
     assert not bool(gb.hit.all()) and bool(gb.hit.any())
@@ -156,7 +165,7 @@ def test_static_silhouettes_converge_to_the_mean_of_their_samples():
     assert float(rmse(out, gt)) <= 1.05 * float(rmse(raw, gt))
     # with the signal bound on (defaults), edge aliasing is mostly not taken for a change
     # (measured 1.14x the plain mean's error: some rim entries still restart)
-    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)
+    ss = AmortizedSupersampler(dtype=torch.float64)
     outs = run(ss, scene, lambda t: cam, frames)
     assert float(rmse(outs[-1], gt)) <= 1.25 * float(rmse(raw, gt))
 
@@ -176,10 +185,10 @@ def test_signal_change_is_followed(textured):
 
     results = {}
     for name, kw in (("bound", {}), ("no_bound", dict(signal_tolerance=None))):
-        ss = AmortizedSupersampler(3, H, W, dtype=torch.float64, **kw)
+        ss, stream = AmortizedSupersampler(dtype=torch.float64, **kw), FrameStream()
         for t in range(40):
             gb = scene.render(cam.with_jitter(ss.next_jitter()), 0.0, prev=(cam, 0.0), dtype=torch.float64)
-            out = ss.update(sh(gb) * (1.0 if t < 32 else 0.5), gb)
+            out = ss.update(stream.next(gb), sh(gb) * (1.0 if t < 32 else 0.5))
         want = 0.5 * sum(sh(scene.render(cam.with_jitter(o), 0.0)) for o in grid(8)) / 64
         results[name] = float(rmse(out, want))
     if textured:
@@ -192,7 +201,7 @@ def test_no_trail_behind_a_moving_object():
     """A flat square moving 1 px/frame over the background leaves no trail: the pixels it left
     read neither its entries (another object, another motion) in the update nor in the output."""
     h, w, size = 16, 32, 6
-    ss = AmortizedSupersampler(1, h, w, signal_tolerance=None, dtype=torch.float64)
+    ss, stream = AmortizedSupersampler(signal_tolerance=None, dtype=torch.float64), FrameStream()
     for t in range(14):
         x0 = 2 + t
         sq = torch.zeros(1, 1, h, w, dtype=torch.bool)
@@ -203,7 +212,7 @@ def test_no_trail_behind_a_moving_object():
         gb = GBuffer(hit=sq, depth=depth, prev_depth=depth, motion=motion,
                      normal=torch.where(sq, torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1), 0.0),
                      object_id=torch.where(sq, 0, -1).int())
-        out = ss.update(sq.double(), gb)
+        out = ss.update(stream.next(gb), sq.double())
     behind = out[..., 5:5 + size, :x0]
     assert float(behind.abs().max()) <= 1e-12
     assert_close(out[..., 6:4 + size, x0 + 1:x0 + size - 1], torch.ones(1, 1, size - 2, size - 2, dtype=torch.float64))
@@ -219,7 +228,7 @@ def test_moving_scene_beats_one_sample():
         return 0.1 * t
 
     frames = 16
-    ss = AmortizedSupersampler(3, H, W)
+    ss = AmortizedSupersampler()
     outs = run(ss, scene, cam_at, frames, time_at, dtype=torch.float32)
     e_ss, e_1 = [], []
     for t in range(8, frames):
@@ -241,7 +250,7 @@ def test_pan_reprojects_exactly():
         return Camera.orthographic_from_extent(ext, W, H, look_at((x, 0.0, 0.0), (x, 0.0, 5.0), up=(0.0, -1.0, 0.0)),
                                                jitter=j)
 
-    ss = AmortizedSupersampler(3, H, W, quadrant_jitter=0.0, dtype=torch.float64)
+    ss = AmortizedSupersampler(quadrant_jitter=0.0, dtype=torch.float64)
     outs = run(ss, scene, cam_at, 12)
     want = supersampled(scene, cam_at(11), 0.0, 2)
     inner = (slice(None), slice(None), slice(None), slice(0, W - 4))  # new content enters on the right
@@ -257,21 +266,21 @@ def test_batch_equals_separate_runs():
     def both(t):
         return Camera.stack([cams[0](t), cams[1](t)])
 
-    ss = AmortizedSupersampler(3, H, W, batch=2, dtype=torch.float64)
+    ss = AmortizedSupersampler(dtype=torch.float64)
     batched = run(ss, scene, both, 6, lambda t: 0.1 * t)
     for b in range(2):
-        single = run(AmortizedSupersampler(3, H, W, dtype=torch.float64), scene, cams[b], 6, lambda t: 0.1 * t)
+        single = run(AmortizedSupersampler(dtype=torch.float64), scene, cams[b], 6, lambda t: 0.1 * t)
         for t in range(6):
             assert_close(batched[t][b:b + 1], single[t])
 
 
 def test_reset_restarts_the_cycle():
     scene, cam = static_view()
-    ss = AmortizedSupersampler(3, H, W, dtype=torch.float64)
+    ss = AmortizedSupersampler(dtype=torch.float64)
     first = run(ss, scene, lambda t: cam, 3)
     run(ss, scene, lambda t: cam, 5)
     ss.reset()
-    assert ss.frame == 0 and ss.next_jitter() == subpixel_jitter(0, ss.settings.quadrant_jitter)
+    assert ss.frames == 0 and ss.next_jitter() == subpixel_jitter(0, ss.settings.quadrant_jitter)
     again = run(ss, scene, lambda t: cam, 3)
     for a, b in zip(first, again):
         assert torch.equal(a, b)
@@ -279,16 +288,16 @@ def test_reset_restarts_the_cycle():
     ss.reset()
     c = cam.with_jitter(ss.next_jitter())
     gb = scene.render(c, 0.0, prev=(cam, 0.0))
-    assert_close(ss.update(shade(gb), gb), shade(gb))
+    assert_close(ss.update(FrameStream().next(gb, c), shade(gb)), shade(gb))
 
 
 def test_channels_and_float32_buffers():
     scene, cam = static_view()
-    ss = AmortizedSupersampler(1, H, W)
+    ss, stream = AmortizedSupersampler(), FrameStream()
     for t in range(5):
         c = cam.with_jitter(ss.next_jitter())
         gb = scene.render(c, 0.0, prev=(cam, 0.0))
-        out = ss.update(shade(gb)[:, :1].double(), gb)  # samples are cast to the buffers' dtype
+        out = ss.update(stream.next(gb, c), shade(gb)[:, :1].double())  # samples are cast to the buffers' dtype
     assert out.shape == (1, 1, H, W) and out.dtype == torch.float32
     assert ss.buffers.shape == (1, 4, 1, H, W)
 
@@ -297,12 +306,13 @@ def test_no_object_id_layer_and_no_dilation():
     scene, cam = static_view()
     want = supersampled(scene, cam, 0.0, 2)
     s = SupersampleSettings(quadrant_jitter=0.0, dilate=False)
-    ss = AmortizedSupersampler(3, H, W, settings=replace(s, reproject=replace(s.reproject, object_id=False)),
+    ss = AmortizedSupersampler(settings=replace(s, reproject=replace(s.reproject, object_id=False)),
                                dtype=torch.float64)
+    stream = FrameStream()
     for t in range(6):
         c = cam.with_jitter(ss.next_jitter())
         gb = scene.render(c, 0.0, prev=(cam, 0.0))
-        out = ss.update(shade(gb), replace(gb, object_id=None))
+        out = ss.update(stream.next(replace(gb, object_id=None), c), shade(gb))
     # without ids a crease (floor meets wall) can miss on a few pixels: they show the current sample
     same = ((out - want).abs().amax(1) < 1e-9).float().mean()
     assert float(same) > 0.99
@@ -356,7 +366,7 @@ def reference_reconstruct(ss, targets, allowed, free=None):
 def test_reconstruct_matches_reference(monkeypatch, band):
     if band is not None:  # many bands, the last overlapping the one before
         monkeypatch.setattr(supersample, "BAND_PIXELS", band)
-    ss = AmortizedSupersampler(2, 13, 11, batch=2, dtype=torch.float64)
+    ss = allocated(AmortizedSupersampler(dtype=torch.float64), (2, 2, 13, 11))
     g = random_state(ss)
     b, c, h, w = ss.shape
     allowed = torch.randint(-1, 3, (b, 2, h, w), generator=g).double()
@@ -381,7 +391,7 @@ def test_reconstruct_matches_reference(monkeypatch, band):
 
 def test_allowed_codes_are_the_neighbourhood_set():
     b, h, w = 2, 9, 12
-    ss = AmortizedSupersampler(1, h, w, batch=b, dtype=torch.float64)
+    ss = allocated(AmortizedSupersampler(dtype=torch.float64), (b, 1, h, w))
     g = torch.Generator().manual_seed(1)
     ids = torch.randint(-1, 4, (b, 1, h, w), generator=g).double()
     motion = torch.randint(0, 3, (b, 2, h, w), generator=g).double() * 0.08  # steps of 0.08: alike or not
@@ -404,7 +414,7 @@ def test_allowed_codes_are_the_neighbourhood_set():
 
 def test_repair_matches_reference():
     b, h, w = 2, 10, 9
-    ss = AmortizedSupersampler(1, h, w, batch=b, dtype=torch.float64)
+    ss = allocated(AmortizedSupersampler(dtype=torch.float64), (b, 1, h, w))
     g = random_state(ss, seed=2)
     ids = torch.randint(0, 3, (b, 1, h, w), generator=g).double()
     motion = torch.randint(0, 3, (b, 2, h, w), generator=g).double() * 0.08
@@ -443,39 +453,109 @@ def test_settings_validation():
     assert acc.blur_tolerance == pytest.approx(0.05 / FINE_SPACING ** 2) and acc.moments is True
     assert SupersampleSettings(blur_tolerance=None).accumulate_settings().blur_tolerance is None
     with pytest.raises(SettingsError, match="unknown field"):
-        AmortizedSupersampler(3, H, W, alhpa=0.1)
+        AmortizedSupersampler(alhpa=0.1)
     with pytest.raises(SettingsError, match="not both"):
-        AmortizedSupersampler(3, H, W, settings=SupersampleSettings(), alpha=0.1)
-    for bad in (dict(channels=0), dict(height=-1), dict(width=2.5), dict(batch=True)):
-        args = dict(channels=3, height=H, width=W)
-        args.update(bad)
-        with pytest.raises(SettingsError, match=list(bad)[0]):
-            AmortizedSupersampler(**args)
+        AmortizedSupersampler(settings=SupersampleSettings(), alpha=0.1)
+    with pytest.raises(TypeError):  # the shape comes from the first sample, not from the constructor
+        AmortizedSupersampler(3, H, W)
     with pytest.raises(DTypeError, match="dtype"):
-        AmortizedSupersampler(3, H, W, dtype=torch.float16)
+        AmortizedSupersampler(dtype=torch.float16)
 
 
 def test_update_bad_input():
     scene, cam = static_view()
-    gb = scene.render(cam.with_jitter(subpixel_jitter(0)), 0.0, prev=(cam, 0.0))
+    c = cam.with_jitter(subpixel_jitter(0))
+    gb = scene.render(c, 0.0, prev=(cam, 0.0))
     s = shade(gb).float()
-    ss = AmortizedSupersampler(3, H, W)
+    ss = AmortizedSupersampler()
+    frame = Frame(gb, c)
     with pytest.raises(ShapeError, match="sample"):
-        ss.update(s[:, :2], gb)
+        ss.update(frame, s[..., :-1])
     with pytest.raises(ShapeError, match="sample"):
-        ss.update(s[..., :-1], gb)
+        ss.update(frame, s[:, :0])
+    with pytest.raises(ShapeError, match="sample"):
+        ss.update(frame, s[0])
     with pytest.raises(DTypeError, match="sample"):
-        ss.update(s.int(), gb)
-    with pytest.raises(DTypeError, match="GBuffer"):
-        ss.update(s, gb.layers())
+        ss.update(frame, s.int())
+    with pytest.raises(DTypeError, match="Frame"):
+        ss.update(gb, s)
     with pytest.raises(ShapeError, match=r"gbuffer: expected \(B, H, W\)"):
-        ss.update(s, GBuffer.cat([gb, gb]))
+        ss.update(Frame(GBuffer.cat([gb, gb])), s)
     with pytest.raises(SettingsError, match="'motion' layer"):
-        ss.update(s, replace(gb, motion=None))
+        ss.update(Frame(replace(gb, motion=None)), s)
     with pytest.raises(SettingsError, match="'depth' layer"):
-        ss.update(s, replace(gb, depth=None))
-    assert ss.frame == 0  # rejected calls change nothing
-    ss.update(s, gb)
+        ss.update(Frame(replace(gb, depth=None)), s)
+    assert ss.frames == 0 and ss.shape is None and ss.buffers is None  # rejected calls change nothing
+    stream = FrameStream()
+    ss.update(stream.next(gb, c), s)
     # a miss test whose layers are missing is reported by the reprojection
     with pytest.raises(SettingsError, match="prev_depth"):
-        ss.update(s, replace(gb, prev_depth=None))
+        ss.update(stream.next(replace(gb, prev_depth=None)), s)
+
+
+# ------------------------------------------------------------------------- the frame protocol
+def frames_of(scene, cam_at, jitters, time_at=lambda t: 0.0):
+    """``[(gbuffer, camera, sample)]`` of frames ``t`` rendered with ``jitters[t]``."""
+    out = []
+    for t, j in enumerate(jitters):
+        c = cam_at(t).with_jitter(j)
+        gb = scene.render(c, time_at(t), prev=(cam_at(t - 1), time_at(t - 1)), dtype=torch.float64)
+        out.append((gb, c, shade(gb)))
+    return out
+
+
+def test_cut_and_skipped_frame_restart_the_buffers():
+    """A cut, or a frame whose previous is not the last one updated, empties the buffers (the jitter
+    schedule goes on: those frames were rendered with it); reset() restarts the schedule too."""
+    scene = default_scene(moving=True)
+
+    def cam_at(t):
+        return camera_at((0.04 * t, -0.5, 0.03 * t), (0.0, 0.5, 6.0), W, H)
+
+    jitters = [subpixel_jitter(t, 1.0) for t in range(8)]
+    seq = frames_of(scene, cam_at, jitters, lambda t: 0.1 * t)
+    ss, stream = AmortizedSupersampler(dtype=torch.float64), FrameStream()
+    outs = [ss.update(stream.next(gb, c, cut=(t == 5)), x) for t, (gb, c, x) in enumerate(seq)]
+    assert ss.frames == 3 and ss.next_jitter() == subpixel_jitter(8, 1.0)
+    # after the cut: as a supersampler whose schedule starts at frame 5, fed frames 5.. alone
+    fresh = AmortizedSupersampler(dtype=torch.float64)
+    fresh._jitter_index = 5
+    stream2 = FrameStream()
+    for t in range(5, 8):
+        gb, c, x = seq[t]
+        assert torch.equal(fresh.update(stream2.next(gb, c), x), outs[t])
+    assert torch.equal(outs[5], seq[5][2])  # the first frame after the cut is its sample
+    # a skipped frame: frame 2 is processed by another technique only; frame 3's previous is frame 2
+    ss2, stream3 = AmortizedSupersampler(dtype=torch.float64), FrameStream()
+    for t in range(4):
+        gb, c, x = seq[t]
+        frame = stream3.next(gb, c)
+        if t != 2:
+            out = ss2.update(frame, x)
+    assert ss2.frames == 1 and torch.equal(out, x)
+
+
+def test_shape_is_set_by_the_first_sample_and_reset_frees_it():
+    scene, cam = static_view()
+    ss, stream = AmortizedSupersampler(dtype=torch.float64), FrameStream()
+    (gb, c, x), = frames_of(scene, lambda t: cam, [ss.next_jitter()])
+    ss.update(stream.next(gb, c), x)
+    assert ss.shape == (1, 3, H, W) and ss.buffers.shape == (1, 4, 3, H, W)
+    for bad in (x[:, :2], None):  # fewer channels; another image size (a new stream, a cut)
+        if bad is None:
+            small = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W // 2, H // 2)
+            (g2, c2, bad), = frames_of(scene, lambda t: small, [ss.next_jitter()])
+            frame = FrameStream().next(g2, c2)
+        else:
+            frame = stream.next(gb, c)
+        with pytest.raises(ShapeError, match=r"reset\(\)"):
+            ss.update(frame, bad)
+        with pytest.raises(ShapeError, match=r"reset\(\)"):  # a cut keeps the shape
+            ss.update(FrameStream().next(frame.gbuffer, frame.camera), bad)
+    assert ss.frames == 1
+    ss.reset()
+    out = ss.update(frame, bad)
+    assert ss.shape == (1, 3, H // 2, W // 2) and torch.equal(out, bad)
+    ss.reset()
+    ss.update(FrameStream().next(gb, c), x[:, :2])
+    assert ss.shape == (1, 2, H, W) and ss.buffers.shape == (1, 4, 2, H, W)
