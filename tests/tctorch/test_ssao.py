@@ -1,4 +1,4 @@
-"""Tests of tctorch.techniques.ssao: SSAO against analytic AO and a slow per-pixel loop; TSSAO."""
+"""Tests of tctorch.techniques.ssao: SSAO against analytic AO and a slow per-pixel loop (TSSAO: test_tssao.py)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,8 @@ from conftest import assert_close
 from tctorch import Camera, GBuffer
 from tctorch.core.camera import look_at
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, TemporalSSAO, TSSAOSettings, _pixel_from_view,
-                          convergence_filter, prepare_frame, rotation_angles, sample_kernel, ssao,
-                          view_normals, view_positions)
+from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, pixel_from_view, prepare_frame, rotation_angles,
+                                     sample_kernel, ssao, view_normals, view_positions)
 
 # tolerances of the analytic comparisons (AO units, in [0, 1])
 CORNER_TOL_256 = 0.03  # 256 Halton samples: QMC error ~1/256 plus the pixel's distance spread
@@ -267,7 +266,7 @@ def test_projection_fold_matches_camera():
     cam = Camera.stack([cam, camera_at((0.0, -1.0, 0.0), (0.3, 0.5, 6.0), width=20, height=10)])
     pts = torch.randn(2, 7, 3, dtype=torch.float64) + torch.tensor([0.0, 0.0, 5.0], dtype=torch.float64)
     for c in (cam, Camera.orthographic_from_extent(3.0, 20, 10, cam.view_from_world)):
-        a, t = _pixel_from_view(c, torch.float64)
+        a, t = pixel_from_view(c, torch.float64)
         h = pts @ a.transpose(1, 2) + t[:, None]
         uv, z = c.view_to_pixel(pts)
         hz = h[..., 2:] if not c.orthographic else torch.ones_like(h[..., 2:])
@@ -430,187 +429,3 @@ def test_bad_input():
         ssao(good, cam, frame=-1)
     with pytest.raises(SettingsError):
         ssao(good, cam, settings={"samples": 8})
-
-
-# ------------------------------------------------------------------------------------ TSSAO
-def corner_exact(gb, radius: float) -> torch.Tensor:
-    """Analytic hemisphere/shell AO of every pixel of the corner scene, ``(H, W)`` float64."""
-    pos, oid = gb.position[0].double(), gb.object_id[0, 0]
-    c = (torch.where(oid == 0, 12.0 - pos[2], 1.0 - pos[1]) / radius).clamp(0.0, 1.0)  # floor / wall
-    return torch.where(c < 1, (torch.acos(c) - c * (1 - c * c).clamp(min=0).sqrt()) / math.pi, 0.0)
-
-
-def _rmse(a, b):
-    return float(((a[0, 0].double() - b) ** 2).mean().sqrt())
-
-
-def test_tssao_static_view_converges_below_ssao32():
-    sc, cam, _ = corner_view()
-    gb = sc.render(cam, 0.0, prev=(cam, 0.0))
-    exact = corner_exact(gb, 1.0)
-    ssao32 = _rmse(ssao(gb.depth, cam, gb.normal, samples=32, radius=1.0), exact)
-    t = TemporalSSAO(samples=4, radius=1.0, normal="shading")
-    errs = [_rmse(t.update(gb, cam), exact) for _ in range(24)]
-    raw = TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False)
-    errs_raw = [_rmse(raw.update(gb, cam), exact) for _ in range(24)]
-    # the accumulated estimate converges; the filter hides most of the start-up noise
-    assert errs_raw[-1] < 0.6 * errs_raw[0] and sum(errs_raw[-4:]) < sum(errs_raw[4:8])
-    assert errs[0] < 0.6 * errs_raw[0] and errs[-1] < errs[0]
-    assert errs[-1] < ssao32 and errs_raw[-1] < ssao32
-    assert float(t.samples.max()) == 4 * 24 and t.confidence is None  # static: no invalidation pass
-    # without the filter the accumulated value is the running mean of the frames' samples
-    u = TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False)
-    frames = [u.update(gb, cam) for _ in range(3)]
-    mean3 = sum(ssao(gb.depth, cam, gb.normal, samples=4, radius=1.0, frame=f) for f in range(3)) / 3
-    assert_close(frames[-1], mean3, scale=10.0)
-    assert_close(u.ao, mean3, scale=10.0)
-
-
-@pytest.mark.parametrize("variant", ["hemisphere", "sphere"])
-def test_tssao_open_plane_with_moving_camera(variant):
-    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0)])
-    t = TemporalSSAO(samples=4, radius=0.7, variant=variant, normal="shading")
-    prev = None
-    for f in range(5):
-        cam = camera_at((0.1 * f, -2.0, 0.05 * f), (0.0, 1.0, 9.0), width=40, height=30)
-        gb = sc.render(cam, 0.0, prev=(prev or cam, 0.0))
-        ao = t.update(gb, cam)
-        assert torch.isfinite(ao).all() and float(ao.abs().max()) == 0.0
-        prev = cam
-    assert t.confidence is None  # only the camera moved: the invalidation pass was skipped
-
-
-def _moving_sphere_run(velocity, frames_still=4, frames_moving=2, **kw):
-    """Floor + a sphere resting near it; a fixed camera; the sphere still, then moving along x."""
-    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0),
-                        Sphere((0.0, 0.55, 10.0), 0.4, 1, velocity=velocity)])
-    cam = camera_at((0.0, -2.0, 6.5), (0.0, 1.0, 10.0), width=64, height=48)
-    t = TemporalSSAO(samples=4, radius=0.5, normal="shading", **kw)
-    times = [0.0] * frames_still + [0.5 * (i + 1) for i in range(frames_moving)]
-    prev_t = times[0]
-    gbs = []
-    for time in times:
-        gbs.append(sc.render(cam, time, prev=(cam, prev_t)))
-        t.update(gbs[-1], cam)
-        prev_t = time
-    return sc, cam, gbs, t, times
-
-
-def test_tssao_invalidation_near_moving_object_only():
-    sc, cam, gbs, t, times = _moving_sphere_run((0.4, 0.0, 0.0))
-    gb = gbs[-1]
-    n = t.samples[0, 0]
-    assert t.confidence is not None  # object motion detected: invalidation ran
-    pos = gb.position[0].double()
-    floor = gb.object_id[0, 0] == 0
-    r, rho = 0.5, 0.4
-    dists = []
-    for time in times[-2:]:
-        c = torch.tensor([0.4 * time, 0.55, 10.0], dtype=torch.float64)
-        dists.append((pos - c[:, None, None]).norm(dim=0) - rho)
-    near = floor & (torch.minimum(*dists) < 0.5 * r)
-    # far: > 3 R from the sphere in the world, and > 10 px from its image in both frames (the
-    # samples' footprint, ~5 px, plus the invalidation's 5x5 neighbourhood; screen-space AO
-    # does see a foreground object within its footprint, e.g. the floor just behind the sphere)
-    seen = torch.stack([g.object_id[0, 0] == 1 for g in gbs[-2:]]).any(0).float()[None, None]
-    close_on_screen = torch.nn.functional.max_pool2d(seen, 21, 1, 10)[0, 0] > 0
-    far = floor & (torch.minimum(*dists) > 3.0 * r) & ~close_on_screen
-    full = 4.0 * len(times)
-    assert near.sum() > 10 and far.sum() > 100
-    assert float(n[near].mean()) < 0.5 * full  # reset (smoothly) in the neighbourhood
-    assert float(n[far].min()) == full  # untouched far away
-    conf = t.confidence[0, 0]
-    assert float(conf[far].min()) == 1.0 and float(conf[near].min()) == 0.0
-
-
-def test_tssao_still_object_is_static_and_flag_skips():
-    sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_still=3, frames_moving=0)
-    assert t.confidence is None and float(t.samples.min()) == 12.0
-    # static=True skips the pass even though the object moves; static=False forces it
-    for flag, ran in ((True, False), (False, True)):
-        sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_still=2, frames_moving=1)
-        gb2 = sc.render(cam, 1.0, prev=(cam, 0.5))
-        t.update(gb2, cam, static=flag)
-        assert (t.confidence is not None) == ran
-    sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_moving=1, invalidation=False)
-    assert t.confidence is None
-
-
-def test_tssao_reset_and_camera_only_motion_without_motion_layer():
-    sc, cam, gb = corner_view(32, 24)
-    t = TemporalSSAO(samples=4, radius=1.0, normal="shading")
-    plain = GBuffer(hit=gb.hit, depth=gb.depth, normal=gb.normal, object_id=gb.object_id)
-    for _ in range(3):
-        t.update(plain, cam)  # motion/prev_depth derived from the (equal) cameras
-    assert float(t.samples.min()) == 12.0
-    t.reset()
-    assert t.samples is None and t.ao is None and t.frame == 0
-    t.update(plain, cam)
-    assert float(t.samples.max()) == 4.0
-
-
-def test_convergence_filter_keeps_edges_and_converged_pixels():
-    sc = AnalyticScene([Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 0), Sphere((0.0, 0.0, 8.0), 1.5, 1)])
-    cam = camera_at((0.0, 0.0, 0.0), (0.0, 0.0, 10.0), width=64, height=48)
-    gb = sc.render(cam, 0.0)
-    s = TSSAOSettings(samples=4, radius=1.0, filter_radius=4.0, filter_samples=64)
-    fr = prepare_frame(gb.depth, cam, gb.normal)
-    g = torch.Generator().manual_seed(0)
-    on_sphere = gb.object_id == 1
-    ao = torch.where(on_sphere, 0.8, 0.2) + 0.1 * torch.randn(gb.depth.shape, generator=g)
-    n = torch.full_like(ao, 4.0)
-    out = convergence_filter(fr, ao, n, s)
-    # no blur across the silhouette: each side keeps its own level
-    inner = on_sphere[0, 0] & (torch.nn.functional.max_pool2d((~on_sphere).float(), 5, 1, 2)[0, 0] == 0)
-    assert abs(float(out[0, 0][on_sphere[0, 0]].mean()) - 0.8) < 0.02
-    assert abs(float(out[0, 0][~on_sphere[0, 0]].mean()) - 0.2) < 0.02
-    assert float(out[0, 0][inner].std()) < 0.5 * float(ao[0, 0][inner].std())  # the noise is smoothed
-    # converged pixels are left alone
-    n2 = torch.where(on_sphere, 64.0, 4.0)
-    out2 = convergence_filter(fr, ao, n2, s)
-    assert torch.equal(out2[on_sphere], ao[on_sphere])
-    assert not torch.equal(out2[~on_sphere], ao[~on_sphere])
-
-
-def test_tssao_bad_input():
-    sc, cam, gb = corner_view(16, 12)
-    t = TemporalSSAO(samples=4)
-    with pytest.raises(DTypeError):
-        t.update(gb.depth, cam)
-    with pytest.raises(SettingsError):
-        t.update(GBuffer(hit=gb.hit), cam)
-    with pytest.raises(SettingsError):
-        t.update(gb, cam, static="yes")
-    with pytest.raises(SettingsError):
-        TemporalSSAO(normal="geometric").update(GBuffer(hit=gb.hit, depth=gb.depth), cam)
-    t.update(gb, cam)
-    small = corner_view(8, 6)
-    with pytest.raises(ShapeError):
-        t.update(small[2], small[1])
-    for kw in (dict(samples=8, max_samples=4), dict(normal="bent"), dict(reproject={"depth": False}),
-               dict(filter="yes"), dict(invalidation_threshold=0.0), dict(filter_radius=-1.0),
-               dict(samples=0), dict(tile=0), dict(speed=1)):
-        with pytest.raises(SettingsError):
-            TemporalSSAO(**kw)
-    assert TemporalSSAO(TSSAOSettings(samples=6), radius=2.0).settings.samples == 6
-
-
-def test_tssao_batch_equals_single_views_and_float64():
-    sc = corner_scene()
-    cams = [camera_at((0.0, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
-            camera_at((0.3, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
-    moved = [camera_at((0.05, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
-             camera_at((0.35, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
-    singles = [TemporalSSAO(samples=4, radius=1.0, normal="shading") for _ in cams]
-    both = TemporalSSAO(samples=4, radius=1.0, normal="shading")
-    both64 = TemporalSSAO(samples=4, radius=1.0, normal="shading")
-    for step in range(3):
-        now = cams if step < 2 else moved
-        before = cams
-        gbs = [sc.render(c, 0.0, prev=(p, 0.0)) for c, p in zip(now, before)]
-        outs = [t.update(g, c) for t, g, c in zip(singles, gbs, now)]
-        gb = GBuffer.cat(gbs)
-        out = both.update(gb, Camera.stack(now))
-        out64 = both64.update(gb.to(dtype=torch.float64), Camera.stack(now))
-        assert_close(out, torch.cat(outs), scale=10.0)
-        assert out64.dtype == torch.float64 and float((out64 - out.double()).abs().mean()) < 0.01

@@ -1,0 +1,321 @@
+"""Tests of tctorch.techniques.tssao: temporal SSAO against analytic AO, invalidation, filter, the frame protocol."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from analytic import AnalyticScene, Plane, Sphere, camera_at
+from conftest import assert_close
+from tctorch import Camera, GBuffer
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.frame import Frame, FrameStream
+from tctorch.core.reproject import ReprojectSettings
+from tctorch.techniques.ssao import prepare_frame, ssao
+from tctorch.techniques.tssao import TemporalSSAO, TSSAOSettings, convergence_filter
+from test_ssao import _one_thread, corner_scene, corner_view  # noqa: F401 (_one_thread: an autouse fixture)
+
+
+class Feed:
+    """A :class:`TemporalSSAO` fed the frames of one :class:`FrameStream`: ``feed(gbuffer, camera, static)``
+    is ``update(stream.next(gbuffer, camera, scene_static=static))``; other attributes are the technique's."""
+
+    def __init__(self, technique: TemporalSSAO):
+        self.technique, self.stream = technique, FrameStream()
+
+    def __call__(self, gbuffer, camera, static=None):
+        return self.technique.update(self.stream.next(gbuffer, camera, scene_static=static))
+
+    def __getattr__(self, name):
+        return getattr(self.technique, name)
+
+
+# ------------------------------------------------------------------------------------ TSSAO
+def corner_exact(gb, radius: float) -> torch.Tensor:
+    """Analytic hemisphere/shell AO of every pixel of the corner scene, ``(H, W)`` float64."""
+    pos, oid = gb.position[0].double(), gb.object_id[0, 0]
+    c = (torch.where(oid == 0, 12.0 - pos[2], 1.0 - pos[1]) / radius).clamp(0.0, 1.0)  # floor / wall
+    return torch.where(c < 1, (torch.acos(c) - c * (1 - c * c).clamp(min=0).sqrt()) / math.pi, 0.0)
+
+
+def _rmse(a, b):
+    return float(((a[0, 0].double() - b) ** 2).mean().sqrt())
+
+
+def test_tssao_static_view_converges_below_ssao32():
+    sc, cam, _ = corner_view()
+    gb = sc.render(cam, 0.0, prev=(cam, 0.0))
+    exact = corner_exact(gb, 1.0)
+    ssao32 = _rmse(ssao(gb.depth, cam, gb.normal, samples=32, radius=1.0), exact)
+    t = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading"))
+    errs = [_rmse(t(gb, cam), exact) for _ in range(24)]
+    raw = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False))
+    errs_raw = [_rmse(raw(gb, cam), exact) for _ in range(24)]
+    # the accumulated estimate converges; the filter hides most of the start-up noise
+    assert errs_raw[-1] < 0.6 * errs_raw[0] and sum(errs_raw[-4:]) < sum(errs_raw[4:8])
+    assert errs[0] < 0.6 * errs_raw[0] and errs[-1] < errs[0]
+    assert errs[-1] < ssao32 and errs_raw[-1] < ssao32
+    assert float(t.samples.max()) == 4 * 24 and t.confidence is None  # static: no invalidation pass
+    # without the filter the accumulated value is the running mean of the frames' samples
+    u = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading", filter=False))
+    frames = [u(gb, cam) for _ in range(3)]
+    mean3 = sum(ssao(gb.depth, cam, gb.normal, samples=4, radius=1.0, frame=f) for f in range(3)) / 3
+    assert_close(frames[-1], mean3, scale=10.0)
+    assert_close(u.ao, mean3, scale=10.0)
+
+
+@pytest.mark.parametrize("variant", ["hemisphere", "sphere"])
+def test_tssao_open_plane_with_moving_camera(variant):
+    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0)])
+    t = Feed(TemporalSSAO(samples=4, radius=0.7, variant=variant, normal="shading"))
+    prev = None
+    for f in range(5):
+        cam = camera_at((0.1 * f, -2.0, 0.05 * f), (0.0, 1.0, 9.0), width=40, height=30)
+        gb = sc.render(cam, 0.0, prev=(prev or cam, 0.0))
+        ao = t(gb, cam)
+        assert torch.isfinite(ao).all() and float(ao.abs().max()) == 0.0
+        prev = cam
+    assert t.confidence is None  # only the camera moved: the invalidation pass was skipped
+
+
+def _moving_sphere_run(velocity, frames_still=4, frames_moving=2, **kw):
+    """Floor + a sphere resting near it; a fixed camera; the sphere still, then moving along x."""
+    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0),
+                        Sphere((0.0, 0.55, 10.0), 0.4, 1, velocity=velocity)])
+    cam = camera_at((0.0, -2.0, 6.5), (0.0, 1.0, 10.0), width=64, height=48)
+    t = Feed(TemporalSSAO(samples=4, radius=0.5, normal="shading", **kw))
+    times = [0.0] * frames_still + [0.5 * (i + 1) for i in range(frames_moving)]
+    prev_t = times[0]
+    gbs = []
+    for time in times:
+        gbs.append(sc.render(cam, time, prev=(cam, prev_t)))
+        t(gbs[-1], cam)
+        prev_t = time
+    return sc, cam, gbs, t, times
+
+
+def test_tssao_invalidation_near_moving_object_only():
+    sc, cam, gbs, t, times = _moving_sphere_run((0.4, 0.0, 0.0))
+    gb = gbs[-1]
+    n = t.samples[0, 0]
+    assert t.confidence is not None  # object motion detected: invalidation ran
+    pos = gb.position[0].double()
+    floor = gb.object_id[0, 0] == 0
+    r, rho = 0.5, 0.4
+    dists = []
+    for time in times[-2:]:
+        c = torch.tensor([0.4 * time, 0.55, 10.0], dtype=torch.float64)
+        dists.append((pos - c[:, None, None]).norm(dim=0) - rho)
+    near = floor & (torch.minimum(*dists) < 0.5 * r)
+    # far: > 3 R from the sphere in the world, and > 10 px from its image in both frames (the
+    # samples' footprint, ~5 px, plus the invalidation's 5x5 neighbourhood; screen-space AO
+    # does see a foreground object within its footprint, e.g. the floor just behind the sphere)
+    seen = torch.stack([g.object_id[0, 0] == 1 for g in gbs[-2:]]).any(0).float()[None, None]
+    close_on_screen = torch.nn.functional.max_pool2d(seen, 21, 1, 10)[0, 0] > 0
+    far = floor & (torch.minimum(*dists) > 3.0 * r) & ~close_on_screen
+    full = 4.0 * len(times)
+    assert near.sum() > 10 and far.sum() > 100
+    assert float(n[near].mean()) < 0.5 * full  # reset (smoothly) in the neighbourhood
+    assert float(n[far].min()) == full  # untouched far away
+    conf = t.confidence[0, 0]
+    assert float(conf[far].min()) == 1.0 and float(conf[near].min()) == 0.0
+
+
+def test_tssao_still_object_is_static_and_flag_skips():
+    sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_still=3, frames_moving=0)
+    assert t.confidence is None and float(t.samples.min()) == 12.0
+    # static=True skips the pass even though the object moves; static=False forces it
+    for flag, ran in ((True, False), (False, True)):
+        sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_still=2, frames_moving=1)
+        gb2 = sc.render(cam, 1.0, prev=(cam, 0.5))
+        t(gb2, cam, static=flag)
+        assert (t.confidence is not None) == ran
+    sc, cam, gbs, t, _ = _moving_sphere_run((0.4, 0.0, 0.0), frames_moving=1, invalidation=False)
+    assert t.confidence is None
+
+
+def test_tssao_reset_and_camera_only_motion_without_motion_layer():
+    sc, cam, gb = corner_view(32, 24)
+    t = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading"))
+    plain = GBuffer(hit=gb.hit, depth=gb.depth, normal=gb.normal, object_id=gb.object_id)
+    for _ in range(3):
+        t(plain, cam)  # motion/prev_depth derived from the (equal) cameras
+    assert float(t.samples.min()) == 12.0
+    t.reset()
+    assert t.samples is None and t.ao is None and t.frames == 0
+    t(plain, cam)
+    assert float(t.samples.max()) == 4.0
+
+
+def test_convergence_filter_keeps_edges_and_converged_pixels():
+    sc = AnalyticScene([Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 0), Sphere((0.0, 0.0, 8.0), 1.5, 1)])
+    cam = camera_at((0.0, 0.0, 0.0), (0.0, 0.0, 10.0), width=64, height=48)
+    gb = sc.render(cam, 0.0)
+    s = TSSAOSettings(samples=4, radius=1.0, filter_radius=4.0, filter_samples=64)
+    fr = prepare_frame(gb.depth, cam, gb.normal)
+    g = torch.Generator().manual_seed(0)
+    on_sphere = gb.object_id == 1
+    ao = torch.where(on_sphere, 0.8, 0.2) + 0.1 * torch.randn(gb.depth.shape, generator=g)
+    n = torch.full_like(ao, 4.0)
+    out = convergence_filter(fr, ao, n, s)
+    # no blur across the silhouette: each side keeps its own level
+    inner = on_sphere[0, 0] & (torch.nn.functional.max_pool2d((~on_sphere).float(), 5, 1, 2)[0, 0] == 0)
+    assert abs(float(out[0, 0][on_sphere[0, 0]].mean()) - 0.8) < 0.02
+    assert abs(float(out[0, 0][~on_sphere[0, 0]].mean()) - 0.2) < 0.02
+    assert float(out[0, 0][inner].std()) < 0.5 * float(ao[0, 0][inner].std())  # the noise is smoothed
+    # converged pixels are left alone
+    n2 = torch.where(on_sphere, 64.0, 4.0)
+    out2 = convergence_filter(fr, ao, n2, s)
+    assert torch.equal(out2[on_sphere], ao[on_sphere])
+    assert not torch.equal(out2[~on_sphere], ao[~on_sphere])
+
+
+def test_tssao_bad_input():
+    sc, cam, gb = corner_view(16, 12)
+    t = TemporalSSAO(samples=4)
+    with pytest.raises(DTypeError):
+        t.update(gb.depth)
+    with pytest.raises(SettingsError):
+        t.update(Frame(GBuffer(hit=gb.hit), cam))
+    with pytest.raises(SettingsError, match="camera"):
+        t.update(Frame(gb))
+    with pytest.raises(SettingsError):
+        FrameStream().next(gb, cam, scene_static="yes")
+    with pytest.raises(SettingsError):
+        TemporalSSAO(normal="geometric").update(Frame(GBuffer(hit=gb.hit, depth=gb.depth), cam))
+    with pytest.raises(ShapeError):
+        t.update(Frame(gb, corner_view(8, 6)[1]))
+    assert t.frames == 0 and t.samples is None  # rejected calls change nothing
+    t.update(FrameStream().next(gb, cam))
+    for kw in (dict(samples=8, max_samples=4), dict(normal="bent"), dict(reproject={"depth": False}),
+               dict(filter="yes"), dict(invalidation_threshold=0.0), dict(filter_radius=-1.0),
+               dict(samples=0), dict(tile=0), dict(speed=1)):
+        with pytest.raises(SettingsError):
+            TemporalSSAO(**kw)
+    with pytest.raises(SettingsError, match="not both"):  # the frame protocol: settings or keywords
+        TemporalSSAO(TSSAOSettings(samples=6), radius=2.0)
+    assert TemporalSSAO(TSSAOSettings(samples=6)).settings.samples == 6
+
+
+def test_tssao_shape_is_kept_until_reset():
+    sc, cam, gb = corner_view(16, 12)
+    _, small_cam, small = corner_view(8, 6)
+    t, stream = TemporalSSAO(samples=4), FrameStream()
+    t.update(stream.next(gb, cam))
+    for frame in (stream.next(small, small_cam), FrameStream().next(small, small_cam)):  # linked, or a cut
+        with pytest.raises(ShapeError, match=r"reset\(\)"):
+            t.update(frame)
+    assert t.frames == 1 and t.samples.shape == (1, 1, 12, 16)
+    t.reset()
+    assert t.update(FrameStream().next(small, small_cam)).shape == (1, 1, 6, 8) and t.frames == 1
+
+
+def _orbit_frames(n=5, **layers):
+    """``[(gbuffer, camera)]``: the corner seen by a camera moving sideways, G-buffers with motion."""
+    sc = corner_scene()
+    cams = [camera_at((0.06 * f, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24) for f in range(n)]
+    return [(sc.render(c, 0.0, prev=(cams[max(f - 1, 0)], 0.0)), c) for f, c in enumerate(cams)]
+
+
+def test_tssao_cut_and_skipped_frame_restart():
+    """After a cut, or a frame the technique did not process, it starts afresh: the same output as
+    a new TemporalSSAO given the frames from there on (the Halton index restarts with the history)."""
+    seq = _orbit_frames()
+
+    def make():
+        return TemporalSSAO(samples=4, radius=1.0, normal="shading")
+
+    t, stream = make(), FrameStream()
+    outs = [t.update(stream.next(g, c, cut=(f == 3))) for f, (g, c) in enumerate(seq)]
+    assert t.frames == 2
+    fresh, stream2 = make(), FrameStream()
+    for f in (3, 4):
+        assert torch.equal(fresh.update(stream2.next(*seq[f])), outs[f])
+    # skipped: frame 2 goes past this technique (another one processes it)
+    t2, stream3 = make(), FrameStream()
+    for f, (g, c) in enumerate(seq[:4]):
+        frame = stream3.next(g, c)
+        if f != 2:
+            out = t2.update(frame)
+    assert t2.frames == 1 and float(t2.samples.max()) == 4.0
+    assert torch.equal(out, make().update(Frame(*seq[3])))
+
+
+def test_tssao_shares_the_frame_taps_and_prepared_depth(monkeypatch):
+    """Two techniques on one frame: one set of taps (Frame.taps, the same object) and one prepared
+    depth buffer per normal layer; with camera-derived motion TSSAO makes its own taps."""
+    from tctorch.core import frame as frame_module
+    from tctorch.core.frame import TemporalTechnique
+    from tctorch.techniques import tssao
+
+    calls = {"taps": 0, "prepare": 0}
+    used = []
+    real_taps, real_prepare, real_fetch = frame_module.reprojection_taps, tssao.prepare_frame, tssao.reproject_accumulation
+
+    def counting_taps(*a, **k):
+        calls["taps"] += 1
+        return real_taps(*a, **k)
+
+    def counting_prepare(*a, **k):
+        calls["prepare"] += 1
+        return real_prepare(*a, **k)
+
+    def recording_fetch(state, taps):
+        used.append(taps)
+        return real_fetch(state, taps)
+
+    monkeypatch.setattr(frame_module, "reprojection_taps", counting_taps)
+    monkeypatch.setattr(tssao, "prepare_frame", counting_prepare)
+    monkeypatch.setattr(tssao, "reproject_accumulation", recording_fetch)
+
+    class TapsReader(TemporalTechnique):  # the smallest other technique: reads the frame's taps
+        settings_class = ReprojectSettings
+
+        def _reset_history(self):
+            pass
+
+        def _step(self, frame, previous):
+            return frame.taps(self.settings)
+
+    a = TemporalSSAO(samples=4, radius=1.0, normal="shading")
+    b = TemporalSSAO(samples=2, radius=0.5, normal="shading")  # other sampler settings, the same taps
+    other, stream = TapsReader(), FrameStream()
+    for f, (g, c) in enumerate(_orbit_frames(3)):
+        frame = stream.next(g, c)
+        a.update(frame)
+        b.update(frame)
+        theirs = other.update(frame)
+        if f > 0:
+            assert used[-1] is used[-2] is theirs is frame.taps(ReprojectSettings())
+    assert calls == {"taps": 2, "prepare": 3}  # per frame pair once; per frame once
+    # without motion layers the taps come from the cameras: TSSAO's own, not the frame's
+    c = TemporalSSAO(samples=4, radius=1.0, normal="shading")
+    stream = FrameStream()
+    for g, cam in _orbit_frames(2):
+        frame = stream.next(GBuffer(hit=g.hit, depth=g.depth, normal=g.normal, object_id=g.object_id), cam)
+        c.update(frame)
+    assert not frame.known(("taps", ReprojectSettings())) and calls["taps"] == 2
+    assert float(c.samples.max()) == 8.0
+
+
+def test_tssao_batch_equals_single_views_and_float64():
+    sc = corner_scene()
+    cams = [camera_at((0.0, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
+            camera_at((0.3, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
+    moved = [camera_at((0.05, -1.5, 8.5), (0.0, 1.0, 11.5), width=32, height=24),
+             camera_at((0.35, -1.2, 8.0), (0.0, 1.0, 11.5), width=32, height=24)]
+    singles = [Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading")) for _ in cams]
+    both = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading"))
+    both64 = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading"))
+    for step in range(3):
+        now = cams if step < 2 else moved
+        before = cams
+        gbs = [sc.render(c, 0.0, prev=(p, 0.0)) for c, p in zip(now, before)]
+        outs = [t(g, c) for t, g, c in zip(singles, gbs, now)]
+        gb = GBuffer.cat(gbs)
+        out = both(gb, Camera.stack(now))
+        out64 = both64(gb.to(dtype=torch.float64), Camera.stack(now))
+        assert_close(out, torch.cat(outs), scale=10.0)
+        assert out64.dtype == torch.float64 and float((out64 - out.double()).abs().mean()) < 0.01
