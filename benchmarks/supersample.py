@@ -68,6 +68,7 @@ from data_gen.scenes import get_scene
 from tctorch import Camera
 from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
 from tctorch.core.camera import halton_jitter
+from tctorch.core.frame import FrameStream
 from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
 from tctorch.utils.shading import checker, fbm
 from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
@@ -195,11 +196,13 @@ def run(args) -> dict:
         calls=1, make=lambda: ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)),
         step=taa_step)
 
-    def amortized_step(ss, k):
+    def amortized_step(state, k):
+        ss, stream = state
         gb = render(k, ss.next_jitter())
         s = shade(gb)
+        frame = stream.next(gb)
         f0 = time.process_time()
-        out = ss.update(s, gb)
+        out = ss.update(frame, s)
         return out, time.process_time() - f0
 
     variants = AMORTIZED_VARIANTS
@@ -207,7 +210,7 @@ def run(args) -> dict:
         variants = {n: AMORTIZED_VARIANTS[n] for n in ("amortized", "amortized_tau_b_0.01", "amortized_dilation")}
     for name, kw in variants.items():
         methods[name] = dict(calls=1, settings=kw,
-                             make=(lambda kw=kw: AmortizedSupersampler(3, h, w, settings=SupersampleSettings(**kw))),
+                             make=(lambda kw=kw: (AmortizedSupersampler(SupersampleSettings(**kw)), FrameStream())),
                              step=amortized_step)
 
     results = {}
@@ -274,12 +277,12 @@ def static_view(renderer, scene, w, h, frames, methods) -> dict:
            "ss4x4": float(rmse(box_down(shade(renderer.render(scaled_camera(cam0, SS_FACTOR), t0)), SS_FACTOR), gt))}
     raw = 0.0
     for name in STATIC_METHODS[2:]:
-        ss = methods[name]["make"]()
+        ss, stream = methods[name]["make"]()
         for k in range(frames):
             jit = ss.next_jitter()
             gb = renderer.render(scene.camera(0, w, h, jit), t0, prev=(cam0, t0))
             s = shade(gb)
-            img = ss.update(s, gb)
+            img = ss.update(stream.next(gb), s)
             if name == "amortized":
                 raw = raw + s
         out[name] = float(rmse(img, gt))

@@ -60,6 +60,7 @@ from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
 from tctorch.core.camera import transform_points, transform_vectors
+from tctorch.core.frame import FrameStream
 from tctorch.techniques.supersample import AmortizedSupersampler, subpixel_jitter
 
 VISIBLE_DEPTH_TOLERANCE = 0.02  # relative view depth: a registered sample is visible if the 8x render is this close (same object)
@@ -127,12 +128,12 @@ def run(args, renderer, scene, hold: bool = False) -> dict:
     jit = [subpixel_jitter(k, QUADRANT_JITTER) for k in range(frames)]
     recs = [frame_samples(renderer, scene, fr(k), w, h, jit[k], fr(k - 1)) for k in range(frames)]
     # the amortized supersampler on the same samples (its own renders: identical jitter sequence)
-    ss = AmortizedSupersampler(3, h, w)
+    ss, stream = AmortizedSupersampler(), FrameStream()
     amortized = []
     for k in range(frames):
         gb = renderer.render(scene.camera(fr(k), w, h, ss.next_jitter()), scene.time(fr(k)),
                              prev=(scene.camera(fr(k - 1), w, h), scene.time(fr(k - 1))))
-        amortized.append(ss.update(bs.shade(gb), gb)[0].double())
+        amortized.append(ss.update(stream.next(gb), bs.shade(gb))[0].double())
     evaluated = list(range(bs.WARMUP_FRAMES, frames, args.stride))
     sq = {f"oracle_N{m}" if m < frames else "oracle_all": [] for m in memories}
     sq.update(ss4x4=[], amortized=[])

@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"
 from analytic import AnalyticScene, Plane  # noqa: E402  (test helper: the analytic ray caster)
 
 from tctorch import Camera, look_at  # noqa: E402
+from tctorch.core.frame import FrameStream  # noqa: E402
 from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings  # noqa: E402
 
 EXTENT = 4.0  # world units spanned by the image height
@@ -67,12 +68,12 @@ def run(width: int, height: int, frames: int, speeds) -> dict:
     for name, kw in VARIANTS.items():
         rows = []
         for v in speeds:
-            ss = AmortizedSupersampler(3, height, width, settings=SupersampleSettings(**kw), dtype=torch.float64)
+            ss, stream = AmortizedSupersampler(SupersampleSettings(**kw), dtype=torch.float64), FrameStream()
             bias = []
             for t in range(frames):
                 gb = scene.render(cam_at(t, v).with_jitter(ss.next_jitter()), 0.0, prev=(cam_at(t - 1, v), 0.0),
                                   dtype=torch.float64)
-                img = ss.update(shade(gb), gb)
+                img = ss.update(stream.next(gb), shade(gb))
                 ref = shade(scene.render(cam_at(t, v), 0.0, dtype=torch.float64))
                 bias.append((img - ref)[..., EDGE:-EDGE, EDGE:-2 * EDGE])
             last = bias[-1]

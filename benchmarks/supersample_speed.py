@@ -52,6 +52,7 @@ from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
 from tctorch.techniques import supersample as current
+from tctorch.core.frame import FrameStream, TemporalTechnique
 from tctorch.core.gbuffer import GBuffer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,13 +92,29 @@ def render_frames(w: int, h: int, n: int) -> list:
     return frames
 
 
+def _new(module, c: int, h: int, w: int):
+    """``module``'s supersampler for ``(1, c, h, w)`` samples (on the frame protocol it takes its shape
+    from the first sample)."""
+    if issubclass(module.AmortizedSupersampler, TemporalTechnique):
+        return module.AmortizedSupersampler()
+    return module.AmortizedSupersampler(c, h, w)
+
+
+def _args(ss, stream: FrameStream, g: GBuffer, s: torch.Tensor) -> tuple:
+    """``ss.update``'s arguments: ``(frame, sample)`` on the frame protocol (the frame made here, outside
+    the timed call), ``(sample, gbuffer)`` for a version before it."""
+    return (stream.next(g), s) if isinstance(ss, TemporalTechnique) else (s, g)
+
+
 def run_sequence(ss, frames) -> tuple[list[float], list[torch.Tensor]]:
     """Reset ``ss``, update it over ``frames``; per-frame wall seconds (frames 1..) and outputs."""
     ss.reset()
+    stream = FrameStream()
     times, outs = [], []
     for i, (g, s) in enumerate(frames):
+        args = _args(ss, stream, g, s)
         t0 = time.perf_counter()
-        outs.append(ss.update(s, g))
+        outs.append(ss.update(*args))
         if i > 0:
             times.append(time.perf_counter() - t0)
     return times, outs
@@ -106,7 +123,7 @@ def run_sequence(ss, frames) -> tuple[list[float], list[torch.Tensor]]:
 def breakdown(module, frames) -> dict:
     """Median ms per frame of the pieces of ``update`` (new version), wrapped with timers."""
     b, c, h, w = frames[0][1].shape
-    ss = module.AmortizedSupersampler(c, h, w)
+    ss = _new(module, c, h, w)
     spent: dict[str, float] = {}
 
     def timed(name, f):
@@ -126,10 +143,12 @@ def breakdown(module, frames) -> dict:
         for name, f in saved.items():
             setattr(module, name, timed(name, f))
         ss.reset()
+        stream = FrameStream()
         for i, (g, s) in enumerate(frames):
             spent.clear()
+            args = _args(ss, stream, g, s)
             t0 = time.perf_counter()
-            ss.update(s, g)
+            ss.update(*args)
             total = time.perf_counter() - t0
             if i > 0:
                 per_frame.append(dict(spent, total=total))
@@ -158,14 +177,15 @@ def _rss_child(path: str, rev: str | None, frames: int, threads: int, queue) -> 
     module = current if rev is None else load_revision(rev)
     seq = [(GBuffer(**g), s) for g, s in data[:frames]]
     b, c, h, w = seq[0][1].shape
-    ss = module.AmortizedSupersampler(c, h, w)
-    ss.update(*seq[0][::-1])  # loads what the first call loads (compiled kernels, thread pools)
+    ss = _new(module, c, h, w)
+    ss.update(*_args(ss, FrameStream(), *seq[0]))  # loads what the first call loads (compiled kernels, thread pools)
     ss.reset()
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # VmHWM := VmRSS
     before = _status_mib("VmRSS")
+    stream = FrameStream()
     for g, s in seq:
-        ss.update(s, g)
+        ss.update(*_args(ss, stream, g, s))
     queue.put(_status_mib("VmHWM") - before)
 
 
@@ -219,7 +239,7 @@ def run(args) -> dict:
         render_s = time.perf_counter() - t0
         b, c, _, _ = frames[0][1].shape
         versions = {"old": old, "new": current}
-        ss = {k: m.AmortizedSupersampler(c, h, w) for k, m in versions.items()}
+        ss = {k: _new(m, c, h, w) for k, m in versions.items()}
         times = {k: [] for k in versions}
         ratios = []  # per round: median old / median new
         max_diff = 0.0

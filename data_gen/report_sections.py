@@ -17,7 +17,9 @@ from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equiv
 from tctorch.utils.metrics import psnr, rmse
 from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
 from tctorch.utils.shading import ExpensiveShader, lambert
-from tctorch.techniques.ssao import TemporalSSAO, ssao
+from tctorch.core.frame import FrameStream
+from tctorch.techniques.ssao import ssao
+from tctorch.techniques.tssao import TemporalSSAO
 
 from .report import ReportContext, SectionOutput, grey_rgb, register_section
 
@@ -107,11 +109,12 @@ def ambient_occlusion_section(ctx: ReportContext) -> SectionOutput:
     single = ssao(gb.depth, cam, gb.geometric_normal, samples=SSAO_SAMPLES, radius=ctx.ao_distance,
                   frame=ctx.frame)
     t_ssao = time.perf_counter() - s
-    tssao = TemporalSSAO(radius=ctx.ao_distance)
+    tssao, stream = TemporalSSAO(radius=ctx.ao_distance), FrameStream()
     times, temporal = [], None
     for t, camera, g in _frames(ctx)[:ctx.frame + 1]:  # accumulate up to the reference frame
+        frame = stream.next(g, camera)
         s = time.perf_counter()
-        temporal = tssao.update(g, camera)
+        temporal = tssao.update(frame)
         times.append(time.perf_counter() - s)
     e_ssao = float(rmse(single, gt, hit))
     e_tssao = float(rmse(temporal, gt, hit))

@@ -19,7 +19,9 @@ from PIL import Image
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.reference import ambient_occlusion
 from data_gen.scenes import get_scene
-from tctorch.techniques.ssao import TemporalSSAO, TSSAOSettings, ssao
+from tctorch.core.frame import FrameStream
+from tctorch.techniques.ssao import ssao
+from tctorch.techniques.tssao import TemporalSSAO, TSSAOSettings
 
 
 def save_png(path: Path, image: torch.Tensor) -> None:
@@ -47,7 +49,9 @@ def main(argv=None) -> dict:
 
     # 2. TSSAO keeps the accumulated AO and sample count per pixel between frames. Its sampler
     #    uses the same radius as the reference's max_distance, so both estimate the same AO.
+    #    The stream links each frame to the one before (the previous G-buffer and camera).
     tssao = TemporalSSAO(TSSAOSettings(samples=8, radius=a.radius))
+    stream = FrameStream()
 
     rows = []
     for k, camera, gbuffer in render_sequence(scene, a.frames, a.width, a.height, renderer=renderer):
@@ -59,7 +63,7 @@ def main(argv=None) -> dict:
 
         # 5. TSSAO: 8 new samples, the history reprojected through the motion vectors; pixels the
         #    occluder disoccluded or moved near restart, the undersampled ones are filtered.
-        temporal = tssao.update(gbuffer, camera)
+        temporal = tssao.update(stream.next(gbuffer, camera))
 
         hit = gbuffer.hit
         row = {"frame": k,

@@ -380,7 +380,8 @@ class TemporalSSAO(TemporalTechnique):
     >>> z = torch.full((1, 1, 6, 8), 4.0)
     >>> gb = GBuffer(hit=torch.ones(1, 1, 6, 8, dtype=torch.bool), depth=z, motion=torch.zeros(1, 2, 6, 8),
     ...              prev_depth=z)
-    >>> t, stream = TemporalSSAO(normal="depth", reproject=ReprojectSettings(normal=False, object_id=False)), FrameStream()
+    >>> t = TemporalSSAO(normal="depth", reproject=ReprojectSettings(normal=False, object_id=False))
+    >>> stream = FrameStream()
     >>> t.update(stream.next(gb, cam)).shape, t.update(stream.next(gb, cam, scene_static=True)).shape
     (torch.Size([1, 1, 6, 8]), torch.Size([1, 1, 6, 8]))
     >>> float(t.samples.max())
@@ -530,7 +531,8 @@ class TemporalSSAO(TemporalTechnique):
         flags = frame.memo(MOVING_PADDED_KEY, lambda: _padded_flat(moving))
         # the previous frame's mask if it was made (else unknown: any of its pixels may have moved)
         prev_moving = _recalled(previous, MOVING_KEY)
-        prev_flags = None if prev_moving is None else previous.memo(MOVING_PADDED_KEY, lambda: _padded_flat(prev_moving))
+        prev_flags = None if prev_moving is None else \
+            previous.memo(MOVING_PADDED_KEY, lambda: _padded_flat(prev_moving))
         c = invalidation_confidence(fr, self._ssao_frame(previous), cur.motion, cur.prev_depth, kernel, s,
                                     where=region, moving=(flags, prev_flags))
         conf = to_image(fr, c - 1.0, c.dtype) + 1.0

@@ -11,7 +11,9 @@ import torch
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.reference import ambient_occlusion
 from data_gen.scenes import get_scene
-from tctorch.techniques.ssao import TemporalSSAO, ssao
+from tctorch.core.frame import FrameStream
+from tctorch.techniques.ssao import ssao
+from tctorch.techniques.tssao import TemporalSSAO
 
 RADIUS = 0.5  # AO radius = the reference's max_distance (the sculpture is ~2 units wide)
 RAYS = 64  # reference rays: per-pixel noise ~0.013 (stratified), well below the errors compared
@@ -63,8 +65,8 @@ def test_ssao_matches_ray_traced(still):
 def test_tssao_static_view_converges_below_ssao32(still):
     cam, gb, ref = still
     e32 = _rmse(ssao(gb.depth, cam, gb.geometric_normal, samples=32, radius=RADIUS), ref, gb.hit)
-    t = TemporalSSAO(samples=4, radius=RADIUS)
-    errs = [_rmse(t.update(gb, cam), ref, gb.hit) for _ in range(16)]
+    t, stream = TemporalSSAO(samples=4, radius=RADIUS), FrameStream()
+    errs = [_rmse(t.update(stream.next(gb, cam)), ref, gb.hit) for _ in range(16)]
     assert errs[-1] < 0.7 * errs[0]
     assert sum(errs[-4:]) < sum(errs[2:6])
     assert errs[-1] < e32
@@ -72,9 +74,9 @@ def test_tssao_static_view_converges_below_ssao32(still):
 
 def test_tssao_invalidates_near_the_moving_occluder_only(sculpture):
     scene, r = sculpture
-    t = TemporalSSAO(samples=4, radius=RADIUS)
+    t, stream = TemporalSSAO(samples=4, radius=RADIUS), FrameStream()
     for k, cam, gb in render_sequence(scene, 3, W, H, renderer=r):
-        t.update(gb, cam)
+        t.update(stream.next(gb, cam))
     assert t.confidence is not None  # the occluder moves: the invalidation pass ran
     occ = (gb.object_id == 2).float()
     assert occ.sum() > 0

@@ -10,10 +10,10 @@ from scipy.integrate import quad
 
 from analytic import AnalyticScene, Plane, Sphere, camera_at
 from conftest import assert_close
-from tctorch import Camera, GBuffer
+from tctorch import Camera
 from tctorch.core.camera import look_at
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, pixel_from_view, prepare_frame, rotation_angles,
+from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, pixel_from_view, rotation_angles,
                                      sample_kernel, ssao, view_normals, view_positions)
 
 # tolerances of the analytic comparisons (AO units, in [0, 1])

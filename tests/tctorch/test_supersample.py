@@ -1,4 +1,5 @@
-"""Tests of tctorch.techniques.supersample: jitter schedule, dilation, static convergence, motion, batches, fast paths vs plain references, the frame protocol (cuts, skipped frames, shapes), bad input."""
+"""Tests of tctorch.techniques.supersample: jitter schedule, dilation, static convergence, motion, batches,
+fast paths vs plain references, the frame protocol (cuts, skipped frames, shapes), bad input."""
 
 from __future__ import annotations
 

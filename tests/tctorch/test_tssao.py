@@ -252,7 +252,8 @@ def test_tssao_shares_the_frame_taps_and_prepared_depth(monkeypatch):
 
     calls = {"taps": 0, "prepare": 0}
     used = []
-    real_taps, real_prepare, real_fetch = frame_module.reprojection_taps, tssao.prepare_frame, tssao.reproject_accumulation
+    real_taps, real_prepare = frame_module.reprojection_taps, tssao.prepare_frame
+    real_fetch = tssao.reproject_accumulation
 
     def counting_taps(*a, **k):
         calls["taps"] += 1
