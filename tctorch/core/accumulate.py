@@ -20,33 +20,27 @@ inputs):
   2009), ``simulate_blur_variance(velocity, alpha, ...)`` and ``blur_variance_table(...)`` (the
   numerical tabulation), ``alpha_blur_bound(motion, tolerance, base_variance)``,
   ``signal_residual(sample, history, valid, radius)``, ``alpha_signal_bound(...)``.
-* ``ReprojectionCache`` — the stateful path: preallocated history, length, moments, previous
-  G-buffer; ``reproject(gbuffer)`` then ``accumulate(sample)``, or ``update(sample, gbuffer)``;
-  ``reset()``.
 * ``Accumulator(nn.Module)`` — holds ``AccumulateSettings``; ``forward == accumulate``.
-* ``shade_misses(shader, valid, gbuffer, out)`` — call ``shader`` on the missed pixels only,
-  gathered to ``(N, C)`` rows, and scatter the result into ``out``.
+
+The stateful path over frames (preallocated history, moments, the fused compiled step) is
+:class:`tctorch.core.cache.ReprojectionCache`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .camera import Camera
-from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, settings_from
-from .errors import DTypeError, SettingsError, ShapeError, StaleInputError
+from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, settings_from
+from .errors import DTypeError, SettingsError
 from .gbuffer import GBuffer
-from . import kernels
-from .reproject import (ReprojectSettings, Reprojection, ReprojectionTaps,
-                        _cameras_equal, _geometry_dtype, _motion_static, _native_args, _native_ok, fetch,
-                        reprojection_taps)
+from .reproject import ReprojectSettings, ReprojectionTaps, fetch, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 DEFAULT_ALPHA = 0.1  # weight of the current sample (N_alpha = 19); Yang et al. 2009 use 0.1-0.2
@@ -189,6 +183,15 @@ class Accumulation(NamedTuple):
     def standard_error(self) -> torch.Tensor:
         """``(B, C, H, W)`` standard error of ``mean``: ``sqrt(variance * weight_sq)``."""
         return (self.variance() * self.weight_sq).sqrt()
+
+    def packed(self) -> list[torch.Tensor]:
+        """The history fields in their packed order, ``[mean, second_moment (if any), length,
+        weight_sq]``, each ``(B, ., H, W)`` in the dtype of ``mean`` (concatenated along dim 1 they
+        make one buffer that a single fetch reprojects)."""
+        parts = [self.mean]
+        if self.second_moment is not None:
+            parts.append(self.second_moment)
+        return parts + [self.length.to(self.mean.dtype), self.weight_sq.to(self.mean.dtype)]
 
 
 VARIANCE_DENOM_MIN = 1e-6  # 1 - weight_sq below this means one sample: variance unknown, reported 0
@@ -446,14 +449,6 @@ def accumulate(sample: torch.Tensor, history: Accumulation | None, valid: torch.
     return Accumulation(mean, m2, length, weight_sq, a)
 
 
-def _pack(state: Accumulation) -> list[torch.Tensor]:
-    parts = [state.mean]
-    if state.second_moment is not None:
-        parts.append(state.second_moment)
-    parts += [state.length.to(state.mean.dtype), state.weight_sq.to(state.mean.dtype)]
-    return parts
-
-
 def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accumulation:
     """Every field of ``state`` (the previous frame's) read through ``taps`` (one packed fetch).
 
@@ -468,418 +463,12 @@ def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accum
     """
     if not isinstance(state, Accumulation):
         raise DTypeError(f"state: expected an Accumulation, got {type(state).__name__}")
-    parts = _pack(state) + [state.alpha.to(state.mean.dtype)]
+    parts = state.packed() + [state.alpha.to(state.mean.dtype)]
     sizes = [p.shape[1] for p in parts]
     got = torch.split(fetch(torch.cat(parts, 1), taps), sizes, 1)
     if state.second_moment is not None:
         return Accumulation(got[0], got[1], got[2], got[3], got[4])
     return Accumulation(got[0], None, got[1], got[2], got[3])
-
-
-# ---------------------------------------------------------------------------------- shading of misses
-def shade_misses(shader: Callable[[dict, torch.Tensor], torch.Tensor], valid: torch.Tensor,
-                 gbuffer: GBuffer | dict, out: torch.Tensor, layers: Sequence[str] | None = None) -> torch.Tensor:
-    """Shade only the pixels where ``valid`` is False, in place in ``out``.
-
-    The missed pixels are gathered: every requested G-buffer layer ``(B, C_l, H, W)`` becomes
-    ``(N, C_l)`` rows (N = number of misses, row order = ``valid``'s flattened order), and
-    ``shader(rows: dict[str, Tensor (N, C_l)], pixels: int64 Tensor (N, 3) of (b, i, j))`` must
-    return ``(N, C)`` values, which are scattered into ``out`` ``(B, C, H, W)``. Nothing is called
-    when nothing misses.
-
-    Args:
-        shader: the user's shading function on the subset.
-        valid: ``(B, 1, H, W)`` bool cache hits.
-        gbuffer: a :class:`GBuffer` or a dict of ``(B, C_l, H, W)`` layers.
-        out: ``(B, C, H, W)`` buffer, written at the misses only.
-        layers: names to pass (default: every layer present).
-    Returns:
-        ``out``.
-
-    >>> out = torch.zeros(1, 1, 2, 2)
-    >>> v = torch.tensor([[[[True, False], [False, True]]]])
-    >>> gb = GBuffer(hit=v, depth=torch.full((1, 1, 2, 2), 3.0))
-    >>> shade_misses(lambda r, p: r["depth"] * 2, v, gb, out)[0, 0].tolist()
-    [[0.0, 6.0], [6.0, 0.0]]
-    """
-    check_dtype(valid, [torch.bool], "valid")
-    d = check_shape(valid, ["B", 1, "H", "W"], "valid")
-    check_shape(out, [d["B"], "C", d["H"], d["W"]], "out")
-    src = gbuffer.layers() if isinstance(gbuffer, GBuffer) else dict(gbuffer)
-    names = list(src) if layers is None else list(layers)
-    miss = ~valid[:, 0]
-    pix = miss.nonzero()
-    if pix.shape[0] == 0:
-        return out
-    rows = {}
-    for k in names:
-        if k not in src or src[k] is None:
-            raise SettingsError(f"shade_misses: layer {k!r} not in the G-buffer")
-        t = src[k]
-        check_shape(t, [d["B"], "*", d["H"], d["W"]], k)
-        rows[k] = t.permute(0, 2, 3, 1)[miss]
-    vals = shader(rows, pix)
-    check_tensor(vals, "shader result")
-    check_shape(vals, [pix.shape[0], out.shape[1]], "shader result")
-    o = out.permute(0, 2, 3, 1)
-    o[miss] = vals.to(out.dtype)
-    return out
-
-
-# ---------------------------------------------------------------------------------- stateful cache
-class ReprojectionCache:
-    """Frame-to-frame history of a ``C``-channel signal: preallocated, updated in place.
-
-    Holds the accumulated mean, second moment, history length and weight sum (one packed
-    buffer), and the previous frame's G-buffer layers the miss tests need. Per frame::
-
-        rep = cache.reproject(gbuffer)          # valid mask, reprojected mean (fetch only)
-        ...shade rep.valid == False pixels...   # e.g. shade_misses(...)
-        mean = cache.accumulate(sample)         # blend, store gbuffer as "previous"
-
-    or ``cache.update(sample, gbuffer)``. The returned tensors are views of internal buffers,
-    valid until the next call. After :meth:`reset` (and at construction) every pixel misses.
-
-    The previous frame's layers are kept *by reference* (no copy per frame): ``hit`` (bool),
-    ``depth`` and ``normal`` (in the geometry dtype, the buffers' dtype promoted to at least
-    float32) and ``object_id`` (int32), those the enabled miss tests read, are held as the very
-    tensors of the G-buffer passed to :meth:`update` (or :meth:`accumulate`) when they are
-    contiguous and of those dtypes (else as converted copies). So the caller must not modify
-    those tensors in place until the next frame's :meth:`update` / :meth:`reproject` has run:
-    render each frame into new tensors (or ones no longer held). An in-place change made by a
-    torch operation is detected (the tensor's version counter) and raises
-    :class:`~tctorch.core.errors.StaleInputError` at the next call; writes that bypass torch (numpy
-    views, native code writing through ``data_ptr``) cannot be seen. A renderer that writes every
-    frame into the same tensors passes ``copy_previous=True``.
-
-    Args:
-        channels, height, width, batch: the signal's shape ``(batch, channels, height, width)``.
-        reproject: :class:`ReprojectSettings` (which G-buffer layers are stored follows it).
-        accumulate: :class:`AccumulateSettings`.
-        dtype, device: of the buffers.
-        copy_previous: copy the previous frame's layers into the cache's own buffers each frame
-            instead of keeping references (same results, one more pass over those layers).
-
-    >>> cache = ReprojectionCache(3, 2, 4, reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
-    >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 4))
-    >>> cache.update(torch.ones(1, 3, 2, 4), gb).shape, cache.update(torch.zeros(1, 3, 2, 4), gb)[0, 0, 0, 0].item()
-    (torch.Size([1, 3, 2, 4]), 0.5)
-    """
-
-    def __init__(self, channels: int, height: int, width: int, batch: int = 1,
-                 reproject: ReprojectSettings | None = None, accumulate: AccumulateSettings | None = None,
-                 dtype=torch.float32, device=None, copy_previous: bool = False):
-        for name, v in (("channels", channels), ("height", height), ("width", width), ("batch", batch)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise SettingsError(f"{name}: expected an int >= 0, got {v!r}")
-        if dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
-            raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
-        if not isinstance(copy_previous, bool):
-            raise SettingsError(f"copy_previous: expected a bool, got {copy_previous!r}")
-        self.copy_previous = copy_previous
-        self.reproject_settings = reproject or ReprojectSettings()
-        self.settings = accumulate or AccumulateSettings()
-        self.shape = (batch, channels, height, width)
-        self.dtype, self.device = dtype, torch.device(device) if device is not None else torch.device("cpu")
-        c = channels
-        self._sizes = [c] + ([c] if self.settings.moments else []) + [1, 1]
-        k = sum(self._sizes)
-        z = dict(dtype=dtype, device=self.device)
-        self._state = torch.zeros(batch, k, height, width, **z)
-        self._fetched = torch.zeros(batch, k, height, width, **z)
-        self._alpha = torch.ones(batch, 1, height, width, **z)
-        self._valid = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=self.device)
-        self._prev: GBuffer | None = None
-        self._prev_camera: Camera | None = None
-        self._pending_camera: Camera | None = None
-        self._pending_taps: ReprojectionTaps | None = None
-        self._prev_sets: list[dict[str, torch.Tensor]] = [{}, {}]  # ping-pong "previous" layers
-        self._prev_set = 0
-        self._prev_slope: torch.Tensor | None = None
-        self._prev_slope_hit = False  # _prev_slope's sign bit carries the previous hits
-        self._lent: list[tuple[str, torch.Tensor, int]] = []  # caller's tensors held: (layer, tensor, version)
-        self._pending: GBuffer | None = None
-        self._has_history = False
-
-    # ------------------------------------------------------------------ views
-    def _split(self, t: torch.Tensor):
-        return torch.split(t, self._sizes, 1)
-
-    @property
-    def mean(self) -> torch.Tensor:
-        """``(B, C, H, W)`` the accumulated signal (view)."""
-        return self._split(self._state)[0]
-
-    @property
-    def second_moment(self) -> torch.Tensor | None:
-        return self._split(self._state)[1] if self.settings.moments else None
-
-    @property
-    def length(self) -> torch.Tensor:
-        """``(B, 1, H, W)`` history length n."""
-        return self._split(self._state)[-2]
-
-    @property
-    def weight_sq(self) -> torch.Tensor:
-        return self._split(self._state)[-1]
-
-    @property
-    def valid(self) -> torch.Tensor:
-        """``(B, 1, H, W)`` bool: the hits of the last :meth:`reproject`."""
-        return self._valid
-
-    @property
-    def alpha(self) -> torch.Tensor:
-        """``(B, 1, H, W)`` the alpha of the last :meth:`accumulate` (1 at misses)."""
-        return self._alpha
-
-    def state(self) -> Accumulation:
-        """The current :class:`Accumulation` (views of the buffers)."""
-        return Accumulation(self.mean, self.second_moment, self.length, self.weight_sq, self._alpha)
-
-    def variance(self) -> torch.Tensor:
-        return self.state().variance()
-
-    def standard_error(self) -> torch.Tensor:
-        return self.state().standard_error()
-
-    # ------------------------------------------------------------------ frame steps
-    def reset(self) -> None:
-        """Forget the history: the next frame misses everywhere."""
-        self._state.zero_()
-        self._fetched.zero_()
-        self._alpha.fill_(1.0)
-        self._valid.zero_()
-        self._prev = None
-        self._prev_slope = None
-        self._prev_slope_hit = False
-        self._lent = []
-        self._prev_camera = None
-        self._pending = None
-        self._has_history = False
-
-    def _check_gbuffer(self, gbuffer: GBuffer):
-        if not isinstance(gbuffer, GBuffer):
-            raise DTypeError(f"gbuffer: expected a GBuffer, got {type(gbuffer).__name__}")
-        b, _, h, w = self.shape
-        if gbuffer.shape != (b, h, w):
-            raise ShapeError(f"gbuffer: expected (B, H, W) = {(b, h, w)}, got {gbuffer.shape}")
-
-    def reproject(self, gbuffer: GBuffer, camera: Camera | None = None) -> Reprojection:
-        """Reproject the stored history into ``gbuffer``'s frame (no blending yet).
-
-        Returns ``Reprojection(values = reprojected mean (view), valid, taps)``.
-        """
-        self._check_gbuffer(gbuffer)
-        self._needed_layers(gbuffer)
-        self._check_lent()
-        if not self._has_history:
-            self._valid.zero_()
-            self._fetched.zero_()
-            taps = None
-        else:
-            taps = reprojection_taps(gbuffer, self._prev, self.reproject_settings, camera, self._prev_camera)
-            fetch(self._state, taps, out=self._fetched)
-            self._valid.copy_(taps.valid)
-        self._pending = gbuffer
-        self._pending_camera = camera
-        self._pending_taps = taps
-        return Reprojection(self._split(self._fetched)[0], self._valid, taps)
-
-    def accumulate(self, sample: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
-        """Blend ``sample`` ``(B, C, H, W)`` into the history reprojected by the last :meth:`reproject`.
-
-        Returns the new mean (a view); stores the G-buffer of that frame as "previous".
-        """
-        if self._pending is None:
-            raise SettingsError("ReprojectionCache.accumulate: call reproject(gbuffer) first")
-        check_float(sample, "sample")
-        check_shape(sample, list(self.shape), "sample")
-        s = self.settings
-        sample = sample.to(self.dtype)
-        parts = self._split(self._fetched)
-        out = self._split(self._state)
-        valid = self._valid
-        if motion is None and s.blur_tolerance is not None:
-            motion = self._pending.motion
-        hist = Accumulation(parts[0], parts[1] if s.moments else None, parts[-2], parts[-1], self._alpha)
-        if s.blur_tolerance is None and s.signal_tolerance is None:
-            self._fast_step(sample, hist, valid, out)
-        else:
-            acc = accumulate(sample, hist, valid, s, motion)
-            for dst, src in zip(out, _pack(acc)):
-                dst.copy_(src)
-            self._alpha.copy_(acc.alpha)
-        self._store_previous(self._pending)
-        self._prev_camera = self._pending_camera
-        self._pending = None
-        self._has_history = True
-        return out[0]
-
-    def _fast_step(self, sample, hist: Accumulation, valid, out):
-        """The in-place path: alpha per pixel, then torch.lerp(..., out=) into the state."""
-        s = self.settings
-        length = out[-2]
-        torch.mul(hist.length, valid, out=length)  # 0 at misses (fetch already gives 0 there)
-        length.add_(1.0).clamp_(max=s.max_length)
-        a = self._alpha
-        if s.use_length:
-            torch.reciprocal(length, out=a)
-            a.clamp_(min=s.alpha)
-        else:
-            a.fill_(s.alpha)
-        a.masked_fill_(~valid, 1.0)
-        torch.lerp(hist.mean, sample, a, out=out[0])
-        if s.moments:
-            torch.lerp(hist.second_moment, sample * sample, a, out=out[1])
-        # weight_sq = a^2 + (1 - a)^2 * wsq_hist
-        wsq = out[-1]
-        one_m = 1.0 - a
-        torch.mul(one_m * one_m, hist.weight_sq, out=wsq)
-        wsq.addcmul_(a, a)
-
-    def update(self, sample: torch.Tensor, gbuffer: GBuffer, camera: Camera | None = None) -> torch.Tensor:
-        """:meth:`reproject` + :meth:`accumulate` for one frame; returns the new mean (view).
-
-        On the CPU with float32/float64 buffers (and no blur/signal bound) this runs the fused
-        compiled kernel: taps, the packed history fetch and the EMA in one pass over the pixels,
-        with the same results as the two-step path.
-        """
-        self._check_lent()
-        fuse = self._can_fuse(sample, gbuffer, camera)
-        if fuse:
-            return self._fused_update(sample, gbuffer, camera, identity=fuse == "identity")
-        self.reproject(gbuffer, camera)
-        return self.accumulate(sample)
-
-    def _can_fuse(self, sample, gbuffer, camera):
-        """False, "identity" (a static frame: no gather at all) or "general"."""
-        s = self.settings
-        if not self._has_history or s.blur_tolerance is not None or s.signal_tolerance is not None:
-            return False
-        if self.dtype not in (torch.float32, torch.float64) or not isinstance(gbuffer, GBuffer):
-            return False
-        motion = gbuffer.motion
-        if motion is None or not isinstance(sample, torch.Tensor) or tuple(sample.shape) != self.shape:
-            return False
-        if _geometry_dtype(motion.dtype) != self.dtype or not sample.is_floating_point():
-            return False
-        if not _native_ok(sample, motion, self._state, *(t for _, t in gbuffer.items())):
-            return False
-        if gbuffer.shape != (self.shape[0], self.shape[2], self.shape[3]) or motion.numel() == 0:
-            return False
-        if not kernels.size_ok(self.shape[2] * self.shape[3]):
-            return False
-        if self._prev is None or self._prev.shape != gbuffer.shape:
-            return False
-        static = _cameras_equal(camera, self._prev_camera) and _motion_static(motion)
-        return "identity" if static else "general"
-
-    def _fused_update(self, sample, gbuffer, camera, identity: bool) -> torch.Tensor:
-        need = self._needed_layers(gbuffer)
-        s, rs = self.settings, self.reproject_settings
-        nxt = 1 - self._prev_set
-        lent, copied = self._split_layers(gbuffer, need)
-        with_slope = "depth" in need and rs.depth_slope > 0
-        bufs = self._layer_buffers(nxt, gbuffer, copied + (["slope"] if with_slope else []))
-        # the kernel writes the copied layers and this frame's slope map for the next frame
-        store = {k: bufs[k] for k in copied}
-        store["cur_hit"] = gbuffer.hit.contiguous().view(torch.uint8)
-        if "hit" in store:
-            store["hit"] = store["hit"].view(torch.uint8)
-        if "depth" in need:
-            store["cur_depth"] = gbuffer.depth.to(self.dtype).contiguous()
-            if with_slope:
-                store["slope"] = bufs["slope"]
-        args, keep = _native_args(gbuffer, self._prev, rs, self.dtype, prev_slope=self._prev_slope,
-                                  identity=identity, store=store, prev_slope_hit=self._prev_slope_hit,
-                                  store_slope_hit=rs.background)
-        smp = sample.to(self.dtype).contiguous()
-        kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
-                           s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
-        del keep, store
-        self._state, self._fetched = self._fetched, self._state
-        self._prev_set = nxt
-        self._keep_previous(lent, {k: bufs[k] for k in copied})
-        self._prev_slope = bufs["slope"] if with_slope else None
-        self._prev_slope_hit = with_slope and rs.background
-        self._prev_camera = camera
-        self._pending = None
-        return self.mean
-
-    def _needed_layers(self, gb: GBuffer) -> list[str]:
-        """The layers stored as "previous" (those the enabled miss tests read); raise if absent."""
-        rs = self.reproject_settings
-        need = ["hit"] + [k for k, on in (("depth", rs.depth), ("normal", rs.normal),
-                                          ("object_id", rs.object_id)) if on]
-        for k in need:
-            if getattr(gb, k) is None:
-                raise SettingsError(f"ReprojectionCache: the G-buffer lacks {k!r}, which the "
-                                    f"{k} test of its ReprojectSettings needs (or switch it off)")
-        return need
-
-    def _layer_dtype(self, k: str) -> torch.dtype:
-        """The dtype a stored layer is kept in: floats in the geometry dtype, ids int32, hits bool."""
-        return torch.bool if k == "hit" else torch.int32 if k == "object_id" else _geometry_dtype(self.dtype)
-
-    def _split_layers(self, gb: GBuffer, need: list[str]) -> tuple[dict[str, torch.Tensor], list[str]]:
-        """The layers to keep by reference (already contiguous and of the stored dtype, and
-        ``copy_previous`` off) and the names of those to copy (converted)."""
-        lent, copied = {}, []
-        for k in need:
-            t = getattr(gb, k)
-            if not self.copy_previous and t.dtype == self._layer_dtype(k) and t.is_contiguous():
-                lent[k] = t
-            else:
-                copied.append(k)
-        return lent, copied
-
-    def _keep_previous(self, lent: dict[str, torch.Tensor], copies: dict[str, torch.Tensor]) -> None:
-        self._prev = GBuffer(**lent, **copies)
-        self._lent = [(k, t, t._version) for k, t in lent.items()]
-
-    def _check_lent(self) -> None:
-        """Raise if a torch in-place operation changed a previous-frame layer the cache holds."""
-        for k, t, version in self._lent:
-            if t._version != version:
-                raise StaleInputError(
-                    f"ReprojectionCache: the previous frame's G-buffer layer {k!r} was modified in place "
-                    f"after it was passed in (the cache keeps a reference to it, not a copy); render each "
-                    f"frame into new tensors, or build the cache with copy_previous=True")
-
-    def _layer_buffers(self, which: int, gb: GBuffer, names: list[str]) -> dict[str, torch.Tensor]:
-        """Preallocated buffers of set ``which`` for the layers ``names`` (dtypes as
-        :meth:`_layer_dtype`; ``"slope"``: the depth-slope map of the compiled kernel)."""
-        bufs = self._prev_sets[which]
-        for k in names:
-            t = gb.depth if k == "slope" else getattr(gb, k)
-            dt = self._layer_dtype("depth" if k == "slope" else k)
-            buf = bufs.get(k)
-            if buf is None or buf.shape != t.shape or buf.dtype != dt or buf.device != t.device:
-                bufs[k] = torch.empty(t.shape, dtype=dt, device=t.device)
-        return bufs
-
-    def _store_previous(self, gb: GBuffer) -> None:
-        need = self._needed_layers(gb)
-        nxt = 1 - self._prev_set
-        lent, copied = self._split_layers(gb, need)
-        rs = self.reproject_settings
-        slope = rs.depth_slope * (1.0 if rs.filter == "bilinear" else 0.5)
-        with_slope = "depth" in need and slope > 0
-        bufs = self._layer_buffers(nxt, gb, copied + (["slope"] if with_slope else []))
-        for k in copied:
-            bufs[k].copy_(getattr(gb, k))
-        self._prev_set = nxt
-        self._keep_previous(lent, {k: bufs[k] for k in copied})
-        # the previous depth's slope map for the compiled kernel, made once per frame (its sign
-        # bit carries the previous hits when the background test reads them)
-        self._prev_slope, self._prev_slope_hit = None, False
-        z = self._prev.depth if with_slope else None
-        if z is not None and z.dtype in (torch.float32, torch.float64) and _native_ok(z):
-            ids = self._prev.object_id if "object_id" in need else None
-            hit = self._prev.hit if rs.background else None
-            self._prev_slope = kernels.slope_map(z, ids, slope, bufs["slope"], hit=hit)
-            self._prev_slope_hit = hit is not None
 
 
 # ---------------------------------------------------------------------------------- module

@@ -792,3 +792,100 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(getattr(_lib, "cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), _ptr(state), _ptr(sample), float(alpha), int(use_length), float(max_length), _ptr(out),
          _ptr(valid), _ptr(alpha_out))
+
+
+# ------------------------------------------------------------------------------------------------
+# The interface tctorch.core.reproject and tctorch.core.cache use: the run-time switch, whether
+# given tensors may go to the kernels, the G-buffer layers in the form the kernels read, the
+# argument block of a frame pair, and the taps of a frame pair.
+_SWITCH = {"enabled": True}  # set_enabled(False) sends every caller to the torch reference
+
+
+def enabled() -> bool:
+    """True when the kernels are switched on and available (they compile on the first call)."""
+    return _SWITCH["enabled"] and available()
+
+
+def set_enabled(flag: bool) -> bool:
+    """Switch the kernels on or off for every caller; returns the previous switch."""
+    old = _SWITCH["enabled"]
+    _SWITCH["enabled"] = bool(flag)
+    return old
+
+
+def usable(*tensors) -> bool:
+    """True when the kernels may compute with ``tensors`` (``None`` entries skipped): switched on,
+    available, every tensor on the CPU and none recording a gradient."""
+    if not _SWITCH["enabled"]:
+        return False
+    for t in tensors:
+        if t is not None and (t.device.type != "cpu" or (t.requires_grad and torch.is_grad_enabled())):
+            return False
+    return available()
+
+
+def kernel_layer(t: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | None:
+    """A G-buffer layer as the kernels read it, contiguous: floats in ``dtype`` (the kernel's
+    float32 / float64), ids as int32, hits (bool) viewed as uint8; the tensor itself when it is
+    already in that form, ``None`` for ``None``."""
+    if t is None:
+        return None
+    if t.dtype == torch.bool:
+        return t.contiguous().view(torch.uint8)
+    if t.is_floating_point():
+        return t.to(dtype).contiguous()
+    return t.to(torch.int32).contiguous()
+
+
+def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slope=None,
+                      prev_slope_hit: bool = False, store=None, store_slope_hit: bool = False):
+    """The argument block of a frame pair and the tensors it points into (keep them alive while the
+    kernel runs).
+
+    ``cur(name)`` / ``prev(name)``: the layer ``name`` of the current / previous G-buffer in the
+    kernels' form (:func:`kernel_layer`); only the layers the tests of ``s`` (a
+    ``tctorch.core.reproject.ReprojectSettings``) read are asked for. ``prev_size``: ``(H', W')``
+    of the previous G-buffer. ``prev_slope``: the previous depth's :func:`slope_map` at
+    ``s.slope_scale`` (made here when ``None``); with ``prev_slope_hit`` its sign bit carries the
+    previous hits. ``store`` / ``store_slope_hit``: what :func:`cache_step` writes for the next
+    frame (:func:`make_args`)."""
+    keep = dict(motion=cur("motion"), ze=cur("prev_depth") if s.depth else None,
+                ncur=cur("normal") if s.normal else None, idcur=cur("object_id") if s.object_id else None,
+                hcur=cur("hit") if s.background else None, pz=prev("depth") if s.depth else None,
+                pn=prev("normal") if s.normal else None, pid=prev("object_id") if s.object_id else None,
+                phit=prev("hit") if s.background else None)
+    k = 1 if (s.filter == "nearest" or identity) else 4
+    scale = s.slope_scale
+    slope_hit = False
+    if s.depth and scale > 0 and not identity:
+        if prev_slope is None:
+            prev_slope = slope_map(keep["pz"], keep["pid"], scale, torch.empty_like(keep["pz"]))
+        else:
+            slope_hit = bool(prev_slope_hit)
+        keep["pslope"] = prev_slope
+    else:
+        keep["pslope"] = None
+    args = make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
+                     keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
+                     scale, s.normal_cos, s.tap_threshold, s.occluder_weight, k, prev_size, identity, store,
+                     slope_hit=slope_hit, store_slope_hit=store_slope_hit)
+    return args, keep
+
+
+def gbuffer_taps(current, previous, s, dtype: torch.dtype):
+    """The taps of ``current`` into ``previous`` (GBuffers) under ``s`` by the kernel, as the
+    tensors of a ``tctorch.core.reproject.ReprojectionTaps``: ``(index (B, K, H, W) int64, weight
+    (B, K, H, W) dtype, valid (B, 1, H, W) bool, coords (B, 2, H, W) dtype)``."""
+    b, h, w = current.shape
+    _, ph, pw = previous.shape
+    k = 1 if s.filter == "nearest" else 4
+    dev = current.motion.device
+    index = torch.empty(b, k, h, w, dtype=torch.int64, device=dev)
+    weight = torch.empty(b, k, h, w, dtype=dtype, device=dev)
+    valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
+    coords = torch.empty(b, 2, h, w, dtype=dtype, device=dev)
+    args, keep = reprojection_args(lambda name: kernel_layer(getattr(current, name), dtype),
+                                   lambda name: kernel_layer(getattr(previous, name), dtype), s, (ph, pw))
+    taps(args, dtype, (index, weight, valid.view(torch.uint8), coords))
+    del keep
+    return index, weight, valid, coords

@@ -16,10 +16,13 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
 * ``motion_from_depth(depth, camera, prev_camera) -> (motion, prev_depth)`` — backward motion and
   previous-view depth of a static scene seen by two cameras (float64 relative transform).
 * ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
+* ``is_static(motion, camera=None, prev_camera=None) -> bool`` — the static-frame test (below).
+* ``geometry_dtype(dtype)`` — the dtype pixel coordinates and depths are computed in.
 * ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
   kernels (one pass for the taps, one for the fetch, one fused frame step for
-  ``accumulate.ReprojectionCache``; same results as the torch code, used for float32/float64
-  CPU tensors without gradients; see ``_reproject_native``). The torch code is the reference.
+  :class:`tctorch.core.cache.ReprojectionCache`; same results as the torch code, used for
+  float32/float64 CPU tensors without gradients; see :mod:`tctorch.core.kernels`). The torch
+  code is the reference.
 
 What "current" and "previous" are: :class:`tctorch.GBuffer` s of this frame and of the frame
 whose shading the history holds. Layers read (``None`` disables nothing silently: a test whose
@@ -118,30 +121,31 @@ class ReprojectSettings:
         check_range(self.min_weight, "min_weight", 0.0, 1.0, lo_open=True)
         check_range(self.occluder_weight, "occluder_weight", 0.0, 1.0)
 
+    @property
+    def slope_scale(self) -> float:
+        """The depth test's slope allowance per unit of depth change per pixel: ``depth_slope``
+        for bilinear (its taps lie up to 1 px from the reprojected point), half of it for nearest
+        (its one tap lies within half a pixel)."""
+        return self.depth_slope * (1.0 if self.filter == "bilinear" else 0.5)
+
+    @property
+    def tap_threshold(self) -> float:
+        """The total weight the valid taps must keep for a hit: ``min_weight`` for bilinear; 0.5
+        for nearest (its one tap has weight 1 or 0)."""
+        return self.min_weight if self.filter == "bilinear" else 0.5
+
 
 DEFAULT_SETTINGS = ReprojectSettings()
-_NATIVE = {"enabled": True}
 
 
 def native_available() -> bool:
     """True when the compiled CPU kernels are in use (they compile on the first call, ~1 s)."""
-    return _NATIVE["enabled"] and kernels.available()
+    return kernels.enabled()
 
 
 def set_native(enabled: bool) -> bool:
     """Switch the compiled CPU kernels on or off (e.g. to compare with the torch path); returns the old flag."""
-    old = _NATIVE["enabled"]
-    _NATIVE["enabled"] = bool(enabled)
-    return old
-
-
-def _native_ok(*tensors) -> bool:
-    if not _NATIVE["enabled"]:
-        return False
-    for t in tensors:
-        if t is not None and (t.device.type != "cpu" or (t.requires_grad and torch.is_grad_enabled())):
-            return False
-    return kernels.available()
+    return kernels.set_enabled(enabled)
 
 
 @dataclass(frozen=True)
@@ -179,8 +183,9 @@ class Reprojection(NamedTuple):
 
 
 # ---------------------------------------------------------------------------------- helpers
-def _geometry_dtype(dtype: torch.dtype) -> torch.dtype:
-    """Pixel coordinates need >= float32: bfloat16 cannot even hold 1919.5 exactly."""
+def geometry_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype pixel coordinates, depths and tap weights are computed in for layers of ``dtype``:
+    ``dtype`` promoted to at least float32 (bfloat16 cannot even hold 1919.5 exactly)."""
     return torch.promote_types(dtype, torch.float32)
 
 
@@ -198,7 +203,7 @@ def previous_coordinates(motion: torch.Tensor) -> torch.Tensor:
     """
     check_float(motion, "motion")
     d = check_shape(motion, ["B", 2, "H", "W"], "motion")
-    dt = _geometry_dtype(motion.dtype)
+    dt = geometry_dtype(motion.dtype)
     g = pixel_grid(d["H"], d["W"], dt, motion.device).permute(2, 0, 1)
     return motion.to(dt) + g
 
@@ -209,20 +214,23 @@ def _max_abs(x: torch.Tensor) -> float:
     return max(-float(lo), float(hi))
 
 
-def _motion_static(motion: torch.Tensor) -> bool:
-    """``max |motion| <= STATIC_MOTION_TOLERANCE`` (NaN: False). The compiled scan stops at the
-    first moving block, so a moving frame costs next to nothing; the torch path reads it all."""
-    if motion.dtype in (torch.float32, torch.float64) and motion.is_contiguous() and _native_ok(motion.detach()):
+def is_static(motion: torch.Tensor, camera: Camera | None = None, prev_camera: Camera | None = None) -> bool:
+    """True when the frame pair is static: ``max |motion| <= STATIC_MOTION_TOLERANCE`` (NaN: False)
+    and, when both cameras are given, equal intrinsics, poses and image sizes (jitter ignored).
+
+    ``motion``: ``(B, 2, H, W)`` float backward motion, pixels. The cameras are compared first;
+    the compiled scan of the motion stops at the first moving block, so a moving frame costs next
+    to nothing (the torch path reads it all).
+    """
+    if camera is not None and prev_camera is not None:
+        a, b = camera, prev_camera
+        if (a.width, a.height, a.orthographic) != (b.width, b.height, b.orthographic) or len(a) != len(b):
+            return False
+        if not (torch.equal(a.intrinsics, b.intrinsics) and torch.equal(a.view_from_world, b.view_from_world)):
+            return False
+    if motion.dtype in (torch.float32, torch.float64) and motion.is_contiguous() and kernels.usable(motion.detach()):
         return kernels.all_within(motion.detach(), STATIC_MOTION_TOLERANCE)
     return _max_abs(motion) <= STATIC_MOTION_TOLERANCE
-
-
-def _cameras_equal(a: Camera | None, b: Camera | None) -> bool:
-    if a is None or b is None:
-        return True
-    if (a.width, a.height, a.orthographic) != (b.width, b.height, b.orthographic) or len(a) != len(b):
-        return False
-    return bool(torch.equal(a.intrinsics, b.intrinsics) and torch.equal(a.view_from_world, b.view_from_world))
 
 
 def _depth_slope(z: torch.Tensor, ids: torch.Tensor | None = None) -> torch.Tensor:
@@ -325,17 +333,17 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
     b, h, w, ph, pw = _check_inputs(current, previous, s)
     motion = current.motion
-    gdt = _geometry_dtype(motion.dtype)
-    static = (ph, pw) == (h, w) and _cameras_equal(camera, prev_camera) and motion.numel() > 0 \
-        and _motion_static(motion)
+    gdt = geometry_dtype(motion.dtype)
+    static = (ph, pw) == (h, w) and motion.numel() > 0 and is_static(motion, camera, prev_camera)
     if b * h * w == 0:
         static = True
     if static:
         return _identity_taps(current, previous, s, gdt)
 
-    if kernels.size_ok(h * w, ph * pw) and _native_ok(motion, *(t for _, t in current.items()),
-                                                     *(t for _, t in previous.items())):
-        return _native_taps(current, previous, s, gdt)
+    if kernels.size_ok(h * w, ph * pw) and kernels.usable(motion, *(t for _, t in current.items()),
+                                                          *(t for _, t in previous.items())):
+        index, weight, valid, coords = kernels.gbuffer_taps(current, previous, s, gdt)
+        return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
     coords = previous_coordinates(motion)
     qx, qy = coords[:, 0:1], coords[:, 1:2]
     finite = torch.isfinite(qx) & torch.isfinite(qy)
@@ -366,7 +374,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     cur_hit = current.hit if s.background else None
     if s.depth:
         z_exp = current.prev_depth.to(gdt)
-        slope_scale = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
+        slope_scale = s.slope_scale
         allow = z_exp.abs() * s.depth_tolerance
         prev_z = _flat(previous.depth.to(gdt))
         if slope_scale > 0:
@@ -435,8 +443,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         valid = valid & (occ_w <= s.occluder_weight)
     weight = torch.where(ok, weight, 0.0)
     total = weight.sum(1, keepdim=True)
-    thresh = s.min_weight if s.filter == "bilinear" else 0.5
-    valid = valid & (total >= thresh)
+    valid = valid & (total >= s.tap_threshold)
     weight = torch.where(valid, weight / torch.where(valid, total, 1.0), 0.0)
     # Invalid taps read the strongest valid tap (weight 0), so nothing invalid is ever read.
     if len(combos) > 1:
@@ -444,67 +451,6 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         best_idx = torch.gather(index, 1, best)
         index = torch.where(weight > 0, index, best_idx)
     coords = torch.cat((qx, qy), 1)
-    return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
-
-
-def _native_args(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt, prev_slope=None,
-                 identity: bool = False, store=None, prev_slope_hit: bool = False, store_slope_hit: bool = False):
-    """The compiled kernel's argument block and the (converted) tensors it points into.
-
-    ``prev_slope``: the previous depth's slope map (scaled), made here when None; with
-    ``prev_slope_hit`` its sign bit carries the previous hits (``kernels.slope_map(..., hit=)``).
-    ``store``/``store_slope_hit``: what the fused cache step writes for the next frame."""
-    def f(t):
-        return None if t is None else t.to(gdt).contiguous()
-
-    def i32(t):
-        return None if t is None else t.to(torch.int32).contiguous()
-
-    def u8(t):
-        return None if t is None else t.contiguous().view(torch.uint8)
-
-    _, ph, pw = previous.shape
-    k = 1 if (s.filter == "nearest" or identity) else 4
-    slope = s.depth_slope * (1.0 if s.filter == "bilinear" else 0.5)
-    keep = dict(motion=f(current.motion), ze=f(current.prev_depth) if s.depth else None,
-                ncur=f(current.normal) if s.normal else None,
-                idcur=i32(current.object_id) if s.object_id else None,
-                hcur=u8(current.hit) if s.background else None,
-                pz=f(previous.depth) if s.depth else None,
-                pn=f(previous.normal) if s.normal else None,
-                pid=i32(previous.object_id) if s.object_id else None,
-                phit=u8(previous.hit) if s.background else None)
-    slope_hit = False
-    if s.depth and slope > 0 and not identity:
-        if prev_slope is None:
-            prev_slope = kernels.slope_map(keep["pz"], keep["pid"], slope, torch.empty_like(keep["pz"]))
-        else:
-            slope_hit = bool(prev_slope_hit)
-        keep["pslope"] = prev_slope
-    else:
-        keep["pslope"] = None
-    thresh = s.min_weight if s.filter == "bilinear" else 0.5
-    args = kernels.make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
-                             keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
-                             slope, s.normal_cos, thresh, s.occluder_weight, k, (ph, pw), identity, store,
-                             slope_hit=slope_hit, store_slope_hit=store_slope_hit)
-    return args, keep
-
-
-def _native_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
-    """:func:`reprojection_taps` by the compiled kernel (same operations, one pass)."""
-    b, h, w = current.shape
-    _, ph, pw = previous.shape
-    k = 1 if s.filter == "nearest" else 4
-    dev = current.motion.device
-
-    index = torch.empty(b, k, h, w, dtype=torch.int64, device=dev)
-    weight = torch.empty(b, k, h, w, dtype=gdt, device=dev)
-    valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
-    coords = torch.empty(b, 2, h, w, dtype=gdt, device=dev)
-    args, keep = _native_args(current, previous, s, gdt)
-    kernels.taps(args, gdt, (index, weight, valid.view(torch.uint8), coords))
-    del keep
     return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
 
 
@@ -574,7 +520,7 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
     if history.dtype in (torch.float32, torch.float64) and kernels.size_ok(h * w, d["H"] * d["W"]) \
-            and _native_ok(history, taps.valid):
+            and kernels.usable(history, taps.valid):
         res = out if (out is not None and out.is_contiguous()) else \
             torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
         kernels.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
@@ -663,7 +609,7 @@ def motion_from_depth(depth: torch.Tensor, camera: Camera, prev_camera: Camera) 
         prev_camera = Camera.stack([prev_camera] * b) if b > 0 else prev_camera
     if camera.orthographic != prev_camera.orthographic:
         raise SettingsError("motion_from_depth: camera and prev_camera must share the projection kind")
-    gdt = _geometry_dtype(depth.dtype)
+    gdt = geometry_dtype(depth.dtype)
     if b * h * w == 0:
         return depth.new_zeros(b, 2, h, w), depth.new_full((b, 1, h, w), float("inf"))
     z = depth[:, 0].to(gdt)

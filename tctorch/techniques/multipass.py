@@ -49,7 +49,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import torch
 
-from ..core.accumulate import shade_misses
+from ..core.cache import shade_misses
 from ..core.camera import Camera, thin_lens_offsets
 from ..core.checks import check_dtype, check_range, check_shape, check_tensor
 from ..core.errors import DTypeError, SettingsError, ShapeError

@@ -608,12 +608,12 @@ def test_native_slope_map_equals_torch_and_carries_hits():
 def test_static_motion_scan_equals_max_abs():
     """The compiled static-frame scan (stops at the first moving block) decides as
     ``max |motion| <= STATIC_MOTION_TOLERANCE`` does, wherever the moving or NaN value lies."""
-    from tctorch.core.reproject import STATIC_MOTION_TOLERANCE, _max_abs, _motion_static
+    from tctorch.core.reproject import STATIC_MOTION_TOLERANCE, _max_abs, is_static
     tol = STATIC_MOTION_TOLERANCE
     for dtype in (torch.float32, torch.float64):
         for pos in (0, 1023, 1024, 5000, 2 * 60 * 50 - 1):
             for value in (0.0, tol, -tol, 2 * tol, -2 * tol, float("nan"), float("inf")):
                 m = torch.full((1, 2, 60, 50), tol / 2, dtype=dtype)
                 m.view(-1)[pos] = value
-                assert _motion_static(m) == (_max_abs(m) <= tol), (dtype, pos, value)
-        assert _motion_static(torch.zeros(1, 2, 60, 50, dtype=dtype).transpose(2, 3))  # non-contiguous: torch path
+                assert is_static(m) == (_max_abs(m) <= tol), (dtype, pos, value)
+        assert is_static(torch.zeros(1, 2, 60, 50, dtype=dtype).transpose(2, 3))  # non-contiguous: torch path

@@ -9,7 +9,7 @@ import torch
 
 from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
-from tctorch.core.accumulate import shade_misses
+from tctorch.core.cache import shade_misses
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 from tctorch.utils.shading import (
     ExpensiveShader, ExpensiveShaderSettings, blinn_phong_specular, checker, fbm, lambert,

@@ -1,0 +1,411 @@
+"""The reprojection cache: a ``C``-channel signal accumulated over frames by reverse reprojection.
+
+API summary (images ``(B, C, H, W)``; per-pixel scalars ``(B, 1, H, W)``):
+
+* ``CacheSettings(reproject=ReprojectSettings(), accumulate=AccumulateSettings())`` — the miss
+  tests and the exponential smoothing.
+* ``ReprojectionCache(settings=None, *, dtype=torch.float32, device=None, **overrides)`` — a
+  :class:`~tctorch.core.frame.TemporalTechnique`: ``update(frame, sample) -> mean`` once per
+  frame; ``lookup(frame) -> Reprojection`` first when only the misses are to be shaded;
+  ``reset()``; ``mean``, ``length``, ``variance()``, ``standard_error()``, ``valid``, ``alpha``,
+  ``state()``.
+* ``shade_misses(shader, valid, gbuffer, out, layers=None)`` — call ``shader`` on the missed
+  pixels only, gathered to ``(N, C_l)`` rows, and scatter its result into ``out``.
+
+Per frame, the history is reprojected through the taps of the frame pair
+(:meth:`Frame.taps <tctorch.core.frame.Frame.taps>`, shared with every other technique that
+asks for the same :class:`~tctorch.core.reproject.ReprojectSettings`) and blended with the sample
+by :func:`~tctorch.core.accumulate.accumulate`. On the CPU, with float32/float64 buffers, no
+blur/signal alpha bound and no taps of the frame asked for yet, one compiled pass
+(:func:`tctorch.core.kernels.cache_step`) computes the taps, fetches the packed history and
+blends, with the same results. That pass also writes this frame's depth-slope map (the next
+frame's depth test reads it; its sign bit carries this frame's hits), kept on the frame
+(:meth:`Frame.remember <tctorch.core.frame.Frame.remember>`) so that the next frame finds it on
+its ``previous``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+from . import kernels
+from .accumulate import AccumulateSettings, Accumulation, accumulate
+from .checks import FLOAT_DTYPES, check_dtype, check_float, check_shape, check_tensor
+from .errors import DTypeError, SettingsError, ShapeError
+from .frame import Frame, TemporalTechnique
+from .gbuffer import GBuffer
+from .reproject import ReprojectSettings, Reprojection, ReprojectionTaps, fetch, geometry_dtype, is_static
+
+__all__ = ["CacheSettings", "ReprojectionCache", "shade_misses"]
+
+SLOPE_MAP_KEY = "depth_slope_map"  # memo key prefix: (prefix, kernel dtype, slope scale, ids used, hits in the sign)
+KERNEL_LAYER_KEY = "kernel_layer"  # memo key prefix: (prefix, layer name, kernel dtype)
+
+
+@dataclass(frozen=True)
+class CacheSettings:
+    """The cache's two halves: how the history is reprojected, and how it is blended."""
+
+    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # filter and miss tests
+    accumulate: AccumulateSettings = field(default_factory=AccumulateSettings)  # alpha, length, moments, bounds
+
+    def __post_init__(self):
+        if not isinstance(self.reproject, ReprojectSettings):
+            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+        if not isinstance(self.accumulate, AccumulateSettings):
+            raise SettingsError(f"accumulate: expected AccumulateSettings, got {type(self.accumulate).__name__}")
+
+
+class ReprojectionCache(TemporalTechnique):
+    """Frame-to-frame history of a ``C``-channel signal: preallocated, updated in place.
+
+    Holds the accumulated mean, second moment, history length and squared-weight sum (one packed
+    buffer), allocated at the first :meth:`update` from the sample's ``(B, C, H, W)``; a later
+    frame of another shape raises :class:`~tctorch.core.errors.ShapeError` until :meth:`reset`.
+    The previous frame's G-buffer and camera are ``frame.previous``'s (a
+    :class:`~tctorch.core.frame.FrameStream` links the frames; ``FrameStream(copy=True)`` for a
+    renderer that reuses its tensors). Per frame::
+
+        mean = cache.update(frame, sample)        # reproject, test, blend
+
+    or, to shade only the misses::
+
+        rep = cache.lookup(frame)                 # reprojected mean, hit mask, taps
+        ...shade the pixels where rep.valid is False (shade_misses)...
+        mean = cache.update(frame, sample)        # the same taps and fetch, then the blend
+
+    The history is used when ``frame.previous`` is the frame the cache last processed; otherwise
+    (the first frame, a cut, a skipped frame) every pixel misses. The returned tensors are views
+    of internal buffers, valid until the next call.
+
+    Args:
+        settings: :class:`CacheSettings`, or keyword overrides of its fields
+            (``reproject=...``, ``accumulate=...``), not both.
+        dtype: of the buffers (any float dtype; the compiled step needs float32 or float64 and a
+            G-buffer whose motion dtype promotes to it).
+        device: of the buffers (default: the CPU).
+
+    >>> from tctorch.core.frame import FrameStream
+    >>> cache = ReprojectionCache(reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
+    >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 2, 4))
+    >>> stream = FrameStream()
+    >>> cache.update(stream.next(gb), torch.ones(1, 3, 2, 4)).shape
+    torch.Size([1, 3, 2, 4])
+    >>> cache.update(stream.next(gb), torch.zeros(1, 3, 2, 4))[0, 0, 0, 0].item()
+    0.5
+    """
+
+    settings_class = CacheSettings
+
+    def __init__(self, settings: CacheSettings | None = None, *, dtype: torch.dtype = torch.float32, device=None,
+                 **overrides):
+        super().__init__(settings, **overrides)
+        if dtype not in FLOAT_DTYPES:
+            raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
+        self.dtype = dtype
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.shape: tuple[int, int, int, int] | None = None  # (B, C, H, W) of the buffers
+        self._shape_fixed = False  # False until the first update after construction / reset()
+        self._sizes: list[int] = []
+        self._state: torch.Tensor | None = None  # (B, S, H, W) packed: mean C | m2 C | length | weight_sq
+        self._fetched: torch.Tensor | None = None  # the state reprojected into the current frame
+        self._alpha: torch.Tensor | None = None
+        self._valid: torch.Tensor | None = None
+        self._fetched_for: Frame | None = None  # the frame whose lookup() filled _fetched / _valid
+
+    # ------------------------------------------------------------------ views
+    @property
+    def reproject_settings(self) -> ReprojectSettings:
+        return self.settings.reproject
+
+    @property
+    def accumulate_settings(self) -> AccumulateSettings:
+        return self.settings.accumulate
+
+    def _parts(self, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if t is None:
+            raise SettingsError("ReprojectionCache: no frame yet; update(frame, sample) allocates the buffers")
+        return torch.split(t, self._sizes, 1)
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """``(B, C, H, W)`` the accumulated signal (view)."""
+        return self._parts(self._state)[0]
+
+    @property
+    def second_moment(self) -> torch.Tensor | None:
+        """``(B, C, H, W)`` the accumulated square (view), ``None`` without moments."""
+        return self._parts(self._state)[1] if self.accumulate_settings.moments else None
+
+    @property
+    def length(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` history length n, samples (view)."""
+        return self._parts(self._state)[-2]
+
+    @property
+    def weight_sq(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` sum of the squared sample weights (view)."""
+        return self._parts(self._state)[-1]
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: the hits of the last :meth:`lookup` / :meth:`update`."""
+        self._parts(self._state)
+        return self._valid
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` the weight the sample got at the last :meth:`update` (1 at misses)."""
+        self._parts(self._state)
+        return self._alpha
+
+    def state(self) -> Accumulation:
+        """The current :class:`~tctorch.core.accumulate.Accumulation` (views of the buffers)."""
+        return Accumulation(self.mean, self.second_moment, self.length, self.weight_sq, self._alpha)
+
+    def variance(self) -> torch.Tensor:
+        """``(B, C, H, W)`` unbiased per-pixel sample variance (needs moments)."""
+        return self.state().variance()
+
+    def standard_error(self) -> torch.Tensor:
+        """``(B, C, H, W)`` standard error of :attr:`mean` (needs moments)."""
+        return self.state().standard_error()
+
+    # ------------------------------------------------------------------ history bookkeeping
+    def reset(self) -> None:
+        """Forget the history (every pixel misses at the next frame); the next frame may have a new shape."""
+        super().reset()
+        self._shape_fixed = False
+        if self._state is not None:
+            self._state.zero_()
+            self._fetched.zero_()
+            self._alpha.fill_(1.0)
+            self._valid.zero_()
+
+    def _reset_history(self) -> None:
+        self._fetched_for = None
+
+    def _buffers_for(self, shape: tuple[int, int, int, int]) -> None:
+        """Allocate the buffers for ``shape`` unless they have it; a new shape only after reset()."""
+        if self.shape == shape:
+            self._shape_fixed = True
+            return
+        if self._shape_fixed:
+            raise ShapeError(f"ReprojectionCache: expected a sample of shape {self.shape} like the earlier frames, "
+                             f"got {shape}; call reset() before a frame of another shape")
+        b, c, h, w = shape
+        self._sizes = [c] + ([c] if self.accumulate_settings.moments else []) + [1, 1]
+        z = dict(dtype=self.dtype, device=self.device)
+        self._state = torch.zeros(b, sum(self._sizes), h, w, **z)
+        self._fetched = torch.zeros_like(self._state)
+        self._alpha = torch.ones(b, 1, h, w, **z)
+        self._valid = torch.zeros(b, 1, h, w, dtype=torch.bool, device=self.device)
+        self.shape, self._shape_fixed = shape, True
+
+    def _check_layers(self, gb: GBuffer) -> None:
+        """Raise unless ``gb`` has the layers the enabled miss tests read of a previous frame."""
+        rs = self.reproject_settings
+        for k, on in (("depth", rs.depth), ("normal", rs.normal), ("object_id", rs.object_id)):
+            if on and getattr(gb, k) is None:
+                raise SettingsError(f"ReprojectionCache: the G-buffer lacks {k!r}, which the {k} test of its "
+                                    f"ReprojectSettings needs (or switch it off)")
+
+    def _fetch(self, frame: Frame) -> ReprojectionTaps:
+        """Reproject the packed history into ``frame`` through its shared taps; returns them."""
+        taps = frame.taps(self.reproject_settings)
+        fetch(self._state, taps, out=self._fetched)
+        self._valid.copy_(taps.valid)
+        return taps
+
+    # ------------------------------------------------------------------ frame steps
+    def lookup(self, frame: Frame) -> Reprojection:
+        """The history reprojected into ``frame``, before its sample is known.
+
+        Returns ``Reprojection(values, valid, taps)``: ``values`` ``(B, C, H, W)`` the reprojected
+        mean (a view; 0 at misses), ``valid`` ``(B, 1, H, W)`` bool, ``taps`` the frame's shared
+        taps (``None`` when the history does not belong to ``frame.previous``: all pixels miss).
+        ``values`` is ``None`` before the cache holds buffers of the frame's size (its channel
+        count comes with the first sample). The following :meth:`update` of the same frame reuses
+        the fetch.
+        """
+        if not isinstance(frame, Frame):
+            raise DTypeError(f"ReprojectionCache.lookup: expected a tctorch Frame, got {type(frame).__name__}")
+        frame.check_unchanged()
+        self._check_layers(frame.gbuffer)
+        b, h, w = frame.shape
+        fits = self.shape is not None and (self.shape[0], self.shape[2], self.shape[3]) == (b, h, w)
+        previous = frame.previous
+        if previous is not None and previous is self._history:
+            previous.check_unchanged()
+            if not fits:
+                raise ShapeError(f"ReprojectionCache.lookup: expected a frame of (B, H, W) = "
+                                 f"{(self.shape[0], self.shape[2], self.shape[3])} like the history, got {(b, h, w)}; "
+                                 f"call reset() before a frame of another shape")
+            taps = self._fetch(frame)
+            self._fetched_for = frame
+            return Reprojection(self._parts(self._fetched)[0], self._valid, taps)
+        if not fits:
+            return Reprojection(None, torch.zeros(b, 1, h, w, dtype=torch.bool, device=self.device), None)
+        self._fetched.zero_()
+        self._valid.zero_()
+        return Reprojection(self._parts(self._fetched)[0], self._valid, None)
+
+    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+        check_float(sample, "sample")
+        b, h, w = frame.shape
+        check_shape(sample, [b, "C", h, w], "sample")
+        self._check_layers(frame.gbuffer)
+        self._buffers_for(tuple(sample.shape))
+        fetched = self._fetched_for is frame
+        self._fetched_for = None
+        if previous is not None and not fetched:
+            mode = None if frame.known(("taps", self.reproject_settings)) else self._fused_mode(frame, previous, sample)
+            if mode is not None:
+                return self._fused_step(frame, previous, sample, identity=mode == "identity")
+            self._fetch(frame)
+        return self._blend(frame, previous, sample)
+
+    def _blend(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+        """:func:`accumulate` of ``sample`` into the fetched history (none without ``previous``)."""
+        s = self.accumulate_settings
+        smp = sample.to(self.dtype)
+        if previous is None:
+            self._valid.zero_()
+            acc = accumulate(smp, None, None, s)
+        else:
+            parts = self._parts(self._fetched)
+            hist = Accumulation(parts[0], parts[1] if s.moments else None, parts[-2], parts[-1], self._alpha)
+            motion = frame.gbuffer.motion if s.blur_tolerance is not None else None
+            acc = accumulate(smp, hist, self._valid, s, motion)
+        out = self._parts(self._state)
+        for dst, src in zip(out, acc.packed()):
+            dst.copy_(src)
+        self._alpha.copy_(acc.alpha)
+        return out[0]
+
+    # ------------------------------------------------------------------ the compiled step
+    def _fused_mode(self, frame: Frame, previous: Frame, sample: torch.Tensor) -> str | None:
+        """``None`` (the torch path), ``"identity"`` (a static frame: no gather) or ``"general"``."""
+        s, rs = self.accumulate_settings, self.reproject_settings
+        gb, pgb = frame.gbuffer, previous.gbuffer
+        if s.blur_tolerance is not None or s.signal_tolerance is not None:
+            return None
+        motion = gb.motion
+        if self.dtype not in (torch.float32, torch.float64) or motion is None or motion.numel() == 0:
+            return None
+        if geometry_dtype(motion.dtype) != self.dtype or pgb.shape != gb.shape:
+            return None
+        needed = ([(gb, "prev_depth"), (pgb, "depth")] if rs.depth else []) + \
+            ([(gb, "normal"), (pgb, "normal")] if rs.normal else []) + \
+            ([(gb, "object_id"), (pgb, "object_id")] if rs.object_id else [])
+        if any(getattr(g, k) is None for g, k in needed):
+            return None  # the torch path names the missing layer
+        if not kernels.size_ok(gb.shape[1] * gb.shape[2]):
+            return None
+        if not kernels.usable(sample, self._state, *(t for _, t in gb.items()), *(t for _, t in pgb.items())):
+            return None
+        return "identity" if is_static(motion, frame.camera, previous.camera) else "general"
+
+    def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
+        """``name -> frame's layer in the kernels' form``, converted once per frame (the next frame
+        reads the same layers of its previous)."""
+        dt = self.dtype
+
+        def get(name: str) -> torch.Tensor | None:
+            return frame.memo((KERNEL_LAYER_KEY, name, dt),
+                              lambda: kernels.kernel_layer(getattr(frame.gbuffer, name), dt))
+
+        return get
+
+    def _slope_key(self) -> tuple:
+        rs = self.reproject_settings
+        return (SLOPE_MAP_KEY, self.dtype, rs.slope_scale, rs.object_id, rs.background)
+
+    def _slope_map(self, frame: Frame) -> torch.Tensor:
+        """``frame``'s depth-slope map as the kernels read it (sign bit: the misses when the background
+        test is on); made here when no cache step of this frame wrote it."""
+        rs = self.reproject_settings
+        layer = self._kernel_layers(frame)
+
+        def make() -> torch.Tensor:
+            z = layer("depth")
+            return kernels.slope_map(z, layer("object_id") if rs.object_id else None, rs.slope_scale,
+                                     torch.empty_like(z), hit=frame.gbuffer.hit if rs.background else None)
+
+        return frame.memo(self._slope_key(), make)
+
+    def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool) -> torch.Tensor:
+        s, rs = self.accumulate_settings, self.reproject_settings
+        cur, prev = self._kernel_layers(frame), self._kernel_layers(previous)
+        with_slope = rs.depth and rs.slope_scale > 0
+        prev_slope = self._slope_map(previous) if with_slope and not identity else None
+        store, slope = None, None
+        if with_slope and frame.gbuffer.depth is not None and not frame.known(self._slope_key()):
+            # this frame's slope map, written by the same pass for the next frame
+            depth = cur("depth")
+            slope = torch.empty_like(depth)
+            store = {"cur_depth": depth, "cur_hit": cur("hit"), "slope": slope}
+        args, keep = kernels.reprojection_args(cur, prev, rs, previous.gbuffer.shape[1:], identity=identity,
+                                               prev_slope=prev_slope, prev_slope_hit=rs.background, store=store,
+                                               store_slope_hit=rs.background)
+        smp = sample.to(self.dtype).contiguous()
+        kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
+                           s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
+        del keep, store
+        if slope is not None:
+            frame.remember(self._slope_key(), slope)
+        self._state, self._fetched = self._fetched, self._state
+        return self.mean
+
+
+# ---------------------------------------------------------------------------------- shading of misses
+def shade_misses(shader: Callable[[dict, torch.Tensor], torch.Tensor], valid: torch.Tensor,
+                 gbuffer: GBuffer | dict, out: torch.Tensor, layers: Sequence[str] | None = None) -> torch.Tensor:
+    """Shade only the pixels where ``valid`` is False, in place in ``out``.
+
+    The missed pixels are gathered: every requested G-buffer layer ``(B, C_l, H, W)`` becomes
+    ``(N, C_l)`` rows (N = number of misses, row order = ``valid``'s flattened order), and
+    ``shader(rows: dict[str, Tensor (N, C_l)], pixels: int64 Tensor (N, 3) of (b, i, j))`` must
+    return ``(N, C)`` values, which are scattered into ``out`` ``(B, C, H, W)``. Nothing is called
+    when nothing misses.
+
+    Args:
+        shader: the user's shading function on the subset.
+        valid: ``(B, 1, H, W)`` bool cache hits.
+        gbuffer: a :class:`GBuffer` or a dict of ``(B, C_l, H, W)`` layers.
+        out: ``(B, C, H, W)`` buffer, written at the misses only.
+        layers: names to pass (default: every layer present).
+    Returns:
+        ``out``.
+
+    >>> out = torch.zeros(1, 1, 2, 2)
+    >>> v = torch.tensor([[[[True, False], [False, True]]]])
+    >>> gb = GBuffer(hit=v, depth=torch.full((1, 1, 2, 2), 3.0))
+    >>> shade_misses(lambda r, p: r["depth"] * 2, v, gb, out)[0, 0].tolist()
+    [[0.0, 6.0], [6.0, 0.0]]
+    """
+    check_dtype(valid, [torch.bool], "valid")
+    d = check_shape(valid, ["B", 1, "H", "W"], "valid")
+    check_shape(out, [d["B"], "C", d["H"], d["W"]], "out")
+    src = gbuffer.layers() if isinstance(gbuffer, GBuffer) else dict(gbuffer)
+    names = list(src) if layers is None else list(layers)
+    miss = ~valid[:, 0]
+    pix = miss.nonzero()
+    if pix.shape[0] == 0:
+        return out
+    rows = {}
+    for k in names:
+        if k not in src or src[k] is None:
+            raise SettingsError(f"shade_misses: layer {k!r} not in the G-buffer")
+        t = src[k]
+        check_shape(t, [d["B"], "*", d["H"], d["W"]], k)
+        rows[k] = t.permute(0, 2, 3, 1)[miss]
+    vals = shader(rows, pix)
+    check_tensor(vals, "shader result")
+    check_shape(vals, [pix.shape[0], out.shape[1]], "shader result")
+    o = out.permute(0, 2, 3, 1)
+    o[miss] = vals.to(out.dtype)
+    return out
