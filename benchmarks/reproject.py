@@ -11,7 +11,8 @@ ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medi
   id/hit, history mean RGB + length + weight_sq, new history, valid mask); ``copy_half`` copies
   half of that, so that its memory traffic (read + write) equals the pass's.
 * ``cache_update``: ``ReprojectionCache.update`` (bilinear, all five miss tests, RGB history,
-  no moments) — the compiled fused kernel when available, preallocated, in place.
+  no moments) of a new frame of its ``FrameStream`` — the compiled fused kernel when available,
+  preallocated, in place.
 * ``cache_update_moments``: the same with the second moment (8 history channels).
 * ``cache_update_torch``: the same through the pure-torch path (``set_native(False)``).
 * ``reproject_fn``: the functional ``reproject`` (taps + fetch, allocating its outputs).
@@ -43,8 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"
 
 from analytic import camera_at, default_scene  # noqa: E402  (test helper: the analytic ray caster)
 
-from tctorch import GBuffer  # noqa: E402
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache  # noqa: E402
+from tctorch import FrameStream, GBuffer, ReprojectionCache  # noqa: E402
+from tctorch.core.accumulate import AccumulateSettings  # noqa: E402
 from tctorch.core.camera import pixel_to_ndc  # noqa: E402
 from tctorch.core.reproject import (fetch, native_available, previous_coordinates, reproject,  # noqa: E402
                                reprojection_taps, set_native)
@@ -83,20 +84,23 @@ def main(argv=None):
     native = native_available()
 
     def cache(moments):
-        c = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(moments=moments))
-        c.update(sample0, g0, c0)
-        return c
+        # each cache runs on its own stream: every timed call is one more frame after the last
+        c = ReprojectionCache(accumulate=AccumulateSettings(moments=moments))
+        stream = FrameStream()
+        c.update(stream.next(g0, c0), sample0)
+        return lambda gb, cam: c.update(stream.next(gb, cam), sample), c
 
     caches = {"cache_update": cache(False), "cache_update_moments": cache(True)}
-    torch_cache = cache(False)
-    static_cache = cache(False)
+    torch_cache, _ = cache(False)
+    static_cache, _ = cache(False)
     g_static = GBuffer(**{**g0.layers(), "motion": torch.zeros_like(g0.motion), "prev_depth": g0.depth})
 
     # bytes the pass must move (float32 RGB history + length + weight_sq)
-    state = caches["cache_update"]._state
+    main_cache = caches["cache_update"][1]
+    state = main_cache.state().packed()
     read = nbytes(sample, g1.motion, g1.prev_depth, g1.normal, g1.object_id, g1.hit,
-                  g0.depth, g0.normal, g0.object_id, g0.hit, state)
-    written = nbytes(state, caches["cache_update"].valid)
+                  g0.depth, g0.normal, g0.object_id, g0.hit, *state)
+    written = nbytes(*state, main_cache.valid)
     bytes_pass = read + written
     src = torch.rand(bytes_pass // 4)
     dst = torch.empty_like(src)
@@ -115,18 +119,18 @@ def main(argv=None):
     def run_torch_cache():
         old = set_native(False)
         try:
-            torch_cache.update(sample, g1, c1)
+            torch_cache(g1, c1)
         finally:
             set_native(old)
 
     methods = {
         "copy": lambda: dst.copy_(src),
         "copy_half": lambda: dst_half.copy_(src_half),
-        "cache_update": lambda: caches["cache_update"].update(sample, g1, c1),
-        "cache_update_moments": lambda: caches["cache_update_moments"].update(sample, g1, c1),
+        "cache_update": lambda: caches["cache_update"][0](g1, c1),
+        "cache_update_moments": lambda: caches["cache_update_moments"][0](g1, c1),
         "reproject_fn": lambda: reproject(hist_rgb, g1, g0, camera=c1, prev_camera=c0),
         "fetch_rgb": lambda: fetch(hist_rgb, taps_rgb, out=gs_out),
-        "static_update": lambda: static_cache.update(sample, g_static, c0),
+        "static_update": lambda: static_cache(g_static, c0),
         "grid_sample": lambda: gs_out.copy_(torch.nn.functional.grid_sample(hist_rgb, grid, align_corners=False)),
         "kornia_warp": lambda: kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k),
     }
@@ -162,7 +166,7 @@ def main(argv=None):
     ratios["kornia_over_cache_update_min"] = best["kornia_warp"] / best["cache_update"]
     if "cache_update_torch" in med:
         ratios["torch_path_over_cache_update"] = med["cache_update_torch"] / med["cache_update"]
-    valid_fraction = float(caches["cache_update"].valid.float().mean())
+    valid_fraction = float(main_cache.valid.float().mean())
     result = {
         "size": [w, h], "rounds": rounds, "native_kernels": native, "bytes_pass": bytes_pass,
         "bytes_read": read, "bytes_written": written,

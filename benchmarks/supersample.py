@@ -66,7 +66,8 @@ from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
 from tctorch import Camera
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.camera import halton_jitter
 from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
 from tctorch.utils.shading import checker, fbm
@@ -184,15 +185,16 @@ def run(args) -> dict:
         "ss4x4": dict(calls=SS_FACTOR ** 2, make=lambda: None, step=lambda st, k: (ss4(k), 0.0)),
     }
 
-    def taa_step(cache, k):
+    def taa_step(st, k):
+        cache, stream = st
         gb = render(k, halton_jitter(k))
         s = shade(gb)
         f0 = time.process_time()
-        out = cache.update(s, gb).clone()
+        out = cache.update(stream.next(gb), s).clone()
         return out, time.process_time() - f0
 
     methods["jittered_reprojection"] = dict(
-        calls=1, make=lambda: ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)),
+        calls=1, make=lambda: (ReprojectionCache(accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)), FrameStream()),
         step=taa_step)
 
     def amortized_step(ss, k):

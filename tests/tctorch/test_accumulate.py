@@ -1,4 +1,4 @@
-"""Tests of tctorch.core.accumulate: EMA, history length, moments, alpha bounds, the cache."""
+"""Tests of tctorch.core.accumulate: EMA, history length, moments, alpha bounds (the cache: test_cache.py)."""
 
 from __future__ import annotations
 
@@ -7,16 +7,11 @@ import math
 import pytest
 import torch
 
-from analytic import camera_at, default_scene
 from conftest import assert_close
-from tctorch import GBuffer
-from tctorch.core.accumulate import (AccumulateSettings, Accumulation, Accumulator, ReprojectionCache,
-                                accumulate, alpha_blur_bound, alpha_signal_bound, blur_variance,
-                                blur_variance_table, blur_weight, ema, equivalent_samples,
-                                history_alpha, reproject_accumulation, shade_misses,
-                                signal_residual, simulate_blur_variance)
-from tctorch.core.errors import DTypeError, SettingsError, ShapeError, StaleInputError
-from tctorch.core.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
+from tctorch.core.accumulate import (AccumulateSettings, Accumulation, Accumulator, accumulate, alpha_blur_bound,
+                                     alpha_signal_bound, blur_variance, blur_variance_table, blur_weight, ema,
+                                     equivalent_samples, history_alpha, signal_residual, simulate_blur_variance)
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 
 G = torch.Generator().manual_seed(1234)
 
@@ -55,14 +50,7 @@ def test_ema_constant_signal_does_not_drift():
     s = h.clone()
     for _ in range(10_000):
         ema(h, s, 0.1, out=h)
-    assert (h - s).abs().max() < 1e-5
-    # with the history-length path of the cache too
-    cache = ReprojectionCache(3, 4, 4, reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
-    gb = GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 4, 4))
-    for _ in range(10_000):
-        out = cache.update(s, gb)
-    assert (out - s).abs().max() < 1e-5
-    assert cache.length.max() == 256.0
+    assert (h - s).abs().max() < 1e-5  # the cache's history-length path: test_cache.py
 
 
 def test_ema_alpha_limits():
@@ -215,103 +203,6 @@ def test_gradcheck_ema_and_accumulate():
     assert torch.autograd.gradcheck(f, (h, s, a))
 
 
-# ------------------------------------------------------------------------------- reprojected accumulation
-def _frames(n=4, w=32, h=24):
-    sc = default_scene()
-    cams = [camera_at((0.1 * k, -1.0, 0.05 * k), (0.1 * k, 0.0, 8.0), w, h) for k in range(n)]
-    gbs = [sc.render(cams[0], 0.0)] + [sc.render(cams[k], float(k), prev=(cams[k - 1], k - 1.0)) for k in range(1, n)]
-    return cams, gbs
-
-
-def test_cache_matches_functional_core():
-    cams, gbs = _frames()
-    g = torch.Generator().manual_seed(2)
-    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
-    st = AccumulateSettings(alpha=0.2)
-    cache = ReprojectionCache(3, 24, 32, accumulate=st)
-    acc, prev = None, None
-    for k, (gb, smp) in enumerate(zip(gbs, samples)):
-        out = cache.update(smp, gb, cams[k])
-        if prev is None:
-            acc = accumulate(smp, None, None, st)
-        else:
-            taps = reprojection_taps(gb, prev, None, cams[k], cams[k - 1])
-            acc = accumulate(smp, reproject_accumulation(acc, taps), taps.valid, st)
-        prev = gb
-        assert_close(out, acc.mean)
-        assert_close(cache.second_moment, acc.second_moment)
-        assert_close(cache.length, acc.length)
-        assert_close(cache.weight_sq, acc.weight_sq)
-        assert_close(cache.alpha, acc.alpha)
-    assert 0.5 < cache.valid.float().mean() < 1.0
-
-
-def test_cache_static_scene_converges_and_reset():
-    sc = default_scene(moving=False)
-    cam = camera_at((0, -1, 0), (0, 0, 8), 16, 12)
-    gb = sc.render(cam, 0.0, prev=(cam, 0.0))
-    g = torch.Generator().manual_seed(4)
-    cache = ReprojectionCache(1, 12, 16, accumulate=AccumulateSettings(alpha=0.0, max_length=math.inf))
-    total = torch.zeros(1, 1, 12, 16, dtype=torch.float64)
-    for t in range(30):
-        smp = torch.rand(1, 1, 12, 16, generator=g)
-        total += smp
-        out = cache.update(smp, gb, cam)
-    assert_close(out, (total / 30).float(), scale=10)
-    assert cache.valid.all()
-    cache.reset()
-    rep = cache.reproject(gb, cam)
-    assert not rep.valid.any()
-    smp = torch.rand(1, 1, 12, 16, generator=g)
-    assert torch.equal(cache.accumulate(smp), smp)
-    assert (cache.length == 1).all()
-
-
-def test_cache_shade_misses_workflow():
-    cams, gbs = _frames(3)
-    cache = ReprojectionCache(1, 24, 32)
-    calls = []
-
-    def shader(rows, pix):
-        calls.append(pix.shape[0])
-        return rows["depth"]
-
-    for k, gb in enumerate(gbs):
-        rep = cache.reproject(gb, cams[k])
-        out = rep.values.clone()
-        shade_misses(shader, rep.valid, gb, out, layers=["depth"])
-        miss = ~rep.valid
-        assert torch.equal(out[miss], gb.depth[miss])
-        cache.accumulate(torch.nan_to_num(gb.depth, posinf=0.0))
-    assert calls[0] == 24 * 32 and 0 < calls[1] < 24 * 32
-
-
-def test_shade_misses_rows_and_pixels():
-    valid = torch.ones(2, 1, 3, 4, dtype=torch.bool)
-    valid[1, 0, 2, 3] = False
-    valid[0, 0, 0, 1] = False
-    normal = torch.arange(2 * 3 * 3 * 4, dtype=torch.float32).reshape(2, 3, 3, 4)
-    seen = {}
-
-    def shader(rows, pix):
-        seen["pix"] = pix
-        seen["normal"] = rows["normal"]
-        return rows["normal"][:, :2]
-
-    out = torch.zeros(2, 2, 3, 4)
-    shade_misses(shader, valid, {"normal": normal}, out)
-    assert seen["pix"].tolist() == [[0, 0, 1], [1, 2, 3]]
-    assert torch.equal(seen["normal"][1], normal[1, :, 2, 3])
-    assert torch.equal(out[1, :, 2, 3], normal[1, :2, 2, 3]) and out.count_nonzero() == 4
-    with pytest.raises(ShapeError):
-        shade_misses(lambda r, p: torch.zeros(5, 2), valid, {"normal": normal}, out)
-    with pytest.raises(SettingsError):
-        shade_misses(shader, valid, {"normal": normal}, out, layers=["albedo"])
-    called = []
-    shade_misses(lambda r, p: called.append(1), torch.ones_like(valid), {"normal": normal}, out)
-    assert not called
-
-
 # ------------------------------------------------------------------------------- shapes, dtypes, bad input
 @pytest.mark.parametrize("b", [1, 2, 3])
 def test_accumulate_batched(b):
@@ -325,16 +216,6 @@ def test_accumulate_batched(b):
         assert_close(acc.mean[k:k + 1], ak.mean)
 
 
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
-def test_cache_dtypes(dtype):
-    cams, gbs = _frames(3, 16, 12)
-    cache = ReprojectionCache(2, 12, 16, dtype=dtype)
-    for k, gb in enumerate(gbs):
-        out = cache.update(torch.rand(1, 2, 12, 16).to(dtype), gb.to(dtype=dtype), cams[k])
-    assert out.dtype == dtype and torch.isfinite(out).all()
-    assert torch.isfinite(cache.variance()).all()
-
-
 def test_non_contiguous_and_empty():
     s = _rand(1, 4, 5, 3).permute(0, 3, 1, 2)
     h = _rand(1, 4, 5, 3).permute(0, 3, 1, 2)
@@ -345,9 +226,6 @@ def test_non_contiguous_and_empty():
         assert acc.mean.shape == shape
         acc2 = accumulate(z, acc, None, AccumulateSettings(signal_tolerance=0.1))
         assert acc2.mean.shape == shape
-    cache = ReprojectionCache(3, 0, 4, reproject=ReprojectSettings(depth=False, normal=False, object_id=False))
-    gb = GBuffer(hit=torch.ones(1, 1, 0, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 0, 4))
-    assert cache.update(torch.zeros(1, 3, 0, 4), gb).shape == (1, 3, 0, 4)
 
 
 def test_bad_input():
@@ -368,16 +246,6 @@ def test_bad_input():
         AccumulateSettings(signal_radius=-1)
     with pytest.raises(DTypeError):
         accumulate(s, (s, s), None)
-    cache = ReprojectionCache(3, 4, 4)
-    with pytest.raises(SettingsError):
-        cache.accumulate(s)  # reproject first
-    with pytest.raises(ShapeError):
-        cache.reproject(GBuffer(hit=torch.ones(1, 1, 5, 4, dtype=torch.bool)))
-    gb = GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 4, 4))
-    with pytest.raises(SettingsError):  # the depth test needs depth: the cache cannot store it
-        cache.reproject(gb)
-    with pytest.raises(SettingsError):
-        ReprojectionCache(-1, 4, 4)
     with pytest.raises(SettingsError):
         Accumulator(alpha=0.1, bogus=2)
 
@@ -393,163 +261,3 @@ def test_module_equals_function():
     assert Accumulator(alpha=0.15, signal_tolerance=0.3).settings == st
 
 
-@pytest.mark.parametrize("moments", [True, False])
-@pytest.mark.parametrize("filt", ["bilinear", "nearest"])
-def test_cache_fused_kernel_equals_torch_path(moments, filt):
-    """The compiled fused frame step (general and static frames) matches the torch two-step path."""
-    if not native_available():
-        pytest.skip("native kernels unavailable")
-    cams, gbs = _frames(4)
-    gbs = gbs + [gbs[-1].__class__(**{**gbs[-1].layers(), "motion": torch.zeros_like(gbs[-1].motion),
-                                      "prev_depth": gbs[-1].depth})]  # a static frame at the end
-    cams = cams + [cams[-1]]
-    g = torch.Generator().manual_seed(9)
-    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
-    st = AccumulateSettings(alpha=0.15, moments=moments)
-    rs = ReprojectSettings(filter=filt)
-    out = {}
-    for native in (True, False):
-        old = set_native(native)
-        try:
-            cache = ReprojectionCache(3, 24, 32, reproject=rs, accumulate=st)
-            res = []
-            for k, (gb, smp) in enumerate(zip(gbs, samples)):
-                m = cache.update(smp, gb, cams[k]).clone()
-                res.append((m, cache.valid.clone(), cache.length.clone(), cache.weight_sq.clone(),
-                            cache.alpha.clone(), None if not moments else cache.second_moment.clone()))
-            out[native] = res
-        finally:
-            set_native(old)
-    for a, b in zip(out[True], out[False]):
-        assert torch.equal(a[1], b[1])
-        for x, y in zip(a, b):
-            if x is not None and x.dtype != torch.bool:
-                assert_close(x, y)
-    assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
-
-
-@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
-                                ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
-                                ReprojectSettings(filter="nearest", background=False)])
-def test_cache_fused_kernel_equals_torch_path_per_test(rs):
-    """The fused step, with all tests and with single tests switched off (the previous hits then
-    travel apart from the slope map, or there is no slope map), matches the torch path, float32
-    and float64, over image widths that exercise the kernel's chunking."""
-    if not native_available():
-        pytest.skip("native kernels unavailable")
-    # widths: below one kernel chunk (64 px); two full chunks on 64-byte row boundaries; full
-    # chunks, a 22-px tail and unaligned rows
-    for (w, h), dtype in (((32, 24), torch.float32), ((32, 24), torch.float64), ((128, 24), torch.float32),
-                          ((150, 20), torch.float32), ((150, 20), torch.float64)):
-        cams, gbs = _frames(4, w, h)
-        g = torch.Generator().manual_seed(19)
-        samples = [torch.rand(1, 3, h, w, generator=g) for _ in gbs]
-        res = {}
-        for native in (True, False):
-            old = set_native(native)
-            try:
-                cache = ReprojectionCache(3, h, w, reproject=rs, dtype=dtype,
-                                          accumulate=AccumulateSettings(alpha=0.15, moments=False))
-                res[native] = [(cache.update(smp.to(dtype), gb.to(dtype=dtype), cams[k]).clone(), cache.valid.clone())
-                               for k, (gb, smp) in enumerate(zip(gbs, samples))]
-            finally:
-                set_native(old)
-        for (ma, va), (mb, vb) in zip(res[True], res[False]):
-            assert torch.equal(va, vb)
-            assert_close(ma, mb)
-        hit_rate = float(torch.stack([v for _, v in res[True][1:]]).float().mean())
-        assert 0.3 < hit_rate < 1.0  # hits and misses both tested
-
-
-def _renders_into_same_tensors(gbs):
-    """Frames as a renderer that reuses its output tensors would hand them over (one GBuffer,
-    written in place every frame; the first frame has no motion: the buffer keeps stale motion,
-    which a frame without history never reads)."""
-    buf = GBuffer(**{k: v.clone() for k, v in gbs[-1].layers().items()})
-    for gb in gbs:
-        for k, v in gb.layers().items():
-            getattr(buf, k).copy_(v)
-        yield buf
-
-
-@pytest.mark.parametrize("native", [True, False])
-def test_cache_references_previous_layers_copy_previous_equals(native):
-    """By default the previous frame's layers are kept by reference: changing one in place raises
-    StaleInputError at the next call (fused and two-step paths); copy_previous=True copies them,
-    so a renderer may reuse its tensors, with the very same results."""
-    if native and not native_available():
-        pytest.skip("native kernels unavailable")
-    cams, gbs = _frames(4)
-    g = torch.Generator().manual_seed(21)
-    samples = [torch.rand(1, 3, 24, 32, generator=g) for _ in gbs]
-    old = set_native(native)
-    try:
-        ref = ReprojectionCache(3, 24, 32)
-        cpy = ReprojectionCache(3, 24, 32, copy_previous=True)
-        for k, (gb, reused, smp) in enumerate(zip(gbs, _renders_into_same_tensors(gbs), samples)):
-            a = ref.update(smp, gb, cams[k])
-            b = cpy.update(smp, reused, cams[k])
-            assert torch.equal(a, b) and torch.equal(ref.valid, cpy.valid) and torch.equal(ref.alpha, cpy.alpha)
-            assert torch.equal(ref.weight_sq, cpy.weight_sq) and torch.equal(ref.second_moment, cpy.second_moment)
-        assert 0.5 < float(ref.valid.float().mean()) < 1.0
-        # an in-place change of a held layer is detected, by update and by reproject
-        for layer in ("depth", "hit", "normal", "object_id"):
-            for step in ("update", "reproject"):
-                cache = ReprojectionCache(3, 24, 32)
-                gb0 = GBuffer(**{k: v.clone(memory_format=torch.contiguous_format) for k, v in gbs[0].layers().items()})
-                cache.update(samples[0], gb0, cams[0])
-                t = getattr(gb0, layer)
-                t.copy_(t.flip(-1))
-                with pytest.raises(StaleInputError, match=layer):
-                    if step == "update":
-                        cache.update(samples[1], gbs[1], cams[1])
-                    else:
-                        cache.reproject(gbs[1], cams[1])
-                cache.reset()  # forgets the previous frame: no error any more
-                cache.update(samples[1], gbs[1], cams[1])
-        # a layer not held by reference (int64 ids are stored as an int32 copy, the renderer's
-        # channels-last normals as a contiguous copy) may change freely
-        gb64 = GBuffer(**{**gbs[0].layers(), "object_id": gbs[0].object_id.long(), "normal": gbs[0].normal.clone()})
-        c64 = ReprojectionCache(3, 24, 32)
-        c64.update(samples[0], gb64, cams[0])
-        assert not gbs[0].normal.is_contiguous()
-        gb64.object_id.fill_(7)
-        gb64.normal.fill_(0.0)
-        ref = ReprojectionCache(3, 24, 32)
-        ref.update(samples[0], gbs[0], cams[0])
-        assert torch.equal(c64.update(samples[1], gbs[1], cams[1]), ref.update(samples[1], gbs[1], cams[1]))
-    finally:
-        set_native(old)
-    with pytest.raises(SettingsError):
-        ReprojectionCache(3, 24, 32, copy_previous=1)
-
-
-def test_cache_fused_kernel_threads_bands():
-    """A frame tall enough to be cut into bands (run by two threads, handed out as they come free)
-    gives the same bits as one thread, and matches the torch path."""
-    if not native_available():
-        pytest.skip("native kernels unavailable")
-    w, h = 40, 300
-    cams, gbs = _frames(3, w, h)
-    g = torch.Generator().manual_seed(23)
-    samples = [torch.rand(1, 3, h, w, generator=g) for _ in gbs]
-    threads = torch.get_num_threads()
-    res = {}
-    try:
-        for key, (native, n) in {"one": (True, 1), "two": (True, 2), "torch": (False, 1)}.items():
-            torch.set_num_threads(n)
-            old = set_native(native)
-            try:
-                cache = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=0.2))
-                res[key] = [(cache.update(smp, gb, cams[k]).clone(), cache.valid.clone(), cache.weight_sq.clone())
-                            for k, (gb, smp) in enumerate(zip(gbs, samples))]
-            finally:
-                set_native(old)
-    finally:
-        torch.set_num_threads(threads)
-    for a, b, c in zip(res["one"], res["two"], res["torch"]):
-        assert all(torch.equal(x, y) for x, y in zip(a, b))
-        assert torch.equal(a[1], c[1])
-        assert_close(a[0], c[0])
-        assert_close(a[2], c[2])
-    assert 0.3 < float(res["two"][-1][1].float().mean()) < 1.0

@@ -1,0 +1,522 @@
+"""Tests of tctorch.core.cache: ReprojectionCache on the frame protocol, its compiled step, shade_misses."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from analytic import camera_at, default_scene
+from conftest import assert_close
+from tctorch import CacheSettings, Frame, FrameStream, GBuffer, ReprojectionCache
+from tctorch.core import cache as cache_module
+from tctorch.core import frame as frame_module
+from tctorch.core import kernels
+from tctorch.core.accumulate import AccumulateSettings, accumulate, reproject_accumulation
+from tctorch.core.cache import shade_misses
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError, StaleInputError
+from tctorch.core.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
+
+NO_GEOMETRY = ReprojectSettings(depth=False, normal=False, object_id=False)
+
+
+def _frames(n=4, w=32, h=24):
+    sc = default_scene()
+    cams = [camera_at((0.1 * k, -1.0, 0.05 * k), (0.1 * k, 0.0, 8.0), w, h) for k in range(n)]
+    gbs = [sc.render(cams[0], 0.0)] + [sc.render(cams[k], float(k), prev=(cams[k - 1], k - 1.0)) for k in range(1, n)]
+    return cams, gbs
+
+
+def _samples(gbs, seed, c=3, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    b, h, w = gbs[0].shape
+    return [torch.rand(b, c, h, w, generator=g).to(dtype) for _ in gbs]
+
+
+def _run(cache, gbs, cams, samples, stream=None):
+    """Every frame through ``cache`` on its own stream: (mean, valid, length, weight_sq, alpha, m2) clones."""
+    stream = FrameStream() if stream is None else stream
+    out = []
+    for gb, cam, smp in zip(gbs, cams, samples):
+        m = cache.update(stream.next(gb, cam), smp).clone()
+        m2 = cache.second_moment
+        out.append((m, cache.valid.clone(), cache.length.clone(), cache.weight_sq.clone(), cache.alpha.clone(),
+                    None if m2 is None else m2.clone()))
+    return out
+
+
+# ------------------------------------------------------------------------------- settings, construction
+def test_settings_and_overrides():
+    a = ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1))
+    assert a.settings == CacheSettings(accumulate=AccumulateSettings(alpha=0.1))
+    assert a.accumulate_settings.alpha == 0.1 and a.reproject_settings == ReprojectSettings()
+    assert ReprojectionCache(CacheSettings(reproject=NO_GEOMETRY)).reproject_settings == NO_GEOMETRY
+    with pytest.raises(SettingsError):
+        ReprojectionCache(bogus=1)
+    with pytest.raises(SettingsError):
+        ReprojectionCache(CacheSettings(), accumulate=AccumulateSettings())  # settings or keywords
+    with pytest.raises(SettingsError):
+        CacheSettings(reproject=AccumulateSettings())
+    with pytest.raises(SettingsError):
+        CacheSettings(accumulate=0.1)
+    with pytest.raises(DTypeError):
+        ReprojectionCache(dtype=torch.int32)
+    with pytest.raises(SettingsError):  # no buffers before the first sample
+        ReprojectionCache().mean
+
+
+def test_cache_constant_signal_does_not_drift():
+    s = torch.full((1, 3, 4, 4), 0.7312)
+    cache = ReprojectionCache(reproject=NO_GEOMETRY)
+    gb = GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 4, 4))
+    stream = FrameStream()
+    for _ in range(10_000):
+        out = cache.update(stream.next(gb), s)
+    assert (out - s).abs().max() < 1e-5
+    assert cache.length.max() == 256.0
+
+
+# ------------------------------------------------------------------------------- against the functional core
+def test_cache_matches_functional_core():
+    cams, gbs = _frames()
+    samples = _samples(gbs, 2)
+    st = AccumulateSettings(alpha=0.2)
+    cache = ReprojectionCache(accumulate=st)
+    stream = FrameStream()
+    acc, prev = None, None
+    for k, (gb, smp) in enumerate(zip(gbs, samples)):
+        out = cache.update(stream.next(gb, cams[k]), smp)
+        if prev is None:
+            acc = accumulate(smp, None, None, st)
+        else:
+            taps = reprojection_taps(gb, prev, None, cams[k], cams[k - 1])
+            acc = accumulate(smp, reproject_accumulation(acc, taps), taps.valid, st)
+        prev = gb
+        assert_close(out, acc.mean)
+        assert_close(cache.second_moment, acc.second_moment)
+        assert_close(cache.length, acc.length)
+        assert_close(cache.weight_sq, acc.weight_sq)
+        assert_close(cache.alpha, acc.alpha)
+    assert 0.5 < cache.valid.float().mean() < 1.0
+
+
+def test_cache_static_scene_converges_and_reset():
+    sc = default_scene(moving=False)
+    cam = camera_at((0, -1, 0), (0, 0, 8), 16, 12)
+    gb = sc.render(cam, 0.0, prev=(cam, 0.0))
+    g = torch.Generator().manual_seed(4)
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=0.0, max_length=math.inf))
+    stream = FrameStream()
+    total = torch.zeros(1, 1, 12, 16, dtype=torch.float64)
+    for t in range(30):
+        smp = torch.rand(1, 1, 12, 16, generator=g)
+        total += smp
+        out = cache.update(stream.next(gb, cam), smp)
+    assert_close(out, (total / 30).float(), scale=10)
+    assert cache.valid.all()
+    cache.reset()
+    frame = stream.next(gb, cam)
+    rep = cache.lookup(frame)
+    assert not rep.valid.any() and rep.taps is None
+    smp = torch.rand(1, 1, 12, 16, generator=g)
+    assert torch.equal(cache.update(frame, smp), smp)
+    assert (cache.length == 1).all()
+
+
+def test_cache_shade_misses_workflow():
+    cams, gbs = _frames(3)
+    cache = ReprojectionCache()
+    stream = FrameStream()
+    calls = []
+
+    def shader(rows, pix):
+        calls.append(pix.shape[0])
+        return rows["depth"]
+
+    for k, gb in enumerate(gbs):
+        frame = stream.next(gb, cams[k])
+        rep = cache.lookup(frame)
+        # before the first sample the cache does not know its channel count: no values yet
+        out = torch.zeros(1, 1, 24, 32) if rep.values is None else rep.values.clone()
+        shade_misses(shader, rep.valid, gb, out, layers=["depth"])
+        miss = ~rep.valid
+        assert torch.equal(out[miss], gb.depth[miss])
+        cache.update(frame, torch.nan_to_num(gb.depth, posinf=0.0))
+    assert calls[0] == 24 * 32 and 0 < calls[1] < 24 * 32
+
+
+def test_shade_misses_rows_and_pixels():
+    valid = torch.ones(2, 1, 3, 4, dtype=torch.bool)
+    valid[1, 0, 2, 3] = False
+    valid[0, 0, 0, 1] = False
+    normal = torch.arange(2 * 3 * 3 * 4, dtype=torch.float32).reshape(2, 3, 3, 4)
+    seen = {}
+
+    def shader(rows, pix):
+        seen["pix"] = pix
+        seen["normal"] = rows["normal"]
+        return rows["normal"][:, :2]
+
+    out = torch.zeros(2, 2, 3, 4)
+    shade_misses(shader, valid, {"normal": normal}, out)
+    assert seen["pix"].tolist() == [[0, 0, 1], [1, 2, 3]]
+    assert torch.equal(seen["normal"][1], normal[1, :, 2, 3])
+    assert torch.equal(out[1, :, 2, 3], normal[1, :2, 2, 3]) and out.count_nonzero() == 4
+    with pytest.raises(ShapeError):
+        shade_misses(lambda r, p: torch.zeros(5, 2), valid, {"normal": normal}, out)
+    with pytest.raises(SettingsError):
+        shade_misses(shader, valid, {"normal": normal}, out, layers=["albedo"])
+    called = []
+    shade_misses(lambda r, p: called.append(1), torch.ones_like(valid), {"normal": normal}, out)
+    assert not called
+
+
+# ------------------------------------------------------------------------------- the frame protocol
+def _counting(monkeypatch):
+    """Count the reprojections (frame taps) and the history fetches of the cache."""
+    counts = {"taps": 0, "fetch": 0}
+    taps, fetch = frame_module.reprojection_taps, cache_module.fetch
+
+    def counted_taps(*a, **k):
+        counts["taps"] += 1
+        return taps(*a, **k)
+
+    def counted_fetch(*a, **k):
+        counts["fetch"] += 1
+        return fetch(*a, **k)
+
+    monkeypatch.setattr(frame_module, "reprojection_taps", counted_taps)
+    monkeypatch.setattr(cache_module, "fetch", counted_fetch)
+    return counts
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_lookup_then_update_shares_taps_with_another_technique(native, monkeypatch):
+    """Another technique asks the frame's taps first; lookup + update reuse them and the fetch (one
+    reprojection and one fetch per frame, however many calls), a second cache with the same settings
+    shares the taps too, and the results equal a cache driven by update alone."""
+    if native and not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 5)
+    st = AccumulateSettings(alpha=0.15)
+    old = set_native(native)
+    try:
+        ref = _run(ReprojectionCache(accumulate=st), gbs, cams, samples)
+        counts = _counting(monkeypatch)
+        cache, other = ReprojectionCache(accumulate=st), ReprojectionCache(accumulate=st)
+        stream = FrameStream()
+        for k, (gb, smp) in enumerate(zip(gbs, samples)):
+            frame = stream.next(gb, cams[k])
+            shared = frame.taps(cache.reproject_settings)  # the other technique, first
+            rep = cache.lookup(frame)
+            assert rep.taps is shared
+            assert torch.equal(rep.valid, shared.valid if shared is not None else torch.zeros_like(gb.hit))
+            mean = cache.update(frame, smp)
+            other_mean = other.update(frame, smp)
+            assert torch.equal(mean, other_mean)
+            m, valid, length, wsq, alpha, m2 = ref[k]
+            assert torch.equal(cache.valid, valid)
+            for x, y in ((mean, m), (cache.length, length), (cache.weight_sq, wsq), (cache.alpha, alpha),
+                         (cache.second_moment, m2)):
+                assert_close(x, y)
+            if k > 0:
+                # one reprojection per frame; one fetch by lookup + update, one by the other cache
+                assert counts == {"taps": k, "fetch": 2 * k}, (k, counts)
+    finally:
+        set_native(old)
+
+
+def test_lookup_leaves_no_pending_state():
+    """lookup() without update() changes nothing the next frame depends on; lookup() of a frame the
+    history does not belong to reports misses everywhere."""
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 6)
+    ref = _run(ReprojectionCache(), gbs, cams, samples)
+    cache = ReprojectionCache()
+    stream = FrameStream()
+    frames = [stream.next(gb, cam) for gb, cam in zip(gbs[:2], cams[:2])]
+    cache.update(frames[0], samples[0])
+    orphan = Frame(gbs[2], cams[2], previous=Frame(gbs[1], cams[1]))  # a chain the cache never saw
+    assert not cache.lookup(orphan).valid.any()
+    cache.lookup(frames[1])
+    assert torch.equal(cache.update(frames[1], samples[1]), ref[1][0])
+
+
+def test_cut_restarts_the_history():
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 7)
+    cache = ReprojectionCache()
+    stream = FrameStream()
+    for k in range(2):
+        cache.update(stream.next(gbs[k], cams[k]), samples[k])
+    assert cache.valid.any()
+    frame = stream.next(gbs[2], cams[2], cut=True)
+    assert frame.previous is None
+    assert torch.equal(cache.update(frame, samples[2]), samples[2])
+    assert not cache.valid.any() and (cache.length == 1).all() and (cache.alpha == 1).all()
+    cache.update(stream.next(gbs[3], cams[3]), samples[3])  # and the history holds again
+    assert cache.valid.float().mean() > 0.5 and cache.length.max() == 2
+
+
+def test_skipped_frame_restarts_the_history():
+    """A frame whose previous the cache did not process (it skipped one) starts afresh."""
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 8)
+    cache = ReprojectionCache()
+    stream = FrameStream()
+    cache.update(stream.next(gbs[0], cams[0]), samples[0])
+    stream.next(gbs[1], cams[1])  # not given to the cache
+    frame = stream.next(gbs[2], cams[2])
+    assert not cache.lookup(frame).valid.any()
+    assert torch.equal(cache.update(frame, samples[2]), samples[2])
+    assert not cache.valid.any() and (cache.length == 1).all() and cache.frames == 1
+
+
+def _renders_into_same_tensors(gbs):
+    """Frames as a renderer that reuses its output tensors would hand them over (one GBuffer,
+    written in place every frame; the first frame has no motion: the buffer keeps stale motion,
+    which a frame without history never reads)."""
+    buf = GBuffer(**{k: v.clone() for k, v in gbs[-1].layers().items()})
+    for gb in gbs:
+        for k, v in gb.layers().items():
+            getattr(buf, k).copy_(v)
+        yield buf
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_stream_copy_equals_and_stale_input_is_detected(native):
+    """Frames hold the caller's tensors: an in-place change of a layer of a frame still needed raises
+    StaleInputError (at the stream's next frame, and at lookup / update of a hand-built chain);
+    FrameStream(copy=True) copies them, so a renderer may reuse its tensors, with the same results."""
+    if native and not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 21)
+    old = set_native(native)
+    try:
+        ref, cpy = ReprojectionCache(), ReprojectionCache()
+        s_ref, s_cpy = FrameStream(), FrameStream(copy=True)
+        for k, (gb, reused, smp) in enumerate(zip(gbs, _renders_into_same_tensors(gbs), samples)):
+            a = ref.update(s_ref.next(gb, cams[k]), smp)
+            b = cpy.update(s_cpy.next(reused, cams[k]), smp)
+            assert torch.equal(a, b) and torch.equal(ref.valid, cpy.valid) and torch.equal(ref.alpha, cpy.alpha)
+            assert torch.equal(ref.weight_sq, cpy.weight_sq) and torch.equal(ref.second_moment, cpy.second_moment)
+        assert 0.5 < float(ref.valid.float().mean()) < 1.0
+        with pytest.raises(StaleInputError):  # without copy=True the reused tensors are caught
+            stream = FrameStream()
+            for gb in _renders_into_same_tensors(gbs):
+                stream.next(gb)
+        for layer in ("depth", "hit", "normal", "object_id"):
+            for step in ("stream", "update", "lookup"):
+                cache, stream = ReprojectionCache(), FrameStream()
+                gb0 = GBuffer(**{k: v.clone(memory_format=torch.contiguous_format) for k, v in gbs[0].layers().items()})
+                f0 = stream.next(gb0, cams[0])
+                cache.update(f0, samples[0])
+                t = getattr(gb0, layer)
+                t.copy_(t.flip(-1))
+                f1 = Frame(gbs[1], cams[1], previous=f0)
+                with pytest.raises(StaleInputError, match=layer):
+                    if step == "stream":
+                        stream.next(gbs[1], cams[1])
+                    elif step == "update":
+                        cache.update(f1, samples[1])
+                    else:
+                        cache.lookup(f1)
+                cache.reset()  # forgets the previous frame: no error any more
+                cache.update(f1, samples[1])
+    finally:
+        set_native(old)
+
+
+def test_shape_change_needs_reset():
+    cams, gbs = _frames(2, 32, 24)
+    small_cams, small = _frames(2, 16, 12)
+    cache = ReprojectionCache()
+    stream = FrameStream()
+    cache.update(stream.next(gbs[0], cams[0]), torch.rand(1, 3, 24, 32))
+    with pytest.raises(ShapeError, match="reset"):  # another size
+        cache.update(stream.next(small[1], small_cams[1]), torch.rand(1, 3, 12, 16))
+    with pytest.raises(ShapeError, match="reset"):  # another channel count
+        cache.update(stream.next(gbs[0], cams[0], cut=True), torch.rand(1, 2, 24, 32))
+    with pytest.raises(ShapeError):  # a sample that does not fit its frame
+        cache.update(stream.next(gbs[0], cams[0], cut=True), torch.rand(1, 3, 12, 16))
+    cache.reset()
+    frame = stream.next(small[0], small_cams[0], cut=True)
+    assert cache.lookup(frame).values is None  # no buffers of this size yet
+    smp = torch.rand(1, 2, 12, 16)
+    assert torch.equal(cache.update(frame, smp), smp)
+    assert cache.shape == (1, 2, 12, 16) and cache.mean.shape == (1, 2, 12, 16)
+    cache.update(stream.next(small[1], small_cams[1]), torch.rand(1, 2, 12, 16))
+    assert cache.valid.float().mean() > 0.5
+
+
+def test_bad_input():
+    s = torch.rand(1, 3, 4, 4)
+    cache = ReprojectionCache()
+    with pytest.raises(DTypeError):
+        cache.update(GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool)), s)  # a frame, not a G-buffer
+    with pytest.raises(DTypeError):
+        cache.lookup(None)
+    gb = GBuffer(hit=torch.ones(1, 1, 4, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 4, 4))
+    with pytest.raises(SettingsError):  # the depth test needs depth: the next frame could not test it
+        cache.lookup(Frame(gb))
+    with pytest.raises(SettingsError):
+        cache.update(Frame(gb), s)
+    geo = ReprojectionCache(reproject=NO_GEOMETRY)
+    with pytest.raises(DTypeError):
+        geo.update(Frame(gb), s.long())
+    with pytest.raises(ShapeError):
+        geo.update(Frame(gb), torch.rand(1, 3, 5, 4))
+
+
+def test_empty_frames():
+    cache = ReprojectionCache(reproject=NO_GEOMETRY)
+    gb = GBuffer(hit=torch.ones(1, 1, 0, 4, dtype=torch.bool), motion=torch.zeros(1, 2, 0, 4))
+    stream = FrameStream()
+    assert cache.update(stream.next(gb), torch.zeros(1, 3, 0, 4)).shape == (1, 3, 0, 4)
+    assert cache.update(stream.next(gb), torch.zeros(1, 3, 0, 4)).shape == (1, 3, 0, 4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_cache_dtypes(dtype):
+    cams, gbs = _frames(3, 16, 12)
+    cache = ReprojectionCache(dtype=dtype)
+    stream = FrameStream()
+    for k, gb in enumerate(gbs):
+        out = cache.update(stream.next(gb.to(dtype=dtype), cams[k]), torch.rand(1, 2, 12, 16).to(dtype))
+    assert out.dtype == dtype and torch.isfinite(out).all()
+    assert torch.isfinite(cache.variance()).all()
+
+
+# ------------------------------------------------------------------------------- the compiled step
+@pytest.mark.parametrize("moments", [True, False])
+@pytest.mark.parametrize("filt", ["bilinear", "nearest"])
+def test_cache_fused_kernel_equals_torch_path(moments, filt):
+    """The compiled fused frame step (general and static frames) matches the torch path."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    gbs = gbs + [gbs[-1].__class__(**{**gbs[-1].layers(), "motion": torch.zeros_like(gbs[-1].motion),
+                                      "prev_depth": gbs[-1].depth})]  # a static frame at the end
+    cams = cams + [cams[-1]]
+    samples = _samples(gbs, 9)
+    settings = CacheSettings(ReprojectSettings(filter=filt), AccumulateSettings(alpha=0.15, moments=moments))
+    out = {}
+    for native in (True, False):
+        old = set_native(native)
+        try:
+            out[native] = _run(ReprojectionCache(settings), gbs, cams, samples)
+        finally:
+            set_native(old)
+    for a, b in zip(out[True], out[False]):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a, b):
+            if x is not None and x.dtype != torch.bool:
+                assert_close(x, y)
+    assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
+
+
+@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
+                                ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
+                                ReprojectSettings(filter="nearest", background=False)])
+def test_cache_fused_kernel_equals_torch_path_per_test(rs):
+    """The fused step, with all tests and with single tests switched off (the previous hits then
+    travel apart from the slope map, or there is no slope map), matches the torch path, float32
+    and float64, over image widths that exercise the kernel's chunking."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    # widths: below one kernel chunk (64 px); two full chunks on 64-byte row boundaries; full
+    # chunks, a 22-px tail and unaligned rows
+    for (w, h), dtype in (((32, 24), torch.float32), ((32, 24), torch.float64), ((128, 24), torch.float32),
+                          ((150, 20), torch.float32), ((150, 20), torch.float64)):
+        cams, gbs = _frames(4, w, h)
+        gbs = [gb.to(dtype=dtype) for gb in gbs]
+        samples = _samples(gbs, 19, dtype=dtype)
+        res = {}
+        for native in (True, False):
+            old = set_native(native)
+            try:
+                cache = ReprojectionCache(reproject=rs, dtype=dtype, accumulate=AccumulateSettings(alpha=0.15, moments=False))
+                res[native] = [(m, v) for m, v, *_ in _run(cache, gbs, cams, samples)]
+            finally:
+                set_native(old)
+        for (ma, va), (mb, vb) in zip(res[True], res[False]):
+            assert torch.equal(va, vb)
+            assert_close(ma, mb)
+        hit_rate = float(torch.stack([v for _, v in res[True][1:]]).float().mean())
+        assert 0.3 < hit_rate < 1.0  # hits and misses both tested
+
+
+@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False),
+                                ReprojectSettings(object_id=False, filter="nearest")])
+def test_slope_map_kept_on_the_frame(rs):
+    """The compiled step leaves this frame's depth-slope map on the frame, bit for bit the map
+    kernels.slope_map makes of it (sign bit: the misses, with the background test); the next
+    frame reads it, and a cache that must make it itself (the previous frame came from another
+    technique) gives the same bits."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(4)
+    samples = _samples(gbs, 11)
+    cache = ReprojectionCache(reproject=rs)
+    key = cache._slope_key()
+    stream = FrameStream()
+    frames = []
+    for gb, cam, smp in zip(gbs, cams, samples):
+        frames.append(stream.next(gb, cam))
+        cache.update(frames[-1], smp)
+    last = frames[-1]
+    assert last.known(key)
+    z = last.gbuffer.depth.contiguous()
+    ids = last.gbuffer.object_id.to(torch.int32).contiguous() if rs.object_id else None
+    hit = last.gbuffer.hit if rs.background else None
+    ref = kernels.slope_map(z, ids, rs.slope_scale, torch.empty_like(z), hit=hit)
+    assert torch.equal(last.memo(key, lambda: None), ref)
+    assert torch.equal(last.memo(key, lambda: None).signbit(), ~last.gbuffer.hit if rs.background else
+                       torch.zeros_like(last.gbuffer.hit))
+    # a previous frame that carries no slope map (another technique asked its taps first, so the
+    # cache took the torch path there): the next compiled step makes it, with the same bits
+    base, again = ReprojectionCache(reproject=rs), ReprojectionCache(reproject=rs)
+    g1, f1 = Frame(gbs[1], cams[1]), Frame(gbs[1], cams[1])
+    base.update(g1, samples[1])
+    again.update(f1, samples[1])
+    g2, f2 = g1.next(gbs[2], cams[2]), f1.next(gbs[2], cams[2])
+    base.update(g2, samples[2])
+    f2.taps(rs)
+    again.update(f2, samples[2])
+    assert g2.known(key) and not f2.known(key)
+    again.update(f2.next(gbs[3], cams[3]), samples[3])
+    base.update(g2.next(gbs[3], cams[3]), samples[3])
+    assert torch.equal(f2.memo(key, lambda: None), g2.memo(key, lambda: None))
+    assert torch.equal(again.valid, base.valid)
+
+
+def test_cache_fused_kernel_threads_bands():
+    """A frame tall enough to be cut into bands (run by two threads, handed out as they come free)
+    gives the same bits as one thread, and matches the torch path."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    w, h = 40, 300
+    cams, gbs = _frames(3, w, h)
+    samples = _samples(gbs, 23)
+    threads = torch.get_num_threads()
+    res = {}
+    try:
+        for key, (native, n) in {"one": (True, 1), "two": (True, 2), "torch": (False, 1)}.items():
+            torch.set_num_threads(n)
+            old = set_native(native)
+            try:
+                cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=0.2))
+                res[key] = [(m, v, wsq) for m, v, _, wsq, *_ in _run(cache, gbs, cams, samples)]
+            finally:
+                set_native(old)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b, c in zip(res["one"], res["two"], res["torch"]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+        assert torch.equal(a[1], c[1])
+        assert_close(a[0], c[0])
+        assert_close(a[2], c[2])
+    assert 0.3 < float(res["two"][-1][1].float().mean()) < 1.0
