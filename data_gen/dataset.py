@@ -44,7 +44,8 @@ from typing import Callable
 import torch
 
 import tctorch
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.checks import check_range
 from tctorch.utils.data import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, file_sha256, segments
 from tctorch.core.errors import SettingsError
@@ -810,7 +811,7 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
     """The frame loop of :func:`generate_sequence`: render, shade, accumulate, write."""
     s = spec.settings
     h, w, f_low = s.height, s.width, s.lowres
-    cache = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=s.alpha))
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=s.alpha))
     scene_frames = spec.scene_frames()
     n_ref = s.reference_samples
     ao_distance = s.ao_distance * renderer.scale
@@ -819,13 +820,13 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
         writer.write(key, t, x.to(layout[key]["dtype"]))
 
     for a, b in segments(s.frames, spec.cuts):
-        cache.reset()
+        stream = FrameStream()  # a new segment: no history across the cut
         frames = render_sequence(scene, b - a, w, h, jitter=s.jitter, start=scene_frames[a], renderer=renderer)
         for t, (k, cam, gb) in zip(range(a, b), frames):
             time_k = scene.time(k)
             shaded = shade_frame(renderer, gb, time_k, spec.seed, t, n_ref, ao_distance, s.ambient)
             noisy = shaded["noisy"]
-            stable = cache.update(noisy, gb, cam)
+            stable = cache.update(stream.next(gb, cam), noisy)
             layers = {**shaded, "stable": stable, "history_length": cache.length}
             for key, x in layers.items():
                 put(key, t, x[0])

@@ -13,7 +13,8 @@ import time
 import numpy as np
 import torch
 
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings, equivalent_samples
 from tctorch.utils.metrics import psnr, rmse
 from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
 from tctorch.utils.shading import ExpensiveShader, lambert
@@ -63,7 +64,8 @@ def _fmt(x: float, spec: str = ".4f") -> str:
 @register_section("Reprojection cache", order=40)
 def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     gen = torch.Generator().manual_seed(NOISE_SEED)
-    cache = ReprojectionCache(3, ctx.height, ctx.width, accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
+    stream = FrameStream()
     lines = ["`tctorch.core.accumulate.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
              f"directional light, + Gaussian noise sigma {NOISE_SIGMA:g}) accumulated with the exact motion "
              f"vectors, alpha {CACHE_ALPHA:g} (N_alpha = {equivalent_samples(CACHE_ALPHA):.0f} equivalent samples). "
@@ -74,7 +76,7 @@ def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
         clean = lambert(gb.normal, gb.albedo, light_dir=SUN, hit=gb.hit)
         noisy = torch.where(gb.hit, clean + NOISE_SIGMA * torch.randn(clean.shape, generator=gen), clean)
         s = time.perf_counter()
-        acc = cache.update(noisy, gb, camera)
+        acc = cache.update(stream.next(gb, camera), noisy)
         dt = time.perf_counter() - s
         seconds += dt
         n_hit = gb.hit.sum().clamp_min(1)

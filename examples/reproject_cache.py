@@ -1,7 +1,7 @@
 """Amortized sampling with the reprojection cache, in five steps.
 
 A noisy 1-sample-per-pixel shading of the animated `orbit` scene is accumulated over frames by
-`tctorch.core.accumulate.ReprojectionCache`: each frame, the history is reprojected with the
+`tctorch.ReprojectionCache`: each frame, the history is reprojected with the
 renderer's exact motion vectors, disoccluded pixels restart, and the rest are blended with an
 exponential moving average. The error against the noise-free shading drops by about
 sqrt(N_alpha) where the history holds, and stays at the 1-sample level where it does not.
@@ -17,7 +17,8 @@ import torch
 
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings, equivalent_samples
 from tctorch.utils.metrics import rmse
 from tctorch.utils.shading import lambert
 
@@ -38,9 +39,11 @@ def main(argv=None) -> dict:
     scene = get_scene("orbit")
     renderer = Renderer(scene, threads=2)
 
-    # 2. A cache for a 3-channel signal: preallocated buffers, history length n per pixel
-    #    (alpha_eff = max(alpha, 1/n): the first frames are an exact running mean).
-    cache = ReprojectionCache(3, height, width, accumulate=AccumulateSettings(alpha=args.alpha))
+    # 2. A cache (buffers allocated at the first sample, history length n per pixel:
+    #    alpha_eff = max(alpha, 1/n), the first frames are an exact running mean) and a stream
+    #    that links each frame to the one before (G-buffer, camera, the shared taps).
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=args.alpha))
+    stream = FrameStream()
     gen = torch.Generator().manual_seed(0)
 
     rows = []
@@ -51,7 +54,7 @@ def main(argv=None) -> dict:
         noisy = torch.where(gb.hit, clean + noise, clean)
 
         # 4. One call per frame: reproject (motion, depth, normal and id tests), blend.
-        stable = cache.update(noisy, gb, camera)
+        stable = cache.update(stream.next(gb, camera), noisy)
 
         # 5. Measure: error of the 1-sample image and of the accumulated one, and the hit rate.
         hit = gb.hit

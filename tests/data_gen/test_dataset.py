@@ -18,7 +18,8 @@ from data_gen.dataset import (FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, DatasetSettin
                               derive_seed, generate_dataset, lowres_jitter, plan, sequence_layout)
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.checks import settings_from
 from tctorch.utils.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
 from tctorch.core.errors import SettingsError
@@ -110,17 +111,15 @@ def test_layers_are_what_they_claim(small):
     assert (x["noisy"][~hit.expand_as(x["noisy"])] == 0).all()
     assert ((x["ao_noisy"] == 0) | (x["ao_noisy"] == 1)).all()  # one ray: 0 or 1
     # stable: the cache run over the stored noisy frames and G-buffers, reset at the cut
-    cache = ReprojectionCache(3, settings.height, settings.width,
-                              accumulate=AccumulateSettings(alpha=settings.alpha))
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=settings.alpha))
+    stream = FrameStream()
     for t in range(settings.frames):
-        if x["cut"][t]:
-            cache.reset()
         g = GBuffer(**{key: x[key][t:t + 1] for key in ("hit", "depth", "normal", "object_id", "motion",
                                                          "prev_depth", "position")})
         from tctorch import Camera
         c = Camera(x["intrinsics"][t:t + 1], x["view_from_world"][t:t + 1], settings.width,
                    settings.height, x["jitter"][t:t + 1])
-        stable = cache.update(x["noisy"][t:t + 1], g, c)
+        stable = cache.update(stream.next(g, c, cut=bool(x["cut"][t])), x["noisy"][t:t + 1])
         assert torch.equal(stable[0], x["stable"][t]), t
         assert torch.equal(cache.length[0], x["history_length"][t]), t
     assert (x["history_length"][3] == 1).all()  # reset at the cut: every pixel starts over
