@@ -125,9 +125,13 @@ class ReprojectionCache(TemporalTechnique):
     def accumulate_settings(self) -> AccumulateSettings:
         return self.settings.accumulate
 
-    def _parts(self, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        if t is None:
+    def _require_buffers(self) -> None:
+        if self._state is None:
             raise SettingsError("ReprojectionCache: no frame yet; update(frame, sample) allocates the buffers")
+
+    def _parts(self, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The packed buffer ``t`` split into ``[mean, second_moment (if moments), length, weight_sq]`` views."""
+        self._require_buffers()
         return torch.split(t, self._sizes, 1)
 
     @property
@@ -153,13 +157,13 @@ class ReprojectionCache(TemporalTechnique):
     @property
     def valid(self) -> torch.Tensor:
         """``(B, 1, H, W)`` bool: the hits of the last :meth:`lookup` / :meth:`update`."""
-        self._parts(self._state)
+        self._require_buffers()
         return self._valid
 
     @property
     def alpha(self) -> torch.Tensor:
         """``(B, 1, H, W)`` the weight the sample got at the last :meth:`update` (1 at misses)."""
-        self._parts(self._state)
+        self._require_buffers()
         return self._alpha
 
     def state(self) -> Accumulation:
@@ -262,7 +266,10 @@ class ReprojectionCache(TemporalTechnique):
         fetched = self._fetched_for is frame
         self._fetched_for = None
         if previous is not None and not fetched:
-            mode = None if frame.known(("taps", self.reproject_settings)) else self._fused_mode(frame, previous, sample)
+            # taps another technique already asked for are reused (fetch + blend), not recomputed
+            # by the compiled step (the key is Frame.taps' memo key)
+            shared = frame.known(("taps", self.reproject_settings))
+            mode = None if shared else self._fused_mode(frame, previous, sample)
             if mode is not None:
                 return self._fused_step(frame, previous, sample, identity=mode == "identity")
             self._fetch(frame)

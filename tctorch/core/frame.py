@@ -4,7 +4,7 @@ Every stateful technique (the reprojection cache, the amortized supersampler, te
 techniques to come) is driven the same way::
 
     stream = FrameStream()                        # links successive frames
-    cache = ReprojectionCache(alpha=0.1)          # settings dataclass + keyword overrides
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1))  # settings + keyword overrides
     tssao = TemporalSSAO(samples=8)
     for gbuffer, camera, sample in frames:
         frame = stream.next(gbuffer, camera)      # cut=True at a camera cut
