@@ -4,7 +4,7 @@
 ``manifest.json``, read back by :class:`tctorch.utils.data.SequenceDataset`. Per frame a file holds the
 G-buffer, motion and camera keys of :mod:`data_gen.export`'s sequence file, and on top of them
 1-sample noisy shading, its converged reference, the temporally stable frame that
-:class:`tctorch.core.accumulate.ReprojectionCache` makes from the noisy samples, the shading's
+:class:`tctorch.core.cache.ReprojectionCache` makes from the noisy samples, the shading's
 components, camera-cut flags, every camera matrix, optional decimated low-resolution copies and
 string metadata (conventions, scene, seed, code version, settings). The README's "Datasets"
 section documents every key and its shape (:mod:`data_gen.dataset_file`);
@@ -45,7 +45,8 @@ from typing import Callable
 
 import torch
 
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.checks import check_range
 from tctorch.core.errors import SettingsError
 from tctorch.utils.data import MANIFEST_NAME, segments
@@ -249,7 +250,7 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
     """The frame loop of :func:`generate_sequence`: render, shade, accumulate, write."""
     s = spec.settings
     h, w, f_low = s.height, s.width, s.lowres
-    cache = ReprojectionCache(3, h, w, accumulate=AccumulateSettings(alpha=s.alpha))
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=s.alpha))
     scene_frames = spec.scene_frames()
     n_ref = s.reference_samples
     ao_distance = s.ao_distance * renderer.scale
@@ -258,13 +259,13 @@ def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_call
         writer.write(key, t, x.to(layout[key]["dtype"]))
 
     for a, b in segments(s.frames, spec.cuts):
-        cache.reset()
+        stream = FrameStream()  # a new segment: no history across the cut
         frames = render_sequence(scene, b - a, w, h, jitter=s.jitter, start=scene_frames[a], renderer=renderer)
         for t, (k, cam, gb) in zip(range(a, b), frames):
             time_k = scene.time(k)
             shaded = shade_frame(renderer, gb, time_k, spec.seed, t, n_ref, ao_distance, s.ambient)
             noisy = shaded["noisy"]
-            stable = cache.update(noisy, gb, cam)
+            stable = cache.update(stream.next(gb, cam), noisy)
             layers = {**shaded, "stable": stable, "history_length": cache.length}
             for key, x in layers.items():
                 put(key, t, x[0])

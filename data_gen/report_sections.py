@@ -14,11 +14,11 @@ import time
 import numpy as np
 import torch
 
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache, equivalent_samples
+from tctorch import FrameStream, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings, equivalent_samples
 from tctorch.utils.metrics import psnr, rmse
 from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
 from tctorch.utils.shading import ExpensiveShader, lambert
-from tctorch.core.frame import FrameStream
 from tctorch.techniques.ssao import ssao
 from tctorch.techniques.tssao import TemporalSSAO
 
@@ -68,8 +68,9 @@ def _fmt(x: float, spec: str = ".4f") -> str:
 @register_section("Reprojection cache", order=40)
 def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     gen = torch.Generator().manual_seed(NOISE_SEED)
-    cache = ReprojectionCache(3, ctx.height, ctx.width, accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
-    lines = ["`tctorch.core.accumulate.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
+    stream = FrameStream()
+    lines = ["`tctorch.core.cache.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
              f"directional light, + Gaussian noise sigma {NOISE_SIGMA:g}) accumulated with the exact motion "
              f"vectors, alpha {CACHE_ALPHA:g} (N_alpha = {equivalent_samples(CACHE_ALPHA):.0f} equivalent samples). "
              "RMSE over hit pixels against the noise-free shading.", "",
@@ -79,7 +80,7 @@ def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
         clean = lambert(gb.normal, gb.albedo, light_dir=SUN, hit=gb.hit)
         noisy = torch.where(gb.hit, clean + NOISE_SIGMA * torch.randn(clean.shape, generator=gen), clean)
         s = time.perf_counter()
-        acc = cache.update(noisy, gb, camera)
+        acc = cache.update(stream.next(gb, camera), noisy)
         dt = time.perf_counter() - s
         seconds += dt
         n_hit = gb.hit.sum().clamp_min(1)

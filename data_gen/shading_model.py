@@ -31,7 +31,7 @@ SHADING_MODEL = (
     "area lights. ao = data_gen.reference.ambient_occlusion (cosine-weighted, geometric normal, "
     "max_distance = ao_distance * scene bounding radius). noisy: area_shadow with 1 sample and 1 AO "
     "ray per pixel (fresh seeds every frame); reference: reference_samples of each (stratified); "
-    "E[noisy] = reference. stable: tctorch.core.accumulate.ReprojectionCache(alpha) over noisy with the "
+    "E[noisy] = reference. stable: tctorch.core.cache.ReprojectionCache(alpha) over noisy with the "
     "frame's G-buffer and camera, reset at every cut."
 )  # the metadata "shading_model" of every file: its bytes are part of the file
 

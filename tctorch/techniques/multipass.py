@@ -25,7 +25,7 @@ API summary (images ``(B, C, H, W)``; every view of one call has the same ``B, H
   aperture_radius, focus_distance)``, ``stereo_camera(camera, baseline)``.
 * Pictures: ``error_image(image, reference, gain)`` and ``hit_mask_image(result_valid, hit)``.
 
-Shaders (the contract of :func:`tctorch.core.accumulate.shade_misses`): ``shader(rows, pixels)`` with
+Shaders (the contract of :func:`tctorch.core.cache.shade_misses`): ``shader(rows, pixels)`` with
 ``rows`` a dict of ``(N, C_l)`` G-buffer rows of the pixels to shade and ``pixels`` ``(N, 3)``
 int64 ``(b, i, j)``; it returns ``(N, C)``. Besides the G-buffer layers, ``rows["eye"]`` is the
 ``(N, 3)`` world-space eye position of the view the row belongs to, so a view-dependent term
@@ -49,7 +49,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import torch
 
-from ..core.accumulate import shade_misses
+from ..core.cache import shade_misses
 from ..core.camera import Camera, thin_lens_offsets
 from ..core.checks import check_dtype, check_range, check_shape, check_tensor
 from ..core.errors import DTypeError, SettingsError, ShapeError

@@ -2,7 +2,7 @@
 
 Every function works channel-first along dim 1 and broadcasts the other dims, so the same code
 shades images (G-buffer layers ``(B, C, H, W)``) and pixel rows (``(N, C)``, the contract of
-:func:`tctorch.core.accumulate.shade_misses` and :mod:`tctorch.techniques.multipass`). Per-batch parameters
+:func:`tctorch.core.cache.shade_misses` and :mod:`tctorch.techniques.multipass`). Per-batch parameters
 (a light direction, an eye position) are given as ``(3,)``, ``(B, 3)`` or ``(B, 3, 1, 1)`` /
 ``(N, 3)`` and broadcast against the layers. dtype and device follow the layers.
 
@@ -403,7 +403,7 @@ class ExpensiveShader:
 
     Two ways to call it:
 
-    * rows (the :func:`tctorch.core.accumulate.shade_misses` / :mod:`tctorch.techniques.multipass` contract):
+    * rows (the :func:`tctorch.core.cache.shade_misses` / :mod:`tctorch.techniques.multipass` contract):
       ``shader(rows, pixels) -> (N, 3)`` with ``rows`` a dict of ``(N, C)`` layers holding
       ``normal``, ``albedo``, the texture coordinates (``settings.coordinates``) and, for the
       view-dependent part, ``position`` and ``eye`` (``(N, 3)`` world eye positions);
