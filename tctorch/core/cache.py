@@ -193,13 +193,10 @@ class ReprojectionCache(TemporalTechnique):
         self._fetched_for = None
 
     def _buffers_for(self, shape: tuple[int, int, int, int]) -> None:
-        """Allocate the buffers for ``shape`` unless they have it; a new shape only after reset()."""
+        """Allocate the buffers for ``shape`` unless they have it (a new shape only after reset(): _check_inputs)."""
         if self.shape == shape:
             self._shape_fixed = True
             return
-        if self._shape_fixed:
-            raise ShapeError(f"ReprojectionCache: expected a sample of shape {self.shape} like the earlier frames, "
-                             f"got {shape}; call reset() before a frame of another shape")
         b, c, h, w = shape
         self._sizes = [c] + ([c] if self.accumulate_settings.moments else []) + [1, 1]
         z = dict(dtype=self.dtype, device=self.device)
@@ -235,15 +232,11 @@ class ReprojectionCache(TemporalTechnique):
         count comes with the first sample). The following :meth:`update` of the same frame reuses
         the fetch.
         """
-        if not isinstance(frame, Frame):
-            raise DTypeError(f"ReprojectionCache.lookup: expected a tctorch Frame, got {type(frame).__name__}")
-        frame.check_unchanged()
+        previous = self.continues(frame)
         self._check_layers(frame.gbuffer)
         b, h, w = frame.shape
         fits = self.shape is not None and (self.shape[0], self.shape[2], self.shape[3]) == (b, h, w)
-        previous = frame.previous
-        if previous is not None and previous is self._history:
-            previous.check_unchanged()
+        if previous is not None:
             if not fits:
                 raise ShapeError(f"ReprojectionCache.lookup: expected a frame of (B, H, W) = "
                                  f"{(self.shape[0], self.shape[2], self.shape[3])} like the history, got {(b, h, w)}; "
@@ -257,18 +250,24 @@ class ReprojectionCache(TemporalTechnique):
         self._valid.zero_()
         return Reprojection(self._parts(self._fetched)[0], self._valid, None)
 
-    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+    def _check_inputs(self, frame: Frame, sample: torch.Tensor) -> None:
         check_float(sample, "sample")
         b, h, w = frame.shape
         check_shape(sample, [b, "C", h, w], "sample")
         self._check_layers(frame.gbuffer)
+        shape = tuple(sample.shape)
+        if self._shape_fixed and shape != self.shape:
+            raise ShapeError(f"ReprojectionCache: expected a sample of shape {self.shape} like the earlier frames, "
+                             f"got {shape}; call reset() before a frame of another shape")
+
+    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
         self._buffers_for(tuple(sample.shape))
         fetched = self._fetched_for is frame
         self._fetched_for = None
         if previous is not None and not fetched:
             # taps another technique already asked for are reused (fetch + blend), not recomputed
-            # by the compiled step (the key is Frame.taps' memo key)
-            shared = frame.known(("taps", self.reproject_settings))
+            # by the compiled step
+            shared = frame.has_taps(self.reproject_settings)
             mode = None if shared else self._fused_mode(frame, previous, sample)
             if mode is not None:
                 return self._fused_step(frame, previous, sample, identity=mode == "identity")

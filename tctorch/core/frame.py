@@ -39,7 +39,6 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Any, Callable, ClassVar
 
-import torch
 
 from .camera import Camera
 from .checks import check_bool, resolve_settings
@@ -125,6 +124,14 @@ class Frame:
         """True if :meth:`memo` has a value for ``key`` (nothing is made)."""
         return key in self._memo
 
+    def recall(self, key: Any, default: Any = None) -> Any:
+        """The value stored under ``key``, or ``default`` if nothing made it (nothing is made)."""
+        return self._memo.get(key, default)
+
+    def has_taps(self, settings: ReprojectSettings | None = None) -> bool:
+        """True if :meth:`taps` already computed the taps for ``settings`` (another technique asked first)."""
+        return self.known(_taps_key(settings))
+
     def taps(self, settings: ReprojectSettings | None = None) -> ReprojectionTaps | None:
         """The reprojection taps of this frame into ``previous`` (``None`` without a previous frame).
 
@@ -132,14 +139,12 @@ class Frame:
         frame's G-buffers and cameras, once per distinct ``settings`` (a frozen dataclass: equal
         settings share one set of taps).
         """
-        s = DEFAULT_REPROJECT if settings is None else settings
-        if not isinstance(s, ReprojectSettings):
-            raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
+        key = _taps_key(settings)
         prev = self.previous
         if prev is None:
             return None
-        return self.memo(("taps", s), lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera,
-                                                                prev.camera))
+        s = key[1]
+        return self.memo(key, lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera, prev.camera))
 
     def next(self, gbuffer: GBuffer, camera: Camera | None = None, scene_static: bool | None = None) -> "Frame":
         """The frame after this one (its ``previous`` is this frame, whose own ``previous`` is dropped)."""
@@ -151,6 +156,14 @@ class Frame:
         b, h, w = self.shape
         return (f"Frame(index={self.index}, B={b}, H={h}, W={w}, camera={self.camera is not None}, "
                 f"previous={None if self.previous is None else self.previous.index})")
+
+
+def _taps_key(settings: ReprojectSettings | None) -> tuple[str, ReprojectSettings]:
+    """The memo key of the taps for ``settings`` (``None``: the defaults), validated."""
+    s = DEFAULT_REPROJECT if settings is None else settings
+    if not isinstance(s, ReprojectSettings):
+        raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
+    return ("taps", s)
 
 
 class FrameStream:
@@ -200,6 +213,8 @@ class TemporalTechnique(ABC):
       technique's history belongs to it, else ``None`` (start afresh: the history was already dropped
       by ``_reset_history``). Returns the technique's output for the frame.
     * ``_reset_history()`` — forget the history (buffers may be kept for reuse).
+    * optionally ``_check_inputs(frame, *inputs)`` — validate the inputs before anything changes
+      (raise a :mod:`tctorch.core.errors` error); the default accepts anything ``_step`` accepts.
 
     ``settings`` (an instance of ``settings_class``) or keyword overrides of its fields, not both.
     """
@@ -230,24 +245,36 @@ class TemporalTechnique(ABC):
     def _step(self, frame: Frame, previous: Frame | None, *inputs):
         """One frame (class notes); returns the technique's output for it."""
 
+    def _check_inputs(self, frame: Frame, *inputs) -> None:  # noqa: B027 (an optional hook, not abstract)
+        """Validate ``inputs`` for ``frame`` before any state changes (subclass hook; accepts all)."""
+
+    def continues(self, frame: Frame) -> Frame | None:
+        """``frame.previous`` if the technique's history belongs to it, else ``None`` (checks the frames).
+
+        Raises :class:`DTypeError` if ``frame`` is not a :class:`Frame`, :class:`StaleInputError` if a
+        layer of ``frame`` or of the previous frame was changed in place.
+        """
+        if not isinstance(frame, Frame):
+            raise DTypeError(f"{type(self).__name__}: expected a tctorch Frame (FrameStream.next(gbuffer, "
+                             f"camera)), got {type(frame).__name__}")
+        frame.check_unchanged()
+        previous = frame.previous
+        if previous is None or previous is not self._history:
+            return None
+        previous.check_unchanged()
+        return previous
+
     def update(self, frame: Frame, *inputs):
         """Process ``frame`` (with the technique's per-frame ``inputs``, e.g. a shaded sample).
 
         The history is used only if it belongs to ``frame.previous``; otherwise the technique
-        starts afresh (as after :meth:`reset`).
+        starts afresh (as after :meth:`reset`). Invalid inputs raise before anything changes.
         """
-        if not isinstance(frame, Frame):
-            raise DTypeError(f"{type(self).__name__}.update: expected a tctorch Frame first (FrameStream.next("
-                             f"gbuffer, camera)), got {type(frame).__name__}")
-        frame.check_unchanged()
-        previous = frame.previous
-        if previous is None or previous is not self._history:
-            if self._history is not None or self.frames:
-                self._reset_history()
-                self.frames = 0
-            previous = None
-        else:
-            previous.check_unchanged()
+        previous = self.continues(frame)
+        self._check_inputs(frame, *inputs)
+        if previous is None and (self._history is not None or self.frames):
+            self._reset_history()
+            self.frames = 0
         out = self._step(frame, previous, *inputs)
         self._history = frame
         self.frames += 1

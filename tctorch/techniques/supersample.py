@@ -634,9 +634,7 @@ class AmortizedSupersampler(TemporalTechnique):
             tensor). :attr:`last_valid` holds the ``(B, 1, H, W)`` hits of the current buffer's
             reconstruction. Invalid input raises before anything changes.
         """
-        if isinstance(frame, Frame):  # anything else: the base class says what a frame is
-            self._check_inputs(frame, sample)
-        return super().update(frame, sample)
+        return super().update(frame, sample)  # the base class checks, then calls _step
 
     def _check_inputs(self, frame: Frame, sample: torch.Tensor) -> None:
         check_float(sample, "sample")

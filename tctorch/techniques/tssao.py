@@ -344,11 +344,6 @@ def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.pad(mask[:, 0].to(torch.uint8), (1, 1, 1, 1)).reshape(-1).bool()
 
 
-def _recalled(frame: Frame, key):
-    """What ``frame`` holds under ``key`` (:meth:`Frame.memo`), or ``None`` if nothing made it."""
-    return frame.memo(key, lambda: None) if frame.known(key) else None
-
-
 # Frame.memo keys of what a frame yields for the next one (and for other techniques on the same frame):
 SSAO_FRAME_KEY = "ssao frame"  # (SSAO_FRAME_KEY, normal layer or None, tile) -> the frame's SSAOFrame
 CAMERA_MOTION_KEY = ("motion_from_depth",)  # -> (motion, prev_depth) of a static scene, from the two cameras
@@ -457,11 +452,9 @@ class TemporalSSAO(TemporalTechnique):
         A frame whose ``previous`` is not the frame this technique processed last (a cut, a
         skipped frame) starts the accumulation afresh. Invalid input raises before anything changes.
         """
-        if isinstance(frame, Frame):  # anything else: the base class says what a frame is
-            self._check_frame(frame)
-        return super().update(frame)
+        return super().update(frame)  # the base class checks, then calls _step
 
-    def _check_frame(self, frame: Frame) -> None:
+    def _check_inputs(self, frame: Frame) -> None:
         gb = frame.gbuffer
         if gb.depth is None:
             raise SettingsError("TemporalSSAO: the G-buffer needs its depth layer")
@@ -530,7 +523,7 @@ class TemporalSSAO(TemporalTechnique):
         region &= (row % INVALIDATION_STRIDE == 0) & (col % INVALIDATION_STRIDE == 0)
         flags = frame.memo(MOVING_PADDED_KEY, lambda: _padded_flat(moving))
         # the previous frame's mask if it was made (else unknown: any of its pixels may have moved)
-        prev_moving = _recalled(previous, MOVING_KEY)
+        prev_moving = previous.recall(MOVING_KEY)
         prev_flags = None if prev_moving is None else \
             previous.memo(MOVING_PADDED_KEY, lambda: _padded_flat(prev_moving))
         c = invalidation_confidence(fr, self._ssao_frame(previous), cur.motion, cur.prev_depth, kernel, s,
