@@ -26,8 +26,14 @@ import time
 import torch
 
 from benchmarks.common import figure_path, machine_info, write_result
-from tctorch.core.accumulate import (AccumulateSettings, accumulate, alpha_blur_bound, blur_variance,
-                                equivalent_samples, simulate_blur_variance)
+from tctorch.core.accumulate import (
+    AccumulateSettings,
+    accumulate,
+    alpha_blur_bound,
+    blur_variance,
+    equivalent_samples,
+    simulate_blur_variance,
+)
 
 TAU_B = 0.5  # px^2: the blur tolerance marked in the plots
 STEP = 1.0  # the signal step of the lag experiment

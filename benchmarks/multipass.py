@@ -36,9 +36,18 @@ import torch
 from benchmarks.common import figure_path, machine_info, median_ratio, time_interleaved, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
+from tctorch.techniques.multipass import (
+    MultipassSettings,
+    brute_force,
+    depth_of_field,
+    lens_cameras,
+    motion_blur,
+    reuse_view,
+    shade_view,
+    shutter_times,
+    stereo_camera,
+)
 from tctorch.utils.metrics import psnr
-from tctorch.techniques.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras, motion_blur,
-                               reuse_view, shade_view, shutter_times, stereo_camera)
 from tctorch.utils.shading import ExpensiveShader
 
 TIME = 2.0  # scene time of the frame, seconds

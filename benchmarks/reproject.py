@@ -42,13 +42,19 @@ from benchmarks.common import figure_path, machine_info, write_result
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"))
 
-from analytic import camera_at, default_scene  # noqa: E402  (test helper: the analytic ray caster)
+from tctorch import FrameStream, GBuffer, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
+from tctorch.core.camera import pixel_to_ndc
+from tctorch.core.reproject import (
+    fetch,
+    native_available,
+    previous_coordinates,
+    reproject,
+    reprojection_taps,
+    set_native,
+)
 
-from tctorch import FrameStream, GBuffer, ReprojectionCache  # noqa: E402
-from tctorch.core.accumulate import AccumulateSettings  # noqa: E402
-from tctorch.core.camera import pixel_to_ndc  # noqa: E402
-from tctorch.core.reproject import (fetch, native_available, previous_coordinates, reproject,  # noqa: E402
-                               reprojection_taps, set_native)
+from analytic import camera_at, default_scene
 
 
 def make_frames(w: int, h: int):

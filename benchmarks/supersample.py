@@ -65,14 +65,13 @@ import torch
 from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch import Camera
-from tctorch import FrameStream, ReprojectionCache
+from tctorch import Camera, FrameStream, ReprojectionCache
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.camera import halton_jitter
 from tctorch.core.frame import FrameStream
+from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
 from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
 from tctorch.utils.shading import checker, fbm
-from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
 
 CHECKER_FREQUENCY = 3.0  # cells per world unit on object coordinates: 2-6 px cells at 160x120 in 'orbit'
 WARMUP_FRAMES = 8  # frames before the histories have settled (two full 4-frame jitter cycles)

@@ -34,11 +34,11 @@ from benchmarks.common import figure_path, machine_info, write_result
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tctorch"))
 
-from analytic import AnalyticScene, Plane  # noqa: E402  (test helper: the analytic ray caster)
+from tctorch import Camera, look_at
+from tctorch.core.frame import FrameStream
+from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
 
-from tctorch import Camera, look_at  # noqa: E402
-from tctorch.core.frame import FrameStream  # noqa: E402
-from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings  # noqa: E402
+from analytic import AnalyticScene, Plane
 
 EXTENT = 4.0  # world units spanned by the image height
 EDGE = 8  # px left out at every image edge (16 on the right, where new content enters)

@@ -63,8 +63,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 
 import tctorch
-from tctorch.utils.data import file_sha256
 from tctorch.core.errors import SettingsError, TctorchError
+from tctorch.utils.data import file_sha256
 
 from .raycast import Renderer, render_sequence
 from .scenes import get_scene

@@ -26,7 +26,7 @@ def read_manifest_or_empty(out: str) -> dict:
     """The manifest of ``out`` as a dict, or an empty one if absent or unreadable."""
     path = os.path.join(out, MANIFEST_NAME)
     try:
-        with open(path, "r", encoding="utf-8") as f:
+        with open(path, encoding="utf-8") as f:
             m = json.load(f)
         if m.get("format") == MANIFEST_FORMAT and m.get("version") == MANIFEST_VERSION:
             return m

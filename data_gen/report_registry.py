@@ -9,8 +9,8 @@ a user's module when it is (see :mod:`data_gen.report`, "Adding a section").
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

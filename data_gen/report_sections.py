@@ -16,11 +16,18 @@ import torch
 
 from tctorch import FrameStream, ReprojectionCache
 from tctorch.core.accumulate import AccumulateSettings, equivalent_samples
-from tctorch.utils.metrics import psnr, rmse
-from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
-from tctorch.utils.shading import ExpensiveShader, lambert
+from tctorch.techniques.multipass import (
+    MultipassSettings,
+    error_image,
+    hit_mask_image,
+    shade_view,
+    stereo,
+    stereo_camera,
+)
 from tctorch.techniques.ssao import ssao
 from tctorch.techniques.tssao import TemporalSSAO
+from tctorch.utils.metrics import psnr, rmse
+from tctorch.utils.shading import ExpensiveShader, lambert
 
 from .report_context import ReportContext
 from .report_images import grey_rgb

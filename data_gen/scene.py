@@ -14,8 +14,8 @@ optionally a uniform scale) that places the rest-frame mesh at time ``t``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 import torch

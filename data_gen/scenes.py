@@ -26,8 +26,7 @@ import trimesh
 
 from tctorch.core.errors import SettingsError
 
-from .scene import (CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject,
-                    rigid_transform)
+from .scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, rigid_transform
 
 SCULPTURE_SUBDIVISIONS = 8  # icosphere level: 20 * 4^8 = 1,310,720 triangles
 

@@ -8,9 +8,9 @@ makes the result independent of that order.
 from __future__ import annotations
 
 import multiprocessing
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from typing import Callable, Sequence
 
 
 def run_local(specs: Sequence, task: Callable, workers: int, retries: int, on_done: Callable,

@@ -18,8 +18,15 @@ from PIL import Image
 
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
+from tctorch.techniques.multipass import (
+    MultipassSettings,
+    error_image,
+    hit_mask_image,
+    shade_view,
+    stereo,
+    stereo_camera,
+)
 from tctorch.utils.metrics import psnr
-from tctorch.techniques.multipass import MultipassSettings, error_image, hit_mask_image, shade_view, stereo, stereo_camera
 from tctorch.utils.shading import ExpensiveShader
 
 GAMMA = 2.2  # display encoding of the linear images (an sRGB approximation)

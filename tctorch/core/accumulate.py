@@ -29,8 +29,9 @@ The stateful path over frames (preallocated history, moments, the fused compiled
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -40,7 +41,7 @@ from torch import nn
 from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, settings_from
 from .errors import DTypeError, SettingsError
 from .gbuffer import GBuffer
-from .reproject import ReprojectSettings, ReprojectionTaps, fetch, reprojection_taps
+from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
 # ------------------------------------------------------------------------------------ constants
 DEFAULT_ALPHA = 0.1  # weight of the current sample (N_alpha = 19); Yang et al. 2009 use 0.1-0.2

@@ -26,8 +26,8 @@ its ``previous``.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import torch
 
@@ -37,7 +37,7 @@ from .checks import FLOAT_DTYPES, check_dtype, check_float, check_shape, check_t
 from .errors import DTypeError, SettingsError, ShapeError
 from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
-from .reproject import ReprojectSettings, Reprojection, ReprojectionTaps, fetch, geometry_dtype, is_static
+from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, is_static
 
 __all__ = ["CacheSettings", "ReprojectionCache", "shade_misses"]
 

@@ -22,8 +22,8 @@ Conventions (docs/ARCHITECTURE.md):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 import torch
 
@@ -299,7 +299,7 @@ class Camera:
     # ----------------------------------------------------------------------------------- builders
     @staticmethod
     def from_fov(fov_y_degrees: float, width: int, height: int, view_from_world=None,
-                 jitter=None, **kw) -> "Camera":
+                 jitter=None, **kw) -> Camera:
         """A perspective camera from a vertical field of view (degrees), square pixels, centred."""
         if not (0.0 < float(fov_y_degrees) < 180.0):
             raise SettingsError(f"fov_y_degrees: expected in (0, 180), got {fov_y_degrees}")
@@ -309,7 +309,7 @@ class Camera:
 
     @staticmethod
     def from_matrices(intrinsics, view_from_world, width: int, height: int, jitter=None,
-                      **kw) -> "Camera":
+                      **kw) -> Camera:
         """A camera from a ``(3, 3)``/``(B, 3, 3)`` K and a ``(4, 4)``/``(B, 4, 4)`` pose (default identity)."""
         k = _batched(intrinsics, (3, 3), "intrinsics")
         if view_from_world is None:
@@ -325,7 +325,7 @@ class Camera:
 
     @staticmethod
     def orthographic_from_extent(extent_y: float, width: int, height: int, view_from_world=None,
-                                 **kw) -> "Camera":
+                                 **kw) -> Camera:
         """An orthographic camera whose image spans ``extent_y`` world units vertically."""
         if not extent_y > 0:
             raise SettingsError(f"extent_y: expected > 0, got {extent_y}")
@@ -334,7 +334,7 @@ class Camera:
         return Camera.from_matrices(k, view_from_world, width, height, orthographic=True, **kw)
 
     @staticmethod
-    def stack(cameras: Sequence["Camera"]) -> "Camera":
+    def stack(cameras: Sequence[Camera]) -> Camera:
         """Concatenate cameras of one image size, projection kind and depth range along the batch."""
         if len(cameras) == 0:
             raise ShapeError("Camera.stack: expected at least one camera, got none")
@@ -351,7 +351,7 @@ class Camera:
             jitter=torch.cat([c.jitter for c in cameras]),
         )
 
-    def __getitem__(self, index) -> "Camera":
+    def __getitem__(self, index) -> Camera:
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return replace(self, intrinsics=self.intrinsics[index],
@@ -360,17 +360,17 @@ class Camera:
     def __len__(self) -> int:
         return self.intrinsics.shape[0]
 
-    def with_pose(self, view_from_world) -> "Camera":
+    def with_pose(self, view_from_world) -> Camera:
         """The same cameras with a new ``(4, 4)`` or ``(B, 4, 4)`` ``view_from_world``."""
         v = _batched(view_from_world, (4, 4), "view_from_world", self.device)
         return replace(self, view_from_world=_expand_batch(v, len(self), "view_from_world"))
 
-    def with_jitter(self, jitter) -> "Camera":
+    def with_jitter(self, jitter) -> Camera:
         """The same cameras with a new ``(2,)`` or ``(B, 2)`` jitter in pixels."""
         j = _batched(jitter, (2,), "jitter", self.device)
         return replace(self, jitter=_expand_batch(j, len(self), "jitter"))
 
-    def with_lens_offset(self, offset, focus_distance: float) -> "Camera":
+    def with_lens_offset(self, offset, focus_distance: float) -> Camera:
         """The pinhole camera of one thin-lens aperture sample: moved on the lens, image sheared.
 
         The eye moves by ``offset`` along this camera's view x, y (world units); the principal
@@ -402,7 +402,7 @@ class Camera:
         v[:, 1, 3] -= o[:, 1]
         return replace(self, intrinsics=k, view_from_world=v, jitter=self.jitter.expand(b, 2).clone())
 
-    def to(self, device) -> "Camera":
+    def to(self, device) -> Camera:
         return replace(self, intrinsics=self.intrinsics.to(device),
                        view_from_world=self.view_from_world.to(device), jitter=self.jitter.to(device))
 
@@ -453,7 +453,7 @@ class Camera:
         """``(B, 4, 4)`` float64 ``clip_from_view @ view_from_world``."""
         return self.clip_from_view(jittered) @ self.view_from_world
 
-    def view_from_view(self, other: "Camera") -> torch.Tensor:
+    def view_from_view(self, other: Camera) -> torch.Tensor:
         """``(B, 4, 4)`` float64 transform from ``other``'s view space into this camera's view space.
 
         Formed in float64 from the two poses, so its translation is small when the cameras are

@@ -7,8 +7,8 @@ once and is meant for inputs that are not in a per-pixel hot path or that must b
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import fields
-from typing import Iterable, Sequence
 
 import torch
 

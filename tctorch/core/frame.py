@@ -37,8 +37,8 @@ cut needs no call on every technique: ``stream.next(gb, cam, cut=True)`` is enou
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, Callable, ClassVar
-
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 from .camera import Camera
 from .checks import check_bool, resolve_settings
@@ -72,7 +72,7 @@ class Frame:
 
     __slots__ = ("gbuffer", "camera", "previous", "index", "scene_static", "_memo", "_versions")
 
-    def __init__(self, gbuffer: GBuffer, camera: Camera | None = None, previous: "Frame | None" = None,
+    def __init__(self, gbuffer: GBuffer, camera: Camera | None = None, previous: Frame | None = None,
                  index: int = 0, scene_static: bool | None = None):
         if not isinstance(gbuffer, GBuffer):
             raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
@@ -146,7 +146,7 @@ class Frame:
         s = key[1]
         return self.memo(key, lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera, prev.camera))
 
-    def next(self, gbuffer: GBuffer, camera: Camera | None = None, scene_static: bool | None = None) -> "Frame":
+    def next(self, gbuffer: GBuffer, camera: Camera | None = None, scene_static: bool | None = None) -> Frame:
         """The frame after this one (its ``previous`` is this frame, whose own ``previous`` is dropped)."""
         self.check_unchanged()
         self.previous = None  # only the last two frames stay referenced

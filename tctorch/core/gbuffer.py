@@ -6,8 +6,8 @@ hold the documented background value of each layer, never NaN.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
-from typing import Iterator
 
 import torch
 
@@ -98,13 +98,13 @@ class GBuffer:
     def __len__(self) -> int:
         return self.hit.shape[0]
 
-    def __getitem__(self, index) -> "GBuffer":
+    def __getitem__(self, index) -> GBuffer:
         """Frames by index or slice; an int keeps the batch dim (``gb[3]`` has B = 1)."""
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return replace(self, **{k: v[index] for k, v in self.items()})
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> "GBuffer":
+    def to(self, device=None, dtype: torch.dtype | None = None) -> GBuffer:
         """Move every layer to ``device``; cast the float layers (only) to ``dtype``."""
         out = {}
         for k, v in self.items():
@@ -113,7 +113,7 @@ class GBuffer:
         return replace(self, **out)
 
     @staticmethod
-    def cat(buffers: list["GBuffer"]) -> "GBuffer":
+    def cat(buffers: list[GBuffer]) -> GBuffer:
         """Concatenate along the batch; layers must be present in all or none."""
         if len(buffers) == 0:
             raise ShapeError("GBuffer.cat: expected at least one GBuffer, got none")

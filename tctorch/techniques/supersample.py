@@ -85,7 +85,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..core.accumulate import Accumulation, AccumulateSettings, accumulate, signal_residual
+from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import check_bool, check_float, check_int, check_range, check_same_device
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError

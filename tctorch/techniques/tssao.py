@@ -43,8 +43,20 @@ from ..core.errors import SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
 from ..core.reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
-from .ssao import (DEFAULT_BIAS, SSAOFrame, SSAOSettings, check_camera, check_depth, compact_rows, occluded,
-                   pixel_from_view, prepare_frame, sample_kernel, surface_depth, to_image)
+from .ssao import (
+    DEFAULT_BIAS,
+    SSAOFrame,
+    SSAOSettings,
+    check_camera,
+    check_depth,
+    compact_rows,
+    occluded,
+    pixel_from_view,
+    prepare_frame,
+    sample_kernel,
+    surface_depth,
+    to_image,
+)
 
 __all__ = ["TSSAOSettings", "TemporalSSAO", "convergence_filter", "invalidation_confidence", "invalidation_region"]
 

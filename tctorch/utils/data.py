@@ -24,8 +24,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import torch
 from safetensors import safe_open
@@ -60,7 +60,7 @@ def load_manifest(root: str | os.PathLike) -> dict:
     if not os.path.isfile(path):
         raise DatasetError(f"{os.fspath(root)!r} is not a dataset directory: no {MANIFEST_NAME}")
     try:
-        with open(path, "r", encoding="utf-8") as f:
+        with open(path, encoding="utf-8") as f:
             manifest = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: manifest is not valid JSON ({e})") from None

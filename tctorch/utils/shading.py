@@ -38,7 +38,15 @@ from dataclasses import dataclass
 import torch
 
 from ..core.camera import Camera
-from ..core.checks import check_dtype, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
+from ..core.checks import (
+    check_dtype,
+    check_float,
+    check_range,
+    check_same_device,
+    check_shape,
+    check_tensor,
+    resolve_settings,
+)
 from ..core.errors import SettingsError, ShapeError
 from ..core.gbuffer import GBuffer
 

@@ -17,16 +17,16 @@ from safetensors import safe_open
 
 from data_gen.dataset import DatasetSettings, generate_dataset, plan
 from data_gen.dataset_file import FLOAT16_LAYERS, FORMAT, LOWRES_KEYS, lowres_jitter, sequence_layout
-from data_gen.seeding import derive_seed
-from data_gen.shading_model import compose_shading
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
+from data_gen.seeding import derive_seed
+from data_gen.shading_model import compose_shading
 from tctorch import FrameStream, ReprojectionCache
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.checks import settings_from
-from tctorch.utils.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
 from tctorch.core.errors import SettingsError
 from tctorch.core.gbuffer import GBuffer
+from tctorch.utils.data import MANIFEST_NAME, DatasetError, SequenceDataset, verify_dataset
 
 # Other work may edit the sources while these tests run; the workers they start import the code
 # later than this process, so the source hash could differ. Name the code for all of them.
@@ -392,8 +392,8 @@ def test_import_closure_resolves_nested_packages(tmp_path):
 
 
 def test_light_irradiance_matches_per_pixel_loop():
-    from data_gen.shading_model import light_irradiance
     from data_gen.scene import DirectionalLight, PointLight, RectLight, SpotLight
+    from data_gen.shading_model import light_irradiance
     g = torch.Generator().manual_seed(3)
     p = torch.randn(1, 3, 5, 6, generator=g)
     n = torch.nn.functional.normalize(torch.randn(1, 3, 5, 6, generator=g), dim=1)

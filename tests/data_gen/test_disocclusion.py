@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from embree_truth import near_own_surface, surface_points
 
 from data_gen.raycast import Renderer, render_sequence
 from data_gen.scenes import get_scene
 from tctorch.core.reproject import ReprojectSettings, reprojection_taps
+
+from embree_truth import near_own_surface, surface_points
 
 W, H, FRAMES = 96, 64, 5
 DIST_REL_TOL = 1e-3  # relative agreement of traced and expected distance: Embree is float32

@@ -10,16 +10,25 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load, save_file
 
-from tctorch import GBuffer, halton_jitter
-from tctorch.utils.data import file_sha256
-from tctorch.core.errors import SettingsError
-
 import data_gen.export as export
-from data_gen.export import (CAMERA_KEYS, IMAGE_KEYS, KEYS, SequenceFileError, StreamingSafetensorsWriter,
-                             atomic_write_bytes, gbuffer_of, read_sequence, save_atomic, sequence_file_name,
-                             write_sequence)
+from data_gen.export import (
+    CAMERA_KEYS,
+    IMAGE_KEYS,
+    KEYS,
+    SequenceFileError,
+    StreamingSafetensorsWriter,
+    atomic_write_bytes,
+    gbuffer_of,
+    read_sequence,
+    save_atomic,
+    sequence_file_name,
+    write_sequence,
+)
 from data_gen.raycast import render_sequence
 from data_gen.scenes import get_scene
+from tctorch import GBuffer, halton_jitter
+from tctorch.core.errors import SettingsError
+from tctorch.utils.data import file_sha256
 
 W, H, T = 32, 24, 3
 

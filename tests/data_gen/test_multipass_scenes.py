@@ -9,12 +9,22 @@ import torch
 
 pytest.importorskip("embreex")
 
-from embree_truth import near_own_surface, surface_points  # noqa: E402
+from data_gen.raycast import Renderer
+from data_gen.scenes import get_scene
+from tctorch.techniques.multipass import (
+    MultipassSettings,
+    brute_force,
+    depth_of_field,
+    lens_cameras,
+    motion_blur,
+    reuse_view,
+    shade_view,
+    shutter_times,
+    stereo,
+    stereo_camera,
+)
 
-from data_gen.raycast import Renderer  # noqa: E402
-from data_gen.scenes import get_scene  # noqa: E402
-from tctorch.techniques.multipass import (MultipassSettings, brute_force, depth_of_field, lens_cameras,  # noqa: E402
-                               motion_blur, reuse_view, shade_view, shutter_times, stereo, stereo_camera)
+from embree_truth import near_own_surface, surface_points
 
 W, H = 96, 64
 VISIBLE_REL_TOL = 1e-3  # float32 Embree hit distance vs the stored float32 point: same surface point

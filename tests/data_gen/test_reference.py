@@ -16,15 +16,18 @@ import trimesh
 from scipy import integrate
 
 import tctorch.core.camera
-from tctorch import GBuffer
-from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
-
 from data_gen.raycast import Renderer
 from data_gen.reference import (
-    ambient_occlusion, area_shadow, cosine_hemisphere, fibonacci_lattice,
-    hard_shadow, orthonormal_basis,
+    ambient_occlusion,
+    area_shadow,
+    cosine_hemisphere,
+    fibonacci_lattice,
+    hard_shadow,
+    orthonormal_basis,
 )
 from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
+from tctorch import GBuffer
+from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
 
 # Monte-Carlo tolerances: the module promises a per-pixel RMS error <= 0.5/sqrt(n); averages over
 # P pixels with independent rotations shrink it by sqrt(P). 4 sigma of that bound keeps the

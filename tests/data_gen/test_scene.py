@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 import trimesh
 
-from data_gen.scene import (CameraPath, DirectionalLight, Keyframes, PointLight, RectLight, Scene, SceneObject,
-                            SpotLight, check_rigid, rigid_transform)
+from data_gen.scene import (
+    CameraPath,
+    DirectionalLight,
+    Keyframes,
+    PointLight,
+    RectLight,
+    Scene,
+    SceneObject,
+    SpotLight,
+    check_rigid,
+    rigid_transform,
+)
 from data_gen.scenes import SCENE_NAMES, get_scene, sculpture_mesh
 from tctorch import Camera
 

@@ -7,8 +7,6 @@ import math
 import pytest
 import torch
 
-from analytic import camera_at, default_scene
-from conftest import assert_close
 from tctorch import CacheSettings, Frame, FrameStream, GBuffer, ReprojectionCache
 from tctorch.core import cache as cache_module
 from tctorch.core import frame as frame_module
@@ -17,6 +15,9 @@ from tctorch.core.accumulate import AccumulateSettings, accumulate, reproject_ac
 from tctorch.core.cache import shade_misses
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError, StaleInputError
 from tctorch.core.reproject import ReprojectSettings, native_available, reprojection_taps, set_native
+
+from analytic import camera_at, default_scene
+from conftest import assert_close
 
 NO_GEOMETRY = ReprojectSettings(depth=False, normal=False, object_id=False)
 

@@ -7,14 +7,28 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import assert_close
 from tctorch.core import camera as C
 from tctorch.core.camera import (
-    Camera, halton, halton_jitter, look_at, ndc_to_pixel, opengl_clip_from_view, orthonormal_basis,
-    pixel_grid, pixel_to_ndc, rigid_inverse, transform_points, transform_vectors, view_from_world_from,
-    view_from_world_to, from_pytorch3d_rt, to_pytorch3d_rt,
+    Camera,
+    from_pytorch3d_rt,
+    halton,
+    halton_jitter,
+    look_at,
+    ndc_to_pixel,
+    opengl_clip_from_view,
+    orthonormal_basis,
+    pixel_grid,
+    pixel_to_ndc,
+    rigid_inverse,
+    to_pytorch3d_rt,
+    transform_points,
+    transform_vectors,
+    view_from_world_from,
+    view_from_world_to,
 )
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError, TctorchError
+
+from conftest import assert_close
 
 W, H = 40, 30
 DTYPES = [torch.float32, torch.float64]

@@ -8,8 +8,15 @@ import pytest
 import torch
 
 from tctorch.core.checks import (
-    FLOAT_DTYPES, check_dtype, check_finite, check_float, check_range, check_same_device,
-    check_shape, check_tensor, settings_from,
+    FLOAT_DTYPES,
+    check_dtype,
+    check_finite,
+    check_float,
+    check_range,
+    check_same_device,
+    check_shape,
+    check_tensor,
+    settings_from,
 )
 from tctorch.core.errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError, TctorchError
 

@@ -12,9 +12,18 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from tctorch.utils.data import (MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, DatasetError,
-                          SequenceDataset, load_manifest, segments, verify_dataset, window_starts)
 from tctorch.core.errors import SettingsError
+from tctorch.utils.data import (
+    MANIFEST_FORMAT,
+    MANIFEST_NAME,
+    MANIFEST_VERSION,
+    DatasetError,
+    SequenceDataset,
+    load_manifest,
+    segments,
+    verify_dataset,
+    window_starts,
+)
 
 H, W = 6, 8
 

@@ -7,10 +7,11 @@ from dataclasses import dataclass
 import pytest
 import torch
 
-from analytic import camera_at, default_scene
 from tctorch import Frame, FrameStream, GBuffer, TemporalTechnique
 from tctorch.core.errors import DTypeError, SettingsError, StaleInputError
 from tctorch.core.reproject import ReprojectSettings, reprojection_taps
+
+from analytic import camera_at, default_scene
 
 
 def _gbuffers(n=3, w=16, h=12):

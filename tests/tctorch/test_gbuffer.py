@@ -7,9 +7,10 @@ from dataclasses import FrozenInstanceError, fields
 import pytest
 import torch
 
-from conftest import assert_close
 from tctorch.core.errors import DeviceError, DTypeError, ShapeError
 from tctorch.core.gbuffer import BACKGROUND_ID, GBuffer
+
+from conftest import assert_close
 
 B, H, W = 3, 6, 5
 

@@ -9,11 +9,12 @@ import pytest
 import torch
 from scipy.ndimage import correlate1d
 
-from conftest import assert_close
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.gbuffer import GBuffer
-from tctorch.utils.metrics import mse, psnr, rmse, ssim, temporal_flicker, warped_flicker
 from tctorch.core.reproject import ReprojectSettings, reproject
+from tctorch.utils.metrics import mse, psnr, rmse, ssim, temporal_flicker, warped_flicker
+
+from conftest import assert_close
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -9,15 +9,28 @@ from dataclasses import replace
 import pytest
 import torch
 
-from analytic import camera_at, default_scene
-from conftest import assert_close
 from tctorch import Camera, GBuffer
 from tctorch.core.camera import thin_lens_offsets
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
-from tctorch.techniques.multipass import (EYE_LAYER, MultipassSettings, brute_force, depth_of_field, error_image,
-                               hit_mask_image, lens_cameras, motion_blur, reuse_view, shade_view,
-                               shutter_times, stereo, stereo_camera)
 from tctorch.core.reproject import ReprojectSettings
+from tctorch.techniques.multipass import (
+    EYE_LAYER,
+    MultipassSettings,
+    brute_force,
+    depth_of_field,
+    error_image,
+    hit_mask_image,
+    lens_cameras,
+    motion_blur,
+    reuse_view,
+    shade_view,
+    shutter_times,
+    stereo,
+    stereo_camera,
+)
+
+from analytic import camera_at, default_scene
+from conftest import assert_close
 
 W, H = 48, 32
 LIGHT = (-0.3, -1.0, -0.5)  # toward the light, y-down world of the analytic scene

@@ -7,15 +7,23 @@ import math
 import pytest
 import torch
 
-from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
 from tctorch.core.cache import shade_misses
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
-from tctorch.utils.shading import (
-    ExpensiveShader, ExpensiveShaderSettings, blinn_phong_specular, checker, fbm, lambert,
-    normalize, value_noise, view_directions,
-)
 from tctorch.utils import shading as S
+from tctorch.utils.shading import (
+    ExpensiveShader,
+    ExpensiveShaderSettings,
+    blinn_phong_specular,
+    checker,
+    fbm,
+    lambert,
+    normalize,
+    value_noise,
+    view_directions,
+)
+
+from conftest import assert_close
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -8,13 +8,23 @@ import pytest
 import torch
 from scipy.integrate import quad
 
-from analytic import AnalyticScene, Plane, Sphere, camera_at
-from conftest import assert_close
 from tctorch import Camera
 from tctorch.core.camera import look_at
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
-from tctorch.techniques.ssao import (DEPTH_EPS, SSAO, SSAOSettings, pixel_from_view, rotation_angles,
-                                     sample_kernel, ssao, view_normals, view_positions)
+from tctorch.techniques.ssao import (
+    DEPTH_EPS,
+    SSAO,
+    SSAOSettings,
+    pixel_from_view,
+    rotation_angles,
+    sample_kernel,
+    ssao,
+    view_normals,
+    view_positions,
+)
+
+from analytic import AnalyticScene, Plane, Sphere, camera_at
+from conftest import assert_close
 
 # tolerances of the analytic comparisons (AO units, in [0, 1])
 CORNER_TOL_256 = 0.03  # 256 Halton samples: QMC error ~1/256 plus the pixel's distance spread

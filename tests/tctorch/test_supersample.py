@@ -9,18 +9,28 @@ from dataclasses import replace
 import pytest
 import torch
 
-from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
-from conftest import assert_close
 from tctorch import Camera, GBuffer, look_at
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, FrameStream
-from tctorch.utils.metrics import rmse
-from tctorch.utils.shading import checker
 from tctorch.techniques import supersample
 from tctorch.techniques.supersample import (
-    FINE_SPACING, MIN_TENT_WEIGHT, MIX_MOTION_TOLERANCE, NO_ID, SCHEDULE, SUBPIXEL_OFFSETS, UNWRITTEN,
-    AmortizedSupersampler, SupersampleSettings, dilate_background, subpixel_jitter,
+    FINE_SPACING,
+    MIN_TENT_WEIGHT,
+    MIX_MOTION_TOLERANCE,
+    NO_ID,
+    SCHEDULE,
+    SUBPIXEL_OFFSETS,
+    UNWRITTEN,
+    AmortizedSupersampler,
+    SupersampleSettings,
+    dilate_background,
+    subpixel_jitter,
 )
+from tctorch.utils.metrics import rmse
+from tctorch.utils.shading import checker
+
+from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
+from conftest import assert_close
 
 W, H = 32, 24
 FREQ = 3.0  # checker cells per unit: 2-5 px cells in these views

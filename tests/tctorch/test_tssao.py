@@ -6,16 +6,17 @@ import math
 
 import pytest
 import torch
+from test_ssao import _one_thread, corner_scene, corner_view  # noqa: F401 (_one_thread: an autouse fixture)
 
-from analytic import AnalyticScene, Plane, Sphere, camera_at
-from conftest import assert_close
 from tctorch import Camera, GBuffer
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.ssao import prepare_frame, ssao
 from tctorch.techniques.tssao import TemporalSSAO, TSSAOSettings, convergence_filter
-from test_ssao import _one_thread, corner_scene, corner_view  # noqa: F401 (_one_thread: an autouse fixture)
+
+from analytic import AnalyticScene, Plane, Sphere, camera_at
+from conftest import assert_close
 
 
 class Feed:
