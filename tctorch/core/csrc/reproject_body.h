@@ -1,0 +1,543 @@
+/* The kernels of reproject.h, included once per float type (see there for the macros). */
+
+/* Mirrors tctorch/core/reproject.py and ReprojectionCache operation by operation (see there for the
+   meaning of every test). Compiled with -ffp-contract=off so that no multiply-add is fused and
+   the results agree with the torch code. The pixels of a row are processed in chunks of CH,
+   stage by stage, in short branch-free loops that the compiler vectorizes (gathers included);
+   full chunks are compiled with a constant trip count (chunk_taps_full, cache_chunk_full). */
+
+typedef struct {
+    int64_t B, H, W, PH, PW, K;
+    const T_ *motion, *ze, *ncur; const int32_t* idcur; const uint8_t* hcur;
+    const T_ *pz, *pslope, *pn; const int32_t* pid; const uint8_t* phit;
+    int outside; T_ tol, slope_scale, cosmin, thresh, occmax;
+    int identity;              /* static frame: the tap is the pixel itself, no slope term */
+    int slope_hit;             /* pslope's sign bit is set where the previous frame missed (the
+                                  general path then reads the taps' hits from it, not from phit) */
+    /* this frame's layers for the next frame (cache_step only; NULL: not written): copies of the
+       layers the cache does not hold by reference, and the slope map of cur_depth */
+    const T_* cur_depth; const uint8_t* cur_hit;
+    T_ *st_depth, *st_normal, *st_slope; int32_t* st_id; uint8_t* st_hit;
+    int st_slope_hit;          /* st_slope carries !cur_hit in its sign bit (as slope_hit reads it) */
+} SUF(Args);
+
+typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } SUF(Chunk);
+
+/* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1; a
+   neighbour counts if finite and of the same id (ids may be NULL); an extremum has no slope */
+static inline T_ SUF(axis_slope)(T_ c, T_ f, T_ b, T_ pen_f, T_ pen_b) {
+    /* pen_f / pen_b: 0 where the neighbour may count, inf where not (float masks: vectorizable).
+       af, ab = |difference| where it counts and is finite, else inf; m = inf iff neither counts */
+    const T_ inf = (T_)INFINITY;
+    T_ df = f - c, db = c - b;
+    T_ af = FABS_(df), ab = FABS_(db);
+    af = af <= MAXV_ ? af : inf; af = af > pen_f ? af : pen_f;
+    ab = ab <= MAXV_ ? ab : inf; ab = ab > pen_b ? ab : pen_b;
+    T_ m = af < ab ? af : ab, mx = af < ab ? ab : af;
+    int opp = ((df > 0) & (db < 0)) | ((df < 0) & (db > 0));  /* an extremum when both count */
+    T_ r = m == inf ? 0 : m;
+    return (opp & (mx < inf)) ? 0 : r;
+}
+
+/* one pixel of a row (the general form: also the image's first and last columns) */
+static inline T_ SUF(slope_px)(const T_* restrict r, const int32_t* restrict ri, int64_t W, int64_t j, int64_t ju,
+                              int64_t jd, int hu, int hd, T_ scale) {
+    const T_ inf = (T_)INFINITY;
+    int64_t jr = j + 1 < W ? j + 1 : j, jl = j > 0 ? j - 1 : j;
+    int ur = j + 1 < W, ul = j > 0, uu = hu, ud = hd;
+    if (ri) { int32_t ci = ri[j]; ur &= ri[jr] == ci; ul &= ri[jl] == ci; uu &= ri[j + ju] == ci; ud &= ri[j + jd] == ci; }
+    T_ c = r[j];
+    T_ ax = SUF(axis_slope)(c, r[jr], r[jl], ur ? 0 : inf, ul ? 0 : inf);
+    T_ ay = SUF(axis_slope)(c, r[j + jd], r[j + ju], ud ? 0 : inf, uu ? 0 : inf);
+    return scale * (ax + ay);
+}
+
+/* out[t] = the slope of pixel (i, j0 + t), t < n; with hit (this chunk's hits, may be NULL) the
+   sign bit of out carries !hit (the slope itself is >= +0, so |out| is the slope, bit for bit).
+   The interior columns (both horizontal neighbours exist) are one branch-free loop of
+   contiguous loads; the first and last columns take the general form. */
+static void SUF(slope_row)(const T_* restrict z, const int32_t* restrict ids, int64_t H, int64_t W, int64_t i,
+                          int64_t j0, int n, T_ scale, const uint8_t* restrict hit, T_* restrict out) {
+    const T_ inf = (T_)INFINITY;
+    const T_* r = z + i * W;
+    const int64_t ju = i > 0 ? -W : 0, jd = i + 1 < H ? W : 0;
+    const int hu = i > 0, hd = i + 1 < H;
+    const T_ pu = hu ? 0 : inf, pd = hd ? 0 : inf;
+    const int32_t* ri = ids ? ids + i * W : 0;
+    int t0 = 0, t1 = n;
+    if (n > 0 && j0 == 0) { out[0] = SUF(slope_px)(r, ri, W, 0, ju, jd, hu, hd, scale); t0 = 1; }
+    if (t1 > t0 && j0 + n == W) { out[n - 1] = SUF(slope_px)(r, ri, W, W - 1, ju, jd, hu, hd, scale); t1 = n - 1; }
+    const T_* restrict rc = r + j0;
+    const T_* restrict rup = rc + ju;
+    const T_* restrict rdn = rc + jd;
+    if (ri) {
+        const int32_t* restrict ic = ri + j0;
+        const int32_t* restrict iup = ic + ju;
+        const int32_t* restrict idn = ic + jd;
+        for (int t = t0; t < t1; ++t) {
+            int32_t ci = ic[t];
+            T_ pr = ic[t + 1] == ci ? 0 : inf, pl = ic[t - 1] == ci ? 0 : inf;
+            T_ puu = iup[t] == ci ? pu : inf, pdd = idn[t] == ci ? pd : inf;
+            T_ c = rc[t];
+            T_ ax = SUF(axis_slope)(c, rc[t + 1], rc[t - 1], pr, pl);
+            T_ ay = SUF(axis_slope)(c, rdn[t], rup[t], pdd, puu);
+            out[t] = scale * (ax + ay);
+        }
+    } else {
+        for (int t = t0; t < t1; ++t) {
+            T_ c = rc[t];
+            T_ ax = SUF(axis_slope)(c, rc[t + 1], rc[t - 1], 0, 0);
+            T_ ay = SUF(axis_slope)(c, rdn[t], rup[t], pd, pu);
+            out[t] = scale * (ax + ay);
+        }
+    }
+    if (hit) for (int t = 0; t < n; ++t) out[t] = COPYSIGN_(out[t], hit[t] ? (T_)1 : (T_)-1);
+}
+
+void SUF(slope_map)(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t* ids, const uint8_t* hit,
+                   double scale_d, T_* out, int64_t r0, int64_t r1) {
+    const T_ scale = (T_)scale_d;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        int64_t b = bi / H, i = bi % H;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            int n = (int)(W - j0 < CH ? W - j0 : CH);
+            SUF(slope_row)(z + b * H * W, ids ? ids + b * H * W : 0, H, W, i, j0, n, scale,
+                          hit ? hit + b * H * W + i * W + j0 : 0, out + b * H * W + i * W + j0);
+        }
+    }
+}
+
+/* dst[0 .. n-1] = src: a chunk of an output plane. A full chunk on a 64-byte boundary is written
+   with streaming stores (float32, AVX-512): the frame's outputs are far larger than the caches
+   and are read again only at the next frame, so they skip the read-for-ownership of a plain store.
+   cache_step ends with a store fence, before its results are used. */
+static inline void SUF(put)(T_* restrict dst, const T_* restrict src, int n) {
+#if FASTWIN_
+    if (n == CH && ((uintptr_t)dst & 63) == 0) {
+        for (int t = 0; t < CH; t += 16) _mm512_stream_ps(dst + t, _mm512_loadu_ps(src + t));
+        return;
+    }
+#endif
+    for (int t = 0; t < n; ++t) dst[t] = src[t];
+}
+
+/* prefetch the CH elements (of elem bytes) at base + off; base may be NULL (a layer not read) */
+static inline void SUF(pf_chunk)(const void* base, int64_t off, int elem) {
+    if (!base) return;
+    const char* p = (const char*)base + off * elem;
+    for (int l = 0; l < CH * elem; l += 64) __builtin_prefetch(p + l, 0, 3);
+}
+
+/* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
+   read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
+   within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
+   The same elements are read either way (a group whose taps spread wider is gathered). */
+#define WG 16  /* pixels per window group */
+#define WN 32  /* elements per window */
+/* Prefetch distances (elements): a frame streams ~25 planes at once, more than the hardware
+   prefetchers follow; the previous planes are read about where this chunk's taps read now plus
+   two chunks, the current ones one chunk ahead */
+#define PF_PREV (2 * CH)
+#define PF_CUR CH
+typedef struct { int32_t base[CH / WG]; int32_t fit[CH / WG]; } SUF(Win);
+
+static inline void SUF(win_prepare)(const int32_t* restrict q, int n, int64_t np, SUF(Win)* restrict w) {
+#if FASTWIN_
+    for (int g = 0; g * WG + WG <= n; ++g) {
+        __m512i qv = _mm512_loadu_si512((const void*)(q + g * WG));
+        int64_t b0 = _mm512_reduce_min_epi32(qv);
+        b0 = b0 > np - WN ? np - WN : b0;  /* the window stays inside the plane */
+        __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32((int32_t)b0));
+        w->base[g] = (int32_t)b0;
+        w->fit[g] = (np >= WN) & (_mm512_cmpge_epu32_mask(rel, _mm512_set1_epi32(WN)) == 0);
+    }
+#else
+    (void)q; (void)n; (void)np; (void)w;
+#endif
+}
+
+/* out[t] = p[q[t]] */
+static inline void SUF(take)(const T_* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w, int n,
+                            T_* restrict out) {
+    int t = 0;
+#if FASTWIN_
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m512i qv = _mm512_loadu_si512((const void*)(q + t));
+        __m512 v;
+        if (w->fit[g]) {
+            const T_* pb = p + w->base[g];
+            __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
+            v = _mm512_permutex2var_ps(_mm512_loadu_ps(pb), rel, _mm512_loadu_ps(pb + WG));
+            __builtin_prefetch(pb + PF_PREV, 0, 3); __builtin_prefetch(pb + PF_PREV + WG, 0, 3);
+        } else {
+            v = _mm512_i32gather_ps(qv, p, 4);
+        }
+        _mm512_storeu_ps(out + t, v);
+    }
+#else
+    (void)w;
+#endif
+    for (; t < n; ++t) out[t] = p[q[t]];
+}
+
+static inline void SUF(take_i32)(const int32_t* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w,
+                                int n, int32_t* restrict out) {
+    int t = 0;
+#if FASTWIN_
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m512i qv = _mm512_loadu_si512((const void*)(q + t));
+        __m512i v;
+        if (w->fit[g]) {
+            const int32_t* pb = p + w->base[g];
+            __builtin_prefetch(pb + PF_PREV, 0, 3); __builtin_prefetch(pb + PF_PREV + WG, 0, 3);
+            __m512i rel = _mm512_sub_epi32(qv, _mm512_set1_epi32(w->base[g]));
+            v = _mm512_permutex2var_epi32(_mm512_loadu_si512((const void*)pb), rel,
+                                          _mm512_loadu_si512((const void*)(pb + WG)));
+        } else {
+            v = _mm512_i32gather_epi32(qv, p, 4);
+        }
+        _mm512_storeu_si512((void*)(out + t), v);
+    }
+#else
+    (void)w;
+#endif
+    for (; t < n; ++t) out[t] = p[q[t]];
+}
+
+/* the taps of pixels (b, i, j0 .. j0+n-1): q (remapped), w (renormalised), v, qx, qy */
+static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int n,
+                           SUF(Chunk)* restrict c) {
+    const int64_t H = a->H, W = a->W, PH = a->PH, PW = a->PW, HW = H * W, PHW = PH * PW;
+    const int K = (int)a->K;
+    const T_ half = (T_)0.5, one = (T_)1;
+    const int64_t p0 = i * W + j0;
+    const int32_t ip0 = (int32_t)p0;
+    if (a->identity) {  /* tctorch.core.reproject._identity_taps */
+        for (int t = 0; t < n; ++t) { c->v[t] = 1; c->q[0][t] = ip0 + t; c->w[0][t] = one;
+            c->qx[t] = (T_)(int32_t)(j0 + t) + half; c->qy[t] = (T_)(int32_t)i + half; }
+        if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; const uint8_t* ph = a->phit + b * PHW + p0;
+            for (int t = 0; t < n; ++t) c->v[t] &= (h[t] != 0) & (ph[t] != 0); }
+        if (a->ze) { const T_* ze = a->ze + b * HW + p0; const T_* pz = a->pz + b * PHW + p0;
+            for (int t = 0; t < n; ++t) { T_ e = ze[t], zt = pz[t];
+                c->v[t] &= (FABS_(zt - e) <= FABS_(e) * a->tol) | (zt == e); } }
+        if (a->pn) { const T_* nb = a->pn + b * 3 * PHW + p0; const T_* cb = a->ncur + b * 3 * HW + p0;
+            for (int t = 0; t < n; ++t) { T_ dot = nb[t] * cb[t] + nb[PHW + t] * cb[HW + t];
+                dot = dot + nb[2 * PHW + t] * cb[2 * HW + t]; c->v[t] &= dot >= a->cosmin; } }
+        if (a->pid) { const int32_t* pi = a->pid + b * PHW + p0; const int32_t* ci = a->idcur + b * HW + p0;
+            for (int t = 0; t < n; ++t) c->v[t] &= pi[t] == ci[t]; }
+        for (int t = 0; t < n; ++t) c->w[0][t] = c->v[t] ? one : 0;
+        for (int k = 1; k < K; ++k) for (int t = 0; t < n; ++t) { c->q[k][t] = ip0 + t; c->w[k][t] = 0; }
+        return;
+    }
+    const T_* restrict mx = a->motion + b * 2 * HW + p0;
+    const T_* restrict my = mx + HW;
+    T_ fx[CH], fy[CH], tx[CH], ty[CH];
+    const T_ yi = (T_)(int32_t)i + half, PWf = (T_)PW, PHf = (T_)PH, xj0 = (T_)(int32_t)j0;
+    const int anywhere = !a->outside;
+    int32_t* restrict cv = c->v;
+    T_* restrict cqx = c->qx;
+    T_* restrict cqy = c->qy;
+    for (int t = 0; t < n; ++t) {
+        /* (T)(j0 + t) == (T)j0 + (T)t exactly for the int32 sizes the kernels accept */
+        T_ qx = mx[t] + ((xj0 + (T_)t) + half), qy = my[t] + yi;
+        int fin = (qx - qx) + (qy - qy) == 0;  /* both finite (else a NaN term) */
+        int inside = (qx >= 0) & (qx <= PWf) & (qy >= 0) & (qy <= PHf);  /* (of the raw point: the
+                                                       result is only used where it is finite) */
+        cv[t] = fin & (inside | anywhere);
+        cqx[t] = fin ? qx : 0; cqy[t] = fin ? qy : 0;
+    }
+    if (K == 1) {
+        for (int t = 0; t < n; ++t) { fx[t] = FLOOR_(cqx[t]); fy[t] = FLOOR_(cqy[t]); tx[t] = 0; ty[t] = 0; }
+    } else {
+        for (int t = 0; t < n; ++t) {
+            T_ x0 = FLOOR_(cqx[t] - half), y0 = FLOOR_(cqy[t] - half);
+            fx[t] = x0; fy[t] = y0; tx[t] = cqx[t] - half - x0; ty[t] = cqy[t] - half - y0; }
+    }
+    if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; for (int t = 0; t < n; ++t) cv[t] &= h[t] != 0; }
+    T_ ze[CH], allow[CH], cs[CH];
+    const int slope_on = a->ze && a->slope_scale > 0;
+    const int no_phit = !a->phit;  /* background test off: a slope_hit sign is not a test */
+    if (a->ze) {
+        const T_* z = a->ze + b * HW;
+        for (int t = 0; t < n; ++t) { ze[t] = z[p0 + t]; allow[t] = FABS_(ze[t]) * a->tol; }
+        if (slope_on) SUF(slope_row)(z, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale, 0, cs);
+    }
+    T_ total[CH], occ[CH];
+    for (int t = 0; t < n; ++t) { total[t] = 0; occ[t] = 0; }
+    const T_ PWm = (T_)(PW - 1), PHm = (T_)(PH - 1);
+    for (int k = 0; k < K; ++k) {
+        const T_ cx = (T_)(k & 1), cy = (T_)(k >> 1);
+        const int kx = k & 1, ky = k >> 1;
+        int32_t* restrict q = c->q[k];
+        T_* restrict w = c->w[k];
+        int32_t ok[CH], front[CH];  /* front: passes the depth test, yet in front by more than the
+                                       tolerance + the tap's own slope (an occluder if another object) */
+        for (int t = 0; t < n; ++t) {
+            T_ x = fx[t] + cx, y = fy[t] + cy;
+            int inb = (x >= 0) & (x <= PWm) & (y >= 0) & (y <= PHm);
+            T_ xc = x < 0 ? 0 : (x > PWm ? PWm : x);
+            T_ yc = y < 0 ? 0 : (y > PHm ? PHm : y);
+            q[t] = (int32_t)yc * (int32_t)PW + (int32_t)xc;
+            T_ wxk = kx ? tx[t] : one - tx[t], wyk = ky ? ty[t] : one - ty[t];
+            w[t] = K == 1 ? one : wxk * wyk;
+            ok[t] = inb | anywhere;
+        }
+        SUF(Win) win;
+        SUF(win_prepare)(q, n, PHW, &win);
+        if (a->ze) {
+            T_ pz[CH], ps[CH];  /* the taps' cached depth and slope */
+            SUF(take)(a->pz + b * PHW, q, &win, n, pz);
+            if (slope_on) {
+                SUF(take)(a->pslope + b * PHW, q, &win, n, ps);
+                if (a->slope_hit) for (int t = 0; t < n; ++t) {  /* the tap's hit is the slope's sign */
+                    T_ zt = pz[t], dz = zt - ze[t], praw = ps[t], pst = FABS_(praw);
+                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
+                    int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
+                    ok[t] &= zok & (no_phit | (COPYSIGN_(one, praw) > 0));
+                    occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
+                else for (int t = 0; t < n; ++t) {
+                    T_ zt = pz[t], dz = zt - ze[t], pst = ps[t];
+                    T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
+                    int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
+            } else {
+                for (int t = 0; t < n; ++t) {
+                    T_ zt = pz[t], dz = zt - ze[t];
+                    int zok = (FABS_(dz) <= allow[t]) | (zt == ze[t]);
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -allow[t]); }
+            }
+        }
+        if (a->pn) {
+            const T_* pn = a->pn + b * 3 * PHW;
+            T_ n0[CH], n1[CH], n2[CH];
+            SUF(take)(pn, q, &win, n, n0); SUF(take)(pn + PHW, q, &win, n, n1); SUF(take)(pn + 2 * PHW, q, &win, n, n2);
+            const T_* c0 = a->ncur + b * 3 * HW + p0; const T_* c1 = c0 + HW; const T_* c2 = c1 + HW;
+            const T_ cosmin = a->cosmin;
+            for (int t = 0; t < n; ++t) {
+                T_ dot = n0[t] * c0[t] + n1[t] * c1[t]; dot = dot + n2[t] * c2[t];
+                ok[t] &= dot >= cosmin; }
+        }
+        if (a->pid) { int32_t pi[CH]; const int32_t* ci = a->idcur + b * HW + p0;
+            SUF(take_i32)(a->pid + b * PHW, q, &win, n, pi);
+            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[t] == ci[t]; ok[t] &= same;
+                occ[t] += ((!same) & front[t]) ? w[t] : 0; }  /* another object's tap in front */
+            else for (int t = 0; t < n; ++t) ok[t] &= pi[t] == ci[t]; }
+        if (a->phit && !(slope_on && a->slope_hit)) {  /* else read with the slope */
+            const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
+        for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
+    }
+    const int no_occ = a->ze == 0;
+    const T_ occmax = a->occmax, thresh = a->thresh;
+    for (int t = 0; t < n; ++t) cv[t] = cv[t] & ((occ[t] <= occmax) | no_occ) & (total[t] >= thresh);
+    for (int k = 0; k < K; ++k) { T_* restrict w = c->w[k];
+        for (int t = 0; t < n; ++t) w[t] = cv[t] ? w[t] / total[t] : 0; }
+    if (K > 1) {
+        T_ bw[CH]; int32_t bq[CH];
+        for (int t = 0; t < n; ++t) { bw[t] = c->w[0][t]; bq[t] = c->q[0][t]; }
+        for (int k = 1; k < K; ++k) {  /* first maximum, as torch.argmax */
+            const T_* restrict wk = c->w[k]; const int32_t* restrict qk = c->q[k];
+            for (int t = 0; t < n; ++t) { int gt = wk[t] > bw[t]; bw[t] = gt ? wk[t] : bw[t]; bq[t] = gt ? qk[t] : bq[t]; } }
+        for (int k = 0; k < K; ++k) {
+            const T_* restrict wk = c->w[k]; int32_t* restrict qk = c->q[k];
+            for (int t = 0; t < n; ++t) qk[t] = wk[t] > 0 ? qk[t] : bq[t]; }
+    }
+}
+
+/* chunk_taps_body for a full chunk (n = CH: constant trip counts) and for a row's last one */
+static __attribute__((noinline)) void SUF(chunk_taps_full)(const SUF(Args)* restrict a, int64_t b, int64_t i,
+                                                          int64_t j0, SUF(Chunk)* restrict c) {
+    SUF(chunk_taps_body)(a, b, i, j0, CH, c);
+}
+
+static __attribute__((noinline)) void SUF(chunk_taps_part)(const SUF(Args)* restrict a, int64_t b, int64_t i,
+                                                          int64_t j0, int n, SUF(Chunk)* restrict c) {
+    SUF(chunk_taps_body)(a, b, i, j0, n, c);
+}
+
+static inline void SUF(chunk_taps)(const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int n,
+                                  SUF(Chunk)* restrict c) {
+    if (n == CH) SUF(chunk_taps_full)(a, b, i, j0, c); else SUF(chunk_taps_part)(a, b, i, j0, n, c);
+}
+
+void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weight,
+              uint8_t* restrict valid_out, T_* restrict coords, int64_t r0, int64_t r1) {
+    const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
+    const int64_t H = a->H, W = a->W, K = a->K, HW = H * W;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        int64_t b = bi / H, i = bi % H;
+        SUF(Chunk) c;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            int n = (int)(W - j0 < CH ? W - j0 : CH);
+            SUF(chunk_taps)(a, b, i, j0, n, &c);
+            int64_t p0 = i * W + j0;
+            for (int k = 0; k < K; ++k) { int64_t* ix = index + (b * K + k) * HW + p0; T_* wt = weight + (b * K + k) * HW + p0;
+                for (int t = 0; t < n; ++t) { ix[t] = c.q[k][t]; wt[t] = c.w[k][t]; } }
+            for (int t = 0; t < n; ++t) { valid_out[b * HW + p0 + t] = (uint8_t)c.v[t];
+                coords[b * 2 * HW + p0 + t] = c.qx[t]; coords[(b * 2 + 1) * HW + p0 + t] = c.qy[t]; }
+        }
+    }
+}
+
+void SUF(fetch)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K,
+               const T_* restrict hist, const int64_t* restrict index, const T_* restrict weight,
+               const uint8_t* restrict valid, T_* restrict out,
+               int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, PHW = PH * PW;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        int64_t b = bi / H, i = bi % H;
+        const int64_t* ix = index + b * K * HW + i * W;
+        const T_* wt = weight + b * K * HW + i * W;
+        const uint8_t* v = valid + b * HW + i * W;
+        for (int64_t c = 0; c < C; ++c) {
+            const T_* h = hist + (b * C + c) * PHW;
+            T_* o = out + (b * C + c) * HW + i * W;
+            for (int64_t j = 0; j < W; ++j) o[j] = h[ix[j]] * wt[j];
+            for (int64_t k = 1; k < K; ++k)
+                for (int64_t j = 0; j < W; ++j) o[j] = o[j] + h[ix[k * HW + j]] * wt[k * HW + j];
+            for (int64_t j = 0; j < W; ++j) o[j] = v[j] ? o[j] : 0;
+        }
+    }
+}
+
+/* one chunk of a cache_step row (n = CH for all but a row's last chunk: inlined twice, so that
+   the full chunks run with a constant trip count) */
+static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
+        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+    const int K = (int)a->K;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const T_ one = (T_)1, half = (T_)0.5;
+    SUF(Chunk) c;
+    const int64_t p0 = i * W + j0;
+    T_* o = out + b * S * HW + p0;
+    {   /* the next chunk's current-frame inputs */
+        const int64_t q = b * HW + p0 + PF_CUR, e = (int64_t)sizeof(T_);
+        SUF(pf_chunk)(a->motion, q + b * HW, e); SUF(pf_chunk)(a->motion, q + (b + 1) * HW, e);
+        SUF(pf_chunk)(a->ze, q, e); SUF(pf_chunk)(a->idcur, q, 4); SUF(pf_chunk)(a->hcur, q, 1); SUF(pf_chunk)(a->cur_hit, q, 1);
+        if (a->ncur) for (int cc = 0; cc < 3; ++cc) SUF(pf_chunk)(a->ncur, q + (2 * b + cc) * HW, e);
+        for (int64_t cc = 0; cc < C; ++cc) SUF(pf_chunk)(sample, q + (b * (C - 1) + cc) * HW, e);
+        SUF(pf_chunk)(a->cur_depth, q + W, e);  /* the slope map's row below */
+    }
+    SUF(chunk_taps)(a, b, i, j0, n, &c);
+    T_ fv[CH], len[CH], wsq[CH], al[CH];
+    /* length and weight_sq */
+    const T_* restrict hl = st + (S - 2) * PHW;
+    const T_* restrict hw = st + (S - 1) * PHW;
+    const int32_t* restrict cv = c.v;
+    SUF(Win) win[4];
+    T_ g0[CH], g1[CH];
+    for (int k = 0; k < K; ++k) {
+        const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+        SUF(win_prepare)(qk, n, PHW, &win[k]);
+        SUF(take)(hl, qk, &win[k], n, g0); SUF(take)(hw, qk, &win[k], n, g1);
+        if (k == 0) for (int t = 0; t < n; ++t) { len[t] = g0[t] * wk[t]; wsq[t] = g1[t] * wk[t]; }
+        else for (int t = 0; t < n; ++t) { len[t] = len[t] + g0[t] * wk[t]; wsq[t] = wsq[t] + g1[t] * wk[t]; }
+    }
+    T_* restrict ol = o + (S - 2) * HW;
+    T_* restrict ow = o + (S - 1) * HW;
+    T_* restrict ao = alpha_out + b * HW + p0;
+    uint8_t* restrict vo = valid_out + b * HW + p0;
+    for (int t = 0; t < n; ++t) {
+        int v = cv[t];
+        T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
+        T_ r = one / L; r = r < alpha ? alpha : r;
+        T_ A = use_length ? r : alpha; A = v ? A : one;
+        T_ om = one - A;
+        len[t] = L;
+        wsq[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
+        al[t] = A; vo[t] = (uint8_t)v;
+    }
+    SUF(put)(ol, len, n); SUF(put)(ow, wsq, n); SUF(put)(ao, al, n);
+    for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
+        const int64_t cs = ch < C ? ch : ch - C;
+        const int sq = ch >= C;
+        const T_* restrict pm = st + ch * PHW;
+        const T_* restrict sm = sample + (b * C + cs) * HW + p0;
+        for (int k = 0; k < K; ++k) {
+            const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+            SUF(take)(pm, qk, &win[k], n, g0);
+            if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g0[t] * wk[t];
+            else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g0[t] * wk[t];
+        }
+        T_* restrict oc = o + ch * HW;
+        for (int t = 0; t < n; ++t) {
+            T_ s = sq ? sm[t] * sm[t] : sm[t];
+            T_ h = cv[t] ? fv[t] : 0, A = al[t];
+            /* torch.lerp's formula */
+            fv[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+        }
+        SUF(put)(oc, fv, n);
+    }
+    /* this frame's layers, stored for the next frame's tests */
+    const int64_t bp = b * HW + p0;
+    if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
+    if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
+    if (a->st_slope) {
+        SUF(slope_row)(a->cur_depth + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale,
+                      a->st_slope_hit ? a->cur_hit + bp : 0, fv);
+        SUF(put)(a->st_slope + bp, fv, n);
+    }
+    if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
+    if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
+        const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
+        for (int t = 0; t < n; ++t) dst[t] = src[t]; }
+}
+
+static __attribute__((noinline)) void SUF(cache_chunk_full)(
+        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    SUF(cache_chunk_body)(a, b, i, j0, CH, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
+                         alpha_out);
+}
+
+static __attribute__((noinline)) void SUF(cache_chunk_part)(
+        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    SUF(cache_chunk_body)(a, b, i, j0, n, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
+                         alpha_out);
+}
+
+/* 1 when every |x[k]| <= tol (NaN fails), k < n; scans in blocks and stops at the first block
+   with a value beyond: a moving frame costs one block, only a static one the whole array */
+int SUF(all_within)(const T_* restrict x, int64_t n, double tol_d) {
+    const T_ tol = (T_)tol_d;
+    for (int64_t k0 = 0; k0 < n; k0 += 1024) {
+        const int64_t m = n - k0 < 1024 ? n - k0 : 1024;
+        int bad = 0;
+        for (int64_t k = 0; k < m; ++k) bad |= !(FABS_(x[k0 + k]) <= tol);
+        if (bad) return 0;
+    }
+    return 1;
+}
+
+/* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
+   state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
+void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* state, const T_* sample,
+                    double alpha_d, int use_length, double max_len_d, T_* restrict out,
+                    uint8_t* restrict valid_out, T_* restrict alpha_out, int64_t r0, int64_t r1) {
+    const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
+    const int64_t H = a->H, W = a->W, PHW = a->PH * a->PW;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        int64_t b = bi / H, i = bi % H;
+        const T_* st = state + b * S * PHW;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            if (W - j0 >= CH)
+                SUF(cache_chunk_full)(a, b, i, j0, C, moments, st, sample, alpha, use_length, max_len, out,
+                                     valid_out, alpha_out);
+            else
+                SUF(cache_chunk_part)(a, b, i, j0, (int)(W - j0), C, moments, st, sample, alpha, use_length,
+                                     max_len, out, valid_out, alpha_out);
+        }
+    }
+#if FASTWIN_
+    _mm_sfence();  /* the streaming stores (SUF(put)) are done before anyone reads the outputs */
+#endif
+}
