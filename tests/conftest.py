@@ -1,12 +1,16 @@
 """Shared test helpers: per-dtype tolerances in one place.
 
 Test modules import them with ``from conftest import TOL, assert_close`` (pytest puts this
-directory on ``sys.path`` when it loads this file).
+directory on ``sys.path`` when it loads this file). The ``isa`` fixture runs a test once per ISA
+variant of the compiled kernels.
 """
 
 from __future__ import annotations
 
+import pytest
 import torch
+
+from tctorch.core import native
 
 # Tolerances per dtype for results that should agree up to rounding of a short chain of ops.
 TOL = {
@@ -38,3 +42,14 @@ def assert_close(actual, expected, dtype: torch.dtype | None = None, scale: floa
         expected = expected.to(actual.dtype)
     kw = {**tol(dtype, scale), **kw}
     torch.testing.assert_close(actual, expected, **kw)
+
+
+@pytest.fixture(params=native.ISAS)
+def isa(request):
+    """Force each ISA variant of the compiled kernels in turn (``tctorch.core.native.set_isa``);
+    a variant this CPU cannot execute, or any where no compiled library is installed, is skipped."""
+    if request.param not in native.cpu_isas():
+        pytest.skip(f"the {request.param} kernels cannot run here (CPU, or no compiled library installed)")
+    old = native.set_isa(request.param)
+    yield request.param
+    native.set_isa(old)

@@ -557,7 +557,7 @@ def _both(scene, **kw):
     return Renderer(scene, native=False, **kw), Renderer(scene, native=True, **kw)
 
 
-def test_native_equals_numpy_bit_for_bit():
+def test_native_equals_numpy_bit_for_bit(isa):
     _native_or_skip()
     orbit = get_scene("orbit")  # several moving objects (rows of one chunk owned by different objects)
     far = _sphere_plane_scene(offset=(1e5, 0.0, -1e5))
@@ -580,7 +580,7 @@ def test_native_equals_numpy_bit_for_bit():
                 assert (a.hit & torch.isinf(a.prev_depth)).any()  # some points have no history
 
 
-def test_native_equals_numpy_degenerate_shading_normals(moving_scene):
+def test_native_equals_numpy_degenerate_shading_normals(moving_scene, isa):
     _native_or_skip()
     scene, _ = moving_scene
     rn, rc = _both(scene)

@@ -395,7 +395,7 @@ def test_module_equals_function():
 
 @pytest.mark.parametrize("moments", [True, False])
 @pytest.mark.parametrize("filt", ["bilinear", "nearest"])
-def test_cache_fused_kernel_equals_torch_path(moments, filt):
+def test_cache_fused_kernel_equals_torch_path(moments, filt, isa):
     """The compiled fused frame step (general and static frames) matches the torch two-step path."""
     if not native_available():
         pytest.skip("native kernels unavailable")
@@ -431,7 +431,7 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt):
 @pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
                                 ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
                                 ReprojectSettings(filter="nearest", background=False)])
-def test_cache_fused_kernel_equals_torch_path_per_test(rs):
+def test_cache_fused_kernel_equals_torch_path_per_test(rs, isa):
     """The fused step, with all tests and with single tests switched off (the previous hits then
     travel apart from the slope map, or there is no slope map), matches the torch path, float32
     and float64, over image widths that exercise the kernel's chunking."""
@@ -524,7 +524,7 @@ def test_cache_references_previous_layers_copy_previous_equals(native):
         ReprojectionCache(3, 24, 32, copy_previous=1)
 
 
-def test_cache_fused_kernel_threads_bands():
+def test_cache_fused_kernel_threads_bands(isa):
     """A frame tall enough to be cut into bands (run by two threads, handed out as they come free)
     gives the same bits as one thread, and matches the torch path."""
     if not native_available():

@@ -557,8 +557,8 @@ def test_module_equals_function():
         Reprojector(bogus=1)
 
 
-def test_native_equals_torch_on_random_scenes():
-    """The compiled kernels and the torch code agree: same mask, values to rounding."""
+def test_native_equals_torch_on_random_scenes(isa):
+    """The compiled kernels (each ISA variant) and the torch code agree: same mask, values to rounding."""
     if not native_available():
         pytest.skip("native kernels unavailable")
     g = torch.Generator().manual_seed(11)
@@ -580,7 +580,7 @@ def test_native_equals_torch_on_random_scenes():
             assert_close(a.values, b.values)
 
 
-def test_native_slope_map_equals_torch_and_carries_hits():
+def test_native_slope_map_equals_torch_and_carries_hits(isa):
     """The compiled depth-slope map equals ``_depth_slope`` bit for bit (interior and border
     columns, chunk edges, non-finite depths, with and without ids); with ``hit`` its sign bit is
     set exactly at the misses and its magnitude is unchanged."""
@@ -605,7 +605,7 @@ def test_native_slope_map_equals_torch_and_carries_hits():
                 assert torch.equal(packed.abs(), ref) and torch.equal(packed.signbit(), ~hit)
 
 
-def test_static_motion_scan_equals_max_abs():
+def test_static_motion_scan_equals_max_abs(isa):
     """The compiled static-frame scan (stops at the first moving block) decides as
     ``max |motion| <= STATIC_MOTION_TOLERANCE`` does, wherever the moving or NaN value lies."""
     from tctorch.core.reproject import STATIC_MOTION_TOLERANCE, _max_abs, _motion_static
