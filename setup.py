@@ -33,6 +33,9 @@ def _headers(*folders: Path) -> list[str]:
 
 
 setup(
+    # the C sources travel in the sdist (MANIFEST.in), not in wheels, which hold the built objects
+    # (csrc is a namespace package where package discovery finds namespaces, else a data folder)
+    exclude_package_data={"": ["csrc/*"], "tctorch.core.csrc": ["*"], "data_gen.csrc": ["*"]},
     ext_modules=[
         Extension(
             "tctorch.core._kernels",
