@@ -158,8 +158,8 @@ def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torc
     slope_hit=True)`` reads, which then needs no separate hit gather."""
     b, _, h, w = z.shape
     hp = None if hit is None else address(hit.contiguous().view(torch.uint8))
-    _run(_LIBRARY.function("slope_map_" + _suffix(z.dtype)), b * h, b, h, w, address(z), address(ids), hp, float(scale),
-         address(out))
+    _run(_LIBRARY.function("slope_map_" + _suffix(z.dtype)), b * h, b, h, w, address(z), address(ids), hp,
+         float(scale), address(out))
     return out
 
 
@@ -186,8 +186,8 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
 def taps(args, dtype, out):
     """Fill ``out = (index, weight, valid as uint8, coords)``."""
     index, weight, valid, coords = out
-    _run(_LIBRARY.function("taps_" + _suffix(dtype)), args.B * args.H, ctypes.byref(args), address(index), address(weight),
-         address(valid), address(coords))
+    _run(_LIBRARY.function("taps_" + _suffix(dtype)), args.B * args.H, ctypes.byref(args), address(index),
+         address(weight), address(valid), address(coords))
 
 
 def fetch(hist: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, valid: torch.Tensor, out: torch.Tensor):
@@ -201,7 +201,7 @@ def fetch(hist: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, valid: 
 
 def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, use_length: bool,
                max_length: float, out, valid, alpha_out):
-    """One fused ReprojectionCache frame (taps + packed fetch + EMA); see the C source."""
+    """One fused ReprojectionCache frame (taps + packed fetch + EMA); see ``cache_step`` in csrc/reproject_body.h."""
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))

@@ -96,7 +96,8 @@ def set_isa(name: str | None) -> str | None:
         _check_isa_name(name, "set_isa")
         runnable = cpu_isas()
         if runnable and name not in runnable:
-            raise SettingsError(f"set_isa: this CPU cannot execute the {name} kernels; it executes {', '.join(runnable)}")
+            raise SettingsError(f"set_isa: this CPU cannot execute the {name} kernels; "
+                                f"it executes {', '.join(runnable)}")
     old = _FORCED["isa"]
     _FORCED["isa"] = name
     return old
@@ -124,7 +125,8 @@ class NativeLibrary:
 
     def _find(self) -> str:
         spec = importlib.util.find_spec(self.module)
-        if spec is None or not spec.origin or not spec.origin.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)):
+        suffixes = tuple(importlib.machinery.EXTENSION_SUFFIXES)
+        if spec is None or not spec.origin or not spec.origin.endswith(suffixes):
             raise ImportError(f"the compiled module {self.module} is not installed: the package was installed "
                               "without a working C compiler (or imported from a source tree that was never "
                               "built); reinstall it where one exists, e.g. `pip install -e .` in the source tree")
@@ -148,8 +150,8 @@ class NativeLibrary:
                         self._lib, self._isas, self._functions = h, isas, functions
                     except (ImportError, OSError, AttributeError) as e:
                         self._error = f"{type(e).__name__}: {e}"
-                        warnings.warn(f"tctorch: the compiled kernels {self.module} are unavailable, so the much slower "
-                                      f"reference code is used ({self._error})", RuntimeWarning, stacklevel=4)
+                        warnings.warn(f"tctorch: the compiled kernels {self.module} are unavailable, so the much "
+                                      f"slower reference code is used ({self._error})", RuntimeWarning, stacklevel=4)
                     self._tried = True
         return self._lib is not None
 

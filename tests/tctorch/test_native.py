@@ -173,7 +173,10 @@ def test_missing_library_or_symbol_warns_once_and_is_unavailable(monkeypatch):
 
 
 _WITHOUT_LIBRARIES = r"""
-import json, warnings
+import json, sys, warnings
+# an editable install's finder maps the packages to their source tree (and its shared objects):
+# only the copy on PYTHONPATH may be found
+sys.meta_path[:] = [f for f in sys.meta_path if not getattr(f, "__module__", "").startswith("__editable__")]
 warnings.simplefilter("always")
 with warnings.catch_warnings(record=True) as caught:
     import torch
@@ -238,7 +241,8 @@ def _every_kernel(seed: int = 3) -> list:
     for dt in (torch.float32, torch.float64):
         cams, gbs = _frames(4, 150, 40, dt)
         g0, g1 = gbs[0], gbs[1]
-        cur = g1.__class__(**{**g1.layers(), "motion": g1.motion + (torch.rand(g1.motion.shape, generator=g) - 0.5).to(dt)})
+        noise = (torch.rand(g1.motion.shape, generator=g) - 0.5).to(dt)
+        cur = g1.__class__(**{**g1.layers(), "motion": g1.motion + noise})
         hist = torch.rand(1, 4, 40, 150, generator=g).to(dt)
         for s in (ReprojectSettings(), ReprojectSettings(filter="nearest"), ReprojectSettings(outside=False)):
             r = reproject(hist, cur, g0, s)
