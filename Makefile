@@ -9,7 +9,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Reinstall when the package metadata or the native sources change (the extension modules are
 # compiled at install time).
-INSTALL_INPUTS := pyproject.toml $(wildcard setup.py) $(wildcard tctorch/core/csrc/* data_gen/csrc/*)
+INSTALL_INPUTS := pyproject.toml $(wildcard setup.py MANIFEST.in) $(wildcard tctorch/core/csrc/*.[ch] data_gen/csrc/*.[ch])
 
 .PHONY: demo test bench clean
 
@@ -30,4 +30,4 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out build tctorch/core/_kernels*.so data_gen/_raycast_kernels*.so

@@ -16,6 +16,7 @@ import os
 import tctorch
 
 CODE_VERSION_ENV = "TCGEN_CODE_VERSION"  # environment override of code_version()
+NATIVE_SOURCE_DIR = "csrc"  # a package's C kernel sources (compiled at install time; they shape the renders too)
 GENERATION_ENTRY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "dataset.py")  # where the walk starts
 
 
@@ -110,8 +111,15 @@ def import_closure(start: str, roots: dict[str, str]) -> list[str]:
 
 
 def source_files() -> list[str]:
-    """The generation entry (``data_gen/dataset.py``) and every tctorch / data_gen file it imports, sorted."""
-    return import_closure(GENERATION_ENTRY, default_roots())
+    """The generation entry (``data_gen/dataset.py``), every tctorch / data_gen file it imports, and the
+    C sources (``csrc/*.c``, ``*.h``) of the compiled kernels of every package among them, sorted."""
+    py = import_closure(GENERATION_ENTRY, default_roots())
+    c = []
+    for d in sorted({os.path.dirname(p) for p in py}):
+        src = os.path.join(d, NATIVE_SOURCE_DIR)
+        if os.path.isdir(src):
+            c += [os.path.join(src, f) for f in sorted(os.listdir(src)) if f.endswith((".c", ".h"))]
+    return sorted(py + c)
 
 
 def _source_hash() -> str:

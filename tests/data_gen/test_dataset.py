@@ -342,10 +342,10 @@ def test_code_version_covers_the_import_closure():
                  "data_gen/raycast.py", "data_gen/reference.py", "data_gen/scenes.py", "data_gen/scene.py",
                  "tctorch/__init__.py", "tctorch/core/__init__.py", "tctorch/utils/__init__.py",
                  "tctorch/core/accumulate.py", "tctorch/core/reproject.py", "tctorch/core/camera.py",
-                 "tctorch/utils/data.py", "tctorch/utils/shading.py"):
+                 "tctorch/utils/data.py", "tctorch/utils/shading.py", "data_gen/csrc/raycast_body.h",
+                 "tctorch/core/csrc/reproject_body.h"):
         assert must in names, must
-    for never in ("data_gen/cli.py", "data_gen/report.py", "data_gen/report_sections.py", "tctorch/utils/metrics.py",
-                  "tctorch/techniques/__init__.py"):
+    for never in ("data_gen/cli.py", "data_gen/report.py", "data_gen/report_sections.py", "tctorch/utils/metrics.py"):
         assert never not in names, never
     # every tctorch / data_gen source a fresh interpreter runs for `import data_gen.dataset` is hashed
     code = ("import sys, data_gen.dataset; "

@@ -18,7 +18,9 @@ import torch
 from analytic import camera_at, default_scene
 
 from tctorch.core import kernels, native
-from tctorch.core.accumulate import AccumulateSettings, ReprojectionCache
+from tctorch.core.accumulate import AccumulateSettings
+from tctorch.core.cache import ReprojectionCache
+from tctorch.core.frame import FrameStream
 from tctorch.core.errors import SettingsError
 from tctorch.core.reproject import ReprojectSettings, native_available, reproject, set_native
 
@@ -248,9 +250,10 @@ def _every_kernel(seed: int = 3) -> list:
             r = reproject(hist, cur, g0, s)
             out += [r.values, r.valid, r.taps.index, r.taps.weight]
         for moments in (True, False):
-            cache = ReprojectionCache(3, 40, 150, dtype=dt, accumulate=AccumulateSettings(alpha=0.15, moments=moments))
+            cache = ReprojectionCache(dtype=dt, accumulate=AccumulateSettings(alpha=0.15, moments=moments))
+            stream = FrameStream()
             for k, gb in enumerate(gbs):
-                out += [cache.update(torch.rand(1, 3, 40, 150, generator=g).to(dt), gb, cams[k]).clone(),
+                out += [cache.update(stream.next(gb, cams[k]), torch.rand(1, 3, 40, 150, generator=g).to(dt)).clone(),
                         cache.valid.clone(), cache.weight_sq.clone(), cache.alpha.clone()]
     return out
 
