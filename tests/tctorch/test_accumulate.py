@@ -7,11 +7,25 @@ import math
 import pytest
 import torch
 
-from conftest import assert_close
-from tctorch.core.accumulate import (AccumulateSettings, Accumulation, Accumulator, accumulate, alpha_blur_bound,
-                                     alpha_signal_bound, blur_variance, blur_variance_table, blur_weight, ema,
-                                     equivalent_samples, history_alpha, signal_residual, simulate_blur_variance)
+from tctorch.core.accumulate import (
+    AccumulateSettings,
+    Accumulation,
+    Accumulator,
+    accumulate,
+    alpha_blur_bound,
+    alpha_signal_bound,
+    blur_variance,
+    blur_variance_table,
+    blur_weight,
+    ema,
+    equivalent_samples,
+    history_alpha,
+    signal_residual,
+    simulate_blur_variance,
+)
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+
+from conftest import assert_close
 
 G = torch.Generator().manual_seed(1234)
 

@@ -15,14 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from analytic import camera_at, default_scene
 
 from tctorch.core import kernels, native
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
-from tctorch.core.frame import FrameStream
 from tctorch.core.errors import SettingsError
+from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings, native_available, reproject, set_native
+
+from analytic import camera_at, default_scene
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -7,13 +7,23 @@ import math
 import pytest
 import torch
 
+from tctorch import GBuffer
+from tctorch.core.camera import Camera, look_at
+from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.reproject import (
+    Reprojector,
+    ReprojectSettings,
+    fetch,
+    motion_from_depth,
+    native_available,
+    previous_coordinates,
+    reproject,
+    reprojection_taps,
+    set_native,
+)
+
 from analytic import AnalyticScene, Plane, Sphere, camera_at, default_scene
 from conftest import assert_close
-from tctorch import GBuffer
-from tctorch.core.camera import look_at, Camera
-from tctorch.core.errors import DTypeError, SettingsError, ShapeError
-from tctorch.core.reproject import (ReprojectSettings, Reprojector, fetch, motion_from_depth, native_available,
-                               previous_coordinates, reproject, reprojection_taps, set_native)
 
 NO_TESTS = dict(depth=False, normal=False, object_id=False, background=False)
 
