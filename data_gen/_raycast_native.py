@@ -21,6 +21,8 @@ import numpy as np
 
 from tctorch.core.native import NativeLibrary
 
+__all__ = ["MOV_FLOATS", "Args", "LIBRARY", "available", "frame_args", "chunk", "camera_directions"]
+
 MOV_FLOATS = 45  # per moving object: rot 9, ainv 9, binv 3, prev (a 9, b 3), next (a 9, b 3)
 
 _vp, _f, _i32, _i64 = ctypes.c_void_p, ctypes.c_float, ctypes.c_int32, ctypes.c_int64

@@ -30,6 +30,12 @@ import time
 
 from tctorch.core.errors import TctorchError
 
+__all__ = [
+    "DEFAULT_SIZE", "DEFAULT_RENDER_FRAMES", "DEFAULT_DEMO_FRAMES", "parse_size", "positive_int",
+    "non_negative_int", "positive_float", "perfect_square", "scene_arg", "int_list", "name_list",
+    "add_dataset_arguments", "build_parser", "cmd_render", "cmd_demo", "cmd_info", "cmd_dataset", "main",
+]
+
 DEFAULT_SIZE = (320, 240)
 DEFAULT_RENDER_FRAMES = 16
 DEFAULT_DEMO_FRAMES = 8

@@ -147,5 +147,7 @@ def code_version() -> str:
     return os.environ.get(CODE_VERSION_ENV) or _CODE_VERSION
 
 
-__all__ = ["CODE_VERSION_ENV", "GENERATION_ENTRY", "code_version", "default_roots", "import_closure",
-           "source_files"]
+__all__ = [
+    "CODE_VERSION_ENV", "NATIVE_SOURCE_DIR", "GENERATION_ENTRY", "default_roots", "import_closure", "source_files",
+    "code_version",
+]

@@ -507,7 +507,8 @@ def gbuffer_of(tensors: dict[str, torch.Tensor], frame: int | slice | None = Non
     return tctorch.GBuffer(**{k: tensors[k][sel] for k in IMAGE_KEYS})
 
 
-__all__ = ["write_sequence", "read_sequence", "save_atomic", "StreamingSafetensorsWriter",
-           "atomic_write_bytes", "temp_name", "gbuffer_of", "sequence_file_name",
-           "SequenceInfo", "SequenceFileError", "KEYS", "IMAGE_KEYS", "CAMERA_KEYS",
-           "FORMAT", "FORMAT_VERSION", "CONVENTIONS"]
+__all__ = [
+    "FORMAT", "FORMAT_VERSION", "TEMP_INFIX", "IMAGE_KEYS", "CAMERA_KEYS", "KEYS", "CONVENTIONS",
+    "SequenceFileError", "SequenceInfo", "sequence_file_name", "write_sequence", "temp_name", "atomic_write_bytes",
+    "ST_DTYPE_NAMES", "HEADER_ALIGN", "StreamingSafetensorsWriter", "save_atomic", "read_sequence", "gbuffer_of",
+]

@@ -235,6 +235,8 @@ def build_report(ctx: ReportContext, path: str | None = None) -> tuple[str, list
     return path, failed
 
 
-__all__ = ["ReportContext", "ReportSection", "SectionOutput", "SECTIONS", "SECTION_MODULES", "register_section",
-           "build_report", "contact_sheet", "depth_rgb", "normal_rgb", "albedo_rgb", "ids_rgb", "flow_rgb",
-           "flow_wheel", "grey_rgb", "motion_scale"]
+__all__ = [
+    "ReportContext", "ReportSection", "SectionOutput", "SECTIONS", "register_section", "SECTION_MODULES",
+    "SHEET_FRAMES", "sheet_frames", "contact_sheet", "sequence_section", "contact_sheet_section",
+    "ground_truth_section", "build_report",
+]

@@ -183,4 +183,7 @@ def stereo_section(ctx: ReportContext) -> SectionOutput:
     return SectionOutput("\n".join(lines), images=images)
 
 
-__all__ = ["reprojection_cache_section", "ambient_occlusion_section", "stereo_section"]
+__all__ = [
+    "NOISE_SIGMA", "NOISE_SEED", "SUN", "CACHE_ALPHA", "SSAO_SAMPLES", "STEREO_BASELINE", "STEREO_OCTAVES", "GAMMA",
+    "SEPARATOR_PX", "reprojection_cache_section", "ambient_occlusion_section", "stereo_section",
+]

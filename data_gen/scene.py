@@ -406,8 +406,8 @@ class Scene:
 
 
 __all__ = [
-    "SceneObject", "PointLight", "SpotLight", "DirectionalLight", "RectLight", "Light", "Keyframes",
-    "CameraPath", "Scene", "check_rigid", "DEFAULT_FPS", "RIGID_TOLERANCE",
+    "RIGID_TOLERANCE", "DEFAULT_FPS", "Motion", "check_rigid", "SceneObject", "PointLight", "SpotLight",
+    "DirectionalLight", "RectLight", "Light", "Keyframes", "CameraPath", "Scene", "rigid_transform",
 ]
 
 
@@ -425,6 +425,3 @@ def rigid_transform(translation=(0.0, 0.0, 0.0), axis=(0.0, 1.0, 0.0), angle: fl
     m[:3, :3] = float(scale) * r
     m[:3, 3] = _vec3(translation, "translation")
     return m
-
-
-__all__.append("rigid_transform")

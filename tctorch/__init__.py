@@ -28,7 +28,7 @@ from .core.reproject import (
     reproject,
     reprojection_taps,
 )
-from .techniques.multipass import MultipassSettings, depth_of_field, motion_blur, stereo
+from .techniques.multipass import MultipassResult, MultipassSettings, StereoResult, depth_of_field, motion_blur, stereo
 from .techniques.ssao import SSAO, SSAOSettings, ssao
 from .techniques.supersample import AmortizedSupersampler, SupersampleSettings
 from .techniques.tssao import TemporalSSAO, TSSAOSettings
@@ -43,7 +43,8 @@ __all__ = [
     "Frame", "FrameStream", "TemporalTechnique", "ReprojectionCache", "CacheSettings", "shade_misses",
     # techniques
     "AmortizedSupersampler", "SupersampleSettings", "SSAO", "SSAOSettings", "ssao", "TemporalSSAO",
-    "TSSAOSettings", "MultipassSettings", "stereo", "motion_blur", "depth_of_field",
+    "TSSAOSettings", "MultipassSettings", "MultipassResult", "StereoResult", "stereo", "motion_blur",
+    "depth_of_field",
     # errors
     "TctorchError", "ShapeError", "DTypeError", "DeviceError", "NonFiniteError", "SettingsError",
     "StaleInputError",

@@ -43,6 +43,14 @@ from .errors import DTypeError, SettingsError
 from .gbuffer import GBuffer
 from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
+__all__ = [
+    "DEFAULT_ALPHA", "HISTORY_LENGTH_MAX", "SIGNAL_BLUR_RADIUS", "BLUR_SIM_WEIGHT_CUTOFF", "BLUR_SIM_MAX_FRAMES",
+    "equivalent_samples", "ema", "history_alpha", "AccumulateSettings", "DEFAULT_ACCUMULATE", "Accumulation",
+    "VARIANCE_DENOM_MIN", "blur_weight", "blur_variance", "alpha_blur_bound", "simulate_blur_variance",
+    "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate", "reproject_accumulation",
+    "Accumulator",
+]
+
 # ------------------------------------------------------------------------------------ constants
 DEFAULT_ALPHA = 0.1  # weight of the current sample (N_alpha = 19); Yang et al. 2009 use 0.1-0.2
 HISTORY_LENGTH_MAX = 256.0  # cap of n (Q2RTX); past 1 / alpha it only informs convergence filters

@@ -39,7 +39,7 @@ from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
 from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, is_static
 
-__all__ = ["CacheSettings", "ReprojectionCache", "shade_misses"]
+__all__ = ["SLOPE_MAP_KEY", "KERNEL_LAYER_KEY", "CacheSettings", "ReprojectionCache", "shade_misses"]
 
 SLOPE_MAP_KEY = "depth_slope_map"  # memo key prefix: (prefix, kernel dtype, slope scale, ids used, hits in the sign)
 KERNEL_LAYER_KEY = "kernel_layer"  # memo key prefix: (prefix, layer name, kernel dtype)

@@ -30,6 +30,13 @@ import torch
 from .checks import check_float, check_range, check_same_device, check_shape
 from .errors import SettingsError, ShapeError
 
+__all__ = [
+    "DEFAULT_NEAR", "DEFAULT_FAR", "LOOK_AT_PARALLEL_EPS", "RIGID_RTOL", "RIGID_ATOL", "pixel_grid", "pixel_to_ndc",
+    "ndc_to_pixel", "halton", "halton_jitter", "thin_lens_offsets", "look_at", "rigid_inverse", "transform_points",
+    "transform_vectors", "orthonormal_basis", "Camera", "view_from_world_from", "view_from_world_to",
+    "from_pytorch3d_rt", "to_pytorch3d_rt", "opengl_clip_from_view",
+]
+
 DEFAULT_NEAR = 1e-2  # near plane for clip-space depth only; ray casting itself has no near plane
 DEFAULT_FAR = 1e4  # far plane for clip-space depth only
 LOOK_AT_PARALLEL_EPS = 1e-9  # |forward x up| below this means up is parallel to the view direction

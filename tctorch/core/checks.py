@@ -14,6 +14,11 @@ import torch
 
 from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, ShapeError
 
+__all__ = [
+    "FLOAT_DTYPES", "check_tensor", "check_shape", "check_float", "check_dtype", "check_same_device",
+    "check_finite", "check_range", "settings_from", "resolve_settings", "check_bool", "check_int",
+]
+
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 

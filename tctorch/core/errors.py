@@ -6,6 +6,10 @@ catches the builtin keeps working, and the message always says what was expected
 
 from __future__ import annotations
 
+__all__ = [
+    "TctorchError", "ShapeError", "DTypeError", "DeviceError", "NonFiniteError", "SettingsError", "StaleInputError",
+]
+
 
 class TctorchError(Exception):
     """Base class of every error tctorch raises on purpose."""

@@ -46,7 +46,7 @@ from .errors import DTypeError, StaleInputError
 from .gbuffer import GBuffer
 from .reproject import ReprojectionTaps, ReprojectSettings, reprojection_taps
 
-__all__ = ["Frame", "FrameStream", "TemporalTechnique"]
+__all__ = ["DEFAULT_REPROJECT", "Frame", "FrameStream", "TemporalTechnique"]
 
 DEFAULT_REPROJECT = ReprojectSettings()  # the taps' settings when a technique names none
 

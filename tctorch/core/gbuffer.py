@@ -14,6 +14,8 @@ import torch
 from .checks import check_dtype, check_float, check_same_device, check_shape
 from .errors import ShapeError
 
+__all__ = ["BACKGROUND_ID", "GBuffer"]
+
 BACKGROUND_ID = -1  # object_id / primitive_id of background pixels
 
 

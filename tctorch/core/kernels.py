@@ -27,6 +27,12 @@ import torch
 
 from .native import NativeLibrary, address
 
+__all__ = [
+    "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
+    "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
+    "kernel_layer", "reprojection_args", "gbuffer_taps",
+]
+
 
 def _args_struct(ctype):
     vp = ctypes.c_void_p

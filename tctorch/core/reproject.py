@@ -76,6 +76,13 @@ from .checks import check_float, check_range, check_same_device, check_shape, ch
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 
+__all__ = [
+    "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
+    "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
+    "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
+    "is_static", "reprojection_taps", "fetch", "reproject", "motion_from_depth", "Reprojector",
+]
+
 # ------------------------------------------------------------------------------------ constants
 DEPTH_RELATIVE_TOLERANCE = 0.01  # |z_cached - z_expected| allowed per unit of depth (1 %, scale-free)
 DEPTH_SLOPE_FACTOR = 1.5  # extra allowance in units of the local depth change per pixel (grazing

@@ -57,6 +57,12 @@ from ..core.errors import DTypeError, SettingsError, ShapeError
 from ..core.gbuffer import GBuffer
 from ..core.reproject import ReprojectSettings, fetch, motion_from_depth, reprojection_taps
 
+__all__ = [
+    "EYE_LAYER", "ERROR_GAIN", "MODES", "Shader", "MultipassSettings", "DEFAULT_SETTINGS", "ViewResult",
+    "StereoResult", "MultipassResult", "shade_view", "reuse_view", "stereo", "motion_blur", "depth_of_field",
+    "brute_force", "shutter_times", "lens_cameras", "stereo_camera", "error_image", "hit_mask_image",
+]
+
 # ------------------------------------------------------------------------------------ constants
 EYE_LAYER = "eye"  # row name of the view's world-space eye position handed to shaders
 ERROR_GAIN = 8.0  # error images show |estimate - reference| x 8: an error of 1/32 reads as 1/4 grey

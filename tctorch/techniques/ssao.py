@@ -73,9 +73,10 @@ from ..core.checks import check_float, check_int, check_range, check_same_device
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 
 __all__ = [
-    "SSAO", "SSAOFrame", "SSAOSettings", "VARIANTS", "RADIAL", "DEFAULT_BIAS", "check_camera", "check_depth",
-    "compact_rows", "occluded", "pixel_from_view", "prepare_frame", "rotation_angles", "sample_kernel", "ssao",
-    "surface_depth", "to_image", "view_normals", "view_positions",
+    "VARIANTS", "RADIAL", "BAYER_4X4", "GRAZING_COS", "NORMAL_EPS", "DEPTH_EPS", "DEFAULT_BIAS", "SSAOSettings",
+    "sample_kernel", "rotation_angles", "check_camera", "check_depth", "view_positions", "view_normals",
+    "pixel_from_view", "SSAOFrame", "prepare_frame", "compact_rows", "surface_depth", "occluded", "to_image",
+    "ssao", "SSAO",
 ]
 
 # ------------------------------------------------------------------------------------ constants

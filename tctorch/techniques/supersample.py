@@ -93,8 +93,12 @@ from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
-__all__ = ["AmortizedSupersampler", "SCHEDULE", "SUBPIXEL_OFFSETS", "SupersampleSettings", "dilate_background",
-           "subpixel_jitter"]
+__all__ = [
+    "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
+    "UNWRITTEN", "MIN_SIGNAL_SAMPLES", "NO_ID", "EDGE_SLACK", "HALTON_PHASES", "SIGNAL_SIGMA_FACTOR",
+    "MIX_MOTION_TOLERANCE", "NEIGHBOURHOOD", "BAND_PIXELS", "subpixel_jitter", "SupersampleSettings",
+    "dilate_background", "LAYERS_KEY", "IDS_KEY", "AmortizedSupersampler",
+]
 
 # ------------------------------------------------------------------------------------ constants
 SUBPIXEL_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))  # pixels: the 2x2 grid

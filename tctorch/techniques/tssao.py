@@ -58,7 +58,13 @@ from .ssao import (
     to_image,
 )
 
-__all__ = ["TSSAOSettings", "TemporalSSAO", "convergence_filter", "invalidation_confidence", "invalidation_region"]
+__all__ = [
+    "DEFAULT_TSSAO_SAMPLES", "DEFAULT_MAX_SAMPLES", "DEFAULT_INVALIDATION_SAMPLES",
+    "DEFAULT_INVALIDATION_THRESHOLD", "INVALIDATION_STRIDE", "INVALIDATION_POOL", "REGION_BLOCK",
+    "INVALIDATION_FLOOR", "DEFAULT_FILTER_SAMPLES", "DEFAULT_FILTER_RADIUS", "FILTER_TAPS", "FILTER_MIN_RADIUS",
+    "FILTER_PLANE_TOLERANCE", "NORMALS", "TSSAOSettings", "invalidation_confidence", "invalidation_region",
+    "convergence_filter", "SSAO_FRAME_KEY", "CAMERA_MOTION_KEY", "MOVING_KEY", "MOVING_PADDED_KEY", "TemporalSSAO",
+]
 
 DEFAULT_TSSAO_SAMPLES = 8  # new samples per pixel and frame (Mattausch et al. use 8-16, unverified)
 DEFAULT_MAX_SAMPLES = 500  # n_max: the accumulated sample count is capped here (the paper's order

@@ -1,0 +1,3 @@
+"""Helpers around the techniques: procedural shading, image and temporal metrics, dataset loading."""
+
+__all__ = []

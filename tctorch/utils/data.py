@@ -32,6 +32,11 @@ from safetensors import safe_open
 
 from ..core.errors import SettingsError, TctorchError
 
+__all__ = [
+    "MANIFEST_NAME", "MANIFEST_FORMAT", "MANIFEST_VERSION", "HASH_CHUNK_BYTES", "DatasetError", "file_sha256",
+    "load_manifest", "verify_sequence", "verify_dataset", "segments", "window_starts", "Window", "SequenceDataset",
+]
+
 MANIFEST_NAME = "manifest.json"  # the manifest's file name inside a dataset directory
 MANIFEST_FORMAT = "tctorch-dataset"  # the manifest's "format" field
 MANIFEST_VERSION = 1  # the manifest layout version this reader understands

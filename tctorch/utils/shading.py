@@ -50,6 +50,12 @@ from ..core.checks import (
 from ..core.errors import SettingsError, ShapeError
 from ..core.gbuffer import GBuffer
 
+__all__ = [
+    "CHECKER_PHASE", "NORMALIZE_EPS", "POINT_LIGHT_MIN_DIST2", "HASH_MASK", "HASH_SCALE", "OCTAVE_SHIFT",
+    "MAX_OCTAVES", "normalize", "checker", "value_noise", "fbm", "lambert", "view_directions",
+    "blinn_phong_specular", "ExpensiveShaderSettings", "ExpensiveShader",
+]
+
 # ------------------------------------------------------------------------------------ constants
 CHECKER_PHASE = 0.5  # cells: shifts the lattice so planes at integer coordinates (a ground at y = 0)
 #                      lie mid-cell, not on a parity boundary where rounding noise would flip colours
