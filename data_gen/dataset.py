@@ -46,8 +46,8 @@ from dataclasses import dataclass, fields
 import torch
 
 from tctorch import FrameStream, ReprojectionCache
-from tctorch.core.accumulate import AccumulateSettings
-from tctorch.core.checks import check_range
+from tctorch.core.accumulate import DEFAULT_ALPHA, AccumulateSettings
+from tctorch.core.checks import check_int, check_range
 from tctorch.core.errors import SettingsError
 from tctorch.utils.data import MANIFEST_NAME, segments
 
@@ -89,7 +89,7 @@ class DatasetSettings:
     reference_samples: int = 256  # light samples and AO rays per pixel (each) of the reference
     ao_distance: float = 0.25  # AO ray length as a fraction of the scene's bounding radius
     ambient: float = 0.3  # ambient (sky) radiance: ambient term = albedo * ambient * AO visibility
-    alpha: float = 0.1  # EMA weight of the ReprojectionCache that makes the stable frame
+    alpha: float = DEFAULT_ALPHA  # EMA weight of the ReprojectionCache that makes the stable frame
     lowres: int = 0  # f >= 2: also store f-times decimated noisy and G-buffer layers; 0: none
     compress: bool = False  # store shading, albedo and normal layers as float16 (see README)
 
@@ -103,9 +103,7 @@ class DatasetSettings:
         for name, lo in (("sequences", 1), ("frames", 1), ("width", 1), ("height", 1),
                          ("start_spread", 1), ("cut_jump", 1), ("reference_samples", 1),
                          ("seed", 0), ("lowres", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise SettingsError(f"{name}: expected an int >= {lo}, got {v!r}")
+            check_int(getattr(self, name), name, lo)
         if math.isqrt(self.reference_samples) ** 2 != self.reference_samples:
             raise SettingsError(f"reference_samples: expected a perfect square (n x n light strata), "
                                 f"got {self.reference_samples}")
@@ -335,14 +333,11 @@ def generate_dataset(out: str, settings: DatasetSettings, workers: int = 1, sche
     """
     if not isinstance(settings, DatasetSettings):
         raise SettingsError(f"settings: expected DatasetSettings, got {type(settings).__name__}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise SettingsError(f"workers: expected an int >= 1, got {workers!r}")
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise SettingsError(f"retries: expected an int >= 0, got {retries!r}")
+    check_int(workers, "workers", 1)
+    check_int(retries, "retries", 0)
     if threads is None:
         threads = 1 if scheduler is not None else max(1, (os.cpu_count() or 1) // workers)
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise SettingsError(f"threads: expected an int >= 1, got {threads!r}")
+    check_int(threads, "threads", 1)
     task = task or generate_sequence
     out = os.path.abspath(out)
     os.makedirs(out, exist_ok=True)

@@ -63,6 +63,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 
 import tctorch
+from tctorch.core.checks import check_int
 from tctorch.core.errors import SettingsError, TctorchError
 from tctorch.utils.data import file_sha256
 
@@ -133,12 +134,6 @@ class SequenceInfo:
     metadata: dict[str, str] = field(default_factory=dict)
 
 
-def _positive_int(v, name: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        raise SettingsError(f"{name}: expected a positive int, got {v!r}")
-    return v
-
-
 def sequence_file_name(scene_name: str, seed: int) -> str:
     """The file name ``tcgen render`` uses: ``<scene>_seed<seed>.safetensors``."""
     return f"{scene_name}_seed{int(seed)}.safetensors"
@@ -188,14 +183,12 @@ def write_sequence(path, scene_name: str, frames: int, width: int, height: int, 
         :class:`SequenceInfo`.
     """
     t_start = _time.perf_counter()
-    frames = _positive_int(frames, "frames")
-    width = _positive_int(width, "width")
-    height = _positive_int(height, "height")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise SettingsError(f"seed: expected an int >= 0, got {seed!r}")
+    frames = check_int(frames, "frames", 1)
+    width = check_int(width, "width", 1)
+    height = check_int(height, "height", 1)
+    check_int(seed, "seed", 0)
     start = seed * frames if start is None else start
-    if isinstance(start, bool) or not isinstance(start, int):
-        raise SettingsError(f"start: expected an int, got {start!r}")
+    check_int(start, "start")
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):

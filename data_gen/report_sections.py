@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from tctorch import FrameStream, ReprojectionCache
-from tctorch.core.accumulate import AccumulateSettings, equivalent_samples
+from tctorch.core.accumulate import DEFAULT_ALPHA, AccumulateSettings, equivalent_samples
 from tctorch.techniques.multipass import (
     MultipassSettings,
     error_image,
@@ -36,7 +36,6 @@ from .report_registry import SectionOutput, register_section
 NOISE_SIGMA = 0.25  # std of the Gaussian noise of the 1-sample shading (as examples/reproject_cache.py)
 NOISE_SEED = 0  # generator seed of that noise: the section is reproducible
 SUN = (0.4, 1.0, 0.3)  # world direction toward the directional light of the Lambert shading
-CACHE_ALPHA = 0.1  # EMA weight of the current sample (N_alpha = 19)
 SSAO_SAMPLES = 32  # samples per pixel of the single-frame SSAO
 STEREO_BASELINE = 0.25  # eye separation, world units (examples/stereo.py)
 STEREO_OCTAVES = 12  # fbm octaves of the expensive shader (its cost; ExpensiveShader's default)
@@ -75,11 +74,11 @@ def _fmt(x: float, spec: str = ".4f") -> str:
 @register_section("Reprojection cache", order=40)
 def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     gen = torch.Generator().manual_seed(NOISE_SEED)
-    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=CACHE_ALPHA))
+    cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=DEFAULT_ALPHA))
     stream = FrameStream()
     lines = ["`tctorch.core.cache.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
              f"directional light, + Gaussian noise sigma {NOISE_SIGMA:g}) accumulated with the exact motion "
-             f"vectors, alpha {CACHE_ALPHA:g} (N_alpha = {equivalent_samples(CACHE_ALPHA):.0f} equivalent samples). "
+             f"vectors, alpha {DEFAULT_ALPHA:g} (N_alpha = {equivalent_samples(DEFAULT_ALPHA):.0f} equivalent samples). "
              "RMSE over hit pixels against the noise-free shading.", "",
              "| frame | history hit rate | RMSE noisy | RMSE accumulated | update (ms) |", "|---:|---:|---:|---:|---:|"]
     rows, seconds = [], 0.0
@@ -97,7 +96,7 @@ def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     r = np.asarray(rows)
     lines += ["", f"- last frame: RMSE noisy {r[-1, 1]:.4f}, accumulated {r[-1, 2]:.4f} "
               f"(ratio {r[-1, 1] / max(r[-1, 2], 1e-12):.2f}; sqrt(N_alpha) = "
-              f"{math.sqrt(equivalent_samples(CACHE_ALPHA)):.2f} is the bound where the history holds "
+              f"{math.sqrt(equivalent_samples(DEFAULT_ALPHA)):.2f} is the bound where the history holds "
               f"long enough); mean history hit rate from the second frame on {_fmt(float(r[1:, 0].mean()) if len(r) > 1 else math.nan, '.3f')}",
               f"- cache update: {seconds * 1e3 / len(rows):.0f} ms per frame",
               "", "Image: miss mask of the last frame (white = history rejected, grey = hit, black = "
@@ -184,6 +183,6 @@ def stereo_section(ctx: ReportContext) -> SectionOutput:
 
 
 __all__ = [
-    "NOISE_SIGMA", "NOISE_SEED", "SUN", "CACHE_ALPHA", "SSAO_SAMPLES", "STEREO_BASELINE", "STEREO_OCTAVES", "GAMMA",
+    "NOISE_SIGMA", "NOISE_SEED", "SUN", "SSAO_SAMPLES", "STEREO_BASELINE", "STEREO_OCTAVES", "GAMMA",
     "SEPARATOR_PX", "reprojection_cache_section", "ambient_occlusion_section", "stereo_section",
 ]

@@ -24,6 +24,7 @@ import math
 import numpy as np
 import trimesh
 
+from tctorch.core.checks import check_int
 from tctorch.core.errors import SettingsError
 
 from .scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, rigid_transform
@@ -54,10 +55,9 @@ def sculpture_mesh(subdivisions: int = SCULPTURE_SUBDIVISIONS) -> trimesh.Trimes
     around the zero set of a gyroid-like sum of warped sines (deep grooves a few triangles
     wide at level 8), ``pits`` the cubed positive part of a high-frequency cosine product
     (cavities). Radius range about [0.35, 1.25], about the point (0, -min y, 0): the mesh rests
-    on y = 0. Vectorised, ~1 s at level 8.
+    on y = 0. Vectorised over the ``10 * 4**subdivisions + 2`` vertices.
     """
-    if not isinstance(subdivisions, int) or not 1 <= subdivisions <= 9:
-        raise SettingsError(f"sculpture subdivisions: expected an int in [1, 9], got {subdivisions!r}")
+    check_int(subdivisions, "sculpture subdivisions", 1, 9)
     base = trimesh.creation.icosphere(subdivisions=subdivisions)
     p = np.asarray(base.vertices, dtype=np.float64)
     p /= np.linalg.norm(p, axis=1, keepdims=True)

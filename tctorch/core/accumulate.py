@@ -38,7 +38,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .checks import check_dtype, check_float, check_range, check_same_device, check_shape, settings_from
+from .checks import (
+    check_bool,
+    check_dtype,
+    check_float,
+    check_int,
+    check_range,
+    check_same_device,
+    check_shape,
+    settings_from,
+)
 from .errors import DTypeError, SettingsError
 from .gbuffer import GBuffer
 from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
@@ -144,16 +153,15 @@ class AccumulateSettings:
         check_range(self.alpha, "alpha", 0.0, 1.0)
         if not self.use_length and self.alpha == 0:
             raise SettingsError("alpha = 0 needs use_length=True (alpha = 1/n, equal weights)")
-        if not isinstance(self.use_length, bool) or not isinstance(self.moments, bool):
-            raise SettingsError("use_length and moments: expected bools")
+        check_bool(self.use_length, "use_length")
+        check_bool(self.moments, "moments")
         check_range(self.max_length, "max_length", 1.0)
         if self.blur_tolerance is not None:
             check_range(self.blur_tolerance, "blur_tolerance", 0.0, lo_open=True)
         check_range(self.base_blur_variance, "base_blur_variance", 0.0)
         if self.signal_tolerance is not None:
             check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
-        if isinstance(self.signal_radius, bool) or not isinstance(self.signal_radius, int) or self.signal_radius < 0:
-            raise SettingsError(f"signal_radius: expected an int >= 0, got {self.signal_radius!r}")
+        check_int(self.signal_radius, "signal_radius", 0)
 
 
 DEFAULT_ACCUMULATE = AccumulateSettings()

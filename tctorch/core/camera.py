@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .checks import check_float, check_range, check_same_device, check_shape
+from .checks import check_float, check_int, check_range, check_same_device, check_shape
 from .errors import SettingsError, ShapeError
 
 __all__ = [
@@ -146,8 +146,7 @@ def thin_lens_offsets(n: int, aperture_radius: float) -> torch.Tensor:
     >>> thin_lens_offsets(9, 0.1).shape
     torch.Size([9, 2])
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise SettingsError(f"n: expected an int >= 1 aperture samples, got {n!r}")
+    check_int(n, "n (aperture samples)", 1)
     if not float(aperture_radius) >= 0.0 or math.isinf(float(aperture_radius)):
         raise SettingsError(f"aperture_radius: expected a finite number >= 0, got {aperture_radius}")
     k = torch.arange(n, dtype=torch.float64)
@@ -288,7 +287,7 @@ class Camera:
     def __post_init__(self):
         for name in ("width", "height"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            if check_int(v, f"Camera.{name}") <= 0:
                 raise SettingsError(f"Camera.{name}: expected a positive int, got {v!r}")
         check_same_device(("intrinsics", self.intrinsics), ("view_from_world", self.view_from_world),
                           ("jitter", self.jitter))

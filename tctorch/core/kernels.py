@@ -100,7 +100,7 @@ _pool_size = 0
 ROWS_PER_TASK_MIN = 64  # rows below which a frame is not worth splitting across threads
 BANDS_PER_THREAD = 8  # a split frame is cut into this many bands per thread, handed out as the
 #                       threads come free: a thread slowed by another process does less of it
-BAND_ROWS_MIN = 32  # but no band is thinner than this (each call has a fixed cost of ~10 us)
+BAND_ROWS_MIN = 32  # but no band is thinner than this (each call has a fixed cost a thin band would not repay)
 
 
 def _forget_pool_after_fork() -> None:

@@ -72,7 +72,7 @@ from torch import nn
 
 from . import kernels
 from .camera import Camera, pixel_grid
-from .checks import check_float, check_range, check_same_device, check_shape, check_tensor
+from .checks import check_bool, check_float, check_range, check_same_device, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 
@@ -119,9 +119,8 @@ class ReprojectSettings:
         if self.filter not in FILTERS:
             raise SettingsError(f"filter: expected one of {FILTERS}, got {self.filter!r}")
         for f in fields(self):
-            v = getattr(self, f.name)
-            if f.type in ("bool", bool) and not isinstance(v, bool):
-                raise SettingsError(f"{f.name}: expected a bool, got {v!r}")
+            if f.type in ("bool", bool):
+                check_bool(getattr(self, f.name), f.name)
         check_range(self.depth_tolerance, "depth_tolerance", 0.0)
         check_range(self.depth_slope, "depth_slope", 0.0)
         check_range(self.normal_cos, "normal_cos", -1.0, 1.0)
@@ -146,7 +145,7 @@ DEFAULT_SETTINGS = ReprojectSettings()
 
 
 def native_available() -> bool:
-    """True when the compiled CPU kernels are in use (they compile on the first call, ~1 s)."""
+    """True when the compiled CPU kernels are in use (built at install: :mod:`tctorch.core.kernels`)."""
     return kernels.enabled()
 
 

@@ -52,7 +52,7 @@ import torch
 
 from ..core.cache import shade_misses
 from ..core.camera import Camera, thin_lens_offsets
-from ..core.checks import check_dtype, check_range, check_shape, check_tensor
+from ..core.checks import check_dtype, check_int, check_range, check_shape, check_tensor
 from ..core.errors import DTypeError, SettingsError, ShapeError
 from ..core.gbuffer import GBuffer
 from ..core.reproject import ReprojectSettings, fetch, motion_from_depth, reprojection_taps
@@ -90,8 +90,7 @@ class MultipassSettings:
             raise SettingsError(f"mode: expected one of {MODES}, got {self.mode!r}")
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
-        if isinstance(self.channels, bool) or not isinstance(self.channels, int) or self.channels < 1:
-            raise SettingsError(f"channels: expected an int >= 1, got {self.channels!r}")
+        check_int(self.channels, "channels", 1)
         v = float(self.background)
         if not math.isfinite(v):
             raise SettingsError(f"background: expected a finite number, got {self.background}")
@@ -458,8 +457,7 @@ def shutter_times(n: int, time: float, shutter: float) -> list[float]:
     >>> shutter_times(4, 1.0, 0.4)
     [0.85, 0.95, 1.05, 1.15]
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise SettingsError(f"n: expected an int >= 1 time samples, got {n!r}")
+    check_int(n, "n (time samples)", 1)
     t = check_range(time, "time")
     sh = check_range(shutter, "shutter", 0.0)
     if not (math.isfinite(t) and math.isfinite(sh)):

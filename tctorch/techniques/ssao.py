@@ -41,12 +41,11 @@ is Crytek's single point. Cost is ``samples * steps`` depth lookups per pixel.
 Range check: an occluder that blocks a ray of length ``<= R`` from ``P`` lies at most ``R`` above
 ``P``'s tangent plane, so a depth-buffer surface point (on the sample's eye ray) higher than
 ``range_check * R`` above it is a foreground object in front of the sample, not an occluder, and
-is ignored (``range_check = 1``). On the ray-traced ``sculpture`` (160x90, radius 0.5) this
-bound, 4 steps and geometric normals gave the smallest error against the reference among the
-bounds (0.75 - 3 R, depth or distance instead of height) and step counts (1 - 8) tried; at
-640x360 (``benchmarks/ssao.py``) SSAO-32 is off by RMSE 0.036 (0.157 with one step) and the
-converged screen-space estimate (512 samples) by 0.030, the reference's own noise being 0.007:
-what remains is what a depth buffer cannot see (hidden and thin geometry, foreground halos).
+is ignored (``range_check = 1``). Against the ray-traced reference of the ``sculpture`` scene
+this bound, 4 steps and geometric normals gave the smallest error among the bounds (0.75 - 3 R,
+depth or distance instead of height) and step counts (1 - 8) tried; the error that remains, also
+in the converged screen-space estimate (figures: ``benchmarks/ssao.py``), is what a depth buffer
+cannot see (hidden and thin geometry, foreground halos).
 
 The depth-buffer surface at a sample's projection is the *tangent plane* of the nearest pixel
 (its view-space point and normal), intersected with the sample's eye ray: exact for planar

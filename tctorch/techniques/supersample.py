@@ -40,13 +40,12 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
 
 With ``dilate=True`` background pixels next to geometry take the reprojection layers of their
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
-It is off by default: on benchmarks/supersample.py (``orbit``, 160x120, RMSE vs 64 spp) it
-changes nothing held still (0.0192 both after 60 frames) and little in motion (0.0786 -> 0.0778).
+It is off by default: against the 64 spp reference of benchmarks/supersample.py it changes
+nothing held still and little in motion.
 Disocclusions show the current sample (or the entries of the objects around them).
 
-Cost (benchmarks/supersample_speed.py, one thread, ``orbit``): ~14 ms per update at 160x120,
-~0.19 s at 640x480, ~1.6 s at 1920x1080, about half of it the two reconstructions. They run in
-row bands over work tensors kept by the instance (with the chain's, ~40 floats per pixel at C = 3),
+Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the bulk of an
+update, so they run in row bands over work tensors kept by the instance (with the chain's, ~40 floats per pixel at C = 3),
 read only the fields they need (the output only the values of the other three buffers) and
 test each pixel's distinct allowed ids (nearly always one); broken chains and mixed
 neighbourhoods are few and handled at those pixels only.
@@ -115,7 +114,8 @@ HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in pract
 SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples: edge aliasing is not a change
 MIX_MOTION_TOLERANCE = 0.1  # px/frame: neighbours moving alike within this may share a quadrant's entries
 NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples (silhouettes mix objects)
-BAND_PIXELS = 1 << 17  # (target, buffer, pixel) triples per band of the reconstruction: few ops per pixel, temporaries in cache (2^15..2^18 measured alike)
+BAND_PIXELS = 1 << 17  # (target, buffer, pixel) triples per band of the reconstruction: few ops per pixel,
+#                        so a band is sized for its temporaries to stay in cache
 
 
 def subpixel_jitter(frame: int, quadrant_jitter: float = 0.0) -> tuple[float, float]:
@@ -158,7 +158,8 @@ class SupersampleSettings:
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
     background_history: bool = True  # background pixels keep history too (they reproject with the G-buffer's motion there)
     signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of each entry's own samples
-    dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour (off: no measurable gain on benchmarks/supersample.py)
+    dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
+    #                       (off: no gain on benchmarks/supersample.py)
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
 
     def __post_init__(self):
@@ -386,8 +387,8 @@ class AmortizedSupersampler(TemporalTechnique):
         # a pixel moves like itself unless its motion is not finite (a finite sum: all are)
         finite = math.isfinite(float(motion.sum()))
         own = ids if finite else torch.where(_moves_alike(motion, motion, 1), ids, NO_ID)
-        # candidates: pixels with another id in the neighbourhood (0/1 float masks: comparisons
-        # into bool run several times slower on the CPU)
+        # candidates: pixels with another id in the neighbourhood (0/1 float masks: on the CPU
+        # comparisons into bool are the slower path, see benchmarks/supersample_speed.py)
         pid = torch.nn.functional.pad(ids, (r, r, r, r), mode="replicate")  # beyond the edge: an id already compared
         offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
         diff, tmp = torch.zeros_like(ids), torch.empty_like(ids)
@@ -512,7 +513,7 @@ class AmortizedSupersampler(TemporalTechnique):
         belong to the occluder, whose id code (or motion) neither the update nor the output
         accepts. ``disp`` ``(B, 4, 2, H, W)`` and ``ok`` ``(B, 4, 1, H, W)`` are repaired in place.
 
-        Broken chains are few (about 1 % of the pixels on benchmarks/supersample.py), so only
+        Broken chains are few (a small fraction of the pixels on benchmarks/supersample.py), so only
         they are visited, and only in the buffers where some chain is intact (none is before a
         buffer's first update).
         """
@@ -557,8 +558,8 @@ class AmortizedSupersampler(TemporalTechnique):
         call with the same T, K and ``channels``.
 
         The work runs in bands of rows whose temporaries stay in cache, and the masks are 0/1
-        floats: comparisons into bool and ``torch.where`` run several times slower on the CPU,
-        and a weight times 1.0 or 0.0 is exactly the weight or 0.
+        floats: on the CPU comparisons into bool and ``torch.where`` are the slower path
+        (benchmarks/supersample_speed.py), and a weight times 1.0 or 0.0 is exactly the weight or 0.
         """
         b, c, h, w = self.shape
         t, nk = len(targets), len(buffers)

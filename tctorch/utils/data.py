@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 from safetensors import safe_open
 
+from ..core.checks import check_int
 from ..core.errors import SettingsError, TctorchError
 
 __all__ = [
@@ -171,10 +172,8 @@ class SequenceDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | os.PathLike, window: int, layers: Sequence[str] | None = None,
                  stride: int = 1, verify: bool = False, dtype: torch.dtype | None = torch.float32,
                  sequences: Sequence[int] | None = None):
-        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-            raise SettingsError(f"window: expected an int >= 1, got {window!r}")
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise SettingsError(f"stride: expected an int >= 1, got {stride!r}")
+        check_int(window, "window", 1)
+        check_int(stride, "stride", 1)
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise SettingsError(f"dtype: expected a floating torch.dtype or None, got {dtype!r}")
         self.root = os.fspath(root)

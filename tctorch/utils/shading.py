@@ -41,6 +41,7 @@ from ..core.camera import Camera
 from ..core.checks import (
     check_dtype,
     check_float,
+    check_int,
     check_range,
     check_same_device,
     check_shape,
@@ -218,8 +219,7 @@ def value_noise(coords: torch.Tensor, frequency: float = 1.0, seed: int = 0) -> 
     """
     _layer(coords, "coords", 3)
     f = check_range(frequency, "frequency", lo=0.0, lo_open=True)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise SettingsError(f"seed: expected an int, got {seed!r}")
+    check_int(seed, "seed")
     dt = coords.dtype
     p = coords.to(torch.promote_types(dt, torch.float32)) * f  # half: the lattice and 2^-32 need float32
     cell = torch.floor(p)
@@ -259,8 +259,7 @@ def fbm(coords: torch.Tensor, octaves: int = 8, lacunarity: float = 2.0, gain: f
     Returns:
         ``(B, 1, H, W)`` in [0, 1] (a weighted mean of noises), dtype of ``coords``.
     """
-    if isinstance(octaves, bool) or not isinstance(octaves, int) or not 1 <= octaves <= MAX_OCTAVES:
-        raise SettingsError(f"octaves: expected an int in [1, {MAX_OCTAVES}], got {octaves!r}")
+    check_int(octaves, "octaves", 1, MAX_OCTAVES)
     lac = check_range(lacunarity, "lacunarity", lo=0.0, lo_open=True)
     g = check_range(gain, "gain", lo=0.0, lo_open=True)
     f = check_range(frequency, "frequency", lo=0.0, lo_open=True)
@@ -394,8 +393,7 @@ class ExpensiveShaderSettings:
     specular: float = 0.3  # highlight reflectance (grey)
 
     def __post_init__(self):
-        if isinstance(self.octaves, bool) or not isinstance(self.octaves, int) or not 1 <= self.octaves <= MAX_OCTAVES:
-            raise SettingsError(f"octaves: expected an int in [1, {MAX_OCTAVES}], got {self.octaves!r}")
+        check_int(self.octaves, "octaves", 1, MAX_OCTAVES)
         for name in ("lacunarity", "gain", "frequency"):
             check_range(getattr(self, name), name, lo=0.0, lo_open=True)
         check_range(self.texture_strength, "texture_strength", lo=0.0, hi=1.0)
