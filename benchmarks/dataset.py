@@ -229,7 +229,7 @@ def bench_read(size, sequences, frames, epochs) -> dict:
             loader = torch.utils.data.DataLoader(ds, batch_size=2, shuffle=True, num_workers=workers,
                                                  persistent_workers=workers > 0)
             nbytes = 0
-            for batch in loader:  # warm-up epoch (workers start, page cache fills)
+            for _ in loader:  # warm-up epoch (workers start, page cache fills)
                 pass
             t0 = time.perf_counter()
             count = 0

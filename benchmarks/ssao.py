@@ -197,7 +197,7 @@ def run(args) -> dict:
     static = {n: rmse(a, ref, hit) for n, a in static_ao.items()}
     # the converged screen-space estimate: what SSAO and TSSAO both tend to (their shared bias)
     converged = ssao(gb.depth, cam, gb.geometric_normal, samples=CONVERGED_SAMPLES, radius=r)
-    static["SSAO-%d" % CONVERGED_SAMPLES] = rmse(converged, ref, hit)
+    static[f"SSAO-{CONVERGED_SAMPLES}"] = rmse(converged, ref, hit)
     to_converged = {n: rmse(a, converged, hit) for n, a in static_ao.items()}
     curves, curves_to_converged = {}, {}
     for k in (4, 8):

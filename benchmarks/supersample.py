@@ -68,7 +68,6 @@ from data_gen.scenes import get_scene
 from tctorch import Camera, FrameStream, ReprojectionCache
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.camera import halton_jitter
-from tctorch.core.frame import FrameStream
 from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
 from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
 from tctorch.utils.shading import checker, fbm
@@ -279,7 +278,7 @@ def static_view(renderer, scene, w, h, frames, methods) -> dict:
     raw = 0.0
     for name in STATIC_METHODS[2:]:
         ss, stream = methods[name]["make"]()
-        for k in range(frames):
+        for _ in range(frames):
             jit = ss.next_jitter()
             gb = renderer.render(scene.camera(0, w, h, jit), t0, prev=(cam0, t0))
             s = shade(gb)

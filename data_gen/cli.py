@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"built-in scene (default {DEFAULT_SCENE})")
         sp.add_argument("--frames", type=positive_int, default=frames, help=f"frames to render (default {frames})")
         sp.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="WxH",
-                        help="image size in pixels (default %dx%d)" % DEFAULT_SIZE)
+                        help="image size in pixels (default {}x{})".format(*DEFAULT_SIZE))
         sp.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
         sp.add_argument("--seed", type=non_negative_int, default=0,
                         help="clip of the animation: frames start at seed * frames (default 0)")

@@ -212,7 +212,7 @@ def write_sequence(path, scene_name: str, frames: int, width: int, height: int, 
     try:
         it = render_sequence(scene, frames, width, height, jitter=jitter, start=start, renderer=renderer)
         t_prev = _time.perf_counter()
-        for t, (k, cam, gb) in enumerate(it):
+        for t, (_, cam, gb) in enumerate(it):
             render_seconds.append(_time.perf_counter() - t_prev)
             for key in IMAGE_KEYS:
                 out[key][t] = getattr(gb, key)[0]

@@ -121,7 +121,7 @@ def ambient_occlusion_section(ctx: ReportContext) -> SectionOutput:
     t_ssao = time.perf_counter() - s
     tssao, stream = TemporalSSAO(radius=ctx.ao_distance), FrameStream()
     times, temporal = [], None
-    for t, camera, g in _frames(ctx)[:ctx.frame + 1]:  # accumulate up to the reference frame
+    for _, camera, g in _frames(ctx)[:ctx.frame + 1]:  # accumulate up to the reference frame
         frame = stream.next(g, camera)
         s = time.perf_counter()
         temporal = tssao.update(frame)

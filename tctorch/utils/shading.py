@@ -311,7 +311,7 @@ def lambert(normal: torch.Tensor, albedo: torch.Tensor, light_dir=None, light_po
     if light_dir is not None:
         if position is not None:
             raise SettingsError("lambert: position is only used with light_position (a point light)")
-        l = normalize(_vec3(light_dir, normal, "light_dir"))
+        to_light_dir = normalize(_vec3(light_dir, normal, "light_dir"))
         irradiance = e
     else:
         if position is None:
@@ -320,10 +320,10 @@ def lambert(normal: torch.Tensor, albedo: torch.Tensor, light_dir=None, light_po
         _broadcast(("normal", normal), ("position", position))
         to_light = _vec3(light_position, position, "light_position") - position
         d2 = _dot(to_light, to_light)
-        l = to_light / d2.clamp_min(POINT_LIGHT_MIN_DIST2).sqrt()
+        to_light_dir = to_light / d2.clamp_min(POINT_LIGHT_MIN_DIST2).sqrt()
         irradiance = e / d2.clamp_min(POINT_LIGHT_MIN_DIST2)
     check_same_device(("normal", normal), ("albedo", albedo), ("position", position))
-    cos = _dot(normal, l).clamp_min(0.0)
+    cos = _dot(normal, to_light_dir).clamp_min(0.0)
     return _masked(albedo * (cos * irradiance), hit)
 
 
@@ -365,9 +365,9 @@ def blinn_phong_specular(normal: torch.Tensor, view_dir: torch.Tensor, light_dir
     e = check_range(intensity, "intensity", lo=0.0)
     ks = check_range(specular, "specular", lo=0.0)
     check_same_device(("normal", normal), ("view_dir", view_dir))
-    l = normalize(_vec3(light_dir, normal, "light_dir"))
-    h = normalize(l + view_dir)
-    lit = _dot(normal, l) > 0
+    to_light_dir = normalize(_vec3(light_dir, normal, "light_dir"))
+    h = normalize(to_light_dir + view_dir)
+    lit = _dot(normal, to_light_dir) > 0
     nh = _dot(normal, h).clamp_min(0.0)
     spec = torch.where(lit, nh.pow(s), torch.zeros((), dtype=nh.dtype, device=nh.device)) * (ks * e)
     shape = torch.broadcast_shapes(normal.shape, view_dir.shape)

@@ -40,14 +40,16 @@ def _sphere_plane_scene(offset=(0.0, 0.0, 0.0), moving=True, camera_moves=True, 
     box = trimesh.creation.box((0.8, 0.8, 0.8))
     box.apply_translation(off + (-2.0, 0.4, -1.0))
     if moving:
-        motion = lambda t: rigid_transform(off + (1.5 * math.sin(t), 1.0, 0.5 * t), axis=(0, 1, 0), angle=0.7 * t)
+        def motion(t):
+            return rigid_transform(off + (1.5 * math.sin(t), 1.0, 0.5 * t), axis=(0, 1, 0), angle=0.7 * t)
     else:
         sphere.apply_translation(off + (0.0, 1.0, 0.0))
         motion = None
     objs = [SceneObject("ground", ground, (0.5, 0.5, 0.5)), SceneObject("box", box, (0.2, 0.4, 0.8)),
             SceneObject("sphere", sphere, (0.8, 0.3, 0.2), motion)]
     if camera_moves:
-        eye = lambda t: off + np.array([5.0 * math.sin(0.3 * t), 2.5, 5.0 * math.cos(0.3 * t)])
+        def eye(t):
+            return off + np.array([5.0 * math.sin(0.3 * t), 2.5, 5.0 * math.cos(0.3 * t)])
     else:
         eye = tuple(off + (0.0, 2.5, 5.0))
     return Scene(objs, CameraPath(eye=eye, target=tuple(off + (0.0, 0.8, 0.0)), fov_y=50.0), fps=fps)

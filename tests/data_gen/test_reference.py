@@ -52,7 +52,9 @@ def points_gbuffer(points, normals, shading=None) -> GBuffer:
     p = torch.as_tensor(np.asarray(points, float), dtype=torch.float32)
     n = torch.as_tensor(np.asarray(normals, float), dtype=torch.float32).expand_as(p)
     s = n if shading is None else torch.as_tensor(np.asarray(shading, float), dtype=torch.float32).expand_as(p)
-    img = lambda x: x.T[None, :, None, :].contiguous()
+    def img(x):
+        return x.T[None, :, None, :].contiguous()
+
     return GBuffer(hit=torch.ones(1, 1, 1, len(p), dtype=torch.bool), position=img(p), normal=img(s),
                    geometric_normal=img(n))
 
@@ -202,7 +204,9 @@ def test_ao_shading_normal_below_horizon_counts_as_blocked():
     # y = u t_y + w cos a, t = (cos a, -sin a, 0) => y = w cos a - u sin a < 0 <=> u > w (a = 45)
     # Uniform (u, v) on the disk, w = sqrt(1 - u^2 - v^2): u > w <=> u > sqrt(1 - u^2 - v^2)
     # For fixed u the admissible v satisfy v^2 > 1 - 2 u^2 within the chord |v| < sqrt(1 - u^2).
-    chord = lambda u: 2.0 * (math.sqrt(1 - u * u) - math.sqrt(max(0.0, 1 - 2 * u * u)))
+    def chord(u):
+        return 2.0 * (math.sqrt(1 - u * u) - math.sqrt(max(0.0, 1 - 2 * u * u)))
+
     expected = integrate.quad(chord, 0.0, 1.0, points=[math.sqrt(0.5)])[0] / math.pi
     tol = SIGMAS * 0.5 / math.sqrt(rays * pixels)
     assert abs(float(ao.mean()) - expected) < tol, (float(ao.mean()), expected)

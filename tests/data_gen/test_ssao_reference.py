@@ -75,7 +75,7 @@ def test_tssao_static_view_converges_below_ssao32(still):
 def test_tssao_invalidates_near_the_moving_occluder_only(sculpture):
     scene, r = sculpture
     t, stream = TemporalSSAO(samples=4, radius=RADIUS), FrameStream()
-    for k, cam, gb in render_sequence(scene, 3, W, H, renderer=r):
+    for _, cam, gb in render_sequence(scene, 3, W, H, renderer=r):
         t.update(stream.next(gb, cam))
     assert t.confidence is not None  # the occluder moves: the invalidation pass ran
     occ = (gb.object_id == 2).float()

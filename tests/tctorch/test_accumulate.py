@@ -126,7 +126,7 @@ def test_standard_error_of_iid_noise():
     px = 20000
     st = AccumulateSettings(alpha=0.1)
     acc = None
-    for t in range(80):
+    for _ in range(80):
         smp = torch.randn(1, 1, 1, px, generator=g, dtype=torch.float64) * 2.0
         acc = accumulate(smp, acc, None if acc is None else torch.ones(1, 1, 1, px, dtype=torch.bool), st)
     assert float(acc.mean.std()) == pytest.approx(float(acc.standard_error().mean()), rel=0.05)

@@ -110,7 +110,7 @@ def test_cache_static_scene_converges_and_reset():
     cache = ReprojectionCache(accumulate=AccumulateSettings(alpha=0.0, max_length=math.inf))
     stream = FrameStream()
     total = torch.zeros(1, 1, 12, 16, dtype=torch.float64)
-    for t in range(30):
+    for _ in range(30):
         smp = torch.rand(1, 1, 12, 16, generator=g)
         total += smp
         out = cache.update(stream.next(gb, cam), smp)

@@ -199,10 +199,10 @@ def test_lambert_directional_vs_loop():
     ld = torch.tensor([[0.3, 1.0, -0.2], [-1.0, 0.2, 0.5]], dtype=torch.float64)
     out = lambert(n, a, light_dir=ld, intensity=2.0, hit=hit)
     for b in range(2):
-        l = ld[b] / ld[b].norm()
+        light = ld[b] / ld[b].norm()
         for i in range(6):
             for j in range(7):
-                want = a[b, :, i, j] * 2.0 * max(float(n[b, :, i, j] @ l), 0.0) if hit[b, 0, i, j] else torch.zeros(3)
+                want = a[b, :, i, j] * 2.0 * max(float(n[b, :, i, j] @ light), 0.0) if hit[b, 0, i, j] else torch.zeros(3)
                 assert_close(out[b, :, i, j], want)
 
 
@@ -250,14 +250,14 @@ def test_lambert_gradcheck():
 
 def test_blinn_phong_values_and_view_dependence():
     n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
-    l = (0.0, 1.0, 1.0)
+    light = (0.0, 1.0, 1.0)
     mirror = torch.tensor([[0.0, -1.0, 1.0]], dtype=torch.float64) / math.sqrt(2)
-    top = blinn_phong_specular(n, mirror, l, shininess=20.0, intensity=2.0, specular=0.5)
+    top = blinn_phong_specular(n, mirror, light, shininess=20.0, intensity=2.0, specular=0.5)
     assert_close(top, [[1.0, 1.0, 1.0]])  # h = n at the mirror direction
     off = normalize(torch.tensor([[0.5, -1.0, 1.0]], dtype=torch.float64))
-    h = normalize(normalize(torch.tensor([l], dtype=torch.float64)) + off)
+    h = normalize(normalize(torch.tensor([light], dtype=torch.float64)) + off)
     want = 0.5 * 2.0 * float((n * h).sum()) ** 20
-    assert_close(blinn_phong_specular(n, off, l, 20.0, 2.0, 0.5)[0, 0], want)
+    assert_close(blinn_phong_specular(n, off, light, 20.0, 2.0, 0.5)[0, 0], want)
     assert float(want) < 0.99  # the highlight moves with the eye
     # light behind the surface: no highlight even if n . h > 0
     assert (blinn_phong_specular(n, n, (0.0, 1.0, -0.2)) == 0).all()

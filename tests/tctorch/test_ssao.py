@@ -130,7 +130,7 @@ def slow_ssao(depth, normal, cam: Camera, pixels, settings: SSAOSettings, frame=
         t2 = torch.stack((b_, sign + n[1] ** 2 * a_, -n[1]))
         ca, sa = math.cos(float(ang[i, j])), math.sin(float(ang[i, j]))
         e1, e2 = ca * t1 + sa * t2, ca * t2 - sa * t1
-        def behind(smp):
+        def behind(smp, n=n, p=p):
             uv, zs = cam.view_to_pixel(smp.reshape(1, 1, 3))
             u, v = float(uv[0, 0, 0] - jit[0]), float(uv[0, 0, 1] - jit[1])
             if not (0 <= u < w and 0 <= v < h) or (not cam.orthographic and float(zs) <= 0):

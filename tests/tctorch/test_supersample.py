@@ -305,7 +305,7 @@ def test_reset_restarts_the_cycle():
 def test_channels_and_float32_buffers():
     scene, cam = static_view()
     ss, stream = AmortizedSupersampler(), FrameStream()
-    for t in range(5):
+    for _ in range(5):
         c = cam.with_jitter(ss.next_jitter())
         gb = scene.render(c, 0.0, prev=(cam, 0.0))
         out = ss.update(stream.next(gb, c), shade(gb)[:, :1].double())  # samples are cast to the buffers' dtype
@@ -320,7 +320,7 @@ def test_no_object_id_layer_and_no_dilation():
     ss = AmortizedSupersampler(settings=replace(s, reproject=replace(s.reproject, object_id=False)),
                                dtype=torch.float64)
     stream = FrameStream()
-    for t in range(6):
+    for _ in range(6):
         c = cam.with_jitter(ss.next_jitter())
         gb = scene.render(c, 0.0, prev=(cam, 0.0))
         out = ss.update(stream.next(replace(gb, object_id=None), c), shade(gb))
@@ -555,7 +555,7 @@ def test_shape_is_set_by_the_first_sample_and_reset_frees_it():
     for bad in (x[:, :2], None):  # fewer channels; another image size (a new stream, a cut)
         if bad is None:
             small = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W // 2, H // 2)
-            (g2, c2, bad), = frames_of(scene, lambda t: small, [ss.next_jitter()])
+            (g2, c2, bad), = frames_of(scene, lambda t, small=small: small, [ss.next_jitter()])
             frame = FrameStream().next(g2, c2)
         else:
             frame = stream.next(gb, c)
