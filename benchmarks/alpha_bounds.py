@@ -166,7 +166,8 @@ def main(argv=None):
     for r in noise:
         print(f"  alpha {r['alpha']:6.3f}  noise measured {r['measured']:.4f}  formula {r['formula']:.4f}")
     for r in result["lag"]:
-        print(f"  alpha {r['alpha']:6.3f} tau_eps {r['tau_eps']}: lag {r['lag_frames']} frames, noise {r['noise_ratio']:.4f}")
+        print(f"  alpha {r['alpha']:6.3f} tau_eps {r['tau_eps']}: lag {r['lag_frames']} frames, "
+              f"noise {r['noise_ratio']:.4f}")
     print("  blur bound alpha (tau_b 0.5):", {k: round(v, 4) for k, v in bound.items()})
 
 

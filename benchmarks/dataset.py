@@ -7,7 +7,8 @@ What is measured (all in one run, so ratios compare like with like):
 
 * generation frames/s of ``tcgen dataset`` (:func:`data_gen.dataset.generate_dataset`) at 640x360
   (320x180 with ``--quick``): one process with 1 ray-casting thread, one process with 2
-  ray-casting threads (the renderer's default; torch runs single-threaded in a generator), a local pool of 2 worker processes with 1 thread each, and a
+  ray-casting threads (the renderer's default; torch runs single-threaded in a generator), a
+  local pool of 2 worker processes with 1 thread each, and a
   Dask ``LocalCluster`` of 2 worker processes (``threads_per_worker=1``) with 1 renderer thread
   each. Each worker runs with ``threads=1`` so that 2 workers use the 2 cores exactly once. The
   pool's time includes starting its processes (spawn + import, ``import_seconds`` below); the
@@ -308,7 +309,8 @@ def plot(result: dict, path) -> None:
         m = g["modes"][n]
         lo, hi = m["speedup_range"]
         a.text(b.get_x() + b.get_width() / 2, b.get_height(),
-               f"{m['speedup_vs_1_process_1_thread']:.2f}x ({lo:.2f}-{hi:.2f})\nCPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
+               f"{m['speedup_vs_1_process_1_thread']:.2f}x ({lo:.2f}-{hi:.2f})\n"
+               f"CPU eff. {m['cpu_efficiency_vs_1_process']:.2f}",
                ha="center", va="bottom", fontsize=8)
     a.set_ylim(0, 1.25 * max(fps))
     a.set_xticks(range(len(names)), [n.replace(", ", ",\n") for n in names], fontsize=8)

@@ -102,7 +102,8 @@ def bench_stereo(renderer, scene, shader, w, h, rounds, baselines=STEREO_BASELIN
         fns["copy_gbuffer"] = lambda: [v.clone() for v in layers]
         tm = time_interleaved(fns, rounds)
         row = {"baseline": baseline, "brute_force_s": tm["brute_force"]["cpu_median_s"],
-               "reprojection_only_s": tm["free_shader"]["cpu_median_s"], "copy_gbuffer_s": tm["copy_gbuffer"]["cpu_median_s"]}
+               "reprojection_only_s": tm["free_shader"]["cpu_median_s"],
+               "copy_gbuffer_s": tm["copy_gbuffer"]["cpu_median_s"]}
         imgs = {}
         for m in ("full", "split"):
             r = reuse_view(shader, gr, right, gl, left, caches[m], settings[m])
@@ -171,7 +172,8 @@ def bench_blend(effect, renderer, scene, shader, w, h, counts, rounds):
         rows.append(row)
         print(f"{effect} n={n:<3} gbuf {t_gb * 1e3:7.1f} ms | brute {row['brute_force']['shading_s'] * 1e3:7.1f} ms "
               f"{row['brute_force']['psnr_db']:.1f} dB | "
-              + " | ".join(f"{m} {row[m]['shading_s'] * 1e3:7.1f} ms {row[m]['psnr_db']:.1f} dB hit {row[m]['hit_rate']:.3f}"
+              + " | ".join(f"{m} {row[m]['shading_s'] * 1e3:7.1f} ms {row[m]['psnr_db']:.1f} dB "
+                           f"hit {row[m]['hit_rate']:.3f}"
                            for m in ("full", "split")))
     return {"reference_samples": REFERENCE_SAMPLES, "rows": rows}
 
@@ -283,7 +285,8 @@ def main(argv=None) -> dict:
         for e, cs in res["claims"].items():
             for c in cs:
                 print(f"{e} [{c['mode']}]: brute {c['brute_samples']} ({c['brute_shading_s'] * 1e3:.0f} ms, "
-                      f"{c['brute_psnr_db']:.1f} dB) vs cached {c['cached_samples']} ({c['cached_shading_s'] * 1e3:.0f} ms, "
+                      f"{c['brute_psnr_db']:.1f} dB) vs cached {c['cached_samples']} "
+                      f"({c['cached_shading_s'] * 1e3:.0f} ms, "
                       f"{c['cached_psnr_db']:.1f} dB): holds (shading) {c['holds_shading']}, "
                       f"with G-buffers {c['holds_with_gbuffers']}")
         result["shaders"][cfg] = res

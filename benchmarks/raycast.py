@@ -134,7 +134,8 @@ def run(sizes, repeats: int) -> dict:
         def ratio(a, b, key):
             return median_ratio(times, a, b, key)
 
-        rg, raw_2, tr, tm = "renderer_gbuffer_motion", "raw_embree_2_threads", "renderer_trace_only", "trimesh_intersects_first"
+        rg, raw_2 = "renderer_gbuffer_motion", "raw_embree_2_threads"
+        tr, tm = "renderer_trace_only", "trimesh_intersects_first"
         row = {
             "width": w, "height": h, "rays": n, "hit_fraction": float(gb.hit.float().mean()),
             "native_kernel": renderer._native_on(),
@@ -155,7 +156,8 @@ def run(sizes, repeats: int) -> dict:
         print(f"  wall: render / raw 2-thread = {row['render_over_raw_2_threads']:.2f} (target <= 1.3), "
               f"trimesh / render = {row['trimesh_over_render']:.2f} (target >= 2), "
               f"raw 2-thread speed-up {row['two_thread_speedup_raw']:.2f}")
-        print(f"  cpu:  render / raw = {row['cpu_render_over_raw']:.2f} (numpy path {row['cpu_render_numpy_over_raw']:.2f}), "
+        print(f"  cpu:  render / raw = {row['cpu_render_over_raw']:.2f} "
+              f"(numpy path {row['cpu_render_numpy_over_raw']:.2f}), "
               f"trace / raw = {row['cpu_trace_over_raw']:.2f}, trimesh / render = {row['cpu_trimesh_over_render']:.2f}")
     pool.shutdown()
     return {

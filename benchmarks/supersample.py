@@ -99,8 +99,9 @@ def cell_size_px(gb) -> torch.Tensor:
     object-coordinate step to the right / downward neighbour (the last row/column repeat theirs).
     """
     oc = gb.object_coordinates
-    dx = torch.nn.functional.pad((oc[..., :, 1:] - oc[..., :, :-1]).norm(dim=1, keepdim=True), (0, 1, 0, 0), mode="replicate")
-    dy = torch.nn.functional.pad((oc[..., 1:, :] - oc[..., :-1, :]).norm(dim=1, keepdim=True), (0, 0, 0, 1), mode="replicate")
+    pad = torch.nn.functional.pad
+    dx = pad((oc[..., :, 1:] - oc[..., :, :-1]).norm(dim=1, keepdim=True), (0, 1, 0, 0), mode="replicate")
+    dy = pad((oc[..., 1:, :] - oc[..., :-1, :]).norm(dim=1, keepdim=True), (0, 0, 0, 1), mode="replicate")
     step = torch.maximum(dx, dy)[0, 0]
     cell = 1.0 / (CHECKER_FREQUENCY * step.clamp_min(1e-12))  # 1e-12: a zero step is an infinitely large cell
     return torch.where(gb.hit[0, 0], cell, float("inf"))
@@ -127,7 +128,8 @@ def scaled_camera(cam: Camera, factor: int) -> Camera:
 
 
 SHADER = "checker"  # set by --shader: "checker" (hard edges) or "fbm" (smooth detail, see FBM_OCTAVES)
-FBM_OCTAVES = 3  # the fbm shader's finest lattice is 3 * 2^2 = 12 cells/unit: ~0.8 px at the median footprint (0.1 unit/px), resolvable by the 2x2 cache
+FBM_OCTAVES = 3  # the fbm shader's finest lattice is 3 * 2^2 = 12 cells/unit: ~0.8 px at the median footprint
+#                 (0.1 unit/px), resolvable by the 2x2 cache
 
 
 def shade(gb):
@@ -171,8 +173,9 @@ def run(args) -> dict:
     motion_px = torch.cat([g.motion.norm(dim=1)[g.hit[:, 0]] for g in motion_px]).double()
     scene_stats = dict(
         cell_px_quantiles={f"q{int(q * 100)}": float(v) for q, v in zip(
-            (0.05, 0.25, 0.5, 0.75, 0.95), torch.quantile(cells[torch.isfinite(cells)].double(),
-                                                      torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95], dtype=torch.float64)))},
+            (0.05, 0.25, 0.5, 0.75, 0.95),
+            torch.quantile(cells[torch.isfinite(cells)].double(),
+                           torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95], dtype=torch.float64)))},
         motion_px_per_frame_quantiles={f"q{int(q * 100)}": float(v) for q, v in zip(
             (0.05, 0.5, 0.95), torch.quantile(motion_px, torch.tensor([0.05, 0.5, 0.95], dtype=torch.float64)))})
 
@@ -193,7 +196,8 @@ def run(args) -> dict:
         return out, time.process_time() - f0
 
     methods["jittered_reprojection"] = dict(
-        calls=1, make=lambda: (ReprojectionCache(accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)), FrameStream()),
+        calls=1,
+        make=lambda: (ReprojectionCache(accumulate=AccumulateSettings(alpha=TAA_ALPHA, moments=False)), FrameStream()),
         step=taa_step)
 
     def amortized_step(state, k):
@@ -244,7 +248,8 @@ def run(args) -> dict:
         images[name] = seq[-1]
         print(f"{name:24s} rmse {results[name]['rmse']:.4f}  psnr {results[name]['psnr_db']:.2f} dB  "
               f"ssim {results[name]['ssim']:.3f}  calls/px {m['calls']:2d}  "
-              f"{results[name]['seconds_per_frame'] * 1e3:7.1f} ms/frame (filter {results[name]['filter_seconds_per_frame'] * 1e3:.1f})",
+              f"{results[name]['seconds_per_frame'] * 1e3:7.1f} ms/frame "
+              f"(filter {results[name]['filter_seconds_per_frame'] * 1e3:.1f})",
               flush=True)
     images["ground_truth"] = gts[-1][0]
     static = static_view(renderer, scene, w, h, frames, methods)
@@ -350,7 +355,8 @@ def main(argv=None):
     SHADER = args.shader
     result, images = run(args)
     result["config"]["shader"] = args.shader
-    name = ("supersample_quick" if args.quick else "supersample") + ("" if args.shader == "checker" else "_" + args.shader)
+    name = (("supersample_quick" if args.quick else "supersample")
+            + ("" if args.shader == "checker" else "_" + args.shader))
     write_result(name, result)
     plot(result, images, figure_path(name))
     print(result["summary"])

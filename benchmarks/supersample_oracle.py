@@ -63,7 +63,8 @@ from tctorch.core.camera import transform_points, transform_vectors
 from tctorch.core.frame import FrameStream
 from tctorch.techniques.supersample import AmortizedSupersampler, subpixel_jitter
 
-VISIBLE_DEPTH_TOLERANCE = 0.02  # relative view depth: a registered sample is visible if the 8x render is this close (same object)
+VISIBLE_DEPTH_TOLERANCE = 0.02  # relative view depth: a registered sample is visible if the 8x render is this close
+#                                 (same object)
 MEMORIES = (1, 4, 8, 16, 32)  # frames of samples the oracle keeps (plus "all")
 QUADRANT_JITTER = 1.0  # the amortized supersampler's default in-quadrant jitter: the same samples it shades
 
@@ -77,7 +78,8 @@ def frame_samples(renderer, scene, k: int, w: int, h: int, jitter, k_prev: int) 
     hit = gb.hit[0, 0].reshape(-1)
     oc = gb.object_coordinates[0].permute(1, 2, 0).reshape(-1, 3).double()
     oid = gb.object_id[0, 0].reshape(-1)
-    dirs = transform_vectors(cam.world_from_view[0], cam.ray_directions_view(jittered=True, dtype=torch.float64).reshape(-1, 3))
+    dirs = transform_vectors(cam.world_from_view[0],
+                             cam.ray_directions_view(jittered=True, dtype=torch.float64).reshape(-1, 3))
     return dict(oc=oc[hit], id=oid[hit], val=val[hit], bg_dir=dirs[~hit], jitter=jitter)
 
 
@@ -174,7 +176,8 @@ def run(args, renderer, scene, hold: bool = False) -> dict:
             sq[name].append(float(e2.mean()))
             sil_sq[name].append(float(e2[sil].sum()))
             int_sq[name].append(float(e2[~sil].sum()))
-        print(f"{'held still ' if hold else ''}frame {t}: " + "  ".join(f"{n} {v[-1] ** 0.5:.4f}" for n, v in sq.items()), flush=True)
+        print(f"{'held still ' if hold else ''}frame {t}: "
+              + "  ".join(f"{n} {v[-1] ** 0.5:.4f}" for n, v in sq.items()), flush=True)
     n_sil = sum(sil_share) * w * h
     n_int = len(evaluated) * w * h - n_sil
     methods = {name: dict(rmse=float(np.mean(v)) ** 0.5, rmse_per_frame=[x ** 0.5 for x in v],
@@ -250,7 +253,8 @@ def plot(result: dict, path) -> None:
     ax.set_ylabel("RMSE")
     ax.legend(fontsize=8)
     ax.set_title("where the error is")
-    fig.suptitle(f"orbit {result['config']['width']}x{result['config']['height']}, {result['config']['shader']} shader, "
+    fig.suptitle(f"orbit {result['config']['width']}x{result['config']['height']}, "
+                 f"{result['config']['shader']} shader, "
                  f"frames {result['config']['evaluated_frames'][0]}..{result['config']['evaluated_frames'][-1]}")
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -260,7 +264,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small images, few frames (< 60 s)")
     ap.add_argument("--shader", choices=("checker", "fbm"), default="checker")
-    ap.add_argument("--stride", type=int, default=None, help="evaluate every S-th frame after the warm-up (default 8; quick 4)")
+    ap.add_argument("--stride", type=int, default=None,
+                    help="evaluate every S-th frame after the warm-up (default 8; quick 4)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -268,7 +273,8 @@ def main(argv=None):
     args.stride = args.stride or (4 if args.quick else 8)
     bs.SHADER = args.shader
     result = benchmark(args)
-    name = ("supersample_oracle_quick" if args.quick else "supersample_oracle") + ("" if args.shader == "checker" else "_" + args.shader)
+    name = (("supersample_oracle_quick" if args.quick else "supersample_oracle")
+            + ("" if args.shader == "checker" else "_" + args.shader))
     write_result(name, result)
     plot(result, figure_path(name))
 

@@ -79,7 +79,8 @@ def run(width: int, height: int, frames: int, speeds) -> dict:
             last = bias[-1]
             rows.append(dict(speed_px_per_frame=v, bias_px=float(last.mean()), rmse_px=float(last.pow(2).mean().sqrt()),
                              bias_px_per_frame=[float(b.mean()) for b in bias]))
-            print(f"{name:22s} v {v:.2f} px/frame: bias {rows[-1]['bias_px']:+.3f} px, rmse {rows[-1]['rmse_px']:.3f} px",
+            print(f"{name:22s} v {v:.2f} px/frame: bias {rows[-1]['bias_px']:+.3f} px, "
+                  f"rmse {rows[-1]['rmse_px']:.3f} px",
                   flush=True)
         out[name] = rows
     return out

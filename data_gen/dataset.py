@@ -319,7 +319,8 @@ def generate_dataset(out: str, settings: DatasetSettings, workers: int = 1, sche
         scheduler: a Dask scheduler address (``"tcp://host:8786"``) or a
             ``distributed.Client``: one task per sequence via ``client.map``.
         threads: renderer (ray-casting) threads per task; default ``cpu_count // workers`` (at
-            least 1) locally, 1 on a Dask cluster (one task per Dask worker thread). torch runs single-threaded in a worker (``GENERATOR_TORCH_THREADS``).
+            least 1) locally, 1 on a Dask cluster (one task per Dask worker thread). torch runs
+            single-threaded in a worker (``GENERATOR_TORCH_THREADS``).
         retries: re-runs of a failed sequence (Dask ``retries=``; a broken local pool is
             restarted this many times). A Dask worker that dies mid-task is rescheduled by the
             scheduler (up to ``distributed.scheduler.allowed-failures``).

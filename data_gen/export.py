@@ -84,7 +84,8 @@ IMAGE_KEYS = {
     "object_coordinates": (3, torch.float32, "surface point in its object's rest frame, object units", "0"),
     "hit": (1, torch.bool, "True where a primary ray hit geometry", "False"),
     "motion": (2, torch.float32, "backward motion, pixels: point at p was at p + motion in frame t-1", "0"),
-    "motion_forward": (2, torch.float32, "forward motion, pixels: point at p is at p + motion_forward in frame t+1", "0"),
+    "motion_forward": (2, torch.float32,
+                       "forward motion, pixels: point at p is at p + motion_forward in frame t+1", "0"),
     "prev_depth": (1, torch.float32, "view z of the surface point at frame t-1 in camera t-1", "+inf"),
 }
 CAMERA_KEYS = {

@@ -78,7 +78,8 @@ def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     stream = FrameStream()
     lines = ["`tctorch.core.cache.ReprojectionCache` over the sequence: a 1-sample shading (Lambert, one "
              f"directional light, + Gaussian noise sigma {NOISE_SIGMA:g}) accumulated with the exact motion "
-             f"vectors, alpha {DEFAULT_ALPHA:g} (N_alpha = {equivalent_samples(DEFAULT_ALPHA):.0f} equivalent samples). "
+             f"vectors, alpha {DEFAULT_ALPHA:g} "
+             f"(N_alpha = {equivalent_samples(DEFAULT_ALPHA):.0f} equivalent samples). "
              "RMSE over hit pixels against the noise-free shading.", "",
              "| frame | history hit rate | RMSE noisy | RMSE accumulated | update (ms) |", "|---:|---:|---:|---:|---:|"]
     rows, seconds = [], 0.0
@@ -97,7 +98,8 @@ def reprojection_cache_section(ctx: ReportContext) -> SectionOutput:
     lines += ["", f"- last frame: RMSE noisy {r[-1, 1]:.4f}, accumulated {r[-1, 2]:.4f} "
               f"(ratio {r[-1, 1] / max(r[-1, 2], 1e-12):.2f}; sqrt(N_alpha) = "
               f"{math.sqrt(equivalent_samples(DEFAULT_ALPHA)):.2f} is the bound where the history holds "
-              f"long enough); mean history hit rate from the second frame on {_fmt(float(r[1:, 0].mean()) if len(r) > 1 else math.nan, '.3f')}",
+              "long enough); mean history hit rate from the second frame on "
+              f"{_fmt(float(r[1:, 0].mean()) if len(r) > 1 else math.nan, '.3f')}",
               f"- cache update: {seconds * 1e3 / len(rows):.0f} ms per frame",
               "", "Image: miss mask of the last frame (white = history rejected, grey = hit, black = "
               "background), accumulated, noisy."]
@@ -157,7 +159,8 @@ def stereo_section(ctx: ReportContext) -> SectionOutput:
     s = time.perf_counter()
     brute = shade_view(shader, gr, right)
     t_right = time.perf_counter() - s
-    lines = [f"`tctorch.techniques.multipass.stereo` on frame {ctx.start + ctx.frame}: right eye {STEREO_BASELINE:g} world units "
+    lines = [f"`tctorch.techniques.multipass.stereo` on frame {ctx.start + ctx.frame}: "
+             f"right eye {STEREO_BASELINE:g} world units "
              f"along view x, built from the left eye's shading ({STEREO_OCTAVES}-octave fbm x Lambert + "
              "Blinn-Phong); PSNR over the right eye's hit pixels against shading it from scratch; cost = "
              "stereo pair / two brute-force eyes.", "",

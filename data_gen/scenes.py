@@ -114,7 +114,8 @@ def _orbit_objects(frozen: bool) -> list[SceneObject]:
 
 def orbit(radius: float = 9.0, speed: float = 0.25) -> Scene:
     """Several objects over a ground plane; the camera orbits at ``radius`` with ``speed`` rad/s."""
-    path = CameraPath(eye=lambda t: np.array([radius * math.cos(speed * t + 0.6), 3.5, radius * math.sin(speed * t + 0.6)]),
+    path = CameraPath(eye=lambda t: np.array([radius * math.cos(speed * t + 0.6), 3.5,
+                                              radius * math.sin(speed * t + 0.6)]),
                       target=(0.0, 0.8, 0.0), fov_y=45.0)
     lights = [DirectionalLight((-0.4, -1.0, -0.3), 3.0),
               RectLight((-1.0, 6.0, -1.0), (2.0, 0.0, 0.0), (0.0, 0.0, 2.0), 5.0)]

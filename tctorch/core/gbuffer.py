@@ -123,7 +123,8 @@ class GBuffer:
         for i, b in enumerate(buffers[1:], 1):
             other = [k for k, _ in b.items()]
             if other != names:
-                raise ShapeError(f"GBuffer.cat: buffer {i} has layers {other}, expected the layers of buffer 0: {names}")
+                raise ShapeError(f"GBuffer.cat: buffer {i} has layers {other}, "
+                                 f"expected the layers of buffer 0: {names}")
             if b.shape[1:] != buffers[0].shape[1:]:
                 raise ShapeError(f"GBuffer.cat: buffer {i} is (H, W) = {b.shape[1:]}, expected {buffers[0].shape[1:]}")
         return GBuffer(**{k: torch.cat([getattr(b, k) for b in buffers]) for k in names})

@@ -157,7 +157,8 @@ def all_within(x: torch.Tensor, tol: float) -> bool:
 
 def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torch.Tensor,
               hit: torch.Tensor | None = None) -> torch.Tensor:
-    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as ``tctorch.core.reproject._depth_slope``.
+    """``out = scale * depth slope`` of ``z`` (B, 1, H, W) (ids int32 or None), as
+    ``tctorch.core.reproject._depth_slope``.
 
     With ``hit`` ((B, 1, H, W) bool), the sign bit of ``out`` is set where ``hit`` is False (the
     slope is >= +0, so ``|out|`` is still the slope bit for bit): the form ``make_args(...,

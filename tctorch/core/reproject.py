@@ -113,7 +113,8 @@ class ReprojectSettings:
     #   (one-sided, same-object neighbours when the object_id test is on; none at an extremum)
     normal_cos: float = NORMAL_COS_MIN  # minimum cosine between current and cached normal
     min_weight: float = MIN_BILINEAR_WEIGHT  # minimum total bilinear weight of the valid taps
-    occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of the taps in front (occluders: module notes)
+    occluder_weight: float = MAX_OCCLUDER_WEIGHT  # maximum bilinear weight of the taps in front
+    #                                                (occluders: module notes)
 
     def __post_init__(self):
         if self.filter not in FILTERS:
@@ -386,7 +387,8 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         if slope_scale > 0:
             # the larger slope of the two surfaces compared: ours (from prev_depth on this grid)
             # and the tap's (from the previous depth buffer), so a crease is not an occluder
-            cur_slope = (slope_scale * _depth_slope(z_exp, current.object_id if s.object_id else None)).reshape(b, 1, -1)
+            cur_ids = current.object_id if s.object_id else None
+            cur_slope = (slope_scale * _depth_slope(z_exp, cur_ids)).reshape(b, 1, -1)
             prev_slope = _flat(slope_scale * _depth_slope(previous.depth.to(gdt),
                                                           previous.object_id if s.object_id else None))
         allow = allow.reshape(b, 1, -1)

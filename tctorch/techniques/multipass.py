@@ -79,7 +79,8 @@ def _default_reproject() -> ReprojectSettings:
 class MultipassSettings:
     """How sub-views reuse the source view's shading."""
 
-    mode: str = "full"  # "full": reuse all shading (fast; view-dependent terms wrong), "split": recompute view_dependent per view
+    mode: str = "full"  # "full": reuse all shading (fast; view-dependent terms wrong),
+    #                     "split": recompute view_dependent per view
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # fetch filter and cache-miss tests
     channels: int = 3  # channels C the shader returns
     background: float = 0.0  # value of background pixels (never shaded)
@@ -174,7 +175,8 @@ def _check_view(gb, cam, name: str, like: tuple | None, dtype: torch.dtype | Non
     if like is not None and (b, h, w) != like:
         raise ShapeError(f"{name}: expected (B, H, W) = {like} like the source view, got {(b, h, w)}")
     if (cam.height, cam.width) != (h, w):
-        raise ShapeError(f"{name} camera: expected image size {(h, w)} like its G-buffer, got {(cam.height, cam.width)}")
+        raise ShapeError(f"{name} camera: expected image size {(h, w)} like its G-buffer, "
+                         f"got {(cam.height, cam.width)}")
     if len(cam) not in (1, b):
         raise ShapeError(f"{name} camera: expected 1 or {b} cameras, got {len(cam)}")
     if dtype is not None and gb.depth.dtype != dtype:

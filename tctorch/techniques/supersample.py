@@ -45,9 +45,10 @@ nothing held still and little in motion.
 Disocclusions show the current sample (or the entries of the objects around them).
 
 Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the bulk of an
-update, so they run in row bands over work tensors kept by the instance (with the chain's, ~40 floats per pixel at C = 3),
-read only the fields they need (the output only the values of the other three buffers) and
-test each pixel's distinct allowed ids (nearly always one); broken chains and mixed
+update, so they run in row bands over work tensors kept by the instance (with the chain's,
+~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
+the other three buffers) and test each pixel's distinct allowed ids (nearly always one); broken
+chains and mixed
 neighbourhoods are few and handled at those pixels only.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
@@ -111,9 +112,11 @@ MIN_SIGNAL_SAMPLES = 4.0  # samples an entry needs before the residual test trus
 NO_ID = -3.0  # id code of the pixels beyond the image edge in a neighbourhood (matches no entry)
 EDGE_SLACK = 1e-3  # px: the jitter shift puts taps exactly on the image edge; rounding must not make them "outside"
 HALTON_PHASES = 1 << 20  # the in-quadrant Halton sequence never cycles in practice
-SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples: edge aliasing is not a change
+SIGNAL_SIGMA_FACTOR = 1.0  # the residual must also exceed this many deviations of the entry's samples:
+#                            edge aliasing is not a change
 MIX_MOTION_TOLERANCE = 0.1  # px/frame: neighbours moving alike within this may share a quadrant's entries
-NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples (silhouettes mix objects)
+NEIGHBOURHOOD = 3  # px: a buffer entry may hold any object seen in this window of current samples
+#                    (silhouettes mix objects)
 BAND_PIXELS = 1 << 17  # (target, buffer, pixel) triples per band of the reconstruction: few ops per pixel,
 #                        so a band is sized for its temporaries to stay in cache
 
@@ -156,8 +159,10 @@ class SupersampleSettings:
     blur_tolerance: float | None = 0.05  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off)
     signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
-    background_history: bool = True  # background pixels keep history too (they reproject with the G-buffer's motion there)
-    signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of each entry's own samples
+    background_history: bool = True  # background pixels keep history too (they reproject with the
+    #                                  G-buffer's motion there)
+    signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of
+    #                                            each entry's own samples
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
     #                       (off: no gain on benchmarks/supersample.py)
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
@@ -171,7 +176,8 @@ class SupersampleSettings:
         if self.signal_tolerance is not None:
             check_range(self.signal_tolerance, "signal_tolerance", 0.0, lo_open=True)
             if isinstance(self.signal_tolerance, bool) or not math.isfinite(self.signal_tolerance):
-                raise SettingsError(f"signal_tolerance: expected a finite number > 0 or None, got {self.signal_tolerance!r}")
+                raise SettingsError("signal_tolerance: expected a finite number > 0 or None, "
+                                    f"got {self.signal_tolerance!r}")
         check_int(self.signal_radius, "signal_radius", 0)
         check_bool(self.background_history, "background_history")
         check_range(self.signal_sigma, "signal_sigma", 0.0)
@@ -187,7 +193,8 @@ class SupersampleSettings:
         return AccumulateSettings(
             alpha=self.alpha, use_length=True, max_length=self.max_length, moments=True,
             blur_tolerance=None if self.blur_tolerance is None else self.blur_tolerance * scale,
-            signal_tolerance=None, signal_radius=self.signal_radius)  # the signal bound: AmortizedSupersampler._signal_alpha
+            # the signal bound is not the accumulator's: AmortizedSupersampler._signal_alpha
+            signal_tolerance=None, signal_radius=self.signal_radius)
 
 
 def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -> ReprojectionTaps:

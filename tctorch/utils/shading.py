@@ -115,7 +115,8 @@ def _masked(x: torch.Tensor, hit: torch.Tensor | None) -> torch.Tensor:
         return x
     check_dtype(hit, [torch.bool], "hit")
     if hit.dim() != x.dim() or hit.shape[1] != 1:
-        raise ShapeError(f"hit: expected a (B, 1, H, W) bool mask like the result {tuple(x.shape)}, got {tuple(hit.shape)}")
+        raise ShapeError(f"hit: expected a (B, 1, H, W) bool mask like the result {tuple(x.shape)}, "
+                         f"got {tuple(hit.shape)}")
     check_same_device(("hit", hit), ("result", x))
     return torch.where(hit, x, torch.zeros((), dtype=x.dtype, device=x.device))
 
@@ -264,7 +265,8 @@ def fbm(coords: torch.Tensor, octaves: int = 8, lacunarity: float = 2.0, gain: f
     g = check_range(gain, "gain", lo=0.0, lo_open=True)
     f = check_range(frequency, "frequency", lo=0.0, lo_open=True)
     _layer(coords, "coords", 3)
-    shift = torch.tensor(OCTAVE_SHIFT, dtype=coords.dtype, device=coords.device).view((1, 3) + (1,) * (coords.dim() - 2))
+    shift = torch.tensor(OCTAVE_SHIFT, dtype=coords.dtype, device=coords.device)
+    shift = shift.view((1, 3) + (1,) * (coords.dim() - 2))
     total, amp, norm = None, 1.0, 0.0
     for k in range(octaves):
         fk = f * lac ** k
@@ -478,7 +480,8 @@ class ExpensiveShader:
         rows = gbuffer.layers()
         if part != "view_independent":
             if not isinstance(camera, Camera):
-                raise SettingsError(f"camera: expected a tctorch.Camera for the view-dependent part, got {type(camera).__name__}")
+                raise SettingsError("camera: expected a tctorch.Camera for the view-dependent part, "
+                                    f"got {type(camera).__name__}")
             b = len(gbuffer)
             if len(camera) not in (1, b):
                 raise ShapeError(f"camera: expected 1 or {b} cameras, got {len(camera)}")

@@ -201,7 +201,8 @@ def test_gbuffer_layers_and_background():
     for i, o in enumerate(scene.objects):
         sel = gb.object_id[0, 0] == i
         if sel.any():
-            np.testing.assert_allclose(gb.albedo[0][:, sel].T.numpy(), np.tile(o.albedo, (int(sel.sum()), 1)), rtol=1e-6)
+            np.testing.assert_allclose(gb.albedo[0][:, sel].T.numpy(), np.tile(o.albedo, (int(sel.sum()), 1)),
+                                       rtol=1e-6)
             assert (gb.primitive_id[0, 0][sel] < len(o.mesh.faces)).all()
 
 
@@ -392,7 +393,8 @@ def test_forward_motion_mirrors_backward(moving_scene):
 def test_point_behind_previous_camera_has_no_history(moving_scene):
     scene, r = moving_scene
     cam = scene.camera(1, W, H)
-    behind = cam.with_pose(torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0], dtype=torch.float64)) @ cam.view_from_world[0])
+    turn = torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0], dtype=torch.float64))
+    behind = cam.with_pose(turn @ cam.view_from_world[0])
     gb = r.render(cam, scene.time(1), prev=(behind, scene.time(1)))
     hit = gb.hit[0, 0]
     assert torch.isinf(gb.prev_depth[0, 0][hit]).all()

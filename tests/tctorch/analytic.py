@@ -149,7 +149,8 @@ class AnalyticScene:
         d = dvec / dist.clamp_min(1e-300)[..., None]
         t, _, hid = self.trace(eye, d, time)
         q, z = camera.world_to_pixel(points)
-        inside = (z > 0) & (q[..., 0] >= 0) & (q[..., 0] < camera.width) & (q[..., 1] >= 0) & (q[..., 1] < camera.height)
+        inside = ((z > 0) & (q[..., 0] >= 0) & (q[..., 0] < camera.width)
+                  & (q[..., 1] >= 0) & (q[..., 1] < camera.height))
         same = (hid == oid) & ((t - dist).abs() <= VISIBLE_REL_TOL * dist.clamp_min(1.0))
         return same & inside
 

@@ -419,7 +419,8 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt, isa):
     assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
 
 
-@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False), ReprojectSettings(depth_slope=0.0),
+@pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False),
+                                ReprojectSettings(depth_slope=0.0),
                                 ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
                                 ReprojectSettings(filter="nearest", background=False)])
 def test_cache_fused_kernel_equals_torch_path_per_test(rs, isa):
@@ -439,7 +440,8 @@ def test_cache_fused_kernel_equals_torch_path_per_test(rs, isa):
         for native in (True, False):
             old = set_native(native)
             try:
-                cache = ReprojectionCache(reproject=rs, dtype=dtype, accumulate=AccumulateSettings(alpha=0.15, moments=False))
+                cache = ReprojectionCache(reproject=rs, dtype=dtype,
+                                          accumulate=AccumulateSettings(alpha=0.15, moments=False))
                 res[native] = [(m, v) for m, v, *_ in _run(cache, gbs, cams, samples)]
             finally:
                 set_native(old)

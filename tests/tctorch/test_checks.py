@@ -53,7 +53,8 @@ def test_check_shape_messages():
         check_shape(torch.zeros(2, 4, 5), ["B", 1, "H", "W"], "depth", d)
     with pytest.raises(ShapeError, match=r"depth: expected size 1 at dim 1 of \(B, 1, H, W\), got \(2, 2, 4, 5\)"):
         check_shape(torch.zeros(2, 2, 4, 5), ["B", 1, "H", "W"], "depth", d)
-    with pytest.raises(ShapeError, match=r"depth: dim 2 \('H'\) must be 4 to match the other inputs, got \(2, 1, 3, 5\)"):
+    with pytest.raises(ShapeError,
+                       match=r"depth: dim 2 \('H'\) must be 4 to match the other inputs, got \(2, 1, 3, 5\)"):
         check_shape(torch.zeros(2, 1, 3, 5), ["B", 1, "H", "W"], "depth", d)
     with pytest.raises(DTypeError, match="expected a torch.Tensor"):
         check_shape(None, ["B"], "x")

@@ -24,7 +24,8 @@ def make(b=B, dtype=torch.float32, **over):
         depth=torch.where(hit, 1 + torch.rand(b, 1, H, W, generator=g).to(dtype), torch.full_like(f, float("inf"))),
         normal=torch.randn(b, 3, H, W, generator=g).to(dtype) * f,
         albedo=torch.rand(b, 3, H, W, generator=g).to(dtype) * f,
-        object_id=torch.where(hit, torch.zeros_like(hit, dtype=torch.int32), torch.full_like(hit, BACKGROUND_ID, dtype=torch.int32)),
+        object_id=torch.where(hit, torch.zeros_like(hit, dtype=torch.int32),
+                              torch.full_like(hit, BACKGROUND_ID, dtype=torch.int32)),
         motion=torch.randn(b, 2, H, W, generator=g).to(dtype) * f,
         barycentric=torch.rand(b, 2, H, W, generator=g).to(dtype) * f,
     )
@@ -36,7 +37,8 @@ def test_construction_and_layers():
     gb = make()
     assert gb.shape == (B, H, W) and len(gb) == B
     names = [k for k, _ in gb.items()]
-    assert names[0] == "hit" and set(names) == {"hit", "depth", "normal", "albedo", "object_id", "motion", "barycentric"}
+    assert names[0] == "hit"
+    assert set(names) == {"hit", "depth", "normal", "albedo", "object_id", "motion", "barycentric"}
     assert gb.layers().keys() == set(names)
     assert gb.position is None and gb.prev_depth is None
     assert set(GBuffer.CHANNELS) == {f.name for f in fields(GBuffer)}

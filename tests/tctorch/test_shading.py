@@ -103,7 +103,8 @@ def py_value_noise(p, seed):
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                w = (fade[0] if dx else 1 - fade[0]) * (fade[1] if dy else 1 - fade[1]) * (fade[2] if dz else 1 - fade[2])
+                w = ((fade[0] if dx else 1 - fade[0]) * (fade[1] if dy else 1 - fade[1])
+                     * (fade[2] if dz else 1 - fade[2]))
                 total += w * py_lattice(cell[0] + dx, cell[1] + dy, cell[2] + dz, seed)
     return total
 
@@ -202,7 +203,8 @@ def test_lambert_directional_vs_loop():
         light = ld[b] / ld[b].norm()
         for i in range(6):
             for j in range(7):
-                want = a[b, :, i, j] * 2.0 * max(float(n[b, :, i, j] @ light), 0.0) if hit[b, 0, i, j] else torch.zeros(3)
+                lit = a[b, :, i, j] * 2.0 * max(float(n[b, :, i, j] @ light), 0.0)
+                want = lit if hit[b, 0, i, j] else torch.zeros(3)
                 assert_close(out[b, :, i, j], want)
 
 
@@ -267,7 +269,8 @@ def test_blinn_phong_gradcheck():
     n, _, pos, _ = (t[:1, :, :2, :2] for t in layers(seed=2))
     n = n.clone().requires_grad_(True)
     v = view_directions(pos, (0.0, 0.0, 4.0)).requires_grad_(True)
-    keep = (n * normalize(torch.tensor([0.0, 1.0, 0.5], dtype=torch.float64).view(1, 3, 1, 1))).sum(1, keepdim=True) > 1e-3
+    toward = normalize(torch.tensor([0.0, 1.0, 0.5], dtype=torch.float64).view(1, 3, 1, 1))
+    keep = (n * toward).sum(1, keepdim=True) > 1e-3
     assert torch.autograd.gradcheck(lambda a, b: blinn_phong_specular(a, b, (0.0, 1.0, 0.5), 8.0, hit=keep), (n, v))
 
 
@@ -342,7 +345,8 @@ def test_expensive_shader_parts_and_image():
     bg = ~gb.hit.expand_as(full)
     assert (full[bg] == 0).all() and (full[~bg] > 0).all()
     # the parts are what their docstrings say
-    mod = (1 - s.texture_strength) + 2 * s.texture_strength * fbm(gb.object_coordinates, 5, s.lacunarity, s.gain, s.frequency, s.seed)
+    tex = fbm(gb.object_coordinates, 5, s.lacunarity, s.gain, s.frequency, s.seed)
+    mod = (1 - s.texture_strength) + 2 * s.texture_strength * tex
     want_vi = (lambert(gb.normal, gb.albedo * mod, light_dir=s.light_dir, intensity=s.light_intensity)
                + gb.albedo * mod * s.ambient) * gb.hit
     assert_close(vi, want_vi)
@@ -394,7 +398,8 @@ def test_expensive_shader_dtypes():
         assert out.dtype == dt and torch.isfinite(out).all()
     gb32, cam = gbuffer_and_camera(dtype=torch.float32)
     gb64, _ = gbuffer_and_camera(dtype=torch.float64)
-    assert_close(ExpensiveShader(octaves=3).image(gb32, cam), ExpensiveShader(octaves=3).image(gb64, cam).float(), scale=30)
+    assert_close(ExpensiveShader(octaves=3).image(gb32, cam), ExpensiveShader(octaves=3).image(gb64, cam).float(),
+                 scale=30)
 
 
 def test_expensive_shader_bad_input():
