@@ -46,7 +46,7 @@ from .checks import (
     check_range,
     check_same_device,
     check_shape,
-    settings_from,
+    resolve_settings,
 )
 from .errors import DTypeError, SettingsError
 from .gbuffer import GBuffer
@@ -494,9 +494,7 @@ class Accumulator(nn.Module):
 
     def __init__(self, settings: AccumulateSettings | None = None, **kwargs):
         super().__init__()
-        if settings is not None and kwargs:
-            raise SettingsError("Accumulator: pass either settings or keyword fields, not both")
-        self.settings = settings if settings is not None else settings_from(AccumulateSettings, kwargs)
+        self.settings = resolve_settings(AccumulateSettings, settings, kwargs, exclusive="Accumulator")
 
     def forward(self, sample: torch.Tensor, history: Accumulation | None, valid: torch.Tensor | None,
                 motion: torch.Tensor | None = None, alpha=None) -> Accumulation:

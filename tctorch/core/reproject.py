@@ -72,7 +72,7 @@ from torch import nn
 
 from . import kernels
 from .camera import Camera, pixel_grid
-from .checks import check_bool, check_float, check_range, check_same_device, check_shape, check_tensor
+from .checks import check_bool, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 
@@ -664,12 +664,7 @@ class Reprojector(nn.Module):
 
     def __init__(self, settings: ReprojectSettings | None = None, **kwargs):
         super().__init__()
-        if settings is not None and kwargs:
-            raise SettingsError("Reprojector: pass either settings or keyword fields, not both")
-        if settings is None:
-            from .checks import settings_from
-            settings = settings_from(ReprojectSettings, kwargs)
-        self.settings = settings
+        self.settings = resolve_settings(ReprojectSettings, settings, kwargs, exclusive="Reprojector")
 
     def forward(self, history: torch.Tensor, current: GBuffer, previous: GBuffer,
                 camera: Camera | None = None, prev_camera: Camera | None = None,
