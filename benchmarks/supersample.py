@@ -11,6 +11,10 @@ Per frame, every method renders and shades its own samples:
 * ``jittered_reprojection``: one Halton(2,3)-jittered sample per pixel blended into a
   tctorch.core.cache.ReprojectionCache (alpha 0.1, bilinear history; the "plain jittered
   reprojection" baseline, which blurs).
+* ``taa[...]``: tctorch.techniques.taa.TemporalAA, the TAA every engine ships: the same Halton
+  jitter and history as ``jittered_reprojection``, plus the history clipped to the 3x3 neighbourhood
+  of the current samples in YCoCg (variance box, Salvi 2016, or min/max, Karis 2014), swept over
+  alpha and the clip (``TAA_VARIANTS``); ``summary`` names the best in motion and compares with it.
 * ``ss4x4``: 16 samples per pixel at the centres of a 4x4 grid of strata (one render at 4x the
   resolution, box-averaged).
 * ``amortized[...]``: tctorch.techniques.supersample.AmortizedSupersampler, one sample per pixel, for a few
@@ -65,10 +69,11 @@ import torch
 from benchmarks.common import figure_path, machine_info, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
-from tctorch import Camera, FrameStream, ReprojectionCache
+from tctorch import Camera, FrameStream, ReprojectionCache, ReprojectSettings
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.camera import halton_jitter
 from tctorch.techniques.supersample import AmortizedSupersampler, SupersampleSettings
+from tctorch.techniques.taa import TAASettings, TemporalAA
 from tctorch.utils.metrics import psnr, rmse, ssim, temporal_flicker
 from tctorch.utils.shading import checker, fbm
 
@@ -87,6 +92,13 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_2x2_grid": dict(quadrant_jitter=0.0),
     "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
 }
+TAA_VARIANTS = {  # name -> TAASettings keywords: alpha x clip, tuned fairly (the best row is compared)
+    f"taa_{clip}{'' if gamma is None else gamma}_a{alpha}": dict(alpha=alpha, clip=clip, **({} if gamma is None else
+                                                                                      dict(gamma=gamma)))
+    for alpha in (0.05, 0.1, 0.2) for clip, gamma in (("variance", 1.0), ("variance", 1.5), ("minmax", None))
+}
+TAA_VARIANTS["taa_variance1.0_a0.1_core_tests"] = dict(alpha=0.1, reproject=ReprojectSettings())  # + the cache's tests
+TAA_QUICK = ("taa_variance1.0_a0.1", "taa_minmax_a0.1", "taa_variance1.0_a0.1_core_tests")  # the --quick subset
 CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 grid's Nyquist limit (period < 1 px)
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
 STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation")  # the static-view check
@@ -209,6 +221,11 @@ def run(args) -> dict:
         out = ss.update(frame, s)
         return out, time.process_time() - f0
 
+    taa_variants = {n: TAA_VARIANTS[n] for n in TAA_QUICK} if args.quick else TAA_VARIANTS
+    for name, kw in taa_variants.items():  # the same step as the supersampler: render with next_jitter()
+        methods[name] = dict(calls=1, settings=kw, make=(lambda kw=kw: (TemporalAA(TAASettings(**kw)), FrameStream())),
+                             step=amortized_step)
+
     variants = AMORTIZED_VARIANTS
     if args.quick:
         variants = {n: AMORTIZED_VARIANTS[n] for n in ("amortized", "amortized_tau_b_0.01", "amortized_dilation")}
@@ -252,7 +269,9 @@ def run(args) -> dict:
               f"(filter {results[name]['filter_seconds_per_frame'] * 1e3:.1f})",
               flush=True)
     images["ground_truth"] = gts[-1][0]
-    static = static_view(renderer, scene, w, h, frames, methods)
+    taa_names = [n for n in results if n.startswith("taa_")]
+    best_taa = min(taa_names, key=lambda n: results[n]["rmse"])
+    static = static_view(renderer, scene, w, h, frames, methods, extra=(best_taa,))
     a, s4 = results["amortized"], results["ss4x4"]
     summary = {
         "amortized_over_ss4x4_rmse": a["rmse"] / s4["rmse"],
@@ -260,6 +279,9 @@ def run(args) -> dict:
         "amortized_over_ss4x4_seconds": a["seconds_per_frame"] / s4["seconds_per_frame"],
         "amortized_over_no_aa_rmse": a["rmse"] / results["no_aa"]["rmse"],
         "amortized_over_jittered_reprojection_rmse": a["rmse"] / results["jittered_reprojection"]["rmse"],
+        "best_taa_in_motion": best_taa,
+        "amortized_over_best_taa_rmse": a["rmse"] / results[best_taa]["rmse"],
+        "amortized_over_best_taa_rmse_held_still": static["amortized"] / static[best_taa],
         "target_met": bool(a["rmse"] < s4["rmse"] and a["shader_calls_per_pixel"] <= s4["shader_calls_per_pixel"] / 5),
     }
     return dict(config=dict(width=w, height=h, frames=frames, scene="orbit", checker_frequency=CHECKER_FREQUENCY,
@@ -269,7 +291,7 @@ def run(args) -> dict:
                 machine=machine_info()), images
 
 
-def static_view(renderer, scene, w, h, frames, methods) -> dict:
+def static_view(renderer, scene, w, h, frames, methods, extra=()) -> dict:
     """Frame 0 of ``orbit`` held still (camera and objects) for ``frames`` frames: does history converge?
 
     Per method: RMSE vs the 64 spp ground truth at the last frame; ``raw_mean`` is the plain mean
@@ -281,7 +303,7 @@ def static_view(renderer, scene, w, h, frames, methods) -> dict:
     out = {"no_aa": float(rmse(shade(renderer.render(cam0, t0)), gt)),
            "ss4x4": float(rmse(box_down(shade(renderer.render(scaled_camera(cam0, SS_FACTOR), t0)), SS_FACTOR), gt))}
     raw = 0.0
-    for name in STATIC_METHODS[2:]:
+    for name in (*STATIC_METHODS[2:], *extra):
         ss, stream = methods[name]["make"]()
         for _ in range(frames):
             jit = ss.next_jitter()

@@ -36,7 +36,7 @@ from ..core.errors import SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.reproject import ReprojectSettings, fetch
 
-__all__ = ["CLIPS", "COLOR_SPACES", "DEFAULT_TAA_ALPHA", "DEFAULT_GAMMA", "TAASettings", "TemporalAA",
+__all__ = ["CLIP_ONLY", "CLIPS", "COLOR_SPACES", "DEFAULT_TAA_ALPHA", "DEFAULT_GAMMA", "TAASettings", "TemporalAA",
            "clip_to_box", "neighbourhood_box", "rgb_to_ycocg", "ycocg_to_rgb"]
 
 DEFAULT_TAA_ALPHA = 0.1  # weight of the current sample; UE4 uses 0.04 at rest (swept by benchmarks/supersample.py)
@@ -44,6 +44,12 @@ DEFAULT_GAMMA = 1.0  # variance box half-width in standard deviations (Salvi 201
 CLIPS = ("variance", "minmax", "none")
 COLOR_SPACES = ("ycocg", "rgb")
 BOX_EPS = 1e-7  # added to the box half-extent: a flat neighbourhood (extent 0) clips to its value, no 0/0
+
+# The default history test: only the image border. As in Karis's TAA the clip, not a depth test, rejects
+# stale history: the jittered samples of a still view sit up to a pixel apart, so per-pixel depth, id
+# and normal tests at the identity taps refuse history on every slope and silhouette (the core's tests
+# stay available through ``reproject``).
+CLIP_ONLY = ReprojectSettings(depth=False, normal=False, object_id=False, background=False)
 
 _RGB_TO_YCOCG = ((0.25, 0.5, 0.25), (0.5, 0.0, -0.5), (-0.25, 0.5, -0.25))
 _YCOCG_TO_RGB = ((1.0, 1.0, -1.0), (1.0, 0.0, 1.0), (1.0, -1.0, -1.0))
@@ -108,7 +114,7 @@ class TAASettings:
     clip: str = "variance"  # "variance" (mean +- gamma sigma), "minmax" (3x3 AABB) or "none" (plain reprojection)
     gamma: float = DEFAULT_GAMMA  # half-width of the variance box, standard deviations
     color_space: str = "ycocg"  # the space the box is built in: "ycocg" (3-channel signals) or "rgb"
-    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the history's miss tests
+    reproject: ReprojectSettings = field(default_factory=lambda: CLIP_ONLY)  # the history's miss tests
 
     def __post_init__(self):
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
