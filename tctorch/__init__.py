@@ -31,6 +31,7 @@ from .core.reproject import (
 from .techniques.multipass import MultipassResult, MultipassSettings, StereoResult, depth_of_field, motion_blur, stereo
 from .techniques.ssao import SSAO, SSAOSettings, ssao
 from .techniques.supersample import AmortizedSupersampler, SupersampleSettings
+from .techniques.taa import TAASettings, TemporalAA
 from .techniques.tssao import TemporalSSAO, TSSAOSettings
 
 __version__ = "0.1.0"
@@ -43,7 +44,8 @@ __all__ = [
     "Frame", "FrameStream", "TemporalTechnique", "ReprojectionCache", "CacheSettings", "shade_misses",
     # techniques
     "AmortizedSupersampler", "SupersampleSettings", "SSAO", "SSAOSettings", "ssao", "TemporalSSAO",
-    "TSSAOSettings", "MultipassSettings", "MultipassResult", "StereoResult", "stereo", "motion_blur",
+    "TSSAOSettings", "TemporalAA", "TAASettings", "MultipassSettings", "MultipassResult", "StereoResult", "stereo",
+    "motion_blur",
     "depth_of_field",
     # errors
     "TctorchError", "ShapeError", "DTypeError", "DeviceError", "NonFiniteError", "SettingsError",
