@@ -43,7 +43,8 @@ import sys
 import threading
 import weakref
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -70,6 +71,7 @@ CHUNKS_PER_THREAD = 4  # at least this many items per thread when rays allow: un
 CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get split (flat) normals, as auto-smooth does
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
+SHADOW_MAP_CACHE_BYTES = 256 << 20  # depth kept by Renderer.shadow_map: four 4096^2 float32 maps
 
 
 # --------------------------------------------------------------------------------------- helpers
@@ -395,6 +397,8 @@ class Renderer:
             weakref.finalize(self, self._pool.shutdown, wait=False)
         self._dirs_cache: dict = {}
         self._arrays = _ArrayPool(POOL_FRAMES)
+        self._shadow_maps: OrderedDict = OrderedDict()
+        self.shadow_map_renders = 0
         self._build()
         if native and self.triangles > NATIVE_MAX_TRIANGLES:
             raise SettingsError(f"Renderer(native=True): {self.triangles} triangles exceed the kernel's "
@@ -1076,17 +1080,19 @@ class Renderer:
             _fill(L, sl, miss, ~hit)
 
     # --------------------------------------------------------------------------- light view
-    def light_camera(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None) -> Camera:
+    def light_camera(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None,
+                     jitter=None, fit_time: float | None = None) -> Camera:
         """The camera a light's depth map is rendered with (see :meth:`light_depth_map`)."""
         hgt, wid = size
-        b = self.scene.bounds(time)
+        b = self.scene.bounds(float(time) if fit_time is None else float(fit_time))
         centre = 0.5 * (b[0] + b[1])
         radius = max(0.5 * float(np.linalg.norm(b[1] - b[0])), 1e-12)
         if isinstance(light, DirectionalLight):
             fwd = light.direction
             eye = centre - fwd * (2.0 * radius)
             pose = look_at(eye, centre, _up_for(fwd))
-            return Camera.orthographic_from_extent(2.0 * radius * max(1.0, hgt / wid), wid, hgt, pose)
+            cam = Camera.orthographic_from_extent(2.0 * radius * max(1.0, hgt / wid), wid, hgt, pose)
+            return cam if jitter is None else cam.with_jitter(_light_jitter(jitter))
         if isinstance(light, SpotLight):
             eye, fwd = light.position, light.direction
             fov = 2.0 * light.cone_angle
@@ -1103,9 +1109,11 @@ class Renderer:
             raise SettingsError(f"light_depth_map: unknown light type {type(light).__name__}")
         fov = fov if fov_y is None else float(fov_y)
         pose = look_at(eye, eye + fwd, _up_for(fwd))
-        return Camera.from_fov(fov, wid, hgt, pose)
+        cam = Camera.from_fov(fov, wid, hgt, pose)
+        return cam if jitter is None else cam.with_jitter(_light_jitter(jitter))
 
-    def light_depth_map(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None):
+    def light_depth_map(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None,
+                        jitter=None, fit_time: float | None = None):
         """Depth map seen from a light, for shadow mapping.
 
         Point light: perspective, looking at the centre of the scene bounds, with the field of
@@ -1114,18 +1122,98 @@ class Renderer:
         view twice the cone angle. Rectangular light: perspective from its centre along its
         normal, ``LIGHT_MAP_MAX_FOV``. Directional light: orthographic along the light
         direction, framing the bounding sphere. ``fov_y`` (degrees) overrides the perspective
-        field of view.
+        field of view. The bounds are the scene's at ``fit_time`` (default ``time``).
+
+        ``jitter``: ``(2,)`` sub-texel offset of the map's projection, texels in ``[-0.5, 0.5]``
+        (texel ``(i, k)`` then holds the depth seen through ``(k + 0.5, i + 0.5) + jitter``, as a
+        camera's jitter does; ``tctorch.techniques.shadows.map_jitter(frame)`` gives the per-frame
+        Halton(2, 3) offsets); None: unjittered. Moving objects are at their pose at ``time``.
 
         Returns:
             ``(depth, camera)``: depth ``(1, 1, H, W)`` float32 view z of the nearest surface
-            (``+inf`` where no geometry), and the ``tctorch.Camera`` (batch 1, unjittered).
+            (``+inf`` where no geometry), and the ``tctorch.Camera`` (batch 1, with the jitter).
         """
         if len(size) != 2 or min(int(size[0]), int(size[1])) <= 0:
             raise SettingsError(f"light_depth_map: size must be (H, W) > 0, got {size}")
-        cam = self.light_camera(light, time, (int(size[0]), int(size[1])), fov_y)
+        cam = self.light_camera(light, time, (int(size[0]), int(size[1])), fov_y, jitter, fit_time)
         t, slot, *_ = self._trace_np(self._camera_rays(cam), float(time))
         depth = np.where(slot >= 0, t, np.float32(np.inf))
         return torch.from_numpy(depth).reshape(1, 1, cam.height, cam.width), cam
+
+    def _pose_signature(self, time: float) -> bytes:
+        """The poses of every moving object at ``time`` (equal bytes: nothing moved between two times)."""
+        return b"".join(np.ascontiguousarray(self.scene.world_from_object(i, float(time))).tobytes()
+                        for i in self.scene.moving_objects)
+
+    def shadow_map(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0), fit_time: float | None = 0.0,
+                   fov_y: float | None = None):
+        """A light's depth map as a ``tctorch.techniques.shadows.ShadowMap`` (batch 1), cached.
+
+        Directional light: orthographic, framing the bounding sphere of the scene's bounds at
+        ``fit_time`` (default 0: one light view for the whole sequence, so successive maps compare
+        texel for texel; ``None`` follows the bounds at ``time``). Geometry that moves out of that
+        sphere is outside the map (unoccluded). Spot light: perspective along its axis, field of
+        view twice its cone angle (or ``fov_y``), its cone kept for the test. Point lights need a
+        cube map, which is not implemented: SettingsError (use a SpotLight whose cone covers the
+        receivers); rectangular lights are area lights (``data_gen.reference.area_shadow``).
+
+        Args:
+            light: a :class:`DirectionalLight` or :class:`SpotLight` of the scene.
+            time: scene time, seconds (places the moving objects).
+            size: texels, an int (square) or ``(H, W)``.
+            jitter: ``(2,)`` sub-texel offset of the projection, texels (:meth:`light_depth_map`).
+            fit_time, fov_y: as above.
+
+        Maps are cached per (light, size, jitter, fit, the moving objects' poses at ``time``):
+        a map is rendered again only if something in the scene moved (or for a new jitter or
+        size); the cache holds at most ``SHADOW_MAP_CACHE_BYTES`` of depth (least recently used
+        maps go first). ``shadow_map_renders`` counts the maps rendered.
+        """
+        from tctorch.techniques.shadows import ShadowMap  # data_gen -> tctorch only; the import stays local
+
+        if isinstance(light, PointLight):
+            raise SettingsError("shadow_map: a PointLight needs a cube map of six faces, which is not implemented; "
+                                "use a SpotLight whose cone covers the receivers")
+        if not isinstance(light, (DirectionalLight, SpotLight)):
+            raise SettingsError(f"shadow_map: expected a DirectionalLight or SpotLight, got {type(light).__name__}")
+        hw = (size, size) if isinstance(size, (int, np.integer)) and not isinstance(size, bool) else tuple(size)
+        if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in hw) \
+                or min(hw) <= 0:
+            raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
+        hw = (int(hw[0]), int(hw[1]))
+        jit = _light_jitter(jitter)
+        fit = None if fit_time is None else float(fit_time)
+        # the map depends on the time only through the poses (they also decide the bounds a fit follows)
+        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, self._pose_signature(time))
+        cache = self._shadow_maps
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        depth, cam = self.light_depth_map(light, time, hw, fov_y, jit, fit)
+        if isinstance(light, SpotLight):
+            sm = ShadowMap(depth, cam, "spot", float(light.cone_angle))
+        else:
+            sm = ShadowMap(depth, cam, "directional")
+        self.shadow_map_renders += 1
+        cache[key] = sm
+        total = sum(v.depth.numel() * v.depth.element_size() for v in cache.values())
+        while total > SHADOW_MAP_CACHE_BYTES and len(cache) > 1:
+            _, old = cache.popitem(last=False)
+            total -= old.depth.numel() * old.depth.element_size()
+        return sm
+
+
+def _light_jitter(jitter) -> torch.Tensor:
+    """A light map's ``(2,)`` float64 jitter in texels, validated (finite, in [-0.5, 0.5])."""
+    j = torch.as_tensor(jitter, dtype=torch.float64).reshape(-1)
+    if j.numel() != 2 or not bool(torch.isfinite(j).all()) or float(j.abs().max()) > 0.5:
+        raise SettingsError(f"light map jitter: expected 2 finite texel offsets in [-0.5, 0.5], got {jitter!r}")
+    return j
+
+
+def _light_key(light) -> tuple:
+    """A hashable value of a light's fields (lights are mutable dataclasses holding arrays)."""
+    return tuple((f.name, np.asarray(getattr(light, f.name), dtype=np.float64).tobytes()) for f in fields(light))
 
 
 def _up_for(fwd: np.ndarray) -> tuple[float, float, float]:

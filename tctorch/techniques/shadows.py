@@ -1,0 +1,557 @@
+"""Shadow maps as tensors, and pixel-correct shadows by temporal reprojection (Scherzer et al. 2007).
+
+API summary (images ``(B, C, H, W)``; dtype and device follow the receiver points):
+
+* :class:`ShadowMap` — a light's depth map ``(B, 1, Hs, Ws)`` (light-view z, world units, ``+inf``
+  where the light sees no geometry), the light's :class:`~tctorch.core.camera.Camera` (its jitter
+  included) and its kind (``"directional"``: orthographic; ``"spot"``: perspective, with a cone).
+* :func:`shadow_test` ``(points or GBuffer, shadow_map(s), bias, normals, pcf)`` -> :class:`ShadowTest`:
+  visibility (1 lit, 0 shadowed; in [0, 1] with PCF), the texel-space offset of every point from
+  the sample of its texel, and the depth bias used. A sequence of maps tests several lights at once
+  (one channel per light).
+* :class:`ShadowBias` — constant, slope-scaled and normal-offset bias, in texel footprints.
+* :func:`confidence` — Scherzer's shadow-test confidence ``(1 - 2 max(|dx|, |dy|))^m``.
+* :func:`map_changed` — receivers whose shadow-map texel changed between two frames' maps.
+* :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3)).
+* :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
+  the frame protocol: ``update(frame, shadow_map)`` -> ``(B, 1, H, W)`` shadow in [0, 1].
+
+Texel geometry. The map's camera projects a world point to continuous image coordinates ``q``
+(pixels, unjittered, :meth:`Camera.world_to_pixel`). The map was rendered with the camera's jitter
+``j`` (texels): texel ``(i, k)`` (row, column) holds the depth seen through ``(k + 0.5, i + 0.5) + j``.
+So a point lies in texel ``floor(q - j)`` and its offset from that texel's sample is
+``q - j - (floor(q - j) + 0.5)``, in ``[-0.5, 0.5)^2`` texels: the ``offset`` of :class:`ShadowTest`.
+
+Bias. A receiver at light-view depth ``z`` is lit when ``z - bias <= depth[texel]``. The bias is
+measured in *texel footprints* ``w`` (the world size of one texel at the receiver: ``1 / fx`` for an
+orthographic map, ``z / fx`` for a perspective one), so the defaults are scale- and
+resolution-free: ``bias = (constant + slope * reach * tan(theta)) * w``, ``theta`` the angle
+between the geometric normal and the direction to the light (``tan`` capped at ``max_slope``),
+``reach`` the farthest a deciding sample can lie from the point, in texels (``sqrt(2) / 2`` for the
+nearest texel, ``sqrt(2) (k + 1) / 2`` for ``k x k`` PCF): on a plane the depth changes by at most
+``reach * w * tan(theta)`` between a point and any sample that decides it, so ``slope >= 1`` keeps
+a plane free of acne up to ``atan(max_slope)``. The normal offset moves the receiver
+``normal * w`` world units along its geometric normal before it is projected (Holbert 2010).
+Receivers whose geometric normal faces away from the light are shadowed by themselves (0), as in
+``data_gen.reference.hard_shadow``.
+
+Outside the map (beyond its image, behind the light, or outside a spot light's cone) the map
+decides nothing: a directional light counts as unoccluded there (1), a spot light lights nothing
+there (0); ``inside`` says where the map decided. Background pixels (``hit`` False) hold 0.
+
+Pixel-correct shadows (Scherzer, Jeschke, Wimmer, "Pixel-correct shadow maps with temporal
+reprojection and shadow test confidence", EGSR 2007): every frame the map is rendered with a new
+sub-texel jitter, every pixel is tested, and the result is blended into the reprojected history
+with the test's confidence as the weight, ``f = conf s + (1 - conf) f(pi(p))``; a cache miss takes
+the current test. A test near its texel's sample is nearly exact (conf -> 1), one near a texel
+border is the least reliable (conf -> 0), so over jittered frames each pixel converges to the test
+of the samples nearest to it: the shadow of a map of unbounded resolution. See
+:class:`PixelCorrectShadows` for the rule that adapts ``m`` and for the moving-occluder test.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple, Sequence
+
+import torch
+
+from ..core.camera import Camera, halton_jitter, transform_vectors
+from ..core.checks import check_bool, check_dtype, check_float, check_int, check_range, check_same_device, check_shape
+from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from ..core.frame import Frame, TemporalTechnique
+from ..core.gbuffer import GBuffer
+from ..core.accumulate import ema
+from ..core.reproject import ReprojectSettings, fetch
+
+__all__ = [
+    "ShadowMap", "ShadowBias", "ShadowTest", "shadow_test", "confidence", "map_changed", "map_jitter",
+    "PixelCorrectSettings", "PixelCorrectShadows", "SHADOW_KINDS",
+]
+
+SHADOW_KINDS = ("directional", "spot")
+DEFAULT_CONSTANT_BIAS = 1.0  # texel footprints: covers float32 depth rounding and a surface's curvature within a texel
+DEFAULT_SLOPE_BIAS = 1.25  # per texel of reach and unit tan(theta): 1 is a plane's exact bound, +25 % for the
+#                            perspective map's non-linear depth and for curved receivers
+MAX_SLOPE = math.tan(math.radians(85.0))  # receivers nearer than 5 degrees to edge-on get this finite slope bias
+NEAREST_REACH = math.sqrt(2.0) / 2.0  # texels: farthest the nearest texel's sample lies from the point
+MIN_LIGHT_DEPTH = 1e-9  # world units: a perspective map sees nothing at or behind its eye (z <= this)
+JITTER_PHASES = 64  # distinct Halton(2, 3) map offsets before the sequence repeats: 8 x 8 strata of the texel
+DEFAULT_EXPONENT_STILL = 16.0  # m for a still camera: Scherzer et al. find m > 12 accurate (and slow)
+DEFAULT_EXPONENT_MOVING = 4.0  # m for a fast camera: m < 4 adapts fast (with noisy edges)
+DEFAULT_FAST_MOTION = 4.0  # px/frame of mean screen motion at which m reaches the moving exponent
+
+
+def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
+    """The sub-texel jitter of the shadow map of frame ``frame``, texels, in ``[-0.5, 0.5)^2``.
+
+    The Halton(2, 3) sequence (:func:`tctorch.core.camera.halton_jitter`, index
+    ``frame % phases + 1``): low-discrepancy, so any run of consecutive frames covers the texel
+    evenly, and it repeats every ``phases`` frames. Render the map of frame ``k`` with the light
+    camera's jitter set to ``map_jitter(k)``.
+
+    >>> map_jitter(0)
+    (0.0, -0.16666666666666669)
+    """
+    check_int(frame, "frame", lo=0)
+    check_int(phases, "phases", lo=1)
+    return halton_jitter(frame, phases)
+
+
+# ------------------------------------------------------------------------------------ shadow map
+@dataclass(frozen=True)
+class ShadowMap:
+    """A light's depth map with the camera it was rendered with.
+
+    Fields:
+        depth: ``(B, 1, Hs, Ws)`` float, light-view z of the nearest surface, world units; ``+inf``
+            where the light sees no geometry. NaN and ``-inf`` are rejected; ``B`` is 1 (one map
+            for every frame of a batch) or the receivers' batch size.
+        camera: the light's camera, batch ``B`` (or 1), image ``Ws x Hs``, its ``jitter`` (texels) the
+            sub-texel offset the map was rendered with. Orthographic for ``"directional"``,
+            perspective for ``"spot"``.
+        kind: ``"directional"`` or ``"spot"``.
+        cone_angle: a spot light's half angle, degrees in (0, 90); points outside the cone are
+            unlit. ``None``: the whole frustum is lit (and for directional maps).
+    """
+
+    depth: torch.Tensor
+    camera: Camera
+    kind: str = "directional"
+    cone_angle: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in SHADOW_KINDS:
+            raise SettingsError(f"ShadowMap.kind: expected one of {SHADOW_KINDS}, got {self.kind!r}")
+        if not isinstance(self.camera, Camera):
+            raise DTypeError(f"ShadowMap.camera: expected a tctorch.Camera, got {type(self.camera).__name__}")
+        check_float(self.depth, "ShadowMap.depth")
+        d = check_shape(self.depth, ["B", 1, "Hs", "Ws"], "ShadowMap.depth")
+        if d["Hs"] == 0 or d["Ws"] == 0 or d["B"] == 0:
+            raise ShapeError(f"ShadowMap.depth: expected a non-empty map, got {tuple(self.depth.shape)}")
+        if (self.camera.height, self.camera.width) != (d["Hs"], d["Ws"]):
+            raise ShapeError(f"ShadowMap: the camera's image {self.camera.height}x{self.camera.width} (H x W) "
+                             f"differs from the depth map's {d['Hs']}x{d['Ws']}")
+        if len(self.camera) not in (1, d["B"]):
+            raise ShapeError(f"ShadowMap: expected 1 or {d['B']} cameras (the map's batch), got {len(self.camera)}")
+        if self.camera.orthographic != (self.kind == "directional"):
+            raise SettingsError(f"ShadowMap: a {self.kind!r} map needs an "
+                                f"{'orthographic' if self.kind == 'directional' else 'perspective'} camera")
+        if self.cone_angle is not None:
+            if self.kind != "spot":
+                raise SettingsError("ShadowMap.cone_angle: only a 'spot' map has a cone")
+            check_range(self.cone_angle, "ShadowMap.cone_angle", 0.0, 90.0, lo_open=True, hi_open=True)
+        if bool(torch.isnan(self.depth).any()) or bool((self.depth == -math.inf).any()):
+            raise NonFiniteError("ShadowMap.depth: expected light-view depths (finite, or +inf where no geometry), "
+                                 "found NaN or -inf")
+        if self.depth.device != self.camera.device:
+            raise SettingsError(f"ShadowMap: depth is on {self.depth.device} but the camera on {self.camera.device}")
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(Hs, Ws)`` in texels."""
+        return self.depth.shape[-2], self.depth.shape[-1]
+
+    def same_view(self, other: "ShadowMap") -> bool:
+        """True if ``other`` was rendered from the same light view (pose, intrinsics, size, kind; jitter aside)."""
+        a, b = self.camera, other.camera
+        return (self.kind == other.kind and self.size == other.size and len(a) == len(b)
+                and a.orthographic == b.orthographic and torch.equal(a.intrinsics, b.intrinsics)
+                and torch.equal(a.view_from_world, b.view_from_world))
+
+
+@dataclass(frozen=True)
+class ShadowBias:
+    """Depth bias of the shadow test, in texel footprints (module notes)."""
+
+    constant: float = DEFAULT_CONSTANT_BIAS  # texel footprints of light-view depth
+    slope: float = DEFAULT_SLOPE_BIAS  # texel footprints per texel of reach and unit tan(theta)
+    normal: float = 0.0  # texel footprints the receiver moves along its geometric normal
+    max_slope: float = MAX_SLOPE  # cap of tan(theta)
+
+    def __post_init__(self):
+        for name in ("constant", "slope", "normal", "max_slope"):
+            check_range(getattr(self, name), f"ShadowBias.{name}", lo=0.0)
+            if not math.isfinite(float(getattr(self, name))):
+                raise SettingsError(f"ShadowBias.{name}: expected a finite number, got {getattr(self, name)}")
+
+
+DEFAULT_BIAS = ShadowBias()
+
+
+class ShadowTest(NamedTuple):
+    """Result of :func:`shadow_test` for ``L`` maps (lights); per receiver pixel and light.
+
+    Fields:
+        visibility: ``(B, L, H, W)`` receivers' dtype; 1 lit, 0 shadowed (in [0, 1] with PCF);
+            0 at background pixels.
+        offset: ``(B, 2L, H, W)`` receivers' dtype, texels: ``(dx, dy)`` of light ``l`` in channels
+            ``2l, 2l + 1``, the offset of the (normal-offset) point from its texel's sample, in
+            ``[-0.5, 0.5)``; 0 where not ``inside``.
+        inside: ``(B, L, H, W)`` bool, True where the map decided (hit pixel, in the map's image,
+            in front of the light, in a spot light's cone).
+        texel: ``(B, L, H, W)`` int64, flat index ``row * Ws + column`` of the point's texel (0
+            where not ``inside``).
+        bias: ``(B, L, H, W)`` receivers' dtype, the depth bias used, light-view world units.
+    """
+
+    visibility: torch.Tensor
+    offset: torch.Tensor
+    inside: torch.Tensor
+    texel: torch.Tensor
+    bias: torch.Tensor
+
+
+def _receivers(points, normals, hit):
+    """``(points (B, 3, H, W), normals or None, hit (B, 1, H, W) bool)`` from a G-buffer or tensors."""
+    if isinstance(points, GBuffer):
+        gb = points
+        if gb.position is None:
+            raise ShapeError("shadow_test: the G-buffer needs its 'position' layer")
+        if normals is None:
+            normals = gb.geometric_normal if gb.geometric_normal is not None else gb.normal
+        return gb.position, normals, gb.hit if hit is None else hit
+    check_float(points, "points")
+    d = check_shape(points, ["B", 3, "H", "W"], "points")
+    if hit is None:
+        hit = torch.ones(d["B"], 1, d["H"], d["W"], dtype=torch.bool, device=points.device)
+    return points, normals, hit
+
+
+def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``depth_flat (Bm, N)`` read at ``index (B, H, W)`` (``Bm`` 1 or ``B``)."""
+    b = index.shape[0]
+    src = depth_flat.expand(b, -1) if depth_flat.shape[0] != b else depth_flat
+    return torch.gather(src, 1, index.reshape(b, -1)).reshape(index.shape)
+
+
+def _texel_index(ix: torch.Tensor, iy: torch.Tensor, hs: int, ws: int) -> torch.Tensor:
+    return iy.clamp(0, hs - 1).long() * ws + ix.clamp(0, ws - 1).long()
+
+
+def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
+    """One map: visibility, offset (B, H, W, 2), inside, texel, bias, each ``(B, H, W)`` (compute dtype)."""
+    cam = sm.camera
+    hs, ws = sm.size
+    ct = pts.dtype
+    b = pts.shape[0]
+    ortho = cam.orthographic
+    fx = cam.intrinsics[:, 0, 0].to(ct).view(-1, 1, 1)
+
+    def project(p):
+        q, z = cam.world_to_pixel(p)
+        return q, z
+
+    q, z = project(pts)
+    footprint = (1.0 / fx).expand_as(z) if ortho else z.clamp_min(MIN_LIGHT_DEPTH) / fx
+    if ortho:
+        fwd = cam.world_from_view[:, :3, 2].to(ct)  # the light's travel direction, world
+        to_light = (-fwd).view(-1, 1, 1, 3).expand_as(pts)
+    else:
+        eye = cam.position.to(ct).view(-1, 1, 1, 3)
+        v = eye - pts
+        to_light = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(MIN_LIGHT_DEPTH)
+    facing = torch.ones_like(z, dtype=torch.bool)
+    tan = torch.zeros_like(z)
+    if nrm is not None:
+        cos = (nrm * to_light).sum(-1)
+        facing = cos > 0
+        sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
+        tan = torch.where(facing, sin / cos.clamp_min(1e-30), torch.zeros_like(cos)).clamp_max(bias.max_slope)
+        if bias.normal > 0:
+            pts = pts + nrm * (bias.normal * footprint)[..., None]
+            q, z = project(pts)
+            footprint = (1.0 / fx).expand_as(z) if ortho else z.clamp_min(MIN_LIGHT_DEPTH) / fx
+    elif bias.normal > 0:
+        raise ShapeError("shadow_test: a normal-offset bias needs the receivers' normals")
+    reach = NEAREST_REACH if pcf == 0 else math.sqrt(2.0) * (pcf + 1) / 2.0
+    depth_bias = (bias.constant + bias.slope * reach * tan) * footprint
+    jit = cam.jitter.to(ct).view(-1, 1, 1, 2)
+    u = q - jit  # continuous texel coordinates: texel (i, k) spans [k, k + 1) x [i, i + 1)
+    finite = torch.isfinite(u).all(-1) & torch.isfinite(z)
+    u = torch.where(finite[..., None], u, torch.zeros_like(u))
+    cell = torch.floor(u)
+    inside = hit & finite & (cell[..., 0] >= 0) & (cell[..., 0] < ws) & (cell[..., 1] >= 0) & (cell[..., 1] < hs)
+    if not ortho:
+        inside &= z > MIN_LIGHT_DEPTH
+        if sm.cone_angle is not None:
+            axis = cam.world_from_view[:, :3, 2].to(ct).view(-1, 1, 1, 3)
+            inside &= (-(to_light * axis).sum(-1)) >= math.cos(math.radians(sm.cone_angle))
+    receiver = z - depth_bias
+    flat = sm.depth.to(ct).reshape(sm.depth.shape[0], -1)
+    if pcf == 0:
+        texel = _texel_index(cell[..., 0], cell[..., 1], hs, ws)
+        lit = (receiver <= _gather(flat, texel)).to(ct)
+    else:
+        texel = _texel_index(cell[..., 0], cell[..., 1], hs, ws)
+        lit = torch.zeros_like(z)
+        half = (pcf - 1) / 2.0
+        for a in range(pcf):
+            for c in range(pcf):
+                t = u + torch.tensor([c - half, a - half], dtype=ct, device=u.device) - 0.5
+                x0 = torch.floor(t)
+                w = t - x0
+                for dy in (0, 1):
+                    wy = w[..., 1] if dy else 1.0 - w[..., 1]
+                    for dx in (0, 1):
+                        wx = w[..., 0] if dx else 1.0 - w[..., 0]
+                        idx = _texel_index(x0[..., 0] + dx, x0[..., 1] + dy, hs, ws)
+                        lit = lit + wx * wy * (receiver <= _gather(flat, idx)).to(ct)
+        lit = lit / float(pcf * pcf)
+    outside = 1.0 if sm.kind == "directional" else 0.0
+    vis = torch.where(inside, lit, torch.full((), outside, dtype=ct, device=z.device))
+    vis = torch.where(hit & facing, vis, torch.zeros((), dtype=ct, device=z.device))
+    offset = torch.where(inside[..., None], u - cell - 0.5, torch.zeros_like(u))
+    texel = torch.where(inside, texel, torch.zeros_like(texel))
+    return vis, offset, inside, texel, depth_bias
+
+
+def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: ShadowBias | None = None,
+                normals: torch.Tensor | None = None, pcf: int = 0, hit: torch.Tensor | None = None) -> ShadowTest:
+    """Shadow-map test of every receiver pixel against one or several lights' maps.
+
+    Args:
+        points: ``(B, 3, H, W)`` float world-space receiver points (world units), or a
+            :class:`GBuffer` (its ``position``, ``geometric_normal`` (else ``normal``) and ``hit``).
+        shadow_map: a :class:`ShadowMap` (batch 1 or ``B``), or a sequence of ``L`` of them (lights).
+        bias: :class:`ShadowBias` (module notes; default :data:`DEFAULT_BIAS`).
+        normals: ``(B, 3, H, W)`` world-space unit geometric normals, or ``None`` (no slope bias, no
+            normal offset, no back-face test); overrides the G-buffer's.
+        pcf: 0 tests the nearest texel (visibility in {0, 1}); ``k >= 1`` averages a ``k x k`` grid of
+            hardware-style 2x2 bilinear-weighted tests one texel apart (``k = 1``: the hardware's
+            2x2 PCF), edges clamped.
+        hit: ``(B, 1, H, W)`` bool, the receiver pixels (default: the G-buffer's, else all).
+    Returns:
+        :class:`ShadowTest` (``L = 1`` for a single map). Computed in the receivers' dtype (float32
+        for half inputs, returned in the receivers' dtype); a zero-size image gives empty tensors.
+
+    >>> cam = Camera.orthographic_from_extent(2.0, 4, 4, torch.eye(4))
+    >>> sm = ShadowMap(torch.full((1, 1, 4, 4), 5.0), cam)
+    >>> p = torch.tensor([0.1, 0.2, 4.0]).view(1, 3, 1, 1)  # in front of the map's surface: lit
+    >>> shadow_test(p, sm).visibility.flatten().tolist()
+    [1.0]
+    """
+    maps = [shadow_map] if isinstance(shadow_map, ShadowMap) else list(shadow_map)
+    if not maps or not all(isinstance(m, ShadowMap) for m in maps):
+        raise DTypeError("shadow_map: expected a ShadowMap or a non-empty sequence of ShadowMaps")
+    bias = DEFAULT_BIAS if bias is None else bias
+    if not isinstance(bias, ShadowBias):
+        raise DTypeError(f"bias: expected a ShadowBias, got {type(bias).__name__}")
+    check_int(pcf, "pcf", lo=0)
+    pts, nrm, hit = _receivers(points, normals, hit)
+    check_float(pts, "points")
+    d = check_shape(pts, ["B", 3, "H", "W"], "points")
+    check_dtype(hit, [torch.bool], "hit")
+    check_shape(hit, [d["B"], 1, d["H"], d["W"]], "hit")
+    if nrm is not None:
+        check_float(nrm, "normals")
+        check_shape(nrm, [d["B"], 3, d["H"], d["W"]], "normals")
+    check_same_device(("points", pts), ("normals", nrm), ("hit", hit), *[("shadow_map", m.depth) for m in maps])
+    out_dt = pts.dtype
+    ct = torch.promote_types(out_dt, torch.float32)
+    p = pts.to(ct).permute(0, 2, 3, 1)
+    n = None if nrm is None else nrm.to(ct).permute(0, 2, 3, 1)
+    h0 = hit[:, 0]
+    res = []
+    for m in maps:
+        if m.depth.shape[0] not in (1, d["B"]):
+            raise ShapeError(f"shadow_map: a map of batch {m.depth.shape[0]} for {d['B']} receiver frames "
+                             f"(expected 1 or {d['B']})")
+        res.append(_test_one(p, n, h0, m, bias, pcf))
+    vis = torch.stack([r[0] for r in res], 1).to(out_dt)
+    offset = torch.cat([r[1].permute(0, 3, 1, 2) for r in res], 1).to(out_dt)
+    inside = torch.stack([r[2] for r in res], 1)
+    texel = torch.stack([r[3] for r in res], 1)
+    dbias = torch.stack([r[4] for r in res], 1).to(out_dt)
+    return ShadowTest(vis, offset, inside, texel, dbias)
+
+
+def confidence(offset: torch.Tensor, exponent) -> torch.Tensor:
+    """Shadow-test confidence ``(1 - 2 max(|dx|, |dy|))^m`` (Scherzer et al. 2007).
+
+    Args:
+        offset: ``(B, 2, H, W)`` float, texels, a point's offset from its texel's sample
+            (``ShadowTest.offset`` of one light), in ``[-0.5, 0.5]``; larger values give 0.
+        exponent: ``m >= 0``, a float or a tensor broadcastable to ``(B, 1, H, W)``.
+    Returns:
+        ``(B, 1, H, W)``: 1 at the sample, 0 on the texel's border, monotone in the max-norm.
+
+    >>> confidence(torch.tensor([0.0, 0.25, 0.5]).view(1, 1, 1, 3).expand(1, 2, 1, 3), 1.0).flatten().tolist()
+    [1.0, 0.5, 0.0]
+    """
+    check_float(offset, "offset")
+    check_shape(offset, ["B", 2, "H", "W"], "offset")
+    if isinstance(exponent, torch.Tensor):
+        check_float(exponent, "exponent")
+        m = exponent.to(offset.dtype)
+    else:
+        m = check_range(exponent, "exponent", lo=0.0)
+    base = (1.0 - 2.0 * offset.abs().amax(1, keepdim=True)).clamp(0.0, 1.0)
+    return base ** m
+
+
+def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, light: int = 0) -> torch.Tensor:
+    """Receivers whose shadow-map texel changed between the previous frame's map and this one.
+
+    The current texel's depth ``d`` was sampled at ``s`` = its centre + this map's jitter; the
+    previous map sampled the same view at its own jitter, so ``s`` lies among four previous samples
+    (the 2x2 around it). On static geometry ``d`` lies within their depth range (exactly on a plane,
+    and at a silhouette ``d`` is one of the two sides); beyond it by more than the receiver's bias,
+    something moved in front of the light there. A different light view (pose, intrinsics, size)
+    counts as a change everywhere.
+
+    Args:
+        test: this frame's :func:`shadow_test` result against ``shadow_map``.
+        shadow_map, previous: this frame's and the previous frame's maps of the light.
+        light: which light of ``test`` (channel) the maps belong to.
+    Returns:
+        ``(B, 1, H, W)`` bool, True where the history must go (only at ``inside`` pixels).
+    """
+    if not isinstance(test, ShadowTest):
+        raise DTypeError(f"test: expected a ShadowTest, got {type(test).__name__}")
+    for name, m in (("shadow_map", shadow_map), ("previous", previous)):
+        if not isinstance(m, ShadowMap):
+            raise DTypeError(f"{name}: expected a ShadowMap, got {type(m).__name__}")
+    check_int(light, "light", lo=0, hi=test.visibility.shape[1] - 1)
+    inside = test.inside[:, light:light + 1]
+    if not shadow_map.same_view(previous):
+        return inside.clone()
+    hs, ws = shadow_map.size
+    ct = test.bias.dtype if test.bias.dtype in (torch.float32, torch.float64) else torch.float32
+    texel = test.texel[:, light]
+    cur = _gather(shadow_map.depth.to(ct).reshape(shadow_map.depth.shape[0], -1), texel)
+    ix = (texel % ws).to(ct)
+    iy = torch.div(texel, ws, rounding_mode="floor").to(ct)
+    shift = (shadow_map.camera.jitter - previous.camera.jitter).to(ct)  # (Bm, 2) texels
+    # the sample sits at (ix + 0.5, iy + 0.5) + shift in the previous texel grid; the 2x2 previous samples
+    # around it start half a texel lower
+    x0 = torch.floor(ix + shift[:, 0].view(-1, 1, 1))
+    y0 = torch.floor(iy + shift[:, 1].view(-1, 1, 1))
+    flat = previous.depth.to(ct).reshape(previous.depth.shape[0], -1)
+    prev = torch.stack([_gather(flat, _texel_index(x0 + dx, y0 + dy, hs, ws)) for dy in (0, 1) for dx in (0, 1)])
+    lo, hi = prev.amin(0), prev.amax(0)
+    tol = test.bias[:, light].to(ct)
+    changed = (cur < lo - tol) | (cur > hi + tol)
+    return inside & changed[:, None]
+
+
+# ---------------------------------------------------------------------------- pixel-correct shadows
+@dataclass(frozen=True)
+class PixelCorrectSettings:
+    """Pixel-correct shadow maps (Scherzer et al. 2007); the exponent rule is in :class:`PixelCorrectShadows`."""
+
+    exponent_still: float = DEFAULT_EXPONENT_STILL  # confidence exponent m for a still camera
+    exponent_moving: float = DEFAULT_EXPONENT_MOVING  # m at and above fast_motion
+    fast_motion: float = DEFAULT_FAST_MOTION  # px/frame of mean screen motion where m reaches exponent_moving
+    bias: ShadowBias = field(default_factory=ShadowBias)  # the shadow test's depth bias
+    pcf: int = 0  # PCF of the per-frame test (0: the nearest texel, Scherzer's binary test)
+    invalidate_moving: bool = True  # drop the history where the light's depth map changed (moving occluders)
+    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
+
+    def __post_init__(self):
+        check_range(self.exponent_still, "exponent_still", lo=0.0)
+        check_range(self.exponent_moving, "exponent_moving", lo=0.0)
+        check_range(self.fast_motion, "fast_motion", lo=0.0, lo_open=True)
+        if not math.isfinite(float(self.exponent_still)) or not math.isfinite(float(self.exponent_moving)):
+            raise SettingsError("exponent_still / exponent_moving: expected finite numbers")
+        if not isinstance(self.bias, ShadowBias):
+            raise SettingsError(f"bias: expected a ShadowBias, got {type(self.bias).__name__}")
+        check_int(self.pcf, "pcf", lo=0)
+        check_bool(self.invalidate_moving, "invalidate_moving")
+        if not isinstance(self.reproject, ReprojectSettings):
+            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+
+
+class PixelCorrectShadows(TemporalTechnique):
+    """``update(frame, shadow_map)`` -> ``(B, 1, H, W)`` float shadow of one light in [0, 1] (1 lit).
+
+    Per frame (``frame.gbuffer`` needs ``hit``, ``position``, ``geometric_normal`` or ``normal``,
+    ``motion``, and what the reprojection tests read; ``shadow_map`` is this frame's map, rendered
+    with :func:`map_jitter` of the frame, batch 1 or ``B``):
+
+    1. ``s`` = :func:`shadow_test` of every pixel, ``conf`` = :func:`confidence` of its offset
+       (1 where the map decides nothing: the test is exact there);
+    2. the history ``f`` is reprojected through ``frame.taps(settings.reproject)`` and blended,
+       ``f = conf s + (1 - conf) f(pi(p))`` (:func:`tctorch.core.accumulate.ema`); a miss takes ``s``;
+    3. moving occluders: where :func:`map_changed` finds this frame's map changed against the
+       previous frame's (kept in ``frame.previous``'s memo), the history is dropped too, so a
+       moving object leaves no stale shadow behind; a new light view drops it everywhere.
+
+    Exponent rule: ``m = m_moving + (m_still - m_moving) max(0, 1 - v / fast_motion)``, with ``v``
+    the mean ``|motion|`` (px/frame) over this frame's hit pixels, per batch element: Scherzer et
+    al.'s "small m while the camera moves fast, large when slow or still", linear in between. A
+    fast camera renews the history (reprojection blurs it and disocclusions reset it), so a
+    small ``m`` lets each frame's test in quickly; a still one lets ``m`` select only the tests
+    nearest each pixel. Object motion counts in ``v`` too, in proportion to its screen area.
+
+    Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest),
+    ``exponent`` (``(B,)`` m), ``changed`` (``(B, 1, H, W)`` bool, history dropped by the map
+    change), ``valid`` (``(B, 1, H, W)`` bool, history used).
+
+    Args:
+        settings: :class:`PixelCorrectSettings`, or keyword overrides of its fields.
+        dtype, device: of the history and output (default: those of the G-buffer's positions).
+    """
+
+    settings_class = PixelCorrectSettings
+
+    def __init__(self, settings: PixelCorrectSettings | None = None, *, dtype: torch.dtype | None = None,
+                 device=None, **overrides):
+        super().__init__(settings, **overrides)
+        if dtype is not None and dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+            raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
+        self.dtype = dtype
+        self.device = None if device is None else torch.device(device)
+        self._memo_key = ("pixel_correct_shadows.map", id(self))
+        self._reset_history()
+
+    def _reset_history(self) -> None:
+        self.shadow: torch.Tensor | None = None
+        self.test: ShadowTest | None = None
+        self.exponent: torch.Tensor | None = None
+        self.changed: torch.Tensor | None = None
+        self.valid: torch.Tensor | None = None
+
+    def exponent_for(self, gbuffer: GBuffer) -> torch.Tensor:
+        """``(B,)`` the confidence exponent m of a frame by the rule of the class notes."""
+        s = self.settings
+        b = gbuffer.shape[0]
+        if gbuffer.motion is None:
+            return torch.full((b,), float(s.exponent_still), dtype=torch.float64)
+        speed = torch.linalg.vector_norm(gbuffer.motion.to(torch.float64), dim=1, keepdim=True)
+        speed = torch.where(gbuffer.hit & torch.isfinite(speed), speed, torch.zeros((), dtype=speed.dtype,
+                                                                                    device=speed.device))
+        count = gbuffer.hit.reshape(b, -1).sum(1).clamp_min(1)
+        v = speed.reshape(b, -1).sum(1) / count
+        t = (1.0 - v / float(s.fast_motion)).clamp_min(0.0)
+        return float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * t
+
+    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap) -> torch.Tensor:
+        if not isinstance(shadow_map, ShadowMap):
+            raise DTypeError(f"PixelCorrectShadows.update: expected a ShadowMap, got {type(shadow_map).__name__}")
+        s = self.settings
+        gb = frame.gbuffer
+        test = shadow_test(gb, shadow_map, s.bias, pcf=s.pcf)
+        dtype = self.dtype or test.visibility.dtype
+        device = self.device or test.visibility.device
+        vis = test.visibility.to(dtype=dtype, device=device)
+        m = self.exponent_for(gb).to(device)
+        conf = confidence(test.offset.to(dtype=dtype, device=device), m.to(dtype).view(-1, 1, 1, 1))
+        conf = torch.where(test.inside.to(device), conf, torch.ones((), dtype=dtype, device=device))
+        changed = torch.zeros_like(gb.hit, device=device)
+        if previous is not None and self.shadow is not None:
+            taps = frame.taps(s.reproject)
+            valid = taps.valid.to(device)
+            if s.invalidate_moving and previous.known(self._memo_key):
+                prev_map = previous.memo(self._memo_key, lambda: None)
+                changed = map_changed(test, shadow_map, prev_map).to(device)
+                valid = valid & ~changed
+            out = ema(fetch(self.shadow, taps), vis, conf, valid)
+        else:
+            valid = torch.zeros_like(gb.hit, device=device)
+            out = vis
+        out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
+        frame.remember(self._memo_key, shadow_map)
+        self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
+        return out
