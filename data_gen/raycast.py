@@ -55,6 +55,7 @@ from tctorch import Camera, GBuffer
 from tctorch.core.camera import halton_jitter, look_at
 from tctorch.core.checks import check_float, check_shape
 from tctorch.core.errors import SettingsError, ShapeError
+from tctorch.techniques.shadows import ShadowMap
 
 from . import _raycast_native
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
@@ -1169,14 +1170,17 @@ class Renderer:
         size); the cache holds at most ``SHADOW_MAP_CACHE_BYTES`` of depth (least recently used
         maps go first). ``shadow_map_renders`` counts the maps rendered.
         """
-        from tctorch.techniques.shadows import ShadowMap  # data_gen -> tctorch only; the import stays local
-
         if isinstance(light, PointLight):
             raise SettingsError("shadow_map: a PointLight needs a cube map of six faces, which is not implemented; "
                                 "use a SpotLight whose cone covers the receivers")
         if not isinstance(light, (DirectionalLight, SpotLight)):
             raise SettingsError(f"shadow_map: expected a DirectionalLight or SpotLight, got {type(light).__name__}")
-        hw = (size, size) if isinstance(size, (int, np.integer)) and not isinstance(size, bool) else tuple(size)
+        if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+            hw = (size, size)
+        elif isinstance(size, (tuple, list)):
+            hw = tuple(size)
+        else:
+            raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
         if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in hw) \
                 or min(hw) <= 0:
             raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")

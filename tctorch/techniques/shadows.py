@@ -78,7 +78,7 @@ MAX_SLOPE = math.tan(math.radians(85.0))  # receivers nearer than 5 degrees to e
 NEAREST_REACH = math.sqrt(2.0) / 2.0  # texels: farthest the nearest texel's sample lies from the point
 MIN_LIGHT_DEPTH = 1e-9  # world units: a perspective map sees nothing at or behind its eye (z <= this)
 JITTER_PHASES = 64  # distinct Halton(2, 3) map offsets before the sequence repeats: 8 x 8 strata of the texel
-DEFAULT_EXPONENT_STILL = 16.0  # m for a still camera: Scherzer et al. find m > 12 accurate (and slow)
+DEFAULT_EXPONENT_STILL = 8.0  # m for a still camera (Scherzer et al.: m > 12 accurate and slow; see the settings)
 DEFAULT_EXPONENT_MOVING = 4.0  # m for a fast camera: m < 4 adapts fast (with noisy edges)
 DEFAULT_FAST_MOTION = 4.0  # px/frame of mean screen motion at which m reaches the moving exponent
 
@@ -397,8 +397,10 @@ def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, li
     The current texel's depth ``d`` was sampled at ``s`` = its centre + this map's jitter; the
     previous map sampled the same view at its own jitter, so ``s`` lies among four previous samples
     (the 2x2 around it). On static geometry ``d`` lies within their depth range (exactly on a plane,
-    and at a silhouette ``d`` is one of the two sides); beyond it by more than the receiver's bias,
-    something moved in front of the light there. A different light view (pose, intrinsics, size)
+    and at a straight silhouette ``d`` is one of the two sides); beyond it by more than the receiver's
+    bias, something moved in front of the light there. The one static exception is a silhouette
+    corner that cuts a sliver off the 2x2 square holding none of its samples: rare, and such a
+    pixel only takes its current test. A different light view (pose, intrinsics, size)
     counts as a change everywhere.
 
     Args:

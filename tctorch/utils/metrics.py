@@ -7,6 +7,11 @@ API summary (images ``(B, C, H, W)`` float, any units unless a data range is ask
 * ``psnr(pred, target, mask=None, data_range=1.0, reduction="mean")`` — dB; ``+inf`` when equal
 * ``ssim(pred, target, mask=None, data_range=1.0, window_size=11, reduction="mean")`` — kornia's
   Gaussian-window SSIM map (sigma 1.5, reflect padding) averaged over the valid pixels
+* ``mean_abs_error(pred, target, mask=None, reduction="mean")`` — mean ``|pred - target|``
+* ``misclassified_fraction(pred, truth, mask=None, reduction="mean")`` — fraction of pixels where
+  a visibility in [0, 1], rounded (``>= 0.5`` is 1), differs from a binary truth
+* ``edge_band(truth, hit, width=2)`` — the hit pixels within ``width`` px of an edge of a binary
+  image (a shadow edge), as a mask for the two measures above
 * ``temporal_flicker(frames, mask=None, reference=None, reduction="mean")`` — mean
   ``|f_t - f_{t-1}|`` over consecutive frames (with ``reference``: only the change the reference
   does not have, ``|(f_t - f_{t-1}) - (g_t - g_{t-1})|``)
@@ -37,8 +42,9 @@ from typing import Callable
 
 import kornia
 import torch
+import torch.nn.functional as F
 
-from ..core.checks import check_dtype, check_finite, check_float, check_range, check_same_device, check_shape
+from ..core.checks import check_dtype, check_finite, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, SettingsError, ShapeError
 
 SSIM_SIGMA = 1.5  # Gaussian window sigma of kornia.metrics.ssim (fixed there; Wang et al. 2004)
@@ -183,6 +189,92 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = N
         a, b = torch.where(mask, a, zero), torch.where(mask, b, zero)
     m = kornia.metrics.ssim(a, b, window_size, max_val=r, eps=SSIM_EPS)
     return _masked_mean(m, mask, reduction, "SSIM")
+
+
+# ------------------------------------------------------------------------ binary-image measures
+def mean_abs_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
+                   reduction: str = "mean") -> torch.Tensor:
+    """Mean absolute error ``mean |pred - target|`` over valid pixels and channels.
+
+    Args:
+        pred, target: ``(B, C, H, W)`` float, same units, same dtype.
+        mask: optional ``(B, 1, H, W)`` bool.
+        reduction: ``"mean"`` (0-dim) or ``"none"`` (``(B,)``).
+    Returns:
+        units of the input.
+
+    >>> mean_abs_error(torch.zeros(1, 1, 2, 2), torch.ones(1, 1, 2, 2)).item()
+    1.0
+    """
+    _check_reduction(reduction)
+    _check_pair(pred, target, mask)
+    dt = _compute_dtype(pred.dtype)
+    return _masked_mean((pred.to(dt) - target.to(dt)).abs(), mask, reduction, "mean absolute error")
+
+
+BINARY_THRESHOLD = 0.5  # a visibility at or above it rounds to 1 (round half up, not torch's half to even)
+
+
+def misclassified_fraction(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor | None = None,
+                           reduction: str = "mean") -> torch.Tensor:
+    """Fraction of valid pixels where ``round(pred) != truth`` (``pred >= 0.5`` rounds to 1).
+
+    Args:
+        pred: ``(B, C, H, W)`` float, e.g. a shadow in [0, 1].
+        truth: ``(B, C, H, W)`` float of the same dtype, holding 0 or 1 (a binary truth; other
+            values count as 0 below 0.5, 1 above).
+        mask: optional ``(B, 1, H, W)`` bool.
+        reduction: ``"mean"`` (0-dim) or ``"none"`` (``(B,)``).
+    Returns:
+        a fraction in [0, 1] (float32, or float64 for float64 input); not differentiable.
+
+    >>> misclassified_fraction(torch.tensor([0.2, 0.5, 0.7, 0.4]).view(1, 1, 1, 4), torch.ones(1, 1, 1, 4)).item()
+    0.5
+    """
+    _check_reduction(reduction)
+    _check_pair(pred, truth, mask, ("pred", "truth"))
+    dt = _compute_dtype(pred.dtype)
+    wrong = ((pred >= BINARY_THRESHOLD) != (truth >= BINARY_THRESHOLD)).to(dt)
+    return _masked_mean(wrong, mask, reduction, "misclassified fraction")
+
+
+def edge_band(truth: torch.Tensor, hit: torch.Tensor | None = None, width: int = 2) -> torch.Tensor:
+    """The hit pixels within ``width`` px (max-norm) of an edge of a binary image.
+
+    An edge pixel is a hit pixel with a 4-neighbour that is also hit and has the other value
+    (``truth >= 0.5`` differs): both sides of a shadow edge. Background boundaries are not edges.
+
+    Args:
+        truth: ``(B, 1, H, W)`` float (0 / 1, e.g. ray-traced visibility).
+        hit: optional ``(B, 1, H, W)`` bool, the pixels that count (default all).
+        width: pixels, ``>= 0`` (0: the edge pixels only).
+    Returns:
+        ``(B, 1, H, W)`` bool.
+
+    >>> t = torch.zeros(1, 1, 1, 8); t[..., 4:] = 1
+    >>> edge_band(t, width=1)[0, 0, 0].tolist()
+    [False, False, True, True, True, True, False, False]
+    """
+    check_float(truth, "truth")
+    d = check_shape(truth, ["B", 1, "H", "W"], "truth")
+    width = check_int(width, "width", lo=0)
+    if hit is None:
+        hit = torch.ones(truth.shape, dtype=torch.bool, device=truth.device)
+    check_dtype(hit, [torch.bool], "hit")
+    check_shape(hit, [d["B"], 1, d["H"], d["W"]], "hit")
+    check_same_device(("truth", truth), ("hit", hit))
+    lit = truth >= BINARY_THRESHOLD
+    edge = torch.zeros_like(hit)
+    for dy, dx in ((0, 1), (1, 0)):
+        h, w = d["H"] - dy, d["W"] - dx
+        if h <= 0 or w <= 0:
+            continue
+        pair = (lit[..., :h, :w] != lit[..., dy:, dx:]) & hit[..., :h, :w] & hit[..., dy:, dx:]
+        edge[..., :h, :w] |= pair
+        edge[..., dy:, dx:] |= pair
+    if width > 0 and edge.numel():
+        edge = F.max_pool2d(edge.to(torch.float32), 2 * width + 1, stride=1, padding=width) > 0
+    return edge & hit
 
 
 # ------------------------------------------------------------------------ temporal measures

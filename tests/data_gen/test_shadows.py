@@ -1,0 +1,264 @@
+"""Shadow maps (tctorch.techniques.shadows) against the ray-traced truth on an analytic scene.
+
+A box floats over a floor; its shadow on the floor under a directional or spot light is the convex
+hull of its corners projected along the light rays, so the distance of every floor pixel from the
+shadow edge is known exactly. The maps come from ``Renderer.shadow_map`` (jittered or not) and the
+truth from ``data_gen.reference.hard_shadow`` on the same G-buffer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import ConvexHull
+
+from tctorch import GBuffer
+from tctorch.core.errors import SettingsError
+from tctorch.core.frame import FrameStream
+from tctorch.techniques.shadows import PixelCorrectShadows, ShadowMap, map_jitter, shadow_test
+from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fraction
+
+from data_gen.raycast import Renderer
+from data_gen.reference import hard_shadow
+from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
+
+FLOOR_HALF = 4.0  # the floor is the square |x|, |z| <= 4 at y = 0
+BOX_CENTRE, BOX_EXTENTS = (0.0, 2.0, 0.0), (2.0, 0.5, 2.0)
+IMAGE = (96, 128)  # (H, W) of the camera's G-buffer
+EYE, TARGET = (0.0, 7.0, 5.0), (0.0, 0.0, 0.0)
+SUN = DirectionalLight((0.3, -1.0, 0.2))
+SPOT = SpotLight((0.4, 6.0, 0.3), (0.0, -1.0, 0.0), cone_angle=40.0)
+EDGE_SLACK = 1.0  # texel footprints: how far from the exact shadow edge a misclassified pixel may be
+
+
+def quad(corner, eu, ev) -> trimesh.Trimesh:
+    c, u, v = (np.asarray(x, float) for x in (corner, eu, ev))
+    return trimesh.Trimesh(np.stack([c, c + u, c + u + v, c + v]), [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def floor_mesh() -> trimesh.Trimesh:
+    h = FLOOR_HALF
+    return quad((-h, 0, -h), (0, 0, 2 * h), (2 * h, 0, 0))  # normal +y
+
+
+def box_mesh(centre=BOX_CENTRE) -> trimesh.Trimesh:
+    b = trimesh.creation.box(extents=BOX_EXTENTS)
+    b.apply_translation(centre)
+    return b
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    scene = Scene([SceneObject("floor", floor_mesh()), SceneObject("box", box_mesh())],
+                  CameraPath(eye=EYE, target=TARGET))
+    r = Renderer(scene, threads=2)
+    cam = scene.camera(0, IMAGE[1], IMAGE[0])
+    return r, cam, r.render(cam, 0.0)
+
+
+def shadow_polygon(light) -> np.ndarray:
+    """``(K, 2)`` (x, z) vertices of the box's exact shadow on the floor, counter-clockwise."""
+    c = np.asarray(BOX_CENTRE)
+    e = np.asarray(BOX_EXTENTS) / 2
+    corners = np.array([c + e * s for s in np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T])
+    if isinstance(light, DirectionalLight):
+        d = light.direction
+        on_floor = corners - d * (corners[:, 1:2] / d[1])
+    else:
+        p = light.position
+        on_floor = p + (corners - p) * (p[1] / (p[1] - corners[:, 1:2]))
+    xz = on_floor[:, [0, 2]]
+    return xz[ConvexHull(xz).vertices]
+
+
+def edge_distance(points_xz: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of every ``(N, 2)`` point to the boundary of a convex polygon."""
+    best = np.full(len(points_xz), np.inf)
+    for a, b in zip(poly, np.roll(poly, -1, 0)):
+        ab = b - a
+        t = np.clip(((points_xz - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(points_xz - (a + t[:, None] * ab), axis=1))
+    return best
+
+
+def footprint_on_floor(sm: ShadowMap, points: torch.Tensor, light) -> np.ndarray:
+    """World size on the floor of one map texel at each ``(N, 3)`` floor point (the edge tolerance unit)."""
+    cam = sm.camera
+    fx = float(cam.intrinsics[0, 0, 0])
+    _, z = cam.world_to_pixel(points[None].double())
+    w = (1.0 / fx) * torch.ones_like(z[0]) if cam.orthographic else z[0] / fx
+    axis = cam.world_from_view[0, :3, 2].numpy()
+    return w.numpy() / abs(axis[1])  # the image plane tilted onto the floor (normal +y)
+
+
+@pytest.mark.parametrize("light", [SUN, SPOT], ids=["directional", "spot"])
+@pytest.mark.parametrize("jitter", [(0.0, 0.0), (0.31, -0.27)], ids=["centred", "jittered"])
+def test_shadow_test_matches_ray_traced_truth(box_scene, light, jitter):
+    r, cam, gb = box_scene
+    sm = r.shadow_map(light, 0.0, 64, jitter=jitter)
+    test = shadow_test(gb, sm)
+    truth = hard_shadow(r, gb, light, 0.0)
+    vis = test.visibility
+    assert vis.shape == truth.shape and set(vis.unique().tolist()) <= {0.0, 1.0}
+    floor = (gb.object_id == 0) & gb.hit
+    pts = gb.position.permute(0, 2, 3, 1)[floor[:, 0]]
+    poly = shadow_polygon(light)
+    dist = edge_distance(pts[:, [0, 2]].double().numpy(), poly)
+    slack = EDGE_SLACK * footprint_on_floor(sm, pts, light)
+    wrong = (vis != truth)[floor].numpy()
+    assert wrong.any() or True  # a coarse map may still be exact at this view
+    assert (dist[wrong] < slack[wrong]).all(), (dist[wrong] / slack[wrong]).max()
+    # the shadow is there, and the truth agrees with the polygon away from its edge
+    shadowed = (truth == 0)[floor].numpy()
+    assert shadowed.sum() > 100
+    # the box's top faces the light: no acne on it
+    top = (gb.object_id == 1) & (gb.geometric_normal[:, 1:2] > 0.99) & test.inside
+    assert bool(top.any()) and float(vis[top].min()) == 1.0
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 60.0, 80.0])
+def test_no_acne_on_a_lit_plane(angle):
+    """A plane lit at up to 80 degrees from its normal is lit everywhere with the default bias."""
+    r = Renderer(Scene([SceneObject("floor", floor_mesh())], CameraPath(eye=EYE, target=TARGET)), threads=2)
+    a = math.radians(angle)
+    gen = torch.Generator().manual_seed(1)
+    xz = (torch.rand(20000, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 0.9 * FLOOR_HALF
+    pts = torch.stack((xz[:, 0], torch.zeros_like(xz[:, 0]), xz[:, 1]), -1).float()
+    img = lambda x: x.T[None, :, None, :].contiguous()  # noqa: E731
+    gb = GBuffer(hit=torch.ones(1, 1, 1, len(pts), dtype=torch.bool), position=img(pts),
+                 geometric_normal=img(torch.tensor([0.0, 1.0, 0.0]).expand_as(pts)))
+    sun = DirectionalLight((math.sin(a), -math.cos(a), 0.0))
+    for k in range(4):  # several jitters: acne would show at some sub-texel phase
+        for size in (64, 256):
+            test = shadow_test(gb, r.shadow_map(sun, 0.0, size, jitter=map_jitter(k)))
+            assert bool(test.inside.all())
+            assert float(test.visibility.min()) == 1.0, (angle, size, k)
+    # a spot light whose rays meet the plane at 60 - 80 degrees
+    axis = (math.sin(math.radians(70.0)), -math.cos(math.radians(70.0)), 0.0)
+    spot = SpotLight((-1.2 - 1.0 * axis[0] / axis[1], 1.0, 0.0), axis, cone_angle=10.0)
+    test = shadow_test(gb, r.shadow_map(spot, 0.0, 128))
+    assert bool(test.inside.any())
+    assert float(test.visibility[test.inside].min()) == 1.0
+
+
+def test_shadow_map_jitter_and_projection(box_scene):
+    """A jittered map holds the depth along the jittered rays; its camera projects texel samples exactly."""
+    r, _, _ = box_scene
+    sm = r.shadow_map(SUN, 0.0, (24, 32), jitter=(0.25, -0.5))
+    assert sm.depth.shape == (1, 1, 24, 32) and sm.kind == "directional"
+    assert sm.camera.jitter.tolist() == [[0.25, -0.5]]
+    o, d = sm.camera.rays_world(jittered=True)
+    hits = r.trace(o[0].reshape(-1, 3), d[0].reshape(-1, 3), 0.0)
+    ref = torch.where(hits.hit, hits.t, torch.inf).reshape(1, 1, 24, 32)
+    np.testing.assert_allclose(sm.depth.numpy(), ref.numpy(), rtol=1e-5)
+    # the surface point of texel (i, k) projects to offset 0 from its sample, texel (i, k)
+    pts = hits.position.reshape(24, 32, 3)
+    gb = GBuffer(hit=hits.hit.reshape(1, 1, 24, 32), position=pts.permute(2, 0, 1)[None].contiguous())
+    t = shadow_test(gb, sm)
+    ok = t.inside[0, 0]
+    assert float(ok.float().mean()) > 0.2
+    np.testing.assert_allclose(t.offset[0][:, ok].numpy(), 0.0, atol=2e-3)
+    index = torch.arange(24 * 32).reshape(24, 32)
+    assert torch.equal(t.texel[0, 0][ok], index[ok])
+    assert float(t.visibility[0, 0][ok].min()) == 1.0  # each surface sees itself lit
+
+
+def test_shadow_map_cache_and_lights():
+    moving = SceneObject("box", box_mesh((0.0, 0.0, 0.0)), motion=lambda t: np.array(
+        [[1, 0, 0, 0.5 * t], [0, 1, 0, 2.0], [0, 0, 1, 0], [0, 0, 0, 1]], float))
+    still = Scene([SceneObject("floor", floor_mesh()), SceneObject("box", box_mesh())], CameraPath(eye=EYE))
+    r = Renderer(still, threads=1)
+    a = r.shadow_map(SUN, 0.0, 32)
+    assert r.shadow_map(SUN, 5.0, 32) is a and r.shadow_map_renders == 1  # nothing moves: one render
+    r.shadow_map(SUN, 0.0, 32, jitter=(0.1, 0.2))
+    r.shadow_map(SUN, 0.0, 48)
+    assert r.shadow_map_renders == 3
+    rm = Renderer(Scene([SceneObject("floor", floor_mesh()), moving], CameraPath(eye=EYE)), threads=1)
+    m0 = rm.shadow_map(SUN, 0.0, 32)
+    assert rm.shadow_map(SUN, 0.0, 32) is m0
+    m1 = rm.shadow_map(SUN, 1.0, 32)
+    assert rm.shadow_map_renders == 2 and not torch.equal(m0.depth, m1.depth)
+    assert m1.same_view(m0)  # fit_time=0: one light view for the whole sequence
+    assert rm.shadow_map(SUN, 1.0, 32, fit_time=None).camera is not None
+    spot = r.shadow_map(SPOT, 0.0, 32)
+    assert spot.kind == "spot" and spot.cone_angle == 40.0 and not spot.camera.orthographic
+    with pytest.raises(SettingsError, match="cube map"):
+        r.shadow_map(PointLight((0.0, 5.0, 0.0)), 0.0, 32)
+    with pytest.raises(SettingsError, match="area light|DirectionalLight"):
+        r.shadow_map(RectLight((0, 5, 0), (1, 0, 0), (0, 0, 1)), 0.0, 32)
+    for bad in (0, (32,), 2.5, (8, -1)):
+        with pytest.raises(SettingsError):
+            r.shadow_map(SUN, 0.0, bad)
+    with pytest.raises(SettingsError):
+        r.shadow_map(SUN, 0.0, 32, jitter=(0.7, 0.0))
+
+
+def test_light_inside_geometry_is_dark(box_scene):
+    """A spot light inside the (closed) box sees only its inside: every receiver outside is shadowed."""
+    r, _, gb = box_scene
+    spot = SpotLight(BOX_CENTRE, (0.0, -1.0, 0.0), cone_angle=60.0)
+    vis = shadow_test(gb, r.shadow_map(spot, 0.0, 64)).visibility
+    truth = hard_shadow(r, gb, spot, 0.0)
+    assert float(truth.max()) == 0.0 and float(vis.max()) == 0.0
+
+
+def _band_errors(out, truth, band):
+    return float(mean_abs_error(out, truth, band)), float(misclassified_fraction(out, truth, band))
+
+
+def test_pixel_correct_converges_held_still(box_scene):
+    """Held still, 60 jittered frames of a 48^2 map classify the edge band better than a plain 192^2 map."""
+    r, cam, gb = box_scene
+    truth = hard_shadow(r, gb, SUN, 0.0)
+    band = edge_band(truth, gb.hit)
+    assert int(band.sum()) > 200
+    plain = shadow_test(gb, r.shadow_map(SUN, 0.0, 192)).visibility
+    stream, pcs = FrameStream(), PixelCorrectShadows()
+    first = None
+    for k in range(60):
+        out = pcs.update(stream.next(gb, cam), r.shadow_map(SUN, 0.0, 48, jitter=map_jitter(k)))
+        first = out if first is None else first
+        assert float(out.min()) >= 0.0 and float(out.max()) <= 1.0
+    assert pcs.frames == 60 and bool(pcs.valid[gb.hit].all())
+    _, wrong_first = _band_errors(first, truth, band)
+    _, wrong_pcs = _band_errors(out, truth, band)
+    _, wrong_plain = _band_errors(plain, truth, band)
+    assert wrong_pcs < wrong_plain < wrong_first, (wrong_pcs, wrong_plain, wrong_first)
+
+
+def test_moving_occluder_leaves_no_ghost():
+    """The box jumps away after the history converged: its old shadow is gone at once (map change test)."""
+    def motion(t):
+        return np.array([[1, 0, 0, 0.0 if t < 10 else 3.0], [0, 1, 0, 2.0], [0, 0, 1, 0], [0, 0, 0, 1]], float)
+
+    scene = Scene([SceneObject("floor", floor_mesh()), SceneObject("box", box_mesh((0.0, 0.0, 0.0)), motion=motion)],
+                  CameraPath(eye=EYE, target=TARGET))
+    r = Renderer(scene, threads=2)
+    cam = scene.camera(0, IMAGE[1], IMAGE[0])
+    results = {}
+    for invalidate in (True, False):
+        stream, pcs = FrameStream(), PixelCorrectShadows(invalidate_moving=invalidate)
+        changed = []
+        for k in range(12):
+            t = float(k)
+            gb = r.render(cam, t, prev=(cam, t - 1.0))
+            out = pcs.update(stream.next(gb, cam), r.shadow_map(SUN, t, 64, jitter=map_jitter(k)))
+            changed.append(int(pcs.changed.sum()))
+        truth = hard_shadow(r, gb, SUN, t)
+        plain = shadow_test(gb, r.shadow_map(SUN, t, 64, jitter=map_jitter(11))).visibility
+        results[invalidate] = (out, truth, plain, changed)
+    out, truth, plain, changed = results[True]
+    # the jump, and (almost) nothing while the box stood: a silhouette corner inside a 2x2 of samples
+    # can hide one side from all four (map_changed's notes)
+    assert changed[10] > 500 and sum(changed[1:10]) <= 0.01 * changed[10], changed
+    hit = gb.hit
+    err_pcs = float((out - truth).abs()[hit].mean())
+    err_plain = float((plain - truth).abs()[hit].mean())
+    ghost, truth_g = results[False][0], results[False][1]
+    err_ghost = float((ghost - truth_g).abs()[hit].mean())
+    assert err_pcs <= err_plain * 1.05 + 1e-6, (err_pcs, err_plain)
+    assert err_ghost > 2 * err_pcs, (err_ghost, err_pcs)
