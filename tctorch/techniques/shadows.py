@@ -11,7 +11,8 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
   (one channel per light).
 * :class:`ShadowBias` — constant, slope-scaled and normal-offset bias, in texel footprints.
 * :func:`confidence` — Scherzer's shadow-test confidence ``(1 - 2 max(|dx|, |dy|))^m``.
-* :func:`map_changed` — receivers whose shadow-map texel changed between two frames' maps.
+* :func:`changed_texels`, :func:`map_changed` — texels (and the receivers reading them) whose depth
+  changed between two frames' maps: moving occluders.
 * :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3)).
 * :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
   the frame protocol: ``update(frame, shadow_map)`` -> ``(B, 1, H, W)`` shadow in [0, 1].
@@ -56,8 +57,9 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
 import torch
+import torch.nn.functional as F
 
-from ..core.camera import Camera, halton_jitter, transform_vectors
+from ..core.camera import Camera, halton_jitter
 from ..core.checks import check_bool, check_dtype, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
@@ -66,7 +68,8 @@ from ..core.accumulate import ema
 from ..core.reproject import ReprojectSettings, fetch
 
 __all__ = [
-    "ShadowMap", "ShadowBias", "ShadowTest", "shadow_test", "confidence", "map_changed", "map_jitter",
+    "ShadowMap", "ShadowBias", "ShadowTest", "shadow_test", "confidence", "changed_texels", "map_changed",
+    "map_jitter",
     "PixelCorrectSettings", "PixelCorrectShadows", "SHADOW_KINDS",
 ]
 
@@ -391,51 +394,83 @@ def confidence(offset: torch.Tensor, exponent) -> torch.Tensor:
     return base ** m
 
 
-def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, light: int = 0) -> torch.Tensor:
-    """Receivers whose shadow-map texel changed between the previous frame's map and this one.
+def changed_texels(shadow_map: ShadowMap, previous: ShadowMap, tolerance: float = DEFAULT_CONSTANT_BIAS,
+                   dilate: int = 1) -> torch.Tensor:
+    """Texels of ``shadow_map`` whose depth changed since ``previous`` (the same light view, another jitter).
 
-    The current texel's depth ``d`` was sampled at ``s`` = its centre + this map's jitter; the
-    previous map sampled the same view at its own jitter, so ``s`` lies among four previous samples
-    (the 2x2 around it). On static geometry ``d`` lies within their depth range (exactly on a plane,
-    and at a straight silhouette ``d`` is one of the two sides); beyond it by more than the receiver's
-    bias, something moved in front of the light there. The one static exception is a silhouette
-    corner that cuts a sliver off the 2x2 square holding none of its samples: rare, and such a
-    pixel only takes its current test. A different light view (pose, intrinsics, size)
-    counts as a change everywhere.
+    Texel ``(i, k)``'s depth ``d`` was sampled at its centre + this map's jitter; the previous map
+    sampled the same view at its own jitter, so that point lies among four previous samples (the
+    2x2 around it: with one jitter per map, the same integer offset for every texel). On static
+    geometry ``d`` lies within their depth range (exactly on a plane; at a straight silhouette ``d``
+    is one of the two sides); beyond it by more than ``tolerance`` texel footprints, something moved
+    in front of the light there. The one static exception is a silhouette corner that cuts off a
+    sliver of the 2x2 square holding none of its samples: rare, and such texels only make their
+    receivers take their current test. The changed texels are then dilated by ``dilate`` texels:
+    a receiver within a texel of the edge of an occluder's old footprint has a 2x2 that still
+    straddles that edge, and only its neighbours see the change.
+
+    Args:
+        shadow_map, previous: this frame's and the previous frame's maps of one light, same view
+            (:meth:`ShadowMap.same_view`), same batch.
+        tolerance: texel footprints of depth (``1 / fx``, or ``d / fx`` for a perspective map).
+        dilate: texels, ``>= 0``.
+    Returns:
+        ``(Bm, 1, Hs, Ws)`` bool. A different light view raises :class:`SettingsError`.
+    """
+    for name, m in (("shadow_map", shadow_map), ("previous", previous)):
+        if not isinstance(m, ShadowMap):
+            raise DTypeError(f"{name}: expected a ShadowMap, got {type(m).__name__}")
+    if not shadow_map.same_view(previous) or shadow_map.depth.shape != previous.depth.shape:
+        raise SettingsError("changed_texels: the two maps must share the light view (pose, intrinsics, size, batch)")
+    check_range(tolerance, "tolerance", lo=0.0)
+    check_int(dilate, "dilate", lo=0)
+    ct = torch.promote_types(shadow_map.depth.dtype, torch.float32)
+    cur = shadow_map.depth.to(ct)
+    hs, ws = shadow_map.size
+    padded = F.pad(previous.depth.to(ct), (1, 1, 1, 1), mode="replicate")  # clamp-to-edge reads
+    hi_all = F.max_pool2d(padded, 2, stride=1)  # (Hs + 1, Ws + 1): entry j = max of padded[j], padded[j + 1]
+    lo_all = -F.max_pool2d(-padded, 2, stride=1)
+    fx = shadow_map.camera.intrinsics[:, 0, 0].to(ct).view(-1, 1, 1, 1)
+    footprint = 1.0 / fx if shadow_map.camera.orthographic else torch.where(torch.isfinite(cur), cur, 0.0) / fx
+    tol = float(tolerance) * footprint
+    shift = (shadow_map.camera.jitter - previous.camera.jitter).expand(cur.shape[0], 2)
+    out = []
+    for bi in range(cur.shape[0]):
+        # the 2x2 of texel k starts at previous texel k + floor(shift): entry k + floor(shift) + 1 of the pools
+        ox, oy = (int(math.floor(float(v))) + 1 for v in shift[bi])
+        lo = lo_all[bi:bi + 1, :, oy:oy + hs, ox:ox + ws]
+        hi = hi_all[bi:bi + 1, :, oy:oy + hs, ox:ox + ws]
+        c, t = cur[bi:bi + 1], tol[min(bi, tol.shape[0] - 1):][:1]
+        out.append((c < lo - t) | (c > hi + t))
+    changed = torch.cat(out)
+    if dilate > 0:
+        changed = F.max_pool2d(changed.to(ct), 2 * dilate + 1, stride=1, padding=dilate) > 0
+    return changed
+
+
+def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, light: int = 0,
+                tolerance: float = DEFAULT_CONSTANT_BIAS, dilate: int | None = None) -> torch.Tensor:
+    """Receivers whose shadow-map texel changed between the previous frame's map and this one.
 
     Args:
         test: this frame's :func:`shadow_test` result against ``shadow_map``.
         shadow_map, previous: this frame's and the previous frame's maps of the light.
         light: which light of ``test`` (channel) the maps belong to.
+        tolerance, dilate: as :func:`changed_texels`; ``dilate`` defaults to 1 texel beyond the
+            reach of the test (``pcf // 2 + 1`` for ``k x k`` PCF; pass the test's ``pcf`` reach).
     Returns:
-        ``(B, 1, H, W)`` bool, True where the history must go (only at ``inside`` pixels).
+        ``(B, 1, H, W)`` bool, True at ``inside`` pixels whose texel (:func:`changed_texels`) changed;
+        everywhere ``inside`` if the light view changed (pose, intrinsics, size).
     """
     if not isinstance(test, ShadowTest):
         raise DTypeError(f"test: expected a ShadowTest, got {type(test).__name__}")
-    for name, m in (("shadow_map", shadow_map), ("previous", previous)):
-        if not isinstance(m, ShadowMap):
-            raise DTypeError(f"{name}: expected a ShadowMap, got {type(m).__name__}")
     check_int(light, "light", lo=0, hi=test.visibility.shape[1] - 1)
     inside = test.inside[:, light:light + 1]
-    if not shadow_map.same_view(previous):
+    if not shadow_map.same_view(previous) or shadow_map.depth.shape != previous.depth.shape:
         return inside.clone()
-    hs, ws = shadow_map.size
-    ct = test.bias.dtype if test.bias.dtype in (torch.float32, torch.float64) else torch.float32
-    texel = test.texel[:, light]
-    cur = _gather(shadow_map.depth.to(ct).reshape(shadow_map.depth.shape[0], -1), texel)
-    ix = (texel % ws).to(ct)
-    iy = torch.div(texel, ws, rounding_mode="floor").to(ct)
-    shift = (shadow_map.camera.jitter - previous.camera.jitter).to(ct)  # (Bm, 2) texels
-    # the sample sits at (ix + 0.5, iy + 0.5) + shift in the previous texel grid; the 2x2 previous samples
-    # around it start half a texel lower
-    x0 = torch.floor(ix + shift[:, 0].view(-1, 1, 1))
-    y0 = torch.floor(iy + shift[:, 1].view(-1, 1, 1))
-    flat = previous.depth.to(ct).reshape(previous.depth.shape[0], -1)
-    prev = torch.stack([_gather(flat, _texel_index(x0 + dx, y0 + dy, hs, ws)) for dy in (0, 1) for dx in (0, 1)])
-    lo, hi = prev.amin(0), prev.amax(0)
-    tol = test.bias[:, light].to(ct)
-    changed = (cur < lo - tol) | (cur > hi + tol)
-    return inside & changed[:, None]
+    tex = changed_texels(shadow_map, previous, tolerance, 1 if dilate is None else dilate)
+    flat = tex.reshape(tex.shape[0], -1).to(torch.uint8)
+    return inside & _gather(flat, test.texel[:, light]).bool()[:, None]
 
 
 # ---------------------------------------------------------------------------- pixel-correct shadows
@@ -547,7 +582,8 @@ class PixelCorrectShadows(TemporalTechnique):
             valid = taps.valid.to(device)
             if s.invalidate_moving and previous.known(self._memo_key):
                 prev_map = previous.memo(self._memo_key, lambda: None)
-                changed = map_changed(test, shadow_map, prev_map).to(device)
+                changed = map_changed(test, shadow_map, prev_map, tolerance=s.bias.constant,
+                                      dilate=1 + (s.pcf + 1) // 2).to(device)
                 valid = valid & ~changed
             out = ema(fetch(self.shadow, taps), vis, conf, valid)
         else:

@@ -239,6 +239,7 @@ def test_moving_occluder_leaves_no_ghost():
                   CameraPath(eye=EYE, target=TARGET))
     r = Renderer(scene, threads=2)
     cam = scene.camera(0, IMAGE[1], IMAGE[0])
+    truths = [hard_shadow(r, r.render(cam, float(k)), SUN, float(k)) for k in (9, 11)]
     results = {}
     for invalidate in (True, False):
         stream, pcs = FrameStream(), PixelCorrectShadows(invalidate_moving=invalidate)
@@ -246,19 +247,18 @@ def test_moving_occluder_leaves_no_ghost():
         for k in range(12):
             t = float(k)
             gb = r.render(cam, t, prev=(cam, t - 1.0))
-            out = pcs.update(stream.next(gb, cam), r.shadow_map(SUN, t, 64, jitter=map_jitter(k)))
+            sm = r.shadow_map(SUN, t, 64, jitter=map_jitter(k))
+            out = pcs.update(stream.next(gb, cam), sm)
             changed.append(int(pcs.changed.sum()))
-        truth = hard_shadow(r, gb, SUN, t)
-        plain = shadow_test(gb, r.shadow_map(SUN, t, 64, jitter=map_jitter(11))).visibility
-        results[invalidate] = (out, truth, plain, changed)
-    out, truth, plain, changed = results[True]
+        results[invalidate] = (out, shadow_test(gb, sm).visibility, changed)
+    out, plain, changed = results[True]
     # the jump, and (almost) nothing while the box stood: a silhouette corner inside a 2x2 of samples
-    # can hide one side from all four (map_changed's notes)
-    assert changed[10] > 500 and sum(changed[1:10]) <= 0.01 * changed[10], changed
-    hit = gb.hit
-    err_pcs = float((out - truth).abs()[hit].mean())
-    err_plain = float((plain - truth).abs()[hit].mean())
-    ghost, truth_g = results[False][0], results[False][1]
-    err_ghost = float((ghost - truth_g).abs()[hit].mean())
-    assert err_pcs <= err_plain * 1.05 + 1e-6, (err_pcs, err_plain)
-    assert err_ghost > 2 * err_pcs, (err_ghost, err_pcs)
+    # can hide one side from all four (changed_texels' notes)
+    assert changed[10] > 500 and sum(changed[1:10]) <= 0.02 * changed[10], changed
+    recent = gb.hit & (truths[0] != truths[1])  # truth changed in the last 2 frames
+    assert int(recent.sum()) > 500
+    err_pcs = float(mean_abs_error(out, truths[1], recent))
+    err_plain = float(mean_abs_error(plain, truths[1], recent))
+    err_ghost = float(mean_abs_error(results[False][0], truths[1], recent))
+    assert err_pcs <= err_plain + 0.01, (err_pcs, err_plain)  # equal in expectation: both rest on 1-2 tests
+    assert err_ghost > 0.3 > err_pcs, (err_ghost, err_pcs)
