@@ -301,7 +301,7 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
                         wx = w[..., 0] if dx else 1.0 - w[..., 0]
                         idx = _texel_index(x0[..., 0] + dx, x0[..., 1] + dy, hs, ws)
                         lit = lit + wx * wy * (receiver <= _gather(flat, idx)).to(ct)
-        lit = lit / float(pcf * pcf)
+        lit = (lit / float(pcf * pcf)).clamp(0.0, 1.0)  # the weights' rounding may pass 1 by an ulp
     outside = 1.0 if sm.kind == "directional" else 0.0
     vis = torch.where(inside, lit, torch.full((), outside, dtype=ct, device=z.device))
     vis = torch.where(hit & facing, vis, torch.zeros((), dtype=ct, device=z.device))

@@ -1,0 +1,353 @@
+"""tctorch.techniques.shadows on hand-built maps: projection, bias, PCF, confidence, the EMA, bad input.
+
+The maps here are synthetic (an orthographic light looking straight down at a floor, a square
+occluder in the map), so every texel, offset and test result is known; the tests against the
+ray-traced truth are in tests/data_gen/test_shadows.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from tctorch import Camera, GBuffer
+from tctorch.core.camera import look_at
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
+from tctorch.core.frame import Frame, FrameStream
+from tctorch.core.reproject import ReprojectSettings
+from tctorch.techniques.shadows import (
+    PixelCorrectSettings, PixelCorrectShadows, ShadowBias, ShadowMap, changed_texels, confidence, map_changed,
+    map_jitter, shadow_test,
+)
+
+HS = WS = 16  # texels
+EXTENT = 8.0  # world units the map spans (x and z in [-4, 4])
+LIGHT_Y = 10.0  # the orthographic light's image plane (looking down -y)
+FLOOR_DEPTH = LIGHT_Y  # light-view depth of the floor y = 0
+
+
+def down_camera(jitter=(0.0, 0.0), size=(HS, WS)) -> Camera:
+    """An orthographic light camera at y = 10 looking down -y (image x = world x, image y = world z)."""
+    pose = look_at((0.0, LIGHT_Y, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))
+    return Camera.orthographic_from_extent(EXTENT, size[1], size[0], pose).with_jitter(jitter)
+
+
+def occluder_map(jitter=(0.0, 0.0), square=(6, 10, 6, 10), height=2.0, dtype=torch.float32) -> ShadowMap:
+    """The floor (depth 10) with an occluder of height ``height`` over texels rows/cols [r0, r1) x [c0, c1)."""
+    d = torch.full((1, 1, HS, WS), FLOOR_DEPTH, dtype=dtype)
+    r0, r1, c0, c1 = square
+    d[..., r0:r1, c0:c1] = FLOOR_DEPTH - height
+    return ShadowMap(d, down_camera(jitter))
+
+
+def floor_points(h=12, w=20, seed=0, dtype=torch.float32):
+    """``(1, 3, h, w)`` random floor points (y = 0) in the map's extent, and their up normals."""
+    g = torch.Generator().manual_seed(seed)
+    xz = (torch.rand(1, 2, h, w, generator=g, dtype=torch.float64) - 0.5) * (EXTENT * 0.9)
+    p = torch.stack((xz[:, 0], torch.zeros_like(xz[:, 0]), xz[:, 1]), 1).to(dtype)
+    n = torch.zeros_like(p)
+    n[:, 1] = 1.0
+    return p, n
+
+
+def texel_of(p: torch.Tensor, jitter=(0.0, 0.0)):
+    """The reference: continuous texel coordinates of floor points, by hand (x -> column, z -> row)."""
+    scale = WS / EXTENT
+    u = p[:, 0].double() * scale + WS / 2 - jitter[0]
+    v = p[:, 2].double() * scale + HS / 2 - jitter[1]
+    return u, v
+
+
+def test_projection_of_known_points_is_exact():
+    jit = (0.25, -0.375)  # exact binary fractions
+    sm = occluder_map(jit)
+    p, n = floor_points()
+    t = shadow_test(p, sm, normals=n)
+    u, v = texel_of(p, jit)
+    assert bool(t.inside.all())
+    torch.testing.assert_close(t.offset[:, 0].double(), u - torch.floor(u) - 0.5, atol=1e-5, rtol=0)
+    torch.testing.assert_close(t.offset[:, 1].double(), v - torch.floor(v) - 0.5, atol=1e-5, rtol=0)
+    assert torch.equal(t.texel[:, 0], (torch.floor(v) * WS + torch.floor(u)).long())
+    # a texel's own sample point has offset 0; the sample of texel (i, k) is at its centre + jitter
+    centre = torch.tensor([[(5 + 0.5 + jit[0] - WS / 2) / (WS / EXTENT), 0.0, (3 + 0.5 + jit[1] - HS / 2) / (WS / EXTENT)]])
+    ts = shadow_test(centre.T.reshape(1, 3, 1, 1), sm)
+    assert ts.texel.item() == 3 * WS + 5 and ts.offset.abs().max().item() < 1e-6
+
+
+def test_shadow_test_against_a_per_point_loop():
+    sm = occluder_map((0.125, 0.3))
+    p, n = floor_points()
+    t = shadow_test(p, sm, normals=n, bias=ShadowBias(constant=0.5, slope=0.0))
+    u, v = texel_of(p, (0.125, 0.3))
+    for i in range(p.shape[2]):
+        for j in range(p.shape[3]):
+            d = float(sm.depth[0, 0, int(math.floor(v[0, i, j])), int(math.floor(u[0, i, j]))])
+            lit = FLOOR_DEPTH - 0.5 * EXTENT / WS <= d
+            assert t.visibility[0, 0, i, j].item() == float(lit)
+    assert 0 < float(t.visibility.mean()) < 1
+    torch.testing.assert_close(t.bias, torch.full_like(t.bias, 0.5 * EXTENT / WS))
+
+
+def test_pcf_is_bilinear_and_in_range():
+    sm = occluder_map()
+    p, n = floor_points(30, 30, seed=3)
+    hard = shadow_test(p, sm, normals=n).visibility
+    for k in (1, 2, 3):
+        soft = shadow_test(p, sm, normals=n, pcf=k).visibility
+        assert float(soft.min()) >= 0.0 and float(soft.max()) <= 1.0
+        assert bool(((soft > 0) & (soft < 1)).any())
+        far = (soft == hard)  # away from the occluder's edge, PCF agrees with the hard test
+        assert float(far.float().mean()) > 0.5
+    # k = 1 is hardware 2x2 PCF: the bilinear weights of the four nearest comparisons
+    u, v = texel_of(p)
+    one = shadow_test(p, sm, normals=n, pcf=1).visibility
+    lit = (sm.depth[0, 0] >= FLOOR_DEPTH - 1e-3).double()
+    x, y = u - 0.5, v - 0.5
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    ref = torch.zeros_like(u)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            ref += wx * wy * lit[(y0 + dy).clamp(0, HS - 1).long(), (x0 + dx).clamp(0, WS - 1).long()]
+    torch.testing.assert_close(one[:, 0].double(), ref, atol=1e-5, rtol=0)
+
+
+def test_batches_lights_dtypes_and_gbuffer():
+    p, n = floor_points()
+    a, b = occluder_map(), occluder_map(square=(0, 4, 0, 4))
+    t = shadow_test(p, [a, b], normals=n)
+    assert t.visibility.shape == (1, 2, 12, 20) and t.offset.shape == (1, 4, 12, 20)
+    torch.testing.assert_close(t.visibility[:, :1], shadow_test(p, a, normals=n).visibility)
+    torch.testing.assert_close(t.visibility[:, 1:], shadow_test(p, b, normals=n).visibility)
+    # batch: one map for every frame, or one per frame
+    p2 = torch.cat([p, floor_points(seed=5)[0]])
+    n2 = torch.cat([n, n])
+    one = shadow_test(p2, a, normals=n2).visibility
+    both = ShadowMap(torch.cat([a.depth, b.depth]), Camera.stack([a.camera, b.camera]))
+    per = shadow_test(p2, both, normals=n2).visibility
+    torch.testing.assert_close(per[:1], one[:1])
+    torch.testing.assert_close(per[1:], shadow_test(p2[1:], b, normals=n).visibility)
+    for dt in (torch.float64, torch.float16, torch.bfloat16):
+        td = shadow_test(p.to(dt), a, normals=n.to(dt))
+        assert td.visibility.dtype == dt
+        assert float((td.visibility.float() != t.visibility[:, :1]).float().mean()) < 0.05
+    # a G-buffer: position, geometric normal and hit; background pixels are 0
+    hit = torch.ones(1, 1, 12, 20, dtype=torch.bool)
+    hit[..., :3] = False
+    gb = GBuffer(hit=hit, position=p, geometric_normal=n)
+    tg = shadow_test(gb, a)
+    assert float(tg.visibility[..., :3].abs().max()) == 0.0 and not bool(tg.inside[..., :3].any())
+    torch.testing.assert_close(tg.visibility[..., 3:], t.visibility[:, :1, :, 3:])
+    # non-contiguous points
+    pt = p.transpose(2, 3).contiguous().transpose(2, 3)
+    torch.testing.assert_close(shadow_test(pt, a, normals=n).visibility, t.visibility[:, :1])
+
+
+def test_bias_kinds():
+    p, n = floor_points()
+    sm = occluder_map(height=0.02)  # a thin occluder: the constant bias hides it
+    fp = EXTENT / WS
+    thin = shadow_test(p, sm, normals=n, bias=ShadowBias(constant=0.5 * 0.02 / fp, slope=0.0)).visibility
+    none = shadow_test(p, sm, normals=n, bias=ShadowBias(constant=2 * 0.02 / fp, slope=0.0)).visibility
+    assert float(thin.min()) == 0.0 and float(none.min()) == 1.0
+    # slope: a receiver tilted by 45 degrees gets reach * tan(45) = sqrt(2)/2 footprints more
+    tilt = torch.zeros_like(n)
+    tilt[:, 0], tilt[:, 1] = math.sqrt(0.5), math.sqrt(0.5)
+    tb = shadow_test(p, sm, normals=tilt, bias=ShadowBias(constant=1.0, slope=1.0)).bias
+    torch.testing.assert_close(tb, torch.full_like(tb, (1.0 + math.sqrt(0.5)) * fp), rtol=1e-5, atol=1e-6)
+    # facing away from the light: shadowed by itself
+    assert float(shadow_test(p, sm, normals=-n).visibility.max()) == 0.0
+    # normal offset: the point moves up by normal * footprint, toward the light: a deeper map lights it
+    lifted = shadow_test(p, occluder_map(height=0.3 * fp), normals=n, bias=ShadowBias(constant=0.0, slope=0.0,
+                                                                                          normal=0.5)).visibility
+    assert float(lifted.min()) == 1.0
+    with pytest.raises(ShapeError, match="normals"):
+        shadow_test(p, sm, bias=ShadowBias(normal=1.0))
+    for bad in (dict(constant=-1.0), dict(slope=math.inf), dict(normal=math.nan)):
+        with pytest.raises(SettingsError):
+            ShadowBias(**bad)
+
+
+def spot_map(depth=20.0, cone=30.0) -> ShadowMap:
+    pose = look_at((0.0, LIGHT_Y, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))
+    cam = Camera.from_fov(2 * cone, WS, HS, pose)
+    return ShadowMap(torch.full((1, 1, HS, WS), depth), cam, "spot", cone)
+
+
+def test_outside_the_map_and_behind_the_light():
+    pts = torch.tensor([[0.0, 0.0, 0.0],  # under the light: inside
+                        [0.0, 20.0, 0.0],  # behind the spot light (above it)
+                        [100.0, 0.0, 0.0],  # far outside both maps
+                        [0.0, LIGHT_Y, 0.0],  # at the light's eye
+                        [5.0, 0.0, 5.0]]).T.reshape(1, 3, 1, 5)  # in the spot's frustum corner, outside its cone
+    spot = shadow_test(pts, spot_map())
+    assert spot.inside[0, 0, 0].tolist() == [True, False, False, False, False]
+    assert spot.visibility[0, 0, 0].tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert bool(torch.isfinite(spot.offset).all()) and bool(torch.isfinite(spot.bias).all())
+    sun = shadow_test(pts, occluder_map())
+    assert sun.inside[0, 0, 0].tolist()[2] is False and sun.visibility[0, 0, 0, 2].item() == 1.0  # unoccluded
+
+
+def test_bad_input():
+    p, n = floor_points()
+    cam = down_camera()
+    with pytest.raises(NonFiniteError):
+        ShadowMap(torch.full((1, 1, HS, WS), math.nan), cam)
+    with pytest.raises(NonFiniteError):
+        ShadowMap(torch.full((1, 1, HS, WS), -math.inf), cam)
+    inf_map = ShadowMap(torch.full((1, 1, HS, WS), math.inf), cam)  # no geometry: everything lit
+    assert float(shadow_test(p, inf_map, normals=n).visibility.min()) == 1.0
+    with pytest.raises(ShapeError):
+        ShadowMap(torch.zeros(1, 1, 0, WS), cam)
+    with pytest.raises(ShapeError):
+        ShadowMap(torch.zeros(1, 1, HS, WS + 1), cam)  # camera size mismatch
+    with pytest.raises(SettingsError):
+        ShadowMap(torch.zeros(1, 1, HS, WS), cam, "spot")  # a spot map needs a perspective camera
+    with pytest.raises(SettingsError):
+        ShadowMap(torch.zeros(1, 1, HS, WS), cam, "point")
+    with pytest.raises(DTypeError):
+        ShadowMap(torch.zeros(1, 1, HS, WS, dtype=torch.int32), cam)
+    sm = occluder_map()
+    two = ShadowMap(torch.cat([sm.depth] * 2), Camera.stack([cam, cam]))
+    with pytest.raises(ShapeError, match="batch"):
+        shadow_test(torch.cat([p] * 3), two)  # 2 maps for 3 frames
+    with pytest.raises(ShapeError):
+        shadow_test(p, sm, normals=n[..., :5])
+    with pytest.raises(DTypeError):
+        shadow_test(p, "map")
+    with pytest.raises(DTypeError):
+        shadow_test(p, [])
+    with pytest.raises(SettingsError):
+        shadow_test(p, sm, pcf=-1)
+    empty = shadow_test(torch.zeros(1, 3, 0, 4), sm)  # a zero-size image: empty results
+    assert empty.visibility.shape == (1, 1, 0, 4) and empty.offset.shape == (1, 2, 0, 4)
+    nan_pts = p.clone()
+    nan_pts[..., 0, 0] = math.nan  # a NaN receiver is outside the map: documented, finite
+    tn = shadow_test(nan_pts, sm, normals=n)
+    assert not bool(tn.inside[..., 0, 0]) and bool(torch.isfinite(tn.visibility).all())
+
+
+def test_confidence():
+    d = torch.linspace(0.0, 0.5, 11, dtype=torch.float64)
+    off = torch.stack((d, torch.zeros_like(d)))[None, :, None, :]
+    for m in (0.5, 1.0, 4.0, 16.0):
+        c = confidence(off, m)[0, 0, 0]
+        assert c[0].item() == 1.0 and c[-1].item() == 0.0
+        assert bool((c[1:] <= c[:-1]).all())
+        torch.testing.assert_close(c, (1 - 2 * d) ** m)
+    # the max-norm: the larger of |dx|, |dy| decides, either sign
+    o = torch.tensor([[0.1, -0.3], [-0.3, 0.1]], dtype=torch.float64).T.reshape(1, 2, 1, 2)
+    torch.testing.assert_close(confidence(o, 2.0).flatten(), torch.full((2,), 0.4 ** 2, dtype=torch.float64))
+    assert confidence(torch.zeros(1, 2, 1, 1), 0.0).item() == 1.0
+    with pytest.raises(SettingsError):
+        confidence(off, -1.0)
+    with pytest.raises(ShapeError):
+        confidence(off[:, :1], 1.0)
+
+
+def test_map_jitter_is_halton_and_covers_the_texel():
+    j = torch.tensor([map_jitter(k) for k in range(64)])
+    assert float(j.min()) >= -0.5 and float(j.max()) < 0.5
+    cells = set(((j[:, 0] + 0.5) * 8).floor().long().mul(8).add(((j[:, 1] + 0.5) * 8).floor().long()).tolist())
+    assert len(cells) >= 48  # Halton(2, 3) over 64 frames: most of the 8 x 8 strata
+    assert map_jitter(64) == map_jitter(0)
+    with pytest.raises(SettingsError):
+        map_jitter(-1)
+
+
+def floor_gbuffer(p, n, motion=None) -> GBuffer:
+    b, _, h, w = p.shape
+    return GBuffer(hit=torch.ones(b, 1, h, w, dtype=torch.bool), position=p, geometric_normal=n, normal=n,
+                   depth=torch.full((b, 1, h, w), 5.0), prev_depth=torch.full((b, 1, h, w), 5.0),
+                   object_id=torch.zeros(b, 1, h, w, dtype=torch.int32), motion=torch.zeros(b, 2, h, w) if motion is None else motion)
+
+
+def test_pixel_correct_is_the_confidence_ema():
+    """A still camera: the output is f = conf s + (1 - conf) f_prev, checked pixel by pixel."""
+    p, n = floor_points(6, 7, seed=2, dtype=torch.float64)
+    gb = floor_gbuffer(p, n)
+    stream, pcs = FrameStream(), PixelCorrectShadows(exponent_still=3.0)
+    ref = None
+    for k in range(6):
+        sm = occluder_map(map_jitter(k), dtype=torch.float64)
+        out = pcs.update(stream.next(gb), sm)
+        assert out.dtype == torch.float64 and pcs.exponent.tolist() == [3.0]
+        u, v = texel_of(p, map_jitter(k))
+        new = torch.zeros_like(out)
+        for i in range(6):
+            for j in range(7):
+                du = u[0, i, j] - math.floor(u[0, i, j]) - 0.5
+                dv = v[0, i, j] - math.floor(v[0, i, j]) - 0.5
+                conf = (1 - 2 * max(abs(du), abs(dv))) ** 3.0
+                s = pcs.test.visibility[0, 0, i, j].item()
+                new[0, 0, i, j] = s if ref is None else conf * s + (1 - conf) * ref[0, 0, i, j]
+        torch.testing.assert_close(out, new)
+        ref = new
+    assert 0.0 < float(out.mean()) < 1.0
+
+
+def test_pixel_correct_history_rules():
+    p, n = floor_points(8, 8)
+    gb = floor_gbuffer(p, n)
+    sm = occluder_map()
+    pcs = PixelCorrectShadows()
+    stream = FrameStream()
+    pcs.update(stream.next(gb), occluder_map(map_jitter(0)))
+    pcs.update(stream.next(gb), occluder_map(map_jitter(1)))
+    assert bool(pcs.valid.all()) and not bool(pcs.changed.any())
+    # the occluder moves: the pixels under its old and new footprint drop their history
+    moved = occluder_map(map_jitter(2), square=(2, 5, 2, 5))
+    out = pcs.update(stream.next(gb), moved)
+    assert bool(pcs.changed.any())
+    torch.testing.assert_close(out[pcs.changed[:, :1]], pcs.test.visibility[pcs.changed])
+    # a cut (or a frame of another stream) starts afresh: the output is the test
+    cut = stream.next(gb, cut=True)
+    torch.testing.assert_close(pcs.update(cut, sm), shadow_test(gb, sm).visibility)
+    assert pcs.frames == 1 and not bool(pcs.valid.any())
+    # a new light view drops every history
+    pcs.update(stream.next(gb), sm)
+    other = ShadowMap(sm.depth, down_camera().with_pose(look_at((0.5, LIGHT_Y, 0.0), (0.5, 0.0, 0.0),
+                                                                up=(0.0, 0.0, -1.0))))
+    pcs.update(stream.next(gb), other)
+    assert torch.equal(pcs.changed, pcs.test.inside)
+    with pytest.raises(DTypeError):
+        pcs.update(stream.next(gb), sm.depth)
+    with pytest.raises(DTypeError):
+        pcs.update(gb, sm)
+
+
+def test_exponent_rule_and_settings():
+    p, n = floor_points(4, 4)
+    pcs = PixelCorrectShadows(exponent_still=16.0, exponent_moving=4.0, fast_motion=4.0)
+    for speed, m in ((0.0, 16.0), (1.0, 13.0), (2.0, 10.0), (4.0, 4.0), (40.0, 4.0)):
+        motion = torch.zeros(1, 2, 4, 4)
+        motion[:, 0] = speed
+        assert pcs.exponent_for(floor_gbuffer(p, n, motion)).tolist() == [pytest.approx(m)]
+    hit_only = floor_gbuffer(p, n, torch.full((1, 2, 4, 4), math.nan))  # non-finite motion counts as still
+    assert pcs.exponent_for(hit_only).tolist() == [16.0]
+    for bad in (dict(exponent_still=-1.0), dict(fast_motion=0.0), dict(pcf=1.5), dict(invalidate_moving=1),
+                dict(bias=1.0), dict(reproject=None), dict(nope=1)):
+        with pytest.raises(SettingsError):
+            PixelCorrectShadows(**bad)
+    s = PixelCorrectSettings(pcf=1, reproject=ReprojectSettings(filter="nearest"))
+    assert PixelCorrectShadows(s).settings is s
+    with pytest.raises(SettingsError):
+        PixelCorrectShadows(s, pcf=2)
+    out = PixelCorrectShadows(dtype=torch.float64).update(Frame(floor_gbuffer(p, n)), occluder_map())
+    assert out.dtype == torch.float64
+
+
+def test_changed_texels():
+    a = occluder_map(map_jitter(0))
+    assert not bool(changed_texels(occluder_map(map_jitter(1)), a).any())  # jitter alone changes nothing
+    moved = changed_texels(occluder_map(map_jitter(1), square=(6, 10, 8, 12)), a, dilate=0)
+    cols = moved[0, 0].any(0).nonzero().flatten().tolist()
+    assert moved.any() and min(cols) >= 5 and max(cols) <= 12  # around the old and the new footprint
+    grown = changed_texels(occluder_map(map_jitter(1), square=(6, 10, 8, 12)), a, dilate=1)
+    assert int(grown.sum()) > int(moved.sum())
+    with pytest.raises(SettingsError):
+        changed_texels(a, occluder_map().__class__(a.depth[..., :8, :8], down_camera(size=(8, 8))))
+    t = shadow_test(floor_points()[0], a)
+    assert map_changed(t, a, a).shape == (1, 1, 12, 20)
