@@ -373,6 +373,8 @@ class Renderer:
         origin: ``(3,)`` float64.
         scale: world-space radius of the scene's bounds at t = 0 (for ray offsets).
         triangles: total triangle count.
+        shadow_map_renders, shadow_map_cache_bytes: maps rendered by :meth:`shadow_map`, and the
+            bytes of depth its cache may hold.
     """
 
     def __init__(self, scene: Scene, threads: int = 2, robust: bool = False, origin=None, native: bool | None = None):
@@ -400,6 +402,7 @@ class Renderer:
         self._arrays = _ArrayPool(POOL_FRAMES)
         self._shadow_maps: OrderedDict = OrderedDict()
         self.shadow_map_renders = 0
+        self.shadow_map_cache_bytes = SHADOW_MAP_CACHE_BYTES
         self._build()
         if native and self.triangles > NATIVE_MAX_TRIANGLES:
             raise SettingsError(f"Renderer(native=True): {self.triangles} triangles exceed the kernel's "
@@ -1136,10 +1139,18 @@ class Renderer:
         """
         if len(size) != 2 or min(int(size[0]), int(size[1])) <= 0:
             raise SettingsError(f"light_depth_map: size must be (H, W) > 0, got {size}")
-        cam = self.light_camera(light, time, (int(size[0]), int(size[1])), fov_y, jitter, fit_time)
+        depth, cam, _ = self._light_depth(light, time, (int(size[0]), int(size[1])), fov_y, jitter, fit_time)
+        return depth, cam
+
+    def _light_depth(self, light, time, size, fov_y, jitter, fit_time):
+        """``(depth, camera, dynamic)``: :meth:`light_depth_map` and its ``(1, 1, H, W)`` bool mask of
+        the texels whose nearest surface belongs to a moving object."""
+        cam = self.light_camera(light, time, size, fov_y, jitter, fit_time)
         t, slot, *_ = self._trace_np(self._camera_rays(cam), float(time))
         depth = np.where(slot >= 0, t, np.float32(np.inf))
-        return torch.from_numpy(depth).reshape(1, 1, cam.height, cam.width), cam
+        dynamic = (slot >= 0) & (slot != self._static_slot)
+        shape = (1, 1, cam.height, cam.width)
+        return torch.from_numpy(depth).reshape(shape), cam, torch.from_numpy(dynamic).reshape(shape)
 
     def _pose_signature(self, time: float) -> bytes:
         """The poses of every moving object at ``time`` (equal bytes: nothing moved between two times)."""
@@ -1149,6 +1160,9 @@ class Renderer:
     def shadow_map(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0), fit_time: float | None = 0.0,
                    fov_y: float | None = None):
         """A light's depth map as a ``tctorch.techniques.shadows.ShadowMap`` (batch 1), cached.
+
+        The map's ``dynamic`` mask marks the texels whose nearest surface is a moving object (at
+        ``time``), for the moving-occluder test of ``PixelCorrectShadows``.
 
         Directional light: orthographic, framing the bounding sphere of the scene's bounds at
         ``fit_time`` (default 0: one light view for the whole sequence, so successive maps compare
@@ -1167,8 +1181,9 @@ class Renderer:
 
         Maps are cached per (light, size, jitter, fit, the moving objects' poses at ``time``):
         a map is rendered again only if something in the scene moved (or for a new jitter or
-        size); the cache holds at most ``SHADOW_MAP_CACHE_BYTES`` of depth (least recently used
-        maps go first). ``shadow_map_renders`` counts the maps rendered.
+        size); the cache holds at most ``shadow_map_cache_bytes`` of depth (an attribute, default
+        ``SHADOW_MAP_CACHE_BYTES``; least recently used maps go first). ``shadow_map_renders``
+        counts the maps rendered.
         """
         if isinstance(light, PointLight):
             raise SettingsError("shadow_map: a PointLight needs a cube map of six faces, which is not implemented; "
@@ -1193,15 +1208,15 @@ class Renderer:
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        depth, cam = self.light_depth_map(light, time, hw, fov_y, jit, fit)
+        depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit)
         if isinstance(light, SpotLight):
-            sm = ShadowMap(depth, cam, "spot", float(light.cone_angle))
+            sm = ShadowMap(depth, cam, "spot", float(light.cone_angle), dynamic)
         else:
-            sm = ShadowMap(depth, cam, "directional")
+            sm = ShadowMap(depth, cam, "directional", None, dynamic)
         self.shadow_map_renders += 1
         cache[key] = sm
         total = sum(v.depth.numel() * v.depth.element_size() for v in cache.values())
-        while total > SHADOW_MAP_CACHE_BYTES and len(cache) > 1:
+        while total > self.shadow_map_cache_bytes and len(cache) > 1:
             _, old = cache.popitem(last=False)
             total -= old.depth.numel() * old.depth.element_size()
         return sm

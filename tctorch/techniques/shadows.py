@@ -82,8 +82,12 @@ NEAREST_REACH = math.sqrt(2.0) / 2.0  # texels: farthest the nearest texel's sam
 MIN_LIGHT_DEPTH = 1e-9  # world units: a perspective map sees nothing at or behind its eye (z <= this)
 JITTER_PHASES = 64  # distinct Halton(2, 3) map offsets before the sequence repeats: 8 x 8 strata of the texel
 DEFAULT_EXPONENT_STILL = 8.0  # m for a still camera (Scherzer et al.: m > 12 accurate and slow; see the settings)
-DEFAULT_EXPONENT_MOVING = 4.0  # m for a fast camera: m < 4 adapts fast (with noisy edges)
-DEFAULT_FAST_MOTION = 4.0  # px/frame of mean screen motion at which m reaches the moving exponent
+DEFAULT_EXPONENT_MOVING = 0.0  # m for a fast camera: conf = 1, the current test (plain quality, as the paper
+#                                finds when things move); m < 4 is the paper's "fast, noisy" range
+DEFAULT_FAST_MOTION = 1.0  # px/frame of mean screen motion at which m (and the weighted history) reach their
+#                            moving values: each bilinear reprojection blurs a binary history by about that much
+DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
+UPDATES = ("ema", "weighted")
 
 
 def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
@@ -117,12 +121,15 @@ class ShadowMap:
         kind: ``"directional"`` or ``"spot"``.
         cone_angle: a spot light's half angle, degrees in (0, 90); points outside the cone are
             unlit. ``None``: the whole frustum is lit (and for directional maps).
+        dynamic: optional ``(B, 1, Hs, Ws)`` bool, True at texels whose nearest surface belongs to
+            an object that moves (a renderer knows; :func:`changed_texels` counts them as changed).
     """
 
     depth: torch.Tensor
     camera: Camera
     kind: str = "directional"
     cone_angle: float | None = None
+    dynamic: torch.Tensor | None = None
 
     def __post_init__(self):
         if self.kind not in SHADOW_KINDS:
@@ -148,6 +155,10 @@ class ShadowMap:
         if bool(torch.isnan(self.depth).any()) or bool((self.depth == -math.inf).any()):
             raise NonFiniteError("ShadowMap.depth: expected light-view depths (finite, or +inf where no geometry), "
                                  "found NaN or -inf")
+        if self.dynamic is not None:
+            check_dtype(self.dynamic, [torch.bool], "ShadowMap.dynamic")
+            check_shape(self.dynamic, [d["B"], 1, d["Hs"], d["Ws"]], "ShadowMap.dynamic")
+            check_same_device(("ShadowMap.depth", self.depth), ("ShadowMap.dynamic", self.dynamic))
         if self.depth.device != self.camera.device:
             raise SettingsError(f"ShadowMap: depth is on {self.depth.device} but the camera on {self.camera.device}")
 
@@ -197,6 +208,8 @@ class ShadowTest(NamedTuple):
         texel: ``(B, L, H, W)`` int64, flat index ``row * Ws + column`` of the point's texel (0
             where not ``inside``).
         bias: ``(B, L, H, W)`` receivers' dtype, the depth bias used, light-view world units.
+        footprint: ``(B, L, H, W)`` receivers' dtype, world units, the size of one texel at the
+            receiver (``1 / fx`` orthographic, ``z / fx`` perspective).
     """
 
     visibility: torch.Tensor
@@ -204,6 +217,7 @@ class ShadowTest(NamedTuple):
     inside: torch.Tensor
     texel: torch.Tensor
     bias: torch.Tensor
+    footprint: torch.Tensor
 
 
 def _receivers(points, normals, hit):
@@ -307,7 +321,7 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
     vis = torch.where(hit & facing, vis, torch.zeros((), dtype=ct, device=z.device))
     offset = torch.where(inside[..., None], u - cell - 0.5, torch.zeros_like(u))
     texel = torch.where(inside, texel, torch.zeros_like(texel))
-    return vis, offset, inside, texel, depth_bias
+    return vis, offset, inside, texel, depth_bias, footprint
 
 
 def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: ShadowBias | None = None,
@@ -367,7 +381,8 @@ def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: Shado
     inside = torch.stack([r[2] for r in res], 1)
     texel = torch.stack([r[3] for r in res], 1)
     dbias = torch.stack([r[4] for r in res], 1).to(out_dt)
-    return ShadowTest(vis, offset, inside, texel, dbias)
+    foot = torch.stack([r[5] for r in res], 1).to(out_dt)
+    return ShadowTest(vis, offset, inside, texel, dbias, foot)
 
 
 def confidence(offset: torch.Tensor, exponent) -> torch.Tensor:
@@ -405,7 +420,9 @@ def changed_texels(shadow_map: ShadowMap, previous: ShadowMap, tolerance: float 
     is one of the two sides); beyond it by more than ``tolerance`` texel footprints, something moved
     in front of the light there. The one static exception is a silhouette corner that cuts off a
     sliver of the 2x2 square holding none of its samples: rare, and such texels only make their
-    receivers take their current test. The changed texels are then dilated by ``dilate`` texels:
+    receivers take their current test. An occluder that moves by less than a texel per frame
+    keeps every depth within that range, so the maps' ``dynamic`` masks (texels that see a moving
+    object, in either map) count as changed too. The changed texels are then dilated by ``dilate`` texels:
     a receiver within a texel of the edge of an occluder's old footprint has a 2x2 that still
     straddles that edge, and only its neighbours see the change.
 
@@ -443,6 +460,9 @@ def changed_texels(shadow_map: ShadowMap, previous: ShadowMap, tolerance: float 
         c, t = cur[bi:bi + 1], tol[min(bi, tol.shape[0] - 1):][:1]
         out.append((c < lo - t) | (c > hi + t))
     changed = torch.cat(out)
+    for m in (shadow_map, previous):
+        if m.dynamic is not None:
+            changed = changed | m.dynamic
     if dilate > 0:
         changed = F.max_pool2d(changed.to(ct), 2 * dilate + 1, stride=1, padding=dilate) > 0
     return changed
@@ -479,8 +499,10 @@ class PixelCorrectSettings:
     """Pixel-correct shadow maps (Scherzer et al. 2007); the exponent rule is in :class:`PixelCorrectShadows`."""
 
     exponent_still: float = DEFAULT_EXPONENT_STILL  # confidence exponent m for a still camera
-    exponent_moving: float = DEFAULT_EXPONENT_MOVING  # m at and above fast_motion
+    exponent_moving: float = DEFAULT_EXPONENT_MOVING  # m at and above fast_motion (0: the current test alone)
     fast_motion: float = DEFAULT_FAST_MOTION  # px/frame of mean screen motion where m reaches exponent_moving
+    update: str = "ema"  # "ema": Scherzer's f = conf s + (1 - conf) f; "weighted": the confidence-weighted mean
+    receiver_motion: float = DEFAULT_RECEIVER_MOTION  # texel footprints a receiver may move before its history goes
     bias: ShadowBias = field(default_factory=ShadowBias)  # the shadow test's depth bias
     pcf: int = 0  # PCF of the per-frame test (0: the nearest texel, Scherzer's binary test)
     invalidate_moving: bool = True  # drop the history where the light's depth map changed (moving occluders)
@@ -496,6 +518,9 @@ class PixelCorrectSettings:
             raise SettingsError(f"bias: expected a ShadowBias, got {type(self.bias).__name__}")
         check_int(self.pcf, "pcf", lo=0)
         check_bool(self.invalidate_moving, "invalidate_moving")
+        if self.update not in UPDATES:
+            raise SettingsError(f"update: expected one of {UPDATES}, got {self.update!r}")
+        check_range(self.receiver_motion, "receiver_motion", lo=0.0)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -509,22 +534,36 @@ class PixelCorrectShadows(TemporalTechnique):
 
     1. ``s`` = :func:`shadow_test` of every pixel, ``conf`` = :func:`confidence` of its offset
        (1 where the map decides nothing: the test is exact there);
-    2. the history ``f`` is reprojected through ``frame.taps(settings.reproject)`` and blended,
-       ``f = conf s + (1 - conf) f(pi(p))`` (:func:`tctorch.core.accumulate.ema`); a miss takes ``s``;
+    2. the history ``f`` is reprojected through ``frame.taps(settings.reproject)`` and blended;
+       a miss takes ``s``. ``update="ema"`` (default) is the paper's
+       ``f = conf s + (1 - conf) f(pi(p))`` (:func:`tctorch.core.accumulate.ema`). ``"weighted"``
+       is the confidence-weighted mean of the pixel's tests, ``f = (W f(pi(p)) + conf s) / (W + conf)``
+       with ``W`` the summed confidence (reprojected with ``f``; a miss starts at ``W = conf``): the
+       first, coarse test then weighs only its own confidence instead of ``1``, so the estimate
+       converges toward the tests nearest the pixel in a few frames (``benchmarks/shadows.py``
+       compares both);
     3. moving occluders: where :func:`map_changed` finds this frame's map changed against the
-       previous frame's (kept in ``frame.previous``'s memo), the history is dropped too, so a
-       moving object leaves no stale shadow behind; a new light view drops it everywhere.
+       previous frame's (kept in ``frame.previous``'s memo), the history is dropped, so a moving
+       object leaves no stale shadow behind; a new light view drops it everywhere. Moving
+       receivers: a shadow belongs to a world position, not to the surface point that reprojection
+       follows, so a pixel whose surface moved by more than ``receiver_motion`` texel footprints
+       since the previous frame (its ``position`` against the previous frame's, fetched through the
+       taps) drops its history too. Both tests are skipped for a frame made with ``scene_static=True``.
 
-    Exponent rule: ``m = m_moving + (m_still - m_moving) max(0, 1 - v / fast_motion)``, with ``v``
-    the mean ``|motion|`` (px/frame) over this frame's hit pixels, per batch element: Scherzer et
-    al.'s "small m while the camera moves fast, large when slow or still", linear in between. A
-    fast camera renews the history (reprojection blurs it and disocclusions reset it), so a
-    small ``m`` lets each frame's test in quickly; a still one lets ``m`` select only the tests
-    nearest each pixel. Object motion counts in ``v`` too, in proportion to its screen area.
+    Motion rule: with ``v`` the mean ``|motion|`` (px/frame) over this frame's hit pixels (per batch
+    element) and ``k = max(0, 1 - v / fast_motion)``, the exponent is
+    ``m = m_moving + (m_still - m_moving) k`` (Scherzer et al.'s "small m while the camera moves
+    fast, large when slow or still", linear in between), and the ``"weighted"`` history weight is
+    scaled by ``k``. Each bilinear reprojection blurs the history by up to a pixel, so a moving
+    camera cannot keep it sharp: the defaults (``m_moving = 0``, ``fast_motion = 1`` px/frame)
+    fall back to the current test, the paper's "plain shadow-map quality when things move", and
+    accumulate only while the view holds still. Object motion counts in ``v`` in proportion to
+    its screen area.
 
     Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest),
-    ``exponent`` (``(B,)`` m), ``changed`` (``(B, 1, H, W)`` bool, history dropped by the map
-    change), ``valid`` (``(B, 1, H, W)`` bool, history used).
+    ``exponent`` (``(B,)`` m), ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving
+    occluder or receiver), ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``:
+    the summed confidence ``W``).
 
     Args:
         settings: :class:`PixelCorrectSettings`, or keyword overrides of its fields.
@@ -545,51 +584,90 @@ class PixelCorrectShadows(TemporalTechnique):
 
     def _reset_history(self) -> None:
         self.shadow: torch.Tensor | None = None
+        self.weight: torch.Tensor | None = None
         self.test: ShadowTest | None = None
         self.exponent: torch.Tensor | None = None
         self.changed: torch.Tensor | None = None
         self.valid: torch.Tensor | None = None
 
-    def exponent_for(self, gbuffer: GBuffer) -> torch.Tensor:
-        """``(B,)`` the confidence exponent m of a frame by the rule of the class notes."""
-        s = self.settings
+    def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
+        """``(B,)`` float64 ``k = max(0, 1 - v / fast_motion)`` of a frame (class notes; 1 without motion)."""
         b = gbuffer.shape[0]
         if gbuffer.motion is None:
-            return torch.full((b,), float(s.exponent_still), dtype=torch.float64)
-        speed = torch.linalg.vector_norm(gbuffer.motion.to(torch.float64), dim=1, keepdim=True)
+            return torch.ones(b, dtype=torch.float64)
+        speed = torch.linalg.vector_norm(gbuffer.motion, dim=1, keepdim=True)
         speed = torch.where(gbuffer.hit & torch.isfinite(speed), speed, torch.zeros((), dtype=speed.dtype,
                                                                                     device=speed.device))
         count = gbuffer.hit.reshape(b, -1).sum(1).clamp_min(1)
-        v = speed.reshape(b, -1).sum(1) / count
-        t = (1.0 - v / float(s.fast_motion)).clamp_min(0.0)
-        return float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * t
+        v = speed.reshape(b, -1).sum(1).to(torch.float64).cpu() / count.cpu()
+        return (1.0 - v / float(self.settings.fast_motion)).clamp_min(0.0)
 
-    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap) -> torch.Tensor:
+    def exponent_for(self, gbuffer: GBuffer) -> torch.Tensor:
+        """``(B,)`` float64 the confidence exponent m of a frame by the rule of the class notes."""
+        s = self.settings
+        k = self.motion_factor(gbuffer)
+        return float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
+
+    def _check_inputs(self, frame: Frame, shadow_map: ShadowMap) -> None:
+        """Validate the frame's inputs before anything changes."""
         if not isinstance(shadow_map, ShadowMap):
             raise DTypeError(f"PixelCorrectShadows.update: expected a ShadowMap, got {type(shadow_map).__name__}")
+        if shadow_map.depth.shape[0] not in (1, frame.shape[0]):
+            raise ShapeError(f"PixelCorrectShadows.update: a map of batch {shadow_map.depth.shape[0]} for "
+                             f"{frame.shape[0]} frames (expected 1 or {frame.shape[0]})")
+        if frame.gbuffer.position is None:
+            raise ShapeError("PixelCorrectShadows.update: the G-buffer needs its 'position' layer")
+
+    def _moved(self, frame: Frame, previous: Frame, taps, test: ShadowTest, shadow_map: ShadowMap) -> torch.Tensor:
+        """Pixels whose history a moving occluder or receiver made stale (class notes, step 3)."""
+        s = self.settings
+        changed = torch.zeros_like(frame.gbuffer.hit)
+        prev_map = previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
+        if prev_map is not None:
+            changed = map_changed(test, shadow_map, prev_map, tolerance=s.bias.constant, dilate=1 + (s.pcf + 1) // 2)
+        prev_pos = previous.gbuffer.position
+        if prev_pos is not None and tuple(prev_pos.shape[-2:]) == tuple(taps.source_size):
+            pos = frame.gbuffer.position
+            was = fetch(prev_pos.to(pos.dtype), taps)
+            moved = torch.linalg.vector_norm(pos - was, dim=1, keepdim=True) > s.receiver_motion * test.footprint
+            changed = changed | (moved & taps.valid)
+        return changed
+
+    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap) -> torch.Tensor:
+        self._check_inputs(frame, shadow_map)
         s = self.settings
         gb = frame.gbuffer
         test = shadow_test(gb, shadow_map, s.bias, pcf=s.pcf)
         dtype = self.dtype or test.visibility.dtype
         device = self.device or test.visibility.device
         vis = test.visibility.to(dtype=dtype, device=device)
-        m = self.exponent_for(gb).to(device)
-        conf = confidence(test.offset.to(dtype=dtype, device=device), m.to(dtype).view(-1, 1, 1, 1))
+        k = self.motion_factor(gb)
+        m = float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
+        conf = confidence(test.offset.to(dtype=dtype, device=device), m.to(dtype=dtype, device=device).view(-1, 1, 1, 1))
         conf = torch.where(test.inside.to(device), conf, torch.ones((), dtype=dtype, device=device))
         changed = torch.zeros_like(gb.hit, device=device)
+        weight = conf
         if previous is not None and self.shadow is not None:
             taps = frame.taps(s.reproject)
             valid = taps.valid.to(device)
-            if s.invalidate_moving and previous.known(self._memo_key):
-                prev_map = previous.memo(self._memo_key, lambda: None)
-                changed = map_changed(test, shadow_map, prev_map, tolerance=s.bias.constant,
-                                      dilate=1 + (s.pcf + 1) // 2).to(device)
+            # a frame marked static (nothing but the camera moved) has no moving occluders or receivers
+            if s.invalidate_moving and frame.scene_static is not True:
+                changed = self._moved(frame, previous, taps, test, shadow_map).to(device)
                 valid = valid & ~changed
-            out = ema(fetch(self.shadow, taps), vis, conf, valid)
+            if s.update == "ema":
+                out = ema(fetch(self.shadow, taps), vis, conf, valid)
+            else:
+                w_old = fetch(self.weight, taps) * k.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
+                w_old = torch.where(valid, w_old, torch.zeros((), dtype=dtype, device=device))
+                weight = w_old + conf
+                # the share of the new test; W + conf > 0 unless both are 0 (a border test on a fresh pixel)
+                share = torch.where(weight > 0, conf / weight.clamp_min(torch.finfo(dtype).tiny), 1.0)
+                out = ema(fetch(self.shadow, taps), vis, share, valid)
         else:
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
         out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
         frame.remember(self._memo_key, shadow_map)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
+        self.weight = weight if s.update == "weighted" else None
         return out

@@ -228,6 +228,13 @@ def test_pixel_correct_converges_held_still(box_scene):
     _, wrong_pcs = _band_errors(out, truth, band)
     _, wrong_plain = _band_errors(plain, truth, band)
     assert wrong_pcs < wrong_plain < wrong_first, (wrong_pcs, wrong_plain, wrong_first)
+    # the confidence-weighted mean gets there in 30 frames, and in mean |f - truth| as well
+    stream, weighted = FrameStream(), PixelCorrectShadows(update="weighted", exponent_still=16.0)
+    for k in range(30):
+        out = weighted.update(stream.next(gb, cam), r.shadow_map(SUN, 0.0, 48, jitter=map_jitter(k)))
+    err_w, wrong_w = _band_errors(out, truth, band)
+    err_plain, _ = _band_errors(plain, truth, band)
+    assert err_w < err_plain and wrong_w < wrong_plain, (err_w, err_plain, wrong_w, wrong_plain)
 
 
 def test_moving_occluder_leaves_no_ghost():
@@ -242,7 +249,8 @@ def test_moving_occluder_leaves_no_ghost():
     truths = [hard_shadow(r, r.render(cam, float(k)), SUN, float(k)) for k in (9, 11)]
     results = {}
     for invalidate in (True, False):
-        stream, pcs = FrameStream(), PixelCorrectShadows(invalidate_moving=invalidate)
+        # fast_motion: keep m = m_still through the jump, so that only the invalidation differs
+        stream, pcs = FrameStream(), PixelCorrectShadows(invalidate_moving=invalidate, fast_motion=1e6)
         changed = []
         for k in range(12):
             t = float(k)

@@ -264,12 +264,14 @@ def floor_gbuffer(p, n, motion=None) -> GBuffer:
                    object_id=torch.zeros(b, 1, h, w, dtype=torch.int32), motion=torch.zeros(b, 2, h, w) if motion is None else motion)
 
 
-def test_pixel_correct_is_the_confidence_ema():
-    """A still camera: the output is f = conf s + (1 - conf) f_prev, checked pixel by pixel."""
+@pytest.mark.parametrize("update", ["ema", "weighted"])
+def test_pixel_correct_is_the_confidence_ema(update):
+    """A still camera: f = conf s + (1 - conf) f_prev ("ema"), or the confidence-weighted mean of the
+    tests ("weighted"), checked pixel by pixel."""
     p, n = floor_points(6, 7, seed=2, dtype=torch.float64)
     gb = floor_gbuffer(p, n)
-    stream, pcs = FrameStream(), PixelCorrectShadows(exponent_still=3.0)
-    ref = None
+    stream, pcs = FrameStream(), PixelCorrectShadows(exponent_still=3.0, update=update)
+    ref, num, den = None, {}, {}
     for k in range(6):
         sm = occluder_map(map_jitter(k), dtype=torch.float64)
         out = pcs.update(stream.next(gb), sm)
@@ -282,7 +284,12 @@ def test_pixel_correct_is_the_confidence_ema():
                 dv = v[0, i, j] - math.floor(v[0, i, j]) - 0.5
                 conf = (1 - 2 * max(abs(du), abs(dv))) ** 3.0
                 s = pcs.test.visibility[0, 0, i, j].item()
-                new[0, 0, i, j] = s if ref is None else conf * s + (1 - conf) * ref[0, 0, i, j]
+                if update == "ema":
+                    new[0, 0, i, j] = s if ref is None else conf * s + (1 - conf) * ref[0, 0, i, j]
+                else:
+                    num[i, j] = num.get((i, j), 0.0) + conf * s
+                    den[i, j] = den.get((i, j), 0.0) + conf
+                    new[0, 0, i, j] = num[i, j] / den[i, j] if den[i, j] > 0 else s
         torch.testing.assert_close(out, new)
         ref = new
     assert 0.0 < float(out.mean()) < 1.0
@@ -318,6 +325,29 @@ def test_pixel_correct_history_rules():
         pcs.update(gb, sm)
 
 
+def test_moving_receiver_drops_its_history():
+    """A surface that slid under its pixels (same pixel, new world position) keeps no stale shadow."""
+    p, n = floor_points(8, 8)
+    stream, pcs = FrameStream(), PixelCorrectShadows(exponent_still=3.0)
+    sm = occluder_map()
+    pcs.update(stream.next(floor_gbuffer(p, n)), sm)
+    pcs.update(stream.next(floor_gbuffer(p, n)), occluder_map(map_jitter(1)))
+    assert not bool(pcs.changed.any())
+    slid = p.clone()
+    slid[:, 0] += 0.6 * EXTENT / WS  # 0.6 texel footprints along x
+    out = pcs.update(stream.next(floor_gbuffer(slid, n)), occluder_map(map_jitter(2)))
+    assert bool(pcs.changed.all())
+    torch.testing.assert_close(out, pcs.test.visibility)
+    # the same slide in a frame declared static is not looked for
+    pcs.update(stream.next(floor_gbuffer(p, n), scene_static=True), sm)
+    assert not bool(pcs.changed.any())
+    relaxed = PixelCorrectShadows(receiver_motion=1.0)
+    stream = FrameStream()
+    relaxed.update(stream.next(floor_gbuffer(p, n)), sm)
+    relaxed.update(stream.next(floor_gbuffer(slid, n)), sm)
+    assert not bool(relaxed.changed.any())
+
+
 def test_exponent_rule_and_settings():
     p, n = floor_points(4, 4)
     pcs = PixelCorrectShadows(exponent_still=16.0, exponent_moving=4.0, fast_motion=4.0)
@@ -328,7 +358,8 @@ def test_exponent_rule_and_settings():
     hit_only = floor_gbuffer(p, n, torch.full((1, 2, 4, 4), math.nan))  # non-finite motion counts as still
     assert pcs.exponent_for(hit_only).tolist() == [16.0]
     for bad in (dict(exponent_still=-1.0), dict(fast_motion=0.0), dict(pcf=1.5), dict(invalidate_moving=1),
-                dict(bias=1.0), dict(reproject=None), dict(nope=1)):
+                dict(bias=1.0), dict(reproject=None), dict(nope=1), dict(update="max"),
+                dict(receiver_motion=-1.0)):
         with pytest.raises(SettingsError):
             PixelCorrectShadows(**bad)
     s = PixelCorrectSettings(pcf=1, reproject=ReprojectSettings(filter="nearest"))
