@@ -127,7 +127,8 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
             recent = hit & ((truths[-1] != truths[-2]) | (truths[-2] != truths[-3]))
             recent = recent if bool(recent.any()) else None
         plain_map = renderer.shadow_map(light, time_k, n)
-        jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k))
+        time_prev = scene.time(k - 1) if motion == "occluder" else t0
+        jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k), moved_since=time_prev)
         outs = {}
         outs[f"plain {n}"], costs_plain = cpu_time(lambda: shadow_test(gb, plain_map).visibility)
         costs[f"plain {n}"].append(costs_plain)

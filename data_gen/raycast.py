@@ -1142,13 +1142,24 @@ class Renderer:
         depth, cam, _ = self._light_depth(light, time, (int(size[0]), int(size[1])), fov_y, jitter, fit_time)
         return depth, cam
 
-    def _light_depth(self, light, time, size, fov_y, jitter, fit_time):
+    def _moved_slots(self, time: float, since: float | None) -> list[int]:
+        """Slots of the moving objects whose pose at ``time`` differs from that at ``since`` (None: all)."""
+        out = []
+        for k, sl in enumerate(self._slots):
+            if sl.object_index < 0:
+                continue
+            if since is None or not np.array_equal(self.scene.world_from_object(sl.object_index, float(time)),
+                                                   self.scene.world_from_object(sl.object_index, float(since))):
+                out.append(k)
+        return out
+
+    def _light_depth(self, light, time, size, fov_y, jitter, fit_time, moved_since=None):
         """``(depth, camera, dynamic)``: :meth:`light_depth_map` and its ``(1, 1, H, W)`` bool mask of
-        the texels whose nearest surface belongs to a moving object."""
+        the texels whose nearest surface belongs to an object that moved since ``moved_since``."""
         cam = self.light_camera(light, time, size, fov_y, jitter, fit_time)
         t, slot, *_ = self._trace_np(self._camera_rays(cam), float(time))
         depth = np.where(slot >= 0, t, np.float32(np.inf))
-        dynamic = (slot >= 0) & (slot != self._static_slot)
+        dynamic = np.isin(slot, np.asarray(self._moved_slots(time, moved_since), np.int32))
         shape = (1, 1, cam.height, cam.width)
         return torch.from_numpy(depth).reshape(shape), cam, torch.from_numpy(dynamic).reshape(shape)
 
@@ -1158,11 +1169,12 @@ class Renderer:
                         for i in self.scene.moving_objects)
 
     def shadow_map(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0), fit_time: float | None = 0.0,
-                   fov_y: float | None = None):
+                   fov_y: float | None = None, moved_since: float | None = None):
         """A light's depth map as a ``tctorch.techniques.shadows.ShadowMap`` (batch 1), cached.
 
-        The map's ``dynamic`` mask marks the texels whose nearest surface is a moving object (at
-        ``time``), for the moving-occluder test of ``PixelCorrectShadows``.
+        The map's ``dynamic`` mask marks the texels whose nearest surface belongs to an object
+        that moved between ``moved_since`` (the previous frame's time) and ``time`` (None: every
+        object with a motion counts), for the moving-occluder test of ``PixelCorrectShadows``.
 
         Directional light: orthographic, framing the bounding sphere of the scene's bounds at
         ``fit_time`` (default 0: one light view for the whole sequence, so successive maps compare
@@ -1177,7 +1189,7 @@ class Renderer:
             time: scene time, seconds (places the moving objects).
             size: texels, an int (square) or ``(H, W)``.
             jitter: ``(2,)`` sub-texel offset of the projection, texels (:meth:`light_depth_map`).
-            fit_time, fov_y: as above.
+            fit_time, fov_y, moved_since: as above.
 
         Maps are cached per (light, size, jitter, fit, the moving objects' poses at ``time``):
         a map is rendered again only if something in the scene moved (or for a new jitter or
@@ -1203,12 +1215,14 @@ class Renderer:
         jit = _light_jitter(jitter)
         fit = None if fit_time is None else float(fit_time)
         # the map depends on the time only through the poses (they also decide the bounds a fit follows)
-        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, self._pose_signature(time))
+        since = None if moved_since is None else float(moved_since)
+        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, self._pose_signature(time),
+               None if since is None else tuple(self._moved_slots(time, since)))
         cache = self._shadow_maps
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit)
+        depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit, since)
         if isinstance(light, SpotLight):
             sm = ShadowMap(depth, cam, "spot", float(light.cone_angle), dynamic)
         else:

@@ -184,6 +184,11 @@ def test_shadow_map_cache_and_lights():
     assert rm.shadow_map_renders == 2 and not torch.equal(m0.depth, m1.depth)
     assert m1.same_view(m0)  # fit_time=0: one light view for the whole sequence
     assert rm.shadow_map(SUN, 1.0, 32, fit_time=None).camera is not None
+    # dynamic texels: those that see an object that moved (since the given time; None: any that can)
+    assert bool(m1.dynamic.any()) and not bool(m1.dynamic.all())
+    assert not bool(rm.shadow_map(SUN, 1.0, 32, moved_since=1.0).dynamic.any())
+    assert torch.equal(rm.shadow_map(SUN, 1.0, 32, moved_since=0.0).dynamic, m1.dynamic)
+    assert not bool(a.dynamic.any())
     spot = r.shadow_map(SPOT, 0.0, 32)
     assert spot.kind == "spot" and spot.cone_angle == 40.0 and not spot.camera.orthographic
     with pytest.raises(SettingsError, match="cube map"):
@@ -255,7 +260,7 @@ def test_moving_occluder_leaves_no_ghost():
         for k in range(12):
             t = float(k)
             gb = r.render(cam, t, prev=(cam, t - 1.0))
-            sm = r.shadow_map(SUN, t, 64, jitter=map_jitter(k))
+            sm = r.shadow_map(SUN, t, 64, jitter=map_jitter(k), moved_since=t - 1.0)
             out = pcs.update(stream.next(gb, cam), sm)
             changed.append(int(pcs.changed.sum()))
         results[invalidate] = (out, shadow_test(gb, sm).visibility, changed)

@@ -382,3 +382,12 @@ def test_changed_texels():
         changed_texels(a, occluder_map().__class__(a.depth[..., :8, :8], down_camera(size=(8, 8))))
     t = shadow_test(floor_points()[0], a)
     assert map_changed(t, a, a).shape == (1, 1, 12, 20)
+    # texels marked dynamic (they see a moving object) count as changed, whatever their depth
+    dyn = torch.zeros(1, 1, HS, WS, dtype=torch.bool)
+    dyn[..., 3, 4] = True
+    b = ShadowMap(a.depth, a.camera, dynamic=dyn)
+    marked = changed_texels(b, a, dilate=0)
+    assert marked[0, 0].nonzero().tolist() == [[3, 4]]
+    assert int(changed_texels(a, b, dilate=1).sum()) == 9
+    with pytest.raises(ShapeError):
+        ShadowMap(a.depth, a.camera, dynamic=dyn[..., :4])
