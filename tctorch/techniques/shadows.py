@@ -595,7 +595,8 @@ class PixelCorrectShadows(TemporalTechnique):
         b = gbuffer.shape[0]
         if gbuffer.motion is None:
             return torch.ones(b, dtype=torch.float64)
-        speed = torch.linalg.vector_norm(gbuffer.motion, dim=1, keepdim=True)
+        mo = gbuffer.motion
+        speed = torch.hypot(mo[:, 0:1], mo[:, 1:2])  # linalg.vector_norm over a channel dim is many times slower
         speed = torch.where(gbuffer.hit & torch.isfinite(speed), speed, torch.zeros((), dtype=speed.dtype,
                                                                                     device=speed.device))
         count = gbuffer.hit.reshape(b, -1).sum(1).clamp_min(1)
@@ -629,7 +630,9 @@ class PixelCorrectShadows(TemporalTechnique):
         if prev_pos is not None and tuple(prev_pos.shape[-2:]) == tuple(taps.source_size):
             pos = frame.gbuffer.position
             was = fetch(prev_pos.to(pos.dtype), taps)
-            moved = torch.linalg.vector_norm(pos - was, dim=1, keepdim=True) > s.receiver_motion * test.footprint
+            step = pos - was
+            dist2 = step[:, 0:1] * step[:, 0:1] + step[:, 1:2] * step[:, 1:2] + step[:, 2:3] * step[:, 2:3]
+            moved = dist2 > (s.receiver_motion * test.footprint) ** 2
             changed = changed | (moved & taps.valid)
         return changed
 
