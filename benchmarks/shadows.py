@@ -200,7 +200,8 @@ def targets(scene_res: dict, n: int, kind: str = "pixel-correct") -> dict:
     ob = scene_res.get("orbit")
     if ob:
         pc, pl = ob["errors"][f"{kind} {n}"]["edge"], ob["errors"][f"plain {n}"]["edge"]
-        worst = max((a / b for a, b in zip(pc, pl) if b > 0 and math.isfinite(a) and math.isfinite(b)), default=math.nan)
+        ratios = [a / b for a, b in zip(pc, pl) if b > 0 and math.isfinite(a) and math.isfinite(b)]
+        worst = max(ratios, default=math.nan)
         res["orbit_edge_never_5pct_worse"] = dict(ok=worst <= 1.05, worst_ratio=worst)
     oc = scene_res.get("occluder")
     if oc:
@@ -240,7 +241,8 @@ def run(args) -> dict:
         if si == 0:
             sweep = {}
             for m in M_SWEEP:
-                r = run_motion(renderer, scene, light, "still", args.frames, cfg, dict(exponent_still=m), lambda _: None)
+                r = run_motion(renderer, scene, light, "still", args.frames, cfg, dict(exponent_still=m),
+                               lambda _: None)
                 sweep[f"ema m={m:g}"] = r["errors"][f"pixel-correct {args.map}"]
                 sweep[f"weighted m={m:g}"] = r["errors"][f"pixel-correct weighted {args.map}"]
             sres["exponent_sweep_still"] = sweep

@@ -53,18 +53,19 @@ of the samples nearest to it: the shadow of a map of unbounded resolution. See
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
+from ..core.accumulate import ema
 from ..core.camera import Camera, halton_jitter
 from ..core.checks import check_bool, check_dtype, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.accumulate import ema
 from ..core.reproject import ReprojectSettings, fetch
 
 __all__ = [
@@ -167,7 +168,7 @@ class ShadowMap:
         """``(Hs, Ws)`` in texels."""
         return self.depth.shape[-2], self.depth.shape[-1]
 
-    def same_view(self, other: "ShadowMap") -> bool:
+    def same_view(self, other: ShadowMap) -> bool:
         """True if ``other`` was rendered from the same light view (pose, intrinsics, size, kind; jitter aside)."""
         a, b = self.camera, other.camera
         return (self.kind == other.kind and self.size == other.size and len(a) == len(b)
@@ -252,7 +253,6 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
     cam = sm.camera
     hs, ws = sm.size
     ct = pts.dtype
-    b = pts.shape[0]
     ortho = cam.orthographic
     fx = cam.intrinsics[:, 0, 0].to(ct).view(-1, 1, 1)
 
@@ -646,7 +646,8 @@ class PixelCorrectShadows(TemporalTechnique):
         vis = test.visibility.to(dtype=dtype, device=device)
         k = self.motion_factor(gb)
         m = float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
-        conf = confidence(test.offset.to(dtype=dtype, device=device), m.to(dtype=dtype, device=device).view(-1, 1, 1, 1))
+        m_px = m.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
+        conf = confidence(test.offset.to(dtype=dtype, device=device), m_px)
         conf = torch.where(test.inside.to(device), conf, torch.ones((), dtype=dtype, device=device))
         changed = torch.zeros_like(gb.hit, device=device)
         weight = conf

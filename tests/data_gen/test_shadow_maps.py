@@ -16,15 +16,14 @@ import torch
 import trimesh
 from scipy.spatial import ConvexHull
 
+from data_gen.raycast import Renderer
+from data_gen.reference import hard_shadow
+from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
 from tctorch import GBuffer
 from tctorch.core.errors import SettingsError
 from tctorch.core.frame import FrameStream
 from tctorch.techniques.shadows import PixelCorrectShadows, ShadowMap, map_jitter, shadow_test
 from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fraction
-
-from data_gen.raycast import Renderer
-from data_gen.reference import hard_shadow
-from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
 
 FLOOR_HALF = 4.0  # the floor is the square |x|, |z| <= 4 at y = 0
 BOX_CENTRE, BOX_EXTENTS = (0.0, 2.0, 0.0), (2.0, 0.5, 2.0)

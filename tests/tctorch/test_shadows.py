@@ -18,8 +18,15 @@ from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, Shape
 from tctorch.core.frame import Frame, FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.shadows import (
-    PixelCorrectSettings, PixelCorrectShadows, ShadowBias, ShadowMap, changed_texels, confidence, map_changed,
-    map_jitter, shadow_test,
+    PixelCorrectSettings,
+    PixelCorrectShadows,
+    ShadowBias,
+    ShadowMap,
+    changed_texels,
+    confidence,
+    map_changed,
+    map_jitter,
+    shadow_test,
 )
 
 HS = WS = 16  # texels
@@ -71,7 +78,8 @@ def test_projection_of_known_points_is_exact():
     torch.testing.assert_close(t.offset[:, 1].double(), v - torch.floor(v) - 0.5, atol=1e-5, rtol=0)
     assert torch.equal(t.texel[:, 0], (torch.floor(v) * WS + torch.floor(u)).long())
     # a texel's own sample point has offset 0; the sample of texel (i, k) is at its centre + jitter
-    centre = torch.tensor([[(5 + 0.5 + jit[0] - WS / 2) / (WS / EXTENT), 0.0, (3 + 0.5 + jit[1] - HS / 2) / (WS / EXTENT)]])
+    scale = WS / EXTENT
+    centre = torch.tensor([[(5 + 0.5 + jit[0] - WS / 2) / scale, 0.0, (3 + 0.5 + jit[1] - HS / 2) / scale]])
     ts = shadow_test(centre.T.reshape(1, 3, 1, 1), sm)
     assert ts.texel.item() == 3 * WS + 5 and ts.offset.abs().max().item() < 1e-6
 
@@ -261,7 +269,8 @@ def floor_gbuffer(p, n, motion=None) -> GBuffer:
     b, _, h, w = p.shape
     return GBuffer(hit=torch.ones(b, 1, h, w, dtype=torch.bool), position=p, geometric_normal=n, normal=n,
                    depth=torch.full((b, 1, h, w), 5.0), prev_depth=torch.full((b, 1, h, w), 5.0),
-                   object_id=torch.zeros(b, 1, h, w, dtype=torch.int32), motion=torch.zeros(b, 2, h, w) if motion is None else motion)
+                   object_id=torch.zeros(b, 1, h, w, dtype=torch.int32),
+                   motion=torch.zeros(b, 2, h, w) if motion is None else motion)
 
 
 @pytest.mark.parametrize("update", ["ema", "weighted"])
