@@ -15,8 +15,9 @@ sculpture: its sun) and per motion:
 the methods, each on the same G-buffer and the same light view (fitted to the scene's bounding
 sphere at time 0, ``Renderer.shadow_map``):
 
-* ``plain N``: the nearest-texel test of an unjittered N^2 map (``plain 4N`` in still and orbit:
-  a 4N^2 map per moving frame is beyond this benchmark's time);
+* ``plain N``: the nearest-texel test of an unjittered N^2 map (in the occluder motion, where every
+  frame needs a new map, the test of the pixel-correct method's jittered map: one render per frame;
+  ``plain 4N`` in still and orbit only: a 4N^2 map per moving frame is beyond this benchmark's time);
 * ``pcf3 N``: 3x3 bilinear PCF of the same map;
 * ``pixel-correct N``: ``PixelCorrectShadows`` on a map jittered by ``map_jitter(frame)``.
 
@@ -51,6 +52,7 @@ EDGE_WIDTH = 2  # px: the edge band of the issue (hit pixels within 2 px of a tr
 CORNELL_CONE = 70.0  # degrees: the spot standing in for cornell's area light covers the floor and the lower walls
 CACHE_BYTES = 1 << 30  # the renderer's map cache: every jittered map of the still/orbit runs stays
 M_SWEEP = (4.0, 8.0, 16.0, 32.0)  # still exponents tried (both updates) on the first scene's still motion
+SWEEP_FRAMES = 30  # frames of each sweep run (the issue's convergence horizon)
 WEIGHTED = dict(update="weighted", exponent_still=16.0)  # the confidence-weighted variant compared
 
 
@@ -126,9 +128,11 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
         if motion == "occluder" and k >= 2:
             recent = hit & ((truths[-1] != truths[-2]) | (truths[-2] != truths[-3]))
             recent = recent if bool(recent.any()) else None
-        plain_map = renderer.shadow_map(light, time_k, n)
         time_prev = scene.time(k - 1) if motion == "occluder" else t0
         jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k), moved_since=time_prev)
+        # a moving scene needs a new map every frame: plain shadow mapping then tests the same (jittered)
+        # render as pixel-correct, which costs one map render per frame instead of two
+        plain_map = jit_map if motion == "occluder" else renderer.shadow_map(light, time_k, n)
         outs = {}
         outs[f"plain {n}"], costs_plain = cpu_time(lambda: shadow_test(gb, plain_map).visibility)
         costs[f"plain {n}"].append(costs_plain)
@@ -168,11 +172,11 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
 
 
 def map_render_times(renderer, light, sizes, t0) -> dict:
-    """Wall seconds of one light_depth_map render per size (the cache bypassed)."""
+    """Wall seconds of one map render per size (a jitter no frame uses, so nothing is cached)."""
     out = {}
     for s in sizes:
         w0 = time.perf_counter()
-        renderer.light_depth_map(light, t0, (s, s), jitter=(0.1, 0.2), fit_time=0.0)
+        renderer.shadow_map(light, t0, s, jitter=(0.1, 0.2))  # a jitter no motion uses: a fresh render
         out[str(s)] = time.perf_counter() - w0
     return out
 
@@ -241,8 +245,8 @@ def run(args) -> dict:
         if si == 0:
             sweep = {}
             for m in M_SWEEP:
-                r = run_motion(renderer, scene, light, "still", args.frames, cfg, dict(exponent_still=m),
-                               lambda _: None)
+                r = run_motion(renderer, scene, light, "still", min(args.frames, SWEEP_FRAMES), cfg,
+                               dict(exponent_still=m), lambda _: None)
                 sweep[f"ema m={m:g}"] = r["errors"][f"pixel-correct {args.map}"]
                 sweep[f"weighted m={m:g}"] = r["errors"][f"pixel-correct weighted {args.map}"]
             sres["exponent_sweep_still"] = sweep
@@ -300,7 +304,7 @@ def main(argv=None) -> dict:
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--map", type=int, default=1024, help="N: the base map size (plain 4N is the comparison)")
     p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--occluder-frames", type=int, default=30)
+    p.add_argument("--occluder-frames", type=int, default=16)
     args = p.parse_args(argv)
     if args.quick:
         args.scenes, args.width, args.height, args.map, args.frames, args.occluder_frames = \
