@@ -647,8 +647,8 @@ class PixelCorrectShadows(TemporalTechnique):
         k = self.motion_factor(gb)
         m = float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
         m_px = m.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
+        # the offset is 0 where the map decides nothing, so conf = 1 there: the test is exact
         conf = confidence(test.offset.to(dtype=dtype, device=device), m_px)
-        conf = torch.where(test.inside.to(device), conf, torch.ones((), dtype=dtype, device=device))
         changed = torch.zeros_like(gb.hit, device=device)
         weight = conf
         if previous is not None and self.shadow is not None:
@@ -664,13 +664,14 @@ class PixelCorrectShadows(TemporalTechnique):
                 w_old = fetch(self.weight, taps) * k.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
                 w_old = torch.where(valid, w_old, torch.zeros((), dtype=dtype, device=device))
                 weight = w_old + conf
-                # the share of the new test; W + conf > 0 unless both are 0 (a border test on a fresh pixel)
-                share = torch.where(weight > 0, conf / weight.clamp_min(torch.finfo(dtype).tiny), 1.0)
+                # the share of the new test (0 when W and conf are both 0: the history stays)
+                share = conf / weight.clamp_min(torch.finfo(dtype).tiny)
                 out = ema(fetch(self.shadow, taps), vis, share, valid)
         else:
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
-        out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
+        if not s.reproject.background:  # else background pixels miss and hold their test, 0
+            out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
         frame.remember(self._memo_key, shadow_map)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
         self.weight = weight if s.update == "weighted" else None
