@@ -60,7 +60,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from ..core.accumulate import ema
+from ..core.accumulate import alpha_blur_bound, ema
 from ..core.camera import Camera, halton_jitter
 from ..core.checks import check_bool, check_dtype, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
@@ -87,6 +87,8 @@ DEFAULT_EXPONENT_MOVING = 0.0  # m for a fast camera: conf = 1, the current test
 #                                finds when things move); m < 4 is the paper's "fast, noisy" range
 DEFAULT_FAST_MOTION = 1.0  # px/frame of mean screen motion at which m (and the weighted history) reach their
 #                            moving values: each bilinear reprojection blurs a binary history by about that much
+DEFAULT_BLUR_TOLERANCE = 0.05  # px^2: the resampling blur a history may gather (std ~0.22 px, under the
+#                                edge band's pixel quantisation)
 DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
 UPDATES = ("ema", "weighted")
 
@@ -503,6 +505,7 @@ class PixelCorrectSettings:
     fast_motion: float = DEFAULT_FAST_MOTION  # px/frame of mean screen motion where m reaches exponent_moving
     update: str = "ema"  # "ema": Scherzer's f = conf s + (1 - conf) f; "weighted": the confidence-weighted mean
     receiver_motion: float = DEFAULT_RECEIVER_MOTION  # texel footprints a receiver may move before its history goes
+    blur_tolerance: float = DEFAULT_BLUR_TOLERANCE  # px^2: the current test weighs at least alpha_blur_bound of it
     bias: ShadowBias = field(default_factory=ShadowBias)  # the shadow test's depth bias
     pcf: int = 0  # PCF of the per-frame test (0: the nearest texel, Scherzer's binary test)
     invalidate_moving: bool = True  # drop the history where the light's depth map changed (moving occluders)
@@ -521,6 +524,7 @@ class PixelCorrectSettings:
         if self.update not in UPDATES:
             raise SettingsError(f"update: expected one of {UPDATES}, got {self.update!r}")
         check_range(self.receiver_motion, "receiver_motion", lo=0.0)
+        check_range(self.blur_tolerance, "blur_tolerance", lo=0.0, lo_open=True)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -554,11 +558,13 @@ class PixelCorrectShadows(TemporalTechnique):
     element) and ``k = max(0, 1 - v / fast_motion)``, the exponent is
     ``m = m_moving + (m_still - m_moving) k`` (Scherzer et al.'s "small m while the camera moves
     fast, large when slow or still", linear in between), and the ``"weighted"`` history weight is
-    scaled by ``k``. Each bilinear reprojection blurs the history by up to a pixel, so a moving
-    camera cannot keep it sharp: the defaults (``m_moving = 0``, ``fast_motion = 1`` px/frame)
-    fall back to the current test, the paper's "plain shadow-map quality when things move", and
-    accumulate only while the view holds still. Object motion counts in ``v`` in proportion to
-    its screen area.
+    scaled by ``k``. The defaults (``m_moving = 0``, ``fast_motion = 1`` px/frame) fall back to the
+    current test for a fast camera, the paper's "plain shadow-map quality when things move".
+    Slow motion blurs too: every bilinear reprojection by a fractional offset mixes neighbours,
+    and a long history piles that up (Yang et al. 2009), so the weight of the current test is at
+    least :func:`tctorch.core.accumulate.alpha_blur_bound` of the pixel's motion for
+    ``blur_tolerance`` px^2 (0 at a still or integral motion, where nothing blurs). Object motion
+    counts in ``v`` in proportion to its screen area.
 
     Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest),
     ``exponent`` (``(B,)`` m), ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving
@@ -654,18 +660,25 @@ class PixelCorrectShadows(TemporalTechnique):
         if previous is not None and self.shadow is not None:
             taps = frame.taps(s.reproject)
             valid = taps.valid.to(device)
+            # the least weight of the current test that keeps the resampling blur within tolerance (a static
+            # frame's identity taps resample nothing)
+            blur = None if taps.identity or gb.motion is None else \
+                alpha_blur_bound(gb.motion, float(s.blur_tolerance)).to(dtype=dtype, device=device)
             # a frame marked static (nothing but the camera moved) has no moving occluders or receivers
             if s.invalidate_moving and frame.scene_static is not True:
                 changed = self._moved(frame, previous, taps, test, shadow_map).to(device)
                 valid = valid & ~changed
             if s.update == "ema":
-                out = ema(fetch(self.shadow, taps), vis, conf, valid)
+                out = ema(fetch(self.shadow, taps), vis, conf if blur is None else torch.maximum(conf, blur), valid)
             else:
                 w_old = fetch(self.weight, taps) * k.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
                 w_old = torch.where(valid, w_old, torch.zeros((), dtype=dtype, device=device))
                 weight = w_old + conf
-                # the share of the new test (0 when W and conf are both 0: the history stays)
+                # the share of the new test (0 when W and conf are both 0: the history stays), at least
+                # the blur bound
                 share = conf / weight.clamp_min(torch.finfo(dtype).tiny)
+                if blur is not None:
+                    share = torch.maximum(share, blur)
                 out = ema(fetch(self.shadow, taps), vis, share, valid)
         else:
             valid = torch.zeros_like(gb.hit, device=device)

@@ -400,3 +400,26 @@ def test_changed_texels():
     assert int(changed_texels(a, b, dilate=1).sum()) == 9
     with pytest.raises(ShapeError):
         ShadowMap(a.depth, a.camera, dynamic=dyn[..., :4])
+
+
+def test_blur_bound_under_fractional_motion():
+    """A camera moving by fractional pixels: the current test weighs at least alpha_blur_bound."""
+    from tctorch.core.accumulate import alpha_blur_bound, ema
+    from tctorch.core.reproject import fetch
+
+    p, n = floor_points(8, 10, dtype=torch.float64)
+    motion = torch.zeros(1, 2, 8, 10, dtype=torch.float64)
+    motion[:, 0] = -0.5  # content moves right by half a pixel per frame
+    pcs = PixelCorrectShadows(exponent_still=16.0, fast_motion=1e6, invalidate_moving=False)
+    stream = FrameStream()
+    gb = floor_gbuffer(p, n, motion.float())
+    pcs.update(stream.next(gb), occluder_map(map_jitter(0), dtype=torch.float64))
+    prev = pcs.shadow
+    frame = stream.next(gb)
+    out = pcs.update(frame, occluder_map(map_jitter(1), dtype=torch.float64))
+    taps = frame.taps(pcs.settings.reproject)
+    assert not taps.identity and bool(taps.valid.any())
+    bound = alpha_blur_bound(gb.motion, pcs.settings.blur_tolerance).double()
+    conf = torch.maximum(confidence(pcs.test.offset, 16.0), bound)
+    torch.testing.assert_close(out, ema(fetch(prev, taps), pcs.test.visibility, conf, taps.valid))
+    assert float(bound.min()) > 0.5  # 0.5 px shifts: the blur keeps little history at 0.05 px^2
