@@ -19,7 +19,9 @@ sphere at time 0, ``Renderer.shadow_map``):
   frame needs a new map, the test of the pixel-correct method's jittered map: one render per frame;
   ``plain 4N`` in still and orbit only: a 4N^2 map per moving frame is beyond this benchmark's time);
 * ``pcf3 N``: 3x3 bilinear PCF of the same map;
-* ``pixel-correct N``: ``PixelCorrectShadows`` on a map jittered by ``map_jitter(frame)``.
+* ``pixel-correct N``: ``PixelCorrectShadows`` (the paper's update) on a map jittered by
+  ``map_jitter(frame)``; ``pixel-correct weighted N``: the same with ``update="weighted"``,
+  ``exponent_still=16`` (the confidence-weighted mean).
 
 Errors against ``data_gen.reference.hard_shadow`` (exact, one ray per pixel), per frame: mean
 ``|f - truth|`` over the edge band (hit pixels within 2 px of a truth shadow edge) and over all hit
@@ -29,8 +31,9 @@ over hit pixels on the still camera. Costs: the map render (wall time of ``light
 with the renderer's threads), and per frame the process CPU time of the test (plain, PCF) and of
 the pixel-correct update (test + confidence + history fetch + blend + moving-occluder test) with
 one torch thread, median over frames; the reprojection taps, shared by every technique of a frame,
-are timed apart. A sweep of the still exponent ``m`` on the first scene's still motion shows
-what the default was chosen on.
+are timed apart. A sweep of the still exponent ``m`` (both updates, 30 frames) on the first
+scene's still motion shows what the defaults were chosen on. The issue's targets are evaluated
+per scene and variant under ``targets`` (each with the numbers that decide it).
 """
 
 from __future__ import annotations
