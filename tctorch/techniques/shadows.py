@@ -82,7 +82,8 @@ MAX_SLOPE = math.tan(math.radians(85.0))  # receivers nearer than 5 degrees to e
 NEAREST_REACH = math.sqrt(2.0) / 2.0  # texels: farthest the nearest texel's sample lies from the point
 MIN_LIGHT_DEPTH = 1e-9  # world units: a perspective map sees nothing at or behind its eye (z <= this)
 JITTER_PHASES = 64  # distinct Halton(2, 3) map offsets before the sequence repeats: 8 x 8 strata of the texel
-DEFAULT_EXPONENT_STILL = 8.0  # m for a still camera (Scherzer et al.: m > 12 accurate and slow; see the settings)
+DEFAULT_EXPONENT_STILL = 8.0  # m for a still camera: between the paper's fast (m < 4) and accurate (m > 12) ranges;
+#                               benchmarks/shadows.py sweeps it for both updates
 DEFAULT_EXPONENT_MOVING = 0.0  # m for a fast camera: conf = 1, the current test (plain quality, as the paper
 #                                finds when things move); m < 4 is the paper's "fast, noisy" range
 DEFAULT_FAST_MOTION = 1.0  # px/frame of mean screen motion at which m (and the weighted history) reach their
