@@ -61,6 +61,7 @@ Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -95,7 +96,7 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
 TAA_VARIANTS = {  # name -> TAASettings keywords: alpha x clip, tuned fairly (the best row is compared)
     f"taa_{clip}{'' if gamma is None else gamma}_a{alpha}": dict(alpha=alpha, clip=clip, **({} if gamma is None else
                                                                                       dict(gamma=gamma)))
-    for alpha in (0.05, 0.1, 0.2) for clip, gamma in (("variance", 1.0), ("variance", 1.5), ("minmax", None))
+    for alpha in (0.05, 0.1, 0.2, 0.3, 0.5) for clip, gamma in (("variance", 1.0), ("variance", 1.5), ("minmax", None))
 }
 TAA_VARIANTS["taa_variance1.0_a0.1_core_tests"] = dict(alpha=0.1, reproject=ReprojectSettings())  # + the cache's tests
 TAA_QUICK = ("taa_variance1.0_a0.1", "taa_minmax_a0.1", "taa_variance1.0_a0.1_core_tests")  # the --quick subset
@@ -253,7 +254,8 @@ def run(args) -> dict:
         late = slice(min(WARMUP_FRAMES, frames - 1), None)
         results[name] = {
             "shader_calls_per_pixel": m["calls"],
-            "settings": m.get("settings"),
+            "settings": {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v)
+                         for k, v in (m.get("settings") or {}).items()} if m.get("settings") is not None else None,
             "rmse": float(e[late].mean()), "rmse_all_frames": float(e.mean()),
             "psnr_db": float(p[late].mean()), "ssim": float(sm[late].mean()),
             "flicker_beyond_reference": float(temporal_flicker(seq[late], reference=ref[late])),
