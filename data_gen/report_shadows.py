@@ -18,13 +18,17 @@ from tctorch.techniques.shadows import PixelCorrectShadows, map_jitter, shadow_t
 from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fraction
 
 from .reference import hard_shadow
+from .report_registry import SectionOutput, register_section
 from .scene import DirectionalLight, RectLight, SpotLight
+
+__all__ = ["DEMO_MAP", "IMAGES_KEY", "section", "shadow_light", "shadows_section"]
 
 DEMO_MAP = 512  # texels: the base shadow map (the comparison is plain at 4x that)
 STILL_FRAMES = 16  # jittered frames accumulated on the reference frame held still
 SPOT_FOR_AREA_CONE = 70.0  # degrees: the spot standing in for an area light (as benchmarks/shadows.py)
 EDGE_WIDTH = 2  # px: the edge band (hit pixels within 2 px of a truth shadow edge)
 SEPARATOR_PX = 2  # white gap between panels
+IMAGES_KEY = "report_shadows.images"  # where section() leaves its image panel in ctx.cache
 
 
 def shadow_light(scene):
@@ -94,5 +98,12 @@ def section(ctx) -> list[str]:
     gap = np.ones((gb.shape[1], SEPARATOR_PX, 3))
     panel = np.concatenate([_grey(truth), gap, _grey(plain[DEMO_MAP]), gap, _grey(outs["weighted"]), gap,
                             _grey((outs["weighted"] - truth).abs())], 1)
-    ctx.cache["report_shadows.images"] = {"shadows.png": panel}
+    ctx.cache[IMAGES_KEY] = {"shadows.png": panel}
     return lines
+
+
+@register_section("Shadows", order=70)
+def shadows_section(ctx) -> SectionOutput:
+    """The registered section: :func:`section`'s lines and its image panel."""
+    lines = section(ctx)
+    return SectionOutput("\n".join(lines), images=ctx.cache.pop(IMAGES_KEY, {}))

@@ -644,7 +644,6 @@ class PixelCorrectShadows(TemporalTechnique):
         return changed
 
     def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap) -> torch.Tensor:
-        self._check_inputs(frame, shadow_map)
         s = self.settings
         gb = frame.gbuffer
         test = shadow_test(gb, shadow_map, s.bias, pcf=s.pcf)
