@@ -1,0 +1,665 @@
+"""Spatio-temporal upsampling (Herzog, Eisemann, Myszkowski, Seidel, I3D 2010).
+
+Shade at low resolution, upsample guided by the full-resolution G-buffer, and combine with a
+full-resolution temporal cache; the low-resolution sampling pattern shifts every frame, so that
+where the scene holds still every full-resolution pixel receives its own exact sample once per
+``factor ** 2`` frames and the image converges to full-resolution shading.
+
+* :func:`joint_bilateral_upsample` (Kopf, Cohen, Lischinski, Uyttendaele 2007) — each
+  full-resolution pixel ``p`` is the normalised sum of the ``taps x taps`` low-resolution samples
+  ``q`` nearest to it, weighted by a Gaussian of the distance from ``p`` to the *real* position of
+  ``q`` (taken from both cameras' jitter, so a shifted low-resolution phase is handled exactly), by a
+  Gaussian of the relative depth difference, a Gaussian of ``1 - n_p . n_q`` and by object-id
+  equality. :class:`JointBilateralUpsample` is its ``nn.Module``.
+* :class:`SpatioTemporalUpsampler` — the frame-protocol technique (``update(frame, low,
+  low_guides, low_jitter)``): a full-resolution cache of exact samples, reprojected through the
+  frame's shared taps, a temporal gradient of each new sample against the cache at its pixel, and
+  a per-pixel blend between the cached (temporal) and the joint-bilateral (spatial) estimate.
+* :func:`sample_phase`, :func:`phase_jitter`, :func:`low_camera` — the cycling low-resolution
+  phase: which full-resolution pixel of every ``factor x factor`` block frame ``k`` samples, and the
+  low-resolution camera that renders it.
+
+How the filter is evaluated: the full-resolution pixels are grouped in blocks of ``factor x
+factor`` that share one ``taps x taps`` window of low-resolution samples (the block boundaries are
+shifted by the phase so that each pixel's window is exactly its nearest samples). Every tap is then
+a low-resolution image broadcast over the block, so the weights are computed for all taps at once
+with no gather, over bands of block rows small enough to stay in cache.
+
+Temporal weighting (the mapping from gradient to weight is not published; this one is chosen):
+the gradient at a new sample is the relative change ``|s - h| / max(|s|, |h|, floor)`` (max over
+channels) against the cache ``h`` at its pixel, mapped to ``lambda = min(1, gradient /
+gradient_scale)`` (A-SVGF's linear ramp: no change keeps the history fully — needed for exact
+convergence — and a change of ``gradient_scale`` or more hands the pixel to the spatial
+estimate). ``lambda`` is spread to every pixel by the same joint-bilateral weights (a normalised
+convolution over the samples whose pixel had a history) and smoothed over time by a decaying
+maximum, ``G = max(lambda, gradient_decay * G_reprojected)``: a change takes effect at once and
+is released over a few frames, so an oscillating change does not toggle the blend. Each pixel's
+confidence ``c`` in its cache is 1 where a new sample lands, ``c_reprojected * (1 - G)``
+elsewhere and 0 at a cache miss; the output is ``lerp(spatial, cache, c)``, so disocclusions fall
+back to the spatial estimate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from ..core.camera import Camera
+from ..core.checks import (check_bool, check_float, check_int, check_range, check_same_device, check_shape,
+                           resolve_settings)
+from ..core.errors import DTypeError, SettingsError, ShapeError
+from ..core.frame import Frame, TemporalTechnique
+from ..core.gbuffer import GBuffer
+from ..core.reproject import ReprojectSettings, fetch
+
+__all__ = [
+    "JointBilateralSettings", "joint_bilateral_upsample", "joint_bilateral_weights", "JointBilateralUpsample",
+    "nearest_upsample", "sample_phases", "sample_phase", "phase_jitter", "low_camera",
+    "SpatioTemporalSettings", "SpatioTemporalUpsampler",
+]
+
+OUTSIDE_CLASS = -2  # class of the padding beyond the low-resolution image: matches no pixel (ids are >= -1)
+BAND_ELEMENTS = 1 << 20  # (tap, pixel) pairs per band: the band's work tensors stay in a core's cache
+PHASE_TOLERANCE = 1e-6  # px: how far a sample may sit from a full-resolution pixel centre to count as on it
+GRADIENT_FLOOR = 1e-2  # shading units: the relative gradient's denominator floor (dark pixels don't explode)
+
+
+# ----------------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class JointBilateralSettings:
+    """Weights of :func:`joint_bilateral_upsample` (Kopf et al. 2007's Gaussian space and range terms)."""
+
+    taps: int = 2  # k >= 2: each pixel reads its k x k nearest low-resolution samples (2: the enclosing cell)
+    sigma_spatial: float = 0.5  # Gaussian of the distance to each sample, low-resolution pixels
+    sigma_depth: float = 0.02  # Gaussian of |z_q - z_p| / z_p (relative depth difference)
+    sigma_normal: float = 0.1  # Gaussian of 1 - n_p . n_q
+    depth: bool = True  # use the depth term (both guides need ``depth``)
+    normal: bool = True  # use the normal term (both guides need ``normal``)
+    object_id: bool = True  # weight 0 across object ids (both guides need ``object_id``); hit/background always
+
+    def __post_init__(self):
+        check_int(self.taps, "taps", 2, 8)  # >= 2: every window holds a sample inside the image
+        check_range(self.sigma_spatial, "sigma_spatial", 0.0, lo_open=True)
+        check_range(self.sigma_depth, "sigma_depth", 0.0, lo_open=True)
+        check_range(self.sigma_normal, "sigma_normal", 0.0, lo_open=True)
+        for name in ("depth", "normal", "object_id"):
+            check_bool(getattr(self, name), name)
+
+
+# ------------------------------------------------------------------------------------ phases
+@lru_cache(maxsize=None)
+def sample_phases(factor: int) -> tuple[tuple[int, int], ...]:
+    """The ``factor ** 2`` sub-pixel positions ``(row, column)`` in the order the phase cycles through.
+
+    Greedy farthest-point order on the ``factor x factor`` torus (ties in raster order): each new
+    position is as far as possible from all earlier ones, so the samples of a few consecutive
+    frames are spread over the block (for factor 2: ``(0, 0), (1, 1), (0, 1), (1, 0)``).
+
+    >>> sample_phases(2)
+    ((0, 0), (1, 1), (0, 1), (1, 0))
+    """
+    check_int(factor, "factor", 1)
+    cells = [(a, c) for a in range(factor) for c in range(factor)]
+    order = [cells.pop(0)]
+
+    def d2(p, q):
+        dy = min(abs(p[0] - q[0]), factor - abs(p[0] - q[0]))
+        dx = min(abs(p[1] - q[1]), factor - abs(p[1] - q[1]))
+        return dy * dy + dx * dx
+
+    while cells:
+        best = max(cells, key=lambda p: (min(d2(p, q) for q in order), -cells.index(p)))
+        cells.remove(best)
+        order.append(best)
+    return tuple(order)
+
+
+def sample_phase(index: int, factor: int) -> tuple[int, int]:
+    """``(row, column)`` in ``[0, factor)`` of the pixel each ``factor x factor`` block samples at frame ``index``."""
+    check_int(index, "index", 0)
+    p = sample_phases(factor)
+    return p[index % len(p)]
+
+
+def phase_jitter(phase: Sequence[int], factor: int, high_jitter=None) -> torch.Tensor:
+    """Low-resolution jitter ``(B, 2)`` float64 (x, y, low-resolution pixels) that puts samples on ``phase``.
+
+    Low-resolution pixel ``(i, j)`` then samples exactly the centre of full-resolution pixel
+    ``(factor i + row, factor j + column)`` of a camera whose own jitter is ``high_jitter``
+    (``(B, 2)`` or ``(2,)`` full-resolution pixels, default 0): ``x_low = (column + 0.5 + jx) /
+    factor - 0.5``, in ``[-0.5, 0.5)`` (the dataset's decimated layers are ``row = column = factor // 2``).
+
+    >>> phase_jitter((0, 1), 2).tolist()
+    [[0.25, -0.25]]
+    """
+    check_int(factor, "factor", 1)
+    if len(phase) != 2:
+        raise SettingsError(f"phase: expected (row, column), got {phase!r}")
+    a, c = (check_int(v, "phase", 0, factor - 1) for v in phase)
+    jh = _jitter(high_jitter, None, "high_jitter")
+    off = jh.new_tensor([c + 0.5, a + 0.5])
+    return (off + jh) / factor - 0.5
+
+
+def low_camera(camera: Camera, factor: int, phase: Sequence[int]) -> Camera:
+    """The low-resolution camera of ``camera`` sampling ``phase`` (:func:`phase_jitter`).
+
+    Same pose and field of view; intrinsics rows 0-1 divided by ``factor``; size divided by
+    ``factor`` (which must divide it).
+    """
+    if not isinstance(camera, Camera):
+        raise DTypeError(f"camera: expected a tctorch.Camera, got {type(camera).__name__}")
+    check_int(factor, "factor", 1)
+    if camera.width % factor or camera.height % factor:
+        raise ShapeError(f"low_camera: factor {factor} must divide the image size {camera.width}x{camera.height}")
+    k = camera.intrinsics.clone()
+    k[:, :2] /= factor
+    return Camera(k, camera.view_from_world, camera.width // factor, camera.height // factor,
+                  phase_jitter(phase, factor, camera.jitter), camera.orthographic, camera.near, camera.far)
+
+
+# ------------------------------------------------------------------------------ the filter
+def _jitter(j, batch: int | None, name: str, size: tuple[int, int] | None = None) -> torch.Tensor:
+    """``(B, 2)`` float64 jitter (pixels) from None (0), a tensor/sequence, or a Camera (its jitter)."""
+    if isinstance(j, Camera):
+        if size is not None and (j.height, j.width) != size:
+            raise ShapeError(f"{name}: the camera is {j.width}x{j.height}, expected {size[1]}x{size[0]} "
+                             f"like its image")
+        j = j.jitter
+    if j is None:
+        return torch.zeros(batch or 1, 2, dtype=torch.float64)
+    t = torch.as_tensor(j, dtype=torch.float64).cpu()
+    if t.dim() == 1:
+        t = t[None]
+    check_shape(t, ["B", 2], name)
+    if batch is not None and t.shape[0] not in (1, batch):
+        raise ShapeError(f"{name}: expected a batch of 1 or {batch}, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise SettingsError(f"{name}: expected finite jitter, got {t.tolist()}")
+    return t.expand(batch or t.shape[0], 2)
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """How one image axis is cut into blocks sharing a window (see the module notes)."""
+
+    pad: int  # full-resolution pixels added before the first one, so blocks start at multiples of f
+    blocks: int  # number of blocks
+    start: int  # low-resolution index of the first block's first tap (may be < 0)
+    dist: tuple  # dist[m][t]: signed distance, low-resolution pixels, from block pixel m to tap t
+
+    @property
+    def nearest(self) -> tuple:
+        """Per block pixel m, the tap of its nearest sample."""
+        return tuple(min(range(len(row)), key=lambda t: abs(row[t])) for row in self.dist)
+
+
+def _axis(n_high: int, f: int, k: int, jl: float, jh: float) -> _Axis:
+    # full-resolution pixel I sits at u_I = (I + 0.5 + jh) / f - 0.5 - jl in low-resolution sample
+    # units (sample q at u = q); its k nearest samples start at ceil(u_I - k / 2), which steps by
+    # one every f pixels
+    u0 = (0.5 + jh) / f - 0.5 - jl
+    q0 = math.ceil(u0 - k / 2)
+    first = sum(1 for i in range(f) if math.ceil(u0 + i / f - k / 2) == q0)
+    pad = f - first
+    blocks = -(-(pad + n_high) // f)
+    dist = tuple(tuple(u0 - q0 + (m - pad) / f - t for t in range(k)) for m in range(f))
+    return _Axis(pad, blocks, q0, dist)
+
+
+def _required(g: GBuffer, layer: str, which: str) -> torch.Tensor:
+    t = getattr(g, layer)
+    if t is None:
+        raise SettingsError(f"{which}: the {layer!r} layer is required by the {layer} term (or switch it off "
+                            f"in JointBilateralSettings)")
+    return t
+
+
+def _classes(g: GBuffer, s: JointBilateralSettings, which: str) -> torch.Tensor:
+    """``(B, H, W)`` int32: the object id (or 0) at hits, -1 at background."""
+    hit = g.hit[:, 0]
+    if s.object_id:
+        ids = _required(g, "object_id", which)[:, 0].to(torch.int32)
+        return torch.where(hit, ids.clamp_min(0), -1)
+    return hit.to(torch.int32) - 1
+
+
+def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype, inverse: bool):
+    """Per-pixel guide planes, float ``dtype``: depth (or 1/depth), normal (3, ...), class."""
+    hit = g.hit[:, 0]
+    z = n = None
+    if s.depth:
+        d = _required(g, "depth", which)[:, 0].to(dtype)
+        ok = hit & torch.isfinite(d) & (d > 0)
+        # a pixel without a usable depth compares as depth 0 (its inverse 0): the term is the same
+        # for all its taps and cancels in the normalisation
+        z = torch.where(ok, d.reciprocal() if inverse else d, torch.zeros((), dtype=dtype))
+    if s.normal:
+        nn_ = _required(g, "normal", which).to(dtype)
+        n = torch.where(hit[:, None] & torch.isfinite(nn_).all(1, keepdim=True), nn_, torch.zeros((), dtype=dtype))
+    return z, n, _classes(g, s, which)
+
+
+def _check_inputs(low, low_guides, high_guides, factor):
+    check_float(low, "low", allow_half=False)
+    check_int(factor, "factor", 1)
+    for name, g in (("low_guides", low_guides), ("high_guides", high_guides)):
+        if not isinstance(g, GBuffer):
+            raise DTypeError(f"{name}: expected a tctorch.GBuffer, got {type(g).__name__}")
+    d = check_shape(low, ["B", "C", "h", "w"], "low")
+    bl, hl, wl = low_guides.shape
+    if (bl, hl, wl) != (d["B"], d["h"], d["w"]):
+        raise ShapeError(f"low_guides: expected (B, h, w) = {(d['B'], d['h'], d['w'])} like low, got {(bl, hl, wl)}")
+    bh, hh, wh = high_guides.shape
+    if (bh, hh, wh) != (d["B"], factor * d["h"], factor * d["w"]):
+        raise ShapeError(f"high_guides: expected (B, H, W) = {(d['B'], factor * d['h'], factor * d['w'])} "
+                         f"(factor {factor} times low's size), got {(bh, hh, wh)}")
+    check_same_device(("low", low), ("low_guides.hit", low_guides.hit), ("high_guides.hit", high_guides.hit))
+    return d
+
+
+def _pad_low(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, k: int, value) -> torch.Tensor:
+    """Pad ``(..., h, w)`` so that every block's taps index inside it; offsets start at 0."""
+    h, w = x.shape[-2:]
+    py0, px0 = max(0, -ax_y.start), max(0, -ax_x.start)
+    py1 = max(0, ax_y.start + ax_y.blocks + k - 1 - h)
+    px1 = max(0, ax_x.start + ax_x.blocks + k - 1 - w)
+    x = torch.nn.functional.pad(x, (px0, px1, py0, py1), value=value) if (py0 or py1 or px0 or px1) else x
+    y0, x0 = ax_y.start + py0, ax_x.start + px0
+    return x[..., y0:y0 + ax_y.blocks + k - 1, x0:x0 + ax_x.blocks + k - 1]
+
+
+def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis) -> torch.Tensor:
+    """``(..., H, W)`` to ``(..., By * f, Bx * f)`` with the blocks' leading offsets (edge pixels repeated)."""
+    h, w = x.shape[-2:]
+    f = len(ax_y.dist)
+    iy = (torch.arange(ax_y.blocks * f, device=x.device) - ax_y.pad).clamp(0, h - 1)
+    ix = (torch.arange(ax_x.blocks * f, device=x.device) - ax_x.pad).clamp(0, w - 1)
+    return x.index_select(-2, iy).index_select(-1, ix)
+
+
+def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
+    """``(K, ..., r, 1, Bx, 1)``: tap ``(ty, tx)`` of the padded low plane ``x`` for block rows ``rows``."""
+    r0, r1 = rows.start, rows.stop
+    t = [x[..., r0 + ty:r1 + ty, tx:tx + bx] for ty in range(k) for tx in range(k)]
+    return torch.stack(t)[..., :, None, :, None]
+
+
+class _Plan:
+    """One batch element's geometry and guides, ready for the band loop."""
+
+    def __init__(self, b, factor, s, jl, jh, lg, hg, dtype, device, shape):
+        k = s.taps
+        self.k, self.f = k, factor
+        h, w = shape
+        self.ay = _axis(factor * h, factor, k, float(jl[1]), float(jh[1]))
+        self.ax = _axis(factor * w, factor, k, float(jl[0]), float(jh[0]))
+        dy = torch.tensor(self.ay.dist, dtype=torch.float64)  # (f, k)
+        dx = torch.tensor(self.ax.dist, dtype=torch.float64)
+        ls = -(dy[:, :, None, None] ** 2 + dx[None, None, :, :] ** 2) / (2 * s.sigma_spatial ** 2)  # (my, ty, mx, tx)
+        # (K, 1, f, 1, f): log spatial weight of tap (ty, tx) for block pixel (my, mx)
+        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, 1, factor, 1, factor).to(dtype=dtype, device=device)
+        zl, nl, cl = lg
+        zh, nh, ch = hg
+        ay, ax = self.ay, self.ax
+        self.cl = _pad_low(cl[b], ay, ax, k, OUTSIDE_CLASS)
+        self.ch = _pad_high(ch[b], ay, ax).view(ay.blocks, factor, ax.blocks, factor)
+        self.zl = None if zl is None else _pad_low(zl[b], ay, ax, k, 0.0)
+        self.zh = None if zh is None else _pad_high(zh[b], ay, ax).view(ay.blocks, factor, ax.blocks, factor)
+        self.nl = None if nl is None else _pad_low(nl[b], ay, ax, k, 0.0)
+        self.nh = None if nh is None else _pad_high(nh[b], ay, ax).view(3, ay.blocks, factor, ax.blocks, factor)
+        self.band = max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks))
+
+    def weights(self, rows: slice, s: JointBilateralSettings) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(K, r, f, Bx, f)`` weights (not normalised) and the ``(K, r, 1, Bx, 1)`` inside-image mask."""
+        k, bx = self.k, self.ax.blocks
+        cq = _taps(self.cl, k, rows, bx)
+        logw = self.log_spatial.expand(k * k, rows.stop - rows.start, self.f, bx, self.f).clone()
+        if self.zl is not None:
+            r = _taps(self.zl, k, rows, bx) * self.zh[rows]  # z_q / z_p
+            r.sub_(1.0).square_()
+            logw.add_(r, alpha=-0.5 / s.sigma_depth ** 2)
+        if self.nl is not None:
+            nq = _taps(self.nl, k, rows, bx)  # (K, 3, r, 1, Bx, 1)
+            nh = self.nh[:, rows]
+            dot = nq[:, 0] * nh[0]
+            dot.addcmul_(nq[:, 1], nh[1]).addcmul_(nq[:, 2], nh[2])
+            dot.sub_(1.0).square_()
+            logw.add_(dot, alpha=-0.5 / s.sigma_normal ** 2)
+        logw.masked_fill_(cq != self.ch[rows], -math.inf)
+        # the largest weight of each pixel becomes 1: no underflow however far the guides differ
+        # (a pixel with no sample of its class keeps all zeros: the caller's fallback)
+        top = logw.amax(0).clamp_min_(torch.finfo(logw.dtype).min)
+        w = logw.sub_(top).exp_()
+        return w, cq != OUTSIDE_CLASS
+
+    def spatial(self, rows: slice) -> torch.Tensor:
+        """``(K, r, f, Bx, f)`` the spatial weights alone (the fallback), 0 outside the image."""
+        k, bx = self.k, self.ax.blocks
+        inside = _taps(self.cl, k, rows, bx) != OUTSIDE_CLASS
+        return self.log_spatial.exp() * inside
+
+
+def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool) -> torch.Tensor:
+    """``(C, r, f, Bx, f)`` filtered values of one band of block rows."""
+    k, bx = plan.k, plan.ax.blocks
+    with torch.no_grad():
+        w, _ = plan.weights(rows, s)
+    v = _taps(low_b, k, rows, bx)  # (K, C, r, 1, Bx, 1)
+    if finite:
+        den = w.sum(0)
+        empty = den == 0
+        if bool(empty.any()):  # every sample rejected by the range terms: the spatial weights alone
+            with torch.no_grad():
+                ws = plan.spatial(rows)
+                w = torch.where(empty, ws, w)
+                den = w.sum(0)
+        num = (w[:, None] * v).sum(0)
+        return num / den.clamp_min(torch.finfo(w.dtype).tiny)
+    ok = torch.isfinite(v)
+    v0 = torch.where(ok, v, torch.zeros((), dtype=v.dtype))
+    wc = w[:, None] * ok  # (K, C, r, f, Bx, f): per channel, only the finite samples
+    den = wc.sum(0)
+    empty = den == 0
+    if bool(empty.any()):
+        with torch.no_grad():
+            ws = plan.spatial(rows)[:, None] * ok
+            wc = torch.where(empty, ws, wc)
+            den = wc.sum(0)
+    num = (wc * v0).sum(0)
+    return num / den.clamp_min(torch.finfo(w.dtype).tiny)
+
+
+def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings, overrides):
+    s = resolve_settings(JointBilateralSettings, settings, overrides)
+    d = _check_inputs(low, low_guides, high_guides, factor)
+    b, h, w = d["B"], d["h"], d["w"]
+    jl = _jitter(low_jitter, b, "low_jitter", (h, w))
+    jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
+    lg = _guides(low_guides, s, "low_guides", low.dtype, inverse=False)
+    hg = _guides(high_guides, s, "high_guides", low.dtype, inverse=True)
+    return s, d, jl, jh, lg, hg
+
+
+def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides: GBuffer, factor: int,
+                             low_jitter=None, high_jitter=None, settings: JointBilateralSettings | None = None,
+                             **overrides) -> torch.Tensor:
+    """Joint bilateral upsampling of ``low`` guided by the full-resolution G-buffer (module notes).
+
+    Args:
+        low: ``(B, C, h, w)`` float32/float64, any units: the low-resolution samples. A NaN/Inf
+            sample is left out of every other pixel's sum (per channel); the full-resolution pixels
+            whose *nearest* sample it is keep it (the bad value stays where it was, nowhere else).
+        low_guides: the low-resolution :class:`GBuffer` ``(B, ·, h, w)``: ``hit`` and, for the
+            terms that are on, ``depth`` (view z, world units), ``normal`` (unit, any one space
+            shared with ``high_guides``) and ``object_id``.
+        high_guides: the full-resolution :class:`GBuffer` ``(B, ·, factor h, factor w)``, same layers.
+        factor: int >= 1, the size ratio. ``1`` returns ``low`` itself (the samples are the pixels).
+        low_jitter: the low-resolution camera's sub-pixel offset, ``(B, 2)``/``(2,)`` (x, y)
+            low-resolution pixels, or that :class:`Camera` (its jitter); None: 0. Sample ``(i, j)``
+            sits at full-resolution ``x = factor (j + 0.5 + jx)``.
+        high_jitter: the same for the full-resolution camera (pixel ``(I, J)`` sits at ``x = J +
+            0.5 + jx``); None: 0.
+        settings / overrides: :class:`JointBilateralSettings` or its fields.
+    Returns:
+        ``(B, C, factor h, factor w)``, dtype of ``low``: at every pixel a weighted mean of its
+        ``taps x taps`` nearest samples with weights summing to 1. Samples of another object id or
+        of background at a hit (and hit at background) weigh 0; where no sample has the pixel's id
+        (a feature thinner than the low-resolution grid), the spatial weights alone are used.
+        Differentiable with respect to ``low`` (not the guides). Empty images give empty results.
+
+    >>> gb = lambda h, w: GBuffer(hit=torch.ones(1, 1, h, w, dtype=torch.bool), depth=torch.ones(1, 1, h, w),
+    ...                           normal=torch.ones(1, 3, h, w) / 3 ** 0.5, object_id=torch.zeros(1, 1, h, w, dtype=torch.int32))
+    >>> joint_bilateral_upsample(torch.rand(1, 3, 4, 6), gb(4, 6), gb(8, 12), 2).shape
+    torch.Size([1, 3, 8, 12])
+    """
+    s, d, jl, jh, lg, hg = _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
+                                    overrides)
+    if factor == 1:
+        return low
+    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
+    if b == 0 or c == 0 or h == 0 or w == 0:
+        return low.new_zeros(b, c, factor * h, factor * w)
+    finite = bool(torch.isfinite(low).all())
+    outs = []
+    for i in range(b):
+        plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, low.dtype, low.device, (h, w))
+        low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
+        bands = [_band_values(plan, slice(r, min(r + plan.band, plan.ay.blocks)), s, low_b, finite)
+                 for r in range(0, plan.ay.blocks, plan.band)]
+        full = torch.cat(bands, 1).reshape(c, plan.ay.blocks * factor, plan.ax.blocks * factor)
+        full = full[:, plan.ay.pad:plan.ay.pad + factor * h, plan.ax.pad:plan.ax.pad + factor * w]
+        if not finite:
+            near = _nearest(low[i], plan)
+            full = torch.where(torch.isfinite(near), full, near)
+        outs.append(full)
+    return torch.stack(outs)
+
+
+def _nearest_index(ax: _Axis, n_high: int, f: int) -> torch.Tensor:
+    """``(n_high,)`` int64: the low-resolution index of each full-resolution pixel's nearest sample."""
+    idx = torch.arange(n_high) + ax.pad
+    near = torch.tensor(ax.nearest)[idx % f]
+    return idx // f + ax.start + near
+
+
+def _nearest(low_b: torch.Tensor, plan: _Plan) -> torch.Tensor:
+    """``(C, H, W)``: each full-resolution pixel's nearest sample (clamped to the image)."""
+    c, h, w = low_b.shape
+    iy = _nearest_index(plan.ay, plan.f * h, plan.f).clamp(0, h - 1).to(low_b.device)
+    ix = _nearest_index(plan.ax, plan.f * w, plan.f).clamp(0, w - 1).to(low_b.device)
+    return low_b.index_select(1, iy).index_select(2, ix)
+
+
+def nearest_upsample(low: torch.Tensor, factor: int, low_jitter=None, high_jitter=None) -> torch.Tensor:
+    """``(B, C, factor h, factor w)``: every full-resolution pixel takes its nearest sample's value.
+
+    ``low`` ``(B, C, h, w)`` float, any units; jitters as in :func:`joint_bilateral_upsample`
+    (nearest by the samples' real positions). Differentiable with respect to ``low``.
+    """
+    check_float(low, "low")
+    check_int(factor, "factor", 1)
+    d = check_shape(low, ["B", "C", "h", "w"], "low")
+    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
+    if b == 0 or c == 0 or h == 0 or w == 0:
+        return low.new_zeros(b, c, factor * h, factor * w)
+    jl = _jitter(low_jitter, b, "low_jitter", (h, w))
+    jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
+    outs = []
+    for i in range(b):
+        ay = _axis(factor * h, factor, 1, float(jl[i, 1]), float(jh[i, 1]))
+        ax = _axis(factor * w, factor, 1, float(jl[i, 0]), float(jh[i, 0]))
+        iy = _nearest_index(ay, factor * h, factor).clamp(0, h - 1).to(low.device)
+        ix = _nearest_index(ax, factor * w, factor).clamp(0, w - 1).to(low.device)
+        outs.append(low[i].index_select(1, iy).index_select(2, ix))
+    return torch.stack(outs)
+
+
+def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: int, low_jitter=None,
+                            high_jitter=None, settings: JointBilateralSettings | None = None,
+                            dtype: torch.dtype = torch.float32, **overrides) -> tuple[torch.Tensor, torch.Tensor]:
+    """The normalised weights :func:`joint_bilateral_upsample` uses, for inspection and tests.
+
+    Returns ``(weights, index)``, each ``(B, K, factor h, factor w)`` with ``K = taps ** 2``:
+    ``weights`` in ``dtype`` sum to 1 over ``K`` at every pixel; ``index`` int64 is the flat
+    low-resolution index ``i * w + j`` of each tap, ``-1`` for taps outside the image (weight 0).
+    Memory grows with ``K`` times the full-resolution size: meant for small images.
+    """
+    b, h, w = low_guides.shape
+    probe = torch.zeros(b, 1, h, w, dtype=dtype, device=low_guides.hit.device)
+    s, d, jl, jh, lg, hg = _prepare(probe, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
+                                    overrides)
+    k = s.taps
+    ws, ids = [], []
+    for i in range(b):
+        plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, dtype, probe.device, (h, w))
+        rows = slice(0, plan.ay.blocks)
+        with torch.no_grad():
+            wt, _ = plan.weights(rows, s)
+            den = wt.sum(0)
+            wt = torch.where(den == 0, plan.spatial(rows), wt)
+            wt = wt / wt.sum(0)
+        ay, ax = plan.ay, plan.ax
+        gy = torch.arange(ay.blocks)[:, None] + ay.start + torch.arange(k)[None]  # (By, k)
+        gx = torch.arange(ax.blocks)[:, None] + ax.start + torch.arange(k)[None]
+        iy = gy.T[:, None, :, None, None, None].expand(k, k, ay.blocks, factor, ax.blocks, factor)
+        ix = gx.T[None, :, None, None, :, None].expand(k, k, ay.blocks, factor, ax.blocks, factor)
+        flat = torch.where((iy >= 0) & (iy < h) & (ix >= 0) & (ix < w), iy * w + ix, -1)
+        full_w = wt.reshape(k * k, ay.blocks * factor, ax.blocks * factor)
+        full_i = flat.reshape(k * k, ay.blocks * factor, ax.blocks * factor)
+        crop = (slice(None), slice(ay.pad, ay.pad + factor * h), slice(ax.pad, ax.pad + factor * w))
+        ws.append(full_w[crop])
+        ids.append(full_i[crop].to(probe.device))
+    return torch.stack(ws), torch.stack(ids)
+
+
+class JointBilateralUpsample(nn.Module):
+    """``nn.Module`` of :func:`joint_bilateral_upsample`; holds the factor and the settings only."""
+
+    def __init__(self, factor: int, settings: JointBilateralSettings | None = None, **overrides):
+        super().__init__()
+        self.factor = check_int(factor, "factor", 1)
+        self.settings = resolve_settings(JointBilateralSettings, settings, overrides)
+
+    def forward(self, low: torch.Tensor, low_guides: GBuffer, high_guides: GBuffer, low_jitter=None,
+                high_jitter=None) -> torch.Tensor:
+        return joint_bilateral_upsample(low, low_guides, high_guides, self.factor, low_jitter, high_jitter,
+                                        self.settings)
+
+    def extra_repr(self) -> str:
+        return f"factor={self.factor}, {self.settings!r}"
+
+
+# ------------------------------------------------------------------------- the temporal part
+@dataclass(frozen=True)
+class SpatioTemporalSettings:
+    """Settings of :class:`SpatioTemporalUpsampler` (the module notes give the rules they enter)."""
+
+    factor: int = 4  # full-resolution pixels per low-resolution pixel, per axis
+    spatial: JointBilateralSettings = field(default_factory=JointBilateralSettings)  # the spatial estimate
+    reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the cache's miss tests
+    spatial_filter: bool = True  # False: temporal only (the nearest new sample where the cache has nothing)
+    gradient_scale: float = 0.1  # relative change at which the spatial estimate takes a pixel over
+    gradient_decay: float = 0.5  # per-frame decay of the smoothed gradient (0: no memory)
+    alpha: float = 1.0  # weight of a new sample at its own pixel (1: replaces; < 1 averages noisy samples)
+
+    def __post_init__(self):
+        check_int(self.factor, "factor", 1, 16)
+        if not isinstance(self.spatial, JointBilateralSettings):
+            raise SettingsError(f"spatial: expected JointBilateralSettings, got {type(self.spatial).__name__}")
+        if not isinstance(self.reproject, ReprojectSettings):
+            raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+        check_bool(self.spatial_filter, "spatial_filter")
+        check_range(self.gradient_scale, "gradient_scale", 0.0, lo_open=True)
+        check_range(self.gradient_decay, "gradient_decay", 0.0, 1.0, hi_open=True)
+        check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
+
+
+def _phases_of(low_jitter: torch.Tensor, high_jitter: torch.Tensor, f: int) -> list[tuple[int, int]]:
+    """Per batch element the ``(row, column)`` full-resolution offset the samples sit on (else an error)."""
+    out = []
+    for jl, jh in zip(low_jitter.tolist(), high_jitter.tolist()):
+        pos = [f * (0.5 + jl[1]) - 0.5 - jh[1], f * (0.5 + jl[0]) - 0.5 - jh[0]]  # offset within the block
+        r = [round(p) for p in pos]
+        if any(abs(p - q) > PHASE_TOLERANCE for p, q in zip(pos, r)) or not all(0 <= q < f for q in r):
+            raise SettingsError(f"low_jitter {jl} does not put the samples on full-resolution pixel centres "
+                                f"(offsets {pos} in the {f}x{f} block): render the low resolution with "
+                                f"low_camera(camera, {f}, sample_phase(k, {f}))")
+        out.append((r[0], r[1]))
+    return out
+
+
+class SpatioTemporalUpsampler(TemporalTechnique):
+    """``update(frame, low, low_guides, low_jitter)`` -> ``(B, C, H, W)`` full-resolution estimate.
+
+    Args of :meth:`update`:
+        frame: the full-resolution :class:`Frame` (``hit``, the guide layers of
+            ``settings.spatial``, ``motion`` and the layers of ``settings.reproject``'s tests; its
+            camera's jitter, if a camera is given, places the pixels).
+        low: ``(B, C, H / factor, W / factor)`` float32/float64, any units: this frame's
+            low-resolution shading.
+        low_guides: its :class:`GBuffer` (``hit`` and the guide layers).
+        low_jitter: the low-resolution camera (or its ``(B, 2)`` jitter, low-resolution pixels): it
+            must put the samples on full-resolution pixel centres, e.g. ``low_camera(camera,
+            factor, sample_phase(frame.index, factor))``.
+
+    Returns the blend ``lerp(spatial, cache, confidence)`` (module notes), dtype of ``low``. A
+    non-finite sample is not cached (the cache keeps its value there) and reaches the output only
+    through the spatial estimate, at the pixels nearest to it. :attr:`confidence` ``(B, 1, H, W)``
+    and :attr:`gradient` (the smoothed ``lambda``) are kept for inspection. Buffers are allocated
+    at the first update; a cut, a skipped frame or a new size starts afresh.
+    """
+
+    settings_class = SpatioTemporalSettings
+
+    def __init__(self, settings: SpatioTemporalSettings | None = None, **overrides):
+        super().__init__(settings, **overrides)
+        self._reset_history()
+
+    def _reset_history(self) -> None:
+        self._state: torch.Tensor | None = None  # (B, C + 2, H, W): cache value, confidence, gradient
+
+    @property
+    def confidence(self) -> torch.Tensor | None:
+        return None if self._state is None else self._state[:, -2:-1]
+
+    @property
+    def gradient(self) -> torch.Tensor | None:
+        return None if self._state is None else self._state[:, -1:]
+
+    def _step(self, frame: Frame, previous: Frame | None, low: torch.Tensor, low_guides: GBuffer,
+              low_jitter=None) -> torch.Tensor:
+        s = self.settings
+        f = s.factor
+        check_float(low, "low", allow_half=False)
+        b, hh, wh = frame.shape
+        if hh % f or wh % f:
+            raise ShapeError(f"frame: factor {f} must divide the full-resolution size {wh}x{hh}")
+        d = check_shape(low, [b, "C", hh // f, wh // f], "low")
+        c = d["C"]
+        jl = _jitter(low_jitter, b, "low_jitter", (hh // f, wh // f))
+        jh = _jitter(frame.camera, b, "frame.camera", (hh, wh))
+        phases = _phases_of(jl, jh, f)
+        dt = low.dtype
+        state = self._state
+        if previous is None or state is None or state.shape != (b, c + 2, hh, wh) or state.dtype != dt:
+            hist = torch.zeros(b, c + 2, hh, wh, dtype=dt, device=low.device)
+        else:
+            taps = frame.taps(s.reproject)  # shared with every technique of this frame
+            hist = fetch(state, taps)  # 0 at misses: no confidence, no gradient
+        h_r, c_r, g_r = hist[:, :c], hist[:, c:c + 1], hist[:, c + 1:]
+        # the cache at the new samples' pixels
+        h_at = torch.stack([h_r[i, :, a::f, o::f] for i, (a, o) in enumerate(phases)])
+        c_at = torch.stack([c_r[i, :, a::f, o::f] for i, (a, o) in enumerate(phases)])
+        ok = torch.isfinite(low).all(1, keepdim=True)
+        known = (c_at > 0) & ok
+        grad = (low - h_at).abs() / torch.maximum(low.abs(), h_at.abs()).clamp_min(GRADIENT_FLOOR)
+        lam = (grad.amax(1, keepdim=True) / s.gradient_scale).clamp(max=1.0)
+        lam = torch.where(known, lam, torch.zeros((), dtype=dt))
+        kn = known.to(dt)
+        spread_in = torch.cat((lam * kn, kn), 1)
+        if s.spatial_filter:
+            both = joint_bilateral_upsample(torch.cat((low, spread_in), 1), low_guides, frame.gbuffer, f, jl, jh,
+                                            s.spatial)
+        else:
+            both = nearest_upsample(torch.cat((low, spread_in), 1), f, jl, jh)
+        spatial, num, den = both[:, :c], both[:, c:c + 1], both[:, c + 1:]
+        lam_full = torch.where(den > 0, num / den.clamp_min(torch.finfo(dt).tiny), torch.zeros((), dtype=dt))
+        g = torch.maximum(lam_full, s.gradient_decay * g_r)
+        conf = c_r * (1.0 - g)
+        cache = h_r.clone()
+        for i, (a, o) in enumerate(phases):
+            okb = ok[i]
+            a_new = torch.where(c_at[i] > 0, torch.maximum(g[i, :, a::f, o::f], torch.full_like(okb, s.alpha, dtype=dt)),
+                                torch.ones((), dtype=dt))
+            blended = torch.lerp(h_at[i], torch.where(okb, low[i], h_at[i]), a_new)
+            cache[i, :, a::f, o::f] = blended
+            conf[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), conf[i, :, a::f, o::f])
+        out = torch.lerp(spatial, cache, conf)
+        self._state = torch.cat((cache, conf, g), 1).detach()
+        return out
