@@ -229,16 +229,16 @@ def _classes(g: GBuffer, s: JointBilateralSettings, which: str) -> torch.Tensor:
     return hit.to(torch.int32) - 1
 
 
-def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype, inverse: bool):
-    """Per-pixel guide planes, float ``dtype``: depth (or 1/depth), normal (3, ...), class."""
+def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype):
+    """Per-pixel guide planes in ``dtype``: log depth ``(B, H, W)``, normal ``(B, 3, H, W)``, class (int32)."""
     hit = g.hit[:, 0]
     z = n = None
     if s.depth:
         d = _required(g, "depth", which)[:, 0].to(dtype)
         ok = hit & torch.isfinite(d) & (d > 0)
-        # a pixel without a usable depth compares as depth 0 (its inverse 0): the term is the same
-        # for all its taps and cancels in the normalisation
-        z = torch.where(ok, d.reciprocal() if inverse else d, torch.zeros((), dtype=dtype))
+        # a pixel without a usable depth compares as depth 1 (log 0); at a background pixel only
+        # background samples count, and they all have log depth 0 too
+        z = torch.where(ok, d.clamp_min(torch.finfo(dtype).tiny).log(), torch.zeros((), dtype=dtype))
     if s.normal:
         nn_ = _required(g, "normal", which).to(dtype)
         n = torch.where(hit[:, None] & torch.isfinite(nn_).all(1, keepdim=True), nn_, torch.zeros((), dtype=dtype))
@@ -275,23 +275,33 @@ def _pad_low(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, k: int, value) -> torch.
 
 
 def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis) -> torch.Tensor:
-    """``(..., H, W)`` to ``(..., By * f, Bx * f)`` with the blocks' leading offsets (edge pixels repeated)."""
+    """``(..., H, W)`` to the block layout ``(..., By, f, f, Bx)`` (block row, pixel row, pixel column,
+    block column), padded with the blocks' leading offsets (edge pixels repeated)."""
     h, w = x.shape[-2:]
     f = len(ax_y.dist)
     iy = (torch.arange(ax_y.blocks * f, device=x.device) - ax_y.pad).clamp(0, h - 1)
     ix = (torch.arange(ax_x.blocks * f, device=x.device) - ax_x.pad).clamp(0, w - 1)
-    return x.index_select(-2, iy).index_select(-1, ix)
+    p = x.index_select(-2, iy).index_select(-1, ix)
+    p = p.view(*p.shape[:-2], ax_y.blocks, f, ax_x.blocks, f)
+    return p.movedim(-2, -1).contiguous()
+
+
+def _from_blocks(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, h: int, w: int) -> torch.Tensor:
+    """Inverse of :func:`_pad_high`: ``(..., By, f, f, Bx)`` to ``(..., H, W)`` (padding dropped)."""
+    f = len(ax_y.dist)
+    y = x.movedim(-1, -2).reshape(*x.shape[:-4], ax_y.blocks * f, ax_x.blocks * f)
+    return y[..., ax_y.pad:ax_y.pad + h, ax_x.pad:ax_x.pad + w]
 
 
 def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
-    """``(K, ..., r, 1, Bx, 1)``: tap ``(ty, tx)`` of the padded low plane ``x`` for block rows ``rows``."""
+    """``(K, ..., r, 1, 1, Bx)``: tap ``(ty, tx)`` of the padded low plane ``x`` for block rows ``rows``."""
     r0, r1 = rows.start, rows.stop
     t = [x[..., r0 + ty:r1 + ty, tx:tx + bx] for ty in range(k) for tx in range(k)]
-    return torch.stack(t)[..., :, None, :, None]
+    return torch.stack(t)[..., :, None, None, :]
 
 
 class _Plan:
-    """One batch element's geometry and guides, ready for the band loop."""
+    """One batch element's geometry and guides in the block layout, ready for the band loop."""
 
     def __init__(self, b, factor, s, jl, jh, lg, hg, dtype, device, shape):
         k = s.taps
@@ -302,77 +312,82 @@ class _Plan:
         dy = torch.tensor(self.ay.dist, dtype=torch.float64)  # (f, k)
         dx = torch.tensor(self.ax.dist, dtype=torch.float64)
         ls = -(dy[:, :, None, None] ** 2 + dx[None, None, :, :] ** 2) / (2 * s.sigma_spatial ** 2)  # (my, ty, mx, tx)
-        # (K, 1, f, 1, f): log spatial weight of tap (ty, tx) for block pixel (my, mx)
-        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, 1, factor, 1, factor).to(dtype=dtype, device=device)
+        # (K, 1, f, f, 1): log spatial weight of tap (ty, tx) for block pixel (my, mx)
+        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, 1, factor, factor, 1).to(dtype=dtype, device=device)
         zl, nl, cl = lg
         zh, nh, ch = hg
         ay, ax = self.ay, self.ax
         self.cl = _pad_low(cl[b], ay, ax, k, OUTSIDE_CLASS)
-        self.ch = _pad_high(ch[b], ay, ax).view(ay.blocks, factor, ax.blocks, factor)
+        self.ch = _pad_high(ch[b], ay, ax)
         self.zl = None if zl is None else _pad_low(zl[b], ay, ax, k, 0.0)
-        self.zh = None if zh is None else _pad_high(zh[b], ay, ax).view(ay.blocks, factor, ax.blocks, factor)
+        self.zh = None if zh is None else _pad_high(zh[b], ay, ax)
         self.nl = None if nl is None else _pad_low(nl[b], ay, ax, k, 0.0)
-        self.nh = None if nh is None else _pad_high(nh[b], ay, ax).view(3, ay.blocks, factor, ax.blocks, factor)
+        self.nh = None if nh is None else _pad_high(nh[b], ay, ax)
         self.band = max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks))
 
-    def weights(self, rows: slice, s: JointBilateralSettings) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(K, r, f, Bx, f)`` weights (not normalised) and the ``(K, r, 1, Bx, 1)`` inside-image mask."""
-        k, bx = self.k, self.ax.blocks
-        cq = _taps(self.cl, k, rows, bx)
-        logw = self.log_spatial.expand(k * k, rows.stop - rows.start, self.f, bx, self.f).clone()
-        if self.zl is not None:
-            r = _taps(self.zl, k, rows, bx) * self.zh[rows]  # z_q / z_p
-            r.sub_(1.0).square_()
-            logw.add_(r, alpha=-0.5 / s.sigma_depth ** 2)
+    def weights(self, rows: slice, s: JointBilateralSettings) -> torch.Tensor:
+        """``(K, r, f, f, Bx)`` weights of block rows ``rows``, each pixel's largest 1 (not normalised).
+
+        The log weight is the spatial term, ``-log(z_q / z_p)^2 / (2 sigma_depth^2)`` and ``n_p .
+        n_q / sigma_normal`` (that is ``-(1 - n_p . n_q) / sigma_normal`` up to a per-pixel constant,
+        which the normalisation removes), ``-inf`` at another class.
+        """
+        k, bx, f = self.k, self.ax.blocks, self.f
+        n = rows.stop - rows.start
+        spatial = self.log_spatial.expand(k * k, n, f, f, bx)
         if self.nl is not None:
-            nq = _taps(self.nl, k, rows, bx)  # (K, 3, r, 1, Bx, 1)
+            nq = _taps(self.nl, k, rows, bx)  # (K, 3, r, 1, 1, Bx)
             nh = self.nh[:, rows]
-            dot = nq[:, 0] * nh[0]
-            dot.addcmul_(nq[:, 1], nh[1]).addcmul_(nq[:, 2], nh[2])
-            dot.sub_(1.0).square_()
-            logw.add_(dot, alpha=-0.5 / s.sigma_normal ** 2)
-        logw.masked_fill_(cq != self.ch[rows], -math.inf)
+            a = 1.0 / s.sigma_normal
+            logw = torch.addcmul(spatial, nq[:, 0], nh[0], value=a)
+            logw.addcmul_(nq[:, 1], nh[1], value=a).addcmul_(nq[:, 2], nh[2], value=a)
+        else:
+            logw = spatial.clone()
+        if self.zl is not None:
+            r = _taps(self.zl, k, rows, bx) - self.zh[rows]  # log(z_q / z_p)
+            logw.addcmul_(r, r, value=-0.5 / s.sigma_depth ** 2)
+        logw.masked_fill_(_taps(self.cl, k, rows, bx) != self.ch[rows], -math.inf)
         # the largest weight of each pixel becomes 1: no underflow however far the guides differ
         # (a pixel with no sample of its class keeps all zeros: the caller's fallback)
         top = logw.amax(0).clamp_min_(torch.finfo(logw.dtype).min)
-        w = logw.sub_(top).exp_()
-        return w, cq != OUTSIDE_CLASS
+        return logw.sub_(top).exp_()
 
     def spatial(self, rows: slice) -> torch.Tensor:
-        """``(K, r, f, Bx, f)`` the spatial weights alone (the fallback), 0 outside the image."""
-        k, bx = self.k, self.ax.blocks
-        inside = _taps(self.cl, k, rows, bx) != OUTSIDE_CLASS
+        """``(K, r, 1, 1, Bx)``-broadcastable spatial weights alone (the fallback), 0 outside the image."""
+        inside = _taps(self.cl, self.k, rows, self.ax.blocks) != OUTSIDE_CLASS
         return self.log_spatial.exp() * inside
 
 
 def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool) -> torch.Tensor:
-    """``(C, r, f, Bx, f)`` filtered values of one band of block rows."""
+    """``(C, r, f, f, Bx)`` filtered values of one band of block rows (block layout)."""
     k, bx = plan.k, plan.ax.blocks
     with torch.no_grad():
-        w, _ = plan.weights(rows, s)
-    v = _taps(low_b, k, rows, bx)  # (K, C, r, 1, Bx, 1)
-    if finite:
+        w = plan.weights(rows, s)
         den = w.sum(0)
         empty = den == 0
-        if bool(empty.any()):  # every sample rejected by the range terms: the spatial weights alone
-            with torch.no_grad():
-                ws = plan.spatial(rows)
-                w = torch.where(empty, ws, w)
-                den = w.sum(0)
-        num = (w[:, None] * v).sum(0)
-        return num / den.clamp_min(torch.finfo(w.dtype).tiny)
+        if bool(empty.any()):  # no sample of the pixel's class: the spatial weights alone
+            w = torch.where(empty, plan.spatial(rows), w)
+            den = w.sum(0)
+    v = _taps(low_b, k, rows, bx)  # (K, C, r, 1, 1, Bx)
+    if finite:
+        if v.requires_grad:
+            num = sum(w[t] * v[t] for t in range(k * k))
+        else:
+            num = w[0] * v[0]
+            for t in range(1, k * k):
+                num.addcmul_(w[t], v[t])
+        return num / den
     ok = torch.isfinite(v)
     v0 = torch.where(ok, v, torch.zeros((), dtype=v.dtype))
-    wc = w[:, None] * ok  # (K, C, r, f, Bx, f): per channel, only the finite samples
-    den = wc.sum(0)
-    empty = den == 0
+    wc = w[:, None] * ok  # (K, C, r, f, f, Bx): per channel, only the finite samples
+    den_c = wc.sum(0)
+    empty = den_c == 0
     if bool(empty.any()):
         with torch.no_grad():
-            ws = plan.spatial(rows)[:, None] * ok
-            wc = torch.where(empty, ws, wc)
-            den = wc.sum(0)
+            wc = torch.where(empty, plan.spatial(rows)[:, None] * ok, wc)
+        den_c = wc.sum(0)
     num = (wc * v0).sum(0)
-    return num / den.clamp_min(torch.finfo(w.dtype).tiny)
+    return num / den_c.clamp_min(torch.finfo(w.dtype).tiny)
 
 
 def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings, overrides):
@@ -381,8 +396,8 @@ def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, sett
     b, h, w = d["B"], d["h"], d["w"]
     jl = _jitter(low_jitter, b, "low_jitter", (h, w))
     jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
-    lg = _guides(low_guides, s, "low_guides", low.dtype, inverse=False)
-    hg = _guides(high_guides, s, "high_guides", low.dtype, inverse=True)
+    lg = _guides(low_guides, s, "low_guides", low.dtype)
+    hg = _guides(high_guides, s, "high_guides", low.dtype)
     return s, d, jl, jh, lg, hg
 
 
@@ -432,8 +447,7 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
         bands = [_band_values(plan, slice(r, min(r + plan.band, plan.ay.blocks)), s, low_b, finite)
                  for r in range(0, plan.ay.blocks, plan.band)]
-        full = torch.cat(bands, 1).reshape(c, plan.ay.blocks * factor, plan.ax.blocks * factor)
-        full = full[:, plan.ay.pad:plan.ay.pad + factor * h, plan.ax.pad:plan.ax.pad + factor * w]
+        full = _from_blocks(torch.cat(bands, 1), plan.ay, plan.ax, factor * h, factor * w)
         if not finite:
             near = _nearest(low[i], plan)
             full = torch.where(torch.isfinite(near), full, near)
@@ -500,21 +514,18 @@ def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: i
         plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, dtype, probe.device, (h, w))
         rows = slice(0, plan.ay.blocks)
         with torch.no_grad():
-            wt, _ = plan.weights(rows, s)
-            den = wt.sum(0)
-            wt = torch.where(den == 0, plan.spatial(rows), wt)
+            wt = plan.weights(rows, s)
+            wt = torch.where(wt.sum(0) == 0, plan.spatial(rows), wt)
             wt = wt / wt.sum(0)
         ay, ax = plan.ay, plan.ax
         gy = torch.arange(ay.blocks)[:, None] + ay.start + torch.arange(k)[None]  # (By, k)
         gx = torch.arange(ax.blocks)[:, None] + ax.start + torch.arange(k)[None]
-        iy = gy.T[:, None, :, None, None, None].expand(k, k, ay.blocks, factor, ax.blocks, factor)
-        ix = gx.T[None, :, None, None, :, None].expand(k, k, ay.blocks, factor, ax.blocks, factor)
+        iy = gy.T[:, None, :, None, None, None].expand(k, k, ay.blocks, factor, factor, ax.blocks)
+        ix = gx.T[None, :, None, None, None, :].expand(k, k, ay.blocks, factor, factor, ax.blocks)
         flat = torch.where((iy >= 0) & (iy < h) & (ix >= 0) & (ix < w), iy * w + ix, -1)
-        full_w = wt.reshape(k * k, ay.blocks * factor, ax.blocks * factor)
-        full_i = flat.reshape(k * k, ay.blocks * factor, ax.blocks * factor)
-        crop = (slice(None), slice(ay.pad, ay.pad + factor * h), slice(ax.pad, ax.pad + factor * w))
-        ws.append(full_w[crop])
-        ids.append(full_i[crop].to(probe.device))
+        ws.append(_from_blocks(wt, ay, ax, factor * h, factor * w))
+        ids.append(_from_blocks(flat.reshape(k * k, ay.blocks, factor, factor, ax.blocks), ay, ax, factor * h,
+                                factor * w).to(probe.device))
     return torch.stack(ws), torch.stack(ids)
 
 

@@ -90,12 +90,12 @@ def _slow(low, lg, hg, f, jl, jh, s: JointBilateralSettings):
                         if s.depth:
                             zq = float(lg.depth[bi, 0, qy, qx])
                             zq_ok = bool(lg.hit[bi, 0, qy, qx]) and math.isfinite(zq) and zq > 0
-                            r = (zq if zq_ok else 0.0) * (1.0 / zp if zp_ok else 0.0) - 1.0
+                            r = (math.log(zq) if zq_ok else 0.0) - (math.log(zp) if zp_ok else 0.0)
                             wr *= math.exp(-0.5 * r * r / s.sigma_depth ** 2)
                         if s.normal:
                             nq = lg.normal[bi, :, qy, qx].double() if bool(lg.hit[bi, 0, qy, qx]) else torch.zeros(3, dtype=torch.float64)
                             e = 1.0 - float((npv * nq).sum())
-                            wr *= math.exp(-0.5 * e * e / s.sigma_normal ** 2)
+                            wr *= math.exp(-e / s.sigma_normal)
                         taps.append((ws, wr, low[bi, :, qy, qx].double()))
                 den = sum(a * r for a, r, _ in taps)
                 if den > 0:
