@@ -274,14 +274,13 @@ def _pad_low(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, k: int, value) -> torch.
     return x[..., y0:y0 + ax_y.blocks + k - 1, x0:x0 + ax_x.blocks + k - 1]
 
 
-def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis) -> torch.Tensor:
+def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, value) -> torch.Tensor:
     """``(..., H, W)`` to the block layout ``(..., By, f, f, Bx)`` (block row, pixel row, pixel column,
-    block column), padded with the blocks' leading offsets (edge pixels repeated)."""
+    block column), padded with ``value`` by the blocks' leading offsets."""
     h, w = x.shape[-2:]
     f = len(ax_y.dist)
-    iy = (torch.arange(ax_y.blocks * f, device=x.device) - ax_y.pad).clamp(0, h - 1)
-    ix = (torch.arange(ax_x.blocks * f, device=x.device) - ax_x.pad).clamp(0, w - 1)
-    p = x.index_select(-2, iy).index_select(-1, ix)
+    p = torch.nn.functional.pad(x, (ax_x.pad, ax_x.blocks * f - ax_x.pad - w, ax_y.pad, ax_y.blocks * f - ax_y.pad - h),
+                                value=value)
     p = p.view(*p.shape[:-2], ax_y.blocks, f, ax_x.blocks, f)
     return p.movedim(-2, -1).contiguous()
 
@@ -298,6 +297,11 @@ def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
     r0, r1 = rows.start, rows.stop
     t = [x[..., r0 + ty:r1 + ty, tx:tx + bx] for ty in range(k) for tx in range(k)]
     return torch.stack(t)[..., :, None, None, :]
+
+
+def _exp_floor(dtype: torch.dtype) -> float:
+    """A log weight below which the weight is negligible and ``exp`` still gives a normal float."""
+    return math.log(torch.finfo(dtype).tiny) + 1.0
 
 
 class _Plan:
@@ -318,11 +322,11 @@ class _Plan:
         zh, nh, ch = hg
         ay, ax = self.ay, self.ax
         self.cl = _pad_low(cl[b], ay, ax, k, OUTSIDE_CLASS)
-        self.ch = _pad_high(ch[b], ay, ax)
+        self.ch = _pad_high(ch[b], ay, ax, OUTSIDE_CLASS - 1)  # padding pixels match nothing
         self.zl = None if zl is None else _pad_low(zl[b], ay, ax, k, 0.0)
-        self.zh = None if zh is None else _pad_high(zh[b], ay, ax)
+        self.zh = None if zh is None else _pad_high(zh[b], ay, ax, 0.0)
         self.nl = None if nl is None else _pad_low(nl[b], ay, ax, k, 0.0)
-        self.nh = None if nh is None else _pad_high(nh[b], ay, ax)
+        self.nh = None if nh is None else _pad_high(nh[b], ay, ax, 0.0)
         self.band = max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks))
 
     def weights(self, rows: slice, s: JointBilateralSettings) -> torch.Tensor:
@@ -346,11 +350,14 @@ class _Plan:
         if self.zl is not None:
             r = _taps(self.zl, k, rows, bx) - self.zh[rows]  # log(z_q / z_p)
             logw.addcmul_(r, r, value=-0.5 / s.sigma_depth ** 2)
-        logw.masked_fill_(_taps(self.cl, k, rows, bx) != self.ch[rows], -math.inf)
+        other = _taps(self.cl, k, rows, bx) != self.ch[rows]
+        logw.masked_fill_(other, -math.inf)
         # the largest weight of each pixel becomes 1: no underflow however far the guides differ
-        # (a pixel with no sample of its class keeps all zeros: the caller's fallback)
+        # (a pixel with no sample of its class keeps all zeros: the caller's fallback); exp runs
+        # only on arguments whose result is a normal float (its slow path is far outside them)
         top = logw.amax(0).clamp_min_(torch.finfo(logw.dtype).min)
-        return logw.sub_(top).exp_()
+        logw.sub_(top).clamp_min_(_exp_floor(logw.dtype))
+        return torch.exp(logw, out=logw).masked_fill_(other, 0.0)
 
     def spatial(self, rows: slice) -> torch.Tensor:
         """``(K, r, 1, 1, Bx)``-broadcastable spatial weights alone (the fallback), 0 outside the image."""
@@ -441,18 +448,24 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
     if b == 0 or c == 0 or h == 0 or w == 0:
         return low.new_zeros(b, c, factor * h, factor * w)
     finite = bool(torch.isfinite(low).all())
+    grad = low.requires_grad and torch.is_grad_enabled()
+    out = None if grad else low.new_empty(b, c, factor * h, factor * w)
     outs = []
     for i in range(b):
         plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, low.dtype, low.device, (h, w))
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
         bands = [_band_values(plan, slice(r, min(r + plan.band, plan.ay.blocks)), s, low_b, finite)
                  for r in range(0, plan.ay.blocks, plan.band)]
-        full = _from_blocks(torch.cat(bands, 1), plan.ay, plan.ax, factor * h, factor * w)
+        full = _from_blocks(torch.cat(bands, 1) if len(bands) > 1 else bands[0], plan.ay, plan.ax, factor * h,
+                            factor * w)
         if not finite:
             near = _nearest(low[i], plan)
             full = torch.where(torch.isfinite(near), full, near)
-        outs.append(full)
-    return torch.stack(outs)
+        if out is None:
+            outs.append(full)
+        else:
+            out[i].copy_(full)
+    return torch.stack(outs) if out is None else out
 
 
 def _nearest_index(ax: _Axis, n_high: int, f: int) -> torch.Tensor:

@@ -1,0 +1,259 @@
+"""Spatio-temporal upsampling on ``orbit``: resize filters, joint-bilateral, temporal, spatio-temporal.
+
+    .venv/bin/python -m benchmarks.upsample            # 640x360, factors 2 and 4, 60 frames (~5 min)
+    .venv/bin/python -m benchmarks.upsample --quick    # 192x108, 12 frames, a smaller 1080p timing (< 90 s)
+
+Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
+
+Per frame of the orbit sequence (moving camera and objects), the full-resolution G-buffer is ray
+cast (``data_gen.raycast.Renderer``), and for each factor ``f`` one low-resolution G-buffer with
+the camera of :func:`tctorch.techniques.upsample.low_camera` at this frame's phase
+(:func:`~tctorch.techniques.upsample.sample_phase`: the phase cycles through the ``f x f``
+positions). The fbm :class:`tctorch.utils.shading.ExpensiveShader` shades only the low-resolution
+samples (``(W / f) (H / f)`` per frame); the reference shades every full-resolution pixel. From the
+same low-resolution shading:
+
+* ``bilinear`` / ``bicubic``: ``grid_sample`` resize, each sample at its real (phase-shifted) position;
+* ``spatial``: :func:`~tctorch.techniques.upsample.joint_bilateral_upsample`;
+* ``temporal``: :class:`~tctorch.techniques.upsample.SpatioTemporalUpsampler` with
+  ``spatial_filter=False`` (the shifting pattern reprojected; the nearest new sample where the cache
+  has nothing);
+* ``spatiotemporal``: :class:`~tctorch.techniques.upsample.SpatioTemporalUpsampler`.
+
+Error: PSNR (peak 1) over the hit pixels, and over the just-disoccluded pixels (hit now, a miss of
+the reprojection into the previous frame), pooled over the frames after the first ``f ** 2`` (the
+temporal methods' start-up). Time per frame, CPU seconds of the process (all threads) and wall, median over
+frames: ``shade`` (the low-resolution shading), ``upsample`` (the method). The held-still run
+repeats frame 0 for ``f ** 2`` frames. Last, :func:`joint_bilateral_upsample` 4x4 to 1920x1080
+(a real orbit G-buffer) is timed on 2 threads beside a copy of its output's bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+
+from benchmarks.common import figure_path, machine_info, time_fn, write_result
+from tctorch.core.camera import pixel_to_ndc
+from tctorch.core.frame import FrameStream
+from tctorch.core.reproject import ReprojectSettings
+from tctorch.techniques.upsample import (SpatioTemporalUpsampler, joint_bilateral_upsample, low_camera,
+                                         sample_phase)
+from tctorch.utils.metrics import mse
+from tctorch.utils.shading import ExpensiveShader
+
+FULL_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinates", "position", "motion",
+               "prev_depth")
+LOW_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinates", "position")
+METHODS = ("bilinear", "bicubic", "spatial", "temporal", "spatiotemporal")
+
+
+def cpu_facts() -> dict:
+    """CPU model and the SIMD flags that matter for torch's kernels (from /proc/cpuinfo, Linux)."""
+    model, flags = None, []
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name") and model is None:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags") and not flags:
+                    have = set(line.split(":", 1)[1].split())
+                    flags = [f for f in ("avx2", "fma", "avx512f", "avx512bw", "avx512vl") if f in have]
+    except OSError:
+        pass
+    return {"cpu_model": model, "isa_flags": flags}
+
+
+def resize(low: torch.Tensor, factor: int, low_jitter: torch.Tensor, mode: str) -> torch.Tensor:
+    """``grid_sample`` resize of ``low`` to ``factor x`` its size, each sample at its real position.
+
+    Full-resolution pixel centre ``X`` is at ``X / factor - jitter`` in the low-resolution image,
+    whose pixel ``j`` holds the sample taken at ``j + 0.5 + jitter``.
+    """
+    b, c, h, w = low.shape
+    hh, ww = factor * h, factor * w
+    ys = (torch.arange(hh, dtype=torch.float64) + 0.5) / factor - float(low_jitter[0, 1])
+    xs = (torch.arange(ww, dtype=torch.float64) + 0.5) / factor - float(low_jitter[0, 0])
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    grid = pixel_to_ndc(torch.stack((gx, gy), -1), h, w).to(low.dtype)[None].expand(b, -1, -1, -1)
+    return torch.nn.functional.grid_sample(low, grid, mode=mode, padding_mode="border", align_corners=False)
+
+
+def _timed(fn):
+    c0, w0 = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, time.process_time() - c0, time.perf_counter() - w0
+
+
+def _psnr(se_sum: float, n: int) -> float:
+    return 10.0 * math.log10(1.0 / (se_sum / n)) if n and se_sum > 0 else (math.inf if n else math.nan)
+
+
+def run_sequence(scene, renderer, width, height, frames, factors, shader, log, hold=False) -> dict:
+    """Every method at every factor over ``frames`` frames (``hold``: frame 0 repeated)."""
+    stream = FrameStream()
+    ups = {f: {"spatiotemporal": SpatioTemporalUpsampler(factor=f),
+               "temporal": SpatioTemporalUpsampler(factor=f, spatial_filter=False)} for f in factors}
+    acc = {f: {m: {"se": 0.0, "n": 0, "se_dis": 0.0, "n_dis": 0, "up_cpu": [], "up_wall": [], "psnr": []}
+               for m in METHODS} for f in factors}
+    shade_t = {f: {"cpu": [], "wall": []} for f in factors}
+    full_t = {"cpu": [], "wall": []}
+    for k in range(frames):
+        fk = 0 if hold else k
+        cam = scene.camera(fk, width, height)
+        prev_k = 0 if hold else fk - 1
+        gb = renderer.render(cam, scene.time(fk), prev=(scene.camera(prev_k, width, height), scene.time(prev_k)),
+                             layers=FULL_LAYERS)
+        ref, c, w = _timed(lambda: shader.image(gb, cam))
+        full_t["cpu"].append(c)
+        full_t["wall"].append(w)
+        frame = stream.next(gb, cam)
+        taps = frame.taps(ReprojectSettings())
+        disoccluded = None if taps is None else (gb.hit & ~taps.valid)
+        for f in factors:
+            lcam = low_camera(cam, f, sample_phase(k, f))
+            lgb = renderer.render(lcam, scene.time(fk), layers=LOW_LAYERS)
+            low, c, w = _timed(lambda: shader.image(lgb, lcam))
+            shade_t[f]["cpu"].append(c)
+            shade_t[f]["wall"].append(w)
+            run = {
+                "bilinear": lambda: resize(low, f, lcam.jitter, "bilinear"),
+                "bicubic": lambda: resize(low, f, lcam.jitter, "bicubic"),
+                "spatial": lambda: joint_bilateral_upsample(low, lgb, gb, f, lcam, cam),
+                "temporal": lambda: ups[f]["temporal"].update(frame, low, lgb, lcam),
+                "spatiotemporal": lambda: ups[f]["spatiotemporal"].update(frame, low, lgb, lcam),
+            }
+            for m, fn in run.items():
+                out, c, w = _timed(fn)
+                a = acc[f][m]
+                a["up_cpu"].append(c)
+                a["up_wall"].append(w)
+                err = float(mse(out, ref, gb.hit))
+                a["psnr"].append(10.0 * math.log10(1.0 / err) if err > 0 else math.inf)
+                if k >= f * f:  # after the temporal methods' start-up
+                    n = int(gb.hit.sum()) * out.shape[1]
+                    a["se"] += err * n
+                    a["n"] += n
+                    if disoccluded is not None and bool(disoccluded.any()):
+                        nd = int(disoccluded.sum()) * out.shape[1]
+                        a["se_dis"] += float(mse(out, ref, disoccluded)) * nd
+                        a["n_dis"] += nd
+        log(f"frame {k}: " + ", ".join(f"f{f} {m} {acc[f][m]['psnr'][-1]:.1f}" for f in factors
+                                       for m in ("spatial", "spatiotemporal")))
+    res = {"full_shading_cpu_s": statistics.median(full_t["cpu"]),
+           "full_shading_wall_s": statistics.median(full_t["wall"]),
+           "full_samples": width * height, "factors": {}}
+    for f in factors:
+        r = {"samples_per_frame": (width // f) * (height // f),
+             "shade_cpu_s": statistics.median(shade_t[f]["cpu"]),
+             "shade_wall_s": statistics.median(shade_t[f]["wall"]), "methods": {}}
+        for m in METHODS:
+            a = acc[f][m]
+            r["methods"][m] = {
+                "psnr_hit": _psnr(a["se"], a["n"]), "psnr_disoccluded": _psnr(a["se_dis"], a["n_dis"]),
+                "upsample_cpu_s": statistics.median(a["up_cpu"][1:] or a["up_cpu"]),
+                "upsample_wall_s": statistics.median(a["up_wall"][1:] or a["up_wall"]),
+                "psnr_per_frame": a["psnr"]}
+        res["factors"][str(f)] = r
+    return res
+
+
+def time_1080p(scene, renderer, repeats: int) -> dict:
+    """``joint_bilateral_upsample`` 4x4 to 1920x1080 on a real orbit frame, beside a copy of its output."""
+    cam = scene.camera(0, 1920, 1080)
+    gb = renderer.render(cam, scene.time(0), layers=("hit", "depth", "normal", "object_id"))
+    lcam = low_camera(cam, 4, sample_phase(1, 4))
+    lgb = renderer.render(lcam, scene.time(0), layers=("hit", "depth", "normal", "object_id"))
+    low = torch.rand(1, 3, 270, 480, generator=torch.Generator().manual_seed(0))
+    out = torch.empty(1, 3, 1080, 1920)
+    src = torch.rand_like(out)
+    res = {}
+    for taps in (2, 4):
+        t = time_fn(lambda taps=taps: joint_bilateral_upsample(low, lgb, gb, 4, lcam, cam, taps=taps),
+                    warmup=1, repeats=repeats)
+        res[f"taps{taps}"] = {"median_s": t["median_s"], "cpu_median_s": t["cpu_median_s"], "all_s": t["all_s"]}
+    c = time_fn(lambda: out.copy_(src), warmup=1, repeats=repeats)
+    res["copy_output_median_s"] = c["median_s"]
+    return res
+
+
+def plot(result: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    seq = result["sequence"]
+    marks = dict(zip(METHODS, "osD^v"))
+    for f, r in seq["factors"].items():
+        for m, v in r["methods"].items():
+            x = (r["shade_cpu_s"] + v["upsample_cpu_s"]) * 1e3
+            axes[0].scatter(x, v["psnr_hit"], marker=marks[m], label=f"{m} {f}x{f}",
+                            color="C0" if f == "2" else "C1")
+            axes[0].annotate(f"{m} {f}x", (x, v["psnr_hit"]), fontsize=7)
+    axes[0].axvline(seq["full_shading_cpu_s"] * 1e3, color="k", ls="--", label="full-resolution shading")
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("CPU ms per frame (shading + upsampling)")
+    axes[0].set_ylabel("PSNR over hit pixels, dB")
+    axes[0].set_title(f"orbit {result['config']['width']}x{result['config']['height']}")
+    for f, r in result["held_still"]["factors"].items():
+        for m in ("spatial", "temporal", "spatiotemporal"):
+            p = [min(v, 100.0) for v in r["methods"][m]["psnr_per_frame"]]
+            axes[1].plot(range(len(p)), p, label=f"{m} {f}x{f}", ls="-" if f == "4" else ":")
+    axes[1].set_xlabel("frame (held still)")
+    axes[1].set_ylabel("PSNR, dB (100 = exact)")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="192x108, 12 frames, 3 repeats at 1080p")
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    from data_gen.raycast import Renderer
+    from data_gen.scenes import get_scene
+
+    torch.set_num_threads(args.threads)
+    width, height, frames, repeats = (192, 108, 12, 3) if args.quick else (640, 360, 60, 7)
+    frames = args.frames or frames
+    factors = (2, 4)
+    scene = get_scene("orbit")
+    renderer = Renderer(scene, threads=args.threads)
+    shader = ExpensiveShader()
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
+
+    seq = run_sequence(scene, renderer, width, height, frames, factors, shader, log)
+    held = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors, shader, log,
+                        hold=True)
+    jbu = time_1080p(scene, renderer, repeats)
+    log(f"1080p joint_bilateral_upsample 4x4: {jbu}")
+    result = {"config": dict(scene="orbit", width=width, height=height, frames=frames, factors=list(factors),
+                             shader="ExpensiveShader()", threads=args.threads),
+              "quick": args.quick, "sequence": seq, "held_still": held, "jbu_1080p_4x4": jbu,
+              "machine": {**machine_info(), **cpu_facts()}}
+    name = "upsample_quick" if args.quick else "upsample"
+    path = write_result(name, result)
+    plot(result, figure_path(name))
+    for f, r in seq["factors"].items():
+        print(f"factor {f}: {r['samples_per_frame']} samples/frame, shade {r['shade_cpu_s'] * 1e3:.1f} ms "
+              f"(full {seq['full_shading_cpu_s'] * 1e3:.1f} ms)")
+        for m, v in r["methods"].items():
+            print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
+                  f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms")
+    print(f"wrote {path}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
