@@ -13,7 +13,8 @@ positions). The fbm :class:`tctorch.utils.shading.ExpensiveShader` shades only t
 samples (``(W / f) (H / f)`` per frame); the reference shades every full-resolution pixel. From the
 same low-resolution shading:
 
-* ``bilinear`` / ``bicubic``: ``grid_sample`` resize, each sample at its real (phase-shifted) position;
+* ``bilinear`` / ``bicubic``: :func:`~tctorch.techniques.upsample.resize_upsample` (each sample at its
+  real, phase-shifted position);
 * ``spatial``: :func:`~tctorch.techniques.upsample.joint_bilateral_upsample`;
 * ``temporal``: :class:`~tctorch.techniques.upsample.SpatioTemporalUpsampler` with
   ``spatial_filter=False`` (the shifting pattern reprojected; the nearest new sample where the cache
@@ -38,11 +39,10 @@ import time
 import torch
 
 from benchmarks.common import figure_path, machine_info, time_fn, write_result
-from tctorch.core.camera import pixel_to_ndc
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (SpatioTemporalUpsampler, joint_bilateral_upsample, low_camera,
-                                         sample_phase)
+                                         resize_upsample, sample_phase)
 from tctorch.utils.metrics import mse
 from tctorch.utils.shading import ExpensiveShader
 
@@ -66,21 +66,6 @@ def cpu_facts() -> dict:
     except OSError:
         pass
     return {"cpu_model": model, "isa_flags": flags}
-
-
-def resize(low: torch.Tensor, factor: int, low_jitter: torch.Tensor, mode: str) -> torch.Tensor:
-    """``grid_sample`` resize of ``low`` to ``factor x`` its size, each sample at its real position.
-
-    Full-resolution pixel centre ``X`` is at ``X / factor - jitter`` in the low-resolution image,
-    whose pixel ``j`` holds the sample taken at ``j + 0.5 + jitter``.
-    """
-    b, c, h, w = low.shape
-    hh, ww = factor * h, factor * w
-    ys = (torch.arange(hh, dtype=torch.float64) + 0.5) / factor - float(low_jitter[0, 1])
-    xs = (torch.arange(ww, dtype=torch.float64) + 0.5) / factor - float(low_jitter[0, 0])
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    grid = pixel_to_ndc(torch.stack((gx, gy), -1), h, w).to(low.dtype)[None].expand(b, -1, -1, -1)
-    return torch.nn.functional.grid_sample(low, grid, mode=mode, padding_mode="border", align_corners=False)
 
 
 def _timed(fn):
@@ -121,8 +106,8 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
             shade_t[f]["cpu"].append(c)
             shade_t[f]["wall"].append(w)
             run = {
-                "bilinear": lambda: resize(low, f, lcam.jitter, "bilinear"),
-                "bicubic": lambda: resize(low, f, lcam.jitter, "bicubic"),
+                "bilinear": lambda: resize_upsample(low, f, lcam, cam, "bilinear"),
+                "bicubic": lambda: resize_upsample(low, f, lcam, cam, "bicubic"),
                 "spatial": lambda: joint_bilateral_upsample(low, lgb, gb, f, lcam, cam),
                 "temporal": lambda: ups[f]["temporal"].update(frame, low, lgb, lcam),
                 "spatiotemporal": lambda: ups[f]["spatiotemporal"].update(frame, low, lgb, lcam),

@@ -49,7 +49,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from ..core.camera import Camera
+from ..core.camera import Camera, pixel_to_ndc
 from ..core.checks import (check_bool, check_float, check_int, check_range, check_same_device, check_shape,
                            resolve_settings)
 from ..core.errors import DTypeError, SettingsError, ShapeError
@@ -59,7 +59,7 @@ from ..core.reproject import ReprojectSettings, fetch
 
 __all__ = [
     "JointBilateralSettings", "joint_bilateral_upsample", "joint_bilateral_weights", "JointBilateralUpsample",
-    "nearest_upsample", "sample_phases", "sample_phase", "phase_jitter", "low_camera",
+    "nearest_upsample", "resize_upsample", "sample_phases", "sample_phase", "phase_jitter", "low_camera",
     "SpatioTemporalSettings", "SpatioTemporalUpsampler",
 ]
 
@@ -505,6 +505,36 @@ def nearest_upsample(low: torch.Tensor, factor: int, low_jitter=None, high_jitte
         ix = _nearest_index(ax, factor * w, factor).clamp(0, w - 1).to(low.device)
         outs.append(low[i].index_select(1, iy).index_select(2, ix))
     return torch.stack(outs)
+
+
+def resize_upsample(low: torch.Tensor, factor: int, low_jitter=None, high_jitter=None,
+                    mode: str = "bilinear") -> torch.Tensor:
+    """Plain resize of ``low`` by ``factor`` (``grid_sample``), each sample at its real position.
+
+    The guide-free baseline of :func:`joint_bilateral_upsample`: ``low`` ``(B, C, h, w)`` float,
+    any units; jitters as there (a shifted phase moves the interpolation grid with it); ``mode``
+    ``"bilinear"``, ``"bicubic"`` or ``"nearest"``; the border is extended. Returns ``(B, C,
+    factor h, factor w)``, differentiable with respect to ``low``.
+    """
+    check_float(low, "low")
+    check_int(factor, "factor", 1)
+    if mode not in ("bilinear", "bicubic", "nearest"):
+        raise SettingsError(f"mode: expected 'bilinear', 'bicubic' or 'nearest', got {mode!r}")
+    d = check_shape(low, ["B", "C", "h", "w"], "low")
+    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
+    if b == 0 or c == 0 or h == 0 or w == 0:
+        return low.new_zeros(b, c, factor * h, factor * w)
+    jl = _jitter(low_jitter, b, "low_jitter", (h, w))
+    jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
+    ys = torch.arange(factor * h, dtype=torch.float64) + 0.5
+    xs = torch.arange(factor * w, dtype=torch.float64) + 0.5
+    # full-resolution pixel centre (x + jx_high) / factor, in low-resolution pixels whose sample j
+    # sits at j + 0.5 + jx_low: grid_sample's coordinate is that minus the low jitter
+    gx = (xs[None] + jh[:, :1]) / factor - jl[:, :1]  # (B, W)
+    gy = (ys[None] + jh[:, 1:]) / factor - jl[:, 1:]  # (B, H)
+    grid = torch.stack((gx[:, None, :].expand(b, factor * h, -1), gy[:, :, None].expand(b, -1, factor * w)), -1)
+    grid = pixel_to_ndc(grid, h, w).to(device=low.device, dtype=low.dtype)
+    return torch.nn.functional.grid_sample(low, grid, mode=mode, padding_mode="border", align_corners=False)
 
 
 def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: int, low_jitter=None,

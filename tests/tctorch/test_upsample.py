@@ -14,7 +14,8 @@ from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (JointBilateralSettings, JointBilateralUpsample, SpatioTemporalSettings,
                                          SpatioTemporalUpsampler, joint_bilateral_upsample, joint_bilateral_weights,
-                                         low_camera, nearest_upsample, phase_jitter, sample_phase, sample_phases)
+                                         low_camera, nearest_upsample, phase_jitter, resize_upsample, sample_phase,
+                                         sample_phases)
 
 
 # ------------------------------------------------------------------------------ scenes
@@ -463,3 +464,27 @@ def test_temporal_bad_input_and_nan():
         out = up.update(stream.next(gb), x, _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
     assert bool(torch.isfinite(up._state).all())  # the NaN never entered the cache
     assert bool(torch.isfinite(out).all())  # and is gone once the frame that had it is past
+
+
+# ------------------------------------------------------------------------------ resize baseline
+def test_resize_puts_samples_at_their_positions():
+    f = 4
+    low = torch.randn(2, 3, 5, 6, dtype=torch.float64)
+    for phase in sample_phases(f):
+        jl = phase_jitter(phase, f)
+        for mode in ("bilinear", "bicubic", "nearest"):
+            out = resize_upsample(low, f, jl, None, mode)
+            assert out.shape == (2, 3, 20, 24)
+            assert_close(out[:, :, phase[0]::f, phase[1]::f], low)  # a pixel on a sample takes it
+    # a linear ramp stays linear inside (bilinear), whatever the phase and the full-resolution jitter
+    ramp = torch.arange(6, dtype=torch.float64).expand(1, 1, 5, 6)
+    jl, jh = torch.tensor([[0.3, -0.2]], dtype=torch.float64), torch.tensor([[-0.1, 0.4]], dtype=torch.float64)
+    out = resize_upsample(ramp, f, jl, jh)
+    xs = (torch.arange(24, dtype=torch.float64) + 0.5 - 0.1) / f - 0.3 - 0.5
+    inside = (xs >= 0) & (xs <= 5)
+    assert_close(out[0, 0, :, inside], xs[inside].expand(20, -1))
+    x = low.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: resize_upsample(t, 2, jl), (x[:1, :1, :3, :3].detach().requires_grad_(True),))
+    with pytest.raises(SettingsError):
+        resize_upsample(low, 2, mode="area")
+    assert resize_upsample(torch.rand(0, 3, 4, 4), 2).shape == (0, 3, 8, 8)
