@@ -66,6 +66,8 @@ __all__ = [
 OUTSIDE_CLASS = -2  # class of the padding beyond the low-resolution image: matches no pixel (ids are >= -1)
 BAND_ELEMENTS = 1 << 20  # (tap, pixel) pairs per band: the band's work tensors stay in a core's cache
 PHASE_TOLERANCE = 1e-6  # px: how far a sample may sit from a full-resolution pixel centre to count as on it
+LOG_WEIGHT_RANGE = 1e4  # log weights are clamped to [-this, 0] before the per-pixel shift (weights
+#                        below exp(-this) are zero to any precision)
 GRADIENT_FLOOR = 1e-2  # shading units: the relative gradient's denominator floor (dark pixels don't explode)
 
 
@@ -220,29 +222,29 @@ def _required(g: GBuffer, layer: str, which: str) -> torch.Tensor:
     return t
 
 
-def _classes(g: GBuffer, s: JointBilateralSettings, which: str) -> torch.Tensor:
-    """``(B, H, W)`` int32: the object id (or 0) at hits, -1 at background."""
-    hit = g.hit[:, 0]
+def _classes(g: GBuffer, s: JointBilateralSettings, which: str, dtype) -> torch.Tensor:
+    """``(B, H, W)`` float ``dtype`` holding integers: the object id (or 0) at hits, -1 at background."""
+    hit = g.hit[:, 0].to(dtype)
     if s.object_id:
-        ids = _required(g, "object_id", which)[:, 0].to(torch.int32)
-        return torch.where(hit, ids.clamp_min(0), -1)
-    return hit.to(torch.int32) - 1
+        ids = _required(g, "object_id", which)[:, 0].to(dtype).clamp_min_(0.0)
+        return ids.add_(1.0).mul_(hit).sub_(1.0)
+    return hit.sub_(1.0)
 
 
-def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype):
-    """Per-pixel guide planes in ``dtype``: log depth ``(B, H, W)``, normal ``(B, 3, H, W)``, class (int32)."""
-    hit = g.hit[:, 0]
+def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype, inverse: bool):
+    """Per-pixel guide planes in ``dtype``: depth ``(B, H, W)`` (its inverse if ``inverse``), normal, class.
+
+    Float arithmetic only (bool masks are far slower per element on the CPU): a depth that is not
+    finite and positive (background: ``+inf``) becomes 0, and so does its inverse; non-finite normal
+    components become 0 (background normals are 0 already).
+    """
     z = n = None
     if s.depth:
         d = _required(g, "depth", which)[:, 0].to(dtype)
-        ok = hit & torch.isfinite(d) & (d > 0)
-        # a pixel without a usable depth compares as depth 1 (log 0); at a background pixel only
-        # background samples count, and they all have log depth 0 too
-        z = torch.where(ok, d.clamp_min(torch.finfo(dtype).tiny).log(), torch.zeros((), dtype=dtype))
+        z = (d.reciprocal() if inverse else d.clone()).nan_to_num_(0.0, 0.0, 0.0).clamp_min_(0.0)
     if s.normal:
-        nn_ = _required(g, "normal", which).to(dtype)
-        n = torch.where(hit[:, None] & torch.isfinite(nn_).all(1, keepdim=True), nn_, torch.zeros((), dtype=dtype))
-    return z, n, _classes(g, s, which)
+        n = _required(g, "normal", which).to(dtype).nan_to_num(0.0, 0.0, 0.0)
+    return z, n, _classes(g, s, which, dtype)
 
 
 def _check_inputs(low, low_guides, high_guides, factor):
@@ -275,28 +277,31 @@ def _pad_low(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, k: int, value) -> torch.
 
 
 def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, value) -> torch.Tensor:
-    """``(..., H, W)`` to the block layout ``(..., By, f, f, Bx)`` (block row, pixel row, pixel column,
-    block column), padded with ``value`` by the blocks' leading offsets."""
+    """``(..., H, W)`` to the phase-plane layout ``(..., f, f, By, Bx)`` (pixel row and column within
+    the block, block row and column), padded with ``value`` by the blocks' leading offsets."""
     h, w = x.shape[-2:]
     f = len(ax_y.dist)
     p = torch.nn.functional.pad(x, (ax_x.pad, ax_x.blocks * f - ax_x.pad - w, ax_y.pad, ax_y.blocks * f - ax_y.pad - h),
                                 value=value)
     p = p.view(*p.shape[:-2], ax_y.blocks, f, ax_x.blocks, f)
-    return p.movedim(-2, -1).contiguous()
+    n = p.dim()
+    return p.permute(*range(n - 4), n - 3, n - 1, n - 4, n - 2).contiguous()
 
 
 def _from_blocks(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, h: int, w: int) -> torch.Tensor:
-    """Inverse of :func:`_pad_high`: ``(..., By, f, f, Bx)`` to ``(..., H, W)`` (padding dropped)."""
+    """Inverse of :func:`_pad_high`: ``(..., f, f, By, Bx)`` to ``(..., H, W)`` (padding dropped)."""
     f = len(ax_y.dist)
-    y = x.movedim(-1, -2).reshape(*x.shape[:-4], ax_y.blocks * f, ax_x.blocks * f)
+    n = x.dim()
+    y = x.permute(*range(n - 4), n - 2, n - 4, n - 1, n - 3).reshape(*x.shape[:-4], ax_y.blocks * f,
+                                                                     ax_x.blocks * f)
     return y[..., ax_y.pad:ax_y.pad + h, ax_x.pad:ax_x.pad + w]
 
 
 def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
-    """``(K, ..., r, 1, 1, Bx)``: tap ``(ty, tx)`` of the padded low plane ``x`` for block rows ``rows``."""
+    """``(K, ..., 1, 1, r, Bx)``: tap ``(ty, tx)`` of the padded low plane ``x`` for block rows ``rows``."""
     r0, r1 = rows.start, rows.stop
     t = [x[..., r0 + ty:r1 + ty, tx:tx + bx] for ty in range(k) for tx in range(k)]
-    return torch.stack(t)[..., :, None, None, :]
+    return torch.stack(t)[..., None, None, :, :]
 
 
 def _exp_floor(dtype: torch.dtype) -> float:
@@ -305,7 +310,7 @@ def _exp_floor(dtype: torch.dtype) -> float:
 
 
 class _Plan:
-    """One batch element's geometry and guides in the block layout, ready for the band loop."""
+    """One batch element's geometry and guides in the phase-plane layout, ready for the band loop."""
 
     def __init__(self, b, factor, s, jl, jh, lg, hg, dtype, device, shape):
         k = s.taps
@@ -316,66 +321,69 @@ class _Plan:
         dy = torch.tensor(self.ay.dist, dtype=torch.float64)  # (f, k)
         dx = torch.tensor(self.ax.dist, dtype=torch.float64)
         ls = -(dy[:, :, None, None] ** 2 + dx[None, None, :, :] ** 2) / (2 * s.sigma_spatial ** 2)  # (my, ty, mx, tx)
-        # (K, 1, f, f, 1): log spatial weight of tap (ty, tx) for block pixel (my, mx)
-        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, 1, factor, factor, 1).to(dtype=dtype, device=device)
+        # (K, f, f, 1, 1): log spatial weight of tap (ty, tx) for block pixel (my, mx)
+        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, factor, factor, 1, 1).to(dtype=dtype, device=device)
         zl, nl, cl = lg
         zh, nh, ch = hg
         ay, ax = self.ay, self.ax
-        self.cl = _pad_low(cl[b], ay, ax, k, OUTSIDE_CLASS)
-        self.ch = _pad_high(ch[b], ay, ax, OUTSIDE_CLASS - 1)  # padding pixels match nothing
+        self.cl = _pad_low(cl[b], ay, ax, k, float(OUTSIDE_CLASS))
+        self.ch = _pad_high(ch[b], ay, ax, float(OUTSIDE_CLASS - 1))  # padding pixels match nothing
         self.zl = None if zl is None else _pad_low(zl[b], ay, ax, k, 0.0)
         self.zh = None if zh is None else _pad_high(zh[b], ay, ax, 0.0)
         self.nl = None if nl is None else _pad_low(nl[b], ay, ax, k, 0.0)
         self.nh = None if nh is None else _pad_high(nh[b], ay, ax, 0.0)
         self.band = max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks))
+        self.floor = _exp_floor(dtype)
 
     def weights(self, rows: slice, s: JointBilateralSettings) -> torch.Tensor:
-        """``(K, r, f, f, Bx)`` weights of block rows ``rows``, each pixel's largest 1 (not normalised).
+        """``(K, f, f, r, Bx)`` weights of block rows ``rows`` (not normalised; 0 at another class).
 
-        The log weight is the spatial term, ``-log(z_q / z_p)^2 / (2 sigma_depth^2)`` and ``n_p .
+        The log weight is the spatial term, ``-((z_q - z_p) / z_p)^2 / (2 sigma_depth^2)`` and ``n_p .
         n_q / sigma_normal`` (that is ``-(1 - n_p . n_q) / sigma_normal`` up to a per-pixel constant,
-        which the normalisation removes), ``-inf`` at another class.
+        which the normalisation removes).
         """
         k, bx, f = self.k, self.ax.blocks, self.f
         n = rows.stop - rows.start
-        spatial = self.log_spatial.expand(k * k, n, f, f, bx)
+        spatial = self.log_spatial.expand(k * k, f, f, n, bx)
         if self.nl is not None:
-            nq = _taps(self.nl, k, rows, bx)  # (K, 3, r, 1, 1, Bx)
-            nh = self.nh[:, rows]
+            nq = _taps(self.nl, k, rows, bx)  # (K, 3, 1, 1, r, Bx)
+            nh = self.nh[..., rows, :]
             a = 1.0 / s.sigma_normal
             logw = torch.addcmul(spatial, nq[:, 0], nh[0], value=a)
             logw.addcmul_(nq[:, 1], nh[1], value=a).addcmul_(nq[:, 2], nh[2], value=a)
         else:
             logw = spatial.clone()
         if self.zl is not None:
-            r = _taps(self.zl, k, rows, bx) - self.zh[rows]  # log(z_q / z_p)
+            r = _taps(self.zl, k, rows, bx) * self.zh[..., rows, :]  # z_q / z_p
+            r.sub_(1.0)
             logw.addcmul_(r, r, value=-0.5 / s.sigma_depth ** 2)
-        other = _taps(self.cl, k, rows, bx) != self.ch[rows]
-        logw.masked_fill_(other, -math.inf)
-        # the largest weight of each pixel becomes 1: no underflow however far the guides differ
-        # (a pixel with no sample of its class keeps all zeros: the caller's fallback); exp runs
-        # only on arguments whose result is a normal float (its slow path is far outside them)
-        top = logw.amax(0).clamp_min_(torch.finfo(logw.dtype).min)
-        logw.sub_(top).clamp_min_(_exp_floor(logw.dtype))
-        return torch.exp(logw, out=logw).masked_fill_(other, 0.0)
+        # classes are integers held in floats: 1 - d^2 is 1 at equal classes and <= 0 elsewhere
+        d = _taps(self.cl, k, rows, bx) - self.ch[..., rows, :]
+        match = torch.addcmul(torch.ones((), dtype=d.dtype), d, d, value=-1.0).clamp_min_(0.0)
+        # subtract each pixel's largest log weight among its class's samples, so that exp neither
+        # underflows however far the guides differ nor leaves its fast range; the shift is the
+        # same for all taps of a pixel, so its rounding cancels in the normalisation
+        logw.clamp_min_(-LOG_WEIGHT_RANGE)
+        top = torch.add(logw, match, alpha=4.0 * LOG_WEIGHT_RANGE).amax(0).sub_(4.0 * LOG_WEIGHT_RANGE)
+        logw.sub_(top).clamp_(self.floor, 0.0)
+        return torch.exp(logw, out=logw).mul_(match)
 
     def spatial(self, rows: slice) -> torch.Tensor:
-        """``(K, r, 1, 1, Bx)``-broadcastable spatial weights alone (the fallback), 0 outside the image."""
-        inside = _taps(self.cl, self.k, rows, self.ax.blocks) != OUTSIDE_CLASS
+        """``(K, f, f, r, Bx)``-broadcastable spatial weights alone (the fallback), 0 outside the image."""
+        inside = (_taps(self.cl, self.k, rows, self.ax.blocks) != OUTSIDE_CLASS).to(self.log_spatial.dtype)
         return self.log_spatial.exp() * inside
 
 
 def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool) -> torch.Tensor:
-    """``(C, r, f, f, Bx)`` filtered values of one band of block rows (block layout)."""
+    """``(C, f, f, r, Bx)`` filtered values of one band of block rows (phase-plane layout)."""
     k, bx = plan.k, plan.ax.blocks
     with torch.no_grad():
         w = plan.weights(rows, s)
         den = w.sum(0)
-        empty = den == 0
-        if bool(empty.any()):  # no sample of the pixel's class: the spatial weights alone
-            w = torch.where(empty, plan.spatial(rows), w)
+        if not bool(den.amin() > 0):  # some pixel has no sample of its class: the spatial weights alone
+            w = torch.where(den == 0, plan.spatial(rows), w)
             den = w.sum(0)
-    v = _taps(low_b, k, rows, bx)  # (K, C, r, 1, 1, Bx)
+    v = _taps(low_b, k, rows, bx)  # (K, C, 1, 1, r, Bx)
     if finite:
         if v.requires_grad:
             num = sum(w[t] * v[t] for t in range(k * k))
@@ -386,7 +394,7 @@ def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool)
         return num / den
     ok = torch.isfinite(v)
     v0 = torch.where(ok, v, torch.zeros((), dtype=v.dtype))
-    wc = w[:, None] * ok  # (K, C, r, f, f, Bx): per channel, only the finite samples
+    wc = w[:, None] * ok  # (K, C, f, f, r, Bx): per channel, only the finite samples
     den_c = wc.sum(0)
     empty = den_c == 0
     if bool(empty.any()):
@@ -403,8 +411,8 @@ def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, sett
     b, h, w = d["B"], d["h"], d["w"]
     jl = _jitter(low_jitter, b, "low_jitter", (h, w))
     jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
-    lg = _guides(low_guides, s, "low_guides", low.dtype)
-    hg = _guides(high_guides, s, "high_guides", low.dtype)
+    lg = _guides(low_guides, s, "low_guides", low.dtype, inverse=False)
+    hg = _guides(high_guides, s, "high_guides", low.dtype, inverse=True)
     return s, d, jl, jh, lg, hg
 
 
@@ -456,7 +464,7 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
         bands = [_band_values(plan, slice(r, min(r + plan.band, plan.ay.blocks)), s, low_b, finite)
                  for r in range(0, plan.ay.blocks, plan.band)]
-        full = _from_blocks(torch.cat(bands, 1) if len(bands) > 1 else bands[0], plan.ay, plan.ax, factor * h,
+        full = _from_blocks(torch.cat(bands, -2) if len(bands) > 1 else bands[0], plan.ay, plan.ax, factor * h,
                             factor * w)
         if not finite:
             near = _nearest(low[i], plan)
@@ -563,11 +571,11 @@ def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: i
         ay, ax = plan.ay, plan.ax
         gy = torch.arange(ay.blocks)[:, None] + ay.start + torch.arange(k)[None]  # (By, k)
         gx = torch.arange(ax.blocks)[:, None] + ax.start + torch.arange(k)[None]
-        iy = gy.T[:, None, :, None, None, None].expand(k, k, ay.blocks, factor, factor, ax.blocks)
-        ix = gx.T[None, :, None, None, None, :].expand(k, k, ay.blocks, factor, factor, ax.blocks)
+        iy = gy.T[:, None, None, None, :, None].expand(k, k, factor, factor, ay.blocks, ax.blocks)
+        ix = gx.T[None, :, None, None, None, :].expand(k, k, factor, factor, ay.blocks, ax.blocks)
         flat = torch.where((iy >= 0) & (iy < h) & (ix >= 0) & (ix < w), iy * w + ix, -1)
         ws.append(_from_blocks(wt, ay, ax, factor * h, factor * w))
-        ids.append(_from_blocks(flat.reshape(k * k, ay.blocks, factor, factor, ax.blocks), ay, ax, factor * h,
+        ids.append(_from_blocks(flat.reshape(k * k, factor, factor, ay.blocks, ax.blocks), ay, ax, factor * h,
                                 factor * w).to(probe.device))
     return torch.stack(ws), torch.stack(ids)
 

@@ -91,7 +91,7 @@ def _slow(low, lg, hg, f, jl, jh, s: JointBilateralSettings):
                         if s.depth:
                             zq = float(lg.depth[bi, 0, qy, qx])
                             zq_ok = bool(lg.hit[bi, 0, qy, qx]) and math.isfinite(zq) and zq > 0
-                            r = (math.log(zq) if zq_ok else 0.0) - (math.log(zp) if zp_ok else 0.0)
+                            r = (zq if zq_ok else 0.0) * (1.0 / zp if zp_ok else 0.0) - 1.0
                             wr *= math.exp(-0.5 * r * r / s.sigma_depth ** 2)
                         if s.normal:
                             nq = lg.normal[bi, :, qy, qx].double() if bool(lg.hit[bi, 0, qy, qx]) else torch.zeros(3, dtype=torch.float64)
