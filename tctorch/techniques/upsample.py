@@ -231,17 +231,16 @@ def _classes(g: GBuffer, s: JointBilateralSettings, which: str, dtype) -> torch.
     return hit.sub_(1.0)
 
 
-def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype, inverse: bool):
-    """Per-pixel guide planes in ``dtype``: depth ``(B, H, W)`` (its inverse if ``inverse``), normal, class.
+def _guides(g: GBuffer, s: JointBilateralSettings, which: str, dtype):
+    """Per-pixel guide planes in ``dtype``: depth ``(B, H, W)``, normal ``(B, 3, H, W)``, class.
 
     Float arithmetic only (bool masks are far slower per element on the CPU): a depth that is not
-    finite and positive (background: ``+inf``) becomes 0, and so does its inverse; non-finite normal
-    components become 0 (background normals are 0 already).
+    finite and positive (background: ``+inf``) becomes 0, and so does the inverse of the
+    full-resolution one; non-finite normal components become 0 (background normals are 0 already).
     """
     z = n = None
     if s.depth:
-        d = _required(g, "depth", which)[:, 0].to(dtype)
-        z = (d.reciprocal() if inverse else d.clone()).nan_to_num_(0.0, 0.0, 0.0).clamp_min_(0.0)
+        z = _required(g, "depth", which)[:, 0].to(dtype).nan_to_num(0.0, 0.0, 0.0).clamp_min_(0.0)
     if s.normal:
         n = _required(g, "normal", which).to(dtype).nan_to_num(0.0, 0.0, 0.0)
     return z, n, _classes(g, s, which, dtype)
@@ -276,25 +275,65 @@ def _pad_low(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, k: int, value) -> torch.
     return x[..., y0:y0 + ax_y.blocks + k - 1, x0:x0 + ax_x.blocks + k - 1]
 
 
-def _pad_high(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, value) -> torch.Tensor:
-    """``(..., H, W)`` to the phase-plane layout ``(..., f, f, By, Bx)`` (pixel row and column within
-    the block, block row and column), padded with ``value`` by the blocks' leading offsets."""
-    h, w = x.shape[-2:]
-    f = len(ax_y.dist)
-    p = torch.nn.functional.pad(x, (ax_x.pad, ax_x.blocks * f - ax_x.pad - w, ax_y.pad, ax_y.blocks * f - ax_y.pad - h),
-                                value=value)
-    p = p.view(*p.shape[:-2], ax_y.blocks, f, ax_x.blocks, f)
-    n = p.dim()
-    return p.permute(*range(n - 4), n - 3, n - 1, n - 4, n - 2).contiguous()
-
-
 def _from_blocks(x: torch.Tensor, ax_y: _Axis, ax_x: _Axis, h: int, w: int) -> torch.Tensor:
-    """Inverse of :func:`_pad_high`: ``(..., f, f, By, Bx)`` to ``(..., H, W)`` (padding dropped)."""
+    """Phase planes ``(..., f, f, By, Bx)`` to the image ``(..., H, W)`` (padding dropped; differentiable)."""
     f = len(ax_y.dist)
     n = x.dim()
     y = x.permute(*range(n - 4), n - 2, n - 4, n - 1, n - 3).reshape(*x.shape[:-4], ax_y.blocks * f,
                                                                      ax_x.blocks * f)
     return y[..., ax_y.pad:ax_y.pad + h, ax_x.pad:ax_x.pad + w]
+
+
+def _phase_ranges(ax: _Axis, n: int) -> list[tuple[int, int, int]]:
+    """Per block pixel ``m``: ``(b0, b1, i0)``, the blocks ``[b0, b1)`` that hold image pixels
+    ``i = b f + m - pad`` inside ``[0, n)``, the first of them being ``i0``."""
+    f = len(ax.dist)
+    out = []
+    for m in range(f):
+        b0 = max(0, -(-(ax.pad - m) // f))
+        b1 = min(ax.blocks, -(-(n + ax.pad - m) // f))
+        out.append((b0, max(b0, b1), b0 * f + m - ax.pad))
+    return out
+
+
+def _to_planes(dst: torch.Tensor, src: torch.Tensor, ry, rx) -> None:
+    """Copy ``src`` ``(..., H, W)`` into the phase planes ``dst`` ``(..., f, f, By, Bx)`` (padding untouched)."""
+    f = len(ry)
+    for my, (b0, b1, i0) in enumerate(ry):
+        for mx, (c0, c1, j0) in enumerate(rx):
+            if b1 > b0 and c1 > c0:
+                dst[..., my, mx, b0:b1, c0:c1].copy_(src[..., i0::f, j0::f][..., :b1 - b0, :c1 - c0])
+
+
+def _from_planes(dst: torch.Tensor, src: torch.Tensor, ry, rx) -> None:
+    """Inverse of :func:`_to_planes`: the image pixels of ``src`` ``(..., f, f, By, Bx)`` into ``dst`` ``(..., H, W)``."""
+    f = len(ry)
+    for my, (b0, b1, i0) in enumerate(ry):
+        for mx, (c0, c1, j0) in enumerate(rx):
+            if b1 > b0 and c1 > c0:
+                dst[..., i0::f, j0::f][..., :b1 - b0, :c1 - c0].copy_(src[..., my, mx, b0:b1, c0:c1])
+
+
+def _high_planes(g: GBuffer, b: int, s: JointBilateralSettings, ay: _Axis, ax: _Axis, dtype, device):
+    """Batch element ``b`` of the full-resolution guides in phase planes ``(f, f, By, Bx)``:
+    inverse depth, normal (3), class; float arithmetic only, rules as :func:`_guides`."""
+    f = len(ay.dist)
+    _, h, w = g.shape
+    ry, rx = _phase_ranges(ay, h), _phase_ranges(ax, w)
+    p = torch.zeros(6, f, f, ay.blocks, ax.blocks, dtype=dtype, device=device)  # padding: class -1, no depth
+    if s.depth:
+        _to_planes(p[0], _required(g, "depth", "high_guides")[b, 0], ry, rx)
+        p[0].reciprocal_().nan_to_num_(0.0, 0.0, 0.0).clamp_min_(0.0)
+    if s.normal:
+        _to_planes(p[1:4], _required(g, "normal", "high_guides")[b], ry, rx)
+        p[1:4].nan_to_num_(0.0, 0.0, 0.0)
+    _to_planes(p[5], g.hit[b, 0], ry, rx)
+    if s.object_id:
+        _to_planes(p[4], _required(g, "object_id", "high_guides")[b, 0], ry, rx)
+        p[4].clamp_min_(0.0).add_(1.0).mul_(p[5]).sub_(1.0)
+    else:
+        torch.sub(p[5], 1.0, out=p[4])
+    return (p[0] if s.depth else None), (p[1:4] if s.normal else None), p[4]
 
 
 def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
@@ -324,16 +363,20 @@ class _Plan:
         # (K, f, f, 1, 1): log spatial weight of tap (ty, tx) for block pixel (my, mx)
         self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, factor, factor, 1, 1).to(dtype=dtype, device=device)
         zl, nl, cl = lg
-        zh, nh, ch = hg
         ay, ax = self.ay, self.ax
         self.cl = _pad_low(cl[b], ay, ax, k, float(OUTSIDE_CLASS))
-        self.ch = _pad_high(ch[b], ay, ax, float(OUTSIDE_CLASS - 1))  # padding pixels match nothing
         self.zl = None if zl is None else _pad_low(zl[b], ay, ax, k, 0.0)
-        self.zh = None if zh is None else _pad_high(zh[b], ay, ax, 0.0)
         self.nl = None if nl is None else _pad_low(nl[b], ay, ax, k, 0.0)
-        self.nh = None if nh is None else _pad_high(nh[b], ay, ax, 0.0)
-        self.band = max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks))
+        self.zh, self.nh, self.ch = _high_planes(hg, b, s, ay, ax, dtype, device)
+        self.band = min(ay.blocks, max(1, BAND_ELEMENTS // (k * k * factor * factor * ax.blocks)))
         self.floor = _exp_floor(dtype)
+        self.work = torch.empty(3, k * k, factor, factor, self.band, ax.blocks, dtype=dtype, device=device)
+
+    def with_band(self, rows: int) -> None:
+        """Make the work buffers hold ``rows`` block rows at once."""
+        if rows > self.band:
+            self.band = rows
+            self.work = self.work.new_empty(3, *self.work.shape[1:4], rows, self.work.shape[-1])
 
     def weights(self, rows: slice, s: JointBilateralSettings) -> torch.Tensor:
         """``(K, f, f, r, Bx)`` weights of block rows ``rows`` (not normalised; 0 at another class).
@@ -344,27 +387,27 @@ class _Plan:
         """
         k, bx, f = self.k, self.ax.blocks, self.f
         n = rows.stop - rows.start
-        spatial = self.log_spatial.expand(k * k, f, f, n, bx)
+        logw, tmp, match = self.work[:, ..., :n, :]
         if self.nl is not None:
             nq = _taps(self.nl, k, rows, bx)  # (K, 3, 1, 1, r, Bx)
             nh = self.nh[..., rows, :]
             a = 1.0 / s.sigma_normal
-            logw = torch.addcmul(spatial, nq[:, 0], nh[0], value=a)
+            torch.addcmul(self.log_spatial, nq[:, 0], nh[0], value=a, out=logw)
             logw.addcmul_(nq[:, 1], nh[1], value=a).addcmul_(nq[:, 2], nh[2], value=a)
         else:
-            logw = spatial.clone()
+            logw.copy_(self.log_spatial.expand_as(logw))
         if self.zl is not None:
-            r = _taps(self.zl, k, rows, bx) * self.zh[..., rows, :]  # z_q / z_p
+            r = torch.mul(_taps(self.zl, k, rows, bx), self.zh[..., rows, :], out=tmp)  # z_q / z_p
             r.sub_(1.0)
             logw.addcmul_(r, r, value=-0.5 / s.sigma_depth ** 2)
         # classes are integers held in floats: 1 - d^2 is 1 at equal classes and <= 0 elsewhere
-        d = _taps(self.cl, k, rows, bx) - self.ch[..., rows, :]
-        match = torch.addcmul(torch.ones((), dtype=d.dtype), d, d, value=-1.0).clamp_min_(0.0)
+        torch.sub(_taps(self.cl, k, rows, bx), self.ch[..., rows, :], out=match)
+        match.square_().neg_().add_(1.0).clamp_min_(0.0)
         # subtract each pixel's largest log weight among its class's samples, so that exp neither
         # underflows however far the guides differ nor leaves its fast range; the shift is the
         # same for all taps of a pixel, so its rounding cancels in the normalisation
         logw.clamp_min_(-LOG_WEIGHT_RANGE)
-        top = torch.add(logw, match, alpha=4.0 * LOG_WEIGHT_RANGE).amax(0).sub_(4.0 * LOG_WEIGHT_RANGE)
+        top = torch.add(logw, match, alpha=4.0 * LOG_WEIGHT_RANGE, out=tmp).amax(0).sub_(4.0 * LOG_WEIGHT_RANGE)
         logw.sub_(top).clamp_(self.floor, 0.0)
         return torch.exp(logw, out=logw).mul_(match)
 
@@ -374,8 +417,10 @@ class _Plan:
         return self.log_spatial.exp() * inside
 
 
-def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool) -> torch.Tensor:
-    """``(C, f, f, r, Bx)`` filtered values of one band of block rows (phase-plane layout)."""
+def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool,
+                 out: torch.Tensor | None) -> torch.Tensor:
+    """``(C, f, f, r, Bx)`` filtered values of one band of block rows (phase-plane layout), written
+    into ``out`` if given (the autograd path allocates)."""
     k, bx = plan.k, plan.ax.blocks
     with torch.no_grad():
         w = plan.weights(rows, s)
@@ -385,13 +430,12 @@ def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool)
             den = w.sum(0)
     v = _taps(low_b, k, rows, bx)  # (K, C, 1, 1, r, Bx)
     if finite:
-        if v.requires_grad:
-            num = sum(w[t] * v[t] for t in range(k * k))
-        else:
-            num = w[0] * v[0]
-            for t in range(1, k * k):
-                num.addcmul_(w[t], v[t])
-        return num / den
+        if out is None:
+            return sum(w[t] * v[t] for t in range(k * k)) / den
+        torch.mul(w[0], v[0], out=out)
+        for t in range(1, k * k):
+            out.addcmul_(w[t], v[t])
+        return out.div_(den)
     ok = torch.isfinite(v)
     v0 = torch.where(ok, v, torch.zeros((), dtype=v.dtype))
     wc = w[:, None] * ok  # (K, C, f, f, r, Bx): per channel, only the finite samples
@@ -401,8 +445,8 @@ def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool)
         with torch.no_grad():
             wc = torch.where(empty, plan.spatial(rows)[:, None] * ok, wc)
         den_c = wc.sum(0)
-    num = (wc * v0).sum(0)
-    return num / den_c.clamp_min(torch.finfo(w.dtype).tiny)
+    res = (wc * v0).sum(0) / den_c.clamp_min(torch.finfo(w.dtype).tiny)
+    return res if out is None else out.copy_(res)
 
 
 def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings, overrides):
@@ -411,9 +455,14 @@ def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, sett
     b, h, w = d["B"], d["h"], d["w"]
     jl = _jitter(low_jitter, b, "low_jitter", (h, w))
     jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
-    lg = _guides(low_guides, s, "low_guides", low.dtype, inverse=False)
-    hg = _guides(high_guides, s, "high_guides", low.dtype, inverse=True)
-    return s, d, jl, jh, lg, hg
+    lg = _guides(low_guides, s, "low_guides", low.dtype)
+    if s.depth:
+        _required(high_guides, "depth", "high_guides")
+    if s.normal:
+        _required(high_guides, "normal", "high_guides")
+    if s.object_id:
+        _required(high_guides, "object_id", "high_guides")
+    return s, d, jl, jh, lg
 
 
 def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides: GBuffer, factor: int,
@@ -448,8 +497,8 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
     >>> joint_bilateral_upsample(torch.rand(1, 3, 4, 6), gb(4, 6), gb(8, 12), 2).shape
     torch.Size([1, 3, 8, 12])
     """
-    s, d, jl, jh, lg, hg = _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
-                                    overrides)
+    s, d, jl, jh, lg = _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
+                                overrides)
     if factor == 1:
         return low
     b, c, h, w = d["B"], d["C"], d["h"], d["w"]
@@ -457,22 +506,29 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
         return low.new_zeros(b, c, factor * h, factor * w)
     finite = bool(torch.isfinite(low).all())
     grad = low.requires_grad and torch.is_grad_enabled()
-    out = None if grad else low.new_empty(b, c, factor * h, factor * w)
     outs = []
+    out = None if grad else low.new_empty(b, c, factor * h, factor * w)
     for i in range(b):
-        plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, low.dtype, low.device, (h, w))
+        plan = _Plan(i, factor, s, jl[i], jh[i], lg, high_guides, low.dtype, low.device, (h, w))
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
-        bands = [_band_values(plan, slice(r, min(r + plan.band, plan.ay.blocks)), s, low_b, finite)
-                 for r in range(0, plan.ay.blocks, plan.band)]
-        full = _from_blocks(torch.cat(bands, -2) if len(bands) > 1 else bands[0], plan.ay, plan.ax, factor * h,
-                            factor * w)
+        ay, ax = plan.ay, plan.ax
+        starts = range(0, ay.blocks, plan.band)
+        if grad:
+            bands = [_band_values(plan, slice(r, min(r + plan.band, ay.blocks)), s, low_b, finite, None) for r in starts]
+            full = _from_blocks(torch.cat(bands, -2), ay, ax, factor * h, factor * w)
+        else:
+            planes = low.new_empty(c, factor, factor, ay.blocks, ax.blocks)
+            for r in starts:
+                rows = slice(r, min(r + plan.band, ay.blocks))
+                _band_values(plan, rows, s, low_b, finite, planes[..., rows, :])
+            _from_planes(out[i], planes, _phase_ranges(ay, factor * h), _phase_ranges(ax, factor * w))
+            full = out[i]
         if not finite:
             near = _nearest(low[i], plan)
             full = torch.where(torch.isfinite(near), full, near)
-        if out is None:
-            outs.append(full)
-        else:
-            out[i].copy_(full)
+            if out is not None:
+                out[i].copy_(full)
+        outs.append(full)
     return torch.stack(outs) if out is None else out
 
 
@@ -557,12 +613,13 @@ def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: i
     """
     b, h, w = low_guides.shape
     probe = torch.zeros(b, 1, h, w, dtype=dtype, device=low_guides.hit.device)
-    s, d, jl, jh, lg, hg = _prepare(probe, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
-                                    overrides)
+    s, d, jl, jh, lg = _prepare(probe, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
+                                overrides)
     k = s.taps
     ws, ids = [], []
     for i in range(b):
-        plan = _Plan(i, factor, s, jl[i], jh[i], lg, hg, dtype, probe.device, (h, w))
+        plan = _Plan(i, factor, s, jl[i], jh[i], lg, high_guides, dtype, probe.device, (h, w))
+        plan.with_band(plan.ay.blocks)
         rows = slice(0, plan.ay.blocks)
         with torch.no_grad():
             wt = plan.weights(rows, s)
