@@ -305,6 +305,26 @@ def _to_planes(dst: torch.Tensor, src: torch.Tensor, ry, rx) -> None:
                 dst[..., my, mx, b0:b1, c0:c1].copy_(src[..., i0::f, j0::f][..., :b1 - b0, :c1 - c0])
 
 
+def _replicate_padding(dst: torch.Tensor, ry, rx) -> None:
+    """Fill the padding entries of the phase planes ``dst`` ``(..., f, f, By, Bx)`` from the nearest
+    block holding an image pixel of the same phase (padded pixels are dropped from the result; a real
+    neighbour's guides keep them from needing the fallback)."""
+    for my, (b0, b1, _) in enumerate(ry):
+        for mx, (c0, c1, _) in enumerate(rx):
+            plane = dst[..., my, mx, :, :]
+            if b1 <= b0 or c1 <= c0:
+                plane.fill_(0.0)  # an image smaller than a block in this phase: nothing to copy
+                continue
+            if b0:
+                plane[..., :b0, :].copy_(plane[..., b0:b0 + 1, :].expand_as(plane[..., :b0, :]))
+            if b1 < plane.shape[-2]:
+                plane[..., b1:, :].copy_(plane[..., b1 - 1:b1, :].expand_as(plane[..., b1:, :]))
+            if c0:
+                plane[..., :, :c0].copy_(plane[..., :, c0:c0 + 1].expand_as(plane[..., :, :c0]))
+            if c1 < plane.shape[-1]:
+                plane[..., :, c1:].copy_(plane[..., :, c1 - 1:c1].expand_as(plane[..., :, c1:]))
+
+
 def _from_planes(dst: torch.Tensor, src: torch.Tensor, ry, rx) -> None:
     """Inverse of :func:`_to_planes`: the image pixels of ``src`` ``(..., f, f, By, Bx)`` into ``dst`` ``(..., H, W)``."""
     f = len(ry)
@@ -320,20 +340,26 @@ def _high_planes(g: GBuffer, b: int, s: JointBilateralSettings, ay: _Axis, ax: _
     f = len(ay.dist)
     _, h, w = g.shape
     ry, rx = _phase_ranges(ay, h), _phase_ranges(ax, w)
-    p = torch.zeros(6, f, f, ay.blocks, ax.blocks, dtype=dtype, device=device)  # padding: class -1, no depth
+    # one tensor per plane: smaller allocations are served again from the heap on the next call,
+    # instead of fresh pages (a first touch costs more than the arithmetic here)
+
+    def planes(layer: torch.Tensor) -> torch.Tensor:
+        p = torch.empty(*layer.shape[:-2], f, f, ay.blocks, ax.blocks, dtype=dtype, device=device)
+        _to_planes(p, layer, ry, rx)
+        _replicate_padding(p, ry, rx)
+        return p
+
+    z = n = None
     if s.depth:
-        _to_planes(p[0], _required(g, "depth", "high_guides")[b, 0], ry, rx)
-        p[0].reciprocal_().nan_to_num_(0.0, 0.0, 0.0).clamp_min_(0.0)
+        z = planes(_required(g, "depth", "high_guides")[b, 0]).reciprocal_().nan_to_num_(0.0, 0.0, 0.0).clamp_min_(0.0)
     if s.normal:
-        _to_planes(p[1:4], _required(g, "normal", "high_guides")[b], ry, rx)
-        p[1:4].nan_to_num_(0.0, 0.0, 0.0)
-    _to_planes(p[5], g.hit[b, 0], ry, rx)
+        n = planes(_required(g, "normal", "high_guides")[b]).nan_to_num_(0.0, 0.0, 0.0)
+    hit = planes(g.hit[b, 0])
     if s.object_id:
-        _to_planes(p[4], _required(g, "object_id", "high_guides")[b, 0], ry, rx)
-        p[4].clamp_min_(0.0).add_(1.0).mul_(p[5]).sub_(1.0)
+        cls = planes(_required(g, "object_id", "high_guides")[b, 0]).clamp_min_(0.0).add_(1.0).mul_(hit).sub_(1.0)
     else:
-        torch.sub(p[5], 1.0, out=p[4])
-    return (p[0] if s.depth else None), (p[1:4] if s.normal else None), p[4]
+        cls = hit.sub_(1.0)
+    return z, n, cls
 
 
 def _taps(x: torch.Tensor, k: int, rows: slice, bx: int) -> torch.Tensor:
@@ -424,9 +450,9 @@ def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool,
     k, bx = plan.k, plan.ax.blocks
     with torch.no_grad():
         w = plan.weights(rows, s)
-        den = w.sum(0)
+        den = w.sum(0)  # >= 1 (the best tap of the pixel's class weighs 1), or 0 without one
         if not bool(den.amin() > 0):  # some pixel has no sample of its class: the spatial weights alone
-            w = torch.where(den == 0, plan.spatial(rows), w)
+            w.addcmul_(plan.spatial(rows), (1.0 - den).clamp_min_(0.0))
             den = w.sum(0)
     v = _taps(low_b, k, rows, bx)  # (K, C, 1, 1, r, Bx)
     if finite:
