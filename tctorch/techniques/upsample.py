@@ -9,8 +9,8 @@ where the scene holds still every full-resolution pixel receives its own exact s
   full-resolution pixel ``p`` is the normalised sum of the ``taps x taps`` low-resolution samples
   ``q`` nearest to it, weighted by a Gaussian of the distance from ``p`` to the *real* position of
   ``q`` (taken from both cameras' jitter, so a shifted low-resolution phase is handled exactly), by a
-  Gaussian of the relative depth difference, a Gaussian of ``1 - n_p . n_q`` and by object-id
-  equality. :class:`JointBilateralUpsample` is its ``nn.Module``.
+  Gaussian of the relative depth difference ``(z_q - z_p) / z_p``, an exponential of ``-(1 - n_p .
+  n_q)`` and by object-id equality. :class:`JointBilateralUpsample` is its ``nn.Module``.
 * :class:`SpatioTemporalUpsampler` — the frame-protocol technique (``update(frame, low,
   low_guides, low_jitter)``): a full-resolution cache of exact samples, reprojected through the
   frame's shared taps, a temporal gradient of each new sample against the cache at its pixel, and
@@ -21,9 +21,13 @@ where the scene holds still every full-resolution pixel receives its own exact s
 
 How the filter is evaluated: the full-resolution pixels are grouped in blocks of ``factor x
 factor`` that share one ``taps x taps`` window of low-resolution samples (the block boundaries are
-shifted by the phase so that each pixel's window is exactly its nearest samples). Every tap is then
-a low-resolution image broadcast over the block, so the weights are computed for all taps at once
-with no gather, over bands of block rows small enough to stay in cache.
+shifted by the phase so that each pixel's window is exactly its nearest samples), and the guides
+are rearranged into ``factor x factor`` phase planes of one pixel per block. Every tap is then a
+shifted low-resolution image broadcast over the planes, so the weights of all taps are computed at
+once with no gather, in float arithmetic only (class tests as ``1 - d^2`` of integer-valued floats),
+over bands of block rows small enough to stay in cache. Before ``exp``, each pixel's log weights are
+shifted so that its best tap of its own class weighs exactly 1: no underflow, and a pixel with no
+such tap (weight sum 0) is recognised and falls back to the spatial weights.
 
 Temporal weighting (the mapping from gradient to weight is not published; this one is chosen):
 the gradient at a new sample is the relative change ``|s - h| / max(|s|, |h|, floor)`` (max over
@@ -79,7 +83,7 @@ class JointBilateralSettings:
     taps: int = 2  # k >= 2: each pixel reads its k x k nearest low-resolution samples (2: the enclosing cell)
     sigma_spatial: float = 0.5  # Gaussian of the distance to each sample, low-resolution pixels
     sigma_depth: float = 0.02  # Gaussian of |z_q - z_p| / z_p (relative depth difference)
-    sigma_normal: float = 0.1  # Gaussian of 1 - n_p . n_q
+    sigma_normal: float = 0.1  # scale of exp(-(1 - n_p . n_q) / sigma): 0.39 at 25 degrees, 0.05 at 45
     depth: bool = True  # use the depth term (both guides need ``depth``)
     normal: bool = True  # use the normal term (both guides need ``normal``)
     object_id: bool = True  # weight 0 across object ids (both guides need ``object_id``); hit/background always
