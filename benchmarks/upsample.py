@@ -78,13 +78,21 @@ def _psnr(se_sum: float, n: int) -> float:
     return 10.0 * math.log10(1.0 / (se_sum / n)) if n and se_sum > 0 else (math.inf if n else math.nan)
 
 
-def run_sequence(scene, renderer, width, height, frames, factors, shader, log, hold=False) -> dict:
-    """Every method at every factor over ``frames`` frames (``hold``: frame 0 repeated)."""
+def run_sequence(scene, renderer, width, height, frames, factors, shader, log, hold=False,
+                 variants: dict | None = None) -> dict:
+    """Every method at every factor over ``frames`` frames (``hold``: frame 0 repeated).
+
+    ``variants``: extra spatio-temporal points, name -> keyword overrides of SpatioTemporalSettings.
+    """
     stream = FrameStream()
+    variants = variants or {}
+    methods = METHODS + tuple(variants)
     ups = {f: {"spatiotemporal": SpatioTemporalUpsampler(factor=f),
-               "temporal": SpatioTemporalUpsampler(factor=f, spatial_filter=False)} for f in factors}
+               "temporal": SpatioTemporalUpsampler(factor=f, spatial_filter=False),
+               **{name: SpatioTemporalUpsampler(factor=f, **kw) for name, kw in variants.items()}}
+           for f in factors}
     acc = {f: {m: {"se": 0.0, "n": 0, "se_dis": 0.0, "n_dis": 0, "up_cpu": [], "up_wall": [], "psnr": []}
-               for m in METHODS} for f in factors}
+               for m in methods} for f in factors}
     shade_t = {f: {"cpu": [], "wall": []} for f in factors}
     full_t = {"cpu": [], "wall": []}
     for k in range(frames):
@@ -111,6 +119,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                 "spatial": lambda: joint_bilateral_upsample(low, lgb, gb, f, lcam, cam),
                 "temporal": lambda: ups[f]["temporal"].update(frame, low, lgb, lcam),
                 "spatiotemporal": lambda: ups[f]["spatiotemporal"].update(frame, low, lgb, lcam),
+                **{name: (lambda name=name: ups[f][name].update(frame, low, lgb, lcam)) for name in variants},
             }
             for m, fn in run.items():
                 out, c, w = _timed(fn)
@@ -136,7 +145,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
         r = {"samples_per_frame": (width // f) * (height // f),
              "shade_cpu_s": statistics.median(shade_t[f]["cpu"]),
              "shade_wall_s": statistics.median(shade_t[f]["wall"]), "methods": {}}
-        for m in METHODS:
+        for m in methods:
             a = acc[f][m]
             r["methods"][m] = {
                 "psnr_hit": _psnr(a["se"], a["n"]), "psnr_disoccluded": _psnr(a["se_dis"], a["n_dis"]),

@@ -38,9 +38,13 @@ estimate). ``lambda`` is spread to every pixel by the same joint-bilateral weigh
 convolution over the samples whose pixel had a history) and smoothed over time by a decaying
 maximum, ``G = max(lambda, gradient_decay * G_reprojected)``: a change takes effect at once and
 is released over a few frames, so an oscillating change does not toggle the blend. Each pixel's
-confidence ``c`` in its cache is 1 where a new sample lands, ``c_reprojected * (1 - G)``
-elsewhere and 0 at a cache miss; the output is ``lerp(spatial, cache, c)``, so disocclusions fall
-back to the spatial estimate.
+confidence ``c`` in its cache is 1 where a new sample lands, ``min(c_reprojected, 1 - G)``
+elsewhere (capped by the change since its last sample, not compounded frame after frame) and 0 at
+a cache miss; the cache travels premultiplied by ``c``, so a bilinear fetch next to pixels without
+history returns the sampled value with part confidence. The output is ``lerp(spatial, cache,
+min(1, c / coverage))``: disocclusions fall back to the spatial estimate, and a cache value fetched
+from samples at most a pixel away is trusted over the spatial estimate, whose samples are
+``factor`` pixels apart.
 """
 
 from __future__ import annotations
@@ -693,9 +697,10 @@ class SpatioTemporalSettings:
     spatial: JointBilateralSettings = field(default_factory=JointBilateralSettings)  # the spatial estimate
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the cache's miss tests
     spatial_filter: bool = True  # False: temporal only (the nearest new sample where the cache has nothing)
-    gradient_scale: float = 0.1  # relative change at which the spatial estimate takes a pixel over
+    gradient_scale: float = 0.5  # relative change at which the spatial estimate takes a pixel over
     gradient_decay: float = 0.5  # per-frame decay of the smoothed gradient (0: no memory)
     alpha: float = 1.0  # weight of a new sample at its own pixel (1: replaces; < 1 averages noisy samples)
+    coverage: float = 0.25  # cache confidence (share of sampled pixels in its fetch) that is trusted fully
 
     def __post_init__(self):
         check_int(self.factor, "factor", 1, 16)
@@ -707,6 +712,7 @@ class SpatioTemporalSettings:
         check_range(self.gradient_scale, "gradient_scale", 0.0, lo_open=True)
         check_range(self.gradient_decay, "gradient_decay", 0.0, 1.0, hi_open=True)
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
+        check_range(self.coverage, "coverage", 0.0, 1.0, lo_open=True)
 
 
 def _phases_of(low_jitter: torch.Tensor, high_jitter: torch.Tensor, f: int) -> list[tuple[int, int]]:
@@ -751,7 +757,7 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         self._reset_history()
 
     def _reset_history(self) -> None:
-        self._state: torch.Tensor | None = None  # (B, C + 2, H, W): cache value, confidence, gradient
+        self._state: torch.Tensor | None = None  # (B, C + 2, H, W): cache x confidence, confidence, gradient
 
     @property
     def confidence(self) -> torch.Tensor | None:
@@ -781,7 +787,10 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         else:
             taps = frame.taps(s.reproject)  # shared with every technique of this frame
             hist = fetch(state, taps)  # 0 at misses: no confidence, no gradient
-        h_r, c_r, g_r = hist[:, :c], hist[:, c:c + 1], hist[:, c + 1:]
+        # the cache travels premultiplied by its confidence, so that a bilinear fetch between a
+        # sampled pixel and one without history returns the sampled value (with part confidence)
+        c_r, g_r = hist[:, c:c + 1], hist[:, c + 1:]
+        h_r = torch.where(c_r > 0, hist[:, :c] / c_r.clamp_min(torch.finfo(dt).tiny), torch.zeros((), dtype=dt))
         # the cache at the new samples' pixels
         h_at = torch.stack([h_r[i, :, a::f, o::f] for i, (a, o) in enumerate(phases)])
         c_at = torch.stack([c_r[i, :, a::f, o::f] for i, (a, o) in enumerate(phases)])
@@ -800,7 +809,7 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         spatial, num, den = both[:, :c], both[:, c:c + 1], both[:, c + 1:]
         lam_full = torch.where(den > 0, num / den.clamp_min(torch.finfo(dt).tiny), torch.zeros((), dtype=dt))
         g = torch.maximum(lam_full, s.gradient_decay * g_r)
-        conf = c_r * (1.0 - g)
+        conf = torch.minimum(c_r, 1.0 - g)  # capped by the change since the last sample, not compounded
         cache = h_r.clone()
         for i, (a, o) in enumerate(phases):
             okb = ok[i]
@@ -809,6 +818,9 @@ class SpatioTemporalUpsampler(TemporalTechnique):
             blended = torch.lerp(h_at[i], torch.where(okb, low[i], h_at[i]), a_new)
             cache[i, :, a::f, o::f] = blended
             conf[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), conf[i, :, a::f, o::f])
-        out = torch.lerp(spatial, cache, conf)
-        self._state = torch.cat((cache, conf, g), 1).detach()
+        # the blend trusts a cache that is partly covered: its value comes from samples at most a
+        # pixel away, closer than the spatial estimate's
+        weight = (conf / s.coverage).clamp_(max=1.0) if s.coverage < 1.0 else conf
+        out = torch.lerp(spatial, cache, weight)
+        self._state = torch.cat((cache * conf, conf, g), 1).detach()
         return out

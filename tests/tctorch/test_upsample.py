@@ -401,7 +401,7 @@ def test_change_hands_over_to_spatial_and_cut_restarts():
     for k in range(4):
         a, c = sample_phase(k, f)
         up.update(stream.next(gb), shade[:, :, a::f, c::f], _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
-    new = shade + 0.5  # the lighting changed everywhere
+    new = shade + 2.0  # the lighting changed everywhere (by more than gradient_scale, relative)
     a, c = sample_phase(4, f)
     lg = _decimate_gb(gb, f, (a, c))
     out = up.update(stream.next(gb), new[:, :, a::f, c::f], lg, phase_jitter((a, c), f))
