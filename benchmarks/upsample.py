@@ -1,7 +1,7 @@
 """Spatio-temporal upsampling on ``orbit``: resize filters, joint-bilateral, temporal, spatio-temporal.
 
-    .venv/bin/python -m benchmarks.upsample            # 640x360, factors 2 and 4, 60 frames (~5 min)
-    .venv/bin/python -m benchmarks.upsample --quick    # 192x108, 12 frames, a smaller 1080p timing (< 90 s)
+    .venv/bin/python -m benchmarks.upsample            # 640x360, factors 2 and 4 (~8 min)
+    .venv/bin/python -m benchmarks.upsample --quick    # 192x108, 18 frames, a shorter 1080p timing (~1-2 min)
 
 Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
 
@@ -9,8 +9,11 @@ Per frame of the orbit sequence (moving camera and objects), the full-resolution
 cast (``data_gen.raycast.Renderer``), and for each factor ``f`` one low-resolution G-buffer with
 the camera of :func:`tctorch.techniques.upsample.low_camera` at this frame's phase
 (:func:`~tctorch.techniques.upsample.sample_phase`: the phase cycles through the ``f x f``
-positions). The fbm :class:`tctorch.utils.shading.ExpensiveShader` shades only the low-resolution
-samples (``(W / f) (H / f)`` per frame); the reference shades every full-resolution pixel. From the
+positions). The shading runs only at the low-resolution samples (``(W / f) (H / f)`` per frame);
+the reference shades every full-resolution pixel. Two shadings: the fbm
+:class:`tctorch.utils.shading.ExpensiveShader` (defaults: 12 octaves of texture, Lambert,
+Blinn-Phong), 30 frames (its full-resolution reference is what costs), and a smooth one (Lambert
+and ambient, no texture: the low-frequency signal the method was made for), 60 frames. From the
 same low-resolution shading:
 
 * ``bilinear`` / ``bicubic``: :func:`~tctorch.techniques.upsample.resize_upsample` (each sample at its
@@ -44,12 +47,14 @@ from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (SpatioTemporalUpsampler, joint_bilateral_upsample, low_camera,
                                          resize_upsample, sample_phase)
 from tctorch.utils.metrics import mse
-from tctorch.utils.shading import ExpensiveShader
+from tctorch.utils.shading import ExpensiveShader, lambert
 
 FULL_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinates", "position", "motion",
                "prev_depth")
 LOW_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinates", "position")
 METHODS = ("bilinear", "bicubic", "spatial", "temporal", "spatiotemporal")
+SUN = (0.4, 1.0, 0.3)  # world direction toward the light of the smooth shading
+SMOOTH_AMBIENT = 0.15  # ambient irradiance of the smooth shading
 
 
 def cpu_facts() -> dict:
@@ -95,24 +100,36 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                for m in methods} for f in factors}
     shade_t = {f: {"cpu": [], "wall": []} for f in factors}
     full_t = {"cpu": [], "wall": []}
+    held = {}  # hold: the frame's renders and shadings, made once (per phase for the low resolution)
     for k in range(frames):
         fk = 0 if hold else k
         cam = scene.camera(fk, width, height)
         prev_k = 0 if hold else fk - 1
-        gb = renderer.render(cam, scene.time(fk), prev=(scene.camera(prev_k, width, height), scene.time(prev_k)),
-                             layers=FULL_LAYERS)
-        ref, c, w = _timed(lambda: shader.image(gb, cam))
-        full_t["cpu"].append(c)
-        full_t["wall"].append(w)
+        if "gb" not in held:
+            gb = renderer.render(cam, scene.time(fk), prev=(scene.camera(prev_k, width, height),
+                                                           scene.time(prev_k)), layers=FULL_LAYERS)
+            ref, c, w = _timed(lambda: shader(gb, cam))
+            full_t["cpu"].append(c)
+            full_t["wall"].append(w)
+            if hold:
+                held["gb"] = (gb, ref)
+        else:
+            gb, ref = held["gb"]
         frame = stream.next(gb, cam)
         taps = frame.taps(ReprojectSettings())
         disoccluded = None if taps is None else (gb.hit & ~taps.valid)
         for f in factors:
             lcam = low_camera(cam, f, sample_phase(k, f))
-            lgb = renderer.render(lcam, scene.time(fk), layers=LOW_LAYERS)
-            low, c, w = _timed(lambda: shader.image(lgb, lcam))
-            shade_t[f]["cpu"].append(c)
-            shade_t[f]["wall"].append(w)
+            key = (f, sample_phase(k, f))
+            if key in held:
+                lgb, low = held[key]
+            else:
+                lgb = renderer.render(lcam, scene.time(fk), layers=LOW_LAYERS)
+                low, c, w = _timed(lambda: shader(lgb, lcam))
+                shade_t[f]["cpu"].append(c)
+                shade_t[f]["wall"].append(w)
+                if hold:
+                    held[key] = (lgb, low)
             run = {
                 "bilinear": lambda: resize_upsample(low, f, lcam, cam, "bilinear"),
                 "bicubic": lambda: resize_upsample(low, f, lcam, cam, "bicubic"),
@@ -156,7 +173,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
     return res
 
 
-def time_1080p(scene, renderer, repeats: int) -> dict:
+def time_1080p(scene, renderer, repeats: int, taps_list=(2, 4)) -> dict:
     """``joint_bilateral_upsample`` 4x4 to 1920x1080 on a real orbit frame, beside a copy of its output."""
     cam = scene.camera(0, 1920, 1080)
     gb = renderer.render(cam, scene.time(0), layers=("hit", "depth", "normal", "object_id"))
@@ -166,7 +183,7 @@ def time_1080p(scene, renderer, repeats: int) -> dict:
     out = torch.empty(1, 3, 1080, 1920)
     src = torch.rand_like(out)
     res = {}
-    for taps in (2, 4):
+    for taps in taps_list:
         t = time_fn(lambda taps=taps: joint_bilateral_upsample(low, lgb, gb, 4, lcam, cam, taps=taps),
                     warmup=1, repeats=repeats)
         res[f"taps{taps}"] = {"median_s": t["median_s"], "cpu_median_s": t["cpu_median_s"], "all_s": t["all_s"]}
@@ -180,27 +197,29 @@ def plot(result: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    seq = result["sequence"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     marks = dict(zip(METHODS, "osD^v"))
-    for f, r in seq["factors"].items():
-        for m, v in r["methods"].items():
-            x = (r["shade_cpu_s"] + v["upsample_cpu_s"]) * 1e3
-            axes[0].scatter(x, v["psnr_hit"], marker=marks[m], label=f"{m} {f}x{f}",
-                            color="C0" if f == "2" else "C1")
-            axes[0].annotate(f"{m} {f}x", (x, v["psnr_hit"]), fontsize=7)
-    axes[0].axvline(seq["full_shading_cpu_s"] * 1e3, color="k", ls="--", label="full-resolution shading")
-    axes[0].set_xscale("log")
-    axes[0].set_xlabel("CPU ms per frame (shading + upsampling)")
-    axes[0].set_ylabel("PSNR over hit pixels, dB")
-    axes[0].set_title(f"orbit {result['config']['width']}x{result['config']['height']}")
+    for ax, key, title in ((axes[0], "sequence", "fbm ExpensiveShader"), (axes[1], "smooth_sequence", "smooth")):
+        seq = result[key]
+        for f, r in seq["factors"].items():
+            for m in METHODS:
+                v = r["methods"][m]
+                x = (r["shade_cpu_s"] + v["upsample_cpu_s"]) * 1e3
+                ax.scatter(x, v["psnr_hit"], marker=marks[m], color="C0" if f == "2" else "C1")
+                ax.annotate(f"{m} {f}x", (x, v["psnr_hit"]), fontsize=7)
+        ax.axvline(seq["full_shading_cpu_s"] * 1e3, color="k", ls="--", label="full-resolution shading")
+        ax.set_xscale("log")
+        ax.set_xlabel("CPU ms per frame (shading + upsampling)")
+        ax.set_ylabel("PSNR over hit pixels, dB")
+        ax.set_title(f"orbit {result['config']['width']}x{result['config']['height']}, {title}")
+        ax.legend(fontsize=7)
     for f, r in result["held_still"]["factors"].items():
         for m in ("spatial", "temporal", "spatiotemporal"):
             p = [min(v, 100.0) for v in r["methods"][m]["psnr_per_frame"]]
-            axes[1].plot(range(len(p)), p, label=f"{m} {f}x{f}", ls="-" if f == "4" else ":")
-    axes[1].set_xlabel("frame (held still)")
-    axes[1].set_ylabel("PSNR, dB (100 = exact)")
-    axes[1].legend(fontsize=7)
+            axes[2].plot(range(len(p)), p, label=f"{m} {f}x{f}", ls="-" if f == "4" else ":")
+    axes[2].set_xlabel("frame (frame 0 held still)")
+    axes[2].set_ylabel("PSNR, dB (100 = exact)")
+    axes[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -208,7 +227,7 @@ def plot(result: dict, path) -> None:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="192x108, 12 frames, 3 repeats at 1080p")
+    p.add_argument("--quick", action="store_true", help="192x108, 18 frames, 2 repeats at 1080p (taps 2 only)")
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
@@ -216,35 +235,47 @@ def main(argv=None) -> dict:
     from data_gen.scenes import get_scene
 
     torch.set_num_threads(args.threads)
-    width, height, frames, repeats = (192, 108, 12, 3) if args.quick else (640, 360, 60, 7)
+    width, height, frames, smooth_frames, repeats = (192, 108, 18, 18, 2) if args.quick else (640, 360, 30, 60, 7)
     frames = args.frames or frames
     factors = (2, 4)
     scene = get_scene("orbit")
     renderer = Renderer(scene, threads=args.threads)
-    shader = ExpensiveShader()
+    fbm = ExpensiveShader()
     t0 = time.perf_counter()
 
     def log(msg):
         print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
 
-    seq = run_sequence(scene, renderer, width, height, frames, factors, shader, log)
-    held = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors, shader, log,
+    def expensive(gb, cam):
+        return fbm.image(gb, cam)
+
+    def smooth(gb, cam):  # low-frequency shading: ambient + one directional light, no texture
+        return lambert(gb.normal, gb.albedo, light_dir=SUN, hit=gb.hit) + SMOOTH_AMBIENT * gb.albedo
+
+    seq = run_sequence(scene, renderer, width, height, frames, factors, expensive, log)
+    smooth_seq = run_sequence(scene, renderer, width, height, smooth_frames, factors, smooth, log)
+    held = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors, expensive, log,
                         hold=True)
-    jbu = time_1080p(scene, renderer, repeats)
+    jbu = time_1080p(scene, renderer, repeats, (2,) if args.quick else (2, 4))
     log(f"1080p joint_bilateral_upsample 4x4: {jbu}")
-    result = {"config": dict(scene="orbit", width=width, height=height, frames=frames, factors=list(factors),
-                             shader="ExpensiveShader()", threads=args.threads),
-              "quick": args.quick, "sequence": seq, "held_still": held, "jbu_1080p_4x4": jbu,
+    st4 = seq["factors"]["4"]["methods"]["spatiotemporal"]["upsample_cpu_s"]
+    result = {"config": dict(scene="orbit", width=width, height=height, frames=frames, smooth_frames=smooth_frames,
+                             factors=list(factors), shader="ExpensiveShader() (fbm, 12 octaves)",
+                             smooth_shader=f"lambert(sun {SUN}) + {SMOOTH_AMBIENT} albedo", threads=args.threads),
+              "quick": args.quick, "sequence": seq, "smooth_sequence": smooth_seq, "held_still": held,
+              "jbu_1080p_4x4": jbu,
+              "overhead_4x4_of_full_shading": st4 / seq["full_shading_cpu_s"],
               "machine": {**machine_info(), **cpu_facts()}}
     name = "upsample_quick" if args.quick else "upsample"
     path = write_result(name, result)
     plot(result, figure_path(name))
-    for f, r in seq["factors"].items():
-        print(f"factor {f}: {r['samples_per_frame']} samples/frame, shade {r['shade_cpu_s'] * 1e3:.1f} ms "
-              f"(full {seq['full_shading_cpu_s'] * 1e3:.1f} ms)")
-        for m, v in r["methods"].items():
-            print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
-                  f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms")
+    for title, sq in (("fbm", seq), ("smooth", smooth_seq), ("held still (fbm)", held)):
+        for f, r in sq["factors"].items():
+            print(f"{title}, factor {f}: {r['samples_per_frame']} samples/frame, shade {r['shade_cpu_s'] * 1e3:.1f} "
+                  f"ms (full {sq['full_shading_cpu_s'] * 1e3:.1f} ms)")
+            for m, v in r["methods"].items():
+                print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
+                      f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms  last frame {v['psnr_per_frame'][-1]:6.2f}")
     print(f"wrote {path}")
     return result
 
