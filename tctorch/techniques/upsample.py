@@ -581,20 +581,27 @@ def _nearest(low_b: torch.Tensor, plan: _Plan) -> torch.Tensor:
     return low_b.index_select(1, iy).index_select(2, ix)
 
 
+def _resample_inputs(low, factor, low_jitter, high_jitter):
+    """Checked ``(B, C, h, w, low jitter, high jitter)`` of a guide-free resampler; jitters None if empty."""
+    check_float(low, "low")
+    check_int(factor, "factor", 1)
+    d = check_shape(low, ["B", "C", "h", "w"], "low")
+    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
+    if b == 0 or c == 0 or h == 0 or w == 0:
+        return b, c, h, w, None, None
+    return (b, c, h, w, _jitter(low_jitter, b, "low_jitter", (h, w)),
+            _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w)))
+
+
 def nearest_upsample(low: torch.Tensor, factor: int, low_jitter=None, high_jitter=None) -> torch.Tensor:
     """``(B, C, factor h, factor w)``: every full-resolution pixel takes its nearest sample's value.
 
     ``low`` ``(B, C, h, w)`` float, any units; jitters as in :func:`joint_bilateral_upsample`
     (nearest by the samples' real positions). Differentiable with respect to ``low``.
     """
-    check_float(low, "low")
-    check_int(factor, "factor", 1)
-    d = check_shape(low, ["B", "C", "h", "w"], "low")
-    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
-    if b == 0 or c == 0 or h == 0 or w == 0:
+    b, c, h, w, jl, jh = _resample_inputs(low, factor, low_jitter, high_jitter)
+    if jl is None:
         return low.new_zeros(b, c, factor * h, factor * w)
-    jl = _jitter(low_jitter, b, "low_jitter", (h, w))
-    jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
     outs = []
     for i in range(b):
         ay = _axis(factor * h, factor, 1, float(jl[i, 1]), float(jh[i, 1]))
@@ -614,16 +621,11 @@ def resize_upsample(low: torch.Tensor, factor: int, low_jitter=None, high_jitter
     ``"bilinear"``, ``"bicubic"`` or ``"nearest"``; the border is extended. Returns ``(B, C,
     factor h, factor w)``, differentiable with respect to ``low``.
     """
-    check_float(low, "low")
-    check_int(factor, "factor", 1)
     if mode not in ("bilinear", "bicubic", "nearest"):
         raise SettingsError(f"mode: expected 'bilinear', 'bicubic' or 'nearest', got {mode!r}")
-    d = check_shape(low, ["B", "C", "h", "w"], "low")
-    b, c, h, w = d["B"], d["C"], d["h"], d["w"]
-    if b == 0 or c == 0 or h == 0 or w == 0:
+    b, c, h, w, jl, jh = _resample_inputs(low, factor, low_jitter, high_jitter)
+    if jl is None:
         return low.new_zeros(b, c, factor * h, factor * w)
-    jl = _jitter(low_jitter, b, "low_jitter", (h, w))
-    jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
     ys = torch.arange(factor * h, dtype=torch.float64) + 0.5
     xs = torch.arange(factor * w, dtype=torch.float64) + 0.5
     # full-resolution pixel centre (x + jx_high) / factor, in low-resolution pixels whose sample j

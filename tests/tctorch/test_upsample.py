@@ -393,14 +393,20 @@ def test_held_still_converges_to_full_resolution(f, spatial):
     assert float(up.gradient.abs().max()) == 0.0
 
 
+def _converged(gb, shade, f):
+    """An upsampler and its stream after the ``f * f`` frames that give every pixel its sample."""
+    up = SpatioTemporalUpsampler(factor=f)
+    stream = FrameStream()
+    for k in range(f * f):
+        a, c = sample_phase(k, f)
+        up.update(stream.next(gb), shade[:, :, a::f, c::f], _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
+    return up, stream
+
+
 def test_change_hands_over_to_spatial_and_cut_restarts():
     f = 2
     gb, shade = _static_scene(f, 4, 4)
-    up = SpatioTemporalUpsampler(factor=f)
-    stream = FrameStream()
-    for k in range(4):
-        a, c = sample_phase(k, f)
-        up.update(stream.next(gb), shade[:, :, a::f, c::f], _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
+    up, stream = _converged(gb, shade, f)
     new = shade + 2.0  # the lighting changed everywhere (by more than gradient_scale, relative)
     a, c = sample_phase(4, f)
     lg = _decimate_gb(gb, f, (a, c))
@@ -420,11 +426,7 @@ def test_change_hands_over_to_spatial_and_cut_restarts():
 def test_disocclusion_falls_back_to_spatial():
     f = 2
     gb, shade = _static_scene(f, 4, 6)
-    up = SpatioTemporalUpsampler(factor=f)
-    stream = FrameStream()
-    for k in range(4):
-        a, c = sample_phase(k, f)
-        up.update(stream.next(gb), shade[:, :, a::f, c::f], _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
+    up, stream = _converged(gb, shade, f)
     # everything is disoccluded: the previous depth no longer matches
     gb2 = GBuffer(**{**gb.layers(), "prev_depth": gb.depth * 3.0})
     a, c = sample_phase(4, f)
