@@ -12,7 +12,7 @@ the camera of :func:`tctorch.techniques.upsample.low_camera` at this frame's pha
 positions). The shading runs only at the low-resolution samples (``(W / f) (H / f)`` per frame);
 the reference shades every full-resolution pixel. Two shadings: the fbm
 :class:`tctorch.utils.shading.ExpensiveShader` (defaults: 12 octaves of texture, Lambert,
-Blinn-Phong), 30 frames (its full-resolution reference is what costs), and a smooth one (Lambert
+Blinn-Phong), 24 frames (its full-resolution reference is what costs), and a smooth one (Lambert
 and ambient, no texture: the low-frequency signal the method was made for), 60 frames. From the
 same low-resolution shading:
 
@@ -29,7 +29,8 @@ the reprojection into the previous frame), pooled over the frames after the firs
 temporal methods' start-up). Time per frame, CPU seconds of the process (all threads) and wall, median over
 frames: ``shade`` (the low-resolution shading), ``upsample`` (the method). The held-still run
 repeats frame 0 for ``f ** 2`` frames. Last, :func:`joint_bilateral_upsample` 4x4 to 1920x1080
-(a real orbit G-buffer) is timed on 2 threads beside a copy of its output's bytes.
+(a real orbit G-buffer) is timed on ``JBU_THREADS`` threads beside a copy of its output's bytes; the
+sequences run on ``--threads`` (default 1).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ LOW_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinat
 METHODS = ("bilinear", "bicubic", "spatial", "temporal", "spatiotemporal")
 SUN = (0.4, 1.0, 0.3)  # world direction toward the light of the smooth shading
 SMOOTH_AMBIENT = 0.15  # ambient irradiance of the smooth shading
+JBU_THREADS = 2  # torch threads of the 1080p filter timing (the issue's target is for 2 threads)
 
 
 def cpu_facts() -> dict:
@@ -182,13 +184,16 @@ def time_1080p(scene, renderer, repeats: int, taps_list=(2, 4)) -> dict:
     low = torch.rand(1, 3, 270, 480, generator=torch.Generator().manual_seed(0))
     out = torch.empty(1, 3, 1080, 1920)
     src = torch.rand_like(out)
-    res = {}
+    res = {"threads": JBU_THREADS}
+    before = torch.get_num_threads()
+    torch.set_num_threads(JBU_THREADS)
     for taps in taps_list:
         t = time_fn(lambda taps=taps: joint_bilateral_upsample(low, lgb, gb, 4, lcam, cam, taps=taps),
                     warmup=1, repeats=repeats)
         res[f"taps{taps}"] = {"median_s": t["median_s"], "cpu_median_s": t["cpu_median_s"], "all_s": t["all_s"]}
     c = time_fn(lambda: out.copy_(src), warmup=1, repeats=repeats)
     res["copy_output_median_s"] = c["median_s"]
+    torch.set_num_threads(before)
     return res
 
 
@@ -229,13 +234,15 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="192x108, 18 frames, 2 repeats at 1080p (taps 2 only)")
     p.add_argument("--frames", type=int, default=None)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads of the sequences (1: on a shared 2-core box, 2 threads spin-wait for "
+                        "each other and inflate CPU time); the 1080p filter timing uses JBU_THREADS")
     args = p.parse_args(argv)
     from data_gen.raycast import Renderer
     from data_gen.scenes import get_scene
 
     torch.set_num_threads(args.threads)
-    width, height, frames, smooth_frames, repeats = (192, 108, 18, 18, 2) if args.quick else (640, 360, 30, 60, 7)
+    width, height, frames, smooth_frames, repeats = (192, 108, 18, 18, 2) if args.quick else (640, 360, 24, 60, 7)
     frames = args.frames or frames
     factors = (2, 4)
     scene = get_scene("orbit")
