@@ -45,8 +45,13 @@ import torch
 from benchmarks.common import figure_path, machine_info, time_fn, write_result
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
-from tctorch.techniques.upsample import (SpatioTemporalUpsampler, joint_bilateral_upsample, low_camera,
-                                         resize_upsample, sample_phase)
+from tctorch.techniques.upsample import (
+    SpatioTemporalUpsampler,
+    joint_bilateral_upsample,
+    low_camera,
+    resize_upsample,
+    sample_phase,
+)
 from tctorch.utils.metrics import mse
 from tctorch.utils.shading import ExpensiveShader, lambert
 

@@ -12,14 +12,20 @@ from __future__ import annotations
 
 import math
 import time
+from functools import partial
 
 import numpy as np
 import torch
 
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
-from tctorch.techniques.upsample import (SpatioTemporalUpsampler, joint_bilateral_upsample, low_camera,
-                                         resize_upsample, sample_phase)
+from tctorch.techniques.upsample import (
+    SpatioTemporalUpsampler,
+    joint_bilateral_upsample,
+    low_camera,
+    resize_upsample,
+    sample_phase,
+)
 from tctorch.utils.metrics import mse
 from tctorch.utils.shading import ExpensiveShader
 
@@ -72,9 +78,9 @@ def section(ctx: ReportContext) -> SectionOutput:
         taps = frame.taps(ReprojectSettings())
         dis = None if taps is None else gb.hit & ~taps.valid
         outs = {}
-        for m, fn in (("bilinear", lambda: resize_upsample(low, factor, lcam, cam)),
-                      ("joint bilateral", lambda: joint_bilateral_upsample(low, lgb, gb, factor, lcam, cam)),
-                      ("spatio-temporal", lambda: up.update(frame, low, lgb, lcam))):
+        for m, fn in (("bilinear", partial(resize_upsample, low, factor, lcam, cam)),
+                      ("joint bilateral", partial(joint_bilateral_upsample, low, lgb, gb, factor, lcam, cam)),
+                      ("spatio-temporal", partial(up.update, frame, low, lgb, lcam))):
             s = time.perf_counter()
             outs[m] = fn()
             times[m].append(time.perf_counter() - s)

@@ -50,16 +50,23 @@ from samples at most a pixel away is trusted over the spatial estimate, whose sa
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Sequence
+from functools import cache
 
 import torch
 from torch import nn
 
 from ..core.camera import Camera, pixel_to_ndc
-from ..core.checks import (check_bool, check_float, check_int, check_range, check_same_device, check_shape,
-                           resolve_settings)
+from ..core.checks import (
+    check_bool,
+    check_float,
+    check_int,
+    check_range,
+    check_same_device,
+    check_shape,
+    resolve_settings,
+)
 from ..core.errors import DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
@@ -102,7 +109,7 @@ class JointBilateralSettings:
 
 
 # ------------------------------------------------------------------------------------ phases
-@lru_cache(maxsize=None)
+@cache
 def sample_phases(factor: int) -> tuple[tuple[int, int], ...]:
     """The ``factor ** 2`` sub-pixel positions ``(row, column)`` in the order the phase cycles through.
 
@@ -334,7 +341,8 @@ def _replicate_padding(dst: torch.Tensor, ry, rx) -> None:
 
 
 def _from_planes(dst: torch.Tensor, src: torch.Tensor, ry, rx) -> None:
-    """Inverse of :func:`_to_planes`: the image pixels of ``src`` ``(..., f, f, By, Bx)`` into ``dst`` ``(..., H, W)``."""
+    """Inverse of :func:`_to_planes`: the image pixels of ``src`` ``(..., f, f, By, Bx)`` into ``dst``
+    ``(..., H, W)``."""
     f = len(ry)
     for my, (b0, b1, i0) in enumerate(ry):
         for mx, (c0, c1, j0) in enumerate(rx):
@@ -419,7 +427,7 @@ class _Plan:
         n_q / sigma_normal`` (that is ``-(1 - n_p . n_q) / sigma_normal`` up to a per-pixel constant,
         which the normalisation removes).
         """
-        k, bx, f = self.k, self.ax.blocks, self.f
+        k, bx = self.k, self.ax.blocks
         n = rows.stop - rows.start
         logw, tmp, match = self.work[:, ..., :n, :]
         if self.nl is not None:
@@ -527,7 +535,8 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
         Differentiable with respect to ``low`` (not the guides). Empty images give empty results.
 
     >>> gb = lambda h, w: GBuffer(hit=torch.ones(1, 1, h, w, dtype=torch.bool), depth=torch.ones(1, 1, h, w),
-    ...                           normal=torch.ones(1, 3, h, w) / 3 ** 0.5, object_id=torch.zeros(1, 1, h, w, dtype=torch.int32))
+    ...                           normal=torch.ones(1, 3, h, w) / 3 ** 0.5,
+    ...                           object_id=torch.zeros(1, 1, h, w, dtype=torch.int32))
     >>> joint_bilateral_upsample(torch.rand(1, 3, 4, 6), gb(4, 6), gb(8, 12), 2).shape
     torch.Size([1, 3, 8, 12])
     """
@@ -548,7 +557,8 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
         ay, ax = plan.ay, plan.ax
         starts = range(0, ay.blocks, plan.band)
         if grad:
-            bands = [_band_values(plan, slice(r, min(r + plan.band, ay.blocks)), s, low_b, finite, None) for r in starts]
+            bands = [_band_values(plan, slice(r, min(r + plan.band, ay.blocks)), s, low_b, finite, None)
+                     for r in starts]
             full = _from_blocks(torch.cat(bands, -2), ay, ax, factor * h, factor * w)
         else:
             planes = low.new_empty(c, factor, factor, ay.blocks, ax.blocks)
@@ -815,8 +825,8 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         cache = h_r.clone()
         for i, (a, o) in enumerate(phases):
             okb = ok[i]
-            a_new = torch.where(c_at[i] > 0, torch.maximum(g[i, :, a::f, o::f], torch.full_like(okb, s.alpha, dtype=dt)),
-                                torch.ones((), dtype=dt))
+            refresh = torch.maximum(g[i, :, a::f, o::f], torch.full_like(okb, s.alpha, dtype=dt))
+            a_new = torch.where(c_at[i] > 0, refresh, torch.ones((), dtype=dt))
             blended = torch.lerp(h_at[i], torch.where(okb, low[i], h_at[i]), a_new)
             cache[i, :, a::f, o::f] = blended
             conf[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), conf[i, :, a::f, o::f])

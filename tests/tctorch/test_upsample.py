@@ -6,16 +6,26 @@ import math
 
 import pytest
 import torch
-from conftest import assert_close
 
 from tctorch import Camera, GBuffer
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 from tctorch.core.frame import FrameStream
-from tctorch.core.reproject import ReprojectSettings
-from tctorch.techniques.upsample import (JointBilateralSettings, JointBilateralUpsample, SpatioTemporalSettings,
-                                         SpatioTemporalUpsampler, joint_bilateral_upsample, joint_bilateral_weights,
-                                         low_camera, nearest_upsample, phase_jitter, resize_upsample, sample_phase,
-                                         sample_phases)
+from tctorch.techniques.upsample import (
+    JointBilateralSettings,
+    JointBilateralUpsample,
+    SpatioTemporalSettings,
+    SpatioTemporalUpsampler,
+    joint_bilateral_upsample,
+    joint_bilateral_weights,
+    low_camera,
+    nearest_upsample,
+    phase_jitter,
+    resize_upsample,
+    sample_phase,
+    sample_phases,
+)
+
+from conftest import assert_close
 
 
 # ------------------------------------------------------------------------------ scenes
@@ -71,7 +81,7 @@ def _slow(low, lg, hg, f, jl, jh, s: JointBilateralSettings):
         return max(int(g.object_id[bi, 0, y, x]), 0) if s.object_id else 0
 
     for bi in range(b):
-        for I in range(H):
+        for I in range(H):  # noqa: E741 (full-resolution row, as in the paper)
             for J in range(W):
                 uy = (I + 0.5 + float(jh[bi, 1])) / f - 0.5 - float(jl[bi, 1])
                 ux = (J + 0.5 + float(jh[bi, 0])) / f - 0.5 - float(jl[bi, 0])
@@ -79,7 +89,8 @@ def _slow(low, lg, hg, f, jl, jh, s: JointBilateralSettings):
                 cp = cls(hg, bi, I, J)
                 zp = float(hg.depth[bi, 0, I, J])
                 zp_ok = bool(hg.hit[bi, 0, I, J]) and math.isfinite(zp) and zp > 0
-                npv = hg.normal[bi, :, I, J].double() if bool(hg.hit[bi, 0, I, J]) else torch.zeros(3, dtype=torch.float64)
+                zero3 = torch.zeros(3, dtype=torch.float64)
+                npv = hg.normal[bi, :, I, J].double() if bool(hg.hit[bi, 0, I, J]) else zero3
                 taps = []
                 for ty in range(k):
                     for tx in range(k):
@@ -94,7 +105,7 @@ def _slow(low, lg, hg, f, jl, jh, s: JointBilateralSettings):
                             r = (zq if zq_ok else 0.0) * (1.0 / zp if zp_ok else 0.0) - 1.0
                             wr *= math.exp(-0.5 * r * r / s.sigma_depth ** 2)
                         if s.normal:
-                            nq = lg.normal[bi, :, qy, qx].double() if bool(lg.hit[bi, 0, qy, qx]) else torch.zeros(3, dtype=torch.float64)
+                            nq = lg.normal[bi, :, qy, qx].double() if bool(lg.hit[bi, 0, qy, qx]) else zero3
                             e = 1.0 - float((npv * nq).sum())
                             wr *= math.exp(-e / s.sigma_normal)
                         taps.append((ws, wr, low[bi, :, qy, qx].double()))
@@ -131,7 +142,8 @@ def test_matches_slow_loop_without_optional_terms():
     assert_close(joint_bilateral_upsample(low, lg, hg, f, jl, None, s), _slow(low, lg, hg, f, jl, torch.zeros(1, 2), s))
     lg2 = GBuffer(hit=lg.hit)  # the terms that are off need no layers
     hg2 = GBuffer(hit=hg.hit)
-    assert_close(joint_bilateral_upsample(low, lg2, hg2, f, jl, None, s), _slow(low, lg, hg, f, jl, torch.zeros(1, 2), s))
+    want = _slow(low, lg, hg, f, jl, torch.zeros(1, 2), s)
+    assert_close(joint_bilateral_upsample(low, lg2, hg2, f, jl, None, s), want)
 
 
 @pytest.mark.parametrize("f", [2, 3, 4])
@@ -309,7 +321,8 @@ def test_bad_input():
         joint_bilateral_upsample(low, lg, hg, 2, cam)
     # empty images and batches: empty results
     e = _smooth_guides(0, 3, 4, torch.float32)
-    assert joint_bilateral_upsample(torch.rand(0, 3, 3, 4), e, _smooth_guides(0, 6, 8, torch.float32), 2).shape == (0, 3, 6, 8)
+    e2 = _smooth_guides(0, 6, 8, torch.float32)
+    assert joint_bilateral_upsample(torch.rand(0, 3, 3, 4), e, e2, 2).shape == (0, 3, 6, 8)
     z = GBuffer(hit=torch.ones(1, 1, 0, 4, dtype=torch.bool), depth=torch.ones(1, 1, 0, 4),
                 normal=torch.ones(1, 3, 0, 4), object_id=torch.zeros(1, 1, 0, 4, dtype=torch.int32))
     z2 = GBuffer(hit=torch.ones(1, 1, 0, 8, dtype=torch.bool), depth=torch.ones(1, 1, 0, 8),
@@ -486,7 +499,8 @@ def test_resize_puts_samples_at_their_positions():
     inside = (xs >= 0) & (xs <= 5)
     assert_close(out[0, 0, :, inside], xs[inside].expand(20, -1))
     x = low.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda t: resize_upsample(t, 2, jl), (x[:1, :1, :3, :3].detach().requires_grad_(True),))
+    small = x[:1, :1, :3, :3].detach().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: resize_upsample(t, 2, jl), (small,))
     with pytest.raises(SettingsError):
         resize_upsample(low, 2, mode="area")
     assert resize_upsample(torch.rand(0, 3, 4, 4), 2).shape == (0, 3, 8, 8)
