@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.upsample            # 640x360, factors 2 and 4 (~8 min)
     .venv/bin/python -m benchmarks.upsample --quick    # 192x108, 18 frames, a shorter 1080p timing (~1-2 min)
+    .venv/bin/python -m benchmarks.upsample --jbu-only # rerun only the 1080p filter timing (a quieter moment)
 
 Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
 
@@ -29,20 +30,21 @@ the reprojection into the previous frame), pooled over the frames after the firs
 temporal methods' start-up). Time per frame, CPU seconds of the process (all threads) and wall, median over
 frames: ``shade`` (the low-resolution shading), ``upsample`` (the method). The held-still run
 repeats frame 0 for ``f ** 2`` frames. Last, :func:`joint_bilateral_upsample` 4x4 to 1920x1080
-(a real orbit G-buffer) is timed on ``JBU_THREADS`` threads beside a copy of its output's bytes; the
+(a real orbit G-buffer) is timed on 1 and ``JBU_THREADS`` threads beside a copy of its output's bytes; the
 sequences run on ``--threads`` (default 1).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import time
 
 import torch
 
-from benchmarks.common import figure_path, machine_info, time_fn, write_result
+from benchmarks.common import RESULTS, figure_path, machine_info, time_fn, write_result
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (
@@ -191,13 +193,15 @@ def time_1080p(scene, renderer, repeats: int, taps_list=(2, 4)) -> dict:
     src = torch.rand_like(out)
     res = {"threads": JBU_THREADS}
     before = torch.get_num_threads()
-    torch.set_num_threads(JBU_THREADS)
-    for taps in taps_list:
-        t = time_fn(lambda taps=taps: joint_bilateral_upsample(low, lgb, gb, 4, lcam, cam, taps=taps),
-                    warmup=1, repeats=repeats)
-        res[f"taps{taps}"] = {"median_s": t["median_s"], "cpu_median_s": t["cpu_median_s"], "all_s": t["all_s"]}
-    c = time_fn(lambda: out.copy_(src), warmup=1, repeats=repeats)
-    res["copy_output_median_s"] = c["median_s"]
+    for threads in sorted({1, JBU_THREADS}):
+        torch.set_num_threads(threads)
+        for taps in taps_list:
+            t = time_fn(lambda taps=taps: joint_bilateral_upsample(low, lgb, gb, 4, lcam, cam, taps=taps),
+                        warmup=1, repeats=repeats)
+            res[f"taps{taps}_threads{threads}"] = {"median_s": t["median_s"], "min_s": t["min_s"],
+                                                   "cpu_median_s": t["cpu_median_s"], "all_s": t["all_s"]}
+        c = time_fn(lambda: out.copy_(src), warmup=1, repeats=repeats)
+        res[f"copy_output_threads{threads}_median_s"] = c["median_s"]
     torch.set_num_threads(before)
     return res
 
@@ -242,9 +246,22 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads of the sequences (1: on a shared 2-core box, 2 threads spin-wait for "
                         "each other and inflate CPU time); the 1080p filter timing uses JBU_THREADS")
+    p.add_argument("--jbu-only", action="store_true",
+                   help="rerun only the 1080p filter timing and update it in the existing result file")
     args = p.parse_args(argv)
     from data_gen.raycast import Renderer
     from data_gen.scenes import get_scene
+
+    if args.jbu_only:
+        name = "upsample_quick" if args.quick else "upsample"
+        result = json.loads((RESULTS / f"{name}.json").read_text())
+        scene = get_scene("orbit")
+        result["jbu_1080p_4x4"] = time_1080p(scene, Renderer(scene, threads=2), 3 if args.quick else 7)
+        result["jbu_1080p_4x4"]["machine"] = {**machine_info(), **cpu_facts()}
+        print(result["jbu_1080p_4x4"])
+        path = write_result(name, result)
+        print(f"wrote {path}")
+        return result
 
     torch.set_num_threads(args.threads)
     width, height, frames, smooth_frames, repeats = (192, 108, 18, 18, 2) if args.quick else (640, 360, 24, 60, 7)
