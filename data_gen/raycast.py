@@ -385,7 +385,8 @@ class Renderer:
         if native not in (None, True, False):
             raise SettingsError(f"Renderer.native: expected None, True or False, got {native!r}")
         if native and not _raycast_native.available():
-            raise SettingsError(f"Renderer(native=True): the native kernel is unavailable: {_raycast_native.LIBRARY.error()}")
+            raise SettingsError("Renderer(native=True): the native kernel is unavailable: "
+                                f"{_raycast_native.LIBRARY.error()}")
         self.scene = scene
         self.threads = threads
         self.native = native
@@ -517,7 +518,8 @@ class Renderer:
             c = np.float32(oc @ oc) - r * r
         else:
             b = d @ mv.centre - np.einsum("ij,ij->i", o, d)
-            c = (np.float32(mv.centre @ mv.centre) - r * r) - np.float32(2.0) * (o @ mv.centre) + np.einsum("ij,ij->i", o, o)
+            c = (np.float32(mv.centre @ mv.centre) - r * r) - np.float32(2.0) * (o @ mv.centre) \
+                + np.einsum("ij,ij->i", o, o)
         disc = b * b - dd * c
         sq = np.sqrt(np.maximum(disc, 0))
         ok = disc >= 0
@@ -732,7 +734,8 @@ class Renderer:
         lp[miss] = -1
         t = np.where(hit, t, np.float32(np.inf))
         dt = origins.dtype if origins.dtype == torch.float64 else torch.float32
-        position = (torch.from_numpy(pos).to(dt) + torch.from_numpy(self.origin).to(dt)) * torch.from_numpy(hit)[:, None]
+        position = (torch.from_numpy(pos).to(dt) + torch.from_numpy(self.origin).to(dt)) \
+            * torch.from_numpy(hit)[:, None]
         return Hits(torch.from_numpy(t), torch.from_numpy(obj), torch.from_numpy(lp),
                     torch.from_numpy(np.stack((u, v), 1)), torch.from_numpy(np.ascontiguousarray(gn.T)), position)
 
@@ -794,14 +797,16 @@ class Renderer:
         key = (cam.width, cam.height, tuple(cam.intrinsics[0].flatten().tolist()))
         d0 = self._dirs_cache.get(key)
         if d0 is None:
-            d0 = np.ascontiguousarray(cam.ray_directions_view(jittered=False, dtype=torch.float32).reshape(-1, 3).numpy().T)
+            d0 = cam.ray_directions_view(jittered=False, dtype=torch.float32).reshape(-1, 3).numpy()
+            d0 = np.ascontiguousarray(d0.T)
             self._dirs_cache.clear()  # one image size at a time: a 1080p entry is 25 MB
             self._dirs_cache[key] = d0
         zero = torch.zeros(1, 1, 2, dtype=torch.float64)
         ones = torch.ones(1, 1, dtype=torch.float64)
         shift = (cam.pixel_to_view(zero + cam.jitter[:, None, :], ones) - cam.pixel_to_view(zero, ones))[0, 0]
         w = cam.world_from_view[0].numpy()
-        return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0=d0, rot=_f32(w[:3, :3]), shift=_f32(w[:3, :3] @ shift.numpy()),
+        return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0=d0, rot=_f32(w[:3, :3]),
+                     shift=_f32(w[:3, :3] @ shift.numpy()),
                      native=self._native_on() if native is None else native)
 
     def _pixel_from_render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -920,7 +925,8 @@ class Renderer:
         rects = self._screen_candidates(cam, moving, pm, pc)
         sphere_test = any(mv.slot not in rects for mv in moving)  # a ray test needs |d|^2
         self._arrays.next_frame()
-        L = {name: self._arrays.empty((c, n), np.int32 if name in GBuffer.INT_LAYERS else bool if name == "hit" else npd)
+        L = {name: self._arrays.empty((c, n), np.int32 if name in GBuffer.INT_LAYERS
+                                      else bool if name == "hit" else npd)
              for name, c in GBuffer.CHANNELS.items() if name in want}
         frame = None
         if native:

@@ -29,7 +29,8 @@ from tctorch.techniques.upsample import (
 from tctorch.utils.metrics import mse
 from tctorch.utils.shading import ExpensiveShader
 
-from .report import ReportContext, SectionOutput
+from .report_context import ReportContext
+from .report_registry import SectionOutput, register_section
 
 FACTORS = (4, 2)  # the first that divides the demo's image size is used
 OCTAVES = 4  # fbm octaves of the shader (fewer than its default: the section shades every frame twice)
@@ -51,6 +52,7 @@ def _fmt(x: float) -> str:
     return f"{x:.1f}" if math.isfinite(x) else ("exact" if x > 0 else "n/a")
 
 
+@register_section("Spatio-temporal upsampling", order=80)
 def section(ctx: ReportContext) -> SectionOutput:
     """Spatio-temporal upsampling over the demo sequence: a table of PSNR and times, one image."""
     factor = next((f for f in FACTORS if ctx.width % f == 0 and ctx.height % f == 0), None)

@@ -16,7 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 # Files that other work in progress still changes; each is linted again once it lands.
-EXCLUDED = ("data_gen/raycast.py", "data_gen/reference.py", "tctorch/utils/metrics.py", "benchmarks/common.py")
+EXCLUDED: tuple[str, ...] = ()  # files ruff skips (none: the whole repository is checked)
 
 
 def test_ruff_check_passes():

@@ -38,7 +38,7 @@ give float32. All measures are differentiable w.r.t. ``pred`` / ``frames`` (``rm
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import kornia
 import torch
@@ -350,7 +350,8 @@ def warped_flicker(frames: torch.Tensor, warped_previous: torch.Tensor | Warp,
         for t in range(1, d["T"]):
             out = warped_previous(t, frames[t - 1:t])
             if not (isinstance(out, tuple) and len(out) == 2):
-                raise DTypeError(f"warped_previous({t}, ...): expected a (warped, valid) tuple, got {type(out).__name__}")
+                raise DTypeError(f"warped_previous({t}, ...): expected a (warped, valid) tuple, "
+                                 f"got {type(out).__name__}")
             w, v = out
             check_shape(w, [1, d["C"], d["H"], d["W"]], f"warped_previous({t}, ...)[0]")
             ws.append(w)
