@@ -55,9 +55,9 @@ from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_
 __all__ = [
     "DEFAULT_ALPHA", "HISTORY_LENGTH_MAX", "SIGNAL_BLUR_RADIUS", "BLUR_SIM_WEIGHT_CUTOFF", "BLUR_SIM_MAX_FRAMES",
     "equivalent_samples", "ema", "history_alpha", "AccumulateSettings", "DEFAULT_ACCUMULATE", "Accumulation",
-    "VARIANCE_DENOM_MIN", "blur_weight", "blur_variance", "alpha_blur_bound", "simulate_blur_variance",
-    "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate", "reproject_accumulation",
-    "Accumulator",
+    "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "blur_variance", "alpha_blur_bound",
+    "simulate_blur_variance", "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate",
+    "reproject_accumulation", "Accumulator",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -201,6 +201,16 @@ class Accumulation(NamedTuple):
         """``(B, C, H, W)`` standard error of ``mean``: ``sqrt(variance * weight_sq)``."""
         return (self.variance() * self.weight_sq).sqrt()
 
+    def converged(self, max_length: float, max_error: float) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: the history is at its cap (``length >= max_length - LENGTH_CAP_SLACK``)
+        and the :meth:`standard_error` of every channel is below ``max_error`` (sample units).
+
+        Such a pixel gains next to nothing from another sample (Nehab et al. 2007 reuse it without
+        reshading). Needs ``second_moment``; False wherever a value is not finite.
+        """
+        capped = self.length >= max_length - LENGTH_CAP_SLACK
+        return capped & (self.standard_error() < max_error).all(1, keepdim=True)
+
     def packed(self) -> list[torch.Tensor]:
         """The history fields in their packed order, ``[mean, second_moment (if any), length,
         weight_sq]``, each ``(B, ., H, W)`` in the dtype of ``mean`` (concatenated along dim 1 they
@@ -212,6 +222,7 @@ class Accumulation(NamedTuple):
 
 
 VARIANCE_DENOM_MIN = 1e-6  # 1 - weight_sq below this means one sample: variance unknown, reported 0
+LENGTH_CAP_SLACK = 0.5  # samples: a bilinear fetch of capped lengths lands within rounding of the cap
 
 
 # ---------------------------------------------------------------------------------- alpha bounds

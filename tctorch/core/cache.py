@@ -33,7 +33,7 @@ import torch
 
 from . import kernels
 from .accumulate import AccumulateSettings, Accumulation, accumulate
-from .checks import FLOAT_DTYPES, check_dtype, check_float, check_shape, check_tensor
+from .checks import FLOAT_DTYPES, check_dtype, check_finite_sample, check_float, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
 from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
@@ -250,20 +250,58 @@ class ReprojectionCache(TemporalTechnique):
         self._valid.zero_()
         return Reprojection(self._parts(self._fetched)[0], self._valid, None)
 
-    def _check_inputs(self, frame: Frame, sample: torch.Tensor) -> None:
+    def fetched_state(self) -> Accumulation:
+        """The history of the frame of the last :meth:`lookup`, reprojected into it (views; 0 at misses).
+
+        ``Accumulation(mean, second_moment, length, weight_sq, alpha)`` of the current frame's pixels
+        before its sample is blended, e.g. for ``.converged(...)`` (which pixels need no new sample).
+        """
+        parts = self._parts(self._fetched)
+        moments = self.accumulate_settings.moments
+        return Accumulation(parts[0], parts[1] if moments else None, parts[-2], parts[-1], self._alpha)
+
+    def update(self, frame: Frame, sample: torch.Tensor, shaded: torch.Tensor | None = None) -> torch.Tensor:
+        """Blend ``sample`` ``(B, C, H, W)`` float (finite everywhere) into the history; return the mean.
+
+        ``shaded``: optional ``(B, 1, H, W)`` bool, the pixels whose sample was computed this frame;
+        elsewhere the sample is not read and every pixel that hits keeps its reprojected history
+        unchanged (mean, moments, length; ``alpha`` 0). ``shaded`` must include every miss (else
+        :class:`~tctorch.core.errors.SettingsError`, the history unchanged). ``None``: every pixel
+        was shaded. The returned tensor is a view, valid until the next call.
+        """
+        return super().update(frame, sample, shaded)
+
+    def _check_inputs(self, frame: Frame, sample: torch.Tensor, shaded: torch.Tensor | None = None) -> None:
         check_float(sample, "sample")
         b, h, w = frame.shape
         check_shape(sample, [b, "C", h, w], "sample")
+        if shaded is None:
+            check_finite_sample(sample, "ReprojectionCache")
+        else:
+            check_dtype(shaded, [torch.bool], "shaded")
+            check_shape(shaded, [b, 1, h, w], "shaded")
+            # only the shaded pixels are read: the rest may hold anything
+            check_finite_sample(torch.where(shaded, sample, 0.0), "ReprojectionCache")
         self._check_layers(frame.gbuffer)
         shape = tuple(sample.shape)
         if self._shape_fixed and shape != self.shape:
             raise ShapeError(f"ReprojectionCache: expected a sample of shape {self.shape} like the earlier frames, "
                              f"got {shape}; call reset() before a frame of another shape")
 
-    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor,
+              shaded: torch.Tensor | None = None) -> torch.Tensor:
         self._buffers_for(tuple(sample.shape))
         fetched = self._fetched_for is frame
         self._fetched_for = None
+        if shaded is not None:
+            if previous is not None and not fetched:
+                self._fetch(frame)
+            unshaded_misses = ~shaded & ~self._valid if previous is not None else ~shaded
+            if bool(unshaded_misses.any()):
+                raise SettingsError(f"ReprojectionCache.update: shaded leaves out {int(unshaded_misses.sum())} "
+                                    f"pixels that miss the history (lookup(frame).valid is False there), which "
+                                    f"have no value without their sample; shade every miss")
+            return self._blend(frame, previous, torch.where(shaded, sample, 0.0), shaded)
         if previous is not None and not fetched:
             # taps another technique already asked for are reused (fetch + blend), not recomputed
             # by the compiled step
@@ -274,8 +312,10 @@ class ReprojectionCache(TemporalTechnique):
             self._fetch(frame)
         return self._blend(frame, previous, sample)
 
-    def _blend(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
-        """:func:`accumulate` of ``sample`` into the fetched history (none without ``previous``)."""
+    def _blend(self, frame: Frame, previous: Frame | None, sample: torch.Tensor,
+               shaded: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`accumulate` of ``sample`` into the fetched history (none without ``previous``);
+        hits outside ``shaded`` keep the fetched history."""
         s = self.accumulate_settings
         smp = sample.to(self.dtype)
         if previous is None:
@@ -287,6 +327,12 @@ class ReprojectionCache(TemporalTechnique):
             motion = frame.gbuffer.motion if s.blur_tolerance is not None else None
             acc = accumulate(smp, hist, self._valid, s, motion)
         out = self._parts(self._state)
+        if shaded is not None and previous is not None:
+            keep = self._valid & ~shaded
+            for dst, src, hist in zip(out, acc.packed(), self._parts(self._fetched)):
+                dst.copy_(torch.where(keep, hist, src))
+            self._alpha.copy_(torch.where(keep, 0.0, acc.alpha))
+            return out[0]
         for dst, src in zip(out, acc.packed()):
             dst.copy_(src)
         self._alpha.copy_(acc.alpha)

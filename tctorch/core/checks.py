@@ -16,7 +16,8 @@ from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, Shap
 
 __all__ = [
     "FLOAT_DTYPES", "check_tensor", "check_shape", "check_float", "check_dtype", "check_same_device",
-    "check_finite", "check_range", "settings_from", "resolve_settings", "check_bool", "check_int",
+    "check_finite", "check_finite_sample", "check_range", "settings_from", "resolve_settings", "check_bool",
+    "check_int",
 ]
 
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -99,13 +100,42 @@ def check_same_device(*named: tuple[str, torch.Tensor | None]) -> torch.device |
     return device
 
 
+def _all_finite(x: torch.Tensor) -> bool:
+    """True if no entry of ``x`` is NaN or Inf (True when empty)."""
+    if x.numel() == 0:
+        return True
+    # a finite sum proves every entry finite in one read (the common case); a NaN/Inf entry, or an
+    # overflowing sum of finite ones, falls through to the exact test
+    if x.is_floating_point() and bool(torch.isfinite(x.sum())):
+        return True
+    return bool(torch.isfinite(x).all())
+
+
 def check_finite(x: torch.Tensor, name: str, where: torch.Tensor | None = None) -> torch.Tensor:
     """Raise :class:`NonFiniteError` if ``x`` (restricted to the bool mask ``where``) has NaN/Inf."""
     vals = x if where is None else x[where.expand_as(x)]
-    if vals.numel() and not bool(torch.isfinite(vals).all()):
+    if not _all_finite(vals):
         bad = int((~torch.isfinite(vals)).sum())
         raise NonFiniteError(f"{name}: expected finite values, found {bad} NaN/Inf entries")
     return x
+
+
+def check_finite_sample(sample: torch.Tensor, technique: str) -> torch.Tensor:
+    """The non-finite rule of every temporal technique: a shaded sample must be finite at every pixel.
+
+    A NaN or Inf entry raises :class:`NonFiniteError` before the technique's state changes (its
+    history stays as it was, so the frame can be given again, e.g. through ``torch.nan_to_num``).
+    Treating such a pixel as a miss would still put the value into this frame's output there and
+    into the history that the next frame's bilinear taps read at the neighbours; refusing it keeps
+    every pixel of every later frame finite. ``sample`` is ``(B, C, H, W)`` float, any units.
+    """
+    if not _all_finite(sample):
+        bad = ~torch.isfinite(sample)
+        b, c, i, j = (int(v) for v in bad.nonzero()[0])
+        raise NonFiniteError(f"{technique}: sample: expected finite values at every pixel, found {int(bad.sum())} "
+                             f"NaN/Inf entries (first at b={b}, c={c}, row {i}, column {j}); the history is "
+                             f"unchanged: give the frame again with the pixel repaired (e.g. torch.nan_to_num)")
+    return sample
 
 
 def check_range(value: float, name: str, lo: float | None = None, hi: float | None = None,

@@ -40,15 +40,26 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any, ClassVar
 
+import torch
+
 from .camera import Camera
 from .checks import check_bool, resolve_settings
 from .errors import DTypeError, StaleInputError
 from .gbuffer import GBuffer
-from .reproject import ReprojectionTaps, ReprojectSettings, reprojection_taps
+from .reproject import (
+    STATIC_MOTION_TOLERANCE,
+    ReprojectionTaps,
+    ReprojectSettings,
+    motion_from_depth,
+    reprojection_taps,
+)
 
-__all__ = ["DEFAULT_REPROJECT", "Frame", "FrameStream", "TemporalTechnique"]
+__all__ = ["DEFAULT_REPROJECT", "CAMERA_MOTION_KEY", "MOVING_KEY", "Frame", "FrameStream", "TemporalTechnique"]
 
 DEFAULT_REPROJECT = ReprojectSettings()  # the taps' settings when a technique names none
+# Frame.memo keys of the object-motion test (Frame.moving_objects), shared by every technique:
+CAMERA_MOTION_KEY = ("motion_from_depth",)  # -> (motion, prev_depth) of a static scene, from the two cameras
+MOVING_KEY = ("moving objects",)  # -> (B, 1, H, W) bool pixels whose motion is not the camera's alone
 
 
 class Frame:
@@ -132,6 +143,10 @@ class Frame:
         """True if :meth:`taps` already computed the taps for ``settings`` (another technique asked first)."""
         return self.known(_taps_key(settings))
 
+    def computed_taps(self) -> list[ReprojectSettings]:
+        """The settings whose taps :meth:`taps` computed for this frame so far (each once)."""
+        return [k[1] for k in self._memo if isinstance(k, tuple) and len(k) == 2 and k[0] == "taps"]
+
     def taps(self, settings: ReprojectSettings | None = None) -> ReprojectionTaps | None:
         """The reprojection taps of this frame into ``previous`` (``None`` without a previous frame).
 
@@ -145,6 +160,32 @@ class Frame:
             return None
         s = key[1]
         return self.memo(key, lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera, prev.camera))
+
+    def camera_motion(self) -> tuple:
+        """``(motion, prev_depth)`` a static scene would have between ``previous`` and this frame
+        (:func:`~tctorch.core.reproject.motion_from_depth` of this frame's depth and the two cameras),
+        made once per frame. Needs ``depth``, ``camera`` and ``previous.camera``."""
+        prev = self.previous
+        return self.memo(CAMERA_MOTION_KEY, lambda: motion_from_depth(self.gbuffer.depth, self.camera, prev.camera))
+
+    def moving_objects(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: hit pixels (finite positive ``depth``) whose ``motion`` differs from the
+        camera's alone (:meth:`camera_motion`) by more than ``STATIC_MOTION_TOLERANCE`` px in a component
+        (non-finite motion counts as moving), made once per frame.
+
+        All False without a ``motion`` layer (nothing but the camera is known to move). Needs ``depth``,
+        ``camera`` and ``previous.camera``.
+        """
+        def make() -> torch.Tensor:
+            gb = self.gbuffer
+            hit = torch.isfinite(gb.depth) & (gb.depth > 0)
+            if gb.motion is None:
+                return torch.zeros_like(hit)
+            cam_motion, _ = self.camera_motion()
+            diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
+            return ~(diff <= STATIC_MOTION_TOLERANCE) & hit
+
+        return self.memo(MOVING_KEY, make)
 
     def next(self, gbuffer: GBuffer, camera: Camera | None = None, scene_static: bool | None = None) -> Frame:
         """The frame after this one (its ``previous`` is this frame, whose own ``previous`` is dropped)."""

@@ -87,7 +87,7 @@ import torch
 
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
-from ..core.checks import check_bool, check_float, check_int, check_range, check_same_device
+from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
@@ -652,6 +652,7 @@ class AmortizedSupersampler(TemporalTechnique):
         check_float(sample, "sample")
         if sample.dim() != 4 or min(sample.shape) < 1:
             raise ShapeError(f"sample: expected (B, C, H, W) with every size >= 1, got {tuple(sample.shape)}")
+        check_finite_sample(sample, "AmortizedSupersampler")
         shape = tuple(sample.shape)
         if not self._shape_free and shape != self.shape:
             raise ShapeError(f"sample: expected shape {self.shape} like the earlier frames, got {shape}; "

@@ -40,9 +40,9 @@ from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, repr
 from ..core.camera import Camera
 from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
-from ..core.frame import Frame, TemporalTechnique
+from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import STATIC_MOTION_TOLERANCE, ReprojectSettings, motion_from_depth, reprojection_taps
+from ..core.reproject import ReprojectSettings, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     SSAOFrame,
@@ -219,7 +219,10 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     hpoints, hbasis = _select(frame.hpoints, sel), _select(frame.hbasis, sel)
     m = _gather_pixels(index, motion.to(cdt))
     zp = _gather_pixels(index, prev_depth.to(cdt))[0]
-    has_prev = torch.isfinite(zp) & (zp > 0)
+    # without a finite previous position (non-finite motion, a point behind the previous eye) the
+    # taps miss the pixel: nothing to invalidate
+    has_prev = torch.isfinite(zp) & (zp > 0) & torch.isfinite(m).all(0)
+    m = torch.where(has_prev, m, 0.0)
     zp = torch.where(has_prev, zp, 1.0)
     cols = torch.remainder(index, frame.width).to(cdt) + 0.5
     rows = torch.div(index, frame.width, rounding_mode="floor").to(cdt) + 0.5
@@ -250,7 +253,8 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
             change = change * caused
         delta = torch.maximum(delta, change)
     conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
-    conf = torch.where(has_prev & sel_valid, conf, 1.0)
+    # a distance that overflowed (motion far outside the image) says nothing survived
+    conf = torch.where(has_prev & sel_valid, torch.nan_to_num(conf, nan=0.0), 1.0)
     return out.scatter_reduce_(1, sel, conf, reduce="amin")
 
 
@@ -280,7 +284,13 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
         reach = r * f / (z_min - 2.0 * r)
     else:  # the object is about as close as the radius: anything may change
         return torch.ones_like(moving)
-    reach += float(motion.abs().amax(1, keepdim=True)[moving].max()) + INVALIDATION_POOL + 1.0
+    # non-finite motion is a miss of the taps (no history to invalidate); motion that carries a
+    # point farther than the image is wide reaches every pixel
+    speed = motion.abs().amax(1, keepdim=True)[moving]
+    speed = speed[torch.isfinite(speed)]
+    reach += (float(speed.max()) if speed.numel() else 0.0) + INVALIDATION_POOL + 1.0
+    if not reach < h + w:
+        return torch.ones_like(moving)
     blk = REGION_BLOCK
     coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
     rb = int(math.ceil(reach / blk))
@@ -364,8 +374,7 @@ def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
 
 # Frame.memo keys of what a frame yields for the next one (and for other techniques on the same frame):
 SSAO_FRAME_KEY = "ssao frame"  # (SSAO_FRAME_KEY, normal layer or None, tile) -> the frame's SSAOFrame
-CAMERA_MOTION_KEY = ("motion_from_depth",)  # -> (motion, prev_depth) of a static scene, from the two cameras
-MOVING_KEY = ("moving objects",)  # -> (B, 1, H, W) bool pixels whose motion is not the camera's alone
+# CAMERA_MOTION_KEY and MOVING_KEY (the object-motion test's) are the frame protocol's (Frame.moving_objects)
 MOVING_PADDED_KEY = ("moving objects", "padded flat")  # -> the same mask padded flat (surface_depth's flags)
 
 
@@ -499,10 +508,10 @@ class TemporalSSAO(TemporalTechnique):
             hist, valid, conf = None, None, None
             if previous is not None and self._state is not None:
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
-                cur, cam_motion, taps = self._reprojection(frame, previous, camera, prev_camera)
+                cur, _, taps = self._reprojection(frame, previous, camera, prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
                 if s.invalidation:
-                    moving = frame.memo(MOVING_KEY, lambda: self._moving(frame, cur, camera, prev_camera, cam_motion))
+                    moving = self._moving(frame, cur)
                     if bool(moving.any()):
                         conf = self._confidence(frame, previous, fr, cur, moving, camera, kernel)
                         hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
@@ -524,7 +533,7 @@ class TemporalSSAO(TemporalTechnique):
         gb = frame.gbuffer
         if gb.motion is not None and gb.prev_depth is not None:
             return gb, None, frame.taps(self.settings.reproject)
-        m, pz = frame.memo(CAMERA_MOTION_KEY, lambda: motion_from_depth(gb.depth, camera, prev_camera))
+        m, pz = frame.camera_motion()
         cur = replace(gb, motion=gb.motion if gb.motion is not None else m,
                       prev_depth=gb.prev_depth if gb.prev_depth is not None else pz)
         return cur, m, reprojection_taps(cur, previous.gbuffer, self.settings.reproject, camera, prev_camera)
@@ -552,12 +561,9 @@ class TemporalSSAO(TemporalTechnique):
         r = INVALIDATION_POOL
         return -torch.nn.functional.max_pool2d(-conf, 2 * r + 1, 1, r)
 
-    def _moving(self, frame: Frame, gb: GBuffer, camera: Camera, prev_camera: Camera, cam_motion) -> torch.Tensor:
+    def _moving(self, frame: Frame, gb: GBuffer) -> torch.Tensor:
         """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""
-        hit = torch.isfinite(gb.depth) & (gb.depth > 0)
-        if frame.scene_static is not None:
-            return hit & (not frame.scene_static)
-        if cam_motion is None:
-            cam_motion, _ = frame.memo(CAMERA_MOTION_KEY, lambda: motion_from_depth(gb.depth, camera, prev_camera))
-        diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
-        return (diff > STATIC_MOTION_TOLERANCE) & hit
+        if frame.scene_static is None:
+            return frame.moving_objects()
+        static = frame.scene_static
+        return frame.memo(MOVING_KEY, lambda: torch.isfinite(gb.depth) & (gb.depth > 0) & (not static))

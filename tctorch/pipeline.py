@@ -1,0 +1,337 @@
+"""A frame pipeline: the techniques of one frame run on one :class:`~tctorch.core.frame.Frame`, with the
+skips the scene allows decided once, from the frame's inputs, and recorded.
+
+API summary (images ``(B, C, H, W)``; per-pixel masks ``(B, 1, H, W)`` bool):
+
+* ``PipelineSettings`` — which skips are on, the convergence threshold and the refresh fraction.
+* ``FramePipeline(techniques=None, cache=None, settings=None, *, copy=False, **overrides)``:
+  ``begin(gbuffer, camera=None, cut=False) -> shade mask``, then the caller shades where the mask is
+  True (``shade(shader, out)``: :func:`~tctorch.core.cache.shade_misses` on the mask), then
+  ``finish(sample=None, inputs=None) -> {name: output}``; ``record`` (a :class:`FrameRecord`) says what
+  ran, what was skipped and why, how many pixels were shaded and how long each technique took.
+* ``refresh_mask(shape, index, fraction, device)`` — the periodic refresh pattern.
+
+Per frame::
+
+    pipe = FramePipeline({"ao": TemporalSSAO(samples=8)}, cache=ReprojectionCache())
+    for gbuffer, camera in frames:
+        mask = pipe.begin(gbuffer, camera)        # the frame, its skips, the cache's lookup
+        pipe.shade(my_shader, out)                # the expensive shader, where mask is True only
+        result = pipe.finish(out)                 # {"cache": mean, "ao": ao}; pipe.record
+
+The skips, each a field of :class:`PipelineSettings`, each decided from the frame's inputs:
+
+* ``static``: the camera (intrinsics and pose) and every pixel's motion are still
+  (:func:`~tctorch.core.reproject.is_static`): the frame is static. Its taps are the identity (the core
+  detects that itself) and ``frame.scene_static = True`` (no invalidation samples in TSSAO).
+* ``camera_only``: the camera moved but no object did (:meth:`Frame.moving_objects
+  <tctorch.core.frame.Frame.moving_objects>` is empty): ``frame.scene_static = True`` too.
+  Where an object moves, ``scene_static`` stays ``None`` and the techniques read the same moving-object
+  mask from the frame.
+* ``converged``: with a cache holding moments, a pixel whose reprojected history is at its cap and whose
+  standard error is below ``converged_error`` in every channel is not reshaded
+  (:meth:`Accumulation.converged <tctorch.core.accumulate.Accumulation.converged>`); the cache keeps
+  its history there (``ReprojectionCache.update(..., shaded=mask)``). A fixed share of pixels,
+  ``refresh_fraction``, is reshaded every frame whatever their state, in a pattern that reaches every
+  pixel once per ``ceil(1 / refresh_fraction)`` frames (:func:`refresh_mask`), so a slow change of the
+  lighting, which a converged history would never see, gets in (Nehab et al. 2007 refresh their cache
+  the same way, staggered so the cost stays even).
+
+With a skip off the techniques do all their work: ``scene_static = False`` forces TSSAO's invalidation
+over the whole image, and every pixel is shaded.
+
+The reprojection taps of the frame pair are computed once per distinct
+:class:`~tctorch.core.reproject.ReprojectSettings` and shared (:meth:`Frame.taps
+<tctorch.core.frame.Frame.taps>`); the record counts the sets computed (``tap_sets``) and the distinct
+settings the techniques asked for (``tap_settings``), and the pipeline raises
+:class:`~tctorch.core.errors.SettingsError` if a frame computed more sets than that.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from .core.cache import ReprojectionCache, shade_misses
+from .core.camera import Camera
+from .core.checks import check_bool, check_range, resolve_settings
+from .core.errors import DTypeError, SettingsError
+from .core.frame import Frame, FrameStream, TemporalTechnique
+from .core.gbuffer import GBuffer
+from .core.reproject import ReprojectSettings, is_static
+
+__all__ = ["DEFAULT_CONVERGED_ERROR", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME", "PipelineSettings",
+           "FrameRecord", "FramePipeline", "refresh_mask"]
+
+DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
+DEFAULT_REFRESH_FRACTION = 1.0 / 16.0  # a lighting change reaches every converged pixel within 16 frames
+REFRESH_HASH = (73856093, 19349663)  # primes of the per-pixel refresh phase (a spatial hash: no stripes)
+CACHE_NAME = "cache"  # the cache's name among the outputs and in the record
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """The skips of :class:`FramePipeline` (module notes) and their thresholds."""
+
+    static: bool = True  # camera and objects still -> scene_static=True (the taps are the identity)
+    camera_only: bool = True  # camera moving, no object moving -> scene_static=True (no invalidation)
+    converged: bool = True  # converged pixels are not reshaded (needs a cache with moments)
+    converged_error: float = DEFAULT_CONVERGED_ERROR  # standard error (sample units) of a converged pixel
+    refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of pixels reshaded every frame regardless
+
+    def __post_init__(self):
+        check_bool(self.static, "static")
+        check_bool(self.camera_only, "camera_only")
+        check_bool(self.converged, "converged")
+        check_range(self.converged_error, "converged_error", 0.0, lo_open=True)
+        check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
+        if not math.isfinite(self.converged_error):
+            raise SettingsError(f"converged_error: expected a finite number > 0, got {self.converged_error!r}")
+
+
+@dataclass
+class FrameRecord:
+    """What one frame of a :class:`FramePipeline` did."""
+
+    index: int  # the frame's position in the pipeline's stream
+    pixels: int  # B * H * W
+    static: bool | None = None  # camera and every motion still (None: not tested: no previous frame, skip off)
+    objects_moving: bool | None = None  # some object moved (None: not tested)
+    scene_static: bool | None = None  # what the techniques were told (Frame.scene_static)
+    ran: list[str] = field(default_factory=list)  # the techniques that ran, in order
+    skipped: dict[str, str] = field(default_factory=dict)  # work not done -> why
+    shaded: int = 0  # pixels the shade mask asked the caller to shade
+    misses: int = 0  # of them: cache misses
+    refreshed: int = 0  # of them: converged pixels reshaded by the periodic refresh
+    converged: int = 0  # pixels not reshaded (converged, not refreshed)
+    tap_sets: int = 0  # reprojection tap sets computed this frame (shared by the techniques)
+    tap_settings: int = 0  # distinct ReprojectSettings the techniques use
+    seconds: dict[str, float] = field(default_factory=dict)  # wall time per step ("decide", each technique)
+
+
+def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: the pixels the periodic refresh reshades at frame ``index``.
+
+    With ``period = ceil(1 / fraction)``, pixel ``(i, j)`` is refreshed when
+    ``(index + phase(i, j)) % period == 0``, its phase a spatial hash of ``(i, j)``: every pixel once in
+    any ``period`` consecutive frames, about ``1 / period`` of them per frame, spread over the image.
+
+    >>> m = refresh_mask((1, 4, 8), 0, 0.25)
+    >>> sum(int(refresh_mask((1, 4, 8), t, 0.25).sum()) for t in range(4))
+    32
+    """
+    b, h, w = (int(v) for v in shape)
+    period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
+    i = torch.arange(h, dtype=torch.int64, device=device)[:, None]
+    j = torch.arange(w, dtype=torch.int64, device=device)[None, :]
+    phase = torch.bitwise_xor(i * REFRESH_HASH[0], j * REFRESH_HASH[1]) % period
+    return ((phase + int(index)) % period == 0).expand(b, 1, h, w)
+
+
+class FramePipeline:
+    """Techniques on the frame protocol, run frame by frame with the skips the scene allows (module notes).
+
+    Args:
+        techniques: ``{name: technique}`` (or a sequence, named by class), each a
+            :class:`~tctorch.core.frame.TemporalTechnique` called as ``technique.update(frame, *inputs)``
+            in order, after the cache.
+        cache: the :class:`~tctorch.core.cache.ReprojectionCache` of the caller's shaded signal (the one
+            the shade mask is for), or ``None`` (then every pixel is shaded). Its output is named
+            ``"cache"``.
+        settings: :class:`PipelineSettings`, or keyword overrides of its fields, not both.
+        copy: copy every G-buffer layer on entry (:class:`~tctorch.core.frame.FrameStream`).
+    """
+
+    def __init__(self, techniques: Mapping[str, TemporalTechnique] | Sequence[TemporalTechnique] | None = None,
+                 cache: ReprojectionCache | None = None, settings: PipelineSettings | None = None, *,
+                 copy: bool = False, **overrides):
+        self.settings = resolve_settings(PipelineSettings, settings, overrides, exclusive="FramePipeline")
+        if techniques is None:
+            techniques = {}
+        if not isinstance(techniques, Mapping):
+            techniques = {type(t).__name__: t for t in techniques}
+        self.techniques = dict(techniques)
+        for name, t in self.techniques.items():
+            if not isinstance(t, TemporalTechnique):
+                raise DTypeError(f"techniques[{name!r}]: expected a TemporalTechnique, got {type(t).__name__}")
+            if isinstance(t, ReprojectionCache):
+                raise SettingsError(f"techniques[{name!r}]: pass the ReprojectionCache of the shaded signal as cache=")
+        if cache is not None and not isinstance(cache, ReprojectionCache):
+            raise DTypeError(f"cache: expected a ReprojectionCache or None, got {type(cache).__name__}")
+        if CACHE_NAME in self.techniques:
+            raise SettingsError(f"techniques: the name {CACHE_NAME!r} is the cache's")
+        if self.settings.converged and cache is not None and not cache.accumulate_settings.moments:
+            raise SettingsError("FramePipeline: the converged skip needs the cache's moments (AccumulateSettings("
+                                "moments=True)), or converged=False")
+        self.cache = cache
+        self.stream = FrameStream(copy=copy)
+        self.frame: Frame | None = None
+        self.mask: torch.Tensor | None = None
+        self.record: FrameRecord | None = None
+        self.records: list[FrameRecord] = []
+
+    def reset(self) -> None:
+        """Forget every history: the next frame starts afresh (as a cut)."""
+        self.stream.reset()
+        if self.cache is not None:
+            self.cache.reset()
+        for t in self.techniques.values():
+            t.reset()
+        self.frame = self.mask = self.record = None
+
+    def _tap_settings(self) -> set[ReprojectSettings]:
+        """The distinct reprojection settings of the techniques (those that name one)."""
+        found = set()
+        if self.cache is not None:
+            found.add(self.cache.reproject_settings)
+        for t in self.techniques.values():
+            rs = getattr(t.settings, "reproject", None)
+            if isinstance(rs, ReprojectSettings):
+                found.add(rs)
+        return found
+
+    # ------------------------------------------------------------------ the frame
+    def begin(self, gbuffer: GBuffer, camera: Camera | None = None, cut: bool = False) -> torch.Tensor:
+        """Start a frame: make it, decide its skips, look the cache up; returns the shade mask.
+
+        Returns ``(B, 1, H, W)`` bool: the pixels whose sample the caller must compute (the cache's
+        misses, its unconverged hits and the refreshed pixels; every pixel without a cache, at the first
+        frame, after a cut and with the converged skip off). Also :attr:`mask`.
+        """
+        t0 = time.perf_counter()
+        frame = self.stream.next(gbuffer, camera, cut=cut)
+        b, h, w = frame.shape
+        rec = FrameRecord(index=frame.index, pixels=b * h * w)
+        s = self.settings
+        prev = frame.previous
+        if prev is None:
+            rec.skipped["reprojection"] = "first frame or cut: no history"
+        else:
+            # None lets each technique find the moving objects itself (on the frame's shared mask);
+            # False (a skip off) makes them assume that anything may have moved
+            scene_static = None if s.camera_only else False
+            motion = frame.gbuffer.motion
+            if not s.static:
+                rec.skipped["static test"] = "switched off"
+            elif motion is not None:
+                rec.static = bool(motion.numel() == 0 or is_static(motion, frame.camera, prev.camera))
+                if rec.static:
+                    scene_static, rec.objects_moving = True, False
+                    rec.skipped["invalidation"] = "static frame: camera and objects still"
+            if not s.camera_only:
+                rec.skipped["object-motion test"] = "switched off"
+            elif not rec.static:
+                if frame.camera is not None and prev.camera is not None and frame.gbuffer.depth is not None:
+                    rec.objects_moving = bool(frame.moving_objects().any())
+                    if not rec.objects_moving:
+                        scene_static = True
+                        rec.skipped["invalidation"] = "only the camera moved"
+                else:
+                    rec.skipped["object-motion test"] = "needs depth and both frames' cameras"
+            frame.scene_static = scene_static
+        rec.scene_static = frame.scene_static
+        mask = self._shade_mask(frame, rec)
+        rec.seconds["decide"] = time.perf_counter() - t0
+        self.frame, self.mask, self.record = frame, mask, rec
+        return mask
+
+    def _shade_mask(self, frame: Frame, rec: FrameRecord) -> torch.Tensor:
+        b, h, w = frame.shape
+        dev = frame.gbuffer.hit.device
+        everything = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
+        cache = self.cache
+        if cache is None or not self.settings.converged:
+            rec.shaded = rec.pixels
+            if cache is not None:
+                rec.skipped["converged pixels"] = "switched off"
+            return everything
+        lookup = cache.lookup(frame)
+        if lookup.taps is None or lookup.values is None:
+            rec.shaded = rec.misses = rec.pixels
+            return everything
+        s = self.settings
+        state = cache.fetched_state()
+        miss = ~lookup.valid
+        converged = state.converged(cache.accumulate_settings.max_length, s.converged_error) & lookup.valid
+        refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
+        mask = ~converged | refresh
+        rec.misses = int(miss.sum())
+        rec.refreshed = int(refresh.sum())
+        rec.shaded = int(mask.sum())
+        rec.converged = rec.pixels - rec.shaded
+        if rec.converged:
+            rec.skipped["converged pixels"] = f"{rec.converged} pixels: history at its cap, standard error below " \
+                                              f"{s.converged_error:g}"
+        return mask.clone()
+
+    def shade(self, shader: Callable[[dict, torch.Tensor], torch.Tensor], out: torch.Tensor,
+              layers: Sequence[str] | None = None) -> torch.Tensor:
+        """Run ``shader`` on the pixels of the shade mask only, into ``out`` ``(B, C, H, W)`` (in place).
+
+        The shader's contract is :func:`~tctorch.core.cache.shade_misses`'s: ``(N, C_l)`` rows of the
+        requested G-buffer layers and the ``(N, 3)`` ``(b, i, j)`` pixels in, ``(N, C)`` values out.
+        """
+        if self.frame is None or self.mask is None:
+            raise SettingsError("FramePipeline.shade: call begin(gbuffer, camera) first")
+        return shade_misses(shader, ~self.mask, self.frame.gbuffer, out, layers)
+
+    def finish(self, sample: torch.Tensor | None = None,
+               inputs: Mapping[str, Sequence] | None = None) -> dict[str, torch.Tensor]:
+        """Run the techniques on the frame :meth:`begin` started; returns ``{name: output}``.
+
+        Args:
+            sample: ``(B, C, H, W)`` float, the caller's shading, computed at least where the shade mask
+                is True (elsewhere it is not read); required with a cache.
+            inputs: ``{name: (args...)}``, the per-frame inputs of each technique after the frame
+                (e.g. ``{"supersample": (sample,)}``); a technique not named gets none.
+        """
+        frame, rec = self.frame, self.record
+        if frame is None or rec is None or self.mask is None:
+            raise SettingsError("FramePipeline.finish: call begin(gbuffer, camera) first")
+        inputs = {} if inputs is None else dict(inputs)
+        unknown = set(inputs) - set(self.techniques)
+        if unknown:
+            raise SettingsError(f"inputs: no technique named {sorted(unknown)} (have {sorted(self.techniques)})")
+        out = {}
+        if self.cache is not None:
+            if sample is None:
+                raise SettingsError("FramePipeline.finish: the cache needs the shaded sample")
+            t0 = time.perf_counter()
+            rs = self.cache.reproject_settings
+            if frame.previous is not None and any(getattr(t.settings, "reproject", None) == rs
+                                                  for t in self.techniques.values()):
+                frame.taps(rs)  # shared with the techniques below: the cache must not make its own inside
+            shaded = None if bool(self.mask.all()) else self.mask
+            out[CACHE_NAME] = self.cache.update(frame, sample, shaded)
+            rec.seconds[CACHE_NAME] = time.perf_counter() - t0
+            rec.ran.append(CACHE_NAME)
+        elif sample is not None:
+            raise SettingsError("FramePipeline.finish: a sample without a cache to take it")
+        for name, t in self.techniques.items():
+            args = inputs.get(name, ())
+            t0 = time.perf_counter()
+            out[name] = t.update(frame, *args)
+            rec.seconds[name] = time.perf_counter() - t0
+            rec.ran.append(name)
+        rec.tap_sets = self._count_tap_sets(frame)
+        rec.tap_settings = len(self._tap_settings())
+        if rec.tap_sets > max(rec.tap_settings, 1):
+            raise SettingsError(f"FramePipeline: frame {frame.index} computed {rec.tap_sets} reprojection tap sets "
+                                f"for {rec.tap_settings} distinct ReprojectSettings (a technique bypassed Frame.taps)")
+        self.records.append(rec)
+        self.mask = None
+        return out
+
+    def _count_tap_sets(self, frame: Frame) -> int:
+        """Tap sets this frame computed: those in its memo, plus the one the cache's compiled step made
+        inside (when the cache ran it, no shared taps of its settings exist)."""
+        if frame.previous is None:
+            return 0
+        n = len(frame.computed_taps())
+        if self.cache is not None and not frame.has_taps(self.cache.reproject_settings):
+            n += 1
+        return n

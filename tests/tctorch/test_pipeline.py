@@ -1,0 +1,257 @@
+"""tctorch.pipeline: the skips decided from the frame's inputs, the shared taps, the shade mask and the
+cache's masked blend, against the techniques run by hand."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from tctorch import GBuffer
+from tctorch.core.accumulate import AccumulateSettings
+from tctorch.core.cache import ReprojectionCache
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError
+from tctorch.core.frame import FrameStream
+from tctorch.pipeline import FramePipeline, PipelineSettings, refresh_mask
+from tctorch.techniques.tssao import TemporalSSAO
+from tctorch.utils.shading import checker
+
+from analytic import camera_at, default_scene
+
+ACC = AccumulateSettings(alpha=0.2, max_length=8.0)
+
+
+def _shade(gb):
+    return checker(gb.position.double(), 3.0, hit=gb.hit).float()
+
+
+def _frames(kind: str, n: int = 5):
+    """``[(gbuffer, camera)]`` of default_scene: ``static`` (nothing moves), ``orbit`` (the camera slides,
+    objects still) or ``moving`` (the camera still, a sphere moving)."""
+    sc = default_scene(moving=kind == "moving")
+    out = []
+    for f in range(n):
+        eye = (0.05 * f, -1.0, 0.0) if kind == "orbit" else (0.0, -1.0, 0.0)
+        pf = max(f - 1, 0)
+        peye = (0.05 * pf, -1.0, 0.0) if kind == "orbit" else eye
+        cam, pcam = camera_at(eye, (0.0, 0.5, 8.0)), camera_at(peye, (0.0, 0.5, 8.0))
+        out.append((sc.render(cam, 0.1 * f, prev=(pcam, 0.1 * pf)), cam))
+    return out
+
+
+def _flat(h=6, w=8):
+    """A G-buffer of a fully hit, motionless image (no depth test layers needed)."""
+    return GBuffer(hit=torch.ones(1, 1, h, w, dtype=torch.bool), motion=torch.zeros(1, 2, h, w))
+
+
+FLAT_RS = dict(depth=False, normal=False, object_id=False)
+
+
+def _flat_cache():
+    from tctorch.core.reproject import ReprojectSettings
+    return ReprojectionCache(reproject=ReprojectSettings(**FLAT_RS), accumulate=ACC)
+
+
+def test_refresh_mask_reaches_every_pixel_once_per_period():
+    for fraction in (1.0, 0.25, 0.1, 1 / 16):
+        period = math.ceil(1 / fraction)
+        count = sum(refresh_mask((2, 9, 13), t, fraction).int() for t in range(5, 5 + period))
+        assert bool((count == 1).all())
+        share = float(refresh_mask((1, 64, 64), 3, fraction).float().mean())
+        assert abs(share - 1 / period) < 0.05
+    with pytest.raises(SettingsError):
+        refresh_mask((1, 2, 2), 0, 0.0)
+
+
+def test_static_scene_converges_then_shades_only_the_refresh_fraction():
+    pipe = FramePipeline(cache=_flat_cache(), refresh_fraction=0.25)
+    gb = _flat()
+    value = torch.full((1, 3, 6, 8), 0.5)
+    for f in range(20):
+        mask = pipe.begin(gb)
+        out = torch.full_like(value, float("nan"))  # nothing is read outside the mask
+        out = torch.where(mask, value, out)
+        res = pipe.finish(out)["cache"]
+        assert torch.equal(res, value)
+        rec = pipe.record
+        if f >= 8:  # the history is at its cap (8) with no variance: converged
+            assert torch.equal(mask, refresh_mask((1, 6, 8), f, 0.25))
+            assert rec.shaded == int(mask.sum()) and rec.converged == 48 - rec.shaded and rec.misses == 0
+            assert "converged pixels" in rec.skipped
+        else:
+            assert bool(mask.all())
+    assert pipe.cache.length.min().item() == 8.0
+
+
+def test_a_changed_light_gets_in_within_one_refresh_period():
+    fraction = 0.125
+    pipe = FramePipeline(cache=_flat_cache(), refresh_fraction=fraction)
+    gb = _flat()
+    for _ in range(12):
+        pipe.finish(torch.full((1, 3, 6, 8), 0.5) if pipe.begin(gb) is not None else None)
+    seen = torch.zeros(1, 1, 6, 8, dtype=torch.bool)
+    for _ in range(math.ceil(1 / fraction)):
+        seen |= pipe.begin(gb)
+        pipe.finish(torch.full((1, 3, 6, 8), 0.8))
+    assert bool(seen.all())  # every pixel saw the new light within 1 / fraction frames
+    for _ in range(60):
+        pipe.begin(gb)
+        pipe.finish(torch.full((1, 3, 6, 8), 0.8))
+    assert float((pipe.cache.mean - 0.8).abs().max()) < 1e-3
+
+
+def test_masked_update_keeps_the_reprojected_history_where_not_shaded():
+    frames = _frames("orbit")
+    cache, ref = ReprojectionCache(accumulate=ACC), ReprojectionCache(accumulate=ACC)
+    stream, stream_r = FrameStream(), FrameStream()
+    g = torch.Generator().manual_seed(0)
+    for f, (gb, cam) in enumerate(frames):
+        sample = _shade(gb) + 0.01 * torch.randn(gb.depth.shape, generator=g)
+        frame, frame_r = stream.next(gb, cam), stream_r.next(gb, cam)
+        if f == 0:
+            cache.update(frame, sample)
+            ref.update(frame_r, sample)
+            continue
+        rep = ref.lookup(frame_r)
+        hist = ref.fetched_state()
+        hist = [t.clone() for t in (hist.mean, hist.second_moment, hist.length, hist.weight_sq)]
+        full = ref.update(frame_r, sample).clone()
+        cache.lookup(frame)
+        shaded = ~rep.valid | (torch.rand(rep.valid.shape, generator=g) < 0.5)
+        out = cache.update(frame, torch.where(shaded, sample, float("inf")), shaded)
+        keep = rep.valid & ~shaded
+        # slow reference: per pixel, the blended value where shaded, the fetched history elsewhere
+        for b, i, j in torch.cartesian_prod(*(torch.arange(n) for n in keep[:, 0].shape)).tolist():
+            if keep[b, 0, i, j]:
+                assert torch.equal(out[b, :, i, j], hist[0][b, :, i, j])
+                assert cache.length[b, 0, i, j] == hist[2][b, 0, i, j]
+                assert cache.alpha[b, 0, i, j] == 0.0
+            else:
+                assert torch.equal(out[b, :, i, j], full[b, :, i, j])
+        ref._state.copy_(cache._state)  # both go on from the same history
+    with pytest.raises(SettingsError, match="shade every miss"):
+        cache.update(FrameStream().next(gb, cam), sample, torch.zeros_like(shaded))
+
+
+def test_masked_update_checks_only_the_shaded_pixels():
+    cache = _flat_cache()
+    stream = FrameStream()
+    cache.update(stream.next(_flat()), torch.ones(1, 1, 6, 8))
+    shaded = torch.zeros(1, 1, 6, 8, dtype=torch.bool)
+    shaded[0, 0, 2, 3] = True
+    s = torch.full((1, 1, 6, 8), float("nan"))
+    frame = stream.next(_flat())
+    with pytest.raises(NonFiniteError):
+        cache.update(frame, s, shaded)
+    s[0, 0, 2, 3] = 3.0
+    out = cache.update(frame, s, shaded)  # the refused frame, given again
+    assert out[0, 0, 2, 3] == 2.0 and bool((out[~shaded[:, :1].expand_as(out)] == 1.0).all())
+    with pytest.raises(DTypeError):
+        cache.update(stream.next(_flat()), s, shaded.float())
+
+
+@pytest.mark.parametrize("kind, static, moving, why", [
+    ("static", True, False, "static frame: camera and objects still"),
+    ("orbit", False, False, "only the camera moved"),
+    ("moving", False, True, None),
+])
+def test_skips_are_decided_from_the_frame_and_recorded(kind, static, moving, why):
+    tssao = TemporalSSAO(samples=4, radius=0.5, normal="shading")
+    pipe = FramePipeline({"ao": tssao}, cache=ReprojectionCache(accumulate=ACC))
+    for f, (gb, cam) in enumerate(_frames(kind, 4)):
+        pipe.begin(gb, cam)
+        pipe.finish(_shade(gb))
+        rec = pipe.record
+        assert rec.ran == ["cache", "ao"] and set(rec.seconds) == {"decide", "cache", "ao"}
+        if f == 0:
+            assert rec.scene_static is None and rec.tap_sets == 0 and "reprojection" in rec.skipped
+            continue
+        assert rec.static is static and rec.objects_moving is moving
+        assert rec.scene_static is (None if moving else True)
+        assert rec.skipped.get("invalidation") == why
+        assert rec.tap_sets == 1 and rec.tap_settings == 1  # the cache and TSSAO share one set of taps
+        if moving:
+            assert tssao.confidence is not None  # the invalidation ran
+        else:
+            assert tssao.confidence is None
+    assert len(pipe.records) == 4
+
+
+@pytest.mark.parametrize("kind", ["static", "orbit", "moving"])
+def test_pipeline_equals_the_techniques_run_by_hand(kind):
+    """With the converged skip off (every pixel shaded), the pipeline's outputs are those of the
+    techniques driven by hand on one stream (the scene flag as the pipeline decided it)."""
+    mk = lambda: (ReprojectionCache(accumulate=ACC), TemporalSSAO(samples=4, radius=0.5, normal="shading"))  # noqa: E731
+    cache, tssao = mk()
+    pipe = FramePipeline({"ao": mk()[1]}, cache=mk()[0], converged=False)
+    stream = FrameStream()
+    for gb, cam in _frames(kind, 4):
+        pipe.begin(gb, cam)
+        got = pipe.finish(_shade(gb))
+        frame = stream.next(gb, cam, scene_static=pipe.frame.scene_static)
+        frame.taps(cache.reproject_settings)  # shared with TSSAO: the cache reads them (not its compiled step)
+        assert torch.equal(got["cache"], cache.update(frame, _shade(gb)))
+        assert torch.equal(got["ao"], tssao.update(frame))
+
+
+def test_skips_off_give_the_same_output_on_a_static_scene():
+    def run(**kw):
+        pipe = FramePipeline({"ao": TemporalSSAO(samples=4, radius=0.5, normal="shading")},
+                             cache=ReprojectionCache(accumulate=ACC), **kw)
+        outs = []
+        for gb, cam in _frames("static", 4):
+            pipe.begin(gb, cam)
+            outs.append(pipe.finish(_shade(gb)))
+        return outs, pipe.records
+    on, rec_on = run()
+    off, rec_off = run(static=False, camera_only=False, converged=False)
+    assert rec_off[-1].scene_static is False and "static test" in rec_off[-1].skipped
+    for a, b in zip(on, off):
+        assert torch.equal(a["cache"], b["cache"])
+        assert float((a["ao"] - b["ao"]).abs().max()) < 1e-6
+
+
+def test_pipeline_bad_input():
+    with pytest.raises(SettingsError):
+        PipelineSettings(refresh_fraction=0.0)
+    with pytest.raises(SettingsError):
+        PipelineSettings(converged_error=float("inf"))
+    with pytest.raises(SettingsError):
+        FramePipeline(PipelineSettings(), refresh=0.5)
+    with pytest.raises(DTypeError):
+        FramePipeline({"x": object()})
+    with pytest.raises(SettingsError, match="cache="):
+        FramePipeline({"c": ReprojectionCache()})
+    with pytest.raises(SettingsError, match="moments"):
+        FramePipeline(cache=ReprojectionCache(accumulate=AccumulateSettings(moments=False)))
+    pipe = FramePipeline(cache=_flat_cache())
+    with pytest.raises(SettingsError, match="begin"):
+        pipe.finish(torch.ones(1, 1, 6, 8))
+    pipe.begin(_flat())
+    with pytest.raises(SettingsError, match="sample"):
+        pipe.finish()
+    with pytest.raises(SettingsError, match="no technique named"):
+        pipe.finish(torch.ones(1, 1, 6, 8), inputs={"nope": ()})
+    with pytest.raises(SettingsError, match="without a cache"):
+        p2 = FramePipeline()
+        p2.begin(_flat())
+        p2.finish(torch.ones(1, 1, 6, 8))
+
+
+def test_shade_runs_the_shader_on_the_mask_only():
+    pipe = FramePipeline(cache=_flat_cache(), refresh_fraction=0.5)
+    gb = _flat()
+    calls = []
+    for _ in range(12):
+        pipe.begin(gb)
+        out = torch.zeros(1, 1, 6, 8)
+
+        def shader(rows, pix):
+            calls.append(pix.shape[0])
+            return torch.full((pix.shape[0], 1), 0.25)
+
+        pipe.shade(shader, out)
+        pipe.finish(out)
+    assert calls[0] == 48 and calls[-1] == 24  # converged: half the pixels refreshed per frame
+    assert float((pipe.cache.mean - 0.25).abs().max()) == 0.0
