@@ -28,6 +28,7 @@ from .core.reproject import (
     reproject,
     reprojection_taps,
 )
+from .pipeline import FramePipeline, FrameRecord, PipelineSettings
 from .techniques.multipass import MultipassResult, MultipassSettings, StereoResult, depth_of_field, motion_blur, stereo
 from .techniques.ssao import SSAO, SSAOSettings, ssao
 from .techniques.supersample import AmortizedSupersampler, SupersampleSettings
@@ -45,6 +46,8 @@ __all__ = [
     "AmortizedSupersampler", "SupersampleSettings", "SSAO", "SSAOSettings", "ssao", "TemporalSSAO",
     "TSSAOSettings", "MultipassSettings", "MultipassResult", "StereoResult", "stereo", "motion_blur",
     "depth_of_field",
+    # the pipeline
+    "FramePipeline", "PipelineSettings", "FrameRecord",
     # errors
     "TctorchError", "ShapeError", "DTypeError", "DeviceError", "NonFiniteError", "SettingsError",
     "StaleInputError",
