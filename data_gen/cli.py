@@ -16,7 +16,8 @@ Subcommands:
 
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
-with 2 and a one-line message. ``main(argv)`` returns the exit code, so tests call it directly.
+with 2 and a one-line message, as do paths that cannot be created or read and a full disk
+(``OSError``). ``main(argv)`` returns the exit code, so tests call it directly.
 """
 
 from __future__ import annotations
@@ -308,6 +309,10 @@ def main(argv: list[str] | None = None) -> int:
         return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info, "dataset": cmd_dataset}[args.command](args)
     except TctorchError as e:
         print(f"tcgen {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a path that cannot be created or read, a full disk: the user's to fix
+        where = f" {e.filename}" if e.filename else ""
+        print(f"tcgen {args.command}: error: cannot write or read{where}: {e.strerror or e}", file=sys.stderr)
         return 2
 
 

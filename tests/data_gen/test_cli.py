@@ -119,6 +119,15 @@ def test_library_settings_errors_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_unwritable_out_exits_2_with_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    rc = main(["render", "--scene", "orbit", "--out", str(blocker / "sub"), *TINY])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("tcgen render: error: cannot write or read") and "sub" in err
+
+
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "render" in capsys.readouterr().err
