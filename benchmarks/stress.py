@@ -18,7 +18,8 @@ Each row is a figure and a pass/fail against its stated target:
 2. float16 and bfloat16 histories: the bias per channel (the cache against the float64 recurrence of
    the same rounded samples, averaged over pixels and the last 500 of 1,000 frames) of a constant
    (0.7, 0.3, 0.05), of that constant plus noise (sigma 0.05) and of it drifting slowly (amplitude
-   0.02, period 400 frames), reported; target |bias| <= 1e-3.
+   0.02, period 400 frames), reported; target |bias| <= 1e-3 (a bfloat16 cache keeps its history in
+   float32 for that reason: ``ReprojectionCache``'s ``dtype``).
 3. Non-finite containment, per technique (cache, supersampler, TSSAO): one NaN / +Inf sample at one
    pixel (refused: ``NonFiniteError``, nothing changes), one NaN / +Inf / 1e30 px motion vector at one
    pixel, one NaN depth at one pixel; counted: the pixels whose output differs from a clean run in

@@ -84,8 +84,10 @@ class ReprojectionCache(TemporalTechnique):
     Args:
         settings: :class:`CacheSettings`, or keyword overrides of its fields
             (``reproject=...``, ``accumulate=...``), not both.
-        dtype: of the buffers (any float dtype; the compiled step needs float32 or float64 and a
-            G-buffer whose motion dtype promotes to it).
+        dtype: of the buffers and outputs (any float dtype; the compiled step needs float32 or float64
+            and a G-buffer whose motion dtype promotes to it). A bfloat16 history is kept in float32
+            (its rounding would stall the small steps of a slowly changing signal), the outputs of
+            :meth:`update` in bfloat16; float16 histories stay float16.
         device: of the buffers (default: the CPU).
 
     >>> from tctorch.core.frame import FrameStream
@@ -106,6 +108,9 @@ class ReprojectionCache(TemporalTechnique):
         if dtype not in FLOAT_DTYPES:
             raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
         self.dtype = dtype
+        # a bfloat16 history stalls: its 8-bit mantissa rounds the small steps of an EMA of a slowly
+        # changing signal away (a bias above 1e-3); it is kept in float32, the outputs in bfloat16
+        self._storage = torch.float32 if dtype == torch.bfloat16 else dtype
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.shape: tuple[int, int, int, int] | None = None  # (B, C, H, W) of the buffers
         self._shape_fixed = False  # False until the first update after construction / reset()
@@ -199,7 +204,7 @@ class ReprojectionCache(TemporalTechnique):
             return
         b, c, h, w = shape
         self._sizes = [c] + ([c] if self.accumulate_settings.moments else []) + [1, 1]
-        z = dict(dtype=self.dtype, device=self.device)
+        z = dict(dtype=self._storage, device=self.device)
         self._state = torch.zeros(b, sum(self._sizes), h, w, **z)
         self._fetched = torch.zeros_like(self._state)
         self._alpha = torch.ones(b, 1, h, w, **z)
@@ -317,7 +322,7 @@ class ReprojectionCache(TemporalTechnique):
         """:func:`accumulate` of ``sample`` into the fetched history (none without ``previous``);
         hits outside ``shaded`` keep the fetched history."""
         s = self.accumulate_settings
-        smp = sample.to(self.dtype)
+        smp = sample.to(self._storage)
         if previous is None:
             self._valid.zero_()
             acc = accumulate(smp, None, None, s)
@@ -332,11 +337,11 @@ class ReprojectionCache(TemporalTechnique):
             for dst, src, hist in zip(out, acc.packed(), self._parts(self._fetched)):
                 dst.copy_(torch.where(keep, hist, src))
             self._alpha.copy_(torch.where(keep, 0.0, acc.alpha))
-            return out[0]
+            return self._output(out[0])
         for dst, src in zip(out, acc.packed()):
             dst.copy_(src)
         self._alpha.copy_(acc.alpha)
-        return out[0]
+        return self._output(out[0])
 
     # ------------------------------------------------------------------ the compiled step
     def _fused_mode(self, frame: Frame, previous: Frame, sample: torch.Tensor) -> str | None:
@@ -346,9 +351,9 @@ class ReprojectionCache(TemporalTechnique):
         if s.blur_tolerance is not None or s.signal_tolerance is not None:
             return None
         motion = gb.motion
-        if self.dtype not in (torch.float32, torch.float64) or motion is None or motion.numel() == 0:
+        if self._storage not in (torch.float32, torch.float64) or motion is None or motion.numel() == 0:
             return None
-        if geometry_dtype(motion.dtype) != self.dtype or pgb.shape != gb.shape:
+        if geometry_dtype(motion.dtype) != self._storage or pgb.shape != gb.shape:
             return None
         needed = ([(gb, "prev_depth"), (pgb, "depth")] if rs.depth else []) + \
             ([(gb, "normal"), (pgb, "normal")] if rs.normal else []) + \
@@ -364,7 +369,7 @@ class ReprojectionCache(TemporalTechnique):
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
         """``name -> frame's layer in the kernels' form``, converted once per frame (the next frame
         reads the same layers of its previous)."""
-        dt = self.dtype
+        dt = self._storage
 
         def get(name: str) -> torch.Tensor | None:
             return frame.memo((KERNEL_LAYER_KEY, name, dt),
@@ -374,7 +379,7 @@ class ReprojectionCache(TemporalTechnique):
 
     def _slope_key(self) -> tuple:
         rs = self.reproject_settings
-        return (SLOPE_MAP_KEY, self.dtype, rs.slope_scale, rs.object_id, rs.background)
+        return (SLOPE_MAP_KEY, self._storage, rs.slope_scale, rs.object_id, rs.background)
 
     def _slope_map(self, frame: Frame) -> torch.Tensor:
         """``frame``'s depth-slope map as the kernels read it (sign bit: the misses when the background
@@ -403,14 +408,18 @@ class ReprojectionCache(TemporalTechnique):
         args, keep = kernels.reprojection_args(cur, prev, rs, previous.gbuffer.shape[1:], identity=identity,
                                                prev_slope=prev_slope, prev_slope_hit=rs.background, store=store,
                                                store_slope_hit=rs.background)
-        smp = sample.to(self.dtype).contiguous()
+        smp = sample.to(self._storage).contiguous()
         kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
         del keep, store
         if slope is not None:
             frame.remember(self._slope_key(), slope)
         self._state, self._fetched = self._fetched, self._state
-        return self.mean
+        return self._output(self.mean)
+
+    def _output(self, mean: torch.Tensor) -> torch.Tensor:
+        """``mean`` in the cache's dtype (a view of the buffers, a converted copy for bfloat16)."""
+        return mean if self._storage == self.dtype else mean.to(self.dtype)
 
 
 # ---------------------------------------------------------------------------------- shading of misses

@@ -52,3 +52,23 @@ def test_float32_slow_signal_follows_the_closed_form_ema():
         if t >= BURN_IN:
             exact = 0.5 + 0.4 * abs(h) * math.sin(w * t + cmath.phase(h))
             assert float((out.double() - exact).abs().max()) < 1e-5
+
+
+def test_half_histories_of_a_slowly_drifting_signal_stay_unbiased():
+    """float16 histories, and bfloat16 requests (kept in float32 inside), against the float64
+    recurrence of the same rounded samples: bias <= 1e-3 per channel."""
+    const = torch.tensor([0.7, 0.3, 0.05]).view(1, 3, 1, 1)
+    gb = GBuffer(hit=torch.ones(1, 1, 8, 8, dtype=torch.bool), motion=torch.zeros(1, 2, 8, 8))
+    for dtype in (torch.float16, torch.bfloat16):
+        cache = ReprojectionCache(reproject=ReprojectSettings(depth=False, normal=False, object_id=False),
+                                  accumulate=AccumulateSettings(alpha=ALPHA), dtype=dtype)
+        stream, ref, total = FrameStream(), None, torch.zeros(3, dtype=torch.float64)
+        for t in range(600):
+            smp = (const + 0.02 * math.sin(2 * math.pi * t / 400.0)).expand(1, 3, 8, 8).to(dtype)
+            out = cache.update(stream.next(gb), smp)
+            assert out.dtype == dtype
+            a = max(ALPHA, 1.0 / (t + 1))
+            ref = smp.double() if ref is None else torch.lerp(ref, smp.double(), a)
+            if t >= BURN_IN:
+                total += (out.double() - ref).mean((0, 2, 3))
+        assert float((total / (600 - BURN_IN)).abs().max()) <= 1e-3, dtype
