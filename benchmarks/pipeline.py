@@ -19,8 +19,9 @@ TSSAO; over all frames but the first, and from frame ``2 * CAP`` on, when still 
 and per step, the shaded pixels per frame (both spans; the targets use the later one), the
 reprojection tap sets per frame, and the PSNR of the cache's output against the noise-free shader
 run on every pixel (frames past the first ``CAP``), so ``on`` and ``off`` are compared on the same
-frames. Targets of issue 18 (checked and reported, not asserted): ``static`` per-frame cost with skips <= 0.1x of ``orbit``'s; ``orbit``
->= 1.5x fewer shaded pixels with skips at a PSNR difference < 0.1 dB.
+frames. Targets of issue 18 (checked and reported, not asserted): ``static`` per-frame cost with
+skips <= 0.1x of ``orbit``'s; ``orbit`` >= 1.5x fewer shaded pixels with skips at a PSNR difference
+< 0.1 dB.
 
 Writes benchmarks/results/pipeline.json (``--quick``: pipeline_quick.json, 192x108, 24 frames).
 """
