@@ -93,13 +93,38 @@ def median_ratio(times: dict, num: str, den: str, key: str = "all_cpu_s") -> flo
     return statistics.median(a / b for a, b in zip(times[num][key], times[den][key]) if b > 0)
 
 
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl")  # the flags the kernels' variants need
+
+
+def cpu_facts() -> dict:
+    """CPU model and the SIMD flags that matter for the kernels (from /proc/cpuinfo where it exists)."""
+    model, flags = None, []
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and model is None:
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("flags") and not flags:
+                have = set(line.split(":", 1)[1].split())
+                flags = [f for f in ISA_FLAGS if f in have]
+    except OSError:
+        pass
+    return {"model": model, "isa_flags": flags}
+
+
 def machine_info() -> dict:
-    """Facts that make timings comparable: torch threads and version, CPU count, load, platform."""
+    """Facts that make timings comparable: CPU model, ISA flags and the kernels' variant, torch threads
+    and version, CPU count, load, platform."""
+    from tctorch.core import native
+
     try:
         load = os.getloadavg()
     except OSError:
         load = None
+    cpu = cpu_facts()
     return {
+        "cpu_model": cpu["model"],
+        "isa_flags": cpu["isa_flags"],
+        "kernel_isa": native.isa(),
         "torch_threads": torch.get_num_threads(),
         "torch_version": torch.__version__,
         "cpu_count": os.cpu_count(),

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.common import figure_path, write_result
+from benchmarks.common import cpu_facts, figure_path, write_result
 from tctorch.core.frame import FrameStream
 from tctorch.techniques.shadows import PixelCorrectSettings, PixelCorrectShadows, map_jitter, shadow_test
 from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fraction, temporal_flicker
@@ -57,21 +57,6 @@ CACHE_BYTES = 1 << 30  # the renderer's map cache: every jittered map of the sti
 M_SWEEP = (4.0, 8.0, 16.0, 32.0)  # still exponents tried (both updates) on the first scene's still motion
 SWEEP_FRAMES = 30  # frames of each sweep run (the issue's convergence horizon)
 WEIGHTED = dict(update="weighted", exponent_still=16.0)  # the confidence-weighted variant compared
-
-
-def cpu_facts() -> dict:
-    """CPU model and the SIMD flags that matter for the kernels (from /proc/cpuinfo where it exists)."""
-    model, flags = None, []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model is None:
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
-                have = set(line.split(":", 1)[1].split())
-                flags = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl") if f in have]
-    except OSError:
-        pass
-    return {"model": model, "isa_flags": flags}
 
 
 def scene_and_light(name: str):

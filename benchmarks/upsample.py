@@ -44,7 +44,7 @@ import time
 
 import torch
 
-from benchmarks.common import RESULTS, figure_path, machine_info, time_fn, write_result
+from benchmarks.common import RESULTS, cpu_facts, figure_path, machine_info, time_fn, write_result
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (
@@ -64,22 +64,6 @@ METHODS = ("bilinear", "bicubic", "spatial", "temporal", "spatiotemporal")
 SUN = (0.4, 1.0, 0.3)  # world direction toward the light of the smooth shading
 SMOOTH_AMBIENT = 0.15  # ambient irradiance of the smooth shading
 JBU_THREADS = 2  # torch threads of the 1080p filter timing (the issue's target is for 2 threads)
-
-
-def cpu_facts() -> dict:
-    """CPU model and the SIMD flags that matter for torch's kernels (from /proc/cpuinfo, Linux)."""
-    model, flags = None, []
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name") and model is None:
-                    model = line.split(":", 1)[1].strip()
-                elif line.startswith("flags") and not flags:
-                    have = set(line.split(":", 1)[1].split())
-                    flags = [f for f in ("avx2", "fma", "avx512f", "avx512bw", "avx512vl") if f in have]
-    except OSError:
-        pass
-    return {"cpu_model": model, "isa_flags": flags}
 
 
 def _timed(fn):
