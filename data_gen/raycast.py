@@ -25,7 +25,7 @@ traces its chunk and computes its G-buffer columns right away, so both cores wor
 traversal and on the per-pixel math, with the GIL released in both. Camera rays go to Embree as
 strided views (the eye broadcast, the planar directions transposed): no per-frame ray arrays.
 Per triangle one 64-byte record (corner normals, face normal, ids) is read per hit. The
-per-pixel math runs in the compiled kernel of :mod:`data_gen._raycast_native` (one pass per
+per-pixel math runs in the compiled kernel of :mod:`data_gen.raycast_native` (one pass per
 chunk, vectorized, streaming stores; several times faster) when it is available, else in planar
 numpy (:meth:`Renderer._shade_np`), which is its reference: both perform the same float32
 operations in the same order (no BLAS, no fused multiply-add) and give the same bits.
@@ -57,7 +57,7 @@ from tctorch.core.checks import check_float, check_shape
 from tctorch.core.errors import SettingsError, ShapeError
 from tctorch.techniques.shadows import ShadowMap
 
-from . import _raycast_native
+from . import raycast_native
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
 
 EMBREE_NO_HIT_T = 1e37  # Embree's initial tfar: finite "no hit yet", a valid traversal bound
@@ -241,7 +241,7 @@ class _Rays:
             d = self.d[sl]
             return self.o[sl], d, np.ascontiguousarray(d.T)
         if self.native:
-            dp = _raycast_native.camera_directions(self.d0, sl, self.rot, self.shift)
+            dp = raycast_native.camera_directions(self.d0, sl, self.rot, self.shift)
         else:
             dp = _lin3(self.rot, self.d0[:, sl], self.shift)
         # Embree reads strided arrays: the planar directions seen as (n, 3), the eye broadcast
@@ -361,7 +361,7 @@ class Renderer:
         scene: the scene (its meshes are uploaded once, here).
         threads: worker threads (Embree and numpy release the GIL); 1 works inline.
         robust: Embree's robust mode (watertight edges, ~20% slower).
-        native: compute the G-buffer layers with the compiled kernel (``data_gen._raycast_native``:
+        native: compute the G-buffer layers with the compiled kernel (``data_gen.raycast_native``:
             same bits as the numpy path, several times faster); None (default): when it compiles
             and ``TCTORCH_NATIVE`` is not ``0``; False: numpy; True: the kernel or SettingsError.
         origin: render-space origin, ``(3,)`` world units; default the centre of the scene's
@@ -384,9 +384,9 @@ class Renderer:
             raise SettingsError(f"Renderer.threads: expected an int >= 1, got {threads!r}")
         if native not in (None, True, False):
             raise SettingsError(f"Renderer.native: expected None, True or False, got {native!r}")
-        if native and not _raycast_native.available():
+        if native and not raycast_native.available():
             raise SettingsError("Renderer(native=True): the native kernel is unavailable: "
-                                f"{_raycast_native.LIBRARY.error()}")
+                                f"{raycast_native.LIBRARY.error()}")
         self.scene = scene
         self.threads = threads
         self.native = native
@@ -461,7 +461,7 @@ class Renderer:
 
     def _native_on(self) -> bool:
         """Whether ``render`` uses the compiled G-buffer kernel."""
-        return self.native is not False and self.triangles <= NATIVE_MAX_TRIANGLES and _raycast_native.available()
+        return self.native is not False and self.triangles <= NATIVE_MAX_TRIANGLES and raycast_native.available()
 
     # ----------------------------------------------------------------------------- transforms
     def render_from_upload(self, slot: int, t: float) -> np.ndarray:
@@ -930,7 +930,7 @@ class Renderer:
              for name, c in GBuffer.CHANNELS.items() if name in want}
         frame = None
         if native:
-            frame = _raycast_native.frame_args(
+            frame = raycast_native.frame_args(
                 n, pm, pc, ortho, others, self._origin32, self.origin, moving, self._slots, self._rec, self._albedo,
                 self._tri_offsets, L, npd, PREV_DEPTH_MIN, TINY_NORMAL)
 
@@ -957,7 +957,7 @@ class Renderer:
                     for mv, r in hits:
                         owner[r] = kof[mv.slot]
                 base = eye if eye is not None else np.ascontiguousarray(o.T)
-                _raycast_native.chunk(frame, sl, dp, base, eye is None, t, prim, u, v, owner, skip)
+                raycast_native.chunk(frame, sl, dp, base, eye is None, t, prim, u, v, owner, skip)
                 return
             self._shade_np(L, sl, eye, o, dp, dd, t, prim, u, v, hits, pm, pc, ortho, others, skip, npd)
 

@@ -544,9 +544,9 @@ def test_directional_depth_map_of_ground_is_height():
 
 # ------------------------------------------------------------------------------ native kernel, layers
 def _native_or_skip():
-    from data_gen import _raycast_native
-    if not _raycast_native.available():
-        pytest.skip(f"native G-buffer kernel unavailable: {_raycast_native.LIBRARY.error()}")
+    from data_gen import raycast_native
+    if not raycast_native.available():
+        pytest.skip(f"native G-buffer kernel unavailable: {raycast_native.LIBRARY.error()}")
 
 
 def _assert_same_gbuffers(a: GBuffer, b: GBuffer):

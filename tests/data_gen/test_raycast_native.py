@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from data_gen import _raycast_native
+from data_gen import raycast_native
 from data_gen.raycast import Renderer
 from data_gen.scene import DirectionalLight
 from data_gen.scenes import get_scene
@@ -21,9 +21,9 @@ def test_raycast_kernel_is_built_where_a_compiler_exists():
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if not native.enabled() or shutil.which(cc) is None:
         pytest.skip("no C compiler or TCTORCH_NATIVE=0: the numpy path is used")
-    assert _raycast_native.available(), (f"{_raycast_native.LIBRARY.module} is not built: install the package "
-                                         f"(pip install -e .): {_raycast_native.LIBRARY.error()}")
-    assert _raycast_native.LIBRARY.isas() == native.cpu_isas()
+    assert raycast_native.available(), (f"{raycast_native.LIBRARY.module} is not built: install the package "
+                                         f"(pip install -e .): {raycast_native.LIBRARY.error()}")
+    assert raycast_native.LIBRARY.isas() == native.cpu_isas()
 
 
 def _renders() -> list:
@@ -44,13 +44,13 @@ def _renders() -> list:
     d0 = rng.standard_normal((3, 1001)).astype(np.float32)
     rot = rng.standard_normal((3, 3)).astype(np.float32)
     shift = rng.standard_normal(3).astype(np.float32)
-    out.append(torch.from_numpy(_raycast_native.camera_directions(d0, slice(3, 1000), rot, shift)))
+    out.append(torch.from_numpy(raycast_native.camera_directions(d0, slice(3, 1000), rot, shift)))
     return out
 
 
 def test_every_variant_gives_the_baseline_bits(isa):
-    if not _raycast_native.available():
-        pytest.skip(f"native G-buffer kernel unavailable: {_raycast_native.LIBRARY.error()}")
+    if not raycast_native.available():
+        pytest.skip(f"native G-buffer kernel unavailable: {raycast_native.LIBRARY.error()}")
     got = _renders()
     native.set_isa("baseline")
     ref = _renders()

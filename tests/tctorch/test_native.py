@@ -51,8 +51,8 @@ def test_shipped_libraries_are_built_where_a_compiler_exists():
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if not native.enabled() or shutil.which(cc) is None:
         pytest.skip("no C compiler or TCTORCH_NATIVE=0: the torch/numpy paths are used")
-    from data_gen import _raycast_native
-    for lib in (kernels._LIBRARY, _raycast_native.LIBRARY):
+    from data_gen import raycast_native
+    for lib in (kernels._LIBRARY, raycast_native.LIBRARY):
         assert lib.available(), (f"{lib.module} is not built: install the package (pip install -e .) or run "
                                  f"`python setup.py build_ext --inplace`: {lib.error()}")
         assert "baseline" in lib.isas()
@@ -117,7 +117,7 @@ def test_unknown_or_unrunnable_variant_is_an_error(no_forced_isa, monkeypatch):
     monkeypatch.delenv("TCTORCH_ISA")
     # a CPU without AVX-512 (simulated where this one has it): forcing it is an error, from
     # set_isa and from the environment at the first kernel call; nothing else changes
-    from data_gen import _raycast_native
+    from data_gen import raycast_native
     libs = [lib for lib in native._LIBRARIES if lib._load()]
     for lib in libs:
         monkeypatch.setattr(lib, "_isas", tuple(v for v in lib.isas() if v != "avx512"))
@@ -128,9 +128,9 @@ def test_unknown_or_unrunnable_variant_is_an_error(no_forced_isa, monkeypatch):
     _, (g0, g1) = _frames(2, 16, 12)
     with pytest.raises(SettingsError, match="TCTORCH_ISA=avx512: this CPU cannot execute"):
         reproject(torch.rand(1, 3, 12, 16), g1, g0)
-    if _raycast_native.LIBRARY in libs:
+    if raycast_native.LIBRARY in libs:
         with pytest.raises(SettingsError, match="avx512"):
-            _raycast_native.available()
+            raycast_native.available()
     monkeypatch.setenv("TCTORCH_NATIVE", "0")  # the torch path asks for no variant
     assert not kernels.available()
     reproject(torch.rand(1, 3, 12, 16), g1, g0)
@@ -150,8 +150,8 @@ def test_opt_out_uses_the_torch_path(no_forced_isa, monkeypatch, recwarn):
     monkeypatch.setenv("TCTORCH_NATIVE", "0")
     assert not native.enabled() and not kernels.available() and not native_available()
     assert "TCTORCH_NATIVE" in kernels.error()
-    from data_gen import _raycast_native
-    assert not _raycast_native.available()
+    from data_gen import raycast_native
+    assert not raycast_native.available()
     assert not [w for w in recwarn if "compiled kernels" in str(w.message)]  # an opt-out is no failure
 
 
@@ -186,9 +186,9 @@ with warnings.catch_warnings(record=True) as caught:
     import tctorch.core.kernels as k
     from tctorch.core import native
     from tctorch.core.reproject import ReprojectSettings, native_available, reproject
-    from data_gen import _raycast_native
-    first = [k.available(), _raycast_native.available(), native_available()]
-    again = [k.available(), _raycast_native.available()]
+    from data_gen import raycast_native
+    first = [k.available(), raycast_native.available(), native_available()]
+    again = [k.available(), raycast_native.available()]
     from tctorch import GBuffer
     torch.manual_seed(0)
     z = torch.rand(1, 1, 6, 8) + 1
