@@ -9,6 +9,7 @@ to save. Every figure is measured in this run, on the demo's own frames.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -72,13 +73,15 @@ def section(ctx) -> list[str]:
         plain[n] = shadow_test(gb, sm).visibility
         rows.append((f"plain {n}^2", *errs(plain[n]), render_s, time.perf_counter() - w0))
     outs = {}
+    # held still: the same view every frame, so no motion (the sequence's G-buffer carries the camera's)
+    still = replace(gb, motion=torch.zeros_like(gb.motion), prev_depth=gb.depth)
     for update in ("ema", "weighted"):
         kw = dict(update=update) if update == "ema" else dict(update=update, exponent_still=16.0)
         stream, pcs = FrameStream(), PixelCorrectShadows(**kw)
         spent = 0.0
         for k in range(STILL_FRAMES):
             sm = r.shadow_map(light, t0, DEMO_MAP, jitter=map_jitter(k), fit_time=t0)
-            frame = stream.next(gb, cam, scene_static=True)
+            frame = stream.next(still, cam, scene_static=True)
             w0 = time.perf_counter()
             outs[update] = pcs.update(frame, sm)
             spent += time.perf_counter() - w0
