@@ -39,7 +39,8 @@ from ..core.reproject import ReprojectSettings, fetch
 __all__ = ["CLIP_ONLY", "CLIPS", "COLOR_SPACES", "DEFAULT_TAA_ALPHA", "DEFAULT_GAMMA", "TAASettings", "TemporalAA",
            "clip_to_box", "neighbourhood_box", "rgb_to_ycocg", "ycocg_to_rgb"]
 
-DEFAULT_TAA_ALPHA = 0.1  # weight of the current sample; UE4 uses 0.04 at rest (swept by benchmarks/supersample.py)
+DEFAULT_TAA_ALPHA = 0.3  # weight of the current sample: the best of benchmarks/supersample.py's sweep (its small
+#                         images move fast in pixels); engines at full HD use 0.04-0.1 (Karis 2014)
 DEFAULT_GAMMA = 1.0  # variance box half-width in standard deviations (Salvi 2016 suggests 0.75-1.25)
 CLIPS = ("variance", "minmax", "none")
 COLOR_SPACES = ("ycocg", "rgb")
