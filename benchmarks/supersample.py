@@ -93,10 +93,12 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_2x2_grid": dict(quadrant_jitter=0.0),
     "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
 }
+TAA_ALPHAS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # TAA's current-sample weights swept (1 would be no AA)
+TAA_CLIPS = (("variance", 1.0), ("variance", 1.5), ("minmax", None))  # (clip, gamma of the variance box)
 TAA_VARIANTS = {  # name -> TAASettings keywords: alpha x clip, tuned fairly (the best row is compared)
-    f"taa_{clip}{'' if gamma is None else gamma}_a{alpha}": dict(alpha=alpha, clip=clip, **({} if gamma is None else
-                                                                                      dict(gamma=gamma)))
-    for alpha in (0.05, 0.1, 0.2, 0.3, 0.5, 0.7) for clip, gamma in (("variance", 1.0), ("variance", 1.5), ("minmax", None))
+    f"taa_{clip}{'' if gamma is None else gamma}_a{alpha}":
+        dict(alpha=alpha, clip=clip, **({} if gamma is None else dict(gamma=gamma)))
+    for alpha in TAA_ALPHAS for clip, gamma in TAA_CLIPS
 }
 TAA_VARIANTS["taa_variance1.0_a0.1_core_tests"] = dict(alpha=0.1, reproject=ReprojectSettings())  # + the cache's tests
 TAA_QUICK = ("taa_variance1.0_a0.1", "taa_minmax_a0.1", "taa_variance1.0_a0.1_core_tests")  # the --quick subset
