@@ -26,7 +26,7 @@ traversal and on the per-pixel math, with the GIL released in both. Camera rays 
 strided views (the eye broadcast, the planar directions transposed): no per-frame ray arrays.
 Per triangle one 64-byte record (corner normals, face normal, ids) is read per hit. The
 per-pixel math runs in the compiled kernel of :mod:`data_gen.raycast_native` (one pass per
-chunk, vectorized, streaming stores; several times faster) when it is available, else in planar
+chunk, vectorized, streaming stores; see benchmarks/raycast.py) when it is available, else in planar
 numpy (:meth:`Renderer._shade_np`), which is its reference: both perform the same float32
 operations in the same order (no BLAS, no fused multiply-add) and give the same bits.
 
@@ -59,6 +59,11 @@ from tctorch.techniques.shadows import ShadowMap
 
 from . import raycast_native
 from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
+
+__all__ = ["EMBREE_NO_HIT_T", "BOUNDING_SPHERE_MARGIN", "RAY_OFFSET_RELATIVE", "PREV_DEPTH_MIN", "CHUNK_RAYS",
+           "MIN_CHUNK_RAYS", "CHUNK_ALIGN", "CHUNKS_PER_THREAD", "CREASE_ANGLE", "TINY_NORMAL", "LIGHT_MAP_MAX_FOV",
+           "SHADOW_MAP_CACHE_BYTES", "REC_FLOATS", "REC_ALIGN", "NATIVE_MAX_TRIANGLES", "POOL_FRAMES", "POOL_FREE_REFS",
+           "offset_ray_origin", "Hits", "Renderer", "render_sequence"]
 
 EMBREE_NO_HIT_T = 1e37  # Embree's initial tfar: finite "no hit yet", a valid traversal bound
 BOUNDING_SPHERE_MARGIN = 1e-4  # relative radius inflation: float32 rays grazing a bounding sphere are never culled
@@ -223,8 +228,8 @@ class _Rays:
 
     ``get(sl)`` returns ``(o, d, dp)``: origins and directions ``(n, 3)`` float32 (what Embree
     takes; for camera rays a stride-0 broadcast of the eye and a transposed view of ``dp``) and
-    the directions planar ``(3, n)`` (what the per-pixel math reads: numpy is several times slower
-    on strided or inner-dimension-3 broadcasts).
+    the directions planar ``(3, n)`` (what the per-pixel math reads: numpy's strided and
+    inner-dimension-3 broadcasts are slow).
     """
 
     n: int
@@ -307,7 +312,7 @@ def _aligned(buf: np.ndarray, shape, dtype) -> np.ndarray:
 class _ArrayPool:
     """The output arrays of the last ``frames`` renders, handed out again once nothing refers to
     them any more: a frame then writes into memory that is already mapped, instead of new pages
-    the kernel must fault in and zero (~15% of a 1080p render). A buffer is free when only the
+    the kernel must fault in and zero (a visible share of a large render). A buffer is free when only the
     pool holds it: every tensor made from it (``torch.from_numpy``), their views, storages and
     ``.numpy()`` arrays keep a reference to it."""
 
@@ -360,9 +365,9 @@ class Renderer:
     Args:
         scene: the scene (its meshes are uploaded once, here).
         threads: worker threads (Embree and numpy release the GIL); 1 works inline.
-        robust: Embree's robust mode (watertight edges, ~20% slower).
+        robust: Embree's robust mode (watertight edges, at some cost in speed).
         native: compute the G-buffer layers with the compiled kernel (``data_gen.raycast_native``:
-            same bits as the numpy path, several times faster); None (default): when it compiles
+            same bits as the numpy path, faster); None (default): when it is installed
             and ``TCTORCH_NATIVE`` is not ``0``; False: numpy; True: the kernel or SettingsError.
         origin: render-space origin, ``(3,)`` world units; default the centre of the scene's
             bounds at t = 0 (keeps float32 precision for scenes far from the world origin).

@@ -47,6 +47,9 @@ import torch.nn.functional as F
 from ..core.checks import check_dtype, check_finite, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, SettingsError, ShapeError
 
+__all__ = ["SSIM_SIGMA", "SSIM_EPS", "REDUCTIONS", "BINARY_THRESHOLD", "mse", "rmse", "psnr", "ssim", "mean_abs_error",
+           "misclassified_fraction", "edge_band", "temporal_flicker", "warped_flicker"]
+
 SSIM_SIGMA = 1.5  # Gaussian window sigma of kornia.metrics.ssim (fixed there; Wang et al. 2004)
 SSIM_EPS = 0.0  # kornia's denominator guard; c1, c2 > 0 already keep it positive, and eps biases flat images
 REDUCTIONS = ("mean", "none")
