@@ -339,3 +339,4 @@ __all__ = [
     "cosine_hemisphere", "orthonormal_basis", "pixel_shifts", "lights_of",
     "DEFAULT_AO_RAYS", "DEFAULT_AREA_SAMPLES", "MAX_RAYS_PER_CHUNK", "LIGHT_TMAX_RELATIVE",
 ]
+from .reference_indirect import DEFAULT_INDIRECT_SAMPLES, direct_irradiance, path_traced_indirect, vpl_indirect  # noqa: E402,F401 (issue 14)

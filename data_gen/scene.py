@@ -341,6 +341,8 @@ class Scene:
         lights: point, spot, directional and rectangular lights.
         fps: frames per second; frame ``k`` is at time ``k / fps`` seconds.
         name: a label.
+        light_motion: None (the lights stand still), else ``t -> list of lights`` at time ``t``
+            (:meth:`lights_at`); ``lights`` then holds the lights at ``t = 0``.
     """
 
     objects: list[SceneObject]
@@ -348,6 +350,7 @@ class Scene:
     lights: list = field(default_factory=list)
     fps: float = DEFAULT_FPS
     name: str = "scene"
+    light_motion: Callable[[float], list] | None = None
 
     def __post_init__(self):
         self.objects = list(self.objects)
@@ -365,6 +368,18 @@ class Scene:
         if not (math.isfinite(float(self.fps)) and float(self.fps) > 0):
             raise SettingsError(f"Scene.fps: expected > 0, got {self.fps}")
         self.fps = float(self.fps)
+        if self.light_motion is not None and not callable(self.light_motion):
+            raise SettingsError(f"Scene {self.name!r}: light_motion must be None or a callable t -> lights")
+
+    def lights_at(self, t: float) -> list:
+        """The lights at time ``t``: ``lights`` itself unless the scene has a ``light_motion``."""
+        if self.light_motion is None:
+            return self.lights
+        lights = list(self.light_motion(float(t)))
+        for li in lights:
+            if not isinstance(li, (PointLight, SpotLight, DirectionalLight, RectLight)):
+                raise SettingsError(f"Scene {self.name!r}: light_motion({t}) gave a {type(li).__name__}")
+        return lights
 
     def time(self, frame: float) -> float:
         """Seconds at ``frame`` (``frame / fps``); any real frame, negative included."""

@@ -13,6 +13,10 @@ time defined for every real ``t`` (so frames before 0 and after the end exist).
   creases and pits, for ambient occlusion; a ground plane and a small orbiting occluder; a slow
   camera orbit. ``subdivisions`` makes it smaller for tests (5 -> 20 k triangles, still creased).
 * ``static``: the ``orbit`` objects frozen at t = 0 and a fixed camera.
+
+:func:`cornell_light` (not in :data:`SCENE_NAMES`: nothing in it moves but the light and the
+camera) is ``cornell`` with its short block frozen and its area light moving (the scene's
+``light_motion``), for indirect light under a moving light.
 """
 
 from __future__ import annotations
@@ -176,6 +180,34 @@ def sculpture(subdivisions: int = SCULPTURE_SUBDIVISIONS, speed: float = 0.1) ->
     return Scene(objs, path, lights, name="sculpture")
 
 
+# ---- moving-light variant (benchmarks/ism.py: one-bounce indirect light under a moving light)
+CORNELL_LIGHT_SPEED = 1.2  # rad/s of the light's sweep: about half a cycle over 60 frames at 24 fps
+
+
+def cornell_light(speed: float = CORNELL_LIGHT_SPEED) -> Scene:
+    """The ``cornell`` box with the short block frozen at t = 0 and the area light sweeping under the ceiling.
+
+    The light (the ``cornell`` one at t = 0) moves along x by ``0.55 sin(speed t)`` and along z by
+    ``0.3 sin(0.7 speed t)``; ``scene.lights_at(t)`` gives it, ``scene.lights`` holds it at t = 0.
+    """
+    base = cornell()
+    objs = []
+    for o in base.objects:
+        if o.motion is None:
+            objs.append(o)
+        else:
+            m = o.mesh.copy()
+            m.apply_transform(o.world_from_object(0.0))
+            objs.append(SceneObject(o.name, m, o.albedo))
+    rest = base.lights[0]
+
+    def lights(t):
+        dx, dz = 0.55 * math.sin(speed * t), 0.3 * math.sin(0.7 * speed * t)
+        return [RectLight(rest.corner + np.array([dx, 0.0, dz]), rest.edge_u, rest.edge_v, rest.intensity)]
+
+    return Scene(objs, base.camera_path, lights(0.0), name="cornell_light", light_motion=lights)
+
+
 _BUILDERS = {"orbit": orbit, "cornell": cornell, "sculpture": sculpture, "static": static}
 SCENE_NAMES = tuple(_BUILDERS)
 DEFAULT_SCENE = "orbit"
@@ -199,4 +231,4 @@ def get_scene(name: str = DEFAULT_SCENE, **kw) -> Scene:
 
 
 __all__ = ["get_scene", "SCENE_NAMES", "DEFAULT_SCENE", "sculpture_mesh", "orbit", "cornell", "sculpture",
-           "static", "SCULPTURE_SUBDIVISIONS"]
+           "static", "SCULPTURE_SUBDIVISIONS", "cornell_light", "CORNELL_LIGHT_SPEED"]
