@@ -66,7 +66,8 @@ __all__ = [
     "VPLs", "ScenePoints", "ISMSettings", "ISMAtlas", "TemporalISMSettings", "TemporalISM",
     "paraboloid_basis", "paraboloid_project", "paraboloid_unproject", "point_subsets", "splat_atlas",
     "pull_push", "build_ism", "vpl_geometry", "indirect", "knecht_confidence",
-    "DEFAULT_ISM_SIZE", "DEFAULT_POINTS_PER_VPL", "DEFAULT_DEPTH_BIAS", "DEFAULT_SLOPE_BIAS", "MAX_SLOPE", "DEFAULT_MIN_DISTANCE",
+    "DEFAULT_ISM_SIZE", "DEFAULT_POINTS_PER_VPL", "DEFAULT_DEPTH_BIAS", "DEFAULT_SLOPE_BIAS", "MAX_SLOPE",
+    "DEFAULT_MIN_DISTANCE",
     "DEFAULT_PULL_INTERVAL", "DEFAULT_CHUNK_PAIRS", "MIN_HEMISPHERE_Z", "TINY_DISTANCE", "Z_FAR_MARGIN",
     "DEFAULT_POSITION_WEIGHT", "DEFAULT_NORMAL_WEIGHT", "DEFAULT_ILLUMINATION_WEIGHT", "DEFAULT_MAX_CONFIDENCE",
     "ILLUMINATION_FLOOR",
@@ -400,7 +401,8 @@ def vpl_geometry(points: torch.Tensor, normals: torch.Tensor, vpls: VPLs, min_di
     inv = 1.0 / dist.clamp_min(TINY_DISTANCE)
     cos_l = (x @ ln.T).sub_((lp * ln).sum(-1)[None]).mul_(inv).clamp_min_(0)  # n_l . (x - L) / r
     cos_x = (nx @ lp.T).sub_((nx * x).sum(-1)[:, None]).mul_(inv).clamp_min_(0)  # n_x . (L - x) / r
-    g = cos_l.mul_(cos_x if not with_cos else cos_x.clone()).div_(r2.clamp_min_(min_distance * min_distance).mul_(math.pi))
+    g = cos_l.mul_(cos_x if not with_cos else cos_x.clone())
+    g.div_(r2.clamp_min_(min_distance * min_distance).mul_(math.pi))
     if with_cos:
         return g, dist, cos_x
     return g, dist
