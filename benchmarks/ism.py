@@ -63,6 +63,11 @@ AFTERGLOW_CHANGE = 0.10  # relative luminance change of reference (b) that marks
 AFTERGLOW_LAG = 5  # frames
 KEPT_VPLS = 64  # VPLs of the no-re-sampling ISM run
 LUMA = (0.2126, 0.7152, 0.0722)
+VARIANTS = {  # TemporalISM settings tried beside the defaults on the same estimates (the weights' effect)
+    "w_i=0": dict(illumination_weight=0.0), "w_i=2": dict(illumination_weight=2.0),
+    "w_i=8": dict(illumination_weight=8.0),
+    "w_p=0": dict(position_weight=0.0), "c_B=0.8": dict(max_confidence=0.8), "c_B=0.95": dict(max_confidence=0.95),
+}
 
 
 def _scene(name: str):
@@ -119,8 +124,9 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
         stream = FrameStream()
         every = a.eval_every if temporal is not None else a.eval_every_1024
         tag = f"{n}" if resample > 0 else f"kept {n}"
-        res = {m: {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "flicker": [], "cpu_s": []}
-               for m in ((f"ism {tag}", f"temporal {tag}") if temporal else (f"ism {tag}",))}
+        variants = {f"temporal {tag} {v}": TemporalISM(**kw) for v, kw in VARIANTS.items()} if temporal else {}
+        names = (f"ism {tag}", f"temporal {tag}", *variants) if temporal else (f"ism {tag}",)
+        res = {m: {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "flicker": [], "cpu_s": []} for m in names}
         if temporal is not False:
             res[f"exact {tag}"] = {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "cpu_s": []}
         prev = {}
@@ -139,6 +145,9 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
             if temporal:
                 sm, dt_t = _cpu(lambda: tism.update(frame, est))
                 outs[f"temporal {tag}"] = (sm, dt_ism + dt_t)
+                for m, tv in variants.items():
+                    vs, dt_v = _cpu(lambda tv=tv: tv.update(frame, est))
+                    outs[m] = (vs, dt_ism + dt_v)
             if temporal is not None and k > 0:
                 taps = frame.taps(ReprojectSettings())
                 for m, (img, _) in outs.items():
@@ -218,6 +227,10 @@ def _targets(m: dict, vpls) -> dict:
     return t
 
 
+def _variant(method: str) -> bool:
+    return any(method.endswith(" " + v) for v in VARIANTS)
+
+
 def plot(results: list, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -226,7 +239,7 @@ def plot(results: list, path) -> None:
     for j, res in enumerate(results):
         ax, bx = axes[0, j], axes[1, j]
         for m, v in res["methods"].items():
-            if v["rmse_b"] is None or v["cpu_s_per_frame"] is None:
+            if v["rmse_b"] is None or v["cpu_s_per_frame"] is None or _variant(m):
                 continue
             kind = m.split()[0]
             ax.scatter(v["cpu_s_per_frame"], v["rmse_b"], marker={"ism": "o", "temporal": "s", "exact": "^"}[kind],
@@ -236,7 +249,7 @@ def plot(results: list, path) -> None:
         ax.set_ylabel("RMSE vs path traced (b), W/m^2")
         ax.set_title(f"{res['scene']} {res['width']}x{res['height']}")
         ax.legend(fontsize=6)
-        names = [m for m, v in res["methods"].items() if v.get("flicker") is not None]
+        names = [m for m, v in res["methods"].items() if v.get("flicker") is not None and not _variant(m)]
         bx.bar(range(len(names)), [res["methods"][m]["flicker"] for m in names])
         bx.set_xticks(range(len(names)), names, rotation=45, fontsize=7, ha="right")
         bx.set_ylabel("warped flicker, W/m^2")
@@ -266,20 +279,25 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     results = []
-    for name in scenes:
-        for w, h in sizes:
-            print(f"{name} {w}x{h}", flush=True)
-            results.append(run_scene(name, w, h, a))
-    payload = {"quick": quick, "scenes": scenes, "sizes": sizes, "frames": a.frames, "vpls": a.vpls,
-               "resample_fraction": a.resample, "eval_every": a.eval_every, "eval_every_1024": a.eval_every_1024,
-               "pixel_stride": a.pixel_stride, "ref_samples": a.ref_samples, "points": POINTS,
-               "ism_settings": {k: getattr(ISMSettings(), k) for k in ("size", "points_per_vpl", "depth_bias",
-                                                                         "slope_bias", "min_distance")},
-               "wall_s": time.perf_counter() - t0, "results": results}
     name = "ism_quick" if quick else "ism"
+    for scene_name in scenes:
+        for w, h in sizes:
+            print(f"{scene_name} {w}x{h}", flush=True)
+            results.append(run_scene(scene_name, w, h, a))
+            write_result(name, _payload(a, quick, scenes, sizes, results, t0))  # a partial run keeps what it did
+    payload = _payload(a, quick, scenes, sizes, results, t0)
     path = write_result(name, payload)
     plot(results, figure_path(name))
     print(f"wrote {path} ({payload['wall_s']:.0f} s)")
+
+
+def _payload(a, quick, scenes, sizes, results, t0) -> dict:
+    return {"quick": quick, "scenes": scenes, "sizes": sizes, "frames": a.frames, "vpls": a.vpls,
+            "resample_fraction": a.resample, "eval_every": a.eval_every, "eval_every_1024": a.eval_every_1024,
+            "pixel_stride": a.pixel_stride, "ref_samples": a.ref_samples, "points": POINTS,
+            "ism_settings": {k: getattr(ISMSettings(), k) for k in ("size", "points_per_vpl", "depth_bias",
+                                                                      "slope_bias", "min_distance")},
+            "wall_s": time.perf_counter() - t0, "variants": VARIANTS, "results": results}
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from tctorch import GBuffer
 from tctorch.core.camera import orthonormal_basis
 from tctorch.core.checks import check_int
 from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
-from tctorch.techniques.ism import DEFAULT_MIN_DISTANCE, VPLs, vpl_geometry
+from tctorch.techniques.ism import DEFAULT_MIN_DISTANCE, VPLs, surface_points, vpl_geometry
 
 from .raycast import Renderer, offset_ray_origin
 from .reference import (
@@ -54,24 +54,13 @@ def _hit_points(gbuffer: GBuffer, time, renderer: Renderer):
     """Flat hit indices, per-point frame index, float64 points, shading and geometric normals (camera side)."""
     if not isinstance(renderer, Renderer):
         raise SettingsError(f"renderer: expected a data_gen Renderer, got {type(renderer).__name__}")
-    if not isinstance(gbuffer, GBuffer):
-        raise SettingsError(f"gbuffer: expected a tctorch GBuffer, got {type(gbuffer).__name__}")
-    if gbuffer.position is None or gbuffer.normal is None:
-        raise ShapeError("gbuffer: the 'position' and 'normal' layers are required")
+    flat, p, n = surface_points(gbuffer)
     b, h, w = gbuffer.shape
-    if b * h * w == 0:
-        raise ShapeError(f"gbuffer: empty image {(b, h, w)}")
     geo = gbuffer.geometric_normal if gbuffer.geometric_normal is not None else gbuffer.normal
-    flat = gbuffer.hit.reshape(-1).nonzero().squeeze(1)
-
-    def gather(x, dtype):
-        return x.permute(0, 2, 3, 1).reshape(-1, x.shape[1])[flat].to(dtype)
-
-    p, n, g = gather(gbuffer.position, torch.float64), gather(gbuffer.normal, torch.float64), \
-        gather(geo, torch.float64)
-    if p.numel() and not (bool(torch.isfinite(p).all()) and bool(torch.isfinite(n).all())
-                          and bool(torch.isfinite(g).all())):
-        raise NonFiniteError("gbuffer: the position or normal layers have NaN/Inf at hit pixels")
+    g = geo.permute(0, 2, 3, 1).reshape(-1, 3)[flat].to(torch.float64)
+    p, n = p.to(torch.float64), n.to(torch.float64)
+    if g.numel() and not bool(torch.isfinite(g).all()):
+        raise NonFiniteError("gbuffer: the geometric_normal layer has NaN/Inf at hit pixels")
     if isinstance(time, torch.Tensor):
         time = time.reshape(-1).tolist()
     times = [float(time)] * b if isinstance(time, (int, float)) else [float(x) for x in time]

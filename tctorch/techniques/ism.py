@@ -65,7 +65,7 @@ from ..core.reproject import ReprojectSettings, fetch
 __all__ = [
     "VPLs", "ScenePoints", "ISMSettings", "ISMAtlas", "TemporalISMSettings", "TemporalISM",
     "paraboloid_basis", "paraboloid_project", "paraboloid_unproject", "point_subsets", "splat_atlas",
-    "pull_push", "build_ism", "vpl_geometry", "indirect", "knecht_confidence",
+    "pull_push", "build_ism", "vpl_geometry", "surface_points", "indirect", "knecht_confidence",
     "DEFAULT_ISM_SIZE", "DEFAULT_POINTS_PER_VPL", "DEFAULT_DEPTH_BIAS", "DEFAULT_SLOPE_BIAS", "MAX_SLOPE",
     "DEFAULT_MIN_DISTANCE",
     "DEFAULT_PULL_INTERVAL", "DEFAULT_CHUNK_PAIRS", "MIN_HEMISPHERE_Z", "TINY_DISTANCE", "Z_FAR_MARGIN",
@@ -86,7 +86,9 @@ TINY_DISTANCE = 1e-12  # world units: a point at the VPL itself has no direction
 Z_FAR_MARGIN = 1.01  # z_far = this x the largest VPL-to-point distance: every splatted depth stays below 1
 DEFAULT_POSITION_WEIGHT = 10.0  # 1/world units: a history point displaced by 0.1 unit gets no confidence
 DEFAULT_NORMAL_WEIGHT = 4.0  # a normal turned by acos(0.75) ~ 41 degrees gets no confidence
-DEFAULT_ILLUMINATION_WEIGHT = 2.0  # a relative change of (1/2)^(1/3) ~ 0.79 gets no confidence
+DEFAULT_ILLUMINATION_WEIGHT = 0.5  # the illumination term alone at most halves the history's weight: the best
+#                                   of 0, 0.5, 2, 8 in benchmarks/ism.py (a fresh VPL set each frame makes the
+#                                   estimate itself change, so a strong term throws good history away)
 DEFAULT_MAX_CONFIDENCE = 0.9  # c_B: the history's largest weight (an exponential average of ~10 frames)
 ILLUMINATION_FLOOR = 1e-6  # W/m^2: luminance below which the relative illumination change is taken as 0
 
@@ -441,11 +443,17 @@ def _ism_visible(x: torch.Tensor, dist: torch.Tensor, cos_x: torch.Tensor, vpls:
     return dist <= stored.mul_(ism.z_far).mul_(slope.add_(1.0 + s.depth_bias))
 
 
-def _surface(gbuffer: GBuffer):
+def surface_points(gbuffer: GBuffer) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The hit pixels of a G-buffer as point sets: ``(flat (P,) int64 index into B H W, position (P, 3),
+    normal (P, 3))`` in the layers' dtype (world units; unit camera-facing normals).
+
+    Raises :class:`ShapeError` for an empty image or a missing ``position`` / ``normal`` layer and
+    :class:`NonFiniteError` for NaN/Inf at a hit pixel.
+    """
     if not isinstance(gbuffer, GBuffer):
         raise SettingsError(f"gbuffer: expected a tctorch GBuffer, got {type(gbuffer).__name__}")
     if gbuffer.position is None or gbuffer.normal is None:
-        raise ShapeError("indirect: the G-buffer needs its 'position' and 'normal' layers")
+        raise ShapeError("gbuffer: the 'position' and 'normal' layers are required")
     b, h, w = gbuffer.shape
     if b * h * w == 0:
         raise ShapeError(f"gbuffer: empty image {(b, h, w)}")
@@ -478,7 +486,7 @@ def indirect(gbuffer: GBuffer, vpls: VPLs, ism: ISMAtlas | None) -> torch.Tensor
 
     A hit pixel with NaN/Inf position or normal raises :class:`NonFiniteError`.
     """
-    flat, p, n = _surface(gbuffer)
+    flat, p, n = surface_points(gbuffer)
     b, h, w = gbuffer.shape
     s = ism.settings if ism is not None else ISMSettings()
     dtype, dev = p.dtype, p.device
