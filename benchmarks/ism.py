@@ -42,6 +42,7 @@ hit pixels (an extrapolation: its cost is linear in the pixel count).
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -266,8 +267,13 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--vpls", default=None, help="comma list of VPL counts (default: the mode's)")
     p.add_argument("--resample", type=float, default=1.0, help="fraction of VPL slots re-drawn per frame")
+    p.add_argument("--plot-only", action="store_true", help="redraw the plot of the mode's (possibly partial) JSON")
     a = p.parse_args(argv)
     quick = a.quick
+    if a.plot_only:
+        name = "ism_quick" if quick else "ism"
+        plot(json.loads((figure_path(name).with_suffix(".json")).read_text())["results"], figure_path(name))
+        return
     scenes = (a.scenes or ("cornell_light,cornell" if quick else "cornell_light,cornell,orbit")).split(",")
     sizes = [tuple(int(x) for x in s.split("x")) for s in (a.sizes or ("96x72" if quick else "320x240")).split(",")]
     a.frames = a.frames or (20 if quick else 60)
