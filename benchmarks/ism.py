@@ -268,10 +268,11 @@ def main(argv=None) -> None:
     p.add_argument("--vpls", default=None, help="comma list of VPL counts (default: the mode's)")
     p.add_argument("--resample", type=float, default=1.0, help="fraction of VPL slots re-drawn per frame")
     p.add_argument("--plot-only", action="store_true", help="redraw the plot of the mode's (possibly partial) JSON")
+    p.add_argument("--name", default=None, help="result name (default ism / ism_quick): runs of parts side by side")
     a = p.parse_args(argv)
     quick = a.quick
     if a.plot_only:
-        name = "ism_quick" if quick else "ism"
+        name = a.name or ("ism_quick" if quick else "ism")
         plot(json.loads((figure_path(name).with_suffix(".json")).read_text())["results"], figure_path(name))
         return
     scenes = (a.scenes or ("cornell_light,cornell" if quick else "cornell_light,cornell,orbit")).split(",")
@@ -285,7 +286,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     results = []
-    name = "ism_quick" if quick else "ism"
+    name = a.name or ("ism_quick" if quick else "ism")
     for scene_name in scenes:
         for w, h in sizes:
             print(f"{scene_name} {w}x{h}", flush=True)
