@@ -478,11 +478,13 @@ def indirect(gbuffer: GBuffer, vpls: VPLs, ism: ISMAtlas | None) -> torch.Tensor
             camera-facing shading normal).
         vpls: ``N`` VPLs (on the G-buffer's device). ``N = 0`` gives zeros.
         ism: the atlas built for ``vpls`` (:func:`build_ism`), or None for no shadowing at all
-            (every VPL sees every point: the unshadowed bound).
+            (every VPL sees every point: the unshadowed bound, with the default settings' clamp).
     Returns:
         ``(B, 3, H, W)`` float (the position layer's dtype), W/m^2 per channel (module notes for the
         formula and the 1/r^2 clamp); 0 at background pixels. Pixels and VPLs are processed in chunks
-        of ``ism.settings.chunk_pairs`` pairs, so memory stays bounded whatever ``B H W N``.
+        of ``ism.settings.chunk_pairs`` pairs, so memory stays bounded whatever ``B H W N``: the
+        temporaries of one chunk (about 120 bytes per pair in float32) plus ``(P, 3)`` arrays of the
+        ``P`` hit pixels.
 
     A hit pixel with NaN/Inf position or normal raises :class:`NonFiniteError`.
     """
