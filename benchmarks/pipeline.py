@@ -35,7 +35,7 @@ import time
 
 import torch
 
-from benchmarks.common import write_result
+from benchmarks.common import machine_info, write_result
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
 from tctorch.pipeline import FramePipeline
@@ -47,6 +47,7 @@ SCENES = ("static", "orbit")
 FULL = dict(width=640, height=360, frames=60)
 QUICK = dict(width=192, height=108, frames=24)
 CAP = 8.0  # frames: the cache's history cap (a pixel at the cap may count as converged)
+AO_SAMPLES = 8  # TSSAO's k; its cap n_max = k * CAP, so that TSSAO too converges within the run
 DITHER = 0.002  # sample units: per-frame noise of the shader (a standard error to estimate)
 OCTAVES = 8
 LIGHT = torch.tensor([0.3, -0.8, -0.5])
@@ -87,31 +88,59 @@ def full_image(gb) -> torch.Tensor:
     return torch.where(gb.hit, img, 0.0)
 
 
-def run(frames, skips: bool) -> dict:
-    kw = {} if skips else dict(static=False, camera_only=False, converged=False)
-    pipe = FramePipeline({"ao": TemporalSSAO(samples=8)},
-                         cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP)), **kw)
-    per_frame, shaded, taps, quality = [], [], [], []
-    for f, (gb, cam) in enumerate(frames):
-        t0 = time.perf_counter()
-        pipe.begin(gb, cam)
-        out = torch.zeros(1, 3, *gb.shape[1:])
-        pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
-        res = pipe.finish(out)
-        per_frame.append(time.perf_counter() - t0)
-        rec = pipe.record
-        shaded.append(rec.shaded)
-        taps.append(rec.tap_sets)
-        if f >= CAP:
-            quality.append(float(psnr(torch.where(gb.hit, res["cache"], 0.0), full_image(gb))))
-    recs = pipe.records[1:]
-    steps = {k: statistics.median(r.seconds[k] for r in recs) for k in recs[0].seconds}
+THRESHOLD = 0.5 / 255.0  # the pipeline's default convergence bound (DEFAULT_CONVERGED_ERROR)
+SWEEP = (("error", 1.0), ("error", 2.0), ("change", 0.5), ("change", 1.0))  # (converged_test, bound / THRESHOLD)
+OFF = dict(static=False, camera_only=False, converged=False)
+
+
+def make_pipe(ao: bool, **kw) -> FramePipeline:
+    techniques = {"ao": TemporalSSAO(samples=AO_SAMPLES, max_samples=int(AO_SAMPLES * CAP))} if ao else {}
+    return FramePipeline(techniques, cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP)),
+                         **kw)
+
+
+def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
+    """The frames through one pipeline per mode (``{name: PipelineSettings overrides}``), in lockstep;
+    per mode the figures of the module notes, and the largest on/off output differences."""
+    pipes = {m: make_pipe(ao, **kw) for m, kw in modes.items()}
+    stats = {m: dict(wall=[], cpu=[], shaded=[], taps=[], quality=[]) for m in modes}
+    diff = {"cache": 0.0, "ao": 0.0}
     steady = int(2 * CAP)  # frames from which every still pixel has had time to converge
-    return dict(frame_s=statistics.median(per_frame[1:]), steps_s=steps, shaded_mean=statistics.mean(shaded[1:]),
-                shaded_steady=statistics.mean(shaded[steady:]), frame_steady_s=statistics.median(per_frame[steady:]),
-                pixels=recs[0].pixels, tap_sets=sorted(set(taps[1:])), psnr_db=statistics.mean(quality),
-                scene_static=sorted({str(r.scene_static) for r in recs}),
-                skipped=sorted({k for r in recs for k in r.skipped}))
+    for f, (gb, cam) in enumerate(frames):
+        outs = {}
+        for m, pipe in pipes.items():
+            st = stats[m]
+            c0, t0 = time.process_time(), time.perf_counter()
+            pipe.begin(gb, cam)
+            out = torch.zeros(1, 3, *gb.shape[1:])
+            pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
+            res = pipe.finish(out)
+            st["wall"].append(time.perf_counter() - t0)
+            st["cpu"].append(time.process_time() - c0)
+            st["shaded"].append(pipe.record.shaded)
+            st["taps"].append(pipe.record.tap_sets)
+            if f >= CAP:
+                st["quality"].append(float(psnr(torch.where(gb.hit, res["cache"], 0.0), full_image(gb))))
+            outs[m] = res
+        if f >= steady and "on" in outs and "off" in outs:
+            for k in outs["on"]:
+                diff[k] = max(diff[k], float((outs["on"][k] - outs["off"][k]).abs().max()))
+    result = {}
+    for m, pipe in pipes.items():
+        st, recs = stats[m], pipe.records[1:]
+        steps = {k: statistics.median(r.seconds[k] for r in recs) for k in recs[0].seconds}
+        result[m] = dict(
+            frame_s=statistics.median(st["wall"][1:]), frame_steady_s=statistics.median(st["wall"][steady:]),
+            cpu_steady_s=statistics.median(st["cpu"][steady:]), steps_s=steps,
+            shaded_mean=statistics.mean(st["shaded"][1:]), shaded_steady=statistics.mean(st["shaded"][steady:]),
+            pixels=recs[0].pixels, background_mean=statistics.mean(r.background for r in recs),
+            tap_sets=sorted(set(st["taps"][1:])), psnr_db=statistics.mean(st["quality"]),
+            ao_reused_steady=statistics.mean(r.reused.get("ao", 0) for r in recs[steady - 1:]),
+            scene_static=sorted({str(r.scene_static) for r in recs}),
+            skipped=sorted({k for r in recs for k in r.skipped}))
+    if "on" in modes and "off" in modes:
+        result["max_abs_diff_on_off_steady"] = diff if ao else {"cache": diff["cache"]}
+    return result
 
 
 def main(argv=None) -> int:
@@ -121,28 +150,47 @@ def main(argv=None) -> int:
     cfg = QUICK if args.quick else FULL
     torch.manual_seed(0)
     result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else ""), "config": cfg,
-              "scenes": {}}
+              "machine": machine_info(), "scenes": {}}
     for name in SCENES:
         frames = render(name, cfg)
-        on, off = run(frames, True), run(frames, False)
+        r = run(frames, {"on": {}, "off": OFF})
+        on, off = r["on"], r["off"]
         result["scenes"][name] = {
-            "on": on, "off": off,
+            "on": on, "off": off, "max_abs_diff_on_off_steady": r["max_abs_diff_on_off_steady"],
             "shaded_ratio_off_over_on": off["shaded_mean"] / max(on["shaded_mean"], 1.0),
             "steady_shaded_ratio_off_over_on": off["shaded_steady"] / max(on["shaded_steady"], 1.0),
             "psnr_on_minus_off_db": on["psnr_db"] - off["psnr_db"],
             "time_ratio_on_over_off": on["frame_s"] / off["frame_s"]}
-        for mode, r in (("on", on), ("off", off)):
-            print(f"{name:7s} skips {mode:3s}: {r['frame_s'] * 1e3:8.1f} ms/frame ({r['frame_steady_s'] * 1e3:.1f} "
-                  f"from frame {int(2 * CAP)}), shaded {r['shaded_mean']:9.0f} ({r['shaded_steady']:.0f}) of "
-                  f"{r['pixels']} px, PSNR {r['psnr_db']:.2f} dB, tap sets {r['tap_sets']}, "
-                  f"steps {', '.join(f'{k} {v * 1e3:.1f} ms' for k, v in r['steps_s'].items())}")
+        for mode, x in (("on", on), ("off", off)):
+            print(f"{name:9s} skips {mode:3s}: {x['frame_s'] * 1e3:8.1f} ms/frame ({x['frame_steady_s'] * 1e3:.1f} "
+                  f"wall, {x['cpu_steady_s'] * 1e3:.1f} cpu from frame {int(2 * CAP)}), shaded {x['shaded_mean']:9.0f} "
+                  f"({x['shaded_steady']:.0f}) of {x['pixels']} px ({x['background_mean']:.0f} background), "
+                  f"PSNR {x['psnr_db']:.2f} dB, tap sets {x['tap_sets']}, AO reused {x['ao_reused_steady']:.0f} px, "
+                  f"steps {', '.join(f'{k} {v * 1e3:.1f} ms' for k, v in x['steps_s'].items())}")
+        print(f"{name:9s} max |on - off| from frame {int(2 * CAP)}: {r['max_abs_diff_on_off_steady']}")
+        if name == "orbit":
+            # the convergence test's trade-off: shaded pixels against PSNR (the cache alone: TSSAO does
+            # not change the shade mask)
+            modes = {"off": OFF} | {f"{t} {k:g}": dict(converged_test=t, converged_error=k * THRESHOLD)
+                                   for t, k in SWEEP}
+            sw = run(frames, modes, ao=False)
+            result["scenes"][name]["sweep"] = {
+                m: dict(shaded_steady=x["shaded_steady"], psnr_db=x["psnr_db"],
+                        shaded_ratio_off_over_on=sw["off"]["shaded_steady"] / max(x["shaded_steady"], 1.0),
+                        psnr_minus_off_db=x["psnr_db"] - sw["off"]["psnr_db"])
+                for m, x in sw.items() if m != "off"}
+            for m, x in result["scenes"][name]["sweep"].items():
+                print(f"orbit sweep {m:10s}: shaded off/on {x['shaded_ratio_off_over_on']:.2f}x, "
+                      f"PSNR on - off {x['psnr_minus_off_db']:+.3f} dB")
     s, o = result["scenes"]["static"], result["scenes"]["orbit"]
     targets = {
         "static cost with skips <= 0.1 x orbit's": s["on"]["frame_steady_s"] / o["on"]["frame_steady_s"],
+        "static cost with skips <= 0.1 x orbit's (CPU time)": s["on"]["cpu_steady_s"] / o["on"]["cpu_steady_s"],
         "orbit shaded pixels off / on >= 1.5": o["steady_shaded_ratio_off_over_on"],
         "orbit |PSNR on - off| < 0.1 dB": abs(o["psnr_on_minus_off_db"]),
     }
     passed = {"static cost with skips <= 0.1 x orbit's": lambda v: v <= 0.1,
+              "static cost with skips <= 0.1 x orbit's (CPU time)": lambda v: v <= 0.1,
               "orbit shaded pixels off / on >= 1.5": lambda v: v >= 1.5,
               "orbit |PSNR on - off| < 0.1 dB": lambda v: v < 0.1}
     result["targets"] = {k: dict(value=v, passed=passed[k](v)) for k, v in targets.items()}

@@ -35,10 +35,20 @@ The skips, each a field of :class:`PipelineSettings`, each decided from the fram
   ``refresh_fraction``, is reshaded every frame whatever their state, in a pattern that reaches every
   pixel once per ``ceil(1 / refresh_fraction)`` frames (:func:`refresh_mask`), so a slow change of the
   lighting, which a converged history would never see, gets in (Nehab et al. 2007 refresh their cache
-  the same way, staggered so the cost stays even).
+  the same way, staggered so the cost stays even). ``converged_test="change"`` instead calls a capped
+  pixel converged when one more sample would move its mean by less than ``converged_error``
+  (:func:`_small_change`): fewer pixels shaded under camera motion, at a cost in accuracy, because a
+  pixel kept through a moving camera is resampled (blurred) again each frame without a new sample
+  (``benchmarks/pipeline.py`` measures the trade-off). Under camera motion the standard error stays
+  up for a reason: the bilinear taps mix the neighbours' means into the second moment (the spread of
+  a textured signal), and the resampled mean is in fact that far from the signal.
+* Background pixels (``hit`` False) show no surface: they are never in the shade mask, and the cache
+  takes 0 there.
+* Techniques that keep pixels without new work report it in a ``reused`` attribute (TemporalSSAO on a
+  static frame: its pixels at the sample cap); the record keeps it per technique.
 
 With a skip off the techniques do all their work: ``scene_static = False`` forces TSSAO's invalidation
-over the whole image, and every pixel is shaded.
+over the whole image and its sampling on static frames, and every surface pixel is shaded.
 
 The reprojection taps of the frame pair are computed once per distinct
 :class:`~tctorch.core.reproject.ReprojectSettings` and shared (:meth:`Frame.taps
@@ -56,6 +66,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .core.accumulate import LENGTH_CAP_SLACK, AccumulateSettings, Accumulation
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
 from .core.checks import check_bool, check_range, resolve_settings
@@ -64,13 +75,31 @@ from .core.frame import Frame, FrameStream, TemporalTechnique
 from .core.gbuffer import GBuffer
 from .core.reproject import ReprojectSettings, is_static
 
-__all__ = ["DEFAULT_CONVERGED_ERROR", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME", "PipelineSettings",
-           "FrameRecord", "FramePipeline", "refresh_mask"]
+__all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
+           "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
 DEFAULT_REFRESH_FRACTION = 1.0 / 16.0  # a lighting change reaches every converged pixel within 16 frames
 REFRESH_HASH = (73856093, 19349663)  # primes of the per-pixel refresh phase (a spatial hash: no stripes)
 CACHE_NAME = "cache"  # the cache's name among the outputs and in the record
+CONVERGED_TESTS = ("change", "error")
+
+
+def _small_change(state: Accumulation, settings: AccumulateSettings, bound: float) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: the history is at its cap and one more sample would move its mean by less
+    than ``bound`` in every channel (sample units), in expectation.
+
+    At the cap a new sample gets the weight ``a = max(alpha, 1 / max_length)``, and its squared
+    distance from the history's mean is, in expectation, the sample's variance plus the mean's own
+    squared error: ``a * sqrt(variance + standard_error^2) < bound``. The variance read through a
+    moving camera's bilinear taps also holds the spread of the neighbours' means (the resampling
+    blur), which a new sample would correct as well, so it counts.
+    """
+    capped = state.length >= settings.max_length - LENGTH_CAP_SLACK
+    var = state.variance()
+    a = max(float(settings.alpha), 1.0 / float(settings.max_length)) if settings.use_length else float(settings.alpha)
+    change = a * (var + var * state.weight_sq).sqrt()
+    return capped & (change < bound).all(1, keepdim=True)
 
 
 @dataclass(frozen=True)
@@ -80,7 +109,8 @@ class PipelineSettings:
     static: bool = True  # camera and objects still -> scene_static=True (the taps are the identity)
     camera_only: bool = True  # camera moving, no object moving -> scene_static=True (no invalidation)
     converged: bool = True  # converged pixels are not reshaded (needs a cache with moments)
-    converged_error: float = DEFAULT_CONVERGED_ERROR  # standard error (sample units) of a converged pixel
+    converged_error: float = DEFAULT_CONVERGED_ERROR  # sample units: the bound of the convergence test
+    converged_test: str = "error"  # "error" (the standard error) or "change" (what one more sample would move)
     refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of pixels reshaded every frame regardless
 
     def __post_init__(self):
@@ -89,6 +119,8 @@ class PipelineSettings:
         check_bool(self.converged, "converged")
         check_range(self.converged_error, "converged_error", 0.0, lo_open=True)
         check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
+        if self.converged_test not in CONVERGED_TESTS:
+            raise SettingsError(f"converged_test: expected one of {CONVERGED_TESTS}, got {self.converged_test!r}")
         if not math.isfinite(self.converged_error):
             raise SettingsError(f"converged_error: expected a finite number > 0, got {self.converged_error!r}")
 
@@ -104,10 +136,13 @@ class FrameRecord:
     scene_static: bool | None = None  # what the techniques were told (Frame.scene_static)
     ran: list[str] = field(default_factory=list)  # the techniques that ran, in order
     skipped: dict[str, str] = field(default_factory=dict)  # work not done -> why
-    shaded: int = 0  # pixels the shade mask asked the caller to shade
+    background: int = 0  # pixels that show no surface (G-buffer hit False): never shaded
+    shaded: int = 0  # pixels the shade mask asked the caller to shade (surface pixels only)
     misses: int = 0  # of them: cache misses
     refreshed: int = 0  # of them: converged pixels reshaded by the periodic refresh
     converged: int = 0  # pixels not reshaded (converged, not refreshed)
+    reused: dict[str, int] = field(default_factory=dict)  # technique -> pixels it kept without new work
+    #                                                      (its ``reused`` attribute, e.g. TemporalSSAO's)
     tap_sets: int = 0  # reprojection tap sets computed this frame (shared by the techniques)
     tap_settings: int = 0  # distinct ReprojectSettings the techniques use
     seconds: dict[str, float] = field(default_factory=dict)  # wall time per step ("decide", each technique)
@@ -241,28 +276,38 @@ class FramePipeline:
 
     def _shade_mask(self, frame: Frame, rec: FrameRecord) -> torch.Tensor:
         b, h, w = frame.shape
-        dev = frame.gbuffer.hit.device
-        everything = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
+        hit = frame.gbuffer.hit
+        dev = hit.device
+        rec.background = rec.pixels - int(hit.sum())
+        if rec.background:
+            rec.skipped["background"] = f"{rec.background} pixels show no surface: nothing to shade"
+        everything = hit.clone()  # every pixel that shows a surface
         cache = self.cache
         if cache is None or not self.settings.converged:
-            rec.shaded = rec.pixels
+            rec.shaded = rec.pixels - rec.background
             if cache is not None:
                 rec.skipped["converged pixels"] = "switched off"
             return everything
         lookup = cache.lookup(frame)
         if lookup.taps is None or lookup.values is None:
-            rec.shaded = rec.misses = rec.pixels
+            rec.shaded = rec.misses = rec.pixels - rec.background
             return everything
         s = self.settings
         state = cache.fetched_state()
-        miss = ~lookup.valid
-        converged = state.converged(cache.accumulate_settings.max_length, s.converged_error) & lookup.valid
+        hit = frame.gbuffer.hit
+        miss = ~lookup.valid & hit
+        acc = cache.accumulate_settings
+        if s.converged_test == "error":
+            converged = state.converged(acc.max_length, s.converged_error)
+        else:
+            converged = _small_change(state, acc, s.converged_error)
+        converged &= lookup.valid
         refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
-        mask = ~converged | refresh
+        mask = (~converged | refresh) & hit
         rec.misses = int(miss.sum())
         rec.refreshed = int(refresh.sum())
         rec.shaded = int(mask.sum())
-        rec.converged = rec.pixels - rec.shaded
+        rec.converged = rec.pixels - rec.background - rec.shaded
         if rec.converged:
             rec.skipped["converged pixels"] = f"{rec.converged} pixels: history at its cap, standard error below " \
                                               f"{s.converged_error:g}"
@@ -305,8 +350,12 @@ class FramePipeline:
             if frame.previous is not None and any(getattr(t.settings, "reproject", None) == rs
                                                   for t in self.techniques.values()):
                 frame.taps(rs)  # shared with the techniques below: the cache must not make its own inside
-            shaded = None if bool(self.mask.all()) else self.mask
-            out[CACHE_NAME] = self.cache.update(frame, sample, shaded)
+            # background pixels are misses the caller did not shade: the cache takes 0 there
+            hit = frame.gbuffer.hit
+            if not bool(hit.all()):
+                sample = torch.where(hit, sample, 0.0)
+            shaded = self.mask | ~hit
+            out[CACHE_NAME] = self.cache.update(frame, sample, None if bool(shaded.all()) else shaded)
             rec.seconds[CACHE_NAME] = time.perf_counter() - t0
             rec.ran.append(CACHE_NAME)
         elif sample is not None:
@@ -317,6 +366,10 @@ class FramePipeline:
             out[name] = t.update(frame, *args)
             rec.seconds[name] = time.perf_counter() - t0
             rec.ran.append(name)
+            reused = getattr(t, "reused", 0)
+            if reused:
+                rec.reused[name] = int(reused)
+                rec.skipped[f"{name} samples"] = f"{int(reused)} pixels kept: static frame, history at its cap"
         rec.tap_sets = self._count_tap_sets(frame)
         rec.tap_settings = len(self._tap_settings())
         if rec.tap_sets > max(rec.tap_settings, 1):

@@ -19,7 +19,12 @@ accumulated since the history started), the previous frame's accumulated AO and 
 through the reprojection taps (their miss tests, depth included, drop disocclusions), the count
 lowered where the neighbourhood moved (:func:`invalidation_confidence`), the running mean of the
 core (:func:`tctorch.core.accumulate.accumulate`) and the filter of the undersampled pixels
-(:func:`convergence_filter`, output only). What a frame yields that the next frame needs (its
+(:func:`convergence_filter`, output only). On a static frame (camera and every motion vector still,
+:func:`tctorch.core.reproject.is_static`; not tested when ``frame.scene_static`` is False) the
+pixels whose count is at its cap ``n_max`` keep their AO and draw no new samples
+(``static_reuse``): the depth buffer is the previous frame's, so is their AO, and at the cap more
+samples only trade the running mean's noise for noise of the same size; when that is every hit
+pixel, the frame prepares no depth buffer at all. What a frame yields that the next frame needs (its
 prepared depth buffer, its moving-object mask, the camera-derived motion) is kept on the frame
 (:meth:`~tctorch.core.frame.Frame.memo`), so another technique on the same frames reuses it; the
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
@@ -36,13 +41,13 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
+from ..core.accumulate import LENGTH_CAP_SLACK, AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from ..core.camera import Camera
 from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, reprojection_taps
+from ..core.reproject import ReprojectSettings, is_static, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     SSAOFrame,
@@ -107,6 +112,7 @@ class TSSAOSettings:
     filter_samples: int = DEFAULT_FILTER_SAMPLES  # pixels with n below this are filtered
     filter_radius: float = DEFAULT_FILTER_RADIUS  # kernel radius (px) at n = k; shrinks to 0 at filter_samples
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # cache-miss tests (the core's)
+    static_reuse: bool = True  # a static frame draws no new samples at pixels whose count is at n_max
 
     def __post_init__(self):
         self.ssao_settings()  # validates the sampler's fields
@@ -117,6 +123,7 @@ class TSSAOSettings:
         check_int(self.filter_samples, "filter_samples", 1)
         check_bool(self.invalidation, "invalidation")
         check_bool(self.filter, "filter")
+        check_bool(self.static_reuse, "static_reuse")
         check_range(self.invalidation_threshold, "invalidation_threshold", 0.0, lo_open=True)
         check_range(self.filter_radius, "filter_radius", 0.0)
         if not isinstance(self.reproject, ReprojectSettings):
@@ -367,6 +374,15 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
     return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
 
 
+def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
+    """``frame`` with its per-hit-pixel lists cut to the hit pixels where ``where`` ``(B, H * W)`` bool
+    is True (the planes, the depth image and ``hit`` stay whole: the samples still see every pixel)."""
+    sel, ok = compact_rows(torch.gather(where, 1, frame.index) & frame.valid)
+    return replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
+                   basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
+                   hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
+
+
 def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
     """``(B, 1, H, W)`` bool -> ``(B * (H + 2) * (W + 2),)`` bool with an empty one-pixel border."""
     return torch.nn.functional.pad(mask[:, 0].to(torch.uint8), (1, 1, 1, 1)).reshape(-1).bool()
@@ -393,7 +409,8 @@ class TemporalSSAO(TemporalTechnique):
     State (``None`` before the first frame and after a restart): ``ao`` and ``samples``
     ``(B, 1, H, W)`` (the accumulated, unfiltered AO and count ``n``), ``confidence``
     (``(B, 1, H, W)``, the last frame's invalidation factor on ``n``, 1 outside the tested region;
-    ``None`` when the pass was skipped), ``frames`` (frames accumulated since the history started).
+    ``None`` when the pass was skipped), ``frames`` (frames accumulated since the history started),
+    ``reused`` (hit pixels the last frame kept without new samples: a static frame, count at ``n_max``).
     The image size is fixed by the first frame; a frame of another size needs :meth:`reset` first.
 
     >>> from tctorch import GBuffer
@@ -427,6 +444,7 @@ class TemporalSSAO(TemporalTechnique):
     def _reset_history(self) -> None:
         self._state: Accumulation | None = None
         self.confidence: torch.Tensor | None = None
+        self.reused = 0  # hit pixels the last frame kept without new samples (static frame, count at n_max)
 
     @property
     def ao(self) -> torch.Tensor | None:
@@ -472,7 +490,9 @@ class TemporalSSAO(TemporalTechnique):
                 ``frame.scene_static``: True skips the invalidation pass (nothing but the camera
                 moved), False forces it; ``None`` decides per frame: static when ``motion`` equals
                 the camera-only motion (:func:`tctorch.core.reproject.motion_from_depth`) within
-                ``STATIC_MOTION_TOLERANCE`` at every hit pixel.
+                ``STATIC_MOTION_TOLERANCE`` at every hit pixel. Unless it is False, a static frame
+                (:func:`~tctorch.core.reproject.is_static`) keeps the AO of the pixels at the cap
+                without new samples (``settings.static_reuse``; :attr:`reused` counts them).
         Returns:
             ``(B, 1, H, W)`` AO in [0, 1], 1 = occluded, dtype of ``depth``; 0 at background.
 
@@ -502,27 +522,54 @@ class TemporalSSAO(TemporalTechnique):
             return depth.new_zeros(depth.shape)
         camera = check_camera(frame.camera, {"B": b, "H": h, "W": w})
         s, k = self.settings, self.settings.samples
+        self.reused = 0
         with torch.no_grad():
-            fr = self._ssao_frame(frame)
             kernel = sample_kernel(k, s.variant, s.radial, self.frames, torch.float64)
-            hist, valid, conf = None, None, None
+            hist, valid, conf, keep = None, None, None, None
             if previous is not None and self._state is not None:
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
                 cur, _, taps = self._reprojection(frame, previous, camera, prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
+                if s.static_reuse and frame.scene_static is not False and \
+                        is_static(cur.motion, camera, prev_camera):
+                    # nothing moved: the depth buffer, hence every pixel's AO, is the previous frame's,
+                    # and a count at its cap gains nothing from more samples (the running mean then
+                    # only trades its noise for noise of the same size)
+                    keep = valid & (hist.length >= self._acc.max_length - LENGTH_CAP_SLACK)
+                    self.reused = int(keep.sum())
+                    if not self.reused:
+                        keep = None
                 if s.invalidation:
                     moving = self._moving(frame, cur)
                     if bool(moving.any()):
+                        fr = self._ssao_frame(frame)
                         conf = self._confidence(frame, previous, fr, cur, moving, camera, kernel)
                         hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
-            frac = to_image(fr, occluded(fr, kernel, self._ssao) / k, fr.points.dtype)
-            self._state = accumulate(frac, hist, valid, self._acc)
+            hit = torch.isfinite(depth)
+            if keep is not None and bool((keep | ~hit).all()) and not self._filters_capped():
+                # every hit pixel is kept: no depth buffer to prepare, no samples, no filter
+                self._state = hist._replace(alpha=torch.zeros_like(hist.alpha))
+                self.confidence = None
+                return torch.where(hit, self._remap(hist.mean), 0.0).to(depth.dtype)
+            fr = self._ssao_frame(frame)
+            todo = fr if keep is None else _subset(fr, ~keep[:, 0].reshape(b, -1))
+            frac = to_image(todo, occluded(todo, kernel, self._ssao) / k, fr.points.dtype)
+            state = accumulate(frac, hist, valid, self._acc)
+            if keep is not None:
+                state = Accumulation(*(None if a is None else torch.where(keep, o, a)
+                                       for a, o in zip(state, hist._replace(alpha=torch.zeros_like(hist.alpha)))))
+            self._state = state
             ao = self._remap(self._state.mean)
             if s.filter:
                 ao = convergence_filter(fr, ao, self._state.length * k, s)
             ao = torch.where(fr.hit[:, None], ao, 0.0)
         self.confidence = conf
         return ao.to(depth.dtype)
+
+    def _filters_capped(self) -> bool:
+        """Whether the convergence filter changes a pixel whose count is at the cap (n_max < filter_samples)."""
+        s = self.settings
+        return s.filter and s.max_samples < s.filter_samples
 
     def _reprojection(self, frame: Frame, previous: Frame, camera: Camera, prev_camera: Camera):
         """``(G-buffer with motion and prev_depth, camera-only motion or None, taps)`` of the frame pair.

@@ -255,3 +255,89 @@ def test_shade_runs_the_shader_on_the_mask_only():
         pipe.finish(out)
     assert calls[0] == 48 and calls[-1] == 24  # converged: half the pixels refreshed per frame
     assert float((pipe.cache.mean - 0.25).abs().max()) == 0.0
+
+
+def test_tssao_static_frames_reuse_capped_pixels_and_moving_frames_are_unchanged():
+    """A static frame keeps the AO of the pixels at the sample cap (no new samples) and samples the
+    rest exactly as without the reuse; a moving frame is the same with and without it."""
+    frames = _frames("static", 5)
+    kw = dict(samples=4, max_samples=8, radius=0.5, normal="shading", filter=False)
+    on, off = TemporalSSAO(**kw), TemporalSSAO(**kw, static_reuse=False)
+    s_on, s_off = FrameStream(), FrameStream()
+    prev = None
+    for f, (gb, cam) in enumerate(frames):
+        if f == 3:  # some pixels lose their history: they are sampled, the others kept
+            for t in (on, off):
+                t._state = t._state._replace(length=t._state.length.clone())
+                t._state.length[..., :8] = 1.0
+        a = on.update(s_on.next(gb, cam, scene_static=True))
+        b = off.update(s_off.next(gb, cam, scene_static=True))
+        hit = gb.hit
+        if f >= 2:  # the count reached the cap (2 frames) on the previous frame
+            kept = hit.clone()
+            if f == 3:
+                kept[..., :8] = False
+            assert on.reused == int(kept.sum())
+            assert torch.equal(torch.where(kept, a, 0.0), torch.where(kept, prev, 0.0))
+            assert torch.equal(torch.where(~kept, on.ao, 0.0), torch.where(~kept, off.ao, 0.0))
+            on._state = off._state  # both go on from the same history
+        else:
+            assert on.reused == 0 and torch.equal(a, b)
+        prev = b.clone()  # on goes on from off's history
+    outs = []
+    for reuse in (True, False):  # moving frames: bit-equal outputs
+        t, stream = TemporalSSAO(**kw, static_reuse=reuse), FrameStream()
+        outs.append([t.update(stream.next(gb, cam)) for gb, cam in _frames("orbit", 4)])
+        assert t.reused == 0
+    assert all(torch.equal(x, y) for x, y in zip(*outs))
+    with pytest.raises(SettingsError):
+        TemporalSSAO(static_reuse=1)
+
+
+def _with_sky(gb):
+    """The G-buffer with its top 4 rows turned into background (no hit, infinite depth)."""
+    from dataclasses import replace
+    sky = torch.zeros_like(gb.hit)
+    sky[..., :4, :] = True
+    inf = torch.tensor(float("inf"))
+    return replace(gb, hit=gb.hit & ~sky, depth=torch.where(sky, inf, gb.depth),
+                   prev_depth=torch.where(sky, inf, gb.prev_depth))
+
+
+def test_pipeline_never_shades_background_and_records_reuse():
+    frames = [(_with_sky(gb), cam) for gb, cam in _frames("static", 4)]
+    pipe = FramePipeline({"ao": TemporalSSAO(samples=4, max_samples=8, radius=0.5, normal="shading")},
+                         cache=ReprojectionCache(accumulate=ACC))
+    for f, (gb, cam) in enumerate(frames):
+        mask = pipe.begin(gb, cam)
+        assert not bool((mask & ~gb.hit).any())
+        out = torch.where(gb.hit, _shade(gb), float("nan"))  # background: nothing shaded there
+        res = pipe.finish(out)
+        rec = pipe.record
+        assert rec.background == int((~gb.hit).sum()) > 0 and rec.shaded == int(mask.sum())
+        assert bool((res["cache"][~gb.hit.expand_as(res["cache"])] == 0).all())
+        if f >= 2:
+            assert rec.reused == {"ao": int(gb.hit.sum())} and "ao samples" in rec.skipped
+    with pytest.raises(SettingsError, match="converged_test"):
+        PipelineSettings(converged_test="nope")
+
+
+def test_change_test_is_the_expected_move_of_one_more_sample():
+    """converged_test="change": a capped pixel is converged when a * sqrt(var + se^2) < bound, against
+    a per-pixel loop."""
+    from tctorch.pipeline import _small_change
+    g = torch.Generator().manual_seed(4)
+    acc = AccumulateSettings(alpha=0.1, max_length=8.0)
+    from tctorch.core.accumulate import Accumulation
+    mean = torch.rand(1, 2, 3, 4, generator=g)
+    st = Accumulation(mean, mean ** 2 + 1e-4 * torch.rand(1, 2, 3, 4, generator=g),
+                      torch.tensor([8.0, 7.0, 8.0, 8.0]).expand(1, 1, 3, 4).clone(),
+                      torch.full((1, 1, 3, 4), 0.06), torch.zeros(1, 1, 3, 4))
+    got = _small_change(st, acc, 1e-3)
+    var = st.variance()
+    for i in range(3):
+        for j in range(4):
+            a = 0.125  # max(alpha, 1 / max_length)
+            ok = st.length[0, 0, i, j] >= 7.5 and all(
+                a * math.sqrt(float(var[0, c, i, j]) * 1.06) < 1e-3 for c in range(2))
+            assert bool(got[0, 0, i, j]) == ok
