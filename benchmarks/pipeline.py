@@ -39,7 +39,7 @@ from benchmarks.common import machine_info, write_result
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
 from tctorch.pipeline import FramePipeline
-from tctorch.techniques.tssao import TemporalSSAO
+from tctorch.techniques.tssao import DEFAULT_FILTER_SAMPLES, TemporalSSAO
 from tctorch.utils.metrics import psnr
 from tctorch.utils.shading import fbm
 
@@ -47,7 +47,9 @@ SCENES = ("static", "orbit")
 FULL = dict(width=640, height=360, frames=60)
 QUICK = dict(width=192, height=108, frames=24)
 CAP = 8.0  # frames: the cache's history cap (a pixel at the cap may count as converged)
-AO_SAMPLES = 8  # TSSAO's k; its cap n_max = k * CAP, so that TSSAO too converges within the run
+AO_SAMPLES = 8  # TSSAO's k
+AO_MAX_SAMPLES = DEFAULT_FILTER_SAMPLES  # TSSAO's cap n_max (128, 16 frames, the default 500 would take 63):
+#                                          at the cap its filter is off, so a static frame draws no sample
 DITHER = 0.002  # sample units: per-frame noise of the shader (a standard error to estimate)
 OCTAVES = 8
 LIGHT = torch.tensor([0.3, -0.8, -0.5])
@@ -94,7 +96,7 @@ OFF = dict(static=False, camera_only=False, converged=False)
 
 
 def make_pipe(ao: bool, **kw) -> FramePipeline:
-    techniques = {"ao": TemporalSSAO(samples=AO_SAMPLES, max_samples=int(AO_SAMPLES * CAP))} if ao else {}
+    techniques = {"ao": TemporalSSAO(samples=AO_SAMPLES, max_samples=AO_MAX_SAMPLES)} if ao else {}
     return FramePipeline(techniques, cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP)),
                          **kw)
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import cmath
 import math
+import statistics
 import sys
 import time
 from dataclasses import replace
@@ -159,7 +160,7 @@ def half_bias() -> list[dict]:
     return rows
 
 
-def _scene_frames(n: int):
+def _scene_frames(n: int, shift: float = 0.0):
     """``[(gbuffer, camera, sample)]``: a tilted plane seen by a camera sliding sideways (motion and
     previous depth from the cameras), a screen-space pattern as the sample."""
     from tctorch import Camera, look_at
@@ -168,7 +169,8 @@ def _scene_frames(n: int):
     out = []
     prev = None
     for f in range(n):
-        cam = Camera.from_fov(60.0, w, h, look_at((0.05 * f, -1.0, 0.0), (0.0, 0.5, 8.0), up=(0.0, -1.0, 0.0)))
+        view = look_at((0.05 * f + shift, -1.0, 0.0), (shift, 0.5, 8.0), up=(0.0, -1.0, 0.0))
+        cam = Camera.from_fov(60.0, w, h, view)
         v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
                               indexing="ij")
         depth = 6.0 + 0.05 * v + 0.02 * u
@@ -251,6 +253,239 @@ def containment() -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------ far from the origin (Embree)
+FAR_OFFSETS = (1e4, 1e5, 1e6)  # world units: the scene and its camera path moved by (d, -d, d) / sqrt(3)
+FAR_TARGET = 0.999  # hit-mask and cache-hit agreement with the scene at the origin, up to 1e5
+FAR_SIZE = (96, 54)
+FAR_FRAMES = 4
+
+
+def _shifted(scene, d: float):
+    """``scene`` with every object and the camera path moved by ``d`` world units along (1, -1, 1)."""
+    import numpy as np
+
+    from data_gen.scene import CameraPath, Scene, SceneObject
+    o = np.array([1.0, -1.0, 1.0]) * d / math.sqrt(3.0)
+    shift, back = np.eye(4), np.eye(4)
+    shift[:3, 3], back[:3, 3] = o, -o
+    objs = []
+    for ob in scene.objects:
+        mesh = ob.mesh.copy()
+        mesh.apply_translation(o)
+        motion = None if ob.motion is None else (lambda t, m=ob.motion: shift @ m(t) @ back)
+        objs.append(SceneObject(ob.name, mesh, ob.albedo, motion))
+    p = scene.camera_path
+    path = CameraPath(eye=lambda t: p.eye_at(t) + o, target=lambda t: p.target_at(t) + o, up=p.up, fov_y=p.fov_y)
+    return Scene(objs, path, scene.lights, scene.fps, scene.name)
+
+
+def _render_sequence(scene, width: int, height: int, frames: int, camera=None):
+    """``[(gbuffer, camera)]`` rendered by Embree (``camera(scene, f)`` overrides the scene's cameras)."""
+    from data_gen.raycast import Renderer
+    renderer = Renderer(scene, threads=2)
+    cam_of = camera or (lambda sc, f: sc.camera(f, width, height))
+    out = []
+    for f in range(frames):
+        pf = max(f - 1, 0)
+        out.append((renderer.render(cam_of(scene, f), scene.time(f), prev=(cam_of(scene, pf), scene.time(pf))),
+                    cam_of(scene, f)))
+    return out
+
+
+def far_from_origin() -> list[dict]:
+    from data_gen.scenes import get_scene
+    base = get_scene("orbit")
+    w, h = FAR_SIZE
+    ref = _render_sequence(base, w, h, FAR_FRAMES)
+    # the same samples for both scenes (a screen-space pattern): the outputs differ only by the reprojection
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    samples = [(0.5 + 0.4 * torch.sin(0.3 * u + 0.2 * v + f))[None, None].expand(1, 3, h, w).contiguous()
+               for f in range(FAR_FRAMES)]
+
+    def through_cache(seq):
+        cache, stream, outs, valid = ReprojectionCache(), FrameStream(), [], []
+        for (gb, cam), smp in zip(seq, samples):
+            outs.append(cache.update(stream.next(gb, cam), smp).clone())
+            valid.append(cache.valid.clone())
+        return outs, valid
+
+    ref_out, ref_valid = through_cache(ref)
+    rows = []
+    for d in FAR_OFFSETS:
+        seq = _render_sequence(_shifted(base, d), w, h, FAR_FRAMES)
+        hit_agree = statistics.mean(float((a[0].hit == b[0].hit).float().mean()) for a, b in zip(seq, ref))
+        outs, valid = through_cache(seq)
+        valid_agree = statistics.mean(float((a == b).float().mean()) for a, b in zip(valid[1:], ref_valid[1:]))
+        both = [(a & b).expand(-1, 3, -1, -1) for a, b in zip(valid[1:], ref_valid[1:])]
+        err = max(float((x - y).abs()[m].max()) if bool(m.any()) else 0.0
+                  for x, y, m in zip(outs[1:], ref_out[1:], both))
+        motion_err = max(float((a[0].motion - b[0].motion).abs().amax(1)[a[0].hit[:, 0] & b[0].hit[:, 0]].max())
+                         for a, b in zip(seq[1:], ref[1:]))
+        gate = d <= 1e5
+        rows.append(dict(row=f"far from the origin, {d:g} units: hit / cache-hit agreement with the origin",
+                         value=min(hit_agree, valid_agree), hit_agreement=hit_agree, cache_hit_agreement=valid_agree,
+                         max_fetched_error=err, max_motion_error_px=motion_err,
+                         target=f">= {FAR_TARGET}" + ("" if gate else " (reported; the target is at 1e5)"),
+                         passed=(min(hit_agree, valid_agree) >= FAR_TARGET) if gate else True))
+    return rows
+
+
+# ------------------------------------------------------------------ degenerate inputs
+def _pipeline_run(frames, samples=4, cut_at=None):
+    """``frames`` ``[(gbuffer, camera)]`` through a FramePipeline (cache + TSSAO, every skip on) with the
+    screen-space pattern as the sample; returns the outputs and the records."""
+    from tctorch.pipeline import FramePipeline
+    pipe = FramePipeline({"ao": TemporalSSAO(samples=samples, radius=1.0, normal="shading")},
+                         cache=ReprojectionCache())
+    outs = []
+    for f, (gb, cam) in enumerate(frames):
+        b, h, w = gb.shape
+        v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                              indexing="ij")
+        smp = (0.5 + 0.4 * torch.sin(0.3 * u + 0.2 * v)).expand(b, 3, h, w).contiguous()
+        pipe.begin(gb, cam, cut=f == cut_at)
+        outs.append({k: x.clone() for k, x in pipe.finish(smp).items()})
+    return outs, pipe.records
+
+
+def _finite_row(label: str, make) -> dict:
+    t0 = time.perf_counter()
+    try:
+        outs, recs = make()
+    except TctorchError as e:
+        return dict(row=label, outcome=f"refused ({type(e).__name__}: {e})", target="finite outputs or a clear error",
+                    passed=True, seconds=time.perf_counter() - t0)
+    bad = sum(int((~torch.isfinite(x)).sum()) for o in outs for x in o.values())
+    return dict(row=label, outcome="accepted", non_finite=bad, shaded_last=recs[-1].shaded,
+                pixels=recs[-1].pixels, target="0 non-finite", passed=bad == 0, seconds=time.perf_counter() - t0)
+
+
+def degenerate() -> list[dict]:
+    from data_gen.scenes import get_scene
+    from tctorch import Camera
+    scene = get_scene("orbit")
+    rows = []
+    for label, fov, w, h in (("fov 0.1 deg", 0.1, 64, 36), ("fov 170 deg", 170.0, 64, 36),
+                             ("aspect 1:20 (20 x 400)", 45.0, 20, 400), ("aspect 20:1 (400 x 20)", 45.0, 400, 20),
+                             ("1 x 1 image", 45.0, 1, 1)):
+        def cam(sc, f, fov=fov, w=w, h=h):
+            return Camera.from_fov(fov, w, h, sc.camera_path.view_from_world(sc.time(f)))
+        rows.append(_finite_row(f"degenerate camera, {label}: cache + TSSAO pipeline, 3 Embree frames",
+                                lambda cam=cam, w=w, h=h: _pipeline_run(_render_sequence(scene, w, h, 3, cam))))
+    return rows
+
+
+def big_frame(width: int, height: int) -> dict:
+    """Two frames of a panning camera over a tilted plane at ``width x height`` through the cache
+    (a constant sample: the output must be that constant where the history hit)."""
+    from tctorch import Camera, look_at
+    from tctorch.core.reproject import motion_from_depth
+    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
+                          indexing="ij")
+    depth = (6.0 + 2.0 * v / height + 1.0 * u / width)[None, None]
+    cams = [Camera.from_fov(60.0, width, height, look_at((0.01 * f, 0.0, 0.0), (0.0, 0.0, 8.0), up=(0.0, -1.0, 0.0)))
+            for f in range(2)]
+    cache, stream = ReprojectionCache(reproject=ReprojectSettings(normal=False, object_id=False)), FrameStream()
+    t0 = time.perf_counter()
+    err, hits = 0.0, 0
+    for f, cam in enumerate(cams):
+        motion, pz = motion_from_depth(depth, cam, cams[max(f - 1, 0)])
+        gb = GBuffer(hit=torch.ones(1, 1, height, width, dtype=torch.bool), depth=depth, motion=motion, prev_depth=pz)
+        out = cache.update(stream.next(gb, cam), torch.full((1, 3, height, width), 0.25))
+        err = max(err, float((out - 0.25).abs().max()))
+        hits = int(cache.valid.sum())
+    return dict(row=f"{width} x {height} frame: cache, 2 frames of a camera pan", value=err,
+                cache_hits=hits, pixels=width * height, seconds=time.perf_counter() - t0,
+                target="|output - constant| <= 1e-6", passed=err <= 1e-6 and hits > 0)
+
+
+def big_motion() -> list[dict]:
+    """1000 px motion at every pixel (out of the image): every pixel misses; the cache returns the
+    sample, TSSAO its first-frame AO, no error."""
+    frames = _scene_frames(3)
+    rows = []
+    gb, cam, s = frames[2]
+    far = replace(gb, motion=torch.full_like(gb.motion, 1000.0))
+    for name in ("ReprojectionCache", "AmortizedSupersampler", "TemporalSSAO"):
+        t, step = _technique(name)
+        fresh, _ = _technique(name)
+        stream = FrameStream()
+        for g2, c2, s2 in frames[:2]:
+            step(t, stream.next(g2, c2), s2)
+        out = step(t, stream.next(far, cam), s)
+        if name == "TemporalSSAO":  # its sample directions follow the frame count: compare the counts
+            n = t.samples[far.hit]
+            diff = float((n - t.settings.samples).abs().max())
+            rows.append(dict(row=f"{name}: 1000 px motion at every pixel", value=diff,
+                             non_finite=int((~torch.isfinite(out)).sum()),
+                             target="every count back to one frame's samples, finite output",
+                             passed=diff == 0.0 and bool(torch.isfinite(out).all())))
+            continue
+        ref = step(fresh, FrameStream().next(far, cam), s)
+        diff = float((out - ref).abs().max())
+        rows.append(dict(row=f"{name}: 1000 px motion at every pixel", value=diff,
+                         target="equal to a first frame (every pixel a miss)", passed=diff == 0.0))
+    return rows
+
+
+def cuts() -> list[dict]:
+    """A cut (FramePipeline.begin(cut=True)) mid-sequence: the frame's outputs equal a fresh pipeline's."""
+    frames = [(gb, cam) for gb, cam, _ in _scene_frames(5)]
+    outs, recs = _pipeline_run(frames, cut_at=3)
+    fresh, _ = _pipeline_run(frames[3:])
+    diff = max(float((outs[3][k] - fresh[0][k]).abs().max()) for k in outs[3])
+    return [dict(row="cut at frame 3 (cache + TSSAO pipeline): equal to a fresh start", value=diff,
+                 shaded=recs[3].shaded, target="0", passed=diff == 0.0 and "reprojection" in recs[3].skipped)]
+
+
+def batch_equals_singles(n: int = 8) -> dict:
+    """B = n sequences in one batch against the n sequences run alone: equal outputs (torch.equal)."""
+    from tctorch import Camera
+    seqs = [_scene_frames(3, shift=0.1 * i) for i in range(n)]
+    singles = [_pipeline_run([(gb, cam) for gb, cam, _ in seq])[0] for seq in seqs]
+    batched_frames = []
+    for f in range(3):
+        gbs = [seq[f][0] for seq in seqs]
+        layers = {k: torch.cat([getattr(g, k) for g in gbs]) for k, _ in gbs[0].items()}
+        batched_frames.append((GBuffer(**layers), Camera.stack([seq[f][1] for seq in seqs])))
+    batched, _ = _pipeline_run(batched_frames)
+    worst, unequal = 0.0, 0
+    for f in range(3):
+        for k in batched[f]:
+            got = batched[f][k]
+            want = torch.cat([singles[i][f][k] for i in range(n)])
+            worst = max(worst, float((got - want).abs().max()))
+            unequal += int(not torch.equal(got, want))
+    return dict(row=f"B = {n} against {n} single runs (cache + TSSAO pipeline, 3 frames)", value=worst,
+                unequal_outputs=unequal, target="equal (torch.equal)", passed=unequal == 0)
+
+
+def empty_inputs() -> list[dict]:
+    """Empty tensors (B = 0, H = 0) given to each technique: a clear error or an empty result."""
+    rows = []
+    for label, shape in (("B = 0", (0, 4, 6)), ("H = W = 0", (1, 0, 0))):
+        b, h, w = shape
+        gb = GBuffer(hit=torch.ones(b, 1, h, w, dtype=torch.bool), depth=torch.full((b, 1, h, w), 5.0),
+                     motion=torch.zeros(b, 2, h, w), prev_depth=torch.full((b, 1, h, w), 5.0),
+                     normal=torch.zeros(b, 3, h, w), object_id=torch.zeros(b, 1, h, w, dtype=torch.int32))
+        from tctorch import Camera
+        cam = Camera.from_fov(60.0, max(w, 1), max(h, 1))
+        for name in ("ReprojectionCache", "AmortizedSupersampler", "TemporalSSAO"):
+            t, step = _technique(name)
+            stream = FrameStream()
+            try:
+                for _ in range(2):
+                    out = step(t, stream.next(gb, cam), torch.zeros(b, 3, h, w))
+                outcome, ok = f"accepted: output {tuple(out.shape)}", out.numel() == 0
+            except TctorchError as e:
+                outcome, ok = f"refused ({type(e).__name__}: {e})", True
+            except Exception as e:  # any other exception is the failure this row looks for
+                outcome, ok = f"crashed ({type(e).__name__}: {e})", False
+            rows.append(dict(row=f"{name}: empty input, {label}", outcome=outcome,
+                             target="a clear error or an empty result", passed=ok))
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_FRAMES} frames per long run (~1 min)")
@@ -258,6 +493,8 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     t0 = time.perf_counter()
     rows = long_runs(QUICK_FRAMES if args.quick else FRAMES) + half_bias() + containment()
+    rows += far_from_origin() + degenerate() + [big_frame(1, 1), big_frame(3840, 2160)] + big_motion() + cuts()
+    rows += [batch_equals_singles()] + empty_inputs()
     for r in rows:
         print(f"{'PASS' if r['passed'] else 'FAIL'}  {r['row']}: "
               + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"

@@ -17,7 +17,7 @@ Subcommands:
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
 with 2 and a one-line message, as do paths that cannot be created or read and a full disk
-(``OSError``). ``main(argv)`` returns the exit code, so tests call it directly.
+(``OSError``), and a size or frame count too large for the memory. ``main(argv)`` returns the exit code, so tests call it directly.
 """
 
 from __future__ import annotations
@@ -304,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stderr)
+        print("tcgen: error: a command is required (render, demo, info, dataset)", file=sys.stderr)
         return 2
     try:
         return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info, "dataset": cmd_dataset}[args.command](args)
@@ -314,6 +315,25 @@ def main(argv: list[str] | None = None) -> int:
         where = f" {e.filename}" if e.filename else ""
         print(f"tcgen {args.command}: error: cannot write or read{where}: {e.strerror or e}", file=sys.stderr)
         return 2
+    except (MemoryError, RuntimeError) as e:
+        # a size or frame count too large for this machine; torch reports a failed allocation as a
+        # RuntimeError, which is a bug (a traceback) whenever it is anything else
+        if isinstance(e, RuntimeError) and not _is_allocation_failure(e):
+            raise
+        print(f"tcgen {args.command}: error: out of memory ({_first_line(e)}); try a smaller --size or fewer "
+              f"--frames", file=sys.stderr)
+        return 2
+
+
+def _is_allocation_failure(e: RuntimeError) -> bool:
+    text = str(e).lower()
+    return "can't allocate memory" in text or "cannot allocate memory" in text or "out of memory" in text
+
+
+def _first_line(e: BaseException) -> str:
+    """The message of ``e`` on one line, its allocator's preamble (``[enforce fail at ...]``) dropped."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text.split("DefaultCPUAllocator: ", 1)[-1]
 
 
 if __name__ == "__main__":
