@@ -105,7 +105,7 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
     """The frames through one pipeline per mode (``{name: PipelineSettings overrides}``), in lockstep;
     per mode the figures of the module notes, and the largest on/off output differences."""
     pipes = {m: make_pipe(ao, **kw) for m, kw in modes.items()}
-    stats = {m: dict(wall=[], cpu=[], shaded=[], taps=[], quality=[]) for m in modes}
+    stats = {m: dict(wall=[], cpu=[], shade_cpu=[], shaded=[], taps=[], quality=[]) for m in modes}
     diff = {"cache": 0.0, "ao": 0.0}
     steady = int(2 * CAP)  # frames from which every still pixel has had time to converge
     for f, (gb, cam) in enumerate(frames):
@@ -115,7 +115,9 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
             c0, t0 = time.process_time(), time.perf_counter()
             pipe.begin(gb, cam)
             out = torch.zeros(1, 3, *gb.shape[1:])
+            c1 = time.process_time()
             pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
+            st["shade_cpu"].append(time.process_time() - c1)
             res = pipe.finish(out)
             st["wall"].append(time.perf_counter() - t0)
             st["cpu"].append(time.process_time() - c0)
@@ -133,7 +135,8 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
         steps = {k: statistics.median(r.seconds[k] for r in recs) for k in recs[0].seconds}
         result[m] = dict(
             frame_s=statistics.median(st["wall"][1:]), frame_steady_s=statistics.median(st["wall"][steady:]),
-            cpu_steady_s=statistics.median(st["cpu"][steady:]), steps_s=steps,
+            cpu_steady_s=statistics.median(st["cpu"][steady:]),
+            shade_cpu_steady_s=statistics.median(st["shade_cpu"][steady:]), steps_s=steps,
             shaded_mean=statistics.mean(st["shaded"][1:]), shaded_steady=statistics.mean(st["shaded"][steady:]),
             pixels=recs[0].pixels, background_mean=statistics.mean(r.background for r in recs),
             tap_sets=sorted(set(st["taps"][1:])), psnr_db=statistics.mean(st["quality"]),
@@ -148,10 +151,15 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="192x108, 24 frames")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (default torch's; 1 on a machine shared with other jobs)")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     cfg = QUICK if args.quick else FULL
     torch.manual_seed(0)
-    result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else ""), "config": cfg,
+    result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else "")
+              + (f" --threads {args.threads}" if args.threads is not None else ""), "config": cfg,
               "machine": machine_info(), "scenes": {}}
     for name in SCENES:
         frames = render(name, cfg)
@@ -196,6 +204,14 @@ def main(argv=None) -> int:
               "orbit shaded pixels off / on >= 1.5": lambda v: v >= 1.5,
               "orbit |PSNR on - off| < 0.1 dB": lambda v: v < 0.1}
     result["targets"] = {k: dict(value=v, passed=passed[k](v)) for k, v in targets.items()}
+    # what the static frame's cost is made of: the shader's call on the refreshed pixels (its fixed
+    # per-call cost: ~100 torch ops per octave) against the rest of the frame
+    result["static_on_cpu_split_s"] = dict(frame=s["on"]["cpu_steady_s"], shader_call=s["on"]["shade_cpu_steady_s"],
+                                           rest=s["on"]["cpu_steady_s"] - s["on"]["shade_cpu_steady_s"],
+                                           orbit_frame=o["on"]["cpu_steady_s"])
+    print("static (skips on) CPU per frame: {frame:.4f} s, of which the shader's call on the refreshed pixels "
+          "{shader_call:.4f} s, the rest {rest:.4f} s; orbit {orbit_frame:.4f} s"
+          .format(**result["static_on_cpu_split_s"]))
     for k, v in result["targets"].items():
         print(f"{'PASS' if v['passed'] else 'FAIL'}  {k}: {v['value']:.3g}")
     print(f"wrote {write_result('pipeline_quick' if args.quick else 'pipeline', result)}")

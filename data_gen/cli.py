@@ -17,7 +17,8 @@ Subcommands:
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
 with 2 and a one-line message, as do paths that cannot be created or read and a full disk
-(``OSError``), and a size or frame count too large for the memory. ``main(argv)`` returns the exit code, so tests call it directly.
+(``OSError``), and a size or frame count too large for the memory. ``main(argv)`` returns the exit
+code, so tests call it directly.
 """
 
 from __future__ import annotations

@@ -59,6 +59,7 @@ settings the techniques asked for (``tap_settings``), and the pipeline raises
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -161,10 +162,16 @@ def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None)
     """
     b, h, w = (int(v) for v in shape)
     period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
+    phase = _refresh_phase(h, w, period, torch.device("cpu") if device is None else torch.device(device))
+    return ((phase + int(index)) % period == 0).expand(b, 1, h, w)
+
+
+@functools.lru_cache(maxsize=8)
+def _refresh_phase(h: int, w: int, period: int, device: torch.device) -> torch.Tensor:
+    """``(H, W)`` int64 per-pixel refresh phase in ``[0, period)`` (the same every frame: made once)."""
     i = torch.arange(h, dtype=torch.int64, device=device)[:, None]
     j = torch.arange(w, dtype=torch.int64, device=device)[None, :]
-    phase = torch.bitwise_xor(i * REFRESH_HASH[0], j * REFRESH_HASH[1]) % period
-    return ((phase + int(index)) % period == 0).expand(b, 1, h, w)
+    return torch.bitwise_xor(i * REFRESH_HASH[0], j * REFRESH_HASH[1]) % period
 
 
 class FramePipeline:

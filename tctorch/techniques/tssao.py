@@ -524,7 +524,14 @@ class TemporalSSAO(TemporalTechnique):
         s, k = self.settings, self.settings.samples
         self.reused = 0
         with torch.no_grad():
-            kernel = sample_kernel(k, s.variant, s.radial, self.frames, torch.float64)
+            kernel = None  # this frame's sample directions, made when a pass needs them
+
+            def directions():
+                nonlocal kernel
+                if kernel is None:
+                    kernel = sample_kernel(k, s.variant, s.radial, self.frames, torch.float64)
+                return kernel
+
             hist, valid, conf, keep = None, None, None, None
             if previous is not None and self._state is not None:
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
@@ -539,11 +546,12 @@ class TemporalSSAO(TemporalTechnique):
                     self.reused = int(keep.sum())
                     if not self.reused:
                         keep = None
-                if s.invalidation:
+                # scene_static True: the moving-object mask is empty by definition, nothing to invalidate
+                if s.invalidation and frame.scene_static is not True:
                     moving = self._moving(frame, cur)
                     if bool(moving.any()):
                         fr = self._ssao_frame(frame)
-                        conf = self._confidence(frame, previous, fr, cur, moving, camera, kernel)
+                        conf = self._confidence(frame, previous, fr, cur, moving, camera, directions())
                         hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
             hit = torch.isfinite(depth)
             if keep is not None and bool((keep | ~hit).all()) and not self._filters_capped():
@@ -553,7 +561,7 @@ class TemporalSSAO(TemporalTechnique):
                 return torch.where(hit, self._remap(hist.mean), 0.0).to(depth.dtype)
             fr = self._ssao_frame(frame)
             todo = fr if keep is None else _subset(fr, ~keep[:, 0].reshape(b, -1))
-            frac = to_image(todo, occluded(todo, kernel, self._ssao) / k, fr.points.dtype)
+            frac = to_image(todo, occluded(todo, directions(), self._ssao) / k, fr.points.dtype)
             state = accumulate(frac, hist, valid, self._acc)
             if keep is not None:
                 state = Accumulation(*(None if a is None else torch.where(keep, o, a)
