@@ -23,7 +23,8 @@ frames. Targets of issue 18 (checked and reported, not asserted): ``static`` per
 skips <= 0.1x of ``orbit``'s; ``orbit`` >= 1.5x fewer shaded pixels with skips at a PSNR difference
 < 0.1 dB.
 
-Writes benchmarks/results/pipeline.json (``--quick``: pipeline_quick.json, 192x108, 24 frames).
+Writes benchmarks/results/pipeline.json and pipeline.png (``--quick``: pipeline_quick.*, 192x108, 24
+frames).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import time
 
 import torch
 
-from benchmarks.common import machine_info, write_result
+from benchmarks.common import figure_path, machine_info, write_result
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
 from tctorch.pipeline import FramePipeline
@@ -214,8 +215,42 @@ def main(argv=None) -> int:
           .format(**result["static_on_cpu_split_s"]))
     for k, v in result["targets"].items():
         print(f"{'PASS' if v['passed'] else 'FAIL'}  {k}: {v['value']:.3g}")
-    print(f"wrote {write_result('pipeline_quick' if args.quick else 'pipeline', result)}")
+    name = "pipeline_quick" if args.quick else "pipeline"
+    print(f"wrote {write_result(name, result)}")
+    plot(result, figure_path(name))
     return 0
+
+
+def plot(result: dict, path) -> None:
+    """CPU time per frame by scene and mode; the convergence test's shaded pixels against PSNR (orbit)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    a = ax[0]
+    names = list(result["scenes"])
+    for k, mode in enumerate(("on", "off")):
+        a.bar([i + 0.4 * k for i in range(len(names))],
+              [result["scenes"][n][mode]["cpu_steady_s"] * 1e3 for n in names], 0.4, label=f"skips {mode}")
+    split = result.get("static_on_cpu_split_s")
+    if split:
+        a.bar([0], [split["shader_call"] * 1e3], 0.4, color="none", hatch="//", edgecolor="k",
+              label="of it: the shader's call on the refreshed pixels")
+    a.set_xticks([i + 0.2 for i in range(len(names))], names)
+    a.set_ylabel("CPU ms / frame (steady)"), a.set_title("per-frame cost"), a.legend(fontsize=8)
+    a = ax[1]
+    sweep = result["scenes"].get("orbit", {}).get("sweep", {})
+    for m, x in sweep.items():
+        a.scatter(x["shaded_ratio_off_over_on"], x["psnr_minus_off_db"])
+        a.annotate(m, (x["shaded_ratio_off_over_on"], x["psnr_minus_off_db"]), fontsize=8)
+    a.axvline(1.5, ls=":", color="k"), a.axhline(-0.1, ls=":", color="k")
+    a.set_xlabel("shaded pixels, skips off / on"), a.set_ylabel("PSNR on - off (dB)")
+    a.set_title("orbit: convergence test (targets dotted)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
