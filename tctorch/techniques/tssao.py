@@ -546,8 +546,7 @@ class TemporalSSAO(TemporalTechnique):
                     self.reused = int(keep.sum())
                     if not self.reused:
                         keep = None
-                # scene_static True: the moving-object mask is empty by definition, nothing to invalidate
-                if s.invalidation and frame.scene_static is not True:
+                if s.invalidation:
                     moving = self._moving(frame, cur)
                     if bool(moving.any()):
                         fr = self._ssao_frame(frame)
@@ -557,7 +556,7 @@ class TemporalSSAO(TemporalTechnique):
             if keep is not None and bool((keep | ~hit).all()) and not self._filters_capped():
                 # every hit pixel is kept: no depth buffer to prepare, no samples, no filter
                 self._state = hist._replace(alpha=torch.zeros_like(hist.alpha))
-                self.confidence = None
+                self.confidence = conf
                 return torch.where(hit, self._remap(hist.mean), 0.0).to(depth.dtype)
             fr = self._ssao_frame(frame)
             todo = fr if keep is None else _subset(fr, ~keep[:, 0].reshape(b, -1))
