@@ -4,7 +4,9 @@ Subcommands:
 
 * ``tcgen render --scene orbit --frames 16 --size 320x240 --out DIR [--seed S] [--no-jitter]``
   renders a sequence file ``DIR/<scene>_seed<S>.safetensors`` (see :mod:`data_gen.export`) with
-  a progress bar and prints a summary.
+  a progress bar and prints a summary. ``--scene`` is a built-in scene or a scene file
+  (:mod:`data_gen.scene_file`: a ``.toml`` / ``.json`` description or a mesh / scene file such
+  as ``.glb``, ``.obj``, ``.ply``; ``<scene>`` is then the file's stem).
 * ``tcgen demo --out DIR [--scene orbit] [--frames 8] [--size 320x240]``: the main job. Renders
   the default animated scene to a sequence file, reads it back, and writes
   ``DIR/contact_sheet.png`` and ``DIR/report.md`` (:mod:`data_gen.report`: G-buffer layers,
@@ -12,7 +14,7 @@ Subcommands:
 * ``tcgen info FILE``: the keys, shapes and metadata of a sequence file.
 * ``tcgen dataset --scenes orbit,cornell --sequences N --frames T --size WxH --out DIR`` (options:
   :func:`add_dataset_arguments`; generation: :mod:`data_gen.dataset`): a resumable dataset of
-  noisy / reference / stable frames.
+  noisy / reference / stable frames; ``--scenes`` takes built-in names and scene files.
 
 Bad input (unknown scene, a size such as ``0x5`` or ``abc``, frames < 1) exits with code 2 and
 an argparse message; library errors about settings (``tctorch.core.errors.TctorchError``) also exit
@@ -33,7 +35,8 @@ from tctorch.core.errors import TctorchError
 
 __all__ = [
     "DEFAULT_SIZE", "DEFAULT_RENDER_FRAMES", "DEFAULT_DEMO_FRAMES", "parse_size", "positive_int",
-    "non_negative_int", "positive_float", "perfect_square", "scene_arg", "int_list", "name_list",
+    "non_negative_int", "positive_float", "perfect_square", "scene_arg", "scene_name_or_file", "int_list",
+    "name_list",
     "add_dataset_arguments", "build_parser", "cmd_render", "cmd_demo", "cmd_info", "cmd_dataset", "main",
 ]
 
@@ -110,6 +113,16 @@ def scene_arg(text: str) -> tuple[str, object]:
         return key, value
 
 
+def scene_name_or_file(text: str) -> str:
+    """A built-in scene name or the path of a scene file (:func:`data_gen.scene_file.is_scene_path`)."""
+    from .scene_file import is_scene_path
+    from .scenes import SCENE_NAMES
+    if text in SCENE_NAMES or is_scene_path(text):
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(SCENE_NAMES)}, or a "
+                                     f"scene file: .toml, .json, .glb, .gltf, .obj, .ply, .stl, .off)")
+
+
 def int_list(text: str) -> tuple[int, ...]:
     """``"3,8"`` -> ``(3, 8)`` (frame numbers) for argparse; empty items are skipped."""
     try:
@@ -128,7 +141,8 @@ def add_dataset_arguments(p) -> None:
     from .dataset import DatasetSettings
     d = DatasetSettings()
     p.add_argument("--scenes", type=name_list, default=d.scenes, metavar="A,B",
-                   help=f"comma-separated built-in scenes (default {','.join(d.scenes)})")
+                   help=f"comma-separated built-in scenes and scene files (.toml, .json, .glb, .obj, "
+                        f".ply, ...; default {','.join(d.scenes)})")
     p.add_argument("--sequences", type=positive_int, default=d.sequences, metavar="N",
                    help=f"sequences per scene (default {d.sequences})")
     p.add_argument("--frames", type=positive_int, default=d.frames, metavar="T",
@@ -176,8 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", title="commands")
 
     def common(sp, frames):
-        sp.add_argument("--scene", default=DEFAULT_SCENE, choices=SCENE_NAMES,
-                        help=f"built-in scene (default {DEFAULT_SCENE})")
+        sp.add_argument("--scene", default=DEFAULT_SCENE, type=scene_name_or_file, metavar="NAME|FILE",
+                        help=f"built-in scene ({', '.join(SCENE_NAMES)}; default {DEFAULT_SCENE}) or a "
+                             f"scene file: a .toml / .json description or a mesh file (.glb, .obj, .ply, ...)")
         sp.add_argument("--frames", type=positive_int, default=frames, help=f"frames to render (default {frames})")
         sp.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="WxH",
                         help="image size in pixels (default {}x{})".format(*DEFAULT_SIZE))
@@ -230,12 +245,14 @@ def _summary(info, tensors) -> str:
 def _write(args):
     from .export import read_sequence, sequence_file_name, write_sequence
     from .raycast import Renderer
+    from .scene_file import is_scene_path, scene_label
     from .scenes import get_scene
     w, h = args.size
     kw = dict(args.scene_arg)
     renderer = Renderer(get_scene(args.scene, **kw), threads=args.threads)  # bad options fail before any output
     os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, sequence_file_name(args.scene, args.seed))
+    label = scene_label(args.scene) if is_scene_path(args.scene) else args.scene
+    path = os.path.join(args.out, sequence_file_name(label, args.seed))
     info = write_sequence(path, args.scene, args.frames, w, h, seed=args.seed, jitter=not args.no_jitter,
                           progress=not args.quiet, renderer=renderer, **kw)
     tensors, metadata = read_sequence(path)

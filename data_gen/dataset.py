@@ -52,11 +52,20 @@ from tctorch.core.errors import SettingsError
 from tctorch.utils.data import MANIFEST_NAME, segments
 
 from .code_version import code_version
-from .dataset_file import LOWRES_KEYS, MOTION_KEYS, decimate, lowres_jitter, sequence_layout, sequence_metadata
+from .dataset_file import (
+    FORMAT_VERSION,
+    LOWRES_KEYS,
+    MOTION_KEYS,
+    decimate,
+    lowres_jitter,
+    sequence_layout,
+    sequence_metadata,
+)
 from .export import IMAGE_KEYS, ST_DTYPE_NAMES, StreamingSafetensorsWriter
 from .malloc_tuning import restore_malloc_thresholds
 from .manifest import DirectoryLock, is_complete, read_manifest_or_empty, remove_temporaries, write_manifest
 from .raycast import Renderer, render_sequence
+from .scene_file import is_scene_path, load_scene, scene_file_digest, scene_label
 from .scenes import get_scene
 from .scheduling import run_dask, run_local
 from .seeding import SEED_BITS, derive_seed
@@ -75,7 +84,8 @@ DATASET_ONLY_FIELDS = ("scenes", "sequences")  # settings of the whole dataset, 
 class DatasetSettings:
     """What a dataset holds (all of it goes into every file's metadata and the manifest)."""
 
-    scenes: tuple[str, ...] = ("orbit",)  # built-in scene names (data_gen.scenes.get_scene)
+    scenes: tuple[str, ...] = ("orbit",)  # built-in scene names (data_gen.scenes.get_scene) or scene
+    #                                       files (data_gen.scene_file: .toml, .json, .glb, .obj, ...)
     sequences: int = 2  # sequences per scene
     frames: int = 8  # frames per sequence, T
     width: int = 64  # image width, pixels
@@ -153,6 +163,10 @@ class SequenceSpec:
         threads: renderer threads in the worker (torch runs with ``GENERATOR_TORCH_THREADS``);
             they do not change the bytes.
         code_version: :func:`code_version` of the process that planned the run.
+        scene_file: absolute path of the scene file when ``scene`` came from one (``scene`` is
+            then its label, :func:`data_gen.scene_file.scene_label`), else "".
+        scene_sha256: :func:`data_gen.scene_file.scene_file_digest` of that file when planned
+            (its bytes and those of the meshes it references), else "".
     """
 
     settings: DatasetSettings
@@ -165,6 +179,8 @@ class SequenceSpec:
     file: str
     threads: int = 1
     code_version: str = ""
+    scene_file: str = ""
+    scene_sha256: str = ""
 
     @property
     def path(self) -> str:
@@ -182,9 +198,12 @@ class SequenceSpec:
 
     def identity(self) -> dict:
         """What determines the file's bytes (threads excluded); hashed into ``settings_hash``."""
-        return {"settings": self.settings.sequence_json(), "scene": self.scene, "index": self.index,
-                "seed": self.seed, "start_frame": self.start_frame, "cuts": list(self.cuts), "file": self.file,
-                "code_version": self.code_version}
+        out = {"settings": self.settings.sequence_json(), "scene": self.scene, "index": self.index,
+               "seed": self.seed, "start_frame": self.start_frame, "cuts": list(self.cuts), "file": self.file,
+               "code_version": self.code_version, "format_version": FORMAT_VERSION}
+        if self.scene_sha256:  # an edited scene file is another dataset, wherever the file lives
+            out["scene_sha256"] = self.scene_sha256
+        return out
 
     @property
     def settings_hash(self) -> str:
@@ -196,16 +215,39 @@ def plan(settings: DatasetSettings, out: str, threads: int = 1) -> list[Sequence
     """The sequences of a dataset, in manifest order (scene by scene, then index)."""
     out = os.path.abspath(out)
     specs, version = [], code_version()
+    sources = scene_sources(settings.scenes)
     for scene in settings.scenes:
+        label, scene_file, digest = sources[scene]
         for i in range(settings.sequences):
-            seed = derive_seed("tcgen-sequence", scene, i, settings.seed)
+            seed = derive_seed("tcgen-sequence", label, i, settings.seed)
             start = derive_seed("start", seed) % settings.start_spread
             cuts = set(settings.cut_at)
             if derive_seed("cut", seed) < settings.cut_probability * (1 << SEED_BITS):
                 cuts.add(1 + derive_seed("cut-frame", seed) % (settings.frames - 1))
-            specs.append(SequenceSpec(settings, scene, i, seed, start, tuple(sorted(cuts)), out,
-                                      f"{scene}_{i:04d}.safetensors", threads, version))
+            specs.append(SequenceSpec(settings, label, i, seed, start, tuple(sorted(cuts)), out,
+                                      f"{label}_{i:04d}.safetensors", threads, version, scene_file, digest))
     return specs
+
+
+def scene_sources(scenes) -> dict[str, tuple[str, str, str]]:
+    """``{entry: (label, absolute scene file or "", its digest or "")}`` for ``DatasetSettings.scenes``.
+
+    A built-in name is its own label; a scene file's label is its stem. Two entries with one label
+    would write the same file names: refused.
+    """
+    out, seen = {}, {}
+    for name in scenes:
+        if is_scene_path(name):
+            path = os.path.abspath(name)
+            out[name] = (scene_label(path), path, scene_file_digest(path))
+        else:
+            out[name] = (name, "", "")
+        label = out[name][0]
+        if label in seen:
+            raise SettingsError(f"scenes: {seen[label]!r} and {name!r} both make files named {label}_NNNN; "
+                                f"rename one scene file")
+        seen[label] = name
+    return out
 
 
 # ------------------------------------------------------------------------------------ sequence
@@ -224,7 +266,7 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(GENERATOR_TORCH_THREADS)
     try:
-        scene = get_scene(spec.scene)
+        scene = _scene_of(spec)
         renderer = Renderer(scene, threads=spec.threads)
         layout = sequence_layout(s)
         writer = StreamingSafetensorsWriter(spec.path, {k: (v["dtype"], v["shape"]) for k, v in layout.items()},
@@ -237,11 +279,26 @@ def generate_sequence(spec: SequenceSpec, frame_callback: Callable[[int], None] 
             raise
     finally:
         torch.set_num_threads(threads_before)
-    return {"file": spec.file, "scene": spec.scene, "index": spec.index, "seed": spec.seed,
-            "start_frame": spec.start_frame, "frames": s.frames, "width": s.width, "height": s.height,
-            "cuts": list(spec.cuts), "bytes": size, "sha256": digest, "settings_hash": spec.settings_hash,
-            "keys": {k: {"dtype": ST_DTYPE_NAMES[v["dtype"]], "shape": list(v["shape"])}
-                     for k, v in sorted(layout.items())}}
+    entry = {"file": spec.file, "scene": spec.scene, "index": spec.index, "seed": spec.seed,
+             "start_frame": spec.start_frame, "frames": s.frames, "width": s.width, "height": s.height,
+             "cuts": list(spec.cuts), "bytes": size, "sha256": digest, "settings_hash": spec.settings_hash,
+             "format_version": FORMAT_VERSION,
+             "keys": {k: {"dtype": ST_DTYPE_NAMES[v["dtype"]], "shape": list(v["shape"])}
+                      for k, v in sorted(layout.items())}}
+    if spec.scene_file:
+        entry["scene_sha256"] = spec.scene_sha256
+    return entry
+
+
+def _scene_of(spec: SequenceSpec):
+    """The scene of a spec: built in, or loaded from its file, which must still be the planned one."""
+    if not spec.scene_file:
+        return get_scene(spec.scene)
+    now = scene_file_digest(spec.scene_file)
+    if now != spec.scene_sha256:
+        raise SettingsError(f"{spec.scene_file}: the scene file (or a mesh it references) changed after the run "
+                            f"was planned (sha256 {now[:12]}, planned {spec.scene_sha256[:12]})")
+    return load_scene(spec.scene_file)
 
 
 def _render_into(spec: SequenceSpec, scene, renderer, layout, writer, frame_callback) -> None:
@@ -404,4 +461,5 @@ def format_summary(summary: dict) -> str:
 
 
 __all__ = ["DATASET_ONLY_FIELDS", "DEFAULT_CUT_JUMP", "DEFAULT_START_SPREAD", "GENERATOR_TORCH_THREADS",
-           "DatasetSettings", "SequenceSpec", "format_summary", "generate_dataset", "generate_sequence", "plan"]
+           "DatasetSettings", "SequenceSpec", "format_summary", "generate_dataset", "generate_sequence", "plan",
+           "scene_sources"]

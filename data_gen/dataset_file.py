@@ -15,12 +15,14 @@ import json
 import torch
 
 import tctorch
+from tctorch.utils.data import SEQUENCE_FORMAT_VERSION
 
 from .export import CAMERA_KEYS, CONVENTIONS, IMAGE_KEYS
 from .shading_model import SHADING_MODEL
 
 FORMAT = "tctorch-dataset-sequence"  # metadata "format" of a dataset sequence file
-FORMAT_VERSION = 1  # layout version written here
+FORMAT_VERSION = SEQUENCE_FORMAT_VERSION  # version written here (2: area lights integrated, see
+#                                          tctorch.utils.data.OLD_FORMAT_NOTES for what 1 meant)
 FLOAT16_LAYERS = ("noisy", "reference", "stable", "direct_noisy", "direct_reference", "ao_noisy",
                   "ao_reference", "history_length", "albedo", "normal")  # stored as float16 with compress
 LOWRES_KEYS = ("noisy", "depth", "normal", "albedo", "hit", "object_id", "motion", "motion_forward",
@@ -33,8 +35,9 @@ SHADING_KEYS = {
     "reference": (3, "converged shading: compose(albedo, direct_reference, ao_reference)", "0"),
     "stable": (3, "ReprojectionCache (alpha, history-length start-up) mean of noisy, reset at cuts", "0"),
     "history_length": (1, "frames accumulated in stable at this pixel (1 after a cache miss)", "1"),
-    "direct_noisy": (3, "shadowed irradiance of all lights, area lights with 1 light sample", "0"),
-    "direct_reference": (3, "shadowed irradiance of all lights, area lights with reference_samples", "0"),
+    "direct_noisy": (3, "shadowed irradiance of all lights, area lights integrated with 1 light sample", "0"),
+    "direct_reference": (3, "shadowed irradiance of all lights, area lights integrated with reference_samples",
+                         "0"),
     "ao_noisy": (1, "ambient occlusion (1 = occluded) from 1 cosine-weighted ray", "0"),
     "ao_reference": (1, "ambient occlusion from reference_samples stratified rays", "0"),
 }
@@ -134,7 +137,9 @@ def sequence_metadata(spec, scene, layout: dict[str, dict]) -> dict[str, str]:
     still import from :mod:`data_gen.dataset`), kept so that files stay byte-identical.
     """
     s = spec.settings
+    extra = {"scene_sha256": spec.scene_sha256} if spec.scene_sha256 else {}  # a scene file's content hash
     return {
+        **extra,
         "format": FORMAT, "format_version": str(FORMAT_VERSION),
         "scene": spec.scene, "sequence_index": str(spec.index), "seed": str(spec.seed),
         "base_seed": str(s.seed), "start_frame": str(spec.start_frame),

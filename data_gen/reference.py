@@ -47,6 +47,8 @@ MAX_RAYS_PER_CHUNK = 1 << 19  # rays in flight per trace call: ~30 MB of ray dat
 #                               per-call overhead (~us) is negligible
 LIGHT_TMAX_RELATIVE = 1e-4  # shadow rays stop this fraction short of the light sample, so geometry
 #                             at the light itself (an emitter quad, a ceiling) never blocks it
+LIGHT_MIN_DISTANCE = 1e-6  # world units: floor of the distance to a light sample in 1/r^2 (a point on
+#                            the light itself would get an infinite weight)
 TINY_DISTANCE = 1e-300  # float64 guard for a point exactly at a light sample: its direction is 0, so it is unlit
 GOLDEN_FRACTION = (math.sqrt(5.0) - 1.0) / 2.0  # 1/phi: the Fibonacci lattice's second coordinate step
 NORMAL_MODES = ("geometric", "shading")
@@ -277,6 +279,47 @@ def hard_shadow(renderer: Renderer, gbuffer: GBuffer, light, time, cone: bool = 
     return _scatter(flat, lit, (b, h, w))
 
 
+def _rect_light_rays(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, time, samples: int, seed: int,
+                     max_rays: int, need_shading: bool = False):
+    """The stratified shadow rays of :func:`area_shadow` and :func:`area_irradiance`, chunk by chunk.
+
+    Checks the arguments, then yields ``(a, z, d, dist, lit, shade)`` per chunk of hit points
+    ``[a, z)``: ``d`` ``(P, S, 3)`` float32 unit directions from the offset surface points to
+    their ``S = samples`` light points, ``dist`` ``(P, S)`` float64 distances (world units),
+    ``lit`` ``(P, S)`` bool (in front of the geometric surface and unoccluded), ``shade`` the
+    ``(P, 3)`` float32 shading normals (None without ``need_shading``). The first item yielded is
+    ``(flat, shape)``: the hit pixels' flat indices and ``(B, H, W)``.
+    """
+    if not isinstance(rect_light, RectLight):
+        raise SettingsError(f"expected a RectLight, got {type(rect_light).__name__}")
+    samples = _check_int(samples, "samples", 1)
+    n = math.isqrt(samples)
+    if n * n != samples:
+        raise SettingsError(f"samples: expected a perfect square (n x n strata), got {samples}")
+    max_rays = _check_int(max_rays, "max_rays", 1)
+    flat, batch, points, geo, shade = _surface(gbuffer, need_shading=need_shading)
+    b, h, w = gbuffer.shape
+    yield flat, (b, h, w)
+    times = _frame_times(time, b)
+    origins = offset_ray_origin(points, geo.to(torch.float64), renderer.scale)
+    shifts = pixel_shifts(seed, b * h * w)[flat]
+    pattern = jittered_strata(n, torch.Generator().manual_seed(int(seed) ^ 0x5EED))
+    corner = torch.as_tensor(rect_light.corner, dtype=torch.float64)
+    eu = torch.as_tensor(rect_light.edge_u, dtype=torch.float64)
+    ev = torch.as_tensor(rect_light.edge_v, dtype=torch.float64)
+    for f, a, z in _chunks(batch, b, samples, max_rays):
+        uv = torch.frac(pattern[None] + shifts[a:z, None])  # (P, S, 2)
+        target = corner + uv[..., :1] * eu + uv[..., 1:] * ev
+        v = target - origins[a:z, None]
+        dist = torch.linalg.vector_norm(v, dim=-1)
+        d = (v / dist.clamp_min(TINY_DISTANCE)[..., None]).to(torch.float32)
+        front = (d * geo[a:z, None]).sum(-1) > 0
+        o = origins[a:z, None].expand(-1, samples, -1)
+        tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
+        occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], tmax.reshape(-1))
+        yield a, z, d, dist, front & ~occ.reshape(z - a, samples), (shade[a:z] if need_shading else None)
+
+
 def area_shadow(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, time,
                 samples: int = DEFAULT_AREA_SAMPLES, seed: int = 0,
                 max_rays: int = MAX_RAYS_PER_CHUNK) -> torch.Tensor:
@@ -288,7 +331,7 @@ def area_shadow(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, tim
     stopped ``LIGHT_TMAX_RELATIVE`` short, meets no geometry and it lies in front of the surface
     (geometric normal . direction > 0). The result is the unweighted fraction of the light's
     area that is visible: 1 fully lit, 0 umbra. Emission side and cosine/distance weights are
-    shading, not visibility, and are not applied.
+    shading, not visibility, and are not applied (:func:`area_irradiance` applies them).
 
     Args:
         renderer, gbuffer, time, seed, max_rays: as :func:`ambient_occlusion`.
@@ -300,33 +343,56 @@ def area_shadow(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, tim
     """
     if not isinstance(rect_light, RectLight):
         raise SettingsError(f"area_shadow: expected a RectLight, got {type(rect_light).__name__}")
-    samples = _check_int(samples, "samples", 1)
-    n = math.isqrt(samples)
-    if n * n != samples:
-        raise SettingsError(f"samples: expected a perfect square (n x n strata), got {samples}")
-    max_rays = _check_int(max_rays, "max_rays", 1)
-    flat, batch, points, geo, _ = _surface(gbuffer)
-    b, h, w = gbuffer.shape
-    times = _frame_times(time, b)
-    origins = offset_ray_origin(points, geo.to(torch.float64), renderer.scale)
-    shifts = pixel_shifts(seed, b * h * w)[flat]
-    pattern = jittered_strata(n, torch.Generator().manual_seed(int(seed) ^ 0x5EED))
-    corner = torch.as_tensor(rect_light.corner, dtype=torch.float64)
-    eu = torch.as_tensor(rect_light.edge_u, dtype=torch.float64)
-    ev = torch.as_tensor(rect_light.edge_v, dtype=torch.float64)
+    rays = _rect_light_rays(renderer, gbuffer, rect_light, time, samples, seed, max_rays)
+    flat, shape = next(rays)
     visible = torch.zeros(len(flat), dtype=torch.int64)
-    for f, a, z in _chunks(batch, b, samples, max_rays):
-        uv = torch.frac(pattern[None] + shifts[a:z, None])  # (P, S, 2)
-        target = corner + uv[..., :1] * eu + uv[..., 1:] * ev
-        v = target - origins[a:z, None]
-        dist = torch.linalg.vector_norm(v, dim=-1)
-        d = (v / dist.clamp_min(TINY_DISTANCE)[..., None]).to(torch.float32)
-        front = (d * geo[a:z, None]).sum(-1) > 0
-        o = origins[a:z, None].expand(-1, samples, -1)
-        tmax = (dist * (1.0 - LIGHT_TMAX_RELATIVE)).to(torch.float32)
-        occ = renderer.occluded(o.reshape(-1, 3), d.reshape(-1, 3), times[f], tmax.reshape(-1))
-        visible[a:z] = (front & ~occ.reshape(z - a, samples)).sum(1)
-    return _scatter(flat, visible.to(torch.float64) / samples, (b, h, w))
+    for a, z, _, _, lit, _ in rays:
+        visible[a:z] = lit.sum(1)
+    return _scatter(flat, visible.to(torch.float64) / samples, shape)
+
+
+def area_irradiance(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight, time,
+                    samples: int = DEFAULT_AREA_SAMPLES, seed: int = 0,
+                    max_rays: int = MAX_RAYS_PER_CHUNK) -> torch.Tensor:
+    """Shadowed irradiance of a rectangular light per unit emitted radiance, by stratified light samples.
+
+    The area integral ``E / L = integral over the light of V(x, y) cos_x cos_y / |x - y|^2 dA_y``
+    (``cos_x = max(0, n . w)`` at the receiver with the shading normal ``n``, ``cos_y =
+    max(0, n_L . -w)`` at the light, ``|n_L . w|`` if ``two_sided``; ``w`` the unit direction to
+    the light point ``y``) estimated from the same stratified points and shadow rays as
+    :func:`area_shadow`: ``A / S * sum_s V_s cos_x,s cos_y,s / r_s^2``, each sample with its own
+    distance, cosines and visibility ray. Unbiased for every ``samples`` (1 included: one
+    uniform point on the light), so the mean of 1-sample estimates converges to the
+    many-sample one. Without occluders it converges to Lambert's closed form for a polygon
+    (``tests/data_gen/test_shading_model.py``). Multiply by the light's RGB radiance for the
+    irradiance; divide by pi (Lambertian BRDF) for outgoing radiance per unit albedo.
+
+    Args:
+        renderer, gbuffer, time, seed, max_rays: as :func:`ambient_occlusion`; the receiver
+            cosine uses the G-buffer's ``normal`` layer (the geometric normal decides only which
+            side a sample lies on).
+        rect_light: the :class:`RectLight`.
+        samples: light samples per pixel, a perfect square (``n x n`` strata).
+    Returns:
+        ``(B, 1, H, W)`` float32, >= 0, world units^0 (area / distance^2: a solid-angle
+        measure); background pixels 0.
+    """
+    if not isinstance(rect_light, RectLight):
+        raise SettingsError(f"area_irradiance: expected a RectLight, got {type(rect_light).__name__}")
+    rays = _rect_light_rays(renderer, gbuffer, rect_light, time, samples, seed, max_rays,
+                            need_shading=gbuffer.normal is not None)
+    flat, shape = next(rays)
+    n_light = torch.as_tensor(rect_light.normal, dtype=torch.float64)
+    total = torch.zeros(len(flat), dtype=torch.float64)
+    for a, z, d, dist, lit, shade in rays:
+        d64 = d.to(torch.float64)
+        cos_x = (d64 * shade[:, None].to(torch.float64)).sum(-1).clamp_min(0.0) if shade is not None \
+            else torch.ones_like(dist)  # no shading normal: the front test alone (geometric cosine > 0)
+        cos_y = -(d64 @ n_light)
+        cos_y = cos_y.abs() if rect_light.two_sided else cos_y.clamp_min(0.0)
+        r2 = dist.clamp_min(LIGHT_MIN_DISTANCE) ** 2
+        total[a:z] = torch.where(lit, cos_x * cos_y / r2, 0.0).sum(1)
+    return _scatter(flat, total * (rect_light.area / samples), shape)
 
 
 def lights_of(scene, kind) -> list:
@@ -335,7 +401,8 @@ def lights_of(scene, kind) -> list:
 
 
 __all__ = [
-    "ambient_occlusion", "hard_shadow", "area_shadow", "fibonacci_lattice", "jittered_strata",
+    "ambient_occlusion", "hard_shadow", "area_shadow", "area_irradiance", "fibonacci_lattice", "jittered_strata",
     "cosine_hemisphere", "orthonormal_basis", "pixel_shifts", "lights_of",
     "DEFAULT_AO_RAYS", "DEFAULT_AREA_SAMPLES", "MAX_RAYS_PER_CHUNK", "LIGHT_TMAX_RELATIVE",
+    "LIGHT_MIN_DISTANCE",
 ]

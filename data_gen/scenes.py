@@ -184,13 +184,23 @@ DEFAULT_SCENE = "orbit"
 def get_scene(name: str = DEFAULT_SCENE, **kw) -> Scene:
     """The built-in scene ``name`` (one of :data:`SCENE_NAMES`), with builder keywords ``kw``.
 
+    A ``name`` that is not built in but ends like a scene file (``.toml``, ``.json``, ``.glb``,
+    ``.obj``, ...: :func:`data_gen.scene_file.is_scene_path`) is loaded from that file
+    (:func:`data_gen.scene_file.load_scene`; no keywords).
+
     >>> get_scene("cornell").name
     'cornell'
     """
+    from .scene_file import is_scene_path, load_scene
+    if name not in _BUILDERS and is_scene_path(name):
+        if kw:
+            raise SettingsError(f"scene {name!r}: a scene file takes no builder options, got {sorted(kw)}")
+        return load_scene(name)
     try:
         build = _BUILDERS[name]
     except (KeyError, TypeError):
-        raise SettingsError(f"unknown scene {name!r}; known: {', '.join(SCENE_NAMES)}") from None
+        raise SettingsError(f"unknown scene {name!r}; known: {', '.join(SCENE_NAMES)}, or a scene file "
+                            f"(.toml, .json, .glb, .gltf, .obj, .ply, ...)") from None
     params = inspect.signature(build).parameters
     unknown = sorted(set(kw) - set(params))
     if unknown:

@@ -3,7 +3,11 @@
 Lambertian surfaces under the scene's lights plus an ambient term occluded by ray-traced AO
 (:data:`SHADING_MODEL` states it in full and goes into every file's metadata). One frame is
 shaded by :func:`shade_frame`: 1 light sample and 1 AO ray per pixel for ``noisy``,
-``reference_samples`` of each for ``reference``, so that ``E[noisy] = reference``.
+``reference_samples`` of each for ``reference``, so that ``E[noisy] = reference``. Area lights
+are integrated (:func:`data_gen.reference.area_irradiance`: each light sample with its own
+distance, cosines and shadow ray), so the reference converges to the true area-light
+irradiance, not to "the light as a point at its centre times its visible fraction" (format
+version 1).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import torch
 from tctorch.utils.shading import lambert
 
 from .raycast import Renderer
-from .reference import ambient_occlusion, area_shadow, hard_shadow
+from .reference import ambient_occlusion, area_irradiance, hard_shadow
 from .scene import DirectionalLight, RectLight, SpotLight
 from .seeding import derive_seed
 
@@ -23,16 +27,17 @@ IRRADIANCE_MIN_DISTANCE = 1e-6  # world units: floor of |light - x| when normali
 
 SHADING_MODEL = (
     "Lambertian. L = albedo * (direct / pi + ambient * (1 - ao)) at hit pixels, 0 at background. "
-    "direct = sum over the scene's lights of E_k * V_k: E_k the unshadowed irradiance "
-    "(directional: I max(0, n.-d); point/spot: I max(0, n.w)/r^2, 0 outside a spot cone; rect area "
-    "light: its centre as a point of intensity L*A*max(0, n_L.-w), i.e. L A cos_L cos / r^2), n the "
-    "shading normal; V_k the visibility: data_gen.reference.hard_shadow (exact, 0/1) for point, spot "
-    "and directional lights, data_gen.reference.area_shadow (visible fraction of the rectangle) for "
-    "area lights. ao = data_gen.reference.ambient_occlusion (cosine-weighted, geometric normal, "
-    "max_distance = ao_distance * scene bounding radius). noisy: area_shadow with 1 sample and 1 AO "
-    "ray per pixel (fresh seeds every frame); reference: reference_samples of each (stratified); "
-    "E[noisy] = reference. stable: tctorch.core.cache.ReprojectionCache(alpha) over noisy with the "
-    "frame's G-buffer and camera, reset at every cut."
+    "direct = sum over the scene's lights of their shadowed irradiance, n the shading normal: "
+    "directional: I max(0, n.-d) V; point/spot: I max(0, n.w) V / r^2, 0 outside a spot cone, V "
+    "= data_gen.reference.hard_shadow (exact, 0/1); rect area light of radiance L: the area "
+    "integral L * integral V cos cos_L / r^2 dA by data_gen.reference.area_irradiance (stratified "
+    "points on the rectangle, each with its own distance, cosines max(0, n.w) and max(0, n_L.-w) "
+    "(|n_L.w| two-sided) and its own shadow ray). ao = data_gen.reference.ambient_occlusion "
+    "(cosine-weighted, geometric normal, max_distance = ao_distance * scene bounding radius). "
+    "noisy: 1 light sample per area light and 1 AO ray per pixel (fresh seeds every frame); "
+    "reference: reference_samples of each (stratified); E[noisy] = reference. stable: "
+    "tctorch.core.cache.ReprojectionCache(alpha) over noisy with the frame's G-buffer and camera, "
+    "reset at every cut."
 )  # the metadata "shading_model" of every file: its bytes are part of the file
 
 
@@ -47,7 +52,9 @@ def light_irradiance(light, position: torch.Tensor, normal: torch.Tensor, hit: t
       direction to the light, ``r`` its distance; a spot light is 0 outside its cone).
     * :class:`RectLight`: the light as a point at its centre with the area's intensity,
       ``E = L A max(0, n_L . -w) max(0, n . w) / r^2`` (``|n_L . w|`` if ``two_sided``), the
-      "unshadowed lighting x visible fraction" split of real-time soft shadows.
+      "unshadowed lighting x visible fraction" split of real-time soft shadows (a cheap
+      approximation for previews; the dataset integrates the light instead,
+      :func:`data_gen.reference.area_irradiance`).
 
     ``position`` ``(B, 3, H, W)`` world, ``normal`` ``(B, 3, H, W)`` unit shading normal,
     ``hit`` ``(B, 1, H, W)`` bool; background pixels get 0.
@@ -107,16 +114,17 @@ def shade_frame(renderer: Renderer, gbuffer, time: float, seed: int, frame: int,
     direct_noisy = torch.zeros(1, 3, h, w)
     direct_ref = torch.zeros(1, 3, h, w)
     for li, light in enumerate(renderer.scene.lights):
-        e = light_irradiance(light, gbuffer.position, gbuffer.normal, gbuffer.hit)
         if isinstance(light, RectLight):
-            v1 = area_shadow(renderer, gbuffer, light, time, samples=1,
-                             seed=derive_seed(seed, "shadow", frame, li))
-            vn = area_shadow(renderer, gbuffer, light, time, samples=samples,
-                             seed=derive_seed(seed, "shadow-reference", frame, li))
+            rgb = torch.as_tensor(light.intensity, dtype=torch.float32).view(1, 3, 1, 1)
+            e1 = rgb * area_irradiance(renderer, gbuffer, light, time, samples=1,
+                                       seed=derive_seed(seed, "shadow", frame, li))
+            en = rgb * area_irradiance(renderer, gbuffer, light, time, samples=samples,
+                                       seed=derive_seed(seed, "shadow-reference", frame, li))
         else:
-            v1 = vn = hard_shadow(renderer, gbuffer, light, time)
-        direct_noisy += e * v1
-        direct_ref += e * vn
+            e1 = en = light_irradiance(light, gbuffer.position, gbuffer.normal, gbuffer.hit) \
+                * hard_shadow(renderer, gbuffer, light, time)
+        direct_noisy += e1
+        direct_ref += en
     ao1 = ambient_occlusion(renderer, gbuffer, time, rays=1, max_distance=ao_distance,
                             seed=derive_seed(seed, "ao", frame))
     aon = ambient_occlusion(renderer, gbuffer, time, rays=samples, max_distance=ao_distance,

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -35,6 +36,7 @@ from ..core.errors import SettingsError, TctorchError
 
 __all__ = [
     "MANIFEST_NAME", "MANIFEST_FORMAT", "MANIFEST_VERSION", "HASH_CHUNK_BYTES", "DatasetError", "file_sha256",
+    "SEQUENCE_FORMAT_VERSION", "OLD_FORMAT_NOTES", "DatasetFormatWarning", "sequence_format_version",
     "load_manifest", "verify_sequence", "verify_dataset", "segments", "window_starts", "Window", "SequenceDataset",
 ]
 
@@ -42,10 +44,30 @@ MANIFEST_NAME = "manifest.json"  # the manifest's file name inside a dataset dir
 MANIFEST_FORMAT = "tctorch-dataset"  # the manifest's "format" field
 MANIFEST_VERSION = 1  # the manifest layout version this reader understands
 HASH_CHUNK_BYTES = 1 << 20  # read size when hashing a file: large enough to be I/O bound
+SEQUENCE_FORMAT_VERSION = 2  # the sequence-file version tcgen dataset writes (manifest entries' "format_version")
+# older versions this reader still reads (same keys and shapes), with what their layers mean differently
+OLD_FORMAT_NOTES = {
+    1: "its 'reference', 'noisy', 'direct_reference', 'direct_noisy' and 'stable' layers light every "
+       "area light as a point at the light's centre times the light's visible fraction, not the area "
+       "integral of format 2; regenerate it with this tcgen (`tcgen dataset` with the same settings "
+       "regenerates every file) for physically right references",
+}
 
 
 class DatasetError(TctorchError, ValueError):
     """A dataset directory, manifest or sequence file is missing, truncated or corrupt."""
+
+
+class DatasetFormatWarning(UserWarning):
+    """A dataset's files were written by an older format version, whose layers mean something else."""
+
+
+def sequence_format_version(entry: dict) -> int:
+    """The format version of a manifest entry's file (entries before version 2 carry none: 1)."""
+    v = entry.get("format_version", 1)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise DatasetError(f"{entry.get('file')}: bad format_version {v!r} in the manifest")
+    return v
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -190,6 +212,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{self.root}: the dataset has no sequences")
         for e in self.entries:
             verify_sequence(self.root, e, checksum=verify)
+        self._check_format_versions()
         per_frame = [self._per_frame_keys(e) for e in self.entries]
         if layers is None:
             layers = sorted(per_frame[0])
@@ -209,6 +232,23 @@ class SequenceDataset(torch.utils.data.Dataset):
                 self.windows.append(Window(si, t0))
         self._handles: dict[int, object] = {}
         self._pid = os.getpid()
+
+    def _check_format_versions(self) -> None:
+        """Refuse files of an unknown format version; read older known ones with a warning saying why."""
+        old: dict[int, list[str]] = {}
+        for e in self.entries:
+            v = sequence_format_version(e)
+            if v == SEQUENCE_FORMAT_VERSION:
+                continue
+            if v not in OLD_FORMAT_NOTES:
+                raise DatasetError(f"{os.path.join(self.root, e['file'])}: sequence format version {v}; this "
+                                   f"reader understands {SEQUENCE_FORMAT_VERSION} and "
+                                   f"{sorted(OLD_FORMAT_NOTES)} (update tctorch)")
+            old.setdefault(v, []).append(e["file"])
+        for v, files in sorted(old.items()):
+            warnings.warn(DatasetFormatWarning(
+                f"{self.root}: {len(files)} file(s) (e.g. {files[0]}) are sequence format version {v}, "
+                f"this tctorch writes {SEQUENCE_FORMAT_VERSION}: {OLD_FORMAT_NOTES[v]}"), stacklevel=3)
 
     @staticmethod
     def _per_frame_keys(entry: dict) -> set[str]:
