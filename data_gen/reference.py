@@ -15,6 +15,10 @@ Estimators and their accuracy:
   value of 0.5); the stratified patterns used here do better. So 256 rays give a per-pixel error
   below ~0.03, 1024 rays below ~0.016. ``tests/data_gen/test_reference.py`` checks the
   convergence against analytic values and high-ray-count results.
+* :func:`area_irradiance` estimates the area integral of a rectangular light (the irradiance per
+  unit radiance) from the same stratified samples and rays as :func:`area_shadow`, each weighted
+  by its own cosines and inverse squared distance; unbiased, and converging to Lambert's closed
+  form for an unoccluded polygon (``tests/data_gen/test_shading_model.py``).
 * :func:`hard_shadow` is exact (one ray per pixel).
 
 Sampling: each pixel uses one deterministic stratified pattern (a Fibonacci lattice for AO,

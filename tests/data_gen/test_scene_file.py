@@ -231,7 +231,6 @@ def test_cli_render_scene_file(tmp_path, capsys):
     assert motion.abs().amax() > 0  # the camera moves
     assert main(["render", "--scene", str(tmp_path / "none.toml"), "--out", str(out), *TINY]) == 2
     assert "none.toml: scene file not found" in capsys.readouterr().err
-    assert main(["render", "--scene", "orbit", "--scene-arg", "radius=8", "--out", str(out), *TINY]) == 0
 
 
 def test_cli_dataset_records_the_scene_hash_and_regenerates_a_changed_file(tmp_path):

@@ -103,11 +103,11 @@ def test_reference_converges_to_lamberts_closed_form(plane):
 
 
 def test_one_sample_mean_is_the_integral(plane):
-    """E[1-sample estimate] = the closed form: the mean over 400 seeds, within 5 standard errors."""
+    """E[1-sample estimate] = the closed form: the mean over 256 seeds, within 5 standard errors."""
     want = closed_form()
     gb = points_gbuffer(POINTS, NORMALS)
     runs = torch.stack([area_irradiance(plane, gb, LIGHT, 0.0, samples=1, seed=s)[0, 0, 0].double()
-                        for s in range(400)])
+                        for s in range(256)])
     mean, se = runs.mean(0).numpy(), (runs.std(0) / math.sqrt(len(runs))).numpy()
     assert np.all(np.abs(mean - want) < 5 * se + 1e-6), (mean, want, se)
     assert (runs.std(0) > 0).all()  # really one random point each

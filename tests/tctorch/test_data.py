@@ -17,6 +17,7 @@ from tctorch.utils.data import (
     MANIFEST_FORMAT,
     MANIFEST_NAME,
     MANIFEST_VERSION,
+    SEQUENCE_FORMAT_VERSION,
     DatasetError,
     SequenceDataset,
     load_manifest,
@@ -60,7 +61,8 @@ def _write_dataset(root, specs) -> dict[str, dict[str, torch.Tensor]]:
                     for k in f.keys()}
         raw = open(path, "rb").read()
         entries.append({"file": name, "frames": t, "cuts": cuts, "bytes": len(raw),
-                        "sha256": hashlib.sha256(raw).hexdigest(), "keys": keys})
+                        "sha256": hashlib.sha256(raw).hexdigest(), "keys": keys,
+                        "format_version": SEQUENCE_FORMAT_VERSION})
         data[name] = tensors
     manifest = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "sequences": entries}
     with open(os.path.join(root, MANIFEST_NAME), "w") as f:
