@@ -62,6 +62,7 @@ DEFAULT_ORBIT_DISTANCE = 2.5  # default camera orbit radius, in bounding-sphere 
 DEFAULT_ORBIT_HEIGHT = 0.8  # default camera height above the bounds' centre, in bounding-sphere radii
 DEFAULT_ORBIT_SPEED = 0.25  # rad/s of the default orbit (one turn in ~25 s)
 DEFAULT_FOV = 45.0  # degrees, vertical
+MIN_BOUNDING_RADIUS = 1e-3  # world units: floor of the default orbit's scale (a scene of one tiny object)
 HASH_CHUNK = 1 << 20  # bytes read at a time when hashing referenced files
 
 TOP_KEYS = ("name", "fps", "objects", "lights", "camera")
@@ -470,19 +471,24 @@ def default_camera(bounds: np.ndarray, fov_y: float = DEFAULT_FOV) -> CameraPath
     Radius :data:`DEFAULT_ORBIT_DISTANCE` bounding-sphere radii, height
     :data:`DEFAULT_ORBIT_HEIGHT` radii above the centre, :data:`DEFAULT_ORBIT_SPEED` rad/s.
     """
-    centre = 0.5 * (bounds[0] + bounds[1])
-    r = max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), 1e-3)
-    return _orbit(centre, DEFAULT_ORBIT_DISTANCE * r, DEFAULT_ORBIT_HEIGHT * r, DEFAULT_ORBIT_SPEED, 0.0, fov_y)
+    return _orbit(*_orbit_about(bounds), DEFAULT_ORBIT_SPEED, 0.0, fov_y)
 
 
-def _orbit(centre, radius: float, height: float, speed: float, phase: float, fov_y: float) -> CameraPath:
+def _orbit_about(bounds: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(centre, radius, height) of the default orbit about a ``(2, 3)`` world AABB."""
+    r = max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), MIN_BOUNDING_RADIUS)
+    return 0.5 * (bounds[0] + bounds[1]), DEFAULT_ORBIT_DISTANCE * r, DEFAULT_ORBIT_HEIGHT * r
+
+
+def _orbit(centre, radius: float, height: float, speed: float, phase: float, fov_y: float,
+           up=(0.0, 1.0, 0.0)) -> CameraPath:
     c = np.asarray(centre, dtype=np.float64)
 
     def eye(t):
         a = speed * t + phase
         return c + np.array([radius * math.cos(a), height, radius * math.sin(a)])
 
-    return CameraPath(eye=eye, target=tuple(c), fov_y=fov_y)
+    return CameraPath(eye=eye, target=tuple(c), up=tuple(up), fov_y=fov_y)
 
 
 def default_lights() -> list:
@@ -517,26 +523,27 @@ def _camera(value, file: str, bounds: np.ndarray) -> CameraPath:
     if not fov < 180:
         raise SceneFileError(f"{file}: camera.fov_y: expected < 180 degrees, got {fov}")
     loop = _bool(c.get("loop", False), file, "camera.loop")
+    up = _vector(c.get("up", [0.0, 1.0, 0.0]), 3, file, "camera.up")
     if "orbit" in c:
-        if "eye" in c:
-            raise SceneFileError(f"{file}: camera.orbit: give either eye (with target) or orbit, not both")
+        if "eye" in c or "target" in c:
+            raise SceneFileError(f"{file}: camera.orbit: give either eye and target or orbit (with its centre), "
+                                 f"not both")
         o = _known(c["orbit"], ORBIT_KEYS, file, "camera.orbit")
-        base = default_camera(bounds)
-        centre = _vector(o["centre"], 3, file, "camera.orbit.centre") if "centre" in o else base.target_at(0.0)
-        r = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
-        radius = _number(o.get("radius", DEFAULT_ORBIT_DISTANCE * r), file, "camera.orbit.radius", 0.0, lo_open=True)
-        height = _number(o.get("height", DEFAULT_ORBIT_HEIGHT * r), file, "camera.orbit.height")
+        centre0, radius0, height0 = _orbit_about(bounds)
+        centre = _vector(o["centre"], 3, file, "camera.orbit.centre") if "centre" in o else centre0
+        radius = _number(o.get("radius", radius0), file, "camera.orbit.radius", 0.0, lo_open=True)
+        height = _number(o.get("height", height0), file, "camera.orbit.height")
         speed = _number(o.get("speed", DEFAULT_ORBIT_SPEED), file, "camera.orbit.speed")
         phase = math.radians(_number(o.get("phase", 0.0), file, "camera.orbit.phase"))
-        path = _orbit(centre, radius, height, speed, phase, fov)
+        path = _wrap(lambda: _orbit(centre, radius, height, speed, phase, fov, up), file, "camera.up")
     elif "eye" in c:
         eye = _track(c["eye"], file, "camera.eye", loop)
         target = _track(c.get("target", [0.0, 0.0, 0.0]), file, "camera.target", loop)
-        path = _wrap(lambda: CameraPath(eye=eye, target=target, up=_vector(c.get("up", [0.0, 1.0, 0.0]), 3, file,
-                                                                               "camera.up"), fov_y=fov),
-                     file, "camera")
+        path = _wrap(lambda: CameraPath(eye=eye, target=target, up=up, fov_y=fov), file, "camera")
+    elif "target" in c:
+        raise SceneFileError(f"{file}: camera.eye: missing (a camera with a target needs an eye; or give orbit)")
     else:
-        path = default_camera(bounds, fov)
+        path = _wrap(lambda: _orbit(*_orbit_about(bounds), DEFAULT_ORBIT_SPEED, 0.0, fov, up), file, "camera.up")
     # a degenerate pose (eye at the target, up along the view) fails here, not at the first frame
     _wrap(lambda: path.view_from_world(0.0), file, "camera")
     return path
@@ -695,7 +702,8 @@ def load_scene(path: str) -> Scene:
 
 __all__ = [
     "DESCRIPTION_SUFFIXES", "MESH_SUFFIXES", "DEFAULT_ALBEDO", "DEFAULT_SUN_DIRECTION", "DEFAULT_SUN_INTENSITY",
-    "DEFAULT_ORBIT_DISTANCE", "DEFAULT_ORBIT_HEIGHT", "DEFAULT_ORBIT_SPEED", "DEFAULT_FOV", "HASH_CHUNK", "TOP_KEYS",
+    "DEFAULT_ORBIT_DISTANCE", "DEFAULT_ORBIT_HEIGHT", "DEFAULT_ORBIT_SPEED", "DEFAULT_FOV",
+    "MIN_BOUNDING_RADIUS", "HASH_CHUNK", "TOP_KEYS",
     "OBJECT_KEYS", "SHAPE_PARAMS", "MAX_SPHERE_SUBDIVISIONS", "SHAPES", "KEYFRAME_KEYS", "ROTATION_KEYS",
     "LIGHT_TYPES", "CAMERA_KEYS", "ORBIT_KEYS",
     "SceneFileError", "is_scene_path", "scene_label", "referenced_files", "scene_file_digest", "load_meshes",

@@ -25,7 +25,6 @@ from data_gen.scene_file import (
 )
 from data_gen.scenes import get_scene
 
-os.environ["TCGEN_CODE_VERSION"] = "tests/data_gen/test_scene_file.py"  # as test_dataset.py: a fixed code name
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 EXAMPLE = os.path.join(REPO, "examples", "scene.toml")
 TINY = ["--frames", "2", "--size", "16x12", "--quiet"]
@@ -205,6 +204,12 @@ def test_bad_files_name_the_file_and_the_key(tmp_path):
     cam = tmp_path / "cam.json"
     cam.write_text(json.dumps({"objects": [{"shape": "box"}], "camera": {"eye": [0, 0, 0], "target": [0, 0, 0]}}))
     with pytest.raises(SceneFileError, match="cam.json: camera"):
+        load_scene(str(cam))
+    cam.write_text(json.dumps({"objects": [{"shape": "box"}], "camera": {"target": [0, 1, 0]}}))
+    with pytest.raises(SceneFileError, match=r"cam.json: camera\.eye: missing"):
+        load_scene(str(cam))
+    cam.write_text(json.dumps({"objects": [{"shape": "box"}], "camera": {"orbit": {}, "up": [0, 0, 0]}}))
+    with pytest.raises(SceneFileError, match=r"cam.json: camera\.up: .*non-zero"):
         load_scene(str(cam))
     cam.write_text(json.dumps({"objects": [{"shape": "box"}], "camera": {"orbit": {"radius": 2, "spin": 1}}}))
     with pytest.raises(SceneFileError, match=r"cam.json: camera\.orbit\.spin: unknown key"):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import warnings
 
 import numpy as np
@@ -31,8 +30,6 @@ from tctorch.utils.data import (
     DatasetFormatWarning,
     SequenceDataset,
 )
-
-os.environ["TCGEN_CODE_VERSION"] = "tests/data_gen/test_shading_model.py"  # as test_dataset.py: a fixed code name
 
 
 def quad(corner, eu, ev) -> trimesh.Trimesh:
