@@ -300,6 +300,11 @@ def load_meshes(path: str, key: str = "", where: str | None = None) -> list[tupl
         ``[(node name, trimesh.Trimesh in the file's world frame, base colour or None)]``, one per
         mesh node, in the file's node order.
     """
+    return _load_file(path, key, where)[0]
+
+
+def _load_file(path: str, key: str, where: str | None):
+    """:func:`load_meshes` and the ``trimesh.Scene`` they came from (its camera, if any)."""
     where = path if where is None else where
     try:
         loaded = trimesh.load_scene(path, process=False)
@@ -322,7 +327,7 @@ def load_meshes(path: str, key: str = "", where: str | None = None) -> list[tupl
         out.append((str(node), mesh, _base_colour(geom)))
     if not out:
         raise SceneFileError(f"{_where(where, key)}: {path} holds no triangle mesh")
-    return out
+    return out, loaded
 
 
 def _shape_mesh(shape: str, obj: dict, file: str, key: str) -> trimesh.Trimesh:
@@ -681,12 +686,9 @@ def load_scene(path: str) -> Scene:
     if not os.path.isfile(path):
         raise SceneFileError(f"{path}: scene file not found")
     if path.lower().endswith(MESH_SUFFIXES):
-        parts = load_meshes(path)
+        parts, loaded = _load_file(path, "", None)
         objects = [SceneObject(name, mesh, colour or DEFAULT_ALBEDO) for name, mesh, colour in parts]
-        try:
-            camera = _file_camera(trimesh.load_scene(path, process=False))
-        except Exception:  # the meshes loaded above; a camera trimesh cannot rebuild is no camera
-            camera = None
+        camera = _wrap(lambda: _file_camera(loaded), path, "camera")  # a degenerate file camera names the file
         scene = Scene(objects, CameraPath(eye=(1.0, 1.0, 1.0)), default_lights(), name=scene_label(path))
         scene.camera_path = camera or default_camera(scene.bounds())
         return scene
