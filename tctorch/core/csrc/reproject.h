@@ -3,7 +3,8 @@
    (reproject_body.h) are written once over these macros:
      T_           the float type;  SUF(name)  name_<f32|f64>_<variant> (the exported symbols)
      FLOOR_, FABS_, COPYSIGN_  the math functions of T_;  MAXV_  the largest finite T_
-     FASTWIN_     1 where the AVX-512 window reads of the taps are compiled (float32, AVX-512) */
+     FASTWIN_     the vector width (in floats) of the window reads of the taps: 16 (float32, AVX-512),
+                  8 (float32, AVX2), 0 where they are not compiled (float64, baseline) */
 #include "isa.h"
 
 #if TC_ISA_BUILT
@@ -12,7 +13,10 @@
 #include <stdint.h>
 #if TC_ISA >= TC_ISA_AVX512
 #include <immintrin.h>
-#define HAVE_WIN 1 /* window reads of the taps (see take_*) */
+#define HAVE_WIN 16 /* window reads of the taps (see take_*) */
+#elif TC_ISA == TC_ISA_AVX2
+#include <immintrin.h>
+#define HAVE_WIN 8
 #else
 #define HAVE_WIN 0
 #endif

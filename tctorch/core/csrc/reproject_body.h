@@ -109,12 +109,18 @@ void SUF(slope_map)(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t*
 
 /* dst[0 .. n-1] = src: a chunk of an output plane. A full chunk on a 64-byte boundary is written
    with streaming stores (float32, AVX-512): the frame's outputs are far larger than the caches
-   and are read again only at the next frame, so they skip the read-for-ownership of a plain store.
+   and are read again only at the next frame, so they skip the read-for-ownership of a plain store
+   (float32, AVX2 and AVX-512).
    cache_step ends with a store fence, before its results are used. */
 static inline void SUF(put)(T_* restrict dst, const T_* restrict src, int n) {
-#if FASTWIN_
+#if FASTWIN_ == 16
     if (n == CH && ((uintptr_t)dst & 63) == 0) {
         for (int t = 0; t < CH; t += 16) _mm512_stream_ps(dst + t, _mm512_loadu_ps(src + t));
+        return;
+    }
+#elif FASTWIN_ == 8
+    if (n == CH && ((uintptr_t)dst & 63) == 0) {
+        for (int t = 0; t < CH; t += 8) _mm256_stream_ps(dst + t, _mm256_loadu_ps(src + t));
         return;
     }
 #endif
@@ -129,11 +135,18 @@ static inline void SUF(pf_chunk)(const void* base, int64_t off, int elem) {
 }
 
 /* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
-   read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
-   within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
-   The same elements are read either way (a group whose taps spread wider is gathered). */
-#define WG 16  /* pixels per window group */
-#define WN 32  /* elements per window */
+   read neighbouring previous pixels, so (float32) the taps of a group of WG pixels (one vector:
+   16 on AVX-512, 8 on AVX2) usually lie within WN = 2 WG consecutive elements: two vector loads
+   and a permute (AVX2: two permutes and a blend) then replace a WG-element gather. The same
+   elements are read either way (a group whose taps spread wider is gathered). */
+#undef WG
+#undef WN
+#if FASTWIN_
+#define WG FASTWIN_  /* pixels per window group */
+#else
+#define WG 16
+#endif
+#define WN (2 * WG)  /* elements per window */
 /* Prefetch distances (elements): a frame streams ~25 planes at once, more than the hardware
    prefetchers follow; the previous planes are read about where this chunk's taps read now plus
    two chunks, the current ones one chunk ahead */
@@ -141,8 +154,37 @@ static inline void SUF(pf_chunk)(const void* base, int64_t off, int elem) {
 #define PF_CUR CH
 typedef struct { int32_t base[CH / WG]; int32_t fit[CH / WG]; } SUF(Win);
 
+#if FASTWIN_ == 8
+/* the horizontal minimum of 8 int32 */
+static inline int32_t SUF(hmin8)(__m256i v) {
+    __m128i m = _mm_min_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+    m = _mm_min_epi32(m, _mm_shuffle_epi32(m, _MM_SHUFFLE(1, 0, 3, 2)));
+    m = _mm_min_epi32(m, _mm_shuffle_epi32(m, _MM_SHUFFLE(2, 3, 0, 1)));
+    return _mm_cvtsi128_si32(m);
+}
+
+/* the elements base[rel[t]], rel[t] in 0 .. 15: the two halves of the window permuted by the
+   low 3 bits of rel, the upper one taken where rel >= 8 */
+static inline __m256 SUF(win8_ps)(const float* pb, __m256i rel) {
+    __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
+    __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
+    return _mm256_blendv_ps(lo, hi, _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7))));
+}
+#endif
+
 static inline void SUF(win_prepare)(const int32_t* restrict q, int n, int64_t np, SUF(Win)* restrict w) {
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (int g = 0; g * WG + WG <= n; ++g) {
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + g * WG));
+        int64_t b0 = SUF(hmin8)(qv);
+        b0 = b0 > np - WN ? np - WN : b0;  /* the window stays inside the plane */
+        __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
+        /* fits: every rel in 0 .. WN-1 (unsigned: a negative rel is large) */
+        __m256i over = _mm256_cmpeq_epi32(_mm256_max_epu32(rel, _mm256_set1_epi32(WN - 1)), _mm256_set1_epi32(WN - 1));
+        w->base[g] = (int32_t)b0;
+        w->fit[g] = (np >= WN) & (_mm256_movemask_ps(_mm256_castsi256_ps(over)) == 0xFF);
+    }
+#elif FASTWIN_ == 16
     for (int g = 0; g * WG + WG <= n; ++g) {
         __m512i qv = _mm512_loadu_si512((const void*)(q + g * WG));
         int64_t b0 = _mm512_reduce_min_epi32(qv);
@@ -160,7 +202,21 @@ static inline void SUF(win_prepare)(const int32_t* restrict q, int n, int64_t np
 static inline void SUF(take)(const T_* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w, int n,
                             T_* restrict out) {
     int t = 0;
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + t));
+        __m256 v;
+        if (w->fit[g]) {
+            const T_* pb = p + w->base[g];
+            v = SUF(win8_ps)(pb, _mm256_sub_epi32(qv, _mm256_set1_epi32(w->base[g])));
+            if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);  /* a cache line per two groups */
+        } else {
+            v = _mm256_i32gather_ps(p, qv, 4);
+        }
+        _mm256_storeu_ps(out + t, v);
+    }
+#elif FASTWIN_ == 16
     for (; t + WG <= n; t += WG) {
         const int g = t / WG;
         __m512i qv = _mm512_loadu_si512((const void*)(q + t));
@@ -184,7 +240,21 @@ static inline void SUF(take)(const T_* restrict p, const int32_t* restrict q, co
 static inline void SUF(take_i32)(const int32_t* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w,
                                 int n, int32_t* restrict out) {
     int t = 0;
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + t));
+        __m256i v;
+        if (w->fit[g]) {
+            const int32_t* pb = p + w->base[g];
+            if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
+            v = _mm256_castps_si256(SUF(win8_ps)((const float*)pb, _mm256_sub_epi32(qv, _mm256_set1_epi32(w->base[g]))));
+        } else {
+            v = _mm256_i32gather_epi32(p, qv, 4);
+        }
+        _mm256_storeu_si256((__m256i*)(out + t), v);
+    }
+#elif FASTWIN_ == 16
     for (; t + WG <= n; t += WG) {
         const int g = t / WG;
         __m512i qv = _mm512_loadu_si512((const void*)(q + t));
