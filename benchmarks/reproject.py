@@ -12,7 +12,9 @@ ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medi
   half of that, so that its memory traffic (read + write) equals the pass's.
 * ``cache_update``: ``ReprojectionCache.update`` (bilinear, all five miss tests, RGB history,
   no moments) of a new frame of its ``FrameStream`` — the compiled fused kernel when available,
-  preallocated, in place.
+  preallocated, in place. Before each timed update the stream is fed the first frame (untimed),
+  so that every timed update reprojects the real pair (frame 1 onto frame 0), never a frame onto
+  itself.
 * ``cache_update_moments``: the same with the second moment (8 history channels).
 * ``cache_update_torch``: the same through the pure-torch path (``set_native(False)``).
 * ``reproject_fn``: the functional ``reproject`` (taps + fetch, allocating its outputs).
@@ -22,8 +24,25 @@ ray caster of tests/tctorch/analytic.py. Timed, interleaved round by round, medi
 * ``grid_sample``: bilinear ``grid_sample`` of the RGB history alone (no validation).
 * ``kornia_warp``: ``kornia.geometry.depth.warp_frame_depth`` of the RGB history (no mask).
 
+The two like-for-like peer comparisons (issue 17), same inputs, same run:
+
+* from depth + poses (no motion vectors): ``full_from_depth`` is tctorch's whole path — the
+  camera motion and previous-view depth from this frame's depth and the two poses
+  (``motion_from_depth``), then the cache update on them (taps with all five miss tests, fetch,
+  EMA); ``kornia_warp_ema`` is ``warp_frame_depth`` (which derives the warp from the same depth,
+  pose and intrinsics, validates nothing) + the same EMA in torch (``torch.lerp`` by the cache's
+  alpha into a preallocated output). Target: kornia_warp_ema / full_from_depth >= 3.
+  ``motion_from_depth`` alone is timed too.
+* from motion vectors: ``cache_update`` against ``grid_sample_lerp``, bilinear ``grid_sample``
+  of the RGB history at the motion vectors + the same ``torch.lerp`` (the floor of any torch
+  implementation, which validates nothing and keeps no history length). Target:
+  cache_update / grid_sample_lerp <= 1.5.
+
+The copy baselines: ``copy`` moves twice the pass's traffic (reads + writes ``bytes_pass`` each),
+``copy_half`` the same traffic as the pass (the target: cache_update <= 2.5x copy_half).
+
 Results: benchmarks/results/reproject.json and reproject.png. Targets: cache_update <= 2.5x
-copy; >= 3x faster than kornia. The machine is shared with other jobs: absolute times are
+copy_half (equal traffic); the peer targets above. The machine is shared with other jobs: absolute times are
 noisy, ratios within one round less so (we report the median of the per-round ratios, and the
 ratio of the minima, the least disturbed runs, too).
 """
@@ -47,6 +66,7 @@ from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.camera import pixel_to_ndc
 from tctorch.core.reproject import (
     fetch,
+    motion_from_depth,
     native_available,
     previous_coordinates,
     reproject,
@@ -90,15 +110,19 @@ def main(argv=None):
     native = native_available()
 
     def cache(moments):
-        # each cache runs on its own stream: every timed call is one more frame after the last
+        # each cache runs on its own stream: every timed call is one more frame after the last;
+        # prime() feeds it frame 0 (untimed), so that the timed call reprojects frame 1 onto frame 0
         c = ReprojectionCache(accumulate=AccumulateSettings(moments=moments))
         stream = FrameStream()
         c.update(stream.next(g0, c0), sample0)
+        c.prime = lambda: c.update(stream.next(g0, c0), sample0)
         return lambda gb, cam: c.update(stream.next(gb, cam), sample), c
 
     caches = {"cache_update": cache(False), "cache_update_moments": cache(True)}
-    torch_cache, _ = cache(False)
+    torch_cache, torch_cache_obj = cache(False)
     static_cache, _ = cache(False)
+    depth_cache, depth_cache_obj = cache(False)
+    alpha = AccumulateSettings().alpha  # the EMA weight of the peers' torch.lerp (the cache's default)
     g_static = GBuffer(**{**g0.layers(), "motion": torch.zeros_like(g0.motion), "prev_depth": g0.depth})
 
     # bytes the pass must move (float32 RGB history + length + weight_sq)
@@ -122,6 +146,20 @@ def main(argv=None):
     gs_out = torch.empty(1, 3, h, w)
     taps_rgb = reprojection_taps(g1, g0, camera=c1, prev_camera=c0)
 
+    ema_out = torch.empty(1, 3, h, w)
+
+    def full_from_depth():
+        motion, prev_depth = motion_from_depth(g1.depth, c1, c0)
+        depth_cache(GBuffer(**{**g1.layers(), "motion": motion, "prev_depth": prev_depth}), c1)
+
+    def kornia_warp_ema():
+        warped = kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k)
+        torch.lerp(warped, sample, alpha, out=ema_out)
+
+    def grid_sample_lerp():
+        grid_ = pixel_to_ndc(previous_coordinates(g1.motion).permute(0, 2, 3, 1), h, w)
+        torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha, out=ema_out)
+
     def run_torch_cache():
         old = set_native(False)
         try:
@@ -139,17 +177,27 @@ def main(argv=None):
         "static_update": lambda: static_cache(g_static, c0),
         "grid_sample": lambda: gs_out.copy_(torch.nn.functional.grid_sample(hist_rgb, grid, align_corners=False)),
         "kornia_warp": lambda: kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k),
+        "motion_from_depth": lambda: motion_from_depth(g1.depth, c1, c0),
+        "full_from_depth": full_from_depth,
+        "kornia_warp_ema": kornia_warp_ema,
+        "grid_sample_lerp": grid_sample_lerp,
     }
+    # untimed, before each timed call: the caches see frame 0 first (a real frame pair)
+    prime = {"cache_update": caches["cache_update"][1].prime,
+             "cache_update_moments": caches["cache_update_moments"][1].prime,
+             "cache_update_torch": torch_cache_obj.prime, "full_from_depth": depth_cache_obj.prime}
     slow = {"cache_update_torch": run_torch_cache}
     if not args.quick:
         methods.update(slow)
-    for fn in methods.values():  # warm-up (compiles the native kernels, faults the pages in)
+    for name, fn in methods.items():  # warm-up (compiles the native kernels, faults the pages in)
+        prime.get(name, lambda: None)()
         fn()
     times = {name: [] for name in methods}
     for _ in range(rounds):
         for name, fn in methods.items():
             if name in slow and len(times[name]) >= 3:
                 continue
+            prime.get(name, lambda: None)()
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)
@@ -166,6 +214,13 @@ def main(argv=None):
         "grid_sample_over_cache_update": med["grid_sample"] / med["cache_update"],
         "grid_sample_over_fetch_rgb": med["grid_sample"] / med["fetch_rgb"],
         "static_over_copy": med["static_update"] / med["copy"],
+        # the like-for-like peers (see the module doc)
+        "kornia_warp_ema_over_full_from_depth": med["kornia_warp_ema"] / med["full_from_depth"],
+        "kornia_warp_ema_over_full_from_depth_per_round": per_round("kornia_warp_ema", "full_from_depth"),
+        "cache_update_over_grid_sample_lerp": med["cache_update"] / med["grid_sample_lerp"],
+        "cache_update_over_grid_sample_lerp_per_round": per_round("cache_update", "grid_sample_lerp"),
+        "full_from_depth_over_copy_half": med["full_from_depth"] / med["copy_half"],
+        "cache_update_over_copy_half_per_round": per_round("cache_update", "copy_half"),
         "reproject_fn_over_copy": med["reproject_fn"] / med["copy"],
     }
     ratios["cache_update_over_copy_min"] = best["cache_update"] / best["copy"]
@@ -178,9 +233,12 @@ def main(argv=None):
         "bytes_read": read, "bytes_written": written,
         "median_ms": {k: v * 1e3 for k, v in med.items()}, "min_ms": {k: v * 1e3 for k, v in best.items()},
         "all_ms": {k: [x * 1e3 for x in v] for k, v in times.items()},
-        "ratios": ratios, "targets": {"cache_update_over_copy_max": 2.5, "kornia_over_cache_update_min": 3.0},
+        "ratios": ratios,
+        "targets": {"cache_update_over_copy_half_max": 2.5, "kornia_warp_ema_over_full_from_depth_min": 3.0,
+                    "cache_update_over_grid_sample_lerp_max": 1.5},
         "valid_fraction": valid_fraction, "wall_s": time.time() - t0, "machine": machine_info(),
-        "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else ""),
+        "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else "")
+        + (f" --threads {args.threads}" if args.threads else ""),
     }
     name = ("reproject_quick" if args.quick else "reproject") + (f"_t{args.threads}" if args.threads else "")
     path = write_result(name, result)
@@ -193,8 +251,9 @@ def main(argv=None):
     ax.barh(names, [med[n] * 1e3 for n in names], color=["0.6" if n.startswith("copy") else "C0" for n in names])
     ax.set_xscale("log")
     ax.set_xlabel(f"ms per frame, {w}x{h}, {torch.get_num_threads()} threads (median of {rounds})")
-    ax.set_title(f"reproject + validate + accumulate: {ratios['cache_update_over_copy']:.2f}x copy, "
-                 f"{ratios['kornia_over_cache_update']:.1f}x faster than kornia")
+    ax.set_title(f"reproject + validate + accumulate: {ratios['cache_update_over_copy_half']:.2f}x copy_half; "
+                 f"kornia+EMA / full path {ratios['kornia_warp_ema_over_full_from_depth']:.2f}, "
+                 f"cache / grid_sample+lerp {ratios['cache_update_over_grid_sample_lerp']:.2f}", fontsize=9)
     fig.tight_layout()
     fig.savefig(figure_path(name), dpi=100)
     print(f"wrote {path}")

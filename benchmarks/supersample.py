@@ -91,6 +91,9 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_no_history": dict(alpha=1.0, blur_tolerance=None, signal_tolerance=None),
     "amortized_no_bounds": dict(blur_tolerance=None, signal_tolerance=None),
     "amortized_2x2_grid": dict(quadrant_jitter=0.0),
+    "amortized_jitter_0.5": dict(quadrant_jitter=0.5),  # half-quadrant jitter: between the grid and the default
+    "amortized_2x2_grid_alpha_0.5": dict(quadrant_jitter=0.0, alpha=0.5),
+    "amortized_alpha_0.2": dict(alpha=0.2),
     "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
 }
 TAA_ALPHAS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # TAA's current-sample weights swept (1 would be no AA)
@@ -104,7 +107,9 @@ TAA_VARIANTS["taa_variance1.0_a0.1_core_tests"] = dict(alpha=0.1, reproject=Repr
 TAA_QUICK = ("taa_variance1.0_a0.1", "taa_minmax_a0.1", "taa_variance1.0_a0.1_core_tests")  # the --quick subset
 CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 grid's Nyquist limit (period < 1 px)
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
-STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation")  # the static-view check
+# the static-view check; the settings that beat the defaults in motion are held still too (a default must hold both)
+STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation", "amortized_2x2_grid", "amortized_alpha_0.5",
+                  "amortized_jitter_0.5", "amortized_2x2_grid_alpha_0.5", "amortized_alpha_0.2")
 
 
 def cell_size_px(gb) -> torch.Tensor:
@@ -286,6 +291,10 @@ def run(args) -> dict:
         "best_taa_in_motion": best_taa,
         "amortized_over_best_taa_rmse": a["rmse"] / results[best_taa]["rmse"],
         "amortized_over_best_taa_rmse_held_still": static["amortized"] / static[best_taa],
+        # the default must be the best setting measured in motion and held still, or the trade named
+        "best_amortized_in_motion": min((n for n in results if n.startswith("amortized")),
+                                        key=lambda n: results[n]["rmse"]),
+        "best_amortized_held_still": min((n for n in static if n.startswith("amortized")), key=static.get),
         "target_met": bool(a["rmse"] < s4["rmse"] and a["shader_calls_per_pixel"] <= s4["shader_calls_per_pixel"] / 5),
     }
     return dict(config=dict(width=w, height=h, frames=frames, scene="orbit", checker_frequency=CHECKER_FREQUENCY,
@@ -307,7 +316,7 @@ def static_view(renderer, scene, w, h, frames, methods, extra=()) -> dict:
     out = {"no_aa": float(rmse(shade(renderer.render(cam0, t0)), gt)),
            "ss4x4": float(rmse(box_down(shade(renderer.render(scaled_camera(cam0, SS_FACTOR), t0)), SS_FACTOR), gt))}
     raw = 0.0
-    for name in (*STATIC_METHODS[2:], *extra):
+    for name in (n for n in (*STATIC_METHODS[2:], *extra) if n in methods):  # (--quick runs fewer)
         ss, stream = methods[name]["make"]()
         for _ in range(frames):
             jit = ss.next_jitter()

@@ -30,7 +30,7 @@ from .native import NativeLibrary, address
 __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
-    "kernel_layer", "reprojection_args", "gbuffer_taps",
+    "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth",
 ]
 
 
@@ -65,6 +65,7 @@ def _signatures() -> dict:
         sig["fetch_" + suf] = ([i64] * 7 + [vp] * 5 + [i64, i64], None)
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
+        sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
     return sig
 
 
@@ -212,6 +213,19 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+MOTION_PARAMS = 27  # per batch element: see motion_from_depth in csrc/reproject_body.h
+
+
+def motion_from_depth(depth: torch.Tensor, params: torch.Tensor, orthographic: bool, motion: torch.Tensor,
+                      prev_depth: torch.Tensor) -> None:
+    """Fill ``motion`` (B, 2, H, W) and ``prev_depth`` (B, 1, H, W) from ``depth`` (B, 1, H, W), as
+    ``tctorch.core.reproject.motion_from_depth``; ``params`` (B, MOTION_PARAMS) of the same float32 /
+    float64 dtype (the cameras, laid out as the kernel reads them). All contiguous CPU tensors."""
+    b, _, h, w = depth.shape
+    _run(_LIBRARY.function("motion_from_depth_" + _suffix(depth.dtype)), b * h, b, h, w, address(depth),
+         address(params), int(orthographic), address(motion), address(prev_depth))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -620,6 +620,21 @@ def motion_from_depth(depth: torch.Tensor, camera: Camera, prev_camera: Camera) 
     gdt = geometry_dtype(depth.dtype)
     if b * h * w == 0:
         return depth.new_zeros(b, 2, h, w), depth.new_full((b, 1, h, w), float("inf"))
+    m = prev_camera.view_from_view(camera)
+    eye = torch.eye(4, dtype=m.dtype, device=dev)
+    dm = (m - eye).to(gdt)
+    kp, kc = prev_camera.intrinsics.to(gdt), camera.intrinsics.to(gdt)
+    dk = kp - kc
+    if depth.dtype == gdt and kernels.usable(depth) and kernels.size_ok(h * w):
+        # the fused kernel: the same operations per pixel, one pass (the cameras' values made
+        # here in gdt exactly as below)
+        params = torch.cat((camera.jitter.to(gdt), kc[:, 0, 0:1], kc[:, 1, 1:2], kc[:, 0, 2:3], kc[:, 1, 2:3],
+                            kc[:, 0, 1:2], dm[:, :3, :].reshape(b, 12), kp[:, 0, 0:1], kp[:, 0, 1:2], kp[:, 1, 1:2],
+                            dk[:, 0, 0:3], dk[:, 1, 1:3]), 1).contiguous()
+        motion = torch.empty(b, 2, h, w, dtype=gdt)
+        prev_depth = torch.empty(b, 1, h, w, dtype=gdt)
+        kernels.motion_from_depth(depth.contiguous(), params, camera.orthographic, motion, prev_depth)
+        return motion, prev_depth
     z = depth[:, 0].to(gdt)
     fg = torch.isfinite(z) & (z > 0)
     z = torch.where(fg, z, 1.0)
@@ -627,12 +642,8 @@ def motion_from_depth(depth: torch.Tensor, camera: Camera, prev_camera: Camera) 
     uv = camera.pixel_to_view(g, torch.ones_like(z))[..., :2]  # x/z, y/z (ortho: x, y)
     # The motion is formed as a difference (project(X + dX) - project(X)) from the small
     # relative transform D = M - I, so its rounding error scales with the motion, not with the
-    # pixel coordinates or the scene's distance from the origin: equal cameras give exactly 0.
-    m = prev_camera.view_from_view(camera)
-    eye = torch.eye(4, dtype=m.dtype, device=dev)
-    dm = (m - eye).to(gdt)
-    kp, kc = prev_camera.intrinsics.to(gdt), camera.intrinsics.to(gdt)
-    dk = kp - kc
+    # pixel coordinates or the scene's distance from the origin: equal cameras give exactly 0
+    # (dm = M - I, made above).
 
     def bview(t):
         return t.view(b, 1, 1)

@@ -282,6 +282,38 @@ def test_motion_from_depth_orthographic():
     assert_close(z, torch.full_like(z, 3.0))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_motion_from_depth_equals_torch(isa, dtype):
+    """The fused motion_from_depth kernel (each ISA variant) and the torch code: the same background
+    pixels, values to rounding (only the 3x3 product's summation order differs),
+    perspective with jitter and a batch of two camera pairs, orthographic, and a camera onto itself
+    (the exact zero of equal cameras: test_motion_from_depth_equal_cameras_is_exactly_zero...)."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    g = torch.Generator().manual_seed(5)
+    w, h = 70, 9  # 70: a row longer than the vector loops' blocks, with a remainder
+    v0 = look_at((0.0, -1.0, 0.0), (0.0, 0.0, 8.0), (0, -1, 0))
+    v1 = look_at((0.4, -1.1, 0.3), (0.2, 0.1, 8.0), (0, -1, 0))
+    c0 = Camera.stack([Camera.from_fov(60.0, w, h, v0), Camera.from_fov(50.0, w, h, v1)])
+    c1 = Camera.stack([Camera.from_fov(60.0, w, h, v1, jitter=[0.2, -0.3]), Camera.from_fov(55.0, w, h, v0)])
+    depth = (torch.rand(2, 1, h, w, generator=g, dtype=torch.float64) * 20 + 0.5).to(dtype)
+    depth[0, 0, 0, :4] = torch.tensor([float("inf"), float("nan"), -1.0, 0.0], dtype=dtype)
+    depth[1, 0, 3, 5] = 1e6  # a far point: the motion's rounding stays relative to the motion
+    o0 = Camera.orthographic_from_extent(4.0, w, h, v0)
+    o1 = Camera.orthographic_from_extent(3.0, w, h, v1)
+    for cur, prev, d in ((c1, c0, depth), (o1, o0, depth[:1]), (c1, c1, depth)):
+        old = set_native(True)
+        ma, za = motion_from_depth(d, cur, prev)
+        set_native(False)
+        mb, zb = motion_from_depth(d, cur, prev)
+        set_native(old)
+        assert ma.dtype == mb.dtype == dtype and za.shape == zb.shape and ma.is_contiguous()
+        assert torch.equal(torch.isinf(za), torch.isinf(zb))  # the same misses (background, behind the eye)
+        fin = torch.isfinite(zb)
+        assert_close(za[fin], zb[fin])
+        assert_close(ma, mb, atol=1e-4 if dtype == torch.float32 else 1e-10, rtol=1e-5)
+
+
 @pytest.mark.parametrize("scale", [1e-3, 1.0, 1e5])
 def test_disocclusion_against_visibility_ground_truth(scale, path):
     """The miss mask catches the disoccluded pixels of the analytic scene at every scale."""

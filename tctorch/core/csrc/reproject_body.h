@@ -611,3 +611,49 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
     _mm_sfence();  /* the streaming stores (SUF(put)) are done before anyone reads the outputs */
 #endif
 }
+
+/* tctorch.core.reproject.motion_from_depth fused: the backward motion (B, 2, H, W) and previous-view
+   depth (B, 1, H, W) of depth (B, 1, H, W), every operation in the order and type of the torch
+   code (the relative transform in the rows of P as float64 made T_ by the caller), so the results
+   differ from it only in the 3x3 product (a fixed left-to-right sum here, BLAS's order there).
+   P (B, 27) per batch element: jitter x, y; the current camera's fx, fy, cx, cy, skew; the
+   3x4 rows of view_from_view - I; the previous camera's fx, skew, fy; and the differences of the
+   two intrinsics (previous - current) at (0,0), (0,1), (0,2), (1,1), (1,2). */
+void SUF(motion_from_depth)(int64_t B, int64_t H, int64_t W, const T_* restrict depth, const T_* restrict P,
+                           int ortho, T_* restrict motion, T_* restrict prev_depth, int64_t r0, int64_t r1) {
+    const T_ half = (T_)0.5, inf = (T_)INFINITY;
+    (void)B;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        const int64_t b = bi / H, i = bi % H, HW = H * W;
+        const T_* p = P + b * 27;
+        const T_ jx = p[0], jy = p[1], fx = p[2], fy = p[3], cx = p[4], cy = p[5], sk = p[6];
+        const T_* m = p + 7;
+        const T_ kp00 = p[19], kp01 = p[20], kp11 = p[21];
+        const T_ dk00 = p[22], dk01 = p[23], dk02 = p[24], dk11 = p[25], dk12 = p[26];
+        const T_ gy = ((T_)(int32_t)i + half) + jy;
+        const T_ yv = (gy - cy) / fy;
+        const T_ syv = sk * yv;
+        const T_* restrict zr = depth + b * HW + i * W;
+        T_* restrict mx_o = motion + b * 2 * HW + i * W;
+        T_* restrict my_o = mx_o + HW;
+        T_* restrict pz_o = prev_depth + b * HW + i * W;
+        for (int64_t j = 0; j < W; ++j) {
+            T_ z = zr[j];
+            int fg = (FABS_(z) <= MAXV_) & (z > 0);
+            z = fg ? z : (T_)1;
+            T_ gx = ((T_)(int32_t)j + half) + jx;
+            T_ xv = ((gx - cx) - syv) / fx;
+            T_ x0 = ortho ? xv : xv * z, x1 = ortho ? yv : yv * z;
+            T_ d0 = ((x0 * m[0] + x1 * m[1]) + z * m[2]) + m[3];
+            T_ d1 = ((x0 * m[4] + x1 * m[5]) + z * m[6]) + m[7];
+            T_ d2 = ((x0 * m[8] + x1 * m[9]) + z * m[10]) + m[11];
+            T_ zp = z + d2;
+            T_ du = ortho ? d0 : (d0 - xv * d2) / zp;
+            T_ dv = ortho ? d1 : (d1 - yv * d2) / zp;
+            int ok = fg & (ortho | (zp > 0));
+            T_ mx = (((kp00 * du + kp01 * dv) + dk00 * xv) + dk01 * yv) + dk02;
+            T_ my = (kp11 * dv + dk11 * yv) + dk12;
+            mx_o[j] = ok ? mx : 0; my_o[j] = ok ? my : 0; pz_o[j] = ok ? zp : inf;
+        }
+    }
+}
