@@ -55,6 +55,14 @@ exactly, exact visibility, nearest-sample quadrature — reaches 0.037 (checker)
 motion, still above 4x4's 0.024 / 0.0032: below 4x4 in motion is out of reach at one sample per
 pixel on this sequence; we are at about the oracle with 4-5 frames of memory.
 
+The defaults (issue 17: "the defaults should be the best measured setting, or say why not";
+checker, 2026-12-17, ``static_view`` now holds the in-motion winners too): in motion
+``amortized_2x2_grid_alpha_0.5`` 0.0694, ``amortized_2x2_grid`` 0.0726, ``amortized_jitter_0.5``
+0.0739, ``amortized_alpha_0.5`` 0.0760 beat the defaults' 0.0786, but held still they reach
+0.0653 / 0.0653 / 0.0364 / 0.0407 against the defaults' 0.0192 (the fixed grid repeats four
+samples; a high alpha forgets what a still view accumulated). No setting wins both, so the
+defaults stay the best held-still setting (and within 13 % of the best in motion).
+
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
 

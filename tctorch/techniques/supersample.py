@@ -155,6 +155,9 @@ class SupersampleSettings:
 
     alpha: float = 0.05  # minimum weight of a new sample per update of its buffer (one update per 4 frames)
     quadrant_jitter: float = 1.0  # in-quadrant jitter (0: quadrant centres, the 2x2 grid; 1: the whole quadrant)
+    #   (the 2x2 grid and a higher alpha lower the error in motion but stop the convergence held still:
+    #   the defaults are the best held-still setting measured by benchmarks/supersample.py, which
+    #   records both)
     max_length: float = 64.0  # cap of the per-buffer history length (start-up running mean 1/n above alpha)
     blur_tolerance: float | None = 0.05  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off)
     signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
