@@ -109,12 +109,18 @@ void SUF(slope_map)(int64_t B, int64_t H, int64_t W, const T_* z, const int32_t*
 
 /* dst[0 .. n-1] = src: a chunk of an output plane. A full chunk on a 64-byte boundary is written
    with streaming stores (float32, AVX-512): the frame's outputs are far larger than the caches
-   and are read again only at the next frame, so they skip the read-for-ownership of a plain store.
+   and are read again only at the next frame, so they skip the read-for-ownership of a plain store
+   (float32, AVX2 and AVX-512).
    cache_step ends with a store fence, before its results are used. */
 static inline void SUF(put)(T_* restrict dst, const T_* restrict src, int n) {
-#if FASTWIN_
+#if FASTWIN_ == 16
     if (n == CH && ((uintptr_t)dst & 63) == 0) {
         for (int t = 0; t < CH; t += 16) _mm512_stream_ps(dst + t, _mm512_loadu_ps(src + t));
+        return;
+    }
+#elif FASTWIN_ == 8
+    if (n == CH && ((uintptr_t)dst & 63) == 0) {
+        for (int t = 0; t < CH; t += 8) _mm256_stream_ps(dst + t, _mm256_loadu_ps(src + t));
         return;
     }
 #endif
@@ -129,11 +135,18 @@ static inline void SUF(pf_chunk)(const void* base, int64_t off, int elem) {
 }
 
 /* Reading a previous-frame plane at the taps q[0 .. n-1] of a chunk. Neighbouring pixels mostly
-   read neighbouring previous pixels, so (float32 on AVX-512) the taps of 16 pixels usually lie
-   within 32 consecutive elements: two vector loads and a permute then replace a 16-element gather.
-   The same elements are read either way (a group whose taps spread wider is gathered). */
-#define WG 16  /* pixels per window group */
-#define WN 32  /* elements per window */
+   read neighbouring previous pixels, so (float32) the taps of a group of WG pixels (one vector:
+   16 on AVX-512, 8 on AVX2) usually lie within WN = 2 WG consecutive elements: two vector loads
+   and a permute (AVX2: two permutes and a blend) then replace a WG-element gather. The same
+   elements are read either way (a group whose taps spread wider is gathered). */
+#undef WG
+#undef WN
+#if FASTWIN_
+#define WG FASTWIN_  /* pixels per window group */
+#else
+#define WG 16
+#endif
+#define WN (2 * WG)  /* elements per window */
 /* Prefetch distances (elements): a frame streams ~25 planes at once, more than the hardware
    prefetchers follow; the previous planes are read about where this chunk's taps read now plus
    two chunks, the current ones one chunk ahead */
@@ -141,8 +154,37 @@ static inline void SUF(pf_chunk)(const void* base, int64_t off, int elem) {
 #define PF_CUR CH
 typedef struct { int32_t base[CH / WG]; int32_t fit[CH / WG]; } SUF(Win);
 
+#if FASTWIN_ == 8
+/* the horizontal minimum of 8 int32 */
+static inline int32_t SUF(hmin8)(__m256i v) {
+    __m128i m = _mm_min_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+    m = _mm_min_epi32(m, _mm_shuffle_epi32(m, _MM_SHUFFLE(1, 0, 3, 2)));
+    m = _mm_min_epi32(m, _mm_shuffle_epi32(m, _MM_SHUFFLE(2, 3, 0, 1)));
+    return _mm_cvtsi128_si32(m);
+}
+
+/* the elements base[rel[t]], rel[t] in 0 .. 15: the two halves of the window permuted by the
+   low 3 bits of rel, the upper one taken where rel >= 8 */
+static inline __m256 SUF(win8_ps)(const float* pb, __m256i rel) {
+    __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
+    __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
+    return _mm256_blendv_ps(lo, hi, _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7))));
+}
+#endif
+
 static inline void SUF(win_prepare)(const int32_t* restrict q, int n, int64_t np, SUF(Win)* restrict w) {
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (int g = 0; g * WG + WG <= n; ++g) {
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + g * WG));
+        int64_t b0 = SUF(hmin8)(qv);
+        b0 = b0 > np - WN ? np - WN : b0;  /* the window stays inside the plane */
+        __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
+        /* fits: every rel in 0 .. WN-1 (unsigned: a negative rel is large) */
+        __m256i over = _mm256_cmpeq_epi32(_mm256_max_epu32(rel, _mm256_set1_epi32(WN - 1)), _mm256_set1_epi32(WN - 1));
+        w->base[g] = (int32_t)b0;
+        w->fit[g] = (np >= WN) & (_mm256_movemask_ps(_mm256_castsi256_ps(over)) == 0xFF);
+    }
+#elif FASTWIN_ == 16
     for (int g = 0; g * WG + WG <= n; ++g) {
         __m512i qv = _mm512_loadu_si512((const void*)(q + g * WG));
         int64_t b0 = _mm512_reduce_min_epi32(qv);
@@ -160,7 +202,21 @@ static inline void SUF(win_prepare)(const int32_t* restrict q, int n, int64_t np
 static inline void SUF(take)(const T_* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w, int n,
                             T_* restrict out) {
     int t = 0;
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + t));
+        __m256 v;
+        if (w->fit[g]) {
+            const T_* pb = p + w->base[g];
+            v = SUF(win8_ps)(pb, _mm256_sub_epi32(qv, _mm256_set1_epi32(w->base[g])));
+            if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);  /* a cache line per two groups */
+        } else {
+            v = _mm256_i32gather_ps(p, qv, 4);
+        }
+        _mm256_storeu_ps(out + t, v);
+    }
+#elif FASTWIN_ == 16
     for (; t + WG <= n; t += WG) {
         const int g = t / WG;
         __m512i qv = _mm512_loadu_si512((const void*)(q + t));
@@ -184,7 +240,21 @@ static inline void SUF(take)(const T_* restrict p, const int32_t* restrict q, co
 static inline void SUF(take_i32)(const int32_t* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w,
                                 int n, int32_t* restrict out) {
     int t = 0;
-#if FASTWIN_
+#if FASTWIN_ == 8
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + t));
+        __m256i v;
+        if (w->fit[g]) {
+            const int32_t* pb = p + w->base[g];
+            if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
+            v = _mm256_castps_si256(SUF(win8_ps)((const float*)pb, _mm256_sub_epi32(qv, _mm256_set1_epi32(w->base[g]))));
+        } else {
+            v = _mm256_i32gather_epi32(p, qv, 4);
+        }
+        _mm256_storeu_si256((__m256i*)(out + t), v);
+    }
+#elif FASTWIN_ == 16
     for (; t + WG <= n; t += WG) {
         const int g = t / WG;
         __m512i qv = _mm512_loadu_si512((const void*)(q + t));
@@ -540,4 +610,50 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
 #if FASTWIN_
     _mm_sfence();  /* the streaming stores (SUF(put)) are done before anyone reads the outputs */
 #endif
+}
+
+/* tctorch.core.reproject.motion_from_depth fused: the backward motion (B, 2, H, W) and previous-view
+   depth (B, 1, H, W) of depth (B, 1, H, W), every operation in the order and type of the torch
+   code (the relative transform in the rows of P as float64 made T_ by the caller), so the results
+   differ from it only in the 3x3 product (a fixed left-to-right sum here, BLAS's order there).
+   P (B, 27) per batch element: jitter x, y; the current camera's fx, fy, cx, cy, skew; the
+   3x4 rows of view_from_view - I; the previous camera's fx, skew, fy; and the differences of the
+   two intrinsics (previous - current) at (0,0), (0,1), (0,2), (1,1), (1,2). */
+void SUF(motion_from_depth)(int64_t B, int64_t H, int64_t W, const T_* restrict depth, const T_* restrict P,
+                           int ortho, T_* restrict motion, T_* restrict prev_depth, int64_t r0, int64_t r1) {
+    const T_ half = (T_)0.5, inf = (T_)INFINITY;
+    (void)B;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        const int64_t b = bi / H, i = bi % H, HW = H * W;
+        const T_* p = P + b * 27;
+        const T_ jx = p[0], jy = p[1], fx = p[2], fy = p[3], cx = p[4], cy = p[5], sk = p[6];
+        const T_* m = p + 7;
+        const T_ kp00 = p[19], kp01 = p[20], kp11 = p[21];
+        const T_ dk00 = p[22], dk01 = p[23], dk02 = p[24], dk11 = p[25], dk12 = p[26];
+        const T_ gy = ((T_)(int32_t)i + half) + jy;
+        const T_ yv = (gy - cy) / fy;
+        const T_ syv = sk * yv;
+        const T_* restrict zr = depth + b * HW + i * W;
+        T_* restrict mx_o = motion + b * 2 * HW + i * W;
+        T_* restrict my_o = mx_o + HW;
+        T_* restrict pz_o = prev_depth + b * HW + i * W;
+        for (int64_t j = 0; j < W; ++j) {
+            T_ z = zr[j];
+            int fg = (FABS_(z) <= MAXV_) & (z > 0);
+            z = fg ? z : (T_)1;
+            T_ gx = ((T_)(int32_t)j + half) + jx;
+            T_ xv = ((gx - cx) - syv) / fx;
+            T_ x0 = ortho ? xv : xv * z, x1 = ortho ? yv : yv * z;
+            T_ d0 = ((x0 * m[0] + x1 * m[1]) + z * m[2]) + m[3];
+            T_ d1 = ((x0 * m[4] + x1 * m[5]) + z * m[6]) + m[7];
+            T_ d2 = ((x0 * m[8] + x1 * m[9]) + z * m[10]) + m[11];
+            T_ zp = z + d2;
+            T_ du = ortho ? d0 : (d0 - xv * d2) / zp;
+            T_ dv = ortho ? d1 : (d1 - yv * d2) / zp;
+            int ok = fg & (ortho | (zp > 0));
+            T_ mx = (((kp00 * du + kp01 * dv) + dk00 * xv) + dk01 * yv) + dk02;
+            T_ my = (kp11 * dv + dk11 * yv) + dk12;
+            mx_o[j] = ok ? mx : 0; my_o[j] = ok ? my : 0; pz_o[j] = ok ? zp : inf;
+        }
+    }
 }
