@@ -7,6 +7,7 @@ inputs):
 * ``ema(history, sample, alpha, valid=None, out=None)`` — ``lerp(history, sample, alpha)``, the
   sample itself at misses; differentiable w.r.t. all three.
 * ``history_alpha(length, alpha_min)`` — ``max(alpha_min, 1 / length)``.
+* ``history_length(previous, valid, max_length)`` — ``min(previous + 1, max_length)`` at hits, 1 at misses.
 * ``AccumulateSettings`` — alpha, history length (start-up running mean, reset on a miss), cap,
   moments, blur and signal-change alpha bounds.
 * ``Accumulation(mean, second_moment, length, weight_sq, alpha)`` — one frame's accumulated state;
@@ -54,7 +55,8 @@ from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_
 
 __all__ = [
     "DEFAULT_ALPHA", "HISTORY_LENGTH_MAX", "SIGNAL_BLUR_RADIUS", "BLUR_SIM_WEIGHT_CUTOFF", "BLUR_SIM_MAX_FRAMES",
-    "equivalent_samples", "ema", "history_alpha", "AccumulateSettings", "DEFAULT_ACCUMULATE", "Accumulation",
+    "equivalent_samples", "ema", "history_alpha", "history_length", "AccumulateSettings", "DEFAULT_ACCUMULATE",
+    "Accumulation",
     "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "blur_variance", "alpha_blur_bound",
     "simulate_blur_variance", "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate",
     "reproject_accumulation", "Accumulator",
@@ -133,6 +135,18 @@ def history_alpha(length: torch.Tensor, alpha_min):
     if isinstance(alpha_min, torch.Tensor):
         return torch.maximum(inv, alpha_min.to(inv.dtype))
     return inv.clamp_min(float(alpha_min))
+
+
+def history_length(previous: torch.Tensor, valid: torch.Tensor, max_length: float = HISTORY_LENGTH_MAX) -> torch.Tensor:
+    """This frame's history length: ``min(previous + 1, max_length)`` at hits, 1 at misses.
+
+    ``previous`` ``(B, 1, H, W)`` float samples (the reprojected length; anything at misses, NaN
+    included); ``valid`` ``(B, 1, H, W)`` bool hits. Returns ``(B, 1, H, W)``, dtype of ``previous``.
+
+    >>> history_length(torch.tensor([3.0, 7.0]), torch.tensor([True, False])).tolist()
+    [4.0, 1.0]
+    """
+    return (torch.where(valid, previous, 0.0) + 1.0).clamp_max(max_length)
 
 
 # ---------------------------------------------------------------------------------- settings
@@ -452,8 +466,7 @@ def accumulate(sample: torch.Tensor, history: Accumulation | None, valid: torch.
         a_min = a_min.to(dt)
     else:
         check_range(a_min, "alpha", 0.0, 1.0)
-    n_hist = torch.where(valid, history.length.to(dt), 0.0)
-    length = (n_hist + 1.0).clamp_max(s.max_length)
+    length = history_length(history.length.to(dt), valid, s.max_length)
     if s.use_length:
         a = history_alpha(length, a_min)
     else:

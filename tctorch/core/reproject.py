@@ -227,8 +227,11 @@ def is_static(motion: torch.Tensor, camera: Camera | None = None, prev_camera: C
 
     ``motion``: ``(B, 2, H, W)`` float backward motion, pixels. The cameras are compared first;
     the compiled scan of the motion stops at the first moving block, so a moving frame costs next
-    to nothing (the torch path reads it all).
+    to nothing (the torch path reads it all). A ``meta`` tensor has no values: its frame is never
+    static (the taps then take the general path, whose shapes are those of any moving frame).
     """
+    if motion.device.type == "meta":
+        return False
     if camera is not None and prev_camera is not None:
         a, b = camera, prev_camera
         if (a.width, a.height, a.orthographic) != (b.width, b.height, b.orthographic) or len(a) != len(b):
@@ -496,7 +499,8 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
         ``(B, C, H, W)``, dtype of ``history``: the (renormalised bilinear or nearest) cached
         value at hits, 0 at misses. At the identity taps: ``history`` itself (or ``out`` holding
         a copy), with misses set to 0 only when ``out`` is given or some pixel misses.
-        Differentiable w.r.t. ``history``.
+        Differentiable w.r.t. ``history`` and, through the bilinear weights of taps made from a
+        ``motion`` that requires a gradient, w.r.t. the motion.
 
     >>> gb = GBuffer(hit=torch.ones(1, 1, 2, 2, dtype=torch.bool), motion=torch.full((1, 2, 2, 2), 0.5))
     >>> t = reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False))
@@ -528,7 +532,7 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
     if history.dtype in (torch.float32, torch.float64) and kernels.size_ok(h * w, d["H"] * d["W"]) \
-            and kernels.usable(history, taps.valid):
+            and kernels.usable(history, taps.valid, taps.weight):  # a weight with a gradient: torch
         res = out if (out is not None and out.is_contiguous()) else \
             torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
         kernels.fetch(history.contiguous(), taps.index.contiguous(), taps.weight.to(history.dtype).contiguous(),
