@@ -86,7 +86,7 @@ class AlphaAccumulation(nn.Module):
 
 
 class RecurrentCache(nn.Module):
-    """A reprojection cache over ``(B, T, C, H, W)`` windows with truncated BPTT (:func:`~tctorch.nn.functional.recurrent_cache`).
+    """A reprojection cache over ``(B, T, C, H, W)`` windows with truncated BPTT (:func:`.recurrent_cache`).
 
     Args:
         alpha: the weight when ``forward`` gets none: a float, or a module / function of a
