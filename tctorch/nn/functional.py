@@ -33,7 +33,7 @@ from ..core.checks import check_bool, check_dtype, check_float, check_int, check
 from ..core.errors import DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame
 from ..core.gbuffer import GBuffer
-from ..core.reproject import Reprojection, ReprojectSettings, fetch, reproject
+from ..core.reproject import Reprojection, ReprojectSettings, fetch, reprojection_taps
 
 __all__ = ["GBufferLike", "as_gbuffer", "gbuffer_window", "reproject_history", "AccumulationStep", "accumulate_step",
            "CacheStep", "CacheState", "recurrent_cache"]
@@ -81,6 +81,19 @@ def gbuffer_window(layers: Mapping[str, torch.Tensor]) -> list[GBuffer]:
     return [GBuffer(**{k: v[:, t] for k, v in found.items()}) for t in range(dims["T"])]
 
 
+@torch.compiler.disable
+def _frame_taps(frame: Frame, settings: ReprojectSettings | None):
+    """``frame.taps(settings)`` outside any ``torch.compile`` graph: the taps' data-dependent tests
+    (the static frame, the dispatch to the compiled CPU kernels) would only break the graph."""
+    return frame.taps(settings)
+
+
+@torch.compiler.disable
+def _taps(current: GBuffer, previous: GBuffer, settings, camera, prev_camera):
+    """:func:`reprojection_taps` outside any ``torch.compile`` graph (as :func:`_frame_taps`)."""
+    return reprojection_taps(current, previous, settings, camera, prev_camera)
+
+
 def reproject_history(history: torch.Tensor, current: GBufferLike, previous: GBufferLike,
                       settings: ReprojectSettings | None = None, camera: Camera | None = None,
                       prev_camera: Camera | None = None) -> Reprojection:
@@ -103,7 +116,9 @@ def reproject_history(history: torch.Tensor, current: GBufferLike, previous: GBu
     >>> reproject_history(torch.arange(4.0).reshape(1, 1, 2, 2), gb, gb, s).values[0, 0].tolist()
     [[1.5, 2.0], [2.5, 3.0]]
     """
-    return reproject(history, as_gbuffer(current), as_gbuffer(previous), settings, camera, prev_camera)
+    check_tensor(history, "history")
+    taps = _taps(as_gbuffer(current), as_gbuffer(previous), settings, camera, prev_camera)
+    return Reprojection(fetch(history, taps), taps.valid, taps)
 
 
 class AccumulationStep(NamedTuple):
@@ -316,7 +331,7 @@ def recurrent_cache(samples: torch.Tensor, gbuffers: Mapping[str, torch.Tensor] 
             previous.previous = None  # only the last two frames stay referenced (as FrameStream.next)
         frame = Frame(frames_gb[t], cameras[t] if cameras is not None else None, previous, t)
         sample = samples[:, t]
-        taps = frame.taps(settings) if previous is not None else None
+        taps = _frame_taps(frame, settings) if previous is not None else None
         if taps is None:
             hist = torch.zeros_like(sample)
             n_hist = torch.zeros(b, 1, h, w, dtype=sample.dtype, device=sample.device)

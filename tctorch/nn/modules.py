@@ -10,11 +10,12 @@
   weight from a :class:`~tctorch.nn.functional.CacheStep`) is a submodule, so its parameters are
   the cache's.
 
-``torch.compile`` works on all three (tested with the ``aot_eager`` backend, and inductor on the
-accumulation step): the reprojection's data-dependent branches (the static-frame test, the
-dispatch to the compiled CPU kernels) are graph breaks, so ``fullgraph=True`` raises torch's own
-``Unsupported`` error for :class:`HistoryReprojection` and :class:`RecurrentCache`;
-:class:`AlphaAccumulation` compiles to one graph.
+``torch.compile`` works on all three (tested with the ``aot_eager`` backend): the reprojection
+taps run outside the graph (``torch.compiler.disable``: their data-dependent branches, the
+static-frame test and the dispatch to the compiled CPU kernels, would only break it), so
+``fullgraph=True`` raises torch's ``torch._dynamo.exc.Unsupported`` ("Skip calling
+``torch.compiler.disable()``'d function") for :class:`HistoryReprojection` and
+:class:`RecurrentCache`; :class:`AlphaAccumulation` compiles to one graph.
 """
 
 from __future__ import annotations
