@@ -35,19 +35,22 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "learned_alpha.py"
 CACHE = RESULTS / "cache"
 RMSE_GAIN_TARGET = 0.10  # the target: the learned alpha's RMSE >= 10 % below the best fixed alpha's
 
-FULL = dict(size="160x120", sequences=20, test_per_scene=4, frames=10, reference_samples=64, epochs=4, crop="80x60")
-QUICK = dict(size="64x48", sequences=4, test_per_scene=1, frames=6, reference_samples=16, epochs=3, crop="48x32")
+FULL = dict(size="160x120", sequences=20, test_per_scene=4, frames=10, reference_samples=64, epochs=6, crop="48x40",
+            batch=2, lr=5e-3)
+QUICK = dict(size="64x48", sequences=4, test_per_scene=1, frames=6, reference_samples=16, epochs=3, crop="48x32",
+             batch=2, lr=5e-3)
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help=f"{QUICK}")
-    ap.add_argument("--epochs", type=int, default=None)
+    for k in ("sequences", "test_per_scene", "epochs"):
+        ap.add_argument(f"--{k.replace('_', '-')}", type=int, default=None, help=f"override (full: {FULL[k]})")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
-    if args.epochs is not None:
-        cfg["epochs"] = args.epochs
-    data = CACHE / "learned_alpha_{size}_s{sequences}_f{frames}_r{reference_samples}".format(**cfg)
+    cfg.update({k: getattr(args, k) for k in ("sequences", "test_per_scene", "epochs") if getattr(args, k) is not None})
+    # the files do not depend on the number of sequences: a dataset of fewer or more shares them
+    data = CACHE / "learned_alpha_{size}_f{frames}_r{reference_samples}".format(**cfg)
     argv_ex = ["--data", str(data), "--scenes", "orbit,cornell", "--quiet", "--plot", str(figure_path(
         "learned_alpha_quick" if args.quick else "learned_alpha"))]
     for k, v in cfg.items():

@@ -30,11 +30,11 @@ def test_learned_alpha_example_trains_and_evaluates(tmp_path):
     main = runpy.run_path(str(LEARNED_ALPHA), run_name="example")["main"]
     plot = tmp_path / "learned_alpha.png"
     out = main(["--data", str(tmp_path / "data"), "--size", "32x24", "--sequences", "2", "--test-per-scene", "1",
-                "--frames", "5", "--reference-samples", "4", "--epochs", "3", "--batch", "1", "--crop", "",
-                "--workers", "2", "--truncate", "3", "--plot", str(plot), "--quiet"])
+                "--frames", "4", "--reference-samples", "4", "--epochs", "2", "--batch", "1", "--crop", "",
+                "--workers", "2", "--gen-workers", "1", "--truncate", "2", "--plot", str(plot), "--quiet"])
     res = out["results"]
     assert out["train_sequences"] == 2 and out["test_sequences"] == 2
-    assert len(out["losses"]) == 3 * 2 and all(math.isfinite(x) for x in out["losses"])
+    assert len(out["losses"]) == 2 * 2 and all(math.isfinite(x) for x in out["losses"])
     assert plot.stat().st_size > 0
     best = res[f"fixed {out['best_fixed_alpha']}"]
     assert best["rmse"] == min(v["rmse"] for k, v in res.items() if k.startswith("fixed "))
