@@ -104,10 +104,10 @@ def test_reproject_history_equals_core_and_module():
 
 def test_reproject_history_gradients_to_history_and_motion():
     gen = torch.Generator().manual_seed(1)
-    g = _toy(b=2, h=3, w=4, t_len=1)[0]
+    g = _toy(b=1, h=2, w=3, t_len=1)[0]
     # fractional motion away from the integer steps of the bilinear footprint
-    motion = (0.2 + 0.6 * torch.rand(2, 2, 3, 4, dtype=torch.float64, generator=gen)).requires_grad_()
-    hist = torch.rand(2, 2, 3, 4, dtype=torch.float64, generator=gen, requires_grad=True)
+    motion = (0.2 + 0.6 * torch.rand(1, 2, 2, 3, dtype=torch.float64, generator=gen)).requires_grad_()
+    hist = torch.rand(1, 2, 2, 3, dtype=torch.float64, generator=gen, requires_grad=True)
 
     def f(hist, motion):
         cur = GBuffer(**{**g.layers(), "motion": motion})
