@@ -477,10 +477,10 @@ class Renderer:
         w = self.scene.world_from_object(s.object_index, t)
         return _translation(-self.origin) @ w @ _translation(s.centre)
 
-    def _moving_at(self, t: float) -> list[_Moving]:
+    def _moving_at(self, t: float, hidden: frozenset = frozenset()) -> list[_Moving]:
         out = []
         for k, s in enumerate(self._slots):
-            if s.object_index < 0:
+            if s.object_index < 0 or s.object_index in hidden:
                 continue
             m = self.render_from_upload(k, t)
             inv = np.linalg.inv(m)
@@ -833,7 +833,7 @@ class Renderer:
     # -------------------------------------------------------------------------------- G-buffer
     def render(self, camera: Camera, time: float, prev: tuple[Camera, float] | None = None,
                next: tuple[Camera, float] | None = None, dtype: torch.dtype = torch.float32,
-               layers=None) -> GBuffer:
+               layers=None, hidden=None) -> GBuffer:
         """Ray cast a G-buffer with analytic motion vectors.
 
         Args:
@@ -845,6 +845,9 @@ class Renderer:
                 exact far from the origin; the geometry is float32 in render space either way).
             layers: None (every layer) or names of ``GBuffer`` layers to render; ``hit`` is
                 always rendered, the others are None in the result (and cost nothing).
+            hidden: None (default) or indices of MOVING objects (``scene.moving_objects``) left out of
+                this render, as if absent (rays pass them); each moving object is its own Embree scene,
+                so hiding one costs nothing (data_gen.lod picks a level of detail per frame this way).
 
         Returns:
             :class:`tctorch.GBuffer` with every requested layer, ``(B, C, H, W)``, CPU. Per hit pixel:
@@ -897,20 +900,36 @@ class Renderer:
                 if (other[0].width, other[0].height) != (camera.width, camera.height) or \
                         len(other[0]) not in (1, len(camera)):
                     raise ShapeError(f"render: {name} camera must match the camera's image size and batch")
+        hide = self._hidden_objects(hidden)
         out = []
         for b in range(len(camera)):
             pb = None if prev is None else (prev[0][b if len(prev[0]) > 1 else 0], float(prev[1]))
             nb = None if next is None else (next[0][b if len(next[0]) > 1 else 0], float(next[1]))
-            out.append(self._render_one(camera[b], float(time), pb, nb, dtype, want))
+            out.append(self._render_one(camera[b], float(time), pb, nb, dtype, want, hide))
         return out[0] if len(out) == 1 else GBuffer.cat(out)
 
-    def _render_one(self, cam: Camera, time: float, prev, nxt, dtype, want: frozenset) -> GBuffer:
+    def _hidden_objects(self, hidden) -> frozenset:
+        """``render``'s ``hidden`` as a frozenset of moving-object indices (SettingsError otherwise)."""
+        if hidden is None:
+            return frozenset()
+        try:
+            hide = frozenset(hidden)
+        except TypeError:
+            raise SettingsError(f"render: hidden must be None or object indices, got {hidden!r}") from None
+        moving = set(self.scene.moving_objects)
+        bad = sorted(map(repr, (i for i in hide if isinstance(i, bool) or not isinstance(i, int) or i not in moving)))
+        if bad:
+            raise SettingsError(f"render: hidden objects must be moving object indices {sorted(moving)}, got {bad}")
+        return hide
+
+    def _render_one(self, cam: Camera, time: float, prev, nxt, dtype, want: frozenset,
+                    hidden: frozenset = frozenset()) -> GBuffer:
         h, w = cam.height, cam.width
         n = h * w
         npd = np.float64 if dtype == torch.float64 else np.float32
         native = self._native_on()
         rays = self._camera_rays(cam, native)
-        moving = self._moving_at(time)
+        moving = self._moving_at(time, hidden)
         kof = {mv.slot: k for k, mv in enumerate(moving)}
         pm, pc = self._pixel_from_render(cam)
         ortho = cam.orthographic
@@ -922,7 +941,7 @@ class Renderer:
             m2, c2 = self._pixel_from_render(other[0])
             same = other[0].orthographic == ortho and np.array_equal(m2, pm) and np.array_equal(c2, pc)
             rel = {}
-            for mv, mv2 in zip(moving, self._moving_at(other[1])):
+            for mv, mv2 in zip(moving, self._moving_at(other[1], hidden)):
                 r64 = mv2.m64 @ np.linalg.inv(mv.m64)
                 rel[mv.slot] = (_f32(r64[:3, :3]), _f32(r64[:3, 3]))
             others.append((m2, c2, other[0].orthographic, same, rel))

@@ -13,6 +13,9 @@ time defined for every real ``t`` (so frames before 0 and after the end exist).
   creases and pits, for ambient occlusion; a ground plane and a small orbiting occluder; a slow
   camera orbit. ``subdivisions`` makes it smaller for tests (5 -> 20 k triangles, still creased).
 * ``static``: the ``orbit`` objects frozen at t = 0 and a fixed camera.
+* ``lod_field``: five creased blobs (82 k triangles each) in a row at 2 to 16 units from a camera
+  that dollies out and back along it; one blob spins. :func:`lod_field_lod` and
+  :func:`sculpture_lod` give these scenes with level-of-detail chains (``data_gen.lod``).
 """
 
 from __future__ import annotations
@@ -176,7 +179,90 @@ def sculpture(subdivisions: int = SCULPTURE_SUBDIVISIONS, speed: float = 0.1) ->
     return Scene(objs, path, lights, name="sculpture")
 
 
-_BUILDERS = {"orbit": orbit, "cornell": cornell, "sculpture": sculpture, "static": static}
+# ------------------------------------------------------------------ level-of-detail scenes (data_gen.lod)
+SCULPTURE_LOD_FRACTIONS = (0.23, 0.046, 0.0092)  # levels 1-3 as fractions of level 0: 1.3 M -> 300 k, 60 k, 12 k
+LOD_FIELD_SUBDIVISIONS = 6  # the field's blobs: 82 k triangles each
+LOD_FIELD_FRACTIONS = (0.2, 0.04, 0.008)  # their levels: 16 k, 3.3 k, 655 triangles
+LOD_DOLLY_PERIOD = 5.0  # s: one dolly out and back (120 frames at 24 fps)
+
+
+def dolly_path(target, direction, near: float, far: float, period: float = LOD_DOLLY_PERIOD,
+               height: float = 0.0, fov_y: float = 40.0) -> CameraPath:
+    """A camera looking at ``target`` from ``target + d(t) * direction`` (+ ``height`` up), moving out and back.
+
+    ``d(t) = near * (far / near) ** w(t)``, ``w`` a cosine ramp 0 -> 1 -> 0 over ``period`` seconds:
+    the distance changes geometrically, so the projected size passes log-spaced LOD switches evenly.
+    """
+    c = np.asarray(target, np.float64)
+    u = np.asarray(direction, np.float64)
+    u = u / np.linalg.norm(u)
+    ratio = far / near
+
+    def eye(t):
+        w = 0.5 - 0.5 * math.cos(2.0 * math.pi * t / period)
+        return c + u * (near * ratio ** w) + np.array([0.0, height, 0.0])
+
+    return CameraPath(eye=eye, target=tuple(c), fov_y=fov_y)
+
+
+def sculpture_lod(subdivisions: int = SCULPTURE_SUBDIVISIONS, near: float = 2.2, far: float = 14.0, cache: bool = True):
+    """``data_gen.lod.LodScene``: the sculpture with its chain (1.3 M, 300 k, 60 k, 12 k at level 8), the
+    camera dollying from ``near`` to ``far`` and back; the ground and the occluder carry no chain."""
+    from .lod import LodScene, lod_chain
+
+    base = sculpture(subdivisions)
+    mesh = base.objects[1].mesh
+    n = len(mesh.faces)
+    chain = lod_chain(mesh, [max(8, round(f * n)) for f in SCULPTURE_LOD_FRACTIONS], cache=cache)
+    lift = 0.5 * float(mesh.bounds[1, 1])
+    path = dolly_path((0.0, lift, 0.0), (0.55, 0.25, 0.8), near, far)
+    return LodScene(Scene(base.objects, path, base.lights, name="sculpture_lod"), {1: chain})
+
+
+def lod_field(near: float = 2.5, far: float = 12.0) -> Scene:
+    """Five creased blobs along a row receding from the camera (2 to 16 units away), one of them
+    spinning, over a ground plane; the camera dollies out and back along the row."""
+    blob = sculpture_mesh(LOD_FIELD_SUBDIVISIONS)
+    objs = [SceneObject("ground", _ground(48.0), (0.6, 0.6, 0.6))]
+    colours = [(0.8, 0.4, 0.3), (0.4, 0.7, 0.4), (0.3, 0.5, 0.8), (0.8, 0.75, 0.4), (0.7, 0.5, 0.8)]
+    for k, (x, z) in enumerate([(-0.9, 2.0), (1.1, 0.0), (-1.3, -3.5), (1.6, -7.5), (-0.4, -12.0)]):
+        if k == 2:
+            def spin(t, x=x, z=z):
+                return rigid_transform((x, 0.0, z), axis=(0, 1, 0), angle=0.4 * t)
+            objs.append(SceneObject(f"blob{k}", blob, colours[k], spin))
+        else:
+            m = blob.copy()
+            m.apply_translation((x, 0.0, z))
+            objs.append(SceneObject(f"blob{k}", m, colours[k]))
+    path = dolly_path((0.0, 1.0, 0.0), (0.15, 0.2, 1.0), near, far, fov_y=45.0)
+    lights = [DirectionalLight((-0.4, -1.0, -0.3), 3.0), PointLight((2.0, 5.0, 4.0), 30.0)]
+    return Scene(objs, path, lights, name="lod_field")
+
+
+def lod_field_lod(cache: bool = True):
+    """``data_gen.lod.LodScene``: :func:`lod_field` with a chain on every blob (82 k, 16 k, 3.3 k, 655)."""
+    from .lod import LodChain, LodScene, lod_chain
+
+    s = lod_field()
+    rest = sculpture_mesh(LOD_FIELD_SUBDIVISIONS)
+    n = len(rest.faces)
+    levels = lod_chain(rest, [round(f * n) for f in LOD_FIELD_FRACTIONS], cache=cache).meshes[1:]
+    chains = {}
+    for i, o in enumerate(s.objects):
+        if i == 0:
+            continue
+        shift = np.asarray(o.mesh.vertices[0]) - np.asarray(rest.vertices[0])  # the static copies were moved
+        moved = []
+        for m in levels:
+            c = m.copy()
+            if o.is_static:
+                c.apply_translation(shift)
+            moved.append(c)
+        chains[i] = LodChain((o.mesh, *moved))
+    return LodScene(s, chains)
+
+
+_BUILDERS = {"orbit": orbit, "cornell": cornell, "sculpture": sculpture, "static": static, "lod_field": lod_field}
 SCENE_NAMES = tuple(_BUILDERS)
 DEFAULT_SCENE = "orbit"
 
@@ -199,4 +285,5 @@ def get_scene(name: str = DEFAULT_SCENE, **kw) -> Scene:
 
 
 __all__ = ["get_scene", "SCENE_NAMES", "DEFAULT_SCENE", "sculpture_mesh", "orbit", "cornell", "sculpture",
-           "static", "SCULPTURE_SUBDIVISIONS"]
+           "static", "SCULPTURE_SUBDIVISIONS", "SCULPTURE_LOD_FRACTIONS", "LOD_FIELD_SUBDIVISIONS",
+           "LOD_FIELD_FRACTIONS", "LOD_DOLLY_PERIOD", "dolly_path", "sculpture_lod", "lod_field", "lod_field_lod"]
