@@ -14,27 +14,18 @@ the same renders (``data_gen.lod.run_transition``): the hard switch, alpha blend
 both-LODs dissolve (both buffers rendered every frame) and the alternate-frame dissolve
 (``AlternateFrameDissolve``: one buffer rendered per frame, the other reprojected).
 
-Measures, over the frames in which some object is in transition:
-
-* popping: per frame and object in transition, the mean motion-compensated change
-  ``|f_t - warp(f_{t-1})|`` (``tctorch.utils.metrics.warped_flicker``; the warp is the core's
-  reprojection through the fine buffer's G-buffers, the same for every method) over the object's
-  pixels where the warp hits (objects covering at least ``MIN_OBJECT_FRACTION`` of the image); a
-  frame's popping is its largest over objects; a method's popping
-  the maximum over frames (and the median, beside it);
-* error against the both-LODs dissolve: PSNR (peak 1) over the transition region (pixels of
-  objects in transition), of the MSE pooled over the transition frames, and the worst frame's;
-* cost per frame: wall seconds of its renders (Embree, 2 threads), shading and combination
-  (torch, 1 thread), the camera rays traced and the hit pixels shaded; the ratio of each method's
-  cost to single-LOD rendering (the hard switch: one render and shading) as the median of the
-  per-frame ratios and the ratio of the medians.
+Measures (``data_gen.lod.measure_transitions``, over the frames in which some object is in
+transition): popping (per frame the largest, over the objects in transition, mean motion-compensated
+change ``|f_t - warp(f_{t-1})|`` of ``tctorch.utils.metrics.warped_flicker`` through one common warp;
+its maximum over the frames), PSNR against the both-LODs dissolve over the transition region, and
+per-frame cost: wall seconds of the renders (Embree, 2 threads), shading and combination (torch, 1
+thread), camera rays and shaded pixels; each method's cost against single-LOD rendering (the hard
+switch: one render and shading), as the median of per-frame ratios and the ratio of medians.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-import statistics
 import time
 from pathlib import Path
 
@@ -42,99 +33,24 @@ import torch
 
 from benchmarks.common import cpu_facts, figure_path, write_result
 
-MIN_OBJECT_FRACTION = 0.005  # an object's popping counts once it covers 0.5% of the image (a few dozen pixels
-#                               at the far end of the dolly are all silhouette: the warp's own error there)
-COSTS = {  # the parts of each method's per-frame work in RunFrame.seconds
-    "hard switch": ("render hard", "shade hard"),
-    "alpha blend": ("render fine", "shade fine", "render coarse", "shade coarse", "blend"),
-    "both-LODs dissolve": ("render fine", "shade fine", "render coarse", "shade coarse", "combine both"),
-    "alternate-frame dissolve": ("render side", "shade side", "alternate update"),
-}
-
-
-def _cost(sec: dict, parts, side_name: str) -> float:
-    total = 0.0
-    for p in parts:
-        p = p.replace("side", side_name)
-        # a buffer equal to another was rendered once: its time is the other's
-        for alias in (p, p.replace("hard", "fine"), p.replace("hard", "coarse"), p.replace("coarse", "fine")):
-            if alias in sec:
-                total += sec[alias]
-                break
-    return total
-
 
 def run_scene(name: str, lod_scene, frames: int, width: int, height: int, log) -> dict:
-    from data_gen.lod import METHODS, LodRenderer, run_transition
-    from tctorch.core.reproject import reproject
-    from tctorch.utils.metrics import mse, warped_flicker
+    from data_gen.lod import LodRenderer, measure_transitions
 
     w0 = time.perf_counter()
     renderer = LodRenderer(lod_scene, threads=2)
     build_s = time.perf_counter() - w0
-    prev = None
-    popping = {m: [] for m in METHODS}
-    sq = {m: [0.0, 0] for m in METHODS}
-    worst = {m: math.inf for m in METHODS}
-    cost = {m: [] for m in METHODS}
-    rays = {m: [] for m in METHODS}
-    shaded = {m: [] for m in METHODS}
-    transition_frames = 0
-    switches = 0
-    last_levels = None
-    for f in run_transition(renderer, list(range(frames)), width, height):
-        hard = f.plan.hard
-        if last_levels is not None:
-            switches += sum(1 for i in hard if hard[i] != last_levels[i])
-        last_levels = hard
-        if f.plan.in_transition and prev is not None and bool(f.region.any()):
-            transition_frames += 1
-            side = "fine" if f.side == 0 else "coarse"
-            ids = f.fine.object_id
-            objs = [i for i in range(len(f.plan.t)) if float(f.plan.t[i]) > 0]
-            for m in METHODS:
-                wp = reproject(prev.outputs[m], f.fine, prev.fine)
-                per = []
-                for i in objs:
-                    v = wp.valid & (ids == i)
-                    if int(v.sum()) >= MIN_OBJECT_FRACTION * width * height:
-                        per.append(float(warped_flicker(torch.cat([prev.outputs[m], f.outputs[m]]), wp.values, v)))
-                if per:
-                    popping[m].append(max(per))
-                e = mse(f.outputs[m], f.outputs["both-LODs dissolve"], f.region)
-                n = int(f.region.sum())
-                sq[m][0] += float(e) * n
-                sq[m][1] += n
-                worst[m] = min(worst[m], float(10 * math.log10(1.0 / max(float(e), 1e-20))))
-                cost[m].append(_cost(f.seconds, COSTS[m], side))
-                rays[m].append(f.rays[m])
-                shaded[m].append(f.shaded[m])
-        prev = f
-        if f.index % 20 == 0:
-            log(f"  {name} frame {f.index}: t = {[round(x, 2) for x in f.plan.t.tolist()]}")
-    single = cost["hard switch"]
-    out = dict(build_s=build_s, frames=frames, transition_frames=transition_frames, hard_switches=switches,
-               triangles={str(i): c.triangles for i, c in lod_scene.chains.items()},
-               switch_sizes_px={str(i): s for i, s in lod_scene.switches.items()}, methods={})
-    for m in METHODS:
-        mse_pooled = sq[m][0] / max(sq[m][1], 1)
-        out["methods"][m] = dict(
-            popping_max=max(popping[m]) if popping[m] else None,
-            popping_median=statistics.median(popping[m]) if popping[m] else None,
-            popping_per_frame=popping[m],
-            psnr_vs_both_db=(math.inf if mse_pooled == 0 else 10 * math.log10(1.0 / mse_pooled)),
-            psnr_vs_both_worst_frame_db=worst[m],
-            cost_s_median=statistics.median(cost[m]) if cost[m] else None,
-            cost_ratio_median_of_ratios=statistics.median(c / s for c, s in zip(cost[m], single)) if cost[m] else None,
-            cost_ratio_of_medians=(statistics.median(cost[m]) / statistics.median(single)) if cost[m] else None,
-            rays_per_frame=statistics.median(rays[m]) if rays[m] else None,
-            shaded_per_frame=statistics.median(shaded[m]) if shaded[m] else None,
-        )
+    out = measure_transitions(renderer, range(frames), width, height, log=lambda s: log(f"  {name} {s}"))
+    out["build_s"] = build_s
     a, h = out["methods"]["alternate-frame dissolve"], out["methods"]["hard switch"]
+    floor = h["popping_median"]  # the warp's own error on the content (most frames have no switch)
     out["targets"] = {
         "popping <= 1/4 of hard switch": dict(
             alternate=a["popping_max"], hard=h["popping_max"],
             ratio=a["popping_max"] / h["popping_max"] if h["popping_max"] else None,
+            floor=floor,  # the hard switch's median popping, its frames without a switch
+            ratio_above_floor=(a["popping_max"] - floor) / (h["popping_max"] - floor)
+            if h["popping_max"] and h["popping_max"] > floor else None,
             ok=bool(h["popping_max"] and a["popping_max"] <= 0.25 * h["popping_max"])),
         "cost <= 1.1x single LOD": dict(median_of_ratios=a["cost_ratio_median_of_ratios"],
                                         ratio_of_medians=a["cost_ratio_of_medians"],

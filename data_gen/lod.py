@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import statistics
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -40,7 +41,8 @@ from .scene import Scene, SceneObject
 
 __all__ = ["LOD_CACHE_ENV", "TRIANGLE_TOLERANCE", "MIN_TRIANGLES", "PIXELS_PER_TRIANGLE", "decimate", "LodChain",
            "lod_cache_dir", "lod_chain", "switch_sizes", "LodScene", "LodRenderer", "projected_radius", "LodPlan",
-           "plan", "AMBIENT", "METHODS", "shade", "RunFrame", "run_transition"]
+           "plan", "AMBIENT", "METHODS", "shade", "RunFrame", "run_transition", "MIN_OBJECT_FRACTION", "COSTS",
+           "measure_transitions"]
 
 LOD_CACHE_ENV = "TCTORCH_LOD_CACHE"  # directory of cached chains; "" or "0" switches the cache off
 TRIANGLE_TOLERANCE = 0.05  # relative triangle-count error a decimated level may have before it is refused
@@ -371,7 +373,8 @@ class RunFrame:
         region: ``(1, 1, H, W)`` bool, pixels of objects in transition (``t > 0``) in any of the frame's buffers.
         fine: the fine buffer's G-buffer (the common warp of the popping measure).
         seconds: ``{"render fine", "render coarse", "render hard", "shade fine", ..., "combine both", "blend",
-            "alternate update"}`` wall seconds (absent: not done this frame).
+            "alternate update"}`` wall seconds (a buffer with the levels of one rendered before it in the
+            frame was not rendered again: it has that one's times).
         rays, shaded: ``{method: count}`` camera rays traced and hit pixels shaded for the method this frame.
         side: the buffer the alternate-frame dissolve rendered (``FINE`` 0 / ``COARSE`` 1).
     """
@@ -415,9 +418,10 @@ def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, t
         bufs: dict = {}
 
         def get(name, levels, p=p, cam=cam, tk=tk, prev=prev, sec=sec, bufs=bufs):
-            for other, (lv, gb, s) in bufs.items():
-                if lv == levels:
+            for other, (lv, gb, s) in list(bufs.items()):
+                if lv == levels:  # the same levels as a buffer rendered already: rendered once, its times shared
                     bufs[name] = bufs[other]
+                    sec[f"render {name}"], sec[f"shade {name}"] = sec[f"render {other}"], sec[f"shade {other}"]
                     return gb, s
             w0 = _time.perf_counter()
             gb = lod_renderer.render(cam, tk, levels, prev=prev)
@@ -463,3 +467,104 @@ def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, t
                   "alternate-frame dissolve": hits["fine" if side == FINE else "coarse"]}
         outputs = {"hard switch": sh, "alpha blend": blend, "both-LODs dissolve": both, "alternate-frame dissolve": alt}
         yield RunFrame(k, p, cam, outputs, region, gf, sec, rays, shaded, side)
+
+
+MIN_OBJECT_FRACTION = 0.005  # an object's popping counts once it covers 0.5% of the image (a few dozen pixels
+#                               at the far end of a dolly are all silhouette: the warp's own error there)
+COSTS = {  # the parts of each method's per-frame work in RunFrame.seconds ("side": the alternate's buffer)
+    "hard switch": ("render hard", "shade hard"),
+    "alpha blend": ("render fine", "shade fine", "render coarse", "shade coarse", "blend"),
+    "both-LODs dissolve": ("render fine", "shade fine", "render coarse", "shade coarse", "combine both"),
+    "alternate-frame dissolve": ("render side", "shade side", "alternate update"),
+}
+
+
+def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: int, technique=None, log=None,
+                        keep=None) -> dict:
+    """Popping, error against the both-LODs dissolve and cost of every method over a run (:func:`run_transition`).
+
+    Over the frames in which some object is in transition (and visible):
+
+    * popping: per frame and object in transition covering at least :data:`MIN_OBJECT_FRACTION` of the
+      image, the mean motion-compensated change ``|f_t - warp(f_{t-1})|`` (:func:`tctorch.utils.metrics.
+      warped_flicker`; the warp: the core's reprojection through the fine buffers' G-buffers, the same
+      for every method) over its pixels where the warp hits; a frame's popping is the largest over
+      objects; ``popping_max`` the maximum over frames, ``popping_median`` their median;
+    * ``psnr_vs_both_db``: PSNR (peak 1) against the both-LODs dissolve over the transition region, of
+      the MSE pooled over the frames (pixel-weighted); ``psnr_vs_both_worst_frame_db`` the worst frame's;
+    * cost: per frame the wall seconds of the method's parts (:data:`COSTS`), its ratio to the hard
+      switch's (single-LOD rendering) as the median of per-frame ratios and the ratio of medians;
+      camera rays traced and hit pixels shaded (medians).
+
+    ``keep``: optional frame number whose :class:`RunFrame` is returned under ``"kept"``.
+    Returns a dict (JSON-ready but for ``"kept"``).
+    """
+    from tctorch.core.reproject import fetch, reprojection_taps
+    from tctorch.utils.metrics import mse, warped_flicker
+
+    frames = list(frames)
+    prev = None
+    popping = {m: [] for m in METHODS}
+    sq = {m: [0.0, 0] for m in METHODS}
+    worst = {m: math.inf for m in METHODS}
+    cost = {m: [] for m in METHODS}
+    rays = {m: [] for m in METHODS}
+    shaded = {m: [] for m in METHODS}
+    transition_frames = switches = 0
+    last, kept = None, None
+    for f in run_transition(lod_renderer, frames, width, height, technique):
+        if f.index == keep:
+            kept = f
+        if last is not None:
+            switches += sum(1 for i in f.plan.hard if f.plan.hard[i] != last[i])
+        last = f.plan.hard
+        if f.plan.in_transition and prev is not None and bool(f.region.any()):
+            transition_frames += 1
+            side = "fine" if f.side == 0 else "coarse"
+            ids = f.fine.object_id
+            objs = [i for i in range(len(f.plan.t)) if float(f.plan.t[i]) > 0]
+            taps = reprojection_taps(f.fine, prev.fine)  # the common warp of every method's popping
+            n = int(f.region.sum())
+            for m in METHODS:
+                warped = fetch(prev.outputs[m], taps)
+                pair = torch.cat([prev.outputs[m], f.outputs[m]])
+                per = []
+                for i in objs:
+                    v = taps.valid & (ids == i)
+                    if int(v.sum()) >= MIN_OBJECT_FRACTION * width * height:
+                        per.append(float(warped_flicker(pair, warped, v)))
+                if per:
+                    popping[m].append(max(per))
+                e = float(mse(f.outputs[m], f.outputs["both-LODs dissolve"], f.region))
+                sq[m][0] += e * n
+                sq[m][1] += n
+                worst[m] = min(worst[m], 10 * math.log10(1.0 / max(e, 1e-20)))
+                cost[m].append(sum(f.seconds[p.replace("side", side)] for p in COSTS[m]))
+                rays[m].append(f.rays[m])
+                shaded[m].append(f.shaded[m])
+        prev = f
+        if log is not None and f.index % 20 == 0:
+            log(f"frame {f.index}: t = {[round(x, 2) for x in f.plan.t.tolist()]}")
+    single = cost["hard switch"]
+    ls = lod_renderer.lod_scene
+    out = dict(frames=len(frames), transition_frames=transition_frames, hard_switches=switches,
+               triangles={str(i): c.triangles for i, c in ls.chains.items()},
+               switch_sizes_px={str(i): s for i, s in ls.switches.items()}, band=ls.band, methods={})
+    for m in METHODS:
+        mse_pooled = sq[m][0] / max(sq[m][1], 1)
+        med = statistics.median
+        out["methods"][m] = dict(
+            popping_max=max(popping[m]) if popping[m] else None,
+            popping_median=med(popping[m]) if popping[m] else None,
+            popping_per_frame=popping[m],
+            psnr_vs_both_db=math.inf if mse_pooled == 0 else 10 * math.log10(1.0 / mse_pooled),
+            psnr_vs_both_worst_frame_db=worst[m],
+            cost_s_median=med(cost[m]) if cost[m] else None,
+            cost_ratio_median_of_ratios=med(c / s for c, s in zip(cost[m], single)) if cost[m] else None,
+            cost_ratio_of_medians=med(cost[m]) / med(single) if cost[m] else None,
+            rays_per_frame=med(rays[m]) if rays[m] else None,
+            shaded_per_frame=med(shaded[m]) if shaded[m] else None,
+        )
+    if keep is not None:
+        out["kept"] = kept
+    return out
