@@ -116,20 +116,25 @@ class VisibilityTexture:
     def __call__(self, object_coordinates: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` float object coordinates -> ``(B, 1, H, W)`` values in [0, 1), their dtype.
 
-        Non-finite coordinates (never a hit's) give the value 0.
+        Non-finite coordinates (never a hit's) give some value in [0, 1).
         """
         check_float(object_coordinates, "object_coordinates")
-        uv = self.coordinates(object_coordinates)
-        gdt = torch.promote_types(uv.dtype, torch.float32)
-        uv = torch.nan_to_num(uv.to(gdt), nan=0.0, posinf=0.0, neginf=0.0) * self.texels_per_unit
+        check_shape(object_coordinates, ["B", 3, "H", "W"], "object_coordinates")
+        p = object_coordinates.to(torch.promote_types(object_coordinates.dtype, torch.float32))
+        f = self.texels_per_unit
         if self.noise is not None:
+            uv = torch.nan_to_num(self.coordinates(p), nan=0.0, posinf=0.0, neginf=0.0) * f
             out = self.noise(uv)
             check_shape(out, [uv.shape[0], 1, uv.shape[2], uv.shape[3]], "noise(uv)")
             return out.to(object_coordinates.dtype)
-        cell = torch.floor(uv).to(torch.int64).remainder_(self.size)
-        flat = cell[:, 1:2] * self.size + cell[:, 0:1]  # row-major texel index
-        tile = self.tile.to(device=uv.device, dtype=object_coordinates.dtype).flatten()
-        return tile[flat]
+        z = p[:, 2:3]
+        # texel (column, row) = floor((p.x + p.z, p.y + p.z) * f) mod size, row-major in the tile; a
+        # non-finite coordinate lands on some texel (its int conversion is arbitrary, the mod keeps it in range)
+        col = torch.floor((p[:, 0:1] + z) * f).remainder_(self.size)
+        row = torch.floor((p[:, 1:2] + z) * f).remainder_(self.size)
+        flat = torch.nan_to_num_(row.mul_(self.size).add_(col), nan=0.0).to(torch.int64)
+        tile = self.tile.to(device=p.device, dtype=object_coordinates.dtype).flatten()
+        return torch.take(tile, flat)
 
 
 def visible(values: torch.Tensor, threshold) -> torch.Tensor:
@@ -204,24 +209,31 @@ def lod_keep(values: torch.Tensor, object_id: torch.Tensor, transition: torch.Te
     check_dtype(object_id, [torch.int32, torch.int64], "object_id")
     d = check_shape(object_id, ["B", 1, "H", "W"], "object_id")
     check_shape(values, [d["B"], 1, d["H"], d["W"]], "values")
-    transition = _check_transition(transition, d["B"])
-    return _keep(values, side, *_thresholds(object_id, transition.to(values.dtype)))
+    transition = _check_transition(transition, d["B"]).to(values.dtype)
+    return _keep(values, side, _table_index(object_id, transition.shape[1]), _side_table(transition, side))
 
 
-def _thresholds(object_id: torch.Tensor, transition: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per pixel ``(fine, coarse)`` visible fractions of its object, 1 and 1 where it has none (background)."""
-    t = _per_pixel_t(object_id, transition)
+def _table_index(object_id: torch.Tensor, n: int) -> torch.Tensor:
+    """``(B, H*W)`` int64 index of each pixel into a per-object table ``[free, object 0 .. n-1, free]``
+    (background and ids without an entry are free)."""
+    return (object_id.reshape(object_id.shape[0], -1).clamp(-1, n) + 1).to(torch.int64)
+
+
+def _side_table(transition: torch.Tensor, side: int) -> torch.Tensor:
+    """``(B, O + 2)`` bound of each object's threshold test on ``side`` (:func:`_keep`), free entries keeping all."""
+    t = transition if transition.dim() == 2 else transition[None]
     fine, coarse = _visibility(t)
-    free = (object_id < 0) | (object_id >= transition.shape[1])
-    return fine.masked_fill_(free, 1.0), coarse.masked_fill_(free, 1.0)
+    bound = 1.0 - fine if side == FINE else coarse
+    free = torch.full_like(t[:, :1], 0.0 if side == FINE else 1.0)
+    return torch.cat([free, bound, free], 1)
 
 
-def _keep(values: torch.Tensor, side: int, fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
-    """The threshold test of one side: fine keeps ``values >= 1 - fine``, coarse ``values < coarse``.
-
-    A fraction of 1 keeps every value in [0, 1) on both sides (so pixels without a transition are kept).
-    """
-    return values >= 1.0 - fine if side == FINE else visible(values, coarse)
+def _keep(values: torch.Tensor, side: int, index: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """The threshold test of one side, per pixel: fine keeps ``values >= 1 - fine(t)``, coarse
+    ``values < coarse(t)`` (so a free pixel, bound 0 or 1, keeps every value in [0, 1))."""
+    b = values.shape[0]
+    bound = torch.gather(table.expand(b, -1), 1, index).view(values.shape)
+    return values >= bound if side == FINE else visible(values, bound)
 
 
 # --------------------------------------------------------------------------------------- selection
@@ -395,26 +407,26 @@ class AlternateFrameDissolve(TemporalTechnique):
         b, c = sample.shape[:2]
         noise = self.texture(gb.object_coordinates.to(dt))
         transition = (transition[None] if transition.dim() == 1 else transition).to(dt)
-        fine, coarse = _thresholds(gb.object_id, transition)
-        keep = _keep(noise, side, fine, coarse)
+        n = transition.shape[1]
+        index = _table_index(gb.object_id, n)
+        keep = _keep(noise, side, index, _side_table(transition, side))
         out = sample
         if previous is not None and self._side is not None and self._side != side:
             taps = frame.taps(self.settings.reproject)
             other = fetch(self._buffer, taps)
             found = taps.valid
-            o_fine, o_coarse = fine, coarse  # a validated tap has this pixel's object (the object_id test)
+            o_index = index  # a validated tap has this pixel's object (the object_id test)
             if self.settings.silhouettes and not bool(found.all()):
                 loose = reprojection_taps(gb, previous.gbuffer, SILHOUETTE_TAPS, frame.camera, previous.camera)
                 other = torch.where(found, other, fetch(self._buffer, loose))
                 found = found | loose.valid
-                o_id = torch.where(found, other[:, c + 2:c + 3].round(), -1.0).to(gb.object_id.dtype)
-                o_fine, o_coarse = _thresholds(o_id, transition)
+                o_id = torch.where(found, other[:, c + 2:c + 3].round(), -1.0)
+                o_index = _table_index(o_id.to(torch.int64), n)
                 found = found & (o_id >= 0)
             elif not self.settings.reproject.object_id:
-                o_id = other[:, c + 2:c + 3].round().to(gb.object_id.dtype)
-                o_fine, o_coarse = _thresholds(o_id, transition)
-            o_keep = _keep(other[:, c:c + 1], 1 - side, o_fine, o_coarse) & found
-            here, there = gb.prev_depth.to(dt).clamp_max(FAR_DEPTH), other[:, c + 1:c + 2]
+                o_index = _table_index(other[:, c + 2:c + 3].round().to(torch.int64), n)
+            o_keep = _keep(other[:, c:c + 1], 1 - side, o_index, _side_table(transition, 1 - side)) & found
+            here, there = gb.prev_depth.to(dt), other[:, c + 1:c + 2]  # +inf here: anything found is nearer
             if side == FINE:
                 take = _coarse_wins(keep, here, o_keep, there)
             else:  # the fine fragment from last frame shows where the coarse one loses (and was found)
