@@ -10,11 +10,11 @@ Scenes (``data_gen.scenes``): ``sculpture_lod`` (the 1.3 M-triangle sculpture wi
 ``lod_field_lod`` (five blobs of 82 k triangles with levels of 16 k, 3.3 k and 655, at 2 to 16 units;
 the camera dollies out and back along the row). Levels are chosen per object and frame by
 projected size (``data_gen.lod.plan``, bands of ``DEFAULT_BAND``). Every frame, in the same run, on
-the same renders (``data_gen.lod.run_transition``): the hard switch, alpha blending, the
+the same renders (``data_gen.lod_run.run_transition``): the hard switch, alpha blending, the
 both-LODs dissolve (both buffers rendered every frame) and the alternate-frame dissolve
 (``AlternateFrameDissolve``: one buffer rendered per frame, the other reprojected).
 
-Measures (``data_gen.lod.measure_transitions``, over the frames in which some object is in
+Measures (``data_gen.lod_run.measure_transitions``, over the frames in which some object is in
 transition): popping (per frame the largest, over the objects in transition, mean motion-compensated
 change ``|f_t - warp(f_{t-1})|`` of ``tctorch.utils.metrics.warped_flicker`` through one common warp;
 its maximum over the frames), PSNR against the both-LODs dissolve over the transition region, and
@@ -35,7 +35,8 @@ from benchmarks.common import cpu_facts, figure_path, write_result
 
 
 def run_scene(name: str, lod_scene, frames: int, width: int, height: int, log) -> dict:
-    from data_gen.lod import LodRenderer, measure_transitions
+    from data_gen.lod import LodRenderer
+    from data_gen.lod_run import measure_transitions
 
     w0 = time.perf_counter()
     renderer = LodRenderer(lod_scene, threads=2)

@@ -3,7 +3,7 @@
 ``section(ctx)`` renders a window of the ``lod_field`` scene with its LOD chains
 (:func:`data_gen.scenes.lod_field_lod`: five blobs at 2 to 16 units, the camera dollying along the row)
 at the demo's width (at most :data:`MAX_WIDTH`), runs the hard switch, alpha blending, the both-LODs
-dissolve and the alternate-frame dissolve on the same renders (:func:`data_gen.lod.measure_transitions`)
+dissolve and the alternate-frame dissolve on the same renders (:func:`data_gen.lod_run.measure_transitions`)
 and reports popping, error against the both-LODs dissolve and per-frame cost, with an image of one
 transition frame by each method. Every figure is measured in this run.
 """
@@ -15,7 +15,8 @@ import math
 import numpy as np
 import torch
 
-from .lod import METHODS, LodRenderer, measure_transitions
+from .lod import LodRenderer
+from .lod_run import METHODS, measure_transitions
 from .report_registry import SectionOutput, register_section
 
 __all__ = ["MAX_WIDTH", "FRAMES", "IMAGE", "section", "lod_section"]

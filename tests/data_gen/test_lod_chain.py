@@ -9,8 +9,9 @@ import pytest
 import torch
 import trimesh
 
-from data_gen import lod
-from data_gen.lod import LodChain, LodRenderer, LodScene, decimate, lod_chain, plan, projected_radius, run_transition
+from data_gen import lod, lod_run
+from data_gen.lod import LodChain, LodRenderer, LodScene, decimate, lod_chain, plan, projected_radius
+from data_gen.lod_run import run_transition
 from data_gen.raycast import Renderer
 from data_gen.scene import CameraPath, DirectionalLight, Scene, SceneObject, rigid_transform
 from data_gen.scenes import sculpture_mesh
@@ -149,7 +150,7 @@ def test_static_camera_transition_shows_each_level_exactly_at_its_ends():
     bufs = {}
     for side, level in ((FINE, 0), (COARSE, 1)):
         gb = r.render(cam, 0.0, {1: level}, prev=(cam, 0.0))
-        bufs[side] = (gb, lod.shade(ls, gb))
+        bufs[side] = (gb, lod_run.shade(ls, gb))
     assert not torch.equal(bufs[FINE][1], bufs[COARSE][1])
     tech = AlternateFrameDissolve(texels_per_unit=8.0)
     stream = FrameStream()
@@ -179,7 +180,7 @@ def test_run_transition_smoke():
     frames = list(run_transition(LodRenderer(ls, threads=1), range(0, 48, 6), 48, 32))
     assert any(f.plan.in_transition for f in frames)
     for f in frames:
-        assert set(f.outputs) == set(lod.METHODS)
+        assert set(f.outputs) == set(lod_run.METHODS)
         for v in f.outputs.values():
             assert v.shape == (1, 3, 32, 48) and bool(torch.isfinite(v).all())
         assert f.rays["alternate-frame dissolve"] == 48 * 32

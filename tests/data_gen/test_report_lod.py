@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from data_gen import lod, report_lod, scenes
+from data_gen import lod, lod_run, report_lod, scenes
 
 
 def test_section_table_and_image(tmp_path, monkeypatch):
@@ -16,7 +16,7 @@ def test_section_table_and_image(tmp_path, monkeypatch):
     ctx = SimpleNamespace(width=64, height=36, cache={})
     out = report_lod.section(ctx, frames=(28, 32))
     rows = [line.strip("|").split("|") for line in out.markdown.splitlines() if line.startswith("| ")][1:]
-    assert [r[0].strip() for r in rows] == list(lod.METHODS)
+    assert [r[0].strip() for r in rows] == list(lod_run.METHODS)
     for r in rows:
         for cell in r[1:]:
             v = cell.strip()
