@@ -78,6 +78,7 @@ CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get spli
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
 SHADOW_MAP_CACHE_BYTES = 256 << 20  # depth kept by Renderer.shadow_map: four 4096^2 float32 maps
+AREA_MAP_CONE = 70.0  # degrees: an area light's point maps see 140 degrees below the light (a room's floor and walls)
 
 
 # --------------------------------------------------------------------------------------- helpers
@@ -1245,6 +1246,23 @@ class Renderer:
             _, old = cache.popitem(last=False)
             total -= old.depth.numel() * old.depth.element_size()
         return sm
+
+    def area_light_map(self, rect_light: RectLight, uv=(0.5, 0.5), time: float = 0.0, size=512,
+                       cone_angle: float = AREA_MAP_CONE, moved_since: float | None = None):
+        """The shadow map of one point of a rectangular light, for soft shadows (``tctorch.techniques.soft_shadows``).
+
+        A perspective ``"spot"`` map (:meth:`shadow_map` of a :class:`SpotLight`, cached alike) with
+        its eye at ``rect_light.points(uv)`` looking along the light's normal, field of view twice
+        ``cone_angle`` degrees (in (0, 90)); ``uv`` in [0, 1]^2 (``soft_shadows.light_sample(frame)``
+        for frame ``frame``); ``time``, ``size``, ``moved_since`` as :meth:`shadow_map`.
+        """
+        if not isinstance(rect_light, RectLight):
+            raise SettingsError(f"area_light_map: expected a RectLight, got {type(rect_light).__name__}")
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1)
+        if uv.size != 2 or not np.all(np.isfinite(uv)) or uv.min() < 0.0 or uv.max() > 1.0:
+            raise SettingsError(f"area_light_map: uv must be 2 numbers in [0, 1], got {uv.tolist()}")
+        spot = SpotLight(tuple(rect_light.points(uv)), tuple(rect_light.normal), cone_angle=cone_angle)
+        return self.shadow_map(spot, time, size, moved_since=moved_since)
 
 
 def _light_jitter(jitter) -> torch.Tensor:
