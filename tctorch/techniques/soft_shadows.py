@@ -292,10 +292,11 @@ def _receivers(points, normals, sel, sm: ShadowMap, ct) -> _Receivers:
     n = normals.permute(0, 2, 3, 1).reshape(-1, 3)[index].to(ct)
     if p.numel() and not (bool(torch.isfinite(p).all()) and bool(torch.isfinite(n).all())):
         raise NonFiniteError("pcss: the receivers' positions or normals have NaN/Inf at hit pixels")
-    vfw = sm.camera.view_from_world.to(device=p.device)[mapb]  # (N, 4, 4) float64
-    rot = vfw[:, :3, :3].to(ct)
-    pv = (rot @ p[:, :, None])[..., 0] + vfw[:, :3, 3].to(ct)
-    nv = (rot @ n[:, :, None])[..., 0]
+    vfw = sm.camera.view_from_world.to(device=p.device, dtype=ct)  # (Bm, 4, 4)
+    rot, trans = vfw[:, :3, :3][mapb], vfw[:, :3, 3][mapb]  # (N, 3, 3), (N, 3)
+    # row-wise products: a batched matmul of N tiny matrices costs far more on the CPU
+    pv = (rot * p[:, None, :]).sum(-1) + trans
+    nv = (rot * n[:, None, :]).sum(-1)
     z = pv[:, 2]
     front = z > MIN_LIGHT_DEPTH
     proj = pv[:, :2] / torch.where(front, z, torch.ones_like(z))[:, None]
@@ -458,9 +459,11 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
                   normals: torch.Tensor | None = None, hit: torch.Tensor | None = None) -> torch.Tensor:
     """Receivers whose shadow a moving object may change: ``(B, 1, H, W)`` bool.
 
-    True at hit pixels whose blocker-search region (the light scaled by ``k(near_fraction z_r)``,
-    taken as its bounding box in texels) holds a texel of ``shadow_map.dynamic`` (surfaces of
-    moving objects): counted with a summed-area table, four reads per pixel. All False without a
+    True at hit pixels whose blocker region holds a texel of ``shadow_map.dynamic`` (surfaces of
+    moving objects): the light scaled by ``k(z_near)`` (module notes), ``z_near`` the larger of
+    the nearest moving texel's depth and ``near_fraction z_r`` (no moving blocker is nearer), as
+    its bounding box in texels plus one, counted with a summed-area table (four reads per pixel).
+    Receivers nearer the light than every moving texel are never in it. All False without a
     ``dynamic`` mask. Arguments as :func:`pcss`.
     """
     check_range(near_fraction, "near_fraction", 0.0, 1.0, lo_open=True, hi_open=True)
@@ -477,7 +480,13 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
     reach = cv[..., :2].abs().amax(1).to(ct)[rec.mapb]  # (N, 2) light half-extent about the eye, world
     kmat = shadow_map.camera.intrinsics.to(device=rec.z.device, dtype=ct)[rec.mapb]
     fx, fy, cx, cy = kmat[:, 0, 0], kmat[:, 1, 1], kmat[:, 0, 2], kmat[:, 1, 2]
-    k = (1.0 / near_fraction - 1.0) / rec.z
+    # a moving blocker lies at or beyond the nearest moving texel's depth: the light scaled by k at that depth
+    # bounds where it can be (none nearer than the search reaches either)
+    dyn_depth = torch.where(shadow_map.dynamic, shadow_map.depth, torch.full((), math.inf, dtype=shadow_map.depth.dtype,
+                                                                             device=shadow_map.depth.device))
+    z_dyn = dyn_depth.reshape(dyn_depth.shape[0], -1).amin(1).to(device=rec.z.device, dtype=ct)[rec.mapb]
+    z_near = torch.maximum(z_dyn, near_fraction * rec.z)
+    k = (1.0 / z_near - 1.0 / rec.z).clamp_min(0.0)
     u = fx * rec.proj[:, 0] + cx
     v = fy * rec.proj[:, 1] + cy
     ru, rv = fx * reach[:, 0] * k + 1.0, fy * reach[:, 1] * k + 1.0  # +1 texel: the jitter and the texel's extent
@@ -492,7 +501,7 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
     u1, v1 = torch.maximum(u1, u0), torch.maximum(v1, v0)
     n = flat[base + v1 * stride + u1] - flat[base + v0 * stride + u1] - flat[base + v1 * stride + u0] \
         + flat[base + v0 * stride + u0]
-    hitmask = (n > 0) & finite & (rec.z > MIN_LIGHT_DEPTH)
+    hitmask = (n > 0) & finite & rec.front & (z_dyn <= rec.z)
     out = torch.zeros(b * h * w, dtype=torch.bool, device=hit.device)
     out[rec.index] = hitmask
     return out.reshape(b, 1, h, w)
@@ -701,24 +710,21 @@ class TemporalSoftShadows(TemporalTechnique):
         hitf = gb.hit.to(device).reshape(-1)
         p0, n0 = pos[index], nrm[index]
         v_flat, c_flat = psi.reshape(-1), count.reshape(-1)
-        acc = v_flat[index] * n
-        wsum = n.clone()
         world_r = radius * depth / fx  # world units of the radius at the pixel
         tol = s.plane_tolerance * world_r
-        rot = GOLDEN_ANGLE * frame.index
-        for t in range(FILTER_TAPS):
-            rr = math.sqrt((t + 0.5) / FILTER_TAPS)
-            ang = rot + t * GOLDEN_ANGLE
-            qx = (col.to(ct) + 0.5 + radius * rr * math.cos(ang)).floor().long()
-            qy = (row.to(ct) + 0.5 + radius * rr * math.sin(ang)).floor().long()
-            ok = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
-            q = pb * h * w + qy.clamp(0, h - 1) * w + qx.clamp(0, w - 1)
-            ok &= hitf[q] & (q != index)
-            ok &= ((pos[q] - p0) * n0).sum(-1).abs() <= tol
-            ok &= (nrm[q] * n0).sum(-1) >= s.normal_cos
-            wq = torch.where(ok, c_flat[q], torch.zeros((), dtype=ct, device=device))
-            acc += wq * v_flat[q]
-            wsum += wq
+        t = torch.arange(FILTER_TAPS, dtype=ct, device=device)
+        ang = GOLDEN_ANGLE * (frame.index + t)
+        rr = ((t + 0.5) / FILTER_TAPS).sqrt()
+        qx = (col.to(ct)[:, None] + 0.5 + radius[:, None] * (rr * torch.cos(ang))).floor().long()
+        qy = (row.to(ct)[:, None] + 0.5 + radius[:, None] * (rr * torch.sin(ang))).floor().long()
+        ok = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+        q = pb[:, None] * h * w + qy.clamp(0, h - 1) * w + qx.clamp(0, w - 1)  # (M, FILTER_TAPS)
+        ok &= hitf[q] & (q != index[:, None])
+        ok &= ((pos[q] - p0[:, None]) * n0[:, None]).sum(-1).abs() <= tol[:, None]
+        ok &= (nrm[q] * n0[:, None]).sum(-1) >= s.normal_cos
+        wq = torch.where(ok, c_flat[q], torch.zeros((), dtype=ct, device=device))
+        acc = v_flat[index] * n + (wq * v_flat[q]).sum(1)
+        wsum = n + wq.sum(1)
         out = psi.reshape(-1).clone()
         out[index] = acc / wsum
         return out.reshape(b, 1, h, w)
