@@ -80,8 +80,10 @@ DEFAULT_NEAR_FRACTION = 0.25  # blockers are searched from 0.25 z_r to the recei
 TILE = 4  # pixels: the interleaved tile of per-pixel kernel shifts (16 shifts)
 R2 = (0.7548776662466927, 0.5698402909980532)  # 1/g, 1/g^2 with g the plastic number: the R2 sequence's steps
 GATES = ("error", "never", "always")
-DEFAULT_PRIOR_WEIGHT = 4.0  # light samples the disocclusion estimate (PCSS) counts as: its error is
-#                             about that of 4 samples of the light
+DEFAULT_PRIOR_WEIGHT = 1.0  # light samples the PCSS estimate counts as in psi: PCSS from an off-centre light
+#                             point errs about as much as one hard sample where blockers overlap; the best of
+#                             0.25-4 on cornell's moving block (benchmarks/soft_shadows.py)
+DEFAULT_MOVING_HISTORY = 2  # samples the moving region keeps: the best of 0 (restart), 2, 3, 4, 8, 16 there
 DEFAULT_ERROR_THRESHOLD = 0.05  # standard error above which the filter runs: about 4 % visibility steps
 #                                 are what a 8-bit display shows on a mid-grey shadow
 DEFAULT_FILTER_SCALE = 0.5  # filter radius per penumbra width (on screen) at one sample: half the penumbra
@@ -91,7 +93,6 @@ GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))  # radians: successive spiral ta
 DEFAULT_PLANE_TOLERANCE = 0.25  # neighbours farther than 0.25 x the filter radius from the pixel's tangent
 #                                 plane are on another surface
 DEFAULT_NORMAL_COS = 0.9  # neighbours whose normal turned by more than ~25 degrees are another surface
-MIN_FILTER_RADIUS = 0.5  # px: a smaller radius reaches no neighbour
 
 
 # ------------------------------------------------------------------------------------ the light
@@ -523,6 +524,8 @@ class TemporalSoftSettings:
     normal_cos: float = DEFAULT_NORMAL_COS  # neighbours whose normals differ by more drop
     bias: float = DEFAULT_CONSTANT_BIAS  # texel footprints of the per-frame hard test
     invalidate_moving: bool = True  # restart (and fall back to PCSS) where moving objects reach the shadow
+    moving_history: int = DEFAULT_MOVING_HISTORY  # samples the moving region keeps (a sliding window, PCSS
+    #                                              its new prior); 0: the paper's restart, the output is PCSS
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
 
     def __post_init__(self):
@@ -541,6 +544,7 @@ class TemporalSoftSettings:
             if not math.isfinite(float(getattr(self, name))):
                 raise SettingsError(f"{name}: expected a finite number, got {getattr(self, name)}")
         check_bool(self.invalidate_moving, "invalidate_moving")
+        check_int(self.moving_history, "moving_history", lo=0)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -575,8 +579,13 @@ class TemporalSoftShadows(TemporalTechnique):
        ``sum = s``, ``n = 1``, and this frame shows ``p``;
     4. moving objects: where :func:`moving_region` finds texels of moving objects (the maps'
        ``dynamic`` masks, this frame's and the previous frame's map) in a pixel's blocker search,
-       the pixel restarts as in 3 and shows PCSS (skipped for a frame made with
-       ``scene_static=True`` and with ``invalidate_moving=False``);
+       the history is cut to its last ``moving_history`` samples (``sum`` and ``n`` scaled to
+       ``n = moving_history``) and ``p`` becomes this frame's PCSS, so the shadow follows the
+       object with a window of ``moving_history + 1`` samples and the PCSS prior;
+       ``moving_history=0`` is the paper's fallback: the pixel restarts as in 3 and shows PCSS
+       (PCSS from an off-centre light point errs more than from the centre, which the window
+       makes up for). Skipped for a frame made with ``scene_static=True`` and with
+       ``invalidate_moving=False``;
     5. the gate: where the standard error ``sqrt(psi (1 - psi) / n)`` (:func:`standard_error`; the
        error of the mean of ``n`` binary samples, the choice the digest names) exceeds
        ``error_threshold`` (``gate="error"``; ``"always"``: every hit pixel, ``"never"``: none),
@@ -654,17 +663,28 @@ class TemporalSoftShadows(TemporalTechnique):
                 restart &= hit
         else:
             old = torch.zeros(b, 4, h, w, dtype=ct, device=device)
-        keep = valid & ~restart
+        cap = float(s.moving_history)
+        if cap > 0:
+            # the moving region keeps its last `cap` samples' mean (a sliding window) and a new PCSS prior
+            n_old = old[:, 1:2]
+            shrink = torch.where(restart & valid & (n_old > cap), cap / n_old.clamp_min(1.0), torch.ones_like(n_old))
+            old = torch.cat((old[:, 0:1] * shrink, n_old * shrink, old[:, 2:]), 1)
+            keep = valid
+            fallback = hit & restart & valid
+        else:
+            keep = valid & ~restart
+            fallback = torch.zeros_like(hit)
         start = hit & ~keep
         est = torch.zeros(b, 1, h, w, dtype=ct, device=device)
         pen = torch.zeros_like(est)
-        if bool(start.any()):
-            res = pcss(gb.position, shadow_map, light, s.pcss, nrm, gb.hit, start)
+        need = start | fallback
+        if bool(need.any()):
+            res = pcss(gb.position, shadow_map, light, s.pcss, nrm, gb.hit, need)
             est, pen = res.visibility.to(dtype=ct, device=device), res.penumbra.to(dtype=ct, device=device)
         total = torch.where(keep, old[:, 0:1] + sample, sample)
         count = torch.where(keep, old[:, 1:2] + 1.0, torch.ones_like(sample))
-        prior = torch.where(keep, old[:, 2:3], est)
-        penumbra = torch.where(keep, old[:, 3:4], pen)
+        prior = torch.where(keep & ~fallback, old[:, 2:3], est)
+        penumbra = torch.where(keep & ~fallback, old[:, 3:4], pen)
         wp = float(s.prior_weight)
         psi = ((total + wp * prior) / (count + wp)).clamp(0.0, 1.0)
         err = standard_error(psi, count)

@@ -299,12 +299,15 @@ def test_disocclusion_and_moving_region_fall_back_to_pcss():
     fresh = tech.fresh
     assert bool(fresh[..., : W // 2].all()) and not bool(fresh[..., W // 2:].any())
     assert torch.equal(out[fresh], pcss(gb2, sm, light()).visibility[fresh])
-    tech, outs, gb = _run(5, dyn_at=3)
+    tech, outs, gb = _run(5, dyn_at=3, moving_history=0)  # the paper's fallback: restart, show PCSS
     region = tech.restarted
     assert bool(region.any()) and not bool(region.all())
     sm = map_from(_eye(4), torch.zeros(1, 1, MAP, MAP, dtype=torch.bool))
     assert torch.equal(outs[-1][region], pcss(gb, sm, light()).visibility[region])
     assert float(tech.count[region].max()) == 1.0 and float(tech.count[~region].min()) == 5.0
+    tech, outs, gb = _run(6, dyn_at=3, moving_history=2)  # a window of 3 samples in the region
+    r2 = tech.restarted
+    assert bool(r2.any()) and float(tech.count[r2].max()) <= 3.0 and float(tech.count.max()) == 6.0
 
 
 def test_temporal_bad_input_and_settings():
