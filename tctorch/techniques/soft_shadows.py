@@ -12,6 +12,7 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
 * :func:`sample_visibility` — the hard shadow of one light point (the map's eye) with the same
   depth test, for temporal and brute-force light sampling.
 * :func:`moving_region` — receivers whose blocker-search region sees texels of moving objects.
+* :func:`kernel_uv` — PCSS's interleaved stratified kernels; :func:`standard_error` — the gate's measure.
 * :class:`TemporalSoftShadows` (settings :class:`TemporalSoftSettings`) — the temporal technique
   on the frame protocol: ``update(frame, shadow_map, light)`` -> ``(B, 1, H, W)`` visibility.
 
@@ -71,7 +72,7 @@ from .shadows import DEFAULT_CONSTANT_BIAS, MIN_LIGHT_DEPTH, ShadowMap
 
 __all__ = [
     "RectArea", "PCSSSettings", "PCSSResult", "PCSS_PRESETS", "pcss", "sample_visibility", "moving_region",
-    "light_sample", "TemporalSoftSettings", "TemporalSoftShadows", "GATES",
+    "light_sample", "kernel_uv", "standard_error", "TemporalSoftSettings", "TemporalSoftShadows", "GATES",
 ]
 
 PCSS_PRESETS = {"PCSS-16": (16, 16), "PCSS-32": (32, 32)}  # (blocker samples, filter samples)
@@ -168,7 +169,11 @@ def _grid(count: int) -> tuple[int, int]:
 
 
 def kernel_uv(count: int, phase: float = 0.0, dtype=torch.float64) -> torch.Tensor:
-    """``(TILE * TILE, count, 2)`` light parameters: the strata centres shifted by each tile pixel's R2 shift."""
+    """``(TILE * TILE, count, 2)`` light parameters in [0, 1)^2: the strata centres shifted by each tile pixel's R2 shift.
+
+    >>> kernel_uv(16).shape
+    torch.Size([16, 16, 2])
+    """
     nu, nv = _grid(count)
     gu, gv = torch.meshgrid((torch.arange(nu, dtype=dtype) + 0.5) / nu, (torch.arange(nv, dtype=dtype) + 0.5) / nv,
                             indexing="ij")
