@@ -169,7 +169,7 @@ def _grid(count: int) -> tuple[int, int]:
 
 
 def kernel_uv(count: int, phase: float = 0.0, dtype=torch.float64) -> torch.Tensor:
-    """``(TILE * TILE, count, 2)`` light parameters in [0, 1)^2: the strata centres shifted by each tile pixel's R2 shift.
+    """``(TILE * TILE, count, 2)`` light parameters in [0, 1)^2: strata centres moved by each tile pixel's R2 shift.
 
     >>> kernel_uv(16).shape
     torch.Size([16, 16, 2])
