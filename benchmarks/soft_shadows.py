@@ -22,9 +22,10 @@ map from a point on the light along its normal, ``--map`` texels square):
   ``light_sample(frame)``.
 
 Truth: ``data_gen.reference.area_shadow`` with ``--truth-samples`` (256: 16 x 16 strata) stratified
-light samples per pixel. Ray-traced truth costs about a minute per 640x360 frame on this shared
-machine, so the truth (and the stateless methods, which need no history) is evaluated at a schedule
-of frames (``EVAL_*``); the temporal method runs every frame. Errors: RMSE over hit pixels, over the
+light samples per pixel. The truth dominates the run time (256 rays per pixel: 59 M rays per 640x360
+frame), so the default image is 320x180 (``--width 640 --height 360`` for the issue's size) and the
+truth (and the stateless methods, which need no history) is evaluated at a schedule of frames
+(``EVAL_*``); the temporal method runs every frame. Errors: RMSE over hit pixels, over the
 penumbra (truth strictly between 0 and 1), over the pixels the temporal method found disoccluded in
 that frame (orbit) and, for the occluder, over the pixels whose truth changed in the last 2 frames.
 Costs per frame: the torch CPU time of each method (one thread, median over the timed frames; the
