@@ -46,7 +46,15 @@ import traceback
 import numpy as np
 import torch
 
-from . import report_ism, report_pipeline, report_sections, report_shadows, report_upsample  # noqa: F401  (importing them registers the sections)
+from . import (  # noqa: F401  (importing them registers the sections)
+    report_ism,
+    report_lod,
+    report_pipeline,
+    report_sections,
+    report_shadows,
+    report_soft_shadows,
+    report_upsample,
+)
 from .report_context import ReportContext
 from .report_images import albedo_rgb, depth_rgb, flow_rgb, flow_wheel, grey_rgb, ids_rgb, motion_scale, normal_rgb
 from .report_registry import SECTIONS, ReportSection, SectionOutput, register_section

@@ -13,7 +13,6 @@ time defined for every real ``t`` (so frames before 0 and after the end exist).
   creases and pits, for ambient occlusion; a ground plane and a small orbiting occluder; a slow
   camera orbit. ``subdivisions`` makes it smaller for tests (5 -> 20 k triangles, still creased).
 * ``static``: the ``orbit`` objects frozen at t = 0 and a fixed camera.
-
 * ``lod_field``: five creased blobs (82 k triangles each) in a row at 2 to 16 units from a camera
   that dollies out and back along it; one blob spins. :func:`lod_field_lod` and
   :func:`sculpture_lod` give these scenes with level-of-detail chains (``data_gen.lod``).
