@@ -19,9 +19,12 @@ sphere at time 0, ``Renderer.shadow_map``):
   frame needs a new map, the test of the pixel-correct method's jittered map: one render per frame;
   ``plain 4N`` in still and orbit only: a 4N^2 map per moving frame is beyond this benchmark's time);
 * ``pcf3 N``: 3x3 bilinear PCF of the same map;
-* ``pixel-correct N``: ``PixelCorrectShadows`` (the paper's update) on a map jittered by
-  ``map_jitter(frame)``; ``pixel-correct weighted N``: the same with ``update="weighted"``,
-  ``exponent_still=16`` (the confidence-weighted mean).
+* ``plain N jittered`` (still, orbit): the nearest-texel test of the jittered map pixel-correct
+  uses (one test of another sampling of the same light view: how far two single tests differ);
+* ``pixel-correct N``: ``PixelCorrectShadows(update="ema")`` (the paper's update) on a map jittered
+  by ``map_jitter(frame)``; ``pixel-correct weighted N``: the same with ``update="weighted"``,
+  ``exponent_still=16`` (the confidence-weighted mean); ``pixel-correct nearest N``: the default
+  ``update="nearest"`` (the nearest map sample seen so far).
 
 Errors against ``data_gen.reference.hard_shadow`` (exact, one ray per pixel), per frame: mean
 ``|f - truth|`` over the edge band (hit pixels within 2 px of a truth shadow edge) and over all hit
@@ -54,9 +57,12 @@ from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fract
 EDGE_WIDTH = 2  # px: the edge band of the issue (hit pixels within 2 px of a truth shadow edge)
 CORNELL_CONE = 70.0  # degrees: the spot standing in for cornell's area light covers the floor and the lower walls
 CACHE_BYTES = 1 << 30  # the renderer's map cache: every jittered map of the still/orbit runs stays
-M_SWEEP = (4.0, 8.0, 16.0, 32.0)  # still exponents tried (both updates) on the first scene's still motion
+M_SWEEP = (2.0, 4.0, 8.0, 16.0, 32.0)  # still exponents tried (both updates) on the first scene's still motion
 SWEEP_FRAMES = 30  # frames of each sweep run (the issue's convergence horizon)
 WEIGHTED = dict(update="weighted", exponent_still=16.0)  # the confidence-weighted variant compared
+NEAREST = dict(update="nearest")  # the nearest-sample variant compared (the default)
+PAPER = dict(update="ema")  # Scherzer et al.'s update
+KINDS = ("pixel-correct", "pixel-correct weighted", "pixel-correct nearest")  # the variants the targets judge
 
 
 def scene_and_light(name: str):
@@ -78,17 +84,25 @@ def cpu_time(fn):
     return out, time.process_time() - c0
 
 
-def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_settings: dict, log) -> dict:
-    """One (scene, motion): per-frame errors and costs of every method."""
+def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_settings: dict, log,
+               sweep: bool = False, still: dict | None = None) -> dict:
+    """One (scene, motion): per-frame errors and costs of every method.
+
+    ``sweep``: only the two exponent-dependent updates ("ema", "weighted"), no plain tests (the
+    exponent sweep). ``still``: a dict that keeps the held camera's G-buffer and truth between runs
+    (a still motion renders them once)."""
     from data_gen.reference import hard_shadow
 
     n, big = cfg["map"], 4 * cfg["map"]
     w, h = cfg["width"], cfg["height"]
     t0 = scene.time(0)
-    with_big = motion != "occluder"
-    pcs_kinds = {f"pixel-correct {n}": PixelCorrectSettings(**pcs_settings),
+    with_big = motion != "occluder" and not sweep
+    pcs_kinds = {f"pixel-correct {n}": PixelCorrectSettings(**{**PAPER, **pcs_settings}),
                  f"pixel-correct weighted {n}": PixelCorrectSettings(**{**WEIGHTED, **pcs_settings})}
-    methods = [f"plain {n}", f"pcf3 {n}", *pcs_kinds] + ([f"plain {big}"] if with_big else [])
+    if not sweep:
+        pcs_kinds[f"pixel-correct nearest {n}"] = PixelCorrectSettings(**{**pcs_settings, **NEAREST})
+    plain = [] if sweep else [f"plain {n}", f"pcf3 {n}"] + ([f"plain {n} jittered"] if motion != "occluder" else [])
+    methods = [*plain, *pcs_kinds] + ([f"plain {big}"] if with_big else [])
     rows = {m: dict(edge=[], hit=[], wrong_edge=[], recent=[]) for m in methods}
     costs = {m: [] for m in methods}
     taps_cost, flicker_prev, flicker = [], {}, {m: [] for m in methods}
@@ -96,19 +110,19 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
     techniques = {name: PixelCorrectShadows(st) for name, st in pcs_kinds.items()}
     pcs = techniques[f"pixel-correct {n}"]
     truths = []
-    gb_still = truth_still = None
+    still = {} if still is None else still
     for k in range(frames):
         cam_k = scene.camera(0 if motion != "orbit" else k, w, h)
         time_k = scene.time(k) if motion == "occluder" else t0
-        if motion == "still" and gb_still is not None:
-            gb, truth = gb_still, truth_still
+        if motion == "still" and still:
+            gb, truth = still["gbuffer"], still["truth"]
         else:
             cam_p = scene.camera(0 if motion != "orbit" else k - 1, w, h)
             time_p = scene.time(k - 1) if motion == "occluder" else t0
             gb = renderer.render(cam_k, time_k, prev=(cam_p, time_p))
             truth = hard_shadow(renderer, gb, light, time_k)
             if motion == "still":
-                gb_still, truth_still = gb, truth
+                still.update(gbuffer=gb, truth=truth)
         truths.append(truth)
         hit = gb.hit
         band = edge_band(truth, hit, EDGE_WIDTH)
@@ -118,14 +132,18 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
             recent = recent if bool(recent.any()) else None
         time_prev = scene.time(k - 1) if motion == "occluder" else t0
         jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k), moved_since=time_prev)
-        # a moving scene needs a new map every frame: plain shadow mapping then tests the same (jittered)
-        # render as pixel-correct, which costs one map render per frame instead of two
-        plain_map = jit_map if motion == "occluder" else renderer.shadow_map(light, time_k, n)
         outs = {}
-        outs[f"plain {n}"], costs_plain = cpu_time(lambda: shadow_test(gb, plain_map).visibility)
-        costs[f"plain {n}"].append(costs_plain)
-        outs[f"pcf3 {n}"], c = cpu_time(lambda: shadow_test(gb, plain_map, pcf=3).visibility)
-        costs[f"pcf3 {n}"].append(c)
+        if not sweep:
+            # a moving scene needs a new map every frame: plain shadow mapping then tests the same (jittered)
+            # render as pixel-correct, which costs one map render per frame instead of two
+            plain_map = jit_map if motion == "occluder" else renderer.shadow_map(light, time_k, n)
+            outs[f"plain {n}"], costs_plain = cpu_time(lambda: shadow_test(gb, plain_map).visibility)
+            costs[f"plain {n}"].append(costs_plain)
+            outs[f"pcf3 {n}"], c = cpu_time(lambda: shadow_test(gb, plain_map, pcf=3).visibility)
+            costs[f"pcf3 {n}"].append(c)
+            if plain_map is not jit_map:
+                outs[f"plain {n} jittered"], c = cpu_time(lambda: shadow_test(gb, jit_map).visibility)
+                costs[f"plain {n} jittered"].append(c)
         if with_big:
             big_map = renderer.shadow_map(light, time_k, big)
             outs[f"plain {big}"], c = cpu_time(lambda: shadow_test(gb, big_map).visibility)
@@ -160,11 +178,12 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
 
 
 def map_render_times(renderer, light, sizes, t0) -> dict:
-    """Wall seconds of one map render per size (a jitter no frame uses, so nothing is cached)."""
+    """Wall seconds of one map render per size: the unjittered maps the plain methods then test (kept in
+    the renderer's cache, so the motions render none of them again)."""
     out = {}
     for s in sizes:
         w0 = time.perf_counter()
-        renderer.shadow_map(light, t0, s, jitter=(0.1, 0.2))  # a jitter no motion uses: a fresh render
+        renderer.shadow_map(light, t0, s)
         out[str(s)] = time.perf_counter() - w0
     return out
 
@@ -194,7 +213,12 @@ def targets(scene_res: dict, n: int, kind: str = "pixel-correct") -> dict:
         pc, pl = ob["errors"][f"{kind} {n}"]["edge"], ob["errors"][f"plain {n}"]["edge"]
         ratios = [a / b for a, b in zip(pc, pl) if b > 0 and math.isfinite(a) and math.isfinite(b)]
         worst = max(ratios, default=math.nan)
-        res["orbit_edge_never_5pct_worse"] = dict(ok=worst <= 1.05, worst_ratio=worst)
+        jit = ob["errors"].get(f"plain {n} jittered", {}).get("edge", [])
+        noise = max((a / b for a, b in zip(jit, pl) if b > 0), default=math.nan)
+        res["orbit_edge_never_5pct_worse"] = dict(ok=worst <= 1.05, worst_ratio=worst,
+                                                  worst_frame=ratios.index(worst) if ratios else None,
+                                                  median_ratio=statistics.median(ratios) if ratios else math.nan,
+                                                  jittered_plain_worst_ratio=noise)
     oc = scene_res.get("occluder")
     if oc:
         pc, pl = oc["errors"][f"{kind} {n}"]["recent"], oc["errors"][f"plain {n}"]["recent"]
@@ -225,26 +249,27 @@ def run(args) -> dict:
         log(f"{name}: {type(light).__name__}")
         sres = dict(light=type(light).__name__, map_render_s=map_render_times(renderer, light, (args.map, 4 * args.map),
                                                                              scene.time(0)))
+        held = {}
         for motion in ("still", "orbit", "occluder"):
             frames = args.occluder_frames if motion == "occluder" else args.frames
             w0 = time.perf_counter()
-            sres[motion] = run_motion(renderer, scene, light, motion, frames, cfg, {}, log)
+            sres[motion] = run_motion(renderer, scene, light, motion, frames, cfg, {}, log, still=held)
             sres[motion]["wall_s"] = time.perf_counter() - w0
         if si == 0:
             sweep = {}
             for m in M_SWEEP:
                 r = run_motion(renderer, scene, light, "still", min(args.frames, SWEEP_FRAMES), cfg,
-                               dict(exponent_still=m), lambda _: None)
+                               dict(exponent_still=m), lambda _: None, sweep=True, still=held)
                 sweep[f"ema m={m:g}"] = r["errors"][f"pixel-correct {args.map}"]
                 sweep[f"weighted m={m:g}"] = r["errors"][f"pixel-correct weighted {args.map}"]
             sres["exponent_sweep_still"] = sweep
-        sres["targets"] = {kind: targets(sres, args.map, kind) for kind in ("pixel-correct", "pixel-correct weighted")}
+        sres["targets"] = {kind: targets(sres, args.map, kind) for kind in KINDS}
         sres["map_renders"] = renderer.shadow_map_renders
         result["scenes"][name] = sres
         for kind, tg in sres["targets"].items():
             log(f"{name} {kind} targets: " + "; ".join(f"{k} {v['ok']}" for k, v in tg.items()))
-    result["default_settings"] = dict(exponent_still=default.exponent_still, exponent_moving=default.exponent_moving,
-                                      fast_motion=default.fast_motion)
+    result["default_settings"] = dict(update=default.update, exponent_still=default.exponent_still,
+                                      exponent_moving=default.exponent_moving, fast_motion=default.fast_motion)
     return result
 
 

@@ -1192,8 +1192,8 @@ class Renderer:
         texel for texel; ``None`` follows the bounds at ``time``). Geometry that moves out of that
         sphere is outside the map (unoccluded). Spot light: perspective along its axis, field of
         view twice its cone angle (or ``fov_y``), its cone kept for the test. Point lights need a
-        cube map, which is not implemented: SettingsError (use a SpotLight whose cone covers the
-        receivers); rectangular lights are area lights (``data_gen.reference.area_shadow``).
+        cube map: SettingsError here, :meth:`cube_shadow_maps` renders one; rectangular lights
+        are area lights (``data_gen.reference.area_shadow``).
 
         Args:
             light: a :class:`DirectionalLight` or :class:`SpotLight` of the scene.
@@ -1209,35 +1209,65 @@ class Renderer:
         counts the maps rendered.
         """
         if isinstance(light, PointLight):
-            raise SettingsError("shadow_map: a PointLight needs a cube map of six faces, which is not implemented; "
-                                "use a SpotLight whose cone covers the receivers")
+            raise SettingsError("shadow_map: a PointLight needs a cube map of six faces: use Renderer.cube_shadow_maps "
+                                "(tctorch.techniques.shadows.point_light_visibility tests it)")
         if not isinstance(light, (DirectionalLight, SpotLight)):
             raise SettingsError(f"shadow_map: expected a DirectionalLight or SpotLight, got {type(light).__name__}")
-        if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
-            hw = (size, size)
-        elif isinstance(size, (tuple, list)):
-            hw = tuple(size)
-        else:
-            raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
-        if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in hw) \
-                or min(hw) <= 0:
-            raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
-        hw = (int(hw[0]), int(hw[1]))
+        hw = _map_size(size)
         jit = _light_jitter(jitter)
         fit = None if fit_time is None else float(fit_time)
+        kind, cone = ("spot", float(light.cone_angle)) if isinstance(light, SpotLight) else ("directional", None)
+        return self._cached_map(light, time, hw, jit, fit, fov_y, moved_since, kind, cone)
+
+    def cube_shadow_maps(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0),
+                         moved_since: float | None = None):
+        """A point light's cube map: six perspective :class:`ShadowMap` faces (kind ``"spot"``, no cone), cached.
+
+        Faces ``+x, -x, +y, -y, +z, -z`` (world axes), each a square ``size`` x ``size`` map from the
+        light's position with a 90 degree field of view plus one texel each side (so that a face
+        jittered by up to half a texel still covers its quarter of the directions: the faces
+        overlap by about two texels, and ``point_light_visibility`` lets the face of a point's
+        dominant axis decide it). Each face is rendered
+        with the same sub-texel ``jitter`` and cached like :meth:`shadow_map` (per light, face,
+        size, jitter, the moving objects' poses); ``moved_since`` as there. Test them with
+        ``tctorch.techniques.shadows.point_light_visibility`` (or ``shadow_test`` on the list: one
+        channel per face, each 0 outside its face).
+
+        Args:
+            light: a :class:`PointLight`.
+            time: scene time, seconds; size: texels per face side, an int; jitter: ``(2,)`` texels.
+        Returns:
+            a tuple of six ``ShadowMap`` (batch 1).
+        """
+        if not isinstance(light, PointLight):
+            raise SettingsError(f"cube_shadow_maps: expected a PointLight, got {type(light).__name__}")
+        if not isinstance(size, (int, np.integer)) or isinstance(size, bool):
+            raise SettingsError(f"cube_shadow_maps: size must be an int > 0 (square faces), got {size!r}")
+        hw = _map_size(size)
+        jit = _light_jitter(jitter)
+        fov = math.degrees(2.0 * math.atan(1.0 + 2.0 / hw[0]))  # 45 degrees lands one texel inside the edge
+        faces = []
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                d = np.zeros(3)
+                d[axis] = sign
+                # a spot light along the face's axis with the face's 90 degree view; the map keeps no cone
+                face = SpotLight(tuple(light.position), tuple(d), cone_angle=45.0)
+                faces.append(self._cached_map(face, time, hw, jit, None, fov, moved_since, "spot", None))
+        return tuple(faces)
+
+    def _cached_map(self, light, time, hw, jit, fit, fov_y, moved_since, kind, cone):
+        """The cached ``ShadowMap`` of :meth:`shadow_map` and :meth:`cube_shadow_maps` (their notes)."""
         # the map depends on the time only through the poses (they also decide the bounds a fit follows)
         since = None if moved_since is None else float(moved_since)
-        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, self._pose_signature(time),
-               None if since is None else tuple(self._moved_slots(time, since)))
+        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, kind, cone,
+               self._pose_signature(time), None if since is None else tuple(self._moved_slots(time, since)))
         cache = self._shadow_maps
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
         depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit, since)
-        if isinstance(light, SpotLight):
-            sm = ShadowMap(depth, cam, "spot", float(light.cone_angle), dynamic)
-        else:
-            sm = ShadowMap(depth, cam, "directional", None, dynamic)
+        sm = ShadowMap(depth, cam, kind, cone, dynamic)
         self.shadow_map_renders += 1
         cache[key] = sm
         total = sum(v.depth.numel() * v.depth.element_size() for v in cache.values())
@@ -1245,6 +1275,20 @@ class Renderer:
             _, old = cache.popitem(last=False)
             total -= old.depth.numel() * old.depth.element_size()
         return sm
+
+
+def _map_size(size) -> tuple[int, int]:
+    """A map's ``(H, W)`` from an int (square) or a pair of ints > 0."""
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        hw = (size, size)
+    elif isinstance(size, (tuple, list)):
+        hw = tuple(size)
+    else:
+        raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
+    if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in hw) \
+            or min(hw) <= 0:
+        raise SettingsError(f"shadow_map: size must be an int or (H, W) of ints > 0, got {size!r}")
+    return int(hw[0]), int(hw[1])
 
 
 def _light_jitter(jitter) -> torch.Tensor:

@@ -75,8 +75,8 @@ def section(ctx) -> list[str]:
     outs = {}
     # held still: the same view every frame, so no motion (the sequence's G-buffer carries the camera's)
     still = replace(gb, motion=torch.zeros_like(gb.motion), prev_depth=gb.depth)
-    for update in ("ema", "weighted"):
-        kw = dict(update=update) if update == "ema" else dict(update=update, exponent_still=16.0)
+    for update in ("ema", "nearest"):
+        kw = dict(update=update)
         stream, pcs = FrameStream(), PixelCorrectShadows(**kw)
         spent = 0.0
         for k in range(STILL_FRAMES):
@@ -97,10 +97,10 @@ def section(ctx) -> list[str]:
     for name, e, wrong, render_s, test_s in rows:
         rs = "same map" if render_s is None else f"{render_s:.2f}"
         lines.append(f"| {name} | {e:.4f} | {wrong:.4f} | {rs} | {test_s * 1e3:.1f} |")
-    lines += ["", "Image: truth, plain, pixel-correct (weighted), |pixel-correct - truth| (white = 1)."]
+    lines += ["", "Image: truth, plain, pixel-correct (nearest, the default), |pixel-correct - truth| (white = 1)."]
     gap = np.ones((gb.shape[1], SEPARATOR_PX, 3))
-    panel = np.concatenate([_grey(truth), gap, _grey(plain[DEMO_MAP]), gap, _grey(outs["weighted"]), gap,
-                            _grey((outs["weighted"] - truth).abs())], 1)
+    panel = np.concatenate([_grey(truth), gap, _grey(plain[DEMO_MAP]), gap, _grey(outs["nearest"]), gap,
+                            _grey((outs["nearest"] - truth).abs())], 1)
     ctx.cache[IMAGES_KEY] = {"shadows.png": panel}
     return lines
 

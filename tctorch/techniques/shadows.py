@@ -9,6 +9,7 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
   visibility (1 lit, 0 shadowed; in [0, 1] with PCF), the texel-space offset of every point from
   the sample of its texel, and the depth bias used. A sequence of maps tests several lights at once
   (one channel per light).
+* :func:`point_light_visibility` — a point light's visibility from the six faces of its cube map.
 * :class:`ShadowBias` — constant, slope-scaled and normal-offset bias, in texel footprints.
 * :func:`confidence` — Scherzer's shadow-test confidence ``(1 - 2 max(|dx|, |dy|))^m``.
 * :func:`changed_texels`, :func:`map_changed` — texels (and the receivers reading them) whose depth
@@ -44,9 +45,12 @@ Pixel-correct shadows (Scherzer, Jeschke, Wimmer, "Pixel-correct shadow maps wit
 reprojection and shadow test confidence", EGSR 2007): every frame the map is rendered with a new
 sub-texel jitter, every pixel is tested, and the result is blended into the reprojected history
 with the test's confidence as the weight, ``f = conf s + (1 - conf) f(pi(p))``; a cache miss takes
-the current test. A test near its texel's sample is nearly exact (conf -> 1), one near a texel
-border is the least reliable (conf -> 0), so over jittered frames each pixel converges to the test
-of the samples nearest to it: the shadow of a map of unbounded resolution. See
+the current test (``update="ema"``). A test near its texel's sample is nearly exact (conf -> 1),
+one near a texel border is the least reliable (conf -> 0), so over jittered frames each pixel
+converges to the test of the samples nearest to it: the shadow of a map of unbounded
+resolution. The default, ``update="nearest"``, uses the confidence to select instead of to
+blend: each pixel keeps the most confident (nearest) map sample it has seen, carried through
+the reprojection, and tests its receiver against it. See
 :class:`PixelCorrectShadows` for the rule that adapts ``m`` and for the moving-occluder test.
 """
 
@@ -69,7 +73,8 @@ from ..core.gbuffer import GBuffer
 from ..core.reproject import ReprojectSettings, fetch
 
 __all__ = [
-    "ShadowMap", "ShadowBias", "ShadowTest", "shadow_test", "confidence", "changed_texels", "map_changed",
+    "ShadowMap", "ShadowBias", "ShadowTest", "shadow_test", "point_light_visibility", "confidence", "changed_texels",
+    "map_changed",
     "map_jitter",
     "PixelCorrectSettings", "PixelCorrectShadows", "SHADOW_KINDS",
 ]
@@ -91,7 +96,7 @@ DEFAULT_FAST_MOTION = 1.0  # px/frame of mean screen motion at which m (and the 
 DEFAULT_BLUR_TOLERANCE = 0.05  # px^2: the resampling blur a history may gather (std ~0.22 px, under the
 #                                edge band's pixel quantisation)
 DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
-UPDATES = ("ema", "weighted")
+UPDATES = ("ema", "weighted", "nearest")
 
 
 def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
@@ -214,6 +219,10 @@ class ShadowTest(NamedTuple):
         bias: ``(B, L, H, W)`` receivers' dtype, the depth bias used, light-view world units.
         footprint: ``(B, L, H, W)`` receivers' dtype, world units, the size of one texel at the
             receiver (``1 / fx`` orthographic, ``z / fx`` perspective).
+        depth: ``(B, L, H, W)`` receivers' dtype, the (normal-offset) receiver's light-view z,
+            world units, the value compared (less ``bias``) with the map; 0 where not ``inside``.
+        facing: ``(B, L, H, W)`` bool, hit pixels whose geometric normal faces the light (all hit
+            pixels without normals); the others are shadowed by themselves.
     """
 
     visibility: torch.Tensor
@@ -222,6 +231,8 @@ class ShadowTest(NamedTuple):
     texel: torch.Tensor
     bias: torch.Tensor
     footprint: torch.Tensor
+    depth: torch.Tensor | None = None
+    facing: torch.Tensor | None = None
 
 
 def _receivers(points, normals, hit):
@@ -324,7 +335,8 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
     vis = torch.where(hit & facing, vis, torch.zeros((), dtype=ct, device=z.device))
     offset = torch.where(inside[..., None], u - cell - 0.5, torch.zeros_like(u))
     texel = torch.where(inside, texel, torch.zeros_like(texel))
-    return vis, offset, inside, texel, depth_bias, footprint
+    return vis, offset, inside, texel, depth_bias, footprint, torch.where(inside, z, torch.zeros_like(z)), \
+        hit & facing
 
 
 def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: ShadowBias | None = None,
@@ -385,7 +397,41 @@ def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: Shado
     texel = torch.stack([r[3] for r in res], 1)
     dbias = torch.stack([r[4] for r in res], 1).to(out_dt)
     foot = torch.stack([r[5] for r in res], 1).to(out_dt)
-    return ShadowTest(vis, offset, inside, texel, dbias, foot)
+    depth = torch.stack([r[6] for r in res], 1).to(out_dt)
+    facing = torch.stack([r[7] for r in res], 1)
+    return ShadowTest(vis, offset, inside, texel, dbias, foot, depth, facing)
+
+
+def point_light_visibility(points, faces: Sequence[ShadowMap], bias: ShadowBias | None = None,
+                           normals: torch.Tensor | None = None, pcf: int = 0,
+                           hit: torch.Tensor | None = None) -> torch.Tensor:
+    """Visibility of a point light from its cube map: ``(B, 1, H, W)``, 1 lit, 0 shadowed (in [0, 1] with PCF).
+
+    Args:
+        points, bias, normals, pcf, hit: as :func:`shadow_test`.
+        faces: the six perspective ``"spot"`` maps of one light without a cone (e.g.
+            ``data_gen.raycast.Renderer.cube_shadow_maps``), all from the same eye.
+    Returns:
+        per receiver, the visibility from the face whose axis (its camera's view direction) is
+        nearest to the direction from the light to the point (for six axis-aligned faces: the
+        face of the direction's dominant axis), so overlapping faces decide no point twice.
+        PCF kernels are clamped at a face's edge (no reads across faces). 0 at background pixels.
+    """
+    faces = list(faces) if not isinstance(faces, ShadowMap) else [faces]
+    if len(faces) != 6 or not all(isinstance(f, ShadowMap) for f in faces):
+        raise DTypeError(f"faces: expected the six ShadowMaps of a cube map, got {len(faces)} items")
+    if any(f.kind != "spot" or f.cone_angle is not None for f in faces):
+        raise SettingsError("faces: a cube map's faces are perspective ('spot') maps without a cone")
+    eyes = torch.stack([f.camera.position.reshape(-1, 3)[0].to(torch.float64) for f in faces])
+    if not bool(torch.allclose(eyes, eyes[:1].expand_as(eyes), rtol=0.0, atol=1e-9 * (1.0 + float(eyes.abs().max())))):
+        raise SettingsError("faces: the six faces of a cube map must share the light's position")
+    test = shadow_test(points, faces, bias, normals, pcf, hit)
+    pts = _receivers(points, normals, hit)[0]
+    ct = test.visibility.dtype if test.visibility.dtype in (torch.float32, torch.float64) else torch.float32
+    axes = torch.stack([f.camera.world_from_view[0, :3, 2] for f in faces]).to(device=pts.device, dtype=ct)
+    to_point = pts.to(ct) - eyes[0].to(device=pts.device, dtype=ct).view(1, 3, 1, 1)
+    face = torch.einsum("fc,bchw->bfhw", axes, to_point).argmax(1, keepdim=True)
+    return torch.gather(test.visibility, 1, face)
 
 
 def confidence(offset: torch.Tensor, exponent) -> torch.Tensor:
@@ -504,7 +550,9 @@ class PixelCorrectSettings:
     exponent_still: float = DEFAULT_EXPONENT_STILL  # confidence exponent m for a still camera
     exponent_moving: float = DEFAULT_EXPONENT_MOVING  # m at and above fast_motion (0: the current test alone)
     fast_motion: float = DEFAULT_FAST_MOTION  # px/frame of mean screen motion where m reaches exponent_moving
-    update: str = "ema"  # "ema": Scherzer's f = conf s + (1 - conf) f; "weighted": the confidence-weighted mean
+    update: str = "nearest"  # "nearest": the test against the most confident (nearest) map sample seen so far
+    #                         (benchmarks/shadows.py: the best measured); "ema": Scherzer's f = conf s + (1 - conf) f;
+    #                         "weighted": the confidence-weighted mean
     receiver_motion: float = DEFAULT_RECEIVER_MOTION  # texel footprints a receiver may move before its history goes
     blur_tolerance: float = DEFAULT_BLUR_TOLERANCE  # px^2: the current test weighs at least alpha_blur_bound of it
     bias: ShadowBias = field(default_factory=ShadowBias)  # the shadow test's depth bias
@@ -524,6 +572,8 @@ class PixelCorrectSettings:
         check_bool(self.invalidate_moving, "invalidate_moving")
         if self.update not in UPDATES:
             raise SettingsError(f"update: expected one of {UPDATES}, got {self.update!r}")
+        if self.update == "nearest" and self.pcf != 0:
+            raise SettingsError("update='nearest' re-tests single map samples: it needs pcf=0")
         check_range(self.receiver_motion, "receiver_motion", lo=0.0)
         check_range(self.blur_tolerance, "blur_tolerance", lo=0.0, lo_open=True)
         if not isinstance(self.reproject, ReprojectSettings):
@@ -539,8 +589,17 @@ class PixelCorrectShadows(TemporalTechnique):
 
     1. ``s`` = :func:`shadow_test` of every pixel, ``conf`` = :func:`confidence` of its offset
        (1 where the map decides nothing: the test is exact there);
-    2. the history ``f`` is reprojected through ``frame.taps(settings.reproject)`` and blended;
-       a miss takes ``s``. ``update="ema"`` (default) is the paper's
+    2. the history is reprojected through ``frame.taps(settings.reproject)``; a miss takes ``s``.
+       ``update="nearest"`` (default) keeps per pixel the map sample that decided it, its map
+       coordinate (texels of the fixed light view) and depth: the sample of the nearest previous
+       pixel (the bilinear tap of largest weight) is kept where it lies nearer to the pixel's own
+       map coordinate, in the max-norm, than this frame's sample (so its confidence is higher for
+       every ``m``), and the pixel's receiver is tested against it, with the slope bias of its
+       reach (``sqrt(2)`` times its distance, at most the nearest texel's); else this frame's
+       sample and test. A map sample is a depth along a fixed light ray, true for every receiver
+       while nothing moves, so the result is the shadow test against the union of the jittered
+       maps' samples, a map of growing resolution; it stays binary, and resampling blurs nothing
+       (the history holds samples, not shadow values). ``"ema"`` is the paper's
        ``f = conf s + (1 - conf) f(pi(p))`` (:func:`tctorch.core.accumulate.ema`). ``"weighted"``
        is the confidence-weighted mean of the pixel's tests, ``f = (W f(pi(p)) + conf s) / (W + conf)``
        with ``W`` the summed confidence (reprojected with ``f``; a miss starts at ``W = conf``): the
@@ -555,8 +614,17 @@ class PixelCorrectShadows(TemporalTechnique):
        since the previous frame (its ``position`` against the previous frame's, fetched through the
        taps) drops its history too. Both tests are skipped for a frame made with ``scene_static=True``.
 
-    Motion rule: with ``v`` the mean ``|motion|`` (px/frame) over this frame's hit pixels (per batch
-    element) and ``k = max(0, 1 - v / fast_motion)``, the exponent is
+    Why the default is not the paper's EMA (``benchmarks/shadows.py`` measures both): the EMA's
+    error at a pixel is the weighted mean of its tests' errors, the first (coarse) test keeping
+    the weight ``prod(1 - conf_j)``, which stays near ``exp(-n E[conf])`` with
+    ``E[conf] = 2 / ((m + 1) (m + 2))`` for uniform offsets; its steady state weighs the
+    tests' errors by ``conf``, ``3 / (m + 3)`` of one test's. A large ``m`` is accurate but slow
+    (m = 8: about half of the first test's weight is left after 30 frames), a small one fast but
+    coarse; and on a moving camera every bilinear fetch of the blended values blurs the edges.
+    The nearest sample has neither limit.
+
+    Motion rule (``"ema"``, ``"weighted"``): with ``v`` the mean ``|motion|`` (px/frame) over this
+    frame's hit pixels (per batch element) and ``k = max(0, 1 - v / fast_motion)``, the exponent is
     ``m = m_moving + (m_still - m_moving) k`` (Scherzer et al.'s "small m while the camera moves
     fast, large when slow or still", linear in between), and the ``"weighted"`` history weight is
     scaled by ``k``. The defaults (``m_moving = 0``, ``fast_motion = 1`` px/frame) fall back to the
@@ -568,9 +636,11 @@ class PixelCorrectShadows(TemporalTechnique):
     counts in ``v`` in proportion to its screen area.
 
     Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest),
-    ``exponent`` (``(B,)`` m), ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving
-    occluder or receiver), ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``:
-    the summed confidence ``W``).
+    ``exponent`` (``(B,)`` m; None for ``"nearest"``, which needs none), ``sample`` (``"nearest"``:
+    ``(B, 3, H, W)`` the deciding samples' map ``x, y`` (texels) and depth (world units)),
+    ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving occluder or receiver),
+    ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``: the summed
+    confidence ``W``).
 
     Args:
         settings: :class:`PixelCorrectSettings`, or keyword overrides of its fields.
@@ -596,6 +666,7 @@ class PixelCorrectShadows(TemporalTechnique):
         self.exponent: torch.Tensor | None = None
         self.changed: torch.Tensor | None = None
         self.valid: torch.Tensor | None = None
+        self.sample: torch.Tensor | None = None
 
     def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
         """``(B,)`` float64 ``k = max(0, 1 - v / fast_motion)`` of a frame (class notes; 1 without motion)."""
@@ -650,25 +721,36 @@ class PixelCorrectShadows(TemporalTechnique):
         dtype = self.dtype or test.visibility.dtype
         device = self.device or test.visibility.device
         vis = test.visibility.to(dtype=dtype, device=device)
-        k = self.motion_factor(gb)
-        m = float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
-        m_px = m.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
-        # the offset is 0 where the map decides nothing, so conf = 1 there: the test is exact
-        conf = confidence(test.offset.to(dtype=dtype, device=device), m_px)
+        nearest = s.update == "nearest"
+        if nearest:  # the selection needs no exponent (conf is monotone in the distance for every m > 0)
+            k = m = conf = None
+        else:
+            k = self.motion_factor(gb)
+            m = float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
+            m_px = m.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
+            # the offset is 0 where the map decides nothing, so conf = 1 there: the test is exact
+            conf = confidence(test.offset.to(dtype=dtype, device=device), m_px)
         changed = torch.zeros_like(gb.hit, device=device)
         weight = conf
+        sample = None
         if previous is not None and self.shadow is not None:
             taps = frame.taps(s.reproject)
             valid = taps.valid.to(device)
             # the least weight of the current test that keeps the resampling blur within tolerance (a static
             # frame's identity taps resample nothing)
-            blur = None if taps.identity or gb.motion is None else \
+            blur = None if nearest or taps.identity or gb.motion is None else \
                 alpha_blur_bound(gb.motion, float(s.blur_tolerance)).to(dtype=dtype, device=device)
             # a frame marked static (nothing but the camera moved) has no moving occluders or receivers
             if s.invalidate_moving and frame.scene_static is not True:
                 changed = self._moved(frame, previous, taps, test, shadow_map).to(device)
                 valid = valid & ~changed
-            if s.update == "ema":
+            if s.update == "nearest":
+                prev_map = previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
+                if prev_map is None or not prev_map.same_view(shadow_map) or self.sample is None \
+                        or tuple(self.sample.shape[-2:]) != tuple(taps.source_size):
+                    valid = torch.zeros_like(valid)  # the stored samples are coordinates of another light view
+                out, sample = self._nearest(test, shadow_map, vis, taps, valid)
+            elif s.update == "ema":
                 out = ema(fetch(self.shadow, taps), vis, conf if blur is None else torch.maximum(conf, blur), valid)
             else:
                 w_old = fetch(self.weight, taps) * k.to(dtype=dtype, device=device).view(-1, 1, 1, 1)
@@ -683,9 +765,62 @@ class PixelCorrectShadows(TemporalTechnique):
         else:
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
+            if s.update == "nearest":
+                out, sample = self._nearest(test, shadow_map, vis, None, valid)
         if not s.reproject.background:  # else background pixels miss and hold their test, 0
             out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
         frame.remember(self._memo_key, shadow_map)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
         self.weight = weight if s.update == "weighted" else None
+        self.sample = sample if s.update == "nearest" else None
         return out
+
+    def _nearest(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps, valid: torch.Tensor):
+        """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W))`` (class notes).
+
+        ``sample`` holds per pixel the map sample that decided it: its unjittered map coordinate
+        ``(x, y)`` (texels of the fixed light view) and its depth (light-view z, world units). Every
+        stored value is a real sample of some map (where the map decided nothing: the sample of
+        texel 0, which no pixel selects, as it is not nearer than the pixel's own). ``taps`` None (or
+        ``valid`` all False): the current samples alone."""
+        dtype, device = vis.dtype, vis.device
+        sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
+        ws = shadow_map.size[1]
+        tex = test.texel[:, :1].to(device)
+        jit = shadow_map.camera.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
+        flat = shadow_map.depth.to(device=device, dtype=sdt).reshape(shadow_map.depth.shape[0], -1)
+        # this frame's samples: texel centre + the map's jitter, and the texel's depth
+        current = torch.cat((tex % ws, torch.div(tex, ws, rounding_mode="floor")), 1).to(sdt)
+        current = torch.cat((current + jit, _gather(flat, tex[:, 0])[:, None]), 1)
+        if taps is None or not bool(valid.any()):
+            return vis, current
+        hist = self.sample.to(device=device, dtype=sdt)
+        b, _, h, w = vis.shape
+        if taps.identity:
+            best = hist
+        else:
+            # the validated tap of largest bilinear weight: the previous pixel nearest to pi(p) (a chain of
+            # wheres: argmax over the 4 taps' channel is many times slower on CPU)
+            wt, index = taps.weight, taps.index
+            top, idx = wt[:, 0:1], index[:, 0:1]
+            for i in range(1, wt.shape[1]):
+                better = wt[:, i:i + 1] > top
+                top = torch.where(better, wt[:, i:i + 1], top)
+                idx = torch.where(better, index[:, i:i + 1], idx)
+            idx = idx.to(device).reshape(b, 1, -1).expand(b, 3, -1)
+            best = torch.gather(hist.reshape(b, 3, -1), 2, idx).reshape(b, 3, h, w)
+        off = test.offset[:, :2].to(device=device, dtype=sdt)
+        # max-norm distances, texels (conf is monotone in them): the stored sample's from q = current + off
+        near = (best[:, :2] - current[:, :2] - off).abs_()
+        d_best = torch.maximum(near[:, 0:1], near[:, 1:2])
+        closer = d_best < torch.maximum(off[:, 0:1].abs(), off[:, 1:2].abs())
+        facing = test.facing[:, :1].to(device) if test.facing is not None else test.inside[:, :1].to(device)
+        use = closer & facing & valid & test.inside[:, :1].to(device)
+        # the slope term of the bias scales with the sample's reach (on a plane the depth changes by at most
+        # reach * footprint * tan(theta) between the point and the sample; the reach is at most sqrt(2) d_best,
+        # and the test's is sqrt(2) / 2); the constant term stays
+        const = float(self.settings.bias.constant) * test.footprint[:, :1].to(device=device, dtype=sdt)
+        slope = (test.bias[:, :1].to(device=device, dtype=sdt) - const).mul_(d_best.mul_(2.0).clamp_max_(1.0))
+        recv = test.depth[:, :1].to(device=device, dtype=sdt) - const - slope
+        lit = (recv <= best[:, 2:3]).to(dtype)
+        return torch.where(use, lit, vis), torch.where(use, best, current)

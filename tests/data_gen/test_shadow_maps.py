@@ -20,9 +20,9 @@ from data_gen.raycast import Renderer
 from data_gen.reference import hard_shadow
 from data_gen.scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, SpotLight
 from tctorch import GBuffer
-from tctorch.core.errors import SettingsError
+from tctorch.core.errors import DTypeError, SettingsError
 from tctorch.core.frame import FrameStream
-from tctorch.techniques.shadows import PixelCorrectShadows, ShadowMap, map_jitter, shadow_test
+from tctorch.techniques.shadows import PixelCorrectShadows, ShadowMap, map_jitter, point_light_visibility, shadow_test
 from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fraction
 
 FLOOR_HALF = 4.0  # the floor is the square |x|, |z| <= 4 at y = 0
@@ -109,7 +109,6 @@ def test_shadow_test_matches_ray_traced_truth(box_scene, light, jitter):
     dist = edge_distance(pts[:, [0, 2]].double().numpy(), poly)
     slack = EDGE_SLACK * footprint_on_floor(sm, pts, light)
     wrong = (vis != truth)[floor].numpy()
-    assert wrong.any() or True  # a coarse map may still be exact at this view
     assert (dist[wrong] < slack[wrong]).all(), (dist[wrong] / slack[wrong]).max()
     # the shadow is there, and the truth agrees with the polygon away from its edge
     shadowed = (truth == 0)[floor].numpy()
@@ -117,6 +116,41 @@ def test_shadow_test_matches_ray_traced_truth(box_scene, light, jitter):
     # the box's top faces the light: no acne on it
     top = (gb.object_id == 1) & (gb.geometric_normal[:, 1:2] > 0.99) & test.inside
     assert bool(top.any()) and float(vis[top].min()) == 1.0
+
+
+@pytest.mark.parametrize("jitter", [(0.0, 0.0), (0.31, -0.27)], ids=["centred", "jittered"])
+def test_point_light_cube_map_matches_ray_traced_truth(box_scene, jitter):
+    """A point light low over the box: its shadow on the floor spans the cube map's side faces too."""
+    r, cam, gb = box_scene
+    light = PointLight((0.4, 3.5, 0.3))
+    faces = r.cube_shadow_maps(light, 0.0, 48, jitter=jitter)
+    assert len(faces) == 6 and r.cube_shadow_maps(light, 0.0, 48, jitter=jitter)[3] is faces[3]  # cached
+    vis = point_light_visibility(gb, faces)
+    truth = hard_shadow(r, gb, light, 0.0)
+    assert vis.shape == truth.shape and set(vis.unique().tolist()) <= {0.0, 1.0}
+    per_face = shadow_test(gb, faces).inside
+    assert int(per_face.any(1).sum()) == int(gb.hit.sum())  # every receiver lies in some face
+    assert int((per_face.sum((0, 2, 3)) > 0).sum()) >= 3  # the floor and the box reach over several faces
+    floor = (gb.object_id == 0) & gb.hit
+    pts = gb.position.permute(0, 2, 3, 1)[floor[:, 0]].double()
+    dist = edge_distance(pts[:, [0, 2]].numpy(), shadow_polygon(light))
+    # a texel spans at most 1 / fx radians of a 90 degree face: at distance d, d / fx across the ray, and
+    # d / (fx |dir_y|) on the floor
+    ray = pts - torch.tensor(light.position)
+    d = torch.linalg.vector_norm(ray, dim=1)
+    fx = float(faces[0].camera.intrinsics[0, 0, 0])
+    slack = (EDGE_SLACK * d / fx / (ray[:, 1].abs() / d)).numpy()
+    wrong = (vis != truth)[floor].numpy()
+    assert (dist[wrong] < slack[wrong]).all(), (dist[wrong] / slack[wrong]).max()
+    assert (truth == 0)[floor].sum() > 100 and (truth == 1)[floor].sum() > 100
+    with pytest.raises(SettingsError, match="PointLight"):
+        r.cube_shadow_maps(SUN, 0.0, 48)
+    with pytest.raises(SettingsError):
+        r.cube_shadow_maps(light, 0.0, (48, 64))
+    with pytest.raises(DTypeError):
+        point_light_visibility(gb, faces[:5])
+    with pytest.raises(SettingsError, match="cone"):
+        point_light_visibility(gb, [r.shadow_map(SPOT, 0.0, 16)] * 6)
 
 
 @pytest.mark.parametrize("angle", [0.0, 30.0, 60.0, 80.0])
@@ -239,6 +273,13 @@ def test_pixel_correct_converges_held_still(box_scene):
     err_w, wrong_w = _band_errors(out, truth, band)
     err_plain, _ = _band_errors(plain, truth, band)
     assert err_w < err_plain and wrong_w < wrong_plain, (err_w, err_plain, wrong_w, wrong_plain)
+    # the nearest sample gets there in 30 frames too (binary: both errors are the misclassified fraction)
+    stream, nearest = FrameStream(), PixelCorrectShadows(update="nearest")
+    for k in range(30):
+        out = nearest.update(stream.next(gb, cam), r.shadow_map(SUN, 0.0, 48, jitter=map_jitter(k)))
+    err_n, wrong_n = _band_errors(out, truth, band)
+    assert err_n < err_plain and wrong_n < wrong_plain, (err_n, err_plain, wrong_n, wrong_plain)
+    assert set(out[gb.hit].unique().tolist()) <= {0.0, 1.0}
 
 
 def test_moving_occluder_leaves_no_ghost():

@@ -304,6 +304,97 @@ def test_pixel_correct_is_the_confidence_ema(update):
     assert 0.0 < float(out.mean()) < 1.0
 
 
+def test_pixel_correct_nearest_is_the_nearest_sample_seen():
+    """A still camera, update="nearest": each pixel tests its receiver against the map sample nearest to
+    it (max-norm, texels) over every frame so far, with the slope bias of that sample's distance;
+    checked pixel by pixel."""
+    p, n = floor_points(6, 7, seed=3, dtype=torch.float64)
+    p[:, 1] = 0.3 * p[:, 0]  # a tilted floor: a slope bias that depends on the distance
+    n = torch.zeros_like(p)
+    n[:, 0], n[:, 1] = -0.3, 1.0
+    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    gb = floor_gbuffer(p, n)
+    stream, pcs = FrameStream(), PixelCorrectShadows(update="nearest")
+    bias = pcs.settings.bias
+    foot = EXTENT / WS  # world units per texel of the orthographic map
+    tan = 0.3  # of the tilted floor's normal against the light's direction (straight down)
+    best = {}
+    for k in range(8):
+        jit = map_jitter(k)
+        sm = occluder_map(jit, dtype=torch.float64)
+        out = pcs.update(stream.next(gb), sm)
+        u, v = texel_of(p, jit)
+        ref = torch.zeros_like(out)
+        for i in range(6):
+            for j in range(7):
+                cu, cv = math.floor(u[0, i, j]), math.floor(v[0, i, j])
+                qx, qy = float(u[0, i, j]) + jit[0], float(v[0, i, j]) + jit[1]  # unjittered map coordinates
+                sample = (cu + 0.5 + jit[0], cv + 0.5 + jit[1], float(sm.depth[0, 0, cv, cu]))
+                d = max(abs(qx - sample[0]), abs(qy - sample[1]))
+                if (i, j) not in best or d <= best[i, j][0]:
+                    best[i, j] = (d, sample)
+                _, (sx, sy, sd) = best[i, j]
+                # the reach: sqrt(2) times the max-norm distance, at most the nearest texel's sqrt(2) / 2
+                reach = min(math.sqrt(2.0) * max(abs(qx - sx), abs(qy - sy)), math.sqrt(0.5))
+                if (sx, sy) == sample[:2]:  # the current sample: the plain test
+                    reach = math.sqrt(0.5)
+                z = LIGHT_Y - float(p[0, 1, i, j])
+                ref[0, 0, i, j] = float(z - (bias.constant + bias.slope * reach * tan) * foot <= sd)
+        torch.testing.assert_close(out, ref)
+        assert torch.equal(pcs.sample[0, :2].isfinite(), torch.ones(2, 6, 7, dtype=torch.bool))
+    assert 0.0 < float(out.mean()) < 1.0
+    assert bool((out != pcs.test.visibility).any())  # the history decided some pixels
+
+
+def test_pixel_correct_nearest_under_motion_and_changes():
+    """A moving camera: the sample of the nearest previous pixel (the bilinear tap of largest weight) or
+    the current one, whichever is nearer; a new light view and a moving occluder take the current test."""
+    p, n = floor_points(8, 10, dtype=torch.float64)
+    motion = torch.zeros(1, 2, 8, 10)
+    motion[:, 0] = -0.5
+    gb = floor_gbuffer(p, n, motion)
+    stream, pcs = FrameStream(), PixelCorrectShadows(update="nearest")
+    pcs.update(stream.next(gb), occluder_map(map_jitter(0), dtype=torch.float64))
+    prev = pcs.sample.clone()
+    frame = stream.next(gb)
+    out = pcs.update(frame, occluder_map(map_jitter(1), dtype=torch.float64))
+    taps = frame.taps(pcs.settings.reproject)
+    assert not taps.identity and bool(pcs.valid.any())
+    # every stored sample is the current one or one a valid tap read
+    cur = torch.stack(texel_of(p, map_jitter(1)), 1)
+    q = cur + torch.tensor(map_jitter(1), dtype=torch.float64).view(1, 2, 1, 1)
+    top = taps.weight.argmax(1, keepdim=True)  # the reference: argmax (the code chains wheres)
+    kept = prev.reshape(1, 3, -1)[:, :, taps.index.gather(1, top).reshape(-1)].reshape(1, 3, 8, 10)
+    cur_sample = torch.floor(cur) + 0.5 + torch.tensor(map_jitter(1), dtype=torch.float64).view(1, 2, 1, 1)
+    d_cur = (q - cur_sample).abs().amax(1)
+    d_new = (q - pcs.sample[:, :2]).abs().amax(1)
+    assert bool((d_new <= d_cur + 1e-12).all())
+    d_kept = (q - kept[:, :2]).abs().amax(1)
+    assert bool(((d_kept < d_cur) & taps.valid[:, 0]).any())  # the history decides some pixels
+    for i in range(8):
+        for j in range(10):
+            s = pcs.sample[0, :, i, j]
+            if bool(taps.valid[0, 0, i, j]) and d_kept[0, i, j] < d_cur[0, i, j]:
+                assert torch.equal(s, kept[0, :, i, j])
+            else:
+                assert torch.equal(s[:2], cur_sample[0, :, i, j])
+    assert out.shape == (1, 1, 8, 10) and bool(torch.isfinite(out).all())
+    # a new light view: no stored sample is of it
+    other = ShadowMap(occluder_map(dtype=torch.float64).depth, down_camera().with_pose(
+        look_at((0.5, LIGHT_Y, 0.0), (0.5, 0.0, 0.0), up=(0.0, 0.0, -1.0))))
+    torch.testing.assert_close(pcs.update(stream.next(gb), other), shadow_test(gb, other).visibility)
+    # a moving occluder: the pixels whose texels changed take their test
+    still = floor_gbuffer(p, n)
+    stream, pcs = FrameStream(), PixelCorrectShadows(update="nearest")
+    for k in range(4):
+        pcs.update(stream.next(still), occluder_map(map_jitter(k), dtype=torch.float64))
+    out = pcs.update(stream.next(still), occluder_map(map_jitter(4), square=(2, 5, 2, 5), dtype=torch.float64))
+    assert bool(pcs.changed.any())
+    torch.testing.assert_close(out[pcs.changed], pcs.test.visibility[pcs.changed])
+    with pytest.raises(SettingsError, match="pcf"):
+        PixelCorrectShadows(update="nearest", pcf=1)
+
+
 def test_pixel_correct_history_rules():
     p, n = floor_points(8, 8)
     gb = floor_gbuffer(p, n)
@@ -371,7 +462,7 @@ def test_exponent_rule_and_settings():
                 dict(receiver_motion=-1.0)):
         with pytest.raises(SettingsError):
             PixelCorrectShadows(**bad)
-    s = PixelCorrectSettings(pcf=1, reproject=ReprojectSettings(filter="nearest"))
+    s = PixelCorrectSettings(pcf=1, update="ema", reproject=ReprojectSettings(filter="nearest"))
     assert PixelCorrectShadows(s).settings is s
     with pytest.raises(SettingsError):
         PixelCorrectShadows(s, pcf=2)
@@ -410,7 +501,7 @@ def test_blur_bound_under_fractional_motion():
     p, n = floor_points(8, 10, dtype=torch.float64)
     motion = torch.zeros(1, 2, 8, 10, dtype=torch.float64)
     motion[:, 0] = -0.5  # content moves right by half a pixel per frame
-    pcs = PixelCorrectShadows(exponent_still=16.0, fast_motion=1e6, invalidate_moving=False)
+    pcs = PixelCorrectShadows(exponent_still=16.0, fast_motion=1e6, invalidate_moving=False, update="ema")
     stream = FrameStream()
     gb = floor_gbuffer(p, n, motion.float())
     pcs.update(stream.next(gb), occluder_map(map_jitter(0), dtype=torch.float64))
