@@ -1,6 +1,6 @@
 """Shadow maps and pixel-correct shadows (Scherzer et al. 2007) against the ray-traced truth.
 
-    .venv/bin/python -m benchmarks.shadows            # orbit, cornell, sculpture; 640x360
+    .venv/bin/python -m benchmarks.shadows --jobs 3   # orbit, cornell, sculpture; 640x360, the scenes in 3 processes
     .venv/bin/python -m benchmarks.shadows --quick    # orbit, 160x90, 12 frames, maps 256 / 1024 (~1 min)
 
 Writes ``benchmarks/results/shadows[_quick].json`` and ``.png``.
@@ -30,13 +30,17 @@ Errors against ``data_gen.reference.hard_shadow`` (exact, one ray per pixel), pe
 ``|f - truth|`` over the edge band (hit pixels within 2 px of a truth shadow edge) and over all hit
 pixels, the misclassified fraction ``round(f) != truth`` in the band, and, for the occluder motion,
 the error over the pixels whose truth changed in the last 2 frames. Flicker: mean ``|f_t - f_{t-1}|``
-over hit pixels on the still camera. Costs: the map render (wall time of ``light_depth_map``, Embree
-with the renderer's threads), and per frame the process CPU time of the test (plain, PCF) and of
-the pixel-correct update (test + confidence + history fetch + blend + moving-occluder test) with
-one torch thread, median over frames; the reprojection taps, shared by every technique of a frame,
-are timed apart. A sweep of the still exponent ``m`` (both updates, 30 frames) on the first
-scene's still motion shows what the defaults were chosen on. The issue's targets are evaluated
-per scene and variant under ``targets`` (each with the numbers that decide it).
+over hit pixels on the still camera. Costs: the map render (wall time of the first render of the
+unjittered maps, Embree with the renderer's threads; they stay cached), and per frame the process
+CPU time of the test (plain, PCF) and of the pixel-correct update (test + confidence + history
+fetch + blend + moving-occluder test) with one torch thread, median over frames; the reprojection
+taps, shared by every technique of a frame, are timed apart. Held still, the unjittered maps'
+tests (plain, PCF, plain 4N) see the same inputs every frame: they run on the first
+``STILL_REPEATS`` frames (their cost medians) and their output stands for the later frames. A
+sweep of the still exponent ``m`` of the paper's update (30 frames) on the first scene's still
+motion shows what it can reach. The issue's targets are evaluated per scene and variant under
+``targets`` (each with the numbers that decide it). ``--jobs 3`` runs the three scenes in three
+processes (the figures are the same; the CPU times are per process).
 """
 
 from __future__ import annotations
@@ -57,7 +61,8 @@ from tctorch.utils.metrics import edge_band, mean_abs_error, misclassified_fract
 EDGE_WIDTH = 2  # px: the edge band of the issue (hit pixels within 2 px of a truth shadow edge)
 CORNELL_CONE = 70.0  # degrees: the spot standing in for cornell's area light covers the floor and the lower walls
 CACHE_BYTES = 1 << 30  # the renderer's map cache: every jittered map of the still/orbit runs stays
-M_SWEEP = (2.0, 4.0, 8.0, 16.0, 32.0)  # still exponents tried (both updates) on the first scene's still motion
+M_SWEEP = (2.0, 4.0, 8.0, 16.0, 32.0)  # still exponents of the paper's update tried on the first scene's still motion
+STILL_REPEATS = 5  # held still, the unjittered maps' tests (the same inputs every frame) run this many times
 SWEEP_FRAMES = 30  # frames of each sweep run (the issue's convergence horizon)
 WEIGHTED = dict(update="weighted", exponent_still=16.0)  # the confidence-weighted variant compared
 NEAREST = dict(update="nearest")  # the nearest-sample variant compared (the default)
@@ -88,18 +93,18 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
                sweep: bool = False, still: dict | None = None) -> dict:
     """One (scene, motion): per-frame errors and costs of every method.
 
-    ``sweep``: only the two exponent-dependent updates ("ema", "weighted"), no plain tests (the
-    exponent sweep). ``still``: a dict that keeps the held camera's G-buffer and truth between runs
-    (a still motion renders them once)."""
+    ``sweep``: only the paper's update ("ema"), no plain tests (the exponent sweep). ``still``: a
+    dict that keeps the held camera's G-buffer and truth between runs (a still motion renders them
+    once)."""
     from data_gen.reference import hard_shadow
 
     n, big = cfg["map"], 4 * cfg["map"]
     w, h = cfg["width"], cfg["height"]
     t0 = scene.time(0)
     with_big = motion != "occluder" and not sweep
-    pcs_kinds = {f"pixel-correct {n}": PixelCorrectSettings(**{**PAPER, **pcs_settings}),
-                 f"pixel-correct weighted {n}": PixelCorrectSettings(**{**WEIGHTED, **pcs_settings})}
+    pcs_kinds = {f"pixel-correct {n}": PixelCorrectSettings(**{**PAPER, **pcs_settings})}
     if not sweep:
+        pcs_kinds[f"pixel-correct weighted {n}"] = PixelCorrectSettings(**{**WEIGHTED, **pcs_settings})
         pcs_kinds[f"pixel-correct nearest {n}"] = PixelCorrectSettings(**{**pcs_settings, **NEAREST})
     plain = [] if sweep else [f"plain {n}", f"pcf3 {n}"] + ([f"plain {n} jittered"] if motion != "occluder" else [])
     methods = [*plain, *pcs_kinds] + ([f"plain {big}"] if with_big else [])
@@ -109,7 +114,7 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
     stream = FrameStream()
     techniques = {name: PixelCorrectShadows(st) for name, st in pcs_kinds.items()}
     pcs = techniques[f"pixel-correct {n}"]
-    truths = []
+    truths, last = [], {}
     still = {} if still is None else still
     for k in range(frames):
         cam_k = scene.camera(0 if motion != "orbit" else k, w, h)
@@ -133,7 +138,12 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
         time_prev = scene.time(k - 1) if motion == "occluder" else t0
         jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k), moved_since=time_prev)
         outs = {}
-        if not sweep:
+        # held still, the unjittered maps' tests see the same inputs every frame: after STILL_REPEATS frames
+        # (the cost medians) their outputs are those of the last run
+        fixed = motion == "still" and k >= STILL_REPEATS
+        if not sweep and fixed:
+            outs.update({m: last[m] for m in (f"plain {n}", f"pcf3 {n}", f"plain {big}")})
+        elif not sweep:
             # a moving scene needs a new map every frame: plain shadow mapping then tests the same (jittered)
             # render as pixel-correct, which costs one map render per frame instead of two
             plain_map = jit_map if motion == "occluder" else renderer.shadow_map(light, time_k, n)
@@ -141,13 +151,14 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
             costs[f"plain {n}"].append(costs_plain)
             outs[f"pcf3 {n}"], c = cpu_time(lambda: shadow_test(gb, plain_map, pcf=3).visibility)
             costs[f"pcf3 {n}"].append(c)
-            if plain_map is not jit_map:
-                outs[f"plain {n} jittered"], c = cpu_time(lambda: shadow_test(gb, jit_map).visibility)
-                costs[f"plain {n} jittered"].append(c)
-        if with_big:
-            big_map = renderer.shadow_map(light, time_k, big)
-            outs[f"plain {big}"], c = cpu_time(lambda: shadow_test(gb, big_map).visibility)
-            costs[f"plain {big}"].append(c)
+            if with_big:
+                big_map = renderer.shadow_map(light, time_k, big)
+                outs[f"plain {big}"], c = cpu_time(lambda: shadow_test(gb, big_map).visibility)
+                costs[f"plain {big}"].append(c)
+            last = dict(outs)
+        if not sweep and motion != "occluder":
+            outs[f"plain {n} jittered"], c = cpu_time(lambda: shadow_test(gb, jit_map).visibility)
+            costs[f"plain {n} jittered"].append(c)
         frame = stream.next(gb, cam_k, scene_static=motion != "occluder")
         if frame.previous is not None:
             _, c = cpu_time(lambda: frame.taps(pcs.settings.reproject))
@@ -230,44 +241,60 @@ def targets(scene_res: dict, n: int, kind: str = "pixel-correct") -> dict:
     return res
 
 
-def run(args) -> dict:
+def run_scene(args, name: str, si: int) -> dict:
+    """One scene: its three motions, its targets (and on the first scene the exponent sweep)."""
     from data_gen.raycast import Renderer
 
+    torch.set_num_threads(1)
+    cfg = dict(width=args.width, height=args.height, map=args.map)
+
+    def log(msg):
+        print(f"[{name}] {msg}", flush=True)
+
+    scene, light = scene_and_light(name)
+    renderer = Renderer(scene, threads=2)
+    renderer.shadow_map_cache_bytes = CACHE_BYTES
+    log(type(light).__name__)
+    w_scene = time.perf_counter()
+    sres = dict(light=type(light).__name__, map_render_s=map_render_times(renderer, light, (args.map, 4 * args.map),
+                                                                         scene.time(0)))
+    held = {}
+    for motion in ("still", "orbit", "occluder"):
+        frames = args.occluder_frames if motion == "occluder" else args.frames
+        w0 = time.perf_counter()
+        sres[motion] = run_motion(renderer, scene, light, motion, frames, cfg, {}, log, still=held)
+        sres[motion]["wall_s"] = time.perf_counter() - w0
+    if si == 0:
+        sweep = {}
+        for m in M_SWEEP:
+            r = run_motion(renderer, scene, light, "still", min(args.frames, SWEEP_FRAMES), cfg,
+                           dict(exponent_still=m), lambda _: None, sweep=True, still=held)
+            sweep[f"ema m={m:g}"] = r["errors"][f"pixel-correct {args.map}"]
+        sres["exponent_sweep_still"] = sweep
+    sres["targets"] = {kind: targets(sres, args.map, kind) for kind in KINDS}
+    sres["map_renders"] = renderer.shadow_map_renders
+    sres["wall_s"] = time.perf_counter() - w_scene
+    for kind, tg in sres["targets"].items():
+        log(f"{kind} targets: " + "; ".join(f"{k} {v['ok']}" for k, v in tg.items()))
+    return sres
+
+
+def run(args) -> dict:
     torch.set_num_threads(1)
     cfg = dict(width=args.width, height=args.height, map=args.map, frames=args.frames,
                occluder_frames=args.occluder_frames, scenes=args.scenes)
     result = dict(config=cfg, quick=args.quick, cpu=cpu_facts(), torch_threads=1, scenes={})
 
-    def log(msg):
-        print(msg, flush=True)
-
     default = PixelCorrectSettings()
-    for si, name in enumerate(args.scenes):
-        scene, light = scene_and_light(name)
-        renderer = Renderer(scene, threads=2)
-        renderer.shadow_map_cache_bytes = CACHE_BYTES
-        log(f"{name}: {type(light).__name__}")
-        sres = dict(light=type(light).__name__, map_render_s=map_render_times(renderer, light, (args.map, 4 * args.map),
-                                                                             scene.time(0)))
-        held = {}
-        for motion in ("still", "orbit", "occluder"):
-            frames = args.occluder_frames if motion == "occluder" else args.frames
-            w0 = time.perf_counter()
-            sres[motion] = run_motion(renderer, scene, light, motion, frames, cfg, {}, log, still=held)
-            sres[motion]["wall_s"] = time.perf_counter() - w0
-        if si == 0:
-            sweep = {}
-            for m in M_SWEEP:
-                r = run_motion(renderer, scene, light, "still", min(args.frames, SWEEP_FRAMES), cfg,
-                               dict(exponent_still=m), lambda _: None, sweep=True, still=held)
-                sweep[f"ema m={m:g}"] = r["errors"][f"pixel-correct {args.map}"]
-                sweep[f"weighted m={m:g}"] = r["errors"][f"pixel-correct weighted {args.map}"]
-            sres["exponent_sweep_still"] = sweep
-        sres["targets"] = {kind: targets(sres, args.map, kind) for kind in KINDS}
-        sres["map_renders"] = renderer.shadow_map_renders
+    if args.jobs > 1 and len(args.scenes) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(args.jobs, len(args.scenes))) as pool:
+            parts = list(pool.map(run_scene, [args] * len(args.scenes), args.scenes, range(len(args.scenes))))
+    else:
+        parts = [run_scene(args, name, si) for si, name in enumerate(args.scenes)]
+    for name, sres in zip(args.scenes, parts):
         result["scenes"][name] = sres
-        for kind, tg in sres["targets"].items():
-            log(f"{name} {kind} targets: " + "; ".join(f"{k} {v['ok']}" for k, v in tg.items()))
     result["default_settings"] = dict(update=default.update, exponent_still=default.exponent_still,
                                       exponent_moving=default.exponent_moving, fast_motion=default.fast_motion)
     return result
@@ -318,6 +345,7 @@ def main(argv=None) -> dict:
     p.add_argument("--map", type=int, default=1024, help="N: the base map size (plain 4N is the comparison)")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--occluder-frames", type=int, default=16)
+    p.add_argument("--jobs", type=int, default=1, help="scenes run in this many processes at once")
     args = p.parse_args(argv)
     if args.quick:
         args.scenes, args.width, args.height, args.map, args.frames, args.occluder_frames = \

@@ -76,6 +76,8 @@ CHUNK_ALIGN = 64  # rays: chunk starts are multiples of the native kernel's bloc
 CHUNKS_PER_THREAD = 4  # at least this many items per thread when rays allow: uneven items (sky vs dense mesh) balance
 CREASE_ANGLE = 30.0  # degrees: corners whose faces bend more than this get split (flat) normals, as auto-smooth does
 TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenerate: the face normal is used
+VIEW_FIT_RAYS = 9  # per image side: the rays whose segments in the scene's bounds a view-fitted map covers
+VIEW_FIT_MARGIN = 0.05  # of the fitted size: what the bounds reach between neighbouring sampled rays
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
 SHADOW_MAP_CACHE_BYTES = 256 << 20  # depth kept by Renderer.shadow_map: four 4096^2 float32 maps
 
@@ -1096,7 +1098,7 @@ class Renderer:
 
     # --------------------------------------------------------------------------- light view
     def light_camera(self, light, time: float = 0.0, size=(512, 512), fov_y: float | None = None,
-                     jitter=None, fit_time: float | None = None) -> Camera:
+                     jitter=None, fit_time: float | None = None, view: Camera | None = None) -> Camera:
         """The camera a light's depth map is rendered with (see :meth:`light_depth_map`)."""
         hgt, wid = size
         b = self.scene.bounds(float(time) if fit_time is None else float(fit_time))
@@ -1104,9 +1106,12 @@ class Renderer:
         radius = max(0.5 * float(np.linalg.norm(b[1] - b[0])), 1e-12)
         if isinstance(light, DirectionalLight):
             fwd = light.direction
+            extent = 2.0 * radius * max(1.0, hgt / wid)
+            if view is not None:
+                centre, extent = _view_fit(view, b, fwd, hgt, wid)
             eye = centre - fwd * (2.0 * radius)
             pose = look_at(eye, centre, _up_for(fwd))
-            cam = Camera.orthographic_from_extent(2.0 * radius * max(1.0, hgt / wid), wid, hgt, pose)
+            cam = Camera.orthographic_from_extent(extent, wid, hgt, pose)
             return cam if jitter is None else cam.with_jitter(_light_jitter(jitter))
         if isinstance(light, SpotLight):
             eye, fwd = light.position, light.direction
@@ -1164,10 +1169,10 @@ class Renderer:
                 out.append(k)
         return out
 
-    def _light_depth(self, light, time, size, fov_y, jitter, fit_time, moved_since=None):
+    def _light_depth(self, light, time, size, fov_y, jitter, fit_time, moved_since=None, view=None):
         """``(depth, camera, dynamic)``: :meth:`light_depth_map` and its ``(1, 1, H, W)`` bool mask of
         the texels whose nearest surface belongs to an object that moved since ``moved_since``."""
-        cam = self.light_camera(light, time, size, fov_y, jitter, fit_time)
+        cam = self.light_camera(light, time, size, fov_y, jitter, fit_time, view)
         t, slot, *_ = self._trace_np(self._camera_rays(cam), float(time))
         depth = np.where(slot >= 0, t, np.float32(np.inf))
         dynamic = np.isin(slot, np.asarray(self._moved_slots(time, moved_since), np.int32))
@@ -1180,7 +1185,7 @@ class Renderer:
                         for i in self.scene.moving_objects)
 
     def shadow_map(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0), fit_time: float | None = 0.0,
-                   fov_y: float | None = None, moved_since: float | None = None):
+                   fov_y: float | None = None, moved_since: float | None = None, view: Camera | None = None):
         """A light's depth map as a ``tctorch.techniques.shadows.ShadowMap`` (batch 1), cached.
 
         The map's ``dynamic`` mask marks the texels whose nearest surface belongs to an object
@@ -1190,8 +1195,15 @@ class Renderer:
         Directional light: orthographic, framing the bounding sphere of the scene's bounds at
         ``fit_time`` (default 0: one light view for the whole sequence, so successive maps compare
         texel for texel; ``None`` follows the bounds at ``time``). Geometry that moves out of that
-        sphere is outside the map (unoccluded). Spot light: perspective along its axis, field of
-        view twice its cone angle (or ``fov_y``), its cone kept for the test. Point lights need a
+        sphere is outside the map (unoccluded). ``view`` (a perspective ``tctorch.Camera``, batch
+        1) fits a directional map to what that camera sees instead: the part of the bounding
+        scene's bounds inside the camera's frustum (the light-plane box of the segments inside the
+        bounds of ``VIEW_FIT_RAYS^2`` rays over the image, with a margin), its size rounded up to a
+        quarter-octave step of the sphere's and its centre to whole texels, so a slowly moving
+        camera keeps one light view for several frames (a new view makes ``PixelCorrectShadows``
+        drop its history); the depth range stays the sphere's, so every occluder in the scene
+        still casts. Spot light: perspective along its axis, field of view twice its cone angle
+        (or ``fov_y``), its cone kept for the test. Point lights need a
         cube map: SettingsError here, :meth:`cube_shadow_maps` renders one; rectangular lights
         are area lights (``data_gen.reference.area_shadow``).
 
@@ -1200,7 +1212,7 @@ class Renderer:
             time: scene time, seconds (places the moving objects).
             size: texels, an int (square) or ``(H, W)``.
             jitter: ``(2,)`` sub-texel offset of the projection, texels (:meth:`light_depth_map`).
-            fit_time, fov_y, moved_since: as above.
+            fit_time, fov_y, moved_since, view: as above (``view`` only for a directional light).
 
         Maps are cached per (light, size, jitter, fit, the moving objects' poses at ``time``):
         a map is rendered again only if something in the scene moved (or for a new jitter or
@@ -1217,7 +1229,12 @@ class Renderer:
         jit = _light_jitter(jitter)
         fit = None if fit_time is None else float(fit_time)
         kind, cone = ("spot", float(light.cone_angle)) if isinstance(light, SpotLight) else ("directional", None)
-        return self._cached_map(light, time, hw, jit, fit, fov_y, moved_since, kind, cone)
+        if view is not None:
+            if kind != "directional":
+                raise SettingsError("shadow_map: view= fits a directional light's map; a spot light's follows its cone")
+            if not isinstance(view, Camera) or len(view) != 1 or view.orthographic:
+                raise SettingsError("shadow_map: view must be one perspective tctorch.Camera")
+        return self._cached_map(light, time, hw, jit, fit, fov_y, moved_since, kind, cone, view)
 
     def cube_shadow_maps(self, light, time: float = 0.0, size=1024, jitter=(0.0, 0.0),
                          moved_since: float | None = None):
@@ -1256,17 +1273,19 @@ class Renderer:
                 faces.append(self._cached_map(face, time, hw, jit, None, fov, moved_since, "spot", None))
         return tuple(faces)
 
-    def _cached_map(self, light, time, hw, jit, fit, fov_y, moved_since, kind, cone):
+    def _cached_map(self, light, time, hw, jit, fit, fov_y, moved_since, kind, cone, view=None):
         """The cached ``ShadowMap`` of :meth:`shadow_map` and :meth:`cube_shadow_maps` (their notes)."""
         # the map depends on the time only through the poses (they also decide the bounds a fit follows)
         since = None if moved_since is None else float(moved_since)
-        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, kind, cone,
+        fitted = None if view is None else (view.width, view.height, view.intrinsics.numpy().tobytes(),
+                                            view.view_from_world.numpy().tobytes())
+        key = (type(light).__name__, _light_key(light), hw, tuple(jit.tolist()), fov_y, fit, kind, cone, fitted,
                self._pose_signature(time), None if since is None else tuple(self._moved_slots(time, since)))
         cache = self._shadow_maps
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit, since)
+        depth, cam, dynamic = self._light_depth(light, time, hw, fov_y, jit, fit, since, view)
         sm = ShadowMap(depth, cam, kind, cone, dynamic)
         self.shadow_map_renders += 1
         cache[key] = sm
@@ -1275,6 +1294,44 @@ class Renderer:
             _, old = cache.popitem(last=False)
             total -= old.depth.numel() * old.depth.element_size()
         return sm
+
+
+def _view_fit(view: Camera, bounds, fwd: np.ndarray, hgt: int, wid: int):
+    """``(centre (3,), extent_y)`` of a directional map fitted to what ``view`` sees of the scene's box
+    ``bounds`` (:meth:`Renderer.shadow_map`'s notes), world units."""
+    lo_b, hi_b = (np.asarray(v, np.float64) for v in bounds)
+    centre = 0.5 * (lo_b + hi_b)
+    radius = max(0.5 * float(np.linalg.norm(hi_b - lo_b)), 1e-12)
+    eye = view.position[0].numpy()
+    w, h = view.width, view.height
+    g = np.linspace(0.0, 1.0, VIEW_FIT_RAYS)
+    xy = torch.tensor(np.stack(np.meshgrid(g * w, g * h), -1).reshape(1, -1, 2))
+    wfv = view.world_from_view[0].numpy()
+    d = view.pixel_to_view(xy, torch.ones(1, xy.shape[1], dtype=torch.float64))[0].numpy() @ wfv[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # each ray's segment inside the scene's box (slabs; t >= 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        ta, tb = (lo_b - eye) * inv, (hi_b - eye) * inv
+    ta, tb = np.nan_to_num(ta, nan=-np.inf), np.nan_to_num(tb, nan=np.inf)
+    t0 = np.maximum(np.minimum(ta, tb).max(1), 0.0)
+    t1 = np.maximum(ta, tb).min(1)
+    ok = t1 > t0
+    pts = np.concatenate([eye + t0[ok, None] * d[ok], eye + t1[ok, None] * d[ok]])
+    rot = look_at(centre - fwd * (2.0 * radius), centre, _up_for(fwd)).numpy()[:3, :3]  # the light's axes
+    light_xy = (pts - centre) @ rot[:2].T
+    lo = np.maximum(light_xy.min(0), -radius) if len(pts) else np.zeros(2)
+    hi = np.minimum(light_xy.max(0), radius) if len(pts) else np.zeros(2)
+    full = 2.0 * radius * max(1.0, hgt / wid)
+    if len(pts) == 0 or not bool((hi > lo).all()):  # the camera sees nothing of the sphere: the whole sphere
+        return centre, full
+    # the box's corners fall between the sampled rays, and the centre is rounded to a texel: a margin
+    need = max(hi[1] - lo[1], (hi[0] - lo[0]) * hgt / wid) * (1.0 + VIEW_FIT_MARGIN) + 2.0 * full / hgt
+    steps = math.floor(4.0 * math.log2(full / max(need, 1e-12 * full)))  # quarter octaves below the sphere's size
+    extent = full * 2.0 ** (-max(steps, 0) / 4.0)
+    texel = extent / hgt
+    mid = np.round(0.5 * (lo + hi) / texel) * texel  # whole texels from the sphere's centre
+    return centre + mid @ rot[:2], extent
 
 
 def _map_size(size) -> tuple[int, int]:

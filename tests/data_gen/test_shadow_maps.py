@@ -235,6 +235,34 @@ def test_shadow_map_cache_and_lights():
         r.shadow_map(SUN, 0.0, 32, jitter=(0.7, 0.0))
 
 
+def test_directional_map_fitted_to_the_view():
+    """view= fits the sun's map to what a camera sees: finer texels, every visible receiver inside, and
+    the shadow still within one (finer) texel footprint of the exact edge."""
+    scene = Scene([SceneObject("floor", floor_mesh()), SceneObject("box", box_mesh())],
+                  CameraPath(eye=(1.5, 3.0, 3.0), target=(1.0, 0.0, 1.0)))
+    r = Renderer(scene, threads=2)
+    cam = scene.camera(0, 64, 48)
+    gb = r.render(cam, 0.0)
+    whole, fitted = r.shadow_map(SUN, 0.0, 48), r.shadow_map(SUN, 0.0, 48, view=cam)
+    f_whole, f_fit = (float(m.camera.intrinsics[0, 0, 0]) for m in (whole, fitted))
+    assert f_fit > 1.4 * f_whole  # the view sees a part of the scene: texels at least 1.4x finer
+    assert fitted.same_view(r.shadow_map(SUN, 0.0, 48, jitter=(0.2, 0.1), view=cam))  # jitter aside, one view
+    test = shadow_test(gb, fitted)
+    assert bool(test.inside[gb.hit].all())
+    truth = hard_shadow(r, gb, SUN, 0.0)
+    floor = (gb.object_id == 0) & gb.hit
+    pts = gb.position.permute(0, 2, 3, 1)[floor[:, 0]]
+    dist = edge_distance(pts[:, [0, 2]].double().numpy(), shadow_polygon(SUN))
+    slack = EDGE_SLACK * footprint_on_floor(fitted, pts, SUN)
+    wrong = (test.visibility != truth)[floor].numpy()
+    assert (dist[wrong] < slack[wrong]).all(), (dist[wrong] / slack[wrong]).max()
+    assert (truth == 0)[floor].sum() > 50
+    with pytest.raises(SettingsError):
+        r.shadow_map(SPOT, 0.0, 48, view=cam)
+    with pytest.raises(SettingsError):
+        r.shadow_map(SUN, 0.0, 48, view="camera")
+
+
 def test_light_inside_geometry_is_dark(box_scene):
     """A spot light inside the (closed) box sees only its inside: every receiver outside is shadowed."""
     r, _, gb = box_scene
