@@ -149,7 +149,7 @@ def _surface(gbuffer: GBuffer, need_shading: bool = False):
     return flat, batch, points, g, s
 
 
-def _chunks(batch: torch.Tensor, frames: int, per_point: int, max_rays: int):
+def ray_chunks(batch: torch.Tensor, frames: int, per_point: int, max_rays: int):
     """``(frame, start, stop)`` ranges of hit points, at most ``max_rays // per_point`` long.
 
     ``batch`` is sorted (hit pixels come in flat index order), so each frame's points are one
@@ -215,7 +215,7 @@ def ambient_occlusion(renderer: Renderer, gbuffer: GBuffer, time, rays: int = DE
     pattern = fibonacci_lattice(rays)
     axis = shade if shading else geo
     blocked = torch.zeros(len(flat), dtype=torch.int64)
-    for f, a, z in _chunks(batch, b, rays, max_rays):
+    for f, a, z in ray_chunks(batch, b, rays, max_rays):
         u = torch.frac(pattern[None] + shifts[a:z, None])  # (P, R, 2)
         local = cosine_hemisphere(u.to(torch.float32))
         n = axis[a:z]
@@ -270,7 +270,7 @@ def hard_shadow(renderer: Renderer, gbuffer: GBuffer, light, time, cone: bool = 
     times = _frame_times(time, b)
     origins = offset_ray_origin(points, geo.to(torch.float64), renderer.scale)
     lit = torch.zeros(len(flat), dtype=torch.bool)
-    for f, a, z in _chunks(batch, b, 1, max_rays):
+    for f, a, z in ray_chunks(batch, b, 1, max_rays):
         o, g = origins[a:z], geo[a:z]
         d, dist = _direction_to_light(light, o)
         front = (d * g).sum(-1) > 0
@@ -311,7 +311,7 @@ def _rect_light_rays(renderer: Renderer, gbuffer: GBuffer, rect_light: RectLight
     corner = torch.as_tensor(rect_light.corner, dtype=torch.float64)
     eu = torch.as_tensor(rect_light.edge_u, dtype=torch.float64)
     ev = torch.as_tensor(rect_light.edge_v, dtype=torch.float64)
-    for f, a, z in _chunks(batch, b, samples, max_rays):
+    for f, a, z in ray_chunks(batch, b, samples, max_rays):
         uv = torch.frac(pattern[None] + shifts[a:z, None])  # (P, S, 2)
         target = corner + uv[..., :1] * eu + uv[..., 1:] * ev
         v = target - origins[a:z, None]
@@ -407,7 +407,17 @@ def lights_of(scene, kind) -> list:
 __all__ = [
     "ambient_occlusion", "hard_shadow", "area_shadow", "area_irradiance", "fibonacci_lattice", "jittered_strata",
     "cosine_hemisphere", "orthonormal_basis", "pixel_shifts", "lights_of",
-    "DEFAULT_AO_RAYS", "DEFAULT_AREA_SAMPLES", "MAX_RAYS_PER_CHUNK", "LIGHT_TMAX_RELATIVE",
+    "ray_chunks", "DEFAULT_AO_RAYS", "DEFAULT_AREA_SAMPLES", "MAX_RAYS_PER_CHUNK", "LIGHT_TMAX_RELATIVE",
     "LIGHT_MIN_DISTANCE",
 ]
-from .reference_indirect import DEFAULT_INDIRECT_SAMPLES, direct_irradiance, path_traced_indirect, vpl_indirect  # noqa: E402,F401 (issue 14)
+
+# One-bounce indirect light lives in reference_indirect (which imports this module's ray helpers); its
+# names are served from here lazily, so either module may be imported first.
+_INDIRECT = ("DEFAULT_INDIRECT_SAMPLES", "direct_irradiance", "path_traced_indirect", "vpl_indirect")
+
+
+def __getattr__(name: str):
+    if name in _INDIRECT:
+        from . import reference_indirect
+        return getattr(reference_indirect, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -41,6 +41,7 @@ from .reference import (
     cosine_hemisphere,
     fibonacci_lattice,
     pixel_shifts,
+    ray_chunks,
 )
 from .scene import DirectionalLight, PointLight, RectLight, SpotLight
 
@@ -77,17 +78,6 @@ def _image(flat: torch.Tensor, values: torch.Tensor, shape) -> torch.Tensor:
     return out.reshape(b, h, w, 3).permute(0, 3, 1, 2).contiguous()
 
 
-def _ranges(frame: torch.Tensor, frames: int, per_point: int, max_rays: int):
-    """``(frame, start, stop)`` slices of the (frame-sorted) hit points, ``max_rays // per_point`` long."""
-    step = max(1, max_rays // max(per_point, 1))
-    ends = torch.bincount(frame, minlength=frames).cumsum(0).tolist()
-    lo = 0
-    for f, hi in enumerate(ends):
-        for a in range(lo, hi, step):
-            yield f, a, min(hi, a + step)
-        lo = hi
-
-
 def vpl_indirect(renderer: Renderer, gbuffer: GBuffer, vpls: VPLs, time,
                  min_distance: float = DEFAULT_MIN_DISTANCE, max_rays: int = MAX_RAYS_PER_CHUNK) -> torch.Tensor:
     """Indirect irradiance of ``vpls`` with exact visibility (module notes).
@@ -112,7 +102,7 @@ def vpl_indirect(renderer: Renderer, gbuffer: GBuffer, vpls: VPLs, time,
         vp = vpls.position.to(torch.float64)
         flux = vpls.flux.to(torch.float64)
         v64 = VPLs(vp, vpls.normal.to(torch.float64), flux, vpls.key)
-        for f, a, z in _ranges(frame, gbuffer.shape[0], nv, max_rays):
+        for f, a, z in ray_chunks(frame, gbuffer.shape[0], nv, max_rays):
             term, _ = vpl_geometry(p[a:z], n[a:z], v64, float(min_distance))
             pi, li = (term > 0).nonzero(as_tuple=True)
             if len(pi):
@@ -198,7 +188,7 @@ def path_traced_indirect(renderer: Renderer, gbuffer: GBuffer, time, samples: in
     shift_l = pixel_shifts(seed + LIGHT_SHIFT_SALT, b * h * w)[flat]
     pattern = fibonacci_lattice(samples)
     albedo = torch.tensor([o.albedo for o in renderer.scene.objects], dtype=torch.float64)
-    for f, a, z in _ranges(frame, b, samples, max_rays):
+    for f, a, z in ray_chunks(frame, b, samples, max_rays):
         k = z - a
         u = torch.frac(pattern[None] + shift_d[a:z, None])  # (k, R, 2)
         local = cosine_hemisphere(u)
