@@ -17,7 +17,7 @@ from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, Shap
 __all__ = [
     "FLOAT_DTYPES", "check_tensor", "check_shape", "check_float", "check_dtype", "check_same_device",
     "check_finite", "check_finite_sample", "check_range", "settings_from", "resolve_settings", "check_bool",
-    "check_int",
+    "check_int", "check_float_dtype",
 ]
 
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -76,6 +76,13 @@ def check_float(x: torch.Tensor, name: str, allow_half: bool = True) -> torch.Te
     if x.dtype not in ok:
         raise DTypeError(f"{name}: expected a floating tensor ({', '.join(map(str, ok))}), got {x.dtype}")
     return x
+
+
+def check_float_dtype(dtype: torch.dtype | None, name: str = "dtype") -> torch.dtype | None:
+    """A technique's optional state dtype: ``None`` (follow the inputs) or one of :data:`FLOAT_DTYPES`."""
+    if dtype is not None and dtype not in FLOAT_DTYPES:
+        raise DTypeError(f"{name}: expected a floating dtype, got {dtype}")
+    return dtype
 
 
 def check_dtype(x: torch.Tensor, dtypes: Iterable[torch.dtype], name: str) -> torch.Tensor:

@@ -63,7 +63,16 @@ from typing import NamedTuple
 import torch
 
 from ..core.camera import halton
-from ..core.checks import check_bool, check_dtype, check_float, check_int, check_range, check_same_device, check_shape
+from ..core.checks import (
+    check_bool,
+    check_dtype,
+    check_float,
+    check_float_dtype,
+    check_int,
+    check_range,
+    check_same_device,
+    check_shape,
+)
 from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
@@ -616,9 +625,7 @@ class TemporalSoftShadows(TemporalTechnique):
     def __init__(self, settings: TemporalSoftSettings | None = None, *, dtype: torch.dtype | None = None,
                  device=None, **overrides):
         super().__init__(settings, **overrides)
-        if dtype is not None and dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
-            raise DTypeError(f"dtype: expected a floating dtype, got {dtype}")
-        self.dtype = dtype
+        self.dtype = check_float_dtype(dtype)
         self.device = None if device is None else torch.device(device)
         self._memo_key = ("temporal_soft_shadows.map", id(self))
         self._reset_history()

@@ -64,6 +64,7 @@ def test_report_registry_extension_and_failure(tmp_path):
         raise RuntimeError("technique exploded")
 
     before = list(report.SECTIONS)
+    report.SECTIONS[:] = [s for s in before if s.order <= 30]  # the registry is under test, not the techniques
     try:
         report.register_section("Extra", order=40)(extra)
         report.register_section("Broken", order=50)(broken)

@@ -49,6 +49,9 @@ def test_user_module_registers_a_section(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(report, "SECTION_MODULES", ["my_report_sections"])
     before = list(report.SECTIONS)
+    # The registry is under test, not the techniques: only the sections up to the stereo one run
+    # (the shadow, ISM, soft-shadow and LOD sections have their own tests).
+    report.SECTIONS[:] = [s for s in before if s.order <= 60]
     try:
         out = tmp_path / "demo"
         assert main(["demo", "--out", str(out), *TINY]) == 0

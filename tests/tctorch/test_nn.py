@@ -290,7 +290,10 @@ def test_alpha_network_is_a_submodule_and_learns():
             self.steps.append(step.t)
             return torch.sigmoid(self.conv(torch.cat((step.sample - step.history, step.length), 1)))
 
+    torch.manual_seed(0)
     net = Net()
+    with torch.no_grad():  # alpha ~0.88 > 1/n from the second frame: max(alpha, 1/n) passes the gradient
+        net.conv.bias.fill_(2.0)
     cache = RecurrentCache(net)
     assert [p for p in cache.parameters()] == [p for p in net.parameters()]
     samples = torch.rand(1, 4, 3, 12, 16, dtype=torch.float64)
