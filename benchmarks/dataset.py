@@ -354,8 +354,15 @@ def plot(result: dict, path) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes, finishes in about a minute")
+    p.add_argument("--reference-noise-only", action="store_true",
+                   help="only the reference's residual noise (128x96), to results/dataset_reference_noise.json")
     args = p.parse_args(argv)
     q = args.quick
+    if args.reference_noise_only:
+        noise = bench_reference_noise((32, 24) if q else (128, 96), [16, 64] if q else [16, 64, 256])
+        path = write_result("dataset_reference_noise", {"quick": q, "reference_noise": noise})
+        print(f"wrote {path}")
+        return 0
     result = {"quick": q, "machine": machine_info()}
     result["import_seconds"] = import_seconds()
     print(f"import data_gen.dataset in a fresh process: {result['import_seconds']:.1f} s", flush=True)
