@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .core.accumulate import LENGTH_CAP_SLACK, AccumulateSettings, Accumulation
+from .core.accumulate import AccumulateSettings, Accumulation
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
 from .core.checks import check_bool, check_range, resolve_settings
@@ -96,7 +96,7 @@ def _small_change(state: Accumulation, settings: AccumulateSettings, bound: floa
     moving camera's bilinear taps also holds the spread of the neighbours' means (the resampling
     blur), which a new sample would correct as well, so it counts.
     """
-    capped = state.length >= settings.max_length - LENGTH_CAP_SLACK
+    capped = state.capped(settings.max_length)
     var = state.variance()
     a = max(float(settings.alpha), 1.0 / float(settings.max_length)) if settings.use_length else float(settings.alpha)
     change = a * (var + var * state.weight_sq).sqrt()

@@ -222,8 +222,12 @@ class Accumulation(NamedTuple):
         Such a pixel gains next to nothing from another sample (Nehab et al. 2007 reuse it without
         reshading). Needs ``second_moment``; False wherever a value is not finite.
         """
-        capped = self.length >= max_length - LENGTH_CAP_SLACK
-        return capped & (self.standard_error() < max_error).all(1, keepdim=True)
+        return self.capped(max_length) & (self.standard_error() < max_error).all(1, keepdim=True)
+
+    def capped(self, max_length: float) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: the history length is at its cap, ``length >= max_length - LENGTH_CAP_SLACK``
+        (a bilinear fetch of capped lengths lands within rounding of the cap)."""
+        return self.length >= max_length - LENGTH_CAP_SLACK
 
     def packed(self) -> list[torch.Tensor]:
         """The history fields in their packed order, ``[mean, second_moment (if any), length,

@@ -41,13 +41,13 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..core.accumulate import LENGTH_CAP_SLACK, AccumulateSettings, Accumulation, accumulate, reproject_accumulation
+from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from ..core.camera import Camera
 from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, is_static, reprojection_taps
+from ..core.reproject import ReprojectSettings, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     SSAOFrame,
@@ -537,12 +537,12 @@ class TemporalSSAO(TemporalTechnique):
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
                 cur, _, taps = self._reprojection(frame, previous, camera, prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
-                if s.static_reuse and frame.scene_static is not False and \
-                        is_static(cur.motion, camera, prev_camera):
+                # the taps' identity is the reprojection core's static-frame decision (is_static)
+                if s.static_reuse and frame.scene_static is not False and taps.identity:
                     # nothing moved: the depth buffer, hence every pixel's AO, is the previous frame's,
                     # and a count at its cap gains nothing from more samples (the running mean then
                     # only trades its noise for noise of the same size)
-                    keep = valid & (hist.length >= self._acc.max_length - LENGTH_CAP_SLACK)
+                    keep = valid & hist.capped(self._acc.max_length)
                     self.reused = int(keep.sum())
                     if not self.reused:
                         keep = None
