@@ -1,10 +1,13 @@
-"""FramePipeline: every skip on against every skip off, in the same run, on the ``static`` and ``orbit``
-scenes with TemporalSSAO and the reprojection cache of an expensive shader.
+"""FramePipeline: every skip on against every skip off, in the same run, on the ``static``, ``orbit`` and
+``sculpture`` scenes with TemporalSSAO, pixel-correct shadows of the scene's sun and the reprojection
+cache of an expensive shader.
 
 Run:  .venv/bin/python -m benchmarks.pipeline [--quick]
 
-Per scene the G-buffers (Embree, data_gen) are rendered once; then the same frames go through two
-pipelines, ``{"ao": TemporalSSAO}`` plus a cache of the shader below:
+Per scene the G-buffers and the sun's shadow maps (Embree, data_gen; 1024^2, jittered by
+``map_jitter(frame)``, rendered outside the timed frame: the same maps for every mode) are made once;
+then the same frames go through two pipelines, ``{"ao": TemporalSSAO, "shadows": PixelCorrectShadows}``
+plus a cache of the shader below:
 
 * ``on``: PipelineSettings() (static frames, camera-only motion, converged pixels with the refresh);
 * ``off``: every skip off (TSSAO's invalidation over the whole image, every pixel shaded).
@@ -23,8 +26,21 @@ frames. Targets of issue 18 (checked and reported, not asserted): ``static`` per
 skips <= 0.1x of ``orbit``'s; ``orbit`` >= 1.5x fewer shaded pixels with skips at a PSNR difference
 < 0.1 dB.
 
+Two more rows per run:
+
+* ``static_deterministic``: ``static`` again without the shader's dither, on against off. The skips
+  keep a converged pixel's history instead of averaging in new samples; with a noisy shader the two
+  outputs differ by that noise (the dithered row's ``max_abs_diff_on_off_steady``, against the
+  estimator's own standard error), with a deterministic one they must agree to float32 rounding.
+* ``shared_taps`` (``orbit``, every skip off so both sides do the same work): the three techniques in
+  one pipeline (one set of reprojection taps per frame) against each in a pipeline of its own (three
+  sets: the cache alone computes its taps inside its compiled step), CPU time of ``begin`` + ``finish``
+  per frame (the shader and the map renders excluded: the same for both), and the time of one
+  reprojection (``reprojection_taps`` of the frame pair with the default settings). Target: the
+  separate runs cost at least two reprojections more.
+
 Writes benchmarks/results/pipeline.json and pipeline.png (``--quick``: pipeline_quick.*, 192x108, 24
-frames).
+frames; ``--no-shadows``: ``*_no_shadows.*``, the pipeline of cache + TSSAO alone).
 """
 
 from __future__ import annotations
@@ -39,12 +55,15 @@ import torch
 from benchmarks.common import figure_path, machine_info, write_result
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
+from tctorch.core.reproject import ReprojectSettings, reprojection_taps
 from tctorch.pipeline import FramePipeline
+from tctorch.techniques.shadows import PixelCorrectShadows, map_jitter
 from tctorch.techniques.tssao import DEFAULT_FILTER_SAMPLES, TemporalSSAO
 from tctorch.utils.metrics import psnr
 from tctorch.utils.shading import fbm
 
-SCENES = ("static", "orbit")
+SCENES = ("static", "orbit", "sculpture")
+MAP_SIZE = 1024  # texels: the sun's shadow map
 FULL = dict(width=640, height=360, frames=60)
 QUICK = dict(width=192, height=108, frames=24)
 CAP = 8.0  # frames: the cache's history cap (a pixel at the cap may count as converged)
@@ -56,17 +75,18 @@ OCTAVES = 8
 LIGHT = torch.tensor([0.3, -0.8, -0.5])
 
 
-def shade_rows(rows: dict, frame_index: int) -> torch.Tensor:
-    """``(N, 3)`` the shader on ``(N, C)`` rows of position and normal (noise-free without the dither)."""
+def shade_rows(rows: dict, frame_index: int, dither: float = DITHER) -> torch.Tensor:
+    """``(N, 3)`` the shader on ``(N, C)`` rows of position and normal (noise-free for ``frame_index < 0``
+    or ``dither = 0``)."""
     p, n = rows["position"].float(), rows["normal"].float()
     tex = fbm(p, octaves=OCTAVES, frequency=2.0)
     light = LIGHT / LIGHT.norm()
     diffuse = (n * light).sum(-1, keepdim=True).clamp_min(0.0)
     base = (0.2 + 0.8 * diffuse) * tex * torch.tensor([0.9, 0.7, 0.5])
-    if frame_index < 0:
+    if frame_index < 0 or dither == 0:
         return base
     g = torch.Generator().manual_seed(frame_index)
-    return base + DITHER * torch.randn(base.shape, generator=g)
+    return base + dither * torch.randn(base.shape, generator=g)
 
 
 def render(scene_name: str, cfg: dict):
@@ -75,12 +95,15 @@ def render(scene_name: str, cfg: dict):
 
     scene = get_scene(scene_name)
     renderer = Renderer(scene, threads=2)
+    sun = scene.lights[0]
     frames = []
     for f in range(cfg["frames"]):
         cam = scene.camera(f, cfg["width"], cfg["height"])
+        t, t_prev = scene.time(f), scene.time(max(f - 1, 0))
         prev = scene.camera(max(f - 1, 0), cfg["width"], cfg["height"])
-        frames.append((renderer.render(cam, scene.time(f), prev=(prev, scene.time(max(f - 1, 0)))), cam))
-    return frames
+        smap = renderer.shadow_map(sun, t, cfg.get("map_size", MAP_SIZE), jitter=map_jitter(f), moved_since=t_prev)
+        frames.append((renderer.render(cam, t, prev=(prev, t_prev)), cam, smap))
+    return frames, renderer, scene
 
 
 def full_image(gb) -> torch.Tensor:
@@ -92,24 +115,38 @@ def full_image(gb) -> torch.Tensor:
 
 
 THRESHOLD = 0.5 / 255.0  # the pipeline's default convergence bound (DEFAULT_CONVERGED_ERROR)
-SWEEP = (("error", 1.0), ("error", 2.0), ("change", 0.5), ("change", 1.0))  # (converged_test, bound / THRESHOLD)
+SWEEP = (("error", 0.5), ("error", 0.75), ("error", 1.5), ("error", 2.0), ("change", 0.5), ("change", 0.75),
+         ("change", 1.0))  # (converged_test, bound / THRESHOLD); ("error", 1) is the default, the "on" row
+SHARED_REPEATS = 3  # passes over the sequence in the shared-taps row (its saving is a few % of a frame)
 OFF = dict(static=False, camera_only=False, converged=False)
 
 
-def make_pipe(ao: bool, **kw) -> FramePipeline:
+def make_cache() -> ReprojectionCache:
+    return ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP))
+
+
+def make_techniques(ao: bool = True, shadows: bool = True) -> dict:
     techniques = {"ao": TemporalSSAO(samples=AO_SAMPLES, max_samples=AO_MAX_SAMPLES)} if ao else {}
-    return FramePipeline(techniques, cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP)),
-                         **kw)
+    if shadows:
+        techniques["shadows"] = PixelCorrectShadows()
+    return techniques
 
 
-def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
+def make_pipe(ao: bool, shadows: bool = True, **kw) -> FramePipeline:
+    return FramePipeline(make_techniques(ao, shadows), cache=make_cache(), **kw)
+
+
+def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, dither: float = DITHER,
+        shadow_truth: torch.Tensor | None = None) -> dict:
     """The frames through one pipeline per mode (``{name: PipelineSettings overrides}``), in lockstep;
-    per mode the figures of the module notes, and the largest on/off output differences."""
-    pipes = {m: make_pipe(ao, **kw) for m, kw in modes.items()}
+    per mode the figures of the module notes, and the largest on/off output differences; with
+    ``shadow_truth`` ``(1, 1, H, W)`` (the last frame's ray-traced visibility), the mean
+    ``|shadows - truth|`` over its hit pixels per mode."""
+    pipes = {m: make_pipe(ao, shadows, **kw) for m, kw in modes.items()}
     stats = {m: dict(wall=[], cpu=[], shade_cpu=[], shaded=[], taps=[], quality=[]) for m in modes}
-    diff = {"cache": 0.0, "ao": 0.0}
+    diff = {"cache": 0.0} | ({"ao": 0.0} if ao else {}) | ({"shadows": 0.0} if shadows else {})
     steady = int(2 * CAP)  # frames from which every still pixel has had time to converge
-    for f, (gb, cam) in enumerate(frames):
+    for f, (gb, cam, smap) in enumerate(frames):
         outs = {}
         for m, pipe in pipes.items():
             st = stats[m]
@@ -117,9 +154,9 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
             pipe.begin(gb, cam)
             out = torch.zeros(1, 3, *gb.shape[1:])
             c1 = time.process_time()
-            pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
+            pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f, dither), out, layers=("position", "normal"))
             st["shade_cpu"].append(time.process_time() - c1)
-            res = pipe.finish(out)
+            res = pipe.finish(out, {"shadows": (smap,)} if shadows else None)
             st["wall"].append(time.perf_counter() - t0)
             st["cpu"].append(time.process_time() - c0)
             st["shaded"].append(pipe.record.shaded)
@@ -131,6 +168,10 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
             for k in outs["on"]:
                 diff[k] = max(diff[k], float((outs["on"][k] - outs["off"][k]).abs().max()))
     result = {}
+    if shadow_truth is not None and shadows:
+        hit = frames[-1][0].hit
+        result["shadow_error_last_frame"] = {m: float((outs[m]["shadows"] - shadow_truth).abs()[hit].mean())
+                                             for m in modes}
     for m, pipe in pipes.items():
         st, recs = stats[m], pipe.records[1:]
         steps = {k: statistics.median(r.seconds[k] for r in recs) for k in recs[0].seconds}
@@ -145,8 +186,66 @@ def run(frames, modes: dict[str, dict], ao: bool = True) -> dict:
             scene_static=sorted({str(r.scene_static) for r in recs}),
             skipped=sorted({k for r in recs for k in r.skipped}))
     if "on" in modes and "off" in modes:
-        result["max_abs_diff_on_off_steady"] = diff if ao else {"cache": diff["cache"]}
+        result["max_abs_diff_on_off_steady"] = diff
+        # the scale of the noise the skips keep: the cache's own standard error at the steady frames
+        se = pipes["on"].cache.standard_error().amax(1, keepdim=True)
+        result["cache_standard_error_median_last_frame"] = float(se[frames[-1][0].hit].median())
     return result
+
+
+def shared_taps(frames, repeats: int = SHARED_REPEATS) -> dict:
+    """One pipeline of cache + TSSAO + pixel-correct shadows against each in a pipeline of its own,
+    every skip off; CPU seconds per frame of ``begin`` + ``finish`` (module notes), and of one
+    ``reprojection_taps`` call, over ``repeats`` passes of the sequence (fresh techniques each pass;
+    the two sides alternate which runs first): medians over the frames after each pass's first."""
+    t_together, t_alone, t_taps, tap_sets = [], [], [], dict(together=set(), alone=set())
+    for rep in range(repeats):
+        together = FramePipeline(make_techniques(), cache=make_cache(), **OFF)
+        tech = make_techniques()
+        alone = {"cache": FramePipeline(None, cache=make_cache(), **OFF),
+                 "ao": FramePipeline({"ao": tech["ao"]}, **OFF),
+                 "shadows": FramePipeline({"shadows": tech["shadows"]}, **OFF)}
+        prev = None
+        for f, (gb, cam, smap) in enumerate(frames):
+            out = torch.where(gb.hit, full_image(gb), 0.0)  # any sample: the same for both sides
+
+            def run_together():
+                c0 = time.process_time()
+                together.begin(gb, cam)
+                together.finish(out, {"shadows": (smap,)})
+                return time.process_time() - c0, together.record.tap_sets
+
+            def run_alone():
+                c0, sets = time.process_time(), 0
+                for name, pipe in alone.items():
+                    pipe.begin(gb, cam)
+                    if name == "cache":
+                        pipe.finish(out)
+                    else:
+                        pipe.finish(None, {"shadows": (smap,)} if name == "shadows" else None)
+                    sets += pipe.record.tap_sets
+                return time.process_time() - c0, sets
+
+            order = (run_together, run_alone) if (f + rep) % 2 == 0 else (run_alone, run_together)
+            res = {fn: fn() for fn in order}
+            if prev is not None:
+                (tt, st), (ta, sa) = res[run_together], res[run_alone]
+                t_together.append(tt), t_alone.append(ta)
+                tap_sets["together"].add(st), tap_sets["alone"].add(sa)
+                c0 = time.process_time()
+                reprojection_taps(gb, prev[0], ReprojectSettings(), cam, prev[1])
+                t_taps.append(time.process_time() - c0)
+            prev = (gb, cam)
+    tog, alo, taps = (statistics.median(x) for x in (t_together, t_alone, t_taps))
+    saved = sorted(a - t for a, t in zip(t_alone, t_together, strict=True))
+    q = len(saved) // 4
+    return dict(repeats=repeats, frames_timed=len(saved), together_cpu_s=tog, separate_cpu_s=alo,
+                one_reprojection_cpu_s=taps, saved_cpu_s=alo - tog,
+                saved_per_frame_median_cpu_s=statistics.median(saved),
+                saved_per_frame_quartiles_cpu_s=[saved[q], saved[-q - 1]],
+                saved_in_reprojections=(alo - tog) / taps,
+                saved_in_reprojections_median_of_frames=statistics.median(saved) / taps,
+                tap_sets_together=sorted(tap_sets["together"]), tap_sets_separate=sorted(tap_sets["alone"]))
 
 
 def main(argv=None) -> int:
@@ -154,20 +253,30 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="192x108, 24 frames")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default torch's; 1 on a machine shared with other jobs)")
+    ap.add_argument("--no-shadows", action="store_true",
+                    help="the pipeline without pixel-correct shadows (cache + TSSAO; no shared-taps row)")
     args = ap.parse_args(argv)
+    shadows = not args.no_shadows
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     cfg = QUICK if args.quick else FULL
     torch.manual_seed(0)
     result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else "")
-              + (f" --threads {args.threads}" if args.threads is not None else ""), "config": cfg,
+              + (f" --threads {args.threads}" if args.threads is not None else "")
+              + (" --no-shadows" if args.no_shadows else ""), "config": cfg,
+              "techniques": ["cache", "ao"] + (["shadows"] if shadows else []),
               "machine": machine_info(), "scenes": {}}
     for name in SCENES:
-        frames = render(name, cfg)
-        r = run(frames, {"on": {}, "off": OFF})
+        frames, renderer, scene = render(name, cfg)
+        truth = None
+        if name == "static" and shadows:
+            from data_gen.reference import hard_shadow
+            truth = hard_shadow(renderer, frames[-1][0], scene.lights[0], scene.time(len(frames) - 1))
+        r = run(frames, {"on": {}, "off": OFF}, shadows=shadows, shadow_truth=truth)
         on, off = r["on"], r["off"]
         result["scenes"][name] = {
             "on": on, "off": off, "max_abs_diff_on_off_steady": r["max_abs_diff_on_off_steady"],
+            "cache_standard_error_median_last_frame": r["cache_standard_error_median_last_frame"],
             "shaded_ratio_off_over_on": off["shaded_mean"] / max(on["shaded_mean"], 1.0),
             "steady_shaded_ratio_off_over_on": off["shaded_steady"] / max(on["shaded_steady"], 1.0),
             "psnr_on_minus_off_db": on["psnr_db"] - off["psnr_db"],
@@ -178,13 +287,30 @@ def main(argv=None) -> int:
                   f"({x['shaded_steady']:.0f}) of {x['pixels']} px ({x['background_mean']:.0f} background), "
                   f"PSNR {x['psnr_db']:.2f} dB, tap sets {x['tap_sets']}, AO reused {x['ao_reused_steady']:.0f} px, "
                   f"steps {', '.join(f'{k} {v * 1e3:.1f} ms' for k, v in x['steps_s'].items())}")
-        print(f"{name:9s} max |on - off| from frame {int(2 * CAP)}: {r['max_abs_diff_on_off_steady']}")
-        if name == "orbit":
+        print(f"{name:9s} max |on - off| from frame {int(2 * CAP)}: {r['max_abs_diff_on_off_steady']} "
+              f"(the cache's median standard error {r['cache_standard_error_median_last_frame']:.2g})")
+        if "shadow_error_last_frame" in r:
+            result["scenes"][name]["shadow_error_last_frame"] = r["shadow_error_last_frame"]
+            print(f"{name:9s} shadows, mean |f - truth| at the last frame: {r['shadow_error_last_frame']}")
+        if name == "static":
+            det = run(frames, {"on": {}, "off": OFF}, shadows=shadows, dither=0.0, shadow_truth=truth)
+            result["scenes"]["static_deterministic"] = dict(
+                max_abs_diff_on_off_steady=det["max_abs_diff_on_off_steady"],
+                shaded_steady_on=det["on"]["shaded_steady"], shaded_steady_off=det["off"]["shaded_steady"],
+                cpu_steady_s_on=det["on"]["cpu_steady_s"], cpu_steady_s_off=det["off"]["cpu_steady_s"])
+            print(f"static, no dither: max |on - off| from frame {int(2 * CAP)}: {det['max_abs_diff_on_off_steady']}")
+        if name == "orbit" and shadows:
+            sh = shared_taps(frames)
+            result["shared_taps"] = sh
+            print(f"shared taps (orbit, skips off, CPU per frame): one pipeline {sh['together_cpu_s'] * 1e3:.1f} ms "
+                  f"(tap sets {sh['tap_sets_together']}), separately {sh['separate_cpu_s'] * 1e3:.1f} ms (tap sets "
+                  f"{sh['tap_sets_separate']}); one reprojection {sh['one_reprojection_cpu_s'] * 1e3:.1f} ms; saved "
+                  f"{sh['saved_in_reprojections']:.2f} reprojections")
             # the convergence test's trade-off: shaded pixels against PSNR (the cache alone: TSSAO does
             # not change the shade mask)
             modes = {"off": OFF} | {f"{t} {k:g}": dict(converged_test=t, converged_error=k * THRESHOLD)
                                    for t, k in SWEEP}
-            sw = run(frames, modes, ao=False)
+            sw = run(frames, modes, ao=False, shadows=False)
             result["scenes"][name]["sweep"] = {
                 m: dict(shaded_steady=x["shaded_steady"], psnr_db=x["psnr_db"],
                         shaded_ratio_off_over_on=sw["off"]["shaded_steady"] / max(x["shaded_steady"], 1.0),
@@ -199,11 +325,20 @@ def main(argv=None) -> int:
         "static cost with skips <= 0.1 x orbit's (CPU time)": s["on"]["cpu_steady_s"] / o["on"]["cpu_steady_s"],
         "orbit shaded pixels off / on >= 1.5": o["steady_shaded_ratio_off_over_on"],
         "orbit |PSNR on - off| < 0.1 dB": abs(o["psnr_on_minus_off_db"]),
+        "static, deterministic shader: max |on - off| of the cache within float32 rounding (< 1e-6)":
+            result["scenes"]["static_deterministic"]["max_abs_diff_on_off_steady"]["cache"],
     }
+    if shadows:
+        targets["shared taps: separate runs cost >= 2 reprojections more"] = min(
+            result["shared_taps"]["saved_in_reprojections"],
+            result["shared_taps"]["saved_in_reprojections_median_of_frames"])
     passed = {"static cost with skips <= 0.1 x orbit's": lambda v: v <= 0.1,
               "static cost with skips <= 0.1 x orbit's (CPU time)": lambda v: v <= 0.1,
               "orbit shaded pixels off / on >= 1.5": lambda v: v >= 1.5,
-              "orbit |PSNR on - off| < 0.1 dB": lambda v: v < 0.1}
+              "orbit |PSNR on - off| < 0.1 dB": lambda v: v < 0.1,
+              "static, deterministic shader: max |on - off| of the cache within float32 rounding (< 1e-6)":
+                  lambda v: v < 1e-6,
+              "shared taps: separate runs cost >= 2 reprojections more": lambda v: v >= 2.0}
     result["targets"] = {k: dict(value=v, passed=passed[k](v)) for k, v in targets.items()}
     # what the static frame's cost is made of: the shader's call on the refreshed pixels (its fixed
     # per-call cost: ~100 torch ops per octave) against the rest of the frame
@@ -215,7 +350,7 @@ def main(argv=None) -> int:
           .format(**result["static_on_cpu_split_s"]))
     for k, v in result["targets"].items():
         print(f"{'PASS' if v['passed'] else 'FAIL'}  {k}: {v['value']:.3g}")
-    name = "pipeline_quick" if args.quick else "pipeline"
+    name = ("pipeline_quick" if args.quick else "pipeline") + ("_no_shadows" if args.no_shadows else "")
     print(f"wrote {write_result(name, result)}")
     plot(result, figure_path(name))
     return 0
@@ -229,7 +364,7 @@ def plot(result: dict, path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     a = ax[0]
-    names = list(result["scenes"])
+    names = [n for n in result["scenes"] if "on" in result["scenes"][n]]
     for k, mode in enumerate(("on", "off")):
         a.bar([i + 0.4 * k for i in range(len(names))],
               [result["scenes"][n][mode]["cpu_steady_s"] * 1e3 for n in names], 0.4, label=f"skips {mode}")
