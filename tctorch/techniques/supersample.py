@@ -36,7 +36,10 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    neighbour of the same object (``_repair``). Held still, with the signal bound off, >= 99 % of
    the pixels are then exactly the plain mean of their samples (tests/tctorch/test_supersample.py).
 4. Output. The mean of the four sub-pixel values of each pixel: the updated buffer's, and the
-   three others reconstructed at their positions (the current sample where nothing hits).
+   three others reconstructed at their positions (the current sample where nothing hits). At a
+   background sample next to an object that moves otherwise, the object's entries are read too,
+   through a neighbour's chain on the object (``cover_silhouettes``), so the part of the pixel the
+   object covers keeps its coverage instead of eroding to background.
 
 With ``dilate=True`` background pixels next to geometry take the reprojection layers of their
 nearest-depth 3x3 neighbour (:func:`dilate_background`, the depth/motion dilation FSR 2 uses).
@@ -168,6 +171,8 @@ class SupersampleSettings:
     #                                            each entry's own samples
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
     #                       (off: no gain on benchmarks/supersample.py)
+    cover_silhouettes: bool = True  # background samples next to an object moving otherwise also read its
+    #                                 entries through its chain (AmortizedSupersampler._cover): no eroded edges
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
 
     def __post_init__(self):
@@ -187,6 +192,7 @@ class SupersampleSettings:
         if isinstance(self.signal_sigma, bool) or not math.isfinite(self.signal_sigma):
             raise SettingsError(f"signal_sigma: expected a finite number >= 0, got {self.signal_sigma!r}")
         check_bool(self.dilate, "dilate")
+        check_bool(self.cover_silhouettes, "cover_silhouettes")
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -544,6 +550,90 @@ class AmortizedSupersampler(TemporalTechnique):
         d[to // hw, :, to % hw] = d[frm // hw, :, frm % hw]
         ok.view(-1)[to] = True
 
+    def _cover(self, buffers: list[int], allowed: torch.Tensor, ids: torch.Tensor, hit: torch.Tensor,
+               rj: torch.Tensor, vj: torch.Tensor) -> None:
+        """Add a moving object's coverage to the output at background samples next to it.
+
+        A pixel whose sample is background reads its quadrants through the background's chain and
+        the allowed codes of its 3x3 neighbourhood, which leave out an object that moves otherwise
+        (its entries there would trail behind it): where that object covers part of the pixel, its
+        coverage is lost and the silhouette erodes. At those pixels a second tent reconstruction
+        reads the entries of the object alone through the chain of a neighbour of the object's
+        (the first of the 3x3 neighbours, 4-neighbours first, that hits an object whose code is not
+        allowed at the pixel), with that neighbour's displacement (the object's motion, smooth over
+        it) and intact chains; its tent-weighted values and weights are added to the pixel's own
+        reconstruction's before normalising. Held still the object's entries lie a pixel or more
+        from the pixel's targets, outside the tent: nothing changes. ``rj`` ``(B, 3, C, H, W)`` and
+        ``vj`` ``(B, 3, H, W)`` (the output reconstruction of ``buffers`` at their own targets) are
+        updated in place at those pixels.
+        """
+        b, c, h, w = self.shape
+        hw = h * w
+        bg = ~hit
+        near = torch.nn.functional.max_pool2d(hit.to(self.dtype), 3, 1, 1) > 0  # a hit in the 3x3 window
+        px = (bg & near).view(-1).nonzero()[:, 0]
+        if px.numel() == 0:
+            return
+        q, inside = self._neighbours_of(px, ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)))
+        flat = ids.view(-1)
+        codes_p = allowed.view(b, allowed.shape[1], hw)[px // hw, :, px % hw]  # (N, D)
+        foreign = (flat[q][..., None] != codes_p[None]).all(-1)  # (8, N): a code not allowed at the pixel
+        lend = inside & hit.view(-1)[q] & foreign
+        found = lend.any(0)
+        if not bool(found.any()):
+            return
+        first = lend.T.to(torch.uint8).argmax(1)
+        px, codes_p = px[found], codes_p[found]
+        q = q.gather(0, first[None])[0][found]
+        own = self._tent(px, px, buffers, lambda code: (code[..., None] == codes_p[:, None, None]).any(-1),
+                         self._reach, self._intact)
+        other = self._tent(px, q, buffers, lambda code: code == flat[q][:, None, None], self._intact, None)
+        num = own[0] + other[0]  # (C, N, T)
+        wsum = own[1] + other[1]  # (N, T)
+        ok = wsum >= MIN_TENT_WEIGHT
+        val = num / wsum.clamp_min(MIN_TENT_WEIGHT) * ok
+        bi, pix = px // hw, px % hw
+        rj.view(b, len(buffers), c, hw)[bi, :, :, pix] = val.permute(1, 2, 0)
+        vj.view(b, len(buffers), hw)[bi, :, pix] = ok
+
+    def _tent(self, px: torch.Tensor, src: torch.Tensor, buffers: list[int], accept, reach: torch.Tensor,
+              free: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tent reconstruction of :meth:`_reconstruct` at N pixels, unnormalised.
+
+        At pixel ``px`` (N flat (B, H, W) indices), targets = the sub-pixel positions of
+        ``buffers`` (T = K), each read from every buffer of ``buffers`` through the displacement
+        and ``reach`` (``(B, 4, 1, H, W)`` bool) of pixel ``src`` (N; the pixel itself, or a
+        neighbour lending its chain); an entry counts if ``accept(codes)`` (``(N, T, K)`` codes ->
+        bool) or, where ``free`` (``(B, 4, 1, H, W)``) is True at ``src``, if it is written.
+        Returns ``(numerator (C, N, T), weight (N, T))``.
+        """
+        b, c, h, w = self.shape
+        hw, pw = h * w, w + 2
+        dev = px.device
+        k = torch.tensor(buffers, device=dev)
+        bi, sp = src // hw, src % hw
+        off = self._offsets[buffers]  # (K, 2)
+        # (N, T, K, 2): target t of the pixel moved into buffer k's frame, in k's pixel-centre grid
+        centre = self._centres.view(2, hw)[:, px % hw].T[:, None, None]
+        disp = self._disp.view(b, 4, 2, hw)[bi[:, None], k[None], :, sp[:, None]]  # (N, K, 2)
+        z = centre + off[None, :, None] + disp[:, None] - off[None, None]
+        cell = torch.floor(z)
+        u = (z - cell - 0.5).abs_().div_(FINE_SPACING).neg_().add_(1.0)
+        wk = u[..., 0] * u[..., 1]  # (N, T, K)
+        cx = cell[..., 0].clamp(-1.0, float(w)).to(torch.int64)
+        cy = cell[..., 1].clamp(-1.0, float(h)).to(torch.int64)
+        plane = (bi[:, None] * 4 + k[None]) * ((h + 2) * pw) + pw + 1  # (N, K)
+        idx = plane[:, None] + cy * pw + cx  # (N, T, K) into the planes
+        code = self._planes[-1].view(-1)[idx]
+        ok = accept(code)
+        sel = (bi[:, None], k[None], sp[:, None])  # (N, K) of a (B, 4, H * W) mask
+        if free is not None:
+            ok = ok | (free.view(b, 4, hw)[sel][:, None] & (code != UNWRITTEN))
+        ok = ok & reach.view(b, 4, hw)[sel][:, None]
+        wk = wk * ok
+        vals = self._planes[:c].reshape(c, -1)[:, idx]  # (C, N, T, K)
+        return (vals * wk).sum(-1), wk.sum(-1)
+
     def _scratch(self, key: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
         """A per-instance work tensor, reused every frame (a large allocation faults its pages in each time)."""
         t = self._work.get(key)
@@ -711,6 +801,8 @@ class AmortizedSupersampler(TemporalTechnique):
         # read: its entries sit exactly one fine spacing from the other targets, where the tent is 0
         rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
         rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
+        if previous is not None and self.settings.cover_silhouettes:
+            self._cover(others, allowed, ids, g.hit, rj, vj)
         total = torch.where(vj[:, :, None], rj, acc.mean[:, None], out=rj).sum(1)
         total += acc.mean
         self._prev_jitter = jitter

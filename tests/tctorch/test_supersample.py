@@ -570,3 +570,78 @@ def test_shape_is_set_by_the_first_sample_and_reset_frees_it():
     ss.reset()
     ss.update(FrameStream().next(gb, c), x[:, :2])
     assert ss.shape == (1, 2, H, W) and ss.buffers.shape == (1, 4, 2, H, W)
+
+
+def test_tent_matches_reconstruct():
+    """The sparse tent of the silhouette cover (:meth:`_tent`, unnormalised) is the banded output
+    reconstruction's at the pixels it is asked for."""
+    ss = allocated(AmortizedSupersampler(dtype=torch.float64), (2, 2, 9, 7))
+    g = random_state(ss, seed=3)
+    b, c, h, w = ss.shape
+    allowed = torch.randint(-1, 3, (b, 2, h, w), generator=g).double()
+    allowed[:, 1][torch.rand(b, h, w, generator=g) < 0.7] = NO_ID
+    free = torch.rand(b, 4, 1, h, w, generator=g) < 0.5
+    others = [0, 1, 3]
+    values, valid = ss._reconstruct(others, others, c, allowed, free)
+    px = torch.arange(b * h * w)
+    codes = allowed.view(b, 2, h * w)[px // (h * w), :, px % (h * w)]
+    num, wsum = ss._tent(px, px, others, lambda code: (code[..., None] == codes[:, None, None]).any(-1),
+                         ss._reach, free)
+    ok = wsum >= MIN_TENT_WEIGHT
+    got = num / wsum.clamp_min(MIN_TENT_WEIGHT) * ok  # (C, N, T)
+    assert torch.equal(ok.T.reshape(3, b, h, w).transpose(0, 1), valid)
+    assert_close(got.permute(2, 0, 1).reshape(3, c, b, h, w).permute(2, 0, 1, 3, 4), values.permute(1, 2, 0, 3, 4))
+
+
+def moving_square_edges(cover: bool, speed: float, frames: int = 24):
+    """A flat square (value 1) moving ``speed`` px/frame to the right over a background of 0, hit
+    masks at the jittered sample positions; returns the mean error against the exact coverage over
+    the partly covered pixels whose centre is outside the square (the last 8 frames)."""
+    h, w, size, y0 = 14, 48, 8.0, 3.0
+    ss, stream = AmortizedSupersampler(dtype=torch.float64, cover_silhouettes=cover), FrameStream()
+    i = torch.arange(h, dtype=torch.float64).view(1, 1, h, 1)
+    j = torch.arange(w, dtype=torch.float64).view(1, 1, 1, w)
+
+    def overlap(a0, a1, b0, b1):
+        return (torch.minimum(a1, torch.as_tensor(b1)) - torch.maximum(a0, torch.as_tensor(b0))).clamp_min(0.0)
+
+    total, count = 0.0, 0
+    for t in range(frames):
+        x0 = 4.0 + speed * t
+        jx, jy = ss.next_jitter()
+        sx, sy = j + 0.5 + jx, i + 0.5 + jy
+        sq = ((sx >= x0) & (sx < x0 + size) & (sy >= y0) & (sy < y0 + size)).expand(1, 1, h, w)
+        depth = torch.where(sq, 2.0, float("inf")).double()
+        motion = torch.zeros(1, 2, h, w, dtype=torch.float64)
+        motion[:, 0] = torch.where(sq[:, 0], -speed, 0.0)
+        normal = torch.where(sq, torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1), 0.0)
+        gb = GBuffer(hit=sq, depth=depth, prev_depth=depth, motion=motion, normal=normal,
+                     object_id=torch.where(sq, 0, -1).int())
+        out = ss.update(stream.next(gb), sq.double())
+        cover_px = overlap(j, j + 1, x0, x0 + size) * overlap(i, i + 1, y0, y0 + size)
+        cx, cy = j + 0.5, i + 0.5
+        outside = ~((cx >= x0) & (cx < x0 + size) & (cy >= y0) & (cy < y0 + size))
+        edge = (cover_px > 0) & outside
+        if t >= frames - 8:  # (none at a frame where the square's edges fall on pixel edges)
+            total += float((out - cover_px)[edge].sum())
+            count += int(edge.sum())
+    return total / count
+
+
+@pytest.mark.parametrize("speed", [0.37, 0.8, 1.3])
+def test_moving_silhouette_keeps_its_coverage(speed):
+    """Background samples next to a moving object read its entries through its chain: the pixels it
+    partly covers keep their coverage (without the cover they erode toward the background)."""
+    with_cover = moving_square_edges(True, speed)
+    without = moving_square_edges(False, speed)
+    assert abs(with_cover) < 0.15
+    assert abs(with_cover) < abs(without)
+
+
+def test_cover_changes_nothing_held_still():
+    """Held still, the object's entries lie outside the tent of a background pixel's targets."""
+    scene, cam = static_view()
+    outs = {}
+    for cover in (True, False):
+        outs[cover] = run(AmortizedSupersampler(cover_silhouettes=cover), scene, lambda t: cam, 12)[-1]
+    assert torch.equal(outs[True], outs[False])
