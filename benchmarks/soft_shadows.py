@@ -1,6 +1,6 @@
 """Soft shadows of an area light: PCSS and temporal light sampling (Scherzer et al. 2009) against ray-traced truth.
 
-    .venv/bin/python -m benchmarks.soft_shadows            # cornell + orbit, 320x180, 64 frames, maps 512
+    .venv/bin/python -m benchmarks.soft_shadows            # cornell + orbit, 640x360, 64 frames, maps 512
     .venv/bin/python -m benchmarks.soft_shadows --quick    # cornell, 160x90, 16 frames, maps 256 (~1-2 min)
 
 Writes ``benchmarks/results/soft_shadows[_quick].json`` and ``.png``.
@@ -19,24 +19,31 @@ map from a point on the light along its normal, ``--map`` texels square):
 * ``brute 4``, ``brute 16``: the mean hard shadow of 4 / 16 maps per frame, from the strata of the
   light (2 x 2 / 4 x 4) moved by a per-frame Halton(2, 3) shift (no history);
 * ``temporal``: :class:`~tctorch.techniques.soft_shadows.TemporalSoftShadows`, one map per frame from
-  ``light_sample(frame)``.
+  ``light_sample(frame)`` and the map from the light's centre (its PCSS estimates' source; cached
+  by the renderer, so rendered again only on frames where an object moved: those renders are
+  counted in its cost).
 
 Truth: ``data_gen.reference.area_shadow`` with ``--truth-samples`` (256: 16 x 16 strata) stratified
 light samples per pixel. The truth dominates the run time (256 rays per pixel: 59 M rays per 640x360
-frame), so the default image is 320x180 (``--width 640 --height 360`` for the issue's size) and the
-truth (and the stateless methods, which need no history) is evaluated at a schedule of frames
-(``EVAL_*``); the temporal method runs every frame. Errors: RMSE over hit pixels, over the
+frame), so it is cast at every ``--truth-stride``-th pixel each way only (default 2: a quarter of the
+pixels, rows and columns 0, 2, 4, ...; every error is scored on that subset, whose pixel counts the
+JSON records) and at a schedule of frames (``EVAL_*``; the stateless methods, which need no
+history, run there); the temporal method runs every frame. Errors: RMSE over hit pixels, over the
 penumbra (truth strictly between 0 and 1), over the pixels the temporal method found disoccluded in
 that frame (orbit) and, for the occluder, over the pixels whose truth changed in the last 2 frames.
 Costs per frame: the torch CPU time of each method (one thread, median over the timed frames; the
 temporal method's includes its reprojection taps) plus ``maps x`` the median wall time of one map
-render (Embree, the renderer's threads): the "per-frame time incl. map render". The issue's targets
-are evaluated under ``targets`` with the numbers that decide them.
+render (Embree, the renderer's threads): the "per-frame time incl. map render". ``maps`` is 1 for
+PCSS, 4 / 16 for brute force and, for the temporal method, 1 plus the fraction of frames after the
+first on which the renderer returned a new centre map (0 held still and orbiting, 1 with the
+occluder moving). The issue's targets are evaluated under ``targets`` with the numbers that decide
+them (the cost target per motion).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import statistics
 import time
@@ -80,10 +87,18 @@ def schedule(motion: str, frames: int) -> list[int]:
     return sorted({k for e in ends for k in (e - 2, e - 1, e)})
 
 
+def truth_subset(hit: torch.Tensor, stride: int) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: the hit pixels of rows and columns ``0, stride, 2 stride, ...`` (where truth is cast)."""
+    sub = torch.zeros_like(hit)
+    sub[..., ::stride, ::stride] = True
+    return hit & sub
+
+
 def run_motion(renderer, scene, rect, motion: str, cfg: dict, log) -> dict:
     from data_gen.reference import area_shadow
 
     w, h, size, frames = cfg["width"], cfg["height"], cfg["map"], cfg["frames"]
+    stride = cfg["truth_stride"]
     cone = CONES.get(scene.name, 70.0)
     light = RectArea.of(rect)
     t0 = scene.time(0)
@@ -93,7 +108,10 @@ def run_motion(renderer, scene, rect, motion: str, cfg: dict, log) -> dict:
     stream = FrameStream()
     tech = TemporalSoftShadows()
     truths: dict[int, torch.Tensor] = {}
-    gb_still = truth_still = None
+    gb_still = truth_still = centre_prev = None
+    centre_renders = 0  # frames after the first with a new centre map (something in it moved)
+    scored: list[int] = []  # truth pixels scored per evaluated frame
+    fresh_px: list[int] = []  # of them, just disoccluded (the temporal method's cache misses; 0 at frame 0)
     for k in range(frames):
         cam_k = scene.camera(0 if motion != "orbit" else k, w, h)
         time_k = scene.time(k) if motion == "occluder" else t0
@@ -106,19 +124,25 @@ def run_motion(renderer, scene, rect, motion: str, cfg: dict, log) -> dict:
             gb_still = gb
         frame = stream.next(gb, cam_k, scene_static=motion != "occluder")
         sm = renderer.area_light_map(rect, light_sample(k), time_k, size, cone, moved_since=time_p)
-        out_t, c = cpu_time(lambda frame=frame, sm=sm: tech.update(frame, sm, light))
+        centre = renderer.area_light_map(rect, (0.5, 0.5), time_k, size, cone)
+        centre_renders += int(k > 0 and centre is not centre_prev)
+        centre_prev = centre
+        out_t, c = cpu_time(lambda frame=frame, sm=sm, centre=centre: tech.update(frame, sm, light, centre))
         costs["temporal"].append(c)
         if k not in evals:
             continue
+        sub = truth_subset(gb.hit, stride)
+        gb_sub = dataclasses.replace(gb, hit=sub)
         if motion == "still":
             if truth_still is None:
-                truth_still = area_shadow(renderer, gb, rect, time_k, samples=cfg["truth_samples"])
+                truth_still = area_shadow(renderer, gb_sub, rect, time_k, samples=cfg["truth_samples"])
             truth = truth_still
         else:
-            truth = area_shadow(renderer, gb, rect, time_k, samples=cfg["truth_samples"])
+            truth = area_shadow(renderer, gb_sub, rect, time_k, samples=cfg["truth_samples"])
         truths[k] = truth
+        scored.append(int(sub.sum()))
+        fresh_px.append(int((tech.fresh & sub).sum()) if k > 0 else 0)
         outs = {"temporal": out_t}
-        centre = renderer.area_light_map(rect, (0.5, 0.5), time_k, size, cone)
         for name in ("PCSS-16", "PCSS-32"):
             outs[name], c = cpu_time(lambda name=name: pcss(gb, centre, light, name).visibility)
             costs[name].append(c)
@@ -127,7 +151,7 @@ def run_motion(renderer, scene, rect, motion: str, cfg: dict, log) -> dict:
             outs[f"brute {n}"], c = cpu_time(lambda maps=maps: torch.stack([sample_visibility(gb, m)
                                                                             for m in maps]).mean(0))
             costs[f"brute {n}"].append(c)
-        hit = gb.hit
+        hit = sub
         pen = hit & (truth > 0) & (truth < 1)
         fresh = tech.fresh & hit if k > 0 else None
         changed = None
@@ -146,9 +170,12 @@ def run_motion(renderer, scene, rect, motion: str, cfg: dict, log) -> dict:
         log(f"  {motion} frame {k}: hit RMSE " + ", ".join(f"{m} {rows[m]['hit'][-1]:.4f}" for m in METHODS)
             + f" | disoccluded px {0 if fresh is None else int(fresh.sum())}"
             + f" | filtered px {int(tech.filtered.sum())}")
-    return dict(frames=frames, eval_frames=sorted(evals), errors=rows,
+    return dict(frames=frames, eval_frames=sorted(evals), errors=rows, scored_pixels=scored,
+                disoccluded_pixels=fresh_px,
+                image_hit_pixels=int(gb.hit.sum()),
                 torch_cpu_s={m: statistics.median(v[1:] or v) for m, v in costs.items()},
-                temporal_first_frame_cpu_s=costs["temporal"][0])
+                temporal_first_frame_cpu_s=costs["temporal"][0],
+                temporal_centre_map_renders_per_frame=centre_renders / max(frames - 1, 1))
 
 
 def map_render_time(renderer, rect, size, cone, t0, repeats: int = 5) -> float:
@@ -162,8 +189,10 @@ def map_render_time(renderer, rect, size, cone, t0, repeats: int = 5) -> float:
 
 
 def frame_costs(res: dict, map_s: float) -> dict:
-    """Per-frame seconds incl. map renders: torch CPU + maps x map render."""
-    maps = {"PCSS-16": 1, "PCSS-32": 1, "brute 4": 4, "brute 16": 16, "temporal": 1}
+    """Per-frame seconds incl. map renders: torch CPU + maps x map render (the temporal method's centre map
+    counted on the frames it was rendered again)."""
+    maps = {"PCSS-16": 1, "PCSS-32": 1, "brute 4": 4, "brute 16": 16,
+            "temporal": 1 + res["temporal_centre_map_renders_per_frame"]}
     return {m: res["torch_cpu_s"][m] + maps[m] * map_s for m in METHODS}
 
 
@@ -173,11 +202,14 @@ def _at(row: dict, key: str, frame: int) -> float:
 
 def targets(sres: dict) -> dict:
     out = {}
+    per = {m: dict(temporal_s=sres[m]["frame_s"]["temporal"], pcss16_s=sres[m]["frame_s"]["PCSS-16"],
+                   ratio=sres[m]["frame_s"]["temporal"] / sres[m]["frame_s"]["PCSS-16"])
+           for m in ("still", "orbit", "occluder") if m in sres}
+    if per:
+        out["cost_after_first_frame_at_most_pcss16"] = dict(ok=all(v["ratio"] <= 1.0 for v in per.values()),
+                                                            per_motion=per)
     st = sres.get("still")
     if st:
-        c = st["frame_s"]
-        out["cost_after_first_frame_at_most_pcss16"] = dict(ok=c["temporal"] <= c["PCSS-16"], temporal_s=c["temporal"],
-                                                            pcss16_s=c["PCSS-16"], ratio=c["temporal"] / c["PCSS-16"])
         e = st["errors"]
         last = e["temporal"]["frame"][-1]
         for f, frac in ((31, 0.5), (last, 1.0 / 3.0)):
@@ -212,7 +244,8 @@ def targets(sres: dict) -> dict:
     return out
 
 
-def run(args) -> dict:
+def run(args, on_scene=None) -> dict:
+    """The benchmark; ``on_scene(result)`` is called after each scene (the partial result, to write it)."""
     from data_gen.raycast import Renderer
     from data_gen.reference import lights_of
     from data_gen.scene import RectLight
@@ -220,7 +253,7 @@ def run(args) -> dict:
 
     torch.set_num_threads(1)
     cfg = dict(width=args.width, height=args.height, map=args.map, frames=args.frames, scenes=args.scenes,
-               truth_samples=args.truth_samples, motions=args.motions)
+               truth_samples=args.truth_samples, truth_stride=args.truth_stride, motions=args.motions)
     result = dict(config=cfg, quick=args.quick, cpu=cpu_facts(), torch_threads=1, scenes={})
 
     def log(msg):
@@ -242,6 +275,8 @@ def run(args) -> dict:
         sres["targets"] = targets(sres)
         result["scenes"][name] = sres
         log(f"{name} targets: " + "; ".join(f"{k} {v['ok']}" for k, v in sres["targets"].items()))
+        if on_scene is not None:
+            on_scene(result)
     return result
 
 
@@ -287,16 +322,19 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="cornell only, 160x90, 16 frames, maps 256")
     p.add_argument("--scenes", nargs="+", default=["cornell", "orbit"])
     p.add_argument("--motions", nargs="+", default=["still", "orbit", "occluder"])
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=180)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=360)
     p.add_argument("--map", type=int, default=512)
     p.add_argument("--frames", type=int, default=64)
     p.add_argument("--truth-samples", type=int, default=256)
+    p.add_argument("--truth-stride", type=int, default=2, help="truth at every n-th pixel each way (scored there)")
+    p.add_argument("--name", default=None, help="results file name (default soft_shadows[_quick])")
     args = p.parse_args(argv)
     if args.quick:
         args.scenes, args.width, args.height, args.map, args.frames = ["cornell"], 160, 90, 256, 16
-    result = run(args)
-    name = "soft_shadows_quick" if args.quick else "soft_shadows"
+        args.truth_stride = 1
+    name = args.name or ("soft_shadows_quick" if args.quick else "soft_shadows")
+    result = run(args, on_scene=lambda r: write_result(name, r))  # a finished scene is kept if a later one fails
     out = write_result(name, result)
     plot(result, figure_path(name))
     print(f"wrote {out}")

@@ -14,7 +14,7 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
 * :func:`moving_region` — receivers whose blocker-search region sees texels of moving objects.
 * :func:`kernel_uv` — PCSS's interleaved stratified kernels; :func:`standard_error` — the gate's measure.
 * :class:`TemporalSoftShadows` (settings :class:`TemporalSoftSettings`) — the temporal technique
-  on the frame protocol: ``update(frame, shadow_map, light)`` -> ``(B, 1, H, W)`` visibility.
+  on the frame protocol: ``update(frame, shadow_map, light[, centre_map])`` -> ``(B, 1, H, W)`` visibility.
 
 Shadow maps. Every map is a perspective (``"spot"``) :class:`~tctorch.techniques.shadows.ShadowMap`
 whose eye lies on the light and whose view axis is the light's normal (the light's plane is the
@@ -94,6 +94,9 @@ DEFAULT_PRIOR_WEIGHT = 1.0  # light samples the PCSS estimate counts as in psi: 
 #                             point errs about as much as one hard sample where blockers overlap; the best of
 #                             0.25-4 on cornell's moving block (benchmarks/soft_shadows.py)
 DEFAULT_MOVING_HISTORY = 2  # samples the moving region keeps: the best of 0 (restart), 2, 3, 4, 8, 16 there
+CENTRE_MOVING_PRIOR_WEIGHT = 8.0  # light samples the moving region's PCSS prior counts as when it comes from a
+#                                   map of the light's centre (it errs less than a 3-sample window): of 1-32 the
+#                                   one no worse than PCSS-16 on the changed pixels of both benchmark scenes
 DEFAULT_ERROR_THRESHOLD = 0.05  # standard error above which the filter runs: about 4 % visibility steps
 #                                 are what a 8-bit display shows on a mid-grey shadow
 DEFAULT_FILTER_SCALE = 0.5  # filter radius per penumbra width (on screen) at one sample: half the penumbra
@@ -286,13 +289,19 @@ def _inputs(points, normals, hit, mask):
     return points, normals, hit, sel
 
 
-def _check_map(sm: ShadowMap, b: int) -> None:
+def _check_map(sm: ShadowMap, b: int, name: str = "shadow_map") -> None:
     if not isinstance(sm, ShadowMap):
-        raise DTypeError(f"shadow_map: expected a ShadowMap, got {type(sm).__name__}")
+        raise DTypeError(f"{name}: expected a ShadowMap, got {type(sm).__name__}")
     if sm.camera.orthographic:
-        raise SettingsError("shadow_map: soft shadows need a perspective map from a point on the light")
+        raise SettingsError(f"{name}: soft shadows need a perspective map from a point on the light")
     if sm.depth.shape[0] not in (1, b):
-        raise ShapeError(f"shadow_map: a map of batch {sm.depth.shape[0]} for {b} receiver frames (expected 1 or {b})")
+        raise ShapeError(f"{name}: a map of batch {sm.depth.shape[0]} for {b} receiver frames (expected 1 or {b})")
+
+
+def _per_receiver(x: torch.Tensor, mapb: torch.Tensor) -> torch.Tensor:
+    """Rows of a per-map tensor ``(Bm, ...)`` for each receiver: ``(N, ...)``, or ``(1, ...)`` (broadcasting) if
+    ``Bm == 1`` (one map for every receiver: gathering ``N`` copies costs more than the arithmetic on them)."""
+    return x if x.shape[0] == 1 else x[mapb]
 
 
 def _receivers(points, normals, sel, sm: ShadowMap, ct) -> _Receivers:
@@ -308,10 +317,14 @@ def _receivers(points, normals, sel, sm: ShadowMap, ct) -> _Receivers:
     if p.numel() and not (bool(torch.isfinite(p).all()) and bool(torch.isfinite(n).all())):
         raise NonFiniteError("pcss: the receivers' positions or normals have NaN/Inf at hit pixels")
     vfw = sm.camera.view_from_world.to(device=p.device, dtype=ct)  # (Bm, 4, 4)
-    rot, trans = vfw[:, :3, :3][mapb], vfw[:, :3, 3][mapb]  # (N, 3, 3), (N, 3)
-    # row-wise products: a batched matmul of N tiny matrices costs far more on the CPU
-    pv = (rot * p[:, None, :]).sum(-1) + trans
-    nv = (rot * n[:, None, :]).sum(-1)
+    if vfw.shape[0] == 1:
+        rot, trans = vfw[0, :3, :3], vfw[0, :3, 3]
+        pv, nv = p @ rot.T + trans, n @ rot.T
+    else:
+        rot, trans = vfw[:, :3, :3][mapb], vfw[:, :3, 3][mapb]  # (N, 3, 3), (N, 3)
+        # row-wise products: a batched matmul of N tiny matrices costs far more on the CPU
+        pv = (rot * p[:, None, :]).sum(-1) + trans
+        nv = (rot * n[:, None, :]).sum(-1)
     z = pv[:, 2]
     front = z > MIN_LIGHT_DEPTH
     proj = pv[:, :2] / torch.where(front, z, torch.ones_like(z))[:, None]
@@ -340,9 +353,9 @@ def _taps(rec: _Receivers, sm: ShadowMap, offsets: torch.Tensor | None, scale: t
     """
     cam = sm.camera
     hs, ws = sm.size
-    kmat = cam.intrinsics.to(device=rec.z.device, dtype=ct)[rec.mapb]  # (N, 3, 3)
+    kmat = _per_receiver(cam.intrinsics.to(device=rec.z.device, dtype=ct), rec.mapb)  # (N or 1, 3, 3)
     fx, fy, cx, cy = kmat[:, 0, 0], kmat[:, 1, 1], kmat[:, 0, 2], kmat[:, 1, 2]
-    jit = cam.jitter.to(device=rec.z.device, dtype=ct).expand(sm.depth.shape[0], 2)[rec.mapb]
+    jit = _per_receiver(cam.jitter.to(device=rec.z.device, dtype=ct).expand(sm.depth.shape[0], 2), rec.mapb)
     pl = rec.plane
     if offsets is None:
         xy = rec.proj[:, None]
@@ -492,14 +505,15 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
     vfw = shadow_map.camera.view_from_world.to(rec.z.device)
     cs = light.points(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64))
     cv = torch.einsum("bij,kj->bki", vfw[:, :3, :3], cs.to(rec.z.device)) + vfw[:, None, :3, 3]
-    reach = cv[..., :2].abs().amax(1).to(ct)[rec.mapb]  # (N, 2) light half-extent about the eye, world
-    kmat = shadow_map.camera.intrinsics.to(device=rec.z.device, dtype=ct)[rec.mapb]
+    reach = _per_receiver(cv[..., :2].abs().amax(1).to(ct), rec.mapb)  # (N or 1, 2) light half-extent, world
+    kmat = _per_receiver(shadow_map.camera.intrinsics.to(device=rec.z.device, dtype=ct), rec.mapb)
     fx, fy, cx, cy = kmat[:, 0, 0], kmat[:, 1, 1], kmat[:, 0, 2], kmat[:, 1, 2]
     # a moving blocker lies at or beyond the nearest moving texel's depth: the light scaled by k at that depth
     # bounds where it can be (none nearer than the search reaches either)
     dyn_depth = torch.where(shadow_map.dynamic, shadow_map.depth, torch.full((), math.inf, dtype=shadow_map.depth.dtype,
                                                                              device=shadow_map.depth.device))
-    z_dyn = dyn_depth.reshape(dyn_depth.shape[0], -1).amin(1).to(device=rec.z.device, dtype=ct)[rec.mapb]
+    z_dyn = _per_receiver(dyn_depth.reshape(dyn_depth.shape[0], -1).amin(1).to(device=rec.z.device, dtype=ct),
+                          rec.mapb)
     z_near = torch.maximum(z_dyn, near_fraction * rec.z)
     k = (1.0 / z_near - 1.0 / rec.z).clamp_min(0.0)
     u = fx * rec.proj[:, 0] + cx
@@ -540,6 +554,9 @@ class TemporalSoftSettings:
     invalidate_moving: bool = True  # restart (and fall back to PCSS) where moving objects reach the shadow
     moving_history: int = DEFAULT_MOVING_HISTORY  # samples the moving region keeps (a sliding window, PCSS
     #                                              its new prior); 0: the paper's restart, the output is PCSS
+    moving_prior_weight: float | None = None  # light samples the moving region's new PCSS prior counts as;
+    #                                           None: CENTRE_MOVING_PRIOR_WEIGHT where update is given a centre
+    #                                           map, else prior_weight (the off-centre estimate's weight)
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
 
     def __post_init__(self):
@@ -554,6 +571,10 @@ class TemporalSoftSettings:
         check_range(self.plane_tolerance, "plane_tolerance", lo=0.0, lo_open=True)
         check_range(self.normal_cos, "normal_cos", -1.0, 1.0)
         check_range(self.bias, "bias", lo=0.0)
+        if self.moving_prior_weight is not None:
+            check_range(self.moving_prior_weight, "moving_prior_weight", lo=0.0)
+            if not math.isfinite(float(self.moving_prior_weight)):
+                raise SettingsError(f"moving_prior_weight: expected a finite number, got {self.moving_prior_weight}")
         for name in ("prior_weight", "error_threshold", "filter_scale", "max_radius", "plane_tolerance", "bias"):
             if not math.isfinite(float(getattr(self, name))):
                 raise SettingsError(f"{name}: expected a finite number, got {getattr(self, name)}")
@@ -575,12 +596,16 @@ def standard_error(psi: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
 
 
 class TemporalSoftShadows(TemporalTechnique):
-    """``update(frame, shadow_map, light)`` -> ``(B, 1, H, W)`` float visibility of an area light in [0, 1] (1 lit).
+    """``update(frame, shadow_map, light[, centre_map])`` -> ``(B, 1, H, W)`` float visibility in [0, 1] (1 lit).
 
     Per frame (``frame.gbuffer`` needs ``hit``, ``position``, ``geometric_normal`` or ``normal``,
     ``depth`` and what the reprojection tests read; ``frame.camera`` is needed for the filter's
     screen radius; ``shadow_map`` is this frame's map from the light point :func:`light_sample`
-    of the frame (its eye; module notes), batch 1 or ``B``; ``light`` the :class:`RectArea`):
+    of the frame (its eye; module notes), batch 1 or ``B``; ``light`` the :class:`RectArea`;
+    ``centre_map``, optional, a map of this frame's scene from the light's centre (batch 1 or
+    ``B``), the source of every PCSS estimate below instead of ``shadow_map``: PCSS from an
+    off-centre point of the light errs more than from its centre (its kernel is the light seen
+    from one corner), and a renderer that caches maps renders it once while nothing in it moves):
 
     1. ``s`` = :func:`sample_visibility` of every pixel (the hard shadow of this frame's light point);
     2. the per-pixel state (sum of the hard results, their count ``n``, the PCSS estimate ``p`` and
@@ -588,13 +613,15 @@ class TemporalSoftShadows(TemporalTechnique):
        ``sum += s``, ``n += 1`` and ``psi = (sum + w p) / (n + w)`` with ``w = prior_weight``: the
        paper's ``(s + sum) / (n + 1)`` with the disocclusion estimate counted as ``w`` samples, so
        the estimate blends into the sampled result as samples accumulate;
-    3. disoccluded pixels (cache misses) start over: ``p`` = :func:`pcss` of this frame's map
-       (``settings.pcss``, by default PCSS-16, whose filter is the paper's fixed 4 x 4 kernel),
+    3. disoccluded pixels (cache misses) start over: ``p`` = :func:`pcss` of ``centre_map`` (else
+       of this frame's map; ``settings.pcss``, by default PCSS-16, whose filter is the paper's
+       fixed 4 x 4 kernel),
        ``sum = s``, ``n = 1``, and this frame shows ``p``;
     4. moving objects: where :func:`moving_region` finds texels of moving objects (the maps'
        ``dynamic`` masks, this frame's and the previous frame's map) in a pixel's blocker search,
        the history is cut to its last ``moving_history`` samples (``sum`` and ``n`` scaled to
-       ``n = moving_history``) and ``p`` becomes this frame's PCSS, so the shadow follows the
+       ``n = moving_history``) and ``p`` becomes this frame's PCSS (of ``centre_map`` where given),
+       counting as ``moving_prior_weight`` samples there this frame, so the shadow follows the
        object with a window of ``moving_history + 1`` samples and the PCSS prior;
        ``moving_history=0`` is the paper's fallback: the pixel restarts as in 3 and shows PCSS
        (PCSS from an off-centre light point errs more than from the centre, which the window
@@ -635,10 +662,17 @@ class TemporalSoftShadows(TemporalTechnique):
         self.shadow = self.psi = self.count = self.error = None
         self.filtered = self.fresh = self.restarted = self.valid = None
 
-    def _check_inputs(self, frame: Frame, shadow_map: ShadowMap, light: RectArea) -> None:
+    def _check_inputs(self, frame: Frame, shadow_map: ShadowMap, light: RectArea,
+                      centre_map: ShadowMap | None = None) -> None:
         if not isinstance(shadow_map, ShadowMap):
             raise DTypeError(f"TemporalSoftShadows.update: expected a ShadowMap, got {type(shadow_map).__name__}")
         _check_map(shadow_map, frame.shape[0])
+        if centre_map is not None:
+            if not isinstance(centre_map, ShadowMap):
+                raise DTypeError(f"TemporalSoftShadows.update: centre_map: expected a ShadowMap or None, got "
+                                 f"{type(centre_map).__name__}")
+            _check_map(centre_map, frame.shape[0], "centre_map")
+            check_same_device(("shadow_map", shadow_map.depth), ("centre_map", centre_map.depth))
         if not isinstance(light, RectArea):
             raise DTypeError(f"TemporalSoftShadows.update: expected a RectArea, got {type(light).__name__}")
         gb = frame.gbuffer
@@ -648,7 +682,8 @@ class TemporalSoftShadows(TemporalTechnique):
             raise ShapeError("TemporalSoftShadows.update: the filter needs the frame's camera and 'depth' layer")
 
     @torch.no_grad()
-    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap, light: RectArea) -> torch.Tensor:
+    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap, light: RectArea,
+              centre_map: ShadowMap | None = None) -> torch.Tensor:
         s = self.settings
         gb = frame.gbuffer
         nrm = gb.geometric_normal if gb.geometric_normal is not None else gb.normal
@@ -691,13 +726,19 @@ class TemporalSoftShadows(TemporalTechnique):
         pen = torch.zeros_like(est)
         need = start | fallback
         if bool(need.any()):
-            res = pcss(gb.position, shadow_map, light, s.pcss, nrm, gb.hit, need)
+            source = shadow_map if centre_map is None else centre_map
+            res = pcss(gb.position, source, light, s.pcss, nrm, gb.hit, need)
             est, pen = res.visibility.to(dtype=ct, device=device), res.penumbra.to(dtype=ct, device=device)
         total = torch.where(keep, old[:, 0:1] + sample, sample)
         count = torch.where(keep, old[:, 1:2] + 1.0, torch.ones_like(sample))
         prior = torch.where(keep & ~fallback, old[:, 2:3], est)
         penumbra = torch.where(keep & ~fallback, old[:, 3:4], pen)
         wp = float(s.prior_weight)
+        wm = s.moving_prior_weight
+        if wm is None:
+            wm = wp if centre_map is None else CENTRE_MOVING_PRIOR_WEIGHT
+        if wm != wp and bool(fallback.any()):
+            wp = torch.where(fallback, float(wm), wp).to(ct)
         psi = ((total + wp * prior) / (count + wp)).clamp(0.0, 1.0)
         err = standard_error(psi, count)
         if s.gate == "always":

@@ -329,3 +329,91 @@ def test_temporal_bad_input_and_settings():
         TemporalSoftShadows(pcss="PCSS-16")
     t64 = TemporalSoftShadows(dtype=torch.float64)
     assert t64.update(FrameStream().next(gb, viewer()), map_from((0.0, 0.0, 0.0)), light()).dtype == torch.float64
+
+
+# ------------------------------------------------------------------------------- the centre map
+def test_centre_map_is_the_pcss_start():
+    """With a centre map, disoccluded pixels' first value (and the restart's PCSS) is PCSS of that map."""
+    gb = receivers()
+    cam = viewer()
+    centre = map_from((0.0, 0.0, 0.0))
+    stream, tech = FrameStream(), TemporalSoftShadows()
+    out0 = tech.update(stream.next(gb, cam, scene_static=True), map_from(_eye(0)), light(), centre)
+    assert torch.equal(out0, pcss(gb, centre, light()).visibility)  # frame 0: every pixel is disoccluded
+    # a centre map that differs from the frame's (its occluder moved): the start reads it, not the frame's map
+    other = map_from((0.0, 0.0, 0.0), occ=(-0.4, 1.6, -1.0, 1.0))
+    out_o = TemporalSoftShadows().update(FrameStream().next(gb, cam), map_from(_eye(0)), light(), other)
+    assert torch.equal(out_o, pcss(gb, other, light()).visibility)
+    assert not torch.equal(out_o, pcss(gb, map_from(_eye(0)), light()).visibility)
+    for k in (1, 2):
+        tech.update(stream.next(gb, cam, scene_static=True), map_from(_eye(k)), light(), centre)
+    depth = gb.depth.clone()
+    depth[..., : W // 2] = ZR * 0.5  # the left half is a new surface: cache misses there
+    gb2 = GBuffer(hit=gb.hit, position=gb.position, normal=gb.normal, geometric_normal=gb.geometric_normal,
+                  depth=depth, prev_depth=depth, motion=gb.motion, object_id=gb.object_id)
+    out = tech.update(stream.next(gb2, cam, scene_static=True), map_from(_eye(3)), light(), centre)
+    fresh = tech.fresh
+    assert bool(fresh[..., : W // 2].all()) and not bool(fresh[..., W // 2:].any())
+    assert torch.equal(out[fresh], pcss(gb2, centre, light()).visibility[fresh])
+    assert float(tech.count[fresh].max()) == 1.0 and float(tech.count[~fresh].min()) == 4.0
+    # the moving region restarts from PCSS of the centre map (moving_history=0: the output is that PCSS)
+    stream, tech = FrameStream(), TemporalSoftShadows(moving_history=0)
+    dyn = torch.zeros(1, 1, MAP, MAP, dtype=torch.bool)
+    dyn[..., MAP // 2, MAP // 2] = True
+    for k in range(4):
+        out = tech.update(stream.next(gb, cam, scene_static=k < 3), map_from(_eye(k), dyn if k == 3 else None),
+                          light(), centre)
+    region = tech.restarted
+    assert bool(region.any()) and not bool(region.all())
+    assert torch.equal(out[region], pcss(gb, centre, light()).visibility[region])
+
+
+def test_centre_map_moving_prior_weight():
+    """The moving region's prior counts CENTRE_MOVING_PRIOR_WEIGHT samples with a centre map, else prior_weight."""
+    from tctorch.techniques.soft_shadows import CENTRE_MOVING_PRIOR_WEIGHT
+
+    gb, cam, centre = receivers(), viewer(), map_from((0.0, 0.0, 0.0))
+    dyn = torch.zeros(1, 1, MAP, MAP, dtype=torch.bool)
+    dyn[..., MAP // 2, MAP // 2] = True
+
+    def run(use_centre=True, **kw):
+        stream, tech = FrameStream(), TemporalSoftShadows(gate="never", **kw)
+        for k in range(5):
+            sm = map_from(_eye(k), dyn if k == 4 else None)
+            tech.update(stream.next(gb, cam, scene_static=k < 4), sm, light(), centre if use_centre else None)
+        return tech, sm
+
+    for use_centre, kw, wm in ((True, {}, CENTRE_MOVING_PRIOR_WEIGHT), (True, {"moving_prior_weight": 0.5}, 0.5),
+                               (False, {}, 1.0)):
+        tech, sm = run(use_centre, **kw)
+        est = pcss(gb, centre if use_centre else sm, light()).visibility.double()
+        r = tech.restarted
+        assert bool(r.any())
+        n = tech.count[r].double()
+        assert float(n.max()) == 3.0  # the default window: the last 2 samples and this frame's
+        # psi = (window sum + wm p) / (n + wm): the sum it implies is a sum of n binary tests
+        total = tech.psi[r].double() * (n + wm) - wm * est[r]
+        assert torch.allclose(total, total.round(), atol=1e-4) and bool((total > -0.5).all() & (total < n + 0.5).all())
+    a, b = run()[0], run(moving_prior_weight=CENTRE_MOVING_PRIOR_WEIGHT)[0]
+    assert torch.equal(a.shadow, b.shadow)
+    with pytest.raises(SettingsError):
+        TemporalSoftSettings(moving_prior_weight=-1.0)
+    with pytest.raises(SettingsError):
+        TemporalSoftSettings(moving_prior_weight=math.nan)
+
+
+def test_centre_map_bad_input():
+    gb, cam = receivers(), viewer()
+    tech = TemporalSoftShadows()
+    sm = map_from(_eye(0))
+    with pytest.raises(DTypeError, match="centre_map"):
+        tech.update(FrameStream().next(gb, cam), sm, light(), gb.depth)
+    ortho = ShadowMap(sm.depth, Camera.orthographic_from_extent(4.0, MAP, MAP, torch.eye(4, dtype=torch.float64)))
+    with pytest.raises(SettingsError, match="centre_map"):
+        tech.update(FrameStream().next(gb, cam), sm, light(), ortho)
+    two = ShadowMap(sm.depth.expand(2, 1, MAP, MAP).clone(), Camera.stack([sm.camera, sm.camera]), "spot")
+    with pytest.raises(ShapeError, match="centre_map"):
+        tech.update(FrameStream().next(gb, cam), sm, light(), two)
+    assert tech.shadow is None  # the bad input raised before any state changed
+    ok = tech.update(FrameStream().next(gb, cam), sm, light(), None)  # None: the frame's own map, as before
+    assert torch.equal(ok, pcss(gb, sm, light()).visibility)
