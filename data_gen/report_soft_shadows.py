@@ -67,13 +67,14 @@ def section(ctx) -> list[str]:
         sm = r.area_light_map(rect, light_sample(k), t0, DEMO_MAP, MAP_CONE)
         frame = stream.next(still, cam, scene_static=True)
         w0 = time.perf_counter()
-        outs["temporal"] = tech.update(frame, sm, light)
+        outs["temporal"] = tech.update(frame, sm, light, centre)
         spent += time.perf_counter() - w0
     rows.append((f"temporal, {STILL_FRAMES} frames", *errs(outs["temporal"]), spent / STILL_FRAMES))
     lines = [f"`tctorch.techniques.soft_shadows` on frame {ctx.start + ctx.frame}, the scene's RectLight, against "
              f"`data_gen.reference.area_shadow` ({TRUTH_SAMPLES} stratified light samples per pixel). PCSS: one "
              f"{DEMO_MAP}^2 map from the light's centre (render {map_s:.2f} s). Temporal: the view held still, one "
-             f"map per frame from `light_sample(k)`. Penumbra: truth strictly between 0 and 1 ({int(pen.sum())} px).",
+             f"map per frame from `light_sample(k)`, its PCSS start from the centre map. Penumbra: truth strictly "
+             f"between 0 and 1 ({int(pen.sum())} px).",
              "", "| method | RMSE hit px | RMSE penumbra | shading (ms/frame, map render apart) |",
              "|---|---:|---:|---:|"]
     for name, e_hit, e_pen, sec in rows:
