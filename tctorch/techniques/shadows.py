@@ -14,7 +14,7 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
 * :func:`confidence` — Scherzer's shadow-test confidence ``(1 - 2 max(|dx|, |dy|))^m``.
 * :func:`changed_texels`, :func:`map_changed` — texels (and the receivers reading them) whose depth
   changed between two frames' maps: moving occluders.
-* :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3)).
+* :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3), frame 0 at the texel centre).
 * :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
   the frame protocol: ``update(frame, shadow_map)`` -> ``(B, 1, H, W)`` shadow in [0, 1].
 
@@ -65,7 +65,7 @@ import torch
 import torch.nn.functional as F
 
 from ..core.accumulate import alpha_blur_bound, ema
-from ..core.camera import Camera, halton_jitter
+from ..core.camera import Camera, halton
 from ..core.checks import (
     check_bool,
     check_dtype,
@@ -109,19 +109,27 @@ UPDATES = ("ema", "weighted", "nearest")
 
 
 def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
-    """The sub-texel jitter of the shadow map of frame ``frame``, texels, in ``[-0.5, 0.5)^2``.
+    """The sub-texel jitter of the shadow map of frame ``frame``, texels, in ``[-0.5, 0.5)^2``; frame 0 is ``(0, 0)``.
 
-    The Halton(2, 3) sequence (:func:`tctorch.core.camera.halton_jitter`, index
-    ``frame % phases + 1``): low-discrepancy, so any run of consecutive frames covers the texel
-    evenly, and it repeats every ``phases`` frames. Render the map of frame ``k`` with the light
+    The Halton(2, 3) points of indices ``1 .. phases`` (:func:`tctorch.core.camera.halton`), used
+    in turn (``frame % phases + 1``) and shifted toroidally (mod 1, per axis) so that the first
+    one, ``(1/2, 1/3)``, lands on the texel centre: ``j = wrap(h(frame % phases + 1) - h(1))``
+    with ``wrap(a) = ((a + 1/2) mod 1) - 1/2``. The texel offsets a map's samples take are
+    periodic (a point's offset from its texel's sample is the same in every texel), so what
+    matters is how evenly the set covers the unit torus; a shift of the torus moves every point
+    by the same amount and keeps every distance and every box count of the set (its periodic
+    discrepancy), so any run of consecutive frames still covers the texel evenly. Frame 0's map
+    is then the unjittered map: the first frame of :class:`PixelCorrectShadows`, which has no
+    history, is exactly the plain shadow test. Render the map of frame ``k`` with the light
     camera's jitter set to ``map_jitter(k)``.
 
-    >>> map_jitter(0)
-    (0.0, -0.16666666666666669)
+    >>> map_jitter(0), map_jitter(1)
+    ((0.0, 0.0), (-0.25, 0.33333333333333326))
     """
     check_int(frame, "frame", lo=0)
     check_int(phases, "phases", lo=1)
-    return halton_jitter(frame, phases)
+    k = frame % phases + 1
+    return tuple(((halton(k, b) - halton(1, b) + 0.5) % 1.0) - 0.5 for b in (2, 3))
 
 
 # ------------------------------------------------------------------------------------ shadow map

@@ -207,6 +207,7 @@ def test_shadow_map_cache_and_lights():
     r = Renderer(still, threads=1)
     a = r.shadow_map(SUN, 0.0, 32)
     assert r.shadow_map(SUN, 5.0, 32) is a and r.shadow_map_renders == 1  # nothing moves: one render
+    assert r.shadow_map(SUN, 0.0, 32, jitter=map_jitter(0)) is a  # frame 0's map is the unjittered one
     r.shadow_map(SUN, 0.0, 32, jitter=(0.1, 0.2))
     r.shadow_map(SUN, 0.0, 48)
     assert r.shadow_map_renders == 3

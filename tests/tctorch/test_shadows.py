@@ -265,6 +265,54 @@ def test_map_jitter_is_halton_and_covers_the_texel():
         map_jitter(-1)
 
 
+def test_map_jitter_starts_at_the_texel_centre_and_is_a_toroidal_shift_of_halton():
+    """Frame 0 is the unjittered map; the set is Halton(2, 3) (indices 1..64) moved on the unit torus, so
+    every wrapped difference between two of its points (what its periodic discrepancy depends on) is kept."""
+    assert map_jitter(0) == (0.0, 0.0)
+    assert map_jitter(128) == (0.0, 0.0)
+
+    def halton_ref(i, b):  # the van der Corput digits by hand
+        f, r = 1.0, 0.0
+        while i:
+            f /= b
+            r += f * (i % b)
+            i //= b
+        return r
+
+    def wrap(a):
+        return a - math.floor(a + 0.5)
+
+    for k in range(64):
+        for axis, b in enumerate((2, 3)):
+            want = wrap(halton_ref(k + 1, b) - halton_ref(1, b))
+            assert abs(map_jitter(k)[axis] - want) < 1e-12
+    old = torch.tensor([[halton_ref(k + 1, 2), halton_ref(k + 1, 3)] for k in range(64)], dtype=torch.float64)
+    new = torch.tensor([map_jitter(k) for k in range(64)], dtype=torch.float64)
+
+    def wrapped_differences(x):
+        d = x[:, None, :] - x[None, :, :]
+        return d - torch.floor(d + 0.5)
+
+    torch.testing.assert_close(wrapped_differences(new), wrapped_differences(old), atol=1e-12, rtol=0)
+    # a run of 16 frames anywhere in the cycle covers most of the 4 x 4 strata
+    for start in (0, 5, 48):
+        run = torch.tensor([map_jitter(start + k) for k in range(16)])
+        strata = set((((run + 0.5) * 4).floor().long() @ torch.tensor([4, 1])).tolist())
+        assert len(strata) >= 12
+
+
+@pytest.mark.parametrize("update", ["ema", "weighted", "nearest"])
+def test_pixel_correct_frame_zero_is_the_plain_test(update):
+    """The first frame has no history and its map is unjittered: the output is the plain shadow test."""
+    p, n = floor_points(9, 11, seed=4)
+    gb = floor_gbuffer(p, n)
+    sm = occluder_map(map_jitter(0))
+    out = PixelCorrectShadows(update=update).update(FrameStream().next(gb), sm)
+    plain = shadow_test(gb, occluder_map()).visibility
+    assert torch.equal(out, plain)
+    assert 0.0 < float(plain.mean()) < 1.0
+
+
 def floor_gbuffer(p, n, motion=None) -> GBuffer:
     b, _, h, w = p.shape
     return GBuffer(hit=torch.ones(b, 1, h, w, dtype=torch.bool), position=p, geometric_normal=n, normal=n,
