@@ -30,7 +30,8 @@ from .native import NativeLibrary, address
 __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
-    "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth",
+    "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
+    "NEAREST_BLOCK",
 ]
 
 
@@ -66,6 +67,7 @@ def _signatures() -> dict:
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
+        sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, i64, i64], None)
     return sig
 
 
@@ -226,6 +228,38 @@ def motion_from_depth(depth: torch.Tensor, params: torch.Tensor, orthographic: b
     b, _, h, w = depth.shape
     _run(_LIBRARY.function("motion_from_depth_" + _suffix(depth.dtype)), b * h, b, h, w, address(depth),
          address(params), int(orthographic), address(motion), address(prev_depth))
+
+
+NEAREST_BLOCK = 1024  # pixels per task of shadow_nearest (csrc/shadows_body.h splits each batch element's plane so)
+
+
+def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth, vis, depth_map, map_width: int, jitter,
+                   hist,
+                   index, weight, identity: bool, constant_bias: float, out, sample) -> None:
+    """``update="nearest"`` of ``tctorch.techniques.shadows.PixelCorrectShadows`` in one pass (see
+    ``shadow_nearest`` in csrc/shadows_body.h): fill ``out`` (B, 1, H, W) and ``sample`` (B, 3, H, W).
+
+    ``texel`` (B, 1, H, W) int64; ``offset`` (B, 2, H, W); ``inside``, ``facing``, ``valid``
+    (B, 1, H, W) bool; ``bias``, ``footprint``, ``depth``, ``vis`` (B, 1, H, W); ``depth_map``
+    (Bm, N) (Bm 1 or B) the map's depths, rows of ``map_width`` texels; ``jitter`` (Bj, 2) the
+    map camera's jitter + 0.5 (Bj 1 or B); ``hist`` (B, 3, H', W') the stored samples, or None
+    (no history); ``index`` (B, K, H, W) int64 and ``weight`` (B, K, H, W) the taps into ``hist``
+    (None with ``identity``: pixel p reads p). Every tensor contiguous, on the CPU, floats of one
+    float32 / float64 dtype."""
+    b, _, h, w = vis.shape
+    hw = h * w
+    k = 1 if index is None else index.shape[1]
+    phw = hw if hist is None else hist.shape[-2] * hist.shape[-1]
+
+    def u8(t):
+        return None if t is None else t.view(torch.uint8)
+
+    _run(_LIBRARY.function("shadow_nearest_" + _suffix(vis.dtype)), b * ((hw + NEAREST_BLOCK - 1) // NEAREST_BLOCK),
+         b, hw, int(map_width), depth_map.shape[1], depth_map.shape[0],
+         jitter.shape[0], k, phw, int(identity), address(texel), address(offset), address(u8(inside)),
+         address(u8(facing)), address(u8(valid)), address(bias), address(footprint), address(depth), address(vis),
+         address(depth_map), address(jitter), address(hist), address(index), address(weight), float(constant_bias),
+         address(out), address(sample))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -64,6 +64,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ..core import kernels
 from ..core.accumulate import alpha_blur_bound, ema
 from ..core.camera import Camera, halton
 from ..core.checks import (
@@ -801,13 +802,16 @@ class PixelCorrectShadows(TemporalTechnique):
         dtype, device = vis.dtype, vis.device
         sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
         ws = shadow_map.size[1]
+        history = taps is not None and bool(valid.any())
+        if self._native_nearest(test, shadow_map, vis, taps if history else None):
+            return self._nearest_native(test, shadow_map, vis, taps if history else None, valid)
         tex = test.texel[:, :1].to(device)
         jit = shadow_map.camera.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
         flat = shadow_map.depth.to(device=device, dtype=sdt).reshape(shadow_map.depth.shape[0], -1)
         # this frame's samples: texel centre + the map's jitter, and the texel's depth
         current = torch.cat((tex % ws, torch.div(tex, ws, rounding_mode="floor")), 1).to(sdt)
         current = torch.cat((current + jit, _gather(flat, tex[:, 0])[:, None]), 1)
-        if taps is None or not bool(valid.any()):
+        if not history:
             return vis, current
         hist = self.sample.to(device=device, dtype=sdt)
         b, _, h, w = vis.shape
@@ -839,3 +843,34 @@ class PixelCorrectShadows(TemporalTechnique):
         recv = test.depth[:, :1].to(device=device, dtype=sdt) - const - slope
         lit = (recv <= best[:, 2:3]).to(dtype)
         return torch.where(use, lit, vis), torch.where(use, best, current)
+
+    def _native_nearest(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps) -> bool:
+        """True when :meth:`_nearest` may run as the compiled kernel: every tensor it reads on the CPU,
+        without gradient, of the output's float32 / float64 dtype (else the torch code, its reference)."""
+        dtype = vis.dtype
+        if dtype not in (torch.float32, torch.float64) or test.offset.dtype != dtype:
+            return False
+        if taps is not None and (self.sample.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
+            return False
+        return kernels.usable(vis, test.offset, shadow_map.depth, None if taps is None else self.sample,
+                              None if taps is None or taps.identity else taps.weight)
+
+    def _nearest_native(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps, valid: torch.Tensor):
+        """:meth:`_nearest` by ``tctorch.core.kernels.shadow_nearest`` (the same bits, one pass)."""
+        dtype = vis.dtype
+        b, _, h, w = vis.shape
+        jit = (shadow_map.camera.jitter.to(dtype=dtype) + 0.5).reshape(-1, 2).contiguous()
+        flat = shadow_map.depth.to(dtype).reshape(shadow_map.depth.shape[0], -1).contiguous()
+        facing = test.facing if test.facing is not None else test.inside
+        identity = taps is not None and bool(taps.identity)
+        hist = None if taps is None else self.sample.contiguous()
+        index = None if taps is None or identity else taps.index.contiguous()
+        weight = None if taps is None or identity else taps.weight.contiguous()
+        out = torch.empty_like(vis, memory_format=torch.contiguous_format)
+        sample = torch.empty(b, 3, h, w, dtype=dtype)
+        kernels.shadow_nearest(test.texel[:, :1].contiguous(), test.offset[:, :2].contiguous(),
+                               test.inside[:, :1].contiguous(), facing[:, :1].contiguous(), valid.contiguous(),
+                               test.bias[:, :1].contiguous(), test.footprint[:, :1].contiguous(),
+                               test.depth[:, :1].contiguous(), vis.contiguous(), flat, shadow_map.size[1], jit, hist,
+                               index, weight, identity, float(self.settings.bias.constant), out, sample)
+        return out, sample

@@ -562,3 +562,38 @@ def test_blur_bound_under_fractional_motion():
     conf = torch.maximum(confidence(pcs.test.offset, 16.0), bound)
     torch.testing.assert_close(out, ema(fetch(prev, taps), pcs.test.visibility, conf, taps.valid))
     assert float(bound.min()) > 0.5  # 0.5 px shifts: the blur keeps little history at 0.05 px^2
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_nearest_kernel_is_the_torch_code(isa, dtype):
+    """update="nearest" by the compiled kernel gives the bits of the torch code (its reference): a batch of
+    two over a batch-1 map, fractional motion (four taps) then a still frame (identity taps), receivers
+    outside the map and facing away, a frame marked static and one not."""
+    from tctorch.core import kernels
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    p, n = floor_points(10, 13, seed=5, dtype=dtype)
+    p = torch.cat([p, p.flip(-1)])
+    n = torch.cat([n, n]).clone()
+    p[:, 0, 0, :3] = 9.0  # beyond the map's extent: the map decides nothing there
+    n[:, 1, 1, :4] = -1.0  # facing away from the light
+    motion = torch.zeros(2, 2, 10, 13, dtype=dtype)
+    motion[:, 0], motion[:, 1] = -0.37, 0.21
+    moving, still = floor_gbuffer(p, n, motion), floor_gbuffer(p, n)
+    runs = []
+    for native_on in (False, True):
+        old = kernels.set_enabled(native_on)
+        try:
+            stream, pcs, got = FrameStream(), PixelCorrectShadows(update="nearest"), []
+            for k, (gb, static) in enumerate([(still, True), (moving, True), (moving, False), (still, True),
+                                              (still, True)]):
+                out = pcs.update(stream.next(gb, scene_static=static), occluder_map(map_jitter(k), dtype=dtype))
+                got.append((out.clone(), pcs.sample.clone(), bool(pcs.valid.any())))
+            runs.append(got)
+        finally:
+            kernels.set_enabled(old)
+    for (a, sa, va), (b, sb, vb) in zip(*runs):
+        assert a.dtype == dtype and sa.dtype == dtype
+        assert torch.equal(a, b) and torch.equal(sa, sb) and va == vb
+    assert all(v for _, _, v in runs[0][1:])  # every later frame used some history

@@ -1,6 +1,7 @@
 /* The reprojection and cache kernels of tctorch.core.kernels for one ISA variant, float32 and
    float64: a translation unit defines TC_ISA (see isa.h) and includes this file. The kernels
-   (reproject_body.h) are written once over these macros:
+   (reproject_body.h; shadows_body.h: the nearest-sample selection of pixel-correct shadows) are
+   written once over these macros:
      T_           the float type;  SUF(name)  name_<f32|f64>_<variant> (the exported symbols)
      FLOOR_, FABS_, COPYSIGN_  the math functions of T_;  MAXV_  the largest finite T_
      FASTWIN_     the vector width (in floats) of the window reads of the taps: 16 (float32, AVX-512),
@@ -33,6 +34,7 @@
 #define MAXV_ FLT_MAX
 #define FASTWIN_ HAVE_WIN
 #include "reproject_body.h"
+#include "shadows_body.h"
 #undef T_
 #undef SUF
 #undef FLOOR_
@@ -49,6 +51,7 @@
 #define MAXV_ DBL_MAX
 #define FASTWIN_ 0
 #include "reproject_body.h"
+#include "shadows_body.h"
 
 #include "isa_end.h"
 #else
