@@ -16,7 +16,8 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
   changed between two frames' maps: moving occluders.
 * :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3), frame 0 at the texel centre).
 * :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
-  the frame protocol: ``update(frame, shadow_map)`` -> ``(B, 1, H, W)`` shadow in [0, 1].
+  the frame protocol: ``update(frame, shadow_map or a cube map's six faces)`` -> ``(B, 1, H, W)``
+  shadow in [0, 1].
 
 Texel geometry. The map's camera projects a world point to continuous image coordinates ``q``
 (pixels, unjittered, :meth:`Camera.world_to_pixel`). The map was rendered with the camera's jitter
@@ -435,21 +436,32 @@ def point_light_visibility(points, faces: Sequence[ShadowMap], bias: ShadowBias 
         face of the direction's dominant axis), so overlapping faces decide no point twice.
         PCF kernels are clamped at a face's edge (no reads across faces). 0 at background pixels.
     """
+    faces = _cube_faces(faces)
+    test = shadow_test(points, faces, bias, normals, pcf, hit)
+    return torch.gather(test.visibility, 1, _cube_face(_receivers(points, normals, hit)[0], faces))
+
+
+def _cube_faces(faces, name: str = "faces") -> list[ShadowMap]:
+    """``faces`` as a list, checked to be the six faces of one point light's cube map."""
     faces = list(faces) if not isinstance(faces, ShadowMap) else [faces]
     if len(faces) != 6 or not all(isinstance(f, ShadowMap) for f in faces):
-        raise DTypeError(f"faces: expected the six ShadowMaps of a cube map, got {len(faces)} items")
+        raise DTypeError(f"{name}: expected the six ShadowMaps of a cube map, got {len(faces)} items")
     if any(f.kind != "spot" or f.cone_angle is not None for f in faces):
-        raise SettingsError("faces: a cube map's faces are perspective ('spot') maps without a cone")
+        raise SettingsError(f"{name}: a cube map's faces are perspective ('spot') maps without a cone")
     eyes = torch.stack([f.camera.position.reshape(-1, 3)[0].to(torch.float64) for f in faces])
     if not bool(torch.allclose(eyes, eyes[:1].expand_as(eyes), rtol=0.0, atol=1e-9 * (1.0 + float(eyes.abs().max())))):
-        raise SettingsError("faces: the six faces of a cube map must share the light's position")
-    test = shadow_test(points, faces, bias, normals, pcf, hit)
-    pts = _receivers(points, normals, hit)[0]
-    ct = test.visibility.dtype if test.visibility.dtype in (torch.float32, torch.float64) else torch.float32
-    axes = torch.stack([f.camera.world_from_view[0, :3, 2] for f in faces]).to(device=pts.device, dtype=ct)
-    to_point = pts.to(ct) - eyes[0].to(device=pts.device, dtype=ct).view(1, 3, 1, 1)
-    face = torch.einsum("fc,bchw->bfhw", axes, to_point).argmax(1, keepdim=True)
-    return torch.gather(test.visibility, 1, face)
+        raise SettingsError(f"{name}: the six faces of a cube map must share the light's position")
+    return faces
+
+
+def _cube_face(points: torch.Tensor, faces: Sequence[ShadowMap]) -> torch.Tensor:
+    """``(B, 1, H, W)`` int64: the face deciding each of ``points`` ``(B, 3, H, W)``, the one whose axis (its
+    camera's view direction) is nearest to the direction from the light to the point."""
+    ct = points.dtype if points.dtype in (torch.float32, torch.float64) else torch.float32
+    eye = faces[0].camera.position.reshape(-1, 3)[0]
+    axes = torch.stack([f.camera.world_from_view[0, :3, 2] for f in faces]).to(device=points.device, dtype=ct)
+    to_point = points.to(ct) - eye.to(device=points.device, dtype=ct).view(1, 3, 1, 1)
+    return torch.einsum("fc,bchw->bfhw", axes, to_point).argmax(1, keepdim=True)
 
 
 def confidence(offset: torch.Tensor, exponent) -> torch.Tensor:
@@ -561,6 +573,22 @@ def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, li
 
 
 # ---------------------------------------------------------------------------- pixel-correct shadows
+CUBE_GAP = 2  # texels of empty columns between the faces of a cube map laid side by side (PixelCorrectShadows):
+#               two faces' samples then lie farther apart than any point lies from its own face's (1/2 texel
+#               in the max-norm), so one face's sample never decides a point of another face
+
+
+class _MapSamples(NamedTuple):
+    """The samples of a light's map(s) as ``update="nearest"`` reads them.
+
+    Fields: ``depth`` ``(Bm, N)`` the texels' depths (light-view z, world units), rows of ``width``
+    texels; ``jitter`` ``(Bj, 2)`` texels, the maps' sub-texel jitter (``Bm``, ``Bj``: 1 or ``B``)."""
+
+    depth: torch.Tensor
+    width: int
+    jitter: torch.Tensor
+
+
 @dataclass(frozen=True)
 class PixelCorrectSettings:
     """Pixel-correct shadow maps (Scherzer et al. 2007); the exponent rule is in :class:`PixelCorrectShadows`."""
@@ -603,7 +631,8 @@ class PixelCorrectShadows(TemporalTechnique):
 
     Per frame (``frame.gbuffer`` needs ``hit``, ``position``, ``geometric_normal`` or ``normal``,
     ``motion``, and what the reprojection tests read; ``shadow_map`` is this frame's map, rendered
-    with :func:`map_jitter` of the frame, batch 1 or ``B``):
+    with :func:`map_jitter` of the frame, batch 1 or ``B``, or a point light's cube map, its six
+    faces with one size, batch and jitter, e.g. ``data_gen.raycast.Renderer.cube_shadow_maps``):
 
     1. ``s`` = :func:`shadow_test` of every pixel, ``conf`` = :func:`confidence` of its offset
        (1 where the map decides nothing: the test is exact there);
@@ -632,6 +661,13 @@ class PixelCorrectShadows(TemporalTechnique):
        since the previous frame (its ``position`` against the previous frame's, fetched through the
        taps) drops its history too. Both tests are skipped for a frame made with ``scene_static=True``.
 
+    Point lights: each pixel is decided by one face of the cube map, the face of its dominant
+    axis (:func:`point_light_visibility`'s rule), with that face's test, texel offset and
+    confidence; ``update="nearest"`` reads the faces laid side by side, ``CUBE_GAP`` empty texel
+    columns apart, so a sample of one face never decides a pixel of another (a pixel whose face
+    changes starts from its new face's sample), and the moving-occluder test compares each face
+    with its previous one. A cube map after a single map, or the reverse, is another light view.
+
     Why the default is not the paper's EMA (``benchmarks/shadows.py`` measures both): the EMA's
     error at a pixel is the weighted mean of its tests' errors, the first (coarse) test keeping
     the weight ``prod(1 - conf_j)``, which stays near ``exp(-n E[conf])`` with
@@ -653,9 +689,11 @@ class PixelCorrectShadows(TemporalTechnique):
     ``blur_tolerance`` px^2 (0 at a still or integral motion, where nothing blurs). Object motion
     counts in ``v`` in proportion to its screen area.
 
-    Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest),
+    Attributes after an update: ``shadow`` (the output), ``test`` (this frame's ShadowTest, one
+    channel: for a cube map the deciding face's, its ``texel`` indexing the faces side by side),
     ``exponent`` (``(B,)`` m; None for ``"nearest"``, which needs none), ``sample`` (``"nearest"``:
-    ``(B, 3, H, W)`` the deciding samples' map ``x, y`` (texels) and depth (world units)),
+    ``(B, 3, H, W)`` the deciding samples' map ``x, y`` (texels; a cube map's face ``f`` adds
+    ``f (Ws + CUBE_GAP)`` to ``x``) and depth (world units)),
     ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving occluder or receiver),
     ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``: the summed
     confidence ``W``).
@@ -703,23 +741,91 @@ class PixelCorrectShadows(TemporalTechnique):
         k = self.motion_factor(gbuffer)
         return float(s.exponent_moving) + (float(s.exponent_still) - float(s.exponent_moving)) * k
 
-    def _check_inputs(self, frame: Frame, shadow_map: ShadowMap) -> None:
+    def _check_inputs(self, frame: Frame, shadow_map) -> None:
         """Validate the frame's inputs before anything changes."""
-        if not isinstance(shadow_map, ShadowMap):
-            raise DTypeError(f"PixelCorrectShadows.update: expected a ShadowMap, got {type(shadow_map).__name__}")
-        if shadow_map.depth.shape[0] not in (1, frame.shape[0]):
-            raise ShapeError(f"PixelCorrectShadows.update: a map of batch {shadow_map.depth.shape[0]} for "
+        name = "PixelCorrectShadows.update"
+        if isinstance(shadow_map, ShadowMap):
+            maps = [shadow_map]
+        elif isinstance(shadow_map, Sequence) and not isinstance(shadow_map, (str, bytes)):
+            maps = _cube_faces(shadow_map, f"{name} (a point light's cube map)")
+            first = maps[0]
+            if any(m.size != first.size or m.depth.shape[0] != first.depth.shape[0]
+                   or not torch.equal(m.camera.jitter, first.camera.jitter) for m in maps):
+                raise SettingsError(f"{name}: the six faces of a cube map need one size, batch and jitter "
+                                    "(e.g. data_gen.raycast.Renderer.cube_shadow_maps)")
+        else:
+            raise DTypeError(f"{name}: expected a ShadowMap or the six faces of a point light's cube map, "
+                             f"got {type(shadow_map).__name__}")
+        if maps[0].depth.shape[0] not in (1, frame.shape[0]):
+            raise ShapeError(f"{name}: a map of batch {maps[0].depth.shape[0]} for "
                              f"{frame.shape[0]} frames (expected 1 or {frame.shape[0]})")
         if frame.gbuffer.position is None:
             raise ShapeError("PixelCorrectShadows.update: the G-buffer needs its 'position' layer")
 
-    def _moved(self, frame: Frame, previous: Frame, taps, test: ShadowTest, shadow_map: ShadowMap) -> torch.Tensor:
+    def _previous_maps(self, previous: Frame) -> tuple[ShadowMap, ...] | None:
+        """The maps the previous frame was given (one, or a cube map's six faces), None if unknown."""
+        return previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
+
+    def _light_test(self, gb: GBuffer, maps: tuple[ShadowMap, ...]):
+        """``(test, full, face)``: the frame's :class:`ShadowTest` of one channel, the test of every map
+        (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for one map).
+
+        A cube map's channel is its deciding face's (:func:`point_light_visibility`'s rule), with the
+        texel index of the faces laid side by side (:meth:`_samples`)."""
+        s = self.settings
+        full = shadow_test(gb, maps if len(maps) > 1 else maps[0], s.bias, pcf=s.pcf)
+        if len(maps) == 1:
+            return full, full, None
+        face = _cube_face(gb.position, maps)
+
+        def pick(t):
+            return torch.gather(t, 1, face)
+
+        ws = maps[0].size[1]
+        inside = pick(full.inside)
+        tex = pick(full.texel)
+        row = torch.div(tex, ws, rounding_mode="floor")
+        texel = torch.where(inside, row * (len(maps) * (ws + CUBE_GAP)) + face * (ws + CUBE_GAP) + tex % ws,
+                            torch.zeros((), dtype=tex.dtype, device=tex.device))
+        offset = torch.gather(full.offset, 1, torch.cat((2 * face, 2 * face + 1), 1))
+        test = ShadowTest(pick(full.visibility), offset, inside, texel, pick(full.bias), pick(full.footprint),
+                          pick(full.depth), pick(full.facing))
+        return test, full, face
+
+    @staticmethod
+    def _samples(maps: tuple[ShadowMap, ...]) -> _MapSamples:
+        """The map samples of one map, or of a cube map's faces side by side (``CUBE_GAP`` columns of
+        ``+inf`` after each face): rows of ``6 (Ws + CUBE_GAP)`` texels, the faces' common jitter."""
+        m0 = maps[0]
+        if len(maps) == 1:
+            return _MapSamples(m0.depth.reshape(m0.depth.shape[0], -1), m0.size[1], m0.camera.jitter)
+        wide = torch.cat([F.pad(m.depth, (0, CUBE_GAP), value=math.inf) for m in maps], -1)
+        return _MapSamples(wide.reshape(wide.shape[0], -1), wide.shape[-1], m0.camera.jitter)
+
+    def _map_changed(self, full: ShadowTest, face, maps, prev_maps) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool, :func:`map_changed` of the deciding map (everywhere inside for another light)."""
+        s = self.settings
+        kw = dict(tolerance=s.bias.constant, dilate=1 + (s.pcf + 1) // 2)
+        if face is None:
+            if len(prev_maps) != 1:
+                return full.inside.clone()
+            return map_changed(full, maps[0], prev_maps[0], **kw)
+        inside = torch.gather(full.inside, 1, face)
+        if len(prev_maps) != len(maps):
+            return inside
+        changed = torch.zeros_like(inside)
+        for light, (m, pm) in enumerate(zip(maps, prev_maps)):
+            changed |= map_changed(full, m, pm, light=light, **kw) & (face == light)
+        return changed
+
+    def _moved(self, frame: Frame, previous: Frame, taps, test: ShadowTest, full: ShadowTest, face,
+               maps: tuple[ShadowMap, ...]) -> torch.Tensor:
         """Pixels whose history a moving occluder or receiver made stale (class notes, step 3)."""
         s = self.settings
         changed = torch.zeros_like(frame.gbuffer.hit)
-        prev_map = previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
-        if prev_map is not None:
-            changed = map_changed(test, shadow_map, prev_map, tolerance=s.bias.constant, dilate=1 + (s.pcf + 1) // 2)
+        prev_maps = self._previous_maps(previous)
+        if prev_maps is not None:
+            changed = self._map_changed(full, face, maps, prev_maps)
         prev_pos = previous.gbuffer.position
         if prev_pos is not None and tuple(prev_pos.shape[-2:]) == tuple(taps.source_size):
             pos = frame.gbuffer.position
@@ -730,10 +836,11 @@ class PixelCorrectShadows(TemporalTechnique):
             changed = changed | (moved & taps.valid)
         return changed
 
-    def _step(self, frame: Frame, previous: Frame | None, shadow_map: ShadowMap) -> torch.Tensor:
+    def _step(self, frame: Frame, previous: Frame | None, shadow_map) -> torch.Tensor:
         s = self.settings
         gb = frame.gbuffer
-        test = shadow_test(gb, shadow_map, s.bias, pcf=s.pcf)
+        maps = (shadow_map,) if isinstance(shadow_map, ShadowMap) else tuple(shadow_map)
+        test, full, face = self._light_test(gb, maps)
         dtype = self.dtype or test.visibility.dtype
         device = self.device or test.visibility.device
         vis = test.visibility.to(dtype=dtype, device=device)
@@ -758,14 +865,15 @@ class PixelCorrectShadows(TemporalTechnique):
                 alpha_blur_bound(gb.motion, float(s.blur_tolerance)).to(dtype=dtype, device=device)
             # a frame marked static (nothing but the camera moved) has no moving occluders or receivers
             if s.invalidate_moving and frame.scene_static is not True:
-                changed = self._moved(frame, previous, taps, test, shadow_map).to(device)
+                changed = self._moved(frame, previous, taps, test, full, face, maps).to(device)
                 valid = valid & ~changed
             if s.update == "nearest":
-                prev_map = previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
-                if prev_map is None or not prev_map.same_view(shadow_map) or self.sample is None \
+                prev_maps = self._previous_maps(previous)
+                if prev_maps is None or len(prev_maps) != len(maps) \
+                        or not all(a.same_view(b) for a, b in zip(prev_maps, maps)) or self.sample is None \
                         or tuple(self.sample.shape[-2:]) != tuple(taps.source_size):
                     valid = torch.zeros_like(valid)  # the stored samples are coordinates of another light view
-                out, sample = self._nearest(test, shadow_map, vis, taps, valid)
+                out, sample = self._nearest(test, self._samples(maps), vis, taps, valid)
             elif s.update == "ema":
                 out = ema(fetch(self.shadow, taps), vis, conf if blur is None else torch.maximum(conf, blur), valid)
             else:
@@ -782,16 +890,16 @@ class PixelCorrectShadows(TemporalTechnique):
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
             if s.update == "nearest":
-                out, sample = self._nearest(test, shadow_map, vis, None, valid)
+                out, sample = self._nearest(test, self._samples(maps), vis, None, valid)
         if not s.reproject.background:  # else background pixels miss and hold their test, 0
             out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
-        frame.remember(self._memo_key, shadow_map)
+        frame.remember(self._memo_key, maps)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
         self.weight = weight if s.update == "weighted" else None
         self.sample = sample if s.update == "nearest" else None
         return out
 
-    def _nearest(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps, valid: torch.Tensor):
+    def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
         """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W))`` (class notes).
 
         ``sample`` holds per pixel the map sample that decided it: its unjittered map coordinate
@@ -801,13 +909,13 @@ class PixelCorrectShadows(TemporalTechnique):
         ``valid`` all False): the current samples alone."""
         dtype, device = vis.dtype, vis.device
         sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
-        ws = shadow_map.size[1]
+        ws = samples.width
         history = taps is not None and bool(valid.any())
-        if self._native_nearest(test, shadow_map, vis, taps if history else None):
-            return self._nearest_native(test, shadow_map, vis, taps if history else None, valid)
+        if self._native_nearest(test, samples, vis, taps if history else None):
+            return self._nearest_native(test, samples, vis, taps if history else None, valid)
         tex = test.texel[:, :1].to(device)
-        jit = shadow_map.camera.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
-        flat = shadow_map.depth.to(device=device, dtype=sdt).reshape(shadow_map.depth.shape[0], -1)
+        jit = samples.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
+        flat = samples.depth.to(device=device, dtype=sdt)
         # this frame's samples: texel centre + the map's jitter, and the texel's depth
         current = torch.cat((tex % ws, torch.div(tex, ws, rounding_mode="floor")), 1).to(sdt)
         current = torch.cat((current + jit, _gather(flat, tex[:, 0])[:, None]), 1)
@@ -844,7 +952,7 @@ class PixelCorrectShadows(TemporalTechnique):
         lit = (recv <= best[:, 2:3]).to(dtype)
         return torch.where(use, lit, vis), torch.where(use, best, current)
 
-    def _native_nearest(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps) -> bool:
+    def _native_nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps) -> bool:
         """True when :meth:`_nearest` may run as the compiled kernel: every tensor it reads on the CPU,
         without gradient, of the output's float32 / float64 dtype (else the torch code, its reference)."""
         dtype = vis.dtype
@@ -852,15 +960,15 @@ class PixelCorrectShadows(TemporalTechnique):
             return False
         if taps is not None and (self.sample.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
             return False
-        return kernels.usable(vis, test.offset, shadow_map.depth, None if taps is None else self.sample,
+        return kernels.usable(vis, test.offset, samples.depth, None if taps is None else self.sample,
                               None if taps is None or taps.identity else taps.weight)
 
-    def _nearest_native(self, test: ShadowTest, shadow_map: ShadowMap, vis: torch.Tensor, taps, valid: torch.Tensor):
+    def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
         """:meth:`_nearest` by ``tctorch.core.kernels.shadow_nearest`` (the same bits, one pass)."""
         dtype = vis.dtype
         b, _, h, w = vis.shape
-        jit = (shadow_map.camera.jitter.to(dtype=dtype) + 0.5).reshape(-1, 2).contiguous()
-        flat = shadow_map.depth.to(dtype).reshape(shadow_map.depth.shape[0], -1).contiguous()
+        jit = (samples.jitter.to(dtype=dtype) + 0.5).reshape(-1, 2).contiguous()
+        flat = samples.depth.to(dtype).contiguous()
         facing = test.facing if test.facing is not None else test.inside
         identity = taps is not None and bool(taps.identity)
         hist = None if taps is None else self.sample.contiguous()
@@ -871,6 +979,6 @@ class PixelCorrectShadows(TemporalTechnique):
         kernels.shadow_nearest(test.texel[:, :1].contiguous(), test.offset[:, :2].contiguous(),
                                test.inside[:, :1].contiguous(), facing[:, :1].contiguous(), valid.contiguous(),
                                test.bias[:, :1].contiguous(), test.footprint[:, :1].contiguous(),
-                               test.depth[:, :1].contiguous(), vis.contiguous(), flat, shadow_map.size[1], jit, hist,
+                               test.depth[:, :1].contiguous(), vis.contiguous(), flat, samples.width, jit, hist,
                                index, weight, identity, float(self.settings.bias.constant), out, sample)
         return out, sample

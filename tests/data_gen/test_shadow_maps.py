@@ -344,3 +344,67 @@ def test_moving_occluder_leaves_no_ghost():
     err_ghost = float(mean_abs_error(results[False][0], truths[1], recent))
     assert err_pcs <= err_plain + 0.01, (err_pcs, err_plain)  # equal in expectation: both rest on 1-2 tests
     assert err_ghost > 0.3 > err_pcs, (err_ghost, err_pcs)
+
+
+def test_pixel_correct_with_a_point_light(box_scene):
+    """A point light's cube map: each pixel is decided by its face (point_light_visibility's rule), with that
+    face's texel offset; frame 0 is the plain cube-map test, the jittered frames converge below a plain cube
+    map of twice the resolution, no face's sample decides another face's pixel, and a change of light (a
+    single map after the cube map) drops the history."""
+    from tctorch.core import kernels
+    from tctorch.techniques.shadows import CUBE_GAP
+
+    r, cam, gb = box_scene
+    light = PointLight((0.4, 3.5, 0.3))
+    truth = hard_shadow(r, gb, light, 0.0)
+    band = edge_band(truth, gb.hit)
+    assert int(band.sum()) > 1000
+    size, frames = 24, 16
+    for update in ("ema", "weighted"):
+        faces = r.cube_shadow_maps(light, 0.0, size, jitter=map_jitter(0))
+        assert torch.equal(PixelCorrectShadows(update=update).update(FrameStream().next(gb, cam), faces),
+                           point_light_visibility(gb, faces))
+    runs = []
+    for native_on in (True, False):  # the compiled selection and the torch code, on the first frames
+        old = kernels.set_enabled(native_on)
+        try:
+            stream, pcs, outs = FrameStream(), PixelCorrectShadows(), []
+            for k in range(frames if native_on else 4):
+                faces = r.cube_shadow_maps(light, 0.0, size, jitter=map_jitter(k))
+                outs.append(pcs.update(stream.next(gb, cam), faces))
+                if not native_on:
+                    continue
+                full = shadow_test(gb, faces)
+                face = (pcs.sample[:, 0:1] // (size + CUBE_GAP)).long()
+                inside = pcs.test.inside
+                # the stored sample lies in the deciding face's columns; the offset is that face's
+                assert bool(inside[gb.hit].all()) and int(face.min()) >= 0 and int(face.max()) < 6
+                assert torch.equal(pcs.test.visibility, point_light_visibility(gb, faces))
+                want = torch.gather(full.offset, 1, torch.cat((2 * face, 2 * face + 1), 1))
+                assert torch.equal(torch.where(inside, pcs.test.offset, 0.0), torch.where(inside, want, 0.0))
+                if k == 0:
+                    assert torch.equal(outs[0], point_light_visibility(gb, faces))
+                    first_faces = face
+            runs.append(outs)
+        finally:
+            kernels.set_enabled(old)
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
+    assert torch.equal(face, first_faces)  # the camera is held: each pixel keeps its face's samples
+    # the map-change test is conservative on perspective faces (a few texels at silhouettes and face edges)
+    assert len(set(face[gb.hit].tolist())) >= 3 and float(pcs.valid[gb.hit].float().mean()) > 0.95
+    plain2 = point_light_visibility(gb, r.cube_shadow_maps(light, 0.0, 2 * size))
+    wrong_first = float(misclassified_fraction(runs[0][0], truth, band))
+    wrong_last = float(misclassified_fraction(runs[0][-1], truth, band))
+    wrong_plain2 = float(misclassified_fraction(plain2, truth, band))
+    assert wrong_last < wrong_plain2 < wrong_first, (wrong_last, wrong_plain2, wrong_first)
+    # a single map after the cube map: another light view, no history
+    pcs.update(stream.next(gb, cam), r.shadow_map(SPOT, 0.0, size))
+    assert not bool(pcs.valid.any())
+    with pytest.raises(DTypeError, match="six"):
+        pcs.update(stream.next(gb, cam), faces[:5])
+    odd = list(faces)
+    odd[2] = r.cube_shadow_maps(light, 0.0, size, jitter=(0.1, 0.2))[2]
+    with pytest.raises(SettingsError, match="jitter"):
+        pcs.update(stream.next(gb, cam), odd)
+    with pytest.raises(DTypeError, match="ShadowMap"):
+        pcs.update(stream.next(gb, cam), "faces")
