@@ -1,6 +1,6 @@
 """Shadow maps and pixel-correct shadows (Scherzer et al. 2007) against the ray-traced truth.
 
-    .venv/bin/python -m benchmarks.shadows --jobs 3   # orbit, cornell, sculpture; 640x360, the scenes in 3 processes
+    .venv/bin/python -m benchmarks.shadows --jobs 2   # orbit, cornell, sculpture; 640x360, the scenes in 2 processes
     .venv/bin/python -m benchmarks.shadows --quick    # orbit, 160x90, 12 frames, maps 256 / 1024 (~1 min)
 
 Writes ``benchmarks/results/shadows[_quick].json`` and ``.png``.
@@ -35,11 +35,13 @@ unjittered maps, Embree with the renderer's threads; they stay cached), and per 
 CPU time of the test (plain, PCF) and of the pixel-correct update (test + confidence + history
 fetch + blend + moving-occluder test) with one torch thread, median over frames; the reprojection
 taps, shared by every technique of a frame, are timed apart. Held still, the unjittered maps'
-tests (plain, PCF, plain 4N) see the same inputs every frame: they run on the first
-``STILL_REPEATS`` frames (their cost medians) and their output stands for the later frames. A
+tests PCF and plain 4N see the same inputs every frame: they run on the first ``STILL_REPEATS``
+frames (their cost medians) and their output stands for the later frames; plain N runs every
+frame, so that its cost and pixel-correct's come from the same frames (the cost target quotes
+the ratio of the medians and the median of the per-frame ratios). A
 sweep of the still exponent ``m`` of the paper's update (30 frames) on the first scene's still
 motion shows what it can reach. The issue's targets are evaluated per scene and variant under
-``targets`` (each with the numbers that decide it). ``--jobs 3`` runs the three scenes in three
+``targets`` (each with the numbers that decide it). ``--jobs 2`` runs the scenes in two
 processes (the figures are the same; the CPU times are per process).
 """
 
@@ -111,6 +113,7 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
     rows = {m: dict(edge=[], hit=[], wrong_edge=[], recent=[]) for m in methods}
     costs = {m: [] for m in methods}
     taps_cost, flicker_prev, flicker = [], {}, {m: [] for m in methods}
+    recent_pixels = []  # per frame: the pixels whose truth changed in the last 2 frames (0 where none)
     stream = FrameStream()
     techniques = {name: PixelCorrectShadows(st) for name, st in pcs_kinds.items()}
     pcs = techniques[f"pixel-correct {n}"]
@@ -135,20 +138,23 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
         if motion == "occluder" and k >= 2:
             recent = hit & ((truths[-1] != truths[-2]) | (truths[-2] != truths[-3]))
             recent = recent if bool(recent.any()) else None
+        recent_pixels.append(0 if recent is None else int(recent.sum()))
         time_prev = scene.time(k - 1) if motion == "occluder" else t0
         jit_map = renderer.shadow_map(light, time_k, n, jitter=map_jitter(k), moved_since=time_prev)
         outs = {}
         # held still, the unjittered maps' tests see the same inputs every frame: after STILL_REPEATS frames
         # (the cost medians) their outputs are those of the last run
         fixed = motion == "still" and k >= STILL_REPEATS
-        if not sweep and fixed:
-            outs.update({m: last[m] for m in (f"plain {n}", f"pcf3 {n}", f"plain {big}")})
-        elif not sweep:
+        if not sweep:
             # a moving scene needs a new map every frame: plain shadow mapping then tests the same (jittered)
             # render as pixel-correct, which costs one map render per frame instead of two
             plain_map = jit_map if motion == "occluder" else renderer.shadow_map(light, time_k, n)
+            # timed every frame, beside pixel-correct's update: the cost ratio compares the same frames
             outs[f"plain {n}"], costs_plain = cpu_time(lambda: shadow_test(gb, plain_map).visibility)
             costs[f"plain {n}"].append(costs_plain)
+        if not sweep and fixed:
+            outs.update({m: last[m] for m in (f"pcf3 {n}", f"plain {big}")})
+        elif not sweep:
             outs[f"pcf3 {n}"], c = cpu_time(lambda: shadow_test(gb, plain_map, pcf=3).visibility)
             costs[f"pcf3 {n}"].append(c)
             if with_big:
@@ -181,6 +187,7 @@ def run_motion(renderer, scene, light, motion: str, frames: int, cfg: dict, pcs_
             log(f"  {motion} frame {k}: edge " + ", ".join(f"{m} {rows[m]['edge'][-1]:.4f}" for m in methods))
     out = dict(methods=methods, frames=frames, errors=rows,
                test_cpu_s={m: statistics.median(v[1:] or v) for m, v in costs.items()},
+               test_cpu_s_frames=costs, recent_pixels=recent_pixels,
                taps_cpu_s=statistics.median(taps_cost) if taps_cost else None,
                exponent_last=pcs.exponent.tolist())
     if motion == "still":
@@ -216,7 +223,12 @@ def targets(scene_res: dict, n: int, kind: str = "pixel-correct") -> dict:
             ok=first_w is not None and first_w < 30, first_frame=first_w, plain_4x=wb, pixel_correct_last=wc[-1])
         c = st["test_cpu_s"]
         ratio = c[f"{kind} {n}"] / c[f"plain {n}"]
+        # per frame (the first, which builds no history, left out): both timed on the same frame
+        per = st.get("test_cpu_s_frames", {})
+        frame_ratios = [a / b for a, b in zip(per.get(f"{kind} {n}", [])[1:], per.get(f"plain {n}", [])[1:]) if b > 0]
         res["cost_at_most_1_3x_plain_test"] = dict(ok=ratio <= 1.3, ratio=ratio,
+                                                  median_of_frame_ratios=statistics.median(frame_ratios)
+                                                  if frame_ratios else math.nan,
                                                   ratio_with_taps=(c[f"{kind} {n}"] + (st["taps_cpu_s"] or 0.0))
                                                   / c[f"plain {n}"])
     ob = scene_res.get("orbit")
@@ -233,11 +245,17 @@ def targets(scene_res: dict, n: int, kind: str = "pixel-correct") -> dict:
     oc = scene_res.get("occluder")
     if oc:
         pc, pl = oc["errors"][f"{kind} {n}"]["recent"], oc["errors"][f"plain {n}"]["recent"]
-        pairs = [(a, b) for a, b in zip(pc, pl) if math.isfinite(a) and math.isfinite(b)]
-        mean_pc = statistics.mean(a for a, _ in pairs) if pairs else math.nan
-        mean_pl = statistics.mean(b for _, b in pairs) if pairs else math.nan
+        npx = oc.get("recent_pixels", [1] * len(pc))
+        pairs = [(a, b, c) for a, b, c in zip(pc, pl, npx) if math.isfinite(a) and math.isfinite(b)]
+        mean_pc = statistics.mean(a for a, _, _ in pairs) if pairs else math.nan
+        mean_pl = statistics.mean(b for _, b, _ in pairs) if pairs else math.nan
+        # the same errors pooled over every (pixel, frame) of the changed set: each pixel weighs the same
+        total = sum(c for _, _, c in pairs)
+        pooled_pc = sum(a * c for a, _, c in pairs) / total if total else math.nan
+        pooled_pl = sum(b * c for _, b, c in pairs) / total if total else math.nan
         res["occluder_recent_error_not_above_plain"] = dict(ok=mean_pc <= mean_pl, pixel_correct=mean_pc, plain=mean_pl,
-                                                            frames_measured=len(pairs))
+                                                            frames_measured=len(pairs), pooled_pixel_correct=pooled_pc,
+                                                            pooled_plain=pooled_pl, pixel_frames=total)
     return res
 
 
