@@ -1,4 +1,5 @@
-"""Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each).
+"""Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
+and the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`.
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
@@ -8,7 +9,7 @@ torch's thread count as the threads come free) instead of ~100 tensor passes. In
 variant the float32 kernels read the previous frame's planes through small windows (two loads
 and a permute per 16 taps instead of a gather) and write full output chunks with streaming
 stores; the AVX2 and baseline variants read and write the same elements with plain C loops.
-The C source is ``tctorch/core/csrc`` (``reproject_body.h``), compiled when the package is
+The C source is ``tctorch/core/csrc`` (``reproject_body.h``, ``shadows_body.h``), compiled when the package is
 installed into the extension ``tctorch.core._kernels`` and loaded with ``ctypes`` by
 :mod:`tctorch.core.native`, which also picks the ISA variant; when it was not built, or
 ``TCTORCH_NATIVE=0`` is set, :func:`available` is False and callers use the torch path.
