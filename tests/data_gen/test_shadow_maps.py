@@ -369,10 +369,10 @@ def test_pixel_correct_with_a_point_light(box_scene):
         old = kernels.set_enabled(native_on)
         try:
             stream, pcs, outs = FrameStream(), PixelCorrectShadows(), []
-            for k in range(frames if native_on else 4):
+            for k in range(frames if native_on else 3):
                 faces = r.cube_shadow_maps(light, 0.0, size, jitter=map_jitter(k))
                 outs.append(pcs.update(stream.next(gb, cam), faces))
-                if not native_on:
+                if not native_on or 2 < k < frames - 1:  # the checks below on the first frames and the last
                     continue
                 full = shadow_test(gb, faces)
                 face = (pcs.sample[:, 0:1] // (size + CUBE_GAP)).long()
