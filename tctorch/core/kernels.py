@@ -30,7 +30,8 @@ from .native import NativeLibrary, address
 __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
-    "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth",
+    "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "JBU_TAPS_MAX",
+    "joint_bilateral",
 ]
 
 
@@ -55,6 +56,23 @@ _ArgsF32 = _args_struct(ctypes.c_float)
 _ArgsF64 = _args_struct(ctypes.c_double)
 
 
+def _jbu_struct(ctype):
+    vp, i64 = ctypes.c_void_p, ctypes.c_int64
+
+    class JbuArgs(ctypes.Structure):
+        _fields_ = [(n, i64) for n in ("h", "w", "H", "W", "C", "f", "k", "pad_y", "start_y", "pad_x", "start_x")] + \
+                   [(n, vp) for n in ("low", "lz", "ln", "lc", "hhit", "hz", "hn", "hid", "dist_y", "dist_x")] + \
+                   [("sigma", ctypes.c_double)] + \
+                   [(n, ctype) for n in ("a_n", "c_d", "log_floor", "log_range")] + [("out", vp)]
+
+    return JbuArgs
+
+
+_JbuF32 = _jbu_struct(ctypes.c_float)
+_JbuF64 = _jbu_struct(ctypes.c_double)
+JBU_TAPS_MAX = 8  # taps per axis the kernel holds (JBU_TAPS_MAX in csrc/upsample_body.h)
+
+
 def _signatures() -> dict:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     sig = {}
@@ -66,6 +84,8 @@ def _signatures() -> dict:
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
+    for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
+        sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
 
 
@@ -213,6 +233,40 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+def joint_bilateral(low, lz, ln, lc, hhit, hz, hn, hid, dist_y, dist_x, geometry, sigma: float, a_n: float,
+                    c_d: float, log_floor: float, log_range: float, out) -> None:
+    """``out`` (C, H, W) = the joint bilateral upsampling of ``low`` (C, h, w), one batch element, as
+    ``tctorch.techniques.upsample.joint_bilateral_upsample`` (see ``jbu`` in csrc/upsample_body.h).
+
+    Low guides ``lz`` (h, w) / ``ln`` (3, h, w) / ``lc`` (h, w) in the torch path's form (depth 0
+    where invalid, class -1 at background); full-resolution ``hhit`` (H, W) uint8, ``hz`` (H, W) view
+    depth, ``hn`` (3, H, W), ``hid`` (H, W) int32 as the G-buffer holds them; ``None`` for a term
+    that is off. ``dist_y`` / ``dist_x`` (f, k) float64: the distance from block pixel m to tap t,
+    low-resolution pixels; ``geometry`` = ``(f, k, pad_y, start_y, pad_x, start_x)``. Floats of one
+    dtype (float32 / float64), every tensor contiguous on the CPU.
+
+    Raises:
+        MemoryError: a band's scratch rows could not be allocated.
+    """
+    c, h, w = low.shape
+    hh, ww = out.shape[-2:]
+    f, k, pad_y, start_y, pad_x, start_x = geometry
+    cls = _JbuF32 if low.dtype == torch.float32 else _JbuF64
+    a = cls(h, w, hh, ww, c, f, k, pad_y, start_y, pad_x, start_x, address(low), address(lz), address(ln),
+            address(lc), address(hhit), address(hz), address(hn), address(hid), address(dist_y), address(dist_x),
+            sigma, a_n, c_d, log_floor, log_range, address(out))
+    fn = _LIBRARY.function("jbu_" + _suffix(low.dtype))
+    failed = []
+
+    def band(args, r0, r1):
+        if fn(args, r0, r1):
+            failed.append((r0, r1))
+
+    _run(band, hh, ctypes.byref(a))
+    if failed:
+        raise MemoryError(f"joint_bilateral: no memory for the scratch rows of {len(failed)} band(s)")
 
 
 MOTION_PARAMS = 27  # per batch element: see motion_from_depth in csrc/reproject_body.h

@@ -58,6 +58,7 @@ import torch
 from torch import nn
 
 from ..core.camera import Camera, pixel_to_ndc
+from ..core import kernels
 from ..core.checks import (
     check_bool,
     check_float,
@@ -83,6 +84,7 @@ BAND_ELEMENTS = 1 << 20  # (tap, pixel) pairs per band: the band's work tensors 
 PHASE_TOLERANCE = 1e-6  # px: how far a sample may sit from a full-resolution pixel centre to count as on it
 LOG_WEIGHT_RANGE = 1e4  # log weights are clamped to [-this, 0] before the per-pixel shift (weights
 #                        below exp(-this) are zero to any precision)
+VARIANCE_FLOOR = 1e-10  # squared shading units: below this both estimates count as exact (the cache wins)
 GRADIENT_FLOOR = 1e-2  # shading units: the relative gradient's denominator floor (dark pixels don't explode)
 
 
@@ -390,20 +392,54 @@ def _exp_floor(dtype: torch.dtype) -> float:
     return math.log(torch.finfo(dtype).tiny) + 1.0
 
 
+def _geometry(factor: int, s: JointBilateralSettings, jl, jh, shape, dtype, device):
+    """The two axes' blocks (:class:`_Axis`) and the ``(K, f, f, 1, 1)`` log spatial weight of tap
+    ``(ty, tx)`` for block pixel ``(my, mx)`` (``dtype``), for a low-resolution image of ``shape``."""
+    k = s.taps
+    h, w = shape
+    ay = _axis(factor * h, factor, k, float(jl[1]), float(jh[1]))
+    ax = _axis(factor * w, factor, k, float(jl[0]), float(jh[0]))
+    dy = torch.tensor(ay.dist, dtype=torch.float64)  # (f, k)
+    dx = torch.tensor(ax.dist, dtype=torch.float64)
+    ls = -(dy[:, :, None, None] ** 2 + dx[None, None, :, :] ** 2) / (2 * s.sigma_spatial ** 2)  # (my, ty, mx, tx)
+    return ay, ax, ls.permute(1, 3, 0, 2).reshape(k * k, factor, factor, 1, 1).to(dtype=dtype, device=device)
+
+
+def _native_ok(low: torch.Tensor, s: JointBilateralSettings) -> bool:
+    """True when the compiled kernel computes this call (the torch path is the reference): CPU,
+    float32/float64, no gradient recorded, taps the kernel holds."""
+    return (low.dtype in (torch.float32, torch.float64) and s.taps <= kernels.JBU_TAPS_MAX
+            and kernels.usable(low))
+
+
+def _native_upsample(low_b: torch.Tensor, i: int, factor: int, s: JointBilateralSettings, jl, jh, lg,
+                     hg: GBuffer, out_b: torch.Tensor) -> None:
+    """Batch element ``i`` by the compiled kernel into ``out_b`` ``(C, H, W)`` (finite ``low_b`` ``(C, h, w)``)."""
+    dt = low_b.dtype
+    h, w = low_b.shape[-2:]
+    ay = _axis(factor * h, factor, s.taps, float(jl[1]), float(jh[1]))
+    ax = _axis(factor * w, factor, s.taps, float(jl[0]), float(jh[0]))
+    zl, nl, cl = lg
+
+    def layer(t):
+        return None if t is None else kernels.kernel_layer(t[i], dt)
+
+    kernels.joint_bilateral(
+        low_b.contiguous(), None if zl is None else zl[i].contiguous(), None if nl is None else nl[i].contiguous(),
+        cl[i].contiguous(), layer(hg.hit)[0], layer(hg.depth)[0] if s.depth else None,
+        layer(hg.normal) if s.normal else None, layer(hg.object_id)[0] if s.object_id else None,
+        torch.tensor(ay.dist, dtype=torch.float64), torch.tensor(ax.dist, dtype=torch.float64),
+        (factor, s.taps, ay.pad, ay.start, ax.pad, ax.start), s.sigma_spatial, 1.0 / s.sigma_normal,
+        -0.5 / s.sigma_depth ** 2, _exp_floor(dt), LOG_WEIGHT_RANGE, out_b)
+
+
 class _Plan:
     """One batch element's geometry and guides in the phase-plane layout, ready for the band loop."""
 
     def __init__(self, b, factor, s, jl, jh, lg, hg, dtype, device, shape):
         k = s.taps
         self.k, self.f = k, factor
-        h, w = shape
-        self.ay = _axis(factor * h, factor, k, float(jl[1]), float(jh[1]))
-        self.ax = _axis(factor * w, factor, k, float(jl[0]), float(jh[0]))
-        dy = torch.tensor(self.ay.dist, dtype=torch.float64)  # (f, k)
-        dx = torch.tensor(self.ax.dist, dtype=torch.float64)
-        ls = -(dy[:, :, None, None] ** 2 + dx[None, None, :, :] ** 2) / (2 * s.sigma_spatial ** 2)  # (my, ty, mx, tx)
-        # (K, f, f, 1, 1): log spatial weight of tap (ty, tx) for block pixel (my, mx)
-        self.log_spatial = ls.permute(1, 3, 0, 2).reshape(k * k, factor, factor, 1, 1).to(dtype=dtype, device=device)
+        self.ay, self.ax, self.log_spatial = _geometry(factor, s, jl, jh, shape, dtype, device)
         zl, nl, cl = lg
         ay, ax = self.ay, self.ax
         self.cl = _pad_low(cl[b], ay, ax, k, float(OUTSIDE_CLASS))
@@ -446,10 +482,11 @@ class _Plan:
         torch.sub(_taps(self.cl, k, rows, bx), self.ch[..., rows, :], out=match)
         match.square_().neg_().add_(1.0).clamp_min_(0.0)
         # subtract each pixel's largest log weight among its class's samples, so that exp neither
-        # underflows however far the guides differ nor leaves its fast range; the shift is the
-        # same for all taps of a pixel, so its rounding cancels in the normalisation
+        # underflows however far the guides differ nor leaves its fast range; the other classes'
+        # taps are pushed below every sample of the class by adding (match - 1) * 4 R, which is
+        # exactly 0 at the class's taps (the shift is exact: the best tap weighs exactly 1)
         logw.clamp_min_(-LOG_WEIGHT_RANGE)
-        top = torch.add(logw, match, alpha=4.0 * LOG_WEIGHT_RANGE, out=tmp).amax(0).sub_(4.0 * LOG_WEIGHT_RANGE)
+        top = torch.add(logw, torch.sub(match, 1.0, out=tmp), alpha=4.0 * LOG_WEIGHT_RANGE, out=tmp).amax(0)
         logw.sub_(top).clamp_(self.floor, 0.0)
         return torch.exp(logw, out=logw).mul_(match)
 
@@ -551,6 +588,10 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
     grad = low.requires_grad and torch.is_grad_enabled()
     outs = []
     out = None if grad else low.new_empty(b, c, factor * h, factor * w)
+    if finite and _native_ok(low, s):
+        for i in range(b):
+            _native_upsample(low[i], i, factor, s, jl[i], jh[i], lg, high_guides, out[i])
+        return out
     for i in range(b):
         plan = _Plan(i, factor, s, jl[i], jh[i], lg, high_guides, low.dtype, low.device, (h, w))
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
@@ -700,6 +741,49 @@ class JointBilateralUpsample(nn.Module):
         return f"factor={self.factor}, {self.settings!r}"
 
 
+def _leave_one_out(low: torch.Tensor, low_guides: GBuffer, s: JointBilateralSettings) -> torch.Tensor:
+    """``(B, 1, h, w)``: each sample's squared difference (mean over channels) from the bilateral mean of
+    its 8 neighbours, the sample itself left out — the spatial estimate's error, measured where the
+    truth is known.
+
+    Weights as :func:`joint_bilateral_upsample`'s between low-resolution samples (Gaussian of the
+    distance in low-resolution pixels, of the relative depth difference, the normal term, class
+    equality); where no neighbour shares the sample's class, the spatial weights alone. Samples
+    that are not finite are left out (their own entry is 0).
+    """
+    z, n, cls = _guides(low_guides, s, "low_guides", low.dtype)
+    ok = torch.isfinite(low).all(1)  # (B, h, w)
+    v = torch.where(ok[:, None], low, torch.zeros((), dtype=low.dtype))
+
+    def pad(x, value):
+        return torch.nn.functional.pad(x, (1, 1, 1, 1), value=value)
+
+    h, w = low.shape[-2:]
+    vp, okp, clp = pad(v, 0.0), pad(ok.to(low.dtype), 0.0), pad(cls, float(OUTSIDE_CLASS))
+    zp = None if z is None else pad(z, 0.0)
+    np_ = None if n is None else pad(n, 0.0)
+    inv_z = None if z is None else torch.where(z > 0, 1.0 / z.clamp_min(torch.finfo(low.dtype).tiny), 0.0)
+    num, den, num_s, den_s = 0.0, 0.0, 0.0, 0.0
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            sl = (..., slice(1 + dy, 1 + dy + h), slice(1 + dx, 1 + dx + w))
+            logw = torch.full_like(cls, -(dy * dy + dx * dx) / (2 * s.sigma_spatial ** 2))
+            if np_ is not None:
+                logw = logw - (1.0 - (np_[sl] * n).sum(1)) / s.sigma_normal
+            if zp is not None:
+                logw = logw - (zp[sl] * inv_z - 1.0).square() / (2 * s.sigma_depth ** 2)
+            inside = (clp[sl] != OUTSIDE_CLASS).to(low.dtype) * okp[sl]
+            wq = torch.exp(logw.clamp_min(_exp_floor(low.dtype))) * (clp[sl] == cls).to(low.dtype) * okp[sl]
+            ws = math.exp(-(dy * dy + dx * dx) / (2 * s.sigma_spatial ** 2)) * inside
+            num, den = num + wq[:, None] * vp[sl], den + wq
+            num_s, den_s = num_s + ws[:, None] * vp[sl], den_s + ws
+    tiny = torch.finfo(low.dtype).tiny
+    pred = torch.where((den > 0)[:, None], num / den.clamp_min(tiny)[:, None], num_s / den_s.clamp_min(tiny)[:, None])
+    return pred, (ok & (den_s > 0))[:, None]
+
+
 # ------------------------------------------------------------------------- the temporal part
 @dataclass(frozen=True)
 class SpatioTemporalSettings:
@@ -713,6 +797,9 @@ class SpatioTemporalSettings:
     gradient_decay: float = 0.5  # per-frame decay of the smoothed gradient (0: no memory)
     alpha: float = 1.0  # weight of a new sample at its own pixel (1: replaces; < 1 averages noisy samples)
     coverage: float = 0.25  # cache confidence (share of sampled pixels in its fetch) that is trusted fully
+    spatial_error_scale: float = 1.0  # squared error of the spatial estimate per squared leave-one-out residual
+    error_power: float = 2.0
+    error_window: int = 5  # odd: the squared errors are averaged over this many x this many samples
 
     def __post_init__(self):
         check_int(self.factor, "factor", 1, 16)
@@ -725,6 +812,7 @@ class SpatioTemporalSettings:
         check_range(self.gradient_decay, "gradient_decay", 0.0, 1.0, hi_open=True)
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
         check_range(self.coverage, "coverage", 0.0, 1.0, lo_open=True)
+        check_range(self.spatial_error_scale, "spatial_error_scale", 0.0)
 
 
 def _phases_of(low_jitter: torch.Tensor, high_jitter: torch.Tensor, f: int) -> list[tuple[int, int]]:
@@ -808,18 +896,42 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         c_at = torch.stack([c_r[i, :, a::f, o::f] for i, (a, o) in enumerate(phases)])
         ok = torch.isfinite(low).all(1, keepdim=True)
         known = (c_at > 0) & ok
+        zero = torch.zeros((), dtype=dt)
         grad = (low - h_at).abs() / torch.maximum(low.abs(), h_at.abs()).clamp_min(GRADIENT_FLOOR)
         lam = (grad.amax(1, keepdim=True) / s.gradient_scale).clamp(max=1.0)
-        lam = torch.where(known, lam, torch.zeros((), dtype=dt))
+        lam = torch.where(known, lam, zero)
         kn = known.to(dt)
-        spread_in = torch.cat((lam * kn, kn), 1)
+        # the two estimates' squared errors where the truth is known, at the new samples: the
+        # cache's (its pixels were sampled f^2 frames ago: the oldest part of the cache, resampled
+        # by every fetch since) and the spatial estimate's from the neighbouring samples (the
+        # sample itself left out)
+        pred, has_pred = _leave_one_out(low, low_guides, s.spatial)
+        use = (known & has_pred).to(dt)
+        err_s = torch.where(use > 0, pred - low, zero).square().mean(1, keepdim=True) * s.spatial_error_scale
+        err_c = torch.where(use > 0, h_at - low, zero).square().mean(1, keepdim=True)
+        if s.error_window > 1:
+            pool = lambda x: torch.nn.functional.avg_pool2d(x, s.error_window, 1, s.error_window // 2,
+                                                            count_include_pad=False)
+            err_s, err_c, cover = pool(err_s), pool(err_c), pool(use)
+        else:
+            cover = use
+        tiny = torch.finfo(dt).tiny
+        err_s = torch.where(cover > 0, err_s / cover.clamp_min(tiny), zero)
+        err_c = torch.where(cover > 0, err_c / cover.clamp_min(tiny), zero)
+        fit_ok = (cover > 0).to(dt)
+        spread_in = torch.cat((lam * kn, kn, err_s * fit_ok, err_c * fit_ok, fit_ok), 1)
         if s.spatial_filter:
             both = joint_bilateral_upsample(torch.cat((low, spread_in), 1), low_guides, frame.gbuffer, f, jl, jh,
                                             s.spatial)
         else:
             both = nearest_upsample(torch.cat((low, spread_in), 1), f, jl, jh)
-        spatial, num, den = both[:, :c], both[:, c:c + 1], both[:, c + 1:]
-        lam_full = torch.where(den > 0, num / den.clamp_min(torch.finfo(dt).tiny), torch.zeros((), dtype=dt))
+        spatial, num, den = both[:, :c], both[:, c:c + 1], both[:, c + 1:c + 2]
+        lam_full = torch.where(den > 0, num / den.clamp_min(tiny), zero)
+        fden = both[:, c + 4:]
+        var_s = torch.where(fden > 0, both[:, c + 2:c + 3] / fden.clamp_min(tiny), zero)
+        var_c = torch.where(fden > 0, both[:, c + 3:c + 4] / fden.clamp_min(tiny), zero)
+        p = s.error_power
+        fit_full = 1.0 / (1.0 + (var_c / var_s.clamp_min(VARIANCE_FLOOR)).pow(p))
         g = torch.maximum(lam_full, s.gradient_decay * g_r)
         conf = torch.minimum(c_r, 1.0 - g)  # capped by the change since the last sample, not compounded
         cache = h_r.clone()
@@ -830,9 +942,14 @@ class SpatioTemporalUpsampler(TemporalTechnique):
             blended = torch.lerp(h_at[i], torch.where(okb, low[i], h_at[i]), a_new)
             cache[i, :, a::f, o::f] = blended
             conf[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), conf[i, :, a::f, o::f])
+            fit_full[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), fit_full[i, :, a::f, o::f])
         # the blend trusts a cache that is partly covered: its value comes from samples at most a
-        # pixel away, closer than the spatial estimate's
+        # pixel away, closer than the spatial estimate's; of two covered estimates each weighs by
+        # the other's estimated squared error (inverse-variance weighting)
         weight = (conf / s.coverage).clamp_(max=1.0) if s.coverage < 1.0 else conf
+        if s.spatial_filter:  # temporal only: the nearest sample is a fallback, not an estimate to weigh
+            weight = weight * fit_full
         out = torch.lerp(spatial, cache, weight)
+        self._dbg = (spatial, cache, fit_full, fit_full, weight, conf)
         self._state = torch.cat((cache * conf, conf, g), 1).detach()
         return out
