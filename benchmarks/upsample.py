@@ -1,21 +1,23 @@
-"""Spatio-temporal upsampling on ``orbit``: resize filters, joint-bilateral, temporal, spatio-temporal.
+"""Spatio-temporal upsampling on ``orbit`` and ``sculpture``: resize filters, joint-bilateral, temporal, both.
 
-    .venv/bin/python -m benchmarks.upsample            # 640x360, factors 2 and 4 (~8 min)
-    .venv/bin/python -m benchmarks.upsample --quick    # 192x108, 18 frames, a shorter 1080p timing (~1-2 min)
+    .venv/bin/python -m benchmarks.upsample            # DEFAULT_RUNS, factors 2 and 4 (~25 min on 2 shared cores)
+    .venv/bin/python -m benchmarks.upsample --quick    # orbit 192x108, 18 frames, a shorter 1080p timing (~1-2 min)
     .venv/bin/python -m benchmarks.upsample --jbu-only # rerun only the 1080p filter timing (a quieter moment)
+    .venv/bin/python -m benchmarks.upsample --runs orbit:640x360:24:60   # scene:size:fbm frames:smooth frames,...
 
 Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
 
-Per frame of the orbit sequence (moving camera and objects), the full-resolution G-buffer is ray
+The default runs: ``orbit`` (moving camera and objects) and ``sculpture`` (a slow camera orbit, a
+moving occluder) at 640x360 for 60 frames and at 1280x720 for 24 frames (the full-resolution fbm
+reference is what costs). Per frame, the full-resolution G-buffer is ray
 cast (``data_gen.raycast.Renderer``), and for each factor ``f`` one low-resolution G-buffer with
 the camera of :func:`tctorch.techniques.upsample.low_camera` at this frame's phase
 (:func:`~tctorch.techniques.upsample.sample_phase`: the phase cycles through the ``f x f``
 positions). The shading runs only at the low-resolution samples (``(W / f) (H / f)`` per frame);
 the reference shades every full-resolution pixel. Two shadings: the fbm
 :class:`tctorch.utils.shading.ExpensiveShader` (defaults: 12 octaves of texture, Lambert,
-Blinn-Phong), 24 frames (its full-resolution reference is what costs), and a smooth one (Lambert
-and ambient, no texture: the low-frequency signal the method was made for), 60 frames. From the
-same low-resolution shading:
+Blinn-Phong), and a smooth one (Lambert and ambient, no texture: the low-frequency signal the
+method was made for). From the same low-resolution shading:
 
 * ``bilinear`` / ``bicubic``: :func:`~tctorch.techniques.upsample.resize_upsample` (each sample at its
   real, phase-shifted position);
@@ -29,9 +31,10 @@ Error: PSNR (peak 1) over the hit pixels, and over the just-disoccluded pixels (
 the reprojection into the previous frame), pooled over the frames after the first ``f ** 2`` (the
 temporal methods' start-up). Time per frame, CPU seconds of the process (all threads) and wall, median over
 frames: ``shade`` (the low-resolution shading), ``upsample`` (the method). The held-still run
-repeats frame 0 for ``f ** 2`` frames. Last, :func:`joint_bilateral_upsample` 4x4 to 1920x1080
-(a real orbit G-buffer) is timed on 1 and ``JBU_THREADS`` threads beside a copy of its output's bytes; the
-sequences run on ``--threads`` (default 1).
+(first run's scene and size) repeats frame 0 for ``f ** 2`` frames. Last,
+:func:`joint_bilateral_upsample` 4x4 to 1920x1080 (a real orbit G-buffer) is timed on 1 and
+``JBU_THREADS`` threads beside a copy of its output's bytes; the sequences run on ``--threads``
+(default 1).
 """
 
 from __future__ import annotations
@@ -209,7 +212,7 @@ def plot(result: dict, path) -> None:
         ax.set_xscale("log")
         ax.set_xlabel("CPU ms per frame (shading + upsampling)")
         ax.set_ylabel("PSNR over hit pixels, dB")
-        ax.set_title(f"orbit {result['config']['width']}x{result['config']['height']}, {title}")
+        ax.set_title(f"{result['config']['scene']} {result['config']['width']}x{result['config']['height']}, {title}")
         ax.legend(fontsize=7)
     for f, r in result["held_still"]["factors"].items():
         for m in ("spatial", "temporal", "spatiotemporal"):
@@ -223,10 +226,29 @@ def plot(result: dict, path) -> None:
     plt.close(fig)
 
 
+SIZES = {"640x360": (640, 360), "1280x720": (1280, 720)}
+
+
+def _parse_runs(text: str) -> list[tuple[str, str, int, int]]:
+    """``scene:WxH:fbm_frames:smooth_frames,...`` -> ``[(scene, size, fbm frames, smooth frames)]``."""
+    runs = []
+    for item in text.split(","):
+        scene, size, nf, ns = item.split(":")
+        if size not in SIZES:
+            raise SystemExit(f"--runs: size {size!r} is not one of {', '.join(SIZES)}")
+        runs.append((scene, size, int(nf), int(ns)))
+    return runs
+
+
+DEFAULT_RUNS = "orbit:640x360:60:60,sculpture:640x360:60:60,orbit:1280x720:24:24,sculpture:1280x720:24:24"
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="192x108, 18 frames, 2 repeats at 1080p (taps 2 only)")
-    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--quick", action="store_true", help="orbit 192x108, 18 frames, 2 repeats at 1080p (taps 2 only)")
+    p.add_argument("--runs", default=DEFAULT_RUNS,
+                   help="scene:size:fbm frames:smooth frames, comma-separated (sizes 640x360, 1280x720); the "
+                        "first is the primary run (the held-still test, the overhead figure, the plot)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads of the sequences (1: on a shared 2-core box, 2 threads spin-wait for "
                         "each other and inflate CPU time); the 1080p filter timing uses JBU_THREADS")
@@ -248,11 +270,11 @@ def main(argv=None) -> dict:
         return result
 
     torch.set_num_threads(args.threads)
-    width, height, frames, smooth_frames, repeats = (192, 108, 18, 18, 2) if args.quick else (640, 360, 24, 60, 7)
-    frames = args.frames or frames
+    if args.quick:
+        runs, sizes, repeats = [("orbit", "192x108", 18, 18)], {"192x108": (192, 108)}, 2
+    else:
+        runs, sizes, repeats = _parse_runs(args.runs), SIZES, 7
     factors = (2, 4)
-    scene = get_scene("orbit")
-    renderer = Renderer(scene, threads=args.threads)
     fbm = ExpensiveShader()
     t0 = time.perf_counter()
 
@@ -265,30 +287,47 @@ def main(argv=None) -> dict:
     def smooth(gb, cam):  # low-frequency shading: ambient + one directional light, no texture
         return lambert(gb.normal, gb.albedo, light_dir=SUN, hit=gb.hit) + SMOOTH_AMBIENT * gb.albedo
 
-    seq = run_sequence(scene, renderer, width, height, frames, factors, expensive, log)
-    smooth_seq = run_sequence(scene, renderer, width, height, smooth_frames, factors, smooth, log)
-    held = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors, expensive, log,
-                        hold=True)
-    jbu = time_1080p(scene, renderer, repeats, (2,) if args.quick else (2, 4))
+    results = {}
+    for i, (scene_name, size, nf, ns) in enumerate(runs):
+        scene = get_scene(scene_name)
+        renderer = Renderer(scene, threads=args.threads)
+        width, height = sizes[size]
+        key = f"{scene_name}_{size}"
+        log(f"{key}: fbm {nf} frames, smooth {ns} frames")
+        r = {"scene": scene_name, "width": width, "height": height, "frames": nf, "smooth_frames": ns,
+             "sequence": run_sequence(scene, renderer, width, height, nf, factors, expensive, log),
+             "smooth_sequence": run_sequence(scene, renderer, width, height, ns, factors, smooth, log)}
+        if i == 0:
+            r["held_still"] = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors,
+                                           expensive, log, hold=True)
+        results[key] = r
+    primary = results[f"{runs[0][0]}_{runs[0][1]}"]
+    scene = get_scene("orbit")
+    jbu = time_1080p(scene, Renderer(scene, threads=args.threads), repeats, (2,) if args.quick else (2, 4))
     log(f"1080p joint_bilateral_upsample 4x4: {jbu}")
+    seq = primary["sequence"]
     st4 = seq["factors"]["4"]["methods"]["spatiotemporal"]["upsample_cpu_s"]
-    result = {"config": dict(scene="orbit", width=width, height=height, frames=frames, smooth_frames=smooth_frames,
-                             factors=list(factors), shader="ExpensiveShader() (fbm, 12 octaves)",
+    result = {"config": dict(scene=primary["scene"], width=primary["width"], height=primary["height"],
+                             frames=primary["frames"], smooth_frames=primary["smooth_frames"],
+                             runs=[list(r) for r in runs], factors=list(factors),
+                             shader="ExpensiveShader() (fbm, 12 octaves)",
                              smooth_shader=f"lambert(sun {SUN}) + {SMOOTH_AMBIENT} albedo", threads=args.threads),
-              "quick": args.quick, "sequence": seq, "smooth_sequence": smooth_seq, "held_still": held,
-              "jbu_1080p_4x4": jbu,
+              "quick": args.quick, "sequence": seq, "smooth_sequence": primary["smooth_sequence"],
+              "held_still": primary["held_still"], "runs": results, "jbu_1080p_4x4": jbu,
               "overhead_4x4_of_full_shading": st4 / seq["full_shading_cpu_s"],
               "machine": {**machine_info(), **cpu_facts()}}
     name = "upsample_quick" if args.quick else "upsample"
     path = write_result(name, result)
     plot(result, figure_path(name))
-    for title, sq in (("fbm", seq), ("smooth", smooth_seq), ("held still (fbm)", held)):
-        for f, r in sq["factors"].items():
-            print(f"{title}, factor {f}: {r['samples_per_frame']} samples/frame, shade {r['shade_cpu_s'] * 1e3:.1f} "
-                  f"ms (full {sq['full_shading_cpu_s'] * 1e3:.1f} ms)")
-            for m, v in r["methods"].items():
-                print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
-                      f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms  last frame {v['psnr_per_frame'][-1]:6.2f}")
+    for key, r in results.items():
+        for title, sq in (("fbm", r["sequence"]), ("smooth", r["smooth_sequence"])) + (
+                (("held still (fbm)", r["held_still"]),) if "held_still" in r else ()):
+            for f, fr in sq["factors"].items():
+                print(f"{key} {title}, factor {f}: {fr['samples_per_frame']} samples/frame, shade "
+                      f"{fr['shade_cpu_s'] * 1e3:.1f} ms (full {sq['full_shading_cpu_s'] * 1e3:.1f} ms)")
+                for m, v in fr["methods"].items():
+                    print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
+                          f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms  last frame {v['psnr_per_frame'][-1]:6.2f}")
     print(f"wrote {path}")
     return result
 

@@ -41,10 +41,27 @@ is released over a few frames, so an oscillating change does not toggle the blen
 confidence ``c`` in its cache is 1 where a new sample lands, ``min(c_reprojected, 1 - G)``
 elsewhere (capped by the change since its last sample, not compounded frame after frame) and 0 at
 a cache miss; the cache travels premultiplied by ``c``, so a bilinear fetch next to pixels without
-history returns the sampled value with part confidence. The output is ``lerp(spatial, cache,
-min(1, c / coverage))``: disocclusions fall back to the spatial estimate, and a cache value fetched
-from samples at most a pixel away is trusted over the spatial estimate, whose samples are
-``factor`` pixels apart.
+history returns the sampled value with part confidence.
+
+The blend between the two estimates weighs each by its error, measured every frame where the truth
+is known, at the new samples: the cache's squared error ``e_c = |s - h|^2`` (mean over channels; these
+pixels were sampled ``factor ** 2`` frames ago, so this is the oldest part of the cache, with the
+blur of every bilinear fetch since and the shading's change since), and the spatial estimate's
+``e_s = spatial_error_scale |s - s'|^2``, where ``s'`` is the joint-bilateral mean of the sample's 8
+neighbours with the sample itself left out (the interpolation error at the sample spacing). One
+sample's squared difference is a one-degree-of-freedom estimate, so both are averaged over
+``error_window x error_window`` samples, then spread to every pixel by the joint-bilateral weights
+(a normalised convolution over the samples that have both). The cache's weight is ``w = 1 / (1 +
+(e_c / e_s) ^ error_power)``: the estimate with the smaller error wins, and with ``error_power`` 2
+more sharply than inverse-variance weighting (power 1), because the two errors are not independent
+(both miss the detail between the samples), so a mixture gains less than independence promises.
+This is why a fixed rule cannot serve both kinds of signal: on fine texture the cache is far
+better than any interpolation of samples ``factor`` pixels apart, while on smooth shading
+interpolation is nearly exact and the cache's resampling blur and staleness dominate. ``w`` is 1
+where nothing was measured (the cache is trusted, as in a still view), where the cache's error is
+0 (a still view converges exactly) and at the new samples' own pixels. The output is
+``lerp(spatial, cache, w min(1, c / coverage))``: disocclusions fall back to the spatial estimate,
+and a cache value fetched from samples at most a pixel away counts as covered.
 """
 
 from __future__ import annotations
@@ -57,8 +74,8 @@ from functools import cache
 import torch
 from torch import nn
 
-from ..core.camera import Camera, pixel_to_ndc
 from ..core import kernels
+from ..core.camera import Camera, pixel_to_ndc
 from ..core.checks import (
     check_bool,
     check_float,
@@ -84,7 +101,7 @@ BAND_ELEMENTS = 1 << 20  # (tap, pixel) pairs per band: the band's work tensors 
 PHASE_TOLERANCE = 1e-6  # px: how far a sample may sit from a full-resolution pixel centre to count as on it
 LOG_WEIGHT_RANGE = 1e4  # log weights are clamped to [-this, 0] before the per-pixel shift (weights
 #                        below exp(-this) are zero to any precision)
-VARIANCE_FLOOR = 1e-10  # squared shading units: below this both estimates count as exact (the cache wins)
+VARIANCE_FLOOR = 1e-10  # squared shading units: a spatial estimate below this error counts as exact
 GRADIENT_FLOOR = 1e-2  # shading units: the relative gradient's denominator floor (dark pixels don't explode)
 
 
@@ -797,9 +814,9 @@ class SpatioTemporalSettings:
     gradient_decay: float = 0.5  # per-frame decay of the smoothed gradient (0: no memory)
     alpha: float = 1.0  # weight of a new sample at its own pixel (1: replaces; < 1 averages noisy samples)
     coverage: float = 0.25  # cache confidence (share of sampled pixels in its fetch) that is trusted fully
-    spatial_error_scale: float = 1.0  # squared error of the spatial estimate per squared leave-one-out residual
-    error_power: float = 2.0
-    error_window: int = 5  # odd: the squared errors are averaged over this many x this many samples
+    spatial_error_scale: float = 1.0  # spatial estimate's squared error per squared leave-one-out residual
+    error_power: float = 2.0  # sharpness of the error-ratio weight (1: inverse-variance weighting)
+    error_window: int = 5  # odd, samples: the measured squared errors are averaged over this window
 
     def __post_init__(self):
         check_int(self.factor, "factor", 1, 16)
@@ -812,7 +829,11 @@ class SpatioTemporalSettings:
         check_range(self.gradient_decay, "gradient_decay", 0.0, 1.0, hi_open=True)
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
         check_range(self.coverage, "coverage", 0.0, 1.0, lo_open=True)
-        check_range(self.spatial_error_scale, "spatial_error_scale", 0.0)
+        check_range(self.spatial_error_scale, "spatial_error_scale", 0.0, lo_open=True)
+        check_range(self.error_power, "error_power", 0.0, lo_open=True)
+        check_int(self.error_window, "error_window", 1, 15)
+        if self.error_window % 2 == 0:
+            raise SettingsError(f"error_window: expected an odd window, got {self.error_window}")
 
 
 def _phases_of(low_jitter: torch.Tensor, high_jitter: torch.Tensor, f: int) -> list[tuple[int, int]]:
@@ -867,6 +888,32 @@ class SpatioTemporalUpsampler(TemporalTechnique):
     def gradient(self) -> torch.Tensor | None:
         return None if self._state is None else self._state[:, -1:]
 
+    def _errors(self, low: torch.Tensor, low_guides: GBuffer, h_at: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, h, w)``: the spatial and the cache estimate's measured squared errors at the new
+        samples, window-averaged (module notes), each times the third channel, 1 where any sample
+        of the window had both (else all 0): the normalised convolution's inputs."""
+        s = self.settings
+        dt = low.dtype
+        zero = torch.zeros((), dtype=dt)
+        # the spatial estimate at each sample from its neighbours (the sample itself left out)
+        pred, has_pred = _leave_one_out(low, low_guides, s.spatial)
+        use = (known & has_pred).to(dt)
+        err_s = torch.where(use > 0, pred - low, zero).square().mean(1, keepdim=True) * s.spatial_error_scale
+        # the cache where the new samples meet it: its oldest part (sampled factor^2 frames ago)
+        err_c = torch.where(use > 0, h_at - low, zero).square().mean(1, keepdim=True)
+        if s.error_window > 1:
+            def pool(x):
+                return torch.nn.functional.avg_pool2d(x, s.error_window, 1, s.error_window // 2,
+                                                      count_include_pad=False)
+
+            err_s, err_c, cover = pool(err_s), pool(err_c), pool(use)
+        else:
+            cover = use
+        tiny = torch.finfo(dt).tiny
+        has = (cover > 0).to(dt)
+        return torch.cat((torch.where(cover > 0, err_s / cover.clamp_min(tiny), zero) * has,
+                          torch.where(cover > 0, err_c / cover.clamp_min(tiny), zero) * has, has), 1)
+
     def _step(self, frame: Frame, previous: Frame | None, low: torch.Tensor, low_guides: GBuffer,
               low_jitter=None) -> torch.Tensor:
         s = self.settings
@@ -901,37 +948,22 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         lam = (grad.amax(1, keepdim=True) / s.gradient_scale).clamp(max=1.0)
         lam = torch.where(known, lam, zero)
         kn = known.to(dt)
-        # the two estimates' squared errors where the truth is known, at the new samples: the
-        # cache's (its pixels were sampled f^2 frames ago: the oldest part of the cache, resampled
-        # by every fetch since) and the spatial estimate's from the neighbouring samples (the
-        # sample itself left out)
-        pred, has_pred = _leave_one_out(low, low_guides, s.spatial)
-        use = (known & has_pred).to(dt)
-        err_s = torch.where(use > 0, pred - low, zero).square().mean(1, keepdim=True) * s.spatial_error_scale
-        err_c = torch.where(use > 0, h_at - low, zero).square().mean(1, keepdim=True)
-        if s.error_window > 1:
-            pool = lambda x: torch.nn.functional.avg_pool2d(x, s.error_window, 1, s.error_window // 2,
-                                                            count_include_pad=False)
-            err_s, err_c, cover = pool(err_s), pool(err_c), pool(use)
-        else:
-            cover = use
         tiny = torch.finfo(dt).tiny
-        err_s = torch.where(cover > 0, err_s / cover.clamp_min(tiny), zero)
-        err_c = torch.where(cover > 0, err_c / cover.clamp_min(tiny), zero)
-        fit_ok = (cover > 0).to(dt)
-        spread_in = torch.cat((lam * kn, kn, err_s * fit_ok, err_c * fit_ok, fit_ok), 1)
         if s.spatial_filter:
+            spread_in = torch.cat((lam * kn, kn, self._errors(low, low_guides, h_at, known)), 1)
             both = joint_bilateral_upsample(torch.cat((low, spread_in), 1), low_guides, frame.gbuffer, f, jl, jh,
                                             s.spatial)
         else:
-            both = nearest_upsample(torch.cat((low, spread_in), 1), f, jl, jh)
+            both = nearest_upsample(torch.cat((low, lam * kn, kn), 1), f, jl, jh)
         spatial, num, den = both[:, :c], both[:, c:c + 1], both[:, c + 1:c + 2]
         lam_full = torch.where(den > 0, num / den.clamp_min(tiny), zero)
-        fden = both[:, c + 4:]
-        var_s = torch.where(fden > 0, both[:, c + 2:c + 3] / fden.clamp_min(tiny), zero)
-        var_c = torch.where(fden > 0, both[:, c + 3:c + 4] / fden.clamp_min(tiny), zero)
-        p = s.error_power
-        fit_full = 1.0 / (1.0 + (var_c / var_s.clamp_min(VARIANCE_FLOOR)).pow(p))
+        if s.spatial_filter:  # the cache's weight from the two measured errors (module notes)
+            fden = both[:, c + 4:]
+            var_s = torch.where(fden > 0, both[:, c + 2:c + 3] / fden.clamp_min(tiny), zero)
+            var_c = torch.where(fden > 0, both[:, c + 3:c + 4] / fden.clamp_min(tiny), zero)
+            fit = 1.0 / (1.0 + (var_c / var_s.clamp_min(VARIANCE_FLOOR)).pow(s.error_power))
+        else:  # temporal only: the nearest sample is a fallback, not an estimate to weigh
+            fit = torch.ones_like(c_r)
         g = torch.maximum(lam_full, s.gradient_decay * g_r)
         conf = torch.minimum(c_r, 1.0 - g)  # capped by the change since the last sample, not compounded
         cache = h_r.clone()
@@ -942,14 +974,11 @@ class SpatioTemporalUpsampler(TemporalTechnique):
             blended = torch.lerp(h_at[i], torch.where(okb, low[i], h_at[i]), a_new)
             cache[i, :, a::f, o::f] = blended
             conf[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), conf[i, :, a::f, o::f])
-            fit_full[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), fit_full[i, :, a::f, o::f])
+            fit[i, :, a::f, o::f] = torch.where(okb, torch.ones((), dtype=dt), fit[i, :, a::f, o::f])
         # the blend trusts a cache that is partly covered: its value comes from samples at most a
-        # pixel away, closer than the spatial estimate's; of two covered estimates each weighs by
-        # the other's estimated squared error (inverse-variance weighting)
+        # pixel away; where it is covered, the measured errors decide (module notes)
         weight = (conf / s.coverage).clamp_(max=1.0) if s.coverage < 1.0 else conf
-        if s.spatial_filter:  # temporal only: the nearest sample is a fallback, not an estimate to weigh
-            weight = weight * fit_full
+        weight = weight * fit
         out = torch.lerp(spatial, cache, weight)
-        self._dbg = (spatial, cache, fit_full, fit_full, weight, conf)
         self._state = torch.cat((cache * conf, conf, g), 1).detach()
         return out
