@@ -7,9 +7,10 @@
 
 Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
 
-The default runs: ``orbit`` (moving camera and objects) and ``sculpture`` (a slow camera orbit, a
-moving occluder) at 640x360 for 60 frames and at 1280x720 for 24 frames (the full-resolution fbm
-reference is what costs). Per frame, the full-resolution G-buffer is ray
+The default runs (``DEFAULT_RUNS``, sized to ~25 min on two shared cores; the full-resolution fbm
+reference is what costs): ``orbit`` (moving camera and objects) at 640x360 for 60 frames of each
+shading, ``sculpture`` (a slow camera orbit, a moving occluder) at 640x360 for 24 fbm and 60 smooth
+frames, and ``orbit`` at 1280x720 for 20 frames of each. Per frame, the full-resolution G-buffer is ray
 cast (``data_gen.raycast.Renderer``), and for each factor ``f`` one low-resolution G-buffer with
 the camera of :func:`tctorch.techniques.upsample.low_camera` at this frame's phase
 (:func:`~tctorch.techniques.upsample.sample_phase`: the phase cycles through the ``f x f``
@@ -240,7 +241,7 @@ def _parse_runs(text: str) -> list[tuple[str, str, int, int]]:
     return runs
 
 
-DEFAULT_RUNS = "orbit:640x360:60:60,sculpture:640x360:60:60,orbit:1280x720:24:24,sculpture:1280x720:24:24"
+DEFAULT_RUNS = "orbit:640x360:60:60,sculpture:640x360:24:60,orbit:1280x720:20:20"
 
 
 def main(argv=None) -> dict:
@@ -301,6 +302,9 @@ def main(argv=None) -> dict:
             r["held_still"] = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors,
                                            expensive, log, hold=True)
         results[key] = r
+        # what is done so far, in its own file (a long run cut short keeps its finished runs)
+        write_result(("upsample_quick" if args.quick else "upsample") + "_partial",
+                     {"runs": results, "done": i + 1, "of": len(runs), "machine": {**machine_info(), **cpu_facts()}})
     primary = results[f"{runs[0][0]}_{runs[0][1]}"]
     scene = get_scene("orbit")
     jbu = time_1080p(scene, Renderer(scene, threads=args.threads), repeats, (2,) if args.quick else (2, 4))

@@ -8,8 +8,10 @@ import pytest
 import torch
 
 from tctorch import Camera, GBuffer
+from tctorch.core import kernels
 from tctorch.core.errors import DTypeError, SettingsError, ShapeError
 from tctorch.core.frame import FrameStream
+from tctorch.techniques import upsample as up_module
 from tctorch.techniques.upsample import (
     JointBilateralSettings,
     JointBilateralUpsample,
@@ -131,6 +133,78 @@ def test_matches_slow_loop(f, k):
     got = joint_bilateral_upsample(low, lg, hg, f, jl, jh, s)
     want = _slow(low, lg, hg, f, jl, jh, s)
     assert_close(got, want)
+
+
+@pytest.fixture
+def torch_path():
+    """The torch reference path of the filter (the compiled kernel switched off)."""
+    old = kernels.set_enabled(False)
+    yield
+    kernels.set_enabled(old)
+
+
+@pytest.mark.parametrize("f,k", [(3, 2), (2, 3)])
+def test_torch_path_matches_slow_loop(f, k, torch_path):
+    b, h, w = 1, 3, 4
+    lg, hg = _smooth_guides(b, h, w, seed=12), _smooth_guides(b, f * h, f * w, seed=13)
+    low = torch.randn(b, 2, h, w, dtype=torch.float64, generator=torch.Generator().manual_seed(14))
+    # (no pixel halfway between two windows: there either window is "the k nearest")
+    jl, jh = torch.tensor([[0.13, -0.27]], dtype=torch.float64), torch.tensor([[-0.07, 0.31]], dtype=torch.float64)
+    s = JointBilateralSettings(taps=k, sigma_depth=0.3, sigma_normal=0.5, sigma_spatial=0.8)
+    assert_close(joint_bilateral_upsample(low, lg, hg, f, jl, jh, s), _slow(low, lg, hg, f, jl, jh, s))
+
+
+def _both_paths(*args, **kw):
+    old = kernels.set_enabled(False)
+    try:
+        ref = joint_bilateral_upsample(*args, **kw)
+    finally:
+        kernels.set_enabled(old)
+    return joint_bilateral_upsample(*args, **kw), ref
+
+
+@pytest.mark.skipif(not kernels.available(), reason="compiled kernels not built")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("f,k,terms", [(2, 2, (True, True, True)), (3, 2, (True, False, True)),
+                                       (4, 2, (False, True, False)), (4, 3, (True, True, True)),
+                                       (2, 4, (False, False, True)), (5, 8, (True, True, True))])
+def test_kernel_equals_torch_path(dtype, f, k, terms):
+    b, h, w = 2, 5, 7
+    lg, hg = _smooth_guides(b, h, w, seed=8), _smooth_guides(b, f * h, f * w, seed=9)
+    # a few full-resolution ids no sample has (the spatial fallback) and background on both sides
+    hg.object_id[:, :, :f, :2 * f] = 7
+    low = torch.rand(b, 3, h, w, dtype=torch.float64, generator=torch.Generator().manual_seed(10)).to(dtype)
+    g = torch.Generator().manual_seed(11)
+    jl = torch.rand(b, 2, generator=g, dtype=torch.float64) - 0.5
+    jh = torch.rand(b, 2, generator=g, dtype=torch.float64) - 0.5
+    s = JointBilateralSettings(taps=k, depth=terms[0], normal=terms[1], object_id=terms[2], sigma_depth=0.2)
+    got, ref = _both_paths(low, lg, hg, f, jl, jh, s)
+    assert got.dtype == dtype and bool(torch.isfinite(got).all())
+    # float32: within a few roundings of each other (both shift by the pixel's exact best tap)
+    assert_close(got, ref, atol=1e-12 if dtype == torch.float64 else 2e-6, rtol=0)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="compiled kernels not built")
+def test_kernel_small_images_and_threads():
+    for h, w, f in ((1, 1, 4), (1, 3, 2), (70, 3, 2)):  # smaller than a block; more rows than one band
+        lg, hg = _smooth_guides(1, h, w, seed=15), _smooth_guides(1, f * h, f * w, seed=16)
+        low = torch.rand(1, 2, h, w, dtype=torch.float64)
+        before = torch.get_num_threads()
+        torch.set_num_threads(2)
+        try:
+            got, ref = _both_paths(low, lg, hg, f, phase_jitter((f - 1, 0), f))
+        finally:
+            torch.set_num_threads(before)
+        assert_close(got, ref, atol=1e-12, rtol=0)
+
+
+def test_kernel_not_used_for_gradients(monkeypatch):
+    calls = []
+    monkeypatch.setattr(up_module, "_native_upsample", lambda *a: calls.append(1))
+    lg, hg = _smooth_guides(1, 3, 4), _smooth_guides(1, 6, 8)
+    low = torch.rand(1, 1, 3, 4, dtype=torch.float64, requires_grad=True)
+    joint_bilateral_upsample(low, lg, hg, 2).sum().backward()
+    assert not calls and low.grad is not None
 
 
 def test_matches_slow_loop_without_optional_terms():
@@ -434,6 +508,68 @@ def test_change_hands_over_to_spatial_and_cut_restarts():
     out = up.update(stream.next(gb, cut=True), new[:, :, a::f, c::f], lg, phase_jitter((a, c), f))
     assert_close(out[:, :, a::f, c::f], new[:, :, a::f, c::f])
     assert_close(out, torch.lerp(spatial, out, up.confidence))
+
+
+def test_measured_errors_decide_the_blend():
+    f = 2
+    gb, _ = _static_scene(f, 4, 6)
+    flat = torch.full((1, 3, 8, 12), 0.5, dtype=torch.float64)
+    up, stream = _converged(gb, flat, f)
+    # a small change (well below gradient_scale): the cache keeps its confidence, but its measured
+    # error is 0.02^2 while the spatial estimate of a constant has none, so the spatial one wins
+    new = flat + 0.02
+    a, c = sample_phase(4, f)
+    lg = _decimate_gb(gb, f, (a, c))
+    out = up.update(stream.next(gb), new[:, :, a::f, c::f], lg, phase_jitter((a, c), f))
+    assert float(up.confidence.min()) > 0.9
+    assert_close(out, new, atol=1e-9, rtol=0)
+    # (textured shading whose cache is exact keeps the cache: the held-still tests)
+
+
+def test_leave_one_out_matches_loop():
+    lg = _smooth_guides(1, 4, 5, seed=30)
+    low = torch.rand(1, 2, 4, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(31))
+    low[0, 1, 2, 2] = math.nan
+    s = JointBilateralSettings(sigma_depth=0.3, sigma_normal=0.5)
+    pred, has = up_module._leave_one_out(low, lg, s)
+
+    def cls(y, x):
+        return max(int(lg.object_id[0, 0, y, x]), 0) if bool(lg.hit[0, 0, y, x]) else -1
+
+    def z(y, x):
+        v = float(lg.depth[0, 0, y, x])
+        return v if math.isfinite(v) and v > 0 else 0.0
+
+    for y in range(4):
+        for x in range(5):
+            ok = bool(torch.isfinite(low[0, :, y, x]).all())
+            taps = []
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    qy, qx = y + dy, x + dx
+                    if (dy, dx) == (0, 0) or not (0 <= qy < 4 and 0 <= qx < 5):
+                        continue
+                    if not bool(torch.isfinite(low[0, :, qy, qx]).all()):
+                        continue
+                    ws = math.exp(-(dy * dy + dx * dx) / (2 * s.sigma_spatial ** 2))
+                    e = 1.0 - float((lg.normal[0, :, y, x] * lg.normal[0, :, qy, qx]).sum())
+                    r = z(qy, qx) * (1.0 / z(y, x) if z(y, x) > 0 else 0.0) - 1.0
+                    wr = (cls(qy, qx) == cls(y, x)) * math.exp(-e / s.sigma_normal - 0.5 * r * r / s.sigma_depth ** 2)
+                    taps.append((ws, wr, low[0, :, qy, qx]))
+            assert bool(has[0, 0, y, x]) == (ok and bool(taps))
+            if not has[0, 0, y, x]:
+                continue
+            den = sum(a * r for a, r, _ in taps)
+            want = (sum(a * r * v for a, r, v in taps) / den if den > 0
+                    else sum(a * v for a, _, v in taps) / sum(a for a, _, _ in taps))
+            assert_close(pred[0, :, y, x], want)
+
+
+def test_error_settings_are_checked():
+    for bad in (dict(spatial_error_scale=0.0), dict(error_power=-1.0), dict(error_window=4),
+                dict(error_window=0), dict(error_window=2.0)):
+        with pytest.raises(SettingsError):
+            SpatioTemporalUpsampler(**bad)
 
 
 def test_disocclusion_falls_back_to_spatial():
