@@ -22,6 +22,7 @@ from tctorch.core.cache import ReprojectionCache
 from tctorch.core.errors import SettingsError
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings, native_available, reproject, set_native
+from tctorch.techniques.upsample import joint_bilateral_upsample, phase_jitter
 
 from analytic import camera_at, default_scene
 
@@ -256,6 +257,11 @@ def _every_kernel(seed: int = 3) -> list:
             for k, gb in enumerate(gbs):
                 out += [cache.update(stream.next(gb, cams[k]), torch.rand(1, 3, 40, 150, generator=g).to(dt)).clone(),
                         cache.valid.clone(), cache.weight_sq.clone(), cache.alpha.clone()]
+        # the joint bilateral upsampling kernel (tctorch.techniques.upsample), 2x2 to 150x40, taps 2 and 3
+        lg = g1.__class__(**{k: v[:, :, 1::2, 0::2].contiguous() for k, v in g1.layers().items()})
+        low = torch.rand(1, 3, lg.shape[1], lg.shape[2], generator=g).to(dt)
+        for taps in (2, 3):
+            out.append(joint_bilateral_upsample(low, lg, g1, 2, phase_jitter((1, 0), 2), taps=taps))
     return out
 
 
