@@ -322,6 +322,7 @@ def main(argv=None) -> dict:
               "machine": {**machine_info(), **cpu_facts()}}
     name = "upsample_quick" if args.quick else "upsample"
     path = write_result(name, result)
+    (RESULTS / f"{name}_partial.json").unlink(missing_ok=True)  # the finished runs are all in the result
     plot(result, figure_path(name))
     for key, r in results.items():
         for title, sq in (("fbm", r["sequence"]), ("smooth", r["smooth_sequence"])) + (

@@ -1,4 +1,5 @@
-"""Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each).
+"""Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
+and the joint bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`).
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
@@ -61,7 +62,8 @@ def _jbu_struct(ctype):
 
     class JbuArgs(ctypes.Structure):
         _fields_ = [(n, i64) for n in ("h", "w", "H", "W", "C", "f", "k", "pad_y", "start_y", "pad_x", "start_x")] + \
-                   [(n, vp) for n in ("low", "lz", "ln", "lc", "hhit", "hz", "hn", "hid", "dist_y", "dist_x")] + \
+                   [(n, vp) for n in ("low", "lhit", "lz", "ln", "lid", "hhit", "hz", "hn", "hid", "dist_y",
+                                      "dist_x")] + \
                    [("sigma", ctypes.c_double)] + \
                    [(n, ctype) for n in ("a_n", "c_d", "log_floor", "log_range")] + [("out", vp)]
 
@@ -235,18 +237,20 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
          address(valid), address(alpha_out))
 
 
-def joint_bilateral(low, lz, ln, lc, hhit, hz, hn, hid, dist_y, dist_x, geometry, sigma: float, a_n: float,
-                    c_d: float, log_floor: float, log_range: float, out) -> None:
+def joint_bilateral(low, lhit, lz, ln, lid, hhit, hz, hn, hid, dist_y, dist_x, geometry, sigma: float, a_n: float,
+                    c_d: float, log_floor: float, log_range: float, out) -> bool:
     """``out`` (C, H, W) = the joint bilateral upsampling of ``low`` (C, h, w), one batch element, as
     ``tctorch.techniques.upsample.joint_bilateral_upsample`` (see ``jbu`` in csrc/upsample_body.h).
 
-    Low guides ``lz`` (h, w) / ``ln`` (3, h, w) / ``lc`` (h, w) in the torch path's form (depth 0
-    where invalid, class -1 at background); full-resolution ``hhit`` (H, W) uint8, ``hz`` (H, W) view
-    depth, ``hn`` (3, H, W), ``hid`` (H, W) int32 as the G-buffer holds them; ``None`` for a term
-    that is off. ``dist_y`` / ``dist_x`` (f, k) float64: the distance from block pixel m to tap t,
-    low-resolution pixels; ``geometry`` = ``(f, k, pad_y, start_y, pad_x, start_x)``. Floats of one
-    dtype (float32 / float64), every tensor contiguous on the CPU.
+    The guides as the G-buffers hold them: low-resolution ``lhit`` (h, w) uint8, ``lz`` (h, w) view
+    depth, ``ln`` (3, h, w), ``lid`` (h, w) int32, the same at full resolution ``(H, W)``; ``None``
+    for a term that is off. ``dist_y`` / ``dist_x`` (f, k) float64: the distance from block pixel m
+    to tap t, low-resolution pixels; ``geometry`` = ``(f, k, pad_y, start_y, pad_x, start_x)``.
+    Floats of one dtype (float32 / float64), every tensor contiguous on the CPU. No torch operation
+    runs here: torch's idle worker threads, which spin for a while after a parallel operation,
+    would take the cores from the bands.
 
+    Returns False (``out`` incomplete) when ``low`` holds a value that is not finite.
     Raises:
         MemoryError: a band's scratch rows could not be allocated.
     """
@@ -254,19 +258,21 @@ def joint_bilateral(low, lz, ln, lc, hhit, hz, hn, hid, dist_y, dist_x, geometry
     hh, ww = out.shape[-2:]
     f, k, pad_y, start_y, pad_x, start_x = geometry
     cls = _JbuF32 if low.dtype == torch.float32 else _JbuF64
-    a = cls(h, w, hh, ww, c, f, k, pad_y, start_y, pad_x, start_x, address(low), address(lz), address(ln),
-            address(lc), address(hhit), address(hz), address(hn), address(hid), address(dist_y), address(dist_x),
-            sigma, a_n, c_d, log_floor, log_range, address(out))
+    a = cls(h, w, hh, ww, c, f, k, pad_y, start_y, pad_x, start_x, address(low), address(lhit), address(lz),
+            address(ln), address(lid), address(hhit), address(hz), address(hn), address(hid), address(dist_y),
+            address(dist_x), sigma, a_n, c_d, log_floor, log_range, address(out))
     fn = _LIBRARY.function("jbu_" + _suffix(low.dtype))
-    failed = []
+    codes = []
 
     def band(args, r0, r1):
-        if fn(args, r0, r1):
-            failed.append((r0, r1))
+        rc = fn(args, r0, r1)
+        if rc:
+            codes.append(rc)
 
     _run(band, hh, ctypes.byref(a))
-    if failed:
-        raise MemoryError(f"joint_bilateral: no memory for the scratch rows of {len(failed)} band(s)")
+    if -1 in codes:
+        raise MemoryError(f"joint_bilateral: no memory for the scratch rows of {codes.count(-1)} band(s)")
+    return not codes
 
 
 MOTION_PARAMS = 27  # per batch element: see motion_from_depth in csrc/reproject_body.h

@@ -429,22 +429,24 @@ def _native_ok(low: torch.Tensor, s: JointBilateralSettings) -> bool:
             and kernels.usable(low))
 
 
-def _native_upsample(low_b: torch.Tensor, i: int, factor: int, s: JointBilateralSettings, jl, jh, lg,
-                     hg: GBuffer, out_b: torch.Tensor) -> None:
-    """Batch element ``i`` by the compiled kernel into ``out_b`` ``(C, H, W)`` (finite ``low_b`` ``(C, h, w)``)."""
+def _native_upsample(low_b: torch.Tensor, i: int, factor: int, s: JointBilateralSettings, jl, jh, lg: GBuffer,
+                     hg: GBuffer, out_b: torch.Tensor) -> bool:
+    """Batch element ``i`` by the compiled kernel into ``out_b`` ``(C, H, W)``; False (``out_b``
+    incomplete) when ``low_b`` ``(C, h, w)`` holds a value that is not finite. Only views and
+    no-op conversions of the G-buffer layers here (see :func:`tctorch.core.kernels.joint_bilateral`)."""
     dt = low_b.dtype
     h, w = low_b.shape[-2:]
     ay = _axis(factor * h, factor, s.taps, float(jl[1]), float(jh[1]))
     ax = _axis(factor * w, factor, s.taps, float(jl[0]), float(jh[0]))
-    zl, nl, cl = lg
 
-    def layer(t):
-        return None if t is None else kernels.kernel_layer(t[i], dt)
+    def layers(g):
+        def one(t, on=True):
+            return kernels.kernel_layer(t[i], dt) if on else None
+        return (one(g.hit)[0], one(g.depth, s.depth)[0] if s.depth else None, one(g.normal, s.normal),
+                one(g.object_id, s.object_id)[0] if s.object_id else None)
 
-    kernels.joint_bilateral(
-        low_b.contiguous(), None if zl is None else zl[i].contiguous(), None if nl is None else nl[i].contiguous(),
-        cl[i].contiguous(), layer(hg.hit)[0], layer(hg.depth)[0] if s.depth else None,
-        layer(hg.normal) if s.normal else None, layer(hg.object_id)[0] if s.object_id else None,
+    return kernels.joint_bilateral(
+        low_b.contiguous(), *layers(lg), *layers(hg),
         torch.tensor(ay.dist, dtype=torch.float64), torch.tensor(ax.dist, dtype=torch.float64),
         (factor, s.taps, ay.pad, ay.start, ax.pad, ax.start), s.sigma_spatial, 1.0 / s.sigma_normal,
         -0.5 / s.sigma_depth ** 2, _exp_floor(dt), LOG_WEIGHT_RANGE, out_b)
@@ -551,14 +553,11 @@ def _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, sett
     b, h, w = d["B"], d["h"], d["w"]
     jl = _jitter(low_jitter, b, "low_jitter", (h, w))
     jh = _jitter(high_jitter, b, "high_jitter", (factor * h, factor * w))
-    lg = _guides(low_guides, s, "low_guides", low.dtype)
-    if s.depth:
-        _required(high_guides, "depth", "high_guides")
-    if s.normal:
-        _required(high_guides, "normal", "high_guides")
-    if s.object_id:
-        _required(high_guides, "object_id", "high_guides")
-    return s, d, jl, jh, lg
+    for layer in ("depth", "normal", "object_id"):
+        if getattr(s, layer):
+            _required(low_guides, layer, "low_guides")
+            _required(high_guides, layer, "high_guides")
+    return s, d, jl, jh
 
 
 def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides: GBuffer, factor: int,
@@ -594,21 +593,22 @@ def joint_bilateral_upsample(low: torch.Tensor, low_guides: GBuffer, high_guides
     >>> joint_bilateral_upsample(torch.rand(1, 3, 4, 6), gb(4, 6), gb(8, 12), 2).shape
     torch.Size([1, 3, 8, 12])
     """
-    s, d, jl, jh, lg = _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
-                                overrides)
+    s, d, jl, jh = _prepare(low, low_guides, high_guides, factor, low_jitter, high_jitter, settings, overrides)
     if factor == 1:
         return low
     b, c, h, w = d["B"], d["C"], d["h"], d["w"]
     if b == 0 or c == 0 or h == 0 or w == 0:
         return low.new_zeros(b, c, factor * h, factor * w)
-    finite = bool(torch.isfinite(low).all())
     grad = low.requires_grad and torch.is_grad_enabled()
-    outs = []
     out = None if grad else low.new_empty(b, c, factor * h, factor * w)
-    if finite and _native_ok(low, s):
-        for i in range(b):
-            _native_upsample(low[i], i, factor, s, jl[i], jh[i], lg, high_guides, out[i])
+    # the compiled kernel first, with no torch operation before it (see
+    # tctorch.core.kernels.joint_bilateral); it declines non-finite samples
+    if out is not None and _native_ok(low, s) and all(
+            _native_upsample(low[i], i, factor, s, jl[i], jh[i], low_guides, high_guides, out[i]) for i in range(b)):
         return out
+    finite = bool(torch.isfinite(low).all())
+    lg = _guides(low_guides, s, "low_guides", low.dtype)
+    outs = []
     for i in range(b):
         plan = _Plan(i, factor, s, jl[i], jh[i], lg, high_guides, low.dtype, low.device, (h, w))
         low_b = _pad_low(low[i], plan.ay, plan.ax, s.taps, 0.0)
@@ -717,8 +717,8 @@ def joint_bilateral_weights(low_guides: GBuffer, high_guides: GBuffer, factor: i
     """
     b, h, w = low_guides.shape
     probe = torch.zeros(b, 1, h, w, dtype=dtype, device=low_guides.hit.device)
-    s, d, jl, jh, lg = _prepare(probe, low_guides, high_guides, factor, low_jitter, high_jitter, settings,
-                                overrides)
+    s, d, jl, jh = _prepare(probe, low_guides, high_guides, factor, low_jitter, high_jitter, settings, overrides)
+    lg = _guides(low_guides, s, "low_guides", dtype)
     k = s.taps
     ws, ids = [], []
     for i in range(b):

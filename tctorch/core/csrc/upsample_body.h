@@ -9,8 +9,8 @@
    (c_d), clamped to [-log_range, 0], less the pixel's best tap of its own class (whose weight is
    then exactly 1) and clamped to [log_floor, 0]; taps of another class (object id, hit /
    background, outside the image) weigh 0. A pixel with no tap of its class takes the spatial
-   weights of the taps inside the image. Finite samples only (the Python side sends the others
-   to the torch path).
+   weights of the taps inside the image. Finite samples only (a band that meets another reports
+   it, and the Python side uses the torch path).
 
    No gathers: the k low-resolution rows a full-resolution row reads are first expanded to the
    full-resolution width (entry u holds low-resolution column u / f + start_x of the padded
@@ -23,7 +23,8 @@ typedef struct {
     int64_t h, w, H, W, C, f, k;
     int64_t pad_y, start_y, pad_x, start_x;
     const T_* low;                    /* (C, h, w) */
-    const T_ *lz, *ln, *lc;           /* low guides (h, w), (3, h, w), (h, w): depth (0: none), normal, class */
+    const uint8_t* lhit;              /* (h, w) low-resolution guides: hit, depth, normal (3), object id */
+    const T_ *lz, *ln; const int32_t* lid;
     const uint8_t* hhit;              /* (H, W) full-resolution guides: hit, depth, normal (3), object id */
     const T_ *hz, *hn; const int32_t* hid;
     const double *dist_y, *dist_x;    /* (f, k) each: signed distance from block pixel m to tap t */
@@ -38,34 +39,51 @@ typedef struct {
 #endif
 
 /* the expanded low-resolution row qy (see above): planes z, n0, n1, n2, class, then the C values,
-   each of length L */
-static void SUF(jbu_expand)(const SUF(JbuArgs)* restrict a, int64_t qy, int64_t L, T_* restrict ex) {
+   each of length L; the guides as the torch path makes them (_guides: a depth that is not finite
+   and positive is 0, a normal component that is not finite is 0, the class is the object id (or
+   0) at hits, -1 at background, JBU_OUTSIDE beyond the image). Returns 1 when a value of the row
+   is not finite, else 0. */
+static int SUF(jbu_expand)(const SUF(JbuArgs)* restrict a, int64_t qy, int64_t L, T_* restrict ex) {
     const int64_t h = a->h, w = a->w, f = a->f, hw = h * w;
     const int rin = qy >= 0 && qy < h;
     const int np = 5 + (int)a->C;
+    int bad = 0;
     for (int plane = 0; plane < np; plane++) {
         T_* restrict e = ex + plane * L;
-        const T_* src = 0;
-        T_ fill = 0;
-        if (plane == 0) src = a->lz;
-        else if (plane <= 3) src = a->ln ? a->ln + (plane - 1) * hw : 0;
-        else if (plane == 4) { src = a->lc; fill = JBU_OUTSIDE; }
-        else src = a->low + (plane - 5) * hw;
-        if (!rin || !src) {
+        const int on = plane == 0 ? a->lz != 0 : (plane <= 3 ? a->ln != 0 : 1);
+        const T_ fill = plane == 4 ? (T_)JBU_OUTSIDE : 0;
+        if (!rin || !on) {
             for (int64_t u = 0; u < L; u++) e[u] = fill;
             continue;
         }
-        const T_* row = src + qy * w;
+        const int64_t base = qy * w;
         for (int64_t u0 = 0, col = a->start_x; u0 < L; u0 += f, col++) {
-            T_ v = (col >= 0 && col < w) ? row[col] : fill;
+            T_ v = fill;
+            if (col >= 0 && col < w) {
+                const int64_t q = base + col;
+                if (plane == 0) {
+                    v = a->lz[q];
+                    v = (FABS_(v) <= MAXV_ && v > 0) ? v : 0;
+                } else if (plane <= 3) {
+                    v = a->ln[(plane - 1) * hw + q];
+                    v = FABS_(v) <= MAXV_ ? v : 0;
+                } else if (plane == 4) {
+                    v = a->lhit[q] ? (a->lid ? (T_)(a->lid[q] > 0 ? a->lid[q] : 0) : 0) : (T_)-1;
+                } else {
+                    v = a->low[(plane - 5) * hw + q];
+                    bad |= !(FABS_(v) <= MAXV_);
+                }
+            }
             int64_t u1 = u0 + f < L ? u0 + f : L;
             for (int64_t u = u0; u < u1; u++) e[u] = v;
         }
     }
+    return bad;
 }
 
-/* full-resolution rows [r0, r1); returns 0, or -1 when its buffers could not be allocated (the
-   caller then uses the torch path) */
+/* full-resolution rows [r0, r1); returns 0, 1 when a sample it read is not finite (the rows are
+   then incomplete: the caller uses the torch path, which keeps such samples where they are) or
+   -1 when its buffers could not be allocated */
 int SUF(jbu)(const SUF(JbuArgs)* restrict a, int64_t r0, int64_t r1) {
     const int64_t H = a->H, W = a->W, C = a->C, f = a->f, k = a->k;
     const int64_t HW = H * W;
@@ -97,7 +115,10 @@ int SUF(jbu)(const SUF(JbuArgs)* restrict a, int64_t r0, int64_t r1) {
             const int64_t qy = qy0 + ty;
             int64_t slot = ((qy % (k + 1)) + (k + 1)) % (k + 1);
             T_* ex = buf + slot * np * L;
-            if (ring_row[slot] != qy) { SUF(jbu_expand)(a, qy, L, ex); ring_row[slot] = qy; }
+            if (ring_row[slot] != qy) {
+                if (SUF(jbu_expand)(a, qy, L, ex)) { free(buf); return 1; }
+                ring_row[slot] = qy;
+            }
             rows[ty] = ex + a->pad_x;  /* entry J + f tx of rows[ty] is tap (ty, tx) of pixel J */
         }
         const int64_t p0 = I * W;
