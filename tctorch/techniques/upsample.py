@@ -27,7 +27,10 @@ shifted low-resolution image broadcast over the planes, so the weights of all ta
 once with no gather, in float arithmetic only (class tests as ``1 - d^2`` of integer-valued floats),
 over bands of block rows small enough to stay in cache. Before ``exp``, each pixel's log weights are
 shifted so that its best tap of its own class weighs exactly 1: no underflow, and a pixel with no
-such tap (weight sum 0) is recognised and falls back to the spatial weights.
+such tap (weight sum 0) is recognised and falls back to the spatial weights. That torch code is
+the reference, and the path taken where ``low`` requires grad, is not on the CPU or holds a value
+that is not finite; otherwise one compiled kernel computes the same weights per pixel
+(:func:`tctorch.core.kernels.joint_bilateral`; equal within float rounding, tested).
 
 Temporal weighting (the mapping from gradient to weight is not published; this one is chosen):
 the gradient at a new sample is the relative change ``|s - h| / max(|s|, |h|, floor)`` (max over
