@@ -1,5 +1,6 @@
 """Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
-and the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`.
+the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, and the joint
+bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`).
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
@@ -32,7 +33,7 @@ __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
-    "NEAREST_BLOCK",
+    "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
 
 
@@ -57,6 +58,24 @@ _ArgsF32 = _args_struct(ctypes.c_float)
 _ArgsF64 = _args_struct(ctypes.c_double)
 
 
+def _jbu_struct(ctype):
+    vp, i64 = ctypes.c_void_p, ctypes.c_int64
+
+    class JbuArgs(ctypes.Structure):
+        _fields_ = [(n, i64) for n in ("h", "w", "H", "W", "C", "f", "k", "pad_y", "start_y", "pad_x", "start_x")] + \
+                   [(n, vp) for n in ("low", "lhit", "lz", "ln", "lid", "hhit", "hz", "hn", "hid", "dist_y",
+                                      "dist_x")] + \
+                   [("sigma", ctypes.c_double)] + \
+                   [(n, ctype) for n in ("a_n", "c_d", "log_floor", "log_range")] + [("out", vp)]
+
+    return JbuArgs
+
+
+_JbuF32 = _jbu_struct(ctypes.c_float)
+_JbuF64 = _jbu_struct(ctypes.c_double)
+JBU_TAPS_MAX = 8  # taps per axis the kernel holds (JBU_TAPS_MAX in csrc/upsample_body.h)
+
+
 def _signatures() -> dict:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     sig = {}
@@ -69,6 +88,8 @@ def _signatures() -> dict:
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, i64, i64], None)
+    for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
+        sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
 
 
@@ -216,6 +237,44 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+def joint_bilateral(low, lhit, lz, ln, lid, hhit, hz, hn, hid, dist_y, dist_x, geometry, sigma: float, a_n: float,
+                    c_d: float, log_floor: float, log_range: float, out) -> bool:
+    """``out`` (C, H, W) = the joint bilateral upsampling of ``low`` (C, h, w), one batch element, as
+    ``tctorch.techniques.upsample.joint_bilateral_upsample`` (see ``jbu`` in csrc/upsample_body.h).
+
+    The guides as the G-buffers hold them: low-resolution ``lhit`` (h, w) uint8, ``lz`` (h, w) view
+    depth, ``ln`` (3, h, w), ``lid`` (h, w) int32, the same at full resolution ``(H, W)``; ``None``
+    for a term that is off. ``dist_y`` / ``dist_x`` (f, k) float64: the distance from block pixel m
+    to tap t, low-resolution pixels; ``geometry`` = ``(f, k, pad_y, start_y, pad_x, start_x)``.
+    Floats of one dtype (float32 / float64), every tensor contiguous on the CPU. No torch operation
+    runs here: torch's idle worker threads, which spin for a while after a parallel operation,
+    would take the cores from the bands.
+
+    Returns False (``out`` incomplete) when ``low`` holds a value that is not finite.
+    Raises:
+        MemoryError: a band's scratch rows could not be allocated.
+    """
+    c, h, w = low.shape
+    hh, ww = out.shape[-2:]
+    f, k, pad_y, start_y, pad_x, start_x = geometry
+    cls = _JbuF32 if low.dtype == torch.float32 else _JbuF64
+    a = cls(h, w, hh, ww, c, f, k, pad_y, start_y, pad_x, start_x, address(low), address(lhit), address(lz),
+            address(ln), address(lid), address(hhit), address(hz), address(hn), address(hid), address(dist_y),
+            address(dist_x), sigma, a_n, c_d, log_floor, log_range, address(out))
+    fn = _LIBRARY.function("jbu_" + _suffix(low.dtype))
+    codes = []
+
+    def band(args, r0, r1):
+        rc = fn(args, r0, r1)
+        if rc:
+            codes.append(rc)
+
+    _run(band, hh, ctypes.byref(a))
+    if -1 in codes:
+        raise MemoryError(f"joint_bilateral: no memory for the scratch rows of {codes.count(-1)} band(s)")
+    return not codes
 
 
 MOTION_PARAMS = 27  # per batch element: see motion_from_depth in csrc/reproject_body.h
