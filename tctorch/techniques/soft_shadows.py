@@ -94,6 +94,9 @@ DEFAULT_PRIOR_WEIGHT = 1.0  # light samples the PCSS estimate counts as in psi: 
 #                             point errs about as much as one hard sample where blockers overlap; the best of
 #                             0.25-4 on cornell's moving block (benchmarks/soft_shadows.py)
 DEFAULT_MOVING_HISTORY = 2  # samples the moving region keeps: the best of 0 (restart), 2, 3, 4, 8, 16 there
+DEFAULT_MOVING_PCSS = (16, 8)  # blocker, filter samples of the moving region's PCSS prior: the prior is blended
+#                                with the region's window of light samples, so half PCSS-16's filter taps cost
+#                                less and err little more there (8 blocker taps miss blockers: far worse)
 CENTRE_MOVING_PRIOR_WEIGHT = 8.0  # light samples the moving region's PCSS prior counts as when it comes from a
 #                                   map of the light's centre (it errs less than a 3-sample window): of 1-32 the
 #                                   one no worse than PCSS-16 on the changed pixels of both benchmark scenes
@@ -476,10 +479,13 @@ def sample_visibility(points, shadow_map: ShadowMap, normals: torch.Tensor | Non
     _check_map(shadow_map, pts.shape[0])
     ct = torch.promote_types(pts.dtype, torch.float32)
     b, _, h, w = pts.shape
-    rec = _receivers(pts, nrm, sel, shadow_map, ct)
-    lit, _, facing = _taps(rec, shadow_map, None, None, bias, ct)
-    vis = (lit & facing)[:, 0].to(ct)
-    return _result_image(vis, rec.index, (b, h, w), 0.0, pts.dtype)
+    return _sample_of(_receivers(pts, nrm, sel, shadow_map, ct), shadow_map, bias, (b, h, w), pts.dtype, ct)
+
+
+def _sample_of(rec: _Receivers, sm: ShadowMap, bias: float, shape, dtype, ct) -> torch.Tensor:
+    """:func:`sample_visibility` of receivers already in the map's view (image ``shape`` ``(B, H, W)``, ``dtype``)."""
+    lit, _, facing = _taps(rec, sm, None, None, bias, ct)
+    return _result_image((lit & facing)[:, 0].to(ct), rec.index, shape, 0.0, dtype)
 
 
 @torch.no_grad()
@@ -499,7 +505,13 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
     b, _, h, w = pts.shape
     if shadow_map.dynamic is None:
         return torch.zeros_like(hit)
-    rec = _receivers(pts, nrm, sel, shadow_map, ct)
+    return _moving_of(_receivers(pts, nrm, sel, shadow_map, ct), shadow_map, light, near_fraction, (b, h, w), ct)
+
+
+def _moving_of(rec: _Receivers, shadow_map: ShadowMap, light: RectArea, near_fraction: float, shape,
+               ct) -> torch.Tensor:
+    """:func:`moving_region` of receivers already in the map's view (``shadow_map.dynamic`` given): ``(B, 1, H, W)``."""
+    b, h, w = shape
     hs, ws = shadow_map.size
     sat = torch.nn.functional.pad(shadow_map.dynamic[:, 0].to(torch.int64).cumsum(1).cumsum(2), (1, 0, 1, 0))
     vfw = shadow_map.camera.view_from_world.to(rec.z.device)
@@ -531,7 +543,7 @@ def moving_region(points, shadow_map: ShadowMap, light: RectArea, near_fraction:
     n = flat[base + v1 * stride + u1] - flat[base + v0 * stride + u1] - flat[base + v1 * stride + u0] \
         + flat[base + v0 * stride + u0]
     hitmask = (n > 0) & finite & rec.front & (z_dyn <= rec.z)
-    out = torch.zeros(b * h * w, dtype=torch.bool, device=hit.device)
+    out = torch.zeros(b * h * w, dtype=torch.bool, device=rec.index.device)
     out[rec.index] = hitmask
     return out.reshape(b, 1, h, w)
 
@@ -554,14 +566,17 @@ class TemporalSoftSettings:
     invalidate_moving: bool = True  # restart (and fall back to PCSS) where moving objects reach the shadow
     moving_history: int = DEFAULT_MOVING_HISTORY  # samples the moving region keeps (a sliding window, PCSS
     #                                              its new prior); 0: the paper's restart, the output is PCSS
+    moving_pcss: PCSSSettings = field(default_factory=lambda: PCSSSettings(*DEFAULT_MOVING_PCSS))  # the moving
+    #                                 region's PCSS prior where the pixel keeps a window (moving_history > 0)
     moving_prior_weight: float | None = None  # light samples the moving region's new PCSS prior counts as;
     #                                           None: CENTRE_MOVING_PRIOR_WEIGHT where update is given a centre
     #                                           map, else prior_weight (the off-centre estimate's weight)
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
 
     def __post_init__(self):
-        if not isinstance(self.pcss, PCSSSettings):
-            raise SettingsError(f"pcss: expected PCSSSettings, got {type(self.pcss).__name__}")
+        for name in ("pcss", "moving_pcss"):
+            if not isinstance(getattr(self, name), PCSSSettings):
+                raise SettingsError(f"{name}: expected PCSSSettings, got {type(getattr(self, name)).__name__}")
         check_range(self.prior_weight, "prior_weight", lo=0.0)
         if self.gate not in GATES:
             raise SettingsError(f"gate: expected one of {GATES}, got {self.gate!r}")
@@ -620,7 +635,9 @@ class TemporalSoftShadows(TemporalTechnique):
     4. moving objects: where :func:`moving_region` finds texels of moving objects (the maps'
        ``dynamic`` masks, this frame's and the previous frame's map) in a pixel's blocker search,
        the history is cut to its last ``moving_history`` samples (``sum`` and ``n`` scaled to
-       ``n = moving_history``) and ``p`` becomes this frame's PCSS (of ``centre_map`` where given),
+       ``n = moving_history``) and ``p`` becomes this frame's PCSS (of ``centre_map`` where given)
+       with ``settings.moving_pcss`` (by default 16 blocker + 8 filter taps: a prior blended with
+       the window's samples, never shown alone, so fewer filter taps suffice there),
        counting as ``moving_prior_weight`` samples there this frame, so the shadow follows the
        object with a window of ``moving_history + 1`` samples and the PCSS prior;
        ``moving_history=0`` is the paper's fallback: the pixel restarts as in 3 and shows PCSS
@@ -692,7 +709,10 @@ class TemporalSoftShadows(TemporalTechnique):
         device = self.device or gb.position.device
         ct = torch.promote_types(dtype, torch.float32)
         b, h, w = frame.shape
-        sample = sample_visibility(gb.position, shadow_map, nrm, hit, s.bias).to(dtype=ct, device=device)
+        pts, nrm, _, sel = _inputs(gb.position, nrm, hit, None)
+        rct = torch.promote_types(pts.dtype, torch.float32)
+        rec = _receivers(pts, nrm, sel, shadow_map, rct)  # this frame's map: its hard test and moving region
+        sample = _sample_of(rec, shadow_map, s.bias, (b, h, w), pts.dtype, rct).to(dtype=ct, device=device)
         hit = hit.to(device)
         zero = torch.zeros((), dtype=ct, device=device)
         valid = torch.zeros_like(hit)
@@ -702,7 +722,8 @@ class TemporalSoftShadows(TemporalTechnique):
             valid = taps.valid.to(device) & hit
             old = fetch(self._state, taps)
             if s.invalidate_moving and frame.scene_static is not True:
-                restart = moving_region(gb.position, shadow_map, light, s.pcss.near_fraction, nrm, gb.hit).to(device)
+                if shadow_map.dynamic is not None:
+                    restart = _moving_of(rec, shadow_map, light, s.pcss.near_fraction, (b, h, w), rct).to(device)
                 prev_map = previous.recall(self._memo_key)
                 if prev_map is not None and prev_map.depth.shape[0] in (1, b):
                     restart |= moving_region(gb.position, prev_map, light, s.pcss.near_fraction, nrm,
@@ -724,11 +745,12 @@ class TemporalSoftShadows(TemporalTechnique):
         start = hit & ~keep
         est = torch.zeros(b, 1, h, w, dtype=ct, device=device)
         pen = torch.zeros_like(est)
-        need = start | fallback
-        if bool(need.any()):
-            source = shadow_map if centre_map is None else centre_map
-            res = pcss(gb.position, source, light, s.pcss, nrm, gb.hit, need)
-            est, pen = res.visibility.to(dtype=ct, device=device), res.penumbra.to(dtype=ct, device=device)
+        source = shadow_map if centre_map is None else centre_map
+        for part, ps in ((start, s.pcss), (fallback, s.moving_pcss)):
+            if bool(part.any()):
+                res = pcss(gb.position, source, light, ps, nrm, gb.hit, part)
+                est = torch.where(part, res.visibility.to(dtype=ct, device=device), est)
+                pen = torch.where(part, res.penumbra.to(dtype=ct, device=device), pen)
         total = torch.where(keep, old[:, 0:1] + sample, sample)
         count = torch.where(keep, old[:, 1:2] + 1.0, torch.ones_like(sample))
         prior = torch.where(keep & ~fallback, old[:, 2:3], est)

@@ -386,7 +386,7 @@ def test_centre_map_moving_prior_weight():
     for use_centre, kw, wm in ((True, {}, CENTRE_MOVING_PRIOR_WEIGHT), (True, {"moving_prior_weight": 0.5}, 0.5),
                                (False, {}, 1.0)):
         tech, sm = run(use_centre, **kw)
-        est = pcss(gb, centre if use_centre else sm, light()).visibility.double()
+        est = pcss(gb, centre if use_centre else sm, light(), tech.settings.moving_pcss).visibility.double()
         r = tech.restarted
         assert bool(r.any())
         n = tech.count[r].double()
@@ -400,6 +400,40 @@ def test_centre_map_moving_prior_weight():
         TemporalSoftSettings(moving_prior_weight=-1.0)
     with pytest.raises(SettingsError):
         TemporalSoftSettings(moving_prior_weight=math.nan)
+
+
+def test_moving_pcss_is_the_moving_region_prior():
+    """The moving region's prior is PCSS with ``moving_pcss``; disoccluded pixels start from ``pcss``."""
+    from tctorch.techniques.soft_shadows import DEFAULT_MOVING_PCSS
+
+    assert (TemporalSoftSettings().moving_pcss.blocker_samples,
+            TemporalSoftSettings().moving_pcss.filter_samples) == DEFAULT_MOVING_PCSS
+    gb, cam, centre = receivers(), viewer(), map_from((0.0, 0.0, 0.0))
+    dyn = torch.ones(1, 1, MAP, MAP, dtype=torch.bool)  # every texel moves: the region holds the penumbrae too
+    coarse = PCSSSettings(blocker_samples=16, filter_samples=2)
+
+    def run(moving):
+        stream, tech = FrameStream(), TemporalSoftShadows(gate="never", moving_pcss=moving, moving_prior_weight=4.0)
+        out0 = tech.update(stream.next(gb, cam, scene_static=True), map_from(_eye(0)), light(), centre)
+        assert torch.equal(out0, pcss(gb, centre, light()).visibility)  # the start: settings.pcss (PCSS-16)
+        for k in range(1, 5):
+            tech.update(stream.next(gb, cam, scene_static=k < 4), map_from(_eye(k), dyn if k == 4 else None),
+                        light(), centre)
+        return tech
+
+    tc, tf = run(coarse), run(PCSSSettings())
+    r = tc.restarted
+    assert bool(r.any()) and torch.equal(r, tf.restarted)
+    pc, pf = (pcss(gb, centre, light(), ps).visibility.double()[r] for ps in (coarse, PCSSSettings()))
+    assert not torch.equal(pc, pf)  # the two priors differ in this region
+    # the same light samples, psi = (sum + w p) / (n + w): the psi difference is that of the priors used
+    n = tc.count[r].double()
+    assert torch.allclose(tc.psi[r].double() - tf.psi[r].double(), 4.0 * (pc - pf) / (n + 4.0), atol=1e-5)
+    assert torch.equal(tc.psi[~r], tf.psi[~r])
+    with pytest.raises(SettingsError, match="moving_pcss"):
+        TemporalSoftSettings(moving_pcss="PCSS-16")
+    with pytest.raises(SettingsError):
+        TemporalSoftSettings(moving_pcss=PCSSSettings(filter_samples=0))
 
 
 def test_centre_map_bad_input():
