@@ -21,7 +21,8 @@ map from a point on the light along its normal, ``--map`` texels square):
 * ``temporal``: :class:`~tctorch.techniques.soft_shadows.TemporalSoftShadows`, one map per frame from
   ``light_sample(frame)`` and the map from the light's centre (its PCSS estimates' source; cached
   by the renderer, so rendered again only on frames where an object moved: those renders are
-  counted in its cost).
+  counted in its cost); its defaults, so the moving region's PCSS prior has 16 blocker + 8 filter
+  taps (``moving_pcss``) while PCSS-16 is the disocclusion start.
 
 Truth: ``data_gen.reference.area_shadow`` with ``--truth-samples`` (256: 16 x 16 strata) stratified
 light samples per pixel. The truth dominates the run time (256 rays per pixel: 59 M rays per 640x360
