@@ -1,6 +1,7 @@
 """Imperfect shadow maps (Ritschel et al. 2008) and temporally coherent ISM (Knecht et al.) against ray-traced truth.
 
-    .venv/bin/python -m benchmarks.ism            # cornell_light, cornell, orbit; 320x240; 60 frames
+    .venv/bin/python -m benchmarks.ism --jobs 3   # cornell_light, cornell, orbit; 320x240; 60 frames
+    .venv/bin/python -m benchmarks.ism --jobs 3 --sizes 640x360 --name ism_640x360
     .venv/bin/python -m benchmarks.ism --quick    # cornell_light, cornell; 96x72; 20 frames (~1-2 min)
 
 Writes ``benchmarks/results/ism[_quick].json`` and ``.png``.
@@ -56,7 +57,7 @@ from data_gen.vpl import SurfaceSampler, VPLSampler
 from tctorch import GBuffer
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings, fetch
-from tctorch.techniques.ism import ISMSettings, TemporalISM, build_ism, indirect
+from tctorch.techniques.ism import ISMSettings, TemporalISM, TemporalISMSettings, build_ism, indirect
 from tctorch.utils.metrics import rmse, warped_flicker
 
 POINTS = 1 << 16  # scene points per scene (64 disjoint subsets of 1024)
@@ -65,9 +66,9 @@ AFTERGLOW_LAG = 5  # frames
 KEPT_VPLS = 64  # VPLs of the no-re-sampling ISM run
 LUMA = (0.2126, 0.7152, 0.0722)
 VARIANTS = {  # TemporalISM settings tried beside the defaults on the same estimates (the weights' effect)
-    "w_i=0": dict(illumination_weight=0.0), "w_i=2": dict(illumination_weight=2.0),
-    "w_i=8": dict(illumination_weight=8.0),
-    "w_p=0": dict(position_weight=0.0), "c_B=0.8": dict(max_confidence=0.8), "c_B=0.95": dict(max_confidence=0.95),
+    "before": dict(position_weight=10.0, illumination_weight=0.5, max_confidence=0.9),  # the defaults before the sweep
+    "w_p=1": dict(position_weight=1.0), "w_i=0.1": dict(illumination_weight=0.1),
+    "c_B=0.85": dict(max_confidence=0.85), "c_B=0.9": dict(max_confidence=0.9),
 }
 
 
@@ -268,6 +269,7 @@ def main(argv=None) -> None:
     p.add_argument("--vpls", default=None, help="comma list of VPL counts (default: the mode's)")
     p.add_argument("--resample", type=float, default=1.0, help="fraction of VPL slots re-drawn per frame")
     p.add_argument("--plot-only", action="store_true", help="redraw the plot of the mode's (possibly partial) JSON")
+    p.add_argument("--jobs", type=int, default=1, help="(scene, size) runs in this many processes at once")
     p.add_argument("--name", default=None, help="result name (default ism / ism_quick): runs of parts side by side")
     a = p.parse_args(argv)
     quick = a.quick
@@ -287,8 +289,21 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     results = []
     name = a.name or ("ism_quick" if quick else "ism")
-    for scene_name in scenes:
-        for w, h in sizes:
+    jobs = [(s, w, h) for s in scenes for w, h in sizes]
+    if a.jobs > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        done = {}
+        with ProcessPoolExecutor(max_workers=min(a.jobs, len(jobs)), initializer=torch.set_num_threads,
+                                 initargs=(1,)) as pool:
+            futures = {pool.submit(run_scene, s, w, h, a): i for i, (s, w, h) in enumerate(jobs)}
+            for f in as_completed(futures):
+                done[futures[f]] = f.result()
+                print(f"done {jobs[futures[f]]}", flush=True)
+                results = [done[i] for i in sorted(done)]
+                write_result(name, _payload(a, quick, scenes, sizes, results, t0))  # a partial run keeps what it did
+    else:
+        for scene_name, w, h in jobs:
             print(f"{scene_name} {w}x{h}", flush=True)
             results.append(run_scene(scene_name, w, h, a))
             write_result(name, _payload(a, quick, scenes, sizes, results, t0))  # a partial run keeps what it did
@@ -304,6 +319,8 @@ def _payload(a, quick, scenes, sizes, results, t0) -> dict:
             "pixel_stride": a.pixel_stride, "ref_samples": a.ref_samples, "points": POINTS,
             "ism_settings": {k: getattr(ISMSettings(), k) for k in ("size", "points_per_vpl", "depth_bias",
                                                                       "slope_bias", "min_distance")},
+            "temporal_settings": {k: getattr(TemporalISMSettings(), k) for k in (
+                "position_weight", "normal_weight", "illumination_weight", "max_confidence")},
             "wall_s": time.perf_counter() - t0, "variants": VARIANTS, "results": results}
 
 

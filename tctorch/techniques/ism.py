@@ -84,12 +84,15 @@ DEFAULT_CHUNK_PAIRS = 1 << 20  # (pixel, VPL) pairs per step of indirect(): ~100
 MIN_HEMISPHERE_Z = 1e-3  # v.z at or below this is the VPL's own tangent plane (its own surface): not splatted
 TINY_DISTANCE = 1e-12  # world units: a point at the VPL itself has no direction; its cosines are taken as 0
 Z_FAR_MARGIN = 1.01  # z_far = this x the largest VPL-to-point distance: every splatted depth stays below 1
-DEFAULT_POSITION_WEIGHT = 10.0  # 1/world units: a history point displaced by 0.1 unit gets no confidence
+DEFAULT_POSITION_WEIGHT = 0.0  # 1/world units: off. The surface point's own motion (moving objects) says little
+#                               about how its indirect light changed; rejecting it made moving objects flicker.
+#                               Chosen with the other defaults by benchmarks/ism_sweep.py (one set for all scenes)
 DEFAULT_NORMAL_WEIGHT = 4.0  # a normal turned by acos(0.75) ~ 41 degrees gets no confidence
-DEFAULT_ILLUMINATION_WEIGHT = 0.5  # the illumination term alone at most halves the history's weight: the best
-#                                   of 0, 0.5, 2, 8 in benchmarks/ism.py (a fresh VPL set each frame makes the
-#                                   estimate itself change, so a strong term throws good history away)
-DEFAULT_MAX_CONFIDENCE = 0.9  # c_B: the history's largest weight (an exponential average of ~10 frames)
+DEFAULT_ILLUMINATION_WEIGHT = 0.0  # off: with a fresh VPL set each frame the estimate's own VPL noise changes the
+#                                   luminance by as much as a real change does, so the term mostly threw good
+#                                   history away (it limited most pixels' confidence in the sweep)
+DEFAULT_MAX_CONFIDENCE = 0.8  # c_B: the history's largest weight (an exponential average of ~5 frames); a longer
+#                              history lags behind a moving light
 ILLUMINATION_FLOOR = 1e-6  # W/m^2: luminance below which the relative illumination change is taken as 0
 
 

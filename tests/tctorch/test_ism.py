@@ -318,7 +318,8 @@ def test_temporal_bad_input():
 
 def test_position_change_drops_the_confidence():
     # the toy frames move 1 px but keep their positions: the history's point is one grid step away
-    stream, t = FrameStream(), TemporalISM(reproject=ReprojectSettings(filter="nearest"), illumination_weight=0.0)
+    stream, t = FrameStream(), TemporalISM(reproject=ReprojectSettings(filter="nearest"), illumination_weight=0.0,
+                                      position_weight=10.0)
     frames = _frames(2, shift=-1.0)
     t.update(stream.next(frames[0]), torch.ones(1, 3, 6, 8))
     t.update(stream.next(frames[1]), torch.ones(1, 3, 6, 8))
