@@ -532,9 +532,18 @@ class TemporalISMSettings:
     ``e_ill = w_i saturate(rel^3)`` with ``rel = |Y_t - Y_{t-1}| / max(Y_t, Y_{t-1})`` the relative
     change of luminance between this frame's estimate and the reprojected result. Knecht et al. use
     the absolute change; the relative one makes ``w_i`` independent of the light's units. The
-    weights are scene dependent (the paper publishes none): the defaults are documented choices,
-    measured in benchmarks/ism.py. The result is ``conf history + (1 - conf) estimate``; misses take
-    the estimate.
+    result is ``conf history + (1 - conf) estimate``; misses take the estimate.
+
+    The weights are scene dependent (the paper publishes none). The defaults are one set for every
+    scene, chosen by a sweep over a moving light, a moving object and an orbiting camera with moving
+    objects (``benchmarks/ism_sweep.py``) against flicker, after-glow and the error to path-traced
+    light together: ``w_p = 0`` and ``w_i = 0`` (only the normal term and the reprojection's own
+    miss tests reject history) and ``c_B = 0.8``. With a fresh VPL set every frame the estimate's
+    VPL noise moves the luminance as much as a real change does, so ``e_ill`` rejected good history
+    in most pixels; ``e_pos`` measures a moving object's own displacement, which changes its
+    indirect light little. Raise ``w_i`` where the VPLs are kept across frames (the estimate then
+    changes only with the scene) and ``w_p`` where objects move far per frame; lower ``c_B`` where
+    lights move fast (the history lags behind them), raise it for less flicker.
     """
 
     position_weight: float = DEFAULT_POSITION_WEIGHT  # w_p, 1/world units
