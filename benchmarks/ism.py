@@ -17,7 +17,7 @@ point set (``SurfaceSampler``, 64 k points), both methods fed the same VPLs and 
 * ``exact N``: the same VPLs with exact Embree visibility (``data_gen.reference.vpl_indirect``):
   reference (a);
 * ``ism kept 64``: ISM with 64 VPLs kept for the whole sequence (no re-sampling), the flicker of a
-  plain ISM whose VPLs only move with the light.
+  plain ISM whose VPLs only move with the light (when 64 is among ``--vpls``).
 
 The VPL stream re-samples ``--resample`` of the slots per frame (default 1: a fresh set every frame,
 so the temporal method's history gathers new VPLs every frame, as in Knecht et al.); ISM at equal
@@ -28,7 +28,8 @@ pixels of a regular subset (every ``pixel_stride``-th pixel in x and y; the refe
 traced there only) against (a) and against (b), ``data_gen.reference.path_traced_indirect``
 (``ref_samples`` rays per pixel). The 1024-VPL runs are too costly for every frame here: ``ism 1024``
 and ``exact 1024`` run on every ``eval_every_1024``-th frame only (ISM has no history, so its
-errors there are exact; it has no flicker figure). After-glow: on each evaluation frame ``k >= 5``,
+errors there are exact; it has no flicker figure); the target "temporal 256 <= ISM 1024" compares
+both on those frames (``rmse_b_per_frame``). After-glow: on each evaluation frame ``k >= 5``,
 the pixels whose reference (b) luminance changed by more than 10% between frames ``k - 5`` and ``k``
 (the change over the last 5 frames, sampled at its ends), the RMSE there against (b), temporal vs ISM.
 Flicker: ``tctorch.utils.metrics.warped_flicker`` of each consecutive pair of outputs, the previous
@@ -117,7 +118,9 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
     settings = ISMSettings()
     out = {"scene": name, "width": width, "height": height, "frames": a.frames, "eval_frames": eval_frames,
            "render_s": t_render, "ref_b_cpu_s_median": statistics.median(t_ref_b), "methods": {}}
-    runs = [(n, a.resample, True) for n in a.vpls if n != 1024] + [(KEPT_VPLS, 0.0, False)]
+    runs = [(n, a.resample, True) for n in a.vpls if n != 1024]
+    if KEPT_VPLS in a.vpls:
+        runs.append((KEPT_VPLS, 0.0, False))
     if 1024 in a.vpls:
         runs.append((1024, a.resample, None))
     for n, resample, temporal in runs:
@@ -128,9 +131,11 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
         tag = f"{n}" if resample > 0 else f"kept {n}"
         variants = {f"temporal {tag} {v}": TemporalISM(**kw) for v, kw in VARIANTS.items()} if temporal else {}
         names = (f"ism {tag}", f"temporal {tag}", *variants) if temporal else (f"ism {tag}",)
-        res = {m: {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "flicker": [], "cpu_s": []} for m in names}
+        res = {m: {"rmse_a": [], "rmse_b": [], "rmse_b_frames": [], "afterglow_rmse_b": [], "flicker": [],
+                   "cpu_s": []} for m in names}
         if temporal is not False:
-            res[f"exact {tag}"] = {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "cpu_s": []}
+            res[f"exact {tag}"] = {"rmse_a": [], "rmse_b": [], "rmse_b_frames": [], "afterglow_rmse_b": [],
+                                   "cpu_s": []}
         prev = {}
         for k in range(a.frames):
             cam, gb = frames[k]
@@ -174,12 +179,14 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
                     img = ra if m.startswith("exact") else outs[m][0][..., ::a.pixel_stride, ::a.pixel_stride]
                     res[m]["rmse_a"].append(float(rmse(img, ra, mask)))
                     res[m]["rmse_b"].append(float(rmse(img, ref_b[k], mask)))
+                    res[m]["rmse_b_frames"].append(k)
                     if glow is not None:
                         res[m]["afterglow_rmse_b"].append(float(rmse(img, ref_b[k], glow)))
             elif need and k in ref_b:
                 mask = subs[k].hit
                 img = est[..., ::a.pixel_stride, ::a.pixel_stride]
                 res[f"ism {tag}"]["rmse_b"].append(float(rmse(img, ref_b[k], mask)))
+                res[f"ism {tag}"]["rmse_b_frames"].append(k)
             sampler.advance()
         for m, v in res.items():
             out["methods"][m] = {
@@ -191,6 +198,7 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
                 "flicker": statistics.mean(v["flicker"]) if v.get("flicker") else None,
                 "cpu_s_per_frame": statistics.median(v["cpu_s"]) if v["cpu_s"] else None,
                 "eval_frames": len(v["rmse_b"]),
+                "rmse_b_per_frame": dict(zip(v["rmse_b_frames"], v["rmse_b"])),
             }
         print(f"  {name} {width}x{height} N={n} {tag}: " + "; ".join(
             f"{m}: b {_f(out['methods'][m]['rmse_b'])} a {_f(out['methods'][m]['rmse_a'])} "
@@ -222,10 +230,15 @@ def _targets(m: dict, vpls) -> dict:
                     "met": tem["afterglow_rmse_b"] <= 2.0 * ism["afterglow_rmse_b"]}
     if "temporal 256" in m and "ism 1024" in m:
         a, b = m["temporal 256"], m["ism 1024"]
+        # on the frames both were scored on (ISM 1024 runs on every eval_every_1024-th frame only)
+        frames = sorted(set(a["rmse_b_per_frame"]) & set(b["rmse_b_per_frame"]))
+        ra = statistics.mean(a["rmse_b_per_frame"][k] for k in frames)
+        rb = statistics.mean(b["rmse_b_per_frame"][k] for k in frames)
         t["temporal 256 vs ism 1024: rmse_b <= and cheaper"] = {
-            "temporal_256_rmse_b": a["rmse_b"], "ism_1024_rmse_b": b["rmse_b"],
+            "frames": frames, "temporal_256_rmse_b": ra, "ism_1024_rmse_b": rb,
+            "temporal_256_rmse_b_all_eval_frames": a["rmse_b"],
             "temporal_256_cpu_s": a["cpu_s_per_frame"], "ism_1024_cpu_s": b["cpu_s_per_frame"],
-            "met": a["rmse_b"] <= b["rmse_b"] and a["cpu_s_per_frame"] < b["cpu_s_per_frame"]}
+            "met": ra <= rb and a["cpu_s_per_frame"] < b["cpu_s_per_frame"]}
     return t
 
 

@@ -11,10 +11,11 @@ VPLs on every 10th frame are computed once, exactly as in ``benchmarks.ism``; th
 the grid runs ``TemporalISM`` over the same estimates and is scored by the issue's three targets:
 flicker ratio (temporal / ISM at equal VPLs), after-glow ratio (error over the pixels whose
 reference changed by more than 10 % in 5 frames, temporal / ISM) and temporal 256 against ISM 1024
-(RMSE vs (b)). One setting is chosen for all scenes (never per scene): the one that meets the most
-targets over all scenes and VPL counts (after-glow ratios at most 1.5 required), then the smallest
-worst margin (the largest over scenes of ``max(3 x flicker ratio, RMSE ratio)``, to 0.01), then the
-smallest mean of the normalised ratios (each target's measure over its bound).
+(RMSE vs (b), both on ISM 1024's frames). One setting is chosen for all scenes (never per scene):
+the one that meets the most targets over all scenes and VPL counts (after-glow ratios at most 1.5
+required), then the smallest worst margin (the largest over scenes of ``max(3 x flicker ratio,
+RMSE ratio)``, to 0.01), then the smallest mean of the normalised ratios (each target's measure
+over its bound).
 
 Breakdown (``--breakdown``): for the first setting, per scene and frame pair, the flicker
 (``warped_flicker``'s sum of absolute changes) split over pixels of moving objects (the surface
@@ -77,15 +78,25 @@ def cache_scene(name: str, width: int, height: int, frames: int, stride: int, re
             vp = sampler.vpls(scene.time(k))
             est[n].append(indirect(gbs[k], vp, build_ism(vp, surf.points(scene.time(k)), settings)))
             sampler.advance()
+    c = {"cams": cams, "gbs": gbs, "subs": subs, "ref": ref, "est": est}
+    c["ism1024"] = ism_1024(name, c, stride)
+    return c
+
+
+def ism_1024(name: str, c: dict, stride: int) -> dict:
+    """``{frame: RMSE vs (b)}`` of ISM with 1024 VPLs on every 10th frame (as in ``benchmarks.ism``)."""
+    scene = _scene(name)
+    r = Renderer(scene, threads=2)
+    surf = SurfaceSampler(scene, POINTS, seed=0)
     sampler = VPLSampler(r, 1024, seed=0, resample_fraction=1.0)
-    ism1024 = []
-    for k in range(frames):
+    out = {}
+    for k, gb in enumerate(c["gbs"]):
         if k % 10 == 0:
             vp = sampler.vpls(scene.time(k))
-            e = indirect(gbs[k], vp, build_ism(vp, surf.points(scene.time(k)), settings))
-            ism1024.append(float(rmse(e[..., ::stride, ::stride], ref[k], subs[k].hit)))
+            e = indirect(gb, vp, build_ism(vp, surf.points(scene.time(k)), ISMSettings()))
+            out[k] = float(rmse(e[..., ::stride, ::stride], c["ref"][k], c["subs"][k].hit))
         sampler.advance()
-    return {"cams": cams, "gbs": gbs, "subs": subs, "ref": ref, "est": est, "ism1024": statistics.mean(ism1024)}
+    return out
 
 
 def score(c: dict, stride: int, settings: list, breakdown: bool = False) -> list:
@@ -95,7 +106,7 @@ def score(c: dict, stride: int, settings: list, breakdown: bool = False) -> list
     for n, ests in c["est"].items():
         tisms = [TemporalISM(**v) if v is not None else None for v in settings]
         stream = FrameStream()
-        acc = [{"flk": [], "rm": [], "glow": [], "prev": None, "prev_valid": None,
+        acc = [{"flk": [], "rm": [], "rm_frames": [], "glow": [], "prev": None, "prev_valid": None,
                 "parts": {"moving": 0.0, "fresh": 0.0, "rest": 0.0, "pixels": 0.0},
                 "terms": {"pos": 0, "norm": 0, "ill": 0, "none": 0}} for _ in settings]
         for k, e in enumerate(ests):
@@ -116,13 +127,15 @@ def score(c: dict, stride: int, settings: list, breakdown: bool = False) -> list
                     sub = c["subs"][k]
                     s_img = img[..., ::stride, ::stride]
                     st["rm"].append(float(rmse(s_img, c["ref"][k], sub.hit)))
+                    st["rm_frames"].append(k)
                     if k - AFTERGLOW_LAG in c["ref"]:
                         y0, y1 = _luma(c["ref"][k - AFTERGLOW_LAG]), _luma(c["ref"][k])
                         g = sub.hit & ((y1 - y0).abs() > AFTERGLOW_CHANGE * y1.clamp_min(1e-6))
                         if bool(g.any()):
                             st["glow"].append(float(rmse(s_img, c["ref"][k], g)))
         for out, st, tism in zip(outs, acc, tisms):
-            out[n] = {"rmse_b": statistics.mean(st["rm"]), "flicker": statistics.mean(st["flk"]),
+            out[n] = {"rmse_b": statistics.mean(st["rm"]), "rmse_b_per_frame": dict(zip(st["rm_frames"], st["rm"])),
+                      "flicker": statistics.mean(st["flk"]),
                       "afterglow": statistics.mean(st["glow"]) if st["glow"] else None}
             if breakdown:
                 px = max(st["parts"]["pixels"], 1.0)
@@ -159,13 +172,16 @@ def _breakdown(st: dict, frame, prev_gb, taps, d: torch.Tensor, e: torch.Tensor,
     st["terms"]["none"] += int((v & ~limited).sum())
 
 
-def judge(ism: dict, tem: dict, ism1024: float) -> dict:
+def judge(ism: dict, tem: dict, ism1024: dict) -> dict:
+    """The targets' ratios (each met at <= 1 after scaling by its bound) of one setting on one scene."""
     j = {}
     for n in (64, 256):
         j[f"flicker {n}"] = tem[n]["flicker"] / ism[n]["flicker"]
         j[f"afterglow {n}"] = (tem[n]["afterglow"] / ism[n]["afterglow"]) if ism[n]["afterglow"] else None
         j[f"rmse {n} vs ism"] = tem[n]["rmse_b"] / ism[n]["rmse_b"]
-    j["rmse 256 vs ism 1024"] = tem[256]["rmse_b"] / ism1024
+    frames = sorted(ism1024)  # both scored on ISM 1024's frames
+    j["rmse 256 vs ism 1024"] = (statistics.mean(tem[256]["rmse_b_per_frame"][k] for k in frames)
+                                 / statistics.mean(ism1024[k] for k in frames))
     j["met"] = (sum(j[f"flicker {n}"] <= 1 / 3 for n in (64, 256))
                 + sum(j[f"afterglow {n}"] is None or j[f"afterglow {n}"] <= 2 for n in (64, 256))
                 + sum(j[f"rmse {n} vs ism"] < 1 for n in (64, 256))
@@ -204,6 +220,9 @@ def main(argv=None) -> None:
         path = a.cache_dir and pathlib.Path(a.cache_dir) / f"ism_sweep_{s}_{w}x{h}_{frames}.pt"
         if path and path.exists():
             caches[s] = torch.load(path, weights_only=False)
+            if not isinstance(caches[s]["ism1024"], dict):  # a cache from before the per-frame figures
+                caches[s]["ism1024"] = ism_1024(s, caches[s], stride)
+                torch.save(caches[s], path)
         else:
             caches[s] = cache_scene(s, w, h, frames, stride, ref_samples)
             if path:
@@ -241,7 +260,7 @@ def main(argv=None) -> None:
     print("chosen", best["settings"], best["met"], best["margin"])
     write_result("ism_sweep_quick" if a.quick else "ism_sweep", {
         "quick": a.quick, "size": [w, h], "frames": frames, "pixel_stride": stride, "ref_samples": ref_samples,
-        "scenes": list(caches), "ism1024_rmse_b": {s: c["ism1024"] for s, c in caches.items()},
+        "scenes": list(caches), "ism1024_rmse_b_per_frame": {s: c["ism1024"] for s, c in caches.items()},
         "ism": base, "grid": grid, "rows": rows, "chosen": best["settings"],
         "rule": "most targets met over all scenes and VPL counts (after-glow ratio <= 1.5 everywhere), "
                 "then the smallest worst max(3 x flicker ratio, temporal 256 / ISM 1024 RMSE) rounded to 0.01, "
