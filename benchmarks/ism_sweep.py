@@ -14,8 +14,8 @@ reference changed by more than 10 % in 5 frames, temporal / ISM) and temporal 25
 (RMSE vs (b), both on ISM 1024's frames). One setting is chosen for all scenes (never per scene):
 the one that meets the most targets over all scenes and VPL counts (after-glow ratios at most 1.5
 required), then the smallest worst margin (the largest over scenes of ``max(3 x flicker ratio,
-RMSE ratio)``, to 0.01), then the smallest mean of the normalised ratios (each target's measure
-over its bound).
+RMSE ratio)``: the target closest to failing decides), then the smallest mean of the normalised
+ratios (each target's measure over its bound).
 
 Breakdown (``--breakdown``): for the first setting, per scene and frame pair, the flicker
 (``warped_flicker``'s sum of absolute changes) split over pixels of moving objects (the surface
@@ -256,14 +256,14 @@ def main(argv=None) -> None:
                                 for k, x in j.items() if isinstance(x, float) and " " in k)
             for s, j in judged.items()), flush=True)
     ok = [r for r in rows if r["glow_ok"]] or rows
-    best = min(ok, key=lambda r: (-r["met"], round(r["margin"], 2), r["mean"]))
+    best = min(ok, key=lambda r: (-r["met"], r["margin"], r["mean"]))
     print("chosen", best["settings"], best["met"], best["margin"])
     write_result("ism_sweep_quick" if a.quick else "ism_sweep", {
         "quick": a.quick, "size": [w, h], "frames": frames, "pixel_stride": stride, "ref_samples": ref_samples,
         "scenes": list(caches), "ism1024_rmse_b_per_frame": {s: c["ism1024"] for s, c in caches.items()},
         "ism": base, "grid": grid, "rows": rows, "chosen": best["settings"],
         "rule": "most targets met over all scenes and VPL counts (after-glow ratio <= 1.5 everywhere), "
-                "then the smallest worst max(3 x flicker ratio, temporal 256 / ISM 1024 RMSE) rounded to 0.01, "
+                "then the smallest worst max(3 x flicker ratio, temporal 256 / ISM 1024 RMSE), "
                 "then the smallest mean over scenes of the mean normalised ratio (3 x flicker ratio, "
                 "after-glow ratio / 2, RMSE ratios)",
         "wall_s": time.perf_counter() - t0})
