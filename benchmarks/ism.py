@@ -1,6 +1,7 @@
 """Imperfect shadow maps (Ritschel et al. 2008) and temporally coherent ISM (Knecht et al.) against ray-traced truth.
 
-    .venv/bin/python -m benchmarks.ism            # cornell_light, cornell, orbit; 320x240; 60 frames
+    .venv/bin/python -m benchmarks.ism --jobs 3   # cornell_light, cornell, orbit; 320x240; 60 frames
+    .venv/bin/python -m benchmarks.ism --jobs 3 --sizes 640x360 --name ism_640x360
     .venv/bin/python -m benchmarks.ism --quick    # cornell_light, cornell; 96x72; 20 frames (~1-2 min)
 
 Writes ``benchmarks/results/ism[_quick].json`` and ``.png``.
@@ -16,7 +17,7 @@ point set (``SurfaceSampler``, 64 k points), both methods fed the same VPLs and 
 * ``exact N``: the same VPLs with exact Embree visibility (``data_gen.reference.vpl_indirect``):
   reference (a);
 * ``ism kept 64``: ISM with 64 VPLs kept for the whole sequence (no re-sampling), the flicker of a
-  plain ISM whose VPLs only move with the light.
+  plain ISM whose VPLs only move with the light (when 64 is among ``--vpls``).
 
 The VPL stream re-samples ``--resample`` of the slots per frame (default 1: a fresh set every frame,
 so the temporal method's history gathers new VPLs every frame, as in Knecht et al.); ISM at equal
@@ -27,7 +28,8 @@ pixels of a regular subset (every ``pixel_stride``-th pixel in x and y; the refe
 traced there only) against (a) and against (b), ``data_gen.reference.path_traced_indirect``
 (``ref_samples`` rays per pixel). The 1024-VPL runs are too costly for every frame here: ``ism 1024``
 and ``exact 1024`` run on every ``eval_every_1024``-th frame only (ISM has no history, so its
-errors there are exact; it has no flicker figure). After-glow: on each evaluation frame ``k >= 5``,
+errors there are exact; it has no flicker figure); the target "temporal 256 <= ISM 1024" compares
+both on those frames (``rmse_b_per_frame``). After-glow: on each evaluation frame ``k >= 5``,
 the pixels whose reference (b) luminance changed by more than 10% between frames ``k - 5`` and ``k``
 (the change over the last 5 frames, sampled at its ends), the RMSE there against (b), temporal vs ISM.
 Flicker: ``tctorch.utils.metrics.warped_flicker`` of each consecutive pair of outputs, the previous
@@ -56,7 +58,7 @@ from data_gen.vpl import SurfaceSampler, VPLSampler
 from tctorch import GBuffer
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings, fetch
-from tctorch.techniques.ism import ISMSettings, TemporalISM, build_ism, indirect
+from tctorch.techniques.ism import ISMSettings, TemporalISM, TemporalISMSettings, build_ism, indirect
 from tctorch.utils.metrics import rmse, warped_flicker
 
 POINTS = 1 << 16  # scene points per scene (64 disjoint subsets of 1024)
@@ -65,9 +67,9 @@ AFTERGLOW_LAG = 5  # frames
 KEPT_VPLS = 64  # VPLs of the no-re-sampling ISM run
 LUMA = (0.2126, 0.7152, 0.0722)
 VARIANTS = {  # TemporalISM settings tried beside the defaults on the same estimates (the weights' effect)
-    "w_i=0": dict(illumination_weight=0.0), "w_i=2": dict(illumination_weight=2.0),
-    "w_i=8": dict(illumination_weight=8.0),
-    "w_p=0": dict(position_weight=0.0), "c_B=0.8": dict(max_confidence=0.8), "c_B=0.95": dict(max_confidence=0.95),
+    "before": dict(position_weight=10.0, illumination_weight=0.5, max_confidence=0.9),  # the defaults before the sweep
+    "w_p=1": dict(position_weight=1.0), "w_i=0.1": dict(illumination_weight=0.1),
+    "c_B=0.85": dict(max_confidence=0.85), "c_B=0.9": dict(max_confidence=0.9),
 }
 
 
@@ -116,7 +118,9 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
     settings = ISMSettings()
     out = {"scene": name, "width": width, "height": height, "frames": a.frames, "eval_frames": eval_frames,
            "render_s": t_render, "ref_b_cpu_s_median": statistics.median(t_ref_b), "methods": {}}
-    runs = [(n, a.resample, True) for n in a.vpls if n != 1024] + [(KEPT_VPLS, 0.0, False)]
+    runs = [(n, a.resample, True) for n in a.vpls if n != 1024]
+    if KEPT_VPLS in a.vpls:
+        runs.append((KEPT_VPLS, 0.0, False))
     if 1024 in a.vpls:
         runs.append((1024, a.resample, None))
     for n, resample, temporal in runs:
@@ -127,9 +131,11 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
         tag = f"{n}" if resample > 0 else f"kept {n}"
         variants = {f"temporal {tag} {v}": TemporalISM(**kw) for v, kw in VARIANTS.items()} if temporal else {}
         names = (f"ism {tag}", f"temporal {tag}", *variants) if temporal else (f"ism {tag}",)
-        res = {m: {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "flicker": [], "cpu_s": []} for m in names}
+        res = {m: {"rmse_a": [], "rmse_b": [], "rmse_b_frames": [], "afterglow_rmse_b": [], "flicker": [],
+                   "cpu_s": []} for m in names}
         if temporal is not False:
-            res[f"exact {tag}"] = {"rmse_a": [], "rmse_b": [], "afterglow_rmse_b": [], "cpu_s": []}
+            res[f"exact {tag}"] = {"rmse_a": [], "rmse_b": [], "rmse_b_frames": [], "afterglow_rmse_b": [],
+                                   "cpu_s": []}
         prev = {}
         for k in range(a.frames):
             cam, gb = frames[k]
@@ -173,12 +179,14 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
                     img = ra if m.startswith("exact") else outs[m][0][..., ::a.pixel_stride, ::a.pixel_stride]
                     res[m]["rmse_a"].append(float(rmse(img, ra, mask)))
                     res[m]["rmse_b"].append(float(rmse(img, ref_b[k], mask)))
+                    res[m]["rmse_b_frames"].append(k)
                     if glow is not None:
                         res[m]["afterglow_rmse_b"].append(float(rmse(img, ref_b[k], glow)))
             elif need and k in ref_b:
                 mask = subs[k].hit
                 img = est[..., ::a.pixel_stride, ::a.pixel_stride]
                 res[f"ism {tag}"]["rmse_b"].append(float(rmse(img, ref_b[k], mask)))
+                res[f"ism {tag}"]["rmse_b_frames"].append(k)
             sampler.advance()
         for m, v in res.items():
             out["methods"][m] = {
@@ -190,6 +198,7 @@ def run_scene(name: str, width: int, height: int, a: argparse.Namespace) -> dict
                 "flicker": statistics.mean(v["flicker"]) if v.get("flicker") else None,
                 "cpu_s_per_frame": statistics.median(v["cpu_s"]) if v["cpu_s"] else None,
                 "eval_frames": len(v["rmse_b"]),
+                "rmse_b_per_frame": dict(zip(v["rmse_b_frames"], v["rmse_b"])),
             }
         print(f"  {name} {width}x{height} N={n} {tag}: " + "; ".join(
             f"{m}: b {_f(out['methods'][m]['rmse_b'])} a {_f(out['methods'][m]['rmse_a'])} "
@@ -221,10 +230,15 @@ def _targets(m: dict, vpls) -> dict:
                     "met": tem["afterglow_rmse_b"] <= 2.0 * ism["afterglow_rmse_b"]}
     if "temporal 256" in m and "ism 1024" in m:
         a, b = m["temporal 256"], m["ism 1024"]
+        # on the frames both were scored on (ISM 1024 runs on every eval_every_1024-th frame only)
+        frames = sorted(set(a["rmse_b_per_frame"]) & set(b["rmse_b_per_frame"]))
+        ra = statistics.mean(a["rmse_b_per_frame"][k] for k in frames)
+        rb = statistics.mean(b["rmse_b_per_frame"][k] for k in frames)
         t["temporal 256 vs ism 1024: rmse_b <= and cheaper"] = {
-            "temporal_256_rmse_b": a["rmse_b"], "ism_1024_rmse_b": b["rmse_b"],
+            "frames": frames, "temporal_256_rmse_b": ra, "ism_1024_rmse_b": rb,
+            "temporal_256_rmse_b_all_eval_frames": a["rmse_b"],
             "temporal_256_cpu_s": a["cpu_s_per_frame"], "ism_1024_cpu_s": b["cpu_s_per_frame"],
-            "met": a["rmse_b"] <= b["rmse_b"] and a["cpu_s_per_frame"] < b["cpu_s_per_frame"]}
+            "met": ra <= rb and a["cpu_s_per_frame"] < b["cpu_s_per_frame"]}
     return t
 
 
@@ -268,6 +282,7 @@ def main(argv=None) -> None:
     p.add_argument("--vpls", default=None, help="comma list of VPL counts (default: the mode's)")
     p.add_argument("--resample", type=float, default=1.0, help="fraction of VPL slots re-drawn per frame")
     p.add_argument("--plot-only", action="store_true", help="redraw the plot of the mode's (possibly partial) JSON")
+    p.add_argument("--jobs", type=int, default=1, help="(scene, size) runs in this many processes at once")
     p.add_argument("--name", default=None, help="result name (default ism / ism_quick): runs of parts side by side")
     a = p.parse_args(argv)
     quick = a.quick
@@ -287,8 +302,21 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     results = []
     name = a.name or ("ism_quick" if quick else "ism")
-    for scene_name in scenes:
-        for w, h in sizes:
+    jobs = [(s, w, h) for s in scenes for w, h in sizes]
+    if a.jobs > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        done = {}
+        with ProcessPoolExecutor(max_workers=min(a.jobs, len(jobs)), initializer=torch.set_num_threads,
+                                 initargs=(1,)) as pool:
+            futures = {pool.submit(run_scene, s, w, h, a): i for i, (s, w, h) in enumerate(jobs)}
+            for f in as_completed(futures):
+                done[futures[f]] = f.result()
+                print(f"done {jobs[futures[f]]}", flush=True)
+                results = [done[i] for i in sorted(done)]
+                write_result(name, _payload(a, quick, scenes, sizes, results, t0))  # a partial run keeps what it did
+    else:
+        for scene_name, w, h in jobs:
             print(f"{scene_name} {w}x{h}", flush=True)
             results.append(run_scene(scene_name, w, h, a))
             write_result(name, _payload(a, quick, scenes, sizes, results, t0))  # a partial run keeps what it did
@@ -304,6 +332,8 @@ def _payload(a, quick, scenes, sizes, results, t0) -> dict:
             "pixel_stride": a.pixel_stride, "ref_samples": a.ref_samples, "points": POINTS,
             "ism_settings": {k: getattr(ISMSettings(), k) for k in ("size", "points_per_vpl", "depth_bias",
                                                                       "slope_bias", "min_distance")},
+            "temporal_settings": {k: getattr(TemporalISMSettings(), k) for k in (
+                "position_weight", "normal_weight", "illumination_weight", "max_confidence")},
             "wall_s": time.perf_counter() - t0, "variants": VARIANTS, "results": results}
 
 

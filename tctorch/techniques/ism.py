@@ -84,12 +84,15 @@ DEFAULT_CHUNK_PAIRS = 1 << 20  # (pixel, VPL) pairs per step of indirect(): ~100
 MIN_HEMISPHERE_Z = 1e-3  # v.z at or below this is the VPL's own tangent plane (its own surface): not splatted
 TINY_DISTANCE = 1e-12  # world units: a point at the VPL itself has no direction; its cosines are taken as 0
 Z_FAR_MARGIN = 1.01  # z_far = this x the largest VPL-to-point distance: every splatted depth stays below 1
-DEFAULT_POSITION_WEIGHT = 10.0  # 1/world units: a history point displaced by 0.1 unit gets no confidence
+DEFAULT_POSITION_WEIGHT = 0.0  # 1/world units: off. The surface point's own motion (moving objects) says little
+#                               about how its indirect light changed; rejecting it made moving objects flicker.
+#                               Chosen with the other defaults by benchmarks/ism_sweep.py (one set for all scenes)
 DEFAULT_NORMAL_WEIGHT = 4.0  # a normal turned by acos(0.75) ~ 41 degrees gets no confidence
-DEFAULT_ILLUMINATION_WEIGHT = 0.5  # the illumination term alone at most halves the history's weight: the best
-#                                   of 0, 0.5, 2, 8 in benchmarks/ism.py (a fresh VPL set each frame makes the
-#                                   estimate itself change, so a strong term throws good history away)
-DEFAULT_MAX_CONFIDENCE = 0.9  # c_B: the history's largest weight (an exponential average of ~10 frames)
+DEFAULT_ILLUMINATION_WEIGHT = 0.0  # off: with a fresh VPL set each frame the estimate's own VPL noise changes the
+#                                   luminance by as much as a real change does, so the term mostly threw good
+#                                   history away (it limited most pixels' confidence in the sweep)
+DEFAULT_MAX_CONFIDENCE = 0.8  # c_B: the history's largest weight (an exponential average of ~5 frames); a longer
+#                              history lags behind a moving light
 ILLUMINATION_FLOOR = 1e-6  # W/m^2: luminance below which the relative illumination change is taken as 0
 
 
@@ -529,9 +532,18 @@ class TemporalISMSettings:
     ``e_ill = w_i saturate(rel^3)`` with ``rel = |Y_t - Y_{t-1}| / max(Y_t, Y_{t-1})`` the relative
     change of luminance between this frame's estimate and the reprojected result. Knecht et al. use
     the absolute change; the relative one makes ``w_i`` independent of the light's units. The
-    weights are scene dependent (the paper publishes none): the defaults are documented choices,
-    measured in benchmarks/ism.py. The result is ``conf history + (1 - conf) estimate``; misses take
-    the estimate.
+    result is ``conf history + (1 - conf) estimate``; misses take the estimate.
+
+    The weights are scene dependent (the paper publishes none). The defaults are one set for every
+    scene, chosen by a sweep over a moving light, a moving object and an orbiting camera with moving
+    objects (``benchmarks/ism_sweep.py``) against flicker, after-glow and the error to path-traced
+    light together: ``w_p = 0`` and ``w_i = 0`` (only the normal term and the reprojection's own
+    miss tests reject history) and ``c_B = 0.8``. With a fresh VPL set every frame the estimate's
+    VPL noise moves the luminance as much as a real change does, so ``e_ill`` rejected good history
+    in most pixels; ``e_pos`` measures a moving object's own displacement, which changes its
+    indirect light little. Raise ``w_i`` where the VPLs are kept across frames (the estimate then
+    changes only with the scene) and ``w_p`` where objects move far per frame; lower ``c_B`` where
+    lights move fast (the history lags behind them), raise it for less flicker.
     """
 
     position_weight: float = DEFAULT_POSITION_WEIGHT  # w_p, 1/world units
