@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.upsample            # DEFAULT_RUNS, factors 2 and 4 (~25 min on 2 shared cores)
     .venv/bin/python -m benchmarks.upsample --quick    # orbit 192x108, 18 frames, a shorter 1080p timing (~1-2 min)
     .venv/bin/python -m benchmarks.upsample --jbu-only # rerun only the 1080p filter timing (a quieter moment)
+    .venv/bin/python -m benchmarks.upsample --dataset-only   # rerun only the dataset-shading runs
     .venv/bin/python -m benchmarks.upsample --runs orbit:640x360:24:60   # scene:size:fbm frames:smooth frames,...
 
 Writes ``benchmarks/results/upsample[_quick].json`` and ``.png`` (PSNR against time per frame).
@@ -18,7 +19,11 @@ positions). The shading runs only at the low-resolution samples (``(W / f) (H / 
 the reference shades every full-resolution pixel. Two shadings: the fbm
 :class:`tctorch.utils.shading.ExpensiveShader` (defaults: 12 octaves of texture, Lambert,
 Blinn-Phong), and a smooth one (Lambert and ambient, no texture: the low-frequency signal the
-method was made for). From the same low-resolution shading:
+method was made for); and on ``DEFAULT_DATASET_RUNS`` (``--dataset-runs``) the dataset's shading
+model (``data_gen.shading_model.shade_frame``'s reference: ray-traced area-light visibility and AO,
+``DATASET_SAMPLES`` rays each per shaded pixel, so the rays are cast only at the low-resolution
+samples; the full-resolution reference casts them at every pixel and keeps its own Monte Carlo noise,
+about 1/8 of one sample's). From the same low-resolution shading:
 
 * ``bilinear`` / ``bicubic``: :func:`~tctorch.techniques.upsample.resize_upsample` (each sample at its
   real, phase-shifted position);
@@ -49,6 +54,8 @@ import time
 import torch
 
 from benchmarks.common import RESULTS, cpu_facts, figure_path, machine_info, time_fn, write_result
+from data_gen.dataset import DatasetSettings
+from data_gen.shading_model import shade_frame
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.upsample import (
@@ -105,7 +112,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
         if "gb" not in held:
             gb = renderer.render(cam, scene.time(fk), prev=(scene.camera(prev_k, width, height),
                                                            scene.time(prev_k)), layers=FULL_LAYERS)
-            ref, c, w = _timed(lambda: shader(gb, cam))
+            ref, c, w = _timed(lambda: shader(gb, cam, fk))
             full_t["cpu"].append(c)
             full_t["wall"].append(w)
             if hold:
@@ -122,7 +129,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                 lgb, low = held[key]
             else:
                 lgb = renderer.render(lcam, scene.time(fk), layers=LOW_LAYERS)
-                low, c, w = _timed(lambda: shader(lgb, lcam))
+                low, c, w = _timed(lambda: shader(lgb, lcam, fk))
                 shade_t[f]["cpu"].append(c)
                 shade_t[f]["wall"].append(w)
                 if hold:
@@ -242,6 +249,51 @@ def _parse_runs(text: str) -> list[tuple[str, str, int, int]]:
 
 
 DEFAULT_RUNS = "orbit:640x360:60:60,sculpture:640x360:24:60,orbit:1280x720:20:20"
+DEFAULT_DATASET_RUNS = "cornell:640x360:28"  # the dataset's shading (its area light and AO), fewer frames: rays
+DATASET_SAMPLES = 64  # area-light samples and AO rays per shaded pixel (each): the reference's own noise is small
+
+
+def _parse_dataset_runs(text: str) -> list[tuple[str, str, int]]:
+    """``"scene:size:frames,..."`` -> ``[(scene, size, frames), ...]`` (sizes of ``SIZES``)."""
+    out = []
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        parts = item.split(":")
+        if len(parts) != 3 or parts[1] not in SIZES or not parts[2].isdigit():
+            raise SystemExit(f"--dataset-runs: expected scene:size:frames with a size of {sorted(SIZES)}, got {item!r}")
+        out.append((parts[0], parts[1], int(parts[2])))
+    return out
+
+
+def dataset_runs(args, sizes, factors, log) -> dict:
+    """The ``--dataset-runs`` sequences with the dataset's shading model (module notes)."""
+    from data_gen.raycast import Renderer
+    from data_gen.scenes import get_scene
+
+    out = {}
+    for scene_name, size, nd in ([] if args.quick else _parse_dataset_runs(args.dataset_runs)):
+        scene = get_scene(scene_name)
+        renderer = Renderer(scene, threads=args.threads)
+        width, height = sizes[size]
+        settings = DatasetSettings()
+        ao_distance = settings.ao_distance * renderer.scale
+
+        def dataset(gb, cam, k, scene=scene, renderer=renderer, ao_distance=ao_distance):
+            # the dataset's shading model (data_gen.shading_model): its rays only at this G-buffer's pixels
+            return shade_frame(renderer, gb, scene.time(k), seed=0, frame=k, samples=DATASET_SAMPLES,
+                               ao_distance=ao_distance, ambient=settings.ambient)["reference"]
+
+        log(f"{scene_name}_{size}: dataset shading, {nd} frames")
+        out[f"{scene_name}_{size}"] = {
+            "scene": scene_name, "width": width, "height": height, "frames": nd, "samples": DATASET_SAMPLES,
+            "sequence": run_sequence(scene, renderer, width, height, nd, factors, dataset, log)}
+    return out
+
+
+def _report_dataset(dataset_results: dict) -> None:
+    for key, r in dataset_results.items():
+        for f, fr in r["sequence"]["factors"].items():
+            print(f"{key} dataset shading {f}x{f}: " + ", ".join(
+                f"{m} {x['psnr_hit']:.2f} dB" for m, x in fr["methods"].items()))
 
 
 def main(argv=None) -> dict:
@@ -253,6 +305,11 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads of the sequences (1: on a shared 2-core box, 2 threads spin-wait for "
                         "each other and inflate CPU time); the 1080p filter timing uses JBU_THREADS")
+    p.add_argument("--dataset-runs", default=DEFAULT_DATASET_RUNS,
+                   help="scene:size:frames with the dataset's shading model (ray-traced AO and area-light "
+                        "visibility, DATASET_SAMPLES each, only at the shaded pixels), comma-separated; '' for none")
+    p.add_argument("--dataset-only", action="store_true",
+                   help="run only the --dataset-runs and update them in the existing result file")
     p.add_argument("--jbu-only", action="store_true",
                    help="rerun only the 1080p filter timing and update it in the existing result file")
     args = p.parse_args(argv)
@@ -282,14 +339,14 @@ def main(argv=None) -> dict:
     def log(msg):
         print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
 
-    def expensive(gb, cam):
+    def expensive(gb, cam, k):
         return fbm.image(gb, cam)
 
-    def smooth(gb, cam):  # low-frequency shading: ambient + one directional light, no texture
+    def smooth(gb, cam, k):  # low-frequency shading: ambient + one directional light, no texture
         return lambert(gb.normal, gb.albedo, light_dir=SUN, hit=gb.hit) + SMOOTH_AMBIENT * gb.albedo
 
     results = {}
-    for i, (scene_name, size, nf, ns) in enumerate(runs):
+    for i, (scene_name, size, nf, ns) in enumerate([] if args.dataset_only else runs):
         scene = get_scene(scene_name)
         renderer = Renderer(scene, threads=args.threads)
         width, height = sizes[size]
@@ -305,7 +362,17 @@ def main(argv=None) -> dict:
         # what is done so far, in its own file (a long run cut short keeps its finished runs)
         write_result(("upsample_quick" if args.quick else "upsample") + "_partial",
                      {"runs": results, "done": i + 1, "of": len(runs), "machine": {**machine_info(), **cpu_facts()}})
+    dataset_results = dataset_runs(args, sizes, factors, log)
+    if args.dataset_only:
+        name = "upsample_quick" if args.quick else "upsample"
+        result = json.loads((RESULTS / f"{name}.json").read_text())
+        result["dataset_runs"] = dataset_results
+        result["dataset_runs_machine"] = {**machine_info(), **cpu_facts()}
+        print(f"wrote {write_result(name, result)}")
+        _report_dataset(dataset_results)
+        return result
     primary = results[f"{runs[0][0]}_{runs[0][1]}"]
+    _report_dataset(dataset_results)
     scene = get_scene("orbit")
     jbu = time_1080p(scene, Renderer(scene, threads=args.threads), repeats, (2,) if args.quick else (2, 4))
     log(f"1080p joint_bilateral_upsample 4x4: {jbu}")
@@ -317,7 +384,8 @@ def main(argv=None) -> dict:
                              shader="ExpensiveShader() (fbm, 12 octaves)",
                              smooth_shader=f"lambert(sun {SUN}) + {SMOOTH_AMBIENT} albedo", threads=args.threads),
               "quick": args.quick, "sequence": seq, "smooth_sequence": primary["smooth_sequence"],
-              "held_still": primary["held_still"], "runs": results, "jbu_1080p_4x4": jbu,
+              "held_still": primary["held_still"], "runs": results, "dataset_runs": dataset_results,
+              "jbu_1080p_4x4": jbu,
               "overhead_4x4_of_full_shading": st4 / seq["full_shading_cpu_s"],
               "machine": {**machine_info(), **cpu_facts()}}
     name = "upsample_quick" if args.quick else "upsample"
