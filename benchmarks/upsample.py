@@ -308,16 +308,18 @@ def main(argv=None) -> dict:
     p.add_argument("--dataset-runs", default=DEFAULT_DATASET_RUNS,
                    help="scene:size:frames with the dataset's shading model (ray-traced AO and area-light "
                         "visibility, DATASET_SAMPLES each, only at the shaded pixels), comma-separated; '' for none")
+    p.add_argument("--name", default=None, help="result file name (default upsample[_quick])")
     p.add_argument("--dataset-only", action="store_true",
                    help="run only the --dataset-runs and update them in the existing result file")
     p.add_argument("--jbu-only", action="store_true",
                    help="rerun only the 1080p filter timing and update it in the existing result file")
     args = p.parse_args(argv)
+    result_name = args.name or ("upsample_quick" if args.quick else "upsample")
     from data_gen.raycast import Renderer
     from data_gen.scenes import get_scene
 
     if args.jbu_only:
-        name = "upsample_quick" if args.quick else "upsample"
+        name = result_name
         result = json.loads((RESULTS / f"{name}.json").read_text())
         scene = get_scene("orbit")
         result["jbu_1080p_4x4"] = time_1080p(scene, Renderer(scene, threads=2), 3 if args.quick else 7)
@@ -360,11 +362,11 @@ def main(argv=None) -> dict:
                                            expensive, log, hold=True)
         results[key] = r
         # what is done so far, in its own file (a long run cut short keeps its finished runs)
-        write_result(("upsample_quick" if args.quick else "upsample") + "_partial",
+        write_result(result_name + "_partial",
                      {"runs": results, "done": i + 1, "of": len(runs), "machine": {**machine_info(), **cpu_facts()}})
     dataset_results = dataset_runs(args, sizes, factors, log)
     if args.dataset_only:
-        name = "upsample_quick" if args.quick else "upsample"
+        name = result_name
         result = json.loads((RESULTS / f"{name}.json").read_text())
         result["dataset_runs"] = dataset_results
         result["dataset_runs_machine"] = {**machine_info(), **cpu_facts()}
@@ -388,7 +390,7 @@ def main(argv=None) -> dict:
               "jbu_1080p_4x4": jbu,
               "overhead_4x4_of_full_shading": st4 / seq["full_shading_cpu_s"],
               "machine": {**machine_info(), **cpu_facts()}}
-    name = "upsample_quick" if args.quick else "upsample"
+    name = result_name
     path = write_result(name, result)
     (RESULTS / f"{name}_partial.json").unlink(missing_ok=True)  # the finished runs are all in the result
     plot(result, figure_path(name))
