@@ -199,6 +199,7 @@ def shared_taps(frames, repeats: int = SHARED_REPEATS) -> dict:
     ``reprojection_taps`` call, over ``repeats`` passes of the sequence (fresh techniques each pass;
     the two sides alternate which runs first): medians over the frames after each pass's first."""
     t_together, t_alone, t_taps, tap_sets = [], [], [], dict(together=set(), alone=set())
+    samples = [full_image(gb) for gb, _, _ in frames]  # any sample (0 at background): the same for both sides
     for rep in range(repeats):
         together = FramePipeline(make_techniques(), cache=make_cache(), **OFF)
         tech = make_techniques()
@@ -206,8 +207,7 @@ def shared_taps(frames, repeats: int = SHARED_REPEATS) -> dict:
                  "ao": FramePipeline({"ao": tech["ao"]}, **OFF),
                  "shadows": FramePipeline({"shadows": tech["shadows"]}, **OFF)}
         prev = None
-        for f, (gb, cam, smap) in enumerate(frames):
-            out = torch.where(gb.hit, full_image(gb), 0.0)  # any sample: the same for both sides
+        for f, ((gb, cam, smap), out) in enumerate(zip(frames, samples, strict=True)):
 
             def run_together():
                 c0 = time.process_time()

@@ -277,7 +277,7 @@ def dataset_runs(args, sizes, factors, log) -> dict:
         settings = DatasetSettings()
         ao_distance = settings.ao_distance * renderer.scale
 
-        def dataset(gb, cam, k, scene=scene, renderer=renderer, ao_distance=ao_distance):
+        def dataset(gb, cam, k, scene=scene, renderer=renderer, ao_distance=ao_distance, settings=settings):
             # the dataset's shading model (data_gen.shading_model): its rays only at this G-buffer's pixels
             return shade_frame(renderer, gb, scene.time(k), seed=0, frame=k, samples=DATASET_SAMPLES,
                                ao_distance=ao_distance, ambient=settings.ambient)["reference"]
