@@ -35,6 +35,7 @@ __all__ = [
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
+__all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 
 
 def _args_struct(ctype):
@@ -88,6 +89,7 @@ def _signatures() -> dict:
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, i64, i64], None)
+        sig["ssao_occluded_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 8 + [dbl] * 4 + [vp, i64, i64], ctypes.c_int)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -320,6 +322,46 @@ def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth,
          address(u8(facing)), address(u8(valid)), address(bias), address(footprint), address(depth), address(vis),
          address(depth_map), address(jitter), address(hist), address(index), address(weight), float(constant_bias),
          address(out), address(sample))
+
+
+SSAO_TILE = 16  # pixels per side of a task's tile in ssao_occluded (SSAO_TILE in csrc/ssao_body.h)
+
+
+def ssao_occluded(index, valid, hp, hb, nz, c, planes, kern, size, steps: int, orthographic: bool, fused: bool,
+                  bias: float, reach: float, depth_eps: float, grazing: float, count) -> bool:
+    """``count`` (B, N) = the occluded samples per hit pixel, as ``tctorch.techniques.ssao.occluded``
+    (see ``ssao_occluded`` in csrc/ssao_body.h); padding entries of ``count`` are left as they are.
+
+    ``index`` (B, N) int64 the flat pixel ``i W + j`` of each entry, increasing over the valid
+    entries; ``valid`` (B, N) uint8, a run of 1 then 0; ``hp`` (3, B, N) and ``hb`` (3, 3, B, N) the
+    entries' points and rotated tangent frames in homogeneous pixels; ``nz`` (B, N) the normals' view
+    z (orthographic; else None); ``c`` (B, N) ``n . P``; ``planes`` (B (H + 2) (W + 2), 4) the
+    tangent planes ``(m, d)`` interleaved; ``kern`` (K, 3) float64 the unit offsets times the radius;
+    ``size`` = ``(H, W)``. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU.
+    ``fused``: the point of a step is made with fused multiply-adds (as torch's ``add(..., alpha=)``
+    does where its CPU kernels use FMA). Returns False (``count`` incomplete) when a sample
+    coordinate was NaN.
+
+    Raises:
+        MemoryError: a band's block arrays could not be allocated.
+    """
+    _, b, n = hp.shape
+    h, w = int(size[0]), int(size[1])
+    tiles = ((h + SSAO_TILE - 1) // SSAO_TILE) * ((w + SSAO_TILE - 1) // SSAO_TILE)
+    fn = _LIBRARY.function("ssao_occluded_" + _suffix(hp.dtype))
+    codes = []
+
+    def band(*args):
+        rc = fn(*args)
+        if rc:
+            codes.append(rc)
+
+    _run(band, b * tiles, b, n, h, w, kern.shape[0], int(steps), int(orthographic), int(fused), address(index),
+         address(valid), address(hp), address(hb), address(nz), address(c), address(planes), address(kern), float(bias),
+         float(reach), float(depth_eps), float(grazing), address(count))
+    if -1 in codes:
+        raise MemoryError(f"ssao_occluded: no memory for the block arrays of {codes.count(-1)} band(s)")
+    return not codes
 
 
 # ------------------------------------------------------------------------------------------------

@@ -505,10 +505,14 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
     hp, hb = frame.hpoints, frame.hbasis
     nrm = frame.basis[2]
     c = (nrm * frame.points).sum(0)  # P's tangent plane n . x = c, (B, N)
+    offsets = kernel.to(torch.float64) * r
+    count = _occluded_native(frame, offsets, c, settings.steps, bias, reach)
+    if count is not None:
+        return count
     count = torch.zeros_like(c)
     ortho = frame.camera.orthographic
     steps = settings.steps
-    for k in (kernel.to(torch.float64) * r).tolist():
+    for k in offsets.tolist():
         occ = None
         for m in range(1, steps + 1):
             kx, ky, kz = (x * m / steps for x in k)
@@ -524,6 +528,56 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
             occ = step if occ is None else occ.logical_or_(step)
         count += occ
     return count * frame.valid
+
+
+_FUSED_ADD: dict = {}  # dtype -> whether torch's CPU add(x, y, alpha=a) rounds once (see _add_alpha_fused)
+
+
+def _add_alpha_fused(dtype: torch.dtype) -> bool | None:
+    """How torch's CPU ``torch.add(x, y, alpha=a)`` rounds in ``dtype``: True where every element is
+    ``fma(y, a, x)`` (its vectorized kernels use FMA where the CPU has it), False where every one is
+    ``x + round(a y)``, None where both occur (the compiled sampler then cannot give its bits).
+
+    Probed once per dtype on 67 elements (vector body and scalar tail) whose fused and unfused sums differ.
+    """
+    if dtype not in _FUSED_ADD:
+        e = 2.0 ** (-12 if dtype == torch.float32 else -27)
+        x = torch.full((67,), 1.0 + e, dtype=dtype)
+        # (1 + e)^2 - 1: fused 2e + e^2 exactly; unfused 2e (the product rounds the e^2 away)
+        got = torch.add(torch.full_like(x, -1.0), x, alpha=1.0 + e)
+        fused = got == 2.0 * e + e * e
+        _FUSED_ADD[dtype] = True if bool(fused.all()) else (False if bool((got == 2.0 * e).all()) else None)
+    return _FUSED_ADD[dtype]
+
+
+def _occluded_native(frame: SSAOFrame, offsets: torch.Tensor, c: torch.Tensor, steps: int, bias: float,
+                     reach: float) -> torch.Tensor | None:
+    """:func:`occluded` by the compiled sampler (:func:`tctorch.core.kernels.ssao_occluded`), or None
+    where the torch loop must run: kernels off or not built, a tensor off the CPU or recording a
+    gradient, a dtype other than float32 / float64, torch's ``add`` rounding that the kernel cannot
+    follow, entries not in the order prepare_frame makes them, or a NaN sample coordinate (on which the
+    torch loop raises its own error)."""
+    from ..core import kernels
+
+    hp, hb = frame.hpoints, frame.hbasis
+    if hp.dtype not in (torch.float32, torch.float64) or not kernels.usable(hp, hb, frame.planes, c):
+        return None
+    fused = _add_alpha_fused(hp.dtype)
+    if fused is None or not kernels.size_ok(frame.planes.shape[1]):
+        return None
+    index, valid = frame.index.contiguous(), frame.valid.contiguous()
+    # the kernel finds a tile's entries by binary search: the valid ones first, in row-major order
+    # (as compact_rows makes them)
+    if index.shape[1] > 1 and not bool(((index[:, 1:] > index[:, :-1]) | ~valid[:, 1:]).all() &
+                                        (valid[:, :-1] | ~valid[:, 1:]).all()):
+        return None
+    ortho = frame.camera.orthographic
+    nz = frame.basis[2, 2].contiguous() if ortho else None
+    count = torch.zeros_like(c)
+    ok = kernels.ssao_occluded(index, valid.view(torch.uint8), hp.contiguous(), hb.contiguous(), nz, c.contiguous(),
+                               frame.planes.T.contiguous(), offsets.cpu().contiguous(), (frame.height, frame.width),
+                               steps, ortho, fused, bias, reach, DEPTH_EPS, GRAZING_COS, count)
+    return count if ok else None
 
 
 def to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:

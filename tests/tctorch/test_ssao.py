@@ -439,3 +439,147 @@ def test_bad_input():
         ssao(good, cam, frame=-1)
     with pytest.raises(SettingsError):
         ssao(good, cam, settings={"samples": 8})
+
+
+# ------------------------------------------------------------------------ the compiled sampler
+def _kernel_scene(b: int, orthographic: bool, dtype):
+    """The corner with a sphere, 24 x 18 (B = 2: two cameras), rendered in ``dtype``."""
+    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
+                        Sphere((0.4, 0.3, 10.8), 0.7, 2)])
+    if orthographic:
+        views = [look_at((0.0, -1.5, 8.0), (0.0, 0.5, 11.5), (0, -1, 0)),
+                 look_at((0.3, -1.2, 8.0), (0.0, 0.5, 11.5), (0, -1, 0))][:b]
+        cams = [Camera.orthographic_from_extent(5.0, 24, 18, v) for v in views]
+    else:
+        cams = [camera_at((0.0, -1.5, 8.0), (0.0, 0.5, 11.5), width=24, height=18, jitter=(0.2, -0.3)),
+                camera_at((0.3, -1.2, 8.0), (0.1, 0.5, 11.5), width=24, height=18)][:b]
+    gbs = [sc.render(c, 0.0, dtype=dtype) for c in cams]
+    depth = torch.cat([g.depth for g in gbs])
+    normal = torch.cat([g.normal for g in gbs])
+    return depth, normal, (cams[0] if b == 1 else Camera.stack(cams))
+
+
+def _both_paths(fn, monkeypatch):
+    """``(torch path result, compiled result, compiled calls)`` of ``fn()``."""
+    from tctorch.core import kernels
+
+    calls = []
+    real = kernels.ssao_occluded
+
+    def spy(*a, **k):
+        calls.append(real(*a, **k))
+        return calls[-1]
+
+    monkeypatch.setattr(kernels, "ssao_occluded", spy)
+    old = kernels.set_enabled(False)
+    try:
+        ref = fn()
+    finally:
+        kernels.set_enabled(old)
+    assert not calls
+    return ref, fn(), calls
+
+
+KERNEL_CASES = [  # (B, orthographic, normals given, settings)
+    (1, False, True, dict(samples=12, radius=0.8, steps=4)),
+    (2, False, False, dict(samples=8, radius=0.6, variant="sphere", radial="uniform", steps=3, bias=0.02)),
+    (1, True, True, dict(samples=10, radius=0.9, radial="volume", steps=2, range_check=0.5, tile=3)),
+    (2, True, False, dict(samples=6, radius=1.2, variant="sphere", radial="shell", steps=1, tile=1)),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", range(len(KERNEL_CASES)))
+def test_compiled_sampler_is_the_torch_path(isa, dtype, case, monkeypatch):
+    """The compiled sampling loop (tctorch.core.kernels.ssao_occluded) gives the torch loop's occluded
+    counts bit for bit, and ssao() the same AO, for every ISA variant: perspective (with jitter) and
+    orthographic cameras, given and estimated normals, B = 1 and 2, both kernels and all radial laws."""
+    from tctorch.core import kernels
+    from tctorch.techniques.ssao import occluded, prepare_frame
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    b, ortho, with_normals, kw = KERNEL_CASES[case]
+    depth, normal, cam = _kernel_scene(b, ortho, dtype)
+    normal = normal if with_normals else None
+    s = SSAOSettings(**kw)
+    fr = prepare_frame(depth, cam, normal, s.tile)
+    kern = sample_kernel(s.samples, s.variant, s.radial, 2, torch.float64)
+    ref, got, calls = _both_paths(lambda: occluded(fr, kern, s), monkeypatch)
+    assert calls == [True] and got.dtype == dtype
+    assert torch.equal(got, ref)
+    assert len(torch.unique(ref[fr.valid])) > 2  # the counts differ from pixel to pixel
+    ref_ao, got_ao, calls = _both_paths(lambda: ssao(depth, cam, normal, s, frame=2), monkeypatch)
+    assert calls == [True] and torch.equal(got_ao, ref_ao)
+
+
+def test_compiled_sampler_bad_input(monkeypatch):
+    """Background (+inf), all-background and NaN / inf sample coordinates: the compiled sampler does what
+    the torch loop does (a NaN coordinate: the torch loop runs and raises its own error)."""
+    from dataclasses import replace
+
+    from tctorch.core import kernels
+    from tctorch.techniques.ssao import occluded, prepare_frame
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    depth, normal, cam = _kernel_scene(2, False, torch.float32)
+    depth[0, 0, 3:7, 5:11] = math.inf  # a hole of background
+    s = SSAOSettings(samples=6, radius=0.8)
+    ref, got, calls = _both_paths(lambda: ssao(depth, cam, normal, s), monkeypatch)
+    assert calls == [True] and torch.equal(got, ref) and float(got[0, 0, 3:7, 5:11].abs().max()) == 0.0
+    empty = torch.full_like(depth, math.inf)
+    ref, got, calls = _both_paths(lambda: ssao(empty, cam, normal, s), monkeypatch)
+    assert calls == [True] and torch.equal(got, ref) and float(got.abs().max()) == 0.0
+    with pytest.raises(NonFiniteError):  # NaN depth: rejected before any sampling, on both paths
+        depth_nan = depth.clone()
+        depth_nan[0, 0, 0, 0] = math.nan
+        ssao(depth_nan, cam, normal, s)
+    fr = prepare_frame(depth, cam, normal, s.tile)
+    kern = sample_kernel(s.samples, dtype=torch.float64)
+    hp = fr.hpoints.clone()
+    hp[0, 0, :3] = math.inf  # u = inf: clamped into the border, open
+    hp[1, 1, 4] = -math.inf
+    hp[2, 0, 5] = math.inf  # h_z = inf: (u, v) = 0 (or NaN where h_x is inf as well)
+    inf_frame = replace(fr, hpoints=hp)
+    ref, got, calls = _both_paths(lambda: occluded(inf_frame, kern, s), monkeypatch)
+    assert calls == [True] and torch.equal(got, ref)
+    hp = fr.hpoints.clone()
+    hp[0, 1, 2] = math.nan
+    nan_frame = replace(fr, hpoints=hp)
+    errors = []
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            with pytest.raises(Exception) as info:
+                occluded(nan_frame, kern, s)
+            errors.append(type(info.value))
+        finally:
+            kernels.set_enabled(old)
+    assert errors[0] is errors[1]
+
+
+def test_compiled_sampler_falls_back_to_torch(monkeypatch):
+    """The torch loop runs where the kernel must not: gradients recorded, kernels switched off, entries
+    not in prepare_frame's order; the results stay those of the torch loop."""
+    from dataclasses import replace
+
+    from tctorch.core import kernels
+    from tctorch.techniques.ssao import _add_alpha_fused, occluded, prepare_frame
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    assert _add_alpha_fused(torch.float32) in (True, False) and _add_alpha_fused(torch.float64) in (True, False)
+    depth, normal, cam = _kernel_scene(1, False, torch.float64)
+    s = SSAOSettings(samples=4, radius=0.8)
+    fr = prepare_frame(depth, cam, normal, s.tile)
+    kern = sample_kernel(s.samples, dtype=torch.float64)
+    ref, _, _ = _both_paths(lambda: occluded(fr, kern, s), monkeypatch)
+    grad_frame = replace(fr, hpoints=fr.hpoints.clone().requires_grad_(True))
+    shuffled = replace(fr, index=fr.index.flip(1))
+    calls = []
+    monkeypatch.setattr(kernels, "ssao_occluded", lambda *a, **k: calls.append(1))
+    for frame in (grad_frame, shuffled):
+        with torch.no_grad() if frame is shuffled else torch.enable_grad():
+            assert torch.equal(occluded(frame, kern, s), ref)
+    assert not calls

@@ -321,3 +321,30 @@ def test_tssao_batch_equals_single_views_and_float64():
         out64 = both64(gb.to(dtype=torch.float64), Camera.stack(now))
         assert_close(out, torch.cat(outs), scale=10.0)
         assert out64.dtype == torch.float64 and float((out64 - out.double()).abs().mean()) < 0.01
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_tssao_compiled_sampler_is_the_torch_path(isa, dtype, monkeypatch):
+    """TemporalSSAO draws its samples through ssao.occluded: with the compiled sampler its AO, history and
+    counts are those of the torch loop, frame for frame (moving camera, then held still), every ISA."""
+    from tctorch.core import kernels
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    frames = _orbit_frames(4)
+    frames = [(g.to(dtype=dtype), c) for g, c in frames] + [(frames[-1][0].to(dtype=dtype), frames[-1][1])]
+    calls = []
+    real = kernels.ssao_occluded
+    monkeypatch.setattr(kernels, "ssao_occluded", lambda *a, **k: calls.append(real(*a, **k)) or calls[-1])
+    runs = []
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            t = Feed(TemporalSSAO(samples=4, radius=1.0, normal="shading", max_samples=12))
+            runs.append([(t(g, c).clone(), t.ao.clone(), t.samples.clone()) for g, c in frames])
+        finally:
+            kernels.set_enabled(old)
+    assert len(calls) == len(frames) and all(calls)
+    for a, b in zip(*runs):
+        assert a[0].dtype == dtype and all(torch.equal(x, y) for x, y in zip(a, b))
+    assert float(runs[1][-1][2].max()) == 12.0  # the history accumulated

@@ -1,9 +1,10 @@
 /* The reprojection and cache kernels of tctorch.core.kernels for one ISA variant, float32 and
    float64, with the joint bilateral upsampling kernel: a translation unit defines TC_ISA (see
    isa.h) and includes this file. The kernels (reproject_body.h; shadows_body.h: the nearest-sample
-   selection of pixel-correct shadows; upsample_body.h) are written once over these macros:
+   selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop) are
+   written once over these macros:
      T_           the float type;  SUF(name)  name_<f32|f64>_<variant> (the exported symbols)
-     FLOOR_, FABS_, COPYSIGN_, EXP_  the math functions of T_ (EXPV_: an exp that vectorizes);  MAXV_  the largest finite T_
+     FLOOR_, FABS_, COPYSIGN_, EXP_, FMA_  the math functions of T_ (EXPV_: an exp that vectorizes);  MAXV_  the largest finite T_
      FASTWIN_     the vector width (in floats) of the window reads of the taps: 16 (float32, AVX-512),
                   8 (float32, AVX2), 0 where they are not compiled (float64, baseline) */
 #include "isa.h"
@@ -56,9 +57,11 @@ static inline float TC_FN(tc_expf)(float x) {
 #define FASTWIN_ HAVE_WIN
 #define EXP_ expf
 #define EXPV_ TC_FN(tc_expf)
+#define FMA_ fmaf
 #include "reproject_body.h"
 #include "shadows_body.h"
 #include "upsample_body.h"
+#include "ssao_body.h"
 #undef T_
 #undef SUF
 #undef FLOOR_
@@ -68,6 +71,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #undef FASTWIN_
 #undef EXP_
 #undef EXPV_
+#undef FMA_
 
 #define T_ double
 #define SUF(name) TC_FN(TC_CAT2(name, f64))
@@ -78,9 +82,11 @@ static inline float TC_FN(tc_expf)(float x) {
 #define FASTWIN_ 0
 #define EXP_ exp
 #define EXPV_ exp
+#define FMA_ fma
 #include "reproject_body.h"
 #include "shadows_body.h"
 #include "upsample_body.h"
+#include "ssao_body.h"
 
 #include "isa_end.h"
 #else
