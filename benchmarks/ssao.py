@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.ssao            # 640x360, 60 frames (first run renders ~15 min)
     .venv/bin/python -m benchmarks.ssao --quick    # 160x90, a small sculpture, 12 frames (< 60 s)
+    .venv/bin/python -m benchmarks.ssao --cost-only  # the per-sample row alone (640x360, frame 0's G-buffer)
 
 Writes ``benchmarks/results/ssao[_quick].json`` and ``.png``. G-buffers and references are
 rendered once and cached under ``benchmarks/results/cache/`` (gitignored), so reruns only time
@@ -12,6 +13,10 @@ What is compared, per frame of the dynamic sequence (moving camera, moving occlu
 * SSAO (``tctorch.techniques.ssao.ssao``) at 8 / 16 / 32 samples (each marched in 4 depth lookups), and
   Crytek's single point per sample (``steps=1``) at 32 samples;
 * TSSAO (``TemporalSSAO``) at 4 / 8 new samples per frame, with and without the filter;
+* the per-sample cost of SSAO-32 on the first frame (``per_sample``): ``ssao`` and its sampling loop
+  (``occluded``) by the compiled sampler (``tctorch.core.kernels.ssao_occluded``) and by the torch
+  loop (kernels switched off), alternating, same frame and settings, outputs compared; nanoseconds per
+  sample of the image (``H * W * 32``, the issue's unit) and per sample actually drawn (hit pixels);
 * the ray-traced reference (``data_gen.reference.ambient_occlusion``, cosine-weighted rays,
   ``max_distance`` = the SSAO radius): two independent estimates with ``rays / 2`` rays each,
   whose mean is the ground truth; their difference gives the reference's own noise, which is
@@ -34,8 +39,9 @@ import torch
 
 from benchmarks.common import RESULTS, figure_path, machine_info, write_result
 from tctorch import Camera, GBuffer
+from tctorch.core import kernels
 from tctorch.core.frame import FrameStream
-from tctorch.techniques.ssao import ssao
+from tctorch.techniques.ssao import SSAOSettings, occluded, prepare_frame, sample_kernel, ssao
 from tctorch.techniques.tssao import TemporalSSAO, TSSAOSettings
 
 CACHE = RESULTS / "cache"
@@ -133,6 +139,66 @@ def timed(fn):
     return out, time.process_time() - c0, time.perf_counter() - w0
 
 
+# ------------------------------------------------------------------------------------ per-sample cost
+COST_SAMPLES = 32  # the SSAO-32 row
+
+
+def per_sample_cost(cam, gb, radius: float, repeats: int) -> dict:
+    """SSAO-32 on one frame by the compiled sampler and by the torch loop: CPU seconds (medians of
+    ``repeats``, the two paths alternating, each run after the other on the same inputs), ns per sample."""
+    s = SSAOSettings(samples=COST_SAMPLES, radius=radius)
+    h, w = gb.depth.shape[-2:]
+    image_samples, hits = h * w * COST_SAMPLES, int(gb.hit.sum())
+    drawn = hits * COST_SAMPLES
+    fr = prepare_frame(gb.depth, cam, gb.geometric_normal, s.tile)
+    kern = sample_kernel(COST_SAMPLES, s.variant, s.radial, 0, torch.float64)
+    runs = {p: dict(ssao=[], occluded=[]) for p in ("compiled", "torch")}
+    outs = {}
+    for _ in range(repeats):
+        for path in ("compiled", "torch"):
+            old = kernels.set_enabled(path == "compiled")
+            try:
+                outs[path], c, _ = timed(lambda: ssao(gb.depth, cam, gb.geometric_normal, s))
+                runs[path]["ssao"].append(c)
+                _, c, _ = timed(lambda: occluded(fr, kern, s))
+                runs[path]["occluded"].append(c)
+            finally:
+                kernels.set_enabled(old)
+    prep = [timed(lambda: prepare_frame(gb.depth, cam, gb.geometric_normal, s.tile))[1] for _ in range(repeats)]
+    out = dict(width=w, height=h, samples=COST_SAMPLES, steps=s.steps, hit_pixels=hits, repeats=repeats,
+               kernels_available=kernels.available(), equal=bool(torch.equal(outs["compiled"], outs["torch"])),
+               prepare_frame_cpu_s_median=statistics.median(prep),
+               unit="ns per sample: CPU time / (H * W * 32) (image) or / (hit pixels * 32) (drawn)")
+    for path, r in runs.items():
+        t, t_occ = statistics.median(r["ssao"]), statistics.median(r["occluded"])
+        out[path] = dict(ssao_cpu_s=r["ssao"], occluded_cpu_s=r["occluded"], ssao_cpu_s_median=t,
+                         occluded_cpu_s_median=t_occ, ns_per_image_sample=t / image_samples * 1e9,
+                         ns_per_drawn_sample=t / drawn * 1e9, occluded_ns_per_drawn_sample=t_occ / drawn * 1e9,
+                         occluded_ns_per_step=t_occ / (drawn * s.steps) * 1e9)
+    for key in ("ssao", "occluded"):
+        a, b = runs["torch"][key], runs["compiled"][key]
+        out[f"{key}_speedup_ratio_of_medians"] = statistics.median(a) / statistics.median(b)
+        out[f"{key}_speedup_median_of_ratios"] = statistics.median(x / y for x, y in zip(a, b))
+    out["target_ns_per_image_sample_le_15"] = out["compiled"]["ns_per_image_sample"] <= 15.0
+    out["target_ns_per_drawn_sample_le_15"] = out["compiled"]["ns_per_drawn_sample"] <= 15.0
+    return out
+
+
+def frame0(cfg: dict, log):
+    """``(camera, gbuffer)`` of the dynamic sequence's first frame: the cached one, else rendered (no reference)."""
+    path = _cache_dir(cfg) / "frame_0000.pt"
+    if path.exists():
+        cam, gb, _ = _load(path)
+        return cam, gb
+    from data_gen.raycast import Renderer
+    from data_gen.scenes import get_scene
+
+    scene = get_scene("sculpture", subdivisions=cfg["subdivisions"])
+    cam = scene.camera(0, cfg["width"], cfg["height"])
+    log("rendering frame 0 (G-buffer only)")
+    return cam, Renderer(scene, threads=2).render(cam, scene.time(0))
+
+
 # ------------------------------------------------------------------------------------ methods
 def ssao_methods(radius: float) -> dict:
     m = {f"SSAO-{k}": dict(samples=k) for k in (8, 16, 32)}
@@ -144,6 +210,17 @@ def ssao_methods(radius: float) -> dict:
 def tssao_settings(radius: float) -> dict:
     return {f"TSSAO-{k}{'' if f else ' no filter'}": TSSAOSettings(samples=k, radius=radius, filter=f)
             for k in (4, 8) for f in (True, False)}
+
+
+def run_cost(args) -> dict:
+    """The per-sample row alone (``--cost-only``): ``benchmarks/results/ssao_cost.json``."""
+    torch.set_num_threads(args.threads)
+    cfg = _config(args)
+    cam, gb = frame0(cfg, (lambda *a: None) if args.silent else print)
+    result = dict(config=cfg, threads=torch.get_num_threads(),
+                  per_sample=per_sample_cost(cam, gb, args.radius, args.cost_repeats), machine=machine_info())
+    write_result("ssao_cost", result)
+    return result
 
 
 def run(args) -> dict:
@@ -236,6 +313,7 @@ def run(args) -> dict:
                                      converged=f"SSAO-{CONVERGED_SAMPLES}", ssao_to_converged=to_converged,
                                      tssao_to_converged=curves_to_converged),
         targets=targets, machine=machine_info(),
+        per_sample=per_sample_cost(frames[0][0], frames[0][1], r, args.cost_repeats),
     )
     name = "ssao_quick" if args.quick else "ssao"
     write_result(name, result)
@@ -296,12 +374,20 @@ def main(argv=None) -> dict:
     p.add_argument("--radius", type=float, default=0.5, help="AO radius = reference max_distance, world units")
     p.add_argument("--threads", type=int, default=1, help="torch threads for the timed methods")
     p.add_argument("--silent", action="store_true")
+    p.add_argument("--cost-only", action="store_true", help="only the per-sample row (frame 0; ssao_cost.json)")
+    p.add_argument("--cost-repeats", type=int, default=5, help="repeats of the per-sample row (each path)")
     args = p.parse_args(argv)
     if args.quick:
         args.width, args.height, args.subdivisions = 160, 90, 6
         args.frames, args.static_frames, args.rays = 12, 16, 64
+    if args.cost_only:
+        res = run_cost(args)
+        if not args.silent:
+            _print_cost(res["per_sample"])
+        return res
     res = run(args)
     if not args.silent:
+        _print_cost(res["per_sample"])
         for n, v in res["methods"].items():
             print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
                   f"{v['rmse_corrected']:.4f})  "
@@ -310,6 +396,17 @@ def main(argv=None) -> dict:
               {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
         print("targets:", res["targets"])
     return res
+
+
+def _print_cost(c: dict) -> None:
+    print(f"SSAO-32 per sample at {c['width']}x{c['height']} ({c['hit_pixels']} hit pixels), equal={c['equal']}:")
+    for path in ("compiled", "torch"):
+        v = c[path]
+        print(f"  {path:8s} ssao {v['ssao_cpu_s_median'] * 1e3:7.1f} ms = {v['ns_per_image_sample']:6.1f} ns/image "
+              f"sample, {v['ns_per_drawn_sample']:6.1f} ns/drawn sample; sampling loop "
+              f"{v['occluded_cpu_s_median'] * 1e3:7.1f} ms = {v['occluded_ns_per_drawn_sample']:6.1f} ns/drawn sample")
+    print(f"  prepare_frame {c['prepare_frame_cpu_s_median'] * 1e3:.1f} ms; speedup ssao "
+          f"{c['ssao_speedup_ratio_of_medians']:.2f}x (median of ratios {c['ssao_speedup_median_of_ratios']:.2f}x)")
 
 
 if __name__ == "__main__":

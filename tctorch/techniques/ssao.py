@@ -392,11 +392,14 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     m = torch.linalg.solve(a.transpose(1, 2), nb)  # (B, 3, N): m = A^-T n
     dd = (nrm * p).sum(0) + (m * t[:, :, None]).sum(1)
     vals = torch.cat((m.permute(1, 0, 2), dd[None]), 0)  # (4, B, N)
-    planes = torch.zeros(4, b * (h + 2) * (w + 2), dtype=cdt, device=dev)
-    dest = bidx * ((h + 2) * (w + 2)) + (row + 1) * (w + 2) + (col + 1)
-    planes[:, dest[valid]] = vals[:, valid]
-    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle
-    t1, t2 = (t.movedim(-1, 0) for t in orthonormal_basis(nrm.movedim(0, -1)))
+    # the hit pixels' list is the row-major order of hit: masked_scatter_ fills them in that order
+    # (one sequential copy, where an index_put would scatter)
+    planes = torch.zeros(4, b, h, w, dtype=cdt, device=dev)
+    planes.masked_scatter_(hit, vals[:, valid] if b > 1 else vals)
+    planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).reshape(4, -1)
+    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle; contiguous
+    # so that the rotation below runs on dense rows
+    t1, t2 = (t.movedim(-1, 0).contiguous() for t in orthonormal_basis(nrm.movedim(0, -1)))
     ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
     ca, sa = torch.cos(ang), torch.sin(ang)
     basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nrm))  # (3 rows, 3, B, N)
