@@ -38,6 +38,15 @@ passed through is in front of every surface, and counts as open. ``steps`` there
 by default) and counts the sample occluded if any of them is behind the surface; ``steps = 1``
 is Crytek's single point. Cost is ``samples * steps`` depth lookups per pixel.
 
+The sampling loop (:func:`occluded`, used by :func:`ssao` and by temporal SSAO) runs as one compiled
+pass (:func:`tctorch.core.kernels.ssao_occluded`, ``tctorch/core/csrc/ssao_body.h``) on CPU float32 /
+float64 tensors that record no gradient; the torch loop is its reference and runs everywhere else
+(other devices or dtypes, a gradient recorded, kernels switched off with
+:func:`tctorch.core.kernels.set_enabled`). Both give the same occluded counts bit for bit: the kernel
+repeats torch's operations in its order and rounding, including the single rounding of
+``torch.add(x, y, alpha=a)`` where torch's CPU kernels fuse it into a multiply-add (probed once per
+dtype; where torch mixes fused and unfused elements, the torch loop runs).
+
 Range check: an occluder that blocks a ray of length ``<= R`` from ``P`` lies at most ``R`` above
 ``P``'s tangent plane, so a depth-buffer surface point (on the sample's eye ray) higher than
 ``range_check * R`` above it is a foreground object in front of the sample, not an occluder, and
@@ -323,7 +332,7 @@ class SSAOFrame:
             ``m . h = d`` in homogeneous pixel space (``m = A^-T n``, ``d = n . P + m . t``), on
             the image padded by a one-pixel border; 0 at background and in the border (where
             every sample outside the image lands).
-        index: ``(B, N)`` int64, flat ``i * W + j`` of each hit pixel (0 in padding).
+        index: ``(B, N)`` int64, flat ``i * W + j`` of each hit pixel, in row-major order (0 in padding).
         valid: ``(B, N)`` bool, False in padding.
         points: ``(3, B, N)`` view-space points ``P`` of the hit pixels, world units.
         basis: ``(3, 3, B, N)`` the view-space rotated tangent frame: ``basis[r]`` is ``t1, t2, n``.
@@ -502,6 +511,9 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
         frame: the prepared depth buffer.
         kernel: ``(K, 3)`` unit offsets in the tangent frame (:func:`sample_kernel`).
         settings: radius, bias, range check.
+
+    The compiled sampler computes this where it may (see the module docstring), the torch loop
+    below elsewhere; the counts are the same.
     """
     r = float(settings.radius)
     bias, reach = settings.bias * r, settings.range_check * r
