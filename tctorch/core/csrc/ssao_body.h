@@ -221,21 +221,12 @@ int SUF(ssao_occluded)(int64_t B, int64_t N, int64_t H, int64_t W, int64_t K, in
             s->nz[p] = nz ? nz[o] : (T_)0;
         }
         const int32_t boff = (int32_t)(b * PHW), rowlen = (int32_t)(W + 2);
-        if (ortho) {
-            if (fused)
-                bad |= SUF(ssao_block)(s, 1, 1, n, K, steps, kern, planes, boff, rowlen, ulim, vlim, bias, reach, eps,
-                                       grazing);
-            else
-                bad |= SUF(ssao_block)(s, 1, 0, n, K, steps, kern, planes, boff, rowlen, ulim, vlim, bias, reach, eps,
-                                       grazing);
-        } else {
-            if (fused)
-                bad |= SUF(ssao_block)(s, 0, 1, n, K, steps, kern, planes, boff, rowlen, ulim, vlim, bias, reach, eps,
-                                       grazing);
-            else
-                bad |= SUF(ssao_block)(s, 0, 0, n, K, steps, kern, planes, boff, rowlen, ulim, vlim, bias, reach, eps,
-                                       grazing);
-        }
+        /* the four specialisations (projection x rounding), each with its branches folded */
+#define SSAO_BLOCK_CALL(o, f) \
+    SUF(ssao_block)(s, o, f, n, K, steps, kern, planes, boff, rowlen, ulim, vlim, bias, reach, eps, grazing)
+        bad |= ortho ? (fused ? SSAO_BLOCK_CALL(1, 1) : SSAO_BLOCK_CALL(1, 0))
+                     : (fused ? SSAO_BLOCK_CALL(0, 1) : SSAO_BLOCK_CALL(0, 0));
+#undef SSAO_BLOCK_CALL
         for (int p = 0; p < n; ++p) count[b * N + s->pos[p]] = s->cnt[p];
     }
     free(s);
