@@ -38,6 +38,15 @@ passed through is in front of every surface, and counts as open. ``steps`` there
 by default) and counts the sample occluded if any of them is behind the surface; ``steps = 1``
 is Crytek's single point. Cost is ``samples * steps`` depth lookups per pixel.
 
+The sampling loop (:func:`occluded`, used by :func:`ssao` and by temporal SSAO) runs as one compiled
+pass (:func:`tctorch.core.kernels.ssao_occluded`, ``tctorch/core/csrc/ssao_body.h``) on CPU float32 /
+float64 tensors that record no gradient; the torch loop is its reference and runs everywhere else
+(other devices or dtypes, a gradient recorded, kernels switched off with
+:func:`tctorch.core.kernels.set_enabled`). Both give the same occluded counts bit for bit: the kernel
+repeats torch's operations in its order and rounding, including the single rounding of
+``torch.add(x, y, alpha=a)`` where torch's CPU kernels fuse it into a multiply-add (probed once per
+dtype; where torch mixes fused and unfused elements, the torch loop runs).
+
 Range check: an occluder that blocks a ray of length ``<= R`` from ``P`` lies at most ``R`` above
 ``P``'s tangent plane, so a depth-buffer surface point (on the sample's eye ray) higher than
 ``range_check * R`` above it is a foreground object in front of the sample, not an occluder, and
@@ -323,7 +332,7 @@ class SSAOFrame:
             ``m . h = d`` in homogeneous pixel space (``m = A^-T n``, ``d = n . P + m . t``), on
             the image padded by a one-pixel border; 0 at background and in the border (where
             every sample outside the image lands).
-        index: ``(B, N)`` int64, flat ``i * W + j`` of each hit pixel (0 in padding).
+        index: ``(B, N)`` int64, flat ``i * W + j`` of each hit pixel, in row-major order (0 in padding).
         valid: ``(B, N)`` bool, False in padding.
         points: ``(3, B, N)`` view-space points ``P`` of the hit pixels, world units.
         basis: ``(3, 3, B, N)`` the view-space rotated tangent frame: ``basis[r]`` is ``t1, t2, n``.
@@ -392,11 +401,14 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     m = torch.linalg.solve(a.transpose(1, 2), nb)  # (B, 3, N): m = A^-T n
     dd = (nrm * p).sum(0) + (m * t[:, :, None]).sum(1)
     vals = torch.cat((m.permute(1, 0, 2), dd[None]), 0)  # (4, B, N)
-    planes = torch.zeros(4, b * (h + 2) * (w + 2), dtype=cdt, device=dev)
-    dest = bidx * ((h + 2) * (w + 2)) + (row + 1) * (w + 2) + (col + 1)
-    planes[:, dest[valid]] = vals[:, valid]
-    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle
-    t1, t2 = (t.movedim(-1, 0) for t in orthonormal_basis(nrm.movedim(0, -1)))
+    # the hit pixels' list is the row-major order of hit: masked_scatter_ fills them in that order
+    # (one sequential copy, where an index_put would scatter)
+    planes = torch.zeros(4, b, h, w, dtype=cdt, device=dev)
+    planes.masked_scatter_(hit, vals[:, valid] if b > 1 else vals)
+    planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).reshape(4, -1)
+    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle; contiguous
+    # so that the rotation below runs on dense rows
+    t1, t2 = (t.movedim(-1, 0).contiguous() for t in orthonormal_basis(nrm.movedim(0, -1)))
     ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
     ca, sa = torch.cos(ang), torch.sin(ang)
     basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nrm))  # (3 rows, 3, B, N)
@@ -499,16 +511,23 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
         frame: the prepared depth buffer.
         kernel: ``(K, 3)`` unit offsets in the tangent frame (:func:`sample_kernel`).
         settings: radius, bias, range check.
+
+    The compiled sampler computes this where it may (see the module docstring), the torch loop
+    below elsewhere; the counts are the same.
     """
     r = float(settings.radius)
     bias, reach = settings.bias * r, settings.range_check * r
     hp, hb = frame.hpoints, frame.hbasis
     nrm = frame.basis[2]
     c = (nrm * frame.points).sum(0)  # P's tangent plane n . x = c, (B, N)
+    offsets = kernel.to(torch.float64) * r
+    count = _occluded_native(frame, offsets, c, settings.steps, bias, reach)
+    if count is not None:
+        return count
     count = torch.zeros_like(c)
     ortho = frame.camera.orthographic
     steps = settings.steps
-    for k in (kernel.to(torch.float64) * r).tolist():
+    for k in offsets.tolist():
         occ = None
         for m in range(1, steps + 1):
             kx, ky, kz = (x * m / steps for x in k)
@@ -524,6 +543,56 @@ def occluded(frame: SSAOFrame, kernel: torch.Tensor, settings: SSAOSettings) -> 
             occ = step if occ is None else occ.logical_or_(step)
         count += occ
     return count * frame.valid
+
+
+_FUSED_ADD: dict = {}  # dtype -> whether torch's CPU add(x, y, alpha=a) rounds once (see _add_alpha_fused)
+
+
+def _add_alpha_fused(dtype: torch.dtype) -> bool | None:
+    """How torch's CPU ``torch.add(x, y, alpha=a)`` rounds in ``dtype``: True where every element is
+    ``fma(y, a, x)`` (its vectorized kernels use FMA where the CPU has it), False where every one is
+    ``x + round(a y)``, None where both occur (the compiled sampler then cannot give its bits).
+
+    Probed once per dtype on 67 elements (vector body and scalar tail) whose fused and unfused sums differ.
+    """
+    if dtype not in _FUSED_ADD:
+        e = 2.0 ** (-12 if dtype == torch.float32 else -27)
+        x = torch.full((67,), 1.0 + e, dtype=dtype)
+        # (1 + e)^2 - 1: fused 2e + e^2 exactly; unfused 2e (the product rounds the e^2 away)
+        got = torch.add(torch.full_like(x, -1.0), x, alpha=1.0 + e)
+        fused = got == 2.0 * e + e * e
+        _FUSED_ADD[dtype] = True if bool(fused.all()) else (False if bool((got == 2.0 * e).all()) else None)
+    return _FUSED_ADD[dtype]
+
+
+def _occluded_native(frame: SSAOFrame, offsets: torch.Tensor, c: torch.Tensor, steps: int, bias: float,
+                     reach: float) -> torch.Tensor | None:
+    """:func:`occluded` by the compiled sampler (:func:`tctorch.core.kernels.ssao_occluded`), or None
+    where the torch loop must run: kernels off or not built, a tensor off the CPU or recording a
+    gradient, a dtype other than float32 / float64, torch's ``add`` rounding that the kernel cannot
+    follow, entries not in the order prepare_frame makes them, or a NaN sample coordinate (on which the
+    torch loop raises its own error)."""
+    from ..core import kernels
+
+    hp, hb = frame.hpoints, frame.hbasis
+    if hp.dtype not in (torch.float32, torch.float64) or not kernels.usable(hp, hb, frame.planes, c):
+        return None
+    fused = _add_alpha_fused(hp.dtype)
+    if fused is None or not kernels.size_ok(frame.planes.shape[1]):
+        return None
+    index, valid = frame.index.contiguous(), frame.valid.contiguous()
+    # the kernel finds a tile's entries by binary search: the valid ones first, in row-major order
+    # (as compact_rows makes them)
+    if index.shape[1] > 1 and not bool(((index[:, 1:] > index[:, :-1]) | ~valid[:, 1:]).all() &
+                                        (valid[:, :-1] | ~valid[:, 1:]).all()):
+        return None
+    ortho = frame.camera.orthographic
+    nz = frame.basis[2, 2].contiguous() if ortho else None
+    count = torch.zeros_like(c)
+    ok = kernels.ssao_occluded(index, valid.view(torch.uint8), hp.contiguous(), hb.contiguous(), nz, c.contiguous(),
+                               frame.planes.T.contiguous(), offsets.cpu().contiguous(), (frame.height, frame.width),
+                               steps, ortho, fused, bias, reach, DEPTH_EPS, GRAZING_COS, count)
+    return count if ok else None
 
 
 def to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:
