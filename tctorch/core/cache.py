@@ -323,6 +323,11 @@ class ReprojectionCache(TemporalTechnique):
         hits outside ``shaded`` keep the fetched history."""
         s = self.accumulate_settings
         smp = sample.to(self._storage)
+        if previous is not None and self._blend_compiled(smp, shaded):
+            kernels.blend_step(self._fetched, smp.contiguous(), self._valid, shaded if shaded is None else
+                               shaded.contiguous(), self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
+                               self._state, self._alpha)
+            return self._output(self.mean)
         if previous is None:
             self._valid.zero_()
             acc = accumulate(smp, None, None, s)
@@ -342,6 +347,17 @@ class ReprojectionCache(TemporalTechnique):
             dst.copy_(src)
         self._alpha.copy_(acc.alpha)
         return self._output(out[0])
+
+    def _blend_compiled(self, sample: torch.Tensor, shaded: torch.Tensor | None) -> bool:
+        """True when :meth:`_blend` may run the compiled blend (``kernels.blend_step``): float32 /
+        float64 buffers on the CPU, no blur / signal alpha bound, nothing recording a gradient."""
+        s = self.accumulate_settings
+        if s.blur_tolerance is not None or s.signal_tolerance is not None:
+            return False
+        if self._storage not in (torch.float32, torch.float64) or sample.dtype != self._storage:
+            return False
+        b, c, h, w = self.shape
+        return kernels.size_ok(h * w) and kernels.usable(sample, shaded, self._fetched)
 
     # ------------------------------------------------------------------ the compiled step
     def _fused_mode(self, frame: Frame, previous: Frame, sample: torch.Tensor) -> str | None:

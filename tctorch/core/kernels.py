@@ -85,6 +85,7 @@ def _signatures() -> dict:
         sig["taps_" + suf] = ([ap, vp, vp, vp, vp, i64, i64], None)
         sig["fetch_" + suf] = ([i64] * 7 + [vp] * 5 + [i64, i64], None)
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
+        sig["blend_step_" + suf] = ([i64] * 3 + [i32] + [vp] * 4 + [dbl, i32, dbl, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, i64, i64], None)
@@ -237,6 +238,19 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+def blend_step(fetched, sample, valid, shaded, channels: int, moments: bool, alpha: float, use_length: bool,
+               max_length: float, out, alpha_out):
+    """ReprojectionCache's blend over a history fetched through shared taps (``blend_step`` in
+    csrc/reproject_body.h): ``fetched`` / ``out`` (B, S, H, W) packed, ``sample`` (B, C, H, W),
+    ``alpha_out`` (B, 1, H, W) of one float dtype; ``valid`` and ``shaded`` (or ``None``) (B, 1, H, W)
+    bool; all contiguous on the CPU."""
+    b, _, h, w = fetched.shape
+    sp = None if shaded is None else address(shaded.view(torch.uint8))
+    _run(_LIBRARY.function("blend_step_" + _suffix(fetched.dtype)), b * h, h, w, channels, int(moments),
+         address(fetched), address(sample), address(valid.view(torch.uint8)), sp, float(alpha), int(use_length),
+         float(max_length), address(out), address(alpha_out))
 
 
 def joint_bilateral(low, lhit, lz, ln, lid, hhit, hz, hn, hid, dist_y, dist_x, geometry, sigma: float, a_n: float,

@@ -496,6 +496,51 @@ def test_slope_map_kept_on_the_frame(rs):
     assert torch.equal(again.valid, base.valid)
 
 
+@pytest.mark.parametrize("mode", ["shared", "lookup"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("acc", [AccumulateSettings(alpha=0.15, max_length=5.0),
+                                 AccumulateSettings(alpha=0.3, use_length=False, moments=False)])
+def test_cache_compiled_blend_equals_torch_blend(mode, dtype, acc, isa, monkeypatch):
+    """The compiled blend over an already fetched history (taps shared with another technique, or a
+    lookup before a partial shading) matches the torch blend on the same fetch, every field, and
+    keeps the unshaded hits' fetched history exactly."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(5, 150, 20)  # a 22-px tail after two 64-px chunks
+    gbs = [gb.to(dtype=dtype) for gb in gbs]
+    samples = _samples(gbs, 31, dtype=dtype)
+    calls = []
+    real = kernels.blend_step
+    monkeypatch.setattr(kernels, "blend_step", lambda *a: calls.append(1) or real(*a))
+    res = {}
+    for compiled in (True, False):
+        cache = ReprojectionCache(accumulate=acc, dtype=dtype)
+        if not compiled:
+            monkeypatch.setattr(cache, "_blend_compiled", lambda sample, shaded: False)
+        stream, out, g = FrameStream(), [], torch.Generator().manual_seed(5)
+        for k, (gb, cam, smp) in enumerate(zip(gbs, cams, samples)):
+            frame = stream.next(gb, cam)
+            shaded = kept = None
+            if k and mode == "shared":
+                frame.taps(cache.reproject_settings)
+            elif k:
+                rep = cache.lookup(frame)
+                shaded = ~rep.valid | (torch.rand(rep.valid.shape, generator=g) < 0.5)
+                kept = cache.fetched_state().mean.clone()
+            m = cache.update(frame, smp, shaded).clone()
+            if kept is not None:
+                keep = (cache.valid & ~shaded).expand_as(m)
+                assert torch.equal(m[keep], kept[keep]) and bool(keep.any())
+            out.append((m, cache.valid.clone(), cache._state.clone(), cache.alpha.clone()))
+        res[compiled] = out
+        assert (len(calls) > 0) == compiled
+        calls.clear()
+    for a, b in zip(res[True], res[False]):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a[::2] + a[3:], b[::2] + b[3:]):
+            assert_close(x, y)
+
+
 def test_cache_fused_kernel_threads_bands(isa):
     """A frame tall enough to be cut into bands (run by two threads, handed out as they come free)
     gives the same bits as one thread, and matches the torch path."""

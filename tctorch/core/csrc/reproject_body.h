@@ -612,6 +612,64 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
 #endif
 }
 
+/* ReprojectionCache's blend over a history already fetched through shared taps: cache_step's
+   arithmetic after its fetch, as its own pass. fetched (B, S, H, W) = [mean C | m2 C if moments |
+   length | weight_sq], 0 at misses; sample (B, C, H, W); valid (B, H, W) uint8 hits; shaded
+   (B, H, W) uint8 or NULL: a hit outside it keeps its fetched history unchanged, alpha 0 (its sample
+   is not read); out (B, S, H, W), alpha_out (B, H, W). */
+void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* restrict fetched,
+                    const T_* restrict sample, const uint8_t* restrict valid, const uint8_t* restrict shaded,
+                    double alpha_d, int use_length, double max_len_d, T_* restrict out,
+                    T_* restrict alpha_out, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, S = C * (moments ? 2 : 1) + 2;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d, one = (T_)1, half = (T_)0.5;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        const int64_t b = bi / H, i = bi % H, p = b * HW + i * W;
+        const T_* restrict f = fetched + b * S * HW + i * W;
+        T_* restrict o = out + b * S * HW + i * W;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            const int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const uint8_t* restrict v = valid + p + j0;
+            const T_* restrict fl = f + (S - 2) * HW + j0;
+            const T_* restrict fw = f + (S - 1) * HW + j0;
+            T_* restrict ol = o + (S - 2) * HW + j0;
+            T_* restrict ow = o + (S - 1) * HW + j0;
+            T_* restrict ao = alpha_out + p + j0;
+            T_ al[CH];
+            int32_t kp[CH], hv[CH];
+            for (int t = 0; t < n; ++t) {
+                hv[t] = v[t] != 0;
+                kp[t] = shaded ? (hv[t] & (shaded[p + j0 + t] == 0)) : 0;
+            }
+            for (int t = 0; t < n; ++t) {
+                const int h = hv[t], k = kp[t];
+                T_ L = (h ? fl[t] : 0) + one; L = L > max_len ? max_len : L;
+                T_ r = one / L; r = r < alpha ? alpha : r;
+                T_ A = use_length ? r : alpha; A = h ? A : one;
+                const T_ om = one - A;
+                const T_ wsq = (om * om) * (h ? fw[t] : 0) + A * A;
+                al[t] = A;
+                ol[t] = k ? fl[t] : L;
+                ow[t] = k ? fw[t] : wsq;
+                ao[t] = k ? 0 : A;
+            }
+            for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
+                const int sq = ch >= C;
+                const T_* restrict fc = f + ch * HW + j0;
+                const T_* restrict sm = sample + (b * C + (sq ? ch - C : ch)) * HW + i * W + j0;
+                T_* restrict oc = o + ch * HW + j0;
+                for (int t = 0; t < n; ++t) {
+                    const T_ s = sq ? sm[t] * sm[t] : sm[t];
+                    const T_ h = hv[t] ? fc[t] : 0, A = al[t];
+                    /* torch.lerp's formula */
+                    const T_ e = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+                    oc[t] = kp[t] ? fc[t] : e;
+                }
+            }
+        }
+    }
+}
+
 /* tctorch.core.reproject.motion_from_depth fused: the backward motion (B, 2, H, W) and previous-view
    depth (B, 1, H, W) of depth (B, 1, H, W), every operation in the order and type of the torch
    code (the relative transform in the rows of P as float64 made T_ by the caller), so the results
