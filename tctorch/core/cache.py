@@ -314,6 +314,10 @@ class ReprojectionCache(TemporalTechnique):
             mode = None if shared else self._fused_mode(frame, previous, sample)
             if mode is not None:
                 return self._fused_step(frame, previous, sample, identity=mode == "identity")
+            if shared:
+                mean = self._shared_step(frame, sample)
+                if mean is not None:
+                    return mean
             self._fetch(frame)
         return self._blend(frame, previous, sample)
 
@@ -358,6 +362,29 @@ class ReprojectionCache(TemporalTechnique):
             return False
         b, c, h, w = self.shape
         return kernels.size_ok(h * w) and kernels.usable(sample, shaded, self._fetched)
+
+    def _shared_step(self, frame: Frame, sample: torch.Tensor) -> torch.Tensor | None:
+        """The frame in one compiled pass on the frame's shared taps (fetch and blend,
+        ``kernels.fetch_blend``; the identity: the blend alone); ``None`` where it does not apply
+        (then the torch path runs)."""
+        smp = sample.to(self._storage)
+        if not self._blend_compiled(smp, None):
+            return None
+        taps = frame.taps(self.reproject_settings)
+        if tuple(taps.source_size) != tuple(self.shape[2:]) or not kernels.usable(taps.weight):
+            return None  # the torch fetch names the mismatch
+        s = self.accumulate_settings
+        smp, valid = smp.contiguous(), taps.valid.contiguous()
+        if taps.identity:
+            kernels.blend_step(self._state, smp, valid, None, self.shape[1], s.moments, s.alpha, s.use_length,
+                               s.max_length, self._fetched, self._alpha)
+            self._valid.copy_(valid)
+        else:
+            kernels.fetch_blend(self._state, taps.index.contiguous(), taps.weight.to(self._storage).contiguous(),
+                                valid, smp, self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
+                                self._fetched, self._valid, self._alpha)
+        self._state, self._fetched = self._fetched, self._state
+        return self._output(self.mean)
 
     # ------------------------------------------------------------------ the compiled step
     def _fused_mode(self, frame: Frame, previous: Frame, sample: torch.Tensor) -> str | None:

@@ -85,6 +85,7 @@ def _signatures() -> dict:
         sig["taps_" + suf] = ([ap, vp, vp, vp, vp, i64, i64], None)
         sig["fetch_" + suf] = ([i64] * 7 + [vp] * 5 + [i64, i64], None)
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
+        sig["fetch_blend_" + suf] = ([i64] * 6 + [i32] + [vp] * 5 + [dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["blend_step_" + suf] = ([i64] * 3 + [i32] + [vp] * 4 + [dbl, i32, dbl, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
@@ -238,6 +239,21 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+def fetch_blend(state, index, weight, valid, sample, channels: int, moments: bool, alpha: float, use_length: bool,
+                max_length: float, out, valid_out, alpha_out):
+    """One ReprojectionCache frame on precomputed taps (``fetch_blend`` in csrc/reproject_body.h):
+    ``state`` (B, S, H', W') packed, read through ``index`` (B, K, H, W) int64 / ``weight`` (B, K, H, W)
+    / ``valid`` (B, 1, H, W) bool, blended with ``sample`` (B, C, H, W) into ``out`` (B, S, H, W),
+    ``valid_out`` (B, 1, H, W) bool and ``alpha_out`` (B, 1, H, W); floats of one dtype, all contiguous
+    on the CPU, ``out`` not ``state``."""
+    b, _, ph, pw = state.shape
+    k, h, w = index.shape[1:]
+    _run(_LIBRARY.function("fetch_blend_" + _suffix(state.dtype)), b * h, h, w, ph, pw, k, channels, int(moments),
+         address(state), address(index), address(weight), address(valid.view(torch.uint8)), address(sample),
+         float(alpha), int(use_length), float(max_length), address(out), address(valid_out.view(torch.uint8)),
+         address(alpha_out))
 
 
 def blend_step(fetched, sample, valid, shaded, channels: int, moments: bool, alpha: float, use_length: bool,

@@ -175,9 +175,10 @@ def test_shade_misses_rows_and_pixels():
 
 # ------------------------------------------------------------------------------- the frame protocol
 def _counting(monkeypatch):
-    """Count the reprojections (frame taps) and the history fetches of the cache."""
+    """Count the reprojections (frame taps) and the history fetches of the cache (a compiled fetch and
+    blend in one pass on shared taps, ``kernels.fetch_blend``, counts as a fetch)."""
     counts = {"taps": 0, "fetch": 0}
-    taps, fetch = frame_module.reprojection_taps, cache_module.fetch
+    taps, fetch, fetch_blend = frame_module.reprojection_taps, cache_module.fetch, kernels.fetch_blend
 
     def counted_taps(*a, **k):
         counts["taps"] += 1
@@ -188,7 +189,12 @@ def _counting(monkeypatch):
         return fetch(*a, **k)
 
     monkeypatch.setattr(frame_module, "reprojection_taps", counted_taps)
+    def counted_fetch_blend(*a, **k):
+        counts["fetch"] += 1
+        return fetch_blend(*a, **k)
+
     monkeypatch.setattr(cache_module, "fetch", counted_fetch)
+    monkeypatch.setattr(kernels, "fetch_blend", counted_fetch_blend)
     return counts
 
 
@@ -501,17 +507,19 @@ def test_slope_map_kept_on_the_frame(rs):
 @pytest.mark.parametrize("acc", [AccumulateSettings(alpha=0.15, max_length=5.0),
                                  AccumulateSettings(alpha=0.3, use_length=False, moments=False)])
 def test_cache_compiled_blend_equals_torch_blend(mode, dtype, acc, isa, monkeypatch):
-    """The compiled blend over an already fetched history (taps shared with another technique, or a
-    lookup before a partial shading) matches the torch blend on the same fetch, every field, and
-    keeps the unshaded hits' fetched history exactly."""
+    """The compiled blend on taps shared with another technique (fetch and blend in one pass) or
+    over a history fetched by a lookup before a partial shading matches the torch fetch and blend,
+    every field, and keeps the unshaded hits' fetched history exactly."""
     if not native_available():
         pytest.skip("native kernels unavailable")
     cams, gbs = _frames(5, 150, 20)  # a 22-px tail after two 64-px chunks
+    gbs.insert(3, GBuffer(**{**gbs[2].layers(), "motion": torch.zeros_like(gbs[2].motion), "prev_depth": gbs[2].depth}))
+    cams.insert(3, cams[2])  # a static frame: identity taps
     gbs = [gb.to(dtype=dtype) for gb in gbs]
     samples = _samples(gbs, 31, dtype=dtype)
     calls = []
-    real = kernels.blend_step
-    monkeypatch.setattr(kernels, "blend_step", lambda *a: calls.append(1) or real(*a))
+    for name in ("blend_step", "fetch_blend"):
+        monkeypatch.setattr(kernels, name, lambda *a, real=getattr(kernels, name): calls.append(1) or real(*a))
     res = {}
     for compiled in (True, False):
         cache = ReprojectionCache(accumulate=acc, dtype=dtype)

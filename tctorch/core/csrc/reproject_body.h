@@ -454,54 +454,58 @@ void SUF(fetch)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t 
                const T_* restrict hist, const int64_t* restrict index, const T_* restrict weight,
                const uint8_t* restrict valid, T_* restrict out,
                int64_t r0, int64_t r1) {
+    /* a chunk of CH pixels at a time: its taps read once, then every channel through the window
+       reads of cache_step (the sums in the same order as a per-channel loop: the same bits) */
     const int64_t HW = H * W, PHW = PH * PW;
+    (void)B;
+    int32_t q[4][CH];
+    SUF(Win) win[4];
+    T_ g[CH], fv[CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
-        const int64_t* ix = index + b * K * HW + i * W;
-        const T_* wt = weight + b * K * HW + i * W;
-        const uint8_t* v = valid + b * HW + i * W;
-        for (int64_t c = 0; c < C; ++c) {
-            const T_* h = hist + (b * C + c) * PHW;
-            T_* o = out + (b * C + c) * HW + i * W;
-            for (int64_t j = 0; j < W; ++j) o[j] = h[ix[j]] * wt[j];
-            for (int64_t k = 1; k < K; ++k)
-                for (int64_t j = 0; j < W; ++j) o[j] = o[j] + h[ix[k * HW + j]] * wt[k * HW + j];
-            for (int64_t j = 0; j < W; ++j) o[j] = v[j] ? o[j] : 0;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            const int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const int64_t p0 = b * K * HW + i * W + j0;
+            const uint8_t* restrict v = valid + b * HW + i * W + j0;
+            for (int k = 0; k < K; ++k) {
+                const int64_t* restrict ix = index + p0 + k * HW;
+                for (int t = 0; t < n; ++t) q[k][t] = (int32_t)ix[t];
+                SUF(win_prepare)(q[k], n, PHW, &win[k]);
+            }
+            for (int64_t c = 0; c < C; ++c) {
+                const T_* restrict h = hist + (b * C + c) * PHW;
+                for (int k = 0; k < K; ++k) {
+                    const T_* restrict wk = weight + p0 + k * HW;
+                    SUF(take)(h, q[k], &win[k], n, g);
+                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * wk[t];
+                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * wk[t];
+                }
+                T_* restrict o = out + (b * C + c) * HW + i * W + j0;
+                for (int t = 0; t < n; ++t) o[t] = v[t] ? fv[t] : 0;
+            }
         }
     }
 }
 
-/* one chunk of a cache_step row (n = CH for all but a row's last chunk: inlined twice, so that
-   the full chunks run with a constant trip count) */
-static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
-        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
-        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
-        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
-    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
-    const int K = (int)a->K;
+/* the blend of one chunk of CH pixels (n of them) whose taps are c: the packed history st (the
+   batch element's, (S, PH, PW)) read through them (window reads), EMA with the sample; writes out
+   (the batch element's (S, H, W) at pixel p0 = i * W + j0), valid_out and alpha_out (at p0 of the
+   element's plane). cache_step's and fetch_blend's common half. */
+static inline __attribute__((always_inline)) void SUF(blend_chunk)(
+        const SUF(Chunk)* restrict cp, int K, int64_t b, int64_t p0, const int n, int64_t HW, int64_t PHW,
+        int64_t C, int moments, const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length,
+        T_ max_len, T_* restrict o, uint8_t* restrict valid_out, T_* restrict alpha_out) {
     const int64_t S = C * (moments ? 2 : 1) + 2;
     const T_ one = (T_)1, half = (T_)0.5;
-    SUF(Chunk) c;
-    const int64_t p0 = i * W + j0;
-    T_* o = out + b * S * HW + p0;
-    {   /* the next chunk's current-frame inputs */
-        const int64_t q = b * HW + p0 + PF_CUR, e = (int64_t)sizeof(T_);
-        SUF(pf_chunk)(a->motion, q + b * HW, e); SUF(pf_chunk)(a->motion, q + (b + 1) * HW, e);
-        SUF(pf_chunk)(a->ze, q, e); SUF(pf_chunk)(a->idcur, q, 4); SUF(pf_chunk)(a->hcur, q, 1); SUF(pf_chunk)(a->cur_hit, q, 1);
-        if (a->ncur) for (int cc = 0; cc < 3; ++cc) SUF(pf_chunk)(a->ncur, q + (2 * b + cc) * HW, e);
-        for (int64_t cc = 0; cc < C; ++cc) SUF(pf_chunk)(sample, q + (b * (C - 1) + cc) * HW, e);
-        SUF(pf_chunk)(a->cur_depth, q + W, e);  /* the slope map's row below */
-    }
-    SUF(chunk_taps)(a, b, i, j0, n, &c);
     T_ fv[CH], len[CH], wsq[CH], al[CH];
     /* length and weight_sq */
     const T_* restrict hl = st + (S - 2) * PHW;
     const T_* restrict hw = st + (S - 1) * PHW;
-    const int32_t* restrict cv = c.v;
+    const int32_t* restrict cv = cp->v;
     SUF(Win) win[4];
     T_ g0[CH], g1[CH];
     for (int k = 0; k < K; ++k) {
-        const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+        const int32_t* restrict qk = cp->q[k]; const T_* restrict wk = cp->w[k];
         SUF(win_prepare)(qk, n, PHW, &win[k]);
         SUF(take)(hl, qk, &win[k], n, g0); SUF(take)(hw, qk, &win[k], n, g1);
         if (k == 0) for (int t = 0; t < n; ++t) { len[t] = g0[t] * wk[t]; wsq[t] = g1[t] * wk[t]; }
@@ -528,7 +532,7 @@ static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
         const T_* restrict pm = st + ch * PHW;
         const T_* restrict sm = sample + (b * C + cs) * HW + p0;
         for (int k = 0; k < K; ++k) {
-            const int32_t* restrict qk = c.q[k]; const T_* restrict wk = c.w[k];
+            const int32_t* restrict qk = cp->q[k]; const T_* restrict wk = cp->w[k];
             SUF(take)(pm, qk, &win[k], n, g0);
             if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g0[t] * wk[t];
             else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g0[t] * wk[t];
@@ -542,6 +546,32 @@ static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
         }
         SUF(put)(oc, fv, n);
     }
+}
+
+/* one chunk of a cache_step row (n = CH for all but a row's last chunk: inlined twice, so that
+   the full chunks run with a constant trip count) */
+static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
+        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+    const int K = (int)a->K;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    SUF(Chunk) c;
+    T_ fv[CH];
+    const int64_t p0 = i * W + j0;
+    T_* o = out + b * S * HW + p0;
+    {   /* the next chunk's current-frame inputs */
+        const int64_t q = b * HW + p0 + PF_CUR, e = (int64_t)sizeof(T_);
+        SUF(pf_chunk)(a->motion, q + b * HW, e); SUF(pf_chunk)(a->motion, q + (b + 1) * HW, e);
+        SUF(pf_chunk)(a->ze, q, e); SUF(pf_chunk)(a->idcur, q, 4); SUF(pf_chunk)(a->hcur, q, 1); SUF(pf_chunk)(a->cur_hit, q, 1);
+        if (a->ncur) for (int cc = 0; cc < 3; ++cc) SUF(pf_chunk)(a->ncur, q + (2 * b + cc) * HW, e);
+        for (int64_t cc = 0; cc < C; ++cc) SUF(pf_chunk)(sample, q + (b * (C - 1) + cc) * HW, e);
+        SUF(pf_chunk)(a->cur_depth, q + W, e);  /* the slope map's row below */
+    }
+    SUF(chunk_taps)(a, b, i, j0, n, &c);
+    SUF(blend_chunk)(&c, K, b, p0, n, HW, PHW, C, moments, st, sample, alpha, use_length, max_len, o,
+                     valid_out, alpha_out);
     /* this frame's layers, stored for the next frame's tests */
     const int64_t bp = b * HW + p0;
     if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
@@ -605,6 +635,38 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
             else
                 SUF(cache_chunk_part)(a, b, i, j0, (int)(W - j0), C, moments, st, sample, alpha, use_length,
                                      max_len, out, valid_out, alpha_out);
+        }
+    }
+#if FASTWIN_
+    _mm_sfence();  /* the streaming stores (SUF(put)) are done before anyone reads the outputs */
+#endif
+}
+
+/* one ReprojectionCache frame on taps computed before (shared with other techniques): the packed
+   state (B, S, PH, PW) read through index / weight (B, K, H, W) and valid (B, H, W) uint8, blended
+   with the sample into out (B, S, H, W): cache_step without its taps (the same arithmetic) */
+void SUF(fetch_blend)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K, int64_t C, int moments,
+                     const T_* state, const int64_t* restrict index, const T_* restrict weight,
+                     const uint8_t* restrict valid, const T_* sample, double alpha_d, int use_length,
+                     double max_len_d, T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out,
+                     int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, PHW = PH * PW;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
+    SUF(Chunk) c;
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        const int64_t b = bi / H, i = bi % H;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            const int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const int64_t p0 = i * W + j0;
+            for (int k = 0; k < K; ++k) {
+                const int64_t* restrict ix = index + (b * K + k) * HW + p0;
+                const T_* restrict wk = weight + (b * K + k) * HW + p0;
+                for (int t = 0; t < n; ++t) { c.q[k][t] = (int32_t)ix[t]; c.w[k][t] = wk[t]; }
+            }
+            for (int t = 0; t < n; ++t) c.v[t] = valid[b * HW + p0 + t] != 0;
+            SUF(blend_chunk)(&c, (int)K, b, p0, n, HW, PHW, C, moments, state + b * S * PHW, sample, alpha,
+                             use_length, max_len, out + b * S * HW + p0, valid_out, alpha_out);
         }
     }
 #if FASTWIN_
