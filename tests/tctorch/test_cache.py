@@ -518,8 +518,12 @@ def test_cache_compiled_blend_equals_torch_blend(mode, dtype, acc, isa, monkeypa
     gbs = [gb.to(dtype=dtype) for gb in gbs]
     samples = _samples(gbs, 31, dtype=dtype)
     calls = []
+
+    def counted(real):
+        return lambda *a: calls.append(1) or real(*a)
+
     for name in ("blend_step", "fetch_blend"):
-        monkeypatch.setattr(kernels, name, lambda *a, real=getattr(kernels, name): calls.append(1) or real(*a))
+        monkeypatch.setattr(kernels, name, counted(getattr(kernels, name)))
     res = {}
     for compiled in (True, False):
         cache = ReprojectionCache(accumulate=acc, dtype=dtype)
