@@ -42,6 +42,12 @@ The skips, each a field of :class:`PipelineSettings`, each decided from the fram
   (``benchmarks/pipeline.py`` measures the trade-off). Under camera motion the standard error stays
   up for a reason: the bilinear taps mix the neighbours' means into the second moment (the spread of
   a textured signal), and the resampled mean is in fact that far from the signal.
+  With ``converged_blur`` (default) a pixel of a moving frame (bilinear taps, not the identity) also
+  needs its resampling error (:func:`~tctorch.core.accumulate.resampling_error` of the fetched mean
+  by the frame's motion, the second-order error of one more bilinear resampling) times
+  :func:`blur_frames` below ``converged_error``: a kept pixel is resampled every frame without a
+  sample until the refresh reaches it, and that blur piles up (Yang et al. 2009); where the signal
+  is smooth or the motion integral, it stays converged.
 * Background pixels (``hit`` False) show no surface: they are never in the shade mask, and the cache
   takes 0 there.
 * Techniques that keep pixels without new work report it in a ``reused`` attribute (TemporalSSAO on a
@@ -67,7 +73,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .core.accumulate import AccumulateSettings, Accumulation
+from .core.accumulate import AccumulateSettings, Accumulation, resampling_error
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
 from .core.checks import check_bool, check_range, resolve_settings
@@ -76,7 +82,7 @@ from .core.frame import Frame, FrameStream, TemporalTechnique
 from .core.gbuffer import GBuffer
 from .core.reproject import ReprojectSettings, is_static
 
-__all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
+__all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "blur_frames", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
            "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
@@ -103,6 +109,24 @@ def _small_change(state: Accumulation, settings: AccumulateSettings, bound: floa
     return capped & (change < bound).all(1, keepdim=True)
 
 
+def blur_frames(refresh_fraction: float) -> float:
+    """The factor of the blur test: ``sqrt((P + 1) (2 P + 1) / 6)`` with ``P = ceil(1 / refresh_fraction)``.
+
+    A pixel kept without a sample through a moving camera is resampled again every frame, and
+    resamplings by similar fractional motions add their blur: after ``n`` kept frames its error is
+    about ``n`` times one frame's (:func:`~tctorch.core.accumulate.resampling_error`). The refresh
+    reshades it within ``P`` frames, at a phase uniform over them, so over its kept run the RMS of
+    ``n`` is ``sqrt(mean(n^2)) = sqrt((P + 1) (2 P + 1) / 6)`` (``n = 1 .. P``): the pixel counts as
+    converged only while that many frames of its resampling error stay below ``converged_error``,
+    so its mean squared error over the run does too.
+
+    >>> round(blur_frames(1 / 16), 3)
+    9.67
+    """
+    p = math.ceil(1.0 / check_range(refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True))
+    return math.sqrt((p + 1) * (2 * p + 1) / 6.0)
+
+
 @dataclass(frozen=True)
 class PipelineSettings:
     """The skips of :class:`FramePipeline` (module notes) and their thresholds."""
@@ -113,11 +137,13 @@ class PipelineSettings:
     converged_error: float = DEFAULT_CONVERGED_ERROR  # sample units: the bound of the convergence test
     converged_test: str = "error"  # "error" (the standard error) or "change" (what one more sample would move)
     refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of pixels reshaded every frame regardless
+    converged_blur: bool = True  # under motion, also bound the resampling blur a kept pixel piles up (blur_frames)
 
     def __post_init__(self):
         check_bool(self.static, "static")
         check_bool(self.camera_only, "camera_only")
         check_bool(self.converged, "converged")
+        check_bool(self.converged_blur, "converged_blur")
         check_range(self.converged_error, "converged_error", 0.0, lo_open=True)
         check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
         if self.converged_test not in CONVERGED_TESTS:
@@ -308,6 +334,10 @@ class FramePipeline:
             converged = state.converged(acc.max_length, s.converged_error)
         else:
             converged = _small_change(state, acc, s.converged_error)
+        if s.converged_blur and not lookup.taps.identity and cache.reproject_settings.filter == "bilinear" \
+                and frame.gbuffer.motion is not None:
+            blur = resampling_error(state.mean, frame.gbuffer.motion.to(state.mean.dtype))
+            converged &= (blur * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
         converged &= lookup.valid
         refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
         mask = (~converged | refresh) & hit

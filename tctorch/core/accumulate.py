@@ -17,6 +17,7 @@ inputs):
   ``reproject_accumulation``; ``None`` on the first frame).
 * ``reproject_accumulation(state, taps) -> Accumulation`` — every history field through one
   :class:`tctorch.core.reproject.ReprojectionTaps` (one packed fetch).
+* ``resampling_error(mean, motion)`` — the error one more bilinear resampling adds (second order).
 * Alpha bounds: ``blur_weight(motion)``, ``blur_variance(v, alpha, base_variance)`` (Yang et al.
   2009), ``simulate_blur_variance(velocity, alpha, ...)`` and ``blur_variance_table(...)`` (the
   numerical tabulation), ``alpha_blur_bound(motion, tolerance, base_variance)``,
@@ -57,7 +58,7 @@ __all__ = [
     "DEFAULT_ALPHA", "HISTORY_LENGTH_MAX", "SIGNAL_BLUR_RADIUS", "BLUR_SIM_WEIGHT_CUTOFF", "BLUR_SIM_MAX_FRAMES",
     "equivalent_samples", "ema", "history_alpha", "history_length", "AccumulateSettings", "DEFAULT_ACCUMULATE",
     "Accumulation",
-    "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "blur_variance", "alpha_blur_bound",
+    "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "resampling_error", "blur_variance", "alpha_blur_bound",
     "simulate_blur_variance", "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate",
     "reproject_accumulation", "Accumulator",
 ]
@@ -256,6 +257,35 @@ def blur_weight(motion: torch.Tensor) -> torch.Tensor:
     v = motion - motion.floor()
     v = torch.where(torch.isfinite(v), v, 0.0)
     return (v * (1.0 - v)).mean(1, keepdim=True)
+
+
+def resampling_error(mean: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+    """``(B, C, H, W)`` the error one more bilinear resampling by ``motion`` adds to ``mean``, to
+    second order: ``|v_x (1 - v_x) d2x + v_y (1 - v_y) d2y| / 2`` (sample units), ``v = frac(motion)``.
+
+    A bilinear tap at fractional offset ``v`` reads ``(1 - v) f(x - v) + v f(x + 1 - v)``: its
+    offsets have mean 0 and second moment ``v (1 - v)``, so it returns ``f + v (1 - v) f'' / 2 + ...``
+    per axis. ``d2x``, ``d2y`` are the central second differences of ``mean`` (replicated at the
+    border). ``mean`` ``(B, C, H, W)`` float, any units; ``motion`` ``(B, 2, H, W)`` pixels (non-finite:
+    no blur). 0 for integral motion.
+
+    >>> m = torch.tensor([0.0, 1.0, 0.0]).view(1, 1, 1, 3)
+    >>> resampling_error(m, torch.tensor([0.5, 0.0]).view(1, 2, 1, 1).expand(1, 2, 1, 3))[0, 0, 0].tolist()
+    [0.125, 0.25, 0.125]
+    """
+    check_float(mean, "mean")
+    d = check_shape(mean, ["B", "C", "H", "W"], "mean")
+    check_shape(motion, [d["B"], 2, d["H"], d["W"]], "motion")
+    if not mean.numel():
+        return torch.zeros_like(mean)
+    v = motion - motion.floor()
+    v = torch.where(torch.isfinite(v), v, 0.0).to(mean.dtype)
+    w = v * (1.0 - v)
+    p = F.pad(mean, (1, 1, 1, 1), mode="replicate")
+    c = p[..., 1:-1, 1:-1]
+    d2x = p[..., 1:-1, 2:] - 2.0 * c + p[..., 1:-1, :-2]
+    d2y = p[..., 2:, 1:-1] - 2.0 * c + p[..., :-2, 1:-1]
+    return 0.5 * (w[:, :1] * d2x + w[:, 1:] * d2y).abs()
 
 
 def blur_variance(velocity, alpha, base_variance: float = 0.0):

@@ -275,3 +275,29 @@ def test_module_equals_function():
     assert Accumulator(alpha=0.15, signal_tolerance=0.3).settings == st
 
 
+
+
+def test_resampling_error_is_the_bilinear_fetch_error_of_a_quadratic():
+    """For a quadratic signal the second-order formula is exact: the error a real bilinear fetch by a
+    fractional motion makes (away from the border) equals resampling_error; integral motion: 0."""
+    from tctorch.core.accumulate import resampling_error
+    from tctorch.core.gbuffer import GBuffer
+    from tctorch.core.reproject import ReprojectSettings, fetch, reprojection_taps
+    h, w = 9, 12
+    y, x = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    f = (0.3 * x ** 2 - 0.2 * y ** 2 + 0.1 * x * y + x).view(1, 1, h, w)
+    for mx, my in ((0.3, 0.0), (-0.5, 0.25), (1.7, -2.4), (2.0, -1.0)):
+        motion = torch.tensor([mx, my], dtype=torch.float64).view(1, 2, 1, 1).expand(1, 2, h, w).contiguous()
+        gb = GBuffer(hit=torch.ones(1, 1, h, w, dtype=torch.bool), motion=motion)
+        taps = reprojection_taps(gb, gb, ReprojectSettings(depth=False, normal=False, object_id=False))
+        got = fetch(f, taps)
+        yy, xx = y + my, x + mx
+        exact = 0.3 * xx ** 2 - 0.2 * yy ** 2 + 0.1 * xx * yy + xx  # f at the reprojected point
+        inner = (slice(3, -3), slice(3, -3))
+        err = resampling_error(f, motion)[0, 0][inner]
+        assert torch.allclose((got[0, 0] - exact)[inner].abs(), err, atol=1e-9)
+        if float(mx).is_integer() and float(my).is_integer():
+            assert float(err.abs().max()) == 0.0
+    assert resampling_error(torch.zeros(1, 2, 0, 3), torch.zeros(1, 2, 0, 3)).shape == (1, 2, 0, 3)
+    bad = torch.full((1, 2, 2, 2), float("nan"))
+    assert torch.isfinite(resampling_error(torch.ones(1, 1, 2, 2), bad)).all()

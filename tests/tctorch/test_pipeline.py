@@ -341,3 +341,51 @@ def test_change_test_is_the_expected_move_of_one_more_sample():
             ok = st.length[0, 0, i, j] >= 7.5 and all(
                 a * math.sqrt(float(var[0, c, i, j]) * 1.06) < 1e-3 for c in range(2))
             assert bool(got[0, 0, i, j]) == ok
+
+
+def test_blur_test_reshades_textured_pixels_of_a_moving_frame_only():
+    """converged_blur: on a moving frame a converged pixel whose resampling error times blur_frames
+    reaches the bound is reshaded (a per-pixel loop over the same quantities); static frames and the
+    switch off keep the plain convergence test."""
+    from tctorch.core.accumulate import resampling_error
+    from tctorch.pipeline import blur_frames
+    h, w = 6, 10
+    x = torch.arange(w, dtype=torch.float32).view(1, 1, 1, w).expand(1, 3, h, w)
+    signal = 0.5 + 0.4 * torch.sin(1.3 * x)  # a textured signal, constant in y
+    motion = torch.zeros(1, 2, h, w)
+    motion[:, 0] = -0.5  # half a pixel: the largest resampling blur
+    still, moving = _flat(h, w), GBuffer(hit=torch.ones(1, 1, h, w, dtype=torch.bool), motion=motion)
+    masks = {}
+    for blur in (True, False):
+        pipe = FramePipeline(cache=_flat_cache(), converged_blur=blur, converged_error=0.05, refresh_fraction=0.25)
+        for _ in range(10):  # held still: converges (the signal has no noise)
+            pipe.begin(still)
+            pipe.finish(signal)
+        assert pipe.record.converged > 0
+        masks[blur] = pipe.begin(moving).clone()
+        state = pipe.cache.fetched_state()
+        pipe.finish(signal)
+    err = resampling_error(state.mean, motion) * blur_frames(0.25)
+    for i in range(h):
+        for j in range(w):
+            base = bool(masks[False][0, 0, i, j])
+            blurred = any(float(err[0, c, i, j]) >= 0.05 for c in range(3))
+            assert bool(masks[True][0, 0, i, j]) == (base or blurred)
+    assert bool(masks[True].sum() > masks[False].sum())
+    # a static frame: the blur test changes nothing
+    pipe = FramePipeline(cache=_flat_cache(), converged_error=0.05, refresh_fraction=0.25)
+    for _ in range(10):
+        m = pipe.begin(still)
+        pipe.finish(signal)
+    assert int(m.sum()) == pipe.record.refreshed
+
+
+def test_blur_frames_is_the_rms_kept_run():
+    from tctorch.pipeline import blur_frames
+    for period in (1, 4, 16):
+        n = torch.arange(1, period + 1, dtype=torch.float64)
+        assert math.isclose(blur_frames(1.0 / period), float((n ** 2).mean().sqrt()), rel_tol=1e-12)
+    with pytest.raises(SettingsError):
+        blur_frames(0.0)
+    with pytest.raises(SettingsError):
+        PipelineSettings(converged_blur=1)
