@@ -10,6 +10,7 @@ API summary (images ``(B, C, H, W)``; per-pixel masks ``(B, 1, H, W)`` bool):
   ``finish(sample=None, inputs=None) -> {name: output}``; ``record`` (a :class:`FrameRecord`) says what
   ran, what was skipped and why, how many pixels were shaded and how long each technique took.
 * ``refresh_mask(shape, index, fraction, device)`` — the periodic refresh pattern.
+* ``blur_frames(refresh_fraction)`` — the factor of the converged skip's blur test.
 
 Per frame::
 
@@ -82,8 +83,8 @@ from .core.frame import Frame, FrameStream, TemporalTechnique
 from .core.gbuffer import GBuffer
 from .core.reproject import ReprojectSettings, is_static
 
-__all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "blur_frames", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
-           "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask"]
+__all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
+           "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
 DEFAULT_REFRESH_FRACTION = 1.0 / 16.0  # a lighting change reaches every converged pixel within 16 frames
