@@ -175,9 +175,10 @@ def test_shade_misses_rows_and_pixels():
 
 # ------------------------------------------------------------------------------- the frame protocol
 def _counting(monkeypatch):
-    """Count the reprojections (frame taps) and the history fetches of the cache."""
+    """Count the reprojections (frame taps) and the history fetches of the cache (a compiled fetch and
+    blend in one pass on shared taps, ``kernels.fetch_blend``, counts as a fetch)."""
     counts = {"taps": 0, "fetch": 0}
-    taps, fetch = frame_module.reprojection_taps, cache_module.fetch
+    taps, fetch, fetch_blend = frame_module.reprojection_taps, cache_module.fetch, kernels.fetch_blend
 
     def counted_taps(*a, **k):
         counts["taps"] += 1
@@ -188,7 +189,12 @@ def _counting(monkeypatch):
         return fetch(*a, **k)
 
     monkeypatch.setattr(frame_module, "reprojection_taps", counted_taps)
+    def counted_fetch_blend(*a, **k):
+        counts["fetch"] += 1
+        return fetch_blend(*a, **k)
+
     monkeypatch.setattr(cache_module, "fetch", counted_fetch)
+    monkeypatch.setattr(kernels, "fetch_blend", counted_fetch_blend)
     return counts
 
 
@@ -494,6 +500,57 @@ def test_slope_map_kept_on_the_frame(rs):
     base.update(g2.next(gbs[3], cams[3]), samples[3])
     assert torch.equal(f2.memo(key, lambda: None), g2.memo(key, lambda: None))
     assert torch.equal(again.valid, base.valid)
+
+
+@pytest.mark.parametrize("mode", ["shared", "lookup"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("acc", [AccumulateSettings(alpha=0.15, max_length=5.0),
+                                 AccumulateSettings(alpha=0.3, use_length=False, moments=False)])
+def test_cache_compiled_blend_equals_torch_blend(mode, dtype, acc, isa, monkeypatch):
+    """The compiled blend on taps shared with another technique (fetch and blend in one pass) or
+    over a history fetched by a lookup before a partial shading matches the torch fetch and blend,
+    every field, and keeps the unshaded hits' fetched history exactly."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    cams, gbs = _frames(5, 150, 20)  # a 22-px tail after two 64-px chunks
+    gbs.insert(3, GBuffer(**{**gbs[2].layers(), "motion": torch.zeros_like(gbs[2].motion), "prev_depth": gbs[2].depth}))
+    cams.insert(3, cams[2])  # a static frame: identity taps
+    gbs = [gb.to(dtype=dtype) for gb in gbs]
+    samples = _samples(gbs, 31, dtype=dtype)
+    calls = []
+
+    def counted(real):
+        return lambda *a: calls.append(1) or real(*a)
+
+    for name in ("blend_step", "fetch_blend"):
+        monkeypatch.setattr(kernels, name, counted(getattr(kernels, name)))
+    res = {}
+    for compiled in (True, False):
+        cache = ReprojectionCache(accumulate=acc, dtype=dtype)
+        if not compiled:
+            monkeypatch.setattr(cache, "_blend_compiled", lambda sample, shaded: False)
+        stream, out, g = FrameStream(), [], torch.Generator().manual_seed(5)
+        for k, (gb, cam, smp) in enumerate(zip(gbs, cams, samples)):
+            frame = stream.next(gb, cam)
+            shaded = kept = None
+            if k and mode == "shared":
+                frame.taps(cache.reproject_settings)
+            elif k:
+                rep = cache.lookup(frame)
+                shaded = ~rep.valid | (torch.rand(rep.valid.shape, generator=g) < 0.5)
+                kept = cache.fetched_state().mean.clone()
+            m = cache.update(frame, smp, shaded).clone()
+            if kept is not None:
+                keep = (cache.valid & ~shaded).expand_as(m)
+                assert torch.equal(m[keep], kept[keep]) and bool(keep.any())
+            out.append((m, cache.valid.clone(), cache._state.clone(), cache.alpha.clone()))
+        res[compiled] = out
+        assert (len(calls) > 0) == compiled
+        calls.clear()
+    for a, b in zip(res[True], res[False]):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a[::2] + a[3:], b[::2] + b[3:]):
+            assert_close(x, y)
 
 
 def test_cache_fused_kernel_threads_bands(isa):
