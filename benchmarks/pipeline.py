@@ -39,6 +39,10 @@ Two more rows per run:
   reprojection (``reprojection_taps`` of the frame pair with the default settings). Target: the
   separate runs cost at least two reprojections more.
 
+On ``orbit`` a sweep of the convergence test (the cache alone; TSSAO does not change the shade mask):
+the bound at 0.5 / 0.75 / 1.5 / 2 x its default and the ``"change"`` test, and the default test at 0.75 /
+1 x without the blur test (``converged_blur=False``): shaded pixels against PSNR.
+
 Writes benchmarks/results/pipeline.json and pipeline.png (``--quick``: pipeline_quick.*, 192x108, 24
 frames; ``--no-shadows``: ``*_no_shadows.*``, the pipeline of cache + TSSAO alone).
 """
@@ -117,6 +121,7 @@ def full_image(gb) -> torch.Tensor:
 THRESHOLD = 0.5 / 255.0  # the pipeline's default convergence bound (DEFAULT_CONVERGED_ERROR)
 SWEEP = (("error", 0.5), ("error", 0.75), ("error", 1.5), ("error", 2.0), ("change", 0.5), ("change", 0.75),
          ("change", 1.0))  # (converged_test, bound / THRESHOLD); ("error", 1) is the default, the "on" row
+NO_BLUR_SWEEP = (0.75, 1.0)  # bound / THRESHOLD of the rows without the blur test (converged_blur=False)
 SHARED_REPEATS = 3  # passes over the sequence in the shared-taps row (its saving is a few % of a frame)
 OFF = dict(static=False, camera_only=False, converged=False)
 
@@ -309,7 +314,9 @@ def main(argv=None) -> int:
             # the convergence test's trade-off: shaded pixels against PSNR (the cache alone: TSSAO does
             # not change the shade mask)
             modes = {"off": OFF} | {f"{t} {k:g}": dict(converged_test=t, converged_error=k * THRESHOLD)
-                                   for t, k in SWEEP}
+                                   for t, k in SWEEP} \
+                | {f"error {k:g}, no blur test": dict(converged_blur=False, converged_error=k * THRESHOLD)
+                   for k in NO_BLUR_SWEEP}
             sw = run(frames, modes, ao=False, shadows=False)
             result["scenes"][name]["sweep"] = {
                 m: dict(shaded_steady=x["shaded_steady"], psnr_db=x["psnr_db"],
