@@ -361,6 +361,8 @@ def main(argv=None):
                     help="torch threads (default 1, as benchmarks/supersample.py: two threads on two busy cores "
                          "wait on each other)")
     ap.add_argument("--no-rss", dest="rss", action="store_false", help="skip the peak-memory processes")
+    ap.add_argument("--name", default=None,
+                    help="result name (default supersample_speed[_quick]): e.g. a comparison with another --rev")
     args = ap.parse_args(argv)
     try:
         revision_source(args.rev)
@@ -369,7 +371,7 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     bench.SHADER = "fbm"
     result = run(args)
-    name = "supersample_speed_quick" if args.quick else "supersample_speed"
+    name = args.name or ("supersample_speed_quick" if args.quick else "supersample_speed")
     write_result(name, result)
     plot(result, figure_path(name))
 
