@@ -9,7 +9,8 @@ API summary (images ``(B, C, H, W)``; per-pixel masks ``(B, 1, H, W)`` bool):
   True (``shade(shader, out)``: :func:`~tctorch.core.cache.shade_misses` on the mask), then
   ``finish(sample=None, inputs=None) -> {name: output}``; ``record`` (a :class:`FrameRecord`) says what
   ran, what was skipped and why, how many pixels were shaded and how long each technique took.
-* ``refresh_mask(shape, index, fraction, device)`` — the periodic refresh pattern.
+* ``refresh_mask(shape, index, fraction, device)`` — the periodic refresh pattern (from
+  :mod:`tctorch.core.accumulate`, which techniques may import, re-exported here).
 
 Per frame::
 
@@ -59,7 +60,6 @@ settings the techniques asked for (``tap_settings``), and the pipeline raises
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .core.accumulate import AccumulateSettings, Accumulation
+from .core.accumulate import DEFAULT_REFRESH_FRACTION, REFRESH_HASH, AccumulateSettings, Accumulation, refresh_mask
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
 from .core.checks import check_bool, check_range, resolve_settings
@@ -80,8 +80,6 @@ __all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTI
            "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
-DEFAULT_REFRESH_FRACTION = 1.0 / 16.0  # a lighting change reaches every converged pixel within 16 frames
-REFRESH_HASH = (73856093, 19349663)  # primes of the per-pixel refresh phase (a spatial hash: no stripes)
 CACHE_NAME = "cache"  # the cache's name among the outputs and in the record
 CONVERGED_TESTS = ("change", "error")
 
@@ -147,31 +145,6 @@ class FrameRecord:
     tap_sets: int = 0  # reprojection tap sets computed this frame (shared by the techniques)
     tap_settings: int = 0  # distinct ReprojectSettings the techniques use
     seconds: dict[str, float] = field(default_factory=dict)  # wall time per step ("decide", each technique)
-
-
-def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None) -> torch.Tensor:
-    """``(B, 1, H, W)`` bool: the pixels the periodic refresh reshades at frame ``index``.
-
-    With ``period = ceil(1 / fraction)``, pixel ``(i, j)`` is refreshed when
-    ``(index + phase(i, j)) % period == 0``, its phase a spatial hash of ``(i, j)``: every pixel once in
-    any ``period`` consecutive frames, about ``1 / period`` of them per frame, spread over the image.
-
-    >>> m = refresh_mask((1, 4, 8), 0, 0.25)
-    >>> sum(int(refresh_mask((1, 4, 8), t, 0.25).sum()) for t in range(4))
-    32
-    """
-    b, h, w = (int(v) for v in shape)
-    period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
-    phase = _refresh_phase(h, w, period, torch.device("cpu") if device is None else torch.device(device))
-    return ((phase + int(index)) % period == 0).expand(b, 1, h, w)
-
-
-@functools.lru_cache(maxsize=8)
-def _refresh_phase(h: int, w: int, period: int, device: torch.device) -> torch.Tensor:
-    """``(H, W)`` int64 per-pixel refresh phase in ``[0, period)`` (the same every frame: made once)."""
-    i = torch.arange(h, dtype=torch.int64, device=device)[:, None]
-    j = torch.arange(w, dtype=torch.int64, device=device)[None, :]
-    return torch.bitwise_xor(i * REFRESH_HASH[0], j * REFRESH_HASH[1]) % period
 
 
 class FramePipeline:

@@ -22,6 +22,9 @@ inputs):
   numerical tabulation), ``alpha_blur_bound(motion, tolerance, base_variance)``,
   ``signal_residual(sample, history, valid, radius)``, ``alpha_signal_bound(...)``.
 * ``Accumulator(nn.Module)`` — holds ``AccumulateSettings``; ``forward == accumulate``.
+* ``refresh_mask(shape, index, fraction, device)`` — the periodic refresh of a converged history's
+  pixels (every pixel once per ``ceil(1 / fraction)`` frames; ``tctorch.pipeline``'s converged-pixel
+  skip and ``PixelCorrectShadows``' settled-pixel skip).
 
 The stateful path over frames (preallocated history, moments, the fused compiled step) is
 :class:`tctorch.core.cache.ReprojectionCache`.
@@ -29,6 +32,7 @@ The stateful path over frames (preallocated history, moments, the fused compiled
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -59,7 +63,7 @@ __all__ = [
     "Accumulation",
     "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "blur_variance", "alpha_blur_bound",
     "simulate_blur_variance", "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate",
-    "reproject_accumulation", "Accumulator",
+    "reproject_accumulation", "Accumulator", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "refresh_mask",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -530,3 +534,34 @@ class Accumulator(nn.Module):
 
     def extra_repr(self) -> str:
         return repr(self.settings)
+
+
+# ------------------------------------------------------------------------------------ refresh
+DEFAULT_REFRESH_FRACTION = 1.0 / 16.0  # a lighting change reaches every converged pixel within 16 frames
+REFRESH_HASH = (73856093, 19349663)  # primes of the per-pixel refresh phase (a spatial hash: no stripes)
+
+
+def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: the pixels the periodic refresh reshades at frame ``index``.
+
+    With ``period = ceil(1 / fraction)``, pixel ``(i, j)`` is refreshed when
+    ``(index + phase(i, j)) % period == 0``, its phase a spatial hash of ``(i, j)``: every pixel once in
+    any ``period`` consecutive frames, about ``1 / period`` of them per frame, spread over the image.
+
+    >>> m = refresh_mask((1, 4, 8), 0, 0.25)
+    >>> sum(int(refresh_mask((1, 4, 8), t, 0.25).sum()) for t in range(4))
+    32
+    """
+    b, h, w = (int(v) for v in shape)
+    period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
+    phase = _refresh_phase(h, w, period, torch.device("cpu") if device is None else torch.device(device))
+    # (index + phase) % period == 0 exactly where phase == (-index) % period: one comparison per pixel
+    return (phase == (-int(index)) % period).expand(b, 1, h, w)
+
+
+@functools.lru_cache(maxsize=8)
+def _refresh_phase(h: int, w: int, period: int, device: torch.device) -> torch.Tensor:
+    """``(H, W)`` int64 per-pixel refresh phase in ``[0, period)`` (the same every frame: made once)."""
+    i = torch.arange(h, dtype=torch.int64, device=device)[:, None]
+    j = torch.arange(w, dtype=torch.int64, device=device)[None, :]
+    return torch.bitwise_xor(i * REFRESH_HASH[0], j * REFRESH_HASH[1]) % period

@@ -87,7 +87,7 @@ def _signatures() -> dict:
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
-        sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, i64, i64], None)
+        sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -295,9 +295,11 @@ NEAREST_BLOCK = 1024  # pixels per task of shadow_nearest (csrc/shadows_body.h s
 
 def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth, vis, depth_map, map_width: int, jitter,
                    hist,
-                   index, weight, identity: bool, constant_bias: float, out, sample) -> None:
+                   index, weight, identity: bool, constant_bias: float, out, sample, dist=None, kept=None) -> None:
     """``update="nearest"`` of ``tctorch.techniques.shadows.PixelCorrectShadows`` in one pass (see
-    ``shadow_nearest`` in csrc/shadows_body.h): fill ``out`` (B, 1, H, W) and ``sample`` (B, 3, H, W).
+    ``shadow_nearest`` in csrc/shadows_body.h): fill ``out`` (B, 1, H, W) and ``sample`` (B, 3, H, W),
+    and where given ``dist`` (B, 1, H, W) (the max-norm distance, texels, of the stored sample from
+    the pixel's own map coordinate) and ``kept`` (B, 1, H, W) bool (the history's sample decided).
 
     ``texel`` (B, 1, H, W) int64; ``offset`` (B, 2, H, W); ``inside``, ``facing``, ``valid``
     (B, 1, H, W) bool; ``bias``, ``footprint``, ``depth``, ``vis`` (B, 1, H, W); ``depth_map``
@@ -319,7 +321,7 @@ def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth,
          jitter.shape[0], k, phw, int(identity), address(texel), address(offset), address(u8(inside)),
          address(u8(facing)), address(u8(valid)), address(bias), address(footprint), address(depth), address(vis),
          address(depth_map), address(jitter), address(hist), address(index), address(weight), float(constant_bias),
-         address(out), address(sample))
+         address(out), address(sample), address(dist), address(u8(kept)))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -66,7 +66,7 @@ import torch
 import torch.nn.functional as F
 
 from ..core import kernels
-from ..core.accumulate import alpha_blur_bound, ema
+from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask
 from ..core.camera import Camera, halton
 from ..core.checks import (
     check_bool,
@@ -108,6 +108,10 @@ DEFAULT_BLUR_TOLERANCE = 0.05  # px^2: the resampling blur a history may gather 
 #                                edge band's pixel quantisation)
 DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
 UPDATES = ("ema", "weighted", "nearest")
+DEFAULT_SETTLE_DISTANCE = 0.0625  # texels (max-norm): a kept sample this near its pixel's own map coordinate is
+#                                  replaced by a new map's with probability < (2 * 0.0625)^2 = 1/64 per frame
+DEFAULT_SETTLE_FRAMES = 8  # consecutive static tests agreeing with the output that settle a pixel (no edge near)
+SETTLE_FRAMES_MAX = 254  # the agreement streak is counted in a uint8, saturating at 255
 
 
 def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
@@ -261,13 +265,18 @@ def _receivers(points, normals, hit):
         if gb.position is None:
             raise ShapeError("shadow_test: the G-buffer needs its 'position' layer")
         if normals is None:
-            normals = gb.geometric_normal if gb.geometric_normal is not None else gb.normal
+            normals = _normals(gb)
         return gb.position, normals, gb.hit if hit is None else hit
     check_float(points, "points")
     d = check_shape(points, ["B", 3, "H", "W"], "points")
     if hit is None:
         hit = torch.ones(d["B"], 1, d["H"], d["W"], dtype=torch.bool, device=points.device)
     return points, normals, hit
+
+
+def _normals(gb: GBuffer) -> torch.Tensor | None:
+    """The normals :func:`shadow_test` reads from a G-buffer: ``geometric_normal``, else ``normal``."""
+    return gb.geometric_normal if gb.geometric_normal is not None else gb.normal
 
 
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -605,6 +614,10 @@ class PixelCorrectSettings:
     pcf: int = 0  # PCF of the per-frame test (0: the nearest texel, Scherzer's binary test)
     invalidate_moving: bool = True  # drop the history where the light's depth map changed (moving occluders)
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
+    settle: bool = True  # update="nearest", static frames: re-test only the unsettled (and refreshed) pixels
+    settle_distance: float = DEFAULT_SETTLE_DISTANCE  # texels: a kept sample nearer than this settles its pixel
+    settle_frames: int = DEFAULT_SETTLE_FRAMES  # a pixel whose last this many tests agreed settles (0: never)
+    refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of settled pixels re-tested per static frame
 
     def __post_init__(self):
         check_range(self.exponent_still, "exponent_still", lo=0.0)
@@ -624,6 +637,10 @@ class PixelCorrectSettings:
         check_range(self.blur_tolerance, "blur_tolerance", lo=0.0, lo_open=True)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+        check_bool(self.settle, "settle")
+        check_range(self.settle_distance, "settle_distance", 0.0, 0.5)
+        check_int(self.settle_frames, "settle_frames", lo=0, hi=SETTLE_FRAMES_MAX)
+        check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
 
 
 class PixelCorrectShadows(TemporalTechnique):
@@ -721,6 +738,12 @@ class PixelCorrectShadows(TemporalTechnique):
         self.changed: torch.Tensor | None = None
         self.valid: torch.Tensor | None = None
         self.sample: torch.Tensor | None = None
+        self.distance: torch.Tensor | None = None
+        self.kept: torch.Tensor | None = None
+        self.agree: torch.Tensor | None = None
+        self.settled: torch.Tensor | None = None
+        self.tested: torch.Tensor | None = None
+        self.reused = 0
 
     def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
         """``(B,)`` float64 ``k = max(0, 1 - v / fast_motion)`` of a frame (class notes; 1 without motion)."""
@@ -766,17 +789,21 @@ class PixelCorrectShadows(TemporalTechnique):
         """The maps the previous frame was given (one, or a cube map's six faces), None if unknown."""
         return previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
 
-    def _light_test(self, gb: GBuffer, maps: tuple[ShadowMap, ...]):
-        """``(test, full, face)``: the frame's :class:`ShadowTest` of one channel, the test of every map
-        (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for one map).
+    def _light_test(self, points: torch.Tensor, normals: torch.Tensor | None, hit: torch.Tensor,
+                    maps: tuple[ShadowMap, ...]):
+        """``(test, full, face)``: the :class:`ShadowTest` of one channel of the receivers ``points``
+        ``(B, 3, H, W)`` (world), ``normals`` (or None) and ``hit`` ``(B, 1, H, W)`` bool (a frame's
+        G-buffer, or the gathered rows of some of its pixels as ``(B, C, 1, N)``), the test of every
+        map (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for
+        one map).
 
         A cube map's channel is its deciding face's (:func:`point_light_visibility`'s rule), with the
         texel index of the faces laid side by side (:meth:`_samples`)."""
         s = self.settings
-        full = shadow_test(gb, maps if len(maps) > 1 else maps[0], s.bias, pcf=s.pcf)
+        full = shadow_test(points, maps if len(maps) > 1 else maps[0], s.bias, normals=normals, pcf=s.pcf, hit=hit)
         if len(maps) == 1:
             return full, full, None
-        face = _cube_face(gb.position, maps)
+        face = _cube_face(points, maps)
 
         def pick(t):
             return torch.gather(t, 1, face)
@@ -840,7 +867,11 @@ class PixelCorrectShadows(TemporalTechnique):
         s = self.settings
         gb = frame.gbuffer
         maps = (shadow_map,) if isinstance(shadow_map, ShadowMap) else tuple(shadow_map)
-        test, full, face = self._light_test(gb, maps)
+        self.reused = 0
+        settle = s.update == "nearest" and s.settle
+        if settle and self._may_skip(frame, previous, maps):
+            return self._step_settled(frame, maps)
+        test, full, face = self._light_test(gb.position, _normals(gb), gb.hit, maps)
         dtype = self.dtype or test.visibility.dtype
         device = self.device or test.visibility.device
         vis = test.visibility.to(dtype=dtype, device=device)
@@ -873,7 +904,7 @@ class PixelCorrectShadows(TemporalTechnique):
                         or not all(a.same_view(b) for a, b in zip(prev_maps, maps)) or self.sample is None \
                         or tuple(self.sample.shape[-2:]) != tuple(taps.source_size):
                     valid = torch.zeros_like(valid)  # the stored samples are coordinates of another light view
-                out, sample = self._nearest(test, self._samples(maps), vis, taps, valid)
+                out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, valid, state=settle)
             elif s.update == "ema":
                 out = ema(fetch(self.shadow, taps), vis, conf if blur is None else torch.maximum(conf, blur), valid)
             else:
@@ -890,38 +921,147 @@ class PixelCorrectShadows(TemporalTechnique):
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
             if s.update == "nearest":
-                out, sample = self._nearest(test, self._samples(maps), vis, None, valid)
+                out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, None, valid, state=settle)
         if not s.reproject.background:  # else background pixels miss and hold their test, 0
             out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
         frame.remember(self._memo_key, maps)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
         self.weight = weight if s.update == "weighted" else None
         self.sample = sample if s.update == "nearest" else None
+        if settle:
+            # a frame that may not skip starts every agreement streak afresh (the pixel's receiver, the light
+            # view or the history may have changed); a near kept sample settles its pixel at once
+            self.distance, self.kept = dist, kept
+            self.agree = torch.zeros(out.shape, dtype=torch.uint8, device=out.device)
+            self.settled = self._settled(gb.hit.to(out.device), dist, kept, self.agree)
+        else:
+            self.distance = self.kept = self.agree = self.settled = None
+        self.tested = None
         return out
 
-    def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
-        """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W))`` (class notes).
+    # ------------------------------------------------------------------ settled pixels (class notes)
+    def _may_skip(self, frame: Frame, previous: Frame | None, maps: tuple[ShadowMap, ...]) -> bool:
+        """Whether this frame may keep settled pixels untested: nothing moved (``frame.scene_static`` True and
+        identity taps), the light view is the previous frame's and the settled state is this history's."""
+        if previous is None or self.shadow is None or self.settled is None or frame.scene_static is not True:
+            return False
+        prev_maps = self._previous_maps(previous)
+        if prev_maps is None or len(prev_maps) != len(maps) or not all(a.same_view(b) for a, b in zip(prev_maps, maps)):
+            return False
+        taps = frame.taps(self.settings.reproject)
+        return bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size) \
+            and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])
+
+    def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: background, a kept sample within ``settle_distance`` or ``settle_frames``
+        agreeing tests (all ``(B, 1, H, W)``; any shape of rows)."""
+        s = self.settings
+        settled = ~hit | (kept & (dist < float(s.settle_distance)))
+        if s.settle_frames > 0:
+            settled |= agree >= s.settle_frames
+        return settled
+
+    def _step_settled(self, frame: Frame, maps: tuple[ShadowMap, ...]) -> torch.Tensor:
+        """A static frame: test the unsettled and the refreshed hit pixels only, their rows gathered into
+        ``(B, C, 1, N)`` images (``N`` the most of any batch element; shorter rows repeat their first
+        pixel), and keep every other pixel's output and state."""
+        s = self.settings
+        gb = frame.gbuffer
+        b, h, w = frame.shape
+        device = self.shadow.device
+        hit = gb.hit.to(device)
+        taps = frame.taps(s.reproject)
+        todo = hit & (~self.settled | refresh_mask((b, h, w), frame.index, s.refresh_fraction, device))
+        flat = todo.reshape(b, -1)
+        counts = flat.sum(1)
+        n = int(counts.max())
+        self.reused = int(hit.sum()) - int(counts.sum())
+        self.tested = todo
+        frame.remember(self._memo_key, maps)
+        self.changed = torch.zeros_like(hit)
+        self.valid = taps.valid.to(device)
+        self.exponent = self.weight = None
+        if n == 0:
+            self.test = None
+            return self.shadow
+        # per batch element its tested pixels in raster order, padded with its first (or pixel 0: its output
+        # and state are then written back unchanged)
+        index = torch.zeros(b, n, dtype=torch.int64, device=device)
+        for bi in range(b):
+            rows = flat[bi].nonzero()[:, 0]
+            if rows.numel():
+                index[bi, :rows.numel()] = rows
+                index[bi, rows.numel():] = rows[0]
+        some = (counts > 0).view(b, 1, 1, 1)
+
+        def rows_of(x: torch.Tensor | None) -> torch.Tensor | None:
+            if x is None:
+                return None
+            c = x.shape[1]
+            return torch.gather(x.reshape(b, c, -1), 2, index.to(x.device)[:, None].expand(b, c, n)).view(b, c, 1, n)
+
+        pos = rows_of(gb.position)
+        test, _, _ = self._light_test(pos, rows_of(_normals(gb)), rows_of(gb.hit), maps)
+        dtype = self.shadow.dtype
+        vis = test.visibility.to(dtype=dtype, device=device)
+        valid = rows_of(self.valid)
+        hist = rows_of(self.sample)
+        out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, valid, hist, state=True)
+        prev_out = rows_of(self.shadow)
+        agree = rows_of(self.agree)
+        same = (out == vis) & (out == prev_out)
+        agree = torch.where(same, agree.clamp_max(254) + 1, torch.zeros((), dtype=agree.dtype, device=device))
+        settled = self._settled(torch.ones_like(kept), dist, kept, agree)
+        if not bool(some.all()):  # a batch element with nothing to test: write its pixel 0 back unchanged
+            out, sample, dist, kept, agree, settled = (
+                torch.where(some, new, rows_of(old)) for new, old in
+                ((out, self.shadow), (sample, self.sample), (dist, self.distance), (kept, self.kept),
+                 (agree, self.agree), (settled, self.settled)))
+
+        def scatter(full: torch.Tensor, part: torch.Tensor) -> None:
+            c = full.shape[1]
+            full.view(b, c, -1).scatter_(2, index[:, None].expand(b, c, n), part.reshape(b, c, n).to(full.dtype))
+
+        # the history's own buffers change in place; the output is a new tensor (the caller may hold the last)
+        self.shadow = self.shadow.clone(memory_format=torch.contiguous_format)
+        for full, part in ((self.shadow, out), (self.sample, sample), (self.distance, dist), (self.kept, kept),
+                           (self.agree, agree), (self.settled, settled)):
+            scatter(full, part)
+        self.test = test
+        return self.shadow
+
+    def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
+                 hist: torch.Tensor | None = None, state: bool = False):
+        """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W), dist, kept)`` (class notes).
 
         ``sample`` holds per pixel the map sample that decided it: its unjittered map coordinate
         ``(x, y)`` (texels of the fixed light view) and its depth (light-view z, world units). Every
         stored value is a real sample of some map (where the map decided nothing: the sample of
         texel 0, which no pixel selects, as it is not nearer than the pixel's own). ``taps`` None (or
-        ``valid`` all False): the current samples alone."""
+        ``valid`` all False): the current samples alone. ``hist``: the stored samples the taps read
+        (default :attr:`sample`; the gathered rows of the tested pixels on a settled frame). With
+        ``state``: ``dist`` ``(B, 1, H, W)`` the max-norm distance, texels, of ``sample`` from the
+        pixel's own map coordinate (this frame's offset where the history did not decide) and
+        ``kept`` ``(B, 1, H, W)`` bool, where the history's sample decided; else both None."""
         dtype, device = vis.dtype, vis.device
         sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
         ws = samples.width
         history = taps is not None and bool(valid.any())
-        if self._native_nearest(test, samples, vis, taps if history else None):
-            return self._nearest_native(test, samples, vis, taps if history else None, valid)
+        hist = self.sample if hist is None else hist
+        if self._native_nearest(test, samples, vis, taps if history else None, hist):
+            return self._nearest_native(test, samples, vis, taps if history else None, valid, hist, state)
         tex = test.texel[:, :1].to(device)
         jit = samples.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
         flat = samples.depth.to(device=device, dtype=sdt)
         # this frame's samples: texel centre + the map's jitter, and the texel's depth
         current = torch.cat((tex % ws, torch.div(tex, ws, rounding_mode="floor")), 1).to(sdt)
         current = torch.cat((current + jit, _gather(flat, tex[:, 0])[:, None]), 1)
+        off = test.offset[:, :2].to(device=device, dtype=sdt)
+        d_cur = torch.maximum(off[:, 0:1].abs(), off[:, 1:2].abs())
         if not history:
-            return vis, current
-        hist = self.sample.to(device=device, dtype=sdt)
+            return vis, current, d_cur.to(dtype) if state else None, torch.zeros_like(vis, dtype=torch.bool) \
+                if state else None
+        hist = hist.to(device=device, dtype=sdt)
         b, _, h, w = vis.shape
         if taps.identity:
             best = hist
@@ -936,13 +1076,13 @@ class PixelCorrectShadows(TemporalTechnique):
                 idx = torch.where(better, index[:, i:i + 1], idx)
             idx = idx.to(device).reshape(b, 1, -1).expand(b, 3, -1)
             best = torch.gather(hist.reshape(b, 3, -1), 2, idx).reshape(b, 3, h, w)
-        off = test.offset[:, :2].to(device=device, dtype=sdt)
         # max-norm distances, texels (conf is monotone in them): the stored sample's from q = current + off
         near = (best[:, :2] - current[:, :2] - off).abs_()
         d_best = torch.maximum(near[:, 0:1], near[:, 1:2])
-        closer = d_best < torch.maximum(off[:, 0:1].abs(), off[:, 1:2].abs())
+        closer = d_best < d_cur
         facing = test.facing[:, :1].to(device) if test.facing is not None else test.inside[:, :1].to(device)
         use = closer & facing & valid & test.inside[:, :1].to(device)
+        dist = torch.where(use, d_best, d_cur).to(dtype) if state else None
         # the slope term of the bias scales with the sample's reach (on a plane the depth changes by at most
         # reach * footprint * tan(theta) between the point and the sample; the reach is at most sqrt(2) d_best,
         # and the test's is sqrt(2) / 2); the constant term stays
@@ -950,20 +1090,21 @@ class PixelCorrectShadows(TemporalTechnique):
         slope = (test.bias[:, :1].to(device=device, dtype=sdt) - const).mul_(d_best.mul_(2.0).clamp_max_(1.0))
         recv = test.depth[:, :1].to(device=device, dtype=sdt) - const - slope
         lit = (recv <= best[:, 2:3]).to(dtype)
-        return torch.where(use, lit, vis), torch.where(use, best, current)
+        return torch.where(use, lit, vis), torch.where(use, best, current), dist, use if state else None
 
-    def _native_nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps) -> bool:
+    def _native_nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, hist) -> bool:
         """True when :meth:`_nearest` may run as the compiled kernel: every tensor it reads on the CPU,
         without gradient, of the output's float32 / float64 dtype (else the torch code, its reference)."""
         dtype = vis.dtype
         if dtype not in (torch.float32, torch.float64) or test.offset.dtype != dtype:
             return False
-        if taps is not None and (self.sample.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
+        if taps is not None and (hist.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
             return False
-        return kernels.usable(vis, test.offset, samples.depth, None if taps is None else self.sample,
+        return kernels.usable(vis, test.offset, samples.depth, None if taps is None else hist,
                               None if taps is None or taps.identity else taps.weight)
 
-    def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
+    def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
+                        hist: torch.Tensor, state: bool):
         """:meth:`_nearest` by ``tctorch.core.kernels.shadow_nearest`` (the same bits, one pass)."""
         dtype = vis.dtype
         b, _, h, w = vis.shape
@@ -971,14 +1112,16 @@ class PixelCorrectShadows(TemporalTechnique):
         flat = samples.depth.to(dtype).contiguous()
         facing = test.facing if test.facing is not None else test.inside
         identity = taps is not None and bool(taps.identity)
-        hist = None if taps is None else self.sample.contiguous()
+        hist = None if taps is None else hist.contiguous()
         index = None if taps is None or identity else taps.index.contiguous()
         weight = None if taps is None or identity else taps.weight.contiguous()
         out = torch.empty_like(vis, memory_format=torch.contiguous_format)
         sample = torch.empty(b, 3, h, w, dtype=dtype)
+        dist = torch.empty(b, 1, h, w, dtype=dtype) if state else None
+        kept = torch.empty(b, 1, h, w, dtype=torch.bool) if state else None
         kernels.shadow_nearest(test.texel[:, :1].contiguous(), test.offset[:, :2].contiguous(),
                                test.inside[:, :1].contiguous(), facing[:, :1].contiguous(), valid.contiguous(),
                                test.bias[:, :1].contiguous(), test.footprint[:, :1].contiguous(),
                                test.depth[:, :1].contiguous(), vis.contiguous(), flat, samples.width, jit, hist,
-                               index, weight, identity, float(self.settings.bias.constant), out, sample)
-        return out, sample
+                               index, weight, identity, float(self.settings.bias.constant), out, sample, dist, kept)
+        return out, sample, dist, kept

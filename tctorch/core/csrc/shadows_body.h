@@ -11,7 +11,9 @@
        largest weight (the first of equal ones), when the pixel may use history (valid, inside, facing);
      use = that, and max(|s_x - c_x - off_x|, |s_y - c_y - off_y|) < max(|off_x|, |off_y|);
      out = use ? (depth - cbias * foot - (bias - cbias * foot) * min(2 d, 1) <= s_d) : vis;
-     sample = use ? s : c.
+     sample = use ? s : c;
+     dist = use ? d : max(|off_x|, |off_y|) (the max-norm distance of the stored sample from the pixel's own
+       map coordinate, texels), kept = use; dist and kept NULL: not written.
    hist NULL: no history (use = 0). A tap index outside the previous plane [0, PHW) uses no history. */
 
 void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t Bm, int64_t Bj, int64_t K,
@@ -21,7 +23,7 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
                          const T_* restrict depth, const T_* restrict vis, const T_* restrict map,
                          const T_* restrict jit, const T_* restrict hist, const int64_t* restrict index,
                          const T_* restrict weight, double cbias_d, T_* restrict out, T_* restrict sample,
-                         int64_t r0, int64_t r1) {
+                         T_* restrict dist, uint8_t* restrict kept, int64_t r0, int64_t r1) {
     const T_ cbias = (T_)cbias_d, one = (T_)1, two = (T_)2;
     const int64_t rows = (HW + 1023) / 1024; /* the "rows" _run splits: blocks of 1024 pixels per batch element */
     for (int64_t br = r0; br < r1; ++br) {
@@ -34,7 +36,7 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
             const int64_t t = texel[o1 + p];
             const T_ cx = (T_)(t % ws) + jx, cy = (T_)(t / ws) + jy, cd = mb[t];
             int use = 0;
-            T_ sx = cx, sy = cy, sd = cd, lit = 0;
+            T_ sx = cx, sy = cy, sd = cd, lit = 0, dsel = 0;
             if (hist && valid[o1 + p] && inside[o1 + p] && facing[o1 + p]) {
                 int64_t q = p;
                 if (!identity) {
@@ -54,6 +56,7 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
                     const T_ ax = FABS_(ox), ay = FABS_(oy);
                     if (d < (ax > ay ? ax : ay)) {
                         const T_ c = cbias * foot[o1 + p];
+                        dsel = d;
                         d = d * two;
                         if (d > one) d = one;
                         const T_ slope = (bias[o1 + p] - c) * d;
@@ -65,6 +68,14 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
                 }
             }
             out[o1 + p] = use ? lit : vis[o1 + p];
+            if (dist) {
+                if (!use) {
+                    const T_ ax = FABS_(off[o2 + p]), ay = FABS_(off[o2 + HW + p]);
+                    dsel = ax > ay ? ax : ay;
+                }
+                dist[o1 + p] = dsel;
+                kept[o1 + p] = (uint8_t)use;
+            }
             sample[o3 + p] = sx;
             sample[o3 + HW + p] = sy;
             sample[o3 + 2 * HW + p] = sd;
