@@ -46,7 +46,8 @@ The skips, each a field of :class:`PipelineSettings`, each decided from the fram
 * Background pixels (``hit`` False) show no surface: they are never in the shade mask, and the cache
   takes 0 there.
 * Techniques that keep pixels without new work report it in a ``reused`` attribute (TemporalSSAO on a
-  static frame: its pixels at the sample cap); the record keeps it per technique.
+  static frame: its pixels at the sample cap; PixelCorrectShadows: its settled pixels), and why in an
+  optional ``reused_reason``; the record keeps both per technique.
 
 With a skip off the techniques do all their work: ``scene_static = False`` forces TSSAO's invalidation
 over the whole image and its sampling on static frames, and every surface pixel is shaded.
@@ -349,7 +350,8 @@ class FramePipeline:
             reused = getattr(t, "reused", 0)
             if reused:
                 rec.reused[name] = int(reused)
-                rec.skipped[f"{name} samples"] = f"{int(reused)} pixels kept: static frame, history at its cap"
+                why = getattr(t, "reused_reason", "static frame, history at its cap")
+                rec.skipped[f"{name} samples"] = f"{int(reused)} pixels kept: {why}"
         rec.tap_sets = self._count_tap_sets(frame)
         rec.tap_settings = len(self._tap_settings())
         if rec.tap_sets > max(rec.tap_settings, 1):

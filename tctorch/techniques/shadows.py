@@ -17,7 +17,8 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
 * :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3), frame 0 at the texel centre).
 * :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
   the frame protocol: ``update(frame, shadow_map or a cube map's six faces)`` -> ``(B, 1, H, W)``
-  shadow in [0, 1].
+  shadow in [0, 1]; on frames where nothing moves it re-tests only the pixels whose state has not
+  settled (``settle``; ``reused`` counts the others).
 
 Texel geometry. The map's camera projects a world point to continuous image coordinates ``q``
 (pixels, unjittered, :meth:`Camera.world_to_pixel`). The map was rendered with the camera's jitter
@@ -678,6 +679,36 @@ class PixelCorrectShadows(TemporalTechnique):
        since the previous frame (its ``position`` against the previous frame's, fetched through the
        taps) drops its history too. Both tests are skipped for a frame made with ``scene_static=True``.
 
+    Settled pixels (``settle``, on by default; ``update="nearest"`` only, the other updates ignore it):
+    held still, a pixel's kept sample changes only where a new jittered map's sample lies nearer to
+    its map coordinate, and its output only where that flips its test, so most pixels need no test
+    at all. A frame *qualifies* when nothing moves: ``frame.scene_static`` is True, the reprojection
+    taps are the identity (the core's static test: camera and every motion still), every map has
+    the previous frame's light view (:meth:`ShadowMap.same_view`; the jitter differs) and the
+    history is this view's. On such a frame only the unsettled hit pixels and the periodic refresh
+    (:func:`tctorch.core.accumulate.refresh_mask` of ``refresh_fraction``: every pixel once in any
+    ``ceil(1 / refresh_fraction)`` consecutive frames) are tested: their G-buffer rows are gathered
+    into ``(B, C, 1, N)`` images, tested and selected as above, and scattered back, so the work
+    shrinks with their count; every other pixel keeps its output and its sample. A hit pixel is
+    settled when
+
+    a. its output came from its kept sample (not from that frame's) and the sample lies within
+       ``settle_distance`` texels (max-norm) of the pixel's own map coordinate: a new map's sample
+       replaces it with probability below ``(2 settle_distance)^2`` per frame, and wherever none
+       does, keeping the output is exactly what the test would give; or
+    b. its last ``settle_frames`` tests, on consecutive qualifying frames, agreed: each frame's own
+       single-sample test equalled the output and the output did not change (samples all around the
+       pixel fell on one side of every edge near it; 0 switches this rule off).
+
+    Rule b is the one that is not exact (an edge the pixel's samples have not straddled yet): the
+    refresh tests the pixel again and a disagreeing test restarts its streak; rule a alone would
+    settle few pixels within a jitter cycle (``benchmarks/shadow_settle.py`` measures both rules,
+    their parameters and the cost). Background pixels are never tested (their output is 0). A frame
+    that does not qualify tests every pixel and restarts every streak. Camera-only motion does not
+    qualify: a pixel's receiver point moves with the camera, and whether its reprojected sample is
+    near its own map coordinate takes that point's projection, the very test the skip saves. The
+    pixels kept untested are counted in :attr:`reused` (``FramePipeline``'s record shows them).
+
     Point lights: each pixel is decided by one face of the cube map, the face of its dominant
     axis (:func:`point_light_visibility`'s rule), with that face's test, texel offset and
     confidence; ``update="nearest"`` reads the faces laid side by side, ``CUBE_GAP`` empty texel
@@ -713,7 +744,14 @@ class PixelCorrectShadows(TemporalTechnique):
     ``f (Ws + CUBE_GAP)`` to ``x``) and depth (world units)),
     ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving occluder or receiver),
     ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``: the summed
-    confidence ``W``).
+    confidence ``W``). With ``settle`` (``"nearest"``): ``reused`` (int, hit pixels kept untested this
+    frame), ``tested`` (``(B, 1, H, W)`` bool, the pixels a qualifying frame tested; None where every
+    pixel was), ``settled`` (``(B, 1, H, W)`` bool, the pixels the next qualifying frame may keep),
+    ``distance`` (``(B, 1, H, W)`` the max-norm distance, texels, of the stored sample from the
+    pixel's own map coordinate), ``kept`` (``(B, 1, H, W)`` bool, the output came from the stored
+    sample) and ``agree`` (``(B, 1, H, W)`` uint8, the streak of agreeing tests); on a qualifying
+    frame these buffers and ``sample`` change in place, and ``test`` holds the tested pixels only, as
+    ``(B, 1, 1, N)`` rows in raster order (per batch element; a shorter one repeats its first pixel).
 
     Args:
         settings: :class:`PixelCorrectSettings`, or keyword overrides of its fields.
@@ -721,6 +759,7 @@ class PixelCorrectShadows(TemporalTechnique):
     """
 
     settings_class = PixelCorrectSettings
+    reused_reason = "static frame, settled pixels not re-tested"  # FramePipeline's record of the reused pixels
 
     def __init__(self, settings: PixelCorrectSettings | None = None, *, dtype: torch.dtype | None = None,
                  device=None, **overrides):

@@ -597,3 +597,179 @@ def test_nearest_kernel_is_the_torch_code(isa, dtype):
         assert a.dtype == dtype and sa.dtype == dtype
         assert torch.equal(a, b) and torch.equal(sa, sb) and va == vb
     assert all(v for _, _, v in runs[0][1:])  # every later frame used some history
+
+
+# ------------------------------------------------------------------------------ settled pixels (settle)
+def settled_floor(jit, h=6, w=8, seed=7, dtype=torch.float64):
+    """A tilted floor (slope 0.3: a slope bias that depends on the sample's distance) whose first ``h // 2``
+    rows of points lie exactly on samples of a map jittered by ``jit`` (texels: those pixels settle by
+    their distance once they keep it) and the rest at random; the occluder's edge runs through both."""
+    p, _ = floor_points(h, w, seed=seed, dtype=dtype)
+    scale = WS / EXTENT
+    rows = h // 2
+    k = torch.arange(w, dtype=dtype) % 8 + 4  # columns 4 .. 11, across the occluder's edge at 6 and 10
+    i = torch.arange(rows, dtype=dtype)[:, None] * 2 + 5  # rows 5, 7, 9
+    p[0, 0, :rows] = (k + 0.5 + jit[0] - WS / 2) / scale
+    p[0, 2, :rows] = ((i + 0.5 + jit[1] - HS / 2) / scale).expand(rows, w)
+    p[:, 1] = 0.3 * p[:, 0]
+    n = torch.zeros_like(p)
+    n[:, 0], n[:, 1] = -0.3, 1.0
+    return floor_gbuffer(p, n / torch.linalg.vector_norm(n, dim=1, keepdim=True)), rows
+
+
+def run_static(gb, jitters, dtype=torch.float64, **settings):
+    """Static frames (``scene_static=True``, still motion) of the occluder map at ``jitters``: the outputs
+    and the technique."""
+    stream, pcs, outs = FrameStream(), PixelCorrectShadows(**settings), []
+    for jit in jitters:
+        outs.append(pcs.update(stream.next(gb, scene_static=True), occluder_map(jit, dtype=dtype)))
+    return outs, pcs
+
+
+def test_settled_skip_equals_the_full_test_where_the_kept_samples_are_settled():
+    """Pixels that lie on a sample of frame 1's map keep it from frame 2 on (no later jitter comes as near):
+    settled by their distance, they are not re-tested and their output is the no-skip run's, frame by
+    frame; the other pixels are tested (rule b off) and agree too."""
+    jitters = [map_jitter(k) for k in range(12)]
+    gb, rows = settled_floor(jitters[1])
+    on, pcs = run_static(gb, jitters, settle_frames=0, refresh_fraction=0.25)
+    off, ref = run_static(gb, jitters, settle=False)
+    for a, b in zip(on, off, strict=True):
+        assert torch.equal(a, b)
+    assert 0.0 < float(on[-1].mean()) < 1.0 and ref.settled is None
+    # the exact rows: kept, at distance ~0, settled; each later frame re-tests only the refreshed ones
+    assert bool(pcs.kept[0, 0, :rows].all()) and float(pcs.distance[0, 0, :rows].max()) < 1e-9
+    assert bool(pcs.settled[0, 0, :rows].all())
+    assert pcs.reused >= rows * 8 * 3 // 4 - 2 and int(pcs.tested.sum()) + pcs.reused == 6 * 8
+    torch.testing.assert_close(pcs.sample, ref.sample, rtol=0, atol=0)
+
+
+def test_settled_refresh_reaches_every_pixel_within_its_period():
+    """Every pixel settled (by its distance): each frame tests exactly the refresh pattern, and any
+    ``ceil(1 / refresh_fraction)`` consecutive frames test every pixel."""
+    from tctorch.core.accumulate import refresh_mask
+
+    jitters = [map_jitter(k) for k in range(11)]
+    gb, rows = settled_floor(jitters[1], h=8, w=8)
+    gb = GBuffer(**{k: v[:, :, :rows] for k, v in gb.items()})  # the exact rows only
+    stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=0, refresh_fraction=0.3)
+    seen = torch.zeros(1, 1, rows, 8, dtype=torch.bool)
+    for k, jit in enumerate(jitters):
+        frame = stream.next(gb, scene_static=True)
+        pcs.update(frame, occluder_map(jit))
+        if k >= 3:  # from the frame after the pixels took frame 1's samples as kept ones
+            assert bool(pcs.settled.all())
+            assert torch.equal(pcs.tested, refresh_mask((1, rows, 8), frame.index, 0.3))
+            if k >= len(jitters) - 4:
+                seen |= pcs.tested
+    assert bool(seen.all())
+
+
+def test_settled_compaction_is_the_full_test_at_the_tested_pixels():
+    """A batch of two with different tested sets: the gathered rows' test (``test``) is the full
+    frame's test at those pixels, bit for bit, and the output there is the selection of the full path."""
+    p, n = floor_points(10, 12, seed=9)
+    p = torch.cat([p, p.flip(-1)])
+    n = torch.cat([n, n])
+    gb = floor_gbuffer(p, n)
+    gb = GBuffer(**{**dict(gb.items()), "hit": gb.hit.clone()})
+    gb.hit[1, 0, :4] = False  # background in the second element: never tested
+    stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=2, refresh_fraction=0.2)
+    for k in range(6):
+        jit = map_jitter(k)
+        frame = stream.next(gb, scene_static=True)
+        prev_sample = None if pcs.sample is None else pcs.sample.clone()
+        out = pcs.update(frame, occluder_map(jit))
+        if k < 3:
+            continue
+        tested = pcs.tested
+        assert tested is not None and not bool((tested & ~gb.hit).any())
+        counts = tested.reshape(2, -1).sum(1)
+        assert counts[0] != counts[1] and pcs.reused == int(gb.hit.sum() - counts.sum())
+        full = shadow_test(gb, occluder_map(jit))
+        for bi in range(2):
+            idx = tested[bi, 0].reshape(-1).nonzero()[:, 0]
+            m = idx.numel()
+            for name in ("visibility", "offset", "inside", "texel", "bias", "footprint", "depth", "facing"):
+                got = getattr(pcs.test, name)[bi, :, 0, :m]
+                want = getattr(full, name)[bi].reshape(getattr(full, name).shape[1], -1)[:, idx]
+                assert torch.equal(got, want), name
+            # the full path's selection, with the same history, at the tested pixels
+            ref = PixelCorrectShadows(settle=False)
+            o, _, _, _ = ref._nearest(full, ref._samples((occluder_map(jit),)), full.visibility, frame.taps(
+                ref.settings.reproject), frame.taps(ref.settings.reproject).valid, prev_sample)
+            assert torch.equal(out[bi, 0].reshape(-1)[idx], o[bi, 0].reshape(-1)[idx])
+
+
+def test_settle_settings_are_checked():
+    s = PixelCorrectSettings()
+    assert s.settle and s.settle_frames == 8 and s.settle_distance == 0.0625 and s.refresh_fraction == 1 / 16
+    for bad in (dict(settle=1), dict(settle_distance=-0.1), dict(settle_distance=0.6),
+                dict(settle_distance=float("nan")), dict(settle_frames=-1), dict(settle_frames=255),
+                dict(settle_frames=2.0), dict(refresh_fraction=0.0), dict(refresh_fraction=1.5)):
+        with pytest.raises((SettingsError, DTypeError)):
+            PixelCorrectSettings(**bad)
+
+
+def test_settled_skip_only_on_frames_where_nothing_moves():
+    """Moving motion (camera-only: scene_static True, taps not the identity), a frame not marked static,
+    one marked moving, a new light view and settle=False test every pixel; a moving frame restarts the
+    agreement streaks."""
+    gb, _ = settled_floor(map_jitter(1), h=6, w=8, dtype=torch.float32)
+    motion = torch.zeros(1, 2, 6, 8)
+    motion[:, 0] = 0.4
+    moving = floor_gbuffer(gb.position, gb.geometric_normal, motion)
+    wide = ShadowMap(torch.full((1, 1, HS, WS), FLOOR_DEPTH), Camera.orthographic_from_extent(
+        EXTENT * 1.5, WS, HS, look_at((0.0, LIGHT_Y, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))))
+    stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=2)
+    plan = [(gb, True, None)] * 4 + [(moving, True, None), (gb, None, None), (gb, False, None), (gb, True, wide),
+                                     (gb, True, None)]
+    reused = []
+    for k, (g, static, sm) in enumerate(plan):
+        pcs.update(stream.next(g, scene_static=static), occluder_map(map_jitter(k)) if sm is None else sm)
+        reused.append(pcs.reused)
+        if k >= 4:
+            assert pcs.tested is None and not bool(pcs.agree.any())
+    assert reused[3] > 0 and reused[4:] == [0] * 5
+    stream, off = FrameStream(), PixelCorrectShadows(settle=False)
+    for k in range(4):
+        off.update(stream.next(gb, scene_static=True), occluder_map(map_jitter(k)))
+        assert off.reused == 0 and off.settled is None
+
+
+def test_settled_pixels_in_the_pipeline_record():
+    """FramePipeline's record shows the shadows' reused pixels on static frames, with the reason."""
+    from tctorch.pipeline import FramePipeline
+
+    gb, _ = settled_floor(map_jitter(1), h=6, w=8, dtype=torch.float32)
+    cam = down_camera(size=(6, 8))
+    pipe = FramePipeline({"shadows": PixelCorrectShadows(settle_frames=2)})
+    for k in range(5):
+        pipe.begin(gb, cam)
+        pipe.finish(None, {"shadows": (occluder_map(map_jitter(k)),)})
+    rec = pipe.record
+    assert rec.static and rec.reused["shadows"] == pipe.techniques["shadows"].reused > 0
+    assert "settled pixels not re-tested" in rec.skipped["shadows samples"]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_settled_state_of_the_kernel_is_the_torch_code(isa, dtype):
+    """The kernel's distance and kept flags (the settled state) are the torch code's, on full frames and on
+    compacted static ones."""
+    from tctorch.core import kernels
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    gb, _ = settled_floor(map_jitter(1), h=8, w=10, dtype=dtype)
+    runs = []
+    for native_on in (False, True):
+        old = kernels.set_enabled(native_on)
+        try:
+            outs, pcs = run_static(gb, [map_jitter(k) for k in range(7)], dtype=dtype, settle_frames=2)
+            runs.append((outs, pcs.distance, pcs.kept, pcs.agree, pcs.settled, pcs.reused))
+        finally:
+            kernels.set_enabled(old)
+    (oa, *sa), (ob, *sb) = runs
+    assert all(torch.equal(a, b) for a, b in zip(oa, ob, strict=True))
+    assert all(torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b for a, b in zip(sa, sb, strict=True))
+    assert sa[-1] > 0
