@@ -280,6 +280,24 @@ def _normals(gb: GBuffer) -> torch.Tensor | None:
     return gb.geometric_normal if gb.geometric_normal is not None else gb.normal
 
 
+def _uniform(out: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: hit pixels whose 3x3 neighbourhood of hit pixels holds one value of the binary
+    ``out`` ``(B, 1, H, W)`` (no edge of the output next to them; background neighbours do not count)."""
+    lit = out > 0.5
+    return hit & ~(_dilate3(lit & hit) & _dilate3(~lit & hit))
+
+
+def _dilate3(x: torch.Tensor) -> torch.Tensor:
+    """``(..., H, W)`` bool dilated by a 3x3 square (shifted ORs: many times faster than max_pool2d on CPU)."""
+    d = x.clone()
+    d[..., 1:] |= x[..., :-1]
+    d[..., :-1] |= x[..., 1:]
+    e = d.clone()
+    e[..., 1:, :] |= d[..., :-1, :]
+    e[..., :-1, :] |= d[..., 1:, :]
+    return e
+
+
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """``depth_flat (Bm, N)`` read at ``index (B, H, W)`` (``Bm`` 1 or ``B``)."""
     b = index.shape[0]
@@ -696,18 +714,22 @@ class PixelCorrectShadows(TemporalTechnique):
        ``settle_distance`` texels (max-norm) of the pixel's own map coordinate: a new map's sample
        replaces it with probability below ``(2 settle_distance)^2`` per frame, and wherever none
        does, keeping the output is exactly what the test would give; or
-    b. its last ``settle_frames`` tests, on consecutive qualifying frames, agreed: each frame's own
-       single-sample test equalled the output and the output did not change (samples all around the
-       pixel fell on one side of every edge near it; 0 switches this rule off).
+    b. its last ``settle_frames`` tests, on consecutive qualifying frames, agreed (each frame's own
+       single-sample test equalled the output and the output did not change: samples all around the
+       pixel fell on one side of every edge near it), and no edge of the output passes next to it
+       (its 3x3 neighbourhood of hit pixels holds one value; re-evaluated every frame, so a
+       neighbour's change unsettles it); 0 switches this rule off.
 
-    Rule b is the one that is not exact (an edge the pixel's samples have not straddled yet): the
-    refresh tests the pixel again and a disagreeing test restarts its streak; rule a alone would
-    settle few pixels within a jitter cycle (``benchmarks/shadow_settle.py`` measures both rules,
-    their parameters and the cost). Background pixels are never tested (their output is 0). A frame
-    that does not qualify tests every pixel and restarts every streak. Camera-only motion does not
-    qualify: a pixel's receiver point moves with the camera, and whether its reprojected sample is
-    near its own map coordinate takes that point's projection, the very test the skip saves. The
-    pixels kept untested are counted in :attr:`reused` (``FramePipeline``'s record shows them).
+    Rule b is the one that is not exact (an edge the pixel's samples have not straddled yet, e.g. a
+    pixel just outside a shadow whose texel the shadow mostly covers, which is why the pixels next to an
+    edge of the output never settle by it): the refresh tests the pixel again and a disagreeing test
+    restarts its streak; rule a alone would settle few pixels within a jitter cycle
+    (``benchmarks/shadow_settle.py`` measures both rules, their parameters and the cost). Background
+    pixels are never tested (their output is 0). A frame that does not qualify tests every pixel and
+    restarts every streak. Camera-only motion does not qualify: a pixel's receiver point moves with the
+    camera, and whether its reprojected sample is near its own map coordinate takes that point's
+    projection, the very test the skip saves. The pixels kept untested are counted in :attr:`reused`
+    (``FramePipeline``'s record shows them).
 
     Point lights: each pixel is decided by one face of the cube map, the face of its dominant
     axis (:func:`point_light_visibility`'s rule), with that face's test, texel offset and
@@ -972,7 +994,7 @@ class PixelCorrectShadows(TemporalTechnique):
             # view or the history may have changed); a near kept sample settles its pixel at once
             self.distance, self.kept = dist, kept
             self.agree = torch.zeros(out.shape, dtype=torch.uint8, device=out.device)
-            self.settled = self._settled(gb.hit.to(out.device), dist, kept, self.agree)
+            self.settled = self._settled(gb.hit.to(out.device), dist, kept, self.agree, out)
         else:
             self.distance = self.kept = self.agree = self.settled = None
         self.tested = None
@@ -991,13 +1013,14 @@ class PixelCorrectShadows(TemporalTechnique):
         return bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size) \
             and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])
 
-    def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, H, W)`` bool: background, a kept sample within ``settle_distance`` or ``settle_frames``
-        agreeing tests (all ``(B, 1, H, W)``; any shape of rows)."""
+    def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor,
+                 out: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool (every input ``(B, 1, H, W)``): background, a kept sample within
+        ``settle_distance``, or ``settle_frames`` agreeing tests away from an edge of the output ``out``."""
         s = self.settings
         settled = ~hit | (kept & (dist < float(s.settle_distance)))
         if s.settle_frames > 0:
-            settled |= agree >= s.settle_frames
+            settled |= (agree >= s.settle_frames) & _uniform(out, hit)
         return settled
 
     def _step_settled(self, frame: Frame, maps: tuple[ShadowMap, ...]) -> torch.Tensor:
@@ -1050,12 +1073,11 @@ class PixelCorrectShadows(TemporalTechnique):
         agree = rows_of(self.agree)
         same = (out == vis) & (out == prev_out)
         agree = torch.where(same, agree.clamp_max(254) + 1, torch.zeros((), dtype=agree.dtype, device=device))
-        settled = self._settled(torch.ones_like(kept), dist, kept, agree)
         if not bool(some.all()):  # a batch element with nothing to test: write its pixel 0 back unchanged
-            out, sample, dist, kept, agree, settled = (
+            out, sample, dist, kept, agree = (
                 torch.where(some, new, rows_of(old)) for new, old in
                 ((out, self.shadow), (sample, self.sample), (dist, self.distance), (kept, self.kept),
-                 (agree, self.agree), (settled, self.settled)))
+                 (agree, self.agree)))
 
         def scatter(full: torch.Tensor, part: torch.Tensor) -> None:
             c = full.shape[1]
@@ -1064,8 +1086,10 @@ class PixelCorrectShadows(TemporalTechnique):
         # the history's own buffers change in place; the output is a new tensor (the caller may hold the last)
         self.shadow = self.shadow.clone(memory_format=torch.contiguous_format)
         for full, part in ((self.shadow, out), (self.sample, sample), (self.distance, dist), (self.kept, kept),
-                           (self.agree, agree), (self.settled, settled)):
+                           (self.agree, agree)):
             scatter(full, part)
+        # every pixel's: a tested pixel's change of output makes its settled neighbours an edge's
+        self.settled = self._settled(hit, self.distance, self.kept, self.agree, self.shadow)
         self.test = test
         return self.shadow
 
