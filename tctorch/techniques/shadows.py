@@ -701,7 +701,9 @@ class PixelCorrectShadows(TemporalTechnique):
     held still, a pixel's kept sample changes only where a new jittered map's sample lies nearer to
     its map coordinate, and its output only where that flips its test, so most pixels need no test
     at all. A frame *qualifies* when nothing moves: ``frame.scene_static`` is True, the reprojection
-    taps are the identity (the core's static test: camera and every motion still), every map has
+    taps are the identity (the core's static test: camera and every motion still), the G-buffer's
+    ``hit`` and ``position`` equal the previous frame's (a jittered still camera, which the static
+    test allows, sees other receiver points), every map has
     the previous frame's light view (:meth:`ShadowMap.same_view`; the jitter differs) and the
     history is this view's. On such a frame only the unsettled hit pixels and the periodic refresh
     (:func:`tctorch.core.accumulate.refresh_mask` of ``refresh_fraction``: every pixel once in any
@@ -1002,16 +1004,22 @@ class PixelCorrectShadows(TemporalTechnique):
 
     # ------------------------------------------------------------------ settled pixels (class notes)
     def _may_skip(self, frame: Frame, previous: Frame | None, maps: tuple[ShadowMap, ...]) -> bool:
-        """Whether this frame may keep settled pixels untested: nothing moved (``frame.scene_static`` True and
-        identity taps), the light view is the previous frame's and the settled state is this history's."""
+        """Whether this frame may keep settled pixels untested: nothing moved (``frame.scene_static`` True,
+        identity taps, the G-buffer's ``hit`` and ``position`` equal to the previous frame's), the light view
+        is the previous frame's and the settled state is this history's."""
         if previous is None or self.shadow is None or self.settled is None or frame.scene_static is not True:
             return False
         prev_maps = self._previous_maps(previous)
         if prev_maps is None or len(prev_maps) != len(maps) or not all(a.same_view(b) for a, b in zip(prev_maps, maps)):
             return False
         taps = frame.taps(self.settings.reproject)
-        return bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size) \
-            and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])
+        if not (bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size)
+                and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])):
+            return False
+        # the core's static test ignores the camera's sub-pixel jitter: a jittered still camera sees other
+        # receiver points, whose kept outputs would be another point's
+        gb, pg = frame.gbuffer, previous.gbuffer
+        return pg.position is not None and torch.equal(gb.hit, pg.hit) and torch.equal(gb.position, pg.position)
 
     def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor,
                  out: torch.Tensor) -> torch.Tensor:

@@ -713,8 +713,8 @@ def test_settle_settings_are_checked():
 
 def test_settled_skip_only_on_frames_where_nothing_moves():
     """Moving motion (camera-only: scene_static True, taps not the identity), a frame not marked static,
-    one marked moving, a new light view and settle=False test every pixel; a moving frame restarts the
-    agreement streaks."""
+    one marked moving, a new light view, receivers moved without motion (a jittered still camera) and
+    settle=False test every pixel; a moving frame restarts the agreement streaks."""
     gb, _ = settled_floor(map_jitter(1), h=6, w=8, dtype=torch.float32)
     motion = torch.zeros(1, 2, 6, 8)
     motion[:, 0] = 0.4
@@ -722,15 +722,16 @@ def test_settled_skip_only_on_frames_where_nothing_moves():
     wide = ShadowMap(torch.full((1, 1, HS, WS), FLOOR_DEPTH), Camera.orthographic_from_extent(
         EXTENT * 1.5, WS, HS, look_at((0.0, LIGHT_Y, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))))
     stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=2)
-    plan = [(gb, True, None)] * 4 + [(moving, True, None), (gb, None, None), (gb, False, None), (gb, True, wide),
-                                     (gb, True, None)]
+    shifted = floor_gbuffer(gb.position + torch.tensor([0.01, 0.0, 0.0]).view(1, 3, 1, 1), gb.geometric_normal)
+    plan = [(gb, True, None)] * 4 + [(shifted, True, None), (moving, True, None), (gb, None, None), (gb, False, None),
+                                     (gb, True, wide), (gb, True, None)]
     reused = []
     for k, (g, static, sm) in enumerate(plan):
         pcs.update(stream.next(g, scene_static=static), occluder_map(map_jitter(k)) if sm is None else sm)
         reused.append(pcs.reused)
         if k >= 4:
             assert pcs.tested is None and not bool(pcs.agree.any())
-    assert reused[3] > 0 and reused[4:] == [0] * 5
+    assert reused[3] > 0 and reused[4:] == [0] * 6
     stream, off = FrameStream(), PixelCorrectShadows(settle=False)
     for k in range(4):
         off.update(stream.next(gb, scene_static=True), occluder_map(map_jitter(k)))
