@@ -10,8 +10,8 @@ Writes ``benchmarks/results/shadow_settle[_quick].json`` and ``.png``. One torch
   scene held at frame 0 (its G-buffer and ``data_gen.reference.hard_shadow`` truth made once), maps of
   ``--map`` texels jittered by ``map_jitter(frame)``; every variant updates on the same frame (marked
   ``scene_static=True``) with the same map: ``off`` (``settle=False``, the reference), ``on`` (the
-  defaults) and variants of the settled test (``distance only``: ``settle_frames=0``; ``agreement
-  only``: ``settle_distance=0``; other streak lengths, distances and refresh shares). Per frame: mean
+  defaults: rule b, ``settle_frames=8``, rule a off) and variants of the settled test (other streak
+  lengths; rule a as well, ``+ tau=...``; rule a alone, ``tau=1/16 only``; another refresh share). Per frame: mean
   ``|f - truth|`` over hit pixels and over the edge band (hit pixels within 2 px of a truth edge),
   the pixels whose output differs from ``off``'s, and the share of hit pixels kept untested
   (``reused``). The tolerance the default must meet (``TOLERANCE``): at every frame, its hit-pixel
@@ -48,15 +48,16 @@ FULL = dict(width=640, height=360, frames=60, map=1024, scenes=("orbit", "cornel
 QUICK = dict(width=320, height=180, frames=24, map=1024, scenes=("orbit",))
 VARIANTS = {
     "off": dict(settle=False),
-    "on": {},
-    "distance only": dict(settle_frames=0),
-    "agreement only": dict(settle_distance=0.0),
+    "on": {},  # the defaults: rule b (8 agreeing tests away from an output edge), rule a off
     "k=4": dict(settle_frames=4),
     "k=16": dict(settle_frames=16),
-    "tau=1/8": dict(settle_distance=0.125),
+    "+ tau=1/32": dict(settle_distance=1.0 / 32.0),  # rule a as well
+    "+ tau=1/16": dict(settle_distance=1.0 / 16.0),
+    "+ tau=1/8": dict(settle_distance=1.0 / 8.0),
+    "tau=1/16 only": dict(settle_distance=1.0 / 16.0, settle_frames=0),  # rule a alone
     "refresh 1/32": dict(refresh_fraction=1.0 / 32.0),
 }
-TOLERANCE = 2e-4  # mean |f - truth| over hit pixels: on vs off, per frame (~1 pixel in 5,000 flipped)
+TOLERANCE = 1e-4  # mean |f - truth| over hit pixels: on vs off, per frame (1 pixel in 10,000 flipped)
 STEADY = 16  # frames: the pipeline benchmark's steady span starts here (2 x its cache cap)
 SCALING = (1.0, 0.5, 0.25, 0.125, 0.0625, 1.0 / 32.0, 1.0 / 64.0)  # refresh shares of the scaling row
 REPEATS = 5

@@ -109,8 +109,8 @@ DEFAULT_BLUR_TOLERANCE = 0.05  # px^2: the resampling blur a history may gather 
 #                                edge band's pixel quantisation)
 DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
 UPDATES = ("ema", "weighted", "nearest")
-DEFAULT_SETTLE_DISTANCE = 0.0625  # texels (max-norm): a kept sample this near its pixel's own map coordinate is
-#                                  replaced by a new map's with probability < (2 * 0.0625)^2 = 1/64 per frame
+DEFAULT_SETTLE_DISTANCE = 0.0  # texels (max-norm): rule a off; the pixels it would add lie at edges, where the nearer
+#                              sample it gives up is what corrects the output (PixelCorrectShadows, settled pixels)
 DEFAULT_SETTLE_FRAMES = 8  # consecutive static tests agreeing with the output that settle a pixel (no edge near)
 SETTLE_FRAMES_MAX = 254  # the agreement streak is counted in a uint8, saturating at 255
 
@@ -635,6 +635,7 @@ class PixelCorrectSettings:
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
     settle: bool = True  # update="nearest", static frames: re-test only the unsettled (and refreshed) pixels
     settle_distance: float = DEFAULT_SETTLE_DISTANCE  # texels: a kept sample nearer than this settles its pixel
+    #                                                   (rule a; 0: off)
     settle_frames: int = DEFAULT_SETTLE_FRAMES  # a pixel whose last this many tests agreed settles (0: never)
     refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of settled pixels re-tested per static frame
 
@@ -715,23 +716,25 @@ class PixelCorrectShadows(TemporalTechnique):
     a. its output came from its kept sample (not from that frame's) and the sample lies within
        ``settle_distance`` texels (max-norm) of the pixel's own map coordinate: a new map's sample
        replaces it with probability below ``(2 settle_distance)^2`` per frame, and wherever none
-       does, keeping the output is exactly what the test would give; or
+       does, keeping the output is exactly what the test would give (off by default, 0: see below); or
     b. its last ``settle_frames`` tests, on consecutive qualifying frames, agreed (each frame's own
        single-sample test equalled the output and the output did not change: samples all around the
        pixel fell on one side of every edge near it), and no edge of the output passes next to it
        (its 3x3 neighbourhood of hit pixels holds one value; re-evaluated every frame, so a
        neighbour's change unsettles it); 0 switches this rule off.
 
-    Rule b is the one that is not exact (an edge the pixel's samples have not straddled yet, e.g. a
-    pixel just outside a shadow whose texel the shadow mostly covers, which is why the pixels next to an
-    edge of the output never settle by it): the refresh tests the pixel again and a disagreeing test
-    restarts its streak; rule a alone would settle few pixels within a jitter cycle
-    (``benchmarks/shadow_settle.py`` measures both rules, their parameters and the cost). Background
-    pixels are never tested (their output is 0). A frame that does not qualify tests every pixel and
-    restarts every streak. Camera-only motion does not qualify: a pixel's receiver point moves with the
-    camera, and whether its reprojected sample is near its own map coordinate takes that point's
-    projection, the very test the skip saves. The pixels kept untested are counted in :attr:`reused`
-    (``FramePipeline``'s record shows them).
+    Rule b is not exact (an edge the pixel's samples have not straddled yet, e.g. a pixel just outside a
+    shadow whose texel the shadow mostly covers, which is why the pixels next to an edge of the output
+    never settle by it): the refresh tests the pixel again and a disagreeing test restarts its streak.
+    Rule a is exact only until a nearer sample arrives, and the pixels it adds to rule b's are the ones
+    at edges, where that nearer sample is what corrects the output: ``benchmarks/shadow_settle.py``
+    measures both rules, their parameters and the cost, and finds rule a costing accuracy on the finely
+    detailed scene while saving little, hence its default 0 (off). Background pixels are never tested
+    (their output is 0). A frame that does not qualify tests every pixel and restarts every streak.
+    Camera-only motion does not qualify: a pixel's receiver point moves with the camera, and whether its
+    reprojected sample is near its own map coordinate takes that point's projection, the very test the
+    skip saves. The pixels kept untested are counted in :attr:`reused` (``FramePipeline``'s record shows
+    them).
 
     Point lights: each pixel is decided by one face of the cube map, the face of its dominant
     axis (:func:`point_light_visibility`'s rule), with that face's test, texel offset and

@@ -632,7 +632,7 @@ def test_settled_skip_equals_the_full_test_where_the_kept_samples_are_settled():
     frame; the other pixels are tested (rule b off) and agree too."""
     jitters = [map_jitter(k) for k in range(12)]
     gb, rows = settled_floor(jitters[1])
-    on, pcs = run_static(gb, jitters, settle_frames=0, refresh_fraction=0.25)
+    on, pcs = run_static(gb, jitters, settle_frames=0, settle_distance=0.0625, refresh_fraction=0.25)
     off, ref = run_static(gb, jitters, settle=False)
     for a, b in zip(on, off, strict=True):
         assert torch.equal(a, b)
@@ -652,7 +652,7 @@ def test_settled_refresh_reaches_every_pixel_within_its_period():
     jitters = [map_jitter(k) for k in range(11)]
     gb, rows = settled_floor(jitters[1], h=8, w=8)
     gb = GBuffer(**{k: v[:, :, :rows] for k, v in gb.items()})  # the exact rows only
-    stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=0, refresh_fraction=0.3)
+    stream, pcs = FrameStream(), PixelCorrectShadows(settle_frames=0, settle_distance=0.0625, refresh_fraction=0.3)
     seen = torch.zeros(1, 1, rows, 8, dtype=torch.bool)
     for k, jit in enumerate(jitters):
         frame = stream.next(gb, scene_static=True)
@@ -703,7 +703,7 @@ def test_settled_compaction_is_the_full_test_at_the_tested_pixels():
 
 def test_settle_settings_are_checked():
     s = PixelCorrectSettings()
-    assert s.settle and s.settle_frames == 8 and s.settle_distance == 0.0625 and s.refresh_fraction == 1 / 16
+    assert s.settle and s.settle_frames == 8 and s.settle_distance == 0.0 and s.refresh_fraction == 1 / 16
     for bad in (dict(settle=1), dict(settle_distance=-0.1), dict(settle_distance=0.6),
                 dict(settle_distance=float("nan")), dict(settle_frames=-1), dict(settle_frames=255),
                 dict(settle_frames=2.0), dict(refresh_fraction=0.0), dict(refresh_fraction=1.5)):
@@ -766,7 +766,8 @@ def test_settled_state_of_the_kernel_is_the_torch_code(isa, dtype):
     for native_on in (False, True):
         old = kernels.set_enabled(native_on)
         try:
-            outs, pcs = run_static(gb, [map_jitter(k) for k in range(7)], dtype=dtype, settle_frames=2)
+            outs, pcs = run_static(gb, [map_jitter(k) for k in range(7)], dtype=dtype, settle_frames=2,
+                                   settle_distance=0.0625)
             runs.append((outs, pcs.distance, pcs.kept, pcs.agree, pcs.settled, pcs.reused))
         finally:
             kernels.set_enabled(old)
