@@ -1046,9 +1046,10 @@ class PixelCorrectShadows(TemporalTechnique):
         taps = frame.taps(s.reproject)
         todo = hit & (~self.settled | refresh_mask((b, h, w), frame.index, s.refresh_fraction, device))
         flat = todo.reshape(b, -1)
-        counts = flat.sum(1)
-        n = int(counts.max())
-        self.reused = int(hit.sum()) - int(counts.sum())
+        found = [flat[bi].nonzero()[:, 0] for bi in range(b)]  # per batch element, in raster order
+        counts = [int(r.numel()) for r in found]
+        n = max(counts)
+        self.reused = int(hit.sum()) - sum(counts)
         self.tested = todo
         frame.remember(self._memo_key, maps)
         self.changed = torch.zeros_like(hit)
@@ -1057,15 +1058,17 @@ class PixelCorrectShadows(TemporalTechnique):
         if n == 0:
             self.test = None
             return self.shadow
-        # per batch element its tested pixels in raster order, padded with its first (or pixel 0: its output
-        # and state are then written back unchanged)
-        index = torch.zeros(b, n, dtype=torch.int64, device=device)
-        for bi in range(b):
-            rows = flat[bi].nonzero()[:, 0]
-            if rows.numel():
-                index[bi, :rows.numel()] = rows
-                index[bi, rows.numel():] = rows[0]
-        some = (counts > 0).view(b, 1, 1, 1)
+        # per batch element its tested pixels, padded with its first (or pixel 0: its output and state are then
+        # written back unchanged)
+        if b == 1:
+            index = found[0][None]
+        else:
+            index = torch.zeros(b, n, dtype=torch.int64, device=device)
+            for bi, rows in enumerate(found):
+                if rows.numel():
+                    index[bi, :rows.numel()] = rows
+                    index[bi, rows.numel():] = rows[0]
+        some = torch.tensor(counts, device=device).view(b, 1, 1, 1) > 0
 
         def rows_of(x: torch.Tensor | None) -> torch.Tensor | None:
             if x is None:
