@@ -408,3 +408,34 @@ def test_pixel_correct_with_a_point_light(box_scene):
         pcs.update(stream.next(gb, cam), odd)
     with pytest.raises(DTypeError, match="ShadowMap"):
         pcs.update(stream.next(gb, cam), "faces")
+
+
+def test_pixel_correct_settled_skip_with_a_point_light(box_scene):
+    """A point light's cube map held still (frames marked static): the settled-pixel skip tests the
+    unsettled and refreshed pixels only, their gathered test is the full cube-map test there (the deciding
+    face's), and the output stays within a few pixels of the no-skip run's, never worse against the truth."""
+    r, cam, gb = box_scene
+    light = PointLight((0.4, 3.5, 0.3))
+    truth = hard_shadow(r, gb, light, 0.0)
+    size, frames = 24, 6
+    cubes = [r.cube_shadow_maps(light, 0.0, size, jitter=map_jitter(k)) for k in range(frames)]
+    runs = {}
+    for settle in (True, False):
+        stream, pcs, outs = FrameStream(), PixelCorrectShadows(settle=settle, settle_frames=2), []
+        for k, faces in enumerate(cubes):
+            outs.append(pcs.update(stream.next(gb, cam, scene_static=True), faces))
+            if settle and k == frames - 1:
+                assert pcs.reused > 0.5 * int(gb.hit.sum())
+                idx = pcs.tested[0, 0].reshape(-1).nonzero()[:, 0]
+                full = PixelCorrectShadows(settle=False)._light_test(gb.position, gb.geometric_normal, gb.hit,
+                                                                     tuple(faces))[0]
+                for name in ("visibility", "offset", "texel", "inside"):
+                    got = getattr(pcs.test, name)[0, :, 0, :idx.numel()]
+                    want = getattr(full, name)[0].reshape(getattr(full, name).shape[1], -1)[:, idx]
+                    assert torch.equal(got, want), name
+        runs[settle] = outs
+    hit = gb.hit
+    for a, b in zip(runs[True], runs[False], strict=True):
+        assert int((a != b).sum()) <= 0.001 * int(hit.sum())
+    err_on, err_off = (float(mean_abs_error(runs[s][-1], truth, hit)) for s in (True, False))
+    assert err_on <= err_off + 2.0 / int(hit.sum()), (err_on, err_off)
