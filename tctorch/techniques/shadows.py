@@ -287,6 +287,28 @@ def _uniform(out: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
     return hit & ~(_dilate3(lit & hit) & _dilate3(~lit & hit))
 
 
+def _neighbours(lin: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """``(N, 9)`` int64 the flat indices (into ``(B * H * W)``) of the 3x3 neighbourhoods of the pixels of
+    flat indices ``lin`` ``(N,)``; -1 beyond the image."""
+    p = lin % (h * w)
+    i, j = torch.div(p, w, rounding_mode="floor")[:, None], (p % w)[:, None]
+    d = torch.tensor([-1, 0, 1], dtype=lin.dtype, device=lin.device)
+    ni, nj = (i + d.repeat_interleave(3)), (j + d.repeat(3))
+    out = (lin - p)[:, None] + ni * w + nj
+    return torch.where((ni >= 0) & (ni < h) & (nj >= 0) & (nj < w), out, torch.full_like(out, -1))
+
+
+def _uniform_at(out: torch.Tensor, hit: torch.Tensor, lin: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """:func:`_uniform` at the pixels of flat indices ``lin`` ``(N,)`` only (``out``, ``hit`` flat
+    ``(B * H * W)``): ``(N,)`` bool."""
+    near = _neighbours(lin, h, w)
+    inside = near >= 0
+    near = near.clamp_min(0)
+    counts = hit[near] & inside
+    lit = out[near] > 0.5
+    return hit[lin] & ~((lit & counts).any(1) & (~lit & counts).any(1))
+
+
 def _dilate3(x: torch.Tensor) -> torch.Tensor:
     """``(..., H, W)`` bool dilated by a 3x3 square (shifted ORs: many times faster than max_pool2d on CPU)."""
     d = x.clone()
@@ -809,6 +831,7 @@ class PixelCorrectShadows(TemporalTechnique):
         self.agree: torch.Tensor | None = None
         self.settled: torch.Tensor | None = None
         self.tested: torch.Tensor | None = None
+        self._edge_free: torch.Tensor | None = None  # _uniform of the output (the settled state's edge guard)
         self.reused = 0
 
     def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
@@ -999,9 +1022,11 @@ class PixelCorrectShadows(TemporalTechnique):
             # view or the history may have changed); a near kept sample settles its pixel at once
             self.distance, self.kept = dist, kept
             self.agree = torch.zeros(out.shape, dtype=torch.uint8, device=out.device)
-            self.settled = self._settled(gb.hit.to(out.device), dist, kept, self.agree, out)
+            hit = gb.hit.to(out.device)
+            self._edge_free = _uniform(out, hit)
+            self.settled = self._settled(hit, dist, kept, self.agree, self._edge_free)
         else:
-            self.distance = self.kept = self.agree = self.settled = None
+            self.distance = self.kept = self.agree = self.settled = self._edge_free = None
         self.tested = None
         return out
 
@@ -1025,14 +1050,30 @@ class PixelCorrectShadows(TemporalTechnique):
         return pg.position is not None and torch.equal(gb.hit, pg.hit) and torch.equal(gb.position, pg.position)
 
     def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor,
-                 out: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, H, W)`` bool (every input ``(B, 1, H, W)``): background, a kept sample within
-        ``settle_distance``, or ``settle_frames`` agreeing tests away from an edge of the output ``out``."""
+                 edge_free: torch.Tensor) -> torch.Tensor:
+        """Bool, the inputs' shape (``(B, 1, H, W)`` or rows of pixels): background, a kept sample within
+        ``settle_distance``, or ``settle_frames`` agreeing tests away from an edge of the output
+        (``edge_free``: :func:`_uniform` of the output)."""
         s = self.settings
         settled = ~hit | (kept & (dist < float(s.settle_distance)))
         if s.settle_frames > 0:
-            settled |= (agree >= s.settle_frames) & _uniform(out, hit)
+            settled |= (agree >= s.settle_frames) & edge_free
         return settled
+
+    def _update_settled(self, hit: torch.Tensor, lin: torch.Tensor, changed: torch.Tensor) -> None:
+        """The settled state after a settled frame changed the pixels of flat indices ``lin`` (into
+        ``(B * H * W)``; their ``agree``, ``distance``, ``kept`` and output), ``changed`` (flat indices too)
+        those whose output changed: the edge guard of their 3x3 neighbours is evaluated again (where
+        nothing changed it stays), then the rules at every pixel either touched (the same result as
+        evaluating every pixel, at the cost of a few)."""
+        b, _, h, w = hit.shape
+        flat = [x.reshape(-1) for x in (hit, self.distance, self.kept, self.agree, self._edge_free, self.settled)]
+        if changed.numel():
+            near = _neighbours(changed, h, w).reshape(-1)
+            near = torch.unique(near[near >= 0])
+            flat[4][near] = _uniform_at(self.shadow.reshape(-1), flat[0], near, h, w)
+            lin = torch.cat((lin, near))
+        flat[5][lin] = self._settled(*(x[lin] for x in flat[:5]))
 
     def _step_settled(self, frame: Frame, maps: tuple[ShadowMap, ...]) -> torch.Tensor:
         """A static frame: test the unsettled and the refreshed hit pixels only, their rows gathered into
@@ -1102,8 +1143,9 @@ class PixelCorrectShadows(TemporalTechnique):
         for full, part in ((self.shadow, out), (self.sample, sample), (self.distance, dist), (self.kept, kept),
                            (self.agree, agree)):
             scatter(full, part)
-        # every pixel's: a tested pixel's change of output makes its settled neighbours an edge's
-        self.settled = self._settled(hit, self.distance, self.kept, self.agree, self.shadow)
+        offset = torch.arange(b, device=device).view(b, 1, 1, 1) * (h * w)
+        lin = (index.view(b, 1, 1, n) + offset).reshape(-1)
+        self._update_settled(hit, lin, lin[(out != prev_out).reshape(-1)])
         self.test = test
         return self.shadow
 

@@ -779,23 +779,29 @@ def test_settled_state_of_the_kernel_is_the_torch_code(isa, dtype):
 
 def test_settled_by_agreement_only_away_from_an_edge_of_the_output():
     """Rule b (settle_distance 0): a settled pixel has agreed ``settle_frames`` times and no 3x3 hit
-    neighbour of another output value (checked pixel by pixel); background pixels count as settled."""
+    neighbour of another output value, checked pixel by pixel after every frame (the settled frames
+    update the state only around the pixels they changed); background pixels count as settled."""
     p, n = floor_points(9, 11, seed=11)
     gb = floor_gbuffer(p, n)
     gb = GBuffer(**{**dict(gb.items()), "hit": gb.hit.clone()})
     gb.hit[0, 0, 4, 2:5] = False
-    outs, pcs = run_static(gb, [map_jitter(k) for k in range(7)], dtype=torch.float32, settle_distance=0.0,
-                           settle_frames=3)
-    out, hit = outs[-1][0, 0], gb.hit[0, 0]
-    assert bool(pcs.settled[0, 0][~hit].all())
-    n_settled = 0
-    for i in range(9):
-        for j in range(11):
-            if not hit[i, j]:
-                continue
-            near = {float(out[a, b]) for a in range(max(i - 1, 0), min(i + 2, 9))
-                    for b in range(max(j - 1, 0), min(j + 2, 11)) if hit[a, b]}
-            want = len(near) == 1 and int(pcs.agree[0, 0, i, j]) >= 3
-            assert bool(pcs.settled[0, 0, i, j]) == want, (i, j)
-            n_settled += want
-    assert 0 < n_settled < int(hit.sum())
+    hit = gb.hit[0, 0]
+    stream, pcs = FrameStream(), PixelCorrectShadows(settle_distance=0.0, settle_frames=3, refresh_fraction=0.5)
+    prev, flips, n_settled = None, 0, 0
+    for k in range(9):
+        out = pcs.update(stream.next(gb, scene_static=True), occluder_map(map_jitter(k)))[0, 0]
+        if prev is not None and pcs.tested is not None:
+            flips += int(((out != prev) & pcs.tested[0, 0]).sum())
+        prev = out
+        assert bool(pcs.settled[0, 0][~hit].all())
+        n_settled = 0
+        for i in range(9):
+            for j in range(11):
+                if not hit[i, j]:
+                    continue
+                near = {float(out[a, b]) for a in range(max(i - 1, 0), min(i + 2, 9))
+                        for b in range(max(j - 1, 0), min(j + 2, 11)) if hit[a, b]}
+                want = len(near) == 1 and int(pcs.agree[0, 0, i, j]) >= 3
+                assert bool(pcs.settled[0, 0, i, j]) == want, (k, i, j)
+                n_settled += want
+    assert 0 < n_settled < int(hit.sum()) and flips > 0
