@@ -2,13 +2,13 @@
 the cost of a static frame, skip on against skip off, in the same run.
 
     .venv/bin/python -m benchmarks.shadow_settle            # 640x360, 60 frames, orbit / cornell / sculpture
-    .venv/bin/python -m benchmarks.shadow_settle --quick    # 320x180, 24 frames (~1 min)
+    .venv/bin/python -m benchmarks.shadow_settle --quick    # 320x180, 24 frames (~40 s)
 
 Writes ``benchmarks/results/shadow_settle[_quick].json`` and ``.png``. One torch thread.
 
 * ``accuracy``: per scene and light of ``benchmarks/shadows.py`` (``scene_and_light``), the camera and the
   scene held at frame 0 (its G-buffer and ``data_gen.reference.hard_shadow`` truth made once), maps of
-  ``--map`` texels jittered by ``map_jitter(frame)``; every variant updates on the same frame (marked
+  1024^2 texels jittered by ``map_jitter(frame)``; every variant updates on the same frame (marked
   ``scene_static=True``) with the same map: ``off`` (``settle=False``, the reference), ``on`` (the
   defaults: rule b, ``settle_frames=8``, rule a off) and variants of the settled test (other streak
   lengths; rule a as well, ``+ tau=...``; rule a alone, ``tau=1/16 only``; another refresh share). Per frame: mean
