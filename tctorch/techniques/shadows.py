@@ -17,7 +17,8 @@ API summary (images ``(B, C, H, W)``; dtype and device follow the receiver point
 * :func:`map_jitter` — the per-frame sub-texel jitter of the map (Halton(2, 3), frame 0 at the texel centre).
 * :class:`PixelCorrectShadows` (settings :class:`PixelCorrectSettings`) — the temporal technique on
   the frame protocol: ``update(frame, shadow_map or a cube map's six faces)`` -> ``(B, 1, H, W)``
-  shadow in [0, 1].
+  shadow in [0, 1]; on frames where nothing moves it re-tests only the pixels whose state has not
+  settled (``settle``; ``reused`` counts the others).
 
 Texel geometry. The map's camera projects a world point to continuous image coordinates ``q``
 (pixels, unjittered, :meth:`Camera.world_to_pixel`). The map was rendered with the camera's jitter
@@ -66,7 +67,7 @@ import torch
 import torch.nn.functional as F
 
 from ..core import kernels
-from ..core.accumulate import alpha_blur_bound, ema
+from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask
 from ..core.camera import Camera, halton
 from ..core.checks import (
     check_bool,
@@ -108,6 +109,10 @@ DEFAULT_BLUR_TOLERANCE = 0.05  # px^2: the resampling blur a history may gather 
 #                                edge band's pixel quantisation)
 DEFAULT_RECEIVER_MOTION = 0.5  # texel footprints: a receiver that moved farther reads another sample's shadow
 UPDATES = ("ema", "weighted", "nearest")
+DEFAULT_SETTLE_DISTANCE = 0.0  # texels (max-norm): rule a off; the pixels it would add lie at edges, where the nearer
+#                              sample it gives up is what corrects the output (PixelCorrectShadows, settled pixels)
+DEFAULT_SETTLE_FRAMES = 8  # consecutive static tests agreeing with the output that settle a pixel (no edge near)
+SETTLE_FRAMES_MAX = 254  # the agreement streak is counted in a uint8, saturating at 255
 
 
 def map_jitter(frame: int, phases: int = JITTER_PHASES) -> tuple[float, float]:
@@ -261,13 +266,58 @@ def _receivers(points, normals, hit):
         if gb.position is None:
             raise ShapeError("shadow_test: the G-buffer needs its 'position' layer")
         if normals is None:
-            normals = gb.geometric_normal if gb.geometric_normal is not None else gb.normal
+            normals = _normals(gb)
         return gb.position, normals, gb.hit if hit is None else hit
     check_float(points, "points")
     d = check_shape(points, ["B", 3, "H", "W"], "points")
     if hit is None:
         hit = torch.ones(d["B"], 1, d["H"], d["W"], dtype=torch.bool, device=points.device)
     return points, normals, hit
+
+
+def _normals(gb: GBuffer) -> torch.Tensor | None:
+    """The normals :func:`shadow_test` reads from a G-buffer: ``geometric_normal``, else ``normal``."""
+    return gb.geometric_normal if gb.geometric_normal is not None else gb.normal
+
+
+def _uniform(out: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: hit pixels whose 3x3 neighbourhood of hit pixels holds one value of the binary
+    ``out`` ``(B, 1, H, W)`` (no edge of the output next to them; background neighbours do not count)."""
+    lit = out > 0.5
+    return hit & ~(_dilate3(lit & hit) & _dilate3(~lit & hit))
+
+
+def _neighbours(lin: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """``(N, 9)`` int64 the flat indices (into ``(B * H * W)``) of the 3x3 neighbourhoods of the pixels of
+    flat indices ``lin`` ``(N,)``; -1 beyond the image."""
+    p = lin % (h * w)
+    i, j = torch.div(p, w, rounding_mode="floor")[:, None], (p % w)[:, None]
+    d = torch.tensor([-1, 0, 1], dtype=lin.dtype, device=lin.device)
+    ni, nj = (i + d.repeat_interleave(3)), (j + d.repeat(3))
+    out = (lin - p)[:, None] + ni * w + nj
+    return torch.where((ni >= 0) & (ni < h) & (nj >= 0) & (nj < w), out, torch.full_like(out, -1))
+
+
+def _uniform_at(out: torch.Tensor, hit: torch.Tensor, lin: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """:func:`_uniform` at the pixels of flat indices ``lin`` ``(N,)`` only (``out``, ``hit`` flat
+    ``(B * H * W)``): ``(N,)`` bool."""
+    near = _neighbours(lin, h, w)
+    inside = near >= 0
+    near = near.clamp_min(0)
+    counts = hit[near] & inside
+    lit = out[near] > 0.5
+    return hit[lin] & ~((lit & counts).any(1) & (~lit & counts).any(1))
+
+
+def _dilate3(x: torch.Tensor) -> torch.Tensor:
+    """``(..., H, W)`` bool dilated by a 3x3 square (shifted ORs: many times faster than max_pool2d on CPU)."""
+    d = x.clone()
+    d[..., 1:] |= x[..., :-1]
+    d[..., :-1] |= x[..., 1:]
+    e = d.clone()
+    e[..., 1:, :] |= d[..., :-1, :]
+    e[..., :-1, :] |= d[..., 1:, :]
+    return e
 
 
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -605,6 +655,11 @@ class PixelCorrectSettings:
     pcf: int = 0  # PCF of the per-frame test (0: the nearest texel, Scherzer's binary test)
     invalidate_moving: bool = True  # drop the history where the light's depth map changed (moving occluders)
     reproject: ReprojectSettings = field(default_factory=ReprojectSettings)  # the core's cache-miss tests
+    settle: bool = True  # update="nearest", static frames: re-test only the unsettled (and refreshed) pixels
+    settle_distance: float = DEFAULT_SETTLE_DISTANCE  # texels: a kept sample nearer than this settles its pixel
+    #                                                   (rule a; 0: off)
+    settle_frames: int = DEFAULT_SETTLE_FRAMES  # a pixel whose last this many tests agreed settles (0: never)
+    refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of settled pixels re-tested per static frame
 
     def __post_init__(self):
         check_range(self.exponent_still, "exponent_still", lo=0.0)
@@ -624,6 +679,10 @@ class PixelCorrectSettings:
         check_range(self.blur_tolerance, "blur_tolerance", lo=0.0, lo_open=True)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
+        check_bool(self.settle, "settle")
+        check_range(self.settle_distance, "settle_distance", 0.0, 0.5)
+        check_int(self.settle_frames, "settle_frames", lo=0, hi=SETTLE_FRAMES_MAX)
+        check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
 
 
 class PixelCorrectShadows(TemporalTechnique):
@@ -661,6 +720,44 @@ class PixelCorrectShadows(TemporalTechnique):
        since the previous frame (its ``position`` against the previous frame's, fetched through the
        taps) drops its history too. Both tests are skipped for a frame made with ``scene_static=True``.
 
+    Settled pixels (``settle``, on by default; ``update="nearest"`` only, the other updates ignore it):
+    held still, a pixel's kept sample changes only where a new jittered map's sample lies nearer to
+    its map coordinate, and its output only where that flips its test, so most pixels need no test
+    at all. A frame *qualifies* when nothing moves: ``frame.scene_static`` is True, the reprojection
+    taps are the identity (the core's static test: camera and every motion still), the G-buffer's
+    ``hit`` and ``position`` equal the previous frame's (a jittered still camera, which the static
+    test allows, sees other receiver points), every map has
+    the previous frame's light view (:meth:`ShadowMap.same_view`; the jitter differs) and the
+    history is this view's. On such a frame only the unsettled hit pixels and the periodic refresh
+    (:func:`tctorch.core.accumulate.refresh_mask` of ``refresh_fraction``: every pixel once in any
+    ``ceil(1 / refresh_fraction)`` consecutive frames) are tested: their G-buffer rows are gathered
+    into ``(B, C, 1, N)`` images, tested and selected as above, and scattered back, so the work
+    shrinks with their count; every other pixel keeps its output and its sample. A hit pixel is
+    settled when
+
+    a. its output came from its kept sample (not from that frame's) and the sample lies within
+       ``settle_distance`` texels (max-norm) of the pixel's own map coordinate: a new map's sample
+       replaces it with probability below ``(2 settle_distance)^2`` per frame, and wherever none
+       does, keeping the output is exactly what the test would give (off by default, 0: see below); or
+    b. its last ``settle_frames`` tests, on consecutive qualifying frames, agreed (each frame's own
+       single-sample test equalled the output and the output did not change: samples all around the
+       pixel fell on one side of every edge near it), and no edge of the output passes next to it
+       (its 3x3 neighbourhood of hit pixels holds one value; re-evaluated every frame, so a
+       neighbour's change unsettles it); 0 switches this rule off.
+
+    Rule b is not exact (an edge the pixel's samples have not straddled yet, e.g. a pixel just outside a
+    shadow whose texel the shadow mostly covers, which is why the pixels next to an edge of the output
+    never settle by it): the refresh tests the pixel again and a disagreeing test restarts its streak.
+    Rule a is exact only until a nearer sample arrives, and the pixels it adds to rule b's are the ones
+    at edges, where that nearer sample is what corrects the output: ``benchmarks/shadow_settle.py``
+    measures both rules, their parameters and the cost, and finds rule a costing accuracy on the finely
+    detailed scene while saving little, hence its default 0 (off). Background pixels are never tested
+    (their output is 0). A frame that does not qualify tests every pixel and restarts every streak.
+    Camera-only motion does not qualify: a pixel's receiver point moves with the camera, and whether its
+    reprojected sample is near its own map coordinate takes that point's projection, the very test the
+    skip saves. The pixels kept untested are counted in :attr:`reused` (``FramePipeline``'s record shows
+    them).
+
     Point lights: each pixel is decided by one face of the cube map, the face of its dominant
     axis (:func:`point_light_visibility`'s rule), with that face's test, texel offset and
     confidence; ``update="nearest"`` reads the faces laid side by side, ``CUBE_GAP`` empty texel
@@ -696,7 +793,14 @@ class PixelCorrectShadows(TemporalTechnique):
     ``f (Ws + CUBE_GAP)`` to ``x``) and depth (world units)),
     ``changed`` (``(B, 1, H, W)`` bool, history dropped by a moving occluder or receiver),
     ``valid`` (``(B, 1, H, W)`` bool, history used), ``weight`` (``"weighted"``: the summed
-    confidence ``W``).
+    confidence ``W``). With ``settle`` (``"nearest"``): ``reused`` (int, hit pixels kept untested this
+    frame), ``tested`` (``(B, 1, H, W)`` bool, the pixels a qualifying frame tested; None where every
+    pixel was), ``settled`` (``(B, 1, H, W)`` bool, the pixels the next qualifying frame may keep),
+    ``distance`` (``(B, 1, H, W)`` the max-norm distance, texels, of the stored sample from the
+    pixel's own map coordinate), ``kept`` (``(B, 1, H, W)`` bool, the output came from the stored
+    sample) and ``agree`` (``(B, 1, H, W)`` uint8, the streak of agreeing tests); on a qualifying
+    frame these buffers and ``sample`` change in place, and ``test`` holds the tested pixels only, as
+    ``(B, 1, 1, N)`` rows in raster order (per batch element; a shorter one repeats its first pixel).
 
     Args:
         settings: :class:`PixelCorrectSettings`, or keyword overrides of its fields.
@@ -704,6 +808,7 @@ class PixelCorrectShadows(TemporalTechnique):
     """
 
     settings_class = PixelCorrectSettings
+    reused_reason = "static frame, settled pixels not re-tested"  # FramePipeline's record of the reused pixels
 
     def __init__(self, settings: PixelCorrectSettings | None = None, *, dtype: torch.dtype | None = None,
                  device=None, **overrides):
@@ -721,6 +826,13 @@ class PixelCorrectShadows(TemporalTechnique):
         self.changed: torch.Tensor | None = None
         self.valid: torch.Tensor | None = None
         self.sample: torch.Tensor | None = None
+        self.distance: torch.Tensor | None = None
+        self.kept: torch.Tensor | None = None
+        self.agree: torch.Tensor | None = None
+        self.settled: torch.Tensor | None = None
+        self.tested: torch.Tensor | None = None
+        self._edge_free: torch.Tensor | None = None  # _uniform of the output (the settled state's edge guard)
+        self.reused = 0
 
     def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
         """``(B,)`` float64 ``k = max(0, 1 - v / fast_motion)`` of a frame (class notes; 1 without motion)."""
@@ -766,17 +878,21 @@ class PixelCorrectShadows(TemporalTechnique):
         """The maps the previous frame was given (one, or a cube map's six faces), None if unknown."""
         return previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
 
-    def _light_test(self, gb: GBuffer, maps: tuple[ShadowMap, ...]):
-        """``(test, full, face)``: the frame's :class:`ShadowTest` of one channel, the test of every map
-        (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for one map).
+    def _light_test(self, points: torch.Tensor, normals: torch.Tensor | None, hit: torch.Tensor,
+                    maps: tuple[ShadowMap, ...]):
+        """``(test, full, face)``: the :class:`ShadowTest` of one channel of the receivers ``points``
+        ``(B, 3, H, W)`` (world), ``normals`` (or None) and ``hit`` ``(B, 1, H, W)`` bool (a frame's
+        G-buffer, or the gathered rows of some of its pixels as ``(B, C, 1, N)``), the test of every
+        map (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for
+        one map).
 
         A cube map's channel is its deciding face's (:func:`point_light_visibility`'s rule), with the
         texel index of the faces laid side by side (:meth:`_samples`)."""
         s = self.settings
-        full = shadow_test(gb, maps if len(maps) > 1 else maps[0], s.bias, pcf=s.pcf)
+        full = shadow_test(points, maps if len(maps) > 1 else maps[0], s.bias, normals=normals, pcf=s.pcf, hit=hit)
         if len(maps) == 1:
             return full, full, None
-        face = _cube_face(gb.position, maps)
+        face = _cube_face(points, maps)
 
         def pick(t):
             return torch.gather(t, 1, face)
@@ -840,7 +956,11 @@ class PixelCorrectShadows(TemporalTechnique):
         s = self.settings
         gb = frame.gbuffer
         maps = (shadow_map,) if isinstance(shadow_map, ShadowMap) else tuple(shadow_map)
-        test, full, face = self._light_test(gb, maps)
+        self.reused = 0
+        settle = s.update == "nearest" and s.settle
+        if settle and self._may_skip(frame, previous, maps):
+            return self._step_settled(frame, maps)
+        test, full, face = self._light_test(gb.position, _normals(gb), gb.hit, maps)
         dtype = self.dtype or test.visibility.dtype
         device = self.device or test.visibility.device
         vis = test.visibility.to(dtype=dtype, device=device)
@@ -873,7 +993,7 @@ class PixelCorrectShadows(TemporalTechnique):
                         or not all(a.same_view(b) for a, b in zip(prev_maps, maps)) or self.sample is None \
                         or tuple(self.sample.shape[-2:]) != tuple(taps.source_size):
                     valid = torch.zeros_like(valid)  # the stored samples are coordinates of another light view
-                out, sample = self._nearest(test, self._samples(maps), vis, taps, valid)
+                out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, valid, state=settle)
             elif s.update == "ema":
                 out = ema(fetch(self.shadow, taps), vis, conf if blur is None else torch.maximum(conf, blur), valid)
             else:
@@ -890,38 +1010,177 @@ class PixelCorrectShadows(TemporalTechnique):
             valid = torch.zeros_like(gb.hit, device=device)
             out = vis
             if s.update == "nearest":
-                out, sample = self._nearest(test, self._samples(maps), vis, None, valid)
+                out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, None, valid, state=settle)
         if not s.reproject.background:  # else background pixels miss and hold their test, 0
             out = torch.where(gb.hit.to(device), out, torch.zeros((), dtype=dtype, device=device))
         frame.remember(self._memo_key, maps)
         self.shadow, self.test, self.exponent, self.changed, self.valid = out, test, m, changed, valid
         self.weight = weight if s.update == "weighted" else None
         self.sample = sample if s.update == "nearest" else None
+        if settle:
+            # a frame that may not skip starts every agreement streak afresh (the pixel's receiver, the light
+            # view or the history may have changed); a near kept sample settles its pixel at once
+            self.distance, self.kept = dist, kept
+            self.agree = torch.zeros(out.shape, dtype=torch.uint8, device=out.device)
+            hit = gb.hit.to(out.device)
+            self._edge_free = _uniform(out, hit)
+            self.settled = self._settled(hit, dist, kept, self.agree, self._edge_free)
+        else:
+            self.distance = self.kept = self.agree = self.settled = self._edge_free = None
+        self.tested = None
         return out
 
-    def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
-        """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W))`` (class notes).
+    # ------------------------------------------------------------------ settled pixels (class notes)
+    def _may_skip(self, frame: Frame, previous: Frame | None, maps: tuple[ShadowMap, ...]) -> bool:
+        """Whether this frame may keep settled pixels untested: nothing moved (``frame.scene_static`` True,
+        identity taps, the G-buffer's ``hit`` and ``position`` equal to the previous frame's), the light view
+        is the previous frame's and the settled state is this history's."""
+        if previous is None or self.shadow is None or self.settled is None or frame.scene_static is not True:
+            return False
+        prev_maps = self._previous_maps(previous)
+        if prev_maps is None or len(prev_maps) != len(maps) or not all(a.same_view(b) for a, b in zip(prev_maps, maps)):
+            return False
+        taps = frame.taps(self.settings.reproject)
+        if not (bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size)
+                and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])):
+            return False
+        # the core's static test ignores the camera's sub-pixel jitter: a jittered still camera sees other
+        # receiver points, whose kept outputs would be another point's
+        gb, pg = frame.gbuffer, previous.gbuffer
+        return pg.position is not None and torch.equal(gb.hit, pg.hit) and torch.equal(gb.position, pg.position)
+
+    def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor,
+                 edge_free: torch.Tensor) -> torch.Tensor:
+        """Bool, the inputs' shape (``(B, 1, H, W)`` or rows of pixels): background, a kept sample within
+        ``settle_distance``, or ``settle_frames`` agreeing tests away from an edge of the output
+        (``edge_free``: :func:`_uniform` of the output)."""
+        s = self.settings
+        settled = ~hit | (kept & (dist < float(s.settle_distance)))
+        if s.settle_frames > 0:
+            settled |= (agree >= s.settle_frames) & edge_free
+        return settled
+
+    def _update_settled(self, hit: torch.Tensor, lin: torch.Tensor, changed: torch.Tensor) -> None:
+        """The settled state after a settled frame changed the pixels of flat indices ``lin`` (into
+        ``(B * H * W)``; their ``agree``, ``distance``, ``kept`` and output), ``changed`` (flat indices too)
+        those whose output changed: the edge guard of their 3x3 neighbours is evaluated again (where
+        nothing changed it stays), then the rules at every pixel either touched (the same result as
+        evaluating every pixel, at the cost of a few)."""
+        b, _, h, w = hit.shape
+        flat = [x.reshape(-1) for x in (hit, self.distance, self.kept, self.agree, self._edge_free, self.settled)]
+        if changed.numel():
+            near = _neighbours(changed, h, w).reshape(-1)
+            near = torch.unique(near[near >= 0])
+            flat[4][near] = _uniform_at(self.shadow.reshape(-1), flat[0], near, h, w)
+            lin = torch.cat((lin, near))
+        flat[5][lin] = self._settled(*(x[lin] for x in flat[:5]))
+
+    def _step_settled(self, frame: Frame, maps: tuple[ShadowMap, ...]) -> torch.Tensor:
+        """A static frame: test the unsettled and the refreshed hit pixels only, their rows gathered into
+        ``(B, C, 1, N)`` images (``N`` the most of any batch element; shorter rows repeat their first
+        pixel), and keep every other pixel's output and state."""
+        s = self.settings
+        gb = frame.gbuffer
+        b, h, w = frame.shape
+        device = self.shadow.device
+        hit = gb.hit.to(device)
+        taps = frame.taps(s.reproject)
+        todo = hit & (~self.settled | refresh_mask((b, h, w), frame.index, s.refresh_fraction, device))
+        flat = todo.reshape(b, -1)
+        found = [flat[bi].nonzero()[:, 0] for bi in range(b)]  # per batch element, in raster order
+        counts = [int(r.numel()) for r in found]
+        n = max(counts)
+        self.reused = int(hit.sum()) - sum(counts)
+        self.tested = todo
+        frame.remember(self._memo_key, maps)
+        self.changed = torch.zeros_like(hit)
+        self.valid = taps.valid.to(device)
+        self.exponent = self.weight = None
+        if n == 0:
+            self.test = None
+            return self.shadow
+        # per batch element its tested pixels, padded with its first (or pixel 0: its output and state are then
+        # written back unchanged)
+        if b == 1:
+            index = found[0][None]
+        else:
+            index = torch.zeros(b, n, dtype=torch.int64, device=device)
+            for bi, rows in enumerate(found):
+                if rows.numel():
+                    index[bi, :rows.numel()] = rows
+                    index[bi, rows.numel():] = rows[0]
+        some = torch.tensor(counts, device=device).view(b, 1, 1, 1) > 0
+
+        def rows_of(x: torch.Tensor | None) -> torch.Tensor | None:
+            if x is None:
+                return None
+            c = x.shape[1]
+            return torch.gather(x.reshape(b, c, -1), 2, index.to(x.device)[:, None].expand(b, c, n)).view(b, c, 1, n)
+
+        pos = rows_of(gb.position)
+        test, _, _ = self._light_test(pos, rows_of(_normals(gb)), rows_of(gb.hit), maps)
+        dtype = self.shadow.dtype
+        vis = test.visibility.to(dtype=dtype, device=device)
+        valid = rows_of(self.valid)
+        hist = rows_of(self.sample)
+        out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, valid, hist, state=True)
+        prev_out = rows_of(self.shadow)
+        agree = rows_of(self.agree)
+        same = (out == vis) & (out == prev_out)
+        agree = torch.where(same, agree.clamp_max(254) + 1, torch.zeros((), dtype=agree.dtype, device=device))
+        if not bool(some.all()):  # a batch element with nothing to test: write its pixel 0 back unchanged
+            out, sample, dist, kept, agree = (
+                torch.where(some, new, rows_of(old)) for new, old in
+                ((out, self.shadow), (sample, self.sample), (dist, self.distance), (kept, self.kept),
+                 (agree, self.agree)))
+
+        def scatter(full: torch.Tensor, part: torch.Tensor) -> None:
+            c = full.shape[1]
+            full.view(b, c, -1).scatter_(2, index[:, None].expand(b, c, n), part.reshape(b, c, n).to(full.dtype))
+
+        # the history's own buffers change in place; the output is a new tensor (the caller may hold the last)
+        self.shadow = self.shadow.clone(memory_format=torch.contiguous_format)
+        for full, part in ((self.shadow, out), (self.sample, sample), (self.distance, dist), (self.kept, kept),
+                           (self.agree, agree)):
+            scatter(full, part)
+        offset = torch.arange(b, device=device).view(b, 1, 1, 1) * (h * w)
+        lin = (index.view(b, 1, 1, n) + offset).reshape(-1)
+        self._update_settled(hit, lin, lin[(out != prev_out).reshape(-1)])
+        self.test = test
+        return self.shadow
+
+    def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
+                 hist: torch.Tensor | None = None, state: bool = False):
+        """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W), dist, kept)`` (class notes).
 
         ``sample`` holds per pixel the map sample that decided it: its unjittered map coordinate
         ``(x, y)`` (texels of the fixed light view) and its depth (light-view z, world units). Every
         stored value is a real sample of some map (where the map decided nothing: the sample of
         texel 0, which no pixel selects, as it is not nearer than the pixel's own). ``taps`` None (or
-        ``valid`` all False): the current samples alone."""
+        ``valid`` all False): the current samples alone. ``hist``: the stored samples the taps read
+        (default :attr:`sample`; the gathered rows of the tested pixels on a settled frame). With
+        ``state``: ``dist`` ``(B, 1, H, W)`` the max-norm distance, texels, of ``sample`` from the
+        pixel's own map coordinate (this frame's offset where the history did not decide) and
+        ``kept`` ``(B, 1, H, W)`` bool, where the history's sample decided; else both None."""
         dtype, device = vis.dtype, vis.device
         sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
         ws = samples.width
         history = taps is not None and bool(valid.any())
-        if self._native_nearest(test, samples, vis, taps if history else None):
-            return self._nearest_native(test, samples, vis, taps if history else None, valid)
+        hist = self.sample if hist is None else hist
+        if self._native_nearest(test, samples, vis, taps if history else None, hist):
+            return self._nearest_native(test, samples, vis, taps if history else None, valid, hist, state)
         tex = test.texel[:, :1].to(device)
         jit = samples.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
         flat = samples.depth.to(device=device, dtype=sdt)
         # this frame's samples: texel centre + the map's jitter, and the texel's depth
         current = torch.cat((tex % ws, torch.div(tex, ws, rounding_mode="floor")), 1).to(sdt)
         current = torch.cat((current + jit, _gather(flat, tex[:, 0])[:, None]), 1)
+        off = test.offset[:, :2].to(device=device, dtype=sdt)
+        d_cur = torch.maximum(off[:, 0:1].abs(), off[:, 1:2].abs())
         if not history:
-            return vis, current
-        hist = self.sample.to(device=device, dtype=sdt)
+            return vis, current, d_cur.to(dtype) if state else None, torch.zeros_like(vis, dtype=torch.bool) \
+                if state else None
+        hist = hist.to(device=device, dtype=sdt)
         b, _, h, w = vis.shape
         if taps.identity:
             best = hist
@@ -936,13 +1195,13 @@ class PixelCorrectShadows(TemporalTechnique):
                 idx = torch.where(better, index[:, i:i + 1], idx)
             idx = idx.to(device).reshape(b, 1, -1).expand(b, 3, -1)
             best = torch.gather(hist.reshape(b, 3, -1), 2, idx).reshape(b, 3, h, w)
-        off = test.offset[:, :2].to(device=device, dtype=sdt)
         # max-norm distances, texels (conf is monotone in them): the stored sample's from q = current + off
         near = (best[:, :2] - current[:, :2] - off).abs_()
         d_best = torch.maximum(near[:, 0:1], near[:, 1:2])
-        closer = d_best < torch.maximum(off[:, 0:1].abs(), off[:, 1:2].abs())
+        closer = d_best < d_cur
         facing = test.facing[:, :1].to(device) if test.facing is not None else test.inside[:, :1].to(device)
         use = closer & facing & valid & test.inside[:, :1].to(device)
+        dist = torch.where(use, d_best, d_cur).to(dtype) if state else None
         # the slope term of the bias scales with the sample's reach (on a plane the depth changes by at most
         # reach * footprint * tan(theta) between the point and the sample; the reach is at most sqrt(2) d_best,
         # and the test's is sqrt(2) / 2); the constant term stays
@@ -950,20 +1209,21 @@ class PixelCorrectShadows(TemporalTechnique):
         slope = (test.bias[:, :1].to(device=device, dtype=sdt) - const).mul_(d_best.mul_(2.0).clamp_max_(1.0))
         recv = test.depth[:, :1].to(device=device, dtype=sdt) - const - slope
         lit = (recv <= best[:, 2:3]).to(dtype)
-        return torch.where(use, lit, vis), torch.where(use, best, current)
+        return torch.where(use, lit, vis), torch.where(use, best, current), dist, use if state else None
 
-    def _native_nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps) -> bool:
+    def _native_nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, hist) -> bool:
         """True when :meth:`_nearest` may run as the compiled kernel: every tensor it reads on the CPU,
         without gradient, of the output's float32 / float64 dtype (else the torch code, its reference)."""
         dtype = vis.dtype
         if dtype not in (torch.float32, torch.float64) or test.offset.dtype != dtype:
             return False
-        if taps is not None and (self.sample.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
+        if taps is not None and (hist.dtype != dtype or (not taps.identity and taps.weight.dtype != dtype)):
             return False
-        return kernels.usable(vis, test.offset, samples.depth, None if taps is None else self.sample,
+        return kernels.usable(vis, test.offset, samples.depth, None if taps is None else hist,
                               None if taps is None or taps.identity else taps.weight)
 
-    def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor):
+    def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
+                        hist: torch.Tensor, state: bool):
         """:meth:`_nearest` by ``tctorch.core.kernels.shadow_nearest`` (the same bits, one pass)."""
         dtype = vis.dtype
         b, _, h, w = vis.shape
@@ -971,14 +1231,16 @@ class PixelCorrectShadows(TemporalTechnique):
         flat = samples.depth.to(dtype).contiguous()
         facing = test.facing if test.facing is not None else test.inside
         identity = taps is not None and bool(taps.identity)
-        hist = None if taps is None else self.sample.contiguous()
+        hist = None if taps is None else hist.contiguous()
         index = None if taps is None or identity else taps.index.contiguous()
         weight = None if taps is None or identity else taps.weight.contiguous()
         out = torch.empty_like(vis, memory_format=torch.contiguous_format)
         sample = torch.empty(b, 3, h, w, dtype=dtype)
+        dist = torch.empty(b, 1, h, w, dtype=dtype) if state else None
+        kept = torch.empty(b, 1, h, w, dtype=torch.bool) if state else None
         kernels.shadow_nearest(test.texel[:, :1].contiguous(), test.offset[:, :2].contiguous(),
                                test.inside[:, :1].contiguous(), facing[:, :1].contiguous(), valid.contiguous(),
                                test.bias[:, :1].contiguous(), test.footprint[:, :1].contiguous(),
                                test.depth[:, :1].contiguous(), vis.contiguous(), flat, samples.width, jit, hist,
-                               index, weight, identity, float(self.settings.bias.constant), out, sample)
-        return out, sample
+                               index, weight, identity, float(self.settings.bias.constant), out, sample, dist, kept)
+        return out, sample, dist, kept
