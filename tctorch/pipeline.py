@@ -75,8 +75,14 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .core.accumulate import (DEFAULT_REFRESH_FRACTION, REFRESH_HASH, AccumulateSettings, Accumulation, refresh_mask,
-                              resampling_error)
+from .core.accumulate import (
+    DEFAULT_REFRESH_FRACTION,
+    REFRESH_HASH,
+    AccumulateSettings,
+    Accumulation,
+    refresh_mask,
+    resampling_error,
+)
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
 from .core.checks import check_bool, check_range, resolve_settings
