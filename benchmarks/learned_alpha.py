@@ -1,6 +1,6 @@
 """A learned per-pixel alpha against the best fixed alpha, `stable` (alpha 0.1) and `noisy`.
 
-    .venv/bin/python -m benchmarks.learned_alpha            # orbit + cornell, 160x120, 32 train / 8 test
+    .venv/bin/python -m benchmarks.learned_alpha            # orbit + cornell, 160x120, 30 frames, 32 train / 8 test
     .venv/bin/python -m benchmarks.learned_alpha --quick    # 64x48, 6 train / 2 test, 6 frames (~1 min)
 
 Writes ``benchmarks/results/learned_alpha[_quick].json`` and ``.png``. The dataset (``tcgen
@@ -35,7 +35,8 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "learned_alpha.py"
 CACHE = RESULTS / "cache"
 RMSE_GAIN_TARGET = 0.10  # the issue's target: the learned alpha's RMSE >= 10 % below the best fixed alpha's
 
-FULL = dict(size="160x120", sequences=20, test_per_scene=4, frames=10, reference_samples=64, epochs=6, crop="48x40",
+# 30-frame sequences: on 10 frames the 1/n start-up decides every alpha <= 0.1 and little is left to learn
+FULL = dict(size="160x120", sequences=20, test_per_scene=4, frames=30, reference_samples=64, epochs=20, crop="48x40",
             batch=2, lr=5e-3)
 QUICK = dict(size="64x48", sequences=4, test_per_scene=1, frames=6, reference_samples=16, epochs=3, crop="48x32",
              batch=2, lr=5e-3)
@@ -44,11 +45,12 @@ QUICK = dict(size="64x48", sequences=4, test_per_scene=1, frames=6, reference_sa
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help=f"{QUICK}")
-    for k in ("sequences", "test_per_scene", "epochs"):
+    for k in ("sequences", "test_per_scene", "epochs", "frames"):
         ap.add_argument(f"--{k.replace('_', '-')}", type=int, default=None, help=f"override (full: {FULL[k]})")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
-    cfg.update({k: getattr(args, k) for k in ("sequences", "test_per_scene", "epochs") if getattr(args, k) is not None})
+    cfg.update({k: getattr(args, k) for k in ("sequences", "test_per_scene", "epochs", "frames")
+                if getattr(args, k) is not None})
     # the files do not depend on the number of sequences: a dataset of fewer or more shares them
     data = CACHE / "learned_alpha_{size}_f{frames}_r{reference_samples}".format(**cfg)
     argv_ex = ["--data", str(data), "--scenes", "orbit,cornell", "--quiet", "--plot", str(figure_path(
