@@ -487,6 +487,25 @@ void SUF(fetch)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t 
     }
 }
 
+/* the cache's per-pixel weights of one frame (accumulate's arithmetic): at a hit (v) the history length
+   *len + 1 capped at max_len, the sample's weight A = max(alpha, 1 / length) (use_length) or alpha, and
+   the squared-weight sum (1 - A)^2 *wsq + A^2; at a miss length 1, A 1, wsq 1. Returns A. */
+static inline T_ SUF(ema_weights)(int v, T_* restrict len, T_* restrict wsq, T_ alpha, int use_length, T_ max_len) {
+    const T_ one = (T_)1;
+    T_ L = (v ? *len : 0) + one; L = L > max_len ? max_len : L;
+    T_ r = one / L; r = r < alpha ? alpha : r;
+    T_ A = use_length ? r : alpha; A = v ? A : one;
+    const T_ om = one - A;
+    *len = L;
+    *wsq = (om * om) * (v ? *wsq : 0) + A * A;
+    return A;
+}
+
+/* h + A (s - h), in torch.lerp's formula (the same bits as the torch path) */
+static inline T_ SUF(lerp)(T_ h, T_ s, T_ A) {
+    return (FABS_(A) < (T_)0.5) ? h + A * (s - h) : s - (s - h) * ((T_)1 - A);
+}
+
 /* the blend of one chunk of CH pixels (n of them) whose taps are c: the packed history st (the
    batch element's, (S, PH, PW)) read through them (window reads), EMA with the sample; writes out
    (the batch element's (S, H, W) at pixel p0 = i * W + j0), valid_out and alpha_out (at p0 of the
@@ -496,7 +515,6 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
         int64_t C, int moments, const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length,
         T_ max_len, T_* restrict o, uint8_t* restrict valid_out, T_* restrict alpha_out) {
     const int64_t S = C * (moments ? 2 : 1) + 2;
-    const T_ one = (T_)1, half = (T_)0.5;
     T_ fv[CH], len[CH], wsq[CH], al[CH];
     /* length and weight_sq */
     const T_* restrict hl = st + (S - 2) * PHW;
@@ -516,14 +534,8 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
     T_* restrict ao = alpha_out + b * HW + p0;
     uint8_t* restrict vo = valid_out + b * HW + p0;
     for (int t = 0; t < n; ++t) {
-        int v = cv[t];
-        T_ L = (v ? len[t] : 0) + one; L = L > max_len ? max_len : L;
-        T_ r = one / L; r = r < alpha ? alpha : r;
-        T_ A = use_length ? r : alpha; A = v ? A : one;
-        T_ om = one - A;
-        len[t] = L;
-        wsq[t] = (om * om) * (v ? wsq[t] : 0) + A * A;
-        al[t] = A; vo[t] = (uint8_t)v;
+        al[t] = SUF(ema_weights)(cv[t], &len[t], &wsq[t], alpha, use_length, max_len);
+        vo[t] = (uint8_t)cv[t];
     }
     SUF(put)(ol, len, n); SUF(put)(ow, wsq, n); SUF(put)(ao, al, n);
     for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
@@ -539,10 +551,8 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
         }
         T_* restrict oc = o + ch * HW;
         for (int t = 0; t < n; ++t) {
-            T_ s = sq ? sm[t] * sm[t] : sm[t];
-            T_ h = cv[t] ? fv[t] : 0, A = al[t];
-            /* torch.lerp's formula */
-            fv[t] = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+            const T_ s = sq ? sm[t] * sm[t] : sm[t];
+            fv[t] = SUF(lerp)(cv[t] ? fv[t] : 0, s, al[t]);
         }
         SUF(put)(oc, fv, n);
     }
@@ -684,7 +694,7 @@ void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* res
                     double alpha_d, int use_length, double max_len_d, T_* restrict out,
                     T_* restrict alpha_out, int64_t r0, int64_t r1) {
     const int64_t HW = H * W, S = C * (moments ? 2 : 1) + 2;
-    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d, one = (T_)1, half = (T_)0.5;
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H, p = b * HW + i * W;
         const T_* restrict f = fetched + b * S * HW + i * W;
@@ -704,12 +714,9 @@ void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* res
                 kp[t] = shaded ? (hv[t] & (shaded[p + j0 + t] == 0)) : 0;
             }
             for (int t = 0; t < n; ++t) {
-                const int h = hv[t], k = kp[t];
-                T_ L = (h ? fl[t] : 0) + one; L = L > max_len ? max_len : L;
-                T_ r = one / L; r = r < alpha ? alpha : r;
-                T_ A = use_length ? r : alpha; A = h ? A : one;
-                const T_ om = one - A;
-                const T_ wsq = (om * om) * (h ? fw[t] : 0) + A * A;
+                T_ L = fl[t], wsq = fw[t];
+                const T_ A = SUF(ema_weights)(hv[t], &L, &wsq, alpha, use_length, max_len);
+                const int k = kp[t];
                 al[t] = A;
                 ol[t] = k ? fl[t] : L;
                 ow[t] = k ? fw[t] : wsq;
@@ -722,9 +729,7 @@ void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* res
                 T_* restrict oc = o + ch * HW + j0;
                 for (int t = 0; t < n; ++t) {
                     const T_ s = sq ? sm[t] * sm[t] : sm[t];
-                    const T_ h = hv[t] ? fc[t] : 0, A = al[t];
-                    /* torch.lerp's formula */
-                    const T_ e = (FABS_(A) < half) ? h + A * (s - h) : s - (s - h) * (one - A);
+                    const T_ e = SUF(lerp)(hv[t] ? fc[t] : 0, s, al[t]);
                     oc[t] = kp[t] ? fc[t] : e;
                 }
             }
