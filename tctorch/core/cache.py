@@ -21,7 +21,11 @@ blur/signal alpha bound and no taps of the frame asked for yet, one compiled pas
 blends, with the same results. That pass also writes this frame's depth-slope map (the next
 frame's depth test reads it; its sign bit carries this frame's hits), kept on the frame
 (:meth:`Frame.remember <tctorch.core.frame.Frame.remember>`) so that the next frame finds it on
-its ``previous``.
+its ``previous``. Where another technique asked for the frame's taps first, one compiled pass
+(:func:`tctorch.core.kernels.fetch_blend`) fetches through those taps and blends; after a
+:meth:`ReprojectionCache.lookup` the blend alone is compiled (:func:`tctorch.core.kernels.blend_step`).
+The torch path (:func:`~tctorch.core.reproject.fetch` + :func:`~tctorch.core.accumulate.accumulate`)
+is the reference and runs everywhere else.
 """
 
 from __future__ import annotations
@@ -360,8 +364,7 @@ class ReprojectionCache(TemporalTechnique):
             return False
         if self._storage not in (torch.float32, torch.float64) or sample.dtype != self._storage:
             return False
-        b, c, h, w = self.shape
-        return kernels.size_ok(h * w) and kernels.usable(sample, shaded, self._fetched)
+        return kernels.size_ok(self.shape[2] * self.shape[3]) and kernels.usable(sample, shaded, self._fetched)
 
     def _shared_step(self, frame: Frame, sample: torch.Tensor) -> torch.Tensor | None:
         """The frame in one compiled pass on the frame's shared taps (fetch and blend,
