@@ -14,10 +14,14 @@ the same renders (``data_gen.lod_run.run_transition``): the hard switch, alpha b
 both-LODs dissolve (both buffers rendered every frame) and the alternate-frame dissolve
 (``AlternateFrameDissolve``: one buffer rendered per frame, the other reprojected).
 
+The alternate-frame dissolve runs twice on the same frames: with its default taps (bilinear colour)
+and with nearest taps (``NEAREST``).
+
 Measures (``data_gen.lod_run.measure_transitions``, over the frames in which some object is in
 transition): popping (per frame the largest, over the objects in transition, mean motion-compensated
 change ``|f_t - warp(f_{t-1})|`` of ``tctorch.utils.metrics.warped_flicker`` through one common warp;
-its maximum over the frames), PSNR against the both-LODs dissolve over the transition region, and
+its maximum over the frames), the same above its floor (minus the change of a render that does not
+switch: the frame pair at fixed levels), PSNR against the both-LODs dissolve over the transition region, and
 per-frame cost: wall seconds of the renders (Embree, 2 threads), shading and combination (torch, 1
 thread), camera rays and shaded pixels; each method's cost against single-LOD rendering (the hard
 switch: one render and shading), as the median of per-frame ratios and the ratio of medians.
@@ -33,35 +37,50 @@ import torch
 
 from benchmarks.common import cpu_facts, figure_path, write_result
 
+NEAREST = "alternate-frame dissolve (nearest taps)"  # the same scheme reading the other buffer with nearest taps
+
 
 def run_scene(name: str, lod_scene, frames: int, width: int, height: int, log) -> dict:
     from data_gen.lod import LodRenderer
     from data_gen.lod_run import measure_transitions
+    from tctorch.core.reproject import ReprojectSettings
+    from tctorch.techniques.lod import LOD_DEPTH_TOLERANCE, AlternateFrameDissolve
 
     w0 = time.perf_counter()
     renderer = LodRenderer(lod_scene, threads=2)
     build_s = time.perf_counter() - w0
-    out = measure_transitions(renderer, range(frames), width, height, log=lambda s: log(f"  {name} {s}"))
+    nearest = AlternateFrameDissolve(reproject=ReprojectSettings(filter="nearest", normal=False,
+                                                                 depth_tolerance=LOD_DEPTH_TOLERANCE))
+    out = measure_transitions(renderer, range(frames), width, height, log=lambda s: log(f"  {name} {s}"),
+                              extra={NEAREST: nearest})
     out["build_s"] = build_s
     a, h = out["methods"]["alternate-frame dissolve"], out["methods"]["hard switch"]
-    floor = h["popping_median"]  # the warp's own error on the content (most frames have no switch)
+    both, near = out["methods"]["both-LODs dissolve"], out["methods"][NEAREST]
     out["targets"] = {
         "popping <= 1/4 of hard switch": dict(
-            alternate=a["popping_max"], hard=h["popping_max"],
+            alternate=a["popping_max"], hard=h["popping_max"], both_lods=both["popping_max"],
             ratio=a["popping_max"] / h["popping_max"] if h["popping_max"] else None,
-            floor=floor,  # the hard switch's median popping, its frames without a switch
-            ratio_above_floor=(a["popping_max"] - floor) / (h["popping_max"] - floor)
-            if h["popping_max"] and h["popping_max"] > floor else None,
+            both_lods_ratio=both["popping_max"] / h["popping_max"] if h["popping_max"] else None,
+            floor_median=out["floor_median"],  # the change of a render that does not switch
             ok=bool(h["popping_max"] and a["popping_max"] <= 0.25 * h["popping_max"])),
+        "popping above the floor <= 1/4 of hard switch's": dict(
+            alternate=a["popping_excess_max"], hard=h["popping_excess_max"], both_lods=both["popping_excess_max"],
+            ratio=a["popping_excess_max"] / h["popping_excess_max"] if h["popping_excess_max"] else None,
+            both_lods_ratio=both["popping_excess_max"] / h["popping_excess_max"] if h["popping_excess_max"] else None,
+            ok=bool(h["popping_excess_max"] and a["popping_excess_max"] <= 0.25 * h["popping_excess_max"])),
         "cost <= 1.1x single LOD": dict(median_of_ratios=a["cost_ratio_median_of_ratios"],
                                         ratio_of_medians=a["cost_ratio_of_medians"],
-                                        both_lods_ratio_of_medians=out["methods"]["both-LODs dissolve"][
-                                            "cost_ratio_of_medians"],
+                                        both_lods_ratio_of_medians=both["cost_ratio_of_medians"],
+                                        nearest_taps=dict(median_of_ratios=near["cost_ratio_median_of_ratios"],
+                                                          ratio_of_medians=near["cost_ratio_of_medians"]),
                                         ok=bool(a["cost_ratio_of_medians"] is not None
                                                 and max(a["cost_ratio_of_medians"],
                                                         a["cost_ratio_median_of_ratios"]) <= 1.1)),
         "PSNR vs both-LODs >= 40 dB": dict(pooled_db=a["psnr_vs_both_db"],
                                            worst_frame_db=a["psnr_vs_both_worst_frame_db"],
+                                           nearest_taps_db=near["psnr_vs_both_db"],
+                                           hard_switch_db=h["psnr_vs_both_db"],
+                                           steady_warp_rmse=out["steady_warp_rmse"],
                                            ok=bool(a["psnr_vs_both_db"] >= 40.0)),
     }
     return out
@@ -79,14 +98,16 @@ def plot(result: dict, path: Path) -> None:
         r = result["scenes"][name]
         ax = axes[0][2 * j]
         for m, v in r["methods"].items():
-            ax.scatter([v["cost_ratio_of_medians"]], [v["popping_max"]], label=m)
+            ax.scatter([v["cost_ratio_of_medians"]], [v["popping_excess_max"]], label=m)
         ax.set_xlabel("per-frame cost / single-LOD (ratio of medians)")
-        ax.set_ylabel("popping (max over the transition frames)")
+        ax.set_ylabel("popping above the floor (max over the transition frames)")
         ax.set_title(f"{name}: popping against cost", fontsize=9)
         ax.legend(fontsize=7)
         ax = axes[0][2 * j + 1]
         for m, v in r["methods"].items():
             ax.plot(v["popping_per_frame"], label=m)
+        ax.plot(r["floor_per_frame"], "k:", label="floor (no switch)")
+        ax.legend(fontsize=6)
         ax.set_xlabel("transition frame")
         ax.set_ylabel("popping")
         ax.set_title(f"{name}: per-frame popping", fontsize=9)

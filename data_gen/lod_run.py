@@ -42,7 +42,8 @@ class RunFrame:
         index: frame number; plan: its :class:`LodPlan`; camera: its camera.
         outputs: ``{method: (1, 3, H, W) float32}`` for :data:`METHODS`.
         region: ``(1, 1, H, W)`` bool, pixels of objects in transition (``t > 0``) in any of the frame's buffers.
-        fine: the fine buffer's G-buffer (the common warp of the popping measure).
+        fine, coarse: the fine and coarse buffers' G-buffers (``fine``: the common warp of the popping measure).
+        colours: ``{"fine", "coarse"}`` their shading ``(1, 3, H, W)`` (the steady renders of the popping floor).
         seconds: ``{"render fine", "render coarse", "render hard", "shade fine", ..., "combine both", "blend",
             "alternate update"}`` wall seconds (a buffer with the levels of one rendered before it in the
             frame was not rendered again: it has that one's times).
@@ -56,19 +57,23 @@ class RunFrame:
     outputs: dict
     region: torch.Tensor
     fine: GBuffer
+    coarse: GBuffer
+    colours: dict
     seconds: dict
     rays: dict
     shaded: dict
     side: int
 
 
-def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, technique=None):
+def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, technique=None, extra=None):
     """Render ``frames`` (frame numbers, consecutive) with every method of :data:`METHODS`; yields :class:`RunFrame`.
 
     Per frame: the fine and (in transition) coarse buffers are rendered and shaded once and shared
     by the baselines; the hard switch's levels are rendered apart where they differ from both;
     the alternate-frame dissolve (``technique``, default a fresh
-    :class:`~tctorch.techniques.lod.AlternateFrameDissolve`) is fed the buffer of its side only.
+    :class:`~tctorch.techniques.lod.AlternateFrameDissolve`) is fed the buffer of its side only, and so is
+    every technique of ``extra`` (``{method name: AlternateFrameDissolve}``, e.g. other settings; their
+    outputs and times are the frame's under those names, on the same frames).
     """
     import time as _time
 
@@ -78,6 +83,7 @@ def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, t
     ls = lod_renderer.lod_scene
     sc = ls.scene
     tech = AlternateFrameDissolve() if technique is None else technique
+    extra = dict(extra or {})
     stream = FrameStream()
     n_obj = len(sc.objects)
     for k in frames:
@@ -122,6 +128,11 @@ def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, t
         w0 = _time.perf_counter()
         alt = tech.update(frame, sa, t, side)
         sec["alternate update"] = _time.perf_counter() - w0
+        more = {}
+        for name, other in extra.items():
+            w0 = _time.perf_counter()
+            more[name] = other.update(frame, sa, t, side)
+            sec[f"{name} update"] = _time.perf_counter() - w0
         moving = torch.zeros(n_obj + 1, dtype=torch.bool)
         moving[:n_obj] = p.t > 0
         region = torch.zeros_like(gf.hit)
@@ -137,7 +148,10 @@ def run_transition(lod_renderer: LodRenderer, frames, width: int, height: int, t
                   "both-LODs dissolve": hits["fine"] + two * hits["coarse"],
                   "alternate-frame dissolve": hits["fine" if side == FINE else "coarse"]}
         outputs = {"hard switch": sh, "alpha blend": blend, "both-LODs dissolve": both, "alternate-frame dissolve": alt}
-        yield RunFrame(k, p, cam, outputs, region, gf, sec, rays, shaded, side)
+        for name in extra:
+            rays[name], shaded[name], outputs[name] = rays["alternate-frame dissolve"], \
+                shaded["alternate-frame dissolve"], more[name]
+        yield RunFrame(k, p, cam, outputs, region, gf, gc, {"fine": sf, "coarse": scol}, sec, rays, shaded, side)
 
 
 MIN_OBJECT_FRACTION = 0.005  # an object's popping counts once it covers 0.5% of the image (a few dozen pixels
@@ -147,11 +161,22 @@ COSTS = {  # the parts of each method's per-frame work in RunFrame.seconds ("sid
     "alpha blend": ("render fine", "shade fine", "render coarse", "shade coarse", "blend"),
     "both-LODs dissolve": ("render fine", "shade fine", "render coarse", "shade coarse", "combine both"),
     "alternate-frame dissolve": ("render side", "shade side", "alternate update"),
-}
+}  # a technique of ``extra``: ("render side", "shade side", "<name> update")
+
+
+def _steady(lod_renderer: LodRenderer, prev: RunFrame, levels: dict) -> torch.Tensor:
+    """``prev``'s frame shaded at ``levels`` (its own buffer where one has those levels, else rendered now)."""
+    if levels == prev.plan.fine:
+        return prev.colours["fine"]
+    if levels == prev.plan.coarse:
+        return prev.colours["coarse"]
+    sc = lod_renderer.lod_scene.scene
+    gb = lod_renderer.render(prev.camera, sc.time(prev.index), levels)
+    return shade(lod_renderer.lod_scene, gb)
 
 
 def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: int, technique=None, log=None,
-                        keep=None) -> dict:
+                        keep=None, extra=None) -> dict:
     """Popping, error against the both-LODs dissolve and cost of every method over a run (:func:`run_transition`).
 
     Over the frames in which some object is in transition (and visible):
@@ -161,29 +186,44 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
       warped_flicker`; the warp: the core's reprojection through the fine buffers' G-buffers, the same
       for every method) over its pixels where the warp hits; a frame's popping is the largest over
       objects; ``popping_max`` the maximum over frames, ``popping_median`` their median;
+    * the floor of that measure: the same change of a render that does not switch (both frames of the
+      pair at this frame's fine levels, and again at its coarse levels: the previous frame rendered at
+      those levels where its own buffers have others; per object the smaller of the two;
+      ``floor_per_frame``: per frame the largest over the objects); ``popping_excess``: per frame the
+      largest over objects of a method's change minus that floor (``_max``, ``_median``, ``_per_frame``):
+      the change the method adds to what resampling the content alone gives; ``steady_warp_rmse``
+      (``fine``, ``coarse``): the RMS error, over the transition region where the warp hits, of last
+      frame's steady render warped onto this frame's (pooled over the frames): the error any reuse of
+      last frame's shading starts from;
     * ``psnr_vs_both_db``: PSNR (peak 1) against the both-LODs dissolve over the transition region, of
       the MSE pooled over the frames (pixel-weighted); ``psnr_vs_both_worst_frame_db`` the worst frame's;
     * cost: per frame the wall seconds of the method's parts (:data:`COSTS`), its ratio to the hard
       switch's (single-LOD rendering) as the median of per-frame ratios and the ratio of medians;
       camera rays traced and hit pixels shaded (medians).
 
-    ``keep``: optional frame number whose :class:`RunFrame` is returned under ``"kept"``.
-    Returns a dict (JSON-ready but for ``"kept"``).
+    ``extra``: as :func:`run_transition` (measured as methods of their own). ``keep``: optional frame
+    number whose :class:`RunFrame` is returned under ``"kept"``. Returns a dict (JSON-ready but for
+    ``"kept"``).
     """
     from tctorch.core.reproject import fetch, reprojection_taps
     from tctorch.utils.metrics import mse, warped_flicker
 
     frames = list(frames)
+    methods = METHODS + tuple(extra or {})
+    costs = dict(COSTS, **{m: ("render side", "shade side", f"{m} update") for m in (extra or {})})
     prev = None
-    popping = {m: [] for m in METHODS}
-    sq = {m: [0.0, 0] for m in METHODS}
-    worst = {m: math.inf for m in METHODS}
-    cost = {m: [] for m in METHODS}
-    rays = {m: [] for m in METHODS}
-    shaded = {m: [] for m in METHODS}
+    popping = {m: [] for m in methods}
+    excess = {m: [] for m in methods}
+    floor = []
+    warp_sq = ([0.0, 0], [0.0, 0])  # fine, coarse: squared error of the common warp of a steady render
+    sq = {m: [0.0, 0] for m in methods}
+    worst = {m: math.inf for m in methods}
+    cost = {m: [] for m in methods}
+    rays = {m: [] for m in methods}
+    shaded = {m: [] for m in methods}
     transition_frames = switches = 0
     last, kept = None, None
-    for f in run_transition(lod_renderer, frames, width, height, technique):
+    for f in run_transition(lod_renderer, frames, width, height, technique, extra):
         if f.index == keep:
             kept = f
         if last is not None:
@@ -196,38 +236,54 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
             objs = [i for i in range(len(f.plan.t)) if float(f.plan.t[i]) > 0]
             taps = reprojection_taps(f.fine, prev.fine)  # the common warp of every method's popping
             n = int(f.region.sum())
-            for m in METHODS:
+            steady = []  # (previous, current) shading of the pair at fixed levels
+            for name, levels in (("fine", f.plan.fine), ("coarse", f.plan.coarse)):
+                before = _steady(lod_renderer, prev, levels)
+                steady.append((torch.cat([before, f.colours[name]]), fetch(before, taps)))
+            masks = [v for v in (taps.valid & (ids == i) for i in objs)
+                     if int(v.sum()) >= MIN_OBJECT_FRACTION * width * height]
+            base = [min(float(warped_flicker(pair, warped, v)) for pair, warped in steady) for v in masks]
+            for (pair, warped), acc in zip(steady, warp_sq):  # what any reuse of last frame's render starts from
+                hit = taps.valid & f.region
+                acc[0] += float((warped - pair[1:]).pow(2).mean(1, keepdim=True)[hit].sum())
+                acc[1] += int(hit.sum())
+            for m in methods:
                 warped = fetch(prev.outputs[m], taps)
                 pair = torch.cat([prev.outputs[m], f.outputs[m]])
-                per = []
-                for i in objs:
-                    v = taps.valid & (ids == i)
-                    if int(v.sum()) >= MIN_OBJECT_FRACTION * width * height:
-                        per.append(float(warped_flicker(pair, warped, v)))
+                per = [float(warped_flicker(pair, warped, v)) for v in masks]
                 if per:
                     popping[m].append(max(per))
+                    excess[m].append(max(x - b for x, b in zip(per, base)))
                 e = float(mse(f.outputs[m], f.outputs["both-LODs dissolve"], f.region))
                 sq[m][0] += e * n
                 sq[m][1] += n
                 worst[m] = min(worst[m], 10 * math.log10(1.0 / max(e, 1e-20)))
-                cost[m].append(sum(f.seconds[p.replace("side", side)] for p in COSTS[m]))
+                cost[m].append(sum(f.seconds[p.replace("side", side)] for p in costs[m]))
                 rays[m].append(f.rays[m])
                 shaded[m].append(f.shaded[m])
+            if base:
+                floor.append(max(base))
         prev = f
         if log is not None and f.index % 20 == 0:
             log(f"frame {f.index}: t = {[round(x, 2) for x in f.plan.t.tolist()]}")
     single = cost["hard switch"]
     ls = lod_renderer.lod_scene
+    med = statistics.median
     out = dict(frames=len(frames), transition_frames=transition_frames, hard_switches=switches,
                triangles={str(i): c.triangles for i, c in ls.chains.items()},
-               switch_sizes_px={str(i): s for i, s in ls.switches.items()}, band=ls.band, methods={})
-    for m in METHODS:
+               switch_sizes_px={str(i): s for i, s in ls.switches.items()}, band=ls.band,
+               floor_per_frame=floor, floor_median=med(floor) if floor else None,
+               steady_warp_rmse={k: math.sqrt(a / b) if b else None for k, (a, b) in zip(("fine", "coarse"), warp_sq)},
+               methods={})
+    for m in methods:
         mse_pooled = sq[m][0] / max(sq[m][1], 1)
-        med = statistics.median
         out["methods"][m] = dict(
             popping_max=max(popping[m]) if popping[m] else None,
             popping_median=med(popping[m]) if popping[m] else None,
             popping_per_frame=popping[m],
+            popping_excess_max=max(excess[m]) if excess[m] else None,
+            popping_excess_median=med(excess[m]) if excess[m] else None,
+            popping_excess_per_frame=excess[m],
             psnr_vs_both_db=math.inf if mse_pooled == 0 else 10 * math.log10(1.0 / mse_pooled),
             psnr_vs_both_worst_frame_db=worst[m],
             cost_s_median=med(cost[m]) if cost[m] else None,

@@ -43,7 +43,8 @@ from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
 from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, is_static
 
-__all__ = ["SLOPE_MAP_KEY", "KERNEL_LAYER_KEY", "CacheSettings", "ReprojectionCache", "shade_misses"]
+__all__ = ["SLOPE_MAP_KEY", "KERNEL_LAYER_KEY", "CacheSettings", "ReprojectionCache", "shade_misses", "kernel_layers",
+           "slope_key", "frame_slope_map"]
 
 SLOPE_MAP_KEY = "depth_slope_map"  # memo key prefix: (prefix, kernel dtype, slope scale, ids used, hits in the sign)
 KERNEL_LAYER_KEY = "kernel_layer"  # memo key prefix: (prefix, layer name, kernel dtype)
@@ -413,32 +414,13 @@ class ReprojectionCache(TemporalTechnique):
         return "identity" if is_static(motion, frame.camera, previous.camera) else "general"
 
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
-        """``name -> frame's layer in the kernels' form``, converted once per frame (the next frame
-        reads the same layers of its previous)."""
-        dt = self._storage
-
-        def get(name: str) -> torch.Tensor | None:
-            return frame.memo((KERNEL_LAYER_KEY, name, dt),
-                              lambda: kernels.kernel_layer(getattr(frame.gbuffer, name), dt))
-
-        return get
+        return kernel_layers(frame, self._storage)
 
     def _slope_key(self) -> tuple:
-        rs = self.reproject_settings
-        return (SLOPE_MAP_KEY, self._storage, rs.slope_scale, rs.object_id, rs.background)
+        return slope_key(self.reproject_settings, self._storage)
 
     def _slope_map(self, frame: Frame) -> torch.Tensor:
-        """``frame``'s depth-slope map as the kernels read it (sign bit: the misses when the background
-        test is on); made here when no cache step of this frame wrote it."""
-        rs = self.reproject_settings
-        layer = self._kernel_layers(frame)
-
-        def make() -> torch.Tensor:
-            z = layer("depth")
-            return kernels.slope_map(z, layer("object_id") if rs.object_id else None, rs.slope_scale,
-                                     torch.empty_like(z), hit=frame.gbuffer.hit if rs.background else None)
-
-        return frame.memo(self._slope_key(), make)
+        return frame_slope_map(frame, self.reproject_settings, self._storage)
 
     def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool) -> torch.Tensor:
         s, rs = self.accumulate_settings, self.reproject_settings
@@ -516,3 +498,33 @@ def shade_misses(shader: Callable[[dict, torch.Tensor], torch.Tensor], valid: to
     o = out.permute(0, 2, 3, 1)
     o[miss] = vals.to(out.dtype)
     return out
+
+
+def kernel_layers(frame: Frame, dtype: torch.dtype) -> Callable[[str], torch.Tensor | None]:
+    """``name -> frame's layer in the kernels' form`` (:func:`tctorch.core.kernels.kernel_layer`, floats in
+    ``dtype``), converted once per frame and dtype (the next frame reads the same layers of its previous)."""
+    def get(name: str) -> torch.Tensor | None:
+        return frame.memo((KERNEL_LAYER_KEY, name, dtype),
+                          lambda: kernels.kernel_layer(getattr(frame.gbuffer, name), dtype))
+
+    return get
+
+
+def slope_key(settings: ReprojectSettings, dtype: torch.dtype) -> tuple:
+    """The memo key of a frame's depth-slope map as the compiled taps under ``settings`` read it."""
+    return (SLOPE_MAP_KEY, dtype, settings.slope_scale, settings.object_id, settings.background)
+
+
+def frame_slope_map(frame: Frame, settings: ReprojectSettings, dtype: torch.dtype) -> torch.Tensor:
+    """``frame``'s depth-slope map as the compiled taps under ``settings`` read it (``(B, 1, H, W)`` ``dtype``;
+    sign bit: the misses when the background test is on), made once per frame (a compiled cache step of
+    the frame may have written it already)."""
+    layer = kernel_layers(frame, dtype)
+
+    def make() -> torch.Tensor:
+        z = layer("depth")
+        return kernels.slope_map(z, layer("object_id") if settings.object_id else None, settings.slope_scale,
+                                 torch.empty_like(z), hit=frame.gbuffer.hit if settings.background else None)
+
+    return frame.memo(slope_key(settings, dtype), make)
+

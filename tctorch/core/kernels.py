@@ -36,6 +36,7 @@ __all__ = [
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
+__all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 
 
 def _args_struct(ctype):
@@ -91,6 +92,8 @@ def _signatures() -> dict:
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, vp, vp, i64, i64], None)
+        sig["lod_combine_" + suf] = ([i64] * 5 + [i32, i64] + [vp] * 4 + [i64, dbl] + [vp] * 4 + [ap, i64] + [vp] * 3
+                                     + [i32, vp, vp, dbl, dbl, vp, vp, i64, i64], None)
         sig["ssao_occluded_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 8 + [dbl] * 4 + [vp, i64, i64], ctypes.c_int)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
@@ -401,6 +404,33 @@ def ssao_occluded(index, valid, hp, hb, nz, c, planes, kern, size, steps: int, o
 # given tensors may go to the kernels, the G-buffer layers in the form the kernels read, the
 # argument block of a frame pair, and the taps of a frame pair.
 _SWITCH = {"enabled": True}  # set_enabled(False) sends every caller to the torch reference
+
+
+def lod_combine(sample, coords, noise, tile, texels_per_unit: float, ids, prev_depth, depth, buf, args, index, weight,
+                valid, by_id: bool, table, other, side: int, grow: float, far: float, out, new_buf) -> None:
+    """The combination pass of ``AlternateFrameDissolve`` (``lod_combine`` in csrc/lod_body.h): fill ``out``
+    (B, C, H, W) and ``new_buf`` (B, C + 3, H, W), the buffer the next frame reads.
+
+    ``sample`` (B, C, H, W); ``coords`` (B, 3, H, W) object coordinates and ``tile`` (S, S) the default
+    visibility tile, or ``noise`` (B, 1, H, W) the values (then ``coords`` and ``tile`` None); ``ids``
+    (B, 1, H, W) int32; ``prev_depth``, ``depth`` (B, 1, H, W); ``buf`` (B, C + 3, H', W') the previous
+    buffer or None (no history); its taps: ``args`` the argument block of :func:`reprojection_args` (computed
+    in the pass), else ``index`` (B, K, H, W) int64 and ``weight`` (B, K, H, W) (K = 1 or 4; None: the
+    identity) and ``valid`` (B, 1, H, W) bool (a frame's shared taps); ``table`` / ``other`` (B, O + 2) the
+    bounds of this side's and the other side's threshold tests (``lod._side_table``); ``out`` None without
+    ``buf`` (not written: the sample is the output). Floats of one float32 / float64 dtype, every tensor
+    contiguous on the CPU, ``new_buf`` not ``buf``."""
+    b, c, h, w = sample.shape
+    ph, pw = (h, w) if buf is None else buf.shape[-2:]
+    n = table.shape[1] - 2
+    s = 0 if tile is None else tile.shape[-1]
+    k = 1 if index is None else index.shape[1]
+    ap = None if args is None else ctypes.byref(args)
+    _run(_LIBRARY.function("lod_combine_" + _suffix(sample.dtype)), b * h, h, w, ph, pw, c, int(side), n,
+         address(sample), address(coords), address(noise), address(tile), s, float(texels_per_unit), address(ids),
+         address(prev_depth), address(depth), address(buf), ap, k, address(index), address(weight),
+         address(None if valid is None else valid.view(torch.uint8)), int(by_id), address(table), address(other),
+         float(grow), float(far), address(out), address(new_buf))
 
 
 def enabled() -> bool:

@@ -51,10 +51,12 @@ from dataclasses import dataclass, field
 
 import torch
 
+from tctorch.core import kernels
+from tctorch.core.cache import frame_slope_map, kernel_layers
 from tctorch.core.checks import check_dtype, check_finite_sample, check_float, check_int, check_range, check_shape
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, TemporalTechnique
-from tctorch.core.reproject import ReprojectSettings, fetch, reprojection_taps
+from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, is_static, reprojection_taps
 
 __all__ = ["DEFAULT_TEXELS_PER_UNIT", "DEFAULT_TEXTURE_SIZE", "DEFAULT_BAND", "SAME_SURFACE", "FAR_DEPTH", "FINE",
            "COARSE", "LOD_DEPTH_TOLERANCE", "LOD_TAPS", "SILHOUETTE_TAPS",
@@ -73,9 +75,10 @@ FINE, COARSE = 0, 1  # the two level buffers of a transition: level k and level 
 LOD_DEPTH_TOLERANCE = 0.05  # relative depth: two levels of one surface differ by their decimation error (a few
 #                             % of the depth at the switch sizes); a disoccluded surface lies farther
 # the alternate-frame scheme's taps: the previous buffer holds the OTHER level, so its normals differ by design
-# (no normal test) and its depth by the decimation error; nearest, so that a texel's visibility value is read
-# as stored (bilinear taps would blend two texels' values at every texel border) and colours are not blurred
-LOD_TAPS = ReprojectSettings(filter="nearest", normal=False, depth_tolerance=LOD_DEPTH_TOLERANCE)
+# (no normal test) and its depth by the decimation error; bilinear, for the colour (a nearest fetch is off by up
+# to half a pixel, a larger error on detailed shading than the blur); a texel's visibility value, the depth and
+# the object id are read at the tap of largest weight (blended, a value would mix two texels at every border)
+LOD_TAPS = ReprojectSettings(normal=False, depth_tolerance=LOD_DEPTH_TOLERANCE)
 # the fallback taps of the alternate-frame scheme where the core's validated bilinear taps miss: the nearest
 # texel wherever it lands (its fragment then competes by depth, the combination's own test)
 SILHOUETTE_TAPS = ReprojectSettings(filter="nearest", depth=False, normal=False, object_id=False, background=False)
@@ -332,6 +335,20 @@ def alpha_blend(fine: torch.Tensor, fine_id: torch.Tensor, coarse: torch.Tensor,
 
 
 # ---------------------------------------------------------------------------------- alternate frames
+def _fetch_other(buffer: torch.Tensor, taps, c: int) -> torch.Tensor:
+    """The other level's fragments read through ``taps``: ``(B, c + 3, H, W)``, the colour (``c`` channels) as
+    :func:`~tctorch.core.reproject.fetch` gives it, the visibility value, depth and object id at the tap of
+    largest weight (the first of equal ones; a discrete value is never blended); 0 at misses."""
+    if taps.identity or taps.index.shape[1] == 1:
+        return fetch(buffer, taps)
+    b = buffer.shape[0]
+    h, w = taps.valid.shape[-2:]
+    colour = fetch(buffer[:, :c], taps)
+    q = torch.gather(taps.index, 1, taps.weight.argmax(1, keepdim=True)).reshape(b, 1, -1)
+    disc = torch.gather(buffer[:, c:].reshape(b, 3, -1), 2, q.expand(b, 3, -1)).reshape(b, 3, h, w)
+    return torch.cat([colour, torch.where(taps.valid, disc, 0.0)], 1)
+
+
 @dataclass(frozen=True)
 class AlternateFrameDissolveSettings:
     """The visibility texture and the reprojection of the other level's buffer."""
@@ -378,6 +395,8 @@ class AlternateFrameDissolve(TemporalTechnique):
         s = self.settings
         self.texture = VisibilityTexture(s.texels_per_unit, s.texture_size, s.seed, s.noise)
         self._buffer: torch.Tensor | None = None  # (B, C + 3, H, W): colour, visibility value, depth, object id
+        self._spare: torch.Tensor | None = None  # the compiled pass writes the next buffer here, then swaps
+        self._tiles: dict = {}
         self._side: int | None = None
 
     def _reset_history(self) -> None:
@@ -405,20 +424,23 @@ class AlternateFrameDissolve(TemporalTechnique):
         gb = frame.gbuffer
         dt = sample.dtype
         b, c = sample.shape[:2]
-        noise = self.texture(gb.object_coordinates.to(dt))
         transition = (transition[None] if transition.dim() == 1 else transition).to(dt)
+        history = previous is not None and self._side is not None and self._side != side
+        if self._compiled(frame, previous, sample, history):
+            return self._compiled_step(frame, previous if history else None, sample, transition, side)
+        taps = frame.taps(self.settings.reproject) if history else None
+        noise = self.texture(gb.object_coordinates.to(dt))
         n = transition.shape[1]
         index = _table_index(gb.object_id, n)
         keep = _keep(noise, side, index, _side_table(transition, side))
         out = sample
-        if previous is not None and self._side is not None and self._side != side:
-            taps = frame.taps(self.settings.reproject)
-            other = fetch(self._buffer, taps)
+        if history:
+            other = _fetch_other(self._buffer, taps, c)
             found = taps.valid
             o_index = index  # a validated tap has this pixel's object (the object_id test)
             if self.settings.silhouettes and not bool(found.all()):
                 loose = reprojection_taps(gb, previous.gbuffer, SILHOUETTE_TAPS, frame.camera, previous.camera)
-                other = torch.where(found, other, fetch(self._buffer, loose))
+                other = torch.where(found, other, _fetch_other(self._buffer, loose, c))
                 found = found | loose.valid
                 o_id = torch.where(found, other[:, c + 2:c + 3].round(), -1.0)
                 o_index = _table_index(o_id.to(torch.int64), n)
@@ -435,9 +457,77 @@ class AlternateFrameDissolve(TemporalTechnique):
         # what the next frame fetches: this buffer's colour, visibility value, depth and object id
         if self._buffer is None or self._buffer.shape != (b, c + 3) + sample.shape[2:] or self._buffer.dtype != dt:
             self._buffer = torch.empty((b, c + 3) + sample.shape[2:], dtype=dt, device=sample.device)
-        self._buffer[:, :c] = sample
+        self._buffer[:, :c] = sample.detach()  # a cache: no graph from one frame into the next
         self._buffer[:, c:c + 1] = noise
-        torch.clamp(gb.depth, max=FAR_DEPTH, out=self._buffer[:, c + 1:c + 2])
+        self._buffer[:, c + 1:c + 2] = gb.depth.clamp(max=FAR_DEPTH)
         self._buffer[:, c + 2:c + 3] = gb.object_id
         self._side = side
         return out
+
+    def _compiled(self, frame: Frame, previous: Frame | None, sample: torch.Tensor, history: bool) -> bool:
+        """True when the compiled combination pass (``kernels.lod_combine``) computes this frame: float32 /
+        float64 on the CPU without gradients, no silhouette taps (those stay torch) where there is history."""
+        s = self.settings
+        b, h, w = frame.shape
+        c = sample.shape[1]
+        dt = sample.dtype
+        if (s.silhouettes and history) or dt not in (torch.float32, torch.float64) or not kernels.size_ok(h * w):
+            return False
+        if history and (tuple(previous.shape[1:]) != tuple(self._buffer.shape[2:]) or self._buffer.dtype != dt
+                        or tuple(self._buffer.shape[:2]) != (b, c + 3)):
+            return False  # a size change the torch fetch names
+        layers = [t for _, t in frame.gbuffer.items()] + ([t for _, t in previous.gbuffer.items()] if history else [])
+        return kernels.usable(sample, *layers)
+
+    def _compiled_step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor, transition: torch.Tensor,
+                       side: int) -> torch.Tensor:
+        """The frame by ``kernels.lod_combine``; ``previous`` None: no history. The taps are the frame's shared
+        ones where another technique asked for them (or the geometry's dtype is not the sample's), else
+        computed inside the pass (the same taps: the core's compiled tap code)."""
+        gb = frame.gbuffer
+        dt = sample.dtype
+        b, c = sample.shape[:2]
+        rs = self.settings.reproject
+        tables = [_side_table(transition, k).expand(b, -1).contiguous() for k in (FINE, COARSE)]
+        tex = self.texture
+        coords = tile = noise = None
+        if tex.noise is None:
+            coords = gb.object_coordinates.to(dt).contiguous()
+            tile = self._tile(dt)
+        else:
+            noise = tex(gb.object_coordinates.to(dt)).contiguous()
+        shape = (b, c + 3) + tuple(sample.shape[2:])
+        spare = self._spare
+        if spare is None or tuple(spare.shape) != shape or spare.dtype != dt:
+            spare = torch.empty(shape, dtype=dt, device=sample.device)
+        out = None  # without history the rendered buffer is shown as it is
+        buf = args = index = weight = valid = keep = None
+        if previous is not None:
+            out = torch.empty(sample.shape, dtype=dt, device=sample.device)
+            buf = self._buffer
+            if frame.has_taps(rs) or geometry_dtype(gb.motion.dtype) != dt or previous.shape != frame.shape:
+                taps = frame.taps(rs)
+                valid = taps.valid.contiguous()
+                if not taps.identity:
+                    index, weight = taps.index.contiguous(), taps.weight.to(dt).contiguous()
+            else:
+                identity = is_static(gb.motion, frame.camera, previous.camera)
+                slope = frame_slope_map(previous, rs, dt) if rs.depth and rs.slope_scale > 0 and not identity else None
+                args, keep = kernels.reprojection_args(kernel_layers(frame, dt), kernel_layers(previous, dt), rs,
+                                                       previous.gbuffer.shape[1:], identity=identity,
+                                                       prev_slope=slope, prev_slope_hit=rs.background)
+        kernels.lod_combine(sample.contiguous(), coords, noise, tile, tex.texels_per_unit,
+                            kernels.kernel_layer(gb.object_id, dt), gb.prev_depth.to(dt).contiguous(),
+                            gb.depth.to(dt).contiguous(), buf, args, index, weight, valid, not rs.object_id,
+                            tables[side], tables[1 - side], side, 1.0 + SAME_SURFACE, FAR_DEPTH, out, spare)
+        del keep
+        self._spare, self._buffer = self._buffer, spare
+        self._side = side
+        return sample if out is None else out
+
+    def _tile(self, dtype: torch.dtype) -> torch.Tensor:
+        """The default tile ``(S, S)``, contiguous in ``dtype`` (made once per dtype)."""
+        t = self._tiles.get(dtype)
+        if t is None:
+            t = self._tiles[dtype] = self.texture.tile.to(dtype).contiguous()
+        return t

@@ -10,6 +10,7 @@ import torch
 from tctorch import GBuffer
 from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import FrameStream
+from tctorch.core.reproject import ReprojectSettings
 from tctorch.techniques.lod import (
     COARSE,
     FINE,
@@ -295,3 +296,104 @@ def test_alternate_bad_input_leaves_state_unchanged():
     assert torch.equal(out, _both(buffers, tech.texture, torch.tensor([0.3])))
     with pytest.raises(SettingsError):
         AlternateFrameDissolve(texture_size=0)
+
+
+# ------------------------------------------------------------------------- the compiled combination pass
+def _moving_levels(b=1, h=20, w=28, frames=6, dtype=torch.float32, seed=5):
+    """A sequence of level buffers of two objects (ids 0, 1) over background, moving by up to 3 px a frame:
+    per frame (GBuffer, colour) of the level the alternate-frame scheme renders (depths of the two levels
+    differ by up to 3 %, some taps fail the depth test); NaN / inf object coordinates at a few hits."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for k in range(frames):
+        hit = torch.rand(b, 1, h, w, generator=g) > 0.15
+        ids = torch.where(hit, (torch.rand(b, 1, h, w, generator=g) > 0.5).to(torch.int32), -1).to(torch.int32)
+        depth = 4.0 + torch.rand(b, 1, h, w, generator=g, dtype=dtype) * 0.3 + 0.1 * ids.to(dtype)
+        depth = torch.where(hit, depth, torch.full_like(depth, math.inf))
+        prev_depth = torch.where(hit, depth * (1 + 0.06 * (torch.rand(b, 1, h, w, generator=g, dtype=dtype) - 0.5)),
+                                 torch.full_like(depth, math.inf))
+        motion = (torch.rand(b, 2, h, w, generator=g, dtype=dtype) - 0.5) * 6.0 if k % 3 else \
+            torch.zeros(b, 2, h, w, dtype=dtype)  # every third frame static: identity taps
+        coords = (torch.rand(b, 3, h, w, generator=g, dtype=dtype) - 0.3) * 4.0
+        coords[0, 0, 1, 2], coords[0, 2, 3, 4] = math.nan, math.inf
+        normal = torch.tensor([0.0, 0.0, -1.0], dtype=dtype).view(1, 3, 1, 1).expand(b, 3, h, w)
+        gb = GBuffer(hit=hit, depth=depth, prev_depth=prev_depth, object_id=ids, object_coordinates=coords,
+                     motion=motion, normal=torch.where(hit, normal, 0.0))
+        out.append((gb, torch.rand(b, 3, h, w, generator=g, dtype=dtype)))
+    return out
+
+
+def _run_alternate(seq, tech_kw, ts, compiled: bool, monkeypatch, share: bool = False):
+    from tctorch.core import kernels
+
+    calls = []
+    real = kernels.lod_combine
+    monkeypatch.setattr(kernels, "lod_combine", lambda *a, **k: calls.append(1) or real(*a, **k))
+    old = kernels.set_enabled(compiled)
+    try:
+        tech, stream, outs = AlternateFrameDissolve(**tech_kw), FrameStream(), []
+        for k, ((gb, colour), t) in enumerate(zip(seq, ts)):
+            frame = stream.next(gb)
+            if share:  # another technique asked for the same taps first: the pass reads them
+                frame.taps(tech.settings.reproject)
+            outs.append(tech.update(frame, colour, t, tech.side_for(k)))
+    finally:
+        kernels.set_enabled(old)
+    return outs, len(calls)
+
+
+LOD_KERNEL_CASES = [  # (B, settings overrides)
+    (1, {}),
+    (2, dict(texels_per_unit=3.0, texture_size=7)),
+    (1, dict(noise=lambda uv: torch.frac(torch.sin(uv[:, :1] * 12.9898 + uv[:, 1:] * 78.233) * 43758.5453))),
+    (2, dict(reproject=ReprojectSettings(normal=False, object_id=False, depth_tolerance=0.05))),
+    (1, dict(reproject=ReprojectSettings(filter="nearest", normal=False, depth_tolerance=0.05))),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", range(len(LOD_KERNEL_CASES)))
+def test_compiled_combination_is_the_torch_path(isa, dtype, case, monkeypatch):
+    """kernels.lod_combine gives the torch combination's output bit for bit, frame after frame (its stored
+    buffer included: the next frame reads it), for every ISA variant: moving and static (identity) frames,
+    B = 1 and 2, taps computed in the pass or shared, the default tile at other sizes, a pluggable noise,
+    bilinear taps (the default) with and without the object-id test and nearest taps, NaN / inf object
+    coordinates, per-object t with one object outside its transition."""
+    from tctorch.core import kernels
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    b, kw = LOD_KERNEL_CASES[case]
+    seq = _moving_levels(b=b, dtype=dtype, seed=5 + case)
+    ts = [torch.tensor([[0.1 + 0.13 * k, 0.0]] * b, dtype=dtype).clamp(0, 1) for k in range(len(seq))]
+    ts[3] = torch.tensor([0.45, 0.8], dtype=dtype)  # one row for every batch element
+    ref, n_ref = _run_alternate(seq, kw, ts, False, monkeypatch)
+    for share in (False, True):  # the taps computed in the pass, or the frame's shared taps read
+        got, n_got = _run_alternate(seq, kw, ts, True, monkeypatch, share)
+        assert n_ref == 0 and n_got == len(seq)
+        for k, (r, o) in enumerate(zip(ref, got)):
+            assert o.dtype == dtype and torch.equal(o, r), f"frame {k}, shared taps {share}"
+    mixed = torch.stack([(o != c).any(1) for o, (_, c) in zip(got[1:], seq[1:])])
+    assert bool(mixed.any())  # the other level's buffer shows somewhere: the combination is exercised
+
+
+def test_compiled_combination_falls_back_to_torch(monkeypatch):
+    """Silhouette taps and gradients run the torch path (the same results as with the kernels off; the
+    first frame, without history, is compiled either way)."""
+    from tctorch.core import kernels
+
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    seq = _moving_levels(frames=3)
+    ts = [torch.tensor([0.3, 0.6])] * 3
+    ref, _ = _run_alternate(seq, dict(silhouettes=True), ts, False, monkeypatch)
+    got, n = _run_alternate(seq, dict(silhouettes=True), ts, True, monkeypatch)
+    assert n == 1 and all(torch.equal(a, c) for a, c in zip(ref, got))
+    tech, stream = AlternateFrameDissolve(), FrameStream()
+    with torch.enable_grad():
+        colour = seq[0][1].clone().requires_grad_(True)
+        calls = []
+        real = kernels.lod_combine
+        monkeypatch.setattr(kernels, "lod_combine", lambda *a, **k: calls.append(1) or real(*a, **k))
+        out = tech.update(stream.next(seq[0][0]), colour, ts[0], FINE)
+        assert not calls and out.requires_grad
