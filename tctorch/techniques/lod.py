@@ -231,6 +231,21 @@ def _side_table(transition: torch.Tensor, side: int) -> torch.Tensor:
     return torch.cat([free, bound, free], 1)
 
 
+def _alternate_tables(transition: torch.Tensor, side: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The alternate-frame scheme's ``(this side's, the other side's)`` tables (:func:`_side_table`), except
+    that an object not in transition (``t = 0``) and the free entries are this frame's fragment alone: the
+    rendered buffer keeps all of it, the other buffer none. Both buffers hold such an object at its one
+    level, so the fresh render shows (the dissolve's rule, coarse keeps none at ``t = 0``, would show last
+    frame's fine buffer through the reprojection every other frame)."""
+    t = transition if transition.dim() == 2 else transition[None]
+    free = torch.ones_like(t[:, :1], dtype=torch.bool)
+    still = torch.cat([free, t == 0, free], 1)
+    inf = math.inf
+    mine = torch.where(still, 0.0 if side == FINE else 1.0, _side_table(t, side))  # keeps every value in [0, 1)
+    theirs = torch.where(still, inf if side == COARSE else -inf, _side_table(t, 1 - side))  # keeps none
+    return mine, theirs
+
+
 def _keep(values: torch.Tensor, side: int, index: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     """The threshold test of one side, per pixel: fine keeps ``values >= 1 - fine(t)``, coarse
     ``values < coarse(t)`` (so a free pixel, bound 0 or 1, keeps every value in [0, 1))."""
@@ -377,11 +392,12 @@ class AlternateFrameDissolve(TemporalTechnique):
     transition at its level ``k``; ``COARSE``: at ``k + 1``; the other objects alike in both) and
     passes its G-buffer (in ``frame``; layers: module notes) and its shading ``sample``
     ``(B, C, H, W)`` float (finite). The other buffer is last frame's, reverse-reprojected through
-    ``frame.taps(settings.reproject)``: its colour, visibility value (the texture's value at its
-    fragment, stored by the frame that rendered it),
-    depth and object id are fetched; its fragments are kept by the threshold test at THIS frame's
-    ``transition`` (``(B, O)`` or ``(O,)`` float t per object, in [0, 1]); the combination pass takes
-    the nearer kept fragment (depths compared in the previous camera: the fetched depth against this
+    ``frame.taps(settings.reproject)``: its colour (through the taps' weights), visibility value (the
+    texture's value at its fragment, stored by the frame that rendered it), depth and object id (at the tap
+    of largest weight) are fetched; its fragments are kept by the threshold test at THIS frame's
+    ``transition`` (``(B, O)`` or ``(O,)`` float t per object, in [0, 1]; an object at ``t = 0``, not in
+    transition, shows this frame's render alone: both buffers hold it at its one level); the combination
+    pass takes the nearer kept fragment (depths compared in the previous camera: the fetched depth against this
     pixel's ``prev_depth``). Where nothing of the other buffer is found (first frame, cut, a
     disocclusion, the other level's silhouette outside this one's) the rendered buffer is shown.
 
@@ -432,7 +448,8 @@ class AlternateFrameDissolve(TemporalTechnique):
         noise = self.texture(gb.object_coordinates.to(dt))
         n = transition.shape[1]
         index = _table_index(gb.object_id, n)
-        keep = _keep(noise, side, index, _side_table(transition, side))
+        mine, theirs = _alternate_tables(transition, side)
+        keep = _keep(noise, side, index, mine)
         out = sample
         if history:
             other = _fetch_other(self._buffer, taps, c)
@@ -447,7 +464,7 @@ class AlternateFrameDissolve(TemporalTechnique):
                 found = found & (o_id >= 0)
             elif not self.settings.reproject.object_id:
                 o_index = _table_index(other[:, c + 2:c + 3].round().to(torch.int64), n)
-            o_keep = _keep(other[:, c:c + 1], 1 - side, o_index, _side_table(transition, 1 - side)) & found
+            o_keep = _keep(other[:, c:c + 1], 1 - side, o_index, theirs) & found
             here, there = gb.prev_depth.to(dt), other[:, c + 1:c + 2]  # +inf here: anything found is nearer
             if side == FINE:
                 take = _coarse_wins(keep, here, o_keep, there)
@@ -488,7 +505,7 @@ class AlternateFrameDissolve(TemporalTechnique):
         dt = sample.dtype
         b, c = sample.shape[:2]
         rs = self.settings.reproject
-        tables = [_side_table(transition, k).expand(b, -1).contiguous() for k in (FINE, COARSE)]
+        tables = [x.expand(b, -1).contiguous() for x in _alternate_tables(transition, side)]
         tex = self.texture
         coords = tile = noise = None
         if tex.noise is None:
@@ -519,7 +536,7 @@ class AlternateFrameDissolve(TemporalTechnique):
         kernels.lod_combine(sample.contiguous(), coords, noise, tile, tex.texels_per_unit,
                             kernels.kernel_layer(gb.object_id, dt), gb.prev_depth.to(dt).contiguous(),
                             gb.depth.to(dt).contiguous(), buf, args, index, weight, valid, not rs.object_id,
-                            tables[side], tables[1 - side], side, 1.0 + SAME_SURFACE, FAR_DEPTH, out, spare)
+                            tables[0], tables[1], side, 1.0 + SAME_SURFACE, FAR_DEPTH, out, spare)
         del keep
         self._spare, self._buffer = self._buffer, spare
         self._side = side

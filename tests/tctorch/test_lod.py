@@ -397,3 +397,17 @@ def test_compiled_combination_falls_back_to_torch(monkeypatch):
         monkeypatch.setattr(kernels, "lod_combine", lambda *a, **k: calls.append(1) or real(*a, **k))
         out = tech.update(stream.next(seq[0][0]), colour, ts[0], FINE)
         assert not calls and out.requires_grad
+
+
+def test_alternate_objects_outside_their_transition_show_the_fresh_render():
+    """An object at t = 0 is in both buffers at its one level: every frame, on either side, its pixels show
+    this frame's render (never last frame's reprojected), while the object in transition mixes both."""
+    seq = _moving_levels(frames=5)
+    tech, stream = AlternateFrameDissolve(), FrameStream()
+    mixed = False
+    for k, (gb, colour) in enumerate(seq):
+        out = tech.update(stream.next(gb), colour, torch.tensor([0.4, 0.0]), tech.side_for(k))
+        still = (gb.object_id == 1) | ~gb.hit
+        assert torch.equal(torch.where(still, out, 0.0), torch.where(still, colour, 0.0)), f"frame {k}"
+        mixed |= bool(((out != colour).any(1, keepdim=True) & (gb.object_id == 0)).any())
+    assert mixed

@@ -50,87 +50,117 @@ void SUF(lod_combine)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t C, i
                       const T_* restrict tab, const T_* restrict other, double grow_d, double far_d,
                       T_* restrict out, T_* restrict nbuf, int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PHW = PH * PW, NT = n + 2;
-    const T_ f = (T_)f_d, Sf = (T_)S, grow = (T_)grow_d, far = (T_)far_d, one = (T_)1;
+    const T_ f = (T_)f_d, grow = (T_)grow_d, far = (T_)far_d, one = (T_)1;
+    const T_ exact = (T_)16777216; /* 2^24: below it floor(x) converts to int32 exactly (the fast path) */
+    const int pow2 = (S & (S - 1)) == 0;
+    const int32_t mask = (int32_t)(S - 1), n32 = (int32_t)n;
     SUF(Args) la;
     if (ta) { la = *ta; K = la.K; }
     SUF(Chunk) c;
+    T_ v[CH], fu[CH], fw[CH], bound[CH], ov[CH], oz[CH], acc[CH];
+    int32_t col[CH], row[CH], ti[CH], oi[CH], keep[CH], take[CH], qb[CH], slow[CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H;
         const T_* tb = tab + b * NT;
         const T_* ob = other + b * NT;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             const int m = (int)(W - j0 < CH ? W - j0 : CH);
-            const int64_t p0 = i * W + j0;
-            if (buf && ta) {
-                SUF(chunk_taps)(&la, b, i, j0, m, &c);
-            } else if (buf) {
-                const uint8_t* v = valid + b * HW + p0;
-                for (int t = 0; t < m; ++t) c.v[t] = v[t];
-                if (index) {
-                    for (int64_t k = 0; k < K; ++k) {
-                        const int64_t* ix = index + (b * K + k) * HW + p0;
-                        const T_* wt = weight + (b * K + k) * HW + p0;
-                        for (int t = 0; t < m; ++t) { c.q[k][t] = (int32_t)ix[t]; c.w[k][t] = wt[t]; }
-                    }
-                } else {
-                    for (int t = 0; t < m; ++t) { c.q[0][t] = (int32_t)(p0 + t); c.w[0][t] = one; }
+            const int64_t p0 = i * W + j0, o0 = b * HW + p0;
+            /* this frame's visibility values */
+            if (noise) {
+                for (int t = 0; t < m; ++t) v[t] = noise[o0 + t];
+            } else {
+                const T_* cx = coords + b * 3 * HW + p0;
+                const T_* cy = cx + HW;
+                const T_* cz = cy + HW;
+                int any_slow = !pow2;
+                for (int t = 0; t < m; ++t) {
+                    T_ z = cz[t];
+                    T_ u = FLOOR_((cx[t] + z) * f), w = FLOOR_((cy[t] + z) * f);
+                    int sl = !((FABS_(u) < exact) & (FABS_(w) < exact));  /* NaN / inf / large: the exact path */
+                    fu[t] = u; fw[t] = w; slow[t] = sl; any_slow |= sl;
+                    int32_t ku = (int32_t)(sl ? 0 : u), kw = (int32_t)(sl ? 0 : w);
+                    col[t] = ku & mask; row[t] = kw & mask;  /* two's complement: the floor modulo of 2^k */
                 }
+                if (any_slow) for (int t = 0; t < m; ++t) if (slow[t] | !pow2) {
+                    int64_t cc = SUF(texel_mod)(fu[t], S), rr = SUF(texel_mod)(fw[t], S);
+                    int bad = (cc < 0) | (rr < 0);  /* NaN: texel 0 (torch.nan_to_num of the flat index) */
+                    col[t] = bad ? 0 : (int32_t)cc; row[t] = bad ? 0 : (int32_t)rr;
+                }
+                /* row * S + col, exact in T_ as in torch (both below S) */
+                for (int t = 0; t < m; ++t) v[t] = tile[row[t] * (int32_t)S + col[t]];
             }
-            const int kk = (buf && (ta ? 1 : index != 0)) ? (int)K : 1;
+            /* the threshold test of this side */
+            const int32_t* id = ids + o0;
             for (int t = 0; t < m; ++t) {
-                const int64_t p = p0 + t;
-                T_ v;
-                if (noise) {
-                    v = noise[b * HW + p];
+                int32_t x = id[t];
+                ti[t] = (x < -1 ? -1 : (x > n32 ? n32 : x)) + 1;
+            }
+            for (int t = 0; t < m; ++t) bound[t] = tb[ti[t]];
+            if (side == 0) for (int t = 0; t < m; ++t) keep[t] = v[t] >= bound[t];
+            else for (int t = 0; t < m; ++t) keep[t] = v[t] < bound[t];
+            int kk = 1;
+            for (int t = 0; t < m; ++t) take[t] = 0;
+            if (buf) {
+                if (ta) {
+                    SUF(chunk_taps)(&la, b, i, j0, m, &c);
+                    kk = (int)K;
                 } else {
-                    const T_* cp = coords + b * 3 * HW + p;
-                    T_ z = cp[2 * HW];
-                    T_ u = (cp[0] + z) * f, w = (cp[HW] + z) * f;
-                    int64_t col = SUF(texel_mod)(u, S), row = SUF(texel_mod)(w, S);
-                    /* row * S + col in T_ (exact: both below S), 0 where either is NaN (torch.nan_to_num) */
-                    T_ flat = (T_)row * Sf + (T_)col;
-                    v = tile[(row < 0) | (col < 0) ? 0 : (int64_t)flat];
-                }
-                int32_t id = ids[b * HW + p];
-                int64_t ti = (id < -1 ? -1 : (id > n ? n : id)) + 1;
-                int keep = side == 0 ? v >= tb[ti] : v < tb[ti];
-                int take = 0;
-                if (buf && c.v[t]) {
-                    T_ best = c.w[0][t];
-                    int64_t q = c.q[0][t];  /* the tap of largest weight */
-                    for (int k = 1; k < kk; ++k) if (c.w[k][t] > best) { best = c.w[k][t]; q = c.q[k][t]; }
-                    const T_* bq = buf + b * (C + 3) * PHW + q;
-                    T_ ov = bq[C * PHW], oz = bq[(C + 1) * PHW];
-                    int64_t oi = ti;
-                    if (by_id) {
-                        double r = nearbyint((double)bq[(C + 2) * PHW]);
-                        oi = (r < -1 ? -1 : (r > (double)n ? n : (int64_t)r)) + 1;
+                    const uint8_t* vv = valid + o0;
+                    for (int t = 0; t < m; ++t) c.v[t] = vv[t];
+                    if (index) {
+                        kk = (int)K;
+                        for (int k = 0; k < kk; ++k) {
+                            const int64_t* ix = index + (b * K + k) * HW + p0;
+                            const T_* wt = weight + (b * K + k) * HW + p0;
+                            for (int t = 0; t < m; ++t) { c.q[k][t] = (int32_t)ix[t]; c.w[k][t] = wt[t]; }
+                        }
+                    } else {
+                        for (int t = 0; t < m; ++t) { c.q[0][t] = (int32_t)(p0 + t); c.w[0][t] = one; }
                     }
-                    int okeep = side == 0 ? ov < ob[oi] : ov >= ob[oi];
-                    T_ here = prev_depth[b * HW + p];
-                    if (side == 0) take = okeep & (!keep | (oz <= here * grow));
-                    else take = okeep & !(keep & (!okeep | (here <= oz * grow)));
                 }
-                const T_* sp = sample + b * C * HW + p;
-                T_* np = nbuf + b * (C + 3) * HW + p;
-                if (!out) {  /* no history: the caller shows the sample itself */
-                } else if (take) {
-                    T_* op = out + b * C * HW + p;
-                    for (int64_t ch = 0; ch < C; ++ch) {
+                /* the tap of largest weight (the first of equal ones) holds the other fragment's discrete data */
+                for (int t = 0; t < m; ++t) { acc[t] = c.w[0][t]; qb[t] = c.q[0][t]; }
+                for (int k = 1; k < kk; ++k) for (int t = 0; t < m; ++t) {
+                    int gt = c.w[k][t] > acc[t]; acc[t] = gt ? c.w[k][t] : acc[t]; qb[t] = gt ? c.q[k][t] : qb[t]; }
+                const T_* bb = buf + b * (C + 3) * PHW;
+                for (int t = 0; t < m; ++t) { ov[t] = bb[C * PHW + qb[t]]; oz[t] = bb[(C + 1) * PHW + qb[t]]; }
+                if (by_id) for (int t = 0; t < m; ++t) {
+                    double r = nearbyint((double)bb[(C + 2) * PHW + qb[t]]);
+                    oi[t] = (int32_t)(r < -1 ? -1 : (r > (double)n ? n : (int64_t)r)) + 1;
+                } else for (int t = 0; t < m; ++t) oi[t] = ti[t];
+                for (int t = 0; t < m; ++t) bound[t] = ob[oi[t]];
+                const T_* hz = prev_depth + o0;
+                if (side == 0) for (int t = 0; t < m; ++t) {
+                    int ok = c.v[t] & (ov[t] < bound[t]);
+                    take[t] = ok & (!keep[t] | (oz[t] <= hz[t] * grow)); }
+                else for (int t = 0; t < m; ++t) {
+                    int ok = c.v[t] & (ov[t] >= bound[t]);
+                    take[t] = ok & !(keep[t] & (!ok | (hz[t] <= oz[t] * grow))); }
+            }
+            /* the output (NULL without history: the caller shows the sample) and the buffer of the next frame */
+            for (int64_t ch = 0; ch < C; ++ch) {
+                const T_* sp = sample + (b * C + ch) * HW + p0;
+                if (out) {
+                    T_* op = out + (b * C + ch) * HW + p0;
+                    if (buf) {
                         const T_* h = buf + (b * (C + 3) + ch) * PHW;
-                        T_ acc = h[c.q[0][t]] * c.w[0][t];
-                        for (int k = 1; k < kk; ++k) acc = acc + h[c.q[k][t]] * c.w[k][t];
-                        op[ch * HW] = acc;
+                        for (int t = 0; t < m; ++t) acc[t] = h[c.q[0][t]] * c.w[0][t];
+                        for (int k = 1; k < kk; ++k) for (int t = 0; t < m; ++t) acc[t] = acc[t] + h[c.q[k][t]] * c.w[k][t];
+                        for (int t = 0; t < m; ++t) op[t] = take[t] ? acc[t] : sp[t];
+                    } else {
+                        for (int t = 0; t < m; ++t) op[t] = sp[t];
                     }
-                } else {
-                    T_* op = out + b * C * HW + p;
-                    for (int64_t ch = 0; ch < C; ++ch) op[ch * HW] = sp[ch * HW];
                 }
-                for (int64_t ch = 0; ch < C; ++ch) np[ch * HW] = sp[ch * HW];
-                T_ d = depth[b * HW + p];
-                np[C * HW] = v;
-                np[(C + 1) * HW] = d > far ? far : d;
-                np[(C + 2) * HW] = (T_)id;
+                T_* np = nbuf + (b * (C + 3) + ch) * HW + p0;
+                for (int t = 0; t < m; ++t) np[t] = sp[t];
+            }
+            T_* nv = nbuf + (b * (C + 3) + C) * HW + p0;
+            const T_* dz = depth + o0;
+            for (int t = 0; t < m; ++t) {
+                nv[t] = v[t];
+                nv[HW + t] = dz[t] > far ? far : dz[t];  /* NaN stays NaN, as torch.clamp */
+                nv[2 * HW + t] = (T_)id[t];
             }
         }
     }
