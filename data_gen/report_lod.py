@@ -54,15 +54,18 @@ def section(ctx, frames=FRAMES) -> SectionOutput:
              f"{', '.join(str(n) for n in ls.chains[1].triangles[1:])} triangles, chosen by projected size with "
              f"transition bands of +-{ls.band:.0%}), frames {frames[0]}-{frames[1] - 1} at {w}x{h}: "
              f"{r['transition_frames']} frames with a transition, {r['hard_switches']} hard switches. Popping: the "
-             "largest motion-compensated change over an object in transition, maximum over the frames; PSNR "
-             "against the both-LODs dissolve over the transition region; cost: renders + shading + combination, "
-             "per frame, against single-LOD rendering (the hard switch).", "",
-             "| method | popping (max) | popping (median) | PSNR vs both-LODs (dB) | cost / single LOD | "
-             "rays per frame |", "|---|---:|---:|---:|---:|---:|"]
+             "largest motion-compensated change over an object in transition, maximum over the frames; above "
+             "the floor: minus the same change of a render that does not switch (its median "
+             f"{_fmt(r['floor_median'], 4)}: what resampling the content alone gives); PSNR against the "
+             "both-LODs dissolve over the transition region; cost: renders + shading + combination, per frame, "
+             "against single-LOD rendering (the hard switch).", "",
+             "| method | popping (max) | popping (median) | above the floor (max) | PSNR vs both-LODs (dB) | "
+             "cost / single LOD | rays per frame |", "|---|---:|---:|---:|---:|---:|---:|"]
     for m in METHODS:
         v = r["methods"][m]
         lines.append(f"| {m} | {_fmt(v['popping_max'], 4)} | {_fmt(v['popping_median'], 4)} | "
-                     f"{_fmt(v['psnr_vs_both_db'], 1)} | {_fmt(v['cost_ratio_of_medians'], 2)} | "
+                     f"{_fmt(v['popping_excess_max'], 4)} | {_fmt(v['psnr_vs_both_db'], 1)} | "
+                     f"{_fmt(v['cost_ratio_of_medians'], 2)} | "
                      f"{v['rays_per_frame'] if v['rays_per_frame'] is not None else 'n/a'} |")
     images = {}
     kept = r.get("kept")

@@ -119,7 +119,8 @@ class VisibilityTexture:
     def __call__(self, object_coordinates: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` float object coordinates -> ``(B, 1, H, W)`` values in [0, 1), their dtype.
 
-        Non-finite coordinates (never a hit's) give some value in [0, 1).
+        Non-finite coordinates (never a hit's) give some value in [0, 1). A ``noise`` returning values
+        outside [0, 1) (or NaN) raises :class:`SettingsError`.
         """
         check_float(object_coordinates, "object_coordinates")
         check_shape(object_coordinates, ["B", 3, "H", "W"], "object_coordinates")
@@ -129,6 +130,10 @@ class VisibilityTexture:
             uv = torch.nan_to_num(self.coordinates(p), nan=0.0, posinf=0.0, neginf=0.0) * f
             out = self.noise(uv)
             check_shape(out, [uv.shape[0], 1, uv.shape[2], uv.shape[3]], "noise(uv)")
+            if out.numel():
+                lo, hi = torch.aminmax(out)
+                if not (float(lo) >= 0.0 and float(hi) < 1.0):  # NaN fails too
+                    raise SettingsError(f"noise(uv): expected values in [0, 1), got [{float(lo)}, {float(hi)}]")
             return out.to(object_coordinates.dtype)
         z = p[:, 2:3]
         # texel (column, row) = floor((p.x + p.z, p.y + p.z) * f) mod size, row-major in the tile; a

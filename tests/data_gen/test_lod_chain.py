@@ -186,3 +186,27 @@ def test_run_transition_smoke():
         assert f.rays["alternate-frame dissolve"] == 48 * 32
         if f.plan.in_transition:
             assert f.rays["both-LODs dissolve"] == 2 * 48 * 32
+
+
+def test_measure_transitions_floor_excess_and_extra_methods():
+    """The popping floor is the change of a render that does not switch: with one object in transition,
+    every method's popping minus its popping above the floor is that frame's floor; an extra alternate
+    technique is measured on the same frames as a method of its own."""
+    from tctorch.core.reproject import ReprojectSettings
+    from tctorch.techniques.lod import AlternateFrameDissolve
+
+    s = _scene()
+    path = CameraPath(eye=lambda t: np.array([0.0, 1.0, 2.0 + 4.0 * t]), target=(0.0, 0.9, 0.0), fov_y=40.0)
+    s = Scene(s.objects, path, s.lights)
+    ls = LodScene(s, {1: lod_chain(s.objects[1].mesh, [1000, 200])}, switches={1: (30.0, 12.0)}, band=0.3)
+    near = AlternateFrameDissolve(reproject=ReprojectSettings(filter="nearest", normal=False, depth_tolerance=0.05))
+    out = lod_run.measure_transitions(LodRenderer(ls, threads=1), range(0, 48, 2), 48, 32, extra={"nearest": near})
+    assert set(out["methods"]) == set(lod_run.METHODS) | {"nearest"}
+    floor = out["floor_per_frame"]
+    assert floor and all(math.isfinite(x) and x >= 0 for x in floor)
+    for m, v in out["methods"].items():
+        assert len(v["popping_per_frame"]) == len(v["popping_excess_per_frame"]) == len(floor)
+        for p, e, f in zip(v["popping_per_frame"], v["popping_excess_per_frame"], floor):
+            assert abs((p - e) - f) < 1e-9, m
+    assert out["methods"]["nearest"]["rays_per_frame"] == 48 * 32
+    assert all(x is not None and 0 < x < 1 for x in out["steady_warp_rmse"].values())

@@ -69,6 +69,9 @@ def test_lecture_mapping_and_pluggable_noise():
     assert torch.allclose(out, torch.remainder(uv[:, :1] * 2.0, 1.0))
     # the texture is a function of object space only: the same point gives the same value
     assert torch.equal(tex(p), tex(p.clone()))
+    for bad in (lambda uv: uv[:, :1] * 0 + 1.0, lambda uv: uv[:, :1] * 0 - 0.5, lambda uv: uv[:, :1] * math.nan):
+        with pytest.raises(SettingsError, match=r"noise\(uv\)"):
+            VisibilityTexture(noise=bad)(p)
 
 
 def test_texture_default_tile_is_a_stratified_permutation_and_bad_settings_raise():
@@ -345,7 +348,8 @@ def _run_alternate(seq, tech_kw, ts, compiled: bool, monkeypatch, share: bool = 
 LOD_KERNEL_CASES = [  # (B, settings overrides)
     (1, {}),
     (2, dict(texels_per_unit=3.0, texture_size=7)),
-    (1, dict(noise=lambda uv: torch.frac(torch.sin(uv[:, :1] * 12.9898 + uv[:, 1:] * 78.233) * 43758.5453))),
+    (1, dict(noise=lambda uv: torch.remainder(torch.sin(uv[:, :1] * 12.9898 + uv[:, 1:] * 78.233) * 43758.5453,
+                                              1.0).clamp(max=0.999))),
     (2, dict(reproject=ReprojectSettings(normal=False, object_id=False, depth_tolerance=0.05))),
     (1, dict(reproject=ReprojectSettings(filter="nearest", normal=False, depth_tolerance=0.05))),
 ]

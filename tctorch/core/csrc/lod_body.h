@@ -57,8 +57,9 @@ void SUF(lod_combine)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t C, i
     SUF(Args) la;
     if (ta) { la = *ta; K = la.K; }
     SUF(Chunk) c;
-    T_ v[CH], fu[CH], fw[CH], bound[CH], ov[CH], oz[CH], acc[CH];
-    int32_t col[CH], row[CH], ti[CH], oi[CH], keep[CH], take[CH], qb[CH], slow[CH];
+    T_ v[CH], fu[CH], fw[CH], bound[CH];
+    int32_t col[CH], row[CH], ti[CH], keep[CH], take[CH], slow[CH], lane[CH];
+    int nl = 0;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H;
         const T_* tb = tab + b * NT;
@@ -101,7 +102,11 @@ void SUF(lod_combine)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t C, i
             else for (int t = 0; t < m; ++t) keep[t] = v[t] < bound[t];
             int kk = 1;
             for (int t = 0; t < m; ++t) take[t] = 0;
-            if (buf) {
+            const T_ none = side == 0 ? -(T_)INFINITY : (T_)INFINITY;  /* the other side keeps nothing */
+            int any = by_id;
+            if (buf && !by_id) for (int t = 0; t < m; ++t) any |= ob[ti[t]] != none;
+            nl = 0;
+            if (buf && any) {  /* (a chunk without an object in transition has nothing to fetch) */
                 if (ta) {
                     SUF(chunk_taps)(&la, b, i, j0, m, &c);
                     kk = (int)K;
@@ -119,41 +124,52 @@ void SUF(lod_combine)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t C, i
                         for (int t = 0; t < m; ++t) { c.q[0][t] = (int32_t)(p0 + t); c.w[0][t] = one; }
                     }
                 }
-                /* the tap of largest weight (the first of equal ones) holds the other fragment's discrete data */
-                for (int t = 0; t < m; ++t) { acc[t] = c.w[0][t]; qb[t] = c.q[0][t]; }
-                for (int k = 1; k < kk; ++k) for (int t = 0; t < m; ++t) {
-                    int gt = c.w[k][t] > acc[t]; acc[t] = gt ? c.w[k][t] : acc[t]; qb[t] = gt ? c.q[k][t] : qb[t]; }
+                /* the lanes whose other fragment may show: a hit of the taps, of an object whose other
+                   buffer keeps something (by_id: its id is known only after the read) */
+                for (int t = 0; t < m; ++t) {
+                    int cand = c.v[t] & (by_id | (ob[ti[t]] != none));
+                    lane[nl] = t; nl += cand;
+                }
                 const T_* bb = buf + b * (C + 3) * PHW;
-                for (int t = 0; t < m; ++t) { ov[t] = bb[C * PHW + qb[t]]; oz[t] = bb[(C + 1) * PHW + qb[t]]; }
-                if (by_id) for (int t = 0; t < m; ++t) {
-                    double r = nearbyint((double)bb[(C + 2) * PHW + qb[t]]);
-                    oi[t] = (int32_t)(r < -1 ? -1 : (r > (double)n ? n : (int64_t)r)) + 1;
-                } else for (int t = 0; t < m; ++t) oi[t] = ti[t];
-                for (int t = 0; t < m; ++t) bound[t] = ob[oi[t]];
                 const T_* hz = prev_depth + o0;
-                if (side == 0) for (int t = 0; t < m; ++t) {
-                    int ok = c.v[t] & (ov[t] < bound[t]);
-                    take[t] = ok & (!keep[t] | (oz[t] <= hz[t] * grow)); }
-                else for (int t = 0; t < m; ++t) {
-                    int ok = c.v[t] & (ov[t] >= bound[t]);
-                    take[t] = ok & !(keep[t] & (!ok | (hz[t] <= oz[t] * grow))); }
+                for (int l = 0; l < nl; ++l) {
+                    const int t = lane[l];
+                    /* the tap of largest weight (the first of equal ones) holds the discrete data */
+                    T_ best = c.w[0][t];
+                    int32_t q = c.q[0][t];
+                    for (int k = 1; k < kk; ++k) if (c.w[k][t] > best) { best = c.w[k][t]; q = c.q[k][t]; }
+                    T_ vo = bb[C * PHW + q], zo = bb[(C + 1) * PHW + q];
+                    int32_t o = ti[t];
+                    if (by_id) {
+                        double r = nearbyint((double)bb[(C + 2) * PHW + q]);
+                        o = (int32_t)(r < -1 ? -1 : (r > (double)n ? n : (int64_t)r)) + 1;
+                    }
+                    T_ bo = ob[o];
+                    if (side == 0) {
+                        int ok = vo < bo;
+                        take[t] = ok & (!keep[t] | (zo <= hz[t] * grow));
+                    } else {
+                        int ok = vo >= bo;
+                        take[t] = ok & !(keep[t] & (!ok | (hz[t] <= zo * grow)));
+                    }
+                }
             }
             /* the output (NULL without history: the caller shows the sample) and the buffer of the next frame */
             for (int64_t ch = 0; ch < C; ++ch) {
                 const T_* sp = sample + (b * C + ch) * HW + p0;
-                if (out) {
-                    T_* op = out + (b * C + ch) * HW + p0;
-                    if (buf) {
-                        const T_* h = buf + (b * (C + 3) + ch) * PHW;
-                        for (int t = 0; t < m; ++t) acc[t] = h[c.q[0][t]] * c.w[0][t];
-                        for (int k = 1; k < kk; ++k) for (int t = 0; t < m; ++t) acc[t] = acc[t] + h[c.q[k][t]] * c.w[k][t];
-                        for (int t = 0; t < m; ++t) op[t] = take[t] ? acc[t] : sp[t];
-                    } else {
-                        for (int t = 0; t < m; ++t) op[t] = sp[t];
-                    }
-                }
                 T_* np = nbuf + (b * (C + 3) + ch) * HW + p0;
                 for (int t = 0; t < m; ++t) np[t] = sp[t];
+                if (!out) continue;
+                T_* op = out + (b * C + ch) * HW + p0;
+                for (int t = 0; t < m; ++t) op[t] = sp[t];
+                const T_* h = buf + (b * (C + 3) + ch) * PHW;
+                for (int l = 0; l < nl; ++l) {
+                    const int t = lane[l];
+                    if (!take[t]) continue;
+                    T_ a = h[c.q[0][t]] * c.w[0][t];  /* in fetch's order */
+                    for (int k = 1; k < kk; ++k) a = a + h[c.q[k][t]] * c.w[k][t];
+                    op[t] = a;
+                }
             }
             T_* nv = nbuf + (b * (C + 3) + C) * HW + p0;
             const T_* dz = depth + o0;
