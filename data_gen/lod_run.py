@@ -199,7 +199,8 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
       the MSE pooled over the frames (pixel-weighted); ``psnr_vs_both_worst_frame_db`` the worst frame's;
     * cost: per frame the wall seconds of the method's parts (:data:`COSTS`), its ratio to the hard
       switch's (single-LOD rendering) as the median of per-frame ratios and the ratio of medians;
-      camera rays traced and hit pixels shaded (medians).
+      camera rays traced and hit pixels shaded (medians); ``seconds_median``: the median of every part
+      (``render side`` / ``shade side``: the alternate-frame dissolve's buffer of the frame);
 
     ``extra``: as :func:`run_transition` (measured as methods of their own). ``keep``: optional frame
     number whose :class:`RunFrame` is returned under ``"kept"``. Returns a dict (JSON-ready but for
@@ -219,6 +220,7 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
     sq = {m: [0.0, 0] for m in methods}
     worst = {m: math.inf for m in methods}
     cost = {m: [] for m in methods}
+    parts: dict = {}  # wall seconds of every part of the frames in transition (RunFrame.seconds)
     rays = {m: [] for m in methods}
     shaded = {m: [] for m in methods}
     transition_frames = switches = 0
@@ -263,6 +265,10 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
                 shaded[m].append(f.shaded[m])
             if base:
                 floor.append(max(base))
+            for p, x in f.seconds.items():
+                parts.setdefault(p, []).append(x)
+            for p in ("render", "shade"):
+                parts.setdefault(f"{p} side", []).append(f.seconds[f"{p} {side}"])
         prev = f
         if log is not None and f.index % 20 == 0:
             log(f"frame {f.index}: t = {[round(x, 2) for x in f.plan.t.tolist()]}")
@@ -273,6 +279,7 @@ def measure_transitions(lod_renderer: LodRenderer, frames, width: int, height: i
                triangles={str(i): c.triangles for i, c in ls.chains.items()},
                switch_sizes_px={str(i): s for i, s in ls.switches.items()}, band=ls.band,
                floor_per_frame=floor, floor_median=med(floor) if floor else None,
+               seconds_median={p: med(x) for p, x in parts.items()},
                steady_warp_rmse={k: math.sqrt(a / b) if b else None for k, (a, b) in zip(("fine", "coarse"), warp_sq)},
                methods={})
     for m in methods:
