@@ -36,6 +36,7 @@ __all__ = [
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
+__all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 
 
 def _args_struct(ctype):
@@ -92,6 +93,9 @@ def _signatures() -> dict:
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, vp, vp, i64, i64], None)
         sig["ssao_occluded_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 8 + [dbl] * 4 + [vp, i64, i64], ctypes.c_int)
+        sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
+                                            ctypes.c_int)
+        sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -394,6 +398,59 @@ def ssao_occluded(index, valid, hp, hb, nz, c, planes, kern, size, steps: int, o
     if -1 in codes:
         raise MemoryError(f"ssao_occluded: no memory for the block arrays of {codes.count(-1)} band(s)")
     return not codes
+
+
+TSSAO_FILTER_TAPS = 2  # taps each side of the convergence filter's passes (FILTER_R in csrc/tssao_body.h)
+
+
+def tssao_invalidation(current, previous, size, kern, orthographic: bool, fused: bool, reach: float, grazing: float,
+                       dist2, moved) -> bool:
+    """The sample loop of ``tctorch.techniques.tssao.invalidation_confidence`` up to the square roots
+    (``tssao_invalidation`` in csrc/tssao_body.h): ``dist2`` (2, K, B, M) the squared distance from each
+    entry's point to the surface point on the eye ray of each offset, in this frame and the previous
+    one (+inf where that point is not found or lies ``reach`` or more above the tangent plane), and
+    ``moved`` (K, B, M) uint8 whether either surface point lies on a moving object (1 without flags).
+
+    ``current`` and ``previous``: ``(points (3, B, M), basis (3, 3, B, M), hpoints (3, B, M), hbasis
+    (3, 3, B, M), planes (4, B (H + 2) (W + 2)), flags (B (H + 2) (W + 2),) bool or None)`` of the entries
+    in this and the previous frame (view space, homogeneous pixels, the padded tangent planes and
+    moving-object flags of that frame); ``size`` = ``(H, W)``; ``kern`` (K, 3) float64 the offsets
+    (unit offsets times the radius); ``fused`` as in :func:`ssao_occluded`. Floats of one float32 /
+    float64 dtype, every tensor contiguous on the CPU. Returns False (the outputs incomplete) when a
+    pixel coordinate was NaN."""
+    _, b, m = current[0].shape
+    h, w = int(size[0]), int(size[1])
+    fn = _LIBRARY.function("tssao_invalidation_" + _suffix(current[0].dtype))
+    codes = []
+
+    def band(*args):
+        if fn(*args):
+            codes.append(1)
+
+    def pointers(lists):
+        *floats, flags = lists
+        return [address(t) for t in floats] + [address(None if flags is None else flags.view(torch.uint8))]
+
+    _run(band, b * m, b, m, h, w, kern.shape[0], int(orthographic), int(fused), *pointers(current),
+         *pointers(previous), address(kern), float(reach), float(grazing), address(dist2), address(moved))
+    return not codes
+
+
+def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, tol: float):
+    """The two 1-D passes of ``tctorch.techniques.tssao.convergence_filter`` (columns, then rows;
+    ``tssao_filter`` in csrc/tssao_body.h): ``(value, weight)`` (B, H, W) after both.
+
+    ``planes`` (4, B (H + 2) (W + 2)) the padded tangent planes; ``depth``, ``inv`` (``1 / (2 sigma^2)``),
+    ``e1`` = ``exp(-inv)``, ``e4`` = ``exp(-4 inv)``, ``value``, ``weight``: (B, H, W); ``tol`` the plane
+    tolerance, world units. Floats of one float32 / float64 dtype, contiguous on the CPU."""
+    b, h, w = value.shape
+    fn = _LIBRARY.function("tssao_filter_" + _suffix(value.dtype))
+    for axis in (0, 1):
+        out_v, out_w = torch.empty_like(value), torch.empty_like(weight)
+        _run(fn, b * h, b, h, w, axis, int(orthographic), address(planes), address(depth), address(inv), address(e1),
+             address(e4), address(value), address(weight), float(tol), address(out_v), address(out_w))
+        value, weight = out_v, out_w
+    return value, weight
 
 
 # ------------------------------------------------------------------------------------------------

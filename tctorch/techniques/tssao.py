@@ -50,8 +50,10 @@ from ..core.gbuffer import GBuffer
 from ..core.reproject import ReprojectSettings, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
+    GRAZING_COS,
     SSAOFrame,
     SSAOSettings,
+    _add_alpha_fused,
     check_camera,
     check_depth,
     compact_rows,
@@ -179,6 +181,46 @@ def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: 
     return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap), on_moving
 
 
+def _invalidation_native(frame: SSAOFrame, current: tuple, previous: tuple, offsets: torch.Tensor, reach: float,
+                         cap: float, floor: float) -> torch.Tensor | None:
+    """The sample loop of :func:`invalidation_confidence` with the compiled lookups
+    (:func:`tctorch.core.kernels.tssao_invalidation`; the square roots and the comparison in torch, as the
+    loop computes them): ``delta`` ``(B, M)``, or None where the torch loop must run (kernels off or not
+    built, a tensor off the CPU or recording a gradient, mixed dtypes or one other than float32 / float64,
+    torch's ``add`` rounding that the kernel cannot follow, or a NaN pixel coordinate, on which the torch
+    loop raises its own error).
+
+    ``current``, ``previous``: ``(points, basis, hpoints, hbasis, planes, flags)`` of the entries in this
+    and the previous frame (as :func:`tctorch.core.kernels.tssao_invalidation` reads them)."""
+    from ..core import kernels
+
+    floats = list(current[:5] + previous[:5])
+    dtype = floats[0].dtype
+    if dtype not in (torch.float32, torch.float64) or any(t.dtype != dtype for t in floats):
+        return None
+    if not kernels.usable(*floats, current[5], previous[5]) or not kernels.size_ok(current[4].shape[1]):
+        return None
+    fused = _add_alpha_fused(dtype)
+    if fused is None:
+        return None
+    current, previous = ([None if t is None else t.contiguous() for t in x] for x in (current, previous))
+    k, (b, m) = offsets.shape[0], current[0].shape[1:]
+    dist2 = torch.empty(2, k, b, m, dtype=dtype, device=current[0].device)
+    moved = torch.empty(k, b, m, dtype=torch.uint8, device=current[0].device)
+    if not kernels.tssao_invalidation(current, previous, (frame.height, frame.width), offsets.cpu().contiguous(),
+                                      frame.camera.orthographic, fused, reach, GRAZING_COS, dist2, moved):
+        return None
+    # as _occluder_distance and the loop below: where(ok, sqrt(d2).clamp(max=cap), cap), ok False at +inf
+    dist = dist2.sqrt_().clamp_(max=cap)
+    change = (dist[0] - dist[1]).abs_() / torch.maximum(dist[0], dist[1]).clamp_(min=floor)
+    if current[5] is not None or previous[5] is not None:
+        change = change * moved.bool()
+    delta = torch.zeros_like(change[0])
+    for c in change:
+        delta = torch.maximum(delta, c)
+    return delta
+
+
 def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
                             prev_depth: torch.Tensor, kernel: torch.Tensor, settings: TSSAOSettings,
                             where: torch.Tensor | None = None,
@@ -198,7 +240,9 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     previous depth buffer instead also sees an occluder that has left.) With ``moving`` masks,
     a change counts only where ``Q_i`` or ``Q'_i`` lies on a moving object: the camera's own
     motion also moves ``Q`` along grazing eye rays (creases, silhouettes), and that is no reason
-    to drop a static neighbourhood's history.
+    to drop a static neighbourhood's history. The loop over the offsets runs as one compiled pass
+    (:func:`tctorch.core.kernels.tssao_invalidation`) where :func:`~tctorch.techniques.ssao.occluded`'s
+    sampler may run (CPU float32 / float64, no gradient, kernels on), with the same bits as the torch loop.
 
     Args:
         frame, prev_frame: this and the previous frame's prepared depth buffers.
@@ -248,17 +292,22 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     def point(x, bas, kx, ky, kz):
         return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
 
-    delta = torch.zeros_like(zp)
-    for kx, ky, kz in (kernel[:settings.invalidation_samples].to(torch.float64) * r).tolist():
-        s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
-        d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
-        s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
-        d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
-        change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
-        if mv is not None or mv1 is not None:
-            caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
-            change = change * caused
-        delta = torch.maximum(delta, change)
+    offsets = kernel[:settings.invalidation_samples].to(torch.float64) * r
+    delta = _invalidation_native(frame, (points, basis, hpoints, hbasis, frame.planes, moving[0]),
+                                 (pp, basis_prev, hp_prev, hb_prev, prev_frame.planes, moving[1]), offsets,
+                                 reach, cap, floor)
+    if delta is None:  # the torch loop (the reference)
+        delta = torch.zeros_like(zp)
+        for kx, ky, kz in offsets.tolist():
+            s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
+            d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
+            s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
+            d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
+            change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
+            if mv is not None or mv1 is not None:
+                caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
+                change = change * caused
+            delta = torch.maximum(delta, change)
     conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
     # a distance that overflowed (motion far outside the image) says nothing survived
     conf = torch.where(has_prev & sel_valid, torch.nan_to_num(conf, nan=0.0), 1.0)
@@ -321,7 +370,9 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
     ``FILTER_PLANE_TOLERANCE * R`` from ``p``'s tangent plane along its eye ray (a depth edge,
     a crease, background: the filter does not blur across them). Pixels with
     ``r_p < FILTER_MIN_RADIUS`` (converged) keep their value exactly. The passes run densely
-    over the image (shifted views, no gathers).
+    over the image (shifted views, no gathers): on CPU float32 / float64 tensors that record no
+    gradient as one compiled pass each (:func:`tctorch.core.kernels.tssao_filter`, the same bits as the
+    torch passes, which run everywhere else and with kernels switched off).
 
     Args:
         frame: the prepared depth buffer (tangent planes and depths of the pixels).
@@ -342,9 +393,23 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
     if not bool(todo.any()):
         return ao.clone()
     inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
-    pl = frame.planes.reshape(4, b, h + 2, w + 2)[:, :, 1:-1, 1:-1]  # (4, B, H, W): m, d per pixel
     z = frame.image_depth.reshape(b, h, w)
     tol = FILTER_PLANE_TOLERANCE * float(settings.radius)
+    value = _filter_native(frame, ao, n, z, inv, tol)
+    if value is None:
+        value = _filter_torch(frame, ao, n, z, inv, tol)
+    return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
+
+
+def _filter_torch(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, z: torch.Tensor, inv: torch.Tensor,
+                  tol: float) -> torch.Tensor:
+    """The two passes of :func:`convergence_filter` in torch (the reference of the compiled kernel): the
+    filtered value ``(B, H, W)`` at every pixel. ``ao`` ``(B, 1, H, W)``; ``n`` (the counts), ``z`` (the
+    view depth, 0 at background), ``inv`` (``1 / (2 sigma^2)``): ``(B, H, W)`` in the compute dtype;
+    ``tol`` the plane tolerance, world units."""
+    b, h, w = z.shape
+    cdt = n.dtype
+    pl = frame.planes.reshape(4, b, h + 2, w + 2)[:, :, 1:-1, 1:-1]  # (4, B, H, W): m, d per pixel
     ortho = frame.camera.orthographic
     if not ortho:
         v, u = torch.meshgrid(torch.arange(h, dtype=cdt, device=z.device) + 1.5,
@@ -371,7 +436,27 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
             wsum += g * wq
         value = torch.where(wsum > 0, acc / wsum.clamp(min=torch.finfo(cdt).tiny), value)
         weight = wsum
-    return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
+    return value
+
+
+def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, z: torch.Tensor, inv: torch.Tensor,
+                   tol: float) -> torch.Tensor | None:
+    """The two passes of :func:`convergence_filter` by the compiled kernel
+    (:func:`tctorch.core.kernels.tssao_filter`): the filtered value ``(B, H, W)`` at every pixel, or None
+    where the torch passes must run (kernels off or not built, a tensor off the CPU or recording a gradient,
+    a compute dtype other than float32 / float64). The Gaussian weights are torch's ``exp``, as the torch
+    passes compute them; ``n``, ``z``, ``inv``: ``(B, H, W)`` in the compute dtype."""
+    from ..core import kernels
+
+    cdt = frame.planes.dtype
+    if cdt not in (torch.float32, torch.float64) or FILTER_TAPS != kernels.TSSAO_FILTER_TAPS:
+        return None
+    if not kernels.usable(ao, n, frame.planes) or not kernels.size_ok(frame.planes.shape[1]):
+        return None
+    e1, e4 = torch.exp(inv * -1.0), torch.exp(inv * -4.0)  # the weights at 1 and 2 pixels (float(-o * o))
+    value, _ = kernels.tssao_filter(frame.planes.contiguous(), z.contiguous(), inv.contiguous(), e1, e4,
+                                    ao[:, 0].to(cdt).contiguous(), n.contiguous(), frame.camera.orthographic, tol)
+    return value
 
 
 def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
@@ -381,6 +466,21 @@ def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
     return replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
                    basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
                    hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
+
+
+def _min_filter(x: torch.Tensor, r: int) -> torch.Tensor:
+    """``(B, C, H, W)`` -> the minimum over each ``(2 r + 1)^2`` square (clipped at the image border),
+    as two 1-D passes of shifted minima: the same values as ``-max_pool2d(-x, 2 r + 1, 1, r)``, many
+    times faster on CPU."""
+    for dim in (3, 2):
+        size = x.shape[dim]
+        pad = (r, r, 0, 0) if dim == 3 else (0, 0, r, r)
+        p = torch.nn.functional.pad(x, pad, value=math.inf)
+        y = p.narrow(dim, 0, size)
+        for o in range(1, 2 * r + 1):
+            y = torch.minimum(y, p.narrow(dim, o, size))
+        x = y
+    return x
 
 
 def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
@@ -612,8 +712,7 @@ class TemporalSSAO(TemporalTechnique):
         conf = to_image(fr, c - 1.0, c.dtype) + 1.0
         # neighbours sample other directions (the rotation tile): the change any of them saw holds
         # for the neighbourhood
-        r = INVALIDATION_POOL
-        return -torch.nn.functional.max_pool2d(-conf, 2 * r + 1, 1, r)
+        return _min_filter(conf, INVALIDATION_POOL)
 
     def _moving(self, frame: Frame, gb: GBuffer) -> torch.Tensor:
         """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""

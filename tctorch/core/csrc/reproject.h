@@ -1,7 +1,8 @@
 /* The reprojection and cache kernels of tctorch.core.kernels for one ISA variant, float32 and
    float64, with the joint bilateral upsampling kernel: a translation unit defines TC_ISA (see
    isa.h) and includes this file. The kernels (reproject_body.h; shadows_body.h: the nearest-sample
-   selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop) are
+   selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop;
+   tssao_body.h: temporal SSAO's invalidation loop and convergence filter) are
    written once over these macros:
      T_           the float type;  SUF(name)  name_<f32|f64>_<variant> (the exported symbols)
      FLOOR_, FABS_, COPYSIGN_, EXP_, FMA_  the math functions of T_ (EXPV_: an exp that vectorizes);  MAXV_  the largest finite T_
@@ -62,6 +63,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "shadows_body.h"
 #include "upsample_body.h"
 #include "ssao_body.h"
+#include "tssao_body.h"
 #undef T_
 #undef SUF
 #undef FLOOR_
@@ -87,6 +89,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "shadows_body.h"
 #include "upsample_body.h"
 #include "ssao_body.h"
+#include "tssao_body.h"
 
 #include "isa_end.h"
 #else
