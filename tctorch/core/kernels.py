@@ -412,20 +412,25 @@ def tssao_invalidation(current, previous, size, kern, orthographic: bool, fused:
     ``moved`` (K, B, M) uint8 whether either surface point lies on a moving object (1 without flags).
 
     ``current`` and ``previous``: ``(points (3, B, M), basis (3, 3, B, M), hpoints (3, B, M), hbasis
-    (3, 3, B, M), planes (4, B (H + 2) (W + 2)), flags (B (H + 2) (W + 2),) bool or None)`` of the entries
-    in this and the previous frame (view space, homogeneous pixels, the padded tangent planes and
-    moving-object flags of that frame); ``size`` = ``(H, W)``; ``kern`` (K, 3) float64 the offsets
-    (unit offsets times the radius); ``fused`` as in :func:`ssao_occluded`. Floats of one float32 /
-    float64 dtype, every tensor contiguous on the CPU. Returns False (the outputs incomplete) when a
-    pixel coordinate was NaN."""
+    (3, 3, B, M), planes (B (H + 2) (W + 2), 4), flags (B (H + 2) (W + 2),) bool or None)`` of the entries
+    in this and the previous frame (view space, homogeneous pixels, the padded tangent planes
+    ``(m, d)`` interleaved and moving-object flags of that frame); ``size`` = ``(H, W)``; ``kern``
+    (K, 3) float64 the offsets (unit offsets times the radius); ``fused`` as in :func:`ssao_occluded`.
+    Floats of one float32 / float64 dtype, every tensor contiguous on the CPU. Returns False (the
+    outputs incomplete) when a pixel coordinate was NaN.
+
+    Raises:
+        MemoryError: a band's block arrays could not be allocated.
+    """
     _, b, m = current[0].shape
     h, w = int(size[0]), int(size[1])
     fn = _LIBRARY.function("tssao_invalidation_" + _suffix(current[0].dtype))
     codes = []
 
     def band(*args):
-        if fn(*args):
-            codes.append(1)
+        rc = fn(*args)
+        if rc:
+            codes.append(rc)
 
     def pointers(lists):
         *floats, flags = lists
@@ -433,6 +438,8 @@ def tssao_invalidation(current, previous, size, kern, orthographic: bool, fused:
 
     _run(band, b * m, b, m, h, w, kern.shape[0], int(orthographic), int(fused), *pointers(current),
          *pointers(previous), address(kern), float(reach), float(grazing), address(dist2), address(moved))
+    if -1 in codes:
+        raise MemoryError(f"tssao_invalidation: no memory for the block arrays of {codes.count(-1)} band(s)")
     return not codes
 
 

@@ -70,6 +70,7 @@ gradient flows (outputs are computed under ``torch.no_grad``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -358,6 +359,12 @@ class SSAOFrame:
     hit: torch.Tensor
     image_depth: torch.Tensor
 
+    @functools.cached_property
+    def planes_interleaved(self) -> torch.Tensor:
+        """``(B * (H + 2) * (W + 2), 4)`` the ``planes`` with each pixel's ``(m, d)`` adjacent (what the
+        compiled samplers read: one load per lookup), made at the first use and kept with the frame."""
+        return self.planes.T.contiguous()
+
 
 def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
                   tile: int = 4) -> SSAOFrame:
@@ -590,7 +597,7 @@ def _occluded_native(frame: SSAOFrame, offsets: torch.Tensor, c: torch.Tensor, s
     nz = frame.basis[2, 2].contiguous() if ortho else None
     count = torch.zeros_like(c)
     ok = kernels.ssao_occluded(index, valid.view(torch.uint8), hp.contiguous(), hb.contiguous(), nz, c.contiguous(),
-                               frame.planes.T.contiguous(), offsets.cpu().contiguous(), (frame.height, frame.width),
+                               frame.planes_interleaved, offsets.cpu().contiguous(), (frame.height, frame.width),
                                steps, ortho, fused, bias, reach, DEPTH_EPS, GRAZING_COS, count)
     return count if ok else None
 

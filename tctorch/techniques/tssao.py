@@ -181,8 +181,8 @@ def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: 
     return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap), on_moving
 
 
-def _invalidation_native(frame: SSAOFrame, current: tuple, previous: tuple, offsets: torch.Tensor, reach: float,
-                         cap: float, floor: float) -> torch.Tensor | None:
+def _invalidation_native(current: tuple, previous: tuple, offsets: torch.Tensor, reach: float, cap: float,
+                         floor: float) -> torch.Tensor | None:
     """The sample loop of :func:`invalidation_confidence` with the compiled lookups
     (:func:`tctorch.core.kernels.tssao_invalidation`; the square roots and the comparison in torch, as the
     loop computes them): ``delta`` ``(B, M)``, or None where the torch loop must run (kernels off or not
@@ -190,20 +190,22 @@ def _invalidation_native(frame: SSAOFrame, current: tuple, previous: tuple, offs
     torch's ``add`` rounding that the kernel cannot follow, or a NaN pixel coordinate, on which the torch
     loop raises its own error).
 
-    ``current``, ``previous``: ``(points, basis, hpoints, hbasis, planes, flags)`` of the entries in this
+    ``current``, ``previous``: ``(SSAOFrame, points, basis, hpoints, hbasis, flags)`` of the entries in this
     and the previous frame (as :func:`tctorch.core.kernels.tssao_invalidation` reads them)."""
     from ..core import kernels
 
-    floats = list(current[:5] + previous[:5])
+    frame = current[0]
+    floats = [t for x in (current, previous) for t in x[1:5] + (x[0].planes,)]
     dtype = floats[0].dtype
     if dtype not in (torch.float32, torch.float64) or any(t.dtype != dtype for t in floats):
         return None
-    if not kernels.usable(*floats, current[5], previous[5]) or not kernels.size_ok(current[4].shape[1]):
+    if not kernels.usable(*floats, current[5], previous[5]) or not kernels.size_ok(frame.planes.shape[1]):
         return None
     fused = _add_alpha_fused(dtype)
     if fused is None:
         return None
-    current, previous = ([None if t is None else t.contiguous() for t in x] for x in (current, previous))
+    current, previous = ([t.contiguous() for t in x[1:5]] + [x[0].planes_interleaved, None if x[5] is None else
+                         x[5].contiguous()] for x in (current, previous))
     k, (b, m) = offsets.shape[0], current[0].shape[1:]
     dist2 = torch.empty(2, k, b, m, dtype=dtype, device=current[0].device)
     moved = torch.empty(k, b, m, dtype=torch.uint8, device=current[0].device)
@@ -293,9 +295,8 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
         return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
 
     offsets = kernel[:settings.invalidation_samples].to(torch.float64) * r
-    delta = _invalidation_native(frame, (points, basis, hpoints, hbasis, frame.planes, moving[0]),
-                                 (pp, basis_prev, hp_prev, hb_prev, prev_frame.planes, moving[1]), offsets,
-                                 reach, cap, floor)
+    delta = _invalidation_native((frame, points, basis, hpoints, hbasis, moving[0]),
+                                 (prev_frame, pp, basis_prev, hp_prev, hb_prev, moving[1]), offsets, reach, cap, floor)
     if delta is None:  # the torch loop (the reference)
         delta = torch.zeros_like(zp)
         for kx, ky, kz in offsets.tolist():

@@ -10,76 +10,122 @@
 #define FILTER_R 2 /* the filter's taps each side (tctorch.techniques.tssao.FILTER_TAPS) */
 #endif
 
-/* |Q - P|^2, Q the depth-buffer surface on the eye ray of s = P + (kx, ky, kz) in the tangent frame
-   (tssao._occluder_distance before its square root), +inf where Q is not found or lies reach or more
-   above P's tangent plane: entry o of the lists p (3, BN), bas (3, 3, BN) (rows t1, t2, n), hp (3, BN),
-   hb (3, 3, BN), the planes (4, L) channel first (surface_depth's); flags (L) uint8 or NULL: *moving =
-   flags at Q's pixel. Sets *bad on a NaN pixel coordinate. */
-static inline T_ SUF(tssao_distance)(int ortho, int fused, int64_t o, int64_t BN, const T_* restrict p,
-                                     const T_* restrict bas, const T_* restrict hp, const T_* restrict hb, T_ kx,
-                                     T_ ky, T_ kz, const T_* restrict planes, int64_t L,
-                                     const uint8_t* restrict flags, int32_t boff, int32_t rowlen, T_ ulim, T_ vlim,
-                                     T_ reach, T_ grazing, int* moving, int* bad) {
-    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, one = 1, zero = 0;
-    T_ s[3], h[3];
-    for (int c = 0; c < 3; ++c) {
+#ifndef TSSAO_BLOCK
+#define TSSAO_BLOCK 128 /* entries per block of the invalidation loop: its arrays stay in L1 */
+#endif
+
+typedef struct {
+    T_ s[3][TSSAO_BLOCK]; /* the sample point s = P + offset (view space) */
+    T_ h[3][TSSAO_BLOCK]; /* h(s) */
+    T_ g[4][TSSAO_BLOCK]; /* the planes (m0, m1, m2, d) at its pixel */
+    int32_t q[TSSAO_BLOCK];
+} SUF(TssaoBlock);
+
+/* The squared distances |Q - P|^2 of the block's entries [o0, o0 + n) for the offset (kx, ky, kz) in
+   one frame (tssao._occluder_distance before its square root; Q the depth-buffer surface on the eye
+   ray of s = P + kx t1 + ky t2 + kz n), into out[0, n): +inf where Q is not found or lies reach or
+   more above P's tangent plane. Lists p (3, BN), bas (3, 3, BN) (rows t1, t2, n), hp (3, BN), hb
+   (3, 3, BN); planes (L, 4) interleaved (m0, m1, m2, d); flags (L) uint8 or NULL: mv[0, n) |= flags
+   at Q's pixel (untouched without flags). Returns 1 on a NaN pixel coordinate. Three short loops as in
+   ssao_step: the points and pixels (vectorized), the plane reads, the tests (vectorized). */
+static inline __attribute__((always_inline)) int SUF(tssao_distances)(
+    SUF(TssaoBlock)* restrict s, const int ortho, const int fused, int64_t o0, int n, int64_t BN,
+    const T_* restrict p, const T_* restrict bas, const T_* restrict hp, const T_* restrict hb, T_ kx, T_ ky, T_ kz,
+    const T_* restrict planes, const uint8_t* restrict flags, const int32_t* restrict boff, int32_t rowlen, T_ ulim,
+    T_ vlim, T_ reach, T_ grazing, T_* restrict out, uint8_t* restrict mv) {
+    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, one = 1, zero = 0, inf = (T_)INFINITY;
+    const T_ *restrict px = p + o0, *restrict py = p + BN + o0, *restrict pz = p + 2 * BN + o0;
+    const T_* restrict e[9];
+    const T_* restrict f[9];
+    for (int c = 0; c < 9; ++c) {
+        e[c] = bas + c * BN + o0;
+        f[c] = hb + c * BN + o0;
+    }
+    const T_ *restrict hx = hp + o0, *restrict hy = hp + BN + o0, *restrict hz = hp + 2 * BN + o0;
+    int bad = 0;
+    for (int i = 0; i < n; ++i) {
         /* point(): torch.add(x, b0, alpha=kx).add_(b1, alpha=ky).add_(b2, alpha=kz) */
-        const T_ x = p[c * BN + o], e0 = bas[c * BN + o], e1 = bas[(3 + c) * BN + o], e2 = bas[(6 + c) * BN + o];
-        const T_ y = hp[c * BN + o], g0 = hb[c * BN + o], g1 = hb[(3 + c) * BN + o], g2 = hb[(6 + c) * BN + o];
+        T_ s0, s1, s2, h0, h1, h2;
         if (fused) {
-            s[c] = FMA_(e2, kz, FMA_(e1, ky, FMA_(e0, kx, x)));
-            h[c] = FMA_(g2, kz, FMA_(g1, ky, FMA_(g0, kx, y)));
+            s0 = FMA_(e[6][i], kz, FMA_(e[3][i], ky, FMA_(e[0][i], kx, px[i])));
+            s1 = FMA_(e[7][i], kz, FMA_(e[4][i], ky, FMA_(e[1][i], kx, py[i])));
+            s2 = FMA_(e[8][i], kz, FMA_(e[5][i], ky, FMA_(e[2][i], kx, pz[i])));
+            h0 = FMA_(f[6][i], kz, FMA_(f[3][i], ky, FMA_(f[0][i], kx, hx[i])));
+            h1 = FMA_(f[7][i], kz, FMA_(f[4][i], ky, FMA_(f[1][i], kx, hy[i])));
+            h2 = FMA_(f[8][i], kz, FMA_(f[5][i], ky, FMA_(f[2][i], kx, hz[i])));
         } else {
-            s[c] = ((x + kx * e0) + ky * e1) + kz * e2;
-            h[c] = ((y + kx * g0) + ky * g1) + kz * g2;
+            s0 = ((px[i] + kx * e[0][i]) + ky * e[3][i]) + kz * e[6][i];
+            s1 = ((py[i] + kx * e[1][i]) + ky * e[4][i]) + kz * e[7][i];
+            s2 = ((pz[i] + kx * e[2][i]) + ky * e[5][i]) + kz * e[8][i];
+            h0 = ((hx[i] + kx * f[0][i]) + ky * f[3][i]) + kz * f[6][i];
+            h1 = ((hy[i] + kx * f[1][i]) + ky * f[4][i]) + kz * f[7][i];
+            h2 = ((hz[i] + kx * f[2][i]) + ky * f[5][i]) + kz * f[8][i];
         }
+        /* surface_depth's pixel */
+        T_ u = h0, v = h1;
+        if (!ortho) {
+            const T_ inv = one / (h2 < tiny ? tiny : h2);
+            u = h0 * inv;
+            v = h1 * inv;
+        }
+        u = u < zero ? zero : u;
+        u = u > ulim ? ulim : u;
+        v = v < zero ? zero : v;
+        v = v > vlim ? vlim : v;
+        const int nan = (u != u) | (v != v);
+        bad |= nan;
+        s->q[i] = (int32_t)(nan ? zero : v) * rowlen + (int32_t)(nan ? zero : u) + boff[i];
+        s->s[0][i] = s0;
+        s->s[1][i] = s1;
+        s->s[2][i] = s2;
+        s->h[0][i] = h0;
+        s->h[1][i] = h1;
+        s->h[2][i] = h2;
     }
-    /* surface_depth */
-    T_ u = h[0], v = h[1];
-    if (!ortho) {
-        const T_ inv = one / (h[2] < tiny ? tiny : h[2]);
-        u = h[0] * inv;
-        v = h[1] * inv;
+    for (int i = 0; i < n; ++i) {
+        const T_* restrict v = planes + 4 * (int64_t)s->q[i];
+        s->g[0][i] = v[0];
+        s->g[1][i] = v[1];
+        s->g[2][i] = v[2];
+        s->g[3][i] = v[3];
     }
-    u = u < zero ? zero : u;
-    u = u > ulim ? ulim : u;
-    v = v < zero ? zero : v;
-    v = v > vlim ? vlim : v;
-    if ((u != u) | (v != v)) {
-        *bad = 1;
-        return (T_)INFINITY;
+    if (flags)
+        for (int i = 0; i < n; ++i) mv[i] |= flags[s->q[i]];
+    for (int i = 0; i < n; ++i) {
+        const T_ h0 = s->h[0][i], h1 = s->h[1][i], h2 = s->h[2][i];
+        const T_ m0 = s->g[0][i], m1 = s->g[1][i], m2 = s->g[2][i], dq = s->g[3][i];
+        const T_ mh = (m0 * h0 + m1 * h1) + m2 * h2;
+        int found;
+        T_ d0, d1, d2;
+        if (ortho) {
+            found = m2 < -grazing;
+            const T_ zs = h2 + (dq - mh) / (m2 > -grazing ? -grazing : m2);
+            d0 = s->s[0][i] - px[i];
+            d1 = s->s[1][i] - py[i];
+            d2 = zs - pz[i];
+        } else {
+            found = (h2 > zero) & (dq < zero) & (mh < zero);
+            const T_ zs = h2 * dq / (mh > -tiny ? -tiny : mh);
+            const T_ ratio = zs / (h2 < tiny ? tiny : h2);
+            d0 = s->s[0][i] * ratio - px[i];
+            d1 = s->s[1][i] * ratio - py[i];
+            d2 = s->s[2][i] * ratio - pz[i];
+        }
+        const T_ nd = (e[6][i] * d0 + e[7][i] * d1) + e[8][i] * d2;
+        const T_ sq = (d0 * d0 + d1 * d1) + d2 * d2;
+        out[i] = (found & (nd < reach)) ? sq : inf;
     }
-    const int64_t q = (int64_t)((int32_t)v * rowlen + (int32_t)u + boff);
-    const T_ m0 = planes[q], m1 = planes[L + q], m2 = planes[2 * L + q], dq = planes[3 * L + q];
-    if (flags) *moving = flags[q] != 0;
-    const T_ hz = h[2];
-    const T_ mh = (m0 * h[0] + m1 * h[1]) + m2 * hz;
-    int found;
-    T_ zs, d[3];
-    if (ortho) {
-        found = m2 < -grazing;
-        zs = hz + (dq - mh) / (m2 > -grazing ? -grazing : m2);
-        d[0] = s[0] - p[o];
-        d[1] = s[1] - p[BN + o];
-        d[2] = zs - p[2 * BN + o];
-    } else {
-        found = (hz > zero) & (dq < zero) & (mh < zero);
-        zs = hz * dq / (mh > -tiny ? -tiny : mh);
-        const T_ ratio = zs / (hz < tiny ? tiny : hz);
-        for (int c = 0; c < 3; ++c) d[c] = s[c] * ratio - p[c * BN + o];
-    }
-    const T_ nd = (bas[6 * BN + o] * d[0] + bas[7 * BN + o] * d[1]) + bas[8 * BN + o] * d[2];
-    if (!(found & (nd < reach))) return (T_)INFINITY;
-    return (d[0] * d[0] + d[1] * d[1]) + d[2] * d[2];
+    return bad;
 }
 
 /* The squared occluder distances of invalidation_confidence at the entries [r0, r1) of the B M lists, for
    the K offsets kern (K, 3) float64 (unit offsets times R), in this frame (p, bas, hp, hb, planes, flags)
    and the previous one (p1, bas1, hp1, hb1, planes1, flags1) (lists (3, B M) and (3, 3, B M), planes
-   (4, B (H + 2) (W + 2)), flags NULL: unknown, any pixel may move): dist2 (2, K, B M) (+inf: capped),
-   and moved (K, B M) uint8 = whether either surface point lies on a moving object (1 without flags).
-   The square roots and what follows stay in torch: its sqrt is not always the correctly rounded one.
-   Returns 1 when a pixel coordinate was NaN (the outputs then incomplete), else 0. */
+   (B (H + 2) (W + 2), 4) interleaved, flags NULL: unknown, any pixel may move): dist2 (2, K, B M) (+inf:
+   capped), and moved (K, B M) uint8 = whether either surface point lies on a moving object (1 without
+   flags). The square roots and what follows stay in torch: its sqrt is not always the correctly rounded
+   one. Returns 1 when a pixel coordinate was NaN (the outputs then incomplete), -1 when the block
+   memory could not be allocated, else 0. */
 int SUF(tssao_invalidation)(int64_t B, int64_t M, int64_t H, int64_t W, int64_t K, int ortho, int fused,
                             const T_* restrict p, const T_* restrict bas, const T_* restrict hp,
                             const T_* restrict hb, const T_* restrict planes, const uint8_t* restrict flags,
@@ -87,26 +133,39 @@ int SUF(tssao_invalidation)(int64_t B, int64_t M, int64_t H, int64_t W, int64_t 
                             const T_* restrict hb1, const T_* restrict planes1, const uint8_t* restrict flags1,
                             const double* restrict kern, double reach_d, double grazing_d, T_* restrict dist2,
                             uint8_t* restrict moved, int64_t r0, int64_t r1) {
-    const int64_t BM = B * M, PHW = (H + 2) * (W + 2), L = B * PHW;
+    const int64_t BM = B * M, PHW = (H + 2) * (W + 2);
     const T_ reach = (T_)reach_d, grazing = (T_)grazing_d;
     const T_ ulim = (T_)((double)W + 1.5), vlim = (T_)((double)H + 1.5);
     const int32_t rowlen = (int32_t)(W + 2);
+    const int any_flags = flags != NULL || flags1 != NULL;
+    SUF(TssaoBlock)* s = (SUF(TssaoBlock)*)aligned_alloc(64, (sizeof(SUF(TssaoBlock)) + 63) / 64 * 64);
+    if (!s) return -1;
+    int32_t boff[TSSAO_BLOCK];
     int bad = 0;
-    for (int64_t k = 0; k < K; ++k) {
-        const T_ kx = (T_)kern[3 * k], ky = (T_)kern[3 * k + 1], kz = (T_)kern[3 * k + 2];
-        T_* restrict d0 = dist2 + k * BM;
-        T_* restrict d1 = dist2 + (K + k) * BM;
-        uint8_t* restrict mk = moved + k * BM;
-        for (int64_t o = r0; o < r1; ++o) {
-            const int32_t boff = (int32_t)((o / M) * PHW);
-            int mv = 1, mv1 = 1;
-            d0[o] = SUF(tssao_distance)(ortho, fused, o, BM, p, bas, hp, hb, kx, ky, kz, planes, L, flags, boff, rowlen,
-                                        ulim, vlim, reach, grazing, &mv, &bad);
-            d1[o] = SUF(tssao_distance)(ortho, fused, o, BM, p1, bas1, hp1, hb1, kx, ky, kz, planes1, L, flags1, boff,
-                                        rowlen, ulim, vlim, reach, grazing, &mv1, &bad);
-            mk[o] = (uint8_t)(mv | mv1);
+    /* block by block, every offset in both frames: the lookups of neighbouring entries stay near each
+       other (a band of rows about the entries' own) */
+    for (int64_t o0 = r0; o0 < r1; o0 += TSSAO_BLOCK) {
+        const int n = (int)(r1 - o0 < TSSAO_BLOCK ? r1 - o0 : TSSAO_BLOCK);
+        for (int i = 0; i < n; ++i) boff[i] = (int32_t)(((o0 + i) / M) * PHW);
+        for (int64_t k = 0; k < K; ++k) {
+            const T_ kx = (T_)kern[3 * k], ky = (T_)kern[3 * k + 1], kz = (T_)kern[3 * k + 2];
+            uint8_t* restrict mk = moved + k * BM + o0;
+            for (int i = 0; i < n; ++i) mk[i] = (uint8_t)!any_flags;
+            /* the four specialisations (projection x rounding), each with its branches folded */
+#define TSSAO_CALL(o_, f_, P, E, HP, HB, PL, FL, OUT)                                                           \
+    SUF(tssao_distances)(s, o_, f_, o0, n, BM, P, E, HP, HB, kx, ky, kz, PL, FL, boff, rowlen, ulim, vlim, reach, \
+                         grazing, OUT, mk)
+#define TSSAO_BOTH(o_, f_)                                                                       \
+    (TSSAO_CALL(o_, f_, p, bas, hp, hb, planes, flags, dist2 + k * BM + o0) |                    \
+     TSSAO_CALL(o_, f_, p1, bas1, hp1, hb1, planes1, flags1, dist2 + (K + k) * BM + o0))
+            bad |= ortho ? (fused ? TSSAO_BOTH(1, 1) : TSSAO_BOTH(1, 0)) : (fused ? TSSAO_BOTH(0, 1) : TSSAO_BOTH(0, 0));
+#undef TSSAO_BOTH
+#undef TSSAO_CALL
+            if (any_flags) /* a frame without flags: any of its pixels may move */
+                for (int i = 0; i < n; ++i) mk[i] |= (uint8_t)(flags == NULL || flags1 == NULL);
         }
     }
+    free(s);
     return bad;
 }
 
