@@ -351,7 +351,7 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     blk = REGION_BLOCK
     coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
     rb = int(math.ceil(reach / blk))
-    coarse = torch.nn.functional.max_pool2d(coarse, 2 * rb + 1, 1, rb)
+    coarse = -_min_filter(-coarse, rb)  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
     full = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w]
     return full > 0
 
