@@ -211,6 +211,18 @@ int SUF(ssao_occluded)(int64_t B, int64_t N, int64_t H, int64_t W, int64_t K, in
             const int64_t a = ssao_lower_bound(ib, nv, i * W + j0);
             const int64_t e = a + ssao_lower_bound(ib + a, nv - a, i * W + j1);
             for (int64_t p = a; p < e; ++p) s->pos[n++] = p;
+            /* the next tile of the tile row reads this row's next entries: fetch their lines of the 14
+               lists now, while this tile samples (each row's run is another place in every list, too
+               many streams for the hardware prefetcher) */
+            if (e < nv)
+                for (int64_t l = 0; l < SSAO_TILE * (int64_t)sizeof(T_); l += 64) {
+                    const int64_t o = b * N + e + l / (int64_t)sizeof(T_);
+                    for (int c = 0; c < 3; ++c) __builtin_prefetch(hp + c * BN + o);
+                    for (int c = 0; c < 9; ++c) __builtin_prefetch(hb + c * BN + o);
+                    __builtin_prefetch(cpl + o);
+                    if (nz) __builtin_prefetch(nz + o);
+                    __builtin_prefetch(count + o, 1);
+                }
         }
         if (!n) continue;
         for (int p = 0; p < n; ++p) {
