@@ -13,6 +13,8 @@ What is compared, per frame of the dynamic sequence (moving camera, moving occlu
 * SSAO (``tctorch.techniques.ssao.ssao``) at 8 / 16 / 32 samples (each marched in 4 depth lookups), and
   Crytek's single point per sample (``steps=1``) at 32 samples;
 * TSSAO (``TemporalSSAO``) at 4 / 8 new samples per frame, with and without the filter;
+* the CPU time per pass of TSSAO-8 and of SSAO-32 (``split``: ``prepare_frame``, the sampler, the
+  reprojection taps, the history fetch, the invalidation, the accumulation, the filter);
 * the per-sample cost of SSAO-32 on the first frame (``per_sample``): ``ssao`` and its sampling loop
   (``occluded``) by the compiled sampler (``tctorch.core.kernels.ssao_occluded``) and by the torch
   loop (kernels switched off), alternating, same frame and settings, outputs compared; nanoseconds per
@@ -199,6 +201,71 @@ def frame0(cfg: dict, log):
     return cam, Renderer(scene, threads=2).render(cam, scene.time(0))
 
 
+# ------------------------------------------------------------------------------------ per-pass split
+SPLIT_PASSES = (  # (owner, attribute, label): the passes of one TSSAO frame (none nested in another)
+    ("tssao", "prepare_frame", "prepare_frame (shared with SSAO)"),
+    ("tssao", "occluded", "sampler (occluded, 8 samples)"),
+    ("TemporalSSAO", "_reprojection", "reprojection taps"),
+    ("tssao", "reproject_accumulation", "history fetch"),
+    ("TemporalSSAO", "_moving", "moving-object test"),
+    ("TemporalSSAO", "_confidence", "invalidation (region, confidence, pool)"),
+    ("tssao", "accumulate", "accumulation"),
+    ("tssao", "convergence_filter", "convergence filter"),
+)
+
+
+def pass_split(frames, radius: float, count: int = 8) -> dict:
+    """CPU time per pass of TSSAO-8 (median over frames 1..count-1 of the dynamic sequence, each pass
+    timed by wrapping its function) and of one SSAO-32 call (``prepare_frame`` and ``occluded``, medians
+    of 3); ``other``: the rest of the frame (the calls between the passes)."""
+    import tctorch.techniques.tssao as tssao_module
+
+    owners = {"tssao": tssao_module, "TemporalSSAO": TemporalSSAO}
+    spent: dict = {}
+    originals = []
+
+    def timer(fn, label):
+        def wrapped(*a, **k):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.process_time() - c0
+        return wrapped
+
+    for owner, attr, label in SPLIT_PASSES:
+        fn = getattr(owners[owner], attr)
+        originals.append((owners[owner], attr, fn))
+        setattr(owners[owner], attr, timer(fn, label))
+    per_frame = []
+    try:
+        t, stream = TemporalSSAO(TSSAOSettings(samples=8, radius=radius)), FrameStream()
+        for i, (cam, gb, *_) in enumerate(frames[:count]):
+            spent.clear()
+            _, c, _ = timed(lambda: t.update(stream.next(gb, cam)))
+            if i:
+                per_frame.append(dict(spent, total=c))
+    finally:
+        for owner, attr, fn in originals:
+            setattr(owner, attr, fn)
+    labels = [p[2] for p in SPLIT_PASSES]
+    tssao8 = {n: statistics.median(f.get(n, 0.0) for f in per_frame) for n in labels + ["total"]}
+    tssao8["other"] = statistics.median(f["total"] - sum(f.get(n, 0.0) for n in labels) for f in per_frame)
+    cam, gb = frames[1][0], frames[1][1]
+    s = SSAOSettings(samples=32, radius=radius)
+    kern = sample_kernel(32, s.variant, s.radial, 0, torch.float64)
+    prep, occ, call = [], [], []
+    for _ in range(3):
+        fr, c, _ = timed(lambda: prepare_frame(gb.depth, cam, gb.geometric_normal, s.tile))
+        prep.append(c)
+        occ.append(timed(lambda: occluded(fr, kern, s))[1])
+        call.append(timed(lambda: ssao(gb.depth, cam, gb.geometric_normal, s))[1])
+    return dict(unit="CPU seconds, 1 torch thread", frames=len(per_frame), tssao8=tssao8,
+                ssao32=dict(prepare_frame=statistics.median(prep), occluded=statistics.median(occ),
+                            ssao_call=statistics.median(call)),
+                shared="prepare_frame (one per frame) and the compiled sampler (occluded)")
+
+
 # ------------------------------------------------------------------------------------ methods
 def ssao_methods(radius: float) -> dict:
     m = {f"SSAO-{k}": dict(samples=k) for k in (8, 16, 32)}
@@ -314,6 +381,7 @@ def run(args) -> dict:
                                      tssao_to_converged=curves_to_converged),
         targets=targets, machine=machine_info(),
         per_sample=per_sample_cost(frames[0][0], frames[0][1], r, args.cost_repeats),
+        split=pass_split(frames, r),
     )
     name = "ssao_quick" if args.quick else "ssao"
     write_result(name, result)
@@ -388,6 +456,9 @@ def main(argv=None) -> dict:
     res = run(args)
     if not args.silent:
         _print_cost(res["per_sample"])
+        sp = res["split"]
+        print("TSSAO-8 per pass (ms):", {k: round(v * 1e3, 1) for k, v in sp["tssao8"].items()})
+        print("SSAO-32 (ms):", {k: round(v * 1e3, 1) for k, v in sp["ssao32"].items()})
         for n, v in res["methods"].items():
             print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
                   f"{v['rmse_corrected']:.4f})  "

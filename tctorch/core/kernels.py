@@ -1,6 +1,8 @@
 """Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
-the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, and the joint
-bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`).
+the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, the joint
+bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
+loop (:func:`ssao_occluded`) and temporal SSAO's invalidation loop and convergence filter
+(:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``).
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA

@@ -30,6 +30,11 @@ prepared depth buffer, its moving-object mask, the camera-derived motion) is kep
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
 ``motion`` and ``prev_depth``.
 
+The invalidation's lookups and the filter's two passes run as compiled passes
+(:func:`tctorch.core.kernels.tssao_invalidation`, :func:`tctorch.core.kernels.tssao_filter`,
+``tctorch/core/csrc/tssao_body.h``) where the SSAO sampler does (CPU float32 / float64, no gradient,
+kernels on), with the torch passes' bits; the torch passes are their reference and run everywhere else.
+
 AO convention (as :mod:`tctorch.techniques.ssao`): ``[0, 1]``, 1 = occluded, 0 at background; not
 differentiable (computed under ``torch.no_grad``).
 """
@@ -471,16 +476,17 @@ def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
 
 def _min_filter(x: torch.Tensor, r: int) -> torch.Tensor:
     """``(B, C, H, W)`` -> the minimum over each ``(2 r + 1)^2`` square (clipped at the image border),
-    as two 1-D passes of shifted minima: the same values as ``-max_pool2d(-x, 2 r + 1, 1, r)``, many
-    times faster on CPU."""
+    as two 1-D passes, each of ``log2(2 r + 1) + 1`` shifted minima (windows doubled, then two
+    overlapping ones): the same values as ``-max_pool2d(-x, 2 r + 1, 1, r)``, many times faster on CPU."""
+    n = 2 * r + 1
     for dim in (3, 2):
         size = x.shape[dim]
-        pad = (r, r, 0, 0) if dim == 3 else (0, 0, r, r)
-        p = torch.nn.functional.pad(x, pad, value=math.inf)
-        y = p.narrow(dim, 0, size)
-        for o in range(1, 2 * r + 1):
-            y = torch.minimum(y, p.narrow(dim, o, size))
-        x = y
+        y = torch.nn.functional.pad(x, (r, r, 0, 0) if dim == 3 else (0, 0, r, r), value=math.inf)
+        w = 1  # y[i] = min of the padded x over [i, i + w)
+        while 2 * w <= n:
+            y = torch.minimum(y.narrow(dim, 0, y.shape[dim] - w), y.narrow(dim, w, y.shape[dim] - w))
+            w *= 2
+        x = torch.minimum(y.narrow(dim, 0, size), y.narrow(dim, n - w, size))
     return x
 
 

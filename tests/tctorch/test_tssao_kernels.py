@@ -254,4 +254,5 @@ def test_min_filter_is_max_pool():
     x = torch.rand(2, 1, 13, 17, generator=torch.Generator().manual_seed(1))
     x[0, 0, 2, 3] = math.inf
     x[1, 0, :, 0] = 0.0
-    assert torch.equal(tssao._min_filter(x, 2), -torch.nn.functional.max_pool2d(-x, 5, 1, 2))
+    for r in (0, 1, 2, 3, 6, 20):  # windows of every doubling remainder, one wider than the image
+        assert torch.equal(tssao._min_filter(x, r), -torch.nn.functional.max_pool2d(-x, 2 * r + 1, 1, r)), r
