@@ -229,7 +229,7 @@ def transform_vectors(a_from_b: torch.Tensor, vectors: torch.Tensor) -> torch.Te
 
 
 
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def orthonormal_basis(n: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
     """Two unit tangents ``(t1, t2)`` completing unit vectors ``n`` to right-handed frames.
 
     Duff et al. 2017, "Building an orthonormal basis, revisited" (JCGT 6(1)): branch-free (the
@@ -243,22 +243,26 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             any space (normals, world or view), unitless. Not normalised here: a non-unit ``n``
             gives a non-orthonormal frame; the zero vector (a background normal) gives the finite
             ``t1 = (1, 0, 0), t2 = (0, 1, 0)``.
+        dim: the dimension of ``n`` that holds the 3 components (``-1``: ``(..., 3)``; ``0``:
+            channel first, ``(3, ...)``); the results hold theirs in the same one.
     Returns:
-        ``(t1, t2)``, each ``(..., 3)`` in ``n``'s dtype, device and space.
+        ``(t1, t2)``, each shaped as ``n`` (contiguous), in ``n``'s dtype, device and space.
 
     >>> t1, t2 = orthonormal_basis(torch.tensor([[0.0, 0.0, -1.0]]))
     >>> t1.shape, torch.linalg.cross(t1, t2).tolist()
     (torch.Size([1, 3]), [[0.0, 0.0, -1.0]])
     """
     check_float(n, "n")
-    if n.dim() < 1 or n.shape[-1] != 3:
-        raise ShapeError(f"n: expected shape (..., 3), got {tuple(n.shape)}")
-    x, y, z = n.unbind(-1)
+    check_int(dim, "dim", -n.dim() if n.dim() else -1, max(n.dim() - 1, 0))
+    if n.dim() < 1 or n.shape[dim] != 3:
+        want = "(..., 3)" if dim == -1 else f"3 components in dimension {dim}"
+        raise ShapeError(f"n: expected shape {want}, got {tuple(n.shape)}")
+    x, y, z = n.unbind(dim)
     sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
     a = -1.0 / (sign + z)
     b = x * y * a
-    t1 = torch.stack((1.0 + sign * x * x * a, sign * b, -sign * x), dim=-1)
-    t2 = torch.stack((b, sign + y * y * a, -y), dim=-1)
+    t1 = torch.stack((1.0 + sign * x * x * a, sign * b, -sign * x), dim=dim)
+    t2 = torch.stack((b, sign + y * y * a, -y), dim=dim)
     return t1, t2
 
 @dataclass(frozen=True)

@@ -413,19 +413,24 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     planes = torch.zeros(4, b, h, w, dtype=cdt, device=dev)
     planes.masked_scatter_(hit, vals[:, valid] if b > 1 else vals)
     planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).reshape(4, -1)
-    # tangent frame about n (channel first: (3, B, N)), rotated by the pixel's tile angle; contiguous
-    # so that the rotation below runs on dense rows
-    t1, t2 = (t.movedim(-1, 0).contiguous() for t in orthonormal_basis(nrm.movedim(0, -1)))
+    # tangent frame about n (channel first: (3, B, N), contiguous), rotated by the pixel's tile angle
+    t1, t2 = orthonormal_basis(nrm, dim=0)
     ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
     ca, sa = torch.cos(ang), torch.sin(ang)
-    basis = torch.stack((ca * t1 + sa * t2, ca * t2 - sa * t1, nrm))  # (3 rows, 3, B, N)
+    # (3 rows, 3, B, N), each row written in place (no stacking copy)
+    basis = torch.empty((3,) + nrm.shape, dtype=cdt, device=dev)
+    torch.add(ca * t1, sa * t2, out=basis[0])
+    torch.sub(ca * t2, sa * t1, out=basis[1])
+    basis[2].copy_(nrm)
 
     def to_pixels(x, shift):  # A x (+ t): (3, B, N) -> (3, B, N)
         y = torch.bmm(a, x.permute(1, 0, 2)).permute(1, 0, 2)
         return y + t.T[:, :, None] if shift else y
 
     hp = to_pixels(p, True).contiguous()
-    hb = torch.stack([to_pixels(basis[i], False) for i in range(3)]).contiguous()
+    hb = torch.empty_like(basis)
+    for i in range(3):
+        torch.bmm(a, basis[i].permute(1, 0, 2), out=hb[i].permute(1, 0, 2))
     offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
     image_depth = torch.where(hit, z_img, 0.0).reshape(-1)
     return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.contiguous(), basis.contiguous(), hp, hb,

@@ -256,3 +256,20 @@ def test_min_filter_is_max_pool():
     x[1, 0, :, 0] = 0.0
     for r in (0, 1, 2, 3, 6, 20):  # windows of every doubling remainder, one wider than the image
         assert torch.equal(tssao._min_filter(x, r), -torch.nn.functional.max_pool2d(-x, 2 * r + 1, 1, r)), r
+
+
+def test_orthonormal_basis_channel_first():
+    """orthonormal_basis(n, dim=0) (what prepare_frame calls) is the (..., 3) frame moved to dim 0, bit for
+    bit; a dimension without 3 components is refused."""
+    from tctorch.core.camera import orthonormal_basis
+    from tctorch.core.errors import SettingsError, ShapeError
+
+    n = torch.nn.functional.normalize(torch.randn(3, 2, 50, generator=torch.Generator().manual_seed(2)), dim=0)
+    n[:, 0, :2] = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, -1.0]])  # the charts' poles
+    t1, t2 = orthonormal_basis(n, dim=0)
+    r1, r2 = orthonormal_basis(n.movedim(0, -1))
+    assert t1.is_contiguous() and torch.equal(t1, r1.movedim(-1, 0)) and torch.equal(t2, r2.movedim(-1, 0))
+    with pytest.raises(ShapeError):
+        orthonormal_basis(n, dim=1)
+    with pytest.raises(SettingsError):
+        orthonormal_basis(n, dim=3)
