@@ -332,7 +332,11 @@ def run(args) -> dict:
         )
     base = methods["SSAO-32"]["cpu_s_median"]
     for n in names:
-        methods[n]["cpu_vs_ssao32"] = methods[n]["cpu_s_median"] / base
+        methods[n]["cpu_vs_ssao32"] = methods[n]["cpu_s_median"] / base  # the ratio of medians
+        pairs = list(zip(per[n]["cpu_s"], per["SSAO-32"]["cpu_s"]))[1:] or list(zip(per[n]["cpu_s"],
+                                                                                     per["SSAO-32"]["cpu_s"]))
+        methods[n]["cpu_vs_ssao32_median_of_ratios"] = statistics.median(a / b for a, b in pairs)
+        methods[n]["cpu_s_per_frame"] = per[n]["cpu_s"]
 
     # static view: frame 0 held still
     cam, gb, ra, rb = static_view
@@ -462,7 +466,8 @@ def main(argv=None) -> dict:
         for n, v in res["methods"].items():
             print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
                   f"{v['rmse_corrected']:.4f})  "
-                  f"cpu {v['cpu_s_median'] * 1e3:7.1f} ms  x{v['cpu_vs_ssao32']:.2f} of SSAO-32")
+                  f"cpu {v['cpu_s_median'] * 1e3:7.1f} ms  x{v['cpu_vs_ssao32']:.2f} of SSAO-32 "
+                  f"(median of ratios x{v['cpu_vs_ssao32_median_of_ratios']:.2f})")
         print("static:", {k: round(v, 4) for k, v in res["static"]["ssao"].items()},
               {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
         print("targets:", res["targets"])
