@@ -214,10 +214,11 @@ SPLIT_PASSES = (  # (owner, attribute, label): the passes of one TSSAO frame (no
 )
 
 
-def pass_split(frames, radius: float, count: int = 8) -> dict:
-    """CPU time per pass of TSSAO-8 (median over frames 1..count-1 of the dynamic sequence, each pass
-    timed by wrapping its function) and of one SSAO-32 call (``prepare_frame`` and ``occluded``, medians
-    of 3); ``other``: the rest of the frame (the calls between the passes)."""
+def pass_split(frames, radius: float, count: int = 16) -> dict:
+    """CPU time per pass of TSSAO-8 (each pass timed by wrapping its function) and of SSAO-32
+    (``prepare_frame``, ``occluded``), frame by frame over the dynamic frames 0..count-1, the two
+    alternating on each frame (so both see the same load); medians over frames 1..count-1. ``other``:
+    the rest of the TSSAO frame (the calls between the passes)."""
     import tctorch.techniques.tssao as tssao_module
 
     owners = {"tssao": tssao_module, "TemporalSSAO": TemporalSSAO}
@@ -233,37 +234,35 @@ def pass_split(frames, radius: float, count: int = 8) -> dict:
                 spent[label] = spent.get(label, 0.0) + time.process_time() - c0
         return wrapped
 
+    s = SSAOSettings(samples=32, radius=radius)
+    kern = sample_kernel(32, s.variant, s.radial, 0, torch.float64)
+    per_frame, ssao32 = [], []
     for owner, attr, label in SPLIT_PASSES:
         fn = getattr(owners[owner], attr)
         originals.append((owners[owner], attr, fn))
         setattr(owners[owner], attr, timer(fn, label))
-    per_frame = []
     try:
         t, stream = TemporalSSAO(TSSAOSettings(samples=8, radius=radius)), FrameStream()
         for i, (cam, gb, *_) in enumerate(frames[:count]):
             spent.clear()
             _, c, _ = timed(lambda: t.update(stream.next(gb, cam)))
+            fr, prep, _ = timed(lambda: prepare_frame(gb.depth, cam, gb.geometric_normal, s.tile))
+            _, occ, _ = timed(lambda: occluded(fr, kern, s))
             if i:
                 per_frame.append(dict(spent, total=c))
+                ssao32.append(dict(prepare_frame=prep, occluded=occ, total=prep + occ))
     finally:
         for owner, attr, fn in originals:
             setattr(owner, attr, fn)
     labels = [p[2] for p in SPLIT_PASSES]
     tssao8 = {n: statistics.median(f.get(n, 0.0) for f in per_frame) for n in labels + ["total"]}
     tssao8["other"] = statistics.median(f["total"] - sum(f.get(n, 0.0) for n in labels) for f in per_frame)
-    cam, gb = frames[1][0], frames[1][1]
-    s = SSAOSettings(samples=32, radius=radius)
-    kern = sample_kernel(32, s.variant, s.radial, 0, torch.float64)
-    prep, occ, call = [], [], []
-    for _ in range(3):
-        fr, c, _ = timed(lambda: prepare_frame(gb.depth, cam, gb.geometric_normal, s.tile))
-        prep.append(c)
-        occ.append(timed(lambda: occluded(fr, kern, s))[1])
-        call.append(timed(lambda: ssao(gb.depth, cam, gb.geometric_normal, s))[1])
     return dict(unit="CPU seconds, 1 torch thread", frames=len(per_frame), tssao8=tssao8,
-                ssao32=dict(prepare_frame=statistics.median(prep), occluded=statistics.median(occ),
-                            ssao_call=statistics.median(call)),
-                shared="prepare_frame (one per frame) and the compiled sampler (occluded)")
+                ssao32={n: statistics.median(f[n] for f in ssao32) for n in ("prepare_frame", "occluded", "total")},
+                total_ratio_median_of_ratios=statistics.median(a["total"] / b["total"]
+                                                               for a, b in zip(per_frame, ssao32)),
+                shared="prepare_frame (one per frame; TSSAO's is the current frame's, the previous one's is kept) "
+                       "and the compiled sampler (occluded: 8 samples in TSSAO-8, 32 in SSAO-32)")
 
 
 # ------------------------------------------------------------------------------------ methods
@@ -462,7 +461,8 @@ def main(argv=None) -> dict:
         _print_cost(res["per_sample"])
         sp = res["split"]
         print("TSSAO-8 per pass (ms):", {k: round(v * 1e3, 1) for k, v in sp["tssao8"].items()})
-        print("SSAO-32 (ms):", {k: round(v * 1e3, 1) for k, v in sp["ssao32"].items()})
+        print("SSAO-32 (ms):", {k: round(v * 1e3, 1) for k, v in sp["ssao32"].items()},
+              f"TSSAO-8 / SSAO-32 per frame (median of ratios) x{sp['total_ratio_median_of_ratios']:.2f}")
         for n, v in res["methods"].items():
             print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
                   f"{v['rmse_corrected']:.4f})  "
