@@ -40,6 +40,27 @@ static inline int64_t ssao_lower_bound(const int64_t* restrict idx, int64_t n, i
 }
 #endif
 
+/* surface_depth's pixel of the point h = (h0, h1, h2) in homogeneous pixels: (u, v) = (h0, h1) / max(h2,
+   tiny) (orthographic: (h0, h1)), clamped into the padded image ([0, ulim] x [0, vlim]) and truncated,
+   q = v rowlen + u + boff; a NaN coordinate (the torch path's index then lies outside the planes) sets
+   *nan and gives pixel boff. Shared with tssao_body.h. */
+static inline __attribute__((always_inline)) int32_t SUF(ssao_pixel)(const int ortho, T_ h0, T_ h1, T_ h2, T_ ulim,
+                                                                     T_ vlim, int32_t rowlen, int32_t boff, int* nan) {
+    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, one = 1, zero = 0;
+    T_ u = h0, v = h1;
+    if (!ortho) {
+        const T_ inv = one / (h2 < tiny ? tiny : h2); /* clamp(min=tiny) keeps a NaN */
+        u = h0 * inv;
+        v = h1 * inv;
+    }
+    u = u < zero ? zero : u;
+    u = u > ulim ? ulim : u;
+    v = v < zero ? zero : v;
+    v = v > vlim ? vlim : v;
+    *nan = (u != u) | (v != v);
+    return (int32_t)(*nan ? zero : v) * rowlen + (int32_t)(*nan ? zero : u) + boff;
+}
+
 typedef struct {
     T_ x[3][SSAO_BLOCK];  /* h(P) */
     T_ e[9][SSAO_BLOCK];  /* A basis[r][c] at 3 r + c */
@@ -97,7 +118,7 @@ static inline void SUF(ssao_gather)(SUF(SsaoBlock)* restrict s, int n, const T_*
 static inline __attribute__((always_inline)) int SUF(ssao_step)(
     SUF(SsaoBlock)* restrict s, int n, const int ortho, const int fused, T_ kx, T_ ky, T_ kz, const T_* restrict pl,
     int32_t boff, int32_t rowlen, T_ ulim, T_ vlim, T_ bias, T_ reach, T_ eps, T_ grazing) {
-    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, one = 1, zero = 0;
+    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, zero = 0;
     int bad = 0;
     for (int p = 0; p < n; ++p) {
         T_ h0, h1, h2;
@@ -110,19 +131,9 @@ static inline __attribute__((always_inline)) int SUF(ssao_step)(
             h1 = ((s->x[1][p] + kx * s->e[1][p]) + ky * s->e[4][p]) + kz * s->e[7][p];
             h2 = ((s->x[2][p] + kx * s->e[2][p]) + ky * s->e[5][p]) + kz * s->e[8][p];
         }
-        T_ u = h0, v = h1;
-        if (!ortho) {
-            const T_ inv = one / (h2 < tiny ? tiny : h2); /* clamp(min=tiny) keeps a NaN */
-            u = h0 * inv;
-            v = h1 * inv;
-        }
-        u = u < zero ? zero : u;
-        u = u > ulim ? ulim : u;
-        v = v < zero ? zero : v;
-        v = v > vlim ? vlim : v;
-        const int nan = (u != u) | (v != v);
+        int nan;
+        s->q[p] = SUF(ssao_pixel)(ortho, h0, h1, h2, ulim, vlim, rowlen, boff, &nan);
         bad |= nan;
-        s->q[p] = (int32_t)(nan ? zero : v) * rowlen + (int32_t)(nan ? zero : u) + boff;
         s->h[0][p] = h0;
         s->h[1][p] = h1;
         s->h[2][p] = h2;

@@ -33,7 +33,7 @@ static inline __attribute__((always_inline)) int SUF(tssao_distances)(
     const T_* restrict p, const T_* restrict bas, const T_* restrict hp, const T_* restrict hb, T_ kx, T_ ky, T_ kz,
     const T_* restrict planes, const uint8_t* restrict flags, const int32_t* restrict boff, int32_t rowlen, T_ ulim,
     T_ vlim, T_ reach, T_ grazing, T_* restrict out, uint8_t* restrict mv) {
-    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, one = 1, zero = 0, inf = (T_)INFINITY;
+    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, zero = 0, inf = (T_)INFINITY;
     const T_ *restrict px = p + o0, *restrict py = p + BN + o0, *restrict pz = p + 2 * BN + o0;
     const T_* restrict e[9];
     const T_* restrict f[9];
@@ -61,20 +61,9 @@ static inline __attribute__((always_inline)) int SUF(tssao_distances)(
             h1 = ((hy[i] + kx * f[1][i]) + ky * f[4][i]) + kz * f[7][i];
             h2 = ((hz[i] + kx * f[2][i]) + ky * f[5][i]) + kz * f[8][i];
         }
-        /* surface_depth's pixel */
-        T_ u = h0, v = h1;
-        if (!ortho) {
-            const T_ inv = one / (h2 < tiny ? tiny : h2);
-            u = h0 * inv;
-            v = h1 * inv;
-        }
-        u = u < zero ? zero : u;
-        u = u > ulim ? ulim : u;
-        v = v < zero ? zero : v;
-        v = v > vlim ? vlim : v;
-        const int nan = (u != u) | (v != v);
+        int nan;
+        s->q[i] = SUF(ssao_pixel)(ortho, h0, h1, h2, ulim, vlim, rowlen, boff[i], &nan);
         bad |= nan;
-        s->q[i] = (int32_t)(nan ? zero : v) * rowlen + (int32_t)(nan ? zero : u) + boff[i];
         s->s[0][i] = s0;
         s->s[1][i] = s1;
         s->s[2][i] = s2;
