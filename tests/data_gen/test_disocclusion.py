@@ -58,13 +58,19 @@ def visibility_truth(scene, r: Renderer, cam_prev, t_prev: float, gb):
     return vis, dis & ~bnd, bnd
 
 
-def _score(name: str, settings: ReprojectSettings):
+def _truths(name: str) -> list:
+    """The scene's frame pairs with their truth: ``[((visible, disoccluded, boundary), g0, g1, c0, c1)]``."""
     scene = get_scene(name)
     r = Renderer(scene)
     frames = list(render_sequence(scene, FRAMES, W, H, renderer=r))
+    return [(visibility_truth(scene, r, c0, scene.time(k0), g1), g0, g1, c0, c1)
+            for (k0, c0, g0), (_, c1, g1) in zip(frames[:-1], frames[1:])]
+
+
+def _count(truths: list, settings: ReprojectSettings) -> dict:
+    """The miss mask under ``settings`` scored against ``truths`` (:func:`_truths`)."""
     n = dict(dis=0, caught=0, vis=0, flagged=0, boundary=0, boundary_caught=0)
-    for (k0, c0, g0), (_, c1, g1) in zip(frames[:-1], frames[1:]):
-        vis, dis, bnd = visibility_truth(scene, r, c0, scene.time(k0), g1)
+    for (vis, dis, bnd), g0, g1, c0, c1 in truths:
         miss = ~reprojection_taps(g1, g0, settings, c1, c0).valid[0, 0]
         n["dis"] += int(dis.sum())
         n["caught"] += int((dis & miss).sum())
@@ -73,6 +79,10 @@ def _score(name: str, settings: ReprojectSettings):
         n["boundary"] += int(bnd.sum())
         n["boundary_caught"] += int((bnd & miss).sum())
     return n
+
+
+def _score(name: str, settings: ReprojectSettings) -> dict:
+    return _count(_truths(name), settings)
 
 
 @pytest.mark.parametrize("name", ["orbit", "sculpture", "cornell"])
