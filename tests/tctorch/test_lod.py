@@ -369,7 +369,9 @@ def test_compiled_combination_is_the_torch_path(isa, dtype, case, monkeypatch):
         pytest.skip("the compiled kernels are not built")
     b, kw = LOD_KERNEL_CASES[case]
     seq = _moving_levels(b=b, dtype=dtype, seed=5 + case)
-    ts = [torch.tensor([[0.1 + 0.13 * k, 0.0]] * b, dtype=dtype).clamp(0, 1) for k in range(len(seq))]
+    # per batch element its own t (the second one's object 1 in transition too), one row for all at frame 3
+    ts = [torch.tensor([[0.1 + 0.13 * k, 0.0], [0.9 - 0.15 * k, 0.2 + 0.1 * k]][:b], dtype=dtype).clamp(0, 1)
+          for k in range(len(seq))]
     ts[3] = torch.tensor([0.45, 0.8], dtype=dtype)  # one row for every batch element
     ref, n_ref = _run_alternate(seq, kw, ts, False, monkeypatch)
     for share in (False, True):  # the taps computed in the pass, or the frame's shared taps read
