@@ -512,9 +512,10 @@ class AlternateFrameDissolve(TemporalTechnique):
         rs = self.settings.reproject
         tables = [x.expand(b, -1).contiguous() for x in _alternate_tables(transition, side)]
         tex = self.texture
+        layer = kernel_layers(frame, dt)  # converted once per frame, shared with the taps' argument block
         coords = tile = noise = None
         if tex.noise is None:
-            coords = gb.object_coordinates.to(dt).contiguous()
+            coords = layer("object_coordinates")
             tile = self._tile(dt)
         else:
             noise = tex(gb.object_coordinates.to(dt)).contiguous()
@@ -535,12 +536,11 @@ class AlternateFrameDissolve(TemporalTechnique):
             else:
                 identity = is_static(gb.motion, frame.camera, previous.camera)
                 slope = frame_slope_map(previous, rs, dt) if rs.depth and rs.slope_scale > 0 and not identity else None
-                args, keep = kernels.reprojection_args(kernel_layers(frame, dt), kernel_layers(previous, dt), rs,
+                args, keep = kernels.reprojection_args(layer, kernel_layers(previous, dt), rs,
                                                        previous.gbuffer.shape[1:], identity=identity,
                                                        prev_slope=slope, prev_slope_hit=rs.background)
-        kernels.lod_combine(sample.contiguous(), coords, noise, tile, tex.texels_per_unit,
-                            kernels.kernel_layer(gb.object_id, dt), gb.prev_depth.to(dt).contiguous(),
-                            gb.depth.to(dt).contiguous(), buf, args, index, weight, valid, not rs.object_id,
+        kernels.lod_combine(sample.contiguous(), coords, noise, tile, tex.texels_per_unit, layer("object_id"),
+                            layer("prev_depth"), layer("depth"), buf, args, index, weight, valid, not rs.object_id,
                             tables[0], tables[1], side, 1.0 + SAME_SURFACE, FAR_DEPTH, out, spare)
         del keep
         self._spare, self._buffer = self._buffer, spare
