@@ -43,8 +43,20 @@ On ``orbit`` a sweep of the convergence test (the cache alone; TSSAO does not ch
 the bound at 0.5 / 0.75 / 1.5 / 2 x its default and the ``"change"`` test, and the default test at 0.75 /
 1 x without the blur test (``converged_blur=False``): shaded pixels against PSNR.
 
+``--supersample``: the issue's pipeline, TSSAO + amortized supersampling + shadows + the cache. The frames
+are rendered with the supersampler's jitter schedule (``subpixel_jitter(frame, 1)``, what its
+``next_jitter()`` asks for), the supersampler takes the cache's output (``CACHED``: fresh samples where the
+shade mask shaded, the cache's mean at converged pixels) and computes its own taps (recorded as
+``own_tap_sets``). The cache accumulates the jittered samples of its pixel (the jitter-free motion
+convention of TAA: its history is the pixel's mean, the cache's PSNR is against the noise-free shader at
+this frame's jittered positions). Per mode also the supersampler's PSNR against the noise-free shader
+averaged at the four quadrant centres of each pixel (a 2x2 supersampled reference, every fourth frame
+from ``CAP`` on) and the largest on/off difference of its output; no sweep or shared-taps rows (its taps
+are its own, computed from its jitter-shifted motion, which no other technique uses).
+
 Writes benchmarks/results/pipeline.json and pipeline.png (``--quick``: pipeline_quick.*, 192x108, 24
-frames; ``--no-shadows``: ``*_no_shadows.*``, the pipeline of cache + TSSAO alone).
+frames; ``--no-shadows``: ``*_no_shadows.*``, the pipeline of cache + TSSAO alone; ``--supersample``:
+``*_supersample.*``).
 """
 
 from __future__ import annotations
@@ -60,8 +72,9 @@ from benchmarks.common import figure_path, machine_info, write_result
 from tctorch.core.accumulate import AccumulateSettings
 from tctorch.core.cache import ReprojectionCache
 from tctorch.core.reproject import ReprojectSettings, reprojection_taps
-from tctorch.pipeline import FramePipeline
+from tctorch.pipeline import CACHED, FramePipeline
 from tctorch.techniques.shadows import PixelCorrectShadows, map_jitter
+from tctorch.techniques.supersample import SUBPIXEL_OFFSETS, AmortizedSupersampler, subpixel_jitter
 from tctorch.techniques.tssao import DEFAULT_FILTER_SAMPLES, TemporalSSAO
 from tctorch.utils.metrics import psnr
 from tctorch.utils.shading import fbm
@@ -93,7 +106,9 @@ def shade_rows(rows: dict, frame_index: int, dither: float = DITHER) -> torch.Te
     return base + dither * torch.randn(base.shape, generator=g)
 
 
-def render(scene_name: str, cfg: dict):
+def render(scene_name: str, cfg: dict, jittered: bool = False):
+    """``(frames, renderer, scene)``: per frame ``(G-buffer, camera, shadow map)``; ``jittered``: rendered
+    with the supersampler's jitter schedule (``subpixel_jitter(frame, 1)``)."""
     from data_gen.raycast import Renderer
     from data_gen.scenes import get_scene
 
@@ -102,12 +117,22 @@ def render(scene_name: str, cfg: dict):
     sun = scene.lights[0]
     frames = []
     for f in range(cfg["frames"]):
-        cam = scene.camera(f, cfg["width"], cfg["height"])
+        jitter = subpixel_jitter(f, SS_QUADRANT_JITTER) if jittered else (0.0, 0.0)
+        cam = scene.camera(f, cfg["width"], cfg["height"], jitter)
         t, t_prev = scene.time(f), scene.time(max(f - 1, 0))
         prev = scene.camera(max(f - 1, 0), cfg["width"], cfg["height"])
         smap = renderer.shadow_map(sun, t, cfg.get("map_size", MAP_SIZE), jitter=map_jitter(f), moved_since=t_prev)
         frames.append((renderer.render(cam, t, prev=(prev, t_prev)), cam, smap))
     return frames, renderer, scene
+
+
+def supersampled_reference(renderer, scene, f: int, cfg: dict) -> torch.Tensor:
+    """``(1, 3, H, W)`` the noise-free shader averaged over the four quadrant centres of each pixel
+    (``SUBPIXEL_OFFSETS``, rendered with those jitters; 0 at background samples)."""
+    prev = scene.camera(max(f - 1, 0), cfg["width"], cfg["height"])
+    t, t_prev = scene.time(f), scene.time(max(f - 1, 0))
+    return sum(full_image(renderer.render(scene.camera(f, cfg["width"], cfg["height"], off), t, prev=(prev, t_prev)))
+               for off in SUBPIXEL_OFFSETS) / len(SUBPIXEL_OFFSETS)
 
 
 def full_image(gb) -> torch.Tensor:
@@ -122,6 +147,8 @@ THRESHOLD = 0.5 / 255.0  # the pipeline's default convergence bound (DEFAULT_CON
 SWEEP = (("error", 0.5), ("error", 0.75), ("error", 1.5), ("error", 2.0), ("change", 0.5), ("change", 0.75),
          ("change", 1.0))  # (converged_test, bound / THRESHOLD); ("error", 1) is the default, the "on" row
 NO_BLUR_SWEEP = (0.75, 1.0)  # bound / THRESHOLD of the rows without the blur test (converged_blur=False)
+SS_QUADRANT_JITTER = 1.0  # the supersampler's default in-quadrant jitter (SupersampleSettings.quadrant_jitter)
+SS_REFERENCE_EVERY = 4  # frames between the supersampler's 2x2 reference renders
 SHARED_REPEATS = 3  # passes over the sequence in the shared-taps row (its saving is a few % of a frame)
 OFF = dict(static=False, camera_only=False, converged=False)
 
@@ -130,26 +157,34 @@ def make_cache() -> ReprojectionCache:
     return ReprojectionCache(accumulate=AccumulateSettings(alpha=0.1, max_length=CAP))
 
 
-def make_techniques(ao: bool = True, shadows: bool = True) -> dict:
+def make_techniques(ao: bool = True, shadows: bool = True, supersample: bool = False) -> dict:
     techniques = {"ao": TemporalSSAO(samples=AO_SAMPLES, max_samples=AO_MAX_SAMPLES)} if ao else {}
     if shadows:
         techniques["shadows"] = PixelCorrectShadows()
+    if supersample:
+        techniques["supersample"] = AmortizedSupersampler(quadrant_jitter=SS_QUADRANT_JITTER)
     return techniques
 
 
-def make_pipe(ao: bool, shadows: bool = True, **kw) -> FramePipeline:
-    return FramePipeline(make_techniques(ao, shadows), cache=make_cache(), **kw)
+def make_pipe(ao: bool, shadows: bool = True, supersample: bool = False, **kw) -> FramePipeline:
+    return FramePipeline(make_techniques(ao, shadows, supersample), cache=make_cache(), **kw)
 
 
 def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, dither: float = DITHER,
-        shadow_truth: torch.Tensor | None = None) -> dict:
+        shadow_truth: torch.Tensor | None = None, supersample_truth: dict | None = None) -> dict:
     """The frames through one pipeline per mode (``{name: PipelineSettings overrides}``), in lockstep;
     per mode the figures of the module notes, and the largest on/off output differences; with
     ``shadow_truth`` ``(1, 1, H, W)`` (the last frame's ray-traced visibility), the mean
-    ``|shadows - truth|`` over its hit pixels per mode."""
-    pipes = {m: make_pipe(ao, shadows, **kw) for m, kw in modes.items()}
-    stats = {m: dict(wall=[], cpu=[], shade_cpu=[], shaded=[], taps=[], quality=[]) for m in modes}
-    diff = {"cache": 0.0} | ({"ao": 0.0} if ao else {}) | ({"shadows": 0.0} if shadows else {})
+    ``|shadows - truth|`` over its hit pixels per mode; with ``supersample_truth`` (``{frame: (1, 3, H, W)}``,
+    :func:`supersampled_reference`) the pipeline includes the supersampler (on the cache's output) and
+    its mean PSNR over those frames is reported per mode."""
+    supersample = supersample_truth is not None
+    pipes = {m: make_pipe(ao, shadows, supersample, **kw) for m, kw in modes.items()}
+    stats = {m: dict(wall=[], cpu=[], shade_cpu=[], shaded=[], taps=[], quality=[], ss_quality=[], own_taps=[])
+             for m in modes}
+    diff = {"cache": 0.0} | ({"ao": 0.0} if ao else {}) | ({"shadows": 0.0} if shadows else {}) \
+        | ({"supersample": 0.0} if supersample else {})
+    inputs = ({"shadows": None} if shadows else {}) | ({"supersample": (CACHED,)} if supersample else {})
     steady = int(2 * CAP)  # frames from which every still pixel has had time to converge
     for f, (gb, cam, smap) in enumerate(frames):
         outs = {}
@@ -161,13 +196,16 @@ def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, d
             c1 = time.process_time()
             pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f, dither), out, layers=("position", "normal"))
             st["shade_cpu"].append(time.process_time() - c1)
-            res = pipe.finish(out, {"shadows": (smap,)} if shadows else None)
+            res = pipe.finish(out, {k: (smap,) if k == "shadows" else v for k, v in inputs.items()} or None)
             st["wall"].append(time.perf_counter() - t0)
             st["cpu"].append(time.process_time() - c0)
             st["shaded"].append(pipe.record.shaded)
             st["taps"].append(pipe.record.tap_sets)
+            st["own_taps"].append(sum(pipe.record.own_tap_sets.values()))
             if f >= CAP:
                 st["quality"].append(float(psnr(torch.where(gb.hit, res["cache"], 0.0), full_image(gb))))
+            if supersample and f in supersample_truth:
+                st["ss_quality"].append(float(psnr(res["supersample"], supersample_truth[f])))
             outs[m] = res
         if f >= steady and "on" in outs and "off" in outs:
             for k in outs["on"]:
@@ -186,10 +224,13 @@ def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, d
             shade_cpu_steady_s=statistics.median(st["shade_cpu"][steady:]), steps_s=steps,
             shaded_mean=statistics.mean(st["shaded"][1:]), shaded_steady=statistics.mean(st["shaded"][steady:]),
             pixels=recs[0].pixels, background_mean=statistics.mean(r.background for r in recs),
-            tap_sets=sorted(set(st["taps"][1:])), psnr_db=statistics.mean(st["quality"]),
+            tap_sets=sorted(set(st["taps"][1:])), own_tap_sets=sorted(set(st["own_taps"][1:])),
+            psnr_db=statistics.mean(st["quality"]),
             ao_reused_steady=statistics.mean(r.reused.get("ao", 0) for r in recs[steady - 1:]),
             scene_static=sorted({str(r.scene_static) for r in recs}),
             skipped=sorted({k for r in recs for k in r.skipped}))
+        if supersample:
+            result[m]["supersample_psnr_db"] = statistics.mean(st["ss_quality"])
     if "on" in modes and "off" in modes:
         result["max_abs_diff_on_off_steady"] = diff
         # the scale of the noise the skips keep: the cache's own standard error at the steady frames
@@ -260,24 +301,28 @@ def main(argv=None) -> int:
                     help="torch threads (default torch's; 1 on a machine shared with other jobs)")
     ap.add_argument("--no-shadows", action="store_true",
                     help="the pipeline without pixel-correct shadows (cache + TSSAO; no shared-taps row)")
+    ap.add_argument("--supersample", action="store_true",
+                    help="the issue's pipeline: amortized supersampling too, jittered frames (module notes)")
     args = ap.parse_args(argv)
-    shadows = not args.no_shadows
+    shadows, ss = not args.no_shadows, args.supersample
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     cfg = QUICK if args.quick else FULL
     torch.manual_seed(0)
     result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else "")
               + (f" --threads {args.threads}" if args.threads is not None else "")
-              + (" --no-shadows" if args.no_shadows else ""), "config": cfg,
-              "techniques": ["cache", "ao"] + (["shadows"] if shadows else []),
+              + (" --no-shadows" if args.no_shadows else "") + (" --supersample" if ss else ""), "config": cfg,
+              "techniques": ["cache", "ao"] + (["shadows"] if shadows else []) + (["supersample"] if ss else []),
               "machine": machine_info(), "scenes": {}}
     for name in SCENES:
-        frames, renderer, scene = render(name, cfg)
+        frames, renderer, scene = render(name, cfg, jittered=ss)
+        ss_truth = {f: supersampled_reference(renderer, scene, f, cfg)
+                    for f in range(int(CAP), len(frames), SS_REFERENCE_EVERY)} if ss else None
         truth = None
         if name == "static" and shadows:
             from data_gen.reference import hard_shadow
             truth = hard_shadow(renderer, frames[-1][0], scene.lights[0], scene.time(len(frames) - 1))
-        r = run(frames, {"on": {}, "off": OFF}, shadows=shadows, shadow_truth=truth)
+        r = run(frames, {"on": {}, "off": OFF}, shadows=shadows, shadow_truth=truth, supersample_truth=ss_truth)
         on, off = r["on"], r["off"]
         result["scenes"][name] = {
             "on": on, "off": off, "max_abs_diff_on_off_steady": r["max_abs_diff_on_off_steady"],
@@ -286,11 +331,15 @@ def main(argv=None) -> int:
             "steady_shaded_ratio_off_over_on": off["shaded_steady"] / max(on["shaded_steady"], 1.0),
             "psnr_on_minus_off_db": on["psnr_db"] - off["psnr_db"],
             "time_ratio_on_over_off": on["frame_s"] / off["frame_s"]}
+        if ss:
+            result["scenes"][name]["supersample_psnr_on_minus_off_db"] = \
+                on["supersample_psnr_db"] - off["supersample_psnr_db"]
         for mode, x in (("on", on), ("off", off)):
             print(f"{name:9s} skips {mode:3s}: {x['frame_s'] * 1e3:8.1f} ms/frame ({x['frame_steady_s'] * 1e3:.1f} "
                   f"wall, {x['cpu_steady_s'] * 1e3:.1f} cpu from frame {int(2 * CAP)}), shaded {x['shaded_mean']:9.0f} "
                   f"({x['shaded_steady']:.0f}) of {x['pixels']} px ({x['background_mean']:.0f} background), "
-                  f"PSNR {x['psnr_db']:.2f} dB, tap sets {x['tap_sets']}, AO reused {x['ao_reused_steady']:.0f} px, "
+                  f"PSNR {x['psnr_db']:.2f} dB" + (f" (supersampler {x['supersample_psnr_db']:.2f} dB)" if ss else "")
+                  + f", tap sets {x['tap_sets']} (own {x['own_tap_sets']}), AO reused {x['ao_reused_steady']:.0f} px, "
                   f"steps {', '.join(f'{k} {v * 1e3:.1f} ms' for k, v in x['steps_s'].items())}")
         print(f"{name:9s} max |on - off| from frame {int(2 * CAP)}: {r['max_abs_diff_on_off_steady']} "
               f"(the cache's median standard error {r['cache_standard_error_median_last_frame']:.2g})")
@@ -298,13 +347,14 @@ def main(argv=None) -> int:
             result["scenes"][name]["shadow_error_last_frame"] = r["shadow_error_last_frame"]
             print(f"{name:9s} shadows, mean |f - truth| at the last frame: {r['shadow_error_last_frame']}")
         if name == "static":
-            det = run(frames, {"on": {}, "off": OFF}, shadows=shadows, dither=0.0, shadow_truth=truth)
+            det = run(frames, {"on": {}, "off": OFF}, shadows=shadows, dither=0.0, shadow_truth=truth,
+                      supersample_truth=ss_truth)
             result["scenes"]["static_deterministic"] = dict(
                 max_abs_diff_on_off_steady=det["max_abs_diff_on_off_steady"],
                 shaded_steady_on=det["on"]["shaded_steady"], shaded_steady_off=det["off"]["shaded_steady"],
                 cpu_steady_s_on=det["on"]["cpu_steady_s"], cpu_steady_s_off=det["off"]["cpu_steady_s"])
             print(f"static, no dither: max |on - off| from frame {int(2 * CAP)}: {det['max_abs_diff_on_off_steady']}")
-        if name == "orbit" and shadows:
+        if name == "orbit" and shadows and not ss:
             sh = shared_taps(frames)
             result["shared_taps"] = sh
             print(f"shared taps (orbit, skips off, CPU per frame): one pipeline {sh['together_cpu_s'] * 1e3:.1f} ms "
@@ -335,7 +385,12 @@ def main(argv=None) -> int:
         "static, deterministic shader: max |on - off| of the cache within float32 rounding (< 1e-6)":
             result["scenes"]["static_deterministic"]["max_abs_diff_on_off_steady"]["cache"],
     }
-    if shadows:
+    if ss:  # jittered samples differ from frame to frame: a kept history is not a new sample's equal
+        del targets["static, deterministic shader: max |on - off| of the cache within float32 rounding (< 1e-6)"]
+        result["static_deterministic_jittered_max_abs_diff_cache"] = \
+            result["scenes"]["static_deterministic"]["max_abs_diff_on_off_steady"]["cache"]
+        targets["orbit |supersampler PSNR on - off| < 0.1 dB"] = abs(o["supersample_psnr_on_minus_off_db"])
+    if shadows and not ss:
         targets["shared taps: separate runs cost >= 2 reprojections more"] = min(
             result["shared_taps"]["saved_in_reprojections"],
             result["shared_taps"]["saved_in_reprojections_median_of_frames"])
@@ -343,6 +398,7 @@ def main(argv=None) -> int:
               "static cost with skips <= 0.1 x orbit's (CPU time)": lambda v: v <= 0.1,
               "orbit shaded pixels off / on >= 1.5": lambda v: v >= 1.5,
               "orbit |PSNR on - off| < 0.1 dB": lambda v: v < 0.1,
+              "orbit |supersampler PSNR on - off| < 0.1 dB": lambda v: v < 0.1,
               "static, deterministic shader: max |on - off| of the cache within float32 rounding (< 1e-6)":
                   lambda v: v < 1e-6,
               "shared taps: separate runs cost >= 2 reprojections more": lambda v: v >= 2.0}
@@ -357,7 +413,8 @@ def main(argv=None) -> int:
           .format(**result["static_on_cpu_split_s"]))
     for k, v in result["targets"].items():
         print(f"{'PASS' if v['passed'] else 'FAIL'}  {k}: {v['value']:.3g}")
-    name = ("pipeline_quick" if args.quick else "pipeline") + ("_no_shadows" if args.no_shadows else "")
+    name = ("pipeline_quick" if args.quick else "pipeline") + ("_no_shadows" if args.no_shadows else "") \
+        + ("_supersample" if ss else "")
     print(f"wrote {write_result(name, result)}")
     plot(result, figure_path(name))
     return 0

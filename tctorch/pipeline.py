@@ -59,11 +59,22 @@ The skips, each a field of :class:`PipelineSettings`, each decided from the fram
 With a skip off the techniques do all their work: ``scene_static = False`` forces TSSAO's invalidation
 over the whole image and its sampling on static frames, and every surface pixel is shaded.
 
+A technique whose input is the caller's shaded signal (the supersampler: ``AmortizedSupersampler.update(frame,
+sample)``) takes :data:`CACHED` in ``inputs`` (``{"supersample": (CACHED,)}``): the cache's output of this frame,
+the fresh sample where the shade mask shaded, the cache's mean elsewhere (0 at background). A pixel is left
+out of the mask only where its history's standard error is below ``converged_error``: the samples it took
+there (jittered over the pixel, for a supersampler's schedule) agree with their mean within that bound, so
+the mean stands for any one of them within the same bound.
+
 The reprojection taps of the frame pair are computed once per distinct
 :class:`~tctorch.core.reproject.ReprojectSettings` and shared (:meth:`Frame.taps
 <tctorch.core.frame.Frame.taps>`); the record counts the sets computed (``tap_sets``) and the distinct
 settings the techniques asked for (``tap_settings``), and the pipeline raises
-:class:`~tctorch.core.errors.SettingsError` if a frame computed more sets than that.
+:class:`~tctorch.core.errors.SettingsError` if a frame computed more sets than that. A technique that
+reprojects its own motion (the supersampler: the jitter difference of the two frames added, so its taps
+are exact for its sub-pixel buffers, which no other technique's are) computes its sets itself; the
+record counts them per technique (``own_tap_sets``, from
+:func:`~tctorch.core.reproject.tap_sets_computed`), so every reprojection of the frame is accounted for.
 """
 
 from __future__ import annotations
@@ -89,14 +100,24 @@ from .core.checks import check_bool, check_range, resolve_settings
 from .core.errors import DTypeError, SettingsError
 from .core.frame import Frame, FrameStream, TemporalTechnique
 from .core.gbuffer import GBuffer
-from .core.reproject import ReprojectSettings, is_static
+from .core.reproject import ReprojectSettings, is_static, tap_sets_computed
 
 __all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
-           "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
+           "CACHED", "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
 CACHE_NAME = "cache"  # the cache's name among the outputs and in the record
 CONVERGED_TESTS = ("change", "error")
+
+
+class _Cached:
+    """The type of :data:`CACHED`."""
+
+    def __repr__(self) -> str:
+        return "CACHED"
+
+
+CACHED = _Cached()  # in FramePipeline.finish's inputs: this frame's cache output (module notes)
 
 
 def _small_change(state: Accumulation, settings: AccumulateSettings, bound: float) -> torch.Tensor:
@@ -179,6 +200,8 @@ class FrameRecord:
     #                                                      (its ``reused`` attribute, e.g. TemporalSSAO's)
     tap_sets: int = 0  # reprojection tap sets computed this frame (shared by the techniques)
     tap_settings: int = 0  # distinct ReprojectSettings the techniques use
+    own_tap_sets: dict[str, int] = field(default_factory=dict)  # technique -> tap sets it computed from its
+    #                                                            own motion (not through Frame.taps)
     seconds: dict[str, float] = field(default_factory=dict)  # wall time per step ("decide", each technique)
 
 
@@ -351,7 +374,9 @@ class FramePipeline:
             sample: ``(B, C, H, W)`` float, the caller's shading, computed at least where the shade mask
                 is True (elsewhere it is not read); required with a cache.
             inputs: ``{name: (args...)}``, the per-frame inputs of each technique after the frame
-                (e.g. ``{"supersample": (sample,)}``); a technique not named gets none.
+                (e.g. ``{"shadows": (shadow_map,)}``); a technique not named gets none. An argument
+                :data:`CACHED` is replaced by the cache's output of this frame (``(B, C, H, W)``, the
+                sample where the shade mask shaded, the cache's mean elsewhere, 0 at background).
         """
         frame, rec = self.frame, self.record
         if frame is None or rec is None or self.mask is None:
@@ -360,6 +385,8 @@ class FramePipeline:
         unknown = set(inputs) - set(self.techniques)
         if unknown:
             raise SettingsError(f"inputs: no technique named {sorted(unknown)} (have {sorted(self.techniques)})")
+        if self.cache is None and any(a is CACHED for args in inputs.values() for a in args):
+            raise SettingsError("inputs: CACHED names the cache's output, but the pipeline has no cache")
         out = {}
         if self.cache is not None:
             if sample is None:
@@ -380,10 +407,14 @@ class FramePipeline:
         elif sample is not None:
             raise SettingsError("FramePipeline.finish: a sample without a cache to take it")
         for name, t in self.techniques.items():
-            args = inputs.get(name, ())
+            args = tuple(out[CACHE_NAME] if a is CACHED else a for a in inputs.get(name, ()))
             t0 = time.perf_counter()
+            sets, shared = tap_sets_computed(), len(frame.computed_taps())
             out[name] = t.update(frame, *args)
             rec.seconds[name] = time.perf_counter() - t0
+            own = tap_sets_computed() - sets - (len(frame.computed_taps()) - shared)
+            if own:
+                rec.own_tap_sets[name] = own
             rec.ran.append(name)
             reused = getattr(t, "reused", 0)
             if reused:

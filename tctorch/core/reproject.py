@@ -80,7 +80,7 @@ __all__ = [
     "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
     "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
     "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
-    "is_static", "reprojection_taps", "fetch", "reproject", "motion_from_depth", "Reprojector",
+    "is_static", "reprojection_taps", "tap_sets_computed", "fetch", "reproject", "motion_from_depth", "Reprojector",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -320,6 +320,16 @@ def _gather(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------- the taps
+_TAP_SETS = [0]  # reprojection_taps calls that computed a set, since import (tap_sets_computed)
+
+
+def tap_sets_computed() -> int:
+    """How many sets of taps :func:`reprojection_taps` has computed in this process so far (an int that
+    only grows): the difference over a frame counts the reprojections its techniques made, shared
+    (:meth:`Frame.taps <tctorch.core.frame.Frame.taps>`) or their own (:class:`tctorch.pipeline.FrameRecord`)."""
+    return _TAP_SETS[0]
+
+
 def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSettings | None = None,
                       camera: Camera | None = None, prev_camera: Camera | None = None) -> ReprojectionTaps:
     """Validated history taps of every current pixel (see the module table for the layers read).
@@ -342,6 +352,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     if not isinstance(s, ReprojectSettings):
         raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
     b, h, w, ph, pw = _check_inputs(current, previous, s)
+    _TAP_SETS[0] += 1
     motion = current.motion
     gdt = geometry_dtype(motion.dtype)
     static = (ph, pw) == (h, w) and motion.numel() > 0 and is_static(motion, camera, prev_camera)

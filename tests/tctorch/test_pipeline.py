@@ -389,3 +389,41 @@ def test_blur_frames_is_the_rms_kept_run():
         blur_frames(0.0)
     with pytest.raises(SettingsError):
         PipelineSettings(converged_blur=1)
+
+
+def test_supersampler_takes_the_cache_output_and_its_own_taps_are_counted():
+    """``CACHED`` hands the supersampler this frame's cache output; its updates equal the supersampler
+    run by hand on that output, and the tap sets it computes itself (its jitter-shifted motion) are
+    recorded, the shared set still computed once."""
+    from tctorch.pipeline import CACHED
+    from tctorch.techniques.supersample import AmortizedSupersampler, subpixel_jitter
+
+    sc = default_scene(moving=True)
+    pipe = FramePipeline({"ao": TemporalSSAO(samples=4, radius=0.5, normal="shading"),
+                          "supersample": AmortizedSupersampler()}, cache=ReprojectionCache(accumulate=ACC))
+    by_hand = AmortizedSupersampler()
+    stream = FrameStream()
+    for f in range(6):
+        eye = (0.05 * f, -1.0, 0.0)
+        cam = camera_at(eye, (0.0, 0.5, 8.0), jitter=subpixel_jitter(f, 1.0))
+        assert subpixel_jitter(f, 1.0) == by_hand.next_jitter()
+        pcam = camera_at((0.05 * max(f - 1, 0), -1.0, 0.0), (0.0, 0.5, 8.0))
+        gb = sc.render(cam, 0.1 * f, prev=(pcam, 0.1 * max(f - 1, 0)))
+        pipe.begin(gb, cam)
+        out = torch.zeros(1, 3, *gb.shape[1:])
+        pipe.shade(lambda rows, pix: checker(rows["position"].double(), 3.0).float().expand(-1, 3), out,
+                   layers=("position",))
+        res = pipe.finish(out, {"supersample": (CACHED,)})
+        frame = stream.next(gb, cam)
+        want = by_hand.update(frame, res["cache"])
+        assert torch.equal(res["supersample"], want)
+        rec = pipe.record
+        assert rec.tap_sets == (1 if f else 0)
+        if f:
+            assert rec.own_tap_sets.get("supersample", 0) >= 1 and set(rec.own_tap_sets) == {"supersample"}
+        else:
+            assert rec.own_tap_sets == {}
+    with pytest.raises(SettingsError, match="no cache"):
+        p2 = FramePipeline({"supersample": AmortizedSupersampler()})
+        p2.begin(gb, cam)
+        p2.finish(None, {"supersample": (CACHED,)})
