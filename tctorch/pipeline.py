@@ -86,12 +86,16 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .core import kernels
 from .core.accumulate import (
     DEFAULT_REFRESH_FRACTION,
+    LENGTH_CAP_SLACK,
     REFRESH_HASH,
+    VARIANCE_DENOM_MIN,
     AccumulateSettings,
     Accumulation,
     refresh_mask,
+    refresh_phase,
     resampling_error,
 )
 from .core.cache import ReprojectionCache, shade_misses
@@ -126,15 +130,20 @@ def _small_change(state: Accumulation, settings: AccumulateSettings, bound: floa
 
     At the cap a new sample gets the weight ``a = max(alpha, 1 / max_length)``, and its squared
     distance from the history's mean is, in expectation, the sample's variance plus the mean's own
-    squared error: ``a * sqrt(variance + standard_error^2) < bound``. The variance read through a
+    squared error: ``a * sqrt(variance + standard_error^2) < bound``, compared squared. The variance read through a
     moving camera's bilinear taps also holds the spread of the neighbours' means (the resampling
     blur), which a new sample would correct as well, so it counts.
     """
     capped = state.capped(settings.max_length)
     var = state.variance()
+    # compared squared, a^2 (var + se^2) < bound^2 (no square root), as the compiled decision does
+    return capped & ((var + var * state.weight_sq) < _change_bound2(settings, bound)).all(1, keepdim=True)
+
+
+def _change_bound2(settings: AccumulateSettings, bound: float) -> float:
+    """The squared bound of :func:`_small_change` on ``var + se^2``: ``(bound / a)^2``, ``a`` the capped weight."""
     a = max(float(settings.alpha), 1.0 / float(settings.max_length)) if settings.use_length else float(settings.alpha)
-    change = a * (var + var * state.weight_sq).sqrt()
-    return capped & (change < bound).all(1, keepdim=True)
+    return (bound / a) ** 2
 
 
 def blur_frames(refresh_fraction: float) -> float:
@@ -333,22 +342,38 @@ class FramePipeline:
         s = self.settings
         state = cache.fetched_state()
         hit = frame.gbuffer.hit
-        miss = ~lookup.valid & hit
         acc = cache.accumulate_settings
-        if s.converged_test == "error":
-            converged = state.converged(acc.max_length, s.converged_error)
-        else:
-            converged = _small_change(state, acc, s.converged_error)
+        blur_ok = None
         if s.converged_blur and not lookup.taps.identity and cache.reproject_settings.filter == "bilinear" \
                 and frame.gbuffer.motion is not None:
             blur = resampling_error(state.mean, frame.gbuffer.motion.to(state.mean.dtype))
-            converged &= (blur * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
-        converged &= lookup.valid
-        refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
-        mask = (~converged | refresh) & hit
-        rec.misses = int(miss.sum())
-        rec.refreshed = int(refresh.sum())
-        rec.shaded = int(mask.sum())
+            blur_ok = (blur * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
+        fetched = cache.fetched_buffer()
+        if fetched is not None and kernels.usable(fetched, lookup.valid, hit, blur_ok):
+            # one compiled pass: the same comparisons, the counts from its per-pixel codes
+            phase, period = refresh_phase(h, w, s.refresh_fraction, dev)
+            error = s.converged_test == "error"
+            mask, code = kernels.converged_decide(
+                fetched, state.mean.shape[1], 0 if error else 1, lookup.valid.contiguous(), hit.contiguous(),
+                None if blur_ok is None else blur_ok.contiguous(), phase, (-frame.index) % period,
+                acc.max_length - LENGTH_CAP_SLACK,
+                s.converged_error ** 2 if error else _change_bound2(acc, s.converged_error), VARIANCE_DENOM_MIN)
+            counts = torch.bincount(code.view(-1), minlength=5).tolist()
+            rec.misses, rec.refreshed = counts[1], counts[3]
+            rec.shaded = counts[1] + counts[2] + counts[3]
+        else:
+            if s.converged_test == "error":
+                converged = state.converged(acc.max_length, s.converged_error)
+            else:
+                converged = _small_change(state, acc, s.converged_error)
+            if blur_ok is not None:
+                converged &= blur_ok
+            converged &= lookup.valid
+            refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
+            mask = (~converged | refresh) & hit
+            rec.misses = int((~lookup.valid & hit).sum())
+            rec.refreshed = int(refresh.sum())
+            rec.shaded = int(mask.sum())
         rec.converged = rec.pixels - rec.background - rec.shaded
         if rec.converged:
             rec.skipped["converged pixels"] = f"{rec.converged} pixels: history at its cap, standard error below " \

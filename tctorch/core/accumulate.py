@@ -65,6 +65,7 @@ __all__ = [
     "VARIANCE_DENOM_MIN", "LENGTH_CAP_SLACK", "blur_weight", "resampling_error", "blur_variance", "alpha_blur_bound",
     "simulate_blur_variance", "blur_variance_table", "signal_residual", "alpha_signal_bound", "accumulate",
     "reproject_accumulation", "Accumulator", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "refresh_mask",
+    "refresh_phase",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -225,9 +226,11 @@ class Accumulation(NamedTuple):
         and the :meth:`standard_error` of every channel is below ``max_error`` (sample units).
 
         Such a pixel gains next to nothing from another sample (Nehab et al. 2007 reuse it without
-        reshading). Needs ``second_moment``; False wherever a value is not finite.
+        reshading). Needs ``second_moment``; False wherever a value is not finite. The error is compared
+        squared, ``variance * weight_sq < max_error ** 2`` (no square root: the compiled decision of
+        :class:`tctorch.pipeline.FramePipeline` makes the same comparison).
         """
-        return self.capped(max_length) & (self.standard_error() < max_error).all(1, keepdim=True)
+        return self.capped(max_length) & ((self.variance() * self.weight_sq) < max_error ** 2).all(1, keepdim=True)
 
     def capped(self, max_length: float) -> torch.Tensor:
         """``(B, 1, H, W)`` bool: the history length is at its cap, ``length >= max_length - LENGTH_CAP_SLACK``
@@ -583,10 +586,18 @@ def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None)
     32
     """
     b, h, w = (int(v) for v in shape)
-    period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
-    phase = _refresh_phase(h, w, period, torch.device("cpu") if device is None else torch.device(device))
+    phase, period = refresh_phase(h, w, fraction, device)
     # (index + phase) % period == 0 exactly where phase == (-index) % period: one comparison per pixel
     return (phase == (-int(index)) % period).expand(b, 1, h, w)
+
+
+def refresh_phase(h: int, w: int, fraction: float, device=None) -> tuple[torch.Tensor, int]:
+    """``(phase, period)`` of :func:`refresh_mask`: ``(H, W)`` int64 per-pixel phase in ``[0, period)`` (made once
+    per size and period, read-only) and ``period = ceil(1 / fraction)``; frame ``index`` refreshes the pixels
+    whose phase is ``(-index) % period``."""
+    period = math.ceil(1.0 / check_range(fraction, "fraction", 0.0, 1.0, lo_open=True))
+    dev = torch.device("cpu") if device is None else torch.device(device)
+    return _refresh_phase(int(h), int(w), period, dev), period
 
 
 @functools.lru_cache(maxsize=8)

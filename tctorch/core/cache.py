@@ -260,6 +260,15 @@ class ReprojectionCache(TemporalTechnique):
         self._valid.zero_()
         return Reprojection(self._parts(self._fetched)[0], self._valid, None)
 
+    def fetched_buffer(self) -> torch.Tensor | None:
+        """The packed fetched history of the last :meth:`lookup`, ``(B, 2C + 2, H, W)`` (mean, second moment,
+        length, weight_sq, as :meth:`fetched_state` views it), contiguous float32 / float64; ``None`` without
+        moments or buffers. Read-only: the following :meth:`update` blends from it."""
+        if self._fetched is None or not self.accumulate_settings.moments or \
+                self._fetched.dtype not in (torch.float32, torch.float64):
+            return None
+        return self._fetched
+
     def fetched_state(self) -> Accumulation:
         """The history of the frame of the last :meth:`lookup`, reprojected into it (views; 0 at misses).
 

@@ -101,6 +101,8 @@ def _signatures() -> dict:
         sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
+        sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
+        sig["converged_decide_" + suf] = ([i64] * 2 + [i32] + [vp] * 5 + [i64] + [dbl] * 3 + [vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -463,6 +465,43 @@ def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, 
              address(e4), address(value), address(weight), float(tol), address(out_v), address(out_w))
         value, weight = out_v, out_w
     return value, weight
+
+
+PIXEL_BLOCK = 4096  # pixels per unit of work of masked_copy / converged_decide (their "rows")
+
+
+def masked_copy(hist: torch.Tensor, valid: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out = where(valid, hist, 0)`` for ``hist`` / ``out`` (B, S, H, W) and ``valid`` (B, 1, H, W) bool
+    (``masked_copy`` in csrc/decide_body.h: the identity fetch). Floats of one float32 / float64 dtype,
+    contiguous on the CPU, ``out`` not ``hist``."""
+    b, s, h, w = hist.shape
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("masked_copy_" + _suffix(hist.dtype)), b * blocks, s, h * w, address(hist),
+         address(valid.view(torch.uint8)), address(out))
+    return out
+
+
+def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,
+                     extra: torch.Tensor | None, phase: torch.Tensor, target: int, cap_min: float, bound2: float,
+                     denom_min: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pipeline's shade decision (``converged_decide`` in csrc/decide_body.h): ``(mask, code)``, both
+    (B, 1, H, W), ``mask`` bool (the pixels to shade), ``code`` uint8 (0 background, 1 miss, 2 hit not
+    converged, 3 converged and refreshed, 4 converged and kept).
+
+    ``state`` (B, 2 C + 2, H, W) the fetched mean, second moment, length and weight_sq (``C = channels``);
+    ``kind`` 0 (standard error) or 1 (one more sample's change); ``valid``, ``hit``, ``extra`` (B, 1, H, W)
+    bool (``extra`` an additional condition of convergence, or None); ``phase`` (H, W) int64 the refresh
+    phase, refreshed where it equals ``target``; ``cap_min`` the capped length, ``bound2`` the squared
+    bound, ``denom_min`` the variance's ``1 - weight_sq`` floor. Contiguous CPU tensors."""
+    b, _, h, w = state.shape
+    mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=state.device)
+    code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device)
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("converged_decide_" + _suffix(state.dtype)), b * blocks, int(channels), h * w, int(kind),
+         address(state), address(valid.view(torch.uint8)), address(hit.view(torch.uint8)),
+         address(None if extra is None else extra.view(torch.uint8)), address(phase), int(target), float(cap_min),
+         float(bound2), float(denom_min), address(mask.view(torch.uint8)), address(code))
+    return mask, code
 
 
 # ------------------------------------------------------------------------------------------------

@@ -538,6 +538,9 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
             if bool(taps.valid.all()):
                 return history
             return torch.where(taps.valid, history, zero)
+        if history.dtype in (torch.float32, torch.float64) and out.is_contiguous() and kernels.usable(history, out) \
+                and history.data_ptr() != out.data_ptr():  # one pass instead of a copy and a broadcast fill
+            return kernels.masked_copy(history.contiguous(), taps.valid.contiguous(), out)
         out.copy_(history)
         if not bool(taps.valid.all()):
             out.masked_fill_(~taps.valid.expand_as(out), 0)

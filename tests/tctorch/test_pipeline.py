@@ -427,3 +427,64 @@ def test_supersampler_takes_the_cache_output_and_its_own_taps_are_counted():
         p2 = FramePipeline({"supersample": AmortizedSupersampler()})
         p2.begin(gb, cam)
         p2.finish(None, {"supersample": (CACHED,)})
+
+
+def _noisy(gb, f: int):
+    g = torch.Generator().manual_seed(f)
+    return _shade(gb).expand(-1, 3, -1, -1) + 0.002 * torch.randn(1, 3, *gb.shape[1:], generator=g)
+
+
+@pytest.mark.parametrize("test", ["error", "change"])
+@pytest.mark.parametrize("kind", ["static", "orbit", "moving"])
+def test_compiled_decision_is_the_torch_decision(isa, kind, test, monkeypatch):
+    """The compiled per-pixel decision (kernels.converged_decide) gives the torch path's shade masks,
+    counts and outputs, per ISA variant (the torch path taken where the cache offers no packed buffer);
+    the bound sits among the pixels' errors, so both sides of the comparisons occur."""
+    from tctorch.core import kernels
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    packed = ReprojectionCache.fetched_buffer
+
+    def run(compiled: bool):
+        monkeypatch.setattr(ReprojectionCache, "fetched_buffer", packed if compiled else lambda self: None)
+        pipe = FramePipeline(cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.2, max_length=4.0)),
+                             converged_test=test, converged_error=4e-4 if kind != "orbit" else 2e-3,
+                             refresh_fraction=0.25)
+        masks, outs = [], []
+        for f, (gb, cam) in enumerate(_frames(kind, 8)):
+            masks.append(pipe.begin(gb, cam).clone())
+            outs.append(pipe.finish(_noisy(gb, f))["cache"].clone())
+        return masks, outs, [(r.shaded, r.misses, r.refreshed, r.converged) for r in pipe.records]
+
+    m1, o1, r1 = run(True)
+    m0, o0, r0 = run(False)
+    assert r1 == r0
+    for a, b in zip(m1 + o1, m0 + o0):
+        assert torch.equal(a, b)
+    kept = sum(r[3] for r in r0[2:])
+    unconverged = sum(r[0] - r[1] - r[2] for r in r0[2:])
+    assert kept > 0 and unconverged > 0
+
+
+def test_compiled_identity_fetch_reads_no_miss(isa):
+    """The identity fetch into ``out`` (kernels.masked_copy) is the history at hits and 0 at misses, also
+    where the history holds NaN / inf; the torch path gives the same."""
+    from tctorch.core import kernels
+    from tctorch.core.reproject import ReprojectionTaps, fetch
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    g = torch.Generator().manual_seed(3)
+    for dtype in (torch.float32, torch.float64):
+        hist = torch.randn(2, 5, 7, 9, generator=g, dtype=dtype)
+        valid = torch.rand(2, 1, 7, 9, generator=g) > 0.3
+        hist[~valid.expand_as(hist)] = float("nan")
+        hist[0, 1][~valid[0, 0]] = float("inf")
+        taps = ReprojectionTaps(None, None, valid, None, True, (7, 9))
+        got = fetch(hist, taps, out=torch.empty_like(hist))
+        want = torch.where(valid, hist, 0.0)
+        assert torch.equal(got, want)
+        old = kernels.set_enabled(False)
+        try:
+            assert torch.equal(fetch(hist, taps, out=torch.full_like(hist, 7.0)), want)
+        finally:
+            kernels.set_enabled(old)
