@@ -596,7 +596,11 @@ def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slop
     slope_hit = False
     if s.depth and scale > 0 and not identity:
         if prev_slope is None:
-            prev_slope = slope_map(keep["pz"], keep["pid"], scale, torch.empty_like(keep["pz"]))
+            # the previous hits ride in the slope's sign bit: the hit test needs no gather of its own
+            phit = keep["phit"]
+            prev_slope = slope_map(keep["pz"], keep["pid"], scale, torch.empty_like(keep["pz"]),
+                                   None if phit is None else phit.view(torch.bool))
+            slope_hit = phit is not None
         else:
             slope_hit = bool(prev_slope_hit)
         keep["pslope"] = prev_slope
