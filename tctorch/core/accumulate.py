@@ -547,7 +547,9 @@ def reproject_accumulation(state: Accumulation, taps: ReprojectionTaps) -> Accum
         raise DTypeError(f"state: expected an Accumulation, got {type(state).__name__}")
     parts = state.packed() + [state.alpha.to(state.mean.dtype)]
     sizes = [p.shape[1] for p in parts]
-    got = torch.split(fetch(torch.cat(parts, 1), taps), sizes, 1)
+    packed = torch.cat(parts, 1)
+    # the identity fetch into a buffer of its own is one compiled pass (fetch: kernels.masked_copy)
+    got = torch.split(fetch(packed, taps, out=torch.empty_like(packed) if taps.identity else None), sizes, 1)
     if state.second_moment is not None:
         return Accumulation(got[0], got[1], got[2], got[3], got[4])
     return Accumulation(got[0], None, got[1], got[2], got[3])

@@ -320,7 +320,9 @@ class ReprojectionCache(TemporalTechnique):
                 raise SettingsError(f"ReprojectionCache.update: shaded leaves out {int(unshaded_misses.sum())} "
                                     f"pixels that miss the history (lookup(frame).valid is False there), which "
                                     f"have no value without their sample; shade every miss")
-            return self._blend(frame, previous, torch.where(shaded, sample, 0.0), shaded)
+            if previous is None or not self._blend_compiled(sample.to(self._storage), shaded):
+                sample = torch.where(shaded, sample, 0.0)  # the compiled blend reads no unshaded sample
+            return self._blend(frame, previous, sample, shaded)
         if previous is not None and not fetched:
             # taps another technique already asked for are reused (fetch + blend), not recomputed
             # by the compiled step

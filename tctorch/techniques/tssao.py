@@ -725,5 +725,6 @@ class TemporalSSAO(TemporalTechnique):
         """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""
         if frame.scene_static is None:
             return frame.moving_objects()
-        static = frame.scene_static
-        return frame.memo(MOVING_KEY, lambda: torch.isfinite(gb.depth) & (gb.depth > 0) & (not static))
+        if frame.scene_static:  # nothing but the camera moved: no pixel to test
+            return frame.memo(MOVING_KEY, lambda: torch.zeros(gb.depth.shape, dtype=torch.bool, device=gb.depth.device))
+        return frame.memo(MOVING_KEY, lambda: torch.isfinite(gb.depth) & (gb.depth > 0))
