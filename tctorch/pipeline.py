@@ -343,21 +343,19 @@ class FramePipeline:
         state = cache.fetched_state()
         hit = frame.gbuffer.hit
         acc = cache.accumulate_settings
-        blur_ok = None
-        if s.converged_blur and not lookup.taps.identity and cache.reproject_settings.filter == "bilinear" \
-                and frame.gbuffer.motion is not None:
-            blur = resampling_error(state.mean, frame.gbuffer.motion.to(state.mean.dtype))
-            blur_ok = (blur * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
+        blur = s.converged_blur and not lookup.taps.identity and cache.reproject_settings.filter == "bilinear" \
+            and frame.gbuffer.motion is not None
         fetched = cache.fetched_buffer()
-        if fetched is not None and kernels.usable(fetched, lookup.valid, hit, blur_ok):
+        motion = frame.gbuffer.motion.to(state.mean.dtype).contiguous() if blur else None
+        if fetched is not None and kernels.usable(fetched, lookup.valid, hit, motion):
             # one compiled pass: the same comparisons, the counts from its per-pixel codes
             phase, period = refresh_phase(h, w, s.refresh_fraction, dev)
             error = s.converged_test == "error"
             mask, code = kernels.converged_decide(
                 fetched, state.mean.shape[1], 0 if error else 1, lookup.valid.contiguous(), hit.contiguous(),
-                None if blur_ok is None else blur_ok.contiguous(), phase, (-frame.index) % period,
-                acc.max_length - LENGTH_CAP_SLACK,
-                s.converged_error ** 2 if error else _change_bound2(acc, s.converged_error), VARIANCE_DENOM_MIN)
+                phase, (-frame.index) % period, acc.max_length - LENGTH_CAP_SLACK,
+                s.converged_error ** 2 if error else _change_bound2(acc, s.converged_error), VARIANCE_DENOM_MIN,
+                motion, blur_frames(s.refresh_fraction), s.converged_error)
             counts = torch.bincount(code.view(-1), minlength=5).tolist()
             rec.misses, rec.refreshed = counts[1], counts[3]
             rec.shaded = counts[1] + counts[2] + counts[3]
@@ -366,8 +364,9 @@ class FramePipeline:
                 converged = state.converged(acc.max_length, s.converged_error)
             else:
                 converged = _small_change(state, acc, s.converged_error)
-            if blur_ok is not None:
-                converged &= blur_ok
+            if blur:
+                error = resampling_error(state.mean, frame.gbuffer.motion.to(state.mean.dtype))
+                converged &= (error * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
             converged &= lookup.valid
             refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged
             mask = (~converged | refresh) & hit

@@ -102,7 +102,7 @@ def _signatures() -> dict:
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
-        sig["converged_decide_" + suf] = ([i64] * 2 + [i32] + [vp] * 5 + [i64] + [dbl] * 3 + [vp, vp, i64, i64], None)
+        sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -482,25 +482,29 @@ def masked_copy(hist: torch.Tensor, valid: torch.Tensor, out: torch.Tensor) -> t
 
 
 def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,
-                     extra: torch.Tensor | None, phase: torch.Tensor, target: int, cap_min: float, bound2: float,
-                     denom_min: float) -> tuple[torch.Tensor, torch.Tensor]:
+                     phase: torch.Tensor, target: int, cap_min: float, bound2: float,
+                     denom_min: float, motion: torch.Tensor | None = None, blur_factor: float = 0.0,
+                     bound: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The pipeline's shade decision (``converged_decide`` in csrc/decide_body.h): ``(mask, code)``, both
     (B, 1, H, W), ``mask`` bool (the pixels to shade), ``code`` uint8 (0 background, 1 miss, 2 hit not
     converged, 3 converged and refreshed, 4 converged and kept).
 
     ``state`` (B, 2 C + 2, H, W) the fetched mean, second moment, length and weight_sq (``C = channels``);
-    ``kind`` 0 (standard error) or 1 (one more sample's change); ``valid``, ``hit``, ``extra`` (B, 1, H, W)
-    bool (``extra`` an additional condition of convergence, or None); ``phase`` (H, W) int64 the refresh
+    ``kind`` 0 (standard error) or 1 (one more sample's change); ``valid``, ``hit`` (B, 1, H, W) bool;
+    ``phase`` (H, W) int64 the refresh
     phase, refreshed where it equals ``target``; ``cap_min`` the capped length, ``bound2`` the squared
-    bound, ``denom_min`` the variance's ``1 - weight_sq`` floor. Contiguous CPU tensors."""
+    bound, ``denom_min`` the variance's ``1 - weight_sq`` floor; ``motion`` (B, 2, H, W) pixels, or None:
+    the blur test too, ``resampling_error(mean, motion) * blur_factor < bound`` in every channel.
+    Contiguous CPU tensors, floats of the state's dtype."""
     b, _, h, w = state.shape
     mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=state.device)
     code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device)
     blocks = -(-(h * w) // PIXEL_BLOCK)
-    _run(_LIBRARY.function("converged_decide_" + _suffix(state.dtype)), b * blocks, int(channels), h * w, int(kind),
-         address(state), address(valid.view(torch.uint8)), address(hit.view(torch.uint8)),
-         address(None if extra is None else extra.view(torch.uint8)), address(phase), int(target), float(cap_min),
-         float(bound2), float(denom_min), address(mask.view(torch.uint8)), address(code))
+    _run(_LIBRARY.function("converged_decide_" + _suffix(state.dtype)), b * blocks, int(channels), h, w, int(kind),
+         address(state), address(valid.view(torch.uint8)), address(hit.view(torch.uint8)), address(motion),
+         address(phase), int(target),
+         float(cap_min), float(bound2), float(denom_min), float(blur_factor), float(bound),
+         address(mask.view(torch.uint8)), address(code))
     return mask, code
 
 

@@ -493,16 +493,23 @@ def test_compiled_identity_fetch_reads_no_miss(isa):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_decision_kernel_is_the_torch_expression(isa, dtype):
     """kernels.converged_decide against the torch path's expressions on random states, B = 2, C = 3:
-    lengths on both sides of the cap, errors on both sides of the bound, NaN / inf entries, the extra
-    condition and the refresh phase."""
+    lengths on both sides of the cap, errors on both sides of the bound, NaN / inf entries, the blur
+    test of a moving frame (non-finite motion among it) and the refresh phase."""
     from tctorch.core import kernels
-    from tctorch.core.accumulate import LENGTH_CAP_SLACK, VARIANCE_DENOM_MIN, Accumulation, refresh_phase
-    from tctorch.pipeline import _change_bound2, _small_change
+    from tctorch.core.accumulate import (
+        LENGTH_CAP_SLACK,
+        VARIANCE_DENOM_MIN,
+        Accumulation,
+        refresh_phase,
+        resampling_error,
+    )
+    from tctorch.pipeline import _change_bound2, _small_change, blur_frames
     if not kernels.available():
         pytest.skip("the compiled kernels are not built")
     g = torch.Generator().manual_seed(9)
     b, c, h, w = 2, 3, 19, 23
-    mean = torch.rand(b, c, h, w, generator=g, dtype=dtype)
+    mean = 0.5 + 0.001 * torch.rand(b, c, h, w, generator=g, dtype=dtype)
+    mean[..., 5:9, 3:12] += 0.2 * torch.rand(b, c, 4, 9, generator=g, dtype=dtype)  # a textured patch
     m2 = mean * mean + torch.rand(b, c, h, w, generator=g, dtype=dtype) * 1e-4
     length = torch.where(torch.rand(b, 1, h, w, generator=g) < 0.7, 8.0, 3.0).to(dtype)
     wsq = (torch.rand(b, 1, h, w, generator=g, dtype=dtype) * 0.3).to(dtype)
@@ -512,26 +519,31 @@ def test_decision_kernel_is_the_torch_expression(isa, dtype):
     state = torch.cat((mean, m2, length, wsq), 1).contiguous()
     valid = torch.rand(b, 1, h, w, generator=g) < 0.9
     hit = torch.rand(b, 1, h, w, generator=g) < 0.9
-    extra = torch.rand(b, 1, h, w, generator=g) < 0.8
+    motion = (torch.rand(b, 2, h, w, generator=g, dtype=dtype) - 0.5) * 7.0
+    motion.view(-1)[3], motion.view(-1)[40] = float("nan"), float("inf")
     acc = AccumulateSettings(alpha=0.1, max_length=8.0)
     phase, period = refresh_phase(h, w, 0.25)
     st = Accumulation(mean, m2, length, wsq, torch.ones_like(length))
+    factor = blur_frames(0.25)
     for kind, bound in ((0, 2e-3), (1, 2e-3)):
-        for ex in (None, extra):
+        for mo in (None, motion):
             for index in (0, 1, 2):
                 target = (-index) % period
                 conv = st.converged(acc.max_length, bound) if kind == 0 else _small_change(st, acc, bound)
-                if ex is not None:
-                    conv = conv & ex
+                if mo is not None:
+                    conv = conv & (resampling_error(mean, mo) * factor < bound).all(1, keepdim=True)
                 conv = conv & valid
                 refresh = (phase == target).expand(b, 1, h, w) & conv
                 want = (~conv | refresh) & hit
                 code_want = torch.where(~hit, 0, torch.where(~valid, 1, torch.where(~conv, 2,
                                                                                  torch.where(refresh, 3, 4))))
-                mask, code = kernels.converged_decide(state, c, kind, valid, hit, ex, phase, target,
+                mask, code = kernels.converged_decide(state, c, kind, valid, hit, phase, target,
                                                       acc.max_length - LENGTH_CAP_SLACK,
                                                       bound ** 2 if kind == 0 else _change_bound2(acc, bound),
-                                                      VARIANCE_DENOM_MIN)
+                                                      VARIANCE_DENOM_MIN, mo, factor, bound)
                 assert torch.equal(mask, want)
                 assert torch.equal(code.long(), code_want.long())
                 assert 0 < int((code == 4).sum()) and 0 < int((code == 2).sum()) and 0 < int((code == 3).sum())
+            if mo is not None:  # the blur test decided some pixels
+                conv_plain = st.converged(acc.max_length, bound) if kind == 0 else _small_change(st, acc, bound)
+                assert bool((conv_plain & valid & hit & ~conv).any())

@@ -12,7 +12,11 @@
      var_c = (1 - wsq > VARIANCE_DENOM_MIN) ? max(m2_c - mean_c * mean_c, 0) / (1 - wsq) : 0;
      test "error"  (kind 0): var_c * wsq < bound2          (the standard error below the bound, squared);
      test "change" (kind 1): var_c + var_c * wsq < bound2  (what one more sample would move the mean);
-     converged = valid && length >= cap_min && every channel passes && (extra == NULL || extra[p]);
+     with motion (B, 2, HW) (a moving frame's blur test, tctorch.core.accumulate.resampling_error of
+       the fetched mean): v = frac(motion) (0 where not finite), w = v (1 - v), per channel
+       e_c = 0.5 |w_x ((r - 2 c) + l) + w_y ((d - 2 c) + u)| of the mean's neighbours (replicated at the
+       border), and every channel passes e_c * blur_factor < bound as well;
+     converged = valid && length >= cap_min && every channel passes;
      code = !hit ? 0 : !valid ? 1 : !converged ? 2 : phase[p] == target ? 3 (refreshed) : 4 (kept);
      mask = code in {1, 2, 3} (the pixels to shade). NaN anywhere in a pixel's test: not converged. */
 
@@ -31,13 +35,13 @@ void SUF(masked_copy)(int64_t S, int64_t HW, const T_* restrict hist, const uint
     }
 }
 
-void SUF(converged_decide)(int64_t C, int64_t HW, int kind, const T_* restrict state, const uint8_t* restrict valid,
-                           const uint8_t* restrict hit, const uint8_t* restrict extra,
-                           const int64_t* restrict phase, int64_t target, double cap_min_d, double bound2_d,
-                           double denom_min_d, uint8_t* restrict mask, uint8_t* restrict code, int64_t r0,
-                           int64_t r1) {
+void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* restrict state,
+                           const uint8_t* restrict valid, const uint8_t* restrict hit, const T_* restrict motion, const int64_t* restrict phase, int64_t target, double cap_min_d,
+                           double bound2_d, double denom_min_d, double blur_factor_d, double bound_d,
+                           uint8_t* restrict mask, uint8_t* restrict code, int64_t r0, int64_t r1) {
     const T_ cap_min = (T_)cap_min_d, bound2 = (T_)bound2_d, denom_min = (T_)denom_min_d, one = (T_)1, zero = (T_)0;
-    const int64_t S = 2 * C + 2, rows = (HW + 4095) / 4096;
+    const T_ blur_factor = (T_)blur_factor_d, bound = (T_)bound_d, two = (T_)2, half = (T_)0.5;
+    const int64_t HW = H * W, S = 2 * C + 2, rows = (HW + 4095) / 4096;
     for (int64_t br = r0; br < r1; ++br) {
         const int64_t b = br / rows, p0 = (br % rows) * 4096;
         const int64_t p1 = p0 + 4096 < HW ? p0 + 4096 : HW;
@@ -53,7 +57,7 @@ void SUF(converged_decide)(int64_t C, int64_t HW, int kind, const T_* restrict s
                 const T_ length = st[2 * C * HW + p], wsq = st[(2 * C + 1) * HW + p];
                 const T_ denom = one - wsq;
                 const int ok = denom > denom_min;
-                int conv = length >= cap_min && (extra == NULL || extra[o + p]);
+                int conv = length >= cap_min;
                 for (int64_t k = 0; k < C && conv; ++k) {
                     const T_ mean = st[k * HW + p], m2 = st[(C + k) * HW + p];
                     T_ raw = m2 - mean * mean;
@@ -61,6 +65,24 @@ void SUF(converged_decide)(int64_t C, int64_t HW, int kind, const T_* restrict s
                     const T_ var = ok ? raw / denom : zero;
                     const T_ t = kind == 0 ? var * wsq : var + var * wsq;
                     conv = t < bound2;
+                }
+                if (conv && motion) {
+                    const int64_t y = p / W, x = p - y * W;
+                    T_ v0 = motion[b * 2 * HW + p], v1 = motion[(b * 2 + 1) * HW + p];
+                    v0 = v0 - FLOOR_(v0);
+                    v1 = v1 - FLOOR_(v1);
+                    v0 = (v0 - v0 == 0) ? v0 : zero; /* not finite: no blur */
+                    v1 = (v1 - v1 == 0) ? v1 : zero;
+                    const T_ w0 = v0 * (one - v0), w1 = v1 * (one - v1);
+                    const int64_t xl = x > 0 ? p - 1 : p, xr = x < W - 1 ? p + 1 : p;
+                    const int64_t yu = y > 0 ? p - W : p, yd = y < H - 1 ? p + W : p;
+                    for (int64_t k = 0; k < C && conv; ++k) {
+                        const T_* restrict m = st + k * HW;
+                        const T_ cc = two * m[p];
+                        const T_ d2x = (m[xr] - cc) + m[xl], d2y = (m[yd] - cc) + m[yu];
+                        const T_ e = half * FABS_(w0 * d2x + w1 * d2y);
+                        conv = e * blur_factor < bound;
+                    }
                 }
                 c = !conv ? 2 : (phase[p] == target ? 3 : 4);
             }
