@@ -40,6 +40,7 @@ __all__ = [
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
+__all__ += ["SS_BUFFERS", "ss_reconstruct"]  # tctorch.techniques.supersample's tent reconstruction
 
 
 def _args_struct(ctype):
@@ -101,6 +102,7 @@ def _signatures() -> dict:
         sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
+        sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -497,6 +499,31 @@ def lod_combine(sample, coords, noise, tile, texels_per_unit: float, ids, prev_d
          address(prev_depth), address(depth), address(buf), ap, k, address(index), address(weight),
          address(None if valid is None else valid.view(torch.uint8)), int(by_id), address(table), address(other),
          float(grow), float(far), address(out), address(new_buf))
+
+
+SS_BUFFERS = 4  # sub-pixel buffers of the supersampler's planes (the kernel reads at most this many per target)
+
+
+def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, allowed, targets, offsets, buffers,
+                   min_weight: float, unwritten: float, out, valid) -> None:
+    """The tent reconstruction of ``tctorch.techniques.supersample.AmortizedSupersampler._reconstruct``
+    (``ss_reconstruct`` in csrc/supersample_body.h): fill ``out`` (channels, B, T, H, W) and ``valid``
+    (B, T, H, W) bool.
+
+    ``fields`` (F, B, 4, H + 2, W + 2) the buffers' planes, of which the first ``channels`` fields are
+    read, ``codes`` (B, 4, H + 2, W + 2) the id-code plane; ``centres`` (2, H, W) the pixel centres;
+    ``disp`` (B, 4, 2, H, W) the displacements, pixels; ``reach`` and ``free`` (B, 4, 1, H, W) bool
+    (``free`` None: none); ``allowed`` (B, D, H, W) the allowed id codes; ``targets`` (T, 2) and
+    ``offsets`` (K, 2) the sub-pixel offsets (pixels) of the targets and of the K <= 4 buffers
+    ``buffers`` (K,) int64. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    _, b, _, ph, pw = fields.shape
+    h, w = ph - 2, pw - 2
+    t, k, d = targets.shape[0], buffers.shape[0], allowed.shape[1]
+    fp = None if free is None else address(free.view(torch.uint8))
+    _run(_LIBRARY.function("ss_reconstruct_" + _suffix(fields.dtype)), b * h, b, h, w, t, k, int(channels), d,
+         address(fields), fields[0].numel(), address(codes), address(centres), address(disp),
+         address(reach.view(torch.uint8)), fp, address(allowed), address(targets), address(offsets), address(buffers),
+         float(min_weight), float(unwritten), address(out), address(valid.view(torch.uint8)))
 
 
 def enabled() -> bool:

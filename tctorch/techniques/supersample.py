@@ -88,6 +88,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from ..core import kernels
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
@@ -329,7 +330,7 @@ class AmortizedSupersampler(TemporalTechnique):
         self._disp = torch.zeros(b, 4, 2, h, w, **z)
         self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=device)
         centres = pixel_grid(h, w, self.dtype, device).permute(2, 0, 1)  # (2, H, W) pixel centres
-        self._centres = centres[None]
+        self._centres = centres[None].contiguous()  # (1, 2, H, W), as the compiled reconstruction reads it
         self._offsets = torch.tensor(SUBPIXEL_OFFSETS, **z)  # (4, 2)
         self._work: dict[str, torch.Tensor] = {}  # see _scratch
         self._reset_history()
@@ -641,6 +642,11 @@ class AmortizedSupersampler(TemporalTechnique):
             t = self._work[key] = torch.empty(shape, dtype=dtype, device=self.device)
         return t
 
+    def _compiled(self, *tensors) -> bool:
+        """True when the compiled passes (:mod:`tctorch.core.kernels`) compute this update: CPU buffers, no
+        gradient recorded, the kernels built and switched on (:func:`tctorch.core.kernels.set_enabled`)."""
+        return kernels.usable(self._planes, self._disp, *tensors)
+
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
@@ -665,6 +671,15 @@ class AmortizedSupersampler(TemporalTechnique):
         t, nk = len(targets), len(buffers)
         dev, dt, it = self.device, self.dtype, self._index_dtype
         key = f"reconstruct {t} {nk} {channels}"
+        if self._compiled(allowed, free):
+            out = self._scratch(key, (channels, b, t, h, w), dt)
+            valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
+            kernels.ss_reconstruct(self._planes, channels, self._planes[-1], self._centres[0], self._disp, self._reach,
+                                   None if free is None else free.contiguous(), allowed.contiguous(),
+                                   self._offsets[targets].contiguous(),
+                                   self._offsets[buffers].contiguous(), torch.tensor(buffers, dtype=torch.int64),
+                                   MIN_TENT_WEIGHT, UNWRITTEN, out, valid)
+            return out, valid
         pw = w + 2
         # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
         plane = (torch.arange(b, device=dev).view(b, 1) * 4 + torch.tensor(buffers, device=dev)) * ((h + 2) * pw)

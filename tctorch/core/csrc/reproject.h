@@ -3,7 +3,8 @@
    isa.h) and includes this file. The kernels (reproject_body.h; shadows_body.h: the nearest-sample
    selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop;
    tssao_body.h: temporal SSAO's invalidation loop and convergence filter; lod_body.h: the LOD
-   dissolve's combination pass) are
+   dissolve's combination pass; supersample_body.h: the amortized supersampler's tent
+   reconstruction) are
    written once over these macros:
      T_           the float type;  SUF(name)  name_<f32|f64>_<variant> (the exported symbols)
      FLOOR_, FABS_, COPYSIGN_, EXP_, FMA_  the math functions of T_ (EXPV_: an exp that vectorizes);  MAXV_  the largest finite T_
@@ -66,6 +67,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "ssao_body.h"
 #include "tssao_body.h"
 #include "lod_body.h"
+#include "supersample_body.h"
 #undef T_
 #undef SUF
 #undef FLOOR_
@@ -93,6 +95,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "ssao_body.h"
 #include "tssao_body.h"
 #include "lod_body.h"
+#include "supersample_body.h"
 
 #include "isa_end.h"
 #else
