@@ -1,0 +1,223 @@
+"""The amortized supersampler's compiled tent reconstruction (tctorch/core/csrc/supersample_body.h) gives
+the torch path's bits: whole moving sequences (several object ids, silhouettes, the image edge, broken
+chains, the first frame) for every ISA variant, both float dtypes, B = 1 / 2, C = 1 / 3; single
+reconstructions on random buffer states (tents and cells exactly on their edges, displacements beyond
+the image, D = 1..3 allowed codes, ``free`` given or None, K = 2..4 buffers); and the fallbacks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tctorch import Camera
+from tctorch.core import kernels
+from tctorch.core.frame import FrameStream
+from tctorch.techniques import supersample
+from tctorch.techniques.supersample import NO_ID, AmortizedSupersampler
+
+from analytic import camera_at, default_scene
+from test_supersample import allocated, random_state, shade
+
+W, H = 48, 40
+FRAMES = 7
+
+
+@pytest.fixture(autouse=True)
+def _built():
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # the band split must not change a bit; one thread keeps the tests' own cost small
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _spy(monkeypatch, name="ss_reconstruct"):
+    """Count the calls of ``kernels.<name>``."""
+    calls, real = [], getattr(kernels, name)
+
+    def spy(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(kernels, name, spy)
+    return calls
+
+
+_FRAMES: dict = {}
+
+
+def _sequence(b: int, c: int, dtype):
+    """``FRAMES`` frames ``[(gbuffer, camera, sample (B, C, H, W))]`` of the default scene (floor, wall,
+    a moving and a still sphere: four ids) seen by B cameras that move, so that the view slides over
+    the image edge; rendered with the supersampler's jitter schedule."""
+    key = (b, c, dtype)
+    if key not in _FRAMES:
+        scene = default_scene(moving=True)
+        cams = [lambda t: camera_at((0.05 * t, -0.5, 0.03 * t), (0.0, 0.5, 6.0), W, H),
+                lambda t: camera_at((-0.4, -0.6 - 0.03 * t, 0.04 * t), (0.3, 0.5, 6.0), W, H)][:b]
+
+        def cam_at(t):
+            return cams[0](t) if b == 1 else Camera.stack([f(t) for f in cams])
+
+        jit = AmortizedSupersampler()
+        out = []
+        for t in range(FRAMES):
+            cam = cam_at(t).with_jitter(jit.next_jitter())
+            jit._jitter_index += 1
+            gb = scene.render(cam, 0.15 * t, prev=(cam_at(t - 1), 0.15 * (t - 1)), dtype=dtype)
+            s = shade(gb).to(dtype)  # (B, 3, H, W)
+            if c == 1:
+                s = s[:, :1] + 0.25 * torch.sin(gb.position[:, :1].to(dtype) * 3.0)
+            out.append((gb, cam, s))
+        _FRAMES[key] = out
+    return _FRAMES[key]
+
+
+def _run(seq, on: bool, dtype, probe=None):
+    """Outputs, valid masks and final buffers of a supersampler over ``seq`` with the kernels on / off;
+    ``probe(ss)`` is called after each update."""
+    old = kernels.set_enabled(on)
+    try:
+        ss, stream, outs = AmortizedSupersampler(dtype=dtype), FrameStream(), []
+        for gb, cam, s in seq:
+            outs.append((ss.update(stream.next(gb, cam), s), ss.last_valid.clone()))
+            if probe is not None:
+                probe(ss)
+        return outs, ss.buffers.clone()
+    finally:
+        kernels.set_enabled(old)
+
+
+CASES = [(1, 1), (2, 3)]  # (B, C)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", CASES)
+def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
+    """Frame for frame the supersampler with the compiled reconstruction outputs the torch path's bits,
+    with the same valid masks and buffers, on moving frames with silhouettes of four objects, the
+    image edge, broken (repaired) chains, the first frame, several allowed codes per pixel."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it; this suite's machine has not")
+    b, c = case
+    seq = _sequence(b, c, dtype)
+    seen = {"d": 0, "broken": 0, "edge": 0}
+
+    def probe(ss):
+        seen["broken"] += int((~ss._reach).sum()) if ss.frames > 1 else 0
+        seen["edge"] += int((ss._disp.abs() > 0.3).any(2).sum())
+
+    real_allowed = AmortizedSupersampler._allowed_codes
+
+    def allowed(self, ids, motion):
+        a = real_allowed(self, ids, motion)
+        seen["d"] = max(seen["d"], a.shape[1])
+        return a
+
+    monkeypatch.setattr(AmortizedSupersampler, "_allowed_codes", allowed)
+    ref, ref_buf = _run(seq, False, dtype)
+    calls = _spy(monkeypatch)
+    got, got_buf = _run(seq, True, dtype, probe)
+    assert len(calls) == 2 * FRAMES  # both reconstructions of every frame
+    for (r, rv), (g, gv) in zip(ref, got):
+        assert g.dtype == dtype and g.shape == (b, c, H, W)
+        assert torch.isfinite(g).all()
+        assert torch.equal(r, g) and torch.equal(rv, gv)
+    assert torch.equal(ref_buf, got_buf)
+    assert seen["d"] > 1 and seen["broken"] > 0 and seen["edge"] > 0  # the sequence exercises them
+    assert not bool(got[-1][1].all()) and bool(got[-1][1].any())  # disocclusions and history both
+
+
+def _state(dtype, seed, b=2, c=3, h=13, w=11, d=3):
+    """A supersampler with a random buffer state (random_state: codes -2..2, a quarter of the
+    displacements on the quarter-pixel grid) and a fifth of the displacements far beyond the image,
+    ``d`` allowed codes per pixel (NO_ID padding) and a random ``free`` mask."""
+    ss = allocated(AmortizedSupersampler(dtype=dtype), (b, c, h, w))
+    g = random_state(ss, seed)
+    far = torch.rand(ss._disp.shape, generator=g) < 0.2
+    ss._disp[far] *= 7.0
+    allowed = torch.randint(-1, 3, (b, d, h, w), generator=g).to(dtype)
+    allowed[:, 1:][torch.rand(b, d - 1, h, w, generator=g) < 0.6] = NO_ID
+    free = torch.rand(b, 4, 1, h, w, generator=g) < 0.5
+    return ss, allowed, free
+
+
+RECONSTRUCTIONS = [([2], [0, 1, 2, 3], True, False),  # the update's: all fields, all buffers
+                   ([0, 1, 3], [0, 1, 3], False, True),  # the output's: values, the other buffers, free
+                   ([1, 3], [3, 1], False, False),  # K = 2, buffers out of order
+                   ([3], [0, 2, 1], True, True)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_reconstruct_compiled_is_the_torch_path(isa, dtype, monkeypatch):
+    """One reconstruction on random buffer states: the kernel's fields and valid masks are the torch
+    path's bits (fields bit for bit: the same operations in the same order), for D = 1..3 allowed
+    codes, free given and None, 2..4 buffers, tents exactly on their edges and displacements beyond
+    the image edge."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it")
+    calls = _spy(monkeypatch)
+    n = 0
+    for seed, d in ((0, 1), (1, 2), (2, 3)):
+        ss, allowed, free = _state(dtype, seed, d=d)
+        c = ss.shape[1]
+        for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
+            ch = 2 * c + 1 if all_fields else c
+            fr = free if with_free else None
+            res = []
+            for on in (False, True):
+                old = kernels.set_enabled(on)
+                try:
+                    out, valid = ss._reconstruct(targets, buffers, ch, allowed, fr)
+                finally:
+                    kernels.set_enabled(old)
+                res.append((out.clone(), valid.clone()))
+            (ro, rv), (go, gv) = res
+            assert go.shape == (ch, ss.shape[0], len(targets)) + ss.shape[2:]
+            assert torch.equal(rv, gv) and torch.equal(ro, go)
+            assert 0 < int(gv.sum()) < gv.numel()  # some hit, some miss
+            n += 1
+    assert len(calls) == n
+
+
+def test_bands_and_threads_change_no_bit(monkeypatch):
+    """The rows split over two threads give the one-thread bits (each row is computed alone)."""
+    ss, allowed, free = _state(torch.float32, 5, b=1, h=97, w=61, d=2)
+    one, _ = ss._reconstruct([0, 1, 3], [0, 1, 3], 3, allowed, free)
+    one = one.clone()
+    monkeypatch.setattr(kernels, "ROWS_PER_TASK_MIN", 1)
+    monkeypatch.setattr(kernels, "BAND_ROWS_MIN", 1)
+    torch.set_num_threads(2)
+    two, _ = ss._reconstruct([0, 1, 3], [0, 1, 3], 3, allowed, free)
+    assert torch.equal(one, two)
+
+
+def test_fallbacks_to_torch(monkeypatch):
+    """Kernels switched off: the torch path computes every reconstruction (the kernel is never called);
+    a tensor recording a gradient sends the reconstruction to the torch path too."""
+    seq = _sequence(1, 1, torch.float64)
+    calls = _spy(monkeypatch)
+    _run(seq[:3], False, torch.float64)
+    assert not calls
+    ss, allowed, free = _state(torch.float64, 7, d=2)
+    assert ss._compiled(allowed, free)
+    with torch.enable_grad():
+        assert not ss._compiled(allowed.clone().requires_grad_(True), free)
+    with torch.no_grad():
+        assert ss._compiled(allowed.clone().requires_grad_(True), free)  # no gradient recorded: the kernel
+
+
+def test_kernel_is_selected_per_module_switch(monkeypatch):
+    """The compiled path is what a default supersampler runs on CPU tensors."""
+    seq = _sequence(1, 1, torch.float32)
+    calls = _spy(monkeypatch)
+    ss, stream = AmortizedSupersampler(), FrameStream()
+    for gb, cam, s in seq[:2]:
+        ss.update(stream.next(gb, cam), s)
+    assert len(calls) == 4 and supersample.kernels is kernels
