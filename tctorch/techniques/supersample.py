@@ -644,8 +644,9 @@ class AmortizedSupersampler(TemporalTechnique):
 
     def _compiled(self, *tensors) -> bool:
         """True when the compiled passes (:mod:`tctorch.core.kernels`) compute this update: CPU buffers, no
-        gradient recorded, the kernels built and switched on (:func:`tctorch.core.kernels.set_enabled`)."""
-        return kernels.usable(self._planes, self._disp, *tensors)
+        gradient recorded, the kernels built and switched on (:func:`tctorch.core.kernels.set_enabled`), the
+        planes indexable with int32."""
+        return kernels.size_ok(self._planes[0].numel()) and kernels.usable(self._planes, self._disp, *tensors)
 
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None):

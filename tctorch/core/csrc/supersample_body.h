@@ -16,84 +16,114 @@
    out[c, b, t, y, x] = (num_c / max(wsum, min_w)) * (wsum >= min_w),  valid[b, t, y, x] = wsum >= min_w. */
 
 #ifndef SS_CHUNK
-#define SS_CHUNK 64 /* pixels per chunk of a row: the chunk's index and weight arrays stay in L1 */
+#define SS_CHUNK 512 /* pixels per chunk of a row: long runs of each plane's reads, the arrays in L1 / L2 */
 #endif
+
+/* One target over one chunk of n pixels (p0 the first, in batch element b) from the K buffers: the loops
+   are short and simple so that they vectorize (K and one_code are constants where this is inlined). */
+static inline __attribute__((always_inline)) void SUF(ss_chunk)(
+    const int K, const int one_code, int n, int64_t b, int64_t p0, int64_t HW, int64_t D, int32_t pw, int32_t base0,
+    int32_t planestep, T_ tx, T_ ty, T_ lox, T_ hix, T_ hiy, T_ min_w, T_ unwritten, int64_t NC, int64_t fstride,
+    int64_t ostride, const T_* restrict fields, const T_* restrict codes, const T_* restrict centres,
+    const T_* restrict disp, const uint8_t* restrict reach, const uint8_t* restrict free_,
+    const T_* restrict allowed, const T_* restrict off, const int64_t* restrict buf, T_* restrict out,
+    uint8_t* restrict valid, int32_t (*restrict e)[SS_CHUNK], T_ (*restrict wk)[SS_CHUNK], T_* restrict div,
+    T_* restrict hitf) {
+    const T_ half = (T_)0.5, one = (T_)1;
+    const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
+    for (int k = 0; k < K; ++k) {
+        const int64_t bk = buf[k];
+        const T_ ox = off[2 * k], oy = off[2 * k + 1];
+        const T_ *restrict dx = disp + (b * 4 + bk) * 2 * HW + p0, *restrict dy = dx + HW;
+        const uint8_t* restrict rk = reach + (b * 4 + bk) * HW + p0;
+        const int32_t base = base0 + (int32_t)bk * planestep;
+        int32_t* restrict ek = e[k];
+        T_* restrict wkk = wk[k];
+        for (int i = 0; i < n; ++i) {
+            const T_ zx = ((cxs[i] + tx) + dx[i]) - ox;
+            const T_ zy = ((cys[i] + ty) + dy[i]) - oy;
+            T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
+            const T_ ux = one - FABS_((zx - fx) - half) / half;
+            const T_ uy = one - FABS_((zy - fy) - half) / half;
+            /* clamped to the border (NaN too: nothing is read there) */
+            fx = !(fx >= lox) ? lox : fx;
+            fx = fx > hix ? hix : fx;
+            fy = !(fy >= lox) ? lox : fy;
+            fy = fy > hiy ? hiy : fy;
+            ek[i] = base + (int32_t)fy * pw + (int32_t)fx;
+            wkk[i] = ux * uy;
+        }
+        const uint8_t* restrict fk = free_ ? free_ + (b * 4 + bk) * HW + p0 : NULL;
+        const T_* restrict a0 = allowed + b * D * HW + p0;
+        for (int i = 0; i < n; ++i) {
+            const T_ code = codes[ek[i]];
+            int ok = code == a0[i];
+            if (!one_code)
+                for (int64_t m = 1; m < D; ++m) ok |= code == a0[m * HW + i];
+            if (fk) ok |= fk[i] & (code != unwritten);
+            ok &= rk[i];
+            wkk[i] = wkk[i] * (T_)ok;
+        }
+    }
+    for (int i = 0; i < n; ++i) {
+        T_ s = wk[0][i];
+        for (int k = 1; k < K; ++k) s = s + wk[k][i];
+        const int hit = s >= min_w;
+        div[i] = hit ? s : (s == s ? min_w : s); /* clamp_min (NaN stays NaN) */
+        hitf[i] = (T_)hit;
+        valid[i] = (uint8_t)hit;
+    }
+    for (int64_t c = 0; c < NC; ++c) {
+        const T_* restrict f = fields + c * fstride;
+        T_* restrict oc = out + c * ostride;
+        for (int i = 0; i < n; ++i) {
+            T_ num = f[e[0][i]] * wk[0][i];
+            for (int k = 1; k < K; ++k) num = num + f[e[k][i]] * wk[k][i];
+            oc[i] = (num / div[i]) * hitf[i];
+        }
+    }
+}
 
 /* The reconstruction of targets tgt (T, 2) from the K <= 4 buffers buf (K) (offsets off (K, 2)) over the
    rows [r0, r1) of the B H image rows: fields (NC fields, each a (B, 4, H + 2, W + 2) plane, fstride
-   elements apart) and codes (one such plane); centres (2, H, W) the pixel centres; disp (B, 4, 2, H, W);
-   reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed (B, D, H, W); out (NC, B, T, H, W); valid
-   (B, T, H, W) uint8. A chunk of a row is done buffer by buffer and field by field (short loops over
-   the chunk's pixels): a field's loop reads K neighbourhoods of entries, not all fields' at once. */
+   elements apart, fewer than 2^31 entries per plane) and codes (one such plane); centres (2, H, W) the
+   pixel centres; disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
+   (B, D, H, W); out (NC, B, T, H, W); valid (B, T, H, W) uint8. A chunk of a row is done buffer by
+   buffer and field by field: a field's loop reads K neighbourhoods of entries, not all fields' at once. */
 void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, int64_t NC, int64_t D,
                          const T_* restrict fields, int64_t fstride, const T_* restrict codes,
                          const T_* restrict centres, const T_* restrict disp, const uint8_t* restrict reach,
                          const uint8_t* restrict free_, const T_* restrict allowed, const T_* restrict tgt,
                          const T_* restrict off, const int64_t* restrict buf, double min_w_d, double unwritten_d,
                          T_* restrict out, uint8_t* restrict valid, int64_t r0, int64_t r1) {
-    const int64_t HW = H * W, pw = W + 2, planestep = (H + 2) * pw;
+    const int64_t HW = H * W;
+    const int32_t pw = (int32_t)(W + 2), planestep = (int32_t)((H + 2) * (W + 2));
     const int64_t ostride = B * T * HW; /* between the output's fields */
     const T_ min_w = (T_)min_w_d, unwritten = (T_)unwritten_d;
-    const T_ half = (T_)0.5, one = (T_)1, lox = (T_)-1, hix = (T_)W, hiy = (T_)H;
-    int64_t e[4][SS_CHUNK];
+    const T_ lox = (T_)-1, hix = (T_)W, hiy = (T_)H;
+    int32_t e[4][SS_CHUNK];
     T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK];
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, y = r % H;
-        const int64_t plane0 = b * 4 * planestep + pw + 1; /* + buffer * planestep + cell_y * pw + cell_x */
+        const int32_t base0 = (int32_t)(b * 4) * planestep + pw + 1; /* + buffer * planestep + cell_y * pw + cell_x */
         for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
             const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
             const int64_t p0 = y * W + x0;
-            const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
             for (int64_t t = 0; t < T; ++t) {
-                const T_ tx = tgt[2 * t], ty = tgt[2 * t + 1];
-                for (int64_t k = 0; k < K; ++k) {
-                    const int64_t bk = buf[k];
-                    const T_ ox = off[2 * k], oy = off[2 * k + 1];
-                    const T_ *restrict dx = disp + (b * 4 + bk) * 2 * HW + p0, *restrict dy = dx + HW;
-                    const uint8_t* restrict rk = reach + (b * 4 + bk) * HW + p0;
-                    const uint8_t* restrict fk = free_ ? free_ + (b * 4 + bk) * HW + p0 : NULL;
-                    const int64_t base = plane0 + bk * planestep;
-                    int64_t* restrict ek = e[k];
-                    T_* restrict wkk = wk[k];
-                    for (int i = 0; i < n; ++i) {
-                        const T_ zx = ((cxs[i] + tx) + dx[i]) - ox;
-                        const T_ zy = ((cys[i] + ty) + dy[i]) - oy;
-                        T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
-                        const T_ ux = one - FABS_((zx - fx) - half) / half;
-                        const T_ uy = one - FABS_((zy - fy) - half) / half;
-                        /* clamped to the border (NaN too: nothing is read there) */
-                        fx = fx >= lox ? (fx <= hix ? fx : hix) : lox;
-                        fy = fy >= lox ? (fy <= hiy ? fy : hiy) : lox;
-                        ek[i] = base + (int64_t)fy * pw + (int64_t)fx;
-                        wkk[i] = ux * uy;
-                    }
-                    for (int i = 0; i < n; ++i) {
-                        const T_ code = codes[ek[i]];
-                        int ok = 0;
-                        for (int64_t m = 0; m < D; ++m) ok |= code == allowed[(b * D + m) * HW + p0 + i];
-                        if (fk) ok |= fk[i] & (code != unwritten);
-                        ok &= rk[i];
-                        wkk[i] = wkk[i] * (T_)ok;
-                    }
-                }
                 const int64_t o = (b * T + t) * HW + p0;
-                for (int i = 0; i < n; ++i) {
-                    T_ s = wk[0][i];
-                    for (int64_t k = 1; k < K; ++k) s = s + wk[k][i];
-                    const int hit = s >= min_w;
-                    div[i] = hit ? s : (s == s ? min_w : s); /* clamp_min (NaN stays NaN) */
-                    hitf[i] = (T_)hit;
-                    valid[o + i] = (uint8_t)hit;
+#define SS_CHUNK_CALL(k_, one_)                                                                                 \
+    SUF(ss_chunk)(k_, one_, n, b, p0, HW, D, pw, base0, planestep, tgt[2 * t], tgt[2 * t + 1], lox, hix, hiy,  \
+                  min_w, unwritten, NC, fstride, ostride, fields, codes, centres, disp, reach, free_, allowed, \
+                  off, buf, out + o, valid + o, e, wk, div, hitf)
+#define SS_CHUNK_K(k_) (D == 1 ? SS_CHUNK_CALL(k_, 1) : SS_CHUNK_CALL(k_, 0))
+                switch (K) {
+                    case 4: SS_CHUNK_K(4); break;
+                    case 3: SS_CHUNK_K(3); break;
+                    case 2: SS_CHUNK_K(2); break;
+                    default: SS_CHUNK_K(1); break;
                 }
-                for (int64_t c = 0; c < NC; ++c) {
-                    const T_* restrict f = fields + c * fstride;
-                    T_* restrict oc = out + c * ostride + o;
-                    for (int i = 0; i < n; ++i) {
-                        T_ num = f[e[0][i]] * wk[0][i];
-                        for (int64_t k = 1; k < K; ++k) num = num + f[e[k][i]] * wk[k][i];
-                        oc[i] = (num / div[i]) * hitf[i];
-                    }
-                }
+#undef SS_CHUNK_K
+#undef SS_CHUNK_CALL
             }
         }
     }
