@@ -40,7 +40,7 @@ __all__ = [
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
-__all__ += ["SS_BUFFERS", "ss_reconstruct"]  # tctorch.techniques.supersample's tent reconstruction
+__all__ += ["SS_BUFFERS", "ss_reconstruct", "ss_chain"]  # tctorch.techniques.supersample's tent reconstruction
 
 
 def _args_struct(ctype):
@@ -102,6 +102,7 @@ def _signatures() -> dict:
         sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
+        sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 8 + [dbl, vp, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
@@ -524,6 +525,25 @@ def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, all
          address(fields), fields[0].numel(), address(codes), address(centres), address(disp),
          address(reach.view(torch.uint8)), fp, address(allowed), address(targets), address(offsets), address(buffers),
          float(min_weight), float(unwritten), address(out), address(valid.view(torch.uint8)))
+
+
+def ss_chain(index, weight, tvalid, valid, disp, reach, motion, hit, chain_min: float, disp_out, reach_out,
+             intact) -> None:
+    """The chain step of ``tctorch.techniques.supersample.AmortizedSupersampler._chain`` after its taps
+    (``ss_chain`` in csrc/supersample_body.h): the four buffers' displacements ``disp`` (B, 4, 2, H, W),
+    pixels, and ``reach`` (B, 4, 1, H, W) bool read through the taps ``index`` (B, K, H, W) int64,
+    ``weight`` (B, K, H, W) and ``tvalid`` (B, 1, H, W) bool (``fetch`` of the reachable ones,
+    normalised), where ``valid`` (B, 1, H, W) bool and the fetched reach >= ``chain_min``; plus ``motion``
+    (B, 2, H, W). Fills ``disp_out``, ``reach_out`` and ``intact`` (``reach_out`` & ``hit`` (B, 1, H, W)
+    bool), none of them an input. Floats of one float32 / float64 dtype, all contiguous on the CPU."""
+    b, k, h, w = index.shape
+
+    def u8(t):
+        return address(t.view(torch.uint8))
+
+    _run(_LIBRARY.function("ss_chain_" + _suffix(disp.dtype)), b * h, b, h, w, k, address(index), address(weight),
+         u8(tvalid), u8(valid), address(disp), u8(reach), address(motion), u8(hit), float(chain_min),
+         address(disp_out), u8(reach_out), u8(intact))
 
 
 def enabled() -> bool:

@@ -501,6 +501,19 @@ class AmortizedSupersampler(TemporalTechnique):
             q = taps.coords + self._prev_jitter.view(1, 2, 1, 1)
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
+        if taps_bg is None and not taps.identity and self._compiled(motion, g.hit, taps.weight, valid):
+            # the fetch and the normalisation below in one pass, into the other of two state buffers
+            disp, ok = self._scratch("chain disp", self._disp.shape, self.dtype), \
+                self._scratch("chain reach", self._reach.shape, torch.bool)
+            intact = torch.empty_like(ok)
+            kernels.ss_chain(taps.index.contiguous(), taps.weight.to(self.dtype).contiguous(), taps.valid.contiguous(),
+                             valid.contiguous(), self._disp, self._reach, motion.contiguous(), g.hit.contiguous(),
+                             CHAIN_MIN_WEIGHT, disp, ok, intact)
+            self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+            self._disp, self._reach, self._intact = disp, ok, intact
+            if not bool(ok.all()):
+                self._repair(disp, ok, ids, motion)
+            return valid
         # normalised convolution: the displacement is read from the reachable taps only
         packed = self._scratch("packed", (b, 12, h, w), self.dtype)
         torch.mul(self._disp, self._reach, out=packed[:, :8].view(b, 4, 2, h, w))

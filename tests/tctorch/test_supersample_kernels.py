@@ -1,5 +1,5 @@
-"""The amortized supersampler's compiled tent reconstruction (tctorch/core/csrc/supersample_body.h) gives
-the torch path's bits: whole moving sequences (several object ids, silhouettes, the image edge, broken
+"""The amortized supersampler's compiled passes (tctorch/core/csrc/supersample_body.h: the tent
+reconstruction, the chain step after the taps) give the torch path's bits: whole moving sequences (several object ids, silhouettes, the image edge, broken
 chains, the first frame) for every ISA variant, both float dtypes, B = 1 / 2, C = 1 / 3; single
 reconstructions on random buffer states (tents and cells exactly on their edges, displacements beyond
 the image, D = 1..3 allowed codes, ``free`` given or None, K = 2..4 buffers); and the fallbacks."""
@@ -122,9 +122,9 @@ def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
 
     monkeypatch.setattr(AmortizedSupersampler, "_allowed_codes", allowed)
     ref, ref_buf = _run(seq, False, dtype)
-    calls = _spy(monkeypatch)
+    calls, chain = _spy(monkeypatch), _spy(monkeypatch, "ss_chain")
     got, got_buf = _run(seq, True, dtype, probe)
-    assert len(calls) == 2 * FRAMES  # both reconstructions of every frame
+    assert len(calls) == 2 * FRAMES and len(chain) == FRAMES - 1  # both reconstructions, every chain step
     for (r, rv), (g, gv) in zip(ref, got):
         assert g.dtype == dtype and g.shape == (b, c, H, W)
         assert torch.isfinite(g).all()
@@ -199,12 +199,12 @@ def test_bands_and_threads_change_no_bit(monkeypatch):
 
 
 def test_fallbacks_to_torch(monkeypatch):
-    """Kernels switched off: the torch path computes every reconstruction (the kernel is never called);
+    """Kernels switched off: the torch path computes every reconstruction and chain step (no kernel runs);
     a tensor recording a gradient sends the reconstruction to the torch path too."""
     seq = _sequence(1, 1, torch.float64)
-    calls = _spy(monkeypatch)
+    calls, chain = _spy(monkeypatch), _spy(monkeypatch, "ss_chain")
     _run(seq[:3], False, torch.float64)
-    assert not calls
+    assert not calls and not chain
     ss, allowed, free = _state(torch.float64, 7, d=2)
     assert ss._compiled(allowed, free)
     with torch.enable_grad():

@@ -128,3 +128,64 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
         }
     }
 }
+
+/* The chain step of AmortizedSupersampler._chain after the taps: every buffer j's displacement and
+   reachability read through the taps (index (B, K, H, W) int64 into a (H, W) plane, weight (B, K, H, W),
+   tvalid (B, H, W) uint8: tctorch.core.reproject.fetch of the packed (disp * reach, reach) planes, the
+   sums over the taps in their order, 0 where tvalid is 0), then, as the torch code does,
+     wsum  = the fetched reach,  ok = (wsum >= chain_min) & valid,
+     disp' = ok ? fetched disp / wsum + motion : 0,  reach' = ok,  intact = ok & hit;
+   disp (B, 4, 2, H, W) and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), valid and hit
+   (B, H, W) uint8; writes disp_out, reach_out, intact (not the inputs), rows [r0, r1) of the B H rows. */
+void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* restrict index,
+                   const T_* restrict weight, const uint8_t* restrict tvalid, const uint8_t* restrict valid,
+                   const T_* restrict disp, const uint8_t* restrict reach, const T_* restrict motion,
+                   const uint8_t* restrict hit, double chain_min_d, T_* restrict disp_out,
+                   uint8_t* restrict reach_out, uint8_t* restrict intact, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W;
+    const T_ chain_min = (T_)chain_min_d, zero = 0, one = 1;
+    (void)B;
+    int32_t q[4][SS_CHUNK];
+    T_ gx[SS_CHUNK], gy[SS_CHUNK], gr[SS_CHUNK];
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
+            const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
+            const int64_t p0 = y * W + x0;
+            for (int k = 0; k < K; ++k) {
+                const int64_t* restrict ix = index + (b * K + k) * HW + p0;
+                for (int i = 0; i < n; ++i) q[k][i] = (int32_t)ix[i];
+            }
+            const uint8_t *restrict tv = tvalid + b * HW + p0, *restrict va = valid + b * HW + p0;
+            const uint8_t* restrict hi = hit + b * HW + p0;
+            const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
+            for (int64_t j = 0; j < 4; ++j) {
+                const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+                const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
+                for (int k = 0; k < K; ++k) {
+                    const T_* restrict wt = weight + (b * K + k) * HW + p0;
+                    const int32_t* restrict qk = q[k];
+                    for (int i = 0; i < n; ++i) {
+                        const T_ rr = (T_)rj[qk[i]], w = wt[i];
+                        const T_ vx = (dx[qk[i]] * rr) * w, vy = (dy[qk[i]] * rr) * w, vr = rr * w;
+                        gx[i] = k == 0 ? vx : gx[i] + vx;
+                        gy[i] = k == 0 ? vy : gy[i] + vy;
+                        gr[i] = k == 0 ? vr : gr[i] + vr;
+                    }
+                }
+                T_ *restrict ox = disp_out + (b * 4 + j) * 2 * HW + p0, *restrict oy = ox + HW;
+                uint8_t *restrict ro = reach_out + (b * 4 + j) * HW + p0, *restrict it = intact + (b * 4 + j) * HW + p0;
+                for (int i = 0; i < n; ++i) {
+                    const T_ wsum = tv[i] ? gr[i] : zero;
+                    const int ok = (wsum >= chain_min) & va[i];
+                    const T_ d = ok ? wsum : one;
+                    const T_ fx = tv[i] ? gx[i] : zero, fy = tv[i] ? gy[i] : zero;
+                    ox[i] = ok ? fx / d + mx[i] : zero;
+                    oy[i] = ok ? fy / d + my[i] : zero;
+                    ro[i] = (uint8_t)ok;
+                    it[i] = (uint8_t)(ok & hi[i]);
+                }
+            }
+        }
+    }
+}
