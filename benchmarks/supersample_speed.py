@@ -56,6 +56,7 @@ from benchmarks import supersample as bench
 from benchmarks.common import figure_path, machine_info, skip, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
+from tctorch.core import kernels, native
 from tctorch.core.frame import FrameStream, TemporalTechnique
 from tctorch.core.gbuffer import GBuffer
 from tctorch.techniques import supersample as current
@@ -66,7 +67,8 @@ FULL = ((160, 120, 24, 15), (640, 480, 12, 4), (1920, 1080, 6, 2))  # width, hei
 QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
 RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
 SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
-PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha")  # methods timed in the breakdown (not nested)
+PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover")  # methods timed in the breakdown
+#                                                                                (not nested)
 FUNCTIONS = ("accumulate",)  # module functions timed in the breakdown
 
 
@@ -307,7 +309,8 @@ def run(args) -> dict:
               flush=True)
         out.append(row)
     result = dict(rev=args.rev, sizes=out, machine=machine_info(),
-                  config=dict(quick=args.quick, shader="fbm", scene="orbit", threads=torch.get_num_threads()))
+                  config=dict(quick=args.quick, shader="fbm", scene="orbit", threads=torch.get_num_threads(),
+                              compiled_kernels=kernels.enabled(), kernel_isa=native.isa()))
     small = next((r for r in out if (r["width"], r["height"]) == (160, 120)), None)
     if small is not None:
         cost = shading_cost(args.threads)

@@ -40,7 +40,7 @@ __all__ = [
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
-__all__ += ["SS_BUFFERS", "ss_reconstruct", "ss_chain"]  # tctorch.techniques.supersample's tent reconstruction
+__all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
 
 
 def _args_struct(ctype):
@@ -103,6 +103,7 @@ def _signatures() -> dict:
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 8 + [dbl, vp, vp, vp, i64, i64], None)
+        sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
@@ -502,9 +503,6 @@ def lod_combine(sample, coords, noise, tile, texels_per_unit: float, ids, prev_d
          float(grow), float(far), address(out), address(new_buf))
 
 
-SS_BUFFERS = 4  # sub-pixel buffers of the supersampler's planes (the kernel reads at most this many per target)
-
-
 def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, allowed, targets, offsets, buffers,
                    min_weight: float, unwritten: float, out, valid) -> None:
     """The tent reconstruction of ``tctorch.techniques.supersample.AmortizedSupersampler._reconstruct``
@@ -544,6 +542,19 @@ def ss_chain(index, weight, tvalid, valid, disp, reach, motion, hit, chain_min: 
     _run(_LIBRARY.function("ss_chain_" + _suffix(disp.dtype)), b * h, b, h, w, k, address(index), address(weight),
          u8(tvalid), u8(valid), address(disp), u8(reach), address(motion), u8(hit), float(chain_min),
          address(disp_out), u8(reach_out), u8(intact))
+
+
+def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
+    """``tctorch.techniques.supersample.AmortizedSupersampler._repair`` (``ss_repair`` in
+    csrc/supersample_body.h): the broken chains (``ok`` (B, 4, 1, H, W) bool False) of the buffers with
+    ``lenders`` (B, 4) bool take the displacement of their first 3x3 neighbour with an intact chain, the
+    same id code (``ids`` (B, 1, H, W)) and a motion (``motion`` (B, 2, H, W), pixels) within ``tol``;
+    ``disp`` (B, 4, 2, H, W) is repaired in place, ``fixed`` (B, 4, 1, H, W) bool says where. Floats of
+    one float32 / float64 dtype, all contiguous on the CPU, ``fixed`` not ``ok``."""
+    b, _, h, w = ids.shape
+    _run(_LIBRARY.function("ss_repair_" + _suffix(disp.dtype)), b * h, b, h, w,
+         address(lenders.view(torch.uint8)), address(ids), address(motion), address(ok.view(torch.uint8)),
+         float(tol), address(disp), address(fixed.view(torch.uint8)))
 
 
 def enabled() -> bool:

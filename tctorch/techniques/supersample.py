@@ -48,11 +48,17 @@ nothing held still and little in motion.
 Disocclusions show the current sample (or the entries of the objects around them).
 
 Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the bulk of an
-update, so they run in row bands over work tensors kept by the instance (with the chain's,
+update. On CPU tensors without gradients (and the compiled kernels built and switched on,
+:func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
+(:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so is the chain's
+fetch and normalisation after its taps (:func:`tctorch.core.kernels.ss_chain`) and the repair
+of broken chains (:func:`tctorch.core.kernels.ss_repair`); they follow the
+torch code operation by operation and give its bits. The torch path stays the reference and the
+fallback (other devices, gradients, ``kernels.set_enabled(False)``, ``TCTORCH_NATIVE=0``): its
+reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
-the other three buffers) and test each pixel's distinct allowed ids (nearly always one); broken
-chains and mixed
-neighbourhoods are few and handled at those pixels only.
+the other three buffers) and test each pixel's distinct allowed ids (nearly always one). Broken
+chains and mixed neighbourhoods are few and handled at those pixels only.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
@@ -545,11 +551,18 @@ class AmortizedSupersampler(TemporalTechnique):
 
         Broken chains are few (a small fraction of the pixels on benchmarks/supersample.py), so only
         they are visited, and only in the buffers where some chain is intact (none is before a
-        buffer's first update).
+        buffer's first update); on the compiled path (:func:`tctorch.core.kernels.ss_repair`) in one
+        pass over the entries, the same decisions and values.
         """
         b, _, h, w = self.shape
         hw = h * w
         lenders = ok.view(b * 4, hw).any(1).view(b, 4, 1, 1, 1)  # buffers with some intact chain
+        if self._compiled(ids, motion):
+            fixed = self._scratch("repaired", tuple(ok.shape), torch.bool)
+            kernels.ss_repair(lenders.contiguous(), ids.contiguous(), motion.contiguous(), ok, MIX_MOTION_TOLERANCE,
+                              disp, fixed)
+            ok |= fixed
+            return
         broken = (~ok & lenders).view(-1).nonzero().squeeze(1)  # flat (B, 4, H, W) indices
         px = broken // (4 * hw) * hw + broken % hw  # the pixel, flat (B, H, W)
         q, inside = self._neighbours_of(px, ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)))

@@ -1,13 +1,15 @@
 """The amortized supersampler's compiled passes (tctorch/core/csrc/supersample_body.h: the tent
-reconstruction, the chain step after the taps) give the torch path's bits: whole moving sequences (several object ids, silhouettes, the image edge, broken
-chains, the first frame) for every ISA variant, both float dtypes, B = 1 / 2, C = 1 / 3; single
-reconstructions on random buffer states (tents and cells exactly on their edges, displacements beyond
-the image, D = 1..3 allowed codes, ``free`` given or None, K = 2..4 buffers); and the fallbacks."""
+reconstruction, the chain step after the taps, the repair of broken chains) give the torch path's
+bits: whole moving sequences (several object ids, silhouettes, the image edge, broken chains, the
+first frame) for every ISA variant, both float dtypes, B = 1 / 2, C = 1 / 3; single reconstructions
+on random buffer states (tents and cells exactly on their edges, displacements beyond the image,
+D = 1..3 allowed codes, ``free`` given or None, K = 2..4 buffers); and the fallbacks."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from test_supersample import allocated, random_state, shade
 
 from tctorch import Camera
 from tctorch.core import kernels
@@ -16,7 +18,6 @@ from tctorch.techniques import supersample
 from tctorch.techniques.supersample import NO_ID, AmortizedSupersampler
 
 from analytic import camera_at, default_scene
-from test_supersample import allocated, random_state, shade
 
 W, H = 48, 40
 FRAMES = 7
@@ -122,9 +123,10 @@ def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
 
     monkeypatch.setattr(AmortizedSupersampler, "_allowed_codes", allowed)
     ref, ref_buf = _run(seq, False, dtype)
-    calls, chain = _spy(monkeypatch), _spy(monkeypatch, "ss_chain")
+    calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain"), _spy(monkeypatch, "ss_repair")
     got, got_buf = _run(seq, True, dtype, probe)
     assert len(calls) == 2 * FRAMES and len(chain) == FRAMES - 1  # both reconstructions, every chain step
+    assert len(repair) > 0
     for (r, rv), (g, gv) in zip(ref, got):
         assert g.dtype == dtype and g.shape == (b, c, H, W)
         assert torch.isfinite(g).all()
@@ -202,9 +204,9 @@ def test_fallbacks_to_torch(monkeypatch):
     """Kernels switched off: the torch path computes every reconstruction and chain step (no kernel runs);
     a tensor recording a gradient sends the reconstruction to the torch path too."""
     seq = _sequence(1, 1, torch.float64)
-    calls, chain = _spy(monkeypatch), _spy(monkeypatch, "ss_chain")
+    calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain"), _spy(monkeypatch, "ss_repair")
     _run(seq[:3], False, torch.float64)
-    assert not calls and not chain
+    assert not calls and not chain and not repair
     ss, allowed, free = _state(torch.float64, 7, d=2)
     assert ss._compiled(allowed, free)
     with torch.enable_grad():
@@ -221,3 +223,25 @@ def test_kernel_is_selected_per_module_switch(monkeypatch):
     for gb, cam, s in seq[:2]:
         ss.update(stream.next(gb, cam), s)
     assert len(calls) == 4 and supersample.kernels is kernels
+
+
+def test_grid_jitter_sequence_with_exact_half_weights(monkeypatch):
+    """The 2x2 grid (no in-quadrant jitter) with a still camera: every jitter change shifts the taps by
+    exactly half a pixel, so the chain's fetched reach sums hit CHAIN_MIN_WEIGHT exactly beside the
+    broken chains of a moving object, and the tents their zeros; still the torch path's bits."""
+    scene = default_scene(moving=True)
+    cam0 = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W, H)
+    outs = []
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            ss, stream, got = AmortizedSupersampler(dtype=torch.float32, quadrant_jitter=0.0), FrameStream(), []
+            for t in range(8):
+                cam = cam0.with_jitter(ss.next_jitter())
+                gb = scene.render(cam, 0.2 * t, prev=(cam0, 0.2 * (t - 1)), dtype=torch.float32)
+                got.append(ss.update(stream.next(gb, cam), shade(gb)[:, :1]))
+            outs.append(got)
+        finally:
+            kernels.set_enabled(old)
+    for r, g in zip(*outs):
+        assert torch.equal(r, g)

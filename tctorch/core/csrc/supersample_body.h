@@ -189,3 +189,48 @@ void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* re
         }
     }
 }
+
+/* AmortizedSupersampler._repair: an entry (b, j, y, x) whose chain broke (ok 0) in a buffer with some
+   intact chain (lenders[b 4 + j]) takes the displacement of its first 3x3 neighbour (4-neighbours first,
+   the order of the torch code) inside the image with an intact chain (ok, before any repair), the same id
+   code and a motion within tol in both components (|m_q - m_p| <= tol, false where not finite); fixed = 1
+   there (the caller ORs it into ok). disp (B, 4, 2, H, W) is repaired in place (only broken entries are
+   written, only intact ones read); ok, fixed (B, 4, H, W) uint8; ids (B, H, W); motion (B, 2, H, W);
+   rows [r0, r1) of the B H rows. */
+void SUF(ss_repair)(int64_t B, int64_t H, int64_t W, const uint8_t* restrict lenders, const T_* restrict ids,
+                    const T_* restrict motion, const uint8_t* restrict ok, double tol_d, T_* restrict disp,
+                    uint8_t* restrict fixed, int64_t r0, int64_t r1) {
+    static const int DY[8] = {-1, 0, 0, 1, -1, -1, 1, 1}, DX[8] = {0, -1, 1, 0, -1, 1, -1, 1};
+    const int64_t HW = H * W;
+    const T_ tol = (T_)tol_d;
+    (void)B;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const T_ *restrict id = ids + b * HW, *restrict mx = motion + b * 2 * HW, *restrict my = mx + HW;
+        for (int64_t j = 0; j < 4; ++j) {
+            const uint8_t* restrict okj = ok + (b * 4 + j) * HW;
+            uint8_t* restrict fx = fixed + (b * 4 + j) * HW + y * W;
+            T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+            if (!lenders[b * 4 + j]) {
+                for (int64_t x = 0; x < W; ++x) fx[x] = 0;
+                continue;
+            }
+            for (int64_t x = 0; x < W; ++x) {
+                const int64_t p = y * W + x;
+                fx[x] = 0;
+                if (okj[p]) continue;
+                for (int m = 0; m < 8; ++m) {
+                    const int64_t ny = y + DY[m], nx = x + DX[m];
+                    if (ny < 0 || ny >= H || nx < 0 || nx >= W) continue;
+                    const int64_t q = ny * W + nx;
+                    if (!okj[q] || !(id[q] == id[p])) continue;
+                    if (!(FABS_(mx[q] - mx[p]) <= tol) || !(FABS_(my[q] - my[p]) <= tol)) continue;
+                    dx[p] = dx[q];
+                    dy[p] = dy[q];
+                    fx[x] = 1;
+                    break;
+                }
+            }
+        }
+    }
+}
