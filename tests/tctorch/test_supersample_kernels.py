@@ -245,3 +245,41 @@ def test_grid_jitter_sequence_with_exact_half_weights(monkeypatch):
             kernels.set_enabled(old)
     for r, g in zip(*outs):
         assert torch.equal(r, g)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_chain_kernel_on_half_weights(isa, dtype):
+    """kernels.ss_chain against _chain's torch lines (the reference fetch, then the normalisation) on
+    taps of weights 1/2 and 1/4 and random reach: the fetched reach sums hit CHAIN_MIN_WEIGHT exactly."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it")
+    from tctorch.core.reproject import ReprojectionTaps, fetch
+    from tctorch.techniques.supersample import CHAIN_MIN_WEIGHT
+
+    g = torch.Generator().manual_seed(11)
+    b, h, w = 2, 9, 13
+    hw = h * w
+    index = torch.randint(0, hw, (b, 4, h, w), generator=g)
+    weight = torch.tensor([0.5, 0.5, 0.0, 0.0], dtype=dtype).view(1, 4, 1, 1).repeat(b, 1, h, w)
+    weight[:, :, ::2] = 0.25
+    tvalid = torch.rand(b, 1, h, w, generator=g) < 0.9
+    weight *= tvalid
+    valid = tvalid & (torch.rand(b, 1, h, w, generator=g) < 0.9)
+    disp = (torch.randn(b, 4, 2, h, w, generator=g) * 3).to(dtype)
+    reach = torch.rand(b, 4, 1, h, w, generator=g) < 0.6
+    motion = torch.randn(b, 2, h, w, generator=g).to(dtype)
+    hit = torch.rand(b, 1, h, w, generator=g) < 0.7
+    taps = ReprojectionTaps(index, weight, tvalid, torch.zeros(b, 2, h, w, dtype=dtype), False, (h, w))
+    old = kernels.set_enabled(False)
+    try:
+        packed = torch.cat([(disp * reach).view(b, 8, h, w), reach.view(b, 4, h, w).to(dtype)], 1)
+        got = fetch(packed, taps)
+    finally:
+        kernels.set_enabled(old)
+    wsum = got[:, 8:].view(b, 4, 1, h, w)
+    ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
+    want = (got[:, :8].view(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None]).masked_fill(~ok, 0.0)
+    assert int((wsum == CHAIN_MIN_WEIGHT).sum()) > 10
+    out, out_ok, intact = torch.empty_like(disp), torch.empty_like(reach), torch.empty_like(reach)
+    kernels.ss_chain(index, weight, tvalid, valid, disp, reach, motion, hit, CHAIN_MIN_WEIGHT, out, out_ok, intact)
+    assert torch.equal(out_ok, ok) and torch.equal(intact, ok & hit[:, None]) and torch.equal(out, want)
