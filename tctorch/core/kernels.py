@@ -102,7 +102,7 @@ def _signatures() -> dict:
         sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
-        sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 8 + [dbl, vp, vp, vp, i64, i64], None)
+        sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
@@ -525,23 +525,29 @@ def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, all
          float(min_weight), float(unwritten), address(out), address(valid.view(torch.uint8)))
 
 
-def ss_chain(index, weight, tvalid, valid, disp, reach, motion, hit, chain_min: float, disp_out, reach_out,
-             intact) -> None:
+def ss_chain(taps, taps_b, coords, jitter, limits, edge: float, disp, reach, motion, hit, chain_min: float,
+             disp_out, reach_out, intact, valid_out) -> None:
     """The chain step of ``tctorch.techniques.supersample.AmortizedSupersampler._chain`` after its taps
-    (``ss_chain`` in csrc/supersample_body.h): the four buffers' displacements ``disp`` (B, 4, 2, H, W),
-    pixels, and ``reach`` (B, 4, 1, H, W) bool read through the taps ``index`` (B, K, H, W) int64,
-    ``weight`` (B, K, H, W) and ``tvalid`` (B, 1, H, W) bool (``fetch`` of the reachable ones,
-    normalised), where ``valid`` (B, 1, H, W) bool and the fetched reach >= ``chain_min``; plus ``motion``
-    (B, 2, H, W). Fills ``disp_out``, ``reach_out`` and ``intact`` (``reach_out`` & ``hit`` (B, 1, H, W)
-    bool), none of them an input. Floats of one float32 / float64 dtype, all contiguous on the CPU."""
+    (``ss_chain`` in csrc/supersample_body.h). ``taps`` = ``(index (B, K, H, W) int64, weight
+    (B, K, H, W), valid (B, 1, H, W) bool)``, at the pixels where ``hit`` (B, 1, H, W) bool, else the
+    set ``taps_b`` (None: ``taps`` everywhere); ``valid_out`` (B, 1, H, W) bool = their valid and, with
+    ``coords`` (B, 2, H, W) (``taps``' coordinates; None: no test), ``-edge <= coords + jitter <=
+    limits + edge`` (``jitter``, ``limits``: (x, y) pixels). The four buffers' displacements ``disp``
+    (B, 4, 2, H, W), pixels, and ``reach`` (B, 4, 1, H, W) bool are read through the taps (``fetch`` of
+    the reachable ones, normalised), where ``valid_out`` and the fetched reach >= ``chain_min``; plus
+    ``motion`` (B, 2, H, W). Fills ``disp_out``, ``reach_out`` and ``intact`` (``reach_out`` & ``hit``),
+    none of them an input. Floats of one float32 / float64 dtype, all contiguous on the CPU."""
+    index, weight, tvalid = taps
     b, k, h, w = index.shape
+    ib, wb, vb = (None, None, None) if taps_b is None else taps_b
 
     def u8(t):
-        return address(t.view(torch.uint8))
+        return None if t is None else address(t.view(torch.uint8))
 
     _run(_LIBRARY.function("ss_chain_" + _suffix(disp.dtype)), b * h, b, h, w, k, address(index), address(weight),
-         u8(tvalid), u8(valid), address(disp), u8(reach), address(motion), u8(hit), float(chain_min),
-         address(disp_out), u8(reach_out), u8(intact))
+         u8(tvalid), address(ib), address(wb), u8(vb), address(coords), float(jitter[0]), float(jitter[1]),
+         float(limits[0]), float(limits[1]), float(edge), address(disp), u8(reach), address(motion), u8(hit),
+         float(chain_min), address(disp_out), u8(reach_out), u8(intact), u8(valid_out))
 
 
 def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:

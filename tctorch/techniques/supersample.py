@@ -102,6 +102,7 @@ from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+from .shadows import _dilate3
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -495,10 +496,14 @@ class AmortizedSupersampler(TemporalTechnique):
             cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
             prev_bg = GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32))
             taps_bg = reprojection_taps(cur, prev_bg, bg_rs)
-            if not (taps.identity or taps_bg.identity):
-                # one set of taps, each pixel's own: one fetch instead of two (the same values)
-                taps = _select_taps(g.hit, taps, taps_bg)
-                taps_bg = None
+        two = taps_bg is not None and not (taps.identity or taps_bg.identity)
+        if not taps.identity and (taps_bg is None or two) and taps.coords.dtype == self.dtype \
+                and self._compiled(motion, g.hit, taps.weight, None if taps_bg is None else taps_bg.weight):
+            return self._chain_compiled(taps, taps_bg, prev.shape, g.hit, ids, motion)
+        if two:
+            # one set of taps, each pixel's own: one fetch instead of two (the same values)
+            taps = _select_taps(g.hit, taps, taps_bg)
+            taps_bg = None
         valid = taps.valid if taps_bg is None else torch.where(g.hit, taps.valid, taps_bg.valid)
         if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
             # the taps are in the previous frame's jittered pixel grid; its image spans the
@@ -507,19 +512,6 @@ class AmortizedSupersampler(TemporalTechnique):
             q = taps.coords + self._prev_jitter.view(1, 2, 1, 1)
             lim = torch.tensor([pw, ph], dtype=q.dtype, device=q.device).view(1, 2, 1, 1)
             valid = valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
-        if taps_bg is None and not taps.identity and self._compiled(motion, g.hit, taps.weight, valid):
-            # the fetch and the normalisation below in one pass, into the other of two state buffers
-            disp, ok = self._scratch("chain disp", self._disp.shape, self.dtype), \
-                self._scratch("chain reach", self._reach.shape, torch.bool)
-            intact = torch.empty_like(ok)
-            kernels.ss_chain(taps.index.contiguous(), taps.weight.to(self.dtype).contiguous(), taps.valid.contiguous(),
-                             valid.contiguous(), self._disp, self._reach, motion.contiguous(), g.hit.contiguous(),
-                             CHAIN_MIN_WEIGHT, disp, ok, intact)
-            self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
-            self._disp, self._reach, self._intact = disp, ok, intact
-            if not bool(ok.all()):
-                self._repair(disp, ok, ids, motion)
-            return valid
         # normalised convolution: the displacement is read from the reachable taps only
         packed = self._scratch("packed", (b, 12, h, w), self.dtype)
         torch.mul(self._disp, self._reach, out=packed[:, :8].view(b, 4, 2, h, w))
@@ -534,6 +526,30 @@ class AmortizedSupersampler(TemporalTechnique):
         disp += motion[:, None]
         disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
+        if not bool(ok.all()):
+            self._repair(disp, ok, ids, motion)
+        return valid
+
+    def _chain_compiled(self, taps: ReprojectionTaps, taps_bg: ReprojectionTaps | None, prev_shape: tuple,
+                        hit: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """:meth:`_chain` after its taps (non-identity; ``taps_bg`` the background pixels' or None) in one
+        compiled pass (:func:`tctorch.core.kernels.ss_chain`: the taps' selection, the outside test, the
+        fetch and the normalisation), into the other of two state buffers; then the repair."""
+        b, _, h, w = self.shape
+        _, ph, pw = prev_shape
+        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
+        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
+        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+
+        def parts(t):
+            return t.index.contiguous(), t.weight.to(self.dtype).contiguous(), t.valid.contiguous()
+
+        coords = taps.coords.contiguous() if self.settings.reproject.outside else None
+        kernels.ss_chain(parts(taps), None if taps_bg is None else parts(taps_bg), coords, self._prev_jitter.tolist(),
+                         (pw, ph), EDGE_SLACK, self._disp, self._reach, motion.contiguous(), hit.contiguous(),
+                         CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
+        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+        self._disp, self._reach, self._intact = disp, ok, intact
         if not bool(ok.all()):
             self._repair(disp, ok, ids, motion)
         return valid
@@ -597,7 +613,7 @@ class AmortizedSupersampler(TemporalTechnique):
         b, c, h, w = self.shape
         hw = h * w
         bg = ~hit
-        near = torch.nn.functional.max_pool2d(hit.to(self.dtype), 3, 1, 1) > 0  # a hit in the 3x3 window
+        near = _dilate3(hit)  # a hit in the 3x3 window
         px = (bg & near).view(-1).nonzero()[:, 0]
         if px.numel() == 0:
             return

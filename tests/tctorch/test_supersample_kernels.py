@@ -17,7 +17,7 @@ from tctorch.core.frame import FrameStream
 from tctorch.techniques import supersample
 from tctorch.techniques.supersample import NO_ID, AmortizedSupersampler
 
-from analytic import camera_at, default_scene
+from analytic import AnalyticScene, Plane, camera_at, default_scene
 
 W, H = 48, 40
 FRAMES = 7
@@ -59,7 +59,8 @@ def _sequence(b: int, c: int, dtype):
     the image edge; rendered with the supersampler's jitter schedule."""
     key = (b, c, dtype)
     if key not in _FRAMES:
-        scene = default_scene(moving=True)
+        full = default_scene(moving=True)  # without its back wall: background above the horizon
+        scene = AnalyticScene([o for o in full.objects if not (isinstance(o, Plane) and o.object_id == 1)])
         cams = [lambda t: camera_at((0.05 * t, -0.5, 0.03 * t), (0.0, 0.5, 6.0), W, H),
                 lambda t: camera_at((-0.4, -0.6 - 0.03 * t, 0.04 * t), (0.3, 0.5, 6.0), W, H)][:b]
 
@@ -122,6 +123,13 @@ def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
         return a
 
     monkeypatch.setattr(AmortizedSupersampler, "_allowed_codes", allowed)
+    real_chain = AmortizedSupersampler._chain_compiled
+
+    def chain(self, taps, taps_bg, *a):
+        seen["two sets"] = seen.get("two sets", 0) + (taps_bg is not None)
+        return real_chain(self, taps, taps_bg, *a)
+
+    monkeypatch.setattr(AmortizedSupersampler, "_chain_compiled", chain)
     ref, ref_buf = _run(seq, False, dtype)
     calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain"), _spy(monkeypatch, "ss_repair")
     got, got_buf = _run(seq, True, dtype, probe)
@@ -133,6 +141,7 @@ def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
         assert torch.equal(r, g) and torch.equal(rv, gv)
     assert torch.equal(ref_buf, got_buf)
     assert seen["d"] > 1 and seen["broken"] > 0 and seen["edge"] > 0  # the sequence exercises them
+    assert seen["two sets"] == FRAMES - 1  # hits and background chain over their own taps
     assert not bool(got[-1][1].all()) and bool(got[-1][1].any())  # disocclusions and history both
 
 
@@ -249,29 +258,42 @@ def test_grid_jitter_sequence_with_exact_half_weights(monkeypatch):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_chain_kernel_on_half_weights(isa, dtype):
-    """kernels.ss_chain against _chain's torch lines (the reference fetch, then the normalisation) on
-    taps of weights 1/2 and 1/4 and random reach: the fetched reach sums hit CHAIN_MIN_WEIGHT exactly."""
+    """kernels.ss_chain against _chain's torch lines (_select_taps, the outside test, the reference fetch,
+    the normalisation) on two tap sets of weights 1/2 and 1/4, random reach and coordinates around the
+    image edge: the fetched reach sums hit CHAIN_MIN_WEIGHT exactly, the edge test cuts some taps."""
     if isa == "avx512":
         pytest.skip("AVX-512 is exercised where the CPU has it")
     from tctorch.core.reproject import ReprojectionTaps, fetch
-    from tctorch.techniques.supersample import CHAIN_MIN_WEIGHT
+    from tctorch.techniques.supersample import CHAIN_MIN_WEIGHT, EDGE_SLACK, _select_taps
 
     g = torch.Generator().manual_seed(11)
     b, h, w = 2, 9, 13
     hw = h * w
-    index = torch.randint(0, hw, (b, 4, h, w), generator=g)
-    weight = torch.tensor([0.5, 0.5, 0.0, 0.0], dtype=dtype).view(1, 4, 1, 1).repeat(b, 1, h, w)
-    weight[:, :, ::2] = 0.25
-    tvalid = torch.rand(b, 1, h, w, generator=g) < 0.9
-    weight *= tvalid
-    valid = tvalid & (torch.rand(b, 1, h, w, generator=g) < 0.9)
+
+    def tap_set():
+        index = torch.randint(0, hw, (b, 4, h, w), generator=g)
+        weight = torch.tensor([0.5, 0.5, 0.0, 0.0], dtype=dtype).view(1, 4, 1, 1).repeat(b, 1, h, w)
+        weight[:, :, ::2] = 0.25
+        tvalid = torch.rand(b, 1, h, w, generator=g) < 0.9
+        return index, weight * tvalid, tvalid
+
+    a, bg = tap_set(), tap_set()
+    coords = torch.rand(b, 2, h, w, generator=g).to(dtype) * torch.tensor([w + 1.0, h + 1.0], dtype=dtype).view(
+        1, 2, 1, 1) - 0.5
+    coords[0, 0, 0, :3] = torch.tensor([-0.1 - EDGE_SLACK, w + 0.1 + EDGE_SLACK, w + 0.1 + EDGE_SLACK / 2], dtype=dtype)
+    jitter = torch.tensor([-0.1, 0.1], dtype=dtype)
     disp = (torch.randn(b, 4, 2, h, w, generator=g) * 3).to(dtype)
     reach = torch.rand(b, 4, 1, h, w, generator=g) < 0.6
     motion = torch.randn(b, 2, h, w, generator=g).to(dtype)
     hit = torch.rand(b, 1, h, w, generator=g) < 0.7
-    taps = ReprojectionTaps(index, weight, tvalid, torch.zeros(b, 2, h, w, dtype=dtype), False, (h, w))
     old = kernels.set_enabled(False)
     try:
+        zero = torch.zeros(b, 2, h, w, dtype=dtype)
+        taps = _select_taps(hit, ReprojectionTaps(*(t.clone() for t in a), coords, False, (h, w)),
+                            ReprojectionTaps(*bg, zero, False, (h, w)))
+        q = coords + jitter.view(1, 2, 1, 1)
+        lim = torch.tensor([w, h], dtype=dtype).view(1, 2, 1, 1)
+        valid = taps.valid & ((q >= -EDGE_SLACK) & (q <= lim + EDGE_SLACK)).all(1, keepdim=True)
         packed = torch.cat([(disp * reach).view(b, 8, h, w), reach.view(b, 4, h, w).to(dtype)], 1)
         got = fetch(packed, taps)
     finally:
@@ -279,7 +301,10 @@ def test_chain_kernel_on_half_weights(isa, dtype):
     wsum = got[:, 8:].view(b, 4, 1, h, w)
     ok = (wsum >= CHAIN_MIN_WEIGHT) & valid[:, None]
     want = (got[:, :8].view(b, 4, 2, h, w) / torch.where(ok, wsum, 1.0) + motion[:, None]).masked_fill(~ok, 0.0)
-    assert int((wsum == CHAIN_MIN_WEIGHT).sum()) > 10
+    assert int((wsum == CHAIN_MIN_WEIGHT).sum()) > 10 and not bool((valid == taps.valid).all())
     out, out_ok, intact = torch.empty_like(disp), torch.empty_like(reach), torch.empty_like(reach)
-    kernels.ss_chain(index, weight, tvalid, valid, disp, reach, motion, hit, CHAIN_MIN_WEIGHT, out, out_ok, intact)
-    assert torch.equal(out_ok, ok) and torch.equal(intact, ok & hit[:, None]) and torch.equal(out, want)
+    got_valid = torch.empty_like(valid)
+    kernels.ss_chain(a, bg, coords, jitter.tolist(), (w, h), EDGE_SLACK, disp, reach, motion, hit, CHAIN_MIN_WEIGHT,
+                     out, out_ok, intact, got_valid)
+    assert torch.equal(got_valid, valid) and torch.equal(out_ok, ok) and torch.equal(intact, ok & hit[:, None])
+    assert torch.equal(out, want)

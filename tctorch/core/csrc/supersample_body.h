@@ -129,41 +129,74 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
     }
 }
 
-/* The chain step of AmortizedSupersampler._chain after the taps: every buffer j's displacement and
-   reachability read through the taps (index (B, K, H, W) int64 into a (H, W) plane, weight (B, K, H, W),
-   tvalid (B, H, W) uint8: tctorch.core.reproject.fetch of the packed (disp * reach, reach) planes, the
-   sums over the taps in their order, 0 where tvalid is 0), then, as the torch code does,
+/* The chain step of AmortizedSupersampler._chain after the taps. The taps of each pixel: set a (index
+   (B, K, H, W) int64 into a (H, W) plane, weight (B, K, H, W), tvalid (B, H, W) uint8) where hit, else
+   set b (index_b, weight_b, tvalid_b; NULL: set a everywhere), as _select_taps picks them; valid = their
+   tvalid and, with coords (B, 2, H, W) the taps' coordinates of set a (NULL: no test), the outside test
+   lo <= coords + (jx, jy) <= (limx, limy) in both components. Then every buffer j's displacement and
+   reachability read through the taps (tctorch.core.reproject.fetch of the packed (disp * reach, reach)
+   planes, the sums over the taps in their order, 0 where tvalid is 0), and as the torch code does,
      wsum  = the fetched reach,  ok = (wsum >= chain_min) & valid,
      disp' = ok ? fetched disp / wsum + motion : 0,  reach' = ok,  intact = ok & hit;
-   disp (B, 4, 2, H, W) and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), valid and hit
-   (B, H, W) uint8; writes disp_out, reach_out, intact (not the inputs), rows [r0, r1) of the B H rows. */
+   disp (B, 4, 2, H, W) and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), hit
+   (B, H, W) uint8; writes disp_out, reach_out, intact (not the inputs) and valid_out (B, H, W) uint8,
+   rows [r0, r1) of the B H rows. */
 void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* restrict index,
-                   const T_* restrict weight, const uint8_t* restrict tvalid, const uint8_t* restrict valid,
+                   const T_* restrict weight, const uint8_t* restrict tvalid, const int64_t* restrict index_b,
+                   const T_* restrict weight_b, const uint8_t* restrict tvalid_b, const T_* restrict coords,
+                   double jx_d, double jy_d, double limx_d, double limy_d, double edge_d,
                    const T_* restrict disp, const uint8_t* restrict reach, const T_* restrict motion,
                    const uint8_t* restrict hit, double chain_min_d, T_* restrict disp_out,
-                   uint8_t* restrict reach_out, uint8_t* restrict intact, int64_t r0, int64_t r1) {
+                   uint8_t* restrict reach_out, uint8_t* restrict intact, uint8_t* restrict valid_out, int64_t r0,
+                   int64_t r1) {
     const int64_t HW = H * W;
     const T_ chain_min = (T_)chain_min_d, zero = 0, one = 1;
+    const T_ jx = (T_)jx_d, jy = (T_)jy_d, lo = -(T_)edge_d, limx = (T_)limx_d + (T_)edge_d,
+             limy = (T_)limy_d + (T_)edge_d;
     (void)B;
     int32_t q[4][SS_CHUNK];
-    T_ gx[SS_CHUNK], gy[SS_CHUNK], gr[SS_CHUNK];
+    T_ ws[4][SS_CHUNK], gx[SS_CHUNK], gy[SS_CHUNK], gr[SS_CHUNK];
+    uint8_t tv[SS_CHUNK], va[SS_CHUNK];
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, y = r % H;
         for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
             const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
             const int64_t p0 = y * W + x0;
+            const uint8_t* restrict hi = hit + b * HW + p0;
             for (int k = 0; k < K; ++k) {
                 const int64_t* restrict ix = index + (b * K + k) * HW + p0;
-                for (int i = 0; i < n; ++i) q[k][i] = (int32_t)ix[i];
+                const T_* restrict wt = weight + (b * K + k) * HW + p0;
+                if (index_b) {
+                    const int64_t* restrict jb = index_b + (b * K + k) * HW + p0;
+                    const T_* restrict wb = weight_b + (b * K + k) * HW + p0;
+                    for (int i = 0; i < n; ++i) {
+                        q[k][i] = (int32_t)(hi[i] ? ix[i] : jb[i]);
+                        ws[k][i] = hi[i] ? wt[i] : wb[i];
+                    }
+                } else
+                    for (int i = 0; i < n; ++i) {
+                        q[k][i] = (int32_t)ix[i];
+                        ws[k][i] = wt[i];
+                    }
             }
-            const uint8_t *restrict tv = tvalid + b * HW + p0, *restrict va = valid + b * HW + p0;
-            const uint8_t* restrict hi = hit + b * HW + p0;
+            const uint8_t *restrict ta = tvalid + b * HW + p0, *restrict tb = tvalid_b ? tvalid_b + b * HW + p0 : ta;
+            for (int i = 0; i < n; ++i) tv[i] = hi[i] ? ta[i] : tb[i];
+            if (coords) {
+                const T_ *restrict cx = coords + b * 2 * HW + p0, *restrict cy = cx + HW;
+                for (int i = 0; i < n; ++i) {
+                    const T_ qx = cx[i] + jx, qy = cy[i] + jy;
+                    va[i] = (uint8_t)(tv[i] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
+                }
+            } else
+                for (int i = 0; i < n; ++i) va[i] = tv[i];
+            uint8_t* restrict vo = valid_out + b * HW + p0;
+            for (int i = 0; i < n; ++i) vo[i] = va[i];
             const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
             for (int64_t j = 0; j < 4; ++j) {
                 const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
                 const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
                 for (int k = 0; k < K; ++k) {
-                    const T_* restrict wt = weight + (b * K + k) * HW + p0;
+                    const T_* restrict wt = ws[k];
                     const int32_t* restrict qk = q[k];
                     for (int i = 0; i < n; ++i) {
                         const T_ rr = (T_)rj[qk[i]], w = wt[i];
