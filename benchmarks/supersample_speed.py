@@ -33,16 +33,16 @@ size); peak RSS added at 1080p 3552 -> 458 MiB. At 160x120 amortized render + sh
 triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.core.reproject),
 the signal bound and tctorch.core.accumulate.accumulate ~15 %.
 
-Compiled passes (issue 17 item 5; 2026-12-17, AMD EPYC AVX2, shared 2-core machine at load 2-3.5,
+Compiled passes (issue 17 item 5; 2026-12-17, AMD EPYC AVX2, shared 2-core machine at load 1-2.6,
 ``--rev 362d86f`` = the torch path of the same algorithm, ``--name supersample_speed_compiled_t1`` /
-``_t2``): the tent reconstructions, the chain's fetch + normalisation and the chain repair as compiled
-passes (tctorch/core/csrc/supersample_body.h), outputs identical (max |old - new| 0 at every size).
-1 thread: 160x120 33.1 -> 25.6 ms, 640x480 310 -> 209 ms, 1080p 2.14 -> 1.44 s; 2 threads: 34.0 ->
-26.6 ms, 327 -> 186 ms, 1.74 -> 0.75 s. What is left at 1080p, 2 threads (of ~680 ms in the
-breakdown): the chain 248 ms (most of it the two sets of compiled reprojection taps of
-tctorch.core.reproject), the two reconstructions 153 ms, the signal bound 105 ms and accumulate 60 ms
-(torch), the silhouette cover 54 ms and the allowed codes 26 ms (torch, sparse). The issue's target
-(<= 150 ms at 1080p on 2 threads) is not met.
+``_t2``): the tent reconstructions, the chain step after its taps (tap selection, outside test, fetch,
+normalisation) and the chain repair as compiled passes (tctorch/core/csrc/supersample_body.h), the
+cover's 3x3 window by shifted ORs; outputs identical (max |old - new| 0 at every size). 1 thread:
+160x120 32.6 -> 26.7 ms, 640x480 353 -> 192 ms, 1080p 2.37 -> 1.20 s; 2 threads: 28.0 -> 22.7 ms,
+282 -> 156 ms, 1.79 -> 0.81 s. What is left at 1080p, 2 threads (of ~660 ms in the breakdown): the
+chain 252 ms (most of it the two sets of compiled reprojection taps of tctorch.core.reproject), the two
+reconstructions 155 ms, the signal bound 109 ms and accumulate 74 ms (torch), the allowed codes 30 ms
+and the cover 15 ms (torch, sparse). The issue's target (<= 150 ms at 1080p on 2 threads) is not met.
 
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """

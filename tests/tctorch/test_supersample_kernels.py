@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_ssao import _one_thread  # noqa: F401 (an autouse fixture: one thread, the band split is tested below)
 from test_supersample import allocated, random_state, shade
 
 from tctorch import Camera
@@ -27,15 +28,6 @@ FRAMES = 7
 def _built():
     if not kernels.available():
         pytest.skip("the compiled kernels are not built")
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # the band split must not change a bit; one thread keeps the tests' own cost small
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _spy(monkeypatch, name="ss_reconstruct"):
