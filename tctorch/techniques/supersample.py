@@ -50,10 +50,11 @@ Disocclusions show the current sample (or the entries of the objects around them
 Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the bulk of an
 update. On CPU tensors without gradients (and the compiled kernels built and switched on,
 :func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
-(:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so is the chain's
-fetch and normalisation after its taps (:func:`tctorch.core.kernels.ss_chain`) and the repair
-of broken chains (:func:`tctorch.core.kernels.ss_repair`); they follow the
-torch code operation by operation and give its bits. The torch path stays the reference and the
+(:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so are the chain
+step after its taps (:func:`tctorch.core.kernels.ss_chain`: the hit / background tap selection, the
+outside test, the fetch and the normalisation) and the repair of broken chains
+(:func:`tctorch.core.kernels.ss_repair`); they follow the torch code operation by operation and
+give its bits. The torch path stays the reference and the
 fallback (other devices, gradients, ``kernels.set_enabled(False)``, ``TCTORCH_NATIVE=0``): its
 reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
