@@ -33,6 +33,17 @@ size); peak RSS added at 1080p 3552 -> 458 MiB. At 160x120 amortized render + sh
 triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.core.reproject),
 the signal bound and tctorch.core.accumulate.accumulate ~15 %.
 
+Compiled passes (issue 17 item 5; 2026-12-17, AMD EPYC AVX2, shared 2-core machine at load 1-2.6,
+``--rev 362d86f`` = the torch path of the same algorithm, ``--name supersample_speed_compiled_t1`` /
+``_t2``): the tent reconstructions, the chain step after its taps (tap selection, outside test, fetch,
+normalisation) and the chain repair as compiled passes (tctorch/core/csrc/supersample_body.h), the
+cover's 3x3 window by shifted ORs; outputs identical (max |old - new| 0 at every size). 1 thread:
+160x120 32.6 -> 26.7 ms, 640x480 353 -> 192 ms, 1080p 2.37 -> 1.20 s; 2 threads: 28.0 -> 22.7 ms,
+282 -> 156 ms, 1.79 -> 0.81 s. What is left at 1080p, 2 threads (of ~660 ms in the breakdown): the
+chain 252 ms (most of it the two sets of compiled reprojection taps of tctorch.core.reproject), the two
+reconstructions 155 ms, the signal bound 109 ms and accumulate 74 ms (torch), the allowed codes 30 ms
+and the cover 15 ms (torch, sparse). The issue's target (<= 150 ms at 1080p on 2 threads) is not met.
+
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
 
@@ -56,6 +67,7 @@ from benchmarks import supersample as bench
 from benchmarks.common import figure_path, machine_info, skip, write_result
 from data_gen.raycast import Renderer
 from data_gen.scenes import get_scene
+from tctorch.core import kernels, native
 from tctorch.core.frame import FrameStream, TemporalTechnique
 from tctorch.core.gbuffer import GBuffer
 from tctorch.techniques import supersample as current
@@ -66,7 +78,8 @@ FULL = ((160, 120, 24, 15), (640, 480, 12, 4), (1920, 1080, 6, 2))  # width, hei
 QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
 RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
 SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
-PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha")  # methods timed in the breakdown (not nested)
+PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover")  # methods timed in the breakdown
+#                                                                                (not nested)
 FUNCTIONS = ("accumulate",)  # module functions timed in the breakdown
 
 
@@ -307,7 +320,8 @@ def run(args) -> dict:
               flush=True)
         out.append(row)
     result = dict(rev=args.rev, sizes=out, machine=machine_info(),
-                  config=dict(quick=args.quick, shader="fbm", scene="orbit", threads=torch.get_num_threads()))
+                  config=dict(quick=args.quick, shader="fbm", scene="orbit", threads=torch.get_num_threads(),
+                              compiled_kernels=kernels.enabled(), kernel_isa=native.isa()))
     small = next((r for r in out if (r["width"], r["height"]) == (160, 120)), None)
     if small is not None:
         cost = shading_cost(args.threads)

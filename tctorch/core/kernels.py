@@ -1,8 +1,10 @@
 """Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
 the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, the joint
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
-loop (:func:`ssao_occluded`) and temporal SSAO's invalidation loop and convergence filter
-(:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``).
+loop (:func:`ssao_occluded`), temporal SSAO's invalidation loop and convergence filter
+(:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
+amortized supersampler's tent reconstruction, chain step and chain repair (:func:`ss_reconstruct`,
+:func:`ss_chain`, :func:`ss_repair`; csrc ``supersample_body.h``).
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA
@@ -40,6 +42,7 @@ __all__ = [
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
+__all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
 
 
 def _args_struct(ctype):
@@ -103,6 +106,9 @@ def _signatures() -> dict:
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
+        sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
+        sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
+        sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -540,6 +546,66 @@ def lod_combine(sample, coords, noise, tile, texels_per_unit: float, ids, prev_d
          address(prev_depth), address(depth), address(buf), ap, k, address(index), address(weight),
          address(None if valid is None else valid.view(torch.uint8)), int(by_id), address(table), address(other),
          float(grow), float(far), address(out), address(new_buf))
+
+
+def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, allowed, targets, offsets, buffers,
+                   min_weight: float, unwritten: float, out, valid) -> None:
+    """The tent reconstruction of ``tctorch.techniques.supersample.AmortizedSupersampler._reconstruct``
+    (``ss_reconstruct`` in csrc/supersample_body.h): fill ``out`` (channels, B, T, H, W) and ``valid``
+    (B, T, H, W) bool.
+
+    ``fields`` (F, B, 4, H + 2, W + 2) the buffers' planes, of which the first ``channels`` fields are
+    read, ``codes`` (B, 4, H + 2, W + 2) the id-code plane; ``centres`` (2, H, W) the pixel centres;
+    ``disp`` (B, 4, 2, H, W) the displacements, pixels; ``reach`` and ``free`` (B, 4, 1, H, W) bool
+    (``free`` None: none); ``allowed`` (B, D, H, W) the allowed id codes; ``targets`` (T, 2) and
+    ``offsets`` (K, 2) the sub-pixel offsets (pixels) of the targets and of the K <= 4 buffers
+    ``buffers`` (K,) int64. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    _, b, _, ph, pw = fields.shape
+    h, w = ph - 2, pw - 2
+    t, k, d = targets.shape[0], buffers.shape[0], allowed.shape[1]
+    fp = None if free is None else address(free.view(torch.uint8))
+    _run(_LIBRARY.function("ss_reconstruct_" + _suffix(fields.dtype)), b * h, b, h, w, t, k, int(channels), d,
+         address(fields), fields[0].numel(), address(codes), address(centres), address(disp),
+         address(reach.view(torch.uint8)), fp, address(allowed), address(targets), address(offsets), address(buffers),
+         float(min_weight), float(unwritten), address(out), address(valid.view(torch.uint8)))
+
+
+def ss_chain(taps, taps_b, coords, jitter, limits, edge: float, disp, reach, motion, hit, chain_min: float,
+             disp_out, reach_out, intact, valid_out) -> None:
+    """The chain step of ``tctorch.techniques.supersample.AmortizedSupersampler._chain`` after its taps
+    (``ss_chain`` in csrc/supersample_body.h). ``taps`` = ``(index (B, K, H, W) int64, weight
+    (B, K, H, W), valid (B, 1, H, W) bool)``, at the pixels where ``hit`` (B, 1, H, W) bool, else the
+    set ``taps_b`` (None: ``taps`` everywhere); ``valid_out`` (B, 1, H, W) bool = their valid and, with
+    ``coords`` (B, 2, H, W) (``taps``' coordinates; None: no test), ``-edge <= coords + jitter <=
+    limits + edge`` (``jitter``, ``limits``: (x, y) pixels). The four buffers' displacements ``disp``
+    (B, 4, 2, H, W), pixels, and ``reach`` (B, 4, 1, H, W) bool are read through the taps (``fetch`` of
+    the reachable ones, normalised), where ``valid_out`` and the fetched reach >= ``chain_min``; plus
+    ``motion`` (B, 2, H, W). Fills ``disp_out``, ``reach_out`` and ``intact`` (``reach_out`` & ``hit``),
+    none of them an input. Floats of one float32 / float64 dtype, all contiguous on the CPU."""
+    index, weight, tvalid = taps
+    b, k, h, w = index.shape
+    ib, wb, vb = (None, None, None) if taps_b is None else taps_b
+
+    def u8(t):
+        return None if t is None else address(t.view(torch.uint8))
+
+    _run(_LIBRARY.function("ss_chain_" + _suffix(disp.dtype)), b * h, b, h, w, k, address(index), address(weight),
+         u8(tvalid), address(ib), address(wb), u8(vb), address(coords), float(jitter[0]), float(jitter[1]),
+         float(limits[0]), float(limits[1]), float(edge), address(disp), u8(reach), address(motion), u8(hit),
+         float(chain_min), address(disp_out), u8(reach_out), u8(intact), u8(valid_out))
+
+
+def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
+    """``tctorch.techniques.supersample.AmortizedSupersampler._repair`` (``ss_repair`` in
+    csrc/supersample_body.h): the broken chains (``ok`` (B, 4, 1, H, W) bool False) of the buffers with
+    ``lenders`` (B, 4) bool take the displacement of their first 3x3 neighbour with an intact chain, the
+    same id code (``ids`` (B, 1, H, W)) and a motion (``motion`` (B, 2, H, W), pixels) within ``tol``;
+    ``disp`` (B, 4, 2, H, W) is repaired in place, ``fixed`` (B, 4, 1, H, W) bool says where. Floats of
+    one float32 / float64 dtype, all contiguous on the CPU, ``fixed`` not ``ok``."""
+    b, _, h, w = ids.shape
+    _run(_LIBRARY.function("ss_repair_" + _suffix(disp.dtype)), b * h, b, h, w,
+         address(lenders.view(torch.uint8)), address(ids), address(motion), address(ok.view(torch.uint8)),
+         float(tol), address(disp), address(fixed.view(torch.uint8)))
 
 
 def enabled() -> bool:

@@ -48,11 +48,18 @@ nothing held still and little in motion.
 Disocclusions show the current sample (or the entries of the objects around them).
 
 Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the bulk of an
-update, so they run in row bands over work tensors kept by the instance (with the chain's,
+update. On CPU tensors without gradients (and the compiled kernels built and switched on,
+:func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
+(:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so are the chain
+step after its taps (:func:`tctorch.core.kernels.ss_chain`: the hit / background tap selection, the
+outside test, the fetch and the normalisation) and the repair of broken chains
+(:func:`tctorch.core.kernels.ss_repair`); they follow the torch code operation by operation and
+give its bits. The torch path stays the reference and the
+fallback (other devices, gradients, ``kernels.set_enabled(False)``, ``TCTORCH_NATIVE=0``): its
+reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
-the other three buffers) and test each pixel's distinct allowed ids (nearly always one); broken
-chains and mixed
-neighbourhoods are few and handled at those pixels only.
+the other three buffers) and test each pixel's distinct allowed ids (nearly always one). Broken
+chains and mixed neighbourhoods are few and handled at those pixels only.
 
 API summary (images ``(B, C, H, W)``; the renderer is the caller's):
 
@@ -88,6 +95,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from ..core import kernels
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
@@ -95,6 +103,7 @@ from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+from .shadows import _dilate3
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -329,7 +338,7 @@ class AmortizedSupersampler(TemporalTechnique):
         self._disp = torch.zeros(b, 4, 2, h, w, **z)
         self._reach = torch.zeros(b, 4, 1, h, w, dtype=torch.bool, device=device)
         centres = pixel_grid(h, w, self.dtype, device).permute(2, 0, 1)  # (2, H, W) pixel centres
-        self._centres = centres[None]
+        self._centres = centres[None].contiguous()  # (1, 2, H, W), as the compiled reconstruction reads it
         self._offsets = torch.tensor(SUBPIXEL_OFFSETS, **z)  # (4, 2)
         self._work: dict[str, torch.Tensor] = {}  # see _scratch
         self._reset_history()
@@ -488,10 +497,14 @@ class AmortizedSupersampler(TemporalTechnique):
             cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
             prev_bg = GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32))
             taps_bg = reprojection_taps(cur, prev_bg, bg_rs)
-            if not (taps.identity or taps_bg.identity):
-                # one set of taps, each pixel's own: one fetch instead of two (the same values)
-                taps = _select_taps(g.hit, taps, taps_bg)
-                taps_bg = None
+        two = taps_bg is not None and not (taps.identity or taps_bg.identity)
+        if not taps.identity and (taps_bg is None or two) and taps.coords.dtype == self.dtype \
+                and self._compiled(motion, g.hit, taps.weight, None if taps_bg is None else taps_bg.weight):
+            return self._chain_compiled(taps, taps_bg, prev.shape, g.hit, ids, motion)
+        if two:
+            # one set of taps, each pixel's own: one fetch instead of two (the same values)
+            taps = _select_taps(g.hit, taps, taps_bg)
+            taps_bg = None
         valid = taps.valid if taps_bg is None else torch.where(g.hit, taps.valid, taps_bg.valid)
         if rs.outside:  # the outside test, with EDGE_SLACK (taps on the edge are clamped to it)
             # the taps are in the previous frame's jittered pixel grid; its image spans the
@@ -518,6 +531,30 @@ class AmortizedSupersampler(TemporalTechnique):
             self._repair(disp, ok, ids, motion)
         return valid
 
+    def _chain_compiled(self, taps: ReprojectionTaps, taps_bg: ReprojectionTaps | None, prev_shape: tuple,
+                        hit: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """:meth:`_chain` after its taps (non-identity; ``taps_bg`` the background pixels' or None) in one
+        compiled pass (:func:`tctorch.core.kernels.ss_chain`: the taps' selection, the outside test, the
+        fetch and the normalisation), into the other of two state buffers; then the repair."""
+        b, _, h, w = self.shape
+        _, ph, pw = prev_shape
+        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
+        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
+        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+
+        def parts(t):
+            return t.index.contiguous(), t.weight.to(self.dtype).contiguous(), t.valid.contiguous()
+
+        coords = taps.coords.contiguous() if self.settings.reproject.outside else None
+        kernels.ss_chain(parts(taps), None if taps_bg is None else parts(taps_bg), coords, self._prev_jitter.tolist(),
+                         (pw, ph), EDGE_SLACK, self._disp, self._reach, motion.contiguous(), hit.contiguous(),
+                         CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
+        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+        self._disp, self._reach, self._intact = disp, ok, intact
+        if not bool(ok.all()):
+            self._repair(disp, ok, ids, motion)
+        return valid
+
     def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> None:
         """Fill broken chains from a 3x3 neighbour of the same object that moves alike.
 
@@ -531,11 +568,18 @@ class AmortizedSupersampler(TemporalTechnique):
 
         Broken chains are few (a small fraction of the pixels on benchmarks/supersample.py), so only
         they are visited, and only in the buffers where some chain is intact (none is before a
-        buffer's first update).
+        buffer's first update); on the compiled path (:func:`tctorch.core.kernels.ss_repair`) in one
+        pass over the entries, the same decisions and values.
         """
         b, _, h, w = self.shape
         hw = h * w
         lenders = ok.view(b * 4, hw).any(1).view(b, 4, 1, 1, 1)  # buffers with some intact chain
+        if self._compiled(ids, motion):
+            fixed = self._scratch("repaired", tuple(ok.shape), torch.bool)
+            kernels.ss_repair(lenders.contiguous(), ids.contiguous(), motion.contiguous(), ok, MIX_MOTION_TOLERANCE,
+                              disp, fixed)
+            ok |= fixed
+            return
         broken = (~ok & lenders).view(-1).nonzero().squeeze(1)  # flat (B, 4, H, W) indices
         px = broken // (4 * hw) * hw + broken % hw  # the pixel, flat (B, H, W)
         q, inside = self._neighbours_of(px, ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)))
@@ -570,7 +614,7 @@ class AmortizedSupersampler(TemporalTechnique):
         b, c, h, w = self.shape
         hw = h * w
         bg = ~hit
-        near = torch.nn.functional.max_pool2d(hit.to(self.dtype), 3, 1, 1) > 0  # a hit in the 3x3 window
+        near = _dilate3(hit)  # a hit in the 3x3 window
         px = (bg & near).view(-1).nonzero()[:, 0]
         if px.numel() == 0:
             return
@@ -641,6 +685,12 @@ class AmortizedSupersampler(TemporalTechnique):
             t = self._work[key] = torch.empty(shape, dtype=dtype, device=self.device)
         return t
 
+    def _compiled(self, *tensors) -> bool:
+        """True when the compiled passes (:mod:`tctorch.core.kernels`) compute this update: CPU buffers, no
+        gradient recorded, the kernels built and switched on (:func:`tctorch.core.kernels.set_enabled`), the
+        planes indexable with int32."""
+        return kernels.size_ok(self._planes[0].numel()) and kernels.usable(self._planes, self._disp, *tensors)
+
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
@@ -665,6 +715,15 @@ class AmortizedSupersampler(TemporalTechnique):
         t, nk = len(targets), len(buffers)
         dev, dt, it = self.device, self.dtype, self._index_dtype
         key = f"reconstruct {t} {nk} {channels}"
+        if self._compiled(allowed, free):
+            out = self._scratch(key, (channels, b, t, h, w), dt)
+            valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
+            kernels.ss_reconstruct(self._planes, channels, self._planes[-1], self._centres[0], self._disp, self._reach,
+                                   None if free is None else free.contiguous(), allowed.contiguous(),
+                                   self._offsets[targets].contiguous(),
+                                   self._offsets[buffers].contiguous(), torch.tensor(buffers, dtype=torch.int64),
+                                   MIN_TENT_WEIGHT, UNWRITTEN, out, valid)
+            return out, valid
         pw = w + 2
         # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
         plane = (torch.arange(b, device=dev).view(b, 1) * 4 + torch.tensor(buffers, device=dev)) * ((h + 2) * pw)

@@ -1,0 +1,269 @@
+/* The tent reconstruction of AmortizedSupersampler (tctorch/techniques/supersample.py, _reconstruct) in one
+   pass over the pixels instead of ~40 tensor passes per (target, buffer, pixel) triple, and the output
+   mean of its update; included by reproject.h once per float type (its macros). The torch code is the
+   reference: this follows it operation by operation, in the same float type and order (no FMA
+   contraction, the sums over the buffers in their order), so the results are the same bits.
+
+   Per pixel p = (b, y, x) and target t (sub-pixel offset tgt_t), for each buffer k of the K buffers
+   (index buf_k, offset off_k, displacement d = disp[b, buf_k, :, y, x]):
+     z     = ((centre_p + tgt_t) + d) - off_k          (buffer k's pixel-centre grid, pixels)
+     cell  = floor(z), u = (z - cell) - 0.5,  tent = (1 - |u_x| / 0.5) (1 - |u_y| / 0.5)
+     e     = the entry (buf_k, clamp(cell_y, -1, H), clamp(cell_x, -1, W)) of the (B, 4, H + 2, W + 2)
+             planes (the one-entry border holds UNWRITTEN: beyond the edge nothing is read)
+     ok    = (code_e equals one of the D allowed codes of p, or free[b, buf_k, y, x] and code_e is
+             written) and reach[b, buf_k, y, x]
+     w_k   = tent * ok,  wsum = ((w_0 + w_1) + ...),  num_c = ((f_c(e_0) w_0 + f_c(e_1) w_1) + ...)
+   out[c, b, t, y, x] = (num_c / max(wsum, min_w)) * (wsum >= min_w),  valid[b, t, y, x] = wsum >= min_w. */
+
+#ifndef SS_CHUNK
+#define SS_CHUNK 512 /* pixels per chunk of a row: long runs of each plane's reads, the arrays in L1 / L2 */
+#endif
+
+/* One target over one chunk of n pixels (p0 the first, in batch element b) from the K buffers: the loops
+   are short and simple so that they vectorize (K and one_code are constants where this is inlined). */
+static inline __attribute__((always_inline)) void SUF(ss_chunk)(
+    const int K, const int one_code, int n, int64_t b, int64_t p0, int64_t HW, int64_t D, int32_t pw, int32_t base0,
+    int32_t planestep, T_ tx, T_ ty, T_ lox, T_ hix, T_ hiy, T_ min_w, T_ unwritten, int64_t NC, int64_t fstride,
+    int64_t ostride, const T_* restrict fields, const T_* restrict codes, const T_* restrict centres,
+    const T_* restrict disp, const uint8_t* restrict reach, const uint8_t* restrict free_,
+    const T_* restrict allowed, const T_* restrict off, const int64_t* restrict buf, T_* restrict out,
+    uint8_t* restrict valid, int32_t (*restrict e)[SS_CHUNK], T_ (*restrict wk)[SS_CHUNK], T_* restrict div,
+    T_* restrict hitf) {
+    const T_ half = (T_)0.5, one = (T_)1;
+    const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
+    for (int k = 0; k < K; ++k) {
+        const int64_t bk = buf[k];
+        const T_ ox = off[2 * k], oy = off[2 * k + 1];
+        const T_ *restrict dx = disp + (b * 4 + bk) * 2 * HW + p0, *restrict dy = dx + HW;
+        const uint8_t* restrict rk = reach + (b * 4 + bk) * HW + p0;
+        const int32_t base = base0 + (int32_t)bk * planestep;
+        int32_t* restrict ek = e[k];
+        T_* restrict wkk = wk[k];
+        for (int i = 0; i < n; ++i) {
+            const T_ zx = ((cxs[i] + tx) + dx[i]) - ox;
+            const T_ zy = ((cys[i] + ty) + dy[i]) - oy;
+            T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
+            const T_ ux = one - FABS_((zx - fx) - half) / half;
+            const T_ uy = one - FABS_((zy - fy) - half) / half;
+            /* clamped to the border (NaN too: nothing is read there) */
+            fx = !(fx >= lox) ? lox : fx;
+            fx = fx > hix ? hix : fx;
+            fy = !(fy >= lox) ? lox : fy;
+            fy = fy > hiy ? hiy : fy;
+            ek[i] = base + (int32_t)fy * pw + (int32_t)fx;
+            wkk[i] = ux * uy;
+        }
+        const uint8_t* restrict fk = free_ ? free_ + (b * 4 + bk) * HW + p0 : NULL;
+        const T_* restrict a0 = allowed + b * D * HW + p0;
+        for (int i = 0; i < n; ++i) {
+            const T_ code = codes[ek[i]];
+            int ok = code == a0[i];
+            if (!one_code)
+                for (int64_t m = 1; m < D; ++m) ok |= code == a0[m * HW + i];
+            if (fk) ok |= fk[i] & (code != unwritten);
+            ok &= rk[i];
+            wkk[i] = wkk[i] * (T_)ok;
+        }
+    }
+    for (int i = 0; i < n; ++i) {
+        T_ s = wk[0][i];
+        for (int k = 1; k < K; ++k) s = s + wk[k][i];
+        const int hit = s >= min_w;
+        div[i] = hit ? s : (s == s ? min_w : s); /* clamp_min (NaN stays NaN) */
+        hitf[i] = (T_)hit;
+        valid[i] = (uint8_t)hit;
+    }
+    for (int64_t c = 0; c < NC; ++c) {
+        const T_* restrict f = fields + c * fstride;
+        T_* restrict oc = out + c * ostride;
+        for (int i = 0; i < n; ++i) {
+            T_ num = f[e[0][i]] * wk[0][i];
+            for (int k = 1; k < K; ++k) num = num + f[e[k][i]] * wk[k][i];
+            oc[i] = (num / div[i]) * hitf[i];
+        }
+    }
+}
+
+/* The reconstruction of targets tgt (T, 2) from the K <= 4 buffers buf (K) (offsets off (K, 2)) over the
+   rows [r0, r1) of the B H image rows: fields (NC fields, each a (B, 4, H + 2, W + 2) plane, fstride
+   elements apart, fewer than 2^31 entries per plane) and codes (one such plane); centres (2, H, W) the
+   pixel centres; disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
+   (B, D, H, W); out (NC, B, T, H, W); valid (B, T, H, W) uint8. A chunk of a row is done buffer by
+   buffer and field by field: a field's loop reads K neighbourhoods of entries, not all fields' at once. */
+void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, int64_t NC, int64_t D,
+                         const T_* restrict fields, int64_t fstride, const T_* restrict codes,
+                         const T_* restrict centres, const T_* restrict disp, const uint8_t* restrict reach,
+                         const uint8_t* restrict free_, const T_* restrict allowed, const T_* restrict tgt,
+                         const T_* restrict off, const int64_t* restrict buf, double min_w_d, double unwritten_d,
+                         T_* restrict out, uint8_t* restrict valid, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W;
+    const int32_t pw = (int32_t)(W + 2), planestep = (int32_t)((H + 2) * (W + 2));
+    const int64_t ostride = B * T * HW; /* between the output's fields */
+    const T_ min_w = (T_)min_w_d, unwritten = (T_)unwritten_d;
+    const T_ lox = (T_)-1, hix = (T_)W, hiy = (T_)H;
+    int32_t e[4][SS_CHUNK];
+    T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK];
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const int32_t base0 = (int32_t)(b * 4) * planestep + pw + 1; /* + buffer * planestep + cell_y * pw + cell_x */
+        for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
+            const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
+            const int64_t p0 = y * W + x0;
+            for (int64_t t = 0; t < T; ++t) {
+                const int64_t o = (b * T + t) * HW + p0;
+#define SS_CHUNK_CALL(k_, one_)                                                                                 \
+    SUF(ss_chunk)(k_, one_, n, b, p0, HW, D, pw, base0, planestep, tgt[2 * t], tgt[2 * t + 1], lox, hix, hiy,  \
+                  min_w, unwritten, NC, fstride, ostride, fields, codes, centres, disp, reach, free_, allowed, \
+                  off, buf, out + o, valid + o, e, wk, div, hitf)
+#define SS_CHUNK_K(k_) (D == 1 ? SS_CHUNK_CALL(k_, 1) : SS_CHUNK_CALL(k_, 0))
+                switch (K) {
+                    case 4: SS_CHUNK_K(4); break;
+                    case 3: SS_CHUNK_K(3); break;
+                    case 2: SS_CHUNK_K(2); break;
+                    default: SS_CHUNK_K(1); break;
+                }
+#undef SS_CHUNK_K
+#undef SS_CHUNK_CALL
+            }
+        }
+    }
+}
+
+/* The chain step of AmortizedSupersampler._chain after the taps. The taps of each pixel: set a (index
+   (B, K, H, W) int64 into a (H, W) plane, weight (B, K, H, W), tvalid (B, H, W) uint8) where hit, else
+   set b (index_b, weight_b, tvalid_b; NULL: set a everywhere), as _select_taps picks them; valid = their
+   tvalid and, with coords (B, 2, H, W) the taps' coordinates of set a (NULL: no test), the outside test
+   lo <= coords + (jx, jy) <= (limx, limy) in both components. Then every buffer j's displacement and
+   reachability read through the taps (tctorch.core.reproject.fetch of the packed (disp * reach, reach)
+   planes, the sums over the taps in their order, 0 where tvalid is 0), and as the torch code does,
+     wsum  = the fetched reach,  ok = (wsum >= chain_min) & valid,
+     disp' = ok ? fetched disp / wsum + motion : 0,  reach' = ok,  intact = ok & hit;
+   disp (B, 4, 2, H, W) and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), hit
+   (B, H, W) uint8; writes disp_out, reach_out, intact (not the inputs) and valid_out (B, H, W) uint8,
+   rows [r0, r1) of the B H rows. */
+void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* restrict index,
+                   const T_* restrict weight, const uint8_t* restrict tvalid, const int64_t* restrict index_b,
+                   const T_* restrict weight_b, const uint8_t* restrict tvalid_b, const T_* restrict coords,
+                   double jx_d, double jy_d, double limx_d, double limy_d, double edge_d,
+                   const T_* restrict disp, const uint8_t* restrict reach, const T_* restrict motion,
+                   const uint8_t* restrict hit, double chain_min_d, T_* restrict disp_out,
+                   uint8_t* restrict reach_out, uint8_t* restrict intact, uint8_t* restrict valid_out, int64_t r0,
+                   int64_t r1) {
+    const int64_t HW = H * W;
+    const T_ chain_min = (T_)chain_min_d, zero = 0, one = 1;
+    const T_ jx = (T_)jx_d, jy = (T_)jy_d, lo = -(T_)edge_d, limx = (T_)limx_d + (T_)edge_d,
+             limy = (T_)limy_d + (T_)edge_d;
+    (void)B;
+    int32_t q[4][SS_CHUNK];
+    T_ ws[4][SS_CHUNK], gx[SS_CHUNK], gy[SS_CHUNK], gr[SS_CHUNK];
+    uint8_t tv[SS_CHUNK], va[SS_CHUNK];
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
+            const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
+            const int64_t p0 = y * W + x0;
+            const uint8_t* restrict hi = hit + b * HW + p0;
+            for (int k = 0; k < K; ++k) {
+                const int64_t* restrict ix = index + (b * K + k) * HW + p0;
+                const T_* restrict wt = weight + (b * K + k) * HW + p0;
+                if (index_b) {
+                    const int64_t* restrict jb = index_b + (b * K + k) * HW + p0;
+                    const T_* restrict wb = weight_b + (b * K + k) * HW + p0;
+                    for (int i = 0; i < n; ++i) {
+                        q[k][i] = (int32_t)(hi[i] ? ix[i] : jb[i]);
+                        ws[k][i] = hi[i] ? wt[i] : wb[i];
+                    }
+                } else
+                    for (int i = 0; i < n; ++i) {
+                        q[k][i] = (int32_t)ix[i];
+                        ws[k][i] = wt[i];
+                    }
+            }
+            const uint8_t *restrict ta = tvalid + b * HW + p0, *restrict tb = tvalid_b ? tvalid_b + b * HW + p0 : ta;
+            for (int i = 0; i < n; ++i) tv[i] = hi[i] ? ta[i] : tb[i];
+            if (coords) {
+                const T_ *restrict cx = coords + b * 2 * HW + p0, *restrict cy = cx + HW;
+                for (int i = 0; i < n; ++i) {
+                    const T_ qx = cx[i] + jx, qy = cy[i] + jy;
+                    va[i] = (uint8_t)(tv[i] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
+                }
+            } else
+                for (int i = 0; i < n; ++i) va[i] = tv[i];
+            uint8_t* restrict vo = valid_out + b * HW + p0;
+            for (int i = 0; i < n; ++i) vo[i] = va[i];
+            const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
+            for (int64_t j = 0; j < 4; ++j) {
+                const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+                const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
+                for (int k = 0; k < K; ++k) {
+                    const T_* restrict wt = ws[k];
+                    const int32_t* restrict qk = q[k];
+                    for (int i = 0; i < n; ++i) {
+                        const T_ rr = (T_)rj[qk[i]], w = wt[i];
+                        const T_ vx = (dx[qk[i]] * rr) * w, vy = (dy[qk[i]] * rr) * w, vr = rr * w;
+                        gx[i] = k == 0 ? vx : gx[i] + vx;
+                        gy[i] = k == 0 ? vy : gy[i] + vy;
+                        gr[i] = k == 0 ? vr : gr[i] + vr;
+                    }
+                }
+                T_ *restrict ox = disp_out + (b * 4 + j) * 2 * HW + p0, *restrict oy = ox + HW;
+                uint8_t *restrict ro = reach_out + (b * 4 + j) * HW + p0, *restrict it = intact + (b * 4 + j) * HW + p0;
+                for (int i = 0; i < n; ++i) {
+                    const T_ wsum = tv[i] ? gr[i] : zero;
+                    const int ok = (wsum >= chain_min) & va[i];
+                    const T_ d = ok ? wsum : one;
+                    const T_ fx = tv[i] ? gx[i] : zero, fy = tv[i] ? gy[i] : zero;
+                    ox[i] = ok ? fx / d + mx[i] : zero;
+                    oy[i] = ok ? fy / d + my[i] : zero;
+                    ro[i] = (uint8_t)ok;
+                    it[i] = (uint8_t)(ok & hi[i]);
+                }
+            }
+        }
+    }
+}
+
+/* AmortizedSupersampler._repair: an entry (b, j, y, x) whose chain broke (ok 0) in a buffer with some
+   intact chain (lenders[b 4 + j]) takes the displacement of its first 3x3 neighbour (4-neighbours first,
+   the order of the torch code) inside the image with an intact chain (ok, before any repair), the same id
+   code and a motion within tol in both components (|m_q - m_p| <= tol, false where not finite); fixed = 1
+   there (the caller ORs it into ok). disp (B, 4, 2, H, W) is repaired in place (only broken entries are
+   written, only intact ones read); ok, fixed (B, 4, H, W) uint8; ids (B, H, W); motion (B, 2, H, W);
+   rows [r0, r1) of the B H rows. */
+void SUF(ss_repair)(int64_t B, int64_t H, int64_t W, const uint8_t* restrict lenders, const T_* restrict ids,
+                    const T_* restrict motion, const uint8_t* restrict ok, double tol_d, T_* restrict disp,
+                    uint8_t* restrict fixed, int64_t r0, int64_t r1) {
+    static const int DY[8] = {-1, 0, 0, 1, -1, -1, 1, 1}, DX[8] = {0, -1, 1, 0, -1, 1, -1, 1};
+    const int64_t HW = H * W;
+    const T_ tol = (T_)tol_d;
+    (void)B;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const T_ *restrict id = ids + b * HW, *restrict mx = motion + b * 2 * HW, *restrict my = mx + HW;
+        for (int64_t j = 0; j < 4; ++j) {
+            const uint8_t* restrict okj = ok + (b * 4 + j) * HW;
+            uint8_t* restrict fx = fixed + (b * 4 + j) * HW + y * W;
+            T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+            if (!lenders[b * 4 + j]) {
+                for (int64_t x = 0; x < W; ++x) fx[x] = 0;
+                continue;
+            }
+            for (int64_t x = 0; x < W; ++x) {
+                const int64_t p = y * W + x;
+                fx[x] = 0;
+                if (okj[p]) continue;
+                for (int m = 0; m < 8; ++m) {
+                    const int64_t ny = y + DY[m], nx = x + DX[m];
+                    if (ny < 0 || ny >= H || nx < 0 || nx >= W) continue;
+                    const int64_t q = ny * W + nx;
+                    if (!okj[q] || !(id[q] == id[p])) continue;
+                    if (!(FABS_(mx[q] - mx[p]) <= tol) || !(FABS_(my[q] - my[p]) <= tol)) continue;
+                    dx[p] = dx[q];
+                    dy[p] = dy[q];
+                    fx[x] = 1;
+                    break;
+                }
+            }
+        }
+    }
+}
