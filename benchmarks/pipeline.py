@@ -184,7 +184,6 @@ def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, d
              for m in modes}
     diff = {"cache": 0.0} | ({"ao": 0.0} if ao else {}) | ({"shadows": 0.0} if shadows else {}) \
         | ({"supersample": 0.0} if supersample else {})
-    inputs = ({"shadows": None} if shadows else {}) | ({"supersample": (CACHED,)} if supersample else {})
     steady = int(2 * CAP)  # frames from which every still pixel has had time to converge
     for f, (gb, cam, smap) in enumerate(frames):
         outs = {}
@@ -196,7 +195,8 @@ def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, d
             c1 = time.process_time()
             pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f, dither), out, layers=("position", "normal"))
             st["shade_cpu"].append(time.process_time() - c1)
-            res = pipe.finish(out, {k: (smap,) if k == "shadows" else v for k, v in inputs.items()} or None)
+            inputs = ({"shadows": (smap,)} if shadows else {}) | ({"supersample": (CACHED,)} if supersample else {})
+            res = pipe.finish(out, inputs or None)
             st["wall"].append(time.perf_counter() - t0)
             st["cpu"].append(time.process_time() - c0)
             st["shaded"].append(pipe.record.shaded)

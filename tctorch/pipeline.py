@@ -365,7 +365,7 @@ class FramePipeline:
             else:
                 converged = _small_change(state, acc, s.converged_error)
             if blur:
-                error = resampling_error(state.mean, frame.gbuffer.motion.to(state.mean.dtype))
+                error = resampling_error(state.mean, motion)
                 converged &= (error * blur_frames(s.refresh_fraction) < s.converged_error).all(1, keepdim=True)
             converged &= lookup.valid
             refresh = refresh_mask((b, h, w), frame.index, s.refresh_fraction, dev) & converged

@@ -320,7 +320,8 @@ class ReprojectionCache(TemporalTechnique):
                 raise SettingsError(f"ReprojectionCache.update: shaded leaves out {int(unshaded_misses.sum())} "
                                     f"pixels that miss the history (lookup(frame).valid is False there), which "
                                     f"have no value without their sample; shade every miss")
-            if previous is None or not self._blend_compiled(sample.to(self._storage), shaded):
+            sample = sample.to(self._storage)
+            if previous is None or not self._blend_compiled(sample, shaded):
                 sample = torch.where(shaded, sample, 0.0)  # the compiled blend reads no unshaded sample
             return self._blend(frame, previous, sample, shaded)
         if previous is not None and not fetched:
