@@ -55,8 +55,10 @@ setup(
             depends=_headers(DATA, CORE),
             libraries=["m"],
             # -fno-math-errno: sqrtf need not set errno, so its loops vectorize (same results);
+            # -fno-trapping-math: no FP traps are enabled, so the divisions and square roots under
+            # a select (misses, orthographic cameras) may be vectorized (results unchanged);
             # -Werror=pointer-arith: no arithmetic on the void* layer pointers (GNU C counts bytes)
-            extra_compile_args=COMMON + ["-fno-math-errno", "-Werror=pointer-arith"],
+            extra_compile_args=COMMON + ["-fno-math-errno", "-fno-trapping-math", "-Werror=pointer-arith"],
             optional=True,
         ),
     ],
