@@ -68,7 +68,11 @@ the mean stands for any one of them within the same bound.
 
 The reprojection taps of the frame pair are computed once per distinct
 :class:`~tctorch.core.reproject.ReprojectSettings` and shared (:meth:`Frame.taps
-<tctorch.core.frame.Frame.taps>`); the record counts the sets computed (``tap_sets``) and the distinct
+<tctorch.core.frame.Frame.taps>`). Where the cache's compiled step runs (every pixel shaded: no lookup
+before the shading), the pipeline asks for the cache's taps first (:meth:`Frame.request_taps
+<tctorch.core.frame.Frame.request_taps>`): the step computes them inside anyway and publishes them, the
+same bits :func:`~tctorch.core.reproject.reprojection_taps` makes, so the other techniques pay only for
+writing them out. The record counts the sets computed (``tap_sets``) and the distinct
 settings the techniques asked for (``tap_settings``), and the pipeline raises
 :class:`~tctorch.core.errors.SettingsError` if a frame computed more sets than that. A technique that
 reprojects its own motion (the supersampler: the jitter difference of the two frames added, so its taps
@@ -419,7 +423,9 @@ class FramePipeline:
             rs = self.cache.reproject_settings
             if frame.previous is not None and any(getattr(t.settings, "reproject", None) == rs
                                                   for t in self.techniques.values()):
-                frame.taps(rs)  # shared with the techniques below: the cache must not make its own inside
+                # shared with the techniques below: the cache's compiled step publishes the taps it
+                # computes inside (else the first to ask makes them), never a second set
+                frame.request_taps(rs)
             # background pixels are misses the caller did not shade: the cache takes 0 there
             hit = frame.gbuffer.hit
             if not bool(hit.all()):

@@ -445,15 +445,23 @@ class ReprojectionCache(TemporalTechnique):
             depth = cur("depth")
             slope = torch.empty_like(depth)
             store = {"cur_depth": depth, "cur_hit": cur("hit"), "slope": slope}
+        # taps a later technique of the frame asked for (Frame.request_taps): published, not made again
+        export = None
+        if not identity and frame.taps_requested(rs):
+            export = kernels.taps_buffers(frame.shape, rs, self._storage, self.device)
         args, keep = kernels.reprojection_args(cur, prev, rs, previous.gbuffer.shape[1:], identity=identity,
                                                prev_slope=prev_slope, prev_slope_hit=rs.background, store=store,
-                                               store_slope_hit=rs.background)
+                                               store_slope_hit=rs.background,
+                                               export=None if export is None else
+                                               (export[0], export[1], export[2].view(torch.uint8), export[3]))
         smp = sample.to(self._storage).contiguous()
         kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
         del keep, store
         if slope is not None:
             frame.remember(self._slope_key(), slope)
+        if export is not None:
+            frame.publish_taps(rs, ReprojectionTaps(*export, False, tuple(previous.gbuffer.shape[1:])))
         self._state, self._fetched = self._fetched, self._state
         return self._output(self.mean)
 

@@ -143,6 +143,23 @@ class Frame:
         """True if :meth:`taps` already computed the taps for ``settings`` (another technique asked first)."""
         return self.known(_taps_key(settings))
 
+    def request_taps(self, settings: ReprojectSettings | None = None) -> None:
+        """Say that techniques later in this frame will ask for the taps of ``settings``: a technique
+        that computes those taps inside a fused pass of its own (the cache's compiled step) then
+        publishes them (:meth:`publish_taps`) instead of leaving them to be computed again."""
+        self._memo[("taps requested", _taps_key(settings)[1])] = True
+
+    def taps_requested(self, settings: ReprojectSettings | None = None) -> bool:
+        """True if :meth:`request_taps` asked for the taps of ``settings`` and none exist yet."""
+        key = _taps_key(settings)
+        return ("taps requested", key[1]) in self._memo and key not in self._memo
+
+    def publish_taps(self, settings: ReprojectSettings | None, taps: ReprojectionTaps) -> None:
+        """Store ``taps`` as this frame's taps for ``settings``, computed by a technique's own pass;
+        they must be what :meth:`taps` would compute (the same bits), for every later reader takes
+        them instead."""
+        self._memo[_taps_key(settings)] = taps
+
     def computed_taps(self) -> list[ReprojectSettings]:
         """The settings whose taps :meth:`taps` computed for this frame so far (each once)."""
         return [k[1] for k in self._memo if isinstance(k, tuple) and len(k) == 2 and k[0] == "taps"]

@@ -57,7 +57,8 @@ def _args_struct(ctype):
                     ("cosmin", ctype), ("thresh", ctype), ("occmax", ctype), ("identity", ctypes.c_int),
                     ("slope_hit", ctypes.c_int),
                     ("cur_depth", vp), ("cur_hit", vp), ("st_depth", vp), ("st_normal", vp),
-                    ("st_slope", vp), ("st_id", vp), ("st_hit", vp), ("st_slope_hit", ctypes.c_int)]
+                    ("st_slope", vp), ("st_id", vp), ("st_hit", vp), ("st_slope_hit", ctypes.c_int),
+                    ("ex_index", vp), ("ex_weight", vp), ("ex_valid", vp), ("ex_coords", vp)]
 
     return Args
 
@@ -218,11 +219,13 @@ def slope_map(z: torch.Tensor, ids: torch.Tensor | None, scale: float, out: torc
 
 def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside: bool, tol: float,
               slope: float, cosmin: float, thresh: float, occ: float, k: int, prev_size, identity: bool = False,
-              store=None, slope_hit: bool = False, store_slope_hit: bool = False):
+              store=None, slope_hit: bool = False, store_slope_hit: bool = False, export=None):
     """The kernel's argument block. Every tensor contiguous, on the CPU, of the kernel dtype
     (ids int32, hits viewed as uint8), ``None`` for a disabled test; the caller keeps them alive.
     ``slope_hit``: ``pslope`` carries the previous hits in its sign (:func:`slope_map` with
-    ``hit``); ``store_slope_hit``: the stored slope map of this frame is made that way."""
+    ``hit``); ``store_slope_hit``: the stored slope map of this frame is made that way.
+    ``export``: ``(index, weight, valid as uint8, coords)`` (:func:`taps`'s outputs) that
+    :func:`cache_step` fills with the taps it computes, or None."""
     b, _, h, w = motion.shape
     cls = _ArgsF32 if motion.dtype == torch.float32 else _ArgsF64
     a = cls(b, h, w, prev_size[0], prev_size[1], k, address(motion), address(ze), address(ncur), address(idcur),
@@ -233,6 +236,8 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
                            ("st_normal", "normal"), ("st_slope", "slope"), ("st_id", "object_id"), ("st_hit", "hit")):
             setattr(a, field, address(store.get(key)))
         a.st_slope_hit = int(store_slope_hit)
+    if export is not None:
+        a.ex_index, a.ex_weight, a.ex_valid, a.ex_coords = (address(t) for t in export)
     return a
 
 
@@ -645,7 +650,7 @@ def kernel_layer(t: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | N
 
 
 def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slope=None,
-                      prev_slope_hit: bool = False, store=None, store_slope_hit: bool = False):
+                      prev_slope_hit: bool = False, store=None, store_slope_hit: bool = False, export=None):
     """The argument block of a frame pair and the tensors it points into (keep them alive while the
     kernel runs).
 
@@ -655,7 +660,7 @@ def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slop
     of the previous G-buffer. ``prev_slope``: the previous depth's :func:`slope_map` at
     ``s.slope_scale`` (made here when ``None``); with ``prev_slope_hit`` its sign bit carries the
     previous hits. ``store`` / ``store_slope_hit``: what :func:`cache_step` writes for the next
-    frame (:func:`make_args`)."""
+    frame, ``export`` the taps it publishes (:func:`make_args`)."""
     keep = dict(motion=cur("motion"), ze=cur("prev_depth") if s.depth else None,
                 ncur=cur("normal") if s.normal else None, idcur=cur("object_id") if s.object_id else None,
                 hcur=cur("hit") if s.background else None, pz=prev("depth") if s.depth else None,
@@ -679,22 +684,27 @@ def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slop
     args = make_args(keep["motion"], keep["ze"], keep["ncur"], keep["idcur"], keep["hcur"], keep["pz"],
                      keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
                      scale, s.normal_cos, s.tap_threshold, s.occluder_weight, k, prev_size, identity, store,
-                     slope_hit=slope_hit, store_slope_hit=store_slope_hit)
+                     slope_hit=slope_hit, store_slope_hit=store_slope_hit, export=export)
     return args, keep
+
+
+def taps_buffers(shape, s, dtype: torch.dtype, device):
+    """Empty ``(index (B, K, H, W) int64, weight (B, K, H, W) dtype, valid (B, 1, H, W) bool, coords
+    (B, 2, H, W) dtype)`` for the taps of a ``(B, H, W)`` frame under ``s`` (K = 1 nearest, 4 bilinear)."""
+    b, h, w = shape
+    k = 1 if s.filter == "nearest" else 4
+    return (torch.empty(b, k, h, w, dtype=torch.int64, device=device),
+            torch.empty(b, k, h, w, dtype=dtype, device=device),
+            torch.empty(b, 1, h, w, dtype=torch.bool, device=device),
+            torch.empty(b, 2, h, w, dtype=dtype, device=device))
 
 
 def gbuffer_taps(current, previous, s, dtype: torch.dtype):
     """The taps of ``current`` into ``previous`` (GBuffers) under ``s`` by the kernel, as the
     tensors of a ``tctorch.core.reproject.ReprojectionTaps``: ``(index (B, K, H, W) int64, weight
     (B, K, H, W) dtype, valid (B, 1, H, W) bool, coords (B, 2, H, W) dtype)``."""
-    b, h, w = current.shape
     _, ph, pw = previous.shape
-    k = 1 if s.filter == "nearest" else 4
-    dev = current.motion.device
-    index = torch.empty(b, k, h, w, dtype=torch.int64, device=dev)
-    weight = torch.empty(b, k, h, w, dtype=dtype, device=dev)
-    valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
-    coords = torch.empty(b, 2, h, w, dtype=dtype, device=dev)
+    index, weight, valid, coords = taps_buffers(current.shape, s, dtype, current.motion.device)
     args, keep = reprojection_args(lambda name: kernel_layer(getattr(current, name), dtype),
                                    lambda name: kernel_layer(getattr(previous, name), dtype), s, (ph, pw))
     taps(args, dtype, (index, weight, valid.view(torch.uint8), coords))

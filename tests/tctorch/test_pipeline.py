@@ -391,6 +391,65 @@ def test_blur_frames_is_the_rms_kept_run():
         PipelineSettings(converged_blur=1)
 
 
+@pytest.mark.parametrize("kind", ["orbit", "moving"])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_cache_publishes_the_taps_its_compiled_step_computes(kind, compiled):
+    """Skips off (the cache's fused step runs): the taps the step computes inside are published for
+    TSSAO, bit for bit what reprojection_taps makes, so the frame computes no second set; with the
+    kernels off the cache reads the frame's shared set instead. The outputs are the same either way."""
+    from tctorch.core import kernels
+    from tctorch.core.reproject import reprojection_taps, tap_sets_computed
+    if compiled and not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    outs = []
+    for publish in (True, False):
+        old = kernels.set_enabled(compiled)
+        try:
+            pipe = FramePipeline({"ao": TemporalSSAO(samples=4, radius=0.5, normal="shading")},
+                                 cache=ReprojectionCache(accumulate=ACC), converged=False)
+            rs = pipe.cache.reproject_settings
+            got = []
+            for f, (gb, cam) in enumerate(_frames(kind, 4)):
+                pipe.begin(gb, cam)
+                if not publish and f:
+                    pipe.frame.taps(rs)  # the shared set made first: the cache reads it
+                sets = tap_sets_computed()
+                got.append(pipe.finish(_shade(gb)))
+                made = tap_sets_computed() - sets
+                rec = pipe.record
+                if f == 0:
+                    continue
+                assert rec.tap_sets == 1 and rec.own_tap_sets == {}
+                assert made == (0 if publish and compiled else 1 if publish else 0)
+                frame = pipe.frame
+                ref = reprojection_taps(gb, frame.previous.gbuffer, rs, cam, frame.previous.camera)
+                mine = frame.taps(rs)
+                for name in ("index", "weight", "valid", "coords"):
+                    assert torch.equal(getattr(mine, name), getattr(ref, name)), name
+                assert mine.identity == ref.identity and mine.source_size == ref.source_size
+        finally:
+            kernels.set_enabled(old)
+        outs.append(got)
+    for a, b in zip(*outs, strict=True):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_cache_publishes_taps_only_when_asked():
+    from tctorch.core import kernels
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    for ask in (False, True):
+        cache, stream = ReprojectionCache(accumulate=ACC), FrameStream()
+        for f, (gb, cam) in enumerate(_frames("orbit", 3)):
+            frame = stream.next(gb, cam)
+            if ask and f:
+                frame.request_taps(cache.reproject_settings)
+                assert frame.taps_requested(cache.reproject_settings)
+            cache.update(frame, _shade(gb))
+            assert frame.has_taps(cache.reproject_settings) is (ask and f > 0)
+            assert not frame.taps_requested(cache.reproject_settings)
+
+
 def test_supersampler_takes_the_cache_output_and_its_own_taps_are_counted():
     """``CACHED`` hands the supersampler this frame's cache output; its updates equal the supersampler
     run by hand on that output, and the tap sets it computes itself (its jitter-shifted motion) are

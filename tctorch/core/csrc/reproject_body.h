@@ -19,6 +19,10 @@ typedef struct {
     const T_* cur_depth; const uint8_t* cur_hit;
     T_ *st_depth, *st_normal, *st_slope; int32_t* st_id; uint8_t* st_hit;
     int st_slope_hit;          /* st_slope carries !cur_hit in its sign bit (as slope_hit reads it) */
+    /* the taps cache_step computes, published for other techniques of the frame (NULL: not
+       written): the outputs of SUF(taps), index (B, K, H, W), weight (B, K, H, W), valid (B, H, W),
+       coords (B, 2, H, W) */
+    int64_t* ex_index; T_* ex_weight; uint8_t* ex_valid; T_* ex_coords;
 } SUF(Args);
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } SUF(Chunk);
@@ -431,6 +435,16 @@ static inline void SUF(chunk_taps)(const SUF(Args)* restrict a, int64_t b, int64
     if (n == CH) SUF(chunk_taps_full)(a, b, i, j0, c); else SUF(chunk_taps_part)(a, b, i, j0, n, c);
 }
 
+/* a chunk's taps into the planes of a ReprojectionTaps (pixel p0 of batch element b) */
+static inline void SUF(put_taps)(const SUF(Chunk)* restrict c, int64_t K, int64_t HW, int64_t b, int64_t p0, int n,
+                                 int64_t* restrict index, T_* restrict weight, uint8_t* restrict valid_out,
+                                 T_* restrict coords) {
+    for (int k = 0; k < K; ++k) { int64_t* ix = index + (b * K + k) * HW + p0; T_* wt = weight + (b * K + k) * HW + p0;
+        for (int t = 0; t < n; ++t) { ix[t] = c->q[k][t]; wt[t] = c->w[k][t]; } }
+    for (int t = 0; t < n; ++t) { valid_out[b * HW + p0 + t] = (uint8_t)c->v[t];
+        coords[b * 2 * HW + p0 + t] = c->qx[t]; coords[(b * 2 + 1) * HW + p0 + t] = c->qy[t]; }
+}
+
 void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weight,
               uint8_t* restrict valid_out, T_* restrict coords, int64_t r0, int64_t r1) {
     const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
@@ -441,11 +455,7 @@ void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weig
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             int n = (int)(W - j0 < CH ? W - j0 : CH);
             SUF(chunk_taps)(a, b, i, j0, n, &c);
-            int64_t p0 = i * W + j0;
-            for (int k = 0; k < K; ++k) { int64_t* ix = index + (b * K + k) * HW + p0; T_* wt = weight + (b * K + k) * HW + p0;
-                for (int t = 0; t < n; ++t) { ix[t] = c.q[k][t]; wt[t] = c.w[k][t]; } }
-            for (int t = 0; t < n; ++t) { valid_out[b * HW + p0 + t] = (uint8_t)c.v[t];
-                coords[b * 2 * HW + p0 + t] = c.qx[t]; coords[(b * 2 + 1) * HW + p0 + t] = c.qy[t]; }
+            SUF(put_taps)(&c, K, HW, b, i * W + j0, n, index, weight, valid_out, coords);
         }
     }
 }
@@ -580,6 +590,7 @@ static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
         SUF(pf_chunk)(a->cur_depth, q + W, e);  /* the slope map's row below */
     }
     SUF(chunk_taps)(a, b, i, j0, n, &c);
+    if (a->ex_index) SUF(put_taps)(&c, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
     SUF(blend_chunk)(&c, K, b, p0, n, HW, PHW, C, moments, st, sample, alpha, use_length, max_len, o,
                      valid_out, alpha_out);
     /* this frame's layers, stored for the next frame's tests */
