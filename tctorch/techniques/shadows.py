@@ -66,7 +66,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from ..core import kernels
+from ..core import kernels, window
 from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask
 from ..core.camera import Camera, halton
 from ..core.checks import (
@@ -284,7 +284,7 @@ def _uniform(out: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
     """``(B, 1, H, W)`` bool: hit pixels whose 3x3 neighbourhood of hit pixels holds one value of the binary
     ``out`` ``(B, 1, H, W)`` (no edge of the output next to them; background neighbours do not count)."""
     lit = out > 0.5
-    return hit & ~(_dilate3(lit & hit) & _dilate3(~lit & hit))
+    return hit & ~(window.dilate(lit & hit) & window.dilate(~lit & hit))
 
 
 def _neighbours(lin: torch.Tensor, h: int, w: int) -> torch.Tensor:
@@ -307,17 +307,6 @@ def _uniform_at(out: torch.Tensor, hit: torch.Tensor, lin: torch.Tensor, h: int,
     counts = hit[near] & inside
     lit = out[near] > 0.5
     return hit[lin] & ~((lit & counts).any(1) & (~lit & counts).any(1))
-
-
-def _dilate3(x: torch.Tensor) -> torch.Tensor:
-    """``(..., H, W)`` bool dilated by a 3x3 square (shifted ORs: many times faster than max_pool2d on CPU)."""
-    d = x.clone()
-    d[..., 1:] |= x[..., :-1]
-    d[..., :-1] |= x[..., 1:]
-    e = d.clone()
-    e[..., 1:, :] |= d[..., :-1, :]
-    e[..., :-1, :] |= d[..., 1:, :]
-    return e
 
 
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -574,27 +563,27 @@ def changed_texels(shadow_map: ShadowMap, previous: ShadowMap, tolerance: float 
     cur = shadow_map.depth.to(ct)
     hs, ws = shadow_map.size
     padded = F.pad(previous.depth.to(ct), (1, 1, 1, 1), mode="replicate")  # clamp-to-edge reads
-    hi_all = F.max_pool2d(padded, 2, stride=1)  # (Hs + 1, Ws + 1): entry j = max of padded[j], padded[j + 1]
-    lo_all = -F.max_pool2d(-padded, 2, stride=1)
     fx = shadow_map.camera.intrinsics[:, 0, 0].to(ct).view(-1, 1, 1, 1)
     footprint = 1.0 / fx if shadow_map.camera.orthographic else torch.where(torch.isfinite(cur), cur, 0.0) / fx
     tol = float(tolerance) * footprint
     shift = (shadow_map.camera.jitter - previous.camera.jitter).expand(cur.shape[0], 2)
     out = []
     for bi in range(cur.shape[0]):
-        # the 2x2 of texel k starts at previous texel k + floor(shift): entry k + floor(shift) + 1 of the pools
+        # the 2x2 of texel k starts at previous texel k + floor(shift), padded texel k + floor(shift) + 1: its
+        # four corners are four shifted views of the padded map (min / max propagate NaN, as max_pool2d does)
         ox, oy = (int(math.floor(float(v))) + 1 for v in shift[bi])
-        lo = lo_all[bi:bi + 1, :, oy:oy + hs, ox:ox + ws]
-        hi = hi_all[bi:bi + 1, :, oy:oy + hs, ox:ox + ws]
+        p = padded[bi:bi + 1]
+        a, b = p[..., oy:oy + hs, ox:ox + ws], p[..., oy:oy + hs, ox + 1:ox + 1 + ws]
+        c2, d = p[..., oy + 1:oy + 1 + hs, ox:ox + ws], p[..., oy + 1:oy + 1 + hs, ox + 1:ox + 1 + ws]
+        lo = torch.minimum(torch.minimum(a, b), torch.minimum(c2, d))
+        hi = torch.maximum(torch.maximum(a, b), torch.maximum(c2, d))
         c, t = cur[bi:bi + 1], tol[min(bi, tol.shape[0] - 1):][:1]
         out.append((c < lo - t) | (c > hi + t))
     changed = torch.cat(out)
     for m in (shadow_map, previous):
         if m.dynamic is not None:
             changed = changed | m.dynamic
-    if dilate > 0:
-        changed = F.max_pool2d(changed.to(ct), 2 * dilate + 1, stride=1, padding=dilate) > 0
-    return changed
+    return window.dilate(changed, dilate)
 
 
 def map_changed(test: ShadowTest, shadow_map: ShadowMap, previous: ShadowMap, light: int = 0,

@@ -95,7 +95,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..core import kernels
+from ..core import kernels, window
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
@@ -103,7 +103,6 @@ from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
-from .shadows import _dilate3
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -614,7 +613,7 @@ class AmortizedSupersampler(TemporalTechnique):
         b, c, h, w = self.shape
         hw = h * w
         bg = ~hit
-        near = _dilate3(hit)  # a hit in the 3x3 window
+        near = window.dilate(hit)  # a hit in the 3x3 window
         px = (bg & near).view(-1).nonzero()[:, 0]
         if px.numel() == 0:
             return

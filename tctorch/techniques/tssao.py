@@ -46,6 +46,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from ..core import window
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from ..core.camera import Camera
 from ..core.checks import check_bool, check_int, check_range
@@ -356,7 +357,7 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     blk = REGION_BLOCK
     coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
     rb = int(math.ceil(reach / blk))
-    coarse = -_min_filter(-coarse, rb)  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
+    coarse = window.max_filter(coarse, rb)  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
     full = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w]
     return full > 0
 
@@ -472,22 +473,6 @@ def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
     return replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
                    basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
                    hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
-
-
-def _min_filter(x: torch.Tensor, r: int) -> torch.Tensor:
-    """``(B, C, H, W)`` -> the minimum over each ``(2 r + 1)^2`` square (clipped at the image border),
-    as two 1-D passes, each of ``log2(2 r + 1) + 1`` shifted minima (windows doubled, then two
-    overlapping ones): the same values as ``-max_pool2d(-x, 2 r + 1, 1, r)``, many times faster on CPU."""
-    n = 2 * r + 1
-    for dim in (3, 2):
-        size = x.shape[dim]
-        y = torch.nn.functional.pad(x, (r, r, 0, 0) if dim == 3 else (0, 0, r, r), value=math.inf)
-        w = 1  # y[i] = min of the padded x over [i, i + w)
-        while 2 * w <= n:
-            y = torch.minimum(y.narrow(dim, 0, y.shape[dim] - w), y.narrow(dim, w, y.shape[dim] - w))
-            w *= 2
-        x = torch.minimum(y.narrow(dim, 0, size), y.narrow(dim, n - w, size))
-    return x
 
 
 def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
@@ -719,7 +704,7 @@ class TemporalSSAO(TemporalTechnique):
         conf = to_image(fr, c - 1.0, c.dtype) + 1.0
         # neighbours sample other directions (the rotation tile): the change any of them saw holds
         # for the neighbourhood
-        return _min_filter(conf, INVALIDATION_POOL)
+        return window.min_filter(conf, INVALIDATION_POOL)
 
     def _moving(self, frame: Frame, gb: GBuffer) -> torch.Tensor:
         """``(B, 1, H, W)`` bool pixels of moving objects (all False when only the camera moves)."""

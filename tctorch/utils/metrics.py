@@ -42,8 +42,8 @@ from collections.abc import Callable
 
 import kornia
 import torch
-import torch.nn.functional as F
 
+from ..core import window
 from ..core.checks import check_dtype, check_finite, check_float, check_int, check_range, check_same_device, check_shape
 from ..core.errors import DTypeError, SettingsError, ShapeError
 
@@ -276,7 +276,7 @@ def edge_band(truth: torch.Tensor, hit: torch.Tensor | None = None, width: int =
         edge[..., :h, :w] |= pair
         edge[..., dy:, dx:] |= pair
     if width > 0 and edge.numel():
-        edge = F.max_pool2d(edge.to(torch.float32), 2 * width + 1, stride=1, padding=width) > 0
+        edge = window.dilate(edge, width)
     return edge & hit
 
 

@@ -12,7 +12,7 @@ from test_ssao import _one_thread  # noqa: F401 (an autouse fixture)
 from test_tssao import Feed
 
 from tctorch import Camera
-from tctorch.core import kernels
+from tctorch.core import kernels, window
 from tctorch.core.camera import look_at
 from tctorch.techniques import tssao
 from tctorch.techniques.ssao import prepare_frame, sample_kernel
@@ -255,7 +255,7 @@ def test_min_filter_is_max_pool():
     x[0, 0, 2, 3] = math.inf
     x[1, 0, :, 0] = 0.0
     for r in (0, 1, 2, 3, 6, 20):  # windows of every doubling remainder, one wider than the image
-        assert torch.equal(tssao._min_filter(x, r), -torch.nn.functional.max_pool2d(-x, 2 * r + 1, 1, r)), r
+        assert torch.equal(window.min_filter(x, r), -torch.nn.functional.max_pool2d(-x, 2 * r + 1, 1, r)), r
 
 
 def test_orthonormal_basis_channel_first():
