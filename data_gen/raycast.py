@@ -62,7 +62,7 @@ from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
 
 __all__ = ["EMBREE_NO_HIT_T", "BOUNDING_SPHERE_MARGIN", "RAY_OFFSET_RELATIVE", "PREV_DEPTH_MIN", "CHUNK_RAYS",
            "MIN_CHUNK_RAYS", "CHUNK_ALIGN", "CHUNKS_PER_THREAD", "CREASE_ANGLE", "TINY_NORMAL", "LIGHT_MAP_MAX_FOV",
-           "SHADOW_MAP_CACHE_BYTES", "REC_FLOATS", "REC_ALIGN", "NATIVE_MAX_TRIANGLES", "POOL_FRAMES", "POOL_FREE_REFS",
+           "SHADOW_MAP_CACHE_BYTES", "MOVING_CACHE_TIMES", "REC_FLOATS", "REC_ALIGN", "NATIVE_MAX_TRIANGLES", "POOL_FRAMES", "POOL_FREE_REFS",
            "offset_ray_origin", "Hits", "Renderer", "render_sequence"]
 
 EMBREE_NO_HIT_T = 1e37  # Embree's initial tfar: finite "no hit yet", a valid traversal bound
@@ -79,6 +79,7 @@ TINY_NORMAL = 1e-30  # |interpolated vertex normal| at or below this is degenera
 VIEW_FIT_RAYS = 9  # per image side: the rays whose segments in the scene's bounds a view-fitted map covers
 VIEW_FIT_MARGIN = 0.05  # of the fitted size: what the bounds reach between neighbouring sampled rays
 LIGHT_MAP_MAX_FOV = 120.0  # degrees: a point/area light inside the scene bounds frames this cone toward the centre
+MOVING_CACHE_TIMES = 8  # scene times whose moving-object poses a Renderer keeps (_moving_at)
 SHADOW_MAP_CACHE_BYTES = 256 << 20  # depth kept by Renderer.shadow_map: four 4096^2 float32 maps
 AREA_MAP_CONE = 70.0  # degrees: an area light's point maps see 140 degrees below the light (a room's floor and walls)
 
@@ -366,7 +367,8 @@ class Renderer:
     """Ray casts a :class:`~data_gen.scene.Scene` with Embree; see the module doc for the design.
 
     Args:
-        scene: the scene (its meshes are uploaded once, here).
+        scene: the scene (its meshes are uploaded once, here; its objects' motions are read as
+            functions of time: the poses of the last few times are kept, ``MOVING_CACHE_TIMES``).
         threads: worker threads (Embree and numpy release the GIL); 1 works inline.
         robust: Embree's robust mode (watertight edges, at some cost in speed).
         native: compute the G-buffer layers with the compiled kernel (``data_gen.raycast_native``:
@@ -408,6 +410,8 @@ class Renderer:
         if self._pool is not None:
             weakref.finalize(self, self._pool.shutdown, wait=False)
         self._dirs_cache: dict = {}
+        self._moving_cache: OrderedDict = OrderedDict()  # (time, hidden) -> _moving_at's list, most recent last
+        self._lock = threading.Lock()  # the moving-pose cache (renders may run on several threads)
         self._arrays = _ArrayPool(POOL_FRAMES)
         self._shadow_maps: OrderedDict = OrderedDict()
         self.shadow_map_renders = 0
@@ -481,6 +485,23 @@ class Renderer:
         return _translation(-self.origin) @ w @ _translation(s.centre)
 
     def _moving_at(self, t: float, hidden: frozenset = frozenset()) -> list[_Moving]:
+        """The moving slots at scene time ``t`` (less ``hidden``), kept for the last few times asked for:
+        a render asks for its frame's, the previous and the next frame's poses, and the next render for
+        the same ones again (a scene's motions are functions of time)."""
+        key = (float(t), hidden)
+        with self._lock:
+            out = self._moving_cache.get(key)
+            if out is not None:
+                self._moving_cache.move_to_end(key)
+                return out
+        out = self._moving_uncached(t, hidden)
+        with self._lock:
+            self._moving_cache[key] = out
+            while len(self._moving_cache) > MOVING_CACHE_TIMES:
+                self._moving_cache.popitem(last=False)
+        return out
+
+    def _moving_uncached(self, t: float, hidden: frozenset) -> list[_Moving]:
         out = []
         for k, s in enumerate(self._slots):
             if s.object_index < 0 or s.object_index in hidden:
