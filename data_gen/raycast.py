@@ -62,7 +62,8 @@ from .scene import DirectionalLight, PointLight, RectLight, Scene, SpotLight
 
 __all__ = ["EMBREE_NO_HIT_T", "BOUNDING_SPHERE_MARGIN", "RAY_OFFSET_RELATIVE", "PREV_DEPTH_MIN", "CHUNK_RAYS",
            "MIN_CHUNK_RAYS", "CHUNK_ALIGN", "CHUNKS_PER_THREAD", "CREASE_ANGLE", "TINY_NORMAL", "LIGHT_MAP_MAX_FOV",
-           "SHADOW_MAP_CACHE_BYTES", "MOVING_CACHE_TIMES", "REC_FLOATS", "REC_ALIGN", "NATIVE_MAX_TRIANGLES", "POOL_FRAMES", "POOL_FREE_REFS",
+           "SHADOW_MAP_CACHE_BYTES", "MOVING_CACHE_TIMES", "REC_FLOATS", "REC_ALIGN",
+           "NATIVE_MAX_TRIANGLES", "POOL_FRAMES", "POOL_FREE_REFS",
            "offset_ray_origin", "Hits", "Renderer", "render_sequence"]
 
 EMBREE_NO_HIT_T = 1e37  # Embree's initial tfar: finite "no hit yet", a valid traversal bound
