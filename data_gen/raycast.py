@@ -831,12 +831,15 @@ class Renderer:
             d0 = np.ascontiguousarray(d0.T)
             self._dirs_cache.clear()  # one image size at a time: a 1080p entry is 25 MB
             self._dirs_cache[key] = d0
-        zero = torch.zeros(1, 1, 2, dtype=torch.float64)
-        ones = torch.ones(1, 1, dtype=torch.float64)
-        shift = (cam.pixel_to_view(zero + cam.jitter[:, None, :], ones) - cam.pixel_to_view(zero, ones))[0, 0]
         w = cam.world_from_view[0].numpy()
+        shift = np.zeros(3)  # an unjittered camera's (the difference below is exactly 0 then)
+        if bool(cam.jitter.any()):
+            zero = torch.zeros(1, 1, 2, dtype=torch.float64)
+            ones = torch.ones(1, 1, dtype=torch.float64)
+            shift = (cam.pixel_to_view(zero + cam.jitter[:, None, :], ones) - cam.pixel_to_view(zero, ones))[0, 0]
+            shift = shift.numpy()
         return _Rays(n, eye=_f32(w[:3, 3] - self.origin), d0=d0, rot=_f32(w[:3, :3]),
-                     shift=_f32(w[:3, :3] @ shift.numpy()),
+                     shift=_f32(w[:3, :3] @ shift),
                      native=self._native_on() if native is None else native)
 
     def _pixel_from_render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
