@@ -225,8 +225,26 @@ class ReprojectionCache(TemporalTechnique):
                                     f"ReprojectSettings needs (or switch it off)")
 
     def _fetch(self, frame: Frame) -> ReprojectionTaps:
-        """Reproject the packed history into ``frame`` through its shared taps; returns them."""
-        taps = frame.taps(self.reproject_settings)
+        """Reproject the packed history into ``frame`` through its shared taps; returns them. Where
+        no technique made the taps yet and the compiled step applies to a moving frame, one pass
+        computes them, fetches through them and publishes them (:meth:`Frame.publish_taps`)."""
+        rs = self.reproject_settings
+        previous = frame.previous
+        if not frame.has_taps(rs) and previous is not None \
+                and self._fused_mode(frame, previous, self._state) == "general":
+            cur, prev = self._kernel_layers(frame), self._kernel_layers(previous)
+            prev_slope = self._slope_map(previous) if rs.depth and rs.slope_scale > 0 else None
+            size = tuple(previous.gbuffer.shape[1:])
+            out = kernels.taps_buffers(frame.shape, rs, self._storage, self.device)
+            args, keep = kernels.reprojection_args(cur, prev, rs, size, prev_slope=prev_slope,
+                                                   prev_slope_hit=rs.background,
+                                                   export=(out[0], out[1], out[2].view(torch.uint8), out[3]))
+            kernels.lookup_step(args, self._state, self._fetched, self._valid.view(torch.uint8))
+            del keep
+            taps = ReprojectionTaps(*out, False, size)
+            frame.publish_taps(rs, taps)
+            return taps
+        taps = frame.taps(rs)
         fetch(self._state, taps, out=self._fetched)
         self._valid.copy_(taps.valid)
         return taps

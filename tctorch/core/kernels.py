@@ -35,7 +35,7 @@ from .native import NativeLibrary, address
 
 __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
-    "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "enabled", "set_enabled", "usable",
+    "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "lookup_step", "enabled", "set_enabled", "usable",
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
@@ -94,6 +94,7 @@ def _signatures() -> dict:
         sig["taps_" + suf] = ([ap, vp, vp, vp, vp, i64, i64], None)
         sig["fetch_" + suf] = ([i64] * 7 + [vp] * 5 + [i64, i64], None)
         sig["cache_step_" + suf] = ([ap, i64, i32, vp, vp, dbl, i32, dbl, vp, vp, vp, i64, i64], None)
+        sig["lookup_step_" + suf] = ([ap, i64, vp, vp, vp, i64, i64], None)
         sig["fetch_blend_" + suf] = ([i64] * 6 + [i32] + [vp] * 5 + [dbl, i32, dbl, vp, vp, vp, i64, i64], None)
         sig["blend_step_" + suf] = ([i64] * 3 + [i32] + [vp] * 4 + [dbl, i32, dbl, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
@@ -225,7 +226,7 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
     ``slope_hit``: ``pslope`` carries the previous hits in its sign (:func:`slope_map` with
     ``hit``); ``store_slope_hit``: the stored slope map of this frame is made that way.
     ``export``: ``(index, weight, valid as uint8, coords)`` (:func:`taps`'s outputs) that
-    :func:`cache_step` fills with the taps it computes, or None."""
+    :func:`cache_step` / :func:`lookup_step` fill with the taps they compute, or None."""
     b, _, h, w = motion.shape
     cls = _ArgsF32 if motion.dtype == torch.float32 else _ArgsF64
     a = cls(b, h, w, prev_size[0], prev_size[1], k, address(motion), address(ze), address(ncur), address(idcur),
@@ -263,6 +264,14 @@ def cache_step(args, channels: int, moments: bool, state, sample, alpha: float, 
     _run(_LIBRARY.function("cache_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args), channels,
          int(moments), address(state), address(sample), float(alpha), int(use_length), float(max_length), address(out),
          address(valid), address(alpha_out))
+
+
+def lookup_step(args, state, fetched, valid):
+    """ReprojectionCache.lookup's taps and fetch in one pass (``lookup_step`` in csrc/reproject_body.h):
+    ``state`` (B, S, H', W') read through the taps of ``args`` into ``fetched`` (B, S, H, W), 0 at misses;
+    ``valid`` (B, 1, H, W) uint8 the hits; the taps written where ``args`` has export buffers."""
+    _run(_LIBRARY.function("lookup_step_" + _suffix(state.dtype)), args.B * args.H, ctypes.byref(args),
+         state.shape[1], address(state), address(fetched), address(valid))
 
 
 def fetch_blend(state, index, weight, valid, sample, channels: int, moments: bool, alpha: float, use_length: bool,

@@ -434,6 +434,42 @@ def test_the_cache_publishes_the_taps_its_compiled_step_computes(kind, compiled)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.parametrize("kind", ["orbit", "moving"])
+@pytest.mark.parametrize("moments", [False, True])
+def test_the_cache_lookup_computes_fetches_and_publishes_in_one_pass(kind, moments):
+    """lookup() of a moving frame without shared taps yet (the compiled lookup_step: taps, fetch and
+    their publication in one pass) gives the values, hits, taps and then the update of the frame's
+    shared taps made first and fetched (the two passes)."""
+    from tctorch.core import kernels
+    from tctorch.core.reproject import tap_sets_computed
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    acc = AccumulateSettings(alpha=0.2, max_length=8.0, moments=moments)
+    caches, streams = [ReprojectionCache(accumulate=acc) for _ in range(2)], [FrameStream(), FrameStream()]
+    for f, (gb, cam) in enumerate(_frames(kind, 4)):
+        got = []
+        for k, (cache, stream) in enumerate(zip(caches, streams, strict=True)):
+            frame = stream.next(gb, cam)
+            if k == 1 and f:
+                frame.taps(cache.reproject_settings)  # made first: the lookup reads them
+            sets = tap_sets_computed()
+            look = cache.lookup(frame)
+            assert tap_sets_computed() - sets == 0  # one pass in the first cache, none left in the second
+            shaded = ~look.valid  # every miss shaded, and some hits
+            shaded[..., ::2, :] = True
+            sample = torch.where(shaded, _shade(gb), 0.0)
+            got.append((look, frame, cache.update(frame, sample, shaded).clone()))
+        (la, fa, oa), (lb, fb, ob) = got
+        assert torch.equal(oa, ob)
+        if f == 0:
+            continue
+        assert fa.has_taps(caches[0].reproject_settings)
+        assert torch.equal(la.values, lb.values) and torch.equal(la.valid, lb.valid)
+        for name in ("index", "weight", "valid", "coords"):
+            assert torch.equal(getattr(la.taps, name), getattr(lb.taps, name)), name
+        assert la.taps.identity == lb.taps.identity and la.taps.source_size == lb.taps.source_size
+
+
 def test_a_cache_publishes_taps_only_when_asked():
     from tctorch.core import kernels
     if not kernels.available():

@@ -663,6 +663,40 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
 #endif
 }
 
+/* ReprojectionCache.lookup in one pass: the taps of the frame pair (published through a->ex_* when
+   set) and the packed state (B, S, PH, PW) read through them into fetched (B, S, H, W), 0 at
+   misses (the taps and fetch kernels' arithmetic, in the same order: the same bits); valid_out
+   (B, H, W) the hits. */
+void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* restrict fetched,
+                     uint8_t* restrict valid_out, int64_t r0, int64_t r1) {
+    const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
+    const int64_t H = a->H, W = a->W, K = a->K, HW = H * W, PHW = a->PH * a->PW;
+    SUF(Chunk) c;
+    SUF(Win) win[4];
+    T_ g[CH], fv[CH];
+    for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
+        const int64_t b = bi / H, i = bi % H;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            const int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const int64_t p0 = i * W + j0;
+            SUF(chunk_taps)(a, b, i, j0, n, &c);
+            if (a->ex_index) SUF(put_taps)(&c, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
+            for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)c.v[t];
+            for (int k = 0; k < K; ++k) SUF(win_prepare)(c.q[k], n, PHW, &win[k]);
+            for (int64_t ch = 0; ch < S; ++ch) {
+                const T_* restrict h = state + (b * S + ch) * PHW;
+                for (int k = 0; k < K; ++k) {
+                    SUF(take)(h, c.q[k], &win[k], n, g);
+                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * c.w[k][t];
+                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * c.w[k][t];
+                }
+                T_* restrict o = fetched + (b * S + ch) * HW + p0;
+                for (int t = 0; t < n; ++t) o[t] = c.v[t] ? fv[t] : 0;
+            }
+        }
+    }
+}
+
 /* one ReprojectionCache frame on taps computed before (shared with other techniques): the packed
    state (B, S, PH, PW) read through index / weight (B, K, H, W) and valid (B, H, W) uint8, blended
    with the sample into out (B, S, H, W): cache_step without its taps (the same arithmetic) */
