@@ -35,7 +35,8 @@ from .native import NativeLibrary, address
 
 __all__ = [
     "available", "error", "INDEX_MAX", "size_ok", "ROWS_PER_TASK_MIN", "BANDS_PER_THREAD", "BAND_ROWS_MIN",
-    "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "lookup_step", "enabled", "set_enabled", "usable",
+    "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "lookup_step", "enabled", "set_enabled",
+    "usable",
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
