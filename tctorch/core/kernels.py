@@ -40,6 +40,7 @@ __all__ = [
     "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
+__all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 __all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
@@ -101,6 +102,9 @@ def _signatures() -> dict:
         sig["lod_combine_" + suf] = ([i64] * 5 + [i32, i64] + [vp] * 4 + [i64, dbl] + [vp] * 4 + [ap, i64] + [vp] * 3
                                      + [i32, vp, vp, dbl, dbl, vp, vp, i64, i64], None)
         sig["ssao_occluded_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 8 + [dbl] * 4 + [vp, i64, i64], ctypes.c_int)
+        sig["ssao_prepare_points_" + suf] = ([i64] * 4 + [i32] * 2 + [vp] * 13 + [i64, i64], None)
+        sig["ssao_prepare_frame_" + suf] = ([i64] * 4 + [i32] * 2 + [i64] + [vp] * 5 + [dbl] + [vp] * 10 + [i64, i64],
+                                            None)
         sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
@@ -411,6 +415,50 @@ def ssao_occluded(index, valid, hp, hb, nz, c, planes, kern, size, steps: int, o
     if -1 in codes:
         raise MemoryError(f"ssao_occluded: no memory for the block arrays of {codes.count(-1)} band(s)")
     return not codes
+
+
+PREP_PARAMS = 37  # per batch element: the cameras as ssao_prepare_* read them (PREP_PARAMS in csrc/prepare_body.h)
+
+
+def ssao_prepare_points(z, hit, start, total, normal, view_normals: bool, params, orthographic: bool, out) -> None:
+    """Pass 1 of ``tctorch.techniques.ssao.prepare_frame`` (``ssao_prepare_points`` in csrc/prepare_body.h).
+
+    ``z`` (B, H, W) view depth (world units, +inf at background) and ``hit`` (B, H, W) bool its finite
+    pixels; ``start`` (B, H) int64 the list position of each row's first hit pixel (the hits of the rows
+    before, per batch element), ``total`` (B,) int64 the hits per batch element; ``normal`` (B, 3, H, W)
+    world normals, or with ``view_normals`` (B, H, W, 3) view normals facing the eye (final);
+    ``params`` (B, PREP_PARAMS) the cameras (``ssao._prepare_params``). Fills ``out`` = ``(index (B, N)
+    int64, valid (B, N) bool, points (3, B, N), nrm (3, B, N), ln (B, N), tt (B, N), image_depth
+    (B H W,))``: the hit pixels' list, view points, the normals faced toward the eye (world normals: not
+    yet normalised; ``ln`` their squared length, ``tt`` that of the direction toward the eye; both left
+    as they are with ``view_normals``) and the depth image (0 at background). Floats of one float32 /
+    float64 dtype, every tensor contiguous on the CPU."""
+    b, h, w = z.shape
+    index, valid, points, nrm, ln, tt, image_depth = out
+    _run(_LIBRARY.function("ssao_prepare_points_" + _suffix(z.dtype)), b * h, b, h, w, index.shape[1],
+         int(orthographic), int(view_normals), address(z), address(hit.view(torch.uint8)), address(start),
+         address(total), address(normal), address(params), address(index), address(valid.view(torch.uint8)),
+         address(points), address(nrm), address(ln), address(tt), address(image_depth))
+
+
+def ssao_prepare_frame(hit, start, total, params, rotation, tile: int, view_normals: bool, orthographic: bool,
+                       normal_eps: float, ln, inv_n, inv_t, index, points, out) -> None:
+    """Pass 2 of ``tctorch.techniques.ssao.prepare_frame`` (``ssao_prepare_frame`` in csrc/prepare_body.h).
+
+    ``hit``, ``start``, ``total``, ``params``, ``index``, ``points`` as in / from
+    :func:`ssao_prepare_points`; ``rotation`` (2, tile * tile) the cos and sin of the tile's rotation
+    angles; world normals (not ``view_normals``): ``ln`` from pass 1 and ``inv_n``, ``inv_t`` (B, N)
+    torch's ``rsqrt`` of ``ln`` and ``tt`` clamped to ``normal_eps`` (else None). ``out`` = ``(basis
+    (3, 3, B, N), hpoints (3, B, N), hbasis (3, 3, B, N), planes (4, B (H + 2) (W + 2)), planes_i
+    (B (H + 2) (W + 2), 4))``, ``basis[2]`` holding pass 1's ``nrm`` (normalised here in place); the
+    rest is filled. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    b, h, w = hit.shape
+    basis, hp, hb, planes, planes_i = out
+    _run(_LIBRARY.function("ssao_prepare_frame_" + _suffix(points.dtype)), b * h, b, h, w, index.shape[1],
+         int(orthographic), int(view_normals), int(tile), address(hit.view(torch.uint8)), address(start),
+         address(total), address(params), address(rotation), float(normal_eps), address(ln), address(inv_n),
+         address(inv_t), address(index), address(points), address(basis), address(hp), address(hb), address(planes),
+         address(planes_i))
 
 
 TSSAO_FILTER_TAPS = 2  # taps each side of the convergence filter's passes (FILTER_R in csrc/tssao_body.h)

@@ -366,6 +366,38 @@ class SSAOFrame:
         return self.planes.T.contiguous()
 
 
+def _dot3(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``x . y`` over the first dimension (3 components, channel first), as ``(x0 y0 + x1 y1) + x2 y2``:
+    elementwise operations in a fixed order (a sum over a dimension has none), which the compiled
+    preparation (csrc ``prepare_body.h``) repeats bit for bit."""
+    return (x[0] * y[0] + x[1] * y[1]) + x[2] * y[2]
+
+
+def _mat3(m: torch.Tensor, x: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
+    """``m x (+ shift)`` for ``m`` ``(B, 3, 3)``, ``x`` ``(3, B, N)`` and ``shift`` ``(B, 3)``, channel first
+    ``(3, B, N)``: row ``i`` is ``((m_i0 x0 + m_i1 x1) + m_i2 x2) (+ shift_i)`` (a fixed order, unlike bmm's)."""
+    rows = []
+    for i in range(3):
+        r = (m[:, i, 0, None] * x[0] + m[:, i, 1, None] * x[1]) + m[:, i, 2, None] * x[2]
+        rows.append(r if shift is None else r + shift[:, i, None])
+    return torch.stack(rows)
+
+
+def _plane_map(camera: Camera, dtype) -> torch.Tensor:
+    """``A^-T`` ``(B, 3, 3)`` in ``dtype``, inverted in float64: a view normal ``n`` is the plane normal
+    ``m = A^-T n`` in homogeneous pixels (:func:`pixel_from_view`)."""
+    a64, _ = pixel_from_view(camera, torch.float64)
+    return torch.linalg.inv(a64).transpose(1, 2).to(dtype)
+
+
+def _rotation_table(tile: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos and sin of one tile's rotation angles, each ``(tile * tile,)``: pixel ``(i, j)`` takes entry
+    ``(i % tile) * tile + j % tile`` (:func:`rotation_angles` repeats the tile). torch's vectorized cos / sin
+    are not what C's give: both paths read this table."""
+    ang = rotation_angles(tile, tile, tile, dtype, device).reshape(-1)
+    return torch.cos(ang), torch.sin(ang)
+
+
 def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
                   tile: int = 4) -> SSAOFrame:
     """Tangent planes, hit-pixel list and rotated sample frames of one depth buffer.
@@ -373,16 +405,32 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     Args:
         depth: ``(B, 1, H, W)`` float, view-space z, world units, ``+inf`` at background.
         camera: its ``B`` (or 1) cameras.
-        normal: ``(B, 3, H, W)`` world-space unit normals, or ``None`` (estimated from depth).
+        normal: ``(B, 3, H, W)`` world-space unit normals, or ``None`` (estimated from depth). NaN
+            components count as 0, infinities as the dtype's largest value (``nan_to_num``).
         tile: rotation tile side (:func:`rotation_angles`).
     Returns:
         an :class:`SSAOFrame` (compute dtype: at least float32).
+
+    On CPU float32 / float64 tensors that record no gradient the frame is made by two compiled passes
+    over the hit pixels (:func:`tctorch.core.kernels.ssao_prepare_points` and ``ssao_prepare_frame``,
+    csrc ``prepare_body.h``), with the normals' ``rsqrt`` between them in torch; the torch code below is
+    their reference and runs everywhere else (kernels switched off, other devices). Every field is the
+    same bits on both paths: the torch code is written as elementwise operations in a fixed order
+    (:func:`_dot3`, :func:`_mat3`, ``orthonormal_basis``), which the kernel repeats.
     """
+    check_int(tile, "tile", 1)
     d = check_depth(depth)
     camera = check_camera(camera, d).to(depth.device)
     b, h, w = d["B"], d["H"], d["W"]
-    dev = depth.device
+    if normal is not None:
+        check_float(normal, "normal")
+        check_shape(normal, [b, 3, h, w], "normal")
+        check_same_device(("depth", depth), ("normal", normal))
     cdt = _compute_dtype(depth.dtype)
+    fr = _prepare_native(depth, camera, normal, tile, cdt)
+    if fr is not None:
+        return fr
+    dev = depth.device
     z_img = depth[:, 0].to(cdt)
     hit = torch.isfinite(z_img)
     index, valid = compact_rows(hit.reshape(b, h * w))
@@ -397,17 +445,13 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     if normal is None:
         nrm = view_normals(depth, camera).reshape(b, h * w, 3)[bidx, index].permute(2, 0, 1)
     else:
-        check_float(normal, "normal")
-        check_shape(normal, [b, 3, h, w], "normal")
-        check_same_device(("depth", depth), ("normal", normal))
         nw = torch.gather(normal.reshape(b, 3, -1).to(cdt), 2, index[:, None].expand(b, 3, -1))
         rot = camera.view_from_world[:, :3, :3].to(cdt)
-        nrm = _face_eye(torch.bmm(rot, torch.nan_to_num(nw)).permute(1, 0, 2), p, camera.orthographic)
+        nrm = _face_eye(_mat3(rot, torch.nan_to_num(nw).permute(1, 0, 2)), p, camera.orthographic)
     a, t = pixel_from_view(camera, cdt)
-    nb = nrm.permute(1, 0, 2)  # (B, 3, N)
-    m = torch.linalg.solve(a.transpose(1, 2), nb)  # (B, 3, N): m = A^-T n
-    dd = (nrm * p).sum(0) + (m * t[:, :, None]).sum(1)
-    vals = torch.cat((m.permute(1, 0, 2), dd[None]), 0)  # (4, B, N)
+    m = _mat3(_plane_map(camera, cdt), nrm)  # (3, B, N): m = A^-T n
+    dd = _dot3(nrm, p) + _dot3(m, t.T[:, :, None])
+    vals = torch.cat((m, dd[None]), 0)  # (4, B, N)
     # the hit pixels' list is the row-major order of hit: masked_scatter_ fills them in that order
     # (one sequential copy, where an index_put would scatter)
     planes = torch.zeros(4, b, h, w, dtype=cdt, device=dev)
@@ -415,26 +459,78 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     planes = torch.nn.functional.pad(planes, (1, 1, 1, 1)).reshape(4, -1)
     # tangent frame about n (channel first: (3, B, N), contiguous), rotated by the pixel's tile angle
     t1, t2 = orthonormal_basis(nrm, dim=0)
-    ang = rotation_angles(h, w, tile, cdt, dev).reshape(-1)[index]
-    ca, sa = torch.cos(ang), torch.sin(ang)
+    cos_t, sin_t = _rotation_table(tile, cdt, dev)
+    sel = (row % tile) * tile + col % tile
+    ca, sa = cos_t[sel], sin_t[sel]
     # (3 rows, 3, B, N), each row written in place (no stacking copy)
     basis = torch.empty((3,) + nrm.shape, dtype=cdt, device=dev)
     torch.add(ca * t1, sa * t2, out=basis[0])
     torch.sub(ca * t2, sa * t1, out=basis[1])
     basis[2].copy_(nrm)
-
-    def to_pixels(x, shift):  # A x (+ t): (3, B, N) -> (3, B, N)
-        y = torch.bmm(a, x.permute(1, 0, 2)).permute(1, 0, 2)
-        return y + t.T[:, :, None] if shift else y
-
-    hp = to_pixels(p, True).contiguous()
-    hb = torch.empty_like(basis)
-    for i in range(3):
-        torch.bmm(a, basis[i].permute(1, 0, 2), out=hb[i].permute(1, 0, 2))
+    hp = _mat3(a, p, t)
+    hb = torch.stack([_mat3(a, basis[r]) for r in range(3)])
     offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
     image_depth = torch.where(hit, z_img, 0.0).reshape(-1)
     return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.contiguous(), basis.contiguous(), hp, hb,
                      offset, hit, image_depth)
+
+
+def _prepare_params(camera: Camera, a: torch.Tensor, t: torch.Tensor, dtype) -> torch.Tensor:
+    """The cameras as the compiled preparation reads them, ``(B, PREP_PARAMS)`` in ``dtype`` (the layout
+    of csrc ``prepare_body.h``): jitter, the intrinsics of :meth:`Camera.pixel_to_view`, the view rotation,
+    ``A``, ``t`` and ``A^-T``, each rounded to ``dtype`` as the torch path rounds it."""
+    b = len(camera)
+    k = camera.intrinsics.to(dtype)
+    return torch.cat((camera.jitter.to(dtype), k[:, 0, 0:1], k[:, 1, 1:2], k[:, 0, 2:3], k[:, 1, 2:3], k[:, 0, 1:2],
+                      camera.view_from_world[:, :3, :3].to(dtype).reshape(b, 9), a.reshape(b, 9), t,
+                      _plane_map(camera, dtype).reshape(b, 9)), 1).contiguous()
+
+
+def _prepare_native(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None, tile: int,
+                    cdt: torch.dtype) -> SSAOFrame | None:
+    """:func:`prepare_frame` by the compiled passes, or None where the torch path must run: kernels off or
+    not built, a tensor off the CPU or recording a gradient, a compute dtype other than float32 / float64,
+    an empty batch."""
+    from ..core import kernels
+
+    if cdt not in (torch.float32, torch.float64) or depth.shape[0] == 0 or not kernels.usable(
+            depth, normal, camera.intrinsics, camera.view_from_world, camera.jitter):
+        return None
+    b, _, h, w = depth.shape
+    z_img = depth[:, 0].to(cdt).contiguous()
+    hit = torch.isfinite(z_img)
+    counts = hit.sum(2)  # (B, H) hits per row
+    total = counts.sum(1)
+    n_max = int(total.max())
+    start = (torch.cumsum(counts, 1) - counts).contiguous()
+    view = normal is None
+    # the estimate from depth stays torch's (view_normals: final unit normals, (B, H, W, 3))
+    nimg = view_normals(depth, camera).contiguous() if view else normal.to(cdt).contiguous()
+    a, t = pixel_from_view(camera, cdt)
+    params = _prepare_params(camera, a, t, cdt)
+
+    def lists(*lead):
+        return torch.empty(lead + (b, n_max), dtype=cdt)
+
+    index, valid = torch.empty(b, n_max, dtype=torch.int64), torch.empty(b, n_max, dtype=torch.bool)
+    points, basis, hp, hb = lists(3), lists(3, 3), lists(3), lists(3, 3)
+    ln, tt = (None, None) if view else (lists(), lists())
+    image_depth = torch.empty(b * h * w, dtype=cdt)
+    kernels.ssao_prepare_points(z_img, hit, start, total, nimg, view, params, camera.orthographic,
+                                (index, valid, points, basis[2], ln, tt, image_depth))
+    # _face_eye's normalisation: torch's rsqrt, on (B, N) lists as the torch path's
+    inv_n, inv_t = (None, None) if view else (torch.rsqrt(ln.clamp(min=NORMAL_EPS)),
+                                              torch.rsqrt(tt.clamp(min=NORMAL_EPS)))
+    rotation = torch.stack(_rotation_table(tile, cdt, depth.device)).contiguous()
+    length = b * (h + 2) * (w + 2)
+    planes, planes_i = torch.empty(4, length, dtype=cdt), torch.empty(length, 4, dtype=cdt)
+    kernels.ssao_prepare_frame(hit, start, total, params, rotation, tile, view, camera.orthographic, NORMAL_EPS,
+                               ln, inv_n, inv_t, index, points, (basis, hp, hb, planes, planes_i))
+    bidx = torch.arange(b)[:, None]
+    offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
+    fr = SSAOFrame(camera, h, w, a, t, planes, index, valid, points, basis, hp, hb, offset, hit, image_depth)
+    fr.__dict__["planes_interleaved"] = planes_i  # the cached_property's value, made by the kernel
+    return fr
 
 
 def compact_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -464,10 +560,10 @@ def _face_eye(n: torch.Tensor, p: torch.Tensor, orthographic: bool) -> torch.Ten
         toward[2] = -1.0
     else:
         toward = -p
-    n = torch.where((n * toward).sum(0) < 0, -n, n)
-    ln = (n * n).sum(0)
+    n = torch.where(_dot3(n, toward) < 0, -n, n)
+    ln = _dot3(n, n)
     ok = ln > NORMAL_EPS
-    fallback = toward * torch.rsqrt((toward * toward).sum(0).clamp(min=NORMAL_EPS))
+    fallback = toward * torch.rsqrt(_dot3(toward, toward).clamp(min=NORMAL_EPS))
     return torch.where(ok, n * torch.rsqrt(ln.clamp(min=NORMAL_EPS)), fallback)
 
 

@@ -1,7 +1,7 @@
 /* The reprojection and cache kernels of tctorch.core.kernels for one ISA variant, float32 and
    float64, with the joint bilateral upsampling kernel: a translation unit defines TC_ISA (see
    isa.h) and includes this file. The kernels (reproject_body.h; shadows_body.h: the nearest-sample
-   selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop;
+   selection of pixel-correct shadows; upsample_body.h; ssao_body.h: the SSAO sampling loop; prepare_body.h: its frame preparation;
    tssao_body.h: temporal SSAO's invalidation loop and convergence filter; lod_body.h: the LOD
    dissolve's combination pass; supersample_body.h: the amortized supersampler's tent reconstruction,
    chain step and repair; decide_body.h: the frame pipeline's per-pixel decision and the identity
@@ -66,6 +66,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "shadows_body.h"
 #include "upsample_body.h"
 #include "ssao_body.h"
+#include "prepare_body.h"
 #include "tssao_body.h"
 #include "lod_body.h"
 #include "supersample_body.h"
@@ -95,6 +96,7 @@ static inline float TC_FN(tc_expf)(float x) {
 #include "shadows_body.h"
 #include "upsample_body.h"
 #include "ssao_body.h"
+#include "prepare_body.h"
 #include "tssao_body.h"
 #include "lod_body.h"
 #include "supersample_body.h"
