@@ -19,8 +19,16 @@ from tctorch import Camera
 from tctorch.core import kernels
 from tctorch.core.camera import look_at, orthonormal_basis
 from tctorch.techniques import ssao as ssao_module
-from tctorch.techniques.ssao import (SSAOFrame, _face_eye, compact_rows, pixel_from_view, prepare_frame, rotation_angles,
-                                     ssao, view_normals)
+from tctorch.techniques.ssao import (
+    SSAOFrame,
+    _face_eye,
+    compact_rows,
+    pixel_from_view,
+    prepare_frame,
+    rotation_angles,
+    ssao,
+    view_normals,
+)
 from tctorch.techniques.tssao import TemporalSSAO
 
 from analytic import AnalyticScene, Plane, Sphere, camera_at
@@ -196,7 +204,7 @@ def test_falls_back_to_torch(monkeypatch):
 
 def test_bad_input_raises():
     depth, cam, normal = _inputs(1, False, torch.float32)
-    from tctorch.core.errors import NonFiniteError, ShapeError, SettingsError
+    from tctorch.core.errors import NonFiniteError, SettingsError, ShapeError
     with pytest.raises(ShapeError):
         prepare_frame(depth, cam, normal[:, :2])
     bad = depth.clone()
