@@ -1,7 +1,8 @@
 """Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
 the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, the joint
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
-loop (:func:`ssao_occluded`), temporal SSAO's invalidation loop and convergence filter
+loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
+csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
 (:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
 amortized supersampler's tent reconstruction, chain step and chain repair (:func:`ss_reconstruct`,
 :func:`ss_chain`, :func:`ss_repair`; csrc ``supersample_body.h``).

@@ -45,7 +45,10 @@ float64 tensors that record no gradient; the torch loop is its reference and run
 :func:`tctorch.core.kernels.set_enabled`). Both give the same occluded counts bit for bit: the kernel
 repeats torch's operations in its order and rounding, including the single rounding of
 ``torch.add(x, y, alpha=a)`` where torch's CPU kernels fuse it into a multiply-add (probed once per
-dtype; where torch mixes fused and unfused elements, the torch loop runs).
+dtype; where torch mixes fused and unfused elements, the torch loop runs). The frame preparation
+(:func:`prepare_frame`) is compiled on the same terms (csrc ``prepare_body.h``, two passes over the hit
+pixels): its torch code is written as elementwise operations in a fixed order, which the kernel repeats,
+so every field of the :class:`SSAOFrame` is the same bits on both paths.
 
 Range check: an occluder that blocks a ray of length ``<= R`` from ``P`` lies at most ``R`` above
 ``P``'s tangent plane, so a depth-buffer surface point (on the sample's eye ray) higher than
@@ -469,10 +472,14 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
     basis[2].copy_(nrm)
     hp = _mat3(a, p, t)
     hb = torch.stack([_mat3(a, basis[r]) for r in range(3)])
-    offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
     image_depth = torch.where(hit, z_img, 0.0).reshape(-1)
     return SSAOFrame(camera, h, w, a, t, planes, index, valid, p.contiguous(), basis.contiguous(), hp, hb,
-                     offset, hit, image_depth)
+                     _frame_offsets(b, h, w, n_max, dev), hit, image_depth)
+
+
+def _frame_offsets(b: int, h: int, w: int, n: int, device) -> torch.Tensor:
+    """``SSAOFrame.offset``: ``(B, N)`` int32 (a broadcast view), ``b (H + 2) (W + 2)`` in row ``b``."""
+    return (torch.arange(b, device=device)[:, None] * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n)
 
 
 def _prepare_params(camera: Camera, a: torch.Tensor, t: torch.Tensor, dtype) -> torch.Tensor:
@@ -526,9 +533,8 @@ def _prepare_native(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | 
     planes, planes_i = torch.empty(4, length, dtype=cdt), torch.empty(length, 4, dtype=cdt)
     kernels.ssao_prepare_frame(hit, start, total, params, rotation, tile, view, camera.orthographic, NORMAL_EPS,
                                ln, inv_n, inv_t, index, points, (basis, hp, hb, planes, planes_i))
-    bidx = torch.arange(b)[:, None]
-    offset = (bidx * ((h + 2) * (w + 2))).to(torch.int32).expand(b, n_max)
-    fr = SSAOFrame(camera, h, w, a, t, planes, index, valid, points, basis, hp, hb, offset, hit, image_depth)
+    fr = SSAOFrame(camera, h, w, a, t, planes, index, valid, points, basis, hp, hb,
+                   _frame_offsets(b, h, w, n_max, depth.device), hit, image_depth)
     fr.__dict__["planes_interleaved"] = planes_i  # the cached_property's value, made by the kernel
     return fr
 

@@ -48,13 +48,17 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
                               T_* restrict image_depth, int64_t r0, int64_t r1) {
     const int64_t BN = B * N, HW = H * W;
     int64_t col[PREP_CH];
-    T_ zc[PREP_CH], w0[PREP_CH], w1[PREP_CH], w2[PREP_CH];
+    /* the chunk's inputs and results (local arrays: the compute loops vectorize) */
+    T_ xc[PREP_CH], yc[PREP_CH], zc[PREP_CH], w0[PREP_CH], w1[PREP_CH], w2[PREP_CH];
+    T_ P0[PREP_CH], P1[PREP_CH], P2[PREP_CH], N0[PREP_CH], N1[PREP_CH], N2[PREP_CH], LN[PREP_CH], TT[PREP_CH];
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H;
         const T_* restrict pr = params + b * PREP_PARAMS;
         const T_ jx = pr[PREP_J], jy = pr[PREP_J + 1], fx = pr[PREP_K], fy = pr[PREP_K + 1];
         const T_ cx = pr[PREP_K + 2], cy = pr[PREP_K + 3], sk = pr[PREP_K + 4];
-        const T_* restrict R = pr + PREP_R;
+        const T_ R0 = pr[PREP_R], R1 = pr[PREP_R + 1], R2 = pr[PREP_R + 2], R3 = pr[PREP_R + 3];
+        const T_ R4 = pr[PREP_R + 4], R5 = pr[PREP_R + 5], R6 = pr[PREP_R + 6], R7 = pr[PREP_R + 7];
+        const T_ R8 = pr[PREP_R + 8];
         const uint8_t* restrict hr = hit + b * HW + i * W;
         const T_* restrict zr = z + b * HW + i * W;
         T_* restrict dr = image_depth + b * HW + i * W;
@@ -70,6 +74,8 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
             for (; j < W && n < PREP_CH; ++j)
                 if (hr[j]) {
                     col[n] = i * W + j;
+                    xc[n] = (T_)j;
+                    yc[n] = (T_)i;
                     zc[n] = zr[j];
                     ++n;
                 }
@@ -77,6 +83,7 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
                 is_pad = 1;
                 for (; pad < pad_end && n < PREP_CH; ++pad) {
                     col[n] = 0;
+                    xc[n] = yc[n] = 0;
                     zc[n] = 1;
                     ++n;
                 }
@@ -87,45 +94,50 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
                 index[oo + k] = col[k];
                 valid[oo + k] = (uint8_t)!is_pad;
             }
-            if (nmode == 0)
+            /* xy = (col + 0.5, row + 0.5) + jitter; Camera.pixel_to_view */
+            for (int k = 0; k < n; ++k) {
+                const T_ x = (xc[k] + (T_)0.5) + jx, y = (yc[k] + (T_)0.5) + jy;
+                const T_ yv = (y - cy) / fy, xv = ((x - cx) - sk * yv) / fx, zz = zc[k];
+                P0[k] = ortho ? xv : xv * zz;
+                P1[k] = ortho ? yv : yv * zz;
+                P2[k] = zz;
+            }
+            __builtin_memcpy(points + oo, P0, n * sizeof(T_));
+            __builtin_memcpy(points + BN + oo, P1, n * sizeof(T_));
+            __builtin_memcpy(points + 2 * BN + oo, P2, n * sizeof(T_));
+            if (nmode == 0) {
                 for (int k = 0; k < n; ++k) {
                     w0[k] = SUF(prep_finite)(normal[(b * 3 + 0) * HW + col[k]]);
                     w1[k] = SUF(prep_finite)(normal[(b * 3 + 1) * HW + col[k]]);
                     w2[k] = SUF(prep_finite)(normal[(b * 3 + 2) * HW + col[k]]);
                 }
-            else
+                for (int k = 0; k < n; ++k) {
+                    /* _mat3(R, w), then _face_eye up to its normalisation */
+                    const T_ a0 = w0[k], a1 = w1[k], a2 = w2[k];
+                    const T_ n0 = (R0 * a0 + R1 * a1) + R2 * a2;
+                    const T_ n1 = (R3 * a0 + R4 * a1) + R5 * a2;
+                    const T_ n2 = (R6 * a0 + R7 * a1) + R8 * a2;
+                    const T_ t0 = ortho ? (T_)0 : -P0[k], t1 = ortho ? (T_)0 : -P1[k], t2 = ortho ? (T_)-1 : -P2[k];
+                    const int flip = (n0 * t0 + n1 * t1) + n2 * t2 < (T_)0;
+                    const T_ f0 = flip ? -n0 : n0, f1 = flip ? -n1 : n1, f2 = flip ? -n2 : n2;
+                    N0[k] = f0;
+                    N1[k] = f1;
+                    N2[k] = f2;
+                    LN[k] = (f0 * f0 + f1 * f1) + f2 * f2;
+                    TT[k] = (t0 * t0 + t1 * t1) + t2 * t2;
+                }
+                __builtin_memcpy(nrm + oo, N0, n * sizeof(T_));
+                __builtin_memcpy(nrm + BN + oo, N1, n * sizeof(T_));
+                __builtin_memcpy(nrm + 2 * BN + oo, N2, n * sizeof(T_));
+                __builtin_memcpy(ln + oo, LN, n * sizeof(T_));
+                __builtin_memcpy(tt + oo, TT, n * sizeof(T_));
+            } else
                 for (int k = 0; k < n; ++k) {
                     const T_* restrict v = normal + (b * HW + col[k]) * 3;
                     nrm[oo + k] = v[0];
                     nrm[BN + oo + k] = v[1];
                     nrm[2 * BN + oo + k] = v[2];
                 }
-            for (int k = 0; k < n; ++k) {
-                const int64_t row = col[k] / W;
-                /* xy = (col + 0.5, row + 0.5) + jitter; Camera.pixel_to_view */
-                const T_ x = ((T_)(col[k] - row * W) + (T_)0.5) + jx, y = ((T_)row + (T_)0.5) + jy;
-                const T_ yv = (y - cy) / fy, xv = ((x - cx) - sk * yv) / fx, zz = zc[k];
-                const T_ p0 = ortho ? xv : xv * zz, p1 = ortho ? yv : yv * zz, p2 = zz;
-                points[oo + k] = p0;
-                points[BN + oo + k] = p1;
-                points[2 * BN + oo + k] = p2;
-                if (nmode == 0) {
-                    /* _mat3(R, w), then _face_eye up to its normalisation */
-                    T_ n0 = (R[0] * w0[k] + R[1] * w1[k]) + R[2] * w2[k];
-                    T_ n1 = (R[3] * w0[k] + R[4] * w1[k]) + R[5] * w2[k];
-                    T_ n2 = (R[6] * w0[k] + R[7] * w1[k]) + R[8] * w2[k];
-                    const T_ t0 = ortho ? (T_)0 : -p0, t1 = ortho ? (T_)0 : -p1, t2 = ortho ? (T_)-1 : -p2;
-                    const int flip = (n0 * t0 + n1 * t1) + n2 * t2 < (T_)0;
-                    n0 = flip ? -n0 : n0;
-                    n1 = flip ? -n1 : n1;
-                    n2 = flip ? -n2 : n2;
-                    nrm[oo + k] = n0;
-                    nrm[BN + oo + k] = n1;
-                    nrm[2 * BN + oo + k] = n2;
-                    ln[oo + k] = (n0 * n0 + n1 * n1) + n2 * n2;
-                    tt[oo + k] = (t0 * t0 + t1 * t1) + t2 * t2;
-                }
-            }
             if (!is_pad) e += n;
         }
     }
@@ -147,13 +159,20 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                              T_* restrict planes_i, int64_t r0, int64_t r1) {
     const int64_t BN = B * N, HW = H * W, PW = W + 2, PHW = (H + 2) * PW, L = B * PHW;
     const T_ eps = (T_)eps_d, one = 1, zero = 0;
-    T_ m0c[PREP_CH], m1c[PREP_CH], m2c[PREP_CH], dc[PREP_CH], ca[PREP_CH], sa[PREP_CH];
+    /* the chunk's inputs and results (local arrays: the compute loops vectorize) */
+    T_ ca[PREP_CH], sa[PREP_CH], X0[PREP_CH], X1[PREP_CH], X2[PREP_CH], N0[PREP_CH], N1[PREP_CH], N2[PREP_CH];
+    T_ LN[PREP_CH], IN[PREP_CH], IT[PREP_CH];
+    T_ Q[4][PREP_CH], E[6][PREP_CH], HP[3][PREP_CH], HB[9][PREP_CH];
     int64_t qc[PREP_CH];
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H;
         const T_* restrict pr = params + b * PREP_PARAMS;
-        const T_* restrict A = pr + PREP_A;
-        const T_* restrict M = pr + PREP_M;
+        const T_ A0 = pr[PREP_A], A1 = pr[PREP_A + 1], A2 = pr[PREP_A + 2], A3 = pr[PREP_A + 3];
+        const T_ A4 = pr[PREP_A + 4], A5 = pr[PREP_A + 5], A6 = pr[PREP_A + 6], A7 = pr[PREP_A + 7];
+        const T_ A8 = pr[PREP_A + 8];
+        const T_ M0 = pr[PREP_M], M1 = pr[PREP_M + 1], M2 = pr[PREP_M + 2], M3 = pr[PREP_M + 3];
+        const T_ M4 = pr[PREP_M + 4], M5 = pr[PREP_M + 5], M6 = pr[PREP_M + 6], M7 = pr[PREP_M + 7];
+        const T_ M8 = pr[PREP_M + 8];
         const T_ s0 = pr[PREP_T], s1 = pr[PREP_T + 1], s2 = pr[PREP_T + 2];
         const uint8_t* restrict hr = hit + b * HW + i * W;
         /* the padded rows: the border rows with the first and last row, the row's own zeros first */
@@ -183,34 +202,40 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                 ca[k] = cs[r];
                 sa[k] = cs[tile * tile + r];
             }
-            T_* restrict nx = basis + 6 * BN + oo;
-            T_* restrict ny = basis + 7 * BN + oo;
-            T_* restrict nz = basis + 8 * BN + oo;
-            const T_* restrict px = points + oo;
-            const T_* restrict py = points + BN + oo;
-            const T_* restrict pz = points + 2 * BN + oo;
-            for (int k = 0; k < n; ++k) {
-                T_ n0 = nx[k], n1 = ny[k], n2 = nz[k];
-                const T_ p0 = px[k], p1 = py[k], p2 = pz[k];
-                if (nmode == 0) { /* _face_eye's normalisation, toward the eye as in pass 1 */
-                    const T_ t0 = ortho ? zero : -p0, t1 = ortho ? zero : -p1, t2 = ortho ? -one : -p2;
-                    const int ok = ln[oo + k] > eps;
-                    const T_ a = inv_n[oo + k], f = inv_t[oo + k];
-                    n0 = ok ? n0 * a : t0 * f;
-                    n1 = ok ? n1 * a : t1 * f;
-                    n2 = ok ? n2 * a : t2 * f;
-                    nx[k] = n0;
-                    ny[k] = n1;
-                    nz[k] = n2;
+            __builtin_memcpy(X0, points + oo, n * sizeof(T_));
+            __builtin_memcpy(X1, points + BN + oo, n * sizeof(T_));
+            __builtin_memcpy(X2, points + 2 * BN + oo, n * sizeof(T_));
+            __builtin_memcpy(N0, basis + 6 * BN + oo, n * sizeof(T_));
+            __builtin_memcpy(N1, basis + 7 * BN + oo, n * sizeof(T_));
+            __builtin_memcpy(N2, basis + 8 * BN + oo, n * sizeof(T_));
+            if (nmode == 0) { /* _face_eye's normalisation, toward the eye as in pass 1 */
+                __builtin_memcpy(LN, ln + oo, n * sizeof(T_));
+                __builtin_memcpy(IN, inv_n + oo, n * sizeof(T_));
+                __builtin_memcpy(IT, inv_t + oo, n * sizeof(T_));
+                for (int k = 0; k < n; ++k) {
+                    const T_ t0 = ortho ? zero : -X0[k], t1 = ortho ? zero : -X1[k], t2 = ortho ? -one : -X2[k];
+                    const int ok = LN[k] > eps;
+                    const T_ a = IN[k], f = IT[k];
+                    const T_ u0 = N0[k] * a, u1 = N1[k] * a, u2 = N2[k] * a;
+                    const T_ v0 = t0 * f, v1 = t1 * f, v2 = t2 * f;
+                    N0[k] = ok ? u0 : v0;
+                    N1[k] = ok ? u1 : v1;
+                    N2[k] = ok ? u2 : v2;
                 }
+                __builtin_memcpy(basis + 6 * BN + oo, N0, n * sizeof(T_));
+                __builtin_memcpy(basis + 7 * BN + oo, N1, n * sizeof(T_));
+                __builtin_memcpy(basis + 8 * BN + oo, N2, n * sizeof(T_));
+            }
+            for (int k = 0; k < n; ++k) {
+                const T_ n0 = N0[k], n1 = N1[k], n2 = N2[k], p0 = X0[k], p1 = X1[k], p2 = X2[k];
                 /* the tangent plane m . h = d: m = _mat3(M, n), d = _dot3(n, P) + _dot3(m, t) */
-                const T_ m0 = (M[0] * n0 + M[1] * n1) + M[2] * n2;
-                const T_ m1 = (M[3] * n0 + M[4] * n1) + M[5] * n2;
-                const T_ m2 = (M[6] * n0 + M[7] * n1) + M[8] * n2;
-                m0c[k] = m0;
-                m1c[k] = m1;
-                m2c[k] = m2;
-                dc[k] = ((n0 * p0 + n1 * p1) + n2 * p2) + ((m0 * s0 + m1 * s1) + m2 * s2);
+                const T_ m0 = (M0 * n0 + M1 * n1) + M2 * n2;
+                const T_ m1 = (M3 * n0 + M4 * n1) + M5 * n2;
+                const T_ m2 = (M6 * n0 + M7 * n1) + M8 * n2;
+                Q[0][k] = m0;
+                Q[1][k] = m1;
+                Q[2][k] = m2;
+                Q[3][k] = ((n0 * p0 + n1 * p1) + n2 * p2) + ((m0 * s0 + m1 * s1) + m2 * s2);
                 /* orthonormal_basis (camera.py), op by op */
                 const T_ sg = n2 >= zero ? one : -one;
                 const T_ a = (one / (sg + n2)) * -one;
@@ -221,37 +246,36 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                 const T_ c = ca[k], s = sa[k];
                 const T_ e0 = c * u0 + s * v0, e1 = c * u1 + s * v1, e2 = c * u2 + s * v2;
                 const T_ f0 = c * v0 - s * u0, f1 = c * v1 - s * u1, f2 = c * v2 - s * u2;
-                basis[oo + k] = e0;
-                basis[BN + oo + k] = e1;
-                basis[2 * BN + oo + k] = e2;
-                basis[3 * BN + oo + k] = f0;
-                basis[4 * BN + oo + k] = f1;
-                basis[5 * BN + oo + k] = f2;
+                E[0][k] = e0;
+                E[1][k] = e1;
+                E[2][k] = e2;
+                E[3][k] = f0;
+                E[4][k] = f1;
+                E[5][k] = f2;
                 /* _mat3(A, P, t) and _mat3(A, basis[r]) */
-                hp[oo + k] = ((A[0] * p0 + A[1] * p1) + A[2] * p2) + s0;
-                hp[BN + oo + k] = ((A[3] * p0 + A[4] * p1) + A[5] * p2) + s1;
-                hp[2 * BN + oo + k] = ((A[6] * p0 + A[7] * p1) + A[8] * p2) + s2;
-                hb[oo + k] = (A[0] * e0 + A[1] * e1) + A[2] * e2;
-                hb[BN + oo + k] = (A[3] * e0 + A[4] * e1) + A[5] * e2;
-                hb[2 * BN + oo + k] = (A[6] * e0 + A[7] * e1) + A[8] * e2;
-                hb[3 * BN + oo + k] = (A[0] * f0 + A[1] * f1) + A[2] * f2;
-                hb[4 * BN + oo + k] = (A[3] * f0 + A[4] * f1) + A[5] * f2;
-                hb[5 * BN + oo + k] = (A[6] * f0 + A[7] * f1) + A[8] * f2;
-                hb[6 * BN + oo + k] = (A[0] * n0 + A[1] * n1) + A[2] * n2;
-                hb[7 * BN + oo + k] = (A[3] * n0 + A[4] * n1) + A[5] * n2;
-                hb[8 * BN + oo + k] = (A[6] * n0 + A[7] * n1) + A[8] * n2;
+                HP[0][k] = ((A0 * p0 + A1 * p1) + A2 * p2) + s0;
+                HP[1][k] = ((A3 * p0 + A4 * p1) + A5 * p2) + s1;
+                HP[2][k] = ((A6 * p0 + A7 * p1) + A8 * p2) + s2;
+                HB[0][k] = (A0 * e0 + A1 * e1) + A2 * e2;
+                HB[1][k] = (A3 * e0 + A4 * e1) + A5 * e2;
+                HB[2][k] = (A6 * e0 + A7 * e1) + A8 * e2;
+                HB[3][k] = (A0 * f0 + A1 * f1) + A2 * f2;
+                HB[4][k] = (A3 * f0 + A4 * f1) + A5 * f2;
+                HB[5][k] = (A6 * f0 + A7 * f1) + A8 * f2;
+                HB[6][k] = (A0 * n0 + A1 * n1) + A2 * n2;
+                HB[7][k] = (A3 * n0 + A4 * n1) + A5 * n2;
+                HB[8][k] = (A6 * n0 + A7 * n1) + A8 * n2;
             }
+            for (int c = 0; c < 6; ++c) __builtin_memcpy(basis + c * BN + oo, E[c], n * sizeof(T_));
+            for (int c = 0; c < 3; ++c) __builtin_memcpy(hp + c * BN + oo, HP[c], n * sizeof(T_));
+            for (int c = 0; c < 9; ++c) __builtin_memcpy(hb + c * BN + oo, HB[c], n * sizeof(T_));
             if (!is_pad) {
                 for (int k = 0; k < n; ++k) {
                     const int64_t q = qc[k];
-                    planes[q] = m0c[k];
-                    planes[L + q] = m1c[k];
-                    planes[2 * L + q] = m2c[k];
-                    planes[3 * L + q] = dc[k];
-                    planes_i[4 * q] = m0c[k];
-                    planes_i[4 * q + 1] = m1c[k];
-                    planes_i[4 * q + 2] = m2c[k];
-                    planes_i[4 * q + 3] = dc[k];
+                    for (int c = 0; c < 4; ++c) {
+                        planes[c * L + q] = Q[c][k];
+                        planes_i[4 * q + c] = Q[c][k];
+                    }
                 }
                 e += n;
             }
