@@ -14,6 +14,7 @@ import pytest
 import torch
 from test_ssao import _one_thread  # noqa: F401 (an autouse fixture)
 from test_tssao import Feed
+from test_tssao_kernels import _built, _scene  # noqa: F401 (_built: an autouse fixture)
 
 from tctorch import Camera
 from tctorch.core import kernels
@@ -31,21 +32,10 @@ from tctorch.techniques.ssao import (
 )
 from tctorch.techniques.tssao import TemporalSSAO
 
-from analytic import AnalyticScene, Plane, Sphere, camera_at
+from analytic import camera_at
 
 W, H = 32, 24
 TENSOR_FIELDS = [f.name for f in dataclasses.fields(SSAOFrame) if f.name not in ("camera", "height", "width")]
-
-
-@pytest.fixture(autouse=True)
-def _built():
-    if not kernels.available():
-        pytest.skip("the compiled kernels are not built")
-
-
-def _scene() -> AnalyticScene:
-    return AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
-                          Sphere((-0.3, 0.5, 10.6), 0.5, 2)])
 
 
 def _camera(b: int, orthographic: bool) -> Camera:
