@@ -325,3 +325,23 @@ def test_temporal_ssao_equal_with_kernels_on_and_off():
             kernels.set_enabled(old)
     for (a0, s0), (a1, s1) in zip(*out):
         assert torch.equal(a0, a1) and torch.equal(s0, s1)
+
+
+def test_bands_on_two_threads_are_one_thread():
+    """The compiled passes split the rows into bands on torch's threads: the same frame as one thread."""
+    cams = [camera_at((0.1 * k, -1.5, 8.0), (0.0, 0.5, 11.5), width=40, height=96, jitter=(0.2, -0.1)) for k in (0, 1)]
+    cam = Camera.stack(cams)
+    gb = _scene().render(cam, 0.0)
+    frames = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        try:
+            frames.append(prepare_frame(gb.depth, cam, gb.normal))
+        finally:
+            torch.set_num_threads(1)
+    _assert_same(*frames)
+    old = kernels.set_enabled(False)
+    try:
+        _assert_same(prepare_frame(gb.depth, cam, gb.normal), frames[1])
+    finally:
+        kernels.set_enabled(old)
