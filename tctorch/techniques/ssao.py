@@ -218,7 +218,8 @@ def check_camera(camera, d: dict) -> Camera:
 def check_depth(depth: torch.Tensor, name: str = "depth") -> dict:
     check_float(depth, name)
     d = check_shape(depth, ["B", 1, "H", "W"], name)
-    if depth.numel():
+    # one pass in the common case: z > 0 is False exactly at NaN, -inf and values <= 0
+    if depth.numel() and not bool((depth > 0).all()):
         if bool(torch.isnan(depth).any()):
             raise NonFiniteError(f"{name}: expected view-space z > 0 or +inf at background, found NaN")
         if bool(((depth <= 0) | (depth == -math.inf)).any()):
