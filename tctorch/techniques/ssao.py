@@ -366,7 +366,8 @@ class SSAOFrame:
     @functools.cached_property
     def planes_interleaved(self) -> torch.Tensor:
         """``(B * (H + 2) * (W + 2), 4)`` the ``planes`` with each pixel's ``(m, d)`` adjacent (what the
-        compiled samplers read: one load per lookup), made at the first use and kept with the frame."""
+        compiled samplers read: one load per lookup), made at the first use and kept with the frame (the
+        compiled preparation writes it with the frame)."""
         return self.planes.T.contiguous()
 
 
