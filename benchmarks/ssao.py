@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.ssao            # 640x360, 60 frames (first run renders ~15 min)
     .venv/bin/python -m benchmarks.ssao --quick    # 160x90, a small sculpture, 12 frames (< 60 s)
     .venv/bin/python -m benchmarks.ssao --cost-only  # the per-sample row alone (640x360, frame 0's G-buffer)
+    .venv/bin/python -m benchmarks.ssao --prepare-ab  # TSSAO-8 / SSAO-32 with prepare_frame compiled vs torch
 
 Writes ``benchmarks/results/ssao[_quick].json`` and ``.png``. G-buffers and references are
 rendered once and cached under ``benchmarks/results/cache/`` (gitignored), so reruns only time
@@ -19,6 +20,8 @@ What is compared, per frame of the dynamic sequence (moving camera, moving occlu
   (``occluded``) by the compiled sampler (``tctorch.core.kernels.ssao_occluded``) and by the torch
   loop (kernels switched off), alternating, same frame and settings, outputs compared; nanoseconds per
   sample of the image (``H * W * 32``, the issue's unit) and per sample actually drawn (hit pixels);
+* ``--prepare-ab``: TSSAO-8 and SSAO-32 with ``prepare_frame`` compiled and by its torch path,
+  alternating on the first 16 dynamic frames (``ssao_prepare_ab.json``);
 * the ray-traced reference (``data_gen.reference.ambient_occlusion``, cosine-weighted rays,
   ``max_distance`` = the SSAO radius): two independent estimates with ``rays / 2`` rays each,
   whose mean is the ground truth; their difference gives the reference's own noise, which is
@@ -265,6 +268,85 @@ def pass_split(frames, radius: float, count: int = 16) -> dict:
                        "and the compiled sampler (occluded: 8 samples in TSSAO-8, 32 in SSAO-32)")
 
 
+PREP_AB_FRAMES = 16  # dynamic frames of the prepare_frame A/B (medians over frames 1..15, as the split)
+
+
+def prepare_ab(frames, radius: float, count: int = PREP_AB_FRAMES) -> dict:
+    """TSSAO-8 and SSAO-32 per frame with ``prepare_frame`` compiled and by its torch path (every other
+    kernel on in both), the two sides alternating in turn on each dynamic frame 0..count-1, each with its
+    own tracker and frame stream (the same work from the same inputs); CPU seconds, medians over frames
+    1..count-1, the TSSAO-8 / SSAO-32 ratio of each side (ratio of medians and median of ratios), and
+    whether the two sides' AO are equal (``torch.equal``) on every frame."""
+    import tctorch.techniques.ssao as ssao_module
+
+    compiled = ssao_module._prepare_native
+    sides = ("compiled", "torch")
+    trackers = {k: (TemporalSSAO(TSSAOSettings(samples=8, radius=radius)), FrameStream()) for k in sides}
+    runs = {k: dict(tssao8=[], ssao32=[]) for k in sides}
+    equal = True
+    try:
+        for i, (cam, gb, *_) in enumerate(frames[:count]):
+            out = {}
+            for side in sides if i % 2 else sides[::-1]:
+                ssao_module._prepare_native = compiled if side == "compiled" else (lambda *a: None)
+                t, stream = trackers[side]
+                a, c_t, _ = timed(lambda: t.update(stream.next(gb, cam)))
+                b, c_s, _ = timed(lambda: ssao(gb.depth, cam, gb.geometric_normal, samples=32, radius=radius))
+                out[side] = (a, b)
+                if i:
+                    runs[side]["tssao8"].append(c_t)
+                    runs[side]["ssao32"].append(c_s)
+            equal &= all(torch.equal(x, y) for x, y in zip(out["compiled"], out["torch"]))
+    finally:
+        ssao_module._prepare_native = compiled
+    res = dict(unit="CPU seconds, 1 torch thread", frames=len(runs["compiled"]["tssao8"]), equal=bool(equal))
+    for side, r in runs.items():
+        res[side] = dict(r, tssao8_median=statistics.median(r["tssao8"]), ssao32_median=statistics.median(r["ssao32"]),
+                         tssao8_over_ssao32=statistics.median(r["tssao8"]) / statistics.median(r["ssao32"]),
+                         tssao8_over_ssao32_median_of_ratios=statistics.median(
+                             a / b for a, b in zip(r["tssao8"], r["ssao32"])))
+    for key in ("tssao8", "ssao32"):
+        a, b = runs["torch"][key], runs["compiled"][key]
+        res[f"{key}_speedup_ratio_of_medians"] = statistics.median(a) / statistics.median(b)
+        res[f"{key}_speedup_median_of_ratios"] = statistics.median(x / y for x, y in zip(a, b))
+    return res
+
+
+def run_prepare_ab(args) -> dict:
+    """The prepare_frame A/B alone (``--prepare-ab``): ``benchmarks/results/ssao_prepare_ab[_quick].json``
+    and ``.png``."""
+    torch.set_num_threads(args.threads)
+    cfg = _config(args)
+    cfg["frames"] = min(cfg["frames"], PREP_AB_FRAMES)
+    frames, _, _ = render_data(cfg, (lambda *a: None) if args.silent else print)
+    result = dict(config=cfg, threads=torch.get_num_threads(), prepare_ab=prepare_ab(frames, args.radius),
+                  machine=machine_info())
+    name = "ssao_prepare_ab_quick" if args.quick else "ssao_prepare_ab"
+    write_result(name, result)
+    _plot_ab(result["prepare_ab"], figure_path(name))
+    return result
+
+
+def _plot_ab(ab: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = range(2)
+    for k, side in enumerate(("torch", "compiled")):
+        v = [ab[side]["tssao8_median"] * 1e3, ab[side]["ssao32_median"] * 1e3]
+        ax.bar([i + 0.4 * k for i in x], v, width=0.4, label=f"prepare_frame {side} "
+               f"(TSSAO-8 / SSAO-32 {ab[side]['tssao8_over_ssao32']:.2f}x)")
+    ax.set_xticks([i + 0.2 for i in x], ["TSSAO-8", "SSAO-32"])
+    ax.set_ylabel("CPU ms / frame (1 thread, median)")
+    ax.set_title("prepare_frame compiled vs torch, same run")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 # ------------------------------------------------------------------------------------ methods
 def ssao_methods(radius: float) -> dict:
     m = {f"SSAO-{k}": dict(samples=k) for k in (8, 16, 32)}
@@ -447,10 +529,23 @@ def main(argv=None) -> dict:
     p.add_argument("--silent", action="store_true")
     p.add_argument("--cost-only", action="store_true", help="only the per-sample row (frame 0; ssao_cost.json)")
     p.add_argument("--cost-repeats", type=int, default=5, help="repeats of the per-sample row (each path)")
+    p.add_argument("--prepare-ab", action="store_true",
+                   help="only TSSAO-8 / SSAO-32 with prepare_frame compiled vs torch (16 frames; ssao_prepare_ab.json)")
     args = p.parse_args(argv)
     if args.quick:
         args.width, args.height, args.subdivisions = 160, 90, 6
         args.frames, args.static_frames, args.rays = 12, 16, 64
+    if args.prepare_ab:
+        res = run_prepare_ab(args)
+        if not args.silent:
+            ab = res["prepare_ab"]
+            for side in ("compiled", "torch"):
+                v = ab[side]
+                print(f"prepare_frame {side:8s}: TSSAO-8 {v['tssao8_median'] * 1e3:6.1f} ms, SSAO-32 "
+                      f"{v['ssao32_median'] * 1e3:6.1f} ms, ratio {v['tssao8_over_ssao32']:.2f}x (median of "
+                      f"ratios {v['tssao8_over_ssao32_median_of_ratios']:.2f}x)")
+            print(f"equal={ab['equal']}")
+        return res
     if args.cost_only:
         res = run_cost(args)
         if not args.silent:
