@@ -345,3 +345,16 @@ def test_bands_on_two_threads_are_one_thread():
         _assert_same(prepare_frame(gb.depth, cam, gb.normal), frames[1])
     finally:
         kernels.set_enabled(old)
+
+
+def test_non_contiguous_inputs():
+    """Depth and normals given as strided views (a channels-last normal layer, a depth slice of a wider
+    buffer): the same frame as from contiguous copies, on both paths."""
+    depth, cam, normal = _inputs(2, False, torch.float32)
+    wide = torch.cat((depth, depth), 1)[:, 1:]  # (B, 1, H, W), a view with a channel stride of 2 H W
+    nhwc = normal.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # channels-last strides
+    assert not wide.is_contiguous() and not nhwc.is_contiguous()
+    ref, got, calls = _both(wide, cam, nhwc)
+    assert calls == 1
+    _assert_same(ref, got)
+    _assert_same(got, _both(depth, cam, normal)[1])
