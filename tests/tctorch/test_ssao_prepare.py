@@ -358,3 +358,40 @@ def test_non_contiguous_inputs():
     assert calls == 1
     _assert_same(ref, got)
     _assert_same(got, _both(depth, cam, normal)[1])
+
+
+@pytest.mark.parametrize("ortho", [False, True])
+def test_per_pixel_properties(ortho):
+    """A per-pixel loop over a tiny image (the compiled frame): each entry's point projects back to its
+    jittered pixel centre at its depth, its frame (t1, t2, n) is right-handed orthonormal with n facing the
+    eye, its tangent plane passes through h(P), the plane image holds it at the padded pixel, and hbasis is
+    A basis."""
+    depth, cam, normal = _inputs(1, ortho, torch.float64)
+    depth, normal = depth[..., 8:14, 10:18].contiguous(), normal[..., 8:14, 10:18].contiguous()
+    k = cam.intrinsics.clone()
+    k[:, :2, 2] -= torch.tensor([10.0, 8.0], dtype=torch.float64)  # the crop's principal point
+    cam = Camera(k, cam.view_from_world, 8, 6, cam.jitter, orthographic=ortho)
+    fr = prepare_frame(depth, cam, normal)
+    jx, jy = cam.jitter[0].tolist()
+    planes = fr.planes.reshape(4, 6 + 2, 8 + 2)
+    a = fr.a[0]
+    assert int(fr.valid.sum()) == int(torch.isfinite(depth).sum()) > 10
+    for e in range(fr.index.shape[1]):
+        q = int(fr.index[0, e])
+        i, j = divmod(q, 8)
+        p = fr.points[:, 0, e]
+        uv, z = cam.view_to_pixel(p[None, None])
+        assert abs(float(uv[0, 0, 0]) - (j + 0.5 + jx)) < 1e-9 and abs(float(uv[0, 0, 1]) - (i + 0.5 + jy)) < 1e-9
+        assert abs(float(z[0, 0]) - float(depth[0, 0, i, j])) < 1e-12
+        t1, t2, n = (fr.basis[r, :, 0, e] for r in range(3))
+        for u, v, want in ((t1, t1, 1.0), (t2, t2, 1.0), (n, n, 1.0), (t1, t2, 0.0), (t1, n, 0.0), (t2, n, 0.0)):
+            assert abs(float(u @ v) - want) < 1e-12
+        assert torch.allclose(torch.linalg.cross(t1, t2), n, atol=1e-12)
+        toward = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64) if ortho else -p
+        assert float(n @ toward) >= 0.0
+        m, d = planes[:3, i + 1, j + 1], planes[3, i + 1, j + 1]
+        hp = fr.hpoints[:, 0, e]
+        assert torch.allclose(a @ p + fr.t[0], hp, rtol=1e-12, atol=1e-9)
+        assert abs(float(m @ hp - d)) <= 1e-9 * (1.0 + abs(float(d)))
+        for r in range(3):
+            assert torch.allclose(a @ fr.basis[r, :, 0, e], fr.hbasis[r, :, 0, e], rtol=1e-12, atol=1e-9)
