@@ -470,9 +470,12 @@ def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
     """``frame`` with its per-hit-pixel lists cut to the hit pixels where ``where`` ``(B, H * W)`` bool
     is True (the planes, the depth image and ``hit`` stay whole: the samples still see every pixel)."""
     sel, ok = compact_rows(torch.gather(where, 1, frame.index) & frame.valid)
-    return replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
-                   basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
-                   hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
+    out = replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
+                  basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
+                  hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
+    if "planes_interleaved" in frame.__dict__:  # the planes stay whole: so does their interleaved copy
+        out.__dict__["planes_interleaved"] = frame.__dict__["planes_interleaved"]
+    return out
 
 
 def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
