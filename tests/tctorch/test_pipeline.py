@@ -470,6 +470,40 @@ def test_the_cache_lookup_computes_fetches_and_publishes_in_one_pass(kind, momen
         assert la.taps.identity == lb.taps.identity and la.taps.source_size == lb.taps.source_size
 
 
+@pytest.mark.parametrize("filt", ["bilinear", "nearest"])
+def test_published_taps_of_a_batch_equal_reprojection_taps(filt):
+    """B = 2 (two sequences in one batch), bilinear and nearest: the taps the cache's compiled lookup and
+    step publish are reprojection_taps' bits."""
+    from tctorch import Camera
+    from tctorch.core import kernels
+    from tctorch.core.reproject import ReprojectSettings, reprojection_taps, tap_sets_computed
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    a, b = _frames("orbit", 4), _frames("moving", 4)
+    rs = ReprojectSettings(filter=filt)
+    for lookup in (True, False):
+        cache, stream = ReprojectionCache(reproject=rs, accumulate=ACC), FrameStream()
+        for (ga, ca), (gb, cb) in zip(a, b, strict=True):
+            gbuf, cam = GBuffer.cat([ga, gb]), Camera.stack([ca, cb])
+            frame = stream.next(gbuf, cam)
+            sample = torch.cat([_shade(ga), _shade(gb)])
+            if frame.previous is not None and not lookup:
+                frame.request_taps(rs)
+            sets = tap_sets_computed()
+            if lookup:
+                look = cache.lookup(frame)
+                cache.update(frame, sample, torch.ones_like(look.valid))
+            else:
+                cache.update(frame, sample)
+            if frame.previous is None:
+                continue
+            assert frame.has_taps(rs) and tap_sets_computed() == sets  # published by the compiled pass
+            ref = reprojection_taps(gbuf, frame.previous.gbuffer, rs, cam, frame.previous.camera)
+            mine = frame.taps(rs)
+            for name in ("index", "weight", "valid", "coords"):
+                assert torch.equal(getattr(mine, name), getattr(ref, name)), (name, lookup)
+
+
 def test_a_cache_publishes_taps_only_when_asked():
     from tctorch.core import kernels
     if not kernels.available():
