@@ -435,14 +435,27 @@ static inline void SUF(chunk_taps)(const SUF(Args)* restrict a, int64_t b, int64
     if (n == CH) SUF(chunk_taps_full)(a, b, i, j0, c); else SUF(chunk_taps_part)(a, b, i, j0, n, c);
 }
 
-/* a chunk's taps into the planes of a ReprojectionTaps (pixel p0 of batch element b) */
+/* a chunk's taps into the planes of a ReprojectionTaps (pixel p0 of batch element b). The planes
+   are written once and read by other passes later (57 bytes per pixel in float32): full aligned
+   chunks go out with streaming stores where the variant has them (SUF(put)); callers end with a
+   store fence. */
 static inline void SUF(put_taps)(const SUF(Chunk)* restrict c, int64_t K, int64_t HW, int64_t b, int64_t p0, int n,
                                  int64_t* restrict index, T_* restrict weight, uint8_t* restrict valid_out,
                                  T_* restrict coords) {
-    for (int k = 0; k < K; ++k) { int64_t* ix = index + (b * K + k) * HW + p0; T_* wt = weight + (b * K + k) * HW + p0;
-        for (int t = 0; t < n; ++t) { ix[t] = c->q[k][t]; wt[t] = c->w[k][t]; } }
-    for (int t = 0; t < n; ++t) { valid_out[b * HW + p0 + t] = (uint8_t)c->v[t];
-        coords[b * 2 * HW + p0 + t] = c->qx[t]; coords[(b * 2 + 1) * HW + p0 + t] = c->qy[t]; }
+    for (int k = 0; k < K; ++k) {
+        int64_t* ix = index + (b * K + k) * HW + p0;
+#if FASTWIN_
+        if (n == CH && ((uintptr_t)ix & 31) == 0) {
+            for (int t = 0; t < CH; t += 4)
+                _mm256_stream_si256((__m256i*)(ix + t), _mm256_cvtepi32_epi64(_mm_loadu_si128((const __m128i*)(c->q[k] + t))));
+        } else
+#endif
+        for (int t = 0; t < n; ++t) ix[t] = c->q[k][t];
+        SUF(put)(weight + (b * K + k) * HW + p0, c->w[k], n);
+    }
+    for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)c->v[t];
+    SUF(put)(coords + b * 2 * HW + p0, c->qx, n);
+    SUF(put)(coords + (b * 2 + 1) * HW + p0, c->qy, n);
 }
 
 void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weight,
@@ -458,6 +471,9 @@ void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weig
             SUF(put_taps)(&c, K, HW, b, i * W + j0, n, index, weight, valid_out, coords);
         }
     }
+#if FASTWIN_
+    _mm_sfence();  /* the streaming stores are done before anyone reads the taps */
+#endif
 }
 
 void SUF(fetch)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K,
@@ -695,6 +711,9 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
             }
         }
     }
+#if FASTWIN_
+    _mm_sfence();  /* the exported taps' streaming stores are done before anyone reads them */
+#endif
 }
 
 /* one ReprojectionCache frame on taps computed before (shared with other techniques): the packed
