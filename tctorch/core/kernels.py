@@ -12,9 +12,10 @@ differentiable. These kernels compute exactly the same thing (same operation ord
 contraction, so the results agree to the last bit in practice) for contiguous CPU float32 /
 float64 tensors without gradients, in one pass over the pixels (in row bands, handed out to
 torch's thread count as the threads come free) instead of ~100 tensor passes. In the AVX-512
-variant the float32 kernels read the previous frame's planes through small windows (two loads
-and a permute per 16 taps instead of a gather) and write full output chunks with streaming
-stores; the AVX2 and baseline variants read and write the same elements with plain C loops.
+and AVX2 variants the float32 kernels read the previous frame's planes through small windows
+(two loads and a permute per 16 or 8 taps instead of a gather) and write full output chunks,
+and the taps they publish, with streaming stores; the baseline variant and float64 read and
+write the same elements with plain C loops.
 The C source is ``tctorch/core/csrc`` (``reproject_body.h``, ``shadows_body.h``), compiled when the package is
 installed into the extension ``tctorch.core._kernels`` and loaded with ``ctypes`` by
 :mod:`tctorch.core.native`, which also picks the ISA variant; when it was not built, or
