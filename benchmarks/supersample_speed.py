@@ -33,7 +33,7 @@ size); peak RSS added at 1080p 3552 -> 458 MiB. At 160x120 amortized render + sh
 triple here), the chain ~25-30 % (half of it the compiled taps and fetch of tctorch.core.reproject),
 the signal bound and tctorch.core.accumulate.accumulate ~15 %.
 
-Compiled passes (issue 17 item 5; 2026-12-17, AMD EPYC AVX2, shared 2-core machine at load 1-2.6,
+Compiled passes (issue 17 item 5; AMD EPYC AVX2, shared 2-core machine at load 1-2.6,
 ``--rev 362d86f`` = the torch path of the same algorithm, ``--name supersample_speed_compiled_t1`` /
 ``_t2``): the tent reconstructions, the chain step after its taps (tap selection, outside test, fetch,
 normalisation) and the chain repair as compiled passes (tctorch/core/csrc/supersample_body.h), the

@@ -232,16 +232,9 @@ class ReprojectionCache(TemporalTechnique):
         previous = frame.previous
         if not frame.has_taps(rs) and previous is not None \
                 and self._fused_mode(frame, previous, self._state) == "general":
-            cur, prev = self._kernel_layers(frame), self._kernel_layers(previous)
-            prev_slope = self._slope_map(previous) if rs.depth and rs.slope_scale > 0 else None
-            size = tuple(previous.gbuffer.shape[1:])
-            out = kernels.taps_buffers(frame.shape, rs, self._storage, self.device)
-            args, keep = kernels.reprojection_args(cur, prev, rs, size, prev_slope=prev_slope,
-                                                   prev_slope_hit=rs.background,
-                                                   export=(out[0], out[1], out[2].view(torch.uint8), out[3]))
+            args, keep, taps = self._compiled_args(frame, previous, identity=False, publish=True)
             kernels.lookup_step(args, self._state, self._fetched, self._valid.view(torch.uint8))
             del keep
-            taps = ReprojectionTaps(*out, False, size)
             frame.publish_taps(rs, taps)
             return taps
         taps = frame.taps(rs)
@@ -452,34 +445,43 @@ class ReprojectionCache(TemporalTechnique):
     def _slope_map(self, frame: Frame) -> torch.Tensor:
         return frame_slope_map(frame, self.reproject_settings, self._storage)
 
-    def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool) -> torch.Tensor:
-        s, rs = self.accumulate_settings, self.reproject_settings
-        cur, prev = self._kernel_layers(frame), self._kernel_layers(previous)
+    def _compiled_args(self, frame: Frame, previous: Frame, identity: bool, publish: bool, store=None):
+        """``(args, keep, taps)``: the argument block of a compiled pass over the frame pair (the layers
+        converted once per frame, the previous frame's slope map from its memo) and the tensors it points
+        into; with ``publish`` (never at the identity) also the empty :class:`ReprojectionTaps` the pass
+        fills (else ``taps`` is None); ``store``: what :func:`kernels.cache_step` writes for the next frame."""
+        rs = self.reproject_settings
         with_slope = rs.depth and rs.slope_scale > 0
         prev_slope = self._slope_map(previous) if with_slope and not identity else None
+        size = tuple(previous.gbuffer.shape[1:])
+        taps = ReprojectionTaps(*kernels.taps_buffers(frame.shape, rs, self._storage, self.device), False, size) \
+            if publish else None
+        args, keep = kernels.reprojection_args(
+            self._kernel_layers(frame), self._kernel_layers(previous), rs, size, identity=identity,
+            prev_slope=prev_slope, prev_slope_hit=rs.background, store=store, store_slope_hit=rs.background,
+            export=None if taps is None else (taps.index, taps.weight, taps.valid, taps.coords))
+        return args, keep, taps
+
+    def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool) -> torch.Tensor:
+        s, rs = self.accumulate_settings, self.reproject_settings
         store, slope = None, None
-        if with_slope and frame.gbuffer.depth is not None and not frame.known(self._slope_key()):
+        if rs.depth and rs.slope_scale > 0 and frame.gbuffer.depth is not None and not frame.known(self._slope_key()):
             # this frame's slope map, written by the same pass for the next frame
+            cur = self._kernel_layers(frame)
             depth = cur("depth")
             slope = torch.empty_like(depth)
             store = {"cur_depth": depth, "cur_hit": cur("hit"), "slope": slope}
         # taps a later technique of the frame asked for (Frame.request_taps): published, not made again
-        export = None
-        if not identity and frame.taps_requested(rs):
-            export = kernels.taps_buffers(frame.shape, rs, self._storage, self.device)
-        args, keep = kernels.reprojection_args(cur, prev, rs, previous.gbuffer.shape[1:], identity=identity,
-                                               prev_slope=prev_slope, prev_slope_hit=rs.background, store=store,
-                                               store_slope_hit=rs.background,
-                                               export=None if export is None else
-                                               (export[0], export[1], export[2].view(torch.uint8), export[3]))
+        publish = not identity and frame.taps_requested(rs)
+        args, keep, taps = self._compiled_args(frame, previous, identity, publish, store)
         smp = sample.to(self._storage).contiguous()
         kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
         del keep, store
         if slope is not None:
             frame.remember(self._slope_key(), slope)
-        if export is not None:
-            frame.publish_taps(rs, ReprojectionTaps(*export, False, tuple(previous.gbuffer.shape[1:])))
+        if taps is not None:
+            frame.publish_taps(rs, taps)
         self._state, self._fetched = self._fetched, self._state
         return self._output(self.mean)
 

@@ -232,8 +232,8 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
     (ids int32, hits viewed as uint8), ``None`` for a disabled test; the caller keeps them alive.
     ``slope_hit``: ``pslope`` carries the previous hits in its sign (:func:`slope_map` with
     ``hit``); ``store_slope_hit``: the stored slope map of this frame is made that way.
-    ``export``: ``(index, weight, valid as uint8, coords)`` (:func:`taps`'s outputs) that
-    :func:`cache_step` / :func:`lookup_step` fill with the taps they compute, or None."""
+    ``export``: ``(index, weight, valid, coords)`` (a ``ReprojectionTaps``' tensors, :func:`taps_buffers`)
+    that :func:`cache_step` / :func:`lookup_step` fill with the taps they compute, or None."""
     b, _, h, w = motion.shape
     cls = _ArgsF32 if motion.dtype == torch.float32 else _ArgsF64
     a = cls(b, h, w, prev_size[0], prev_size[1], k, address(motion), address(ze), address(ncur), address(idcur),
@@ -245,7 +245,9 @@ def make_args(motion, ze, ncur, idcur, hcur, pz, pslope, pn, pid, phit, outside:
             setattr(a, field, address(store.get(key)))
         a.st_slope_hit = int(store_slope_hit)
     if export is not None:
-        a.ex_index, a.ex_weight, a.ex_valid, a.ex_coords = (address(t) for t in export)
+        index, weight, valid, coords = export
+        a.ex_index, a.ex_weight, a.ex_coords = address(index), address(weight), address(coords)
+        a.ex_valid = address(valid.view(torch.uint8))
     return a
 
 

@@ -52,4 +52,4 @@ def dilate(mask: torch.Tensor, r: int = 1) -> torch.Tensor:
         for s in range(1, min(r, n - 1) + 1):
             out.narrow(dim, s, n - s).logical_or_(src.narrow(dim, 0, n - s))
             out.narrow(dim, 0, n - s).logical_or_(src.narrow(dim, s, n - s))
-    return out.clone() if out is mask else out
+    return out
