@@ -480,6 +480,20 @@ def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gd
     """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
     b, h, w = current.shape
     dev = current.hit.device
+    coords = pixel_grid(h, w, gdt, dev).permute(2, 0, 1).expand(b, 2, h, w)
+    read = [t for t, on in ((current.prev_depth, s.depth), (previous.depth, s.depth), (current.normal, s.normal),
+                            (previous.normal, s.normal)) if on]
+    if gdt in (torch.float32, torch.float64) and all(t.dtype == gdt for t in read) and kernels.size_ok(h * w) \
+            and kernels.usable(current.motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
+        # one compiled pass, the same comparisons in the same order (the taps kernel's identity mode,
+        # writing the valid plane alone)
+        valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
+        args, keep = kernels.reprojection_args(lambda name: kernels.kernel_layer(getattr(current, name), gdt),
+                                               lambda name: kernels.kernel_layer(getattr(previous, name), gdt),
+                                               s, (h, w), identity=True)
+        kernels.taps(args, gdt, (None, None, valid.view(torch.uint8), None))
+        del keep
+        return ReprojectionTaps(None, None, valid, coords, True, (h, w))
     valid = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
     if s.background:
         valid = valid & current.hit & previous.hit
@@ -492,7 +506,6 @@ def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gd
         valid = valid & ((current.normal * previous.normal).sum(1, keepdim=True) >= s.normal_cos)
     if s.object_id:
         valid = valid & (current.object_id == previous.object_id)
-    coords = pixel_grid(h, w, gdt, dev).permute(2, 0, 1).expand(b, 2, h, w)
     return ReprojectionTaps(None, None, valid, coords, True, (h, w))
 
 

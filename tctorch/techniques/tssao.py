@@ -24,7 +24,9 @@ core (:func:`tctorch.core.accumulate.accumulate`) and the filter of the undersam
 pixels whose count is at its cap ``n_max`` keep their AO and draw no new samples
 (``static_reuse``): the depth buffer is the previous frame's, so is their AO, and at the cap more
 samples only trade the running mean's noise for noise of the same size; when that is every hit
-pixel, the frame prepares no depth buffer at all. What a frame yields that the next frame needs (its
+pixel, the frame prepares no depth buffer at all, and a following frame told ``scene_static = True`` whose
+depth and valid history equal that frame's returns its AO again without a pass over the image (the
+state is unchanged: nothing was blended). What a frame yields that the next frame needs (its
 prepared depth buffer, its moving-object mask, the camera-derived motion) is kept on the frame
 (:meth:`~tctorch.core.frame.Frame.memo`), so another technique on the same frames reuses it; the
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
@@ -478,6 +480,11 @@ def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
     return out
 
 
+def _versions(state: Accumulation) -> tuple:
+    """The in-place versions of ``state``'s tensors (a change made from outside shows in them)."""
+    return tuple(None if t is None else t._version for t in state)
+
+
 def _padded_flat(mask: torch.Tensor) -> torch.Tensor:
     """``(B, 1, H, W)`` bool -> ``(B * (H + 2) * (W + 2),)`` bool with an empty one-pixel border."""
     return torch.nn.functional.pad(mask[:, 0].to(torch.uint8), (1, 1, 1, 1)).reshape(-1).bool()
@@ -540,6 +547,9 @@ class TemporalSSAO(TemporalTechnique):
         self._state: Accumulation | None = None
         self.confidence: torch.Tensor | None = None
         self.reused = 0  # hit pixels the last frame kept without new samples (static frame, count at n_max)
+        # after a frame that kept every hit pixel: (its depth, its taps' valid, its AO, the state it left and
+        # the versions of the state's tensors); None otherwise
+        self._still: tuple | None = None
 
     @property
     def ao(self) -> torch.Tensor | None:
@@ -617,6 +627,16 @@ class TemporalSSAO(TemporalTechnique):
             return depth.new_zeros(depth.shape)
         camera = check_camera(frame.camera, {"B": b, "H": h, "W": w})
         s, k = self.settings, self.settings.samples
+        still, self._still = self._still, None
+        if still is not None and previous is not None and frame.scene_static is True:
+            gb = frame.gbuffer
+            taps = frame.taps(s.reproject) if gb.motion is not None and gb.prev_depth is not None else None
+            if taps is not None and taps.identity and self._state is still[3] and _versions(self._state) == still[4] \
+                    and torch.equal(taps.valid, still[1]) and torch.equal(depth, still[0]):
+                # the last frame kept every hit pixel, and this one has its depth and its valid history:
+                # the same state (alpha already 0) and the same AO, without a pass over the image
+                self._still = still
+                return still[2].clone()
         self.reused = 0
         with torch.no_grad():
             kernel = None  # this frame's sample directions, made when a pass needs them
@@ -652,7 +672,10 @@ class TemporalSSAO(TemporalTechnique):
                 # every hit pixel is kept: no depth buffer to prepare, no samples, no filter
                 self._state = hist._replace(alpha=torch.zeros_like(hist.alpha))
                 self.confidence = conf
-                return torch.where(hit, self._remap(hist.mean), 0.0).to(depth.dtype)
+                out = torch.where(hit, self._remap(hist.mean), 0.0).to(depth.dtype)
+                if conf is None:
+                    self._still = (depth.clone(), valid.clone(), out.clone(), self._state, _versions(self._state))
+                return out
             fr = self._ssao_frame(frame)
             todo = fr if keep is None else _subset(fr, ~keep[:, 0].reshape(b, -1))
             frac = to_image(todo, occluded(todo, directions(), self._ssao) / k, fr.points.dtype)

@@ -294,6 +294,38 @@ def test_tssao_static_frames_reuse_capped_pixels_and_moving_frames_are_unchanged
         TemporalSSAO(static_reuse=1)
 
 
+def test_tssao_still_frames_repeat_the_kept_frame_exactly():
+    """After a frame that kept every hit pixel, a frame told scene_static=True with the same depth and valid
+    history returns the same AO without a pass (the state untouched); scene_static=None takes the full
+    path on the same frames: equal outputs, equal states and counts. A depth change anywhere, or a state
+    changed from outside, makes the frame take the full path again."""
+    from dataclasses import replace
+
+    frames = _frames("static", 7)
+    kw = dict(samples=4, max_samples=8, radius=0.5, normal="shading", filter=False)
+    fast, full = TemporalSSAO(**kw), TemporalSSAO(**kw)
+    s_fast, s_full = FrameStream(), FrameStream()
+    for f, (gb, cam) in enumerate(frames):
+        if f == 4:  # one depth moves by a hair (still within the depth test): the full path again
+            gb = replace(gb, depth=gb.depth.clone(), prev_depth=gb.prev_depth)
+            gb.depth.view(-1)[int(gb.hit.view(-1).nonzero()[0])] *= 1.0 + 1e-6
+        state_before = fast._state
+        a = fast.update(s_fast.next(gb, cam, scene_static=True))
+        b = full.update(s_full.next(gb, cam))
+        assert torch.equal(a, b) and fast.reused == full.reused
+        assert all(torch.equal(x, y) for x, y in zip(fast._state, full._state) if x is not None)
+        repeated = fast._state is state_before and state_before is not None
+        # frame 2 kept every pixel first; frame 4's depth differs from 3's, frame 5's from 4's
+        assert repeated == (f in (3, 6)), f
+    # a state replaced from outside: the full path (it sees the new counts)
+    gb, cam = frames[-1]
+    fast._state = fast._state._replace(length=torch.ones_like(fast._state.length))
+    full._state = fast._state
+    a = fast.update(s_fast.next(gb, cam, scene_static=True))
+    b = full.update(s_full.next(gb, cam))
+    assert torch.equal(a, b) and fast.reused == full.reused == 0
+
+
 def _with_sky(gb):
     """The G-buffer with its top 4 rows turned into background (no hit, infinite depth)."""
     from dataclasses import replace

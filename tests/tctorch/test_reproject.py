@@ -659,3 +659,36 @@ def test_static_motion_scan_equals_max_abs(isa):
                 m.view(-1)[pos] = value
                 assert is_static(m) == (_max_abs(m) <= tol), (dtype, pos, value)
         assert is_static(torch.zeros(1, 2, 60, 50, dtype=dtype).transpose(2, 3))  # non-contiguous: torch path
+
+
+def test_identity_taps_kernel_equals_torch(isa):
+    """A static frame's miss tests in one compiled pass (the taps kernel writing the valid plane alone)
+    decide as the torch tests do, pixel for pixel: depths within and beyond the tolerance, equal depths,
+    NaN / inf depths, turned normals, other ids, background in either frame, each test on or off, a batch
+    of two, float32 and float64."""
+    g = torch.Generator().manual_seed(11)
+    b, h, w = 2, 13, 37  # rows not a multiple of any chunk
+    for dtype in (torch.float32, torch.float64):
+        z = (torch.rand(b, 1, h, w, generator=g, dtype=dtype) * 9 + 1)
+        ratio = 1 + (torch.rand(b, 1, h, w, generator=g, dtype=dtype) - 0.5) * 0.05  # around the 1 % tolerance
+        ze = torch.where(torch.rand(b, 1, h, w, generator=g) < 0.2, z, z * ratio)
+        ze.view(-1)[:3] = torch.tensor([float("nan"), float("inf"), -float("inf")], dtype=dtype)
+        n = torch.nn.functional.normalize(torch.randn(b, 3, h, w, generator=g, dtype=dtype), dim=1)
+        pn = torch.where(torch.rand(b, 1, h, w, generator=g) < 0.2, -n, n)
+        ids = torch.randint(0, 3, (b, 1, h, w), generator=g, dtype=torch.int32)
+        pids = torch.where(torch.rand(b, 1, h, w, generator=g) < 0.1, ids + 1, ids)
+        hit, phit = (torch.rand(b, 1, h, w, generator=g) < 0.9 for _ in range(2))
+        cur = GBuffer(hit=hit, depth=z, prev_depth=ze, normal=n, object_id=ids,
+                      motion=torch.zeros(b, 2, h, w, dtype=dtype))
+        prev = GBuffer(hit=phit, depth=z, normal=pn, object_id=pids)
+        for kw in ({}, dict(normal=False), dict(depth=False, object_id=False), dict(background=False),
+                   NO_TESTS):
+            s = ReprojectSettings(**kw)
+            got = reprojection_taps(cur, prev, s)
+            old = set_native(False)
+            want = reprojection_taps(cur, prev, s)
+            set_native(old)
+            assert got.identity and want.identity
+            assert torch.equal(got.valid, want.valid), (dtype, kw)
+            assert torch.equal(got.coords, want.coords)
+            assert 0 < int(want.valid.sum()) < want.valid.numel() or kw == NO_TESTS

@@ -458,6 +458,7 @@ static inline void SUF(put_taps)(const SUF(Chunk)* restrict c, int64_t K, int64_
     SUF(put)(coords + (b * 2 + 1) * HW + p0, c->qy, n);
 }
 
+/* index NULL: the valid plane alone (the identity taps: their index, weights and coordinates are implied) */
 void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weight,
               uint8_t* restrict valid_out, T_* restrict coords, int64_t r0, int64_t r1) {
     const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
@@ -468,7 +469,8 @@ void SUF(taps)(const SUF(Args)* a_in, int64_t* restrict index, T_* restrict weig
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             int n = (int)(W - j0 < CH ? W - j0 : CH);
             SUF(chunk_taps)(a, b, i, j0, n, &c);
-            SUF(put_taps)(&c, K, HW, b, i * W + j0, n, index, weight, valid_out, coords);
+            if (index) SUF(put_taps)(&c, K, HW, b, i * W + j0, n, index, weight, valid_out, coords);
+            else for (int t = 0; t < n; ++t) valid_out[b * HW + i * W + j0 + t] = (uint8_t)c.v[t];
         }
     }
 #if FASTWIN_
