@@ -70,7 +70,6 @@ _AXIS_SALT = (0x9E3779B9, 0x85EBCA6B, 0xC2B2AE35)  # per-axis constants folded i
 OCTAVE_SHIFT = (0.3183, 0.5772, 0.1415)  # lattice offset added per octave (cells): the octaves'
 #                                          lattices do not all meet at the origin (visible seams)
 MAX_OCTAVES = 32  # 2^32 x frequency overflows every float lattice
-FBM_BLOCK = 1 << 15  # fbm: noise evaluations (rows x octaves) per call of the noise chain
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -224,19 +223,13 @@ def value_noise(coords: torch.Tensor, frequency: float = 1.0, seed: int = 0) -> 
     check_int(seed, "seed")
     dt = coords.dtype
     p = coords.to(torch.promote_types(dt, torch.float32)) * f  # half: the lattice and 2^-32 need float32
-    return _noise(p, _seed_word(seed)).to(dt)
-
-
-def _noise(p: torch.Tensor, seed_word) -> torch.Tensor:
-    """:func:`value_noise` at lattice coordinates ``p`` (channel-first, float32 / float64, already scaled
-    by the frequency); ``seed_word``: the hashed seed, an int or an int64 tensor broadcasting with
-    ``p[:, :1]`` (one seed per row: :func:`fbm` evaluates every octave in one call)."""
     cell = torch.floor(p)
     t = _fade(p - cell)
     i = cell.to(torch.int64)
     ix, iy, iz = i[:, 0:1], i[:, 1:2], i[:, 2:3]
     tx, ty, tz = t[:, 0:1], t[:, 1:2], t[:, 2:3]
-    hx = [_hash_axis(seed_word, ix + dx, 0) for dx in (0, 1)]
+    s0 = _seed_word(seed)
+    hx = [_hash_axis(s0, ix + dx, 0) for dx in (0, 1)]
     hxy = [[_hash_axis(hx[dx], iy + dy, 1) for dy in (0, 1)] for dx in (0, 1)]
 
     def v(dx, dy, dz):
@@ -246,7 +239,7 @@ def _noise(p: torch.Tensor, seed_word) -> torch.Tensor:
     x10 = torch.lerp(v(0, 1, 0), v(1, 1, 0), tx)
     x01 = torch.lerp(v(0, 0, 1), v(1, 0, 1), tx)
     x11 = torch.lerp(v(0, 1, 1), v(1, 1, 1), tx)
-    return torch.lerp(torch.lerp(x00, x10, ty), torch.lerp(x01, x11, ty), tz)
+    return torch.lerp(torch.lerp(x00, x10, ty), torch.lerp(x01, x11, ty), tz).to(dt)
 
 
 def fbm(coords: torch.Tensor, octaves: int = 8, lacunarity: float = 2.0, gain: float = 0.5,
@@ -272,33 +265,16 @@ def fbm(coords: torch.Tensor, octaves: int = 8, lacunarity: float = 2.0, gain: f
     g = check_range(gain, "gain", lo=0.0, lo_open=True)
     f = check_range(frequency, "frequency", lo=0.0, lo_open=True)
     _layer(coords, "coords", 3)
-    check_int(seed, "seed")
-    dt, dev = coords.dtype, coords.device
-    pdt = torch.promote_types(dt, torch.float32)
-    rows = coords.movedim(1, -1).reshape(-1, 3)
-    shift = torch.tensor(OCTAVE_SHIFT, dtype=dt, device=dev).view(1, 3)
-    fks = [f * lac ** k for k in range(octaves)]
-    amps = [g ** k for k in range(octaves)]
-    norm = 0.0
-    for a in amps:
-        norm += a
-    seeds = torch.tensor([_seed_word(seed + k) for k in range(octaves)], dtype=torch.int64, device=dev)
-    # every octave of a block of rows in one noise call: the ~190 small ops of a noise evaluation are
-    # paid once per block, not once per octave (what a small shaded subset costs); blocks bounded so
-    # the int64 hash chains stay cache-sized. Elementwise the same ops as one value_noise per octave.
-    per = max(1, FBM_BLOCK // octaves)
-    outs = []
-    for r0 in range(0, rows.shape[0], per):
-        c = rows[r0:r0 + per]
-        m = c.shape[0]
-        p = torch.cat([(c + shift * (k / fk)).to(pdt) * fk for k, fk in enumerate(fks)], 0)
-        n = _noise(p, seeds.repeat_interleave(m).view(-1, 1)).to(dt).view(octaves, m, 1)
-        total = n[0] * amps[0]
-        for k in range(1, octaves):
-            total = total + n[k] * amps[k]
-        outs.append(total / norm)
-    out = torch.cat(outs, 0) if outs else rows.new_zeros(0, 1)
-    return out.view(coords.shape[:1] + coords.shape[2:] + (1,)).movedim(-1, 1)
+    shift = torch.tensor(OCTAVE_SHIFT, dtype=coords.dtype, device=coords.device)
+    shift = shift.view((1, 3) + (1,) * (coords.dim() - 2))
+    total, amp, norm = None, 1.0, 0.0
+    for k in range(octaves):
+        fk = f * lac ** k
+        n = value_noise(coords + shift * (k / fk), fk, seed + k)
+        total = n * amp if total is None else total + n * amp
+        norm += amp
+        amp *= g
+    return total / norm
 
 
 # ---------------------------------------------------------------------------------- lighting

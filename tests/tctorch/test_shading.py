@@ -176,36 +176,6 @@ def test_fbm_definition():
     assert (many >= 0).all() and (many <= 1).all()
 
 
-def _fbm_per_octave(x, octaves=8, lacunarity=2.0, gain=0.5, frequency=1.0, seed=0):
-    """fbm as one value_noise call per octave, summed in order (the formulation before the octaves were
-    evaluated together)."""
-    shift = torch.tensor(S.OCTAVE_SHIFT, dtype=x.dtype).view((1, 3) + (1,) * (x.dim() - 2))
-    total, amp, norm = None, 1.0, 0.0
-    for k in range(octaves):
-        fk = frequency * lacunarity ** k
-        n = value_noise(x + shift * (k / fk), fk, seed + k)
-        total = n * amp if total is None else total + n * amp
-        norm += amp
-        amp *= gain
-    return total / norm
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("block", [7, 1 << 15])
-def test_fbm_octaves_together_bit_equal(monkeypatch, dtype, block):
-    # every octave of a block of rows in one noise call: the same bits as octave by octave, for
-    # images and rows, blocks smaller than the input (several blocks, a ragged last one) or not
-    monkeypatch.setattr(S, "FBM_BLOCK", block)
-    g = torch.Generator().manual_seed(3)
-    for shape in [(2, 3, 5, 7), (37, 3), (0, 3)]:
-        x = (torch.randn(shape, generator=g) * 4).to(dtype)
-        for kw in (dict(), dict(octaves=3, lacunarity=2.3, gain=0.6, frequency=1.7, seed=5)):
-            got = fbm(x, **kw)
-            want = _fbm_per_octave(x, **kw)
-            assert got.shape == want.shape and got.dtype == dtype
-            assert torch.equal(got, want), (shape, kw)
-
-
 def test_noise_bad_input():
     x = torch.rand(1, 3, 4, 4)
     with pytest.raises(ShapeError, match="coords: expected a channel-first"):
@@ -401,23 +371,24 @@ def test_expensive_shader_rows_contract():
     assert_close(out, sh.image(gb, cam))
 
 
-def test_expensive_shader_cost_grows_with_octaves(monkeypatch):
-    # one noise evaluation per pixel and octave, whether the octaves run together or not
+def test_expensive_shader_cost_grows_with_octaves():
     gb, cam = gbuffer_and_camera()
-    evaluated = []
-    orig = S._noise
+    calls = []
+    orig = S.value_noise
 
-    def counting(p, seed_word):
-        evaluated.append(p.numel() // 3)
-        return orig(p, seed_word)
+    def counting(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
 
-    monkeypatch.setattr(S, "_noise", counting)
-    pixels = gb.hit.numel()
-    ExpensiveShader(octaves=3).image(gb, cam)
-    n3 = sum(evaluated)
-    ExpensiveShader(octaves=9).image(gb, cam)
-    n9 = sum(evaluated) - n3
-    assert (n3, n9) == (3 * pixels, 9 * pixels)
+    S.value_noise = counting
+    try:
+        ExpensiveShader(octaves=3).image(gb, cam)
+        n3 = len(calls)
+        ExpensiveShader(octaves=9).image(gb, cam)
+        n9 = len(calls) - n3
+    finally:
+        S.value_noise = orig
+    assert (n3, n9) == (3, 9)
 
 
 def test_expensive_shader_dtypes():
