@@ -311,7 +311,7 @@ class ReprojectionCache(TemporalTechnique):
             check_dtype(shaded, [torch.bool], "shaded")
             check_shape(shaded, [b, 1, h, w], "shaded")
             # only the shaded pixels are read: the rest may hold anything
-            check_finite_sample(torch.where(shaded, sample, 0.0), "ReprojectionCache")
+            check_finite_sample(sample, "ReprojectionCache", where=shaded)
         self._check_layers(frame.gbuffer)
         shape = tuple(sample.shape)
         if self._shape_fixed and shape != self.shape:

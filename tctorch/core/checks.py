@@ -127,8 +127,9 @@ def check_finite(x: torch.Tensor, name: str, where: torch.Tensor | None = None) 
     return x
 
 
-def check_finite_sample(sample: torch.Tensor, technique: str) -> torch.Tensor:
-    """The non-finite rule of every temporal technique: a shaded sample must be finite at every pixel.
+def check_finite_sample(sample: torch.Tensor, technique: str, where: torch.Tensor | None = None) -> torch.Tensor:
+    """The non-finite rule of every temporal technique: a shaded sample must be finite at every pixel
+    (with ``where``, a ``(B, 1, H, W)`` bool mask: at every pixel it marks; the rest may hold anything).
 
     A NaN or Inf entry raises :class:`NonFiniteError` before the technique's state changes (its
     history stays as it was, so the frame can be given again, e.g. through ``torch.nan_to_num``).
@@ -136,8 +137,9 @@ def check_finite_sample(sample: torch.Tensor, technique: str) -> torch.Tensor:
     into the history that the next frame's bilinear taps read at the neighbours; refusing it keeps
     every pixel of every later frame finite. ``sample`` is ``(B, C, H, W)`` float, any units.
     """
-    if not _all_finite(sample):
-        bad = ~torch.isfinite(sample)
+    # the whole sample finite (one read, the common case) settles a masked check too
+    if not _all_finite(sample) and (where is None or not _all_finite(torch.where(where, sample, 0.0))):
+        bad = ~torch.isfinite(sample) if where is None else ~torch.isfinite(sample) & where
         b, c, i, j = (int(v) for v in bad.nonzero()[0])
         raise NonFiniteError(f"{technique}: sample: expected finite values at every pixel, found {int(bad.sum())} "
                              f"NaN/Inf entries (first at b={b}, c={c}, row {i}, column {j}); the history is "

@@ -65,6 +65,14 @@ def test_check_finite_sample_names_the_pixel():
     # finite values whose sum overflows are finite
     big = torch.full((1, 1, 2, 2), 3e38)
     assert check_finite_sample(big, "T") is big
+    # with a mask: only the pixels it marks count (NaN / Inf elsewhere is not looked at), named as before
+    where = torch.ones(2, 1, 4, 5, dtype=torch.bool)
+    where[1, :, 3, 4] = False
+    assert check_finite_sample(x, "T", where=where) is x
+    x[0, 0, 0, 1] = float("inf")
+    with pytest.raises(NonFiniteError, match=r"T: sample.*1 NaN/Inf.*b=0, c=0, row 0, column 1"):
+        check_finite_sample(x, "T", where=where)
+    assert check_finite_sample(torch.zeros(2, 3, 4, 5), "T", where=where) is not None
 
 
 @pytest.mark.parametrize("bad", BAD_VALUES)
