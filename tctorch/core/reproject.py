@@ -64,6 +64,7 @@ run, per pixel, without the slope term.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -168,7 +169,8 @@ class ReprojectionTaps:
             taps, summing to 1 at a hit and 0 at a miss; ``None`` for the identity.
         valid: ``(B, 1, H, W)`` bool, True where the cache hits.
         coords: ``(B, 2, H, W)`` float, pixels (x, y), pi_{t-1}(p) in the previous image (the
-            pixel centre at the identity; 0 where the motion was not finite).
+            pixel centre at the identity, a view of one grid shared by every frame of that size:
+            read-only; 0 where the motion was not finite).
         identity: True when the frame was detected static (no fetch needed).
         source_size: ``(H', W')`` of the previous image the taps read.
     """
@@ -476,11 +478,18 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     return ReprojectionTaps(index, weight, valid, coords, False, (ph, pw))
 
 
+@functools.lru_cache(maxsize=4)
+def _centres(h: int, w: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """``(2, H, W)`` the pixel centres (:func:`~tctorch.core.camera.pixel_grid`, channel first), made once
+    per size: every static frame's identity taps share it as their coordinates (read-only)."""
+    return pixel_grid(h, w, dtype, device).permute(2, 0, 1)
+
+
 def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
     """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
     b, h, w = current.shape
     dev = current.hit.device
-    coords = pixel_grid(h, w, gdt, dev).permute(2, 0, 1).expand(b, 2, h, w)
+    coords = _centres(h, w, gdt, dev).expand(b, 2, h, w)
     read = [t for t, on in ((current.prev_depth, s.depth), (previous.depth, s.depth), (current.normal, s.normal),
                             (previous.normal, s.normal)) if on]
     if gdt in (torch.float32, torch.float64) and all(t.dtype == gdt for t in read) and kernels.size_ok(h * w) \
