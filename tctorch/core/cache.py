@@ -521,22 +521,24 @@ def shade_misses(shader: Callable[[dict, torch.Tensor], torch.Tensor], valid: to
     check_shape(out, [d["B"], "C", d["H"], d["W"]], "out")
     src = gbuffer.layers() if isinstance(gbuffer, GBuffer) else dict(gbuffer)
     names = list(src) if layers is None else list(layers)
-    miss = ~valid[:, 0]
-    pix = miss.nonzero()
+    b, h, w = d["B"], d["H"], d["W"]
+    # the misses' (b, i, j) once; every layer is read and the result written through them (no
+    # boolean-mask pass per layer; any strides)
+    pix = (~valid[:, 0]).nonzero()
     if pix.shape[0] == 0:
         return out
+    bi, ii, jj = pix.unbind(1)
     rows = {}
     for k in names:
         if k not in src or src[k] is None:
             raise SettingsError(f"shade_misses: layer {k!r} not in the G-buffer")
         t = src[k]
-        check_shape(t, [d["B"], "*", d["H"], d["W"]], k)
-        rows[k] = t.permute(0, 2, 3, 1)[miss]
+        check_shape(t, [b, "*", h, w], k)
+        rows[k] = t[bi, :, ii, jj]  # (N, C_l): the advanced indices around a slice come first
     vals = shader(rows, pix)
     check_tensor(vals, "shader result")
     check_shape(vals, [pix.shape[0], out.shape[1]], "shader result")
-    o = out.permute(0, 2, 3, 1)
-    o[miss] = vals.to(out.dtype)
+    out[bi, :, ii, jj] = vals.to(out.dtype)
     return out
 
 

@@ -580,3 +580,27 @@ def test_cache_fused_kernel_threads_bands(isa):
         assert_close(a[0], c[0])
         assert_close(a[2], c[2])
     assert 0.3 < float(res["two"][-1][1].float().mean()) < 1.0
+
+
+def test_shade_misses_any_strides_same_rows_and_writes():
+    # channels-last layers and output, a transposed layer: the same rows in the same (raster) order and the
+    # same writes as on contiguous tensors; pixels outside the misses untouched
+    g = torch.Generator().manual_seed(2)
+    valid = torch.rand(2, 1, 5, 6, generator=g) < 0.6
+    normal = torch.randn(2, 3, 5, 6, generator=g)
+    depth = torch.randn(2, 1, 6, 5, generator=g).transpose(2, 3)  # (2, 1, 5, 6), not contiguous
+
+    def shader(rows, pix):
+        return torch.cat((rows["normal"], rows["depth"]), 1) + pix[:, :1].to(torch.float32)
+
+    want = torch.full((2, 4, 5, 6), 7.0)
+    shade_misses(shader, valid, {"normal": normal, "depth": depth.contiguous()}, want)
+    got = torch.full((2, 4, 5, 6), 7.0).to(memory_format=torch.channels_last)
+    shade_misses(shader, valid, {"normal": normal.to(memory_format=torch.channels_last), "depth": depth}, got)
+    assert torch.equal(got, want)
+    miss = ~valid.expand_as(want)
+    assert torch.equal(want[~miss], torch.full_like(want[~miss], 7.0))
+    assert torch.equal(want[:, :3][~valid.expand(2, 3, 5, 6)],
+                       torch.full((int((valid).sum()) * 3,), 7.0))
+    b, i, j = (~valid[:, 0]).nonzero().unbind(1)
+    assert torch.equal(want[b, :3, i, j], normal[b, :, i, j] + b[:, None].float())
