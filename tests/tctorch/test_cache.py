@@ -600,7 +600,5 @@ def test_shade_misses_any_strides_same_rows_and_writes():
     assert torch.equal(got, want)
     miss = ~valid.expand_as(want)
     assert torch.equal(want[~miss], torch.full_like(want[~miss], 7.0))
-    assert torch.equal(want[:, :3][~valid.expand(2, 3, 5, 6)],
-                       torch.full((int((valid).sum()) * 3,), 7.0))
     b, i, j = (~valid[:, 0]).nonzero().unbind(1)
     assert torch.equal(want[b, :3, i, j], normal[b, :, i, j] + b[:, None].float())
