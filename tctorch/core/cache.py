@@ -125,6 +125,9 @@ class ReprojectionCache(TemporalTechnique):
         self._alpha: torch.Tensor | None = None
         self._valid: torch.Tensor | None = None
         self._fetched_for: Frame | None = None  # the frame whose lookup() filled _fetched / _valid
+        # a static frame's lookup leaves the fetched history in _state itself (its misses zeroed in place)
+        # instead of copying it into _fetched; the update then blends from _state into _fetched and swaps
+        self._in_place = False
 
     # ------------------------------------------------------------------ views
     @property
@@ -198,9 +201,11 @@ class ReprojectionCache(TemporalTechnique):
             self._fetched.zero_()
             self._alpha.fill_(1.0)
             self._valid.zero_()
+        self._in_place = False
 
     def _reset_history(self) -> None:
         self._fetched_for = None
+        self._in_place = False
 
     def _buffers_for(self, shape: tuple[int, int, int, int]) -> None:
         """Allocate the buffers for ``shape`` unless they have it (a new shape only after reset(): _check_inputs)."""
@@ -238,9 +243,20 @@ class ReprojectionCache(TemporalTechnique):
             frame.publish_taps(rs, taps)
             return taps
         taps = frame.taps(rs)
-        fetch(self._state, taps, out=self._fetched)
+        self._in_place = taps.identity and tuple(taps.source_size) == tuple(self._state.shape[2:]) \
+            and self._state.dtype in (torch.float32, torch.float64) and kernels.usable(self._state, taps.valid)
+        if self._in_place:
+            # nothing moves: the history is already where this frame reads it; only its misses change
+            # (to 0, as the fetch leaves them)
+            kernels.zero_misses(self._state, taps.valid)
+        else:
+            fetch(self._state, taps, out=self._fetched)
         self._valid.copy_(taps.valid)
         return taps
+
+    def _fetched_buf(self) -> torch.Tensor:
+        """The packed history of the last fetch, reprojected into its frame (0 at misses)."""
+        return self._state if self._in_place else self._fetched
 
     # ------------------------------------------------------------------ frame steps
     def lookup(self, frame: Frame) -> Reprojection:
@@ -251,7 +267,8 @@ class ReprojectionCache(TemporalTechnique):
         taps (``None`` when the history does not belong to ``frame.previous``: all pixels miss).
         ``values`` is ``None`` before the cache holds buffers of the frame's size (its channel
         count comes with the first sample). The following :meth:`update` of the same frame reuses
-        the fetch.
+        the fetch. On a static frame (identity taps) nothing is copied: ``values`` is a view of the
+        history itself, whose misses are set to 0 (:attr:`mean` shows them so until the update).
         """
         previous = self.continues(frame)
         self._check_layers(frame.gbuffer)
@@ -264,9 +281,10 @@ class ReprojectionCache(TemporalTechnique):
                                  f"call reset() before a frame of another shape")
             taps = self._fetch(frame)
             self._fetched_for = frame
-            return Reprojection(self._parts(self._fetched)[0], self._valid, taps)
+            return Reprojection(self._parts(self._fetched_buf())[0], self._valid, taps)
         if not fits:
             return Reprojection(None, torch.zeros(b, 1, h, w, dtype=torch.bool, device=self.device), None)
+        self._in_place = False
         self._fetched.zero_()
         self._valid.zero_()
         return Reprojection(self._parts(self._fetched)[0], self._valid, None)
@@ -278,7 +296,7 @@ class ReprojectionCache(TemporalTechnique):
         if self._fetched is None or not self.accumulate_settings.moments or \
                 self._fetched.dtype not in (torch.float32, torch.float64):
             return None
-        return self._fetched
+        return self._fetched_buf()
 
     def fetched_state(self) -> Accumulation:
         """The history of the frame of the last :meth:`lookup`, reprojected into it (views; 0 at misses).
@@ -286,7 +304,7 @@ class ReprojectionCache(TemporalTechnique):
         ``Accumulation(mean, second_moment, length, weight_sq, alpha)`` of the current frame's pixels
         before its sample is blended, e.g. for ``.converged(...)`` (which pixels need no new sample).
         """
-        parts = self._parts(self._fetched)
+        parts = self._parts(self._fetched_buf())
         moments = self.accumulate_settings.moments
         return Accumulation(parts[0], parts[1] if moments else None, parts[-2], parts[-1], self._alpha)
 
@@ -323,6 +341,8 @@ class ReprojectionCache(TemporalTechnique):
         self._buffers_for(tuple(sample.shape))
         fetched = self._fetched_for is frame
         self._fetched_for = None
+        if not fetched:
+            self._in_place = False  # an earlier frame's lookup: its fetch is not this frame's
         if shaded is not None:
             if previous is not None and not fetched:
                 self._fetch(frame)
@@ -355,30 +375,37 @@ class ReprojectionCache(TemporalTechnique):
         hits outside ``shaded`` keep the fetched history."""
         s = self.accumulate_settings
         smp = sample.to(self._storage)
+        in_place, self._in_place = self._in_place and previous is not None, False
+        src = self._state if in_place else self._fetched  # the fetched history
+        dst = self._fetched if in_place else self._state  # the new state (swapped in below when in place)
         if previous is not None and self._blend_compiled(smp, shaded):
-            kernels.blend_step(self._fetched, smp.contiguous(), self._valid, shaded if shaded is None else
+            kernels.blend_step(src, smp.contiguous(), self._valid, shaded if shaded is None else
                                shaded.contiguous(), self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
-                               self._state, self._alpha)
+                               dst, self._alpha)
+            if in_place:
+                self._state, self._fetched = dst, src
             return self._output(self.mean)
         if previous is None:
             self._valid.zero_()
             acc = accumulate(smp, None, None, s)
         else:
-            parts = self._parts(self._fetched)
+            parts = self._parts(src)
             hist = Accumulation(parts[0], parts[1] if s.moments else None, parts[-2], parts[-1], self._alpha)
             motion = frame.gbuffer.motion if s.blur_tolerance is not None else None
             acc = accumulate(smp, hist, self._valid, s, motion)
-        out = self._parts(self._state)
+        out = self._parts(dst)
         if shaded is not None and previous is not None:
             keep = self._valid & ~shaded
-            for dst, src, hist in zip(out, acc.packed(), self._parts(self._fetched)):
-                dst.copy_(torch.where(keep, hist, src))
+            for d, a, hist in zip(out, acc.packed(), self._parts(src)):
+                d.copy_(torch.where(keep, hist, a))
             self._alpha.copy_(torch.where(keep, 0.0, acc.alpha))
-            return self._output(out[0])
-        for dst, src in zip(out, acc.packed()):
-            dst.copy_(src)
-        self._alpha.copy_(acc.alpha)
-        return self._output(out[0])
+        else:
+            for d, a in zip(out, acc.packed()):
+                d.copy_(a)
+            self._alpha.copy_(acc.alpha)
+        if in_place:
+            self._state, self._fetched = dst, src
+        return self._output(self.mean)
 
     def _blend_compiled(self, sample: torch.Tensor, shaded: torch.Tensor | None) -> bool:
         """True when :meth:`_blend` may run the compiled blend (``kernels.blend_step``): float32 /

@@ -114,6 +114,7 @@ def _signatures() -> dict:
                                             ctypes.c_int)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
+        sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
@@ -552,6 +553,17 @@ def masked_copy(hist: torch.Tensor, valid: torch.Tensor, out: torch.Tensor) -> t
     _run(_LIBRARY.function("masked_copy_" + _suffix(hist.dtype)), b * blocks, s, h * w, address(hist),
          address(valid.view(torch.uint8)), address(out))
     return out
+
+
+def zero_misses(buf: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``buf[where ~valid] = 0`` in place for ``buf`` (B, S, H, W) and ``valid`` (B, 1, H, W) bool
+    (``zero_misses`` in csrc/decide_body.h: the identity fetch without a copy; blocks of hits are not
+    touched). Floats of float32 / float64, contiguous on the CPU."""
+    b, s, h, w = buf.shape
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("zero_misses_" + _suffix(buf.dtype)), b * blocks, s, h * w, address(buf),
+         address(valid.contiguous().view(torch.uint8)))
+    return buf
 
 
 def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,

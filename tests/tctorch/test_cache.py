@@ -602,3 +602,58 @@ def test_shade_misses_any_strides_same_rows_and_writes():
     assert torch.equal(want[~miss], torch.full_like(want[~miss], 7.0))
     b, i, j = (~valid[:, 0]).nonzero().unbind(1)
     assert torch.equal(want[b, :3, i, j], normal[b, :, i, j] + b[:, None].float())
+
+
+@pytest.mark.parametrize("moments", [True, False])
+def test_static_lookup_in_place_equals_the_copying_fetch(moments, isa, monkeypatch):
+    """A static frame's lookup leaves the history in place (its misses zeroed, no copy): the lookup's
+    values, the update's mean and state, with a shade mask and without, equal those of the fetch that
+    copies the history (the path before) bit for bit, over still frames with background and a depth
+    change; a lookup repeated on the same frame, and one not followed by an update, change nothing."""
+    from dataclasses import replace
+
+    from tctorch.core.reproject import fetch
+
+    sc = default_scene()
+    cam = camera_at((0.0, -1.0, 0.0), (0.0, 0.5, 8.0), 32, 24)
+    gb = sc.render(cam, 0.0, prev=(cam, 0.0))
+    moved = replace(gb, prev_depth=gb.prev_depth.clone())
+    moved.prev_depth[..., 3:7, 10:20] *= 0.9  # the previous frame saw something else there: misses
+    gbs = [gb, gb, moved, gb, gb, gb]
+    samples = _samples(gbs, 9)
+    acc = AccumulateSettings(moments=moments)
+
+    def copying_fetch(self, frame):
+        taps = frame.taps(self.reproject_settings)
+        fetch(self._state, taps, out=self._fetched)
+        self._valid.copy_(taps.valid)
+        self._in_place = False
+        return taps
+
+    runs = []
+    for in_place in (True, False):
+        if not in_place:
+            monkeypatch.setattr(ReprojectionCache, "_fetch", copying_fetch)
+        g = torch.Generator().manual_seed(4)
+        cache, stream, out, used = ReprojectionCache(accumulate=acc), FrameStream(), [], []
+        for k, (x, smp) in enumerate(zip(gbs, samples)):
+            frame = stream.next(x, cam)
+            rep = cache.lookup(frame)
+            if k == 3:
+                rep = cache.lookup(frame)  # twice: the same
+            used.append(cache._in_place)
+            values = None if rep.values is None else rep.values.clone()
+            if values is not None:
+                assert not values[~rep.valid.expand_as(values)].any()  # 0 at misses
+            shaded = None if k % 2 else (torch.rand(x.hit.shape, generator=g) < 0.5) | ~rep.valid
+            m = cache.update(frame, smp, shaded).clone()
+            out.append((values, m, *(t.clone() for t in cache.state() if t is not None), cache.valid.clone()))
+        # a lookup of the next frame without its update: the update after it carries on the same
+        nxt = stream.next(gb, cam)
+        cache.lookup(nxt)
+        out.append((cache.update(nxt, samples[0]).clone(),))
+        assert any(used) == in_place
+        runs.append(out)
+    for a, b in zip(*runs):
+        for x, y in zip(a, b):
+            assert (x is None and y is None) or torch.equal(x, y)

@@ -5,7 +5,7 @@
    FMA contraction), so the decisions are the same.
 
    masked_copy: out[b, s, p] = valid[b, p] ? hist[b, s, p] : 0 for S planes of HW pixels (the identity
-   fetch: a miss reads nothing, whatever the history holds there).
+   fetch: a miss reads nothing, whatever the history holds there); zero_misses the same in place.
 
    converged_decide, per pixel p of batch b, the cache's fetched state (B, 2C + 2, HW) = mean (C),
    second moment (C), length, weight_sq, as tctorch.core.accumulate.Accumulation:
@@ -31,6 +31,29 @@ void SUF(masked_copy)(int64_t S, int64_t HW, const T_* restrict hist, const uint
             const T_* restrict h = hist + (b * S + s) * HW;
             T_* restrict o = out + (b * S + s) * HW;
             for (int64_t p = p0; p < p1; ++p) o[p] = v[p] ? h[p] : (T_)0;
+        }
+    }
+}
+
+/* zero_misses: buf[b, s, p] = 0 where !valid[b, p], in place (the identity fetch without a copy: at a
+   miss the history is dead this frame, whatever it holds); runs of 64 valid pixels are left unread
+   (a static frame's hits are most of the image). */
+void SUF(zero_misses)(int64_t S, int64_t HW, T_* restrict buf, const uint8_t* restrict valid, int64_t r0,
+                      int64_t r1) {
+    const int64_t rows = (HW + 4095) / 4096; /* blocks of 4096 pixels per batch element, as masked_copy */
+    for (int64_t br = r0; br < r1; ++br) {
+        const int64_t b = br / rows, p0 = (br % rows) * 4096;
+        const int64_t p1 = p0 + 4096 < HW ? p0 + 4096 : HW;
+        const uint8_t* restrict v = valid + b * HW;
+        for (int64_t q0 = p0; q0 < p1; q0 += 64) {
+            const int64_t q1 = q0 + 64 < p1 ? q0 + 64 : p1;
+            int all = 1;
+            for (int64_t p = q0; p < q1; ++p) all &= v[p] != 0;
+            if (all) continue;
+            for (int64_t s = 0; s < S; ++s) {
+                T_* restrict o = buf + (b * S + s) * HW;
+                for (int64_t p = q0; p < q1; ++p) if (!v[p]) o[p] = (T_)0;
+            }
         }
     }
 }
