@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from . import kernels
 from .camera import Camera
 from .checks import check_bool, resolve_settings
 from .errors import DTypeError, StaleInputError
@@ -195,11 +196,17 @@ class Frame:
         """
         def make() -> torch.Tensor:
             gb = self.gbuffer
-            hit = torch.isfinite(gb.depth) & (gb.depth > 0)
             if gb.motion is None:
-                return torch.zeros_like(hit)
+                return torch.zeros(gb.depth.shape, dtype=torch.bool, device=gb.depth.device)
             cam_motion, _ = self.camera_motion()
-            diff = (gb.motion.to(cam_motion.dtype) - cam_motion).abs().amax(1, keepdim=True)
+            motion, depth = gb.motion.to(cam_motion.dtype), gb.depth
+            if cam_motion.dtype in (torch.float32, torch.float64) and depth.dtype == cam_motion.dtype \
+                    and kernels.usable(motion, cam_motion, depth):
+                # the same comparisons in one compiled pass
+                return kernels.moving_mask(motion.contiguous(), cam_motion.contiguous(), depth.contiguous(),
+                                           STATIC_MOTION_TOLERANCE)
+            hit = torch.isfinite(depth) & (depth > 0)
+            diff = (motion - cam_motion).abs().amax(1, keepdim=True)
             return ~(diff <= STATIC_MOTION_TOLERANCE) & hit
 
         return self.memo(MOVING_KEY, make)

@@ -115,6 +115,7 @@ def _signatures() -> dict:
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
+        sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
@@ -564,6 +565,19 @@ def zero_misses(buf: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     _run(_LIBRARY.function("zero_misses_" + _suffix(buf.dtype)), b * blocks, s, h * w, address(buf),
          address(valid.contiguous().view(torch.uint8)))
     return buf
+
+
+def moving_mask(motion: torch.Tensor, cam_motion: torch.Tensor, depth: torch.Tensor, tol: float) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: ``(depth finite and > 0) & ~(|motion - cam_motion| <= tol in both components)``
+    (``moving_mask`` in csrc/decide_body.h: :meth:`tctorch.core.frame.Frame.moving_objects`) for ``motion``,
+    ``cam_motion`` ``(B, 2, H, W)`` and ``depth`` ``(B, 1, H, W)`` of one float32 / float64 dtype, contiguous
+    on the CPU; ``tol`` compared in that dtype (as a torch comparison with a Python number)."""
+    b, _, h, w = motion.shape
+    out = torch.empty(b, 1, h, w, dtype=torch.bool, device=motion.device)
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("moving_mask_" + _suffix(motion.dtype)), b * blocks, h * w, address(motion),
+         address(cam_motion), address(depth), float(tol), address(out.view(torch.uint8)))
+    return out
 
 
 def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,

@@ -183,3 +183,33 @@ def test_technique_detects_a_stale_previous_frame():
     gb.hit.logical_not_()
     with pytest.raises(StaleInputError, match="hit"):
         t.update(f1)
+
+
+def test_moving_objects_kernel_equals_torch(isa):
+    """Frame.moving_objects in one compiled pass decides as the torch comparisons: motion within and
+    beyond the tolerance of the camera's own, NaN / inf motion, NaN / inf / negative / zero depth, a batch
+    of two, float32 and float64."""
+    from tctorch.core.reproject import STATIC_MOTION_TOLERANCE, set_native
+
+    tol = STATIC_MOTION_TOLERANCE
+    cam0 = camera_at((0.0, -1.0, 0.0), (0.0, 0.5, 8.0), 37, 13)
+    cam1 = camera_at((0.05, -1.0, 0.0), (0.0, 0.5, 8.0), 37, 13)
+    g = torch.Generator().manual_seed(5)
+    for dtype in (torch.float32, torch.float64):
+        depth = (torch.rand(2, 1, 13, 37, generator=g, dtype=dtype) * 9 + 1)
+        depth.view(-1)[:5] = torch.tensor([float("nan"), float("inf"), -1.0, 0.0, -float("inf")], dtype=dtype)
+        prev = GBuffer(hit=torch.ones(2, 1, 13, 37, dtype=torch.bool), depth=depth)
+        f0 = Frame(prev, cam0)
+        cam_motion, _ = Frame(GBuffer(hit=prev.hit, depth=depth), cam1, f0).camera_motion()
+        step = torch.tensor([0.0, tol / 2, tol, 2 * tol, -2 * tol], dtype=dtype)
+        offset = step[torch.randint(0, 5, (2, 2, 13, 37), generator=g)]
+        motion = cam_motion + offset
+        motion.view(-1)[7:10] = torch.tensor([float("nan"), float("inf"), -float("inf")], dtype=dtype)
+        gb = GBuffer(hit=prev.hit, depth=depth, motion=motion)
+        got = Frame(gb, cam1, f0).moving_objects()
+        old = set_native(False)
+        want = Frame(gb, cam1, f0).moving_objects()
+        set_native(old)
+        assert got.dtype == torch.bool and got.shape == (2, 1, 13, 37)
+        assert torch.equal(got, want), dtype
+        assert 0 < int(want.sum()) < want.numel()

@@ -58,6 +58,30 @@ void SUF(zero_misses)(int64_t S, int64_t HW, T_* restrict buf, const uint8_t* re
     }
 }
 
+/* moving_mask (tctorch/core/frame.py, Frame.moving_objects): per pixel p of batch b,
+   moving = (depth finite and > 0) && !(|motion_x - cam_x| <= tol && |motion_y - cam_y| <= tol)
+   (a NaN difference fails the comparison: moving, as torch's amax propagates it). motion and cam
+   (B, 2, HW), depth (B, HW), out (B, HW) uint8; rows: blocks of 4096 pixels per batch element. */
+void SUF(moving_mask)(int64_t HW, const T_* restrict motion, const T_* restrict cam, const T_* restrict depth,
+                      double tol_d, uint8_t* restrict out, int64_t r0, int64_t r1) {
+    const T_ tol = (T_)tol_d, zero = (T_)0;
+    const int64_t rows = (HW + 4095) / 4096;
+    for (int64_t br = r0; br < r1; ++br) {
+        const int64_t b = br / rows, p0 = (br % rows) * 4096;
+        const int64_t p1 = p0 + 4096 < HW ? p0 + 4096 : HW;
+        const T_* restrict mx = motion + b * 2 * HW; const T_* restrict my = mx + HW;
+        const T_* restrict cx = cam + b * 2 * HW; const T_* restrict cy = cx + HW;
+        const T_* restrict z = depth + b * HW;
+        uint8_t* restrict o = out + b * HW;
+        for (int64_t p = p0; p < p1; ++p) {
+            const T_ d = z[p];
+            const int hit = (d - d == zero) & (d > zero);  /* finite and in front */
+            const int still = (FABS_(mx[p] - cx[p]) <= tol) & (FABS_(my[p] - cy[p]) <= tol);
+            o[p] = (uint8_t)(hit & !still);
+        }
+    }
+}
+
 void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* restrict state,
                            const uint8_t* restrict valid, const uint8_t* restrict hit, const T_* restrict motion, const int64_t* restrict phase, int64_t target, double cap_min_d,
                            double bound2_d, double denom_min_d, double blur_factor_d, double bound_d,
