@@ -3,7 +3,7 @@ the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectS
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
 loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
 csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
-(:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
+(:func:`tssao_confidence`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
 amortized supersampler's tent reconstruction, chain step and chain repair (:func:`ss_reconstruct`,
 :func:`ss_chain`, :func:`ss_repair`; csrc ``supersample_body.h``).
 
@@ -44,7 +44,7 @@ __all__ = [
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
-__all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
+__all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 __all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
 
@@ -110,8 +110,9 @@ def _signatures() -> dict:
         sig["ssao_prepare_points_" + suf] = ([i64] * 4 + [i32] * 2 + [vp] * 13 + [i64, i64], None)
         sig["ssao_prepare_frame_" + suf] = ([i64] * 4 + [i32] * 2 + [i64] + [vp] * 5 + [dbl] + [vp] * 10 + [i64, i64],
                                             None)
-        sig["tssao_invalidation_" + suf] = ([i64] * 5 + [i32] * 2 + [vp] * 13 + [dbl] * 2 + [vp, vp, i64, i64],
-                                            ctypes.c_int)
+        sig["tssao_confidence_pre_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 15 + [dbl] * 2 + [vp] * 3 + [i64] * 2,
+                                              ctypes.c_int)
+        sig["tssao_confidence_post_" + suf] = ([i64] * 4 + [vp] * 5 + [dbl] * 3 + [vp] + [i64] * 2, None)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
@@ -483,44 +484,65 @@ def ssao_prepare_frame(hit, start, total, params, rotation, tile: int, view_norm
 TSSAO_FILTER_TAPS = 2  # taps each side of the convergence filter's passes (FILTER_R in csrc/tssao_body.h)
 
 
-def tssao_invalidation(current, previous, size, kern, orthographic: bool, fused: bool, reach: float, grazing: float,
-                       dist2, moved) -> bool:
-    """The sample loop of ``tctorch.techniques.tssao.invalidation_confidence`` up to the square roots
-    (``tssao_invalidation`` in csrc/tssao_body.h): ``dist2`` (2, K, B, M) the squared distance from each
-    entry's point to the surface point on the eye ray of each offset, in this frame and the previous
-    one (+inf where that point is not found or lies ``reach`` or more above the tangent plane), and
-    ``moved`` (K, B, M) uint8 whether either surface point lies on a moving object (1 without flags).
+TSSAO_CAM = 28  # per-batch camera values of tssao_confidence (TSSAO_CAM in csrc/tssao_body.h)
 
-    ``current`` and ``previous``: ``(points (3, B, M), basis (3, 3, B, M), hpoints (3, B, M), hbasis
-    (3, 3, B, M), planes (B (H + 2) (W + 2), 4), flags (B (H + 2) (W + 2),) bool or None)`` of the entries
-    in this and the previous frame (view space, homogeneous pixels, the padded tangent planes
-    ``(m, d)`` interleaved and moving-object flags of that frame); ``size`` = ``(H, W)``; ``kern``
-    (K, 3) float64 the offsets (unit offsets times the radius); ``fused`` as in :func:`ssao_occluded`.
-    Floats of one float32 / float64 dtype, every tensor contiguous on the CPU. Returns False (the
-    outputs incomplete) when a pixel coordinate was NaN.
+
+def tssao_confidence(current, previous, lists, sel, selok, motion, prev_depth, cam, size, kern, orthographic: bool,
+                     fused: bool, reach: float, grazing: float, cap: float, floor: float, threshold: float,
+                     out) -> bool:
+    """``tctorch.techniques.tssao.invalidation_confidence`` after its entry selection, in two compiled
+    passes around torch's square roots (``tssao_confidence_pre`` / ``_post`` in csrc/tssao_body.h): each
+    selected entry's previous position and rotated basis, its squared occluder distances in both frames,
+    their square roots (torch's ``sqrt_``, as the torch loop takes them), the relative change, its maximum
+    over the offsets and the confidence, lowered into ``out`` (B, N) at the entry's list position (the
+    torch path's ``scatter_reduce_(..., "amin")``; ``out`` holds 1 where nothing was tested).
+
+    ``current`` / ``previous``: ``(planes (B (H + 2) (W + 2), 4) interleaved, flags (B (H + 2) (W + 2),)
+    bool or None)`` of this and the previous frame; ``lists``: this frame's ``(index (B, N) int64, points
+    (3, B, N), basis (3, 3, B, N), hpoints (3, B, N), hbasis (3, 3, B, N))``; ``sel`` (B, M) int64 and
+    ``selok`` (B, M) bool the selected positions (``compact_rows``); ``motion`` (B, 2, H, W) and
+    ``prev_depth`` (B, 1, H, W) in the lists' dtype; ``cam`` (B, TSSAO_CAM) the cameras' values (see
+    csrc); ``size`` = ``(H, W)``; ``kern`` (K, 3) float64 the offsets times R; ``fused`` as in
+    :func:`ssao_occluded`; ``reach``, ``cap``, ``floor`` world units, ``threshold`` the relative change
+    where the confidence starts to drop. Floats of one float32 / float64 dtype, every tensor contiguous
+    on the CPU. Returns False (``out`` untouched) when a pixel coordinate was NaN.
 
     Raises:
         MemoryError: a band's block arrays could not be allocated.
     """
-    _, b, m = current[0].shape
+    index, *floats = lists
+    b, n = index.shape
+    m, k = sel.shape[1], kern.shape[0]
     h, w = int(size[0]), int(size[1])
-    fn = _LIBRARY.function("tssao_invalidation_" + _suffix(current[0].dtype))
+    suf = _suffix(floats[0].dtype)
+    pre, post = _LIBRARY.function("tssao_confidence_pre_" + suf), _LIBRARY.function("tssao_confidence_post_" + suf)
+    dist = torch.empty(2, k, b, m, dtype=floats[0].dtype)
+    moved = torch.empty(k, b, m, dtype=torch.uint8)
+    ok = torch.empty(b, m, dtype=torch.uint8)
+    selok = selok.view(torch.uint8)
     codes = []
 
     def band(*args):
-        rc = fn(*args)
+        rc = pre(*args)
         if rc:
             codes.append(rc)
 
-    def pointers(lists):
-        *floats, flags = lists
-        return [address(t) for t in floats] + [address(None if flags is None else flags.view(torch.uint8))]
+    def flags(f):
+        return address(None if f is None else f.view(torch.uint8))
 
-    _run(band, b * m, b, m, h, w, kern.shape[0], int(orthographic), int(fused), *pointers(current),
-         *pointers(previous), address(kern), float(reach), float(grazing), address(dist2), address(moved))
+    _run(band, b * m, b, n, m, h, w, k, int(orthographic), int(fused), address(sel), address(selok), address(index),
+         *(address(t) for t in floats), address(current[0]), flags(current[1]), address(motion), address(prev_depth),
+         address(cam), address(previous[0]), flags(previous[1]), address(kern), float(reach), float(grazing),
+         address(dist), address(moved), address(ok))
     if -1 in codes:
-        raise MemoryError(f"tssao_invalidation: no memory for the block arrays of {codes.count(-1)} band(s)")
-    return not codes
+        raise MemoryError(f"tssao_confidence: no memory for the block arrays of {codes.count(-1)} band(s)")
+    if codes:
+        return False
+    dist.sqrt_()  # torch's square roots (the torch loop's bits), between the two passes
+    any_flags = current[1] is not None or previous[1] is not None
+    _run(post, b * m, b, n, m, k, address(dist), address(moved if any_flags else None), address(ok), address(selok),
+         address(sel), float(cap), float(floor), float(threshold), address(out))
+    return True
 
 
 def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, tol: float):

@@ -30,8 +30,8 @@ prepared depth buffer, its moving-object mask, the camera-derived motion) is kep
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
 ``motion`` and ``prev_depth``.
 
-The invalidation's lookups and the filter's two passes run as compiled passes
-(:func:`tctorch.core.kernels.tssao_invalidation`, :func:`tctorch.core.kernels.tssao_filter`,
+The invalidation (after its entry selection) and the filter's two passes run as compiled passes
+(:func:`tctorch.core.kernels.tssao_confidence`, :func:`tctorch.core.kernels.tssao_filter`,
 ``tctorch/core/csrc/tssao_body.h``) where the SSAO sampler does (CPU float32 / float64, no gradient,
 kernels on), with the torch passes' bits; the torch passes are their reference and run everywhere else.
 
@@ -187,46 +187,58 @@ def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: 
     return torch.where(ok, (d * d).sum(0).sqrt().clamp(max=cap), cap), on_moving
 
 
-def _invalidation_native(current: tuple, previous: tuple, offsets: torch.Tensor, reach: float, cap: float,
-                         floor: float) -> torch.Tensor | None:
-    """The sample loop of :func:`invalidation_confidence` with the compiled lookups
-    (:func:`tctorch.core.kernels.tssao_invalidation`; the square roots and the comparison in torch, as the
-    loop computes them): ``delta`` ``(B, M)``, or None where the torch loop must run (kernels off or not
-    built, a tensor off the CPU or recording a gradient, mixed dtypes or one other than float32 / float64,
-    torch's ``add`` rounding that the kernel cannot follow, or a NaN pixel coordinate, on which the torch
-    loop raises its own error).
+def _rotate(mat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, 3)`` matrices applied to ``(3, B, M)`` vectors: ``(3, B, M)``, each row summed in a fixed order
+    ``(m0 x0 + m1 x1) + m2 x2`` (elementwise, so that the compiled pass repeats its rounding)."""
+    m = mat[..., None]
+    return torch.stack([(m[:, i, 0] * x[0] + m[:, i, 1] * x[1]) + m[:, i, 2] * x[2] for i in range(3)])
 
-    ``current``, ``previous``: ``(SSAOFrame, points, basis, hpoints, hbasis, flags)`` of the entries in this
-    and the previous frame (as :func:`tctorch.core.kernels.tssao_invalidation` reads them)."""
+
+def _camera_values(cam: Camera, pcam: Camera, b: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(B, kernels.TSSAO_CAM)`` what the compiled invalidation reads of the two cameras, in ``dtype`` as the
+    torch path rounds them: jitter (2), the previous intrinsics fx, fy, cx, cy, skew (5), the rotation from this
+    view into the previous one (9), the previous camera's :func:`pixel_from_view` ``A`` (9) and ``t`` (3)."""
+    k = pcam.intrinsics.to(dtype)
+    a, t = pixel_from_view(pcam, dtype)
+    rot = pcam.view_from_view(cam)[:, :3, :3].to(dtype)
+    parts = [cam.jitter.to(dtype), k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None], k[:, 1, 2, None],
+             k[:, 0, 1, None], rot.reshape(-1, 9), a.reshape(-1, 9), t]
+    return torch.cat([x.expand(b, -1) for x in parts], 1).contiguous()
+
+
+def _invalidation_native(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor, prev_depth: torch.Tensor,
+                         sel: torch.Tensor, sel_valid: torch.Tensor, offsets: torch.Tensor, settings: TSSAOSettings,
+                         moving: tuple, out: torch.Tensor) -> bool:
+    """:func:`invalidation_confidence` after its entry selection by the compiled passes
+    (:func:`tctorch.core.kernels.tssao_confidence`): lowers ``out`` ``(B, N)`` (all 1) to the confidence at
+    the selected entries ``sel`` ``(B, M)`` (``sel_valid``: not padding) and returns True, or returns False
+    (``out`` untouched) where the torch path must run: kernels off or not built, a tensor off the CPU or
+    recording a gradient, mixed dtypes or one other than float32 / float64, torch's ``add`` rounding that the
+    kernel cannot follow, or a NaN pixel coordinate (on which the torch loop raises its own error).
+    ``offsets`` ``(K, 3)`` float64 the unit offsets times R; ``motion``, ``prev_depth``, ``moving`` as
+    :func:`invalidation_confidence` takes them."""
     from ..core import kernels
 
-    frame = current[0]
-    floats = [t for x in (current, previous) for t in x[1:5] + (x[0].planes,)]
+    floats = [frame.points, frame.basis, frame.hpoints, frame.hbasis, frame.planes, prev_frame.planes]
     dtype = floats[0].dtype
     if dtype not in (torch.float32, torch.float64) or any(t.dtype != dtype for t in floats):
-        return None
-    if not kernels.usable(*floats, current[5], previous[5]) or not kernels.size_ok(frame.planes.shape[1]):
-        return None
+        return False
+    if not kernels.usable(*floats, motion, prev_depth, *moving) or not kernels.size_ok(frame.planes.shape[1]):
+        return False
     fused = _add_alpha_fused(dtype)
     if fused is None:
-        return None
-    current, previous = ([t.contiguous() for t in x[1:5]] + [x[0].planes_interleaved, None if x[5] is None else
-                         x[5].contiguous()] for x in (current, previous))
-    k, (b, m) = offsets.shape[0], current[0].shape[1:]
-    dist2 = torch.empty(2, k, b, m, dtype=dtype, device=current[0].device)
-    moved = torch.empty(k, b, m, dtype=torch.uint8, device=current[0].device)
-    if not kernels.tssao_invalidation(current, previous, (frame.height, frame.width), offsets.cpu().contiguous(),
-                                      frame.camera.orthographic, fused, reach, GRAZING_COS, dist2, moved):
-        return None
-    # as _occluder_distance and the loop below: where(ok, sqrt(d2).clamp(max=cap), cap), ok False at +inf
-    dist = dist2.sqrt_().clamp_(max=cap)
-    change = (dist[0] - dist[1]).abs_() / torch.maximum(dist[0], dist[1]).clamp_(min=floor)
-    if current[5] is not None or previous[5] is not None:
-        change = change * moved.bool()
-    delta = torch.zeros_like(change[0])
-    for c in change:
-        delta = torch.maximum(delta, c)
-    return delta
+        return False
+    b = frame.index.shape[0]
+    r = float(settings.radius)
+    cam = _camera_values(frame.camera, prev_frame.camera, b, dtype)
+    lists = (frame.index.contiguous(),) + tuple(t.contiguous() for t in floats[:4])
+    return kernels.tssao_confidence(
+        (frame.planes_interleaved, None if moving[0] is None else moving[0].contiguous()),
+        (prev_frame.planes_interleaved, None if moving[1] is None else moving[1].contiguous()), lists,
+        sel.contiguous(), sel_valid.contiguous(), motion.to(dtype).contiguous(), prev_depth.to(dtype).contiguous(),
+        cam, (frame.height, frame.width), offsets.cpu().contiguous(), frame.camera.orthographic, fused,
+        settings.range_check * r, GRAZING_COS, settings.range_check * r, INVALIDATION_FLOOR * r,
+        settings.invalidation_threshold, out)
 
 
 def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: torch.Tensor,
@@ -248,9 +260,12 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     previous depth buffer instead also sees an occluder that has left.) With ``moving`` masks,
     a change counts only where ``Q_i`` or ``Q'_i`` lies on a moving object: the camera's own
     motion also moves ``Q`` along grazing eye rays (creases, silhouettes), and that is no reason
-    to drop a static neighbourhood's history. The loop over the offsets runs as one compiled pass
-    (:func:`tctorch.core.kernels.tssao_invalidation`) where :func:`~tctorch.techniques.ssao.occluded`'s
-    sampler may run (CPU float32 / float64, no gradient, kernels on), with the same bits as the torch loop.
+    to drop a static neighbourhood's history. Everything after the selection of the tested entries
+    (their previous positions and rotated bases, the lookups, the distances, the comparison, the
+    confidence) runs as two compiled passes around torch's square roots
+    (:func:`tctorch.core.kernels.tssao_confidence`) where :func:`~tctorch.techniques.ssao.occluded`'s
+    sampler may run (CPU float32 / float64, no gradient, kernels on), with the same bits as the torch path
+    (whose rotations are fixed-order elementwise sums, :func:`_rotate`, for that reason).
 
     Args:
         frame, prev_frame: this and the previous frame's prepared depth buffers.
@@ -273,6 +288,10 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     out = torch.ones(frame.valid.shape, dtype=cdt, device=frame.points.device)
     if sel.shape[1] == 0:
         return out
+    offsets = kernel[:settings.invalidation_samples].to(torch.float64) * r
+    if _invalidation_native(frame, prev_frame, motion, prev_depth, sel, sel_valid, offsets, settings, moving, out):
+        return out
+    # the torch path (the compiled passes' reference)
     index = torch.gather(frame.index, 1, sel)
     points, basis = _select(frame.points, sel), _select(frame.basis, sel)
     hpoints, hbasis = _select(frame.hpoints, sel), _select(frame.hbasis, sel)
@@ -289,32 +308,24 @@ def invalidation_confidence(frame: SSAOFrame, prev_frame: SSAOFrame, motion: tor
     pp = pcam.pixel_to_view(q, zp).permute(2, 0, 1)  # (3, B, M) previous view space
     rot = pcam.view_from_view(cam)[:, :3, :3].to(cdt)  # (B, 3, 3) current view -> previous view
     a, t = pixel_from_view(pcam, cdt)
-
-    def rotate(mat, x):  # (B, 3, 3) @ (3, B, M)
-        return torch.bmm(mat, x.permute(1, 0, 2)).permute(1, 0, 2)
-
-    basis_prev = torch.stack([rotate(rot, basis[i]) for i in range(3)])
-    hp_prev = rotate(a, pp) + t.T[:, :, None]
-    hb_prev = torch.stack([rotate(a, basis_prev[i]) for i in range(3)])
+    basis_prev = torch.stack([_rotate(rot, basis[i]) for i in range(3)])
+    hp_prev = _rotate(a, pp) + t.T[:, :, None]
+    hb_prev = torch.stack([_rotate(a, basis_prev[i]) for i in range(3)])
 
     def point(x, bas, kx, ky, kz):
         return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
 
-    offsets = kernel[:settings.invalidation_samples].to(torch.float64) * r
-    delta = _invalidation_native((frame, points, basis, hpoints, hbasis, moving[0]),
-                                 (prev_frame, pp, basis_prev, hp_prev, hb_prev, moving[1]), offsets, reach, cap, floor)
-    if delta is None:  # the torch loop (the reference)
-        delta = torch.zeros_like(zp)
-        for kx, ky, kz in offsets.tolist():
-            s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
-            d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
-            s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
-            d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
-            change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
-            if mv is not None or mv1 is not None:
-                caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
-                change = change * caused
-            delta = torch.maximum(delta, change)
+    delta = torch.zeros_like(zp)
+    for kx, ky, kz in offsets.tolist():
+        s, h = point(points, basis, kx, ky, kz), point(hpoints, hbasis, kx, ky, kz)
+        d, mv = _occluder_distance(frame, points, basis[2], s, h, reach, cap, moving[0])
+        s1, h1 = point(pp, basis_prev, kx, ky, kz), point(hp_prev, hb_prev, kx, ky, kz)
+        d1, mv1 = _occluder_distance(prev_frame, pp, basis_prev[2], s1, h1, reach, cap, moving[1])
+        change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor)
+        if mv is not None or mv1 is not None:
+            caused = (mv if mv is not None else True) | (mv1 if mv1 is not None else True)
+            change = change * caused
+        delta = torch.maximum(delta, change)
     conf = (2.0 - delta / settings.invalidation_threshold).clamp(0.0, 1.0)
     # a distance that overflowed (motion far outside the image) says nothing survived
     conf = torch.where(has_prev & sel_valid, torch.nan_to_num(conf, nan=0.0), 1.0)
@@ -339,7 +350,8 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     if not bool(moving.any()):
         return moving.clone()
     r = float(settings.radius)
-    z_min = float(depth[moving].min())
+    # masked reductions instead of boolean indexing (no copy of the selected pixels): the same extrema
+    z_min = float(torch.where(moving, depth, math.inf).amin())
     f = float(camera.intrinsics[:, :2, :2].abs().amax())
     if camera.orthographic:
         reach = r * f
@@ -348,18 +360,17 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     else:  # the object is about as close as the radius: anything may change
         return torch.ones_like(moving)
     # non-finite motion is a miss of the taps (no history to invalidate); motion that carries a
-    # point farther than the image is wide reaches every pixel
-    speed = motion.abs().amax(1, keepdim=True)[moving]
-    speed = speed[torch.isfinite(speed)]
-    reach += (float(speed.max()) if speed.numel() else 0.0) + INVALIDATION_POOL + 1.0
+    # point farther than the image is wide reaches every pixel (speeds are >= 0: 0 stands for none)
+    speed = motion.abs().amax(1, keepdim=True)
+    reach += float(torch.where(moving & torch.isfinite(speed), speed, 0.0).amax()) + INVALIDATION_POOL + 1.0
     if not reach < h + w:
         return torch.ones_like(moving)
     blk = REGION_BLOCK
-    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
-    rb = int(math.ceil(reach / blk))
-    coarse = window.max_filter(coarse, rb)  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
-    full = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w]
-    return full > 0
+    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True) > 0
+    coarse = window.dilate(coarse, int(math.ceil(reach / blk)))  # over (2 rb + 1)^2 blocks, two 1-D passes
+    hb, wb = coarse.shape[2:]
+    full = coarse[:, :, :, None, :, None].expand(b, 1, hb, blk, wb, blk).reshape(b, 1, hb * blk, wb * blk)
+    return full[:, :, :h, :w]
 
 
 def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,
@@ -692,11 +703,10 @@ class TemporalSSAO(TemporalTechnique):
         """``(B, 1, H, W)`` the invalidation factor on the history's sample count (1 away from moving objects)."""
         s = self.settings
         region = invalidation_region(moving, cur.motion, cur.depth, camera, s)
-        region = _gather_pixels(fr.index, region)[0]
         # every other row and column: the 5x5 pooling below spreads the result
-        row = torch.div(fr.index, fr.width, rounding_mode="floor")
-        col = fr.index - row * fr.width
-        region &= (row % INVALIDATION_STRIDE == 0) & (col % INVALIDATION_STRIDE == 0)
+        stride = torch.zeros(region.shape[2:], dtype=torch.bool, device=region.device)
+        stride[::INVALIDATION_STRIDE, ::INVALIDATION_STRIDE] = True
+        region = _gather_pixels(fr.index, region & stride)[0]
         flags = frame.memo(MOVING_PADDED_KEY, lambda: _padded_flat(moving))
         # the previous frame's mask if it was made (else unknown: any of its pixels may have moved)
         prev_moving = previous.recall(MOVING_KEY)

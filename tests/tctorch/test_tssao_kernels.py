@@ -4,6 +4,7 @@ convergence filter give the torch passes' bits, for every ISA variant, both floa
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -102,7 +103,7 @@ def test_tssao_compiled_passes_are_the_torch_passes(isa, dtype, case, monkeypatc
     without the previous frame's moving mask) and a patch of background."""
     b, ortho = CASES[case]
     frames = _frames(4, b, ortho, dtype, hole=True)
-    inv, filt = _spy(monkeypatch, "tssao_invalidation"), _spy(monkeypatch, "tssao_filter")
+    inv, filt = _spy(monkeypatch, "tssao_confidence"), _spy(monkeypatch, "tssao_filter")
     ref = _run(frames, False)
     assert not inv and not filt
     got = _run(frames, True)
@@ -130,7 +131,7 @@ def test_invalidation_kernel_with_and_without_masks(isa, masks, monkeypatch):
     move), with the current frame's only, and with both."""
     fr, prev, g1, kern, s, moving = _pair()
     moving = {"none": (None, None), "current": (moving[0], None), "both": moving}[masks]
-    calls = _spy(monkeypatch, "tssao_invalidation")
+    calls = _spy(monkeypatch, "tssao_confidence")
     outs = []
     for on in (False, True):
         old = kernels.set_enabled(on)
@@ -142,58 +143,48 @@ def test_invalidation_kernel_with_and_without_masks(isa, masks, monkeypatch):
     assert float(outs[1].min()) < 1.0
 
 
+def _confidence_both(fr, prev, motion, prev_depth, kern, s, moving, where=None):
+    """invalidation_confidence with the kernels off (the torch path) and on."""
+    outs = []
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            outs.append(invalidation_confidence(fr, prev, motion, prev_depth, kern, s, where=where, moving=moving))
+        finally:
+            kernels.set_enabled(old)
+    return outs
+
+
 def test_invalidation_kernel_bad_coordinates_and_fallbacks(monkeypatch):
-    """A NaN pixel coordinate: the kernel hands back to the torch loop (None); +inf coordinates: the
-    torch loop's bits. Gradients recorded or kernels off: the kernel is not called."""
+    """A NaN pixel coordinate: the kernel hands back to the torch path (False, ``out`` untouched); +inf
+    coordinates: the torch path's bits. Gradients recorded, kernels off or mixed dtypes: the kernel is not
+    called."""
     fr, prev, g1, kern, s, moving = _pair()
-    b, m = fr.points.shape[1:]
-    offsets = kern[:3] * 1.0
-    current = (fr, fr.points, fr.basis, fr.hpoints, fr.hbasis, moving[0])
-    hp = fr.hpoints.clone()
-    hp[0, 0, 5] = math.nan
-    bad = (prev, fr.points, fr.basis, hp, fr.hbasis, moving[1])
-    assert tssao._invalidation_native(current, bad, offsets, 1.0, 1.0, 0.1) is None
-    hp = fr.hpoints.clone()
-    hp[0, 0, :4] = math.inf
-    hp[2, 0, 6] = math.inf
-    inf_lists = (prev, fr.points, fr.basis, hp, fr.hbasis, moving[1])
-    got = tssao._invalidation_native(current, inf_lists, offsets, 1.0, 1.0, 0.1)
-    old = kernels.set_enabled(False)
-    try:
-        # the torch loop on the same lists (prev_frame = prev, its points those of fr, hp as above)
-        ref = _torch_delta(fr, prev, (fr.points, fr.basis, fr.hpoints, fr.hbasis),
-                           (fr.points, fr.basis, hp, fr.hbasis), offsets, moving)
-    finally:
-        kernels.set_enabled(old)
-    assert got.shape == (b, m) and torch.equal(got, ref)
-    calls = _spy(monkeypatch, "tssao_invalidation")
+    b, n = fr.valid.shape
+    sel, ok = tssao.compact_rows(fr.valid)
+    offsets = kern[:3].to(torch.float64) * 1.0
+    out = torch.ones(b, n)
+    bad = dataclasses.replace(fr, hpoints=fr.hpoints.clone())
+    bad.hpoints[0, 0, 5] = math.nan
+    assert not tssao._invalidation_native(bad, prev, g1.motion, g1.prev_depth, sel, ok, offsets, s, moving, out)
+    assert torch.equal(out, torch.ones(b, n))
+    inf_cur = dataclasses.replace(fr, points=fr.points.clone(), hpoints=fr.hpoints.clone())
+    inf_cur.points[0, 0, :4] = math.inf
+    inf_cur.hpoints[2, 0, 6] = math.inf
+    ref, got = _confidence_both(inf_cur, prev, g1.motion, g1.prev_depth, kern, s, moving)
+    assert torch.equal(got, ref)
+    calls = _spy(monkeypatch, "tssao_confidence")
     with torch.enable_grad():
-        grad = (fr, fr.points.clone().requires_grad_(True), fr.basis, fr.hpoints, fr.hbasis, moving[0])
-        assert tssao._invalidation_native(grad, inf_lists, offsets, 1.0, 1.0, 0.1) is None
+        grad = dataclasses.replace(fr, points=fr.points.clone().requires_grad_(True))
+        assert not tssao._invalidation_native(grad, prev, g1.motion, g1.prev_depth, sel, ok, offsets, s, moving, out)
     old = kernels.set_enabled(False)
     try:
-        assert tssao._invalidation_native(current, inf_lists, offsets, 1.0, 1.0, 0.1) is None
+        assert not tssao._invalidation_native(fr, prev, g1.motion, g1.prev_depth, sel, ok, offsets, s, moving, out)
     finally:
         kernels.set_enabled(old)
-    mixed = (prev, fr.points.double(), fr.basis, fr.hpoints, fr.hbasis, moving[1])
-    assert tssao._invalidation_native(current, mixed, offsets, 1.0, 1.0, 0.1) is None
-    assert not calls
-
-
-def _torch_delta(frame, prev_frame, cur, prv, offsets, moving, reach=1.0, cap=1.0, floor=0.1):
-    """invalidation_confidence's torch loop on given lists (its reference, written out)."""
-    def point(x, bas, kx, ky, kz):
-        return torch.add(x, bas[0], alpha=kx).add_(bas[1], alpha=ky).add_(bas[2], alpha=kz)
-
-    delta = torch.zeros_like(cur[0][0])
-    for kx, ky, kz in offsets.tolist():
-        d, mv = tssao._occluder_distance(frame, cur[0], cur[1][2], point(cur[0], cur[1], kx, ky, kz),
-                                         point(cur[2], cur[3], kx, ky, kz), reach, cap, moving[0])
-        d1, mv1 = tssao._occluder_distance(prev_frame, prv[0], prv[1][2], point(prv[0], prv[1], kx, ky, kz),
-                                           point(prv[2], prv[3], kx, ky, kz), reach, cap, moving[1])
-        change = (d - d1).abs() / torch.maximum(d, d1).clamp(min=floor) * (mv | mv1)
-        delta = torch.maximum(delta, change)
-    return delta
+    mixed = dataclasses.replace(prev, planes=prev.planes.double())
+    assert not tssao._invalidation_native(fr, mixed, g1.motion, g1.prev_depth, sel, ok, offsets, s, moving, out)
+    assert not calls and torch.equal(out, torch.ones(b, n))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -1,6 +1,7 @@
-/* The per-pixel passes of temporal SSAO (tctorch/techniques/tssao.py) that are not the sampler: the
-   sample-distance loop of invalidation_confidence (with surface_depth and _occluder_distance inlined)
-   and the two 1-D passes of convergence_filter; included by reproject.h once per float type (its
+/* The per-pixel passes of temporal SSAO (tctorch/techniques/tssao.py) that are not the sampler:
+   invalidation_confidence after its entry selection (the previous positions and rotated bases, the
+   sample-distance loop with surface_depth and _occluder_distance inlined, the comparison and the
+   confidence, in two passes around torch's square roots) and the two 1-D passes of convergence_filter; included by reproject.h once per float type (its
    macros). As in ssao_body.h the torch code is the reference and this follows it operation by
    operation, in the same float type and order, so the outputs are the same bits. What the torch code
    computes once per frame (the entries' previous positions and frames, the filter's radii and
@@ -8,6 +9,10 @@
 
 #ifndef FILTER_R
 #define FILTER_R 2 /* the filter's taps each side (tctorch.techniques.tssao.FILTER_TAPS) */
+#endif
+
+#ifndef TSSAO_CAM
+#define TSSAO_CAM 28 /* per-batch camera values of tssao_confidence_pre (kernels.TSSAO_CAM) */
 #endif
 
 #ifndef TSSAO_BLOCK
@@ -107,46 +112,107 @@ static inline __attribute__((always_inline)) int SUF(tssao_distances)(
     return bad;
 }
 
-/* The squared occluder distances of invalidation_confidence at the entries [r0, r1) of the B M lists, for
-   the K offsets kern (K, 3) float64 (unit offsets times R), in this frame (p, bas, hp, hb, planes, flags)
-   and the previous one (p1, bas1, hp1, hb1, planes1, flags1) (lists (3, B M) and (3, 3, B M), planes
-   (B (H + 2) (W + 2), 4) interleaved, flags NULL: unknown, any pixel may move): dist2 (2, K, B M) (+inf:
-   capped), and moved (K, B M) uint8 = whether either surface point lies on a moving object (1 without
-   flags). The square roots and what follows stay in torch: its sqrt is not always the correctly rounded
-   one. Returns 1 when a pixel coordinate was NaN (the outputs then incomplete), -1 when the block
-   memory could not be allocated, else 0. */
-int SUF(tssao_invalidation)(int64_t B, int64_t M, int64_t H, int64_t W, int64_t K, int ortho, int fused,
-                            const T_* restrict p, const T_* restrict bas, const T_* restrict hp,
-                            const T_* restrict hb, const T_* restrict planes, const uint8_t* restrict flags,
-                            const T_* restrict p1, const T_* restrict bas1, const T_* restrict hp1,
-                            const T_* restrict hb1, const T_* restrict planes1, const uint8_t* restrict flags1,
-                            const double* restrict kern, double reach_d, double grazing_d, T_* restrict dist2,
-                            uint8_t* restrict moved, int64_t r0, int64_t r1) {
-    const int64_t BM = B * M, PHW = (H + 2) * (W + 2);
-    const T_ reach = (T_)reach_d, grazing = (T_)grazing_d;
+/* The entries' lists of both frames for one block of invalidation_confidence's fused pass: this frame's
+   gathered from its per-hit-pixel lists, the previous frame's computed from the motion (as the torch path
+   builds pp, basis_prev, hp_prev, hb_prev). */
+typedef struct {
+    T_ p[3][TSSAO_BLOCK], bas[9][TSSAO_BLOCK], hp[3][TSSAO_BLOCK], hb[9][TSSAO_BLOCK];
+} SUF(TssaoLists);
+
+/* x' = M x, M (3, 3) row-major, as tssao.py's _rotate: ((m0 x0 + m1 x1) + m2 x2) per row */
+#define TSSAO_ROT(M_, x0_, x1_, x2_, c_) (((M_)[3 * (c_)] * (x0_) + (M_)[3 * (c_) + 1] * (x1_)) + (M_)[3 * (c_) + 2] * (x2_))
+
+/* The first of invalidation_confidence's two fused passes, at the entries [r0, r1) of the B M selected
+   entries: sel (B, M) int64 positions into the N per-hit-pixel lists of this frame (index (B, N) flat pixel
+   indices; p (3, B N), bas (3, 3, B N), hp (3, B N), hb (3, 3, B N); planes (B (H + 2) (W + 2), 4)
+   interleaved; flags NULL or (B (H + 2) (W + 2)) uint8 moving-object flags), motion (B, 2, H, W) backward
+   motion in pixels and pdepth (B, H, W) the previous view z, both in T_; cam (B, TSSAO_CAM) per batch
+   element: jitter (x, y), the previous camera's fx, fy, cx, cy, skew, the rotation current view ->
+   previous view (3, 3), the previous camera's pixel_from_view A (3, 3) and t (3), all rounded to T_; the
+   previous frame's planes1 / flags1; kern (K, 3) float64 the offsets times R. Writes dist2 (2, K, B M) the
+   squared occluder distances in both frames (+inf: none within reach), moved (K, B M) uint8 (see
+   tssao_distances; 1 without flags) and ok (B M) uint8: the entry is selected (selok) and has a finite
+   previous position. Returns 1 on a NaN pixel coordinate (outputs incomplete), -1 when the block memory
+   could not be allocated, else 0. */
+int SUF(tssao_confidence_pre)(int64_t B, int64_t N, int64_t M, int64_t H, int64_t W, int64_t K, int ortho,
+                              int fused, const int64_t* restrict sel, const uint8_t* restrict selok,
+                              const int64_t* restrict index, const T_* restrict p, const T_* restrict bas,
+                              const T_* restrict hp, const T_* restrict hb, const T_* restrict planes,
+                              const uint8_t* restrict flags, const T_* restrict motion, const T_* restrict pdepth,
+                              const T_* restrict cam, const T_* restrict planes1, const uint8_t* restrict flags1,
+                              const double* restrict kern, double reach_d, double grazing_d, T_* restrict dist2,
+                              uint8_t* restrict moved, uint8_t* restrict ok, int64_t r0, int64_t r1) {
+    const int64_t BM = B * M, BN = B * N, HW = H * W, PHW = (H + 2) * (W + 2);
+    const T_ reach = (T_)reach_d, grazing = (T_)grazing_d, zero = 0, one = 1, half = (T_)0.5;
     const T_ ulim = (T_)((double)W + 1.5), vlim = (T_)((double)H + 1.5);
     const int32_t rowlen = (int32_t)(W + 2);
     const int any_flags = flags != NULL || flags1 != NULL;
     SUF(TssaoBlock)* s = (SUF(TssaoBlock)*)aligned_alloc(64, (sizeof(SUF(TssaoBlock)) + 63) / 64 * 64);
-    if (!s) return -1;
+    SUF(TssaoLists)* cur = (SUF(TssaoLists)*)aligned_alloc(64, (2 * sizeof(SUF(TssaoLists)) + 63) / 64 * 64);
+    if (!s || !cur) {
+        free(s);
+        free(cur);
+        return -1;
+    }
+    SUF(TssaoLists)* prv = cur + 1;
     int32_t boff[TSSAO_BLOCK];
     int bad = 0;
-    /* block by block, every offset in both frames: the lookups of neighbouring entries stay near each
-       other (a band of rows about the entries' own) */
     for (int64_t o0 = r0; o0 < r1; o0 += TSSAO_BLOCK) {
         const int n = (int)(r1 - o0 < TSSAO_BLOCK ? r1 - o0 : TSSAO_BLOCK);
-        for (int i = 0; i < n; ++i) boff[i] = (int32_t)(((o0 + i) / M) * PHW);
+        for (int i = 0; i < n; ++i) {
+            const int64_t r = o0 + i, b = r / M, e = b * N + sel[r], idx = index[e];
+            const T_* restrict c = cam + b * TSSAO_CAM;
+            boff[i] = (int32_t)(b * PHW);
+            for (int a = 0; a < 3; ++a) {
+                cur->p[a][i] = p[a * BN + e];
+                cur->hp[a][i] = hp[a * BN + e];
+            }
+            for (int a = 0; a < 9; ++a) {
+                cur->bas[a][i] = bas[a * BN + e];
+                cur->hb[a][i] = hb[a * BN + e];
+            }
+            /* without a finite previous position the taps miss the pixel: nothing to invalidate */
+            T_ mx = motion[b * 2 * HW + idx], my = motion[(b * 2 + 1) * HW + idx], zp = pdepth[b * HW + idx];
+            const int has = (zp == zp) & (zp > zero) & (zp < (T_)INFINITY) & (mx - mx == zero) & (my - my == zero);
+            ok[r] = (uint8_t)(has & (selok[r] != 0));
+            if (!has) {
+                mx = zero;
+                my = zero;
+                zp = one;
+            }
+            /* pixel_to_view of the previous camera at (col + 0.5 + jitter + motion, row + 0.5 + ...) */
+            const T_ qx = (((T_)(idx % W) + half) + c[0]) + mx, qy = (((T_)(idx / W) + half) + c[1]) + my;
+            const T_ yv = (qy - c[5]) / c[3], xv = ((qx - c[4]) - c[6] * yv) / c[2];
+            T_ q0 = xv, q1 = yv;
+            if (!ortho) {
+                q0 = xv * zp;
+                q1 = yv * zp;
+            }
+            prv->p[0][i] = q0;
+            prv->p[1][i] = q1;
+            prv->p[2][i] = zp;
+            const T_ *restrict rot = c + 7, *restrict am = c + 16, *restrict t = c + 25;
+            for (int a = 0; a < 3; ++a) prv->hp[a][i] = TSSAO_ROT(am, q0, q1, zp, a) + t[a];
+            for (int v = 0; v < 3; ++v) {
+                const T_ x0 = cur->bas[3 * v][i], x1 = cur->bas[3 * v + 1][i], x2 = cur->bas[3 * v + 2][i];
+                const T_ y0 = TSSAO_ROT(rot, x0, x1, x2, 0), y1 = TSSAO_ROT(rot, x0, x1, x2, 1),
+                         y2 = TSSAO_ROT(rot, x0, x1, x2, 2);
+                prv->bas[3 * v][i] = y0;
+                prv->bas[3 * v + 1][i] = y1;
+                prv->bas[3 * v + 2][i] = y2;
+                for (int a = 0; a < 3; ++a) prv->hb[3 * v + a][i] = TSSAO_ROT(am, y0, y1, y2, a);
+            }
+        }
         for (int64_t k = 0; k < K; ++k) {
             const T_ kx = (T_)kern[3 * k], ky = (T_)kern[3 * k + 1], kz = (T_)kern[3 * k + 2];
             uint8_t* restrict mk = moved + k * BM + o0;
             for (int i = 0; i < n; ++i) mk[i] = (uint8_t)!any_flags;
-            /* the four specialisations (projection x rounding), each with its branches folded */
-#define TSSAO_CALL(o_, f_, P, E, HP, HB, PL, FL, OUT)                                                           \
-    SUF(tssao_distances)(s, o_, f_, o0, n, BM, P, E, HP, HB, kx, ky, kz, PL, FL, boff, rowlen, ulim, vlim, reach, \
-                         grazing, OUT, mk)
-#define TSSAO_BOTH(o_, f_)                                                                       \
-    (TSSAO_CALL(o_, f_, p, bas, hp, hb, planes, flags, dist2 + k * BM + o0) |                    \
-     TSSAO_CALL(o_, f_, p1, bas1, hp1, hb1, planes1, flags1, dist2 + (K + k) * BM + o0))
+#define TSSAO_CALL(o_, f_, L, PL, FL, OUT)                                                                     \
+    SUF(tssao_distances)(s, o_, f_, 0, n, TSSAO_BLOCK, &L->p[0][0], &L->bas[0][0], &L->hp[0][0], &L->hb[0][0], \
+                         kx, ky, kz, PL, FL, boff, rowlen, ulim, vlim, reach, grazing, OUT, mk)
+#define TSSAO_BOTH(o_, f_)                                                \
+    (TSSAO_CALL(o_, f_, cur, planes, flags, dist2 + k * BM + o0) |        \
+     TSSAO_CALL(o_, f_, prv, planes1, flags1, dist2 + (K + k) * BM + o0))
             bad |= ortho ? (fused ? TSSAO_BOTH(1, 1) : TSSAO_BOTH(1, 0)) : (fused ? TSSAO_BOTH(0, 1) : TSSAO_BOTH(0, 0));
 #undef TSSAO_BOTH
 #undef TSSAO_CALL
@@ -155,7 +221,46 @@ int SUF(tssao_invalidation)(int64_t B, int64_t M, int64_t H, int64_t W, int64_t 
         }
     }
     free(s);
+    free(cur);
     return bad;
+}
+#undef TSSAO_ROT
+
+/* torch.maximum: NaN where either is */
+static inline T_ SUF(tssao_max)(T_ a, T_ b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
+
+/* The second fused pass of invalidation_confidence, after torch's square roots of dist2 (the first pass's
+   output, in place: its sqrt is not the correctly rounded one, so it stays torch's): at the entries
+   [r0, r1) of the B M selected ones, the relative change of the distances capped at cap and floored at
+   floor, times moved (K, B M) unless it is NULL (no flags in either frame), its maximum over the K
+   offsets, the confidence clamp(2 - delta / thr, 0, 1) (NaN: 0) where ok, lowered into out (B, N) at the
+   entry's position sel (out starts at 1; the unselected padding entries are skipped). */
+void SUF(tssao_confidence_post)(int64_t B, int64_t N, int64_t M, int64_t K, const T_* restrict dist,
+                                const uint8_t* restrict moved, const uint8_t* restrict ok,
+                                const uint8_t* restrict selok, const int64_t* restrict sel, double cap_d,
+                                double floor_d, double thr_d, T_* restrict out, int64_t r0, int64_t r1) {
+    const int64_t BM = B * M;
+    const T_ cap = (T_)cap_d, floor_ = (T_)floor_d, thr = (T_)thr_d, zero = 0, one = 1, two = 2;
+    for (int64_t r = r0; r < r1; ++r) {
+        if (!selok[r]) continue;
+        T_ delta = zero;
+        for (int64_t k = 0; k < K; ++k) {
+            T_ a = dist[k * BM + r], b = dist[(K + k) * BM + r];
+            a = a > cap ? cap : a; /* clamp_(max=cap): NaN stays */
+            b = b > cap ? cap : b;
+            T_ den = SUF(tssao_max)(a, b);
+            den = den < floor_ ? floor_ : den;
+            T_ change = FABS_(a - b) / den;
+            if (moved) change = change * (T_)moved[k * BM + r];
+            delta = SUF(tssao_max)(delta, change);
+        }
+        T_ c = two - delta / thr;
+        c = c < zero ? zero : (c > one ? one : c);
+        c = c == c ? c : zero;
+        if (!ok[r]) c = one;
+        T_* restrict o = out + (r / M) * N + sel[r];
+        *o = c < *o ? c : *o;
+    }
 }
 
 /* One 1-D pass of convergence_filter over the image rows [r0, r1) of the B H rows: axis 0 along each row
