@@ -44,7 +44,8 @@ __all__ = [
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
-__all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_filter"]  # tctorch.techniques.tssao's passes
+__all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_filter_radius",
+            "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 __all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
 
@@ -113,6 +114,8 @@ def _signatures() -> dict:
         sig["tssao_confidence_pre_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 15 + [dbl] * 2 + [vp] * 3 + [i64] * 2,
                                               ctypes.c_int)
         sig["tssao_confidence_post_" + suf] = ([i64] * 4 + [vp] * 5 + [dbl] * 3 + [vp] + [i64] * 2, None)
+        sig["tssao_filter_ratio_" + suf] = ([vp, dbl, vp, i64, i64], None)
+        sig["tssao_filter_radius_" + suf] = ([vp, vp] + [dbl] * 3 + [vp] * 4 + [i64, i64], ctypes.c_int64)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
@@ -543,6 +546,33 @@ def tssao_confidence(current, previous, lists, sel, selok, motion, prev_depth, c
     _run(post, b * m, b, n, m, k, address(dist), address(moved if any_flags else None), address(ok), address(selok),
          address(sel), float(cap), float(floor), float(threshold), address(out))
     return True
+
+
+def tssao_filter_radius(n, hit, k: float, floor: float, radius: float, rmin: float):
+    """The radii of ``tctorch.techniques.tssao.convergence_filter`` from the sample counts ``n`` (B, H, W)
+    (``tssao_filter_ratio`` / ``tssao_filter_radius`` in csrc/tssao_body.h, around torch's square roots):
+    ``(todo, inv, e1, e4)``, the (B, H, W) bool pixels to filter (``hit`` (B, H, W) bool and a radius of at
+    least ``rmin``), ``1 / (2 sigma^2)`` and the Gaussian weights at 1 and 2 pixels (torch's ``exp``), or
+    ``(None,) * 4`` when no pixel is to be filtered. ``k`` the samples per frame, ``floor`` ``sqrt(k / f)``,
+    ``radius`` the filter radius at ``n = k``, pixels. ``n`` contiguous float32 / float64 on the CPU."""
+    rows = n.numel()
+    q = torch.empty_like(n)
+    suf = _suffix(n.dtype)
+    _run(_LIBRARY.function("tssao_filter_ratio_" + suf), rows, address(n), float(k), address(q))
+    q.sqrt_()  # torch's square roots (the torch passes' bits)
+    inv, e1, e4 = torch.empty_like(n), torch.empty_like(n), torch.empty_like(n)
+    todo = torch.empty(n.shape, dtype=torch.bool)
+    counts = []
+    fn = _LIBRARY.function("tssao_filter_radius_" + suf)
+
+    def band(*args):
+        counts.append(fn(*args))
+
+    _run(band, rows, address(q), address(hit.view(torch.uint8)), float(floor), float(radius), float(rmin),
+         address(inv), address(e1), address(e4), address(todo.view(torch.uint8)))
+    if not sum(counts):
+        return None, None, None, None
+    return todo, inv, e1.exp_(), e4.exp_()  # the weights as the torch passes take them: exp(inv * -o^2)
 
 
 def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, tol: float):

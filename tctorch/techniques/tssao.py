@@ -366,8 +366,9 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     if not reach < h + w:
         return torch.ones_like(moving)
     blk = REGION_BLOCK
-    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True) > 0
-    coarse = window.dilate(coarse, int(math.ceil(reach / blk)))  # over (2 rb + 1)^2 blocks, two 1-D passes
+    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
+    rb = int(math.ceil(reach / blk))
+    coarse = window.max_filter(coarse, rb) > 0  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
     hb, wb = coarse.shape[2:]
     full = coarse[:, :, :, None, :, None].expand(b, 1, hb, blk, wb, blk).reshape(b, 1, hb * blk, wb * blk)
     return full[:, :, :h, :w]
@@ -406,16 +407,19 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
         return ao.clone()
     n = samples[:, 0].to(cdt)
     floor = math.sqrt(k / lim)
-    rad = settings.filter_radius * ((torch.sqrt(k / n.clamp(min=k)) - floor) / (1.0 - floor)).clamp(0.0, 1.0)
-    todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
-    if not bool(todo.any()):
-        return ao.clone()
-    inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
-    z = frame.image_depth.reshape(b, h, w)
     tol = FILTER_PLANE_TOLERANCE * float(settings.radius)
-    value = _filter_native(frame, ao, n, z, inv, tol)
-    if value is None:
-        value = _filter_torch(frame, ao, n, z, inv, tol)
+    native = _filter_native(frame, ao, n, k, floor, settings, tol)
+    if native is None:
+        rad = settings.filter_radius * ((torch.sqrt(k / n.clamp(min=k)) - floor) / (1.0 - floor)).clamp(0.0, 1.0)
+        todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
+        if not bool(todo.any()):
+            return ao.clone()
+        inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
+        value = _filter_torch(frame, ao, n, frame.image_depth.reshape(b, h, w), inv, tol)
+    else:
+        value, todo = native
+        if value is None:
+            return ao.clone()
     return torch.where(todo[:, None], value[:, None], ao.to(cdt)).to(ao.dtype)
 
 
@@ -457,24 +461,32 @@ def _filter_torch(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, z: torch.
     return value
 
 
-def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, z: torch.Tensor, inv: torch.Tensor,
-                   tol: float) -> torch.Tensor | None:
-    """The two passes of :func:`convergence_filter` by the compiled kernel
-    (:func:`tctorch.core.kernels.tssao_filter`): the filtered value ``(B, H, W)`` at every pixel, or None
-    where the torch passes must run (kernels off or not built, a tensor off the CPU or recording a gradient,
-    a compute dtype other than float32 / float64). The Gaussian weights are torch's ``exp``, as the torch
-    passes compute them; ``n``, ``z``, ``inv``: ``(B, H, W)`` in the compute dtype."""
+def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, k: float, floor: float,
+                   settings: TSSAOSettings, tol: float) -> tuple | None:
+    """:func:`convergence_filter`'s radii and two passes by the compiled kernels
+    (:func:`tctorch.core.kernels.tssao_filter_radius`, :func:`tctorch.core.kernels.tssao_filter`):
+    ``(value, todo)``, the filtered value ``(B, H, W)`` at every pixel and the ``(B, H, W)`` bool pixels it
+    applies to, ``(None, None)`` when no pixel is filtered, or None where the torch passes must run (kernels
+    off or not built, a tensor off the CPU or recording a gradient, a compute dtype other than float32 /
+    float64). The square roots of the radii and the Gaussian weights' ``exp`` are torch's, as the torch
+    passes compute them; ``n`` ``(B, H, W)`` the counts in the compute dtype, ``k`` the samples per frame,
+    ``floor`` ``sqrt(k / filter_samples)``, ``tol`` the plane tolerance, world units."""
     from ..core import kernels
 
     cdt = frame.planes.dtype
-    if cdt not in (torch.float32, torch.float64) or FILTER_TAPS != kernels.TSSAO_FILTER_TAPS:
+    if cdt not in (torch.float32, torch.float64) or n.dtype != cdt or FILTER_TAPS != kernels.TSSAO_FILTER_TAPS:
         return None
     if not kernels.usable(ao, n, frame.planes) or not kernels.size_ok(frame.planes.shape[1]):
         return None
-    e1, e4 = torch.exp(inv * -1.0), torch.exp(inv * -4.0)  # the weights at 1 and 2 pixels (float(-o * o))
-    value, _ = kernels.tssao_filter(frame.planes.contiguous(), z.contiguous(), inv.contiguous(), e1, e4,
-                                    ao[:, 0].to(cdt).contiguous(), n.contiguous(), frame.camera.orthographic, tol)
-    return value
+    n = n.contiguous()
+    todo, inv, e1, e4 = kernels.tssao_filter_radius(n, frame.hit.contiguous(), k, floor, settings.filter_radius,
+                                                    FILTER_MIN_RADIUS)
+    if todo is None:
+        return None, None
+    b, h, w = n.shape
+    value, _ = kernels.tssao_filter(frame.planes.contiguous(), frame.image_depth.reshape(b, h, w).contiguous(), inv,
+                                    e1, e4, ao[:, 0].to(cdt).contiguous(), n, frame.camera.orthographic, tol)
+    return value, todo
 
 
 def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:

@@ -219,3 +219,36 @@ def test_invalidation_region_is_the_old_formulation(case):
             s = TSSAOSettings(samples=4, radius=r)
             got, ref = invalidation_region(m, mv, g.depth, cam, s), _region_reference(m, mv, g.depth, cam, s)
             assert got.shape == ref.shape and got.dtype == torch.bool and torch.equal(got, ref), (trial, r)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_filter_radii_compiled_are_torch(_built, isa, dtype, case, monkeypatch):
+    """convergence_filter with the compiled radii (tssao_filter_radius) gives the torch passes' bits on counts
+    of every radius and odd ones (0, below k, huge), background included; converged everywhere: the
+    AO unchanged (a copy) on both paths."""
+    from tctorch.techniques.tssao import convergence_filter
+
+    b, ortho = CASES[case]
+    g, cam = _frames(1, b, ortho, dtype, hole=True)[0]
+    fr = prepare_frame(g.depth, cam, g.normal)
+    s = TSSAOSettings(samples=4, radius=1.0)
+    gen = torch.Generator().manual_seed(6)
+    ao = torch.rand(g.depth.shape, generator=gen, dtype=dtype)
+    samples = torch.randint(0, 200, g.depth.shape, generator=gen).to(dtype)
+    samples[:, :, 0, :5] = 1e38 if dtype == torch.float32 else 1e300
+    samples[:, :, 1, :5] = 1e30
+    samples[:, :, 2, :5] = 0.0
+    samples[:, :, 3, :5] = 2.5
+    radius = _spy(monkeypatch, "tssao_filter_radius")
+    for counts in (samples, torch.full_like(samples, 500.0)):
+        outs = []
+        for on in (False, True):
+            old = kernels.set_enabled(on)
+            try:
+                outs.append(convergence_filter(fr, ao, counts, s))
+            finally:
+                kernels.set_enabled(old)
+        assert outs[1].dtype == dtype and torch.equal(outs[0], outs[1])
+    assert len(radius) == 2 and radius[0][0] is not None and radius[1][0] is None
+    assert torch.equal(outs[1], ao)  # all converged

@@ -157,10 +157,18 @@ int SUF(tssao_confidence_pre)(int64_t B, int64_t N, int64_t M, int64_t H, int64_
     SUF(TssaoLists)* prv = cur + 1;
     int32_t boff[TSSAO_BLOCK];
     int bad = 0;
+    const int32_t w32 = (int32_t)W;
+    int64_t b = M > 0 ? r0 / M : 0, bend = (b + 1) * M; /* the batch element of entry r, stepped (no division) */
     for (int64_t o0 = r0; o0 < r1; o0 += TSSAO_BLOCK) {
         const int n = (int)(r1 - o0 < TSSAO_BLOCK ? r1 - o0 : TSSAO_BLOCK);
         for (int i = 0; i < n; ++i) {
-            const int64_t r = o0 + i, b = r / M, e = b * N + sel[r], idx = index[e];
+            const int64_t r = o0 + i;
+            while (r >= bend) {
+                ++b;
+                bend += M;
+            }
+            const int64_t e = b * N + sel[r];
+            const int32_t idx = (int32_t)index[e], row = idx / w32, col = idx - row * w32; /* size_ok: int32 */
             const T_* restrict c = cam + b * TSSAO_CAM;
             boff[i] = (int32_t)(b * PHW);
             for (int a = 0; a < 3; ++a) {
@@ -181,7 +189,7 @@ int SUF(tssao_confidence_pre)(int64_t B, int64_t N, int64_t M, int64_t H, int64_
                 zp = one;
             }
             /* pixel_to_view of the previous camera at (col + 0.5 + jitter + motion, row + 0.5 + ...) */
-            const T_ qx = (((T_)(idx % W) + half) + c[0]) + mx, qy = (((T_)(idx / W) + half) + c[1]) + my;
+            const T_ qx = (((T_)col + half) + c[0]) + mx, qy = (((T_)row + half) + c[1]) + my;
             const T_ yv = (qy - c[5]) / c[3], xv = ((qx - c[4]) - c[6] * yv) / c[2];
             T_ q0 = xv, q1 = yv;
             if (!ortho) {
@@ -261,6 +269,43 @@ void SUF(tssao_confidence_post)(int64_t B, int64_t N, int64_t M, int64_t K, cons
         T_* restrict o = out + (r / M) * N + sel[r];
         *o = c < *o ? c : *o;
     }
+}
+
+/* The radii of convergence_filter before its square roots, at the pixels [r0, r1) of n (B H W) the sample
+   counts: q = (1 / max(n, k)) k (torch's k / n.clamp(min=k), whose rdiv is reciprocal() * k). */
+void SUF(tssao_filter_ratio)(const T_* restrict n, double k_d, T_* restrict q, int64_t r0, int64_t r1) {
+    const T_ k = (T_)k_d, one = 1;
+    for (int64_t i = r0; i < r1; ++i) {
+        const T_ c = n[i] < k ? k : n[i]; /* clamp(min=k): NaN stays */
+        q[i] = (one / c) * k;
+    }
+}
+
+/* The rest of convergence_filter's radii after torch's square roots s = sqrt(q) (B H W), at the pixels
+   [r0, r1): rad = radius * clamp((s - floor) / (1 - floor), 0, 1) with floor = sqrt(k / f); todo = hit &
+   (rad >= rmin) (uint8); inv = 2 / max(rad, rmin)^2 (torch's rdiv: reciprocal() * 2), and the arguments
+   of the Gaussian weights at 1 and 2 pixels, e1 = inv * -1 and e4 = inv * -4 (their exp is torch's).
+   Returns the number of pixels to filter. */
+int64_t SUF(tssao_filter_radius)(const T_* restrict s, const uint8_t* restrict hit, double floor_d, double radius_d,
+                                 double rmin_d, T_* restrict inv, T_* restrict e1, T_* restrict e4,
+                                 uint8_t* restrict todo, int64_t r0, int64_t r1) {
+    const T_ floor_ = (T_)floor_d, span = (T_)(1.0 - floor_d), radius = (T_)radius_d, rmin = (T_)rmin_d;
+    const T_ zero = 0, one = 1, two = 2, m1 = -1, m4 = -4;
+    int64_t count = 0;
+    for (int64_t i = r0; i < r1; ++i) {
+        T_ f = (s[i] - floor_) / span;
+        f = f < zero ? zero : (f > one ? one : f); /* clamp(0, 1): NaN stays */
+        const T_ rad = radius * f;
+        const uint8_t t = (uint8_t)(hit[i] & (rad >= rmin));
+        todo[i] = t;
+        count += t;
+        const T_ c = rad < rmin ? rmin : rad;
+        const T_ v = (one / (c * c)) * two;
+        inv[i] = v;
+        e1[i] = v * m1;
+        e4[i] = v * m4;
+    }
+    return count;
 }
 
 /* One 1-D pass of convergence_filter over the image rows [r0, r1) of the B H rows: axis 0 along each row
