@@ -4,6 +4,7 @@
     .venv/bin/python -m benchmarks.ssao --quick    # 160x90, a small sculpture, 12 frames (< 60 s)
     .venv/bin/python -m benchmarks.ssao --cost-only  # the per-sample row alone (640x360, frame 0's G-buffer)
     .venv/bin/python -m benchmarks.ssao --prepare-ab  # TSSAO-8 / SSAO-32 with prepare_frame compiled vs torch
+    .venv/bin/python -m benchmarks.ssao --split   # the per-pass split alone (16 dynamic frames; ssao_split.json)
 
 Writes ``benchmarks/results/ssao[_quick].json`` and ``.png``. G-buffers and references are
 rendered once and cached under ``benchmarks/results/cache/`` (gitignored), so reruns only time
@@ -21,7 +22,8 @@ What is compared, per frame of the dynamic sequence (moving camera, moving occlu
   loop (kernels switched off), alternating, same frame and settings, outputs compared; nanoseconds per
   sample of the image (``H * W * 32``, the issue's unit) and per sample actually drawn (hit pixels);
 * ``--prepare-ab``: TSSAO-8 and SSAO-32 with ``prepare_frame`` compiled and by its torch path,
-  alternating on the first 16 dynamic frames (``ssao_prepare_ab.json``);
+  alternating on the first 16 dynamic frames (``ssao_prepare_ab.json``); ``--split``: the per-pass split
+  alone on the same frames (``ssao_split.json``);
 * the ray-traced reference (``data_gen.reference.ambient_occlusion``, cosine-weighted rays,
   ``max_distance`` = the SSAO radius): two independent estimates with ``rays / 2`` rays each,
   whose mean is the ground truth; their difference gives the reference's own noise, which is
@@ -327,6 +329,20 @@ def run_prepare_ab(args) -> dict:
     return result
 
 
+def run_split(args) -> dict:
+    """The per-pass split alone (``--split``): ``benchmarks/results/ssao_split[_quick].json`` (no plot: the
+    numbers are the result), on the first ``PREP_AB_FRAMES`` dynamic frames."""
+    torch.set_num_threads(args.threads)
+    cfg = _config(args)
+    cfg["frames"] = min(cfg["frames"], PREP_AB_FRAMES)
+    frames, _, _ = render_data(cfg, (lambda *a: None) if args.silent else print)
+    sp = pass_split(frames, args.radius, len(frames))
+    sp["total_ratio_of_medians"] = sp["tssao8"]["total"] / sp["ssao32"]["total"]
+    result = dict(config=cfg, threads=torch.get_num_threads(), split=sp, machine=machine_info())
+    write_result("ssao_split_quick" if args.quick else "ssao_split", result)
+    return result
+
+
 def _plot_ab(ab: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -529,6 +545,7 @@ def main(argv=None) -> dict:
     p.add_argument("--silent", action="store_true")
     p.add_argument("--cost-only", action="store_true", help="only the per-sample row (frame 0; ssao_cost.json)")
     p.add_argument("--cost-repeats", type=int, default=5, help="repeats of the per-sample row (each path)")
+    p.add_argument("--split", action="store_true", help="only the per-pass split (16 frames; ssao_split.json)")
     p.add_argument("--prepare-ab", action="store_true",
                    help="only TSSAO-8 / SSAO-32 with prepare_frame compiled vs torch (16 frames; ssao_prepare_ab.json)")
     args = p.parse_args(argv)
@@ -546,6 +563,11 @@ def main(argv=None) -> dict:
                       f"ratios {v['tssao8_over_ssao32_median_of_ratios']:.2f}x)")
             print(f"equal={ab['equal']}")
         return res
+    if args.split:
+        res = run_split(args)
+        if not args.silent:
+            _print_split(res["split"])
+        return res
     if args.cost_only:
         res = run_cost(args)
         if not args.silent:
@@ -554,10 +576,7 @@ def main(argv=None) -> dict:
     res = run(args)
     if not args.silent:
         _print_cost(res["per_sample"])
-        sp = res["split"]
-        print("TSSAO-8 per pass (ms):", {k: round(v * 1e3, 1) for k, v in sp["tssao8"].items()})
-        print("SSAO-32 (ms):", {k: round(v * 1e3, 1) for k, v in sp["ssao32"].items()},
-              f"TSSAO-8 / SSAO-32 per frame (median of ratios) x{sp['total_ratio_median_of_ratios']:.2f}")
+        _print_split(res["split"])
         for n, v in res["methods"].items():
             print(f"{n:18s} rmse {v['rmse_mean']:.4f} (rms {v['rmse_rms']:.4f}, noise-corrected "
                   f"{v['rmse_corrected']:.4f})  "
@@ -567,6 +586,13 @@ def main(argv=None) -> dict:
               {k: round(v[-1], 4) for k, v in res["static"]["tssao"].items()})
         print("targets:", res["targets"])
     return res
+
+
+def _print_split(sp: dict) -> None:
+    print("TSSAO-8 per pass (ms):", {k: round(v * 1e3, 1) for k, v in sp["tssao8"].items()})
+    print("SSAO-32 (ms):", {k: round(v * 1e3, 1) for k, v in sp["ssao32"].items()},
+          f"TSSAO-8 / SSAO-32 per frame: ratio of medians x{sp['tssao8']['total'] / sp['ssao32']['total']:.2f}, "
+          f"median of ratios x{sp['total_ratio_median_of_ratios']:.2f}")
 
 
 def _print_cost(c: dict) -> None:

@@ -44,7 +44,7 @@ __all__ = [
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
-__all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_filter_radius",
+__all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region", "tssao_filter_radius",
             "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 __all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
@@ -114,6 +114,7 @@ def _signatures() -> dict:
         sig["tssao_confidence_pre_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 15 + [dbl] * 2 + [vp] * 3 + [i64] * 2,
                                               ctypes.c_int)
         sig["tssao_confidence_post_" + suf] = ([i64] * 4 + [vp] * 5 + [dbl] * 3 + [vp] + [i64] * 2, None)
+        sig["tssao_region_stats_" + suf] = ([i64] * 4 + [vp] * 5, None)
         sig["tssao_filter_ratio_" + suf] = ([vp, dbl, vp, i64, i64], None)
         sig["tssao_filter_radius_" + suf] = ([vp, vp] + [dbl] * 3 + [vp] * 4 + [i64, i64], ctypes.c_int64)
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
@@ -546,6 +547,23 @@ def tssao_confidence(current, previous, lists, sel, selok, motion, prev_depth, c
     _run(post, b * m, b, n, m, k, address(dist), address(moved if any_flags else None), address(ok), address(selok),
          address(sel), float(cap), float(floor), float(threshold), address(out))
     return True
+
+
+def tssao_region(moving, depth, motion, blk: int):
+    """The reductions of ``tctorch.techniques.tssao.invalidation_region`` in one pass
+    (``tssao_region_stats`` in csrc/tssao_body.h): ``(count, z_min, v_max, coarse)``, the number of moving
+    pixels, their least ``depth`` (+inf: none), their largest finite motion component (0: none; a pixel with a
+    non-finite component counts for none) and the (B, ceil(H / blk), ceil(W / blk)) uint8 blocks holding a
+    moving pixel. ``moving`` (B, H, W) bool, ``depth`` (B, H, W), ``motion`` (B, 2, H, W) of one float32 /
+    float64 dtype, contiguous on the CPU. One call (no bands: the blocks straddle them)."""
+    b, h, w = moving.shape
+    coarse = torch.empty(b, -(-h // blk), -(-w // blk), dtype=torch.uint8)
+    stats = torch.empty(3, dtype=torch.float64)
+    _LIBRARY.function("tssao_region_stats_" + _suffix(depth.dtype))(b, h, w, blk, address(moving.view(torch.uint8)),
+                                                                     address(depth), address(motion), address(coarse),
+                                                                     address(stats))
+    count, z_min, v_max = stats.tolist()
+    return int(count), z_min, v_max, coarse
 
 
 def tssao_filter_radius(n, hit, k: float, floor: float, radius: float, rmin: float):

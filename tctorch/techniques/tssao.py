@@ -347,11 +347,22 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
         camera: the cameras (focal length in pixels); settings: ``radius``.
     """
     b, _, h, w = moving.shape
-    if not bool(moving.any()):
-        return moving.clone()
+    blk = REGION_BLOCK
+    native = _region_native(moving, motion, depth)
+    if native is None:
+        if not bool(moving.any()):
+            return moving.clone()
+        # masked reductions instead of boolean indexing (no copy of the selected pixels): the same extrema
+        z_min = float(torch.where(moving, depth, math.inf).amin())
+        # non-finite motion is a miss of the taps (no history to invalidate); speeds are >= 0: 0 stands for none
+        speed = motion.abs().amax(1, keepdim=True)
+        v_max = float(torch.where(moving & torch.isfinite(speed), speed, 0.0).amax())
+        coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
+    else:
+        count, z_min, v_max, coarse = native
+        if not count:
+            return moving.clone()
     r = float(settings.radius)
-    # masked reductions instead of boolean indexing (no copy of the selected pixels): the same extrema
-    z_min = float(torch.where(moving, depth, math.inf).amin())
     f = float(camera.intrinsics[:, :2, :2].abs().amax())
     if camera.orthographic:
         reach = r * f
@@ -359,19 +370,31 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
         reach = r * f / (z_min - 2.0 * r)
     else:  # the object is about as close as the radius: anything may change
         return torch.ones_like(moving)
-    # non-finite motion is a miss of the taps (no history to invalidate); motion that carries a
-    # point farther than the image is wide reaches every pixel (speeds are >= 0: 0 stands for none)
-    speed = motion.abs().amax(1, keepdim=True)
-    reach += float(torch.where(moving & torch.isfinite(speed), speed, 0.0).amax()) + INVALIDATION_POOL + 1.0
+    # motion that carries a point farther than the image is wide reaches every pixel
+    reach += v_max + INVALIDATION_POOL + 1.0
     if not reach < h + w:
         return torch.ones_like(moving)
-    blk = REGION_BLOCK
-    coarse = torch.nn.functional.max_pool2d(moving.to(torch.float32), blk, blk, ceil_mode=True)
     rb = int(math.ceil(reach / blk))
     coarse = window.max_filter(coarse, rb) > 0  # the max over (2 rb + 1)^2 blocks, as two 1-D passes
     hb, wb = coarse.shape[2:]
     full = coarse[:, :, :, None, :, None].expand(b, 1, hb, blk, wb, blk).reshape(b, 1, hb * blk, wb * blk)
     return full[:, :, :h, :w]
+
+
+def _region_native(moving: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor) -> tuple | None:
+    """:func:`invalidation_region`'s reductions by one compiled pass (:func:`tctorch.core.kernels.tssao_region`):
+    ``(moving pixels, their least depth, their largest finite motion component (0: none), the (B, 1, H / 8,
+    W / 8) float32 block maxima of the mask)``, or None where torch reduces (kernels off or not built, a tensor
+    off the CPU, depth and motion of different dtypes or not float32 / float64)."""
+    from ..core import kernels
+
+    if depth.dtype not in (torch.float32, torch.float64) or motion.dtype != depth.dtype:
+        return None
+    if not kernels.usable(moving, motion, depth):
+        return None
+    count, z_min, v_max, coarse = kernels.tssao_region(moving[:, 0].contiguous(), depth[:, 0].contiguous(),
+                                                       motion.contiguous(), REGION_BLOCK)
+    return count, z_min, v_max, coarse[:, None].to(torch.float32)
 
 
 def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,

@@ -190,10 +190,12 @@ def _region_reference(moving, motion, depth, camera, settings):
     return coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, :, :h, :w] > 0
 
 
+@pytest.mark.parametrize("on", [False, True])
 @pytest.mark.parametrize("case", range(len(CASES)))
-def test_invalidation_region_is_the_old_formulation(case):
-    """invalidation_region with masked reductions and a bool dilation equals its old formulation, with
-    non-finite and fast motion, an empty mask, image sizes not a multiple of the block, near objects."""
+def test_invalidation_region_is_the_old_formulation(isa, case, on):
+    """invalidation_region by masked torch reductions (kernels off) and by the compiled reductions
+    (tssao_region_stats) equals its old formulation, with non-finite and fast motion, an empty mask, image
+    sizes not a multiple of the block, near objects."""
     from tctorch.techniques.tssao import invalidation_region
 
     b, ortho = CASES[case]
@@ -201,8 +203,9 @@ def test_invalidation_region_is_the_old_formulation(case):
     s = TSSAOSettings(samples=4, radius=0.3)
     moving = g.object_id == 2
     gen = torch.Generator().manual_seed(4)
-    for trial in range(6):
-        mv = g.motion.clone()
+    partial = False
+    for trial in range(7):
+        mv, z = g.motion.clone(), g.depth
         m = moving
         if trial == 1:
             mv[:, 0][moving[:, 0]] = math.nan
@@ -215,10 +218,22 @@ def test_invalidation_region_is_the_old_formulation(case):
             m = torch.rand(moving.shape, generator=gen) < 0.02
         elif trial == 5:
             mv = mv * 40.0  # reaches every pixel
+        elif trial == 6:  # a larger image, one slow moving pixel: a region of a few blocks
+            m = torch.zeros(b, 1, 90, 125, dtype=torch.bool)
+            m[:, :, 40, 60] = True
+            z, mv = torch.full(m.shape, 10.0), torch.zeros(b, 2, 90, 125)
+            mv[:, 0, 40, 60] = 1.5
         for r in (0.3, 2.0):
             s = TSSAOSettings(samples=4, radius=r)
-            got, ref = invalidation_region(m, mv, g.depth, cam, s), _region_reference(m, mv, g.depth, cam, s)
+            old = kernels.set_enabled(on)
+            try:
+                got = invalidation_region(m, mv, z, cam, s)
+            finally:
+                kernels.set_enabled(old)
+            ref = _region_reference(m, mv, z, cam, s)
             assert got.shape == ref.shape and got.dtype == torch.bool and torch.equal(got, ref), (trial, r)
+            partial |= bool(got.any()) and not bool(got.all())
+    assert partial  # some region is neither empty nor the whole image
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

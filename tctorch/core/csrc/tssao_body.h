@@ -271,6 +271,42 @@ void SUF(tssao_confidence_post)(int64_t B, int64_t N, int64_t M, int64_t K, cons
     }
 }
 
+/* The reductions of invalidation_region over the B H W pixels in one pass: moving (B, H, W) uint8, depth
+   (B, H, W) and motion (B, 2, H, W) in T_. Writes coarse (B, ceil(H / blk), ceil(W / blk)) uint8, 1 where a
+   pixel of the blk x blk block moves (max_pool2d's ceil_mode blocks), and stats[3]: the number of moving
+   pixels, their least depth (+inf without any) and their largest finite |motion| component (0 without
+   any; a pixel with a non-finite component counts for none, as torch's amax makes it NaN or inf). */
+void SUF(tssao_region_stats)(int64_t B, int64_t H, int64_t W, int64_t blk, const uint8_t* restrict moving,
+                             const T_* restrict depth, const T_* restrict motion, uint8_t* restrict coarse,
+                             double* restrict stats) {
+    const int64_t HW = H * W, hb = (H + blk - 1) / blk, wb = (W + blk - 1) / blk;
+    const T_ zero = 0;
+    int64_t count = 0;
+    T_ zmin = (T_)INFINITY, vmax = zero;
+    for (int64_t i = 0; i < B * hb * wb; ++i) coarse[i] = 0;
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t y = 0; y < H; ++y) {
+            const int64_t row = b * HW + y * W;
+            uint8_t* restrict crow = coarse + (b * hb + y / blk) * wb;
+            const T_ *restrict mx = motion + b * 2 * HW + y * W, *restrict my = mx + HW;
+            for (int64_t x = 0; x < W; ++x) {
+                if (!moving[row + x]) continue;
+                ++count;
+                crow[x / blk] = 1;
+                const T_ z = depth[row + x];
+                zmin = z < zmin ? z : zmin;
+                const T_ u = FABS_(mx[x]), v = FABS_(my[x]);
+                if (u - u == zero && v - v == zero) { /* both finite */
+                    const T_ s = u > v ? u : v;
+                    vmax = s > vmax ? s : vmax;
+                }
+            }
+        }
+    stats[0] = (double)count;
+    stats[1] = (double)zmin;
+    stats[2] = (double)vmax;
+}
+
 /* The radii of convergence_filter before its square roots, at the pixels [r0, r1) of n (B H W) the sample
    counts: q = (1 / max(n, k)) k (torch's k / n.clamp(min=k), whose rdiv is reciprocal() * k). */
 void SUF(tssao_filter_ratio)(const T_* restrict n, double k_d, T_* restrict q, int64_t r0, int64_t r1) {
