@@ -11,15 +11,22 @@ import math
 import pytest
 import torch
 from test_ssao import _one_thread  # noqa: F401 (an autouse fixture)
-from test_tssao_kernels import CASES, _cameras, _confidence_both, _frames, _spy
+from test_tssao_kernels import (
+    CASES,
+    _cameras,
+    _confidence_both,
+    _filter_both,
+    _filter_inputs,
+    _frames,
+    _pair,
+    _scene,
+    _spy,
+)
 
 from tctorch.core import kernels
 from tctorch.core.frame import FrameStream
 from tctorch.techniques import tssao
-from tctorch.techniques.ssao import prepare_frame, sample_kernel
 from tctorch.techniques.tssao import TemporalSSAO, TSSAOSettings, invalidation_confidence
-
-from analytic import AnalyticScene, Plane, Sphere
 
 W, H = 32, 24
 
@@ -27,24 +34,6 @@ W, H = 32, 24
 def _bmm_rotate(mat, x):
     """The old formulation of ``tssao._rotate``: ``(B, 3, 3) @ (3, B, M)`` by ``torch.bmm`` (the slow reference)."""
     return torch.bmm(mat, x.permute(1, 0, 2)).permute(1, 0, 2)
-
-
-def _pair(b, orthographic, dtype, camera_only=False):
-    """This and the previous frame prepared, with invalidation_confidence's inputs; ``camera_only``: the
-    sphere stands still (only the camera moves)."""
-    if camera_only:
-        sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
-                            Sphere((-0.3, 0.5, 10.6), 0.5, 2)])
-        c0, c1 = _cameras(0, b, orthographic), _cameras(1, b, orthographic)
-        g0 = sc.render(c0, 0.0, prev=(c0, 0.0), dtype=dtype)
-        g1 = sc.render(c1, 0.0, prev=(c0, 0.0), dtype=dtype)
-    else:
-        (g0, c0), (g1, c1) = _frames(2, b, orthographic, dtype)
-    s = TSSAOSettings(samples=4, radius=1.0, invalidation_samples=3)
-    fr, prev = prepare_frame(g1.depth, c1, g1.normal, s.tile), prepare_frame(g0.depth, c0, g0.normal, s.tile)
-    kern = sample_kernel(s.samples, frame=1, dtype=torch.float64)
-    moving = tssao._padded_flat(g1.object_id == 2), tssao._padded_flat(g0.object_id == 2)
-    return fr, prev, g1, kern, s, moving
 
 
 def test_rotate_is_bmm_within_rounding():
@@ -126,8 +115,7 @@ def test_fused_invalidation_is_the_torch_path(_built, isa, dtype, case, motion, 
 def test_tssao_camera_only_frames_compiled_is_torch(_built, isa, dtype, monkeypatch):
     """TemporalSSAO over frames where only the camera moves and ``scene_static`` is False (the invalidation
     runs everywhere, no previous mask): the compiled passes give the torch path's AO, counts and confidence."""
-    sc = AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
-                        Sphere((-0.3, 0.5, 10.6), 0.5, 2)])
+    sc = _scene(still=True)
     frames = []
     for f in range(3):
         cam, pc = _cameras(f, 2, False), _cameras(max(f - 1, 0), 2, False)
@@ -242,28 +230,14 @@ def test_filter_radii_compiled_are_torch(_built, isa, dtype, case, monkeypatch):
     """convergence_filter with the compiled radii (tssao_filter_radius) gives the torch passes' bits on counts
     of every radius and odd ones (0, below k, huge), background included; converged everywhere: the
     AO unchanged (a copy) on both paths."""
-    from tctorch.techniques.tssao import convergence_filter
-
-    b, ortho = CASES[case]
-    g, cam = _frames(1, b, ortho, dtype, hole=True)[0]
-    fr = prepare_frame(g.depth, cam, g.normal)
-    s = TSSAOSettings(samples=4, radius=1.0)
-    gen = torch.Generator().manual_seed(6)
-    ao = torch.rand(g.depth.shape, generator=gen, dtype=dtype)
-    samples = torch.randint(0, 200, g.depth.shape, generator=gen).to(dtype)
+    fr, s, ao, samples = _filter_inputs(case, dtype, 6, 0)
     samples[:, :, 0, :5] = 1e38 if dtype == torch.float32 else 1e300
     samples[:, :, 1, :5] = 1e30
     samples[:, :, 2, :5] = 0.0
     samples[:, :, 3, :5] = 2.5
     radius = _spy(monkeypatch, "tssao_filter_radius")
     for counts in (samples, torch.full_like(samples, 500.0)):
-        outs = []
-        for on in (False, True):
-            old = kernels.set_enabled(on)
-            try:
-                outs.append(convergence_filter(fr, ao, counts, s))
-            finally:
-                kernels.set_enabled(old)
-        assert outs[1].dtype == dtype and torch.equal(outs[0], outs[1])
+        outs = _filter_both(fr, ao, counts, s)
+        assert outs[1].dtype == ao.dtype and torch.equal(outs[0], outs[1])
     assert len(radius) == 2 and radius[0][0] is not None and radius[1][0] is None
     assert torch.equal(outs[1], ao)  # all converged

@@ -30,10 +30,10 @@ def _built():
         pytest.skip("the compiled kernels are not built")
 
 
-def _scene() -> AnalyticScene:
-    """A floor, a back wall and a sphere moving along x near them."""
+def _scene(still: bool = False) -> AnalyticScene:
+    """A floor, a back wall and a sphere moving along x near them (``still``: the sphere stands still)."""
     return AnalyticScene([Plane((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), 0), Plane((0.0, 0.0, 12.0), (0.0, 0.0, -1.0), 1),
-                          Sphere((-0.3, 0.5, 10.6), 0.5, 2, velocity=(0.5, 0.0, 0.0))])
+                          Sphere((-0.3, 0.5, 10.6), 0.5, 2, velocity=(0.0 if still else 0.5, 0.0, 0.0))])
 
 
 def _cameras(frame: int, b: int, orthographic: bool):
@@ -115,9 +115,15 @@ def test_tssao_compiled_passes_are_the_torch_passes(isa, dtype, case, monkeypatc
     assert float(got[0][0][0, 0, 3:7, 5:11].abs().max()) == 0.0
 
 
-def _pair(b=1, orthographic=False, dtype=torch.float32):
-    """This and the previous frame of the moving sphere prepared, with the invalidation's inputs."""
-    (g0, c0), (g1, c1) = _frames(2, b, orthographic, dtype)
+def _pair(b=1, orthographic=False, dtype=torch.float32, camera_only=False):
+    """This and the previous frame of the moving sphere prepared, with the invalidation's inputs;
+    ``camera_only``: the sphere stands still (only the camera moves)."""
+    if camera_only:
+        sc = _scene(still=True)
+        c0, c1 = _cameras(0, b, orthographic), _cameras(1, b, orthographic)
+        g0, g1 = sc.render(c0, 0.0, prev=(c0, 0.0), dtype=dtype), sc.render(c1, 0.0, prev=(c0, 0.0), dtype=dtype)
+    else:
+        (g0, c0), (g1, c1) = _frames(2, b, orthographic, dtype)
     s = TSSAOSettings(samples=4, radius=1.0, invalidation_samples=3)
     fr, prev = prepare_frame(g1.depth, c1, g1.normal, s.tile), prepare_frame(g0.depth, c0, g0.normal, s.tile)
     kern = sample_kernel(s.samples, frame=1, dtype=torch.float64)
@@ -187,19 +193,19 @@ def test_invalidation_kernel_bad_coordinates_and_fallbacks(monkeypatch):
     assert not calls and torch.equal(out, torch.ones(b, n))
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("case", range(len(CASES)))
-def test_filter_kernel_is_the_torch_passes(isa, dtype, case, monkeypatch):
-    """convergence_filter by the kernel equals the torch passes on varied AO and counts (every radius
-    from the full one to converged), with background and image borders."""
+def _filter_inputs(case, dtype, seed: int, low: int):
+    """A prepared frame of CASES[case] (with a background patch), TSSAO settings (k = 4), random AO and
+    counts drawn from [low, 200)."""
     b, ortho = CASES[case]
     g, cam = _frames(1, b, ortho, dtype, hole=True)[0]
     fr = prepare_frame(g.depth, cam, g.normal)
-    s = TSSAOSettings(samples=4, radius=1.0)
-    gen = torch.Generator().manual_seed(3)
+    gen = torch.Generator().manual_seed(seed)
     ao = torch.rand(g.depth.shape, generator=gen, dtype=dtype)
-    samples = torch.randint(4, 200, g.depth.shape, generator=gen).to(dtype)
-    calls = _spy(monkeypatch, "tssao_filter")
+    return fr, TSSAOSettings(samples=4, radius=1.0), ao, torch.randint(low, 200, g.depth.shape, generator=gen).to(dtype)
+
+
+def _filter_both(fr, ao, samples, s):
+    """convergence_filter with the kernels off (the torch passes) and on."""
     outs = []
     for on in (False, True):
         old = kernels.set_enabled(on)
@@ -207,6 +213,17 @@ def test_filter_kernel_is_the_torch_passes(isa, dtype, case, monkeypatch):
             outs.append(convergence_filter(fr, ao, samples, s))
         finally:
             kernels.set_enabled(old)
+    return outs
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_filter_kernel_is_the_torch_passes(isa, dtype, case, monkeypatch):
+    """convergence_filter by the kernel equals the torch passes on varied AO and counts (every radius
+    from the full one to converged), with background and image borders."""
+    fr, s, ao, samples = _filter_inputs(case, dtype, 3, 4)
+    calls = _spy(monkeypatch, "tssao_filter")
+    outs = _filter_both(fr, ao, samples, s)
     assert len(calls) == 1 and outs[1].dtype == dtype and torch.equal(outs[0], outs[1])
     assert not torch.equal(outs[1], ao)  # it filtered
 
