@@ -3,7 +3,8 @@ the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectS
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
 loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
 csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
-(:func:`tssao_confidence`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
+(:func:`tssao_confidence`, :func:`tssao_region`, :func:`tssao_filter_radius`, :func:`tssao_filter`; csrc
+``ssao_body.h``, ``tssao_body.h``) and the
 amortized supersampler's tent reconstruction, chain step and chain repair (:func:`ss_reconstruct`,
 :func:`ss_chain`, :func:`ss_repair`; csrc ``supersample_body.h``).
 

@@ -30,10 +30,12 @@ prepared depth buffer, its moving-object mask, the camera-derived motion) is kep
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
 ``motion`` and ``prev_depth``.
 
-The invalidation (after its entry selection) and the filter's two passes run as compiled passes
-(:func:`tctorch.core.kernels.tssao_confidence`, :func:`tctorch.core.kernels.tssao_filter`,
-``tctorch/core/csrc/tssao_body.h``) where the SSAO sampler does (CPU float32 / float64, no gradient,
-kernels on), with the torch passes' bits; the torch passes are their reference and run everywhere else.
+The invalidation (after its entry selection), its region's reductions, the filter's radii and its two
+passes run as compiled passes (:func:`tctorch.core.kernels.tssao_confidence`,
+:func:`tctorch.core.kernels.tssao_region`, :func:`tctorch.core.kernels.tssao_filter_radius`,
+:func:`tctorch.core.kernels.tssao_filter`, ``tctorch/core/csrc/tssao_body.h``) where the SSAO sampler does
+(CPU float32 / float64, no gradient, kernels on), with the torch passes' bits; the torch passes are their
+reference and run everywhere else.
 
 AO convention (as :mod:`tctorch.techniques.ssao`): ``[0, 1]``, 1 = occluded, 0 at background; not
 differentiable (computed under ``torch.no_grad``).
@@ -339,7 +341,9 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     A point ``P`` within ``R`` of an object sees it through samples at most ``R`` away, so in
     the image it lies within ``R f / (z_min - 2 R)`` pixels of the object (``z_min`` the
     object's nearest depth) now, and ``|motion|`` more for where it was; plus the invalidation's
-    neighbourhood. The object pixels (``moving``) are dilated by that, in 8x8 blocks.
+    neighbourhood. The object pixels (``moving``) are dilated by that, in 8x8 blocks. The reductions
+    (the nearest depth, the fastest finite motion, the blocks' maxima) are one compiled pass
+    (:func:`tctorch.core.kernels.tssao_region`) on CPU tensors with kernels on (the same result).
 
     Args:
         moving: ``(B, 1, H, W)`` bool, pixels whose motion is not the camera's alone.
@@ -413,8 +417,9 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
     a crease, background: the filter does not blur across them). Pixels with
     ``r_p < FILTER_MIN_RADIUS`` (converged) keep their value exactly. The passes run densely
     over the image (shifted views, no gathers): on CPU float32 / float64 tensors that record no
-    gradient as one compiled pass each (:func:`tctorch.core.kernels.tssao_filter`, the same bits as the
-    torch passes, which run everywhere else and with kernels switched off).
+    gradient as one compiled pass each (:func:`tctorch.core.kernels.tssao_filter`), and so do the radii
+    (:func:`tctorch.core.kernels.tssao_filter_radius`, around torch's square roots), with the same bits as
+    the torch passes, which run everywhere else and with kernels switched off.
 
     Args:
         frame: the prepared depth buffer (tangent planes and depths of the pixels).
