@@ -78,7 +78,7 @@ FULL = ((160, 120, 24, 15), (640, 480, 12, 4), (1920, 1080, 6, 2))  # width, hei
 QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
 RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
 SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
-PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover")  # methods timed in the breakdown
+PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover", "_update_compiled")  # methods timed
 #                                                                                (not nested)
 FUNCTIONS = ("accumulate",)  # module functions timed in the breakdown
 

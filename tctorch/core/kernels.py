@@ -46,7 +46,7 @@ __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.tec
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
 __all__ += ["TSSAO_FILTER_TAPS", "tssao_invalidation", "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
-__all__ += ["ss_reconstruct", "ss_chain", "ss_repair"]  # tctorch.techniques.supersample's passes
+__all__ += ["ss_reconstruct", "ss_chain", "ss_repair", "ss_update", "ss_allowed"]  # tctorch.techniques.supersample
 
 
 def _args_struct(ctype):
@@ -118,6 +118,10 @@ def _signatures() -> dict:
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
+        sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
+        sig["ss_residual_" + suf] = ([i64] * 4 + [vp, vp, i64, vp, vp, i64, i64], None)
+        sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 5 + [i64, i32] + [dbl] * 5 + [i32, dbl, vp]
+                                   + [i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -673,6 +677,46 @@ def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
     _run(_LIBRARY.function("ss_repair_" + _suffix(disp.dtype)), b * h, b, h, w,
          address(lenders.view(torch.uint8)), address(ids), address(motion), address(ok.view(torch.uint8)),
          float(tol), address(disp), address(fixed.view(torch.uint8)))
+
+
+def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev, alpha: float, max_length: float,
+              blur: float | None, planes, residual) -> None:
+    """The update of the current buffer ``k`` of ``tctorch.techniques.supersample.AmortizedSupersampler``
+    (``ss_residual`` and ``ss_update`` in csrc/supersample_body.h): its signal bound (``_signal_alpha``)
+    and ``tctorch.core.accumulate.accumulate`` with second moments, written into buffer ``k``'s entries.
+
+    ``sample`` (B, C, H, W); ``hist`` (2C + 1, B, 1, H, W) the reconstruction at the sample (C means, C
+    second moments, the history length) and ``valid`` (B, 1, H, W) bool its hits; ``ids`` (B, 1, H, W)
+    the samples' id codes; ``disp`` (B, 4, 2, H, W) the displacements, pixels (``blur``: the blur
+    tolerance on the fine grid, px^2, None: off); ``signal`` = ``(tolerance, sigma, radius,
+    min_samples)`` of the signal bound (None: off, the minimum alpha is ``alpha``); ``max_length`` the
+    history cap; ``planes`` (2C + 2, B, 4, H + 2, W + 2) the buffers' fields (C means, C second moments,
+    the length, the id code), written at buffer ``k``'s entries; ``residual`` (B, 1, H, W) a work tensor.
+    Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    b, c, h, w = sample.shape
+    fn = _suffix(sample.dtype)
+    fstride = b * h * w
+    v = address(valid.view(torch.uint8))
+    tol, sigma, radius, min_samples = (0.0, 0.0, 0, 0.0) if signal is None else signal
+    if signal is not None:
+        _run(_LIBRARY.function("ss_residual_" + fn), b * h, b, c, h, w, address(sample), address(hist), fstride, v,
+             address(residual))
+    _run(_LIBRARY.function("ss_update_" + fn), b * h, b, c, h, w, int(radius), address(sample), address(hist),
+         fstride, v, address(residual), address(sdev), address(ids), address(disp), int(k), int(signal is not None),
+         float(tol), float(sigma), float(min_samples), float(alpha), float(max_length), int(blur is not None),
+         0.0 if blur is None else float(blur), address(planes))
+
+
+def ss_allowed(ids, motion, tol: float, no_id: float, out, count) -> None:
+    """``tctorch.techniques.supersample.AmortizedSupersampler._allowed_codes`` (``ss_allowed`` in
+    csrc/supersample_body.h): ``out`` (B, 1 + D, H, W) gets each pixel's own id code (``ids`` (B, 1, H, W);
+    ``no_id`` where its motion (``motion`` (B, 2, H, W), pixels) is not finite), then, for D > 0, the
+    distinct other codes of its 3x3 neighbours that move within ``tol`` of it, in descending order, padded
+    with ``no_id``; ``count`` (B, 1, H, W) uint8 how many others each pixel has. Floats of one float32 /
+    float64 dtype, every tensor contiguous on the CPU."""
+    b, _, h, w = ids.shape
+    _run(_LIBRARY.function("ss_allowed_" + _suffix(ids.dtype)), b * h, b, h, w, address(ids), address(motion),
+         float(tol), float(no_id), out.shape[1] - 1, address(out), address(count))
 
 
 def enabled() -> bool:

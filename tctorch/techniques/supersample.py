@@ -96,7 +96,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from ..core import kernels, window
-from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, signal_residual
+from ..core.accumulate import AccumulateSettings, Accumulation, accumulate
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
@@ -234,6 +234,41 @@ def _motion_at(motion: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
     at = px // (h * w) * (2 * h * w) + px % (h * w)
     flat = motion.reshape(-1)
     return torch.stack((flat[at], flat[at + h * w]), -1)
+
+
+def _channel_mean(x: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` the mean over the channels of ``x`` ``(B, C, H, W)``: their sum in channel order, divided
+    by C. A fixed order (``Tensor.mean`` changes its summation order with C), so that the compiled update
+    (:func:`tctorch.core.kernels.ss_update`) can give the same bits."""
+    acc = x[:, :1].clone()
+    for i in range(1, x.shape[1]):
+        acc += x[:, i:i + 1]
+    return acc.div_(x.shape[1])
+
+
+def _entry_deviation(mean: torch.Tensor, second_moment: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` the channel mean (:func:`_channel_mean`) of the standard deviations
+    ``sqrt(max(second_moment - mean^2, 0))`` of entries with ``mean`` and ``second_moment`` ``(B, C, H, W)``
+    (sample units)."""
+    var = mean * mean
+    return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_())
+
+
+def _signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Tensor, radius: int) -> torch.Tensor:
+    """:func:`tctorch.core.accumulate.signal_residual` with its channel mean in a fixed order
+    (:func:`_channel_mean`; the same values up to rounding, the same bits for C <= 4): ``(B, 1, H, W)``
+    box-blurred ``|mean_c(sample - history)|`` over the ``valid`` ``(B, 1, H, W)`` bool pixels of the
+    ``(2 radius + 1)^2`` window (``avg_pool2d``: a row-major sum over the window's pixels in the image,
+    divided by the window's size), 0 at misses; sample units."""
+    r = _channel_mean(torch.where(valid, sample - torch.where(valid, history, sample), 0.0))
+    if radius == 0:
+        return torch.where(valid, r.abs(), 0.0)
+    k = 2 * radius + 1
+    pool = torch.nn.functional.avg_pool2d
+    num = pool(r, k, 1, radius, count_include_pad=True)  # r is 0 at misses
+    den = pool(valid.to(r.dtype), k, 1, radius, count_include_pad=True)
+    box = torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)
+    return torch.where(valid, box.abs(), 0.0)
 
 
 # --------------------------------------------------------------------------------- dilation
@@ -407,6 +442,19 @@ class AmortizedSupersampler(TemporalTechnique):
         others are looked for at the pixels with another id in their neighbourhood only.
         """
         b, _, h, w = ids.shape
+        if NEIGHBOURHOOD == 3 and self._compiled(ids, motion):
+            # one compiled pass counts each pixel's other codes; a second one, where some pixel has any,
+            # writes them (:func:`tctorch.core.kernels.ss_allowed`: the same codes in the same order)
+            ids, motion = ids.contiguous(), motion.contiguous()
+            own = torch.empty_like(ids)
+            count = torch.empty(ids.shape, dtype=torch.uint8, device=ids.device)
+            kernels.ss_allowed(ids, motion, MIX_MOTION_TOLERANCE, NO_ID, own, count)
+            d = int(count.max())
+            if d == 0:
+                return own
+            out = torch.empty(b, 1 + d, h, w, dtype=ids.dtype, device=ids.device)
+            kernels.ss_allowed(ids, motion, MIX_MOTION_TOLERANCE, NO_ID, out, count)
+            return out
         r = NEIGHBOURHOOD // 2
         # a pixel moves like itself unless its motion is not finite (a finite sum: all are)
         finite = math.isfinite(float(motion.sum()))
@@ -458,10 +506,9 @@ class AmortizedSupersampler(TemporalTechnique):
         st = self.settings
         if st.signal_tolerance is None:
             return st.alpha
-        eps = signal_residual(sample, hist.mean, valid, st.signal_radius)
+        eps = _signal_residual(sample, hist.mean, valid, st.signal_radius)
         if st.signal_sigma > 0.0:
-            var = hist.mean * hist.mean
-            sd = torch.sub(hist.second_moment, var, out=var).clamp_min_(0.0).sqrt_().mean(1, keepdim=True)
+            sd = _entry_deviation(hist.mean, hist.second_moment)
             tol = sd.masked_fill_(~valid, 0.0).mul_(st.signal_sigma).add_(st.signal_tolerance)
         else:
             tol = torch.full_like(eps, st.signal_tolerance)
@@ -470,6 +517,53 @@ class AmortizedSupersampler(TemporalTechnique):
         eps.masked_fill_(~(hist.length >= MIN_SIGNAL_SAMPLES), 0.0)
         a = torch.div(tol, torch.maximum(eps, tol, out=eps), out=eps)
         return a.neg_().add_(1.0).clamp_(0.0, 1.0).clamp_min_(st.alpha)  # 1 - tol / max(eps, tol), at least alpha
+
+    def _update_torch(self, sample: torch.Tensor, fields: torch.Tensor, valid: torch.Tensor, ids: torch.Tensor,
+                      k: int) -> None:
+        """Buffer ``k``'s update: :func:`tctorch.core.accumulate.accumulate` (second moments, the history length,
+        the blur bound on the fine grid, the minimum alpha of :meth:`_signal_alpha`) of ``sample``
+        ``(B, C, H, W)`` over the reconstruction at the samples, ``fields`` ``(2C + 1, B, 1, H, W)`` (values,
+        second moments, length) and ``valid`` ``(B, 1, H, W)`` bool (:meth:`_reconstruct`), written into the
+        buffer's entries with the samples' id codes ``ids`` ``(B, 1, H, W)``. The reference of
+        :meth:`_update_compiled`."""
+        b, c, h, w = self.shape
+        fields, valid = fields[:, :, 0].transpose(0, 1), valid[:, :1]  # (B, 2C+1, H, W), (B, 1, H, W)
+        hist, hist_m2, length = fields[:, :c], fields[:, c:2 * c], fields[:, 2 * c:]
+        blur_motion = None
+        if self._acc_settings.blur_tolerance is not None:
+            blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
+        ones = torch.ones(b, 1, h, w, dtype=self.dtype, device=self.device)
+        state = Accumulation(hist, hist_m2, length, ones, ones)
+        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion,
+                         alpha=self._signal_alpha(sample, state, valid))
+        entry = self._buf[:, :, k].transpose(0, 1)  # (B, 2C+2, H, W) view
+        entry[:, :c] = acc.mean
+        entry[:, c:2 * c] = acc.second_moment
+        entry[:, 2 * c:2 * c + 1] = acc.length
+        entry[:, 2 * c + 1:] = ids
+
+    def _update_compiled(self, sample: torch.Tensor, fields: torch.Tensor, valid: torch.Tensor, ids: torch.Tensor,
+                         k: int) -> None:
+        """The signal bound (:meth:`_signal_alpha`) and :func:`tctorch.core.accumulate.accumulate` of buffer
+        ``k``'s update in two compiled passes (:func:`tctorch.core.kernels.ss_update`), written into its
+        entries with the samples' id codes: the values of the torch path, bit for bit.
+
+        ``sample`` ``(B, C, H, W)``; ``fields`` ``(2C + 1, B, 1, H, W)`` and ``valid`` ``(B, 1, H, W)`` bool the
+        reconstruction at the samples (:meth:`_reconstruct`); ``ids`` ``(B, 1, H, W)`` the samples' id codes.
+        """
+        b, _, h, w = self.shape
+        st, acc = self.settings, self._acc_settings
+        signal, sdev = None, None
+        if st.signal_tolerance is not None:
+            signal = (st.signal_tolerance, st.signal_sigma, st.signal_radius, MIN_SIGNAL_SAMPLES)
+            if st.signal_sigma > 0.0:
+                # the entries' spread with torch's square root (not always the correctly rounded one)
+                c = self.shape[1]
+                sdev = _entry_deviation(fields[:c, :, 0].transpose(0, 1),
+                                        fields[c:2 * c, :, 0].transpose(0, 1)).contiguous()
+        residual = self._scratch("residual", (b, 1, h, w), self.dtype)
+        kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
+                          acc.max_length, acc.blur_tolerance, self._planes, residual)
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
@@ -835,21 +929,12 @@ class AmortizedSupersampler(TemporalTechnique):
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
         fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed)
-        fields, valid = fields[:, :, 0].transpose(0, 1), valid[:, :1]  # (B, 2C+1, H, W), (B, 1, H, W)
-        hist, hist_m2, length = fields[:, :c], fields[:, c:2 * c], fields[:, 2 * c:]
-        blur_motion = None
-        if self._acc_settings.blur_tolerance is not None:
-            blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
-        ones = torch.ones(b, 1, h, w, dtype=self.dtype, device=self.device)
-        state = Accumulation(hist, hist_m2, length, ones, ones)
-        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion,
-                         alpha=self._signal_alpha(sample, state, valid))
         # the current buffer now holds this frame's samples, where they were taken
-        entry = self._buf[:, :, k].transpose(0, 1)  # (B, 2C+2, H, W) view
-        entry[:, :c] = acc.mean
-        entry[:, c:2 * c] = acc.second_moment
-        entry[:, 2 * c:2 * c + 1] = acc.length
-        entry[:, 2 * c + 1:] = ids
+        if self._compiled(sample, ids, valid, fields):
+            self._update_compiled(sample, fields, valid, ids, k)
+        else:
+            self._update_torch(sample, fields, valid, ids, k)
+        mean = self._buf[:c, :, k].transpose(0, 1)  # (B, C, H, W) view: the updated entries
         self._disp[:, k].zero_()
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
@@ -861,8 +946,8 @@ class AmortizedSupersampler(TemporalTechnique):
         rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
         if previous is not None and self.settings.cover_silhouettes:
             self._cover(others, allowed, ids, g.hit, rj, vj)
-        total = torch.where(vj[:, :, None], rj, acc.mean[:, None], out=rj).sum(1)
-        total += acc.mean
+        total = torch.where(vj[:, :, None], rj, mean[:, None], out=rj).sum(1)
+        total += mean
         self._prev_jitter = jitter
         self._jitter_index += 1
         self.last_valid = valid

@@ -267,3 +267,210 @@ void SUF(ss_repair)(int64_t B, int64_t H, int64_t W, const uint8_t* restrict len
         }
     }
 }
+
+/* ---- the update of the current buffer (AmortizedSupersampler._update_compiled): the signal bound
+   (_signal_alpha, tctorch.core.accumulate.signal_residual) and tctorch.core.accumulate.accumulate in two
+   passes, following the torch code operation by operation as above. The reductions of the torch code are
+   fixed-order here and there: the channel means are sums in channel order then one division by C, the
+   box is avg_pool2d's row-major sum over the window's pixels inside the image divided by (2R + 1)^2;
+   torch.lerp is its own formula (a fused multiply-add: FMA_, not a contraction), torch.maximum / clamp
+   propagate NaN. */
+
+#ifndef SS_MAXNAN
+#define SS_MAXNAN(a, b) (((a) != (a) || (b) != (b)) ? (a) + (b) : ((a) > (b) ? (a) : (b)))
+#define SS_MINNAN(a, b) (((a) != (a) || (b) != (b)) ? (a) + (b) : ((a) < (b) ? (a) : (b)))
+#endif
+
+/* The residual of the signal bound at rows [r0, r1) of the B H rows: res[b, y, x] = valid ? ((s_0 - h_0)
+   + (s_1 - h_1) + ...) / C : 0, with sample (B, C, H, W), the history mean the first C fields of hist
+   (each (B, H, W), fstride elements apart), valid (B, H, W) uint8; res (B, H, W). */
+void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* restrict sample,
+                      const T_* restrict hist, int64_t fstride, const uint8_t* restrict valid, T_* restrict res,
+                      int64_t r0, int64_t r1) {
+    const int64_t HW = H * W;
+    const T_ nc = (T_)C, zero = 0;
+    (void)B;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, p0 = (r % H) * W;
+        const T_* restrict s0 = sample + b * C * HW + p0;
+        const T_* restrict h0 = hist + b * HW + p0;
+        const uint8_t* restrict v = valid + b * HW + p0;
+        T_* restrict o = res + b * HW + p0;
+        for (int64_t x = 0; x < W; ++x) {
+            const T_ s = s0[x];
+            o[x] = s - (v[x] ? h0[x] : s);
+        }
+        for (int64_t c = 1; c < C; ++c) {
+            const T_ *restrict sc = s0 + c * HW, *restrict hc = h0 + c * fstride;
+            for (int64_t x = 0; x < W; ++x) {
+                const T_ s = sc[x];
+                o[x] = o[x] + (s - (v[x] ? hc[x] : s));
+            }
+        }
+        for (int64_t x = 0; x < W; ++x) o[x] = v[x] ? o[x] / nc : zero;
+    }
+}
+
+/* The update of buffer k at rows [r0, r1): per pixel, with hist the reconstruction (fields: C means, C
+   second moments, the length, each (B, H, W), fstride apart) and valid its hits,
+     signal (signal != 0):  eps = valid ? |box(res) / box(valid)| : 0 (0 where no valid pixel in the window;
+                            radius 0: |res|), 0 where the length < min_samples;
+                            tol = sdev ? (valid ? sdev : 0) sigma + tau : tau, with sdev (B, H, W) the channel
+                            mean of the entries' standard deviations sqrt(max(m2_c - h_c h_c, 0)), computed
+                            by the caller with torch (torch.sqrt is not always the correctly rounded root);
+                            a_min = max(clamp(1 - tol / max(eps, tol), 0, 1), alpha)   (else a_min = alpha)
+     length  n = min((valid ? length : 0) + 1, max_length);  a = max(1 / max(n, 1), a_min)
+     blur (blur != 0):      v = frac(disp_k / 0.5) (0 where not finite), w = (v_x (1 - v_x) + v_y (1 - v_y)) / 2,
+                            a = max(a, w / (w + tau_b))
+     a = valid ? a : 1;  mean_c = lerp(valid ? h_c : s_c, s_c, a),  m2_c = lerp(valid ? m2_c : s_c^2, s_c^2, a)
+   written into buffer k's entries of planes (2C + 2 fields, each (B, 4, H + 2, W + 2), the last the id
+   code, which gets ids (B, H, W)). disp (B, 4, 2, H, W); res (B, H, W) from ss_residual over all rows.
+   A chunk of a row is done step by step over arrays, so that each step's loop vectorizes. The box sum
+   adds the window's pixels inside the image in row-major order from 0, as avg_pool2d does; its loop
+   per window offset runs over the chunk's pixels whose neighbour there is inside the image (a sum
+   that starts at +0 never becomes -0, so skipping a term and adding +0 are the same). */
+void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const T_* restrict sample,
+                    const T_* restrict hist, int64_t fstride, const uint8_t* restrict valid,
+                    const T_* restrict res, const T_* restrict sdev, const T_* restrict ids, const T_* restrict disp,
+                    int64_t k,
+                    int32_t signal, double tau_d, double sigma_d, double min_samples_d, double alpha_d,
+                    double max_length_d, int32_t blur, double tau_b_d, T_* restrict planes, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * (W + 2);
+    const int64_t pstride = B * 4 * PHW; /* between the planes' fields */
+    const T_ tau = (T_)tau_d, sigma = (T_)sigma_d, min_samples = (T_)min_samples_d, alpha = (T_)alpha_d;
+    const T_ max_length = (T_)max_length_d, tau_b = (T_)tau_b_d, zero = 0, one = 1, half = (T_)0.5, two = 2;
+    const T_ box_n = (T_)((2 * R + 1) * (2 * R + 1));
+    T_ num[SS_CHUNK], cnt[SS_CHUNK], sd[SS_CHUNK], am[SS_CHUNK], aa[SS_CHUNK], co[SS_CHUNK];
+    uint8_t sm[SS_CHUNK];
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const int64_t y0 = y - R < 0 ? 0 : y - R, y1 = y + R >= H ? H - 1 : y + R;
+        for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
+            const int n = (int)(W - x0 < SS_CHUNK ? W - x0 : SS_CHUNK);
+            const int64_t p0 = y * W + x0;
+            const T_* restrict s0 = sample + b * C * HW + p0;
+            const T_* restrict h0 = hist + b * HW + p0;
+            const T_* restrict len = h0 + 2 * C * fstride;
+            const uint8_t* restrict v = valid + b * HW + p0;
+            if (signal) {
+                if (R == 0) {
+                    const T_* restrict rr = res + b * HW + p0;
+                    for (int i = 0; i < n; ++i) num[i] = v[i] ? FABS_(rr[i]) : zero;
+                } else {
+                    for (int i = 0; i < n; ++i) num[i] = cnt[i] = zero;
+                    for (int64_t yy = y0; yy <= y1; ++yy) {
+                        const T_* restrict rr = res + b * HW + yy * W;
+                        const uint8_t* restrict vv = valid + b * HW + yy * W;
+                        for (int64_t dx = -R; dx <= R; ++dx) {
+                            const int64_t xs = x0 > -dx ? x0 : -dx, xe = x0 + n < W - dx ? x0 + n : W - dx;
+                            for (int64_t x = xs; x < xe; ++x) {
+                                num[x - x0] = num[x - x0] + rr[x + dx];
+                                cnt[x - x0] = cnt[x - x0] + (T_)vv[x + dx];
+                            }
+                        }
+                    }
+                    for (int i = 0; i < n; ++i) {
+                        const T_ nb = num[i] / box_n, db = cnt[i] / box_n;
+                        const T_ box = db > zero ? nb / db : zero;
+                        num[i] = v[i] ? FABS_(box) : zero; /* eps */
+                    }
+                }
+                if (sdev) {
+                    const T_* restrict q = sdev + b * HW + p0;
+                    for (int i = 0; i < n; ++i) sd[i] = (v[i] ? q[i] : zero) * sigma + tau; /* tol */
+                } else
+                    for (int i = 0; i < n; ++i) sd[i] = tau;
+                for (int i = 0; i < n; ++i) {
+                    const T_ eps = len[i] >= min_samples ? num[i] : zero, tol = sd[i];
+                    T_ a = one - tol / SS_MAXNAN(eps, tol);
+                    a = SS_MINNAN(SS_MAXNAN(a, zero), one);
+                    am[i] = SS_MAXNAN(a, alpha);
+                }
+            } else
+                for (int i = 0; i < n; ++i) am[i] = alpha;
+            T_* restrict e0 = planes + (b * 4 + k) * PHW + (y + 1) * PW + 1 + x0;
+            T_* restrict eln = e0 + 2 * C * pstride;
+            for (int i = 0; i < n; ++i) {
+                T_ hn = (v[i] ? len[i] : zero) + one;
+                hn = SS_MINNAN(hn, max_length);
+                eln[i] = hn;
+                aa[i] = SS_MAXNAN(one / SS_MAXNAN(hn, one), am[i]);
+            }
+            if (blur) {
+                const T_ *restrict dxr = disp + (b * 4 + k) * 2 * HW + p0, *restrict dyr = dxr + HW;
+                for (int i = 0; i < n; ++i) {
+                    const T_ mx = dxr[i] / half, my = dyr[i] / half;
+                    T_ fx = mx - FLOOR_(mx), fy = my - FLOOR_(my);
+                    fx = fx - fx == zero ? fx : zero; /* 0 where not finite */
+                    fy = fy - fy == zero ? fy : zero;
+                    const T_ wb = (fx * (one - fx) + fy * (one - fy)) / two;
+                    const T_ bb = wb / (wb + tau_b);
+                    aa[i] = SS_MAXNAN(aa[i], bb);
+                }
+            }
+            for (int i = 0; i < n; ++i) {
+                const T_ a = v[i] ? aa[i] : one;
+                sm[i] = FABS_(a) < half;
+                co[i] = sm[i] ? a : a - one;
+            }
+            for (int64_t c = 0; c < C; ++c) {
+                const T_ *restrict sc = s0 + c * HW, *restrict hc = h0 + c * fstride, *restrict qc = h0 + (C + c) * fstride;
+                T_ *restrict ec = e0 + c * pstride, *restrict eq = e0 + (C + c) * pstride;
+                for (int i = 0; i < n; ++i) {
+                    const T_ s = sc[i], s2 = s * s;
+                    const T_ hm = v[i] ? hc[i] : s, hm2 = v[i] ? qc[i] : s2;
+                    ec[i] = FMA_(co[i], s - hm, sm[i] ? hm : s);
+                    eq[i] = FMA_(co[i], s2 - hm2, sm[i] ? hm2 : s2);
+                }
+            }
+            const T_* restrict idr = ids + b * HW + p0;
+            T_* restrict eid = e0 + (2 * C + 1) * pstride;
+            for (int i = 0; i < n; ++i) eid[i] = idr[i];
+        }
+    }
+}
+
+/* AmortizedSupersampler._allowed_codes at rows [r0, r1): per pixel p, own = its id code where its motion
+   is finite, else no_id; the others = the distinct codes (not no_id) of its 3x3 neighbours inside the
+   image with a code other than p's and a motion within tol of p's in both components (|m_q - m_p| <= tol,
+   false where not finite), count[p] = how many (uint8). D = 0: out (B, 1, H, W) gets own; D > 0: out
+   (B, 1 + D, H, W) gets own, the others in descending order, then no_id. ids (B, H, W), motion
+   (B, 2, H, W). */
+void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, const T_* restrict motion,
+                     double tol_d, double no_id_d, int64_t D, T_* restrict out, uint8_t* restrict count, int64_t r0,
+                     int64_t r1) {
+    const int64_t HW = H * W;
+    const T_ tol = (T_)tol_d, no_id = (T_)no_id_d;
+    (void)B;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const T_ *restrict id = ids + b * HW, *restrict mx = motion + b * 2 * HW, *restrict my = mx + HW;
+        uint8_t* restrict cr = count + b * HW + y * W;
+        T_* restrict o = out + b * (1 + D) * HW + y * W;
+        for (int64_t x = 0; x < W; ++x) {
+            const int64_t p = y * W + x;
+            const T_ ip = id[p], px = mx[p], py = my[p];
+            o[x] = (FABS_(px - px) <= tol && FABS_(py - py) <= tol) ? ip : no_id;
+            T_ got[8];
+            int m = 0;
+            for (int64_t ny = y - 1; ny <= y + 1; ++ny) {
+                if (ny < 0 || ny >= H) continue;
+                for (int64_t nx = x - 1; nx <= x + 1; ++nx) {
+                    if (nx < 0 || nx >= W) continue;
+                    const int64_t q = ny * W + nx;
+                    const T_ iq = id[q];
+                    if (iq == ip || iq == no_id) continue;
+                    if (!(FABS_(mx[q] - px) <= tol) || !(FABS_(my[q] - py) <= tol)) continue;
+                    int j = 0; /* insert iq into got[0..m), descending, once */
+                    while (j < m && got[j] > iq) ++j;
+                    if (j < m && got[j] == iq) continue;
+                    for (int t = m; t > j; --t) got[t] = got[t - 1];
+                    got[j] = iq;
+                    ++m;
+                }
+            }
+            cr[x] = (uint8_t)m;
+            for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = j < m ? got[j] : no_id;
+        }
+    }
+}
