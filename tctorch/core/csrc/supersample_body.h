@@ -277,8 +277,8 @@ void SUF(ss_repair)(int64_t B, int64_t H, int64_t W, const uint8_t* restrict len
    propagate NaN. */
 
 #ifndef SS_MAXNAN
-#define SS_MAXNAN(a, b) (((a) != (a) || (b) != (b)) ? (a) + (b) : ((a) > (b) ? (a) : (b)))
-#define SS_MINNAN(a, b) (((a) != (a) || (b) != (b)) ? (a) + (b) : ((a) < (b) ? (a) : (b)))
+#define SS_MAXNAN(a, b) ((((a) != (a)) | ((b) != (b))) ? (a) + (b) : ((a) > (b) ? (a) : (b)))
+#define SS_MINNAN(a, b) ((((a) != (a)) | ((b) != (b))) ? (a) + (b) : ((a) < (b) ? (a) : (b)))
 #endif
 
 /* The residual of the signal bound at rows [r0, r1) of the B H rows: res[b, y, x] = valid ? ((s_0 - h_0)
