@@ -16,11 +16,11 @@ every round) over the whole sequence; the figure is the median over all rounds o
 wall times of frames 1.. (frame 0 has no history to chain), and the speed-up is also given per
 round (median old / median new of that round). Also recorded per size: the largest
 ``|old - new|`` of the outputs (the speed-up must not change results), a per-piece breakdown of
-the new version (its methods wrapped with timers), and the peak resident memory that ``update``
-adds (``--no-rss`` skips it: each version runs a few frames in a fresh process, and the peak RSS
-beyond the RSS after one warm-up frame is reported; Linux only). At 160x120 the run also times what the
-filter is weighed against in benchmarks/supersample.py: 1-spp render + shade, and 4x4
-supersampling's render + shade.
+each version (its methods wrapped with timers, time.perf_counter around each piece), and the
+peak resident memory that ``update`` adds (``--no-rss`` skips it: each version runs a few frames in
+a fresh process, and the peak RSS beyond the RSS after one warm-up frame is reported; Linux only).
+At 160x120 the run also times what the filter is weighed against in benchmarks/supersample.py:
+1-spp render + shade, and 4x4 supersampling's render + shade.
 
 The machine is shared with other jobs (a 2-core VM): absolute times drift by tens of percent
 between minutes, so only the old/new ratios of one run mean much.
@@ -305,7 +305,8 @@ def run(args) -> dict:
         row = dict(width=w, height=h, frames=n, rounds=rounds, render_seconds=render_s,
                    old_ms=1e3 * statistics.median(times["old"]), new_ms=1e3 * statistics.median(times["new"]),
                    old_all_ms=[1e3 * x for x in times["old"]], new_all_ms=[1e3 * x for x in times["new"]],
-                   max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames))
+                   max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames),
+                   old_breakdown_ms=breakdown(old, frames))
         row["speedup"] = row["old_ms"] / row["new_ms"]
         row["speedup_per_round"] = ratios
         row["speedup_median_of_rounds"] = statistics.median(ratios)

@@ -4,8 +4,9 @@ bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilater
 loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
 csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
 (:func:`tssao_invalidation`, :func:`tssao_filter`; csrc ``ssao_body.h``, ``tssao_body.h``) and the
-amortized supersampler's tent reconstruction, chain step and chain repair (:func:`ss_reconstruct`,
-:func:`ss_chain`, :func:`ss_repair`; csrc ``supersample_body.h``).
+amortized supersampler's tent reconstruction, chain step, chain repair, allowed codes and buffer update
+(:func:`ss_reconstruct`, :func:`ss_chain`, :func:`ss_repair`, :func:`ss_allowed`, :func:`ss_update`; csrc
+``supersample_body.h``).
 
 The torch implementation in :mod:`tctorch.core.reproject` is the reference: portable, any device,
 differentiable. These kernels compute exactly the same thing (same operation order, no FMA

@@ -52,11 +52,15 @@ update. On CPU tensors without gradients (and the compiled kernels built and swi
 :func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
 (:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so are the chain
 step after its taps (:func:`tctorch.core.kernels.ss_chain`: the hit / background tap selection, the
-outside test, the fetch and the normalisation) and the repair of broken chains
-(:func:`tctorch.core.kernels.ss_repair`); they follow the torch code operation by operation and
-give its bits. The torch path stays the reference and the
-fallback (other devices, gradients, ``kernels.set_enabled(False)``, ``TCTORCH_NATIVE=0``): its
-reconstructions run in row bands over work tensors kept by the instance (with the chain's,
+outside test, the fetch and the normalisation), the repair of broken chains
+(:func:`tctorch.core.kernels.ss_repair`), the allowed codes (:func:`tctorch.core.kernels.ss_allowed`)
+and the update of the current buffer (:func:`tctorch.core.kernels.ss_update`: the signal bound's
+residual, box and alpha and :func:`tctorch.core.accumulate.accumulate`, written into the buffer; the
+entries' spread stays a torch expression, whose square root is not always the correctly rounded one);
+they follow the torch code operation by operation and give its bits (its channel means are sums in
+channel order, :func:`_channel_mean`: ``Tensor.mean`` changes its order with C). The torch path
+stays the reference and the fallback (other devices, gradients, ``kernels.set_enabled(False)``,
+``TCTORCH_NATIVE=0``): its reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
 the other three buffers) and test each pixel's distinct allowed ids (nearly always one). Broken
 chains and mixed neighbourhoods are few and handled at those pixels only.
