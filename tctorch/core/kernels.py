@@ -713,8 +713,9 @@ def ss_allowed(ids, motion, tol: float, no_id: float, out, count) -> None:
     csrc/supersample_body.h): ``out`` (B, 1 + D, H, W) gets each pixel's own id code (``ids`` (B, 1, H, W);
     ``no_id`` where its motion (``motion`` (B, 2, H, W), pixels) is not finite), then, for D > 0, the
     distinct other codes of its 3x3 neighbours that move within ``tol`` of it, in descending order, padded
-    with ``no_id``; ``count`` (B, 1, H, W) uint8 how many others each pixel has. Floats of one float32 /
-    float64 dtype, every tensor contiguous on the CPU."""
+    with ``no_id``; ``count`` (B, 1, H, W) uint8 how many others each pixel has (for D > 0 it must hold what a
+    D = 0 call on the same ``ids`` and ``motion`` wrote: the pixels with none are not scanned again). Floats
+    of one float32 / float64 dtype, every tensor contiguous on the CPU."""
     b, _, h, w = ids.shape
     _run(_LIBRARY.function("ss_allowed_" + _suffix(ids.dtype)), b * h, b, h, w, address(ids), address(motion),
          float(tol), float(no_id), out.shape[1] - 1, address(out), address(count))

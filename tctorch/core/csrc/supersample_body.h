@@ -434,8 +434,9 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
    is finite, else no_id; the others = the distinct codes (not no_id) of its 3x3 neighbours inside the
    image with a code other than p's and a motion within tol of p's in both components (|m_q - m_p| <= tol,
    false where not finite), count[p] = how many (uint8). D = 0: out (B, 1, H, W) gets own; D > 0: out
-   (B, 1 + D, H, W) gets own, the others in descending order, then no_id. ids (B, H, W), motion
-   (B, 2, H, W). */
+   (B, 1 + D, H, W) gets own, the others in descending order, then no_id, and count must hold a D = 0
+   call's counts of the same ids and motion (the pixels with none are not scanned again). ids (B, H, W),
+   motion (B, 2, H, W). */
 void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, const T_* restrict motion,
                      double tol_d, double no_id_d, int64_t D, T_* restrict out, uint8_t* restrict count, int64_t r0,
                      int64_t r1) {
@@ -451,6 +452,10 @@ void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, co
             const int64_t p = y * W + x;
             const T_ ip = id[p], px = mx[p], py = my[p];
             o[x] = (FABS_(px - px) <= tol && FABS_(py - py) <= tol) ? ip : no_id;
+            if (D > 0 && cr[x] == 0) { /* the first call found no other code here */
+                for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = no_id;
+                continue;
+            }
             T_ got[8];
             int m = 0;
             for (int64_t ny = y - 1; ny <= y + 1; ++ny) {
