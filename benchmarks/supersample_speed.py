@@ -44,6 +44,21 @@ chain 252 ms (most of it the two sets of compiled reprojection taps of tctorch.c
 reconstructions 155 ms, the signal bound 109 ms and accumulate 74 ms (torch), the allowed codes 30 ms
 and the cover 15 ms (torch, sparse). The issue's target (<= 150 ms at 1080p on 2 threads) is not met.
 
+Compiled update (issue 17 item 5, ``--rev 980ebae --threads 2 --no-rss --name supersample_speed_fused_t2``;
+AMD EPYC AVX2, the 2-core machine shared with another job, load 4.6-5.6): the update of the current buffer
+(the signal bound's residual, box and alpha and ``accumulate``, written into the buffer: kernels.ss_update)
+and the allowed codes (kernels.ss_allowed) as compiled passes; outputs identical (max |old - new| 0 at
+every size). 160x120 20.8 -> 17.3 ms (x1.21, median of rounds x1.47), 640x480 839 -> 762 ms (x1.10,
+x1.14), 1080p 2.60 -> 1.45 s (x1.79, x1.80). In the breakdown at 1080p the signal bound + accumulate go
+from 352 + 320 ms to 128 ms and the allowed codes from 473 to 38 ms. Under that load the torch pieces slow
+down far more than the compiled ones; an earlier run at load 2.6-4.1 (before the allowed codes' rescan
+was narrowed) gave 1080p 407 -> 366 ms, with signal bound + accumulate 59 + 42 -> 38 ms. The issue's
+1080p target (<= 150 ms on 2 threads) is not met: what is left there (that quieter run's breakdown, ~350
+ms) is the chain ~160-210 ms (of it ~95 ms the two sets of compiled reprojection taps of
+tctorch.core.reproject, ~60 ms the compiled chain step), the two reconstructions ~100 ms, the update
+~38 ms (~15 ms of it the entries' spread, left to torch: its square root is not always the correctly
+rounded one, so the kernel could not give its bits), the allowed codes ~12 ms and the cover ~9 ms.
+
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
 
