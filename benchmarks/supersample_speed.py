@@ -16,11 +16,11 @@ every round) over the whole sequence; the figure is the median over all rounds o
 wall times of frames 1.. (frame 0 has no history to chain), and the speed-up is also given per
 round (median old / median new of that round). Also recorded per size: the largest
 ``|old - new|`` of the outputs (the speed-up must not change results), a per-piece breakdown of
-the new version (its methods wrapped with timers), and the peak resident memory that ``update``
-adds (``--no-rss`` skips it: each version runs a few frames in a fresh process, and the peak RSS
-beyond the RSS after one warm-up frame is reported; Linux only). At 160x120 the run also times what the
-filter is weighed against in benchmarks/supersample.py: 1-spp render + shade, and 4x4
-supersampling's render + shade.
+each version (its methods wrapped with timers, time.perf_counter around each piece), and the
+peak resident memory that ``update`` adds (``--no-rss`` skips it: each version runs a few frames in
+a fresh process, and the peak RSS beyond the RSS after one warm-up frame is reported; Linux only).
+At 160x120 the run also times what the filter is weighed against in benchmarks/supersample.py:
+1-spp render + shade, and 4x4 supersampling's render + shade.
 
 The machine is shared with other jobs (a 2-core VM): absolute times drift by tens of percent
 between minutes, so only the old/new ratios of one run mean much.
@@ -43,6 +43,21 @@ cover's 3x3 window by shifted ORs; outputs identical (max |old - new| 0 at every
 chain 252 ms (most of it the two sets of compiled reprojection taps of tctorch.core.reproject), the two
 reconstructions 155 ms, the signal bound 109 ms and accumulate 74 ms (torch), the allowed codes 30 ms
 and the cover 15 ms (torch, sparse). The issue's target (<= 150 ms at 1080p on 2 threads) is not met.
+
+Compiled update (issue 17 item 5, ``--rev 980ebae --threads 2 --no-rss --name supersample_speed_fused_t2``;
+AMD EPYC AVX2, the 2-core machine shared with another job, load 4.6-5.6): the update of the current buffer
+(the signal bound's residual, box and alpha and ``accumulate``, written into the buffer: kernels.ss_update)
+and the allowed codes (kernels.ss_allowed) as compiled passes; outputs identical (max |old - new| 0 at
+every size). 160x120 20.8 -> 17.3 ms (x1.21, median of rounds x1.47), 640x480 839 -> 762 ms (x1.10,
+x1.14), 1080p 2.60 -> 1.45 s (x1.79, x1.80). In the breakdown at 1080p the signal bound + accumulate go
+from 352 + 320 ms to 128 ms and the allowed codes from 473 to 38 ms. Under that load the torch pieces slow
+down far more than the compiled ones; an earlier run at load 2.6-4.1 (before the allowed codes' rescan
+was narrowed) gave 1080p 407 -> 366 ms, with signal bound + accumulate 59 + 42 -> 38 ms. The issue's
+1080p target (<= 150 ms on 2 threads) is not met: what is left there (that quieter run's breakdown, ~350
+ms) is the chain ~160-210 ms (of it ~95 ms the two sets of compiled reprojection taps of
+tctorch.core.reproject, ~60 ms the compiled chain step), the two reconstructions ~100 ms, the update
+~38 ms (~15 ms of it the entries' spread, left to torch: its square root is not always the correctly
+rounded one, so the kernel could not give its bits), the allowed codes ~12 ms and the cover ~9 ms.
 
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
@@ -78,7 +93,7 @@ FULL = ((160, 120, 24, 15), (640, 480, 12, 4), (1920, 1080, 6, 2))  # width, hei
 QUICK = ((160, 120, 12, 3), (320, 240, 6, 2))
 RSS_FRAMES = 4  # frames each fresh process runs for the memory figure (the buffers are all written by then)
 SS_FRAMES = 6  # frames of the 1-spp and 4x4 render + shade timing at 160x120
-PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover")  # methods timed in the breakdown
+PIECES = ("_allowed_codes", "_chain", "_reconstruct", "_signal_alpha", "_cover", "_update_compiled")  # methods timed
 #                                                                                (not nested)
 FUNCTIONS = ("accumulate",)  # module functions timed in the breakdown
 
@@ -305,7 +320,8 @@ def run(args) -> dict:
         row = dict(width=w, height=h, frames=n, rounds=rounds, render_seconds=render_s,
                    old_ms=1e3 * statistics.median(times["old"]), new_ms=1e3 * statistics.median(times["new"]),
                    old_all_ms=[1e3 * x for x in times["old"]], new_all_ms=[1e3 * x for x in times["new"]],
-                   max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames))
+                   max_abs_output_difference=max_diff, new_breakdown_ms=breakdown(current, frames),
+                   old_breakdown_ms=breakdown(old, frames))
         row["speedup"] = row["old_ms"] / row["new_ms"]
         row["speedup_per_round"] = ratios
         row["speedup_median_of_rounds"] = statistics.median(ratios)
