@@ -657,3 +657,22 @@ def test_static_lookup_in_place_equals_the_copying_fetch(moments, isa, monkeypat
     for a, b in zip(*runs):
         for x, y in zip(a, b):
             assert (x is None and y is None) or torch.equal(x, y)
+
+
+def test_zero_misses_kernel_equals_where(isa):
+    """kernels.zero_misses: in place, ``where(valid, buf, 0)`` for a batch of two, a plane size that is not a
+    multiple of its 64-pixel blocks or 4096-pixel units, all-hit and all-miss blocks, float32 and float64."""
+    from tctorch.core import kernels
+
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    g = torch.Generator().manual_seed(8)
+    h, w = 67, 71  # 4757 pixels: one full unit of 4096 and a ragged one
+    valid = torch.rand(2, 1, h, w, generator=g) < 0.7
+    valid[0, :, :30] = True  # whole blocks of hits (left unread)
+    valid[1, :, 40:] = False  # whole blocks of misses
+    for dtype in (torch.float32, torch.float64):
+        buf = torch.randn(2, 5, h, w, generator=g, dtype=dtype)
+        want = torch.where(valid, buf, torch.zeros((), dtype=dtype))
+        out = kernels.zero_misses(buf, valid)
+        assert out is buf and torch.equal(buf, want)
