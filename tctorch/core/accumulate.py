@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import window
 from .checks import (
     check_bool,
     check_dtype,
@@ -409,16 +410,6 @@ def blur_variance_table(velocities: Sequence[float], alphas: Sequence[float]) ->
     return out
 
 
-def _masked_box(x: torch.Tensor, mask: torch.Tensor, radius: int) -> torch.Tensor:
-    if radius == 0:
-        return torch.where(mask, x, 0.0)
-    k = 2 * radius + 1
-    m = mask.to(x.dtype)
-    num = F.avg_pool2d(torch.where(mask, x, 0.0), k, 1, radius, count_include_pad=True)
-    den = F.avg_pool2d(m, k, 1, radius, count_include_pad=True)
-    return torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)
-
-
 def signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Tensor | None = None,
                     radius: int = SIGNAL_BLUR_RADIUS) -> torch.Tensor:
     """Box-blurred ``|mean_c(sample - history)|`` over valid pixels: the signal change estimate.
@@ -439,7 +430,7 @@ def signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Te
     r = torch.where(valid, sample - torch.where(valid, history, sample), 0.0).mean(1, keepdim=True)
     if d["H"] * d["W"] * d["B"] == 0:
         return r
-    return torch.where(valid, _masked_box(r, valid, radius).abs(), 0.0)
+    return torch.where(valid, window.masked_mean(r, valid, radius).abs(), 0.0)
 
 
 def alpha_signal_bound(sample: torch.Tensor, history: torch.Tensor, tolerance: float,

@@ -8,6 +8,8 @@ over whole images, which run at memory speed. Every filter here is clipped at th
 * :func:`min_filter` / :func:`max_filter`: ``(B, C, H, W)`` float, the minimum / maximum over each
   ``(2 r + 1)^2`` square.
 * :func:`dilate`: ``(..., H, W)`` bool, True where any pixel of the ``(2 r + 1)^2`` square is.
+* :func:`masked_mean`: ``(B, C, H, W)`` float, the mean over the masked pixels of each square (a box
+  filter by ``avg_pool2d``, whose row-major sum the compiled kernels repeat).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import math
 
 import torch
 
-__all__ = ["min_filter", "max_filter", "dilate"]
+__all__ = ["min_filter", "max_filter", "dilate", "masked_mean"]
 
 
 def min_filter(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -53,3 +55,16 @@ def dilate(mask: torch.Tensor, r: int = 1) -> torch.Tensor:
             out.narrow(dim, s, n - s).logical_or_(src.narrow(dim, 0, n - s))
             out.narrow(dim, 0, n - s).logical_or_(src.narrow(dim, s, n - s))
     return out
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor, r: int) -> torch.Tensor:
+    """``(B, C, H, W)`` float, any units -> the mean of ``x`` over the pixels of each ``(2 r + 1)^2`` square where
+    ``mask`` ``(B, 1, H, W)`` bool is True (0 where none is; ``r = 0``: ``x`` at the mask, 0 elsewhere): two
+    ``avg_pool2d`` box sums (zero padding counted, so the ratio is over the window's masked pixels in the
+    image), their quotient."""
+    if r == 0:
+        return torch.where(mask, x, 0.0)
+    k = 2 * r + 1
+    num = torch.nn.functional.avg_pool2d(torch.where(mask, x, 0.0), k, 1, r, count_include_pad=True)
+    den = torch.nn.functional.avg_pool2d(mask.to(x.dtype), k, 1, r, count_include_pad=True)
+    return torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)

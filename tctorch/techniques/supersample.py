@@ -262,17 +262,9 @@ def _signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.T
     """:func:`tctorch.core.accumulate.signal_residual` with its channel mean in a fixed order
     (:func:`_channel_mean`; the same values up to rounding, the same bits for C <= 4): ``(B, 1, H, W)``
     box-blurred ``|mean_c(sample - history)|`` over the ``valid`` ``(B, 1, H, W)`` bool pixels of the
-    ``(2 radius + 1)^2`` window (``avg_pool2d``: a row-major sum over the window's pixels in the image,
-    divided by the window's size), 0 at misses; sample units."""
+    ``(2 radius + 1)^2`` window (:func:`tctorch.core.window.masked_mean`), 0 at misses; sample units."""
     r = _channel_mean(torch.where(valid, sample - torch.where(valid, history, sample), 0.0))
-    if radius == 0:
-        return torch.where(valid, r.abs(), 0.0)
-    k = 2 * radius + 1
-    pool = torch.nn.functional.avg_pool2d
-    num = pool(r, k, 1, radius, count_include_pad=True)  # r is 0 at misses
-    den = pool(valid.to(r.dtype), k, 1, radius, count_include_pad=True)
-    box = torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)
-    return torch.where(valid, box.abs(), 0.0)
+    return torch.where(valid, window.masked_mean(r, valid, radius).abs(), 0.0)
 
 
 # --------------------------------------------------------------------------------- dilation
