@@ -126,7 +126,8 @@ class ReprojectionCache(TemporalTechnique):
         self._valid: torch.Tensor | None = None
         self._fetched_for: Frame | None = None  # the frame whose lookup() filled _fetched / _valid
         # a static frame's lookup leaves the fetched history in _state itself (its misses zeroed in place)
-        # instead of copying it into _fetched; the update then blends from _state into _fetched and swaps
+        # instead of copying it into _fetched; the update then blends in place (the compiled blend: the
+        # pixels that keep their history untouched) or from _state into _fetched and swaps (the torch path)
         self._in_place = False
 
     # ------------------------------------------------------------------ views
@@ -379,11 +380,11 @@ class ReprojectionCache(TemporalTechnique):
         src = self._state if in_place else self._fetched  # the fetched history
         dst = self._fetched if in_place else self._state  # the new state (swapped in below when in place)
         if previous is not None and self._blend_compiled(smp, shaded):
+            # in place, the compiled blend writes the history where it lies: the pixels that keep it
+            # (a still frame's converged ones) are neither read nor written
             kernels.blend_step(src, smp.contiguous(), self._valid, shaded if shaded is None else
                                shaded.contiguous(), self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
-                               dst, self._alpha)
-            if in_place:
-                self._state, self._fetched = dst, src
+                               src if in_place else dst, self._alpha)
             return self._output(self.mean)
         if previous is None:
             self._valid.zero_()

@@ -315,7 +315,8 @@ def blend_step(fetched, sample, valid, shaded, channels: int, moments: bool, alp
     """ReprojectionCache's blend over a history fetched through shared taps (``blend_step`` in
     csrc/reproject_body.h): ``fetched`` / ``out`` (B, S, H, W) packed, ``sample`` (B, C, H, W),
     ``alpha_out`` (B, 1, H, W) of one float dtype; ``valid`` and ``shaded`` (or ``None``) (B, 1, H, W)
-    bool; all contiguous on the CPU."""
+    bool; all contiguous on the CPU. ``out`` may be ``fetched`` itself (in place: runs of pixels that keep
+    their history, valid and not shaded, are then neither read nor written)."""
     b, _, h, w = fetched.shape
     sp = None if shaded is None else address(shaded.view(torch.uint8))
     _run(_LIBRARY.function("blend_step_" + _suffix(fetched.dtype)), b * h, h, w, channels, int(moments),

@@ -646,7 +646,13 @@ def test_static_lookup_in_place_equals_the_copying_fetch(moments, isa, monkeypat
             if values is not None:
                 assert not values[~rep.valid.expand_as(values)].any()  # 0 at misses
             shaded = None if k % 2 else (torch.rand(x.hit.shape, generator=g) < 0.5) | ~rep.valid
+            if k == 4:  # whole rows that keep their history (the in-place blend leaves them unread)
+                shaded = ~rep.valid.clone()
+                shaded[..., 14:, :] = True
+            before = cache._state
             m = cache.update(frame, smp, shaded).clone()
+            if used[-1] and kernels.enabled():
+                assert cache._state is before  # the compiled blend wrote the history where it lay
             out.append((values, m, *(t.clone() for t in cache.state() if t is not None), cache.valid.clone()))
         # a lookup of the next frame without its update: the update after it carries on the same
         nxt = stream.next(gb, cam)

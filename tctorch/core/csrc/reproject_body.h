@@ -754,30 +754,39 @@ void SUF(fetch_blend)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K, i
    arithmetic after its fetch, as its own pass. fetched (B, S, H, W) = [mean C | m2 C if moments |
    length | weight_sq], 0 at misses; sample (B, C, H, W); valid (B, H, W) uint8 hits; shaded
    (B, H, W) uint8 or NULL: a hit outside it keeps its fetched history unchanged, alpha 0 (its sample
-   is not read); out (B, S, H, W), alpha_out (B, H, W). */
-void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* restrict fetched,
+   is not read); out (B, S, H, W), alpha_out (B, H, W). out may be fetched itself (in place: a static
+   frame's history left where it was; every pixel is read before it is written, and a chunk whose
+   pixels all keep their history is not read at all, its alpha set to 0). */
+void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* fetched,
                     const T_* restrict sample, const uint8_t* restrict valid, const uint8_t* restrict shaded,
-                    double alpha_d, int use_length, double max_len_d, T_* restrict out,
+                    double alpha_d, int use_length, double max_len_d, T_* out,
                     T_* restrict alpha_out, int64_t r0, int64_t r1) {
     const int64_t HW = H * W, S = C * (moments ? 2 : 1) + 2;
     const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
+    const int in_place = (const T_*)out == fetched;
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H, p = b * HW + i * W;
-        const T_* restrict f = fetched + b * S * HW + i * W;
-        T_* restrict o = out + b * S * HW + i * W;
+        const T_* f = fetched + b * S * HW + i * W;
+        T_* o = out + b * S * HW + i * W;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             const int n = (int)(W - j0 < CH ? W - j0 : CH);
             const uint8_t* restrict v = valid + p + j0;
-            const T_* restrict fl = f + (S - 2) * HW + j0;
-            const T_* restrict fw = f + (S - 1) * HW + j0;
-            T_* restrict ol = o + (S - 2) * HW + j0;
-            T_* restrict ow = o + (S - 1) * HW + j0;
+            const T_* fl = f + (S - 2) * HW + j0;
+            const T_* fw = f + (S - 1) * HW + j0;
+            T_* ol = o + (S - 2) * HW + j0;
+            T_* ow = o + (S - 1) * HW + j0;
             T_* restrict ao = alpha_out + p + j0;
             T_ al[CH];
             int32_t kp[CH], hv[CH];
+            int kept = 1;
             for (int t = 0; t < n; ++t) {
                 hv[t] = v[t] != 0;
                 kp[t] = shaded ? (hv[t] & (shaded[p + j0 + t] == 0)) : 0;
+                kept &= kp[t];
+            }
+            if (in_place && kept) {  /* every pixel keeps its history, which is already in out */
+                for (int t = 0; t < n; ++t) ao[t] = 0;
+                continue;
             }
             for (int t = 0; t < n; ++t) {
                 T_ L = fl[t], wsq = fw[t];
@@ -790,9 +799,9 @@ void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* res
             }
             for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
                 const int sq = ch >= C;
-                const T_* restrict fc = f + ch * HW + j0;
+                const T_* fc = f + ch * HW + j0;
                 const T_* restrict sm = sample + (b * C + (sq ? ch - C : ch)) * HW + i * W + j0;
-                T_* restrict oc = o + ch * HW + j0;
+                T_* oc = o + ch * HW + j0;
                 for (int t = 0; t < n; ++t) {
                     const T_ s = sq ? sm[t] * sm[t] : sm[t];
                     const T_ e = SUF(lerp)(hv[t] ? fc[t] : 0, s, al[t]);
