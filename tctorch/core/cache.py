@@ -41,7 +41,7 @@ from .checks import FLOAT_DTYPES, check_dtype, check_finite_sample, check_float,
 from .errors import DTypeError, SettingsError, ShapeError
 from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
-from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, is_static
+from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, identity_pair
 
 __all__ = ["SLOPE_MAP_KEY", "KERNEL_LAYER_KEY", "CacheSettings", "ReprojectionCache", "shade_misses", "kernel_layers",
            "slope_key", "frame_slope_map"]
@@ -462,7 +462,7 @@ class ReprojectionCache(TemporalTechnique):
             return None
         if not kernels.usable(sample, self._state, *(t for _, t in gb.items()), *(t for _, t in pgb.items())):
             return None
-        return "identity" if is_static(motion, frame.camera, previous.camera) else "general"
+        return "identity" if identity_pair(motion, frame.camera, previous.camera) else "general"
 
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
         return kernel_layers(frame, self._storage)

@@ -17,6 +17,8 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
   previous-view depth of a static scene seen by two cameras (float64 relative transform).
 * ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
 * ``is_static(motion, camera=None, prev_camera=None) -> bool`` — the static-frame test (below).
+* ``identity_pair(motion, camera=None, prev_camera=None) -> bool`` — static and sampled alike (the
+  cameras' jitters equal): the pair whose taps are the identity.
 * ``geometry_dtype(dtype)`` — the dtype pixel coordinates and depths are computed in.
 * ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
   kernels (one pass for the taps, one for the fetch, one fused frame step for
@@ -59,7 +61,10 @@ The tolerances are relative to depth, so the tests hold the same from 1e-3 to 1e
 A static frame (|motion| <= ``STATIC_MOTION_TOLERANCE`` everywhere and, if both cameras are
 given, equal intrinsics and poses) is detected: the taps are then the identity, no gather is made
 and :func:`fetch` returns the history itself (or copies it into ``out``); the miss tests still
-run, per pixel, without the slope term.
+run, per pixel, without the slope term (:func:`identity_pair`). That holds only where both frames
+sampled the same points: a still camera whose sub-pixel jitter changed sees each pixel's surface at
+a point up to a pixel away, whose depth differs by up to the surface's slope, so such a pair takes
+the general taps (at zero motion: the pixel itself, with the slope allowance), which keep it.
 """
 
 from __future__ import annotations
@@ -81,7 +86,8 @@ __all__ = [
     "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
     "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
     "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
-    "is_static", "reprojection_taps", "tap_sets_computed", "fetch", "reproject", "motion_from_depth", "Reprojector",
+    "is_static", "identity_pair", "reprojection_taps", "tap_sets_computed", "fetch", "reproject", "motion_from_depth",
+    "Reprojector",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -245,6 +251,20 @@ def is_static(motion: torch.Tensor, camera: Camera | None = None, prev_camera: C
     return _max_abs(motion) <= STATIC_MOTION_TOLERANCE
 
 
+def identity_pair(motion: torch.Tensor, camera: Camera | None = None, prev_camera: Camera | None = None) -> bool:
+    """True when the frame pair's taps are the identity: :func:`is_static` and, when both cameras are
+    given, equal sub-pixel jitters (``camera.jitter``, pixels). A still camera whose jitter changed
+    samples every pixel at another point of its surface (up to a pixel away), so the identity's
+    depth test without the slope allowance would refuse the history on every slope; its pair takes
+    the general taps, whose zero motion reads the pixel itself with that allowance.
+
+    ``motion``: ``(B, 2, H, W)`` float backward motion, pixels (as for :func:`is_static`).
+    """
+    if camera is not None and prev_camera is not None and not torch.equal(camera.jitter, prev_camera.jitter):
+        return False
+    return is_static(motion, camera, prev_camera)
+
+
 def _depth_slope(z: torch.Tensor, ids: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, 1, H, W)`` local depth change per pixel, ``|dz/dx| + |dz/dy|``, one-sided minimum.
 
@@ -340,8 +360,8 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         current: this frame's G-buffer, ``(B, ., H, W)``; ``motion`` required.
         previous: the previous frame's G-buffer, ``(B, ., H', W')`` (the history's size).
         settings: :class:`ReprojectSettings` (default: all tests on, bilinear).
-        camera, prev_camera: optional; when both are given, a frame counts as static only if
-            they are also equal (intrinsics and pose; jitter is ignored).
+        camera, prev_camera: optional; when both are given, the taps are the identity only if
+            they are also equal (intrinsics, pose and jitter: :func:`identity_pair`).
     Returns:
         :class:`ReprojectionTaps`; ``valid`` is False at every miss (outside, disocclusion,
         normal or id change, background, non-finite motion).
@@ -357,7 +377,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     _TAP_SETS[0] += 1
     motion = current.motion
     gdt = geometry_dtype(motion.dtype)
-    static = (ph, pw) == (h, w) and motion.numel() > 0 and is_static(motion, camera, prev_camera)
+    static = (ph, pw) == (h, w) and motion.numel() > 0 and identity_pair(motion, camera, prev_camera)
     if b * h * w == 0:
         static = True
     if static:

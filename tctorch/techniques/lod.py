@@ -56,7 +56,7 @@ from tctorch.core.cache import frame_slope_map, kernel_layers
 from tctorch.core.checks import check_dtype, check_finite_sample, check_float, check_int, check_range, check_shape
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, TemporalTechnique
-from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, is_static, reprojection_taps
+from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, identity_pair, reprojection_taps
 
 __all__ = ["DEFAULT_TEXELS_PER_UNIT", "DEFAULT_TEXTURE_SIZE", "DEFAULT_BAND", "SAME_SURFACE", "FAR_DEPTH", "FINE",
            "COARSE", "LOD_DEPTH_TOLERANCE", "LOD_TAPS", "SILHOUETTE_TAPS",
@@ -534,7 +534,7 @@ class AlternateFrameDissolve(TemporalTechnique):
                 if not taps.identity:
                     index, weight = taps.index.contiguous(), taps.weight.to(dt).contiguous()
             else:
-                identity = is_static(gb.motion, frame.camera, previous.camera)
+                identity = identity_pair(gb.motion, frame.camera, previous.camera)
                 slope = frame_slope_map(previous, rs, dt) if rs.depth and rs.slope_scale > 0 and not identity else None
                 args, keep = kernels.reprojection_args(layer, kernel_layers(previous, dt), rs,
                                                        previous.gbuffer.shape[1:], identity=identity,

@@ -682,3 +682,30 @@ def test_zero_misses_kernel_equals_where(isa):
         want = torch.where(valid, buf, torch.zeros((), dtype=dtype))
         out = kernels.zero_misses(buf, valid)
         assert out is buf and torch.equal(buf, want)
+
+
+def test_jittered_still_camera_keeps_its_history():
+    """A still camera jittered over the pixel (Halton, as a TAA or supersampling schedule does) keeps its
+    history at nearly every hit, slopes included, on the compiled step and the torch path alike (the pairs
+    take the general taps at zero motion, not the identity)."""
+    from tctorch.core.camera import halton_jitter
+    from tctorch.core.reproject import set_native
+
+    sc = default_scene(moving=False)
+    cam = camera_at((0.0, -1.0, 0.0), (0.0, 0.5, 8.0), 48, 32)
+    cams = [cam.with_jitter(list(halton_jitter(k))) for k in range(5)]
+    frames = [sc.render(c, 0.0, prev=(cams[max(k - 1, 0)], 0.0)) for k, c in enumerate(cams)]
+    samples = _samples(frames, 3)
+    means = []
+    for native in (True, False):
+        old = set_native(native)
+        try:
+            cache, stream = ReprojectionCache(), FrameStream()
+            for k, (g, c, smp) in enumerate(zip(frames, cams, samples)):
+                m = cache.update(stream.next(g, c), smp)
+                if k:  # (the identity's slope-free test kept 47-48 % of these hits)
+                    assert float(cache.valid[g.hit].float().mean()) > 0.95
+            means.append(m.clone())
+        finally:
+            set_native(old)
+    assert_close(means[0], means[1])  # (the fused step's sums in its own order, as for every moving frame)

@@ -14,6 +14,8 @@ from tctorch.core.reproject import (
     Reprojector,
     ReprojectSettings,
     fetch,
+    identity_pair,
+    is_static,
     motion_from_depth,
     native_available,
     previous_coordinates,
@@ -217,8 +219,37 @@ def test_identity_detection_needs_equal_cameras():
     g = sc.render(cam, 0.0, prev=(cam, 0.0))
     assert reprojection_taps(g, g).identity
     assert not reprojection_taps(g, g, camera=cam, prev_camera=other).identity
-    # same poses, different jitter: still static
-    assert reprojection_taps(g, g, camera=cam, prev_camera=cam.with_jitter([0.25, -0.1])).identity
+    # same poses, the same jitter: the identity; another jitter: static, yet not the identity (below)
+    assert reprojection_taps(g, g, camera=cam.with_jitter([0.25, -0.1]),
+                             prev_camera=cam.with_jitter([0.25, -0.1])).identity
+    assert not reprojection_taps(g, g, camera=cam, prev_camera=cam.with_jitter([0.25, -0.1])).identity
+
+
+def test_jittered_still_pair_keeps_its_history_on_slopes():
+    """A still camera whose jitter changed samples each pixel's surface at another point (up to a pixel
+    away): the pair is static, but its taps are the general ones at zero motion (the pixel itself, weight
+    1, with the slope allowance), which keep the history where the identity's slope-free depth test
+    refused half of the hits (the floor and the spheres seen at an angle)."""
+    sc = default_scene(moving=False)
+    cam = camera_at((0, -1, 0), (0, 0, 8), 48, 32)
+    a, b = cam.with_jitter([0.3, -0.2]), cam.with_jitter([-0.25, 0.35])
+    ga, gb = sc.render(a, 0.0, prev=(b, 0.0)), sc.render(b, 0.0, prev=(b, 0.0))
+    assert is_static(ga.motion, a, b) and not identity_pair(ga.motion, a, b)
+    assert identity_pair(ga.motion, a, a) and identity_pair(ga.motion)
+    hit = ga.hit
+    for native in (True, False):
+        old = set_native(native)
+        try:
+            t = reprojection_taps(ga, gb, camera=a, prev_camera=b)
+            blind = reprojection_taps(ga, gb)  # no cameras: the jitter unknown, the identity
+        finally:
+            set_native(old)
+        assert not t.identity and blind.identity
+        own = torch.arange(48 * 32).view(1, 32, 48)
+        assert torch.equal(t.index[:, 0][t.valid[:, 0]], own[t.valid[:, 0]])
+        assert torch.equal(t.weight[:, 0][t.valid[:, 0]], torch.ones_like(t.weight[:, 0][t.valid[:, 0]]))
+        assert float(t.valid[hit].float().mean()) > 0.97
+        assert float(blind.valid[hit].float().mean()) < 0.6
 
 
 def test_identity_path_still_runs_miss_tests():
