@@ -208,6 +208,9 @@ class ReprojectionCache(TemporalTechnique):
         self._fetched_for = None
         self._in_place = False
 
+    def _release_shape(self) -> None:
+        self._shape_fixed = False
+
     def _buffers_for(self, shape: tuple[int, int, int, int]) -> None:
         """Allocate the buffers for ``shape`` unless they have it (a new shape only after reset(): _check_inputs)."""
         if self.shape == shape:

@@ -313,6 +313,12 @@ class TemporalTechnique(ABC):
     def _check_inputs(self, frame: Frame, *inputs) -> None:  # noqa: B027 (an optional hook, not abstract)
         """Validate ``inputs`` for ``frame`` before any state changes (subclass hook; accepts all)."""
 
+    def _release_shape(self) -> None:  # noqa: B027 (an optional hook, not abstract)
+        """Let the next frame have another shape, as after :meth:`reset` (subclass hook for techniques that
+        fix their shape at their first frame): called when a frame does not continue the history (a cut,
+        a skipped frame), whose history is dropped anyway; what :meth:`reset` restarts beside the history
+        (a jitter schedule) goes on."""
+
     def continues(self, frame: Frame) -> Frame | None:
         """``frame.previous`` if the technique's history belongs to it, else ``None`` (checks the frames).
 
@@ -333,9 +339,12 @@ class TemporalTechnique(ABC):
         """Process ``frame`` (with the technique's per-frame ``inputs``, e.g. a shaded sample).
 
         The history is used only if it belongs to ``frame.previous``; otherwise the technique
-        starts afresh (as after :meth:`reset`). Invalid inputs raise before anything changes.
+        starts afresh (as after :meth:`reset`: the frame may have another shape; a jitter schedule goes
+        on). Invalid inputs raise before anything changes (but for the shape such a frame frees).
         """
         previous = self.continues(frame)
+        if previous is None and (self._history is not None or self.frames):
+            self._release_shape()
         self._check_inputs(frame, *inputs)
         if previous is None and (self._history is not None or self.frames):
             self._reset_history()

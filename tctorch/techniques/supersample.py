@@ -381,6 +381,9 @@ class AmortizedSupersampler(TemporalTechnique):
         self._jitter_index = 0
         self._shape_free = True
 
+    def _release_shape(self) -> None:
+        self._shape_free = True
+
     def _reset_history(self) -> None:
         """Empty the buffers (kept allocated); the jitter schedule goes on."""
         if self._planes is not None:

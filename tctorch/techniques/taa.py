@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from ..core.camera import halton_jitter
-from ..core.checks import check_float, check_range, check_shape
+from ..core.checks import check_finite_sample, check_float, check_range, check_shape
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.reproject import ReprojectSettings, fetch
@@ -157,6 +157,9 @@ class TemporalAA(TemporalTechnique):
     def _reset_history(self) -> None:
         self.last_valid = None
 
+    def _release_shape(self) -> None:
+        self._output = None  # the history (of the old shape), dropped at this frame anyway
+
     def update(self, frame: Frame, sample: torch.Tensor) -> torch.Tensor:
         """Blend this frame's ``sample`` ``(B, C, H, W)`` (float, any units) into the clipped history.
 
@@ -169,6 +172,7 @@ class TemporalAA(TemporalTechnique):
         check_float(sample, "sample")
         b, h, w = frame.shape
         check_shape(sample, [b, "C", h, w], "sample")
+        check_finite_sample(sample, "TemporalAA")
         if self._output is not None and sample.shape != self._output.shape:
             raise ShapeError(f"TemporalAA: expected a sample of shape {tuple(self._output.shape)} like the earlier "
                              f"frames, got {tuple(sample.shape)}; call reset() before a frame of another shape")

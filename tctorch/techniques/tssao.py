@@ -594,6 +594,9 @@ class TemporalSSAO(TemporalTechnique):
         super().reset()
         self._shape = None
 
+    def _release_shape(self) -> None:
+        self._shape = None
+
     def _reset_history(self) -> None:
         self._state: Accumulation | None = None
         self.confidence: torch.Tensor | None = None

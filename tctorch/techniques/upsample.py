@@ -81,6 +81,7 @@ from ..core import kernels
 from ..core.camera import Camera, pixel_to_ndc
 from ..core.checks import (
     check_bool,
+    check_finite_sample,
     check_float,
     check_int,
     check_range,
@@ -867,9 +868,10 @@ class SpatioTemporalUpsampler(TemporalTechnique):
             must put the samples on full-resolution pixel centres, e.g. ``low_camera(camera,
             factor, sample_phase(frame.index, factor))``.
 
-    Returns the blend ``lerp(spatial, cache, confidence)`` (module notes), dtype of ``low``. A
-    non-finite sample is not cached (the cache keeps its value there) and reaches the output only
-    through the spatial estimate, at the pixels nearest to it. :attr:`confidence` ``(B, 1, H, W)``
+    Returns the blend ``lerp(spatial, cache, confidence)`` (module notes), dtype of ``low``. A NaN or
+    Inf in ``low`` raises :class:`~tctorch.core.errors.NonFiniteError` before any state changes (the
+    rule of every temporal technique, :func:`~tctorch.core.checks.check_finite_sample`; the stateless
+    :func:`joint_bilateral_upsample` leaves such a sample out instead). :attr:`confidence` ``(B, 1, H, W)``
     and :attr:`gradient` (the smoothed ``lambda``) are kept for inspection. Buffers are allocated
     at the first update; a cut, a skipped frame or a new size starts afresh.
     """
@@ -882,6 +884,10 @@ class SpatioTemporalUpsampler(TemporalTechnique):
 
     def _reset_history(self) -> None:
         self._state: torch.Tensor | None = None  # (B, C + 2, H, W): cache x confidence, confidence, gradient
+
+    def _check_inputs(self, frame: Frame, low: torch.Tensor, low_guides: GBuffer, low_jitter=None) -> None:
+        check_float(low, "low", allow_half=False)
+        check_finite_sample(low, "SpatioTemporalUpsampler")
 
     @property
     def confidence(self) -> torch.Tensor | None:

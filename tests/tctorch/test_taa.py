@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tctorch import FrameStream, GBuffer, ReprojectSettings
-from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.techniques.taa import (
     TAASettings,
     TemporalAA,
@@ -157,3 +157,24 @@ def test_bad_input():
         t.update(FrameStream().next(_gb()), torch.rand(1, 3, 4, 6))
     with pytest.raises(DTypeError):
         t.update(FrameStream().next(_gb()), torch.ones(1, 3, 5, 6, dtype=torch.int64))
+
+
+def test_non_finite_sample_is_refused_before_the_state_changes():
+    """The rule of every temporal technique: a NaN / Inf sample raises NonFiniteError, the history stays
+    as it was, and the frame given again with a finite sample carries on (no NaN spreads through the
+    bilinear taps to later frames)."""
+    t, s = TemporalAA(reproject=NO_TESTS), FrameStream()
+    g = torch.Generator().manual_seed(1)
+    t.update(s.next(_gb()), torch.rand(1, 3, 5, 6, generator=g))
+    for k in range(4):
+        f = s.next(_gb())
+        x = torch.rand(1, 3, 5, 6, generator=g)
+        if k == 1:
+            before = t._output.clone()
+            for v in (float("nan"), float("inf")):
+                bad = x.clone()
+                bad[0, 0, 2, 3] = v
+                with pytest.raises(NonFiniteError):
+                    t.update(f, bad)
+                assert torch.equal(t._output, before)
+        assert bool(torch.isfinite(t.update(f, x)).all())

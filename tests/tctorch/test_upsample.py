@@ -9,7 +9,7 @@ import torch
 
 from tctorch import Camera, GBuffer
 from tctorch.core import kernels
-from tctorch.core.errors import DTypeError, SettingsError, ShapeError
+from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import FrameStream
 from tctorch.techniques import upsample as up_module
 from tctorch.techniques.upsample import (
@@ -611,10 +611,17 @@ def test_temporal_bad_input_and_nan():
     bad[0, 0, 1, 1] = math.nan
     for k in range(3):
         a, c = sample_phase(k, f)
-        x = bad if k == 1 else shade[:, :, a::f, c::f]
+        x = shade[:, :, a::f, c::f]
+        if k == 1:  # the rule of every temporal technique: refused before the state changes
+            before = up._state.clone()
+            for v in (math.nan, math.inf):
+                bad = x.clone()
+                bad[0, 0, 1, 1] = v
+                with pytest.raises(NonFiniteError):
+                    up.update(stream.next(gb), bad, _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
+            assert torch.equal(up._state, before)
         out = up.update(stream.next(gb), x, _decimate_gb(gb, f, (a, c)), phase_jitter((a, c), f))
-    assert bool(torch.isfinite(up._state).all())  # the NaN never entered the cache
-    assert bool(torch.isfinite(out).all())  # and is gone once the frame that had it is past
+    assert bool(torch.isfinite(up._state).all()) and bool(torch.isfinite(out).all())
 
 
 # ------------------------------------------------------------------------------ resize baseline
