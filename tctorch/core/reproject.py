@@ -18,7 +18,8 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
 * ``Reprojector(nn.Module)`` — holds a ``ReprojectSettings``; ``forward == reproject``.
 * ``is_static(motion, camera=None, prev_camera=None) -> bool`` — the static-frame test (below).
 * ``identity_pair(motion, camera=None, prev_camera=None) -> bool`` — static and sampled alike (the
-  cameras' jitters equal): the pair whose taps are the identity.
+  cameras' jitters equal): the pair whose taps are the identity; ``identity_elements`` the same test
+  per batch element, ``(B,)`` bool.
 * ``geometry_dtype(dtype)`` — the dtype pixel coordinates and depths are computed in.
 * ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
   kernels (one pass for the taps, one for the fetch, one fused frame step for
@@ -86,8 +87,8 @@ __all__ = [
     "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
     "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
     "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
-    "is_static", "identity_pair", "reprojection_taps", "tap_sets_computed", "fetch", "reproject", "motion_from_depth",
-    "Reprojector",
+    "is_static", "identity_pair", "identity_elements", "reprojection_taps", "tap_sets_computed", "fetch", "reproject",
+    "motion_from_depth", "Reprojector",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -263,6 +264,28 @@ def identity_pair(motion: torch.Tensor, camera: Camera | None = None, prev_camer
     if camera is not None and prev_camera is not None and not torch.equal(camera.jitter, prev_camera.jitter):
         return False
     return is_static(motion, camera, prev_camera)
+
+
+def identity_elements(motion: torch.Tensor, camera: Camera | None = None,
+                      prev_camera: Camera | None = None) -> torch.Tensor:
+    """``(B,)`` bool: :func:`identity_pair`'s test per batch element (its motion still, its cameras' intrinsics,
+    pose and jitter equal; NaN motion: False), for a technique whose per-pixel decision must not depend on
+    the other elements of a batch (the batch's taps are the identity only when every element is).
+
+    ``motion``: ``(B, 2, H, W)`` float backward motion, pixels; the cameras ``B`` or 1 (broadcast).
+    """
+    b = motion.shape[0]
+    m = motion.detach().reshape(b, -1)
+    still = (m.abs() <= STATIC_MOTION_TOLERANCE).all(1)  # NaN compares False
+    if camera is not None and prev_camera is not None:
+        a, p = camera, prev_camera
+        if (a.width, a.height, a.orthographic) != (p.width, p.height, p.orthographic):
+            return torch.zeros(b, dtype=torch.bool, device=motion.device)
+        for x, y in ((a.intrinsics, p.intrinsics), (a.view_from_world, p.view_from_world), (a.jitter, p.jitter)):
+            x, y = torch.broadcast_tensors(x, y)
+            same = (x == y).reshape(x.shape[0], -1).all(1).to(motion.device)
+            still &= same.expand(b) if same.shape[0] == 1 else same
+    return still
 
 
 def _depth_slope(z: torch.Tensor, ids: torch.Tensor | None = None) -> torch.Tensor:

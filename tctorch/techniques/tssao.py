@@ -57,7 +57,7 @@ from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, reprojection_taps
+from ..core.reproject import ReprojectSettings, identity_elements, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     GRAZING_COS,
@@ -706,12 +706,19 @@ class TemporalSSAO(TemporalTechnique):
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
                 cur, _, taps = self._reprojection(frame, previous, camera, prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
-                # the taps' identity is the reprojection core's static-frame decision (is_static)
-                if s.static_reuse and frame.scene_static is not False and taps.identity:
+                # the taps' identity is the reprojection core's static-frame decision (identity_pair); in a
+                # batch whose taps are not the identity, the elements that are still decide alone (a batch
+                # element's AO must not depend on the others)
+                still = None if taps.identity or b == 1 or not s.static_reuse or frame.scene_static is False \
+                    else identity_elements(cur.motion, camera, prev_camera)
+                if s.static_reuse and frame.scene_static is not False and (taps.identity or
+                                                                           (still is not None and bool(still.any()))):
                     # nothing moved: the depth buffer, hence every pixel's AO, is the previous frame's,
                     # and a count at its cap gains nothing from more samples (the running mean then
                     # only trades its noise for noise of the same size)
                     keep = valid & hist.capped(self._acc.max_length)
+                    if still is not None:
+                        keep &= still.view(b, 1, 1, 1)
                     self.reused = int(keep.sum())
                     if not self.reused:
                         keep = None

@@ -348,3 +348,40 @@ def test_tssao_compiled_sampler_is_the_torch_path(isa, dtype, monkeypatch):
     for a, b in zip(*runs):
         assert a[0].dtype == dtype and all(torch.equal(x, y) for x, y in zip(a, b))
     assert float(runs[1][-1][2].max()) == 12.0  # the history accumulated
+
+
+def test_batch_element_is_independent_of_the_others_static_reuse():
+    """A still element batched with a panning one: its AO equals its own run frame by frame, with the
+    static reuse on (the batch's taps are not the identity; the still element decides alone whether its
+    capped pixels keep their AO), and the panning element's equals its own too."""
+    from tctorch.core.reproject import identity_elements
+
+    h, w = 24, 32
+    cam = Camera.from_fov(60.0, w, h)
+    z = torch.full((1, 1, h, w), 4.0)
+    z[..., 8:16, 10:20] = 3.0
+
+    def gb(motion):
+        return GBuffer(hit=torch.ones_like(z, dtype=torch.bool), depth=z, prev_depth=z, motion=motion)
+
+    still, moving = gb(torch.zeros(1, 2, h, w)), gb(torch.full((1, 2, h, w), 0.5))
+
+    def run(frames):
+        s = FrameStream()
+        t = TemporalSSAO(samples=8, max_samples=16, normal="depth",
+                         reproject=ReprojectSettings(normal=False, object_id=False))
+        out = [t.update(s.next(g, c)).clone() for g, c in frames]
+        return out, t.reused
+
+    alone, reused = run([(still, cam)] * 6)
+    assert reused > 0  # the still element alone reached its cap and kept its pixels
+    other, _ = run([(moving, cam)] * 6)
+    batch, _ = run([(GBuffer.cat([still, moving]), Camera.stack([cam, cam]))] * 6)
+    for a, o, b in zip(alone, other, batch):
+        assert torch.equal(b[:1], a) and torch.equal(b[1:], o)
+    both = Camera.stack([cam, cam.with_jitter([0.25, 0.0])])
+    m = torch.cat((torch.zeros(1, 2, h, w), torch.zeros(1, 2, h, w)))
+    m[1, 0, 3, 4] = float("nan")
+    assert identity_elements(m, both, Camera.stack([cam, cam])).tolist() == [True, False]
+    assert identity_elements(m[:1], cam, cam).tolist() == [True]
+    assert identity_elements(m[:1], cam, cam.with_jitter([0.1, 0.0])).tolist() == [False]
