@@ -55,7 +55,7 @@ from .checks import (
     check_shape,
     resolve_settings,
 )
-from .errors import DTypeError, SettingsError
+from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 from .reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
 
@@ -568,7 +568,8 @@ REFRESH_HASH = (73856093, 19349663)  # primes of the per-pixel refresh phase (a 
 
 
 def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None) -> torch.Tensor:
-    """``(B, 1, H, W)`` bool: the pixels the periodic refresh reshades at frame ``index``.
+    """``(B, 1, H, W)`` bool: the pixels the periodic refresh reshades at frame ``index`` of ``(B, H, W)`` frames
+    (``shape``: three ints, a frame's :attr:`~tctorch.core.frame.Frame.shape`).
 
     With ``period = ceil(1 / fraction)``, pixel ``(i, j)`` is refreshed when
     ``(index + phase(i, j)) % period == 0``, its phase a spatial hash of ``(i, j)``: every pixel once in
@@ -578,7 +579,10 @@ def refresh_mask(shape: Sequence[int], index: int, fraction: float, device=None)
     >>> sum(int(refresh_mask((1, 4, 8), t, 0.25).sum()) for t in range(4))
     32
     """
-    b, h, w = (int(v) for v in shape)
+    if isinstance(shape, torch.Size | tuple | list) and len(shape) == 3 and all(isinstance(v, int) for v in shape):
+        b, h, w = shape
+    else:
+        raise ShapeError(f"shape: expected (B, H, W), three ints (a frame's shape), got {shape!r}")
     phase, period = refresh_phase(h, w, fraction, device)
     # (index + phase) % period == 0 exactly where phase == (-index) % period: one comparison per pixel
     return (phase == (-int(index)) % period).expand(b, 1, h, w)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from .checks import check_float, check_int, check_range, check_same_device, check_shape
-from .errors import SettingsError, ShapeError
+from .errors import NonFiniteError, SettingsError, ShapeError
 
 __all__ = [
     "DEFAULT_NEAR", "DEFAULT_FAR", "LOOK_AT_PARALLEL_EPS", "RIGID_RTOL", "RIGID_ATOL", "pixel_grid", "pixel_to_ndc",
@@ -303,6 +303,9 @@ class Camera:
             check_float(t, name)
             if t.dtype != torch.float64:
                 object.__setattr__(self, name, t.to(torch.float64))
+            # a NaN / Inf pose, focal length or jitter would reach every projection of every technique
+            if t.device.type != "meta" and not bool(torch.isfinite(t).all()):
+                raise NonFiniteError(f"Camera.{name}: expected finite values, got {t.tolist()}")
         if not (0 < self.near < self.far):
             raise SettingsError(f"Camera: expected 0 < near < far, got near={self.near}, far={self.far}")
 

@@ -45,7 +45,7 @@ import torch
 from . import kernels
 from .camera import Camera
 from .checks import check_bool, resolve_settings
-from .errors import DTypeError, StaleInputError
+from .errors import DTypeError, ShapeError, StaleInputError
 from .gbuffer import GBuffer
 from .reproject import (
     STATIC_MOTION_TOLERANCE,
@@ -90,6 +90,14 @@ class Frame:
             raise DTypeError(f"gbuffer: expected a tctorch.GBuffer, got {type(gbuffer).__name__}")
         if camera is not None and not isinstance(camera, Camera):
             raise DTypeError(f"camera: expected a tctorch.Camera or None, got {type(camera).__name__}")
+        if camera is not None:  # every technique projects with it over the G-buffer's pixels
+            b, h, w = gbuffer.shape
+            if (camera.height, camera.width) != (h, w):
+                raise ShapeError(f"camera: expected the G-buffer's image size {w}x{h}, got "
+                                 f"{camera.width}x{camera.height}")
+            if len(camera) not in (1, b):
+                raise ShapeError(f"camera: expected {b} cameras (or 1 for all) like the G-buffer's batch, got "
+                                 f"{len(camera)}")
         if previous is not None and not isinstance(previous, Frame):
             raise DTypeError(f"previous: expected a Frame or None, got {type(previous).__name__}")
         if scene_static is not None:

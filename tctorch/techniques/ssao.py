@@ -209,7 +209,8 @@ def check_camera(camera, d: dict) -> Camera:
         raise ShapeError(f"camera: expected image size {(d['H'], d['W'])} like depth, got "
                          f"{(camera.height, camera.width)}")
     if len(camera) not in (1, d["B"]):
-        raise ShapeError(f"camera: expected 1 or {d['B']} cameras, got {len(camera)}")
+        raise ShapeError(f"camera: expected {d['B']} cameras (or 1 for all), got {len(camera)}"
+                         if d["B"] != 1 else f"camera: expected 1 camera, got {len(camera)}")
     if len(camera) != d["B"] and d["B"] > 0:
         camera = Camera.stack([camera] * d["B"])
     return camera

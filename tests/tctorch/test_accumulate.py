@@ -301,3 +301,12 @@ def test_resampling_error_is_the_bilinear_fetch_error_of_a_quadratic():
     assert resampling_error(torch.zeros(1, 2, 0, 3), torch.zeros(1, 2, 0, 3)).shape == (1, 2, 0, 3)
     bad = torch.full((1, 2, 2, 2), float("nan"))
     assert torch.isfinite(resampling_error(torch.ones(1, 1, 2, 2), bad)).all()
+
+
+def test_refresh_mask_names_a_wrong_shape():
+    from tctorch.core.accumulate import refresh_mask
+
+    assert refresh_mask((1, 4, 8), 0, 0.25).shape == (1, 1, 4, 8)
+    for bad in ((1, 1, 4, 8), (4, 8), "148", (1.0, 4, 8)):
+        with pytest.raises(ShapeError, match="shape"):
+            refresh_mask(bad, 0, 0.25)

@@ -345,8 +345,11 @@ def test_shape_change_needs_reset():
     cache.update(stream.next(gbs[0], cams[0]), torch.rand(1, 3, 24, 32))
     with pytest.raises(ShapeError, match="reset"):  # another size
         cache.update(stream.next(small[1], small_cams[1]), torch.rand(1, 3, 12, 16))
-    with pytest.raises(ShapeError, match="reset"):  # another channel count
-        cache.update(stream.next(gbs[0], cams[0], cut=True), torch.rand(1, 2, 24, 32))
+    cache.update(stream.next(gbs[0], cams[0], cut=True), torch.rand(1, 3, 24, 32))
+    with pytest.raises(ShapeError, match="reset"):  # another channel count, the history going on
+        cache.update(stream.next(gbs[1], cams[1]), torch.rand(1, 2, 24, 32))
+    x = torch.rand(1, 2, 24, 32)  # after a cut (a fresh start, as after reset()) another channel count is fine
+    assert torch.equal(cache.update(stream.next(gbs[0], cams[0], cut=True), x), x)
     with pytest.raises(ShapeError):  # a sample that does not fit its frame
         cache.update(stream.next(gbs[0], cams[0], cut=True), torch.rand(1, 3, 12, 16))
     cache.reset()

@@ -656,3 +656,24 @@ def test_errors_subclass_builtins():
 
 def test_module_constants_named():
     assert 0 < C.DEFAULT_NEAR < C.DEFAULT_FAR and C.LOOK_AT_PARALLEL_EPS > 0
+
+
+def test_non_finite_camera_is_refused():
+    """A NaN / Inf jitter, pose or focal length would reach every projection: refused at construction,
+    naming the tensor (it surfaced later as an IndexError inside SSAO)."""
+    from tctorch.core.errors import NonFiniteError
+
+    cam = Camera.from_fov(60.0, 8, 6)
+    for bad in ((float("nan"), 0.0), (0.0, float("inf"))):
+        with pytest.raises(NonFiniteError, match="jitter"):
+            Camera.from_fov(60.0, 8, 6, jitter=bad)
+        with pytest.raises(NonFiniteError, match="jitter"):
+            cam.with_jitter(list(bad))
+    pose = cam.view_from_world.clone()
+    pose[0, 0, 3] = float("inf")
+    with pytest.raises(NonFiniteError, match="view_from_world"):
+        Camera.from_matrices(cam.intrinsics, pose, 8, 6)
+    k = cam.intrinsics.clone()
+    k[0, 0, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match="intrinsics"):
+        Camera.from_matrices(k, cam.view_from_world, 8, 6)

@@ -213,3 +213,19 @@ def test_moving_objects_kernel_equals_torch(isa):
         assert got.dtype == torch.bool and got.shape == (2, 1, 13, 37)
         assert torch.equal(got, want), dtype
         assert 0 < int(want.sum()) < want.numel()
+
+
+def test_frame_checks_its_camera_against_the_gbuffer():
+    """A camera of another image size or batch would project every technique's pixels wrongly: refused
+    when the frame is made, naming the camera."""
+    from tctorch import Camera
+    from tctorch.core.errors import ShapeError
+
+    gb = GBuffer(hit=torch.ones(2, 1, 6, 8, dtype=torch.bool))
+    one = Camera.from_fov(45.0, 8, 6)
+    assert Frame(gb, one).camera is one and FrameStream().next(gb, Camera.stack([one, one])).camera is not None
+    for bad in (Camera.from_fov(45.0, 10, 10), Camera.stack([one, one, one])):
+        with pytest.raises(ShapeError, match="camera"):
+            FrameStream().next(gb, bad)
+        with pytest.raises(ShapeError, match="camera"):
+            Frame(gb, bad)

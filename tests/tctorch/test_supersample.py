@@ -546,27 +546,22 @@ def test_cut_and_skipped_frame_restart_the_buffers():
     assert ss2.frames == 1 and torch.equal(out, x)
 
 
-def test_shape_is_set_by_the_first_sample_and_reset_frees_it():
+def test_shape_is_set_by_the_first_sample_and_a_fresh_start_frees_it():
     scene, cam = static_view()
     ss, stream = AmortizedSupersampler(dtype=torch.float64), FrameStream()
     (gb, c, x), = frames_of(scene, lambda t: cam, [ss.next_jitter()])
     ss.update(stream.next(gb, c), x)
     assert ss.shape == (1, 3, H, W) and ss.buffers.shape == (1, 4, 3, H, W)
-    for bad in (x[:, :2], None):  # fewer channels; another image size (a new stream, a cut)
-        if bad is None:
-            small = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W // 2, H // 2)
-            (g2, c2, bad), = frames_of(scene, lambda t, small=small: small, [ss.next_jitter()])
-            frame = FrameStream().next(g2, c2)
-        else:
-            frame = stream.next(gb, c)
-        with pytest.raises(ShapeError, match=r"reset\(\)"):
-            ss.update(frame, bad)
-        with pytest.raises(ShapeError, match=r"reset\(\)"):  # a cut keeps the shape
-            ss.update(FrameStream().next(frame.gbuffer, frame.camera), bad)
+    with pytest.raises(ShapeError, match=r"reset\(\)"):  # fewer channels, the history going on
+        ss.update(stream.next(gb, c), x[:, :2])
     assert ss.frames == 1
-    ss.reset()
-    out = ss.update(frame, bad)
-    assert ss.shape == (1, 3, H // 2, W // 2) and torch.equal(out, bad)
+    # a cut (here a new stream) starts afresh as reset() does: another image size is fine, and the
+    # jitter schedule goes on
+    small = camera_at((0.0, -0.5, 0.0), (0.0, 0.5, 6.0), W // 2, H // 2)
+    index = ss._jitter_index
+    (g2, c2, bad), = frames_of(scene, lambda t, small=small: small, [ss.next_jitter()])
+    out = ss.update(FrameStream().next(g2, c2), bad)
+    assert ss.shape == (1, 3, H // 2, W // 2) and torch.equal(out, bad) and ss._jitter_index == index + 1
     ss.reset()
     ss.update(FrameStream().next(gb, c), x[:, :2])
     assert ss.shape == (1, 2, H, W) and ss.buffers.shape == (1, 4, 2, H, W)

@@ -200,17 +200,18 @@ def test_tssao_bad_input():
     assert TemporalSSAO(TSSAOSettings(samples=6)).settings.samples == 6
 
 
-def test_tssao_shape_is_kept_until_reset():
+def test_tssao_shape_is_kept_until_a_fresh_start():
     sc, cam, gb = corner_view(16, 12)
     _, small_cam, small = corner_view(8, 6)
     t, stream = TemporalSSAO(samples=4), FrameStream()
     t.update(stream.next(gb, cam))
-    for frame in (stream.next(small, small_cam), FrameStream().next(small, small_cam)):  # linked, or a cut
-        with pytest.raises(ShapeError, match=r"reset\(\)"):
-            t.update(frame)
+    with pytest.raises(ShapeError, match=r"reset\(\)"):  # linked to the history
+        t.update(stream.next(small, small_cam))
     assert t.frames == 1 and t.samples.shape == (1, 1, 12, 16)
-    t.reset()
+    # a cut (a new stream) starts afresh as reset() does: another size is fine
     assert t.update(FrameStream().next(small, small_cam)).shape == (1, 1, 6, 8) and t.frames == 1
+    t.reset()
+    assert t.update(FrameStream().next(gb, cam)).shape == (1, 1, 12, 16) and t.frames == 1
 
 
 def _orbit_frames(n=5, **layers):
