@@ -53,7 +53,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from tctorch import Camera, GBuffer
 from tctorch.core.camera import halton_jitter, look_at
-from tctorch.core.checks import check_float, check_shape
+from tctorch.core.checks import check_float, check_range, check_shape
 from tctorch.core.errors import SettingsError, ShapeError
 from tctorch.techniques.shadows import ShadowMap
 
@@ -928,6 +928,10 @@ class Renderer:
                 if (other[0].width, other[0].height) != (camera.width, camera.height) or \
                         len(other[0]) not in (1, len(camera)):
                     raise ShapeError(f"render: {name} camera must match the camera's image size and batch")
+        for name, t in (("time", time), ("prev time", None if prev is None else prev[1]),
+                        ("next time", None if next is None else next[1])):
+            if t is not None and not math.isfinite(check_range(t, f"render: {name}")):
+                raise SettingsError(f"render: {name} must be a finite number of seconds, got {t!r}")
         hide = self._hidden_objects(hidden)
         out = []
         for b in range(len(camera)):

@@ -31,7 +31,7 @@ import math
 import numpy as np
 import trimesh
 
-from tctorch.core.checks import check_int
+from tctorch.core.checks import check_int, check_range
 from tctorch.core.errors import SettingsError
 
 from .scene import CameraPath, DirectionalLight, PointLight, RectLight, Scene, SceneObject, rigid_transform
@@ -119,8 +119,24 @@ def _orbit_objects(frozen: bool) -> list[SceneObject]:
     return objs
 
 
+def _finite(value, name: str, lo: float | None = None, lo_open: bool = False) -> float:
+    """A scene argument: a finite number (``lo`` a bound); else :class:`SettingsError` naming it."""
+    v = check_range(value, name, lo, lo_open=lo_open)
+    if not math.isfinite(v):
+        raise SettingsError(f"{name}: expected a finite number, got {value!r}")
+    return v
+
+
+def _dolly_range(near, far, scene: str) -> tuple[float, float]:
+    """``(near, far)`` of a dolly path: finite, ``0 < near < far``."""
+    near = _finite(near, f"{scene} near", 0.0, lo_open=True)
+    far = _finite(far, f"{scene} far", near, lo_open=True)
+    return near, far
+
+
 def orbit(radius: float = 9.0, speed: float = 0.25) -> Scene:
     """Several objects over a ground plane; the camera orbits at ``radius`` with ``speed`` rad/s."""
+    radius, speed = _finite(radius, "orbit radius", 0.0, lo_open=True), _finite(speed, "orbit speed")
     path = CameraPath(eye=lambda t: np.array([radius * math.cos(speed * t + 0.6), 3.5,
                                               radius * math.sin(speed * t + 0.6)]),
                       target=(0.0, 0.8, 0.0), fov_y=45.0)
@@ -164,6 +180,7 @@ def cornell() -> Scene:
 
 def sculpture(subdivisions: int = SCULPTURE_SUBDIVISIONS, speed: float = 0.1) -> Scene:
     """The creased sculpture on a ground plane, a small orbiting occluder, a slow camera orbit."""
+    speed = _finite(speed, "sculpture speed")
     mesh = sculpture_mesh(subdivisions)
     lift = 0.5 * float(mesh.bounds[1, 1])
 
@@ -193,6 +210,7 @@ def cornell_light(speed: float = CORNELL_LIGHT_SPEED) -> Scene:
     The light (the ``cornell`` one at t = 0) moves along x by ``0.55 sin(speed t)`` and along z by
     ``0.3 sin(0.7 speed t)``; ``scene.lights_at(t)`` gives it, ``scene.lights`` holds it at t = 0.
     """
+    speed = _finite(speed, "cornell_light speed")
     base = cornell()
     objs = []
     for o in base.objects:
@@ -242,6 +260,8 @@ def sculpture_lod(subdivisions: int = SCULPTURE_SUBDIVISIONS, near: float = 2.2,
     camera dollying from ``near`` to ``far`` and back; the ground and the occluder carry no chain."""
     from .lod import LodScene, lod_chain
 
+    near, far = _dolly_range(near, far, "sculpture_lod")
+
     base = sculpture(subdivisions)
     mesh = base.objects[1].mesh
     n = len(mesh.faces)
@@ -254,6 +274,7 @@ def sculpture_lod(subdivisions: int = SCULPTURE_SUBDIVISIONS, near: float = 2.2,
 def lod_field(near: float = 2.5, far: float = 12.0) -> Scene:
     """Five creased blobs along a row receding from the camera (2 to 16 units away), one of them
     spinning, over a ground plane; the camera dollies out and back along the row."""
+    near, far = _dolly_range(near, far, "lod_field")
     blob = sculpture_mesh(LOD_FIELD_SUBDIVISIONS)
     objs = [SceneObject("ground", _ground(48.0), (0.6, 0.6, 0.6))]
     colours = [(0.8, 0.4, 0.3), (0.4, 0.7, 0.4), (0.3, 0.5, 0.8), (0.8, 0.75, 0.4), (0.7, 0.5, 0.8)]

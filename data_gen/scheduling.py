@@ -12,6 +12,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
+from tctorch.core.errors import SettingsError
+
 
 def run_local(specs: Sequence, task: Callable, workers: int, retries: int, on_done: Callable,
               on_frame: Callable[[int], None] | None = None) -> None:
@@ -61,7 +63,14 @@ def run_dask(specs: Sequence, task: Callable, scheduler, retries: int, on_done: 
     """
     from distributed import Client
     from distributed import as_completed as dask_completed
-    client = Client(scheduler) if isinstance(scheduler, str) else scheduler
+    if isinstance(scheduler, str):
+        try:
+            client = Client(scheduler)
+        except (ValueError, TypeError) as e:  # distributed's parse of the address
+            raise SettingsError(f"scheduler: not a Dask scheduler address ({e}); expected e.g. tcp://host:8786") \
+                from None
+    else:
+        client = scheduler
     try:
         futs = client.map(task, specs, pure=False, retries=retries,
                           key=[f"tcgen-{s.file}-{s.settings_hash[:12]}" for s in specs])

@@ -18,6 +18,11 @@ def test_tctorch_tour_runs(tmp_path, monkeypatch):
     assert ns["mean"].shape == (1, 3, 120, 160)
     assert ns["ao"].shape == (1, 1, 120, 160)
     assert 0.5 < ns["res"].hit_rate <= 1.0
+    # the spatio-temporal upsampling block runs on the tour's frames as written
+    up = [b for b in blocks if "SpatioTemporalUpsampler(" in b]
+    assert len(up) == 1, "the README's upsampling block is missing"
+    exec(compile(up[0], "README.md", "exec"), ns)
+    assert ns["image"].shape == (1, 3, 120, 160)
 
 
 def _resolve(dotted: str):

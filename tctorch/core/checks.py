@@ -149,8 +149,14 @@ def check_finite_sample(sample: torch.Tensor, technique: str, where: torch.Tenso
 
 def check_range(value: float, name: str, lo: float | None = None, hi: float | None = None,
                 lo_open: bool = False, hi_open: bool = False) -> float:
-    """Raise :class:`SettingsError` unless ``lo <= value <= hi`` (bounds optional, open if asked)."""
-    v = float(value)
+    """Raise :class:`SettingsError` unless ``lo <= value <= hi`` (bounds optional, open if asked); a value that is
+    not a number (a string, a list) raises it too."""
+    if isinstance(value, str | bytes):
+        raise SettingsError(f"{name}: expected a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SettingsError(f"{name}: expected a number, got {value!r}") from None
     if v != v:
         raise SettingsError(f"{name}: expected a number, got NaN")
     if lo is not None and (v < lo or (lo_open and v == lo)):

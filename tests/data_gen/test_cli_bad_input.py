@@ -76,6 +76,15 @@ def test_option_errors_exit_2(tmp_path, capsys, argv, needle):
     (["dataset", *DATASET_TINY, "--alpha", "2"], "alpha"),
     (["dataset", *DATASET_TINY, "--ambient", "nan"], "ambient"),
     (["dataset", *DATASET_TINY, "--cut-at=-3"], "cut_at"),
+    (["render", "--scene-arg", "radius=abc", *TINY], "orbit radius"),
+    (["render", "--scene-arg", "radius=-1", *TINY], "orbit radius"),
+    (["render", "--scene-arg", "speed=inf", *TINY], "orbit speed"),
+    (["render", "--scene-arg", "speed=[1]", *TINY], "orbit speed"),
+    (["render", "--scene", "sculpture", "--scene-arg", "speed=abc", "--scene-arg", "subdivisions=1", *TINY],
+     "sculpture speed"),
+    (["render", "--scene", "lod_field", "--scene-arg", "near=abc", *TINY], "lod_field near"),
+    (["render", "--scene", "lod_field", "--scene-arg", "near=5", "--scene-arg", "far=3", *TINY], "lod_field far"),
+    (["dataset", *DATASET_TINY, "--scheduler", "nonsense"], "scheduler"),
 ])
 def test_settings_errors_exit_2_with_one_line(tmp_path, capsys, argv, needle):
     rc, lines = _run([*argv, "--out", str(tmp_path / "o")], capsys)

@@ -15,7 +15,7 @@ from data_gen.scene import CameraPath, DirectionalLight, PointLight, Scene, Scen
 from data_gen.scenes import get_scene
 from tctorch import Camera, GBuffer
 from tctorch.core.camera import halton_jitter, look_at
-from tctorch.core.errors import ShapeError
+from tctorch.core.errors import SettingsError, ShapeError
 
 W, H = 48, 32  # small images keep the file fast
 T_REL = 1e-4  # relative ray-distance agreement with trimesh's float64 intersector (float32 Embree hits)
@@ -465,6 +465,11 @@ def test_render_bad_input(moving_scene):
         r.render(cam, 0.0, prev=(scene.camera(0, W + 1, H), 0.0))
     with pytest.raises(ValueError):
         r.render(cam, 0.0, prev=cam)
+    for t, name in ((float("nan"), "render: time"), ("abc", "render: time")):
+        with pytest.raises(SettingsError, match=name):
+            r.render(cam, t)
+    with pytest.raises(SettingsError, match="prev time"):
+        r.render(cam, 0.0, prev=(cam, float("inf")))
     with pytest.raises(ValueError):
         scene.camera(0, 0, H)  # zero size: tctorch.Camera raises SettingsError
     with pytest.raises(ValueError):
