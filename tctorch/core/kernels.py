@@ -41,7 +41,7 @@ __all__ = [
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "lookup_step", "enabled", "set_enabled",
     "usable",
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
-    "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
+    "NEAREST_BLOCK", "SHADOW_CAM_PARAMS", "shadow_test", "JBU_TAPS_MAX", "joint_bilateral",
 ]
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
@@ -91,6 +91,17 @@ _JbuF64 = _jbu_struct(ctypes.c_double)
 JBU_TAPS_MAX = 8  # taps per axis the kernel holds (JBU_TAPS_MAX in csrc/upsample_body.h)
 
 
+class _ShadowTestArgs(ctypes.Structure):
+    """``tc_shadow_test_args`` of csrc/shadows_body.h (:func:`shadow_test`)."""
+
+    _fields_ = ([(n, ctypes.c_int64) for n in ("B", "HWi", "HWo", "Bc", "Bm", "hs", "ws", "L", "l")]
+                + [(n, ctypes.c_int32) for n in ("ortho", "cone", "pcf", "stage")]
+                + [(n, ctypes.c_double) for n in ("min_depth", "cos_cone", "normal_scale", "constant", "slope_reach",
+                                                  "max_slope", "tiny", "outside")]
+                + [(n, ctypes.c_void_p) for n in ("pts", "nrm", "hit", "rows", "cam", "map", "sq_norm", "sq_sin", "vis",
+                                                  "offset", "inside", "texel", "bias", "foot", "depth", "facing")])
+
+
 def _signatures() -> dict:
     i64, i32, dbl, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     sig = {}
@@ -106,6 +117,7 @@ def _signatures() -> dict:
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
         sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, vp, vp, i64, i64], None)
+        sig["shadow_test_" + suf] = ([ctypes.POINTER(_ShadowTestArgs), i64, i64], None)
         sig["lod_combine_" + suf] = ([i64] * 5 + [i32, i64] + [vp] * 4 + [i64, dbl] + [vp] * 4 + [ap, i64] + [vp] * 3
                                      + [i32, vp, vp, dbl, dbl, vp, vp, i64, i64], None)
         sig["ssao_occluded_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 8 + [dbl] * 4 + [vp, i64, i64], ctypes.c_int)
@@ -406,6 +418,37 @@ def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth,
          address(u8(facing)), address(u8(valid)), address(bias), address(footprint), address(depth), address(vis),
          address(depth_map), address(jitter), address(hist), address(index), address(weight), float(constant_bias),
          address(out), address(sample), address(dist), address(u8(kept)))
+
+
+SHADOW_CAM_PARAMS = 25  # per light camera: see shadow_test in csrc/shadows_body.h
+
+
+def shadow_test(pts, nrm, hit, rows, cam, depth_map, map_size, light, outputs, *, orthographic: bool, cone: bool,
+                pcf: int, min_depth: float, cos_cone: float, normal_scale: float, constant: float, slope_reach: float,
+                max_slope: float, tiny: float, outside: float, stage: int = 0, sq_norm=None, sq_sin=None) -> None:
+    """The shadow-map test of one map, ``tctorch.techniques.shadows._test_one`` in one pass (see
+    ``shadow_test`` in csrc/shadows_body.h): light ``l`` of ``L`` (``light = (l, L)``) of ``outputs``
+    ``(vis, offset, inside, texel, bias, foot, depth, facing)``, each ``(B, L, *out)`` (``offset``
+    ``(B, 2L, *out)``; ``inside`` / ``facing`` bool, ``texel`` int64, the others floats).
+
+    ``pts`` (B, 3, H, W) world receivers; ``nrm`` (B, 3, H, W) or None; ``hit`` (B, 1, H, W) bool; ``rows``
+    (B, N) int64 the receivers (flat pixel indices) of the N outputs per batch element, or None (every
+    pixel, ``out`` = (H, W)); ``cam`` (Bc, SHADOW_CAM_PARAMS) the light camera's parameters (Bc 1 or B);
+    ``depth_map`` (Bm, Hs * Ws) (Bm 1 or B) and ``map_size`` ``(Hs, Ws)``. Floats of one float32 /
+    float64 dtype, every tensor contiguous on the CPU. ``stage`` 1 / 2 with ``sq_norm`` / ``sq_sin``
+    (B, N or H * W): the float64 root arguments (the kernel's notes); 0 computes the outputs."""
+    b, _, h, w = pts.shape
+    hwo = rows.shape[1] if rows is not None else h * w
+    hs, ws = map_size
+    vis, offset, inside, texel, bias, foot, depth, facing = outputs
+    a = _ShadowTestArgs(b, h * w, hwo, cam.shape[0], depth_map.shape[0], hs, ws, light[1], light[0], int(orthographic),
+                        int(cone), int(pcf), int(stage), min_depth, cos_cone, normal_scale, constant, slope_reach,
+                        max_slope, tiny, outside, address(pts), address(nrm), address(hit.view(torch.uint8)),
+                        address(rows), address(cam), address(depth_map), address(sq_norm), address(sq_sin),
+                        address(vis), address(offset), address(inside.view(torch.uint8)), address(texel),
+                        address(bias), address(foot), address(depth), address(facing.view(torch.uint8)))
+    _run(_LIBRARY.function("shadow_test_" + _suffix(pts.dtype)), b * ((hwo + NEAREST_BLOCK - 1) // NEAREST_BLOCK),
+         ctypes.byref(a))
 
 
 SSAO_TILE = 16  # pixels per side of a task's tile in ssao_occluded (SSAO_TILE in csrc/ssao_body.h)

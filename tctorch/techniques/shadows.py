@@ -98,6 +98,7 @@ DEFAULT_SLOPE_BIAS = 1.25  # per texel of reach and unit tan(theta): 1 is a plan
 MAX_SLOPE = math.tan(math.radians(85.0))  # receivers nearer than 5 degrees to edge-on get this finite slope bias
 NEAREST_REACH = math.sqrt(2.0) / 2.0  # texels: farthest the nearest texel's sample lies from the point
 MIN_LIGHT_DEPTH = 1e-9  # world units: a perspective map sees nothing at or behind its eye (z <= this)
+MIN_COS = 1e-30  # the cosine tan(theta) divides by, at least: a normal at 90 degrees to the light gets max_slope
 JITTER_PHASES = 64  # distinct Halton(2, 3) map offsets before the sequence repeats: 8 x 8 strata of the texel
 DEFAULT_EXPONENT_STILL = 8.0  # m for a still camera: between the paper's fast (m < 4) and accurate (m > 12) ranges;
 #                               benchmarks/shadows.py sweeps it for both updates
@@ -320,43 +321,80 @@ def _texel_index(ix: torch.Tensor, iy: torch.Tensor, hs: int, ws: int) -> torch.
     return iy.clamp(0, hs - 1).long() * ws + ix.clamp(0, ws - 1).long()
 
 
+def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(a_x b_x + a_y b_y) + a_z b_z`` over the last dim of ``(..., 3)`` tensors, in this order (``sum(-1)``
+    has no fixed order; the compiled test adds so)."""
+    return (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]) + a[..., 2] * b[..., 2]
+
+
+def _root(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(x)``; float32 through float64, which rounds it correctly (torch's float32 root is not always the
+    correctly rounded one; the compiled test rounds the double root too)."""
+    return x.double().sqrt().to(x.dtype) if x.dtype == torch.float32 else x.sqrt()
+
+
+def _camera_params(cam: Camera, ct: torch.dtype) -> torch.Tensor:
+    """``(Bc, kernels.SHADOW_CAM_PARAMS)`` the light camera as :func:`_project` and the test read it: rows 0-2 of
+    ``view_from_world``, ``fx, fy, cx, cy, skew``, the jitter, the view direction (world) and the eye, in ``ct``."""
+    k = cam.intrinsics.to(ct)
+    b = k.shape[0]
+    return torch.cat((cam.view_from_world[:, :3, :].to(ct).reshape(b, 12), k[:, 0, 0:1], k[:, 1, 1:2], k[:, 0, 2:3],
+                      k[:, 1, 2:3], k[:, 0, 1:2], cam.jitter.to(ct).expand(b, 2),
+                      cam.world_from_view[:, :3, 2].to(ct).expand(b, 3),
+                      cam.position.to(ct).reshape(-1, 3).expand(b, 3)), 1).contiguous()
+
+
+def _project(params: torch.Tensor, ortho: bool, p: torch.Tensor):
+    """``(q (B, H, W, 2) pixels, z (B, H, W))``: :meth:`Camera.world_to_pixel` of ``p`` ``(B, H, W, 3)`` with the
+    camera of :func:`_camera_params`, its 3x4 transform as fixed-order sums (``((m0 x + m1 y) + m2 z) + m3`` per
+    row; the matmul's order is the BLAS's)."""
+    c = params.view(-1, 1, 1, params.shape[-1])
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    v = [((c[..., 4 * r] * x + c[..., 4 * r + 1] * y) + c[..., 4 * r + 2] * z) + c[..., 4 * r + 3] for r in range(3)]
+    u, w = (v[0], v[1]) if ortho else (v[0] / v[2], v[1] / v[2])
+    fx, fy, cx, cy, skew = (c[..., 12 + i] for i in range(5))
+    return torch.stack(((fx * u + skew * w) + cx, fy * w + cy), dim=-1), v[2]
+
+
+def _reach(pcf: int) -> float:
+    """Texels: the farthest a deciding sample lies from the point (module notes)."""
+    return NEAREST_REACH if pcf == 0 else math.sqrt(2.0) * (pcf + 1) / 2.0
+
+
 def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
-    """One map: visibility, offset (B, H, W, 2), inside, texel, bias, each ``(B, H, W)`` (compute dtype)."""
+    """One map: visibility, offset (B, H, W, 2), inside, texel, bias, each ``(B, H, W)`` (compute dtype).
+
+    The reference of the compiled test (``kernels.shadow_test``): its dot products, norm and transform are
+    fixed-order sums and its roots correctly rounded (:func:`_dot3`, :func:`_root`, :func:`_project`)."""
     cam = sm.camera
     hs, ws = sm.size
     ct = pts.dtype
     ortho = cam.orthographic
-    fx = cam.intrinsics[:, 0, 0].to(ct).view(-1, 1, 1)
-
-    def project(p):
-        q, z = cam.world_to_pixel(p)
-        return q, z
-
-    q, z = project(pts)
+    params = _camera_params(cam, ct)
+    fx = params[:, 12].view(-1, 1, 1)
+    q, z = _project(params, ortho, pts)
     footprint = (1.0 / fx).expand_as(z) if ortho else z.clamp_min(MIN_LIGHT_DEPTH) / fx
+    fwd = params[:, 19:22].view(-1, 1, 1, 3)  # the light's travel direction, world
     if ortho:
-        fwd = cam.world_from_view[:, :3, 2].to(ct)  # the light's travel direction, world
-        to_light = (-fwd).view(-1, 1, 1, 3).expand_as(pts)
+        to_light = (-fwd).expand_as(pts)
     else:
-        eye = cam.position.to(ct).view(-1, 1, 1, 3)
-        v = eye - pts
-        to_light = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(MIN_LIGHT_DEPTH)
+        v = params[:, 22:25].view(-1, 1, 1, 3) - pts
+        to_light = v / _root(_dot3(v, v)).clamp_min(MIN_LIGHT_DEPTH)[..., None]
     facing = torch.ones_like(z, dtype=torch.bool)
     tan = torch.zeros_like(z)
     if nrm is not None:
-        cos = (nrm * to_light).sum(-1)
+        cos = _dot3(nrm, to_light)
         facing = cos > 0
-        sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
-        tan = torch.where(facing, sin / cos.clamp_min(1e-30), torch.zeros_like(cos)).clamp_max(bias.max_slope)
+        sin = _root((1.0 - cos * cos).clamp_min(0.0))
+        tan = torch.where(facing, sin / cos.clamp_min(MIN_COS), torch.zeros_like(cos)).clamp_max(bias.max_slope)
         if bias.normal > 0:
             pts = pts + nrm * (bias.normal * footprint)[..., None]
-            q, z = project(pts)
+            q, z = _project(params, ortho, pts)
             footprint = (1.0 / fx).expand_as(z) if ortho else z.clamp_min(MIN_LIGHT_DEPTH) / fx
     elif bias.normal > 0:
         raise ShapeError("shadow_test: a normal-offset bias needs the receivers' normals")
-    reach = NEAREST_REACH if pcf == 0 else math.sqrt(2.0) * (pcf + 1) / 2.0
-    depth_bias = (bias.constant + bias.slope * reach * tan) * footprint
-    jit = cam.jitter.to(ct).view(-1, 1, 1, 2)
+    depth_bias = (bias.constant + bias.slope * _reach(pcf) * tan) * footprint
+    jit = params[:, 17:19].view(-1, 1, 1, 2)
     u = q - jit  # continuous texel coordinates: texel (i, k) spans [k, k + 1) x [i, i + 1)
     finite = torch.isfinite(u).all(-1) & torch.isfinite(z)
     u = torch.where(finite[..., None], u, torch.zeros_like(u))
@@ -365,15 +403,13 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
     if not ortho:
         inside &= z > MIN_LIGHT_DEPTH
         if sm.cone_angle is not None:
-            axis = cam.world_from_view[:, :3, 2].to(ct).view(-1, 1, 1, 3)
-            inside &= (-(to_light * axis).sum(-1)) >= math.cos(math.radians(sm.cone_angle))
+            inside &= (-_dot3(to_light, fwd)) >= math.cos(math.radians(sm.cone_angle))
     receiver = z - depth_bias
     flat = sm.depth.to(ct).reshape(sm.depth.shape[0], -1)
+    texel = _texel_index(cell[..., 0], cell[..., 1], hs, ws)
     if pcf == 0:
-        texel = _texel_index(cell[..., 0], cell[..., 1], hs, ws)
         lit = (receiver <= _gather(flat, texel)).to(ct)
     else:
-        texel = _texel_index(cell[..., 0], cell[..., 1], hs, ws)
         lit = torch.zeros_like(z)
         half = (pcf - 1) / 2.0
         for a in range(pcf):
@@ -395,6 +431,51 @@ def _test_one(pts, nrm, hit, sm: ShadowMap, bias: ShadowBias, pcf: int):
     texel = torch.where(inside, texel, torch.zeros_like(texel))
     return vis, offset, inside, texel, depth_bias, footprint, torch.where(inside, z, torch.zeros_like(z)), \
         hit & facing
+
+
+def _native_test(pts, nrm, hit, maps, bias: ShadowBias, pcf: int, rows: torch.Tensor | None = None):
+    """:func:`shadow_test` of ``maps`` by the compiled test (``kernels.shadow_test``, the same bits as
+    :func:`_test_one`), or None where the torch code runs: ``pts`` ``(B, 3, H, W)`` float32 / float64 (its
+    dtype the compute dtype), ``nrm`` the same or None, ``hit`` ``(B, 1, H, W)`` bool, ``rows`` ``(B, N)``
+    int64 flat pixel indices (the test of those receivers as ``(B, L, 1, N)`` images) or None; every
+    tensor on the CPU without gradient."""
+    ct = pts.dtype
+    if ct not in (torch.float32, torch.float64) or (nrm is not None and nrm.dtype != ct) or pts.numel() == 0 \
+            or not kernels.usable(pts, nrm, hit, rows, *[m.depth for m in maps]) \
+            or any(m.camera.intrinsics.requires_grad or m.camera.view_from_world.requires_grad for m in maps):
+        return None
+    if nrm is None and bias.normal > 0:
+        raise ShapeError("shadow_test: a normal-offset bias needs the receivers' normals")
+    b, _, h, w = pts.shape
+    size = (h, w) if rows is None else (1, rows.shape[1])
+    n = size[0] * size[1]
+    nl = len(maps)
+    out = (torch.empty(b, nl, *size, dtype=ct), torch.empty(b, 2 * nl, *size, dtype=ct),
+           torch.empty(b, nl, *size, dtype=torch.bool), torch.empty(b, nl, *size, dtype=torch.int64),
+           *(torch.empty(b, nl, *size, dtype=ct) for _ in range(3)), torch.empty(b, nl, *size, dtype=torch.bool))
+    pts, nrm, hit = pts.contiguous(), None if nrm is None else nrm.contiguous(), hit.contiguous()
+    rows = None if rows is None else rows.contiguous()
+    for light, sm in enumerate(maps):
+        ortho = sm.camera.orthographic
+        kw = dict(orthographic=ortho, cone=sm.cone_angle is not None, pcf=pcf, min_depth=MIN_LIGHT_DEPTH,
+                  cos_cone=math.cos(math.radians(sm.cone_angle)) if sm.cone_angle is not None else 0.0,
+                  normal_scale=float(bias.normal) if nrm is not None else 0.0, constant=float(bias.constant),
+                  slope_reach=float(bias.slope) * _reach(pcf), max_slope=float(bias.max_slope), tiny=MIN_COS,
+                  outside=1.0 if sm.kind == "directional" else 0.0)
+        args = (pts, nrm, hit, rows, _camera_params(sm.camera, ct), sm.depth.to(ct).reshape(sm.depth.shape[0], -1)
+                .contiguous(), sm.size, (light, nl), out)
+        roots = {}
+        if ct == torch.float64:  # the roots are torch's own (see _root), taken between the kernel's stages
+            if not ortho:
+                roots["sq_norm"] = torch.empty(b, n, dtype=ct)
+                kernels.shadow_test(*args, stage=1, **kw, **roots)
+                roots["sq_norm"].sqrt_()
+            if nrm is not None:
+                roots["sq_sin"] = torch.empty(b, n, dtype=ct)
+                kernels.shadow_test(*args, stage=2, **kw, **roots)
+                roots["sq_sin"].sqrt_()
+        kernels.shadow_test(*args, stage=0, **kw, **roots)
+    return ShadowTest(*out)
 
 
 def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: ShadowBias | None = None,
@@ -438,17 +519,40 @@ def shadow_test(points, shadow_map: ShadowMap | Sequence[ShadowMap], bias: Shado
         check_float(nrm, "normals")
         check_shape(nrm, [d["B"], 3, d["H"], d["W"]], "normals")
     check_same_device(("points", pts), ("normals", nrm), ("hit", hit), *[("shadow_map", m.depth) for m in maps])
+    for m in maps:
+        if m.depth.shape[0] not in (1, d["B"]):
+            raise ShapeError(f"shadow_map: a map of batch {m.depth.shape[0]} for {d['B']} receiver frames "
+                             f"(expected 1 or {d['B']})")
+    return _test_maps(pts, nrm, hit, maps, bias, pcf)
+
+
+def _rows(x: torch.Tensor | None, rows: torch.Tensor) -> torch.Tensor | None:
+    """``x`` ``(B, C, H, W)`` at the flat pixel indices ``rows`` ``(B, N)``: ``(B, C, 1, N)`` (None for None)."""
+    if x is None:
+        return None
+    b, c = x.shape[:2]
+    n = rows.shape[1]
+    flat = x.reshape(b, c, -1)
+    if b == 1:  # index_select reads each channel's plane at the same indices without an expanded index
+        return flat.index_select(2, rows[0].to(x.device)).view(1, c, 1, n)
+    return torch.gather(flat, 2, rows.to(x.device)[:, None].expand(b, c, n)).view(b, c, 1, n)
+
+
+def _test_maps(pts, nrm, hit, maps, bias: ShadowBias, pcf: int, rows: torch.Tensor | None = None) -> ShadowTest:
+    """:func:`shadow_test` of checked inputs (``pts`` ``(B, 3, H, W)``, ``nrm`` or None, ``hit`` ``(B, 1, H, W)``
+    bool, the maps' batches checked); ``rows`` ``(B, N)`` int64: only the receivers at those flat pixel
+    indices, as ``(B, L, 1, N)`` images. The compiled test where it may run (:func:`_native_test`)."""
+    native = _native_test(pts, nrm, hit, maps, bias, pcf, rows)
+    if native is not None:
+        return native
+    if rows is not None:
+        pts, nrm, hit = _rows(pts, rows), _rows(nrm, rows), _rows(hit, rows)
     out_dt = pts.dtype
     ct = torch.promote_types(out_dt, torch.float32)
     p = pts.to(ct).permute(0, 2, 3, 1)
     n = None if nrm is None else nrm.to(ct).permute(0, 2, 3, 1)
     h0 = hit[:, 0]
-    res = []
-    for m in maps:
-        if m.depth.shape[0] not in (1, d["B"]):
-            raise ShapeError(f"shadow_map: a map of batch {m.depth.shape[0]} for {d['B']} receiver frames "
-                             f"(expected 1 or {d['B']})")
-        res.append(_test_one(p, n, h0, m, bias, pcf))
+    res = [_test_one(p, n, h0, m, bias, pcf) for m in maps]
     vis = torch.stack([r[0] for r in res], 1).to(out_dt)
     offset = torch.cat([r[1].permute(0, 3, 1, 2) for r in res], 1).to(out_dt)
     inside = torch.stack([r[2] for r in res], 1)
@@ -868,20 +972,24 @@ class PixelCorrectShadows(TemporalTechnique):
         return previous.memo(self._memo_key, lambda: None) if previous.known(self._memo_key) else None
 
     def _light_test(self, points: torch.Tensor, normals: torch.Tensor | None, hit: torch.Tensor,
-                    maps: tuple[ShadowMap, ...]):
+                    maps: tuple[ShadowMap, ...], rows: torch.Tensor | None = None):
         """``(test, full, face)``: the :class:`ShadowTest` of one channel of the receivers ``points``
         ``(B, 3, H, W)`` (world), ``normals`` (or None) and ``hit`` ``(B, 1, H, W)`` bool (a frame's
         G-buffer, or the gathered rows of some of its pixels as ``(B, C, 1, N)``), the test of every
         map (``full``: ``L`` = 1 or 6 channels) and ``(B, 1, H, W)`` int64 the deciding face (None for
-        one map).
+        one map). ``rows`` ``(B, N)`` int64: the test of the receivers at those flat pixel indices only, as
+        ``(B, 1, 1, N)`` images (the inputs a frame's checked G-buffer).
 
         A cube map's channel is its deciding face's (:func:`point_light_visibility`'s rule), with the
         texel index of the faces laid side by side (:meth:`_samples`)."""
         s = self.settings
-        full = shadow_test(points, maps if len(maps) > 1 else maps[0], s.bias, normals=normals, pcf=s.pcf, hit=hit)
+        if rows is None:
+            full = shadow_test(points, maps if len(maps) > 1 else maps[0], s.bias, normals=normals, pcf=s.pcf, hit=hit)
+        else:
+            full = _test_maps(points, normals, hit, maps, s.bias, s.pcf, rows)
         if len(maps) == 1:
             return full, full, None
-        face = _cube_face(points, maps)
+        face = _cube_face(points if rows is None else _rows(points, rows), maps)
 
         def pick(t):
             return torch.gather(t, 1, face)
@@ -1101,13 +1209,9 @@ class PixelCorrectShadows(TemporalTechnique):
         some = torch.tensor(counts, device=device).view(b, 1, 1, 1) > 0
 
         def rows_of(x: torch.Tensor | None) -> torch.Tensor | None:
-            if x is None:
-                return None
-            c = x.shape[1]
-            return torch.gather(x.reshape(b, c, -1), 2, index.to(x.device)[:, None].expand(b, c, n)).view(b, c, 1, n)
+            return _rows(x, index)
 
-        pos = rows_of(gb.position)
-        test, _, _ = self._light_test(pos, rows_of(_normals(gb)), rows_of(gb.hit), maps)
+        test, _, _ = self._light_test(gb.position, _normals(gb), gb.hit, maps, rows=index)
         dtype = self.shadow.dtype
         vis = test.visibility.to(dtype=dtype, device=device)
         valid = rows_of(self.valid)
