@@ -41,8 +41,10 @@ __all__ = [
     "all_within", "slope_map", "make_args", "taps", "fetch", "cache_step", "lookup_step", "enabled", "set_enabled",
     "usable",
     "kernel_layer", "reprojection_args", "gbuffer_taps", "MOTION_PARAMS", "motion_from_depth", "shadow_nearest",
-    "NEAREST_BLOCK", "SHADOW_CAM_PARAMS", "shadow_test", "JBU_TAPS_MAX", "joint_bilateral",
+    "NEAREST_BLOCK", "JBU_TAPS_MAX", "joint_bilateral",
 ]
+__all__ += ["SHADOW_CAM_PARAMS", "shadow_test", "shadow_settle_rows",
+            "shadow_settle_update", "shadow_equal"]  # tctorch.techniques.shadows: the shadow test and the settled path
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
 __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
 __all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region", "tssao_filter_radius",
@@ -116,7 +118,11 @@ def _signatures() -> dict:
         sig["blend_step_" + suf] = ([i64] * 3 + [i32] + [vp] * 4 + [dbl, i32, dbl, vp, vp, i64, i64], None)
         sig["all_within_" + suf] = ([vp, i64, dbl], ctypes.c_int)
         sig["motion_from_depth_" + suf] = ([i64] * 3 + [vp, vp, i32, vp, vp, i64, i64], None)
-        sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 14 + [dbl, vp, vp, vp, vp, i64, i64], None)
+        sig["shadow_nearest_" + suf] = ([i64] * 8 + [i32] + [vp] * 15 + [dbl, vp, vp, vp, vp, i64, i64], None)
+        sig["shadow_settle_rows_" + suf] = ([i64] + [vp] * 3 + [i64] + [vp] * 4 + [i64, i64], None)
+        sig["shadow_settle_update_" + suf] = ([i64] * 4 + [vp] * 16 + [dbl, i64], None)
+        sig["shadow_equal_" + suf] = ([vp, vp, i64], ctypes.c_int)
+        sig["shadow_same_bytes_" + suf] = ([vp, vp, i64], ctypes.c_int)
         sig["shadow_test_" + suf] = ([ctypes.POINTER(_ShadowTestArgs), i64, i64], None)
         sig["lod_combine_" + suf] = ([i64] * 5 + [i32, i64] + [vp] * 4 + [i64, dbl] + [vp] * 4 + [ap, i64] + [vp] * 3
                                      + [i32, vp, vp, dbl, dbl, vp, vp, i64, i64], None)
@@ -391,7 +397,8 @@ NEAREST_BLOCK = 1024  # pixels per task of shadow_nearest (csrc/shadows_body.h s
 
 def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth, vis, depth_map, map_width: int, jitter,
                    hist,
-                   index, weight, identity: bool, constant_bias: float, out, sample, dist=None, kept=None) -> None:
+                   index, weight, identity: bool, constant_bias: float, out, sample, dist=None, kept=None,
+                   rows=None) -> None:
     """``update="nearest"`` of ``tctorch.techniques.shadows.PixelCorrectShadows`` in one pass (see
     ``shadow_nearest`` in csrc/shadows_body.h): fill ``out`` (B, 1, H, W) and ``sample`` (B, 3, H, W),
     and where given ``dist`` (B, 1, H, W) (the max-norm distance, texels, of the stored sample from
@@ -402,8 +409,9 @@ def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth,
     (Bm, N) (Bm 1 or B) the map's depths, rows of ``map_width`` texels; ``jitter`` (Bj, 2) the
     map camera's jitter + 0.5 (Bj 1 or B); ``hist`` (B, 3, H', W') the stored samples, or None
     (no history); ``index`` (B, K, H, W) int64 and ``weight`` (B, K, H, W) the taps into ``hist``
-    (None with ``identity``: pixel p reads p). Every tensor contiguous, on the CPU, floats of one
-    float32 / float64 dtype."""
+    (None with ``identity``: pixel p reads p). ``rows`` (B, N) int64 (with ``identity``; the outputs then
+    (B, C, 1, N)): output pixel p reads the stored sample and ``valid`` (B, 1, H', W') at the flat pixel
+    ``rows[b, p]``. Every tensor contiguous, on the CPU, floats of one float32 / float64 dtype."""
     b, _, h, w = vis.shape
     hw = h * w
     k = 1 if index is None else index.shape[1]
@@ -416,8 +424,49 @@ def shadow_nearest(texel, offset, inside, facing, valid, bias, footprint, depth,
          b, hw, int(map_width), depth_map.shape[1], depth_map.shape[0],
          jitter.shape[0], k, phw, int(identity), address(texel), address(offset), address(u8(inside)),
          address(u8(facing)), address(u8(valid)), address(bias), address(footprint), address(depth), address(vis),
-         address(depth_map), address(jitter), address(hist), address(index), address(weight), float(constant_bias),
-         address(out), address(sample), address(dist), address(u8(kept)))
+         address(depth_map), address(jitter), address(hist), address(index), address(weight), address(rows),
+         float(constant_bias), address(out), address(sample), address(dist), address(u8(kept)))
+
+
+def shadow_settle_rows(hit, settled, phase, phase_value: int, todo, rows, counts, hits) -> None:
+    """The pixels a settled frame of PixelCorrectShadows tests (``shadow_settle_rows`` in csrc/shadows_body.h):
+    ``todo`` (B, 1, H, W) bool = ``hit and (not settled or phase == phase_value)`` (``hit``, ``settled``
+    (B, 1, H, W) bool; ``phase`` (H, W) int64, :func:`tctorch.core.accumulate.refresh_phase`), ``rows``
+    (B, H * W) int64 their flat indices in raster order (the first ``counts[b]``), ``counts`` and ``hits``
+    (B,) int64 the todo and hit pixels per batch element. All contiguous CPU tensors; the dtype suffix is
+    float32's (the kernel reads no float)."""
+    b, _, h, w = hit.shape
+    _run(_LIBRARY.function("shadow_settle_rows_f32"), b, h * w, address(hit.view(torch.uint8)),
+         address(settled.view(torch.uint8)), address(phase), int(phase_value), address(todo.view(torch.uint8)),
+         address(rows), address(counts), address(hits))
+
+
+def shadow_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``torch.equal(a, b)`` of two contiguous CPU tensors of one shape and dtype, stopping at the first block
+    that differs (``shadow_equal`` / ``shadow_same_bytes`` in csrc/shadows_body.h): float32 / float64 compared
+    as floats (NaN differs, -0 equals +0), other dtypes byte for byte."""
+    if a.dtype in (torch.float32, torch.float64):
+        return bool(_LIBRARY.function("shadow_equal_" + _suffix(a.dtype))(address(a), address(b), a.numel()))
+    return bool(_LIBRARY.function("shadow_same_bytes_f32")(address(a), address(b), a.numel() * a.element_size()))
+
+
+def shadow_settle_update(rows, counts, out, vis, sample, dist, kept, shadow, sample_full, dist_full, kept_full,
+                         agree_full, hit, edge, settled, settle_distance: float, settle_frames: int) -> None:
+    """The state after a settled frame of PixelCorrectShadows tested ``rows`` (B, N) int64 (the first
+    ``counts[b]`` of them, ``counts`` (B,) int64; ``shadow_settle_update`` in csrc/shadows_body.h): the rows'
+    ``out``, ``vis``, ``dist`` (B, 1, 1, N), ``sample`` (B, 3, 1, N), ``kept`` (B, 1, 1, N) bool written into
+    ``shadow``, ``sample_full``, ``dist_full``, ``kept_full`` (full planes, (B, C, H, W)), the agreement streak
+    ``agree_full`` (B, 1, H, W) uint8 counted, and the edge guard ``edge`` and ``settled`` (B, 1, H, W) bool
+    evaluated again where the output changed (``hit`` (B, 1, H, W) bool). Floats of one float32 / float64
+    dtype, every tensor contiguous on the CPU; one thread."""
+    b, _, h, w = shadow.shape
+    changed = torch.empty(rows.shape, dtype=torch.uint8)
+    _LIBRARY.function("shadow_settle_update_" + _suffix(shadow.dtype))(
+        b, h, w, rows.shape[1], address(rows), address(counts), address(out), address(vis), address(sample),
+        address(dist), address(kept.view(torch.uint8)), address(shadow), address(sample_full), address(dist_full),
+        address(kept_full.view(torch.uint8)), address(agree_full), address(hit.view(torch.uint8)),
+        address(edge.view(torch.uint8)), address(settled.view(torch.uint8)), address(changed), float(settle_distance),
+        int(settle_frames))
 
 
 SHADOW_CAM_PARAMS = 25  # per light camera: see shadow_test in csrc/shadows_body.h

@@ -67,7 +67,7 @@ import torch
 import torch.nn.functional as F
 
 from ..core import kernels, window
-from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask
+from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask, refresh_phase
 from ..core.camera import Camera, halton
 from ..core.checks import (
     check_bool,
@@ -308,6 +308,15 @@ def _uniform_at(out: torch.Tensor, hit: torch.Tensor, lin: torch.Tensor, h: int,
     counts = hit[near] & inside
     lit = out[near] > 0.5
     return hit[lin] & ~((lit & counts).any(1) & (~lit & counts).any(1))
+
+
+def _equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``torch.equal(a, b)``; compiled for contiguous CPU tensors of one shape and dtype (``kernels.shadow_equal``)."""
+    if a is b and not a.is_floating_point():
+        return True
+    if a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() and kernels.usable(a, b):
+        return kernels.shadow_equal(a, b)
+    return torch.equal(a, b)
 
 
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -1144,7 +1153,7 @@ class PixelCorrectShadows(TemporalTechnique):
         # the core's static test ignores the camera's sub-pixel jitter: a jittered still camera sees other
         # receiver points, whose kept outputs would be another point's
         gb, pg = frame.gbuffer, previous.gbuffer
-        return pg.position is not None and torch.equal(gb.hit, pg.hit) and torch.equal(gb.position, pg.position)
+        return pg.position is not None and _equal(gb.hit, pg.hit) and _equal(gb.position, pg.position)
 
     def _settled(self, hit: torch.Tensor, dist: torch.Tensor, kept: torch.Tensor, agree: torch.Tensor,
                  edge_free: torch.Tensor) -> torch.Tensor:
@@ -1175,19 +1184,34 @@ class PixelCorrectShadows(TemporalTechnique):
     def _step_settled(self, frame: Frame, maps: tuple[ShadowMap, ...]) -> torch.Tensor:
         """A static frame: test the unsettled and the refreshed hit pixels only, their rows gathered into
         ``(B, C, 1, N)`` images (``N`` the most of any batch element; shorter rows repeat their first
-        pixel), and keep every other pixel's output and state."""
+        pixel), and keep every other pixel's output and state. On the CPU the choice of the pixels and the
+        state after the test are compiled (``kernels.shadow_settle_rows`` / ``shadow_settle_update``: the
+        same results as the torch code here)."""
         s = self.settings
         gb = frame.gbuffer
         b, h, w = frame.shape
         device = self.shadow.device
         hit = gb.hit.to(device)
         taps = frame.taps(s.reproject)
-        todo = hit & (~self.settled | refresh_mask((b, h, w), frame.index, s.refresh_fraction, device))
-        flat = todo.reshape(b, -1)
-        found = [flat[bi].nonzero()[:, 0] for bi in range(b)]  # per batch element, in raster order
-        counts = [int(r.numel()) for r in found]
+        native = self.shadow.dtype in (torch.float32, torch.float64) and \
+            kernels.usable(self.shadow, self.sample, self.distance) and not self.shadow.requires_grad
+        if native:
+            hit, settled = hit.contiguous(), self.settled.contiguous()
+            phase, period = refresh_phase(h, w, s.refresh_fraction, device)
+            todo = torch.empty_like(hit)
+            flat = torch.empty(b, h * w, dtype=torch.int64)
+            counts_t, hits_t = torch.empty(b, dtype=torch.int64), torch.empty(b, dtype=torch.int64)
+            kernels.shadow_settle_rows(hit, settled, phase, (-int(frame.index)) % period, todo, flat, counts_t, hits_t)
+            counts = counts_t.tolist()
+            found = [flat[bi, :c] for bi, c in enumerate(counts)]
+            self.reused = int(sum(hits_t.tolist())) - sum(counts)
+        else:
+            todo = hit & (~self.settled | refresh_mask((b, h, w), frame.index, s.refresh_fraction, device))
+            flat = todo.reshape(b, -1)
+            found = [flat[bi].nonzero()[:, 0] for bi in range(b)]  # per batch element, in raster order
+            counts = [int(r.numel()) for r in found]
+            self.reused = int(hit.sum()) - sum(counts)
         n = max(counts)
-        self.reused = int(hit.sum()) - sum(counts)
         self.tested = todo
         frame.remember(self._memo_key, maps)
         self.changed = torch.zeros_like(hit)
@@ -1206,17 +1230,27 @@ class PixelCorrectShadows(TemporalTechnique):
                 if rows.numel():
                     index[bi, :rows.numel()] = rows
                     index[bi, rows.numel():] = rows[0]
+        test, _, _ = self._light_test(gb.position, _normals(gb), gb.hit, maps, rows=index)
+        dtype = self.shadow.dtype
+        vis = test.visibility.to(dtype=dtype, device=device)
+        out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, self.valid, self.sample,
+                                                state=True, rows=index)
+        # the history's own buffers change in place; the output is a new tensor (the caller may hold the last)
+        self.shadow = self.shadow.clone(memory_format=torch.contiguous_format)
+        self.test = test
+        if native and all(t.is_contiguous() for t in (self.sample, self.distance, self.kept, self.agree,
+                                                        self._edge_free, self.settled)) \
+                and all(t.dtype == dtype for t in (out, sample, dist)):
+            kernels.shadow_settle_update(index.contiguous(), counts_t, out.contiguous(), vis.contiguous(),
+                                         sample.contiguous(), dist.contiguous(), kept.contiguous(), self.shadow,
+                                         self.sample, self.distance, self.kept, self.agree, hit, self._edge_free,
+                                         self.settled, float(s.settle_distance), int(s.settle_frames))
+            return self.shadow
         some = torch.tensor(counts, device=device).view(b, 1, 1, 1) > 0
 
         def rows_of(x: torch.Tensor | None) -> torch.Tensor | None:
             return _rows(x, index)
 
-        test, _, _ = self._light_test(gb.position, _normals(gb), gb.hit, maps, rows=index)
-        dtype = self.shadow.dtype
-        vis = test.visibility.to(dtype=dtype, device=device)
-        valid = rows_of(self.valid)
-        hist = rows_of(self.sample)
-        out, sample, dist, kept = self._nearest(test, self._samples(maps), vis, taps, valid, hist, state=True)
         prev_out = rows_of(self.shadow)
         agree = rows_of(self.agree)
         same = (out == vis) & (out == prev_out)
@@ -1231,19 +1265,16 @@ class PixelCorrectShadows(TemporalTechnique):
             c = full.shape[1]
             full.view(b, c, -1).scatter_(2, index[:, None].expand(b, c, n), part.reshape(b, c, n).to(full.dtype))
 
-        # the history's own buffers change in place; the output is a new tensor (the caller may hold the last)
-        self.shadow = self.shadow.clone(memory_format=torch.contiguous_format)
         for full, part in ((self.shadow, out), (self.sample, sample), (self.distance, dist), (self.kept, kept),
                            (self.agree, agree)):
             scatter(full, part)
         offset = torch.arange(b, device=device).view(b, 1, 1, 1) * (h * w)
         lin = (index.view(b, 1, 1, n) + offset).reshape(-1)
         self._update_settled(hit, lin, lin[(out != prev_out).reshape(-1)])
-        self.test = test
         return self.shadow
 
     def _nearest(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
-                 hist: torch.Tensor | None = None, state: bool = False):
+                 hist: torch.Tensor | None = None, state: bool = False, rows: torch.Tensor | None = None):
         """``update="nearest"``: ``(out (B, 1, H, W), sample (B, 3, H, W), dist, kept)`` (class notes).
 
         ``sample`` holds per pixel the map sample that decided it: its unjittered map coordinate
@@ -1254,14 +1285,20 @@ class PixelCorrectShadows(TemporalTechnique):
         (default :attr:`sample`; the gathered rows of the tested pixels on a settled frame). With
         ``state``: ``dist`` ``(B, 1, H, W)`` the max-norm distance, texels, of ``sample`` from the
         pixel's own map coordinate (this frame's offset where the history did not decide) and
-        ``kept`` ``(B, 1, H, W)`` bool, where the history's sample decided; else both None."""
+        ``kept`` ``(B, 1, H, W)`` bool, where the history's sample decided; else both None. ``rows`` ``(B, N)``
+        int64 (identity taps; ``test`` and ``vis`` ``(B, C, 1, N)``): the pixels' flat indices into the full
+        ``valid`` and ``hist``, which are read there."""
         dtype, device = vis.dtype, vis.device
         sdt = torch.promote_types(dtype, torch.float32)  # map coordinates up to thousands of texels
         ws = samples.width
-        history = taps is not None and bool(valid.any())
+        # gathered rows read the full valid plane: no pass over it (where no pixel is valid none uses history, the
+        # same result)
+        history = taps is not None and (rows is not None or bool(valid.any()))
         hist = self.sample if hist is None else hist
         if self._native_nearest(test, samples, vis, taps if history else None, hist):
-            return self._nearest_native(test, samples, vis, taps if history else None, valid, hist, state)
+            return self._nearest_native(test, samples, vis, taps if history else None, valid, hist, state, rows)
+        if rows is not None:
+            valid, hist = _rows(valid, rows), _rows(hist, rows)
         tex = test.texel[:, :1].to(device)
         jit = samples.jitter.to(device=device, dtype=sdt).view(-1, 2, 1, 1) + 0.5
         flat = samples.depth.to(device=device, dtype=sdt)
@@ -1316,7 +1353,7 @@ class PixelCorrectShadows(TemporalTechnique):
                               None if taps is None or taps.identity else taps.weight)
 
     def _nearest_native(self, test: ShadowTest, samples: _MapSamples, vis: torch.Tensor, taps, valid: torch.Tensor,
-                        hist: torch.Tensor, state: bool):
+                        hist: torch.Tensor, state: bool, rows: torch.Tensor | None = None):
         """:meth:`_nearest` by ``tctorch.core.kernels.shadow_nearest`` (the same bits, one pass)."""
         dtype = vis.dtype
         b, _, h, w = vis.shape
@@ -1335,5 +1372,6 @@ class PixelCorrectShadows(TemporalTechnique):
                                test.inside[:, :1].contiguous(), facing[:, :1].contiguous(), valid.contiguous(),
                                test.bias[:, :1].contiguous(), test.footprint[:, :1].contiguous(),
                                test.depth[:, :1].contiguous(), vis.contiguous(), flat, samples.width, jit, hist,
-                               index, weight, identity, float(self.settings.bias.constant), out, sample, dist, kept)
+                               index, weight, identity, float(self.settings.bias.constant), out, sample, dist, kept,
+                               None if rows is None or taps is None else rows.contiguous())
         return out, sample, dist, kept

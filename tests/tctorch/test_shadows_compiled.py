@@ -47,7 +47,7 @@ def _light(kind: str, b: int, dtype, seed: int = 0) -> ShadowMap:
     ``"frustum"``: perspective without one), its map a random depth field of batch ``b``, jittered."""
     g = torch.Generator().manual_seed(seed)
     eye = (1.5, 9.0, -2.0)
-    pose = look_at(eye, (0.0, 0.0, 0.5), up=(0.0, 0.0, -1.0))
+    pose = look_at(eye, (0.0, 0.0, 0.5), up=(0.2, 0.1, -1.0))  # no zero in the transform: every term rounds
     if kind == "directional":
         cam = Camera.orthographic_from_extent(9.0, WS, HS, pose)
     else:

@@ -14,7 +14,9 @@
      sample = use ? s : c;
      dist = use ? d : max(|off_x|, |off_y|) (the max-norm distance of the stored sample from the pixel's own
        map coordinate, texels), kept = use; dist and kept NULL: not written.
-   hist NULL: no history (use = 0). A tap index outside the previous plane [0, PHW) uses no history. */
+   hist NULL: no history (use = 0). A tap index outside the previous plane [0, PHW) uses no history.
+   rows (B, HW) int64 or NULL: pixel p of the HW outputs is the pixel rows[b * HW + p] of the history's
+   plane (identity taps only: the settled path's gathered rows), and valid is read there too. */
 
 void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t Bm, int64_t Bj, int64_t K,
                          int64_t PHW, int identity, const int64_t* restrict texel, const T_* restrict off,
@@ -22,12 +24,13 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
                          const uint8_t* restrict valid, const T_* restrict bias, const T_* restrict foot,
                          const T_* restrict depth, const T_* restrict vis, const T_* restrict map,
                          const T_* restrict jit, const T_* restrict hist, const int64_t* restrict index,
-                         const T_* restrict weight, double cbias_d, T_* restrict out, T_* restrict sample,
-                         T_* restrict dist, uint8_t* restrict kept, int64_t r0, int64_t r1) {
+                         const T_* restrict weight, const int64_t* restrict rows, double cbias_d,
+                         T_* restrict out, T_* restrict sample, T_* restrict dist, uint8_t* restrict kept,
+                         int64_t r0, int64_t r1) {
     const T_ cbias = (T_)cbias_d, one = (T_)1, two = (T_)2;
-    const int64_t rows = (HW + 1023) / 1024; /* the "rows" _run splits: blocks of 1024 pixels per batch element */
+    const int64_t blocks = (HW + 1023) / 1024; /* the "rows" _run splits: blocks of 1024 pixels per batch element */
     for (int64_t br = r0; br < r1; ++br) {
-        const int64_t b = br / rows, p0 = (br % rows) * 1024;
+        const int64_t b = br / blocks, p0 = (br % blocks) * 1024;
         const int64_t p1 = p0 + 1024 < HW ? p0 + 1024 : HW;
         const T_ jx = jit[(Bj == 1 ? 0 : b) * 2], jy = jit[(Bj == 1 ? 0 : b) * 2 + 1];
         const T_* restrict mb = map + (Bm == 1 ? 0 : b) * N;
@@ -37,8 +40,9 @@ void SUF(shadow_nearest)(int64_t B, int64_t HW, int64_t ws, int64_t N, int64_t B
             const T_ cx = (T_)(t % ws) + jx, cy = (T_)(t / ws) + jy, cd = mb[t];
             int use = 0;
             T_ sx = cx, sy = cy, sd = cd, lit = 0, dsel = 0;
-            if (hist && valid[o1 + p] && inside[o1 + p] && facing[o1 + p]) {
-                int64_t q = p;
+            const int64_t vq = rows ? b * PHW + rows[o1 + p] : o1 + p;
+            if (hist && valid[vq] && inside[o1 + p] && facing[o1 + p]) {
+                int64_t q = rows ? rows[o1 + p] : p;
                 if (!identity) {
                     T_ top = weight[b * K * HW + p];
                     q = index[b * K * HW + p];
@@ -272,4 +276,127 @@ void SUF(shadow_test)(const tc_shadow_test_args* a, int64_t r0, int64_t r1) {
             o_face[oi + p] = (uint8_t)(hit && facing);
         }
     }
+}
+
+/* The settled path of PixelCorrectShadows (shadows.py, PixelCorrectShadows._step_settled), around the test of
+   the gathered rows: which pixels to test, and the state after it, instead of ~60 small tensor operations.
+   Planes of HW pixels, B batch elements; bools as uint8. */
+
+/* Pass over the pixels of batch element b (one band per element): todo = hit and (not settled or phase ==
+   phase_value) (the refresh_mask of the frame); rows[b * HW + k] the k-th todo pixel in raster order,
+   counts[b] their number, hits[b] the hit pixels. */
+void SUF(shadow_settle_rows)(int64_t HW, const uint8_t* restrict hit, const uint8_t* restrict settled,
+                             const int64_t* restrict phase, int64_t phase_value, uint8_t* restrict todo,
+                             int64_t* restrict rows, int64_t* restrict counts, int64_t* restrict hits, int64_t r0,
+                             int64_t r1) {
+    for (int64_t b = r0; b < r1; ++b) {
+        const uint8_t* restrict hb = hit + b * HW;
+        const uint8_t* restrict sb = settled + b * HW;
+        uint8_t* restrict tb = todo + b * HW;
+        int64_t* restrict rb = rows + b * HW;
+        int64_t n = 0, nh = 0;
+        for (int64_t p = 0; p < HW; ++p) {
+            const int t = hb[p] && (!sb[p] || phase[p] == phase_value);
+            tb[p] = (uint8_t)t;
+            nh += hb[p] != 0;
+            if (t) rb[n++] = p;
+        }
+        counts[b] = n;
+        hits[b] = nh;
+    }
+}
+
+/* _settled's rules at pixel q of batch element b: background, a kept sample nearer than settle_distance, or
+   settle_frames agreeing tests away from an edge (settle_frames 0: that rule off). */
+static inline uint8_t SUF(sh_settled)(int64_t q, const uint8_t* restrict hit, const T_* restrict dist,
+                                      const uint8_t* restrict kept, const uint8_t* restrict agree,
+                                      const uint8_t* restrict edge, T_ settle_distance, int64_t settle_frames) {
+    int s = !hit[q] || (kept[q] && dist[q] < settle_distance);
+    if (settle_frames > 0) s = s || (agree[q] >= settle_frames && edge[q]);
+    return (uint8_t)s;
+}
+
+/* _uniform at pixel (i, j) of a plane: a hit pixel whose 3x3 neighbourhood of hit pixels holds one value of
+   out > 1/2 */
+static inline uint8_t SUF(sh_uniform)(int64_t i, int64_t j, int64_t H, int64_t W, const T_* restrict out,
+                                      const uint8_t* restrict hit) {
+    if (!hit[i * W + j]) return 0;
+    int lit = 0, dark = 0;
+    for (int64_t a = i - 1; a <= i + 1; ++a) {
+        if (a < 0 || a >= H) continue;
+        for (int64_t c = j - 1; c <= j + 1; ++c) {
+            if (c < 0 || c >= W || !hit[a * W + c]) continue;
+            if (out[a * W + c] > (T_)0.5) lit = 1; else dark = 1;
+        }
+    }
+    return (uint8_t)!(lit && dark);
+}
+
+/* After the test and the selection of the N gathered rows per batch element (rows (B, N), the first counts[b]
+   of them real; out, vis, dist (B, N), sample (B, 3, N), kept (B, N)): agree = out == vis == the previous output ?
+   min(agree, 254) + 1 : 0, then the output, sample, dist, kept and agree of each row's pixel written into the
+   full planes (shadow (B, HW), sample_full (B, 3, HW), ...); then the edge guard (edge) of the 3x3 neighbours
+   of every pixel whose output changed is evaluated again and the settled rules at them and at every row's
+   pixel (_update_settled). changed (B, N) scratch. One thread: the second pass writes across rows. */
+void SUF(shadow_settle_update)(int64_t B, int64_t H, int64_t W, int64_t N, const int64_t* restrict rows,
+                               const int64_t* restrict counts, const T_* restrict out, const T_* restrict vis,
+                               const T_* restrict sample, const T_* restrict dist, const uint8_t* restrict kept,
+                               T_* restrict shadow, T_* restrict sample_full, T_* restrict dist_full,
+                               uint8_t* restrict kept_full, uint8_t* restrict agree_full,
+                               const uint8_t* restrict hit, uint8_t* restrict edge, uint8_t* restrict settled,
+                               uint8_t* restrict changed, double settle_distance_d, int64_t settle_frames) {
+    const int64_t HW = H * W;
+    const T_ settle_distance = (T_)settle_distance_d;
+    for (int64_t b = 0; b < B; ++b) {
+        const int64_t n = counts[b];
+        for (int64_t p = 0; p < n; ++p) {
+            const int64_t k = b * N + p, q = b * HW + rows[k];
+            const T_ o = out[k], prev = shadow[q];
+            const uint8_t ag = agree_full[q];
+            agree_full[q] = (o == vis[k] && o == prev) ? (uint8_t)((ag < 254 ? ag : 254) + 1) : 0;
+            changed[k] = o != prev;
+            shadow[q] = o;
+            for (int c = 0; c < 3; ++c) sample_full[(b * 3 + c) * HW + rows[k]] = sample[(b * 3 + c) * N + p];
+            dist_full[q] = dist[k];
+            kept_full[q] = kept[k];
+        }
+    }
+    for (int64_t b = 0; b < B; ++b) {
+        const int64_t n = counts[b], o = b * HW;
+        for (int64_t p = 0; p < n; ++p) {
+            const int64_t k = b * N + p;
+            if (changed[k]) {
+                const int64_t i = rows[k] / W, j = rows[k] % W;
+                for (int64_t a = i - 1; a <= i + 1; ++a) {
+                    if (a < 0 || a >= H) continue;
+                    for (int64_t c = j - 1; c <= j + 1; ++c) {
+                        if (c < 0 || c >= W) continue;
+                        edge[o + a * W + c] = SUF(sh_uniform)(a, c, H, W, shadow + o, hit + o);
+                        settled[o + a * W + c] = SUF(sh_settled)(o + a * W + c, hit, dist_full, kept_full,
+                                                                 agree_full, edge, settle_distance, settle_frames);
+                    }
+                }
+            }
+            settled[o + rows[k]] = SUF(sh_settled)(o + rows[k], hit, dist_full, kept_full, agree_full, edge,
+                                                   settle_distance, settle_frames);
+        }
+    }
+}
+
+/* 1 when a[i] == b[i] for every i < n (torch.equal of two float tensors: NaN differs from everything, -0 equals
+   +0), stopping at the first block that differs (PixelCorrectShadows._may_skip: a G-buffer layer against the
+   previous frame's). */
+int SUF(shadow_equal)(const T_* restrict a, const T_* restrict b, int64_t n) {
+    for (int64_t i0 = 0; i0 < n; i0 += 1024) {
+        const int64_t i1 = i0 + 1024 < n ? i0 + 1024 : n;
+        int same = 1;
+        for (int64_t i = i0; i < i1; ++i) same &= a[i] == b[i];
+        if (!same) return 0;
+    }
+    return 1;
+}
+
+/* 1 when the n bytes at a and b are equal (shadow_equal of bool layers) */
+int SUF(shadow_same_bytes)(const void* a, const void* b, int64_t n) {
+    return __builtin_memcmp(a, b, (size_t)n) == 0;
 }
