@@ -347,10 +347,33 @@ def _camera_params(cam: Camera, ct: torch.dtype) -> torch.Tensor:
     ``view_from_world``, ``fx, fy, cx, cy, skew``, the jitter, the view direction (world) and the eye, in ``ct``."""
     k = cam.intrinsics.to(ct)
     b = k.shape[0]
+    axis_eye = _axis_and_eye(cam)
     return torch.cat((cam.view_from_world[:, :3, :].to(ct).reshape(b, 12), k[:, 0, 0:1], k[:, 1, 1:2], k[:, 0, 2:3],
-                      k[:, 1, 2:3], k[:, 0, 1:2], cam.jitter.to(ct).expand(b, 2),
-                      cam.world_from_view[:, :3, 2].to(ct).expand(b, 3),
-                      cam.position.to(ct).reshape(-1, 3).expand(b, 3)), 1).contiguous()
+                      k[:, 1, 2:3], k[:, 0, 1:2], cam.jitter.to(ct).expand(b, 2), axis_eye.to(ct).expand(b, 6)),
+                     1).contiguous()
+
+
+_AXIS_EYE: dict = {}  # view_from_world values -> _axis_and_eye (the light views of the last frames)
+AXIS_EYE_VIEWS = 8  # light views remembered (a scene has a few lights; each keeps its view while it stands still)
+
+
+def _axis_and_eye(cam: Camera) -> torch.Tensor:
+    """``(Bc, 6)`` float64: the camera's view direction in world (column 2 of ``world_from_view``) and its eye
+    (:attr:`Camera.position`), remembered per view for CPU cameras without gradient (a light keeps its view
+    over many frames while its map's jitter changes, and the inverse is a dozen small operations)."""
+    m = cam.view_from_world
+    if m.device.type != "cpu" or m.requires_grad:
+        wfv = cam.world_from_view
+        return torch.cat((wfv[:, :3, 2], wfv[:, :3, 3]), 1)
+    key = (m.dtype, tuple(m.shape), tuple(m.reshape(-1).tolist()))
+    got = _AXIS_EYE.get(key)
+    if got is None:
+        wfv = cam.world_from_view
+        got = torch.cat((wfv[:, :3, 2], wfv[:, :3, 3]), 1)
+        if len(_AXIS_EYE) >= AXIS_EYE_VIEWS:
+            _AXIS_EYE.pop(next(iter(_AXIS_EYE)))
+        _AXIS_EYE[key] = got
+    return got
 
 
 def _project(params: torch.Tensor, ortho: bool, p: torch.Tensor):
@@ -934,6 +957,7 @@ class PixelCorrectShadows(TemporalTechnique):
         self.settled: torch.Tensor | None = None
         self.tested: torch.Tensor | None = None
         self._edge_free: torch.Tensor | None = None  # _uniform of the output (the settled state's edge guard)
+        self._rows_buffer: torch.Tensor | None = None  # (B, H * W) int64 scratch of the settled path's pixel choice
         self.reused = 0
 
     def motion_factor(self, gbuffer: GBuffer) -> torch.Tensor:
@@ -1199,7 +1223,9 @@ class PixelCorrectShadows(TemporalTechnique):
             hit, settled = hit.contiguous(), self.settled.contiguous()
             phase, period = refresh_phase(h, w, s.refresh_fraction, device)
             todo = torch.empty_like(hit)
-            flat = torch.empty(b, h * w, dtype=torch.int64)
+            if self._rows_buffer is None or self._rows_buffer.shape != (b, h * w):
+                self._rows_buffer = torch.empty(b, h * w, dtype=torch.int64)  # kept: a fresh one faults its pages in
+            flat = self._rows_buffer
             counts_t, hits_t = torch.empty(b, dtype=torch.int64), torch.empty(b, dtype=torch.int64)
             kernels.shadow_settle_rows(hit, settled, phase, (-int(frame.index)) % period, todo, flat, counts_t, hits_t)
             counts = counts_t.tolist()
