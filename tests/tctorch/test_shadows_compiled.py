@@ -247,9 +247,14 @@ def test_roots_are_correctly_rounded():
     assert bool(((mid_lo <= x.double()) & (x.double() <= mid_hi)).all())
 
 
-def test_settled_static_frames_compiled_are_the_torch_path(_built, isa):
+def test_settled_static_frames_compiled_are_the_torch_path(_built, isa, monkeypatch):
     """PixelCorrectShadows over static frames (settled pixels, refresh, rule a and b): the same outputs, samples
-    and settled state with the compiled test and selection as with the torch path, frame by frame."""
+    and settled state with the compiled test, selection and settled update as with the torch path, frame by
+    frame."""
+    calls = []
+    for name in ("shadow_settle_rows", "shadow_settle_update"):
+        real = getattr(kernels, name)
+        monkeypatch.setattr(kernels, name, lambda *a, _real=real, _name=name: calls.append(_name) or _real(*a))
     gb, _ = settled_floor(map_jitter(1), h=10, w=12, dtype=torch.float32)
     runs = []
     for native_on in (False, True):
@@ -268,6 +273,7 @@ def test_settled_static_frames_compiled_are_the_torch_path(_built, isa):
         for a, b in zip(fa, fb, strict=True):
             assert (a is None and b is None) or (isinstance(a, int) and a == b) or _same(a, b)
     assert runs[1][-1][-1] > 0 and runs[1][-1][6] is not None  # later frames kept settled pixels untested
+    assert calls.count("shadow_settle_rows") == 8 and calls.count("shadow_settle_update") >= 4  # frames 1-8
 
 
 def test_settled_batch_of_two_compiled_is_the_torch_path(_built):
@@ -275,15 +281,14 @@ def test_settled_batch_of_two_compiled_is_the_torch_path(_built):
     gb1, _ = settled_floor(map_jitter(1), h=8, w=10, dtype=torch.float64)
     gb2, _ = settled_floor(map_jitter(2), h=8, w=10, seed=3, dtype=torch.float64)
     gb = floor_gbuffer(torch.cat([gb1.position, gb2.position]), torch.cat([gb1.geometric_normal, gb2.geometric_normal]))
-    runs = []
-    for native_on in (False, True):
-        old = kernels.set_enabled(native_on)
-        try:
-            outs, pcs = run_static(gb, [map_jitter(k) for k in range(8)], settle_frames=2)
-            runs.append((outs, pcs.sample, pcs.agree, pcs.settled, pcs.reused))
-        finally:
-            kernels.set_enabled(old)
-    (oa, *sa), (ob, *sb) = runs
-    assert all(torch.equal(a, b) for a, b in zip(oa, ob, strict=True))
-    assert all(torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b for a, b in zip(sa, sb, strict=True))
-    assert sa[-1] > 0
+    counts = []
+
+    def run():
+        outs, pcs = run_static(gb, [map_jitter(k) for k in range(8)], settle_frames=2)
+        counts.append(pcs.tested.sum((1, 2, 3)).tolist())
+        return outs + [pcs.sample, pcs.agree, pcs.settled, pcs.reused]
+
+    ref = _torch_path(run)
+    got = run()
+    assert all(torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b for a, b in zip(got, ref, strict=True))
+    assert got[-1] > 0 and counts[0] == counts[1] and counts[0][0] != counts[0][1]
