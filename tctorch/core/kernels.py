@@ -1,5 +1,7 @@
 """Optional native CPU kernels for :mod:`tctorch.core.reproject` (taps + fetch in one pass each),
-the nearest-sample selection of :class:`tctorch.techniques.shadows.PixelCorrectShadows`, the joint
+the shadow-map test of :mod:`tctorch.techniques.shadows` (:func:`shadow_test`), the nearest-sample selection
+and the settled-pixel passes of its ``PixelCorrectShadows`` (:func:`shadow_nearest`, :func:`shadow_settle_rows`,
+:func:`shadow_settle_update`, :func:`shadow_equal`), the joint
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
 loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
 csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter

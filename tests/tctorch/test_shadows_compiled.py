@@ -292,3 +292,41 @@ def test_settled_batch_of_two_compiled_is_the_torch_path(_built):
     got = run()
     assert all(torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b for a, b in zip(got, ref, strict=True))
     assert got[-1] > 0 and counts[0] == counts[1] and counts[0][0] != counts[0][1]
+
+
+def test_axis_and_eye_are_the_inverse_view_for_every_view():
+    """The remembered light axis and eye are columns 2 and 3 of ``world_from_view`` of each camera (first
+    calls, remembered calls, more views than are remembered, a batch of two)."""
+    cams = [_light(kind, b, torch.float32, seed=k).camera for k, (kind, b) in
+            enumerate([("directional", 1), ("spot", 2), ("frustum", 1)])]
+    cams += [c.with_jitter((0.1 * k, -0.2)) for k, c in enumerate(cams)]  # the same views, other jitters
+    moved = [Camera.from_fov(60.0, 8, 8, look_at((float(k), 5.0, 1.0), (0.0, 0.0, 0.0))) for k in range(12)]
+    for cam in cams + moved + cams:
+        wfv = cam.world_from_view
+        assert torch.equal(shadows._axis_and_eye(cam), torch.cat((wfv[:, :3, 2], wfv[:, :3, 3]), 1))
+    assert len(shadows._AXIS_EYE) <= shadows.AXIS_EYE_VIEWS
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bool, torch.uint8])
+def test_compiled_equal_is_torch_equal(_built, dtype):
+    """``kernels.shadow_equal`` (the static check's layer comparison) against ``torch.equal``: equal tensors,
+    one element changed (first, last, beyond a block), NaN (never equal) and signed zeros (equal floats)."""
+    g = torch.Generator().manual_seed(4)
+    a = (torch.rand(2, 3, 50, 41, generator=g) * 3).to(dtype)
+    cases = []
+    for k in (0, 1500, a.numel() - 1):
+        b = a.clone()
+        b.view(-1)[k] = (b.view(-1)[k] == 0).to(dtype) if dtype == torch.bool else b.view(-1)[k] + 1
+        cases.append((a, b))
+    cases.append((a, a.clone()))
+    if dtype.is_floating_point:
+        z = a.clone()
+        z.view(-1)[7] = 0.0
+        nz = z.clone()
+        nz.view(-1)[7] = -0.0
+        nan = a.clone()
+        nan.view(-1)[9] = math.nan
+        cases += [(z, nz), (nan, nan.clone())]
+    for x, y in cases:
+        assert shadows._equal(x, y) == torch.equal(x, y)
+    assert shadows._equal(a, a.clone()) and not shadows._equal(*cases[1])

@@ -1,4 +1,9 @@
-/* The selection of PixelCorrectShadows' update="nearest" (tctorch/techniques/shadows.py,
+/* The shadow kernels of tctorch/techniques/shadows.py, included by reproject.h once per float type (its
+   macros): shadow_nearest (below), shadow_test (the shadow-map test of one map), shadow_settle_rows /
+   shadow_settle_update (the settled path around the test) and shadow_equal / shadow_same_bytes (the static
+   check's comparison of G-buffer layers).
+
+   The selection of PixelCorrectShadows' update="nearest" (tctorch/techniques/shadows.py,
    PixelCorrectShadows._nearest), one pass over the pixels instead of ~30 tensor passes; included by
    reproject.h once per float type (its macros). The torch code is the reference: this follows it
    operation by operation, in the same float type and order (no FMA contraction), so the results
