@@ -48,7 +48,8 @@ __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctor
 __all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region", "tssao_filter_radius",
             "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
-__all__ += ["ss_reconstruct", "ss_chain", "ss_repair", "ss_update", "ss_allowed"]  # tctorch.techniques.supersample
+__all__ += ["ss_reconstruct", "ss_chain", "ss_chain_taps", "ss_repair", "ss_update",
+            "ss_allowed"]  # tctorch.techniques.supersample
 
 
 def _args_struct(ctype):
@@ -124,6 +125,7 @@ def _signatures() -> dict:
         sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
+        sig["ss_chain_taps_" + suf] = ([ap, ap, i32] + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
         sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
@@ -761,6 +763,39 @@ def ss_chain(taps, taps_b, coords, jitter, limits, edge: float, disp, reach, mot
          u8(tvalid), address(ib), address(wb), u8(vb), address(coords), float(jitter[0]), float(jitter[1]),
          float(limits[0]), float(limits[1]), float(edge), address(disp), u8(reach), address(motion), u8(hit),
          float(chain_min), address(disp_out), u8(reach_out), u8(intact), u8(valid_out))
+
+
+def ss_chain_taps(current, previous, s, current_bg, previous_bg, s_bg, jitter, limits, edge: float | None, disp,
+                  reach, motion, hit, chain_min: float, disp_out, reach_out, intact, valid_out) -> None:
+    """The whole chain step of ``tctorch.techniques.supersample.AmortizedSupersampler._chain``, its taps
+    included (``ss_chain_taps`` in csrc/supersample_body.h): :func:`ss_chain` on the taps of ``current``
+    into ``previous`` (GBuffers of ``(B, ., H, W)``, ``current.motion`` the motion the taps follow) under
+    ``s`` (a ``tctorch.core.reproject.ReprojectSettings`` without the outside test) at the pixels where
+    ``hit`` (B, 1, H, W) bool, else those of ``current_bg`` into ``previous_bg`` under ``s_bg`` (None: the
+    first set everywhere), computed chunk by chunk inside the pass and never written out: the taps of
+    ``reprojection_taps`` (non-identity, not a static frame pair: the caller decides), bit for bit.
+    ``edge`` None: no outside test, else ``-edge <= coords + jitter <= limits + edge`` of the taps'
+    coordinates (``jitter``, ``limits``: (x, y) pixels). The other arguments as :func:`ss_chain`; floats of
+    the geometry dtype of ``motion`` (float32 / float64), all contiguous on the CPU."""
+    b, _, h, w = motion.shape
+    dt = motion.dtype
+    _, ph, pw = previous.shape
+
+    def args(cur, prev, st):
+        return reprojection_args(lambda name: kernel_layer(getattr(cur, name), dt),
+                                 lambda name: kernel_layer(getattr(prev, name), dt), st, (ph, pw))
+
+    a, keep = args(current, previous, s)
+    a_bg, keep_bg = (None, None) if current_bg is None else args(current_bg, previous_bg, s_bg)
+
+    def u8(t):
+        return address(t.view(torch.uint8))
+
+    _run(_LIBRARY.function("ss_chain_taps_" + _suffix(dt)), b * h, ctypes.byref(a),
+         None if a_bg is None else ctypes.byref(a_bg), int(edge is not None), float(jitter[0]), float(jitter[1]),
+         float(limits[0]), float(limits[1]), 0.0 if edge is None else float(edge), address(disp), u8(reach),
+         address(motion), u8(hit), float(chain_min), address(disp_out), u8(reach_out), u8(intact), u8(valid_out))
+    del keep, keep_bg
 
 
 def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:

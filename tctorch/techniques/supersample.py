@@ -106,7 +106,11 @@ from ..core.checks import check_bool, check_finite_sample, check_float, check_in
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
-from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+
+# the fused chain (AmortizedSupersampler._chain_fused) computes its taps itself: it checks their layers and
+# counts its sets (_TAP_SETS, tap_sets_computed) as reprojection_taps does
+from ..core.reproject import _TAP_SETS, ReprojectionTaps, ReprojectSettings, fetch, is_static, reprojection_taps
+from ..core.reproject import _check_inputs as _check_taps_inputs
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -224,6 +228,12 @@ def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -
     for x, y in ((a.index, b.index), (a.weight, b.weight), (a.valid, b.valid)):
         torch.where(pick, x, y, out=x)
     return a
+
+
+def _count_tap_sets(n: int) -> None:
+    """Count ``n`` sets of taps computed outside :func:`~tctorch.core.reproject.reprojection_taps` (in
+    :func:`~tctorch.core.reproject.tap_sets_computed`, which the frame pipeline's records read)."""
+    _TAP_SETS[0] += n
 
 
 def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
@@ -576,16 +586,18 @@ class AmortizedSupersampler(TemporalTechnique):
         motion = g.motion.to(self.dtype)
         shifted = motion + (jitter - self._prev_jitter).view(1, 2, 1, 1)
         rs = self.settings.reproject
-        taps = reprojection_taps(replace(g, motion=shifted), prev, replace(rs, outside=False))
-        taps_bg = None
+        sets = [(replace(g, motion=shifted), prev, replace(rs, outside=False))]
         if self.settings.background_history and not bool(g.hit.all()):
             # background pixels chain over background taps with the G-buffer's motion there: the
             # id codes (-1 at background) are the only test, the depth of both is +inf
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
                                       background=False, occluder_weight=1.0)
-            cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
-            prev_bg = GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32))
-            taps_bg = reprojection_taps(cur, prev_bg, bg_rs)
+            sets.append((GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32)),
+                         GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32)), bg_rs))
+        if self._fuse_taps(sets, shifted, g.hit):
+            return self._chain_fused(sets, prev.shape, g.hit, ids, motion)
+        taps = reprojection_taps(*sets[0])
+        taps_bg = reprojection_taps(*sets[1]) if len(sets) > 1 else None
         two = taps_bg is not None and not (taps.identity or taps_bg.identity)
         if not taps.identity and (taps_bg is None or two) and taps.coords.dtype == self.dtype \
                 and self._compiled(motion, g.hit, taps.weight, None if taps_bg is None else taps_bg.weight):
@@ -616,6 +628,45 @@ class AmortizedSupersampler(TemporalTechnique):
         disp += motion[:, None]
         disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
+        if not bool(ok.all()):
+            self._repair(disp, ok, ids, motion)
+        return valid
+
+    def _fuse_taps(self, sets: list, shifted: torch.Tensor, hit: torch.Tensor) -> bool:
+        """True when the chain's taps are computed inside its compiled pass (:meth:`_chain_fused`): the
+        compiled passes compute this update, the taps kernel would compute every set (``sets``: the
+        ``(current, previous, settings)`` of :func:`tctorch.core.reproject.reprojection_taps`), and the frame
+        pair moves (``shifted`` (B, 2, H, W), the taps' motion: a static pair has the identity taps, which the
+        chain takes from :func:`~tctorch.core.reproject.reprojection_taps`). The sets' layers are checked as
+        ``reprojection_taps`` checks them (the same errors)."""
+        b, _, h, w = self.shape
+        for cur, prev, st in sets:
+            _check_taps_inputs(cur, prev, st)
+        _, ph, pw = sets[0][1].shape
+        layers = [t for cur, prev, _ in sets for gb in (cur, prev) for _, t in gb.items()]
+        if not (self._compiled(shifted, hit) and kernels.size_ok(ph * pw) and kernels.usable(*layers)):
+            return False
+        return not ((ph, pw) == (h, w) and is_static(shifted))
+
+    def _chain_fused(self, sets: list, prev_shape: tuple, hit: torch.Tensor, ids: torch.Tensor,
+                     motion: torch.Tensor) -> torch.Tensor:
+        """:meth:`_chain` in one compiled pass, its taps included (:func:`tctorch.core.kernels.ss_chain_taps`:
+        each pixel's taps, of the hit set at hits and of the background set elsewhere, computed and used
+        chunk by chunk, never written out; then the outside test, the fetch and the normalisation), into the
+        other of two state buffers; then the repair. ``sets`` as :meth:`_fuse_taps`; the values of the
+        taps path, bit for bit."""
+        b, _, h, w = self.shape
+        _, ph, pw = prev_shape
+        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
+        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
+        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+        bg = sets[1] if len(sets) > 1 else (None, None, None)
+        edge = EDGE_SLACK if self.settings.reproject.outside else None
+        kernels.ss_chain_taps(*sets[0], *bg, self._prev_jitter.tolist(), (pw, ph), edge, self._disp, self._reach,
+                              motion.contiguous(), hit.contiguous(), CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
+        _count_tap_sets(len(sets))
+        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+        self._disp, self._reach, self._intact = disp, ok, intact
         if not bool(ok.all()):
             self._repair(disp, ok, ids, motion)
         return valid

@@ -129,18 +129,67 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
     }
 }
 
+/* The end of the chain step at one buffer (plane bj = b 4 + j) over a chunk of n pixels (p0 the first): with
+   the fetched gx, gy (displacement) and gr (reach) and as the torch code does,
+     wsum  = tv ? gr : 0,  ok = (wsum >= chain_min) & va,
+     disp' = ok ? (tv ? g : 0) / wsum + motion : 0,  reach' = ok,  intact = ok & hit. */
+static inline __attribute__((always_inline)) void SUF(ss_chain_finish)(
+    int n, int64_t bj, int64_t p0, int64_t HW, const uint8_t* restrict tv, const uint8_t* restrict va,
+    const uint8_t* restrict hi, T_ chain_min, const T_* restrict gx, const T_* restrict gy, const T_* restrict gr,
+    const T_* restrict mx, const T_* restrict my, T_* restrict disp_out, uint8_t* restrict reach_out,
+    uint8_t* restrict intact) {
+    const T_ zero = 0, one = 1;
+    T_ *restrict ox = disp_out + bj * 2 * HW + p0, *restrict oy = ox + HW;
+    uint8_t *restrict ro = reach_out + bj * HW + p0, *restrict it = intact + bj * HW + p0;
+    for (int i = 0; i < n; ++i) {
+        const T_ wsum = tv[i] ? gr[i] : zero;
+        const int ok = (wsum >= chain_min) & va[i];
+        const T_ d = ok ? wsum : one;
+        const T_ fx = tv[i] ? gx[i] : zero, fy = tv[i] ? gy[i] : zero;
+        ox[i] = ok ? fx / d + mx[i] : zero;
+        oy[i] = ok ? fy / d + my[i] : zero;
+        ro[i] = (uint8_t)ok;
+        it[i] = (uint8_t)(ok & hi[i]);
+    }
+}
+
+/* The chain's fetch and normalisation over one chunk of n pixels (p0 the first, in batch element b): the
+   taps of each pixel q[k] (int32 into an (H, W) plane), ws[k] (k < K), their tvalid tv and the valid va
+   (tvalid and the outside test); every buffer j's displacement and reachability read through the taps
+   (tctorch.core.reproject.fetch of the packed (disp * reach, reach) planes, the sums over the taps in their
+   order), then SUF(ss_chain_finish). */
+static inline __attribute__((always_inline)) void SUF(ss_chain_fetch)(
+    int n, int K, int64_t b, int64_t p0, int64_t HW, const int32_t* const q[4], const T_* const ws[4],
+    const uint8_t* restrict tv, const uint8_t* restrict va, const uint8_t* restrict hi, T_ chain_min,
+    const T_* restrict disp, const uint8_t* restrict reach, const T_* restrict motion, T_* restrict disp_out,
+    uint8_t* restrict reach_out, uint8_t* restrict intact, T_* restrict gx, T_* restrict gy, T_* restrict gr) {
+    const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
+    for (int64_t j = 0; j < 4; ++j) {
+        const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+        const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
+        for (int k = 0; k < K; ++k) {
+            const T_* restrict wt = ws[k];
+            const int32_t* restrict qk = q[k];
+            for (int i = 0; i < n; ++i) {
+                const T_ rr = (T_)rj[qk[i]], w = wt[i];
+                const T_ vx = (dx[qk[i]] * rr) * w, vy = (dy[qk[i]] * rr) * w, vr = rr * w;
+                gx[i] = k == 0 ? vx : gx[i] + vx;
+                gy[i] = k == 0 ? vy : gy[i] + vy;
+                gr[i] = k == 0 ? vr : gr[i] + vr;
+            }
+        }
+        SUF(ss_chain_finish)(n, b * 4 + j, p0, HW, tv, va, hi, chain_min, gx, gy, gr, mx, my, disp_out, reach_out,
+                             intact);
+    }
+}
+
 /* The chain step of AmortizedSupersampler._chain after the taps. The taps of each pixel: set a (index
    (B, K, H, W) int64 into a (H, W) plane, weight (B, K, H, W), tvalid (B, H, W) uint8) where hit, else
    set b (index_b, weight_b, tvalid_b; NULL: set a everywhere), as _select_taps picks them; valid = their
    tvalid and, with coords (B, 2, H, W) the taps' coordinates of set a (NULL: no test), the outside test
-   lo <= coords + (jx, jy) <= (limx, limy) in both components. Then every buffer j's displacement and
-   reachability read through the taps (tctorch.core.reproject.fetch of the packed (disp * reach, reach)
-   planes, the sums over the taps in their order, 0 where tvalid is 0), and as the torch code does,
-     wsum  = the fetched reach,  ok = (wsum >= chain_min) & valid,
-     disp' = ok ? fetched disp / wsum + motion : 0,  reach' = ok,  intact = ok & hit;
-   disp (B, 4, 2, H, W) and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), hit
-   (B, H, W) uint8; writes disp_out, reach_out, intact (not the inputs) and valid_out (B, H, W) uint8,
-   rows [r0, r1) of the B H rows. */
+   lo <= coords + (jx, jy) <= (limx, limy) in both components. Then SUF(ss_chain_fetch): disp (B, 4, 2, H, W)
+   and reach (B, 4, H, W) uint8 the previous state, motion (B, 2, H, W), hit (B, H, W) uint8; writes
+   disp_out, reach_out, intact (not the inputs) and valid_out (B, H, W) uint8, rows [r0, r1) of the B H rows. */
 void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* restrict index,
                    const T_* restrict weight, const uint8_t* restrict tvalid, const int64_t* restrict index_b,
                    const T_* restrict weight_b, const uint8_t* restrict tvalid_b, const T_* restrict coords,
@@ -150,13 +199,15 @@ void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* re
                    uint8_t* restrict reach_out, uint8_t* restrict intact, uint8_t* restrict valid_out, int64_t r0,
                    int64_t r1) {
     const int64_t HW = H * W;
-    const T_ chain_min = (T_)chain_min_d, zero = 0, one = 1;
+    const T_ chain_min = (T_)chain_min_d;
     const T_ jx = (T_)jx_d, jy = (T_)jy_d, lo = -(T_)edge_d, limx = (T_)limx_d + (T_)edge_d,
              limy = (T_)limy_d + (T_)edge_d;
     (void)B;
     int32_t q[4][SS_CHUNK];
     T_ ws[4][SS_CHUNK], gx[SS_CHUNK], gy[SS_CHUNK], gr[SS_CHUNK];
     uint8_t tv[SS_CHUNK], va[SS_CHUNK];
+    const int32_t* const qp[4] = {q[0], q[1], q[2], q[3]};
+    const T_* const wp[4] = {ws[0], ws[1], ws[2], ws[3]};
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, y = r % H;
         for (int64_t x0 = 0; x0 < W; x0 += SS_CHUNK) {
@@ -191,34 +242,136 @@ void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* re
                 for (int i = 0; i < n; ++i) va[i] = tv[i];
             uint8_t* restrict vo = valid_out + b * HW + p0;
             for (int i = 0; i < n; ++i) vo[i] = va[i];
-            const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
-            for (int64_t j = 0; j < 4; ++j) {
-                const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
-                const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
-                for (int k = 0; k < K; ++k) {
-                    const T_* restrict wt = ws[k];
-                    const int32_t* restrict qk = q[k];
-                    for (int i = 0; i < n; ++i) {
-                        const T_ rr = (T_)rj[qk[i]], w = wt[i];
-                        const T_ vx = (dx[qk[i]] * rr) * w, vy = (dy[qk[i]] * rr) * w, vr = rr * w;
-                        gx[i] = k == 0 ? vx : gx[i] + vx;
-                        gy[i] = k == 0 ? vy : gy[i] + vy;
-                        gr[i] = k == 0 ? vr : gr[i] + vr;
-                    }
-                }
-                T_ *restrict ox = disp_out + (b * 4 + j) * 2 * HW + p0, *restrict oy = ox + HW;
-                uint8_t *restrict ro = reach_out + (b * 4 + j) * HW + p0, *restrict it = intact + (b * 4 + j) * HW + p0;
+            SUF(ss_chain_fetch)(n, (int)K, b, p0, HW, qp, wp, tv, va, hi, chain_min, disp, reach, motion, disp_out,
+                                reach_out, intact, gx, gy, gr);
+        }
+    }
+}
+
+/* out[t] = (T_)p[q[t]] for a uint8 plane p, through the windows of SUF(win_prepare) (reproject_body.h): a
+   group of taps within a window is read with two 8-byte loads widened and permuted (AVX2), else byte by
+   byte; the same values either way */
+static inline void SUF(ss_take_u8)(const uint8_t* restrict p, const int32_t* restrict q, const SUF(Win)* restrict w,
+                                   int n, T_* restrict out) {
+    int t = 0;
+#if FASTWIN_ == 8
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        if (w->fit[g]) {
+            const uint8_t* pb = p + w->base[g];
+            const __m256i rel = _mm256_sub_epi32(_mm256_loadu_si256((const __m256i*)(q + t)),
+                                                 _mm256_set1_epi32(w->base[g]));
+            const __m256i lo = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i*)pb));
+            const __m256i hi = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i*)(pb + 8)));
+            const __m256 vl = _mm256_cvtepi32_ps(_mm256_permutevar8x32_epi32(lo, rel));
+            const __m256 vh = _mm256_cvtepi32_ps(_mm256_permutevar8x32_epi32(hi, rel));
+            _mm256_storeu_ps(out + t, _mm256_blendv_ps(vl, vh, _mm256_castsi256_ps(
+                                                           _mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)))));
+        } else
+            for (int u = t; u < t + WG; ++u) out[u] = (T_)p[q[u]];
+    }
+#else
+    (void)w;
+#endif
+    for (; t < n; ++t) out[t] = (T_)p[q[t]];
+}
+
+/* SUF(ss_chain_fetch) over a chunk of CH (or fewer) pixels of the taps of SUF(chunk_taps) (each index into
+   an (H, W) plane), the planes read through windows (SUF(take)): the same sums in the same order. */
+static inline __attribute__((always_inline)) void SUF(ss_chain_fetch_win)(
+    int n, int K, int64_t b, int64_t p0, int64_t HW, const SUF(Chunk)* restrict c, const uint8_t* restrict tv,
+    const uint8_t* restrict va, const uint8_t* restrict hi, T_ chain_min, const T_* restrict disp,
+    const uint8_t* restrict reach, const T_* restrict motion, T_* restrict disp_out, uint8_t* restrict reach_out,
+    uint8_t* restrict intact) {
+    const T_ *restrict mx = motion + b * 2 * HW + p0, *restrict my = mx + HW;
+    SUF(Win) win[4];
+    for (int k = 0; k < K; ++k) SUF(win_prepare)(c->q[k], n, HW, &win[k]);
+    T_ gx[CH], gy[CH], gr[CH], tx[CH], ty[CH], tr[CH];
+    for (int64_t j = 0; j < 4; ++j) {
+        const T_ *restrict dx = disp + (b * 4 + j) * 2 * HW, *restrict dy = dx + HW;
+        const uint8_t* restrict rj = reach + (b * 4 + j) * HW;
+        for (int k = 0; k < K; ++k) {
+            const T_* restrict wt = c->w[k];
+            SUF(take)(dx, c->q[k], &win[k], n, tx);
+            SUF(take)(dy, c->q[k], &win[k], n, ty);
+            SUF(ss_take_u8)(rj, c->q[k], &win[k], n, tr);
+            if (k == 0)
                 for (int i = 0; i < n; ++i) {
-                    const T_ wsum = tv[i] ? gr[i] : zero;
-                    const int ok = (wsum >= chain_min) & va[i];
-                    const T_ d = ok ? wsum : one;
-                    const T_ fx = tv[i] ? gx[i] : zero, fy = tv[i] ? gy[i] : zero;
-                    ox[i] = ok ? fx / d + mx[i] : zero;
-                    oy[i] = ok ? fy / d + my[i] : zero;
-                    ro[i] = (uint8_t)ok;
-                    it[i] = (uint8_t)(ok & hi[i]);
+                    const T_ rr = tr[i], w = wt[i];
+                    gx[i] = (tx[i] * rr) * w;
+                    gy[i] = (ty[i] * rr) * w;
+                    gr[i] = rr * w;
+                }
+            else
+                for (int i = 0; i < n; ++i) {
+                    const T_ rr = tr[i], w = wt[i];
+                    gx[i] = gx[i] + (tx[i] * rr) * w;
+                    gy[i] = gy[i] + (ty[i] * rr) * w;
+                    gr[i] = gr[i] + rr * w;
+                }
+        }
+        SUF(ss_chain_finish)(n, b * 4 + j, p0, HW, tv, va, hi, chain_min, gx, gy, gr, mx, my, disp_out, reach_out,
+                             intact);
+    }
+}
+
+/* The whole chain step of AmortizedSupersampler._chain, its taps included: per chunk of CH pixels of a row
+   the taps are computed here (SUF(chunk_taps) of reproject_body.h, the kernel of
+   tctorch.core.reproject.reprojection_taps: the same taps, bit for bit) and used at once, so that no index
+   or weight plane is written or read back. ta: the taps' arguments of the hit pixels; tb: the background
+   pixels' (NULL: ta's everywhere; both non-identity, the same K, the same motion, so the same coordinates).
+   A chunk computes only the sets its pixels use. Then as SUF(ss_chain): the outside test (outside != 0) of
+   the coordinates, and SUF(ss_chain_fetch); the same arguments after those of the taps, rows [r0, r1). */
+void SUF(ss_chain_taps)(const SUF(Args)* ta_in, const SUF(Args)* tb_in, int32_t outside, double jx_d, double jy_d,
+                        double limx_d, double limy_d, double edge_d, const T_* restrict disp,
+                        const uint8_t* restrict reach, const T_* restrict motion, const uint8_t* restrict hit,
+                        double chain_min_d, T_* restrict disp_out, uint8_t* restrict reach_out,
+                        uint8_t* restrict intact, uint8_t* restrict valid_out, int64_t r0, int64_t r1) {
+    const SUF(Args) la = *ta_in, lb = tb_in ? *tb_in : *ta_in;
+    const SUF(Args)* a = &la;
+    const SUF(Args)* bg = tb_in ? &lb : NULL;
+    const int64_t H = a->H, W = a->W, HW = H * W;
+    const int K = (int)a->K;
+    const T_ chain_min = (T_)chain_min_d;
+    const T_ jx = (T_)jx_d, jy = (T_)jy_d, lo = -(T_)edge_d, limx = (T_)limx_d + (T_)edge_d,
+             limy = (T_)limy_d + (T_)edge_d;
+    SUF(Chunk) ca, cb;
+    uint8_t tv[CH], va[CH];
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, i = r % H;
+        for (int64_t j0 = 0; j0 < W; j0 += CH) {
+            const int n = (int)(W - j0 < CH ? W - j0 : CH);
+            const int64_t p0 = i * W + j0;
+            const uint8_t* restrict hi = hit + b * HW + p0;
+            int hits = 0;
+            for (int t = 0; t < n; ++t) hits += hi[t] != 0;
+            /* the set of the hit pixels, and the background pixels' where some pixel is background */
+            SUF(Chunk)* c = &ca;
+            if (!bg || hits > 0) SUF(chunk_taps)(a, b, i, j0, n, &ca);
+            if (bg && hits < n) {
+                SUF(chunk_taps)(bg, b, i, j0, n, &cb);
+                if (hits == 0) c = &cb;
+                else {
+                    for (int k = 0; k < K; ++k)
+                        for (int t = 0; t < n; ++t) {
+                            ca.q[k][t] = hi[t] ? ca.q[k][t] : cb.q[k][t];
+                            ca.w[k][t] = hi[t] ? ca.w[k][t] : cb.w[k][t];
+                        }
+                    for (int t = 0; t < n; ++t) ca.v[t] = hi[t] ? ca.v[t] : cb.v[t];
                 }
             }
+            for (int t = 0; t < n; ++t) tv[t] = (uint8_t)(c->v[t] != 0);
+            if (outside)
+                for (int t = 0; t < n; ++t) {
+                    const T_ qx = c->qx[t] + jx, qy = c->qy[t] + jy;
+                    va[t] = (uint8_t)(tv[t] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
+                }
+            else
+                for (int t = 0; t < n; ++t) va[t] = tv[t];
+            uint8_t* restrict vo = valid_out + b * HW + p0;
+            for (int t = 0; t < n; ++t) vo[t] = va[t];
+            SUF(ss_chain_fetch_win)(n, K, b, p0, HW, c, tv, va, hi, chain_min, disp, reach, motion, disp_out,
+                                    reach_out, intact);
         }
     }
 }
