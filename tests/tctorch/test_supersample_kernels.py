@@ -115,15 +115,15 @@ def test_sequence_compiled_is_the_torch_path(isa, dtype, case, monkeypatch):
         return a
 
     monkeypatch.setattr(AmortizedSupersampler, "_allowed_codes", allowed)
-    real_chain = AmortizedSupersampler._chain_compiled
+    real_chain = AmortizedSupersampler._chain_fused  # the chain step with its taps (kernels.ss_chain_taps)
 
-    def chain(self, taps, taps_bg, *a):
-        seen["two sets"] = seen.get("two sets", 0) + (taps_bg is not None)
-        return real_chain(self, taps, taps_bg, *a)
+    def chain(self, sets, *a):
+        seen["two sets"] = seen.get("two sets", 0) + (len(sets) == 2)
+        return real_chain(self, sets, *a)
 
-    monkeypatch.setattr(AmortizedSupersampler, "_chain_compiled", chain)
+    monkeypatch.setattr(AmortizedSupersampler, "_chain_fused", chain)
     ref, ref_buf = _run(seq, False, dtype)
-    calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain"), _spy(monkeypatch, "ss_repair")
+    calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain_taps"), _spy(monkeypatch, "ss_repair")
     got, got_buf = _run(seq, True, dtype, probe)
     assert len(calls) == 2 * FRAMES and len(chain) == FRAMES - 1  # both reconstructions, every chain step
     assert len(repair) > 0
@@ -206,8 +206,9 @@ def test_fallbacks_to_torch(monkeypatch):
     a tensor recording a gradient sends the reconstruction to the torch path too."""
     seq = _sequence(1, 1, torch.float64)
     calls, chain, repair = _spy(monkeypatch), _spy(monkeypatch, "ss_chain"), _spy(monkeypatch, "ss_repair")
+    fused = _spy(monkeypatch, "ss_chain_taps")
     _run(seq[:3], False, torch.float64)
-    assert not calls and not chain and not repair
+    assert not calls and not chain and not repair and not fused
     ss, allowed, free = _state(torch.float64, 7, d=2)
     assert ss._compiled(allowed, free)
     with torch.enable_grad():
