@@ -19,6 +19,25 @@
 #define SS_CHUNK 512 /* pixels per chunk of a row: long runs of each plane's reads, the arrays in L1 / L2 */
 #endif
 
+/* dst[0 .. n-1] = src[..]: an output written once and read by a later pass, larger than the caches at the
+   sizes where it matters, so (float32, AVX2 / AVX-512) an aligned run of whole vectors goes out with
+   streaming stores (no read for ownership); else plain stores. The passes that use it end with a fence. */
+static inline void SUF(ss_stream)(T_* restrict dst, const T_* restrict src, int n) {
+#if FASTWIN_
+    if (((uintptr_t)dst & 31) == 0 && (n & 7) == 0) {
+        for (int t = 0; t < n; t += 8) _mm256_stream_ps(dst + t, _mm256_loadu_ps(src + t));
+        return;
+    }
+#endif
+    for (int t = 0; t < n; ++t) dst[t] = src[t];
+}
+
+static inline void SUF(ss_fence)(void) {
+#if FASTWIN_
+    _mm_sfence();
+#endif
+}
+
 /* One target over one chunk of n pixels (p0 the first, in batch element b) from the K buffers: the loops
    are short and simple so that they vectorize (K and one_code are constants where this is inlined). */
 static inline __attribute__((always_inline)) void SUF(ss_chunk)(
@@ -28,7 +47,7 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     const T_* restrict disp, const uint8_t* restrict reach, const uint8_t* restrict free_,
     const T_* restrict allowed, const T_* restrict off, const int64_t* restrict buf, T_* restrict out,
     uint8_t* restrict valid, int32_t (*restrict e)[SS_CHUNK], T_ (*restrict wk)[SS_CHUNK], T_* restrict div,
-    T_* restrict hitf) {
+    T_* restrict hitf, T_* restrict res) {
     const T_ half = (T_)0.5, one = (T_)1;
     const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
     for (int k = 0; k < K; ++k) {
@@ -79,8 +98,9 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
         for (int i = 0; i < n; ++i) {
             T_ num = f[e[0][i]] * wk[0][i];
             for (int k = 1; k < K; ++k) num = num + f[e[k][i]] * wk[k][i];
-            oc[i] = (num / div[i]) * hitf[i];
+            res[i] = (num / div[i]) * hitf[i];
         }
+        SUF(ss_stream)(oc, res, n);
     }
 }
 
@@ -102,7 +122,7 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
     const T_ min_w = (T_)min_w_d, unwritten = (T_)unwritten_d;
     const T_ lox = (T_)-1, hix = (T_)W, hiy = (T_)H;
     int32_t e[4][SS_CHUNK];
-    T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK];
+    T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK], res[SS_CHUNK];
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, y = r % H;
         const int32_t base0 = (int32_t)(b * 4) * planestep + pw + 1; /* + buffer * planestep + cell_y * pw + cell_x */
@@ -114,7 +134,7 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
 #define SS_CHUNK_CALL(k_, one_)                                                                                 \
     SUF(ss_chunk)(k_, one_, n, b, p0, HW, D, pw, base0, planestep, tgt[2 * t], tgt[2 * t + 1], lox, hix, hiy,  \
                   min_w, unwritten, NC, fstride, ostride, fields, codes, centres, disp, reach, free_, allowed, \
-                  off, buf, out + o, valid + o, e, wk, div, hitf)
+                  off, buf, out + o, valid + o, e, wk, div, hitf, res)
 #define SS_CHUNK_K(k_) (D == 1 ? SS_CHUNK_CALL(k_, 1) : SS_CHUNK_CALL(k_, 0))
                 switch (K) {
                     case 4: SS_CHUNK_K(4); break;
@@ -127,6 +147,7 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
             }
         }
     }
+    SUF(ss_fence)();
 }
 
 /* The end of the chain step at one buffer (plane bj = b 4 + j) over a chunk of n pixels (p0 the first): with
@@ -139,7 +160,7 @@ static inline __attribute__((always_inline)) void SUF(ss_chain_finish)(
     const T_* restrict mx, const T_* restrict my, T_* restrict disp_out, uint8_t* restrict reach_out,
     uint8_t* restrict intact) {
     const T_ zero = 0, one = 1;
-    T_ *restrict ox = disp_out + bj * 2 * HW + p0, *restrict oy = ox + HW;
+    T_ ox[SS_CHUNK], oy[SS_CHUNK];
     uint8_t *restrict ro = reach_out + bj * HW + p0, *restrict it = intact + bj * HW + p0;
     for (int i = 0; i < n; ++i) {
         const T_ wsum = tv[i] ? gr[i] : zero;
@@ -151,6 +172,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chain_finish)(
         ro[i] = (uint8_t)ok;
         it[i] = (uint8_t)(ok & hi[i]);
     }
+    SUF(ss_stream)(disp_out + bj * 2 * HW + p0, ox, n);
+    SUF(ss_stream)(disp_out + bj * 2 * HW + HW + p0, oy, n);
 }
 
 /* The chain's fetch and normalisation over one chunk of n pixels (p0 the first, in batch element b): the
@@ -246,6 +269,7 @@ void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* re
                                 reach_out, intact, gx, gy, gr);
         }
     }
+    SUF(ss_fence)();
 }
 
 /* out[t] = (T_)p[q[t]] for a uint8 plane p, through the windows of SUF(win_prepare) (reproject_body.h): a
@@ -374,6 +398,7 @@ void SUF(ss_chain_taps)(const SUF(Args)* ta_in, const SUF(Args)* tb_in, int32_t 
                                     reach_out, intact);
         }
     }
+    SUF(ss_fence)();
 }
 
 /* AmortizedSupersampler._repair: an entry (b, j, y, x) whose chain broke (ok 0) in a buffer with some
