@@ -48,8 +48,8 @@ __all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctor
 __all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region", "tssao_filter_radius",
             "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
-__all__ += ["ss_reconstruct", "ss_chain", "ss_chain_taps", "ss_repair", "ss_update",
-            "ss_allowed"]  # tctorch.techniques.supersample
+__all__ += ["ss_reconstruct", "ss_chain", "ss_chain_taps", "ss_repair", "ss_update", "ss_allowed",
+            "ss_output"]  # tctorch.techniques.supersample
 
 
 def _args_struct(ctype):
@@ -126,6 +126,7 @@ def _signatures() -> dict:
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_chain_taps_" + suf] = ([ap, ap, i32] + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
+        sig["ss_output_" + suf] = ([i64] * 4 + [vp] * 3 + [i64, vp, i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
         sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
@@ -850,6 +851,18 @@ def ss_allowed(ids, motion, tol: float, no_id: float, out, count) -> None:
     b, _, h, w = ids.shape
     _run(_LIBRARY.function("ss_allowed_" + _suffix(ids.dtype)), b * h, b, h, w, address(ids), address(motion),
          float(tol), float(no_id), out.shape[1] - 1, address(out), address(count))
+
+
+def ss_output(rj, vj, planes, k: int, out) -> None:
+    """The output of ``tctorch.techniques.supersample.AmortizedSupersampler.update`` (``ss_output`` in
+    csrc/supersample_body.h): ``out`` (B, C, H, W) = the mean of the four sub-pixel values, the updated buffer
+    ``k``'s entries (the first C fields of ``planes`` (F, B, 4, H + 2, W + 2)) and the other three buffers'
+    reconstruction ``rj`` (C, B, 3, H, W) where ``vj`` (B, 3, H, W) bool, else the updated entry; the torch
+    lines' bits (``torch.where(...).sum(1)``, ``+= mean``, ``* 0.25``). Floats of one float32 / float64
+    dtype, every tensor contiguous on the CPU."""
+    b, c, h, w = out.shape
+    _run(_LIBRARY.function("ss_output_" + _suffix(out.dtype)), b * h, b, c, h, w, address(rj),
+         address(vj.view(torch.uint8)), address(planes), int(k), address(out))
 
 
 def enabled() -> bool:

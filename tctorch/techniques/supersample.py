@@ -989,13 +989,17 @@ class AmortizedSupersampler(TemporalTechnique):
         # surface (a silhouette's quadrant mixes objects); repaired chains and background pixels
         # keep the update's ids: no trail of an object that moved on. The updated buffer is not
         # read: its entries sit exactly one fine spacing from the other targets, where the tent is 0
-        rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
-        rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
+        fields_j, vj = self._reconstruct(others, others, c, allowed, self._intact)  # (C, B, 3, H, W)
+        rj = fields_j.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
         if previous is not None and self.settings.cover_silhouettes:
             self._cover(others, allowed, ids, g.hit, rj, vj)
-        total = torch.where(vj[:, :, None], rj, mean[:, None], out=rj).sum(1)
-        total += mean
         self._prev_jitter = jitter
         self._jitter_index += 1
         self.last_valid = valid
+        if self._compiled(fields_j, vj):  # the lines below in one pass (kernels.ss_output: their bits)
+            total = torch.empty(b, c, h, w, dtype=self.dtype, device=self.device)
+            kernels.ss_output(fields_j, vj, self._planes, k, total)
+            return total
+        total = torch.where(vj[:, :, None], rj, mean[:, None], out=rj).sum(1)
+        total += mean
         return total.mul_(0.25)

@@ -222,3 +222,43 @@ def test_kernel_entry_matches_the_written_out_taps():
     for a, b in zip(*outs):
         assert torch.equal(a, b)
     assert supersample.kernels is kernels
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("bc", [(1, 1), (2, 3)])
+def test_output_kernel_is_the_torch_lines(isa, dtype, bc):
+    """kernels.ss_output against update's torch lines (where, sum over the three buffers, + the updated
+    entry, * 0.25) bit for bit, signed zeros included (a torch sum starts from +0), on random
+    reconstructions and entries with some hits, every ISA variant."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it")
+    b, c = bc
+    h, w = 9, 21
+    g = torch.Generator().manual_seed(3)
+    fields = (torch.randn(c, b, 3, h, w, generator=g) * 4).to(dtype)
+    fields[..., ::3] = -0.0
+    vj = torch.rand(b, 3, h, w, generator=g) < 0.7
+    planes = (torch.randn(2 * c + 2, b, 4, h + 2, w + 2, generator=g) * 4).to(dtype)
+    planes[:, :, :, :, ::2] = -0.0
+    k = 2
+    mean = planes[:c, :, k, 1:-1, 1:-1].transpose(0, 1)
+    rj = fields.clone().permute(1, 2, 0, 3, 4)
+    want = torch.where(vj[:, :, None], rj, mean[:, None]).sum(1)
+    want += mean
+    want.mul_(0.25)
+    got = torch.empty(b, c, h, w, dtype=dtype)
+    kernels.ss_output(fields, vj, planes, k, got)
+    assert torch.equal(got, want)
+    bits = torch.int32 if dtype == torch.float32 else torch.int64
+    assert torch.equal(got.view(bits), want.view(bits)) and bool((want == 0).any())
+
+
+def test_update_output_runs_compiled(monkeypatch):
+    """The compiled path computes update's output with kernels.ss_output (its bits: the sequence tests)."""
+    seq = _sequence(1, 3, torch.float32)
+    calls = _spy(monkeypatch, "ss_output")
+    ref = _run(seq[:3], False, torch.float32)
+    assert not calls
+    got = _run(seq[:3], True, torch.float32)
+    assert len(calls) == 3
+    _same(ref, got)

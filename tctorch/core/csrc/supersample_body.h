@@ -657,3 +657,33 @@ void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, co
         }
     }
 }
+
+/* The output of AmortizedSupersampler.update at rows [r0, r1) of the B H rows: the mean of the four sub-pixel
+   values, as the torch lines
+     total = torch.where(vj, rj, mean).sum(1);  total += mean;  total *= 0.25
+   compute it: out[b, c] = ((((0 + s_0) + s_1) + s_2) + m) * 0.25, s_j = vj[b, j] ? rj[c, b, j] : m (a torch sum
+   starts from +0), with rj (C, B, 3, H, W) the reconstruction of the three other buffers and vj (B, 3, H, W)
+   uint8 its hits, m the entries of the updated buffer k (the first C fields of planes, each (B, 4, H + 2,
+   W + 2)); out (B, C, H, W). */
+void SUF(ss_output)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* restrict rj, const uint8_t* restrict vj,
+                    const T_* restrict planes, int64_t k, T_* restrict out, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * (W + 2);
+    const T_ zero = 0, quarter = (T_)0.25;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / H, y = r % H;
+        const uint8_t *restrict v0 = vj + b * 3 * HW + y * W, *restrict v1 = v0 + HW, *restrict v2 = v1 + HW;
+        for (int64_t c = 0; c < C; ++c) {
+            const T_* restrict m = planes + ((c * B + b) * 4 + k) * PHW + (y + 1) * PW + 1;
+            const T_* restrict q0 = rj + ((c * B + b) * 3) * HW + y * W;
+            const T_ *restrict q1 = q0 + HW, *restrict q2 = q1 + HW;
+            T_* restrict o = out + (b * C + c) * HW + y * W;
+            for (int64_t x = 0; x < W; ++x) {
+                const T_ mx = m[x];
+                T_ s = zero + (v0[x] ? q0[x] : mx);
+                s = s + (v1[x] ? q1[x] : mx);
+                s = s + (v2[x] ? q2[x] : mx);
+                o[x] = (s + mx) * quarter;
+            }
+        }
+    }
+}
