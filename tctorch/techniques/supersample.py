@@ -51,14 +51,19 @@ Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the
 update. On CPU tensors without gradients (and the compiled kernels built and switched on,
 :func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
 (:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so are the chain
-step after its taps (:func:`tctorch.core.kernels.ss_chain`: the hit / background tap selection, the
-outside test, the fetch and the normalisation), the repair of broken chains
-(:func:`tctorch.core.kernels.ss_repair`), the allowed codes (:func:`tctorch.core.kernels.ss_allowed`)
-and the update of the current buffer (:func:`tctorch.core.kernels.ss_update`: the signal bound's
-residual, box and alpha and :func:`tctorch.core.accumulate.accumulate`, written into the buffer; the
-entries' spread stays a torch expression, whose square root is not always the correctly rounded one);
-they follow the torch code operation by operation and give its bits (its channel means are sums in
-channel order, :func:`_channel_mean`: ``Tensor.mean`` changes its order with C). The torch path
+step with its taps (:func:`tctorch.core.kernels.ss_chain_taps`: each pixel's reprojection taps, of the
+hit set at hits and of the background set elsewhere, computed chunk by chunk by the kernel of
+:func:`~tctorch.core.reproject.reprojection_taps` and used at once, never written out; then the outside
+test, the fetch and the normalisation; a static frame pair, whose taps are the identity, runs
+:func:`tctorch.core.kernels.ss_chain` on the taps of ``reprojection_taps``), the repair of broken
+chains (:func:`tctorch.core.kernels.ss_repair`), the allowed codes
+(:func:`tctorch.core.kernels.ss_allowed`), the update of the current buffer
+(:func:`tctorch.core.kernels.ss_update`: the signal bound's residual, box and alpha and
+:func:`tctorch.core.accumulate.accumulate`, written into the buffer; the entries' spread stays a torch
+expression, whose square root is not always the correctly rounded one) and the output
+(:func:`tctorch.core.kernels.ss_output`); they follow the torch code operation by operation and give
+its bits (its channel means are sums in channel order, :func:`_channel_mean`: ``Tensor.mean`` changes
+its order with C). The torch path
 stays the reference and the fallback (other devices, gradients, ``kernels.set_enabled(False)``,
 ``TCTORCH_NATIVE=0``): its reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
