@@ -59,6 +59,20 @@ tctorch.core.reproject, ~60 ms the compiled chain step), the two reconstructions
 ~38 ms (~15 ms of it the entries' spread, left to torch: its square root is not always the correctly
 rounded one, so the kernel could not give its bits), the allowed codes ~12 ms and the cover ~9 ms.
 
+Chain with its taps (issue 17 item 5, ``--rev 1cc10a7 --threads 2 --no-rss --name supersample_speed_chain_t2``;
+AMD EPYC AVX2, the 2-core machine shared with other jobs, load 3.2-4.3): the chain's reprojection taps computed
+inside its compiled pass (kernels.ss_chain_taps: no index / weight planes written or read back), update's output
+in one compiled pass (kernels.ss_output), streaming stores for the reconstructions' outputs and the chain's
+displacements; outputs identical (max |old - new| 0 at every size). 160x120 132 -> 78 ms (x1.69, median of
+rounds x1.56), 640x480 496 -> 396 ms (x1.25, x1.23), 1080p 1.66 -> 1.35 s (x1.23, x1.21). The old version runs
+on the working tree's kernels, so the streaming stores speed it up too; the load also made this run's per-piece
+breakdown unusable (one thread of two often descheduled: the cover's small torch ops took 0.12-0.36 s at 1080p
+against ~10 ms at load 1-2). Measured apart (each version with its own compiled kernels, 1cc10a7's built from
+its tree, alternating processes, minimum over 3 runs of the per-frame median, 1080p): 1 thread 859 -> 529 ms,
+the chain 431 -> 180 ms, the reconstructions 224 -> 210, the update 75 -> 65, the allowed codes 31 -> 24, the
+cover 17 -> 14 ms; 2 threads 1424 -> 1144 ms, the chain 518 -> 264 ms. The issue's 1080p target (<= 150 ms on
+2 threads) is not met.
+
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
 
