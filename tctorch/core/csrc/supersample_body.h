@@ -150,6 +150,21 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
     SUF(ss_fence)();
 }
 
+/* The chain's valid over a chunk of n pixels: va = tv and, with the taps' coordinates cx, cy (cx NULL: no
+   test), the outside test lo <= (cx + jx, cy + jy) <= (limx, limy); copied to vo. */
+static inline __attribute__((always_inline)) void SUF(ss_chain_valid)(
+    int n, const uint8_t* restrict tv, const T_* restrict cx, const T_* restrict cy, T_ jx, T_ jy, T_ lo, T_ limx,
+    T_ limy, uint8_t* restrict va, uint8_t* restrict vo) {
+    if (cx)
+        for (int i = 0; i < n; ++i) {
+            const T_ qx = cx[i] + jx, qy = cy[i] + jy;
+            va[i] = (uint8_t)(tv[i] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
+        }
+    else
+        for (int i = 0; i < n; ++i) va[i] = tv[i];
+    for (int i = 0; i < n; ++i) vo[i] = va[i];
+}
+
 /* The end of the chain step at one buffer (plane bj = b 4 + j) over a chunk of n pixels (p0 the first): with
    the fetched gx, gy (displacement) and gr (reach) and as the torch code does,
      wsum  = tv ? gr : 0,  ok = (wsum >= chain_min) & va,
@@ -255,16 +270,8 @@ void SUF(ss_chain)(int64_t B, int64_t H, int64_t W, int64_t K, const int64_t* re
             }
             const uint8_t *restrict ta = tvalid + b * HW + p0, *restrict tb = tvalid_b ? tvalid_b + b * HW + p0 : ta;
             for (int i = 0; i < n; ++i) tv[i] = hi[i] ? ta[i] : tb[i];
-            if (coords) {
-                const T_ *restrict cx = coords + b * 2 * HW + p0, *restrict cy = cx + HW;
-                for (int i = 0; i < n; ++i) {
-                    const T_ qx = cx[i] + jx, qy = cy[i] + jy;
-                    va[i] = (uint8_t)(tv[i] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
-                }
-            } else
-                for (int i = 0; i < n; ++i) va[i] = tv[i];
-            uint8_t* restrict vo = valid_out + b * HW + p0;
-            for (int i = 0; i < n; ++i) vo[i] = va[i];
+            const T_* restrict cx = coords ? coords + b * 2 * HW + p0 : NULL;
+            SUF(ss_chain_valid)(n, tv, cx, cx ? cx + HW : NULL, jx, jy, lo, limx, limy, va, valid_out + b * HW + p0);
             SUF(ss_chain_fetch)(n, (int)K, b, p0, HW, qp, wp, tv, va, hi, chain_min, disp, reach, motion, disp_out,
                                 reach_out, intact, gx, gy, gr);
         }
@@ -385,15 +392,8 @@ void SUF(ss_chain_taps)(const SUF(Args)* ta_in, const SUF(Args)* tb_in, int32_t 
                 }
             }
             for (int t = 0; t < n; ++t) tv[t] = (uint8_t)(c->v[t] != 0);
-            if (outside)
-                for (int t = 0; t < n; ++t) {
-                    const T_ qx = c->qx[t] + jx, qy = c->qy[t] + jy;
-                    va[t] = (uint8_t)(tv[t] & (qx >= lo) & (qx <= limx) & (qy >= lo) & (qy <= limy));
-                }
-            else
-                for (int t = 0; t < n; ++t) va[t] = tv[t];
-            uint8_t* restrict vo = valid_out + b * HW + p0;
-            for (int t = 0; t < n; ++t) vo[t] = va[t];
+            SUF(ss_chain_valid)(n, tv, outside ? c->qx : NULL, c->qy, jx, jy, lo, limx, limy, va,
+                                valid_out + b * HW + p0);
             SUF(ss_chain_fetch_win)(n, K, b, p0, HW, c, tv, va, hi, chain_min, disp, reach, motion, disp_out,
                                     reach_out, intact);
         }
