@@ -640,9 +640,10 @@ class AmortizedSupersampler(TemporalTechnique):
     def _fuse_taps(self, sets: list, shifted: torch.Tensor, hit: torch.Tensor) -> bool:
         """True when the chain's taps are computed inside its compiled pass (:meth:`_chain_fused`): the
         compiled passes compute this update, the taps kernel would compute every set (``sets``: the
-        ``(current, previous, settings)`` of :func:`tctorch.core.reproject.reprojection_taps`), and the frame
-        pair moves (``shifted`` (B, 2, H, W), the taps' motion: a static pair has the identity taps, which the
-        chain takes from :func:`~tctorch.core.reproject.reprojection_taps`). The sets' layers are checked as
+        ``(current, previous, settings)`` of :func:`tctorch.core.reproject.reprojection_taps`), the previous
+        frame has this frame's size, and the frame pair moves (``shifted`` (B, 2, H, W), the taps' motion,
+        pixels: a static pair has the identity taps, which the chain takes from
+        :func:`~tctorch.core.reproject.reprojection_taps`). The sets' layers are checked as
         ``reprojection_taps`` checks them (the same errors)."""
         b, _, h, w = self.shape
         for cur, prev, st in sets:
@@ -651,7 +652,8 @@ class AmortizedSupersampler(TemporalTechnique):
         layers = [t for cur, prev, _ in sets for gb in (cur, prev) for _, t in gb.items()]
         if not (self._compiled(shifted, hit) and kernels.size_ok(ph * pw) and kernels.usable(*layers)):
             return False
-        return not ((ph, pw) == (h, w) and is_static(shifted))
+        # the pass reads the state through taps into the previous frame's plane, which has this frame's size
+        return (ph, pw) == (h, w) and not is_static(shifted)
 
     def _chain_fused(self, sets: list, prev_shape: tuple, hit: torch.Tensor, ids: torch.Tensor,
                      motion: torch.Tensor) -> torch.Tensor:
