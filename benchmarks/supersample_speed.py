@@ -70,8 +70,10 @@ breakdown unusable (one thread of two often descheduled: the cover's small torch
 against ~10 ms at load 1-2). Measured apart (each version with its own compiled kernels, 1cc10a7's built from
 its tree, alternating processes, minimum over 3 runs of the per-frame median, 1080p): 1 thread 859 -> 529 ms,
 the chain 431 -> 180 ms, the reconstructions 224 -> 210, the update 75 -> 65, the allowed codes 31 -> 24, the
-cover 17 -> 14 ms; 2 threads 1424 -> 1144 ms, the chain 518 -> 264 ms. The issue's 1080p target (<= 150 ms on
-2 threads) is not met.
+cover 17 -> 14 ms; 2 threads 1424 -> 1144 ms, the chain 518 -> 264 ms. A rerun of the command (``--name
+supersample_speed_chain_t2_rerun``, load 2.5-4.8: quiet at its start, busy again at 1080p) gave 160x120 12.7 ->
+9.3 ms (x1.37), 640x480 124 -> 97 ms (x1.28), 1080p 1.24 -> 1.20 s (x1.04, its breakdown the chain 673 -> 250
+ms); outputs identical. The issue's 1080p target (<= 150 ms on 2 threads) is not met.
 
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
