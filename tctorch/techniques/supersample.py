@@ -51,14 +51,19 @@ Cost (figures: benchmarks/supersample_speed.py): the two reconstructions are the
 update. On CPU tensors without gradients (and the compiled kernels built and switched on,
 :func:`tctorch.core.kernels.usable`) each is one compiled pass over the pixels
 (:func:`tctorch.core.kernels.ss_reconstruct`, csrc ``supersample_body.h``), and so are the chain
-step after its taps (:func:`tctorch.core.kernels.ss_chain`: the hit / background tap selection, the
-outside test, the fetch and the normalisation), the repair of broken chains
-(:func:`tctorch.core.kernels.ss_repair`), the allowed codes (:func:`tctorch.core.kernels.ss_allowed`)
-and the update of the current buffer (:func:`tctorch.core.kernels.ss_update`: the signal bound's
-residual, box and alpha and :func:`tctorch.core.accumulate.accumulate`, written into the buffer; the
-entries' spread stays a torch expression, whose square root is not always the correctly rounded one);
-they follow the torch code operation by operation and give its bits (its channel means are sums in
-channel order, :func:`_channel_mean`: ``Tensor.mean`` changes its order with C). The torch path
+step with its taps (:func:`tctorch.core.kernels.ss_chain_taps`: each pixel's reprojection taps, of the
+hit set at hits and of the background set elsewhere, computed chunk by chunk by the kernel of
+:func:`~tctorch.core.reproject.reprojection_taps` and used at once, never written out; then the outside
+test, the fetch and the normalisation; a static frame pair, whose taps are the identity, runs
+:func:`tctorch.core.kernels.ss_chain` on the taps of ``reprojection_taps``), the repair of broken
+chains (:func:`tctorch.core.kernels.ss_repair`), the allowed codes
+(:func:`tctorch.core.kernels.ss_allowed`), the update of the current buffer
+(:func:`tctorch.core.kernels.ss_update`: the signal bound's residual, box and alpha and
+:func:`tctorch.core.accumulate.accumulate`, written into the buffer; the entries' spread stays a torch
+expression, whose square root is not always the correctly rounded one) and the output
+(:func:`tctorch.core.kernels.ss_output`); they follow the torch code operation by operation and give
+its bits (its channel means are sums in channel order, :func:`_channel_mean`: ``Tensor.mean`` changes
+its order with C). The torch path
 stays the reference and the fallback (other devices, gradients, ``kernels.set_enabled(False)``,
 ``TCTORCH_NATIVE=0``): its reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of
@@ -106,7 +111,11 @@ from ..core.checks import check_bool, check_finite_sample, check_float, check_in
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
-from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, reprojection_taps
+
+# the fused chain (AmortizedSupersampler._chain_fused) computes its taps itself: it checks their layers and
+# counts its sets (_TAP_SETS, tap_sets_computed) as reprojection_taps does
+from ..core.reproject import _TAP_SETS, ReprojectionTaps, ReprojectSettings, fetch, is_static, reprojection_taps
+from ..core.reproject import _check_inputs as _check_taps_inputs
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -224,6 +233,12 @@ def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -
     for x, y in ((a.index, b.index), (a.weight, b.weight), (a.valid, b.valid)):
         torch.where(pick, x, y, out=x)
     return a
+
+
+def _count_tap_sets(n: int) -> None:
+    """Count ``n`` sets of taps computed outside :func:`~tctorch.core.reproject.reprojection_taps` (in
+    :func:`~tctorch.core.reproject.tap_sets_computed`, which the frame pipeline's records read)."""
+    _TAP_SETS[0] += n
 
 
 def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
@@ -579,16 +594,18 @@ class AmortizedSupersampler(TemporalTechnique):
         motion = g.motion.to(self.dtype)
         shifted = motion + (jitter - self._prev_jitter).view(1, 2, 1, 1)
         rs = self.settings.reproject
-        taps = reprojection_taps(replace(g, motion=shifted), prev, replace(rs, outside=False))
-        taps_bg = None
+        sets = [(replace(g, motion=shifted), prev, replace(rs, outside=False))]
         if self.settings.background_history and not bool(g.hit.all()):
             # background pixels chain over background taps with the G-buffer's motion there: the
             # id codes (-1 at background) are the only test, the depth of both is +inf
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
                                       background=False, occluder_weight=1.0)
-            cur = GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32))
-            prev_bg = GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32))
-            taps_bg = reprojection_taps(cur, prev_bg, bg_rs)
+            sets.append((GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32)),
+                         GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32)), bg_rs))
+        if self._fuse_taps(sets, shifted, g.hit):
+            return self._chain_fused(sets, prev.shape, g.hit, ids, motion)
+        taps = reprojection_taps(*sets[0])
+        taps_bg = reprojection_taps(*sets[1]) if len(sets) > 1 else None
         two = taps_bg is not None and not (taps.identity or taps_bg.identity)
         if not taps.identity and (taps_bg is None or two) and taps.coords.dtype == self.dtype \
                 and self._compiled(motion, g.hit, taps.weight, None if taps_bg is None else taps_bg.weight):
@@ -619,6 +636,47 @@ class AmortizedSupersampler(TemporalTechnique):
         disp += motion[:, None]
         disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
+        if not bool(ok.all()):
+            self._repair(disp, ok, ids, motion)
+        return valid
+
+    def _fuse_taps(self, sets: list, shifted: torch.Tensor, hit: torch.Tensor) -> bool:
+        """True when the chain's taps are computed inside its compiled pass (:meth:`_chain_fused`): the
+        compiled passes compute this update, the taps kernel would compute every set (``sets``: the
+        ``(current, previous, settings)`` of :func:`tctorch.core.reproject.reprojection_taps`), the previous
+        frame has this frame's size, and the frame pair moves (``shifted`` (B, 2, H, W), the taps' motion,
+        pixels: a static pair has the identity taps, which the chain takes from
+        :func:`~tctorch.core.reproject.reprojection_taps`). The sets' layers are checked as
+        ``reprojection_taps`` checks them (the same errors)."""
+        b, _, h, w = self.shape
+        for cur, prev, st in sets:
+            _check_taps_inputs(cur, prev, st)
+        _, ph, pw = sets[0][1].shape
+        layers = [t for cur, prev, _ in sets for gb in (cur, prev) for _, t in gb.items()]
+        if not (self._compiled(shifted, hit) and kernels.size_ok(ph * pw) and kernels.usable(*layers)):
+            return False
+        # the pass reads the state through taps into the previous frame's plane, which has this frame's size
+        return (ph, pw) == (h, w) and not is_static(shifted)
+
+    def _chain_fused(self, sets: list, prev_shape: tuple, hit: torch.Tensor, ids: torch.Tensor,
+                     motion: torch.Tensor) -> torch.Tensor:
+        """:meth:`_chain` in one compiled pass, its taps included (:func:`tctorch.core.kernels.ss_chain_taps`:
+        each pixel's taps, of the hit set at hits and of the background set elsewhere, computed and used
+        chunk by chunk, never written out; then the outside test, the fetch and the normalisation), into the
+        other of two state buffers; then the repair. ``sets`` as :meth:`_fuse_taps`; the values of the
+        taps path, bit for bit."""
+        b, _, h, w = self.shape
+        _, ph, pw = prev_shape
+        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
+        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
+        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+        bg = sets[1] if len(sets) > 1 else (None, None, None)
+        edge = EDGE_SLACK if self.settings.reproject.outside else None
+        kernels.ss_chain_taps(*sets[0], *bg, self._prev_jitter.tolist(), (pw, ph), edge, self._disp, self._reach,
+                              motion.contiguous(), hit.contiguous(), CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
+        _count_tap_sets(len(sets))
+        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+        self._disp, self._reach, self._intact = disp, ok, intact
         if not bool(ok.all()):
             self._repair(disp, ok, ids, motion)
         return valid
@@ -941,13 +999,17 @@ class AmortizedSupersampler(TemporalTechnique):
         # surface (a silhouette's quadrant mixes objects); repaired chains and background pixels
         # keep the update's ids: no trail of an object that moved on. The updated buffer is not
         # read: its entries sit exactly one fine spacing from the other targets, where the tent is 0
-        rj, vj = self._reconstruct(others, others, c, allowed, self._intact)
-        rj = rj.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
+        fields_j, vj = self._reconstruct(others, others, c, allowed, self._intact)  # (C, B, 3, H, W)
+        rj = fields_j.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
         if previous is not None and self.settings.cover_silhouettes:
             self._cover(others, allowed, ids, g.hit, rj, vj)
-        total = torch.where(vj[:, :, None], rj, mean[:, None], out=rj).sum(1)
-        total += mean
         self._prev_jitter = jitter
         self._jitter_index += 1
         self.last_valid = valid
+        if self._compiled(fields_j, vj):  # the lines below in one pass (kernels.ss_output: their bits)
+            total = torch.empty(b, c, h, w, dtype=self.dtype, device=self.device)
+            kernels.ss_output(fields_j, vj, self._planes, k, total)
+            return total
+        total = torch.where(vj[:, :, None], rj, mean[:, None], out=rj).sum(1)
+        total += mean
         return total.mul_(0.25)
