@@ -21,6 +21,9 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
   cameras' jitters equal): the pair whose taps are the identity; ``identity_elements`` the same test
   per batch element, ``(B,)`` bool.
 * ``geometry_dtype(dtype)`` — the dtype pixel coordinates and depths are computed in.
+* ``tap_sets_computed()`` / ``count_tap_sets(n)`` / ``check_taps_inputs(current, previous, settings)`` —
+  the count of reprojections made (a technique computing its taps in its own pass counts them too) and
+  the checks of a frame pair's layers.
 * ``native_available() -> bool`` / ``set_native(enabled) -> bool`` — the optional compiled CPU
   kernels (one pass for the taps, one for the fetch, one fused frame step for
   :class:`tctorch.core.cache.ReprojectionCache`; same results as the torch code, used for
@@ -87,8 +90,8 @@ __all__ = [
     "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
     "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
     "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
-    "is_static", "identity_pair", "identity_elements", "reprojection_taps", "tap_sets_computed", "fetch", "reproject",
-    "motion_from_depth", "Reprojector",
+    "is_static", "identity_pair", "identity_elements", "reprojection_taps", "tap_sets_computed", "count_tap_sets",
+    "check_taps_inputs", "fetch", "reproject", "motion_from_depth", "Reprojector",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -329,7 +332,10 @@ def _required(layer: torch.Tensor | None, what: str, test: str) -> torch.Tensor:
     return layer
 
 
-def _check_inputs(current: GBuffer, previous: GBuffer, s: ReprojectSettings):
+def check_taps_inputs(current: GBuffer, previous: GBuffer, s: ReprojectSettings):
+    """``(B, H, W, H', W')`` of a frame pair whose taps are to be computed under ``s``, after checking what
+    :func:`reprojection_taps` needs (GBuffers, ``motion``, equal batches, one device, each enabled test's
+    layers); raises the error it would (for a technique that computes its taps in a pass of its own)."""
     if not isinstance(current, GBuffer) or not isinstance(previous, GBuffer):
         raise DTypeError(f"current and previous: expected GBuffer, got {type(current).__name__} "
                          f"and {type(previous).__name__}")
@@ -375,6 +381,12 @@ def tap_sets_computed() -> int:
     return _TAP_SETS[0]
 
 
+def count_tap_sets(n: int = 1) -> None:
+    """Count ``n`` sets of taps computed outside :func:`reprojection_taps` (a technique's own pass), so that
+    :func:`tap_sets_computed` (which the frame pipeline's records read) stays the number of reprojections."""
+    _TAP_SETS[0] += int(n)
+
+
 def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSettings | None = None,
                       camera: Camera | None = None, prev_camera: Camera | None = None) -> ReprojectionTaps:
     """Validated history taps of every current pixel (see the module table for the layers read).
@@ -396,7 +408,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     s = DEFAULT_SETTINGS if settings is None else settings
     if not isinstance(s, ReprojectSettings):
         raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
-    b, h, w, ph, pw = _check_inputs(current, previous, s)
+    b, h, w, ph, pw = check_taps_inputs(current, previous, s)
     _TAP_SETS[0] += 1
     motion = current.motion
     gdt = geometry_dtype(motion.dtype)

@@ -113,9 +113,16 @@ from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
 
 # the fused chain (AmortizedSupersampler._chain_fused) computes its taps itself: it checks their layers and
-# counts its sets (_TAP_SETS, tap_sets_computed) as reprojection_taps does
-from ..core.reproject import _TAP_SETS, ReprojectionTaps, ReprojectSettings, fetch, is_static, reprojection_taps
-from ..core.reproject import _check_inputs as _check_taps_inputs
+# counts its sets (count_tap_sets, tap_sets_computed) as reprojection_taps does
+from ..core.reproject import (
+    ReprojectionTaps,
+    ReprojectSettings,
+    check_taps_inputs,
+    count_tap_sets,
+    fetch,
+    is_static,
+    reprojection_taps,
+)
 
 __all__ = [
     "SUBPIXEL_OFFSETS", "SCHEDULE", "FINE_SPACING", "MIN_TENT_WEIGHT", "CHAIN_MIN_WEIGHT", "REPROJECTION_LAYERS",
@@ -233,12 +240,6 @@ def _select_taps(pick: torch.Tensor, a: ReprojectionTaps, b: ReprojectionTaps) -
     for x, y in ((a.index, b.index), (a.weight, b.weight), (a.valid, b.valid)):
         torch.where(pick, x, y, out=x)
     return a
-
-
-def _count_tap_sets(n: int) -> None:
-    """Count ``n`` sets of taps computed outside :func:`~tctorch.core.reproject.reprojection_taps` (in
-    :func:`~tctorch.core.reproject.tap_sets_computed`, which the frame pipeline's records read)."""
-    _TAP_SETS[0] += n
 
 
 def _moves_alike(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
@@ -650,7 +651,7 @@ class AmortizedSupersampler(TemporalTechnique):
         ``reprojection_taps`` checks them (the same errors)."""
         b, _, h, w = self.shape
         for cur, prev, st in sets:
-            _check_taps_inputs(cur, prev, st)
+            check_taps_inputs(cur, prev, st)
         _, ph, pw = sets[0][1].shape
         layers = [t for cur, prev, _ in sets for gb in (cur, prev) for _, t in gb.items()]
         if not (self._compiled(shifted, hit) and kernels.size_ok(ph * pw) and kernels.usable(*layers)):
@@ -674,7 +675,7 @@ class AmortizedSupersampler(TemporalTechnique):
         edge = EDGE_SLACK if self.settings.reproject.outside else None
         kernels.ss_chain_taps(*sets[0], *bg, self._prev_jitter.tolist(), (pw, ph), edge, self._disp, self._reach,
                               motion.contiguous(), hit.contiguous(), CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
-        _count_tap_sets(len(sets))
+        count_tap_sets(len(sets))
         self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
         self._disp, self._reach, self._intact = disp, ok, intact
         if not bool(ok.all()):
