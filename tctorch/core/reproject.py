@@ -270,10 +270,11 @@ def identity_pair(motion: torch.Tensor, camera: Camera | None = None, prev_camer
 
 
 def identity_elements(motion: torch.Tensor, camera: Camera | None = None,
-                      prev_camera: Camera | None = None) -> torch.Tensor:
+                      prev_camera: Camera | None = None, jitter: bool = True) -> torch.Tensor:
     """``(B,)`` bool: :func:`identity_pair`'s test per batch element (its motion still, its cameras' intrinsics,
     pose and jitter equal; NaN motion: False), for a technique whose per-pixel decision must not depend on
-    the other elements of a batch (the batch's taps are the identity only when every element is).
+    the other elements of a batch (the batch's taps are the identity only when every element is);
+    ``jitter=False``: :func:`is_static`'s per element (the jitter ignored: the scene and the view still).
 
     ``motion``: ``(B, 2, H, W)`` float backward motion, pixels; the cameras ``B`` or 1 (broadcast).
     """
@@ -284,7 +285,8 @@ def identity_elements(motion: torch.Tensor, camera: Camera | None = None,
         a, p = camera, prev_camera
         if (a.width, a.height, a.orthographic) != (p.width, p.height, p.orthographic):
             return torch.zeros(b, dtype=torch.bool, device=motion.device)
-        for x, y in ((a.intrinsics, p.intrinsics), (a.view_from_world, p.view_from_world), (a.jitter, p.jitter)):
+        pairs = [(a.intrinsics, p.intrinsics), (a.view_from_world, p.view_from_world)]
+        for x, y in pairs + ([(a.jitter, p.jitter)] if jitter else []):
             x, y = torch.broadcast_tensors(x, y)
             same = (x == y).reshape(x.shape[0], -1).all(1).to(motion.device)
             still &= same.expand(b) if same.shape[0] == 1 else same

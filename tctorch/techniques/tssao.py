@@ -57,7 +57,7 @@ from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, identity_elements, reprojection_taps
+from ..core.reproject import ReprojectSettings, identity_elements, is_static, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     GRAZING_COS,
@@ -706,14 +706,16 @@ class TemporalSSAO(TemporalTechnique):
                 prev_camera = check_camera(previous.camera, {"B": b, "H": h, "W": w})
                 cur, _, taps = self._reprojection(frame, previous, camera, prev_camera)
                 hist, valid = reproject_accumulation(self._state, taps), taps.valid
-                # the taps' identity is the reprojection core's static-frame decision (identity_pair); in a
-                # batch whose taps are not the identity, the elements that are still decide alone (a batch
-                # element's AO must not depend on the others)
-                still = None if taps.identity or b == 1 or not s.static_reuse or frame.scene_static is False \
-                    else identity_elements(cur.motion, camera, prev_camera)
+                # still: the scene and the view did not move (is_static per element: a jitter that changed
+                # moves the samples within their pixels, not the AO of the surface they see); identity taps
+                # settle it for the whole batch, and a batch element's AO must not depend on the others
+                still = None
+                if s.static_reuse and frame.scene_static is not False and not taps.identity:
+                    still = identity_elements(cur.motion, camera, prev_camera, jitter=False) if b > 1 else \
+                        torch.full((1,), is_static(cur.motion, camera, prev_camera), device=depth.device)
                 if s.static_reuse and frame.scene_static is not False and (taps.identity or
                                                                            (still is not None and bool(still.any()))):
-                    # nothing moved: the depth buffer, hence every pixel's AO, is the previous frame's,
+                    # nothing moved (a jitter aside): the depth buffer, hence every AO, is the previous frame's,
                     # and a count at its cap gains nothing from more samples (the running mean then
                     # only trades its noise for noise of the same size)
                     keep = valid & hist.capped(self._acc.max_length)

@@ -386,3 +386,22 @@ def test_batch_element_is_independent_of_the_others_static_reuse():
     assert identity_elements(m, both, Camera.stack([cam, cam])).tolist() == [True, False]
     assert identity_elements(m[:1], cam, cam).tolist() == [True]
     assert identity_elements(m[:1], cam, cam.with_jitter([0.1, 0.0])).tolist() == [False]
+
+
+def test_static_reuse_holds_for_a_jittered_still_camera():
+    """A still camera whose jitter changes every frame (a TAA / supersampling schedule) is no identity pair
+    (its taps are the general ones at zero motion), yet nothing moved: capped pixels keep their AO."""
+    from tctorch.core.camera import halton_jitter
+
+    sc, cam, _ = corner_view(32, 24)
+    cams = [cam.with_jitter(list(halton_jitter(k))) for k in range(8)]
+    frames = [(sc.render(c, 0.0, prev=(cams[max(k - 1, 0)], 0.0)), c) for k, c in enumerate(cams)]
+    t, stream = TemporalSSAO(samples=8, max_samples=16), FrameStream()
+    reused = []
+    for g, c in frames:
+        frame = stream.next(g, c, scene_static=True)
+        t.update(frame)
+        if frame.previous is not None:
+            assert not frame.taps(t.settings.reproject).identity
+        reused.append(t.reused)
+    assert reused[0] == 0 and reused[-1] > 0.5 * int(frames[-1][0].hit.sum())
