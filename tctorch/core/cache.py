@@ -196,13 +196,11 @@ class ReprojectionCache(TemporalTechnique):
     def reset(self) -> None:
         """Forget the history (every pixel misses at the next frame); the next frame may have a new shape."""
         super().reset()
-        self._shape_fixed = False
         if self._state is not None:
             self._state.zero_()
             self._fetched.zero_()
             self._alpha.fill_(1.0)
             self._valid.zero_()
-        self._in_place = False
 
     def _reset_history(self) -> None:
         self._fetched_for = None

@@ -305,10 +305,11 @@ class TemporalTechnique(ABC):
         return self._history
 
     def reset(self) -> None:
-        """Forget the history: the next frame starts afresh."""
+        """Forget the history: the next frame starts afresh and may have another shape."""
         self._history = None
         self.frames = 0
         self._reset_history()
+        self._release_shape()
 
     @abstractmethod
     def _reset_history(self) -> None:
@@ -322,10 +323,10 @@ class TemporalTechnique(ABC):
         """Validate ``inputs`` for ``frame`` before any state changes (subclass hook; accepts all)."""
 
     def _release_shape(self) -> None:  # noqa: B027 (an optional hook, not abstract)
-        """Let the next frame have another shape, as after :meth:`reset` (subclass hook for techniques that
-        fix their shape at their first frame): called when a frame does not continue the history (a cut,
-        a skipped frame), whose history is dropped anyway; what :meth:`reset` restarts beside the history
-        (a jitter schedule) goes on."""
+        """Let the next frame have another shape (subclass hook for techniques that fix their shape at their
+        first frame): called by :meth:`reset` and when a frame does not continue the history (a cut, a
+        skipped frame), whose history is dropped anyway; what :meth:`reset` restarts beside the history
+        (a jitter schedule) goes on at such a frame."""
 
     def continues(self, frame: Frame) -> Frame | None:
         """``frame.previous`` if the technique's history belongs to it, else ``None`` (checks the frames).

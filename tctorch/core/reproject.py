@@ -279,6 +279,9 @@ def identity_elements(motion: torch.Tensor, camera: Camera | None = None,
     ``motion``: ``(B, 2, H, W)`` float backward motion, pixels; the cameras ``B`` or 1 (broadcast).
     """
     b = motion.shape[0]
+    if b == 1:  # the pair's own test (its compiled scan stops at the first moving block)
+        one = identity_pair(motion, camera, prev_camera) if jitter else is_static(motion, camera, prev_camera)
+        return torch.full((1,), one, dtype=torch.bool, device=motion.device)
     m = motion.detach().reshape(b, -1)
     still = (m.abs() <= STATIC_MOTION_TOLERANCE).all(1)  # NaN compares False
     if camera is not None and prev_camera is not None:
@@ -411,7 +414,7 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     if not isinstance(s, ReprojectSettings):
         raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
     b, h, w, ph, pw = check_taps_inputs(current, previous, s)
-    _TAP_SETS[0] += 1
+    count_tap_sets()
     motion = current.motion
     gdt = geometry_dtype(motion.dtype)
     static = (ph, pw) == (h, w) and motion.numel() > 0 and identity_pair(motion, camera, prev_camera)

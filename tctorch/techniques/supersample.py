@@ -395,7 +395,6 @@ class AmortizedSupersampler(TemporalTechnique):
         and may have another shape."""
         super().reset()
         self._jitter_index = 0
-        self._shape_free = True
 
     def _release_shape(self) -> None:
         self._shape_free = True

@@ -151,7 +151,6 @@ class TemporalAA(TemporalTechnique):
     def reset(self) -> None:
         """Forget the history and restart the jitter sequence; the next frame may have a new shape."""
         super().reset()
-        self._output = None
         self._jitter_index = 0
 
     def _reset_history(self) -> None:

@@ -57,7 +57,7 @@ from ..core.checks import check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, identity_elements, is_static, reprojection_taps
+from ..core.reproject import ReprojectSettings, identity_elements, reprojection_taps
 from .ssao import (
     DEFAULT_BIAS,
     GRAZING_COS,
@@ -589,11 +589,6 @@ class TemporalSSAO(TemporalTechnique):
         self._shape: tuple[int, ...] | None = None  # (B, 1, H, W) of the frames since reset()
         self._reset_history()
 
-    def reset(self) -> None:
-        """Forget the history and the image size: the next frame starts from its own samples everywhere."""
-        super().reset()
-        self._shape = None
-
     def _release_shape(self) -> None:
         self._shape = None
 
@@ -711,8 +706,7 @@ class TemporalSSAO(TemporalTechnique):
                 # settle it for the whole batch, and a batch element's AO must not depend on the others
                 still = None
                 if s.static_reuse and frame.scene_static is not False and not taps.identity:
-                    still = identity_elements(cur.motion, camera, prev_camera, jitter=False) if b > 1 else \
-                        torch.full((1,), is_static(cur.motion, camera, prev_camera), device=depth.device)
+                    still = identity_elements(cur.motion, camera, prev_camera, jitter=False)
                 if s.static_reuse and frame.scene_static is not False and (taps.identity or
                                                                            (still is not None and bool(still.any()))):
                     # nothing moved (a jitter aside): the depth buffer, hence every AO, is the previous frame's,
