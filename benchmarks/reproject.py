@@ -38,6 +38,15 @@ The two like-for-like peer comparisons (issue 17), same inputs, same run:
   implementation, which validates nothing and keeps no history length). Target:
   cache_update / grid_sample_lerp <= 1.5.
 
+The same on consecutive rendered frames (issue 17: "on the analytic frame pair and on consecutive
+rendered orbit frames alike"): frames 1 and 2 of the built-in ``orbit`` scene (camera orbiting,
+objects moving, ~35 % background), ray-cast by ``data_gen.raycast.Renderer`` at the same size, only
+the layers the cache reads kept, planar and contiguous as a renderer hands them over:
+``cache_update_orbit`` (frame 2 onto frame 1, primed with frame 1 before each timed call),
+``grid_sample_lerp_orbit``, ``full_from_depth_orbit`` and ``kornia_warp_ema_orbit`` as above on that
+pair. Its pass moves as many bytes as the analytic pair's (the same layers and sizes), so
+``copy_half`` is its equal-traffic copy too (checked).
+
 The copy baselines: ``copy`` moves twice the pass's traffic (reads + writes ``bytes_pass`` each),
 ``copy_half`` the same traffic as the pass (the target: cache_update <= 2.5x copy_half).
 
@@ -88,6 +97,26 @@ def make_frames(w: int, h: int):
     return c0, c1, g0, g1
 
 
+ORBIT_LAYERS = ("hit", "depth", "motion", "prev_depth", "normal", "object_id")  # what the cache reads
+
+
+def render_orbit_pair(w: int, h: int):
+    """Frames 1 and 2 of ``orbit`` at ``w`` x ``h``: ``(cam1, cam2, gbuffer1, gbuffer2)``, each G-buffer
+    with the layers the cache reads, contiguous planar ``(1, C, h, w)`` (motion: backward, pixels)."""
+    from data_gen.raycast import Renderer
+    from data_gen.scenes import get_scene
+
+    scene = get_scene("orbit")
+    renderer = Renderer(scene)
+    out = []
+    for k in (1, 2):
+        cam = scene.camera(k, w, h)
+        gb = renderer.render(cam, scene.time(k), prev=(scene.camera(k - 1, w, h), scene.time(k - 1)))
+        out.append((cam, GBuffer(**{n: t.contiguous() for n, t in gb.items() if n in ORBIT_LAYERS})))
+    (c1, g1), (c2, g2) = out
+    return c1, c2, g1, g2
+
+
 def nbytes(*ts) -> int:
     return sum(t.numel() * t.element_size() for t in ts)
 
@@ -109,19 +138,23 @@ def main(argv=None):
     sample = torch.rand(1, 3, h, w, generator=g)
     native = native_available()
 
-    def cache(moments):
+    def cache(moments, first=None):
         # each cache runs on its own stream: every timed call is one more frame after the last;
         # prime() feeds it frame 0 (untimed), so that the timed call reprojects frame 1 onto frame 0
+        fg, fc = first or (g0, c0)
         c = ReprojectionCache(accumulate=AccumulateSettings(moments=moments))
         stream = FrameStream()
-        c.update(stream.next(g0, c0), sample0)
-        c.prime = lambda: c.update(stream.next(g0, c0), sample0)
+        c.update(stream.next(fg, fc), sample0)
+        c.prime = lambda: c.update(stream.next(fg, fc), sample0)
         return lambda gb, cam: c.update(stream.next(gb, cam), sample), c
 
     caches = {"cache_update": cache(False), "cache_update_moments": cache(True)}
     torch_cache, torch_cache_obj = cache(False)
     static_cache, _ = cache(False)
     depth_cache, depth_cache_obj = cache(False)
+    o1, o2, og1, og2 = render_orbit_pair(w, h)
+    orbit_cache, orbit_cache_obj = cache(False, (og1, o1))
+    orbit_depth_cache, orbit_depth_cache_obj = cache(False, (og1, o1))
     alpha = AccumulateSettings().alpha  # the EMA weight of the peers' torch.lerp (the cache's default)
     g_static = GBuffer(**{**g0.layers(), "motion": torch.zeros_like(g0.motion), "prev_depth": g0.depth})
 
@@ -132,6 +165,12 @@ def main(argv=None):
                   g0.depth, g0.normal, g0.object_id, g0.hit, *state)
     written = nbytes(*state, main_cache.valid)
     bytes_pass = read + written
+    orbit_state = orbit_cache_obj.state().packed()
+    bytes_orbit = nbytes(sample, og2.motion, og2.prev_depth, og2.normal, og2.object_id, og2.hit, og1.depth,
+                         og1.normal, og1.object_id, og1.hit, *orbit_state, *orbit_state, orbit_cache_obj.valid)
+    if bytes_orbit != bytes_pass:
+        raise RuntimeError(f"the orbit pass moves {bytes_orbit} bytes, the analytic one {bytes_pass}: "
+                           "copy_half is not its equal-traffic copy")
     src = torch.rand(bytes_pass // 4)
     dst = torch.empty_like(src)
     src_half, dst_half = src[: bytes_pass // 8], dst[: bytes_pass // 8]
@@ -147,6 +186,9 @@ def main(argv=None):
     taps_rgb = reprojection_taps(g1, g0, camera=c1, prev_camera=c0)
 
     ema_out = torch.empty(1, 3, h, w)
+    k_orbit = o2.intrinsics.float()
+    prev_from_cur_orbit = o1.view_from_view(o2).float()
+    depth_kornia_orbit = torch.where(og2.hit, og2.depth, torch.zeros_like(og2.depth))
 
     def full_from_depth():
         motion, prev_depth = motion_from_depth(g1.depth, c1, c0)
@@ -158,6 +200,18 @@ def main(argv=None):
 
     def grid_sample_lerp():
         grid_ = pixel_to_ndc(previous_coordinates(g1.motion).permute(0, 2, 3, 1), h, w)
+        torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha, out=ema_out)
+
+    def full_from_depth_orbit():
+        motion, prev_depth = motion_from_depth(og2.depth, o2, o1)
+        orbit_depth_cache(GBuffer(**{**og2.layers(), "motion": motion, "prev_depth": prev_depth}), o2)
+
+    def kornia_warp_ema_orbit():
+        warped = kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia_orbit, prev_from_cur_orbit, k_orbit)
+        torch.lerp(warped, sample, alpha, out=ema_out)
+
+    def grid_sample_lerp_orbit():
+        grid_ = pixel_to_ndc(previous_coordinates(og2.motion).permute(0, 2, 3, 1), h, w)
         torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha, out=ema_out)
 
     def run_torch_cache():
@@ -181,11 +235,16 @@ def main(argv=None):
         "full_from_depth": full_from_depth,
         "kornia_warp_ema": kornia_warp_ema,
         "grid_sample_lerp": grid_sample_lerp,
+        "cache_update_orbit": lambda: orbit_cache(og2, o2),
+        "full_from_depth_orbit": full_from_depth_orbit,
+        "kornia_warp_ema_orbit": kornia_warp_ema_orbit,
+        "grid_sample_lerp_orbit": grid_sample_lerp_orbit,
     }
     # untimed, before each timed call: the caches see frame 0 first (a real frame pair)
     prime = {"cache_update": caches["cache_update"][1].prime,
              "cache_update_moments": caches["cache_update_moments"][1].prime,
-             "cache_update_torch": torch_cache_obj.prime, "full_from_depth": depth_cache_obj.prime}
+             "cache_update_torch": torch_cache_obj.prime, "full_from_depth": depth_cache_obj.prime,
+             "cache_update_orbit": orbit_cache_obj.prime, "full_from_depth_orbit": orbit_depth_cache_obj.prime}
     slow = {"cache_update_torch": run_torch_cache}
     if not args.quick:
         methods.update(slow)
@@ -222,12 +281,21 @@ def main(argv=None):
         "full_from_depth_over_copy_half": med["full_from_depth"] / med["copy_half"],
         "cache_update_over_copy_half_per_round": per_round("cache_update", "copy_half"),
         "reproject_fn_over_copy": med["reproject_fn"] / med["copy"],
+        # the rendered orbit pair (same traffic as the analytic pass: the same copy_half)
+        "orbit_cache_update_over_copy_half": med["cache_update_orbit"] / med["copy_half"],
+        "orbit_cache_update_over_copy_half_per_round": per_round("cache_update_orbit", "copy_half"),
+        "orbit_kornia_warp_ema_over_full_from_depth": med["kornia_warp_ema_orbit"] / med["full_from_depth_orbit"],
+        "orbit_kornia_warp_ema_over_full_from_depth_per_round": per_round("kornia_warp_ema_orbit",
+                                                                          "full_from_depth_orbit"),
+        "orbit_cache_update_over_grid_sample_lerp": med["cache_update_orbit"] / med["grid_sample_lerp_orbit"],
+        "orbit_cache_update_over_grid_sample_lerp_per_round": per_round("cache_update_orbit", "grid_sample_lerp_orbit"),
     }
     ratios["cache_update_over_copy_min"] = best["cache_update"] / best["copy"]
     ratios["kornia_over_cache_update_min"] = best["kornia_warp"] / best["cache_update"]
     if "cache_update_torch" in med:
         ratios["torch_path_over_cache_update"] = med["cache_update_torch"] / med["cache_update"]
     valid_fraction = float(main_cache.valid.float().mean())
+    orbit_valid_fraction = float(orbit_cache_obj.valid.float().mean())
     result = {
         "size": [w, h], "rounds": rounds, "native_kernels": native, "bytes_pass": bytes_pass,
         "bytes_read": read, "bytes_written": written,
@@ -236,7 +304,8 @@ def main(argv=None):
         "ratios": ratios,
         "targets": {"cache_update_over_copy_half_max": 2.5, "kornia_warp_ema_over_full_from_depth_min": 3.0,
                     "cache_update_over_grid_sample_lerp_max": 1.5},
-        "valid_fraction": valid_fraction, "wall_s": time.time() - t0, "machine": machine_info(),
+        "valid_fraction": valid_fraction, "orbit_valid_fraction": orbit_valid_fraction,
+        "orbit_hit_fraction": float(og2.hit.float().mean()), "wall_s": time.time() - t0, "machine": machine_info(),
         "command": "python -m benchmarks.reproject" + (" --quick" if args.quick else "")
         + (f" --threads {args.threads}" if args.threads else ""),
     }
