@@ -439,9 +439,10 @@ def test_cache_fused_kernel_equals_torch_path_per_test(rs, isa):
     if not native_available():
         pytest.skip("native kernels unavailable")
     # widths: below one kernel chunk (64 px); two full chunks on 64-byte row boundaries; full
-    # chunks, a 22-px tail and unaligned rows
+    # chunks, a 22-px tail and unaligned rows; a row of two chunk groups (8 chunks, then 1 and a tail)
     for (w, h), dtype in (((32, 24), torch.float32), ((32, 24), torch.float64), ((128, 24), torch.float32),
-                          ((150, 20), torch.float32), ((150, 20), torch.float64)):
+                          ((150, 20), torch.float32), ((150, 20), torch.float64), ((600, 6), torch.float32),
+                          ((600, 6), torch.float64)):
         cams, gbs = _frames(4, w, h)
         gbs = [gb.to(dtype=dtype) for gb in gbs]
         samples = _samples(gbs, 19, dtype=dtype)

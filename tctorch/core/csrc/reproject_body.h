@@ -586,19 +586,13 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
     }
 }
 
-/* one chunk of a cache_step row (n = CH for all but a row's last chunk: inlined twice, so that
-   the full chunks run with a constant trip count) */
-static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
-        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
-        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
-        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
-    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+/* the taps of one chunk of a cache_step row (published where the frame asks for them), after
+   prefetching the next chunk's current-frame inputs */
+static inline void SUF(cache_chunk_taps)(const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n,
+                                        int64_t C, const T_* restrict sample, SUF(Chunk)* restrict cp) {
+    const int64_t H = a->H, W = a->W, HW = H * W;
     const int K = (int)a->K;
-    const int64_t S = C * (moments ? 2 : 1) + 2;
-    SUF(Chunk) c;
-    T_ fv[CH];
     const int64_t p0 = i * W + j0;
-    T_* o = out + b * S * HW + p0;
     {   /* the next chunk's current-frame inputs */
         const int64_t q = b * HW + p0 + PF_CUR, e = (int64_t)sizeof(T_);
         SUF(pf_chunk)(a->motion, q + b * HW, e); SUF(pf_chunk)(a->motion, q + (b + 1) * HW, e);
@@ -607,12 +601,15 @@ static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
         for (int64_t cc = 0; cc < C; ++cc) SUF(pf_chunk)(sample, q + (b * (C - 1) + cc) * HW, e);
         SUF(pf_chunk)(a->cur_depth, q + W, e);  /* the slope map's row below */
     }
-    SUF(chunk_taps)(a, b, i, j0, n, &c);
-    if (a->ex_index) SUF(put_taps)(&c, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
-    SUF(blend_chunk)(&c, K, b, p0, n, HW, PHW, C, moments, st, sample, alpha, use_length, max_len, o,
-                     valid_out, alpha_out);
-    /* this frame's layers, stored for the next frame's tests */
-    const int64_t bp = b * HW + p0;
+    SUF(chunk_taps)(a, b, i, j0, n, cp);
+    if (a->ex_index) SUF(put_taps)(cp, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
+}
+
+/* this frame's layers at chunk (b, i, j0 .. j0+n-1), stored for the next frame's tests */
+static inline void SUF(cache_chunk_store)(const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n) {
+    const int64_t H = a->H, W = a->W, HW = H * W;
+    const int64_t bp = b * HW + i * W + j0;
+    T_ fv[CH];
     if (a->st_hit) for (int t = 0; t < n; ++t) a->st_hit[bp + t] = a->cur_hit[bp + t];
     if (a->st_depth) for (int t = 0; t < n; ++t) a->st_depth[bp + t] = a->cur_depth[bp + t];
     if (a->st_slope) {
@@ -622,24 +619,40 @@ static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
     }
     if (a->st_id) for (int t = 0; t < n; ++t) a->st_id[bp + t] = a->idcur[bp + t];
     if (a->st_normal) for (int cc = 0; cc < 3; ++cc) {
-        const T_* src = a->ncur + (b * 3 + cc) * HW + p0; T_* dst = a->st_normal + (b * 3 + cc) * HW + p0;
+        const T_* src = a->ncur + (b * 3 + cc) * HW + i * W + j0; T_* dst = a->st_normal + (b * 3 + cc) * HW + i * W + j0;
         for (int t = 0; t < n; ++t) dst[t] = src[t]; }
+}
+
+/* the blend and the stores of one chunk of a cache_step row through its taps cp (n = CH for all but a
+   row's last chunk: inlined twice, so that the full chunks run with a constant trip count) */
+static inline __attribute__((always_inline)) void SUF(cache_chunk_body)(
+        const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, const int n, int64_t C, int moments,
+        const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out, const SUF(Chunk)* restrict cp) {
+    const int64_t H = a->H, W = a->W, HW = H * W, PHW = a->PH * a->PW;
+    const int K = (int)a->K;
+    const int64_t S = C * (moments ? 2 : 1) + 2;
+    const int64_t p0 = i * W + j0;
+    T_* o = out + b * S * HW + p0;
+    SUF(blend_chunk)(cp, K, b, p0, n, HW, PHW, C, moments, st, sample, alpha, use_length, max_len, o,
+                     valid_out, alpha_out);
+    SUF(cache_chunk_store)(a, b, i, j0, n);
 }
 
 static __attribute__((noinline)) void SUF(cache_chunk_full)(
         const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int64_t C, int moments,
         const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
-        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out, const SUF(Chunk)* restrict cp) {
     SUF(cache_chunk_body)(a, b, i, j0, CH, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
-                         alpha_out);
+                         alpha_out, cp);
 }
 
 static __attribute__((noinline)) void SUF(cache_chunk_part)(
         const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int n, int64_t C, int moments,
         const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length, T_ max_len,
-        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out) {
+        T_* restrict out, uint8_t* restrict valid_out, T_* restrict alpha_out, const SUF(Chunk)* restrict cp) {
     SUF(cache_chunk_body)(a, b, i, j0, n, C, moments, st, sample, alpha, use_length, max_len, out, valid_out,
-                         alpha_out);
+                         alpha_out, cp);
 }
 
 /* 1 when every |x[k]| <= tol (NaN fails), k < n; scans in blocks and stops at the first block
@@ -655,6 +668,13 @@ int SUF(all_within)(const T_* restrict x, int64_t n, double tol_d) {
     return 1;
 }
 
+/* Chunks per group: a group's taps are all made before its blends, so that each of the two stages
+   streams about half of the ~40 planes a chunk touches (the hardware prefetchers follow fewer
+   streams than that at once); the group's taps stay in L1 / L2. */
+#ifndef CSG
+#define CSG 8
+#endif
+
 /* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
    state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
 void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* state, const T_* sample,
@@ -667,13 +687,19 @@ void SUF(cache_step)(const SUF(Args)* a_in, int64_t C, int moments, const T_* st
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         const T_* st = state + b * S * PHW;
-        for (int64_t j0 = 0; j0 < W; j0 += CH) {
-            if (W - j0 >= CH)
-                SUF(cache_chunk_full)(a, b, i, j0, C, moments, st, sample, alpha, use_length, max_len, out,
-                                     valid_out, alpha_out);
-            else
-                SUF(cache_chunk_part)(a, b, i, j0, (int)(W - j0), C, moments, st, sample, alpha, use_length,
-                                     max_len, out, valid_out, alpha_out);
+        for (int64_t g0 = 0; g0 < W; g0 += CH * CSG) {
+            SUF(Chunk) cg[CSG];
+            const int64_t g1 = g0 + CH * CSG < W ? g0 + CH * CSG : W;
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s)
+                SUF(cache_chunk_taps)(a, b, i, j0, (int)(g1 - j0 < CH ? g1 - j0 : CH), C, sample, &cg[s]);
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s) {
+                if (W - j0 >= CH)
+                    SUF(cache_chunk_full)(a, b, i, j0, C, moments, st, sample, alpha, use_length, max_len, out,
+                                         valid_out, alpha_out, &cg[s]);
+                else
+                    SUF(cache_chunk_part)(a, b, i, j0, (int)(W - j0), C, moments, st, sample, alpha, use_length,
+                                         max_len, out, valid_out, alpha_out, &cg[s]);
+            }
         }
     }
 #if FASTWIN_
