@@ -44,7 +44,12 @@ is released over a few frames, so an oscillating change does not toggle the blen
 confidence ``c`` in its cache is 1 where a new sample lands, ``min(c_reprojected, 1 - G)``
 elsewhere (capped by the change since its last sample, not compounded frame after frame) and 0 at
 a cache miss; the cache travels premultiplied by ``c``, so a bilinear fetch next to pixels without
-history returns the sampled value with part confidence.
+history returns the sampled value with part confidence. The reprojection misses at every background
+pixel (it has no surface to test), but where the view holds still (both cameras given and equal in
+intrinsics, pose and jitter; without cameras, a still motion field) a pixel that is background in
+both frames looks along the same ray, and keeps its own pixel's history: a still view converges at
+background pixels too, also in gaps thinner than the low-resolution grid, whose windows hold no
+background sample for the spatial estimate.
 
 The blend between the two estimates weighs each by its error, measured every frame where the truth
 is known, at the new samples: the cache's squared error ``e_c = |s - h|^2`` (mean over channels; these
@@ -92,7 +97,7 @@ from ..core.checks import (
 from ..core.errors import DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
-from ..core.reproject import ReprojectSettings, fetch
+from ..core.reproject import ReprojectionTaps, ReprojectSettings, fetch, identity_elements
 
 __all__ = [
     "JointBilateralSettings", "joint_bilateral_upsample", "joint_bilateral_weights", "JointBilateralUpsample",
@@ -854,6 +859,32 @@ def _phases_of(low_jitter: torch.Tensor, high_jitter: torch.Tensor, f: int) -> l
     return out
 
 
+def _background_kept(frame: Frame, previous: Frame, taps: ReprojectionTaps) -> torch.Tensor | None:
+    """``(B, 1, H, W)`` bool: the background pixels whose history is their own pixel's (None: none).
+
+    The reprojection's tests miss at every background pixel (it has no surface to compare), yet
+    where the view is still a background pixel that was background before looks along the same
+    ray, so its cached samples are its own: without them, a background pixel in a gap thinner than
+    the low-resolution grid, whose window holds no background sample, would take the spatial
+    fallback's foreground mix at every frame but the one sampling it. The view is still in a batch
+    element whose cameras are both given and equal (intrinsics, pose and jitter; objects may move)
+    or, without cameras, whose motion is still everywhere (the frame's static test); a change of
+    the background's shading is the temporal gradient's to catch, as at hits.
+    """
+    cam, prev_cam = frame.camera, previous.camera
+    b = frame.shape[0]
+    if taps.identity:
+        still = None
+    elif cam is not None and prev_cam is not None:  # the view alone: a still motion field with the cameras
+        still = identity_elements(torch.zeros(b, 2, 1, 1, device=frame.gbuffer.hit.device), cam, prev_cam)
+    else:
+        still = identity_elements(frame.gbuffer.motion, None, None)
+    if still is not None and not bool(still.any()):
+        return None
+    keep = ~frame.gbuffer.hit & ~previous.gbuffer.hit
+    return keep if still is None else keep & still.view(b, 1, 1, 1)
+
+
 class SpatioTemporalUpsampler(TemporalTechnique):
     """``update(frame, low, low_guides, low_jitter)`` -> ``(B, C, H, W)`` full-resolution estimate.
 
@@ -943,6 +974,9 @@ class SpatioTemporalUpsampler(TemporalTechnique):
         else:
             taps = frame.taps(s.reproject)  # shared with every technique of this frame
             hist = fetch(state, taps)  # 0 at misses: no confidence, no gradient
+            keep = _background_kept(frame, previous, taps)
+            if keep is not None:
+                hist = torch.where(keep, state, hist)
         # the cache travels premultiplied by its confidence, so that a bilinear fetch between a
         # sampled pixel and one without history returns the sampled value (with part confidence)
         c_r, g_r = hist[:, c:c + 1], hist[:, c + 1:]

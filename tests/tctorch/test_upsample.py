@@ -647,3 +647,103 @@ def test_resize_puts_samples_at_their_positions():
     with pytest.raises(SettingsError):
         resize_upsample(low, 2, mode="area")
     assert resize_upsample(torch.rand(0, 3, 4, 4), 2).shape == (0, 3, 8, 8)
+
+
+# ------------------------------------------------------------- background in thin gaps, held still
+GAP_COLUMNS = ((0, 10, 0), (11, 18, 1), (20, 26, 2), (29, 32, 3))  # (first, end, id): gaps of 1, 2 and 3 px
+GAP_HOLE = (12, 14)  # a one-pixel background hole inside object 1
+
+
+def _gap_scene(background: str, b: int = 1, f: int = 4, h: int = 6, w: int = 8, seed=40):
+    """``f h x f w`` float32 still scene: four full-height objects (own id, depth and normal) with
+    background gaps of 1, 2 and 3 full-resolution pixels between them, thinner than the ``f``-pixel
+    low-resolution grid, and a one-pixel hole; shading random per hit pixel, 0 ("black", the
+    shaders' background) or random per pixel ("sky", a fixed environment) at background."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = f * h, f * w
+    ids = torch.full((b, 1, H, W), -1, dtype=torch.int32)
+    for x0, x1, i in GAP_COLUMNS:
+        ids[..., x0:x1] = i
+    ids[..., GAP_HOLE[0], GAP_HOLE[1]] = -1
+    hit = ids >= 0
+    depth = torch.where(hit, 2.0 + 0.5 * ids.float(), torch.full((), math.inf))
+    normals = torch.nn.functional.normalize(torch.tensor([[0.2, 0.1, -1.0], [-0.3, 0.0, -1.0], [0.0, 0.4, -1.0],
+                                                          [0.1, -0.2, -1.0]]), dim=1)
+    normal = torch.where(hit, normals[ids[:, 0].clamp_min(0).long()].permute(0, 3, 1, 2), torch.zeros(()))
+    gb = GBuffer(hit=hit, depth=depth, normal=normal.contiguous(), object_id=ids, motion=torch.zeros(b, 2, H, W),
+                 prev_depth=depth.clone())
+    shade = torch.rand(b, 3, H, W, generator=g)
+    if background == "black":
+        shade = torch.where(hit, shade, torch.zeros(()))
+    return gb, shade
+
+
+def _hold(gb, shade, frames, f=4, camera=None, cameras=None, moved=None):
+    """The upsampler's outputs over ``frames`` frames of ``gb`` (the phase cycling); ``cameras``: a
+    camera per frame (else ``camera`` or none); ``moved``: a G-buffer used from frame 1 on instead."""
+    up, stream, outs = SpatioTemporalUpsampler(factor=f), FrameStream(), []
+    for k in range(frames):
+        cam = cameras[k] if cameras is not None else camera
+        g = gb if moved is None or k == 0 else moved
+        a, c = sample_phase(k, f)
+        jl = phase_jitter((a, c), f) if cam is None else low_camera(cam, f, (a, c))
+        outs.append(up.update(stream.next(g, cam), shade[:, :, a::f, c::f], _decimate_gb(g, f, (a, c)), jl))
+    return up, outs
+
+
+@pytest.mark.parametrize("background", ["black", "sky"])
+@pytest.mark.parametrize("with_camera", [False, True])
+def test_held_still_converges_in_thin_background_gaps(background, with_camera):
+    f = 4
+    gb, shade = _gap_scene(background)
+    # the gaps' windows lack a background sample at most phases: the spatial estimate alone misses there
+    assert not torch.equal(joint_bilateral_upsample(shade[:, :, ::f, ::f], _decimate_gb(gb, f), gb, f,
+                                                    phase_jitter((0, 0), f))[..., 10], shade[..., 10])
+    cam = Camera.from_fov(60, 32, 24) if with_camera else None
+    up, outs = _hold(gb, shade, f * f + 3, f, cam)
+    for k in range(f * f - 1, f * f + 3):  # every pixel, hit or background, once all phases were sampled
+        assert_close(outs[k], shade, atol=1e-6, rtol=0)
+    for k in range(f * f, f * f + 3):  # and no flicker
+        assert torch.equal(outs[k], outs[k - 1])
+    assert bool((up.confidence == 1).all())
+
+
+def test_background_history_kept_while_objects_move_and_dropped_when_the_view_turns():
+    f = 4
+    gb, shade = _gap_scene("sky")
+    # object 3 (uniformly shaded) slides along itself by half a pixel per frame, so the taps leave
+    # the identity; the camera holds still, so the background's rays are the same and its history
+    # stays: every pixel converges
+    shade[..., 29:] = torch.where(gb.hit[..., 29:], torch.tensor([0.3, 0.6, 0.2])[:, None, None], shade[..., 29:])
+    motion = torch.zeros_like(gb.motion)
+    motion[:, 1, :, 29:] = 0.5
+    moved = GBuffer(**{**gb.layers(), "motion": motion})
+    cam = Camera.from_fov(60, 32, 24)
+    up, outs = _hold(gb, shade, f * f + 2, f, cam, moved=moved)
+    assert_close(outs[-1], shade, atol=1e-6, rtol=0)
+    assert torch.equal(outs[-1][..., :29], outs[-2][..., :29])  # (the sliding object's bilinear fetch rounds)
+    # the view turns a little at every frame: background rays change, so background history is refused
+    turn = [Camera.from_fov(60, 32, 24, view_from_world=torch.tensor(
+        [[math.cos(a), 0.0, math.sin(a), 0.0], [0.0, 1.0, 0.0, 0.0], [-math.sin(a), 0.0, math.cos(a), 0.0],
+         [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)) for a in (0.001 * k for k in range(f * f))]
+    up, _ = _hold(gb, shade, f * f, f, cameras=turn, moved=moved)
+    a, c = sample_phase(f * f - 1, f)
+    fresh = torch.zeros_like(gb.hit)
+    fresh[:, :, a::f, c::f] = True
+    assert bool((up.confidence[~gb.hit & ~fresh] == 0).all())
+    assert bool((up.confidence[~gb.hit & fresh] == 1).all())
+
+
+def test_background_history_is_decided_per_batch_element():
+    f = 4
+    gb, shade = _gap_scene("sky", b=2)
+    shade[..., 29:] = torch.where(gb.hit[..., 29:], torch.tensor([0.3, 0.6, 0.2])[:, None, None], shade[..., 29:])
+    motion = torch.zeros_like(gb.motion)
+    motion[1, 1, :, 29:] = 0.5  # element 1 moves (no cameras: its motion says so), element 0 holds still
+    moved = GBuffer(**{**gb.layers(), "motion": motion})
+    _, outs = _hold(gb, shade, f * f + 1, f, moved=moved)
+    for i in range(2):
+        _, one = _hold(gb[i], shade[i:i + 1], f * f + 1, f, moved=moved[i])
+        assert_close(outs[-1][i:i + 1], one[-1], atol=1e-6, rtol=0)
+    bg = ~gb.hit[:1].expand_as(shade[:1])
+    assert_close(outs[-1][:1][bg], shade[:1][bg], atol=1e-6, rtol=0)
