@@ -37,7 +37,11 @@ Error: PSNR (peak 1) over the hit pixels, and over the just-disoccluded pixels (
 the reprojection into the previous frame), pooled over the frames after the first ``f ** 2`` (the
 temporal methods' start-up). Time per frame, CPU seconds of the process (all threads) and wall, median over
 frames: ``shade`` (the low-resolution shading), ``upsample`` (the method). The held-still run
-(first run's scene and size) repeats frame 0 for ``f ** 2`` frames. Last,
+(first run's scene and size) repeats frame 0 for ``f ** 2 + HOLD_EXTRA`` frames (of the largest
+factor); there, besides the PSNR over hit pixels, the largest ``|error|`` over *every* pixel (hit and
+background) of each frame from the one completing the phase cycle on (``max_abs_after_cycle``): a
+still view must converge everywhere, also in background gaps thinner than the low-resolution grid,
+and stay there. Last,
 :func:`joint_bilateral_upsample` 4x4 to 1920x1080 (a real orbit G-buffer) is timed on 1 and
 ``JBU_THREADS`` threads beside a copy of its output's bytes; the sequences run on ``--threads``
 (default 1).
@@ -75,6 +79,7 @@ METHODS = ("bilinear", "bicubic", "spatial", "temporal", "spatiotemporal")
 SUN = (0.4, 1.0, 0.3)  # world direction toward the light of the smooth shading
 SMOOTH_AMBIENT = 0.15  # ambient irradiance of the smooth shading
 JBU_THREADS = 2  # torch threads of the 1080p filter timing (the issue's target is for 2 threads)
+HOLD_EXTRA = 4  # held-still frames after the f^2 of a phase cycle: a pixel left unconverged flickers there
 
 
 def _timed(fn):
@@ -100,8 +105,8 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                "temporal": SpatioTemporalUpsampler(factor=f, spatial_filter=False),
                **{name: SpatioTemporalUpsampler(factor=f, **kw) for name, kw in variants.items()}}
            for f in factors}
-    acc = {f: {m: {"se": 0.0, "n": 0, "se_dis": 0.0, "n_dis": 0, "up_cpu": [], "up_wall": [], "psnr": []}
-               for m in methods} for f in factors}
+    acc = {f: {m: {"se": 0.0, "n": 0, "se_dis": 0.0, "n_dis": 0, "up_cpu": [], "up_wall": [], "psnr": [],
+                   "max_abs": []} for m in methods} for f in factors}
     shade_t = {f: {"cpu": [], "wall": []} for f in factors}
     full_t = {"cpu": [], "wall": []}
     held = {}  # hold: the frame's renders and shadings, made once (per phase for the low resolution)
@@ -149,6 +154,7 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                 a["up_wall"].append(w)
                 err = float(mse(out, ref, gb.hit))
                 a["psnr"].append(10.0 * math.log10(1.0 / err) if err > 0 else math.inf)
+                a["max_abs"].append(float((out - ref).abs().amax()))  # every pixel, background too
                 if k >= f * f:  # after the temporal methods' start-up
                     n = int(gb.hit.sum()) * out.shape[1]
                     a["se"] += err * n
@@ -172,7 +178,8 @@ def run_sequence(scene, renderer, width, height, frames, factors, shader, log, h
                 "psnr_hit": _psnr(a["se"], a["n"]), "psnr_disoccluded": _psnr(a["se_dis"], a["n_dis"]),
                 "upsample_cpu_s": statistics.median(a["up_cpu"][1:] or a["up_cpu"]),
                 "upsample_wall_s": statistics.median(a["up_wall"][1:] or a["up_wall"]),
-                "psnr_per_frame": a["psnr"]}
+                "psnr_per_frame": a["psnr"], "max_abs_per_frame": a["max_abs"],
+                "max_abs_after_cycle": max(a["max_abs"][f * f - 1:], default=math.nan)}
         res["factors"][str(f)] = r
     return res
 
@@ -358,8 +365,8 @@ def main(argv=None) -> dict:
              "sequence": run_sequence(scene, renderer, width, height, nf, factors, expensive, log),
              "smooth_sequence": run_sequence(scene, renderer, width, height, ns, factors, smooth, log)}
         if i == 0:
-            r["held_still"] = run_sequence(scene, renderer, width, height, max(f * f for f in factors), factors,
-                                           expensive, log, hold=True)
+            r["held_still"] = run_sequence(scene, renderer, width, height, max(f * f for f in factors) + HOLD_EXTRA,
+                                           factors, expensive, log, hold=True)
         results[key] = r
         # what is done so far, in its own file (a long run cut short keeps its finished runs)
         write_result(result_name + "_partial",
@@ -401,8 +408,10 @@ def main(argv=None) -> dict:
                 print(f"{key} {title}, factor {f}: {fr['samples_per_frame']} samples/frame, shade "
                       f"{fr['shade_cpu_s'] * 1e3:.1f} ms (full {sq['full_shading_cpu_s'] * 1e3:.1f} ms)")
                 for m, v in fr["methods"].items():
+                    still = f"  max |err| all px {v['max_abs_after_cycle']:.2e}" if sq is r.get("held_still") else ""
                     print(f"  {m:15s} PSNR hit {v['psnr_hit']:6.2f}  disoccluded {v['psnr_disoccluded']:6.2f}  "
-                          f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms  last frame {v['psnr_per_frame'][-1]:6.2f}")
+                          f"upsample {v['upsample_cpu_s'] * 1e3:7.1f} ms  last frame {v['psnr_per_frame'][-1]:6.2f}"
+                          + still)
     print(f"wrote {path}")
     return result
 

@@ -76,7 +76,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 
 import torch
@@ -973,10 +973,13 @@ class SpatioTemporalUpsampler(TemporalTechnique):
             hist = torch.zeros(b, c + 2, hh, wh, dtype=dt, device=low.device)
         else:
             taps = frame.taps(s.reproject)  # shared with every technique of this frame
-            hist = fetch(state, taps)  # 0 at misses: no confidence, no gradient
             keep = _background_kept(frame, previous, taps)
-            if keep is not None:
-                hist = torch.where(keep, state, hist)
+            if keep is None:
+                hist = fetch(state, taps)  # 0 at misses: no confidence, no gradient
+            elif taps.identity:  # one masked read (none at all where nothing misses)
+                hist = fetch(state, replace(taps, valid=taps.valid | keep))
+            else:
+                hist = torch.where(keep, state, fetch(state, taps))
         # the cache travels premultiplied by its confidence, so that a bilinear fetch between a
         # sampled pixel and one without history returns the sampled value (with part confidence)
         c_r, g_r = hist[:, c:c + 1], hist[:, c + 1:]
