@@ -26,16 +26,16 @@ def _shade(gb):
     return checker(gb.position.double(), 3.0, hit=gb.hit).float()
 
 
-def _frames(kind: str, n: int = 5):
-    """``[(gbuffer, camera)]`` of default_scene: ``static`` (nothing moves), ``orbit`` (the camera slides,
-    objects still) or ``moving`` (the camera still, a sphere moving)."""
+def _frames(kind: str, n: int = 5, size=(48, 32)):
+    """``[(gbuffer, camera)]`` of default_scene at ``size`` (width, height): ``static`` (nothing moves),
+    ``orbit`` (the camera slides, objects still) or ``moving`` (the camera still, a sphere moving)."""
     sc = default_scene(moving=kind == "moving")
     out = []
     for f in range(n):
         eye = (0.05 * f, -1.0, 0.0) if kind == "orbit" else (0.0, -1.0, 0.0)
         pf = max(f - 1, 0)
         peye = (0.05 * pf, -1.0, 0.0) if kind == "orbit" else eye
-        cam, pcam = camera_at(eye, (0.0, 0.5, 8.0)), camera_at(peye, (0.0, 0.5, 8.0))
+        cam, pcam = camera_at(eye, (0.0, 0.5, 8.0), *size), camera_at(peye, (0.0, 0.5, 8.0), *size)
         out.append((sc.render(cam, 0.1 * f, prev=(pcam, 0.1 * pf)), cam))
     return out
 
@@ -466,19 +466,19 @@ def test_the_cache_publishes_the_taps_its_compiled_step_computes(kind, compiled)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("kind", ["orbit", "moving"])
+@pytest.mark.parametrize("kind,size", [("orbit", (48, 32)), ("moving", (48, 32)), ("orbit", (600, 6))])
 @pytest.mark.parametrize("moments", [False, True])
-def test_the_cache_lookup_computes_fetches_and_publishes_in_one_pass(kind, moments):
+def test_the_cache_lookup_computes_fetches_and_publishes_in_one_pass(kind, size, moments, isa):
     """lookup() of a moving frame without shared taps yet (the compiled lookup_step: taps, fetch and
     their publication in one pass) gives the values, hits, taps and then the update of the frame's
-    shared taps made first and fetched (the two passes)."""
+    shared taps made first and fetched (the two passes); 600 px rows: two groups of chunks."""
     from tctorch.core import kernels
     from tctorch.core.reproject import tap_sets_computed
     if not kernels.available():
         pytest.skip("the compiled kernels are not built")
     acc = AccumulateSettings(alpha=0.2, max_length=8.0, moments=moments)
     caches, streams = [ReprojectionCache(accumulate=acc) for _ in range(2)], [FrameStream(), FrameStream()]
-    for f, (gb, cam) in enumerate(_frames(kind, 4)):
+    for f, (gb, cam) in enumerate(_frames(kind, 4, size)):
         got = []
         for k, (cache, stream) in enumerate(zip(caches, streams, strict=True)):
             frame = stream.next(gb, cam)

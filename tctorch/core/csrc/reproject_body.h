@@ -27,6 +27,15 @@ typedef struct {
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } SUF(Chunk);
 
+/* Chunks per group: the passes that fetch through the taps (the cache step's blend, the lookup)
+   make a group's taps before its fetches, so that each stage streams about half of the ~40 planes
+   a chunk touches (the hardware prefetchers follow fewer streams than that at once); the group's
+   taps stay in L1 / L2. (The taps kernel alone, whose second stage is the export's streaming
+   stores, measured slower grouped.) */
+#ifndef CSG
+#define CSG 8
+#endif
+
 /* scale * (one-sided-min |dz/dx| + |dz/dy|) of z (H, W) at row i, columns j0 .. j0+n-1; a
    neighbour counts if finite and of the same id (ids may be NULL); an extremum has no slope */
 static inline T_ SUF(axis_slope)(T_ c, T_ f, T_ b, T_ pen_f, T_ pen_b) {
@@ -668,12 +677,6 @@ int SUF(all_within)(const T_* restrict x, int64_t n, double tol_d) {
     return 1;
 }
 
-/* Chunks per group: a group's taps are all made before its blends, so that each of the two stages
-   streams about half of the ~40 planes a chunk touches (the hardware prefetchers follow fewer
-   streams than that at once); the group's taps stay in L1 / L2. */
-#ifndef CSG
-#define CSG 8
-#endif
 
 /* one ReprojectionCache frame: taps + fetch of the packed state + EMA, one pass.
    state (B, S, PH, PW) = [mean C | m2 C if moments | length | weight_sq]; out (B, S, H, W). */
@@ -715,7 +718,7 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
                      uint8_t* restrict valid_out, int64_t r0, int64_t r1) {
     const SUF(Args) la = *a_in; const SUF(Args)* a = &la;
     const int64_t H = a->H, W = a->W, K = a->K, HW = H * W, PHW = a->PH * a->PW;
-    SUF(Chunk) c;
+    SUF(Chunk) cg[CSG];
     SUF(Win) win[4];
     T_ g[CH], fv[CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
@@ -723,19 +726,25 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             const int n = (int)(W - j0 < CH ? W - j0 : CH);
             const int64_t p0 = i * W + j0;
-            SUF(chunk_taps)(a, b, i, j0, n, &c);
-            if (a->ex_index) SUF(put_taps)(&c, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
-            for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)c.v[t];
-            for (int k = 0; k < K; ++k) SUF(win_prepare)(c.q[k], n, PHW, &win[k]);
+            const int s = (int)((j0 / CH) % CSG);
+            if (s == 0) {  /* the group's taps first */
+                const int64_t g1 = j0 + CH * CSG < W ? j0 + CH * CSG : W;
+                for (int64_t jj = j0, ss = 0; jj < g1; jj += CH, ++ss)
+                    SUF(chunk_taps)(a, b, i, jj, (int)(g1 - jj < CH ? g1 - jj : CH), &cg[ss]);
+            }
+            const SUF(Chunk)* restrict cp = &cg[s];
+            if (a->ex_index) SUF(put_taps)(cp, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
+            for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)cp->v[t];
+            for (int k = 0; k < K; ++k) SUF(win_prepare)(cp->q[k], n, PHW, &win[k]);
             for (int64_t ch = 0; ch < S; ++ch) {
                 const T_* restrict h = state + (b * S + ch) * PHW;
                 for (int k = 0; k < K; ++k) {
-                    SUF(take)(h, c.q[k], &win[k], n, g);
-                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * c.w[k][t];
-                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * c.w[k][t];
+                    SUF(take)(h, cp->q[k], &win[k], n, g);
+                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * cp->w[k][t];
+                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * cp->w[k][t];
                 }
                 T_* restrict o = fetched + (b * S + ch) * HW + p0;
-                for (int t = 0; t < n; ++t) o[t] = c.v[t] ? fv[t] : 0;
+                for (int t = 0; t < n; ++t) o[t] = cp->v[t] ? fv[t] : 0;
             }
         }
     }
