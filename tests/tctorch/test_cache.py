@@ -198,14 +198,15 @@ def _counting(monkeypatch):
     return counts
 
 
-@pytest.mark.parametrize("native", [True, False])
-def test_lookup_then_update_shares_taps_with_another_technique(native, monkeypatch):
+@pytest.mark.parametrize("native,size", [(True, None), (False, None), (True, (600, 6))])
+def test_lookup_then_update_shares_taps_with_another_technique(native, size, monkeypatch):
     """Another technique asks the frame's taps first; lookup + update reuse them and the fetch (one
     reprojection and one fetch per frame, however many calls), a second cache with the same settings
-    shares the taps too, and the results equal a cache driven by update alone."""
+    shares the taps too, and the results equal a cache driven by update alone (600 px rows: the
+    compiled passes' two groups of chunks)."""
     if native and not native_available():
         pytest.skip("native kernels unavailable")
-    cams, gbs = _frames(4)
+    cams, gbs = _frames(4) if size is None else _frames(4, *size)
     samples = _samples(gbs, 5)
     st = AccumulateSettings(alpha=0.15)
     old = set_native(native)

@@ -27,8 +27,8 @@ typedef struct {
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } SUF(Chunk);
 
-/* Chunks per group: the passes that fetch through the taps (the cache step's blend, the lookup)
-   make a group's taps before its fetches, so that each stage streams about half of the ~40 planes
+/* Chunks per group: the passes that fetch through the taps (the cache step's blend, the lookup,
+   fetch_blend on shared taps) make (or read) a group's taps before its fetches, so that each stage streams about half of the ~40 planes
    a chunk touches (the hardware prefetchers follow fewer streams than that at once); the group's
    taps stay in L1 / L2. (The taps kernel alone, whose second stage is the export's streaming
    stores, measured slower grouped.) */
@@ -764,20 +764,28 @@ void SUF(fetch_blend)(int64_t H, int64_t W, int64_t PH, int64_t PW, int64_t K, i
     const int64_t HW = H * W, PHW = PH * PW;
     const int64_t S = C * (moments ? 2 : 1) + 2;
     const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
-    SUF(Chunk) c;
+    SUF(Chunk) cg[CSG];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H;
-        for (int64_t j0 = 0; j0 < W; j0 += CH) {
-            const int n = (int)(W - j0 < CH ? W - j0 : CH);
-            const int64_t p0 = i * W + j0;
-            for (int k = 0; k < K; ++k) {
-                const int64_t* restrict ix = index + (b * K + k) * HW + p0;
-                const T_* restrict wk = weight + (b * K + k) * HW + p0;
-                for (int t = 0; t < n; ++t) { c.q[k][t] = (int32_t)ix[t]; c.w[k][t] = wk[t]; }
+        for (int64_t g0 = 0; g0 < W; g0 += CH * CSG) {
+            const int64_t g1 = g0 + CH * CSG < W ? g0 + CH * CSG : W;
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s) {  /* the group's taps first */
+                const int n = (int)(g1 - j0 < CH ? g1 - j0 : CH);
+                const int64_t p0 = i * W + j0;
+                SUF(Chunk)* restrict c = &cg[s];
+                for (int k = 0; k < K; ++k) {
+                    const int64_t* restrict ix = index + (b * K + k) * HW + p0;
+                    const T_* restrict wk = weight + (b * K + k) * HW + p0;
+                    for (int t = 0; t < n; ++t) { c->q[k][t] = (int32_t)ix[t]; c->w[k][t] = wk[t]; }
+                }
+                for (int t = 0; t < n; ++t) c->v[t] = valid[b * HW + p0 + t] != 0;
             }
-            for (int t = 0; t < n; ++t) c.v[t] = valid[b * HW + p0 + t] != 0;
-            SUF(blend_chunk)(&c, (int)K, b, p0, n, HW, PHW, C, moments, state + b * S * PHW, sample, alpha,
-                             use_length, max_len, out + b * S * HW + p0, valid_out, alpha_out);
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s) {
+                const int n = (int)(g1 - j0 < CH ? g1 - j0 : CH);
+                const int64_t p0 = i * W + j0;
+                SUF(blend_chunk)(&cg[s], (int)K, b, p0, n, HW, PHW, C, moments, state + b * S * PHW, sample, alpha,
+                                 use_length, max_len, out + b * S * HW + p0, valid_out, alpha_out);
+            }
         }
     }
 #if FASTWIN_
