@@ -347,8 +347,9 @@ class FramePipeline:
         state = cache.fetched_state()
         hit = frame.gbuffer.hit
         acc = cache.accumulate_settings
-        blur = s.converged_blur and not lookup.taps.identity and cache.reproject_settings.filter == "bilinear" \
-            and frame.gbuffer.motion is not None
+        # a still pair's taps (its motion read as zero, as the identity's) resample nothing either
+        blur = s.converged_blur and not (lookup.taps.identity or lookup.taps.still) \
+            and cache.reproject_settings.filter == "bilinear" and frame.gbuffer.motion is not None
         fetched = cache.fetched_buffer()
         motion = frame.gbuffer.motion.to(state.mean.dtype).contiguous() if blur else None
         if fetched is not None and kernels.usable(fetched, lookup.valid, hit, motion):

@@ -41,7 +41,7 @@ from .checks import FLOAT_DTYPES, check_dtype, check_finite_sample, check_float,
 from .errors import DTypeError, SettingsError, ShapeError
 from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
-from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, identity_pair
+from .reproject import Reprojection, ReprojectionTaps, ReprojectSettings, fetch, geometry_dtype, still_taps, taps_kind
 
 __all__ = ["SLOPE_MAP_KEY", "KERNEL_LAYER_KEY", "CacheSettings", "ReprojectionCache", "shade_misses", "kernel_layers",
            "slope_key", "frame_slope_map"]
@@ -245,7 +245,8 @@ class ReprojectionCache(TemporalTechnique):
             frame.publish_taps(rs, taps)
             return taps
         taps = frame.taps(rs)
-        self._in_place = taps.identity and tuple(taps.source_size) == tuple(self._state.shape[2:]) \
+        # a still pair's taps read each pixel itself too (with weight 1 at its hits: the same values)
+        self._in_place = (taps.identity or taps.still) and tuple(taps.source_size) == tuple(self._state.shape[2:]) \
             and self._state.dtype in (torch.float32, torch.float64) and kernels.usable(self._state, taps.valid)
         if self._in_place:
             # nothing moves: the history is already where this frame reads it; only its misses change
@@ -363,7 +364,7 @@ class ReprojectionCache(TemporalTechnique):
             shared = frame.has_taps(self.reproject_settings)
             mode = None if shared else self._fused_mode(frame, previous, sample)
             if mode is not None:
-                return self._fused_step(frame, previous, sample, identity=mode == "identity")
+                return self._fused_step(frame, previous, sample, identity=mode != "general", still=mode == "still")
             if shared:
                 mean = self._shared_step(frame, sample)
                 if mean is not None:
@@ -431,7 +432,7 @@ class ReprojectionCache(TemporalTechnique):
             return None  # the torch fetch names the mismatch
         s = self.accumulate_settings
         smp, valid = smp.contiguous(), taps.valid.contiguous()
-        if taps.identity:
+        if taps.identity or taps.still:  # each pixel reads itself: the blend alone
             kernels.blend_step(self._state, smp, valid, None, self.shape[1], s.moments, s.alpha, s.use_length,
                                s.max_length, self._fetched, self._alpha)
             self._valid.copy_(valid)
@@ -444,7 +445,8 @@ class ReprojectionCache(TemporalTechnique):
 
     # ------------------------------------------------------------------ the compiled step
     def _fused_mode(self, frame: Frame, previous: Frame, sample: torch.Tensor) -> str | None:
-        """``None`` (the torch path), ``"identity"`` (a static frame: no gather) or ``"general"``."""
+        """``None`` (the torch path), ``"identity"`` (a static frame: no gather), ``"still"`` (a static frame whose
+        jitter changed: no gather, the slope allowance) or ``"general"`` (:func:`~tctorch.core.reproject.taps_kind`)."""
         s, rs = self.accumulate_settings, self.reproject_settings
         gb, pgb = frame.gbuffer, previous.gbuffer
         if s.blur_tolerance is not None or s.signal_tolerance is not None:
@@ -463,7 +465,7 @@ class ReprojectionCache(TemporalTechnique):
             return None
         if not kernels.usable(sample, self._state, *(t for _, t in gb.items()), *(t for _, t in pgb.items())):
             return None
-        return "identity" if identity_pair(motion, frame.camera, previous.camera) else "general"
+        return taps_kind(motion, frame.camera, previous.camera)
 
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
         return kernel_layers(frame, self._storage)
@@ -474,24 +476,28 @@ class ReprojectionCache(TemporalTechnique):
     def _slope_map(self, frame: Frame) -> torch.Tensor:
         return frame_slope_map(frame, self.reproject_settings, self._storage)
 
-    def _compiled_args(self, frame: Frame, previous: Frame, identity: bool, publish: bool, store=None):
+    def _compiled_args(self, frame: Frame, previous: Frame, identity: bool, publish: bool, store=None,
+                       still: bool = False):
         """``(args, keep, taps)``: the argument block of a compiled pass over the frame pair (the layers
         converted once per frame, the previous frame's slope map from its memo) and the tensors it points
         into; with ``publish`` (never at the identity) also the empty :class:`ReprojectionTaps` the pass
-        fills (else ``taps`` is None); ``store``: what :func:`kernels.cache_step` writes for the next frame."""
+        fills (else ``taps`` is None); ``store``: what :func:`kernels.cache_step` writes for the next frame;
+        ``still`` (with ``identity``): the identity's pass with the slope allowance of a still pair whose jitter
+        changed."""
         rs = self.reproject_settings
         with_slope = rs.depth and rs.slope_scale > 0
-        prev_slope = self._slope_map(previous) if with_slope and not identity else None
+        prev_slope = self._slope_map(previous) if with_slope and (still or not identity) else None
         size = tuple(previous.gbuffer.shape[1:])
         taps = ReprojectionTaps(*kernels.taps_buffers(frame.shape, rs, self._storage, self.device), False, size) \
             if publish else None
         args, keep = kernels.reprojection_args(
             self._kernel_layers(frame), self._kernel_layers(previous), rs, size, identity=identity,
             prev_slope=prev_slope, prev_slope_hit=rs.background, store=store, store_slope_hit=rs.background,
-            export=None if taps is None else (taps.index, taps.weight, taps.valid, taps.coords))
+            export=None if taps is None else (taps.index, taps.weight, taps.valid, taps.coords), still=still)
         return args, keep, taps
 
-    def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool) -> torch.Tensor:
+    def _fused_step(self, frame: Frame, previous: Frame, sample: torch.Tensor, identity: bool,
+                    still: bool = False) -> torch.Tensor:
         s, rs = self.accumulate_settings, self.reproject_settings
         store, slope = None, None
         if rs.depth and rs.slope_scale > 0 and frame.gbuffer.depth is not None and not frame.known(self._slope_key()):
@@ -502,7 +508,7 @@ class ReprojectionCache(TemporalTechnique):
             store = {"cur_depth": depth, "cur_hit": cur("hit"), "slope": slope}
         # taps a later technique of the frame asked for (Frame.request_taps): published, not made again
         publish = not identity and frame.taps_requested(rs)
-        args, keep, taps = self._compiled_args(frame, previous, identity, publish, store)
+        args, keep, taps = self._compiled_args(frame, previous, identity, publish, store, still)
         smp = sample.to(self._storage).contiguous()
         kernels.cache_step(args, self.shape[1], s.moments, self._state, smp, s.alpha, s.use_length,
                            s.max_length, self._fetched, self._valid.view(torch.uint8), self._alpha)
@@ -511,6 +517,8 @@ class ReprojectionCache(TemporalTechnique):
             frame.remember(self._slope_key(), slope)
         if taps is not None:
             frame.publish_taps(rs, taps)
+        elif still and frame.taps_requested(rs):  # the still taps follow from the hits the pass wrote
+            frame.publish_taps(rs, still_taps(self._valid.clone(), rs, self._storage))
         self._state, self._fetched = self._fetched, self._state
         return self._output(self.mean)
 

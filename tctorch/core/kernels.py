@@ -69,7 +69,8 @@ def _args_struct(ctype):
                     ("slope_hit", ctypes.c_int),
                     ("cur_depth", vp), ("cur_hit", vp), ("st_depth", vp), ("st_normal", vp),
                     ("st_slope", vp), ("st_id", vp), ("st_hit", vp), ("st_slope_hit", ctypes.c_int),
-                    ("ex_index", vp), ("ex_weight", vp), ("ex_valid", vp), ("ex_coords", vp)]
+                    ("ex_index", vp), ("ex_weight", vp), ("ex_valid", vp), ("ex_coords", vp),
+                    ("identity_slope", ctypes.c_int)]
 
     return Args
 
@@ -997,7 +998,8 @@ def kernel_layer(t: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | N
 
 
 def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slope=None,
-                      prev_slope_hit: bool = False, store=None, store_slope_hit: bool = False, export=None):
+                      prev_slope_hit: bool = False, store=None, store_slope_hit: bool = False, export=None,
+                      still: bool = False):
     """The argument block of a frame pair and the tensors it points into (keep them alive while the
     kernel runs).
 
@@ -1007,16 +1009,19 @@ def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slop
     of the previous G-buffer. ``prev_slope``: the previous depth's :func:`slope_map` at
     ``s.slope_scale`` (made here when ``None``); with ``prev_slope_hit`` its sign bit carries the
     previous hits. ``store`` / ``store_slope_hit``: what :func:`cache_step` writes for the next
-    frame, ``export`` the taps it publishes (:func:`make_args`)."""
+    frame, ``export`` the taps it publishes (:func:`make_args`). ``still``: the identity taps of a still
+    pair whose jitter changed, with the general depth test's slope allowance (``identity_slope`` in
+    csrc/reproject_body.h; K = 1 and no export, as the identity: ``tctorch.core.reproject``'s still taps)."""
     keep = dict(motion=cur("motion"), ze=cur("prev_depth") if s.depth else None,
                 ncur=cur("normal") if s.normal else None, idcur=cur("object_id") if s.object_id else None,
                 hcur=cur("hit") if s.background else None, pz=prev("depth") if s.depth else None,
                 pn=prev("normal") if s.normal else None, pid=prev("object_id") if s.object_id else None,
                 phit=prev("hit") if s.background else None)
+    identity = identity or still
     k = 1 if (s.filter == "nearest" or identity) else 4
     scale = s.slope_scale
     slope_hit = False
-    if s.depth and scale > 0 and not identity:
+    if s.depth and scale > 0 and (still or not identity):
         if prev_slope is None:
             # the previous hits ride in the slope's sign bit: the hit test needs no gather of its own
             phit = keep["phit"]
@@ -1032,6 +1037,7 @@ def reprojection_args(cur, prev, s, prev_size, identity: bool = False, prev_slop
                      keep["pslope"], keep["pn"], keep["pid"], keep["phit"], s.outside, s.depth_tolerance,
                      scale, s.normal_cos, s.tap_threshold, s.occluder_weight, k, prev_size, identity, store,
                      slope_hit=slope_hit, store_slope_hit=store_slope_hit, export=export)
+    args.identity_slope = int(still)
     return args, keep
 
 

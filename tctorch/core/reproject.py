@@ -20,6 +20,9 @@ API summary (all tensors ``(B, C, H, W)``, dtype/device follow the inputs):
 * ``identity_pair(motion, camera=None, prev_camera=None) -> bool`` — static and sampled alike (the
   cameras' jitters equal): the pair whose taps are the identity; ``identity_elements`` the same test
   per batch element, ``(B,)`` bool.
+* ``taps_kind(motion, camera=None, prev_camera=None) -> str`` — which taps a pair takes: ``"identity"``,
+  ``"still"`` (static, the jitter changed: the pixel itself with the slope allowance) or ``"general"``.
+* ``still_taps(valid, settings) -> ReprojectionTaps`` — the still pair's taps from its hit mask.
 * ``geometry_dtype(dtype)`` — the dtype pixel coordinates and depths are computed in.
 * ``tap_sets_computed()`` / ``count_tap_sets(n)`` / ``check_taps_inputs(current, previous, settings)`` —
   the count of reprojections made (a technique computing its taps in its own pass counts them too) and
@@ -67,8 +70,18 @@ given, equal intrinsics and poses) is detected: the taps are then the identity, 
 and :func:`fetch` returns the history itself (or copies it into ``out``); the miss tests still
 run, per pixel, without the slope term (:func:`identity_pair`). That holds only where both frames
 sampled the same points: a still camera whose sub-pixel jitter changed sees each pixel's surface at
-a point up to a pixel away, whose depth differs by up to the surface's slope, so such a pair takes
-the general taps (at zero motion: the pixel itself, with the slope allowance), which keep it.
+a point up to a pixel away, whose depth differs by up to the surface's slope, so such a pair needs
+the general taps' slope allowance, which keeps it. Its taps (``still``, :func:`taps_kind`) are those
+the general taps make at zero motion, bit for bit, made at the identity's cost: each pixel's one tap
+of nonzero weight is the pixel itself (the bilinear taps' other three carry weight 0 and change
+neither the renormalisation nor the occluder weight), so the pixel hits iff that tap passes the
+general tests, slope allowance included; no gather is made. ``index`` (every tap the pixel itself)
+and ``coords`` (the pixel centres) are shared by every such frame of a size (read-only), ``weight``
+is ``(1, 0, 0, 0)`` at hits, and :func:`fetch` copies the history where the taps hit. As at the
+identity, a still pair's motion (within ``STATIC_MOTION_TOLERANCE``) is read as zero, and where the
+history holds +-inf at a hit the fetch returns it (the general fetch's ``inf * 0`` of the weightless
+taps would give NaN). A motion that records a gradient takes the general taps (their bilinear
+weights carry it).
 """
 
 from __future__ import annotations
@@ -82,7 +95,16 @@ from torch import nn
 
 from . import kernels
 from .camera import Camera, pixel_grid
-from .checks import check_bool, check_float, check_range, check_same_device, check_shape, check_tensor, resolve_settings
+from .checks import (
+    check_bool,
+    check_dtype,
+    check_float,
+    check_range,
+    check_same_device,
+    check_shape,
+    check_tensor,
+    resolve_settings,
+)
 from .errors import DTypeError, SettingsError, ShapeError
 from .gbuffer import GBuffer
 
@@ -90,7 +112,8 @@ __all__ = [
     "DEPTH_RELATIVE_TOLERANCE", "DEPTH_SLOPE_FACTOR", "NORMAL_COS_MIN", "MIN_BILINEAR_WEIGHT",
     "MAX_OCCLUDER_WEIGHT", "STATIC_MOTION_TOLERANCE", "FILTERS", "ReprojectSettings", "DEFAULT_SETTINGS",
     "native_available", "set_native", "ReprojectionTaps", "Reprojection", "geometry_dtype", "previous_coordinates",
-    "is_static", "identity_pair", "identity_elements", "reprojection_taps", "tap_sets_computed", "count_tap_sets",
+    "is_static", "identity_pair", "identity_elements", "taps_kind", "still_taps", "reprojection_taps",
+    "tap_sets_computed", "count_tap_sets",
     "check_taps_inputs", "fetch", "reproject", "motion_from_depth", "Reprojector",
 ]
 
@@ -183,6 +206,9 @@ class ReprojectionTaps:
             read-only; 0 where the motion was not finite).
         identity: True when the frame was detected static (no fetch needed).
         source_size: ``(H', W')`` of the previous image the taps read.
+        still: True for the taps of a still pair whose jitter changed (:func:`still_taps`): the general
+            taps at zero motion (``identity`` False, every field filled), each pixel reading itself;
+            ``index`` and ``coords`` are then shared by every such frame of the size (read-only).
     """
 
     index: torch.Tensor | None
@@ -191,6 +217,7 @@ class ReprojectionTaps:
     coords: torch.Tensor
     identity: bool
     source_size: tuple[int, int]
+    still: bool = False
 
 
 class Reprojection(NamedTuple):
@@ -267,6 +294,20 @@ def identity_pair(motion: torch.Tensor, camera: Camera | None = None, prev_camer
     if camera is not None and prev_camera is not None and not torch.equal(camera.jitter, prev_camera.jitter):
         return False
     return is_static(motion, camera, prev_camera)
+
+
+def taps_kind(motion: torch.Tensor, camera: Camera | None = None, prev_camera: Camera | None = None) -> str:
+    """Which taps the frame pair takes: ``"identity"`` (:func:`identity_pair`), ``"still"`` (:func:`is_static`
+    with the cameras' jitters different: :func:`still_taps`, the general taps at zero motion made without a
+    gather) or ``"general"`` (a moving pair, and a still one whose motion records a gradient).
+
+    ``motion``: ``(B, 2, H, W)`` float backward motion, pixels (as for :func:`is_static`).
+    """
+    if not is_static(motion, camera, prev_camera):
+        return "general"
+    if camera is None or prev_camera is None or torch.equal(camera.jitter, prev_camera.jitter):
+        return "identity"
+    return "general" if motion.requires_grad and torch.is_grad_enabled() else "still"
 
 
 def identity_elements(motion: torch.Tensor, camera: Camera | None = None,
@@ -417,11 +458,13 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
     count_tap_sets()
     motion = current.motion
     gdt = geometry_dtype(motion.dtype)
-    static = (ph, pw) == (h, w) and motion.numel() > 0 and identity_pair(motion, camera, prev_camera)
+    kind = taps_kind(motion, camera, prev_camera) if (ph, pw) == (h, w) and motion.numel() > 0 else "general"
     if b * h * w == 0:
-        static = True
-    if static:
+        kind = "identity"
+    if kind == "identity":
         return _identity_taps(current, previous, s, gdt)
+    if kind == "still":
+        return _still_taps(current, previous, s, gdt)
 
     if kernels.size_ok(h * w, ph * pw) and kernels.usable(motion, *(t for _, t in current.items()),
                                                           *(t for _, t in previous.items())):
@@ -578,6 +621,89 @@ def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gd
     return ReprojectionTaps(None, None, valid, coords, True, (h, w))
 
 
+@functools.lru_cache(maxsize=2)
+def _pixel_taps(b: int, k: int, h: int, w: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(index (B, K, H, W) int64, coords (B, 2, H, W) dtype)``, contiguous: every tap the pixel itself, the
+    coordinates its centre (those of the general taps at zero motion), made once per shape and shared by
+    every still pair's taps of it (read-only)."""
+    index = torch.arange(h * w, dtype=torch.int64, device=device).view(1, 1, h, w).expand(b, k, h, w).contiguous()
+    return index, _centres(h, w, dtype, device).expand(b, 2, h, w).contiguous()
+
+
+def still_taps(valid: torch.Tensor, settings: ReprojectSettings | None = None,
+               dtype: torch.dtype = torch.float32) -> ReprojectionTaps:
+    """The taps of a still pair whose jitter changed (:func:`taps_kind` ``"still"``) from its hit mask: what the
+    general taps make at zero motion, where every tap reads the pixel itself and the first has weight 1 at
+    a hit (module notes).
+
+    Args:
+        valid: ``(B, 1, H, W)`` bool, the pixels whose own tap passes the general tests (slope allowance
+            included); held by the taps, not copied.
+        settings: the :class:`ReprojectSettings` the mask was made under (its filter gives K).
+        dtype: the geometry dtype of the weights and coordinates (:func:`geometry_dtype`).
+    Returns:
+        :class:`ReprojectionTaps` with ``still`` True: ``index`` ``(B, K, H, W)`` int64 the pixel's flat index
+        and ``coords`` ``(B, 2, H, W)`` its centre (pixels), both shared (read-only); ``weight`` ``(B, K, H, W)``
+        ``dtype``, 1 at the first tap of a hit, else 0; ``source_size`` ``(H, W)``.
+
+    >>> still_taps(torch.ones(1, 1, 2, 3, dtype=torch.bool)).weight[0, :, 0, 0].tolist()
+    [1.0, 0.0, 0.0, 0.0]
+    """
+    s = DEFAULT_SETTINGS if settings is None else settings
+    if not isinstance(s, ReprojectSettings):
+        raise DTypeError(f"settings: expected ReprojectSettings, got {type(s).__name__}")
+    check_dtype(valid, [torch.bool], "valid")
+    d = check_shape(valid, ["B", 1, "H", "W"], "valid")
+    if dtype not in (torch.float32, torch.float64):
+        raise DTypeError(f"dtype: expected a geometry dtype (torch.float32 or torch.float64), got {dtype}")
+    b, h, w = d["B"], d["H"], d["W"]
+    k = 1 if s.filter == "nearest" else 4
+    index, coords = _pixel_taps(b, k, h, w, dtype, valid.device)
+    weight = torch.zeros(b, k, h, w, dtype=dtype, device=valid.device)
+    weight[:, 0:1].copy_(valid)
+    return ReprojectionTaps(index, weight, valid, coords, False, (h, w), True)
+
+
+def _still_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
+    """The general taps at zero motion without a gather (a still pair whose jitter changed): each pixel's own
+    tap through the general tests, the slope allowance included (the torch code below is the reference)."""
+    b, h, w = current.shape
+    dev = current.hit.device
+    read = [t for t, on in ((current.prev_depth, s.depth), (previous.depth, s.depth), (current.normal, s.normal),
+                            (previous.normal, s.normal)) if on]
+    if gdt in (torch.float32, torch.float64) and all(t.dtype == gdt for t in read) and kernels.size_ok(h * w) \
+            and kernels.usable(current.motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
+        # one compiled pass: the taps kernel's identity mode with the general depth test's slope terms,
+        # writing the valid plane alone
+        valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
+        args, keep = kernels.reprojection_args(lambda name: kernels.kernel_layer(getattr(current, name), gdt),
+                                               lambda name: kernels.kernel_layer(getattr(previous, name), gdt),
+                                               s, (h, w), still=True)
+        kernels.taps(args, gdt, (None, None, valid.view(torch.uint8), None))
+        del keep
+        return still_taps(valid, s, gdt)
+    valid = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
+    if s.background:
+        valid = valid & current.hit & previous.hit
+    if s.depth:
+        ze = current.prev_depth.to(gdt)
+        zt = previous.depth.to(gdt)
+        allow = ze.abs() * s.depth_tolerance
+        if s.slope_scale > 0:
+            # the larger slope of the two surfaces compared, as the general taps' depth test
+            cur_slope = s.slope_scale * _depth_slope(ze, current.object_id if s.object_id else None)
+            prev_slope = s.slope_scale * _depth_slope(zt, previous.object_id if s.object_id else None)
+            allow = allow + torch.maximum(cur_slope, prev_slope)
+        valid = valid & (((zt - ze).abs() <= allow) | (zt == ze))
+    if s.normal:
+        n_cur = current.normal.to(gdt).reshape(b, 3, -1)
+        n_prev = previous.normal.to(gdt).reshape(b, 3, -1)
+        valid = valid & ((n_prev * n_cur).sum(1, keepdim=True) >= s.normal_cos).reshape(b, 1, h, w)
+    if s.object_id:
+        valid = valid & (current.object_id == previous.object_id)
+    return still_taps(valid, s, gdt)
+
+
 # ---------------------------------------------------------------------------------- the fetch
 def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | None = None) -> torch.Tensor:
     """The history read through ``taps``.
@@ -627,6 +753,17 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
         if not bool(taps.valid.all()):
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
+    if taps.still:  # every tap reads the pixel itself, the first with weight 1 at a hit: a masked copy
+        res = out if (out is not None and out.is_contiguous()) else \
+            torch.empty(b, c, h, w, dtype=history.dtype, device=history.device)
+        if history.dtype in (torch.float32, torch.float64) and kernels.usable(history, res) \
+                and history.data_ptr() != res.data_ptr():
+            kernels.masked_copy(history.contiguous(), taps.valid.contiguous(), res)
+        else:
+            res = torch.where(taps.valid, history, zero)
+        if out is not None and res is not out:
+            return out.copy_(res)
+        return res
     if history.dtype in (torch.float32, torch.float64) and kernels.size_ok(h * w, d["H"] * d["W"]) \
             and kernels.usable(history, taps.valid, taps.weight):  # a weight with a gradient: torch
         res = out if (out is not None and out.is_contiguous()) else \

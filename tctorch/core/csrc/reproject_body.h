@@ -23,6 +23,9 @@ typedef struct {
        written): the outputs of SUF(taps), index (B, K, H, W), weight (B, K, H, W), valid (B, H, W),
        coords (B, 2, H, W) */
     int64_t* ex_index; T_* ex_weight; uint8_t* ex_valid; T_* ex_coords;
+    int identity_slope;        /* with identity: a still pair whose jitter changed (each pixel sees its
+                                  surface up to a pixel away): the depth test adds the slope allowance
+                                  of the general taps at zero motion (pslope: the previous slope map) */
 } SUF(Args);
 
 typedef struct { int32_t q[4][CH]; T_ w[4][CH]; int32_t v[CH]; T_ qx[CH], qy[CH]; } SUF(Chunk);
@@ -293,7 +296,19 @@ static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF
             c->qx[t] = (T_)(int32_t)(j0 + t) + half; c->qy[t] = (T_)(int32_t)i + half; }
         if (a->hcur) { const uint8_t* h = a->hcur + b * HW + p0; const uint8_t* ph = a->phit + b * PHW + p0;
             for (int t = 0; t < n; ++t) c->v[t] &= (h[t] != 0) & (ph[t] != 0); }
-        if (a->ze) { const T_* ze = a->ze + b * HW + p0; const T_* pz = a->pz + b * PHW + p0;
+        if (a->ze && a->identity_slope && a->slope_scale > 0) {
+            /* the general branch's depth test at tx = ty = 0: its one tap of nonzero weight is the pixel
+               itself (the others carry weight 0 and change neither the total nor the occluder weight),
+               so the pixel hits iff that tap passes; the tap's hit is the slope's sign (slope_hit) */
+            const T_* ze = a->ze + b * HW + p0; const T_* pz = a->pz + b * PHW + p0;
+            const T_* ps = a->pslope + b * PHW + p0;
+            T_ cs[CH];
+            SUF(slope_row)(a->ze + b * HW, a->idcur ? a->idcur + b * HW : 0, H, W, i, j0, n, a->slope_scale, 0, cs);
+            const int sign_hit = a->slope_hit && a->phit;
+            for (int t = 0; t < n; ++t) { T_ e = ze[t], zt = pz[t], dz = zt - e, praw = ps[t], pst = FABS_(praw);
+                T_ ak = FABS_(e) * a->tol + (cs[t] > pst ? cs[t] : pst);
+                c->v[t] &= ((FABS_(dz) <= ak) | (zt == e)) & ((!sign_hit) | (COPYSIGN_(one, praw) > 0)); }
+        } else if (a->ze) { const T_* ze = a->ze + b * HW + p0; const T_* pz = a->pz + b * PHW + p0;
             for (int t = 0; t < n; ++t) { T_ e = ze[t], zt = pz[t];
                 c->v[t] &= (FABS_(zt - e) <= FABS_(e) * a->tol) | (zt == e); } }
         if (a->pn) { const T_* nb = a->pn + b * 3 * PHW + p0; const T_* cb = a->ncur + b * 3 * HW + p0;
