@@ -56,7 +56,7 @@ from tctorch.core.cache import frame_slope_map, kernel_layers
 from tctorch.core.checks import check_dtype, check_finite_sample, check_float, check_int, check_range, check_shape
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, TemporalTechnique
-from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, identity_pair, reprojection_taps
+from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, reprojection_taps, taps_kind
 
 __all__ = ["DEFAULT_TEXELS_PER_UNIT", "DEFAULT_TEXTURE_SIZE", "DEFAULT_BAND", "SAME_SURFACE", "FAR_DEPTH", "FINE",
            "COARSE", "LOD_DEPTH_TOLERANCE", "LOD_TAPS", "SILHOUETTE_TAPS",
@@ -534,11 +534,13 @@ class AlternateFrameDissolve(TemporalTechnique):
                 if not taps.identity:
                     index, weight = taps.index.contiguous(), taps.weight.to(dt).contiguous()
             else:
-                identity = identity_pair(gb.motion, frame.camera, previous.camera)
-                slope = frame_slope_map(previous, rs, dt) if rs.depth and rs.slope_scale > 0 and not identity else None
+                kind = taps_kind(gb.motion, frame.camera, previous.camera)  # still: the identity's pass + slope
+                slope = frame_slope_map(previous, rs, dt) if rs.depth and rs.slope_scale > 0 and kind != "identity" \
+                    else None
                 args, keep = kernels.reprojection_args(layer, kernel_layers(previous, dt), rs,
-                                                       previous.gbuffer.shape[1:], identity=identity,
-                                                       prev_slope=slope, prev_slope_hit=rs.background)
+                                                       previous.gbuffer.shape[1:], identity=kind == "identity",
+                                                       prev_slope=slope, prev_slope_hit=rs.background,
+                                                       still=kind == "still")
         kernels.lod_combine(sample.contiguous(), coords, noise, tile, tex.texels_per_unit, layer("object_id"),
                             layer("prev_depth"), layer("depth"), buf, args, index, weight, valid, not rs.object_id,
                             tables[0], tables[1], side, 1.0 + SAME_SURFACE, FAR_DEPTH, out, spare)

@@ -34,6 +34,7 @@ from tctorch.core.reproject import (
     still_taps,
     taps_kind,
 )
+from tctorch.techniques import lod as lod_mod
 
 JA, JB = (0.3, -0.2), (-0.25, 0.35)  # the two frames' sub-pixel jitters, pixels
 SETTINGS = {
@@ -114,6 +115,7 @@ def _general_taps():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(rp, "taps_kind", general)
         mp.setattr(cache_mod, "taps_kind", general)
+        mp.setattr(lod_mod, "taps_kind", general)
         yield
 
 
@@ -394,3 +396,53 @@ def test_still_taps_bad_input():
         still_taps(v, None, torch.float16)
     t = still_taps(torch.zeros(2, 1, 0, 4, dtype=torch.bool), ReprojectSettings(filter="nearest"))
     assert t.still and t.weight.shape == (2, 1, 0, 4) and t.index.shape == (2, 1, 0, 4)
+
+
+@pytest.mark.parametrize("case", [(1, {}),
+                                  (2, dict(reproject=ReprojectSettings(object_id=False, depth_tolerance=0.02))),
+                                  (1, dict(reproject=ReprojectSettings(filter="nearest", normal=False)))])
+def test_lod_dissolve_on_still_taps_is_the_torch_path_and_the_general_taps(_built, isa, case):
+    """AlternateFrameDissolve's compiled pass (its taps computed inside: the still mode of the argument block)
+    on level buffers held still, the jitter changing: the torch path's bits (the frame's still taps), and
+    those of the pass on the general taps."""
+    from test_lod import _moving_levels
+
+    from tctorch.techniques.lod import AlternateFrameDissolve
+
+    b, kw = case
+    seq = [(dataclasses.replace(gb, motion=torch.zeros_like(gb.motion)), c) for gb, c in _moving_levels(b=b, seed=7)]
+    h, w = seq[0][0].shape[1:]
+    a, bcam, _ = _cameras(h, w)
+    ts = [torch.tensor([0.1 + 0.13 * k, 0.6][:b]) for k in range(len(seq))]
+
+    modes = []
+    real_args = kernels.reprojection_args
+
+    def spy(*args, **kwargs):
+        modes.append(kwargs.get("still", False))
+        return real_args(*args, **kwargs)
+
+    def run(compiled: bool):
+        old = kernels.set_enabled(compiled)
+        try:
+            tech, stream, outs = AlternateFrameDissolve(**kw), FrameStream(), []
+            for k, ((gb, colour), t) in enumerate(zip(seq, ts)):
+                frame = stream.next(gb, a if k % 2 else bcam)
+                outs.append(tech.update(frame, colour, t, tech.side_for(k)))
+        finally:
+            kernels.set_enabled(old)
+        return outs
+
+    assert taps_kind(seq[1][0].motion, a, bcam) == "still"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(kernels, "reprojection_args", spy)
+        got = run(True)
+        assert modes and all(modes)  # every frame's pass in the still mode
+        modes.clear()
+        with _general_taps():
+            general, general_torch = run(True), run(False)
+        assert modes and not any(modes)
+    ref = run(False)
+    for k, (x, y, z, zt) in enumerate(zip(got, ref, general, general_torch)):
+        assert torch.equal(x, y) and torch.equal(x, z) and torch.equal(x, zt), k
+    assert any(bool((o != c).any()) for o, (_, c) in zip(got[1:], seq[1:]))  # the other level shows

@@ -1,0 +1,228 @@
+"""The still pair whose jitter changed (a supersampling / TAA frame held still): its taps at the identity's cost
+(``still_taps``) against the general taps at zero motion that such pairs took before, in the same run.
+
+    .venv/bin/python -m benchmarks.still_taps            # 640x360, 30 frames, 3 rounds (~3 min)
+    .venv/bin/python -m benchmarks.still_taps --quick    # 192x108, 16 frames, 3 rounds (~40 s)
+
+Writes ``benchmarks/results/still_taps[_quick].json`` and ``.png``. One torch thread.
+
+The frames: ``benchmarks/pipeline.py``'s ``static`` scene rendered with the supersampler's jitter schedule
+(its ``render(..., jittered=True)``: the camera and the scene still, the jitter changing every frame). The
+pipeline: ``benchmarks/pipeline.py``'s ``--supersample`` one (the cache, TSSAO, pixel-correct shadows, the
+amortized supersampler on the cache's output), every skip on. Two modes on the same frames, same build, same
+process: ``still`` (the library as it is: ``taps_kind`` says "still", the taps are ``still_taps``) and
+``general`` (``taps_kind`` made to answer "general" for those pairs: the general taps at zero motion, the
+behaviour before the still taps). Each round runs both modes over the whole sequence (a fresh pipeline each),
+the order alternating by round. Per mode, from frame ``STEADY`` on, over all rounds: the median of the
+record's per-step seconds (``decide``: the frame, its static test, the cache's lookup and the shade mask;
+each technique), of the frame's CPU time, and of the pieces of ``decide`` (the cache's lookup: the taps and
+the fetch of its history; ``kernels.converged_decide``; the rest). Also the frame pair's taps alone
+(``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per round). Ratios: the ratio
+of medians and the median over frames of the per-frame ratio. Every output of every frame must be the same in
+both modes (``outputs_equal``), and the records but their timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import statistics
+import time
+
+import torch
+
+from benchmarks.common import figure_path, machine_info, time_interleaved, write_result
+from benchmarks.pipeline import make_pipe, render, shade_rows
+from tctorch.core import cache as cache_module
+from tctorch.core import kernels
+from tctorch.core import reproject as reproject_module
+from tctorch.core.cache import ReprojectionCache
+from tctorch.core.reproject import reprojection_taps, taps_kind
+from tctorch.pipeline import CACHED
+
+FULL = dict(width=640, height=360, frames=30, rounds=3)
+QUICK = dict(width=192, height=108, frames=16, rounds=3)
+STEADY = 10  # frames: the cache's history at its cap (8) and TSSAO's reuse under way
+TAPS_REPEATS = 20  # repeats per round of the taps alone
+MODES = ("still", "general")
+
+
+@contextlib.contextmanager
+def general_taps():
+    """The still pairs sent to the general taps (at zero motion), as before ``still_taps``: ``taps_kind`` (as
+    ``reprojection_taps`` and the cache's compiled step call it) answers "general" where it would say "still"."""
+    real = reproject_module.taps_kind
+
+    def general(motion, camera=None, prev_camera=None):
+        kind = real(motion, camera, prev_camera)
+        return "general" if kind == "still" else kind
+
+    reproject_module.taps_kind = cache_module.taps_kind = general
+    try:
+        yield
+    finally:
+        reproject_module.taps_kind = cache_module.taps_kind = real
+
+
+class Pieces:
+    """Seconds spent per frame in the pieces of ``decide``: the cache's lookup and the compiled decision."""
+
+    def __init__(self):
+        self.now: dict[str, float] = {}
+        self._saved = []
+
+    def _wrap(self, owner, name: str, label: str):
+        f = getattr(owner, name)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                self.now[label] = self.now.get(label, 0.0) + time.perf_counter() - t0
+
+        self._saved.append((owner, name, f))
+        setattr(owner, name, timed)
+
+    def __enter__(self):
+        self._wrap(ReprojectionCache, "lookup", "lookup")
+        self._wrap(kernels, "converged_decide", "converged_decide")
+        return self
+
+    def __exit__(self, *exc):
+        for owner, name, f in reversed(self._saved):
+            setattr(owner, name, f)
+        self._saved.clear()
+
+
+def run_sequence(frames) -> tuple[list, list]:
+    """One pass of a fresh pipeline over ``frames``: per frame ``(outputs, record without timings)`` and
+    ``dict(seconds per step, cpu_s, lookup_s, converged_decide_s)``."""
+    pipe = make_pipe(True, True, True)
+    outs, times = [], []
+    with Pieces() as pieces:
+        for f, (gb, cam, smap) in enumerate(frames):
+            pieces.now = {}
+            c0 = time.process_time()
+            pipe.begin(gb, cam)
+            out = torch.zeros(1, 3, *gb.shape[1:])
+            pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
+            res = pipe.finish(out, {"shadows": (smap,), "supersample": (CACHED,)})
+            cpu = time.process_time() - c0
+            outs.append(({k: v.clone() for k, v in res.items()}, dataclasses.replace(pipe.record, seconds={})))
+            times.append(dict(pipe.record.seconds, cpu_s=cpu, lookup_s=pieces.now.get("lookup", 0.0),
+                              converged_decide_s=pieces.now.get("converged_decide", 0.0)))
+    return outs, times
+
+
+def same_outputs(a: list, b: list) -> bool:
+    """Every output tensor bit for bit and every record field equal, frame by frame."""
+    for (oa, ra), (ob, rb) in zip(a, b):
+        if oa.keys() != ob.keys() or ra != rb:
+            return False
+        if not all(torch.equal(oa[k], ob[k]) for k in oa):
+            return False
+    return len(a) == len(b)
+
+
+def summarise(per_round: dict) -> dict:
+    """Medians per mode (from ``STEADY`` on, all rounds) and the still / general ratios."""
+    keys = list(per_round["still"][0][0])
+    flat = {m: [t for r in per_round[m] for t in r[STEADY:]] for m in MODES}
+    med = {m: {k: statistics.median(t[k] for t in flat[m]) for k in keys} for m in MODES}
+    for m in MODES:
+        med[m]["decide_rest"] = med[m]["decide"] - med[m]["lookup_s"] - med[m]["converged_decide_s"]
+    ratios = {}
+    for k in ("decide", "cpu_s", "lookup_s", "converged_decide_s", "ao", "cache", "shadows", "supersample"):
+        pairs = [(s[k], g[k]) for s, g in zip(flat["still"], flat["general"]) if g[k] > 0]
+        ratios[k] = dict(ratio_of_medians=med["still"][k] / med["general"][k] if med["general"][k] > 0 else None,
+                         median_of_ratios=statistics.median(s / g for s, g in pairs) if pairs else None)
+    return dict(medians_s=med, still_over_general=ratios)
+
+
+def plot(result: dict, path) -> None:
+    """Per mode: the decide pieces and the techniques' medians, ms per frame."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    med = result["medians_s"]
+    parts = ["lookup_s", "converged_decide_s", "decide_rest", "cache", "ao", "shadows", "supersample"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for i, m in enumerate(MODES):
+        left = 0.0
+        for p in parts:
+            v = med[m][p] * 1e3
+            ax[0].barh(i, v, left=left, label=p if i == 0 else None)
+            left += v
+    ax[0].set_yticks(range(len(MODES)), MODES), ax[0].set_xlabel("ms per frame (medians, 1 thread)")
+    ax[0].set_title("a still jittered frame: where the time goes"), ax[0].legend(fontsize=7)
+    for i, m in enumerate(MODES):
+        v = [med[m][p] * 1e3 for p in ("lookup_s", "converged_decide_s", "decide_rest")]
+        ax[1].bar([j + 0.4 * i for j in range(3)], v, width=0.4, label=m)
+    ax[1].set_xticks([j + 0.2 for j in range(3)], ["lookup (taps + fetch)", "converged_decide", "rest"])
+    ax[1].set_ylabel("ms per frame"), ax[1].set_title("decide"), ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="192x108, 16 frames")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = dict(QUICK if args.quick else FULL)
+    frames, _, _ = render("static", dict(width=cfg["width"], height=cfg["height"], frames=cfg["frames"]),
+                          jittered=True)
+    gb, cam = frames[STEADY][0], frames[STEADY][1]
+    prev_gb, prev_cam = frames[STEADY - 1][0], frames[STEADY - 1][1]
+    kind = taps_kind(gb.motion, cam, prev_cam)
+    if kind != "still":
+        raise SystemExit(f"the frames are not a still pair whose jitter changed (taps_kind: {kind!r})")
+    per_round = {m: [] for m in MODES}
+    equal = True
+    for r in range(cfg["rounds"]):
+        outs = {}
+        for m in (MODES if r % 2 == 0 else MODES[::-1]):
+            with (general_taps() if m == "general" else contextlib.nullcontext()):
+                outs[m], t = run_sequence(frames)
+            per_round[m].append(t)
+        equal &= same_outputs(outs["still"], outs["general"])
+        print(f"round {r}: decide {statistics.median(t['decide'] for t in per_round['still'][-1][STEADY:]) * 1e3:.2f}"
+              f" / {statistics.median(t['decide'] for t in per_round['general'][-1][STEADY:]) * 1e3:.2f} ms "
+              f"(still / general), outputs equal: {equal}", flush=True)
+
+    def taps_general():
+        with general_taps():
+            return reprojection_taps(gb, prev_gb, None, cam, prev_cam)
+
+    taps = time_interleaved({"still": lambda: reprojection_taps(gb, prev_gb, None, cam, prev_cam),
+                             "general": taps_general}, rounds=cfg["rounds"] * TAPS_REPEATS)
+    result = dict(command="python -m benchmarks.still_taps" + (" --quick" if args.quick else ""), config=cfg,
+                  steady_from=STEADY, machine=machine_info(), outputs_equal=bool(equal),
+                  **summarise(per_round),
+                  taps_alone_s={m: taps[m]["median_s"] for m in MODES},
+                  taps_alone_median_of_ratios=statistics.median(
+                      a / b for a, b in zip(taps["still"]["all_s"], taps["general"]["all_s"])))
+    med = result["medians_s"]
+    for m in MODES:
+        x = med[m]
+        print(f"{m:8s}: frame CPU {x['cpu_s'] * 1e3:.1f} ms, decide {x['decide'] * 1e3:.2f} (lookup "
+              f"{x['lookup_s'] * 1e3:.2f}, converged_decide {x['converged_decide_s'] * 1e3:.2f}, rest "
+              f"{x['decide_rest'] * 1e3:.2f}), cache {x['cache'] * 1e3:.2f}, ao {x['ao'] * 1e3:.1f}, shadows "
+              f"{x['shadows'] * 1e3:.1f}, supersample {x['supersample'] * 1e3:.1f}; taps alone "
+              f"{result['taps_alone_s'][m] * 1e3:.2f} ms")
+    q = result["still_over_general"]
+    print(f"still / general: decide {q['decide']['ratio_of_medians']:.3f} (median of ratios "
+          f"{q['decide']['median_of_ratios']:.3f}), frame {q['cpu_s']['ratio_of_medians']:.3f} "
+          f"({q['cpu_s']['median_of_ratios']:.3f}); outputs equal: {equal}")
+    name = "still_taps_quick" if args.quick else "still_taps"
+    print(f"wrote {write_result(name, result)}")
+    plot(result, figure_path(name))
+    return result
+
+
+if __name__ == "__main__":
+    main()
