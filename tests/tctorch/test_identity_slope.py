@@ -281,16 +281,21 @@ def _pipeline_run(frames):
     return results
 
 
-def test_pipeline_on_still_taps_is_the_pipeline_on_general_taps(_built):
+@pytest.mark.parametrize("native", [True, False])
+def test_pipeline_on_still_taps_is_the_pipeline_on_general_taps(_built, native):
     """A whole frame pipeline on Embree frames held still, the jitter changing each frame: every output and
-    every record field but the timings the same as with the general taps."""
+    every record field but the timings the same as with the general taps (compiled passes, and torch)."""
     from tctorch.techniques.supersample import subpixel_jitter
 
     frames = _embree_frames("static", 7, 48, 32, [subpixel_jitter(f, 1.0) for f in range(7)])
     assert taps_kind(frames[2][0].motion, frames[2][1], frames[1][1]) == "still"
-    fast = _pipeline_run(frames)
-    with _general_taps():
-        slow = _pipeline_run(frames)
+    old = set_native(native)
+    try:
+        fast = _pipeline_run(frames)
+        with _general_taps():
+            slow = _pipeline_run(frames)
+    finally:
+        set_native(old)
     for f, ((ro, rr, rs), (so, sr, ss)) in enumerate(zip(fast, slow)):
         assert rs == (f > 0) and not ss  # the shared taps: still ones, general ones
         assert ro.keys() == so.keys()
