@@ -1,25 +1,27 @@
 """The still pair whose jitter changed (a supersampling / TAA frame held still): its taps at the identity's cost
 (``still_taps``) against the general taps at zero motion that such pairs took before, in the same run.
 
-    .venv/bin/python -m benchmarks.still_taps            # 640x360, 30 frames, 3 rounds (~3 min)
-    .venv/bin/python -m benchmarks.still_taps --quick    # 192x108, 16 frames, 3 rounds (~40 s)
+    .venv/bin/python -m benchmarks.still_taps            # 640x360, 30 frames, 3 rounds (~1.5 min)
+    .venv/bin/python -m benchmarks.still_taps --quick    # 192x108, 16 frames, 3 rounds (~30 s)
 
 Writes ``benchmarks/results/still_taps[_quick].json`` and ``.png``. One torch thread.
 
-The frames: ``benchmarks/pipeline.py``'s ``static`` scene rendered with the supersampler's jitter schedule
-(its ``render(..., jittered=True)``: the camera and the scene still, the jitter changing every frame). The
-pipeline: ``benchmarks/pipeline.py``'s ``--supersample`` one (the cache, TSSAO, pixel-correct shadows, the
-amortized supersampler on the cache's output), every skip on. Two modes on the same frames, same build, same
-process: ``still`` (the library as it is: ``taps_kind`` says "still", the taps are ``still_taps``) and
-``general`` (``taps_kind`` made to answer "general" for those pairs: the general taps at zero motion, the
-behaviour before the still taps). Each round runs both modes over the whole sequence (a fresh pipeline each),
-the order alternating by round. Per mode, from frame ``STEADY`` on, over all rounds: the median of the
-record's per-step seconds (``decide``: the frame, its static test, the cache's lookup and the shade mask;
-each technique), of the frame's CPU time, and of the pieces of ``decide`` (the cache's lookup: the taps and
-the fetch of its history; ``kernels.converged_decide``; the rest). Also the frame pair's taps alone
-(``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per round). Ratios: the ratio
-of medians and the median over frames of the per-frame ratio. Every output of every frame must be the same in
-both modes (``outputs_equal``), and the records but their timings.
+The frames: ``benchmarks/pipeline.py``'s ``static`` scene rendered with the supersampler's jitter schedule (its
+``render(..., jittered=True)``: the camera and the scene still, the jitter changing every frame). The pipeline:
+``benchmarks/pipeline.py``'s ``--supersample`` one (the cache, TSSAO, pixel-correct shadows, the amortized
+supersampler on the cache's output), every skip on. Three modes on the same frames, same build, same process:
+``still`` (the library as it is: ``taps_kind`` says "still", the taps are ``still_taps``), ``general``
+(``taps_kind`` made to answer "general" for those pairs: the general taps at zero motion, the behaviour before
+the still taps) and ``identity`` (made to answer "identity": the jitter ignored, the identity's slope-free test,
+as before the jitter fixes; other outputs, a cost reference only). Each round runs every mode over the whole
+sequence (a fresh pipeline each), the order reversed every other round. Per mode, from frame ``STEADY`` on, over
+all rounds: the median of the record's per-step seconds (``decide``: the frame, its static test, the cache's
+lookup and the shade mask; each technique), of the frame's CPU time, and of the pieces of ``decide`` (the
+cache's lookup: the taps and the fetch of its history; ``kernels.converged_decide``; the rest). Also the frame
+pair's taps alone (``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per round).
+Ratios (still over general, still over identity): the ratio of medians and the median over frames of the
+per-frame ratio. Every output of every frame must be the same in the still and general modes
+(``outputs_equal``), and the records but their timings.
 """
 
 from __future__ import annotations
@@ -45,18 +47,19 @@ FULL = dict(width=640, height=360, frames=30, rounds=3)
 QUICK = dict(width=192, height=108, frames=16, rounds=3)
 STEADY = 10  # frames: the cache's history at its cap (8) and TSSAO's reuse under way
 TAPS_REPEATS = 20  # repeats per round of the taps alone
-MODES = ("still", "general")
+MODES = ("still", "general", "identity")
 
 
 @contextlib.contextmanager
-def general_taps():
-    """The still pairs sent to the general taps (at zero motion), as before ``still_taps``: ``taps_kind`` (as
-    ``reprojection_taps`` and the cache's compiled step call it) answers "general" where it would say "still"."""
+def still_as(other: str):
+    """The still pairs sent to the ``other`` taps: ``taps_kind`` (as ``reprojection_taps`` and the cache's compiled
+    step call it) answers ``other`` where it would say "still" ("general": the general taps at zero motion, as
+    before ``still_taps``; "identity": the jitter ignored)."""
     real = reproject_module.taps_kind
 
     def general(motion, camera=None, prev_camera=None):
         kind = real(motion, camera, prev_camera)
-        return "general" if kind == "still" else kind
+        return other if kind == "still" else kind
 
     reproject_module.taps_kind = cache_module.taps_kind = general
     try:
@@ -133,12 +136,15 @@ def summarise(per_round: dict) -> dict:
     med = {m: {k: statistics.median(t[k] for t in flat[m]) for k in keys} for m in MODES}
     for m in MODES:
         med[m]["decide_rest"] = med[m]["decide"] - med[m]["lookup_s"] - med[m]["converged_decide_s"]
-    ratios = {}
-    for k in ("decide", "cpu_s", "lookup_s", "converged_decide_s", "ao", "cache", "shadows", "supersample"):
-        pairs = [(s[k], g[k]) for s, g in zip(flat["still"], flat["general"]) if g[k] > 0]
-        ratios[k] = dict(ratio_of_medians=med["still"][k] / med["general"][k] if med["general"][k] > 0 else None,
-                         median_of_ratios=statistics.median(s / g for s, g in pairs) if pairs else None)
-    return dict(medians_s=med, still_over_general=ratios)
+    out = dict(medians_s=med)
+    for other in ("general", "identity"):
+        ratios = {}
+        for k in ("decide", "cpu_s", "lookup_s", "converged_decide_s", "ao", "cache", "shadows", "supersample"):
+            pairs = [(s[k], g[k]) for s, g in zip(flat["still"], flat[other]) if g[k] > 0]
+            ratios[k] = dict(ratio_of_medians=med["still"][k] / med[other][k] if med[other][k] > 0 else None,
+                             median_of_ratios=statistics.median(s / g for s, g in pairs) if pairs else None)
+        out[f"still_over_{other}"] = ratios
+    return out
 
 
 def plot(result: dict, path) -> None:
@@ -149,7 +155,7 @@ def plot(result: dict, path) -> None:
 
     med = result["medians_s"]
     parts = ["lookup_s", "converged_decide_s", "decide_rest", "cache", "ao", "shadows", "supersample"]
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4))
     for i, m in enumerate(MODES):
         left = 0.0
         for p in parts:
@@ -160,8 +166,8 @@ def plot(result: dict, path) -> None:
     ax[0].set_title("a still jittered frame: where the time goes"), ax[0].legend(fontsize=7)
     for i, m in enumerate(MODES):
         v = [med[m][p] * 1e3 for p in ("lookup_s", "converged_decide_s", "decide_rest")]
-        ax[1].bar([j + 0.4 * i for j in range(3)], v, width=0.4, label=m)
-    ax[1].set_xticks([j + 0.2 for j in range(3)], ["lookup (taps + fetch)", "converged_decide", "rest"])
+        ax[1].bar([j + 0.27 * i for j in range(3)], v, width=0.27, label=m)
+    ax[1].set_xticks([j + 0.27 for j in range(3)], ["lookup (taps + fetch)", "converged_decide", "rest"])
     ax[1].set_ylabel("ms per frame"), ax[1].set_title("decide"), ax[1].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -186,25 +192,24 @@ def main(argv=None) -> dict:
     for r in range(cfg["rounds"]):
         outs = {}
         for m in (MODES if r % 2 == 0 else MODES[::-1]):
-            with (general_taps() if m == "general" else contextlib.nullcontext()):
+            with (still_as(m) if m != "still" else contextlib.nullcontext()):
                 outs[m], t = run_sequence(frames)
             per_round[m].append(t)
         equal &= same_outputs(outs["still"], outs["general"])
-        print(f"round {r}: decide {statistics.median(t['decide'] for t in per_round['still'][-1][STEADY:]) * 1e3:.2f}"
-              f" / {statistics.median(t['decide'] for t in per_round['general'][-1][STEADY:]) * 1e3:.2f} ms "
-              f"(still / general), outputs equal: {equal}", flush=True)
+        d = {m: statistics.median(t["decide"] for t in per_round[m][-1][STEADY:]) * 1e3 for m in MODES}
+        print(f"round {r}: decide {d['still']:.2f} / {d['general']:.2f} / {d['identity']:.2f} ms (still / general / "
+              f"identity), outputs equal: {equal}", flush=True)
 
-    def taps_general():
-        with general_taps():
+    def taps_as(m):
+        with (still_as(m) if m != "still" else contextlib.nullcontext()):
             return reprojection_taps(gb, prev_gb, None, cam, prev_cam)
 
-    taps = time_interleaved({"still": lambda: reprojection_taps(gb, prev_gb, None, cam, prev_cam),
-                             "general": taps_general}, rounds=cfg["rounds"] * TAPS_REPEATS)
+    taps = time_interleaved({m: (lambda m=m: taps_as(m)) for m in MODES}, rounds=cfg["rounds"] * TAPS_REPEATS)
     result = dict(command="python -m benchmarks.still_taps" + (" --quick" if args.quick else ""), config=cfg,
                   steady_from=STEADY, machine=machine_info(), outputs_equal=bool(equal),
                   **summarise(per_round),
                   taps_alone_s={m: taps[m]["median_s"] for m in MODES},
-                  taps_alone_median_of_ratios=statistics.median(
+                  taps_alone_still_over_general_median_of_ratios=statistics.median(
                       a / b for a, b in zip(taps["still"]["all_s"], taps["general"]["all_s"])))
     med = result["medians_s"]
     for m in MODES:
@@ -214,10 +219,12 @@ def main(argv=None) -> dict:
               f"{x['decide_rest'] * 1e3:.2f}), cache {x['cache'] * 1e3:.2f}, ao {x['ao'] * 1e3:.1f}, shadows "
               f"{x['shadows'] * 1e3:.1f}, supersample {x['supersample'] * 1e3:.1f}; taps alone "
               f"{result['taps_alone_s'][m] * 1e3:.2f} ms")
-    q = result["still_over_general"]
-    print(f"still / general: decide {q['decide']['ratio_of_medians']:.3f} (median of ratios "
-          f"{q['decide']['median_of_ratios']:.3f}), frame {q['cpu_s']['ratio_of_medians']:.3f} "
-          f"({q['cpu_s']['median_of_ratios']:.3f}); outputs equal: {equal}")
+    for other in ("general", "identity"):
+        q = result[f"still_over_{other}"]
+        print(f"still / {other}: decide {q['decide']['ratio_of_medians']:.3f} (median of ratios "
+              f"{q['decide']['median_of_ratios']:.3f}), frame {q['cpu_s']['ratio_of_medians']:.3f} "
+              f"({q['cpu_s']['median_of_ratios']:.3f})")
+    print(f"outputs equal (still, general): {equal}")
     name = "still_taps_quick" if args.quick else "still_taps"
     print(f"wrote {write_result(name, result)}")
     plot(result, figure_path(name))

@@ -442,7 +442,8 @@ def reprojection_taps(current: GBuffer, previous: GBuffer, settings: ReprojectSe
         previous: the previous frame's G-buffer, ``(B, ., H', W')`` (the history's size).
         settings: :class:`ReprojectSettings` (default: all tests on, bilinear).
         camera, prev_camera: optional; when both are given, the taps are the identity only if
-            they are also equal (intrinsics, pose and jitter: :func:`identity_pair`).
+            they are also equal (intrinsics, pose and jitter: :func:`identity_pair`); a still pair
+            whose jitters differ gets :func:`still_taps` (:func:`taps_kind`).
     Returns:
         :class:`ReprojectionTaps`; ``valid`` is False at every miss (outside, disocclusion,
         normal or id change, background, non-finite motion).
@@ -659,7 +660,8 @@ def still_taps(valid: torch.Tensor, settings: ReprojectSettings | None = None,
     b, h, w = d["B"], d["H"], d["W"]
     k = 1 if s.filter == "nearest" else 4
     index, coords = _pixel_taps(b, k, h, w, dtype, valid.device)
-    weight = torch.zeros(b, k, h, w, dtype=dtype, device=valid.device)
+    weight = torch.empty(b, k, h, w, dtype=dtype, device=valid.device)
+    weight[:, 1:].zero_()
     weight[:, 0:1].copy_(valid)
     return ReprojectionTaps(index, weight, valid, coords, False, (h, w), True)
 
