@@ -589,37 +589,56 @@ def _centres(h: int, w: int, dtype: torch.dtype, device) -> torch.Tensor:
     return pixel_grid(h, w, dtype, device).permute(2, 0, 1)
 
 
-def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
-    """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
+def _pixel_valid(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt, slope: bool) -> torch.Tensor:
+    """``(B, 1, H, W)`` bool: each pixel's own tap (the same pixel of the previous frame) through the tests of
+    ``s``, no gather. ``slope`` False: the identity's tests (in the layers' dtype, no slope term); True: those of
+    the general taps at zero motion (in the geometry dtype ``gdt``, the depth test's slope allowance included:
+    the still pair's, module notes)."""
     b, h, w = current.shape
     dev = current.hit.device
-    coords = _centres(h, w, gdt, dev).expand(b, 2, h, w)
     read = [t for t, on in ((current.prev_depth, s.depth), (previous.depth, s.depth), (current.normal, s.normal),
                             (previous.normal, s.normal)) if on]
     if gdt in (torch.float32, torch.float64) and all(t.dtype == gdt for t in read) and kernels.size_ok(h * w) \
             and kernels.usable(current.motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
-        # one compiled pass, the same comparisons in the same order (the taps kernel's identity mode,
-        # writing the valid plane alone)
+        # one compiled pass, the same comparisons in the same order (the taps kernel's identity mode, with the
+        # general depth test's slope terms for a still pair, writing the valid plane alone)
         valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
         args, keep = kernels.reprojection_args(lambda name: kernels.kernel_layer(getattr(current, name), gdt),
                                                lambda name: kernels.kernel_layer(getattr(previous, name), gdt),
-                                               s, (h, w), identity=True)
+                                               s, (h, w), identity=not slope, still=slope)
         kernels.taps(args, gdt, (None, None, valid.view(torch.uint8), None))
         del keep
-        return ReprojectionTaps(None, None, valid, coords, True, (h, w))
+        return valid
     valid = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
     if s.background:
         valid = valid & current.hit & previous.hit
     if s.depth:
-        ze = current.prev_depth
-        zt = previous.depth
+        ze, zt = current.prev_depth, previous.depth
+        if slope:
+            ze, zt = ze.to(gdt), zt.to(gdt)
         allow = ze.abs() * s.depth_tolerance
+        if slope and s.slope_scale > 0:
+            # the larger slope of the two surfaces compared, as the general taps' depth test
+            cur_slope = s.slope_scale * _depth_slope(ze, current.object_id if s.object_id else None)
+            prev_slope = s.slope_scale * _depth_slope(zt, previous.object_id if s.object_id else None)
+            allow = allow + torch.maximum(cur_slope, prev_slope)
         valid = valid & (((zt - ze).abs() <= allow) | (zt == ze))
     if s.normal:
-        valid = valid & ((current.normal * previous.normal).sum(1, keepdim=True) >= s.normal_cos)
+        if slope:  # the general taps' form: the tap's normal times this pixel's, over (B, 3, H * W)
+            dot = (previous.normal.to(gdt).reshape(b, 3, -1) * current.normal.to(gdt).reshape(b, 3, -1)).sum(1)
+            valid = valid & (dot >= s.normal_cos).reshape(b, 1, h, w)
+        else:
+            valid = valid & ((current.normal * previous.normal).sum(1, keepdim=True) >= s.normal_cos)
     if s.object_id:
         valid = valid & (current.object_id == previous.object_id)
-    return ReprojectionTaps(None, None, valid, coords, True, (h, w))
+    return valid
+
+
+def _identity_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
+    """Per-pixel tests at the same pixel, no gather (the static-frame fast path)."""
+    b, h, w = current.shape
+    coords = _centres(h, w, gdt, current.hit.device).expand(b, 2, h, w)
+    return ReprojectionTaps(None, None, _pixel_valid(current, previous, s, gdt, False), coords, True, (h, w))
 
 
 @functools.lru_cache(maxsize=2)
@@ -668,42 +687,8 @@ def still_taps(valid: torch.Tensor, settings: ReprojectSettings | None = None,
 
 def _still_taps(current: GBuffer, previous: GBuffer, s: ReprojectSettings, gdt) -> ReprojectionTaps:
     """The general taps at zero motion without a gather (a still pair whose jitter changed): each pixel's own
-    tap through the general tests, the slope allowance included (the torch code below is the reference)."""
-    b, h, w = current.shape
-    dev = current.hit.device
-    read = [t for t, on in ((current.prev_depth, s.depth), (previous.depth, s.depth), (current.normal, s.normal),
-                            (previous.normal, s.normal)) if on]
-    if gdt in (torch.float32, torch.float64) and all(t.dtype == gdt for t in read) and kernels.size_ok(h * w) \
-            and kernels.usable(current.motion, *(t for _, t in current.items()), *(t for _, t in previous.items())):
-        # one compiled pass: the taps kernel's identity mode with the general depth test's slope terms,
-        # writing the valid plane alone
-        valid = torch.empty(b, 1, h, w, dtype=torch.bool, device=dev)
-        args, keep = kernels.reprojection_args(lambda name: kernels.kernel_layer(getattr(current, name), gdt),
-                                               lambda name: kernels.kernel_layer(getattr(previous, name), gdt),
-                                               s, (h, w), still=True)
-        kernels.taps(args, gdt, (None, None, valid.view(torch.uint8), None))
-        del keep
-        return still_taps(valid, s, gdt)
-    valid = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
-    if s.background:
-        valid = valid & current.hit & previous.hit
-    if s.depth:
-        ze = current.prev_depth.to(gdt)
-        zt = previous.depth.to(gdt)
-        allow = ze.abs() * s.depth_tolerance
-        if s.slope_scale > 0:
-            # the larger slope of the two surfaces compared, as the general taps' depth test
-            cur_slope = s.slope_scale * _depth_slope(ze, current.object_id if s.object_id else None)
-            prev_slope = s.slope_scale * _depth_slope(zt, previous.object_id if s.object_id else None)
-            allow = allow + torch.maximum(cur_slope, prev_slope)
-        valid = valid & (((zt - ze).abs() <= allow) | (zt == ze))
-    if s.normal:
-        n_cur = current.normal.to(gdt).reshape(b, 3, -1)
-        n_prev = previous.normal.to(gdt).reshape(b, 3, -1)
-        valid = valid & ((n_prev * n_cur).sum(1, keepdim=True) >= s.normal_cos).reshape(b, 1, h, w)
-    if s.object_id:
-        valid = valid & (current.object_id == previous.object_id)
-    return still_taps(valid, s, gdt)
+    tap through the general tests, the slope allowance included."""
+    return still_taps(_pixel_valid(current, previous, s, gdt, True), s, gdt)
 
 
 # ---------------------------------------------------------------------------------- the fetch
