@@ -1,7 +1,7 @@
 """The still pair whose jitter changed (a supersampling / TAA frame held still): its taps at the identity's cost
 (``still_taps``) against the general taps at zero motion that such pairs took before, in the same run.
 
-    .venv/bin/python -m benchmarks.still_taps            # 640x360, 30 frames, 3 rounds (~1.5 min)
+    .venv/bin/python -m benchmarks.still_taps            # 640x360, 30 frames, 5 rounds (~2.5 min)
     .venv/bin/python -m benchmarks.still_taps --quick    # 192x108, 16 frames, 3 rounds (~30 s)
 
 Writes ``benchmarks/results/still_taps[_quick].json`` and ``.png``. One torch thread.
@@ -17,9 +17,9 @@ as before the jitter fixes; other outputs, a cost reference only). Each round ru
 sequence (a fresh pipeline each), the order reversed every other round. Per mode, from frame ``STEADY`` on, over
 all rounds: the median of the record's per-step seconds (``decide``: the frame, its static test, the cache's
 lookup and the shade mask; each technique), of the frame's CPU time, and of the pieces of ``decide`` (the
-cache's lookup: the taps and the fetch of its history; ``kernels.converged_decide``; the rest). Also the frame
-pair's taps alone (``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per round).
-Ratios (still over general, still over identity): the ratio of medians and the median over frames of the
+cache's lookup: the taps and the fetch of its history; ``kernels.converged_decide``; the rest, per frame). Also
+the frame pair's taps alone (``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per
+round). Ratios (still over general, still over identity): the ratio of medians and the median over frames of the
 per-frame ratio. Every output of every frame must be the same in the still and general modes
 (``outputs_equal``), and the records but their timings.
 """
@@ -43,7 +43,7 @@ from tctorch.core.cache import ReprojectionCache
 from tctorch.core.reproject import reprojection_taps, taps_kind
 from tctorch.pipeline import CACHED
 
-FULL = dict(width=640, height=360, frames=30, rounds=3)
+FULL = dict(width=640, height=360, frames=30, rounds=5)
 QUICK = dict(width=192, height=108, frames=16, rounds=3)
 STEADY = 10  # frames: the cache's history at its cap (8) and TSSAO's reuse under way
 TAPS_REPEATS = 20  # repeats per round of the taps alone
@@ -101,7 +101,7 @@ class Pieces:
 
 def run_sequence(frames) -> tuple[list, list]:
     """One pass of a fresh pipeline over ``frames``: per frame ``(outputs, record without timings)`` and
-    ``dict(seconds per step, cpu_s, lookup_s, converged_decide_s)``."""
+    ``dict(seconds per step, cpu_s, lookup_s, converged_decide_s, decide_rest)``."""
     pipe = make_pipe(True, True, True)
     outs, times = [], []
     with Pieces() as pieces:
@@ -114,8 +114,10 @@ def run_sequence(frames) -> tuple[list, list]:
             res = pipe.finish(out, {"shadows": (smap,), "supersample": (CACHED,)})
             cpu = time.process_time() - c0
             outs.append(({k: v.clone() for k, v in res.items()}, dataclasses.replace(pipe.record, seconds={})))
-            times.append(dict(pipe.record.seconds, cpu_s=cpu, lookup_s=pieces.now.get("lookup", 0.0),
-                              converged_decide_s=pieces.now.get("converged_decide", 0.0)))
+            sec = pipe.record.seconds
+            look, conv = pieces.now.get("lookup", 0.0), pieces.now.get("converged_decide", 0.0)
+            times.append(dict(sec, cpu_s=cpu, lookup_s=look, converged_decide_s=conv,
+                              decide_rest=sec["decide"] - look - conv))
     return outs, times
 
 
@@ -134,8 +136,6 @@ def summarise(per_round: dict) -> dict:
     keys = list(per_round["still"][0][0])
     flat = {m: [t for r in per_round[m] for t in r[STEADY:]] for m in MODES}
     med = {m: {k: statistics.median(t[k] for t in flat[m]) for k in keys} for m in MODES}
-    for m in MODES:
-        med[m]["decide_rest"] = med[m]["decide"] - med[m]["lookup_s"] - med[m]["converged_decide_s"]
     out = dict(medians_s=med)
     for other in ("general", "identity"):
         ratios = {}
