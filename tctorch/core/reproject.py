@@ -704,7 +704,8 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
     Returns:
         ``(B, C, H, W)``, dtype of ``history``: the (renormalised bilinear or nearest) cached
         value at hits, 0 at misses. At the identity taps: ``history`` itself (or ``out`` holding
-        a copy), with misses set to 0 only when ``out`` is given or some pixel misses.
+        a copy), with misses set to 0 only when ``out`` is given or some pixel misses. At a still
+        pair's taps (``still``): the history copied where they hit, 0 elsewhere (no gather).
         Differentiable w.r.t. ``history`` and, through the bilinear weights of taps made from a
         ``motion`` that requires a gradient, w.r.t. the motion.
 
