@@ -14,14 +14,16 @@ supersampler on the cache's output), every skip on. Three modes on the same fram
 (``taps_kind`` made to answer "general" for those pairs: the general taps at zero motion, the behaviour before
 the still taps) and ``identity`` (made to answer "identity": the jitter ignored, the identity's slope-free test,
 as before the jitter fixes; other outputs, a cost reference only). Each round runs every mode over the whole
-sequence (a fresh pipeline each), the order reversed every other round. Per mode, from frame ``STEADY`` on, over
-all rounds: the median of the record's per-step seconds (``decide``: the frame, its static test, the cache's
-lookup and the shade mask; each technique), of the frame's CPU time, and of the pieces of ``decide`` (the
-cache's lookup: the taps and the fetch of its history; ``kernels.converged_decide``; the rest, per frame). Also
-the frame pair's taps alone (``reprojection_taps`` of frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per
-round). Ratios (still over general, still over identity): the ratio of medians and the median over frames of the
-per-frame ratio. Every output of every frame must be the same in the still and general modes
-(``outputs_equal``), and the records but their timings.
+sequence (a fresh pipeline each), frame by frame: each frame in every mode before the next, the order reversed
+every other frame. Per mode, from frame ``STEADY`` on, each round's median (the median over rounds, and the
+quietest round's: a busy phase of the machine slows whole rounds) of the record's per-step seconds (``decide``:
+the frame, its static test, the cache's lookup and the shade mask; each technique), of the frame's CPU time, and
+of the pieces of ``decide`` (the cache's lookup: the taps and the fetch of its history;
+``kernels.converged_decide``; the rest, per frame). Also the frame pair's taps alone (``reprojection_taps`` of
+frame ``STEADY``, ``TAPS_REPEATS`` interleaved repeats per round). Ratios (still over general, still over
+identity): of those medians, of the quietest rounds, and the median over frames of the per-frame ratio. Every
+output of every frame must be the same in the still and general modes (``outputs_equal``), and the records but
+their timings.
 """
 
 from __future__ import annotations
@@ -99,25 +101,30 @@ class Pieces:
         self._saved.clear()
 
 
-def run_sequence(frames) -> tuple[list, list]:
-    """One pass of a fresh pipeline over ``frames``: per frame ``(outputs, record without timings)`` and
-    ``dict(seconds per step, cpu_s, lookup_s, converged_decide_s, decide_rest)``."""
-    pipe = make_pipe(True, True, True)
-    outs, times = [], []
+def run_round(frames) -> tuple[dict, dict]:
+    """One pass over ``frames`` of a fresh pipeline per mode, frame by frame (each frame runs in every mode before
+    the next frame, the modes' order reversed every other frame, so that a busy phase of the machine hits them
+    alike): per mode, per frame ``(outputs, record without timings)`` and ``dict(seconds per step, cpu_s,
+    lookup_s, converged_decide_s, decide_rest)``."""
+    pipes = {m: make_pipe(True, True, True) for m in MODES}
+    outs, times = {m: [] for m in MODES}, {m: [] for m in MODES}
     with Pieces() as pieces:
         for f, (gb, cam, smap) in enumerate(frames):
-            pieces.now = {}
-            c0 = time.process_time()
-            pipe.begin(gb, cam)
-            out = torch.zeros(1, 3, *gb.shape[1:])
-            pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
-            res = pipe.finish(out, {"shadows": (smap,), "supersample": (CACHED,)})
-            cpu = time.process_time() - c0
-            outs.append(({k: v.clone() for k, v in res.items()}, dataclasses.replace(pipe.record, seconds={})))
-            sec = pipe.record.seconds
-            look, conv = pieces.now.get("lookup", 0.0), pieces.now.get("converged_decide", 0.0)
-            times.append(dict(sec, cpu_s=cpu, lookup_s=look, converged_decide_s=conv,
-                              decide_rest=sec["decide"] - look - conv))
+            for m in (MODES if f % 2 == 0 else MODES[::-1]):
+                pipe = pipes[m]
+                with (still_as(m) if m != "still" else contextlib.nullcontext()):
+                    pieces.now = {}
+                    c0 = time.process_time()
+                    pipe.begin(gb, cam)
+                    out = torch.zeros(1, 3, *gb.shape[1:])
+                    pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f), out, layers=("position", "normal"))
+                    res = pipe.finish(out, {"shadows": (smap,), "supersample": (CACHED,)})
+                    cpu = time.process_time() - c0
+                outs[m].append(({k: v.clone() for k, v in res.items()}, dataclasses.replace(pipe.record, seconds={})))
+                sec = pipe.record.seconds
+                look, conv = pieces.now.get("lookup", 0.0), pieces.now.get("converged_decide", 0.0)
+                times[m].append(dict(sec, cpu_s=cpu, lookup_s=look, converged_decide_s=conv,
+                                     decide_rest=sec["decide"] - look - conv))
     return outs, times
 
 
@@ -132,17 +139,23 @@ def same_outputs(a: list, b: list) -> bool:
 
 
 def summarise(per_round: dict) -> dict:
-    """Medians per mode (from ``STEADY`` on, all rounds) and the still / general ratios."""
+    """Per mode the median over rounds of each round's median from ``STEADY`` on (``medians_s``; a busy phase of
+    the machine slows whole rounds) and the quietest round's (``best_round_s``); the still / other ratios: of
+    those medians, and the median of the per-frame ratios (frame f of a round against frame f of the same
+    round)."""
     keys = list(per_round["still"][0][0])
+    rounds = {m: [{k: statistics.median(t[k] for t in r[STEADY:]) for k in keys} for r in per_round[m]] for m in MODES}
+    med = {m: {k: statistics.median(r[k] for r in rounds[m]) for k in keys} for m in MODES}
+    best = {m: {k: min(r[k] for r in rounds[m]) for k in keys} for m in MODES}
     flat = {m: [t for r in per_round[m] for t in r[STEADY:]] for m in MODES}
-    med = {m: {k: statistics.median(t[k] for t in flat[m]) for k in keys} for m in MODES}
-    out = dict(medians_s=med)
+    out = dict(medians_s=med, best_round_s=best)
     for other in ("general", "identity"):
         ratios = {}
         for k in ("decide", "cpu_s", "lookup_s", "converged_decide_s", "ao", "cache", "shadows", "supersample"):
             pairs = [(s[k], g[k]) for s, g in zip(flat["still"], flat[other]) if g[k] > 0]
             ratios[k] = dict(ratio_of_medians=med["still"][k] / med[other][k] if med[other][k] > 0 else None,
-                             median_of_ratios=statistics.median(s / g for s, g in pairs) if pairs else None)
+                             median_of_ratios=statistics.median(s / g for s, g in pairs) if pairs else None,
+                             best_rounds_ratio=best["still"][k] / best[other][k] if best[other][k] > 0 else None)
         out[f"still_over_{other}"] = ratios
     return out
 
@@ -158,9 +171,9 @@ def plot(result: dict, path) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(12, 4))
     for i, m in enumerate(MODES):
         left = 0.0
-        for p in parts:
+        for j, p in enumerate(parts):
             v = med[m][p] * 1e3
-            ax[0].barh(i, v, left=left, label=p if i == 0 else None)
+            ax[0].barh(i, v, left=left, color=f"C{j}", label=p if i == 0 else None)
             left += v
     ax[0].set_yticks(range(len(MODES)), MODES), ax[0].set_xlabel("ms per frame (medians, 1 thread)")
     ax[0].set_title("a still jittered frame: where the time goes"), ax[0].legend(fontsize=7)
@@ -190,11 +203,9 @@ def main(argv=None) -> dict:
     per_round = {m: [] for m in MODES}
     equal = True
     for r in range(cfg["rounds"]):
-        outs = {}
-        for m in (MODES if r % 2 == 0 else MODES[::-1]):
-            with (still_as(m) if m != "still" else contextlib.nullcontext()):
-                outs[m], t = run_sequence(frames)
-            per_round[m].append(t)
+        outs, t = run_round(frames)
+        for m in MODES:
+            per_round[m].append(t[m])
         equal &= same_outputs(outs["still"], outs["general"])
         d = {m: statistics.median(t["decide"] for t in per_round[m][-1][STEADY:]) * 1e3 for m in MODES}
         print(f"round {r}: decide {d['still']:.2f} / {d['general']:.2f} / {d['identity']:.2f} ms (still / general / "
@@ -214,6 +225,9 @@ def main(argv=None) -> dict:
     med = result["medians_s"]
     for m in MODES:
         x = med[m]
+        print(f"{m:8s}: quietest round's decide {result['best_round_s'][m]['decide'] * 1e3:.2f} ms (lookup "
+              f"{result['best_round_s'][m]['lookup_s'] * 1e3:.2f}, converged_decide "
+              f"{result['best_round_s'][m]['converged_decide_s'] * 1e3:.2f})")
         print(f"{m:8s}: frame CPU {x['cpu_s'] * 1e3:.1f} ms, decide {x['decide'] * 1e3:.2f} (lookup "
               f"{x['lookup_s'] * 1e3:.2f}, converged_decide {x['converged_decide_s'] * 1e3:.2f}, rest "
               f"{x['decide_rest'] * 1e3:.2f}), cache {x['cache'] * 1e3:.2f}, ao {x['ao'] * 1e3:.1f}, shadows "
@@ -222,8 +236,9 @@ def main(argv=None) -> dict:
     for other in ("general", "identity"):
         q = result[f"still_over_{other}"]
         print(f"still / {other}: decide {q['decide']['ratio_of_medians']:.3f} (median of ratios "
-              f"{q['decide']['median_of_ratios']:.3f}), frame {q['cpu_s']['ratio_of_medians']:.3f} "
-              f"({q['cpu_s']['median_of_ratios']:.3f})")
+              f"{q['decide']['median_of_ratios']:.3f}, quietest rounds {q['decide']['best_rounds_ratio']:.3f}), frame "
+              f"{q['cpu_s']['ratio_of_medians']:.3f} ({q['cpu_s']['median_of_ratios']:.3f}, "
+              f"{q['cpu_s']['best_rounds_ratio']:.3f})")
     print(f"outputs equal (still, general): {equal}")
     name = "still_taps_quick" if args.quick else "still_taps"
     print(f"wrote {write_result(name, result)}")
