@@ -1,14 +1,15 @@
-"""The still pair whose jitter changed (``taps_kind`` "still", ``still_taps``): static, sampled at other points
-of each pixel, so it needs the general depth test's slope allowance; its taps are made without a gather (the
+"""The still pair whose jitter changed (``taps_kind`` "still", ``still_taps``): static, sampled at other points of
+each pixel, so it needs the general depth test's slope allowance; its taps are made without a gather (the
 identity's pass with the slope terms, ``identity_slope`` in csrc/reproject_body.h, and its torch reference) and
-are the general taps at zero motion bit for bit: index, weight, valid and coords, for every ISA variant,
-float32 and float64, bilinear and nearest, each test on and off, the slope allowance on and off, B = 1 and 2.
-Downstream the same bits: the fetch, the cache (lookup + masked blend, the fused step with and without
-publishing, the shared-taps step) and a whole frame pipeline (cache, TSSAO, pixel-correct shadows, the
-supersampler) on Embree frames held still with a changing jitter, its records included. Properties: a
-rendered orbit frame held still keeps >= 97 % of its history, equal jitters give the identity, the allowance
-matters (the identity's test refuses what the still taps keep). Bad input: NaN motion (not static: the
-general taps, as before), a motion recording a gradient, a malformed mask."""
+are the general taps at zero motion bit for bit: index, weight, valid and coords, for every ISA variant, float32
+and float64 (float16 / bfloat16 layers on the torch path), bilinear and nearest, each test on and off, the slope
+allowance on and off, B = 1 and 2. Downstream the same bits: the fetch, the cache (lookup + masked blend, the
+fused step with and without publishing, the shared-taps step) and a whole frame pipeline (cache, TSSAO,
+pixel-correct shadows, the supersampler; compiled and torch) on Embree frames held still with a changing jitter,
+its records included, and AlternateFrameDissolve's compiled pass. Properties: a rendered orbit frame held still
+keeps >= 97 % of its history, equal jitters give the identity, the allowance matters (the identity's test
+refuses what the still taps keep). Bad input: NaN motion (not static: the general taps, as before), a motion
+recording a gradient, a malformed mask."""
 
 from __future__ import annotations
 
@@ -451,3 +452,15 @@ def test_lod_dissolve_on_still_taps_is_the_torch_path_and_the_general_taps(_buil
     for k, (x, y, z, zt) in enumerate(zip(got, ref, general, general_torch)):
         assert torch.equal(x, y) and torch.equal(x, z) and torch.equal(x, zt), k
     assert any(bool((o != c).any()) for o, (_, c) in zip(got[1:], seq[1:]))  # the other level shows
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_layers_are_the_general_taps_too(dtype):
+    """Layers of float16 / bfloat16: the tests run in the geometry dtype (float32), as the general taps' do."""
+    h, w = 5, 70
+    a, b, moved = _cameras(h, w)
+    cur, prev = _still_pair(2, h, w, dtype)
+    for s in (SETTINGS["default"], SETTINGS["nearest"]):
+        t, ref = reprojection_taps(cur, prev, s, a, b), reprojection_taps(cur, prev, s, a, moved)
+        assert t.still and t.weight.dtype == torch.float32
+        _assert_same_taps(t, ref)
