@@ -9,7 +9,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def test_tctorch_tour_runs(tmp_path, monkeypatch):
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
-    tour = [b for b in blocks if "reprojection_taps" in b]
+    tour = [b for b in blocks if "reprojection_taps" in b and "taps.still" not in b]
     assert len(tour) == 1, "the README's tctorch tour block is missing"
     monkeypatch.chdir(tmp_path)
     ns: dict = {}
@@ -23,6 +23,11 @@ def test_tctorch_tour_runs(tmp_path, monkeypatch):
     assert len(up) == 1, "the README's upsampling block is missing"
     exec(compile(up[0], "README.md", "exec"), ns)
     assert ns["image"].shape == (1, 3, 120, 160)
+    # the still pair's taps block (a jittered still camera) runs and keeps what the identity refuses
+    still = [b for b in blocks if "taps.still" in b]
+    assert len(still) == 1, "the README's still-taps block is missing"
+    exec(compile(still[0], "README.md", "exec"), ns)
+    assert ns["taps"].still and bool(ns["taps"].valid.all())
 
 
 def _resolve(dotted: str):
