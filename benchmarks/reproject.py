@@ -159,15 +159,16 @@ def main(argv=None):
     g_static = GBuffer(**{**g0.layers(), "motion": torch.zeros_like(g0.motion), "prev_depth": g0.depth})
 
     # bytes the pass must move (float32 RGB history + length + weight_sq)
+    def traffic(cur, prev, c):
+        """(bytes read, bytes written) of the cache ``c``'s pass over the pair (cur, prev)."""
+        state = c.state().packed()
+        return (nbytes(sample, cur.motion, cur.prev_depth, cur.normal, cur.object_id, cur.hit,
+                       prev.depth, prev.normal, prev.object_id, prev.hit, *state), nbytes(*state, c.valid))
+
     main_cache = caches["cache_update"][1]
-    state = main_cache.state().packed()
-    read = nbytes(sample, g1.motion, g1.prev_depth, g1.normal, g1.object_id, g1.hit,
-                  g0.depth, g0.normal, g0.object_id, g0.hit, *state)
-    written = nbytes(*state, main_cache.valid)
+    read, written = traffic(g1, g0, main_cache)
     bytes_pass = read + written
-    orbit_state = orbit_cache_obj.state().packed()
-    bytes_orbit = nbytes(sample, og2.motion, og2.prev_depth, og2.normal, og2.object_id, og2.hit, og1.depth,
-                         og1.normal, og1.object_id, og1.hit, *orbit_state, *orbit_state, orbit_cache_obj.valid)
+    bytes_orbit = sum(traffic(og2, og1, orbit_cache_obj))
     if bytes_orbit != bytes_pass:
         raise RuntimeError(f"the orbit pass moves {bytes_orbit} bytes, the analytic one {bytes_pass}: "
                            "copy_half is not its equal-traffic copy")
@@ -186,33 +187,31 @@ def main(argv=None):
     taps_rgb = reprojection_taps(g1, g0, camera=c1, prev_camera=c0)
 
     ema_out = torch.empty(1, 3, h, w)
-    k_orbit = o2.intrinsics.float()
-    prev_from_cur_orbit = o1.view_from_view(o2).float()
-    depth_kornia_orbit = torch.where(og2.hit, og2.depth, torch.zeros_like(og2.depth))
 
-    def full_from_depth():
-        motion, prev_depth = motion_from_depth(g1.depth, c1, c0)
-        depth_cache(GBuffer(**{**g1.layers(), "motion": motion, "prev_depth": prev_depth}), c1)
+    def peer_calls(g, cam, prev_cam, cache_call):
+        """The like-for-like calls on the pair (``g`` seen by ``cam``, the history by ``prev_cam``):
+        tctorch's full path from depth + poses (through ``cache_call``), kornia's warp + EMA, and
+        grid_sample + lerp at the motion vectors."""
+        kk, pfc = cam.intrinsics.float(), prev_cam.view_from_view(cam).float()
+        dk = torch.where(g.hit, g.depth, torch.zeros_like(g.depth))
 
-    def kornia_warp_ema():
-        warped = kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia, prev_from_cur, k)
-        torch.lerp(warped, sample, alpha, out=ema_out)
+        def full():
+            motion, prev_depth = motion_from_depth(g.depth, cam, prev_cam)
+            cache_call(GBuffer(**{**g.layers(), "motion": motion, "prev_depth": prev_depth}), cam)
 
-    def grid_sample_lerp():
-        grid_ = pixel_to_ndc(previous_coordinates(g1.motion).permute(0, 2, 3, 1), h, w)
-        torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha, out=ema_out)
+        def kornia_ema():
+            torch.lerp(kornia.geometry.depth.warp_frame_depth(hist_rgb, dk, pfc, kk), sample, alpha, out=ema_out)
 
-    def full_from_depth_orbit():
-        motion, prev_depth = motion_from_depth(og2.depth, o2, o1)
-        orbit_depth_cache(GBuffer(**{**og2.layers(), "motion": motion, "prev_depth": prev_depth}), o2)
+        def gs_lerp():
+            grid_ = pixel_to_ndc(previous_coordinates(g.motion).permute(0, 2, 3, 1), h, w)
+            torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha,
+                       out=ema_out)
 
-    def kornia_warp_ema_orbit():
-        warped = kornia.geometry.depth.warp_frame_depth(hist_rgb, depth_kornia_orbit, prev_from_cur_orbit, k_orbit)
-        torch.lerp(warped, sample, alpha, out=ema_out)
+        return full, kornia_ema, gs_lerp
 
-    def grid_sample_lerp_orbit():
-        grid_ = pixel_to_ndc(previous_coordinates(og2.motion).permute(0, 2, 3, 1), h, w)
-        torch.lerp(torch.nn.functional.grid_sample(hist_rgb, grid_, align_corners=False), sample, alpha, out=ema_out)
+    full_from_depth, kornia_warp_ema, grid_sample_lerp = peer_calls(g1, c1, c0, depth_cache)
+    full_from_depth_orbit, kornia_warp_ema_orbit, grid_sample_lerp_orbit = peer_calls(og2, o2, o1,
+                                                                                      orbit_depth_cache)
 
     def run_torch_cache():
         old = set_native(False)
