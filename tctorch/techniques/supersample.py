@@ -256,22 +256,31 @@ def _motion_at(motion: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
     return torch.stack((flat[at], flat[at + h * w]), -1)
 
 
-def _channel_mean(x: torch.Tensor) -> torch.Tensor:
+def _channel_mean(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, 1, H, W)`` the mean over the channels of ``x`` ``(B, C, H, W)``: their sum in channel order, divided
     by C. A fixed order (``Tensor.mean`` changes its summation order with C), so that the compiled update
-    (:func:`tctorch.core.kernels.ss_update`) can give the same bits."""
-    acc = x[:, :1].clone()
+    (:func:`tctorch.core.kernels.ss_update`) can give the same bits. ``out``: a ``(B, 1, H, W)`` tensor to
+    compute in (returned), else a new one."""
+    acc = x[:, :1].clone() if out is None else out.copy_(x[:, :1])
     for i in range(1, x.shape[1]):
         acc += x[:, i:i + 1]
     return acc.div_(x.shape[1])
 
 
-def _entry_deviation(mean: torch.Tensor, second_moment: torch.Tensor) -> torch.Tensor:
+def _entry_deviation(mean: torch.Tensor, second_moment: torch.Tensor, work: tuple | None = None) -> torch.Tensor:
     """``(B, 1, H, W)`` the channel mean (:func:`_channel_mean`) of the standard deviations
     ``sqrt(max(second_moment - mean^2, 0))`` of entries with ``mean`` and ``second_moment`` ``(B, C, H, W)``
-    (sample units)."""
-    var = mean * mean
-    return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_())
+    (sample units).
+
+    ``work``: ``(var, out)`` tensors to compute in instead of new ones, ``var`` of ``mean``'s shape and strides
+    (the square root runs on a tensor laid out as ``mean * mean`` would be: the same bits), ``out``
+    ``(B, 1, H, W)`` contiguous, which is returned."""
+    if work is None:
+        var = mean * mean
+        return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_())
+    var, out = work
+    torch.mul(mean, mean, out=var)
+    return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_(), out)
 
 
 def _signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Tensor, radius: int) -> torch.Tensor:
@@ -407,6 +416,7 @@ class AmortizedSupersampler(TemporalTechnique):
             self._disp.zero_()
             self._reach.zero_()
         self._intact: torch.Tensor | None = None
+        self._ids_int: list = []  # see _int_ids
         self._prev_jitter: torch.Tensor | None = None
         self.last_valid: torch.Tensor | None = None
 
@@ -573,8 +583,11 @@ class AmortizedSupersampler(TemporalTechnique):
             if st.signal_sigma > 0.0:
                 # the entries' spread with torch's square root (not always the correctly rounded one)
                 c = self.shape[1]
-                sdev = _entry_deviation(fields[:c, :, 0].transpose(0, 1),
-                                        fields[c:2 * c, :, 0].transpose(0, 1)).contiguous()
+                # work tensors laid out as fields' (C, B, H, W) means: see _entry_deviation
+                var = self._scratch("deviation var", (c, b, h, w), self.dtype).transpose(0, 1)
+                out = self._scratch("deviation", (b, 1, h, w), self.dtype)
+                sdev = _entry_deviation(fields[:c, :, 0].transpose(0, 1), fields[c:2 * c, :, 0].transpose(0, 1),
+                                        (var, out))
         residual = self._scratch("residual", (b, 1, h, w), self.dtype)
         kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
                           acc.max_length, acc.blur_tolerance, self._planes, residual)
@@ -600,8 +613,8 @@ class AmortizedSupersampler(TemporalTechnique):
             # id codes (-1 at background) are the only test, the depth of both is +inf
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
                                       background=False, occluder_weight=1.0)
-            sets.append((GBuffer(hit=g.hit, motion=shifted, object_id=ids.to(torch.int32)),
-                         GBuffer(hit=prev.hit, motion=prev.motion, object_id=prev_ids.to(torch.int32)), bg_rs))
+            sets.append((GBuffer(hit=g.hit, motion=shifted, object_id=self._int_ids(ids)),
+                         GBuffer(hit=prev.hit, motion=prev.motion, object_id=self._int_ids(prev_ids)), bg_rs))
         if self._fuse_taps(sets, shifted, g.hit):
             return self._chain_fused(sets, prev.shape, g.hit, ids, motion)
         taps = reprojection_taps(*sets[0])
@@ -640,6 +653,16 @@ class AmortizedSupersampler(TemporalTechnique):
             self._repair(disp, ok, ids, motion)
         return valid
 
+    def _int_ids(self, ids: torch.Tensor) -> torch.Tensor:
+        """``ids`` (a frame's id codes, :meth:`_frame_layers`) as int32, the background taps' object ids; the
+        last two frames' conversions are kept (this frame's is the next frame's previous one)."""
+        for key, value in self._ids_int:
+            if key is ids:
+                return value
+        value = ids.to(torch.int32)
+        self._ids_int = [(ids, value)] + self._ids_int[:1]
+        return value
+
     def _fuse_taps(self, sets: list, shifted: torch.Tensor, hit: torch.Tensor) -> bool:
         """True when the chain's taps are computed inside its compiled pass (:meth:`_chain_fused`): the
         compiled passes compute this update, the taps kernel would compute every set (``sets``: the
@@ -669,7 +692,8 @@ class AmortizedSupersampler(TemporalTechnique):
         _, ph, pw = prev_shape
         disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
         ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
-        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+        intact = self._scratch("chain intact", tuple(ok.shape), torch.bool)
+        valid = self._scratch("chain valid", (b, 1, h, w), torch.bool)
         bg = sets[1] if len(sets) > 1 else (None, None, None)
         edge = EDGE_SLACK if self.settings.reproject.outside else None
         kernels.ss_chain_taps(*sets[0], *bg, self._prev_jitter.tolist(), (pw, ph), edge, self._disp, self._reach,
@@ -690,7 +714,8 @@ class AmortizedSupersampler(TemporalTechnique):
         _, ph, pw = prev_shape
         disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
         ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
-        intact, valid = torch.empty_like(ok), torch.empty(b, 1, h, w, dtype=torch.bool, device=self.device)
+        intact = self._scratch("chain intact", tuple(ok.shape), torch.bool)
+        valid = self._scratch("chain valid", (b, 1, h, w), torch.bool)
 
         def parts(t):
             return t.index.contiguous(), t.weight.to(self.dtype).contiguous(), t.valid.contiguous()
@@ -835,6 +860,12 @@ class AmortizedSupersampler(TemporalTechnique):
             t = self._work[key] = torch.empty(shape, dtype=dtype, device=self.device)
         return t
 
+    def _valid_out(self, key: str, shape: tuple, new: bool) -> torch.Tensor:
+        """A bool tensor of ``shape`` for a reconstruction's hits: a new one (``new``), else a work tensor."""
+        if new:
+            return torch.empty(shape, dtype=torch.bool, device=self.device)
+        return self._scratch(f"{key} valid", shape, torch.bool)
+
     def _compiled(self, *tensors) -> bool:
         """True when the compiled passes (:mod:`tctorch.core.kernels`) compute this update: CPU buffers, no
         gradient recorded, the kernels built and switched on (:func:`tctorch.core.kernels.set_enabled`), the
@@ -842,7 +873,7 @@ class AmortizedSupersampler(TemporalTechnique):
         return kernels.size_ok(self._planes[0].numel()) and kernels.usable(self._planes, self._disp, *tensors)
 
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
-                     allowed: torch.Tensor, free: torch.Tensor | None = None):
+                     allowed: torch.Tensor, free: torch.Tensor | None = None, new_valid: bool = False):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
 
         For each target position ``x`` of every pixel and each buffer ``k``: the entry of buffer
@@ -855,7 +886,7 @@ class AmortizedSupersampler(TemporalTechnique):
 
         Returns ``(fields (channels, B, T, H, W), valid (B, T, H, W) bool)``, 0 where nothing
         valid contributes; ``fields`` is a work tensor of this instance, overwritten by the next
-        call with the same T, K and ``channels``.
+        call with the same T, K and ``channels``, and so is ``valid`` unless ``new_valid``.
 
         The work runs in bands of rows whose temporaries stay in cache, and the masks are 0/1
         floats: on the CPU comparisons into bool and ``torch.where`` are the slower path
@@ -867,7 +898,7 @@ class AmortizedSupersampler(TemporalTechnique):
         key = f"reconstruct {t} {nk} {channels}"
         if self._compiled(allowed, free):
             out = self._scratch(key, (channels, b, t, h, w), dt)
-            valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
+            valid = self._valid_out(key, (b, t, h, w), new_valid)
             kernels.ss_reconstruct(self._planes, channels, self._planes[-1], self._centres[0], self._disp, self._reach,
                                    None if free is None else free.contiguous(), allowed.contiguous(),
                                    self._offsets[targets].contiguous(),
@@ -883,7 +914,7 @@ class AmortizedSupersampler(TemporalTechnique):
         src = self._planes[:channels].view(channels, -1)
         codes = self._planes[-1].view(-1)
         out = self._scratch(key, (channels, b, t, h, w), dt)
-        valid = torch.empty(b, t, h, w, dtype=torch.bool, device=dev)
+        valid = self._valid_out(key, (b, t, h, w), new_valid)
         rows = max(1, min(h, BAND_PIXELS // (w * t * nk)))
         rows = -(-h // -(-h // rows))  # as many bands, of equal height (the last may overlap by a few rows)
         two, pair = (b, t, nk, 2, rows, w), (b, t, nk, rows, w)  # the work tensors of one band
@@ -985,7 +1016,7 @@ class AmortizedSupersampler(TemporalTechnique):
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
-        fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed)
+        fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed, new_valid=True)  # last_valid
         # the current buffer now holds this frame's samples, where they were taken
         if self._compiled(sample, ids, valid, fields):
             self._update_compiled(sample, fields, valid, ids, k)

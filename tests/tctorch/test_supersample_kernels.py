@@ -189,6 +189,36 @@ def test_reconstruct_compiled_is_the_torch_path(isa, dtype, monkeypatch):
     assert len(calls) == n
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("bc", [(1, 1), (2, 2), (1, 5)])
+def test_reconstruct_field_groups_are_the_torch_path(isa, dtype, bc, monkeypatch):
+    """The kernel reads the fields in groups of up to four per pass (csrc ss_fields): every group size
+    (1 to 4, and several groups: 1, 2, 3, 5 and 11 fields) gives the torch path's bits, for D = 1 and 2
+    allowed codes, with and without ``free``, over a row longer than one vector."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it")
+    b, c = bc
+    calls = _spy(monkeypatch)
+    n = 0
+    for seed, d in ((3, 1), (4, 2)):
+        ss, allowed, free = _state(dtype, seed, b=b, c=c, h=7, w=37, d=d)
+        for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
+            ch = 2 * c + 1 if all_fields else c
+            res = []
+            for on in (False, True):
+                old = kernels.set_enabled(on)
+                try:
+                    out, valid = ss._reconstruct(targets, buffers, ch, allowed, free if with_free else None)
+                finally:
+                    kernels.set_enabled(old)
+                res.append((out.clone(), valid.clone()))
+            (ro, rv), (go, gv) = res
+            assert torch.equal(rv, gv) and torch.equal(ro, go)
+            assert 0 < int(gv.sum()) < gv.numel()
+            n += 1
+    assert len(calls) == n
+
+
 def test_bands_and_threads_change_no_bit(monkeypatch):
     """The rows split over two threads give the one-thread bits (each row is computed alone)."""
     ss, allowed, free = _state(torch.float32, 5, b=1, h=97, w=61, d=2)

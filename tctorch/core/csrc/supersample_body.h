@@ -38,6 +38,27 @@ static inline void SUF(ss_fence)(void) {
 #endif
 }
 
+#ifndef SS_GROUP
+#define SS_GROUP 4 /* fields per pass over a chunk's entries (SUF(ss_chunk)'s switch has 1 to 4; 8 was slower) */
+#endif
+
+/* G fields (each a plane fstride after the last, f the first) of the K entries e[k] of each pixel, weighted
+   by wk[k] and summed in buffer order, then divided by div and times hitf: res[g][i] (G <= SS_GROUP rows of
+   SS_CHUNK). */
+static inline __attribute__((always_inline)) void SUF(ss_fields)(
+    const int K, const int G, int n, const T_* restrict f, int64_t fstride, int32_t (*restrict e)[SS_CHUNK],
+    T_ (*restrict wk)[SS_CHUNK], const T_* restrict div, const T_* restrict hitf, T_* restrict res) {
+    for (int i = 0; i < n; ++i) {
+        const T_ q = div[i], h = hitf[i];
+        for (int g = 0; g < G; ++g) {
+            const T_* restrict fg = f + g * fstride;
+            T_ num = fg[e[0][i]] * wk[0][i];
+            for (int k = 1; k < K; ++k) num = num + fg[e[k][i]] * wk[k][i];
+            res[g * SS_CHUNK + i] = (num / q) * h;
+        }
+    }
+}
+
 /* One target over one chunk of n pixels (p0 the first, in batch element b) from the K buffers: the loops
    are short and simple so that they vectorize (K and one_code are constants where this is inlined). */
 static inline __attribute__((always_inline)) void SUF(ss_chunk)(
@@ -49,6 +70,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     uint8_t* restrict valid, int32_t (*restrict e)[SS_CHUNK], T_ (*restrict wk)[SS_CHUNK], T_* restrict div,
     T_* restrict hitf, T_* restrict res) {
     const T_ half = (T_)0.5, one = (T_)1;
+    T_ cd[SS_CHUNK];
+    int32_t ok[SS_CHUNK];
     const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
     for (int k = 0; k < K; ++k) {
         const int64_t bk = buf[k];
@@ -74,15 +97,17 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
         }
         const uint8_t* restrict fk = free_ ? free_ + (b * 4 + bk) * HW + p0 : NULL;
         const T_* restrict a0 = allowed + b * D * HW + p0;
-        for (int i = 0; i < n; ++i) {
-            const T_ code = codes[ek[i]];
-            int ok = code == a0[i];
-            if (!one_code)
-                for (int64_t m = 1; m < D; ++m) ok |= code == a0[m * HW + i];
-            if (fk) ok |= fk[i] & (code != unwritten);
-            ok &= rk[i];
-            wkk[i] = wkk[i] * (T_)ok;
-        }
+        /* the gather alone, then the tests in loops that vectorize */
+        for (int i = 0; i < n; ++i) cd[i] = codes[ek[i]];
+        for (int i = 0; i < n; ++i) ok[i] = cd[i] == a0[i];
+        if (!one_code)
+            for (int64_t m = 1; m < D; ++m) {
+                const T_* restrict am = a0 + m * HW;
+                for (int i = 0; i < n; ++i) ok[i] |= cd[i] == am[i];
+            }
+        if (fk)
+            for (int i = 0; i < n; ++i) ok[i] |= fk[i] & (cd[i] != unwritten);
+        for (int i = 0; i < n; ++i) wkk[i] = wkk[i] * (T_)(ok[i] & rk[i]);
     }
     for (int i = 0; i < n; ++i) {
         T_ s = wk[0][i];
@@ -92,15 +117,17 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
         hitf[i] = (T_)hit;
         valid[i] = (uint8_t)hit;
     }
-    for (int64_t c = 0; c < NC; ++c) {
-        const T_* restrict f = fields + c * fstride;
-        T_* restrict oc = out + c * ostride;
-        for (int i = 0; i < n; ++i) {
-            T_ num = f[e[0][i]] * wk[0][i];
-            for (int k = 1; k < K; ++k) num = num + f[e[k][i]] * wk[k][i];
-            res[i] = (num / div[i]) * hitf[i];
+    /* the fields in groups of up to SS_GROUP: each entry's index is loaded once per group */
+    for (int64_t c0 = 0; c0 < NC; c0 += SS_GROUP) {
+        const T_* restrict f = fields + c0 * fstride;
+        switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
+            case 4: SUF(ss_fields)(K, 4, n, f, fstride, e, wk, div, hitf, res); break;
+            case 3: SUF(ss_fields)(K, 3, n, f, fstride, e, wk, div, hitf, res); break;
+            case 2: SUF(ss_fields)(K, 2, n, f, fstride, e, wk, div, hitf, res); break;
+            default: SUF(ss_fields)(K, 1, n, f, fstride, e, wk, div, hitf, res); break;
         }
-        SUF(ss_stream)(oc, res, n);
+        for (int64_t g = 0; g < SS_GROUP && c0 + g < NC; ++g)
+            SUF(ss_stream)(out + (c0 + g) * ostride, res + g * SS_CHUNK, n);
     }
 }
 
@@ -109,7 +136,9 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
    elements apart, fewer than 2^31 entries per plane) and codes (one such plane); centres (2, H, W) the
    pixel centres; disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
    (B, D, H, W); out (NC, B, T, H, W); valid (B, T, H, W) uint8. A chunk of a row is done buffer by
-   buffer and field by field: a field's loop reads K neighbourhoods of entries, not all fields' at once. */
+   buffer (the id codes read in a loop of their own, tested in loops that vectorize), then the fields in
+   groups of up to SS_GROUP (SUF(ss_fields)): a group's loop reads K neighbourhoods of entries of its few
+   fields, each entry's index loaded once for the group (the loads, not the arithmetic, bound this pass). */
 void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, int64_t NC, int64_t D,
                          const T_* restrict fields, int64_t fstride, const T_* restrict codes,
                          const T_* restrict centres, const T_* restrict disp, const uint8_t* restrict reach,
@@ -122,7 +151,7 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
     const T_ min_w = (T_)min_w_d, unwritten = (T_)unwritten_d;
     const T_ lox = (T_)-1, hix = (T_)W, hiy = (T_)H;
     int32_t e[4][SS_CHUNK];
-    T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK], res[SS_CHUNK];
+    T_ wk[4][SS_CHUNK], div[SS_CHUNK], hitf[SS_CHUNK], res[SS_GROUP * SS_CHUNK];
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, y = r % H;
         const int32_t base0 = (int32_t)(b * 4) * planestep + pw + 1; /* + buffer * planestep + cell_y * pw + cell_x */
