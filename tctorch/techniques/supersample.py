@@ -469,14 +469,15 @@ class AmortizedSupersampler(TemporalTechnique):
         if NEIGHBOURHOOD == 3 and self._compiled(ids, motion):
             # one compiled pass counts each pixel's other codes; a second one, where some pixel has any,
             # writes them (:func:`tctorch.core.kernels.ss_allowed`: the same codes in the same order)
+            # work tensors: the codes are read by this update only
             ids, motion = ids.contiguous(), motion.contiguous()
-            own = torch.empty_like(ids)
-            count = torch.empty(ids.shape, dtype=torch.uint8, device=ids.device)
+            own = self._scratch("allowed 0", tuple(ids.shape), ids.dtype)
+            count = self._scratch("allowed count", tuple(ids.shape), torch.uint8)
             kernels.ss_allowed(ids, motion, MIX_MOTION_TOLERANCE, NO_ID, own, count)
             d = int(count.max())
             if d == 0:
                 return own
-            out = torch.empty(b, 1 + d, h, w, dtype=ids.dtype, device=ids.device)
+            out = self._scratch(f"allowed {d}", (b, 1 + d, h, w), ids.dtype)
             kernels.ss_allowed(ids, motion, MIX_MOTION_TOLERANCE, NO_ID, out, count)
             return out
         r = NEIGHBOURHOOD // 2
