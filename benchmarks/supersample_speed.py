@@ -75,6 +75,22 @@ supersample_speed_chain_t2_rerun``, load 2.5-4.8: quiet at its start, busy again
 9.3 ms (x1.37), 640x480 124 -> 97 ms (x1.28), 1080p 1.24 -> 1.20 s (x1.04, its breakdown the chain 673 -> 250
 ms); outputs identical. The issue's 1080p target (<= 150 ms on 2 threads) is not met.
 
+Reconstruction loads (issue 17 item 5, ``--rev cc42987 --threads 2 --no-rss --name supersample_speed_recon_t2``;
+AMD EPYC AVX2, 2 cores shared, load 4.2-4.6): ``kernels.ss_reconstruct`` gathers each buffer's id codes in a loop of
+its own and tests them in loops that vectorize (the test had been one scalar loop with the gather, ~45 % of the
+output reconstruction's time in a perf annotate), and reads the fields in groups of up to four per pass (each entry's
+index loaded once per group: the pass is bound by its scalar loads; AVX2 gathers measured slower on this CPU, groups
+of eight too); update keeps the entries' spread, the chain's intact / valid, the output reconstruction's hits and the
+allowed codes in work tensors and the background taps' int32 ids for the next frame. The old version runs on the
+working tree's kernels, so this run compares the Python side only: 160x120 61.4 -> 48.3 ms (x1.27, median of rounds
+x1.25), 640x480 424.0 -> 422.9 ms (x1.00, x1.02), 1080p 374 -> 428 ms (x0.87, x0.84: two rounds, load 4.2); outputs
+identical (max |old - new| 0 at every size). The kernel alone (the two ss_reconstruct calls of a 1080p frame of this
+benchmark's orbit sequence, float32, 1 thread, thread CPU time, cc42987's build and this one alternating in one
+process, minimum of 9): the update's reconstruction (T = 1, K = 4, 7 fields, D = 2) 138 -> 112 ms and the output's
+(T = 3, K = 3, 3 fields) 132 -> 94 ms with the test suite on the other core; 115 -> 90 and 119 -> 79 ms in an earlier
+pair at lower load; the same bits. What is left of it: the field loads (~85 of the update reconstruction's ~112 ms).
+The issue's 1080p target (<= 150 ms on 2 threads) is not met.
+
 Results: benchmarks/results/supersample_speed.json and supersample_speed.png (``--quick``: *_quick.*).
 """
 
