@@ -38,9 +38,8 @@ static inline void SUF(ss_fence)(void) {
 #endif
 }
 
-#ifndef SS_GROUP
-#define SS_GROUP 4 /* fields per pass over a chunk's entries (SUF(ss_chunk)'s switch has 1 to 4; 8 was slower) */
-#endif
+/* fields per pass over a chunk's entries (SUF(ss_chunk)'s switch has 1 to 4; measured on AVX2: 2, 3 and 8 slower) */
+#define SS_GROUP 4
 
 /* G fields (each a plane fstride after the last, f the first) of the K entries e[k] of each pixel, weighted
    by wk[k] and summed in buffer order, then divided by div and times hitf: res[g][i] (G <= SS_GROUP rows of
