@@ -268,7 +268,10 @@ def is_static(motion: torch.Tensor, camera: Camera | None = None, prev_camera: C
     the compiled scan of the motion stops at the first moving block, so a moving frame costs next
     to nothing (the torch path reads it all). A ``meta`` tensor has no values: its frame is never
     static (the taps then take the general path, whose shapes are those of any moving frame).
+    A ``motion`` of another shape or a non-float dtype raises (``ShapeError`` / ``DTypeError``).
     """
+    check_dtype(check_tensor(motion, "motion"), [torch.float16, torch.bfloat16, torch.float32, torch.float64], "motion")
+    check_shape(motion, ["B", 2, "H", "W"], "motion")
     if motion.device.type == "meta":
         return False
     if camera is not None and prev_camera is not None:

@@ -464,3 +464,19 @@ def test_half_precision_layers_are_the_general_taps_too(dtype):
         t, ref = reprojection_taps(cur, prev, s, a, b), reprojection_taps(cur, prev, s, a, moved)
         assert t.still and t.weight.dtype == torch.float32
         _assert_same_taps(t, ref)
+
+
+def test_pair_tests_name_a_bad_motion():
+    """is_static / identity_pair / taps_kind refuse a motion of another shape or dtype with the project's errors
+    (before, a (B, H, W) motion was answered as if it were a field)."""
+    from tctorch.core.errors import DTypeError, ShapeError
+    from tctorch.core.reproject import identity_pair, is_static, taps_kind
+    for fn in (is_static, identity_pair, taps_kind):
+        with pytest.raises(ShapeError):
+            fn(torch.zeros(1, 3, 3))
+        with pytest.raises(ShapeError):
+            fn(torch.zeros(1, 3, 4, 4))
+        with pytest.raises(DTypeError):
+            fn(torch.zeros(1, 2, 4, 4, dtype=torch.int32))
+        with pytest.raises(DTypeError):
+            fn([[0.0]])
