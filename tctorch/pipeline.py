@@ -348,7 +348,7 @@ class FramePipeline:
         hit = frame.gbuffer.hit
         acc = cache.accumulate_settings
         # a still pair's taps (its motion read as zero, as the identity's) resample nothing either
-        blur = s.converged_blur and not (lookup.taps.identity or lookup.taps.still) \
+        blur = s.converged_blur and not lookup.taps.own_pixel \
             and cache.reproject_settings.filter == "bilinear" and frame.gbuffer.motion is not None
         fetched = cache.fetched_buffer()
         motion = frame.gbuffer.motion.to(state.mean.dtype).contiguous() if blur else None

@@ -246,7 +246,7 @@ class ReprojectionCache(TemporalTechnique):
             return taps
         taps = frame.taps(rs)
         # a still pair's taps read each pixel itself too (with weight 1 at its hits: the same values)
-        self._in_place = (taps.identity or taps.still) and tuple(taps.source_size) == tuple(self._state.shape[2:]) \
+        self._in_place = taps.own_pixel and tuple(taps.source_size) == tuple(self._state.shape[2:]) \
             and self._state.dtype in (torch.float32, torch.float64) and kernels.usable(self._state, taps.valid)
         if self._in_place:
             # nothing moves: the history is already where this frame reads it; only its misses change
@@ -432,7 +432,7 @@ class ReprojectionCache(TemporalTechnique):
             return None  # the torch fetch names the mismatch
         s = self.accumulate_settings
         smp, valid = smp.contiguous(), taps.valid.contiguous()
-        if taps.identity or taps.still:  # each pixel reads itself: the blend alone
+        if taps.own_pixel:  # each pixel reads itself: the blend alone
             kernels.blend_step(self._state, smp, valid, None, self.shape[1], s.moments, s.alpha, s.use_length,
                                s.max_length, self._fetched, self._alpha)
             self._valid.copy_(valid)

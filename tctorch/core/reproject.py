@@ -219,6 +219,12 @@ class ReprojectionTaps:
     source_size: tuple[int, int]
     still: bool = False
 
+    @property
+    def own_pixel(self) -> bool:
+        """True when every pixel reads its own pixel of the previous image (``identity`` or ``still``): a
+        fetch is the history itself where the taps hit."""
+        return self.identity or self.still
+
 
 class Reprojection(NamedTuple):
     """Result of :func:`reproject`: ``values`` (B, C, H, W), 0 at misses; ``valid`` (B, 1, H, W) bool."""

@@ -1338,7 +1338,7 @@ class PixelCorrectShadows(TemporalTechnique):
                 if state else None
         hist = hist.to(device=device, dtype=sdt)
         b, _, h, w = vis.shape
-        if taps.identity or taps.still:  # (a still pair's taps: each pixel's own, the largest weight first)
+        if taps.own_pixel:  # (a still pair's taps: each pixel's own, the largest weight first)
             best = hist
         else:
             # the validated tap of largest bilinear weight: the previous pixel nearest to pi(p) (a chain of
@@ -1386,7 +1386,7 @@ class PixelCorrectShadows(TemporalTechnique):
         jit = (samples.jitter.to(dtype=dtype) + 0.5).reshape(-1, 2).contiguous()
         flat = samples.depth.to(dtype).contiguous()
         facing = test.facing if test.facing is not None else test.inside
-        identity = taps is not None and bool(taps.identity or taps.still)  # each pixel reads itself
+        identity = taps is not None and taps.own_pixel  # each pixel reads itself
         hist = None if taps is None else hist.contiguous()
         index = None if taps is None or identity else taps.index.contiguous()
         weight = None if taps is None or identity else taps.weight.contiguous()

@@ -682,6 +682,24 @@ class AmortizedSupersampler(TemporalTechnique):
         # the pass reads the state through taps into the previous frame's plane, which has this frame's size
         return (ph, pw) == (h, w) and not is_static(shifted)
 
+    def _chain_outputs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The compiled chain's outputs ``(disp, reach, intact, valid)``: work tensors of the state's shapes (the
+        other of the two displacement / reach buffers, kept between frames)."""
+        b, _, h, w = self.shape
+        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
+        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
+        return disp, ok, self._scratch("chain intact", tuple(ok.shape), torch.bool), \
+            self._scratch("chain valid", (b, 1, h, w), torch.bool)
+
+    def _chain_done(self, disp, ok, intact, valid, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """After a compiled chain pass: its outputs become the state (the old buffers the next frame's work
+        tensors), broken chains repaired; returns ``valid``."""
+        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
+        self._disp, self._reach, self._intact = disp, ok, intact
+        if not bool(ok.all()):
+            self._repair(disp, ok, ids, motion)
+        return valid
+
     def _chain_fused(self, sets: list, prev_shape: tuple, hit: torch.Tensor, ids: torch.Tensor,
                      motion: torch.Tensor) -> torch.Tensor:
         """:meth:`_chain` in one compiled pass, its taps included (:func:`tctorch.core.kernels.ss_chain_taps`:
@@ -689,34 +707,22 @@ class AmortizedSupersampler(TemporalTechnique):
         chunk by chunk, never written out; then the outside test, the fetch and the normalisation), into the
         other of two state buffers; then the repair. ``sets`` as :meth:`_fuse_taps`; the values of the
         taps path, bit for bit."""
-        b, _, h, w = self.shape
         _, ph, pw = prev_shape
-        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
-        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
-        intact = self._scratch("chain intact", tuple(ok.shape), torch.bool)
-        valid = self._scratch("chain valid", (b, 1, h, w), torch.bool)
+        disp, ok, intact, valid = self._chain_outputs()
         bg = sets[1] if len(sets) > 1 else (None, None, None)
         edge = EDGE_SLACK if self.settings.reproject.outside else None
         kernels.ss_chain_taps(*sets[0], *bg, self._prev_jitter.tolist(), (pw, ph), edge, self._disp, self._reach,
                               motion.contiguous(), hit.contiguous(), CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
         count_tap_sets(len(sets))
-        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
-        self._disp, self._reach, self._intact = disp, ok, intact
-        if not bool(ok.all()):
-            self._repair(disp, ok, ids, motion)
-        return valid
+        return self._chain_done(disp, ok, intact, valid, ids, motion)
 
     def _chain_compiled(self, taps: ReprojectionTaps, taps_bg: ReprojectionTaps | None, prev_shape: tuple,
                         hit: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """:meth:`_chain` after its taps (non-identity; ``taps_bg`` the background pixels' or None) in one
         compiled pass (:func:`tctorch.core.kernels.ss_chain`: the taps' selection, the outside test, the
         fetch and the normalisation), into the other of two state buffers; then the repair."""
-        b, _, h, w = self.shape
         _, ph, pw = prev_shape
-        disp = self._scratch("chain disp", tuple(self._disp.shape), self.dtype)
-        ok = self._scratch("chain reach", tuple(self._reach.shape), torch.bool)
-        intact = self._scratch("chain intact", tuple(ok.shape), torch.bool)
-        valid = self._scratch("chain valid", (b, 1, h, w), torch.bool)
+        disp, ok, intact, valid = self._chain_outputs()
 
         def parts(t):
             return t.index.contiguous(), t.weight.to(self.dtype).contiguous(), t.valid.contiguous()
@@ -725,11 +731,7 @@ class AmortizedSupersampler(TemporalTechnique):
         kernels.ss_chain(parts(taps), None if taps_bg is None else parts(taps_bg), coords, self._prev_jitter.tolist(),
                          (pw, ph), EDGE_SLACK, self._disp, self._reach, motion.contiguous(), hit.contiguous(),
                          CHAIN_MIN_WEIGHT, disp, ok, intact, valid)
-        self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
-        self._disp, self._reach, self._intact = disp, ok, intact
-        if not bool(ok.all()):
-            self._repair(disp, ok, ids, motion)
-        return valid
+        return self._chain_done(disp, ok, intact, valid, ids, motion)
 
     def _repair(self, disp: torch.Tensor, ok: torch.Tensor, ids: torch.Tensor, motion: torch.Tensor) -> None:
         """Fill broken chains from a 3x3 neighbour of the same object that moves alike.

@@ -680,7 +680,7 @@ class TemporalSSAO(TemporalTechnique):
         if still is not None and previous is not None and frame.scene_static is True:
             gb = frame.gbuffer
             taps = frame.taps(s.reproject) if gb.motion is not None and gb.prev_depth is not None else None
-            if taps is not None and (taps.identity or taps.still) and self._state is still[3] \
+            if taps is not None and taps.own_pixel and self._state is still[3] \
                     and _versions(self._state) == still[4] \
                     and torch.equal(taps.valid, still[1]) and torch.equal(depth, still[0]):
                 # the last frame kept every hit pixel, and this one has its depth and its valid history:
@@ -706,7 +706,7 @@ class TemporalSSAO(TemporalTechnique):
                 # moves the samples within their pixels, not the AO of the surface they see); identity taps
                 # settle it for the whole batch, and a batch element's AO must not depend on the others
                 still = None
-                pixel_taps = taps.identity or taps.still  # every element still (still: its jitter aside)
+                pixel_taps = taps.own_pixel  # every element still (still: its jitter aside)
                 if s.static_reuse and frame.scene_static is not False and not pixel_taps:
                     still = identity_elements(cur.motion, camera, prev_camera, jitter=False)
                 if s.static_reuse and frame.scene_static is not False and (pixel_taps or

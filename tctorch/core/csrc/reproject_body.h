@@ -738,28 +738,27 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
     T_ g[CH], fv[CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H;
-        for (int64_t j0 = 0; j0 < W; j0 += CH) {
-            const int n = (int)(W - j0 < CH ? W - j0 : CH);
-            const int64_t p0 = i * W + j0;
-            const int s = (int)((j0 / CH) % CSG);
-            if (s == 0) {  /* the group's taps first */
-                const int64_t g1 = j0 + CH * CSG < W ? j0 + CH * CSG : W;
-                for (int64_t jj = j0, ss = 0; jj < g1; jj += CH, ++ss)
-                    SUF(chunk_taps)(a, b, i, jj, (int)(g1 - jj < CH ? g1 - jj : CH), &cg[ss]);
-            }
-            const SUF(Chunk)* restrict cp = &cg[s];
-            if (a->ex_index) SUF(put_taps)(cp, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
-            for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)cp->v[t];
-            for (int k = 0; k < K; ++k) SUF(win_prepare)(cp->q[k], n, PHW, &win[k]);
-            for (int64_t ch = 0; ch < S; ++ch) {
-                const T_* restrict h = state + (b * S + ch) * PHW;
-                for (int k = 0; k < K; ++k) {
-                    SUF(take)(h, cp->q[k], &win[k], n, g);
-                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * cp->w[k][t];
-                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * cp->w[k][t];
+        for (int64_t g0 = 0; g0 < W; g0 += CH * CSG) {
+            const int64_t g1 = g0 + CH * CSG < W ? g0 + CH * CSG : W;
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s)  /* the group's taps first */
+                SUF(chunk_taps)(a, b, i, j0, (int)(g1 - j0 < CH ? g1 - j0 : CH), &cg[s]);
+            for (int64_t j0 = g0, s = 0; j0 < g1; j0 += CH, ++s) {
+                const int n = (int)(g1 - j0 < CH ? g1 - j0 : CH);
+                const int64_t p0 = i * W + j0;
+                const SUF(Chunk)* restrict cp = &cg[s];
+                if (a->ex_index) SUF(put_taps)(cp, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
+                for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)cp->v[t];
+                for (int k = 0; k < K; ++k) SUF(win_prepare)(cp->q[k], n, PHW, &win[k]);
+                for (int64_t ch = 0; ch < S; ++ch) {
+                    const T_* restrict h = state + (b * S + ch) * PHW;
+                    for (int k = 0; k < K; ++k) {
+                        SUF(take)(h, cp->q[k], &win[k], n, g);
+                        if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * cp->w[k][t];
+                        else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * cp->w[k][t];
+                    }
+                    T_* restrict o = fetched + (b * S + ch) * HW + p0;
+                    for (int t = 0; t < n; ++t) o[t] = cp->v[t] ? fv[t] : 0;
                 }
-                T_* restrict o = fetched + (b * S + ch) * HW + p0;
-                for (int t = 0; t < n; ++t) o[t] = cp->v[t] ? fv[t] : 0;
             }
         }
     }
