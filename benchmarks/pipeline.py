@@ -303,7 +303,14 @@ def main(argv=None) -> int:
                     help="the pipeline without pixel-correct shadows (cache + TSSAO; no shared-taps row)")
     ap.add_argument("--supersample", action="store_true",
                     help="the issue's pipeline: amortized supersampling too, jittered frames (module notes)")
+    ap.add_argument("--scenes", default=",".join(SCENES),
+                    help="comma-separated subset of the scenes (default all; the targets need static and orbit, "
+                         "a subset writes *_<scenes>.json)")
     args = ap.parse_args(argv)
+    scenes = tuple(s for s in args.scenes.split(",") if s)
+    unknown = [s for s in scenes if s not in SCENES]
+    if unknown or not scenes:
+        ap.error(f"--scenes: expected a comma-separated subset of {', '.join(SCENES)}, got {args.scenes!r}")
     shadows, ss = not args.no_shadows, args.supersample
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -311,10 +318,11 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     result = {"command": "python -m benchmarks.pipeline" + (" --quick" if args.quick else "")
               + (f" --threads {args.threads}" if args.threads is not None else "")
-              + (" --no-shadows" if args.no_shadows else "") + (" --supersample" if ss else ""), "config": cfg,
+              + (" --no-shadows" if args.no_shadows else "") + (" --supersample" if ss else "")
+              + (f" --scenes {','.join(scenes)}" if scenes != SCENES else ""), "config": cfg,
               "techniques": ["cache", "ao"] + (["shadows"] if shadows else []) + (["supersample"] if ss else []),
               "machine": machine_info(), "scenes": {}}
-    for name in SCENES:
+    for name in scenes:
         frames, renderer, scene = render(name, cfg, jittered=ss)
         ss_truth = {f: supersampled_reference(renderer, scene, f, cfg)
                     for f in range(int(CAP), len(frames), SS_REFERENCE_EVERY)} if ss else None
@@ -376,6 +384,12 @@ def main(argv=None) -> int:
             for m, x in result["scenes"][name]["sweep"].items():
                 print(f"orbit sweep {m:10s}: shaded off/on {x['shaded_ratio_off_over_on']:.2f}x, "
                       f"PSNR on - off {x['psnr_minus_off_db']:+.3f} dB")
+    name = ("pipeline_quick" if args.quick else "pipeline") + ("_no_shadows" if args.no_shadows else "") \
+        + ("_supersample" if ss else "") + (f"_{'_'.join(scenes)}" if scenes != SCENES else "")
+    if not {"static", "orbit"} <= set(scenes):
+        print(f"wrote {write_result(name, result)} (no targets: they need static and orbit)")
+        plot(result, figure_path(name))
+        return 0
     s, o = result["scenes"]["static"], result["scenes"]["orbit"]
     targets = {
         "static cost with skips <= 0.1 x orbit's": s["on"]["frame_steady_s"] / o["on"]["frame_steady_s"],
@@ -413,8 +427,6 @@ def main(argv=None) -> int:
           .format(**result["static_on_cpu_split_s"]))
     for k, v in result["targets"].items():
         print(f"{'PASS' if v['passed'] else 'FAIL'}  {k}: {v['value']:.3g}")
-    name = ("pipeline_quick" if args.quick else "pipeline") + ("_no_shadows" if args.no_shadows else "") \
-        + ("_supersample" if ss else "")
     print(f"wrote {write_result(name, result)}")
     plot(result, figure_path(name))
     return 0
