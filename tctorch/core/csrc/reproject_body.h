@@ -292,6 +292,58 @@ static inline void SUF(take_i32)(const int32_t* restrict p, const int32_t* restr
     for (; t < n; ++t) out[t] = p[q[t]];
 }
 
+/* out[j * CH + t] = p[j][q[t]] for the m <= TAKE_M planes p[j] read through the same taps: take() of
+   each plane, with the window's offsets and the upper-half selection made once per group for all of
+   them (the same elements, the same bits) */
+#define TAKE_M 8
+static inline void SUF(take_m)(const T_* const* restrict p, int m, const int32_t* restrict q,
+                              const SUF(Win)* restrict w, int n, T_* restrict out) {
+#if FASTWIN_ == 8
+    int t = 0;
+    for (; t + WG <= n; t += WG) {
+        const int g = t / WG;
+        __m256i qv = _mm256_loadu_si256((const __m256i*)(q + t));
+        if (w->fit[g]) {
+            const int64_t b0 = w->base[g];
+            __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
+            __m256 upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)));
+            for (int j = 0; j < m; ++j) {
+                const T_* pb = p[j] + b0;
+                __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
+                __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
+                if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
+                _mm256_storeu_ps(out + j * CH + t, _mm256_blendv_ps(lo, hi, upper));
+            }
+        } else {
+            for (int j = 0; j < m; ++j) _mm256_storeu_ps(out + j * CH + t, _mm256_i32gather_ps(p[j], qv, 4));
+        }
+    }
+    for (int j = 0; j < m; ++j) {
+        const T_* restrict pj = p[j];
+        T_* restrict oj = out + j * CH;
+        for (int u = t; u < n; ++u) oj[u] = pj[q[u]];
+    }
+#else
+    for (int j = 0; j < m; ++j) SUF(take)(p[j], q, w, n, out + j * CH);
+#endif
+}
+
+/* acc[j * CH + t] = sum over k < K, in tap order, of p[j][q[k][t]] * w[k][t], for the m <= TAKE_M planes p[j]
+   (the bilinear fetch of m planes through K taps: one take_m per tap; g is scratch of TAKE_M * CH) */
+static inline void SUF(weighted_take)(const T_* const* restrict p, int m, int K, const int32_t* const* q,
+                                     const T_* const* wts, const SUF(Win)* restrict win, int n, T_* restrict g,
+                                     T_* restrict acc) {
+    for (int k = 0; k < K; ++k) {
+        const T_* restrict wk = wts[k];
+        SUF(take_m)(p, m, q[k], &win[k], n, g);
+        for (int j = 0; j < m; ++j) {
+            T_* restrict aj = acc + j * CH; const T_* restrict gj = g + j * CH;
+            if (k == 0) for (int t = 0; t < n; ++t) aj[t] = gj[t] * wk[t];
+            else for (int t = 0; t < n; ++t) aj[t] = aj[t] + gj[t] * wk[t];
+        }
+    }
+}
+
 /* the taps of pixels (b, i, j0 .. j0+n-1): q (remapped), w (renormalised), v, qx, qy */
 static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF(Args)* restrict a, int64_t b, int64_t i, int64_t j0, int n,
                            SUF(Chunk)* restrict c) {
@@ -384,11 +436,17 @@ static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF
         }
         SUF(Win) win;
         SUF(win_prepare)(q, n, PHW, &win);
+        /* the taps' cached depth, slope and normal, read together */
+        T_ tk[TAKE_M * CH];
+        const T_* planes[TAKE_M];
+        int m = 0, jz = 0, js = 0, jn = 0;
+        if (a->ze) { jz = m; planes[m++] = a->pz + b * PHW; if (slope_on) { js = m; planes[m++] = a->pslope + b * PHW; } }
+        if (a->pn) { jn = m; for (int cc = 0; cc < 3; ++cc) planes[m++] = a->pn + (b * 3 + cc) * PHW; }
+        if (m) SUF(take_m)(planes, m, q, &win, n, tk);
         if (a->ze) {
-            T_ pz[CH], ps[CH];  /* the taps' cached depth and slope */
-            SUF(take)(a->pz + b * PHW, q, &win, n, pz);
+            const T_* restrict pz = tk + jz * CH;
+            const T_* restrict ps = tk + js * CH;
             if (slope_on) {
-                SUF(take)(a->pslope + b * PHW, q, &win, n, ps);
                 if (a->slope_hit) for (int t = 0; t < n; ++t) {  /* the tap's hit is the slope's sign */
                     T_ zt = pz[t], dz = zt - ze[t], praw = ps[t], pst = FABS_(praw);
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
@@ -408,9 +466,9 @@ static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF
             }
         }
         if (a->pn) {
-            const T_* pn = a->pn + b * 3 * PHW;
-            T_ n0[CH], n1[CH], n2[CH];
-            SUF(take)(pn, q, &win, n, n0); SUF(take)(pn + PHW, q, &win, n, n1); SUF(take)(pn + 2 * PHW, q, &win, n, n2);
+            const T_* restrict n0 = tk + jn * CH;
+            const T_* restrict n1 = n0 + CH;
+            const T_* restrict n2 = n1 + CH;
             const T_* c0 = a->ncur + b * 3 * HW + p0; const T_* c1 = c0 + HW; const T_* c2 = c1 + HW;
             const T_ cosmin = a->cosmin;
             for (int t = 0; t < n; ++t) {
@@ -512,28 +570,30 @@ void SUF(fetch)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t PH, int64_t 
     (void)B;
     int32_t q[4][CH];
     SUF(Win) win[4];
-    T_ g[CH], fv[CH];
+    T_ g[TAKE_M * CH], acc[TAKE_M * CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         int64_t b = bi / H, i = bi % H;
         for (int64_t j0 = 0; j0 < W; j0 += CH) {
             const int n = (int)(W - j0 < CH ? W - j0 : CH);
             const int64_t p0 = b * K * HW + i * W + j0;
             const uint8_t* restrict v = valid + b * HW + i * W + j0;
+            const int32_t* qs[4]; const T_* ws[4];
             for (int k = 0; k < K; ++k) {
                 const int64_t* restrict ix = index + p0 + k * HW;
                 for (int t = 0; t < n; ++t) q[k][t] = (int32_t)ix[t];
                 SUF(win_prepare)(q[k], n, PHW, &win[k]);
+                qs[k] = q[k]; ws[k] = weight + p0 + k * HW;
             }
-            for (int64_t c = 0; c < C; ++c) {
-                const T_* restrict h = hist + (b * C + c) * PHW;
-                for (int k = 0; k < K; ++k) {
-                    const T_* restrict wk = weight + p0 + k * HW;
-                    SUF(take)(h, q[k], &win[k], n, g);
-                    if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * wk[t];
-                    else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * wk[t];
+            for (int64_t c0 = 0; c0 < C; c0 += TAKE_M) {
+                const int m = (int)(C - c0 < TAKE_M ? C - c0 : TAKE_M);
+                const T_* planes[TAKE_M];
+                for (int j = 0; j < m; ++j) planes[j] = hist + (b * C + c0 + j) * PHW;
+                SUF(weighted_take)(planes, m, (int)K, qs, ws, win, n, g, acc);
+                for (int j = 0; j < m; ++j) {
+                    const T_* restrict fv = acc + j * CH;
+                    T_* restrict o = out + (b * C + c0 + j) * HW + i * W + j0;
+                    for (int t = 0; t < n; ++t) o[t] = v[t] ? fv[t] : 0;
                 }
-                T_* restrict o = out + (b * C + c) * HW + i * W + j0;
-                for (int t = 0; t < n; ++t) o[t] = v[t] ? fv[t] : 0;
             }
         }
     }
@@ -567,46 +627,45 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
         int64_t C, int moments, const T_* restrict st, const T_* restrict sample, T_ alpha, int use_length,
         T_ max_len, T_* restrict o, uint8_t* restrict valid_out, T_* restrict alpha_out) {
     const int64_t S = C * (moments ? 2 : 1) + 2;
-    T_ fv[CH], len[CH], wsq[CH], al[CH];
-    /* length and weight_sq */
-    const T_* restrict hl = st + (S - 2) * PHW;
-    const T_* restrict hw = st + (S - 1) * PHW;
+    T_ len[CH], wsq[CH], al[CH];
     const int32_t* restrict cv = cp->v;
     SUF(Win) win[4];
-    T_ g0[CH], g1[CH];
-    for (int k = 0; k < K; ++k) {
-        const int32_t* restrict qk = cp->q[k]; const T_* restrict wk = cp->w[k];
-        SUF(win_prepare)(qk, n, PHW, &win[k]);
-        SUF(take)(hl, qk, &win[k], n, g0); SUF(take)(hw, qk, &win[k], n, g1);
-        if (k == 0) for (int t = 0; t < n; ++t) { len[t] = g0[t] * wk[t]; wsq[t] = g1[t] * wk[t]; }
-        else for (int t = 0; t < n; ++t) { len[t] = len[t] + g0[t] * wk[t]; wsq[t] = wsq[t] + g1[t] * wk[t]; }
-    }
-    T_* restrict ol = o + (S - 2) * HW;
-    T_* restrict ow = o + (S - 1) * HW;
-    T_* restrict ao = alpha_out + b * HW + p0;
-    uint8_t* restrict vo = valid_out + b * HW + p0;
-    for (int t = 0; t < n; ++t) {
-        al[t] = SUF(ema_weights)(cv[t], &len[t], &wsq[t], alpha, use_length, max_len);
-        vo[t] = (uint8_t)cv[t];
-    }
-    SUF(put)(ol, len, n); SUF(put)(ow, wsq, n); SUF(put)(ao, al, n);
-    for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
-        const int64_t cs = ch < C ? ch : ch - C;
-        const int sq = ch >= C;
-        const T_* restrict pm = st + ch * PHW;
-        const T_* restrict sm = sample + (b * C + cs) * HW + p0;
-        for (int k = 0; k < K; ++k) {
-            const int32_t* restrict qk = cp->q[k]; const T_* restrict wk = cp->w[k];
-            SUF(take)(pm, qk, &win[k], n, g0);
-            if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g0[t] * wk[t];
-            else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g0[t] * wk[t];
+    const int32_t* qs[4]; const T_* ws[4];
+    for (int k = 0; k < K; ++k) { SUF(win_prepare)(cp->q[k], n, PHW, &win[k]); qs[k] = cp->q[k]; ws[k] = cp->w[k]; }
+    /* the planes [length, weight_sq, mean | m2 channels] of st (stored as [channels..., length, weight_sq])
+       in groups of TAKE_M read through each tap together (take_m), the taps' weighted sums in tap order */
+    T_ g[TAKE_M * CH], acc[TAKE_M * CH];
+    for (int64_t g0 = 0; g0 < S; g0 += TAKE_M) {
+        const int m = (int)(S - g0 < TAKE_M ? S - g0 : TAKE_M);
+        const T_* planes[TAKE_M];
+        for (int j = 0; j < m; ++j) { const int64_t e = g0 + j; planes[j] = st + (e < 2 ? S - 2 + e : e - 2) * PHW; }
+        SUF(weighted_take)(planes, m, K, qs, ws, win, n, g, acc);
+        int j0 = 0;
+        if (g0 == 0) {  /* length and weight_sq: this frame's weights first */
+            T_* restrict ol = o + (S - 2) * HW;
+            T_* restrict ow = o + (S - 1) * HW;
+            T_* restrict ao = alpha_out + b * HW + p0;
+            uint8_t* restrict vo = valid_out + b * HW + p0;
+            for (int t = 0; t < n; ++t) {
+                len[t] = acc[t]; wsq[t] = acc[CH + t];
+                al[t] = SUF(ema_weights)(cv[t], &len[t], &wsq[t], alpha, use_length, max_len);
+                vo[t] = (uint8_t)cv[t];
+            }
+            SUF(put)(ol, len, n); SUF(put)(ow, wsq, n); SUF(put)(ao, al, n);
+            j0 = 2;
         }
-        T_* restrict oc = o + ch * HW;
-        for (int t = 0; t < n; ++t) {
-            const T_ s = sq ? sm[t] * sm[t] : sm[t];
-            fv[t] = SUF(lerp)(cv[t] ? fv[t] : 0, s, al[t]);
+        for (int j = j0; j < m; ++j) {
+            const int64_t ch = g0 + j - 2;
+            const int64_t cs = ch < C ? ch : ch - C;
+            const int sq = ch >= C;
+            const T_* restrict sm = sample + (b * C + cs) * HW + p0;
+            T_* restrict fv = acc + j * CH;
+            for (int t = 0; t < n; ++t) {
+                const T_ s = sq ? sm[t] * sm[t] : sm[t];
+                fv[t] = SUF(lerp)(cv[t] ? fv[t] : 0, s, al[t]);
+            }
+            SUF(put)(o + ch * HW, fv, n);
         }
-        SUF(put)(oc, fv, n);
     }
 }
 
@@ -735,7 +794,7 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
     const int64_t H = a->H, W = a->W, K = a->K, HW = H * W, PHW = a->PH * a->PW;
     SUF(Chunk) cg[CSG];
     SUF(Win) win[4];
-    T_ g[CH], fv[CH];
+    T_ g[TAKE_M * CH], acc[TAKE_M * CH];
     for (int64_t bi = r0; bi < r1; ++bi) {  /* rows r0 .. r1-1 of the B*H rows */
         const int64_t b = bi / H, i = bi % H;
         for (int64_t g0 = 0; g0 < W; g0 += CH * CSG) {
@@ -748,16 +807,18 @@ void SUF(lookup_step)(const SUF(Args)* a_in, int64_t S, const T_* state, T_* res
                 const SUF(Chunk)* restrict cp = &cg[s];
                 if (a->ex_index) SUF(put_taps)(cp, K, HW, b, p0, n, a->ex_index, a->ex_weight, a->ex_valid, a->ex_coords);
                 for (int t = 0; t < n; ++t) valid_out[b * HW + p0 + t] = (uint8_t)cp->v[t];
-                for (int k = 0; k < K; ++k) SUF(win_prepare)(cp->q[k], n, PHW, &win[k]);
-                for (int64_t ch = 0; ch < S; ++ch) {
-                    const T_* restrict h = state + (b * S + ch) * PHW;
-                    for (int k = 0; k < K; ++k) {
-                        SUF(take)(h, cp->q[k], &win[k], n, g);
-                        if (k == 0) for (int t = 0; t < n; ++t) fv[t] = g[t] * cp->w[k][t];
-                        else for (int t = 0; t < n; ++t) fv[t] = fv[t] + g[t] * cp->w[k][t];
+                const int32_t* qs[4]; const T_* ws[4];
+                for (int k = 0; k < K; ++k) { SUF(win_prepare)(cp->q[k], n, PHW, &win[k]); qs[k] = cp->q[k]; ws[k] = cp->w[k]; }
+                for (int64_t c0 = 0; c0 < S; c0 += TAKE_M) {
+                    const int m = (int)(S - c0 < TAKE_M ? S - c0 : TAKE_M);
+                    const T_* planes[TAKE_M];
+                    for (int j = 0; j < m; ++j) planes[j] = state + (b * S + c0 + j) * PHW;
+                    SUF(weighted_take)(planes, m, (int)K, qs, ws, win, n, g, acc);
+                    for (int j = 0; j < m; ++j) {
+                        const T_* restrict fv = acc + j * CH;
+                        T_* restrict o = fetched + (b * S + c0 + j) * HW + p0;
+                        for (int t = 0; t < n; ++t) o[t] = cp->v[t] ? fv[t] : 0;
                     }
-                    T_* restrict o = fetched + (b * S + ch) * HW + p0;
-                    for (int t = 0; t < n; ++t) o[t] = cp->v[t] ? fv[t] : 0;
                 }
             }
         }
