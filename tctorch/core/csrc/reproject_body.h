@@ -333,6 +333,47 @@ static inline void SUF(take_m)(const T_* const* restrict p, int m, const int32_t
 static inline void SUF(weighted_take)(const T_* const* restrict p, int m, int K, const int32_t* const* q,
                                      const T_* const* wts, const SUF(Win)* restrict win, int n, T_* restrict g,
                                      T_* restrict acc) {
+#if FASTWIN_ == 8
+    /* take_m's reads, summed as they are made (the same products and sums in the same order) */
+    (void)g;
+    for (int k = 0; k < K; ++k) {
+        const T_* restrict wk = wts[k];
+        const int32_t* restrict qk = q[k];
+        const SUF(Win)* restrict w = &win[k];
+        int t = 0;
+        for (; t + WG <= n; t += WG) {
+            const int gi = t / WG;
+            __m256i qv = _mm256_loadu_si256((const __m256i*)(qk + t));
+            __m256 wv = _mm256_loadu_ps(wk + t);
+            if (w->fit[gi]) {
+                const int64_t b0 = w->base[gi];
+                __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
+                __m256 upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)));
+                for (int j = 0; j < m; ++j) {
+                    const T_* pb = p[j] + b0;
+                    __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
+                    __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
+                    if (!(gi & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
+                    __m256 v = _mm256_mul_ps(_mm256_blendv_ps(lo, hi, upper), wv);
+                    if (k) v = _mm256_add_ps(_mm256_loadu_ps(acc + j * CH + t), v);
+                    _mm256_storeu_ps(acc + j * CH + t, v);
+                }
+            } else {
+                for (int j = 0; j < m; ++j) {
+                    __m256 v = _mm256_mul_ps(_mm256_i32gather_ps(p[j], qv, 4), wv);
+                    if (k) v = _mm256_add_ps(_mm256_loadu_ps(acc + j * CH + t), v);
+                    _mm256_storeu_ps(acc + j * CH + t, v);
+                }
+            }
+        }
+        for (int j = 0; j < m; ++j) {
+            const T_* restrict pj = p[j];
+            T_* restrict aj = acc + j * CH;
+            if (k == 0) for (int u = t; u < n; ++u) aj[u] = pj[qk[u]] * wk[u];
+            else for (int u = t; u < n; ++u) aj[u] = aj[u] + pj[qk[u]] * wk[u];
+        }
+    }
+#else
     for (int k = 0; k < K; ++k) {
         const T_* restrict wk = wts[k];
         SUF(take_m)(p, m, q[k], &win[k], n, g);
@@ -342,6 +383,7 @@ static inline void SUF(weighted_take)(const T_* const* restrict p, int m, int K,
             else for (int t = 0; t < n; ++t) aj[t] = aj[t] + gj[t] * wk[t];
         }
     }
+#endif
 }
 
 /* the taps of pixels (b, i, j0 .. j0+n-1): q (remapped), w (renormalised), v, qx, qy */
