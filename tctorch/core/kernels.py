@@ -48,7 +48,8 @@ __all__ = [
 __all__ += ["SHADOW_CAM_PARAMS", "shadow_test", "shadow_settle_rows",
             "shadow_settle_update", "shadow_equal"]  # tctorch.techniques.shadows: the shadow test and the settled path
 __all__ += ["SSAO_TILE", "ssao_occluded"]  # the SSAO sampling loop (tctorch.techniques.ssao.occluded)
-__all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame"]  # tctorch.techniques.ssao.prepare_frame
+__all__ += ["PREP_PARAMS", "ssao_prepare_points", "ssao_prepare_frame",
+            "ssao_prepare_cut"]  # tctorch.techniques.ssao.prepare_frame
 __all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region", "tssao_filter_radius",
             "tssao_filter"]  # tctorch.techniques.tssao's passes
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
@@ -134,13 +135,17 @@ def _signatures() -> dict:
         sig["ssao_prepare_points_" + suf] = ([i64] * 4 + [i32] * 2 + [vp] * 13 + [i64, i64], None)
         sig["ssao_prepare_frame_" + suf] = ([i64] * 4 + [i32] * 2 + [i64] + [vp] * 5 + [dbl] + [vp] * 10 + [i64, i64],
                                             None)
+        sig["ssao_prepare_norms_" + suf] = ([i64] * 3 + [i32] + [vp] * 6 + [i64, i64], None)
+        sig["ssao_prepare_planes_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 4 + [dbl] + [vp] * 6 + [i64, i64], None)
+        sig["ssao_prepare_entries_" + suf] = ([i64] * 4 + [i32] * 2 + [i64] + [vp] * 6 + [dbl] + [vp] * 7
+                                              + [i64, i64], None)
         sig["tssao_confidence_pre_" + suf] = ([i64] * 6 + [i32] * 2 + [vp] * 15 + [dbl] * 2 + [vp] * 3 + [i64] * 2,
                                               ctypes.c_int)
         sig["tssao_confidence_post_" + suf] = ([i64] * 4 + [vp] * 5 + [dbl] * 3 + [vp] + [i64] * 2, None)
         sig["tssao_region_stats_" + suf] = ([i64] * 4 + [vp] * 5, None)
         sig["tssao_filter_ratio_" + suf] = ([vp, dbl, vp, i64, i64], None)
         sig["tssao_filter_radius_" + suf] = ([vp, vp] + [dbl] * 3 + [vp] * 4 + [i64, i64], ctypes.c_int64)
-        sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
+        sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl] + [vp] * 3 + [i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
         sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
@@ -591,6 +596,41 @@ def ssao_prepare_frame(hit, start, total, params, rotation, tile: int, view_norm
          address(planes_i))
 
 
+def ssao_prepare_cut(z, hit, normal, view_normals: bool, params, rotation, tile: int, orthographic: bool,
+                     normal_eps: float, pix):
+    """``tctorch.techniques.ssao.prepare_frame`` cut to the hit pixels ``pix`` (its ``where``; the cut passes
+    ``ssao_prepare_norms``, ``ssao_prepare_planes``, ``ssao_prepare_entries`` of csrc/prepare_body.h, with
+    torch's ``rsqrt`` of the normals' squared lengths between them, as :func:`ssao_prepare_frame` takes it).
+
+    ``z``, ``hit``, ``normal``, ``view_normals``, ``params`` as :func:`ssao_prepare_points` takes them,
+    ``rotation`` and ``tile`` as :func:`ssao_prepare_frame`; ``pix`` (B, M) int64 flat pixel indices of the
+    entries. Returns ``(planes (4, B (H + 2) (W + 2)), planes_i (B (H + 2) (W + 2), 4), image_depth (B H W,),
+    points (3, B, M), basis (3, 3, B, M), hpoints (3, B, M), hbasis (3, 3, B, M))``, each the bits the
+    whole-frame passes give the same pixels. Floats of one float32 / float64 dtype, contiguous on the CPU."""
+    b, h, w = z.shape
+    m = pix.shape[1]
+    suf = _suffix(z.dtype)
+    ln = inv_n = inv_t = None
+    if not view_normals:
+        ln, tt = torch.empty_like(z), torch.empty_like(z)
+        _run(_LIBRARY.function("ssao_prepare_norms_" + suf), b * h, b, h, w, int(orthographic), address(z),
+             address(hit.view(torch.uint8)), address(normal), address(params), address(ln), address(tt))
+        inv_n, inv_t = torch.rsqrt(ln.clamp(min=normal_eps)), torch.rsqrt(tt.clamp(min=normal_eps))
+    length = b * (h + 2) * (w + 2)
+    planes, planes_i = torch.empty(4, length, dtype=z.dtype), torch.empty(length, 4, dtype=z.dtype)
+    image_depth = torch.empty(b * h * w, dtype=z.dtype)
+    _run(_LIBRARY.function("ssao_prepare_planes_" + suf), b * h, b, h, w, int(orthographic), int(view_normals),
+         address(z), address(hit.view(torch.uint8)), address(normal), address(params), float(normal_eps),
+         address(ln), address(inv_n), address(inv_t), address(planes), address(planes_i), address(image_depth))
+    points, hp = torch.empty(3, b, m, dtype=z.dtype), torch.empty(3, b, m, dtype=z.dtype)
+    basis, hb = torch.empty(3, 3, b, m, dtype=z.dtype), torch.empty(3, 3, b, m, dtype=z.dtype)
+    _run(_LIBRARY.function("ssao_prepare_entries_" + suf), b * m, b, h, w, m, int(orthographic), int(view_normals),
+         int(tile), address(pix), address(z), address(hit.view(torch.uint8)), address(normal), address(params),
+         address(rotation), float(normal_eps), address(ln), address(inv_n), address(inv_t), address(points),
+         address(basis), address(hp), address(hb))
+    return planes, planes_i, image_depth, points, basis, hp, hb
+
+
 TSSAO_FILTER_TAPS = 2  # taps each side of the convergence filter's passes (FILTER_R in csrc/tssao_body.h)
 
 
@@ -699,19 +739,24 @@ def tssao_filter_radius(n, hit, k: float, floor: float, radius: float, rmin: flo
     return todo, inv, e1.exp_(), e4.exp_()  # the weights as the torch passes take them: exp(inv * -o^2)
 
 
-def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, tol: float):
+def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, tol: float,
+                 masks: tuple = (None, None)):
     """The two 1-D passes of ``tctorch.techniques.tssao.convergence_filter`` (columns, then rows;
     ``tssao_filter`` in csrc/tssao_body.h): ``(value, weight)`` (B, H, W) after both.
 
     ``planes`` (4, B (H + 2) (W + 2)) the padded tangent planes; ``depth``, ``inv`` (``1 / (2 sigma^2)``),
     ``e1`` = ``exp(-inv)``, ``e4`` = ``exp(-4 inv)``, ``value``, ``weight``: (B, H, W); ``tol`` the plane
-    tolerance, world units. Floats of one float32 / float64 dtype, contiguous on the CPU."""
+    tolerance, world units. ``masks``: per pass None (every pixel) or (B, H, W) bool, the pixels it computes
+    (the rest of its output is not written: the second pass's mask must lie within the first's dilated by
+    the taps along the columns; ``inv``, ``e1``, ``e4`` are read at the masks' pixels only). Floats of one
+    float32 / float64 dtype, contiguous on the CPU."""
     b, h, w = value.shape
     fn = _LIBRARY.function("tssao_filter_" + _suffix(value.dtype))
-    for axis in (0, 1):
+    for axis, mask in zip((0, 1), masks, strict=True):
         out_v, out_w = torch.empty_like(value), torch.empty_like(weight)
         _run(fn, b * h, b, h, w, axis, int(orthographic), address(planes), address(depth), address(inv), address(e1),
-             address(e4), address(value), address(weight), float(tol), address(out_v), address(out_w))
+             address(e4), address(value), address(weight), float(tol),
+             None if mask is None else address(mask.contiguous().view(torch.uint8)), address(out_v), address(out_w))
         value, weight = out_v, out_w
     return value, weight
 

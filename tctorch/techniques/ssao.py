@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -87,8 +87,8 @@ from ..core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 __all__ = [
     "VARIANTS", "RADIAL", "BAYER_4X4", "GRAZING_COS", "NORMAL_EPS", "DEPTH_EPS", "DEFAULT_BIAS", "SSAOSettings",
     "sample_kernel", "rotation_angles", "check_camera", "check_depth", "view_positions", "view_normals",
-    "pixel_from_view", "SSAOFrame", "prepare_frame", "compact_rows", "surface_depth", "occluded", "to_image",
-    "ssao", "SSAO",
+    "pixel_from_view", "SSAOFrame", "prepare_frame", "subset_frame", "compact_rows", "surface_depth", "occluded",
+    "to_image", "ssao", "SSAO",
 ]
 
 # ------------------------------------------------------------------------------------ constants
@@ -405,7 +405,7 @@ def _rotation_table(tile: int, dtype, device) -> tuple[torch.Tensor, torch.Tenso
 
 
 def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None = None,
-                  tile: int = 4) -> SSAOFrame:
+                  tile: int = 4, where: torch.Tensor | None = None) -> SSAOFrame:
     """Tangent planes, hit-pixel list and rotated sample frames of one depth buffer.
 
     Args:
@@ -414,6 +414,10 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
         normal: ``(B, 3, H, W)`` world-space unit normals, or ``None`` (estimated from depth). NaN
             components count as 0, infinities as the dtype's largest value (``nan_to_num``).
         tile: rotation tile side (:func:`rotation_angles`).
+        where: optional ``(B, H * W)`` bool: the per-hit-pixel lists hold only the hit pixels where it is
+            True (the frame :func:`subset_frame` cuts from the whole one, the same bits: its planes, depth
+            image and ``hit`` stay whole, so the samples still see every pixel). The compiled passes then
+            make the planes in one light pass and the lists for those pixels only.
     Returns:
         an :class:`SSAOFrame` (compute dtype: at least float32).
 
@@ -432,10 +436,17 @@ def prepare_frame(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | No
         check_float(normal, "normal")
         check_shape(normal, [b, 3, h, w], "normal")
         check_same_device(("depth", depth), ("normal", normal))
+    if where is not None:
+        check_shape(where, [b, h * w], "where")
+        if where.dtype != torch.bool:
+            raise DTypeError(f"where: expected a bool tensor, got {where.dtype}")
+        check_same_device(("depth", depth), ("where", where))
     cdt = _compute_dtype(depth.dtype)
-    fr = _prepare_native(depth, camera, normal, tile, cdt)
+    fr = _prepare_native(depth, camera, normal, tile, cdt, where)
     if fr is not None:
         return fr
+    if where is not None:
+        return subset_frame(prepare_frame(depth, camera, normal, tile), where)
     dev = depth.device
     z_img = depth[:, 0].to(cdt)
     hit = torch.isfinite(z_img)
@@ -497,8 +508,9 @@ def _prepare_params(camera: Camera, a: torch.Tensor, t: torch.Tensor, dtype) -> 
 
 
 def _prepare_native(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | None, tile: int,
-                    cdt: torch.dtype) -> SSAOFrame | None:
-    """:func:`prepare_frame` by the compiled passes, or None where the torch path must run: kernels off or
+                    cdt: torch.dtype, where: torch.Tensor | None = None) -> SSAOFrame | None:
+    """:func:`prepare_frame` by the compiled passes (with ``where``: the cut passes,
+    :func:`tctorch.core.kernels.ssao_prepare_cut`), or None where the torch path must run: kernels off or
     not built, a tensor off the CPU or recording a gradient, a compute dtype other than float32 / float64,
     an empty batch."""
     from ..core import kernels
@@ -509,6 +521,8 @@ def _prepare_native(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | 
     b, _, h, w = depth.shape
     z_img = depth[:, 0].to(cdt).contiguous()
     hit = torch.isfinite(z_img)
+    if where is not None:
+        return _prepare_cut(z_img, hit, depth, camera, normal, tile, cdt, where)
     counts = hit.sum(2)  # (B, H) hits per row
     total = counts.sum(1)
     n_max = int(total.max())
@@ -540,6 +554,48 @@ def _prepare_native(depth: torch.Tensor, camera: Camera, normal: torch.Tensor | 
                    _frame_offsets(b, h, w, n_max, depth.device), hit, image_depth)
     fr.__dict__["planes_interleaved"] = planes_i  # the cached_property's value, made by the kernel
     return fr
+
+
+def _prepare_cut(z_img: torch.Tensor, hit: torch.Tensor, depth: torch.Tensor, camera: Camera,
+                 normal: torch.Tensor | None, tile: int, cdt: torch.dtype, where: torch.Tensor) -> SSAOFrame:
+    """:func:`_prepare_native` with ``where``: the frame :func:`subset_frame` would cut, by the cut passes."""
+    from ..core import kernels
+
+    b, h, w = hit.shape
+    flat = hit.reshape(b, -1)
+    sel, ok = compact_rows(where & flat)
+    # subset_frame's padding entries repeat the whole list's first entry: the first hit pixel (pixel 0 in an
+    # element without any, whose depth the passes then take as 1, as the whole list's padding)
+    first = flat.to(torch.uint8).argmax(1, keepdim=True)
+    pix = torch.where(ok, sel, first).contiguous()
+    view = normal is None
+    nimg = view_normals(depth, camera).contiguous() if view else normal.to(cdt).contiguous()
+    a, t = pixel_from_view(camera, cdt)
+    rotation = torch.stack(_rotation_table(tile, cdt, depth.device)).contiguous()
+    planes, planes_i, image_depth, points, basis, hp, hb = kernels.ssao_prepare_cut(
+        z_img, hit, nimg, view, _prepare_params(camera, a, t, cdt), rotation, tile, camera.orthographic, NORMAL_EPS,
+        pix)
+    fr = SSAOFrame(camera, h, w, a, t, planes, pix, ok, points, basis, hp, hb,
+                   _frame_offsets(b, h, w, pix.shape[1], depth.device).contiguous(), hit, image_depth)
+    fr.__dict__["planes_interleaved"] = planes_i
+    return fr
+
+
+def _select(x: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
+    """Per-hit-pixel ``(..., B, N)`` -> ``(..., B, M)`` at the positions ``sel`` ``(B, M)``."""
+    return torch.gather(x, -1, sel.expand(x.shape[:-1] + sel.shape[-1:]))
+
+
+def subset_frame(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
+    """``frame`` with its per-hit-pixel lists cut to the hit pixels where ``where`` ``(B, H * W)`` bool
+    is True (the planes, the depth image and ``hit`` stay whole: the samples still see every pixel)."""
+    sel, ok = compact_rows(torch.gather(where, 1, frame.index) & frame.valid)
+    out = replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
+                  basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
+                  hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
+    if "planes_interleaved" in frame.__dict__:  # the planes stay whole: so does their interleaved copy
+        out.__dict__["planes_interleaved"] = frame.__dict__["planes_interleaved"]
+    return out
 
 
 def compact_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

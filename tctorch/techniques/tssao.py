@@ -64,6 +64,7 @@ from .ssao import (
     SSAOFrame,
     SSAOSettings,
     _add_alpha_fused,
+    _select,
     check_camera,
     check_depth,
     compact_rows,
@@ -71,6 +72,7 @@ from .ssao import (
     pixel_from_view,
     prepare_frame,
     sample_kernel,
+    subset_frame,
     surface_depth,
     to_image,
 )
@@ -161,11 +163,6 @@ def _gather_pixels(index: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     b, c = image.shape[:2]
     flat = image.reshape(b, c, -1)
     return torch.gather(flat, 2, index[:, None].expand(b, c, -1)).permute(1, 0, 2)
-
-
-def _select(x: torch.Tensor, sel: torch.Tensor) -> torch.Tensor:
-    """Per-hit-pixel ``(..., B, N)`` -> ``(..., B, M)`` at the positions ``sel`` ``(B, M)``."""
-    return torch.gather(x, -1, sel.expand(x.shape[:-1] + sel.shape[-1:]))
 
 
 def _occluder_distance(frame: SSAOFrame, p: torch.Tensor, nrm: torch.Tensor, s: torch.Tensor,
@@ -404,7 +401,7 @@ def _region_native(moving: torch.Tensor, motion: torch.Tensor, depth: torch.Tens
 
 
 def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor,
-                       settings: TSSAOSettings) -> torch.Tensor:
+                       settings: TSSAOSettings, where: torch.Tensor | None = None) -> torch.Tensor:
     """Adaptive convergence-aware filter: smooth the undersampled pixels only.
 
     A hit pixel ``p`` holding ``n_p < filter_samples`` accumulated samples gets a Gaussian of
@@ -427,6 +424,9 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
         frame: the prepared depth buffer (tangent planes and depths of the pixels).
         ao: ``(B, 1, H, W)`` accumulated AO; samples: ``(B, 1, H, W)`` accumulated counts ``n``.
         settings: the TSSAO settings (``samples`` = ``k``, ``filter_*``, ``radius``).
+        where: optional ``(B, H * W)`` bool: only these pixels may be filtered (the others keep ``ao``), for a
+            caller that knows no other pixel is (e.g. the rest at their cap); the compiled passes then run on
+            them and the neighbours they read only.
     Returns:
         ``(B, 1, H, W)`` filtered AO, dtype of ``ao``.
     """
@@ -438,10 +438,13 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
     n = samples[:, 0].to(cdt)
     floor = math.sqrt(k / lim)
     tol = FILTER_PLANE_TOLERANCE * float(settings.radius)
-    native = _filter_native(frame, ao, n, k, floor, settings, tol)
+    near = None if where is None else where.reshape(b, h, w) & frame.hit
+    native = _filter_native(frame, ao, n, k, floor, settings, tol, near)
     if native is None:
         rad = settings.filter_radius * ((torch.sqrt(k / n.clamp(min=k)) - floor) / (1.0 - floor)).clamp(0.0, 1.0)
         todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
+        if near is not None:
+            todo &= near
         if not bool(todo.any()):
             return ao.clone()
         inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
@@ -492,7 +495,7 @@ def _filter_torch(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, z: torch.
 
 
 def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, k: float, floor: float,
-                   settings: TSSAOSettings, tol: float) -> tuple | None:
+                   settings: TSSAOSettings, tol: float, near: torch.Tensor | None = None) -> tuple | None:
     """:func:`convergence_filter`'s radii and two passes by the compiled kernels
     (:func:`tctorch.core.kernels.tssao_filter_radius`, :func:`tctorch.core.kernels.tssao_filter`):
     ``(value, todo)``, the filtered value ``(B, H, W)`` at every pixel and the ``(B, H, W)`` bool pixels it
@@ -500,7 +503,9 @@ def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, k: float
     off or not built, a tensor off the CPU or recording a gradient, a compute dtype other than float32 /
     float64). The square roots of the radii and the Gaussian weights' ``exp`` are torch's, as the torch
     passes compute them; ``n`` ``(B, H, W)`` the counts in the compute dtype, ``k`` the samples per frame,
-    ``floor`` ``sqrt(k / filter_samples)``, ``tol`` the plane tolerance, world units."""
+    ``floor`` ``sqrt(k / filter_samples)``, ``tol`` the plane tolerance, world units; ``near`` ``(B, H, W)`` bool
+    or None: the pixels that may be filtered (the radii are then made at them and the pixels the rows pass
+    reads, gathered: elementwise, the same bits; the passes run masked)."""
     from ..core import kernels
 
     cdt = frame.planes.dtype
@@ -509,26 +514,64 @@ def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, k: float
     if not kernels.usable(ao, n, frame.planes) or not kernels.size_ok(frame.planes.shape[1]):
         return None
     n = n.contiguous()
-    todo, inv, e1, e4 = kernels.tssao_filter_radius(n, frame.hit.contiguous(), k, floor, settings.filter_radius,
-                                                    FILTER_MIN_RADIUS)
+    b, h, w = n.shape
+    masks = (None, None)
+    if near is None:
+        todo, inv, e1, e4 = kernels.tssao_filter_radius(n, frame.hit.contiguous(), k, floor, settings.filter_radius,
+                                                        FILTER_MIN_RADIUS)
+    else:
+        at = _dilate_rows(near, FILTER_TAPS).reshape(-1).nonzero()[:, 0]
+        cut = kernels.tssao_filter_radius(n.reshape(-1)[at], frame.hit.reshape(-1)[at], k, floor,
+                                          settings.filter_radius, FILTER_MIN_RADIUS)
+        if cut[0] is not None:
+            todo, inv, e1, e4 = torch.zeros(b * h * w, dtype=torch.bool), n.new_empty(b * h * w), \
+                n.new_empty(b * h * w), n.new_empty(b * h * w)
+            for x, y in zip((todo, inv, e1, e4), cut):
+                x[at] = y
+            todo = todo.view(b, h, w) & near
+            masks = (_dilate_rows(todo, FILTER_TAPS), todo)
+            inv, e1, e4 = (x.view(b, h, w) for x in (inv, e1, e4))
+        if cut[0] is None or not bool(todo.any()):
+            return None, None
     if todo is None:
         return None, None
-    b, h, w = n.shape
     value, _ = kernels.tssao_filter(frame.planes.contiguous(), frame.image_depth.reshape(b, h, w).contiguous(), inv,
-                                    e1, e4, ao[:, 0].to(cdt).contiguous(), n, frame.camera.orthographic, tol)
+                                    e1, e4, ao[:, 0].to(cdt).contiguous(), n, frame.camera.orthographic, tol, masks)
     return value, todo
 
 
-def _subset(frame: SSAOFrame, where: torch.Tensor) -> SSAOFrame:
-    """``frame`` with its per-hit-pixel lists cut to the hit pixels where ``where`` ``(B, H * W)`` bool
-    is True (the planes, the depth image and ``hit`` stay whole: the samples still see every pixel)."""
-    sel, ok = compact_rows(torch.gather(where, 1, frame.index) & frame.valid)
-    out = replace(frame, index=torch.gather(frame.index, 1, sel), valid=ok, points=_select(frame.points, sel),
-                  basis=_select(frame.basis, sel), hpoints=_select(frame.hpoints, sel),
-                  hbasis=_select(frame.hbasis, sel), offset=frame.offset[:, :1].expand(sel.shape).contiguous())
-    if "planes_interleaved" in frame.__dict__:  # the planes stay whole: so does their interleaved copy
-        out.__dict__["planes_interleaved"] = frame.__dict__["planes_interleaved"]
+def _dilate_rows(mask: torch.Tensor, r: int) -> torch.Tensor:
+    """``(B, H, W)`` bool: ``mask`` or any pixel up to ``r`` rows above or below it."""
+    out = mask.clone()
+    for o in range(1, r + 1):
+        out[:, o:] |= mask[:, :-o]
+        out[:, :-o] |= mask[:, o:]
     return out
+
+
+def _accumulate_unkept(frac: torch.Tensor, hist: Accumulation, valid: torch.Tensor, keep: torch.Tensor,
+                       hit: torch.Tensor, settings: AccumulateSettings) -> Accumulation:
+    """The state of a frame that keeps the pixels ``keep``: ``accumulate(frac, hist, valid, settings)`` with the
+    kept pixels' history in its place (``alpha`` 0 there), computed where it is not kept only.
+
+    ``frac`` ``(B, 1, H, W)`` this frame's samples (0 where not sampled); ``hist`` the reprojected history
+    (one channel, no moments); ``valid``, ``keep``, ``hit`` ``(B, 1, H, W)`` bool. The core's step runs on the
+    pixels that are not kept and are hit or valid (elementwise torch operations: the same bits as over the
+    image); a pixel neither kept, hit nor valid is a miss, whose state is the core's documented reset
+    (``mean = sample``, ``length = weight_sq = alpha = 1``).
+    """
+    blend = (~keep & (hit | valid)).reshape(-1).nonzero()[:, 0]
+
+    def cut(x):
+        return None if x is None else x.reshape(-1)[blend].view(1, 1, 1, -1)
+
+    part = accumulate(cut(frac), Accumulation(*(cut(x) for x in hist)), cut(valid), settings)
+    base = Accumulation(torch.where(keep, hist.mean, frac), None, torch.where(keep, hist.length, 1.0),
+                        torch.where(keep, hist.weight_sq, 1.0), torch.where(keep, 0.0, torch.ones_like(hist.alpha)))
+    for x, y in zip(base, part):
+        if x is not None:
+            x.view(-1)[blend] = y.reshape(-1)
+    return base
 
 
 def _versions(state: Accumulation) -> tuple:
@@ -625,12 +668,19 @@ class TemporalSSAO(TemporalTechnique):
             raise SettingsError(f"TemporalSSAO: normal={n!r} needs the G-buffer's normals (or use 'depth')")
         return name
 
-    def _ssao_frame(self, frame: Frame) -> SSAOFrame:
-        """The frame's prepared depth buffer (:func:`prepare_frame`), made once per frame and normal layer."""
+    def _ssao_frame(self, frame: Frame, where: torch.Tensor | None = None) -> SSAOFrame:
+        """The frame's prepared depth buffer (:func:`prepare_frame`), made once per frame and normal layer;
+        with ``where`` ``(B, H * W)`` bool, its lists cut to those hit pixels (:func:`subset_frame` of the
+        frame's one where that was made, else made cut and not kept: another reader needs the whole one)."""
         gb, tile = frame.gbuffer, self.settings.tile
         layer = self._normal_layer(gb)
         normal = None if layer is None else getattr(gb, layer)
-        return frame.memo((SSAO_FRAME_KEY, layer, tile), lambda: prepare_frame(gb.depth, frame.camera, normal, tile))
+        key = (SSAO_FRAME_KEY, layer, tile)
+        if where is not None:
+            whole = frame.recall(key)
+            return prepare_frame(gb.depth, frame.camera, normal, tile, where) if whole is None else \
+                subset_frame(whole, where)
+        return frame.memo(key, lambda: prepare_frame(gb.depth, frame.camera, normal, tile))
 
     def update(self, frame: Frame) -> torch.Tensor:
         """Accumulate one frame and return its AO.
@@ -735,17 +785,27 @@ class TemporalSSAO(TemporalTechnique):
                 if conf is None:
                     self._still = (depth.clone(), valid.clone(), out.clone(), self._state, _versions(self._state))
                 return out
-            fr = self._ssao_frame(frame)
-            todo = fr if keep is None else _subset(fr, ~keep[:, 0].reshape(b, -1))
+            # a kept pixel's count is at the cap, where the filter leaves it alone (not _filters_capped): the
+            # pixels that are not kept are all the frame samples, blends and filters, and the work is theirs
+            # (the lists of the prepared frame, the running mean, the filter cut to them; the same bits)
+            unkept = None if keep is None or self._filters_capped() else (~keep & hit)[:, 0].reshape(b, -1)
+            if unkept is None:
+                fr = self._ssao_frame(frame)
+                todo = fr if keep is None else subset_frame(fr, ~keep[:, 0].reshape(b, -1))
+            else:
+                fr = todo = self._ssao_frame(frame, unkept)
             frac = to_image(todo, occluded(todo, directions(), self._ssao) / k, fr.points.dtype)
-            state = accumulate(frac, hist, valid, self._acc)
-            if keep is not None:
-                state = Accumulation(*(None if a is None else torch.where(keep, o, a)
-                                       for a, o in zip(state, hist._replace(alpha=torch.zeros_like(hist.alpha)))))
+            if unkept is not None:
+                state = _accumulate_unkept(frac, hist, valid, keep, hit, self._acc)
+            else:
+                state = accumulate(frac, hist, valid, self._acc)
+                if keep is not None:
+                    state = Accumulation(*(None if a is None else torch.where(keep, o, a)
+                                           for a, o in zip(state, hist._replace(alpha=torch.zeros_like(hist.alpha)))))
             self._state = state
             ao = self._remap(self._state.mean)
             if s.filter:
-                ao = convergence_filter(fr, ao, self._state.length * k, s)
+                ao = convergence_filter(fr, ao, self._state.length * k, s, where=unkept)
             ao = torch.where(fr.hit[:, None], ao, 0.0)
         self.confidence = conf
         return ao.to(depth.dtype)

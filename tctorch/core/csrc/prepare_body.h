@@ -33,6 +33,99 @@ static inline T_ SUF(prep_finite)(T_ x) {
     return x != x ? (T_)0 : (x > MAXV_ ? MAXV_ : (x < -MAXV_ ? -MAXV_ : x));
 }
 
+/* The per-entry arithmetic of the passes, shared by the whole-frame passes and the cut ones below (the
+   same operations in the same order: the same bits whichever pass computes an entry). */
+
+/* Camera.pixel_to_view of the jittered centre of pixel (row yc, column xc) at depth zz: P */
+static inline __attribute__((always_inline)) void SUF(prep_point)(const T_* restrict pr, int ortho, T_ xc, T_ yc,
+                                                                  T_ zz, T_* restrict P) {
+    const T_ x = (xc + (T_)0.5) + pr[PREP_J], y = (yc + (T_)0.5) + pr[PREP_J + 1];
+    const T_ yv = (y - pr[PREP_K + 3]) / pr[PREP_K + 1], xv = ((x - pr[PREP_K + 2]) - pr[PREP_K + 4] * yv) / pr[PREP_K];
+    P[0] = ortho ? xv : xv * zz;
+    P[1] = ortho ? yv : yv * zz;
+    P[2] = zz;
+}
+
+/* _mat3(R, w) of the finite world normal w, then _face_eye up to its normalisation: the faced normal F, its
+   squared length *ln and the squared length *tt of the direction toward the eye from P */
+static inline __attribute__((always_inline)) void SUF(prep_face)(const T_* restrict pr, int ortho, T_ a0, T_ a1,
+                                                                 T_ a2, const T_* restrict P, T_* restrict F,
+                                                                 T_* restrict ln, T_* restrict tt) {
+    const T_* restrict R = pr + PREP_R;
+    const T_ n0 = (R[0] * a0 + R[1] * a1) + R[2] * a2;
+    const T_ n1 = (R[3] * a0 + R[4] * a1) + R[5] * a2;
+    const T_ n2 = (R[6] * a0 + R[7] * a1) + R[8] * a2;
+    const T_ t0 = ortho ? (T_)0 : -P[0], t1 = ortho ? (T_)0 : -P[1], t2 = ortho ? (T_)-1 : -P[2];
+    const int flip = (n0 * t0 + n1 * t1) + n2 * t2 < (T_)0;
+    F[0] = flip ? -n0 : n0;
+    F[1] = flip ? -n1 : n1;
+    F[2] = flip ? -n2 : n2;
+    *ln = (F[0] * F[0] + F[1] * F[1]) + F[2] * F[2];
+    *tt = (t0 * t0 + t1 * t1) + t2 * t2;
+}
+
+/* _face_eye's normalisation of the faced normal F (in place): ln > eps ? F inv_n : toward inv_t */
+static inline __attribute__((always_inline)) void SUF(prep_unit)(int ortho, const T_* restrict P, T_ ln, T_ inv_n,
+                                                                 T_ inv_t, T_ eps, T_* restrict F) {
+    const T_ t0 = ortho ? (T_)0 : -P[0], t1 = ortho ? (T_)0 : -P[1], t2 = ortho ? (T_)-1 : -P[2];
+    const int ok = ln > eps;
+    const T_ u0 = F[0] * inv_n, u1 = F[1] * inv_n, u2 = F[2] * inv_n;
+    const T_ v0 = t0 * inv_t, v1 = t1 * inv_t, v2 = t2 * inv_t;
+    F[0] = ok ? u0 : v0;
+    F[1] = ok ? u1 : v1;
+    F[2] = ok ? u2 : v2;
+}
+
+/* the tangent plane m . h = d of the unit normal n at P: m = _mat3(M, n), d = _dot3(n, P) + _dot3(m, t) */
+static inline __attribute__((always_inline)) void SUF(prep_plane)(const T_* restrict pr, const T_* restrict n,
+                                                                  const T_* restrict P, T_* restrict Q) {
+    const T_* restrict M = pr + PREP_M;
+    const T_ s0 = pr[PREP_T], s1 = pr[PREP_T + 1], s2 = pr[PREP_T + 2];
+    const T_ m0 = (M[0] * n[0] + M[1] * n[1]) + M[2] * n[2];
+    const T_ m1 = (M[3] * n[0] + M[4] * n[1]) + M[5] * n[2];
+    const T_ m2 = (M[6] * n[0] + M[7] * n[1]) + M[8] * n[2];
+    Q[0] = m0;
+    Q[1] = m1;
+    Q[2] = m2;
+    Q[3] = ((n[0] * P[0] + n[1] * P[1]) + n[2] * P[2]) + ((m0 * s0 + m1 * s1) + m2 * s2);
+}
+
+/* orthonormal_basis (camera.py) of the unit normal n, op by op, rotated by the tile angle (c, s): the rows
+   t1, t2 into E[0..5]; _mat3(A, P, t) into HP[3] and _mat3(A, basis[r]) into HB[9] */
+static inline __attribute__((always_inline)) void SUF(prep_basis)(const T_* restrict pr, const T_* restrict n,
+                                                                  const T_* restrict P, T_ c, T_ s,
+                                                                  T_* restrict E, T_* restrict HP,
+                                                                  T_* restrict HB) {
+    const T_ one = 1, zero = 0;
+    const T_* restrict A = pr + PREP_A;
+    const T_ n0 = n[0], n1 = n[1], n2 = n[2], p0 = P[0], p1 = P[1], p2 = P[2];
+    const T_ sg = n2 >= zero ? one : -one;
+    const T_ a = (one / (sg + n2)) * -one;
+    const T_ bb = (n0 * n1) * a;
+    const T_ u0 = one + ((sg * n0) * n0) * a, u1 = sg * bb, u2 = (-sg) * n0;
+    const T_ v0 = bb, v1 = sg + (n1 * n1) * a, v2 = -n1;
+    const T_ e0 = c * u0 + s * v0, e1 = c * u1 + s * v1, e2 = c * u2 + s * v2;
+    const T_ f0 = c * v0 - s * u0, f1 = c * v1 - s * u1, f2 = c * v2 - s * u2;
+    E[0] = e0;
+    E[1] = e1;
+    E[2] = e2;
+    E[3] = f0;
+    E[4] = f1;
+    E[5] = f2;
+    HP[0] = ((A[0] * p0 + A[1] * p1) + A[2] * p2) + pr[PREP_T];
+    HP[1] = ((A[3] * p0 + A[4] * p1) + A[5] * p2) + pr[PREP_T + 1];
+    HP[2] = ((A[6] * p0 + A[7] * p1) + A[8] * p2) + pr[PREP_T + 2];
+    HB[0] = (A[0] * e0 + A[1] * e1) + A[2] * e2;
+    HB[1] = (A[3] * e0 + A[4] * e1) + A[5] * e2;
+    HB[2] = (A[6] * e0 + A[7] * e1) + A[8] * e2;
+    HB[3] = (A[0] * f0 + A[1] * f1) + A[2] * f2;
+    HB[4] = (A[3] * f0 + A[4] * f1) + A[5] * f2;
+    HB[5] = (A[6] * f0 + A[7] * f1) + A[8] * f2;
+    HB[6] = (A[0] * n0 + A[1] * n1) + A[2] * n2;
+    HB[7] = (A[3] * n0 + A[4] * n1) + A[5] * n2;
+    HB[8] = (A[6] * n0 + A[7] * n1) + A[8] * n2;
+}
+
 /* Pass 1 over the rows [r0, r1): per entry o = b N + e of the hit pixels' list (and the padding),
    index[o] (flat pixel i W + j, 0 in padding), valid[o], the view point points (3, BN) (pixel_to_view
    of the jittered pixel centre at depth z; 1 in padding) and into nrm (3, BN) the normal: nmode 0: the
@@ -54,11 +147,6 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H;
         const T_* restrict pr = params + b * PREP_PARAMS;
-        const T_ jx = pr[PREP_J], jy = pr[PREP_J + 1], fx = pr[PREP_K], fy = pr[PREP_K + 1];
-        const T_ cx = pr[PREP_K + 2], cy = pr[PREP_K + 3], sk = pr[PREP_K + 4];
-        const T_ R0 = pr[PREP_R], R1 = pr[PREP_R + 1], R2 = pr[PREP_R + 2], R3 = pr[PREP_R + 3];
-        const T_ R4 = pr[PREP_R + 4], R5 = pr[PREP_R + 5], R6 = pr[PREP_R + 6], R7 = pr[PREP_R + 7];
-        const T_ R8 = pr[PREP_R + 8];
         const uint8_t* restrict hr = hit + b * HW + i * W;
         const T_* restrict zr = z + b * HW + i * W;
         T_* restrict dr = image_depth + b * HW + i * W;
@@ -96,11 +184,11 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
             }
             /* xy = (col + 0.5, row + 0.5) + jitter; Camera.pixel_to_view */
             for (int k = 0; k < n; ++k) {
-                const T_ x = (xc[k] + (T_)0.5) + jx, y = (yc[k] + (T_)0.5) + jy;
-                const T_ yv = (y - cy) / fy, xv = ((x - cx) - sk * yv) / fx, zz = zc[k];
-                P0[k] = ortho ? xv : xv * zz;
-                P1[k] = ortho ? yv : yv * zz;
-                P2[k] = zz;
+                T_ P[3];
+                SUF(prep_point)(pr, ortho, xc[k], yc[k], zc[k], P);
+                P0[k] = P[0];
+                P1[k] = P[1];
+                P2[k] = P[2];
             }
             __builtin_memcpy(points + oo, P0, n * sizeof(T_));
             __builtin_memcpy(points + BN + oo, P1, n * sizeof(T_));
@@ -112,19 +200,12 @@ void SUF(ssao_prepare_points)(int64_t B, int64_t H, int64_t W, int64_t N, int or
                     w2[k] = SUF(prep_finite)(normal[(b * 3 + 2) * HW + col[k]]);
                 }
                 for (int k = 0; k < n; ++k) {
-                    /* _mat3(R, w), then _face_eye up to its normalisation */
-                    const T_ a0 = w0[k], a1 = w1[k], a2 = w2[k];
-                    const T_ n0 = (R0 * a0 + R1 * a1) + R2 * a2;
-                    const T_ n1 = (R3 * a0 + R4 * a1) + R5 * a2;
-                    const T_ n2 = (R6 * a0 + R7 * a1) + R8 * a2;
-                    const T_ t0 = ortho ? (T_)0 : -P0[k], t1 = ortho ? (T_)0 : -P1[k], t2 = ortho ? (T_)-1 : -P2[k];
-                    const int flip = (n0 * t0 + n1 * t1) + n2 * t2 < (T_)0;
-                    const T_ f0 = flip ? -n0 : n0, f1 = flip ? -n1 : n1, f2 = flip ? -n2 : n2;
-                    N0[k] = f0;
-                    N1[k] = f1;
-                    N2[k] = f2;
-                    LN[k] = (f0 * f0 + f1 * f1) + f2 * f2;
-                    TT[k] = (t0 * t0 + t1 * t1) + t2 * t2;
+                    const T_ P[3] = {P0[k], P1[k], P2[k]};
+                    T_ F[3];
+                    SUF(prep_face)(pr, ortho, w0[k], w1[k], w2[k], P, F, &LN[k], &TT[k]);
+                    N0[k] = F[0];
+                    N1[k] = F[1];
+                    N2[k] = F[2];
                 }
                 __builtin_memcpy(nrm + oo, N0, n * sizeof(T_));
                 __builtin_memcpy(nrm + BN + oo, N1, n * sizeof(T_));
@@ -158,7 +239,7 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                              T_* restrict basis, T_* restrict hp, T_* restrict hb, T_* restrict planes,
                              T_* restrict planes_i, int64_t r0, int64_t r1) {
     const int64_t BN = B * N, HW = H * W, PW = W + 2, PHW = (H + 2) * PW, L = B * PHW;
-    const T_ eps = (T_)eps_d, one = 1, zero = 0;
+    const T_ eps = (T_)eps_d, zero = 0;
     /* the chunk's inputs and results (local arrays: the compute loops vectorize) */
     T_ ca[PREP_CH], sa[PREP_CH], X0[PREP_CH], X1[PREP_CH], X2[PREP_CH], N0[PREP_CH], N1[PREP_CH], N2[PREP_CH];
     T_ LN[PREP_CH], IN[PREP_CH], IT[PREP_CH];
@@ -167,13 +248,6 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H;
         const T_* restrict pr = params + b * PREP_PARAMS;
-        const T_ A0 = pr[PREP_A], A1 = pr[PREP_A + 1], A2 = pr[PREP_A + 2], A3 = pr[PREP_A + 3];
-        const T_ A4 = pr[PREP_A + 4], A5 = pr[PREP_A + 5], A6 = pr[PREP_A + 6], A7 = pr[PREP_A + 7];
-        const T_ A8 = pr[PREP_A + 8];
-        const T_ M0 = pr[PREP_M], M1 = pr[PREP_M + 1], M2 = pr[PREP_M + 2], M3 = pr[PREP_M + 3];
-        const T_ M4 = pr[PREP_M + 4], M5 = pr[PREP_M + 5], M6 = pr[PREP_M + 6], M7 = pr[PREP_M + 7];
-        const T_ M8 = pr[PREP_M + 8];
-        const T_ s0 = pr[PREP_T], s1 = pr[PREP_T + 1], s2 = pr[PREP_T + 2];
         const uint8_t* restrict hr = hit + b * HW + i * W;
         /* the padded rows: the border rows with the first and last row, the row's own zeros first */
         for (int64_t pi = i == 0 ? 0 : i + 1; pi <= (i == H - 1 ? H + 1 : i + 1); ++pi) {
@@ -213,58 +287,26 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                 __builtin_memcpy(IN, inv_n + oo, n * sizeof(T_));
                 __builtin_memcpy(IT, inv_t + oo, n * sizeof(T_));
                 for (int k = 0; k < n; ++k) {
-                    const T_ t0 = ortho ? zero : -X0[k], t1 = ortho ? zero : -X1[k], t2 = ortho ? -one : -X2[k];
-                    const int ok = LN[k] > eps;
-                    const T_ a = IN[k], f = IT[k];
-                    const T_ u0 = N0[k] * a, u1 = N1[k] * a, u2 = N2[k] * a;
-                    const T_ v0 = t0 * f, v1 = t1 * f, v2 = t2 * f;
-                    N0[k] = ok ? u0 : v0;
-                    N1[k] = ok ? u1 : v1;
-                    N2[k] = ok ? u2 : v2;
+                    const T_ P[3] = {X0[k], X1[k], X2[k]};
+                    T_ F[3] = {N0[k], N1[k], N2[k]};
+                    SUF(prep_unit)(ortho, P, LN[k], IN[k], IT[k], eps, F);
+                    N0[k] = F[0];
+                    N1[k] = F[1];
+                    N2[k] = F[2];
                 }
                 __builtin_memcpy(basis + 6 * BN + oo, N0, n * sizeof(T_));
                 __builtin_memcpy(basis + 7 * BN + oo, N1, n * sizeof(T_));
                 __builtin_memcpy(basis + 8 * BN + oo, N2, n * sizeof(T_));
             }
             for (int k = 0; k < n; ++k) {
-                const T_ n0 = N0[k], n1 = N1[k], n2 = N2[k], p0 = X0[k], p1 = X1[k], p2 = X2[k];
-                /* the tangent plane m . h = d: m = _mat3(M, n), d = _dot3(n, P) + _dot3(m, t) */
-                const T_ m0 = (M0 * n0 + M1 * n1) + M2 * n2;
-                const T_ m1 = (M3 * n0 + M4 * n1) + M5 * n2;
-                const T_ m2 = (M6 * n0 + M7 * n1) + M8 * n2;
-                Q[0][k] = m0;
-                Q[1][k] = m1;
-                Q[2][k] = m2;
-                Q[3][k] = ((n0 * p0 + n1 * p1) + n2 * p2) + ((m0 * s0 + m1 * s1) + m2 * s2);
-                /* orthonormal_basis (camera.py), op by op */
-                const T_ sg = n2 >= zero ? one : -one;
-                const T_ a = (one / (sg + n2)) * -one;
-                const T_ bb = (n0 * n1) * a;
-                const T_ u0 = one + ((sg * n0) * n0) * a, u1 = sg * bb, u2 = (-sg) * n0;
-                const T_ v0 = bb, v1 = sg + (n1 * n1) * a, v2 = -n1;
-                /* rotated by the tile angle: (ca t1 + sa t2, ca t2 - sa t1, n) */
-                const T_ c = ca[k], s = sa[k];
-                const T_ e0 = c * u0 + s * v0, e1 = c * u1 + s * v1, e2 = c * u2 + s * v2;
-                const T_ f0 = c * v0 - s * u0, f1 = c * v1 - s * u1, f2 = c * v2 - s * u2;
-                E[0][k] = e0;
-                E[1][k] = e1;
-                E[2][k] = e2;
-                E[3][k] = f0;
-                E[4][k] = f1;
-                E[5][k] = f2;
-                /* _mat3(A, P, t) and _mat3(A, basis[r]) */
-                HP[0][k] = ((A0 * p0 + A1 * p1) + A2 * p2) + s0;
-                HP[1][k] = ((A3 * p0 + A4 * p1) + A5 * p2) + s1;
-                HP[2][k] = ((A6 * p0 + A7 * p1) + A8 * p2) + s2;
-                HB[0][k] = (A0 * e0 + A1 * e1) + A2 * e2;
-                HB[1][k] = (A3 * e0 + A4 * e1) + A5 * e2;
-                HB[2][k] = (A6 * e0 + A7 * e1) + A8 * e2;
-                HB[3][k] = (A0 * f0 + A1 * f1) + A2 * f2;
-                HB[4][k] = (A3 * f0 + A4 * f1) + A5 * f2;
-                HB[5][k] = (A6 * f0 + A7 * f1) + A8 * f2;
-                HB[6][k] = (A0 * n0 + A1 * n1) + A2 * n2;
-                HB[7][k] = (A3 * n0 + A4 * n1) + A5 * n2;
-                HB[8][k] = (A6 * n0 + A7 * n1) + A8 * n2;
+                const T_ nn[3] = {N0[k], N1[k], N2[k]}, P[3] = {X0[k], X1[k], X2[k]};
+                T_ q[4], ee[6], hq[3], hh[9];
+                SUF(prep_plane)(pr, nn, P, q);
+                SUF(prep_basis)(pr, nn, P, ca[k], sa[k], ee, hq, hh);
+                for (int c = 0; c < 4; ++c) Q[c][k] = q[c];
+                for (int c = 0; c < 6; ++c) E[c][k] = ee[c];
+                for (int c = 0; c < 3; ++c) HP[c][k] = hq[c];
+                for (int c = 0; c < 9; ++c) HB[c][k] = hh[c];
             }
             for (int c = 0; c < 6; ++c) __builtin_memcpy(basis + c * BN + oo, E[c], n * sizeof(T_));
             for (int c = 0; c < 3; ++c) __builtin_memcpy(hp + c * BN + oo, HP[c], n * sizeof(T_));
@@ -280,5 +322,111 @@ void SUF(ssao_prepare_frame)(int64_t B, int64_t H, int64_t W, int64_t N, int ort
                 e += n;
             }
         }
+    }
+}
+
+/* prepare_frame cut to some of the hit pixels (ssao.prepare_frame's `where`): the planes of every pixel as
+   pass 2 writes them, but per-hit-pixel lists for the chosen entries only, in three passes whose cost is one
+   light pass over the image plus the entries. At a pixel that is not hit the depth is taken as 1 (what pass 1
+   gives the padding entries at pixel 0), so that a padding entry at pixel 0 gets pass 1's values. */
+
+/* Cut pass 1 over the rows [r0, r1) (nmode 0 only): the squared lengths ln and tt (B H W) of pass 1 at every
+   pixel, for torch's rsqrt between the passes. */
+void SUF(ssao_prepare_norms)(int64_t B, int64_t H, int64_t W, int ortho, const T_* restrict z,
+                             const uint8_t* restrict hit, const T_* restrict normal, const T_* restrict params,
+                             T_* restrict ln, T_* restrict tt, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W;
+    (void)B;
+    for (int64_t t = r0; t < r1; ++t) {
+        const int64_t b = t / H, i = t % H, row = b * HW + i * W;
+        const T_* restrict pr = params + b * PREP_PARAMS;
+        const T_ *restrict w0 = normal + b * 3 * HW + i * W, *restrict w1 = w0 + HW, *restrict w2 = w1 + HW;
+        for (int64_t j = 0; j < W; ++j) {
+            T_ P[3], F[3];
+            SUF(prep_point)(pr, ortho, (T_)j, (T_)i, hit[row + j] ? z[row + j] : (T_)1, P);
+            SUF(prep_face)(pr, ortho, SUF(prep_finite)(w0[j]), SUF(prep_finite)(w1[j]), SUF(prep_finite)(w2[j]), P, F,
+                           ln + row + j, tt + row + j);
+        }
+    }
+}
+
+/* Cut pass 2 over the rows [r0, r1): the padded planes (planes (4, B (H + 2) (W + 2)), planes_i (B (H + 2)
+   (W + 2), 4)) and image_depth (B H W) as pass 2 and pass 1 write them. nmode 0: the world normal normal
+   (B, 3, H W) normalised with inv_n / inv_t (B H W), torch's rsqrt of the clamped ln / tt of the cut pass 1;
+   nmode 1: the view normal normal (B, H W, 3) as it is. */
+void SUF(ssao_prepare_planes)(int64_t B, int64_t H, int64_t W, int ortho, int nmode, const T_* restrict z,
+                              const uint8_t* restrict hit, const T_* restrict normal, const T_* restrict params,
+                              double eps_d, const T_* restrict ln, const T_* restrict inv_n, const T_* restrict inv_t,
+                              T_* restrict planes, T_* restrict planes_i, T_* restrict image_depth, int64_t r0,
+                              int64_t r1) {
+    const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * PW, L = B * PHW;
+    const T_ eps = (T_)eps_d, zero = 0;
+    for (int64_t t = r0; t < r1; ++t) {
+        const int64_t b = t / H, i = t % H, row = b * HW + i * W;
+        const T_* restrict pr = params + b * PREP_PARAMS;
+        for (int64_t pi = i == 0 ? 0 : i + 1; pi <= (i == H - 1 ? H + 1 : i + 1); ++pi) {
+            const int64_t q0 = b * PHW + pi * PW;
+            for (int c = 0; c < 4; ++c)
+                for (int64_t j = 0; j < PW; ++j) planes[c * L + q0 + j] = zero;
+            for (int64_t j = 0; j < 4 * PW; ++j) planes_i[4 * q0 + j] = zero;
+        }
+        const int64_t q0 = b * PHW + (i + 1) * PW + 1;
+        for (int64_t j = 0; j < W; ++j) {
+            const int64_t o = row + j;
+            image_depth[o] = hit[o] ? z[o] : zero;
+            if (!hit[o]) continue;
+            T_ P[3], F[3], Q[4];
+            SUF(prep_point)(pr, ortho, (T_)j, (T_)i, z[o], P);
+            if (nmode == 0) {
+                T_ l, tq;
+                const int64_t wo = b * 3 * HW + i * W + j;
+                SUF(prep_face)(pr, ortho, SUF(prep_finite)(normal[wo]), SUF(prep_finite)(normal[wo + HW]),
+                               SUF(prep_finite)(normal[wo + 2 * HW]), P, F, &l, &tq);
+                SUF(prep_unit)(ortho, P, ln[o], inv_n[o], inv_t[o], eps, F);
+            } else
+                for (int c = 0; c < 3; ++c) F[c] = normal[3 * o + c];
+            SUF(prep_plane)(pr, F, P, Q);
+            for (int c = 0; c < 4; ++c) {
+                planes[c * L + q0 + j] = Q[c];
+                planes_i[4 * (q0 + j) + c] = Q[c];
+            }
+        }
+    }
+}
+
+/* Cut pass 3 over the entries [r0, r1) of the B N chosen ones: the lists points (3, B N), basis (3, 3, B N),
+   hp (3, B N), hb (3, 3, B N) of the pixels pix (B, N) int64 (flat i W + j), as passes 1 and 2 make them;
+   inputs as the cut pass 2's, cs (2, tile^2) the rotations' cos / sin. */
+void SUF(ssao_prepare_entries)(int64_t B, int64_t H, int64_t W, int64_t N, int ortho, int nmode, int64_t tile,
+                               const int64_t* restrict pix, const T_* restrict z, const uint8_t* restrict hit,
+                               const T_* restrict normal, const T_* restrict params, const T_* restrict cs,
+                               double eps_d, const T_* restrict ln, const T_* restrict inv_n,
+                               const T_* restrict inv_t, T_* restrict points, T_* restrict basis, T_* restrict hp,
+                               T_* restrict hb, int64_t r0, int64_t r1) {
+    const int64_t HW = H * W, BN = B * N;
+    const T_ eps = (T_)eps_d;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / N, q = pix[r], i = q / W, j = q - i * W, o = b * HW + q;
+        const T_* restrict pr = params + b * PREP_PARAMS;
+        T_ P[3], F[3], E[6], HP[3], HB[9];
+        SUF(prep_point)(pr, ortho, (T_)j, (T_)i, hit[o] ? z[o] : (T_)1, P);
+        if (nmode == 0) {
+            T_ l, tq;
+            const int64_t wo = b * 3 * HW + q;
+            SUF(prep_face)(pr, ortho, SUF(prep_finite)(normal[wo]), SUF(prep_finite)(normal[wo + HW]),
+                           SUF(prep_finite)(normal[wo + 2 * HW]), P, F, &l, &tq);
+            SUF(prep_unit)(ortho, P, ln[o], inv_n[o], inv_t[o], eps, F);
+        } else
+            for (int c = 0; c < 3; ++c) F[c] = normal[3 * o + c];
+        const int64_t k = (i % tile) * tile + j % tile;
+        SUF(prep_basis)(pr, F, P, cs[k], cs[tile * tile + k], E, HP, HB);
+        for (int c = 0; c < 3; ++c) {
+            points[c * BN + r] = P[c];
+            hp[c * BN + r] = HP[c];
+            basis[c * BN + r] = E[c];
+            basis[(3 + c) * BN + r] = E[3 + c];
+            basis[(6 + c) * BN + r] = F[c];
+        }
+        for (int c = 0; c < 9; ++c) hb[c * BN + r] = HB[c];
     }
 }

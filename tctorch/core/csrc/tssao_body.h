@@ -344,85 +344,109 @@ int64_t SUF(tssao_filter_radius)(const T_* restrict s, const uint8_t* restrict h
     return count;
 }
 
+/* One 1-D pass of convergence_filter at the pixels [j0, j0 + n) (n <= TSSAO_BLOCK) of image row i of batch
+   element b: axis 0 along the row (the columns pass), 1 along the column (the rows pass); arguments as
+   tssao_filter's. The pixels run tap by tap (vectorized); the neighbours outside the image are the zeros the
+   torch passes pad with. */
+static inline __attribute__((always_inline)) void SUF(tssao_filter_span)(
+    int64_t B, int64_t H, int64_t W, int axis, int ortho, const T_* restrict planes, const T_* restrict z,
+    const T_* restrict inv, const T_* restrict e1, const T_* restrict e4, const T_* restrict value,
+    const T_* restrict weight, T_ tol, T_* restrict out_value, T_* restrict out_weight, int64_t b, int64_t i,
+    int64_t j0, int n) {
+    const int64_t PHW = (H + 2) * (W + 2), L = B * PHW, HW = H * W;
+    const T_ tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, zero = 0, one = 1;
+    enum { C = TSSAO_BLOCK, PAD = C + 2 * FILTER_R };
+    T_ slope[C], d0[C], acc[C], wsum[C], g0[C], zeros[C];
+    /* axis 0: the chunk's neighbours along the row, padded (z, value * weight, weight) */
+    T_ zr[PAD], vr[PAD], wr[PAD];
+    const T_ vv = (T_)i + (T_)1.5;
+    const int64_t row = b * HW + i * W, prow = b * PHW + (i + 1) * (W + 2) + 1;
+    const T_ *restrict m0 = planes + prow, *restrict m1 = planes + L + prow, *restrict m2 = planes + 2 * L + prow,
+             *restrict dq = planes + 3 * L + prow;
+    for (int j = 0; j < n; ++j) {
+        const int64_t jj = j0 + j;
+        T_ sl = axis == 0 ? m0[jj] : m1[jj];
+        if (ortho) sl = sl / m2[jj];
+        slope[j] = sl;
+        d0[j] = (m0[jj] * ((T_)jj + (T_)1.5) + m1[jj] * vv) + m2[jj];
+        const T_ x0 = inv[row + jj] * zero;
+        g0[j] = x0 == x0 ? one : x0; /* exp(inv * 0): 1, or NaN where inv is */
+        acc[j] = 0;
+        wsum[j] = 0;
+        zeros[j] = 0;
+    }
+    if (axis == 0)
+        for (int j = -FILTER_R; j < n + FILTER_R; ++j) {
+            const int64_t jj = j0 + j;
+            const int in = jj >= 0 && jj < W;
+            zr[j + FILTER_R] = in ? z[row + jj] : zero;
+            vr[j + FILTER_R] = in ? value[row + jj] * weight[row + jj] : zero;
+            wr[j + FILTER_R] = in ? weight[row + jj] : zero;
+        }
+    const T_* restrict zp = z + row + j0;
+    const T_ *restrict e1p = e1 + row + j0, *restrict e4p = e4 + row + j0;
+    const T_* restrict dqp = dq + j0;
+    for (int o = -FILTER_R; o <= FILTER_R; ++o) {
+        const T_ fo = (T_)o;
+        const T_ *restrict zq, *restrict vq = NULL, *restrict wq;
+        int rowtap = 0;
+        if (axis == 0) {
+            zq = zr + FILTER_R + o;
+            vq = vr + FILTER_R + o;
+            wq = wr + FILTER_R + o;
+        } else {
+            if (i + o < 0 || i + o >= H) { /* the padding's zeros (g * 0 is NaN where g is) */
+                zq = vq = wq = zeros;
+            } else {
+                zq = z + row + (int64_t)o * W + j0;
+                wq = weight + row + (int64_t)o * W + j0;
+                vq = value + row + (int64_t)o * W + j0;
+                rowtap = 1;
+            }
+        }
+        const T_* restrict ge = o == 0 ? g0 : ((o == 1 || o == -1) ? e1p : e4p);
+        for (int j = 0; j < n; ++j) {
+            const T_ zexp = ortho ? zp[j] - fo * slope[j] : dqp[j] / (d0[j] + fo * slope[j]);
+            const T_ g = ge[j] * (T_)(FABS_(zq[j] - zexp) < tol);
+            const T_ v = rowtap ? vq[j] * wq[j] : vq[j];
+            acc[j] = acc[j] + g * v;
+            wsum[j] = wsum[j] + g * wq[j];
+        }
+    }
+    for (int j = 0; j < n; ++j) {
+        out_value[row + j0 + j] = wsum[j] > zero ? acc[j] / (wsum[j] < tiny ? tiny : wsum[j]) : value[row + j0 + j];
+        out_weight[row + j0 + j] = wsum[j];
+    }
+}
+
 /* One 1-D pass of convergence_filter over the image rows [r0, r1) of the B H rows: axis 0 along each row
    (the columns pass), 1 along each column (the rows pass). planes (4, B (H + 2) (W + 2)) the padded
    tangent planes; z (B H W) the view depth (0 at background); inv (B H W) 1 / (2 sigma^2), e1 / e4 its
    Gaussian weights at distance 1 / 2 (torch's exp(-inv), exp(-4 inv)); value, weight (B H W) the pass's
-   input; tol the plane tolerance, world units. Writes the pass's value and weight (B H W). Each row runs
-   in chunks of TSSAO_BLOCK pixels, tap by tap (vectorized); the neighbours outside the image are the
-   zeros the torch passes pad with. */
+   input; tol the plane tolerance, world units; mask NULL (every pixel) or (B H W) uint8: the pixels to
+   compute (the others are not written; inv, e1, e4 are read at these only, value and weight at them and
+   their neighbours along the axis). Writes the pass's value and weight (B H W). Each row runs in chunks of
+   TSSAO_BLOCK pixels (with a mask: its runs, in such chunks; a row without any is skipped). */
 void SUF(tssao_filter)(int64_t B, int64_t H, int64_t W, int axis, int ortho, const T_* restrict planes,
                        const T_* restrict z, const T_* restrict inv, const T_* restrict e1, const T_* restrict e4,
-                       const T_* restrict value, const T_* restrict weight, double tol_d, T_* restrict out_value,
-                       T_* restrict out_weight, int64_t r0, int64_t r1) {
-    const int64_t PHW = (H + 2) * (W + 2), L = B * PHW, HW = H * W;
-    const T_ tol = (T_)tol_d, tiny = sizeof(T_) == 4 ? (T_)FLT_MIN : (T_)DBL_MIN, zero = 0, one = 1;
-    enum { C = TSSAO_BLOCK, PAD = C + 2 * FILTER_R };
-    T_ slope[C], d0[C], acc[C], wsum[C], g0[C], zeros[C];
-    for (int j = 0; j < C; ++j) zeros[j] = 0;
-    /* axis 0: the chunk's neighbours along the row, padded (z, value * weight, weight) */
-    T_ zr[PAD], vr[PAD], wr[PAD];
+                       const T_* restrict value, const T_* restrict weight, double tol_d,
+                       const uint8_t* restrict mask, T_* restrict out_value, T_* restrict out_weight, int64_t r0,
+                       int64_t r1) {
+    const T_ tol = (T_)tol_d;
     for (int64_t r = r0; r < r1; ++r) {
         const int64_t b = r / H, i = r % H;
-        const T_ vv = (T_)i + (T_)1.5;
-        const int64_t row = b * HW + i * W, prow = b * PHW + (i + 1) * (W + 2) + 1;
-        const T_ *restrict m0 = planes + prow, *restrict m1 = planes + L + prow, *restrict m2 = planes + 2 * L + prow,
-                 *restrict dq = planes + 3 * L + prow;
-        for (int64_t j0 = 0; j0 < W; j0 += C) {
-            const int n = (int)(W - j0 < C ? W - j0 : C);
-            for (int j = 0; j < n; ++j) {
-                const int64_t jj = j0 + j;
-                T_ sl = axis == 0 ? m0[jj] : m1[jj];
-                if (ortho) sl = sl / m2[jj];
-                slope[j] = sl;
-                d0[j] = (m0[jj] * ((T_)jj + (T_)1.5) + m1[jj] * vv) + m2[jj];
-                const T_ x0 = inv[row + jj] * zero;
-                g0[j] = x0 == x0 ? one : x0; /* exp(inv * 0): 1, or NaN where inv is */
-                acc[j] = 0;
-                wsum[j] = 0;
+        const uint8_t* restrict mr = mask ? mask + r * W : NULL;
+        for (int64_t j0 = 0; j0 < W;) {
+            int64_t n = W - j0 < TSSAO_BLOCK ? W - j0 : TSSAO_BLOCK;
+            if (mr) {
+                while (j0 < W && !mr[j0]) ++j0;
+                n = 0;
+                while (j0 + n < W && n < TSSAO_BLOCK && mr[j0 + n]) ++n;
+                if (!n) break;
             }
-            if (axis == 0)
-                for (int j = -FILTER_R; j < n + FILTER_R; ++j) {
-                    const int64_t jj = j0 + j;
-                    const int in = jj >= 0 && jj < W;
-                    zr[j + FILTER_R] = in ? z[row + jj] : zero;
-                    vr[j + FILTER_R] = in ? value[row + jj] * weight[row + jj] : zero;
-                    wr[j + FILTER_R] = in ? weight[row + jj] : zero;
-                }
-            const T_* restrict zp = z + row + j0;
-            const T_ *restrict e1p = e1 + row + j0, *restrict e4p = e4 + row + j0;
-            const T_* restrict dqp = dq + j0;
-            for (int o = -FILTER_R; o <= FILTER_R; ++o) {
-                const T_ fo = (T_)o;
-                const T_ *restrict zq, *restrict vq = NULL, *restrict wq;
-                int rowtap = 0;
-                if (axis == 0) {
-                    zq = zr + FILTER_R + o;
-                    vq = vr + FILTER_R + o;
-                    wq = wr + FILTER_R + o;
-                } else {
-                    if (i + o < 0 || i + o >= H) { /* the padding's zeros (g * 0 is NaN where g is) */
-                        zq = vq = wq = zeros;
-                    } else {
-                        zq = z + row + (int64_t)o * W + j0;
-                        wq = weight + row + (int64_t)o * W + j0;
-                        vq = value + row + (int64_t)o * W + j0;
-                        rowtap = 1;
-                    }
-                }
-                const T_* restrict ge = o == 0 ? g0 : ((o == 1 || o == -1) ? e1p : e4p);
-                for (int j = 0; j < n; ++j) {
-                    const T_ zexp = ortho ? zp[j] - fo * slope[j] : dqp[j] / (d0[j] + fo * slope[j]);
-                    const T_ g = ge[j] * (T_)(FABS_(zq[j] - zexp) < tol);
-                    const T_ v = rowtap ? vq[j] * wq[j] : vq[j];
-                    acc[j] = acc[j] + g * v;
-                    wsum[j] = wsum[j] + g * wq[j];
-                }
-            }
-            for (int j = 0; j < n; ++j) {
-                out_value[row + j0 + j] = wsum[j] > zero ? acc[j] / (wsum[j] < tiny ? tiny : wsum[j]) : value[row + j0 + j];
-                out_weight[row + j0 + j] = wsum[j];
-            }
+            SUF(tssao_filter_span)(B, H, W, axis, ortho, planes, z, inv, e1, e4, value, weight, tol, out_value,
+                                   out_weight, b, i, j0, (int)n);
+            j0 += n;
         }
     }
 }
