@@ -624,6 +624,9 @@ class TemporalSSAO(TemporalTechnique):
     """
 
     settings_class = TSSAOSettings
+    # a static frame that keeps most hit pixels works on the others only (False: over the whole image, the
+    # same bits; the reference of the tests)
+    _restrict_unkept = True
 
     def __init__(self, settings: TSSAOSettings | None = None, **overrides):
         super().__init__(settings, **overrides)
@@ -788,7 +791,8 @@ class TemporalSSAO(TemporalTechnique):
             # a kept pixel's count is at the cap, where the filter leaves it alone (not _filters_capped): the
             # pixels that are not kept are all the frame samples, blends and filters, and the work is theirs
             # (the lists of the prepared frame, the running mean, the filter cut to them; the same bits)
-            unkept = None if keep is None or self._filters_capped() else (~keep & hit)[:, 0].reshape(b, -1)
+            unkept = None if keep is None or self._filters_capped() or not self._restrict_unkept else \
+                (~keep & hit)[:, 0].reshape(b, -1)
             if unkept is None:
                 fr = self._ssao_frame(frame)
                 todo = fr if keep is None else subset_frame(fr, ~keep[:, 0].reshape(b, -1))
