@@ -17,6 +17,12 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    taps). The signal itself is resampled only once, when it is read. The default
    :class:`ReprojectSettings` switch the occluder test off (half-pixel jitter shifts put taps
    across every silhouette each frame); the outside test is applied with ``EDGE_SLACK``.
+   A still view (the scene and the camera still, only the jitter changed: ``is_static``) has nothing to
+   carry: every buffer's entries are filed where they were and its displacement is unchanged, so with
+   ``still_chain`` (the default) the state stays as it is and no taps are computed. The taps of the jitter
+   change alone would re-test each silhouette at a half-pixel shift and drop a still quadrant's history
+   there every frame (``still_chain=False``: that path, for comparison; the PSNR of both against a 2x2
+   supersampled reference: benchmarks/pipeline.py ``--supersample``, the README's table).
 2. Reconstruction. For a target sub-pixel position ``x`` of the current pixel, each buffer's
    sample nearest to ``x + displacement`` is read and weighted with a tent of radius one
    sub-pixel spacing (half a pixel) — the four buffers interleave on the fine grid, so this is a
@@ -202,6 +208,9 @@ class SupersampleSettings:
     cover_silhouettes: bool = True  # background samples next to an object moving otherwise also read its
     #                                 entries through its chain (AmortizedSupersampler._cover): no eroded edges
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
+    still_chain: bool = True  # a still view (scene and camera still, the jitter aside: is_static) carries
+    #                           every buffer's displacement and reach as they are, without the chain's taps
+    #                           (False: the taps of the jitter change, as in motion; see _step)
 
     def __post_init__(self):
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)
@@ -221,6 +230,7 @@ class SupersampleSettings:
             raise SettingsError(f"signal_sigma: expected a finite number >= 0, got {self.signal_sigma!r}")
         check_bool(self.dilate, "dilate")
         check_bool(self.cover_silhouettes, "cover_silhouettes")
+        check_bool(self.still_chain, "still_chain")
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -1014,7 +1024,15 @@ class AmortizedSupersampler(TemporalTechnique):
         k = SCHEDULE[self._jitter_index % 4]
         jitter = torch.tensor(self.next_jitter(), dtype=self.dtype, device=self.device)
         g, ids = self._frame_layers(frame)
-        if previous is not None:
+        if previous is not None and self.settings.still_chain and is_static(g.motion, frame.camera, previous.camera):
+            # nothing moved, only the jitter: every buffer's entries are still filed where they were, and the
+            # displacement to its frame is what it was (no motion to add). The chain's taps would move by the
+            # jitter change alone, re-test every silhouette at a half-pixel shift and drop the history there
+            # each frame (a still quadrant's estimate is as good as before); so the state stays as it is. The
+            # layers the taps would read are checked all the same (a frame is valid or not whatever it shows)
+            check_taps_inputs(g, self._frame_layers(previous)[0], self.settings.reproject)
+            self._intact = self._reach & g.hit[:, None]
+        elif previous is not None:
             self._chain(g, ids, jitter, previous)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)

@@ -179,3 +179,58 @@ def test_filter_where_is_the_filter_at_those_pixels(still_frames):
         inside = where.view(1, 1, H, W)
         assert torch.equal(cut[inside], full[inside]) and torch.equal(cut[~inside], ao[~inside])
         assert not torch.equal(full, ao)  # some pixel was filtered
+
+
+# --------------------------------------------------------------------------- AmortizedSupersampler, still view
+def _shade(gb) -> torch.Tensor:
+    """A deterministic sample per pixel (position-dependent texture, 0 at background)."""
+    p = gb.position
+    tex = 0.5 + 0.25 * torch.sin(3.0 * p[:, :1]) * torch.cos(2.0 * p[:, 2:3]) + 0.1 * p[:, 1:2].tanh()
+    return torch.where(gb.hit, tex.expand(-1, 3, -1, -1), 0.0)
+
+
+def _supersample(frames, cut_at=None, **kw):
+    """Per frame (output, tap sets computed during the update) of an AmortizedSupersampler over ``frames``."""
+    from tctorch.core.reproject import tap_sets_computed
+    from tctorch.techniques.supersample import AmortizedSupersampler
+
+    ss, stream, out = AmortizedSupersampler(**kw), FrameStream(), []
+    for f, (g, c) in enumerate(frames):
+        frame = stream.next(g, c, cut=f == cut_at)
+        n0 = tap_sets_computed()
+        out.append((ss.update(frame, _shade(g)).clone(), tap_sets_computed() - n0))
+    return out, ss
+
+
+def test_supersampler_still_chain_keeps_the_state(still_frames):
+    """A still view (jitter schedule only): with still_chain the chain computes no taps and every buffer's
+    displacement stays 0 and its reach grows only (no silhouette dropped by a half-pixel jitter shift); without
+    it the chain's taps run each frame and drop some history. Outputs finite either way."""
+    on, ss_on = _supersample(still_frames)
+    off, ss_off = _supersample(still_frames, still_chain=False)
+    assert all(n == 0 for _, n in on) and all(n > 0 for _, n in off[1:])
+    assert bool((ss_on._disp == 0).all()) and bool(ss_on._reach.all())
+    assert not bool(ss_off._reach.all())  # the taps at a jitter shift broke chains at silhouettes
+    for (a, _), (b, _) in zip(on, off, strict=True):
+        assert bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())
+    assert not all(torch.equal(a, b) for (a, _), (b, _) in zip(on, off))
+
+
+def test_supersampler_still_chain_changes_nothing_in_motion(still_frames, moving_frames):
+    """A moving view, and a batch of a still view and a moving one (the batch is not still), with a cut: the
+    same bits with still_chain on and off."""
+    batch = [(GBuffer.cat([a, b]), Camera.stack([ca, cb])) for (a, ca), (b, cb) in zip(still_frames, moving_frames)]
+    for frames in (moving_frames, batch):
+        on, _ = _supersample(frames, cut_at=5)
+        off, _ = _supersample(frames, cut_at=5, still_chain=False)
+        for (a, _), (b, _) in zip(on, off, strict=True):
+            assert torch.equal(a, b)
+
+
+def test_supersampler_still_chain_setting():
+    from tctorch.core.errors import SettingsError
+    from tctorch.techniques.supersample import SupersampleSettings
+
+    assert SupersampleSettings().still_chain is True
+    with pytest.raises(SettingsError):
+        SupersampleSettings(still_chain=1)
