@@ -4,7 +4,7 @@ and the settled-pixel passes of its ``PixelCorrectShadows`` (:func:`shadow_neare
 :func:`shadow_settle_update`, :func:`shadow_equal`), the joint
 bilateral upsampling of :mod:`tctorch.techniques.upsample` (:func:`joint_bilateral`), SSAO's sampling
 loop and frame preparation (:func:`ssao_occluded`; :func:`ssao_prepare_points`, :func:`ssao_prepare_frame`,
-csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
+:func:`ssao_prepare_cut`, csrc ``prepare_body.h``), temporal SSAO's invalidation loop and convergence filter
 (:func:`tssao_confidence`, :func:`tssao_region`, :func:`tssao_filter_radius`, :func:`tssao_filter`; csrc
 ``ssao_body.h``, ``tssao_body.h``) and the amortized supersampler's tent reconstruction, chain step, chain
 repair, allowed codes and buffer update (:func:`ss_reconstruct`, :func:`ss_chain`, :func:`ss_repair`,

@@ -26,7 +26,12 @@ pixels whose count is at its cap ``n_max`` keep their AO and draw no new samples
 samples only trade the running mean's noise for noise of the same size; when that is every hit
 pixel, the frame prepares no depth buffer at all, and a following frame told ``scene_static = True`` whose
 depth and valid history equal that frame's returns its AO again without a pass over the image (the
-state is unchanged: nothing was blended). What a frame yields that the next frame needs (its
+state is unchanged: nothing was blended); when it keeps most but not all of them (a still camera whose
+jitter changes, at the pixels a jitter shift moved across a silhouette), the work is the others': the
+prepared frame cut to them (``prepare_frame(..., where=)``: the planes in one light pass, the lists of
+those pixels), the running mean at them and the filter at them and the pixels it reads
+(``convergence_filter(..., where=)``), with the bits of the passes over the whole image. What a frame
+yields that the next frame needs (its
 prepared depth buffer, its moving-object mask, the camera-derived motion) is kept on the frame
 (:meth:`~tctorch.core.frame.Frame.memo`), so another technique on the same frames reuses it; the
 taps are the frame's shared ones (:meth:`~tctorch.core.frame.Frame.taps`) when the G-buffer carries
