@@ -10,7 +10,7 @@ restricted still path (``TemporalSSAO._restrict_unkept``: a frame that keeps mos
 planes in one light pass and the lists of the unkept pixels only, and runs the running mean and the
 convergence filter there), one with the whole-image passes (the path before it). Both get the same frames
 in lockstep, alternating which runs first; their outputs are checked equal bit for bit every frame. Reported:
-the median CPU time of ``update`` over the steady frames (from frame 16, when the still pixels are at the cap),
+the median CPU time of ``update`` over the steady frames (from frame ``STEADY``, when the still pixels are at the cap),
 the median of the per-frame ratios and the ratio of the medians, the pixels kept and the hit pixels.
 
 Writes benchmarks/results/jitter_still.json and .png (``--quick``: jitter_still_quick.*, 192x108).
@@ -31,7 +31,8 @@ from tctorch.techniques.tssao import TemporalSSAO
 
 FULL = dict(width=640, height=360, frames=32)
 QUICK = dict(width=192, height=108, frames=32)
-STEADY = 16  # frames: 8 samples per frame reach the cap of 128 after 16
+STEADY = 24  # frames: 8 samples per frame reach the cap of 128 after 16; the pixels whose history a jitter
+#             shift restarted in those frames reach it some frames later
 AO_SAMPLES, AO_MAX_SAMPLES = 8, 128  # benchmarks/pipeline.py's TSSAO
 
 
