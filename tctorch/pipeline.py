@@ -257,6 +257,9 @@ class FramePipeline:
         self.stream = FrameStream(copy=copy)
         self.frame: Frame | None = None
         self.mask: torch.Tensor | None = None
+        # (mask, its version) as begin made it: while both hold, the record's counts describe the mask
+        self._mask_made: tuple[torch.Tensor, int] | None = None
+        self._sample_buffer: torch.Tensor | None = None  # the sample with 0 at background (finish), reused
         self.record: FrameRecord | None = None
         self.records: list[FrameRecord] = []
 
@@ -267,7 +270,7 @@ class FramePipeline:
             self.cache.reset()
         for t in self.techniques.values():
             t.reset()
-        self.frame = self.mask = self.record = None
+        self.frame = self.mask = self.record = self._mask_made = None
 
     def _tap_settings(self) -> set[ReprojectSettings]:
         """The distinct reprojection settings of the techniques (those that name one)."""
@@ -323,26 +326,25 @@ class FramePipeline:
         mask = self._shade_mask(frame, rec)
         rec.seconds["decide"] = time.perf_counter() - t0
         self.frame, self.mask, self.record = frame, mask, rec
+        self._mask_made = (mask, mask._version)
         return mask
 
     def _shade_mask(self, frame: Frame, rec: FrameRecord) -> torch.Tensor:
         b, h, w = frame.shape
         hit = frame.gbuffer.hit
         dev = hit.device
-        rec.background = rec.pixels - int(hit.sum())
-        if rec.background:
-            rec.skipped["background"] = f"{rec.background} pixels show no surface: nothing to shade"
-        everything = hit.clone()  # every pixel that shows a surface
         cache = self.cache
         if cache is None or not self.settings.converged:
+            self._count_background(rec, hit)
             rec.shaded = rec.pixels - rec.background
             if cache is not None:
                 rec.skipped["converged pixels"] = "switched off"
-            return everything
+            return hit.clone()  # every pixel that shows a surface
         lookup = cache.lookup(frame)
         if lookup.taps is None or lookup.values is None:
+            self._count_background(rec, hit)
             rec.shaded = rec.misses = rec.pixels - rec.background
-            return everything
+            return hit.clone()
         s = self.settings
         state = cache.fetched_state()
         hit = frame.gbuffer.hit
@@ -356,15 +358,17 @@ class FramePipeline:
             # one compiled pass: the same comparisons, the counts from its per-pixel codes
             phase, period = refresh_phase(h, w, s.refresh_fraction, dev)
             error = s.converged_test == "error"
-            mask, code = kernels.converged_decide(
+            # the counts of the pixels' codes come from the same pass (no code plane, no bincount, no hit sum)
+            mask, counts = kernels.converged_decide_counts(
                 fetched, state.mean.shape[1], 0 if error else 1, lookup.valid.contiguous(), hit.contiguous(),
                 phase, (-frame.index) % period, acc.max_length - LENGTH_CAP_SLACK,
                 s.converged_error ** 2 if error else _change_bound2(acc, s.converged_error), VARIANCE_DENOM_MIN,
                 motion, blur_frames(s.refresh_fraction), s.converged_error)
-            counts = torch.bincount(code.view(-1), minlength=5).tolist()
+            self._count_background(rec, hit, counts[0])
             rec.misses, rec.refreshed = counts[1], counts[3]
             rec.shaded = counts[1] + counts[2] + counts[3]
         else:
+            self._count_background(rec, hit)
             if s.converged_test == "error":
                 converged = state.converged(acc.max_length, s.converged_error)
             else:
@@ -382,7 +386,14 @@ class FramePipeline:
         if rec.converged:
             rec.skipped["converged pixels"] = f"{rec.converged} pixels: history at its cap, standard error below " \
                                               f"{s.converged_error:g}"
-        return mask.clone()
+        return mask  # a new tensor on either path: the caller's to keep
+
+    @staticmethod
+    def _count_background(rec: FrameRecord, hit: torch.Tensor, background: int | None = None) -> None:
+        """``rec.background`` (``background``: counted already, e.g. by the compiled decision) and its reason."""
+        rec.background = rec.pixels - int(hit.sum()) if background is None else int(background)
+        if rec.background:
+            rec.skipped["background"] = f"{rec.background} pixels show no surface: nothing to shade"
 
     def shade(self, shader: Callable[[dict, torch.Tensor], torch.Tensor], out: torch.Tensor,
               layers: Sequence[str] | None = None) -> torch.Tensor:
@@ -429,10 +440,15 @@ class FramePipeline:
                 frame.request_taps(rs)
             # background pixels are misses the caller did not shade: the cache takes 0 there
             hit = frame.gbuffer.hit
-            if not bool(hit.all()):
-                sample = torch.where(hit, sample, 0.0)
-            shaded = self.mask | ~hit
-            out[CACHE_NAME] = self.cache.update(frame, sample, None if bool(shaded.all()) else shaded)
+            # the layers begin decided on (else StaleInputError, as the cache's update would raise), and the
+            # mask as begin made it: then the record's counts answer what whole-image reductions would
+            frame.check_unchanged()
+            made = self._mask_made is not None and self._mask_made[0] is self.mask \
+                and self._mask_made[1] == self.mask._version
+            if rec.background:
+                sample = self._zero_background(sample, hit)
+            every = rec.converged == 0 if made else bool((self.mask | ~hit).all())
+            out[CACHE_NAME] = self.cache.update(frame, sample, None if every else self.mask | ~hit)
             rec.seconds[CACHE_NAME] = time.perf_counter() - t0
             rec.ran.append(CACHE_NAME)
         elif sample is not None:
@@ -460,6 +476,20 @@ class FramePipeline:
         self.records.append(rec)
         self.mask = None
         return out
+
+    def _zero_background(self, sample: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
+        """``torch.where(hit, sample, 0.0)``: one compiled pass into a buffer the pipeline keeps (the cache does
+        not hold its sample past the update) for a float32 / float64 sample of the frame's ``(B, C, H, W)`` on
+        the CPU; the torch expression elsewhere."""
+        b, _, h, w = hit.shape
+        if isinstance(sample, torch.Tensor) and sample.dim() == 4 and sample.shape[0] == b \
+                and tuple(sample.shape[2:]) == (h, w) and sample.dtype in (torch.float32, torch.float64) \
+                and not sample.requires_grad and sample.is_contiguous() and kernels.usable(sample, hit):
+            buf = self._sample_buffer
+            if buf is None or buf.shape != sample.shape or buf.dtype != sample.dtype:
+                buf = self._sample_buffer = torch.empty_like(sample, memory_format=torch.contiguous_format)
+            return kernels.masked_copy(sample, hit.contiguous(), buf)
+        return torch.where(hit, sample, 0.0)
 
     def _count_tap_sets(self, frame: Frame) -> int:
         """Tap sets this frame computed: those in its memo, plus the one the cache's compiled step made

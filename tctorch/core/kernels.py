@@ -144,7 +144,8 @@ def _signatures() -> dict:
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
         sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
-        sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
+        sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp] * 3 + [i64, i64],
+                                          None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_chain_taps_" + suf] = ([ap, ap, i32] + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_output_" + suf] = ([i64] * 4 + [vp] * 3 + [i64, vp, i64, i64], None)
@@ -769,16 +770,36 @@ def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch
     bound, ``denom_min`` the variance's ``1 - weight_sq`` floor; ``motion`` (B, 2, H, W) pixels, or None:
     the blur test too, ``resampling_error(mean, motion) * blur_factor < bound`` in every channel.
     Contiguous CPU tensors, floats of the state's dtype."""
+    mask, code, _ = _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min,
+                                      motion, blur_factor, bound, with_code=True)
+    return mask, code
+
+
+def converged_decide_counts(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,
+                            phase: torch.Tensor, target: int, cap_min: float, bound2: float,
+                            denom_min: float, motion: torch.Tensor | None = None, blur_factor: float = 0.0,
+                            bound: float = 0.0) -> tuple[torch.Tensor, list[int]]:
+    """:func:`converged_decide` with the pixels of each code counted in the same pass instead of the codes
+    written: ``(mask, counts)``, ``counts`` the five ints ``bincount(code, minlength=5)`` (background, misses,
+    hits not converged, converged and refreshed, converged and kept) over the whole batch."""
+    mask, _, counts = _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min,
+                                        motion, blur_factor, bound, with_code=False)
+    return mask, counts.sum(0).tolist()
+
+
+def _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min, motion,
+                      blur_factor, bound, with_code: bool):
     b, _, h, w = state.shape
     mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=state.device)
-    code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device)
+    code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device) if with_code else None
     blocks = -(-(h * w) // PIXEL_BLOCK)
+    counts = torch.empty(b * blocks, 5, dtype=torch.int64)  # one row per block: the threads share none
     _run(_LIBRARY.function("converged_decide_" + _suffix(state.dtype)), b * blocks, int(channels), h, w, int(kind),
          address(state), address(valid.view(torch.uint8)), address(hit.view(torch.uint8)), address(motion),
          address(phase), int(target),
          float(cap_min), float(bound2), float(denom_min), float(blur_factor), float(bound),
-         address(mask.view(torch.uint8)), address(code))
-    return mask, code
+         address(mask.view(torch.uint8)), address(code), address(counts))
+    return mask, code, counts
 
 
 # ------------------------------------------------------------------------------------------------

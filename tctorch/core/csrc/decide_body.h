@@ -37,7 +37,8 @@ void SUF(masked_copy)(int64_t S, int64_t HW, const T_* restrict hist, const uint
 
 /* zero_misses: buf[b, s, p] = 0 where !valid[b, p], in place (the identity fetch without a copy: at a
    miss the history is dead this frame, whatever it holds); runs of 64 valid pixels are left unread
-   (a static frame's hits are most of the image). */
+   (a static frame's hits are most of the image). A run with a miss is rewritten whole with a select
+   (a hit's value stored back bit for bit), which vectorizes where a conditional store does not. */
 void SUF(zero_misses)(int64_t S, int64_t HW, T_* restrict buf, const uint8_t* restrict valid, int64_t r0,
                       int64_t r1) {
     const int64_t rows = (HW + 4095) / 4096; /* blocks of 4096 pixels per batch element, as masked_copy */
@@ -52,7 +53,7 @@ void SUF(zero_misses)(int64_t S, int64_t HW, T_* restrict buf, const uint8_t* re
             if (all) continue;
             for (int64_t s = 0; s < S; ++s) {
                 T_* restrict o = buf + (b * S + s) * HW;
-                for (int64_t p = q0; p < q1; ++p) if (!v[p]) o[p] = (T_)0;
+                for (int64_t p = q0; p < q1; ++p) o[p] = v[p] ? o[p] : (T_)0;
             }
         }
     }
@@ -82,10 +83,18 @@ void SUF(moving_mask)(int64_t HW, const T_* restrict motion, const T_* restrict 
     }
 }
 
+#define DECIDE_RUN_ 256 /* pixels decided together: the tests run channel by channel over them, branch-free */
+
 void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* restrict state,
                            const uint8_t* restrict valid, const uint8_t* restrict hit, const T_* restrict motion, const int64_t* restrict phase, int64_t target, double cap_min_d,
                            double bound2_d, double denom_min_d, double blur_factor_d, double bound_d,
-                           uint8_t* restrict mask, uint8_t* restrict code, int64_t r0, int64_t r1) {
+                           uint8_t* restrict mask, uint8_t* restrict code, int64_t* restrict counts, int64_t r0,
+                           int64_t r1) {
+    /* code may be NULL (not written); counts, if not NULL, (B * blocks, 5) int64: per block of 4096 pixels
+       the pixels of each code, the block's own row (no two blocks share one). The tests of a run of pixels
+       are evaluated at every pixel of it (a pixel's verdict is the AND of the same comparisons in the same
+       order and type; the values computed at a miss or background pixel are discarded), so that the loops
+       vectorize; the blur test (a moving frame) stays per pixel, on the pixels still converged. */
     const T_ cap_min = (T_)cap_min_d, bound2 = (T_)bound2_d, denom_min = (T_)denom_min_d, one = (T_)1, zero = (T_)0;
     const T_ blur_factor = (T_)blur_factor_d, bound = (T_)bound_d, two = (T_)2, half = (T_)0.5;
     const int64_t HW = H * W, S = 2 * C + 2, rows = (HW + 4095) / 4096;
@@ -93,27 +102,42 @@ void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* 
         const int64_t b = br / rows, p0 = (br % rows) * 4096;
         const int64_t p1 = p0 + 4096 < HW ? p0 + 4096 : HW;
         const T_* restrict st = state + b * S * HW;
-        const int64_t o = b * HW;
-        for (int64_t p = p0; p < p1; ++p) {
-            uint8_t c;
-            if (!hit[o + p]) {
-                c = 0;
-            } else if (!valid[o + p]) {
-                c = 1;
-            } else {
-                const T_ length = st[2 * C * HW + p], wsq = st[(2 * C + 1) * HW + p];
-                const T_ denom = one - wsq;
-                const int ok = denom > denom_min;
-                int conv = length >= cap_min;
-                for (int64_t k = 0; k < C && conv; ++k) {
-                    const T_ mean = st[k * HW + p], m2 = st[(C + k) * HW + p];
-                    T_ raw = m2 - mean * mean;
-                    if (raw < zero) raw = zero; /* clamp_min: NaN stays NaN */
-                    const T_ var = ok ? raw / denom : zero;
-                    const T_ t = kind == 0 ? var * wsq : var + var * wsq;
-                    conv = t < bound2;
+        const T_* restrict len = st + 2 * C * HW;
+        const T_* restrict wsqp = st + (2 * C + 1) * HW;
+        const uint8_t* restrict hb = hit + b * HW;
+        const uint8_t* restrict vb = valid + b * HW;
+        uint8_t* restrict mb = mask + b * HW;
+        int64_t n[5] = {0, 0, 0, 0, 0};
+        for (int64_t q0 = p0; q0 < p1; q0 += DECIDE_RUN_) {
+            const int m = (int)(p1 - q0 < DECIDE_RUN_ ? p1 - q0 : DECIDE_RUN_);
+            uint8_t conv[DECIDE_RUN_];
+            for (int t = 0; t < m; ++t) conv[t] = (uint8_t)(len[q0 + t] >= cap_min);
+            for (int64_t k = 0; k < C; ++k) {
+                const T_* restrict mean_k = st + k * HW + q0;
+                const T_* restrict m2_k = st + (C + k) * HW + q0;
+                const T_* restrict wq = wsqp + q0;
+                if (kind == 0) {
+                    for (int t = 0; t < m; ++t) {
+                        const T_ wsq = wq[t], denom = one - wsq, mean = mean_k[t];
+                        T_ raw = m2_k[t] - mean * mean;
+                        raw = raw < zero ? zero : raw; /* clamp_min: NaN stays NaN */
+                        const T_ var = denom > denom_min ? raw / denom : zero;
+                        conv[t] &= (uint8_t)(var * wsq < bound2);
+                    }
+                } else {
+                    for (int t = 0; t < m; ++t) {
+                        const T_ wsq = wq[t], denom = one - wsq, mean = mean_k[t];
+                        T_ raw = m2_k[t] - mean * mean;
+                        raw = raw < zero ? zero : raw;
+                        const T_ var = denom > denom_min ? raw / denom : zero;
+                        conv[t] &= (uint8_t)(var + var * wsq < bound2);
+                    }
                 }
-                if (conv && motion) {
+            }
+            if (motion) {
+                for (int t = 0; t < m; ++t) {
+                    const int64_t p = q0 + t;
+                    if (!(conv[t] && hb[p] && vb[p])) continue;
                     const int64_t y = p / W, x = p - y * W;
                     T_ v0 = motion[b * 2 * HW + p], v1 = motion[(b * 2 + 1) * HW + p];
                     v0 = v0 - FLOOR_(v0);
@@ -123,18 +147,31 @@ void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* 
                     const T_ w0 = v0 * (one - v0), w1 = v1 * (one - v1);
                     const int64_t xl = x > 0 ? p - 1 : p, xr = x < W - 1 ? p + 1 : p;
                     const int64_t yu = y > 0 ? p - W : p, yd = y < H - 1 ? p + W : p;
-                    for (int64_t k = 0; k < C && conv; ++k) {
-                        const T_* restrict m = st + k * HW;
-                        const T_ cc = two * m[p];
-                        const T_ d2x = (m[xr] - cc) + m[xl], d2y = (m[yd] - cc) + m[yu];
+                    int ok = 1;
+                    for (int64_t k = 0; k < C && ok; ++k) {
+                        const T_* restrict mm = st + k * HW;
+                        const T_ cc = two * mm[p];
+                        const T_ d2x = (mm[xr] - cc) + mm[xl], d2y = (mm[yd] - cc) + mm[yu];
                         const T_ e = half * FABS_(w0 * d2x + w1 * d2y);
-                        conv = e * blur_factor < bound;
+                        ok = e * blur_factor < bound;
                     }
+                    conv[t] = (uint8_t)ok;
                 }
-                c = !conv ? 2 : (phase[p] == target ? 3 : 4);
             }
-            code[o + p] = c;
-            mask[o + p] = (uint8_t)(c >= 1 && c <= 3);
+            int32_t c0 = 0, c1 = 0, c2 = 0, c3 = 0;
+            for (int t = 0; t < m; ++t) {
+                const int64_t p = q0 + t;
+                const int h = hb[p] != 0, v = h & (vb[p] != 0), cv = v & (conv[t] != 0);
+                const int rf = cv & (phase[p] == target);
+                /* 0 background, 1 miss, 2 hit not converged, 3 converged and refreshed, 4 kept */
+                const uint8_t c = (uint8_t)(!h ? 0 : !v ? 1 : !cv ? 2 : rf ? 3 : 4);
+                if (code) code[b * HW + p] = c;
+                mb[p] = (uint8_t)(h & ((cv ^ 1) | rf));
+                c0 += h ^ 1; c1 += h & (v ^ 1); c2 += v & (cv ^ 1); c3 += rf;
+            }
+            n[0] += c0; n[1] += c1; n[2] += c2; n[3] += c3; n[4] += m - c0 - c1 - c2 - c3;
         }
+        if (counts) for (int k = 0; k < 5; ++k) counts[br * 5 + k] = n[k];
     }
 }
+#undef DECIDE_RUN_
