@@ -384,6 +384,10 @@ class ReprojectionCache(TemporalTechnique):
         if previous is not None and self._blend_compiled(smp, shaded):
             # in place, the compiled blend writes the history where it lies: the pixels that keep it
             # (a still frame's converged ones) are neither read nor written
+            if in_place and shaded is not None:  # pixel by pixel: a refresh pattern leaves no run wholly kept
+                kernels.blend_sparse(src, smp.contiguous(), self._valid, shaded.contiguous(), self.shape[1], s.moments,
+                                     s.alpha, s.use_length, s.max_length, self._alpha)
+                return self._output(self.mean)
             kernels.blend_step(src, smp.contiguous(), self._valid, shaded if shaded is None else
                                shaded.contiguous(), self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
                                src if in_place else dst, self._alpha)

@@ -143,6 +143,7 @@ def _signatures() -> dict:
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl, vp, vp, i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
+        sig["blend_sparse_" + suf] = ([i64, i64, i32] + [vp] * 4 + [dbl, i32, dbl, vp, i64, i64], None)
         sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
         sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp] * 3 + [i64, i64],
                                           None)
@@ -740,6 +741,20 @@ def zero_misses(buf: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     _run(_LIBRARY.function("zero_misses_" + _suffix(buf.dtype)), b * blocks, s, h * w, address(buf),
          address(valid.contiguous().view(torch.uint8)))
     return buf
+
+
+def blend_sparse(buf: torch.Tensor, sample: torch.Tensor, valid: torch.Tensor, shaded: torch.Tensor, channels: int,
+                 moments: bool, alpha: float, use_length: bool, max_length: float, alpha_out: torch.Tensor) -> None:
+    """:func:`blend_step` in place (``out`` = ``fetched`` = ``buf``) with ``shaded`` given, at the cost of the pixels
+    that change (``blend_sparse`` in csrc/decide_body.h: the same bits): a pixel that hits and is not shaded is
+    neither read nor written (alpha 0), as the refresh of a static frame leaves most. ``buf`` (B, S, H, W) packed,
+    ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64 dtype; ``valid``, ``shaded``
+    (B, 1, H, W) bool; all contiguous on the CPU."""
+    b, _, h, w = buf.shape
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("blend_sparse_" + _suffix(buf.dtype)), b * blocks, h * w, int(channels), int(moments),
+         address(buf), address(sample), address(valid.view(torch.uint8)), address(shaded.view(torch.uint8)),
+         float(alpha), int(use_length), float(max_length), address(alpha_out))
 
 
 def moving_mask(motion: torch.Tensor, cam_motion: torch.Tensor, depth: torch.Tensor, tol: float) -> torch.Tensor:

@@ -175,3 +175,89 @@ void SUF(converged_decide)(int64_t C, int64_t H, int64_t W, int kind, const T_* 
     }
 }
 #undef DECIDE_RUN_
+
+/* blend_sparse: ReprojectionCache's in-place blend of a static frame (blend_step of reproject_body.h with
+   out == fetched and shaded given: the history left where it lies), at the cost of the pixels that change.
+   buf (B, S, HW) = [mean C | m2 C if moments | length | weight_sq], sample (B, C, HW), valid and shaded
+   (B, HW) uint8, alpha_out (B, HW). A pixel that hits and is not shaded keeps its history and gets alpha 0;
+   every other pixel gets blend_step's arithmetic, the same operations in the same order (SUF(ema_weights),
+   SUF(lerp)), hence the same bits. Per run of 64 pixels: all kept, only valid and shaded are read; a few
+   changing (a refresh pattern's), those alone are blended; most changing (misses, background), the run is
+   blended branch-free, a kept pixel's history stored back unchanged. rows: blocks of 4096 pixels per batch
+   element. */
+#define SPARSE_RUN_ 64
+void SUF(blend_sparse)(int64_t HW, int64_t C, int moments, T_* restrict buf, const T_* restrict sample,
+                       const uint8_t* restrict valid, const uint8_t* restrict shaded, double alpha_d, int use_length,
+                       double max_len_d, T_* restrict alpha_out, int64_t r0, int64_t r1) {
+    const int64_t S = C * (moments ? 2 : 1) + 2, rows = (HW + 4095) / 4096, planes = C * (moments ? 2 : 1);
+    const T_ alpha = (T_)alpha_d, max_len = (T_)max_len_d;
+    for (int64_t br = r0; br < r1; ++br) {
+        const int64_t b = br / rows, p0 = (br % rows) * 4096;
+        const int64_t p1 = p0 + 4096 < HW ? p0 + 4096 : HW;
+        T_* restrict st = buf + b * S * HW;
+        T_* restrict len = st + (S - 2) * HW;
+        T_* restrict wsq = st + (S - 1) * HW;
+        const T_* restrict smp = sample + b * C * HW;
+        const uint8_t* restrict v = valid + b * HW;
+        const uint8_t* restrict sh = shaded + b * HW;
+        T_* restrict ao = alpha_out + b * HW;
+        for (int64_t q0 = p0; q0 < p1; q0 += SPARSE_RUN_) {
+            const int n = (int)(p1 - q0 < SPARSE_RUN_ ? p1 - q0 : SPARSE_RUN_);
+            int32_t hv[SPARSE_RUN_], kp[SPARSE_RUN_];
+            int kept = 0;
+            for (int t = 0; t < n; ++t) {
+                hv[t] = v[q0 + t] != 0;
+                kp[t] = hv[t] & (sh[q0 + t] == 0);
+                kept += kp[t];
+            }
+            if (kept == n) {
+                for (int t = 0; t < n; ++t) ao[q0 + t] = 0;
+                continue;
+            }
+            if (2 * kept < n) {  /* blend_step's loops over the run */
+                T_ al[SPARSE_RUN_];
+                for (int t = 0; t < n; ++t) {
+                    const int64_t p = q0 + t;
+                    T_ L = len[p], w = wsq[p];
+                    const T_ A = SUF(ema_weights)(hv[t], &L, &w, alpha, use_length, max_len);
+                    const int k = kp[t];
+                    al[t] = A;
+                    len[p] = k ? len[p] : L;
+                    wsq[p] = k ? wsq[p] : w;
+                    ao[p] = k ? 0 : A;
+                }
+                for (int64_t ch = 0; ch < planes; ++ch) {
+                    const int sq = ch >= C;
+                    const T_* restrict sm = smp + (sq ? ch - C : ch) * HW + q0;
+                    T_* restrict oc = st + ch * HW + q0;
+                    for (int t = 0; t < n; ++t) {
+                        const T_ s = sq ? sm[t] * sm[t] : sm[t];
+                        const T_ e = SUF(lerp)(hv[t] ? oc[t] : 0, s, al[t]);
+                        oc[t] = kp[t] ? oc[t] : e;
+                    }
+                }
+                continue;
+            }
+            for (int t = 0; t < n; ++t) {
+                const int64_t p = q0 + t;
+                if (kp[t]) {
+                    ao[p] = 0;
+                    continue;
+                }
+                T_ L = len[p], w = wsq[p];
+                const T_ A = SUF(ema_weights)(hv[t], &L, &w, alpha, use_length, max_len);
+                len[p] = L;
+                wsq[p] = w;
+                ao[p] = A;
+                for (int64_t ch = 0; ch < planes; ++ch) {
+                    const int sq = ch >= C;
+                    const T_ s0 = smp[(sq ? ch - C : ch) * HW + p];
+                    const T_ s = sq ? s0 * s0 : s0;
+                    T_* restrict o = st + ch * HW + p;
+                    *o = SUF(lerp)(hv[t] ? *o : 0, s, A);
+                }
+            }
+        }
+    }
+}
+#undef SPARSE_RUN_
