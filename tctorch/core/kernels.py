@@ -459,6 +459,18 @@ def shadow_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     return bool(_LIBRARY.function("shadow_same_bytes_f32")(address(a), address(b), a.numel() * a.element_size()))
 
 
+def equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``torch.equal(a, b)``, compiled (:func:`shadow_equal`: it stops at the first block that differs) for two
+    contiguous CPU tensors of one shape and dtype; ``torch.equal`` elsewhere. The exact proof that a frame's
+    layer is the previous frame's (the still frames of PixelCorrectShadows and TemporalSSAO)."""
+    if a is b and not a.is_floating_point():
+        return True
+    if a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() and a.numel() \
+            and usable(a, b):
+        return shadow_equal(a, b)
+    return torch.equal(a, b)
+
+
 def shadow_settle_update(rows, counts, out, vis, sample, dist, kept, shadow, sample_full, dist_full, kept_full,
                          agree_full, hit, edge, settled, settle_distance: float, settle_frames: int) -> None:
     """The state after a settled frame of PixelCorrectShadows tested ``rows`` (B, N) int64 (the first

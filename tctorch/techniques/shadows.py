@@ -311,12 +311,8 @@ def _uniform_at(out: torch.Tensor, hit: torch.Tensor, lin: torch.Tensor, h: int,
 
 
 def _equal(a: torch.Tensor, b: torch.Tensor) -> bool:
-    """``torch.equal(a, b)``; compiled for contiguous CPU tensors of one shape and dtype (``kernels.shadow_equal``)."""
-    if a is b and not a.is_floating_point():
-        return True
-    if a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() and kernels.usable(a, b):
-        return kernels.shadow_equal(a, b)
-    return torch.equal(a, b)
+    """``torch.equal(a, b)``; compiled for contiguous CPU tensors of one shape and dtype (``kernels.equal``)."""
+    return kernels.equal(a, b)
 
 
 def _gather(depth_flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -678,11 +678,12 @@ class TemporalSSAO(TemporalTechnique):
         s, k = self.settings, self.settings.samples
         still, self._still = self._still, None
         if still is not None and previous is not None and frame.scene_static is True:
+            from ..core import kernels  # the compiled torch.equal: it stops at the first block that differs
             gb = frame.gbuffer
             taps = frame.taps(s.reproject) if gb.motion is not None and gb.prev_depth is not None else None
             if taps is not None and taps.own_pixel and self._state is still[3] \
                     and _versions(self._state) == still[4] \
-                    and torch.equal(taps.valid, still[1]) and torch.equal(depth, still[0]):
+                    and kernels.equal(taps.valid, still[1]) and kernels.equal(depth, still[0]):
                 # the last frame kept every hit pixel, and this one has its depth and its valid history:
                 # the same state (alpha already 0) and the same AO, without a pass over the image
                 self._still = still
