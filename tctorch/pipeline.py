@@ -307,7 +307,10 @@ class FramePipeline:
             if not s.static:
                 rec.skipped["static test"] = "switched off"
             elif motion is not None:
-                rec.static = bool(motion.numel() == 0 or is_static(motion, frame.camera, prev.camera))
+                # the frame's taps kind (made once: the cache reads it too) settles a still pair; only a
+                # "general" one needs the static test of its own (a still motion recording a gradient)
+                rec.static = bool(motion.numel() == 0 or frame.taps_kind() != "general"
+                                  or is_static(motion, frame.camera, prev.camera))
                 if rec.static:
                     scene_static, rec.objects_moving = True, False
                     rec.skipped["invalidation"] = "static frame: camera and objects still"

@@ -469,7 +469,7 @@ class ReprojectionCache(TemporalTechnique):
             return None
         if not kernels.usable(sample, self._state, *(t for _, t in gb.items()), *(t for _, t in pgb.items())):
             return None
-        return taps_kind(motion, frame.camera, previous.camera)
+        return frame.taps_kind() if previous is frame.previous else taps_kind(motion, frame.camera, previous.camera)
 
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
         return kernel_layers(frame, self._storage)

@@ -42,7 +42,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from . import kernels
+from . import kernels, reproject
 from .camera import Camera
 from .checks import check_bool, resolve_settings
 from .errors import DTypeError, ShapeError, StaleInputError
@@ -55,12 +55,14 @@ from .reproject import (
     reprojection_taps,
 )
 
-__all__ = ["DEFAULT_REPROJECT", "CAMERA_MOTION_KEY", "MOVING_KEY", "Frame", "FrameStream", "TemporalTechnique"]
+__all__ = ["DEFAULT_REPROJECT", "CAMERA_MOTION_KEY", "MOVING_KEY", "TAPS_KIND_KEY", "Frame", "FrameStream",
+           "TemporalTechnique"]
 
 DEFAULT_REPROJECT = ReprojectSettings()  # the taps' settings when a technique names none
 # Frame.memo keys of the object-motion test (Frame.moving_objects), shared by every technique:
 CAMERA_MOTION_KEY = ("motion_from_depth",)  # -> (motion, prev_depth) of a static scene, from the two cameras
 MOVING_KEY = ("moving objects",)  # -> (B, 1, H, W) bool pixels whose motion is not the camera's alone
+TAPS_KIND_KEY = "taps kind"  # Frame.memo key prefix -> the frame pair's taps_kind (with the gradient flag it read)
 
 
 class Frame:
@@ -186,6 +188,16 @@ class Frame:
             return None
         s = key[1]
         return self.memo(key, lambda: reprojection_taps(self.gbuffer, prev.gbuffer, s, self.camera, prev.camera))
+
+    def taps_kind(self) -> str:
+        """:func:`~tctorch.core.reproject.taps_kind` of this frame's ``motion`` and the two frames' cameras
+        (``"identity"``, ``"still"`` or ``"general"``), made once per frame (its scan of the motion is the
+        frame's static test, which the pipeline and the cache both read). Needs ``previous`` and a non-empty
+        ``motion`` layer."""
+        motion, prev = self.gbuffer.motion, self.previous
+        # the answer for a still motion that records a gradient depends on the grad mode: part of the key
+        key = (TAPS_KIND_KEY, bool(motion.requires_grad and torch.is_grad_enabled()))
+        return self.memo(key, lambda: reproject.taps_kind(motion, self.camera, prev.camera))
 
     def camera_motion(self) -> tuple:
         """``(motion, prev_depth)`` a static scene would have between ``previous`` and this frame
