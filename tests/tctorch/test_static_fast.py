@@ -183,15 +183,20 @@ def test_cut_fast_equals_slow(monkeypatch):
     _assert_same(fast, slow)
 
 
-def test_a_mask_changed_in_place_is_not_taken_as_made(monkeypatch):
-    """The caller marks more pixels in the shade mask between begin and finish (in place): the record's
-    counts no longer describe it, and finish reads the mask itself, as the slow path does."""
+@pytest.mark.parametrize("change", ["more", "fewer"])
+def test_a_mask_changed_in_place_is_not_taken_as_made(monkeypatch, change):
+    """The caller changes the shade mask between begin and finish (in place): more pixels on converged frames,
+    or fewer (hits with a history left out) on frames where begin asked for every pixel; the record's counts no
+    longer describe the mask, and finish reads the mask itself, as the slow path does."""
     _needs_kernels()
     frames = _render("static")
 
     def edit(f, pipe, mask):
-        if f >= 8:
+        if change == "more" and f >= 8:
             mask[..., ::5, :] |= pipe.frame.gbuffer.hit[..., ::5, :]
+        if change == "fewer" and f in (1, 2):
+            assert pipe.record.converged == 0  # the counts say: every surface pixel shaded
+            mask[..., ::3, :] &= ~pipe.cache.valid[..., ::3, :]
 
     fast = _run(frames, edit=edit)
     with monkeypatch.context() as m:
