@@ -384,6 +384,10 @@ class ReprojectionCache(TemporalTechnique):
         if previous is not None and self._blend_compiled(smp, shaded):
             # in place, the compiled blend writes the history where it lies: the pixels that keep it
             # (a still frame's converged ones) are neither read nor written
+            if in_place and shaded is not None:  # pixel by pixel: a refresh pattern leaves no run wholly kept
+                kernels.blend_sparse(src, smp.contiguous(), self._valid, shaded.contiguous(), self.shape[1], s.moments,
+                                     s.alpha, s.use_length, s.max_length, self._alpha)
+                return self._output(self.mean)
             kernels.blend_step(src, smp.contiguous(), self._valid, shaded if shaded is None else
                                shaded.contiguous(), self.shape[1], s.moments, s.alpha, s.use_length, s.max_length,
                                src if in_place else dst, self._alpha)
@@ -465,7 +469,7 @@ class ReprojectionCache(TemporalTechnique):
             return None
         if not kernels.usable(sample, self._state, *(t for _, t in gb.items()), *(t for _, t in pgb.items())):
             return None
-        return taps_kind(motion, frame.camera, previous.camera)
+        return frame.taps_kind() if previous is frame.previous else taps_kind(motion, frame.camera, previous.camera)
 
     def _kernel_layers(self, frame: Frame) -> Callable[[str], torch.Tensor | None]:
         return kernel_layers(frame, self._storage)

@@ -148,8 +148,10 @@ def _signatures() -> dict:
         sig["tssao_filter_" + suf] = ([i64] * 3 + [i32] * 2 + [vp] * 7 + [dbl] + [vp] * 3 + [i64, i64], None)
         sig["masked_copy_" + suf] = ([i64] * 2 + [vp] * 3 + [i64, i64], None)
         sig["zero_misses_" + suf] = ([i64] * 2 + [vp] * 2 + [i64, i64], None)
+        sig["blend_sparse_" + suf] = ([i64, i64, i32] + [vp] * 4 + [dbl, i32, dbl, vp, i64, i64], None)
         sig["moving_mask_" + suf] = ([i64] + [vp] * 3 + [dbl, vp, i64, i64], None)
-        sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp, vp, i64, i64], None)
+        sig["converged_decide_" + suf] = ([i64] * 3 + [i32] + [vp] * 5 + [i64] + [dbl] * 5 + [vp] * 3 + [i64, i64],
+                                          None)
         sig["ss_chain_" + suf] = ([i64] * 4 + [vp] * 7 + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_chain_taps_" + suf] = ([ap, ap, i32] + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_output_" + suf] = ([i64] * 4 + [vp] * 3 + [i64, vp, i64, i64], None)
@@ -460,6 +462,18 @@ def shadow_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     if a.dtype in (torch.float32, torch.float64):
         return bool(_LIBRARY.function("shadow_equal_" + _suffix(a.dtype))(address(a), address(b), a.numel()))
     return bool(_LIBRARY.function("shadow_same_bytes_f32")(address(a), address(b), a.numel() * a.element_size()))
+
+
+def equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``torch.equal(a, b)``, compiled (:func:`shadow_equal`: it stops at the first block that differs) for two
+    contiguous CPU tensors of one shape and dtype; ``torch.equal`` elsewhere. The exact proof that a frame's
+    layer is the previous frame's (the still frames of PixelCorrectShadows and TemporalSSAO)."""
+    if a is b and not a.is_floating_point():
+        return True
+    if a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() and a.numel() \
+            and usable(a, b):
+        return shadow_equal(a, b)
+    return torch.equal(a, b)
 
 
 def shadow_settle_update(rows, counts, out, vis, sample, dist, kept, shadow, sample_full, dist_full, kept_full,
@@ -786,6 +800,20 @@ def zero_misses(buf: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return buf
 
 
+def blend_sparse(buf: torch.Tensor, sample: torch.Tensor, valid: torch.Tensor, shaded: torch.Tensor, channels: int,
+                 moments: bool, alpha: float, use_length: bool, max_length: float, alpha_out: torch.Tensor) -> None:
+    """:func:`blend_step` in place (``out`` = ``fetched`` = ``buf``) with ``shaded`` given, at the cost of the pixels
+    that change (``blend_sparse`` in csrc/decide_body.h: the same bits): a pixel that hits and is not shaded is
+    neither read nor written (alpha 0), as the refresh of a static frame leaves most. ``buf`` (B, S, H, W) packed,
+    ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64 dtype; ``valid``, ``shaded``
+    (B, 1, H, W) bool; all contiguous on the CPU."""
+    b, _, h, w = buf.shape
+    blocks = -(-(h * w) // PIXEL_BLOCK)
+    _run(_LIBRARY.function("blend_sparse_" + _suffix(buf.dtype)), b * blocks, h * w, int(channels), int(moments),
+         address(buf), address(sample), address(valid.view(torch.uint8)), address(shaded.view(torch.uint8)),
+         float(alpha), int(use_length), float(max_length), address(alpha_out))
+
+
 def moving_mask(motion: torch.Tensor, cam_motion: torch.Tensor, depth: torch.Tensor, tol: float) -> torch.Tensor:
     """``(B, 1, H, W)`` bool: ``(depth finite and > 0) & ~(|motion - cam_motion| <= tol in both components)``
     (``moving_mask`` in csrc/decide_body.h: :meth:`tctorch.core.frame.Frame.moving_objects`) for ``motion``,
@@ -814,16 +842,36 @@ def converged_decide(state: torch.Tensor, channels: int, kind: int, valid: torch
     bound, ``denom_min`` the variance's ``1 - weight_sq`` floor; ``motion`` (B, 2, H, W) pixels, or None:
     the blur test too, ``resampling_error(mean, motion) * blur_factor < bound`` in every channel.
     Contiguous CPU tensors, floats of the state's dtype."""
+    mask, code, _ = _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min,
+                                      motion, blur_factor, bound, with_code=True)
+    return mask, code
+
+
+def converged_decide_counts(state: torch.Tensor, channels: int, kind: int, valid: torch.Tensor, hit: torch.Tensor,
+                            phase: torch.Tensor, target: int, cap_min: float, bound2: float,
+                            denom_min: float, motion: torch.Tensor | None = None, blur_factor: float = 0.0,
+                            bound: float = 0.0) -> tuple[torch.Tensor, list[int]]:
+    """:func:`converged_decide` with the pixels of each code counted in the same pass instead of the codes
+    written: ``(mask, counts)``, ``counts`` the five ints ``bincount(code, minlength=5)`` (background, misses,
+    hits not converged, converged and refreshed, converged and kept) over the whole batch."""
+    mask, _, counts = _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min,
+                                        motion, blur_factor, bound, with_code=False)
+    return mask, counts.sum(0).tolist()
+
+
+def _converged_decide(state, channels, kind, valid, hit, phase, target, cap_min, bound2, denom_min, motion,
+                      blur_factor, bound, with_code: bool):
     b, _, h, w = state.shape
     mask = torch.empty(b, 1, h, w, dtype=torch.bool, device=state.device)
-    code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device)
+    code = torch.empty(b, 1, h, w, dtype=torch.uint8, device=state.device) if with_code else None
     blocks = -(-(h * w) // PIXEL_BLOCK)
+    counts = torch.empty(b * blocks, 5, dtype=torch.int64)  # one row per block: the threads share none
     _run(_LIBRARY.function("converged_decide_" + _suffix(state.dtype)), b * blocks, int(channels), h, w, int(kind),
          address(state), address(valid.view(torch.uint8)), address(hit.view(torch.uint8)), address(motion),
          address(phase), int(target),
          float(cap_min), float(bound2), float(denom_min), float(blur_factor), float(bound),
-         address(mask.view(torch.uint8)), address(code))
-    return mask, code
+         address(mask.view(torch.uint8)), address(code), address(counts))
+    return mask, code, counts
 
 
 # ------------------------------------------------------------------------------------------------
