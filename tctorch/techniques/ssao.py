@@ -771,9 +771,12 @@ def _occluded_native(frame: SSAOFrame, offsets: torch.Tensor, c: torch.Tensor, s
 def to_image(frame: SSAOFrame, values: torch.Tensor, dtype) -> torch.Tensor:
     """Scatter ``(B, N)`` per-hit-pixel values into a ``(B, 1, H, W)`` image, 0 at background."""
     b, h, w = frame.hit.shape
-    out = values.new_zeros(b, h * w)
-    out.scatter_(1, frame.index, torch.where(frame.valid, values, 0.0))
-    return out.reshape(b, 1, h, w).to(dtype)
+    # padding entries (valid False) name pixel 0 or an element's first hit pixel: they go to a spare slot
+    # past the image, so they never overwrite a hit pixel's value (in a batch whose elements have
+    # different hit counts)
+    out = values.new_zeros(b, h * w + 1)
+    out.scatter_(1, torch.where(frame.valid, frame.index, h * w), values)
+    return out[:, : h * w].reshape(b, 1, h, w).to(dtype)
 
 
 def _ao_from_count(count: torch.Tensor, samples: int, variant: str) -> torch.Tensor:

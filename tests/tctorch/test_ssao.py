@@ -583,3 +583,23 @@ def test_compiled_sampler_falls_back_to_torch(monkeypatch):
         with torch.no_grad() if frame is shuffled else torch.enable_grad():
             assert torch.equal(occluded(frame, kern, s), ref)
     assert not calls
+
+
+def test_batch_of_unequal_hit_counts_keeps_the_first_pixel():
+    """Elements with fewer hit pixels than the batch's largest carry padding entries that name pixel 0: its AO
+    (a hit there) is the element's own, as alone, not the padding's 0 (kernels on and off)."""
+    from tctorch.core import kernels
+
+    g = torch.Generator().manual_seed(0)
+    cam = Camera.from_fov(60.0, 16, 12)
+    z = 3.0 + torch.rand(2, 1, 12, 16, generator=g)
+    z[1, :, -3:, :] = float("inf")  # element 1: 48 fewer hit pixels, pixel 0 a hit
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            both = ssao(z, cam, samples=16)
+            alone = [ssao(z[k:k + 1], cam, samples=16) for k in range(2)]
+        finally:
+            kernels.set_enabled(old)
+        assert float(alone[1][0, 0, 0, 0]) > 0  # the pixel the padding named is occluded
+        assert torch.equal(both, torch.cat(alone))

@@ -405,3 +405,22 @@ def test_static_reuse_holds_for_a_jittered_still_camera():
             assert not frame.taps(t.settings.reproject).identity
         reused.append(t.reused)
     assert reused[0] == 0 and reused[-1] > 0.5 * int(frames[-1][0].hit.sum())
+
+
+def test_tssao_batch_of_unequal_hit_counts_keeps_the_first_pixel():
+    """As ssao's test: the element with fewer hit pixels keeps pixel 0's AO in a batch, frame after frame."""
+    g = torch.Generator().manual_seed(1)
+    cam = Camera.from_fov(60.0, 16, 12)
+    z = 3.0 + torch.rand(2, 1, 12, 16, generator=g)
+    z[1, :, -3:, :] = float("inf")
+    hit = torch.isfinite(z)
+    gbs = [GBuffer(hit=hit[k:k + 1], depth=z[k:k + 1], prev_depth=z[k:k + 1], motion=torch.zeros(1, 2, 12, 16))
+           for k in range(2)]
+    singles = [Feed(TemporalSSAO(samples=4, normal="depth", reproject=ReprojectSettings(normal=False, object_id=False)))
+               for _ in gbs]
+    both = Feed(TemporalSSAO(samples=4, normal="depth", reproject=ReprojectSettings(normal=False, object_id=False)))
+    for _ in range(3):
+        outs = [t(gb, cam) for t, gb in zip(singles, gbs)]
+        out = both(GBuffer.cat(gbs), Camera.stack([cam, cam]))
+        assert float(outs[1][0, 0, 0, 0]) > 0
+        assert torch.equal(out, torch.cat(outs))
