@@ -470,8 +470,10 @@ def equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     layer is the previous frame's (the still frames of PixelCorrectShadows and TemporalSSAO)."""
     if a is b and not a.is_floating_point():
         return True
-    if a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() and a.numel() \
-            and usable(a, b):
+    # float32 / float64 by value (NaN unequal, -0 == +0), other floats through torch; integers and bools by bytes
+    exact = a.dtype in (torch.float32, torch.float64) or not a.is_floating_point()
+    if exact and a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous() and b.is_contiguous() \
+            and a.numel() and usable(a, b):
         return shadow_equal(a, b)
     return torch.equal(a, b)
 
@@ -761,8 +763,9 @@ def tssao_filter(planes, depth, inv, e1, e4, value, weight, orthographic: bool, 
     ``planes`` (4, B (H + 2) (W + 2)) the padded tangent planes; ``depth``, ``inv`` (``1 / (2 sigma^2)``),
     ``e1`` = ``exp(-inv)``, ``e4`` = ``exp(-4 inv)``, ``value``, ``weight``: (B, H, W); ``tol`` the plane
     tolerance, world units. ``masks``: per pass None (every pixel) or (B, H, W) bool, the pixels it computes
-    (the rest of its output is not written: the second pass's mask must lie within the first's dilated by
-    the taps along the columns; ``inv``, ``e1``, ``e4`` are read at the masks' pixels only). Floats of one
+    (the rest of its output is not written: the second pass reads the first's output two rows either side
+    of its pixels, so the first mask must hold the second dilated by two rows, as
+    ``convergence_filter`` makes them; ``inv``, ``e1``, ``e4`` are read at the masks' pixels only). Floats of one
     float32 / float64 dtype, contiguous on the CPU."""
     b, h, w = value.shape
     fn = _LIBRARY.function("tssao_filter_" + _suffix(value.dtype))
@@ -803,9 +806,10 @@ def zero_misses(buf: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 def blend_sparse(buf: torch.Tensor, sample: torch.Tensor, valid: torch.Tensor, shaded: torch.Tensor, channels: int,
                  moments: bool, alpha: float, use_length: bool, max_length: float, alpha_out: torch.Tensor) -> None:
     """:func:`blend_step` in place (``out`` = ``fetched`` = ``buf``) with ``shaded`` given, at the cost of the pixels
-    that change (``blend_sparse`` in csrc/decide_body.h: the same bits): a pixel that hits and is not shaded is
-    neither read nor written (alpha 0), as the refresh of a static frame leaves most. ``buf`` (B, S, H, W) packed,
-    ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64 dtype; ``valid``, ``shaded``
+    that change (``blend_sparse`` in csrc/decide_body.h: the same bits): a pixel that hits and is not shaded keeps
+    its state bit for bit (alpha 0; a run of pixels mostly kept skips them, a run mostly changed blends them all
+    branch-free and stores the kept ones back unchanged), as the refresh of a static frame leaves most.
+    ``buf`` (B, S, H, W) packed, ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64 dtype; ``valid``, ``shaded``
     (B, 1, H, W) bool; all contiguous on the CPU."""
     b, _, h, w = buf.shape
     blocks = -(-(h * w) // PIXEL_BLOCK)

@@ -22,7 +22,12 @@ buffer entry becomes a running estimate of its quadrant's mean, filed at the qua
    ``still_chain`` (the default) the state stays as it is and no taps are computed. The taps of the jitter
    change alone would re-test each silhouette at a half-pixel shift and drop a still quadrant's history
    there every frame (``still_chain=False``: that path, for comparison; the PSNR of both against a 2x2
-   supersampled reference: benchmarks/pipeline.py ``--supersample``, the README's table).
+   supersampled reference: benchmarks/pipeline.py ``--supersample``, the README's table). A still view is
+   decided from the motion and the cameras alone, as everywhere in tctorch, so ``still_chain`` trusts the
+   motion: a surface that appears or changes where the motion says nothing moved (an object spawned in
+   place, a geometry switch) keeps the history there, where the chain's depth / normal / id tests would drop
+   it; such a frame needs ``still_chain=False`` (or a reset). A per-pixel test cannot tell that case from a
+   silhouette's own pixels, whose surface changes with the jitter every frame.
 2. Reconstruction. For a target sub-pixel position ``x`` of the current pixel, each buffer's
    sample nearest to ``x + displacement`` is read and weighted with a tent of radius one
    sub-pixel spacing (half a pixel) — the four buffers interleave on the fine grid, so this is a
@@ -210,7 +215,8 @@ class SupersampleSettings:
     reproject: ReprojectSettings = field(default_factory=_default_reproject)  # cache-miss tests of each step
     still_chain: bool = True  # a still view (scene and camera still, the jitter aside: is_static) carries
     #                           every buffer's displacement and reach as they are, without the chain's taps
-    #                           (False: the taps of the jitter change, as in motion; see _step)
+    #                           (False: the taps of the jitter change, as in motion; see _step). It trusts the
+    #                           motion: surfaces that change without motion need False (module notes)
 
     def __post_init__(self):
         check_range(self.alpha, "alpha", 0.0, 1.0, lo_open=True)

@@ -325,5 +325,10 @@ def test_equal_is_torch_equal():
     cases += [(z, -z), (a.t(), a.t().clone()), (a, a[:, :10]), (a.double(), a.double()), (a, a.double())]
     m = torch.rand(4, 4) > 0.5
     cases += [(m, m.clone()), (m, ~m), (torch.empty(0), torch.empty(0))]
+    for dt in (torch.float16, torch.bfloat16):  # by value too: -0 == +0, NaN unequal to itself
+        h = torch.tensor([0.0, 1.0, float("nan")], dtype=dt)
+        cases += [(h[:2], -h[:2]), (h, h.clone())]
+    i = torch.arange(9, dtype=torch.int32)
+    cases += [(i, i.clone()), (i, i.flip(0))]
     for x, y in cases:
         assert kernels.equal(x, y) == torch.equal(x, y)

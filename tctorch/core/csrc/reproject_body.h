@@ -181,10 +181,17 @@ static inline int32_t SUF(hmin8)(__m256i v) {
 
 /* the elements base[rel[t]], rel[t] in 0 .. 15: the two halves of the window permuted by the
    low 3 bits of rel, the upper one taken where rel >= 8 */
-static inline __m256 SUF(win8_ps)(const float* pb, __m256i rel) {
+static inline __m256 SUF(win8_upper)(__m256i rel) {
+    return _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)));
+}
+/* the same with the upper-half selection given (win8_upper: one per group for every plane read) */
+static inline __m256 SUF(win8_sel)(const float* pb, __m256i rel, __m256 upper) {
     __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
     __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
-    return _mm256_blendv_ps(lo, hi, _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7))));
+    return _mm256_blendv_ps(lo, hi, upper);
+}
+static inline __m256 SUF(win8_ps)(const float* pb, __m256i rel) {
+    return SUF(win8_sel)(pb, rel, SUF(win8_upper)(rel));
 }
 #endif
 
@@ -306,13 +313,11 @@ static inline void SUF(take_m)(const T_* const* restrict p, int m, const int32_t
         if (w->fit[g]) {
             const int64_t b0 = w->base[g];
             __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
-            __m256 upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)));
+            __m256 upper = SUF(win8_upper)(rel);
             for (int j = 0; j < m; ++j) {
                 const T_* pb = p[j] + b0;
-                __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
-                __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
                 if (!(g & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
-                _mm256_storeu_ps(out + j * CH + t, _mm256_blendv_ps(lo, hi, upper));
+                _mm256_storeu_ps(out + j * CH + t, SUF(win8_sel)(pb, rel, upper));
             }
         } else {
             for (int j = 0; j < m; ++j) _mm256_storeu_ps(out + j * CH + t, _mm256_i32gather_ps(p[j], qv, 4));
@@ -348,13 +353,11 @@ static inline void SUF(weighted_take)(const T_* const* restrict p, int m, int K,
             if (w->fit[gi]) {
                 const int64_t b0 = w->base[gi];
                 __m256i rel = _mm256_sub_epi32(qv, _mm256_set1_epi32((int32_t)b0));
-                __m256 upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(rel, _mm256_set1_epi32(7)));
+                __m256 upper = SUF(win8_upper)(rel);
                 for (int j = 0; j < m; ++j) {
                     const T_* pb = p[j] + b0;
-                    __m256 lo = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb), rel);
-                    __m256 hi = _mm256_permutevar8x32_ps(_mm256_loadu_ps(pb + 8), rel);
                     if (!(gi & 1)) __builtin_prefetch(pb + PF_PREV, 0, 3);
-                    __m256 v = _mm256_mul_ps(_mm256_blendv_ps(lo, hi, upper), wv);
+                    __m256 v = _mm256_mul_ps(SUF(win8_sel)(pb, rel, upper), wv);
                     if (k) v = _mm256_add_ps(_mm256_loadu_ps(acc + j * CH + t), v);
                     _mm256_storeu_ps(acc + j * CH + t, v);
                 }
