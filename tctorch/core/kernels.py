@@ -809,8 +809,8 @@ def blend_sparse(buf: torch.Tensor, sample: torch.Tensor, valid: torch.Tensor, s
     that change (``blend_sparse`` in csrc/decide_body.h: the same bits): a pixel that hits and is not shaded keeps
     its state bit for bit (alpha 0; a run of pixels mostly kept skips them, a run mostly changed blends them all
     branch-free and stores the kept ones back unchanged), as the refresh of a static frame leaves most.
-    ``buf`` (B, S, H, W) packed, ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64 dtype; ``valid``, ``shaded``
-    (B, 1, H, W) bool; all contiguous on the CPU."""
+    ``buf`` (B, S, H, W) packed, ``sample`` (B, C, H, W), ``alpha_out`` (B, 1, H, W) of one float32 / float64
+    dtype; ``valid``, ``shaded`` (B, 1, H, W) bool; all contiguous on the CPU."""
     b, _, h, w = buf.shape
     blocks = -(-(h * w) // PIXEL_BLOCK)
     _run(_LIBRARY.function("blend_sparse_" + _suffix(buf.dtype)), b * blocks, h * w, int(channels), int(moments),
