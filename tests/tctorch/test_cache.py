@@ -429,6 +429,43 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt, isa):
     assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
 
 
+@pytest.mark.parametrize("channels,moments", [(5, True), (9, False)])
+def test_compiled_passes_read_more_planes_than_one_group(channels, moments, isa):
+    """More state planes than one group of the kernels' multi-plane reads (TAKE_M = 8: 5 channels with moments
+    are 12 planes, 9 without 11): the cache step, its lookup and fetch of a many-channel history equal the torch
+    path, on rows of a full chunk and a partial one (72 px)."""
+    if not native_available():
+        pytest.skip("native kernels unavailable")
+    from tctorch.core.reproject import fetch
+
+    cams, gbs = _frames(3, 72, 10)
+    samples = _samples(gbs, 5, c=channels)
+    settings = CacheSettings(ReprojectSettings(), AccumulateSettings(alpha=0.2, moments=moments))
+    out, looked, fetched = {}, {}, {}
+    hist = torch.rand(1, 11, 10, 72, generator=torch.Generator().manual_seed(3))
+    for native in (True, False):
+        old = set_native(native)
+        try:
+            cache = ReprojectionCache(settings)
+            stream = FrameStream()
+            out[native] = _run(cache, gbs[:2], cams[:2], samples[:2], stream)
+            r = cache.lookup(stream.next(gbs[2], cams[2]))
+            looked[native] = (r.values.clone(), r.valid.clone())
+            taps = reprojection_taps(gbs[2], gbs[1], ReprojectSettings(), cams[2], cams[1])
+            fetched[native] = fetch(hist, taps)
+        finally:
+            set_native(old)
+    for a, b in zip(out[True], out[False]):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a, b):
+            if x is not None and x.dtype != torch.bool:
+                assert_close(x, y)
+    assert torch.equal(looked[True][1], looked[False][1])
+    assert_close(looked[True][0], looked[False][0])
+    assert_close(fetched[True], fetched[False])
+    assert out[True][1][1].float().mean() > 0.5  # the second frame reads history through its taps
+
+
 @pytest.mark.parametrize("rs", [ReprojectSettings(), ReprojectSettings(background=False),
                                 ReprojectSettings(depth_slope=0.0),
                                 ReprojectSettings(object_id=False), ReprojectSettings(normal=False, depth=False),
