@@ -443,9 +443,8 @@ class FramePipeline:
                 frame.request_taps(rs)
             # background pixels are misses the caller did not shade: the cache takes 0 there
             hit = frame.gbuffer.hit
-            # the layers begin decided on (else StaleInputError, as the cache's update would raise), and the
-            # mask as begin made it: then the record's counts answer what whole-image reductions would
-            frame.check_unchanged()
+            # the mask as begin made it: then the record's counts answer what whole-image reductions would (a
+            # layer changed in place since begin makes the cache's update raise StaleInputError)
             made = self._mask_made is not None and self._mask_made[0] is self.mask \
                 and self._mask_made[1] == self.mask._version
             if rec.background:

@@ -35,6 +35,15 @@ def _samples(gbs, seed, c=3, dtype=torch.float32):
     return [torch.rand(b, c, h, w, generator=g).to(dtype) for _ in gbs]
 
 
+def _assert_runs_agree(a_run, b_run):
+    """Two :func:`_run` results: equal valid masks, every other tensor close."""
+    for a, b in zip(a_run, b_run):
+        assert torch.equal(a[1], b[1])
+        for x, y in zip(a, b):
+            if x is not None and x.dtype != torch.bool:
+                assert_close(x, y)
+
+
 def _run(cache, gbs, cams, samples, stream=None):
     """Every frame through ``cache`` on its own stream: (mean, valid, length, weight_sq, alpha, m2) clones."""
     stream = FrameStream() if stream is None else stream
@@ -421,11 +430,7 @@ def test_cache_fused_kernel_equals_torch_path(moments, filt, isa):
             out[native] = _run(ReprojectionCache(settings), gbs, cams, samples)
         finally:
             set_native(old)
-    for a, b in zip(out[True], out[False]):
-        assert torch.equal(a[1], b[1])
-        for x, y in zip(a, b):
-            if x is not None and x.dtype != torch.bool:
-                assert_close(x, y)
+    _assert_runs_agree(out[True], out[False])
     assert out[True][-1][1].float().mean() > 0.9  # the static frame hits almost everywhere
 
 
@@ -455,11 +460,7 @@ def test_compiled_passes_read_more_planes_than_one_group(channels, moments, isa)
             fetched[native] = fetch(hist, taps)
         finally:
             set_native(old)
-    for a, b in zip(out[True], out[False]):
-        assert torch.equal(a[1], b[1])
-        for x, y in zip(a, b):
-            if x is not None and x.dtype != torch.bool:
-                assert_close(x, y)
+    _assert_runs_agree(out[True], out[False])
     assert torch.equal(looked[True][1], looked[False][1])
     assert_close(looked[True][0], looked[False][0])
     assert_close(fetched[True], fetched[False])

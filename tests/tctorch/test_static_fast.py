@@ -124,6 +124,14 @@ def _assert_same(fast, slow):
             assert torch.equal(a, b), f"frame {f}: cache state"
 
 
+def _assert_same_as_slow(monkeypatch, fast, frames, **run):
+    """``fast`` (a :func:`_run` of ``frames``) has the bits of the same run on the slow paths (:func:`_slow`)."""
+    with monkeypatch.context() as m:
+        _slow(m)
+        slow = _run(frames, **run)
+    _assert_same(fast, slow)
+
+
 def _two(static, moving):
     """The frames of ``static`` and ``moving`` as one batch of two (B = 2)."""
     out = []
@@ -153,10 +161,7 @@ def test_static_sequence_fast_equals_slow(monkeypatch):
     assert calls["sparse"] > 0 and calls["counts"] > 0
     assert fast[-1][2]["converged"] > 0 and fast[-1][2]["background"] > 0  # both kinds of pixels occur
     assert fast[-1][2]["reused"].get("ao", 0) > 0
-    with monkeypatch.context() as m:
-        _slow(m)
-        slow = _run(frames)
-    _assert_same(fast, slow)
+    _assert_same_as_slow(monkeypatch, fast, frames)
 
 
 def test_batch_of_a_static_and_a_moving_element_fast_equals_slow(monkeypatch):
@@ -165,10 +170,7 @@ def test_batch_of_a_static_and_a_moving_element_fast_equals_slow(monkeypatch):
     frames = _two(_render("static"), _render("orbit"))
     fast = _run(frames)
     assert fast[-1][2]["converged"] > 0
-    with monkeypatch.context() as m:
-        _slow(m)
-        slow = _run(frames)
-    _assert_same(fast, slow)
+    _assert_same_as_slow(monkeypatch, fast, frames)
 
 
 def test_cut_fast_equals_slow(monkeypatch):
@@ -177,10 +179,7 @@ def test_cut_fast_equals_slow(monkeypatch):
     frames = _render("static")
     fast = _run(frames, cut_at=6)
     assert fast[6][2]["shaded"] == fast[6][2]["pixels"] - fast[6][2]["background"]
-    with monkeypatch.context() as m:
-        _slow(m)
-        slow = _run(frames, cut_at=6)
-    _assert_same(fast, slow)
+    _assert_same_as_slow(monkeypatch, fast, frames, cut_at=6)
 
 
 @pytest.mark.parametrize("change", ["more", "fewer"])
@@ -199,10 +198,7 @@ def test_a_mask_changed_in_place_is_not_taken_as_made(monkeypatch, change):
             mask[..., ::3, :] &= ~pipe.cache.valid[..., ::3, :]
 
     fast = _run(frames, edit=edit)
-    with monkeypatch.context() as m:
-        _slow(m)
-        slow = _run(frames, edit=edit)
-    _assert_same(fast, slow)
+    _assert_same_as_slow(monkeypatch, fast, frames, edit=edit)
     untouched = _run(frames)
     assert not torch.equal(fast[-1][3][0], untouched[-1][3][0])  # the extra shading reached the history
 
