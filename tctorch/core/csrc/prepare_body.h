@@ -337,15 +337,27 @@ void SUF(ssao_prepare_norms)(int64_t B, int64_t H, int64_t W, int ortho, const T
                              T_* restrict ln, T_* restrict tt, int64_t r0, int64_t r1) {
     const int64_t HW = H * W;
     (void)B;
+    T_ LN[PREP_CH], TT[PREP_CH];
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H, row = b * HW + i * W;
         const T_* restrict pr = params + b * PREP_PARAMS;
-        const T_ *restrict w0 = normal + b * 3 * HW + i * W, *restrict w1 = w0 + HW, *restrict w2 = w1 + HW;
-        for (int64_t j = 0; j < W; ++j) {
-            T_ P[3], F[3];
-            SUF(prep_point)(pr, ortho, (T_)j, (T_)i, hit[row + j] ? z[row + j] : (T_)1, P);
-            SUF(prep_face)(pr, ortho, SUF(prep_finite)(w0[j]), SUF(prep_finite)(w1[j]), SUF(prep_finite)(w2[j]), P, F,
-                           ln + row + j, tt + row + j);
+        const T_ yf = (T_)(int32_t)i;
+        for (int64_t j0 = 0; j0 < W; j0 += PREP_CH) {
+            /* chunks of the row into local arrays, the column as int32 (an int64 -> float conversion
+               does not vectorize; the same value for the sizes the kernels accept) */
+            const int n = (int)(W - j0 < PREP_CH ? W - j0 : PREP_CH);
+            const uint8_t* restrict hr = hit + row + j0;
+            const T_ *restrict zr = z + row + j0, *restrict w0 = normal + b * 3 * HW + i * W + j0;
+            const T_ *restrict w1 = w0 + HW, *restrict w2 = w1 + HW;
+            const int32_t jc = (int32_t)j0;
+            for (int k = 0; k < n; ++k) {
+                T_ P[3], F[3];
+                SUF(prep_point)(pr, ortho, (T_)(jc + k), yf, hr[k] ? zr[k] : (T_)1, P);
+                SUF(prep_face)(pr, ortho, SUF(prep_finite)(w0[k]), SUF(prep_finite)(w1[k]), SUF(prep_finite)(w2[k]), P,
+                               F, &LN[k], &TT[k]);
+            }
+            __builtin_memcpy(ln + row + j0, LN, n * sizeof(T_));
+            __builtin_memcpy(tt + row + j0, TT, n * sizeof(T_));
         }
     }
 }
@@ -364,31 +376,71 @@ void SUF(ssao_prepare_planes)(int64_t B, int64_t H, int64_t W, int ortho, int nm
     for (int64_t t = r0; t < r1; ++t) {
         const int64_t b = t / H, i = t % H, row = b * HW + i * W;
         const T_* restrict pr = params + b * PREP_PARAMS;
+        /* the border: the padded rows above the first and below the last row, the row's first and last
+           padded columns (its other entries are written below) */
         for (int64_t pi = i == 0 ? 0 : i + 1; pi <= (i == H - 1 ? H + 1 : i + 1); ++pi) {
             const int64_t q0 = b * PHW + pi * PW;
+            const int64_t step = pi == i + 1 ? PW - 1 : 1;
             for (int c = 0; c < 4; ++c)
-                for (int64_t j = 0; j < PW; ++j) planes[c * L + q0 + j] = zero;
-            for (int64_t j = 0; j < 4 * PW; ++j) planes_i[4 * q0 + j] = zero;
+                for (int64_t j = 0; j < PW; j += step) planes[c * L + q0 + j] = zero;
+            for (int64_t j = 0; j < PW; j += step)
+                for (int c = 0; c < 4; ++c) planes_i[4 * (q0 + j) + c] = zero;
         }
         const int64_t q0 = b * PHW + (i + 1) * PW + 1;
-        for (int64_t j = 0; j < W; ++j) {
-            const int64_t o = row + j;
-            image_depth[o] = hit[o] ? z[o] : zero;
-            if (!hit[o]) continue;
-            T_ P[3], F[3], Q[4];
-            SUF(prep_point)(pr, ortho, (T_)j, (T_)i, z[o], P);
+        const T_ yf = (T_)(int32_t)i;
+        for (int64_t j0 = 0; j0 < W; j0 += PREP_CH) {
+            /* every pixel of the chunk computed, the planes of the hit ones stored (0 elsewhere, as the
+               zeroed row holds): branch-free loops over local arrays, which vectorize */
+            const int n = (int)(W - j0 < PREP_CH ? W - j0 : PREP_CH);
+            const int64_t o0 = row + j0;
+            const uint8_t* restrict hr = hit + o0;
+            const T_* restrict zr = z + o0;
+            const int32_t jc = (int32_t)j0;
+            T_ Q0[PREP_CH], Q1[PREP_CH], Q2[PREP_CH], Q3[PREP_CH];
+            for (int k = 0; k < n; ++k) image_depth[o0 + k] = hr[k] ? zr[k] : zero;
             if (nmode == 0) {
-                T_ l, tq;
-                const int64_t wo = b * 3 * HW + i * W + j;
-                SUF(prep_face)(pr, ortho, SUF(prep_finite)(normal[wo]), SUF(prep_finite)(normal[wo + HW]),
-                               SUF(prep_finite)(normal[wo + 2 * HW]), P, F, &l, &tq);
-                SUF(prep_unit)(ortho, P, ln[o], inv_n[o], inv_t[o], eps, F);
+                const T_ *restrict w0 = normal + b * 3 * HW + i * W + j0, *restrict w1 = w0 + HW, *restrict w2 = w1 + HW;
+                const T_ *restrict lr = ln + o0, *restrict nr = inv_n + o0, *restrict tr = inv_t + o0;
+                for (int k = 0; k < n; ++k) {
+                    T_ P[3], F[3], Q[4], l, tq;
+                    SUF(prep_point)(pr, ortho, (T_)(jc + k), yf, zr[k], P);
+                    SUF(prep_face)(pr, ortho, SUF(prep_finite)(w0[k]), SUF(prep_finite)(w1[k]), SUF(prep_finite)(w2[k]),
+                                   P, F, &l, &tq);
+                    SUF(prep_unit)(ortho, P, lr[k], nr[k], tr[k], eps, F);
+                    SUF(prep_plane)(pr, F, P, Q);
+                    Q0[k] = Q[0];
+                    Q1[k] = Q[1];
+                    Q2[k] = Q[2];
+                    Q3[k] = Q[3];
+                }
             } else
-                for (int c = 0; c < 3; ++c) F[c] = normal[3 * o + c];
-            SUF(prep_plane)(pr, F, P, Q);
-            for (int c = 0; c < 4; ++c) {
-                planes[c * L + q0 + j] = Q[c];
-                planes_i[4 * (q0 + j) + c] = Q[c];
+                for (int k = 0; k < n; ++k) {
+                    T_ P[3], Q[4];
+                    const T_* restrict F = normal + 3 * (o0 + k);
+                    SUF(prep_point)(pr, ortho, (T_)(jc + k), yf, zr[k], P);
+                    SUF(prep_plane)(pr, F, P, Q);
+                    Q0[k] = Q[0];
+                    Q1[k] = Q[1];
+                    Q2[k] = Q[2];
+                    Q3[k] = Q[3];
+                }
+            for (int k = 0; k < n; ++k) {
+                const int h = hr[k] != 0;
+                Q0[k] = h ? Q0[k] : zero;
+                Q1[k] = h ? Q1[k] : zero;
+                Q2[k] = h ? Q2[k] : zero;
+                Q3[k] = h ? Q3[k] : zero;
+            }
+            __builtin_memcpy(planes + q0 + j0, Q0, n * sizeof(T_));
+            __builtin_memcpy(planes + L + q0 + j0, Q1, n * sizeof(T_));
+            __builtin_memcpy(planes + 2 * L + q0 + j0, Q2, n * sizeof(T_));
+            __builtin_memcpy(planes + 3 * L + q0 + j0, Q3, n * sizeof(T_));
+            for (int k = 0; k < n; ++k) {
+                T_* restrict pq = planes_i + 4 * (q0 + j0 + k);
+                pq[0] = Q0[k];
+                pq[1] = Q1[k];
+                pq[2] = Q2[k];
+                pq[3] = Q3[k];
             }
         }
     }

@@ -493,21 +493,21 @@ static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF
             const T_* restrict ps = tk + js * CH;
             if (slope_on) {
                 if (a->slope_hit) for (int t = 0; t < n; ++t) {  /* the tap's hit is the slope's sign */
-                    T_ zt = pz[t], dz = zt - ze[t], praw = ps[t], pst = FABS_(praw);
+                    T_ zt = pz[t], dz = zt - ze[t], praw = ps[t], pst = FABS_(praw), wt = w[t];
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
                     ok[t] &= zok & (no_phit | (COPYSIGN_(one, praw) > 0));
-                    occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
+                    occ[t] += ((!zok) & (dz < 0)) ? wt : 0; front[t] = zok & (dz < -ao); }
                 else for (int t = 0; t < n; ++t) {
-                    T_ zt = pz[t], dz = zt - ze[t], pst = ps[t];
+                    T_ zt = pz[t], dz = zt - ze[t], pst = ps[t], wt = w[t];
                     T_ ak = allow[t] + (cs[t] > pst ? cs[t] : pst), ao = allow[t] + pst;
                     int zok = (FABS_(dz) <= ak) | (zt == ze[t]);
-                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -ao); }
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? wt : 0; front[t] = zok & (dz < -ao); }
             } else {
                 for (int t = 0; t < n; ++t) {
-                    T_ zt = pz[t], dz = zt - ze[t];
+                    T_ zt = pz[t], dz = zt - ze[t], wt = w[t];
                     int zok = (FABS_(dz) <= allow[t]) | (zt == ze[t]);
-                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? w[t] : 0; front[t] = zok & (dz < -allow[t]); }
+                    ok[t] &= zok; occ[t] += ((!zok) & (dz < 0)) ? wt : 0; front[t] = zok & (dz < -allow[t]); }
             }
         }
         if (a->pn) {
@@ -522,27 +522,28 @@ static inline __attribute__((always_inline)) void SUF(chunk_taps_body)(const SUF
         }
         if (a->pid) { int32_t pi[CH]; const int32_t* ci = a->idcur + b * HW + p0;
             SUF(take_i32)(a->pid + b * PHW, q, &win, n, pi);
-            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[t] == ci[t]; ok[t] &= same;
-                occ[t] += ((!same) & front[t]) ? w[t] : 0; }  /* another object's tap in front */
+            if (a->ze) for (int t = 0; t < n; ++t) { int same = pi[t] == ci[t]; T_ wt = w[t]; ok[t] &= same;
+                occ[t] += ((!same) & front[t]) ? wt : 0; }  /* another object's tap in front */
             else for (int t = 0; t < n; ++t) ok[t] &= pi[t] == ci[t]; }
         if (a->phit && !(slope_on && a->slope_hit)) {  /* else read with the slope */
             const uint8_t* ph = a->phit + b * PHW; for (int t = 0; t < n; ++t) ok[t] &= ph[q[t]] != 0; }
-        for (int t = 0; t < n; ++t) { w[t] = ok[t] ? w[t] : 0; total[t] += w[t]; }
+        for (int t = 0; t < n; ++t) { T_ wt = w[t]; wt = ok[t] ? wt : 0; w[t] = wt; total[t] += wt; }
     }
     const int no_occ = a->ze == 0;
     const T_ occmax = a->occmax, thresh = a->thresh;
     for (int t = 0; t < n; ++t) cv[t] = cv[t] & ((occ[t] <= occmax) | no_occ) & (total[t] >= thresh);
     for (int k = 0; k < K; ++k) { T_* restrict w = c->w[k];
-        for (int t = 0; t < n; ++t) w[t] = cv[t] ? w[t] / total[t] : 0; }
+        for (int t = 0; t < n; ++t) { T_ wt = w[t] / total[t]; w[t] = cv[t] ? wt : 0; } }
     if (K > 1) {
         T_ bw[CH]; int32_t bq[CH];
         for (int t = 0; t < n; ++t) { bw[t] = c->w[0][t]; bq[t] = c->q[0][t]; }
         for (int k = 1; k < K; ++k) {  /* first maximum, as torch.argmax */
             const T_* restrict wk = c->w[k]; const int32_t* restrict qk = c->q[k];
-            for (int t = 0; t < n; ++t) { int gt = wk[t] > bw[t]; bw[t] = gt ? wk[t] : bw[t]; bq[t] = gt ? qk[t] : bq[t]; } }
+            for (int t = 0; t < n; ++t) { T_ wv = wk[t]; int32_t qv = qk[t]; int gt = wv > bw[t];
+                bw[t] = gt ? wv : bw[t]; bq[t] = gt ? qv : bq[t]; } }
         for (int k = 0; k < K; ++k) {
             const T_* restrict wk = c->w[k]; int32_t* restrict qk = c->q[k];
-            for (int t = 0; t < n; ++t) qk[t] = wk[t] > 0 ? qk[t] : bq[t]; }
+            for (int t = 0; t < n; ++t) { int32_t qv = qk[t]; qk[t] = wk[t] > 0 ? qv : bq[t]; } }
     }
 }
 
@@ -706,8 +707,8 @@ static inline __attribute__((always_inline)) void SUF(blend_chunk)(
             const T_* restrict sm = sample + (b * C + cs) * HW + p0;
             T_* restrict fv = acc + j * CH;
             for (int t = 0; t < n; ++t) {
-                const T_ s = sq ? sm[t] * sm[t] : sm[t];
-                fv[t] = SUF(lerp)(cv[t] ? fv[t] : 0, s, al[t]);
+                const T_ s = sq ? sm[t] * sm[t] : sm[t], f = fv[t];
+                fv[t] = SUF(lerp)(cv[t] ? f : 0, s, al[t]);
             }
             SUF(put)(o + ch * HW, fv, n);
         }
