@@ -1030,7 +1030,8 @@ class AmortizedSupersampler(TemporalTechnique):
         k = SCHEDULE[self._jitter_index % 4]
         jitter = torch.tensor(self.next_jitter(), dtype=self.dtype, device=self.device)
         g, ids = self._frame_layers(frame)
-        if previous is not None and self.settings.still_chain and is_static(g.motion, frame.camera, previous.camera):
+        still = previous is not None and is_static(g.motion, frame.camera, previous.camera)
+        if still and self.settings.still_chain:
             # nothing moved, only the jitter: every buffer's entries are still filed where they were, and the
             # displacement to its frame is what it was (no motion to add). The chain's taps would move by the
             # jitter change alone, re-test every silhouette at a half-pixel shift and drop the history there
@@ -1059,7 +1060,9 @@ class AmortizedSupersampler(TemporalTechnique):
         # read: its entries sit exactly one fine spacing from the other targets, where the tent is 0
         fields_j, vj = self._reconstruct(others, others, c, allowed, self._intact)  # (C, B, 3, H, W)
         rj = fields_j.permute(1, 2, 0, 3, 4)  # (B, 3, C, H, W) view of a work tensor
-        if previous is not None and self.settings.cover_silhouettes:
+        # a still frame has no cover to add: every motion is within STATIC_MOTION_TOLERANCE, so every neighbour moves
+        # alike and each pixel's allowed codes name all of its neighbours' (the cover's lenders are none)
+        if previous is not None and self.settings.cover_silhouettes and not still:
             self._cover(others, allowed, ids, g.hit, rj, vj)
         self._prev_jitter = jitter
         self._jitter_index += 1

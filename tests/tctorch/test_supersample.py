@@ -423,6 +423,41 @@ def test_allowed_codes_are_the_neighbourhood_set():
     assert got.shape == (b, most, h, w) and most >= 3  # a few pixels see three objects
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_still_frame_has_no_cover(compiled):
+    """The update skips the silhouette cover on a still frame (is_static): there every neighbour moves alike, so
+    each pixel's allowed codes name all its neighbours' and the cover finds no lender. Checked on a random state:
+    the cover leaves its outputs as they were."""
+    from tctorch.core import kernels
+    from tctorch.core.reproject import STATIC_MOTION_TOLERANCE
+
+    assert 2 * STATIC_MOTION_TOLERANCE <= MIX_MOTION_TOLERANCE  # two still pixels always move alike
+    b, c, h, w = 2, 3, 9, 12
+    ss = allocated(AmortizedSupersampler(dtype=torch.float64), (b, c, h, w))
+    g = random_state(ss, seed=4)
+    ids = torch.randint(-1, 4, (b, 1, h, w), generator=g).double()  # -1: background
+    motion = (torch.rand(b, 2, h, w, generator=g, dtype=torch.float64) * 2 - 1) * STATIC_MOTION_TOLERANCE
+    hit = ids >= 0
+    was = kernels.set_enabled(compiled)
+    try:
+        allowed = ss._allowed_codes(ids, motion)
+        others = [1, 2, 3]
+        rj = torch.rand(b, 3, c, h, w, generator=g, dtype=torch.float64)
+        vj = torch.rand(b, 3, h, w, generator=g) < 0.5
+        want_rj, want_vj = rj.clone(), vj.clone()
+        ss._intact = ss._reach & hit[:, None]
+        ss._cover(others, allowed, ids, hit, rj, vj)
+    finally:
+        kernels.set_enabled(was)
+    assert torch.equal(rj, want_rj) and torch.equal(vj, want_vj)
+    # the same state with one object moving: the cover has lenders (the test can fail)
+    moved = motion.clone()
+    moved[:, 0][ids[:, 0] == 2] = 1.0
+    rj2, vj2 = want_rj.clone(), want_vj.clone()
+    ss._cover(others, ss._allowed_codes(ids, moved), ids, hit, rj2, vj2)
+    assert not (torch.equal(rj2, want_rj) and torch.equal(vj2, want_vj))
+
+
 def test_repair_matches_reference():
     b, h, w = 2, 10, 9
     ss = allocated(AmortizedSupersampler(dtype=torch.float64), (b, 1, h, w))
