@@ -44,8 +44,9 @@ setup(
             depends=_headers(CORE),
             libraries=["m"],
             # -fno-trapping-math: no FP traps are enabled, so selects on float compares may be
-            # vectorized (results unchanged)
-            extra_compile_args=COMMON + ["-fno-trapping-math"],
+            # vectorized (results unchanged); -fno-math-errno: sqrt need not set errno (never read),
+            # so its loops vectorize (the same correctly rounded roots)
+            extra_compile_args=COMMON + ["-fno-math-errno", "-fno-trapping-math"],
             optional=True,
         ),
         Extension(

@@ -470,7 +470,8 @@ def _native_test(pts, nrm, hit, maps, bias: ShadowBias, pcf: int, rows: torch.Te
     ct = pts.dtype
     if ct not in (torch.float32, torch.float64) or (nrm is not None and nrm.dtype != ct) or pts.numel() == 0 \
             or not kernels.usable(pts, nrm, hit, rows, *[m.depth for m in maps]) \
-            or any(m.camera.intrinsics.requires_grad or m.camera.view_from_world.requires_grad for m in maps):
+            or any(m.camera.intrinsics.requires_grad or m.camera.view_from_world.requires_grad for m in maps) \
+            or any(m.depth[0].numel() >= 2 ** 31 for m in maps):  # the kernel's texels are int32
         return None
     if nrm is None and bias.normal > 0:
         raise ShapeError("shadow_test: a normal-offset bias needs the receivers' normals")

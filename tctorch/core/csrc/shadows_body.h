@@ -165,120 +165,219 @@ static inline void SUF(sh_project)(const T_* restrict c, int ortho, T_ x, T_ y, 
     *qz = vz;
 }
 
-void SUF(shadow_test)(const tc_shadow_test_args* a, int64_t r0, int64_t r1) {
+#ifndef SH_CH
+#define SH_CH 64 /* receivers per chunk: the stage arrays stay in L1 */
+#endif
+
+/* One chunk of n receivers (output pixels q0 .. q0 + n - 1 of batch element b) of shadow_test, the formulas
+   above in branch-free loops over local arrays (they vectorize; ortho and with_nrm are constants where this
+   is inlined). The texel is made in int32 (the map has fewer than 2^31 texels: the caller checks), widened
+   at the store. */
+static inline __attribute__((always_inline)) void SUF(shadow_test_chunk)(
+        const tc_shadow_test_args* restrict a, const int ortho, const int with_nrm, int64_t b, int64_t q0, int n,
+        const T_* restrict c, const T_* restrict mb) {
     const int64_t HWi = a->HWi, HWo = a->HWo, hs = a->hs, ws = a->ws, L = a->L, l = a->l;
-    const int ortho = a->ortho, pcf = a->pcf, stage = a->stage;
+    const int pcf = a->pcf, stage = a->stage;
     const T_ min_depth = (T_)a->min_depth, cos_cone = (T_)a->cos_cone, nscale = (T_)a->normal_scale;
     const T_ cbias = (T_)a->constant, sreach = (T_)a->slope_reach, max_slope = (T_)a->max_slope;
     const T_ tiny = (T_)a->tiny, outside = (T_)a->outside, one = (T_)1, zero = (T_)0, half = (T_)0.5;
-    const T_ kk = (T_)(pcf * pcf), khalf = (T_)((pcf - 1) / 2.0);
-    const T_* restrict pts = (const T_*)a->pts;
-    const T_* restrict nrm = (const T_*)a->nrm;
-    const uint8_t* restrict hitp = (const uint8_t*)a->hit;
+    const int cone = !ortho && a->cone, offset_on = with_nrm && nscale > zero;
+    const T_ fx = c[SHADOW_CAM_FX], jx = c[SHADOW_CAM_JIT], jy = c[SHADOW_CAM_JIT + 1];
+    const T_ f0 = c[SHADOW_CAM_FWD], f1 = c[SHADOW_CAM_FWD + 1], f2 = c[SHADOW_CAM_FWD + 2];
+    const T_ e0 = c[SHADOW_CAM_EYE], e1 = c[SHADOW_CAM_EYE + 1], e2 = c[SHADOW_CAM_EYE + 2];
+    const T_ wsf = (T_)ws, hsf = (T_)hs, wsm = (T_)(ws - 1), hsm = (T_)(hs - 1);
+    const int32_t ws32 = (int32_t)ws;
     const int64_t* restrict rows = (const int64_t*)a->rows;
-    T_* restrict sqn = (T_*)a->sq_norm;
-    T_* restrict sqs = (T_*)a->sq_sin;
-    T_* restrict o_vis = (T_*)a->vis;
-    T_* restrict o_off = (T_*)a->offset;
-    uint8_t* restrict o_in = (uint8_t*)a->inside;
-    int64_t* restrict o_tex = (int64_t*)a->texel;
-    T_* restrict o_bias = (T_*)a->bias;
-    T_* restrict o_foot = (T_*)a->foot;
-    T_* restrict o_depth = (T_*)a->depth;
-    uint8_t* restrict o_face = (uint8_t*)a->facing;
+    const T_* restrict pts = (const T_*)a->pts + b * 3 * HWi;
+    const T_* restrict nrm = with_nrm ? (const T_*)a->nrm + b * 3 * HWi : NULL;
+    const uint8_t* restrict hitp = (const uint8_t*)a->hit + b * HWi;
+    const int64_t oi = (b * L + l) * HWo + q0, oo = (b * 2 * L + 2 * l) * HWo + q0, os = b * HWo + q0;
+    T_ X[SH_CH], Y[SH_CH], Z[SH_CH], NX[SH_CH], NY[SH_CH], NZ[SH_CH], QX[SH_CH], QY[SH_CH], QZ[SH_CH];
+    T_ FT[SH_CH], TN[SH_CH], CN[SH_CH], RC[SH_CH], UX[SH_CH], UY[SH_CH], CX[SH_CH], CY[SH_CH], LT[SH_CH];
+    int32_t HT[SH_CH], FC[SH_CH], IN[SH_CH], TX[SH_CH];
+    /* the receivers (gathered through rows) */
+    for (int k = 0; k < n; ++k) {
+        const int64_t ip = rows ? rows[b * HWo + q0 + k] : q0 + k;
+        X[k] = pts[ip];
+        Y[k] = pts[HWi + ip];
+        Z[k] = pts[2 * HWi + ip];
+        HT[k] = hitp[ip] != 0;
+        if (with_nrm) {
+            NX[k] = nrm[ip];
+            NY[k] = nrm[HWi + ip];
+            NZ[k] = nrm[2 * HWi + ip];
+        }
+    }
+    if (stage == 1) { /* |eye - p|^2 (perspective) for torch's root */
+        if (!ortho) {
+            T_* restrict sqn = (T_*)a->sq_norm + os;
+            for (int k = 0; k < n; ++k) {
+                const T_ dx = e0 - X[k], dy = e1 - Y[k], dz = e2 - Z[k];
+                sqn[k] = (dx * dx + dy * dy) + dz * dz;
+            }
+        }
+        return;
+    }
+    const T_* restrict sqn = (const T_*)a->sq_norm;
+    const T_* restrict sqs = (const T_*)a->sq_sin;
+    for (int k = 0; k < n; ++k) {
+        T_ qx, qy, z;
+        SUF(sh_project)(c, ortho, X[k], Y[k], Z[k], &qx, &qy, &z);
+        QX[k] = qx;
+        QY[k] = qy;
+        QZ[k] = z;
+        FT[k] = ortho ? one / fx : SUF(sh_max)(z, min_depth) / fx;
+    }
+    /* the direction to the light, the cone's cosine, and with normals the slope of the bias */
+    T_ LX[SH_CH], LY[SH_CH], LZ[SH_CH];
+    if (ortho)
+        for (int k = 0; k < n; ++k) {
+            LX[k] = -f0;
+            LY[k] = -f1;
+            LZ[k] = -f2;
+        }
+    else {
+        if (sqn)
+            for (int k = 0; k < n; ++k) CN[k] = sqn[os + k];
+        else
+            for (int k = 0; k < n; ++k) {
+                const T_ dx = e0 - X[k], dy = e1 - Y[k], dz = e2 - Z[k];
+                CN[k] = SUF(sh_root)((dx * dx + dy * dy) + dz * dz);
+            }
+        for (int k = 0; k < n; ++k) {
+            const T_ dx = e0 - X[k], dy = e1 - Y[k], dz = e2 - Z[k];
+            const T_ norm = SUF(sh_max)(CN[k], min_depth);
+            LX[k] = dx / norm;
+            LY[k] = dy / norm;
+            LZ[k] = dz / norm;
+        }
+    }
+    if (with_nrm) {
+        for (int k = 0; k < n; ++k) {
+            const T_ cs = (NX[k] * LX[k] + NY[k] * LY[k]) + NZ[k] * LZ[k];
+            FC[k] = cs > zero;
+            CN[k] = cs;
+            TN[k] = SUF(sh_max)(one - cs * cs, zero); /* sin^2 */
+        }
+        if (stage == 2) { /* max(1 - cos cos, 0) for torch's root */
+            T_* restrict o = (T_*)a->sq_sin + os;
+            for (int k = 0; k < n; ++k) o[k] = TN[k];
+            return;
+        }
+        if (sqs)
+            for (int k = 0; k < n; ++k) TN[k] = sqs[os + k];
+        else
+            for (int k = 0; k < n; ++k) TN[k] = SUF(sh_root)(TN[k]);
+        for (int k = 0; k < n; ++k) {
+            const T_ cs = CN[k];
+            TN[k] = SUF(sh_min)(FC[k] ? TN[k] / SUF(sh_max)(cs, tiny) : zero, max_slope);
+        }
+        if (offset_on) /* the normal offset: the moved point projected again */
+            for (int k = 0; k < n; ++k) {
+                const T_ kk = nscale * FT[k];
+                T_ qx, qy, z;
+                SUF(sh_project)(c, ortho, X[k] + NX[k] * kk, Y[k] + NY[k] * kk, Z[k] + NZ[k] * kk, &qx, &qy, &z);
+                QX[k] = qx;
+                QY[k] = qy;
+                QZ[k] = z;
+                FT[k] = ortho ? one / fx : SUF(sh_max)(z, min_depth) / fx;
+            }
+    } else {
+        if (stage) return;
+        for (int k = 0; k < n; ++k) {
+            FC[k] = 1;
+            TN[k] = zero;
+        }
+    }
+    if (stage) return;
+    for (int k = 0; k < n; ++k) {
+        const T_ z = QZ[k];
+        const T_ dbias = (cbias + sreach * TN[k]) * FT[k];
+        T_ ux = QX[k] - jx, uy = QY[k] - jy;
+        const int finite = (ux - ux == zero) & (uy - uy == zero) & (z - z == zero);
+        ux = finite ? ux : zero;
+        uy = finite ? uy : zero;
+        const T_ cx = FLOOR_(ux), cy = FLOOR_(uy);
+        int in = HT[k] & finite & (cx >= zero) & (cx < wsf) & (cy >= zero) & (cy < hsf);
+        if (!ortho) in &= z > min_depth;
+        if (cone) in &= -((LX[k] * f0 + LY[k] * f1) + LZ[k] * f2) >= cos_cone;
+        const T_ tcx = SUF(sh_min)(SUF(sh_max)(cx, zero), wsm), tcy = SUF(sh_min)(SUF(sh_max)(cy, zero), hsm);
+        TX[k] = (int32_t)tcy * ws32 + (int32_t)tcx;
+        IN[k] = in;
+        UX[k] = ux;
+        UY[k] = uy;
+        CX[k] = cx;
+        CY[k] = cy;
+        RC[k] = z - dbias;
+        CN[k] = dbias;
+    }
+    if (pcf == 0)
+        for (int k = 0; k < n; ++k) LT[k] = RC[k] <= mb[TX[k]] ? one : zero;
+    else {
+        const T_ kk = (T_)(pcf * pcf), khalf = (T_)((pcf - 1) / 2.0);
+        for (int k = 0; k < n; ++k) {
+            const T_ ux = UX[k], uy = UY[k], recv = RC[k];
+            T_ lit = zero;
+            for (int ga = 0; ga < pcf; ++ga) {
+                for (int gc = 0; gc < pcf; ++gc) {
+                    const T_ tx = (ux + ((T_)gc - khalf)) - half, ty = (uy + ((T_)ga - khalf)) - half;
+                    const T_ x0 = FLOOR_(tx), y0 = FLOOR_(ty);
+                    const T_ wx1 = tx - x0, wy1 = ty - y0;
+                    for (int dy = 0; dy < 2; ++dy) {
+                        const T_ wy = dy ? wy1 : one - wy1;
+                        for (int dx = 0; dx < 2; ++dx) {
+                            const T_ wx = dx ? wx1 : one - wx1;
+                            const int64_t t = SUF(sh_texel)(x0 + (T_)dx, y0 + (T_)dy, hs, ws);
+                            lit = lit + (wx * wy) * (recv <= mb[t] ? one : zero);
+                        }
+                    }
+                }
+            }
+            LT[k] = SUF(sh_min)(SUF(sh_max)(lit / kk, zero), one);
+        }
+    }
+    T_* restrict o_vis = (T_*)a->vis + oi;
+    T_* restrict o_ox = (T_*)a->offset + oo;
+    T_* restrict o_oy = o_ox + HWo;
+    uint8_t* restrict o_in = (uint8_t*)a->inside + oi;
+    int64_t* restrict o_tex = (int64_t*)a->texel + oi;
+    T_* restrict o_bias = (T_*)a->bias + oi;
+    T_* restrict o_foot = (T_*)a->foot + oi;
+    T_* restrict o_depth = (T_*)a->depth + oi;
+    uint8_t* restrict o_face = (uint8_t*)a->facing + oi;
+    for (int k = 0; k < n; ++k) {
+        const int in = IN[k], lit_face = HT[k] & FC[k];
+        const T_ vis = in ? LT[k] : outside;
+        o_vis[k] = lit_face ? vis : zero;
+        o_ox[k] = in ? (UX[k] - CX[k]) - half : zero;
+        o_oy[k] = in ? (UY[k] - CY[k]) - half : zero;
+        o_in[k] = (uint8_t)in;
+        o_tex[k] = in ? (int64_t)TX[k] : 0;
+        o_bias[k] = CN[k];
+        o_foot[k] = FT[k];
+        o_depth[k] = in ? QZ[k] : zero;
+        o_face[k] = (uint8_t)lit_face;
+    }
+}
+
+void SUF(shadow_test)(const tc_shadow_test_args* a, int64_t r0, int64_t r1) {
+    const int64_t HWo = a->HWo, hs = a->hs, ws = a->ws;
     const int64_t blocks = (HWo + 1023) / 1024; /* the "rows" _run splits: blocks of 1024 pixels per batch element */
+    const int ortho = a->ortho, with_nrm = a->nrm != NULL;
     for (int64_t br = r0; br < r1; ++br) {
         const int64_t b = br / blocks, p0 = (br % blocks) * 1024;
         const int64_t p1 = p0 + 1024 < HWo ? p0 + 1024 : HWo;
         const T_* restrict c = (const T_*)a->cam + (a->Bc == 1 ? 0 : b) * SHADOW_CAM_PARAMS;
         const T_* restrict mb = (const T_*)a->map + (a->Bm == 1 ? 0 : b) * (hs * ws);
-        const T_ fx = c[SHADOW_CAM_FX], jx = c[SHADOW_CAM_JIT], jy = c[SHADOW_CAM_JIT + 1];
-        const T_* restrict fwd = c + SHADOW_CAM_FWD;
-        const T_* restrict eye = c + SHADOW_CAM_EYE;
-        const int64_t oi = (b * L + l) * HWo, oo = (b * 2 * L + 2 * l) * HWo, os = b * HWo;
-        for (int64_t p = p0; p < p1; ++p) {
-            const int64_t ip = rows ? rows[b * HWo + p] : p;
-            const T_* restrict pb = pts + b * 3 * HWi + ip;
-            T_ px = pb[0], py = pb[HWi], pz = pb[2 * HWi];
-            const int hit = hitp[b * HWi + ip] != 0;
-            T_ qx, qy, z;
-            SUF(sh_project)(c, ortho, px, py, pz, &qx, &qy, &z);
-            T_ foot = ortho ? one / fx : SUF(sh_max)(z, min_depth) / fx;
-            T_ lx, ly, lz;
+        for (int64_t q0 = p0; q0 < p1; q0 += SH_CH) {
+            const int n = (int)(p1 - q0 < SH_CH ? p1 - q0 : SH_CH);
             if (ortho) {
-                lx = -fwd[0]; ly = -fwd[1]; lz = -fwd[2];
+                if (with_nrm) SUF(shadow_test_chunk)(a, 1, 1, b, q0, n, c, mb);
+                else SUF(shadow_test_chunk)(a, 1, 0, b, q0, n, c, mb);
             } else {
-                const T_ dx = eye[0] - px, dy = eye[1] - py, dz = eye[2] - pz;
-                T_ norm;
-                if (stage == 1) { sqn[os + p] = (dx * dx + dy * dy) + dz * dz; continue; }
-                norm = sqn ? sqn[os + p] : SUF(sh_root)((dx * dx + dy * dy) + dz * dz);
-                norm = SUF(sh_max)(norm, min_depth);
-                lx = dx / norm; ly = dy / norm; lz = dz / norm;
+                if (with_nrm) SUF(shadow_test_chunk)(a, 0, 1, b, q0, n, c, mb);
+                else SUF(shadow_test_chunk)(a, 0, 0, b, q0, n, c, mb);
             }
-            int facing = 1;
-            T_ tan = zero;
-            if (nrm) {
-                const T_* restrict nb = nrm + b * 3 * HWi + ip;
-                const T_ nx = nb[0], ny = nb[HWi], nz = nb[2 * HWi];
-                const T_ cs = (nx * lx + ny * ly) + nz * lz;
-                facing = cs > zero;
-                const T_ s2 = SUF(sh_max)(one - cs * cs, zero);
-                if (stage == 2) { sqs[os + p] = s2; continue; }
-                const T_ sn = sqs ? sqs[os + p] : SUF(sh_root)(s2);
-                tan = SUF(sh_min)(facing ? sn / SUF(sh_max)(cs, tiny) : zero, max_slope);
-                if (nscale > zero) {
-                    const T_ k = nscale * foot;
-                    px = px + nx * k; py = py + ny * k; pz = pz + nz * k;
-                    SUF(sh_project)(c, ortho, px, py, pz, &qx, &qy, &z);
-                    foot = ortho ? one / fx : SUF(sh_max)(z, min_depth) / fx;
-                }
-            }
-            if (stage) continue;
-            const T_ dbias = (cbias + sreach * tan) * foot;
-            T_ ux = qx - jx, uy = qy - jy;
-            const int finite = isfinite(ux) && isfinite(uy) && isfinite(z);
-            if (!finite) { ux = zero; uy = zero; }
-            const T_ cx = FLOOR_(ux), cy = FLOOR_(uy);
-            int in = hit && finite && cx >= zero && cx < (T_)ws && cy >= zero && cy < (T_)hs;
-            if (!ortho) {
-                in = in && z > min_depth;
-                if (a->cone) in = in && -((lx * fwd[0] + ly * fwd[1]) + lz * fwd[2]) >= cos_cone;
-            }
-            const T_ recv = z - dbias;
-            const int64_t texel = SUF(sh_texel)(cx, cy, hs, ws);
-            T_ lit;
-            if (pcf == 0) {
-                lit = recv <= mb[texel] ? one : zero;
-            } else {
-                lit = zero;
-                for (int ga = 0; ga < pcf; ++ga) {
-                    for (int gc = 0; gc < pcf; ++gc) {
-                        const T_ tx = (ux + ((T_)gc - khalf)) - half, ty = (uy + ((T_)ga - khalf)) - half;
-                        const T_ x0 = FLOOR_(tx), y0 = FLOOR_(ty);
-                        const T_ wx1 = tx - x0, wy1 = ty - y0;
-                        for (int dy = 0; dy < 2; ++dy) {
-                            const T_ wy = dy ? wy1 : one - wy1;
-                            for (int dx = 0; dx < 2; ++dx) {
-                                const T_ wx = dx ? wx1 : one - wx1;
-                                const int64_t t = SUF(sh_texel)(x0 + (T_)dx, y0 + (T_)dy, hs, ws);
-                                lit = lit + (wx * wy) * (recv <= mb[t] ? one : zero);
-                            }
-                        }
-                    }
-                }
-                lit = SUF(sh_min)(SUF(sh_max)(lit / kk, zero), one);
-            }
-            T_ vis = in ? lit : outside;
-            if (!(hit && facing)) vis = zero;
-            o_vis[oi + p] = vis;
-            o_off[oo + p] = in ? (ux - cx) - half : zero;
-            o_off[oo + HWo + p] = in ? (uy - cy) - half : zero;
-            o_in[oi + p] = (uint8_t)in;
-            o_tex[oi + p] = in ? texel : 0;
-            o_bias[oi + p] = dbias;
-            o_foot[oi + p] = foot;
-            o_depth[oi + p] = in ? z : zero;
-            o_face[oi + p] = (uint8_t)(hit && facing);
         }
     }
 }
