@@ -643,6 +643,9 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
    (B, 1 + D, H, W) gets own, the others in descending order, then no_id, and count must hold a D = 0
    call's counts of the same ids and motion (the pixels with none are not scanned again). ids (B, H, W),
    motion (B, 2, H, W). */
+#ifndef SS_ALLOWED_CH
+#define SS_ALLOWED_CH 64 /* pixels per chunk of ss_allowed's rows */
+#endif
 void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, const T_* restrict motion,
                      double tol_d, double no_id_d, int64_t D, T_* restrict out, uint8_t* restrict count, int64_t r0,
                      int64_t r1) {
@@ -654,34 +657,60 @@ void SUF(ss_allowed)(int64_t B, int64_t H, int64_t W, const T_* restrict ids, co
         const T_ *restrict id = ids + b * HW, *restrict mx = motion + b * 2 * HW, *restrict my = mx + HW;
         uint8_t* restrict cr = count + b * HW + y * W;
         T_* restrict o = out + b * (1 + D) * HW + y * W;
-        for (int64_t x = 0; x < W; ++x) {
-            const int64_t p = y * W + x;
-            const T_ ip = id[p], px = mx[p], py = my[p];
-            o[x] = (FABS_(px - px) <= tol && FABS_(py - py) <= tol) ? ip : no_id;
-            if (D > 0 && cr[x] == 0) { /* the first call found no other code here */
-                for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = no_id;
-                continue;
-            }
-            T_ got[8];
-            int m = 0;
-            for (int64_t ny = y - 1; ny <= y + 1; ++ny) {
-                if (ny < 0 || ny >= H) continue;
-                for (int64_t nx = x - 1; nx <= x + 1; ++nx) {
-                    if (nx < 0 || nx >= W) continue;
-                    const int64_t q = ny * W + nx;
-                    const T_ iq = id[q];
-                    if (iq == ip || iq == no_id) continue;
-                    if (!(FABS_(mx[q] - px) <= tol) || !(FABS_(my[q] - py) <= tol)) continue;
-                    int j = 0; /* insert iq into got[0..m), descending, once */
-                    while (j < m && got[j] > iq) ++j;
-                    if (j < m && got[j] == iq) continue;
-                    for (int t = m; t > j; --t) got[t] = got[t - 1];
-                    got[j] = iq;
-                    ++m;
+        for (int64_t x0 = 0; x0 < W; x0 += SS_ALLOWED_CH) {
+            const int n = (int)(W - x0 < SS_ALLOWED_CH ? W - x0 : SS_ALLOWED_CH);
+            /* walk: a neighbour's code is neither the pixel's nor no_id (the walk below skips such neighbours,
+               so elsewhere it finds no other code); made branch-free for the image's inner pixels, 1 at its
+               border, where the walk itself checks the bounds */
+            int32_t walk[SS_ALLOWED_CH];
+            for (int i = 0; i < n; ++i) walk[i] = 1;
+            if (y > 0 && y + 1 < H) { /* the columns 1 .. W - 2: every neighbour inside the image */
+                const T_ *restrict rc = id + y * W + x0, *restrict ru = rc - W, *restrict rd = rc + W;
+                const int i0 = x0 == 0, i1 = x0 + n == W ? n - 1 : n;
+                for (int i = i0; i < i1; ++i) {
+                    const T_ ip = rc[i];
+                    int w = 0;
+                    for (int dx = -1; dx <= 1; ++dx) {
+                        const T_ u = ru[i + dx], d = rd[i + dx];
+                        w |= !((u == ip) | (u == no_id));
+                        w |= !((d == ip) | (d == no_id));
+                    }
+                    const T_ lf = rc[i - 1], rt = rc[i + 1];
+                    w |= !((lf == ip) | (lf == no_id));
+                    w |= !((rt == ip) | (rt == no_id));
+                    walk[i] = w;
                 }
             }
-            cr[x] = (uint8_t)m;
-            for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = j < m ? got[j] : no_id;
+            for (int i = 0; i < n; ++i) {
+                const int64_t x = x0 + i, p = y * W + x;
+                const T_ ip = id[p], px = mx[p], py = my[p];
+                o[x] = (FABS_(px - px) <= tol && FABS_(py - py) <= tol) ? ip : no_id;
+                if ((D > 0 && cr[x] == 0) || !walk[i]) { /* no other code here (the first call found none) */
+                    cr[x] = 0;
+                    for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = no_id;
+                    continue;
+                }
+                T_ got[8];
+                int m = 0;
+                for (int64_t ny = y - 1; ny <= y + 1; ++ny) {
+                    if (ny < 0 || ny >= H) continue;
+                    for (int64_t nx = x - 1; nx <= x + 1; ++nx) {
+                        if (nx < 0 || nx >= W) continue;
+                        const int64_t q = ny * W + nx;
+                        const T_ iq = id[q];
+                        if (iq == ip || iq == no_id) continue;
+                        if (!(FABS_(mx[q] - px) <= tol) || !(FABS_(my[q] - py) <= tol)) continue;
+                        int j = 0; /* insert iq into got[0..m), descending, once */
+                        while (j < m && got[j] > iq) ++j;
+                        if (j < m && got[j] == iq) continue;
+                        for (int t = m; t > j; --t) got[t] = got[t - 1];
+                        got[j] = iq;
+                        ++m;
+                    }
+                }
+                cr[x] = (uint8_t)m;
+                for (int64_t j = 0; j < D; ++j) o[(1 + j) * HW + x] = j < m ? got[j] : no_id;
+            }
         }
     }
 }
