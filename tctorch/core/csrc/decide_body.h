@@ -218,13 +218,8 @@ void SUF(blend_sparse)(int64_t HW, int64_t C, int moments, T_* restrict buf, con
                 T_ al[SPARSE_RUN_];
                 for (int t = 0; t < n; ++t) {
                     const int64_t p = q0 + t;
-                    T_ L = len[p], w = wsq[p];
-                    const T_ A = SUF(ema_weights)(hv[t], &L, &w, alpha, use_length, max_len);
-                    const int k = kp[t];
-                    al[t] = A;
-                    len[p] = k ? len[p] : L;
-                    wsq[p] = k ? wsq[p] : w;
-                    ao[p] = k ? 0 : A;
+                    al[t] = SUF(blend_weights)(hv[t], kp[t], len[p], wsq[p], alpha, use_length, max_len, &len[p],
+                                               &wsq[p], &ao[p]);
                 }
                 for (int64_t ch = 0; ch < planes; ++ch) {
                     const int sq = ch >= C;

@@ -659,6 +659,18 @@ static inline T_ SUF(ema_weights)(int v, T_* restrict len, T_* restrict wsq, T_ 
     return A;
 }
 
+/* one pixel's length, weight_sq and alpha in a blend where k keeps its history (SUF(ema_weights) otherwise):
+   *ol, *ow = the history's fl, fw kept or updated, *ao = 0 kept or the EMA weight; returns the EMA weight */
+static inline T_ SUF(blend_weights)(int hv, int k, T_ fl, T_ fw, T_ alpha, int use_length, T_ max_len,
+                                    T_* restrict ol, T_* restrict ow, T_* restrict ao) {
+    T_ L = fl, w = fw;
+    const T_ A = SUF(ema_weights)(hv, &L, &w, alpha, use_length, max_len);
+    *ol = k ? fl : L;
+    *ow = k ? fw : w;
+    *ao = k ? 0 : A;
+    return A;
+}
+
 /* h + A (s - h), in torch.lerp's formula (the same bits as the torch path) */
 static inline T_ SUF(lerp)(T_ h, T_ s, T_ A) {
     return (FABS_(A) < (T_)0.5) ? h + A * (s - h) : s - (s - h) * ((T_)1 - A);
@@ -952,15 +964,9 @@ void SUF(blend_step)(int64_t H, int64_t W, int64_t C, int moments, const T_* fet
                 for (int t = 0; t < n; ++t) ao[t] = 0;
                 continue;
             }
-            for (int t = 0; t < n; ++t) {
-                T_ L = fl[t], wsq = fw[t];
-                const T_ A = SUF(ema_weights)(hv[t], &L, &wsq, alpha, use_length, max_len);
-                const int k = kp[t];
-                al[t] = A;
-                ol[t] = k ? fl[t] : L;
-                ow[t] = k ? fw[t] : wsq;
-                ao[t] = k ? 0 : A;
-            }
+            for (int t = 0; t < n; ++t)
+                al[t] = SUF(blend_weights)(hv[t], kp[t], fl[t], fw[t], alpha, use_length, max_len, &ol[t], &ow[t],
+                                           &ao[t]);
             for (int64_t ch = 0; ch < C * (moments ? 2 : 1); ++ch) {
                 const int sq = ch >= C;
                 const T_* fc = f + ch * HW + j0;
