@@ -59,12 +59,17 @@ The skips, each a field of :class:`PipelineSettings`, each decided from the fram
 With a skip off the techniques do all their work: ``scene_static = False`` forces TSSAO's invalidation
 over the whole image and its sampling on static frames, and every surface pixel is shaded.
 
-A technique whose input is the caller's shaded signal (the supersampler: ``AmortizedSupersampler.update(frame,
-sample)``) takes :data:`CACHED` in ``inputs`` (``{"supersample": (CACHED,)}``): the cache's output of this frame,
-the fresh sample where the shade mask shaded, the cache's mean elsewhere (0 at background). A pixel is left
+A technique whose input is the caller's shaded signal names it in ``inputs`` by one of three markers:
+:data:`CACHED`, the cache's output of this frame (its mean: at a shaded pixel that hits, the sample blended
+into the history; 0 at background); :data:`SAMPLE`, the caller's sample where the shade mask shaded and the
+cache's output elsewhere (0 at background); :data:`FRESH`, ``(B, 1, H, W)`` bool, the pixels whose
+:data:`SAMPLE` value is this frame's (the shade mask and the background). The supersampler takes the samples
+themselves, ``AmortizedSupersampler.update(frame, sample, fresh)`` as ``{"supersample": (SAMPLE, FRESH)}``:
+its sub-pixel buffers take each fresh jittered sample into the quadrant it fell in, and keep their
+reconstruction (``alpha`` 0) where the value is the cache's mean, an estimate of the whole pixel that
+:data:`CACHED` would blend into every quadrant again each frame, as if it were a new sample. A pixel is left
 out of the mask only where its history's standard error is below ``converged_error``: the samples it took
-there (jittered over the pixel, for a supersampler's schedule) agree with their mean within that bound, so
-the mean stands for any one of them within the same bound.
+there (jittered over the pixel, for a supersampler's schedule) agree with their mean within that bound.
 
 The reprojection taps of the frame pair are computed once per distinct
 :class:`~tctorch.core.reproject.ReprojectSettings` and shared (:meth:`Frame.taps
@@ -111,21 +116,27 @@ from .core.gbuffer import GBuffer
 from .core.reproject import ReprojectSettings, is_static, tap_sets_computed
 
 __all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
-           "CACHED", "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
+           "CACHED", "SAMPLE", "FRESH", "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
 CACHE_NAME = "cache"  # the cache's name among the outputs and in the record
 CONVERGED_TESTS = ("change", "error")
 
 
-class _Cached:
-    """The type of :data:`CACHED`."""
+class _Input:
+    """The type of :data:`CACHED`, :data:`SAMPLE` and :data:`FRESH`: a name in ``FramePipeline.finish``'s inputs
+    for a tensor of the frame the pipeline makes."""
+
+    def __init__(self, name: str):
+        self.name = name
 
     def __repr__(self) -> str:
-        return "CACHED"
+        return self.name
 
 
-CACHED = _Cached()  # in FramePipeline.finish's inputs: this frame's cache output (module notes)
+CACHED = _Input("CACHED")  # in FramePipeline.finish's inputs: this frame's cache output (module notes)
+SAMPLE = _Input("SAMPLE")  # ... the caller's sample where the shade mask shaded, the cache's output elsewhere
+FRESH = _Input("FRESH")  # ... the pixels whose SAMPLE value is this frame's (the shade mask and the background)
 
 
 def _small_change(state: Accumulation, settings: AccumulateSettings, bound: float) -> torch.Tensor:
@@ -418,8 +429,10 @@ class FramePipeline:
                 is True (elsewhere it is not read); required with a cache.
             inputs: ``{name: (args...)}``, the per-frame inputs of each technique after the frame
                 (e.g. ``{"shadows": (shadow_map,)}``); a technique not named gets none. An argument
-                :data:`CACHED` is replaced by the cache's output of this frame (``(B, C, H, W)``, the
-                sample where the shade mask shaded, the cache's mean elsewhere, 0 at background).
+                :data:`CACHED` is replaced by the cache's output of this frame (``(B, C, H, W)``, its
+                mean, 0 at background), :data:`SAMPLE` by ``sample`` where the shade mask shaded and
+                the cache's output elsewhere (``(B, C, H, W)``, 0 at background), :data:`FRESH` by the
+                ``(B, 1, H, W)`` bool pixels of :data:`SAMPLE` shaded this frame or background.
         """
         frame, rec = self.frame, self.record
         if frame is None or rec is None or self.mask is None:
@@ -428,8 +441,10 @@ class FramePipeline:
         unknown = set(inputs) - set(self.techniques)
         if unknown:
             raise SettingsError(f"inputs: no technique named {sorted(unknown)} (have {sorted(self.techniques)})")
-        if self.cache is None and any(a is CACHED for args in inputs.values() for a in args):
-            raise SettingsError("inputs: CACHED names the cache's output, but the pipeline has no cache")
+        named = {a for args in inputs.values() for a in args if isinstance(a, _Input)}
+        if self.cache is None and named:
+            raise SettingsError(f"inputs: {', '.join(sorted(map(repr, named)))} name the cache's output or the "
+                                f"sample it took, but the pipeline has no cache")
         out = {}
         if self.cache is not None:
             if sample is None:
@@ -450,13 +465,20 @@ class FramePipeline:
             if rec.background:
                 sample = self._zero_background(sample, hit)
             every = rec.converged == 0 if made else bool((self.mask | ~hit).all())
-            out[CACHE_NAME] = self.cache.update(frame, sample, None if every else self.mask | ~hit)
+            shaded = None if every else self.mask | ~hit
+            out[CACHE_NAME] = self.cache.update(frame, sample, shaded)
+            if named & {SAMPLE, FRESH}:
+                fresh = torch.ones_like(hit) if shaded is None else shaded
+                # the cache's output is a view of its buffers, valid until its next update: a tensor of its own
+                marked = {SAMPLE: sample if shaded is None else torch.where(shaded, sample, out[CACHE_NAME]),
+                          FRESH: fresh}
             rec.seconds[CACHE_NAME] = time.perf_counter() - t0
             rec.ran.append(CACHE_NAME)
         elif sample is not None:
             raise SettingsError("FramePipeline.finish: a sample without a cache to take it")
         for name, t in self.techniques.items():
-            args = tuple(out[CACHE_NAME] if a is CACHED else a for a in inputs.get(name, ()))
+            args = tuple((out[CACHE_NAME] if a is CACHED else marked[a]) if isinstance(a, _Input) else a
+                         for a in inputs.get(name, ()))
             t0 = time.perf_counter()
             sets, shared = tap_sets_computed(), len(frame.computed_taps())
             out[name] = t.update(frame, *args)

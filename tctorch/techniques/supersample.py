@@ -118,7 +118,16 @@ import torch
 from ..core import kernels, window
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate
 from ..core.camera import halton_jitter, pixel_grid
-from ..core.checks import check_bool, check_finite_sample, check_float, check_int, check_range, check_same_device
+from ..core.checks import (
+    check_bool,
+    check_dtype,
+    check_finite_sample,
+    check_float,
+    check_int,
+    check_range,
+    check_same_device,
+    check_shape,
+)
 from ..core.errors import DeviceError, DTypeError, SettingsError, ShapeError
 from ..core.frame import Frame, TemporalTechnique
 from ..core.gbuffer import BACKGROUND_ID, GBuffer
@@ -983,7 +992,7 @@ class AmortizedSupersampler(TemporalTechnique):
         return out, valid
 
     # ------------------------------------------------------------------ the frame step
-    def update(self, frame: Frame, sample: torch.Tensor) -> torch.Tensor:
+    def update(self, frame: Frame, sample: torch.Tensor, fresh: torch.Tensor | None = None) -> torch.Tensor:
         """Add this frame's samples (rendered with :meth:`next_jitter`); return the supersampled image.
 
         Args:
@@ -993,17 +1002,27 @@ class AmortizedSupersampler(TemporalTechnique):
                 frame updated (a cut, a skipped frame) starts with empty buffers.
             sample: ``(B, C, H, W)`` float, one shaded sample per pixel at the pixel centre plus
                 :meth:`next_jitter` (any units; background pixels hold the background shading).
+            fresh: optional ``(B, 1, H, W)`` bool, the pixels whose sample was shaded this frame;
+                elsewhere ``sample`` holds an estimate kept from earlier frames (a cache's mean: the
+                pipeline's :data:`~tctorch.pipeline.SAMPLE`), which is no new observation, so the
+                current buffer takes its reconstruction there with ``alpha`` 0 (values, moments and
+                history length unchanged, filed at this sample's position), and the sample only where
+                that reconstruction misses. ``None``: every pixel is fresh.
         Returns:
             ``(B, C, H, W)`` in the buffers' dtype: the mean of the four sub-pixel values (a new
             tensor). :attr:`last_valid` holds the ``(B, 1, H, W)`` hits of the current buffer's
             reconstruction. Invalid input raises before anything changes.
         """
-        return super().update(frame, sample)  # the base class checks, then calls _step
+        return super().update(frame, sample, fresh)  # the base class checks, then calls _step
 
-    def _check_inputs(self, frame: Frame, sample: torch.Tensor) -> None:
+    def _check_inputs(self, frame: Frame, sample: torch.Tensor, fresh: torch.Tensor | None = None) -> None:
         check_float(sample, "sample")
         if sample.dim() != 4 or min(sample.shape) < 1:
             raise ShapeError(f"sample: expected (B, C, H, W) with every size >= 1, got {tuple(sample.shape)}")
+        if fresh is not None:
+            check_dtype(fresh, [torch.bool], "fresh")
+            check_shape(fresh, [sample.shape[0], 1, sample.shape[2], sample.shape[3]], "fresh")
+            check_same_device(("sample", sample), ("fresh", fresh))
         check_finite_sample(sample, "AmortizedSupersampler")
         shape = tuple(sample.shape)
         if not self._shape_free and shape != self.shape:
@@ -1020,7 +1039,8 @@ class AmortizedSupersampler(TemporalTechnique):
         if self.device is not None and sample.device != self.device:
             raise DeviceError(f"sample is on {sample.device} but the buffers are on {self.device}")
 
-    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor) -> torch.Tensor:
+    def _step(self, frame: Frame, previous: Frame | None, sample: torch.Tensor,
+              fresh: torch.Tensor | None = None) -> torch.Tensor:
         shape = tuple(sample.shape)
         if self._planes is None or shape != self.shape:  # a new shape only after reset (_check_inputs)
             self._allocate(shape, sample.device if self.device is None else self.device)
@@ -1045,11 +1065,23 @@ class AmortizedSupersampler(TemporalTechnique):
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
         fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed, new_valid=True)  # last_valid
+        kept = None
+        if fresh is not None:
+            kept = valid & ~fresh.to(self.device)  # a repeated estimate over a reconstruction: no new sample there
+            if bool(kept.any()):
+                # the reconstruction's mean as the sample: a residual of 0 there, so the signal bound of the
+                # fresh neighbours does not see the repeated estimate's difference to the quadrant
+                sample = torch.where(kept, fields[:c, :, 0].transpose(0, 1), sample)
+            else:
+                kept = None
         # the current buffer now holds this frame's samples, where they were taken
         if self._compiled(sample, ids, valid, fields):
             self._update_compiled(sample, fields, valid, ids, k)
         else:
             self._update_torch(sample, fields, valid, ids, k)
+        if kept is not None:  # alpha 0 there: the reconstruction's values, moments and length, as they were
+            entry = self._buf[:2 * c + 1, :, k]  # (2C+1, B, H, W) view
+            entry.copy_(torch.where(kept[:, 0], fields[:, :, 0], entry))
         mean = self._buf[:c, :, k].transpose(0, 1)  # (B, C, H, W) view: the updated entries
         self._disp[:, k].zero_()
         self._reach[:, k] = True
