@@ -219,6 +219,52 @@ def test_reconstruct_field_groups_are_the_torch_path(isa, dtype, bc, monkeypatch
     assert len(calls) == n
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_still_chunks_are_the_torch_path(isa, dtype, monkeypatch):
+    """Chunks of a row where a buffer's displacements are all 0 (a still view) read its entries as a run with one
+    tent weight (csrc ss_chunk): the torch path's bits where every buffer is still, where only some are, in rows
+    of several chunks where some chunks are still (a row wider than SS_CHUNK), with -0.0 displacements, negative
+    and zero entries, and at the image edge (the first and last columns read the planes' border)."""
+    if isa == "avx512":
+        pytest.skip("AVX-512 is exercised where the CPU has it")
+    calls = _spy(monkeypatch)
+    n = hits = total = 0
+    for seed, (h, w), d in ((6, (9, 23), 1), (7, (5, 1100), 2), (8, (4, 513), 3)):
+        ss, allowed, free = _state(dtype, seed, b=2, c=2, h=h, w=w, d=d)
+        g = torch.Generator().manual_seed(seed)
+        ss._buf[:2][torch.rand(ss._buf[:2].shape, generator=g) < 0.2] = 0.0
+        ss._buf[:2][torch.rand(ss._buf[:2].shape, generator=g) < 0.1] = -0.0
+        disp = ss._disp.clone()
+        for case in ("all still", "some buffers", "some rows and chunks"):
+            ss._disp.copy_(disp)
+            if case == "all still":
+                ss._disp.zero_()
+                ss._disp[:, :, :, ::2] = -0.0
+            elif case == "some buffers":
+                ss._disp[:, [0, 2]] = 0.0
+            else:
+                ss._disp[:, :, :, ::2] = 0.0  # every other row still
+                if w > 512:
+                    ss._disp[:, :, :, 1, :512] = 0.0  # row 1: its first chunk still, the rest moving
+            for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
+                ch = 2 * ss.shape[1] + 1 if all_fields else ss.shape[1]
+                res = []
+                for on in (False, True):
+                    old = kernels.set_enabled(on)
+                    try:
+                        out, valid = ss._reconstruct(targets, buffers, ch, allowed, free if with_free else None)
+                    finally:
+                        kernels.set_enabled(old)
+                    res.append((out.clone(), valid.clone()))
+                (ro, rv), (go, gv) = res
+                assert torch.equal(rv, gv) and torch.equal(ro, go), (seed, case, targets, buffers)
+                hits += int(gv.sum())
+                total += gv.numel()
+                n += 1
+    assert 0.2 * total < hits < 0.8 * total  # some hit, some miss
+    assert len(calls) == n
+
+
 def test_bands_and_threads_change_no_bit(monkeypatch):
     """The rows split over two threads give the one-thread bits (each row is computed alone)."""
     ss, allowed, free = _state(torch.float32, 5, b=1, h=97, w=61, d=2)

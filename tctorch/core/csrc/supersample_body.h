@@ -58,6 +58,24 @@ static inline __attribute__((always_inline)) void SUF(ss_fields)(
     }
 }
 
+/* SUF(ss_fields) where each buffer's entries are a run: e[k][i] = run[k] + i (SUF(ss_chunk)'s still chunks);
+   plain loads instead of gathers, the same sums */
+static inline __attribute__((always_inline)) void SUF(ss_fields_run)(
+    const int K, const int G, int n, const T_* restrict f, int64_t fstride, const int32_t* restrict run,
+    T_ (*restrict wk)[SS_CHUNK], const T_* restrict div, const T_* restrict hitf, T_* restrict res) {
+    for (int g = 0; g < G; ++g) {
+        const T_* restrict fg = f + g * fstride;
+        const T_* restrict f0 = fg + run[0];
+        T_* restrict rg = res + g * SS_CHUNK;
+        for (int i = 0; i < n; ++i) rg[i] = f0[i] * wk[0][i];
+        for (int k = 1; k < K; ++k) {
+            const T_* restrict fk = fg + run[k];
+            for (int i = 0; i < n; ++i) rg[i] = rg[i] + fk[i] * wk[k][i];
+        }
+        for (int i = 0; i < n; ++i) rg[i] = (rg[i] / div[i]) * hitf[i];
+    }
+}
+
 /* One target over one chunk of n pixels (p0 the first, in batch element b) from the K buffers: the loops
    are short and simple so that they vectorize (K and one_code are constants where this is inlined). */
 static inline __attribute__((always_inline)) void SUF(ss_chunk)(
@@ -72,6 +90,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     T_ cd[SS_CHUNK];
     int32_t ok[SS_CHUNK];
     const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
+    int32_t run[4];
+    int runs = 1; /* every buffer's entries a run (SUF(ss_fields_run)) */
     for (int k = 0; k < K; ++k) {
         const int64_t bk = buf[k];
         const T_ ox = off[2 * k], oy = off[2 * k + 1];
@@ -80,24 +100,50 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
         const int32_t base = base0 + (int32_t)bk * planestep;
         int32_t* restrict ek = e[k];
         T_* restrict wkk = wk[k];
-        for (int i = 0; i < n; ++i) {
-            const T_ zx = ((cxs[i] + tx) + dx[i]) - ox;
-            const T_ zy = ((cys[i] + ty) + dy[i]) - oy;
-            T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
-            const T_ ux = one - FABS_((zx - fx) - half) / half;
-            const T_ uy = one - FABS_((zy - fy) - half) / half;
-            /* clamped to the border (NaN too: nothing is read there) */
-            fx = !(fx >= lox) ? lox : fx;
-            fx = fx > hix ? hix : fx;
-            fy = !(fy >= lox) ? lox : fy;
-            fy = fy > hiy ? hiy : fy;
-            ek[i] = base + (int32_t)fy * pw + (int32_t)fx;
-            wkk[i] = ux * uy;
+        /* a still chunk (every displacement 0, as on a still view): the centres are x + 0.5 along the row and
+           the offsets multiples of 0.25, so z - cell and the cell's offset from the pixel are exact and the
+           same at every pixel: the tent weight is one number and the entries a run, unless the run leaves
+           the clamp's range (then the general loop) */
+        int moved = 0;
+        for (int i = 0; i < n; ++i) moved |= (dx[i] != 0) | (dy[i] != 0);
+        run[k] = -1;
+        if (!moved) {
+            const T_ zx = ((cxs[0] + tx) + dx[0]) - ox, zy = ((cys[0] + ty) + dy[0]) - oy;
+            const T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
+            if (fx >= lox && fx + (T_)(n - 1) <= hix && fy >= lox && fy <= hiy) {
+                const T_ w = (one - FABS_((zx - fx) - half) / half) * (one - FABS_((zy - fy) - half) / half);
+                run[k] = base + (int32_t)fy * pw + (int32_t)fx;
+                for (int i = 0; i < n; ++i) {
+                    ek[i] = run[k] + i;
+                    wkk[i] = w;
+                }
+            }
+        }
+        if (run[k] < 0) {
+            runs = 0;
+            for (int i = 0; i < n; ++i) {
+                const T_ zx = ((cxs[i] + tx) + dx[i]) - ox;
+                const T_ zy = ((cys[i] + ty) + dy[i]) - oy;
+                T_ fx = FLOOR_(zx), fy = FLOOR_(zy);
+                const T_ ux = one - FABS_((zx - fx) - half) / half;
+                const T_ uy = one - FABS_((zy - fy) - half) / half;
+                /* clamped to the border (NaN too: nothing is read there) */
+                fx = !(fx >= lox) ? lox : fx;
+                fx = fx > hix ? hix : fx;
+                fy = !(fy >= lox) ? lox : fy;
+                fy = fy > hiy ? hiy : fy;
+                ek[i] = base + (int32_t)fy * pw + (int32_t)fx;
+                wkk[i] = ux * uy;
+            }
         }
         const uint8_t* restrict fk = free_ ? free_ + (b * 4 + bk) * HW + p0 : NULL;
         const T_* restrict a0 = allowed + b * D * HW + p0;
         /* the gather alone, then the tests in loops that vectorize */
-        for (int i = 0; i < n; ++i) cd[i] = codes[ek[i]];
+        if (run[k] >= 0) {
+            const T_* restrict c0 = codes + run[k];
+            for (int i = 0; i < n; ++i) cd[i] = c0[i];
+        } else
+            for (int i = 0; i < n; ++i) cd[i] = codes[ek[i]];
         for (int i = 0; i < n; ++i) ok[i] = cd[i] == a0[i];
         if (!one_code)
             for (int64_t m = 1; m < D; ++m) {
@@ -119,12 +165,20 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     /* the fields in groups of up to SS_GROUP: each entry's index is loaded once per group */
     for (int64_t c0 = 0; c0 < NC; c0 += SS_GROUP) {
         const T_* restrict f = fields + c0 * fstride;
-        switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
-            case 4: SUF(ss_fields)(K, 4, n, f, fstride, e, wk, div, hitf, res); break;
-            case 3: SUF(ss_fields)(K, 3, n, f, fstride, e, wk, div, hitf, res); break;
-            case 2: SUF(ss_fields)(K, 2, n, f, fstride, e, wk, div, hitf, res); break;
-            default: SUF(ss_fields)(K, 1, n, f, fstride, e, wk, div, hitf, res); break;
-        }
+        if (runs)
+            switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
+                case 4: SUF(ss_fields_run)(K, 4, n, f, fstride, run, wk, div, hitf, res); break;
+                case 3: SUF(ss_fields_run)(K, 3, n, f, fstride, run, wk, div, hitf, res); break;
+                case 2: SUF(ss_fields_run)(K, 2, n, f, fstride, run, wk, div, hitf, res); break;
+                default: SUF(ss_fields_run)(K, 1, n, f, fstride, run, wk, div, hitf, res); break;
+            }
+        else
+            switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
+                case 4: SUF(ss_fields)(K, 4, n, f, fstride, e, wk, div, hitf, res); break;
+                case 3: SUF(ss_fields)(K, 3, n, f, fstride, e, wk, div, hitf, res); break;
+                case 2: SUF(ss_fields)(K, 2, n, f, fstride, e, wk, div, hitf, res); break;
+                default: SUF(ss_fields)(K, 1, n, f, fstride, e, wk, div, hitf, res); break;
+            }
         for (int64_t g = 0; g < SS_GROUP && c0 + g < NC; ++g)
             SUF(ss_stream)(out + (c0 + g) * ostride, res + g * SS_CHUNK, n);
     }
