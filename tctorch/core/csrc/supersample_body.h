@@ -13,7 +13,9 @@
      ok    = (code_e equals one of the D allowed codes of p, or free[b, buf_k, y, x] and code_e is
              written) and reach[b, buf_k, y, x]
      w_k   = tent * ok,  wsum = ((w_0 + w_1) + ...),  num_c = ((f_c(e_0) w_0 + f_c(e_1) w_1) + ...)
-   out[c, b, t, y, x] = (num_c / max(wsum, min_w)) * (wsum >= min_w),  valid[b, t, y, x] = wsum >= min_w. */
+   out[c, b, t, y, x] = (num_c / max(wsum, min_w)) * (wsum >= min_w),  valid[b, t, y, x] = wsum >= min_w.
+   A chunk where a buffer's displacements are all 0 (a still view) has one tent weight for that buffer; where it
+   is 0 the buffer's terms (+-0) are not read, so such a chunk's zero results may differ in sign (not value). */
 
 #ifndef SS_CHUNK
 #define SS_CHUNK 512 /* pixels per chunk of a row: long runs of each plane's reads, the arrays in L1 / L2 */
@@ -59,19 +61,27 @@ static inline __attribute__((always_inline)) void SUF(ss_fields)(
 }
 
 /* SUF(ss_fields) where each buffer's entries are a run: e[k][i] = run[k] + i (SUF(ss_chunk)'s still chunks);
-   plain loads instead of gathers, the same sums */
+   plain loads instead of gathers, the same sums, but for the buffers whose tent weight is 0 (zero[k]): their
+   terms, f * 0 = +-0 for the finite entries, are not read, which changes no sum but the sign of a zero one */
 static inline __attribute__((always_inline)) void SUF(ss_fields_run)(
     const int K, const int G, int n, const T_* restrict f, int64_t fstride, const int32_t* restrict run,
-    T_ (*restrict wk)[SS_CHUNK], const T_* restrict div, const T_* restrict hitf, T_* restrict res) {
+    const int* restrict zero, T_ (*restrict wk)[SS_CHUNK], const T_* restrict div, const T_* restrict hitf,
+    T_* restrict res) {
     for (int g = 0; g < G; ++g) {
         const T_* restrict fg = f + g * fstride;
-        const T_* restrict f0 = fg + run[0];
         T_* restrict rg = res + g * SS_CHUNK;
-        for (int i = 0; i < n; ++i) rg[i] = f0[i] * wk[0][i];
-        for (int k = 1; k < K; ++k) {
+        int first = 1;
+        for (int k = 0; k < K; ++k) {
+            if (zero[k]) continue;
             const T_* restrict fk = fg + run[k];
-            for (int i = 0; i < n; ++i) rg[i] = rg[i] + fk[i] * wk[k][i];
+            if (first)
+                for (int i = 0; i < n; ++i) rg[i] = fk[i] * wk[k][i];
+            else
+                for (int i = 0; i < n; ++i) rg[i] = rg[i] + fk[i] * wk[k][i];
+            first = 0;
         }
+        if (first)
+            for (int i = 0; i < n; ++i) rg[i] = 0;
         for (int i = 0; i < n; ++i) rg[i] = (rg[i] / div[i]) * hitf[i];
     }
 }
@@ -91,6 +101,7 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     int32_t ok[SS_CHUNK];
     const T_ *restrict cxs = centres + p0, *restrict cys = centres + HW + p0;
     int32_t run[4];
+    int zero[4] = {0, 0, 0, 0}; /* a run whose tent weight is 0: nothing of it is read */
     int runs = 1; /* every buffer's entries a run (SUF(ss_fields_run)) */
     for (int k = 0; k < K; ++k) {
         const int64_t bk = buf[k];
@@ -117,6 +128,9 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
                     ek[i] = run[k] + i;
                     wkk[i] = w;
                 }
+                /* w * ok is +0 whatever the codes: the weight sum gets +0 (no change), the fields nothing */
+                zero[k] = !(w != 0);
+                if (zero[k]) continue;
             }
         }
         if (run[k] < 0) {
@@ -167,10 +181,10 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
         const T_* restrict f = fields + c0 * fstride;
         if (runs)
             switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
-                case 4: SUF(ss_fields_run)(K, 4, n, f, fstride, run, wk, div, hitf, res); break;
-                case 3: SUF(ss_fields_run)(K, 3, n, f, fstride, run, wk, div, hitf, res); break;
-                case 2: SUF(ss_fields_run)(K, 2, n, f, fstride, run, wk, div, hitf, res); break;
-                default: SUF(ss_fields_run)(K, 1, n, f, fstride, run, wk, div, hitf, res); break;
+                case 4: SUF(ss_fields_run)(K, 4, n, f, fstride, run, zero, wk, div, hitf, res); break;
+                case 3: SUF(ss_fields_run)(K, 3, n, f, fstride, run, zero, wk, div, hitf, res); break;
+                case 2: SUF(ss_fields_run)(K, 2, n, f, fstride, run, zero, wk, div, hitf, res); break;
+                default: SUF(ss_fields_run)(K, 1, n, f, fstride, run, zero, wk, div, hitf, res); break;
             }
         else
             switch (NC - c0 < SS_GROUP ? (int)(NC - c0) : SS_GROUP) {
