@@ -47,12 +47,12 @@ the bound at 0.5 / 0.75 / 1.5 / 2 x its default and the ``"change"`` test, and t
 are rendered with the supersampler's jitter schedule (``subpixel_jitter(frame, 1)``, what its
 ``next_jitter()`` asks for), the supersampler takes the samples (``SAMPLE``, ``FRESH``: the shader's samples
 where the shade mask shaded, the cache's mean at converged pixels, which its buffers do not count as new
-samples) and computes its own taps (recorded as ``own_tap_sets``). The cache accumulates the jittered samples of its pixel (the jitter-free motion
-convention of TAA: its history is the pixel's mean, the cache's PSNR is against the noise-free shader at
-this frame's jittered positions). Per mode also the supersampler's PSNR against the noise-free shader
-averaged at the four quadrant centres of each pixel (a 2x2 supersampled reference, every fourth frame
-from ``CAP`` on) and the largest on/off difference of its output; no sweep or shared-taps rows (its taps
-are its own, computed from its jitter-shifted motion, which no other technique uses).
+samples) and computes its own taps (recorded as ``own_tap_sets``). The cache accumulates the jittered
+samples of its pixel (the jitter-free motion convention of TAA: its history is the pixel's mean, the cache's
+PSNR is against the noise-free shader at this frame's jittered positions). Per mode also the supersampler's
+PSNR against the noise-free shader averaged at the four quadrant centres of each pixel (a 2x2 supersampled
+reference, every fourth frame from ``CAP`` on) and the largest on/off difference of its output; no sweep or
+shared-taps rows (its taps are its own, computed from its jitter-shifted motion, which no other technique uses).
 
 Writes benchmarks/results/pipeline.json and pipeline.png (``--quick``: pipeline_quick.*, 192x108, 24
 frames; ``--no-shadows``: ``*_no_shadows.*``, the pipeline of cache + TSSAO alone; ``--supersample``:
@@ -195,7 +195,8 @@ def run(frames, modes: dict[str, dict], ao: bool = True, shadows: bool = True, d
             c1 = time.process_time()
             pipe.shade(lambda rows, pix, f=f: shade_rows(rows, f, dither), out, layers=("position", "normal"))
             st["shade_cpu"].append(time.process_time() - c1)
-            inputs = ({"shadows": (smap,)} if shadows else {}) | ({"supersample": (SAMPLE, FRESH)} if supersample else {})
+            inputs = ({"shadows": (smap,)} if shadows else {}) \
+                | ({"supersample": (SAMPLE, FRESH)} if supersample else {})
             res = pipe.finish(out, inputs or None)
             st["wall"].append(time.perf_counter() - t0)
             st["cpu"].append(time.process_time() - c0)

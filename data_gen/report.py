@@ -53,6 +53,7 @@ from . import (  # noqa: F401  (importing them registers the sections)
     report_sections,
     report_shadows,
     report_soft_shadows,
+    report_supersample,
     report_upsample,
 )
 from .report_context import ReportContext

@@ -116,7 +116,8 @@ from .core.gbuffer import GBuffer
 from .core.reproject import ReprojectSettings, is_static, tap_sets_computed
 
 __all__ = ["DEFAULT_CONVERGED_ERROR", "CONVERGED_TESTS", "DEFAULT_REFRESH_FRACTION", "REFRESH_HASH", "CACHE_NAME",
-           "CACHED", "SAMPLE", "FRESH", "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask", "blur_frames"]
+           "CACHED", "SAMPLE", "FRESH", "PipelineSettings", "FrameRecord", "FramePipeline", "refresh_mask",
+           "blur_frames"]
 
 DEFAULT_CONVERGED_ERROR = 0.5 / 255.0  # sample units: half an 8-bit display step of a signal in [0, 1]
 CACHE_NAME = "cache"  # the cache's name among the outputs and in the record

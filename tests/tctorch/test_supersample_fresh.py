@@ -159,7 +159,7 @@ def test_pipeline_hands_over_the_samples_and_the_fresh_mask():
     g = torch.Generator().manual_seed(0)
     cam0 = still(0)
     unshaded = 0
-    for f in range(14):
+    for _ in range(14):
         cam = cam0.with_jitter(by_hand.next_jitter())
         gb = scene.render(cam, 0.0, prev=(cam0, 0.0))
         mask = pipe.begin(gb, cam)

@@ -115,8 +115,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
            the offsets multiples of 0.25, so z - cell and the cell's offset from the pixel are exact and the
            same at every pixel: the tent weight is one number and the entries a run, unless the run leaves
            the clamp's range (then the general loop) */
-        int moved = 0;
-        for (int i = 0; i < n; ++i) moved |= (dx[i] != 0) | (dy[i] != 0);
+        int moved = 0; /* a moving chunk stops at its first displacement (a still one reads them all) */
+        for (int i = 0; i < n && !moved; ++i) moved = (dx[i] != 0) | (dy[i] != 0);
         run[k] = -1;
         if (!moved) {
             const T_ zx = ((cxs[0] + tx) + dx[0]) - ox, zy = ((cys[0] + ty) + dy[0]) - oy;
