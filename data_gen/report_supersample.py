@@ -19,7 +19,6 @@ import math
 import time
 
 import numpy as np
-import torch
 
 from tctorch.core.frame import FrameStream
 from tctorch.techniques.supersample import AmortizedSupersampler
@@ -29,18 +28,12 @@ from tctorch.utils.shading import ExpensiveShader
 
 from .report_context import ReportContext
 from .report_registry import SectionOutput, register_section
+from .report_sections import _rgb, _side_by_side
 
 OCTAVES = 6  # fbm octaves of the shader: fine texture to alias, at a cost the section can pay per sample
 REFERENCE_GRID = 4  # the reference: the shader at 4 x 4 regular sub-pixel positions, averaged
 WARMUP = 4  # frames before scoring: one cycle of the supersampler's four quadrants
-GAMMA = 2.2  # display encoding of linear images
-SEPARATOR_PX = 2  # white gap between side-by-side panels
 METHODS = ("one sample per pixel", "clipped TAA", "amortized supersampling")
-
-
-def _rgb(image: torch.Tensor) -> np.ndarray:
-    x = image[0].detach().float().clamp(0.0, 1.0) ** (1.0 / GAMMA)
-    return x.permute(1, 2, 0).numpy()
 
 
 def _grid(n: int) -> list[tuple[float, float]]:
@@ -104,12 +97,8 @@ def section(ctx: ReportContext) -> SectionOutput:
               "", "Image (last frame): the reference, one sample per pixel, clipped TAA, amortized supersampling."]
     ref, outs = last
     panels = [_rgb(ref)] + [_rgb(outs[m]) for m in METHODS]
-    gap = np.ones((panels[0].shape[0], SEPARATOR_PX, 3))
-    joined = [panels[0]]
-    for p in panels[1:]:
-        joined += [gap, p]
     ctx.cache["report_supersample"] = rmse
-    return SectionOutput("\n".join(lines), images={"supersample.png": np.concatenate(joined, 1)})
+    return SectionOutput("\n".join(lines), images={"supersample.png": _side_by_side(*panels)})
 
 
 __all__ = ["section"]

@@ -15,7 +15,6 @@ import time
 from functools import partial
 
 import numpy as np
-import torch
 
 from tctorch.core.frame import FrameStream
 from tctorch.core.reproject import ReprojectSettings
@@ -31,17 +30,11 @@ from tctorch.utils.shading import ExpensiveShader
 
 from .report_context import ReportContext
 from .report_registry import SectionOutput, register_section
+from .report_sections import _rgb, _side_by_side
 
 FACTORS = (4, 2)  # the first that divides the demo's image size is used
 OCTAVES = 4  # fbm octaves of the shader (fewer than its default: the section shades every frame twice)
-GAMMA = 2.2  # display encoding of linear images
-SEPARATOR_PX = 2  # white gap between side-by-side panels
 LOW_LAYERS = ("hit", "depth", "normal", "object_id", "albedo", "object_coordinates", "position")
-
-
-def _rgb(image: torch.Tensor) -> np.ndarray:
-    x = image[0].detach().float().clamp(0.0, 1.0) ** (1.0 / GAMMA)
-    return x.permute(1, 2, 0).numpy()
 
 
 def _psnr(se: float, n: int) -> float:
@@ -110,12 +103,8 @@ def section(ctx: ReportContext) -> SectionOutput:
               "", "Image (last frame): full-resolution shading, bilinear, joint bilateral, spatio-temporal."]
     ref, outs = last
     panels = [_rgb(ref)] + [_rgb(outs[m]) for m in methods]
-    gap = np.ones((panels[0].shape[0], SEPARATOR_PX, 3))
-    joined = [panels[0]]
-    for p in panels[1:]:
-        joined += [gap, p]
     ctx.cache["report_upsample"] = {m: _psnr(se[m][0], se[m][1]) for m in methods}
-    return SectionOutput("\n".join(lines), images={"upsample.png": np.concatenate(joined, 1)})
+    return SectionOutput("\n".join(lines), images={"upsample.png": _side_by_side(*panels)})
 
 
 __all__ = ["section"]

@@ -151,6 +151,19 @@ def _state(dtype, seed, b=2, c=3, h=13, w=11, d=3):
     return ss, allowed, free
 
 
+def _torch_and_compiled(ss, targets, buffers, ch, allowed, free):
+    """``ss._reconstruct`` by the torch path, then compiled: ``((fields, valid), (fields, valid))``, copies."""
+    res = []
+    for on in (False, True):
+        old = kernels.set_enabled(on)
+        try:
+            out, valid = ss._reconstruct(targets, buffers, ch, allowed, free)
+        finally:
+            kernels.set_enabled(old)
+        res.append((out.clone(), valid.clone()))
+    return res
+
+
 RECONSTRUCTIONS = [([2], [0, 1, 2, 3], True, False),  # the update's: all fields, all buffers
                    ([0, 1, 3], [0, 1, 3], False, True),  # the output's: values, the other buffers, free
                    ([1, 3], [3, 1], False, False),  # K = 2, buffers out of order
@@ -173,15 +186,7 @@ def test_reconstruct_compiled_is_the_torch_path(isa, dtype, monkeypatch):
         for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
             ch = 2 * c + 1 if all_fields else c
             fr = free if with_free else None
-            res = []
-            for on in (False, True):
-                old = kernels.set_enabled(on)
-                try:
-                    out, valid = ss._reconstruct(targets, buffers, ch, allowed, fr)
-                finally:
-                    kernels.set_enabled(old)
-                res.append((out.clone(), valid.clone()))
-            (ro, rv), (go, gv) = res
+            (ro, rv), (go, gv) = _torch_and_compiled(ss, targets, buffers, ch, allowed, fr)
             assert go.shape == (ch, ss.shape[0], len(targets)) + ss.shape[2:]
             assert torch.equal(rv, gv) and torch.equal(ro, go)
             assert 0 < int(gv.sum()) < gv.numel()  # some hit, some miss
@@ -204,15 +209,7 @@ def test_reconstruct_field_groups_are_the_torch_path(isa, dtype, bc, monkeypatch
         ss, allowed, free = _state(dtype, seed, b=b, c=c, h=7, w=37, d=d)
         for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
             ch = 2 * c + 1 if all_fields else c
-            res = []
-            for on in (False, True):
-                old = kernels.set_enabled(on)
-                try:
-                    out, valid = ss._reconstruct(targets, buffers, ch, allowed, free if with_free else None)
-                finally:
-                    kernels.set_enabled(old)
-                res.append((out.clone(), valid.clone()))
-            (ro, rv), (go, gv) = res
+            (ro, rv), (go, gv) = _torch_and_compiled(ss, targets, buffers, ch, allowed, free if with_free else None)
             assert torch.equal(rv, gv) and torch.equal(ro, go)
             assert 0 < int(gv.sum()) < gv.numel()
             n += 1
@@ -248,15 +245,7 @@ def test_still_chunks_are_the_torch_path(isa, dtype, monkeypatch):
                     ss._disp[:, :, :, 1, :512] = 0.0  # row 1: its first chunk still, the rest moving
             for targets, buffers, all_fields, with_free in RECONSTRUCTIONS:
                 ch = 2 * ss.shape[1] + 1 if all_fields else ss.shape[1]
-                res = []
-                for on in (False, True):
-                    old = kernels.set_enabled(on)
-                    try:
-                        out, valid = ss._reconstruct(targets, buffers, ch, allowed, free if with_free else None)
-                    finally:
-                        kernels.set_enabled(old)
-                    res.append((out.clone(), valid.clone()))
-                (ro, rv), (go, gv) = res
+                (ro, rv), (go, gv) = _torch_and_compiled(ss, targets, buffers, ch, allowed, free if with_free else None)
                 assert torch.equal(rv, gv) and torch.equal(ro, go), (seed, case, targets, buffers)
                 hits += int(gv.sum())
                 total += gv.numel()
