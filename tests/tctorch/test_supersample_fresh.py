@@ -72,7 +72,7 @@ def test_fresh_everywhere_is_the_plain_update(compiled):
         assert torch.equal(a, b)
 
 
-def test_compiled_equals_torch_with_a_fresh_mask():
+def test_compiled_equals_torch_with_a_fresh_mask(isa):
     fr = frames(moving, 8, seed=1)
     a, abuf = run(fr, True, compiled=True)
     b, bbuf = run(fr, True, compiled=False)
