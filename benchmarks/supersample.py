@@ -399,7 +399,8 @@ def main(argv=None):
     result, images = run(args)
     result["config"]["shader"] = args.shader
     name = (("supersample_quick" if args.quick else "supersample")
-            + ("" if args.shader == "checker" else "_" + args.shader))
+            + ("" if args.shader == "checker" else "_" + args.shader)
+            + ("" if (args.width, args.height) == d[:2] else f"_{args.width}x{args.height}"))
     write_result(name, result)
     plot(result, images, figure_path(name))
     print(result["summary"])
