@@ -781,6 +781,7 @@ class PixelCorrectSettings:
     settle_distance: float = DEFAULT_SETTLE_DISTANCE  # texels: a kept sample nearer than this settles its pixel
     #                                                   (rule a; 0: off)
     settle_frames: int = DEFAULT_SETTLE_FRAMES  # a pixel whose last this many tests agreed settles (0: never)
+    settle_jitter: bool = True  # settled pixels also kept on a still camera whose jitter changed (still taps)
     refresh_fraction: float = DEFAULT_REFRESH_FRACTION  # share of settled pixels re-tested per static frame
 
     def __post_init__(self):
@@ -802,6 +803,7 @@ class PixelCorrectSettings:
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
         check_bool(self.settle, "settle")
+        check_bool(self.settle_jitter, "settle_jitter")
         check_range(self.settle_distance, "settle_distance", 0.0, 0.5)
         check_int(self.settle_frames, "settle_frames", lo=0, hi=SETTLE_FRAMES_MAX)
         check_range(self.refresh_fraction, "refresh_fraction", 0.0, 1.0, lo_open=True)
@@ -846,9 +848,11 @@ class PixelCorrectShadows(TemporalTechnique):
     held still, a pixel's kept sample changes only where a new jittered map's sample lies nearer to
     its map coordinate, and its output only where that flips its test, so most pixels need no test
     at all. A frame *qualifies* when nothing moves: ``frame.scene_static`` is True, the reprojection
-    taps are the identity (the core's static test: camera and every motion still), the G-buffer's
-    ``hit`` and ``position`` equal the previous frame's (a jittered still camera, which the static
-    test allows, sees other receiver points), every map has
+    taps are the identity (the core's static test: camera and every motion still) and the G-buffer's
+    ``hit`` and ``position`` equal the previous frame's, or, with ``settle_jitter`` (default) and rule a
+    off, the taps are a still pair's (a still camera whose jitter changed: other receiver points of each
+    pixel, which a settled pixel's agreeing tests at earlier points stand for; a pixel the jitter made
+    hit is tested, one it made background shows 0), every map has
     the previous frame's light view (:meth:`ShadowMap.same_view`; the jitter differs) and the
     history is this view's. On such a frame only the unsettled hit pixels and the periodic refresh
     (:func:`tctorch.core.accumulate.refresh_mask` of ``refresh_fraction``: every pixel once in any
@@ -1168,11 +1172,17 @@ class PixelCorrectShadows(TemporalTechnique):
         if prev_maps is None or len(prev_maps) != len(maps) or not all(a.same_view(b) for a, b in zip(prev_maps, maps)):
             return False
         taps = frame.taps(self.settings.reproject)
-        if not (bool(taps.identity) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size)
+        if not (bool(taps.own_pixel) and tuple(self.sample.shape[-2:]) == tuple(taps.source_size)
                 and tuple(self.shadow.shape) == (*frame.shape[:1], 1, *frame.shape[1:])):
             return False
-        # the core's static test ignores the camera's sub-pixel jitter: a jittered still camera sees other
-        # receiver points, whose kept outputs would be another point's
+        if taps.still:
+            # a still camera whose jitter changed sees other receiver points of each pixel: a settled pixel (its
+            # last settle_frames tests, at other points of the pixel, agreed, and no edge of the output is near)
+            # keeps its output for them too (settle_jitter); the distance rule measures from a receiver that
+            # moved, so it must be off
+            return self.settings.settle_jitter and float(self.settings.settle_distance) == 0.0
+        # identity taps (no jitter change): the receivers are the previous frame's, unless the static test was
+        # fooled (a still motion recording a surface that changed)
         gb, pg = frame.gbuffer, previous.gbuffer
         return pg.position is not None and _equal(gb.hit, pg.hit) and _equal(gb.position, pg.position)
 
@@ -1216,6 +1226,11 @@ class PixelCorrectShadows(TemporalTechnique):
         taps = frame.taps(s.reproject)
         native = self.shadow.dtype in (torch.float32, torch.float64) and \
             kernels.usable(self.shadow, self.sample, self.distance) and not self.shadow.requires_grad
+        if taps.still:
+            # the jitter moved the silhouettes: a pixel that hits now and missed the history (it showed background)
+            # is tested, and one that turned background shows 0 and stays settled (as background is)
+            self.settled = self.settled & (taps.valid.to(device) | ~hit)
+            self.shadow = torch.where(hit, self.shadow, torch.zeros((), dtype=self.shadow.dtype, device=device))
         if native:
             hit, settled = hit.contiguous(), self.settled.contiguous()
             phase, period = refresh_phase(h, w, s.refresh_fraction, device)

@@ -264,8 +264,10 @@ def _pipeline_run(frames):
     from tctorch.techniques.supersample import AmortizedSupersampler
     from tctorch.techniques.tssao import TemporalSSAO
 
+    # the shadows' settled pixels under a jitter change are a still-taps skip of their own (settle_jitter: tested
+    # below); here every technique must see the same frames on both kinds of taps
     pipe = FramePipeline({"ao": TemporalSSAO(samples=4, max_samples=16, filter_samples=16),
-                          "shadows": PixelCorrectShadows(), "supersample": AmortizedSupersampler()},
+                          "shadows": PixelCorrectShadows(settle_jitter=False), "supersample": AmortizedSupersampler()},
                          cache=ReprojectionCache(accumulate=AccumulateSettings(alpha=0.2, max_length=4.0,
                                                                                moments=True)),
                          converged_error=0.05)
@@ -305,6 +307,48 @@ def test_pipeline_on_still_taps_is_the_pipeline_on_general_taps(_built, native):
         assert rr == sr, f
     assert fast[-1][1].tap_sets == 1 and fast[-1][1].static
     assert fast[-1][1].converged > 0  # the history was kept and converged on this still sequence
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_shadows_keep_settled_pixels_under_a_jitter_change(_built, native):
+    """PixelCorrectShadows held still while the camera's jitter changes (still taps): with ``settle_jitter`` the
+    settled pixels are kept untested from the frame their streaks reach ``settle_frames``, every pixel the jitter
+    made hit is tested, every background pixel shows 0, and the output stays within a few pixels of the run that
+    tests every pixel, and as close to the ray-traced shadow."""
+    from data_gen.raycast import Renderer
+    from data_gen.reference import hard_shadow
+    from data_gen.scenes import get_scene
+    from tctorch.pipeline import FramePipeline
+    from tctorch.techniques.shadows import PixelCorrectShadows
+    from tctorch.techniques.supersample import subpixel_jitter
+
+    n = 14
+    frames = _embree_frames("static", n, 64, 48, [subpixel_jitter(f, 1.0) for f in range(n)])
+    old = set_native(native)
+    try:
+        pipes = {on: FramePipeline({"shadows": PixelCorrectShadows(settle_jitter=on)}) for on in (True, False)}
+        outs, reused = {True: [], False: []}, []
+        for f, (gb, cam, smap) in enumerate(frames):
+            for on, pipe in pipes.items():
+                pipe.begin(gb, cam)
+                outs[on].append(pipe.finish(None, {"shadows": (smap,)})["shadows"].clone())
+            sh = pipes[True].techniques["shadows"]
+            reused.append(sh.reused)
+            if f and sh.tested is not None:
+                prev_hit = frames[f - 1][0].hit
+                assert bool(sh.tested[gb.hit & ~prev_hit].all())  # what the jitter uncovered is tested
+            assert bool((outs[True][-1][~gb.hit] == 0).all())
+    finally:
+        set_native(old)
+    assert all(r == 0 for r in reused[:8]) and reused[-1] > 0.5 * int(frames[-1][0].hit.sum())
+    assert pipes[False].techniques["shadows"].reused == 0
+    gb = frames[-1][0]
+    differ = (outs[True][-1] != outs[False][-1]) & gb.hit
+    assert int(differ.sum()) <= 0.01 * int(gb.hit.sum())
+    scene = get_scene("static")
+    truth = hard_shadow(Renderer(scene, threads=1), gb, scene.lights[0], scene.time(0))
+    err = {on: float((outs[on][-1] - truth).abs()[gb.hit].mean()) for on in (True, False)}
+    assert err[True] <= err[False] + 0.005, err
 
 
 # -------------------------------------------------------------------------------------- properties
