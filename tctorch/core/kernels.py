@@ -919,7 +919,9 @@ def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, all
     (B, T, H, W) bool.
 
     ``fields`` (F, B, 4, H + 2, W + 2) the buffers' planes, of which the first ``channels`` fields are
-    read, ``codes`` (B, 4, H + 2, W + 2) the id-code plane; ``centres`` (2, H, W) the pixel centres;
+    read, ``codes`` (B, 4, H + 2, W + 2) the id-code plane; ``centres`` (2, H, W) the pixel centres (x + 0.5,
+    y + 0.5, as :func:`~tctorch.core.camera.pixel_grid` makes them: a chunk whose displacements are all 0 relies
+    on it);
     ``disp`` (B, 4, 2, H, W) the displacements, pixels; ``reach`` and ``free`` (B, 4, 1, H, W) bool
     (``free`` None: none); ``allowed`` (B, D, H, W) the allowed id codes; ``targets`` (T, 2) and
     ``offsets`` (K, 2) the sub-pixel offsets (pixels) of the targets and of the K <= 4 buffers

@@ -74,7 +74,8 @@ chains (:func:`tctorch.core.kernels.ss_repair`), the allowed codes
 expression, whose square root is not always the correctly rounded one) and the output
 (:func:`tctorch.core.kernels.ss_output`); they follow the torch code operation by operation and give
 its bits (its channel means are sums in channel order, :func:`_channel_mean`: ``Tensor.mean`` changes
-its order with C). The torch path
+its order with C), but for the sign of a zero sum where the reconstruction of a still view skips the buffers
+of tent weight 0 (the same values). The torch path
 stays the reference and the fallback (other devices, gradients, ``kernels.set_enabled(False)``,
 ``TCTORCH_NATIVE=0``): its reconstructions run in row bands over work tensors kept by the instance (with the chain's,
 ~40 floats per pixel at C = 3), read only the fields they need (the output only the values of

@@ -201,7 +201,7 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
 /* The reconstruction of targets tgt (T, 2) from the K <= 4 buffers buf (K) (offsets off (K, 2)) over the
    rows [r0, r1) of the B H image rows: fields (NC fields, each a (B, 4, H + 2, W + 2) plane, fstride
    elements apart, fewer than 2^31 entries per plane) and codes (one such plane); centres (2, H, W) the
-   pixel centres; disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
+   pixel centres x + 0.5, y + 0.5 (SUF(ss_chunk)'s still chunks rely on it); disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
    (B, D, H, W); out (NC, B, T, H, W); valid (B, T, H, W) uint8. A chunk of a row is done buffer by
    buffer (the id codes read in a loop of their own, tested in loops that vectorize), then the fields in
    groups of up to SS_GROUP (SUF(ss_fields)): a group's loop reads K neighbourhoods of entries of its few
