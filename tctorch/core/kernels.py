@@ -156,10 +156,10 @@ def _signatures() -> dict:
         sig["ss_chain_taps_" + suf] = ([ap, ap, i32] + [dbl] * 5 + [vp] * 4 + [dbl] + [vp] * 4 + [i64, i64], None)
         sig["ss_output_" + suf] = ([i64] * 4 + [vp] * 3 + [i64, vp, i64, i64], None)
         sig["ss_repair_" + suf] = ([i64] * 3 + [vp] * 4 + [dbl, vp, vp, i64, i64], None)
-        sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 9 + [dbl, dbl, vp, vp, i64, i64], None)
+        sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 10 + [dbl, dbl, vp, vp, i64, i64], None)
         sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
-        sig["ss_residual_" + suf] = ([i64] * 4 + [vp, vp, i64, vp, vp, i64, i64], None)
-        sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 5 + [i64, i32] + [dbl] * 5 + [i32, dbl, vp]
+        sig["ss_residual_" + suf] = ([i64] * 4 + [vp, vp, i64, vp, vp, vp, i64, i64], None)
+        sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 6 + [i64, i32] + [dbl] * 5 + [i32, dbl, vp]
                                    + [i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
@@ -913,7 +913,7 @@ def lod_combine(sample, coords, noise, tile, texels_per_unit: float, ids, prev_d
 
 
 def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, allowed, targets, offsets, buffers,
-                   min_weight: float, unwritten: float, out, valid) -> None:
+                   min_weight: float, unwritten: float, out, valid, still=None) -> None:
     """The tent reconstruction of ``tctorch.techniques.supersample.AmortizedSupersampler._reconstruct``
     (``ss_reconstruct`` in csrc/supersample_body.h): fill ``out`` (channels, B, T, H, W) and ``valid``
     (B, T, H, W) bool.
@@ -925,7 +925,9 @@ def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, all
     ``disp`` (B, 4, 2, H, W) the displacements, pixels; ``reach`` and ``free`` (B, 4, 1, H, W) bool
     (``free`` None: none); ``allowed`` (B, D, H, W) the allowed id codes; ``targets`` (T, 2) and
     ``offsets`` (K, 2) the sub-pixel offsets (pixels) of the targets and of the K <= 4 buffers
-    ``buffers`` (K,) int64. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    ``buffers`` (K,) int64; ``still`` None or (4,) bool, True for the buffers whose displacements the caller
+    knows to be all 0 (not scanned: a wrong True gives wrong results). Floats of one float32 / float64 dtype,
+    every tensor contiguous on the CPU."""
     _, b, _, ph, pw = fields.shape
     h, w = ph - 2, pw - 2
     t, k, d = targets.shape[0], buffers.shape[0], allowed.shape[1]
@@ -933,7 +935,8 @@ def ss_reconstruct(fields, channels: int, codes, centres, disp, reach, free, all
     _run(_LIBRARY.function("ss_reconstruct_" + _suffix(fields.dtype)), b * h, b, h, w, t, k, int(channels), d,
          address(fields), fields[0].numel(), address(codes), address(centres), address(disp),
          address(reach.view(torch.uint8)), fp, address(allowed), address(targets), address(offsets), address(buffers),
-         float(min_weight), float(unwritten), address(out), address(valid.view(torch.uint8)))
+         None if still is None else address(still.view(torch.uint8)), float(min_weight), float(unwritten),
+         address(out), address(valid.view(torch.uint8)))
 
 
 def ss_chain(taps, taps_b, coords, jitter, limits, edge: float, disp, reach, motion, hit, chain_min: float,
@@ -1008,7 +1011,7 @@ def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
 
 
 def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev, alpha: float, max_length: float,
-              blur: float | None, planes, residual) -> None:
+              blur: float | None, planes, residual, fresh=None) -> None:
     """The update of the current buffer ``k`` of ``tctorch.techniques.supersample.AmortizedSupersampler``
     (``ss_residual`` and ``ss_update`` in csrc/supersample_body.h): its signal bound (``_signal_alpha``)
     and ``tctorch.core.accumulate.accumulate`` with second moments, written into buffer ``k``'s entries.
@@ -1019,18 +1022,21 @@ def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev
     tolerance on the fine grid, px^2, None: off); ``signal`` = ``(tolerance, sigma, radius,
     min_samples)`` of the signal bound (None: off, the minimum alpha is ``alpha``); ``max_length`` the
     history cap; ``planes`` (2C + 2, B, 4, H + 2, W + 2) the buffers' fields (C means, C second moments,
-    the length, the id code), written at buffer ``k``'s entries; ``residual`` (B, 1, H, W) a work tensor.
-    Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
+    the length, the id code), written at buffer ``k``'s entries; ``residual`` (B, 1, H, W) a work tensor;
+    ``fresh`` (B, 1, H, W) bool (None: every pixel): where ``valid`` and not ``fresh`` the entry keeps the
+    reconstruction (``hist``'s fields, alpha 0) and the residual is 0, as if the sample there were ``hist``'s
+    mean. Floats of one float32 / float64 dtype, every tensor contiguous on the CPU."""
     b, c, h, w = sample.shape
     fn = _suffix(sample.dtype)
     fstride = b * h * w
     v = address(valid.view(torch.uint8))
+    f = None if fresh is None else address(fresh.view(torch.uint8))
     tol, sigma, radius, min_samples = (0.0, 0.0, 0, 0.0) if signal is None else signal
     if signal is not None:
         _run(_LIBRARY.function("ss_residual_" + fn), b * h, b, c, h, w, address(sample), address(hist), fstride, v,
-             address(residual))
+             f, address(residual))
     _run(_LIBRARY.function("ss_update_" + fn), b * h, b, c, h, w, int(radius), address(sample), address(hist),
-         fstride, v, address(residual), address(sdev), address(ids), address(disp), int(k), int(signal is not None),
+         fstride, v, f, address(residual), address(sdev), address(ids), address(disp), int(k), int(signal is not None),
          float(tol), float(sigma), float(min_samples), float(alpha), float(max_length), int(blur is not None),
          0.0 if blur is None else float(blur), address(planes))
 

@@ -441,6 +441,11 @@ class AmortizedSupersampler(TemporalTechnique):
             self._planes[-1] = UNWRITTEN
             self._disp.zero_()
             self._reach.zero_()
+        # per buffer: its displacements are all +0 (zeroed here or by its update, not chained since): the compiled
+        # reconstruction then skips their scan for motion (a still view's chunks are read as runs). The flags hold
+        # for the tensor and version of _disp marked with them (_still_buffers): any other write voids them
+        self._zero_disp = torch.ones(4, dtype=torch.bool)
+        self._disp_mark = (self._disp, self._disp._version) if self._planes is not None else (None, -1)
         self._intact: torch.Tensor | None = None
         self._ids_int: list = []  # see _int_ids
         self._prev_jitter: torch.Tensor | None = None
@@ -594,13 +599,15 @@ class AmortizedSupersampler(TemporalTechnique):
         entry[:, 2 * c + 1:] = ids
 
     def _update_compiled(self, sample: torch.Tensor, fields: torch.Tensor, valid: torch.Tensor, ids: torch.Tensor,
-                         k: int) -> None:
+                         k: int, fresh: torch.Tensor | None = None) -> None:
         """The signal bound (:meth:`_signal_alpha`) and :func:`tctorch.core.accumulate.accumulate` of buffer
         ``k``'s update in two compiled passes (:func:`tctorch.core.kernels.ss_update`), written into its
         entries with the samples' id codes: the values of the torch path, bit for bit.
 
         ``sample`` ``(B, C, H, W)``; ``fields`` ``(2C + 1, B, 1, H, W)`` and ``valid`` ``(B, 1, H, W)`` bool the
-        reconstruction at the samples (:meth:`_reconstruct`); ``ids`` ``(B, 1, H, W)`` the samples' id codes.
+        reconstruction at the samples (:meth:`_reconstruct`); ``ids`` ``(B, 1, H, W)`` the samples' id codes;
+        ``fresh`` ``(B, 1, H, W)`` bool or None (:meth:`update`): the valid pixels that are not fresh keep the
+        reconstruction, with a residual of 0, as the torch path's two ``torch.where`` do.
         """
         b, _, h, w = self.shape
         st, acc = self.settings, self._acc_settings
@@ -617,7 +624,8 @@ class AmortizedSupersampler(TemporalTechnique):
                                         (var, out))
         residual = self._scratch("residual", (b, 1, h, w), self.dtype)
         kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
-                          acc.max_length, acc.blur_tolerance, self._planes, residual)
+                          acc.max_length, acc.blur_tolerance, self._planes, residual,
+                          None if fresh is None else fresh.contiguous())
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
@@ -901,6 +909,12 @@ class AmortizedSupersampler(TemporalTechnique):
         planes indexable with int32."""
         return kernels.size_ok(self._planes[0].numel()) and kernels.usable(self._planes, self._disp, *tensors)
 
+    def _still_buffers(self) -> torch.Tensor | None:
+        """``(4,)`` bool, True for the buffers whose displacements are all +0, or None where ``_disp`` is not the
+        tensor, or not at the version, that the flags were set for (a chain step, any other write)."""
+        tensor, version = self._disp_mark
+        return self._zero_disp if tensor is not None and tensor is self._disp and tensor._version == version else None
+
     def _reconstruct(self, targets: list[int], buffers: list[int], channels: int,
                      allowed: torch.Tensor, free: torch.Tensor | None = None, new_valid: bool = False):
         """Tent reconstruction at the sub-pixel positions ``targets`` (T of them) from ``buffers`` (K of them).
@@ -932,7 +946,7 @@ class AmortizedSupersampler(TemporalTechnique):
                                    None if free is None else free.contiguous(), allowed.contiguous(),
                                    self._offsets[targets].contiguous(),
                                    self._offsets[buffers].contiguous(), torch.tensor(buffers, dtype=torch.int64),
-                                   MIN_TENT_WEIGHT, UNWRITTEN, out, valid)
+                                   MIN_TENT_WEIGHT, UNWRITTEN, out, valid, self._still_buffers())
             return out, valid
         pw = w + 2
         # flat index of entry (buffer k, row y, column x) of batch element i in the (B, 4, H+2, W+2) planes
@@ -1061,30 +1075,35 @@ class AmortizedSupersampler(TemporalTechnique):
             check_taps_inputs(g, self._frame_layers(previous)[0], self.settings.reproject)
             self._intact = self._reach & g.hit[:, None]
         elif previous is not None:
+            self._zero_disp.zero_()
             self._chain(g, ids, jitter, previous)
         # a silhouette's quadrant mixes objects: the entries of any object among the 3x3 current
         # samples may be blended (other objects' are left out, as a disocclusion would be)
         allowed = self._allowed_codes(ids, g.motion.to(self.dtype))
         fields, valid = self._reconstruct([k], list(range(4)), 2 * c + 1, allowed, new_valid=True)  # last_valid
-        kept = None
-        if fresh is not None:
-            kept = valid & ~fresh.to(self.device)  # a repeated estimate over a reconstruction: no new sample there
-            if bool(kept.any()):
+        fresh = None if fresh is None else fresh.to(self.device)
+        # the current buffer now holds this frame's samples, where they were taken
+        if self._compiled(sample, ids, valid, fields):
+            self._update_compiled(sample, fields, valid, ids, k, fresh)  # the lines below inside its passes
+        else:
+            kept = None if fresh is None else valid & ~fresh  # a repeated estimate over a reconstruction
+            if kept is not None and bool(kept.any()):
                 # the reconstruction's mean as the sample: a residual of 0 there, so the signal bound of the
                 # fresh neighbours does not see the repeated estimate's difference to the quadrant
                 sample = torch.where(kept, fields[:c, :, 0].transpose(0, 1), sample)
             else:
                 kept = None
-        # the current buffer now holds this frame's samples, where they were taken
-        if self._compiled(sample, ids, valid, fields):
-            self._update_compiled(sample, fields, valid, ids, k)
-        else:
             self._update_torch(sample, fields, valid, ids, k)
-        if kept is not None:  # alpha 0 there: the reconstruction's values, moments and length, as they were
-            entry = self._buf[:2 * c + 1, :, k]  # (2C+1, B, H, W) view
-            entry.copy_(torch.where(kept[:, 0], fields[:, :, 0], entry))
+            if kept is not None:  # alpha 0 there: the reconstruction's values, moments and length, as they were
+                entry = self._buf[:2 * c + 1, :, k]  # (2C+1, B, H, W) view
+                entry.copy_(torch.where(kept[:, 0], fields[:, :, 0], entry))
         mean = self._buf[:c, :, k].transpose(0, 1)  # (B, C, H, W) view: the updated entries
+        marked = self._still_buffers() is not None
         self._disp[:, k].zero_()
+        if not marked:
+            self._zero_disp.zero_()
+        self._zero_disp[k] = True
+        self._disp_mark = (self._disp, self._disp._version)
         self._reach[:, k] = True
         others = [j for j in range(4) if j != k]
         # the output reads any object's entries only through chains that followed the pixel's own

@@ -134,6 +134,30 @@ def test_held_still_unfresh_frames_change_nothing():
     assert float((plain[12] - plain[8]).abs().max()) > 1e-3
 
 
+def test_still_buffer_flags_follow_the_displacements():
+    """The compiled reconstruction skips the motion scan of the buffers flagged still (every displacement +0):
+    the flags are set by a still view's updates, and voided by a chain step or any other write to the
+    displacements, so that a still view then a moving one give the torch path's bits frame by frame."""
+    if not kernels.available():
+        pytest.skip("the compiled kernels are not built")
+    fr = frames(still, 7, seed=4, speed=0.0) + frames(moving, 12, seed=5)[7:]
+    flags = []
+    outs, _ = run(fr, True, capture=lambda ss, t: flags.append(None if ss._still_buffers() is None
+                                                                 else ss._still_buffers().tolist()))
+    want, _ = run(fr, True, compiled=False)
+    for t, (a, b) in enumerate(zip(outs, want)):
+        assert torch.equal(a, b), t
+    assert flags[6] == [True] * 4  # held still: every buffer updated (zeroed) since the first frame
+    assert flags[8] is not None and sum(flags[8]) == 1  # a chain step voids all but the buffer updated after it
+    ss = AmortizedSupersampler()
+    stream = FrameStream()
+    for gb, c, s, f in fr[:6]:
+        ss.update(stream.next(gb, c), s, f)
+    assert ss._still_buffers() is not None
+    ss._disp[0, 1, 0, 3, 4] = 0.75  # any other write: no flag holds
+    assert ss._still_buffers() is None
+
+
 def test_fresh_bad_input():
     (gb, c, s, fresh), = frames(moving, 1)
     ss = AmortizedSupersampler()

@@ -93,7 +93,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
     int32_t planestep, T_ tx, T_ ty, T_ lox, T_ hix, T_ hiy, T_ min_w, T_ unwritten, int64_t NC, int64_t fstride,
     int64_t ostride, const T_* restrict fields, const T_* restrict codes, const T_* restrict centres,
     const T_* restrict disp, const uint8_t* restrict reach, const uint8_t* restrict free_,
-    const T_* restrict allowed, const T_* restrict off, const int64_t* restrict buf, T_* restrict out,
+    const T_* restrict allowed, const T_* restrict off, const int64_t* restrict buf,
+    const uint8_t* restrict still, T_* restrict out,
     uint8_t* restrict valid, int32_t (*restrict e)[SS_CHUNK], T_ (*restrict wk)[SS_CHUNK], T_* restrict div,
     T_* restrict hitf, T_* restrict res) {
     const T_ half = (T_)0.5, one = (T_)1;
@@ -116,7 +117,8 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
            same at every pixel: the tent weight is one number and the entries a run, unless the run leaves
            the clamp's range (then the general loop) */
         int moved = 0; /* a moving chunk stops at its first displacement (a still one reads them all) */
-        for (int i = 0; i < n && !moved; ++i) moved = (dx[i] != 0) | (dy[i] != 0);
+        if (!(still && still[bk]))
+            for (int i = 0; i < n && !moved; ++i) moved = (dx[i] != 0) | (dy[i] != 0);
         run[k] = -1;
         if (!moved) {
             const T_ zx = ((cxs[0] + tx) + dx[0]) - ox, zy = ((cys[0] + ty) + dy[0]) - oy;
@@ -201,7 +203,9 @@ static inline __attribute__((always_inline)) void SUF(ss_chunk)(
 /* The reconstruction of targets tgt (T, 2) from the K <= 4 buffers buf (K) (offsets off (K, 2)) over the
    rows [r0, r1) of the B H image rows: fields (NC fields, each a (B, 4, H + 2, W + 2) plane, fstride
    elements apart, fewer than 2^31 entries per plane) and codes (one such plane); centres (2, H, W) the
-   pixel centres x + 0.5, y + 0.5 (SUF(ss_chunk)'s still chunks rely on it); disp (B, 4, 2, H, W); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
+   pixel centres x + 0.5, y + 0.5 (SUF(ss_chunk)'s still chunks rely on it); disp (B, 4, 2, H, W); still (4)
+   uint8 or NULL: still[j] promises that buffer j's displacements are all 0 (its chunks are not scanned for
+   motion); reach, free_ (B, 4, H, W) uint8 (free_ NULL: none); allowed
    (B, D, H, W); out (NC, B, T, H, W); valid (B, T, H, W) uint8. A chunk of a row is done buffer by
    buffer (the id codes read in a loop of their own, tested in loops that vectorize), then the fields in
    groups of up to SS_GROUP (SUF(ss_fields)): a group's loop reads K neighbourhoods of entries of its few
@@ -210,7 +214,8 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
                          const T_* restrict fields, int64_t fstride, const T_* restrict codes,
                          const T_* restrict centres, const T_* restrict disp, const uint8_t* restrict reach,
                          const uint8_t* restrict free_, const T_* restrict allowed, const T_* restrict tgt,
-                         const T_* restrict off, const int64_t* restrict buf, double min_w_d, double unwritten_d,
+                         const T_* restrict off, const int64_t* restrict buf, const uint8_t* restrict still,
+                         double min_w_d, double unwritten_d,
                          T_* restrict out, uint8_t* restrict valid, int64_t r0, int64_t r1) {
     const int64_t HW = H * W;
     const int32_t pw = (int32_t)(W + 2), planestep = (int32_t)((H + 2) * (W + 2));
@@ -230,7 +235,7 @@ void SUF(ss_reconstruct)(int64_t B, int64_t H, int64_t W, int64_t T, int64_t K, 
 #define SS_CHUNK_CALL(k_, one_)                                                                                 \
     SUF(ss_chunk)(k_, one_, n, b, p0, HW, D, pw, base0, planestep, tgt[2 * t], tgt[2 * t + 1], lox, hix, hiy,  \
                   min_w, unwritten, NC, fstride, ostride, fields, codes, centres, disp, reach, free_, allowed, \
-                  off, buf, out + o, valid + o, e, wk, div, hitf, res)
+                  off, buf, still, out + o, valid + o, e, wk, div, hitf, res)
 #define SS_CHUNK_K(k_) (D == 1 ? SS_CHUNK_CALL(k_, 1) : SS_CHUNK_CALL(k_, 0))
                 switch (K) {
                     case 4: SS_CHUNK_K(4); break;
@@ -557,10 +562,12 @@ void SUF(ss_repair)(int64_t B, int64_t H, int64_t W, const uint8_t* restrict len
 
 /* The residual of the signal bound at rows [r0, r1) of the B H rows: res[b, y, x] = valid ? ((s_0 - h_0)
    + (s_1 - h_1) + ...) / C : 0, with sample (B, C, H, W), the history mean the first C fields of hist
-   (each (B, H, W), fstride elements apart), valid (B, H, W) uint8; res (B, H, W). */
+   (each (B, H, W), fstride elements apart), valid (B, H, W) uint8; res (B, H, W). fresh (B, H, W) uint8
+   (NULL: every pixel): a valid pixel that is not fresh is kept (its sample is taken to be the history mean,
+   so every term is +0): res = +0 there, the bits of the torch path's sum of (h_c - h_c). */
 void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* restrict sample,
-                      const T_* restrict hist, int64_t fstride, const uint8_t* restrict valid, T_* restrict res,
-                      int64_t r0, int64_t r1) {
+                      const T_* restrict hist, int64_t fstride, const uint8_t* restrict valid,
+                      const uint8_t* restrict fresh, T_* restrict res, int64_t r0, int64_t r1) {
     const int64_t HW = H * W;
     const T_ nc = (T_)C, zero = 0;
     (void)B;
@@ -581,7 +588,11 @@ void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* rest
                 o[x] = o[x] + (s - (v[x] ? hc[x] : s));
             }
         }
-        for (int64_t x = 0; x < W; ++x) o[x] = v[x] ? o[x] / nc : zero;
+        if (fresh) {
+            const uint8_t* restrict f = fresh + b * HW + p0;
+            for (int64_t x = 0; x < W; ++x) o[x] = v[x] & f[x] ? o[x] / nc : zero;
+        } else
+            for (int64_t x = 0; x < W; ++x) o[x] = v[x] ? o[x] / nc : zero;
     }
 }
 
@@ -599,14 +610,16 @@ void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* rest
      a = valid ? a : 1;  mean_c = lerp(valid ? h_c : s_c, s_c, a),  m2_c = lerp(valid ? m2_c : s_c^2, s_c^2, a)
    written into buffer k's entries of planes (2C + 2 fields, each (B, 4, H + 2, W + 2), the last the id
    code, which gets ids (B, H, W)). disp (B, 4, 2, H, W); res (B, H, W) from ss_residual over all rows.
+   fresh (B, H, W) uint8 (NULL: every pixel): a valid pixel that is not fresh is kept: its entry gets the
+   reconstruction's means, second moments and length as they are (alpha 0), its id code as any other.
    A chunk of a row is done step by step over arrays, so that each step's loop vectorizes. The box sum
    adds the window's pixels inside the image in row-major order from 0, as avg_pool2d does; its loop
    per window offset runs over the chunk's pixels whose neighbour there is inside the image (a sum
    that starts at +0 never becomes -0, so skipping a term and adding +0 are the same). */
 void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const T_* restrict sample,
                     const T_* restrict hist, int64_t fstride, const uint8_t* restrict valid,
-                    const T_* restrict res, const T_* restrict sdev, const T_* restrict ids, const T_* restrict disp,
-                    int64_t k,
+                    const uint8_t* restrict fresh, const T_* restrict res, const T_* restrict sdev,
+                    const T_* restrict ids, const T_* restrict disp, int64_t k,
                     int32_t signal, double tau_d, double sigma_d, double min_samples_d, double alpha_d,
                     double max_length_d, int32_t blur, double tau_b_d, T_* restrict planes, int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * (W + 2);
@@ -664,10 +677,16 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
                 for (int i = 0; i < n; ++i) am[i] = alpha;
             T_* restrict e0 = planes + (b * 4 + k) * PHW + (y + 1) * PW + 1 + x0;
             T_* restrict eln = e0 + 2 * C * pstride;
+            const uint8_t* restrict fr = fresh ? fresh + b * HW + p0 : NULL;
+            uint8_t kp[SS_CHUNK]; /* kept: valid and not fresh */
+            if (fr)
+                for (int i = 0; i < n; ++i) kp[i] = v[i] & !fr[i];
+            else
+                for (int i = 0; i < n; ++i) kp[i] = 0;
             for (int i = 0; i < n; ++i) {
                 T_ hn = (v[i] ? len[i] : zero) + one;
                 hn = SS_MINNAN(hn, max_length);
-                eln[i] = hn;
+                eln[i] = kp[i] ? len[i] : hn;
                 aa[i] = SS_MAXNAN(one / SS_MAXNAN(hn, one), am[i]);
             }
             if (blur) {
@@ -693,8 +712,9 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
                 for (int i = 0; i < n; ++i) {
                     const T_ s = sc[i], s2 = s * s;
                     const T_ hm = v[i] ? hc[i] : s, hm2 = v[i] ? qc[i] : s2;
-                    ec[i] = FMA_(co[i], s - hm, sm[i] ? hm : s);
-                    eq[i] = FMA_(co[i], s2 - hm2, sm[i] ? hm2 : s2);
+                    const T_ nm = FMA_(co[i], s - hm, sm[i] ? hm : s), nq = FMA_(co[i], s2 - hm2, sm[i] ? hm2 : s2);
+                    ec[i] = kp[i] ? hc[i] : nm;
+                    eq[i] = kp[i] ? qc[i] : nq;
                 }
             }
             const T_* restrict idr = ids + b * HW + p0;
