@@ -63,6 +63,13 @@ checker, 2026-12-17, ``static_view`` now holds the in-motion winners too): in mo
 samples; a high alpha forgets what a still view accumulated). No setting wins both, so the
 defaults stay the best held-still setting (and within 13 % of the best in motion).
 
+The blur tolerance (2026-12-18): tau_b acts on moving pixels only (a still view's displacements are 0), so
+it can be chosen in motion alone. Swept over 0.005-0.05 px^2 on both shaders at 160x120 and 320x240
+(the same sequence, benchmarks.supersample's methods): 0.03 is the best on the checker at both sizes
+(0.0760 / 0.0670 against 0.0777 / 0.0684 at the former 0.05) and within 1.3 % of the best (0.02) on fbm
+(0.01863 / 0.01541 against 0.01966 / 0.01613); 0.01 loses on the checker (0.0808 / 0.0708). The default
+is 0.03; the rows ``amortized_tau_b_*`` keep the sweep's neighbours in each run.
+
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
 
@@ -94,6 +101,8 @@ SS_FACTOR = 4  # the brute-force baseline: 4 x 4 samples per pixel
 AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized": {},
     "amortized_tau_b_0.01": dict(blur_tolerance=0.01),
+    "amortized_tau_b_0.02": dict(blur_tolerance=0.02),
+    "amortized_tau_b_0.05": dict(blur_tolerance=0.05),  # the default before this sweep
     "amortized_tau_b_0.2": dict(blur_tolerance=0.2),
     "amortized_alpha_0.5": dict(alpha=0.5),
     "amortized_no_history": dict(alpha=1.0, blur_tolerance=None, signal_tolerance=None),
