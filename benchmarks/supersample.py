@@ -38,6 +38,8 @@ procedural shader Yang et al. evaluate) is the second row: results/supersample_f
 Ground truth and methods use one filter: 64 spp box over the pixel; ss4x4 is a 16-sample box,
 amortized outputs the mean of its four quadrant estimates (a box over the pixel as well).
 ``static_view``: frame 0 held still, where history should converge to the mean of its own samples.
+``lighting_step``: the same, its shading scaled by 0.8 from the middle frame on (a light dimmed, nothing moved):
+how fast each history follows a change of the signal that no motion vector flags.
 
 Findings (checker, 2026-12-14): held still, amortized reaches 0.019 after 60 frames (4x4: 0.023;
 plain mean of its own samples: 0.0146; without the signal bound it is that mean exactly). In
@@ -122,6 +124,8 @@ TAA_VARIANTS = {  # name -> TAASettings keywords: alpha x clip, tuned fairly (th
 }
 TAA_VARIANTS["taa_variance1.0_a0.1_core_tests"] = dict(alpha=0.1, reproject=ReprojectSettings())  # + the cache's tests
 TAA_QUICK = ("taa_variance1.0_a0.1", "taa_minmax_a0.1", "taa_variance1.0_a0.1_core_tests")  # the --quick subset
+LIGHT_STEP = 0.8  # lighting_step: the shading's scale from the middle frame on (a light dimmed by 20 %)
+STEP_WINDOW = 15  # lighting_step: frames after the step averaged
 CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 grid's Nyquist limit (period < 1 px)
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
 # the static-view check; the settings that beat the defaults in motion are held still too (a default must hold both)
@@ -298,6 +302,7 @@ def run(args) -> dict:
     taa_names = [n for n in results if n.startswith("taa_")]
     best_taa = min(taa_names, key=lambda n: results[n]["rmse"])
     static = static_view(renderer, scene, w, h, frames, methods, extra=(best_taa,))
+    step = lighting_step(renderer, scene, w, h, frames, methods, ("amortized", best_taa))
     a, s4 = results["amortized"], results["ss4x4"]
     summary = {
         "amortized_over_ss4x4_rmse": a["rmse"] / s4["rmse"],
@@ -317,7 +322,7 @@ def run(args) -> dict:
     return dict(config=dict(width=w, height=h, frames=frames, scene="orbit", checker_frequency=CHECKER_FREQUENCY,
                             warmup_frames=WARMUP_FRAMES, gt_samples=GT_FACTOR ** 2, gt_seconds=gt_seconds,
                             quick=args.quick, cell_bins_px=CELL_BINS),
-                scene_stats=scene_stats, methods=results, summary=summary, static_view=static,
+                scene_stats=scene_stats, methods=results, summary=summary, static_view=static, lighting_step=step,
                 machine=machine_info()), images
 
 
@@ -345,6 +350,33 @@ def static_view(renderer, scene, w, h, frames, methods, extra=()) -> dict:
         out[name] = float(rmse(img, gt))
     out["raw_mean_of_amortized_samples"] = float(rmse(raw / frames, gt))
     print("static view:", {k: round(v, 4) for k, v in out.items()}, flush=True)
+    return out
+
+
+def lighting_step(renderer, scene, w, h, frames, methods, names) -> dict:
+    """Frame 0 of ``orbit`` held still, its shading scaled by ``LIGHT_STEP`` from the middle frame on (a light
+    dimmed): how fast does each history follow a change of the signal itself (no motion to flag it)?
+
+    Per method: RMSE against the 64 spp ground truth scaled alike, the frame before the step, its mean over the
+    ``STEP_WINDOW`` frames after it, and at the last frame; ``per_frame`` every frame's RMSE.
+    """
+    cam0 = scene.camera(0, w, h, (0.0, 0.0))
+    t0 = scene.time(0)
+    gt = box_down(shade(renderer.render(scaled_camera(cam0, GT_FACTOR), t0)), GT_FACTOR)
+    at = frames // 2
+    out = {"scale": LIGHT_STEP, "step_frame": at, "window": STEP_WINDOW}
+    for name in names:
+        ss, stream = methods[name]["make"]()
+        errs = []
+        for f in range(frames):
+            gb = renderer.render(scene.camera(0, w, h, ss.next_jitter()), t0, prev=(cam0, t0))
+            k = LIGHT_STEP if f >= at else 1.0
+            errs.append(float(rmse(ss.update(stream.next(gb), shade(gb) * k), gt * k)))
+        window = errs[at + 1:at + 1 + STEP_WINDOW]
+        out[name] = {"before": errs[at - 1], "after_mean": sum(window) / max(len(window), 1),
+                     "last": errs[-1], "per_frame": errs}
+    print("lighting step:", {n: {k: round(v, 4) for k, v in out[n].items() if k != "per_frame"} for n in names},
+          flush=True)
     return out
 
 
