@@ -219,6 +219,9 @@ class SupersampleSettings:
     #                                  G-buffer's motion there)
     signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of
     #                                            each entry's own samples
+    signal_restart: bool = False  # where the signal bound raises alpha to a (a change), the entry's history length
+    #                               is capped at 1 / a - 1 first: the samples after the change then average as a
+    #                               running mean (1/n) instead of letting what is left of it in at the minimum alpha
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
     #                       (off: no gain on benchmarks/supersample.py)
     cover_silhouettes: bool = True  # background samples next to an object moving otherwise also read its
@@ -248,6 +251,7 @@ class SupersampleSettings:
         check_bool(self.dilate, "dilate")
         check_bool(self.cover_silhouettes, "cover_silhouettes")
         check_bool(self.still_chain, "still_chain")
+        check_bool(self.signal_restart, "signal_restart")
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -591,8 +595,12 @@ class AmortizedSupersampler(TemporalTechnique):
             blur_motion = self._disp[:, k] / FINE_SPACING  # the resampling offset on the fine grid
         ones = torch.ones(b, 1, h, w, dtype=self.dtype, device=self.device)
         state = Accumulation(hist, hist_m2, length, ones, ones)
-        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion,
-                         alpha=self._signal_alpha(sample, state, valid))
+        a_min = self._signal_alpha(sample, state, valid)
+        if self.settings.signal_restart and isinstance(a_min, torch.Tensor):
+            # a detected change restarts the running mean: at most 1 / a samples after this one
+            capped = torch.minimum(length, 1.0 / a_min - 1.0)
+            state = state._replace(length=torch.where(a_min > self.settings.alpha, capped, length))
+        acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion, alpha=a_min)
         entry = self._buf[:, :, k].transpose(0, 1)  # (B, 2C+2, H, W) view
         entry[:, :c] = acc.mean
         entry[:, c:2 * c] = acc.second_moment
@@ -626,7 +634,7 @@ class AmortizedSupersampler(TemporalTechnique):
         residual = self._scratch("residual", (b, 1, h, w), self.dtype)
         kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
                           acc.max_length, acc.blur_tolerance, self._planes, residual,
-                          None if fresh is None else fresh.contiguous())
+                          None if fresh is None else fresh.contiguous(), st.signal_restart)
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.
