@@ -65,12 +65,13 @@ checker, 2026-12-17, ``static_view`` now holds the in-motion winners too): in mo
 samples; a high alpha forgets what a still view accumulated). No setting wins both, so the
 defaults stay the best held-still setting (and within 13 % of the best in motion).
 
-The blur tolerance (2026-12-18): tau_b acts on moving pixels only (a still view's displacements are 0), so
-it can be chosen in motion alone. Swept over 0.005-0.05 px^2 on both shaders at 160x120 and 320x240
-(the same sequence, benchmarks.supersample's methods): 0.03 is the best on the checker at both sizes
-(0.0760 / 0.0670 against 0.0777 / 0.0684 at the former 0.05) and within 1.3 % of the best (0.02) on fbm
-(0.01863 / 0.01541 against 0.01966 / 0.01613); 0.01 loses on the checker (0.0808 / 0.0708). The default
-is 0.03; the rows ``amortized_tau_b_*`` keep the sweep's neighbours in each run.
+The blur tolerance (2026-12-18): tau_b acts where the displacements are fractional, so it is chosen in motion
+(held still it moves the result a little only because these frames' motion vectors carry the jitter shift:
+0.0194 against 0.0192 on the checker at 0.03 and 0.05). Swept over 0.005-0.05 px^2 on both shaders at 160x120
+and 320x240 (the same sequence, benchmarks.supersample's methods; scratch runs, the neighbours kept as rows):
+0.03 is the best on the checker at both sizes (0.0760 / 0.0670 against 0.0777 / 0.0684 at the former 0.05) and
+within 1.3 % of the best (0.02) on fbm (0.01863 / 0.01541 against 0.01966 / 0.01613); 0.01 loses on the checker
+(0.0808 / 0.0708). The default is 0.03; the rows ``amortized_tau_b_*`` keep the sweep's neighbours in each run.
 
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """

@@ -212,7 +212,8 @@ class SupersampleSettings:
     #   records both)
     max_length: float = 64.0  # cap of the per-buffer history length (start-up running mean 1/n above alpha)
     blur_tolerance: float | None = 0.03  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off;
-    #                                      it acts on moving pixels only: a still view's displacements are 0)
+    #                                      it acts where the displacements are fractional: not on a view whose
+    #                                      motion says it is still, where they are 0)
     signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
     signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
     background_history: bool = True  # background pixels keep history too (they reproject with the
