@@ -115,8 +115,8 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_2x2_grid_alpha_0.5": dict(quadrant_jitter=0.0, alpha=0.5),
     "amortized_alpha_0.2": dict(alpha=0.2),
     "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
-    # a detected change restarts the entry's running mean, with a tighter and wider signal test (lighting_step)
-    "amortized_restart": dict(signal_restart=True, signal_tolerance=0.05, signal_radius=2),
+    # the signal bound's defaults before the restart: no restart, tau_eps 0.1, radius 1 (lighting_step)
+    "amortized_no_restart": dict(signal_restart=False, signal_tolerance=0.1, signal_radius=1),
 }
 TAA_ALPHAS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # TAA's current-sample weights swept (1 would be no AA)
 TAA_CLIPS = (("variance", 1.0), ("variance", 1.5), ("minmax", None))  # (clip, gamma of the variance box)
@@ -133,7 +133,7 @@ CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 g
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
 # the static-view check; the settings that beat the defaults in motion are held still too (a default must hold both)
 STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation", "amortized_2x2_grid", "amortized_alpha_0.5",
-                  "amortized_jitter_0.5", "amortized_2x2_grid_alpha_0.5", "amortized_alpha_0.2", "amortized_restart")
+                  "amortized_jitter_0.5", "amortized_2x2_grid_alpha_0.5", "amortized_alpha_0.2", "amortized_no_restart")
 
 
 def cell_size_px(gb) -> torch.Tensor:
@@ -306,7 +306,7 @@ def run(args) -> dict:
     best_taa = min(taa_names, key=lambda n: results[n]["rmse"])
     static = static_view(renderer, scene, w, h, frames, methods, extra=(best_taa,))
     step = lighting_step(renderer, scene, w, h, frames, methods,
-                         tuple(n for n in ("amortized", "amortized_restart", best_taa) if n in methods))
+                         tuple(n for n in ("amortized", "amortized_no_restart", best_taa) if n in methods))
     a, s4 = results["amortized"], results["ss4x4"]
     summary = {
         "amortized_over_ss4x4_rmse": a["rmse"] / s4["rmse"],

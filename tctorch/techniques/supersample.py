@@ -214,15 +214,17 @@ class SupersampleSettings:
     blur_tolerance: float | None = 0.03  # tau_b, px^2: raise alpha so resampling blur stays below it (None: off;
     #                                      it acts where the displacements are fractional: not on a view whose
     #                                      motion says it is still, where they are 0)
-    signal_tolerance: float | None = 0.1  # tau_eps, sample units: raise alpha where the signal changed (None: off)
-    signal_radius: int = 1  # box radius (px) smoothing the residual before the tau_eps test
+    signal_tolerance: float | None = 0.05  # tau_eps, sample units: raise alpha where the signal changed (None: off)
+    signal_radius: int = 2  # box radius (px) smoothing the residual before the tau_eps test
     background_history: bool = True  # background pixels keep history too (they reproject with the
     #                                  G-buffer's motion there)
     signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of
     #                                            each entry's own samples
-    signal_restart: bool = False  # where the signal bound raises alpha to a (a change), the entry's history length
-    #                               is capped at 1 / a - 1 first: the samples after the change then average as a
-    #                               running mean (1/n) instead of letting what is left of it in at the minimum alpha
+    signal_restart: bool = True  # where the signal bound raises alpha to a (a change), the entry's history length
+    #                              is capped at 1 / a - 1 first: the samples after the change then average as a
+    #                              running mean (1/n) instead of letting what is left of it in at the minimum alpha
+    #                              (with tau_eps 0.05 and radius 2, chosen together by benchmarks/supersample.py's
+    #                              lighting_step: False with 0.1 and 1 is its amortized_no_restart row)
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
     #                       (off: no gain on benchmarks/supersample.py)
     cover_silhouettes: bool = True  # background samples next to an object moving otherwise also read its

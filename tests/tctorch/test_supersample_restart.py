@@ -39,11 +39,11 @@ def test_compiled_is_the_torch_path(isa, case):
         pytest.skip("the compiled kernels are not built")
     fr = frames(moving, 20, seed=2) if case == "moving" else frames(still, 32, seed=3, speed=0.0)
     step_at = 14 if case == "moving" else 20
-    a, abuf = run(fr, True, step_at, signal_restart=True, signal_tolerance=0.05)
-    b, bbuf = run(fr, False, step_at, signal_restart=True, signal_tolerance=0.05)
+    a, abuf = run(fr, True, step_at, signal_restart=True, signal_tolerance=0.05, signal_radius=1)
+    b, bbuf = run(fr, False, step_at, signal_restart=True, signal_tolerance=0.05, signal_radius=1)
     for x, y in zip(a + abuf, b + bbuf, strict=True):
         assert torch.equal(x, y)
-    plain, plain_buf = run(fr, True, step_at, signal_tolerance=0.05)
+    plain, plain_buf = run(fr, True, step_at, signal_restart=False, signal_tolerance=0.05, signal_radius=1)
     c = fr[0][2].shape[1]
     assert not torch.equal(abuf[-1][2 * c], plain_buf[-1][2 * c])  # some lengths were capped (the test can fail)
 
@@ -54,9 +54,10 @@ def test_a_dimmed_light_gets_in_faster():
     falls faster (measured: 0.0235 against 0.0283 at frame 44, tau_eps 0.05); before the step both are the same."""
     fr = frames(still, 48, seed=4, speed=0.0)
     fr = [(gb, c, s, torch.ones_like(f)) for gb, c, s, f in fr]
-    want, _ = run(fr, True, 0, signal_tolerance=0.05)  # dimmed from the start: what the history should reach
-    on, _ = run(fr, True, 16, signal_restart=True, signal_tolerance=0.05)
-    off, _ = run(fr, True, 16, signal_tolerance=0.05)
+    # dimmed from the start: what the history should reach
+    want, _ = run(fr, True, 0, signal_restart=False, signal_tolerance=0.05, signal_radius=1)
+    on, _ = run(fr, True, 16, signal_restart=True, signal_tolerance=0.05, signal_radius=1)
+    off, _ = run(fr, True, 16, signal_restart=False, signal_tolerance=0.05, signal_radius=1)
     assert torch.equal(on[15], off[15])  # nothing changed before the step: no restart
 
     def bias(outs):
@@ -66,5 +67,6 @@ def test_a_dimmed_light_gets_in_faster():
 
 
 def test_setting_is_checked():
+    assert SupersampleSettings().signal_restart  # the default since benchmarks/supersample.py's lighting_step
     with pytest.raises(SettingsError, match="signal_restart"):
         SupersampleSettings(signal_restart=1)
