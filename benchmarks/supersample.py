@@ -73,6 +73,26 @@ and 320x240 (the same sequence, benchmarks.supersample's methods; scratch runs, 
 within 1.3 % of the best (0.02) on fbm (0.01863 / 0.01541 against 0.01966 / 0.01613); 0.01 loses on the checker
 (0.0808 / 0.0708). The default is 0.03; the rows ``amortized_tau_b_*`` keep the sweep's neighbours in each run.
 
+The signal bound's restart (2026-12-18, ``lighting_step``): without it what is left of a change below
+tau_eps gets in at alpha_min, ~80 frames held still. ``signal_restart`` caps a detected change's history length at
+(1 / a - 1) ``signal_restart_keep``; with tau_eps 0.05 and radius 2 (``amortized_no_restart`` keeps the former 0.1,
+radius 1, no restart). The fraction kept, swept on the torch path at 160x120 (scratch runs; the light step's mean
+RMSE over the 15 frames after / the last frame; held still at frame 59; in motion every setting within 0.3 % of
+0.0760 checker, equal on fbm):
+
+| keep | checker held still | checker after / last | fbm held still | fbm after / last |
+|---|---|---|---|---|
+| 1 | 0.0151 | 0.0488 / 0.0265 | 0.00286 | 0.0440 / 0.0221 |
+| 0.5 | 0.0156 | 0.0455 / 0.0249 | 0.00286 | 0.0357 / 0.0172 |
+| 0.25 | 0.0162 | 0.0442 / 0.0243 | 0.00285 | 0.0293 / 0.0143 |
+| 0 | 0.0181 | 0.0427 / 0.0238 | 0.00286 | 0.0205 / 0.0115 |
+
+(the best clipped TAA: checker 0.080, 0.058 / 0.064; fbm 0.022, 0.0162 / 0.0177). Keeping less lets a change in
+faster and costs held-still noise on the checker, where the bound fires at its cells' edges; a fraction tied to
+the evidence (keep = 1 - a, or its square) did no better than a constant. The default keeps 0.25: fbm's last
+frame below the TAA's, the checker held still within 7 % of keeping all; the rows ``amortized_keep_1`` and
+``amortized_keep_0`` keep the ends in each run.
+
 Results: benchmarks/results/supersample.json and supersample.png (``--shader fbm``: *_fbm.*).
 """
 
@@ -117,6 +137,8 @@ AMORTIZED_VARIANTS = {  # name -> SupersampleSettings keywords (defaults first)
     "amortized_dilation": dict(dilate=True),  # FSR 2-style depth dilation at background pixels
     # the signal bound's defaults before the restart: no restart, tau_eps 0.1, radius 1 (lighting_step)
     "amortized_no_restart": dict(signal_restart=False, signal_tolerance=0.1, signal_radius=1),
+    "amortized_keep_1": dict(signal_restart_keep=1.0),  # the restart's ends: the bound's own lerp kept
+    "amortized_keep_0": dict(signal_restart_keep=0.0),  # a detected change restarts at the new sample
 }
 TAA_ALPHAS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # TAA's current-sample weights swept (1 would be no AA)
 TAA_CLIPS = (("variance", 1.0), ("variance", 1.5), ("minmax", None))  # (clip, gamma of the variance box)
@@ -133,7 +155,8 @@ CELL_BINS = (0.5, 1.0, 2.0, 4.0)  # px per checker cell: <0.5 is below the 2x2 g
 CELL_BIN_NAMES = ("<0.5", "0.5-1", "1-2", "2-4", ">4 or background")
 # the static-view check; the settings that beat the defaults in motion are held still too (a default must hold both)
 STATIC_METHODS = ("no_aa", "ss4x4", "amortized", "amortized_dilation", "amortized_2x2_grid", "amortized_alpha_0.5",
-                  "amortized_jitter_0.5", "amortized_2x2_grid_alpha_0.5", "amortized_alpha_0.2", "amortized_no_restart")
+                  "amortized_jitter_0.5", "amortized_2x2_grid_alpha_0.5", "amortized_alpha_0.2", "amortized_no_restart",
+                  "amortized_keep_1", "amortized_keep_0")
 
 
 def cell_size_px(gb) -> torch.Tensor:
@@ -306,7 +329,8 @@ def run(args) -> dict:
     best_taa = min(taa_names, key=lambda n: results[n]["rmse"])
     static = static_view(renderer, scene, w, h, frames, methods, extra=(best_taa,))
     step = lighting_step(renderer, scene, w, h, frames, methods,
-                         tuple(n for n in ("amortized", "amortized_no_restart", best_taa) if n in methods))
+                         tuple(n for n in ("amortized", "amortized_no_restart", "amortized_keep_1",
+                                               "amortized_keep_0", best_taa) if n in methods))
     a, s4 = results["amortized"], results["ss4x4"]
     summary = {
         "amortized_over_ss4x4_rmse": a["rmse"] / s4["rmse"],

@@ -159,8 +159,8 @@ def _signatures() -> dict:
         sig["ss_reconstruct_" + suf] = ([i64] * 7 + [vp, i64] + [vp] * 10 + [dbl, dbl, vp, vp, i64, i64], None)
         sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
         sig["ss_residual_" + suf] = ([i64] * 4 + [vp, vp, i64, vp, vp, vp, i64, i64], None)
-        sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 6 + [i64, i32] + [dbl] * 5 + [i32, dbl, i32, vp]
-                                   + [i64, i64], None)
+        sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 6 + [i64, i32] + [dbl] * 5
+                                   + [i32, dbl, i32, dbl, vp] + [i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -1011,7 +1011,7 @@ def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
 
 
 def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev, alpha: float, max_length: float,
-              blur: float | None, planes, residual, fresh=None, restart: bool = False) -> None:
+              blur: float | None, planes, residual, fresh=None, restart: bool = False, keep: float = 1.0) -> None:
     """The update of the current buffer ``k`` of ``tctorch.techniques.supersample.AmortizedSupersampler``
     (``ss_residual`` and ``ss_update`` in csrc/supersample_body.h): its signal bound (``_signal_alpha``)
     and ``tctorch.core.accumulate.accumulate`` with second moments, written into buffer ``k``'s entries.
@@ -1026,7 +1026,8 @@ def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev
     ``fresh`` (B, 1, H, W) bool (None: every pixel): where ``valid`` and not ``fresh`` the entry keeps the
     reconstruction (``hist``'s fields, alpha 0) and the residual is 0, as if the sample there were ``hist``'s
     mean; ``restart`` (with ``signal``): where the signal bound raised the minimum alpha ``a`` above ``alpha``, the
-    previous length is capped at ``1 / a - 1`` first (``SupersampleSettings.signal_restart``). Floats of one
+    previous length is capped at ``(1 / a - 1) keep`` first (``SupersampleSettings.signal_restart`` and
+    ``signal_restart_keep``; ``keep`` in [0, 1], a float32 / float64 multiplier as the torch path's). Floats of one
     float32 / float64 dtype, every tensor contiguous on the CPU."""
     b, c, h, w = sample.shape
     fn = _suffix(sample.dtype)
@@ -1041,7 +1042,7 @@ def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev
          fstride, v, f, address(residual), address(sdev), address(ids), address(disp), int(k), int(signal is not None),
          float(tol), float(sigma), float(min_samples), float(alpha), float(max_length), int(blur is not None),
          0.0 if blur is None else float(blur), int(bool(restart) and signal is not None),
-         address(planes))
+         float(keep), address(planes))
 
 
 def ss_allowed(ids, motion, tol: float, no_id: float, out, count) -> None:

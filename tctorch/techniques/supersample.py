@@ -225,6 +225,10 @@ class SupersampleSettings:
     #                              running mean (1/n) instead of letting what is left of it in at the minimum alpha
     #                              (with tau_eps 0.05 and radius 2, chosen together by benchmarks/supersample.py's
     #                              lighting_step: False with 0.1 and 1 is its amortized_no_restart row)
+    signal_restart_keep: float = 0.25  # of the restart's cap 1 / a - 1, the fraction kept: 1 lets the bound's own
+    #                                    lerp stand (what is left of the change then averages out as 1/n), 0
+    #                                    restarts at the new sample; between, a change gets in faster at the cost
+    #                                    of noise where the bound fires on noise (benchmarks/supersample.py's notes)
     dilate: bool = False  # background pixels next to geometry reproject with their nearest-depth neighbour
     #                       (off: no gain on benchmarks/supersample.py)
     cover_silhouettes: bool = True  # background samples next to an object moving otherwise also read its
@@ -255,6 +259,7 @@ class SupersampleSettings:
         check_bool(self.cover_silhouettes, "cover_silhouettes")
         check_bool(self.still_chain, "still_chain")
         check_bool(self.signal_restart, "signal_restart")
+        check_range(self.signal_restart_keep, "signal_restart_keep", 0.0, 1.0)
         if not isinstance(self.reproject, ReprojectSettings):
             raise SettingsError(f"reproject: expected ReprojectSettings, got {type(self.reproject).__name__}")
 
@@ -600,8 +605,8 @@ class AmortizedSupersampler(TemporalTechnique):
         state = Accumulation(hist, hist_m2, length, ones, ones)
         a_min = self._signal_alpha(sample, state, valid)
         if self.settings.signal_restart and isinstance(a_min, torch.Tensor):
-            # a detected change restarts the running mean: at most 1 / a samples after this one
-            capped = torch.minimum(length, 1.0 / a_min - 1.0)
+            # a detected change restarts the running mean: at most (1 / a - 1) keep + 1 samples after this one
+            capped = torch.minimum(length, (1.0 / a_min - 1.0) * self.settings.signal_restart_keep)
             state = state._replace(length=torch.where(a_min > self.settings.alpha, capped, length))
         acc = accumulate(sample, state, valid, self._acc_settings, motion=blur_motion, alpha=a_min)
         entry = self._buf[:, :, k].transpose(0, 1)  # (B, 2C+2, H, W) view
@@ -637,7 +642,8 @@ class AmortizedSupersampler(TemporalTechnique):
         residual = self._scratch("residual", (b, 1, h, w), self.dtype)
         kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
                           acc.max_length, acc.blur_tolerance, self._planes, residual,
-                          None if fresh is None else fresh.contiguous(), st.signal_restart)
+                          None if fresh is None else fresh.contiguous(), st.signal_restart,
+                          st.signal_restart_keep)
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.

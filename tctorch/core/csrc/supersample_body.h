@@ -604,7 +604,7 @@ void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* rest
                             mean of the entries' standard deviations sqrt(max(m2_c - h_c h_c, 0)), computed
                             by the caller with torch (torch.sqrt is not always the correctly rounded root);
                             a_min = max(clamp(1 - tol / max(eps, tol), 0, 1), alpha)   (else a_min = alpha)
-     restart (restart != 0, with signal): where a_min > alpha, length = min(length, 1 / a_min - 1) first
+     restart (restart != 0, with signal): where a_min > alpha, length = min(length, (1 / a_min - 1) keep) first
      length  n = min((valid ? length : 0) + 1, max_length);  a = max(1 / max(n, 1), a_min)
      blur (blur != 0):      v = frac(disp_k / 0.5) (0 where not finite), w = (v_x (1 - v_x) + v_y (1 - v_y)) / 2,
                             a = max(a, w / (w + tau_b))
@@ -622,12 +622,14 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
                     const uint8_t* restrict fresh, const T_* restrict res, const T_* restrict sdev,
                     const T_* restrict ids, const T_* restrict disp, int64_t k,
                     int32_t signal, double tau_d, double sigma_d, double min_samples_d, double alpha_d,
-                    double max_length_d, int32_t blur, double tau_b_d, int32_t restart, T_* restrict planes,
+                    double max_length_d, int32_t blur, double tau_b_d, int32_t restart, double keep_d,
+                    T_* restrict planes,
                     int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * (W + 2);
     const int64_t pstride = B * 4 * PHW; /* between the planes' fields */
     const T_ tau = (T_)tau_d, sigma = (T_)sigma_d, min_samples = (T_)min_samples_d, alpha = (T_)alpha_d;
     const T_ max_length = (T_)max_length_d, tau_b = (T_)tau_b_d, zero = 0, one = 1, half = (T_)0.5, two = 2;
+    const T_ keep = (T_)keep_d;
     const T_ box_n = (T_)((2 * R + 1) * (2 * R + 1));
     T_ num[SS_CHUNK], cnt[SS_CHUNK], sd[SS_CHUNK], am[SS_CHUNK], aa[SS_CHUNK], co[SS_CHUNK];
     uint8_t sm[SS_CHUNK];
@@ -686,8 +688,9 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
             else
                 for (int i = 0; i < n; ++i) kp[i] = 0;
             for (int i = 0; i < n; ++i) {
-                /* restart (with the signal bound): a raised minimum alpha caps the previous length at 1 / a - 1 */
-                const T_ lp = restart && am[i] > alpha ? SS_MINNAN(len[i], one / am[i] - one) : len[i];
+                /* restart (with the signal bound): a raised minimum alpha caps the previous length at
+                   (1 / a - 1) keep */
+                const T_ lp = restart && am[i] > alpha ? SS_MINNAN(len[i], (one / am[i] - one) * keep) : len[i];
                 T_ hn = (v[i] ? lp : zero) + one;
                 hn = SS_MINNAN(hn, max_length);
                 eln[i] = kp[i] ? len[i] : hn;
