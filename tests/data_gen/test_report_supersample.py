@@ -39,6 +39,10 @@ def test_section_on_the_demo_frames(tmp_path, monkeypatch):
     assert all(0.0 < v < 0.5 for v in rmse.values())
     # the supersampler's quadrant buffers beat one sample per pixel against the supersampled reference
     assert rmse["amortized supersampling"] < rmse["one sample per pixel"]
+    still = ctx.cache["report_supersample_still"]
+    assert all(0.0 < v < 0.5 for v in still.values()) and len(rows[0]) == 4
+    # held still the histories converge: both temporal methods below one sample per pixel, the supersampler lowest
+    assert still["amortized supersampling"] < still["clipped TAA"] < still["one sample per pixel"]
 
 
 def test_section_skips_a_short_demo(tmp_path, monkeypatch):
