@@ -84,13 +84,21 @@ def neighbourhood_box(x: torch.Tensor, clip: str = "variance", gamma: float = DE
     """
     if clip not in ("variance", "minmax"):
         raise SettingsError(f"clip: expected 'variance' or 'minmax', got {clip!r}")
-    b, c, h, w = x.shape
-    p = F.pad(x.reshape(b * c, 1, h, w), (1, 1, 1, 1), mode="replicate")
-    nb = F.unfold(p, 3).reshape(b, c, 9, h, w)
+    h, w = x.shape[-2:]
+    p = F.pad(x, (1, 1, 1, 1), mode="replicate")
     if clip == "minmax":
-        return nb.amin(2), nb.amax(2)
-    var, mu = torch.var_mean(nb, 2, correction=0)  # two-pass: E[x^2] - mu^2 cancels on flat regions
-    sigma = var.sqrt_()
+        return -F.max_pool2d(-p, 3, 1), F.max_pool2d(p, 3, 1)
+    # the nine neighbours as shifted views of the padded image, summed in place (a 9-wide reduction over an
+    # unfolded copy, torch.var_mean's, is ~10x slower); two passes: E[x^2] - mu^2 cancels on flat regions
+    shifts = [p[..., dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)]
+    mu = shifts[0].clone()
+    for s in shifts[1:]:
+        mu.add_(s)
+    mu.div_(9.0)
+    var = torch.zeros_like(mu)
+    for s in shifts:
+        var.add_((s - mu).square_())
+    sigma = var.div_(9.0).sqrt_()
     return mu - gamma * sigma, mu + gamma * sigma
 
 

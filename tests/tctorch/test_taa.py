@@ -73,6 +73,27 @@ def test_ycocg_round_trip_and_luma():
     assert torch.allclose(rgb_to_ycocg(grey)[0, :, 0, 0], torch.tensor([0.7, 0.0, 0.0], dtype=torch.float64))
 
 
+def test_neighbourhood_box_is_the_per_pixel_reference():
+    """Both boxes against a loop over each pixel's 3x3 neighbours (the edge repeats its border pixels)."""
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(2, 3, 5, 6, generator=g, dtype=torch.float64)
+    b, c, h, w = x.shape
+    want = {k: torch.empty_like(x) for k in ("min", "max", "lo", "hi")}
+    for i in range(h):
+        for j in range(w):
+            nb = torch.stack([x[:, :, min(max(i + dy, 0), h - 1), min(max(j + dx, 0), w - 1)]
+                              for dy in (-1, 0, 1) for dx in (-1, 0, 1)], -1)  # (B, C, 9)
+            mu = nb.mean(-1)
+            sd = ((nb - mu[..., None]) ** 2).mean(-1).sqrt()
+            want["min"][:, :, i, j], want["max"][:, :, i, j] = nb.amin(-1), nb.amax(-1)
+            want["lo"][:, :, i, j], want["hi"][:, :, i, j] = mu - 1.5 * sd, mu + 1.5 * sd
+    lo, hi = neighbourhood_box(x, "minmax")
+    assert torch.equal(lo, want["min"]) and torch.equal(hi, want["max"])  # exact: no arithmetic
+    lo, hi = neighbourhood_box(x, "variance", 1.5)
+    torch.testing.assert_close(lo, want["lo"], rtol=0, atol=1e-14)
+    torch.testing.assert_close(hi, want["hi"], rtol=0, atol=1e-14)
+
+
 def test_clip_properties():
     g = torch.Generator().manual_seed(5)
     x = torch.rand(1, 3, 6, 7, generator=g)
