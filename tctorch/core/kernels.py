@@ -55,6 +55,15 @@ __all__ += ["TSSAO_FILTER_TAPS", "TSSAO_CAM", "tssao_confidence", "tssao_region"
 __all__ += ["lod_combine"]  # the combination pass of tctorch.techniques.lod.AlternateFrameDissolve
 __all__ += ["ss_reconstruct", "ss_chain", "ss_chain_taps", "ss_repair", "ss_update", "ss_allowed",
             "ss_output"]  # tctorch.techniques.supersample
+__all__ += ["rounded_sqrt"]  # the square root the kernels and their torch references agree on
+
+
+def rounded_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(x)`` of a float tensor (any shape, a new tensor of its dtype); float32 through float64, which rounds
+    it correctly: torch's float32 root is not always the correctly rounded one (and its bits depend on the
+    tensor's layout), while the double root rounded to float32 is, for every float32 (checked exhaustively), as
+    the compiled kernels take it (csrc ``sh_root``). float64: torch's own root."""
+    return x.double().sqrt().to(x.dtype) if x.dtype == torch.float32 else x.sqrt()
 
 
 def _args_struct(ctype):
@@ -160,7 +169,7 @@ def _signatures() -> dict:
         sig["ss_allowed_" + suf] = ([i64] * 3 + [vp, vp, dbl, dbl, i64, vp, vp, i64, i64], None)
         sig["ss_residual_" + suf] = ([i64] * 4 + [vp, vp, i64, vp, vp, vp, i64, i64], None)
         sig["ss_update_" + suf] = ([i64] * 5 + [vp, vp, i64] + [vp] * 6 + [i64, i32] + [dbl] * 5
-                                   + [i32, dbl, i32, dbl, vp] + [i64, i64], None)
+                                   + [i32, dbl, i32, dbl, i32, vp] + [i64, i64], None)
     for suf, args in (("f32", _JbuF32), ("f64", _JbuF64)):
         sig["jbu_" + suf] = ([ctypes.POINTER(args), i64, i64], ctypes.c_int)
     return sig
@@ -1011,7 +1020,8 @@ def ss_repair(lenders, ids, motion, ok, tol: float, disp, fixed) -> None:
 
 
 def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev, alpha: float, max_length: float,
-              blur: float | None, planes, residual, fresh=None, restart: bool = False, keep: float = 1.0) -> None:
+              blur: float | None, planes, residual, fresh=None, restart: bool = False, keep: float = 1.0,
+              spread: bool = False) -> None:
     """The update of the current buffer ``k`` of ``tctorch.techniques.supersample.AmortizedSupersampler``
     (``ss_residual`` and ``ss_update`` in csrc/supersample_body.h): its signal bound (``_signal_alpha``)
     and ``tctorch.core.accumulate.accumulate`` with second moments, written into buffer ``k``'s entries.
@@ -1027,7 +1037,9 @@ def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev
     reconstruction (``hist``'s fields, alpha 0) and the residual is 0, as if the sample there were ``hist``'s
     mean; ``restart`` (with ``signal``): where the signal bound raised the minimum alpha ``a`` above ``alpha``, the
     previous length is capped at ``(1 / a - 1) keep`` first (``SupersampleSettings.signal_restart`` and
-    ``signal_restart_keep``; ``keep`` in [0, 1], a float32 / float64 multiplier as the torch path's). Floats of one
+    ``signal_restart_keep``; ``keep`` in [0, 1], a float32 / float64 multiplier as the torch path's); ``spread``
+    (with ``signal`` and ``sdev`` None): the entries' spread, the channel mean of ``sqrt(max(m2_c - h_c h_c, 0))``,
+    is computed in the pass from ``hist`` with the correctly rounded root (``rounded_sqrt``: float32). Floats of one
     float32 / float64 dtype, every tensor contiguous on the CPU."""
     b, c, h, w = sample.shape
     fn = _suffix(sample.dtype)
@@ -1042,7 +1054,7 @@ def ss_update(sample, hist, valid, ids, disp, k: int, signal: tuple | None, sdev
          fstride, v, f, address(residual), address(sdev), address(ids), address(disp), int(k), int(signal is not None),
          float(tol), float(sigma), float(min_samples), float(alpha), float(max_length), int(blur is not None),
          0.0 if blur is None else float(blur), int(bool(restart) and signal is not None),
-         float(keep), address(planes))
+         float(keep), int(bool(spread) and sdev is None), address(planes))
 
 
 def ss_allowed(ids, motion, tol: float, no_id: float, out, count) -> None:

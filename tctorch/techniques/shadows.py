@@ -332,10 +332,7 @@ def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]) + a[..., 2] * b[..., 2]
 
 
-def _root(x: torch.Tensor) -> torch.Tensor:
-    """``sqrt(x)``; float32 through float64, which rounds it correctly (torch's float32 root is not always the
-    correctly rounded one; the compiled test rounds the double root too)."""
-    return x.double().sqrt().to(x.dtype) if x.dtype == torch.float32 else x.sqrt()
+_root = kernels.rounded_sqrt  # sqrt, float32 correctly rounded as the compiled test takes it (tests swap it)
 
 
 def _camera_params(cam: Camera, ct: torch.dtype) -> torch.Tensor:

@@ -312,14 +312,14 @@ def _entry_deviation(mean: torch.Tensor, second_moment: torch.Tensor, work: tupl
     (sample units).
 
     ``work``: ``(var, out)`` tensors to compute in instead of new ones, ``var`` of ``mean``'s shape and strides
-    (the square root runs on a tensor laid out as ``mean * mean`` would be: the same bits), ``out``
+    (the float64 root runs on a tensor laid out as ``mean * mean`` would be: the same bits), ``out``
     ``(B, 1, H, W)`` contiguous, which is returned."""
     if work is None:
         var = mean * mean
-        return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_())
+        return _channel_mean(kernels.rounded_sqrt(torch.sub(second_moment, var, out=var).clamp_min_(0.0)))
     var, out = work
     torch.mul(mean, mean, out=var)
-    return _channel_mean(torch.sub(second_moment, var, out=var).clamp_min_(0.0).sqrt_(), out)
+    return _channel_mean(kernels.rounded_sqrt(torch.sub(second_moment, var, out=var).clamp_min_(0.0)), out)
 
 
 def _signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Tensor, radius: int) -> torch.Tensor:
@@ -629,10 +629,12 @@ class AmortizedSupersampler(TemporalTechnique):
         b, _, h, w = self.shape
         st, acc = self.settings, self._acc_settings
         signal, sdev = None, None
+        spread = False  # float32: the kernel takes the entries' spread itself, with the correctly rounded root
         if st.signal_tolerance is not None:
             signal = (st.signal_tolerance, st.signal_sigma, st.signal_radius, MIN_SIGNAL_SAMPLES)
-            if st.signal_sigma > 0.0:
-                # the entries' spread with torch's square root (not always the correctly rounded one)
+            spread = st.signal_sigma > 0.0 and self.dtype == torch.float32
+            if st.signal_sigma > 0.0 and not spread:
+                # float64: the entries' spread with torch's square root (not always the correctly rounded one)
                 c = self.shape[1]
                 # work tensors laid out as fields' (C, B, H, W) means: see _entry_deviation
                 var = self._scratch("deviation var", (c, b, h, w), self.dtype).transpose(0, 1)
@@ -643,7 +645,7 @@ class AmortizedSupersampler(TemporalTechnique):
         kernels.ss_update(sample.contiguous(), fields, valid, ids.contiguous(), self._disp, k, signal, sdev, st.alpha,
                           acc.max_length, acc.blur_tolerance, self._planes, residual,
                           None if fresh is None else fresh.contiguous(), st.signal_restart,
-                          st.signal_restart_keep)
+                          st.signal_restart_keep, spread)
 
     def _chain(self, g: GBuffer, ids: torch.Tensor, jitter: torch.Tensor, previous: Frame) -> torch.Tensor:
         """Carry every buffer's displacement and validity one frame forward; return the taps' valid mask.

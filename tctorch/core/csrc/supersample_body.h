@@ -602,7 +602,9 @@ void SUF(ss_residual)(int64_t B, int64_t C, int64_t H, int64_t W, const T_* rest
                             radius 0: |res|), 0 where the length < min_samples;
                             tol = sdev ? (valid ? sdev : 0) sigma + tau : tau, with sdev (B, H, W) the channel
                             mean of the entries' standard deviations sqrt(max(m2_c - h_c h_c, 0)), computed
-                            by the caller with torch (torch.sqrt is not always the correctly rounded root);
+                            by the caller with torch (float64: torch.sqrt is not always the correctly rounded
+                            root) or, with spread != 0 (sdev NULL), here from hist with sh_root (float32: the
+                            correctly rounded root, as the torch path's kernels.rounded_sqrt);
                             a_min = max(clamp(1 - tol / max(eps, tol), 0, 1), alpha)   (else a_min = alpha)
      restart (restart != 0, with signal): where a_min > alpha, length = min(length, (1 / a_min - 1) keep) first
      length  n = min((valid ? length : 0) + 1, max_length);  a = max(1 / max(n, 1), a_min)
@@ -623,7 +625,7 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
                     const T_* restrict ids, const T_* restrict disp, int64_t k,
                     int32_t signal, double tau_d, double sigma_d, double min_samples_d, double alpha_d,
                     double max_length_d, int32_t blur, double tau_b_d, int32_t restart, double keep_d,
-                    T_* restrict planes,
+                    int32_t spread, T_* restrict planes,
                     int64_t r0, int64_t r1) {
     const int64_t HW = H * W, PW = W + 2, PHW = (H + 2) * (W + 2);
     const int64_t pstride = B * 4 * PHW; /* between the planes' fields */
@@ -669,6 +671,20 @@ void SUF(ss_update)(int64_t B, int64_t C, int64_t H, int64_t W, int64_t R, const
                 if (sdev) {
                     const T_* restrict q = sdev + b * HW + p0;
                     for (int i = 0; i < n; ++i) sd[i] = (v[i] ? q[i] : zero) * sigma + tau; /* tol */
+                } else if (spread) {
+                    /* the channel mean (a sum in channel order, then / C) of sqrt(max(m2_c - h_c h_c, 0)):
+                       clamp_min keeps a NaN, as torch's */
+                    for (int64_t c = 0; c < C; ++c) {
+                        const T_ *restrict hc = h0 + c * fstride, *restrict qc = h0 + (C + c) * fstride;
+                        for (int i = 0; i < n; ++i) {
+                            T_ var = qc[i] - hc[i] * hc[i];
+                            var = var < zero ? zero : var;
+                            const T_ r = SUF(sh_root)(var);
+                            sd[i] = c ? sd[i] + r : r;
+                        }
+                    }
+                    const T_ cn = (T_)C;
+                    for (int i = 0; i < n; ++i) sd[i] = (v[i] ? sd[i] / cn : zero) * sigma + tau; /* tol */
                 } else
                     for (int i = 0; i < n; ++i) sd[i] = tau;
                 for (int i = 0; i < n; ++i) {
