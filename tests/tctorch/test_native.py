@@ -293,3 +293,21 @@ def test_ctypes_helpers():
     h = ctypes.CDLL(None)  # the C library of this process
     f = native.declare(h, "abs", [ctypes.c_int], ctypes.c_int)
     assert f(-3) == 3 and f.restype is ctypes.c_int
+
+
+def test_rounded_sqrt_is_the_correctly_rounded_root():
+    """``kernels.rounded_sqrt`` of every float32 in [1, 4) (two binades: both exponent parities, 2^24 values), of
+    zero, subnormals and the largest floats is numpy's float32 root (IEEE: correctly rounded); float64 is torch's
+    own root. (Checked once for every non-negative finite float32: no exception.)"""
+    from tctorch.core.kernels import rounded_sqrt
+    lo, hi = np.float32(1.0).view(np.uint32), np.float32(4.0).view(np.uint32)
+    for start in range(int(lo), int(hi), 1 << 22):
+        x = np.arange(start, min(start + (1 << 22), int(hi)), dtype=np.uint32).view(np.float32)
+        got = rounded_sqrt(torch.from_numpy(x)).numpy()
+        assert np.array_equal(got.view(np.uint32), np.sqrt(x).view(np.uint32))
+    edge = np.array([0.0, 1e-45, 1e-40, 1.1754942e-38, 3.4028235e38, 2.0, 1e30], dtype=np.float32)
+    for n in range(1, len(edge) + 1):  # short tensors: torch's scalar tail path
+        got = rounded_sqrt(torch.from_numpy(edge[:n].copy())).numpy()
+        assert np.array_equal(got.view(np.uint32), np.sqrt(edge[:n]).view(np.uint32))
+    d = torch.rand(10, dtype=torch.float64)
+    assert torch.equal(rounded_sqrt(d), d.sqrt())
