@@ -109,7 +109,7 @@ from .core.accumulate import (
 )
 from .core.cache import ReprojectionCache, shade_misses
 from .core.camera import Camera
-from .core.checks import check_bool, check_range, resolve_settings
+from .core.checks import all_true, any_true, check_bool, check_range, resolve_settings
 from .core.errors import DTypeError, SettingsError
 from .core.frame import Frame, FrameStream, TemporalTechnique
 from .core.gbuffer import GBuffer
@@ -330,7 +330,7 @@ class FramePipeline:
                 rec.skipped["object-motion test"] = "switched off"
             elif not rec.static:
                 if frame.camera is not None and prev.camera is not None and frame.gbuffer.depth is not None:
-                    rec.objects_moving = bool(frame.moving_objects().any())
+                    rec.objects_moving = any_true(frame.moving_objects())
                     if not rec.objects_moving:
                         scene_static = True
                         rec.skipped["invalidation"] = "only the camera moved"
@@ -465,7 +465,7 @@ class FramePipeline:
                 and self._mask_made[1] == self.mask._version
             if rec.background:
                 sample = self._zero_background(sample, hit)
-            every = rec.converged == 0 if made else bool((self.mask | ~hit).all())
+            every = rec.converged == 0 if made else all_true(self.mask | ~hit)
             shaded = None if every else self.mask | ~hit
             out[CACHE_NAME] = self.cache.update(frame, sample, shaded)
             if named & {SAMPLE, FRESH}:

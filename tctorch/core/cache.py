@@ -37,7 +37,7 @@ import torch
 
 from . import kernels
 from .accumulate import AccumulateSettings, Accumulation, accumulate
-from .checks import FLOAT_DTYPES, check_dtype, check_finite_sample, check_float, check_shape, check_tensor
+from .checks import FLOAT_DTYPES, any_true, check_dtype, check_finite_sample, check_float, check_shape, check_tensor
 from .errors import DTypeError, SettingsError, ShapeError
 from .frame import Frame, TemporalTechnique
 from .gbuffer import GBuffer
@@ -350,7 +350,7 @@ class ReprojectionCache(TemporalTechnique):
             if previous is not None and not fetched:
                 self._fetch(frame)
             unshaded_misses = ~shaded & ~self._valid if previous is not None else ~shaded
-            if bool(unshaded_misses.any()):
+            if any_true(unshaded_misses):
                 raise SettingsError(f"ReprojectionCache.update: shaded leaves out {int(unshaded_misses.sum())} "
                                     f"pixels that miss the history (lookup(frame).valid is False there), which "
                                     f"have no value without their sample; shade every miss")

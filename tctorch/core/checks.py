@@ -17,7 +17,7 @@ from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, Shap
 __all__ = [
     "FLOAT_DTYPES", "check_tensor", "check_shape", "check_float", "check_dtype", "check_same_device",
     "check_finite", "check_finite_sample", "check_range", "settings_from", "resolve_settings", "check_bool",
-    "check_int", "check_float_dtype",
+    "check_int", "check_float_dtype", "any_true", "all_true",
 ]
 
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -105,6 +105,26 @@ def check_same_device(*named: tuple[str, torch.Tensor | None]) -> torch.device |
         elif t.device != device:
             raise DeviceError(f"{name} is on {t.device} but {first} is on {device}")
     return device
+
+
+def any_true(mask: torch.Tensor) -> bool:
+    """``bool(mask.any())`` of a bool tensor (any shape and strides; False when empty). On the CPU it reads the
+    mask as bytes and takes their maximum, a vectorized reduction (torch's bool ``any`` / ``all`` read about a
+    nanosecond per element: milliseconds on a 1080p mask, every frame)."""
+    if mask.numel() == 0:
+        return False
+    if mask.dtype == torch.bool and mask.device.type == "cpu":
+        return bool(mask.view(torch.uint8).max())
+    return bool(mask.any())
+
+
+def all_true(mask: torch.Tensor) -> bool:
+    """``bool(mask.all())`` of a bool tensor (True when empty): the bytes' minimum on the CPU (:func:`any_true`)."""
+    if mask.numel() == 0:
+        return True
+    if mask.dtype == torch.bool and mask.device.type == "cpu":
+        return bool(mask.view(torch.uint8).min())
+    return bool(mask.all())
 
 
 def _all_finite(x: torch.Tensor) -> bool:

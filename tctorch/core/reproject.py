@@ -96,6 +96,7 @@ from torch import nn
 from . import kernels
 from .camera import Camera, pixel_grid
 from .checks import (
+    all_true,
     check_bool,
     check_dtype,
     check_float,
@@ -740,14 +741,14 @@ def fetch(history: torch.Tensor, taps: ReprojectionTaps, out: torch.Tensor | Non
                          f"G-buffer's size), got {(d['H'], d['W'])}")
     if taps.identity:
         if out is None:
-            if bool(taps.valid.all()):
+            if all_true(taps.valid):
                 return history
             return torch.where(taps.valid, history, zero)
         if history.dtype in (torch.float32, torch.float64) and out.is_contiguous() and kernels.usable(history, out) \
                 and history.data_ptr() != out.data_ptr():  # one pass instead of a copy and a broadcast fill
             return kernels.masked_copy(history.contiguous(), taps.valid.contiguous(), out)
         out.copy_(history)
-        if not bool(taps.valid.all()):
+        if not all_true(taps.valid):
             out.masked_fill_(~taps.valid.expand_as(out), 0)
         return out
     if taps.still:  # every tap reads the pixel itself, the first with weight 1 at a hit: a masked copy

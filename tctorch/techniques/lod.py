@@ -53,7 +53,15 @@ import torch
 
 from tctorch.core import kernels
 from tctorch.core.cache import frame_slope_map, kernel_layers
-from tctorch.core.checks import check_dtype, check_finite_sample, check_float, check_int, check_range, check_shape
+from tctorch.core.checks import (
+    all_true,
+    check_dtype,
+    check_finite_sample,
+    check_float,
+    check_int,
+    check_range,
+    check_shape,
+)
 from tctorch.core.errors import DTypeError, NonFiniteError, SettingsError, ShapeError
 from tctorch.core.frame import Frame, TemporalTechnique
 from tctorch.core.reproject import ReprojectSettings, fetch, geometry_dtype, reprojection_taps, taps_kind
@@ -460,7 +468,7 @@ class AlternateFrameDissolve(TemporalTechnique):
             other = _fetch_other(self._buffer, taps, c)
             found = taps.valid
             o_index = index  # a validated tap has this pixel's object (the object_id test)
-            if self.settings.silhouettes and not bool(found.all()):
+            if self.settings.silhouettes and not all_true(found):
                 loose = reprojection_taps(gb, previous.gbuffer, SILHOUETTE_TAPS, frame.camera, previous.camera)
                 other = torch.where(found, other, _fetch_other(self._buffer, loose, c))
                 found = found | loose.valid

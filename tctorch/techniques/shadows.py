@@ -70,6 +70,8 @@ from ..core import kernels, window
 from ..core.accumulate import DEFAULT_REFRESH_FRACTION, alpha_blur_bound, ema, refresh_mask, refresh_phase
 from ..core.camera import Camera, halton
 from ..core.checks import (
+    all_true,
+    any_true,
     check_bool,
     check_dtype,
     check_float,
@@ -1290,7 +1292,7 @@ class PixelCorrectShadows(TemporalTechnique):
         agree = rows_of(self.agree)
         same = (out == vis) & (out == prev_out)
         agree = torch.where(same, agree.clamp_max(254) + 1, torch.zeros((), dtype=agree.dtype, device=device))
-        if not bool(some.all()):  # a batch element with nothing to test: write its pixel 0 back unchanged
+        if not all_true(some):  # a batch element with nothing to test: write its pixel 0 back unchanged
             out, sample, dist, kept, agree = (
                 torch.where(some, new, rows_of(old)) for new, old in
                 ((out, self.shadow), (sample, self.sample), (dist, self.distance), (kept, self.kept),
@@ -1328,7 +1330,7 @@ class PixelCorrectShadows(TemporalTechnique):
         ws = samples.width
         # gathered rows read the full valid plane: no pass over it (where no pixel is valid none uses history, the
         # same result)
-        history = taps is not None and (rows is not None or bool(valid.any()))
+        history = taps is not None and (rows is not None or any_true(valid))
         hist = self.sample if hist is None else hist
         if self._native_nearest(test, samples, vis, taps if history else None, hist):
             return self._nearest_native(test, samples, vis, taps if history else None, valid, hist, state, rows)

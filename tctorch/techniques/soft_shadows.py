@@ -64,6 +64,7 @@ import torch
 
 from ..core.camera import halton
 from ..core.checks import (
+    any_true,
     check_bool,
     check_dtype,
     check_float,
@@ -747,7 +748,7 @@ class TemporalSoftShadows(TemporalTechnique):
         pen = torch.zeros_like(est)
         source = shadow_map if centre_map is None else centre_map
         for part, ps in ((start, s.pcss), (fallback, s.moving_pcss)):
-            if bool(part.any()):
+            if any_true(part):
                 res = pcss(gb.position, source, light, ps, nrm, gb.hit, part)
                 est = torch.where(part, res.visibility.to(dtype=ct, device=device), est)
                 pen = torch.where(part, res.penumbra.to(dtype=ct, device=device), pen)
@@ -759,7 +760,7 @@ class TemporalSoftShadows(TemporalTechnique):
         wm = s.moving_prior_weight
         if wm is None:
             wm = wp if centre_map is None else CENTRE_MOVING_PRIOR_WEIGHT
-        if wm != wp and bool(fallback.any()):
+        if wm != wp and any_true(fallback):
             wp = torch.where(fallback, float(wm), wp).to(ct)
         psi = ((total + wp * prior) / (count + wp)).clamp(0.0, 1.0)
         err = standard_error(psi, count)
@@ -770,7 +771,7 @@ class TemporalSoftShadows(TemporalTechnique):
         else:
             gate = hit & (err > s.error_threshold)
         out = psi
-        if bool(gate.any()):
+        if any_true(gate):
             out = torch.where(gate, self._filter(frame, psi, count, penumbra, gate, ct, device), psi)
         out = torch.where(start, est, out)
         out = torch.where(hit, out, zero)

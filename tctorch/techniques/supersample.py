@@ -120,6 +120,8 @@ from ..core import kernels, window
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import (
+    all_true,
+    any_true,
     check_bool,
     check_dtype,
     check_finite_sample,
@@ -362,7 +364,7 @@ def dilate_background(gbuffer: GBuffer) -> GBuffer:
     stack = torch.cat([pad[:, :, dy:dy + h, dx:dx + w] for dy, dx in shifts], 1)  # (B, 9, H, W)
     zmin, arg = stack.min(1, keepdim=True)
     take = ~gbuffer.hit & torch.isfinite(zmin)
-    if not bool(take.any()):
+    if not any_true(take):
         return gbuffer
     out = {}
     for name, t in gbuffer.items():
@@ -539,7 +541,7 @@ class AmortizedSupersampler(TemporalTechnique):
         q, inside = self._neighbours_of(px, offsets)  # (8, N)
         flat = ids.view(-1)
         other = inside & (flat[q] != flat[px]) & _moves_alike(_motion_at(motion, q), _motion_at(motion, px), -1)[..., 0]
-        if not bool(other.any()):
+        if not any_true(other):
             return own
         # distinct values per pixel: sorted, repeats dropped (NO_ID is below every code), sorted again
         codes = torch.where(other, flat[q], NO_ID).sort(0, descending=True).values
@@ -663,7 +665,7 @@ class AmortizedSupersampler(TemporalTechnique):
         shifted = motion + (jitter - self._prev_jitter).view(1, 2, 1, 1)
         rs = self.settings.reproject
         sets = [(replace(g, motion=shifted), prev, replace(rs, outside=False))]
-        if self.settings.background_history and not bool(g.hit.all()):
+        if self.settings.background_history and not all_true(g.hit):
             # background pixels chain over background taps with the G-buffer's motion there: the
             # id codes (-1 at background) are the only test, the depth of both is +inf
             bg_rs = ReprojectSettings(filter=rs.filter, outside=False, depth=False, normal=False, object_id=True,
@@ -704,7 +706,7 @@ class AmortizedSupersampler(TemporalTechnique):
         disp += motion[:, None]
         disp.masked_fill_(~ok, 0.0)
         self._intact = ok & g.hit[:, None]  # hits whose own surface was followed back: any object's entry may be read
-        if not bool(ok.all()):
+        if not all_true(ok):
             self._repair(disp, ok, ids, motion)
         return valid
 
@@ -750,7 +752,7 @@ class AmortizedSupersampler(TemporalTechnique):
         tensors), broken chains repaired; returns ``valid``."""
         self._work["chain disp"], self._work["chain reach"] = self._disp, self._reach
         self._disp, self._reach, self._intact = disp, ok, intact
-        if not bool(ok.all()):
+        if not all_true(ok):
             self._repair(disp, ok, ids, motion)
         return valid
 
@@ -856,7 +858,7 @@ class AmortizedSupersampler(TemporalTechnique):
         foreign = (flat[q][..., None] != codes_p[None]).all(-1)  # (8, N): a code not allowed at the pixel
         lend = inside & hit.view(-1)[q] & foreign
         found = lend.any(0)
-        if not bool(found.any()):
+        if not any_true(found):
             return
         first = lend.T.to(torch.uint8).argmax(1)
         px, codes_p = px[found], codes_p[found]
@@ -1107,7 +1109,7 @@ class AmortizedSupersampler(TemporalTechnique):
             self._update_compiled(sample, fields, valid, ids, k, fresh)  # the lines below inside its passes
         else:
             kept = None if fresh is None else valid & ~fresh  # a repeated estimate over a reconstruction
-            if kept is not None and bool(kept.any()):
+            if kept is not None and any_true(kept):
                 # the reconstruction's mean as the sample: a residual of 0 there, so the signal bound of the
                 # fresh neighbours does not see the repeated estimate's difference to the quadrant
                 sample = torch.where(kept, fields[:c, :, 0].transpose(0, 1), sample)

@@ -58,7 +58,7 @@ import torch
 from ..core import window
 from ..core.accumulate import AccumulateSettings, Accumulation, accumulate, reproject_accumulation
 from ..core.camera import Camera
-from ..core.checks import check_bool, check_int, check_range
+from ..core.checks import all_true, any_true, check_bool, check_int, check_range
 from ..core.errors import SettingsError, ShapeError
 from ..core.frame import CAMERA_MOTION_KEY, MOVING_KEY, Frame, TemporalTechnique
 from ..core.gbuffer import GBuffer
@@ -358,7 +358,7 @@ def invalidation_region(moving: torch.Tensor, motion: torch.Tensor, depth: torch
     blk = REGION_BLOCK
     native = _region_native(moving, motion, depth)
     if native is None:
-        if not bool(moving.any()):
+        if not any_true(moving):
             return moving.clone()
         # masked reductions instead of boolean indexing (no copy of the selected pixels): the same extrema
         z_min = float(torch.where(moving, depth, math.inf).amin())
@@ -450,7 +450,7 @@ def convergence_filter(frame: SSAOFrame, ao: torch.Tensor, samples: torch.Tensor
         todo = frame.hit & (rad >= FILTER_MIN_RADIUS)
         if near is not None:
             todo &= near
-        if not bool(todo.any()):
+        if not any_true(todo):
             return ao.clone()
         inv = 2.0 / rad.clamp(min=FILTER_MIN_RADIUS) ** 2  # 1 / (2 sigma^2), sigma = r / 2
         value = _filter_torch(frame, ao, n, frame.image_depth.reshape(b, h, w), inv, tol)
@@ -536,7 +536,7 @@ def _filter_native(frame: SSAOFrame, ao: torch.Tensor, n: torch.Tensor, k: float
             todo = todo.view(b, h, w) & near
             masks = (_dilate_rows(todo, FILTER_TAPS), todo)
             inv, e1, e4 = (x.view(b, h, w) for x in (inv, e1, e4))
-        if cut[0] is None or not bool(todo.any()):
+        if cut[0] is None or not any_true(todo):
             return None, None
     if todo is None:
         return None, None
@@ -769,7 +769,7 @@ class TemporalSSAO(TemporalTechnique):
                 if s.static_reuse and frame.scene_static is not False and not pixel_taps:
                     still = identity_elements(cur.motion, camera, prev_camera, jitter=False)
                 if s.static_reuse and frame.scene_static is not False and (pixel_taps or
-                                                                           (still is not None and bool(still.any()))):
+                                                                           (still is not None and any_true(still))):
                     # nothing moved (a jitter aside): the depth buffer, hence every AO, is the previous frame's,
                     # and a count at its cap gains nothing from more samples (the running mean then
                     # only trades its noise for noise of the same size)
@@ -781,12 +781,12 @@ class TemporalSSAO(TemporalTechnique):
                         keep = None
                 if s.invalidation:
                     moving = self._moving(frame, cur)
-                    if bool(moving.any()):
+                    if any_true(moving):
                         fr = self._ssao_frame(frame)
                         conf = self._confidence(frame, previous, fr, cur, moving, camera, directions())
                         hist = hist._replace(length=hist.length * conf.to(hist.length.dtype))
             hit = torch.isfinite(depth)
-            if keep is not None and bool((keep | ~hit).all()) and not self._filters_capped():
+            if keep is not None and all_true(keep | ~hit) and not self._filters_capped():
                 # every hit pixel is kept: no depth buffer to prepare, no samples, no filter
                 self._state = hist._replace(alpha=torch.zeros_like(hist.alpha))
                 self.confidence = conf

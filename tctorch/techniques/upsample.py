@@ -85,6 +85,7 @@ from torch import nn
 from ..core import kernels
 from ..core.camera import Camera, pixel_to_ndc
 from ..core.checks import (
+    any_true,
     check_bool,
     check_finite_sample,
     check_float,
@@ -548,7 +549,7 @@ def _band_values(plan: _Plan, rows: slice, s, low_b: torch.Tensor, finite: bool,
     wc = w[:, None] * ok  # (K, C, f, f, r, Bx): per channel, only the finite samples
     den_c = wc.sum(0)
     empty = den_c == 0
-    if bool(empty.any()):
+    if any_true(empty):
         with torch.no_grad():
             wc = torch.where(empty, plan.spatial(rows)[:, None] * ok, wc)
         den_c = wc.sum(0)
@@ -879,7 +880,7 @@ def _background_kept(frame: Frame, previous: Frame, taps: ReprojectionTaps) -> t
         still = identity_elements(torch.zeros(b, 2, 1, 1, device=frame.gbuffer.hit.device), cam, prev_cam)
     else:
         still = identity_elements(frame.gbuffer.motion, None, None)
-    if still is not None and not bool(still.any()):
+    if still is not None and not any_true(still):
         return None
     keep = ~frame.gbuffer.hit & ~previous.gbuffer.hit
     return keep if still is None else keep & still.view(b, 1, 1, 1)

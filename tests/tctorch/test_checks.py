@@ -148,3 +148,20 @@ def test_settings_from():
         settings_from(_Settings, alhpa=0.2)
     with pytest.raises(ValueError):
         settings_from(_Settings, {"beta": 1})
+
+
+def test_any_true_all_true_are_any_and_all():
+    """``any_true`` / ``all_true`` give ``Tensor.any`` / ``all`` on bool masks of any shape and strides, empty
+    ones included, and on other dtypes (through torch's own)."""
+    from tctorch.core.checks import all_true, any_true
+    g = torch.Generator().manual_seed(0)
+    masks = [torch.zeros(0, dtype=torch.bool), torch.zeros(3, 4, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool),
+             torch.rand(4, 6, 7, generator=g) > 0.5, (torch.rand(5, 8, generator=g) > 0.9).t(),
+             torch.ones(1, 1, dtype=torch.bool).expand(6, 6), torch.tensor(True), torch.tensor(False)]
+    one = torch.zeros(4, 4, dtype=torch.bool)
+    one[2, 3] = True
+    masks += [one, ~one, one[::2, ::2], (~one)[::2, 1::2]]
+    for m in masks:
+        assert any_true(m) == bool(m.any()) and all_true(m) == bool(m.all()), m
+    x = torch.tensor([0.0, 2.0])
+    assert any_true(x) and not all_true(x)
