@@ -17,7 +17,7 @@ from .errors import DeviceError, DTypeError, NonFiniteError, SettingsError, Shap
 __all__ = [
     "FLOAT_DTYPES", "check_tensor", "check_shape", "check_float", "check_dtype", "check_same_device",
     "check_finite", "check_finite_sample", "check_range", "settings_from", "resolve_settings", "check_bool",
-    "check_int", "check_float_dtype", "any_true", "all_true",
+    "check_int", "check_float_dtype", "any_true", "all_true", "any_rows",
 ]
 
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -116,6 +116,14 @@ def any_true(mask: torch.Tensor) -> bool:
     if mask.dtype == torch.bool and mask.device.type == "cpu":
         return bool(mask.view(torch.uint8).max())
     return bool(mask.any())
+
+
+def any_rows(mask: torch.Tensor) -> torch.Tensor:
+    """``mask.any(1)`` of a ``(N, M)`` bool mask: ``(N,)`` bool, each row's bytes' maximum on the CPU (:func:`any_true`;
+    False for an empty row)."""
+    if mask.dtype == torch.bool and mask.device.type == "cpu" and mask.shape[1] > 0:
+        return mask.view(torch.uint8).amax(1).bool()
+    return mask.any(1)
 
 
 def all_true(mask: torch.Tensor) -> bool:

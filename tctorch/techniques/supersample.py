@@ -121,6 +121,7 @@ from ..core.accumulate import AccumulateSettings, Accumulation, accumulate
 from ..core.camera import halton_jitter, pixel_grid
 from ..core.checks import (
     all_true,
+    any_rows,
     any_true,
     check_bool,
     check_dtype,
@@ -807,7 +808,7 @@ class AmortizedSupersampler(TemporalTechnique):
         """
         b, _, h, w = self.shape
         hw = h * w
-        lenders = ok.view(b * 4, hw).any(1).view(b, 4, 1, 1, 1)  # buffers with some intact chain
+        lenders = any_rows(ok.view(b * 4, hw)).view(b, 4, 1, 1, 1)  # buffers with some intact chain
         if self._compiled(ids, motion):
             fixed = self._scratch("repaired", tuple(ok.shape), torch.bool)
             kernels.ss_repair(lenders.contiguous(), ids.contiguous(), motion.contiguous(), ok, MIX_MOTION_TOLERANCE,

@@ -165,3 +165,6 @@ def test_any_true_all_true_are_any_and_all():
         assert any_true(m) == bool(m.any()) and all_true(m) == bool(m.all()), m
     x = torch.tensor([0.0, 2.0])
     assert any_true(x) and not all_true(x)
+    from tctorch.core.checks import any_rows
+    for m in (torch.rand(5, 9, generator=g) > 0.8, torch.zeros(3, 0, dtype=torch.bool), one, one.t(), ~one):
+        assert torch.equal(any_rows(m), m.any(1))
