@@ -70,8 +70,9 @@ test, the fetch and the normalisation; a static frame pair, whose taps are the i
 chains (:func:`tctorch.core.kernels.ss_repair`), the allowed codes
 (:func:`tctorch.core.kernels.ss_allowed`), the update of the current buffer
 (:func:`tctorch.core.kernels.ss_update`: the signal bound's residual, box and alpha and
-:func:`tctorch.core.accumulate.accumulate`, written into the buffer; the entries' spread stays a torch
-expression, whose square root is not always the correctly rounded one) and the output
+:func:`tctorch.core.accumulate.accumulate`, written into the buffer, with the entries' spread in float32: both
+paths take its square root correctly rounded, :func:`tctorch.core.kernels.rounded_sqrt`; in float64 it is
+torch's root, passed in) and the output
 (:func:`tctorch.core.kernels.ss_output`); they follow the torch code operation by operation and give
 its bits (its channel means are sums in channel order, :func:`_channel_mean`: ``Tensor.mean`` changes
 its order with C), but for the sign of a zero sum where the reconstruction of a still view skips the buffers
