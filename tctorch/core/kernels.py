@@ -58,12 +58,16 @@ __all__ += ["ss_reconstruct", "ss_chain", "ss_chain_taps", "ss_repair", "ss_upda
 __all__ += ["rounded_sqrt"]  # the square root the kernels and their torch references agree on
 
 
-def rounded_sqrt(x: torch.Tensor) -> torch.Tensor:
-    """``sqrt(x)`` of a float tensor (any shape, a new tensor of its dtype); float32 through float64, which rounds
-    it correctly: torch's float32 root is not always the correctly rounded one (and its bits depend on the
-    tensor's layout), while the double root rounded to float32 is, for every float32 (checked exhaustively), as
-    the compiled kernels take it (csrc ``sh_root``). float64: torch's own root."""
-    return x.double().sqrt().to(x.dtype) if x.dtype == torch.float32 else x.sqrt()
+def rounded_sqrt(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``sqrt(x)`` of a float tensor (any shape; into ``out``, of its shape and dtype, which may be ``x``, else a new
+    tensor); float32 through float64, which rounds it correctly: torch's float32 root is not always the correctly
+    rounded one (and its bits depend on the tensor's layout), while the double root rounded to float32 is, for
+    every float32 (checked exhaustively), as the compiled kernels take it (csrc ``sh_root``). float64: torch's own
+    root."""
+    if x.dtype == torch.float32:
+        r = x.double().sqrt()
+        return r.to(x.dtype) if out is None else out.copy_(r)
+    return x.sqrt() if out is None else torch.sqrt(x, out=out)
 
 
 def _args_struct(ctype):

@@ -225,7 +225,8 @@ class SupersampleSettings:
     signal_sigma: float = SIGNAL_SIGMA_FACTOR  # tau_eps is raised by this many standard deviations of
     #                                            each entry's own samples
     signal_restart: bool = True  # where the signal bound raises alpha to a (a change), the entry's history length
-    #                              is capped at 1 / a - 1 first: the samples after the change then average as a
+    #                              is capped at (1 / a - 1) signal_restart_keep first: the samples after the change
+    #                              then average as a
     #                              running mean (1/n) instead of letting what is left of it in at the minimum alpha
     #                              (with tau_eps 0.05 and radius 2, chosen together by benchmarks/supersample.py's
     #                              lighting_step: False with 0.1 and 1 is its amortized_no_restart row)
@@ -323,7 +324,8 @@ def _entry_deviation(mean: torch.Tensor, second_moment: torch.Tensor, work: tupl
         return _channel_mean(kernels.rounded_sqrt(torch.sub(second_moment, var, out=var).clamp_min_(0.0)))
     var, out = work
     torch.mul(mean, mean, out=var)
-    return _channel_mean(kernels.rounded_sqrt(torch.sub(second_moment, var, out=var).clamp_min_(0.0)), out)
+    torch.sub(second_moment, var, out=var).clamp_min_(0.0)
+    return _channel_mean(kernels.rounded_sqrt(var, out=var), out)
 
 
 def _signal_residual(sample: torch.Tensor, history: torch.Tensor, valid: torch.Tensor, radius: int) -> torch.Tensor:

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+from ..core import window
 from ..core.camera import halton_jitter
 from ..core.checks import check_finite_sample, check_float, check_range, check_shape
 from ..core.errors import SettingsError, ShapeError
@@ -84,10 +85,10 @@ def neighbourhood_box(x: torch.Tensor, clip: str = "variance", gamma: float = DE
     """
     if clip not in ("variance", "minmax"):
         raise SettingsError(f"clip: expected 'variance' or 'minmax', got {clip!r}")
+    if clip == "minmax":  # the window clipped at the border has the replicated edge's minimum and maximum
+        return window.min_filter(x, 1), window.max_filter(x, 1)
     h, w = x.shape[-2:]
     p = F.pad(x, (1, 1, 1, 1), mode="replicate")
-    if clip == "minmax":
-        return -F.max_pool2d(-p, 3, 1), F.max_pool2d(p, 3, 1)
     # the nine neighbours as shifted views of the padded image, summed in place (a 9-wide reduction over an
     # unfolded copy, torch.var_mean's, is ~10x slower); two passes: E[x^2] - mu^2 cancels on flat regions
     shifts = [p[..., dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)]
